@@ -1,0 +1,243 @@
+"""Softmax-linear policies over independent discrete action heads, as in the article.
+
+``z = phi @ theta`` with ``theta`` of shape ``(n_features, sum(head_sizes))``; ``z`` is cut into one
+slice per head, each slice goes through a numerically stable softmax, each head is sampled
+independently by inverse CDF, and the joint probability is ``pr_a = prod_i pr_i[a_i]``.
+
+Every method takes one state (``phi`` of shape ``(n_features,)``) or a batch (``(B, n_features)``).
+
+Gradients (``objective``):
+
+* ``"probability"`` (the article's, the default): ``grad pr_a = pr_a * phi^T (onehot(a) - pr)``,
+  concatenated over heads;
+* ``"log_probability"`` (standard REINFORCE): ``grad log pr_a = phi^T (onehot(a) - pr)``.
+
+``derivative="finite_difference"`` computes the same quantity by the article's central difference
+with ``h = 0.001``, one element of ``theta`` at a time.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+Objective = Literal["probability", "log_probability"]
+Derivative = Literal["analytic", "finite_difference"]
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+OBJECTIVES: tuple[Objective, ...] = ("probability", "log_probability")
+DERIVATIVES: tuple[Derivative, ...] = ("analytic", "finite_difference")
+FINITE_DIFFERENCE_STEP = 0.001
+"""The article's ``h`` for the central difference ``(f(theta + h) - f(theta - h)) / 2h``."""
+
+
+def stable_softmax(z: NDArray[np.floating], axis: int = -1) -> FloatArray:
+    """Softmax along ``axis`` that subtracts the maximum first, so large logits neither overflow nor NaN."""
+    z = np.asarray(z, dtype=np.float64)
+    e = np.exp(z - np.max(z, axis=axis, keepdims=True))
+    out: FloatArray = e / np.sum(e, axis=axis, keepdims=True)
+    return out
+
+
+@dataclass(frozen=True)
+class SoftmaxLinearPolicy:
+    """A linear map from features to logits, followed by one softmax per action head."""
+
+    head_sizes: tuple[int, ...]
+    """Number of actions of each head, in order."""
+    n_features: int
+    """Length of the feature vector ``phi``."""
+
+    def __post_init__(self) -> None:
+        if not self.head_sizes or any(int(k) < 1 for k in self.head_sizes):
+            raise ValueError(f"head_sizes must be non-empty and positive, got {self.head_sizes!r}")
+        if self.n_features < 1:
+            raise ValueError(f"n_features must be positive, got {self.n_features}")
+
+    @property
+    def n_heads(self) -> int:
+        return len(self.head_sizes)
+
+    @property
+    def n_outputs(self) -> int:
+        """Number of columns of ``theta``: the sum of the head sizes."""
+        return sum(self.head_sizes)
+
+    @property
+    def theta_shape(self) -> tuple[int, int]:
+        return (self.n_features, self.n_outputs)
+
+    @property
+    def head_slices(self) -> tuple[slice, ...]:
+        """The columns of ``theta`` (and of ``z``) that belong to each head."""
+        bounds = np.cumsum((0, *self.head_sizes))
+        return tuple(slice(int(a), int(b)) for a, b in itertools.pairwise(bounds))
+
+    def zeros(self) -> FloatArray:
+        return np.zeros(self.theta_shape)
+
+    # -- forward ---------------------------------------------------------------------------------
+
+    def logits(self, theta: FloatArray, phi: FloatArray) -> FloatArray:
+        """``z = phi @ theta``: shape ``(n_outputs,)`` or ``(B, n_outputs)``."""
+        self._check(theta, phi)
+        z: FloatArray = np.asarray(phi, dtype=np.float64) @ theta
+        return z
+
+    def probabilities(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
+        """One probability vector per head: each ``(k_i,)`` for one state, ``(B, k_i)`` for a batch."""
+        z = self.logits(theta, phi)
+        return [stable_softmax(z[..., s]) for s in self.head_slices]
+
+    def sample(
+        self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator, greedy: bool = False
+    ) -> IntArray:
+        """Sample each head by inverse CDF: ``(n_heads,)`` or ``(B, n_heads)``.
+
+        Draws one ``rng.random()`` per head per state, states in order and heads in order within a
+        state, so a batch of one consumes the stream exactly as one state does. ``greedy`` takes the
+        most probable action of each head and draws nothing.
+        """
+        prs = self.probabilities(theta, phi)
+        batch_shape = prs[0].shape[:-1]
+        if greedy:
+            return np.stack([np.argmax(pr, axis=-1) for pr in prs], axis=-1).astype(np.int64)
+        u = rng.random((*batch_shape, self.n_heads))
+        return inverse_cdf(prs, u)
+
+    def pr_a(self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer]) -> float | FloatArray:
+        """Joint probability ``prod_i pr_i[a_i]``: a float for one state, ``(B,)`` for a batch."""
+        prs = self.probabilities(theta, phi)
+        actions = self._check_actions(actions, prs[0].shape[:-1])
+        joint = _joint_probability(prs, actions)
+        return float(joint) if joint.ndim == 0 else joint
+
+    # -- gradients -------------------------------------------------------------------------------
+
+    def gradient(
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: NDArray[np.integer],
+        objective: Objective = "probability",
+        derivative: Derivative = "analytic",
+    ) -> FloatArray:
+        """``grad_theta pr_a`` (or ``log pr_a``): ``(n_features, n_outputs)``, or ``(B, ...)`` for a batch."""
+        _check_options(objective, derivative)
+        if derivative == "finite_difference":
+            return self._finite_difference(theta, phi, actions, objective)
+        phi = np.asarray(phi, dtype=np.float64)
+        dz = self.logit_gradient(theta, phi, actions, objective)
+        grad: FloatArray = phi[..., :, None] * dz[..., None, :]  # phi^T dz, per state
+        return grad
+
+    def logit_gradient(
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: NDArray[np.integer],
+        objective: Objective = "probability",
+    ) -> FloatArray:
+        """The objective's gradient with respect to ``z``; ``grad_theta = phi^T`` times this."""
+        prs = self.probabilities(theta, phi)
+        actions = self._check_actions(actions, prs[0].shape[:-1])
+        # d log pr_a / d z = onehot(a) - pr, head by head
+        dz = np.concatenate([-pr for pr in prs], axis=-1)
+        offsets = np.cumsum((0, *self.head_sizes[:-1]))
+        columns = actions + offsets  # distinct within a state, so fancy-index += is safe
+        if dz.ndim == 1:
+            dz[columns] += 1.0
+        else:
+            dz[np.arange(dz.shape[0])[:, None], columns] += 1.0
+        if objective == "probability":
+            dz *= _joint_probability(prs, actions)[..., None]  # grad pr_a = pr_a * grad log pr_a
+        return dz
+
+    def weighted_gradient_sum(
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: NDArray[np.integer],
+        weights: FloatArray,
+        objective: Objective = "probability",
+        derivative: Derivative = "analytic",
+    ) -> FloatArray:
+        """``sum_t w_t grad_t`` over a batch, ``(n_features, n_outputs)``, without a ``(B, F, O)`` tensor."""
+        _check_options(objective, derivative)
+        phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
+        weights = np.asarray(weights, dtype=np.float64).reshape(-1)
+        actions = np.asarray(actions).reshape(phi.shape[0], self.n_heads)
+        if derivative == "finite_difference":
+            grads = self._finite_difference(theta, phi, actions, objective)
+            total: FloatArray = np.einsum("t,tfo->fo", weights, grads)
+            return total
+        dz = self.logit_gradient(theta, phi, actions, objective)
+        total = phi.T @ (weights[:, None] * dz)
+        return total
+
+    def _finite_difference(
+        self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer], objective: Objective
+    ) -> FloatArray:
+        h = FINITE_DIFFERENCE_STEP
+
+        def f(t: FloatArray) -> FloatArray:
+            pr = np.asarray(self.pr_a(t, phi, actions), dtype=np.float64)
+            return np.log(pr) if objective == "log_probability" else pr
+
+        batch_shape = np.shape(np.asarray(phi))[:-1]
+        grad = np.zeros((*batch_shape, *self.theta_shape))
+        for r in range(self.n_features):
+            for c in range(self.n_outputs):
+                plus, minus = theta.copy(), theta.copy()
+                plus[r, c] += h
+                minus[r, c] -= h
+                grad[..., r, c] = (f(plus) - f(minus)) / (2 * h)
+        return grad
+
+    # -- validation ------------------------------------------------------------------------------
+
+    def _check(self, theta: FloatArray, phi: FloatArray) -> None:
+        if np.shape(theta) != self.theta_shape:
+            raise ValueError(f"theta must have shape {self.theta_shape}, got {np.shape(theta)}")
+        shape = np.shape(phi)
+        if len(shape) not in (1, 2) or shape[-1] != self.n_features:
+            expected = f"({self.n_features},) or (B, {self.n_features})"
+            raise ValueError(f"phi must have shape {expected}, got {shape}")
+
+    def _check_actions(self, actions: NDArray[np.integer], batch_shape: tuple[int, ...]) -> IntArray:
+        a = np.asarray(actions, dtype=np.int64)
+        if a.shape != (*batch_shape, self.n_heads):
+            raise ValueError(f"actions must have shape {(*batch_shape, self.n_heads)}, got {a.shape}")
+        if np.any(a < 0) or np.any(a >= np.asarray(self.head_sizes)):
+            raise ValueError(f"action index out of range for head sizes {self.head_sizes}")
+        return a
+
+
+def inverse_cdf(prs: list[FloatArray], u: FloatArray) -> IntArray:
+    """Head ``i`` takes the first action whose cumulative probability exceeds ``u[..., i]``."""
+    columns = []
+    for i, pr in enumerate(prs):
+        cdf = np.cumsum(pr, axis=-1)
+        index = np.sum(cdf <= u[..., i, None], axis=-1)
+        columns.append(np.minimum(index, pr.shape[-1] - 1))  # rounding can leave cdf[-1] < u
+    return np.stack(columns, axis=-1).astype(np.int64)
+
+
+def _joint_probability(prs: list[FloatArray], actions: IntArray) -> FloatArray:
+    joint = np.ones(actions.shape[:-1])
+    for i, pr in enumerate(prs):
+        joint = joint * np.take_along_axis(pr, actions[..., i, None], axis=-1)[..., 0]
+    return joint
+
+
+def _check_options(objective: str, derivative: str) -> None:
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if derivative not in DERIVATIVES:
+        raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
