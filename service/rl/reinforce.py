@@ -1,0 +1,466 @@
+"""REINFORCE as the article does it, the trainer that runs it, and its checkpoints.
+
+The article's rule (the defaults): one trajectory per update,
+``G = (1/T) sum_t R_t grad pr_{a_t}`` and ``theta <- theta + alpha G``, with ``alpha = 0.5`` for
+Puck World and ``0.1`` for Hello World, starting Puck World from the article's bad theta. With
+``trajectories_per_update = N`` the update is the mean of the ``N`` per-trajectory ``G``.
+``reward_to_go`` weights step ``t`` by ``sum_{k >= t} gamma^(k - t) R_k`` instead of ``R_t``;
+``baseline`` subtracts the mean of those weights over all steps of the update.
+
+What "the article's rule" means here. The default follows the article's stated mathematics: the
+gradient of step ``t`` is taken at the state where ``a_t`` was chosen, and the transition that
+reaches the target is kept with its reward. ``article_quirks=True`` reproduces the published pg.js
+(and ``/work/shared/reference/article_port.py``) instead: the gradient of step ``t`` is taken at the
+state *after* the action, and the reaching transition is dropped (so are its reward and its step in
+the reported return and steps). With ``derivative="finite_difference"`` as well, training is the
+article's code step for step (a test checks it against the port's own random stream).
+
+Reproducibility: all randomness (initial theta for Hello World, spawns, samples) comes from one
+``numpy.random.Generator`` seeded by the trainer; ``state_dict`` captures it with theta, the epoch
+and the running-mean window, so a run resumed from a checkpoint is bit-identical to one that never
+stopped.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.rl.features import FeatureMapName, make_feature_map, n_features_for
+from service.rl.hello_world import HELLO_WORLD_HEAD_SIZES, HELLO_WORLD_STATE, HelloWorld, HelloWorldParams
+from service.rl.policy import DERIVATIVES, OBJECTIVES, Derivative, Objective, SoftmaxLinearPolicy
+from service.rl.puck_world import PUCK_WORLD_BAD_THETA, PUCK_WORLD_HEAD_SIZES, STATE_DIM, PuckWorldParams
+from service.rl.rollouts import Trajectory, TrajectoryBatch, run_episode, run_episodes
+
+FloatArray = NDArray[np.float64]
+EnvironmentName = Literal["puck_world", "hello_world"]
+ENVIRONMENTS: tuple[EnvironmentName, ...] = ("puck_world", "hello_world")
+DEFAULT_LEARNING_RATES: dict[str, float] = {"puck_world": 0.5, "hello_world": 0.1}
+"""The article's alpha for each environment."""
+STATE_DICT_FORMAT = "service.rl.Trainer/1"
+
+
+class DivergenceError(Exception):
+    """An update would have made theta non-finite; theta was left at its last finite value."""
+
+    def __init__(self, epoch: int | None, learning_rate: float):
+        self.epoch = epoch
+        self.learning_rate = learning_rate
+        where = f"epoch {epoch}" if epoch is not None else "update"
+        super().__init__(
+            f"training diverged at {where}: the update with learning rate {learning_rate!r} would make "
+            "theta non-finite (inf or NaN); theta keeps its last finite value. Lower the learning rate."
+        )
+
+
+def checked_step(
+    theta: FloatArray, step: FloatArray, learning_rate: float, epoch: int | None = None
+) -> FloatArray:
+    """``theta + learning_rate * step`` as a new array, or DivergenceError if any entry is not finite."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        new_theta: FloatArray = theta + learning_rate * step
+    if not np.all(np.isfinite(new_theta)):
+        raise DivergenceError(epoch, learning_rate)
+    return new_theta
+
+
+def apply_update(
+    theta: FloatArray,
+    grads: FloatArray,
+    rewards: FloatArray,
+    learning_rate: float,
+    *,
+    epoch: int | None = None,
+) -> FloatArray:
+    """The article's update ``theta + alpha * mean_t(R_t * grad_t)``, grads (T, F, O), rewards (T,)."""
+    grads = np.asarray(grads, dtype=np.float64)
+    rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
+    if grads.ndim != 3 or grads.shape[0] != rewards.shape[0] or grads.shape[1:] != np.shape(theta):
+        raise ValueError(
+            f"grads {grads.shape} must be (T, *theta.shape) with T = len(rewards) = {len(rewards)}"
+        )
+    if rewards.shape[0] == 0:
+        return np.array(theta, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        step = np.einsum("t,tfo->fo", rewards, grads) / rewards.shape[0]
+    return checked_step(np.asarray(theta, dtype=np.float64), step, learning_rate, epoch)
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Every hyperparameter of a training run; the defaults reproduce the article's Puck World."""
+
+    environment: EnvironmentName = "puck_world"
+    """Which built-in environment to train on."""
+    epochs: int = 200
+    """Number of updates (epochs) in the run."""
+    learning_rate: float | None = None
+    """alpha; ``None`` takes the article's value for the environment (0.5 Puck World, 0.1 Hello World)."""
+    objective: Objective = "probability"
+    """``probability`` (the article's ``grad pr_a``) or ``log_probability`` (``grad log pr_a``)."""
+    derivative: Derivative = "analytic"
+    """``analytic``, or the article's central ``finite_difference`` with h = 0.001."""
+    trajectories_per_update: int = 1
+    """Trajectories sampled (vectorised) per update; the update averages their ``G``."""
+    reward_to_go: bool = False
+    """Weight step t by the discounted return from t on instead of by R_t."""
+    gamma: float = 1.0
+    """Discount for ``reward_to_go``."""
+    baseline: bool = False
+    """Subtract the mean weight over the update's steps (a mean baseline)."""
+    article_quirks: bool = False
+    """Reproduce pg.js exactly: gradient at the state after the action, reaching transition dropped."""
+    features: FeatureMapName | None = None
+    """Feature map; ``None`` is the environment's (``puck_direction`` / ``identity``)."""
+    bias: bool = False
+    """Append a constant 1 feature."""
+    mean_window: int = 10
+    """Epochs in the running mean of the return (the article plots 10-epoch averages)."""
+    world_size: float = 500.0
+    """Puck World: side of the square world in pixels."""
+    target: tuple[float, float] | None = None
+    """Puck World: target position; ``None`` is the centre."""
+    spawn_min_distance: float = 10.0
+    """Puck World: the spawn is re-drawn while this close to the target."""
+    step_size: float = 2.0
+    """Puck World: pixels moved per step on each axis."""
+    max_steps: int = 300
+    """Puck World: steps after which an episode is truncated."""
+    reach_distance: float = 5.0
+    """Puck World: the episode ends on the target below this distance."""
+    hello_world_target: int | str = "middle"
+    """Hello World: the rewarded action (index or label)."""
+
+    def __post_init__(self) -> None:
+        if self.environment not in ENVIRONMENTS:
+            raise ValueError(f"environment must be one of {ENVIRONMENTS}, got {self.environment!r}")
+        if self.epochs < 0:
+            raise ValueError(f"epochs must be >= 0, got {self.epochs}")
+        lr = self.learning_rate
+        if lr is not None and not (math.isfinite(lr) and lr > 0):
+            raise ValueError(f"learning_rate must be positive and finite, got {lr}")
+        if self.objective not in OBJECTIVES or self.derivative not in DERIVATIVES:
+            raise ValueError(f"objective must be in {OBJECTIVES} and derivative in {DERIVATIVES}")
+        if self.trajectories_per_update < 1:
+            raise ValueError(f"trajectories_per_update must be >= 1, got {self.trajectories_per_update}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma}")
+        if self.mean_window < 1:
+            raise ValueError(f"mean_window must be >= 1, got {self.mean_window}")
+        if self.environment == "hello_world" and self.feature_map_name != "identity":
+            raise ValueError("Hello World's state is the constant [1]; use the identity feature map")
+        self.puck_world_params()  # validates the world's constants
+        HelloWorld(self.hello_world_params())
+
+    @property
+    def alpha(self) -> float:
+        """The learning rate in effect."""
+        return (
+            self.learning_rate if self.learning_rate is not None else DEFAULT_LEARNING_RATES[self.environment]
+        )
+
+    @property
+    def feature_map_name(self) -> FeatureMapName:
+        if self.features is not None:
+            return self.features
+        return "puck_direction" if self.environment == "puck_world" else "identity"
+
+    @property
+    def head_sizes(self) -> tuple[int, ...]:
+        return PUCK_WORLD_HEAD_SIZES if self.environment == "puck_world" else HELLO_WORLD_HEAD_SIZES
+
+    @property
+    def state_dim(self) -> int:
+        return STATE_DIM if self.environment == "puck_world" else len(HELLO_WORLD_STATE)
+
+    def make_policy(self) -> SoftmaxLinearPolicy:
+        n_features = n_features_for(self.feature_map_name, self.state_dim, bias=self.bias)
+        return SoftmaxLinearPolicy(head_sizes=self.head_sizes, n_features=n_features)
+
+    def puck_world_params(self) -> PuckWorldParams:
+        return PuckWorldParams(
+            world_size=self.world_size,
+            target=self.target,
+            spawn_min_distance=self.spawn_min_distance,
+            step_size=self.step_size,
+            max_steps=self.max_steps,
+            reach_distance=self.reach_distance,
+        )
+
+    def hello_world_params(self) -> HelloWorldParams:
+        return HelloWorldParams(target=self.hello_world_target)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable form; ``TrainingConfig.from_dict`` inverts it."""
+        d = asdict(self)
+        d["target"] = list(self.target) if self.target is not None else None
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainingConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown training options: {', '.join(unknown)}")
+        d = dict(data)
+        if d.get("target") is not None:
+            d["target"] = (float(d["target"][0]), float(d["target"][1]))
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class EpochRecord:
+    """What one epoch (one update) did.
+
+    With ``trajectories_per_update > 1``: ``return_`` is the mean return per trajectory, ``steps``
+    the total environment steps of the epoch, ``reached`` whether every trajectory reached the target
+    and ``reached_fraction`` the fraction that did. For Hello World "reached" means "chose the target".
+    """
+
+    epoch: int
+    return_: float
+    steps: int
+    reached: bool
+    mean_return_10: float
+    """Mean of ``return_`` over the last ``mean_window`` (10) epochs, this one included."""
+    reached_fraction: float
+    trajectories: int = 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form: ``return_`` is called ``return``."""
+        d = asdict(self)
+        d["return"] = d.pop("return_")
+        return d
+
+
+@dataclass(frozen=True)
+class LearningTerms:
+    """What an update needs from a batch of trajectories, flattened over the kept steps."""
+
+    states: FloatArray
+    """``(M, state_dim)``: where each kept step's gradient is evaluated."""
+    actions: NDArray[np.int64]
+    weights: FloatArray
+    """``(M,)``: ``w`` in ``G = sum w grad``; already divided by each trajectory's T and by N."""
+    returns: FloatArray
+    """``(N,)``: the reported return of each trajectory."""
+    steps: NDArray[np.int64]
+    """``(N,)``: the reported steps of each trajectory."""
+    reached: NDArray[np.bool_]
+    """``(N,)``: whether each trajectory reached the target (Hello World: chose it)."""
+
+
+def learning_terms(batch: TrajectoryBatch, config: TrainingConfig) -> LearningTerms:
+    """Turn trajectories into per-step gradient states and weights, following the config's options."""
+    quirks = config.article_quirks
+    lengths = batch.lengths - (batch.reached.astype(np.int64) if quirks else 0)
+    t_max = batch.rewards.shape[0]
+    valid = np.arange(t_max)[None, :] < lengths[:, None]  # (N, T_max), episode-major like a loop would be
+    rewards = np.where(valid, batch.rewards.T, 0.0)
+    weights = _discounted_to_go(rewards, config.gamma) if config.reward_to_go else rewards
+    if config.baseline and valid.any():
+        weights = np.where(valid, weights - weights[valid].mean(), 0.0)
+    weights = weights / (np.maximum(lengths, 1)[:, None] * batch.num_episodes)
+    first = 1 if quirks else 0
+    grad_states = batch.states[first : first + t_max].transpose(1, 0, 2)
+    return LearningTerms(
+        states=grad_states[valid],
+        actions=batch.actions.transpose(1, 0, 2)[valid],
+        weights=weights[valid],
+        returns=rewards.sum(axis=1),
+        steps=lengths,
+        reached=batch.reached,
+    )
+
+
+def _discounted_to_go(rewards: FloatArray, gamma: float) -> FloatArray:
+    out = np.zeros_like(rewards)
+    running = np.zeros(rewards.shape[0])
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        running = rewards[:, t] + gamma * running
+        out[:, t] = running
+    return out
+
+
+def rollout(
+    policy: SoftmaxLinearPolicy,
+    theta: FloatArray,
+    *,
+    seed: int,
+    params: PuckWorldParams | None = None,
+    features: FeatureMapName = "puck_direction",
+    bias: bool = False,
+    greedy: bool = False,
+) -> Trajectory:
+    """One Puck World episode from a seed (for replays): states ``(T+1, 4)``, actions, rewards, reached."""
+    return run_episode(
+        policy, np.asarray(theta, dtype=np.float64), np.random.default_rng(seed),
+        params=params, features=features, bias=bias, greedy=greedy,
+    )  # fmt: skip
+
+
+class Trainer:
+    """Runs REINFORCE epoch by epoch; yields an :class:`EpochRecord` after each update.
+
+    The records come out of ``run`` after theta has been updated, so a caller may stop, report or
+    checkpoint (``state_dict``) between any two epochs and later continue (``from_state_dict``).
+    """
+
+    def __init__(
+        self,
+        config: TrainingConfig,
+        *,
+        seed: int,
+        theta: FloatArray | None = None,
+        rng: np.random.Generator | None = None,
+    ):
+        self.config = config
+        self.seed = seed
+        self.rng = rng if rng is not None else np.random.default_rng(seed)
+        self.policy = config.make_policy()
+        self.feature_map = make_feature_map(config.feature_map_name, bias=config.bias)
+        self.theta = self._initial_theta() if theta is None else self._checked_theta(theta)
+        self.epoch = 0
+        self.total_steps = 0
+        self.recent_returns: deque[float] = deque(maxlen=config.mean_window)
+        self._puck_params = config.puck_world_params()
+        self._hello_world = HelloWorld(config.hello_world_params())
+
+    def _initial_theta(self) -> FloatArray:
+        """The article's start: its bad theta for Puck World, ``U[-0.5, 0.5)`` for anything else."""
+        bad = np.array(PUCK_WORLD_BAD_THETA)
+        if self.config.environment == "puck_world" and bad.shape == self.policy.theta_shape:
+            return bad
+        return self.rng.random(self.policy.theta_shape) - 0.5
+
+    def _checked_theta(self, theta: FloatArray | list[list[float]]) -> FloatArray:
+        arr = np.array(theta, dtype=np.float64)
+        if arr.shape != self.policy.theta_shape:
+            raise ValueError(f"theta must have shape {self.policy.theta_shape}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("theta must be finite")
+        return arr
+
+    def run(self, epochs: int | None = None) -> Iterator[EpochRecord]:
+        """Train until ``config.epochs`` epochs are done (or ``epochs`` more, if given), one record each."""
+        stop = self.config.epochs if epochs is None else min(self.config.epochs, self.epoch + epochs)
+        while self.epoch < stop:
+            yield self.step()
+
+    def step(self) -> EpochRecord:
+        """One epoch: sample, update theta (or raise DivergenceError, leaving theta as it was), record."""
+        if self.config.environment == "hello_world":
+            terms = self._hello_world_terms()
+        else:
+            terms = learning_terms(self._puck_world_batch(), self.config)
+        epoch = self.epoch + 1
+        if terms.weights.size:
+            phi = self.feature_map(terms.states)
+            c = self.config
+            g = self.policy.weighted_gradient_sum(
+                self.theta, phi, terms.actions, terms.weights, objective=c.objective, derivative=c.derivative
+            )
+            self.theta = checked_step(self.theta, g, c.alpha, epoch)
+        self.epoch = epoch
+        return self._record(terms)
+
+    def _puck_world_batch(self) -> TrajectoryBatch:
+        c = self.config
+        if c.trajectories_per_update == 1:
+            return run_episode(
+                self.policy,
+                self.theta,
+                self.rng,
+                params=self._puck_params,
+                features=c.feature_map_name,
+                bias=c.bias,
+            ).as_batch()
+        return run_episodes(
+            self.policy, self.theta, self.rng, c.trajectories_per_update,
+            params=self._puck_params, feature_map=self.feature_map,
+        )  # fmt: skip
+
+    def _hello_world_terms(self) -> LearningTerms:
+        n = self.config.trajectories_per_update
+        states = np.tile(np.array(HELLO_WORLD_STATE), (n, 1))
+        actions = self.policy.sample(self.theta, self.feature_map(states), self.rng)
+        rewards = self._hello_world.rewards(actions)
+        weights = rewards - rewards.mean() if self.config.baseline else rewards
+        return LearningTerms(
+            states=states,
+            actions=actions,
+            weights=weights / n,
+            returns=rewards,
+            steps=np.ones(n, dtype=np.int64),
+            reached=actions[:, 0] == self._hello_world.target,
+        )
+
+    def _record(self, terms: LearningTerms) -> EpochRecord:
+        reached = terms.reached
+        mean_return = float(np.mean(terms.returns))
+        self.recent_returns.append(mean_return)
+        steps = int(np.sum(terms.steps))
+        self.total_steps += steps
+        return EpochRecord(
+            epoch=self.epoch,
+            return_=mean_return,
+            steps=steps,
+            reached=bool(np.all(reached)),
+            mean_return_10=float(np.mean(self.recent_returns)),
+            reached_fraction=float(np.mean(reached)),
+            trajectories=int(terms.returns.shape[0]),
+        )
+
+    # -- checkpoints -----------------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        """The whole training state as JSON-serialisable data (floats round-trip exactly via repr)."""
+        return {
+            "format": STATE_DICT_FORMAT,
+            "config": self.config.to_dict(),
+            "seed": self.seed,
+            "epoch": self.epoch,
+            "total_steps": self.total_steps,
+            "theta": self.theta.tolist(),
+            "rng": _jsonable(self.rng.bit_generator.state),
+            "recent_returns": list(self.recent_returns),
+            "optimizer": None,  # plain gradient ascent keeps no state
+        }
+
+    @classmethod
+    def from_state_dict(cls, config: TrainingConfig, state: dict[str, Any]) -> Trainer:
+        """Rebuild a trainer from ``state_dict()``; training on gives what the original would have."""
+        if state.get("format") != STATE_DICT_FORMAT:
+            raise ValueError(
+                f"not a trainer checkpoint (format {state.get('format')!r}, want {STATE_DICT_FORMAT!r})"
+            )
+        if "config" in state and TrainingConfig.from_dict(state["config"]) != config:
+            raise ValueError("the checkpoint was taken with a different training config")
+        trainer = cls(config, seed=int(state["seed"]), theta=np.array(state["theta"], dtype=np.float64))
+        rng_state = state["rng"]
+        if rng_state.get("bit_generator") != type(trainer.rng.bit_generator).__name__:
+            raise ValueError(f"checkpoint generator {rng_state.get('bit_generator')!r} is not supported")
+        trainer.rng.bit_generator.state = rng_state
+        trainer.epoch = int(state["epoch"])
+        trainer.total_steps = int(state["total_steps"])
+        trainer.recent_returns.extend(float(r) for r in state["recent_returns"])
+        return trainer
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain dicts, lists, ints and floats from a bit-generator state (which may hold numpy scalars)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
