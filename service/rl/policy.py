@@ -33,6 +33,10 @@ IntArray = NDArray[np.int64]
 
 OBJECTIVES: tuple[Objective, ...] = ("probability", "log_probability")
 DERIVATIVES: tuple[Derivative, ...] = ("analytic", "finite_difference")
+SMALL_AXIS = 8
+"""Heads (and feature counts) up to this size are handled column by column instead of by reductions."""
+GRADIENT_CHUNK = 16384
+"""States per chunk when summing gradients over a large batch."""
 FINITE_DIFFERENCE_STEP = 0.001
 """The article's ``h`` for the central difference ``(f(theta + h) - f(theta - h)) / 2h``."""
 
@@ -40,6 +44,17 @@ FINITE_DIFFERENCE_STEP = 0.001
 def stable_softmax(z: NDArray[np.floating], axis: int = -1) -> FloatArray:
     """Softmax along ``axis`` that subtracts the maximum first, so large logits neither overflow nor NaN."""
     z = np.asarray(z, dtype=np.float64)
+    if z.ndim >= 2 and axis in (-1, z.ndim - 1) and z.shape[-1] <= SMALL_AXIS:
+        # numpy reduces a short last axis slowly; column by column is several times faster, same result
+        m = z[..., 0]
+        for j in range(1, z.shape[-1]):
+            m = np.maximum(m, z[..., j])
+        e = np.exp(z - m[..., None])
+        s = e[..., 0]
+        for j in range(1, z.shape[-1]):
+            s = s + e[..., j]
+        small: FloatArray = e / s[..., None]
+        return small
     e = np.exp(z - np.max(z, axis=axis, keepdims=True))
     out: FloatArray = e / np.sum(e, axis=axis, keepdims=True)
     return out
@@ -83,6 +98,9 @@ class SoftmaxLinearPolicy:
         return np.zeros(self.theta_shape)
 
     # -- forward ---------------------------------------------------------------------------------
+    # Internally a batch is laid out transposed, one row per output and one column per state: heads
+    # are short (3 actions), and numpy is several times faster on a few long rows than on many short
+    # ones. The public methods return the documented (B, k) shapes.
 
     def logits(self, theta: FloatArray, phi: FloatArray) -> FloatArray:
         """``z = phi @ theta``: shape ``(n_outputs,)`` or ``(B, n_outputs)``."""
@@ -90,10 +108,17 @@ class SoftmaxLinearPolicy:
         z: FloatArray = np.asarray(phi, dtype=np.float64) @ theta
         return z
 
+    def _probabilities_t(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
+        """Per head, ``(k_i, B)`` probabilities of a batch ``phi`` ``(B, n_features)``."""
+        self._check(theta, phi)
+        z_t = theta.T @ np.asarray(phi, dtype=np.float64).T
+        return [_softmax_rows(z_t[s]) for s in self.head_slices]
+
     def probabilities(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
         """One probability vector per head: each ``(k_i,)`` for one state, ``(B, k_i)`` for a batch."""
-        z = self.logits(theta, phi)
-        return [stable_softmax(z[..., s]) for s in self.head_slices]
+        one = np.ndim(phi) == 1
+        prs_t = self._probabilities_t(theta, np.atleast_2d(phi))
+        return [pr[:, 0].copy() if one else pr.T for pr in prs_t]
 
     def sample(
         self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator, greedy: bool = False
@@ -104,19 +129,22 @@ class SoftmaxLinearPolicy:
         state, so a batch of one consumes the stream exactly as one state does. ``greedy`` takes the
         most probable action of each head and draws nothing.
         """
-        prs = self.probabilities(theta, phi)
-        batch_shape = prs[0].shape[:-1]
+        one = np.ndim(phi) == 1
+        prs_t = self._probabilities_t(theta, np.atleast_2d(phi))
         if greedy:
-            return np.stack([np.argmax(pr, axis=-1) for pr in prs], axis=-1).astype(np.int64)
-        u = rng.random((*batch_shape, self.n_heads))
-        return inverse_cdf(prs, u)
+            actions = np.stack([np.argmax(pr, axis=0) for pr in prs_t], axis=-1).astype(np.int64)
+        else:
+            actions = _inverse_cdf_rows(prs_t, rng.random((prs_t[0].shape[1], self.n_heads)))
+        return actions[0] if one else actions
 
     def pr_a(self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer]) -> float | FloatArray:
         """Joint probability ``prod_i pr_i[a_i]``: a float for one state, ``(B,)`` for a batch."""
-        prs = self.probabilities(theta, phi)
-        actions = self._check_actions(actions, prs[0].shape[:-1])
-        joint = _joint_probability(prs, actions)
-        return float(joint) if joint.ndim == 0 else joint
+        one = np.ndim(phi) == 1
+        phi2 = np.atleast_2d(phi)
+        a = self._check_actions(actions, phi2.shape[:1] if not one else ())
+        prs_t = self._probabilities_t(theta, phi2)
+        joint = _joint_probability_rows(prs_t, a.reshape(-1, self.n_heads))
+        return float(joint[0]) if one else joint
 
     # -- gradients -------------------------------------------------------------------------------
 
@@ -145,19 +173,25 @@ class SoftmaxLinearPolicy:
         objective: Objective = "probability",
     ) -> FloatArray:
         """The objective's gradient with respect to ``z``; ``grad_theta = phi^T`` times this."""
-        prs = self.probabilities(theta, phi)
-        actions = self._check_actions(actions, prs[0].shape[:-1])
+        one = np.ndim(phi) == 1
+        phi2 = np.atleast_2d(phi)
+        a = self._check_actions(actions, phi2.shape[:1] if not one else ())
+        dz_t = self._logit_gradient_t(theta, phi2, a.reshape(-1, self.n_heads), objective)
+        return dz_t[:, 0].copy() if one else dz_t.T
+
+    def _logit_gradient_t(
+        self, theta: FloatArray, phi: FloatArray, actions: IntArray, objective: Objective
+    ) -> FloatArray:
+        prs_t = self._probabilities_t(theta, phi)
         # d log pr_a / d z = onehot(a) - pr, head by head
-        dz = np.concatenate([-pr for pr in prs], axis=-1)
-        offsets = np.cumsum((0, *self.head_sizes[:-1]))
-        columns = actions + offsets  # distinct within a state, so fancy-index += is safe
-        if dz.ndim == 1:
-            dz[columns] += 1.0
-        else:
-            dz[np.arange(dz.shape[0])[:, None], columns] += 1.0
+        dz_t = np.empty((self.n_outputs, actions.shape[0]))
+        for i, (pr, s) in enumerate(zip(prs_t, self.head_slices, strict=True)):
+            a_i = actions[:, i]
+            for j in range(pr.shape[0]):
+                np.subtract(a_i == j, pr[j], out=dz_t[s.start + j])
         if objective == "probability":
-            dz *= _joint_probability(prs, actions)[..., None]  # grad pr_a = pr_a * grad log pr_a
-        return dz
+            dz_t *= _joint_probability_rows(prs_t, actions)  # grad pr_a = pr_a * grad log pr_a
+        return dz_t
 
     def weighted_gradient_sum(
         self,
@@ -172,13 +206,16 @@ class SoftmaxLinearPolicy:
         _check_options(objective, derivative)
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
-        actions = np.asarray(actions).reshape(phi.shape[0], self.n_heads)
+        actions = self._check_actions(np.asarray(actions).reshape(phi.shape[0], self.n_heads), phi.shape[:1])
         if derivative == "finite_difference":
             grads = self._finite_difference(theta, phi, actions, objective)
             total: FloatArray = np.einsum("t,tfo->fo", weights, grads)
             return total
-        dz = self.logit_gradient(theta, phi, actions, objective)
-        total = phi.T @ (weights[:, None] * dz)
+        total = np.zeros(self.theta_shape)
+        for lo in range(0, phi.shape[0], GRADIENT_CHUNK):  # chunks keep the temporaries in cache
+            hi = lo + GRADIENT_CHUNK
+            dz_t = self._logit_gradient_t(theta, phi[lo:hi], actions[lo:hi], objective)
+            total += (phi[lo:hi].T * weights[lo:hi]) @ dz_t.T
         return total
 
     def _finite_difference(
@@ -219,20 +256,43 @@ class SoftmaxLinearPolicy:
         return a
 
 
+def _softmax_rows(z: FloatArray) -> FloatArray:
+    """Stable softmax down the rows of ``z`` ``(k, B)``: one probability vector per column."""
+    m = z[0]
+    for j in range(1, z.shape[0]):
+        m = np.maximum(m, z[j])
+    e = np.exp(z - m)
+    total = e[0]
+    for j in range(1, z.shape[0]):
+        total = total + e[j]
+    out: FloatArray = e / total
+    return out
+
+
+def _inverse_cdf_rows(prs_t: list[FloatArray], u: FloatArray) -> IntArray:
+    """Head ``i`` takes the first action whose cumulative probability exceeds ``u[:, i]``."""
+    index = np.zeros(u.shape, dtype=np.int64)
+    for i, pr in enumerate(prs_t):
+        ui = u[:, i]
+        cdf = pr[0]
+        count = (cdf <= ui).astype(np.int64)
+        for j in range(1, pr.shape[0] - 1):  # the last action takes what is left, rounding included
+            cdf = cdf + pr[j]
+            count += cdf <= ui
+        index[:, i] = count
+    return index
+
+
 def inverse_cdf(prs: list[FloatArray], u: FloatArray) -> IntArray:
-    """Head ``i`` takes the first action whose cumulative probability exceeds ``u[..., i]``."""
-    columns = []
-    for i, pr in enumerate(prs):
-        cdf = np.cumsum(pr, axis=-1)
-        index = np.sum(cdf <= u[..., i, None], axis=-1)
-        columns.append(np.minimum(index, pr.shape[-1] - 1))  # rounding can leave cdf[-1] < u
-    return np.stack(columns, axis=-1).astype(np.int64)
+    """Inverse-CDF sampling of probabilities ``(B, k_i)`` per head with uniforms ``u`` ``(B, n_heads)``."""
+    return _inverse_cdf_rows([np.asarray(p).T for p in prs], u)
 
 
-def _joint_probability(prs: list[FloatArray], actions: IntArray) -> FloatArray:
-    joint = np.ones(actions.shape[:-1])
-    for i, pr in enumerate(prs):
-        joint = joint * np.take_along_axis(pr, actions[..., i, None], axis=-1)[..., 0]
+def _joint_probability_rows(prs_t: list[FloatArray], actions: IntArray) -> FloatArray:
+    columns = np.arange(actions.shape[0])
+    joint = prs_t[0][actions[:, 0], columns]
+    for i in range(1, len(prs_t)):
+        joint = joint * prs_t[i][actions[:, i], columns]
     return joint
 
 

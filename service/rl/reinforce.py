@@ -257,34 +257,37 @@ class LearningTerms:
 
 
 def learning_terms(batch: TrajectoryBatch, config: TrainingConfig) -> LearningTerms:
-    """Turn trajectories into per-step gradient states and weights, following the config's options."""
+    """Turn trajectories into per-step gradient states and weights, following the config's options.
+
+    Steps are flattened time-major (all episodes' step 0, then step 1, ...); one episode is in order.
+    """
     quirks = config.article_quirks
     lengths = batch.lengths - (batch.reached.astype(np.int64) if quirks else 0)
     t_max = batch.rewards.shape[0]
-    valid = np.arange(t_max)[None, :] < lengths[:, None]  # (N, T_max), episode-major like a loop would be
-    rewards = np.where(valid, batch.rewards.T, 0.0)
+    valid = np.arange(t_max)[:, None] < lengths[None, :]  # (T_max, N)
+    rewards = np.where(valid, batch.rewards, 0.0)
     weights = _discounted_to_go(rewards, config.gamma) if config.reward_to_go else rewards
     if config.baseline and valid.any():
         weights = np.where(valid, weights - weights[valid].mean(), 0.0)
-    weights = weights / (np.maximum(lengths, 1)[:, None] * batch.num_episodes)
+    weights = weights / (np.maximum(lengths, 1) * batch.num_episodes)
     first = 1 if quirks else 0
-    grad_states = batch.states[first : first + t_max].transpose(1, 0, 2)
     return LearningTerms(
-        states=grad_states[valid],
-        actions=batch.actions.transpose(1, 0, 2)[valid],
+        states=batch.states[first : first + t_max][valid],
+        actions=batch.actions[valid],
         weights=weights[valid],
-        returns=rewards.sum(axis=1),
+        returns=rewards.sum(axis=0),
         steps=lengths,
         reached=batch.reached,
     )
 
 
 def _discounted_to_go(rewards: FloatArray, gamma: float) -> FloatArray:
+    """``sum_{k >= t} gamma^(k - t) R_k`` down the time axis (axis 0)."""
     out = np.zeros_like(rewards)
-    running = np.zeros(rewards.shape[0])
-    for t in range(rewards.shape[1] - 1, -1, -1):
-        running = rewards[:, t] + gamma * running
-        out[:, t] = running
+    running = np.zeros(rewards.shape[1:])
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        running = rewards[t] + gamma * running
+        out[t] = running
     return out
 
 
