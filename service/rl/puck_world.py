@@ -14,6 +14,7 @@ most ``max_steps * step_size`` beyond an edge, which bounds the observation spac
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -95,6 +96,18 @@ class PuckWorldParams:
         return np.maximum(np.abs(tx - puck[..., 0]), np.abs(ty - puck[..., 1])) / self.step_size
 
 
+@functools.lru_cache(maxsize=64)
+def _gym_spaces(params: PuckWorldParams) -> tuple[Any, Any]:
+    """Gymnasium's action and observation spaces (``None`` without Gymnasium), built once per params."""
+    try:
+        from gymnasium import spaces
+    except ImportError:  # pragma: no cover
+        return None, None
+    low, high = params.observation_bounds
+    action_space = spaces.MultiDiscrete(list(PUCK_WORLD_HEAD_SIZES))
+    return action_space, spaces.Box(low, high, shape=(STATE_DIM,), dtype=np.float64)
+
+
 def distance(px: float, py: float, tx: float, ty: float) -> float:
     """Euclidean distance with the same operations as the vectorised ``np.sqrt`` (bit-identical)."""
     dx, dy = tx - px, ty - py
@@ -136,15 +149,7 @@ class PuckWorld(_EnvBase):
         self._dist = 0.0
         self._steps = 0
         self._done = True
-        self.action_space: Any = None
-        self.observation_space: Any = None
-        try:
-            from gymnasium import spaces
-        except ImportError:  # pragma: no cover
-            return
-        low, high = self.params.observation_bounds
-        self.action_space = spaces.MultiDiscrete(list(PUCK_WORLD_HEAD_SIZES))
-        self.observation_space = spaces.Box(low, high, shape=(STATE_DIM,), dtype=np.float64)
+        self.action_space, self.observation_space = _gym_spaces(self.params)
 
     @property
     def np_random(self) -> np.random.Generator:
