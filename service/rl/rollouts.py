@@ -6,8 +6,8 @@ calls on 2-element arrays cost more than the arithmetic) and draws its uniforms 
 inverse CDF on the cumulative probabilities. ``run_episodes`` steps ``N`` episodes with
 :class:`VectorPuckWorld` and ``SoftmaxLinearPolicy.sample``. The moves, distances and rewards are
 computed with the same operations in both, so they are bit-identical; the probabilities may differ in
-the last bit (``math.exp`` against numpy's ``exp``), which can change a sample only if a uniform falls
-within about 1e-16 of a CDF boundary.
+the last bit (``math.exp`` and a left-to-right sum against numpy's ``exp`` and matmul), which can
+change a sample only if a uniform falls within about 1e-16 of a CDF boundary.
 """
 
 from __future__ import annotations
