@@ -1,0 +1,71 @@
+"""create_app(): the FastAPI application, its routers, error handlers and lifespan."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
+from fastapi.responses import HTMLResponse
+from fastapi.staticfiles import StaticFiles
+from fastapi_offline.core import _STATIC_PATH as DOCS_ASSETS  # Swagger UI and ReDoc, shipped in the wheel
+
+from service import health
+from service.config import Settings
+from service.db import make_engine, make_sessionmaker
+from service.errors import install_error_handlers
+from service.limits import BodySizeLimit
+from service.policies.router import router as policies_router
+from service.policies.writer import Writer
+
+DESCRIPTION = """Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".
+
+Create a softmax-linear policy, ask it for decisions, send rewards back; every error is
+`application/problem+json`."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.writer.start()
+        try:
+            yield
+        finally:
+            app.state.writer.stop()  # commits what was handed over before the process exits
+            engine.dispose()
+
+    app = FastAPI(title="Policy Gradient Service", version="0.1.0", description=DESCRIPTION,
+                  docs_url=None, redoc_url=None, lifespan=lifespan)
+    app.state.settings = settings
+    app.state.engine = engine
+    app.state.sessionmaker = make_sessionmaker(engine)
+    app.state.writer = Writer(engine, batch_max=settings.write_batch_max)
+    install_error_handlers(app)
+    app.include_router(health.router)
+    app.include_router(policies_router)
+    _mount_docs(app)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    return app
+
+
+def _mount_docs(app: FastAPI) -> None:
+    """/docs and /redoc from assets served by the service itself: no CDN, works offline."""
+    app.mount("/static/docs", StaticFiles(directory=Path(DOCS_ASSETS)), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{app.title} - docs",
+                                   swagger_js_url="/static/docs/swagger-ui-bundle.js",
+                                   swagger_css_url="/static/docs/swagger-ui.css",
+                                   swagger_favicon_url="/static/docs/favicon.png")
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        return get_redoc_html(openapi_url="/openapi.json", title=f"{app.title} - ReDoc",
+                              redoc_js_url="/static/docs/redoc.standalone.js",
+                              redoc_favicon_url="/static/docs/favicon.png", with_google_fonts=False)

@@ -1,0 +1,42 @@
+"""Typed FastAPI dependencies shared by the routers."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Query, Request
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.policies.writer import Writer
+
+
+def get_settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """A session in one transaction, committed when the route returns without error."""
+    with request.app.state.sessionmaker() as session, session.begin():
+        yield session
+
+
+def get_writer(request: Request) -> Writer:
+    writer: Writer = request.app.state.writer
+    return writer
+
+
+class PageParams:
+    def __init__(self, request: Request, limit: Annotated[int, Query(ge=1, le=10_000)] = 20,
+                 offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0) -> None:
+        cap = request.app.state.settings.max_page_size
+        self.limit = min(limit, cap)
+        self.offset = offset
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+SessionDep = Annotated[Session, Depends(get_session)]
+WriterDep = Annotated[Writer, Depends(get_writer)]
+PageDep = Annotated[PageParams, Depends()]

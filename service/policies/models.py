@@ -1,0 +1,56 @@
+"""Tables of the online-learning loop: policies and the decisions they made."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.db import Base, new_id, utcnow
+
+
+class Policy(Base):
+    """A softmax-linear policy. `theta` is float64 C-order bytes of shape (n_features, n_outputs):
+    exact, compact, and read without parsing. `version` counts the changes to theta."""
+
+    __tablename__ = "policies"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    name: Mapped[str] = mapped_column(String(200))
+    template: Mapped[str | None] = mapped_column(String(40))
+    state_size: Mapped[int] = mapped_column(Integer)
+    feature_map: Mapped[str] = mapped_column(String(40))
+    bias: Mapped[bool] = mapped_column(default=False)
+    n_features: Mapped[int] = mapped_column(Integer)
+    heads: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    theta: Mapped[bytes] = mapped_column(LargeBinary)
+    learning_rate: Mapped[float] = mapped_column(Float)
+    objective: Mapped[str] = mapped_column(String(40))
+    derivative: Mapped[str] = mapped_column(String(40))
+    version: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (Index("ix_policies_created_at_id", "created_at", "id"),)
+
+
+class Decision(Base):
+    """An action a policy chose for a state, and the reward it got (at most one)."""
+
+    __tablename__ = "decisions"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), index=True)
+    policy_version: Mapped[int] = mapped_column(Integer)
+    state: Mapped[list[float]] = mapped_column(JSON)
+    actions: Mapped[list[int]] = mapped_column(JSON)
+    probability: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    reward: Mapped[float | None] = mapped_column(Float)
+    rewarded_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # Rewards given together in one batch share an update; this names it.
+    update_version: Mapped[int | None] = mapped_column(Integer)
+
+    __table_args__ = (Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),)

@@ -1,0 +1,198 @@
+"""Request and response bodies of policies, decisions and rewards."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, Field, field_validator
+
+from service.schemas import Body, Finite
+
+MAX_REWARD = 1e6
+MAX_STATE = 1_000_000
+Template = Literal["hello_world", "puck_world"]
+FeatureMapName = Literal["identity", "puck_direction"]
+Objective = Literal["probability", "log_probability"]
+Derivative = Literal["analytic", "finite_difference"]
+
+
+class HeadSpec(Body):
+    name: str = Field(min_length=1, max_length=64, examples=["horizontal"])
+    actions: list[str] = Field(min_length=2, max_length=10_000, examples=[["left", "none", "right"]],
+                               description="Action labels; at least 2, all different.")
+
+    @field_validator("actions")
+    @classmethod
+    def _distinct(cls, actions: list[str]) -> list[str]:
+        if len(set(actions)) != len(actions):
+            raise ValueError("action labels must all be different")
+        if any(not a or len(a) > 64 for a in actions):
+            raise ValueError("each action label must have 1 to 64 characters")
+        return actions
+
+
+class InitSpec(Body):
+    """How to draw theta when none is given: U[low, high) from `seed` (random when omitted)."""
+
+    distribution: Literal["uniform", "zeros"] = "uniform"
+    low: Finite = -0.5
+    high: Finite = 0.5
+    seed: int | None = Field(None, ge=0, le=2**63 - 1)
+
+
+class PolicyCreate(Body):
+    """A policy from a template (any field overridable) or fully specified."""
+
+    template: Template | None = Field(None, description="Start from the article's Hello World or Puck World.")
+    name: str | None = Field(None, min_length=1, max_length=200)
+    features: int | None = Field(None, ge=1, le=MAX_STATE, description="Length of the state a client sends.")
+    heads: list[HeadSpec] | None = Field(None, min_length=1, max_length=64)
+    feature_map: FeatureMapName | None = Field(
+        None, description="identity: phi = state; puck_direction: phi = d / (|d| + 0.1), d = target - puck."
+    )
+    bias: bool | None = Field(None, description="identity only: append a constant 1 feature.")
+    theta: list[list[Finite]] | None = Field(None, description="Initial theta, n_features rows of n_outputs.")
+    init: InitSpec | None = None
+    learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
+    objective: Objective | None = None
+    derivative: Derivative | None = None
+
+    model_config = {
+        "json_schema_extra": {
+            "examples": [
+                {"template": "hello_world"},
+                {"template": "puck_world", "learning_rate": 0.5},
+                {
+                    "name": "two-button",
+                    "features": 2,
+                    "heads": [{"name": "button", "actions": ["a", "b"]}],
+                    "feature_map": "identity",
+                    "init": {"seed": 7},
+                    "learning_rate": 0.1,
+                },
+            ]
+        }
+    }
+
+
+class PolicyPatch(Body):
+    name: str | None = Field(None, min_length=1, max_length=200)
+    learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
+
+    model_config = {"json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}}
+
+
+class HeadOut(BaseModel):
+    name: str
+    actions: list[str]
+
+
+class PolicyOut(BaseModel):
+    id: str
+    name: str
+    template: Template | None
+    features: int = Field(description="Length of the state to send for a decision.")
+    feature_map: FeatureMapName
+    bias: bool
+    n_features: int = Field(description="Rows of theta (features after the feature map).")
+    n_outputs: int = Field(description="Columns of theta (all heads' actions).")
+    heads: list[HeadOut]
+    learning_rate: float
+    objective: Objective
+    derivative: Derivative
+    version: int = Field(description="How many times theta has changed.")
+    created_at: datetime
+    updated_at: datetime
+
+
+class ThetaIn(Body):
+    theta: list[list[Finite]]
+
+    model_config = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
+
+
+class ThetaOut(BaseModel):
+    policy_id: str
+    version: int
+    shape: tuple[int, int]
+    theta: list[list[float]]
+
+
+class DecisionCreate(Body):
+    state: list[Finite] = Field(min_length=1, max_length=MAX_STATE, examples=[[1.0]])
+    mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
+    record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
+
+    model_config = {"json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250],
+                                                                          "mode": "greedy"}]}}
+
+
+class HeadDecision(BaseModel):
+    name: str
+    index: int
+    label: str
+    probabilities: list[float]
+
+
+class DecisionOut(BaseModel):
+    id: str | None = Field(description="The decision id to reward; null for a dry run.")
+    policy_id: str
+    policy_version: int
+    recorded: bool
+    heads: list[HeadDecision]
+    probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+
+
+class RewardIn(Body):
+    reward: Finite = Field(ge=-MAX_REWARD, le=MAX_REWARD, description="A finite reward within +-1e6.")
+
+    model_config = {"json_schema_extra": {"examples": [{"reward": 1.0}]}}
+
+
+class RewardOut(BaseModel):
+    decision_id: str
+    policy_id: str
+    reward: float
+    policy_version: int
+
+
+class BatchRewardItem(Body):
+    decision_id: str = Field(min_length=1, max_length=64)
+    reward: Finite = Field(ge=-MAX_REWARD, le=MAX_REWARD)
+
+
+class BatchRewardIn(Body):
+    rewards: list[BatchRewardItem] = Field(min_length=1, max_length=10_000)
+
+    @field_validator("rewards")
+    @classmethod
+    def _distinct(cls, rewards: list[BatchRewardItem]) -> list[BatchRewardItem]:
+        if len({r.decision_id for r in rewards}) != len(rewards):
+            raise ValueError("each decision may appear only once in a batch")
+        return rewards
+
+    model_config = {"json_schema_extra": {"examples": [{"rewards": [
+        {"decision_id": "3f1c0e62-2b1f-4a38-9a43-4c7c3f0c1a10", "reward": 1.0},
+        {"decision_id": "9b7d7a05-7e0e-4f0b-8a54-0e1c1b7c2d22", "reward": -1.0}]}]}}
+
+
+class BatchRewardOut(BaseModel):
+    policy_id: str
+    policy_version: int
+    count: int
+    mean_reward: float
+
+
+class RewardWindow(BaseModel):
+    index: int
+    count: int
+    mean_reward: float
+
+
+class RewardHistoryOut(BaseModel):
+    policy_id: str
+    window: int
+    count: int = Field(description="Rewarded decisions in all.")
+    mean_reward: float | None
+    windows: list[RewardWindow] = Field(description="Mean reward per `window` rewarded decisions, oldest first.")

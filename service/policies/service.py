@@ -1,0 +1,171 @@
+"""Policies: create from a template or a full specification, read, change, delete; theta
+export and import; the reward history. Decisions and rewards go through `writer.py`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from service.db import utcnow
+from service.errors import InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
+from service.policies import repository as repo
+from service.policies.domain import theta_from_bytes, theta_to_bytes
+from service.policies.models import Policy
+from service.policies.schemas import PolicyCreate, PolicyPatch, RewardHistoryOut, RewardWindow
+from service.rl.features import n_features_for
+from service.rl.hello_world import HELLO_WORLD_ACTIONS
+from service.rl.puck_world import PUCK_WORLD_BAD_THETA, PUCK_WORLD_HEADS
+
+
+@dataclass(frozen=True)
+class Limits:
+    max_parameters: int
+
+
+# The article's two examples as policy templates; a request may override any field.
+TEMPLATES: dict[str, dict[str, Any]] = {
+    "hello_world": {
+        "name": "hello-world", "features": 1, "feature_map": "identity", "bias": False,
+        "heads": [{"name": "action", "actions": list(HELLO_WORLD_ACTIONS)}],
+        "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None},
+        "learning_rate": 0.1, "objective": "probability", "derivative": "analytic",
+    },
+    "puck_world": {
+        "name": "puck-world", "features": 4, "feature_map": "puck_direction", "bias": False,
+        "heads": [{"name": name, "actions": list(actions)} for name, actions in PUCK_WORLD_HEADS],
+        "theta": np.asarray(PUCK_WORLD_BAD_THETA).tolist(),
+        "learning_rate": 0.5, "objective": "probability", "derivative": "analytic",
+    },
+}
+DEFAULTS: dict[str, Any] = {"feature_map": "identity", "bias": False, "learning_rate": 0.1,
+                            "objective": "probability", "derivative": "analytic",
+                            "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None}}
+
+
+def _field_error(field: str, message: str) -> InvalidInput:
+    return InvalidInput(f"{field}: {message}", errors=[{"loc": ["body", field], "pointer": f"/{field}",
+                                                        "message": message, "type": "value_error"}])
+
+
+def _resolve(body: PolicyCreate) -> dict[str, Any]:
+    given = body.model_dump(exclude_none=True, exclude={"template"})
+    spec = dict(TEMPLATES[body.template]) if body.template else dict(DEFAULTS)
+    if "theta" in given or "init" in given:
+        spec.pop("theta", None)
+        spec.pop("init", None)
+    spec.update(given)
+    for required in ("features", "heads"):
+        if required not in spec:
+            raise _field_error(required, "is required without a template")
+    spec.setdefault("name", "policy")
+    return spec
+
+
+def create_policy(session: Session, body: PolicyCreate, limits: Limits) -> Policy:
+    spec = _resolve(body)
+    features, feature_map, bias = spec["features"], spec["feature_map"], spec["bias"]
+    if feature_map == "puck_direction":
+        if features != 4:
+            raise _field_error("features", "puck_direction takes the state [x_puck, y_puck, x_target, y_target]: 4")
+        if bias:
+            raise _field_error("bias", "puck_direction has no bias column")
+    n_features = n_features_for(feature_map, features, bias=bias)
+    n_outputs = sum(len(h["actions"]) for h in spec["heads"])
+    names = [h["name"] for h in spec["heads"]]
+    if len(set(names)) != len(names):
+        raise _field_error("heads", "head names must all be different")
+    if n_features * n_outputs > limits.max_parameters:
+        raise _field_error("heads", f"theta would have {n_features * n_outputs:,} parameters "
+                                    f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}")
+    theta = (_checked_theta(spec["theta"], (n_features, n_outputs)) if "theta" in spec
+             else _initial_theta(spec["init"], (n_features, n_outputs)))
+    now = utcnow()
+    policy = Policy(
+        name=spec["name"], template=body.template, state_size=features, feature_map=feature_map, bias=bias,
+        n_features=n_features, heads=spec["heads"], theta=theta_to_bytes(theta),
+        learning_rate=spec["learning_rate"], objective=spec["objective"], derivative=spec["derivative"],
+        version=0, created_at=now, updated_at=now,
+    )
+    session.add(policy)
+    session.flush()
+    return policy
+
+
+def _initial_theta(init: dict[str, Any], shape: tuple[int, int]) -> np.ndarray:
+    if init.get("distribution") == "zeros":
+        return np.zeros(shape)
+    low, high = init.get("low", -0.5), init.get("high", 0.5)
+    if not low < high:
+        raise _field_error("init", f"low ({low}) must be below high ({high})")
+    return np.random.default_rng(init.get("seed")).uniform(low, high, size=shape)
+
+
+def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarray:
+    rows = len(theta)
+    if rows != shape[0] or any(len(r) != shape[1] for r in theta):
+        got = f"{rows} rows" + (f" of {sorted({len(r) for r in theta})} numbers" if theta else "")
+        raise _field_error("theta", f"must be {shape[0]} rows of {shape[1]} numbers "
+                                    f"(n_features x n_outputs); got {got}")
+    return np.asarray(theta, dtype=np.float64)
+
+
+def get_policy(session: Session, policy_id: str) -> Policy:
+    policy = repo.get_policy(session, policy_id)
+    if policy is None:
+        raise NotFound(f"There is no policy {policy_id}.")
+    return policy
+
+
+def patch_policy(session: Session, policy_id: str, body: PolicyPatch) -> Policy:
+    policy = get_policy(session, policy_id)
+    for field, value in body.model_dump(exclude_none=True).items():
+        setattr(policy, field, value)
+    policy.updated_at = utcnow()
+    return policy
+
+
+def delete_policy(session: Session, policy_id: str) -> None:
+    session.delete(get_policy(session, policy_id))
+
+
+def theta_of(policy: Policy) -> np.ndarray:
+    return theta_from_bytes(policy.theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
+
+
+def parse_if_match(header: str | None) -> int:
+    if header is None:
+        raise PreconditionRequired("Send If-Match: <version> (the version you read) to replace theta.")
+    tag = header.strip().removeprefix("W/").strip('"')
+    try:
+        return int(tag)
+    except ValueError:
+        raise InvalidInput(f"If-Match must be a policy version (an integer); got {header!r}") from None
+
+
+def replace_theta(session: Session, policy_id: str, theta: list[list[float]], if_match: str | None) -> Policy:
+    expected = parse_if_match(if_match)
+    policy = get_policy(session, policy_id)
+    session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
+    if policy.version != expected:
+        raise PreconditionFailed(f"Policy {policy_id} is at version {policy.version}, not {expected}; "
+                                 "read theta again and retry.", headers={"ETag": f'"{policy.version}"'})
+    new = _checked_theta(theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
+    policy.theta = theta_to_bytes(new)
+    policy.version += 1
+    policy.updated_at = utcnow()
+    return policy
+
+
+def reward_history(session: Session, policy_id: str, window: int) -> RewardHistoryOut:
+    get_policy(session, policy_id)
+    rewards = repo.rewards_in_order(session, policy_id)
+    windows = [
+        RewardWindow(index=i // window, count=len(chunk), mean_reward=sum(chunk) / len(chunk))
+        for i in range(0, len(rewards), window)
+        for chunk in [rewards[i:i + window]]
+    ]
+    return RewardHistoryOut(policy_id=policy_id, window=window, count=len(rewards),
+                            mean_reward=sum(rewards) / len(rewards) if rewards else None, windows=windows)
