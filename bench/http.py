@@ -130,9 +130,14 @@ def serve_bare(port: int) -> None:
     @app.post("/echo", status_code=201, response_model=EchoOut)
     async def echo(body: EchoIn) -> EchoOut:
         probs = [0.3, 0.4, 0.3]
-        return EchoOut(id=str(uuid.uuid4()), policy_id=policy_id, policy_version=len(body.state),
-                       recorded=True, probability=probs[1],
-                       heads=[EchoHead(name="action", index=1, label="middle", probabilities=probs)])
+        return EchoOut(
+            id=str(uuid.uuid4()),
+            policy_id=policy_id,
+            policy_version=len(body.state),
+            recorded=True,
+            probability=probs[1],
+            heads=[EchoHead(name="action", index=1, label="middle", probabilities=probs)],
+        )
 
     uvicorn.run(app, host=HOST, port=port, **UVICORN_SETTINGS)
 
@@ -167,8 +172,15 @@ class Server:
         self.base = f"http://{HOST}:{port}"
         self.log_path = logdir / f"{name}.log"
         self._log = self.log_path.open("wb")
-        self.proc = subprocess.Popen(argv, cwd=REPO, env=env, stdin=subprocess.DEVNULL, stdout=self._log,
-                                     stderr=subprocess.STDOUT, start_new_session=True)  # no stray Ctrl-C
+        self.proc = subprocess.Popen(
+            argv,
+            cwd=REPO,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )  # no stray Ctrl-C
         self.pid = self.proc.pid
 
     def wait_ready(self, path: str = "/healthz", timeout: float = 120.0) -> None:
@@ -364,9 +376,20 @@ class WrkLoad:
         return self._pools[id(pool)]
 
     def run(self, target: Target, seconds: float) -> Raw:
-        argv = [self.wrk, "-t", str(self.threads), "-c", str(self.concurrency),
-                "-d", f"{max(1, round(seconds))}s", "--timeout", "30s",
-                "-s", str(self._script(target.body)), target.base + target.path]
+        argv = [
+            self.wrk,
+            "-t",
+            str(self.threads),
+            "-c",
+            str(self.concurrency),
+            "-d",
+            f"{max(1, round(seconds))}s",
+            "--timeout",
+            "30s",
+            "-s",
+            str(self._script(target.body)),
+            target.base + target.path,
+        ]
         if target.pool is not None:
             argv += ["--", str(self._pool_file(target.pool)), str(self.threads), str(target.next_index)]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -380,9 +403,13 @@ class WrkLoad:
             target.next_index += self.threads * int(out["most_taken"]) + self.threads
         statuses = {str(k): int(v) for k, v in out["codes"].items()}
         return Raw(
-            requests=int(out["requests"]), seconds=out["duration_us"] / 1e6,
-            p50_ms=out["p50_us"] / 1e3, p99_ms=out["p99_us"] / 1e3, mean_ms=out["mean_us"] / 1e3,
-            max_ms=out["max_us"] / 1e3, statuses=statuses,
+            requests=int(out["requests"]),
+            seconds=out["duration_us"] / 1e6,
+            p50_ms=out["p50_us"] / 1e3,
+            p99_ms=out["p99_us"] / 1e3,
+            mean_ms=out["mean_us"] / 1e3,
+            max_ms=out["max_us"] / 1e3,
+            statuses=statuses,
             transport_errors=int(out["connect"] + out["read"] + out["write"] + out["timeout"]),
             client_cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
             pool_exhausted=bool(out["exhausted_threads"]),
@@ -400,8 +427,10 @@ class Connection:
 
     @staticmethod
     def request(method: str, host: str, port: int, path: str, body: bytes) -> bytes:
-        head = (f"{method} {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
-                f"Content-Length: {len(body)}\r\n\r\n")
+        head = (
+            f"{method} {path} HTTP/1.1\r\nHost: {host}:{port}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n"
+        )
         return head.encode() + body
 
     async def send(self, request: bytes) -> tuple[int, bytes]:
@@ -416,7 +445,7 @@ class Connection:
         at = lower.find(b"\r\ncontent-length:")
         if at < 0:
             raise OSError("response without Content-Length")
-        length = int(lower[at + 17:lower.index(b"\r\n", at + 2)])
+        length = int(lower[at + 17 : lower.index(b"\r\n", at + 2)])
         body = await self._reader.readexactly(length)
         if b"\r\nconnection: close" in lower:
             await self.close()
@@ -494,9 +523,18 @@ class PythonLoad:
         await asyncio.gather(*(worker() for _ in range(self.concurrency)))
         elapsed, cpu = time.perf_counter() - t0, time.process_time() - cpu0
         p50, p99, mean, most = _summary_ms(latencies)
-        return Raw(requests=len(latencies), seconds=elapsed, p50_ms=p50, p99_ms=p99, mean_ms=mean,
-                   max_ms=most, statuses=dict(statuses), transport_errors=errors, client_cpu_s=cpu,
-                   pool_exhausted=exhausted)
+        return Raw(
+            requests=len(latencies),
+            seconds=elapsed,
+            p50_ms=p50,
+            p99_ms=p99,
+            mean_ms=mean,
+            max_ms=most,
+            statuses=dict(statuses),
+            transport_errors=errors,
+            client_cpu_s=cpu,
+            pool_exhausted=exhausted,
+        )
 
 
 def _summary_ms(latencies: list[float]) -> tuple[float, float, float, float]:
@@ -522,12 +560,17 @@ def make_policy(base: str) -> str:
     if response.status_code != 201:
         raise RuntimeError(f"POST /v1/policies: {response.status_code} {response.text}")
     policy_id: str = response.json()["id"]
-    decision = httpx.post(f"{base}/v1/policies/{policy_id}/decisions", content=DECISION_BODY,
-                          headers=JSON_HEADERS, timeout=30.0)
+    decision = httpx.post(
+        f"{base}/v1/policies/{policy_id}/decisions", content=DECISION_BODY, headers=JSON_HEADERS, timeout=30.0
+    )
     if decision.status_code != 201 or not decision.json().get("id"):
         raise RuntimeError(f"POST decisions: {decision.status_code} {decision.text}")
-    reward = httpx.post(f"{base}/v1/decisions/{decision.json()['id']}/reward", content=REWARD_BODY,
-                        headers=JSON_HEADERS, timeout=30.0)
+    reward = httpx.post(
+        f"{base}/v1/decisions/{decision.json()['id']}/reward",
+        content=REWARD_BODY,
+        headers=JSON_HEADERS,
+        timeout=30.0,
+    )
     if reward.status_code != 200:
         raise RuntimeError(f"POST reward: {reward.status_code} {reward.text}")
     return policy_id
@@ -576,10 +619,27 @@ def profiling(pid: int, seconds: float, out: Path | None) -> Iterator[None]:
         yield
         return
     spy = shutil.which("py-spy") or str(Path(sys.executable).parent / "py-spy")
-    proc = subprocess.Popen([spy, "record", "--pid", str(pid), "--duration", str(max(1, int(seconds))),
-                             "--rate", "100", "--format", "raw", "--threads", "--nonblocking",
-                             "-o", str(out)],
-                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            spy,
+            "record",
+            "--pid",
+            str(pid),
+            "--duration",
+            str(max(1, int(seconds))),
+            "--rate",
+            "100",
+            "--format",
+            "raw",
+            "--threads",
+            "--nonblocking",
+            "-o",
+            str(out),
+        ],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     try:
         yield
     finally:
@@ -592,8 +652,15 @@ def profiling(pid: int, seconds: float, out: Path | None) -> Iterator[None]:
             log(f"py-spy failed ({proc.returncode}): {err.decode(errors='replace').strip()[-500:]}")
 
 
-def run_phase(name: str, gen: LoadGen, target: Target, server: Server, warmup: float, duration: float,
-              profile_dir: Path | None = None) -> Phase:
+def run_phase(
+    name: str,
+    gen: LoadGen,
+    target: Target,
+    server: Server,
+    warmup: float,
+    duration: float,
+    profile_dir: Path | None = None,
+) -> Phase:
     log(f"[{name}] warm-up {warmup:g} s ...")
     if warmup > 0:
         gen.run(target, warmup)
@@ -609,13 +676,24 @@ def run_phase(name: str, gen: LoadGen, target: Target, server: Server, warmup: f
         notes.append(f"the pool of decision ids ran out after {raw.seconds:.1f} s (raise --pool-factor)")
     server_cpu = None if cpu0 is None or cpu1 is None else 100 * (cpu1 - cpu0) / raw.seconds
     return Phase(
-        name=name, client=gen.name, requests=raw.requests, seconds=raw.seconds,
+        name=name,
+        client=gen.name,
+        requests=raw.requests,
+        seconds=raw.seconds,
         rps=raw.requests / raw.seconds if raw.seconds > 0 else 0.0,
-        p50_ms=raw.p50_ms, p99_ms=raw.p99_ms, mean_ms=raw.mean_ms, max_ms=raw.max_ms,
-        statuses=dict(sorted(raw.statuses.items())), non_2xx=non_2xx, transport_errors=raw.transport_errors,
+        p50_ms=raw.p50_ms,
+        p99_ms=raw.p99_ms,
+        mean_ms=raw.mean_ms,
+        max_ms=raw.max_ms,
+        statuses=dict(sorted(raw.statuses.items())),
+        non_2xx=non_2xx,
+        transport_errors=raw.transport_errors,
         client_cpu_pct=100 * raw.client_cpu_s / raw.seconds if raw.seconds > 0 else 0.0,
-        client_cores=gen.cores(), server_cpu_pct=server_cpu, pool_exhausted=raw.pool_exhausted,
-        profile=str(profile) if profile is not None else None, notes=notes,
+        client_cores=gen.cores(),
+        server_cpu_pct=server_cpu,
+        pool_exhausted=raw.pool_exhausted,
+        profile=str(profile) if profile is not None else None,
+        notes=notes,
     )
 
 
@@ -655,19 +733,32 @@ def report(phases: dict[str, Phase], config: dict[str, Any]) -> dict[str, Any]:
         if phase is None or bare.rps <= 0:
             continue
         ratio = phase.rps / bare.rps
-        ratios[name] = {"rps_ratio": ratio, "target": target, "meets_target": ratio >= target,
-                        "p50_ratio": phase.p50_ms / bare.p50_ms, "p99_ratio": phase.p99_ms / bare.p99_ms}
-    return {"config": config, "phases": {k: asdict(v) for k, v in phases.items()}, "ratios": ratios,
-            "errors": sum(p.non_2xx + p.transport_errors for p in phases.values())}
+        ratios[name] = {
+            "rps_ratio": ratio,
+            "target": target,
+            "meets_target": ratio >= target,
+            "p50_ratio": phase.p50_ms / bare.p50_ms,
+            "p99_ratio": phase.p99_ms / bare.p99_ms,
+        }
+    return {
+        "config": config,
+        "phases": {k: asdict(v) for k, v in phases.items()},
+        "ratios": ratios,
+        "errors": sum(p.non_2xx + p.transport_errors for p in phases.values()),
+    }
 
 
 def print_report(result: dict[str, Any]) -> None:
     cfg = result["config"]
-    print(f"\nclient {cfg['client']}, concurrency {cfg['concurrency']}, {cfg['duration']:g} s per phase "
-          f"(after {cfg['warmup']:g} s warm-up), uvicorn loop={cfg['uvicorn_loop']} "
-          f"http={cfg['uvicorn_http']}, {cfg['cpus']} CPUs")
-    head = (f"{'phase':<10} {'req/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'requests':>9} "
-            f"{'non-2xx':>8} {'net err':>8} {'client cpu':>11} {'server cpu':>11}  statuses")
+    print(
+        f"\nclient {cfg['client']}, concurrency {cfg['concurrency']}, {cfg['duration']:g} s per phase "
+        f"(after {cfg['warmup']:g} s warm-up), uvicorn loop={cfg['uvicorn_loop']} "
+        f"http={cfg['uvicorn_http']}, {cfg['cpus']} CPUs"
+    )
+    head = (
+        f"{'phase':<10} {'req/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'requests':>9} "
+        f"{'non-2xx':>8} {'net err':>8} {'client cpu':>11} {'server cpu':>11}  statuses"
+    )
     print(head)
     print("-" * len(head))
     if cfg["client"] == "wrk":
@@ -675,25 +766,32 @@ def print_report(result: dict[str, Any]) -> None:
     for p in result["phases"].values():
         server = "n/a" if p["server_cpu_pct"] is None else f"{p['server_cpu_pct']:.0f}%"
         client = f"{p['client_cpu_pct']:.0f}%/{p['client_cores']}c"
-        print(f"{p['name']:<10} {p['rps']:>8.0f} {p['p50_ms']:>8.2f} {p['p99_ms']:>8.2f} {p['max_ms']:>8.1f} "
-              f"{p['requests']:>9} {p['non_2xx']:>8} {p['transport_errors']:>8} {client:>11} {server:>11}  "
-              f"{json.dumps(p['statuses'])}")
+        print(
+            f"{p['name']:<10} {p['rps']:>8.0f} {p['p50_ms']:>8.2f} {p['p99_ms']:>8.2f} {p['max_ms']:>8.1f} "
+            f"{p['requests']:>9} {p['non_2xx']:>8} {p['transport_errors']:>8} {client:>11} {server:>11}  "
+            f"{json.dumps(p['statuses'])}"
+        )
         for note in p["notes"]:
             print(f"  ! {p['name']}: {note}")
     print()
     for name, r in result["ratios"].items():
         verdict = "meets" if r["meets_target"] else "BELOW"
-        print(f"{name:<10} {100 * r['rps_ratio']:5.1f}% of bare req/s "
-              f"({verdict} the {100 * r['target']:.0f}% target); "
-              f"p50 x{r['p50_ratio']:.2f}, p99 x{r['p99_ratio']:.2f} of bare")
+        print(
+            f"{name:<10} {100 * r['rps_ratio']:5.1f}% of bare req/s "
+            f"({verdict} the {100 * r['target']:.0f}% target); "
+            f"p50 x{r['p50_ratio']:.2f}, p99 x{r['p99_ratio']:.2f} of bare"
+        )
     for p in result["phases"].values():
         cores = p["client_cores"]
         if p["client_cpu_pct"] >= 85 * cores:
-            print(f"  ! {p['name']}: the client used {p['client_cpu_pct']:.0f}% CPU on {cores} core(s): "
-                  "it is likely the bottleneck (try --client wrk)")
+            print(
+                f"  ! {p['name']}: the client used {p['client_cpu_pct']:.0f}% CPU on {cores} core(s): "
+                "it is likely the bottleneck (try --client wrk)"
+            )
     if result["errors"]:
-        print(f"\n{result['errors']} non-2xx responses or transport errors in the measured phases "
-              "(see above)")
+        print(
+            f"\n{result['errors']} non-2xx responses or transport errors in the measured phases (see above)"
+        )
     for p in result["phases"].values():
         if p["profile"] and Path(p["profile"]).exists():
             print()
@@ -706,17 +804,30 @@ def print_report(result: dict[str, Any]) -> None:
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
-    parser.add_argument("--duration", type=float, default=10.0,
-                        help="measured seconds per phase (default 10)")
+    parser.add_argument(
+        "--duration", type=float, default=10.0, help="measured seconds per phase (default 10)"
+    )
     parser.add_argument("--warmup", type=float, default=3.0, help="warm-up seconds per phase (default 3)")
     parser.add_argument("--concurrency", type=int, default=16, help="connections in flight (default 16)")
-    parser.add_argument("--client", choices=["auto", "wrk", "python"], default="auto",
-                        help="load generator: wrk if installed (auto), or the asyncio client")
+    parser.add_argument(
+        "--client",
+        choices=["auto", "wrk", "python"],
+        default="auto",
+        help="load generator: wrk if installed (auto), or the asyncio client",
+    )
     parser.add_argument("--wrk-threads", type=int, default=1, help="wrk threads (default 1)")
-    parser.add_argument("--pool-factor", type=float, default=1.5,
-                        help="reward pool = factor x decision rate x (warm-up + duration) (default 1.5)")
-    parser.add_argument("--profile", type=Path, metavar="DIR",
-                        help="py-spy record the service's measured phases into DIR (perturbs the figures)")
+    parser.add_argument(
+        "--pool-factor",
+        type=float,
+        default=1.5,
+        help="reward pool = factor x decision rate x (warm-up + duration) (default 1.5)",
+    )
+    parser.add_argument(
+        "--profile",
+        type=Path,
+        metavar="DIR",
+        help="py-spy record the service's measured phases into DIR (perturbs the figures)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     parser.add_argument("--keep", action="store_true", help="keep the temporary directory (database, logs)")
     parser.add_argument("--serve-bare", action="store_true", help=argparse.SUPPRESS)
@@ -744,36 +855,52 @@ def main(argv: list[str] | None = None) -> int:
         log("wrk is not installed (apt-get install wrk); use --client python or auto")
         return 2
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-"))
-    gen: LoadGen = (WrkLoad(wrk, args.concurrency, args.wrk_threads, workdir)
-                    if wrk is not None and args.client != "python" else PythonLoad(args.concurrency))
+    gen: LoadGen = (
+        WrkLoad(wrk, args.concurrency, args.wrk_threads, workdir)
+        if wrk is not None and args.client != "python"
+        else PythonLoad(args.concurrency)
+    )
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
     servers: list[Server] = []
     phases: dict[str, Phase] = {}
     try:
-        env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{workdir / 'pgs.db'}",
-               "PGS_LOG_LEVEL": "warning"}
+        env = {
+            **os.environ,
+            "PGS_DATABASE_URL": f"sqlite:///{workdir / 'pgs.db'}",
+            "PGS_LOG_LEVEL": "warning",
+        }
         port = free_port()
-        service = Server("service", [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
-                         env, port, workdir)
+        service = Server(
+            "service", [sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env, port, workdir
+        )
         servers.append(service)
         bare_port = free_port()
-        bare = Server("bare", [sys.executable, str(Path(__file__).resolve()), "--serve-bare", "--port",
-                               str(bare_port)], {**os.environ}, bare_port, workdir)
+        bare = Server(
+            "bare",
+            [sys.executable, str(Path(__file__).resolve()), "--serve-bare", "--port", str(bare_port)],
+            {**os.environ},
+            bare_port,
+            workdir,
+        )
         servers.append(bare)
-        log(f"service pid {service.pid} on {service.base} (sqlite in {workdir}), bare pid {bare.pid} on "
-            f"{bare.base}; load generator {gen.name}")
+        log(
+            f"service pid {service.pid} on {service.base} (sqlite in {workdir}), bare pid {bare.pid} on "
+            f"{bare.base}; load generator {gen.name}"
+        )
         service.wait_ready()
         bare.wait_ready()
 
-        phases["bare"] = run_phase("bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare,
-                                   args.warmup, args.duration)
+        phases["bare"] = run_phase(
+            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
+        )
         bare.stop()
 
         policy_id = make_policy(service.base)
         decisions = Target(service.base, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
-        phases["decisions"] = run_phase("decisions", gen, decisions, service, args.warmup, args.duration,
-                                        args.profile)
+        phases["decisions"] = run_phase(
+            "decisions", gen, decisions, service, args.warmup, args.duration, args.profile
+        )
 
         seconds = args.warmup + args.duration
         count = max(1000, math.ceil(args.pool_factor * phases["decisions"].rps * seconds))
@@ -782,8 +909,9 @@ def main(argv: list[str] | None = None) -> int:
         pool = make_pool(service.base, policy_id, count, max(args.concurrency, 32))
         log(f"[rewards] pool made in {time.perf_counter() - started:.1f} s")
         rewards = Target(service.base, "/", REWARD_BODY, pool=pool)
-        phases["rewards"] = run_phase("rewards", gen, rewards, service, args.warmup, args.duration,
-                                      args.profile)
+        phases["rewards"] = run_phase(
+            "rewards", gen, rewards, service, args.warmup, args.duration, args.profile
+        )
     except KeyboardInterrupt:
         log("interrupted: stopping the servers")
         return 130
@@ -795,11 +923,18 @@ def main(argv: list[str] | None = None) -> int:
         else:
             shutil.rmtree(workdir, ignore_errors=True)
 
-    config = {"client": gen.name, "concurrency": args.concurrency, "duration": args.duration,
-              "warmup": args.warmup, "wrk_threads": gen.threads if isinstance(gen, WrkLoad) else None,
-              "uvicorn_loop": "uvloop" if find_spec("uvloop") else "asyncio",
-              "uvicorn_http": "httptools" if find_spec("httptools") else "h11", "cpus": os.cpu_count(),
-              "database": "sqlite", "python": sys.version.split()[0]}
+    config = {
+        "client": gen.name,
+        "concurrency": args.concurrency,
+        "duration": args.duration,
+        "warmup": args.warmup,
+        "wrk_threads": gen.threads if isinstance(gen, WrkLoad) else None,
+        "uvicorn_loop": "uvloop" if find_spec("uvloop") else "asyncio",
+        "uvicorn_http": "httptools" if find_spec("httptools") else "h11",
+        "cpus": os.cpu_count(),
+        "database": "sqlite",
+        "python": sys.version.split()[0],
+    }
     result = report(phases, config)
     if args.json:
         print(json.dumps(result, indent=2))

@@ -37,11 +37,22 @@ def cmd_serve(args: argparse.Namespace) -> None:
     host = args.host or settings.host
     port = args.port or settings.port
     upgrade(settings.database_url)
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s")
-    print(f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}",
-          flush=True)
-    uvicorn.run("service.app:create_app", factory=True, host=host, port=port, log_level=settings.log_level,
-                workers=args.api_processes, timeout_graceful_shutdown=10)
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
+    print(
+        f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}",
+        flush=True,
+    )
+    uvicorn.run(
+        "service.app:create_app",
+        factory=True,
+        host=host,
+        port=port,
+        log_level=settings.log_level,
+        workers=args.api_processes,
+        timeout_graceful_shutdown=10,
+    )
 
 
 def _redact(url: str) -> str:

@@ -31,7 +31,9 @@ class Settings(BaseSettings):
     max_reward_magnitude: float = Field(1e6, gt=0, description="Rewards outside +-this are refused.")
     max_batch_rewards: int = Field(10_000, ge=1, description="Most rewards in one batch request.")
     max_page_size: int = Field(100, ge=1, le=10_000, description="Largest `limit` of a list request.")
-    sqlite_busy_timeout_ms: int = Field(30_000, ge=0, description="How long a SQLite writer waits for the lock.")
+    sqlite_busy_timeout_ms: int = Field(
+        30_000, ge=0, description="How long a SQLite writer waits for the lock."
+    )
     write_batch_max: int = Field(256, ge=1, description="Most writes committed together by the writer.")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 

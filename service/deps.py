@@ -23,14 +23,18 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_writer(request: Request) -> Writer:
+async def get_writer(request: Request) -> Writer:
     writer: Writer = request.app.state.writer
     return writer
 
 
 class PageParams:
-    def __init__(self, request: Request, limit: Annotated[int, Query(ge=1, le=10_000)] = 20,
-                 offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0) -> None:
+    def __init__(
+        self,
+        request: Request,
+        limit: Annotated[int, Query(ge=1, le=10_000)] = 20,
+        offset: Annotated[int, Query(ge=0, le=10_000_000)] = 0,
+    ) -> None:
         cap = request.app.state.settings.max_page_size
         self.limit = min(limit, cap)
         self.offset = offset

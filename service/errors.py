@@ -25,8 +25,13 @@ class DomainError(Exception):
     status: int = 400
     slug: str = "bad-request"
 
-    def __init__(self, detail: str, *, errors: list[dict[str, Any]] | None = None,
-                 headers: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        detail: str,
+        *,
+        errors: list[dict[str, Any]] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
         super().__init__(detail)
         self.detail = detail
         self.errors = errors
@@ -61,8 +66,14 @@ class Unavailable(DomainError):
     status, slug = 503, "unavailable"
 
 
-def problem(status: int, detail: str, *, slug: str | None = None, errors: list[dict[str, Any]] | None = None,
-            headers: dict[str, str] | None = None) -> JSONResponse:
+def problem(
+    status: int,
+    detail: str,
+    *,
+    slug: str | None = None,
+    errors: list[dict[str, Any]] | None = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
     """A problem+json response (type, title, status, detail, and field errors when any)."""
     title = HTTPStatus(status).phrase
     body: dict[str, Any] = {
@@ -80,8 +91,14 @@ def _field_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
     out = []
     for err in exc.errors():
         loc = [str(p) for p in err.get("loc", ())]
-        out.append({"loc": loc, "pointer": "/" + "/".join(loc[1:]) if loc[:1] == ["body"] else None,
-                    "message": err.get("msg", ""), "type": err.get("type", "")})
+        out.append(
+            {
+                "loc": loc,
+                "pointer": "/" + "/".join(loc[1:]) if loc[:1] == ["body"] else None,
+                "message": err.get("msg", ""),
+                "type": err.get("type", ""),
+            }
+        )
     return out
 
 
@@ -118,5 +135,8 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem(500, "The server failed to handle this request; the error is in its log. "
-                            "Nothing was changed unless the response said so.")
+        return problem(
+            500,
+            "The server failed to handle this request; the error is in its log. "
+            "Nothing was changed unless the response said so.",
+        )

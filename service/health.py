@@ -27,8 +27,12 @@ def healthz() -> Health:
     return Health(status="ok")
 
 
-@router.get("/readyz", response_model=Ready, summary="Readiness: database reachable, schema at head",
-            responses={503: {"description": "Not ready; the detail says why"}})
+@router.get(
+    "/readyz",
+    response_model=Ready,
+    summary="Readiness: database reachable, schema at head",
+    responses={503: {"description": "Not ready; the detail says why"}},
+)
 def readyz(request: Request) -> Ready:
     engine = request.app.state.engine
     try:

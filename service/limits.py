@@ -53,11 +53,21 @@ class BodySizeLimit:
 
     async def _refuse(self, send: Send) -> None:
         payload: dict[str, Any] = {
-            "type": "/problems/payload-too-large", "title": "Content Too Large", "status": 413,
+            "type": "/problems/payload-too-large",
+            "title": "Content Too Large",
+            "status": 413,
             "detail": f"The request body is larger than {self.max_bytes:,} bytes (PGS_MAX_BODY_BYTES).",
         }
         data = json.dumps(payload).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(data)).encode()),
-                                (b"connection", b"close")]})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", PROBLEM_JSON.encode()),
+                    (b"content-length", str(len(data)).encode()),
+                    (b"connection", b"close"),
+                ],
+            }
+        )
         await send({"type": "http.response.body", "body": data})

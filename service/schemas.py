@@ -9,6 +9,14 @@ from pydantic import BaseModel, ConfigDict, Field
 # JSON `NaN`/`Infinity` parse as floats; every float a client sends must be finite.
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 
+# Ids the service hands out are UUIDs; anything outside this alphabet cannot name a resource.
+ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+Id = Annotated[str, Field(pattern=ID_PATTERN, examples=["3f1c0e62-2b1f-4a38-9a43-4c7c3f0c1a10"])]
+# Names are shown to people and stored as text: printable characters only (no NUL, no controls).
+NO_CONTROL_CHARACTERS = r"^[^\x00-\x1f\x7f]+$"
+Name = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_CONTROL_CHARACTERS)]
+Label = Annotated[str, Field(min_length=1, max_length=64, pattern=NO_CONTROL_CHARACTERS)]
+
 T = TypeVar("T")
 
 

@@ -25,7 +25,9 @@ from service.config import Settings
 from service.migrate import upgrade
 from service.models import Base
 
-BACKENDS = [b.strip() for b in os.environ.get("PGS_TEST_BACKENDS", "sqlite,postgresql").split(",") if b.strip()]
+BACKENDS = [
+    b.strip() for b in os.environ.get("PGS_TEST_BACKENDS", "sqlite,postgresql").split(",") if b.strip()
+]
 PG_SERVER = os.environ.get("PGS_TEST_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432")
 
 
@@ -81,7 +83,9 @@ def free_port() -> int:
 class Server:
     """A real `pgs serve` in a subprocess."""
 
-    def __init__(self, database_url: str, *, env: dict[str, str] | None = None, args: list[str] | None = None):
+    def __init__(
+        self, database_url: str, *, env: dict[str, str] | None = None, args: list[str] | None = None
+    ):
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, "PGS_DATABASE_URL": database_url, "PGS_LOG_LEVEL": "warning", **(env or {})}
@@ -90,7 +94,8 @@ class Server:
 
     def start(self) -> Server:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args], env=self.env)
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args], env=self.env
+        )
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             try:

@@ -14,8 +14,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.errors import InvalidInput
-from service.rl.features import FeatureMap, make_feature_map
-from service.rl.policy import SoftmaxLinearPolicy
+from service.rl.features import FeatureMap, FeatureMapName, make_feature_map
+from service.rl.policy import Derivative, Objective, SoftmaxLinearPolicy
 from service.rl.reinforce import DivergenceError, apply_update
 
 FloatArray = NDArray[np.float64]
@@ -36,13 +36,13 @@ class LivePolicy:
     id: str
     version: int
     state_size: int
-    feature_map: str
+    feature_map: FeatureMapName
     bias: bool
     n_features: int
     heads: list[dict[str, Any]]
     learning_rate: float
-    objective: str
-    derivative: str
+    objective: Objective
+    derivative: Derivative
     theta: FloatArray
     locked: bool = False
     dirty: bool = field(default=False, compare=False)
@@ -51,11 +51,18 @@ class LivePolicy:
     def from_row(cls, row: Any) -> LivePolicy:
         n_outputs = sum(len(h["actions"]) for h in row.heads)
         return cls(
-            id=row.id, version=row.version, state_size=row.state_size, feature_map=row.feature_map,
-            bias=row.bias, n_features=row.n_features, heads=row.heads, learning_rate=row.learning_rate,
-            objective=row.objective, derivative=row.derivative,
+            id=row.id,
+            version=row.version,
+            state_size=row.state_size,
+            feature_map=row.feature_map,
+            bias=row.bias,
+            n_features=row.n_features,
+            heads=row.heads,
+            learning_rate=row.learning_rate,
+            objective=row.objective,
+            derivative=row.derivative,
             theta=theta_from_bytes(row.theta, (row.n_features, n_outputs)),
-            locked=bool(getattr(row, "locked", False)),
+            locked=row.training_job_id is not None,
         )
 
     @cached_property
@@ -64,15 +71,20 @@ class LivePolicy:
 
     @cached_property
     def phi(self) -> FeatureMap:
-        return make_feature_map(self.feature_map, bias=self.bias)  # type: ignore[arg-type]
+        return make_feature_map(self.feature_map, bias=self.bias)
 
     def check_state(self, state: list[float]) -> None:
         if len(state) != self.state_size:
             raise InvalidInput(
                 f"state has {len(state)} numbers but this policy takes {self.state_size}",
-                errors=[{"loc": ["body", "state"], "pointer": "/state",
-                         "message": f"expected {self.state_size} numbers, got {len(state)}",
-                         "type": "state_length"}],
+                errors=[
+                    {
+                        "loc": ["body", "state"],
+                        "pointer": "/state",
+                        "message": f"expected {self.state_size} numbers, got {len(state)}",
+                        "type": "state_length",
+                    }
+                ],
             )
 
     def features(self, states: FloatArray) -> FloatArray:
@@ -87,11 +99,18 @@ class LivePolicy:
             raise InvalidInput("phi(state) @ theta overflows for this state; send smaller numbers.")
         return self.math.probabilities(self.theta, phi)
 
-    def reward_update(self, states: FloatArray, actions: NDArray[np.int64], rewards: FloatArray) -> FloatArray:
+    def reward_update(
+        self, states: FloatArray, actions: NDArray[np.int64], rewards: FloatArray
+    ) -> FloatArray:
         """theta + alpha * mean_t(R_t * grad pr_{a_t}); the new theta, or 422 if it is not finite."""
         phi = self.features(states)
-        grads = self.math.gradient(self.theta, phi, actions, objective=self.objective,  # type: ignore[arg-type]
-                                   derivative=self.derivative)  # type: ignore[arg-type]
+        grads = self.math.gradient(
+            self.theta,
+            phi,
+            actions,
+            objective=self.objective,
+            derivative=self.derivative,
+        )
         try:
             return apply_update(self.theta, grads, rewards, self.learning_rate)
         except DivergenceError as exc:

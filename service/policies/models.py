@@ -5,10 +5,10 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, new_id, utcnow
+from service.db import Base, UTCDateTime, new_id, utcnow
 
 
 class Policy(Base):
@@ -30,8 +30,10 @@ class Policy(Base):
     objective: Mapped[str] = mapped_column(String(40))
     derivative: Mapped[str] = mapped_column(String(40))
     version: Mapped[int] = mapped_column(Integer, default=0)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Set while a training job owns this policy (queued or running): rewards are refused then.
+    training_job_id: Mapped[str | None] = mapped_column(String(36))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     __table_args__ = (Index("ix_policies_created_at_id", "created_at", "id"),)
 
@@ -47,9 +49,9 @@ class Decision(Base):
     state: Mapped[list[float]] = mapped_column(JSON)
     actions: Mapped[list[int]] = mapped_column(JSON)
     probability: Mapped[float] = mapped_column(Float)
-    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     reward: Mapped[float | None] = mapped_column(Float)
-    rewarded_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     # Rewards given together in one batch share an update; this names it.
     update_version: Mapped[int | None] = mapped_column(Integer)
 

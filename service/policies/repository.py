@@ -3,24 +3,33 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import Connection, Row, bindparam, func, select, update
+from sqlalchemy import Connection, Table, bindparam, func, select, update
 from sqlalchemy.orm import Session
 
 from service.policies.models import Decision, Policy
 
-policies = Policy.__table__
-decisions = Decision.__table__
+policies = cast(Table, Policy.__table__)
+decisions = cast(Table, Decision.__table__)
 
 _POLICY_COLUMNS = (
-    policies.c.id, policies.c.version, policies.c.state_size, policies.c.feature_map, policies.c.bias,
-    policies.c.n_features, policies.c.heads, policies.c.learning_rate, policies.c.objective,
-    policies.c.derivative, policies.c.theta,
+    policies.c.id,
+    policies.c.version,
+    policies.c.state_size,
+    policies.c.feature_map,
+    policies.c.bias,
+    policies.c.n_features,
+    policies.c.heads,
+    policies.c.learning_rate,
+    policies.c.objective,
+    policies.c.derivative,
+    policies.c.theta,
+    policies.c.training_job_id,
 )
 
 
-def load_policy_row(conn: Connection, policy_id: str, *, for_update: bool) -> Row[Any] | None:
+def load_policy_row(conn: Connection, policy_id: str, *, for_update: bool) -> Any:
     stmt = select(*_POLICY_COLUMNS).where(policies.c.id == policy_id)
     if for_update:
         # NO KEY UPDATE: locks out other updaters but not inserts of decisions that reference the row.
@@ -28,9 +37,11 @@ def load_policy_row(conn: Connection, policy_id: str, *, for_update: bool) -> Ro
     return conn.execute(stmt).first()
 
 
-def load_decision_rows(conn: Connection, decision_ids: Sequence[str]) -> list[Row[Any]]:
+def load_decision_rows(conn: Connection, decision_ids: Sequence[str]) -> list[Any]:
     stmt = (
-        select(decisions.c.id, decisions.c.policy_id, decisions.c.state, decisions.c.actions, decisions.c.reward)
+        select(
+            decisions.c.id, decisions.c.policy_id, decisions.c.state, decisions.c.actions, decisions.c.reward
+        )
         .where(decisions.c.id.in_(list(decision_ids)))
         .order_by(decisions.c.id)  # a fixed lock order, so two batches never deadlock on decisions
     )
@@ -42,8 +53,9 @@ def load_decision_rows(conn: Connection, decision_ids: Sequence[str]) -> list[Ro
 def write_policies(conn: Connection, rows: list[dict[str, Any]]) -> None:
     if rows:
         conn.execute(
-            update(policies).where(policies.c.id == _bind("b_id")).values(
-                theta=_bind("b_theta"), version=_bind("b_version"), updated_at=_bind("b_updated_at")),
+            update(policies)
+            .where(policies.c.id == _bind("b_id"))
+            .values(theta=_bind("b_theta"), version=_bind("b_version"), updated_at=_bind("b_updated_at")),
             rows,
         )
 
@@ -56,9 +68,13 @@ def insert_decisions(conn: Connection, rows: list[dict[str, Any]]) -> None:
 def mark_rewarded(conn: Connection, rows: list[dict[str, Any]]) -> None:
     if rows:
         conn.execute(
-            update(decisions).where(decisions.c.id == _bind("b_id"), decisions.c.reward.is_(None)).values(
-                reward=_bind("b_reward"), rewarded_at=_bind("b_rewarded_at"),
-                update_version=_bind("b_update_version")),
+            update(decisions)
+            .where(decisions.c.id == _bind("b_id"), decisions.c.reward.is_(None))
+            .values(
+                reward=_bind("b_reward"),
+                rewarded_at=_bind("b_rewarded_at"),
+                update_version=_bind("b_update_version"),
+            ),
             rows,
         )
 
@@ -68,6 +84,7 @@ def _bind(name: str) -> Any:
 
 
 # Reads and CRUD, through the ORM session.
+
 
 def get_policy(session: Session, policy_id: str) -> Policy | None:
     return session.get(Policy, policy_id)

@@ -24,45 +24,75 @@ from service.policies.schemas import (
     ThetaOut,
 )
 from service.policies.writer import Decide, Reward
-from service.schemas import Page
+from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
-PolicyId = Annotated[str, Path(max_length=64, description="A policy id.")]
-DecisionId = Annotated[str, Path(max_length=64, description="A decision id.")]
+PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]
+DecisionId = Annotated[str, Path(pattern=ID_PATTERN, description="A decision id.")]
 
 PROBLEMS: dict[int | str, dict[str, Any]] = {
-    code: {"description": text, "content": {"application/problem+json": {"example": {
-        "type": f"/problems/{slug}", "title": title, "status": code, "detail": detail}}}}
+    code: {
+        "description": text,
+        "content": {
+            "application/problem+json": {
+                "example": {"type": f"/problems/{slug}", "title": title, "status": code, "detail": detail}
+            }
+        },
+    }
     for code, slug, title, text, detail in [
         (404, "not-found", "Not Found", "Unknown id", "There is no policy 8d3c...; check the id."),
         (409, "conflict", "Conflict", "Already done", "Decision 5a1e... was already rewarded."),
-        (422, "validation-error", "Unprocessable Content", "Invalid input",
-         "state: expected 4 numbers, got 3"),
+        (
+            422,
+            "validation-error",
+            "Unprocessable Content",
+            "Invalid input",
+            "state: expected 4 numbers, got 3",
+        ),
     ]
 }
 
 
 def _policy_out(policy: Policy) -> PolicyOut:
     return PolicyOut(
-        id=policy.id, name=policy.name, template=policy.template,  # type: ignore[arg-type]
-        features=policy.state_size, feature_map=policy.feature_map,  # type: ignore[arg-type]
-        bias=policy.bias, n_features=policy.n_features,
+        id=policy.id,
+        name=policy.name,
+        template=policy.template,
+        features=policy.state_size,
+        feature_map=policy.feature_map,
+        bias=policy.bias,
+        n_features=policy.n_features,
         n_outputs=sum(len(h["actions"]) for h in policy.heads),
-        heads=policy.heads, learning_rate=policy.learning_rate,  # type: ignore[arg-type]
-        objective=policy.objective, derivative=policy.derivative,  # type: ignore[arg-type]
-        version=policy.version, created_at=policy.created_at, updated_at=policy.updated_at,
+        heads=policy.heads,
+        learning_rate=policy.learning_rate,
+        objective=policy.objective,
+        derivative=policy.derivative,
+        version=policy.version,
+        created_at=policy.created_at,
+        updated_at=policy.updated_at,
     )
 
 
 def _theta_out(policy: Policy) -> ThetaOut:
     theta = service.theta_of(policy)
-    return ThetaOut(policy_id=policy.id, version=policy.version, shape=theta.shape,  # type: ignore[arg-type]
-                    theta=theta.tolist())
+    return ThetaOut(
+        policy_id=policy.id,
+        version=policy.version,
+        shape=theta.shape,
+        theta=theta.tolist(),
+    )
 
 
-@router.post("/policies", status_code=status.HTTP_201_CREATED, response_model=PolicyOut,
-             summary="Create a policy", responses={422: PROBLEMS[422]})
-def create_policy(body: PolicyCreate, session: SessionDep, settings: SettingsDep, response: Response) -> PolicyOut:
+@router.post(
+    "/policies",
+    status_code=status.HTTP_201_CREATED,
+    response_model=PolicyOut,
+    summary="Create a policy",
+    responses={422: PROBLEMS[422]},
+)
+def create_policy(
+    body: PolicyCreate, session: SessionDep, settings: SettingsDep, response: Response
+) -> PolicyOut:
     """From a template (`hello_world`, `puck_world`; any field overridable) or fully specified."""
     policy = service.create_policy(session, body, service.Limits(max_parameters=settings.max_parameters))
     response.headers["Location"] = f"/v1/policies/{policy.id}"
@@ -71,31 +101,44 @@ def create_policy(body: PolicyCreate, session: SessionDep, settings: SettingsDep
 
 @router.get("/policies", response_model=Page[PolicyOut], summary="List policies, newest first")
 def list_policies(session: SessionDep, page: PageDep) -> Page[PolicyOut]:
-    items, total = service.repo.list_policies(session, limit=page.limit, offset=page.offset)
+    items, total = service.list_policies(session, limit=page.limit, offset=page.offset)
     return Page(items=[_policy_out(p) for p in items], total=total, limit=page.limit, offset=page.offset)
 
 
-@router.get("/policies/{policy_id}", response_model=PolicyOut, summary="Read a policy",
-            responses={404: PROBLEMS[404]})
+@router.get(
+    "/policies/{policy_id}", response_model=PolicyOut, summary="Read a policy", responses={404: PROBLEMS[404]}
+)
 def get_policy(policy_id: PolicyId, session: SessionDep) -> PolicyOut:
     return _policy_out(service.get_policy(session, policy_id))
 
 
-@router.patch("/policies/{policy_id}", response_model=PolicyOut, summary="Rename or change the learning rate",
-              responses={404: PROBLEMS[404], 422: PROBLEMS[422]})
+@router.patch(
+    "/policies/{policy_id}",
+    response_model=PolicyOut,
+    summary="Rename or change the learning rate",
+    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
+)
 def patch_policy(policy_id: PolicyId, body: PolicyPatch, session: SessionDep) -> PolicyOut:
     return _policy_out(service.patch_policy(session, policy_id, body))
 
 
-@router.delete("/policies/{policy_id}", status_code=status.HTTP_204_NO_CONTENT,
-               summary="Delete a policy and its decisions", responses={404: PROBLEMS[404]})
+@router.delete(
+    "/policies/{policy_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    summary="Delete a policy and its decisions",
+    responses={404: PROBLEMS[404]},
+)
 def delete_policy(policy_id: PolicyId, session: SessionDep) -> Response:
     service.delete_policy(session, policy_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
-@router.get("/policies/{policy_id}/theta", response_model=ThetaOut, summary="Export theta",
-            responses={404: PROBLEMS[404]})
+@router.get(
+    "/policies/{policy_id}/theta",
+    response_model=ThetaOut,
+    summary="Export theta",
+    responses={404: PROBLEMS[404]},
+)
 def get_theta(policy_id: PolicyId, session: SessionDep, response: Response) -> ThetaOut:
     """The parameters, with the version in `ETag`; send it back as `If-Match` to replace them."""
     policy = service.get_policy(session, policy_id)
@@ -103,50 +146,86 @@ def get_theta(policy_id: PolicyId, session: SessionDep, response: Response) -> T
     return _theta_out(policy)
 
 
-@router.put("/policies/{policy_id}/theta", response_model=ThetaOut, summary="Import theta",
-            responses={404: PROBLEMS[404], 412: {"description": "The version in If-Match is stale"},
-                       428: {"description": "If-Match is missing"}, 422: PROBLEMS[422]})
-def put_theta(policy_id: PolicyId, body: ThetaIn, session: SessionDep, response: Response,
-              if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None) -> ThetaOut:
+@router.put(
+    "/policies/{policy_id}/theta",
+    response_model=ThetaOut,
+    summary="Import theta",
+    responses={
+        404: PROBLEMS[404],
+        412: {"description": "The version in If-Match is stale"},
+        428: {"description": "If-Match is missing"},
+        422: PROBLEMS[422],
+    },
+)
+def put_theta(
+    policy_id: PolicyId,
+    body: ThetaIn,
+    session: SessionDep,
+    response: Response,
+    if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None,
+) -> ThetaOut:
     policy = service.replace_theta(session, policy_id, body.theta, if_match)
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 
 
-@router.post("/policies/{policy_id}/decisions", status_code=status.HTTP_201_CREATED, response_model=DecisionOut,
-             summary="Ask the policy for an action", responses={404: PROBLEMS[404], 422: PROBLEMS[422]})
+@router.post(
+    "/policies/{policy_id}/decisions",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DecisionOut,
+    summary="Ask the policy for an action",
+    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
+)
 async def create_decision(policy_id: PolicyId, body: DecisionCreate, writer: WriterDep) -> DecisionOut:
     """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
     committed before the response and can be rewarded once; `record: false` is a dry run."""
-    op = Decide(policy_id=policy_id, state=body.state, greedy=body.mode == "greedy", record=body.record,
-                rng=writer.rng)
+    op = Decide(
+        policy_id=policy_id,
+        state=body.state,
+        greedy=body.mode == "greedy",
+        record=body.record,
+        rng=writer.rng,
+    )
     return DecisionOut.model_validate(await writer.submit(op))
 
 
-@router.post("/decisions/{decision_id}/reward", response_model=RewardOut,
-             summary="Reward a decision: one online update",
-             responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]})
+@router.post(
+    "/decisions/{decision_id}/reward",
+    response_model=RewardOut,
+    summary="Reward a decision: one online update",
+    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
+)
 async def reward_decision(decision_id: DecisionId, body: RewardIn, writer: WriterDep) -> RewardOut:
     """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
     result = await writer.submit(Reward(items=[(decision_id, body.reward)]))
-    return RewardOut(decision_id=decision_id, policy_id=result["policy_id"], reward=body.reward,
-                     policy_version=result["policy_version"])
+    return RewardOut(
+        decision_id=decision_id,
+        policy_id=result["policy_id"],
+        reward=body.reward,
+        policy_version=result["policy_version"],
+    )
 
 
-@router.post("/policies/{policy_id}/rewards", response_model=BatchRewardOut,
-             summary="Reward a trajectory: one update averaged over its decisions",
-             responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]})
+@router.post(
+    "/policies/{policy_id}/rewards",
+    response_model=BatchRewardOut,
+    summary="Reward a trajectory: one update averaged over its decisions",
+    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
+)
 async def reward_batch(policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep) -> BatchRewardOut:
     """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
     items = [(r.decision_id, r.reward) for r in body.rewards]
     return BatchRewardOut.model_validate(await writer.submit(Reward(items=items, policy_id=policy_id)))
 
 
-@router.get("/policies/{policy_id}/rewards", response_model=RewardHistoryOut, summary="Reward history",
-            responses={404: PROBLEMS[404]})
-def reward_history(policy_id: PolicyId, session: SessionDep,
-                   window: Annotated[int, Query(ge=1, le=100_000)] = 10) -> RewardHistoryOut:
+@router.get(
+    "/policies/{policy_id}/rewards",
+    response_model=RewardHistoryOut,
+    summary="Reward history",
+    responses={404: PROBLEMS[404]},
+)
+def reward_history(
+    policy_id: PolicyId, session: SessionDep, window: Annotated[int, Query(ge=1, le=100_000)] = 10
+) -> RewardHistoryOut:
     """Count and mean of the rewards, and the mean per `window` rewarded decisions (oldest first)."""
     return service.reward_history(session, policy_id, window)
-
-

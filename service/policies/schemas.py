@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import ClassVar, Literal
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from service.schemas import Body, Finite
+from service.schemas import Body, Finite, Id, Label, Name
 
 MAX_REWARD = 1e6
 MAX_STATE = 1_000_000
@@ -18,17 +18,19 @@ Derivative = Literal["analytic", "finite_difference"]
 
 
 class HeadSpec(Body):
-    name: str = Field(min_length=1, max_length=64, examples=["horizontal"])
-    actions: list[str] = Field(min_length=2, max_length=10_000, examples=[["left", "none", "right"]],
-                               description="Action labels; at least 2, all different.")
+    name: Label = Field(examples=["horizontal"])
+    actions: list[Label] = Field(
+        min_length=2,
+        max_length=10_000,
+        examples=[["left", "none", "right"]],
+        description="Action labels; at least 2, all different.",
+    )
 
     @field_validator("actions")
     @classmethod
     def _distinct(cls, actions: list[str]) -> list[str]:
         if len(set(actions)) != len(actions):
             raise ValueError("action labels must all be different")
-        if any(not a or len(a) > 64 for a in actions):
-            raise ValueError("each action label must have 1 to 64 characters")
         return actions
 
 
@@ -45,7 +47,7 @@ class PolicyCreate(Body):
     """A policy from a template (any field overridable) or fully specified."""
 
     template: Template | None = Field(None, description="Start from the article's Hello World or Puck World.")
-    name: str | None = Field(None, min_length=1, max_length=200)
+    name: Name | None = None
     features: int | None = Field(None, ge=1, le=MAX_STATE, description="Length of the state a client sends.")
     heads: list[HeadSpec] | None = Field(None, min_length=1, max_length=64)
     feature_map: FeatureMapName | None = Field(
@@ -58,7 +60,7 @@ class PolicyCreate(Body):
     objective: Objective | None = None
     derivative: Derivative | None = None
 
-    model_config = {
+    model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
             "examples": [
                 {"template": "hello_world"},
@@ -77,10 +79,12 @@ class PolicyCreate(Body):
 
 
 class PolicyPatch(Body):
-    name: str | None = Field(None, min_length=1, max_length=200)
+    name: Name | None = None
     learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
 
-    model_config = {"json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}}
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
+    }
 
 
 class HeadOut(BaseModel):
@@ -109,7 +113,7 @@ class PolicyOut(BaseModel):
 class ThetaIn(Body):
     theta: list[list[Finite]]
 
-    model_config = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
+    model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
 
 
 class ThetaOut(BaseModel):
@@ -124,8 +128,9 @@ class DecisionCreate(Body):
     mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
 
-    model_config = {"json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250],
-                                                                          "mode": "greedy"}]}}
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250], "mode": "greedy"}]}
+    }
 
 
 class HeadDecision(BaseModel):
@@ -147,7 +152,7 @@ class DecisionOut(BaseModel):
 class RewardIn(Body):
     reward: Finite = Field(ge=-MAX_REWARD, le=MAX_REWARD, description="A finite reward within +-1e6.")
 
-    model_config = {"json_schema_extra": {"examples": [{"reward": 1.0}]}}
+    model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"reward": 1.0}]}}
 
 
 class RewardOut(BaseModel):
@@ -158,7 +163,7 @@ class RewardOut(BaseModel):
 
 
 class BatchRewardItem(Body):
-    decision_id: str = Field(min_length=1, max_length=64)
+    decision_id: Id
     reward: Finite = Field(ge=-MAX_REWARD, le=MAX_REWARD)
 
 
@@ -172,9 +177,18 @@ class BatchRewardIn(Body):
             raise ValueError("each decision may appear only once in a batch")
         return rewards
 
-    model_config = {"json_schema_extra": {"examples": [{"rewards": [
-        {"decision_id": "3f1c0e62-2b1f-4a38-9a43-4c7c3f0c1a10", "reward": 1.0},
-        {"decision_id": "9b7d7a05-7e0e-4f0b-8a54-0e1c1b7c2d22", "reward": -1.0}]}]}}
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {
+            "examples": [
+                {
+                    "rewards": [
+                        {"decision_id": "3f1c0e62-2b1f-4a38-9a43-4c7c3f0c1a10", "reward": 1.0},
+                        {"decision_id": "9b7d7a05-7e0e-4f0b-8a54-0e1c1b7c2d22", "reward": -1.0},
+                    ]
+                }
+            ]
+        }
+    }
 
 
 class BatchRewardOut(BaseModel):
@@ -195,4 +209,6 @@ class RewardHistoryOut(BaseModel):
     window: int
     count: int = Field(description="Rewarded decisions in all.")
     mean_reward: float | None
-    windows: list[RewardWindow] = Field(description="Mean reward per `window` rewarded decisions, oldest first.")
+    windows: list[RewardWindow] = Field(
+        description="Mean reward per `window` rewarded decisions, oldest first."
+    )

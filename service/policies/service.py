@@ -28,26 +28,43 @@ class Limits:
 # The article's two examples as policy templates; a request may override any field.
 TEMPLATES: dict[str, dict[str, Any]] = {
     "hello_world": {
-        "name": "hello-world", "features": 1, "feature_map": "identity", "bias": False,
+        "name": "hello-world",
+        "features": 1,
+        "feature_map": "identity",
+        "bias": False,
         "heads": [{"name": "action", "actions": list(HELLO_WORLD_ACTIONS)}],
         "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None},
-        "learning_rate": 0.1, "objective": "probability", "derivative": "analytic",
+        "learning_rate": 0.1,
+        "objective": "probability",
+        "derivative": "analytic",
     },
     "puck_world": {
-        "name": "puck-world", "features": 4, "feature_map": "puck_direction", "bias": False,
+        "name": "puck-world",
+        "features": 4,
+        "feature_map": "puck_direction",
+        "bias": False,
         "heads": [{"name": name, "actions": list(actions)} for name, actions in PUCK_WORLD_HEADS],
         "theta": np.asarray(PUCK_WORLD_BAD_THETA).tolist(),
-        "learning_rate": 0.5, "objective": "probability", "derivative": "analytic",
+        "learning_rate": 0.5,
+        "objective": "probability",
+        "derivative": "analytic",
     },
 }
-DEFAULTS: dict[str, Any] = {"feature_map": "identity", "bias": False, "learning_rate": 0.1,
-                            "objective": "probability", "derivative": "analytic",
-                            "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None}}
+DEFAULTS: dict[str, Any] = {
+    "feature_map": "identity",
+    "bias": False,
+    "learning_rate": 0.1,
+    "objective": "probability",
+    "derivative": "analytic",
+    "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None},
+}
 
 
 def _field_error(field: str, message: str) -> InvalidInput:
-    return InvalidInput(f"{field}: {message}", errors=[{"loc": ["body", field], "pointer": f"/{field}",
-                                                        "message": message, "type": "value_error"}])
+    return InvalidInput(
+        f"{field}: {message}",
+        errors=[{"loc": ["body", field], "pointer": f"/{field}", "message": message, "type": "value_error"}],
+    )
 
 
 def _resolve(body: PolicyCreate) -> dict[str, Any]:
@@ -69,7 +86,9 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits) -> Polic
     features, feature_map, bias = spec["features"], spec["feature_map"], spec["bias"]
     if feature_map == "puck_direction":
         if features != 4:
-            raise _field_error("features", "puck_direction takes the state [x_puck, y_puck, x_target, y_target]: 4")
+            raise _field_error(
+                "features", "puck_direction takes the state [x_puck, y_puck, x_target, y_target]: 4"
+            )
         if bias:
             raise _field_error("bias", "puck_direction has no bias column")
     n_features = n_features_for(feature_map, features, bias=bias)
@@ -78,16 +97,32 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits) -> Polic
     if len(set(names)) != len(names):
         raise _field_error("heads", "head names must all be different")
     if n_features * n_outputs > limits.max_parameters:
-        raise _field_error("heads", f"theta would have {n_features * n_outputs:,} parameters "
-                                    f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}")
-    theta = (_checked_theta(spec["theta"], (n_features, n_outputs)) if "theta" in spec
-             else _initial_theta(spec["init"], (n_features, n_outputs)))
+        raise _field_error(
+            "heads",
+            f"theta would have {n_features * n_outputs:,} parameters "
+            f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}",
+        )
+    theta = (
+        _checked_theta(spec["theta"], (n_features, n_outputs))
+        if "theta" in spec
+        else _initial_theta(spec["init"], (n_features, n_outputs))
+    )
     now = utcnow()
     policy = Policy(
-        name=spec["name"], template=body.template, state_size=features, feature_map=feature_map, bias=bias,
-        n_features=n_features, heads=spec["heads"], theta=theta_to_bytes(theta),
-        learning_rate=spec["learning_rate"], objective=spec["objective"], derivative=spec["derivative"],
-        version=0, created_at=now, updated_at=now,
+        name=spec["name"],
+        template=body.template,
+        state_size=features,
+        feature_map=feature_map,
+        bias=bias,
+        n_features=n_features,
+        heads=spec["heads"],
+        theta=theta_to_bytes(theta),
+        learning_rate=spec["learning_rate"],
+        objective=spec["objective"],
+        derivative=spec["derivative"],
+        version=0,
+        created_at=now,
+        updated_at=now,
     )
     session.add(policy)
     session.flush()
@@ -107,9 +142,14 @@ def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarr
     rows = len(theta)
     if rows != shape[0] or any(len(r) != shape[1] for r in theta):
         got = f"{rows} rows" + (f" of {sorted({len(r) for r in theta})} numbers" if theta else "")
-        raise _field_error("theta", f"must be {shape[0]} rows of {shape[1]} numbers "
-                                    f"(n_features x n_outputs); got {got}")
+        raise _field_error(
+            "theta", f"must be {shape[0]} rows of {shape[1]} numbers (n_features x n_outputs); got {got}"
+        )
     return np.asarray(theta, dtype=np.float64)
+
+
+def list_policies(session: Session, *, limit: int, offset: int) -> tuple[list[Policy], int]:
+    return repo.list_policies(session, limit=limit, offset=offset)
 
 
 def get_policy(session: Session, policy_id: str) -> Policy:
@@ -150,8 +190,10 @@ def replace_theta(session: Session, policy_id: str, theta: list[list[float]], if
     policy = get_policy(session, policy_id)
     session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
     if policy.version != expected:
-        raise PreconditionFailed(f"Policy {policy_id} is at version {policy.version}, not {expected}; "
-                                 "read theta again and retry.", headers={"ETag": f'"{policy.version}"'})
+        raise PreconditionFailed(
+            f"Policy {policy_id} is at version {policy.version}, not {expected}; read theta again and retry.",
+            headers={"ETag": f'"{policy.version}"'},
+        )
     new = _checked_theta(theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
     policy.theta = theta_to_bytes(new)
     policy.version += 1
@@ -165,7 +207,12 @@ def reward_history(session: Session, policy_id: str, window: int) -> RewardHisto
     windows = [
         RewardWindow(index=i // window, count=len(chunk), mean_reward=sum(chunk) / len(chunk))
         for i in range(0, len(rewards), window)
-        for chunk in [rewards[i:i + window]]
+        for chunk in [rewards[i : i + window]]
     ]
-    return RewardHistoryOut(policy_id=policy_id, window=window, count=len(rewards),
-                            mean_reward=sum(rewards) / len(rewards) if rewards else None, windows=windows)
+    return RewardHistoryOut(
+        policy_id=policy_id,
+        window=window,
+        count=len(rewards),
+        mean_reward=sum(rewards) / len(rewards) if rewards else None,
+        windows=windows,
+    )

@@ -57,9 +57,18 @@ class UnitOfWork:
     def flush(self) -> None:
         now = utcnow()
         dirty = [p for p, _ in self.policies.values() if p.dirty]
-        repo.write_policies(self.conn, [
-            {"b_id": p.id, "b_theta": theta_to_bytes(p.theta), "b_version": p.version, "b_updated_at": now}
-            for p in dirty])
+        repo.write_policies(
+            self.conn,
+            [
+                {
+                    "b_id": p.id,
+                    "b_theta": theta_to_bytes(p.theta),
+                    "b_version": p.version,
+                    "b_updated_at": now,
+                }
+                for p in dirty
+            ],
+        )
         repo.insert_decisions(self.conn, self.new_decisions)
         repo.mark_rewarded(self.conn, [{**r, "b_rewarded_at": now} for r in self.rewarded.values()])
 
@@ -85,16 +94,30 @@ class Decide:
         probability = float(np.prod([p[a] for p, a in zip(pr, actions, strict=True)]))
         decision_id = new_id() if self.record else None
         if self.record:
-            uow.new_decisions.append({
-                "id": decision_id, "policy_id": policy.id, "policy_version": policy.version,
-                "state": self.state, "actions": [int(a) for a in actions], "probability": probability,
-                "created_at": utcnow(),
-            })
+            uow.new_decisions.append(
+                {
+                    "id": decision_id,
+                    "policy_id": policy.id,
+                    "policy_version": policy.version,
+                    "state": self.state,
+                    "actions": [int(a) for a in actions],
+                    "probability": probability,
+                    "created_at": utcnow(),
+                }
+            )
         return {
-            "id": decision_id, "policy_id": policy.id, "policy_version": policy.version,
-            "recorded": self.record, "probability": probability,
+            "id": decision_id,
+            "policy_id": policy.id,
+            "policy_version": policy.version,
+            "recorded": self.record,
+            "probability": probability,
             "heads": [
-                {"name": h["name"], "index": int(a), "label": h["actions"][int(a)], "probabilities": p.tolist()}
+                {
+                    "name": h["name"],
+                    "index": int(a),
+                    "label": h["actions"][int(a)],
+                    "probabilities": p.tolist(),
+                }
                 for h, a, p in zip(policy.heads, actions, pr, strict=True)
             ],
         }
@@ -118,14 +141,18 @@ class Reward:
                 where = "" if self.policy_id is None else f" of policy {self.policy_id}"
                 raise NotFound(f"There is no decision {decision_id}{where}; nothing was applied.")
             if row.reward is not None or decision_id in uow.rewarded:
-                raise Conflict(f"Decision {decision_id} was already rewarded; each decision takes one reward. "
-                               "Nothing was applied.")
+                raise Conflict(
+                    f"Decision {decision_id} was already rewarded; each decision takes one reward. "
+                    "Nothing was applied."
+                )
         policy_ids = {rows[d].policy_id for d in ids}
         if len(policy_ids) != 1:
             raise Conflict("All decisions of one batch must belong to one policy; nothing was applied.")
         policy = uow.policy(policy_ids.pop(), for_update=True)
         if policy.locked:
-            raise Conflict(f"Policy {policy.id} is being trained by a job; rewards are refused until it ends.")
+            raise Conflict(
+                f"Policy {policy.id} is being trained by a job; rewards are refused until it ends."
+            )
         states = np.asarray([rows[d].state for d in ids], dtype=np.float64)
         actions = np.asarray([rows[d].actions for d in ids], dtype=np.int64)
         rewards = np.asarray([r for _, r in self.items], dtype=np.float64)
@@ -133,9 +160,17 @@ class Reward:
         policy.version += 1
         policy.dirty = True
         for decision_id, reward in self.items:
-            uow.rewarded[decision_id] = {"b_id": decision_id, "b_reward": reward, "b_update_version": policy.version}
-        return {"policy_id": policy.id, "policy_version": policy.version, "count": len(self.items),
-                "mean_reward": float(rewards.mean())}
+            uow.rewarded[decision_id] = {
+                "b_id": decision_id,
+                "b_reward": reward,
+                "b_update_version": policy.version,
+            }
+        return {
+            "policy_id": policy.id,
+            "policy_version": policy.version,
+            "count": len(self.items),
+            "mean_reward": float(rewards.mean()),
+        }
 
 
 Resolve = Callable[[Any], None]
@@ -150,17 +185,26 @@ class Writer:
         self.rng = np.random.default_rng()
         self._queue: queue.Queue[tuple[Operation, Resolve] | None] = queue.Queue()
         self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._users = 0
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name="pgs-writer", daemon=True)
-        self._thread.start()
+        """Start the thread; nested starts (an app whose lifespan runs twice) share it."""
+        with self._lock:
+            self._users += 1
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._loop, name="pgs-writer", daemon=True)
+                self._thread.start()
 
     def stop(self) -> None:
-        """Finish every operation already handed over, then end the thread."""
-        if self._thread is not None:
+        """At the last stop: finish every operation already handed over, then end the thread."""
+        with self._lock:
+            self._users = max(0, self._users - 1)
+            if self._users or self._thread is None:
+                return
+            thread, self._thread = self._thread, None
             self._queue.put(None)
-            self._thread.join()
-            self._thread = None
+        thread.join()
 
     async def submit(self, op: Operation) -> Any:
         loop = asyncio.get_running_loop()
@@ -220,8 +264,11 @@ class Writer:
                     self._run_batch([item])
                 return
             log.exception("a write failed")
-            outcomes = [Unavailable(f"The database refused the write ({type(exc).__name__}); nothing was "
-                                    "changed. Try again.")]
+            outcomes = [
+                Unavailable(
+                    f"The database refused the write ({type(exc).__name__}); nothing was changed. Try again."
+                )
+            ]
         for (_, resolve), outcome in zip(batch, outcomes, strict=True):
             resolve(outcome)
 

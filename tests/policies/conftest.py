@@ -22,7 +22,9 @@ def snapshot(database_url: str) -> dict[str, list[tuple[Any, ...]]]:
     """Every row of every table, to prove that a refused request changed nothing."""
     engine = create_engine(database_url)
     with engine.connect() as conn:
-        out = {t.name: sorted(tuple(map(repr, r)) for r in conn.execute(text(f'SELECT * FROM "{t.name}"')))
-               for t in Base.metadata.sorted_tables}
+        out = {
+            t.name: sorted(tuple(map(repr, r)) for r in conn.execute(text(f'SELECT * FROM "{t.name}"')))
+            for t in Base.metadata.sorted_tables
+        }
     engine.dispose()
     return out

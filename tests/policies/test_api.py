@@ -30,15 +30,26 @@ def test_create_from_templates_gives_version_zero_and_what_a_client_needs(client
 
 
 def test_template_fields_can_be_overridden(client: TestClient) -> None:
-    p = client.post("/v1/policies", json={"template": "puck_world", "learning_rate": 0.25, "name": "mine",
-                                          "objective": "log_probability"}).json()
+    p = client.post(
+        "/v1/policies",
+        json={
+            "template": "puck_world",
+            "learning_rate": 0.25,
+            "name": "mine",
+            "objective": "log_probability",
+        },
+    ).json()
     assert (p["learning_rate"], p["name"], p["objective"]) == (0.25, "mine", "log_probability")
 
 
 def test_fully_specified_policy_with_given_theta_and_bias(client: TestClient) -> None:
-    body = {"name": "two", "features": 2, "bias": True, "heads": [{"name": "b", "actions": ["x", "y"]},
-                                                                {"name": "c", "actions": ["p", "q", "r"]}],
-            "theta": [[0.0] * 5, [1.0] * 5, [2.0] * 5]}
+    body = {
+        "name": "two",
+        "features": 2,
+        "bias": True,
+        "heads": [{"name": "b", "actions": ["x", "y"]}, {"name": "c", "actions": ["p", "q", "r"]}],
+        "theta": [[0.0] * 5, [1.0] * 5, [2.0] * 5],
+    }
     p = client.post("/v1/policies", json=body).json()
     assert (p["n_features"], p["n_outputs"]) == (3, 5)
     assert client.get(f"/v1/policies/{p['id']}/theta").json()["theta"][2] == [2.0] * 5
@@ -46,15 +57,19 @@ def test_fully_specified_policy_with_given_theta_and_bias(client: TestClient) ->
 
 def test_seeded_initialisation_is_reproducible(client: TestClient) -> None:
     a, b = _hello(client), _hello(client)
-    assert client.get(f"/v1/policies/{a['id']}/theta").json()["theta"] == \
-        client.get(f"/v1/policies/{b['id']}/theta").json()["theta"]
+    assert (
+        client.get(f"/v1/policies/{a['id']}/theta").json()["theta"]
+        == client.get(f"/v1/policies/{b['id']}/theta").json()["theta"]
+    )
 
 
 def test_get_list_patch_delete(client: TestClient) -> None:
     ids = [_hello(client)["id"] for _ in range(3)]
     page = client.get("/v1/policies", params={"limit": 2}).json()
     assert page["total"] == 3 and len(page["items"]) == 2
-    assert {p["id"] for p in client.get("/v1/policies", params={"offset": 0, "limit": 10}).json()["items"]} == set(ids)
+    assert {
+        p["id"] for p in client.get("/v1/policies", params={"offset": 0, "limit": 10}).json()["items"]
+    } == set(ids)
     patched = client.patch(f"/v1/policies/{ids[0]}", json={"name": "renamed", "learning_rate": 0.05}).json()
     assert (patched["name"], patched["learning_rate"], patched["version"]) == ("renamed", 0.05, 0)
     assert client.delete(f"/v1/policies/{ids[0]}").status_code == 204
@@ -69,7 +84,13 @@ def test_decision_returns_heads_probabilities_and_joint_probability(client: Test
     assert body["recorded"] and body["id"] and body["policy_version"] == 0
     assert [h["name"] for h in body["heads"]] == ["horizontal", "vertical"]
     for h in body["heads"]:
-        assert math.isclose(sum(h["probabilities"]), 1.0) and h["label"] in ("left", "none", "right", "up", "down")
+        assert math.isclose(sum(h["probabilities"]), 1.0) and h["label"] in (
+            "left",
+            "none",
+            "right",
+            "up",
+            "down",
+        )
     joint = math.prod(h["probabilities"][h["index"]] for h in body["heads"])
     assert math.isclose(body["probability"], joint)
 
@@ -116,8 +137,10 @@ def test_batch_reward_is_one_update_averaged_over_the_trajectory(client: TestCli
     states = [[10, 20, 250, 250], [400, 30, 250, 250], [250, 490, 250, 250]]
     ds = [client.post(f"/v1/policies/{p['id']}/decisions", json={"state": s}).json() for s in states]
     rewards = [1.5, -0.5, 2.0]
-    r = client.post(f"/v1/policies/{p['id']}/rewards",
-                    json={"rewards": [{"decision_id": d["id"], "reward": w} for d, w in zip(ds, rewards)]})
+    r = client.post(
+        f"/v1/policies/{p['id']}/rewards",
+        json={"rewards": [{"decision_id": d["id"], "reward": w} for d, w in zip(ds, rewards, strict=True)]},
+    )
     assert r.status_code == 200, r.text
     assert r.json()["policy_version"] == 1 and r.json()["count"] == 3
     from service.rl.features import make_feature_map
@@ -150,11 +173,17 @@ def test_hello_world_learns_the_target_over_http(client: TestClient) -> None:
     p = _hello(client)
     for _ in range(300):
         d = client.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1]}).json()
-        client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": 1 if d["heads"][0]["label"] == "middle" else -1})
+        client.post(
+            f"/v1/decisions/{d['id']}/reward",
+            json={"reward": 1 if d["heads"][0]["label"] == "middle" else -1},
+        )
     d = client.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1], "record": False}).json()
     assert d["heads"][0]["probabilities"][1] > 0.9
     history = client.get(f"/v1/policies/{p['id']}/rewards", params={"window": 100}).json()
-    assert history["count"] == 300 and history["windows"][-1]["mean_reward"] > history["windows"][0]["mean_reward"]
+    assert (
+        history["count"] == 300
+        and history["windows"][-1]["mean_reward"] > history["windows"][0]["mean_reward"]
+    )
 
 
 @pytest.mark.parametrize("path", ["/healthz", "/readyz"])

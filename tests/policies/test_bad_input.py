@@ -21,8 +21,13 @@ def world(client: TestClient) -> dict[str, Any]:
     d_hello = client.post(f"/v1/policies/{hello['id']}/decisions", json={"state": [1]}).json()
     rewarded = client.post(f"/v1/policies/{hello['id']}/decisions", json={"state": [1]}).json()
     client.post(f"/v1/decisions/{rewarded['id']}/reward", json={"reward": 1})
-    return {"puck": puck["id"], "hello": hello["id"], "d_puck": d_puck["id"], "d_hello": d_hello["id"],
-            "rewarded": rewarded["id"]}
+    return {
+        "puck": puck["id"],
+        "hello": hello["id"],
+        "d_puck": d_puck["id"],
+        "d_hello": d_hello["id"],
+        "rewarded": rewarded["id"],
+    }
 
 
 def _raw(client: TestClient, path: str, content: str) -> Any:
@@ -30,62 +35,151 @@ def _raw(client: TestClient, path: str, content: str) -> Any:
 
 
 CASES: dict[str, tuple[int, Case]] = {
-    "state of the wrong length": (422, lambda c, w: c.post(f"/v1/policies/{w['puck']}/decisions",
-                                                          json={"state": [1, 2, 3]})),
-    "NaN in a state": (422, lambda c, w: _raw(c, f"/v1/policies/{w['puck']}/decisions",
-                                              '{"state": [NaN, 1, 250, 250]}')),
-    "Infinity in a state": (422, lambda c, w: _raw(c, f"/v1/policies/{w['puck']}/decisions",
-                                                   '{"state": [Infinity, 1, 250, 250]}')),
+    "state of the wrong length": (
+        422,
+        lambda c, w: c.post(f"/v1/policies/{w['puck']}/decisions", json={"state": [1, 2, 3]}),
+    ),
+    "NaN in a state": (
+        422,
+        lambda c, w: _raw(c, f"/v1/policies/{w['puck']}/decisions", '{"state": [NaN, 1, 250, 250]}'),
+    ),
+    "Infinity in a state": (
+        422,
+        lambda c, w: _raw(c, f"/v1/policies/{w['puck']}/decisions", '{"state": [Infinity, 1, 250, 250]}'),
+    ),
     "NaN reward": (422, lambda c, w: _raw(c, f"/v1/decisions/{w['d_hello']}/reward", '{"reward": NaN}')),
-    "-Infinity reward": (422, lambda c, w: _raw(c, f"/v1/decisions/{w['d_hello']}/reward",
-                                                '{"reward": -Infinity}')),
-    "reward above 1e6": (422, lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward", json={"reward": 1e6 + 1})),
-    "reward below -1e6": (422, lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward",
-                                                   json={"reward": -2e6})),
-    "reward of the wrong type": (422, lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward",
-                                                          json={"reward": "lots"})),
-    "unknown field": (422, lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward",
-                                               json={"reward": 1, "bonus": 2})),
-    "unknown policy for a decision": (404, lambda c, w: c.post("/v1/policies/nope/decisions", json={"state": [1]})),
+    "-Infinity reward": (
+        422,
+        lambda c, w: _raw(c, f"/v1/decisions/{w['d_hello']}/reward", '{"reward": -Infinity}'),
+    ),
+    "reward above 1e6": (
+        422,
+        lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward", json={"reward": 1e6 + 1}),
+    ),
+    "reward below -1e6": (
+        422,
+        lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward", json={"reward": -2e6}),
+    ),
+    "reward of the wrong type": (
+        422,
+        lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward", json={"reward": "lots"}),
+    ),
+    "unknown field": (
+        422,
+        lambda c, w: c.post(f"/v1/decisions/{w['d_hello']}/reward", json={"reward": 1, "bonus": 2}),
+    ),
+    "unknown policy for a decision": (
+        404,
+        lambda c, w: c.post("/v1/policies/nope/decisions", json={"state": [1]}),
+    ),
     "unknown policy": (404, lambda c, w: c.get("/v1/policies/00000000-0000-0000-0000-000000000000")),
     "unknown decision": (404, lambda c, w: c.post("/v1/decisions/nope/reward", json={"reward": 1})),
-    "decision rewarded twice": (409, lambda c, w: c.post(f"/v1/decisions/{w['rewarded']}/reward",
-                                                         json={"reward": 1})),
-    "a decision of another policy in a batch": (404, lambda c, w: c.post(
-        f"/v1/policies/{w['hello']}/rewards",
-        json={"rewards": [{"decision_id": w["d_hello"], "reward": 1}, {"decision_id": w["d_puck"], "reward": 1}]})),
-    "a rewarded decision in a batch": (409, lambda c, w: c.post(
-        f"/v1/policies/{w['hello']}/rewards",
-        json={"rewards": [{"decision_id": w["d_hello"], "reward": 1}, {"decision_id": w["rewarded"], "reward": 1}]})),
-    "one decision twice in a batch": (422, lambda c, w: c.post(
-        f"/v1/policies/{w['hello']}/rewards",
-        json={"rewards": [{"decision_id": w["d_hello"], "reward": 1}, {"decision_id": w["d_hello"], "reward": 1}]})),
+    "decision rewarded twice": (
+        409,
+        lambda c, w: c.post(f"/v1/decisions/{w['rewarded']}/reward", json={"reward": 1}),
+    ),
+    "a decision of another policy in a batch": (
+        404,
+        lambda c, w: c.post(
+            f"/v1/policies/{w['hello']}/rewards",
+            json={
+                "rewards": [
+                    {"decision_id": w["d_hello"], "reward": 1},
+                    {"decision_id": w["d_puck"], "reward": 1},
+                ]
+            },
+        ),
+    ),
+    "a rewarded decision in a batch": (
+        409,
+        lambda c, w: c.post(
+            f"/v1/policies/{w['hello']}/rewards",
+            json={
+                "rewards": [
+                    {"decision_id": w["d_hello"], "reward": 1},
+                    {"decision_id": w["rewarded"], "reward": 1},
+                ]
+            },
+        ),
+    ),
+    "one decision twice in a batch": (
+        422,
+        lambda c, w: c.post(
+            f"/v1/policies/{w['hello']}/rewards",
+            json={
+                "rewards": [
+                    {"decision_id": w["d_hello"], "reward": 1},
+                    {"decision_id": w["d_hello"], "reward": 1},
+                ]
+            },
+        ),
+    ),
     "empty batch": (422, lambda c, w: c.post(f"/v1/policies/{w['hello']}/rewards", json={"rewards": []})),
-    "theta of the wrong shape at creation": (422, lambda c, w: c.post(
-        "/v1/policies", json={"template": "puck_world", "theta": [[0.0] * 6]})),
-    "ragged theta": (422, lambda c, w: c.post(
-        "/v1/policies", json={"template": "hello_world", "theta": [[0.0, 1.0]]})),
-    "theta of the wrong shape on import": (422, lambda c, w: c.put(
-        f"/v1/policies/{w['hello']}/theta", json={"theta": [[0.0, 1.0]]}, headers={"If-Match": "1"})),
-    "NaN in an imported theta": (422, lambda c, w: c.put(
-        f"/v1/policies/{w['hello']}/theta", content='{"theta": [[0.0, NaN, 1.0]]}',
-        headers={"If-Match": "1", "content-type": "application/json"})),
-    "stale If-Match": (412, lambda c, w: c.put(
-        f"/v1/policies/{w['hello']}/theta", json={"theta": [[0.0, 0.0, 1.0]]}, headers={"If-Match": "0"})),
-    "more than 1,000,000 parameters": (422, lambda c, w: c.post(
-        "/v1/policies", json={"features": 1001, "heads": [{"name": "h", "actions": [str(i) for i in range(1000)]}]})),
-    "a head with one action": (422, lambda c, w: c.post(
-        "/v1/policies", json={"features": 1, "heads": [{"name": "h", "actions": ["only"]}]})),
-    "duplicate action labels": (422, lambda c, w: c.post(
-        "/v1/policies", json={"features": 1, "heads": [{"name": "h", "actions": ["a", "a"]}]})),
+    "theta of the wrong shape at creation": (
+        422,
+        lambda c, w: c.post("/v1/policies", json={"template": "puck_world", "theta": [[0.0] * 6]}),
+    ),
+    "ragged theta": (
+        422,
+        lambda c, w: c.post("/v1/policies", json={"template": "hello_world", "theta": [[0.0, 1.0]]}),
+    ),
+    "theta of the wrong shape on import": (
+        422,
+        lambda c, w: c.put(
+            f"/v1/policies/{w['hello']}/theta", json={"theta": [[0.0, 1.0]]}, headers={"If-Match": "1"}
+        ),
+    ),
+    "NaN in an imported theta": (
+        422,
+        lambda c, w: c.put(
+            f"/v1/policies/{w['hello']}/theta",
+            content='{"theta": [[0.0, NaN, 1.0]]}',
+            headers={"If-Match": "1", "content-type": "application/json"},
+        ),
+    ),
+    "stale If-Match": (
+        412,
+        lambda c, w: c.put(
+            f"/v1/policies/{w['hello']}/theta", json={"theta": [[0.0, 0.0, 1.0]]}, headers={"If-Match": "0"}
+        ),
+    ),
+    "more than 1,000,000 parameters": (
+        422,
+        lambda c, w: c.post(
+            "/v1/policies",
+            json={"features": 1001, "heads": [{"name": "h", "actions": [str(i) for i in range(1000)]}]},
+        ),
+    ),
+    "a head with one action": (
+        422,
+        lambda c, w: c.post(
+            "/v1/policies", json={"features": 1, "heads": [{"name": "h", "actions": ["only"]}]}
+        ),
+    ),
+    "duplicate action labels": (
+        422,
+        lambda c, w: c.post(
+            "/v1/policies", json={"features": 1, "heads": [{"name": "h", "actions": ["a", "a"]}]}
+        ),
+    ),
     "no heads without a template": (422, lambda c, w: c.post("/v1/policies", json={"features": 3})),
     "unknown template": (422, lambda c, w: c.post("/v1/policies", json={"template": "chess"})),
-    "negative learning rate": (422, lambda c, w: c.patch(f"/v1/policies/{w['hello']}", json={"learning_rate": -1})),
-    "puck_direction with a wrong state size": (422, lambda c, w: c.post(
-        "/v1/policies", json={"template": "puck_world", "features": 3})),
-    "a body over the size limit": (413, lambda c, w: c.post(
-        f"/v1/policies/{w['puck']}/decisions", content=b'{"state": [' + b"1," * 600_000 + b"1]}",
-        headers={"content-type": "application/json"})),
+    "negative learning rate": (
+        422,
+        lambda c, w: c.patch(f"/v1/policies/{w['hello']}", json={"learning_rate": -1}),
+    ),
+    "puck_direction with a wrong state size": (
+        422,
+        lambda c, w: c.post("/v1/policies", json={"template": "puck_world", "features": 3}),
+    ),
+    "a body over the size limit": (
+        413,
+        lambda c, w: c.post(
+            f"/v1/policies/{w['puck']}/decisions",
+            content=b'{"state": [' + b"1," * 600_000 + b"1]}",
+            headers={"content-type": "application/json"},
+        ),
+    ),
     "malformed JSON": (400, lambda c, w: _raw(c, f"/v1/policies/{w['puck']}/decisions", '{"state": [1, 2')),
     "limit out of range": (422, lambda c, w: c.get("/v1/policies", params={"limit": 0})),
     "unknown route": (404, lambda c, w: c.get("/v1/nothing-here")),
@@ -112,8 +206,9 @@ def test_bad_input_gets_a_problem_and_changes_nothing(
 
 def test_an_update_that_would_make_theta_non_finite_is_refused(client: TestClient, database_url: str) -> None:
     # phi = 1e300 keeps z finite (theta is 0) but alpha * R * grad pr_a = 1e6 * 1e6 * 2e299 overflows.
-    p = client.post("/v1/policies", json={"template": "hello_world", "learning_rate": 1e6,
-                                          "theta": [[0.0, 0.0, 0.0]]}).json()
+    p = client.post(
+        "/v1/policies", json={"template": "hello_world", "learning_rate": 1e6, "theta": [[0.0, 0.0, 0.0]]}
+    ).json()
     d = client.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1e300]}).json()
     before = snapshot(database_url)
     r = client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": 1e6})

@@ -14,12 +14,16 @@ from tests.conftest import Server
 def test_8_threads_send_2000_rewards_to_one_policy_and_all_apply(server: Server) -> None:
     with httpx.Client(base_url=server.url, timeout=60) as c:
         p = c.post("/v1/policies", json={"template": "hello_world", "init": {"seed": 3}}).json()
-        ids = [c.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1]}).json()["id"] for _ in range(2000)]
+        ids = [
+            c.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1]}).json()["id"] for _ in range(2000)
+        ]
 
     def send(chunk: list[str]) -> list[int]:
         with httpx.Client(base_url=server.url, timeout=60) as c:
-            return [c.post(f"/v1/decisions/{d}/reward", json={"reward": 1.0 if i % 2 else -1.0}).status_code
-                    for i, d in enumerate(chunk)]
+            return [
+                c.post(f"/v1/decisions/{d}/reward", json={"reward": 1.0 if i % 2 else -1.0}).status_code
+                for i, d in enumerate(chunk)
+            ]
 
     with ThreadPoolExecutor(8) as pool:
         statuses = [s for chunk in pool.map(send, [ids[i::8] for i in range(8)]) for s in chunk]
@@ -30,17 +34,21 @@ def test_8_threads_send_2000_rewards_to_one_policy_and_all_apply(server: Server)
         theta = c.get(f"/v1/policies/{p['id']}/theta").json()["theta"]
         assert all(math.isfinite(v) for row in theta for v in row)
         # every decision took its reward exactly once: a second one is refused for each
-        assert all(c.post(f"/v1/decisions/{d}/reward", json={"reward": 1}).status_code == 409 for d in ids[:50])
+        assert all(
+            c.post(f"/v1/decisions/{d}/reward", json={"reward": 1}).status_code == 409 for d in ids[:50]
+        )
 
 
 def test_two_simultaneous_rewards_for_one_decision_one_wins(server: Server) -> None:
     with httpx.Client(base_url=server.url, timeout=30) as c:
         p = c.post("/v1/policies", json={"template": "hello_world"}).json()
-        decisions = [c.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1]}).json()["id"] for _ in range(20)]
+        decisions = [
+            c.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1]}).json()["id"] for _ in range(20)
+        ]
     for d in decisions:
         barrier = threading.Barrier(2)
 
-        def race(decision: str = d) -> int:
+        def race(decision: str = d, barrier: threading.Barrier = barrier) -> int:
             with httpx.Client(base_url=server.url, timeout=30) as c:
                 barrier.wait()
                 return c.post(f"/v1/decisions/{decision}/reward", json={"reward": 1}).status_code
