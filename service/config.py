@@ -9,7 +9,7 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -37,6 +37,26 @@ class Settings(BaseSettings):
     write_batch_max: int = Field(256, ge=1, description="Most writes committed together by the writer.")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
 
+    # Training jobs and the queue.
+    lease_seconds: float = Field(
+        30.0, ge=0.5, le=3600, description="How long a claimed job stays a worker's without a renewal."
+    )
+    poll_interval: float = Field(0.5, gt=0, le=0.5, description="Seconds an idle worker waits between polls.")
+    checkpoint_interval: float = Field(
+        1.0, gt=0, le=1.0, description="Most seconds of training between two checkpoints."
+    )
+    retry_backoff_seconds: float = Field(
+        1.0, ge=0, le=3600, description="Delay before the first retry of a failed job; doubles each time."
+    )
+    retry_backoff_max_seconds: float = Field(300.0, ge=0, description="Longest delay between retries.")
+    shutdown_grace_seconds: float = Field(
+        5.0, gt=0, le=60, description="How long a worker may take to hand its job back at SIGTERM."
+    )
+    max_epochs: int = Field(1_000_000, ge=1, description="Most epochs one job may ask for.")
+    max_trajectories_per_update: int = Field(4096, ge=1, description="Most trajectories per update of a job.")
+    max_episode_steps: int = Field(100_000, ge=1, description="Largest `max_steps` of a Puck World job.")
+    max_job_attempts: int = Field(100, ge=1, description="Largest `max_attempts` of a job.")
+
     @field_validator("database_url")
     @classmethod
     def _known_database(cls, value: str) -> str:
@@ -51,6 +71,15 @@ class Settings(BaseSettings):
         if value in ("sqlite://", "sqlite:///:memory:"):
             raise ValueError("an in-memory SQLite database cannot be shared by the API and its workers")
         return value
+
+    @model_validator(mode="after")
+    def _lease_outlives_checkpoints(self) -> Settings:
+        if self.lease_seconds < 2 * self.checkpoint_interval:
+            raise ValueError(
+                f"PGS_LEASE_SECONDS ({self.lease_seconds}) must be at least twice PGS_CHECKPOINT_INTERVAL "
+                f"({self.checkpoint_interval}), or a healthy worker would lose its lease between checkpoints"
+            )
+        return self
 
     @property
     def is_sqlite(self) -> bool:

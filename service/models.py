@@ -1,6 +1,7 @@
 """Every table, imported in one place so that Alembic and the tests see the whole schema."""
 
 from service.db import Base
+from service.jobs.models import Job, JobEpoch, JobExecution
 from service.policies.models import Decision, Policy
 
-__all__ = ["Base", "Decision", "Policy"]
+__all__ = ["Base", "Decision", "Job", "JobEpoch", "JobExecution", "Policy"]

@@ -1,0 +1,107 @@
+"""Claiming: one statement takes the best claimable job and leases it.
+
+Claimable: queued and due (`run_after` passed), or running with an expired lease (its
+worker died or stalled). Best: highest priority, then oldest. On PostgreSQL the inner
+SELECT is `FOR UPDATE SKIP LOCKED`, so concurrent claims take different rows without
+waiting; on SQLite the statement runs in a `BEGIN IMMEDIATE` transaction (service/db.py),
+which already makes it the only writer. Times are computed in Python and bound as
+parameters, so the same SQL runs on both.
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import Connection, and_, func, or_, select, update
+
+from service.db import utcnow
+from service.jobs.models import JobStatus
+from service.queue.lease import Lease, expiry
+from service.queue.tables import executions, jobs
+
+
+@dataclass(frozen=True)
+class Claimed:
+    """A job as its worker receives it."""
+
+    lease: Lease
+    policy_id: str
+    from_policy_id: str | None
+    config: dict[str, Any]
+    seed: int
+    checkpoint: dict[str, Any] | None
+    attempts: int
+    max_attempts: int
+    cancel_requested: bool
+    elapsed_seconds: float
+    error: str | None
+
+
+def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | None:
+    """Lease the next job to `worker` and record the execution, or None when nothing is claimable."""
+    now = utcnow()
+    token = f"{worker}/{uuid.uuid4().hex[:12]}"
+    expires = expiry(lease_seconds, now)
+    claimable = or_(
+        and_(jobs.c.status == JobStatus.QUEUED.value, jobs.c.run_after <= now),
+        and_(jobs.c.status == JobStatus.RUNNING.value, jobs.c.lease_expires_at < now),
+    )
+    next_id = (
+        select(jobs.c.id)
+        .where(claimable)
+        .order_by(jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
+        .limit(1)
+        .with_for_update(skip_locked=True)  # rendered on PostgreSQL only
+        .scalar_subquery()
+    )
+    row = conn.execute(
+        update(jobs)
+        .where(jobs.c.id == next_id)
+        .values(
+            status=JobStatus.RUNNING.value,
+            lease_owner=token,
+            lease_expires_at=expires,
+            attempts=jobs.c.attempts + 1,
+            started_at=func.coalesce(jobs.c.started_at, now),
+        )
+        .returning(
+            jobs.c.id,
+            jobs.c.policy_id,
+            jobs.c.from_policy_id,
+            jobs.c.config,
+            jobs.c.seed,
+            jobs.c.checkpoint,
+            jobs.c.attempts,
+            jobs.c.max_attempts,
+            jobs.c.cancel_requested,
+            jobs.c.elapsed_seconds,
+            jobs.c.error,
+        )
+    ).first()
+    if row is None:
+        return None
+    conn.execute(
+        executions.insert().values(
+            id=token,
+            job_id=row.id,
+            worker=worker,
+            attempt=row.attempts,
+            started_at=now,
+            lease_expires_at=expires,
+        )
+    )
+    return Claimed(
+        lease=Lease(job_id=row.id, token=token, worker=worker, attempt=row.attempts),
+        policy_id=row.policy_id,
+        from_policy_id=row.from_policy_id,
+        config=row.config,
+        seed=int(row.seed),
+        checkpoint=row.checkpoint,
+        attempts=row.attempts,
+        max_attempts=row.max_attempts,
+        cancel_requested=bool(row.cancel_requested),
+        elapsed_seconds=float(row.elapsed_seconds),
+        error=row.error,
+    )

@@ -1,0 +1,81 @@
+"""Ending a job (succeeded, failed, cancelled) or handing it back (released), under its lease.
+
+A job that ends gives its policy back in the same transaction (`policies.training_job_id`
+cleared), so the policy takes rewards again and its final theta serves decisions at once.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import Connection, update
+
+from service.db import utcnow
+from service.jobs.models import JobStatus
+from service.queue.lease import Lease, owned_update
+from service.queue.tables import executions, jobs, policies
+
+
+def _end_execution(conn: Connection, lease: Lease, outcome: str) -> None:
+    conn.execute(
+        update(executions).where(executions.c.id == lease.token).values(ended_at=utcnow(), outcome=outcome)
+    )
+
+
+def release_policy(conn: Connection, job_id: str, policy_id: str) -> None:
+    conn.execute(
+        update(policies)
+        .where(policies.c.id == policy_id, policies.c.training_job_id == job_id)
+        .values(training_job_id=None)
+    )
+
+
+def end(conn: Connection, lease: Lease, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
+    """Set a final status, drop the lease and give the policy back."""
+    now = utcnow()
+    row = owned_update(
+        conn,
+        lease,
+        {
+            "status": status.value,
+            "lease_owner": None,
+            "lease_expires_at": None,
+            "finished_at": now,
+            **(values or {}),
+        },
+    )
+    _end_execution(conn, lease, status.value)
+    release_policy(conn, lease.job_id, row.policy_id)
+
+
+def release(conn: Connection, lease: Lease, *, values: dict[str, Any] | None = None) -> None:
+    """Give the job back to the queue without spending an attempt (the worker is shutting down)."""
+    owned_update(
+        conn,
+        lease,
+        {
+            "status": JobStatus.QUEUED.value,
+            "lease_owner": None,
+            "lease_expires_at": None,
+            "attempts": jobs.c.attempts - 1,
+            "run_after": utcnow(),
+            **(values or {}),
+        },
+    )
+    _end_execution(conn, lease, "released")
+
+
+def requeue(conn: Connection, lease: Lease, *, run_after: Any, error: str) -> None:
+    """Queue the job for another attempt after `run_after`, keeping the error to show meanwhile."""
+    owned_update(
+        conn,
+        lease,
+        {
+            "status": JobStatus.QUEUED.value,
+            "lease_owner": None,
+            "lease_expires_at": None,
+            "run_after": run_after,
+            "error": error,
+        },
+    )
+    _end_execution(conn, lease, "retry")

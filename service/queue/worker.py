@@ -1,0 +1,198 @@
+"""The worker: claim a job, run its task, repeat; a heartbeat keeps the lease while it runs.
+
+Shutdown: the first SIGTERM (or SIGINT) sets the stop flag; the task sees it at its next
+epoch, checkpoints, hands the job back to the queue without spending an attempt, and the
+loop exits. If that takes longer than `shutdown_grace_seconds` the process exits anyway
+(the job's lease then expires and another worker resumes it). A second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from types import FrameType
+from typing import Literal
+
+from sqlalchemy import Connection, Engine
+
+from service.config import Settings
+from service.db import make_engine
+from service.jobs.models import JobStatus
+from service.queue import finish
+from service.queue.claim import Claimed, claim
+from service.queue.lease import LeaseLost, renew
+from service.queue.retry import retry_or_fail
+
+log = logging.getLogger("service.worker")
+StopReason = Literal["shutdown", "cancel", "lost"]
+
+
+class Execution:
+    """What a task is given: the claimed job, a way to write under its lease, and when to stop."""
+
+    def __init__(self, worker: Worker, claimed: Claimed) -> None:
+        self.worker = worker
+        self.claimed = claimed
+        self.lease = claimed.lease
+        self.settings = worker.settings
+        self.cancel = False
+        self.lost = False
+
+    @contextmanager
+    def transaction(self) -> Iterator[Connection]:
+        with self.worker.engine.begin() as conn:
+            yield conn
+
+    def renew(self, conn: Connection, values: dict[str, object] | None = None) -> None:
+        """Renew the lease, writing `values` to the job with it; notes a cancel request."""
+        if renew(conn, self.lease, self.settings.lease_seconds, values):
+            self.cancel = True
+
+    def stop_reason(self) -> StopReason | None:
+        if self.lost:
+            return "lost"
+        if self.worker.stopping:
+            return "shutdown"
+        return "cancel" if self.cancel else None
+
+
+Task = Callable[[Execution], None]
+"""Runs a claimed job to its end: it must finish it (succeed, fail, cancel) or release it, under
+the lease, or raise. An exception is retried by the worker; LeaseLost means: write nothing more."""
+
+
+class Worker:
+    def __init__(
+        self, settings: Settings, task: Task, *, name: str | None = None, exit_with_parent: bool = False
+    ) -> None:
+        self.settings = settings
+        self.task = task
+        self.name = name or f"{socket.gethostname()}:{os.getpid()}"
+        self.engine: Engine = make_engine(
+            settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms
+        )
+        self.stopping = False
+        self._signals = 0
+        self._wake = threading.Event()
+        self._current: Execution | None = None
+        self._current_lock = threading.Lock()
+        self._parent = os.getppid() if exit_with_parent else None
+
+    # -- the loop ---------------------------------------------------------------------------------
+
+    def run(self, *, burst: bool = False, max_jobs: int | None = None) -> int:
+        """Work jobs until stopped (or, with `burst`, until none is claimable); the number run."""
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, self._on_signal)
+            signal.signal(signal.SIGINT, self._on_signal)
+        heartbeat = threading.Thread(target=self._heartbeat, name="pgs-heartbeat", daemon=True)
+        heartbeat.start()
+        done = 0
+        log.info("worker %s started", self.name)
+        try:
+            while not self.stopping and (max_jobs is None or done < max_jobs):
+                if self._parent is not None and os.getppid() != self._parent:
+                    log.warning("worker %s: parent process gone, stopping", self.name)
+                    break
+                with self.engine.begin() as conn:
+                    claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
+                if claimed is None:
+                    if burst:
+                        break
+                    self._wake.wait(self.settings.poll_interval)
+                    continue
+                self._execute(claimed)
+                done += 1
+        finally:
+            self.stopping = True
+            self._wake.set()
+            heartbeat.join(timeout=2)
+            self.engine.dispose()
+            log.info("worker %s stopped after %d jobs", self.name, done)
+        return done
+
+    def _execute(self, claimed: Claimed) -> None:
+        lease = claimed.lease
+        try:
+            if claimed.cancel_requested:
+                with self.engine.begin() as conn:
+                    finish.end(conn, lease, JobStatus.CANCELLED)
+                return
+            if claimed.attempts > claimed.max_attempts:
+                # The previous attempt's worker died holding the job: that lost lease was the last attempt.
+                error = (
+                    f"the worker lost its lease on attempt {claimed.attempts - 1} of {claimed.max_attempts} "
+                    "(killed or stalled)" + (f"; earlier: {claimed.error}" if claimed.error else "")
+                )
+                with self.engine.begin() as conn:
+                    finish.end(conn, lease, JobStatus.FAILED, values={"error": error})
+                return
+            execution = Execution(self, claimed)
+            with self._current_lock:
+                self._current = execution
+            try:
+                self.task(execution)
+            finally:
+                with self._current_lock:
+                    self._current = None
+        except LeaseLost:
+            log.warning(
+                "job %s: lease lost (another worker claimed it); stopped without writing", lease.job_id
+            )
+        except Exception as exc:
+            log.exception("job %s failed on attempt %d", lease.job_id, lease.attempt)
+            try:
+                with self.engine.begin() as conn:
+                    retry_or_fail(
+                        conn,
+                        lease,
+                        max_attempts=claimed.max_attempts,
+                        error=f"{type(exc).__name__}: {exc}",
+                        base=self.settings.retry_backoff_seconds,
+                        cap=self.settings.retry_backoff_max_seconds,
+                    )
+            except LeaseLost:
+                log.warning("job %s: lease lost before its failure could be recorded", lease.job_id)
+
+    # -- heartbeat and signals --------------------------------------------------------------------
+
+    def _heartbeat(self) -> None:
+        """Renew the running job's lease every third of its length, even while an epoch is slow."""
+        interval = self.settings.lease_seconds / 3
+        while not self._wake_for_heartbeat(interval):
+            with self._current_lock:
+                execution = self._current
+            if execution is None:
+                continue
+            try:
+                with self.engine.begin() as conn:
+                    execution.renew(conn)
+            except LeaseLost:
+                execution.lost = True
+            except Exception:
+                log.warning("heartbeat of job %s failed; retrying", execution.lease.job_id, exc_info=True)
+
+    def _wake_for_heartbeat(self, interval: float) -> bool:
+        deadline = time.monotonic() + interval
+        while time.monotonic() < deadline:
+            if self.stopping and self._current is None:
+                return True
+            time.sleep(min(0.1, max(0.0, deadline - time.monotonic())))
+        return self.stopping and self._current is None
+
+    def _on_signal(self, signum: int, _frame: FrameType | None) -> None:
+        self._signals += 1
+        if self._signals > 1:
+            os._exit(128 + signum)
+        log.info("worker %s: signal %d, handing back the job and stopping", self.name, signum)
+        self.stopping = True
+        self._wake.set()
+        watchdog = threading.Timer(self.settings.shutdown_grace_seconds, os._exit, args=(128 + signum,))
+        watchdog.daemon = True
+        watchdog.start()
