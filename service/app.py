@@ -16,6 +16,7 @@ from service import health
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.errors import install_error_handlers
+from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
@@ -54,6 +55,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.include_router(health.router)
     app.include_router(policies_router)
+    app.include_router(jobs_router)
     _mount_docs(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     return app

@@ -10,7 +10,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from service.db import utcnow
-from service.errors import InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
+from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.policies import repository as repo
 from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
@@ -168,7 +168,13 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch) -> Policy:
 
 
 def delete_policy(session: Session, policy_id: str) -> None:
-    session.delete(get_policy(session, policy_id))
+    policy = get_policy(session, policy_id)
+    if policy.training_job_id is not None:
+        raise Conflict(
+            f"Policy {policy_id} is being trained by job {policy.training_job_id}; "
+            "cancel the job (POST /v1/jobs/{id}/cancel) or wait for it to end, then delete."
+        )
+    session.delete(policy)
 
 
 def theta_of(policy: Policy) -> np.ndarray:
