@@ -53,9 +53,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.writer = Writer(engine, batch_max=settings.write_batch_max)
     install_error_handlers(app)
-    app.include_router(health.router)
-    app.include_router(policies_router)
+    app.include_router(policies_router)  # first: its decisions and rewards are the hot paths
     app.include_router(jobs_router)
+    app.include_router(health.router)
     _mount_docs(app)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     return app

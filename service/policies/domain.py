@@ -48,22 +48,16 @@ class LivePolicy:
     dirty: bool = field(default=False, compare=False)
 
     @classmethod
-    def from_row(cls, row: Any) -> LivePolicy:
-        n_outputs = sum(len(h["actions"]) for h in row.heads)
+    def from_row(cls, row: dict[str, Any]) -> LivePolicy:
+        n_outputs = sum(len(h["actions"]) for h in row["heads"])
         return cls(
-            id=row.id,
-            version=row.version,
-            state_size=row.state_size,
-            feature_map=row.feature_map,
-            bias=row.bias,
-            n_features=row.n_features,
-            heads=row.heads,
-            learning_rate=row.learning_rate,
-            objective=row.objective,
-            derivative=row.derivative,
-            theta=theta_from_bytes(row.theta, (row.n_features, n_outputs)),
-            locked=row.training_job_id is not None,
-        )
+            id=row["id"], version=row["version"], state_size=row["state_size"],
+            feature_map=row["feature_map"],
+            bias=bool(row["bias"]), n_features=row["n_features"], heads=row["heads"],
+            learning_rate=row["learning_rate"], objective=row["objective"], derivative=row["derivative"],
+            theta=theta_from_bytes(row["theta"], (row["n_features"], n_outputs)),
+            locked=row["training_job_id"] is not None,
+        )  # fmt: skip
 
     @cached_property
     def math(self) -> SoftmaxLinearPolicy:
@@ -93,11 +87,25 @@ class LivePolicy:
             raise InvalidInput("the state's features are not finite numbers (are the values too large?)")
         return phi
 
-    def probabilities(self, phi: FloatArray) -> list[FloatArray]:
-        z = phi @ self.theta
-        if not np.all(np.isfinite(z)):
-            raise InvalidInput("phi(state) @ theta overflows for this state; send smaller numbers.")
-        return self.math.probabilities(self.theta, phi)
+    def decide(
+        self, states: FloatArray, greedy: NDArray[np.bool_], rng: np.random.Generator
+    ) -> tuple[NDArray[np.bool_], list[FloatArray], NDArray[np.int64], FloatArray]:
+        """Decisions for a batch of states at once: (ok rows, probabilities per head (B, k_i),
+        actions (B, n_heads), joint probabilities (B,)). A row whose logits overflow is not ok."""
+        with np.errstate(all="ignore"):
+            phi = self.phi(states)
+            z = phi @ self.theta
+        ok = np.asarray(np.isfinite(z).all(axis=1) & np.isfinite(phi).all(axis=1), dtype=np.bool_)
+        phi = phi[ok]
+        prs = self.math.probabilities(self.theta, phi)
+        actions = self.math.sample(self.theta, phi, rng)
+        if greedy[ok].any():
+            argmax = np.stack([pr.argmax(axis=1) for pr in prs], axis=1)
+            actions = np.where(greedy[ok][:, None], argmax, actions)
+        joint: FloatArray = np.prod(
+            [pr[np.arange(len(pr)), actions[:, i]] for i, pr in enumerate(prs)], axis=0
+        )
+        return ok, prs, actions, joint
 
     def reward_update(
         self, states: FloatArray, actions: NDArray[np.int64], rewards: FloatArray

@@ -1,86 +1,153 @@
-"""SQL of the policies domain: the statements of the write path, and the queries of reads."""
+"""SQL of the policies domain.
+
+The write path (decisions and rewards, see writer.py) runs hand-written statements through
+the driver (`exec_driver_sql`): it is the hot path, and SQLAlchemy's per-statement work
+there cost more than the database. Reads and CRUD go through the ORM session.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any, cast
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager, suppress
+from datetime import datetime
+from typing import Any
 
-from sqlalchemy import Connection, Table, bindparam, func, select, update
+import orjson
+from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from service.policies.models import Decision, Policy
 
-policies = cast(Table, Policy.__table__)
-decisions = cast(Table, Decision.__table__)
-
 _POLICY_COLUMNS = (
-    policies.c.id,
-    policies.c.version,
-    policies.c.state_size,
-    policies.c.feature_map,
-    policies.c.bias,
-    policies.c.n_features,
-    policies.c.heads,
-    policies.c.learning_rate,
-    policies.c.objective,
-    policies.c.derivative,
-    policies.c.theta,
-    policies.c.training_job_id,
+    "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
+    "derivative, theta, training_job_id"
 )
 
 
-def load_policy_row(conn: Connection, policy_id: str, *, for_update: bool) -> Any:
-    stmt = select(*_POLICY_COLUMNS).where(policies.c.id == policy_id)
-    if for_update:
-        # NO KEY UPDATE: locks out other updaters but not inserts of decisions that reference the row.
-        stmt = stmt.with_for_update(key_share=True) if conn.dialect.name == "postgresql" else stmt
-    return conn.execute(stmt).first()
+class WriteSql:
+    """The writer's statements, run on a DB-API cursor in the dialect of its connection."""
 
+    def __init__(self, cursor: Any, *, postgres: bool) -> None:
+        self.cursor = cursor
+        self.postgres = postgres
+        self.mark = "%s" if postgres else "?"
 
-def load_decision_rows(conn: Connection, decision_ids: Sequence[str]) -> list[Any]:
-    stmt = (
-        select(
-            decisions.c.id, decisions.c.policy_id, decisions.c.state, decisions.c.actions, decisions.c.reward
+    def _marks(self, n: int) -> str:
+        return ", ".join([self.mark] * n)
+
+    def _rows(self) -> list[dict[str, Any]]:
+        names = [d[0] for d in self.cursor.description]
+        return [dict(zip(names, row, strict=True)) for row in self.cursor.fetchall()]
+
+    def json_param(self, value: Any) -> str:
+        return orjson.dumps(value).decode()
+
+    def time_param(self, value: datetime) -> Any:
+        # SQLAlchemy stores SQLite datetimes as this text; PostgreSQL takes the aware datetime.
+        return value if self.postgres else value.strftime("%Y-%m-%d %H:%M:%S.%f")
+
+    def load_policies(self, policy_ids: Sequence[str]) -> list[dict[str, Any]]:
+        """Policy rows, locked (PostgreSQL) in id order so that two writers never deadlock.
+        NO KEY UPDATE keeps out other updaters but not inserts of decisions that reference them."""
+        ids = sorted(set(policy_ids))
+        lock = " ORDER BY id FOR NO KEY UPDATE" if self.postgres else ""
+        self.cursor.execute(
+            f"SELECT {_POLICY_COLUMNS} FROM policies WHERE id IN ({self._marks(len(ids))}){lock}", ids
         )
-        .where(decisions.c.id.in_(list(decision_ids)))
-        .order_by(decisions.c.id)  # a fixed lock order, so two batches never deadlock on decisions
-    )
-    if conn.dialect.name == "postgresql":
-        stmt = stmt.with_for_update()
-    return list(conn.execute(stmt))
+        out = self._rows()
+        for record in out:
+            if isinstance(record["heads"], str):
+                record["heads"] = orjson.loads(record["heads"])
+            record["theta"] = bytes(record["theta"])
+        return out
 
-
-def write_policies(conn: Connection, rows: list[dict[str, Any]]) -> None:
-    if rows:
-        conn.execute(
-            update(policies)
-            .where(policies.c.id == _bind("b_id"))
-            .values(theta=_bind("b_theta"), version=_bind("b_version"), updated_at=_bind("b_updated_at")),
-            rows,
+    def load_decisions(self, decision_ids: Sequence[str]) -> dict[str, dict[str, Any]]:
+        ids = sorted(set(decision_ids))
+        lock = " ORDER BY id FOR UPDATE" if self.postgres else ""
+        self.cursor.execute(
+            "SELECT id, policy_id, state, actions, reward FROM decisions "
+            f"WHERE id IN ({self._marks(len(ids))}){lock}",
+            ids,
         )
+        out = {}
+        for record in self._rows():
+            for key in ("state", "actions"):
+                if isinstance(record[key], str):
+                    record[key] = orjson.loads(record[key])
+            out[record["id"]] = record
+        return out
+
+    def write_policies(self, rows: list[tuple[bytes, int, Any, str]]) -> None:
+        """(theta, version, updated_at, id) per policy."""
+        if rows:
+            m = self.mark
+            self.cursor.executemany(
+                f"UPDATE policies SET theta = {m}, version = {m}, updated_at = {m} WHERE id = {m}", rows
+            )
+
+    def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
+        """(id, policy_id, policy_version, state json, actions json, probability, created_at) per decision."""
+        if rows:
+            m = self.mark
+            js = f"CAST({m} AS JSON)" if self.postgres else m
+            self.cursor.executemany(
+                "INSERT INTO decisions "
+                "(id, policy_id, policy_version, state, actions, probability, created_at) "
+                f"VALUES ({m}, {m}, {m}, {js}, {js}, {m}, {m})",
+                rows,
+            )
+
+    def mark_rewarded(self, rows: list[tuple[float, Any, int, str]]) -> None:
+        """(reward, rewarded_at, update_version, id) per decision."""
+        if rows:
+            m = self.mark
+            self.cursor.executemany(
+                f"UPDATE decisions SET reward = {m}, rewarded_at = {m}, update_version = {m} "
+                f"WHERE id = {m} AND reward IS NULL",
+                rows,
+            )
 
 
-def insert_decisions(conn: Connection, rows: list[dict[str, Any]]) -> None:
-    if rows:
-        conn.execute(decisions.insert(), rows)
+class WriterConnection:
+    """One DB-API connection kept by the writer thread; a transaction per batch.
 
+    The writer is the hot path: holding its connection and driving the driver directly skips
+    the pool checkout and SQLAlchemy's per-statement work. After any error the connection is
+    dropped and a fresh one is taken for the next batch."""
 
-def mark_rewarded(conn: Connection, rows: list[dict[str, Any]]) -> None:
-    if rows:
-        conn.execute(
-            update(decisions)
-            .where(decisions.c.id == _bind("b_id"), decisions.c.reward.is_(None))
-            .values(
-                reward=_bind("b_reward"),
-                rewarded_at=_bind("b_rewarded_at"),
-                update_version=_bind("b_update_version"),
-            ),
-            rows,
-        )
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.postgres = engine.dialect.name == "postgresql"
+        self._raw: Any = None
 
+    @contextmanager
+    def transaction(self) -> Iterator[WriteSql]:
+        if self._raw is None:
+            self._raw = self.engine.raw_connection()
+        raw = self._raw
+        cursor = raw.cursor()
+        try:
+            if not self.postgres:
+                cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
+            yield WriteSql(cursor, postgres=self.postgres)
+            if self.postgres:
+                raw.commit()
+            else:
+                cursor.execute("COMMIT")
+        except BaseException:
+            self.close()
+            raise
+        finally:
+            cursor.close()
 
-def _bind(name: str) -> Any:
-    return bindparam(name)
+    def close(self) -> None:
+        raw, self._raw = self._raw, None
+        if raw is not None:
+            # End a transaction left open by an error; the connection is discarded either way, and
+            # the error that got us here has been reported already.
+            with suppress(Exception):
+                raw.rollback()
+            raw.close()
 
 
 # Reads and CRUD, through the ORM session.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
+import orjson
 from fastapi import APIRouter, Header, Path, Query, Response, status
 
 from service.deps import PageDep, SessionDep, SettingsDep, WriterDep
@@ -81,6 +82,54 @@ def _theta_out(policy: Policy) -> ThetaOut:
         shape=theta.shape,
         theta=theta.tolist(),
     )
+
+
+# The hot paths come first: routes are matched in order.
+
+
+@router.post(
+    "/policies/{policy_id}/decisions",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DecisionOut,
+    summary="Ask the policy for an action",
+    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
+)
+async def create_decision(policy_id: PolicyId, body: DecisionCreate, writer: WriterDep) -> Response:
+    """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
+    committed before the response and can be rewarded once; `record: false` is a dry run."""
+    op = Decide(policy_id=policy_id, state=body.state, greedy=body.mode == "greedy", record=body.record)
+    # The writer built the body from numbers it computed; serialising it directly skips a second
+    # validation on the hot path (the shape is DecisionOut's, which the OpenAPI schema shows).
+    return Response(orjson.dumps(await writer.submit(op)), status_code=201, media_type="application/json")
+
+
+@router.post(
+    "/decisions/{decision_id}/reward",
+    response_model=RewardOut,
+    summary="Reward a decision: one online update",
+    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
+)
+async def reward_decision(decision_id: DecisionId, body: RewardIn, writer: WriterDep) -> RewardOut:
+    """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
+    result = await writer.submit(Reward(items=[(decision_id, body.reward)]))
+    return RewardOut(
+        decision_id=decision_id,
+        policy_id=result["policy_id"],
+        reward=body.reward,
+        policy_version=result["policy_version"],
+    )
+
+
+@router.post(
+    "/policies/{policy_id}/rewards",
+    response_model=BatchRewardOut,
+    summary="Reward a trajectory: one update averaged over its decisions",
+    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
+)
+async def reward_batch(policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep) -> BatchRewardOut:
+    """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
+    items = [(r.decision_id, r.reward) for r in body.rewards]
+    return BatchRewardOut.model_validate(await writer.submit(Reward(items=items, policy_id=policy_id)))
 
 
 @router.post(
@@ -167,55 +216,6 @@ def put_theta(
     policy = service.replace_theta(session, policy_id, body.theta, if_match)
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
-
-
-@router.post(
-    "/policies/{policy_id}/decisions",
-    status_code=status.HTTP_201_CREATED,
-    response_model=DecisionOut,
-    summary="Ask the policy for an action",
-    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
-)
-async def create_decision(policy_id: PolicyId, body: DecisionCreate, writer: WriterDep) -> DecisionOut:
-    """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
-    committed before the response and can be rewarded once; `record: false` is a dry run."""
-    op = Decide(
-        policy_id=policy_id,
-        state=body.state,
-        greedy=body.mode == "greedy",
-        record=body.record,
-        rng=writer.rng,
-    )
-    return DecisionOut.model_validate(await writer.submit(op))
-
-
-@router.post(
-    "/decisions/{decision_id}/reward",
-    response_model=RewardOut,
-    summary="Reward a decision: one online update",
-    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
-)
-async def reward_decision(decision_id: DecisionId, body: RewardIn, writer: WriterDep) -> RewardOut:
-    """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
-    result = await writer.submit(Reward(items=[(decision_id, body.reward)]))
-    return RewardOut(
-        decision_id=decision_id,
-        policy_id=result["policy_id"],
-        reward=body.reward,
-        policy_version=result["policy_version"],
-    )
-
-
-@router.post(
-    "/policies/{policy_id}/rewards",
-    response_model=BatchRewardOut,
-    summary="Reward a trajectory: one update averaged over its decisions",
-    responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
-)
-async def reward_batch(policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep) -> BatchRewardOut:
-    """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
-    items = [(r.decision_id, r.reward) for r in body.rewards]
-    return BatchRewardOut.model_validate(await writer.submit(Reward(items=items, policy_id=policy_id)))
 
 
 @router.get(

@@ -21,15 +21,15 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Engine
+from sqlalchemy import Engine
 
 from service.db import new_id, utcnow
-from service.errors import Conflict, DomainError, NotFound, Unavailable
-from service.policies import repository as repo
+from service.errors import Conflict, DomainError, InvalidInput, NotFound, Unavailable
 from service.policies.domain import LivePolicy, theta_to_bytes
+from service.policies.repository import WriterConnection, WriteSql
 
 log = logging.getLogger("service.writer")
 
@@ -37,44 +37,37 @@ log = logging.getLogger("service.writer")
 class UnitOfWork:
     """What one transaction of the writer has read and will write."""
 
-    def __init__(self, conn: Connection) -> None:
-        self.conn = conn
-        self.policies: dict[str, tuple[LivePolicy, bool]] = {}
-        self.new_decisions: list[dict[str, Any]] = []
-        self.rewarded: dict[str, dict[str, Any]] = {}
+    def __init__(self, sql: WriteSql) -> None:
+        self.sql = sql
+        self.policies: dict[str, LivePolicy] = {}
+        self.decisions: dict[str, dict[str, Any]] = {}
+        self.new_decisions: list[tuple[Any, ...]] = []
+        self.rewarded: dict[str, tuple[float, int]] = {}
 
-    def policy(self, policy_id: str, *, for_update: bool = False) -> LivePolicy:
-        cached = self.policies.get(policy_id)
-        if cached is not None and (cached[1] or not for_update):
-            return cached[0]
-        row = repo.load_policy_row(self.conn, policy_id, for_update=for_update)
-        if row is None:
+    def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
+        """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
+        decision_ids = [d for op in rewards for d, _ in op.items]
+        if decision_ids:
+            self.decisions = self.sql.load_decisions(decision_ids)
+        policy_ids = {op.policy_id for op in decides} | {r["policy_id"] for r in self.decisions.values()}
+        if policy_ids:
+            self.policies = {
+                row["id"]: LivePolicy.from_row(row) for row in self.sql.load_policies(list(policy_ids))
+            }
+
+    def policy(self, policy_id: str) -> LivePolicy:
+        policy = self.policies.get(policy_id)
+        if policy is None:
             raise NotFound(f"There is no policy {policy_id}.")
-        live = LivePolicy.from_row(row)
-        self.policies[policy_id] = (live, for_update)
-        return live
+        return policy
 
     def flush(self) -> None:
-        now = utcnow()
-        dirty = [p for p, _ in self.policies.values() if p.dirty]
-        repo.write_policies(
-            self.conn,
-            [
-                {
-                    "b_id": p.id,
-                    "b_theta": theta_to_bytes(p.theta),
-                    "b_version": p.version,
-                    "b_updated_at": now,
-                }
-                for p in dirty
-            ],
+        now = self.sql.time_param(utcnow())
+        self.sql.write_policies(
+            [(theta_to_bytes(p.theta), p.version, now, p.id) for p in self.policies.values() if p.dirty]
         )
-        repo.insert_decisions(self.conn, self.new_decisions)
-        repo.mark_rewarded(self.conn, [{**r, "b_rewarded_at": now} for r in self.rewarded.values()])
-
-
-class Operation(Protocol):
-    def apply(self, uow: UnitOfWork) -> Any: ...
+        self.sql.insert_decisions([(*row, now) for row in self.new_decisions])
+        self.sql.mark_rewarded([(reward, now, version, d) for d, (reward, version) in self.rewarded.items()])
 
 
 @dataclass
@@ -83,44 +76,56 @@ class Decide:
     state: list[float]
     greedy: bool
     record: bool
-    rng: np.random.Generator
 
-    def apply(self, uow: UnitOfWork) -> dict[str, Any]:
-        policy = uow.policy(self.policy_id)
-        policy.check_state(self.state)
-        phi = policy.features(np.asarray(self.state, dtype=np.float64))
-        pr = policy.probabilities(phi)
-        actions = policy.math.sample(policy.theta, phi, self.rng, greedy=self.greedy)
-        probability = float(np.prod([p[a] for p, a in zip(pr, actions, strict=True)]))
-        decision_id = new_id() if self.record else None
-        if self.record:
+
+def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator) -> list[Any]:
+    """Decisions of one policy, computed as one batch: the same answers as one by one."""
+    try:
+        policy = uow.policy(ops[0].policy_id)
+    except NotFound as exc:
+        return [exc] * len(ops)
+    outcomes: list[Any] = [None] * len(ops)
+    valid = []
+    for i, op in enumerate(ops):
+        try:
+            policy.check_state(op.state)
+            valid.append(i)
+        except InvalidInput as exc:
+            outcomes[i] = exc
+    if not valid:
+        return outcomes
+    states = np.asarray([ops[i].state for i in valid], dtype=np.float64)
+    greedy = np.asarray([ops[i].greedy for i in valid])
+    ok, prs, actions, joint = policy.decide(states, greedy, rng)
+    pr_lists = [pr.tolist() for pr in prs]
+    action_lists, joint_list = actions.tolist(), joint.tolist()
+    row = 0
+    for i, fine in zip(valid, ok.tolist(), strict=True):
+        if not fine:
+            outcomes[i] = InvalidInput("phi(state) @ theta overflows for this state; send smaller numbers.")
+            continue
+        op, chosen = ops[i], action_lists[row]
+        decision_id = new_id() if op.record else None
+        if op.record:
             uow.new_decisions.append(
-                {
-                    "id": decision_id,
-                    "policy_id": policy.id,
-                    "policy_version": policy.version,
-                    "state": self.state,
-                    "actions": [int(a) for a in actions],
-                    "probability": probability,
-                    "created_at": utcnow(),
-                }
+                (
+                    decision_id,
+                    policy.id,
+                    policy.version,
+                    uow.sql.json_param(op.state),
+                    uow.sql.json_param(chosen),
+                    joint_list[row],
+                )
             )
-        return {
-            "id": decision_id,
-            "policy_id": policy.id,
-            "policy_version": policy.version,
-            "recorded": self.record,
-            "probability": probability,
-            "heads": [
-                {
-                    "name": h["name"],
-                    "index": int(a),
-                    "label": h["actions"][int(a)],
-                    "probabilities": p.tolist(),
-                }
-                for h, a, p in zip(policy.heads, actions, pr, strict=True)
-            ],
-        }
+        outcomes[i] = {
+            "id": decision_id, "policy_id": policy.id, "policy_version": policy.version,
+            "recorded": op.record,
+            "heads": [{"name": h["name"], "index": a, "label": h["actions"][a], "probabilities": pr[row]}
+                      for h, a, pr in zip(policy.heads, chosen, pr_lists, strict=True)],
+            "probability": joint_list[row],
+        }  # fmt: skip
+        row += 1
+    return outcomes
 
 
 @dataclass
@@ -134,45 +139,35 @@ class Reward:
 
     def apply(self, uow: UnitOfWork) -> dict[str, Any]:
         ids = [d for d, _ in self.items]
-        rows = {r.id: r for r in repo.load_decision_rows(uow.conn, ids)}
+        rows = uow.decisions
         for decision_id in ids:
             row = rows.get(decision_id)
-            if row is None or (self.policy_id is not None and row.policy_id != self.policy_id):
+            if row is None or (self.policy_id is not None and row["policy_id"] != self.policy_id):
                 where = "" if self.policy_id is None else f" of policy {self.policy_id}"
                 raise NotFound(f"There is no decision {decision_id}{where}; nothing was applied.")
-            if row.reward is not None or decision_id in uow.rewarded:
+            if row["reward"] is not None or decision_id in uow.rewarded:
                 raise Conflict(
                     f"Decision {decision_id} was already rewarded; each decision takes one reward. "
                     "Nothing was applied."
                 )
-        policy_ids = {rows[d].policy_id for d in ids}
-        if len(policy_ids) != 1:
-            raise Conflict("All decisions of one batch must belong to one policy; nothing was applied.")
-        policy = uow.policy(policy_ids.pop(), for_update=True)
+        policy = uow.policy(rows[ids[0]]["policy_id"])
         if policy.locked:
             raise Conflict(
-                f"Policy {policy.id} is being trained by a job; rewards are refused until it ends."
+                f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
             )
-        states = np.asarray([rows[d].state for d in ids], dtype=np.float64)
-        actions = np.asarray([rows[d].actions for d in ids], dtype=np.int64)
+        states = np.asarray([rows[d]["state"] for d in ids], dtype=np.float64)
+        actions = np.asarray([rows[d]["actions"] for d in ids], dtype=np.int64)
         rewards = np.asarray([r for _, r in self.items], dtype=np.float64)
         policy.theta = policy.reward_update(states, actions, rewards)
         policy.version += 1
         policy.dirty = True
         for decision_id, reward in self.items:
-            uow.rewarded[decision_id] = {
-                "b_id": decision_id,
-                "b_reward": reward,
-                "b_update_version": policy.version,
-            }
-        return {
-            "policy_id": policy.id,
-            "policy_version": policy.version,
-            "count": len(self.items),
-            "mean_reward": float(rewards.mean()),
-        }
+            uow.rewarded[decision_id] = (reward, policy.version)
+        return {"policy_id": policy.id, "policy_version": policy.version, "count": len(self.items),
+                "mean_reward": float(rewards.mean())}  # fmt: skip
 
 
+Operation = Decide | Reward
 Resolve = Callable[[Any], None]
 
 
@@ -181,6 +176,7 @@ class Writer:
 
     def __init__(self, engine: Engine, *, batch_max: int = 256) -> None:
         self.engine = engine
+        self.connection = WriterConnection(engine)
         self.batch_max = batch_max
         self.rng = np.random.default_rng()
         self._queue: queue.Queue[tuple[Operation, Resolve] | None] = queue.Queue()
@@ -205,6 +201,7 @@ class Writer:
             thread, self._thread = self._thread, None
             self._queue.put(None)
         thread.join()
+        self.connection.close()
 
     async def submit(self, op: Operation) -> Any:
         loop = asyncio.get_running_loop()
@@ -273,14 +270,28 @@ class Writer:
             resolve(outcome)
 
     def _transaction(self, ops: list[Operation]) -> list[Any]:
-        with self.engine.begin() as conn:
-            uow = UnitOfWork(conn)
-            outcomes: list[Any] = []
-            for op in ops:
+        """Decisions first (grouped by policy, computed as batches), then rewards in arrival order.
+        The operations of a batch were all in flight at once, so any order is a valid one."""
+        outcomes: list[Any] = [None] * len(ops)
+        decides: dict[str, list[tuple[int, Decide]]] = {}
+        rewards: list[tuple[int, Reward]] = []
+        for i, op in enumerate(ops):
+            if isinstance(op, Decide):
+                decides.setdefault(op.policy_id, []).append((i, op))
+            else:
+                rewards.append((i, op))
+        with self.connection.transaction() as sql:
+            uow = UnitOfWork(sql)
+            uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+            for group in decides.values():
+                results = decide_together(uow, [op for _, op in group], self.rng)
+                for (i, _), outcome in zip(group, results, strict=True):
+                    outcomes[i] = outcome
+            for i, reward in rewards:
                 try:
-                    outcomes.append(op.apply(uow))
+                    outcomes[i] = reward.apply(uow)
                 except DomainError as exc:
-                    outcomes.append(exc)
+                    outcomes[i] = exc
             uow.flush()
         return outcomes
 

@@ -223,3 +223,23 @@ def test_a_state_whose_logits_overflow_is_refused(client: TestClient, database_u
     r = client.post(f"/v1/policies/{p['id']}/decisions", json={"state": [1e300]})
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
     assert snapshot(database_url) == before
+
+
+def test_a_chunked_body_over_the_limit_gets_413(
+    client: TestClient, world: dict[str, Any], database_url: str
+) -> None:
+    before = snapshot(database_url)
+
+    def chunks() -> Any:
+        yield b'{"state": ['
+        for _ in range(300):
+            yield b"1," * 2000
+        yield b"1]}"
+
+    r = client.post(
+        f"/v1/policies/{world['puck']}/decisions",
+        content=chunks(),
+        headers={"content-type": "application/json"},
+    )
+    assert r.status_code == 413 and r.headers["content-type"] == "application/problem+json"
+    assert snapshot(database_url) == before
