@@ -1,4 +1,4 @@
-"""The `pgs` command: serve, migrate (and, as they arrive, worker and jobs)."""
+"""The `pgs` command: serve, migrate, worker, jobs watch, train."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import sys
 from pydantic import ValidationError
 
 from service.config import Settings
+from service.queue.supervisor import Supervisor
 
 
 def load_settings() -> Settings:
@@ -18,6 +19,12 @@ def load_settings() -> Settings:
     except ValidationError as exc:
         lines = [f"  PGS_{'_'.join(str(p) for p in e['loc']).upper()}: {e['msg']}" for e in exc.errors()]
         sys.exit("pgs: invalid configuration:\n" + "\n".join(lines))
+
+
+def configure_logging(settings: Settings) -> None:
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
+    )
 
 
 def cmd_migrate(_args: argparse.Namespace) -> None:
@@ -37,22 +44,63 @@ def cmd_serve(args: argparse.Namespace) -> None:
     host = args.host or settings.host
     port = args.port or settings.port
     upgrade(settings.database_url)
-    logging.basicConfig(
-        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
-    )
+    configure_logging(settings)
     print(
-        f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}",
+        f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}, "
+        f"{args.workers} worker process(es)",
         flush=True,
     )
-    uvicorn.run(
-        "service.app:create_app",
-        factory=True,
-        host=host,
-        port=port,
-        log_level=settings.log_level,
-        workers=args.api_processes,
-        timeout_graceful_shutdown=10,
-    )
+    workers = Supervisor(args.workers).start() if args.workers > 0 else None
+    try:
+        uvicorn.run(
+            "service.app:create_app",
+            factory=True,
+            host=host,
+            port=port,
+            log_level=settings.log_level,
+            workers=args.api_processes,
+            timeout_graceful_shutdown=10,
+        )
+    finally:
+        if workers is not None:
+            workers.stop(timeout=settings.shutdown_grace_seconds + 5)
+
+
+def cmd_worker(args: argparse.Namespace) -> None:
+    from service.jobs.task import run_training
+    from service.migrate import upgrade
+    from service.queue.worker import Worker
+
+    if args.concurrency < 1:
+        sys.exit("pgs worker: --concurrency must be at least 1")
+    settings = load_settings()
+    configure_logging(settings)
+    if not args.no_migrate:
+        upgrade(settings.database_url)
+    if args.concurrency == 1:
+        Worker(settings, run_training).run(burst=args.burst)
+        return
+    supervisor = Supervisor(args.concurrency, burst=args.burst).start()
+    supervisor.wait()
+
+
+def cmd_jobs_watch(args: argparse.Namespace) -> None:
+    from service.jobs.cli import watch
+
+    sys.exit(watch(args.url, args.job_id))
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from service.jobs.cli import train
+
+    sys.exit(train(args))
+
+
+def _count(value: str) -> int:
+    n = int(value)
+    if not 0 <= n <= 256:
+        raise argparse.ArgumentTypeError(f"must be between 0 and 256, got {n}")
+    return n
 
 
 def _redact(url: str) -> str:
@@ -68,7 +116,37 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", help="address to listen on (default PGS_HOST, 127.0.0.1)")
     serve.add_argument("--port", type=int, help="port (default PGS_PORT, 8000)")
     serve.add_argument("--api-processes", type=int, default=1, help="uvicorn worker processes for the API")
+    serve.add_argument(
+        "--workers", type=_count, default=1, help="job worker processes started beside the API (0: none)"
+    )
     serve.set_defaults(func=cmd_serve)
+
+    worker = sub.add_parser("worker", help="work training jobs from the queue")
+    worker.add_argument("--concurrency", type=_count, default=1, help="worker processes (default 1)")
+    worker.add_argument("--burst", action="store_true", help="exit when no job is left to claim")
+    worker.add_argument("--no-migrate", action="store_true", help="do not upgrade the schema first")
+    worker.set_defaults(func=cmd_worker)
+
+    url_help = "the service's URL (default http://PGS_HOST:PGS_PORT)"
+    jobs = sub.add_parser("jobs", help="training jobs of a running service")
+    jobs_sub = jobs.add_subparsers(dest="jobs_command", required=True)
+    watch = jobs_sub.add_parser("watch", help="follow a job with a progress bar until it ends")
+    watch.add_argument("job_id")
+    watch.add_argument("--url", help=url_help)
+    watch.set_defaults(func=cmd_jobs_watch)
+
+    train = sub.add_parser("train", help="submit a training job to a running service and follow it")
+    train.add_argument("environment", choices=["puck-world", "hello-world", "puck_world", "hello_world"])
+    train.add_argument("--epochs", type=int, default=2000)
+    train.add_argument("--seed", type=int)
+    train.add_argument("--learning-rate", type=float)
+    train.add_argument("--objective", choices=["probability", "log_probability"])
+    train.add_argument("--trajectories-per-update", type=int)
+    train.add_argument("--from-policy")
+    train.add_argument("--priority", type=int)
+    train.add_argument("--no-watch", action="store_true", help="print the job and return at once")
+    train.add_argument("--url", help=url_help)
+    train.set_defaults(func=cmd_train)
 
     migrate = sub.add_parser("migrate", help="upgrade the database schema to the newest revision")
     migrate.set_defaults(func=cmd_migrate)

@@ -157,14 +157,16 @@ def _csv(header: list[str], rows: list[list[Any]]) -> Response:
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, 404: PROBLEM},
 )
-def job_events(job_id: JobId, session: SessionDep, request: Request) -> StreamingResponse:
+def job_events(job_id: JobId, request: Request) -> StreamingResponse:
     """`event: progress` whenever the job changes; `event: end` when it ends, then the stream closes."""
-    service.get_job(session, job_id)  # 404 before the stream starts
     factory = request.app.state.sessionmaker
 
     def read() -> JobOut:
-        with factory() as s:
+        # A short transaction per poll: on SQLite every transaction holds the write lock.
+        with factory() as s, s.begin():
             return job_out(service.get_job(s, job_id))
+
+    read()  # 404 before the stream starts
 
     async def stream() -> AsyncIterator[str]:
         last: tuple[Any, ...] | None = None
