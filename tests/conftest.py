@@ -14,8 +14,9 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -124,3 +125,74 @@ def server(database_url: str) -> Iterator[Server]:
         yield srv
     finally:
         srv.stop()
+
+
+# Training jobs: real worker processes with short leases, fast polls and frequent checkpoints.
+FAST_QUEUE_ENV = {
+    "PGS_LEASE_SECONDS": "1.5",
+    "PGS_POLL_INTERVAL": "0.05",
+    "PGS_CHECKPOINT_INTERVAL": "0.2",
+    "PGS_RETRY_BACKOFF_SECONDS": "0.05",
+}
+
+
+class WorkerProcess:
+    """A real `pgs worker` (or another worker module) in a subprocess."""
+
+    def __init__(
+        self,
+        database_url: str,
+        *,
+        env: dict[str, str] | None = None,
+        command: list[str] | None = None,
+    ):
+        self.env = {
+            **os.environ,
+            "PGS_DATABASE_URL": database_url,
+            "PGS_LOG_LEVEL": "warning",
+            **FAST_QUEUE_ENV,
+            **(env or {}),
+        }
+        self.command = command or ["-m", "service.cli", "worker", "--no-migrate"]
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> WorkerProcess:
+        self.proc = subprocess.Popen([sys.executable, *self.command], env=self.env)
+        return self
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def signal(self, signum: int) -> None:
+        assert self.proc is not None
+        self.proc.send_signal(signum)
+
+    def wait(self, timeout: float) -> int:
+        assert self.proc is not None
+        return self.proc.wait(timeout)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture
+def start_worker(database_url: str) -> Iterator[Callable[..., WorkerProcess]]:
+    """Start worker processes on the test's database; every one is stopped at the end of the test."""
+    started: list[WorkerProcess] = []
+
+    def start(**kwargs: Any) -> WorkerProcess:
+        worker = WorkerProcess(database_url, **kwargs).start()
+        started.append(worker)
+        return worker
+
+    yield start
+    for worker in started:
+        worker.stop()

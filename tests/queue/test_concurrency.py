@@ -1,0 +1,48 @@
+"""Four worker processes and 200 short jobs: each job runs once and succeeds, none is left queued."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Callable
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.db import make_engine, make_sessionmaker, transaction
+from service.jobs import service
+from service.jobs.models import Job, JobExecution
+from service.jobs.schemas import JobCreate
+from tests.conftest import WorkerProcess
+
+JOBS = 200
+
+
+def test_4_workers_and_200_short_jobs_every_job_succeeds_exactly_once(
+    settings: Settings, start_worker: Callable[..., WorkerProcess], database_url: str
+) -> None:
+    engine = make_engine(database_url)
+    with transaction(make_sessionmaker(engine)) as s:
+        for i in range(JOBS):
+            service.create_job(s, JobCreate(environment="hello_world", epochs=2, seed=i), settings)
+    for _ in range(4):
+        start_worker()
+    deadline = time.monotonic() + 120
+    while True:
+        # one short transaction per look: on SQLite each one holds the write lock
+        with Session(engine) as s, s.begin():
+            succeeded = s.scalar(select(func.count()).select_from(Job).where(Job.status == "succeeded"))
+        if succeeded == JOBS:
+            break
+        assert time.monotonic() < deadline, "the workers did not finish the jobs in 120 s"
+        time.sleep(0.2)
+    with Session(engine, expire_on_commit=False) as s, s.begin():
+        statuses = Counter(s.scalars(select(Job.status)))
+        executions = list(s.scalars(select(JobExecution)))
+    engine.dispose()
+    assert statuses == {"succeeded": JOBS}
+    # each job was started once, and by one worker: never claimed while its lease was held
+    assert Counter(e.job_id for e in executions) == dict.fromkeys({e.job_id for e in executions}, 1)
+    assert len(executions) == JOBS and all(e.outcome == "succeeded" for e in executions)
+    assert len({e.worker for e in executions}) > 1  # the work was shared
