@@ -19,7 +19,6 @@ import asyncio
 import logging
 import queue
 import threading
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -168,7 +167,8 @@ class Reward:
 
 
 Operation = Decide | Reward
-Resolve = Callable[[Any], None]
+# Who waits for an operation: an event loop and its future, or a thread's event and a box.
+Waiter = tuple[asyncio.AbstractEventLoop, asyncio.Future[Any]] | tuple[threading.Event, list[Any]]
 
 
 class Writer:
@@ -179,7 +179,7 @@ class Writer:
         self.connection = WriterConnection(engine)
         self.batch_max = batch_max
         self.rng = np.random.default_rng()
-        self._queue: queue.Queue[tuple[Operation, Resolve] | None] = queue.Queue()
+        self._queue: queue.Queue[tuple[Operation, Waiter] | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._users = 0
@@ -206,31 +206,22 @@ class Writer:
     async def submit(self, op: Operation) -> Any:
         loop = asyncio.get_running_loop()
         future: asyncio.Future[Any] = loop.create_future()
-
-        def resolve(outcome: Any) -> None:
-            loop.call_soon_threadsafe(_settle, future, outcome)
-
-        self._put(op, resolve)
+        self._put(op, (loop, future))
         return await future
 
     def run(self, op: Operation) -> Any:
-        done = threading.Event()
-        box: list[Any] = []
+        waiter: tuple[threading.Event, list[Any]] = (threading.Event(), [])
+        self._put(op, waiter)
+        waiter[0].wait()
+        outcome = waiter[1][0]
+        if isinstance(outcome, BaseException):
+            raise outcome
+        return outcome
 
-        def resolve(outcome: Any) -> None:
-            box.append(outcome)
-            done.set()
-
-        self._put(op, resolve)
-        done.wait()
-        if isinstance(box[0], BaseException):
-            raise box[0]
-        return box[0]
-
-    def _put(self, op: Operation, resolve: Resolve) -> None:
+    def _put(self, op: Operation, waiter: Waiter) -> None:
         if self._thread is None:
             raise Unavailable("The service is shutting down; try again.")
-        self._queue.put((op, resolve))
+        self._queue.put((op, waiter))
 
     def _loop(self) -> None:
         while True:
@@ -252,7 +243,7 @@ class Writer:
             if stop:
                 return
 
-    def _run_batch(self, batch: list[tuple[Operation, Resolve]]) -> None:
+    def _run_batch(self, batch: list[tuple[Operation, Waiter]]) -> None:
         try:
             outcomes = self._transaction([op for op, _ in batch])
         except Exception as exc:
@@ -266,8 +257,7 @@ class Writer:
                     f"The database refused the write ({type(exc).__name__}); nothing was changed. Try again."
                 )
             ]
-        for (_, resolve), outcome in zip(batch, outcomes, strict=True):
-            resolve(outcome)
+        _answer([waiter for _, waiter in batch], outcomes)
 
     def _transaction(self, ops: list[Operation]) -> list[Any]:
         """Decisions first (grouped by policy, computed as batches), then rewards in arrival order.
@@ -294,6 +284,24 @@ class Writer:
                     outcomes[i] = exc
             uow.flush()
         return outcomes
+
+
+def _answer(waiters: list[Waiter], outcomes: list[Any]) -> None:
+    """Hand each outcome to its waiter: one wake-up per event loop for the whole batch."""
+    by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future[Any], Any]]] = {}
+    for waiter, outcome in zip(waiters, outcomes, strict=True):
+        if isinstance(waiter[0], asyncio.AbstractEventLoop):
+            by_loop.setdefault(waiter[0], []).append((waiter[1], outcome))
+        else:
+            waiter[1].append(outcome)
+            waiter[0].set()
+    for loop, settled in by_loop.items():
+        loop.call_soon_threadsafe(_settle_all, settled)
+
+
+def _settle_all(settled: list[tuple[asyncio.Future[Any], Any]]) -> None:
+    for future, outcome in settled:
+        _settle(future, outcome)
 
 
 def _settle(future: asyncio.Future[Any], outcome: Any) -> None:
