@@ -28,8 +28,6 @@ class Settings(BaseSettings):
         1024 * 1024, ge=1024, le=256 * 1024 * 1024, description="Largest accepted request body (413 above)."
     )
     max_parameters: int = Field(1_000_000, ge=1, description="Largest theta a policy may have.")
-    max_reward_magnitude: float = Field(1e6, gt=0, description="Rewards outside +-this are refused.")
-    max_batch_rewards: int = Field(10_000, ge=1, description="Most rewards in one batch request.")
     max_page_size: int = Field(100, ge=1, le=10_000, description="Largest `limit` of a list request.")
     sqlite_busy_timeout_ms: int = Field(
         30_000, ge=0, description="How long a SQLite writer waits for the lock."
