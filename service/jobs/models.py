@@ -59,10 +59,12 @@ class Job(Base):
     checkpointed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
-    __table_args__ = (
-        Index("ix_jobs_status_priority_created_at", "status", "priority", "created_at"),
-        Index("ix_jobs_created_at_id", "created_at", "id"),
-    )
+    __table_args__ = (Index("ix_jobs_created_at_id", "created_at", "id"),)
+
+
+# The claim's order within each status (service/queue/claim.py): one range per kind of claimable
+# job, read in order, so a claim stops at the first due row instead of sorting the table.
+Index("ix_jobs_claim", Job.status, Job.priority.desc(), Job.created_at, Job.id)
 
 
 class JobEpoch(Base):

@@ -1,11 +1,21 @@
 """Claiming: one statement takes the best claimable job and leases it.
 
 Claimable: queued and due (`run_after` passed), or running with an expired lease (its
-worker died or stalled). Best: highest priority, then oldest. On PostgreSQL the inner
-SELECT is `FOR UPDATE SKIP LOCKED`, so concurrent claims take different rows without
-waiting; on SQLite the statement runs in a `BEGIN IMMEDIATE` transaction (service/db.py),
-which already makes it the only writer. Times are computed in Python and bound as
-parameters, so the same SQL runs on both.
+worker died or stalled). Best: highest priority, then oldest.
+
+The two kinds are looked up by two sub-SELECTs, each the first row of one range of the index
+`ix_jobs_claim` (status, priority DESC, created_at, id): `status = 'queued'` walked in claim
+order until a due job, `status = 'running'` (one row per busy worker) until an expired lease.
+A single `status = A OR status = B` condition cannot be read in that order from the index,
+so it scanned and sorted the table on every claim. The better of the two candidates (at
+most two rows, by primary key) is the one updated: still ONE statement per claim, with the
+same choice as the `OR`.
+
+On PostgreSQL each sub-SELECT is `FOR UPDATE SKIP LOCKED`, so concurrent claims take
+different rows without waiting (the losing candidate stays locked only until this claim
+commits, and is skipped meanwhile); on SQLite the statement runs in a `BEGIN IMMEDIATE`
+transaction (service/db.py), which already makes it the only writer. Times are computed
+in Python and bound as parameters, so the same SQL runs on both.
 """
 
 from __future__ import annotations
@@ -14,7 +24,7 @@ import uuid
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, and_, func, or_, select, update
+from sqlalchemy import Connection, func, select, update
 
 from service.db import utcnow
 from service.jobs.models import JobStatus
@@ -44,17 +54,22 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
     now = utcnow()
     token = f"{worker}/{uuid.uuid4().hex[:12]}"
     expires = expiry(lease_seconds, now)
-    claimable = or_(
-        and_(jobs.c.status == JobStatus.QUEUED.value, jobs.c.run_after <= now),
-        and_(jobs.c.status == JobStatus.RUNNING.value, jobs.c.lease_expires_at < now),
-    )
+    order = (jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
+
+    def first(*where: Any) -> Any:
+        return (
+            select(jobs.c.id)
+            .where(*where)
+            .order_by(*order)
+            .limit(1)
+            .with_for_update(skip_locked=True)  # rendered on PostgreSQL only
+            .scalar_subquery()
+        )
+
+    queued = first(jobs.c.status == JobStatus.QUEUED.value, jobs.c.run_after <= now)
+    expired = first(jobs.c.status == JobStatus.RUNNING.value, jobs.c.lease_expires_at < now)
     next_id = (
-        select(jobs.c.id)
-        .where(claimable)
-        .order_by(jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
-        .limit(1)
-        .with_for_update(skip_locked=True)  # rendered on PostgreSQL only
-        .scalar_subquery()
+        select(jobs.c.id).where(jobs.c.id.in_([queued, expired])).order_by(*order).limit(1).scalar_subquery()
     )
     row = conn.execute(
         update(jobs)
