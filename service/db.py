@@ -55,10 +55,22 @@ class UTCDateTime(TypeDecorator[datetime]):
         return value
 
 
-def make_engine(url: str, *, busy_timeout_ms: int = 30_000, **kwargs: Any) -> Engine:
-    """An engine for `url`, with the SQLite set-up described in the module docstring."""
+def make_engine(url: str, *, busy_timeout_ms: int = 30_000, pre_ping: bool = True, **kwargs: Any) -> Engine:
+    """An engine for `url`, with the SQLite set-up described in the module docstring.
+
+    PostgreSQL: `pre_ping` (the default, the API's pool) tests each connection with a round trip
+    at checkout, so a request never meets a connection the server closed (restart, idle
+    timeout). A queue worker passes `pre_ping=False`: that round trip would be a third of an
+    empty job's cost. It stays safe without it: its connections are recycled after 5 minutes
+    (`pool_recycle`, below server and proxy idle timeouts), a dead one raises a disconnect
+    error that invalidates the whole pool (SQLAlchemy then reconnects every pooled connection),
+    and the worker retries its claim after a poll interval (service/queue/worker.py) while the
+    heartbeat and the task's writes already retry or fail the attempt.
+    """
     if not url.startswith("sqlite"):
-        return create_engine(url, pool_pre_ping=True, **kwargs)
+        if pre_ping:
+            return create_engine(url, pool_pre_ping=True, **kwargs)
+        return create_engine(url, pool_pre_ping=False, **{"pool_recycle": 300, **kwargs})
     engine = create_engine(
         url,
         # The driver's own transaction handling is switched off so that we issue BEGIN ourselves.

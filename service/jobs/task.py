@@ -4,7 +4,8 @@ It resumes from the job's checkpoint (or starts from the seed), trains epoch by 
 at least every `checkpoint_interval` seconds writes, in ONE transaction under the lease: the
 new history points, theta into the job's policy, the trainer state into `jobs.checkpoint`,
 the progress figures, and the renewed lease. The last checkpoint and the job's end are one
-transaction too, so a job that succeeded has all its history and its final theta.
+transaction too, so a job that succeeded has all its history and its final theta; that
+transaction is the execution's `final_transaction`, which also claims the worker's next job.
 """
 
 from __future__ import annotations
@@ -81,12 +82,14 @@ def run_training(execution: Execution) -> None:
             reason = execution.stop_reason()
             if reason == "lost":
                 raise LeaseLost(f"job {lease.job_id}: the heartbeat found the lease gone")
-            if reason is not None:
+            if reason == "shutdown":
                 with execution.transaction() as conn:
-                    if reason == "shutdown":
-                        finish.release(conn, lease, values=progress.values())
-                    else:
-                        finish.end(conn, lease, JobStatus.CANCELLED, values=progress.values())
+                    finish.release(conn, lease, values=progress.values())
+                    progress.write_points(conn)
+                return
+            if reason == "cancel":
+                with execution.final_transaction() as conn:
+                    finish.end(conn, lease, JobStatus.CANCELLED, values=progress.values())
                     progress.write_points(conn)
                 return
             progress.pending.append(trainer.step())
@@ -96,10 +99,10 @@ def run_training(execution: Execution) -> None:
                     progress.write_points(conn)
     except DivergenceError as exc:
         # theta is still the last finite one: the failed step left it unchanged.
-        with execution.transaction() as conn:
+        with execution.final_transaction() as conn:
             finish.end(conn, lease, JobStatus.FAILED, values={**progress.values(), "error": str(exc)})
             progress.write_points(conn)
         return
-    with execution.transaction() as conn:
+    with execution.final_transaction() as conn:
         finish.end(conn, lease, JobStatus.SUCCEEDED, values=progress.values())
         progress.write_points(conn)

@@ -1,5 +1,11 @@
 """The worker: claim a job, run its task, repeat; a heartbeat keeps the lease while it runs.
 
+A job's last transaction (the one that ends it) also claims the worker's next job, so a short
+job costs one commit, not two, and a worker that finished a job starts the next without a poll.
+The poll interval (at most 0.5 s) is only waited when nothing was claimable. A database error
+while claiming (a connection the server closed: the worker's engine does not pre-ping) is
+logged and the claim retried after a poll interval.
+
 Shutdown: the first SIGTERM (or SIGINT) sets the stop flag; the task sees it at its next
 epoch, checkpoints, hands the job back to the queue without spending an attempt, and the
 loop exits. If that takes longer than `shutdown_grace_seconds` the process exits anyway
@@ -20,6 +26,7 @@ from types import FrameType
 from typing import Literal
 
 from sqlalchemy import Connection, Engine
+from sqlalchemy.exc import DBAPIError
 
 from service.config import Settings
 from service.db import make_engine
@@ -49,6 +56,14 @@ class Execution:
         with self.worker.engine.begin() as conn:
             yield conn
 
+    @contextmanager
+    def final_transaction(self) -> Iterator[Connection]:
+        """A transaction that ends the job (succeeded, failed, cancelled) and, before it commits,
+        claims the worker's next job: both or neither. An error of that claim rolls the end back
+        too, and the attempt is retried like any other failed write."""
+        with self.worker.final_transaction() as conn:
+            yield conn
+
     def renew(self, conn: Connection, values: dict[str, object] | None = None) -> None:
         """Renew the lease, writing `values` to the job with it; notes a cancel request."""
         if renew(conn, self.lease, self.settings.lease_seconds, values):
@@ -75,7 +90,9 @@ class Worker:
         self.task = task
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
         self.engine: Engine = make_engine(
-            settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms
+            settings.database_url,
+            busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            pre_ping=False,  # see make_engine: the claim loop retries on a dead connection instead
         )
         self.stopping = False
         self._signals = 0
@@ -83,6 +100,28 @@ class Worker:
         self._current: Execution | None = None
         self._current_lock = threading.Lock()
         self._parent = os.getppid() if exit_with_parent else None
+        self._next: Claimed | None = None  # claimed by the last job's final transaction
+        self._may_chain = True  # False once the loop will not run another job
+
+    @contextmanager
+    def final_transaction(self) -> Iterator[Connection]:
+        """A transaction that ends a job and claims the next one (if the loop goes on) before it commits."""
+        claimed = None
+        with self.engine.begin() as conn:
+            yield conn
+            if self._next is None and self._may_chain and not self.stopping and not self._orphaned():
+                claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
+        self._next = claimed  # only once committed
+
+    def _orphaned(self) -> bool:
+        return self._parent is not None and os.getppid() != self._parent
+
+    def _claim(self) -> Claimed | None:
+        claimed, self._next = self._next, None
+        if claimed is not None:
+            return claimed
+        with self.engine.begin() as conn:
+            return claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
 
     # -- the loop ---------------------------------------------------------------------------------
 
@@ -97,31 +136,50 @@ class Worker:
         log.info("worker %s started", self.name)
         try:
             while not self.stopping and (max_jobs is None or done < max_jobs):
-                if self._parent is not None and os.getppid() != self._parent:
+                if self._orphaned():
                     log.warning("worker %s: parent process gone, stopping", self.name)
                     break
-                with self.engine.begin() as conn:
-                    claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
+                try:
+                    claimed = self._claim()
+                except DBAPIError as exc:
+                    log.warning("worker %s: claim failed (%s); retrying", self.name, exc.__class__.__name__)
+                    self._wake.wait(self.settings.poll_interval)
+                    continue
                 if claimed is None:
                     if burst:
                         break
                     self._wake.wait(self.settings.poll_interval)
                     continue
+                self._may_chain = max_jobs is None or done + 1 < max_jobs
                 self._execute(claimed)
                 done += 1
         finally:
             self.stopping = True
+            self._hand_back_next()
             self._wake.set()
             heartbeat.join(timeout=2)
             self.engine.dispose()
             log.info("worker %s stopped after %d jobs", self.name, done)
         return done
 
+    def _hand_back_next(self) -> None:
+        """A job claimed by the last final transaction that the loop will not run goes back to the queue."""
+        claimed, self._next = self._next, None
+        if claimed is None:
+            return
+        try:
+            with self.engine.begin() as conn:
+                finish.release(conn, claimed.lease)
+        except Exception:
+            log.warning(
+                "job %s: could not hand it back; its lease will expire", claimed.lease.job_id, exc_info=True
+            )
+
     def _execute(self, claimed: Claimed) -> None:
         lease = claimed.lease
         try:
             if claimed.cancel_requested:
-                with self.engine.begin() as conn:
+                with self.final_transaction() as conn:
                     finish.end(conn, lease, JobStatus.CANCELLED)
                 return
             if claimed.attempts > claimed.max_attempts:
@@ -130,7 +188,7 @@ class Worker:
                     f"the worker lost its lease on attempt {claimed.attempts - 1} of {claimed.max_attempts} "
                     "(killed or stalled)" + (f"; earlier: {claimed.error}" if claimed.error else "")
                 )
-                with self.engine.begin() as conn:
+                with self.final_transaction() as conn:
                     finish.end(conn, lease, JobStatus.FAILED, values={"error": error})
                 return
             execution = Execution(self, claimed)
@@ -148,7 +206,7 @@ class Worker:
         except Exception as exc:
             log.exception("job %s failed on attempt %d", lease.job_id, lease.attempt)
             try:
-                with self.engine.begin() as conn:
+                with self.final_transaction() as conn:
                     retry_or_fail(
                         conn,
                         lease,
