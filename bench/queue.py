@@ -3,13 +3,17 @@
 Measures:
 
 1. empty jobs per second through the queue (claim + complete, nothing trained) with 1 and 4
-   worker processes: the jobs are inserted first, the workers start together, and the clock runs
-   from their start signal to the last completion;
-2. the wall time of a 2,000-epoch Puck World job through the service (`pgs serve` with its one
-   worker; POST, then poll until it succeeded) against the same training called directly in one
-   process, as a ratio; and the job's own training time (checkpoints included) against direct.
+   worker processes: the jobs are inserted first, then the real worker loop
+   (service/queue/worker.py, burst mode) runs in each process with a task that only ends its job
+   (in the final transaction, which claims the next); the clock runs from their common start
+   signal to the last completion, so neither process start-up nor the loop's exit is counted;
+2. a 2,000-epoch Puck World job through the service (`pgs serve` with its one worker, default
+   settings, so checkpoints every <= 1 s) against the same training called directly, several
+   times, alternating, reported as medians: queued-to-finished time on the server, the client's
+   wall time, and the job's own training time (checkpoints included).
 
-Usage: ``python bench/queue.py [--jobs 2000] [--epochs 2000] [--postgres URL] [--backends B1,B2]``.
+Usage: ``python bench/queue.py [--jobs 2000] [--epochs 2000] [--runs 5] [--workers 1,4]
+[--postgres URL] [--backends B1,B2]``.
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ import subprocess
 import tempfile
 import time
 import uuid
+from datetime import datetime
 from multiprocessing.synchronize import Event
+from statistics import median
 
 import httpx
 from sqlalchemy import create_engine, text
@@ -41,27 +47,32 @@ from service.jobs.models import JobStatus
 from service.jobs.schemas import JobCreate
 from service.migrate import upgrade
 from service.queue import finish
-from service.queue.claim import claim
+from service.queue.worker import Execution, Worker
 from service.rl.reinforce import Trainer, TrainingConfig
 
 PG_SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
 
 
+_last_completion = 0.0
+
+
+def _empty_task(execution: Execution) -> None:
+    """A job that does nothing: it only ends, in the worker's final transaction (which claims the next)."""
+    global _last_completion
+    with execution.final_transaction() as conn:
+        finish.end(conn, execution.lease, JobStatus.SUCCEEDED)
+    _last_completion = time.perf_counter()
+
+
 def _empty_worker(url: str, go: Event, done: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
-    engine = make_engine(url)
-    name = f"bench:{os.getpid()}"
+    """The real worker loop (service/queue/worker.py) with an empty task, in burst mode."""
+    worker = Worker(Settings(database_url=url), _empty_task, name=f"bench:{os.getpid()}")
+    with worker.engine.connect():
+        pass  # connected before the start signal
     go.wait()
-    count = 0
-    while True:
-        with engine.begin() as conn:
-            claimed = claim(conn, worker=name, lease_seconds=30)
-        if claimed is None:
-            break
-        with engine.begin() as conn:
-            finish.end(conn, claimed.lease, JobStatus.SUCCEEDED)
-        count += 1
-    done.put((count, time.perf_counter()))
-    engine.dispose()
+    count = worker.run(burst=True)
+    # The last completion, not the loop's exit (which waits for its heartbeat thread).
+    done.put((count, _last_completion))
 
 
 def empty_jobs_per_second(url: str, jobs: int, workers: int) -> float:
@@ -87,15 +98,28 @@ def empty_jobs_per_second(url: str, jobs: int, workers: int) -> float:
     return float(jobs / (max(t for _, t in results) - start))
 
 
-def service_vs_direct(url: str, epochs: int) -> tuple[float, float, float]:
-    """(direct seconds, through-the-service seconds, the job's own training seconds)."""
+def _direct(epochs: int) -> float:
     t0 = time.perf_counter()
     for _ in Trainer(TrainingConfig(environment="puck_world", epochs=epochs), seed=1).run():
         pass
-    direct = time.perf_counter() - t0
+    return time.perf_counter() - t0
+
+
+def service_vs_direct(url: str, epochs: int, runs: int) -> list[tuple[float, float, float, float]]:
+    """Per run: (direct s, client wall s, queued-to-finished s, the job's own training s).
+
+    One `pgs serve` (API + its one worker, default settings: checkpoints every <= 1 s, idle poll
+    0.5 s) serves every run; each run trains directly in this process, then the same job (same
+    seed and config) through the service, so both see the same machine load as near in time as
+    possible. Queued-to-finished is the server's `finished_at - created_at`: the job's time in
+    the queue, its claim, its training with its checkpoints and its end, without the client's
+    poll granularity; the client wall time (POST to seeing the end, polling every 50 ms) is
+    reported too.
+    """
     port = 18000 + os.getpid() % 1000
     env = {**os.environ, "PGS_DATABASE_URL": url, "PGS_LOG_LEVEL": "warning", "PGS_PORT": str(port)}
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env)
+    results = []
     try:
         base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 30
@@ -110,13 +134,24 @@ def service_vs_direct(url: str, epochs: int) -> tuple[float, float, float]:
             time.sleep(0.1)
         time.sleep(2.0)  # the worker process is up and polling
         with httpx.Client(base_url=base, timeout=30) as c:
-            t0 = time.perf_counter()
-            job = c.post("/v1/jobs", json={"environment": "puck_world", "epochs": epochs, "seed": 1}).json()
-            while (state := c.get(f"/v1/jobs/{job['id']}").json())["status"] not in ("succeeded", "failed"):
-                time.sleep(0.1)  # a light poll: the API and the database share the CPU with the worker
-            through = time.perf_counter() - t0
-        assert state["status"] == "succeeded", state
-        return direct, through, float(state["elapsed_seconds"])
+            for _ in range(runs):
+                direct = _direct(epochs)
+                time.sleep(0.5)  # the worker is idle, as it would be when a job arrives
+                t0 = time.perf_counter()
+                job = c.post(
+                    "/v1/jobs", json={"environment": "puck_world", "epochs": epochs, "seed": 1}
+                ).json()
+                while (state := c.get(f"/v1/jobs/{job['id']}").json())["status"] not in (
+                    "succeeded",
+                    "failed",
+                ):
+                    time.sleep(0.05)  # a light poll: the API and the database share the CPU with the worker
+                wall = time.perf_counter() - t0
+                assert state["status"] == "succeeded", state
+                created, finished = (datetime.fromisoformat(state[k]) for k in ("created_at", "finished_at"))
+                served = (finished - created).total_seconds()
+                results.append((direct, wall, served, float(state["elapsed_seconds"])))
+        return results
     finally:
         proc.terminate()
         proc.wait(30)
@@ -150,25 +185,33 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=2000)
     parser.add_argument("--postgres", default=PG_SERVER, help="server URL without a database name")
     parser.add_argument("--backends", default="sqlite,postgresql")
+    parser.add_argument("--workers", default="1,4", help="worker counts of the empty-jobs runs ('' for none)")
+    parser.add_argument("--runs", type=int, default=5, help="2,000-epoch runs per backend (0 for none)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         for backend in args.backends.split(","):
-            for workers in (1, 4):
+            for workers in [int(w) for w in args.workers.split(",") if w]:
                 url, name = _fresh(backend, args.postgres, Path(tmp))
                 try:
                     rate = empty_jobs_per_second(url, args.jobs, workers)
                 finally:
                     _drop(args.postgres, name)
                 print(f"{backend:10s} empty jobs, {workers} worker(s): {rate:8,.0f} jobs/s", flush=True)
+            if args.runs == 0:
+                continue
             url, name = _fresh(backend, args.postgres, Path(tmp))
             try:
-                direct, through, inside = service_vs_direct(url, args.epochs)
+                runs = service_vs_direct(url, args.epochs, args.runs)
             finally:
                 _drop(args.postgres, name)
+            direct, wall, served, inside = (median(r[i] for r in runs) for i in range(4))
+            ratios = sorted(r[2] / r[0] for r in runs)
             print(
-                f"{backend:10s} {args.epochs}-epoch Puck World: direct {direct:.2f} s, through the service "
-                f"{through:.2f} s ({through / direct:.3f} x), the job's training time {inside:.2f} s "
-                f"({inside / direct:.3f} x)",
+                f"{backend:10s} {args.epochs}-epoch Puck World, median of {len(runs)} runs: "
+                f"direct {direct:.2f} s, "
+                f"through the service {served:.2f} s queued-to-finished ({served / direct:.3f} x; per-run "
+                f"ratios {', '.join(f'{r:.2f}' for r in ratios)}), client wall {wall:.2f} s "
+                f"({wall / direct:.3f} x), the job's training time {inside:.2f} s ({inside / direct:.3f} x)",
                 flush=True,
             )
 
