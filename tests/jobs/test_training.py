@@ -7,7 +7,10 @@ from collections.abc import Callable
 
 import httpx
 from fastapi.testclient import TestClient
+from sqlalchemy import select
 
+from service.db import make_engine
+from service.jobs.models import JobExecution
 from service.rl.reinforce import Trainer, TrainingConfig
 from tests.conftest import Server, WorkerProcess
 from tests.jobs.helpers import ended, wait_for
@@ -78,3 +81,30 @@ def test_event_stream_reports_progress_and_closes_with_the_final_job(database_ur
         assert epochs == sorted(epochs) and epochs[-1] == 1500
     finally:
         server.stop()
+
+
+def test_diverging_job_fails_at_once_naming_epoch_and_learning_rate_and_keeps_finite_theta(
+    client: TestClient, start_worker: Callable[..., WorkerProcess], database_url: str
+) -> None:
+    # logits phi @ theta overflow to inf, the probabilities become NaN, the first update is not finite
+    huge = [[1.7e308] * 6, [1.7e308] * 6]
+    source = client.post("/v1/policies", json={"template": "puck_world", "theta": huge})
+    assert source.status_code == 201, source.text
+    job = client.post(
+        "/v1/jobs",
+        json={"environment": "puck_world", "epochs": 50, "seed": 3, "from_policy": source.json()["id"]},
+    ).json()
+    start_worker()
+    done = wait_for(client, job["id"], ended)
+    assert done["status"] == "failed" and done["attempts"] == 1  # not retried
+    assert "diverged at epoch 1" in done["error"] and "learning rate 0.5" in done["error"]
+    assert done["progress"]["epoch"] == 0
+    assert client.get(f"/v1/jobs/{job['id']}/history").json()["count"] == 0
+    # the job's policy keeps its last finite theta: the starting one, unchanged by the failed update
+    theta = client.get(f"/v1/policies/{done['policy_id']}/theta").json()["theta"]
+    assert theta == huge
+    engine = make_engine(database_url)
+    with engine.connect() as conn:
+        outcomes = conn.scalars(select(JobExecution.outcome).where(JobExecution.job_id == job["id"])).all()
+    engine.dispose()
+    assert outcomes == ["failed"]  # one execution: divergence is not an error to retry
