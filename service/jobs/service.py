@@ -19,6 +19,7 @@ from service.jobs.schemas import JobCreate, Progress, WindowPoint
 from service.policies import service as policies
 from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate
+from service.queue.wake import notify
 from service.rl.policy import SoftmaxLinearPolicy
 from service.rl.puck_world import PUCK_WORLD_HEAD_SIZES, PuckWorldParams
 from service.rl.reinforce import Trainer, TrainingConfig, rollout
@@ -119,6 +120,7 @@ def create_job(session: Session, body: JobCreate, settings: Settings) -> Job:
     session.add(job)
     session.flush()
     policy.training_job_id = job.id
+    notify(session.connection())  # PostgreSQL: an idle worker claims it when this commits
     return job
 
 

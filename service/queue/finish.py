@@ -14,6 +14,7 @@ from service.db import utcnow
 from service.jobs.models import JobStatus
 from service.queue.lease import Lease, owned_update
 from service.queue.tables import executions, jobs, policies
+from service.queue.wake import notify
 
 
 def _end_execution(conn: Connection, lease: Lease, outcome: str) -> None:
@@ -63,6 +64,7 @@ def release(conn: Connection, lease: Lease, *, values: dict[str, Any] | None = N
         },
     )
     _end_execution(conn, lease, "released")
+    notify(conn)  # an idle worker may take it at once
 
 
 def requeue(conn: Connection, lease: Lease, *, run_after: Any, error: str) -> None:

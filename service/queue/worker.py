@@ -2,9 +2,10 @@
 
 A job's last transaction (the one that ends it) also claims the worker's next job, so a short
 job costs one commit, not two, and a worker that finished a job starts the next without a poll.
-The poll interval (at most 0.5 s) is only waited when nothing was claimable. A database error
-while claiming (a connection the server closed: the worker's engine does not pre-ping) is
-logged and the claim retried after a poll interval.
+The poll interval (at most 0.5 s) is only waited when nothing was claimable, and cut short when
+a job may have arrived (service/queue/wake.py: LISTEN/NOTIFY on PostgreSQL, file changes on
+SQLite). A database error while claiming (a connection the server closed: the worker's engine
+does not pre-ping) is logged and the claim retried after a poll interval.
 
 Shutdown: the first SIGTERM (or SIGINT) sets the stop flag; the task sees it at its next
 epoch, checkpoints, hands the job back to the queue without spending an attempt, and the
@@ -35,6 +36,7 @@ from service.queue import finish
 from service.queue.claim import Claimed, claim
 from service.queue.lease import LeaseLost, renew
 from service.queue.retry import retry_or_fail
+from service.queue.wake import make_waiter
 
 log = logging.getLogger("service.worker")
 StopReason = Literal["shutdown", "cancel", "lost"]
@@ -132,6 +134,8 @@ class Worker:
             signal.signal(signal.SIGINT, self._on_signal)
         heartbeat = threading.Thread(target=self._heartbeat, name="pgs-heartbeat", daemon=True)
         heartbeat.start()
+        waiter = make_waiter(self.engine, self._wake)
+        waiter.start()
         done = 0
         log.info("worker %s started", self.name)
         try:
@@ -148,7 +152,7 @@ class Worker:
                 if claimed is None:
                     if burst:
                         break
-                    self._wake.wait(self.settings.poll_interval)
+                    waiter.wait(self.settings.poll_interval)
                     continue
                 self._may_chain = max_jobs is None or done + 1 < max_jobs
                 self._execute(claimed)
@@ -156,6 +160,7 @@ class Worker:
         finally:
             self.stopping = True
             self._hand_back_next()
+            waiter.close()
             self._wake.set()
             heartbeat.join(timeout=2)
             self.engine.dispose()
