@@ -113,7 +113,7 @@ def service_vs_direct(url: str, epochs: int, runs: int) -> list[tuple[float, flo
     seed and config) through the service, so both see the same machine load as near in time as
     possible. Queued-to-finished is the server's `finished_at - created_at`: the job's time in
     the queue, its claim, its training with its checkpoints and its end, without the client's
-    poll granularity; the client wall time (POST to seeing the end, polling every 50 ms) is
+    poll granularity; the client wall time (POST to seeing the end, polling every 200 ms) is
     reported too.
     """
     port = 18000 + os.getpid() % 1000
@@ -145,7 +145,7 @@ def service_vs_direct(url: str, epochs: int, runs: int) -> list[tuple[float, flo
                     "succeeded",
                     "failed",
                 ):
-                    time.sleep(0.05)  # a light poll: the API and the database share the CPU with the worker
+                    time.sleep(0.2)  # a light poll: the API and the database share the CPU with the worker
                 wall = time.perf_counter() - t0
                 assert state["status"] == "succeeded", state
                 created, finished = (datetime.fromisoformat(state[k]) for k in ("created_at", "finished_at"))

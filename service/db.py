@@ -60,8 +60,9 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000, pre_ping: bool = Tru
 
     PostgreSQL: `pre_ping` (the default, the API's pool) tests each connection with a round trip
     at checkout, so a request never meets a connection the server closed (restart, idle
-    timeout). A queue worker passes `pre_ping=False`: that round trip would be a third of an
-    empty job's cost. It stays safe without it: its connections are recycled after 5 minutes
+    timeout). A queue worker passes `pre_ping=False`: that round trip comes on top of every
+    claim, job end and checkpoint transaction (an empty job is about 7 round trips). It stays
+    safe without it: its connections are recycled after 5 minutes
     (`pool_recycle`, below server and proxy idle timeouts), a dead one raises a disconnect
     error that invalidates the whole pool (SQLAlchemy then reconnects every pooled connection),
     and the worker retries its claim after a poll interval (service/queue/worker.py) while the
