@@ -14,7 +14,9 @@ same choice as the `OR`.
 On PostgreSQL each sub-SELECT is `FOR UPDATE SKIP LOCKED`, so concurrent claims take
 different rows without waiting (the losing candidate stays locked only until this claim
 commits, and is skipped meanwhile); on SQLite the statement runs in a `BEGIN IMMEDIATE`
-transaction (service/db.py), which already makes it the only writer. Times are computed
+transaction (service/db.py), which already makes it the only writer. On PostgreSQL the
+`job_executions` row is inserted by a CTE of the same statement (one round trip); on SQLite by a
+second statement of the transaction. Times are computed
 in Python and bound as parameters, so the same SQL runs on both.
 """
 
@@ -24,9 +26,9 @@ import uuid
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Connection, func, select, update
+from sqlalchemy import Connection, String, func, insert, literal, select, update
 
-from service.db import utcnow
+from service.db import UTCDateTime, utcnow
 from service.jobs.models import JobStatus
 from service.queue.lease import Lease, expiry
 from service.queue.tables import executions, jobs
@@ -71,7 +73,7 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
     next_id = (
         select(jobs.c.id).where(jobs.c.id.in_([queued, expired])).order_by(*order).limit(1).scalar_subquery()
     )
-    row = conn.execute(
+    claiming = (
         update(jobs)
         .where(jobs.c.id == next_id)
         .values(
@@ -94,19 +96,43 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
             jobs.c.elapsed_seconds,
             jobs.c.error,
         )
-    ).first()
-    if row is None:
-        return None
-    conn.execute(
-        executions.insert().values(
-            id=token,
-            job_id=row.id,
-            worker=worker,
-            attempt=row.attempts,
-            started_at=now,
-            lease_expires_at=expires,
-        )
     )
+    if conn.dialect.name == "postgresql":
+        # One round trip: the execution row is inserted by a data-modifying CTE of the claim.
+        claimed = claiming.cte("claimed")
+        execution = (
+            insert(executions)
+            .from_select(
+                ["id", "job_id", "worker", "attempt", "started_at", "lease_expires_at"],
+                select(
+                    literal(token, String()),
+                    claimed.c.id,
+                    literal(worker, String()),
+                    claimed.c.attempts,
+                    literal(now, UTCDateTime()),
+                    literal(expires, UTCDateTime()),
+                ),
+            )
+            .returning(executions.c.id)
+            .cte("execution")
+        )
+        row = conn.execute(select(claimed).add_cte(execution)).first()
+        if row is None:
+            return None
+    else:
+        row = conn.execute(claiming).first()
+        if row is None:
+            return None
+        conn.execute(
+            executions.insert().values(
+                id=token,
+                job_id=row.id,
+                worker=worker,
+                attempt=row.attempts,
+                started_at=now,
+                lease_expires_at=expires,
+            )
+        )
     return Claimed(
         lease=Lease(job_id=row.id, token=token, worker=worker, attempt=row.attempts),
         policy_id=row.policy_id,

@@ -6,13 +6,14 @@ cleared), so the policy takes rewards again and its final theta serves decisions
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Connection, update
+from sqlalchemy import Connection, select, update
 
 from service.db import utcnow
 from service.jobs.models import JobStatus
-from service.queue.lease import Lease, owned_update
+from service.queue.lease import Lease, LeaseLost, owned, owned_update
 from service.queue.tables import executions, jobs, policies
 from service.queue.wake import notify
 
@@ -34,19 +35,46 @@ def release_policy(conn: Connection, job_id: str, policy_id: str) -> None:
 def end(conn: Connection, lease: Lease, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
     """Set a final status, drop the lease and give the policy back."""
     now = utcnow()
-    row = owned_update(
-        conn,
-        lease,
-        {
-            "status": status.value,
-            "lease_owner": None,
-            "lease_expires_at": None,
-            "finished_at": now,
-            **(values or {}),
-        },
-    )
+    job_values = {
+        "status": status.value,
+        "lease_owner": None,
+        "lease_expires_at": None,
+        "finished_at": now,
+        **(values or {}),
+    }
+    if conn.dialect.name == "postgresql":
+        _end_in_one_statement(conn, lease, status, job_values, now)
+        return
+    row = owned_update(conn, lease, job_values)
     _end_execution(conn, lease, status.value)
     release_policy(conn, lease.job_id, row.policy_id)
+
+
+def _end_in_one_statement(
+    conn: Connection, lease: Lease, status: JobStatus, job_values: dict[str, Any], now: datetime
+) -> None:
+    """PostgreSQL: the three updates of `end` as data-modifying CTEs of one statement (one round
+    trip). If the lease is gone the job's update matches no row: LeaseLost, and the transaction,
+    with whatever the other two did, rolls back."""
+    ended = (
+        update(jobs).where(*owned(lease)).values(**job_values).returning(jobs.c.policy_id).cte("ended_job")
+    )
+    execution = (
+        update(executions)
+        .where(executions.c.id == lease.token)
+        .values(ended_at=now, outcome=status.value)
+        .returning(executions.c.id)
+        .cte("ended_execution")
+    )
+    policy = (
+        update(policies)
+        .where(policies.c.id.in_(select(ended.c.policy_id)), policies.c.training_job_id == lease.job_id)
+        .values(training_job_id=None)
+        .returning(policies.c.id)
+        .cte("released_policy")
+    )
+    if conn.execute(select(ended.c.policy_id).add_cte(execution).add_cte(policy)).first() is None:
+        raise LeaseLost(f"job {lease.job_id} is no longer held by {lease.token}")
 
 
 def release(conn: Connection, lease: Lease, *, values: dict[str, Any] | None = None) -> None:

@@ -34,15 +34,20 @@ def expiry(seconds: float, now: datetime | None = None) -> datetime:
     return (now or utcnow()) + timedelta(seconds=seconds)
 
 
+def owned(lease: Lease) -> tuple[Any, ...]:
+    """The WHERE clause of every write under `lease`: the job is still running, held by its token."""
+    return (
+        jobs.c.id == lease.job_id,
+        jobs.c.lease_owner == lease.token,
+        jobs.c.status == JobStatus.RUNNING.value,
+    )
+
+
 def owned_update(conn: Connection, lease: Lease, values: dict[str, Any]) -> Any:
     """UPDATE the job only while `lease` holds it; the row (policy_id, cancel_requested) or LeaseLost."""
     row = conn.execute(
         update(jobs)
-        .where(
-            jobs.c.id == lease.job_id,
-            jobs.c.lease_owner == lease.token,
-            jobs.c.status == JobStatus.RUNNING.value,
-        )
+        .where(*owned(lease))
         .values(**values)
         .returning(jobs.c.policy_id, jobs.c.cancel_requested)
     ).first()

@@ -1,17 +1,21 @@
-"""The claim's choice: due queued jobs and expired leases, by priority then age, in one statement."""
+"""The claim's choice (due queued jobs and expired leases, by priority then age) and writes under a lease."""
 
 from __future__ import annotations
 
 from datetime import timedelta
 
-from sqlalchemy import update
+import pytest
+from sqlalchemy import select, update
 
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.jobs import service
+from service.jobs.models import JobStatus
 from service.jobs.schemas import JobCreate
+from service.queue import finish
 from service.queue.claim import claim
-from service.queue.tables import jobs
+from service.queue.lease import LeaseLost
+from service.queue.tables import executions, jobs, policies
 
 
 def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database_url: str) -> None:
@@ -44,3 +48,33 @@ def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database
         order.append(claimed.lease.job_id)
     engine.dispose()
     assert order == [ids[3], ids[2], ids[0], ids[1]]
+
+
+def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_url: str) -> None:
+    engine = make_engine(database_url)
+    with transaction(make_sessionmaker(engine)) as s:
+        job_id = service.create_job(s, JobCreate(environment="hello_world", epochs=1, seed=1), settings).id
+    with engine.begin() as conn:
+        first = claim(conn, worker="a", lease_seconds=60)
+        assert first is not None
+        conn.execute(update(jobs).where(jobs.c.id == job_id).values(lease_expires_at=utcnow() - timedelta(1)))
+    with engine.begin() as conn:
+        second = claim(conn, worker="b", lease_seconds=60)
+    assert second is not None and second.lease.job_id == job_id and second.attempts == 2
+    with pytest.raises(LeaseLost), engine.begin() as conn:
+        finish.end(conn, first.lease, JobStatus.SUCCEEDED)
+    with engine.connect() as conn:
+        job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
+        outcomes = {r.id: r.outcome for r in conn.execute(select(executions.c.id, executions.c.outcome))}
+        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == job.policy_id))
+    assert job.status == "running" and job.lease_owner == second.lease.token
+    assert outcomes == {first.lease.token: None, second.lease.token: None} and locked == job_id
+    with engine.begin() as conn:
+        finish.end(conn, second.lease, JobStatus.SUCCEEDED)
+    with engine.connect() as conn:
+        job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
+        outcome = conn.scalar(select(executions.c.outcome).where(executions.c.id == second.lease.token))
+        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == job.policy_id))
+    engine.dispose()
+    assert job.status == "succeeded" and job.lease_owner is None and job.finished_at is not None
+    assert outcome == "succeeded" and locked is None
