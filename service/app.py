@@ -37,6 +37,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            await app.state.writer.drain()
             app.state.writer.stop()  # commits what was handed over before the process exits
             engine.dispose()
 

@@ -119,26 +119,32 @@ class WriterConnection:
         self.engine = engine
         self.postgres = engine.dialect.name == "postgresql"
         self._raw: Any = None
+        self._cursor: Any = None
+
+    def begin(self) -> WriteSql:
+        """Open a transaction (on SQLite this may wait for the write lock: call it off the loop)."""
+        if self._raw is None:
+            self._raw = self.engine.raw_connection()
+        self._cursor = self._raw.cursor()
+        if not self.postgres:
+            self._cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
+        return WriteSql(self._cursor, postgres=self.postgres)
+
+    def commit(self) -> None:
+        if self.postgres:
+            self._raw.commit()
+        else:
+            self._cursor.execute("COMMIT")
+        self._cursor.close()
 
     @contextmanager
     def transaction(self) -> Iterator[WriteSql]:
-        if self._raw is None:
-            self._raw = self.engine.raw_connection()
-        raw = self._raw
-        cursor = raw.cursor()
         try:
-            if not self.postgres:
-                cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
-            yield WriteSql(cursor, postgres=self.postgres)
-            if self.postgres:
-                raw.commit()
-            else:
-                cursor.execute("COMMIT")
+            yield self.begin()
+            self.commit()
         except BaseException:
             self.close()
             raise
-        finally:
-            cursor.close()
 
     def close(self) -> None:
         raw, self._raw = self._raw, None

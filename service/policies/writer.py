@@ -19,6 +19,7 @@ import asyncio
 import logging
 import queue
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -172,7 +173,7 @@ Waiter = tuple[asyncio.AbstractEventLoop, asyncio.Future[Any]] | tuple[threading
 
 
 class Writer:
-    """Owns the write thread. `submit` from async code, `run` from sync code."""
+    """Owns the write path. `submit` from async code, `run` from sync code."""
 
     def __init__(self, engine: Engine, *, batch_max: int = 256) -> None:
         self.engine = engine
@@ -183,6 +184,10 @@ class Writer:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._users = 0
+        # SQLite: async callers are served by a LoopWriter of their event loop; the thread
+        # serves sync callers (and everyone on PostgreSQL, whose statements are round trips).
+        self.sqlite = engine.dialect.name == "sqlite"
+        self._loop_writers: dict[asyncio.AbstractEventLoop, LoopWriter] = {}
 
     def start(self) -> None:
         """Start the thread; nested starts (an app whose lifespan runs twice) share it."""
@@ -202,12 +207,30 @@ class Writer:
             self._queue.put(None)
         thread.join()
         self.connection.close()
+        for loop_writer in self._loop_writers.values():  # loops that ended without drain()
+            loop_writer.executor.shutdown(wait=False)
+            loop_writer.connection.close()
+        self._loop_writers.clear()
 
     async def submit(self, op: Operation) -> Any:
         loop = asyncio.get_running_loop()
+        if self.sqlite:
+            if self._thread is None:
+                raise Unavailable("The service is shutting down; try again.")
+            loop_writer = self._loop_writers.get(loop)
+            if loop_writer is None:
+                loop_writer = self._loop_writers[loop] = LoopWriter(self, loop)
+            return await loop_writer.submit(op)
         future: asyncio.Future[Any] = loop.create_future()
         self._put(op, (loop, future))
         return await future
+
+    async def drain(self) -> None:
+        """Commit and answer what this event loop handed over, and release its connection."""
+        loop_writer = self._loop_writers.pop(asyncio.get_running_loop(), None)
+        if loop_writer is not None:
+            await loop_writer.drain()
+            loop_writer.close()
 
     def run(self, op: Operation) -> Any:
         waiter: tuple[threading.Event, list[Any]] = (threading.Event(), [])
@@ -252,16 +275,17 @@ class Writer:
                     self._run_batch([item])
                 return
             log.exception("a write failed")
-            outcomes = [
-                Unavailable(
-                    f"The database refused the write ({type(exc).__name__}); nothing was changed. Try again."
-                )
-            ]
+            outcomes = [_refused(exc)]
         _answer([waiter for _, waiter in batch], outcomes)
 
     def _transaction(self, ops: list[Operation]) -> list[Any]:
-        """Decisions first (grouped by policy, computed as batches), then rewards in arrival order.
-        The operations of a batch were all in flight at once, so any order is a valid one."""
+        with self.connection.transaction() as sql:
+            return self.apply(ops, sql)
+
+    def apply(self, ops: list[Operation], sql: WriteSql) -> list[Any]:
+        """Run a batch inside an open transaction: decisions first (grouped by policy, computed as
+        batches), then rewards in arrival order. The operations of a batch were all in flight at
+        once, so any order is a valid one."""
         outcomes: list[Any] = [None] * len(ops)
         decides: dict[str, list[tuple[int, Decide]]] = {}
         rewards: list[tuple[int, Reward]] = []
@@ -270,20 +294,105 @@ class Writer:
                 decides.setdefault(op.policy_id, []).append((i, op))
             else:
                 rewards.append((i, op))
-        with self.connection.transaction() as sql:
-            uow = UnitOfWork(sql)
-            uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
-            for group in decides.values():
-                results = decide_together(uow, [op for _, op in group], self.rng)
-                for (i, _), outcome in zip(group, results, strict=True):
-                    outcomes[i] = outcome
-            for i, reward in rewards:
-                try:
-                    outcomes[i] = reward.apply(uow)
-                except DomainError as exc:
-                    outcomes[i] = exc
-            uow.flush()
+        uow = UnitOfWork(sql)
+        uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+        for group in decides.values():
+            results = decide_together(uow, [op for _, op in group], self.rng)
+            for (i, _), outcome in zip(group, results, strict=True):
+                outcomes[i] = outcome
+        for i, reward in rewards:
+            try:
+                outcomes[i] = reward.apply(uow)
+            except DomainError as exc:
+                outcomes[i] = exc
+        uow.flush()
         return outcomes
+
+
+class LoopWriter:
+    """SQLite: the write batches of one event loop, run in the loop itself; only BEGIN (which
+    may wait for the write lock) and COMMIT (which waits for fsync) go to a thread.
+
+    With SQLite every statement between them is a local call of microseconds, and keeping the
+    work on the loop's thread avoids handing each batch's Python work to another thread that
+    then competes with the loop for the GIL (measured: about half the throughput)."""
+
+    def __init__(self, writer: Writer, loop: asyncio.AbstractEventLoop) -> None:
+        self.writer = writer
+        self.loop = loop
+        self.connection = WriterConnection(writer.engine)
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="pgs-commit")
+        self.pending: list[tuple[Operation, asyncio.Future[Any]]] = []
+        self.wake = asyncio.Event()
+        self.busy = False
+        self.open: WriteSql | None = None  # a transaction begun for the next batch
+        self.task = loop.create_task(self._run())
+
+    def submit(self, op: Operation) -> asyncio.Future[Any]:
+        future: asyncio.Future[Any] = self.loop.create_future()
+        self.pending.append((op, future))
+        self.wake.set()
+        return future
+
+    async def _run(self) -> None:
+        while True:
+            await self.wake.wait()
+            self.wake.clear()
+            while self.pending:
+                batch = self.pending[: self.writer.batch_max]
+                del self.pending[: len(batch)]
+                self.busy = True
+                try:
+                    await self._run_batch(batch)
+                finally:
+                    self.busy = False
+
+    async def _run_batch(self, batch: list[tuple[Operation, asyncio.Future[Any]]]) -> None:
+        try:
+            outcomes = await self._transaction([op for op, _ in batch])
+        except Exception as exc:
+            if len(batch) > 1:
+                for item in batch:
+                    await self._run_batch([item])
+                return
+            log.exception("a write failed")
+            outcomes = [_refused(exc)]
+        for (_, future), outcome in zip(batch, outcomes, strict=True):
+            _settle(future, outcome)
+
+    async def _transaction(self, ops: list[Operation]) -> list[Any]:
+        sql, self.open = self.open, None
+        try:
+            if sql is None:
+                sql = await self.loop.run_in_executor(self.executor, self.connection.begin)
+            outcomes = self.writer.apply(ops, sql)
+            self.open = await self.loop.run_in_executor(self.executor, self._commit_then_begin)
+        except BaseException:
+            self.open = None
+            self.connection.close()
+            raise
+        return outcomes
+
+    def _commit_then_begin(self) -> WriteSql | None:
+        """Commit; if more work is already waiting, open its transaction in the same hop."""
+        self.connection.commit()
+        return self.connection.begin() if self.pending else None
+
+    async def drain(self) -> None:
+        """Wait until every operation handed over is committed and answered."""
+        while self.pending or self.busy:
+            await asyncio.sleep(0.005)
+
+    def close(self) -> None:
+        self.task.cancel()
+        self.executor.shutdown(wait=True)
+        self.connection.close()
+
+
+def _refused(exc: Exception) -> Unavailable:
+    return Unavailable(
+        f"The database refused the write ({type(exc).__name__}); nothing was changed. Try again."
+    )
 
 
 def _answer(waiters: list[Waiter], outcomes: list[Any]) -> None:
