@@ -32,6 +32,7 @@ from service.policies.domain import LivePolicy, theta_to_bytes
 from service.policies.repository import WriterConnection, WriteSql
 
 log = logging.getLogger("service.writer")
+BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
 class UnitOfWork:
@@ -339,6 +340,10 @@ class LoopWriter:
             await self.wake.wait()
             self.wake.clear()
             while self.pending:
+                # Let the loop run the requests that are ready before taking the batch: their
+                # work then shares this batch's transaction, statements and numpy calls.
+                for _ in range(BATCH_GATHER_TURNS):
+                    await asyncio.sleep(0)
                 batch = self.pending[: self.writer.batch_max]
                 del self.pending[: len(batch)]
                 self.busy = True
