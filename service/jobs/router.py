@@ -196,7 +196,6 @@ def _event(name: str, job: JobOut) -> str:
 @router.get(
     "/policies/{policy_id}/rollout",
     response_model=RolloutOut,
-    tags=["policies"],
     summary="Run the policy once in Puck World",
     responses={404: PROBLEM, 422: PROBLEM},
 )
