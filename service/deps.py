@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Query, Request
+from fastapi import Depends, Path, Query, Request
 from sqlalchemy.orm import Session
 
 from service.config import Settings
 from service.policies.writer import Writer
+from service.schemas import ID_PATTERN
 
 
 def get_settings(request: Request) -> Settings:
@@ -44,3 +45,4 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
 WriterDep = Annotated[Writer, Depends(get_writer)]
 PageDep = Annotated[PageParams, Depends()]
+PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]

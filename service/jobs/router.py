@@ -13,7 +13,7 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
-from service.deps import PageDep, SessionDep, SettingsDep
+from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.jobs import service
 from service.jobs.models import ACTIVE, Job, JobStatus
 from service.jobs.schemas import (
@@ -28,7 +28,6 @@ from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
 JobId = Annotated[str, Path(pattern=ID_PATTERN, description="A job id.")]
-PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]
 PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
 EVENT_POLL_SECONDS = 0.5
 EVENT_KEEPALIVE_SECONDS = 15.0

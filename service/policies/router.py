@@ -7,7 +7,7 @@ from typing import Annotated, Any
 import orjson
 from fastapi import APIRouter, Header, Path, Query, Response, status
 
-from service.deps import PageDep, SessionDep, SettingsDep, WriterDep
+from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
 from service.policies import service
 from service.policies.models import Policy
 from service.policies.schemas import (
@@ -28,7 +28,6 @@ from service.policies.writer import Decide, Reward
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
-PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]
 DecisionId = Annotated[str, Path(pattern=ID_PATTERN, description="A decision id.")]
 
 PROBLEMS: dict[int | str, dict[str, Any]] = {
