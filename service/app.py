@@ -48,6 +48,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,
         redoc_url=None,
         lifespan=lifespan,
+        # No OpenTelemetry provider is configured by this service; FastAPI's hooks would still
+        # look one up on every request (about a tenth of a decision's cost, measured by py-spy).
+        telemetry={"tracing": False, "metrics": False, "logs": False},
     )
     app.state.settings = settings
     app.state.engine = engine
