@@ -169,12 +169,12 @@ class Reward:
 
 
 Operation = Decide | Reward
-# Who waits for an operation: an event loop and its future, or a thread's event and a box.
-Waiter = tuple[asyncio.AbstractEventLoop, asyncio.Future[Any]] | tuple[threading.Event, list[Any]]
+# Who waits for an operation handed to the writer thread: an event loop and its future.
+Waiter = tuple[asyncio.AbstractEventLoop, asyncio.Future[Any]]
 
 
 class Writer:
-    """Owns the write path. `submit` from async code, `run` from sync code."""
+    """Owns the write path; requests hand it operations with `submit`."""
 
     def __init__(self, engine: Engine, *, batch_max: int = 256) -> None:
         self.engine = engine
@@ -185,8 +185,8 @@ class Writer:
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
         self._users = 0
-        # SQLite: async callers are served by a LoopWriter of their event loop; the thread
-        # serves sync callers (and everyone on PostgreSQL, whose statements are round trips).
+        # SQLite: requests are served by a LoopWriter of their event loop; on PostgreSQL, whose
+        # statements are network round trips, by the writer thread.
         self.sqlite = engine.dialect.name == "sqlite"
         self._loop_writers: dict[asyncio.AbstractEventLoop, LoopWriter] = {}
 
@@ -232,15 +232,6 @@ class Writer:
         if loop_writer is not None:
             await loop_writer.drain()
             loop_writer.close()
-
-    def run(self, op: Operation) -> Any:
-        waiter: tuple[threading.Event, list[Any]] = (threading.Event(), [])
-        self._put(op, waiter)
-        waiter[0].wait()
-        outcome = waiter[1][0]
-        if isinstance(outcome, BaseException):
-            raise outcome
-        return outcome
 
     def _put(self, op: Operation, waiter: Waiter) -> None:
         if self._thread is None:
@@ -403,12 +394,8 @@ def _refused(exc: Exception) -> Unavailable:
 def _answer(waiters: list[Waiter], outcomes: list[Any]) -> None:
     """Hand each outcome to its waiter: one wake-up per event loop for the whole batch."""
     by_loop: dict[asyncio.AbstractEventLoop, list[tuple[asyncio.Future[Any], Any]]] = {}
-    for waiter, outcome in zip(waiters, outcomes, strict=True):
-        if isinstance(waiter[0], asyncio.AbstractEventLoop):
-            by_loop.setdefault(waiter[0], []).append((waiter[1], outcome))
-        else:
-            waiter[1].append(outcome)
-            waiter[0].set()
+    for (loop, future), outcome in zip(waiters, outcomes, strict=True):
+        by_loop.setdefault(loop, []).append((future, outcome))
     for loop, settled in by_loop.items():
         loop.call_soon_threadsafe(_settle_all, settled)
 
