@@ -5,6 +5,8 @@ name: policy-gradient-service
 x-pgs-env: &pgs-env
   PGS_DATABASE_URL: postgresql+psycopg://pgs:pgs@postgres:5432/pgs
   PGS_LOG_LEVEL: info
+  PGS_LOG_FORMAT: json
+  PGS_AUTH: required  # every /v1 request needs a key: docker compose run --rm api pgs keys create NAME
 
 services:
   postgres:

@@ -40,6 +40,7 @@ from statistics import median
 import httpx
 from sqlalchemy import create_engine, text
 
+from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
@@ -80,7 +81,9 @@ def empty_jobs_per_second(url: str, jobs: int, workers: int) -> float:
     engine = make_engine(url)
     with transaction(make_sessionmaker(engine)) as s:
         for i in range(jobs):
-            service.create_job(s, JobCreate(environment="hello_world", epochs=1, seed=i), settings)
+            service.create_job(
+                s, JobCreate(environment="hello_world", epochs=1, seed=i), settings, caller=ANONYMOUS
+            )
     engine.dispose()
     ctx = multiprocessing.get_context("spawn")
     go, done = ctx.Event(), ctx.Queue()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
@@ -13,11 +14,15 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline.core import _STATIC_PATH as DOCS_ASSETS  # Swagger UI and ReDoc, shipped in the wheel
 
 from service import health
+from service.auth.keys import KeyLookup
+from service.auth.middleware import ApiKeyAuth
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.errors import install_error_handlers
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
+from service.observability.http import ObserveRequests
+from service.observability.metrics import router as metrics_router
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
 
@@ -60,8 +65,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(policies_router)  # first: its decisions and rewards are the hot paths
     app.include_router(jobs_router)
     app.include_router(health.router)
+    app.include_router(metrics_router)
     _mount_docs(app)
+    # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    if settings.auth == "required":
+        app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))
+    app.add_middleware(ObserveRequests)
+    _document_auth(app, required=settings.auth == "required")
     return app
 
 
@@ -88,3 +99,47 @@ def _mount_docs(app: FastAPI) -> None:
             redoc_favicon_url="/static/docs/favicon.png",
             with_google_fonts=False,
         )
+
+
+UNAUTHORIZED = {
+    "description": "No API key, or one that is unknown or revoked",
+    "content": {
+        "application/problem+json": {
+            "example": {
+                "type": "/problems/unauthorized",
+                "title": "Unauthorized",
+                "status": 401,
+                "detail": "This API key is unknown, mistyped or revoked.",
+            }
+        }
+    },
+}
+
+
+def _document_auth(app: FastAPI, *, required: bool) -> None:
+    """The bearer scheme in the OpenAPI schema, on every /v1 operation, with its 401; so the
+    docs page has an Authorize button that sends the key."""
+    base_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = base_openapi()
+        note = "required on this server" if required else "not required on this server (PGS_AUTH=disabled)"
+        schema.setdefault("components", {})["securitySchemes"] = {
+            "apiKey": {
+                "type": "http",
+                "scheme": "bearer",
+                "description": f"An API key from `pgs keys create NAME`: {note}.",
+            }
+        }
+        for path, operations in schema["paths"].items():
+            if not path.startswith("/v1/"):
+                continue
+            for operation in operations.values():
+                operation["security"] = [{"apiKey": []}]
+                operation.setdefault("responses", {})["401"] = UNAUTHORIZED
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

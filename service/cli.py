@@ -1,13 +1,16 @@
-"""The `pgs` command: serve, migrate, worker, jobs watch, train."""
+"""The `pgs` command: serve, migrate, worker, keys, jobs watch, train."""
 
 from __future__ import annotations
 
 import argparse
-import logging
+import ipaddress
+import os
 import sys
+import tempfile
 
 from pydantic import ValidationError
 
+from service.auth.cli import add_parser as add_keys_parser
 from service.config import Settings
 from service.queue.supervisor import Supervisor
 
@@ -22,9 +25,18 @@ def load_settings() -> Settings:
 
 
 def configure_logging(settings: Settings) -> None:
-    logging.basicConfig(
-        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s %(message)s"
-    )
+    from service.observability.logs import configure
+
+    configure(settings.log_level, settings.log_format)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: it may resolve to anything
 
 
 def cmd_migrate(_args: argparse.Namespace) -> None:
@@ -39,12 +51,23 @@ def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
     from service.migrate import upgrade
+    from service.observability.logs import logging_config
 
     settings = load_settings()
     host = args.host or settings.host
     port = args.port or settings.port
+    if settings.auth == "disabled" and not is_loopback(host) and not args.insecure_bind:
+        sys.exit(
+            f"pgs serve: refusing to listen on {host}: authentication is disabled (PGS_AUTH=disabled), so "
+            "anyone who can reach this address could read and change every policy and job. Set "
+            "PGS_AUTH=required and make keys with `pgs keys create NAME`, or pass --insecure-bind if "
+            "this network is trusted."
+        )
     upgrade(settings.database_url)
     configure_logging(settings)
+    if args.api_processes > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        # Every API process counts its requests into this directory; /metrics sums them.
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="pgs-metrics-")
     print(
         f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}, "
         f"{args.workers} worker process(es)",
@@ -60,6 +83,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
             log_level=settings.log_level,
             workers=args.api_processes,
             timeout_graceful_shutdown=10,
+            log_config=logging_config(settings.log_level, settings.log_format),
+            access_log=False,  # ours (logger pgs.access) carries the request id and the route's timing
         )
     finally:
         if workers is not None:
@@ -82,6 +107,15 @@ def cmd_worker(args: argparse.Namespace) -> None:
         return
     supervisor = Supervisor(args.concurrency, burst=args.burst).start()
     supervisor.wait()
+
+
+def cmd_keys(args: argparse.Namespace) -> None:
+    from service.auth.cli import run
+    from service.migrate import upgrade
+
+    settings = load_settings()
+    upgrade(settings.database_url)
+    sys.exit(run(args, settings.database_url))
 
 
 def cmd_jobs_watch(args: argparse.Namespace) -> None:
@@ -119,6 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--workers", type=_count, default=1, help="job worker processes started beside the API (0: none)"
     )
+    serve.add_argument(
+        "--insecure-bind",
+        action="store_true",
+        help="listen on a non-loopback address even with PGS_AUTH=disabled",
+    )
     serve.set_defaults(func=cmd_serve)
 
     worker = sub.add_parser("worker", help="work training jobs from the queue")
@@ -126,6 +165,8 @@ def build_parser() -> argparse.ArgumentParser:
     worker.add_argument("--burst", action="store_true", help="exit when no job is left to claim")
     worker.add_argument("--no-migrate", action="store_true", help="do not upgrade the schema first")
     worker.set_defaults(func=cmd_worker)
+
+    add_keys_parser(sub).set_defaults(func=cmd_keys)
 
     url_help = "the service's URL (default http://PGS_HOST:PGS_PORT)"
     jobs = sub.add_parser("jobs", help="training jobs of a running service")

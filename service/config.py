@@ -34,6 +34,17 @@ class Settings(BaseSettings):
     )
     write_batch_max: int = Field(256, ge=1, description="Most writes committed together by the writer.")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    log_format: Literal["text", "json"] = Field(
+        "text", description="`json`: one JSON object per log line, with request and job ids."
+    )
+    auth: Literal["required", "disabled"] = Field(
+        "disabled",
+        description="`required`: every /v1 request needs `Authorization: Bearer <key>` (`pgs keys create`). "
+        "`disabled`: one user owns everything, and `pgs serve` listens only on loopback.",
+    )
+    max_active_jobs_per_key: int = Field(
+        16, ge=1, description="Most queued or running jobs per API key (429 with Retry-After above)."
+    )
 
     # Training jobs and the queue.
     lease_seconds: float = Field(

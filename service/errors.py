@@ -62,6 +62,10 @@ class PayloadTooLarge(DomainError):
     status, slug = 413, "payload-too-large"
 
 
+class TooManyRequests(DomainError):
+    status, slug = 429, "too-many-requests"
+
+
 class Unavailable(DomainError):
     status, slug = 503, "unavailable"
 

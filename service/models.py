@@ -1,7 +1,8 @@
 """Every table, imported in one place so that Alembic and the tests see the whole schema."""
 
+from service.auth.models import ApiKey
 from service.db import Base
-from service.jobs.models import Job, JobEpoch, JobExecution
+from service.jobs.models import Job, JobEpoch, JobExecution, WorkerRecord
 from service.policies.models import Decision, Policy
 
-__all__ = ["Base", "Decision", "Job", "JobEpoch", "JobExecution", "Policy"]
+__all__ = ["ApiKey", "Base", "Decision", "Job", "JobEpoch", "JobExecution", "Policy", "WorkerRecord"]

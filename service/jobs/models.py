@@ -36,6 +36,8 @@ class Job(Base):
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
     policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), index=True)
     from_policy_id: Mapped[str | None] = mapped_column(String(36))
+    # The API key that submitted it (None: authentication disabled); its policy has the same owner.
+    owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
     environment: Mapped[str] = mapped_column(String(40))
     status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED.value)
     priority: Mapped[int] = mapped_column(Integer, default=0)
@@ -59,7 +61,12 @@ class Job(Base):
     checkpointed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
-    __table_args__ = (Index("ix_jobs_created_at_id", "created_at", "id"),)
+    __table_args__ = (
+        Index("ix_jobs_created_at_id", "created_at", "id"),
+        # Per-owner lists, and the count of a key's active jobs behind the per-key limit.
+        Index("ix_jobs_owner_id_status", "owner_id", "status"),
+        Index("ix_jobs_owner_id_created_at", "owner_id", "created_at", "id"),
+    )
 
 
 # The claim's order within each status (service/queue/claim.py): one range per kind of claimable
@@ -94,3 +101,19 @@ class JobExecution(Base):
     lease_expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     outcome: Mapped[str | None] = mapped_column(String(40))
+
+
+class WorkerRecord(Base):
+    """A live worker process, as it last reported itself (heartbeat every third of a lease).
+
+    A worker removes its row when it stops cleanly; a killed one leaves its row with an old
+    heartbeat, which /metrics shows as not alive, and which the next worker to start removes
+    once it is a day old."""
+
+    __tablename__ = "workers"
+
+    name: Mapped[str] = mapped_column(String(120), primary_key=True)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    current_job_id: Mapped[str | None] = mapped_column(String(36))
+    jobs_done: Mapped[int] = mapped_column(Integer, default=0)

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from typing import cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, func, select, update
+from sqlalchemy import Connection, Table, select, update
 from sqlalchemy.orm import Session
 
 from service.db import utcnow
@@ -60,15 +60,6 @@ def read_theta(conn: Connection, policy_id: str) -> np.ndarray:
 
 def get_job(session: Session, job_id: str) -> Job | None:
     return session.get(Job, job_id)
-
-
-def list_jobs(session: Session, *, status: str | None, limit: int, offset: int) -> tuple[list[Job], int]:
-    where = [Job.status == status] if status else []
-    total = session.scalar(select(func.count()).select_from(Job).where(*where)) or 0
-    items = session.scalars(
-        select(Job).where(*where).order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
-    ).all()
-    return list(items), total
 
 
 def history_points(session: Session, job_id: str, *, since: int = 0) -> list[JobEpoch]:

@@ -13,6 +13,7 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
+from service.auth.caller import CallerDep, caller_of
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.jobs import service
 from service.jobs.models import ACTIVE, Job, JobStatus
@@ -65,25 +66,33 @@ def job_out(job: Job) -> JobOut:
     responses={
         404: {"description": "Unknown from_policy", **PROBLEM},
         422: {"description": "Invalid", **PROBLEM},
+        429: {"description": "Too many of your jobs are queued or running; see Retry-After", **PROBLEM},
     },
 )
-def create_job(body: JobCreate, session: SessionDep, settings: SettingsDep, response: Response) -> JobOut:
+def create_job(
+    body: JobCreate, session: SessionDep, settings: SettingsDep, caller: CallerDep, response: Response
+) -> JobOut:
     """Queues the job with a new policy of its own; while it runs, that policy serves decisions with
     the latest checkpointed theta and refuses rewards (409)."""
-    job = service.create_job(session, body, settings)
+    service.check_active_limit(session, caller, settings.max_active_jobs_per_key)
+    job = service.create_job(session, body, settings, caller=caller)
     response.headers["Location"] = f"/v1/jobs/{job.id}"
     return job_out(job)
 
 
 @router.get("/jobs", response_model=Page[JobOut], summary="List jobs, newest first")
-def list_jobs(session: SessionDep, page: PageDep, status: JobStatus | None = None) -> Page[JobOut]:
-    items, total = service.list_jobs(session, status=status, limit=page.limit, offset=page.offset)
+def list_jobs(
+    session: SessionDep, page: PageDep, caller: CallerDep, status: JobStatus | None = None
+) -> Page[JobOut]:
+    items, total = service.list_jobs(
+        session, caller=caller, status=status, limit=page.limit, offset=page.offset
+    )
     return Page(items=[job_out(j) for j in items], total=total, limit=page.limit, offset=page.offset)
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut, summary="Read a job", responses={404: PROBLEM})
-def get_job(job_id: JobId, session: SessionDep) -> JobOut:
-    return job_out(service.get_job(session, job_id))
+def get_job(job_id: JobId, session: SessionDep, caller: CallerDep) -> JobOut:
+    return job_out(service.get_job(session, job_id, caller=caller))
 
 
 @router.post(
@@ -92,9 +101,9 @@ def get_job(job_id: JobId, session: SessionDep) -> JobOut:
     summary="Cancel a job",
     responses={404: PROBLEM, 409: {"description": "The job already ended", **PROBLEM}},
 )
-def cancel_job(job_id: JobId, session: SessionDep) -> JobOut:
+def cancel_job(job_id: JobId, session: SessionDep, caller: CallerDep) -> JobOut:
     """A queued job is cancelled at once; a running one stops within about a second, keeping its history."""
-    return job_out(service.cancel_job(session, job_id))
+    return job_out(service.cancel_job(session, job_id, caller=caller))
 
 
 @router.get(
@@ -109,6 +118,7 @@ def cancel_job(job_id: JobId, session: SessionDep) -> JobOut:
 def job_history(
     job_id: JobId,
     session: SessionDep,
+    caller: CallerDep,
     window: Annotated[
         int | None, Query(ge=1, le=1_000_000, description="e.g. 10: the article's plot")
     ] = None,
@@ -116,7 +126,7 @@ def job_history(
     accept: Annotated[str | None, Header()] = None,
 ) -> Any:
     """One point per epoch (epoch, return, steps, reached); available while the job runs."""
-    job, points = service.history(session, job_id, since=0 if window else since)
+    job, points = service.history(session, job_id, caller=caller, since=0 if window else since)
     as_csv = accept is not None and "text/csv" in accept
     if window:
         out_w = WindowedHistoryOut(
@@ -159,11 +169,12 @@ def _csv(header: list[str], rows: list[list[Any]]) -> Response:
 def job_events(job_id: JobId, request: Request) -> StreamingResponse:
     """`event: progress` whenever the job changes; `event: end` when it ends, then the stream closes."""
     factory = request.app.state.sessionmaker
+    caller = caller_of(request)
 
     def read() -> JobOut:
         # A short transaction per poll: on SQLite every transaction holds the write lock.
         with factory() as s, s.begin():
-            return job_out(service.get_job(s, job_id))
+            return job_out(service.get_job(s, job_id, caller=caller))
 
     read()  # 404 before the stream starts
 
@@ -202,12 +213,13 @@ def policy_rollout(
     policy_id: PolicyId,
     session: SessionDep,
     settings: SettingsDep,
+    caller: CallerDep,
     seed: Annotated[int | None, Query(ge=0, le=2**63 - 1, description="Same seed, same episode")] = None,
     greedy: Annotated[bool, Query(description="argmax actions instead of sampling")] = False,
     max_steps: Annotated[int, Query(ge=1)] = 300,
 ) -> RolloutOut:
     """The trajectory (states, actions, rewards, reached) with the current theta, for plots and replays."""
     out = service.policy_rollout(
-        session, policy_id, seed=seed, greedy=greedy, max_steps=max_steps, settings=settings
+        session, policy_id, caller=caller, seed=seed, greedy=greedy, max_steps=max_steps, settings=settings
     )
     return RolloutOut(**{**out, "return_": out["return"]})

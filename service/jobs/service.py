@@ -8,11 +8,13 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from sqlalchemy import func, select, text
 from sqlalchemy.orm import Session
 
+from service.auth.caller import Caller
 from service.config import Settings
 from service.db import utcnow
-from service.errors import Conflict, InvalidInput, NotFound
+from service.errors import Conflict, InvalidInput, NotFound, TooManyRequests
 from service.jobs import repository as repo
 from service.jobs.models import ACTIVE, Job, JobEpoch, JobStatus
 from service.jobs.schemas import JobCreate, Progress, WindowPoint
@@ -60,8 +62,8 @@ def _config(body: JobCreate, settings: Settings) -> TrainingConfig:
         raise InvalidInput(f"invalid training options: {exc}") from exc
 
 
-def _source_theta(session: Session, policy_id: str, config: TrainingConfig) -> np.ndarray:
-    source = policies.get_policy(session, policy_id)
+def _source_theta(session: Session, policy_id: str, config: TrainingConfig, caller: Caller) -> np.ndarray:
+    source = policies.get_policy(session, policy_id, caller=caller)
     sizes = tuple(len(h["actions"]) for h in source.heads)
     fits = (
         source.feature_map == config.feature_map_name
@@ -79,11 +81,38 @@ def _source_theta(session: Session, policy_id: str, config: TrainingConfig) -> n
     return policies.theta_of(source)
 
 
-def create_job(session: Session, body: JobCreate, settings: Settings) -> Job:
+def check_active_limit(session: Session, caller: Caller, limit: int) -> None:
+    """At most `limit` queued or running jobs per key (per service without keys); the API calls it
+    before `create_job`, in the same transaction.
+
+    Two submissions of one key are serialised, so that both cannot see room for one more: SQLite
+    transactions already are (BEGIN IMMEDIATE); on PostgreSQL a transaction-scoped advisory lock
+    on the key does it."""
+    if session.bind.dialect.name == "postgresql":  # type: ignore[union-attr]
+        lock = text("SELECT pg_advisory_xact_lock(hashtext(:owner))")
+        session.execute(lock, {"owner": caller.key_id or ""})
+    owner = Job.owner_id.is_(None) if caller.key_id is None else Job.owner_id == caller.key_id
+    active = session.execute(
+        select(Job.progress_epoch, Job.elapsed_seconds, Job.epochs).where(owner, Job.status.in_(ACTIVE))
+    ).all()
+    if len(active) < limit:
+        return
+    # Retry-After: when the job nearest its end should be done, from its pace so far.
+    estimates = [elapsed / done * (epochs - done) for done, elapsed, epochs in active if done > 0]
+    wait = min(estimates, default=None)
+    retry_after = max(1, min(3600, round(wait))) if wait is not None else 10
+    raise TooManyRequests(
+        f"{len(active)} jobs of yours are queued or running; the limit is {limit} "
+        f"(PGS_MAX_ACTIVE_JOBS_PER_KEY). Retry when one has ended, in about {retry_after} s.",
+        headers={"Retry-After": str(retry_after)},
+    )
+
+
+def create_job(session: Session, body: JobCreate, settings: Settings, *, caller: Caller) -> Job:
     """The job, its policy (holding the run's initial theta) and the queue entry, in one transaction."""
     config = _config(body, settings)
     seed = body.seed if body.seed is not None else random.SystemRandom().randrange(2**63)
-    source = _source_theta(session, body.from_policy, config) if body.from_policy else None
+    source = _source_theta(session, body.from_policy, config, caller) if body.from_policy else None
     # The trainer's own initial theta (the article's bad theta, or U[-0.5, 0.5) from the seed),
     # so the policy serves exactly what training starts from.
     theta = source if source is not None else Trainer(replace(config, epochs=0), seed=seed).theta
@@ -98,11 +127,13 @@ def create_job(session: Session, body: JobCreate, settings: Settings) -> Job:
             derivative=config.derivative,
         ),
         policies.Limits(max_parameters=settings.max_parameters),
+        caller=caller,
     )
     now = utcnow()
     job = Job(
         policy_id=policy.id,
         from_policy_id=body.from_policy,
+        owner_id=caller.key_id,
         environment=body.environment,
         status=JobStatus.QUEUED.value,
         priority=body.priority,
@@ -124,22 +155,28 @@ def create_job(session: Session, body: JobCreate, settings: Settings) -> Job:
     return job
 
 
-def get_job(session: Session, job_id: str) -> Job:
+def get_job(session: Session, job_id: str, *, caller: Caller) -> Job:
+    """The job, if it exists and is the caller's; another key's job is not found either."""
     job = repo.get_job(session, job_id)
-    if job is None:
+    if job is None or not caller.owns(job.owner_id):
         raise NotFound(f"There is no job {job_id}.")
     return job
 
 
 def list_jobs(
-    session: Session, *, status: JobStatus | None, limit: int, offset: int
+    session: Session, *, caller: Caller, status: JobStatus | None, limit: int, offset: int
 ) -> tuple[list[Job], int]:
-    return repo.list_jobs(session, status=status.value if status else None, limit=limit, offset=offset)
+    where = caller.where(Job.owner_id) + ([Job.status == status.value] if status else [])
+    total = session.scalar(select(func.count()).select_from(Job).where(*where)) or 0
+    items = session.scalars(
+        select(Job).where(*where).order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
+    ).all()
+    return list(items), total
 
 
-def cancel_job(session: Session, job_id: str) -> Job:
+def cancel_job(session: Session, job_id: str, *, caller: Caller) -> Job:
     """Queued (or abandoned by a dead worker): cancelled now. Running: its worker stops within ~1 s."""
-    job = get_job(session, job_id)
+    job = get_job(session, job_id, caller=caller)
     session.refresh(job, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
     if job.status == JobStatus.CANCELLED.value:
         return job
@@ -180,8 +217,8 @@ def remaining_seconds(job: Job) -> float | None:
     return job.elapsed_seconds / job.progress_epoch * (job.epochs - job.progress_epoch)
 
 
-def history(session: Session, job_id: str, *, since: int = 0) -> tuple[Job, list[JobEpoch]]:
-    job = get_job(session, job_id)
+def history(session: Session, job_id: str, *, caller: Caller, since: int = 0) -> tuple[Job, list[JobEpoch]]:
+    job = get_job(session, job_id, caller=caller)
     return job, repo.history_points(session, job_id, since=since)
 
 
@@ -201,10 +238,17 @@ def windows(points: list[JobEpoch], window: int) -> list[WindowPoint]:
 
 
 def policy_rollout(
-    session: Session, policy_id: str, *, seed: int | None, greedy: bool, max_steps: int, settings: Settings
+    session: Session,
+    policy_id: str,
+    *,
+    caller: Caller,
+    seed: int | None,
+    greedy: bool,
+    max_steps: int,
+    settings: Settings,
 ) -> dict[str, Any]:
     """One Puck World episode with the policy's current theta."""
-    policy = policies.get_policy(session, policy_id)
+    policy = policies.get_policy(session, policy_id, caller=caller)
     sizes = tuple(len(h["actions"]) for h in policy.heads)
     if policy.feature_map != "puck_direction" or policy.state_size != 4 or sizes != PUCK_WORLD_HEAD_SIZES:
         raise InvalidInput(

@@ -45,6 +45,7 @@ class LivePolicy:
     derivative: Derivative
     theta: FloatArray
     locked: bool = False
+    owner_id: str | None = None  # the API key that owns it; see service.auth.caller
     dirty: bool = field(default=False, compare=False)
 
     @classmethod
@@ -56,7 +57,7 @@ class LivePolicy:
             bias=bool(row["bias"]), n_features=row["n_features"], heads=row["heads"],
             learning_rate=row["learning_rate"], objective=row["objective"], derivative=row["derivative"],
             theta=theta_from_bytes(row["theta"], (row["n_features"], n_outputs)),
-            locked=row["training_job_id"] is not None,
+            locked=row["training_job_id"] is not None, owner_id=row.get("owner_id"),
         )  # fmt: skip
 
     @cached_property

@@ -32,10 +32,15 @@ class Policy(Base):
     version: Mapped[int] = mapped_column(Integer, default=0)
     # Set while a training job owns this policy (queued or running): rewards are refused then.
     training_job_id: Mapped[str | None] = mapped_column(String(36))
+    # The API key that created it (None: made with authentication disabled). Only it sees the policy.
+    owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
-    __table_args__ = (Index("ix_policies_created_at_id", "created_at", "id"),)
+    __table_args__ = (
+        Index("ix_policies_created_at_id", "created_at", "id"),
+        Index("ix_policies_owner_id_created_at", "owner_id", "created_at", "id"),
+    )
 
 
 class Decision(Base):

@@ -20,7 +20,7 @@ from service.policies.models import Decision, Policy
 
 _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
-    "derivative, theta, training_job_id"
+    "derivative, theta, training_job_id, owner_id"
 )
 
 

@@ -7,6 +7,7 @@ from typing import Annotated, Any
 import orjson
 from fastapi import APIRouter, Header, Path, Query, Response, status
 
+from service.auth.caller import CallerDep
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
 from service.policies import service
 from service.policies.models import Policy
@@ -93,10 +94,13 @@ def _theta_out(policy: Policy) -> ThetaOut:
     summary="Ask the policy for an action",
     responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
 )
-async def create_decision(policy_id: PolicyId, body: DecisionCreate, writer: WriterDep) -> Response:
+async def create_decision(
+    policy_id: PolicyId, body: DecisionCreate, writer: WriterDep, caller: CallerDep
+) -> Response:
     """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
     committed before the response and can be rewarded once; `record: false` is a dry run."""
-    op = Decide(policy_id=policy_id, state=body.state, greedy=body.mode == "greedy", record=body.record)
+    greedy = body.mode == "greedy"
+    op = Decide(policy_id=policy_id, state=body.state, greedy=greedy, record=body.record, caller=caller)
     # The writer built the body from numbers it computed; serialising it directly skips a second
     # validation on the hot path (the shape is DecisionOut's, which the OpenAPI schema shows).
     return Response(orjson.dumps(await writer.submit(op)), status_code=201, media_type="application/json")
@@ -108,9 +112,11 @@ async def create_decision(policy_id: PolicyId, body: DecisionCreate, writer: Wri
     summary="Reward a decision: one online update",
     responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
 )
-async def reward_decision(decision_id: DecisionId, body: RewardIn, writer: WriterDep) -> RewardOut:
+async def reward_decision(
+    decision_id: DecisionId, body: RewardIn, writer: WriterDep, caller: CallerDep
+) -> RewardOut:
     """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
-    result = await writer.submit(Reward(items=[(decision_id, body.reward)]))
+    result = await writer.submit(Reward(items=[(decision_id, body.reward)], caller=caller))
     return RewardOut(
         decision_id=decision_id,
         policy_id=result["policy_id"],
@@ -125,10 +131,13 @@ async def reward_decision(decision_id: DecisionId, body: RewardIn, writer: Write
     summary="Reward a trajectory: one update averaged over its decisions",
     responses={404: PROBLEMS[404], 409: PROBLEMS[409], 422: PROBLEMS[422]},
 )
-async def reward_batch(policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep) -> BatchRewardOut:
+async def reward_batch(
+    policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep, caller: CallerDep
+) -> BatchRewardOut:
     """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
     items = [(r.decision_id, r.reward) for r in body.rewards]
-    return BatchRewardOut.model_validate(await writer.submit(Reward(items=items, policy_id=policy_id)))
+    op = Reward(items=items, policy_id=policy_id, caller=caller)
+    return BatchRewardOut.model_validate(await writer.submit(op))
 
 
 @router.post(
@@ -139,25 +148,26 @@ async def reward_batch(policy_id: PolicyId, body: BatchRewardIn, writer: WriterD
     responses={422: PROBLEMS[422]},
 )
 def create_policy(
-    body: PolicyCreate, session: SessionDep, settings: SettingsDep, response: Response
+    body: PolicyCreate, session: SessionDep, settings: SettingsDep, caller: CallerDep, response: Response
 ) -> PolicyOut:
     """From a template (`hello_world`, `puck_world`; any field overridable) or fully specified."""
-    policy = service.create_policy(session, body, service.Limits(max_parameters=settings.max_parameters))
+    limits = service.Limits(max_parameters=settings.max_parameters)
+    policy = service.create_policy(session, body, limits, caller=caller)
     response.headers["Location"] = f"/v1/policies/{policy.id}"
     return _policy_out(policy)
 
 
 @router.get("/policies", response_model=Page[PolicyOut], summary="List policies, newest first")
-def list_policies(session: SessionDep, page: PageDep) -> Page[PolicyOut]:
-    items, total = service.list_policies(session, limit=page.limit, offset=page.offset)
+def list_policies(session: SessionDep, page: PageDep, caller: CallerDep) -> Page[PolicyOut]:
+    items, total = service.list_policies(session, caller=caller, limit=page.limit, offset=page.offset)
     return Page(items=[_policy_out(p) for p in items], total=total, limit=page.limit, offset=page.offset)
 
 
 @router.get(
     "/policies/{policy_id}", response_model=PolicyOut, summary="Read a policy", responses={404: PROBLEMS[404]}
 )
-def get_policy(policy_id: PolicyId, session: SessionDep) -> PolicyOut:
-    return _policy_out(service.get_policy(session, policy_id))
+def get_policy(policy_id: PolicyId, session: SessionDep, caller: CallerDep) -> PolicyOut:
+    return _policy_out(service.get_policy(session, policy_id, caller=caller))
 
 
 @router.patch(
@@ -166,8 +176,8 @@ def get_policy(policy_id: PolicyId, session: SessionDep) -> PolicyOut:
     summary="Rename or change the learning rate",
     responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
 )
-def patch_policy(policy_id: PolicyId, body: PolicyPatch, session: SessionDep) -> PolicyOut:
-    return _policy_out(service.patch_policy(session, policy_id, body))
+def patch_policy(policy_id: PolicyId, body: PolicyPatch, session: SessionDep, caller: CallerDep) -> PolicyOut:
+    return _policy_out(service.patch_policy(session, policy_id, body, caller=caller))
 
 
 @router.delete(
@@ -176,8 +186,8 @@ def patch_policy(policy_id: PolicyId, body: PolicyPatch, session: SessionDep) ->
     summary="Delete a policy and its decisions",
     responses={404: PROBLEMS[404]},
 )
-def delete_policy(policy_id: PolicyId, session: SessionDep) -> Response:
-    service.delete_policy(session, policy_id)
+def delete_policy(policy_id: PolicyId, session: SessionDep, caller: CallerDep) -> Response:
+    service.delete_policy(session, policy_id, caller=caller)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -187,9 +197,9 @@ def delete_policy(policy_id: PolicyId, session: SessionDep) -> Response:
     summary="Export theta",
     responses={404: PROBLEMS[404]},
 )
-def get_theta(policy_id: PolicyId, session: SessionDep, response: Response) -> ThetaOut:
+def get_theta(policy_id: PolicyId, session: SessionDep, caller: CallerDep, response: Response) -> ThetaOut:
     """The parameters, with the version in `ETag`; send it back as `If-Match` to replace them."""
-    policy = service.get_policy(session, policy_id)
+    policy = service.get_policy(session, policy_id, caller=caller)
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 
@@ -209,10 +219,11 @@ def put_theta(
     policy_id: PolicyId,
     body: ThetaIn,
     session: SessionDep,
+    caller: CallerDep,
     response: Response,
     if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None,
 ) -> ThetaOut:
-    policy = service.replace_theta(session, policy_id, body.theta, if_match)
+    policy = service.replace_theta(session, policy_id, body.theta, if_match, caller=caller)
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 
@@ -224,7 +235,10 @@ def put_theta(
     responses={404: PROBLEMS[404]},
 )
 def reward_history(
-    policy_id: PolicyId, session: SessionDep, window: Annotated[int, Query(ge=1, le=100_000)] = 10
+    policy_id: PolicyId,
+    session: SessionDep,
+    caller: CallerDep,
+    window: Annotated[int, Query(ge=1, le=100_000)] = 10,
 ) -> RewardHistoryOut:
     """Count and mean of the rewards, and the mean per `window` rewarded decisions (oldest first)."""
-    return service.reward_history(session, policy_id, window)
+    return service.reward_history(session, policy_id, window, caller=caller)

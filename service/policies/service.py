@@ -7,8 +7,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from service.auth.caller import Caller
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.policies import repository as repo
@@ -81,7 +83,7 @@ def _resolve(body: PolicyCreate) -> dict[str, Any]:
     return spec
 
 
-def create_policy(session: Session, body: PolicyCreate, limits: Limits) -> Policy:
+def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, caller: Caller) -> Policy:
     spec = _resolve(body)
     features, feature_map, bias = spec["features"], spec["feature_map"], spec["bias"]
     if feature_map == "puck_direction":
@@ -121,6 +123,7 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits) -> Polic
         objective=spec["objective"],
         derivative=spec["derivative"],
         version=0,
+        owner_id=caller.key_id,
         created_at=now,
         updated_at=now,
     )
@@ -148,27 +151,34 @@ def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarr
     return np.asarray(theta, dtype=np.float64)
 
 
-def list_policies(session: Session, *, limit: int, offset: int) -> tuple[list[Policy], int]:
-    return repo.list_policies(session, limit=limit, offset=offset)
+def list_policies(session: Session, *, caller: Caller, limit: int, offset: int) -> tuple[list[Policy], int]:
+    """The caller's policies, newest first."""
+    where = caller.where(Policy.owner_id)
+    total = session.scalar(select(func.count()).select_from(Policy).where(*where)) or 0
+    items = session.scalars(
+        select(Policy).where(*where).order_by(Policy.created_at.desc(), Policy.id).limit(limit).offset(offset)
+    ).all()
+    return list(items), total
 
 
-def get_policy(session: Session, policy_id: str) -> Policy:
+def get_policy(session: Session, policy_id: str, *, caller: Caller) -> Policy:
+    """The policy, if it exists and is the caller's; another key's policy is not found either."""
     policy = repo.get_policy(session, policy_id)
-    if policy is None:
+    if policy is None or not caller.owns(policy.owner_id):
         raise NotFound(f"There is no policy {policy_id}.")
     return policy
 
 
-def patch_policy(session: Session, policy_id: str, body: PolicyPatch) -> Policy:
-    policy = get_policy(session, policy_id)
+def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller: Caller) -> Policy:
+    policy = get_policy(session, policy_id, caller=caller)
     for field, value in body.model_dump(exclude_none=True).items():
         setattr(policy, field, value)
     policy.updated_at = utcnow()
     return policy
 
 
-def delete_policy(session: Session, policy_id: str) -> None:
-    policy = get_policy(session, policy_id)
+def delete_policy(session: Session, policy_id: str, *, caller: Caller) -> None:
+    policy = get_policy(session, policy_id, caller=caller)
     if policy.training_job_id is not None:
         raise Conflict(
             f"Policy {policy_id} is being trained by job {policy.training_job_id}; "
@@ -191,9 +201,11 @@ def parse_if_match(header: str | None) -> int:
         raise InvalidInput(f"If-Match must be a policy version (an integer); got {header!r}") from None
 
 
-def replace_theta(session: Session, policy_id: str, theta: list[list[float]], if_match: str | None) -> Policy:
+def replace_theta(
+    session: Session, policy_id: str, theta: list[list[float]], if_match: str | None, *, caller: Caller
+) -> Policy:
     expected = parse_if_match(if_match)
-    policy = get_policy(session, policy_id)
+    policy = get_policy(session, policy_id, caller=caller)
     session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
     if policy.version != expected:
         raise PreconditionFailed(
@@ -207,8 +219,8 @@ def replace_theta(session: Session, policy_id: str, theta: list[list[float]], if
     return policy
 
 
-def reward_history(session: Session, policy_id: str, window: int) -> RewardHistoryOut:
-    get_policy(session, policy_id)
+def reward_history(session: Session, policy_id: str, window: int, *, caller: Caller) -> RewardHistoryOut:
+    get_policy(session, policy_id, caller=caller)
     rewards = repo.rewards_in_order(session, policy_id)
     windows = [
         RewardWindow(index=i // window, count=len(chunk), mean_reward=sum(chunk) / len(chunk))

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import Engine
 
+from service.auth.caller import ANONYMOUS, Caller
 from service.db import new_id, utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound, Unavailable
 from service.policies.domain import LivePolicy, theta_to_bytes
@@ -77,6 +78,7 @@ class Decide:
     state: list[float]
     greedy: bool
     record: bool
+    caller: Caller = ANONYMOUS
 
 
 def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator) -> list[Any]:
@@ -88,6 +90,9 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
     outcomes: list[Any] = [None] * len(ops)
     valid = []
     for i, op in enumerate(ops):
+        if not op.caller.owns(policy.owner_id):
+            outcomes[i] = NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
+            continue
         try:
             policy.check_state(op.state)
             valid.append(i)
@@ -137,13 +142,17 @@ class Reward:
 
     items: list[tuple[str, float]]
     policy_id: str | None = None  # the batch form names its policy; every decision must belong to it
+    caller: Caller = ANONYMOUS
 
     def apply(self, uow: UnitOfWork) -> dict[str, Any]:
         ids = [d for d, _ in self.items]
         rows = uow.decisions
         for decision_id in ids:
             row = rows.get(decision_id)
-            if row is None or (self.policy_id is not None and row["policy_id"] != self.policy_id):
+            owner = uow.policies.get(row["policy_id"]) if row is not None else None
+            # Another key's decision is reported as missing, before anything that would reveal it.
+            mine = owner is not None and self.caller.owns(owner.owner_id)
+            if row is None or not mine or (self.policy_id is not None and row["policy_id"] != self.policy_id):
                 where = "" if self.policy_id is None else f" of policy {self.policy_id}"
                 raise NotFound(f"There is no decision {decision_id}{where}; nothing was applied.")
             if row["reward"] is not None or decision_id in uow.rewarded:

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from types import FrameType
-from typing import Literal
+from typing import Any, Literal
 
 from sqlalchemy import Connection, Engine
 from sqlalchemy.exc import DBAPIError
@@ -32,7 +32,8 @@ from sqlalchemy.exc import DBAPIError
 from service.config import Settings
 from service.db import make_engine
 from service.jobs.models import JobStatus
-from service.queue import finish
+from service.observability import context
+from service.queue import finish, presence
 from service.queue.claim import Claimed, claim
 from service.queue.lease import LeaseLost, renew
 from service.queue.retry import retry_or_fail
@@ -104,6 +105,7 @@ class Worker:
         self._parent = os.getppid() if exit_with_parent else None
         self._next: Claimed | None = None  # claimed by the last job's final transaction
         self._may_chain = True  # False once the loop will not run another job
+        self._done = 0
 
     @contextmanager
     def final_transaction(self) -> Iterator[Connection]:
@@ -132,6 +134,7 @@ class Worker:
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGTERM, self._on_signal)
             signal.signal(signal.SIGINT, self._on_signal)
+        self._presence(presence.register)
         heartbeat = threading.Thread(target=self._heartbeat, name="pgs-heartbeat", daemon=True)
         heartbeat.start()
         waiter = make_waiter(self.engine, self._wake)
@@ -157,12 +160,14 @@ class Worker:
                 self._may_chain = max_jobs is None or done + 1 < max_jobs
                 self._execute(claimed)
                 done += 1
+                self._done = done
         finally:
             self.stopping = True
             self._hand_back_next()
             waiter.close()
             self._wake.set()
             heartbeat.join(timeout=2)
+            self._presence(presence.unregister)
             self.engine.dispose()
             log.info("worker %s stopped after %d jobs", self.name, done)
         return done
@@ -181,6 +186,13 @@ class Worker:
             )
 
     def _execute(self, claimed: Claimed) -> None:
+        token = context.job_id.set(claimed.lease.job_id)  # every log line of the job carries its id
+        try:
+            self._execute_job(claimed)
+        finally:
+            context.job_id.reset(token)
+
+    def _execute_job(self, claimed: Claimed) -> None:
         lease = claimed.lease
         try:
             if claimed.cancel_requested:
@@ -231,6 +243,8 @@ class Worker:
         while not self._wake_for_heartbeat(interval):
             with self._current_lock:
                 execution = self._current
+            job_id = execution.lease.job_id if execution is not None else None
+            self._presence(presence.beat, job_id=job_id, jobs_done=self._done)
             if execution is None:
                 continue
             try:
@@ -240,6 +254,14 @@ class Worker:
                 execution.lost = True
             except Exception:
                 log.warning("heartbeat of job %s failed; retrying", execution.lease.job_id, exc_info=True)
+
+    def _presence(self, write: Callable[..., None], **values: Any) -> None:
+        """The worker's row in `workers` (for /metrics); a failure is logged, never fatal."""
+        try:
+            with self.engine.begin() as conn:
+                write(conn, self.name, **values)
+        except Exception:
+            log.warning("worker %s: could not write its heartbeat row", self.name, exc_info=True)
 
     def _wake_for_heartbeat(self, interval: float) -> bool:
         deadline = time.monotonic() + interval

@@ -7,6 +7,7 @@ from datetime import timedelta
 import pytest
 from sqlalchemy import select, update
 
+from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.jobs import service
@@ -24,7 +25,7 @@ def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database
     with transaction(make_sessionmaker(engine)) as s:
         for i, priority in enumerate([0, 0, 5, 9, 9, 1]):
             body = JobCreate(environment="hello_world", epochs=1, seed=i, priority=priority)
-            ids.append(service.create_job(s, body, settings).id)
+            ids.append(service.create_job(s, body, settings, caller=ANONYMOUS).id)
     now = utcnow()
     with engine.begin() as conn:
         # 9 (newer): not due yet; 5: running with an expired lease; 1: running, lease held
@@ -53,7 +54,9 @@ def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database
 def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_url: str) -> None:
     engine = make_engine(database_url)
     with transaction(make_sessionmaker(engine)) as s:
-        job_id = service.create_job(s, JobCreate(environment="hello_world", epochs=1, seed=1), settings).id
+        job_id = service.create_job(
+            s, JobCreate(environment="hello_world", epochs=1, seed=1), settings, caller=ANONYMOUS
+        ).id
     with engine.begin() as conn:
         first = claim(conn, worker="a", lease_seconds=60)
         assert first is not None

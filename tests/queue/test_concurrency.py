@@ -9,6 +9,7 @@ from collections.abc import Callable
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
@@ -25,7 +26,9 @@ def test_4_workers_and_200_short_jobs_every_job_succeeds_exactly_once(
     engine = make_engine(database_url)
     with transaction(make_sessionmaker(engine)) as s:
         for i in range(JOBS):
-            service.create_job(s, JobCreate(environment="hello_world", epochs=2, seed=i), settings)
+            service.create_job(
+                s, JobCreate(environment="hello_world", epochs=2, seed=i), settings, caller=ANONYMOUS
+            )
     for _ in range(4):
         start_worker()
     deadline = time.monotonic() + 120

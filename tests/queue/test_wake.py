@@ -9,6 +9,7 @@ from statistics import median
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
@@ -28,7 +29,7 @@ def test_idle_worker_claims_a_new_job_well_before_its_poll_interval(
     for i in range(5):
         with transaction(factory) as s:
             body = JobCreate(environment="hello_world", epochs=1, seed=i)
-            job_id = service.create_job(s, body, settings).id
+            job_id = service.create_job(s, body, settings, caller=ANONYMOUS).id
         deadline = time.monotonic() + 10
         while True:
             with Session(engine, expire_on_commit=False) as s, s.begin():

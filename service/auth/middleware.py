@@ -1,0 +1,58 @@
+"""ASGI middleware that authenticates every `/v1` request by its API key (`PGS_AUTH=required`).
+
+It runs before routing and body parsing, so a request without a live key gets 401 before
+anything is read or changed, whichever route it was for. The Caller it finds is left in the
+request's scope state for the routes (`service.auth.caller.caller_of`).
+"""
+
+from __future__ import annotations
+
+import anyio.to_thread
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.auth.caller import STATE_KEY, Caller
+from service.auth.keys import KeyLookup
+from service.errors import problem
+
+PROTECTED_PREFIX = "/v1/"
+
+
+class ApiKeyAuth:
+    def __init__(self, app: ASGIApp, lookup: KeyLookup) -> None:
+        self.app = app
+        self.lookup = lookup
+        # SQLite answers a primary-key read in microseconds from the page cache: cheaper inline
+        # than a thread hop. A PostgreSQL round trip would stall the event loop; it goes to a thread.
+        self.inline = lookup.engine.dialect.name == "sqlite"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not scope["path"].startswith(PROTECTED_PREFIX):
+            await self.app(scope, receive, send)
+            return
+        header = next((v for k, v in scope["headers"] if k == b"authorization"), None)
+        if header is None:
+            await self._refuse(
+                scope, receive, send,
+                "This request needs an API key: send `Authorization: Bearer <key>`. "
+                "An operator makes keys with `pgs keys create NAME`.",
+            )  # fmt: skip
+            return
+        scheme, _, token = header.decode("latin-1").partition(" ")
+        if scheme.lower() != "bearer" or not token.strip():
+            await self._refuse(scope, receive, send, "The Authorization header must be `Bearer <key>`.")
+            return
+        token = token.strip()
+        if self.inline:
+            key_id = self.lookup.key_id_for(token)
+        else:
+            key_id = await anyio.to_thread.run_sync(self.lookup.key_id_for, token)
+        if key_id is None:
+            await self._refuse(scope, receive, send, "This API key is unknown, mistyped or revoked.")
+            return
+        scope.setdefault("state", {})[STATE_KEY] = Caller(key_id=key_id)
+        await self.app(scope, receive, send)
+
+    @staticmethod
+    async def _refuse(scope: Scope, receive: Receive, send: Send, detail: str) -> None:
+        response = problem(401, detail, slug="unauthorized", headers={"WWW-Authenticate": "Bearer"})
+        await response(scope, receive, send)

@@ -1,0 +1,63 @@
+"""ASGI middleware around every request: a request id, an access log line, request metrics.
+
+The id is the client's `X-Request-ID` when it sends a sane one (so ids can follow a request
+across services), else a new random one; it is returned in the `X-Request-ID` response header
+and stamped on every log line written while the request runs.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import secrets
+import time
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.observability import context
+from service.observability.metrics import observe_request
+
+access_log = logging.getLogger("pgs.access")
+_CLIENT_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,64}$")
+
+
+class ObserveRequests:
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        given = next((v for k, v in scope["headers"] if k == b"x-request-id"), None)
+        request_id = given.decode() if given is not None and _CLIENT_ID.match(given) else secrets.token_hex(8)
+        token = context.request_id.set(request_id)
+        header = (b"x-request-id", request_id.encode())
+        status = 500  # if the app fails before it answers
+        start = time.perf_counter()
+
+        async def send_with_id(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+                message["headers"] = [*message.get("headers", ()), header]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_with_id)
+        finally:
+            seconds = time.perf_counter() - start
+            route = scope.get("route")  # set by the router: the template, so ids do not explode labels
+            template = getattr(route, "path", None) or "unmatched"
+            observe_request(scope["method"], template, status, seconds)
+            if access_log.isEnabledFor(logging.INFO):
+                self._log(scope, status, seconds)
+            context.request_id.reset(token)
+
+    @staticmethod
+    def _log(scope: Scope, status: int, seconds: float) -> None:
+        method, path, ms = scope["method"], scope["path"], seconds * 1000
+        client = scope.get("client") or (None,)
+        fields = {"method": method, "path": path, "status": status, "duration_ms": round(ms, 3)}
+        fields["client"] = client[0]
+        access_log.info("%s %s %d %.1f ms", method, path, status, ms, extra=fields)
