@@ -10,6 +10,7 @@ transaction is the execution's `final_transaction`, which also claims the worker
 
 from __future__ import annotations
 
+import logging
 import time
 from typing import Any
 
@@ -23,6 +24,8 @@ from service.queue import finish
 from service.queue.lease import LeaseLost
 from service.queue.worker import Execution
 from service.rl.reinforce import DivergenceError, EpochRecord, Trainer, TrainingConfig
+
+log = logging.getLogger("service.task")  # its lines carry the job's id (service.observability.context)
 
 
 class _Progress:
@@ -77,6 +80,11 @@ def run_training(execution: Execution) -> None:
     progress = _Progress(execution, trainer)
     lease = execution.lease
     interval = execution.settings.checkpoint_interval
+    log.info(
+        "job started: attempt %d, epoch %d of %d, %s",
+        lease.attempt, trainer.epoch, config.epochs, config.environment,
+        extra={"attempt": lease.attempt, "epoch": trainer.epoch, "epochs": config.epochs},
+    )  # fmt: skip
     try:
         while trainer.epoch < config.epochs:
             reason = execution.stop_reason()
@@ -86,11 +94,13 @@ def run_training(execution: Execution) -> None:
                 with execution.transaction() as conn:
                     finish.release(conn, lease, values=progress.values())
                     progress.write_points(conn)
+                log.info("job handed back at epoch %d (shutdown)", trainer.epoch)
                 return
             if reason == "cancel":
                 with execution.final_transaction() as conn:
                     finish.end(conn, lease, JobStatus.CANCELLED, values=progress.values())
                     progress.write_points(conn)
+                log.info("job cancelled at epoch %d", trainer.epoch)
                 return
             progress.pending.append(trainer.step())
             if time.monotonic() - progress.last_write >= interval:
@@ -102,7 +112,14 @@ def run_training(execution: Execution) -> None:
         with execution.final_transaction() as conn:
             finish.end(conn, lease, JobStatus.FAILED, values={**progress.values(), "error": str(exc)})
             progress.write_points(conn)
+        log.warning("job failed: %s", exc)
         return
     with execution.final_transaction() as conn:
-        finish.end(conn, lease, JobStatus.SUCCEEDED, values=progress.values())
+        values = progress.values()
+        finish.end(conn, lease, JobStatus.SUCCEEDED, values=values)
         progress.write_points(conn)
+    log.info(
+        "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 %s",
+        trainer.epoch, values["elapsed_seconds"], values["mean_return_10"],
+        extra={"epochs": trainer.epoch, "elapsed_seconds": values["elapsed_seconds"]},
+    )  # fmt: skip

@@ -51,9 +51,20 @@ LATENCY = Histogram(
     "pgs_http_request_duration_seconds", "Time from request to the end of the response, by route template.",
     ["method", "route"], buckets=LATENCY_BUCKETS,
 )  # fmt: skip
-DECISIONS = Counter("pgs_decisions_total", "Decisions made, recorded or not.", ["recorded"])
+DECISIONS = Counter("pgs_decisions_total", "Decisions answered (recorded ones once committed).", ["recorded"])
 REWARDS = Counter("pgs_rewards_total", "Rewards applied (each one to one decision).")
 UPDATES = Counter("pgs_policy_updates_total", "Updates of theta made by rewards (a batch is one update).")
+_RECORDED, _DRY_RUN = DECISIONS.labels("true"), DECISIONS.labels("false")
+
+
+def count_decision(recorded: bool) -> None:
+    (_RECORDED if recorded else _DRY_RUN).inc()
+
+
+def count_update(rewards: int) -> None:
+    """One committed update of theta made of `rewards` rewards."""
+    REWARDS.inc(rewards)
+    UPDATES.inc()
 
 
 def observe_request(method: str, route: str, status: int, seconds: float) -> None:

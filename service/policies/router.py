@@ -9,6 +9,7 @@ from fastapi import APIRouter, Header, Path, Query, Response, status
 
 from service.auth.caller import CallerDep
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
+from service.observability.metrics import count_decision, count_update
 from service.policies import service
 from service.policies.models import Policy
 from service.policies.schemas import (
@@ -103,7 +104,9 @@ async def create_decision(
     op = Decide(policy_id=policy_id, state=body.state, greedy=greedy, record=body.record, caller=caller)
     # The writer built the body from numbers it computed; serialising it directly skips a second
     # validation on the hot path (the shape is DecisionOut's, which the OpenAPI schema shows).
-    return Response(orjson.dumps(await writer.submit(op)), status_code=201, media_type="application/json")
+    out = await writer.submit(op)  # returns once committed; errors raise
+    count_decision(body.record)
+    return Response(orjson.dumps(out), status_code=201, media_type="application/json")
 
 
 @router.post(
@@ -117,6 +120,7 @@ async def reward_decision(
 ) -> RewardOut:
     """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
     result = await writer.submit(Reward(items=[(decision_id, body.reward)], caller=caller))
+    count_update(1)
     return RewardOut(
         decision_id=decision_id,
         policy_id=result["policy_id"],
@@ -137,7 +141,9 @@ async def reward_batch(
     """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
     items = [(r.decision_id, r.reward) for r in body.rewards]
     op = Reward(items=items, policy_id=policy_id, caller=caller)
-    return BatchRewardOut.model_validate(await writer.submit(op))
+    result = await writer.submit(op)
+    count_update(len(items))
+    return BatchRewardOut.model_validate(result)
 
 
 @router.post(

@@ -1,0 +1,42 @@
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.auth.keys import create_key
+from service.config import Settings
+from service.db import make_engine, make_sessionmaker, transaction
+
+
+@pytest.fixture
+def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
+    """Create an API key in the test's database; returns its token."""
+    engine = make_engine(database_url)
+
+    def make(name: str) -> str:
+        with transaction(make_sessionmaker(engine)) as session:
+            return create_key(session, name).token
+
+    yield make
+    engine.dispose()
+
+
+@pytest.fixture
+def secured(database_url: str) -> Iterator[TestClient]:
+    """A client of an app with PGS_AUTH=required (and a small per-key job limit)."""
+    settings = Settings(database_url=database_url, auth="required", max_active_jobs_per_key=3)
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def bearer(token: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token}"}
+
+
+@pytest.fixture
+def client_without_auth(database_url: str) -> Iterator[TestClient]:
+    with TestClient(create_app(Settings(database_url=database_url))) as c:
+        yield c
