@@ -25,6 +25,7 @@ from service.observability.http import ObserveRequests
 from service.observability.metrics import router as metrics_router
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
+from service.web import mount_dashboard
 
 DESCRIPTION = """Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".
 
@@ -67,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(metrics_router)
     _mount_docs(app)
+    mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.auth == "required":

@@ -1,0 +1,111 @@
+// The one door to the service: every request of the page goes through `api()`, which adds the
+// API key (when one is set) and turns every non-2xx answer into an ApiError carrying the
+// problem+json body, so that callers can show it.
+
+const KEY_STORAGE = "pgs.apiKey";
+
+export function apiKey() {
+  try {
+    return localStorage.getItem(KEY_STORAGE) || "";
+  } catch {
+    return "";  // storage disabled: no key
+  }
+}
+
+export function setApiKey(value) {
+  const key = (value || "").trim();
+  try {
+    if (key) localStorage.setItem(KEY_STORAGE, key);
+    else localStorage.removeItem(KEY_STORAGE);
+  } catch {
+    // storage disabled: the key cannot be kept, and the page says so through apiKey() being empty
+  }
+}
+
+export function authHeaders() {
+  const key = apiKey();
+  return key ? { Authorization: `Bearer ${key}` } : {};
+}
+
+export class ApiError extends Error {
+  constructor(status, problem, method, path) {
+    super(describe(status, problem));
+    this.name = "ApiError";
+    this.status = status;        // 0: the service could not be reached
+    this.problem = problem || {};
+    this.method = method;
+    this.path = path;
+  }
+
+  /** Field errors of a 422, keyed by JSON pointer ("/epochs"). */
+  fieldErrors() {
+    const out = {};
+    for (const e of this.problem.errors || []) {
+      if (e.pointer) out[e.pointer] = e.message || e.msg || "invalid";
+    }
+    return out;
+  }
+}
+
+function describe(status, problem) {
+  const p = problem || {};
+  if (status === 0) return "Cannot reach the service: is it running? (network error)";
+  if (status === 401) {
+    return apiKey()
+      ? "The service refused this API key (401). Check the key in the \u201cAPI key\u201d field, or clear it."
+      : "This service needs an API key (401): enter it in the \u201cAPI key\u201d field at the top of the page.";
+  }
+  if (status === 403) return `This API key may not do that (403)${p.detail ? ": " + p.detail : "."}`;
+  const title = p.title || `HTTP ${status}`;
+  return p.detail ? `${title} (${status}): ${p.detail}` : `${title} (${status})`;
+}
+
+/**
+ * fetch() a /v1 path; resolves to the parsed JSON (null for 204), rejects with ApiError.
+ * AbortError is passed through untouched so that cancelled requests stay quiet.
+ */
+export async function api(method, path, body, { signal } = {}) {
+  const headers = { Accept: "application/json", ...authHeaders() };
+  const init = { method, headers, signal, cache: "no-store" };
+  if (body !== undefined) {
+    headers["Content-Type"] = "application/json";
+    init.body = JSON.stringify(body);
+  }
+  let response;
+  try {
+    response = await fetch(path, init);
+  } catch (error) {
+    if (error && error.name === "AbortError") throw error;
+    throw new ApiError(0, { detail: String(error) }, method, path);
+  }
+  if (response.status === 204) return null;
+  const type = response.headers.get("content-type") || "";
+  let data = null;
+  try {
+    data = type.includes("json") ? await response.json() : await response.text();
+  } catch (error) {
+    if (error && error.name === "AbortError") throw error;
+    data = null;
+  }
+  if (!response.ok) {
+    const problem = data && typeof data === "object" ? data : { detail: data ? String(data).slice(0, 300) : "" };
+    throw new ApiError(response.status, problem, method, path);
+  }
+  return data;
+}
+
+export const get = (path, opts) => api("GET", path, undefined, opts);
+export const post = (path, body, opts) => api("POST", path, body, opts);
+export const del = (path, opts) => api("DELETE", path, undefined, opts);
+
+/** Build a path with a query string, leaving out null/undefined/"" values. */
+export function withQuery(path, params) {
+  const q = new URLSearchParams();
+  for (const [k, v] of Object.entries(params || {})) {
+    if (v !== null && v !== undefined && v !== "") q.set(k, String(v));
+  }
+  const s = q.toString();
+  return s ? `${path}?${s}` : path;
+}
+
+export const ACTIVE = new Set(["queued", "running"]);

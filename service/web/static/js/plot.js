@@ -1,0 +1,179 @@
+// The article's "Average Reward per 10 Epochs": the mean trajectory return of each block of 10
+// epochs, on the article's y-range [min(R, -1), max(R, 1)] with a dashed line at zero.
+
+import { get, withQuery } from "./api.js";
+import { colors, fit } from "./draw.js";
+import { fmtInt, fmtNum } from "./format.js";
+
+export const WINDOW = 10;
+
+const mean = (xs) => xs.reduce((a, b) => a + b, 0) / xs.length;
+
+/**
+ * A job's 10-epoch means, kept up to date incrementally: the first load reads the API's own
+ * windows (`?window=10`, compact even for long jobs); after that only the epochs past the last
+ * complete window are read (`?since=`), and new windows are completed here.
+ */
+export class RewardSeries {
+  constructor(jobId) {
+    this.jobId = jobId;
+    this.windows = [];       // complete windows: {epoch, mean_return, count}
+    this.partial = [];       // returns of the epochs after the last complete window
+    this.lastEpoch = 0;
+    this.loaded = false;
+    this.busy = null;
+    this.again = false;
+  }
+
+  /** Fetch what is new; concurrent calls share one request chain and the last one always runs. */
+  refresh() {
+    if (this.busy) {
+      this.again = true;
+      return this.busy;
+    }
+    this.busy = (async () => {
+      do {
+        this.again = false;
+        await this.fetchNew();
+      } while (this.again);
+    })().finally(() => {
+      this.busy = null;
+    });
+    return this.busy;
+  }
+
+  async fetchNew() {
+    const base = `/v1/jobs/${encodeURIComponent(this.jobId)}/history`;
+    if (!this.loaded) {
+      const w = await get(withQuery(base, { window: WINDOW }));
+      this.windows = w.points.filter((p) => p.count === WINDOW);
+      this.lastEpoch = this.windows.length ? this.windows[this.windows.length - 1].epoch : 0;
+      this.loaded = true;
+    }
+    const h = await get(withQuery(base, { since: this.lastEpoch }));
+    for (const p of h.points) {
+      if (p.epoch <= this.lastEpoch) continue;
+      this.partial.push(p.return);
+      this.lastEpoch = p.epoch;
+      if (this.partial.length === WINDOW) {
+        this.windows.push({ epoch: p.epoch, mean_return: mean(this.partial), count: WINDOW });
+        this.partial = [];
+      }
+    }
+  }
+
+  /** Every point to plot; the last may be a partial window, as the API's own windows are. */
+  points() {
+    if (!this.partial.length) return this.windows;
+    return [...this.windows, { epoch: this.lastEpoch, mean_return: mean(this.partial), count: this.partial.length }];
+  }
+}
+
+export function drawRewardPlot(canvas, points, totalEpochs) {
+  const { ctx, w, h } = fit(canvas);
+  const c = colors();
+  const m = { left: 52, right: 14, top: 12, bottom: 24 };
+  const pw = Math.max(10, w - m.left - m.right);
+  const ph = Math.max(10, h - m.top - m.bottom);
+  canvas.dataset.points = String(points.length);
+  canvas.dataset.last = points.length ? String(points[points.length - 1].mean_return) : "";
+
+  const values = points.map((p) => p.mean_return);
+  const min = Math.min(...values, -1);   // the article's range: never narrower than [-1, 1]
+  const max = Math.max(...values, 1);
+  const lastEpoch = points.length ? points[points.length - 1].epoch : 0;
+  const xMax = Math.max(totalEpochs || 0, lastEpoch, 1);
+  const X = (epoch) => m.left + (pw * epoch) / xMax;
+  const Y = (v) => m.top + ph * (1 - (v - min) / (max - min));
+
+  ctx.font = `12px ${c.font}`;
+  ctx.lineWidth = 1;
+  // axes and labels
+  ctx.strokeStyle = c.faint;
+  ctx.beginPath();
+  ctx.moveTo(m.left + 0.5, m.top);
+  ctx.lineTo(m.left + 0.5, m.top + ph);
+  ctx.lineTo(m.left + pw, m.top + ph + 0.5);
+  ctx.stroke();
+  ctx.fillStyle = c.muted;
+  ctx.textAlign = "right";
+  ctx.textBaseline = "middle";
+  const ticks = [0, ...[max, min].filter((v) => Math.abs(Y(v) - Y(0)) > 14)];
+  for (const v of ticks) ctx.fillText(fmtNum(v, Math.abs(v) < 10 && v !== 0 ? 1 : 0), m.left - 6, Y(v));
+  ctx.textBaseline = "top";
+  ctx.textAlign = "left";
+  ctx.fillText("0", m.left, m.top + ph + 6);
+  ctx.textAlign = "right";
+  ctx.fillText(`${fmtInt(xMax)} epochs`, m.left + pw, m.top + ph + 6);
+
+  // the article's dashed zero line
+  ctx.strokeStyle = c.muted;
+  ctx.setLineDash([5, 15]);
+  ctx.beginPath();
+  ctx.moveTo(m.left, Y(0));
+  ctx.lineTo(m.left + pw, Y(0));
+  ctx.stroke();
+  ctx.setLineDash([]);
+
+  if (!points.length) {
+    ctx.fillStyle = c.muted;
+    ctx.textAlign = "center";
+    ctx.textBaseline = "middle";
+    ctx.fillText("waiting for the first epochs\u2026", m.left + pw / 2, m.top + ph / 3);
+    return;
+  }
+
+  // the curve; long runs are drawn as the min-max envelope of each pixel column
+  ctx.strokeStyle = c.fg;
+  ctx.lineWidth = 2;
+  ctx.lineJoin = "round";
+  ctx.beginPath();
+  if (points.length > pw * 2) {
+    let column = -1;
+    let lo = 0;
+    let hi = 0;
+    const flush = () => {
+      if (column < 0) return;
+      ctx.lineTo(column, Y(hi));
+      ctx.lineTo(column, Y(lo));
+    };
+    ctx.moveTo(X(points[0].epoch), Y(points[0].mean_return));
+    for (const p of points) {
+      const col = Math.round(X(p.epoch));
+      if (col !== column) {
+        flush();
+        column = col;
+        lo = hi = p.mean_return;
+      } else {
+        lo = Math.min(lo, p.mean_return);
+        hi = Math.max(hi, p.mean_return);
+      }
+    }
+    flush();
+  } else {
+    points.forEach((p, i) => (i ? ctx.lineTo(X(p.epoch), Y(p.mean_return)) : ctx.moveTo(X(p.epoch), Y(p.mean_return))));
+  }
+  ctx.stroke();
+  if (points.length === 1) {
+    ctx.fillStyle = c.fg;
+    ctx.beginPath();
+    ctx.arc(X(points[0].epoch), Y(points[0].mean_return), 3, 0, 2 * Math.PI);
+    ctx.fill();
+  }
+
+  // the latest value, as the article labels it
+  const last = points[points.length - 1];
+  const label = fmtNum(last.mean_return, 1);
+  ctx.font = `bold 13px ${c.font}`;
+  const tw = ctx.measureText(label).width;
+  const lx = Math.min(X(last.epoch) + 6, m.left + pw - tw);
+  const ly = Y(last.mean_return) + (Y(last.mean_return) < m.top + 20 ? 6 : -18);
+  ctx.fillStyle = c.surface;
+  ctx.globalAlpha = 0.85;
+  ctx.fillRect(lx - 3, ly - 1, tw + 6, 17);
+  ctx.globalAlpha = 1;
+  ctx.fillStyle = c.accent;
+  ctx.textAlign = "left";
+  ctx.textBaseline = "top";
+  ctx.fillText(label, lx, ly);
+}

@@ -1,0 +1,220 @@
+"""The dashboard in a real browser, against a real service with a worker: the article's
+examples work through the public API, errors reach the user, nothing is loaded from outside."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import httpx
+from playwright.sync_api import Route, expect
+
+from tests.conftest import Server
+from tests.web.conftest import DESKTOP, PHONE, Dashboard
+
+JOB_TIMEOUT_MS = 40_000
+
+
+def wait_job_status(board: Dashboard, status: str) -> None:
+    board.page.wait_for_selector(f'#job-status[data-status="{status}"]', timeout=JOB_TIMEOUT_MS)
+
+
+def test_the_page_is_served_at_root_with_its_own_assets_only(dashboard: Dashboard, live: Server) -> None:
+    r = httpx.get(f"{live.url}/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert "default-src 'self'" in r.headers["content-security-policy"]
+    dashboard.open()
+    page = dashboard.page
+    for section in ("Hello World", "Puck World training", "Puck World replay", "Jobs and policies"):
+        expect(page.get_by_role("heading", name=section, exact=True)).to_be_visible()
+    urls = [req.url for req in dashboard.requests]
+    assert f"{live.url}/static/web/js/main.js" in urls
+    assert any(u.startswith(f"{live.url}/v1/jobs?") for u in urls)
+    assert any(u.startswith(f"{live.url}/v1/policies?") for u in urls)
+    assert dashboard.external_requests() == []
+    assert dashboard.console_errors == []
+    assert "/" not in httpx.get(f"{live.url}/openapi.json").json()["paths"]  # the page is not part of the API
+
+
+def test_hello_world_target_probability_rises_past_0_6_and_reset_starts_afresh(
+    dashboard: Dashboard, live: Server
+) -> None:
+    page = dashboard.open().page
+    page.select_option("#hello-speed", "0")
+    page.get_by_role("button", name="right", exact=True).click()
+    expect(page.get_by_role("button", name="right", exact=True)).to_have_attribute("aria-pressed", "true")
+    page.wait_for_function(
+        """() => Number(document.querySelector('#hello-probabilities li[data-action="right"]')
+                         .dataset.probability) > 0.6""",
+        timeout=30_000,
+    )
+    page.click("#hello-run")  # pause
+    expect(page.locator("#hello-run")).to_have_text("Start")
+    policy_id = page.evaluate("localStorage.getItem('pgs.helloPolicy')")
+    policy = httpx.get(f"{live.url}/v1/policies/{policy_id}").json()
+    assert policy["template"] == "hello_world" and policy["version"] > 0  # the rewards reached the service
+    greedy = httpx.post(
+        f"{live.url}/v1/policies/{policy_id}/decisions",
+        json={"state": [1], "mode": "greedy", "record": False},
+    ).json()
+    assert greedy["heads"][0]["label"] == "right"
+    shown = float(
+        page.locator('#hello-probabilities li[data-action="right"]').get_attribute("data-probability") or 0
+    )
+    assert abs(shown - greedy["heads"][0]["probabilities"][2]) < 0.1  # the page shows the service's numbers
+    dashboard.screenshot("hello-world", DESKTOP)
+
+    page.click("#hello-reset")
+    page.wait_for_function("(old) => localStorage.getItem('pgs.helloPolicy') !== old", arg=policy_id)
+    fresh = page.evaluate("localStorage.getItem('pgs.helloPolicy')")
+    assert httpx.get(f"{live.url}/v1/policies/{fresh}").json()["version"] == 0
+    assert httpx.get(f"{live.url}/v1/policies/{policy_id}").status_code == 404  # the scratch policy is gone
+    assert dashboard.console_errors == []
+
+
+def test_puck_world_job_from_the_form_plots_its_rewards_succeeds_and_replays(
+    dashboard: Dashboard, live: Server
+) -> None:
+    page = dashboard.open().page
+    page.fill('#train-form input[name="epochs"]', "60")
+    page.fill('#train-form input[name="seed"]', "3")
+    page.select_option('#train-form select[name="objective"]', "probability")
+    page.click("#train-submit")
+    wait_job_status(dashboard, "succeeded")
+    job_id = page.locator("#job-link").get_attribute("title")
+    job = httpx.get(f"{live.url}/v1/jobs/{job_id}").json()
+    assert job["status"] == "succeeded" and job["seed"] == 3 and job["progress"]["epochs"] == 60
+
+    # the plot has one point per 10 epochs, the same as the API's own windows
+    windows = httpx.get(f"{live.url}/v1/jobs/{job_id}/history", params={"window": 10}).json()["points"]
+    plot = page.locator("#reward-plot")
+    expect(plot).to_have_attribute("data-points", str(len(windows)))
+    assert len(windows) == 6
+    assert float(plot.get_attribute("data-last") or "nan") == windows[-1]["mean_return"]
+    assert dashboard.canvas_pixels("#reward-plot")["painted"] > 500
+    expect(page.locator("#job-progress")).to_have_attribute("value", "60")
+    expect(page.locator("#job-cancel")).to_be_disabled()
+    expect(page.locator("#job-stream")).to_have_text("ended")
+
+    # the replay animates an episode of the job's policy, and shows its two distributions
+    page.locator("#replay").scroll_into_view_if_needed()
+    page.wait_for_function(
+        "() => Number(document.querySelector('#replay-canvas').dataset.rollouts || 0) >= 1"
+        " && Number(document.querySelector('#replay-canvas').dataset.step || 0) > 5"
+    )
+    expect(page.locator("#replay-status")).to_contain_text(
+        f"Policy {job['policy_id'].split('-')[0]}, version"
+    )
+    world = dashboard.canvas_pixels("#replay-canvas")
+    assert world["painted"] > 1000 and world["accented"] > 10, world  # the arena, the trail, the puck
+    for head in ("#dist-horizontal", "#dist-vertical"):
+        page.wait_for_function(
+            "(s) => document.querySelector(s).getContext('2d')"
+            ".getImageData(0, 0, 2000, 2000).data.some((v, i) => i % 4 === 3 && v > 0)",
+            arg=head,
+        )
+        assert dashboard.canvas_pixels(head)["painted"] > 200
+    # the job is in the list, succeeded, and marked as the one being watched
+    row = page.locator(f'#jobs-table tr[data-id="{job_id}"]')
+    expect(row).to_have_attribute("data-status", "succeeded", timeout=10_000)
+    expect(row).to_have_class(re.compile("selected"))
+    page.evaluate("window.scrollTo(0, 0)")
+    dashboard.screenshot("training", DESKTOP)
+    dashboard.screenshot("training", PHONE)
+    assert dashboard.console_errors == []
+
+
+def test_a_job_started_with_curl_is_listed_and_can_be_watched(dashboard: Dashboard, live: Server) -> None:
+    job = httpx.post(
+        f"{live.url}/v1/jobs", json={"environment": "puck_world", "epochs": 40, "seed": 5}
+    ).json()
+    page = dashboard.open().page
+    link = page.locator(f'#jobs-table tr[data-id="{job["id"]}"] a[href="#job={job["id"]}"]')
+    link.click()
+    expect(page.locator("#job-link")).to_have_attribute("title", job["id"])
+    wait_job_status(dashboard, "succeeded")
+    expect(page.locator("#reward-plot")).to_have_attribute("data-points", "4")
+    assert page.url.endswith(f"#job={job['id']}")
+
+    # the same job, opened by its link in a fresh page
+    other = dashboard.page.context.new_page()
+    other.goto(f"{live.url}/#job={job['id']}")
+    expect(other.locator("#job-status")).to_have_attribute("data-status", "succeeded")
+    expect(other.locator("#reward-plot")).to_have_attribute("data-points", "4")
+    other.close()
+    assert dashboard.console_errors == []
+
+
+def test_api_errors_are_shown_next_to_the_field_and_in_an_alert(dashboard: Dashboard, live: Server) -> None:
+    before = httpx.get(f"{live.url}/v1/jobs").json()["total"]
+    page = dashboard.open().page
+    page.fill('#train-form input[name="trajectories_per_update"]', "0")
+    page.click("#train-submit")
+    alert = page.locator('#alerts .alert[data-key="train"]')
+    expect(alert).to_contain_text("422")
+    expect(alert).to_contain_text("trajectories_per_update")
+    field = page.locator('#train-form input[name="trajectories_per_update"]')
+    expect(field).to_have_attribute("aria-invalid", "")
+    expect(page.locator("#train-form .field-error")).to_have_count(1)
+
+    page.fill('#train-form input[name="trajectories_per_update"]', "1")
+    page.fill('#train-form input[name="epochs"]', "5000000")  # beyond PGS_MAX_EPOCHS
+    page.click("#train-submit")
+    expect(alert).to_contain_text("1,000,000")
+    assert httpx.get(f"{live.url}/v1/jobs").json()["total"] == before  # nothing was created
+
+    alert.get_by_role("button", name="Dismiss").click()
+    expect(alert).to_have_count(0)
+    dashboard.screenshot("errors", PHONE)
+
+
+def test_the_api_key_is_sent_as_a_bearer_token_and_a_401_asks_for_one(
+    dashboard: Dashboard, live: Server
+) -> None:
+    """With PGS_AUTH=required the API answers 401 to a request without a key: played here by a
+    route that refuses every /v1 request lacking `Authorization: Bearer test-key`."""
+    page = dashboard.page
+    seen: list[tuple[str, str | None]] = []
+
+    def guard(route: Route) -> None:
+        auth = route.request.headers.get("authorization")
+        seen.append((route.request.url, auth))
+        if auth != "Bearer test-key":
+            body = {
+                "type": "/problems/unauthorized",
+                "title": "Unauthorized",
+                "status": 401,
+                "detail": "no key",
+            }
+            route.fulfill(status=401, content_type="application/problem+json", body=json.dumps(body))
+        else:
+            route.continue_()
+
+    page.route(re.compile(r"^http://127\.0\.0\.1:\d+/v1/"), guard)
+    page.goto(f"{live.url}/")
+    alert = page.locator('#alerts .alert[data-key="jobs-list"]')
+    expect(alert).to_contain_text("This service needs an API key")
+    expect(page.locator("#api-key")).to_have_class(re.compile("needs-key"))
+    dashboard.screenshot("api-key-needed", DESKTOP)
+
+    page.fill("#api-key", "test-key")
+    page.get_by_role("button", name="Save").click()
+    expect(page.locator("#alerts .alert")).to_have_count(0)
+    expect(page.locator("#api-key")).not_to_have_class(re.compile("needs-key"))
+    assert page.evaluate("localStorage.getItem('pgs.apiKey')") == "test-key"
+
+    # a job followed with a key: the event stream is read by fetch(), which can send the header
+    page.fill('#train-form input[name="epochs"]', "30")
+    page.click("#train-submit")
+    expect(page.locator("#job-stream")).to_have_text(re.compile("fetch|ended"))
+    wait_job_status(dashboard, "succeeded")
+    saved_at = next(i for i, (url, auth) in enumerate(seen) if auth == "Bearer test-key")
+    after = seen[saved_at:]
+    assert any("/events" in url for url, _ in after)
+    assert all(auth == "Bearer test-key" for _, auth in after), [
+        u for u, a in after if a != "Bearer test-key"
+    ]
+
+    page.get_by_role("button", name="Clear").click()
+    assert page.evaluate("localStorage.getItem('pgs.apiKey')") is None
+    expect(page.locator("#alerts .alert").first).to_contain_text("needs an API key", timeout=10_000)
