@@ -5,14 +5,24 @@ so they run on SQLite only, whatever PGS_TEST_BACKENDS says."""
 from __future__ import annotations
 
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
-from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright, Request, sync_playwright
+from playwright.sync_api import (
+    Browser,
+    BrowserContext,
+    ConsoleMessage,
+    Page,
+    Playwright,
+    Request,
+    sync_playwright,
+)
 
+from service.auth.keys import create_key
+from service.db import make_engine, make_sessionmaker, transaction
 from tests.conftest import FAST_QUEUE_ENV, Server
 
 CHROMIUM = Path("/usr/bin/chromium")
@@ -31,6 +41,29 @@ def live(tmp_path_factory: pytest.TempPathFactory, sqlite_template: Path) -> Ite
     server = Server(f"sqlite:///{path}", env={**FAST_QUEUE_ENV, "PGS_AUTH": "disabled"}).start()
     try:
         yield server
+    finally:
+        server.stop()
+
+
+@dataclass
+class SecuredServer:
+    server: Server
+    key: str
+
+
+@pytest.fixture(scope="module")
+def secured(tmp_path_factory: pytest.TempPathFactory, sqlite_template: Path) -> Iterator[SecuredServer]:
+    """A service with PGS_AUTH=required, and one API key for it."""
+    path = tmp_path_factory.mktemp("web-auth") / "pgs.db"
+    shutil.copy(sqlite_template, path)
+    url = f"sqlite:///{path}"
+    engine = make_engine(url)
+    with transaction(make_sessionmaker(engine)) as session:
+        key = create_key(session, "dashboard test").token
+    engine.dispose()
+    server = Server(url, env={**FAST_QUEUE_ENV, "PGS_AUTH": "required"}).start()
+    try:
+        yield SecuredServer(server=server, key=key)
     finally:
         server.stop()
 
@@ -105,22 +138,34 @@ class Dashboard:
 
 
 @pytest.fixture
-def dashboard(browser: Browser, live: Server) -> Iterator[Dashboard]:
-    context = browser.new_context(viewport=DESKTOP, service_workers="block")
-    page = context.new_page()
-    page.set_default_timeout(20_000)
-    board = Dashboard(page=page, url=live.url)
-    page.on("request", lambda request: board.requests.append(request))
-    page.on("pageerror", lambda error: board.page_errors.append(str(error)))
+def open_dashboard(browser: Browser) -> Iterator[Callable[[str], Dashboard]]:
+    """Dashboards on a service's URL, each in a fresh browser context (no storage kept); at the
+    end, none of them may have reached beyond the service or thrown an uncaught error."""
+    opened: list[tuple[BrowserContext, Dashboard]] = []
 
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            board.console_errors.append(message.text)
+    def make(url: str) -> Dashboard:
+        context = browser.new_context(viewport=DESKTOP, service_workers="block")
+        page = context.new_page()
+        page.set_default_timeout(20_000)
+        board = Dashboard(page=page, url=url)
+        page.on("request", lambda request: board.requests.append(request))
+        page.on("pageerror", lambda error: board.page_errors.append(str(error)))
 
-    page.on("console", on_console)
-    try:
-        yield board
-    finally:
+        def on_console(message: ConsoleMessage) -> None:
+            if message.type == "error":
+                board.console_errors.append(message.text)
+
+        page.on("console", on_console)
+        opened.append((context, board))
+        return board
+
+    yield make
+    for context, board in opened:
         context.close()
-    assert board.external_requests() == [], "the page reached beyond the service"
-    assert board.page_errors == [], "uncaught errors in the page"
+        assert board.external_requests() == [], "the page reached beyond the service"
+        assert board.page_errors == [], "uncaught errors in the page"
+
+
+@pytest.fixture
+def dashboard(open_dashboard: Callable[[str], Dashboard], live: Server) -> Dashboard:
+    return open_dashboard(live.url)

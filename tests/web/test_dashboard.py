@@ -3,14 +3,14 @@ examples work through the public API, errors reach the user, nothing is loaded f
 
 from __future__ import annotations
 
-import json
 import re
+from collections.abc import Callable
 
 import httpx
-from playwright.sync_api import Route, expect
+from playwright.sync_api import expect
 
 from tests.conftest import Server
-from tests.web.conftest import DESKTOP, PHONE, Dashboard
+from tests.web.conftest import DESKTOP, PHONE, Dashboard, SecuredServer
 
 JOB_TIMEOUT_MS = 40_000
 
@@ -168,53 +168,47 @@ def test_api_errors_are_shown_next_to_the_field_and_in_an_alert(dashboard: Dashb
     dashboard.screenshot("errors", PHONE)
 
 
-def test_the_api_key_is_sent_as_a_bearer_token_and_a_401_asks_for_one(
-    dashboard: Dashboard, live: Server
+def test_with_auth_required_a_401_asks_for_a_key_and_the_saved_key_is_sent_on_every_request(
+    open_dashboard: Callable[[str], Dashboard], secured: SecuredServer
 ) -> None:
-    """With PGS_AUTH=required the API answers 401 to a request without a key: played here by a
-    route that refuses every /v1 request lacking `Authorization: Bearer test-key`."""
-    page = dashboard.page
-    seen: list[tuple[str, str | None]] = []
-
-    def guard(route: Route) -> None:
-        auth = route.request.headers.get("authorization")
-        seen.append((route.request.url, auth))
-        if auth != "Bearer test-key":
-            body = {
-                "type": "/problems/unauthorized",
-                "title": "Unauthorized",
-                "status": 401,
-                "detail": "no key",
-            }
-            route.fulfill(status=401, content_type="application/problem+json", body=json.dumps(body))
-        else:
-            route.continue_()
-
-    page.route(re.compile(r"^http://127\.0\.0\.1:\d+/v1/"), guard)
-    page.goto(f"{live.url}/")
+    board = open_dashboard(secured.server.url)
+    page = board.page
+    page.goto(f"{secured.server.url}/")
     alert = page.locator('#alerts .alert[data-key="jobs-list"]')
     expect(alert).to_contain_text("This service needs an API key")
+    expect(alert).to_have_attribute("data-status", "401")
     expect(page.locator("#api-key")).to_have_class(re.compile("needs-key"))
-    dashboard.screenshot("api-key-needed", DESKTOP)
+    board.screenshot("api-key-needed", DESKTOP)
 
-    page.fill("#api-key", "test-key")
+    page.fill("#api-key", "pgs_0000000000000000_" + "x" * 43)  # well formed, but no such key
+    page.get_by_role("button", name="Save").click()
+    expect(alert).to_contain_text("refused this API key")
+
+    page.fill("#api-key", secured.key)
     page.get_by_role("button", name="Save").click()
     expect(page.locator("#alerts .alert")).to_have_count(0)
     expect(page.locator("#api-key")).not_to_have_class(re.compile("needs-key"))
-    assert page.evaluate("localStorage.getItem('pgs.apiKey')") == "test-key"
+    assert page.evaluate("localStorage.getItem('pgs.apiKey')") == secured.key
+    saved_at = len(board.requests)
 
-    # a job followed with a key: the event stream is read by fetch(), which can send the header
+    # a job followed with a key: EventSource cannot send the header, fetch() streams the events
     page.fill('#train-form input[name="epochs"]', "30")
     page.click("#train-submit")
-    expect(page.locator("#job-stream")).to_have_text(re.compile("fetch|ended"))
-    wait_job_status(dashboard, "succeeded")
-    saved_at = next(i for i, (url, auth) in enumerate(seen) if auth == "Bearer test-key")
-    after = seen[saved_at:]
-    assert any("/events" in url for url, _ in after)
-    assert all(auth == "Bearer test-key" for _, auth in after), [
-        u for u, a in after if a != "Bearer test-key"
-    ]
+    expect(page.locator("#job-stream")).to_have_text(re.compile("event stream \\(fetch\\)|ended"))
+    wait_job_status(board, "succeeded")
+    expect(page.locator("#reward-plot")).to_have_attribute("data-points", "3")
+    page.locator("#replay").scroll_into_view_if_needed()
+    page.wait_for_function(
+        "() => Number(document.querySelector('#replay-canvas').dataset.rollouts || 0) >= 1"
+    )
+    api_calls = [r for r in board.requests[saved_at:] if "/v1/" in r.url]
+    assert any(r.url.endswith("/events") for r in api_calls)
+    assert any("/rollout" in r.url for r in api_calls) and any(r.method == "POST" for r in api_calls)
+    unsent = [r.url for r in api_calls if r.headers.get("authorization") != f"Bearer {secured.key}"]
+    assert unsent == []
+    # the browser logs each refused request; nothing else went wrong
+    assert board.console_errors and all("401" in e for e in board.console_errors), board.console_errors
 
     page.get_by_role("button", name="Clear").click()
     assert page.evaluate("localStorage.getItem('pgs.apiKey')") is None
-    expect(page.locator("#alerts .alert").first).to_contain_text("needs an API key", timeout=10_000)
+    expect(page.locator('#alerts .alert[data-key="jobs-list"]')).to_contain_text("needs an API key")
