@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import logging
 import os
+import signal
 import sys
 import tempfile
+from types import FrameType
 
 from pydantic import ValidationError
 
@@ -68,12 +71,20 @@ def cmd_serve(args: argparse.Namespace) -> None:
     if args.api_processes > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         # Every API process counts its requests into this directory; /metrics sums them.
         os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="pgs-metrics-")
-    print(
-        f"pgs: serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}, "
-        f"{args.workers} worker process(es)",
-        flush=True,
+    banner = (
+        f"serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}, "
+        f"{args.workers} worker process(es)"
     )
+    if settings.log_format == "json":  # every line of output stays JSON
+        logging.getLogger("service.cli").warning(banner)
+    else:
+        print(f"pgs: {banner}", flush=True)
     workers = Supervisor(args.workers).start() if args.workers > 0 else None
+    # uvicorn finishes the requests in flight at SIGTERM/SIGINT, then raises the signal again
+    # with the handlers it found installed: these, so that the job workers are stopped (below)
+    # and the exit status is 0 after a graceful shutdown.
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(signum, _exit_after_graceful_shutdown)
     try:
         uvicorn.run(
             "service.app:create_app",
@@ -89,6 +100,10 @@ def cmd_serve(args: argparse.Namespace) -> None:
     finally:
         if workers is not None:
             workers.stop(timeout=settings.shutdown_grace_seconds + 5)
+
+
+def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> None:
+    raise SystemExit(0)
 
 
 def cmd_worker(args: argparse.Namespace) -> None:

@@ -85,18 +85,31 @@ class Server:
     """A real `pgs serve` in a subprocess."""
 
     def __init__(
-        self, database_url: str, *, env: dict[str, str] | None = None, args: list[str] | None = None
+        self,
+        database_url: str,
+        *,
+        env: dict[str, str] | None = None,
+        args: list[str] | None = None,
+        port: int | None = None,
+        log: Path | None = None,
     ):
-        self.port = free_port()
+        self.port = port or free_port()
+        self.log = log  # stdout and stderr go there (appended) when given
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**os.environ, "PGS_DATABASE_URL": database_url, "PGS_LOG_LEVEL": "warning", **(env or {})}
         self.args = args or []
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> Server:
+        out = open(self.log, "ab") if self.log is not None else None  # noqa: SIM115 - the child keeps it
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args], env=self.env
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args],
+            env=self.env,
+            stdout=out,
+            stderr=out,
         )
+        if out is not None:
+            out.close()  # the child has its own copy
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             try:
@@ -145,7 +158,9 @@ class WorkerProcess:
         *,
         env: dict[str, str] | None = None,
         command: list[str] | None = None,
+        log: Path | None = None,
     ):
+        self.log = log
         self.env = {
             **os.environ,
             "PGS_DATABASE_URL": database_url,
@@ -157,7 +172,10 @@ class WorkerProcess:
         self.proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> WorkerProcess:
-        self.proc = subprocess.Popen([sys.executable, *self.command], env=self.env)
+        out = open(self.log, "ab") if self.log is not None else None  # noqa: SIM115 - the child keeps it
+        self.proc = subprocess.Popen([sys.executable, *self.command], env=self.env, stdout=out, stderr=out)
+        if out is not None:
+            out.close()
         return self
 
     @property

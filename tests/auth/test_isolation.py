@@ -8,7 +8,6 @@ from collections.abc import Callable
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
-from service.jobs.models import Job
 from service.policies.models import Decision, Policy
 from tests.auth.conftest import bearer
 
@@ -31,7 +30,9 @@ def test_another_key_gets_404_on_every_endpoint_and_changes_nothing(
     hello = secured.post("/v1/policies", json={"template": "hello_world"}, headers=alice).json()
     puck = secured.post("/v1/policies", json={"template": "puck_world"}, headers=alice).json()
     job = secured.post("/v1/jobs", json={"environment": "hello_world", "epochs": 5}, headers=alice).json()
-    decision = secured.post(f"/v1/policies/{hello['id']}/decisions", json={"state": [1]}, headers=alice).json()
+    decision = secured.post(
+        f"/v1/policies/{hello['id']}/decisions", json={"state": [1]}, headers=alice
+    ).json()
     theta = secured.get(f"/v1/policies/{hello['id']}/theta", headers=alice).json()["theta"]
     before = _counts(database_url)
 
@@ -87,8 +88,9 @@ def test_requests_without_a_live_key_get_401_and_change_nothing(
     token = make_key("carol")
     before = _counts(database_url)
     forged = token[:-4] + ("AAAA" if not token.endswith("AAAA") else "BBBB")
+    unknown = bearer("pgs_0000000000000000_" + "x" * 43)
     for headers in [{}, {"Authorization": "Basic Zm9vOmJhcg=="}, {"Authorization": "Bearer "},
-                    bearer("pgs_0000000000000000_" + "x" * 43), bearer(forged), bearer("not-a-key")]:  # fmt: skip
+                    unknown, bearer(forged), bearer("not-a-key")]:  # fmt: skip
         r = secured.post("/v1/policies", json={"template": "hello_world"}, headers=headers)
         assert r.status_code == 401, headers
         assert r.headers["content-type"] == "application/problem+json"

@@ -1,0 +1,75 @@
+"""Request ids in a response header and on log lines; JSON logs; a job's lines carry its id."""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import Settings
+from tests.conftest import Server, WorkerProcess
+
+JSON_INFO = {"PGS_LOG_FORMAT": "json", "PGS_LOG_LEVEL": "info"}
+
+
+def test_every_response_carries_a_request_id(settings: Settings) -> None:
+    with TestClient(create_app(settings)) as client:
+        generated = client.get("/healthz").headers["X-Request-ID"]
+        assert re.fullmatch(r"[0-9a-f]{16}", generated)
+        assert client.get("/healthz").headers["X-Request-ID"] != generated
+        echoed = client.get("/v1/policies", headers={"X-Request-ID": "trace-42.a:b"})
+        assert echoed.headers["X-Request-ID"] == "trace-42.a:b"
+        for insane in ("x" * 65, "two words", "<script>"):
+            replaced = client.get("/healthz", headers={"X-Request-ID": insane}).headers["X-Request-ID"]
+            assert re.fullmatch(r"[0-9a-f]{16}", replaced), insane
+        problem = client.get("/v1/policies/nope-" + "0" * 8)
+        assert problem.status_code == 404 and problem.headers["X-Request-ID"]
+
+
+def _lines(path: Path) -> list[dict[str, Any]]:
+    text = path.read_text()
+    records = [json.loads(line) for line in text.splitlines() if line.strip()]  # every line is JSON
+    assert records, "nothing was logged"
+    return records
+
+
+def test_json_logs_of_the_api_and_of_a_job(
+    database_url: str, tmp_path: Path, start_worker: Callable[..., WorkerProcess]
+) -> None:
+    api_log, worker_log = tmp_path / "api.log", tmp_path / "worker.log"
+    server = Server(database_url, env=JSON_INFO, args=["--workers", "0"], log=api_log).start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=10) as client:
+            made = client.post(
+                "/v1/policies", json={"template": "hello_world"}, headers={"X-Request-ID": "req-1"}
+            )
+            assert made.status_code == 201
+            job = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 30}).json()
+            worker = start_worker(env=JSON_INFO, log=worker_log)
+            for _ in range(400):
+                if client.get(f"/v1/jobs/{job['id']}").json()["status"] == "succeeded":
+                    break
+                time.sleep(0.05)
+            else:
+                raise AssertionError("the job did not succeed")
+            worker.stop()
+    finally:
+        server.stop()
+
+    access = [r for r in _lines(api_log) if r["logger"] == "pgs.access" and r.get("request_id") == "req-1"]
+    assert len(access) == 1
+    line = access[0]
+    assert line["method"] == "POST" and line["path"] == "/v1/policies" and line["status"] == 201
+    assert line["level"] == "info" and line["duration_ms"] > 0 and "time" in line
+    job_lines = [r for r in _lines(worker_log) if r.get("job_id") == job["id"]]
+    messages = [r["message"] for r in job_lines]
+    assert any(m.startswith("job started: attempt 1, epoch 0 of 30") for m in messages), messages
+    assert any(m.startswith("job succeeded: 30 epochs") for m in messages), messages
+    assert all(r["logger"] in {"service.task", "service.worker"} for r in job_lines)
