@@ -143,7 +143,13 @@ function pagedList({ name, path, table, total, render, query }) {
     offset += LIMIT;
     refresh();
   });
-  return { refresh, reset: () => { offset = 0; return refresh(); } };
+  /** Redraw one row from a fresher copy of its item (a live job), if it is on this page. */
+  function patch(item) {
+    const row = tbody.querySelector(`tr[data-id="${item.id}"]`);
+    if (row) row.replaceWith(render(item));
+  }
+
+  return { refresh, patch, reset: () => { offset = 0; return refresh(); } };
 }
 
 export function initLists({ selectedJob, selectedPolicy }) {
@@ -179,5 +185,8 @@ export function initLists({ selectedJob, selectedPolicy }) {
   });
   refresh();
   schedule();
-  return { refresh };
+  const patchJob = (job) => {
+    if (!filter.value || filter.value === job.status) jobs.patch(job);   // else the next refresh drops it
+  };
+  return { refresh, patchJob };
 }

@@ -23,6 +23,7 @@ const training = initTraining({
     if (job.environment === "puck_world") replay.show(job.policy_id);
     if (lists) lists.refresh();
   },
+  onJob: (job) => lists && lists.patchJob(job),
   onEnd: (job) => {
     if (job.environment === "puck_world" && replay.current() === job.policy_id) replay.refresh();
     if (lists) lists.refresh();

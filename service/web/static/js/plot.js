@@ -69,7 +69,9 @@ export class RewardSeries {
   }
 }
 
-export function drawRewardPlot(canvas, points, totalEpochs) {
+/** The x-axis spans the epochs done so far, as the article's plot does: the curve keeps its
+ * shape readable early in a long job; the progress bar says how far along the job is. */
+export function drawRewardPlot(canvas, points) {
   const { ctx, w, h } = fit(canvas);
   const c = colors();
   const m = { left: 52, right: 14, top: 12, bottom: 24 };
@@ -82,7 +84,7 @@ export function drawRewardPlot(canvas, points, totalEpochs) {
   const min = Math.min(...values, -1);   // the article's range: never narrower than [-1, 1]
   const max = Math.max(...values, 1);
   const lastEpoch = points.length ? points[points.length - 1].epoch : 0;
-  const xMax = Math.max(totalEpochs || 0, lastEpoch, 1);
+  const xMax = Math.max(lastEpoch, 1);
   const X = (epoch) => m.left + (pw * epoch) / xMax;
   const Y = (v) => m.top + ph * (1 - (v - min) / (max - min));
 
@@ -104,7 +106,7 @@ export function drawRewardPlot(canvas, points, totalEpochs) {
   ctx.textAlign = "left";
   ctx.fillText("0", m.left, m.top + ph + 6);
   ctx.textAlign = "right";
-  ctx.fillText(`${fmtInt(xMax)} epochs`, m.left + pw, m.top + ph + 6);
+  ctx.fillText(points.length ? `epoch ${fmtInt(xMax)}` : "epochs", m.left + pw, m.top + ph + 6);
 
   // the article's dashed zero line
   ctx.strokeStyle = c.muted;

@@ -9,7 +9,7 @@ import { showJson } from "./jsonview.js";
 import { clearError, showError } from "./notify.js";
 import { drawRewardPlot, RewardSeries } from "./plot.js";
 
-export function initTraining({ onWatch, onEnd }) {
+export function initTraining({ onWatch, onJob, onEnd }) {
   const form = document.getElementById("train-form");
   const el = {
     submit: document.getElementById("train-submit"),
@@ -30,7 +30,7 @@ export function initTraining({ onWatch, onEnd }) {
   let watching = 0;
 
   function drawPlot() {
-    drawRewardPlot(el.plot, series ? series.points() : [], job ? job.progress.epochs : 0);
+    drawRewardPlot(el.plot, series ? series.points() : []);
   }
 
   function render() {
@@ -59,6 +59,7 @@ export function initTraining({ onWatch, onEnd }) {
   async function update(next) {
     job = next;
     render();
+    onJob && onJob(next);
     if (!series) return;
     try {
       await series.refresh();
