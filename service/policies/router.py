@@ -9,6 +9,7 @@ from fastapi import APIRouter, Header, Path, Query, Response, status
 
 from service.auth.caller import CallerDep
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
+from service.hot_routes import hot_post
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
 from service.policies.models import Policy
@@ -88,7 +89,8 @@ def _theta_out(policy: Policy) -> ThetaOut:
 # The hot paths come first: routes are matched in order.
 
 
-@router.post(
+@hot_post(
+    router,
     "/policies/{policy_id}/decisions",
     status_code=status.HTTP_201_CREATED,
     response_model=DecisionOut,
@@ -109,7 +111,8 @@ async def create_decision(
     return Response(orjson.dumps(out), status_code=201, media_type="application/json")
 
 
-@router.post(
+@hot_post(
+    router,
     "/decisions/{decision_id}/reward",
     response_model=RewardOut,
     summary="Reward a decision: one online update",
@@ -129,7 +132,8 @@ async def reward_decision(
     )
 
 
-@router.post(
+@hot_post(
+    router,
     "/policies/{policy_id}/rewards",
     response_model=BatchRewardOut,
     summary="Reward a trajectory: one update averaged over its decisions",

@@ -1,0 +1,167 @@
+"""A lighter request handler for the hot routes (decisions and rewards), same contract.
+
+A `HotRoute` is an ordinary FastAPI route: the same path, OpenAPI schema, request and response
+models, and FastAPI's own handler is kept. What changes is the common case, a JSON body of the
+route's model with valid path parameters: it is validated with `Model.model_validate_json`
+(one pass over the bytes), the route's dependencies are called directly, and the result is
+serialised once. That skips FastAPI's dependency resolution, which profiles showed to be the
+largest part of a decision's cost outside the database.
+
+Whatever is not that case goes to FastAPI's handler, unchanged: another content type, an empty
+body, a path parameter or a body that fails validation (so 400/422 answers and their field errors
+are exactly FastAPI's), dependency overrides (tests). A route only gets the fast path when every
+parameter is one it can resolve exactly as FastAPI would: path parameters, one body model, and
+dependencies that take nothing but the `Request` (e.g. "the writer from app.state"). Any other
+dependency (one that yields, reads headers, or has its own dependencies) keeps the whole route
+on FastAPI's handler, so a dependency added later, an authentication check for instance, is
+never skipped.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Awaitable, Callable, Coroutine
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+from fastapi import APIRouter, Request, Response
+from fastapi import routing as fastapi_routing
+from fastapi.dependencies.models import Dependant
+from pydantic import BaseModel, TypeAdapter, ValidationError
+
+Handler = Callable[[Request], Coroutine[Any, Any, Response]]
+F = TypeVar("F", bound=Callable[..., Any])
+JSON = "application/json"
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """How to call one endpoint without FastAPI's dependency resolution."""
+
+    endpoint: Callable[..., Awaitable[Any]]
+    path_params: list[tuple[str, Any]]  # (name, FastAPI's field, which validates it)
+    body_name: str
+    body_model: type[BaseModel]
+    request_name: str | None
+    dependencies: list[tuple[str, Callable[[Request], Any], bool]]  # (name, call, is async)
+    status_code: int
+    response: TypeAdapter[Any]  # the response model, for an endpoint that returns no Response
+
+
+def _only_request(dep: Dependant) -> bool:
+    """A dependency that FastAPI would call with just the request, every time the same way."""
+    call = dep.call
+    return (
+        call is not None
+        and dep.name is not None
+        and not (inspect.isgeneratorfunction(call) or inspect.isasyncgenfunction(call))
+        and getattr(dep, "scope", None) != "lifespan"
+        and not (dep.path_params or dep.query_params or dep.header_params or dep.cookie_params)
+        and not (dep.body_params or dep.dependencies)
+        and dep.request_param_name is not None
+        and not (dep.websocket_param_name or dep.http_connection_param_name or dep.response_param_name)
+        and not (dep.background_tasks_param_name or dep.security_scopes_param_name)
+    )
+
+
+def _plan(route: Any) -> _Plan | None:
+    """The fast plan of an APIRoute (or FastAPI's per-inclusion view of it), or None."""
+    dep: Dependant = route.dependant
+    call = dep.call
+    if call is None or not inspect.iscoroutinefunction(call) or getattr(route, "_embed_body_fields", False):
+        return None
+    if dep.query_params or dep.header_params or dep.cookie_params or len(dep.body_params) != 1:
+        return None
+    if dep.websocket_param_name or dep.http_connection_param_name or dep.response_param_name:
+        return None
+    if dep.background_tasks_param_name or dep.security_scopes_param_name:
+        return None
+    body = dep.body_params[0]
+    model = body.field_info.annotation
+    if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        return None
+    if not all(_only_request(d) for d in dep.dependencies):
+        return None
+    response_model = getattr(route, "response_model", None)
+    if response_model is None:
+        return None
+    return _Plan(
+        endpoint=call,
+        path_params=[(p.name, p) for p in dep.path_params],
+        body_name=body.name,
+        body_model=model,
+        request_name=dep.request_param_name,
+        dependencies=[(d.name, d.call, inspect.iscoroutinefunction(d.call)) for d in dep.dependencies],  # type: ignore[misc]
+        status_code=route.status_code or 200,
+        response=TypeAdapter(response_model),
+    )
+
+
+def _effective(route: HotRoute) -> Any:
+    """The route as this inclusion sees it: FastAPI >= 0.16x builds one handler per inclusion of
+    a router, with the including router's dependencies merged into a context object."""
+    var = getattr(fastapi_routing, "_effective_route_context_var", None)
+    context = var.get() if var is not None else None
+    if context is not None and getattr(context, "original_route", None) is route:
+        return context
+    return route
+
+
+class HotRoute(fastapi_routing.APIRoute):
+    """An APIRoute whose common case skips FastAPI's dependency resolution (see the module)."""
+
+    fast = False
+    """Whether the handler built last has the fast path (tests check that the hot routes do)."""
+
+    def get_route_handler(self) -> Handler:
+        standard = super().get_route_handler()
+        route = _effective(self)
+        plan = _plan(route)
+        self.fast = plan is not None
+        if plan is None:
+            return standard
+        overrides = getattr(route, "dependency_overrides_provider", None)
+
+        async def handler(request: Request) -> Response:
+            if overrides is not None and getattr(overrides, "dependency_overrides", None):
+                return await standard(request)
+            content_type = request.headers.get("content-type", "")
+            if content_type != JSON and content_type.lower().replace(" ", "") not in _JSON_TYPES:
+                return await standard(request)
+            raw = await request.body()  # kept by the request: FastAPI's handler reads it again
+            if not raw:
+                return await standard(request)
+            values: dict[str, Any] = {}
+            for name, field in plan.path_params:
+                value, errors = field.validate(request.path_params.get(name), {}, loc=("path", name))
+                if errors:
+                    return await standard(request)
+                values[name] = value
+            try:
+                values[plan.body_name] = plan.body_model.model_validate_json(raw)
+            except ValidationError:
+                return await standard(request)
+            if plan.request_name is not None:
+                values[plan.request_name] = request
+            for name, call, is_async in plan.dependencies:
+                values[name] = (await call(request)) if is_async else call(request)
+            result = await plan.endpoint(**values)
+            if isinstance(result, Response):
+                return result
+            content = plan.response.dump_json(plan.response.validate_python(result, from_attributes=True))
+            return Response(content, status_code=plan.status_code, media_type=JSON)
+
+        return handler
+
+
+_JSON_TYPES = {JSON, "application/json;charset=utf-8"}
+
+
+def hot_post(router: APIRouter, path: str, **kwargs: Any) -> Callable[[F], F]:
+    """`@router.post(path, ...)` with a HotRoute."""
+
+    def register(endpoint: F) -> F:
+        router.add_api_route(path, endpoint, methods=["POST"], route_class_override=HotRoute, **kwargs)
+        return endpoint
+
+    return register

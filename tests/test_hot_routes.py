@@ -1,0 +1,156 @@
+"""HotRoute answers exactly as FastAPI's own handler does, and the hot routes use its fast path."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+import pytest
+from fastapi import APIRouter, Depends, FastAPI, Path, Request
+from fastapi.testclient import TestClient
+from pydantic import BaseModel
+
+from service.errors import NotFound, install_error_handlers
+from service.hot_routes import HotRoute, hot_post
+from service.policies.router import router as policies_router
+from service.schemas import ID_PATTERN, Body, Finite
+
+
+class ItemIn(Body):
+    values: list[Finite]
+    label: str = "x"
+
+
+class ItemOut(BaseModel):
+    item_id: str
+    total: float
+    label: str
+    seen_by: str
+
+
+def app_state_name(request: Request) -> str:
+    name: str = request.app.state.name
+    return name
+
+
+async def async_dependency(request: Request) -> int:
+    return len(request.url.path)
+
+
+NameDep = Annotated[str, Depends(app_state_name)]
+LengthDep = Annotated[int, Depends(async_dependency)]
+ItemId = Annotated[str, Path(pattern=ID_PATTERN)]
+
+
+def make_app(hot: bool) -> FastAPI:
+    app = FastAPI()
+    app.state.name = "state"
+    install_error_handlers(app)
+    router = APIRouter(prefix="/v1")
+    post = (lambda path, **kw: hot_post(router, path, **kw)) if hot else router.post
+
+    @post("/items/{item_id}", status_code=201, response_model=ItemOut)
+    async def create(item_id: ItemId, body: ItemIn, name: NameDep, length: LengthDep) -> ItemOut:
+        if item_id == "missing":
+            raise NotFound("There is no item missing.")
+        return ItemOut(item_id=item_id, total=sum(body.values) + length, label=body.label, seen_by=name)
+
+    app.include_router(router)
+    app.state.routes = router.routes
+    return app
+
+
+JSON = {"content-type": "application/json"}
+REQUESTS: dict[str, tuple[str, bytes, dict[str, str]]] = {
+    "valid": ("/v1/items/a1", b'{"values": [1, 2.5], "label": "y"}', JSON),
+    "valid with a charset": (
+        "/v1/items/a1",
+        b'{"values": [1]}',
+        {"content-type": "application/json; charset=utf-8"},
+    ),
+    "a domain error": ("/v1/items/missing", b'{"values": [1]}', JSON),
+    "a path parameter off the pattern": ("/v1/items/a%20b", b'{"values": [1]}', JSON),
+    "malformed JSON": ("/v1/items/a1", b'{"values": [1,', JSON),
+    "NaN": ("/v1/items/a1", b'{"values": [NaN]}', JSON),
+    "Infinity": ("/v1/items/a1", b'{"values": [Infinity]}', JSON),
+    "a number too large for a float": ("/v1/items/a1", b'{"values": [1e400]}', JSON),
+    "a wrong type": ("/v1/items/a1", b'{"values": "lots"}', JSON),
+    "a number in a string": ("/v1/items/a1", b'{"values": ["1.5"]}', JSON),
+    "an unknown field": ("/v1/items/a1", b'{"values": [1], "bonus": 2}', JSON),
+    "a missing field": ("/v1/items/a1", b"{}", JSON),
+    "an array body": ("/v1/items/a1", b"[1, 2]", JSON),
+    "an empty body": ("/v1/items/a1", b"", JSON),
+    "no content type": ("/v1/items/a1", b'{"values": [1]}', {}),
+    "text/plain": ("/v1/items/a1", b'{"values": [1]}', {"content-type": "text/plain"}),
+    "a +json type": ("/v1/items/a1", b'{"values": [1]}', {"content-type": "application/merge-patch+json"}),
+    "UTF-16": ("/v1/items/a1", '{"values": [1]}'.encode("utf-16"), JSON),
+}
+
+
+@pytest.fixture(scope="module")
+def clients() -> Iterator[tuple[TestClient, TestClient]]:
+    with TestClient(make_app(hot=True)) as hot, TestClient(make_app(hot=False)) as plain:
+        yield hot, plain
+
+
+def _answer(response: Any) -> tuple[int, str, Any]:
+    return response.status_code, response.headers["content-type"], response.json()
+
+
+@pytest.mark.parametrize("case", list(REQUESTS))
+def test_a_hot_route_answers_as_fastapi_does(case: str, clients: tuple[TestClient, TestClient]) -> None:
+    hot, plain = clients
+    path, content, headers = REQUESTS[case]
+    assert _answer(hot.post(path, content=content, headers=headers)) == _answer(
+        plain.post(path, content=content, headers=headers)
+    )
+
+
+def test_the_route_compared_takes_the_fast_path(clients: tuple[TestClient, TestClient]) -> None:
+    hot, _ = clients
+    assert [r.fast for r in hot.app.state.routes if isinstance(r, HotRoute)] == [True]  # type: ignore[attr-defined]
+
+
+def test_a_hot_route_is_documented_as_fastapi_documents_it(clients: tuple[TestClient, TestClient]) -> None:
+    hot, plain = clients
+    assert hot.get("/openapi.json").json() == plain.get("/openapi.json").json()
+
+
+def test_dependency_overrides_are_honoured() -> None:
+    app = make_app(hot=True)
+    app.dependency_overrides[app_state_name] = lambda: "override"
+    with TestClient(app) as client:
+        response = client.post("/v1/items/a1", json={"values": [1]})
+    assert response.status_code == 201 and response.json()["seen_by"] == "override"
+
+
+CLOSED: list[bool] = []
+
+
+def session() -> Iterator[str]:
+    yield "session"
+    CLOSED.append(True)
+
+
+def test_a_dependency_that_yields_keeps_fastapis_handler() -> None:
+    router = APIRouter(route_class=HotRoute)
+
+    @router.post("/things", response_model=ItemOut)
+    async def thing(body: ItemIn, s: Annotated[str, Depends(session)]) -> ItemOut:
+        return ItemOut(item_id="t", total=sum(body.values), label=body.label, seen_by=s)
+
+    app = FastAPI()
+    app.include_router(router)
+    with TestClient(app) as client:
+        assert client.post("/things", json={"values": [2]}).json()["seen_by"] == "session"
+    assert CLOSED == [True]
+    assert not any(isinstance(r, HotRoute) and r.fast for r in router.routes)
+
+
+def test_the_decision_and_reward_routes_take_the_fast_path() -> None:
+    hot = {r.path: r.fast for r in policies_router.routes if isinstance(r, HotRoute)}
+    assert hot == {
+        "/v1/policies/{policy_id}/decisions": True,
+        "/v1/decisions/{decision_id}/reward": True,
+        "/v1/policies/{policy_id}/rewards": True,
+    }
