@@ -13,6 +13,7 @@ from tests.conftest import Server
 from tests.web.conftest import DESKTOP, PHONE, Dashboard, SecuredServer
 
 JOB_TIMEOUT_MS = 40_000
+BIG_SEED = 2**53 + 1  # the first integer a JavaScript number cannot hold
 
 
 def wait_job_status(board: Dashboard, status: str) -> None:
@@ -77,13 +78,15 @@ def test_puck_world_job_from_the_form_plots_its_rewards_succeeds_and_replays(
 ) -> None:
     page = dashboard.open().page
     page.fill('#train-form input[name="epochs"]', "60")
-    page.fill('#train-form input[name="seed"]', "3")
+    page.fill('#train-form input[name="seed"]', str(BIG_SEED))
     page.select_option('#train-form select[name="objective"]', "probability")
     page.click("#train-submit")
     wait_job_status(dashboard, "succeeded")
     job_id = page.locator("#job-link").get_attribute("title")
     job = httpx.get(f"{live.url}/v1/jobs/{job_id}").json()
-    assert job["status"] == "succeeded" and job["seed"] == 3 and job["progress"]["epochs"] == 60
+    assert job["status"] == "succeeded" and job["progress"]["epochs"] == 60
+    assert job["seed"] == BIG_SEED  # not rounded to a double on the way
+    expect(page.locator("#job-figures")).to_contain_text(f"seed {BIG_SEED}")
 
     # the plot has one point per 10 epochs, the same as the API's own windows
     windows = httpx.get(f"{live.url}/v1/jobs/{job_id}/history", params={"window": 10}).json()["points"]
@@ -135,6 +138,11 @@ def test_a_job_started_with_curl_is_listed_and_can_be_watched(dashboard: Dashboa
     wait_job_status(dashboard, "succeeded")
     expect(page.locator("#reward-plot")).to_have_attribute("data-points", "4")
     assert page.url.endswith(f"#job={job['id']}")
+    # the seed the service drew (up to 2^63) is shown digit for digit, here and in its JSON
+    expect(page.locator("#job-figures")).to_contain_text(f"seed {job['seed']}")
+    page.click("#job-link")
+    expect(page.locator("#json-body")).to_contain_text(f'"seed": {job["seed"]},')
+    page.keyboard.press("Escape")
 
     # the same job, opened by its link in a fresh page
     other = dashboard.page.context.new_page()

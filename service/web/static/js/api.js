@@ -27,6 +27,21 @@ export function authHeaders() {
   return key ? { Authorization: `Bearer ${key}` } : {};
 }
 
+// Seeds go up to 2^63: beyond 2^53 a JSON number loses digits as a double. Integers that large
+// are parsed as BigInt (from the number's source text) and written back digit for digit.
+const BIG = "@@bigint@@";
+
+export function parseJson(text) {
+  return JSON.parse(text, (key, value, context) =>
+    typeof value === "number" && Number.isInteger(value) && !Number.isSafeInteger(value) &&
+    context && /^-?\d+$/.test(context.source || "") ? BigInt(context.source) : value);
+}
+
+export function toJson(value, indent) {
+  return JSON.stringify(value, (key, v) => (typeof v === "bigint" ? `${BIG}${v}` : v), indent)
+    .replace(new RegExp(`"${BIG}(-?\\d+)"`, "g"), "$1");
+}
+
 export class ApiError extends Error {
   constructor(status, problem, method, path) {
     super(describe(status, problem));
@@ -69,7 +84,7 @@ export async function api(method, path, body, { signal } = {}) {
   const init = { method, headers, signal, cache: "no-store" };
   if (body !== undefined) {
     headers["Content-Type"] = "application/json";
-    init.body = JSON.stringify(body);
+    init.body = toJson(body);
   }
   let response;
   try {
@@ -82,7 +97,8 @@ export async function api(method, path, body, { signal } = {}) {
   const type = response.headers.get("content-type") || "";
   let data = null;
   try {
-    data = type.includes("json") ? await response.json() : await response.text();
+    const text = await response.text();
+    data = type.includes("json") ? parseJson(text) : text;
   } catch (error) {
     if (error && error.name === "AbortError") throw error;
     data = null;

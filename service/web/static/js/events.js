@@ -4,7 +4,7 @@
 //  - polling GET /v1/jobs/{id}, when streaming is not possible or breaks.
 // `onJob(job)` gets every new state of the job; `onEnd(job)` once, when it has ended.
 
-import { ACTIVE, ApiError, apiKey, authHeaders, get } from "./api.js";
+import { ACTIVE, ApiError, apiKey, authHeaders, get, parseJson } from "./api.js";
 
 const POLL_MS = 1000;
 
@@ -58,7 +58,7 @@ export function followJob(jobId, { onJob, onEnd, onError, onMode }) {
     let heard = false;
     const handle = (e) => {
       heard = true;
-      deliver(JSON.parse(e.data));
+      deliver(parseJson(e.data));
     };
     source.addEventListener("progress", handle);
     source.addEventListener("end", handle);
@@ -84,7 +84,7 @@ export function followJob(jobId, { onJob, onEnd, onError, onMode }) {
       });
       if (!response.ok || !response.body) {
         let problem = {};
-        try { problem = await response.json(); } catch { problem = {}; }
+        try { problem = parseJson(await response.text()); } catch { problem = {}; }
         throw new ApiError(response.status, problem, "GET", path);
       }
       const reader = response.body.getReader();
@@ -99,7 +99,7 @@ export function followJob(jobId, { onJob, onEnd, onError, onMode }) {
           const block = buffer.slice(0, cut);
           buffer = buffer.slice(cut + 2);
           const data = block.split("\n").filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trimStart());
-          if (data.length) deliver(JSON.parse(data.join("\n")));
+          if (data.length) deliver(parseJson(data.join("\n")));
         }
       }
       if (!ended && !closed) poll();   // the stream closed early (server restart): carry on by polling

@@ -123,7 +123,7 @@ export function initHello(onPolicyChange) {
   }
 
   function pause(ms) {
-    return new Promise((resolve) => (ms > 0 ? setTimeout(resolve, ms) : setTimeout(resolve, 0)));
+    return new Promise((resolve) => setTimeout(resolve, Math.max(0, ms)));
   }
 
   function start() {

@@ -1,6 +1,6 @@
 // A resource's JSON in a dialog, fetched with the API key (a plain link could not send it).
 
-import { get } from "./api.js";
+import { get, toJson } from "./api.js";
 import { showError } from "./notify.js";
 
 export async function showJson(path) {
@@ -11,7 +11,7 @@ export async function showJson(path) {
   body.textContent = "loading\u2026";
   if (!dialog.open) dialog.showModal();
   try {
-    body.textContent = JSON.stringify(await get(path), null, 2);
+    body.textContent = toJson(await get(path), 2);
   } catch (error) {
     body.textContent = error.message;
     showError("json", error);

@@ -114,7 +114,7 @@ export function initTraining({ onWatch, onJob, onEnd }) {
     body.epochs = num("epochs", Number);
     const lr = num("learning_rate", Number);
     if (lr !== undefined) body.learning_rate = lr;
-    const seed = num("seed", Number);
+    const seed = num("seed", (raw) => (/^\d+$/.test(raw) ? BigInt(raw) : Number(raw)));
     if (seed !== undefined) body.seed = seed;
     body.objective = data.get("objective");
     body.trajectories_per_update = num("trajectories_per_update", Number) ?? 1;
