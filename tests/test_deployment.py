@@ -54,3 +54,10 @@ def test_services_wait_for_the_database_and_the_migration() -> None:
 def test_dockerfile_runs_as_a_non_root_user_from_a_slim_base() -> None:
     text = (ROOT / "Dockerfile").read_text()
     assert "FROM python:3.11-slim" in text and "\nUSER pgs" in text
+
+
+def test_the_compose_deployment_requires_api_keys() -> None:
+    services = _compose()["services"]
+    for name in ("api", "worker", "migrate"):
+        assert services[name]["environment"]["PGS_AUTH"] == "required", name
+    assert services["api"]["environment"]["PGS_HOST"] == "0.0.0.0"  # allowed: keys are required

@@ -119,7 +119,7 @@ def run_training(execution: Execution) -> None:
         finish.end(conn, lease, JobStatus.SUCCEEDED, values=values)
         progress.write_points(conn)
     log.info(
-        "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 %s",
-        trainer.epoch, values["elapsed_seconds"], values["mean_return_10"],
+        "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 epochs %.1f",
+        trainer.epoch, values["elapsed_seconds"], values["mean_return_10"] or 0.0,
         extra={"epochs": trainer.epoch, "elapsed_seconds": values["elapsed_seconds"]},
     )  # fmt: skip
