@@ -6,6 +6,7 @@ import argparse
 import ipaddress
 import logging
 import os
+import shutil
 import signal
 import sys
 import tempfile
@@ -68,9 +69,10 @@ def cmd_serve(args: argparse.Namespace) -> None:
         )
     upgrade(settings.database_url)
     configure_logging(settings)
+    metrics_dir = None
     if args.api_processes > 1 and not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         # Every API process counts its requests into this directory; /metrics sums them.
-        os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="pgs-metrics-")
+        metrics_dir = os.environ["PROMETHEUS_MULTIPROC_DIR"] = tempfile.mkdtemp(prefix="pgs-metrics-")
     banner = (
         f"serving on http://{host}:{port} (docs at /docs), database {_redact(settings.database_url)}, "
         f"{args.workers} worker process(es)"
@@ -100,6 +102,8 @@ def cmd_serve(args: argparse.Namespace) -> None:
     finally:
         if workers is not None:
             workers.stop(timeout=settings.shutdown_grace_seconds + 5)
+        if metrics_dir is not None:
+            shutil.rmtree(metrics_dir, ignore_errors=True)
 
 
 def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> None:
