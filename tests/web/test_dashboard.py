@@ -169,11 +169,13 @@ def test_api_errors_are_shown_next_to_the_field_and_in_an_alert(dashboard: Dashb
     page.fill('#train-form input[name="epochs"]', "5000000")  # beyond PGS_MAX_EPOCHS
     page.click("#train-submit")
     expect(alert).to_contain_text("1,000,000")
+    expect(alert).not_to_contain_text("\u00d7")  # a new error, not a repeat of the first
     assert httpx.get(f"{live.url}/v1/jobs").json()["total"] == before  # nothing was created
 
+    page.evaluate("window.scrollTo(0, 0)")
+    dashboard.screenshot("errors", PHONE)
     alert.get_by_role("button", name="Dismiss").click()
     expect(alert).to_have_count(0)
-    dashboard.screenshot("errors", PHONE)
 
 
 def test_with_auth_required_a_401_asks_for_a_key_and_the_saved_key_is_sent_on_every_request(
@@ -182,9 +184,10 @@ def test_with_auth_required_a_401_asks_for_a_key_and_the_saved_key_is_sent_on_ev
     board = open_dashboard(secured.server.url)
     page = board.page
     page.goto(f"{secured.server.url}/")
-    alert = page.locator('#alerts .alert[data-key="jobs-list"]')
+    alert = page.locator('#alerts .alert[data-key="auth"]')
     expect(alert).to_contain_text("This service needs an API key")
     expect(alert).to_have_attribute("data-status", "401")
+    expect(page.locator("#alerts .alert")).to_have_count(1)  # one alert for every refused request
     expect(page.locator("#api-key")).to_have_class(re.compile("needs-key"))
     board.screenshot("api-key-needed", DESKTOP)
 
@@ -219,4 +222,4 @@ def test_with_auth_required_a_401_asks_for_a_key_and_the_saved_key_is_sent_on_ev
 
     page.get_by_role("button", name="Clear").click()
     assert page.evaluate("localStorage.getItem('pgs.apiKey')") is None
-    expect(page.locator('#alerts .alert[data-key="jobs-list"]')).to_contain_text("needs an API key")
+    expect(page.locator('#alerts .alert[data-key="auth"]')).to_contain_text("needs an API key")
