@@ -153,6 +153,26 @@ def test_a_job_started_with_curl_is_listed_and_can_be_watched(dashboard: Dashboa
     assert dashboard.console_errors == []
 
 
+def test_cancel_stops_a_running_job_that_is_followed_by_polling_without_event_source(
+    dashboard: Dashboard, live: Server
+) -> None:
+    dashboard.page.add_init_script("delete window.EventSource")
+    page = dashboard.open().page
+    page.fill('#train-form input[name="epochs"]', "1000000")
+    page.click("#train-submit")
+    expect(page.locator("#job-stream")).to_have_text("polling every 1 s")
+    page.wait_for_function("() => Number(document.querySelector('#job-progress').value) > 0")
+    expect(page.locator("#job-cancel")).to_be_enabled()
+    page.click("#job-cancel")
+    wait_job_status(dashboard, "cancelled")
+    job = httpx.get(f"{live.url}/v1/jobs/{page.locator('#job-link').get_attribute('title')}").json()
+    assert job["status"] == "cancelled" and 0 < job["progress"]["epoch"] < 1_000_000
+    expect(page.locator("#job-cancel")).to_be_disabled()
+    page.wait_for_function("() => Number(document.querySelector('#reward-plot').dataset.points) > 0")  # kept
+    assert not any(r.url.endswith("/events") for r in dashboard.requests)
+    assert dashboard.console_errors == []
+
+
 def test_api_errors_are_shown_next_to_the_field_and_in_an_alert(dashboard: Dashboard, live: Server) -> None:
     before = httpx.get(f"{live.url}/v1/jobs").json()["total"]
     page = dashboard.open().page
