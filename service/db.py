@@ -16,7 +16,7 @@ from contextlib import contextmanager
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import DateTime, Dialect, Engine, MetaData, TypeDecorator, create_engine, event
+from sqlalchemy import DateTime, Dialect, Engine, MetaData, TypeDecorator, create_engine, event, func, select
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
 NAMING_CONVENTION = {
@@ -99,6 +99,16 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000, pre_ping: bool = Tru
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
+
+
+def newest_first_page(
+    session: Session, model: Any, where: list[Any], *, limit: int, offset: int
+) -> tuple[list[Any], int]:
+    """A page of `model`'s rows matching `where`, newest first (`created_at`, then `id`), and the total."""
+    total = session.scalar(select(func.count()).select_from(model).where(*where)) or 0
+    order = (model.created_at.desc(), model.id)
+    items = session.scalars(select(model).where(*where).order_by(*order).limit(limit).offset(offset)).all()
+    return list(items), total
 
 
 @contextmanager

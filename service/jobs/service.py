@@ -8,12 +8,12 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, text
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from service.auth.caller import Caller
 from service.config import Settings
-from service.db import utcnow
+from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, TooManyRequests
 from service.jobs import repository as repo
 from service.jobs.models import ACTIVE, Job, JobEpoch, JobStatus
@@ -167,11 +167,7 @@ def list_jobs(
     session: Session, *, caller: Caller, status: JobStatus | None, limit: int, offset: int
 ) -> tuple[list[Job], int]:
     where = caller.where(Job.owner_id) + ([Job.status == status.value] if status else [])
-    total = session.scalar(select(func.count()).select_from(Job).where(*where)) or 0
-    items = session.scalars(
-        select(Job).where(*where).order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
-    ).all()
-    return list(items), total
+    return newest_first_page(session, Job, where, limit=limit, offset=offset)
 
 
 def cancel_job(session: Session, job_id: str, *, caller: Caller) -> Job:

@@ -7,13 +7,14 @@ there cost more than the database. Reads and CRUD go through the ORM session.
 
 from __future__ import annotations
 
+import sqlite3
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
 from datetime import datetime
 from typing import Any
 
 import orjson
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session
 
 from service.policies.models import Decision, Policy
@@ -120,15 +121,42 @@ class WriterConnection:
         self.postgres = engine.dialect.name == "postgresql"
         self._raw: Any = None
         self._cursor: Any = None
+        self._busy_timeout_ms = 0  # SQLite: the pool's setting, restored whenever we wait for the lock
+
+    def _connect(self) -> Any:
+        if self._raw is None:
+            self._raw = self.engine.raw_connection()
+            if not self.postgres:
+                # Ours waits for the write lock only in `begin`; `try_begin` must not wait at all.
+                cursor = self._raw.cursor()
+                self._busy_timeout_ms = int(cursor.execute("PRAGMA busy_timeout").fetchone()[0])
+                cursor.execute("PRAGMA busy_timeout = 0")
+                cursor.close()
+        return self._raw
 
     def begin(self) -> WriteSql:
         """Open a transaction (on SQLite this may wait for the write lock: call it off the loop)."""
-        if self._raw is None:
-            self._raw = self.engine.raw_connection()
-        self._cursor = self._raw.cursor()
+        self._cursor = self._connect().cursor()
         if not self.postgres:
-            self._cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
+            self._cursor.execute(f"PRAGMA busy_timeout = {self._busy_timeout_ms}")
+            try:
+                self._cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
+            finally:
+                self._cursor.execute("PRAGMA busy_timeout = 0")
         return WriteSql(self._cursor, postgres=self.postgres)
+
+    def try_begin(self) -> WriteSql | None:
+        """SQLite: open a transaction if no other connection holds the write lock, without
+        waiting (microseconds: fine on the event loop); None if one does."""
+        self._cursor = self._connect().cursor()
+        try:
+            self._cursor.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) and "busy" not in str(exc):
+                raise
+            self._cursor.close()
+            return None
+        return WriteSql(self._cursor, postgres=False)
 
     def commit(self) -> None:
         if self.postgres:
@@ -153,6 +181,9 @@ class WriterConnection:
             # the error that got us here has been reported already.
             with suppress(Exception):
                 raw.rollback()
+            if not self.postgres:  # the connection goes back to the engine's pool as it came
+                with suppress(Exception):
+                    raw.cursor().execute(f"PRAGMA busy_timeout = {self._busy_timeout_ms}").close()
             raw.close()
 
 
@@ -161,14 +192,6 @@ class WriterConnection:
 
 def get_policy(session: Session, policy_id: str) -> Policy | None:
     return session.get(Policy, policy_id)
-
-
-def list_policies(session: Session, *, limit: int, offset: int) -> tuple[list[Policy], int]:
-    total = session.scalar(select(func.count()).select_from(Policy)) or 0
-    items = session.scalars(
-        select(Policy).order_by(Policy.created_at.desc(), Policy.id).limit(limit).offset(offset)
-    ).all()
-    return list(items), total
 
 
 def rewards_in_order(session: Session, policy_id: str) -> list[float]:

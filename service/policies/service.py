@@ -7,11 +7,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.auth.caller import Caller
-from service.db import utcnow
+from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.policies import repository as repo
 from service.policies.domain import theta_from_bytes, theta_to_bytes
@@ -153,12 +152,7 @@ def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarr
 
 def list_policies(session: Session, *, caller: Caller, limit: int, offset: int) -> tuple[list[Policy], int]:
     """The caller's policies, newest first."""
-    where = caller.where(Policy.owner_id)
-    total = session.scalar(select(func.count()).select_from(Policy).where(*where)) or 0
-    items = session.scalars(
-        select(Policy).where(*where).order_by(Policy.created_at.desc(), Policy.id).limit(limit).offset(offset)
-    ).all()
-    return list(items), total
+    return newest_first_page(session, Policy, caller.where(Policy.owner_id), limit=limit, offset=offset)
 
 
 def get_policy(session: Session, policy_id: str, *, caller: Caller) -> Policy:
