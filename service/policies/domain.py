@@ -1,11 +1,14 @@
 """A stored policy as the learning engine sees it, and the checks that guard its maths.
 
 This is the only place of the policies package that touches `service.rl`: it turns a
-row into a `SoftmaxLinearPolicy` plus a feature map, and theta to and from bytes.
+row into a `SoftmaxLinearPolicy` plus a feature map, and theta to and from bytes. Tiny
+policies compute in plain Python instead (small.py: the same formulas, without numpy's
+cost per call).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -14,11 +17,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.errors import InvalidInput
+from service.policies import small
 from service.rl.features import FeatureMap, FeatureMapName, make_feature_map
 from service.rl.policy import Derivative, Objective, SoftmaxLinearPolicy
 from service.rl.reinforce import DivergenceError, apply_update
 
 FloatArray = NDArray[np.float64]
+# (ok per state; per ok state: probabilities per head, action per head, joint probability)
+Decisions = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
+NOT_FINITE_FEATURES = "the state's features are not finite numbers (are the values too large?)"
 
 
 def theta_to_bytes(theta: FloatArray) -> bytes:
@@ -47,6 +54,7 @@ class LivePolicy:
     locked: bool = False
     owner_id: str | None = None  # the API key that owns it; see service.auth.caller
     dirty: bool = field(default=False, compare=False)
+    _rows: small.Rows | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> LivePolicy:
@@ -85,33 +93,120 @@ class LivePolicy:
     def features(self, states: FloatArray) -> FloatArray:
         phi = self.phi(states)
         if not np.all(np.isfinite(phi)):
-            raise InvalidInput("the state's features are not finite numbers (are the values too large?)")
+            raise InvalidInput(NOT_FINITE_FEATURES)
         return phi
 
-    def decide(
-        self, states: FloatArray, greedy: NDArray[np.bool_], rng: np.random.Generator
-    ) -> tuple[NDArray[np.bool_], list[FloatArray], NDArray[np.int64], FloatArray]:
-        """Decisions for a batch of states at once: (ok rows, probabilities per head (B, k_i),
-        actions (B, n_heads), joint probabilities (B,)). A row whose logits overflow is not ok."""
+    @cached_property
+    def head_sizes(self) -> tuple[int, ...]:
+        return tuple(len(h["actions"]) for h in self.heads)
+
+    @cached_property
+    def plain_python(self) -> bool:
+        """Computed in plain Python floats (service/policies/small.py) rather than with numpy."""
+        n_parameters = self.n_features * sum(self.head_sizes)
+        return self.derivative == "analytic" and n_parameters <= small.SMALL_PARAMETERS
+
+    @property
+    def rows(self) -> small.Rows:
+        """theta as lists of floats, for the small path."""
+        if self._rows is None:
+            self._rows = self.theta.tolist()
+        return self._rows
+
+    def decide(self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator) -> Decisions:
+        """Decisions for a batch of states at once: (ok per state; then for each ok state in order:
+        its probabilities per head, its action per head, its joint probability). A state whose
+        features or logits are not finite numbers is not ok."""
+        if self.plain_python and len(states) <= small.SMALL_BATCH:
+            return self._decide_small(states, greedy, rng)
         with np.errstate(all="ignore"):
-            phi = self.phi(states)
+            phi = self.phi(np.asarray(states, dtype=np.float64))
             z = phi @ self.theta
         ok = np.asarray(np.isfinite(z).all(axis=1) & np.isfinite(phi).all(axis=1), dtype=np.bool_)
         phi = phi[ok]
         prs = self.math.probabilities(self.theta, phi)
         actions = self.math.sample(self.theta, phi, rng)
-        if greedy[ok].any():
+        greedy_ok = np.asarray(greedy)[ok]
+        if greedy_ok.any():
             argmax = np.stack([pr.argmax(axis=1) for pr in prs], axis=1)
-            actions = np.where(greedy[ok][:, None], argmax, actions)
+            actions = np.where(greedy_ok[:, None], argmax, actions)
         joint: FloatArray = np.prod(
             [pr[np.arange(len(pr)), actions[:, i]] for i, pr in enumerate(prs)], axis=0
         )
-        return ok, prs, actions, joint
+        pr_lists = [pr.tolist() for pr in prs]
+        per_state = [[pr[row] for pr in pr_lists] for row in range(len(joint))]
+        return ok.tolist(), per_state, actions.tolist(), joint.tolist()
+
+    def _decide_small(
+        self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator
+    ) -> Decisions:
+        theta, sizes = self.rows, self.head_sizes
+        ok, logits, greedy_ok = [], [], []
+        for state, g in zip(states, greedy, strict=True):
+            phi = small.features(self.feature_map, self.bias, state)
+            z = small.logits(theta, phi)
+            fine = small.finite(phi) and small.finite(z)
+            ok.append(fine)
+            if fine:
+                logits.append(z)
+                greedy_ok.append(g)
+        u = rng.random((len(logits), len(sizes))).tolist()  # the draws the numpy path makes
+        prs_out, actions, joints = [], [], []
+        for z, g, u_state in zip(logits, greedy_ok, u, strict=True):
+            prs = small.softmax_heads(z, sizes)
+            a = [
+                small.argmax(pr) if g else small.inverse_cdf(pr, x)
+                for pr, x in zip(prs, u_state, strict=True)
+            ]
+            prs_out.append(prs)
+            actions.append(a)
+            joints.append(small.joint(prs, a))
+        return ok, prs_out, actions, joints
+
+    def apply_rewards(
+        self, states: list[list[float]], actions: list[list[int]], rewards: list[float]
+    ) -> None:
+        """theta <- theta + alpha * mean_t(R_t * grad pr_{a_t}); 422 (theta unchanged) if not finite."""
+        if not self.plain_python:
+            self.theta = self.reward_update(
+                np.asarray(states, dtype=np.float64),
+                np.asarray(actions, dtype=np.int64),
+                np.asarray(rewards, dtype=np.float64),
+            )
+            self._rows = None
+            return
+        phis = [small.features(self.feature_map, self.bias, state) for state in states]
+        if not all(small.finite(phi) for phi in phis):
+            raise InvalidInput(NOT_FINITE_FEATURES)
+        theta = self.rows
+        try:
+            step = small.gradient_step(
+                theta,
+                phis,
+                actions,
+                rewards,
+                self.head_sizes,
+                log_probability=self.objective == "log_probability",
+            )
+        except OverflowError:
+            step = [[math.inf]]
+        new = [[t + self.learning_rate * s for t, s in zip(t_row, s_row, strict=True)]
+               for t_row, s_row in zip(theta, step, strict=False)]  # fmt: skip
+        if len(new) != len(theta) or not all(small.finite(row) for row in new):
+            raise InvalidInput(self._diverged())
+        self.theta = np.asarray(new, dtype=np.float64)
+        self._rows = new
+
+    def _diverged(self) -> str:
+        return (
+            f"this update would make theta non-finite (learning rate {self.learning_rate}); "
+            "it was refused and theta is unchanged. Use a smaller reward or learning rate."
+        )
 
     def reward_update(
         self, states: FloatArray, actions: NDArray[np.int64], rewards: FloatArray
     ) -> FloatArray:
-        """theta + alpha * mean_t(R_t * grad pr_{a_t}); the new theta, or 422 if it is not finite."""
+        """The numpy update: theta + alpha * mean_t(R_t * grad pr_{a_t}), or 422 if not finite."""
         phi = self.features(states)
         grads = self.math.gradient(
             self.theta,
@@ -123,7 +218,4 @@ class LivePolicy:
         try:
             return apply_update(self.theta, grads, rewards, self.learning_rate)
         except DivergenceError as exc:
-            raise InvalidInput(
-                f"this update would make theta non-finite (learning rate {self.learning_rate}); "
-                "it was refused and theta is unchanged. Use a smaller reward or learning rate."
-            ) from exc
+            raise InvalidInput(self._diverged()) from exc

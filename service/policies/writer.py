@@ -100,17 +100,14 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
             outcomes[i] = exc
     if not valid:
         return outcomes
-    states = np.asarray([ops[i].state for i in valid], dtype=np.float64)
-    greedy = np.asarray([ops[i].greedy for i in valid])
+    states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
     ok, prs, actions, joint = policy.decide(states, greedy, rng)
-    pr_lists = [pr.tolist() for pr in prs]
-    action_lists, joint_list = actions.tolist(), joint.tolist()
     row = 0
-    for i, fine in zip(valid, ok.tolist(), strict=True):
+    for i, fine in zip(valid, ok, strict=True):
         if not fine:
             outcomes[i] = InvalidInput("phi(state) @ theta overflows for this state; send smaller numbers.")
             continue
-        op, chosen = ops[i], action_lists[row]
+        op, chosen = ops[i], actions[row]
         decision_id = new_id() if op.record else None
         if op.record:
             uow.new_decisions.append(
@@ -120,15 +117,15 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
                     policy.version,
                     uow.sql.json_param(op.state),
                     uow.sql.json_param(chosen),
-                    joint_list[row],
+                    joint[row],
                 )
             )
         outcomes[i] = {
             "id": decision_id, "policy_id": policy.id, "policy_version": policy.version,
             "recorded": op.record,
-            "heads": [{"name": h["name"], "index": a, "label": h["actions"][a], "probabilities": pr[row]}
-                      for h, a, pr in zip(policy.heads, chosen, pr_lists, strict=True)],
-            "probability": joint_list[row],
+            "heads": [{"name": h["name"], "index": a, "label": h["actions"][a], "probabilities": pr}
+                      for h, a, pr in zip(policy.heads, chosen, prs[row], strict=True)],
+            "probability": joint[row],
         }  # fmt: skip
         row += 1
     return outcomes
@@ -165,16 +162,14 @@ class Reward:
             raise Conflict(
                 f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
             )
-        states = np.asarray([rows[d]["state"] for d in ids], dtype=np.float64)
-        actions = np.asarray([rows[d]["actions"] for d in ids], dtype=np.int64)
-        rewards = np.asarray([r for _, r in self.items], dtype=np.float64)
-        policy.theta = policy.reward_update(states, actions, rewards)
+        rewards = [r for _, r in self.items]
+        policy.apply_rewards([rows[d]["state"] for d in ids], [rows[d]["actions"] for d in ids], rewards)
         policy.version += 1
         policy.dirty = True
         for decision_id, reward in self.items:
             uow.rewarded[decision_id] = (reward, policy.version)
         return {"policy_id": policy.id, "policy_version": policy.version, "count": len(self.items),
-                "mean_reward": float(rewards.mean())}  # fmt: skip
+                "mean_reward": sum(rewards) / len(rewards)}  # fmt: skip
 
 
 Operation = Decide | Reward
@@ -311,8 +306,9 @@ class Writer:
 
 
 class LoopWriter:
-    """SQLite: the write batches of one event loop, run in the loop itself; only BEGIN (which
-    may wait for the write lock) and COMMIT (which waits for fsync) go to a thread.
+    """SQLite: the write batches of one event loop, run in the loop itself; only COMMIT (which
+    waits for fsync) goes to a thread, and BEGIN when another connection holds the write lock
+    (a job worker, another API process) and it must wait.
 
     With SQLite every statement between them is a local call of microseconds, and keeping the
     work on the loop's thread avoids handing each batch's Python work to another thread that
@@ -369,7 +365,10 @@ class LoopWriter:
         sql, self.open = self.open, None
         try:
             if sql is None:
-                sql = await self.loop.run_in_executor(self.executor, self.connection.begin)
+                # Free write lock (the usual case): begin here; else wait for it in the thread.
+                sql = self.connection.try_begin()
+                if sql is None:
+                    sql = await self.loop.run_in_executor(self.executor, self.connection.begin)
             outcomes = self.writer.apply(ops, sql)
             self.open = await self.loop.run_in_executor(self.executor, self._commit_then_begin)
         except BaseException:
