@@ -19,6 +19,7 @@ from service.auth.middleware import ApiKeyAuth
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.errors import install_error_handlers
+from service.gc_tuning import tune_for_serving
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
@@ -40,6 +41,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.writer.start()
+        tune_for_serving()  # after start-up: see service/gc_tuning.py
         try:
             yield
         finally:
