@@ -28,6 +28,7 @@ from fastapi import APIRouter, Request, Response
 from fastapi import routing as fastapi_routing
 from fastapi.dependencies.models import Dependant
 from pydantic import BaseModel, TypeAdapter, ValidationError
+from starlette.requests import ClientDisconnect
 
 Handler = Callable[[Request], Coroutine[Any, Any, Response]]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -125,10 +126,10 @@ class HotRoute(fastapi_routing.APIRoute):
         async def handler(request: Request) -> Response:
             if overrides is not None and getattr(overrides, "dependency_overrides", None):
                 return await standard(request)
-            content_type = request.headers.get("content-type", "")
-            if content_type != JSON and content_type.lower().replace(" ", "") not in _JSON_TYPES:
+            content_type = next((v for k, v in request.scope["headers"] if k == b"content-type"), b"")
+            if content_type != _JSON and content_type.lower().replace(b" ", b"") not in _JSON_TYPES:
                 return await standard(request)
-            raw = await request.body()  # kept by the request: FastAPI's handler reads it again
+            raw = await _body(request)
             if not raw:
                 return await standard(request)
             values: dict[str, Any] = {}
@@ -154,7 +155,23 @@ class HotRoute(fastapi_routing.APIRoute):
         return handler
 
 
-_JSON_TYPES = {JSON, "application/json;charset=utf-8"}
+_JSON = JSON.encode()
+_JSON_TYPES = {_JSON, b"application/json;charset=utf-8"}
+
+
+async def _body(request: Request) -> bytes:
+    """`await request.body()` without its async generator: the body arrives in one message."""
+    chunks = []
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            raise ClientDisconnect()
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            break
+    body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    request._body = body  # where Request.body() and stream() find it: FastAPI's handler reads it again
+    return body
 
 
 def hot_post(router: APIRouter, path: str, **kwargs: Any) -> Callable[[F], F]:
