@@ -42,7 +42,8 @@ How to run
 
 Other options: ``--warmup S``, ``--client {auto,wrk,python}``, ``--wrk-threads N``,
 ``--pool-factor F`` (size of the reward pool relative to the decision rate), ``--profile DIR``
-(record the service with py-spy during its measured phases, into DIR/*.txt; perturbs the figures),
+(record the service with py-spy during its measured phases, into DIR/*.txt; py-spy pauses the
+process for each sample so that every stack is whole, which perturbs the figures),
 ``--keep`` (keep the temporary directory with the database and server logs).
 """
 
@@ -632,7 +633,6 @@ def profiling(pid: int, seconds: float, out: Path | None) -> Iterator[None]:
             "--format",
             "raw",
             "--threads",
-            "--nonblocking",
             "-o",
             str(out),
         ],
