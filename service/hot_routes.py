@@ -14,7 +14,9 @@ parameter is one it can resolve exactly as FastAPI would: path parameters, one b
 dependencies that take nothing but the `Request` (e.g. "the writer from app.state"). Any other
 dependency (one that yields, reads headers, or has its own dependencies) keeps the whole route
 on FastAPI's handler, so a dependency added later, an authentication check for instance, is
-never skipped.
+never skipped. One difference is deliberate: a plain `def` dependency is called on the event
+loop, where FastAPI would hand it to its thread pool; the request-only dependencies of the hot
+routes only read request state (app.state, the scope), and a thread hop would cost more.
 """
 
 from __future__ import annotations
