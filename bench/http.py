@@ -38,7 +38,12 @@ stalls now and then. Compare percentiles measured with the same client only.
 
 How to run
 ----------
-    .venv/bin/python bench/http.py [--duration 10] [--concurrency 16] [--json]
+    .venv/bin/python bench/http.py [--rounds 3] [--duration 10] [--concurrency 16] [--json]
+
+Rounds: the three phases run in turn (bare, decisions, rewards), ``--rounds`` times, both servers
+staying up; each round is reported, then the median of the rounds' ratios with the lowest and
+highest. On a shared machine the load drifts over a minute; alternating short rounds lets every
+phase see the same drift, and the median is not moved by one disturbed round.
 
 Other options: ``--warmup S``, ``--client {auto,wrk,python}``, ``--wrk-threads N``,
 ``--pool-factor F`` (size of the reward pool relative to the decision rate), ``--profile DIR``
@@ -66,6 +71,7 @@ import resource
 import shutil
 import signal
 import socket
+import statistics
 import subprocess
 import tempfile
 import time
@@ -807,6 +813,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--duration", type=float, default=10.0, help="measured seconds per phase (default 10)"
     )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="repeat bare, decisions, rewards this many times in turn; report the median (default 3)",
+    )
     parser.add_argument("--warmup", type=float, default=3.0, help="warm-up seconds per phase (default 3)")
     parser.add_argument("--concurrency", type=int, default=16, help="connections in flight (default 16)")
     parser.add_argument(
@@ -863,7 +875,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
     servers: list[Server] = []
-    phases: dict[str, Phase] = {}
+    rounds: list[dict[str, Phase]] = []
     try:
         env = {
             **os.environ,
@@ -890,28 +902,10 @@ def main(argv: list[str] | None = None) -> int:
         )
         service.wait_ready()
         bare.wait_ready()
-
-        phases["bare"] = run_phase(
-            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
-        )
-        bare.stop()
-
         policy_id = make_policy(service.base)
-        decisions = Target(service.base, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
-        phases["decisions"] = run_phase(
-            "decisions", gen, decisions, service, args.warmup, args.duration, args.profile
-        )
-
-        seconds = args.warmup + args.duration
-        count = max(1000, math.ceil(args.pool_factor * phases["decisions"].rps * seconds))
-        log(f"[rewards] making a pool of {count} fresh decisions (untimed) ...")
-        started = time.perf_counter()
-        pool = make_pool(service.base, policy_id, count, max(args.concurrency, 32))
-        log(f"[rewards] pool made in {time.perf_counter() - started:.1f} s")
-        rewards = Target(service.base, "/", REWARD_BODY, pool=pool)
-        phases["rewards"] = run_phase(
-            "rewards", gen, rewards, service, args.warmup, args.duration, args.profile
-        )
+        for number in range(1, args.rounds + 1):
+            log(f"round {number} of {args.rounds}")
+            rounds.append(measure_round(gen, service, bare, policy_id, args))
     except KeyboardInterrupt:
         log("interrupted: stopping the servers")
         return 130
@@ -935,12 +929,68 @@ def main(argv: list[str] | None = None) -> int:
         "database": "sqlite",
         "python": sys.version.split()[0],
     }
-    result = report(phases, config)
+    results = [report(phases, config) for phases in rounds]
+    summary = median_ratios(results)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps({"rounds": results, "median_ratios": summary}, indent=2))
     else:
-        print_report(result)
-    return 1 if result["errors"] else 0
+        for number, result in enumerate(results, 1):
+            print(f"\n=== round {number} of {len(results)}")
+            print_report(result)
+        print_summary(summary, len(results))
+    return 1 if any(r["errors"] for r in results) else 0
+
+
+def measure_round(
+    gen: LoadGen, service: Server, bare: Server, policy_id: str, args: argparse.Namespace
+) -> dict[str, Phase]:
+    """The three phases once, back to back, so that they share the machine's load of the moment."""
+    phases = {
+        "bare": run_phase(
+            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
+        )
+    }
+    decisions = Target(service.base, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
+    phases["decisions"] = run_phase(
+        "decisions", gen, decisions, service, args.warmup, args.duration, args.profile
+    )
+    seconds = args.warmup + args.duration
+    count = max(1000, math.ceil(args.pool_factor * phases["decisions"].rps * seconds))
+    log(f"[rewards] making a pool of {count} fresh decisions (untimed) ...")
+    started = time.perf_counter()
+    pool = make_pool(service.base, policy_id, count, max(args.concurrency, 32))
+    log(f"[rewards] pool made in {time.perf_counter() - started:.1f} s")
+    rewards = Target(service.base, "/", REWARD_BODY, pool=pool)
+    phases["rewards"] = run_phase("rewards", gen, rewards, service, args.warmup, args.duration, args.profile)
+    return phases
+
+
+def median_ratios(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per target: the median of the rounds' req/s ratios, and the lowest and highest."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, target in TARGETS.items():
+        ratios = sorted(r["ratios"][name]["rps_ratio"] for r in results if name in r["ratios"])
+        if ratios:
+            median = statistics.median(ratios)
+            out[name] = {
+                "median": median,
+                "min": ratios[0],
+                "max": ratios[-1],
+                "target": target,
+                "meets_target": median >= target,
+                "rounds": len(ratios),
+            }
+    return out
+
+
+def print_summary(summary: dict[str, dict[str, Any]], rounds: int) -> None:
+    print(f"\n=== over {rounds} round(s): median req/s ratio to bare (lowest-highest)")
+    for name, s in summary.items():
+        verdict = "meets" if s["meets_target"] else "BELOW"
+        print(
+            f"{name:<10} {100 * s['median']:5.1f}% ({100 * s['min']:.1f}-{100 * s['max']:.1f}%), "
+            f"{verdict} the {100 * s['target']:.0f}% target"
+        )
 
 
 if __name__ == "__main__":
