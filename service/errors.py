@@ -38,6 +38,10 @@ class DomainError(Exception):
         self.headers = headers
 
 
+class Unauthorized(DomainError):
+    status, slug = 401, "unauthorized"
+
+
 class NotFound(DomainError):
     status, slug = 404, "not-found"
 

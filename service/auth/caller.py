@@ -7,6 +7,8 @@ from typing import Annotated, Any
 
 from fastapi import Depends, Request
 
+from service.errors import Unauthorized
+
 
 @dataclass(frozen=True, slots=True)
 class Caller:
@@ -32,8 +34,19 @@ STATE_KEY = "caller"  # where the authentication middleware leaves the Caller, i
 
 
 def caller_of(request: Request) -> Caller:
-    caller: Caller = request.scope.get("state", {}).get(STATE_KEY, ANONYMOUS)
-    return caller
+    """The Caller the authentication middleware found; ANONYMOUS only when authentication is off.
+
+    Fails closed: with `PGS_AUTH=required`, a request that reached a route without passing the
+    middleware (a path it did not recognise as `/v1`, say) is refused, never treated as ANONYMOUS,
+    who owns everything.
+    """
+    caller: Caller | None = request.scope.get("state", {}).get(STATE_KEY)
+    if caller is not None:
+        return caller
+    if request.app.state.auth_required:
+        raise Unauthorized("This request needs an API key: send `Authorization: Bearer <key>`.",
+                           headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+    return ANONYMOUS
 
 
 CallerDep = Annotated[Caller, Depends(caller_of)]

@@ -17,6 +17,18 @@ from service.errors import problem
 PROTECTED_PREFIX = "/v1/"
 
 
+def _protected(scope: Scope) -> bool:
+    """Whether the router would take this request to a `/v1` route.
+
+    The router matches the path with the ASGI `root_path` (`uvicorn --root-path`, a proxy's
+    prefix) taken off, so that is the path to test; the raw path too, to be safe either way.
+    """
+    path: str = scope["path"]
+    root = scope.get("root_path", "")
+    route_path = path[len(root) :] if root and path.startswith(root) else path
+    return route_path.startswith(PROTECTED_PREFIX) or path.startswith(PROTECTED_PREFIX)
+
+
 class ApiKeyAuth:
     def __init__(self, app: ASGIApp, lookup: KeyLookup) -> None:
         self.app = app
@@ -26,7 +38,7 @@ class ApiKeyAuth:
         self.inline = lookup.engine.dialect.name == "sqlite"
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not scope["path"].startswith(PROTECTED_PREFIX):
+        if scope["type"] != "http" or not _protected(scope):
             await self.app(scope, receive, send)
             return
         header = next((v for k, v in scope["headers"] if k == b"authorization"), None)

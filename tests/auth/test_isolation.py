@@ -5,9 +5,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
+from starlette.requests import Request
 
+from service.app import create_app
+from service.auth.caller import caller_of
+from service.config import Settings
+from service.errors import Unauthorized
 from service.policies.models import Decision, Policy
 from tests.auth.conftest import bearer
 
@@ -100,6 +106,28 @@ def test_requests_without_a_live_key_get_401_and_change_nothing(
     # Health, readiness, metrics and the docs stay open.
     for path in ("/healthz", "/readyz", "/metrics", "/docs", "/openapi.json"):
         assert secured.get(path).status_code == 200, path
+
+
+def test_behind_a_root_path_the_v1_routes_still_need_a_key(
+    database_url: str, make_key: Callable[[str], str]
+) -> None:
+    """`uvicorn --root-path /api` or a proxy prefix: the router matches `/v1/...` after `/api`."""
+    settings = Settings(database_url=database_url, auth="required")
+    token = make_key("dave")
+    with TestClient(create_app(settings), root_path="/api") as prefixed:
+        before = _counts(database_url)
+        assert prefixed.get("/api/v1/policies").status_code == 401
+        r = prefixed.post("/api/v1/policies", json={"template": "hello_world"})
+        assert r.status_code == 401 and r.headers["content-type"] == "application/problem+json"
+        assert _counts(database_url) == before
+        assert prefixed.get("/api/v1/policies", headers=bearer(token)).status_code == 200
+
+
+def test_a_route_reached_without_the_middleware_is_refused_not_anonymous(secured: TestClient) -> None:
+    """Fail closed: were a /v1 route ever reached past the middleware, no caller means 401."""
+    request = Request({"type": "http", "app": secured.app, "headers": [], "state": {}})
+    with pytest.raises(Unauthorized):
+        caller_of(request)
 
 
 def test_openapi_declares_the_bearer_scheme_on_every_v1_operation(secured: TestClient) -> None:
