@@ -67,7 +67,14 @@ def count_update(rewards: int) -> None:
     UPDATES.inc()
 
 
+# HTTP accepts any token as a method; a label per made-up method would let anyone without a key
+# grow the series (and, with several API processes, the files they live in) without bound.
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
 def observe_request(method: str, route: str, status: int, seconds: float) -> None:
+    if method not in KNOWN_METHODS:
+        method = "other"
     REQUESTS.labels(method, route, str(status)).inc()
     LATENCY.labels(method, route).observe(seconds)
 

@@ -71,6 +71,18 @@ def test_requests_decisions_rewards_and_updates_are_counted(client: TestClient) 
     assert delta("pgs_policy_updates_total") == 2
 
 
+def test_made_up_methods_share_one_label(client: TestClient) -> None:
+    """Anyone can send any method token; the label set must stay bounded."""
+    before = scrape(client)
+    for method in ("FOO", "BAR1", "M12345"):
+        assert client.request(method, "/healthz").status_code == 405
+    after = scrape(client)
+    labels = {dict(labels).get("method") for (name, labels) in after if name == "pgs_http_requests_total"}
+    assert not labels & {"FOO", "BAR1", "M12345"}
+    key = ("pgs_http_requests_total", (("method", "other"), ("route", "/healthz"), ("status", "405")))
+    assert after.get(key, 0.0) - before.get(key, 0.0) == 3
+
+
 def test_jobs_queue_durations_and_worker_heartbeats_come_from_the_database(
     client: TestClient, start_worker: Callable[..., WorkerProcess]
 ) -> None:
