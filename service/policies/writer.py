@@ -16,6 +16,7 @@ in a transaction of its own, so one bad write cannot sink its neighbours.
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import logging
 import os
 import queue
@@ -339,7 +340,9 @@ class LoopWriter:
         self.wake = asyncio.Event()
         self.busy = False
         self.open: WriteSql | None = None  # a transaction begun for the next batch
-        self.task = loop.create_task(self._run())
+        # A task copies the context it is created in: that of the first request to need the
+        # writer. Its own log lines belong to no request, so it starts from an empty context.
+        self.task = loop.create_task(self._run(), context=contextvars.Context())
 
     def submit(self, op: Operation) -> asyncio.Future[Any]:
         future: asyncio.Future[Any] = self.loop.create_future()

@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.config import Settings
+from service.observability import context
 from tests.conftest import Server, WorkerProcess
 
 JSON_INFO = {"PGS_LOG_FORMAT": "json", "PGS_LOG_LEVEL": "info"}
@@ -31,6 +32,26 @@ def test_every_response_carries_a_request_id(settings: Settings) -> None:
             assert re.fullmatch(r"[0-9a-f]{16}", replaced), insane
         problem = client.get("/v1/policies/nope-" + "0" * 8)
         assert problem.status_code == 404 and problem.headers["X-Request-ID"]
+
+
+def test_the_shared_writer_does_not_carry_one_requests_id(settings: Settings) -> None:
+    """The writer serves every request; its own lines must not wear the id of the first one."""
+    seen: list[str | None] = []
+    with TestClient(create_app(settings)) as client:
+        writer = client.app.state.writer  # type: ignore[attr-defined]
+        apply = writer.apply
+
+        def spy(ops: Any, sql: Any) -> Any:
+            seen.append(context.request_id.get())
+            return apply(ops, sql)
+
+        writer.apply = spy
+        policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+        for rid in ("first-request", "second-request"):
+            url, headers = f"/v1/policies/{policy}/decisions", {"X-Request-ID": rid}
+            r = client.post(url, json={"state": [1]}, headers=headers)
+            assert r.status_code == 201
+    assert seen == [None, None]
 
 
 def _lines(path: Path) -> list[dict[str, Any]]:
