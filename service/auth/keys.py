@@ -64,6 +64,12 @@ def revoke_key(session: Session, key_id_or_name: str) -> ApiKey:
     return key
 
 
+def is_live(session: Session, key_id: str) -> bool:
+    """Whether the key still exists and is not revoked (for requests that outlive their check)."""
+    key = session.get(ApiKey, key_id)
+    return key is not None and key.revoked_at is None
+
+
 class KeyLookup:
     """Checks presented tokens against the database, on every request: a revoked key is refused
     at once, by every API process, with no cache to expire.

@@ -14,6 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
 from service.auth.caller import CallerDep, caller_of
+from service.auth.keys import is_live
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.jobs import service
 from service.jobs.models import ACTIVE, Job, JobStatus
@@ -32,6 +33,10 @@ JobId = Annotated[str, Path(pattern=ID_PATTERN, description="A job id.")]
 PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
 EVENT_POLL_SECONDS = 0.5
 EVENT_KEEPALIVE_SECONDS = 15.0
+REVOKED_PROBLEM = {
+    "type": "/problems/unauthorized", "title": "Unauthorized", "status": 401,
+    "detail": "The API key of this stream was revoked; the stream is closed.",
+}  # fmt: skip
 
 
 def job_out(job: Job) -> JobOut:
@@ -167,13 +172,19 @@ def _csv(header: list[str], rows: list[list[Any]]) -> Response:
     responses={200: {"content": {"text/event-stream": {}}}, 404: PROBLEM},
 )
 def job_events(job_id: JobId, request: Request) -> StreamingResponse:
-    """`event: progress` whenever the job changes; `event: end` when it ends, then the stream closes."""
+    """`event: progress` whenever the job changes; `event: end` when it ends, then the stream closes.
+
+    A stream can outlive its key: if the key is revoked, the stream sends `event: unauthorized`
+    (a 401 problem) and closes, within one poll, as a new request with that key would get 401.
+    """
     factory = request.app.state.sessionmaker
     caller = caller_of(request)
 
-    def read() -> JobOut:
+    def read() -> JobOut | None:
         # A short transaction per poll: on SQLite every transaction holds the write lock.
         with factory() as s, s.begin():
+            if caller.key_id is not None and not is_live(s, caller.key_id):
+                return None
             return job_out(service.get_job(s, job_id, caller=caller))
 
     read()  # 404 before the stream starts
@@ -183,6 +194,9 @@ def job_events(job_id: JobId, request: Request) -> StreamingResponse:
         quiet = 0.0
         while not await request.is_disconnected():
             job = await run_in_threadpool(read)
+            if job is None:
+                yield f"event: unauthorized\ndata: {json.dumps(REVOKED_PROBLEM)}\n\n"
+                return
             key = (job.status, job.progress.epoch, job.attempts, job.cancel_requested, job.error)
             if job.status.value not in ACTIVE:
                 yield _event("end", job)

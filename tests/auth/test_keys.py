@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -63,9 +64,18 @@ def test_a_revoked_key_is_refused_at_once_by_a_running_server(database_url: str)
     try:
         with httpx.Client(base_url=server.url, headers=bearer(token), timeout=10) as client:
             assert client.get("/v1/policies").status_code == 200
-            assert pgs(database_url, "keys", "revoke", "temp").returncode == 0
-            r = client.get("/v1/policies")
-            assert r.status_code == 401 and "revoked" in r.json()["detail"]
+            job = client.post("/v1/jobs", json={"environment": "puck_world", "epochs": 10}).json()
+            # With no worker the job stays queued, so its event stream stays open until told otherwise.
+            with client.stream("GET", f"/v1/jobs/{job['id']}/events") as events:
+                lines = events.iter_lines()
+                assert next(lines) == "event: progress"
+                assert pgs(database_url, "keys", "revoke", "temp").returncode == 0
+                r = client.get("/v1/policies")
+                assert r.status_code == 401 and "revoked" in r.json()["detail"]
+                rest = list(lines)  # the open stream ends too, within a poll
+            assert "event: unauthorized" in rest
+            problem = json.loads(rest[rest.index("event: unauthorized") + 1].removeprefix("data: "))
+            assert problem["status"] == 401 and "revoked" in problem["detail"]
     finally:
         server.stop()
 
