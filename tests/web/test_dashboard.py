@@ -7,8 +7,13 @@ import re
 from collections.abc import Callable
 
 import httpx
+from fastapi.testclient import TestClient
 from playwright.sync_api import expect
 
+from service.app import create_app
+from service.auth.keys import create_key, revoke_key
+from service.config import Settings
+from service.db import make_engine, make_sessionmaker, transaction
 from tests.conftest import Server
 from tests.web.conftest import DESKTOP, PHONE, Dashboard, SecuredServer
 
@@ -243,3 +248,38 @@ def test_with_auth_required_a_401_asks_for_a_key_and_the_saved_key_is_sent_on_ev
     page.get_by_role("button", name="Clear").click()
     assert page.evaluate("localStorage.getItem('pgs.apiKey')") is None
     expect(page.locator('#alerts .alert[data-key="auth"]')).to_contain_text("needs an API key")
+
+
+def test_a_key_revoked_while_its_job_is_followed_stops_the_stream_with_a_401(
+    open_dashboard: Callable[[str], Dashboard], secured: SecuredServer
+) -> None:
+    database_url = secured.server.env["PGS_DATABASE_URL"]
+    engine = make_engine(database_url)
+    with transaction(make_sessionmaker(engine)) as session:
+        key = create_key(session, "revoked while watching").token
+    headers = {"Authorization": f"Bearer {key}"}
+    job = httpx.post(
+        f"{secured.server.url}/v1/jobs",
+        json={"environment": "puck_world", "epochs": 100_000},
+        headers=headers,
+    ).json()
+    board = open_dashboard(secured.server.url)
+    page = board.page
+    page.goto(f"{secured.server.url}/")
+    page.evaluate("(key) => localStorage.setItem('pgs.apiKey', key)", key)
+    page.goto(f"{secured.server.url}/#job={job['id']}")
+    expect(page.locator("#job-stream")).to_have_text(re.compile("event stream \\(fetch\\)"))
+    wait_job_status(board, "running")
+    with transaction(make_sessionmaker(engine)) as session:
+        revoke_key(session, "revoked while watching")
+    engine.dispose()
+    alert = page.locator('#alerts .alert[data-key="auth"]')
+    expect(alert).to_have_attribute("data-status", "401")
+    expect(alert).to_contain_text("refused this API key")
+    # the problem is shown as an error, not taken for a job that ended
+    expect(page.locator("#job-stream")).to_have_text("stopped: the API key was refused (401)")
+    expect(page.locator("#job-status")).to_have_attribute("data-status", "running")
+    streams = [r for r in board.requests if r.url.endswith(f"/jobs/{job['id']}/events")]
+    assert len(streams) == 1  # the stream was closed, not retried or replaced by polling with a dead key
+    with TestClient(create_app(Settings(database_url=database_url))) as admin:  # auth off: the operator
+        assert admin.post(f"/v1/jobs/{job['id']}/cancel").status_code == 200

@@ -98,8 +98,17 @@ export function followJob(jobId, { onJob, onEnd, onError, onMode }) {
         while ((cut = buffer.indexOf("\n\n")) >= 0) {
           const block = buffer.slice(0, cut);
           buffer = buffer.slice(cut + 2);
-          const data = block.split("\n").filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trimStart());
-          if (data.length) deliver(parseJson(data.join("\n")));
+          const lines = block.split("\n");
+          const event = (lines.find((l) => l.startsWith("event:")) || "event: message").slice(6).trim();
+          const data = lines.filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trimStart());
+          if (!data.length) continue;
+          if (event === "unauthorized") {   // the key was revoked while the stream was open
+            onError && onError(new ApiError(401, parseJson(data.join("\n")), "GET", path));
+            onMode && onMode("stopped: the API key was refused (401)");
+            close();
+            return;
+          }
+          deliver(parseJson(data.join("\n")));
         }
       }
       if (!ended && !closed) poll();   // the stream closed early (server restart): carry on by polling
