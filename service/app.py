@@ -20,6 +20,7 @@ from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.errors import install_error_handlers
 from service.gc_tuning import tune_for_serving
+from service.hot_routes import HotDispatch
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
@@ -73,6 +74,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
+    app.add_middleware(HotDispatch, router=policies_router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.auth == "required":
         app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))

@@ -119,10 +119,14 @@ def _validation_detail(errors: list[dict[str, Any]]) -> str:
     return f"{where}: {first['message']}{more}"
 
 
+def domain_problem(exc: DomainError) -> JSONResponse:
+    return problem(exc.status, exc.detail, slug=exc.slug, errors=exc.errors, headers=exc.headers)
+
+
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(DomainError)
     async def _domain(_request: Request, exc: DomainError) -> JSONResponse:
-        return problem(exc.status, exc.detail, slug=exc.slug, errors=exc.errors, headers=exc.headers)
+        return domain_problem(exc)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -17,6 +17,9 @@ on FastAPI's handler, so a dependency added later, an authentication check for i
 never skipped. One difference is deliberate: a plain `def` dependency is called on the event
 loop, where FastAPI would hand it to its thread pool; the request-only dependencies of the hot
 routes only read request state (app.state, the scope), and a thread hop would cost more.
+
+`HotDispatch` goes one step further: an ASGI middleware, inside the service's own, that matches
+the hot routes' paths itself and calls their fast path before FastAPI's routing (see the class).
 """
 
 from __future__ import annotations
@@ -30,7 +33,11 @@ from fastapi import APIRouter, Request, Response
 from fastapi import routing as fastapi_routing
 from fastapi.dependencies.models import Dependant
 from pydantic import BaseModel, TypeAdapter, ValidationError
+from starlette._utils import get_route_path
 from starlette.requests import ClientDisconnect
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.errors import DomainError, domain_problem
 
 Handler = Callable[[Request], Coroutine[Any, Any, Response]]
 F = TypeVar("F", bound=Callable[..., Any])
@@ -123,38 +130,121 @@ class HotRoute(fastapi_routing.APIRoute):
         self.fast = plan is not None
         if plan is None:
             return standard
-        overrides = getattr(route, "dependency_overrides_provider", None)
+        fast = _fast_path(plan, getattr(route, "dependency_overrides_provider", None))
 
         async def handler(request: Request) -> Response:
-            if overrides is not None and getattr(overrides, "dependency_overrides", None):
-                return await standard(request)
-            content_type = next((v for k, v in request.scope["headers"] if k == b"content-type"), b"")
-            if content_type != _JSON and content_type.lower().replace(b" ", b"") not in _JSON_TYPES:
-                return await standard(request)
-            raw = await _body(request)
-            if not raw:
-                return await standard(request)
-            values: dict[str, Any] = {}
-            for name, field in plan.path_params:
-                value, errors = field.validate(request.path_params.get(name), {}, loc=("path", name))
-                if errors:
-                    return await standard(request)
-                values[name] = value
-            try:
-                values[plan.body_name] = plan.body_model.model_validate_json(raw)
-            except ValidationError:
-                return await standard(request)
-            if plan.request_name is not None:
-                values[plan.request_name] = request
-            for name, call, is_async in plan.dependencies:
-                values[name] = (await call(request)) if is_async else call(request)
-            result = await plan.endpoint(**values)
-            if isinstance(result, Response):
-                return result
-            content = plan.response.dump_json(plan.response.validate_python(result, from_attributes=True))
-            return Response(content, status_code=plan.status_code, media_type=JSON)
+            response = await fast(request)
+            return response if response is not None else await standard(request)
 
         return handler
+
+
+FastPath = Callable[[Request], Coroutine[Any, Any, Response | None]]
+
+
+def _fast_path(plan: _Plan, overrides: Any) -> FastPath:
+    """The common case of a route, or None when FastAPI's handler must answer (the body, once
+    read, is kept on the request for it)."""
+
+    async def fast(request: Request) -> Response | None:
+        if overrides is not None and getattr(overrides, "dependency_overrides", None):
+            return None
+        content_type = next((v for k, v in request.scope["headers"] if k == b"content-type"), b"")
+        if content_type != _JSON and content_type.lower().replace(b" ", b"") not in _JSON_TYPES:
+            return None
+        raw = await _body(request)
+        if not raw:
+            return None
+        values: dict[str, Any] = {}
+        for name, field in plan.path_params:
+            value, errors = field.validate(request.path_params.get(name), {}, loc=("path", name))
+            if errors:
+                return None
+            values[name] = value
+        try:
+            values[plan.body_name] = plan.body_model.model_validate_json(raw)
+        except ValidationError:
+            return None
+        if plan.request_name is not None:
+            values[plan.request_name] = request
+        for name, call, is_async in plan.dependencies:
+            values[name] = (await call(request)) if is_async else call(request)
+        result = await plan.endpoint(**values)
+        if isinstance(result, Response):
+            return result
+        content = plan.response.dump_json(plan.response.validate_python(result, from_attributes=True))
+        return Response(content, status_code=plan.status_code, media_type=JSON)
+
+    return fast
+
+
+class HotDispatch:
+    """ASGI middleware that answers the hot routes' common case before FastAPI's routing.
+
+    Between the application's middleware and a route's handler, Starlette and FastAPI pass a
+    request through their exception middleware, an exit stack, the router, each included
+    router's matching and the route's request/response wrapper: about a tenth of a decision's
+    time on the event loop (py-spy). For the routes of `router` that have a fast path, this
+    matches the path itself and calls that fast path directly. It stands inside the service's
+    own middleware (request ids, metrics, authentication, the body limit), so those see every
+    request as before; it sets `scope["route"]` as the router would, for the metrics' labels.
+
+    Anything else goes on to FastAPI unchanged, with the body it already read handed on: other
+    paths and methods, and every request the fast path declines (its module says which), so
+    validation errors and the like are FastAPI's own. A DomainError raised by an endpoint gets
+    the same problem+json answer as from the application's handler. `router` must be included
+    in the application with no dependencies of its own, which the fast path would not see.
+    """
+
+    def __init__(self, app: ASGIApp, router: APIRouter) -> None:
+        self.app = app
+        self.routes: list[tuple[HotRoute, FastPath]] = []
+        for route in router.routes:
+            if isinstance(route, HotRoute) and (plan := _plan(route)) is not None:
+                self.routes.append((route, _fast_path(plan, None)))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "POST" or scope["app"].dependency_overrides:
+            await self.app(scope, receive, send)
+            return
+        path = get_route_path(scope)
+        for route, fast in self.routes:
+            match = route.path_regex.match(path)
+            if match is None:
+                continue
+            scope["route"], scope["endpoint"] = route, route.endpoint
+            scope["path_params"] = {
+                k: route.param_convertors[k].convert(v) for k, v in match.groupdict().items()
+            }
+            request = Request(scope, receive, send)
+            try:
+                response = await fast(request)
+            except DomainError as exc:
+                response = domain_problem(exc)
+            except ClientDisconnect:
+                return
+            if response is None:  # declined: FastAPI answers, with the body if it was read
+                body = getattr(request, "_body", None)
+                await self.app(scope, receive if body is None else _replay(body, receive), send)
+                return
+            await response(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
+def _replay(body: bytes, receive: Receive) -> Receive:
+    """A receive that gives the body already read, then whatever the client sends next
+    (its disconnect)."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
 
 
 _JSON = JSON.encode()

@@ -9,9 +9,10 @@ import pytest
 from fastapi import APIRouter, Depends, FastAPI, Path, Request
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.errors import NotFound, install_error_handlers
-from service.hot_routes import HotRoute, hot_post
+from service.hot_routes import HotDispatch, HotRoute, hot_post
 from service.policies.router import router as policies_router
 from service.schemas import ID_PATTERN, Body, Finite
 
@@ -57,7 +58,23 @@ def make_app(hot: bool) -> FastAPI:
 
     app.include_router(router)
     app.state.routes = router.routes
+    app.state.routed = []  # requests that went on to FastAPI's routing
+    if hot:
+        app.add_middleware(RoutingSpy, seen=app.state.routed)
+        app.add_middleware(HotDispatch, router=router)
     return app
+
+
+class RoutingSpy:
+    """Inside HotDispatch: records the requests it handed on to FastAPI."""
+
+    def __init__(self, app: ASGIApp, seen: list[str]) -> None:
+        self.app, self.seen = app, seen
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            self.seen.append(scope["path"])
+        await self.app(scope, receive, send)
 
 
 JSON = {"content-type": "application/json"}
@@ -109,6 +126,35 @@ def test_a_hot_route_answers_as_fastapi_does(case: str, clients: tuple[TestClien
 def test_the_route_compared_takes_the_fast_path(clients: tuple[TestClient, TestClient]) -> None:
     hot, _ = clients
     assert [r.fast for r in hot.app.state.routes if isinstance(r, HotRoute)] == [True]  # type: ignore[attr-defined]
+
+
+# (pydantic's JSON mode reads a number in a string as FastAPI does: both answer 201)
+DISPATCHED = {"valid", "valid with a charset", "a domain error", "a number in a string"}
+
+
+@pytest.mark.parametrize("case", list(REQUESTS))
+def test_the_common_case_is_answered_before_fastapis_routing(
+    case: str, clients: tuple[TestClient, TestClient]
+) -> None:
+    """HotDispatch answers valid requests (and domain errors) itself; all else goes on to FastAPI,
+    body included, which is why the answers above are the same."""
+    hot, _ = clients
+    routed: list[str] = hot.app.state.routed  # type: ignore[attr-defined]
+    path, content, headers = REQUESTS[case]
+    before = len(routed)
+    hot.post(path, content=content, headers=headers)
+    assert (len(routed) == before) == (case in DISPATCHED), case
+
+
+def test_other_methods_and_paths_go_to_fastapi(clients: tuple[TestClient, TestClient]) -> None:
+    hot, plain = clients
+    routed: list[str] = hot.app.state.routed  # type: ignore[attr-defined]
+    before = len(routed)
+    for method, path in [("GET", "/v1/items/a1"), ("POST", "/v1/items/a1/more"), ("POST", "/v2/items/a1")]:
+        a = hot.request(method, path, json={"values": [1]})
+        b = plain.request(method, path, json={"values": [1]})
+        assert _answer(a) == _answer(b), (method, path)
+    assert len(routed) == before + 3
 
 
 def test_a_hot_route_is_documented_as_fastapi_documents_it(clients: tuple[TestClient, TestClient]) -> None:

@@ -8,6 +8,7 @@ request's scope state for the routes (`service.auth.caller.caller_of`).
 from __future__ import annotations
 
 import anyio.to_thread
+from starlette._utils import get_route_path  # what the router matches on; see _protected
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.auth.caller import STATE_KEY, Caller
@@ -21,12 +22,10 @@ def _protected(scope: Scope) -> bool:
     """Whether the router would take this request to a `/v1` route.
 
     The router matches the path with the ASGI `root_path` (`uvicorn --root-path`, a proxy's
-    prefix) taken off, so that is the path to test; the raw path too, to be safe either way.
+    prefix) taken off, by Starlette's own `get_route_path`, so that is the path to test; the
+    raw path too, to be safe either way.
     """
-    path: str = scope["path"]
-    root = scope.get("root_path", "")
-    route_path = path[len(root) :] if root and path.startswith(root) else path
-    return route_path.startswith(PROTECTED_PREFIX) or path.startswith(PROTECTED_PREFIX)
+    return get_route_path(scope).startswith(PROTECTED_PREFIX) or scope["path"].startswith(PROTECTED_PREFIX)
 
 
 class ApiKeyAuth:

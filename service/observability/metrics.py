@@ -72,11 +72,22 @@ def count_update(rewards: int) -> None:
 KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
 
 
+# The labelled children of each (method, route, status) seen, looked up once: `labels()` takes a
+# lock and builds its key on every call, a visible part of a decision's cost. Bounded like the
+# labels themselves (known methods, route templates, the statuses the service answers with).
+_CHILDREN: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+
+
 def observe_request(method: str, route: str, status: int, seconds: float) -> None:
-    if method not in KNOWN_METHODS:
-        method = "other"
-    REQUESTS.labels(method, route, str(status)).inc()
-    LATENCY.labels(method, route).observe(seconds)
+    children = _CHILDREN.get((method, route, status))
+    if children is None:
+        label = method if method in KNOWN_METHODS else "other"
+        children = REQUESTS.labels(label, route, str(status)), LATENCY.labels(label, route)
+        if label == method:  # made-up methods share "other" without filling this dict
+            _CHILDREN[(method, route, status)] = children
+    requests, latency = children
+    requests.inc()
+    latency.observe(seconds)
 
 
 class DatabaseCollector(Collector):

@@ -22,7 +22,6 @@ import os
 import queue
 import threading
 import time
-import uuid
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -83,10 +82,17 @@ def time_ordered_id() -> str:
     row on a random page of that index, so a batch of 16 decisions dirtied some 16 pages and
     every commit wrote and fsynced all of them (measured on a 32k-row table: COMMIT 0.8 ms; with
     these ids, which land at the index's right edge, 0.26 ms), and the gap grows with the table."""
-    raw = bytearray((time.time_ns() // 1_000_000).to_bytes(6, "big") + os.urandom(10))
-    raw[6] = 0x70 | (raw[6] & 0x0F)  # version 7
-    raw[8] = 0x80 | (raw[8] & 0x3F)  # the RFC 4122 variant
-    return str(uuid.UUID(bytes=bytes(raw)))
+    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits, of which 74 are used
+    value = (
+        (time.time_ns() // 1_000_000) << 80
+        | 0x7 << 76  # version 7
+        | (rand >> 68) << 64  # 12 random bits
+        | 0x2 << 62  # the RFC 4122 variant
+        | (rand & 0x3FFF_FFFF_FFFF_FFFF)  # 62 random bits
+    )
+    # The canonical text, formatted directly (uuid.UUID would cost twice as much per decision).
+    h = f"{value:032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
 @dataclass
