@@ -20,7 +20,7 @@ from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.errors import install_error_handlers
 from service.gc_tuning import tune_for_serving
-from service.hot_routes import HotDispatch
+from service.hot_routes import include_hot_router
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
@@ -67,14 +67,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.writer = Writer(engine, batch_max=settings.write_batch_max)
     install_error_handlers(app)
-    app.include_router(policies_router)  # first: its decisions and rewards are the hot paths
+    include_hot_router(app, policies_router)  # first: its decisions and rewards are the hot paths
     app.include_router(jobs_router)
     app.include_router(health.router)
     app.include_router(metrics_router)
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
-    app.add_middleware(HotDispatch, router=policies_router)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.auth == "required":
         app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))

@@ -29,7 +29,7 @@ from collections.abc import Awaitable, Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi import routing as fastapi_routing
 from fastapi.dependencies.models import Dependant
 from pydantic import BaseModel, TypeAdapter, ValidationError
@@ -117,6 +117,9 @@ def _effective(route: HotRoute) -> Any:
     return route
 
 
+FastPath = Callable[[Request], Coroutine[Any, Any, Response | None]]
+
+
 class HotRoute(fastapi_routing.APIRoute):
     """An APIRoute whose common case skips FastAPI's dependency resolution (see the module)."""
 
@@ -139,9 +142,6 @@ class HotRoute(fastapi_routing.APIRoute):
         return handler
 
 
-FastPath = Callable[[Request], Coroutine[Any, Any, Response | None]]
-
-
 def _fast_path(plan: _Plan, overrides: Any) -> FastPath:
     """The common case of a route, or None when FastAPI's handler must answer (the body, once
     read, is kept on the request for it)."""
@@ -152,7 +152,10 @@ def _fast_path(plan: _Plan, overrides: Any) -> FastPath:
         content_type = next((v for k, v in request.scope["headers"] if k == b"content-type"), b"")
         if content_type != _JSON and content_type.lower().replace(b" ", b"") not in _JSON_TYPES:
             return None
-        raw = await _body(request)
+        try:
+            raw = await _body(request)
+        except ClientDisconnect:  # the client went away mid-body: FastAPI answers that (400)
+            return None
         if not raw:
             return None
         values: dict[str, Any] = {}
@@ -178,22 +181,34 @@ def _fast_path(plan: _Plan, overrides: Any) -> FastPath:
     return fast
 
 
+def include_hot_router(app: FastAPI, router: APIRouter) -> None:
+    """`app.include_router(router)`, its hot routes answered by HotDispatch.
+
+    Include it this way, with no dependencies of the inclusion's own (HotDispatch would not see
+    them), and before adding the application's middleware, so that HotDispatch is inside it.
+    """
+    app.include_router(router)
+    app.add_middleware(HotDispatch, router=router)
+
+
 class HotDispatch:
     """ASGI middleware that answers the hot routes' common case before FastAPI's routing.
 
     Between the application's middleware and a route's handler, Starlette and FastAPI pass a
     request through their exception middleware, an exit stack, the router, each included
     router's matching and the route's request/response wrapper: about a tenth of a decision's
-    time on the event loop (py-spy). For the routes of `router` that have a fast path, this
-    matches the path itself and calls that fast path directly. It stands inside the service's
-    own middleware (request ids, metrics, authentication, the body limit), so those see every
-    request as before; it sets `scope["route"]` as the router would, for the metrics' labels.
+    time on the event loop (py-spy). For the hot routes of `router`, this matches the path itself
+    and calls the route's fast path directly. It stands inside the service's own middleware
+    (request ids, metrics, authentication, the body limit), so those see every request as
+    before; it sets `scope["route"]` as the router would, for the metrics' labels.
 
-    Anything else goes on to FastAPI unchanged, with the body it already read handed on: other
-    paths and methods, and every request the fast path declines (its module says which), so
-    validation errors and the like are FastAPI's own. A DomainError raised by an endpoint gets
-    the same problem+json answer as from the application's handler. `router` must be included
-    in the application with no dependencies of its own, which the fast path would not see.
+    The fast path sees the route's own dependencies and its router's. An application with
+    dependencies of its own (`FastAPI(dependencies=...)`), or with dependency overrides (tests),
+    is not dispatched at all; `include_hot_router` includes the router with none of its own.
+    Everything the fast path declines (its module says which) goes on to FastAPI with the body
+    it already read handed on, so validation errors and the like are FastAPI's own answers; so
+    does a request whose client went away mid-body. A DomainError raised by an endpoint is
+    answered by the application's handler for it, as through FastAPI.
     """
 
     def __init__(self, app: ASGIApp, router: APIRouter) -> None:
@@ -204,7 +219,14 @@ class HotDispatch:
                 self.routes.append((route, _fast_path(plan, None)))
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] != "POST" or scope["app"].dependency_overrides:
+        application = scope.get("app")
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "POST"
+            or application is None
+            or application.dependency_overrides
+            or application.router.dependencies
+        ):
             await self.app(scope, receive, send)
             return
         path = get_route_path(scope)
@@ -220,9 +242,7 @@ class HotDispatch:
             try:
                 response = await fast(request)
             except DomainError as exc:
-                response = domain_problem(exc)
-            except ClientDisconnect:
-                return
+                response = await _handled(application, request, exc)
             if response is None:  # declined: FastAPI answers, with the body if it was read
                 body = getattr(request, "_body", None)
                 await self.app(scope, receive if body is None else _replay(body, receive), send)
@@ -230,6 +250,17 @@ class HotDispatch:
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+
+async def _handled(app: Any, request: Request, exc: DomainError) -> Response:
+    """The application's answer to `exc`: its handler for the nearest class, as Starlette looks
+    it up."""
+    for cls in type(exc).__mro__:
+        handler = app.exception_handlers.get(cls)
+        if handler is not None:
+            response: Response = await handler(request, exc)
+            return response
+    return domain_problem(exc)
 
 
 def _replay(body: bytes, receive: Receive) -> Receive:

@@ -5,14 +5,16 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Annotated, Any
 
+import anyio
 import pytest
 from fastapi import APIRouter, Depends, FastAPI, Path, Request
+from fastapi.responses import JSONResponse
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
-from starlette.types import ASGIApp, Receive, Scope, Send
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import NotFound, install_error_handlers
-from service.hot_routes import HotDispatch, HotRoute, hot_post
+from service.hot_routes import HotRoute, hot_post, include_hot_router
 from service.policies.router import router as policies_router
 from service.schemas import ID_PATTERN, Body, Finite
 
@@ -43,8 +45,8 @@ LengthDep = Annotated[int, Depends(async_dependency)]
 ItemId = Annotated[str, Path(pattern=ID_PATTERN)]
 
 
-def make_app(hot: bool) -> FastAPI:
-    app = FastAPI()
+def make_app(hot: bool, **fastapi_kwargs: Any) -> FastAPI:
+    app = FastAPI(**fastapi_kwargs)
     app.state.name = "state"
     install_error_handlers(app)
     router = APIRouter(prefix="/v1")
@@ -56,12 +58,13 @@ def make_app(hot: bool) -> FastAPI:
             raise NotFound("There is no item missing.")
         return ItemOut(item_id=item_id, total=sum(body.values) + length, label=body.label, seen_by=name)
 
-    app.include_router(router)
     app.state.routes = router.routes
     app.state.routed = []  # requests that went on to FastAPI's routing
     if hot:
-        app.add_middleware(RoutingSpy, seen=app.state.routed)
-        app.add_middleware(HotDispatch, router=router)
+        app.add_middleware(RoutingSpy, seen=app.state.routed)  # inside HotDispatch
+        include_hot_router(app, router)
+    else:
+        app.include_router(router)
     return app
 
 
@@ -155,6 +158,59 @@ def test_other_methods_and_paths_go_to_fastapi(clients: tuple[TestClient, TestCl
         b = plain.request(method, path, json={"values": [1]})
         assert _answer(a) == _answer(b), (method, path)
     assert len(routed) == before + 3
+
+
+def refuse(request: Request) -> None:
+    raise NotFound("refused by an application-wide dependency")
+
+
+def test_application_dependencies_are_not_skipped() -> None:
+    """An app-wide dependency (an authentication check, say) runs for the hot routes too."""
+    app = make_app(hot=True, dependencies=[Depends(refuse)])
+    with TestClient(app) as client:
+        r = client.post("/v1/items/a1", json={"values": [1]})
+    assert r.status_code == 404 and r.json()["detail"] == "refused by an application-wide dependency"
+    assert app.state.routed == ["/v1/items/a1"]  # FastAPI answered
+
+
+def test_the_applications_own_handler_answers_a_domain_error() -> None:
+    app = make_app(hot=True)
+
+    @app.exception_handler(NotFound)
+    async def teapot(_request: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse({"custom": exc.detail}, status_code=418)
+
+    with TestClient(app) as client:
+        r = client.post("/v1/items/missing", json={"values": [1]})
+    assert (r.status_code, r.json()) == (418, {"custom": "There is no item missing."})
+    assert app.state.routed == []  # answered by HotDispatch, with the app's handler
+
+
+def test_a_client_gone_mid_body_gets_fastapis_answer_not_a_500() -> None:
+    app = make_app(hot=True)
+    messages: list[Message] = [
+        {"type": "http.request", "body": b'{"val', "more_body": True},
+        {"type": "http.disconnect"},
+    ]
+    sent: list[Message] = []
+
+    async def receive() -> Message:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(message: Message) -> None:
+        sent.append(message)
+
+    scope = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+        "scheme": "http", "path": "/v1/items/a1", "raw_path": b"/v1/items/a1", "root_path": "",
+        "query_string": b"", "headers": [(b"content-type", b"application/json")],
+        "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "state": {},
+    }  # fmt: skip
+    with TestClient(app):  # lifespan
+        anyio.run(app, scope, receive, send)
+    statuses = [m["status"] for m in sent if m["type"] == "http.response.start"]
+    assert statuses == [400], statuses  # FastAPI's answer to a cut body, never a 500
+    assert app.state.routed == ["/v1/items/a1"]
 
 
 def test_a_hot_route_is_documented_as_fastapi_documents_it(clients: tuple[TestClient, TestClient]) -> None:
