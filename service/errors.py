@@ -146,9 +146,14 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        # Only for an app without ObserveRequests (which answers these itself, see there).
         log.exception("unhandled error on %s %s", request.method, request.url.path)
-        return problem(
-            500,
-            "The server failed to handle this request; the error is in its log. "
-            "Nothing was changed unless the response said so.",
-        )
+        return unexpected_error()
+
+
+def unexpected_error() -> JSONResponse:
+    return problem(
+        500,
+        "The server failed to handle this request; the error is in its log. "
+        "Nothing was changed unless the response said so.",
+    )

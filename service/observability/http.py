@@ -15,6 +15,8 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.errors import log as errors_log
+from service.errors import unexpected_error
 from service.observability import context
 from service.observability.metrics import observe_request
 
@@ -42,7 +44,7 @@ class ObserveRequests:
         request_id = given.decode() if given is not None and _CLIENT_ID.match(given) else new_request_id()
         token = context.request_id.set(request_id)
         header = (b"x-request-id", request_id.encode())
-        status = 500  # if the app fails before it answers
+        status = 0  # no answer yet
         start = time.perf_counter()
 
         async def send_with_id(message: Message) -> None:
@@ -54,7 +56,16 @@ class ObserveRequests:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except Exception:
+            if status:  # too late to answer: the server closes the connection (and logs it)
+                raise
+            # Answered here rather than by Starlette's outermost handler, so the one log line
+            # carries the request id, the 500 carries its X-Request-ID, and the server does not
+            # log the same error a second time.
+            errors_log.exception("unhandled error on %s %s", scope["method"], scope["path"])
+            await unexpected_error()(scope, receive, send_with_id)
         finally:
+            status = status or 500
             seconds = time.perf_counter() - start
             route = scope.get("route")  # set by the router: the template, so ids do not explode labels
             template = getattr(route, "path", None) or "unmatched"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 import time
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from fastapi.testclient import TestClient
 from service.app import create_app
 from service.config import Settings
 from service.observability import context
+from service.observability.logs import ContextFilter
 from tests.conftest import Server, WorkerProcess
 
 JSON_INFO = {"PGS_LOG_FORMAT": "json", "PGS_LOG_LEVEL": "info"}
@@ -52,6 +54,34 @@ def test_the_shared_writer_does_not_carry_one_requests_id(settings: Settings) ->
             r = client.post(url, json={"state": [1]}, headers=headers)
             assert r.status_code == 201
     assert seen == [None, None]
+
+
+def test_an_unexpected_error_is_answered_and_logged_once_with_its_request_id(settings: Settings) -> None:
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    handler.addFilter(ContextFilter())
+    logging.getLogger().addHandler(handler)
+    try:
+        with TestClient(create_app(settings)) as client:
+            policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+
+            async def broken(op: Any) -> Any:
+                raise RuntimeError("the disk caught fire")
+
+            client.app.state.writer.submit = broken  # type: ignore[attr-defined]
+            r = client.post(
+                f"/v1/policies/{policy}/decisions", json={"state": [1]}, headers={"X-Request-ID": "trace-500"}
+            )
+    finally:
+        logging.getLogger().removeHandler(handler)
+    assert r.status_code == 500 and r.headers["content-type"] == "application/problem+json"
+    assert r.headers["X-Request-ID"] == "trace-500"
+    assert "in its log" in r.json()["detail"]
+    errors = [rec for rec in records if rec.levelno >= logging.ERROR]
+    assert len(errors) == 1, [rec.getMessage() for rec in errors]
+    assert errors[0].request_id == "trace-500"  # type: ignore[attr-defined]
+    assert errors[0].exc_info is not None and "the disk caught fire" in str(errors[0].exc_info[1])
 
 
 def _lines(path: Path) -> list[dict[str, Any]]:
