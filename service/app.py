@@ -62,7 +62,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         telemetry={"tracing": False, "metrics": False, "logs": False},
     )
     app.state.settings = settings
-    app.state.auth_required = settings.auth == "required"
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.writer = Writer(engine, batch_max=settings.write_batch_max)

@@ -39,7 +39,12 @@ class DomainError(Exception):
 
 
 class Unauthorized(DomainError):
+    """401, with the `WWW-Authenticate: Bearer` challenge RFC 9110 asks of it."""
+
     status, slug = 401, "unauthorized"
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(detail, headers={"WWW-Authenticate": "Bearer"})
 
 
 class NotFound(DomainError):
@@ -83,6 +88,14 @@ def problem(
     headers: dict[str, str] | None = None,
 ) -> JSONResponse:
     """A problem+json response (type, title, status, detail, and field errors when any)."""
+    body = problem_body(status, detail, slug=slug, errors=errors)
+    return JSONResponse(jsonable_encoder(body), status_code=status, media_type=PROBLEM_JSON, headers=headers)
+
+
+def problem_body(
+    status: int, detail: str, *, slug: str | None = None, errors: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """The RFC 9457 object itself, for answers that are not a response of their own (an event)."""
     title = HTTPStatus(status).phrase
     body: dict[str, Any] = {
         "type": f"/problems/{slug or title.lower().replace(' ', '-')}",
@@ -92,7 +105,7 @@ def problem(
     }
     if errors:
         body["errors"] = errors
-    return JSONResponse(jsonable_encoder(body), status_code=status, media_type=PROBLEM_JSON, headers=headers)
+    return body
 
 
 def _field_errors(exc: RequestValidationError) -> list[dict[str, Any]]:

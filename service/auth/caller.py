@@ -30,6 +30,10 @@ class Caller:
 
 
 ANONYMOUS = Caller(key_id=None)
+NEEDS_KEY = (
+    "This request needs an API key: send `Authorization: Bearer <key>`. "
+    "An operator makes keys with `pgs keys create NAME`."
+)
 STATE_KEY = "caller"  # where the authentication middleware leaves the Caller, in the ASGI scope's state
 
 
@@ -43,9 +47,8 @@ def caller_of(request: Request) -> Caller:
     caller: Caller | None = request.scope.get("state", {}).get(STATE_KEY)
     if caller is not None:
         return caller
-    if request.app.state.auth_required:
-        raise Unauthorized("This request needs an API key: send `Authorization: Bearer <key>`.",
-                           headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
+    if request.app.state.settings.auth == "required":
+        raise Unauthorized(NEEDS_KEY)
     return ANONYMOUS
 
 

@@ -11,9 +11,9 @@ import anyio.to_thread
 from starlette._utils import get_route_path  # what the router matches on; see _protected
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.auth.caller import STATE_KEY, Caller
+from service.auth.caller import NEEDS_KEY, STATE_KEY, Caller
 from service.auth.keys import KeyLookup
-from service.errors import problem
+from service.errors import Unauthorized, domain_problem
 
 PROTECTED_PREFIX = "/v1/"
 
@@ -42,11 +42,7 @@ class ApiKeyAuth:
             return
         header = next((v for k, v in scope["headers"] if k == b"authorization"), None)
         if header is None:
-            await self._refuse(
-                scope, receive, send,
-                "This request needs an API key: send `Authorization: Bearer <key>`. "
-                "An operator makes keys with `pgs keys create NAME`.",
-            )  # fmt: skip
+            await self._refuse(scope, receive, send, NEEDS_KEY)
             return
         scheme, _, token = header.decode("latin-1").partition(" ")
         if scheme.lower() != "bearer" or not token.strip():
@@ -65,5 +61,4 @@ class ApiKeyAuth:
 
     @staticmethod
     async def _refuse(scope: Scope, receive: Receive, send: Send, detail: str) -> None:
-        response = problem(401, detail, slug="unauthorized", headers={"WWW-Authenticate": "Bearer"})
-        await response(scope, receive, send)
+        await domain_problem(Unauthorized(detail))(scope, receive, send)

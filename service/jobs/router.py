@@ -16,6 +16,7 @@ from fastapi.responses import StreamingResponse
 from service.auth.caller import CallerDep, caller_of
 from service.auth.keys import is_live
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
+from service.errors import problem_body
 from service.jobs import service
 from service.jobs.models import ACTIVE, Job, JobStatus
 from service.jobs.schemas import (
@@ -33,10 +34,9 @@ JobId = Annotated[str, Path(pattern=ID_PATTERN, description="A job id.")]
 PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
 EVENT_POLL_SECONDS = 0.5
 EVENT_KEEPALIVE_SECONDS = 15.0
-REVOKED_PROBLEM = {
-    "type": "/problems/unauthorized", "title": "Unauthorized", "status": 401,
-    "detail": "The API key of this stream was revoked; the stream is closed.",
-}  # fmt: skip
+REVOKED_PROBLEM = problem_body(
+    401, "The API key of this stream was revoked; the stream is closed.", slug="unauthorized"
+)
 
 
 def job_out(job: Job) -> JobOut:

@@ -102,13 +102,14 @@ export function followJob(jobId, { onJob, onEnd, onError, onMode }) {
           const event = (lines.find((l) => l.startsWith("event:")) || "event: message").slice(6).trim();
           const data = lines.filter((l) => l.startsWith("data:")).map((l) => l.slice(5).trimStart());
           if (!data.length) continue;
+          const payload = parseJson(data.join("\n"));
           if (event === "unauthorized") {   // the key was revoked while the stream was open
-            onError && onError(new ApiError(401, parseJson(data.join("\n")), "GET", path));
+            onError && onError(new ApiError(401, payload, "GET", path));
             onMode && onMode("stopped: the API key was refused (401)");
             close();
             return;
           }
-          deliver(parseJson(data.join("\n")));
+          deliver(payload);
         }
       }
       if (!ended && !closed) poll();   // the stream closed early (server restart): carry on by polling
