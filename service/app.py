@@ -18,7 +18,6 @@ from service.auth.keys import KeyLookup
 from service.auth.middleware import ApiKeyAuth
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
-from service.errors import install_error_handlers
 from service.gc_tuning import tune_for_serving
 from service.hot_routes import include_hot_router
 from service.jobs.router import router as jobs_router
@@ -27,6 +26,7 @@ from service.observability.http import ObserveRequests
 from service.observability.metrics import router as metrics_router
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
+from service.problems import install_error_handlers
 from service.web import mount_dashboard
 
 DESCRIPTION = """Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".

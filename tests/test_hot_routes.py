@@ -13,9 +13,10 @@ from fastapi.testclient import TestClient
 from pydantic import BaseModel
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import NotFound, install_error_handlers
+from service.errors import NotFound
 from service.hot_routes import HotRoute, hot_post, include_hot_router
 from service.policies.router import router as policies_router
+from service.problems import install_error_handlers
 from service.schemas import ID_PATTERN, Body, Finite
 
 

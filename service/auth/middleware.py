@@ -8,12 +8,13 @@ request's scope state for the routes (`service.auth.caller.caller_of`).
 from __future__ import annotations
 
 import anyio.to_thread
-from starlette._utils import get_route_path  # what the router matches on; see _protected
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.asgi import route_path
 from service.auth.caller import NEEDS_KEY, STATE_KEY, Caller
 from service.auth.keys import KeyLookup
-from service.errors import Unauthorized, domain_problem
+from service.errors import Unauthorized
+from service.problems import domain_problem
 
 PROTECTED_PREFIX = "/v1/"
 
@@ -22,10 +23,10 @@ def _protected(scope: Scope) -> bool:
     """Whether the router would take this request to a `/v1` route.
 
     The router matches the path with the ASGI `root_path` (`uvicorn --root-path`, a proxy's
-    prefix) taken off, by Starlette's own `get_route_path`, so that is the path to test; the
-    raw path too, to be safe either way.
+    prefix) taken off (`route_path`), so that is the path to test; the raw path too, to be safe
+    either way.
     """
-    return get_route_path(scope).startswith(PROTECTED_PREFIX) or scope["path"].startswith(PROTECTED_PREFIX)
+    return route_path(scope).startswith(PROTECTED_PREFIX) or scope["path"].startswith(PROTECTED_PREFIX)
 
 
 class ApiKeyAuth:

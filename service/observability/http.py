@@ -15,10 +15,10 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import log as errors_log
-from service.errors import unexpected_error
 from service.observability import context
 from service.observability.metrics import observe_request
+from service.problems import log as errors_log
+from service.problems import unexpected_error
 
 access_log = logging.getLogger("pgs.access")
 _CLIENT_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,64}$")

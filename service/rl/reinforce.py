@@ -12,8 +12,9 @@ gradient of step ``t`` is taken at the state where ``a_t`` was chosen, and the t
 reaches the target is kept with its reward. ``article_quirks=True`` reproduces the published pg.js
 (and the literal port kept beside the repository, ``shared/reference/article_port.py``) instead:
 the gradient of step ``t`` is taken at the state *after* the action, and the reaching transition is
-dropped (so are its reward and its step in the reported return and steps). With ``derivative="finite_difference"`` as well, training is the
-article's code step for step (a test checks it against the port's own random stream).
+dropped (so are its reward and its step in the reported return and steps). With
+``derivative="finite_difference"`` as well, training is the article's code step for step (a test
+checks it against the port's own random stream).
 
 Reproducibility: all randomness (initial theta for Hello World, spawns, samples) comes from one
 ``numpy.random.Generator`` seeded by the trainer; ``state_dict`` captures it with theta, the epoch
