@@ -1,5 +1,5 @@
 # Scaled deployment: PostgreSQL, a one-shot migration, an API with several processes, and
-# workers that scale with `docker compose up --scale worker=N`. See README "Deployment".
+# workers that scale with `docker compose up --scale worker=N`. See docs/deployment.md.
 name: policy-gradient-service
 
 x-pgs-env: &pgs-env
