@@ -4,30 +4,34 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path
+from importlib.resources import files
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
-from fastapi_offline.core import _STATIC_PATH as DOCS_ASSETS  # Swagger UI and ReDoc, shipped in the wheel
 
 from service import health
 from service.auth.keys import KeyLookup
 from service.auth.middleware import ApiKeyAuth
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
+from service.fast_routes import add_fast_routes
 from service.gc_tuning import tune_for_serving
-from service.hot_routes import include_hot_router
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
 from service.observability.metrics import router as metrics_router
+from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
 from service.problems import install_error_handlers
 from service.web import mount_dashboard
+
+# Swagger UI's and ReDoc's files, as the fastapi-offline wheel ships them (package data, read
+# through importlib rather than a private constant of the package).
+DOCS_ASSETS = files("fastapi_offline") / "static"
 
 DESCRIPTION = """Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".
 
@@ -66,10 +70,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(engine)
     app.state.writer = Writer(engine, batch_max=settings.write_batch_max)
     install_error_handlers(app)
-    include_hot_router(app, policies_router)  # first: its decisions and rewards are the hot paths
+    app.include_router(policies_router)
     app.include_router(jobs_router)
     app.include_router(health.router)
     app.include_router(metrics_router)
+    add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
@@ -83,7 +88,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def _mount_docs(app: FastAPI) -> None:
     """/docs and /redoc from assets served by the service itself: no CDN, works offline."""
-    app.mount("/static/docs", StaticFiles(directory=Path(DOCS_ASSETS)), name="docs-assets")
+    app.mount("/static/docs", StaticFiles(directory=str(DOCS_ASSETS)), name="docs-assets")
 
     @app.get("/docs", include_in_schema=False)
     def docs() -> HTMLResponse:

@@ -1,17 +1,22 @@
 """SQL of the policies domain.
 
-The write path (decisions and rewards, see writer.py) runs hand-written statements through
-the driver (`exec_driver_sql`): it is the hot path, and SQLAlchemy's per-statement work
-there cost more than the database. Reads and CRUD go through the ORM session.
+The write path (decisions and rewards, see writer.py) runs hand-written statements on the
+driver's cursor: it is the hot path, and SQLAlchemy's per-statement work there cost more than
+the database. Where SQLite and PostgreSQL differ on that path (which thread runs a transaction,
+how it begins) is `Transactions`, at the end of the write path's part. Reads and CRUD go
+through the ORM session.
 """
 
 from __future__ import annotations
 
+import asyncio
 import sqlite3
-from collections.abc import Iterator, Sequence
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from datetime import datetime
-from typing import Any
+from typing import Any, TypeVar
 
 import orjson
 from sqlalchemy import Engine, select
@@ -185,6 +190,85 @@ class WriterConnection:
                 with suppress(Exception):
                     raw.cursor().execute(f"PRAGMA busy_timeout = {self._busy_timeout_ms}").close()
             raw.close()
+
+
+T = TypeVar("T")
+Work = Callable[[WriteSql], T]
+
+
+class Transactions(ABC):
+    """Runs the writer's batches, each in one transaction on one connection, from an event loop.
+
+    `run(work)` begins, calls `work(sql)` and commits, and returns what `work` returned. Which
+    thread does what is the one thing that differs between the databases; see the subclasses.
+    A failed transaction is rolled back and its connection dropped (the next one is fresh)."""
+
+    def __init__(self, engine: Engine, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.connection = WriterConnection(engine)
+        self.executor = ThreadPoolExecutor(1, thread_name_prefix="pgs-writer")
+
+    @staticmethod
+    def for_engine(engine: Engine, loop: asyncio.AbstractEventLoop) -> Transactions:
+        if engine.dialect.name == "sqlite":
+            return SqliteTransactions(engine, loop)
+        return ThreadTransactions(engine, loop)
+
+    @abstractmethod
+    async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
+        """`work(sql)` in a committed transaction; `more_waiting()` says whether another batch is
+        already queued behind this one."""
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True)
+        self.connection.close()
+
+
+class ThreadTransactions(Transactions):
+    """PostgreSQL: each statement is a network round trip, so the whole transaction runs in the
+    writer's thread, and the event loop gathers the next batch meanwhile."""
+
+    async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
+        return await self.loop.run_in_executor(self.executor, self._run, work)
+
+    def _run(self, work: Work[T]) -> T:
+        with self.connection.transaction() as sql:
+            return work(sql)
+
+
+class SqliteTransactions(Transactions):
+    """SQLite: statements run on the event loop itself; only COMMIT (which waits for fsync) goes
+    to the thread, and BEGIN when another connection holds the write lock (a job worker, another
+    API process) and it must wait.
+
+    With SQLite every statement is a local call of microseconds, and keeping the work on the
+    loop's thread avoids handing each batch's Python work to another thread that then competes
+    with the loop for the GIL (measured: about half the throughput)."""
+
+    def __init__(self, engine: Engine, loop: asyncio.AbstractEventLoop) -> None:
+        super().__init__(engine, loop)
+        self.open: WriteSql | None = None  # a transaction begun for the next batch
+
+    async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
+        sql, self.open = self.open, None
+        try:
+            if sql is None:
+                # Free write lock (the usual case): begin here; else wait for it in the thread.
+                sql = self.connection.try_begin()
+                if sql is None:
+                    sql = await self.loop.run_in_executor(self.executor, self.connection.begin)
+            result = work(sql)
+            self.open = await self.loop.run_in_executor(self.executor, self._commit_then_begin, more_waiting)
+        except BaseException:
+            self.open = None
+            self.connection.close()
+            raise
+        return result
+
+    def _commit_then_begin(self, more_waiting: Callable[[], bool]) -> WriteSql | None:
+        """Commit; if more work is already waiting, open its transaction in the same hop."""
+        self.connection.commit()
+        return self.connection.begin() if more_waiting() else None
 
 
 # Reads and CRUD, through the ORM session.

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-import orjson
-from fastapi import APIRouter, Header, Path, Query, Response, status
+from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 
-from service.auth.caller import CallerDep
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
-from service.hot_routes import hot_post
+from service.auth.caller import Caller, CallerDep, caller_of
+from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep, get_writer
+from service.fast_routes import FastRoute
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
 from service.policies.models import Policy
@@ -27,7 +26,8 @@ from service.policies.schemas import (
     ThetaIn,
     ThetaOut,
 )
-from service.policies.writer import Decide, Reward
+from service.policies.writer import Writer
+from service.policies.writes import Decide, DecisionMade, Reward
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
@@ -86,11 +86,44 @@ def _theta_out(policy: Policy) -> ThetaOut:
     )
 
 
-# The hot paths come first: routes are matched in order.
+# The hot routes: decisions and rewards. Each has two doors, the FastAPI route below and the
+# fast path (FAST_ROUTES, served by service.fast_routes), which call the same handler.
 
 
-@hot_post(
-    router,
+def decision_body(made: DecisionMade) -> dict[str, Any]:
+    """A decision as DecisionOut shapes it on the wire."""
+    return {
+        "id": made.id, "policy_id": made.policy_id, "policy_version": made.policy_version,
+        "recorded": made.recorded,
+        "heads": [{"name": h.name, "index": h.index, "label": h.label, "probabilities": h.probabilities}
+                  for h in made.heads],
+        "probability": made.probability,
+    }  # fmt: skip
+
+
+async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionCreate) -> dict[str, Any]:
+    op = Decide(policy_id, body.state, greedy=body.mode == "greedy", record=body.record, caller=caller)
+    made = await writer.decide(op)  # returns once committed; a refusal raises
+    count_decision(body.record)
+    return decision_body(made)
+
+
+async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
+    applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
+    count_update(1)
+    return {"decision_id": decision_id, "policy_id": applied.policy_id, "reward": body.reward,
+            "policy_version": applied.policy_version}  # fmt: skip
+
+
+async def reward_many(writer: Writer, caller: Caller, policy_id: str, body: BatchRewardIn) -> dict[str, Any]:
+    items = [(r.decision_id, r.reward) for r in body.rewards]
+    applied = await writer.reward(Reward(items=items, policy_id=policy_id, caller=caller))
+    count_update(len(items))
+    return {"policy_id": applied.policy_id, "policy_version": applied.policy_version,
+            "count": applied.count, "mean_reward": applied.mean_reward}  # fmt: skip
+
+
+@router.post(
     "/policies/{policy_id}/decisions",
     status_code=status.HTTP_201_CREATED,
     response_model=DecisionOut,
@@ -99,20 +132,13 @@ def _theta_out(policy: Policy) -> ThetaOut:
 )
 async def create_decision(
     policy_id: PolicyId, body: DecisionCreate, writer: WriterDep, caller: CallerDep
-) -> Response:
+) -> dict[str, Any]:
     """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
     committed before the response and can be rewarded once; `record: false` is a dry run."""
-    greedy = body.mode == "greedy"
-    op = Decide(policy_id=policy_id, state=body.state, greedy=greedy, record=body.record, caller=caller)
-    # The writer built the body from numbers it computed; serialising it directly skips a second
-    # validation on the hot path (the shape is DecisionOut's, which the OpenAPI schema shows).
-    out = await writer.submit(op)  # returns once committed; errors raise
-    count_decision(body.record)
-    return Response(orjson.dumps(out), status_code=201, media_type="application/json")
+    return await decide(writer, caller, policy_id, body)
 
 
-@hot_post(
-    router,
+@router.post(
     "/decisions/{decision_id}/reward",
     response_model=RewardOut,
     summary="Reward a decision: one online update",
@@ -120,20 +146,12 @@ async def create_decision(
 )
 async def reward_decision(
     decision_id: DecisionId, body: RewardIn, writer: WriterDep, caller: CallerDep
-) -> RewardOut:
+) -> dict[str, Any]:
     """theta <- theta + alpha * R * grad pr_a (the article's Hello World step), atomically."""
-    result = await writer.submit(Reward(items=[(decision_id, body.reward)], caller=caller))
-    count_update(1)
-    return RewardOut(
-        decision_id=decision_id,
-        policy_id=result["policy_id"],
-        reward=body.reward,
-        policy_version=result["policy_version"],
-    )
+    return await reward_one(writer, caller, decision_id, body)
 
 
-@hot_post(
-    router,
+@router.post(
     "/policies/{policy_id}/rewards",
     response_model=BatchRewardOut,
     summary="Reward a trajectory: one update averaged over its decisions",
@@ -141,13 +159,31 @@ async def reward_decision(
 )
 async def reward_batch(
     policy_id: PolicyId, body: BatchRewardIn, writer: WriterDep, caller: CallerDep
-) -> BatchRewardOut:
+) -> dict[str, Any]:
     """theta <- theta + alpha * (1/T) sum_t R_t grad pr_{a_t}; all or nothing."""
-    items = [(r.decision_id, r.reward) for r in body.rewards]
-    op = Reward(items=items, policy_id=policy_id, caller=caller)
-    result = await writer.submit(op)
-    count_update(len(items))
-    return BatchRewardOut.model_validate(result)
+    return await reward_many(writer, caller, policy_id, body)
+
+
+# The fast door: the same handlers, given the dependencies FastAPI's door resolves for them.
+
+
+async def _fast_decide(request: Request, params: dict[str, str], body: DecisionCreate) -> dict[str, Any]:
+    return await decide(await get_writer(request), caller_of(request), params["policy_id"], body)
+
+
+async def _fast_reward(request: Request, params: dict[str, str], body: RewardIn) -> dict[str, Any]:
+    return await reward_one(await get_writer(request), caller_of(request), params["decision_id"], body)
+
+
+async def _fast_rewards(request: Request, params: dict[str, str], body: BatchRewardIn) -> dict[str, Any]:
+    return await reward_many(await get_writer(request), caller_of(request), params["policy_id"], body)
+
+
+FAST_ROUTES = [
+    FastRoute("/v1/policies/{policy_id}/decisions", DecisionCreate, _fast_decide, status_code=201),
+    FastRoute("/v1/decisions/{decision_id}/reward", RewardIn, _fast_reward),
+    FastRoute("/v1/policies/{policy_id}/rewards", BatchRewardIn, _fast_rewards),
+]
 
 
 @router.post(

@@ -43,9 +43,9 @@ def test_the_shared_writer_does_not_carry_one_requests_id(settings: Settings) ->
         writer = client.app.state.writer  # type: ignore[attr-defined]
         apply = writer.apply
 
-        def spy(ops: Any, sql: Any) -> Any:
+        def spy(ops: Any, sql: Any, rng: Any) -> Any:
             seen.append(context.request_id.get())
-            return apply(ops, sql)
+            return apply(ops, sql, rng)
 
         writer.apply = spy
         policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]

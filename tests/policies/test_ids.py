@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 import uuid
 
-from service.policies.writer import time_ordered_id
+from service.policies.writes import time_ordered_id
 
 
 def test_decision_ids_are_canonical_uuid7_in_time_order() -> None:

@@ -1,0 +1,253 @@
+"""What the writer does inside one transaction: decisions and rewards, and what they answer.
+
+An operation (`Decide`, `Reward`) is a request's write; `apply_batch` runs a batch of them in
+one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, or the
+`DomainError` that refused it (unknown id, already rewarded, divergence), which changed nothing.
+Outcomes are plain data: the HTTP layer decides how they look on the wire (policies/router.py).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from service.auth.caller import ANONYMOUS, Caller
+from service.db import utcnow
+from service.errors import Conflict, DomainError, InvalidInput, NotFound
+from service.policies.domain import LivePolicy, theta_to_bytes
+from service.policies.repository import WriteSql
+
+OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
+
+
+@dataclass(frozen=True, slots=True)
+class Decide:
+    """One state to decide on: sampled (or greedy), recorded (or a dry run)."""
+
+    policy_id: str
+    state: list[float]
+    greedy: bool
+    record: bool
+    caller: Caller = ANONYMOUS
+
+
+@dataclass(frozen=True, slots=True)
+class Reward:
+    """Rewards for decisions of one policy, applied as ONE update averaged over them.
+
+    One decision is the article's online step; several are its trajectory step."""
+
+    items: list[tuple[str, float]]
+    policy_id: str | None = None  # the batch form names its policy; every decision must belong to it
+    caller: Caller = ANONYMOUS
+
+
+Operation = Decide | Reward
+
+
+@dataclass(frozen=True, slots=True)
+class HeadChoice:
+    name: str
+    index: int
+    label: str
+    probabilities: list[float]
+
+
+@dataclass(frozen=True, slots=True)
+class DecisionMade:
+    id: str | None  # None for a dry run
+    policy_id: str
+    policy_version: int
+    recorded: bool
+    heads: list[HeadChoice]
+    probability: float
+
+
+@dataclass(frozen=True, slots=True)
+class RewardsApplied:
+    policy_id: str
+    policy_version: int
+    count: int
+    mean_reward: float
+
+
+Outcome = DecisionMade | RewardsApplied | DomainError
+
+
+def time_ordered_id() -> str:
+    """A UUID version 7 (RFC 9562): 48 bits of Unix milliseconds, then 74 random bits.
+
+    Decision ids are the primary key of the largest table. Random (version 4) ids put each new
+    row on a random page of that index, so a batch of 16 decisions dirtied some 16 pages and
+    every commit wrote and fsynced all of them (measured on a 32k-row table: COMMIT 0.8 ms; with
+    these ids, which land at the index's right edge, 0.26 ms), and the gap grows with the table."""
+    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits, of which 74 are used
+    value = (
+        (time.time_ns() // 1_000_000) << 80
+        | 0x7 << 76  # version 7
+        | (rand >> 68) << 64  # 12 random bits
+        | 0x2 << 62  # the RFC 4122 variant
+        | (rand & 0x3FFF_FFFF_FFFF_FFFF)  # 62 random bits
+    )
+    # The canonical text, formatted directly (uuid.UUID would cost twice as much per decision).
+    h = f"{value:032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+
+
+class UnitOfWork:
+    """What one transaction of the writer has read and will write."""
+
+    def __init__(self, sql: WriteSql) -> None:
+        self.sql = sql
+        self.policies: dict[str, LivePolicy] = {}
+        self.decisions: dict[str, dict[str, Any]] = {}
+        self.new_decisions: list[tuple[Any, ...]] = []
+        self.rewarded: dict[str, tuple[float, int]] = {}
+
+    def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
+        """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
+        decision_ids = [d for op in rewards for d, _ in op.items]
+        if decision_ids:
+            self.decisions = self.sql.load_decisions(decision_ids)
+        policy_ids = {op.policy_id for op in decides} | {r["policy_id"] for r in self.decisions.values()}
+        if policy_ids:
+            self.policies = {
+                row["id"]: LivePolicy.from_row(row) for row in self.sql.load_policies(list(policy_ids))
+            }
+
+    def policy(self, policy_id: str) -> LivePolicy:
+        policy = self.policies.get(policy_id)
+        if policy is None:
+            raise NotFound(f"There is no policy {policy_id}.")
+        return policy
+
+    def flush(self) -> None:
+        now = self.sql.time_param(utcnow())
+        self.sql.write_policies(
+            [(theta_to_bytes(p.theta), p.version, now, p.id) for p in self.policies.values() if p.dirty]
+        )
+        self.sql.insert_decisions([(*row, now) for row in self.new_decisions])
+        self.sql.mark_rewarded([(reward, now, version, d) for d, (reward, version) in self.rewarded.items()])
+
+
+def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+    """Run a batch inside an open transaction: decisions first (grouped by policy, computed as
+    batches), then rewards in arrival order. The operations of a batch were all in flight at
+    once, so any order is a valid one."""
+    outcomes: list[Outcome | None] = [None] * len(ops)
+    decides: dict[str, list[tuple[int, Decide]]] = {}
+    rewards: list[tuple[int, Reward]] = []
+    for i, op in enumerate(ops):
+        if isinstance(op, Decide):
+            decides.setdefault(op.policy_id, []).append((i, op))
+        else:
+            rewards.append((i, op))
+    uow = UnitOfWork(sql)
+    uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+    for group in decides.values():
+        results = decide_together(uow, [op for _, op in group], rng)
+        for (i, _), outcome in zip(group, results, strict=True):
+            outcomes[i] = outcome
+    for i, reward in rewards:
+        try:
+            outcomes[i] = apply_rewards(uow, reward)
+        except DomainError as exc:
+            outcomes[i] = exc
+    uow.flush()
+    return _every(outcomes)
+
+
+def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator) -> list[Outcome]:
+    """Decisions of one policy, computed as one batch: the same answers as one by one."""
+    try:
+        policy = uow.policy(ops[0].policy_id)
+    except NotFound as exc:
+        return [exc] * len(ops)
+    outcomes: list[Outcome | None] = [None] * len(ops)
+    valid = []
+    for i, op in enumerate(ops):
+        if not op.caller.owns(policy.owner_id):
+            outcomes[i] = NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
+            continue
+        try:
+            policy.check_state(op.state)
+            valid.append(i)
+        except InvalidInput as exc:
+            outcomes[i] = exc
+    if valid:
+        states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
+        ok, prs, actions, joint = policy.decide(states, greedy, rng)
+        row = 0
+        for i, fine in zip(valid, ok, strict=True):
+            if not fine:
+                outcomes[i] = InvalidInput(OVERFLOW)
+                continue
+            outcomes[i] = _record(uow, policy, ops[i], actions[row], prs[row], joint[row])
+            row += 1
+    return _every(outcomes)
+
+
+def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
+    """The outcomes, once each operation has one (an operation without one is a bug here)."""
+    done = [outcome for outcome in outcomes if outcome is not None]
+    if len(done) != len(outcomes):
+        raise RuntimeError("an operation of the batch was given no outcome")
+    return done
+
+
+def _record(
+    uow: UnitOfWork, policy: LivePolicy, op: Decide, chosen: list[int], prs: list[list[float]], pr_a: float
+) -> DecisionMade:
+    decision_id = None
+    if op.record:
+        decision_id = time_ordered_id()
+        uow.new_decisions.append(
+            (
+                decision_id,
+                policy.id,
+                policy.version,
+                uow.sql.json_param(op.state),
+                uow.sql.json_param(chosen),
+                pr_a,
+            )
+        )
+    heads = [
+        HeadChoice(h["name"], a, h["actions"][a], pr)
+        for h, a, pr in zip(policy.heads, chosen, prs, strict=True)
+    ]
+    return DecisionMade(decision_id, policy.id, policy.version, op.record, heads, pr_a)
+
+
+def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
+    """One update of theta from the rewards of `op`, all or nothing."""
+    ids = [d for d, _ in op.items]
+    rows = uow.decisions
+    for decision_id in ids:
+        row = rows.get(decision_id)
+        owner = uow.policies.get(row["policy_id"]) if row is not None else None
+        # Another key's decision is reported as missing, before anything that would reveal it.
+        mine = owner is not None and op.caller.owns(owner.owner_id)
+        if row is None or not mine or (op.policy_id is not None and row["policy_id"] != op.policy_id):
+            where = "" if op.policy_id is None else f" of policy {op.policy_id}"
+            raise NotFound(f"There is no decision {decision_id}{where}; nothing was applied.")
+        if row["reward"] is not None or decision_id in uow.rewarded:
+            raise Conflict(
+                f"Decision {decision_id} was already rewarded; each decision takes one reward. "
+                "Nothing was applied."
+            )
+    policy = uow.policy(rows[ids[0]]["policy_id"])
+    if policy.locked:
+        raise Conflict(
+            f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
+        )
+    rewards = [r for _, r in op.items]
+    policy.apply_rewards([rows[d]["state"] for d in ids], [rows[d]["actions"] for d in ids], rewards)
+    policy.version += 1
+    policy.dirty = True
+    for decision_id, reward in op.items:
+        uow.rewarded[decision_id] = (reward, policy.version)
+    return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards))
