@@ -14,7 +14,7 @@ Throughput (req/s) and latency (p50, p99) of
                   (through the decisions endpoint, untimed) and each request uses the next one.
 
 and the service's figures as ratios to the bare endpoint (targets, reported and not enforced:
-decisions >= 70 % of the bare req/s, rewards >= 50 %).
+decisions >= 95 % of the bare req/s, rewards >= 80 %).
 
 Both servers are started by this script on free ports on 127.0.0.1, with the same uvicorn settings
 (one process, log level warning, so no access log): the service as ``python -m service.cli serve``
@@ -79,7 +79,6 @@ import uuid
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
-from importlib.util import find_spec
 from pathlib import Path
 from types import FrameType
 from typing import Any
@@ -91,7 +90,7 @@ HOST = "127.0.0.1"
 DECISION_BODY = b'{"state": [1.0]}'
 REWARD_BODY = b'{"reward": 1.0}'
 JSON_HEADERS = {"content-type": "application/json"}
-TARGETS = {"decisions": 0.70, "rewards": 0.50}
+TARGETS = {"decisions": 0.95, "rewards": 0.80}
 UVICORN_SETTINGS: dict[str, Any] = {"log_level": "warning", "workers": 1, "timeout_graceful_shutdown": 10}
 """The settings `pgs serve` passes to uvicorn.run (PGS_LOG_LEVEL=warning), used for the bare app too."""
 
@@ -758,8 +757,8 @@ def print_report(result: dict[str, Any]) -> None:
     cfg = result["config"]
     print(
         f"\nclient {cfg['client']}, concurrency {cfg['concurrency']}, {cfg['duration']:g} s per phase "
-        f"(after {cfg['warmup']:g} s warm-up), uvicorn loop={cfg['uvicorn_loop']} "
-        f"http={cfg['uvicorn_http']}, {cfg['cpus']} CPUs"
+        f"(after {cfg['warmup']:g} s warm-up), {cfg['cpus']} CPUs; "
+        + ", ".join(f"{name}: loop={s['loop']} http={s['http']}" for name, s in cfg["servers"].items())
     )
     head = (
         f"{'phase':<10} {'req/s':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'requests':>9} "
@@ -902,6 +901,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         service.wait_ready()
         bare.wait_ready()
+        stacks = {server.name: server_stack(server.pid) for server in (service, bare)}
+        log(f"event loop and HTTP parser of each server: {stacks}")
         policy_id = make_policy(service.base)
         for number in range(1, args.rounds + 1):
             log(f"round {number} of {args.rounds}")
@@ -923,8 +924,7 @@ def main(argv: list[str] | None = None) -> int:
         "duration": args.duration,
         "warmup": args.warmup,
         "wrk_threads": gen.threads if isinstance(gen, WrkLoad) else None,
-        "uvicorn_loop": "uvloop" if find_spec("uvloop") else "asyncio",
-        "uvicorn_http": "httptools" if find_spec("httptools") else "h11",
+        "servers": stacks,
         "cpus": os.cpu_count(),
         "database": "sqlite",
         "python": sys.version.split()[0],
@@ -939,6 +939,19 @@ def main(argv: list[str] | None = None) -> int:
             print_report(result)
         print_summary(summary, len(results))
     return 1 if any(r["errors"] for r in results) else 0
+
+
+def server_stack(pid: int) -> dict[str, str]:
+    """The event loop and HTTP parser a running uvicorn process uses, read from the shared objects
+    it has loaded (uvicorn's `auto` imports uvloop and httptools only to use them)."""
+    try:
+        maps = Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return {"loop": "unknown", "http": "unknown"}
+    return {
+        "loop": "uvloop" if "/uvloop/" in maps else "asyncio",
+        "http": "httptools" if "/httptools/" in maps else "h11",
+    }
 
 
 def measure_round(

@@ -5,7 +5,6 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib.resources import files
-from typing import Any
 
 from fastapi import FastAPI
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
@@ -23,6 +22,7 @@ from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
 from service.observability.metrics import router as metrics_router
+from service.openapi import describe, operation_id
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
@@ -61,6 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,
         redoc_url=None,
         lifespan=lifespan,
+        generate_unique_id_function=operation_id,
         # No OpenTelemetry provider is configured by this service; FastAPI's hooks would still
         # look one up on every request (about a tenth of a decision's cost, measured by py-spy).
         telemetry={"tracing": False, "metrics": False, "logs": False},
@@ -82,7 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.auth == "required":
         app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))
     app.add_middleware(ObserveRequests)
-    _document_auth(app, required=settings.auth == "required")
+    describe(app, auth_required=settings.auth == "required")
     return app
 
 
@@ -109,47 +110,3 @@ def _mount_docs(app: FastAPI) -> None:
             redoc_favicon_url="/static/docs/favicon.png",
             with_google_fonts=False,
         )
-
-
-UNAUTHORIZED = {
-    "description": "No API key, or one that is unknown or revoked",
-    "content": {
-        "application/problem+json": {
-            "example": {
-                "type": "/problems/unauthorized",
-                "title": "Unauthorized",
-                "status": 401,
-                "detail": "This API key is unknown, mistyped or revoked.",
-            }
-        }
-    },
-}
-
-
-def _document_auth(app: FastAPI, *, required: bool) -> None:
-    """The bearer scheme in the OpenAPI schema, on every /v1 operation, with its 401; so the
-    docs page has an Authorize button that sends the key."""
-    base_openapi = app.openapi
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is not None:
-            return app.openapi_schema
-        schema = base_openapi()
-        note = "required on this server" if required else "not required on this server (PGS_AUTH=disabled)"
-        schema.setdefault("components", {})["securitySchemes"] = {
-            "apiKey": {
-                "type": "http",
-                "scheme": "bearer",
-                "description": f"An API key from `pgs keys create NAME`: {note}.",
-            }
-        }
-        for path, operations in schema["paths"].items():
-            if not path.startswith("/v1/"):
-                continue
-            for operation in operations.values():
-                operation["security"] = [{"apiKey": []}]
-                operation.setdefault("responses", {})["401"] = UNAUTHORIZED
-        app.openapi_schema = schema
-        return schema
-
-    app.openapi = openapi  # type: ignore[method-assign]

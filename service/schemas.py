@@ -33,3 +33,22 @@ class Page(BaseModel, Generic[T]):
     total: int = Field(description="How many items the whole list has.")
     limit: int
     offset: int
+
+
+class FieldError(BaseModel):
+    """One field at fault in a request."""
+
+    loc: list[str] = Field(description='Where: `["body", "state"]`, `["path", "policy_id"]`, ...')
+    pointer: str | None = Field(description="A JSON Pointer (RFC 6901) into the body, for a body field.")
+    message: str
+    type: str = Field(description="A machine-readable kind, e.g. `missing`, `finite_number`, `state_length`.")
+
+
+class Problem(BaseModel):
+    """An error, as RFC 9457 `application/problem+json`: every 4xx and 5xx answer of this API."""
+
+    type: str = Field(description="A URI reference naming the problem.", examples=["/problems/conflict"])
+    title: str = Field(description="The status code's phrase.", examples=["Not Found"])
+    status: int = Field(examples=[404])
+    detail: str = Field(description="What went wrong, and what to do about it.")
+    errors: list[FieldError] | None = Field(None, description="The fields at fault, for validation errors.")
