@@ -1,10 +1,10 @@
-# The two commands of the README: `make serve` and `make test`. Both set up .venv first.
+# The commands of the README: `make serve`, `make test` and `make test-fast`. Each sets up .venv first.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: serve test lint setup clean
+.PHONY: serve test test-fast lint setup clean
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ lint: $(STAMP)
 ## Lint, type-check, and run the whole suite on SQLite and on PostgreSQL (PGS_TEST_BACKENDS to narrow it).
 test: lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+## While developing: ruff, then the suite without the slow and the browser tests (under a minute, both backends).
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -m "not slow and not browser" $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
