@@ -83,6 +83,7 @@ def test_made_up_methods_share_one_label(client: TestClient) -> None:
     assert after.get(key, 0.0) - before.get(key, 0.0) == 3
 
 
+@pytest.mark.slow
 def test_jobs_queue_durations_and_worker_heartbeats_come_from_the_database(
     client: TestClient, start_worker: Callable[..., WorkerProcess]
 ) -> None:
@@ -92,10 +93,13 @@ def test_jobs_queue_durations_and_worker_heartbeats_come_from_the_database(
     jobs = [
         client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 20}).json() for _ in range(2)
     ]
-    time.sleep(0.05)
     queued = scrape(client)
     assert value(queued, "pgs_jobs", status="queued") == 2 and value(queued, "pgs_queue_depth") == 2
-    assert value(queued, "pgs_queue_oldest_age_seconds") > 0
+    deadline = time.monotonic() + 5  # the oldest job's age grows from 0 as the clock ticks
+    while value(queued, "pgs_queue_oldest_age_seconds") <= 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+        queued = scrape(client)
+    assert value(queued, "pgs_queue_oldest_age_seconds") > 0, "the queued jobs' age did not grow"
 
     worker = start_worker()
     for job in jobs:

@@ -7,12 +7,38 @@ import json
 import signal
 import socket
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
 from tests.conftest import Server
+
+pytestmark = pytest.mark.slow  # a real server, signalled
+
+ESTABLISHED, LISTEN = "01", "0A"
+
+
+def _tcp_sockets(port: int) -> list[tuple[str, int, int]]:
+    """The kernel's IPv4 TCP sockets on 127.0.0.1:`port`: (state, remote port, bytes received
+    and not yet read by the process that owns the socket), from /proc/net/tcp."""
+    local = f"0100007F:{port:04X}"
+    found = []
+    for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+        fields = line.split()
+        if fields[1] == local:
+            remote_port = int(fields[2].split(":")[1], 16)
+            found.append((fields[3], remote_port, int(fields[4].split(":")[1], 16)))
+    return found
+
+
+def _wait(condition: Callable[[], bool], what: str, timeout: float = 10) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"{what}: not after {timeout} s"
+        time.sleep(0.01)
 
 
 def test_sigterm_lets_a_request_in_flight_finish_then_exits(database_url: str) -> None:
@@ -26,10 +52,19 @@ def test_sigterm_lets_a_request_in_flight_finish_then_exits(database_url: str) -
             f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n"
         )
         conn.sendall(head.encode() + body[:5])  # the request is in flight: half its body sent
-        time.sleep(0.3)
+        client_port = conn.getsockname()[1]
+        # The server has accepted the connection and read its headers (so uvicorn counts the
+        # request as in flight) once nothing we sent is left unread in its socket.
+        _wait(
+            lambda: (ESTABLISHED, client_port, 0) in _tcp_sockets(server.port),
+            "the server reading the request's headers",
+        )
         assert server.proc is not None
         server.proc.send_signal(signal.SIGTERM)
-        time.sleep(0.7)
+        _wait(
+            lambda: all(state != LISTEN for state, _, _ in _tcp_sockets(server.port)),
+            "the server closing its listening socket at SIGTERM",
+        )
         assert server.proc.poll() is None, "the server exited with a request in flight"
         with pytest.raises(OSError):  # no new connections once shutting down
             socket.create_connection(("127.0.0.1", server.port), timeout=2).close()
