@@ -1,7 +1,9 @@
 """The production topology without Docker, on PostgreSQL: 2 API processes, 3 worker processes,
 two API keys. 60 jobs go in through both APIs while clients send rewards through both; mid-run
-one worker is SIGKILLed and one API process restarted. Every job succeeds exactly once, with
-every epoch once; every reward is applied exactly once.
+one worker is SIGKILLed while it holds a job and one API process restarted. Every job succeeds
+exactly once, with every epoch once; every reward is applied exactly once. The test also checks
+that both failures were met: the killed worker's job was resumed by another (more executions
+than jobs) and clients retried requests on the other API while one was down.
 
 The figures (jobs, rewards, elapsed time, what was retried) are printed and written to
 artifacts/scaled-topology.json.
@@ -12,6 +14,7 @@ from __future__ import annotations
 import itertools
 import json
 import signal
+import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -27,6 +30,8 @@ from service.auth.keys import create_key
 from service.db import make_engine, make_sessionmaker, transaction
 from service.rl.reinforce import Trainer, TrainingConfig
 from tests.conftest import Server, WorkerProcess
+
+pytestmark = pytest.mark.slow  # 2 APIs, 3 workers and 60 jobs: about 2 minutes
 
 JOBS, EPOCHS = 60, 200
 ROOT = Path(__file__).resolve().parent.parent
@@ -99,6 +104,25 @@ def _statuses(url: str) -> dict[str, int]:
     return {status: count for status, count in rows}
 
 
+def _held_by(url: str, worker: WorkerProcess) -> list[str]:
+    """The jobs whose execution by `worker` has not ended: the ones it holds (or held when it died)."""
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        rows = conn.execute(
+            text("SELECT job_id FROM job_executions WHERE worker = :w AND ended_at IS NULL"),
+            {"w": f"{socket.gethostname()}:{worker.pid}"},  # the worker's name (service/queue/worker.py)
+        ).all()
+    engine.dispose()
+    return [r[0] for r in rows]
+
+
+def _wait_for_retries(tally: Tally, above: int, timeout: float = 30) -> None:
+    deadline = time.monotonic() + timeout
+    while tally.transport_retries <= above:
+        assert time.monotonic() < deadline, f"no client met the stopped API in {timeout} s"
+        time.sleep(0.05)
+
+
 @pytest.fixture
 def topology(database_url: str) -> Iterator[tuple[list[Server], list[WorkerProcess], list[str]]]:
     if not database_url.startswith("postgresql"):
@@ -143,16 +167,21 @@ def test_two_apis_three_workers_a_killed_worker_and_a_restarted_api_lose_nothing
         assert r.status_code == 202, r.text
         jobs[r.json()["id"]] = (seed % 2, seed)
 
-    killed = restarted = False
+    killed_jobs: list[str] = []
+    restarted = False
     deadline = time.monotonic() + 300
     while (done := _statuses(database_url).get("succeeded", 0)) < JOBS:
         assert time.monotonic() < deadline, f"only {done} of {JOBS} jobs succeeded"
-        if not killed and done >= JOBS // 4:
-            workers[0].signal(signal.SIGKILL)  # most likely in the middle of a job
+        if not killed_jobs and done >= JOBS // 4 and _held_by(database_url, workers[0]):
+            workers[0].signal(signal.SIGKILL)  # in the middle of a job: it holds one
             workers[0].wait(10)
-            killed = True
-        if killed and not restarted and done >= JOBS // 2:
+            # a job's last transaction claims the next, so a worker with jobs left to claim always holds one
+            killed_jobs = _held_by(database_url, workers[0])
+            assert killed_jobs, "the killed worker held no job: nothing to resume"
+        if killed_jobs and not restarted and done >= JOBS // 2:
+            retries_before = tally.transport_retries
             servers[1].stop()  # graceful: requests in flight finish; clients meanwhile use the other
+            _wait_for_retries(tally, above=retries_before)  # a client met the stopped API, went on
             servers[1] = Server(
                 database_url, env=API_ENV, args=["--workers", "0"], port=servers[1].port
             ).start()
@@ -162,7 +191,7 @@ def test_two_apis_three_workers_a_killed_worker_and_a_restarted_api_lose_nothing
     stop.set()
     for client in clients:
         client.join(60)
-    assert killed and restarted
+    assert killed_jobs and restarted
 
     engine = create_engine(database_url)
     with engine.connect() as conn:
@@ -203,6 +232,11 @@ def test_two_apis_three_workers_a_killed_worker_and_a_restarted_api_lose_nothing
         assert (points, distinct, first, last) == (EPOCHS, EPOCHS, 1, EPOCHS), job_id  # every epoch once
         assert successes.get(job_id) == 1, job_id  # succeeded exactly once
     retried = [r[0] for r in rows if r[2] > 1]
+    assert executions > JOBS, f"no job was resumed after the SIGKILL: {executions} executions, {JOBS} jobs"
+    assert set(killed_jobs) <= set(retried), (
+        f"the jobs the killed worker held, {killed_jobs}, were not claimed again: retried {retried}"
+    )
+    assert tally.transport_retries > 0, "no request was retried on the other API during the restart"
     for job_id in retried:  # a job resumed after the kill ends exactly where an uninterrupted run does
         trainer = Trainer(TrainingConfig(environment="puck_world", epochs=EPOCHS), seed=jobs[job_id][1])
         for _ in trainer.run():
