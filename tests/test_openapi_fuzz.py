@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 
+import pytest
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, given, settings
@@ -13,6 +14,8 @@ from schemathesis.specs.openapi.checks import content_type_conformance, response
 
 from service.app import create_app
 from service.config import Settings
+
+pytestmark = pytest.mark.slow  # schemathesis over the whole API
 
 MAX_EXAMPLES = int(os.environ.get("PGS_FUZZ_EXAMPLES", "30"))
 CHECKS = [not_a_server_error, response_schema_conformance, content_type_conformance]

@@ -10,6 +10,7 @@ import sys
 from collections.abc import Callable
 
 import httpx
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
@@ -29,6 +30,7 @@ def pgs(database_url: str, *args: str, env: dict[str, str] | None = None) -> sub
     )
 
 
+@pytest.mark.slow
 def test_create_prints_the_key_once_and_stores_only_its_hash(database_url: str) -> None:
     made = pgs(database_url, "keys", "create", "ci robot")
     assert made.returncode == 0, made.stderr
@@ -46,6 +48,7 @@ def test_create_prints_the_key_once_and_stores_only_its_hash(database_url: str) 
     assert secret not in listed.stdout  # the secret is never shown again
 
 
+@pytest.mark.slow
 def test_revoke_by_id_or_name_and_unknown_keys(database_url: str) -> None:
     first = pgs(database_url, "keys", "create", "alpha").stdout.strip()
     pgs(database_url, "keys", "create", "beta")
@@ -58,6 +61,7 @@ def test_revoke_by_id_or_name_and_unknown_keys(database_url: str) -> None:
     assert len(listed) == 2 and all(not line.rstrip().endswith(" -") for line in listed)
 
 
+@pytest.mark.slow
 def test_a_revoked_key_is_refused_at_once_by_a_running_server(database_url: str) -> None:
     token = pgs(database_url, "keys", "create", "temp").stdout.strip()
     server = Server(database_url, env={"PGS_AUTH": "required"}, args=["--workers", "0"]).start()

@@ -6,6 +6,7 @@ import json
 from collections.abc import Callable
 
 import httpx
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
@@ -16,6 +17,7 @@ from tests.conftest import Server, WorkerProcess
 from tests.jobs.helpers import ended, wait_for
 
 
+@pytest.mark.slow
 def test_seeded_puck_world_job_gives_the_engines_theta_and_history(
     client: TestClient, start_worker: Callable[..., WorkerProcess]
 ) -> None:
@@ -44,6 +46,7 @@ def test_seeded_puck_world_job_gives_the_engines_theta_and_history(
     assert client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": 1}).status_code == 200
 
 
+@pytest.mark.slow
 def test_running_job_is_cancelled_within_a_second_and_keeps_its_history(
     client: TestClient, start_worker: Callable[..., WorkerProcess]
 ) -> None:
@@ -60,6 +63,7 @@ def test_running_job_is_cancelled_within_a_second_and_keeps_its_history(
     assert client.delete(f"/v1/policies/{done['policy_id']}").status_code == 204
 
 
+@pytest.mark.slow
 def test_event_stream_reports_progress_and_closes_with_the_final_job(database_url: str) -> None:
     server = Server(database_url, env={"PGS_CHECKPOINT_INTERVAL": "0.2", "PGS_POLL_INTERVAL": "0.05"})
     server.start()
@@ -83,6 +87,7 @@ def test_event_stream_reports_progress_and_closes_with_the_final_job(database_ur
         server.stop()
 
 
+@pytest.mark.slow
 def test_diverging_job_fails_at_once_naming_epoch_and_learning_rate_and_keeps_finite_theta(
     client: TestClient, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
@@ -91,6 +92,7 @@ def _lines(path: Path) -> list[dict[str, Any]]:
     return records
 
 
+@pytest.mark.slow
 def test_json_logs_of_the_api_and_of_a_job(
     database_url: str, tmp_path: Path, start_worker: Callable[..., WorkerProcess]
 ) -> None:

@@ -169,6 +169,7 @@ def test_theta_export_import_needs_the_current_version(client: TestClient) -> No
     assert stale.status_code == 412 and client.get(f"/v1/policies/{p['id']}").json()["version"] == 1
 
 
+@pytest.mark.slow
 def test_hello_world_learns_the_target_over_http(client: TestClient) -> None:
     p = _hello(client)
     for _ in range(300):

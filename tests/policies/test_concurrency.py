@@ -7,8 +7,11 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
+import pytest
 
 from tests.conftest import Server
+
+pytestmark = pytest.mark.slow  # a real server and thousands of requests
 
 
 def test_8_threads_send_2000_rewards_to_one_policy_and_all_apply(server: Server) -> None:

@@ -6,6 +6,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 
+import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
@@ -16,6 +17,8 @@ from service.jobs import service
 from service.jobs.models import Job, JobExecution
 from service.jobs.schemas import JobCreate
 from tests.conftest import WorkerProcess
+
+pytestmark = pytest.mark.slow  # 4 worker processes and 200 jobs
 
 JOBS = 200
 

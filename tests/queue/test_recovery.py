@@ -8,6 +8,7 @@ from collections.abc import Callable
 from itertools import pairwise
 
 import httpx
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
@@ -49,6 +50,7 @@ def _assert_engine_result(client: TestClient, job: dict[str, object], seed: int)
     ]
 
 
+@pytest.mark.slow
 def test_sigkill_mid_job_then_a_second_worker_resumes_it_bit_identically(
     client: TestClient, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:
@@ -68,6 +70,7 @@ def test_sigkill_mid_job_then_a_second_worker_resumes_it_bit_identically(
     _assert_never_two_holders(executions)
 
 
+@pytest.mark.slow
 def test_sigterm_mid_job_requeues_it_without_an_attempt_and_another_worker_completes_it(
     client: TestClient, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:
@@ -101,6 +104,7 @@ def test_a_job_that_always_fails_ends_failed_after_max_attempts_with_its_error(
     assert client.delete(f"/v1/policies/{done['policy_id']}").status_code == 204
 
 
+@pytest.mark.slow
 def test_restarting_the_api_loses_no_job(database_url: str) -> None:
     api = Server(database_url, args=["--workers", "0"]).start()
     try:

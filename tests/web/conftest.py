@@ -34,6 +34,15 @@ DESKTOP = {"width": 1280, "height": 900}
 PHONE = {"width": 390, "height": 844}
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The tests of this folder that launch Chromium (those using the `browser` fixture) are
+    `browser` tests: `make test-fast` leaves them out."""
+    here = Path(__file__).parent
+    for item in items:
+        if item.path.is_relative_to(here) and "browser" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.browser)
+
+
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory, sqlite_template: Path) -> Iterator[Server]:
     path = tmp_path_factory.mktemp("web") / "pgs.db"
@@ -106,10 +115,24 @@ class Dashboard:
     def screenshot(self, name: str, viewport: dict[str, int]) -> Path:
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         self.page.set_viewport_size(viewport)
-        self.page.wait_for_timeout(300)  # let the canvases redraw at the new size
+        self.wait_for_canvases_to_fit()
         path = SCREENSHOTS / f"{name}-{viewport['width']}.png"
         self.page.screenshot(path=str(path), full_page=True)
         return path
+
+    def wait_for_canvases_to_fit(self) -> None:
+        """Wait until every visible canvas has been redrawn for its box: the page's `fit` (draw.js)
+        sizes a canvas's backing store to its CSS box times devicePixelRatio, then draws in the
+        same task, so a store that matches the box is a canvas drawn at this size."""
+        self.page.wait_for_function(
+            """() => [...document.querySelectorAll("canvas")]
+                .filter((c) => c.clientWidth > 0 && c.clientHeight > 0)
+                .every((c) => {
+                    const dpr = window.devicePixelRatio || 1;
+                    return c.width === Math.round(Math.round(c.clientWidth) * dpr)
+                        && c.height === Math.round(Math.round(c.clientHeight) * dpr);
+                })"""
+        )
 
     def canvas_pixels(self, selector: str) -> dict[str, Any]:
         """How many pixels of the canvas are painted, and how many in the accent colour."""
