@@ -84,6 +84,7 @@ def test_a_revoked_key_is_refused_at_once_by_a_running_server(database_url: str)
         server.stop()
 
 
+@pytest.mark.slow
 def test_serve_refuses_a_public_address_without_authentication(database_url: str) -> None:
     refused = pgs(database_url, "serve", "--host", "0.0.0.0", "--workers", "0", env={"PGS_AUTH": "disabled"})
     assert refused.returncode != 0

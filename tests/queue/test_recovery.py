@@ -91,6 +91,7 @@ def test_sigterm_mid_job_requeues_it_without_an_attempt_and_another_worker_compl
     assert [e.outcome for e in _executions(database_url, job["id"])] == ["released", "succeeded"]
 
 
+@pytest.mark.slow
 def test_a_job_that_always_fails_ends_failed_after_max_attempts_with_its_error(
     client: TestClient, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:
