@@ -44,11 +44,11 @@ from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
-from service.jobs.models import JobStatus
+from service.jobs.repository import release_policy
 from service.jobs.schemas import JobCreate
 from service.migrate import upgrade
-from service.queue import finish
-from service.queue.worker import Execution, Worker
+from service.queue.models import JobStatus
+from service.queue.worker import Execution, Task, Worker
 from service.rl.reinforce import Trainer, TrainingConfig
 
 PG_SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
@@ -61,13 +61,16 @@ def _empty_task(execution: Execution) -> None:
     """A job that does nothing: it only ends, in the worker's final transaction (which claims the next)."""
     global _last_completion
     with execution.final_transaction() as conn:
-        finish.end(conn, execution.lease, JobStatus.SUCCEEDED)
+        execution.end(conn, JobStatus.SUCCEEDED)
     _last_completion = time.perf_counter()
+
+
+EMPTY = Task(run=_empty_task, on_end=release_policy)  # the job's end as `pgs worker` writes it
 
 
 def _empty_worker(url: str, go: Event, done: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
     """The real worker loop (service/queue/worker.py) with an empty task, in burst mode."""
-    worker = Worker(Settings(database_url=url), _empty_task, name=f"bench:{os.getpid()}")
+    worker = Worker(Settings(database_url=url), EMPTY, name=f"bench:{os.getpid()}")
     with worker.engine.connect():
         pass  # connected before the start signal
     go.wait()

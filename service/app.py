@@ -23,7 +23,6 @@ from service.hot_routes import include_hot_router
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
-from service.observability.metrics import router as metrics_router
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
 from service.problems import install_error_handlers
@@ -35,14 +34,15 @@ Create a softmax-linear policy, ask it for decisions, send rewards back; every e
 `application/problem+json`."""
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> FastAPI:
     settings = settings or Settings()
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.writer.start()
-        tune_for_serving()  # after start-up: see service/gc_tuning.py
+        if tune_gc:  # `pgs serve` (service/cli.py serve_app), not tests: see service/gc_tuning.py
+            tune_for_serving()
         try:
             yield
         finally:
@@ -69,7 +69,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     include_hot_router(app, policies_router)  # first: its decisions and rewards are the hot paths
     app.include_router(jobs_router)
     app.include_router(health.router)
-    app.include_router(metrics_router)
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.

@@ -11,27 +11,14 @@ import signal
 import sys
 import tempfile
 from types import FrameType
-
-from pydantic import ValidationError
+from typing import TYPE_CHECKING
 
 from service.auth.cli import add_parser as add_keys_parser
-from service.config import Settings
+from service.process import configure_logging, load_settings
 from service.queue.supervisor import Supervisor
 
-
-def load_settings() -> Settings:
-    """Settings from the environment, or exit with a message naming each bad variable."""
-    try:
-        return Settings()
-    except ValidationError as exc:
-        lines = [f"  PGS_{'_'.join(str(p) for p in e['loc']).upper()}: {e['msg']}" for e in exc.errors()]
-        sys.exit("pgs: invalid configuration:\n" + "\n".join(lines))
-
-
-def configure_logging(settings: Settings) -> None:
-    from service.observability.logs import configure
-
-    configure(settings.log_level, settings.log_format)
+if TYPE_CHECKING:
+    from fastapi import FastAPI  # not at run time: `pgs worker` loads no web framework
 
 
 def is_loopback(host: str) -> bool:
@@ -54,6 +41,7 @@ def cmd_migrate(_args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
+    from service.jobs.task import TRAINING
     from service.migrate import upgrade
     from service.observability.logs import logging_config
 
@@ -81,7 +69,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
         logging.getLogger("service.cli").warning(banner)
     else:
         print(f"pgs: {banner}", flush=True)
-    workers = Supervisor(args.workers).start() if args.workers > 0 else None
+    workers = Supervisor(args.workers, TRAINING).start() if args.workers > 0 else None
     # uvicorn finishes the requests in flight at SIGTERM/SIGINT, then raises the signal again
     # with the handlers it found installed: these, so that the job workers are stopped (below)
     # and the exit status is 0 after a graceful shutdown.
@@ -89,7 +77,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
         signal.signal(signum, _exit_after_graceful_shutdown)
     try:
         uvicorn.run(
-            "service.app:create_app",
+            "service.cli:serve_app",
             factory=True,
             host=host,
             port=port,
@@ -106,12 +94,20 @@ def cmd_serve(args: argparse.Namespace) -> None:
             shutil.rmtree(metrics_dir, ignore_errors=True)
 
 
+def serve_app() -> FastAPI:
+    """The application of `pgs serve`, built by uvicorn in every API process: `create_app` with the
+    garbage collector tuned for serving once the app has started (service/gc_tuning.py)."""
+    from service.app import create_app
+
+    return create_app(tune_gc=True)
+
+
 def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> None:
     raise SystemExit(0)
 
 
 def cmd_worker(args: argparse.Namespace) -> None:
-    from service.jobs.task import run_training
+    from service.jobs.task import TRAINING
     from service.migrate import upgrade
     from service.queue.worker import Worker
 
@@ -122,9 +118,9 @@ def cmd_worker(args: argparse.Namespace) -> None:
     if not args.no_migrate:
         upgrade(settings.database_url)
     if args.concurrency == 1:
-        Worker(settings, run_training).run(burst=args.burst)
+        Worker(settings, TRAINING).run(burst=args.burst)
         return
-    supervisor = Supervisor(args.concurrency, burst=args.burst).start()
+    supervisor = Supervisor(args.concurrency, TRAINING, burst=args.burst).start()
     supervisor.wait()
 
 

@@ -1,4 +1,4 @@
-"""Typed FastAPI dependencies shared by the routers."""
+"""Typed FastAPI dependencies shared by the routers (a package's own live in its `deps.py`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from fastapi import Depends, Path, Query, Request
 from sqlalchemy.orm import Session
 
 from service.config import Settings
-from service.policies.writer import Writer
 from service.schemas import ID_PATTERN
 
 
@@ -22,11 +21,6 @@ def get_session(request: Request) -> Iterator[Session]:
     """A session in one transaction, committed when the route returns without error."""
     with request.app.state.sessionmaker() as session, session.begin():
         yield session
-
-
-async def get_writer(request: Request) -> Writer:
-    writer: Writer = request.app.state.writer
-    return writer
 
 
 class PageParams:
@@ -43,6 +37,5 @@ class PageParams:
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 SessionDep = Annotated[Session, Depends(get_session)]
-WriterDep = Annotated[Writer, Depends(get_writer)]
 PageDep = Annotated[PageParams, Depends()]
 PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]

@@ -1,4 +1,9 @@
-"""Garbage-collector settings for a serving process, applied once when the app starts.
+"""Garbage-collector settings for a serving process, applied once when its app has started.
+
+Process-wide, so only `pgs serve` applies them: uvicorn builds the app with `service.cli:serve_app`
+in each API process (`--api-processes N` runs it in every one), which passes `tune_gc=True` to
+`create_app`, whose lifespan calls `tune_for_serving()` after start-up has built its objects.
+Tests and other embedders call `create_app()` and keep CPython's defaults.
 
 Profiles of the decision and reward routes showed the cyclic collector at about a tenth of
 the API process's time: every full collection walked the million objects that start-up

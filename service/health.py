@@ -1,13 +1,27 @@
-"""Liveness and readiness probes."""
+"""The operator's endpoints: liveness and readiness probes, and Prometheus metrics.
+
+`/metrics` joins the API processes' counters (service/observability/metrics.py) and the queue's
+figures, read from the database at each scrape through the queue's repository
+(service/queue/stats.py).
+"""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
-from pydantic import BaseModel
-from sqlalchemy import text
+from collections.abc import Iterable
 
+from fastapi import APIRouter, Request, Response
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
+from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.registry import Collector
+from pydantic import BaseModel
+from sqlalchemy import Engine, text
+
+from service.db import utcnow
 from service.errors import Unavailable
 from service.migrate import current_revision, head_revision
+from service.observability.metrics import JOB_DURATION_BUCKETS, process_registry
+from service.queue.models import JobStatus
+from service.queue.stats import Durations, read_stats
 
 router = APIRouter(tags=["health"])
 
@@ -45,3 +59,70 @@ def readyz(request: Request) -> Ready:
     if revision != head:
         raise Unavailable(f"The schema is at {revision}, not at {head}; run `pgs migrate`.")
     return Ready(status="ready", database=engine.dialect.name, schema_revision=revision)
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}},
+)
+def metrics(request: Request) -> Response:
+    """Requests, decisions, rewards and updates of the API processes; jobs, the queue and the
+    workers' heartbeats from the database. Not behind an API key, like `/healthz`: expose it only
+    where the scraper runs."""
+    settings = request.app.state.settings
+    database = CollectorRegistry(auto_describe=False)
+    collector = DatabaseCollector(request.app.state.engine, worker_timeout_seconds=settings.lease_seconds)
+    database.register(collector)
+    body = generate_latest(process_registry()) + generate_latest(database)
+    return Response(body, media_type=CONTENT_TYPE_LATEST)
+
+
+class DatabaseCollector(Collector):
+    """The queue's and the workers' figures, read through the queue's repository (service/queue/stats.py)."""
+
+    def __init__(self, engine: Engine, *, worker_timeout_seconds: float) -> None:
+        self.engine = engine
+        self.worker_timeout = worker_timeout_seconds
+
+    def collect(self) -> Iterable[Metric]:
+        now = utcnow()
+        with self.engine.connect() as conn:
+            stats = read_stats(conn, duration_bounds=JOB_DURATION_BUCKETS)
+            conn.rollback()
+        by_status = stats.jobs_by_status
+        jobs = GaugeMetricFamily("pgs_jobs", "Jobs by status.", labels=["status"])
+        for status in JobStatus:
+            jobs.add_metric([status.value], by_status.get(status.value, 0))
+        yield jobs
+        queued = by_status.get(JobStatus.QUEUED.value, 0)
+        yield GaugeMetricFamily("pgs_queue_depth", "Jobs waiting to be claimed.", value=queued)
+        oldest = stats.oldest_queued_at
+        age = (now - oldest).total_seconds() if oldest is not None else 0.0
+        yield GaugeMetricFamily(
+            "pgs_queue_oldest_age_seconds", "Age of the oldest queued job (0 when none).", value=max(0.0, age)
+        )
+        yield _duration_histogram(stats.durations)
+        beats = GaugeMetricFamily(
+            "pgs_worker_last_heartbeat_timestamp_seconds", "Unix time of each worker's last heartbeat.",
+            labels=["worker"],
+        )  # fmt: skip
+        alive = 0
+        for worker in stats.workers:
+            beats.add_metric([worker.name], worker.heartbeat_at.timestamp())
+            alive += (now - worker.heartbeat_at).total_seconds() <= self.worker_timeout
+        yield beats
+        yield GaugeMetricFamily(
+            "pgs_workers_alive", "Workers whose last heartbeat is within one lease.", value=alive
+        )
+
+
+def _duration_histogram(durations: Durations) -> HistogramMetricFamily:
+    buckets = [(repr(b), c) for b, c in zip(JOB_DURATION_BUCKETS, durations.at_most, strict=True)]
+    return HistogramMetricFamily(
+        "pgs_job_duration_seconds",
+        "Training time of ended jobs.",
+        buckets=[*buckets, ("+Inf", durations.count)],
+        sum_value=durations.total_seconds,
+    )

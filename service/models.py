@@ -2,7 +2,8 @@
 
 from service.auth.models import ApiKey
 from service.db import Base
-from service.jobs.models import Job, JobEpoch, JobExecution, WorkerRecord
+from service.jobs.models import JobEpoch
 from service.policies.models import Decision, Policy
+from service.queue.models import Job, JobExecution, WorkerRecord
 
 __all__ = ["ApiKey", "Base", "Decision", "Job", "JobEpoch", "JobExecution", "Policy", "WorkerRecord"]

@@ -10,9 +10,10 @@ from sqlalchemy import Connection, Table, select, update
 from sqlalchemy.orm import Session
 
 from service.db import utcnow
-from service.jobs.models import Job, JobEpoch, JobExecution
+from service.jobs.models import JobEpoch
 from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
+from service.queue.models import Job, JobExecution
 from service.rl.reinforce import EpochRecord
 
 history = cast(Table, JobEpoch.__table__)
@@ -53,6 +54,15 @@ def read_theta(conn: Connection, policy_id: str) -> np.ndarray:
         select(policies.c.theta, policies.c.n_features, policies.c.heads).where(policies.c.id == policy_id)
     ).one()
     return theta_from_bytes(row.theta, (row.n_features, sum(len(h["actions"]) for h in row.heads)))
+
+
+def release_policy(conn: Connection, job_id: str, policy_id: str) -> None:
+    """A job ended: its policy takes rewards again (the queue runs this in the job's last transaction)."""
+    conn.execute(
+        update(policies)
+        .where(policies.c.id == policy_id, policies.c.training_job_id == job_id)
+        .values(training_job_id=None)
+    )
 
 
 # Reads, through the ORM session.

@@ -1,4 +1,4 @@
-"""HTTP routes of training jobs and rollouts. Thin: parse, call the service, shape."""
+"""HTTP routes of training jobs. Thin: parse, call the service, shape."""
 
 from __future__ import annotations
 
@@ -15,18 +15,17 @@ from fastapi.responses import StreamingResponse
 
 from service.auth.caller import CallerDep, caller_of
 from service.auth.keys import is_live
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
+from service.deps import PageDep, SessionDep, SettingsDep
 from service.errors import problem_body
 from service.jobs import service
-from service.jobs.models import ACTIVE, Job, JobStatus
 from service.jobs.schemas import (
     HistoryOut,
     HistoryPoint,
     JobCreate,
     JobOut,
-    RolloutOut,
     WindowedHistoryOut,
 )
+from service.queue.models import ACTIVE, Job, JobStatus
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
@@ -215,25 +214,3 @@ def job_events(job_id: JobId, request: Request) -> StreamingResponse:
 
 def _event(name: str, job: JobOut) -> str:
     return f"event: {name}\nid: {job.progress.epoch}\ndata: {json.dumps(job.model_dump(mode='json'))}\n\n"
-
-
-@router.get(
-    "/policies/{policy_id}/rollout",
-    response_model=RolloutOut,
-    summary="Run the policy once in Puck World",
-    responses={404: PROBLEM, 422: PROBLEM},
-)
-def policy_rollout(
-    policy_id: PolicyId,
-    session: SessionDep,
-    settings: SettingsDep,
-    caller: CallerDep,
-    seed: Annotated[int | None, Query(ge=0, le=2**63 - 1, description="Same seed, same episode")] = None,
-    greedy: Annotated[bool, Query(description="argmax actions instead of sampling")] = False,
-    max_steps: Annotated[int, Query(ge=1)] = 300,
-) -> RolloutOut:
-    """The trajectory (states, actions, rewards, reached) with the current theta, for plots and replays."""
-    out = service.policy_rollout(
-        session, policy_id, caller=caller, seed=seed, greedy=greedy, max_steps=max_steps, settings=settings
-    )
-    return RolloutOut(**{**out, "return_": out["return"]})

@@ -1,4 +1,4 @@
-"""Request and response bodies of training jobs, their history, and rollouts."""
+"""Request and response bodies of training jobs and their history."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.jobs.models import JobStatus
+from service.queue.models import JobStatus
 from service.schemas import Body, Id, Name
 
 Environment = Literal["puck_world", "hello_world"]
@@ -104,16 +104,3 @@ class WindowedHistoryOut(BaseModel):
     status: JobStatus
     window: int
     points: list[WindowPoint]
-
-
-class RolloutOut(BaseModel):
-    policy_id: str
-    policy_version: int
-    seed: int
-    greedy: bool
-    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
-    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
-    rewards: list[float]
-    reached: bool
-    steps: int
-    return_: float = Field(serialization_alias="return")

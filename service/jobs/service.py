@@ -1,4 +1,4 @@
-"""Training jobs: create (with their policy, in one transaction), read, list, cancel; history; rollouts."""
+"""Training jobs: create (with their policy, in one transaction), read, list, cancel; history."""
 
 from __future__ import annotations
 
@@ -16,15 +16,14 @@ from service.config import Settings
 from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, TooManyRequests
 from service.jobs import repository as repo
-from service.jobs.models import ACTIVE, Job, JobEpoch, JobStatus
+from service.jobs.models import JobEpoch
 from service.jobs.schemas import JobCreate, Progress, WindowPoint
 from service.policies import service as policies
 from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate
+from service.queue.models import ACTIVE, Job, JobStatus
 from service.queue.wake import notify
-from service.rl.policy import SoftmaxLinearPolicy
-from service.rl.puck_world import PUCK_WORLD_HEAD_SIZES, PuckWorldParams
-from service.rl.reinforce import Trainer, TrainingConfig, rollout
+from service.rl.reinforce import Trainer, TrainingConfig
 
 
 def _invalid(field: str, message: str) -> InvalidInput:
@@ -231,43 +230,3 @@ def windows(points: list[JobEpoch], window: int) -> list[WindowPoint]:
             )
         )
     return out
-
-
-def policy_rollout(
-    session: Session,
-    policy_id: str,
-    *,
-    caller: Caller,
-    seed: int | None,
-    greedy: bool,
-    max_steps: int,
-    settings: Settings,
-) -> dict[str, Any]:
-    """One Puck World episode with the policy's current theta."""
-    policy = policies.get_policy(session, policy_id, caller=caller)
-    sizes = tuple(len(h["actions"]) for h in policy.heads)
-    if policy.feature_map != "puck_direction" or policy.state_size != 4 or sizes != PUCK_WORLD_HEAD_SIZES:
-        raise InvalidInput(
-            f"Policy {policy_id} is not a Puck World policy (it needs 4 features, the puck_direction "
-            f"feature map and heads of {list(PUCK_WORLD_HEAD_SIZES)} actions)."
-        )
-    if max_steps > settings.max_episode_steps:
-        raise InvalidInput(f"max_steps: at most {settings.max_episode_steps:,} (got {max_steps:,})")
-    seed = seed if seed is not None else random.SystemRandom().randrange(2**63)
-    theta = policies.theta_of(policy)
-    trajectory = rollout(
-        SoftmaxLinearPolicy(head_sizes=sizes, n_features=policy.n_features),
-        theta,
-        seed=seed,
-        params=PuckWorldParams(max_steps=max_steps),
-        features="puck_direction",
-        bias=policy.bias,
-        greedy=greedy,
-    )
-    return {
-        "policy_id": policy.id,
-        "policy_version": policy.version,
-        "seed": seed,
-        "greedy": greedy,
-        **trajectory.to_dict(),
-    }

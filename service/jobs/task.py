@@ -19,10 +19,10 @@ from sqlalchemy import Connection
 
 from service.db import utcnow
 from service.jobs import repository as repo
-from service.jobs.models import JobStatus
 from service.queue import finish
 from service.queue.lease import LeaseLost
-from service.queue.worker import Execution
+from service.queue.models import JobStatus
+from service.queue.worker import Execution, Task
 from service.rl.reinforce import DivergenceError, EpochRecord, Trainer, TrainingConfig
 
 log = logging.getLogger("service.task")  # its lines carry the job's id (service.observability.context)
@@ -98,7 +98,7 @@ def run_training(execution: Execution) -> None:
                 return
             if reason == "cancel":
                 with execution.final_transaction() as conn:
-                    finish.end(conn, lease, JobStatus.CANCELLED, values=progress.values())
+                    execution.end(conn, JobStatus.CANCELLED, values=progress.values())
                     progress.write_points(conn)
                 log.info("job cancelled at epoch %d", trainer.epoch)
                 return
@@ -110,16 +110,20 @@ def run_training(execution: Execution) -> None:
     except DivergenceError as exc:
         # theta is still the last finite one: the failed step left it unchanged.
         with execution.final_transaction() as conn:
-            finish.end(conn, lease, JobStatus.FAILED, values={**progress.values(), "error": str(exc)})
+            execution.end(conn, JobStatus.FAILED, values={**progress.values(), "error": str(exc)})
             progress.write_points(conn)
         log.warning("job failed: %s", exc)
         return
     with execution.final_transaction() as conn:
         values = progress.values()
-        finish.end(conn, lease, JobStatus.SUCCEEDED, values=values)
+        execution.end(conn, JobStatus.SUCCEEDED, values=values)
         progress.write_points(conn)
     log.info(
         "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 epochs %.1f",
         trainer.epoch, values["elapsed_seconds"], values["mean_return_10"] or 0.0,
         extra={"epochs": trainer.epoch, "elapsed_seconds": values["elapsed_seconds"]},
     )  # fmt: skip
+
+
+TRAINING = Task(run=run_training, on_end=repo.release_policy)
+"""What `pgs worker` runs: training, and the job's policy given back when the job ends."""

@@ -1,4 +1,4 @@
-"""Prometheus metrics at `/metrics`.
+"""Prometheus metrics, served at `/metrics` by service/health.py.
 
 Two kinds, because they live in different places:
 
@@ -10,32 +10,24 @@ Two kinds, because they live in different places:
 * Read from the database at each scrape: jobs by status, the queue's depth and the age of its
   oldest job, job durations (training time of ended jobs), and each worker's last heartbeat.
   Workers may run on other machines with no HTTP port; the database is what they share, so
-  these figures are the same from every API process.
+  these figures are the same from every API process. service/health.py reads them through
+  the queue's repository (service/queue/stats.py), so that this module, which every layer may
+  use, depends on none.
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterable
-from datetime import UTC, datetime
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
 from prometheus_client import (
-    CONTENT_TYPE_LATEST,
     REGISTRY,
     CollectorRegistry,
     Counter,
     Histogram,
     disable_created_metrics,
-    generate_latest,
     multiprocess,
 )
-from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
-from prometheus_client.registry import Collector
-from sqlalchemy import Engine, text
-
-from service.db import utcnow
 
 # The `_created` series would only double the output; nothing here needs them.
 disable_created_metrics()  # type: ignore[no-untyped-call]
@@ -90,97 +82,10 @@ def observe_request(method: str, route: str, status: int, seconds: float) -> Non
     latency.observe(seconds)
 
 
-class DatabaseCollector(Collector):
-    """The queue's and the workers' figures, read with a handful of aggregate queries."""
-
-    def __init__(self, engine: Engine, *, worker_timeout_seconds: float) -> None:
-        self.engine = engine
-        self.worker_timeout = worker_timeout_seconds
-
-    def collect(self) -> Iterable[Metric]:
-        now = utcnow()
-        with self.engine.connect() as conn:
-            by_status: dict[str, int] = dict(
-                conn.execute(text("SELECT status, count(*) FROM jobs GROUP BY status")).all()
-            )
-            oldest = conn.execute(text("SELECT min(created_at) FROM jobs WHERE status = 'queued'")).scalar()
-            durations = conn.execute(text(_DURATIONS_SQL)).one()
-            workers = conn.execute(text("SELECT name, heartbeat_at, current_job_id FROM workers")).all()
-            conn.rollback()
-        jobs = GaugeMetricFamily("pgs_jobs", "Jobs by status.", labels=["status"])
-        for status in ("queued", "running", "succeeded", "failed", "cancelled"):
-            jobs.add_metric([status], by_status.get(status, 0))
-        yield jobs
-        queued = by_status.get("queued", 0)
-        yield GaugeMetricFamily("pgs_queue_depth", "Jobs waiting to be claimed.", value=queued)
-        age = (now - _aware(oldest)).total_seconds() if oldest is not None else 0.0
-        yield GaugeMetricFamily(
-            "pgs_queue_oldest_age_seconds", "Age of the oldest queued job (0 when none).", value=max(0.0, age)
-        )
-        yield _duration_histogram(durations)
-        beats = GaugeMetricFamily(
-            "pgs_worker_last_heartbeat_timestamp_seconds", "Unix time of each worker's last heartbeat.",
-            labels=["worker"],
-        )  # fmt: skip
-        alive = 0
-        for name, beat_at, _job in workers:
-            beat = _aware(beat_at)
-            beats.add_metric([name], beat.timestamp())
-            alive += (now - beat).total_seconds() <= self.worker_timeout
-        yield beats
-        yield GaugeMetricFamily(
-            "pgs_workers_alive", "Workers whose last heartbeat is within one lease.", value=alive
-        )
-
-
-_ENDED = "('succeeded', 'failed', 'cancelled')"
-_DURATIONS_SQL = (
-    "SELECT "
-    + ", ".join(f"sum(CASE WHEN elapsed_seconds <= {b} THEN 1 ELSE 0 END)" for b in JOB_DURATION_BUCKETS)
-    + f", count(*), coalesce(sum(elapsed_seconds), 0) FROM jobs WHERE status IN {_ENDED}"
-)
-
-
-def _duration_histogram(row: Any) -> HistogramMetricFamily:
-    counts = [int(c or 0) for c in row[: len(JOB_DURATION_BUCKETS)]]
-    total, seconds = int(row[-2] or 0), float(row[-1] or 0.0)
-    buckets = [(repr(b), c) for b, c in zip(JOB_DURATION_BUCKETS, counts, strict=True)] + [("+Inf", total)]
-    return HistogramMetricFamily(
-        "pgs_job_duration_seconds", "Training time of ended jobs.", buckets=buckets, sum_value=seconds
-    )
-
-
-def _aware(value: Any) -> Any:
-    """SQLite hands back naive datetimes (or strings through a text() query); both are UTC."""
-    if isinstance(value, str):
-        value = datetime.fromisoformat(value)
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
-
-
-def _process_registry() -> CollectorRegistry:
+def process_registry() -> CollectorRegistry:
+    """The API processes' counters: this process's, or every process's (multiprocess mode)."""
     if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         registry = CollectorRegistry()
         multiprocess.MultiProcessCollector(registry)  # type: ignore[no-untyped-call]
         return registry
     return REGISTRY
-
-
-router = APIRouter(tags=["health"])
-
-
-@router.get(
-    "/metrics",
-    summary="Prometheus metrics",
-    response_class=Response,
-    responses={200: {"content": {CONTENT_TYPE_LATEST: {}}, "description": "Prometheus text format"}},
-)
-def metrics(request: Request) -> Response:
-    """Requests, decisions, rewards and updates of the API processes; jobs, the queue and the
-    workers' heartbeats from the database. Not behind an API key, like `/healthz`: expose it only
-    where the scraper runs."""
-    settings = request.app.state.settings
-    database = CollectorRegistry(auto_describe=False)
-    collector = DatabaseCollector(request.app.state.engine, worker_timeout_seconds=settings.lease_seconds)
-    database.register(collector)
-    body = generate_latest(_process_registry()) + generate_latest(database)
-    return Response(body, media_type=CONTENT_TYPE_LATEST)

@@ -8,10 +8,11 @@ import orjson
 from fastapi import APIRouter, Header, Path, Query, Response, status
 
 from service.auth.caller import CallerDep
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep, WriterDep
+from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.hot_routes import hot_post
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
+from service.policies.deps import WriterDep
 from service.policies.models import Policy
 from service.policies.schemas import (
     BatchRewardIn,
@@ -24,6 +25,7 @@ from service.policies.schemas import (
     RewardHistoryOut,
     RewardIn,
     RewardOut,
+    RolloutOut,
     ThetaIn,
     ThetaOut,
 )
@@ -252,3 +254,29 @@ def reward_history(
 ) -> RewardHistoryOut:
     """Count and mean of the rewards, and the mean per `window` rewarded decisions (oldest first)."""
     return service.reward_history(session, policy_id, window, caller=caller)
+
+
+# Rollouts: appended after the routes above (their order is the OpenAPI document's).
+ROLLOUT_PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
+
+
+@router.get(
+    "/policies/{policy_id}/rollout",
+    response_model=RolloutOut,
+    summary="Run the policy once in Puck World",
+    responses={404: ROLLOUT_PROBLEM, 422: ROLLOUT_PROBLEM},
+)
+def policy_rollout(
+    policy_id: PolicyId,
+    session: SessionDep,
+    settings: SettingsDep,
+    caller: CallerDep,
+    seed: Annotated[int | None, Query(ge=0, le=2**63 - 1, description="Same seed, same episode")] = None,
+    greedy: Annotated[bool, Query(description="argmax actions instead of sampling")] = False,
+    max_steps: Annotated[int, Query(ge=1)] = 300,
+) -> RolloutOut:
+    """The trajectory (states, actions, rewards, reached) with the current theta, for plots and replays."""
+    out = service.policy_rollout(
+        session, policy_id, caller=caller, seed=seed, greedy=greedy, max_steps=max_steps, settings=settings
+    )
+    return RolloutOut(**{**out, "return_": out["return"]})

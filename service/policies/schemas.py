@@ -1,4 +1,4 @@
-"""Request and response bodies of policies, decisions and rewards."""
+"""Request and response bodies of policies, decisions, rewards and rollouts."""
 
 from __future__ import annotations
 
@@ -212,3 +212,16 @@ class RewardHistoryOut(BaseModel):
     windows: list[RewardWindow] = Field(
         description="Mean reward per `window` rewarded decisions, oldest first."
     )
+
+
+class RolloutOut(BaseModel):
+    policy_id: str
+    policy_version: int
+    seed: int
+    greedy: bool
+    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
+    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
+    rewards: list[float]
+    reached: bool
+    steps: int
+    return_: float = Field(serialization_alias="return")

@@ -1,8 +1,9 @@
 """Policies: create from a template or a full specification, read, change, delete; theta
-export and import; the reward history. Decisions and rewards go through `writer.py`."""
+export and import; the reward history; rollouts. Decisions and rewards go through `writer.py`."""
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,6 +11,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from service.auth.caller import Caller
+from service.config import Settings
 from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.policies import repository as repo
@@ -18,7 +20,14 @@ from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate, PolicyPatch, RewardHistoryOut, RewardWindow
 from service.rl.features import n_features_for
 from service.rl.hello_world import HELLO_WORLD_ACTIONS
-from service.rl.puck_world import PUCK_WORLD_BAD_THETA, PUCK_WORLD_HEADS
+from service.rl.policy import SoftmaxLinearPolicy
+from service.rl.puck_world import (
+    PUCK_WORLD_BAD_THETA,
+    PUCK_WORLD_HEAD_SIZES,
+    PUCK_WORLD_HEADS,
+    PuckWorldParams,
+)
+from service.rl.reinforce import rollout
 
 
 @dataclass(frozen=True)
@@ -228,3 +237,43 @@ def reward_history(session: Session, policy_id: str, window: int, *, caller: Cal
         mean_reward=sum(rewards) / len(rewards) if rewards else None,
         windows=windows,
     )
+
+
+def policy_rollout(
+    session: Session,
+    policy_id: str,
+    *,
+    caller: Caller,
+    seed: int | None,
+    greedy: bool,
+    max_steps: int,
+    settings: Settings,
+) -> dict[str, Any]:
+    """One Puck World episode with the policy's current theta."""
+    policy = get_policy(session, policy_id, caller=caller)
+    sizes = tuple(len(h["actions"]) for h in policy.heads)
+    if policy.feature_map != "puck_direction" or policy.state_size != 4 or sizes != PUCK_WORLD_HEAD_SIZES:
+        raise InvalidInput(
+            f"Policy {policy_id} is not a Puck World policy (it needs 4 features, the puck_direction "
+            f"feature map and heads of {list(PUCK_WORLD_HEAD_SIZES)} actions)."
+        )
+    if max_steps > settings.max_episode_steps:
+        raise InvalidInput(f"max_steps: at most {settings.max_episode_steps:,} (got {max_steps:,})")
+    seed = seed if seed is not None else random.SystemRandom().randrange(2**63)
+    theta = theta_of(policy)
+    trajectory = rollout(
+        SoftmaxLinearPolicy(head_sizes=sizes, n_features=policy.n_features),
+        theta,
+        seed=seed,
+        params=PuckWorldParams(max_steps=max_steps),
+        features="puck_direction",
+        bias=policy.bias,
+        greedy=greedy,
+    )
+    return {
+        "policy_id": policy.id,
+        "policy_version": policy.version,
+        "seed": seed,
+        "greedy": greedy,
+        **trajectory.to_dict(),
+    }

@@ -29,8 +29,8 @@ from typing import Any
 from sqlalchemy import Connection, String, func, insert, literal, select, update
 
 from service.db import UTCDateTime, utcnow
-from service.jobs.models import JobStatus
 from service.queue.lease import Lease, expiry
+from service.queue.models import JobStatus
 from service.queue.tables import executions, jobs
 
 

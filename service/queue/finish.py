@@ -1,21 +1,29 @@
 """Ending a job (succeeded, failed, cancelled) or handing it back (released), under its lease.
 
-A job that ends gives its policy back in the same transaction (`policies.training_job_id`
-cleared), so the policy takes rewards again and its final theta serves decisions at once.
+A job that ends runs the `on_end` of the package that queued it in the same transaction: the
+jobs package gives the job's policy back there (`policies.training_job_id` cleared), so the
+policy takes rewards again and its final theta serves decisions at once, or neither happens.
 """
 
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, Protocol
 
 from sqlalchemy import Connection, select, update
 
 from service.db import utcnow
-from service.jobs.models import JobStatus
 from service.queue.lease import Lease, LeaseLost, owned, owned_update
-from service.queue.tables import executions, jobs, policies
+from service.queue.models import JobStatus
+from service.queue.tables import executions, jobs
 from service.queue.wake import notify
+
+
+class OnEnd(Protocol):
+    """What else changes when a job ends, written in the transaction that ends it (after the job's
+    row, so only under a lease still held)."""
+
+    def __call__(self, conn: Connection, job_id: str, policy_id: str) -> None: ...
 
 
 def _end_execution(conn: Connection, lease: Lease, outcome: str) -> None:
@@ -24,16 +32,15 @@ def _end_execution(conn: Connection, lease: Lease, outcome: str) -> None:
     )
 
 
-def release_policy(conn: Connection, job_id: str, policy_id: str) -> None:
-    conn.execute(
-        update(policies)
-        .where(policies.c.id == policy_id, policies.c.training_job_id == job_id)
-        .values(training_job_id=None)
-    )
-
-
-def end(conn: Connection, lease: Lease, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
-    """Set a final status, drop the lease and give the policy back."""
+def end(
+    conn: Connection,
+    lease: Lease,
+    status: JobStatus,
+    *,
+    on_end: OnEnd,
+    values: dict[str, Any] | None = None,
+) -> None:
+    """Set a final status, drop the lease, end the execution, then `on_end`: one transaction."""
     now = utcnow()
     job_values = {
         "status": status.value,
@@ -43,19 +50,19 @@ def end(conn: Connection, lease: Lease, status: JobStatus, *, values: dict[str, 
         **(values or {}),
     }
     if conn.dialect.name == "postgresql":
-        _end_in_one_statement(conn, lease, status, job_values, now)
-        return
-    row = owned_update(conn, lease, job_values)
-    _end_execution(conn, lease, status.value)
-    release_policy(conn, lease.job_id, row.policy_id)
+        policy_id = _end_in_one_statement(conn, lease, status, job_values, now)
+    else:
+        policy_id = owned_update(conn, lease, job_values).policy_id
+        _end_execution(conn, lease, status.value)
+    on_end(conn, lease.job_id, policy_id)
 
 
 def _end_in_one_statement(
     conn: Connection, lease: Lease, status: JobStatus, job_values: dict[str, Any], now: datetime
-) -> None:
-    """PostgreSQL: the three updates of `end` as data-modifying CTEs of one statement (one round
-    trip). If the lease is gone the job's update matches no row: LeaseLost, and the transaction,
-    with whatever the other two did, rolls back."""
+) -> str:
+    """PostgreSQL: the job's and the execution's updates as data-modifying CTEs of one statement
+    (one round trip); the job's policy id. If the lease is gone the job's update matches no row:
+    LeaseLost, and the transaction, with whatever the execution's update did, rolls back."""
     ended = (
         update(jobs).where(*owned(lease)).values(**job_values).returning(jobs.c.policy_id).cte("ended_job")
     )
@@ -66,15 +73,10 @@ def _end_in_one_statement(
         .returning(executions.c.id)
         .cte("ended_execution")
     )
-    policy = (
-        update(policies)
-        .where(policies.c.id.in_(select(ended.c.policy_id)), policies.c.training_job_id == lease.job_id)
-        .values(training_job_id=None)
-        .returning(policies.c.id)
-        .cte("released_policy")
-    )
-    if conn.execute(select(ended.c.policy_id).add_cte(execution).add_cte(policy)).first() is None:
+    policy_id = conn.execute(select(ended.c.policy_id).add_cte(execution)).scalar()
+    if policy_id is None:
         raise LeaseLost(f"job {lease.job_id} is no longer held by {lease.token}")
+    return str(policy_id)
 
 
 def release(conn: Connection, lease: Lease, *, values: dict[str, Any] | None = None) -> None:

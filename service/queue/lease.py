@@ -14,7 +14,7 @@ from typing import Any
 from sqlalchemy import Connection, update
 
 from service.db import utcnow
-from service.jobs.models import JobStatus
+from service.queue.models import JobStatus
 from service.queue.tables import executions, jobs
 
 

@@ -7,14 +7,12 @@ update-then-insert below never races with another writer of the same row.
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import cast
 
-from sqlalchemy import Connection, Table, delete, insert, update
+from sqlalchemy import Connection, delete, insert, update
 
 from service.db import utcnow
-from service.jobs.models import WorkerRecord
+from service.queue.tables import workers
 
-workers = cast(Table, WorkerRecord.__table__)
 FORGET_AFTER = timedelta(days=1)  # rows of workers that died without removing them
 
 

@@ -7,9 +7,10 @@ from datetime import timedelta
 from sqlalchemy import Connection
 
 from service.db import utcnow
-from service.jobs.models import JobStatus
 from service.queue import finish
+from service.queue.finish import OnEnd
 from service.queue.lease import Lease
+from service.queue.models import JobStatus
 
 
 def backoff_seconds(attempt: int, *, base: float, cap: float) -> float:
@@ -18,12 +19,19 @@ def backoff_seconds(attempt: int, *, base: float, cap: float) -> float:
 
 
 def retry_or_fail(
-    conn: Connection, lease: Lease, *, max_attempts: int, error: str, base: float, cap: float
+    conn: Connection,
+    lease: Lease,
+    *,
+    max_attempts: int,
+    error: str,
+    base: float,
+    cap: float,
+    on_end: OnEnd,
 ) -> JobStatus:
-    """After a failed attempt: queue the job again with a delay, or fail it if that was the last."""
+    """After a failed attempt: queue the job again with a delay, or end it as failed if that was the last."""
     if lease.attempt >= max_attempts:
         message = f"failed on attempt {lease.attempt} of {max_attempts}: {error}"
-        finish.end(conn, lease, JobStatus.FAILED, values={"error": message})
+        finish.end(conn, lease, JobStatus.FAILED, on_end=on_end, values={"error": message})
         return JobStatus.FAILED
     delay = backoff_seconds(lease.attempt, base=base, cap=cap)
     finish.requeue(

@@ -1,7 +1,8 @@
 """Runs N worker processes and stops them: `pgs worker --concurrency N` and `pgs serve --workers N`.
 
 Children are started with `spawn`, so each builds its own engine (a forked engine would share
-its parent's sockets). A child exits by itself if its parent disappears. Stopping sends each
+its parent's sockets); the task's functions reach them by name (pickled), so each child imports
+the package that supplied them. A child exits by itself if its parent disappears. Stopping sends each
 child SIGTERM (it hands its job back and exits within its grace period), then SIGKILL.
 """
 
@@ -14,31 +15,37 @@ import signal
 import time
 from multiprocessing.process import BaseProcess
 from types import FrameType
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from service.queue.worker import Task
 
 log = logging.getLogger("service.supervisor")
 
 
-def worker_main(index: int, burst: bool) -> None:
-    """A child: settings from the environment, the training task, the worker loop."""
-    from service.cli import configure_logging, load_settings
-    from service.jobs.task import run_training
+def worker_main(index: int, task: Task, burst: bool) -> None:
+    """A child: settings from the environment, the worker loop running `task`."""
+    from service.process import configure_logging, load_settings
     from service.queue.worker import Worker
 
     settings = load_settings()
     configure_logging(settings)
-    Worker(settings, run_training, exit_with_parent=True).run(burst=burst)
+    Worker(settings, task, exit_with_parent=True).run(burst=burst)
 
 
 class Supervisor:
-    def __init__(self, count: int, *, burst: bool = False) -> None:
+    def __init__(self, count: int, task: Task, *, burst: bool = False) -> None:
         self.count = count
+        self.task = task
         self.burst = burst
         self.processes: list[BaseProcess] = []
 
     def start(self) -> Supervisor:
         ctx = multiprocessing.get_context("spawn")
         for i in range(self.count):
-            proc = ctx.Process(target=worker_main, args=(i, self.burst), name=f"pgs-worker-{i}", daemon=False)
+            proc = ctx.Process(
+                target=worker_main, args=(i, self.task, self.burst), name=f"pgs-worker-{i}", daemon=False
+            )
             proc.start()
             self.processes.append(proc)
         log.info("started %d worker processes: %s", self.count, [p.pid for p in self.processes])

@@ -6,9 +6,8 @@ from typing import cast
 
 from sqlalchemy import Table
 
-from service.jobs.models import Job, JobExecution
-from service.policies.models import Policy
+from service.queue.models import Job, JobExecution, WorkerRecord
 
 jobs = cast(Table, Job.__table__)
 executions = cast(Table, JobExecution.__table__)
-policies = cast(Table, Policy.__table__)
+workers = cast(Table, WorkerRecord.__table__)

@@ -23,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from types import FrameType
 from typing import Any, Literal
 
@@ -31,11 +32,12 @@ from sqlalchemy.exc import DBAPIError
 
 from service.config import Settings
 from service.db import make_engine
-from service.jobs.models import JobStatus
 from service.observability import context
 from service.queue import finish, presence
 from service.queue.claim import Claimed, claim
+from service.queue.finish import OnEnd
 from service.queue.lease import LeaseLost, renew
+from service.queue.models import JobStatus
 from service.queue.retry import retry_or_fail
 from service.queue.wake import make_waiter
 
@@ -67,6 +69,10 @@ class Execution:
         with self.worker.final_transaction() as conn:
             yield conn
 
+    def end(self, conn: Connection, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
+        """Give the job its final status (and run the task's `on_end`), in `conn`'s transaction."""
+        finish.end(conn, self.lease, status, on_end=self.worker.task.on_end, values=values)
+
     def renew(self, conn: Connection, values: dict[str, object] | None = None) -> None:
         """Renew the lease, writing `values` to the job with it; notes a cancel request."""
         if renew(conn, self.lease, self.settings.lease_seconds, values):
@@ -80,9 +86,19 @@ class Execution:
         return "cancel" if self.cancel else None
 
 
-Task = Callable[[Execution], None]
-"""Runs a claimed job to its end: it must finish it (succeed, fail, cancel) or release it, under
-the lease, or raise. An exception is retried by the worker; LeaseLost means: write nothing more."""
+@dataclass(frozen=True)
+class Task:
+    """What a worker does with the jobs it claims, supplied by the package that queues them: the
+    queue knows nothing of training or policies. Both are module-level functions, so that a
+    supervisor can hand the task to the processes it spawns."""
+
+    run: Callable[[Execution], None]
+    """Runs a claimed job to its end: it must end it (`Execution.end`: succeed, fail, cancel) or
+    release it, under the lease, or raise. An exception is retried by the worker; LeaseLost
+    means: write nothing more."""
+    on_end: OnEnd
+    """Written in the transaction that ends a job, however it ends: by `run`, cancelled before it
+    started, or failed on its last attempt."""
 
 
 class Worker:
@@ -197,7 +213,7 @@ class Worker:
         try:
             if claimed.cancel_requested:
                 with self.final_transaction() as conn:
-                    finish.end(conn, lease, JobStatus.CANCELLED)
+                    finish.end(conn, lease, JobStatus.CANCELLED, on_end=self.task.on_end)
                 return
             if claimed.attempts > claimed.max_attempts:
                 # The previous attempt's worker died holding the job: that lost lease was the last attempt.
@@ -206,13 +222,15 @@ class Worker:
                     "(killed or stalled)" + (f"; earlier: {claimed.error}" if claimed.error else "")
                 )
                 with self.final_transaction() as conn:
-                    finish.end(conn, lease, JobStatus.FAILED, values={"error": error})
+                    finish.end(
+                        conn, lease, JobStatus.FAILED, on_end=self.task.on_end, values={"error": error}
+                    )
                 return
             execution = Execution(self, claimed)
             with self._current_lock:
                 self._current = execution
             try:
-                self.task(execution)
+                self.task.run(execution)
             finally:
                 with self._current_lock:
                     self._current = None
@@ -231,6 +249,7 @@ class Worker:
                         error=f"{type(exc).__name__}: {exc}",
                         base=self.settings.retry_backoff_seconds,
                         cap=self.settings.retry_backoff_max_seconds,
+                        on_end=self.task.on_end,
                     )
             except LeaseLost:
                 log.warning("job %s: lease lost before its failure could be recorded", lease.job_id)

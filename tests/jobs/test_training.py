@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from service.db import make_engine
-from service.jobs.models import JobExecution
+from service.queue.models import JobExecution
 from service.rl.reinforce import Trainer, TrainingConfig
 from tests.conftest import Server, WorkerProcess
 from tests.jobs.helpers import ended, wait_for

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-from service.cli import configure_logging, load_settings
-from service.queue.worker import Execution, Worker
+from service.jobs.repository import release_policy
+from service.process import configure_logging, load_settings
+from service.queue.worker import Execution, Task, Worker
 
 
 def always_fail(execution: Execution) -> None:
@@ -13,4 +14,4 @@ def always_fail(execution: Execution) -> None:
 if __name__ == "__main__":
     settings = load_settings()
     configure_logging(settings)
-    Worker(settings, always_fail).run()
+    Worker(settings, Task(run=always_fail, on_end=release_policy)).run()

@@ -11,12 +11,13 @@ from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.jobs import service
-from service.jobs.models import JobStatus
+from service.jobs.repository import policies, release_policy
 from service.jobs.schemas import JobCreate
 from service.queue import finish
 from service.queue.claim import claim
 from service.queue.lease import LeaseLost
-from service.queue.tables import executions, jobs, policies
+from service.queue.models import JobStatus
+from service.queue.tables import executions, jobs
 
 
 def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database_url: str) -> None:
@@ -65,7 +66,7 @@ def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_
         second = claim(conn, worker="b", lease_seconds=60)
     assert second is not None and second.lease.job_id == job_id and second.attempts == 2
     with pytest.raises(LeaseLost), engine.begin() as conn:
-        finish.end(conn, first.lease, JobStatus.SUCCEEDED)
+        finish.end(conn, first.lease, JobStatus.SUCCEEDED, on_end=release_policy)
     with engine.connect() as conn:
         job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         outcomes = {r.id: r.outcome for r in conn.execute(select(executions.c.id, executions.c.outcome))}
@@ -73,7 +74,7 @@ def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_
     assert job.status == "running" and job.lease_owner == second.lease.token
     assert outcomes == {first.lease.token: None, second.lease.token: None} and locked == job_id
     with engine.begin() as conn:
-        finish.end(conn, second.lease, JobStatus.SUCCEEDED)
+        finish.end(conn, second.lease, JobStatus.SUCCEEDED, on_end=release_policy)
     with engine.connect() as conn:
         job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         outcome = conn.scalar(select(executions.c.outcome).where(executions.c.id == second.lease.token))

@@ -13,8 +13,8 @@ from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
-from service.jobs.models import Job, JobExecution
 from service.jobs.schemas import JobCreate
+from service.queue.models import Job, JobExecution
 from tests.conftest import WorkerProcess
 
 JOBS = 200

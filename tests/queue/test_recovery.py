@@ -12,7 +12,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-from service.jobs.models import JobEpoch, JobExecution
+from service.jobs.models import JobEpoch
+from service.queue.models import JobExecution
 from service.rl.reinforce import Trainer, TrainingConfig
 from tests.conftest import Server, WorkerProcess
 from tests.jobs.helpers import ended, wait_for

@@ -1,0 +1,111 @@
+"""The queue's tables: the job (a training run and its queue entry in one row), its executions
+(one per claim), and the live workers; and the job's status.
+
+They live with the queue because its statements (claim, lease, finish, presence) are written
+against them; the jobs package reads and creates jobs through the same models.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from enum import StrEnum
+from typing import Any
+
+from sqlalchemy import JSON, BigInteger, Boolean, Float, ForeignKey, Index, Integer, String, Text
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.db import Base, UTCDateTime, new_id, utcnow
+
+
+class JobStatus(StrEnum):
+    QUEUED = "queued"  # waiting to be claimed (new, released at shutdown, or retrying after run_after)
+    RUNNING = "running"  # claimed by a worker holding its lease (claimable again once that expires)
+    SUCCEEDED = "succeeded"  # every epoch trained; the final theta is in the job's policy
+    FAILED = "failed"  # diverged, or failed on every one of max_attempts; `error` says why
+    CANCELLED = "cancelled"  # cancelled by a client; the history so far is kept
+
+
+ACTIVE = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
+
+
+class Job(Base):
+    """A training run and its queue entry in one row.
+
+    Where the checkpoint lives: theta goes into the job's policy (`policies.theta`, with a
+    version bump, so decisions see it), the rest of the trainer's state (generator, epoch,
+    running-mean window) into `checkpoint` here; both in the same transaction.
+    """
+
+    __tablename__ = "jobs"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), index=True)
+    from_policy_id: Mapped[str | None] = mapped_column(String(36))
+    # The API key that submitted it (None: authentication disabled); its policy has the same owner.
+    owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
+    environment: Mapped[str] = mapped_column(String(40))
+    status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED.value)
+    priority: Mapped[int] = mapped_column(Integer, default=0)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    seed: Mapped[int] = mapped_column(BigInteger)
+    epochs: Mapped[int] = mapped_column(Integer)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    # A unique token per claim (one execution); every write of a worker is conditional on it.
+    lease_owner: Mapped[str | None] = mapped_column(String(120))
+    lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    run_after: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    checkpoint: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    progress_epoch: Mapped[int] = mapped_column(Integer, default=0)
+    mean_return_10: Mapped[float | None] = mapped_column(Float)
+    elapsed_seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    error: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    checkpointed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+
+    __table_args__ = (
+        Index("ix_jobs_created_at_id", "created_at", "id"),
+        # Per-owner lists, and the count of a key's active jobs behind the per-key limit.
+        Index("ix_jobs_owner_id_status", "owner_id", "status"),
+        Index("ix_jobs_owner_id_created_at", "owner_id", "created_at", "id"),
+    )
+
+
+# The claim's order within each status (service/queue/claim.py): one range per kind of claimable
+# job, read in order, so a claim stops at the first due row instead of sorting the table.
+Index("ix_jobs_claim", Job.status, Job.priority.desc(), Job.created_at, Job.id)
+
+
+class JobExecution(Base):
+    """One claim of a job by a worker: who, which attempt, when, and how long its lease ran."""
+
+    __tablename__ = "job_executions"
+
+    id: Mapped[str] = mapped_column(String(120), primary_key=True)  # the lease token
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    worker: Mapped[str] = mapped_column(String(120))
+    attempt: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    # Renewed with the job's lease, so it is the last moment this execution held the job.
+    lease_expires_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    outcome: Mapped[str | None] = mapped_column(String(40))
+
+
+class WorkerRecord(Base):
+    """A live worker process, as it last reported itself (heartbeat every third of a lease).
+
+    A worker removes its row when it stops cleanly; a killed one leaves its row with an old
+    heartbeat, which /metrics shows as not alive, and which the next worker to start removes
+    once it is a day old."""
+
+    __tablename__ = "workers"
+
+    name: Mapped[str] = mapped_column(String(120), primary_key=True)
+    started_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    heartbeat_at: Mapped[datetime] = mapped_column(UTCDateTime())
+    current_job_id: Mapped[str | None] = mapped_column(String(36))
+    jobs_done: Mapped[int] = mapped_column(Integer, default=0)
