@@ -21,7 +21,6 @@ from service.gc_tuning import tune_for_serving
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
-from service.observability.metrics import router as metrics_router
 from service.openapi import describe, operation_id
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
@@ -39,14 +38,15 @@ Create a softmax-linear policy, ask it for decisions, send rewards back; every e
 `application/problem+json`."""
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> FastAPI:
     settings = settings or Settings()
     engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.writer.start()
-        tune_for_serving()  # after start-up: see service/gc_tuning.py
+        if tune_gc:  # `pgs serve` (service/cli.py serve_app), not tests: see service/gc_tuning.py
+            tune_for_serving()
         try:
             yield
         finally:
@@ -74,7 +74,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(policies_router)
     app.include_router(jobs_router)
     app.include_router(health.router)
-    app.include_router(metrics_router)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
     _mount_docs(app)
     mount_dashboard(app)
