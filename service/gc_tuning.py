@@ -12,7 +12,7 @@ spike every few seconds, and the youngest generation was collected every 700 all
 a few times per request. `gc.freeze()` moves what start-up built out of the collector's
 sight (it is never garbage), and a larger first threshold collects the young generation
 every few requests instead. Reference counting frees everything else as before; only the
-frequency of the cycle search changes. Measured with bench/http.py: see the README.
+frequency of the cycle search changes. Measured with bench/http.py: see docs/benchmarks.md.
 """
 
 from __future__ import annotations
