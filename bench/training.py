@@ -87,9 +87,7 @@ def time_to_solve(config: TrainingConfig, *, seed: int, evaluate_every: int, max
             pass
         train_seconds += time.perf_counter() - start
         rng = np.random.default_rng(EVALUATION_SEED)
-        result = evaluate(
-            trainer.policy, trainer.theta, rng, episodes=1000, params=config.puck_world_params()
-        )
+        result = evaluate(trainer.policy, trainer.theta, rng, episodes=1000, params=config.puck_world)
         if result.solved() or trainer.epoch >= max_epochs:
             return SolveResult(
                 solved=result.solved(),

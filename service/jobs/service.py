@@ -54,9 +54,9 @@ def _config(body: JobCreate, settings: Settings) -> TrainingConfig:
         "gamma": body.gamma,
         "baseline": body.baseline,
     }
-    if body.max_steps is not None:
-        options["max_steps"] = body.max_steps
     try:
+        if body.max_steps is not None:
+            options["puck_world"] = PuckWorldParams(max_steps=body.max_steps)
         return TrainingConfig(**options)
     except ValueError as exc:
         raise InvalidInput(f"invalid training options: {exc}") from exc

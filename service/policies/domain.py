@@ -1,14 +1,13 @@
 """A stored policy as the learning engine sees it, and the checks that guard its maths.
 
 This is the only place of the policies package that touches `service.rl`: it turns a
-row into a `SoftmaxLinearPolicy` plus a feature map, and theta to and from bytes. Tiny
-policies compute in plain Python instead (small.py: the same formulas, without numpy's
-cost per call).
+row into a `SoftmaxLinearPolicy` plus a feature map, and theta to and from bytes. Every
+formula comes from `service.rl`; a call on few states of a tiny policy takes its plain-Python
+path (`service.rl.policy.plain_pays`: the same formulas, without numpy's cost per call).
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
@@ -17,10 +16,28 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.errors import InvalidInput
-from service.policies import small
-from service.rl.features import FeatureMap, FeatureMapName, make_feature_map
-from service.rl.policy import Derivative, Objective, SoftmaxLinearPolicy
-from service.rl.reinforce import DivergenceError, apply_update
+from service.rl.features import (
+    FeatureMap,
+    FeatureMapName,
+    PlainFeatureMap,
+    make_feature_map,
+    make_plain_feature_map,
+)
+from service.rl.policy import (
+    Derivative,
+    Objective,
+    PlainTheta,
+    SoftmaxLinearPolicy,
+    plain_argmax,
+    plain_finite,
+    plain_inverse_cdf,
+    plain_logits,
+    plain_pays,
+    plain_pr_a,
+    plain_probabilities,
+    plain_weighted_gradient_sum,
+)
+from service.rl.reinforce import DivergenceError, apply_update, plain_apply_update
 
 FloatArray = NDArray[np.float64]
 # (ok per state; per ok state: probabilities per head, action per head, joint probability)
@@ -54,7 +71,7 @@ class LivePolicy:
     locked: bool = False
     owner_id: str | None = None  # the API key that owns it; see service.auth.caller
     dirty: bool = field(default=False, compare=False)
-    _rows: small.Rows | None = field(default=None, init=False, repr=False, compare=False)
+    _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> LivePolicy:
@@ -101,14 +118,17 @@ class LivePolicy:
         return tuple(len(h["actions"]) for h in self.heads)
 
     @cached_property
-    def plain_python(self) -> bool:
-        """Computed in plain Python floats (service/policies/small.py) rather than with numpy."""
+    def plain_phi(self) -> PlainFeatureMap:
+        return make_plain_feature_map(self.feature_map, bias=self.bias)
+
+    def plain_python(self, n_states: int) -> bool:
+        """Whether ``n_states`` states are computed on plain Python floats rather than with numpy."""
         n_parameters = self.n_features * sum(self.head_sizes)
-        return self.derivative == "analytic" and n_parameters <= small.SMALL_PARAMETERS
+        return self.derivative == "analytic" and plain_pays(n_parameters, n_states)
 
     @property
-    def rows(self) -> small.Rows:
-        """theta as lists of floats, for the small path."""
+    def rows(self) -> PlainTheta:
+        """theta as lists of floats, for the plain path."""
         if self._rows is None:
             self._rows = self.theta.tolist()
         return self._rows
@@ -116,58 +136,50 @@ class LivePolicy:
     def decide(self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator) -> Decisions:
         """Decisions for a batch of states at once: (ok per state; then for each ok state in order:
         its probabilities per head, its action per head, its joint probability). A state whose
-        features or logits are not finite numbers is not ok."""
-        if self.plain_python and len(states) <= small.SMALL_BATCH:
-            return self._decide_small(states, greedy, rng)
+        features or logits are not finite numbers is not ok. Either path draws
+        ``rng.random((ok states, heads))``, so the same stream gives the same actions."""
+        if self.plain_python(len(states)):
+            return self._decide_plain(states, greedy, rng)
         with np.errstate(all="ignore"):
             phi = self.phi(np.asarray(states, dtype=np.float64))
             z = phi @ self.theta
         ok = np.asarray(np.isfinite(z).all(axis=1) & np.isfinite(phi).all(axis=1), dtype=np.bool_)
-        phi = phi[ok]
-        prs = self.math.probabilities(self.theta, phi)
-        actions = self.math.sample(self.theta, phi, rng)
-        greedy_ok = np.asarray(greedy)[ok]
-        if greedy_ok.any():
-            argmax = np.stack([pr.argmax(axis=1) for pr in prs], axis=1)
-            actions = np.where(greedy_ok[:, None], argmax, actions)
-        joint: FloatArray = np.prod(
-            [pr[np.arange(len(pr)), actions[:, i]] for i, pr in enumerate(prs)], axis=0
-        )
+        prs, actions, joint = self.math.decide(self.theta, phi[ok], rng, np.asarray(greedy)[ok])
         pr_lists = [pr.tolist() for pr in prs]
         per_state = [[pr[row] for pr in pr_lists] for row in range(len(joint))]
         return ok.tolist(), per_state, actions.tolist(), joint.tolist()
 
-    def _decide_small(
+    def _decide_plain(
         self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator
     ) -> Decisions:
         theta, sizes = self.rows, self.head_sizes
         ok, logits, greedy_ok = [], [], []
         for state, g in zip(states, greedy, strict=True):
-            phi = small.features(self.feature_map, self.bias, state)
-            z = small.logits(theta, phi)
-            fine = small.finite(phi) and small.finite(z)
+            phi = self.plain_phi(state)
+            z = plain_logits(theta, phi)
+            fine = plain_finite(phi) and plain_finite(z)
             ok.append(fine)
             if fine:
                 logits.append(z)
                 greedy_ok.append(g)
-        u = rng.random((len(logits), len(sizes))).tolist()  # the draws the numpy path makes
+        u = rng.random((len(logits), len(sizes))).tolist()  # the draws SoftmaxLinearPolicy.decide makes
         prs_out, actions, joints = [], [], []
         for z, g, u_state in zip(logits, greedy_ok, u, strict=True):
-            prs = small.softmax_heads(z, sizes)
+            prs = plain_probabilities(z, sizes)
             a = [
-                small.argmax(pr) if g else small.inverse_cdf(pr, x)
+                plain_argmax(pr) if g else plain_inverse_cdf(pr, x)
                 for pr, x in zip(prs, u_state, strict=True)
             ]
             prs_out.append(prs)
             actions.append(a)
-            joints.append(small.joint(prs, a))
+            joints.append(plain_pr_a(prs, a))
         return ok, prs_out, actions, joints
 
     def apply_rewards(
         self, states: list[list[float]], actions: list[list[int]], rewards: list[float]
     ) -> None:
         """theta <- theta + alpha * mean_t(R_t * grad pr_{a_t}); 422 (theta unchanged) if not finite."""
-        if not self.plain_python:
+        if not self.plain_python(len(states)):
             self.theta = self.reward_update(
                 np.asarray(states, dtype=np.float64),
                 np.asarray(actions, dtype=np.int64),
@@ -175,25 +187,17 @@ class LivePolicy:
             )
             self._rows = None
             return
-        phis = [small.features(self.feature_map, self.bias, state) for state in states]
-        if not all(small.finite(phi) for phi in phis):
+        phis = [self.plain_phi(state) for state in states]
+        if not all(plain_finite(phi) for phi in phis):
             raise InvalidInput(NOT_FINITE_FEATURES)
         theta = self.rows
+        gradient_sum = plain_weighted_gradient_sum(
+            theta, phis, actions, rewards, self.head_sizes, self.objective
+        )
         try:
-            step = small.gradient_step(
-                theta,
-                phis,
-                actions,
-                rewards,
-                self.head_sizes,
-                log_probability=self.objective == "log_probability",
-            )
-        except OverflowError:
-            step = [[math.inf]]
-        new = [[t + self.learning_rate * s for t, s in zip(t_row, s_row, strict=True)]
-               for t_row, s_row in zip(theta, step, strict=False)]  # fmt: skip
-        if len(new) != len(theta) or not all(small.finite(row) for row in new):
-            raise InvalidInput(self._diverged())
+            new = plain_apply_update(theta, gradient_sum, len(rewards), self.learning_rate)
+        except DivergenceError as exc:
+            raise InvalidInput(self._diverged()) from exc
         self.theta = np.asarray(new, dtype=np.float64)
         self._rows = new
 

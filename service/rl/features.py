@@ -3,14 +3,19 @@
 * ``identity``: ``phi = x``, optionally followed by a constant bias column of ones.
 * ``puck_direction``: Puck World's ``[x_puck, y_puck, x_target, y_target]`` to the direction
   towards the target, ``[dx, dy] / (sqrt(dx^2 + dy^2) + 0.1)`` with ``d = target - puck``, exactly
-  as the article's source does (the ``+ 0.1`` keeps it finite on the target).
+  as the article's source does (the ``+ 0.1``, ``PUCK_DIRECTION_EPSILON``, keeps it finite on the
+  target).
 
 Each map takes one state ``(d,)`` or a batch ``(B, d)`` and keeps that shape's batch dimension.
+``make_plain_feature_map`` gives the same maps on one state as plain Python floats, for the plain
+path of tiny policies (see ``service.rl.policy``); they use the same operations in the same order,
+so both give the same bits (tests/rl/test_plain.py).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import numpy as np
@@ -18,6 +23,7 @@ from numpy.typing import NDArray
 
 FeatureMapName = Literal["identity", "puck_direction"]
 FeatureMap = Callable[[NDArray[np.floating]], NDArray[np.float64]]
+PlainFeatureMap = Callable[[Sequence[float]], list[float]]
 
 FEATURE_MAPS: tuple[FeatureMapName, ...] = ("identity", "puck_direction")
 PUCK_DIRECTION_EPSILON = 0.1
@@ -60,6 +66,46 @@ def make_feature_map(name: FeatureMapName, *, bias: bool = False) -> FeatureMap:
         ("identity", True): identity_with_bias,
         ("puck_direction", False): puck_direction,
         ("puck_direction", True): puck_direction_with_bias,
+    }
+    try:
+        return maps[(name, bias)]
+    except KeyError:
+        raise ValueError(f"unknown feature map {name!r}; choose one of {FEATURE_MAPS}") from None
+
+
+def plain_identity(state: Sequence[float]) -> list[float]:
+    """``identity`` of one state, as floats."""
+    return [float(x) for x in state]
+
+
+def plain_identity_with_bias(state: Sequence[float]) -> list[float]:
+    """``identity_with_bias`` of one state, as floats."""
+    return [*(float(x) for x in state), 1.0]
+
+
+def plain_puck_direction(state: Sequence[float]) -> list[float]:
+    """``puck_direction`` of one state, as floats."""
+    if len(state) != PUCK_STATE_DIM:
+        raise ValueError(
+            f"puck_direction needs states [x_puck, y_puck, x_target, y_target], got {len(state)}"
+        )
+    dx, dy = state[2] - state[0], state[3] - state[1]
+    mag = math.sqrt(dx * dx + dy * dy) + PUCK_DIRECTION_EPSILON
+    return [dx / mag, dy / mag]
+
+
+def plain_puck_direction_with_bias(state: Sequence[float]) -> list[float]:
+    """``puck_direction_with_bias`` of one state, as floats."""
+    return [*plain_puck_direction(state), 1.0]
+
+
+def make_plain_feature_map(name: FeatureMapName, *, bias: bool = False) -> PlainFeatureMap:
+    """``make_feature_map(name, bias=bias)`` for one state on plain Python floats."""
+    maps: dict[tuple[str, bool], PlainFeatureMap] = {
+        ("identity", False): plain_identity,
+        ("identity", True): plain_identity_with_bias,
+        ("puck_direction", False): plain_puck_direction,
+        ("puck_direction", True): plain_puck_direction_with_bias,
     }
     try:
         return maps[(name, bias)]

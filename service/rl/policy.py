@@ -14,11 +14,21 @@ Gradients (``objective``):
 
 ``derivative="finite_difference"`` computes the same quantity by the article's central difference
 with ``h = 0.001``, one element of ``theta`` at a time.
+
+The plain path. For a tiny policy (Hello World's theta is 1 x 3) one decision is a handful of
+multiplications, and numpy's fixed cost per call (a dozen calls per decision) is most of its time.
+The ``plain_*`` functions at the end compute the same formulas, in the same order, on lists of
+Python floats, for one state at a time; tests/rl/test_plain.py checks them against the numpy
+methods. ``plain_pays`` says when to use them: bench/plain_maths.py measured a decision of one
+state about 8x faster in plain Python (Hello World and Puck World alike), even at about 8 states,
+and numpy ahead from 16 on (3x at 64).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,6 +49,10 @@ GRADIENT_CHUNK = 16384
 """States per chunk when summing gradients over a large batch."""
 FINITE_DIFFERENCE_STEP = 0.001
 """The article's ``h`` for the central difference ``(f(theta + h) - f(theta - h)) / 2h``."""
+PLAIN_MAX_PARAMETERS = 64
+"""Largest theta (features x outputs) that the plain path computes; numpy does bigger ones."""
+PLAIN_MAX_STATES = 8
+"""Most states of one call that the plain path computes (bench/plain_maths.py: numpy wins from 16)."""
 
 
 def stable_softmax(z: NDArray[np.floating], axis: int = -1) -> FloatArray:
@@ -132,10 +146,26 @@ class SoftmaxLinearPolicy:
         one = np.ndim(phi) == 1
         prs_t = self._probabilities_t(theta, np.atleast_2d(phi))
         if greedy:
-            actions = np.stack([np.argmax(pr, axis=0) for pr in prs_t], axis=-1).astype(np.int64)
+            actions = _argmax_rows(prs_t)
         else:
             actions = _inverse_cdf_rows(prs_t, rng.random((prs_t[0].shape[1], self.n_heads)))
         return actions[0] if one else actions
+
+    def decide(
+        self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator, greedy: NDArray[np.bool_]
+    ) -> tuple[list[FloatArray], IntArray, FloatArray]:
+        """Probabilities per head ``(B, k_i)``, actions ``(B, n_heads)`` and ``pr_a`` ``(B,)`` of a batch.
+
+        Draws ``rng.random((B, n_heads))`` as ``sample`` does, for every state: a state of ``greedy``
+        (``(B,)``) takes the most probable action of each head instead of its draws, so whether one
+        state is greedy changes no other state's action.
+        """
+        prs_t = self._probabilities_t(theta, phi)
+        actions = _inverse_cdf_rows(prs_t, rng.random((prs_t[0].shape[1], self.n_heads)))
+        greedy = np.asarray(greedy, dtype=np.bool_)
+        if greedy.any():
+            actions = np.where(greedy[:, None], _argmax_rows(prs_t), actions)
+        return [pr.T for pr in prs_t], actions, _joint_probability_rows(prs_t, actions)
 
     def pr_a(self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer]) -> float | FloatArray:
         """Joint probability ``prod_i pr_i[a_i]``: a float for one state, ``(B,)`` for a batch."""
@@ -283,6 +313,11 @@ def _inverse_cdf_rows(prs_t: list[FloatArray], u: FloatArray) -> IntArray:
     return index
 
 
+def _argmax_rows(prs_t: list[FloatArray]) -> IntArray:
+    """Each head's most probable action (the first of equal maxima), ``(B, n_heads)``."""
+    return np.stack([np.argmax(pr, axis=0) for pr in prs_t], axis=-1).astype(np.int64)
+
+
 def inverse_cdf(prs: list[FloatArray], u: FloatArray) -> IntArray:
     """Inverse-CDF sampling of probabilities ``(B, k_i)`` per head with uniforms ``u`` ``(B, n_heads)``."""
     return _inverse_cdf_rows([np.asarray(p).T for p in prs], u)
@@ -301,3 +336,93 @@ def _check_options(objective: str, derivative: str) -> None:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     if derivative not in DERIVATIVES:
         raise ValueError(f"derivative must be one of {DERIVATIVES}, got {derivative!r}")
+
+
+# -- the same formulas on plain Python floats, one state at a time ---------------------------------
+
+PlainTheta = list[list[float]]
+"""theta as rows of floats (``theta.tolist()``): ``n_features`` rows of ``n_outputs``."""
+
+
+def plain_pays(n_parameters: int, n_states: int) -> bool:
+    """Whether the plain path beats numpy for ``n_states`` states of a theta of ``n_parameters``."""
+    return n_parameters <= PLAIN_MAX_PARAMETERS and n_states <= PLAIN_MAX_STATES
+
+
+def plain_logits(theta: PlainTheta, phi: Sequence[float]) -> list[float]:
+    """``z = phi @ theta`` of one state, summed over features in order."""
+    p0 = phi[0]
+    z = [p0 * t for t in theta[0]]
+    for f in range(1, len(theta)):
+        p = phi[f]
+        z = [v + p * t for v, t in zip(z, theta[f], strict=True)]
+    return z
+
+
+def plain_probabilities(z: Sequence[float], head_sizes: Sequence[int]) -> list[list[float]]:
+    """One stable softmax per head's slice of ``z``, as ``_softmax_rows`` computes it."""
+    prs, lo = [], 0
+    exp = math.exp
+    for k in head_sizes:
+        head = z[lo : lo + k]
+        m = max(head)
+        e = [exp(v - m) for v in head]
+        total = sum(e)  # left to right from e[0] (0 + e[0] is exact), as _softmax_rows
+        prs.append([v / total for v in e])
+        lo += k
+    return prs
+
+
+def plain_inverse_cdf(pr: Sequence[float], u: float) -> int:
+    """The first action whose cumulative probability exceeds ``u`` (the last takes what is left),
+    with the cumulative sums of ``_inverse_cdf_rows``."""
+    last = len(pr) - 1
+    cdf = 0.0
+    for i in range(last):
+        cdf += pr[i]
+        if u < cdf:
+            return i
+    return last
+
+
+def plain_argmax(pr: Sequence[float]) -> int:
+    """The most probable action, the first of equal maxima as ``np.argmax``."""
+    return max(range(len(pr)), key=pr.__getitem__)
+
+
+def plain_pr_a(prs: Sequence[Sequence[float]], actions: Sequence[int]) -> float:
+    """``pr_a = prod_i pr_i[a_i]``."""
+    pr_a = prs[0][actions[0]]
+    for pr, a in zip(prs[1:], actions[1:], strict=True):
+        pr_a *= pr[a]
+    return pr_a
+
+
+def plain_weighted_gradient_sum(
+    theta: PlainTheta,
+    phis: Sequence[Sequence[float]],
+    actions: Sequence[Sequence[int]],
+    weights: Sequence[float],
+    head_sizes: Sequence[int],
+    objective: Objective = "probability",
+) -> PlainTheta:
+    """``weighted_gradient_sum`` (analytic): ``sum_t w_t grad_t`` with ``grad = phi^T dz``,
+    ``dz = onehot(a) - pr`` per head, times ``pr_a`` for the ``probability`` objective."""
+    _check_options(objective, "analytic")
+    total = [[0.0] * len(theta[0]) for _ in theta]
+    for phi, a, w in zip(phis, actions, weights, strict=True):
+        prs = plain_probabilities(plain_logits(theta, phi), head_sizes)
+        dz: list[float] = []
+        for pr, a_i in zip(prs, a, strict=True):
+            dz.extend((1.0 if j == a_i else 0.0) - p for j, p in enumerate(pr))
+        if objective == "probability":
+            pr_a = plain_pr_a(prs, a)
+            dz = [v * pr_a for v in dz]
+        for p, row in zip(phi, total, strict=True):
+            for j, v in enumerate(dz):
+                row[j] += w * (p * v)
+    return total
+
+
+def plain_finite(values: Sequence[float]) -> bool:
+    return all(math.isfinite(v) for v in values)

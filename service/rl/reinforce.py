@@ -12,8 +12,9 @@ gradient of step ``t`` is taken at the state where ``a_t`` was chosen, and the t
 reaches the target is kept with its reward. ``article_quirks=True`` reproduces the published pg.js
 (and the literal port kept beside the repository, ``shared/reference/article_port.py``) instead:
 the gradient of step ``t`` is taken at the state *after* the action, and the reaching transition is
-dropped (so are its reward and its step in the reported return and steps). With ``derivative="finite_difference"`` as well, training is the
-article's code step for step (a test checks it against the port's own random stream).
+dropped (so are its reward and its step in the reported return and steps). With
+``derivative="finite_difference"`` as well, training is the article's code step for step (a test
+checks it against the port's own random stream).
 
 Reproducibility: all randomness (initial theta for Hello World, spawns, samples) comes from one
 ``numpy.random.Generator`` seeded by the trainer; ``state_dict`` captures it with theta, the epoch
@@ -26,7 +27,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -34,7 +35,15 @@ from numpy.typing import NDArray
 
 from service.rl.features import FeatureMapName, make_feature_map, n_features_for
 from service.rl.hello_world import HELLO_WORLD_HEAD_SIZES, HELLO_WORLD_STATE, HelloWorld, HelloWorldParams
-from service.rl.policy import DERIVATIVES, OBJECTIVES, Derivative, Objective, SoftmaxLinearPolicy
+from service.rl.policy import (
+    DERIVATIVES,
+    OBJECTIVES,
+    Derivative,
+    Objective,
+    PlainTheta,
+    SoftmaxLinearPolicy,
+    plain_finite,
+)
 from service.rl.puck_world import PUCK_WORLD_BAD_THETA, PUCK_WORLD_HEAD_SIZES, STATE_DIM, PuckWorldParams
 from service.rl.rollouts import Trajectory, TrajectoryBatch, run_episode, run_episodes
 
@@ -92,6 +101,22 @@ def apply_update(
     return checked_step(np.asarray(theta, dtype=np.float64), step, learning_rate, epoch)
 
 
+def plain_apply_update(
+    theta: PlainTheta, gradient_sum: PlainTheta, steps: int, learning_rate: float, *, epoch: int | None = None
+) -> PlainTheta:
+    """``apply_update`` on plain floats, from ``sum_t R_t grad_t`` over ``steps`` steps
+    (``plain_weighted_gradient_sum`` with the rewards as weights); DivergenceError if not finite."""
+    if steps == 0:
+        return [list(row) for row in theta]
+    new = [
+        [t + learning_rate * (g / steps) for t, g in zip(t_row, g_row, strict=True)]
+        for t_row, g_row in zip(theta, gradient_sum, strict=True)
+    ]
+    if not all(plain_finite(row) for row in new):
+        raise DivergenceError(epoch, learning_rate)
+    return new
+
+
 @dataclass(frozen=True)
 class TrainingConfig:
     """Every hyperparameter of a training run; the defaults reproduce the article's Puck World."""
@@ -122,20 +147,10 @@ class TrainingConfig:
     """Append a constant 1 feature."""
     mean_window: int = 10
     """Epochs in the running mean of the return (the article plots 10-epoch averages)."""
-    world_size: float = 500.0
-    """Puck World: side of the square world in pixels."""
-    target: tuple[float, float] | None = None
-    """Puck World: target position; ``None`` is the centre."""
-    spawn_min_distance: float = 10.0
-    """Puck World: the spawn is re-drawn while this close to the target."""
-    step_size: float = 2.0
-    """Puck World: pixels moved per step on each axis."""
-    max_steps: int = 300
-    """Puck World: steps after which an episode is truncated."""
-    reach_distance: float = 5.0
-    """Puck World: the episode ends on the target below this distance."""
-    hello_world_target: int | str = "middle"
-    """Hello World: the rewarded action (index or label)."""
+    puck_world: PuckWorldParams = field(default_factory=PuckWorldParams)
+    """Puck World's constants (world size, target, spawn distance, step size, max steps, reach distance)."""
+    hello_world: HelloWorldParams = field(default_factory=HelloWorldParams)
+    """Hello World's constants (the rewarded action and the two rewards)."""
 
     def __post_init__(self) -> None:
         if self.environment not in ENVIRONMENTS:
@@ -155,8 +170,7 @@ class TrainingConfig:
             raise ValueError(f"mean_window must be >= 1, got {self.mean_window}")
         if self.environment == "hello_world" and self.feature_map_name != "identity":
             raise ValueError("Hello World's state is the constant [1]; use the identity feature map")
-        self.puck_world_params()  # validates the world's constants
-        HelloWorld(self.hello_world_params())
+        HelloWorld(self.hello_world)  # validates the target
 
     @property
     def alpha(self) -> float:
@@ -183,35 +197,48 @@ class TrainingConfig:
         n_features = n_features_for(self.feature_map_name, self.state_dim, bias=self.bias)
         return SoftmaxLinearPolicy(head_sizes=self.head_sizes, n_features=n_features)
 
-    def puck_world_params(self) -> PuckWorldParams:
-        return PuckWorldParams(
-            world_size=self.world_size,
-            target=self.target,
-            spawn_min_distance=self.spawn_min_distance,
-            step_size=self.step_size,
-            max_steps=self.max_steps,
-            reach_distance=self.reach_distance,
-        )
-
-    def hello_world_params(self) -> HelloWorldParams:
-        return HelloWorldParams(target=self.hello_world_target)
-
     def to_dict(self) -> dict[str, Any]:
-        """JSON-serialisable form; ``TrainingConfig.from_dict`` inverts it."""
-        d = asdict(self)
-        d["target"] = list(self.target) if self.target is not None else None
+        """The flat JSON form, as jobs store it (``jobs.config``, checkpoints) and serve it (``JobOut``).
+
+        It is flat, as it was before the worlds' constants were nested: ``PuckWorldParams``' fields
+        under their own names (``max_steps``, ``target``, ...) and ``HelloWorldParams``' prefixed with
+        ``hello_world_``. Keeping that form means the jobs API answers exactly as before and a job
+        or checkpoint stored by older code loads unchanged. The Hello World rewards, which no job can
+        set, are written only when they are not the article's, so every job's stored form is the old one.
+        """
+        d = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in NESTED}
+        d.update(asdict(self.puck_world))
+        d["target"] = list(self.puck_world.target) if self.puck_world.target is not None else None
+        article = HelloWorldParams()
+        for f in fields(HelloWorldParams):
+            value = getattr(self.hello_world, f.name)
+            if f.name == "target" or value != getattr(article, f.name):
+                d[HELLO_WORLD_PREFIX + f.name] = value
         return d
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainingConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
+        """Invert ``to_dict`` (the flat form); unknown keys are refused."""
+        own = {f.name for f in fields(cls)} - set(NESTED)
+        puck = {f.name for f in fields(PuckWorldParams)}
+        hello = {HELLO_WORLD_PREFIX + f.name for f in fields(HelloWorldParams)}
+        unknown = sorted(set(data) - own - puck - hello)
         if unknown:
             raise ValueError(f"unknown training options: {', '.join(unknown)}")
-        d = dict(data)
-        if d.get("target") is not None:
-            d["target"] = (float(d["target"][0]), float(d["target"][1]))
-        return cls(**d)
+        puck_options = {k: v for k, v in data.items() if k in puck}
+        if puck_options.get("target") is not None:
+            puck_options["target"] = (float(puck_options["target"][0]), float(puck_options["target"][1]))
+        hello_options = {k.removeprefix(HELLO_WORLD_PREFIX): v for k, v in data.items() if k in hello}
+        return cls(
+            **{k: v for k, v in data.items() if k in own},
+            puck_world=PuckWorldParams(**puck_options),
+            hello_world=HelloWorldParams(**hello_options),
+        )
+
+
+NESTED = ("puck_world", "hello_world")
+"""The fields of ``TrainingConfig`` that hold a world's constants; ``to_dict`` flattens them."""
+HELLO_WORLD_PREFIX = "hello_world_"
 
 
 @dataclass(frozen=True)
@@ -332,8 +359,7 @@ class Trainer:
         self.epoch = 0
         self.total_steps = 0
         self.recent_returns: deque[float] = deque(maxlen=config.mean_window)
-        self._puck_params = config.puck_world_params()
-        self._hello_world = HelloWorld(config.hello_world_params())
+        self._hello_world = HelloWorld(config.hello_world)
 
     def _initial_theta(self) -> FloatArray:
         """The article's start: its bad theta for Puck World, ``U[-0.5, 0.5)`` for anything else."""
@@ -380,13 +406,13 @@ class Trainer:
                 self.policy,
                 self.theta,
                 self.rng,
-                params=self._puck_params,
+                params=c.puck_world,
                 features=c.feature_map_name,
                 bias=c.bias,
             ).as_batch()
         return run_episodes(
             self.policy, self.theta, self.rng, c.trajectories_per_update,
-            params=self._puck_params, feature_map=self.feature_map,
+            params=c.puck_world, feature_map=self.feature_map,
         )  # fmt: skip
 
     def _hello_world_terms(self) -> LearningTerms:

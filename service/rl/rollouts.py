@@ -1,27 +1,32 @@
 """Running a softmax-linear policy in Puck World: one episode, a batch of episodes, an evaluation.
 
-``run_episode`` is the single-trajectory path. It steps :class:`PuckWorld` on plain floats (numpy
-calls on 2-element arrays cost more than the arithmetic) and draws its uniforms exactly as
-``SoftmaxLinearPolicy.sample`` does: one ``rng.random()`` per head per step, heads in order,
-inverse CDF on the cumulative probabilities. ``run_episodes`` steps ``N`` episodes with
-:class:`VectorPuckWorld` and ``SoftmaxLinearPolicy.sample``. The moves, distances and rewards are
-computed with the same operations in both, so they are bit-identical; the probabilities may differ in
-the last bit (``math.exp`` and a left-to-right sum against numpy's ``exp`` and matmul), which can
-change a sample only if a uniform falls within about 1e-16 of a CDF boundary.
+``run_episode`` is the single-trajectory path. It steps :class:`PuckWorld` and the policy on plain
+floats (the plain path of ``service.rl.policy`` and ``service.rl.features``: numpy calls on
+2-element arrays cost more than the arithmetic) and draws its uniforms exactly as
+``SoftmaxLinearPolicy.sample`` does: one ``rng.random()`` per head per step, heads in order.
+``run_episodes`` steps ``N`` episodes with :class:`VectorPuckWorld` and ``SoftmaxLinearPolicy.sample``.
+The moves, distances and rewards are computed with the same operations in both, so they are
+bit-identical; the probabilities may differ in the last bit (``math.exp`` and a left-to-right sum
+against numpy's ``exp`` and matmul), which can change a sample only if a uniform falls within about
+1e-16 of a CDF boundary.
 """
 
 from __future__ import annotations
 
-import math
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from service.rl.features import FeatureMap, FeatureMapName, make_feature_map
-from service.rl.policy import SoftmaxLinearPolicy
+from service.rl.features import FeatureMap, FeatureMapName, make_feature_map, make_plain_feature_map
+from service.rl.policy import (
+    SoftmaxLinearPolicy,
+    plain_argmax,
+    plain_inverse_cdf,
+    plain_logits,
+    plain_probabilities,
+)
 from service.rl.puck_world import PuckWorld, PuckWorldParams, VectorPuckWorld
 
 FloatArray = NDArray[np.float64]
@@ -100,27 +105,6 @@ class TrajectoryBatch:
         )
 
 
-FloatFeatures = Callable[[float, float, float, float], Sequence[float]]
-
-
-def _float_features(name: FeatureMapName, bias: bool) -> FloatFeatures:
-    """The feature map on plain floats, with the same operations as ``service.rl.features``."""
-
-    def puck_direction(px: float, py: float, tx: float, ty: float) -> Sequence[float]:
-        dx, dy = tx - px, ty - py
-        mag = math.sqrt(dx * dx + dy * dy) + 0.1
-        return (dx / mag, dy / mag, 1.0) if bias else (dx / mag, dy / mag)
-
-    def identity(px: float, py: float, tx: float, ty: float) -> Sequence[float]:
-        return (px, py, tx, ty, 1.0) if bias else (px, py, tx, ty)
-
-    if name == "puck_direction":
-        return puck_direction
-    if name == "identity":
-        return identity
-    raise ValueError(f"unknown feature map {name!r}")
-
-
 def run_episode(
     policy: SoftmaxLinearPolicy,
     theta: FloatArray,
@@ -135,31 +119,19 @@ def run_episode(
     env = PuckWorld(params, rng=rng)
     obs, _ = env.reset()
     tx, ty = float(obs[2]), float(obs[3])
-    phi_of = _float_features(features, bias)
-    th = np.asarray(theta, dtype=np.float64).tolist()
-    columns = [list(zip(*(row[s] for row in th), strict=True)) for s in policy.head_slices]
+    phi_of = make_plain_feature_map(features, bias=bias)
+    rows = np.asarray(theta, dtype=np.float64).tolist()
+    sizes = policy.head_sizes
     px, py = float(obs[0]), float(obs[1])
     xs, ys, acts, rewards = [px], [py], [], []
     random = rng.random
     terminated = truncated = False
     while not (terminated or truncated):
-        phi = phi_of(px, py, tx, ty)
-        action = []
-        for head in columns:  # head: one tuple of n_features weights per action
-            z = [sum_products(phi, w) for w in head]
-            if greedy:
-                action.append(z.index(max(z)))
-                continue
-            m = max(z)
-            e = [math.exp(v - m) for v in z]
-            s = sum(e)
-            u, c, chosen = random(), 0.0, len(e) - 1
-            for i, v in enumerate(e):
-                c += v / s
-                if u < c:
-                    chosen = i
-                    break
-            action.append(chosen)
+        prs = plain_probabilities(plain_logits(rows, phi_of((px, py, tx, ty))), sizes)
+        if greedy:
+            action = [plain_argmax(pr) for pr in prs]
+        else:
+            action = [plain_inverse_cdf(pr, random()) for pr in prs]  # one draw per head, in order
         reward, terminated, truncated = env.move(action[0], action[1])
         px, py = env.puck
         xs.append(px)
@@ -173,14 +145,6 @@ def run_episode(
         rewards=np.array(rewards, dtype=np.float64),
         reached=terminated,
     )
-
-
-def sum_products(phi: Sequence[float], w: Sequence[float]) -> float:
-    """``sum_f phi_f * w_f`` left to right, as numpy's elementwise form."""
-    total = phi[0] * w[0]
-    for f in range(1, len(phi)):
-        total += phi[f] * w[f]
-    return total
 
 
 def run_episodes(

@@ -12,8 +12,9 @@ from typing import Any, cast
 import numpy as np
 import pytest
 
+from service.rl.hello_world import HelloWorldParams
 from service.rl.policy import stable_softmax
-from service.rl.puck_world import PUCK_WORLD_BAD_THETA
+from service.rl.puck_world import PUCK_WORLD_BAD_THETA, PuckWorldParams
 from service.rl.reinforce import (
     DivergenceError,
     EpochRecord,
@@ -86,7 +87,8 @@ def test_learning_terms_follow_the_articles_rule_and_the_options() -> None:
 @pytest.mark.parametrize("target", [0, 1, 2])
 def test_hello_world_target_probability_passes_0_9_within_300_rewarded_steps(target: int) -> None:
     trainer = Trainer(
-        TrainingConfig(environment="hello_world", epochs=300, hello_world_target=target), seed=target
+        TrainingConfig(environment="hello_world", epochs=300, hello_world=HelloWorldParams(target)),
+        seed=target,
     )
     assert trainer.config.alpha == 0.1
     assert np.all((trainer.theta >= -0.5) & (trainer.theta < 0.5))
@@ -135,7 +137,12 @@ CHECKPOINT_CONFIGS = [
         baseline=True,
     ),
     TrainingConfig(epochs=12, derivative="finite_difference", article_quirks=True),
-    TrainingConfig(environment="hello_world", epochs=40, trajectories_per_update=3, hello_world_target=0),
+    TrainingConfig(
+        environment="hello_world",
+        epochs=40,
+        trajectories_per_update=3,
+        hello_world=HelloWorldParams(target=0),
+    ),
 ]
 
 
@@ -176,8 +183,13 @@ def test_divergence_stops_training_naming_the_epoch_and_learning_rate_and_keeps_
 
 
 def test_config_round_trips_through_json_and_refuses_bad_values() -> None:
-    config = TrainingConfig(epochs=7, target=(100.0, 200.0), reward_to_go=True, gamma=0.9)
+    config = TrainingConfig(
+        epochs=7, puck_world=PuckWorldParams(target=(100.0, 200.0)), reward_to_go=True, gamma=0.9
+    )
     assert TrainingConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    hello = TrainingConfig(environment="hello_world", hello_world=HelloWorldParams("left", reward_miss=-2.0))
+    assert hello.to_dict()["hello_world_reward_miss"] == -2.0
+    assert TrainingConfig.from_dict(json.loads(json.dumps(hello.to_dict()))) == hello
     bad_values: list[dict[str, Any]] = [
         {"epochs": -1},
         {"learning_rate": 0.0},
@@ -190,8 +202,33 @@ def test_config_round_trips_through_json_and_refuses_bad_values() -> None:
     for bad in bad_values:
         with pytest.raises(ValueError):
             TrainingConfig(**bad)
+    for bad_world in [{"max_steps": 0}, {"hello_world_target": "up"}]:
+        with pytest.raises(ValueError):
+            TrainingConfig.from_dict(bad_world)
     with pytest.raises(ValueError, match="unknown training options"):
         TrainingConfig.from_dict({"epoch": 3})
+    with pytest.raises(ValueError, match="unknown training options"):
+        TrainingConfig.from_dict({"puck_world": {"max_steps": 10}})  # the stored form is flat
+
+
+# The flat form that jobs stored before the worlds' constants were nested (a job queued then, or its
+# checkpoint, must still load after an upgrade), and that GET /v1/jobs/{id} serves as "config".
+STORED_CONFIG = {
+    "environment": "puck_world", "epochs": 50, "learning_rate": None, "objective": "probability",
+    "derivative": "analytic", "trajectories_per_update": 1, "reward_to_go": False, "gamma": 1.0,
+    "baseline": False, "article_quirks": False, "features": None, "bias": False, "mean_window": 10,
+    "world_size": 500.0, "target": None, "spawn_min_distance": 10.0, "step_size": 2.0, "max_steps": 40,
+    "reach_distance": 5.0, "hello_world_target": "middle",
+}  # fmt: skip
+
+
+def test_a_config_stored_in_the_flat_form_loads_nested_and_is_written_back_unchanged() -> None:
+    config = TrainingConfig.from_dict(STORED_CONFIG)
+    assert config.puck_world == PuckWorldParams(max_steps=40) and config.hello_world == HelloWorldParams()
+    assert list(config.to_dict().items()) == list(STORED_CONFIG.items())  # same keys, values and order
+    state = Trainer(config, seed=5).state_dict()
+    assert state["config"] == STORED_CONFIG
+    assert Trainer.from_state_dict(config, json.loads(json.dumps(state))).config == config
 
 
 def test_epoch_record_json_calls_the_return_return() -> None:
