@@ -18,10 +18,12 @@ with ``h = 0.001``, one element of ``theta`` at a time.
 The plain path. For a tiny policy (Hello World's theta is 1 x 3) one decision is a handful of
 multiplications, and numpy's fixed cost per call (a dozen calls per decision) is most of its time.
 The ``plain_*`` functions at the end compute the same formulas, in the same order, on lists of
-Python floats, for one state at a time; tests/rl/test_plain.py checks them against the numpy
-methods. ``plain_pays`` says when to use them: bench/plain_maths.py measured a decision of one
-state about 8x faster in plain Python (Hello World and Puck World alike), even at about 8 states,
-and numpy ahead from 16 on (3x at 64).
+Python floats, one state at a time; tests/rl/test_plain.py checks them against the methods here.
+``plain_pays`` says when to use them. bench/plain_maths.py (2 shared cores): for one state, a
+decision or a reward of Hello World (1 x 3) or Puck World (2 x 6) takes 5-8x less time in plain
+Python (about 7-14 us against 40-150 us); at 8 states the two are about even, and at 64 numpy takes
+3-5x less. A Puck World episode by ``run_episode`` (plain) steps about 10x faster than by
+``run_episodes(..., 1)`` (numpy).
 """
 
 from __future__ import annotations
@@ -43,8 +45,6 @@ IntArray = NDArray[np.int64]
 
 OBJECTIVES: tuple[Objective, ...] = ("probability", "log_probability")
 DERIVATIVES: tuple[Derivative, ...] = ("analytic", "finite_difference")
-SMALL_AXIS = 8
-"""Heads (and feature counts) up to this size are handled column by column instead of by reductions."""
 GRADIENT_CHUNK = 16384
 """States per chunk when summing gradients over a large batch."""
 FINITE_DIFFERENCE_STEP = 0.001
@@ -52,25 +52,13 @@ FINITE_DIFFERENCE_STEP = 0.001
 PLAIN_MAX_PARAMETERS = 64
 """Largest theta (features x outputs) that the plain path computes; numpy does bigger ones."""
 PLAIN_MAX_STATES = 8
-"""Most states of one call that the plain path computes (bench/plain_maths.py: numpy wins from 16)."""
+"""Most states of one call that the plain path computes (bench/plain_maths.py: even at 8 to 16)."""
 
 
 def stable_softmax(z: NDArray[np.floating], axis: int = -1) -> FloatArray:
     """Softmax along ``axis`` that subtracts the maximum first, so large logits neither overflow nor NaN."""
-    z = np.asarray(z, dtype=np.float64)
-    if z.ndim >= 2 and axis in (-1, z.ndim - 1) and z.shape[-1] <= SMALL_AXIS:
-        # numpy reduces a short last axis slowly; column by column is several times faster, same result
-        m = z[..., 0]
-        for j in range(1, z.shape[-1]):
-            m = np.maximum(m, z[..., j])
-        e = np.exp(z - m[..., None])
-        s = e[..., 0]
-        for j in range(1, z.shape[-1]):
-            s = s + e[..., j]
-        small: FloatArray = e / s[..., None]
-        return small
-    e = np.exp(z - np.max(z, axis=axis, keepdims=True))
-    out: FloatArray = e / np.sum(e, axis=axis, keepdims=True)
+    rows: FloatArray = np.moveaxis(np.asarray(z, dtype=np.float64), axis, 0)
+    out: FloatArray = np.moveaxis(_softmax_rows(rows), 0, axis)
     return out
 
 
@@ -287,7 +275,9 @@ class SoftmaxLinearPolicy:
 
 
 def _softmax_rows(z: FloatArray) -> FloatArray:
-    """Stable softmax down the rows of ``z`` ``(k, B)``: one probability vector per column."""
+    """Stable softmax down the rows of ``z`` ``(k, ...)``: one probability vector per column.
+
+    Row by row: numpy reduces a short axis slowly, and heads are short (3 actions)."""
     m = z[0]
     for j in range(1, z.shape[0]):
         m = np.maximum(m, z[j])
