@@ -111,3 +111,16 @@ def test_rollout_runs_the_policy_once_and_is_reproducible_by_seed(client: TestCl
     hello = client.post("/v1/policies", json={"template": "hello_world"}).json()
     assert client.get(f"/v1/policies/{hello['id']}/rollout").status_code == 422
     assert client.get("/v1/policies/nope/rollout").status_code == 404
+
+
+def test_a_jobs_config_is_served_in_the_flat_form_it_always_had(client: TestClient) -> None:
+    body = {"environment": "puck_world", "epochs": 5, "seed": 2, "max_steps": 40, "gamma": 0.5}
+    job = client.post("/v1/jobs", json=body).json()
+    assert job["config"] == {
+        "environment": "puck_world", "epochs": 5, "learning_rate": None, "objective": "probability",
+        "derivative": "analytic", "trajectories_per_update": 1, "reward_to_go": False, "gamma": 0.5,
+        "baseline": False, "article_quirks": False, "features": None, "bias": False, "mean_window": 10,
+        "world_size": 500.0, "target": None, "spawn_min_distance": 10.0, "step_size": 2.0, "max_steps": 40,
+        "reach_distance": 5.0, "hello_world_target": "middle",
+    }  # fmt: skip
+    assert list(client.get(f"/v1/jobs/{job['id']}").json()["config"]) == list(job["config"])
