@@ -341,11 +341,9 @@ def plain_pays(n_parameters: int, n_states: int) -> bool:
 
 def plain_logits(theta: PlainTheta, phi: Sequence[float]) -> list[float]:
     """``z = phi @ theta`` of one state, summed over features in order."""
-    p0 = phi[0]
-    z = [p0 * t for t in theta[0]]
-    for f in range(1, len(theta)):
-        p = phi[f]
-        z = [v + p * t for v, t in zip(z, theta[f], strict=True)]
+    z = [phi[0] * t for t in theta[0]]
+    for p, row in zip(phi[1:], theta[1:], strict=True):
+        z = [v + p * t for v, t in zip(z, row)]  # noqa: B905 - rows of one theta have one length
     return z
 
 

@@ -125,13 +125,12 @@ def run_episode(
     px, py = float(obs[0]), float(obs[1])
     xs, ys, acts, rewards = [px], [py], [], []
     random = rng.random
+    logits, probabilities, inverse_cdf = plain_logits, plain_probabilities, plain_inverse_cdf  # hot loop
     terminated = truncated = False
     while not (terminated or truncated):
-        prs = plain_probabilities(plain_logits(rows, phi_of((px, py, tx, ty))), sizes)
-        if greedy:
-            action = [plain_argmax(pr) for pr in prs]
-        else:
-            action = [plain_inverse_cdf(pr, random()) for pr in prs]  # one draw per head, in order
+        prs = probabilities(logits(rows, phi_of((px, py, tx, ty))), sizes)
+        # one draw per head, heads in order, as SoftmaxLinearPolicy.sample; greedy draws nothing
+        action = [plain_argmax(pr) for pr in prs] if greedy else [inverse_cdf(pr, random()) for pr in prs]
         reward, terminated, truncated = env.move(action[0], action[1])
         px, py = env.puck
         xs.append(px)
