@@ -23,6 +23,7 @@ from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate
 from service.queue.models import ACTIVE, Job, JobStatus
 from service.queue.wake import notify
+from service.rl.puck_world import PuckWorldParams
 from service.rl.reinforce import Trainer, TrainingConfig
 
 
@@ -53,9 +54,9 @@ def _config(body: JobCreate, settings: Settings) -> TrainingConfig:
         "gamma": body.gamma,
         "baseline": body.baseline,
     }
-    if body.max_steps is not None:
-        options["max_steps"] = body.max_steps
     try:
+        if body.max_steps is not None:
+            options["puck_world"] = PuckWorldParams(max_steps=body.max_steps)
         return TrainingConfig(**options)
     except ValueError as exc:
         raise InvalidInput(f"invalid training options: {exc}") from exc
