@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -347,17 +347,21 @@ def plain_logits(theta: PlainTheta, phi: Sequence[float]) -> list[float]:
     return z
 
 
-def plain_probabilities(z: Sequence[float], head_sizes: Sequence[int]) -> list[list[float]]:
-    """One stable softmax per head's slice of ``z``, as ``_softmax_rows`` computes it."""
-    prs, lo = [], 0
-    exp = math.exp
+def plain_probabilities(
+    z: Sequence[float], head_sizes: Sequence[int], exp: Callable[[float], float] = math.exp
+) -> list[list[float]]:
+    """One stable softmax per head's slice of ``z``, as ``_softmax_rows`` computes it. (``exp`` is
+    bound as a default for speed: this runs once per step of every single-episode rollout.)"""
+    prs = []
+    lo = 0
     for k in head_sizes:
-        head = z[lo : lo + k]
+        hi = lo + k
+        head = z[lo:hi]
         m = max(head)
         e = [exp(v - m) for v in head]
         total = sum(e)  # left to right from e[0] (0 + e[0] is exact), as _softmax_rows
         prs.append([v / total for v in e])
-        lo += k
+        lo = hi
     return prs
 
 
