@@ -15,6 +15,17 @@ Gradients (``objective``):
 ``derivative="finite_difference"`` computes the same quantity by the article's central difference
 with ``h = 0.001``, one element of ``theta`` at a time.
 
+Action masks and the exploration floor (both optional; without them every formula above is the
+article's, to the bit). A mask ``allowed`` ``(B, n_outputs)`` says which actions of each head a
+state may take: the softmax runs over the allowed ones only (the others' logits are ``-inf``, so
+their probability is exactly 0 and their gradient 0). The floor ``min_probability`` mixes each
+head with the uniform distribution over its ``K`` allowed actions:
+``pr' = (1 - eps) pr + eps / K`` with ``eps = K * min_probability``; sampling, the probabilities
+reported and the joint ``pr'_a = prod_i pr'_i[a_i]`` are those of ``pr'``, and so is the gradient:
+``d pr'_i[a_i] / d z_i = (1 - eps_i) pr_i[a_i] (onehot(a_i) - pr_i)``, hence
+``grad log pr'_a = sum_i c_i phi^T (onehot(a_i) - pr_i)`` with ``c_i = (1 - eps_i) pr_i[a_i] / pr'_i[a_i]``,
+and ``grad pr'_a = pr'_a`` times that.
+
 The plain path. For a tiny policy (Hello World's theta is 1 x 3) one decision is a handful of
 multiplications, and numpy's fixed cost per call (a dozen calls per decision) is most of its time.
 The ``plain_*`` functions at the end compute the same formulas, in the same order, on lists of
@@ -42,6 +53,7 @@ Derivative = Literal["analytic", "finite_difference"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 OBJECTIVES: tuple[Objective, ...] = ("probability", "log_probability")
 DERIVATIVES: tuple[Derivative, ...] = ("analytic", "finite_difference")
@@ -110,11 +122,33 @@ class SoftmaxLinearPolicy:
         z: FloatArray = np.asarray(phi, dtype=np.float64) @ theta
         return z
 
-    def _probabilities_t(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
-        """Per head, ``(k_i, B)`` probabilities of a batch ``phi`` ``(B, n_features)``."""
+    def _probabilities_t(
+        self, theta: FloatArray, phi: FloatArray, allowed: BoolArray | None = None
+    ) -> list[FloatArray]:
+        """Per head, ``(k_i, B)`` probabilities of a batch ``phi`` ``(B, n_features)``; with a mask
+        ``allowed`` ``(B, n_outputs)``, the softmax of each head over its allowed actions only."""
         self._check(theta, phi)
         z_t = theta.T @ np.asarray(phi, dtype=np.float64).T
+        if allowed is not None:
+            z_t = np.where(self._check_allowed(allowed, z_t.shape[1]).T, z_t, -np.inf)
         return [_softmax_rows(z_t[s]) for s in self.head_slices]
+
+    def _explored_t(
+        self, prs_t: list[FloatArray], allowed: BoolArray | None, min_probability: float
+    ) -> list[FloatArray]:
+        """``pr' = (1 - eps) pr + eps / K`` per head over its ``K`` allowed actions, ``eps = K * floor``."""
+        if min_probability == 0.0:
+            return prs_t
+        out = []
+        for pr, s in zip(prs_t, self.head_slices, strict=True):
+            if allowed is None:
+                k = float(pr.shape[0])
+                out.append((1.0 - k * min_probability) * pr + min_probability)
+            else:
+                ok = allowed[:, s].T  # (k_i, B)
+                k_b = ok.sum(axis=0)
+                out.append(np.where(ok, (1.0 - k_b * min_probability) * pr + min_probability, 0.0))
+        return out
 
     def probabilities(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
         """One probability vector per head: each ``(k_i,)`` for one state, ``(B, k_i)`` for a batch."""
@@ -140,27 +174,45 @@ class SoftmaxLinearPolicy:
         return actions[0] if one else actions
 
     def decide(
-        self, theta: FloatArray, phi: FloatArray, rng: np.random.Generator, greedy: NDArray[np.bool_]
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        rng: np.random.Generator,
+        greedy: NDArray[np.bool_],
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> tuple[list[FloatArray], IntArray, FloatArray]:
         """Probabilities per head ``(B, k_i)``, actions ``(B, n_heads)`` and ``pr_a`` ``(B,)`` of a batch.
 
         Draws ``rng.random((B, n_heads))`` as ``sample`` does, for every state: a state of ``greedy``
         (``(B,)``) takes the most probable action of each head instead of its draws, so whether one
-        state is greedy changes no other state's action.
+        state is greedy changes no other state's action. With a mask and a floor (see the module),
+        everything is of the masked, floored distribution, and a disallowed action is never taken.
         """
-        prs_t = self._probabilities_t(theta, phi)
+        prs_t = self._explored_t(self._probabilities_t(theta, phi, allowed), allowed, min_probability)
         actions = _inverse_cdf_rows(prs_t, rng.random((prs_t[0].shape[1], self.n_heads)))
+        if allowed is not None:
+            actions = _last_possible(prs_t, actions)
         greedy = np.asarray(greedy, dtype=np.bool_)
         if greedy.any():
             actions = np.where(greedy[:, None], _argmax_rows(prs_t), actions)
         return [pr.T for pr in prs_t], actions, _joint_probability_rows(prs_t, actions)
 
-    def pr_a(self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer]) -> float | FloatArray:
-        """Joint probability ``prod_i pr_i[a_i]``: a float for one state, ``(B,)`` for a batch."""
+    def pr_a(
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: NDArray[np.integer],
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
+    ) -> float | FloatArray:
+        """Joint probability ``prod_i pr_i[a_i]`` (of ``pr'`` with a mask or a floor): a float for
+        one state, ``(B,)`` for a batch."""
         one = np.ndim(phi) == 1
         phi2 = np.atleast_2d(phi)
         a = self._check_actions(actions, phi2.shape[:1] if not one else ())
-        prs_t = self._probabilities_t(theta, phi2)
+        mask = None if allowed is None else np.atleast_2d(allowed)
+        prs_t = self._explored_t(self._probabilities_t(theta, phi2, mask), mask, min_probability)
         joint = _joint_probability_rows(prs_t, a.reshape(-1, self.n_heads))
         return float(joint[0]) if one else joint
 
@@ -173,13 +225,15 @@ class SoftmaxLinearPolicy:
         actions: NDArray[np.integer],
         objective: Objective = "probability",
         derivative: Derivative = "analytic",
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> FloatArray:
         """``grad_theta pr_a`` (or ``log pr_a``): ``(n_features, n_outputs)``, or ``(B, ...)`` for a batch."""
         _check_options(objective, derivative)
         if derivative == "finite_difference":
-            return self._finite_difference(theta, phi, actions, objective)
+            return self._finite_difference(theta, phi, actions, objective, allowed, min_probability)
         phi = np.asarray(phi, dtype=np.float64)
-        dz = self.logit_gradient(theta, phi, actions, objective)
+        dz = self.logit_gradient(theta, phi, actions, objective, allowed, min_probability)
         grad: FloatArray = phi[..., :, None] * dz[..., None, :]  # phi^T dz, per state
         return grad
 
@@ -189,27 +243,52 @@ class SoftmaxLinearPolicy:
         phi: FloatArray,
         actions: NDArray[np.integer],
         objective: Objective = "probability",
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> FloatArray:
         """The objective's gradient with respect to ``z``; ``grad_theta = phi^T`` times this."""
         one = np.ndim(phi) == 1
         phi2 = np.atleast_2d(phi)
         a = self._check_actions(actions, phi2.shape[:1] if not one else ())
-        dz_t = self._logit_gradient_t(theta, phi2, a.reshape(-1, self.n_heads), objective)
+        mask = None if allowed is None else np.atleast_2d(allowed)
+        a2 = a.reshape(-1, self.n_heads)
+        dz_t = self._logit_gradient_t(theta, phi2, a2, objective, mask, min_probability)
         return dz_t[:, 0].copy() if one else dz_t.T
 
     def _logit_gradient_t(
-        self, theta: FloatArray, phi: FloatArray, actions: IntArray, objective: Objective
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: IntArray,
+        objective: Objective,
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> FloatArray:
-        prs_t = self._probabilities_t(theta, phi)
-        # d log pr_a / d z = onehot(a) - pr, head by head
+        prs_t = self._probabilities_t(theta, phi, allowed)
+        explored_t = self._explored_t(prs_t, allowed, min_probability)
+        columns = np.arange(actions.shape[0])
+        # d log pr_a / d z = onehot(a) - pr, head by head (times c_i with a floor: see the module)
         dz_t = np.empty((self.n_outputs, actions.shape[0]))
         for i, (pr, s) in enumerate(zip(prs_t, self.head_slices, strict=True)):
             a_i = actions[:, i]
             for j in range(pr.shape[0]):
                 np.subtract(a_i == j, pr[j], out=dz_t[s.start + j])
+            if explored_t is not prs_t:
+                picked, explored = pr[a_i, columns], explored_t[i][a_i, columns]
+                dz_t[s] *= self._floor_factor(picked, explored, allowed, s, min_probability, pr.shape[0])
         if objective == "probability":
-            dz_t *= _joint_probability_rows(prs_t, actions)  # grad pr_a = pr_a * grad log pr_a
+            dz_t *= _joint_probability_rows(explored_t, actions)  # grad pr_a = pr_a * grad log pr_a
         return dz_t
+
+    @staticmethod
+    def _floor_factor(
+        picked: FloatArray, explored: FloatArray, allowed: BoolArray | None, head: slice,
+        min_probability: float, k: int,
+    ) -> FloatArray:  # fmt: skip
+        """``c = (1 - eps) pr[a] / pr'[a]``, ``eps = K * min_probability`` (K allowed actions)."""
+        k_b = float(k) if allowed is None else allowed[:, head].sum(axis=1)
+        factor: FloatArray = (1.0 - k_b * min_probability) * picked / explored
+        return factor
 
     def weighted_gradient_sum(
         self,
@@ -219,6 +298,8 @@ class SoftmaxLinearPolicy:
         weights: FloatArray,
         objective: Objective = "probability",
         derivative: Derivative = "analytic",
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> FloatArray:
         """``sum_t w_t grad_t`` over a batch, ``(n_features, n_outputs)``, without a ``(B, F, O)`` tensor."""
         _check_options(objective, derivative)
@@ -226,23 +307,30 @@ class SoftmaxLinearPolicy:
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
         actions = self._check_actions(np.asarray(actions).reshape(phi.shape[0], self.n_heads), phi.shape[:1])
         if derivative == "finite_difference":
-            grads = self._finite_difference(theta, phi, actions, objective)
+            grads = self._finite_difference(theta, phi, actions, objective, allowed, min_probability)
             total: FloatArray = np.einsum("t,tfo->fo", weights, grads)
             return total
         total = np.zeros(self.theta_shape)
         for lo in range(0, phi.shape[0], GRADIENT_CHUNK):  # chunks keep the temporaries in cache
             hi = lo + GRADIENT_CHUNK
-            dz_t = self._logit_gradient_t(theta, phi[lo:hi], actions[lo:hi], objective)
+            mask = None if allowed is None else allowed[lo:hi]
+            dz_t = self._logit_gradient_t(theta, phi[lo:hi], actions[lo:hi], objective, mask, min_probability)
             total += (phi[lo:hi].T * weights[lo:hi]) @ dz_t.T
         return total
 
     def _finite_difference(
-        self, theta: FloatArray, phi: FloatArray, actions: NDArray[np.integer], objective: Objective
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        actions: NDArray[np.integer],
+        objective: Objective,
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
     ) -> FloatArray:
         h = FINITE_DIFFERENCE_STEP
 
         def f(t: FloatArray) -> FloatArray:
-            pr = np.asarray(self.pr_a(t, phi, actions), dtype=np.float64)
+            pr = np.asarray(self.pr_a(t, phi, actions, allowed, min_probability), dtype=np.float64)
             return np.log(pr) if objective == "log_probability" else pr
 
         batch_shape = np.shape(np.asarray(phi))[:-1]
@@ -264,6 +352,14 @@ class SoftmaxLinearPolicy:
         if len(shape) not in (1, 2) or shape[-1] != self.n_features:
             expected = f"({self.n_features},) or (B, {self.n_features})"
             raise ValueError(f"phi must have shape {expected}, got {shape}")
+
+    def _check_allowed(self, allowed: BoolArray, batch: int) -> BoolArray:
+        mask = np.asarray(allowed, dtype=np.bool_)
+        if mask.shape != (batch, self.n_outputs):
+            raise ValueError(f"allowed must have shape {(batch, self.n_outputs)}, got {mask.shape}")
+        if not all(mask[:, s].any(axis=1).all() for s in self.head_slices):
+            raise ValueError("every head must allow at least one action")
+        return mask
 
     def _check_actions(self, actions: NDArray[np.integer], batch_shape: tuple[int, ...]) -> IntArray:
         a = np.asarray(actions, dtype=np.int64)
@@ -311,6 +407,18 @@ def _argmax_rows(prs_t: list[FloatArray]) -> IntArray:
 def inverse_cdf(prs: list[FloatArray], u: FloatArray) -> IntArray:
     """Inverse-CDF sampling of probabilities ``(B, k_i)`` per head with uniforms ``u`` ``(B, n_heads)``."""
     return _inverse_cdf_rows([np.asarray(p).T for p in prs], u)
+
+
+def _last_possible(prs_t: list[FloatArray], actions: IntArray) -> IntArray:
+    """Inverse CDF gives the last action what rounding leaves; where that one has probability 0
+    (masked), the last action that has any takes it instead."""
+    columns = np.arange(actions.shape[0])
+    for i, pr in enumerate(prs_t):
+        impossible = pr[actions[:, i], columns] == 0.0
+        if impossible.any():
+            last = pr.shape[0] - 1 - np.argmax(pr[::-1] > 0.0, axis=0)
+            actions[:, i] = np.where(impossible, last, actions[:, i])
+    return actions
 
 
 def _joint_probability_rows(prs_t: list[FloatArray], actions: IntArray) -> FloatArray:
