@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.errors import InvalidInput
+from service.rl.baseline import advantages, running_mean
 from service.rl.features import (
     FeatureMap,
     FeatureMapName,
@@ -40,9 +41,19 @@ from service.rl.policy import (
 from service.rl.reinforce import DivergenceError, apply_update, plain_apply_update
 
 FloatArray = NDArray[np.float64]
+Mask = list[list[int]] | None
+"""The allowed action indices of each head of one decision; None: every action."""
 # (ok per state; per ok state: probabilities per head, action per head, joint probability)
 Decisions = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
 NOT_FINITE_FEATURES = "the state's features are not finite numbers (are the values too large?)"
+
+
+def _mask_error(head: str, message: str) -> InvalidInput:
+    return InvalidInput(
+        f"allowed.{head}: {message}",
+        errors=[{"loc": ["body", "allowed", head], "pointer": f"/allowed/{head}", "message": message,
+                 "type": "allowed_actions"}],
+    )  # fmt: skip
 
 
 def theta_to_bytes(theta: FloatArray) -> bytes:
@@ -70,6 +81,10 @@ class LivePolicy:
     theta: FloatArray
     locked: bool = False
     owner_id: str | None = None  # the API key that owns it; see service.auth.caller
+    baseline_kind: str = "none"
+    baseline_rate: float = 0.1
+    baseline_value: float = 0.0
+    min_probability: float = 0.0
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -83,6 +98,8 @@ class LivePolicy:
             learning_rate=row["learning_rate"], objective=row["objective"], derivative=row["derivative"],
             theta=theta_from_bytes(row["theta"], (row["n_features"], n_outputs)),
             locked=row["training_job_id"] is not None, owner_id=row.get("owner_id"),
+            baseline_kind=row["baseline_kind"], baseline_rate=row["baseline_rate"],
+            baseline_value=row["baseline_value"], min_probability=row["min_probability"],
         )  # fmt: skip
 
     @cached_property
@@ -121,10 +138,56 @@ class LivePolicy:
     def plain_phi(self) -> PlainFeatureMap:
         return make_plain_feature_map(self.feature_map, bias=self.bias)
 
-    def plain_python(self, n_states: int) -> bool:
-        """Whether ``n_states`` states are computed on plain Python floats rather than with numpy."""
+    def plain_python(self, n_states: int, masks: list[Mask] | None = None) -> bool:
+        """Whether ``n_states`` states are computed on plain Python floats rather than with numpy
+        (the plain twins know neither masks nor the exploration floor: those are numpy's)."""
+        if self.min_probability or (masks is not None and any(m is not None for m in masks)):
+            return False
         n_parameters = self.n_features * sum(self.head_sizes)
         return self.derivative == "analytic" and plain_pays(n_parameters, n_states)
+
+    def mask_of(self, allowed: dict[str, list[str | int]] | None) -> Mask:
+        """A decision's `allowed` (head name -> labels or indices; heads not named allow every
+        action) as indices per head, or a 422 naming what is wrong: an unknown head or action, a
+        duplicate, an empty list."""
+        if allowed is None:
+            return None
+        names = [h["name"] for h in self.heads]
+        for name in allowed:
+            if name not in names:
+                raise _mask_error(name, f"this policy has no head {name!r}; its heads are {names}")
+        mask = []
+        for head in self.heads:
+            actions: list[str] = head["actions"]
+            given = allowed.get(head["name"])
+            if given is None:
+                mask.append(list(range(len(actions))))
+                continue
+            if not given:
+                raise _mask_error(head["name"], "allows no action; name at least one")
+            indices = []
+            for a in given:
+                index = a if isinstance(a, int) else (actions.index(a) if a in actions else -1)
+                if not 0 <= index < len(actions):
+                    raise _mask_error(head["name"], f"has no action {a!r}; its actions are {actions}")
+                indices.append(index)
+            if len(set(indices)) != len(indices):
+                raise _mask_error(head["name"], "names an action twice")
+            mask.append(sorted(indices))
+        return mask
+
+    def allowed(self, masks: list[Mask] | None, n_states: int) -> NDArray[np.bool_] | None:
+        """The masks as the engine takes them, ``(B, n_outputs)`` booleans; None if none is given."""
+        if masks is None or all(m is None for m in masks):
+            return None
+        out = np.ones((n_states, sum(self.head_sizes)), dtype=np.bool_)
+        for row, mask in enumerate(masks):
+            if mask is None:
+                continue
+            for s, indices in zip(self.math.head_slices, mask, strict=True):
+                out[row, s] = False
+                out[row, s.start + np.asarray(indices, dtype=np.int64)] = True
+        return out
 
     @property
     def rows(self) -> PlainTheta:
@@ -133,18 +196,28 @@ class LivePolicy:
             self._rows = self.theta.tolist()
         return self._rows
 
-    def decide(self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator) -> Decisions:
+    def decide(
+        self,
+        states: list[list[float]],
+        greedy: list[bool],
+        rng: np.random.Generator,
+        masks: list[Mask] | None = None,
+    ) -> Decisions:
         """Decisions for a batch of states at once: (ok per state; then for each ok state in order:
         its probabilities per head, its action per head, its joint probability). A state whose
         features or logits are not finite numbers is not ok. Either path draws
         ``rng.random((ok states, heads))``, so the same stream gives the same actions."""
-        if self.plain_python(len(states)):
+        if self.plain_python(len(states), masks):
             return self._decide_plain(states, greedy, rng)
         with np.errstate(all="ignore"):
             phi = self.phi(np.asarray(states, dtype=np.float64))
             z = phi @ self.theta
         ok = np.asarray(np.isfinite(z).all(axis=1) & np.isfinite(phi).all(axis=1), dtype=np.bool_)
-        prs, actions, joint = self.math.decide(self.theta, phi[ok], rng, np.asarray(greedy)[ok])
+        allowed = self.allowed(masks, len(states))
+        prs, actions, joint = self.math.decide(
+            self.theta, phi[ok], rng, np.asarray(greedy)[ok],
+            None if allowed is None else allowed[ok], self.min_probability,
+        )  # fmt: skip
         pr_lists = [pr.tolist() for pr in prs]
         per_state = [[pr[row] for pr in pr_lists] for row in range(len(joint))]
         return ok.tolist(), per_state, actions.tolist(), joint.tolist()
@@ -176,17 +249,38 @@ class LivePolicy:
         return ok, prs_out, actions, joints
 
     def apply_rewards(
-        self, states: list[list[float]], actions: list[list[int]], rewards: list[float]
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        rewards: list[float],
+        masks: list[Mask] | None = None,
     ) -> None:
-        """theta <- theta + alpha * mean_t(R_t * grad pr_{a_t}); 422 (theta unchanged) if not finite."""
-        if not self.plain_python(len(states)):
+        """theta <- theta + alpha * mean_t((R_t - b) * grad pr_{a_t}) (b = 0 without a baseline), then
+        the baseline moves (service.rl.baseline); 422 (nothing changed) if theta would not be finite."""
+        weights = rewards
+        if self.baseline_kind == "running_mean":
+            weights = advantages(rewards, self.baseline_value)
+        self._update(states, actions, weights, masks)
+        if self.baseline_kind == "running_mean":
+            self.baseline_value = running_mean(self.baseline_value, rewards, self.baseline_rate)
+
+    def _update(
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        weights: list[float],
+        masks: list[Mask] | None,
+    ) -> None:
+        if not self.plain_python(len(states), masks):
             self.theta = self.reward_update(
                 np.asarray(states, dtype=np.float64),
                 np.asarray(actions, dtype=np.int64),
-                np.asarray(rewards, dtype=np.float64),
+                np.asarray(weights, dtype=np.float64),
+                self.allowed(masks, len(states)),
             )
             self._rows = None
             return
+        rewards = weights
         phis = [self.plain_phi(state) for state in states]
         if not all(plain_finite(phi) for phi in phis):
             raise InvalidInput(NOT_FINITE_FEATURES)
@@ -208,7 +302,11 @@ class LivePolicy:
         )
 
     def reward_update(
-        self, states: FloatArray, actions: NDArray[np.int64], rewards: FloatArray
+        self,
+        states: FloatArray,
+        actions: NDArray[np.int64],
+        rewards: FloatArray,
+        allowed: NDArray[np.bool_] | None = None,
     ) -> FloatArray:
         """The numpy update: theta + alpha * mean_t(R_t * grad pr_{a_t}), or 422 if not finite."""
         phi = self.features(states)
@@ -218,6 +316,8 @@ class LivePolicy:
             actions,
             objective=self.objective,
             derivative=self.derivative,
+            allowed=allowed,
+            min_probability=self.min_probability,
         )
         try:
             return apply_update(self.theta, grads, rewards, self.learning_rate)

@@ -30,6 +30,11 @@ class Policy(Base):
     objective: Mapped[str] = mapped_column(String(40))
     derivative: Mapped[str] = mapped_column(String(40))
     version: Mapped[int] = mapped_column(Integer, default=0)
+    # The reward baseline (b, updated with theta by every reward) and the exploration floor.
+    baseline_kind: Mapped[str] = mapped_column(String(40), default="none", server_default="none")
+    baseline_rate: Mapped[float] = mapped_column(Float, default=0.1, server_default="0.1")
+    baseline_value: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    min_probability: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     # Set while a training job owns this policy (queued or running): rewards are refused then.
     training_job_id: Mapped[str | None] = mapped_column(String(36))
     # The API key that created it (None: made with authentication disabled). Only it sees the policy.
@@ -54,6 +59,8 @@ class Decision(Base):
     state: Mapped[list[float]] = mapped_column(JSON)
     actions: Mapped[list[int]] = mapped_column(JSON)
     probability: Mapped[float] = mapped_column(Float)
+    # The allowed action indices of each head (None: every action was allowed).
+    allowed: Mapped[list[list[int]] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     reward: Mapped[float | None] = mapped_column(Float)
     rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())

@@ -26,7 +26,8 @@ from service.policies.models import Decision, Policy
 
 _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
-    "derivative, theta, training_job_id, owner_id"
+    "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
+    "min_probability"
 )
 
 
@@ -71,35 +72,38 @@ class WriteSql:
         ids = sorted(set(decision_ids))
         lock = " ORDER BY id FOR UPDATE" if self.postgres else ""
         self.cursor.execute(
-            "SELECT id, policy_id, state, actions, reward FROM decisions "
+            "SELECT id, policy_id, state, actions, allowed, reward FROM decisions "
             f"WHERE id IN ({self._marks(len(ids))}){lock}",
             ids,
         )
         out = {}
         for record in self._rows():
-            for key in ("state", "actions"):
+            for key in ("state", "actions", "allowed"):
                 if isinstance(record[key], str):
                     record[key] = orjson.loads(record[key])
             out[record["id"]] = record
         return out
 
-    def write_policies(self, rows: list[tuple[bytes, int, Any, str]]) -> None:
-        """(theta, version, updated_at, id) per policy."""
+    def write_policies(self, rows: list[tuple[bytes, float, int, Any, str]]) -> None:
+        """(theta, baseline_value, version, updated_at, id) per policy."""
         if rows:
             m = self.mark
             self.cursor.executemany(
-                f"UPDATE policies SET theta = {m}, version = {m}, updated_at = {m} WHERE id = {m}", rows
+                f"UPDATE policies SET theta = {m}, baseline_value = {m}, version = {m}, updated_at = {m} "
+                f"WHERE id = {m}",
+                rows,
             )
 
     def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
-        """(id, policy_id, policy_version, state json, actions json, probability, created_at) per decision."""
+        """(id, policy_id, policy_version, state json, actions json, allowed json or None, probability,
+        created_at) per decision."""
         if rows:
             m = self.mark
             js = f"CAST({m} AS JSON)" if self.postgres else m
             self.cursor.executemany(
                 "INSERT INTO decisions "
-                "(id, policy_id, policy_version, state, actions, probability, created_at) "
-                f"VALUES ({m}, {m}, {m}, {js}, {js}, {m}, {m})",
+                "(id, policy_id, policy_version, state, actions, allowed, probability, created_at) "
+                f"VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m})",
                 rows,
             )
 

@@ -14,6 +14,7 @@ from service.policies import service
 from service.policies.deps import WriterDep, get_writer
 from service.policies.models import Policy
 from service.policies.schemas import (
+    BaselineOut,
     BatchRewardIn,
     BatchRewardOut,
     DecisionCreate,
@@ -72,6 +73,10 @@ def _policy_out(policy: Policy) -> PolicyOut:
         learning_rate=policy.learning_rate,
         objective=policy.objective,
         derivative=policy.derivative,
+        baseline=BaselineOut(
+            kind=policy.baseline_kind, rate=policy.baseline_rate, value=policy.baseline_value
+        ),
+        min_probability=policy.min_probability,
         version=policy.version,
         created_at=policy.created_at,
         updated_at=policy.updated_at,
@@ -85,6 +90,7 @@ def _theta_out(policy: Policy) -> ThetaOut:
         version=policy.version,
         shape=theta.shape,
         theta=theta.tolist(),
+        baseline=policy.baseline_value,
     )
 
 
@@ -104,7 +110,8 @@ def decision_body(made: DecisionMade) -> dict[str, Any]:
 
 
 async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionCreate) -> dict[str, Any]:
-    op = Decide(policy_id, body.state, greedy=body.mode == "greedy", record=body.record, caller=caller)
+    greedy = body.mode == "greedy"
+    op = Decide(policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed)
     made = await writer.decide(op)  # returns once committed; a refusal raises
     count_decision(body.record)
     return decision_body(made)
@@ -221,7 +228,7 @@ def get_policy(policy_id: PolicyId, session: SessionDep, caller: CallerDep) -> P
 @router.patch(
     "/policies/{policy_id}",
     response_model=PolicyOut,
-    summary="Rename or change the learning rate",
+    summary="Rename, or change the learning rate, the baseline or the exploration floor",
     responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
 )
 def patch_policy(policy_id: PolicyId, body: PolicyPatch, session: SessionDep, caller: CallerDep) -> PolicyOut:
@@ -271,7 +278,7 @@ def put_theta(
     response: Response,
     if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None,
 ) -> ThetaOut:
-    policy = service.replace_theta(session, policy_id, body.theta, if_match, caller=caller)
+    policy = service.replace_theta(session, policy_id, body.theta, body.baseline, if_match, caller=caller)
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 

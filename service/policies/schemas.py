@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import ClassVar, Literal
+from typing import Annotated, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -43,6 +43,25 @@ class InitSpec(Body):
     seed: int | None = Field(None, ge=0, le=2**63 - 1)
 
 
+class BaselineSpec(Body):
+    """The reward baseline: `running_mean` makes every update use R - b, then b <- b + rate (R - b)."""
+
+    kind: Literal["none", "running_mean"] = Field("none", description="none: the article's rule (b = 0).")
+    rate: float = Field(0.1, gt=0, le=1, allow_inf_nan=False, description="beta, the running mean's step.")
+
+
+MinProbability = Annotated[
+    float,
+    Field(
+        ge=0,
+        le=0.5,
+        allow_inf_nan=False,
+        description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; "
+        "at most 1 / (the largest head's size).",
+    ),
+]
+
+
 class PolicyCreate(Body):
     """A policy from a template (any field overridable) or fully specified."""
 
@@ -59,6 +78,8 @@ class PolicyCreate(Body):
     learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
     objective: Objective | None = None
     derivative: Derivative | None = None
+    baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
+    min_probability: MinProbability | None = Field(None, description="Default 0: no floor.")
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
@@ -81,6 +102,8 @@ class PolicyCreate(Body):
 class PolicyPatch(Body):
     name: Name | None = None
     learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
+    baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
+    min_probability: MinProbability | None = None
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
@@ -105,13 +128,24 @@ class PolicyOut(BaseModel):
     learning_rate: float
     objective: Objective
     derivative: Derivative
+    baseline: BaselineOut
+    min_probability: float
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
     updated_at: datetime
 
 
+class BaselineOut(BaseModel):
+    kind: Literal["none", "running_mean"]
+    rate: float
+    value: float = Field(description="b: part of the policy's state, changed by every reward.")
+
+
 class ThetaIn(Body):
     theta: list[list[Finite]]
+    baseline: Finite | None = Field(
+        None, ge=-MAX_REWARD, le=MAX_REWARD, description="b to restore with theta; omitted: b starts at 0."
+    )
 
     model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
 
@@ -121,12 +155,20 @@ class ThetaOut(BaseModel):
     version: int
     shape: tuple[int, int]
     theta: list[list[float]]
+    baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
 
 
 class DecisionCreate(Body):
     state: list[Finite] = Field(min_length=1, max_length=MAX_STATE, examples=[[1.0]])
     mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
+    allowed: dict[Label, list[Label | Annotated[int, Field(ge=0)]]] | None = Field(
+        None,
+        max_length=64,
+        description="The actions each named head may take (labels or indices); heads not named allow all. "
+        "The softmax runs over the allowed ones; the others get probability 0 and are never sampled.",
+        examples=[{"horizontal": ["left", "none"]}],
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250], "mode": "greedy"}]}

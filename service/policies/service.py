@@ -35,6 +35,9 @@ class Limits:
     max_parameters: int
 
 
+# What the article's online loop does: no baseline, no exploration floor.
+ONLINE_DEFAULTS: dict[str, Any] = {"baseline": {"kind": "none", "rate": 0.1}, "min_probability": 0.0}
+
 # The article's two examples as policy templates; a request may override any field.
 TEMPLATES: dict[str, dict[str, Any]] = {
     "hello_world": {
@@ -47,6 +50,7 @@ TEMPLATES: dict[str, dict[str, Any]] = {
         "learning_rate": 0.1,
         "objective": "probability",
         "derivative": "analytic",
+        **ONLINE_DEFAULTS,
     },
     "puck_world": {
         "name": "puck-world",
@@ -58,6 +62,7 @@ TEMPLATES: dict[str, dict[str, Any]] = {
         "learning_rate": 0.5,
         "objective": "probability",
         "derivative": "analytic",
+        **ONLINE_DEFAULTS,
     },
 }
 DEFAULTS: dict[str, Any] = {
@@ -67,6 +72,7 @@ DEFAULTS: dict[str, Any] = {
     "objective": "probability",
     "derivative": "analytic",
     "init": {"distribution": "uniform", "low": -0.5, "high": 0.5, "seed": None},
+    **ONLINE_DEFAULTS,
 }
 
 
@@ -112,6 +118,7 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
             f"theta would have {n_features * n_outputs:,} parameters "
             f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}",
         )
+    _check_floor(spec["min_probability"], [len(h["actions"]) for h in spec["heads"]])
     theta = (
         _checked_theta(spec["theta"], (n_features, n_outputs))
         if "theta" in spec
@@ -130,6 +137,10 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         learning_rate=spec["learning_rate"],
         objective=spec["objective"],
         derivative=spec["derivative"],
+        baseline_kind=spec["baseline"]["kind"],
+        baseline_rate=spec["baseline"]["rate"],
+        baseline_value=0.0,
+        min_probability=spec["min_probability"],
         version=0,
         owner_id=caller.key_id,
         created_at=now,
@@ -138,6 +149,16 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
     session.add(policy)
     session.flush()
     return policy
+
+
+def _check_floor(min_probability: float, head_sizes: list[int]) -> None:
+    """eps = K * min_probability is a mixing weight: at most 1 for the largest head."""
+    if min_probability * max(head_sizes) > 1.0:
+        raise _field_error(
+            "min_probability",
+            f"{min_probability} is more than 1 / {max(head_sizes)} (the largest head's size): no "
+            "distribution can give every action that much",
+        )
 
 
 def _initial_theta(init: dict[str, Any], shape: tuple[int, int]) -> np.ndarray:
@@ -174,7 +195,12 @@ def get_policy(session: Session, policy_id: str, *, caller: Caller) -> Policy:
 
 def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller: Caller) -> Policy:
     policy = get_policy(session, policy_id, caller=caller)
-    for field, value in body.model_dump(exclude_none=True).items():
+    if body.min_probability is not None:
+        _check_floor(body.min_probability, [len(h["actions"]) for h in policy.heads])
+        policy.min_probability = body.min_probability
+    if body.baseline is not None:  # b keeps its value: the running mean goes on from where it is
+        policy.baseline_kind, policy.baseline_rate = body.baseline.kind, body.baseline.rate
+    for field, value in body.model_dump(exclude_none=True, include={"name", "learning_rate"}).items():
         setattr(policy, field, value)
     policy.updated_at = utcnow()
     return policy
@@ -205,8 +231,15 @@ def parse_if_match(header: str | None) -> int:
 
 
 def replace_theta(
-    session: Session, policy_id: str, theta: list[list[float]], if_match: str | None, *, caller: Caller
+    session: Session,
+    policy_id: str,
+    theta: list[list[float]],
+    baseline: float | None,
+    if_match: str | None,
+    *,
+    caller: Caller,
 ) -> Policy:
+    """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards)."""
     expected = parse_if_match(if_match)
     policy = get_policy(session, policy_id, caller=caller)
     session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
@@ -217,6 +250,7 @@ def replace_theta(
         )
     new = _checked_theta(theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
     policy.theta = theta_to_bytes(new)
+    policy.baseline_value = 0.0 if baseline is None else baseline
     policy.version += 1
     policy.updated_at = utcnow()
     return policy

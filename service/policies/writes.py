@@ -18,7 +18,7 @@ import numpy as np
 from service.auth.caller import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
-from service.policies.domain import LivePolicy, theta_to_bytes
+from service.policies.domain import LivePolicy, Mask, theta_to_bytes
 from service.policies.repository import WriteSql
 
 OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
@@ -33,6 +33,7 @@ class Decide:
     greedy: bool
     record: bool
     caller: Caller = ANONYMOUS
+    allowed: dict[str, list[str | int]] | None = None  # head name -> allowed labels or indices
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,8 +128,9 @@ class UnitOfWork:
 
     def flush(self) -> None:
         now = self.sql.time_param(utcnow())
+        dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
-            [(theta_to_bytes(p.theta), p.version, now, p.id) for p in self.policies.values() if p.dirty]
+            [(theta_to_bytes(p.theta), p.baseline_value, p.version, now, p.id) for p in dirty]
         )
         self.sql.insert_decisions([(*row, now) for row in self.new_decisions])
         self.sql.mark_rewarded([(reward, now, version, d) for d, (reward, version) in self.rewarded.items()])
@@ -168,25 +170,26 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
     except NotFound as exc:
         return [exc] * len(ops)
     outcomes: list[Outcome | None] = [None] * len(ops)
-    valid = []
+    valid, masks = [], []
     for i, op in enumerate(ops):
         if not op.caller.owns(policy.owner_id):
             outcomes[i] = NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
             continue
         try:
             policy.check_state(op.state)
+            masks.append(policy.mask_of(op.allowed))
             valid.append(i)
         except InvalidInput as exc:
             outcomes[i] = exc
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
-        ok, prs, actions, joint = policy.decide(states, greedy, rng)
+        ok, prs, actions, joint = policy.decide(states, greedy, rng, masks)
         row = 0
-        for i, fine in zip(valid, ok, strict=True):
+        for i, mask, fine in zip(valid, masks, ok, strict=True):
             if not fine:
                 outcomes[i] = InvalidInput(OVERFLOW)
                 continue
-            outcomes[i] = _record(uow, policy, ops[i], actions[row], prs[row], joint[row])
+            outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row])
             row += 1
     return _every(outcomes)
 
@@ -200,8 +203,9 @@ def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
 
 
 def _record(
-    uow: UnitOfWork, policy: LivePolicy, op: Decide, chosen: list[int], prs: list[list[float]], pr_a: float
-) -> DecisionMade:
+    uow: UnitOfWork, policy: LivePolicy, op: Decide, mask: Mask, chosen: list[int], prs: list[list[float]],
+    pr_a: float,
+) -> DecisionMade:  # fmt: skip
     decision_id = None
     if op.record:
         decision_id = time_ordered_id()
@@ -212,6 +216,7 @@ def _record(
                 policy.version,
                 uow.sql.json_param(op.state),
                 uow.sql.json_param(chosen),
+                None if mask is None else uow.sql.json_param(mask),
                 pr_a,
             )
         )
@@ -245,7 +250,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
             f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
         )
     rewards = [r for _, r in op.items]
-    policy.apply_rewards([rows[d]["state"] for d in ids], [rows[d]["actions"] for d in ids], rewards)
+    policy.apply_rewards(
+        [rows[d]["state"] for d in ids],
+        [rows[d]["actions"] for d in ids],
+        rewards,
+        [rows[d]["allowed"] for d in ids],
+    )
     policy.version += 1
     policy.dirty = True
     for decision_id, reward in op.items:

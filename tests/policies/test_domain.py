@@ -36,7 +36,7 @@ def live_policy(
 
 def numpy_only(policy: LivePolicy) -> LivePolicy:
     twin = copy.deepcopy(policy)
-    twin.plain_python = lambda n_states: False  # type: ignore[method-assign]
+    twin.plain_python = lambda n_states, masks=None: False  # type: ignore[method-assign]
     return twin
 
 
