@@ -19,7 +19,7 @@ from datetime import datetime
 from typing import Any, TypeVar
 
 import orjson
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
 from service.policies.models import Decision, Policy
@@ -280,6 +280,12 @@ class SqliteTransactions(Transactions):
 
 def get_policy(session: Session, policy_id: str) -> Policy | None:
     return session.get(Policy, policy_id)
+
+
+def count_decisions(session: Session, policy_id: str) -> int:
+    """The policy's recorded decisions, rewarded or not."""
+    query = select(func.count()).select_from(Decision).where(Decision.policy_id == policy_id)
+    return session.scalar(query) or 0
 
 
 def rewards_in_order(session: Session, policy_id: str) -> list[float]:

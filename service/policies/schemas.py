@@ -250,6 +250,7 @@ class RewardHistoryOut(BaseModel):
     policy_id: str
     window: int
     count: int = Field(description="Rewarded decisions in all.")
+    decisions: int = Field(description="Recorded decisions in all, rewarded or not.")
     mean_reward: float | None
     windows: list[RewardWindow] = Field(
         description="Mean reward per `window` rewarded decisions, oldest first."

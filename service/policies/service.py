@@ -268,6 +268,7 @@ def reward_history(session: Session, policy_id: str, window: int, *, caller: Cal
         policy_id=policy_id,
         window=window,
         count=len(rewards),
+        decisions=repo.count_decisions(session, policy_id),
         mean_reward=sum(rewards) / len(rewards) if rewards else None,
         windows=windows,
     )

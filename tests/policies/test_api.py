@@ -155,6 +155,7 @@ def test_batch_reward_is_one_update_averaged_over_the_trajectory(client: TestCli
     np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
     history = client.get(f"/v1/policies/{p['id']}/rewards", params={"window": 2}).json()
     assert history["count"] == 3 and [w["count"] for w in history["windows"]] == [2, 1]
+    assert history["decisions"] == 3
 
 
 def test_theta_export_import_needs_the_current_version(client: TestClient) -> None:
