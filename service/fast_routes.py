@@ -68,7 +68,7 @@ class FastRoutes:
         self.routes = [(route.pattern, route, api_route) for route, api_route in routes]
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] != "POST" or scope["app"].dependency_overrides:
+        if scope["type"] != "http" or scope["method"] != "POST" or _has_other_dependencies(scope["app"]):
             await self.app(scope, receive, send)
             return
         path = route_path(scope)
@@ -102,10 +102,11 @@ class FastRoutes:
         request = Request(scope, receive, send)
         try:
             body = route.body.model_validate(data, from_attributes=True)
-            answer = await route.handler(request, params, body)
         except ValidationError as exc:
             await validation_problem(_in_body(exc))(scope, receive, send)
             return
+        try:
+            answer = await route.handler(request, params, body)
         except DomainError as exc:
             await domain_problem(exc)(scope, receive, send)
             return
@@ -127,7 +128,17 @@ def add_fast_routes(app: FastAPI, router: APIRouter, routes: Sequence[FastRoute]
     missing = [r.path for r in routes if r.path not in api_routes]
     if missing:
         raise ValueError(f"fast routes without a FastAPI route of the same path: {missing}")
+    # The fast door calls the handler with the dependencies its FastAPI route declares; one added to
+    # the route or its router (an authentication check, say) must not be skipped: refuse, loudly.
+    guarded = [r.path for r in routes if router.dependencies or api_routes[r.path].dependencies]
+    if guarded:
+        raise ValueError(f"fast routes whose route or router has dependencies of its own: {guarded}")
     app.add_middleware(FastRoutes, routes=[(r, api_routes[r.path]) for r in routes])
+
+
+def _has_other_dependencies(app: FastAPI) -> bool:
+    """Dependency overrides (tests) or application-wide dependencies: FastAPI's door must answer."""
+    return bool(app.dependency_overrides or app.router.dependencies)
 
 
 def _in_body(exc: ValidationError) -> list[dict[str, Any]]:

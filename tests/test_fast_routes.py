@@ -12,13 +12,16 @@ from typing import Any
 
 import anyio
 import pytest
+from fastapi import APIRouter, Depends, FastAPI
 from fastapi.testclient import TestClient
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.app import create_app
 from service.config import Settings
+from service.errors import NotFound
+from service.fast_routes import FastRoute, add_fast_routes
 from service.policies.router import FAST_ROUTES
-from service.policies.schemas import BatchRewardOut, DecisionOut, RewardOut
+from service.policies.schemas import BatchRewardOut, DecisionCreate, DecisionOut, RewardOut
 
 
 def _unused() -> None:
@@ -191,3 +194,34 @@ def test_a_client_gone_mid_body_gets_fastapis_answer_not_a_500(settings: Setting
         anyio.run(app, scope, receive, send)
     statuses = [m["status"] for m in sent if m["type"] == "http.response.start"]
     assert statuses == [400], statuses  # FastAPI's answer to a cut body, never a 500
+
+
+def refuse() -> None:
+    raise NotFound("refused by an application-wide dependency")
+
+
+def test_an_application_with_dependencies_of_its_own_is_answered_by_fastapi(settings: Settings) -> None:
+    """The fast door cannot know what an app-wide dependency (an authentication check, say) would
+    do, so an app that has any is not fast-routed at all."""
+    app = create_app(settings)
+    app.router.dependencies.append(Depends(refuse))
+    spy = RoutedSpy(app)
+    with TestClient(spy) as client:  # type: ignore[arg-type]
+        client.post("/v1/policies/abc/decisions", json={"state": [1]})
+    assert spy.routed == [True]
+
+
+def test_a_fast_route_whose_route_has_its_own_dependency_is_refused_at_start_up() -> None:
+    router = APIRouter(prefix="/v1")
+
+    @router.post("/things/{thing_id}", dependencies=[Depends(refuse)])
+    async def thing(thing_id: str) -> dict[str, str]:
+        return {"id": thing_id}
+
+    async def handler(request: Any, params: dict[str, str], body: Any) -> Any:
+        return {}
+
+    with pytest.raises(ValueError, match="dependencies of its own"):
+        add_fast_routes(FastAPI(), router, [FastRoute("/v1/things/{thing_id}", DecisionCreate, handler)])
+    with pytest.raises(ValueError, match="without a FastAPI route"):
+        add_fast_routes(FastAPI(), router, [FastRoute("/v1/other/{x}", DecisionCreate, handler)])
