@@ -44,6 +44,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from service.jobs.task import TRAINING
     from service.migrate import upgrade
     from service.observability.logs import logging_config
+    from service.policies.defaults import WORKER_CHORES
 
     settings = load_settings()
     host = args.host or settings.host
@@ -69,7 +70,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
         logging.getLogger("service.cli").warning(banner)
     else:
         print(f"pgs: {banner}", flush=True)
-    workers = Supervisor(args.workers, TRAINING).start() if args.workers > 0 else None
+    workers = Supervisor(args.workers, TRAINING, chores=WORKER_CHORES).start() if args.workers > 0 else None
     # uvicorn finishes the requests in flight at SIGTERM/SIGINT, then raises the signal again
     # with the handlers it found installed: these, so that the job workers are stopped (below)
     # and the exit status is 0 after a graceful shutdown.
@@ -109,6 +110,7 @@ def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> Non
 def cmd_worker(args: argparse.Namespace) -> None:
     from service.jobs.task import TRAINING
     from service.migrate import upgrade
+    from service.policies.defaults import WORKER_CHORES
     from service.queue.worker import Worker
 
     if args.concurrency < 1:
@@ -118,9 +120,9 @@ def cmd_worker(args: argparse.Namespace) -> None:
     if not args.no_migrate:
         upgrade(settings.database_url)
     if args.concurrency == 1:
-        Worker(settings, TRAINING).run(burst=args.burst)
+        Worker(settings, TRAINING, chores=WORKER_CHORES).run(burst=args.burst)
         return
-    supervisor = Supervisor(args.concurrency, TRAINING, burst=args.burst).start()
+    supervisor = Supervisor(args.concurrency, TRAINING, chores=WORKER_CHORES, burst=args.burst).start()
     supervisor.wait()
 
 

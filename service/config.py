@@ -66,6 +66,14 @@ class Settings(BaseSettings):
     max_episode_steps: int = Field(100_000, ge=1, description="Largest `max_steps` of a Puck World job.")
     max_job_attempts: int = Field(100, ge=1, description="Largest `max_attempts` of a job.")
 
+    # Reward windows (the workers apply policies' default rewards).
+    default_reward_interval_seconds: float = Field(
+        1.0, gt=0, le=3600, description="How often each worker looks for decisions past their reward window."
+    )
+    default_reward_batch: int = Field(
+        500, ge=1, le=100_000, description="Most default rewards one transaction applies."
+    )
+
     @field_validator("database_url")
     @classmethod
     def _known_database(cls, value: str) -> str:

@@ -24,12 +24,14 @@ ROOT = Path(__file__).resolve().parents[1]
 WEB_FRAMEWORKS = ("fastapi", "starlette")
 
 # `pgs worker --burst` in this interpreter, then the web frameworks it loaded, as JSON. The
-# supervisor's child imports what its task names (service.jobs.task) and the supervisor itself.
+# supervisor's child imports what its task and chores name (service.jobs.task, service.policies.defaults)
+# and the supervisor itself.
 WORKER = f"""
 import json, sys
 from service.cli import main
 main(["worker", "--burst", "--no-migrate"])
-import service.jobs.task, service.queue.supervisor, service.queue.worker, service.process
+import service.jobs.task, service.policies.defaults, service.queue.supervisor, service.queue.worker
+import service.process
 print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}} & set({WEB_FRAMEWORKS!r}))))
 """
 

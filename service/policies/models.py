@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String, text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
@@ -35,6 +35,10 @@ class Policy(Base):
     baseline_rate: Mapped[float] = mapped_column(Float, default=0.1, server_default="0.1")
     baseline_value: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     min_probability: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    # The reward window: a decision unrewarded this long after its activation gets the default
+    # reward, applied by the workers (service/policies/defaults.py). None: wait forever / no default.
+    reward_wait_seconds: Mapped[float | None] = mapped_column(Float)
+    default_reward: Mapped[float | None] = mapped_column(Float)
     # Set while a training job owns this policy (queued or running): rewards are refused then.
     training_job_id: Mapped[str | None] = mapped_column(String(36))
     # The API key that created it (None: made with authentication disabled). Only it sees the policy.
@@ -62,9 +66,19 @@ class Decision(Base):
     # The allowed action indices of each head (None: every action was allowed).
     allowed: Mapped[list[list[int]] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # When its reward window started (None: made with "activate": false and not activated yet).
+    activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     reward: Mapped[float | None] = mapped_column(Float)
+    reward_source: Mapped[str | None] = mapped_column(String(16))  # "client" or "default"
     rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     # Rewards given together in one batch share an update; this names it.
     update_version: Mapped[int | None] = mapped_column(Integer)
 
-    __table_args__ = (Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),)
+    __table_args__ = (
+        Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
+        # The open decisions of a policy by activation: what the default-reward sweep reads.
+        Index(
+            "ix_decisions_open", "policy_id", "activated_at",
+            postgresql_where=text("reward IS NULL"), sqlite_where=text("reward IS NULL"),
+        ),
+    )  # fmt: skip

@@ -15,7 +15,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any, TypeVar
 
 import orjson
@@ -72,8 +72,8 @@ class WriteSql:
         ids = sorted(set(decision_ids))
         lock = " ORDER BY id FOR UPDATE" if self.postgres else ""
         self.cursor.execute(
-            "SELECT id, policy_id, state, actions, allowed, reward FROM decisions "
-            f"WHERE id IN ({self._marks(len(ids))}){lock}",
+            "SELECT id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at "
+            f"FROM decisions WHERE id IN ({self._marks(len(ids))}){lock}",
             ids,
         )
         out = {}
@@ -96,23 +96,47 @@ class WriteSql:
 
     def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
         """(id, policy_id, policy_version, state json, actions json, allowed json or None, probability,
-        created_at) per decision."""
+        activated_at or None, created_at) per decision."""
         if rows:
             m = self.mark
             js = f"CAST({m} AS JSON)" if self.postgres else m
             self.cursor.executemany(
-                "INSERT INTO decisions "
-                "(id, policy_id, policy_version, state, actions, allowed, probability, created_at) "
-                f"VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m})",
+                "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
+                f"activated_at, created_at) VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m})",
                 rows,
             )
 
-    def mark_rewarded(self, rows: list[tuple[float, Any, int, str]]) -> None:
-        """(reward, rewarded_at, update_version, id) per decision."""
+    def due_for_default(self, now: datetime, limit: int) -> list[tuple[str, str, float]]:
+        """(decision id, policy id, default reward) of up to `limit` decisions whose reward window
+        closed: active, unrewarded, older than their policy's wait, of a policy with a default and
+        not being trained. On PostgreSQL they are locked, and ones another transaction holds are
+        skipped (another worker's sweep, a client's reward in flight)."""
+        self.cursor.execute(
+            "SELECT id, reward_wait_seconds, default_reward FROM policies "
+            "WHERE default_reward IS NOT NULL AND reward_wait_seconds IS NOT NULL AND training_job_id IS NULL"
+        )
+        due: list[tuple[str, str, float]] = []
+        lock = " FOR UPDATE SKIP LOCKED" if self.postgres else ""
+        for policy_id, wait, default in self.cursor.fetchall():
+            if len(due) >= limit:
+                break
+            cutoff = self.time_param(now - timedelta(seconds=wait))
+            self.cursor.execute(
+                f"SELECT id FROM decisions WHERE policy_id = {self.mark} AND reward IS NULL "
+                f"AND activated_at IS NOT NULL AND activated_at <= {self.mark} "
+                f"ORDER BY activated_at LIMIT {int(limit - len(due))}{lock}",
+                (policy_id, cutoff),
+            )
+            due += [(row[0], policy_id, float(default)) for row in self.cursor.fetchall()]
+        return due
+
+    def mark_rewarded(self, rows: list[tuple[float, str, Any, int, str]]) -> None:
+        """(reward, source, rewarded_at, update_version, id) per decision."""
         if rows:
             m = self.mark
             self.cursor.executemany(
-                f"UPDATE decisions SET reward = {m}, rewarded_at = {m}, update_version = {m} "
+                f"UPDATE decisions SET reward = {m}, reward_source = {m}, rewarded_at = {m}, "
+                f"update_version = {m} "
                 f"WHERE id = {m} AND reward IS NULL",
                 rows,
             )
@@ -280,6 +304,10 @@ class SqliteTransactions(Transactions):
 
 def get_policy(session: Session, policy_id: str) -> Policy | None:
     return session.get(Policy, policy_id)
+
+
+def get_decision(session: Session, decision_id: str, *, for_update: bool = False) -> Decision | None:
+    return session.get(Decision, decision_id, with_for_update=for_update or None)
 
 
 def count_decisions(session: Session, policy_id: str) -> int:

@@ -14,6 +14,7 @@ from service.policies import service
 from service.policies.deps import WriterDep, get_writer
 from service.policies.models import Policy
 from service.policies.schemas import (
+    ActivationOut,
     BaselineOut,
     BatchRewardIn,
     BatchRewardOut,
@@ -77,6 +78,8 @@ def _policy_out(policy: Policy) -> PolicyOut:
             kind=policy.baseline_kind, rate=policy.baseline_rate, value=policy.baseline_value
         ),
         min_probability=policy.min_probability,
+        reward_wait_seconds=policy.reward_wait_seconds,
+        default_reward=policy.default_reward,
         version=policy.version,
         created_at=policy.created_at,
         updated_at=policy.updated_at,
@@ -111,7 +114,10 @@ def decision_body(made: DecisionMade) -> dict[str, Any]:
 
 async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionCreate) -> dict[str, Any]:
     greedy = body.mode == "greedy"
-    op = Decide(policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed)
+    op = Decide(
+        policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed,
+        activate=body.activate,
+    )  # fmt: skip
     made = await writer.decide(op)  # returns once committed; a refusal raises
     count_decision(body.record)
     return decision_body(made)
@@ -193,6 +199,19 @@ FAST_ROUTES = [
     FastRoute("/v1/decisions/{decision_id}/reward", RewardIn, _fast_reward),
     FastRoute("/v1/policies/{policy_id}/rewards", BatchRewardIn, _fast_rewards),
 ]
+
+
+@router.post(
+    "/decisions/{decision_id}/activate",
+    response_model=ActivationOut,
+    summary="Start a deferred decision's reward window",
+    responses={404: PROBLEMS[404]},
+)
+def activate_decision(decision_id: DecisionId, session: SessionDep, caller: CallerDep) -> ActivationOut:
+    """For a decision made with `"activate": false`: its reward window (and so its default reward)
+    starts now. Activating again changes nothing and answers the first activation's time."""
+    activated_at = service.activate_decision(session, decision_id, caller=caller)
+    return ActivationOut(decision_id=decision_id, activated_at=activated_at)
 
 
 @router.post(

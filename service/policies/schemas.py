@@ -62,6 +62,27 @@ MinProbability = Annotated[
 ]
 
 
+WaitSeconds = Annotated[
+    float,
+    Field(
+        gt=0,
+        le=365 * 86_400,
+        allow_inf_nan=False,
+        description="The reward window: seconds after a decision's activation; then the default "
+        "reward applies (null: wait forever). PATCH with null is not possible: send a new value.",
+    ),
+]
+DefaultReward = Annotated[
+    float,
+    Field(
+        ge=-MAX_REWARD,
+        le=MAX_REWARD,
+        allow_inf_nan=False,
+        description="Applied by the workers, exactly once, to a decision whose window closed (null: none).",
+    ),
+]
+
+
 class PolicyCreate(Body):
     """A policy from a template (any field overridable) or fully specified."""
 
@@ -80,6 +101,8 @@ class PolicyCreate(Body):
     derivative: Derivative | None = None
     baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
     min_probability: MinProbability | None = Field(None, description="Default 0: no floor.")
+    reward_wait_seconds: WaitSeconds | None = None
+    default_reward: DefaultReward | None = None
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
@@ -104,6 +127,8 @@ class PolicyPatch(Body):
     learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
     baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
     min_probability: MinProbability | None = None
+    reward_wait_seconds: WaitSeconds | None = None
+    default_reward: DefaultReward | None = None
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
@@ -130,6 +155,8 @@ class PolicyOut(BaseModel):
     derivative: Derivative
     baseline: BaselineOut
     min_probability: float
+    reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
+    default_reward: float | None = Field(description="null: no default reward.")
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
     updated_at: datetime
@@ -162,6 +189,9 @@ class DecisionCreate(Body):
     state: list[Finite] = Field(min_length=1, max_length=MAX_STATE, examples=[[1.0]])
     mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
+    activate: bool = Field(
+        True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window."
+    )
     allowed: dict[Label, list[Label | Annotated[int, Field(ge=0)]]] | None = Field(
         None,
         max_length=64,
@@ -268,3 +298,8 @@ class RolloutOut(BaseModel):
     reached: bool
     steps: int
     return_: float = Field(serialization_alias="return")
+
+
+class ActivationOut(BaseModel):
+    decision_id: str
+    activated_at: datetime = Field(description="When its reward window started (the first activation).")

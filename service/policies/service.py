@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -36,7 +37,12 @@ class Limits:
 
 
 # What the article's online loop does: no baseline, no exploration floor.
-ONLINE_DEFAULTS: dict[str, Any] = {"baseline": {"kind": "none", "rate": 0.1}, "min_probability": 0.0}
+ONLINE_DEFAULTS: dict[str, Any] = {
+    "baseline": {"kind": "none", "rate": 0.1},
+    "min_probability": 0.0,
+    "reward_wait_seconds": None,
+    "default_reward": None,
+}
 
 # The article's two examples as policy templates; a request may override any field.
 TEMPLATES: dict[str, dict[str, Any]] = {
@@ -141,6 +147,8 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         baseline_rate=spec["baseline"]["rate"],
         baseline_value=0.0,
         min_probability=spec["min_probability"],
+        reward_wait_seconds=spec["reward_wait_seconds"],
+        default_reward=spec["default_reward"],
         version=0,
         owner_id=caller.key_id,
         created_at=now,
@@ -200,7 +208,8 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller:
         policy.min_probability = body.min_probability
     if body.baseline is not None:  # b keeps its value: the running mean goes on from where it is
         policy.baseline_kind, policy.baseline_rate = body.baseline.kind, body.baseline.rate
-    for field, value in body.model_dump(exclude_none=True, include={"name", "learning_rate"}).items():
+    options = {"name", "learning_rate", "reward_wait_seconds", "default_reward"}
+    for field, value in body.model_dump(exclude_none=True, include=options).items():
         setattr(policy, field, value)
     policy.updated_at = utcnow()
     return policy
@@ -312,3 +321,15 @@ def policy_rollout(
         "greedy": greedy,
         **trajectory.to_dict(),
     }
+
+
+def activate_decision(session: Session, decision_id: str, *, caller: Caller) -> datetime:
+    """Start the decision's reward window now, unless it has started already (another key's
+    decision is not found either)."""
+    decision = repo.get_decision(session, decision_id, for_update=True)
+    owner = repo.get_policy(session, decision.policy_id) if decision is not None else None
+    if decision is None or owner is None or not caller.owns(owner.owner_id):
+        raise NotFound(f"There is no decision {decision_id}.")
+    if decision.activated_at is None:
+        decision.activated_at = utcnow()
+    return decision.activated_at

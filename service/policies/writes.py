@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from service.auth.caller import ANONYMOUS, Caller
+from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
 from service.policies.domain import LivePolicy, Mask, theta_to_bytes
@@ -34,6 +34,7 @@ class Decide:
     record: bool
     caller: Caller = ANONYMOUS
     allowed: dict[str, list[str | int]] | None = None  # head name -> allowed labels or indices
+    activate: bool = True  # False: its reward window starts at POST /v1/decisions/{id}/activate
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,6 +46,7 @@ class Reward:
     items: list[tuple[str, float]]
     policy_id: str | None = None  # the batch form names its policy; every decision must belong to it
     caller: Caller = ANONYMOUS
+    source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
 Operation = Decide | Reward
@@ -107,7 +109,7 @@ class UnitOfWork:
         self.policies: dict[str, LivePolicy] = {}
         self.decisions: dict[str, dict[str, Any]] = {}
         self.new_decisions: list[tuple[Any, ...]] = []
-        self.rewarded: dict[str, tuple[float, int]] = {}
+        self.rewarded: dict[str, tuple[float, str, int]] = {}
 
     def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
         """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
@@ -132,8 +134,12 @@ class UnitOfWork:
         self.sql.write_policies(
             [(theta_to_bytes(p.theta), p.baseline_value, p.version, now, p.id) for p in dirty]
         )
-        self.sql.insert_decisions([(*row, now) for row in self.new_decisions])
-        self.sql.mark_rewarded([(reward, now, version, d) for d, (reward, version) in self.rewarded.items()])
+        self.sql.insert_decisions(
+            [(*row, now if active else None, now) for *row, active in self.new_decisions]
+        )
+        self.sql.mark_rewarded(
+            [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
+        )
 
 
 def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
@@ -218,6 +224,7 @@ def _record(
                 uow.sql.json_param(chosen),
                 None if mask is None else uow.sql.json_param(mask),
                 pr_a,
+                op.activate,
             )
         )
     heads = [
@@ -239,6 +246,11 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
         if row is None or not mine or (op.policy_id is not None and row["policy_id"] != op.policy_id):
             where = "" if op.policy_id is None else f" of policy {op.policy_id}"
             raise NotFound(f"There is no decision {decision_id}{where}; nothing was applied.")
+        if row["reward_source"] == "default":
+            raise Conflict(
+                f"The reward window of decision {decision_id} closed: the policy's default reward "
+                f"{row['reward']} was applied to it at {_iso(row['rewarded_at'])}. Nothing was applied."
+            )
         if row["reward"] is not None or decision_id in uow.rewarded:
             raise Conflict(
                 f"Decision {decision_id} was already rewarded; each decision takes one reward. "
@@ -259,5 +271,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
     policy.version += 1
     policy.dirty = True
     for decision_id, reward in op.items:
-        uow.rewarded[decision_id] = (reward, policy.version)
+        uow.rewarded[decision_id] = (reward, op.source, policy.version)
     return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards))
+
+
+def _iso(value: Any) -> str:
+    """A stored time as ISO 8601 (SQLite gives the text SQLAlchemy wrote, PostgreSQL a datetime)."""
+    if isinstance(value, str):
+        return value.replace(" ", "T") + "Z"
+    return str(value.isoformat()) if value is not None else "an unknown time"

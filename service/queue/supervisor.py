@@ -18,25 +18,28 @@ from types import FrameType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from service.queue.worker import Task
+    from service.queue.worker import Chore, Task
 
 log = logging.getLogger("service.supervisor")
 
 
-def worker_main(index: int, task: Task, burst: bool) -> None:
-    """A child: settings from the environment, the worker loop running `task`."""
+def worker_main(index: int, task: Task, chores: tuple[Chore, ...], burst: bool) -> None:
+    """A child: settings from the environment, the worker loop running `task` and `chores`."""
     from service.process import configure_logging, load_settings
     from service.queue.worker import Worker
 
     settings = load_settings()
     configure_logging(settings)
-    Worker(settings, task, exit_with_parent=True).run(burst=burst)
+    Worker(settings, task, chores=chores, exit_with_parent=True).run(burst=burst)
 
 
 class Supervisor:
-    def __init__(self, count: int, task: Task, *, burst: bool = False) -> None:
+    def __init__(
+        self, count: int, task: Task, *, chores: tuple[Chore, ...] = (), burst: bool = False
+    ) -> None:
         self.count = count
         self.task = task
+        self.chores = chores
         self.burst = burst
         self.processes: list[BaseProcess] = []
 
@@ -44,7 +47,10 @@ class Supervisor:
         ctx = multiprocessing.get_context("spawn")
         for i in range(self.count):
             proc = ctx.Process(
-                target=worker_main, args=(i, self.task, self.burst), name=f"pgs-worker-{i}", daemon=False
+                target=worker_main,
+                args=(i, self.task, self.chores, self.burst),
+                name=f"pgs-worker-{i}",
+                daemon=False,
             )
             proc.start()
             self.processes.append(proc)

@@ -101,12 +101,26 @@ class Task:
     started, or failed on its last attempt."""
 
 
+Chore = Callable[[Engine, Settings], int]
+"""Periodic work of a worker process beside its jobs, supplied by another package (the policies'
+default rewards): called every `default_reward_interval_seconds` on a thread of its own, so a long
+training job does not delay it; returns how many things it did. Module-level functions, like a
+Task's, so that a supervisor can hand them to the processes it spawns."""
+
+
 class Worker:
     def __init__(
-        self, settings: Settings, task: Task, *, name: str | None = None, exit_with_parent: bool = False
+        self,
+        settings: Settings,
+        task: Task,
+        *,
+        chores: tuple[Chore, ...] = (),
+        name: str | None = None,
+        exit_with_parent: bool = False,
     ) -> None:
         self.settings = settings
         self.task = task
+        self.chores = chores
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
         self.engine: Engine = make_engine(
             settings.database_url,
@@ -122,6 +136,7 @@ class Worker:
         self._next: Claimed | None = None  # claimed by the last job's final transaction
         self._may_chain = True  # False once the loop will not run another job
         self._done = 0
+        self._stop_chores = threading.Event()
 
     @contextmanager
     def final_transaction(self) -> Iterator[Connection]:
@@ -153,6 +168,9 @@ class Worker:
         self._presence(presence.register)
         heartbeat = threading.Thread(target=self._heartbeat, name="pgs-heartbeat", daemon=True)
         heartbeat.start()
+        chores = threading.Thread(target=self._chores, name="pgs-chores", daemon=True)
+        if self.chores:
+            chores.start()
         waiter = make_waiter(self.engine, self._wake)
         waiter.start()
         done = 0
@@ -182,7 +200,10 @@ class Worker:
             self._hand_back_next()
             waiter.close()
             self._wake.set()
+            self._stop_chores.set()
             heartbeat.join(timeout=2)
+            if chores.is_alive():
+                chores.join(timeout=self.settings.shutdown_grace_seconds)
             self._presence(presence.unregister)
             self.engine.dispose()
             log.info("worker %s stopped after %d jobs", self.name, done)
@@ -273,6 +294,18 @@ class Worker:
                 execution.lost = True
             except Exception:
                 log.warning("heartbeat of job %s failed; retrying", execution.lease.job_id, exc_info=True)
+
+    def _chores(self) -> None:
+        """Each chore, then a pause of `default_reward_interval_seconds`, until the worker stops.
+        A chore's failure (the database away, say) is logged and the chore tried again next time."""
+        while not self._stop_chores.is_set():
+            for chore in self.chores:
+                try:
+                    chore(self.engine, self.settings)
+                except Exception:
+                    name = getattr(chore, "__name__", "?")
+                    log.warning("worker %s: chore %s failed; retrying", self.name, name, exc_info=True)
+            self._stop_chores.wait(self.settings.default_reward_interval_seconds)
 
     def _presence(self, write: Callable[..., None], **values: Any) -> None:
         """The worker's row in `workers` (for /metrics); a failure is logged, never fatal."""

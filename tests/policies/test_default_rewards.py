@@ -1,0 +1,238 @@
+"""Reward windows: the default reward is applied by the workers exactly once, durably, not before
+activation, and never together with a client's reward.
+
+Windows are closed by moving a decision's `activated_at` into the past in the database, so no test
+waits for a clock; the worker processes' sweeps are waited for as rows that change."""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from datetime import timedelta
+from typing import Any
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
+
+from service.app import create_app
+from service.config import Settings
+from service.db import make_engine, utcnow
+from service.policies.defaults import apply_due_defaults
+from tests.conftest import Server, WorkerProcess
+
+WINDOW = {"reward_wait_seconds": 60, "default_reward": -1.0}
+
+
+def make(client: Any, **options: Any) -> str:
+    r = client.post("/v1/policies", json={"template": "hello_world", **WINDOW, **options})
+    assert r.status_code == 201, r.text
+    policy: str = r.json()["id"]
+    return policy
+
+
+def decide(client: Any, policy: str, **body: Any) -> str:
+    r = client.post(f"/v1/policies/{policy}/decisions", json={"state": [1.0], **body})
+    assert r.status_code == 201, r.text
+    decision: str = r.json()["id"]
+    return decision
+
+
+def close_windows(database_url: str, seconds: float = 3600) -> None:
+    """Every activated decision was activated `seconds` ago: its window has closed."""
+    engine = create_engine(database_url)
+    past = utcnow() - timedelta(seconds=seconds)
+    with engine.begin() as conn:
+        rows = conn.execute(text("SELECT id FROM decisions WHERE activated_at IS NOT NULL")).scalars().all()
+        for decision_id in rows:
+            conn.execute(
+                text("UPDATE decisions SET activated_at = :t WHERE id = :id"),
+                {"t": past.strftime("%Y-%m-%d %H:%M:%S.%f") if engine.dialect.name == "sqlite" else past,
+                 "id": decision_id},
+            )  # fmt: skip
+    engine.dispose()
+
+
+def spread_activations(database_url: str, ids: list[str]) -> None:
+    """Activation times one millisecond apart in the order of `ids` (all long past): the sweeps,
+    which take the oldest first, go through them in that order."""
+    engine = create_engine(database_url)
+    start = utcnow() - timedelta(hours=2)
+    with engine.begin() as conn:
+        for i, decision_id in enumerate(ids):
+            at = start + timedelta(milliseconds=i)
+            conn.execute(
+                text("UPDATE decisions SET activated_at = :t WHERE id = :id"),
+                {"t": at.strftime("%Y-%m-%d %H:%M:%S.%f") if engine.dialect.name == "sqlite" else at,
+                 "id": decision_id},
+            )  # fmt: skip
+    engine.dispose()
+
+
+def rewards(database_url: str, policy: str) -> dict[str, tuple[float | None, str | None]]:
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        rows = conn.execute(
+            text("SELECT id, reward, reward_source FROM decisions WHERE policy_id = :p"), {"p": policy}
+        ).all()
+    engine.dispose()
+    return {r[0]: (r[1], r[2]) for r in rows}
+
+
+@pytest.fixture
+def client(settings: Settings) -> Any:
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+def test_a_closed_window_gets_the_default_once_and_a_late_client_reward_409(
+    client: TestClient, database_url: str
+) -> None:
+    policy = make(client)
+    assert client.get(f"/v1/policies/{policy}").json()["default_reward"] == -1.0
+    active = [decide(client, policy) for _ in range(3)]
+    engine = make_engine(database_url)
+    assert apply_due_defaults(engine, limit=100) == 0  # the windows are open
+    close_windows(database_url)
+    assert apply_due_defaults(engine, limit=100) == 3
+    assert apply_due_defaults(engine, limit=100) == 0  # once
+    engine.dispose()
+    assert rewards(database_url, policy) == {d: (-1.0, "default") for d in active}
+    assert client.get(f"/v1/policies/{policy}").json()["version"] == 3  # each one its own update
+    late = client.post(f"/v1/decisions/{active[0]}/reward", json={"reward": 1.0})
+    assert late.status_code == 409 and late.headers["content-type"] == "application/problem+json"
+    assert "window" in late.json()["detail"] and "default reward -1.0 was applied" in late.json()["detail"]
+    assert client.get(f"/v1/policies/{policy}").json()["version"] == 3
+
+
+def test_a_deferred_decision_gets_no_default_until_activated(client: TestClient, database_url: str) -> None:
+    policy = make(client)
+    deferred = decide(client, policy, activate=False)
+    engine = make_engine(database_url)
+    close_windows(database_url)
+    assert apply_due_defaults(engine, limit=100) == 0
+    first = client.post(f"/v1/decisions/{deferred}/activate")
+    assert first.status_code == 200 and first.json()["decision_id"] == deferred
+    again = client.post(f"/v1/decisions/{deferred}/activate")
+    assert again.json()["activated_at"] == first.json()["activated_at"]  # the window starts once
+    assert apply_due_defaults(engine, limit=100) == 0  # its window starts now: still open
+    close_windows(database_url)
+    assert apply_due_defaults(engine, limit=100) == 1
+    engine.dispose()
+    assert rewards(database_url, policy)[deferred] == (-1.0, "default")
+    assert client.post("/v1/decisions/nope/activate").status_code == 404
+
+
+def test_policies_without_a_default_or_a_wait_keep_their_decisions_open(
+    client: TestClient, database_url: str
+) -> None:
+    no_default = make(client, default_reward=None)
+    forever = make(client, reward_wait_seconds=None)
+    ids = [decide(client, p) for p in (no_default, forever)]
+    close_windows(database_url)
+    engine = make_engine(database_url)
+    assert apply_due_defaults(engine, limit=100) == 0
+    engine.dispose()
+    assert all(
+        rewards(database_url, p)[d] == (None, None) for p, d in zip((no_default, forever), ids, strict=True)
+    )
+
+
+@pytest.mark.parametrize(
+    "body", [{"reward_wait_seconds": 0}, {"reward_wait_seconds": -5}, {"default_reward": 1e9}]
+)
+def test_bad_window_settings_get_422(client: TestClient, body: dict[str, Any]) -> None:
+    r = client.post("/v1/policies", json={"template": "hello_world", **body})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
+
+
+def wait_until(condition: Callable[[], bool], what: str, timeout: float = 30) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, f"not seen within {timeout} s: {what}"
+        time.sleep(0.05)
+
+
+FAST_SWEEP = {"PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.05", "PGS_DEFAULT_REWARD_BATCH": "7"}
+
+
+@pytest.mark.slow
+def test_three_workers_racing_apply_each_default_exactly_once(
+    client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
+) -> None:
+    policy = make(client)
+    ids = [decide(client, policy) for _ in range(60)]
+    close_windows(database_url)
+    for _ in range(3):
+        start_worker(env=FAST_SWEEP)
+    wait_until(
+        lambda: all(r == (-1.0, "default") for r in rewards(database_url, policy).values()), "60 defaults"
+    )
+    assert client.get(f"/v1/policies/{policy}").json()["version"] == len(ids)
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_sweep_loses_nothing_and_applies_nothing_twice(
+    client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
+) -> None:
+    policy = make(client)
+    ids = [decide(client, policy) for _ in range(200)]
+    close_windows(database_url)
+    victim = start_worker(env=FAST_SWEEP)
+    wait_until(
+        lambda: any(r[1] == "default" for r in rewards(database_url, policy).values()), "a first default"
+    )
+    victim.signal(signal.SIGKILL)
+    victim.wait(10)
+    start_worker(env=FAST_SWEEP)
+    wait_until(lambda: all(r[1] == "default" for r in rewards(database_url, policy).values()), "200 defaults")
+    assert client.get(f"/v1/policies/{policy}").json()["version"] == len(ids)
+
+
+@pytest.mark.slow
+def test_a_client_reward_racing_the_default_exactly_one_applies(
+    database_url: str, start_worker: Callable[..., WorkerProcess]
+) -> None:
+    """Clients reward decisions whose windows have just closed while workers sweep them (the
+    clients from the newest, the sweeps from the oldest, so that they meet): each decision gets one
+    reward, and a client got 200 exactly for those whose reward is the client's."""
+    server = Server(database_url, args=["--workers", "0"]).start()  # only the racing workers sweep
+    try:
+        with httpx.Client(base_url=server.url, timeout=30) as http:
+            policy = make(http)
+            ids = [decide(http, policy) for _ in range(300)]
+            close_windows(database_url)
+            spread_activations(database_url, ids)
+            answers: dict[str, int] = {}
+
+            def reward(chunk: list[str]) -> None:
+                with httpx.Client(base_url=server.url, timeout=30) as own:
+                    for d in chunk:
+                        answers[d] = own.post(f"/v1/decisions/{d}/reward", json={"reward": 1.0}).status_code
+
+            newest_first = ids[::-1]
+            threads = [threading.Thread(target=reward, args=(newest_first[i::4],)) for i in range(4)]
+            for _ in range(2):
+                start_worker(env=FAST_SWEEP)
+            wait_until(lambda: any(r[1] for r in rewards(database_url, policy).values()), "a first default")
+            for t in threads:  # the workers are sweeping: the clients race them
+                t.start()
+            for t in threads:
+                t.join(60)
+            wait_until(
+                lambda: all(r[1] is not None for r in rewards(database_url, policy).values()), "all rewarded"
+            )
+            final = rewards(database_url, policy)
+            assert set(answers.values()) <= {200, 409}
+            print("race:", sorted(Counter(answers.values()).items()))  # shown with -s
+            assert {d for d, s in answers.items() if s == 200} == {
+                d for d, r in final.items() if r[1] == "client"
+            }
+            assert all(final[d] == (-1.0, "default") for d, s in answers.items() if s == 409)
+            assert http.get(f"/v1/policies/{policy}").json()["version"] == len(ids)
+    finally:
+        server.stop()
