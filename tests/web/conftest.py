@@ -112,12 +112,17 @@ class Dashboard:
     def external_requests(self) -> list[str]:
         return [r.url for r in self.requests if not r.url.startswith(("http://127.0.0.1:", "data:"))]
 
-    def screenshot(self, name: str, viewport: dict[str, int]) -> Path:
+    def screenshot(self, name: str, viewport: dict[str, int], element: str | None = None) -> Path:
+        """The whole page at this viewport's width, or only `element` (a selector): a phone-width
+        page is too tall to read once scaled down, one part of it is not."""
         SCREENSHOTS.mkdir(parents=True, exist_ok=True)
         self.page.set_viewport_size(viewport)
         self.wait_for_canvases_to_fit()
         path = SCREENSHOTS / f"{name}-{viewport['width']}.png"
-        self.page.screenshot(path=str(path), full_page=True)
+        if element is None:
+            self.page.screenshot(path=str(path), full_page=True)
+        else:
+            self.page.locator(element).screenshot(path=str(path))
         return path
 
     def wait_for_canvases_to_fit(self) -> None:

@@ -62,6 +62,11 @@ export function drawDistribution(canvas, probabilities, names, { chosen = -1, ta
   const top = labelH + 4;
   const bottom = h - labelH - 2;
   ctx.font = `13px ${c.font}`;
+  // Names too wide for their slot (a head of many actions) shrink, then give way to indices.
+  const fits = () => names.every((name) => ctx.measureText(name).width <= slot - 2);
+  let labels = names;
+  if (!fits()) ctx.font = `10px ${c.font}`;
+  if (!fits()) labels = names.map((_, i) => String(i));
   ctx.textAlign = "center";
   ctx.lineWidth = 1;
   ctx.strokeStyle = c.faint;
@@ -91,6 +96,6 @@ export function drawDistribution(canvas, probabilities, names, { chosen = -1, ta
     }
     ctx.fillStyle = i === chosen ? c.accent : c.fg;
     ctx.textBaseline = "top";
-    ctx.fillText(names[i], cx, bottom + 3);
+    ctx.fillText(labels[i], cx, bottom + 3);
   }
 }

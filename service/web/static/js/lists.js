@@ -79,7 +79,7 @@ function policyRow(policy, selected) {
   const tr = document.createElement("tr");
   tr.dataset.id = policy.id;
   tr.classList.toggle("selected", policy.id === selected);
-  cell(tr, labelled(jsonLink(`/v1/policies/${policy.id}`, shortId(policy.id), policy.id), policy.name));
+  cell(tr, labelled(link(`#policy=${policy.id}`, shortId(policy.id), `Open policy ${policy.id}`), policy.name));
   cell(tr, policy.template ? policy.template.replace("_", " ") : "custom");
   cell(tr, fmtInt(policy.version), "num", "version");
   const heads = cell(tr, policy.heads.map((h) => String(h.actions.length)).join(" + "), "wide", "actions");
@@ -87,9 +87,7 @@ function policyRow(policy, selected) {
   cell(tr, fmtTime(policy.updated_at), "wide", "updated");
   const links = document.createElement("span");
   links.className = "row-links";
-  const puck = policy.features === 4 && policy.heads.length === 2;
-  if (puck) links.append(link(`#policy=${policy.id}`, "replay", `Replay policy ${policy.id}`));
-  links.append(jsonLink(`/v1/policies/${policy.id}/theta`, "theta"));
+  links.append(jsonLink(`/v1/policies/${policy.id}`, "JSON"), jsonLink(`/v1/policies/${policy.id}/theta`, "theta"));
   cell(tr, links);
   return tr;
 }

@@ -1,10 +1,12 @@
 // The dashboard's entry point: wires the examples together, the API key field, and the
-// links #job=ID (watch a job) and #policy=ID (replay a policy), which can be bookmarked.
+// links #job=ID (watch a job) and #policy=ID (a policy's page; a Puck World policy is also
+// replayed), which can be bookmarked.
 
 import { apiKey, setApiKey } from "./api.js";
 import { initHello } from "./hello.js";
 import { initLists } from "./lists.js";
-import { initReplay } from "./replay.js";
+import { initPolicyView } from "./policy.js";
+import { initReplay, isPuckWorld } from "./replay.js";
 import { initTraining } from "./training.js";
 
 const keyForm = document.getElementById("key-form");
@@ -17,6 +19,7 @@ function showKeyState() {
 }
 
 let lists = null;
+const policyView = initPolicyView();
 const replay = initReplay();
 const training = initTraining({
   onWatch: (job) => {
@@ -32,15 +35,21 @@ const training = initTraining({
 initHello(() => lists && lists.refresh());
 lists = initLists({
   selectedJob: () => (training.current() ? training.current().id : null),
-  selectedPolicy: () => replay.current(),
+  selectedPolicy: () => policyView.current() || replay.current(),
 });
 
 function route({ scroll }) {
   const m = window.location.hash.match(/^#(job|policy)=([A-Za-z0-9_-]{1,64})$/);
+  if (!m || m[1] !== "policy") policyView.hide();   // the address bar says what is open
   if (!m) return;
-  const section = document.getElementById(m[1] === "job" ? "training" : "replay");
+  const section = document.getElementById(m[1] === "job" ? "training" : "policy");
   if (m[1] === "job") training.watch(m[2]);
-  else replay.show(m[2]).then(() => lists.refresh());
+  else {
+    policyView.show(m[2]).then((policy) => {
+      if (policy && isPuckWorld(policy)) replay.show(policy.id);
+      lists.refresh();
+    });
+  }
   if (scroll) section.scrollIntoView({ behavior: "smooth", block: "start" });
 }
 
@@ -48,6 +57,7 @@ function keyChanged() {
   showKeyState();
   keyInput.classList.remove("needs-key");
   lists.refresh();
+  policyView.refresh();   // a 401 or another key's 404 may be over
   const job = training.current();
   if (job) training.watch(job.id);   // follow it again: with a key, by fetch streaming
 }

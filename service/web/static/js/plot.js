@@ -1,5 +1,6 @@
 // The article's "Average Reward per 10 Epochs": the mean trajectory return of each block of 10
-// epochs, on the article's y-range [min(R, -1), max(R, 1)] with a dashed line at zero.
+// epochs, on the article's y-range [min(R, -1), max(R, 1)] with a dashed line at zero. The same
+// drawing (drawMeanPlot) shows a policy's mean reward per block of rewards (policy.js).
 
 import { get, withQuery } from "./api.js";
 import { colors, fit } from "./draw.js";
@@ -72,20 +73,34 @@ export class RewardSeries {
 /** The x-axis spans the epochs done so far, as the article's plot does: the curve keeps its
  * shape readable early in a long job; the progress bar says how far along the job is. */
 export function drawRewardPlot(canvas, points) {
+  drawMeanPlot(canvas, points.map((p) => ({ x: p.epoch, y: p.mean_return })), {
+    unit: "epoch",
+    empty: "waiting for the first epochs\u2026",
+  });
+}
+
+/**
+ * Means over blocks, in the article's style: y from min(y, -1) to max(y, 1) with a dashed line
+ * at zero, x from 0 to the last point's x (`unit` names it: "epoch 60"), the latest value
+ * written beside the curve with `digits` decimals. Points are {x, y}, x increasing.
+ */
+export function drawMeanPlot(canvas, points, { unit, empty, digits = 1 }) {
   const { ctx, w, h } = fit(canvas);
   const c = colors();
   const m = { left: 52, right: 14, top: 12, bottom: 24 };
   const pw = Math.max(10, w - m.left - m.right);
   const ph = Math.max(10, h - m.top - m.bottom);
   canvas.dataset.points = String(points.length);
-  canvas.dataset.last = points.length ? String(points[points.length - 1].mean_return) : "";
+  canvas.dataset.last = points.length ? String(points[points.length - 1].y) : "";
 
-  const values = points.map((p) => p.mean_return);
-  const min = Math.min(...values, -1);   // the article's range: never narrower than [-1, 1]
-  const max = Math.max(...values, 1);
-  const lastEpoch = points.length ? points[points.length - 1].epoch : 0;
-  const xMax = Math.max(lastEpoch, 1);
-  const X = (epoch) => m.left + (pw * epoch) / xMax;
+  let min = -1;   // the article's range: never narrower than [-1, 1]
+  let max = 1;
+  for (const p of points) {   // a loop, not Math.min(...): a long history has too many points to spread
+    min = Math.min(min, p.y);
+    max = Math.max(max, p.y);
+  }
+  const xMax = Math.max(points.length ? points[points.length - 1].x : 0, 1);
+  const X = (x) => m.left + (pw * x) / xMax;
   const Y = (v) => m.top + ph * (1 - (v - min) / (max - min));
 
   ctx.font = `12px ${c.font}`;
@@ -106,7 +121,7 @@ export function drawRewardPlot(canvas, points) {
   ctx.textAlign = "left";
   ctx.fillText("0", m.left, m.top + ph + 6);
   ctx.textAlign = "right";
-  ctx.fillText(points.length ? `epoch ${fmtInt(xMax)}` : "epochs", m.left + pw, m.top + ph + 6);
+  ctx.fillText(points.length ? `${unit} ${fmtInt(xMax)}` : `${unit}s`, m.left + pw, m.top + ph + 6);
 
   // the article's dashed zero line
   ctx.strokeStyle = c.muted;
@@ -121,7 +136,7 @@ export function drawRewardPlot(canvas, points) {
     ctx.fillStyle = c.muted;
     ctx.textAlign = "center";
     ctx.textBaseline = "middle";
-    ctx.fillText("waiting for the first epochs\u2026", m.left + pw / 2, m.top + ph / 3);
+    ctx.fillText(empty, m.left + pw / 2, m.top + ph / 3);
     return;
   }
 
@@ -139,37 +154,37 @@ export function drawRewardPlot(canvas, points) {
       ctx.lineTo(column, Y(hi));
       ctx.lineTo(column, Y(lo));
     };
-    ctx.moveTo(X(points[0].epoch), Y(points[0].mean_return));
+    ctx.moveTo(X(points[0].x), Y(points[0].y));
     for (const p of points) {
-      const col = Math.round(X(p.epoch));
+      const col = Math.round(X(p.x));
       if (col !== column) {
         flush();
         column = col;
-        lo = hi = p.mean_return;
+        lo = hi = p.y;
       } else {
-        lo = Math.min(lo, p.mean_return);
-        hi = Math.max(hi, p.mean_return);
+        lo = Math.min(lo, p.y);
+        hi = Math.max(hi, p.y);
       }
     }
     flush();
   } else {
-    points.forEach((p, i) => (i ? ctx.lineTo(X(p.epoch), Y(p.mean_return)) : ctx.moveTo(X(p.epoch), Y(p.mean_return))));
+    points.forEach((p, i) => (i ? ctx.lineTo(X(p.x), Y(p.y)) : ctx.moveTo(X(p.x), Y(p.y))));
   }
   ctx.stroke();
   if (points.length === 1) {
     ctx.fillStyle = c.fg;
     ctx.beginPath();
-    ctx.arc(X(points[0].epoch), Y(points[0].mean_return), 3, 0, 2 * Math.PI);
+    ctx.arc(X(points[0].x), Y(points[0].y), 3, 0, 2 * Math.PI);
     ctx.fill();
   }
 
   // the latest value, as the article labels it
   const last = points[points.length - 1];
-  const label = fmtNum(last.mean_return, 1);
+  const label = fmtNum(last.y, digits);
   ctx.font = `bold 13px ${c.font}`;
   const tw = ctx.measureText(label).width;
-  const lx = Math.min(X(last.epoch) + 6, m.left + pw - tw);
-  const ly = Y(last.mean_return) + (Y(last.mean_return) < m.top + 20 ? 6 : -18);
+  const lx = Math.min(X(last.x) + 6, m.left + pw - tw);
+  const ly = Y(last.y) + (Y(last.y) < m.top + 20 ? 6 : -18);
   ctx.fillStyle = c.surface;
   ctx.globalAlpha = 0.85;
   ctx.fillRect(lx - 3, ly - 1, tw + 6, 17);

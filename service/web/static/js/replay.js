@@ -15,6 +15,11 @@ const HOLD_FRAMES = 45;     // frames the end of an episode stays on screen
 const ASK_EVERY_MS = 100;   // distributions are refreshed at most this often
 const RETRY_MS = 3000;
 
+/** A policy of Puck World's shape: a 4-number state, a horizontal and a vertical head. */
+export function isPuckWorld(policy) {
+  return policy.features === 4 && policy.heads.length === 2;
+}
+
 export function initReplay() {
   const el = {
     canvas: document.getElementById("replay-canvas"),
@@ -193,7 +198,7 @@ export function initReplay() {
     try {
       const p = await get(`/v1/policies/${encodeURIComponent(policyId)}`);
       if (gen !== generation) return;
-      if (p.heads.length !== 2 || p.features !== 4) {
+      if (!isPuckWorld(p)) {
         el.status.textContent = `Policy ${shortId(p.id)} is not a Puck World policy: nothing to replay.`;
         drawWorld();
         return;
