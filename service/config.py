@@ -73,6 +73,12 @@ class Settings(BaseSettings):
     default_reward_batch: int = Field(
         500, ge=1, le=100_000, description="Most default rewards one transaction applies."
     )
+    decision_retention_days: float = Field(
+        30.0, gt=0, le=36_500, description="Closed decisions older than this are deleted by the workers."
+    )
+    retention_batch: int = Field(
+        500, ge=1, le=100_000, description="Most decisions one pruning transaction deletes."
+    )
 
     @field_validator("database_url")
     @classmethod

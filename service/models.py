@@ -3,7 +3,17 @@
 from service.auth.models import ApiKey
 from service.db import Base
 from service.jobs.models import JobEpoch
-from service.policies.models import Decision, Policy
+from service.policies.models import Decision, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 
-__all__ = ["ApiKey", "Base", "Decision", "Job", "JobEpoch", "JobExecution", "Policy", "WorkerRecord"]
+__all__ = [
+    "ApiKey",
+    "Base",
+    "Decision",
+    "Job",
+    "JobEpoch",
+    "JobExecution",
+    "Policy",
+    "RewardLogEntry",
+    "WorkerRecord",
+]

@@ -39,6 +39,8 @@ class Policy(Base):
     # reward, applied by the workers (service/policies/defaults.py). None: wait forever / no default.
     reward_wait_seconds: Mapped[float | None] = mapped_column(Float)
     default_reward: Mapped[float | None] = mapped_column(Float)
+    # Decisions that retention deleted (their rewards stay in reward_log).
+    pruned_decisions: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Set while a training job owns this policy (queued or running): rewards are refused then.
     training_job_id: Mapped[str | None] = mapped_column(String(36))
     # The API key that created it (None: made with authentication disabled). Only it sees the policy.
@@ -82,3 +84,18 @@ class Decision(Base):
             postgresql_where=text("reward IS NULL"), sqlite_where=text("reward IS NULL"),
         ),
     )  # fmt: skip
+
+
+class RewardLogEntry(Base):
+    """One reward applied, kept when its decision is pruned: the policy's reward history."""
+
+    __tablename__ = "reward_log"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)  # the decision's id
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    update_version: Mapped[int] = mapped_column(Integer)
+    reward: Mapped[float] = mapped_column(Float)
+    source: Mapped[str] = mapped_column(String(16))  # "client" or "default"
+    rewarded_at: Mapped[datetime] = mapped_column(UTCDateTime())
+
+    __table_args__ = (Index("ix_reward_log_policy_id_update_version", "policy_id", "update_version"),)

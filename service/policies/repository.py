@@ -22,7 +22,7 @@ import orjson
 from sqlalchemy import Engine, func, select
 from sqlalchemy.orm import Session
 
-from service.policies.models import Decision, Policy
+from service.policies.models import Decision, Policy, RewardLogEntry
 
 _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
@@ -129,6 +129,16 @@ class WriteSql:
             )
             due += [(row[0], policy_id, float(default)) for row in self.cursor.fetchall()]
         return due
+
+    def log_rewards(self, rows: list[tuple[str, str, int, float, str, Any]]) -> None:
+        """(decision id, policy id, update_version, reward, source, rewarded_at) per reward."""
+        if rows:
+            m = self.mark
+            self.cursor.executemany(
+                "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
+                f"VALUES ({m}, {m}, {m}, {m}, {m}, {m})",
+                rows,
+            )
 
     def mark_rewarded(self, rows: list[tuple[float, str, Any, int, str]]) -> None:
         """(reward, source, rewarded_at, update_version, id) per decision."""
@@ -313,14 +323,16 @@ def get_decision(session: Session, decision_id: str, *, for_update: bool = False
 def count_decisions(session: Session, policy_id: str) -> int:
     """The policy's recorded decisions, rewarded or not."""
     query = select(func.count()).select_from(Decision).where(Decision.policy_id == policy_id)
-    return session.scalar(query) or 0
+    pruned = session.scalar(select(Policy.pruned_decisions).where(Policy.id == policy_id)) or 0
+    return (session.scalar(query) or 0) + pruned
 
 
-def rewards_in_order(session: Session, policy_id: str) -> list[float]:
-    """The rewards a policy received, in the order they were applied."""
+def rewards_in_order(session: Session, policy_id: str) -> list[tuple[float, str]]:
+    """The rewards a policy received and their sources, in the order they were applied (from the
+    reward log, which retention keeps)."""
     rows = session.execute(
-        select(Decision.reward)
-        .where(Decision.policy_id == policy_id, Decision.update_version.is_not(None))
-        .order_by(Decision.update_version, Decision.rewarded_at, Decision.id)
-    ).scalars()
-    return [float(r) for r in rows if r is not None]
+        select(RewardLogEntry.reward, RewardLogEntry.source)
+        .where(RewardLogEntry.policy_id == policy_id)
+        .order_by(RewardLogEntry.update_version, RewardLogEntry.rewarded_at, RewardLogEntry.id)
+    ).all()
+    return [(float(r), s) for r, s in rows]

@@ -280,7 +280,10 @@ class RewardHistoryOut(BaseModel):
     policy_id: str
     window: int
     count: int = Field(description="Rewarded decisions in all.")
-    decisions: int = Field(description="Recorded decisions in all, rewarded or not.")
+    decisions: int = Field(description="Recorded decisions in all, rewarded or not (pruned ones included).")
+    by_source: dict[Literal["client", "default"], int] = Field(
+        description="Rewards sent by clients, and default rewards applied when a reward window closed."
+    )
     mean_reward: float | None
     windows: list[RewardWindow] = Field(
         description="Mean reward per `window` rewarded decisions, oldest first."

@@ -267,7 +267,8 @@ def replace_theta(
 
 def reward_history(session: Session, policy_id: str, window: int, *, caller: Caller) -> RewardHistoryOut:
     get_policy(session, policy_id, caller=caller)
-    rewards = repo.rewards_in_order(session, policy_id)
+    log = repo.rewards_in_order(session, policy_id)
+    rewards = [r for r, _ in log]
     windows = [
         RewardWindow(index=i // window, count=len(chunk), mean_reward=sum(chunk) / len(chunk))
         for i in range(0, len(rewards), window)
@@ -278,6 +279,7 @@ def reward_history(session: Session, policy_id: str, window: int, *, caller: Cal
         window=window,
         count=len(rewards),
         decisions=repo.count_decisions(session, policy_id),
+        by_source={source: sum(s == source for _, s in log) for source in ("client", "default")},
         mean_reward=sum(rewards) / len(rewards) if rewards else None,
         windows=windows,
     )

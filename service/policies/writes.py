@@ -140,6 +140,10 @@ class UnitOfWork:
         self.sql.mark_rewarded(
             [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
         )
+        self.sql.log_rewards(
+            [(d, self.decisions[d]["policy_id"], version, reward, source, now)
+             for d, (reward, source, version) in self.rewarded.items()]
+        )  # fmt: skip
 
 
 def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
