@@ -11,7 +11,7 @@ from collections.abc import Iterable
 
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, generate_latest
-from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 from pydantic import BaseModel
 from sqlalchemy import Engine, text
@@ -20,6 +20,7 @@ from service.db import utcnow
 from service.errors import Unavailable
 from service.migrate import current_revision, head_revision
 from service.observability.metrics import JOB_DURATION_BUCKETS, process_registry
+from service.policies.repository import reward_counts
 from service.queue.models import JobStatus
 from service.queue.stats import Durations, read_stats
 
@@ -90,6 +91,7 @@ class DatabaseCollector(Collector):
         now = utcnow()
         with self.engine.connect() as conn:
             stats = read_stats(conn, duration_bounds=JOB_DURATION_BUCKETS)
+            client, default = reward_counts(conn)
             conn.rollback()
         by_status = stats.jobs_by_status
         jobs = GaugeMetricFamily("pgs_jobs", "Jobs by status.", labels=["status"])
@@ -115,6 +117,17 @@ class DatabaseCollector(Collector):
         yield beats
         yield GaugeMetricFamily(
             "pgs_workers_alive", "Workers whose last heartbeat is within one lease.", value=alive
+        )
+        by_source = CounterMetricFamily(
+            "pgs_rewards_by_source", "Rewards applied, by clients and by default (workers), all processes.",
+            labels=["source"],
+        )  # fmt: skip
+        by_source.add_metric(["client"], client)
+        by_source.add_metric(["default"], default)
+        yield by_source
+        share = default / (client + default) if client + default else 0.0
+        yield GaugeMetricFamily(
+            "pgs_default_reward_share", "Share of all rewards that were default rewards.", value=share
         )
 
 

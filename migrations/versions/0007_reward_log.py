@@ -1,8 +1,9 @@
 """The reward log (each reward applied: its update, value and source), kept when decisions are pruned
 
 The log outlives the decisions (state, mask, actions) that retention deletes, so a policy's reward
-history and counts stay whole; `pruned_decisions` counts what retention took. Filled here from
-the decisions rewarded so far.
+history and counts stay whole; `pruned_decisions` counts what retention took, and
+`client_rewards` / `default_rewards` count the rewards by source (what /metrics sums). Filled here
+from the decisions rewarded so far.
 
 Revision ID: 0007
 Revises: 0006
@@ -42,10 +43,20 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("policies", schema=None) as batch_op:
         batch_op.add_column(sa.Column("pruned_decisions", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("client_rewards", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("default_rewards", sa.Integer(), nullable=False, server_default="0"))
+    op.execute(
+        "UPDATE policies SET client_rewards = (SELECT count(*) FROM reward_log "
+        "WHERE reward_log.policy_id = policies.id AND reward_log.source = 'client'), "
+        "default_rewards = (SELECT count(*) FROM reward_log "
+        "WHERE reward_log.policy_id = policies.id AND reward_log.source = 'default')"
+    )
 
 
 def downgrade() -> None:
     with op.batch_alter_table("policies", schema=None) as batch_op:
+        batch_op.drop_column("default_rewards")
+        batch_op.drop_column("client_rewards")
         batch_op.drop_column("pruned_decisions")
     op.drop_index("ix_reward_log_policy_id_update_version", table_name="reward_log")
     op.drop_table("reward_log")

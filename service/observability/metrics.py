@@ -53,10 +53,19 @@ def count_decision(recorded: bool) -> None:
     (_RECORDED if recorded else _DRY_RUN).inc()
 
 
-def count_update(rewards: int) -> None:
-    """One committed update of theta made of `rewards` rewards."""
+REWARD_DELAY = Histogram(
+    "pgs_reward_delay_seconds",
+    "Time from a decision's activation (its creation, unless deferred) to its client's reward.",
+    buckets=(0.01, 0.1, 1.0, 5.0, 15.0, 60.0, 300.0, 900.0, 3600.0, 21600.0, 86400.0),
+)
+
+
+def count_update(rewards: int, delays: list[float] | None = None) -> None:
+    """One committed update of theta made of `rewards` client rewards, each `delays[i]` after its decision."""
     REWARDS.inc(rewards)
     UPDATES.inc()
+    for seconds in delays or ():
+        REWARD_DELAY.observe(max(0.0, seconds))
 
 
 # HTTP accepts any token as a method; a label per made-up method would let anyone without a key

@@ -41,6 +41,9 @@ class Policy(Base):
     default_reward: Mapped[float | None] = mapped_column(Float)
     # Decisions that retention deleted (their rewards stay in reward_log).
     pruned_decisions: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # Rewards applied by source, for /metrics (a sum over policies, not a scan of the rewards).
+    client_rewards: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    default_rewards: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Set while a training job owns this policy (queued or running): rewards are refused then.
     training_job_id: Mapped[str | None] = mapped_column(String(36))
     # The API key that created it (None: made with authentication disabled). Only it sees the policy.

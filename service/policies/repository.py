@@ -19,7 +19,7 @@ from datetime import datetime, timedelta
 from typing import Any, TypeVar
 
 import orjson
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Connection, Engine, func, select
 from sqlalchemy.orm import Session
 
 from service.policies.models import Decision, Policy, RewardLogEntry
@@ -72,7 +72,8 @@ class WriteSql:
         ids = sorted(set(decision_ids))
         lock = " ORDER BY id FOR UPDATE" if self.postgres else ""
         self.cursor.execute(
-            "SELECT id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at "
+            "SELECT id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at, "
+            "activated_at, created_at "
             f"FROM decisions WHERE id IN ({self._marks(len(ids))}){lock}",
             ids,
         )
@@ -84,13 +85,15 @@ class WriteSql:
             out[record["id"]] = record
         return out
 
-    def write_policies(self, rows: list[tuple[bytes, float, int, Any, str]]) -> None:
-        """(theta, baseline_value, version, updated_at, id) per policy."""
+    def write_policies(self, rows: list[tuple[bytes, float, int, int, int, Any, str]]) -> None:
+        """(theta, baseline_value, version, client rewards added, default rewards added, updated_at,
+        id) per policy."""
         if rows:
             m = self.mark
             self.cursor.executemany(
-                f"UPDATE policies SET theta = {m}, baseline_value = {m}, version = {m}, updated_at = {m} "
-                f"WHERE id = {m}",
+                f"UPDATE policies SET theta = {m}, baseline_value = {m}, version = {m}, "
+                f"client_rewards = client_rewards + {m}, default_rewards = default_rewards + {m}, "
+                f"updated_at = {m} WHERE id = {m}",
                 rows,
             )
 
@@ -336,3 +339,14 @@ def rewards_in_order(session: Session, policy_id: str) -> list[tuple[float, str]
         .order_by(RewardLogEntry.update_version, RewardLogEntry.rewarded_at, RewardLogEntry.id)
     ).all()
     return [(float(r), s) for r, s in rows]
+
+
+def reward_counts(conn: Connection) -> tuple[int, int]:
+    """All rewards applied so far, (by clients, by default), summed over the policies' counters."""
+    client, default = conn.execute(
+        select(
+            func.coalesce(func.sum(Policy.client_rewards), 0),
+            func.coalesce(func.sum(Policy.default_rewards), 0),
+        )
+    ).one()
+    return int(client), int(default)

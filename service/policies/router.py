@@ -125,7 +125,7 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
 
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
     applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
-    count_update(1)
+    count_update(1, applied.delays)
     return {"decision_id": decision_id, "policy_id": applied.policy_id, "reward": body.reward,
             "policy_version": applied.policy_version}  # fmt: skip
 
@@ -133,7 +133,7 @@ async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: Rew
 async def reward_many(writer: Writer, caller: Caller, policy_id: str, body: BatchRewardIn) -> dict[str, Any]:
     items = [(r.decision_id, r.reward) for r in body.rewards]
     applied = await writer.reward(Reward(items=items, policy_id=policy_id, caller=caller))
-    count_update(len(items))
+    count_update(len(items), applied.delays)
     return {"policy_id": applied.policy_id, "policy_version": applied.policy_version,
             "count": applied.count, "mean_reward": applied.mean_reward}  # fmt: skip
 

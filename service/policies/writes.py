@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -76,6 +78,8 @@ class RewardsApplied:
     policy_version: int
     count: int
     mean_reward: float
+    delays: list[float]
+    """Seconds from each decision's activation (or creation, if never activated) to this reward."""
 
 
 Outcome = DecisionMade | RewardsApplied | DomainError
@@ -130,10 +134,12 @@ class UnitOfWork:
 
     def flush(self) -> None:
         now = self.sql.time_param(utcnow())
+        by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
-            [(theta_to_bytes(p.theta), p.baseline_value, p.version, now, p.id) for p in dirty]
-        )
+            [(theta_to_bytes(p.theta), p.baseline_value, p.version, by_source[(p.id, "client")],
+              by_source[(p.id, "default")], now, p.id) for p in dirty]
+        )  # fmt: skip
         self.sql.insert_decisions(
             [(*row, now if active else None, now) for *row, active in self.new_decisions]
         )
@@ -276,7 +282,9 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
     policy.dirty = True
     for decision_id, reward in op.items:
         uow.rewarded[decision_id] = (reward, op.source, policy.version)
-    return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards))
+    now = utcnow()
+    delays = [(now - _aware(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids]
+    return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards), delays)
 
 
 def _iso(value: Any) -> str:
@@ -284,3 +292,11 @@ def _iso(value: Any) -> str:
     if isinstance(value, str):
         return value.replace(" ", "T") + "Z"
     return str(value.isoformat()) if value is not None else "an unknown time"
+
+
+def _aware(value: Any) -> datetime:
+    """A stored time as an aware datetime (SQLite gives the text SQLAlchemy wrote, in UTC)."""
+    if isinstance(value, str):
+        return datetime.fromisoformat(value).replace(tzinfo=UTC)
+    stamp: datetime = value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+    return stamp

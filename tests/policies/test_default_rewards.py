@@ -236,3 +236,23 @@ def test_a_client_reward_racing_the_default_exactly_one_applies(
             assert http.get(f"/v1/policies/{policy}").json()["version"] == len(ids)
     finally:
         server.stop()
+
+
+def test_metrics_count_rewards_by_source_and_the_delay_of_client_rewards(
+    client: TestClient, database_url: str
+) -> None:
+    policy = make(client)
+    mine = decide(client, policy)
+    client.post(f"/v1/decisions/{mine}/reward", json={"reward": 1.0}).raise_for_status()
+    for _ in range(3):
+        decide(client, policy)
+    close_windows(database_url)
+    engine = make_engine(database_url)
+    assert apply_due_defaults(engine, limit=100) == 3
+    engine.dispose()
+    text_ = client.get("/metrics").text
+    assert 'pgs_rewards_by_source_total{source="client"} 1.0' in text_
+    assert 'pgs_rewards_by_source_total{source="default"} 3.0' in text_
+    assert "pgs_default_reward_share 0.75" in text_
+    delays = [line for line in text_.splitlines() if line.startswith("pgs_reward_delay_seconds_count")]
+    assert delays and float(delays[0].split()[-1]) >= 1  # the client's reward was observed
