@@ -16,10 +16,12 @@ from service.policies.models import Policy
 from service.policies.schemas import (
     ActivationOut,
     BaselineOut,
+    BaselineSpec,
     BatchRewardIn,
     BatchRewardOut,
     DecisionCreate,
     DecisionOut,
+    OnlineOptions,
     PolicyCreate,
     PolicyOut,
     PolicyPatch,
@@ -94,6 +96,12 @@ def _theta_out(policy: Policy) -> ThetaOut:
         shape=theta.shape,
         theta=theta.tolist(),
         baseline=policy.baseline_value,
+        options=OnlineOptions(
+            baseline=BaselineSpec(kind=policy.baseline_kind, rate=policy.baseline_rate),
+            min_probability=policy.min_probability,
+            reward_wait_seconds=policy.reward_wait_seconds,
+            default_reward=policy.default_reward,
+        ),
     )
 
 
@@ -297,7 +305,9 @@ def put_theta(
     response: Response,
     if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None,
 ) -> ThetaOut:
-    policy = service.replace_theta(session, policy_id, body.theta, body.baseline, if_match, caller=caller)
+    policy = service.replace_theta(
+        session, policy_id, body.theta, body.baseline, if_match, caller=caller, options=body.options
+    )
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 

@@ -168,11 +168,21 @@ class BaselineOut(BaseModel):
     value: float = Field(description="b: part of the policy's state, changed by every reward.")
 
 
+class OnlineOptions(Body):
+    """How a policy learns online, exported with theta so that an import reproduces it."""
+
+    baseline: BaselineSpec = Field(default_factory=BaselineSpec)
+    min_probability: MinProbability = 0.0
+    reward_wait_seconds: WaitSeconds | None = None
+    default_reward: DefaultReward | None = None
+
+
 class ThetaIn(Body):
     theta: list[list[Finite]]
     baseline: Finite | None = Field(
         None, ge=-MAX_REWARD, le=MAX_REWARD, description="b to restore with theta; omitted: b starts at 0."
     )
+    options: OnlineOptions | None = Field(None, description="Omitted: the policy keeps its options.")
 
     model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
 
@@ -183,6 +193,7 @@ class ThetaOut(BaseModel):
     shape: tuple[int, int]
     theta: list[list[float]]
     baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
+    options: OnlineOptions
 
 
 class DecisionCreate(Body):

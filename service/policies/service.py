@@ -18,7 +18,7 @@ from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed,
 from service.policies import repository as repo
 from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
-from service.policies.schemas import PolicyCreate, PolicyPatch, RewardHistoryOut, RewardWindow
+from service.policies.schemas import OnlineOptions, PolicyCreate, PolicyPatch, RewardHistoryOut, RewardWindow
 from service.rl.features import n_features_for
 from service.rl.hello_world import HELLO_WORLD_ACTIONS
 from service.rl.policy import SoftmaxLinearPolicy
@@ -247,8 +247,10 @@ def replace_theta(
     if_match: str | None,
     *,
     caller: Caller,
+    options: OnlineOptions | None = None,
 ) -> Policy:
-    """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards)."""
+    """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards),
+    and the online options when given (an export imported elsewhere)."""
     expected = parse_if_match(if_match)
     policy = get_policy(session, policy_id, caller=caller)
     session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
@@ -258,6 +260,14 @@ def replace_theta(
             headers={"ETag": f'"{policy.version}"'},
         )
     new = _checked_theta(theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
+    if options is not None:
+        _check_floor(options.min_probability, [len(h["actions"]) for h in policy.heads])
+        policy.baseline_kind, policy.baseline_rate = options.baseline.kind, options.baseline.rate
+        policy.min_probability = options.min_probability
+        policy.reward_wait_seconds, policy.default_reward = (
+            options.reward_wait_seconds,
+            options.default_reward,
+        )
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline
     policy.version += 1

@@ -203,3 +203,28 @@ def test_bad_options_get_422_and_change_nothing(
     for r in (created, patched):
         assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
     assert snapshot(database_url) == before
+
+
+def test_an_export_imported_into_another_policy_reproduces_its_options(client: TestClient) -> None:
+    options = {
+        "baseline": {"kind": "running_mean", "rate": 0.2},
+        "min_probability": 0.05,
+        "reward_wait_seconds": 30.0,
+        "default_reward": 0.0,
+    }
+    source = make(client, **options)
+    exported = client.get(f"/v1/policies/{source}/theta").json()
+    assert exported["options"] == options
+    target = make(client)
+    etag = client.get(f"/v1/policies/{target}/theta").headers["ETag"]
+    body = {"theta": exported["theta"], "baseline": exported["baseline"], "options": exported["options"]}
+    put = client.put(f"/v1/policies/{target}/theta", json=body, headers={"If-Match": etag})
+    assert put.status_code == 200, put.text
+    seen = client.get(f"/v1/policies/{target}").json()
+    assert seen["baseline"] == {**options["baseline"], "value": 0.0} and seen["min_probability"] == 0.05
+    assert (seen["reward_wait_seconds"], seen["default_reward"]) == (30.0, 0.0)
+    bad = {**body, "options": {**options, "min_probability": 0.9}}
+    etag = put.headers["ETag"]
+    refused = client.put(f"/v1/policies/{target}/theta", json=bad, headers={"If-Match": etag})
+    assert refused.status_code == 422
+    assert client.get(f"/v1/policies/{target}").json()["version"] == seen["version"]
