@@ -5,6 +5,7 @@ probabilities for a typed state are a dry-run decision's, and it keeps up with n
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -85,6 +86,8 @@ def test_the_page_of_a_policy_shows_its_counts_baseline_plot_and_probabilities(
     expect(fact(page, "learning-rate")).to_have_text("0.1")
     expect(fact(page, "objective")).to_contain_text("probability")
     expect(fact(page, "floor")).to_have_text("0.05 per action")
+    expect(fact(page, "default-share")).to_have_text("0 (0%)")  # every reward was a client's here
+    expect(fact(page, "window")).to_have_text("none: waits forever")
     baseline = fact(page, "baseline")
     expect(baseline).to_have_attribute("data-kind", "running_mean")
     expect(baseline).to_contain_text("running mean (rate 0.2), b = ")
@@ -246,3 +249,19 @@ def test_with_auth_required_the_policy_page_asks_for_a_key_then_shows_the_policy
     expect(fact(page, "version")).to_have_text("0")
     wait_for_state(page, "[1]")
     assert board.console_errors and all("401" in e for e in board.console_errors), board.console_errors
+
+
+def test_the_page_shows_the_share_of_default_rewards_and_the_window(
+    dashboard: Dashboard, live: Server
+) -> None:
+    """The live server's worker applies the default reward once a decision's 2 s window closes."""
+    policy = make_policy(live.url, template="hello_world", reward_wait_seconds=2, default_reward=-1)
+    reward_decisions(live.url, policy["id"], decisions=4, rewarded=1, state=[1])  # 3 left to the default
+    url = f"{live.url}/v1/policies/{policy['id']}/rewards"
+    deadline = time.monotonic() + 30
+    while httpx.get(url).json()["by_source"]["default"] < 3:
+        assert time.monotonic() < deadline, "the worker applied no default rewards within 30 s"
+        time.sleep(0.1)
+    page = dashboard.open(f"#policy={policy['id']}").page
+    expect(fact(page, "default-share")).to_have_text("3 (75%)")
+    expect(fact(page, "window")).to_have_text("2 s, then default -1")

@@ -85,6 +85,12 @@ export function initPolicyView() {
     setFact("rewards", fmtInt(h.count), h.count);
     setFact("reward-rate", h.decisions ? fmtPercent(h.count / h.decisions) : "\u2013",
       h.decisions ? h.count / h.decisions : undefined);
+    const defaults = h.by_source ? h.by_source.default : 0;
+    setFact("default-share", h.count ? `${fmtInt(defaults)} (${fmtPercent(defaults / h.count)})` : "\u2013",
+      defaults);
+    setFact("window", p.reward_wait_seconds === null ? "none: waits forever"
+      : `${p.reward_wait_seconds} s, then ${p.default_reward === null ? "no default" : `default ${p.default_reward}`}`,
+      p.reward_wait_seconds ?? undefined);
     setFact("mean-reward", fmtNum(h.mean_reward, 3), h.mean_reward ?? undefined);
     setFact("version", fmtInt(p.version), p.version);
     setFact("learning-rate", String(p.learning_rate), p.learning_rate);
