@@ -42,16 +42,17 @@ and its best final figure is reported; the grid and every result of it are print
 ``--repeats`` sampling seeds on the same stream, for the noise of one run (sd) and of the mean.
 
 ``--http``: the best configuration of ours also runs over HTTP against a real service (``pgs
-serve`` started by this script on a free port of 127.0.0.1 with a temporary SQLite file, stopped by
-its PID), one ``POST /v1/policies/{id}/decisions`` and one ``POST /v1/decisions/{id}/reward`` per
-round through one keep-alive connection, on the same stream in the same order. The service
+serve`` started by this script on a free port of 127.0.0.1 with a temporary SQLite file, in
+/dev/shm where there is one, stopped by its PID), one ``POST /v1/policies/{id}/decisions`` and one
+``POST /v1/decisions/{id}/reward`` per round through one keep-alive connection, on the same stream
+in the same order. The service
 samples with its own generator, so its figure is compared with the in-process runs' mean in units
 of their sd (the noise of a single run): within 3 sd is "the same figure within noise".
 ``--http-all``: every configuration of ours at its best learning rate over HTTP (much longer).
 
 What it prints: the progressive mean reward (the mean of all rewards received so far) at a few
 checkpoints and at the end, per configuration at its best learning rate, then the grid, the
-repeats and the HTTP check. ``--json`` prints the same as JSON.
+repeats and the HTTP check. ``--json FILE`` also writes them as JSON to FILE.
 
 How to run
 ----------
@@ -430,7 +431,9 @@ def running_service() -> Iterator[RunningService]:
     """`pgs serve` on a free port with a temporary SQLite file, stopped by its PID afterwards."""
     from bench.http import Server, free_port
 
-    workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-online-"))
+    # The figure is a mean reward, not a speed: a database in memory (/dev/shm) only saves time.
+    shm = Path("/dev/shm")
+    workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-online-", dir=shm if shm.is_dir() else None))
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{workdir / 'pgs.db'}", "PGS_LOG_LEVEL": "warning"}
     port = free_port()
     argv = [sys.executable, "-m", "service.cli", "serve", "--port", str(port)]
@@ -491,7 +494,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--http-all", action="store_true", help="run every service configuration (best rate) over HTTP"
     )
-    parser.add_argument("--json", action="store_true", help="print the results as JSON on stdout")
+    parser.add_argument("--json", type=Path, metavar="FILE", help="also write the results as JSON to FILE")
     args = parser.parse_args(argv)
     if args.rounds < 1 or args.repeats < 1 or args.jobs < 1:
         parser.error("--rounds, --repeats and --jobs must be positive")
@@ -559,9 +562,8 @@ def main(argv: list[str] | None = None) -> int:
         "http": [asdict(h) | {"sds_off": h.sds_off} for h in http_runs],
         "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]},
     }  # fmt: skip
-    if args.json:
-        print(json.dumps(result, indent=2))
-        return 0
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
     print(f"\nprogressive mean reward, seed {args.seed} ({args.rounds:,} rounds); expected: uniform "
           f"{summary['uniform']:.3f}, best single action {summary['best_single_action']:.3f}, oracle "
           f"{summary['oracle']:.3f}\n")  # fmt: skip
