@@ -69,7 +69,12 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.state.settings = settings
     app.state.engine = engine
     app.state.sessionmaker = make_sessionmaker(engine)
-    app.state.writer = Writer(engine, batch_max=settings.write_batch_max)
+    app.state.writer = Writer(
+        engine,
+        batch_max=settings.write_batch_max,
+        max_pending=settings.max_pending_writes,
+        retry_after=settings.retry_after_seconds,
+    )
     install_error_handlers(app)
     app.include_router(policies_router)
     app.include_router(jobs_router)

@@ -33,6 +33,12 @@ class Settings(BaseSettings):
         30_000, ge=0, description="How long a SQLite writer waits for the lock."
     )
     write_batch_max: int = Field(256, ge=1, description="Most writes committed together by the writer.")
+    max_pending_writes: int = Field(
+        1024, ge=1, description="Most writes waiting in an API process's writer (503 with Retry-After above)."
+    )
+    retry_after_seconds: int = Field(
+        1, ge=1, le=3600, description="`Retry-After` of a 503 for an overloaded writer or a busy database."
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = Field(
         "text", description="`json`: one JSON object per log line, with request and job ids."

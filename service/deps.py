@@ -18,7 +18,12 @@ def get_settings(request: Request) -> Settings:
 
 
 def get_session(request: Request) -> Iterator[Session]:
-    """A session in one transaction, committed when the route returns without error."""
+    """A session in one transaction, committed when the route returns without error.
+
+    Used with `scope="function"` (SessionDep): the commit runs before the response is sent, so a
+    commit the database refuses (full, locked) is answered as such, never after a 2xx already went
+    out for a change that was rolled back (FastAPI's default for a dependency with yield ends it
+    after the response)."""
     with request.app.state.sessionmaker() as session, session.begin():
         yield session
 
@@ -36,6 +41,6 @@ class PageParams:
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
-SessionDep = Annotated[Session, Depends(get_session)]
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 PageDep = Annotated[PageParams, Depends()]
 PolicyId = Annotated[str, Path(pattern=ID_PATTERN, description="A policy id.")]

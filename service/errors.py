@@ -72,6 +72,46 @@ class Unavailable(DomainError):
     status, slug = 503, "unavailable"
 
 
+class InsufficientStorage(DomainError):
+    """507: the database cannot grow (disk or size limit full); waiting alone does not cure it."""
+
+    status, slug = 507, "insufficient-storage"
+
+
+# What a database error means to the client who met it, by the driver's error code.
+# SQLite: the primary result code (the low byte of the extended one Python's sqlite3 reports).
+SQLITE_BUSY, SQLITE_LOCKED, SQLITE_FULL = 5, 6, 13
+# PostgreSQL: SQLSTATE. 53100 disk_full; 53300 too_many_connections, 55P03 lock_not_available.
+PG_FULL = frozenset({"53100"})
+PG_TRY_AGAIN = frozenset({"53300", "55P03"})
+
+
+def database_refusal(exc: BaseException, *, retry_after: int) -> DomainError | None:
+    """The domain error for a database error a client can act on, or None for any other.
+
+    Either path may meet these: the writer's driver cursor raises the driver's exception, the ORM
+    wraps it (SQLAlchemy's `DBAPIError.orig`, read here by name so that this module imports no
+    database library). A full database is 507 (no Retry-After: it takes an operator, not time); a
+    database locked beyond the busy timeout, or out of connections, is 503 with `Retry-After`.
+    Either way the transaction was rolled back: nothing was changed."""
+    cause = getattr(exc, "orig", None) or exc
+    sqlite_code = getattr(cause, "sqlite_errorcode", None)
+    primary = sqlite_code & 0xFF if isinstance(sqlite_code, int) else None
+    sqlstate = getattr(cause, "sqlstate", None)
+    if primary == SQLITE_FULL or sqlstate in PG_FULL:
+        return InsufficientStorage(
+            "The database is full (no space left on its disk, or at its size limit); nothing was "
+            "changed. Reads still work; writes will succeed again once the operator makes room."
+        )
+    if primary in (SQLITE_BUSY, SQLITE_LOCKED) or sqlstate in PG_TRY_AGAIN:
+        return Unavailable(
+            "The database is busy (another process holds its write lock beyond the busy timeout, "
+            f"or it has no connection free); nothing was changed. Try again in {retry_after} s.",
+            headers={"Retry-After": str(retry_after)},
+        )
+    return None
+
+
 def problem_body(
     status: int, detail: str, *, slug: str | None = None, errors: list[dict[str, Any]] | None = None
 ) -> dict[str, Any]:

@@ -15,10 +15,11 @@ from typing import Any
 import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
-from service.errors import PROBLEM_JSON, DomainError, problem_body
+from service.errors import PROBLEM_JSON, DomainError, database_refusal, problem_body
 
 log = logging.getLogger("service.errors")
 
@@ -83,6 +84,17 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> Response:
         return validation_problem(exc.errors())
+
+    @app.exception_handler(DBAPIError)
+    async def _database(request: Request, exc: DBAPIError) -> Response:
+        # The ORM routes' door for the database errors the writer maps the same way
+        # (service.errors.database_refusal); any other is a bug, answered as one.
+        refusal = database_refusal(exc, retry_after=request.app.state.settings.retry_after_seconds)
+        if refusal is None:
+            log.exception("unhandled error on %s %s", request.method, request.url.path)
+            return unexpected_error()
+        log.warning("%s %s refused by the database: %s", request.method, request.url.path, exc.orig)
+        return domain_problem(refusal)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:

@@ -268,7 +268,14 @@ class SqliteTransactions(Transactions):
     def _commit_then_begin(self, more_waiting: Callable[[], bool]) -> WriteSql | None:
         """Commit; if more work is already waiting, open its transaction in the same hop."""
         self.connection.commit()
-        return self.connection.begin() if more_waiting() else None
+        if not more_waiting():
+            return None
+        try:
+            return self.connection.begin()
+        except sqlite3.OperationalError:
+            # This batch is committed: its error must not be this batch's (it would be answered as
+            # refused, and run again). The next batch begins itself, and meets the error there.
+            return None
 
 
 # Reads and CRUD, through the ORM session.

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextvars
+import copy
 import logging
 import threading
 from typing import TypeVar
@@ -26,7 +27,7 @@ from typing import TypeVar
 import numpy as np
 from sqlalchemy import Engine
 
-from service.errors import DomainError, Unavailable
+from service.errors import DomainError, Unavailable, database_refusal
 from service.policies.repository import Transactions, WriteSql
 from service.policies.writes import (
     Decide,
@@ -46,9 +47,13 @@ BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,9
 class Writer:
     """Owns the write path; requests hand it operations with `decide`, `reward` or `submit`."""
 
-    def __init__(self, engine: Engine, *, batch_max: int = 256) -> None:
+    def __init__(
+        self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1
+    ) -> None:
         self.engine = engine
         self.batch_max = batch_max
+        self.max_pending = max_pending  # PGS_MAX_PENDING_WRITES: beyond it a new write is refused at once
+        self.retry_after = retry_after  # PGS_RETRY_AFTER_SECONDS, of every 503 the writer answers
         self._lock = threading.Lock()
         self._users = 0
         self._batchers: dict[asyncio.AbstractEventLoop, Batcher] = {}
@@ -77,11 +82,24 @@ class Writer:
         """Hand `op` over; returns its outcome once committed (a refusal is returned, not raised)."""
         if not self._users:
             raise Unavailable("The service is shutting down; try again.")
+        if self.pending_writes() >= self.max_pending:
+            # Overload: a write queued behind this many would wait for seconds, and the queue would
+            # grow without bound; refusing at once keeps the accepted ones fast.
+            raise Unavailable(
+                f"The service has {self.max_pending} writes waiting (PGS_MAX_PENDING_WRITES); nothing "
+                f"was changed. Try again in {self.retry_after} s.",
+                headers={"Retry-After": str(self.retry_after)},
+            )
         loop = asyncio.get_running_loop()
         batcher = self._batchers.get(loop)
         if batcher is None:
             batcher = self._batchers[loop] = Batcher(self, loop)
         return await batcher.submit(op)
+
+    def pending_writes(self) -> int:
+        """Operations handed over and not yet answered, across this process's batchers."""
+        # Each batcher's count changes only on its own loop's thread; list() copies the values at once.
+        return sum(batcher.waiting for batcher in list(self._batchers.values()))
 
     async def decide(self, op: Decide) -> DecisionMade:
         """The decision, once committed; raises the DomainError that refused it."""
@@ -109,12 +127,18 @@ class Batcher:
         self.transactions = Transactions.for_engine(writer.engine, loop)
         self.rng = np.random.default_rng()  # one per batcher: a Generator is not thread-safe
         self.pending: list[tuple[Operation, asyncio.Future[Outcome]]] = []
+        self.running = 0  # operations of the batch being run
         self.wake = asyncio.Event()
         self.idle = asyncio.Event()  # nothing pending and no batch running
         self.idle.set()
         # A task copies the context it is created in: that of the first request to need the
         # writer. Its own log lines belong to no request, so it starts from an empty context.
         self.task = loop.create_task(self._run(), context=contextvars.Context())
+
+    @property
+    def waiting(self) -> int:
+        """Operations handed over and not answered yet: queued, or in the batch being run."""
+        return len(self.pending) + self.running
 
     def submit(self, op: Operation) -> asyncio.Future[Outcome]:
         future: asyncio.Future[Outcome] = self.loop.create_future()
@@ -134,7 +158,11 @@ class Batcher:
                     await asyncio.sleep(0)
                 batch = self.pending[: self.writer.batch_max]
                 del self.pending[: len(batch)]
-                await self._run_batch(batch)
+                self.running = len(batch)
+                try:
+                    await self._run_batch(batch)
+                finally:
+                    self.running = 0
             self.idle.set()
 
     async def _run_batch(self, batch: list[tuple[Operation, asyncio.Future[Outcome]]]) -> None:
@@ -144,12 +172,20 @@ class Batcher:
                 lambda sql: self.writer.apply(ops, sql, self.rng), more_waiting=lambda: bool(self.pending)
             )
         except Exception as exc:
-            if len(batch) > 1:  # find the write at fault: each one again, alone
+            refusal = database_refusal(exc, retry_after=self.writer.retry_after)
+            if refusal is not None:
+                # The database refused the transaction itself (full, locked): no write is at fault,
+                # and running each again alone would only meet it once more (a busy timeout each).
+                log.warning("a batch of %d writes was refused: %s", len(batch), exc)
+                # One exception object per operation: each is raised in its own request's task.
+                outcomes = [refusal, *(copy.copy(refusal) for _ in batch[1:])]
+            elif len(batch) > 1:  # find the write at fault: each one again, alone
                 for item in batch:
                     await self._run_batch([item])
                 return
-            log.exception("a write failed")
-            outcomes = [_refused(exc)]
+            else:
+                log.exception("a write failed")
+                outcomes = [_refused(exc)]
         for (_, future), outcome in zip(batch, outcomes, strict=True):
             if not future.done():  # the client went away; its write is committed all the same
                 future.set_result(outcome)
