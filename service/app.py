@@ -14,6 +14,7 @@ from fastapi.staticfiles import StaticFiles
 from service import health
 from service.auth.keys import KeyLookup
 from service.auth.middleware import ApiKeyAuth
+from service.backup import kept_open
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.fast_routes import add_fast_routes
@@ -48,7 +49,8 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
         if tune_gc:  # `pgs serve` (service/cli.py serve_app), not tests: see service/gc_tuning.py
             tune_for_serving()
         try:
-            yield
+            with kept_open(settings.database_url):  # `pgs restore` sees the database in use
+                yield
         finally:
             await app.state.writer.drain()
             app.state.writer.stop()  # commits what was handed over before the process exits

@@ -1,4 +1,4 @@
-"""The `pgs` command: serve, migrate, worker, keys, jobs watch, train."""
+"""The `pgs` command: serve, migrate, worker, keys, jobs watch, train, backup, restore."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import shutil
 import signal
 import sys
 import tempfile
+from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING
 
@@ -145,6 +146,28 @@ def cmd_train(args: argparse.Namespace) -> None:
     sys.exit(train(args))
 
 
+def cmd_backup(args: argparse.Namespace) -> None:
+    from service.backup import BackupError, backup
+
+    settings = load_settings()
+    try:
+        backup(settings.database_url, Path(args.file), busy_timeout_s=settings.sqlite_busy_timeout_ms / 1000)
+    except BackupError as exc:
+        sys.exit(f"pgs backup: {exc}")
+    print(f"pgs: backed up {_redact(settings.database_url)} to {args.file} (integrity check ok)")
+
+
+def cmd_restore(args: argparse.Namespace) -> None:
+    from service.backup import BackupError, restore
+
+    settings = load_settings()
+    try:
+        restore(settings.database_url, Path(args.file))
+    except BackupError as exc:
+        sys.exit(f"pgs restore: {exc}")
+    print(f"pgs: restored {args.file} into {_redact(settings.database_url)} (integrity check ok)")
+
+
 def _count(value: str) -> int:
     n = int(value)
     if not 0 <= n <= 256:
@@ -203,6 +226,13 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-watch", action="store_true", help="print the job and return at once")
     train.add_argument("--url", help=url_help)
     train.set_defaults(func=cmd_train)
+
+    backup = sub.add_parser("backup", help="copy the SQLite database, consistently, while the service runs")
+    backup.add_argument("file", help="where the copy goes (replaced atomically if it exists)")
+    backup.set_defaults(func=cmd_backup)
+    restore = sub.add_parser("restore", help="replace the SQLite database with a backup (refused while in use)")
+    restore.add_argument("file", help="a file written by `pgs backup`")
+    restore.set_defaults(func=cmd_restore)
 
     migrate = sub.add_parser("migrate", help="upgrade the database schema to the newest revision")
     migrate.set_defaults(func=cmd_migrate)
