@@ -25,8 +25,8 @@ from pathlib import Path
 
 PG_DUMP_HINT = (
     "the database is PostgreSQL: use its own tools (docs/deployment.md, Backups): "
-    "pg_dump --format=custom --file FILE \"$DATABASE\" to back up, "
-    "pg_restore --clean --if-exists --dbname \"$DATABASE\" FILE to restore"
+    'pg_dump --format=custom --file FILE "$DATABASE" to back up, '
+    'pg_restore --clean --if-exists --dbname "$DATABASE" FILE to restore'
 )
 
 
@@ -55,11 +55,13 @@ def backup(database_url: str, target: Path, *, busy_timeout_s: float = 30.0) -> 
         raise BackupError(f"{target} is the database itself")
     partial = target.with_name(target.name + ".partial")
     partial.unlink(missing_ok=True)
-    with closing(sqlite3.connect(source_path, timeout=busy_timeout_s)) as source:
-        with closing(sqlite3.connect(partial)) as copy:
-            source.backup(copy)  # pages=-1: everything, in one read transaction
-            copy.execute("PRAGMA journal_mode=DELETE")  # one self-contained file, no -wal beside it
-            verdict = integrity(copy)
+    with (
+        closing(sqlite3.connect(source_path, timeout=busy_timeout_s)) as source,
+        closing(sqlite3.connect(partial)) as copy,
+    ):
+        source.backup(copy)  # pages=-1: everything, in one read transaction
+        copy.execute("PRAGMA journal_mode=DELETE")  # one self-contained file, no -wal beside it
+        verdict = integrity(copy)
     if verdict != "ok":
         partial.unlink(missing_ok=True)
         raise BackupError(f"the copy failed its integrity check ({verdict}); {target} was not written")
@@ -77,7 +79,10 @@ def restore(database_url: str, source: Path) -> None:
         verdict = integrity(backup_file)
         if verdict != "ok":
             raise BackupError(f"{source} failed its integrity check ({verdict}); nothing was restored")
-        if backup_file.execute("SELECT 1 FROM sqlite_master WHERE name = 'alembic_version'").fetchone() is None:
+        if (
+            backup_file.execute("SELECT 1 FROM sqlite_master WHERE name = 'alembic_version'").fetchone()
+            is None
+        ):
             raise BackupError(f"{source} is not a database of this service (it has no alembic_version table)")
         with closing(sqlite3.connect(target, timeout=0, isolation_level=None)) as dest:
             _lock_exclusively(dest, target)

@@ -230,7 +230,9 @@ def build_parser() -> argparse.ArgumentParser:
     backup = sub.add_parser("backup", help="copy the SQLite database, consistently, while the service runs")
     backup.add_argument("file", help="where the copy goes (replaced atomically if it exists)")
     backup.set_defaults(func=cmd_backup)
-    restore = sub.add_parser("restore", help="replace the SQLite database with a backup (refused while in use)")
+    restore = sub.add_parser(
+        "restore", help="replace the SQLite database with a backup (refused while in use)"
+    )
     restore.add_argument("file", help="a file written by `pgs backup`")
     restore.set_defaults(func=cmd_restore)
 

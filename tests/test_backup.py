@@ -20,7 +20,11 @@ from tests.conftest import Server
 def pgs(command: str, file: Path, database_url: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PGS_DATABASE_URL": database_url}
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", command, str(file)], env=env, capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "service.cli", command, str(file)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
 
 
@@ -122,7 +126,9 @@ def test_restore_refuses_a_file_that_is_not_a_backup(database_url: str, tmp_path
     assert pgs("restore", garbage, database_url).returncode == 1
 
 
-def test_backup_and_restore_on_postgresql_name_pg_dump_and_pg_restore(database_url: str, tmp_path: Path) -> None:
+def test_backup_and_restore_on_postgresql_name_pg_dump_and_pg_restore(
+    database_url: str, tmp_path: Path
+) -> None:
     if database_url.startswith("sqlite"):
         pytest.skip("the PostgreSQL answer")
     for command, tool in (("backup", "pg_dump"), ("restore", "pg_restore")):

@@ -57,7 +57,9 @@ def capped_client(database_url: str) -> Iterator[tuple[TestClient, dict[str, int
         yield client, cap
 
 
-def until_refused(send: Callable[[int], httpx.Response], ok: int, limit: int = 3000) -> tuple[int, httpx.Response]:
+def until_refused(
+    send: Callable[[int], httpx.Response], ok: int, limit: int = 3000
+) -> tuple[int, httpx.Response]:
     """Send until an answer is not `ok`: how many succeeded, and the answer that was not."""
     for i in range(limit):
         response = send(i)
@@ -76,7 +78,7 @@ def assert_full(response: httpx.Response) -> None:
 
 def count(path: Path, table: str) -> int:
     with sqlite3.connect(path) as conn:
-        return int(conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0])  # noqa: S608 - our names
+        return int(conn.execute(f"SELECT count(*) FROM {table}").fetchone()[0])
 
 
 def test_a_full_database_refuses_each_write_with_507_and_changes_nothing(database_url: str) -> None:
@@ -104,7 +106,9 @@ def test_a_full_database_refuses_each_write_with_507_and_changes_nothing(databas
         assert version == rewarded  # the refused reward did not update theta
 
         # The ORM routes: new policies, jobs (a job and its policy), and renames (at commit).
-        made, refused = until_refused(lambda _: client.post("/v1/policies", json={"template": "puck_world"}), 201)
+        made, refused = until_refused(
+            lambda _: client.post("/v1/policies", json={"template": "puck_world"}), 201
+        )
         assert_full(refused)
         assert count(path, "policies") == 1 + made
         jobs, refused = until_refused(
@@ -172,7 +176,9 @@ def test_a_lock_held_beyond_the_busy_timeout_answers_503_with_retry_after_on_eve
     settings = Settings(database_url=database_url, sqlite_busy_timeout_ms=200, retry_after_seconds=3)
     with TestClient(create_app(settings), raise_server_exceptions=False) as client:
         policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
-        other = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]  # stays at version 0
+        other = client.post("/v1/policies", json={"template": "hello_world"}).json()[
+            "id"
+        ]  # stays at version 0
         decisions = [client.post(f"/v1/policies/{policy}/decisions", json={"state": [1.0]}).json()["id"]
                      for _ in range(3)]  # fmt: skip
         writes: dict[str, Callable[[], httpx.Response]] = {

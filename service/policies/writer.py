@@ -153,8 +153,12 @@ class Batcher:
             self.wake.clear()
             while self.pending:
                 # Let the loop run the requests that are ready before taking the batch: their
-                # work then shares this batch's transaction, statements and numpy calls.
+                # work then shares this batch's transaction, statements and numpy calls. Not once
+                # a full batch waits: under overload each turn runs thousands of requests, and the
+                # writer would fall behind them (bench/overload.py).
                 for _ in range(BATCH_GATHER_TURNS):
+                    if len(self.pending) >= self.writer.batch_max:
+                        break
                     await asyncio.sleep(0)
                 batch = self.pending[: self.writer.batch_max]
                 del self.pending[: len(batch)]

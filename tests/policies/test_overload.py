@@ -37,7 +37,9 @@ def decisions_of(database_url: str, policy_id: str) -> int:
     return int(n or 0)
 
 
-def test_a_write_beyond_max_pending_is_refused_at_once_and_the_count_goes_back_down(database_url: str) -> None:
+def test_a_write_beyond_max_pending_is_refused_at_once_and_the_count_goes_back_down(
+    database_url: str,
+) -> None:
     policy_id = new_policy(database_url)
     engine = make_engine(database_url)
     writer = Writer(engine, max_pending=2, retry_after=7)
@@ -96,7 +98,9 @@ def test_an_overloaded_server_sheds_writes_at_once_serves_reads_and_loses_nothin
             limits = httpx.Limits(max_connections=64)
             async with httpx.AsyncClient(base_url=server.url, limits=limits, timeout=30) as client:
                 deadline = time.monotonic() + 3
-                await asyncio.gather(*(writer_client(client, deadline) for _ in range(48)), reader(client, deadline))
+                await asyncio.gather(
+                    *(writer_client(client, deadline) for _ in range(48)), reader(client, deadline)
+                )
 
         asyncio.run(load())
         assert set(statuses) <= {201, 503}
