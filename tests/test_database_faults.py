@@ -13,19 +13,24 @@ from __future__ import annotations
 import sqlite3
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Any
 
 import httpx
+import psycopg.errors
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import event
+from sqlalchemy.exc import IntegrityError, OperationalError
 
 from service.app import create_app
 from service.config import Settings
+from service.errors import InsufficientStorage, Unavailable, database_refusal
+from service.policies.repository import WriterConnection
 from tests.policies.conftest import snapshot
 
 UNLIMITED_PAGES = 1_073_741_823  # SQLite's largest max_page_count
@@ -209,3 +214,71 @@ def test_a_lock_held_beyond_the_busy_timeout_answers_503_with_retry_after_on_eve
         for name, write in writes.items():  # the lock is gone: the same writes succeed
             assert write().status_code in (200, 201, 202), name
     assert integrity(path) == "ok"
+
+
+def test_database_refusal_reads_the_drivers_codes_wrapped_or_not() -> None:
+    def sqlite_error(code: int) -> sqlite3.OperationalError:
+        exc = sqlite3.OperationalError("from the driver")
+        exc.sqlite_errorcode = code  # what the driver sets on the errors it raises
+        return exc
+
+    wrapped = OperationalError("INSERT ...", {}, psycopg.errors.DiskFull("could not extend file"))
+    cases = {
+        "SQLITE_FULL": (sqlite_error(13), InsufficientStorage),
+        "SQLITE_BUSY_TIMEOUT (extended)": (sqlite_error(773), Unavailable),
+        "SQLITE_LOCKED": (sqlite_error(6), Unavailable),
+        "wrapped by SQLAlchemy: disk_full": (wrapped, InsufficientStorage),
+        "lock_not_available": (psycopg.errors.LockNotAvailable("lock timeout"), Unavailable),
+        "too_many_connections": (psycopg.errors.TooManyConnections("sorry"), Unavailable),
+    }
+    for name, (exc, kind) in cases.items():
+        refusal = database_refusal(exc, retry_after=4)
+        assert type(refusal) is kind, name
+        assert (refusal.status == 503) == (refusal.headers == {"Retry-After": "4"}), name
+    # Anything else is not the client's to act on: a bug, answered as 500 by the caller.
+    assert database_refusal(sqlite_error(1), retry_after=4) is None
+    assert (
+        database_refusal(IntegrityError("INSERT", {}, psycopg.errors.UniqueViolation("dup")), retry_after=4)
+        is None
+    )
+    assert database_refusal(ValueError("not a database error"), retry_after=4) is None
+
+
+def test_a_committed_batch_is_answered_as_such_when_the_next_one_cannot_begin(
+    database_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Right after a commit, another process takes the write lock and keeps it beyond the busy
+    timeout: the writer, opening the next batch's transaction in the same hop, fails to. The
+    committed batch must still get its 201s (not a refusal, nor a second run)."""
+    path = sqlite_path(database_url)
+    settings = Settings(database_url=database_url, sqlite_busy_timeout_ms=200)
+    lock = ExitStack()
+    original_commit = WriterConnection.commit
+
+    locked: list[bool] = []
+
+    def commit_then_lose_the_lock(self: WriterConnection) -> None:
+        original_commit(self)
+        if not locked:  # the first commit only
+            locked.append(True)
+            lock.enter_context(write_lock_held_by_another_process(path))
+
+    statuses: list[int] = []
+    with TestClient(create_app(settings), raise_server_exceptions=False) as client:
+        policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+        monkeypatch.setattr(WriterConnection, "commit", commit_then_lose_the_lock)
+
+        def decide() -> None:
+            for _ in range(4):
+                statuses.append(
+                    client.post(f"/v1/policies/{policy}/decisions", json={"state": [1.0]}).status_code
+                )
+
+        threads = [threading.Thread(target=decide) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+        lock.close()
+    assert set(statuses) <= {201, 503} and 503 in statuses
+    assert count(path, "decisions") == statuses.count(201)  # each 201 written once, each 503 not at all
