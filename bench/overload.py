@@ -263,6 +263,7 @@ def print_result(result: Result, env: dict[str, str], timeout: float) -> None:
     print(f"overload               {o.offered_rate:,.0f}/s asked, {o.achieved_rate:,.0f}/s sent, "
           f"{o.arrivals:,} arrivals, {o.connections} connections")  # fmt: skip
     print(f"answered within 1 s    {o.within_1s:.1%} (201 within 1 s: {o.ok_within_1s:.1%})")
+    print(f"accepted (201)         {o.statuses.get('201', 0) / o.arrivals:.1%}")
     print(f"shed (503)             {o.shed:.1%}")
     print(f"other / timed out      {o.other:.1%} / {o.unanswered:.1%} (after {timeout:g} s)")
     print(f"dropped by the client  {o.dropped:.1%} (every connection was waiting)")

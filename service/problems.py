@@ -88,11 +88,11 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(DBAPIError)
     async def _database(request: Request, exc: DBAPIError) -> Response:
         # The ORM routes' door for the database errors the writer maps the same way
-        # (service.errors.database_refusal); any other is a bug, answered as one.
+        # (service.errors.database_refusal). Any other is a bug: on to the one place that logs
+        # and answers those (ObserveRequests, or the handler of Exception below).
         refusal = database_refusal(exc, retry_after=request.app.state.settings.retry_after_seconds)
         if refusal is None:
-            log.exception("unhandled error on %s %s", request.method, request.url.path)
-            return unexpected_error()
+            raise exc
         log.warning("%s %s refused by the database: %s", request.method, request.url.path, exc.orig)
         return domain_problem(refusal)
 
