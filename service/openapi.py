@@ -9,6 +9,9 @@
   `HTTPValidationError` (a shape this service never answers with) is replaced by it.
 * With the bearer scheme documented on every `/v1` operation, and its 401, the docs page has an
   Authorize button that sends the key.
+* Every `/v1` operation documents 503 (try again after `Retry-After`: the writer is over
+  PGS_MAX_PENDING_WRITES, or the database is busy), and every one that writes documents 507 (the
+  database is full), so that generated clients know both.
 """
 
 from __future__ import annotations
@@ -22,6 +25,13 @@ from service.schemas import Problem
 
 PROBLEM_REF = {"$ref": "#/components/schemas/Problem"}
 FASTAPI_VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
+WRITE_METHODS = frozenset({"post", "put", "patch", "delete"})
+RETRY_AFTER = {"description": "Seconds to wait before trying again", "schema": {"type": "integer"}}
+UNAVAILABLE = {
+    "description": "Try again after `Retry-After`: too many writes waiting, or the database is busy",
+    "headers": {"Retry-After": RETRY_AFTER},
+}
+INSUFFICIENT_STORAGE = {"description": "The database is full; nothing was changed"}
 UNAUTHORIZED_EXAMPLE = {
     "type": "/problems/unauthorized",
     "title": "Unauthorized",
@@ -64,7 +74,7 @@ def _finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
         }
     }
     for path, operations in schema["paths"].items():
-        for operation in operations.values():
+        for method, operation in operations.items():
             responses = operation.setdefault("responses", {})
             if path.startswith("/v1/"):
                 operation["security"] = [{"apiKey": []}]
@@ -72,6 +82,9 @@ def _finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
                     "description": "No API key, or one that is unknown or revoked",
                     "content": {"application/problem+json": {"example": UNAUTHORIZED_EXAMPLE}},
                 }
+                responses.setdefault("503", dict(UNAVAILABLE))
+                if method in WRITE_METHODS:
+                    responses.setdefault("507", dict(INSUFFICIENT_STORAGE))
             for status, response in responses.items():
                 if status[:1] in ("4", "5"):
                     _as_problem(response)
