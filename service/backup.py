@@ -53,6 +53,8 @@ def backup(database_url: str, target: Path, *, busy_timeout_s: float = 30.0) -> 
         raise BackupError(f"there is no database at {source_path}")
     if target.exists() and target.resolve() == source_path.resolve():
         raise BackupError(f"{target} is the database itself")
+    if not target.parent.is_dir():
+        raise BackupError(f"there is no folder {target.parent} to write {target.name} into")
     partial = target.with_name(target.name + ".partial")
     partial.unlink(missing_ok=True)
     with (
@@ -75,6 +77,8 @@ def restore(database_url: str, source: Path) -> None:
     target = sqlite_file(database_url)
     if not source.is_file():
         raise BackupError(f"there is no backup at {source}")
+    if not target.parent.is_dir():
+        raise BackupError(f"there is no folder {target.parent} for the database {target.name}")
     with closing(sqlite3.connect(f"file:{source}?mode=ro", uri=True)) as backup_file:
         verdict = integrity(backup_file)
         if verdict != "ok":
