@@ -41,6 +41,8 @@ def upgrade() -> None:
         "SELECT id, policy_id, update_version, reward, COALESCE(reward_source, 'client'), rewarded_at "
         "FROM decisions WHERE reward IS NOT NULL AND update_version IS NOT NULL AND rewarded_at IS NOT NULL"
     )
+    # Retention reads the oldest decisions first: without this it scanned the table every sweep.
+    op.create_index("ix_decisions_created_at", "decisions", ["created_at"])
     with op.batch_alter_table("policies", schema=None) as batch_op:
         batch_op.add_column(sa.Column("pruned_decisions", sa.Integer(), nullable=False, server_default="0"))
         batch_op.add_column(sa.Column("client_rewards", sa.Integer(), nullable=False, server_default="0"))
@@ -58,5 +60,6 @@ def downgrade() -> None:
         batch_op.drop_column("default_rewards")
         batch_op.drop_column("client_rewards")
         batch_op.drop_column("pruned_decisions")
+    op.drop_index("ix_decisions_created_at", table_name="decisions")
     op.drop_index("ix_reward_log_policy_id_update_version", table_name="reward_log")
     op.drop_table("reward_log")

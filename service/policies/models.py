@@ -81,6 +81,7 @@ class Decision(Base):
 
     __table_args__ = (
         Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
+        Index("ix_decisions_created_at", "created_at"),  # retention: the oldest first
         # The open decisions of a policy by activation: what the default-reward sweep reads.
         Index(
             "ix_decisions_open", "policy_id", "activated_at",

@@ -33,7 +33,8 @@ def closed_decisions(
     lock = conn.dialect.name == "postgresql"
     rewarded = (
         select(decisions.c.id, decisions.c.policy_id)
-        .where(decisions.c.reward.is_not(None), decisions.c.created_at < older_than)
+        .where(decisions.c.created_at < older_than, decisions.c.reward.is_not(None))
+        .order_by(decisions.c.created_at)  # ix_decisions_created_at: no scan when nothing is old
         .limit(limit)
     )
     if lock:
