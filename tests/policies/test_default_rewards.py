@@ -24,6 +24,7 @@ from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
 from tests.conftest import Server, WorkerProcess
+from tests.policies.conftest import set_decision_times
 
 WINDOW = {"reward_wait_seconds": 60, "default_reward": -1.0}
 
@@ -44,33 +45,16 @@ def decide(client: Any, policy: str, **body: Any) -> str:
 
 def close_windows(database_url: str, seconds: float = 3600) -> None:
     """Every activated decision was activated `seconds` ago: its window has closed."""
-    engine = create_engine(database_url)
     past = utcnow() - timedelta(seconds=seconds)
-    with engine.begin() as conn:
-        rows = conn.execute(text("SELECT id FROM decisions WHERE activated_at IS NOT NULL")).scalars().all()
-        for decision_id in rows:
-            conn.execute(
-                text("UPDATE decisions SET activated_at = :t WHERE id = :id"),
-                {"t": past.strftime("%Y-%m-%d %H:%M:%S.%f") if engine.dialect.name == "sqlite" else past,
-                 "id": decision_id},
-            )  # fmt: skip
-    engine.dispose()
+    set_decision_times(database_url, "activated_at", past, where="activated_at IS NOT NULL")
 
 
 def spread_activations(database_url: str, ids: list[str]) -> None:
     """Activation times one millisecond apart in the order of `ids` (all long past): the sweeps,
     which take the oldest first, go through them in that order."""
-    engine = create_engine(database_url)
     start = utcnow() - timedelta(hours=2)
-    with engine.begin() as conn:
-        for i, decision_id in enumerate(ids):
-            at = start + timedelta(milliseconds=i)
-            conn.execute(
-                text("UPDATE decisions SET activated_at = :t WHERE id = :id"),
-                {"t": at.strftime("%Y-%m-%d %H:%M:%S.%f") if engine.dialect.name == "sqlite" else at,
-                 "id": decision_id},
-            )  # fmt: skip
-    engine.dispose()
+    times = {d: start + timedelta(milliseconds=i) for i, d in enumerate(ids)}
+    set_decision_times(database_url, "activated_at", times)
 
 
 def rewards(database_url: str, policy: str) -> dict[str, tuple[float | None, str | None]]:

@@ -15,16 +15,12 @@ from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
 from service.policies.retention import prune_once, retention_chore
+from tests.policies.conftest import set_decision_times
 
 
 def age(database_url: str, column: str, days: float, where: str = "1 = 1") -> None:
     """Move `column` of the decisions matching `where` `days` into the past."""
-    engine = create_engine(database_url)
-    at = utcnow() - timedelta(days=days)
-    value: Any = at.strftime("%Y-%m-%d %H:%M:%S.%f") if engine.dialect.name == "sqlite" else at
-    with engine.begin() as conn:
-        conn.execute(text(f"UPDATE decisions SET {column} = :t WHERE {where}"), {"t": value})
-    engine.dispose()
+    set_decision_times(database_url, column, utcnow() - timedelta(days=days), where=where)
 
 
 def count_rows(database_url: str) -> int:
