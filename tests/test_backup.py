@@ -16,6 +16,8 @@ import pytest
 
 from tests.conftest import Server
 
+pytestmark = pytest.mark.slow  # `pgs backup` / `pgs restore` as processes, real servers
+
 
 def pgs(command: str, file: Path, database_url: str) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PGS_DATABASE_URL": database_url}

@@ -174,6 +174,7 @@ def write_lock_held_by_another_process(path: Path) -> Iterator[None]:
         holder.wait(10)
 
 
+@pytest.mark.slow  # a real server or process
 def test_a_lock_held_beyond_the_busy_timeout_answers_503_with_retry_after_on_every_write(
     database_url: str,
 ) -> None:
@@ -244,6 +245,7 @@ def test_database_refusal_reads_the_drivers_codes_wrapped_or_not() -> None:
     assert database_refusal(ValueError("not a database error"), retry_after=4) is None
 
 
+@pytest.mark.slow  # a real server or process
 def test_a_committed_batch_is_answered_as_such_when_the_next_one_cannot_begin(
     database_url: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # In a fresh interpreter (the tuning is process-wide): the GC's first threshold and frozen objects
@@ -27,6 +29,7 @@ print(json.dumps({"young_threshold": YOUNG_THRESHOLD, "seen": seen}))
 """
 
 
+@pytest.mark.slow  # a real server or process
 def test_only_the_serving_factory_tunes_the_collector_once_the_app_has_started(tmp_path: Path) -> None:
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{tmp_path / 'gc.db'}", "PYTHONPATH": str(ROOT)}
     done = subprocess.run(

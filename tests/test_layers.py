@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from sqlalchemy import select
 
 from service.auth.caller import ANONYMOUS
@@ -36,6 +37,7 @@ print(json.dumps(sorted({{m.split(".")[0] for m in sys.modules}} & set({WEB_FRAM
 """
 
 
+@pytest.mark.slow  # a real server or process
 def test_pgs_worker_trains_a_job_without_loading_fastapi_or_starlette(
     settings: Settings, database_url: str
 ) -> None:

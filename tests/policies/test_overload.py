@@ -67,6 +67,7 @@ def test_a_write_beyond_max_pending_is_refused_at_once_and_the_count_goes_back_d
     assert decisions_of(database_url, policy_id) == 3  # the refused one was never written
 
 
+@pytest.mark.slow  # a real server or process
 def test_an_overloaded_server_sheds_writes_at_once_serves_reads_and_loses_nothing(database_url: str) -> None:
     # One write per transaction and at most 4 waiting: 48 clients overload it at once.
     env = {"PGS_MAX_PENDING_WRITES": "4", "PGS_WRITE_BATCH_MAX": "1"}
