@@ -75,6 +75,21 @@ def settings(database_url: str) -> Settings:
     return Settings(database_url=database_url)
 
 
+def sqlite_file(database_url: str, reason: str) -> Path:
+    """The SQLite file behind `database_url`; skips the test (saying why) on another database."""
+    if not database_url.startswith("sqlite"):
+        pytest.skip(reason)
+    return Path(database_url.removeprefix("sqlite:///"))
+
+
+def integrity(path: Path) -> str:
+    """SQLite's `PRAGMA integrity_check` of a file: "ok" when it is whole."""
+    import sqlite3
+
+    with sqlite3.connect(path) as conn:
+        return str(conn.execute("PRAGMA integrity_check").fetchone()[0])
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import Server
+from tests.conftest import Server, integrity, sqlite_file
 
 pytestmark = pytest.mark.slow  # `pgs backup` / `pgs restore` as processes, real servers
 
@@ -31,14 +31,9 @@ def pgs(command: str, file: Path, database_url: str) -> subprocess.CompletedProc
 
 
 def sqlite_only(database_url: str) -> Path:
-    if not database_url.startswith("sqlite"):
-        pytest.skip("pgs backup and restore copy SQLite files; PostgreSQL has pg_dump and pg_restore")
-    return Path(database_url.removeprefix("sqlite:///"))
-
-
-def integrity(path: Path) -> str:
-    with sqlite3.connect(path) as conn:
-        return str(conn.execute("PRAGMA integrity_check").fetchone()[0])
+    return sqlite_file(
+        database_url, "pgs backup and restore copy SQLite files; PostgreSQL has pg_dump and pg_restore"
+    )
 
 
 def test_a_backup_under_write_load_restores_every_write_acknowledged_before_it(

@@ -31,20 +31,16 @@ from service.app import create_app
 from service.config import Settings
 from service.errors import InsufficientStorage, Unavailable, database_refusal
 from service.policies.repository import WriterConnection
+from tests.conftest import integrity, sqlite_file
 from tests.policies.conftest import snapshot
 
 UNLIMITED_PAGES = 1_073_741_823  # SQLite's largest max_page_count
 
 
 def sqlite_path(database_url: str) -> Path:
-    if not database_url.startswith("sqlite"):
-        pytest.skip("SQLite's own faults: a full database file, a write lock held by another process")
-    return Path(database_url.removeprefix("sqlite:///"))
-
-
-def integrity(path: Path) -> str:
-    with sqlite3.connect(path) as conn:
-        return str(conn.execute("PRAGMA integrity_check").fetchone()[0])
+    return sqlite_file(
+        database_url, "SQLite's own faults: a full database file, a write lock held by another process"
+    )
 
 
 @contextmanager

@@ -288,10 +288,8 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
 
 
 def _iso(value: Any) -> str:
-    """A stored time as ISO 8601 (SQLite gives the text SQLAlchemy wrote, PostgreSQL a datetime)."""
-    if isinstance(value, str):
-        return value.replace(" ", "T") + "Z"
-    return str(value.isoformat()) if value is not None else "an unknown time"
+    """A stored time as ISO 8601 in UTC, ending in Z."""
+    return _aware(value).astimezone(UTC).isoformat().replace("+00:00", "Z")
 
 
 def _aware(value: Any) -> datetime:
