@@ -29,6 +29,7 @@ from service.rl.policy import (
     Objective,
     PlainTheta,
     SoftmaxLinearPolicy,
+    mask_from_indices,
     plain_argmax,
     plain_finite,
     plain_inverse_cdf,
@@ -178,16 +179,9 @@ class LivePolicy:
 
     def allowed(self, masks: list[Mask] | None, n_states: int) -> NDArray[np.bool_] | None:
         """The masks as the engine takes them, ``(B, n_outputs)`` booleans; None if none is given."""
-        if masks is None or all(m is None for m in masks):
+        if masks is None:
             return None
-        out = np.ones((n_states, sum(self.head_sizes)), dtype=np.bool_)
-        for row, mask in enumerate(masks):
-            if mask is None:
-                continue
-            for s, indices in zip(self.math.head_slices, mask, strict=True):
-                out[row, s] = False
-                out[row, s.start + np.asarray(indices, dtype=np.int64)] = True
-        return out
+        return mask_from_indices(self.head_sizes, masks)
 
     @property
     def rows(self) -> PlainTheta:

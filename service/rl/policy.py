@@ -198,6 +198,28 @@ class SoftmaxLinearPolicy:
             actions = np.where(greedy[:, None], _argmax_rows(prs_t), actions)
         return [pr.T for pr in prs_t], actions, _joint_probability_rows(prs_t, actions)
 
+    def distributions(
+        self,
+        theta: FloatArray,
+        phi: FloatArray,
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
+        greedy: bool = False,
+    ) -> list[FloatArray]:
+        """Per head, the distribution ``(B, k_i)`` a decision of a batch ``phi`` is drawn from: the
+        softmax over the allowed actions, then the floor (``decide``'s probabilities). ``greedy``:
+        all mass on the action a greedy decision takes (the most probable allowed one, the first
+        of equal maxima), then the floor, which makes it epsilon-greedy."""
+        mask = None if allowed is None else np.atleast_2d(allowed)
+        prs_t = self._probabilities_t(theta, np.atleast_2d(phi), mask)
+        if greedy:
+            argmax = _argmax_rows(prs_t)
+            prs_t = [
+                (np.arange(pr.shape[0])[:, None] == argmax[:, i]).astype(np.float64)
+                for i, pr in enumerate(prs_t)
+            ]
+        return [pr.T for pr in self._explored_t(prs_t, mask, min_probability)]
+
     def pr_a(
         self,
         theta: FloatArray,
@@ -427,6 +449,39 @@ def _joint_probability_rows(prs_t: list[FloatArray], actions: IntArray) -> Float
     for i in range(1, len(prs_t)):
         joint = joint * prs_t[i][actions[:, i], columns]
     return joint
+
+
+def joint_probability(prs: Sequence[FloatArray], actions: NDArray[np.integer]) -> FloatArray:
+    """``pr_a = prod_i pr_i[a_i]`` of a batch: per-head probabilities ``(B, k_i)`` (as
+    ``distributions`` returns them) and actions ``(B, n_heads)``."""
+    return _joint_probability_rows([np.asarray(p).T for p in prs], np.asarray(actions, dtype=np.int64))
+
+
+def mask_from_indices(
+    head_sizes: Sequence[int], masks: Sequence[Sequence[Sequence[int]] | None]
+) -> BoolArray | None:
+    """Stored masks (per decision, the allowed action indices of each head; None: all allowed) as
+    the ``allowed`` booleans ``(B, sum(head_sizes))`` the methods take; None if no decision has one.
+    ValueError if a mask has another number of heads or an index out of its head's range."""
+    rows = [b for b, m in enumerate(masks) if m is not None]
+    masked = [m for m in masks if m is not None]
+    if not masked:
+        return None
+    if any(len(m) != len(head_sizes) for m in masked):
+        raise ValueError(f"every mask must list the allowed actions of {len(head_sizes)} heads")
+    row_index = np.asarray(rows, dtype=np.int64)
+    out = np.ones((len(masks), sum(head_sizes)), dtype=np.bool_)
+    out[row_index] = False
+    lo = 0
+    for i, k in enumerate(head_sizes):
+        # one flat array per head, built at C speed: masks can be on every one of 10^6 decisions
+        counts = np.fromiter((len(m[i]) for m in masked), dtype=np.int64, count=len(masked))
+        columns = np.fromiter(itertools.chain.from_iterable(m[i] for m in masked), dtype=np.int64)
+        if columns.size and (columns.min() < 0 or columns.max() >= k):
+            raise ValueError(f"a mask of head {i} names an action outside 0..{k - 1}")
+        out[np.repeat(row_index, counts), lo + columns] = True
+        lo += k
+    return out
 
 
 def _check_options(objective: str, derivative: str) -> None:
