@@ -12,84 +12,39 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from service.evaluation.candidates import CandidateError, checked_theta, distributions
+from service.evaluation.estimators import (
+    BootstrapSums,
+    PointSums,
+    dr,
+    effective_sample_size,
+    ips,
+    percentile_interval,
+    snips,
+)
+from service.evaluation.inputs import (
+    Candidate,
+    CandidateKind,
+    CandidateMode,
+    EvaluationCancelled,
+    EvaluationInputError,
+    EvaluationLogChanged,
+    EvaluationSettings,
+    LogChunk,
+    PolicyShape,
+)
+from service.evaluation.log import LogReader, Rows, Ticker
+from service.evaluation.reward_model import CrossFittedRidge
+from service.rl.policy import SoftmaxLinearPolicy, joint_probability
+
 FloatArray = NDArray[np.float64]
-CandidateKind = Literal["current", "theta", "policy", "uniform", "logging"]
-CandidateMode = Literal["sample", "greedy"]
 ESTIMATORS: tuple[str, ...] = ("ips", "snips", "dr")
 EMPTY_LOG_WARNING = "no rewarded decisions in the window"
-
-
-class EvaluationCancelled(Exception):
-    """``should_stop`` returned True between two chunks; nothing was returned."""
-
-
-class EvaluationInputError(ValueError):
-    """A candidate or the log cannot be evaluated as given (e.g. a theta of the wrong shape);
-    the surface answers 422 and changes nothing."""
-
-
-class EvaluationLogChanged(RuntimeError):
-    """The second pass over the log did not see the rows of the first (the window was not fixed)."""
-
-
-@dataclass(frozen=True)
-class PolicyShape:
-    """What the candidates need to score a state: the logged policy's feature map and heads."""
-
-    feature_map: str
-    """As stored on the policy ("identity", "puck_direction", ...)."""
-    bias: bool
-    """Whether the feature map appends a constant 1."""
-    state_size: int
-    n_features: int
-    head_sizes: tuple[int, ...]
-    """Actions per head, in head order."""
-
-
-@dataclass(frozen=True)
-class Candidate:
-    """A policy to evaluate on the log.
-
-    ``current``/``theta``/``policy`` carry a ``theta`` of the policy's layout
-    ``(n_features, sum(head_sizes))``; ``uniform`` is uniform over each head's allowed actions;
-    ``logging`` is the policy that made each decision (importance weight 1 on every logged action,
-    so all three estimates equal the observed mean; it takes neither ``greedy`` nor a floor).
-    ``sample`` evaluates the candidate's softmax distribution (over the stored mask's allowed
-    actions); ``greedy`` puts all mass on each head's most probable allowed action (the first of
-    equal maxima, as service.rl's greedy decisions). ``min_probability`` m then mixes each head with
-    the uniform distribution over its K allowed actions, ``pr' = (1 - K m) pr + m``, as service.rl
-    does for decisions (with ``greedy`` that is epsilon-greedy).
-    """
-
-    kind: CandidateKind
-    mode: CandidateMode = "sample"
-    theta: FloatArray | None = None
-    """The policy's theta layout (as service.rl uses it); None for uniform and logging."""
-    min_probability: float = 0.0
-    """Exploration floor applied to this candidate (0 <= m <= 1 / largest head size)."""
-    label: str | None = None
-    """Echoed in the result, e.g. the other policy's id."""
-
-
-@dataclass(frozen=True)
-class LogChunk:
-    """Consecutive logged decisions, in a fixed order (created_at, id) that both passes repeat."""
-
-    states: FloatArray
-    """(n, state_size) float64."""
-    actions: NDArray[np.int64]
-    """(n, H) int64: the chosen action of each head."""
-    probability: FloatArray
-    """(n,) float64: the logged joint probability of those actions (the one sampled from)."""
-    rewards: FloatArray
-    """(n,) float64: the reward applied (the client's or the default)."""
-    allowed: Sequence[list[list[int]] | None]
-    """Per decision, the stored mask: allowed action indices per head (None: all allowed)."""
 
 
 @dataclass(frozen=True)
@@ -104,30 +59,6 @@ class Interval:
         if not math.isfinite(self.estimate):
             return None
         return {"estimate": self.estimate, "low": _finite(self.low), "high": _finite(self.high)}
-
-
-@dataclass(frozen=True)
-class EvaluationSettings:
-    """The engine's knobs; the defaults are the documented method (docs/evaluation.md)."""
-
-    replicates: int = 200
-    """B, the number of Poisson(1) bootstrap replicates."""
-    confidence: float = 0.95
-    """Coverage of the percentile interval."""
-    folds: int = 5
-    """K of cross-fitting: a decision's fold is its row index in the log mod K."""
-    ridge: float = 1.0
-    """lambda of the reward model's ridge regression."""
-    max_joint_actions: int = 64
-    """Largest product of head sizes for which DR's reward model is one ridge per joint action;
-    above it the model is additive over heads."""
-    unsupported_probability: float = 1e-6
-    """A logged probability under this is "unsupported" when the candidate puts mass on it."""
-    unsupported_warning_share: float = 0.05
-    """Warn when more than this share of decisions is unsupported."""
-    small_ess: float = 100.0
-    small_ess_share: float = 0.01
-    """Warn when the effective sample size is under ``small_ess`` or under this share of decisions."""
 
 
 @dataclass(frozen=True)
@@ -213,13 +144,138 @@ def evaluate(
     that cannot be scored (theta of the wrong shape or not finite, a bad floor) or a log that does
     not fit the shape (states, actions, masks, probabilities outside (0, 1]).
     """
-    raise NotImplementedError("in progress on branch evalengine")
+    s = settings or EvaluationSettings()
+    log = LogReader(shape)
+    scored = [_scored(log.policy, c) for c in candidates]
+    model = CrossFittedRidge(
+        shape.head_sizes, shape.n_features + (0 if shape.bias else 1),
+        folds=s.folds, ridge=s.ridge, max_joint=s.max_joint_actions,
+    )  # fmt: skip
+    ticker = Ticker(progress, should_stop, total)
+
+    n = 0  # pass 1: the reward model's sums
+    reward_sum = 0.0
+    for rows in log.read(chunks(), ticker):
+        model.accumulate(n, rows.x, rows.actions, rows.rewards)
+        reward_sum += float(rows.rewards.sum())
+        n += rows.n
+    if n == 0:
+        return _empty(candidates, s, seed)
+    model.fit()
+    ticker.known(n)
+
+    sums = [PointSums() for _ in scored]  # pass 2: the estimators
+    boot = BootstrapSums(s.replicates, 3 * len(scored))
+    start = 0
+    for rows in log.read(chunks(), ticker):
+        if start + rows.n > n:
+            raise EvaluationLogChanged(f"the second pass read more than the first pass's {n} decisions")
+        q, rbar = model.predict(start, rows.x)
+        groups = model.groups(rows.actions)
+        values = np.empty((rows.n, 3 * len(scored)))
+        for j, (candidate, theta) in enumerate(scored):
+            w, cv, unsupported = _weights_and_control(
+                log.policy, candidate, theta, rows, model, q, rbar, groups, s.unsupported_probability
+            )
+            wr = w * rows.rewards
+            sums[j].add(w, wr, cv, unsupported)
+            values[:, 3 * j], values[:, 3 * j + 1], values[:, 3 * j + 2] = wr, w, cv
+        boot.add(seed, start, values)
+        start += rows.n
+    if start != n:
+        raise EvaluationLogChanged(f"the second pass read {start} decisions, the first {n}")
+    results = [_result(c, sums[j], boot, j, s) for j, (c, _) in enumerate(scored)]
+    return EvaluationResult(reward_sum / n, n, results, s, seed)
+
+
+def _scored(policy: SoftmaxLinearPolicy, c: Candidate) -> tuple[Candidate, FloatArray | None]:
+    try:
+        return c, checked_theta(policy, c.kind, c.mode, c.theta, c.min_probability)
+    except CandidateError as exc:
+        raise EvaluationInputError(f"candidate {c.label or c.kind}: {exc}") from None
+
+
+def _weights_and_control(
+    policy: SoftmaxLinearPolicy,
+    c: Candidate,
+    theta: FloatArray | None,
+    rows: Rows,
+    model: CrossFittedRidge,
+    q: list[FloatArray],
+    rbar: FloatArray,
+    groups: list[NDArray[np.int64]],
+    unsupported_below: float,
+) -> tuple[FloatArray, FloatArray, int]:
+    """Per decision: the importance weight ``w = pi(a|x) / mu``, DR's control variate
+    ``c = sum_a pi(a|x) q(x, a) - w q(x, a_logged)``, and the number of unsupported decisions."""
+    if theta is None:  # the logging policy: pi = mu on the logged action, so w = 1 and c = 0 exactly
+        return np.ones(rows.n), np.zeros(rows.n), 0
+    try:
+        prs = distributions(policy, theta, rows.phi, rows.allowed, c.mode == "greedy", c.min_probability)
+    except CandidateError as exc:
+        raise EvaluationInputError(f"candidate {c.label or c.kind}: {exc}") from None
+    pi = joint_probability(prs, rows.actions)
+    w = pi / rows.probability
+    direct, logged = model.direct_and_logged(q, rbar, prs, groups)
+    unsupported = int(np.count_nonzero((pi > 0.0) & (rows.probability < unsupported_below)))
+    return w, direct - w * logged, unsupported
+
+
+def _result(
+    c: Candidate, p: PointSums, boot: BootstrapSums, j: int, s: EvaluationSettings
+) -> CandidateResult:
+    wr_b, w_b, cv_b = boot.sums[:, 3 * j], boot.sums[:, 3 * j + 1], boot.sums[:, 3 * j + 2]
+    n = float(p.n)
+    point = {"ips": ips(p.wr, n), "snips": snips(p.wr, p.w), "dr": dr(p.wr, p.cv, n)}
+    reps = {"ips": ips(wr_b, boot.counts), "snips": snips(wr_b, w_b), "dr": dr(wr_b, cv_b, boot.counts)}
+    estimates = {
+        name: Interval(float(point[name]), *percentile_interval(np.asarray(reps[name]), s.confidence))
+        for name in ESTIMATORS
+    }
+    ess = effective_sample_size(p)
+    share = p.unsupported / p.n
+    return CandidateResult(c, estimates, ess, p.max_w, share, candidate_warnings(p, ess, share, s))
+
+
+def candidate_warnings(p: PointSums, ess: float, share: float, s: EvaluationSettings) -> list[str]:
+    """What a reader of the estimates must know (thresholds: EvaluationSettings)."""
+    out = []
+    if share > s.unsupported_warning_share:
+        out.append(
+            f"{share:.1%} of the decisions are unsupported: the candidate puts mass on a logged action "
+            f"whose logged probability is under {s.unsupported_probability:g}; the importance weights "
+            "there are huge, and IPS, SNIPS and DR are unreliable"
+        )
+    if p.w == 0.0:
+        out.append(
+            "the candidate puts no mass on any logged action: SNIPS is undefined, IPS is 0 and DR is "
+            "the reward model's prediction alone"
+        )
+    elif ess < s.small_ess or ess < s.small_ess_share * p.n:
+        out.append(
+            f"small effective sample size: {ess:.1f} of {p.n} decisions ({ess / p.n:.2%}); the candidate "
+            "is far from the logging policy, and the intervals are wide and may miss the true value"
+        )
+    return out
+
+
+def _empty(candidates: Sequence[Candidate], s: EvaluationSettings, seed: int) -> EvaluationResult:
+    nothing = Interval(math.nan, math.nan, math.nan)
+    results = [
+        CandidateResult(
+            c, dict.fromkeys(ESTIMATORS, nothing), math.nan, math.nan, math.nan, [EMPTY_LOG_WARNING]
+        )
+        for c in candidates
+    ]
+    return EvaluationResult(math.nan, 0, results, s, seed)
 
 
 __all__ = [
     "EMPTY_LOG_WARNING",
     "ESTIMATORS",
     "Candidate",
+    "CandidateKind",
+    "CandidateMode",
     "CandidateResult",
     "EvaluationCancelled",
     "EvaluationInputError",
@@ -231,4 +287,3 @@ __all__ = [
     "PolicyShape",
     "evaluate",
 ]
-_ = np  # numpy is used by the bodies in progress

@@ -1,0 +1,150 @@
+"""The doubly robust estimator's direct-method reward model: cross-fitted ridge regressions.
+
+A decision's fold is its row index in the log mod K. Pass 1 accumulates, per fold and per group
+(a joint action, or one head's action: see below), ``X^T X``, ``X^T r``, ``sum X`` and the count,
+where ``X`` are the policy's features with a constant 1 appended (``make_feature_map(...,
+bias=True)``). The model that scores a decision of fold f is fitted on the other folds only:
+
+    rbar_-f = mean reward of the other folds
+    beta_-f,g = (X^T X + lambda I)^-1 X^T (r - rbar_-f)      (sums over the other folds' rows of group g)
+    q_-f(x, g) = rbar_-f + x . beta_-f,g
+
+The targets are centred on the other folds' mean, so a group with few (or no) rows shrinks to the
+mean reward rather than to 0, and the ridge system is never singular.
+
+Groups. When the product of the head sizes is at most ``max_joint_actions``, each joint action is a
+group (one "set" of groups; ``q(x, a) = q(x, g(a))`` with ``g`` the joint action's C-order index).
+Above it the model is additive over heads: one set per head, each fitted on the same rewards, and
+``q(x, a) = sum_i q_i(x, a_i) - (H - 1) rbar``. Either way the direct term needs, per set, only the
+candidate's distribution over that set's groups (the product of the heads' distributions for the
+joint set, the head's own for an additive one): ``sum_a pi(a|x) q(x, a) = sum_sets sum_g
+pi_set(g|x) q_set(x, g) - (sets - 1) rbar``, since each set's distribution sums to 1.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def rows_of_fold(start: int, n: int, folds: int, fold: int) -> slice:
+    """The rows of a chunk (global rows ``start .. start + n - 1``) whose fold is ``fold``."""
+    return slice((fold - start) % folds, n, folds)
+
+
+@dataclass
+class _GroupSums:
+    """Per fold and group: ``X^T X`` (K, G, d, d), ``X^T r`` (K, G, d), ``sum X`` (K, G, d)."""
+
+    xtx: FloatArray
+    xtr: FloatArray
+    xsum: FloatArray
+
+
+class CrossFittedRidge:
+    """Pass 1's accumulator and pass 2's predictions of the cross-fitted reward model."""
+
+    def __init__(
+        self, head_sizes: Sequence[int], n_model_features: int, *, folds: int, ridge: float, max_joint: int
+    ) -> None:
+        self.head_sizes = tuple(int(k) for k in head_sizes)
+        self.folds = folds
+        self.ridge = ridge
+        self.joint = math.prod(self.head_sizes) <= max_joint
+        self.set_sizes = (math.prod(self.head_sizes),) if self.joint else self.head_sizes
+        d = n_model_features
+        self._sums = [
+            _GroupSums(np.zeros((folds, g, d, d)), np.zeros((folds, g, d)), np.zeros((folds, g, d)))
+            for g in self.set_sizes
+        ]
+        self._reward_sum = np.zeros(folds)
+        self._count = np.zeros(folds)
+        self._beta: list[FloatArray] = []  # per set, (K, G, d) after fit()
+        self._rbar = np.zeros(folds)
+
+    def groups(self, actions: IntArray) -> list[IntArray]:
+        """Each decision's group in each set: its joint action's index, or each head's action."""
+        if self.joint:
+            return [np.ravel_multi_index(tuple(actions.T), self.head_sizes).astype(np.int64)]
+        return [actions[:, i] for i in range(len(self.head_sizes))]
+
+    def accumulate(self, start: int, x: FloatArray, actions: IntArray, rewards: FloatArray) -> None:
+        """Pass 1: add a chunk (global rows ``start ..``) to its folds' sums."""
+        n = x.shape[0]
+        for f in range(self.folds):
+            rows = rows_of_fold(start, n, self.folds, f)
+            self._reward_sum[f] += rewards[rows].sum()
+            self._count[f] += rewards[rows].shape[0]
+        fold = (start + np.arange(n)) % self.folds
+        for sums, g_size, groups in zip(self._sums, self.set_sizes, self.groups(actions), strict=True):
+            key = fold * g_size + groups
+            order = np.argsort(key, kind="stable")
+            bounds = np.concatenate(([0], np.cumsum(np.bincount(key, minlength=self.folds * g_size))))
+            xs, rs = x[order], rewards[order]
+            for k in np.flatnonzero(bounds[1:] > bounds[:-1]):  # the (fold, group) pairs present
+                lo, hi = bounds[k], bounds[k + 1]
+                f, g = divmod(int(k), g_size)
+                sums.xtx[f, g] += xs[lo:hi].T @ xs[lo:hi]
+                sums.xtr[f, g] += xs[lo:hi].T @ rs[lo:hi]
+                sums.xsum[f, g] += xs[lo:hi].sum(axis=0)
+
+    def fit(self) -> None:
+        """Fit the K out-of-fold models (see the module docstring)."""
+        total_r, total_n = self._reward_sum.sum(), self._count.sum()
+        other_n = total_n - self._count
+        # A fold with no other fold's data (a log of fewer rows than folds) predicts 0: DR = IPS there.
+        self._rbar = np.where(other_n > 0, (total_r - self._reward_sum) / np.maximum(other_n, 1), 0.0)
+        self._beta = []
+        for sums in self._sums:
+            d = sums.xtx.shape[-1]
+            beta = np.zeros(sums.xtr.shape)
+            for f in range(self.folds):
+                others = [j for j in range(self.folds) if j != f]
+                xtx = sums.xtx[others].sum(axis=0) + self.ridge * np.eye(d)
+                xtr = sums.xtr[others].sum(axis=0) - self._rbar[f] * sums.xsum[others].sum(axis=0)
+                beta[f] = np.linalg.solve(xtx, xtr[..., None])[..., 0]
+            self._beta.append(beta)
+
+    def predict(self, start: int, x: FloatArray) -> tuple[list[FloatArray], FloatArray]:
+        """Pass 2: per set, ``q_set(x, g)`` ``(n, G)`` of each decision by its fold's out-of-fold
+        model, and the ``rbar`` of that model ``(n,)``."""
+        n = x.shape[0]
+        rbar = self._rbar[(start + np.arange(n)) % self.folds]
+        out = []
+        for beta in self._beta:
+            q = np.empty((n, beta.shape[1]))
+            for f in range(self.folds):
+                rows = rows_of_fold(start, n, self.folds, f)
+                q[rows] = x[rows] @ beta[f].T + self._rbar[f]
+            out.append(q)
+        return out, rbar
+
+    def set_distributions(self, prs: Sequence[FloatArray]) -> list[FloatArray]:
+        """A candidate's per-head distributions ``(n, k_i)`` as distributions over each set's groups:
+        for the joint set, the product over heads (C order, as ``groups``)."""
+        if not self.joint:
+            return list(prs)
+        joint = prs[0]
+        for pr in prs[1:]:
+            joint = (joint[:, :, None] * pr[:, None, :]).reshape(joint.shape[0], -1)
+        return [joint]
+
+    def direct_and_logged(
+        self, q: Sequence[FloatArray], rbar: FloatArray, prs: Sequence[FloatArray], groups: Sequence[IntArray]
+    ) -> tuple[FloatArray, FloatArray]:
+        """``sum_a pi(a|x) q(x, a)`` and ``q(x, a_logged)`` of each decision, ``(n,)`` each."""
+        rows = np.arange(rbar.shape[0])
+        extra = (len(q) - 1) * rbar  # the additive model counts rbar once per head
+        direct = -extra
+        logged = -extra
+        for q_set, pi, g in zip(q, self.set_distributions(prs), groups, strict=True):
+            direct = direct + np.einsum("ng,ng->n", pi, q_set)
+            logged = logged + q_set[rows, g]
+        return direct, logged
