@@ -21,6 +21,7 @@ from service.evaluation.candidates import CandidateError, checked_theta, distrib
 from service.evaluation.estimators import (
     BootstrapSums,
     PointSums,
+    bootstrap_block,
     dr,
     effective_sample_size,
     ips,
@@ -165,7 +166,7 @@ def evaluate(
     ticker.known(n)
 
     sums = [PointSums() for _ in scored]  # pass 2: the estimators
-    boot = BootstrapSums(s.replicates, 3 * len(scored))
+    boot = BootstrapSums(s.replicates, 3 * len(scored), bootstrap_block(n))
     start = 0
     for rows in log.read(chunks(), ticker):
         if start + rows.n > n:

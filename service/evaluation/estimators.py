@@ -33,7 +33,10 @@ _U16 = 1 << 16
 COUNT_STREAM = 0x0E7A1
 """Mixed into the seed, so the bootstrap's stream is not that of another user of the same seed."""
 BOOTSTRAP_BLOCK = 4096
-"""Rows per block of the bootstrap's (rows x B) counts: a few MB, whatever the chunk size."""
+"""Units per block of the bootstrap's (units x B) counts: a few MB, whatever the chunk size."""
+MAX_BOOTSTRAP_UNITS = 1 << 15
+"""Above this many decisions, the bootstrap resamples consecutive blocks of decisions (see
+``bootstrap_block``): the (units x B) counts are most of the engine's time otherwise."""
 
 
 def _poisson_table() -> NDArray[np.uint8]:
@@ -115,12 +118,22 @@ def effective_sample_size(sums: PointSums) -> float:
     return sums.w * sums.w / sums.w2 if sums.w2 > 0 else math.nan
 
 
+def bootstrap_block(decisions: int) -> int:
+    """Decisions per bootstrap unit: 1 up to ``MAX_BOOTSTRAP_UNITS`` decisions, then just enough
+    that the log has at most that many units (32 for 10^6 decisions)."""
+    return max(1, -(-decisions // MAX_BOOTSTRAP_UNITS))
+
+
 @dataclass
 class BootstrapSums:
-    """Per replicate b: ``sum_t c_tb`` and ``sum_t c_tb v_t`` of every column v (B x columns)."""
+    """Per replicate b: ``sum_t c_tb`` and ``sum_t c_tb v_t`` of every column v (B x columns).
+
+    Decision t's count is that of its unit ``t // block`` (consecutive decisions; block = 1, one
+    count per decision, for logs up to ``MAX_BOOTSTRAP_UNITS`` decisions)."""
 
     replicates: int
     columns: int
+    block: int = 1
     counts: FloatArray = field(init=False)
     sums: FloatArray = field(init=False)
 
@@ -131,11 +144,18 @@ class BootstrapSums:
     def add(self, seed: int, start: int, values: FloatArray) -> None:
         """Add the rows ``values`` ``(n, columns)`` (global rows ``start ..``)."""
         n = values.shape[0]
-        for lo in range(0, n, BOOTSTRAP_BLOCK):
-            hi = min(n, lo + BOOTSTRAP_BLOCK)
-            c = poisson_counts(seed, start + lo, hi - lo, self.replicates).astype(np.float64)
-            self.counts += c.sum(axis=0)
-            self.sums += c.T @ values[lo:hi]
+        if n == 0:
+            return
+        first = start // self.block
+        # the chunk's rows where a unit begins (and its first row, which may be inside a unit)
+        bounds = np.union1d([0], np.arange(-start % self.block, n, self.block))
+        unit_values = np.add.reduceat(values, bounds, axis=0) if self.block > 1 else values
+        unit_sizes = np.diff(np.append(bounds, n)).astype(np.float64)
+        for lo in range(0, unit_values.shape[0], BOOTSTRAP_BLOCK):
+            hi = min(unit_values.shape[0], lo + BOOTSTRAP_BLOCK)
+            c = poisson_counts(seed, first + lo, hi - lo, self.replicates).astype(np.float64)
+            self.counts += unit_sizes[lo:hi] @ c
+            self.sums += c.T @ unit_values[lo:hi]
 
 
 def percentile_interval(replicates: FloatArray, confidence: float) -> tuple[float, float]:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,15 +36,6 @@ IntArray = NDArray[np.int64]
 def rows_of_fold(start: int, n: int, folds: int, fold: int) -> slice:
     """The rows of a chunk (global rows ``start .. start + n - 1``) whose fold is ``fold``."""
     return slice((fold - start) % folds, n, folds)
-
-
-@dataclass
-class _GroupSums:
-    """Per fold and group: ``X^T X`` (K, G, d, d), ``X^T r`` (K, G, d), ``sum X`` (K, G, d)."""
-
-    xtx: FloatArray
-    xtr: FloatArray
-    xsum: FloatArray
 
 
 class CrossFittedRidge:
@@ -60,10 +50,9 @@ class CrossFittedRidge:
         self.joint = math.prod(self.head_sizes) <= max_joint
         self.set_sizes = (math.prod(self.head_sizes),) if self.joint else self.head_sizes
         d = n_model_features
-        self._sums = [
-            _GroupSums(np.zeros((folds, g, d, d)), np.zeros((folds, g, d)), np.zeros((folds, g, d)))
-            for g in self.set_sizes
-        ]
+        # Per set, fold and group: [X r]^T X, (d + 1, d): X^T X on top, X^T r below. X's last column
+        # is the constant 1, so X^T X's last row is sum X and its corner the count.
+        self._moments = [np.zeros((folds, g, d + 1, d)) for g in self.set_sizes]
         self._reward_sum = np.zeros(folds)
         self._count = np.zeros(folds)
         self._beta: list[FloatArray] = []  # per set, (K, G, d) after fit()
@@ -83,17 +72,18 @@ class CrossFittedRidge:
             self._reward_sum[f] += rewards[rows].sum()
             self._count[f] += rewards[rows].shape[0]
         fold = (start + np.arange(n)) % self.folds
-        for sums, g_size, groups in zip(self._sums, self.set_sizes, self.groups(actions), strict=True):
+        xr = np.empty((n, x.shape[1] + 1))
+        for moments, g_size, groups in zip(self._moments, self.set_sizes, self.groups(actions), strict=True):
             key = fold * g_size + groups
-            order = np.argsort(key, kind="stable")
+            # numpy's stable sort of 16-bit keys is a radix sort, 8x faster than of int64 here
+            order = np.argsort(key.astype(np.int16) if self.folds * g_size < 2**15 else key, kind="stable")
+            np.take(x, order, axis=0, out=xr[:, :-1])  # np.take: 5x faster than x[order]
+            np.take(rewards, order, out=xr[:, -1])
             bounds = np.concatenate(([0], np.cumsum(np.bincount(key, minlength=self.folds * g_size))))
-            xs, rs = x[order], rewards[order]
             for k in np.flatnonzero(bounds[1:] > bounds[:-1]):  # the (fold, group) pairs present
                 lo, hi = bounds[k], bounds[k + 1]
                 f, g = divmod(int(k), g_size)
-                sums.xtx[f, g] += xs[lo:hi].T @ xs[lo:hi]
-                sums.xtr[f, g] += xs[lo:hi].T @ rs[lo:hi]
-                sums.xsum[f, g] += xs[lo:hi].sum(axis=0)
+                moments[f, g] += xr[lo:hi].T @ xr[lo:hi, :-1]  # one product per group: the cost of pass 1
 
     def fit(self) -> None:
         """Fit the K out-of-fold models (see the module docstring)."""
@@ -102,14 +92,14 @@ class CrossFittedRidge:
         # A fold with no other fold's data (a log of fewer rows than folds) predicts 0: DR = IPS there.
         self._rbar = np.where(other_n > 0, (total_r - self._reward_sum) / np.maximum(other_n, 1), 0.0)
         self._beta = []
-        for sums in self._sums:
-            d = sums.xtx.shape[-1]
-            beta = np.zeros(sums.xtr.shape)
+        for moments in self._moments:
+            d = moments.shape[-1]
+            beta = np.zeros((self.folds, moments.shape[1], d))
             for f in range(self.folds):
-                others = [j for j in range(self.folds) if j != f]
-                xtx = sums.xtx[others].sum(axis=0) + self.ridge * np.eye(d)
-                xtr = sums.xtr[others].sum(axis=0) - self._rbar[f] * sums.xsum[others].sum(axis=0)
-                beta[f] = np.linalg.solve(xtx, xtr[..., None])[..., 0]
+                m = moments[[j for j in range(self.folds) if j != f]].sum(axis=0)
+                xtx, xtr, xsum = m[:, :d, :], m[:, d, :], m[:, d - 1, :]
+                rhs = xtr - self._rbar[f] * xsum  # X^T (r - rbar)
+                beta[f] = np.linalg.solve(xtx + self.ridge * np.eye(d), rhs[..., None])[..., 0]
             self._beta.append(beta)
 
     def predict(self, start: int, x: FloatArray) -> tuple[list[FloatArray], FloatArray]:

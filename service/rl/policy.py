@@ -463,6 +463,8 @@ def mask_from_indices(
     """Stored masks (per decision, the allowed action indices of each head; None: all allowed) as
     the ``allowed`` booleans ``(B, sum(head_sizes))`` the methods take; None if no decision has one.
     ValueError if a mask has another number of heads or an index out of its head's range."""
+    if masks.count(None) == len(masks):  # the common case, at C speed
+        return None
     rows = [b for b, m in enumerate(masks) if m is not None]
     masked = [m for m in masks if m is not None]
     if not masked:
