@@ -18,7 +18,9 @@ DECISIONS = 1000
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("heads", "mode"), [((3,), "sample"), ((2, 2), "greedy")])
-def test_ips_and_dr_intervals_cover_the_true_value_and_dr_is_narrower(heads: tuple[int, ...], mode: str) -> None:
+def test_ips_and_dr_intervals_cover_the_true_value_and_dr_is_narrower(
+    heads: tuple[int, ...], mode: str
+) -> None:
     w = world(heads, seed=1, noise=1.0)
     rng = np.random.default_rng(2)
     theta_log = rng.normal(0, 0.3, w.policy.theta_shape)

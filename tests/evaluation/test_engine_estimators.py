@@ -57,9 +57,7 @@ def head_probabilities(theta: np.ndarray, x: float, sizes: tuple[int, ...]) -> l
     return out
 
 
-def ridge_models(
-    folds: int, groups: list[int], n_groups: int
-) -> tuple[list[float], list[list[np.ndarray]]]:
+def ridge_models(folds: int, groups: list[int], n_groups: int) -> tuple[list[float], list[list[np.ndarray]]]:
     """Per fold f: rbar over the other folds, and per group the ridge coefficients fitted on the
     other folds' rows of that group, on features [x, 1] and targets r - rbar."""
     rbar, betas = [], []
@@ -109,7 +107,9 @@ def textbook(name: str, additive: bool) -> dict[str, np.ndarray]:
     return {"w": np.array(w), "dr": np.array(dr_terms)}
 
 
-@pytest.mark.parametrize(("name", "additive"), [("one head", False), ("two heads", False), ("two heads", True)])
+@pytest.mark.parametrize(
+    ("name", "additive"), [("one head", False), ("two heads", False), ("two heads", True)]
+)
 def test_ips_snips_dr_ess_and_intervals_are_the_textbook_formulas(name: str, additive: bool) -> None:
     sizes, actions, mu, theta = LOGS[name]
     shape = PolicyShape("identity", True, 1, 2, sizes)
@@ -118,7 +118,9 @@ def test_ips_snips_dr_ess_and_intervals_are_the_textbook_formulas(name: str, add
         replicates=SETTINGS.replicates, folds=SETTINGS.folds, ridge=SETTINGS.ridge,
         max_joint_actions=1 if additive else 64,
     )  # fmt: skip
-    result = evaluate(shape, [Candidate("theta", theta=theta)], chunks_of(log, 3), seed=SEED, settings=settings)
+    result = evaluate(
+        shape, [Candidate("theta", theta=theta)], chunks_of(log, 3), seed=SEED, settings=settings
+    )
     got = result.candidates[0]
     hand = textbook(name, additive)
     w, r, n = hand["w"], REWARDS, len(REWARDS)
