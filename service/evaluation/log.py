@@ -83,13 +83,16 @@ class LogReader:
 
     def read(self, chunks: Iterable[LogChunk], ticker: Ticker) -> Iterator[Rows]:
         """The non-empty chunks, checked; cancellation before each, progress after each."""
-        for chunk in chunks:
-            ticker.check()
+        it = iter(chunks)
+        while True:
+            ticker.check()  # before pulling the next chunk: pulling it is a read of the database
+            chunk = next(it, None)
+            if chunk is None:
+                return
             rows = self.rows(chunk)
             if rows.n:
                 yield rows
             ticker.tick(rows.n)
-        ticker.check()
 
     def rows(self, chunk: LogChunk) -> Rows:
         h, n = len(self.shape.head_sizes), len(chunk.rewards)

@@ -146,9 +146,10 @@ def test_dr_with_the_additive_model_is_close_to_the_joint_one_on_an_additive_wor
     theta = rng.normal(size=(3, 5))
     shape = PolicyShape("identity", True, 2, 3, (2, 3))
     joint, additive = (
-        evaluate(shape, [Candidate("theta", theta=theta)], chunks_of(log, 1000), settings=EvaluationSettings(max_joint_actions=m))
-        .candidates[0].estimates["dr"]
-        for m in (64, 1)
-    )  # fmt: skip
+        evaluate(shape, [Candidate("theta", theta=theta)], chunks_of(log, 1000), settings=settings)
+        .candidates[0]
+        .estimates["dr"]
+        for settings in (EvaluationSettings(max_joint_actions=64), EvaluationSettings(max_joint_actions=1))
+    )
     assert additive.estimate == pytest.approx(joint.estimate, abs=0.01)
     assert additive.high - additive.low == pytest.approx(joint.high - joint.low, rel=0.2)
