@@ -100,6 +100,10 @@ class EvaluationResult:
     """In the order given."""
     settings: EvaluationSettings = field(default_factory=EvaluationSettings)
     seed: int = 0
+    bootstrap_unit: int = 1
+    """Consecutive decisions sharing one bootstrap count (1 up to 32,768 decisions)."""
+    reward_model: str = "joint"
+    """DR's model: "joint" (one ridge per joint action) or "additive" (per head)."""
 
     def to_json(self) -> dict[str, Any]:
         """The stored/API form: plain JSON types, NaN and infinities as None."""
@@ -113,6 +117,8 @@ class EvaluationResult:
                 "replicates": s.replicates,
                 "confidence": s.confidence,
                 "seed": self.seed,
+                "bootstrap_unit": self.bootstrap_unit,
+                "reward_model": self.reward_model,
                 "folds": s.folds,
                 "ridge": s.ridge,
             },
@@ -186,7 +192,8 @@ def evaluate(
     if start != n:
         raise EvaluationLogChanged(f"the second pass read {start} decisions, the first {n}")
     results = [_result(c, sums[j], boot, j, s) for j, (c, _) in enumerate(scored)]
-    return EvaluationResult(reward_sum / n, n, results, s, seed)
+    kind = "joint" if model.joint else "additive"
+    return EvaluationResult(reward_sum / n, n, results, s, seed, boot.block, kind)
 
 
 def _scored(policy: SoftmaxLinearPolicy, c: Candidate) -> tuple[Candidate, FloatArray | None]:

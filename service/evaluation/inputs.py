@@ -105,3 +105,17 @@ class EvaluationSettings:
     small_ess: float = 100.0
     small_ess_share: float = 0.01
     """Warn when the effective sample size is under ``small_ess`` or under this share of decisions."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "replicates": self.replicates >= 1,
+            "confidence": 0.0 < self.confidence < 1.0,
+            "folds": self.folds >= 2,
+            "ridge": self.ridge > 0.0,
+            "max_joint_actions": self.max_joint_actions >= 1,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise EvaluationInputError(
+                    f"evaluation setting {name} = {getattr(self, name)!r} is out of range"
+                )

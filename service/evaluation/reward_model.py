@@ -72,13 +72,13 @@ class CrossFittedRidge:
             self._reward_sum[f] += rewards[rows].sum()
             self._count[f] += rewards[rows].shape[0]
         fold = (start + np.arange(n)) % self.folds
-        xr = np.empty((n, x.shape[1] + 1))
+        xr_unsorted = np.empty((n, x.shape[1] + 1))
+        xr_unsorted[:, :-1], xr_unsorted[:, -1] = x, rewards
         for moments, g_size, groups in zip(self._moments, self.set_sizes, self.groups(actions), strict=True):
             key = fold * g_size + groups
             # numpy's stable sort of 16-bit keys is a radix sort, 8x faster than of int64 here
             order = np.argsort(key.astype(np.int16) if self.folds * g_size < 2**15 else key, kind="stable")
-            np.take(x, order, axis=0, out=xr[:, :-1])  # np.take: 5x faster than x[order]
-            np.take(rewards, order, out=xr[:, -1])
+            xr = np.take(xr_unsorted, order, axis=0)  # np.take: 5x faster than xr_unsorted[order]
             bounds = np.concatenate(([0], np.cumsum(np.bincount(key, minlength=self.folds * g_size))))
             for k in np.flatnonzero(bounds[1:] > bounds[:-1]):  # the (fold, group) pairs present
                 lo, hi = bounds[k], bounds[k + 1]

@@ -254,3 +254,22 @@ def test_a_candidate_with_no_mass_on_any_logged_action_has_no_snips() -> None:
     assert got.estimates["ips"].estimate == 0.0 and math.isnan(got.estimates["snips"].estimate)
     assert got.to_json()["estimates"]["snips"] is None
     assert any("no mass" in w for w in got.warnings)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"replicates": 0}, {"confidence": 1.0}, {"folds": 1}, {"ridge": 0.0}, {"max_joint_actions": 0}],
+)
+def test_settings_out_of_range_are_input_errors(changes: dict[str, float]) -> None:
+    with pytest.raises(EvaluationInputError, match=next(iter(changes))):
+        EvaluationSettings(**changes)  # type: ignore[arg-type]
+
+
+def test_the_stored_form_names_the_method() -> None:
+    body = evaluate(WORLD.shape, CANDIDATES, chunks_of(LOG, 700), seed=3).to_json()
+    assert body["method"] == {
+        "bootstrap": "poisson", "replicates": 200, "confidence": 0.95, "seed": 3, "bootstrap_unit": 1,
+        "reward_model": "joint", "folds": 5, "ridge": 1.0,
+    }  # fmt: skip
+    assert [c["kind"] for c in body["candidates"]] == ["theta", "theta", "uniform", "logging"]
+    assert set(body["candidates"][0]["estimates"]) == {"ips", "snips", "dr"}
