@@ -161,10 +161,8 @@ def evaluate(
     ticker = Ticker(progress, should_stop, total)
 
     n = 0  # pass 1: the reward model's sums
-    reward_sum = 0.0
     for rows in log.read(chunks(), ticker):
         model.accumulate(n, rows.x, rows.actions, rows.rewards)
-        reward_sum += float(rows.rewards.sum())
         n += rows.n
     if n == 0:
         return _empty(candidates, s, seed)
@@ -174,6 +172,7 @@ def evaluate(
     sums = [PointSums() for _ in scored]  # pass 2: the estimators
     boot = BootstrapSums(s.replicates, 3 * len(scored), bootstrap_block(n))
     start = 0
+    reward_sum = 0.0  # in the pass of the estimators: the logging candidate's IPS is this sum, bit for bit
     for rows in log.read(chunks(), ticker):
         if start + rows.n > n:
             raise EvaluationLogChanged(f"the second pass read more than the first pass's {n} decisions")
@@ -188,6 +187,7 @@ def evaluate(
             sums[j].add(w, wr, cv, unsupported)
             values[:, 3 * j], values[:, 3 * j + 1], values[:, 3 * j + 2] = wr, w, cv
         boot.add(seed, start, values)
+        reward_sum += float(rows.rewards.sum())
         start += rows.n
     if start != n:
         raise EvaluationLogChanged(f"the second pass read {start} decisions, the first {n}")

@@ -153,3 +153,15 @@ def test_dr_with_the_additive_model_is_close_to_the_joint_one_on_an_additive_wor
     )
     assert additive.estimate == pytest.approx(joint.estimate, abs=0.01)
     assert additive.high - additive.low == pytest.approx(joint.high - joint.low, rel=0.2)
+
+
+def test_the_logging_candidate_is_exact_even_when_the_passes_chunk_the_log_differently() -> None:
+    w = world((3,), seed=4)
+    log = w.log(np.random.default_rng(2), 997, np.zeros(w.policy.theta_shape), 0.0)
+    sizes = iter([13, 250])
+
+    def factory():  # type: ignore[no-untyped-def]
+        return chunks_of(log, next(sizes))()
+
+    result = evaluate(w.shape, [Candidate("logging")], factory)
+    assert {e.estimate for e in result.candidates[0].estimates.values()} == {result.observed_mean}
