@@ -1,6 +1,6 @@
 """The offline-evaluation engine alone (no database) on synthetic logs: time and peak memory.
 
-    PYTHONPATH=$PWD .venv/bin/python bench/evaluation_engine.py [--decisions 100000 1000000]
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=$PWD .venv/bin/python bench/evaluation_engine.py [--masked]
 
 A synthetic log of a 10-action policy on 20 features (19 numbers + bias), logged by a softmax
 policy with a 0.02 floor, read in chunks of 10,000 decisions (as the surface reads SQLite). Three
@@ -9,8 +9,8 @@ cycle through a pool generated once, so the run measures the engine, not the gen
 engine still sees every decision at its own row index (folds and bootstrap counts differ).
 
 Figures: seconds, decisions per second, and the ratio to a baseline measured in the same run:
-service.rl's features of every row twice (one per pass) and ``distributions`` of the same
-candidates on every row once (the maths no evaluation can skip), both in CPU time (the machine
+service.rl's features of every row twice (one per pass) and its masks and ``distributions`` of
+the same candidates on every row once (the maths no evaluation can skip), both in CPU time (the machine
 is shared: wall time is noisy). Peak memory by tracemalloc (numpy's buffers included) over the
 whole call, for each log size: flat in the log's size is the point. On a shared machine run it
 with OPENBLAS_NUM_THREADS=1: OpenBLAS's threads spinning for the cores other processes hold
@@ -29,7 +29,7 @@ import numpy as np
 
 from service.evaluation.engine import Candidate, EvaluationResult, LogChunk, PolicyShape, evaluate
 from service.rl.features import make_feature_map
-from service.rl.policy import SoftmaxLinearPolicy
+from service.rl.policy import SoftmaxLinearPolicy, mask_from_indices
 
 STATE_SIZE = 19
 ACTIONS = 10
@@ -55,7 +55,7 @@ class SyntheticLog:
         return chunks
 
 
-def synthetic_log(seed: int = 0) -> SyntheticLog:
+def synthetic_log(seed: int = 0, masked: bool = False) -> SyntheticLog:
     rng = np.random.default_rng(seed)
     policy = SoftmaxLinearPolicy((ACTIONS,), STATE_SIZE + 1)
     phi_of = make_feature_map("identity", bias=True)
@@ -65,12 +65,16 @@ def synthetic_log(seed: int = 0) -> SyntheticLog:
     for _ in range(POOL):
         states = rng.normal(size=(CHUNK, STATE_SIZE))
         phi = phi_of(states)
+        masks: list[list[list[int]] | None] = [None] * CHUNK
+        if masked:  # 6 of the 10 actions allowed, a different 6 for every decision
+            masks = [[sorted(rng.choice(ACTIONS, 6, replace=False).tolist())] for _ in range(CHUNK)]
+        allowed = mask_from_indices((ACTIONS,), masks)
         _, actions, probability = policy.decide(
-            theta_log, phi, rng, np.zeros(CHUNK, bool), None, LOGGING_FLOOR
+            theta_log, phi, rng, np.zeros(CHUNK, bool), allowed, LOGGING_FLOOR
         )
         mean = (phi @ reward_weights)[np.arange(CHUNK), actions[:, 0]]
         rewards = mean + rng.normal(0, 1, CHUNK)
-        chunks.append(LogChunk(states, actions, probability, rewards, [None] * CHUNK))
+        chunks.append(LogChunk(states, actions, probability, rewards, masks))
     candidates = [
         Candidate("theta", "sample", theta_new),
         Candidate("theta", "greedy", theta_new),
@@ -80,17 +84,17 @@ def synthetic_log(seed: int = 0) -> SyntheticLog:
 
 
 def baseline_seconds(log: SyntheticLog, decisions: int) -> float:
-    """service.rl's features of every row twice and distributions of every candidate once."""
+    """service.rl's features of every row twice, and its masks and distributions of every candidate once."""
     policy = SoftmaxLinearPolicy((ACTIONS,), STATE_SIZE + 1)
     phi_of = make_feature_map("identity", bias=True)
     t0 = time.process_time()
     for chunk in log.factory(decisions)():
         phi_of(chunk.states)
     for chunk in log.factory(decisions)():
-        phi = phi_of(chunk.states)
+        phi, allowed = phi_of(chunk.states), mask_from_indices((ACTIONS,), chunk.allowed)
         for c in log.candidates:
             theta = policy.zeros() if c.theta is None else c.theta
-            policy.distributions(theta, phi, None, c.min_probability, greedy=c.mode == "greedy")
+            policy.distributions(theta, phi, allowed, c.min_probability, greedy=c.mode == "greedy")
     return time.process_time() - t0
 
 

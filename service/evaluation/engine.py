@@ -161,7 +161,7 @@ def evaluate(
     ticker = Ticker(progress, should_stop, total)
 
     n = 0  # pass 1: the reward model's sums
-    for rows in log.read(chunks(), ticker):
+    for rows in log.read(chunks(), ticker, masks=False):
         model.accumulate(n, rows.x, rows.actions, rows.rewards)
         n += rows.n
     if n == 0:

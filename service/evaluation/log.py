@@ -81,20 +81,22 @@ class LogReader:
         # The reward model's features: the policy's map with its constant column (one map, one copy).
         self._features = make_feature_map(shape.feature_map, bias=True)
 
-    def read(self, chunks: Iterable[LogChunk], ticker: Ticker) -> Iterator[Rows]:
-        """The non-empty chunks, checked; cancellation before each, progress after each."""
+    def read(self, chunks: Iterable[LogChunk], ticker: Ticker, *, masks: bool = True) -> Iterator[Rows]:
+        """The non-empty chunks, checked; cancellation before each, progress after each. Without
+        ``masks`` (pass 1: the reward model does not use them) the masks are neither converted nor
+        checked, and ``allowed`` is None: at 10 actions they cost 1-2 us per masked decision."""
         it = iter(chunks)
         while True:
             ticker.check()  # before pulling the next chunk: pulling it is a read of the database
             chunk = next(it, None)
             if chunk is None:
                 return
-            rows = self.rows(chunk)
+            rows = self.rows(chunk, masks=masks)
             if rows.n:
                 yield rows
             ticker.tick(rows.n)
 
-    def rows(self, chunk: LogChunk) -> Rows:
+    def rows(self, chunk: LogChunk, *, masks: bool = True) -> Rows:
         h, n = len(self.shape.head_sizes), len(chunk.rewards)
         states = (
             np.asarray(chunk.states, dtype=np.float64).reshape(n, -1)
@@ -120,7 +122,7 @@ class LogReader:
             raise EvaluationInputError("logged probabilities must be in (0, 1]")
         if n and ((actions < 0).any() or (actions >= np.asarray(self.shape.head_sizes)).any()):
             raise EvaluationInputError(f"logged actions out of range for head sizes {self.shape.head_sizes}")
-        allowed = self._allowed(chunk, actions)
+        allowed = self._allowed(chunk, actions) if masks else None
         with np.errstate(all="ignore"):
             x = self._features(states)
         if not np.isfinite(x).all():
