@@ -113,10 +113,12 @@ def run_engine(log: SyntheticLog, decisions: int) -> tuple[float, float, float, 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--decisions", type=int, nargs="+", default=[100_000, 1_000_000])
+    parser.add_argument("--masked", action="store_true", help="every decision with a mask of 6 actions")
     args = parser.parse_args()
-    log = synthetic_log()
+    log = synthetic_log(masked=args.masked)
     print(
         f"{ACTIONS} actions, {STATE_SIZE + 1} features, {len(log.candidates)} candidates, chunks of {CHUNK}"
+        + (", every decision masked (6 of 10 allowed)" if args.masked else "")
     )
     for decisions in args.decisions:
         base = baseline_seconds(log, decisions)
