@@ -120,7 +120,7 @@ def effective_sample_size(sums: PointSums) -> float:
 
 def bootstrap_block(decisions: int) -> int:
     """Decisions per bootstrap unit: 1 up to ``MAX_BOOTSTRAP_UNITS`` decisions, then just enough
-    that the log has at most that many units (32 for 10^6 decisions)."""
+    that the log has at most that many units (31 for 10^6 decisions)."""
     return max(1, -(-decisions // MAX_BOOTSTRAP_UNITS))
 
 

@@ -20,7 +20,7 @@ from service.evaluation.engine import (
     PolicyShape,
     evaluate,
 )
-from service.evaluation.estimators import BootstrapSums
+from service.evaluation.estimators import BootstrapSums, bootstrap_block
 from tests.evaluation.synthetic import chunks_of, world
 
 WORLD = world((3,), seed=5)
@@ -58,6 +58,10 @@ def test_the_chunk_size_does_not_change_the_estimates(size: int) -> None:
                     getattr(r.estimates[name], field), rel=1e-11
                 )
         assert g.effective_sample_size == pytest.approx(r.effective_sample_size, rel=1e-12)
+
+
+def test_bootstrap_units_are_single_decisions_up_to_32768() -> None:
+    assert [bootstrap_block(n) for n in (0, 1, 32768, 32769, 65537, 10**6)] == [1, 1, 1, 2, 3, 31]
 
 
 @pytest.mark.parametrize("block", [2, 5])
