@@ -165,3 +165,16 @@ def test_the_logging_candidate_is_exact_even_when_the_passes_chunk_the_log_diffe
 
     result = evaluate(w.shape, [Candidate("logging")], factory)
     assert {e.estimate for e in result.candidates[0].estimates.values()} == {result.observed_mean}
+
+
+def test_uniform_greedy_takes_each_heads_first_allowed_action() -> None:
+    rng = np.random.default_rng(10)
+    log = uniform_log(rng, 200)
+    t = np.arange(200)
+    masks = [None if i % 2 else [[2, 3]] for i in t]
+    actions = np.where(t % 2, log.actions[:, 0], 2 + (t // 2) % 2)[:, None]  # masked rows: 2 or 3
+    log = LogChunk(log.states, actions, log.probability, log.rewards, masks)
+    got = evaluate(SHAPE, [Candidate("uniform", "greedy")], chunks_of(log, 64)).candidates[0]
+    picked = (actions[:, 0] == np.where(t % 2, 0, 2)).astype(float)
+    assert 0 < picked[t % 2 == 0].sum() < 100
+    assert got.estimates["ips"].estimate == pytest.approx(ips_of(picked, log), rel=1e-12)
