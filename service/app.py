@@ -41,7 +41,11 @@ Create a softmax-linear policy, ask it for decisions, send rewards back; every e
 
 def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> FastAPI:
     settings = settings or Settings()
-    engine = make_engine(settings.database_url, busy_timeout_ms=settings.sqlite_busy_timeout_ms)
+    engine = make_engine(
+        settings.database_url,
+        busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+        timeout_seconds=settings.database_timeout_seconds,
+    )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -88,7 +92,7 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     if settings.auth == "required":
         app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))
-    app.add_middleware(ObserveRequests)
+    app.add_middleware(ObserveRequests, retry_after=settings.retry_after_seconds)
     describe(app, auth_required=settings.auth == "required")
     return app
 

@@ -39,6 +39,13 @@ class Settings(BaseSettings):
     retry_after_seconds: int = Field(
         1, ge=1, le=3600, description="`Retry-After` of a 503 for an overloaded writer or a busy database."
     )
+    database_timeout_seconds: float = Field(
+        5.0,
+        ge=1,
+        le=60,
+        description="Longest wait for a PostgreSQL connection (to connect, or for a free pooled one); "
+        "beyond it the request gets 503 with Retry-After.",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = Field(
         "text", description="`json`: one JSON object per log line, with request and job ids."

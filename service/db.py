@@ -10,6 +10,7 @@ BEGIN makes writers queue on the busy timeout instead.
 
 from __future__ import annotations
 
+import math
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -55,7 +56,14 @@ class UTCDateTime(TypeDecorator[datetime]):
         return value
 
 
-def make_engine(url: str, *, busy_timeout_ms: int = 30_000, pre_ping: bool = True, **kwargs: Any) -> Engine:
+def make_engine(
+    url: str,
+    *,
+    busy_timeout_ms: int = 30_000,
+    pre_ping: bool = True,
+    timeout_seconds: float = 5.0,
+    **kwargs: Any,
+) -> Engine:
     """An engine for `url`, with the SQLite set-up described in the module docstring.
 
     PostgreSQL: `pre_ping` (the default, the API's pool) tests each connection with a round trip
@@ -67,8 +75,25 @@ def make_engine(url: str, *, busy_timeout_ms: int = 30_000, pre_ping: bool = Tru
     error that invalidates the whole pool (SQLAlchemy then reconnects every pooled connection),
     and the worker retries its claim after a poll interval (service/queue/worker.py) while the
     heartbeat and the task's writes already retry or fail the attempt.
+
+    `timeout_seconds` (PGS_DATABASE_TIMEOUT_SECONDS) bounds how long anything waits to get a
+    PostgreSQL connection: libpq's `connect_timeout` (whole seconds, at least 2: libpq's own
+    floor) and the pool's wait for a free connection. A stopped or restarting server refuses at
+    once; the bound is for one that does not answer (a host gone, a network dropping packets),
+    where TCP keepalives also notice a connection whose server vanished mid-query, within about
+    the same time.
     """
     if not url.startswith("sqlite"):
+        whole = max(2, math.ceil(timeout_seconds))
+        connect_args = {
+            "connect_timeout": whole,
+            "keepalives": 1,
+            "keepalives_idle": whole,
+            "keepalives_interval": 1,
+            "keepalives_count": 3,
+            **kwargs.pop("connect_args", {}),
+        }
+        kwargs = {"pool_timeout": timeout_seconds, "connect_args": connect_args, **kwargs}
         if pre_ping:
             return create_engine(url, pool_pre_ping=True, **kwargs)
         return create_engine(url, pool_pre_ping=False, **{"pool_recycle": 300, **kwargs})

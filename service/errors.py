@@ -84,6 +84,35 @@ SQLITE_BUSY, SQLITE_LOCKED, SQLITE_FULL = 5, 6, 13
 # PostgreSQL: SQLSTATE. 53100 disk_full; 53300 too_many_connections, 55P03 lock_not_available.
 PG_FULL = frozenset({"53100"})
 PG_TRY_AGAIN = frozenset({"53300", "55P03"})
+# The server went away: class 08 (connection_exception), and the sessions it ends as it stops or
+# restarts: 57P01 admin_shutdown (`pg_ctl stop -m fast`, pg_terminate_backend), 57P02 crash_shutdown
+# (another backend crashed; `-m immediate`), 57P03 cannot_connect_now (starting up, shutting down).
+PG_CONNECTION_CLASS = "08"
+PG_GONE = frozenset({"57P01", "57P02", "57P03"})
+
+
+def _named(exc: BaseException, module: str, name: str) -> bool:
+    """Whether `exc` is an instance of a class `name` defined in package `module` (by name, so
+    that this module imports no database library)."""
+    return any(cls.__name__ == name and cls.__module__.split(".")[0] == module for cls in type(exc).__mro__)
+
+
+def connection_lost(exc: BaseException) -> bool:
+    """Whether `exc` says the database cannot be reached: the server stopped, restarted, or is not
+    accepting connections yet, or no pooled connection came free in time.
+
+    psycopg raises `OperationalError` with no SQLSTATE when there is no server to send one: a
+    connection refused or timed out, a connection the server closed without a word (`pg_ctl stop -m
+    immediate`, a crash, the network), one already closed. Every error a server sends has one."""
+    if _named(exc, "sqlalchemy", "TimeoutError"):  # the pool's: no connection free in time
+        return True
+    if getattr(exc, "connection_invalidated", False):  # SQLAlchemy saw a disconnect
+        return True
+    cause = getattr(exc, "orig", None) or exc
+    sqlstate = getattr(cause, "sqlstate", None)
+    if isinstance(sqlstate, str):
+        return sqlstate.startswith(PG_CONNECTION_CLASS) or sqlstate in PG_GONE
+    return _named(cause, "psycopg", "OperationalError")
 
 
 def database_refusal(exc: BaseException, *, retry_after: int) -> DomainError | None:
@@ -92,8 +121,10 @@ def database_refusal(exc: BaseException, *, retry_after: int) -> DomainError | N
     Either path may meet these: the writer's driver cursor raises the driver's exception, the ORM
     wraps it (SQLAlchemy's `DBAPIError.orig`, read here by name so that this module imports no
     database library). A full database is 507 (no Retry-After: it takes an operator, not time); a
-    database locked beyond the busy timeout, or out of connections, is 503 with `Retry-After`.
-    Either way the transaction was rolled back: nothing was changed."""
+    database locked beyond the busy timeout, out of connections, or gone (stopped, restarting,
+    unreachable: `connection_lost`) is 503 with `Retry-After`. Either way the transaction was
+    rolled back: nothing was changed. (The one exception, a connection lost during COMMIT, is the
+    writer's to tell: `commit_unknown`.)"""
     cause = getattr(exc, "orig", None) or exc
     sqlite_code = getattr(cause, "sqlite_errorcode", None)
     primary = sqlite_code & 0xFF if isinstance(sqlite_code, int) else None
@@ -109,7 +140,24 @@ def database_refusal(exc: BaseException, *, retry_after: int) -> DomainError | N
             f"or it has no connection free); nothing was changed. Try again in {retry_after} s.",
             headers={"Retry-After": str(retry_after)},
         )
+    if connection_lost(exc):
+        return Unavailable(
+            "The database cannot be reached (it is stopped, restarting, or not answering); nothing "
+            f"was changed. Try again in {retry_after} s.",
+            headers={"Retry-After": str(retry_after)},
+        )
     return None
+
+
+def commit_unknown(*, retry_after: int) -> Unavailable:
+    """503 for a write whose connection was lost while its COMMIT was under way: the server may have
+    committed it before it went away, and only reading it back can tell."""
+    return Unavailable(
+        "The connection to the database was lost while this write was being committed, so it may or "
+        "may not have been applied. Look before sending it again: a reward sent again gets 409 if the "
+        f"first one was applied. Try again in {retry_after} s.",
+        headers={"Retry-After": str(retry_after)},
+    )
 
 
 def problem_body(

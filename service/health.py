@@ -50,12 +50,16 @@ def healthz() -> Health:
 )
 def readyz(request: Request) -> Ready:
     engine = request.app.state.engine
+    retry_after = {"Retry-After": str(request.app.state.settings.retry_after_seconds)}
     try:
         with engine.connect() as conn:
             conn.execute(text("SELECT 1"))
         revision = current_revision(engine)
     except Exception as exc:
-        raise Unavailable(f"The database is not reachable: {type(exc).__name__}") from exc
+        # Bounded by PGS_DATABASE_TIMEOUT_SECONDS (service.db.make_engine): a probe never hangs.
+        raise Unavailable(
+            f"The database is not reachable: {type(exc).__name__}", headers=retry_after
+        ) from exc
     head = head_revision(request.app.state.settings.database_url)
     if revision != head:
         raise Unavailable(f"The schema is at {revision}, not at {head}; run `pgs migrate`.")

@@ -16,6 +16,7 @@ import orjson
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from sqlalchemy.exc import DBAPIError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
@@ -85,16 +86,20 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _validation(_request: Request, exc: RequestValidationError) -> Response:
         return validation_problem(exc.errors())
 
-    @app.exception_handler(DBAPIError)
-    async def _database(request: Request, exc: DBAPIError) -> Response:
+    async def _database(request: Request, exc: Exception) -> Response:
         # The ORM routes' door for the database errors the writer maps the same way
-        # (service.errors.database_refusal). Any other is a bug: on to the one place that logs
-        # and answers those (ObserveRequests, or the handler of Exception below).
+        # (service.errors.database_refusal), and for the pool's timeout (no connection free within
+        # PGS_DATABASE_TIMEOUT_SECONDS). Any other is a bug: on to the one place that logs and
+        # answers those (ObserveRequests, or the handler of Exception below).
         refusal = database_refusal(exc, retry_after=request.app.state.settings.retry_after_seconds)
         if refusal is None:
             raise exc
-        log.warning("%s %s refused by the database: %s", request.method, request.url.path, exc.orig)
+        cause = getattr(exc, "orig", None) or exc
+        log.warning("%s %s refused by the database: %s", request.method, request.url.path, cause)
         return domain_problem(refusal)
+
+    app.add_exception_handler(DBAPIError, _database)
+    app.add_exception_handler(PoolTimeout, _database)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:

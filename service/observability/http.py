@@ -15,10 +15,11 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.errors import database_refusal
 from service.observability import context
 from service.observability.metrics import observe_request
+from service.problems import domain_problem, unexpected_error
 from service.problems import log as errors_log
-from service.problems import unexpected_error
 
 access_log = logging.getLogger("pgs.access")
 _CLIENT_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,64}$")
@@ -33,8 +34,9 @@ def new_request_id() -> str:
 
 
 class ObserveRequests:
-    def __init__(self, app: ASGIApp) -> None:
+    def __init__(self, app: ASGIApp, *, retry_after: int = 1) -> None:
         self.app = app
+        self.retry_after = retry_after  # PGS_RETRY_AFTER_SECONDS, of a database refusal answered here
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -56,12 +58,19 @@ class ObserveRequests:
 
         try:
             await self.app(scope, receive, send_with_id)
-        except Exception:
+        except Exception as exc:
             if status:  # too late to answer: the server closes the connection (and logs it)
                 raise
             # Answered here rather than by Starlette's outermost handler, so the one log line
             # carries the request id, the 500 carries its X-Request-ID, and the server does not
             # log the same error a second time.
+            refusal = database_refusal(exc, retry_after=self.retry_after)
+            if refusal is not None:
+                # A database refusal met outside the routes' handlers (the API-key lookup of the
+                # auth middleware, say): the same 503/507 a route would have given, not a 500.
+                errors_log.warning("%s %s refused by the database: %s", scope["method"], scope["path"], exc)
+                await domain_problem(refusal)(scope, receive, send_with_id)
+                return
             errors_log.exception("unhandled error on %s %s", scope["method"], scope["path"])
             await unexpected_error()(scope, receive, send_with_id)
         finally:

@@ -22,6 +22,7 @@ import orjson
 from sqlalchemy import Connection, Engine, func, select
 from sqlalchemy.orm import Session
 
+from service.errors import connection_lost
 from service.policies.models import Decision, Policy, RewardLogEntry
 
 _POLICY_COLUMNS = (
@@ -155,6 +156,12 @@ class WriteSql:
             )
 
 
+class CommitOutcomeUnknown(Exception):
+    """The connection was lost while COMMIT was under way: the server may have committed before it
+    went away. Nothing can tell the writer which without reading the rows back, so the batch is
+    neither answered as written nor run again (which could apply it twice)."""
+
+
 class WriterConnection:
     """One DB-API connection kept by the writer thread; a transaction per batch.
 
@@ -168,8 +175,10 @@ class WriterConnection:
         self._raw: Any = None
         self._cursor: Any = None
         self._busy_timeout_ms = 0  # SQLite: the pool's setting, restored whenever we wait for the lock
+        self.reused = False  # the transaction under way runs on a connection an earlier one used
 
     def _connect(self) -> Any:
+        self.reused = self._raw is not None
         if self._raw is None:
             self._raw = self.engine.raw_connection()
             if not self.postgres:
@@ -206,7 +215,12 @@ class WriterConnection:
 
     def commit(self) -> None:
         if self.postgres:
-            self._raw.commit()
+            try:
+                self._raw.commit()
+            except Exception as exc:
+                if connection_lost(exc):
+                    raise CommitOutcomeUnknown(f"connection lost during COMMIT: {exc}") from exc
+                raise
         else:
             self._cursor.execute("COMMIT")
         self._cursor.close()
@@ -273,6 +287,17 @@ class ThreadTransactions(Transactions):
         return await self.loop.run_in_executor(self.executor, self._run, work)
 
     def _run(self, work: Work[T]) -> T:
+        try:
+            with self.connection.transaction() as sql:
+                return work(sql)
+        except CommitOutcomeUnknown:
+            raise
+        except Exception as exc:
+            if not (self.connection.reused and connection_lost(exc)):
+                raise
+            # The connection kept since an earlier batch was dead (the server restarted meanwhile, or
+            # closed it): the error came before COMMIT, so nothing of this batch was written. Once
+            # more on a fresh connection, so that the first batch after an outage is not refused.
         with self.connection.transaction() as sql:
             return work(sql)
 

@@ -27,8 +27,8 @@ from typing import TypeVar
 import numpy as np
 from sqlalchemy import Engine
 
-from service.errors import DomainError, Unavailable, database_refusal
-from service.policies.repository import Transactions, WriteSql
+from service.errors import DomainError, Unavailable, commit_unknown, connection_lost, database_refusal
+from service.policies.repository import CommitOutcomeUnknown, Transactions, WriteSql
 from service.policies.writes import (
     Decide,
     DecisionMade,
@@ -175,12 +175,24 @@ class Batcher:
             outcomes = await self.transactions.run(
                 lambda sql: self.writer.apply(ops, sql, self.rng), more_waiting=lambda: bool(self.pending)
             )
+        except CommitOutcomeUnknown as exc:
+            # Neither a success nor a refusal can be promised, and running it again might apply it
+            # twice: each request is told so (503), and the next batch starts on a fresh connection.
+            log.warning("a batch of %d writes lost its connection during COMMIT: %s", len(batch), exc)
+            unknown = commit_unknown(retry_after=self.writer.retry_after)
+            outcomes = [unknown, *(copy.copy(unknown) for _ in batch[1:])]
         except Exception as exc:
             refusal = database_refusal(exc, retry_after=self.writer.retry_after)
             if refusal is not None:
-                # The database refused the transaction itself (full, locked): no write is at fault,
-                # and running each again alone would only meet it once more (a busy timeout each).
+                # The database refused the transaction itself (full, locked, gone): no write is at
+                # fault, and running each again alone would only meet it once more.
                 log.warning("a batch of %d writes was refused: %s", len(batch), exc)
+                if connection_lost(exc):
+                    # The writes queued behind this batch would each wait for a connection that
+                    # just failed: they get the same answer now, so that none waits for two
+                    # connection attempts (PGS_DATABASE_TIMEOUT_SECONDS each) when the server hangs.
+                    batch = batch + self.pending
+                    self.pending = []
                 # One exception object per operation: each is raised in its own request's task.
                 outcomes = [refusal, *(copy.copy(refusal) for _ in batch[1:])]
             elif len(batch) > 1:  # find the write at fault: each one again, alone

@@ -125,6 +125,7 @@ class Worker:
         self.engine: Engine = make_engine(
             settings.database_url,
             busy_timeout_ms=settings.sqlite_busy_timeout_ms,
+            timeout_seconds=settings.database_timeout_seconds,
             pre_ping=False,  # see make_engine: the claim loop retries on a dead connection instead
         )
         self.stopping = False
