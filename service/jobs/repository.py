@@ -6,7 +6,7 @@ from collections.abc import Sequence
 from typing import cast
 
 import numpy as np
-from sqlalchemy import Connection, Table, select, update
+from sqlalchemy import Connection, Table, func, select, update
 from sqlalchemy.orm import Session
 
 from service.db import utcnow
@@ -36,6 +36,11 @@ def insert_history(conn: Connection, job_id: str, records: Sequence[EpochRecord]
                 for r in records
             ],
         )
+
+
+def last_history_epoch(conn: Connection, job_id: str) -> int:
+    """The job's last epoch in its history (0 when none)."""
+    return int(conn.scalar(select(func.max(history.c.epoch)).where(history.c.job_id == job_id)) or 0)
 
 
 def write_theta(conn: Connection, policy_id: str, theta: np.ndarray) -> None:

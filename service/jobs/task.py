@@ -6,12 +6,21 @@ new history points, theta into the job's policy, the trainer state into `jobs.ch
 the progress figures, and the renewed lease. The last checkpoint and the job's end are one
 transaction too, so a job that succeeded has all its history and its final theta; that
 transaction is the execution's `final_transaction`, which also claims the worker's next job.
+
+The database away (stopped, restarting) is not the job's failure. A checkpoint that cannot be
+written is tried again an interval later while training goes on; the job's last write (its end,
+or its hand-back at shutdown) is tried again every poll interval. Both only while the lease lasts:
+once it could not be renewed for its whole length, the task stops (`LeaseLost`), and the job,
+claimed again after the outage, resumes from its last checkpoint. A COMMIT whose connection was
+lost may have been applied: the next checkpoint then skips the history points already written.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from typing import Any
 
 import numpy as np
@@ -22,7 +31,7 @@ from service.jobs import repository as repo
 from service.queue import finish
 from service.queue.lease import LeaseLost
 from service.queue.models import JobStatus
-from service.queue.worker import Execution, Task
+from service.queue.worker import Execution, Task, transient
 from service.rl.reinforce import DivergenceError, EpochRecord, Trainer, TrainingConfig
 
 log = logging.getLogger("service.task")  # its lines carry the job's id (service.observability.context)
@@ -38,6 +47,7 @@ class _Progress:
         self.elapsed = execution.claimed.elapsed_seconds
         self._mark = time.monotonic()
         self.last_write = self._mark
+        self.unconfirmed = False  # a write of the points raised: it may have committed all the same
 
     def values(self) -> dict[str, Any]:
         now = time.monotonic()
@@ -54,12 +64,72 @@ class _Progress:
 
     def write_points(self, conn: Connection) -> None:
         """History and theta; after the lease-conditional update of the same transaction, which
-        raises LeaseLost (and rolls everything back) when the job is no longer ours."""
+        raises LeaseLost (and rolls everything back) when the job is no longer ours. The points
+        stay pending until the transaction has committed (`written`)."""
         lease = self.execution.lease
+        if self.unconfirmed:  # the last write's COMMIT may have gone through before its error
+            done = repo.last_history_epoch(conn, lease.job_id)
+            self.pending = [r for r in self.pending if r.epoch > done]
         repo.insert_history(conn, lease.job_id, self.pending)
         repo.write_theta(conn, self.execution.claimed.policy_id, self.trainer.theta)
+
+    def written(self, started: float) -> None:
+        """The transaction begun at `started` that wrote the points (and renewed the lease) committed."""
         self.pending = []
+        self.unconfirmed = False
         self.last_write = time.monotonic()
+        self.execution.renewed(started)
+
+    def failed(self, exc: Exception) -> None:
+        """A write met the database away: try again later, while the lease lasts."""
+        self.unconfirmed = True
+        self.last_write = time.monotonic()
+        self.execution.renewal_failed(exc)
+        log.warning("checkpoint at epoch %d not written (%s); trying again", self.trainer.epoch, exc)
+
+
+def _checkpoint(execution: Execution, progress: _Progress) -> None:
+    """The points so far, theta, the trainer's state and a renewed lease, in one transaction; with
+    the database away, training goes on and the next interval tries again."""
+    started = time.monotonic()
+    try:
+        with execution.transaction() as conn:
+            execution.renew(conn, progress.values())
+            progress.write_points(conn)
+    except Exception as exc:
+        if not transient(exc):
+            raise
+        progress.failed(exc)
+        return
+    progress.written(started)
+
+
+def _last_write(
+    progress: _Progress,
+    transaction: Callable[[], AbstractContextManager[Connection]],
+    write: Callable[[Connection], None],
+) -> None:
+    """The task's last write (`write` in `transaction()`), tried again every poll interval while
+    the database is away, until the lease runs out unrenewed: then LeaseLost, and the job is
+    resumed from its last checkpoint by whoever claims it next."""
+    execution = progress.execution
+    while True:
+        started = time.monotonic()
+        try:
+            with transaction() as conn:
+                write(conn)
+        except Exception as exc:
+            if not transient(exc):
+                raise
+            progress.failed(exc)
+            if execution.stop_reason() == "lost":
+                raise LeaseLost(
+                    f"job {execution.lease.job_id}: the lease ran out with the database away"
+                ) from exc
+            time.sleep(execution.settings.poll_interval)
+            continue
+        progress.written(started)
+        return
 
 
 def _trainer(execution: Execution, config: TrainingConfig) -> Trainer:
@@ -91,33 +161,45 @@ def run_training(execution: Execution) -> None:
             if reason == "lost":
                 raise LeaseLost(f"job {lease.job_id}: the heartbeat found the lease gone")
             if reason == "shutdown":
-                with execution.transaction() as conn:
+
+                def hand_back(conn: Connection) -> None:
                     finish.release(conn, lease, values=progress.values())
                     progress.write_points(conn)
+
+                _last_write(progress, execution.transaction, hand_back)
                 log.info("job handed back at epoch %d (shutdown)", trainer.epoch)
                 return
             if reason == "cancel":
-                with execution.final_transaction() as conn:
+
+                def cancel(conn: Connection) -> None:
                     execution.end(conn, JobStatus.CANCELLED, values=progress.values())
                     progress.write_points(conn)
+
+                _last_write(progress, execution.final_transaction, cancel)
                 log.info("job cancelled at epoch %d", trainer.epoch)
                 return
             progress.pending.append(trainer.step())
             if time.monotonic() - progress.last_write >= interval:
-                with execution.transaction() as conn:
-                    execution.renew(conn, progress.values())
-                    progress.write_points(conn)
+                _checkpoint(execution, progress)
     except DivergenceError as exc:
         # theta is still the last finite one: the failed step left it unchanged.
-        with execution.final_transaction() as conn:
-            execution.end(conn, JobStatus.FAILED, values={**progress.values(), "error": str(exc)})
+        error = str(exc)
+
+        def fail(conn: Connection) -> None:
+            execution.end(conn, JobStatus.FAILED, values={**progress.values(), "error": error})
             progress.write_points(conn)
+
+        _last_write(progress, execution.final_transaction, fail)
         log.warning("job failed: %s", exc)
         return
-    with execution.final_transaction() as conn:
-        values = progress.values()
+    values: dict[str, Any] = {}
+
+    def succeed(conn: Connection) -> None:
+        values.update(progress.values())
         execution.end(conn, JobStatus.SUCCEEDED, values=values)
         progress.write_points(conn)
+
+    _last_write(progress, execution.final_transaction, succeed)
     log.info(
         "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 epochs %.1f",
         trainer.epoch, values["elapsed_seconds"], values["mean_return_10"] or 0.0,

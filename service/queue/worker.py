@@ -7,6 +7,12 @@ a job may have arrived (service/queue/wake.py: LISTEN/NOTIFY on PostgreSQL, file
 SQLite). A database error while claiming (a connection the server closed: the worker's engine
 does not pre-ping) is logged and the claim retried after a poll interval.
 
+The database going away (stopped, restarting: `transient`) never ends the process. A job's
+writes are tried again while its lease lasts; once the lease could not be renewed for its whole
+length, the worker stops training the job and writes nothing more for it (another worker may
+have claimed it by then: the lease token fences its writes anyway), and claims work again once the
+database is back; the job, its lease expired, is claimed again and resumes from its checkpoint.
+
 Shutdown: the first SIGTERM (or SIGINT) sets the stop flag; the task sees it at its next
 epoch, checkpoints, hands the job back to the queue without spending an attempt, and the
 loop exits. If that takes longer than `shutdown_grace_seconds` the process exits anyway
@@ -32,6 +38,7 @@ from sqlalchemy.exc import DBAPIError
 
 from service.config import Settings
 from service.db import make_engine
+from service.errors import Unavailable, database_refusal
 from service.observability import context
 from service.queue import finish, presence
 from service.queue.claim import Claimed, claim
@@ -45,16 +52,27 @@ log = logging.getLogger("service.worker")
 StopReason = Literal["shutdown", "cancel", "lost"]
 
 
+def transient(exc: BaseException) -> bool:
+    """Whether `exc` is the database being away or busy (what a client would get a 503 with
+    Retry-After for: stopped, restarting, out of connections, locked): worth trying again later,
+    not a failure of the job."""
+    return isinstance(database_refusal(exc, retry_after=1), Unavailable)
+
+
 class Execution:
     """What a task is given: the claimed job, a way to write under its lease, and when to stop."""
 
-    def __init__(self, worker: Worker, claimed: Claimed) -> None:
+    def __init__(self, worker: Worker, claimed: Claimed, *, claimed_at: float) -> None:
         self.worker = worker
         self.claimed = claimed
         self.lease = claimed.lease
         self.settings = worker.settings
         self.cancel = False
         self.lost = False
+        # The lease as this worker knows it (monotonic clock): it runs out `lease_seconds` after the
+        # start of the last transaction that renewed it (the claim's, at first).
+        self.lease_valid_until = claimed_at + self.settings.lease_seconds
+        self.renewal_failing = False  # the last try to renew it met the database away
 
     @contextmanager
     def transaction(self) -> Iterator[Connection]:
@@ -78,8 +96,30 @@ class Execution:
         if renew(conn, self.lease, self.settings.lease_seconds, values):
             self.cancel = True
 
+    def renewed(self, started: float) -> None:
+        """A transaction begun at `started` (time.monotonic) renewed the lease and committed."""
+        self.lease_valid_until = max(self.lease_valid_until, started + self.settings.lease_seconds)
+        self.renewal_failing = False
+
+    def renewal_failed(self, exc: BaseException) -> None:
+        """A renewal met the database away; past the lease's end the job is no longer ours to train."""
+        self.renewal_failing = True
+        if self.lease_lapsed() and not self.lost:
+            self.lost = True
+            log.warning(
+                "job %s: its lease could not be renewed for %.1f s (%s); stopping it, writing nothing more",
+                self.lease.job_id, self.settings.lease_seconds, type(exc).__name__,
+            )  # fmt: skip
+
+    def lease_lapsed(self) -> bool:
+        """Whether the lease has run out unrenewed, as far as this worker knows."""
+        return time.monotonic() >= self.lease_valid_until
+
     def stop_reason(self) -> StopReason | None:
-        if self.lost:
+        # Only while renewals fail: a healthy worker whose heartbeat was merely late keeps its job
+        # until another worker actually claims it (its writes then match no row: LeaseLost).
+        if self.lost or (self.renewal_failing and self.lease_lapsed()):
+            self.lost = True
             return "lost"
         if self.worker.stopping:
             return "shutdown"
@@ -135,6 +175,7 @@ class Worker:
         self._current_lock = threading.Lock()
         self._parent = os.getppid() if exit_with_parent else None
         self._next: Claimed | None = None  # claimed by the last job's final transaction
+        self._next_at = 0.0  # when that transaction began
         self._may_chain = True  # False once the loop will not run another job
         self._done = 0
         self._stop_chores = threading.Event()
@@ -143,21 +184,24 @@ class Worker:
     def final_transaction(self) -> Iterator[Connection]:
         """A transaction that ends a job and claims the next one (if the loop goes on) before it commits."""
         claimed = None
+        started = time.monotonic()
         with self.engine.begin() as conn:
             yield conn
             if self._next is None and self._may_chain and not self.stopping and not self._orphaned():
                 claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
-        self._next = claimed  # only once committed
+        self._next, self._next_at = claimed, started  # only once committed
 
     def _orphaned(self) -> bool:
         return self._parent is not None and os.getppid() != self._parent
 
-    def _claim(self) -> Claimed | None:
+    def _claim(self) -> tuple[Claimed | None, float]:
+        """The next job and when the transaction that claimed it began (time.monotonic)."""
         claimed, self._next = self._next, None
         if claimed is not None:
-            return claimed
+            return claimed, self._next_at
+        started = time.monotonic()
         with self.engine.begin() as conn:
-            return claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
+            return claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds), started
 
     # -- the loop ---------------------------------------------------------------------------------
 
@@ -182,8 +226,10 @@ class Worker:
                     log.warning("worker %s: parent process gone, stopping", self.name)
                     break
                 try:
-                    claimed = self._claim()
-                except DBAPIError as exc:
+                    claimed, claimed_at = self._claim()
+                except Exception as exc:
+                    if not (isinstance(exc, DBAPIError) or transient(exc)):
+                        raise
                     log.warning("worker %s: claim failed (%s); retrying", self.name, exc.__class__.__name__)
                     self._wake.wait(self.settings.poll_interval)
                     continue
@@ -193,7 +239,7 @@ class Worker:
                     waiter.wait(self.settings.poll_interval)
                     continue
                 self._may_chain = max_jobs is None or done + 1 < max_jobs
-                self._execute(claimed)
+                self._execute(claimed, claimed_at)
                 done += 1
                 self._done = done
         finally:
@@ -223,14 +269,14 @@ class Worker:
                 "job %s: could not hand it back; its lease will expire", claimed.lease.job_id, exc_info=True
             )
 
-    def _execute(self, claimed: Claimed) -> None:
+    def _execute(self, claimed: Claimed, claimed_at: float) -> None:
         token = context.job_id.set(claimed.lease.job_id)  # every log line of the job carries its id
         try:
-            self._execute_job(claimed)
+            self._execute_job(claimed, claimed_at)
         finally:
             context.job_id.reset(token)
 
-    def _execute_job(self, claimed: Claimed) -> None:
+    def _execute_job(self, claimed: Claimed, claimed_at: float) -> None:
         lease = claimed.lease
         try:
             if claimed.cancel_requested:
@@ -248,7 +294,7 @@ class Worker:
                         conn, lease, JobStatus.FAILED, on_end=self.task.on_end, values={"error": error}
                     )
                 return
-            execution = Execution(self, claimed)
+            execution = Execution(self, claimed, claimed_at=claimed_at)
             with self._current_lock:
                 self._current = execution
             try:
@@ -261,6 +307,13 @@ class Worker:
                 "job %s: lease lost (another worker claimed it); stopped without writing", lease.job_id
             )
         except Exception as exc:
+            if transient(exc):
+                # Not the job's failure, and nothing can be recorded now: the lease expires, and the
+                # job is claimed again (by any worker) once the database is back.
+                log.warning(
+                    "job %s: the database is away (%s); leaving the job to its lease", lease.job_id, exc
+                )
+                return
             log.exception("job %s failed on attempt %d", lease.job_id, lease.attempt)
             try:
                 with self.final_transaction() as conn:
@@ -275,6 +328,12 @@ class Worker:
                     )
             except LeaseLost:
                 log.warning("job %s: lease lost before its failure could be recorded", lease.job_id)
+            except Exception as record_exc:
+                if not transient(record_exc):
+                    raise
+                log.warning(
+                    "job %s: the database is away; its failure will show as a lost lease", lease.job_id
+                )
 
     # -- heartbeat and signals --------------------------------------------------------------------
 
@@ -288,13 +347,19 @@ class Worker:
             self._presence(presence.beat, job_id=job_id, jobs_done=self._done)
             if execution is None:
                 continue
+            started = time.monotonic()
             try:
                 with self.engine.begin() as conn:
                     execution.renew(conn)
+                execution.renewed(started)
             except LeaseLost:
                 execution.lost = True
-            except Exception:
-                log.warning("heartbeat of job %s failed; retrying", execution.lease.job_id, exc_info=True)
+            except Exception as exc:
+                if transient(exc):
+                    execution.renewal_failed(exc)
+                    log.warning("heartbeat of job %s failed (%s); retrying", execution.lease.job_id, exc)
+                else:
+                    log.warning("heartbeat of job %s failed; retrying", execution.lease.job_id, exc_info=True)
 
     def _chores(self) -> None:
         """Each chore, then a pause of `default_reward_interval_seconds`, until the worker stops.
