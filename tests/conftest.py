@@ -16,7 +16,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import pytest
@@ -25,6 +25,9 @@ from sqlalchemy import create_engine, text
 from service.config import Settings
 from service.migrate import upgrade
 from service.models import Base
+
+if TYPE_CHECKING:
+    from tests.private_postgres import PrivatePostgres
 
 BACKENDS = [
     b.strip() for b in os.environ.get("PGS_TEST_BACKENDS", "sqlite,postgresql").split(",") if b.strip()
@@ -68,6 +71,14 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
         conn.execute(text(f"TRUNCATE {tables} CASCADE"))
     engine.dispose()
     return url
+
+
+@pytest.fixture
+def private_postgres() -> Iterator[PrivatePostgres]:
+    """A PostgreSQL server of the test's own, which it may stop and restart (tests/private_postgres.py)."""
+    from tests.private_postgres import running_private_postgres
+
+    yield from running_private_postgres()
 
 
 @pytest.fixture

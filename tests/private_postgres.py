@@ -27,7 +27,7 @@ from typing import Literal
 import pytest
 from sqlalchemy import create_engine, text
 
-from tests.conftest import free_port
+from tests.conftest import free_port  # imported lazily by conftest's fixture: no cycle
 
 ShutdownMode = Literal["smart", "fast", "immediate"]
 SERVER_USER = "postgres"
@@ -126,9 +126,9 @@ class PrivatePostgres:
         shutil.rmtree(self.root, ignore_errors=True)
 
 
-@pytest.fixture
-def private_postgres() -> Iterator[PrivatePostgres]:
-    """A running PostgreSQL of this test's own (see the module docstring); removed at the end."""
+def running_private_postgres() -> Iterator[PrivatePostgres]:
+    """The body of the `private_postgres` fixture (tests/conftest.py): a running server of the
+    test's own, removed at the end; the test is skipped, saying why, where none can be started."""
     bin_dir = postgres_bin()
     if bin_dir is None:
         pytest.skip("no PostgreSQL server binaries (/usr/lib/postgresql/*/bin/pg_ctl) for a private server")

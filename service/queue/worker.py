@@ -368,9 +368,16 @@ class Worker:
             for chore in self.chores:
                 try:
                     chore(self.engine, self.settings)
-                except Exception:
+                except Exception as exc:
                     name = getattr(chore, "__name__", "?")
-                    log.warning("worker %s: chore %s failed; retrying", self.name, name, exc_info=True)
+                    # The database away is one line, not a traceback every interval of an outage.
+                    log.warning(
+                        "worker %s: chore %s failed (%s); retrying",
+                        self.name,
+                        name,
+                        exc,
+                        exc_info=not transient(exc),
+                    )
             self._stop_chores.wait(self.settings.default_reward_interval_seconds)
 
     def _presence(self, write: Callable[..., None], **values: Any) -> None:
@@ -378,8 +385,13 @@ class Worker:
         try:
             with self.engine.begin() as conn:
                 write(conn, self.name, **values)
-        except Exception:
-            log.warning("worker %s: could not write its heartbeat row", self.name, exc_info=True)
+        except Exception as exc:
+            log.warning(
+                "worker %s: could not write its heartbeat row (%s)",
+                self.name,
+                exc,
+                exc_info=not transient(exc),
+            )
 
     def _wake_for_heartbeat(self, interval: float) -> bool:
         deadline = time.monotonic() + interval
