@@ -126,7 +126,15 @@ class Server:
         self.args = args or []
         self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self) -> Server:
+    def start(self, timeout: float = 30) -> Server:
+        """Start it and wait until it answers `/healthz`; a server that does not is stopped."""
+        try:
+            return self._start(timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start(self, timeout: float) -> Server:
         out = open(self.log, "ab") if self.log is not None else None  # noqa: SIM115 - the child keeps it
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args],
@@ -136,7 +144,7 @@ class Server:
         )
         if out is not None:
             out.close()  # the child has its own copy
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
                 if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
@@ -145,7 +153,7 @@ class Server:
                 time.sleep(0.1)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"pgs serve exited with {self.proc.returncode}")
-        raise RuntimeError("pgs serve did not become healthy in 30 s")
+        raise RuntimeError(f"pgs serve did not become healthy in {timeout} s")
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

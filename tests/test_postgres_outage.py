@@ -43,6 +43,7 @@ SERVICE_ENV = {
     "PGS_RETRY_BACKOFF_SECONDS": "0.05",
     "PGS_LOG_LEVEL": "warning",
 }
+START_TIMEOUT = 90  # `pgs serve` starting on a 2-core machine shared with other test runs
 UNKNOWN = "may or may not have been applied"  # service.errors.commit_unknown
 
 
@@ -256,7 +257,7 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
     url = pg.create_database("pgs")
     log = tmp_path / "serve.log"
     epochs, seed = 3000, 7
-    server = Server(url, env=SERVICE_ENV, log=log).start()  # the API and one worker process
+    server = Server(url, env=SERVICE_ENV, log=log).start(START_TIMEOUT)  # the API and one worker process
     try:
         client = httpx.Client(base_url=server.url, timeout=CLIENT_TIMEOUT)
         policies = [
@@ -369,7 +370,7 @@ def test_pg_dump_while_serving_and_pg_restore_into_a_new_database_keep_every_ack
     pg = private_postgres
     url = pg.create_database("pgs")
     dump = tmp_path / "pgs.dump"
-    server = Server(url, env=SERVICE_ENV, log=tmp_path / "serve.log").start()
+    server = Server(url, env=SERVICE_ENV, log=tmp_path / "serve.log").start(START_TIMEOUT)
     try:
         client = httpx.Client(base_url=server.url, timeout=CLIENT_TIMEOUT)
         policies = [
@@ -427,7 +428,7 @@ def test_pg_dump_while_serving_and_pg_restore_into_a_new_database_keep_every_ack
     assert (job_status, history) == ("succeeded", 200)
 
     # The restored database serves: a service started on it reads what the dump held.
-    server = Server(restored, env=SERVICE_ENV, args=["--workers", "0"]).start()
+    server = Server(restored, env=SERVICE_ENV, args=["--workers", "0"]).start(START_TIMEOUT)
     try:
         client = httpx.Client(base_url=server.url, timeout=CLIENT_TIMEOUT)
         assert ready(client)
