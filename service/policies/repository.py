@@ -230,13 +230,17 @@ class WriterConnection:
         try:
             yield self.begin()
             self.commit()
-        except BaseException:
-            self.close()
+        except BaseException as exc:
+            self.close(dead=isinstance(exc, CommitOutcomeUnknown) or connection_lost(exc))
             raise
 
-    def close(self) -> None:
+    def close(self, *, dead: bool = False) -> None:
+        """Give the connection back; `dead` (the server closed it) discards it without the
+        rollback the pool would try on it, and log as a failed reset."""
         raw, self._raw = self._raw, None
-        if raw is not None:
+        if raw is not None and dead:
+            raw.invalidate()
+        elif raw is not None:
             # End a transaction left open by an error; the connection is discarded either way, and
             # the error that got us here has been reported already.
             with suppress(Exception):
