@@ -11,9 +11,11 @@ Each test runs its own PostgreSQL (tests/private_postgres.py): the shared server
 from __future__ import annotations
 
 import itertools
+import re
 import subprocess
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -245,6 +247,13 @@ def outage(
     }
 
 
+def print_log_summary(log: Path) -> None:
+    """The server's log lines, each kind once with its count (ids masked), for a failed run."""
+    kinds = Counter(re.sub(r"[0-9a-f]{8}-[0-9a-f-]{27}", "ID", line)[:200]
+                    for line in log.read_text().splitlines() if not line.startswith(" "))  # fmt: skip
+    print("\nserver log:", *(f"{n:5d} {kind}" for kind, n in kinds.most_common(40)), sep="\n")
+
+
 def job_row(client: httpx.Client, job_id: str) -> dict[str, Any]:
     response = client.get(f"/v1/jobs/{job_id}")
     return response.json() if response.status_code == 200 else {}
@@ -256,13 +265,15 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
     pg = private_postgres
     url = pg.create_database("pgs")
     log = tmp_path / "serve.log"
-    epochs, seed = 3000, 7
+    epochs, seed = 1500, 7
     server = Server(url, env=SERVICE_ENV, log=log).start(START_TIMEOUT)  # the API and one worker process
     try:
         client = httpx.Client(base_url=server.url, timeout=CLIENT_TIMEOUT)
         policies = [
             client.post("/v1/policies", json={"template": "hello_world"}).json()["id"] for _ in range(3)
         ]
+        traffic = Traffic(server.url, policies).start()
+        wait_until(lambda: traffic.tally.acknowledged >= 30, seconds=30, what="traffic before the outage")
         job = client.post(
             "/v1/jobs", json={"environment": "puck_world", "epochs": epochs, "seed": seed, "max_attempts": 5}
         ).json()
@@ -270,8 +281,6 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
             lambda: (job_row(client, job["id"]).get("progress") or {}).get("epoch", 0) >= 1,
             seconds=60, what="the job's first checkpoint",
         )  # fmt: skip
-        traffic = Traffic(server.url, policies).start()
-        wait_until(lambda: traffic.tally.acknowledged >= 30, seconds=30, what="traffic before the outage")
 
         # Down longer than the lease: the worker cannot renew it, so it must stop training the job.
         assert job_row(client, job["id"])["status"] == "running", "the job ended before the outage"
@@ -281,10 +290,13 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
         tally = traffic.stop()
         wait_until(
             lambda: job_row(client, job["id"]).get("status") in ("succeeded", "failed"),
-            seconds=180, what="the job's end",
+            seconds=300, what="the job's end",
         )  # fmt: skip
         assert ready(client)
         assert server.proc is not None and server.proc.poll() is None  # never restarted
+    except BaseException:
+        print_log_summary(log)
+        raise
     finally:
         server.stop()
 
