@@ -16,7 +16,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import pytest
@@ -25,6 +25,9 @@ from sqlalchemy import create_engine, text
 from service.config import Settings
 from service.migrate import upgrade
 from service.models import Base
+
+if TYPE_CHECKING:
+    from tests.private_postgres import PrivatePostgres
 
 BACKENDS = [
     b.strip() for b in os.environ.get("PGS_TEST_BACKENDS", "sqlite,postgresql").split(",") if b.strip()
@@ -68,6 +71,14 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
         conn.execute(text(f"TRUNCATE {tables} CASCADE"))
     engine.dispose()
     return url
+
+
+@pytest.fixture
+def private_postgres() -> Iterator[PrivatePostgres]:
+    """A PostgreSQL server of the test's own, which it may stop and restart (tests/private_postgres.py)."""
+    from tests.private_postgres import running_private_postgres
+
+    yield from running_private_postgres()
 
 
 @pytest.fixture
@@ -115,7 +126,15 @@ class Server:
         self.args = args or []
         self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self) -> Server:
+    def start(self, timeout: float = 30) -> Server:
+        """Start it and wait until it answers `/healthz`; a server that does not is stopped."""
+        try:
+            return self._start(timeout)
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start(self, timeout: float) -> Server:
         out = open(self.log, "ab") if self.log is not None else None  # noqa: SIM115 - the child keeps it
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), *self.args],
@@ -125,7 +144,7 @@ class Server:
         )
         if out is not None:
             out.close()  # the child has its own copy
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
                 if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
@@ -134,7 +153,7 @@ class Server:
                 time.sleep(0.1)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"pgs serve exited with {self.proc.returncode}")
-        raise RuntimeError("pgs serve did not become healthy in 30 s")
+        raise RuntimeError(f"pgs serve did not become healthy in {timeout} s")
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
