@@ -34,6 +34,17 @@ socket's inode from ``/proc/net/tcp`` (the LISTEN entry of the port) and looks f
 ``socket:[inode]`` among the file descriptors of the server's process and its children; it
 checks that exactly one holds it. The worker's memory is printed beside it, for contrast.
 
+Where the memory goes (``--tracemalloc``)
+-----------------------------------------
+With ``--tracemalloc``, the server (``serve_traced``) counts its live objects by type at the
+warm-up's end and starts ``tracemalloc`` there (8 frames; tracing from the start would slow the
+start-up by minutes); at the run's end it counts them again and takes a snapshot, which holds
+exactly the Python memory allocated after the warm-up and still alive (both on SIGUSR1, sent by
+this script). The script prints that memory by allocation site, and the types whose live objects
+grew. Some of it is steady state (the requests in flight, caches that replace their entries); a
+leak is a site that keeps growing with the traffic. Memory that RSS shows and tracemalloc does not
+is outside Python's allocator: SQLite's page cache, numpy's buffers, the allocator's free lists.
+
 The service runs on a fresh SQLite file in a temporary directory (or ``--database-url``, e.g. a
 PostgreSQL URL: the database must exist and is migrated), on a free port of 127.0.0.1, with
 ``PGS_LOG_LEVEL=warning``; it is stopped by its PID at the end.
@@ -57,11 +68,14 @@ if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os
 import argparse
 import asyncio
 import contextlib
+import gc
 import itertools
 import json
 import shutil
+import signal
 import tempfile
 import time
+import tracemalloc
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -75,6 +89,8 @@ BATCH_SIZE = 16
 JOB_POLL_S = 0.25
 READ_EVERY_S = 0.2
 ENDED = ("succeeded", "failed", "cancelled")
+TEMPLATES = ("hello_world", "hello_world", "puck_world")  # the policies decisions are spread over
+STATES = (b"[1.0]", b"[1.0]", b"[10, 20, 250, 250]")  # a state of each
 
 
 # --------------------------------------------------------------------------------------------------
@@ -144,6 +160,66 @@ def command_line(pid: int) -> str:
 
 
 # --------------------------------------------------------------------------------------------------
+# The traced server (--tracemalloc)
+
+TRACE_FRAMES = 8
+
+
+def serve_traced(snapshots: Path, serve_argv: list[str]) -> None:
+    """Run `pgs serve` in this process. At each SIGUSR1, count the live objects by type
+    (`N.types.json` in `snapshots`); at the first, start tracemalloc; at the second, dump what it
+    traced (`1.snapshot`)."""
+    from service.cli import main as pgs
+
+    dumped = itertools.count()
+
+    def dump(_signum: int, _frame: object) -> None:
+        n = next(dumped)
+        gc.collect()
+        types = Counter(type(o).__qualname__ for o in gc.get_objects())
+        (snapshots / f"{n}.types.json").write_text(json.dumps(types))
+        if n == 0:
+            tracemalloc.start(TRACE_FRAMES)
+        else:
+            snapshot = tracemalloc.take_snapshot()
+            ours = tracemalloc.Filter(False, tracemalloc.__file__)
+            snapshot.filter_traces([ours]).dump(str(snapshots / f"{n}.snapshot"))
+        (snapshots / f"{n}.done").touch()
+
+    signal.signal(signal.SIGUSR1, dump)
+    pgs(serve_argv)
+
+
+def request_dump(pid: int, snapshots: Path, n: int, timeout: float = 120.0) -> None:
+    """Ask the traced server for dump number `n` and wait until it is written."""
+    os.kill(pid, signal.SIGUSR1)
+    deadline = time.monotonic() + timeout
+    while not (snapshots / f"{n}.done").exists():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the traced server wrote no dump {n} within {timeout:.0f} s")
+        time.sleep(0.2)
+
+
+def heap_report(snapshots: Path, top: int = 12) -> list[str]:
+    """The Python memory allocated after the warm-up and still alive at the end, by allocation
+    site, and the types whose live objects grew between the two dumps."""
+    stats = tracemalloc.Snapshot.load(str(snapshots / "1.snapshot")).statistics("traceback")
+    total = sum(stat.size for stat in stats) / 2**20
+    lines = [f"Python memory allocated after the warm-up and alive at the end (tracemalloc): {total:.2f} MiB"]
+    lines.append("by allocation site (size, blocks; the service's frames, else the libraries'):")
+    for stat in stats[:top]:
+        recent_first = list(reversed(stat.traceback))  # a Traceback lists the oldest frame first
+        frames = [f for f in recent_first if "site-packages" not in f.filename] or recent_first
+        where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in frames[:3])
+        lines.append(f"  {stat.size / 1024:9.1f} KiB {stat.count:8,}  {where}")
+    types = [json.loads((snapshots / f"{n}.types.json").read_text()) for n in (0, 1)]
+    grown = sorted(((n - types[0].get(t, 0), t) for t, n in types[1].items()), reverse=True)[:top]
+    lines.append("live objects by type that grew most:")
+    lines += [f"  {diff:+9,}  {name}" for diff, name in grown if diff > 0]
+    return lines
+
+
+# --------------------------------------------------------------------------------------------------
 # Traffic
 
 
@@ -180,7 +256,7 @@ class Load:
         self.port = port
         self.base = f"http://{HOST}:{port}"
         self.policy_ids = policy_ids
-        self.states = {pid: state for pid, state in zip(policy_ids, (b"[1.0]", b"[1.0]", b"[10, 20, 250, 250]"))}
+        self.states = {pid: state for pid, state in zip(policy_ids, STATES, strict=True)}
         self.deadline = deadline
         self.traffic = traffic
         self.pending: dict[str, list[str]] = {pid: [] for pid in policy_ids}  # decisions for a batch
@@ -219,7 +295,9 @@ class Load:
                         self.pending[policy_id] = []
                         items = [{"decision_id": d, "reward": (k % 3) - 1.0} for k, d in enumerate(batch)]
                         payload = json.dumps({"rewards": items}).encode()
-                        status, body = await conn.send(self.post(f"/v1/policies/{policy_id}/rewards", payload))
+                        status, body = await conn.send(
+                            self.post(f"/v1/policies/{policy_id}/rewards", payload)
+                        )
                         self.traffic.count("batch reward", status, body)
         finally:
             await conn.close()
@@ -275,10 +353,14 @@ class Load:
 
 
 async def sample_memory(
-    api_pid: int, worker_pid: int | None, load: Load, every: float, start: float
+    api_pid: int, worker_pid: int | None, load: Load, every: float, start: float, args: argparse.Namespace
 ) -> list[Sample]:
     samples: list[Sample] = []
+    dumped = 0
     while True:
+        if args.tracemalloc is not None and dumped == 0 and time.monotonic() - start >= args.warmup * 60 - 1:
+            await asyncio.to_thread(request_dump, api_pid, args.tracemalloc, 0)
+            dumped = 1
         mem = memory_kib(api_pid)
         worker = memory_kib(worker_pid)["VmRSS"] / 1024 if worker_pid is not None else None
         sample = Sample(
@@ -296,6 +378,8 @@ async def sample_memory(
             f"{sample.requests:,} requests"
         )
         if not load.running():
+            if args.tracemalloc is not None and dumped == 1:
+                await asyncio.to_thread(request_dump, api_pid, args.tracemalloc, 1)
             return samples
         await asyncio.sleep(min(every, max(0.0, load.deadline - time.monotonic())))
 
@@ -304,7 +388,7 @@ async def soak(port: int, api_pid: int, worker_pid: int | None, args: argparse.N
     traffic = Traffic()
     async with httpx.AsyncClient(base_url=f"http://{HOST}:{port}", timeout=60.0) as client:
         policy_ids = []
-        for template in ("hello_world", "hello_world", "puck_world"):
+        for template in TEMPLATES:
             made = await client.post("/v1/policies", json={"template": template})
             if made.status_code != 201:
                 raise RuntimeError(f"POST /v1/policies: {made.status_code} {made.text}")
@@ -312,7 +396,7 @@ async def soak(port: int, api_pid: int, worker_pid: int | None, args: argparse.N
         traffic.policies = len(policy_ids)
         start = time.monotonic()
         load = Load(port, policy_ids, start + args.minutes * 60, traffic)
-        sampler = asyncio.ensure_future(sample_memory(api_pid, worker_pid, load, args.sample, start))
+        sampler = asyncio.ensure_future(sample_memory(api_pid, worker_pid, load, args.sample, start, args))
         await asyncio.gather(
             *(load.decisions(n) for n in range(args.concurrency)), load.jobs(client), load.reads(client)
         )
@@ -364,7 +448,9 @@ def summarize(samples: list[Sample], traffic: Traffic, args: argparse.Namespace)
 
 def print_result(result: Result, database: str) -> None:
     print(f"database: {database}")
-    print(f"{'time':>7} {'API RSS':>9} {'anon':>8} {'file':>7} {'worker':>8} {'requests':>10} {'policies':>9}")
+    print(
+        f"{'time':>7} {'API RSS':>9} {'anon':>8} {'file':>7} {'worker':>8} {'requests':>10} {'policies':>9}"
+    )
     for s in result.samples:
         worker = f"{s.worker_rss_mib:8.1f}" if s.worker_rss_mib is not None else f"{'-':>8}"
         print(
@@ -380,7 +466,8 @@ def print_result(result: Result, database: str) -> None:
     print(
         f"growth after warm-up   {result.growth:+.1%} of RSS (anon {result.growth_anon:+.1%}): "
         f"{result.at_warmup_mib:.1f} MiB at {result.warmup_s:.0f} s -> {result.last_mib:.1f} MiB at the end, "
-        f"largest after warm-up {result.max_after_warmup_mib:.1f} MiB; target < {TARGET_GROWTH:.0%}: {verdict}"
+        f"largest after warm-up {result.max_after_warmup_mib:.1f} MiB; "
+        f"target < {TARGET_GROWTH:.0%}: {verdict}"
     )
     if result.unexpected:
         print("answers outside 2xx (first ones):")
@@ -399,8 +486,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=2.0, help="minutes before the baseline sample")
     parser.add_argument("--concurrency", type=int, default=4, help="loops of decisions and rewards")
     parser.add_argument("--database-url", help="default: a fresh SQLite file in a temporary directory")
+    parser.add_argument("--tracemalloc", action="store_true", help="trace the server's Python heap (slower)")
     parser.add_argument("--json", action="store_true")
-    args = parser.parse_args(argv)
+    parser.add_argument("--serve-traced", type=Path, help=argparse.SUPPRESS)  # the traced server itself
+    args, rest = parser.parse_known_args(argv)
+    if args.serve_traced is not None:
+        serve_traced(args.serve_traced, rest)
+        return 0
+    if rest:
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     with contextlib.suppress(ImportError):
         import uvloop
 
@@ -409,7 +503,20 @@ def main(argv: list[str] | None = None) -> int:
     database = args.database_url or f"sqlite:///{workdir / 'pgs.db'}"
     env = {**os.environ, "PGS_DATABASE_URL": database, "PGS_LOG_LEVEL": "warning"}
     port = free_port()
-    argv_ = [sys.executable, "-m", "service.cli", "serve", "--workers", "1", "--port", str(port)]
+    serve = ["serve", "--workers", "1", "--port", str(port)]
+    argv_ = [sys.executable, "-m", "service.cli", *serve]
+    if args.tracemalloc:
+        args.tracemalloc = workdir / "heap"
+        args.tracemalloc.mkdir()
+        argv_ = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--serve-traced",
+            str(args.tracemalloc),
+            *serve,
+        ]
+    else:
+        args.tracemalloc = None
     server = Server("service", argv_, env, port, workdir)
     try:
         server.wait_ready()
@@ -419,6 +526,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"API process {api_pid} (holds the listening socket); others: "
             f"{ {pid: command_line(pid)[-60:] for pid in others} }")  # fmt: skip
         result = asyncio.run(soak(port, api_pid, workers[0] if workers else None, args))
+        heap = heap_report(args.tracemalloc) if args.tracemalloc is not None else []
     finally:
         server.stop()
         shutil.rmtree(workdir, ignore_errors=True)
@@ -426,6 +534,7 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(asdict(result), indent=2))
     else:
         print_result(result, "sqlite (temporary file)" if args.database_url is None else "--database-url")
+        print("\n".join(heap))
     return 0 if result.growth < TARGET_GROWTH and not result.unexpected else 1
 
 
