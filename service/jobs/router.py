@@ -31,6 +31,9 @@ from service.schemas import ID_PATTERN, Page
 router = APIRouter(prefix="/v1", tags=["jobs"])
 JobId = Annotated[str, Path(pattern=ID_PATTERN, description="A job id.")]
 PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
+# Epoch numbers are 32-bit integers in the database (job_history.epoch); a larger `since` would
+# overflow the driver's parameter (SQLite's at 2**63: a 500) instead of matching nothing.
+MAX_EPOCH = 2**31 - 1
 EVENT_POLL_SECONDS = 0.5
 EVENT_KEEPALIVE_SECONDS = 15.0
 REVOKED_PROBLEM = problem_body(
@@ -126,7 +129,9 @@ def job_history(
     window: Annotated[
         int | None, Query(ge=1, le=1_000_000, description="e.g. 10: the article's plot")
     ] = None,
-    since: Annotated[int, Query(ge=0, description="Only epochs after this one (no window)")] = 0,
+    since: Annotated[
+        int, Query(ge=0, le=MAX_EPOCH, description="Only epochs after this one (no window)")
+    ] = 0,
     accept: Annotated[str | None, Header()] = None,
 ) -> Any:
     """One point per epoch (epoch, return, steps, reached); available while the job runs."""

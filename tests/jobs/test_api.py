@@ -99,6 +99,16 @@ def test_history_of_a_queued_job_is_empty_in_json_and_csv(client: TestClient) ->
     assert client.get("/v1/jobs/nope/history").status_code == 404
 
 
+def test_a_history_since_an_epoch_beyond_any_is_a_422_not_a_500(client: TestClient) -> None:
+    """Found by the stateful fuzz: `since` above 2**63 overflowed SQLite's INTEGER (500)."""
+    job = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 5}).json()
+    for since in (2**31, 2**63, 3061774744568978595717547294720):
+        r = client.get(f"/v1/jobs/{job['id']}/history", params={"since": since})
+        assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", since
+    top = client.get(f"/v1/jobs/{job['id']}/history", params={"since": 2**31 - 1})
+    assert top.status_code == 200 and top.json()["points"] == []
+
+
 def test_rollout_runs_the_policy_once_and_is_reproducible_by_seed(client: TestClient) -> None:
     policy = client.post("/v1/policies", json={"template": "puck_world"}).json()
     r = client.get(f"/v1/policies/{policy['id']}/rollout", params={"seed": 5})
