@@ -43,7 +43,8 @@ exactly the Python memory allocated after the warm-up and still alive (both on S
 this script). The script prints that memory by allocation site, and the types whose live objects
 grew. Some of it is steady state (the requests in flight, caches that replace their entries); a
 leak is a site that keeps growing with the traffic. Memory that RSS shows and tracemalloc does not
-is outside Python's allocator: SQLite's page cache, numpy's buffers, the allocator's free lists.
+is outside Python's objects: the C heap (SQLite's page cache, the drivers' buffers, numpy's
+arrays), which glibc's ``mallinfo2`` counts at both points (in use, and freed but kept).
 
 The service runs on a fresh SQLite file in a temporary directory (or ``--database-url``, e.g. a
 PostgreSQL URL: the database must exist and is migrated), on a free port of 127.0.0.1, with
@@ -163,6 +164,27 @@ def command_line(pid: int) -> str:
 # The traced server (--tracemalloc)
 
 TRACE_FRAMES = 8
+MALLINFO_FIELDS: tuple[str, ...] = (
+    *("arena", "ordblks", "smblks", "hblks", "hblkhd"),
+    *("usmblks", "fsmblks", "uordblks", "fordblks", "keepcost"),
+)
+
+
+def c_heap() -> dict[str, int] | None:
+    """glibc's malloc statistics over all its arenas (mallinfo2, glibc 2.33+), or None elsewhere:
+    `uordblks` bytes in use, `fordblks` free bytes kept, `hblkhd` bytes in mmap'ed blocks."""
+    import ctypes
+
+    class MallInfo2(ctypes.Structure):
+        _fields_ = [(name, ctypes.c_size_t) for name in MALLINFO_FIELDS]
+
+    try:
+        mallinfo2 = ctypes.CDLL("libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return None
+    mallinfo2.restype = MallInfo2
+    info = mallinfo2()
+    return {name: int(getattr(info, name)) for name in MALLINFO_FIELDS}
 
 
 def serve_traced(snapshots: Path, serve_argv: list[str]) -> None:
@@ -178,6 +200,7 @@ def serve_traced(snapshots: Path, serve_argv: list[str]) -> None:
         gc.collect()
         types = Counter(type(o).__qualname__ for o in gc.get_objects())
         (snapshots / f"{n}.types.json").write_text(json.dumps(types))
+        (snapshots / f"{n}.malloc.json").write_text(json.dumps(c_heap()))
         if n == 0:
             tracemalloc.start(TRACE_FRAMES)
         else:
@@ -212,6 +235,16 @@ def heap_report(snapshots: Path, top: int = 12) -> list[str]:
         frames = [f for f in recent_first if "site-packages" not in f.filename] or recent_first
         where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in frames[:3])
         lines.append(f"  {stat.size / 1024:9.1f} KiB {stat.count:8,}  {where}")
+    heaps = [json.loads((snapshots / f"{n}.malloc.json").read_text()) for n in (0, 1)]
+    if heaps[0] is not None and heaps[1] is not None:
+        mib = [{k: v / 2**20 for k, v in h.items()} for h in heaps]
+        span = {
+            key: f"{mib[0][key]:.1f} -> {mib[1][key]:.1f} MiB" for key in ("uordblks", "fordblks", "hblkhd")
+        }
+        lines.append(
+            f"C heap (glibc malloc, all arenas): in use {span['uordblks']}, "
+            f"free but kept {span['fordblks']}, mmap'ed blocks {span['hblkhd']}"
+        )
     types = [json.loads((snapshots / f"{n}.types.json").read_text()) for n in (0, 1)]
     grown = sorted(((n - types[0].get(t, 0), t) for t, n in types[1].items()), reverse=True)[:top]
     lines.append("live objects by type that grew most:")
