@@ -44,7 +44,8 @@ this script). The script prints that memory by allocation site, and the types wh
 grew. Some of it is steady state (the requests in flight, caches that replace their entries); a
 leak is a site that keeps growing with the traffic. Memory that RSS shows and tracemalloc does not
 is outside Python's objects: the C heap (SQLite's page cache, the drivers' buffers, numpy's
-arrays), which glibc's ``mallinfo2`` counts at both points (in use, and freed but kept).
+arrays), which glibc's ``mallinfo2`` counts at both points (in use, and freed but kept), and
+SQLite's part of it (``sqlite3_memory_used``).
 
 The service runs on a fresh SQLite file in a temporary directory (or ``--database-url``, e.g. a
 PostgreSQL URL: the database must exist and is migrated), on a free port of 127.0.0.1, with
@@ -187,6 +188,19 @@ def c_heap() -> dict[str, int] | None:
     return {name: int(getattr(info, name)) for name in MALLINFO_FIELDS}
 
 
+def sqlite_memory() -> int | None:
+    """Bytes SQLite holds in this process (page caches, statements), by `sqlite3_memory_used`
+    of the shared library the sqlite3 module is linked to; None where it cannot be loaded."""
+    import ctypes
+
+    try:
+        used = ctypes.CDLL("libsqlite3.so.0").sqlite3_memory_used
+    except (OSError, AttributeError):
+        return None
+    used.restype = ctypes.c_int64
+    return int(used())
+
+
 def serve_traced(snapshots: Path, serve_argv: list[str]) -> None:
     """Run `pgs serve` in this process. At each SIGUSR1, count the live objects by type
     (`N.types.json` in `snapshots`); at the first, start tracemalloc; at the second, dump what it
@@ -200,7 +214,9 @@ def serve_traced(snapshots: Path, serve_argv: list[str]) -> None:
         gc.collect()
         types = Counter(type(o).__qualname__ for o in gc.get_objects())
         (snapshots / f"{n}.types.json").write_text(json.dumps(types))
-        (snapshots / f"{n}.malloc.json").write_text(json.dumps(c_heap()))
+        (snapshots / f"{n}.malloc.json").write_text(
+            json.dumps({**(c_heap() or {}), "sqlite": sqlite_memory()})
+        )
         if n == 0:
             tracemalloc.start(TRACE_FRAMES)
         else:
@@ -236,8 +252,8 @@ def heap_report(snapshots: Path, top: int = 12) -> list[str]:
         where = " <- ".join(f"{Path(f.filename).name}:{f.lineno}" for f in frames[:3])
         lines.append(f"  {stat.size / 1024:9.1f} KiB {stat.count:8,}  {where}")
     heaps = [json.loads((snapshots / f"{n}.malloc.json").read_text()) for n in (0, 1)]
-    if heaps[0] is not None and heaps[1] is not None:
-        mib = [{k: v / 2**20 for k, v in h.items()} for h in heaps]
+    if all("uordblks" in h for h in heaps):
+        mib = [{k: (v or 0) / 2**20 for k, v in h.items()} for h in heaps]
         span = {
             key: f"{mib[0][key]:.1f} -> {mib[1][key]:.1f} MiB" for key in ("uordblks", "fordblks", "hblkhd")
         }
@@ -245,6 +261,9 @@ def heap_report(snapshots: Path, top: int = 12) -> list[str]:
             f"C heap (glibc malloc, all arenas): in use {span['uordblks']}, "
             f"free but kept {span['fordblks']}, mmap'ed blocks {span['hblkhd']}"
         )
+    if all(h.get("sqlite") is not None for h in heaps):
+        sqlite = [h["sqlite"] / 2**20 for h in heaps]
+        lines.append(f"of which SQLite's (sqlite3_memory_used): {sqlite[0]:.1f} -> {sqlite[1]:.1f} MiB")
     types = [json.loads((snapshots / f"{n}.types.json").read_text()) for n in (0, 1)]
     grown = sorted(((n - types[0].get(t, 0), t) for t, n in types[1].items()), reverse=True)[:top]
     lines.append("live objects by type that grew most:")
