@@ -2,6 +2,7 @@
 
 from service.auth.models import ApiKey
 from service.db import Base
+from service.evaluation.models import Evaluation
 from service.jobs.models import JobEpoch
 from service.policies.models import Decision, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
@@ -10,6 +11,7 @@ __all__ = [
     "ApiKey",
     "Base",
     "Decision",
+    "Evaluation",
     "Job",
     "JobEpoch",
     "JobExecution",

@@ -21,7 +21,7 @@ from service.jobs.schemas import JobCreate, Progress, WindowPoint
 from service.policies import service as policies
 from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate
-from service.queue.models import ACTIVE, Job, JobStatus
+from service.queue.models import ACTIVE, Job, JobKind, JobStatus
 from service.queue.wake import notify
 from service.rl.puck_world import PuckWorldParams
 from service.rl.reinforce import Trainer, TrainingConfig
@@ -82,8 +82,9 @@ def _source_theta(session: Session, policy_id: str, config: TrainingConfig, call
 
 
 def check_active_limit(session: Session, caller: Caller, limit: int) -> None:
-    """At most `limit` queued or running jobs per key (per service without keys); the API calls it
-    before `create_job`, in the same transaction.
+    """At most `limit` queued or running jobs per key (per service without keys), training and
+    evaluations together (they share the queue and its workers); the API calls it before creating
+    the job, in the same transaction.
 
     Two submissions of one key are serialised, so that both cannot see room for one more: SQLite
     transactions already are (BEGIN IMMEDIATE); on PostgreSQL a transaction-scoped advisory lock
@@ -156,9 +157,10 @@ def create_job(session: Session, body: JobCreate, settings: Settings, *, caller:
 
 
 def get_job(session: Session, job_id: str, *, caller: Caller) -> Job:
-    """The job, if it exists and is the caller's; another key's job is not found either."""
+    """The training job, if it exists and is the caller's; another key's job is not found either,
+    nor is an evaluation (/v1/evaluations serves those)."""
     job = repo.get_job(session, job_id)
-    if job is None or not caller.owns(job.owner_id):
+    if job is None or not caller.owns(job.owner_id) or job.kind != JobKind.TRAINING.value:
         raise NotFound(f"There is no job {job_id}.")
     return job
 
@@ -166,7 +168,8 @@ def get_job(session: Session, job_id: str, *, caller: Caller) -> Job:
 def list_jobs(
     session: Session, *, caller: Caller, status: JobStatus | None, limit: int, offset: int
 ) -> tuple[list[Job], int]:
-    where = caller.where(Job.owner_id) + ([Job.status == status.value] if status else [])
+    where = [*caller.where(Job.owner_id), Job.kind == JobKind.TRAINING.value]
+    where += [Job.status == status.value] if status else []
     return newest_first_page(session, Job, where, limit=limit, offset=offset)
 
 

@@ -63,7 +63,7 @@ class Decision(Base):
     __tablename__ = "decisions"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
-    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), index=True)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
     policy_version: Mapped[int] = mapped_column(Integer)
     state: Mapped[list[float]] = mapped_column(JSON)
     actions: Mapped[list[int]] = mapped_column(JSON)
@@ -80,6 +80,9 @@ class Decision(Base):
     update_version: Mapped[int | None] = mapped_column(Integer)
 
     __table_args__ = (
+        # A policy's decisions in log order: offline evaluation reads them in chunks by keyset
+        # (service/evaluation/log.py). It replaced the index on policy_id alone, its prefix.
+        Index("ix_decisions_policy_id_created_at", "policy_id", "created_at", "id"),
         Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
         Index("ix_decisions_created_at", "created_at"),  # retention: the oldest first
         # The open decisions of a policy by activation: what the default-reward sweep reads.

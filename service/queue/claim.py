@@ -39,6 +39,7 @@ class Claimed:
     """A job as its worker receives it."""
 
     lease: Lease
+    kind: str
     policy_id: str
     from_policy_id: str | None
     config: dict[str, Any]
@@ -85,6 +86,7 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
         )
         .returning(
             jobs.c.id,
+            jobs.c.kind,
             jobs.c.policy_id,
             jobs.c.from_policy_id,
             jobs.c.config,
@@ -135,6 +137,7 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
         )
     return Claimed(
         lease=Lease(job_id=row.id, token=token, worker=worker, attempt=row.attempts),
+        kind=row.kind,
         policy_id=row.policy_id,
         from_policy_id=row.from_policy_id,
         config=row.config,

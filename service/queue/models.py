@@ -17,6 +17,13 @@ from sqlalchemy.orm import Mapped, mapped_column
 from service.db import Base, UTCDateTime, new_id, utcnow
 
 
+class JobKind(StrEnum):
+    """What a job does; the worker runs the task of its kind (service/tasks.py)."""
+
+    TRAINING = "training"  # trains its own policy on a built-in environment (service/jobs)
+    EVALUATION = "evaluation"  # scores candidates on a policy's logged decisions (service/evaluation)
+
+
 class JobStatus(StrEnum):
     QUEUED = "queued"  # waiting to be claimed (new, released at shutdown, or retrying after run_after)
     RUNNING = "running"  # claimed by a worker holding its lease (claimable again once that expires)
@@ -29,7 +36,7 @@ ACTIVE = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
 
 
 class Job(Base):
-    """A training run and its queue entry in one row.
+    """A job (a training run, or an offline evaluation: `kind`) and its queue entry in one row.
 
     Where the checkpoint lives: theta goes into the job's policy (`policies.theta`, with a
     version bump, so decisions see it), the rest of the trainer's state (generator, epoch,
@@ -43,6 +50,9 @@ class Job(Base):
     from_policy_id: Mapped[str | None] = mapped_column(String(36))
     # The API key that submitted it (None: authentication disabled); its policy has the same owner.
     owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
+    kind: Mapped[str] = mapped_column(
+        String(16), default=JobKind.TRAINING.value, server_default=JobKind.TRAINING.value
+    )
     environment: Mapped[str] = mapped_column(String(40))
     status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED.value)
     priority: Mapped[int] = mapped_column(Integer, default=0)
