@@ -1,6 +1,6 @@
-"""Offline evaluation of candidate policies on a policy's logged decisions (IPS, SNIPS, DR).
+"""Offline evaluation of candidate policies on the logged decisions (IPS, SNIPS, doubly robust).
 
-`engine` and `estimators` are the maths (pure numpy and service.rl). The rest is the service
-around it: `models` (the table), `log` (reading the decisions in chunks), `service` (create, read,
-list, cancel), `task` (what a worker runs), `schemas` and `router` (HTTP), `cli` (`pgs evaluate`).
+``service.evaluation.engine`` is the pure maths (numpy + service.rl; no database, no HTTP): the
+surface (queue task, routes, CLI, dashboard) imports only that module. docs/evaluation.md has the
+formulas.
 """
