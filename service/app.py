@@ -17,6 +17,7 @@ from service.auth.middleware import ApiKeyAuth
 from service.backup import kept_open
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
+from service.evaluation.router import router as evaluations_router
 from service.fast_routes import add_fast_routes
 from service.gc_tuning import tune_for_serving
 from service.jobs.router import router as jobs_router
@@ -80,6 +81,7 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     install_error_handlers(app)
     app.include_router(policies_router)
     app.include_router(jobs_router)
+    app.include_router(evaluations_router)
     app.include_router(health.router)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
     _mount_docs(app)

@@ -42,10 +42,10 @@ def cmd_migrate(_args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
-    from service.jobs.task import TRAINING
     from service.migrate import upgrade
     from service.observability.logs import logging_config
     from service.policies.defaults import WORKER_CHORES
+    from service.tasks import WORKER_TASK
 
     settings = load_settings()
     host = args.host or settings.host
@@ -71,7 +71,9 @@ def cmd_serve(args: argparse.Namespace) -> None:
         logging.getLogger("service.cli").warning(banner)
     else:
         print(f"pgs: {banner}", flush=True)
-    workers = Supervisor(args.workers, TRAINING, chores=WORKER_CHORES).start() if args.workers > 0 else None
+    workers = None
+    if args.workers > 0:
+        workers = Supervisor(args.workers, WORKER_TASK, chores=WORKER_CHORES).start()
     # uvicorn finishes the requests in flight at SIGTERM/SIGINT, then raises the signal again
     # with the handlers it found installed: these, so that the job workers are stopped (below)
     # and the exit status is 0 after a graceful shutdown.
@@ -109,10 +111,10 @@ def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> Non
 
 
 def cmd_worker(args: argparse.Namespace) -> None:
-    from service.jobs.task import TRAINING
     from service.migrate import upgrade
     from service.policies.defaults import WORKER_CHORES
     from service.queue.worker import Worker
+    from service.tasks import WORKER_TASK
 
     if args.concurrency < 1:
         sys.exit("pgs worker: --concurrency must be at least 1")
@@ -121,9 +123,9 @@ def cmd_worker(args: argparse.Namespace) -> None:
     if not args.no_migrate:
         upgrade(settings.database_url)
     if args.concurrency == 1:
-        Worker(settings, TRAINING, chores=WORKER_CHORES).run(burst=args.burst)
+        Worker(settings, WORKER_TASK, chores=WORKER_CHORES).run(burst=args.burst)
         return
-    supervisor = Supervisor(args.concurrency, TRAINING, chores=WORKER_CHORES, burst=args.burst).start()
+    supervisor = Supervisor(args.concurrency, WORKER_TASK, chores=WORKER_CHORES, burst=args.burst).start()
     supervisor.wait()
 
 

@@ -1,0 +1,158 @@
+"""Reading a policy's logged decisions for an evaluation: in chunks, by keyset, memory flat.
+
+The window (`Window`) is fixed when the evaluation is created: decisions of the policy made in
+`[since, until)`, optionally of versions `[min_version, max_version]`, rewarded (by a client or by
+default) no later than `rewarded_before`, the creation time. So every pass over it, and every
+retry of the evaluation, reads the same rows, in the same order (created_at, id); only retention
+can take rows away meanwhile (decisions it pruned are gone; the engine then reports that the log
+changed, and the attempt is retried on what is left).
+
+Each chunk is one statement, `... AND (created_at, id) > (last row's) ORDER BY created_at, id
+LIMIT n`, read through the index (policy_id, created_at, id). The statements run on the driver's
+cursor, outside any transaction on SQLite (where every transaction of this service takes the write
+lock, `BEGIN IMMEDIATE`: a read of a million rows would hold up every writer), and one short
+transaction per chunk on PostgreSQL. The JSON columns are read as text and parsed by orjson, one
+call per chunk and column.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import orjson
+from sqlalchemy import Engine
+
+from service.evaluation.engine import LogChunk
+
+CHUNK_ROWS = 10_000
+"""Decisions per chunk: large enough that a statement's fixed cost is small, small enough that a
+chunk's arrays (and the driver's rows) stay a few megabytes."""
+
+
+@dataclass(frozen=True)
+class Window:
+    """Which logged decisions of a policy an evaluation reads."""
+
+    policy_id: str
+    since: datetime | None
+    until: datetime
+    rewarded_before: datetime
+    min_version: int | None = None
+    max_version: int | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "since": self.since.isoformat() if self.since else None,
+            "until": self.until.isoformat(),
+            "rewarded_before": self.rewarded_before.isoformat(),
+            "min_version": self.min_version,
+            "max_version": self.max_version,
+        }
+
+    @classmethod
+    def from_json(cls, policy_id: str, data: dict[str, Any]) -> Window:
+        since = data.get("since")
+        return cls(
+            policy_id=policy_id,
+            since=datetime.fromisoformat(since) if since else None,
+            until=datetime.fromisoformat(data["until"]),
+            rewarded_before=datetime.fromisoformat(data["rewarded_before"]),
+            min_version=data.get("min_version"),
+            max_version=data.get("max_version"),
+        )
+
+
+class LogReader:
+    """The window's decisions on `engine`, as LogChunks (a fresh iterator per pass) or a count."""
+
+    def __init__(self, engine: Engine, window: Window, *, chunk_rows: int = CHUNK_ROWS) -> None:
+        self.engine = engine
+        self.window = window
+        self.chunk_rows = chunk_rows
+        self.postgres = engine.dialect.name == "postgresql"
+        self.mark = "%s" if self.postgres else "?"
+
+    def _time(self, value: datetime) -> Any:
+        # SQLAlchemy stores SQLite datetimes as this text (UTC); PostgreSQL takes the aware datetime.
+        return value if self.postgres else value.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
+
+    def _where(self) -> tuple[str, list[Any]]:
+        m, w = self.mark, self.window
+        sql = [f"policy_id = {m}", "reward IS NOT NULL", f"rewarded_at <= {m}", f"created_at < {m}"]
+        params: list[Any] = [w.policy_id, self._time(w.rewarded_before), self._time(w.until)]
+        if w.since is not None:
+            sql.append(f"created_at >= {m}")
+            params.append(self._time(w.since))
+        if w.min_version is not None:
+            sql.append(f"policy_version >= {m}")
+            params.append(w.min_version)
+        if w.max_version is not None:
+            sql.append(f"policy_version <= {m}")
+            params.append(w.max_version)
+        return " AND ".join(sql), params
+
+    def count(self) -> int:
+        where, params = self._where()
+        rows = self._fetch(f"SELECT count(*) FROM decisions WHERE {where}", params)
+        return int(rows[0][0])
+
+    def chunks(self) -> Iterator[LogChunk]:
+        """One pass over the window, oldest first."""
+        where, params = self._where()
+        text = "::text" if self.postgres else ""
+        m = self.mark
+        select = (
+            f"SELECT created_at, id, state{text}, actions{text}, allowed{text}, probability, reward "
+            f"FROM decisions WHERE {where}"
+        )
+        order = f" ORDER BY created_at, id LIMIT {int(self.chunk_rows)}"
+        after = f"{select} AND (created_at, id) > ({m}, {m}){order}"
+        rows = self._fetch(select + order, params)
+        while rows:
+            yield _chunk(rows)
+            if len(rows) < self.chunk_rows:
+                return
+            last = rows[-1]
+            rows = self._fetch(after, [*params, last[0], last[1]])
+
+    def _fetch(self, sql: str, params: list[Any]) -> list[Any]:
+        raw = self.engine.raw_connection()
+        try:
+            cursor = raw.cursor()
+            try:
+                cursor.execute(sql, params)
+                rows: list[Any] = list(cursor.fetchall())
+            finally:
+                cursor.close()
+            if self.postgres:
+                raw.rollback()  # the read's transaction ends with the chunk
+            return rows
+        finally:
+            raw.close()  # back to the pool
+
+
+def _json_rows(texts: list[str]) -> Any:
+    """A list of JSON texts parsed with one orjson call."""
+    return orjson.loads("[" + ",".join(texts) + "]")
+
+
+def _chunk(rows: list[Any]) -> LogChunk:
+    n = len(rows)
+    states = np.array(_json_rows([r[2] for r in rows]), dtype=np.float64)
+    actions = np.array(_json_rows([r[3] for r in rows]), dtype=np.int64)
+    allowed: list[list[list[int]] | None] = [
+        orjson.loads(r[4]) if r[4] is not None and r[4] != "null" else None for r in rows
+    ]
+    probability = np.fromiter((r[5] for r in rows), dtype=np.float64, count=n)
+    rewards = np.fromiter((r[6] for r in rows), dtype=np.float64, count=n)
+    return LogChunk(
+        states=states.reshape(n, -1),
+        actions=actions.reshape(n, -1),
+        probability=probability,
+        rewards=rewards,
+        allowed=allowed,
+    )
