@@ -35,20 +35,14 @@ def upgrade() -> None:
         sa.Column("progress_total", sa.Integer(), nullable=True),
         sa.Column("result", sa.JSON(), nullable=True),
         sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
-        sa.ForeignKeyConstraint(
-            ["id"], ["jobs.id"], name=op.f("fk_evaluations_id_jobs"), ondelete="CASCADE"
-        ),
+        sa.ForeignKeyConstraint(["id"], ["jobs.id"], name=op.f("fk_evaluations_id_jobs"), ondelete="CASCADE"),
         sa.ForeignKeyConstraint(
             ["policy_id"], ["policies.id"], name=op.f("fk_evaluations_policy_id_policies"), ondelete="CASCADE"
         ),
-        sa.ForeignKeyConstraint(
-            ["owner_id"], ["api_keys.id"], name=op.f("fk_evaluations_owner_id_api_keys")
-        ),
+        sa.ForeignKeyConstraint(["owner_id"], ["api_keys.id"], name=op.f("fk_evaluations_owner_id_api_keys")),
         sa.PrimaryKeyConstraint("id", name=op.f("pk_evaluations")),
     )
-    op.create_index(
-        "ix_evaluations_policy_id_created_at", "evaluations", ["policy_id", "created_at", "id"]
-    )
+    op.create_index("ix_evaluations_policy_id_created_at", "evaluations", ["policy_id", "created_at", "id"])
     op.create_index("ix_decisions_policy_id_created_at", "decisions", ["policy_id", "created_at", "id"])
     op.drop_index("ix_decisions_policy_id", table_name="decisions")
 

@@ -30,7 +30,7 @@ from service.evaluation.engine import (
     PolicyShape,
     evaluate,
 )
-from service.evaluation.log import LogReader, Window
+from service.evaluation.reader import LogReader, Window
 from service.evaluation.models import Evaluation
 from service.queue import finish
 from service.queue.lease import LeaseLost
