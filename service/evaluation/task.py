@@ -2,7 +2,7 @@
 
 It reads the stored request (window, shape, candidates with their thetas, seed), counts the
 window, and runs `service.evaluation.engine.evaluate` over the log read in chunks
-(service/evaluation/log.py). At least every `checkpoint_interval` seconds it writes the progress
+(service/evaluation/reader.py). At least every `checkpoint_interval` seconds it writes the progress
 under the lease, which also renews it and notes a cancel request; the engine checks between chunks
 whether to stop. The result and the job's end are one transaction (the execution's
 `final_transaction`, which also claims the worker's next job).

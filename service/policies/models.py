@@ -81,7 +81,7 @@ class Decision(Base):
 
     __table_args__ = (
         # A policy's decisions in log order: offline evaluation reads them in chunks by keyset
-        # (service/evaluation/log.py). It replaced the index on policy_id alone, its prefix.
+        # (service/evaluation/reader.py). It replaced the index on policy_id alone, its prefix.
         Index("ix_decisions_policy_id_created_at", "policy_id", "created_at", "id"),
         Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
         Index("ix_decisions_created_at", "created_at"),  # retention: the oldest first
