@@ -1,4 +1,4 @@
-"""The `pgs` command: serve, migrate, worker, keys, jobs watch, train, backup, restore."""
+"""The `pgs` command: serve, migrate, worker, keys, jobs watch, train, evaluate, backup, restore."""
 
 from __future__ import annotations
 
@@ -150,6 +150,12 @@ def cmd_train(args: argparse.Namespace) -> None:
     sys.exit(train(args))
 
 
+def cmd_evaluate(args: argparse.Namespace) -> None:
+    from service.evaluation.cli import evaluate
+
+    sys.exit(evaluate(args))
+
+
 def cmd_backup(args: argparse.Namespace) -> None:
     from service.backup import BackupError, backup
 
@@ -230,6 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--no-watch", action="store_true", help="print the job and return at once")
     train.add_argument("--url", help=url_help)
     train.set_defaults(func=cmd_train)
+
+    from service.evaluation.cli import add_parser as add_evaluate_parser
+
+    add_evaluate_parser(sub, url_help).set_defaults(func=cmd_evaluate)
 
     backup = sub.add_parser("backup", help="copy the SQLite database, consistently, while the service runs")
     backup.add_argument("file", help="where the copy goes (replaced atomically if it exists)")

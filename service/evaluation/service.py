@@ -23,8 +23,8 @@ from sqlalchemy.orm import Session
 from service.auth.caller import Caller
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound
-from service.evaluation.reader import Window
 from service.evaluation.models import Evaluation
+from service.evaluation.reader import Window
 from service.evaluation.schemas import (
     CurrentCandidate,
     EvaluationCreate,

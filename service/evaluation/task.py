@@ -30,8 +30,8 @@ from service.evaluation.engine import (
     PolicyShape,
     evaluate,
 )
-from service.evaluation.reader import LogReader, Window
 from service.evaluation.models import Evaluation
+from service.evaluation.reader import LogReader, Window
 from service.queue import finish
 from service.queue.lease import LeaseLost
 from service.queue.models import JobStatus

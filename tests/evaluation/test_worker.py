@@ -16,6 +16,8 @@ from fastapi.testclient import TestClient
 from tests.conftest import WorkerProcess
 from tests.evaluation.conftest import ended, uniform_log, wait_for, write_log
 
+pytestmark = pytest.mark.slow  # real worker processes
+
 CANDIDATES = [
     {"kind": "current"},
     {"kind": "current", "mode": "greedy"},
@@ -131,7 +133,6 @@ def _running_with_progress(ev: dict[str, Any]) -> bool:
     return ev["status"] == "running" and ev["progress"]["done"] > 0
 
 
-@pytest.mark.slow
 def test_a_running_evaluation_is_cancelled_within_about_a_second(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
@@ -149,7 +150,6 @@ def test_a_running_evaluation_is_cancelled_within_about_a_second(
     assert 0 < done["progress"]["done"] < done["progress"]["total"]
 
 
-@pytest.mark.slow
 def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the_same_result(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
