@@ -17,9 +17,10 @@ call per chunk and column.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -101,23 +102,33 @@ class LogReader:
         return int(rows[0][0])
 
     def chunks(self) -> Iterator[LogChunk]:
-        """One pass over the window, oldest first."""
+        """One pass over the window, oldest first.
+
+        Each chunk is two statements on the index: the key (created_at, id) of its last row
+        (`LIMIT 1 OFFSET n - 1`; none: this is the last chunk), then its rows up to that key. The
+        rows then carry only what the engine needs: each value a row brings costs its conversion
+        to a Python object, the larger part of reading (the keys were two of seven)."""
         where, params = self._where()
         text = "::text" if self.postgres else ""
         m = self.mark
-        select = (
-            f"SELECT created_at, id, state{text}, actions{text}, allowed{text}, probability, reward "
-            f"FROM decisions WHERE {where}"
-        )
-        order = f" ORDER BY created_at, id LIMIT {int(self.chunk_rows)}"
-        after = f"{select} AND (created_at, id) > ({m}, {m}){order}"
-        rows = self._fetch(select + order, params)
-        while rows:
-            yield _chunk(rows)
-            if len(rows) < self.chunk_rows:
+        after, after_params = "", []
+        while True:
+            bound = self._fetch(
+                f"SELECT created_at, id FROM decisions WHERE {where}{after} "
+                f"ORDER BY created_at, id LIMIT 1 OFFSET {int(self.chunk_rows) - 1}",
+                [*params, *after_params],
+            )
+            upto = f" AND (created_at, id) <= ({m}, {m})" if bound else ""
+            rows = self._fetch(
+                f"SELECT state{text}, actions{text}, allowed{text}, probability, reward FROM decisions "
+                f"WHERE {where}{after}{upto} ORDER BY created_at, id",
+                [*params, *after_params, *(bound[0] if bound else ())],
+            )
+            if rows:
+                yield _chunk(rows)
+            if not bound:
                 return
-            last = rows[-1]
-            rows = self._fetch(after, [*params, last[0], last[1]])
+            after, after_params = f" AND (created_at, id) > ({m}, {m})", list(bound[0])
 
     def _fetch(self, sql: str, params: list[Any]) -> list[Any]:
         raw = self.engine.raw_connection()
@@ -142,13 +153,13 @@ def _json_rows(texts: list[str]) -> Any:
 
 def _chunk(rows: list[Any]) -> LogChunk:
     n = len(rows)
-    states = np.array(_json_rows([r[2] for r in rows]), dtype=np.float64)
-    actions = np.array(_json_rows([r[3] for r in rows]), dtype=np.int64)
+    states = np.array(_json_rows([r[0] for r in rows]), dtype=np.float64)
+    actions = np.array(_json_rows([r[1] for r in rows]), dtype=np.int64)
     allowed: list[list[list[int]] | None] = [
-        orjson.loads(r[4]) if r[4] is not None and r[4] != "null" else None for r in rows
+        orjson.loads(r[2]) if r[2] is not None and r[2] != "null" else None for r in rows
     ]
-    probability = np.fromiter((r[5] for r in rows), dtype=np.float64, count=n)
-    rewards = np.fromiter((r[6] for r in rows), dtype=np.float64, count=n)
+    probability = np.fromiter((r[3] for r in rows), dtype=np.float64, count=n)
+    rewards = np.fromiter((r[4] for r in rows), dtype=np.float64, count=n)
     return LogChunk(
         states=states.reshape(n, -1),
         actions=actions.reshape(n, -1),
@@ -156,3 +167,56 @@ def _chunk(rows: list[Any]) -> LogChunk:
         rewards=rewards,
         allowed=allowed,
     )
+
+
+class Spool:
+    """Every pass over the log after the first, from the first's chunks spilled to disk.
+
+    The engine reads the window twice (the cross-fitted reward model, then the estimators), and
+    reading rows out of the database and parsing their JSON was most of an evaluation's time
+    (bench/evaluation.py). So the first pass writes each chunk's arrays to a file of `directory`
+    as it yields them (.npy: binary, no parsing), and later passes read those back: at disk
+    speed, and exactly the rows the first pass saw, even if retention deleted some meanwhile.
+    Memory stays one chunk; the disk holds the window's arrays (8 bytes a number: 1,000,000
+    decisions of 20 features take about 180 MB) until the caller removes `directory`. A first
+    pass that was not read to its end is not replayed: the next pass reads the database again.
+    """
+
+    def __init__(self, source: Callable[[], Iterator[LogChunk]], directory: str | Path) -> None:
+        self.source = source
+        self.directory = Path(directory)
+        self.chunks: int | None = None  # spilled by a complete first pass
+
+    def __call__(self) -> Iterator[LogChunk]:
+        if self.chunks is not None:
+            yield from self._replay(self.chunks)
+            return
+        written = 0
+        for chunk in self.source():
+            self._write(written, chunk)
+            written += 1
+            yield chunk
+        self.chunks = written
+
+    def _path(self, index: int) -> Path:
+        return self.directory / f"chunk-{index:06d}.npy"
+
+    def _write(self, index: int, chunk: LogChunk) -> None:
+        allowed = np.frombuffer(orjson.dumps(list(chunk.allowed)), dtype=np.uint8)
+        with self._path(index).open("wb") as f:
+            for array in (chunk.states, chunk.actions, chunk.probability, chunk.rewards, allowed):
+                np.save(f, array, allow_pickle=False)
+
+    def _replay(self, count: int) -> Iterator[LogChunk]:
+        for index in range(count):
+            with self._path(index).open("rb") as f:
+                states, actions, probability, rewards, allowed = (
+                    np.load(f, allow_pickle=False) for _ in range(5)
+                )
+            yield LogChunk(
+                states=states,
+                actions=actions,
+                probability=probability,
+                rewards=rewards,
+                allowed=orjson.loads(allowed.tobytes()),
+            )

@@ -2,10 +2,12 @@
 
 It reads the stored request (window, shape, candidates with their thetas, seed), counts the
 window, and runs `service.evaluation.engine.evaluate` over the log read in chunks
-(service/evaluation/reader.py). At least every `checkpoint_interval` seconds it writes the progress
-under the lease, which also renews it and notes a cancel request; the engine checks between chunks
-whether to stop. The result and the job's end are one transaction (the execution's
-`final_transaction`, which also claims the worker's next job).
+(service/evaluation/reader.py: the first pass from the database, the second from a spool of the
+first's arrays in a temporary directory, removed when the attempt ends). At least every
+`checkpoint_interval` seconds it writes the progress under the lease, which also renews it and
+notes a cancel request; the engine checks between chunks whether to stop. The result and the
+job's end are one transaction (the execution's `final_transaction`, which also claims the
+worker's next job).
 
 An evaluation keeps no checkpoint: one given back at shutdown, or claimed again after its worker
 died, starts over, and reads the same decisions (the window is fixed at creation) with the same
@@ -16,6 +18,7 @@ once; any other error is retried like a training job's.
 from __future__ import annotations
 
 import logging
+import tempfile
 import time
 from typing import Any, cast
 
@@ -31,7 +34,7 @@ from service.evaluation.engine import (
     evaluate,
 )
 from service.evaluation.models import Evaluation
-from service.evaluation.reader import LogReader, Window
+from service.evaluation.reader import LogReader, Spool, Window
 from service.queue import finish
 from service.queue.lease import LeaseLost
 from service.queue.models import JobStatus
@@ -122,15 +125,16 @@ def run_evaluation(execution: Execution) -> None:
         extra={"attempt": lease.attempt, "decisions": decisions},
     )  # fmt: skip
     try:
-        result = evaluate(
-            shape_from(request),
-            candidates_from(request),
-            reader.chunks,
-            seed=int(request["seed"]),
-            progress=progress,
-            should_stop=progress.should_stop,
-            total=decisions,
-        )
+        with tempfile.TemporaryDirectory(prefix="pgs-evaluation-") as spool:
+            result = evaluate(
+                shape_from(request),
+                candidates_from(request),
+                Spool(reader.chunks, spool),
+                seed=int(request["seed"]),
+                progress=progress,
+                should_stop=progress.should_stop,
+                total=decisions,
+            )
     except EvaluationCancelled:
         _stopped(execution, progress)
         return

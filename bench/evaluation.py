@@ -1,0 +1,313 @@
+"""Benchmark of offline evaluation through the real code path, on SQLite and on PostgreSQL.
+
+For each database: a policy of 20 features and one head of 10 actions (floor 0.01) logs
+1,000,000 rewarded decisions (inserted straight into the table: executemany on SQLite, COPY on
+PostgreSQL; actions sampled from the policy's own distribution, rewards linear in the state plus
+noise, so each candidate's true value is known). Then, for windows of the first 100,000 and of
+all 1,000,000 decisions, an evaluation of 3 candidates (current, current greedy, uniform) with
+every estimator is created as the API creates it (service.evaluation.service) and run by the real
+worker loop (`Worker(settings, WORKER_TASK).run(burst=True)`, the task `pgs worker` runs) in a
+fresh subprocess, which reports its wall time and its peak memory (ru_maxrss). The baselines
+measured in the same run: the same subprocess with nothing to do (memory), and the window read
+twice by the reader alone (service/evaluation/reader.py, the two passes the estimators make).
+
+Usage: ``python bench/evaluation.py [--sizes 100000,1000000] [--backends sqlite,postgresql]
+[--postgres URL]``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+# Run as a script, this file's directory comes first on sys.path, and bench/http.py would hide
+# the standard library's `http`: put the repository there instead (as bench/queue.py does).
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(Path(__file__).resolve().parents[1])
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import tempfile
+import time
+import uuid
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import numpy as np
+import orjson
+from sqlalchemy import create_engine, text
+
+ROOT = Path(__file__).resolve().parents[1]
+FEATURES, ACTIONS, FLOOR = 20, 10, 0.01
+START = datetime(2026, 1, 1, tzinfo=UTC)
+CANDIDATES: list[dict[str, Any]] = [
+    {"kind": "current"},
+    {"kind": "current", "mode": "greedy"},
+    {"kind": "uniform"},
+]
+
+
+def created(i: int) -> datetime:
+    return START + timedelta(milliseconds=i)
+
+
+def make_policy(url: str) -> tuple[str, np.ndarray]:
+    from service.auth.identity import ANONYMOUS
+    from service.db import make_engine, make_sessionmaker, transaction
+    from service.policies import service as policies
+    from service.policies.schemas import PolicyCreate
+
+    engine = make_engine(url)
+    body = PolicyCreate.model_validate(
+        {
+            "name": "bench-evaluation",
+            "features": FEATURES,
+            "heads": [{"name": "item", "actions": [f"a{i}" for i in range(ACTIONS)]}],
+            "feature_map": "identity",
+            "init": {"seed": 1, "low": -1.0, "high": 1.0},
+            "min_probability": FLOOR,
+        }
+    )
+    with transaction(make_sessionmaker(engine)) as session:
+        policy = policies.create_policy(
+            session, body, policies.Limits(max_parameters=10**6), caller=ANONYMOUS
+        )
+        out = policy.id, policies.theta_of(policy)
+    engine.dispose()
+    return out
+
+
+def distribution(theta: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """The policy's floored softmax (what its decisions sample from): (1 - K m) softmax + m."""
+    z = states @ theta
+    z -= z.max(axis=1, keepdims=True)
+    pr = np.exp(z)
+    pr /= pr.sum(axis=1, keepdims=True)
+    return (1 - ACTIONS * FLOOR) * pr + FLOOR
+
+
+def fill(url: str, policy_id: str, theta: np.ndarray, n: int, weights: np.ndarray) -> float:
+    """Insert `n` logged, rewarded decisions; returns the seconds it took."""
+    rng = np.random.default_rng(7)
+    engine = create_engine(url)
+    postgres = engine.dialect.name == "postgresql"
+    columns = (
+        "id, policy_id, policy_version, state, actions, allowed, probability, activated_at, created_at, "
+        "reward, reward_source, rewarded_at, update_version"
+    )
+    t0 = time.perf_counter()
+    raw = engine.raw_connection()
+    cursor = raw.cursor()
+    if not postgres:
+        cursor.execute("PRAGMA synchronous=OFF")  # the fill only: it is not what is measured
+        cursor.execute("BEGIN IMMEDIATE")
+    batch = 50_000
+    for lo in range(0, n, batch):
+        m = min(batch, n - lo)
+        states = rng.normal(size=(m, FEATURES))
+        pr = distribution(theta, states)
+        actions = (pr.cumsum(axis=1) < rng.random((m, 1))).sum(axis=1).clip(0, ACTIONS - 1)
+        rewards = (states * weights[:, actions].T).sum(axis=1) + rng.normal(0, 0.1, size=m)
+        rows = []
+        for j in range(m):
+            t = created(lo + j)
+            rows.append(
+                (
+                    str(uuid.UUID(int=lo + j, version=4)), policy_id, 0,
+                    orjson.dumps(states[j].tolist()).decode(), f"[{int(actions[j])}]", None,
+                    float(pr[j, actions[j]]), t, t, float(rewards[j]), "client", t + timedelta(seconds=1), 1,
+                )
+            )  # fmt: skip
+        if postgres:
+            with cursor.copy(f"COPY decisions ({columns}) FROM STDIN") as copy:
+                for row in rows:
+                    copy.write_row(row)
+        else:
+            sqlite_rows = [(*r[:7], *(_text(x) for x in r[7:9]), *r[9:11], _text(r[11]), r[12]) for r in rows]
+            cursor.executemany(
+                f"INSERT INTO decisions ({columns}) VALUES ({', '.join('?' * 13)})", sqlite_rows
+            )
+    raw.commit()
+    raw.close()
+    with engine.begin() as conn:
+        conn.execute(text("ANALYZE decisions"))
+    engine.dispose()
+    return time.perf_counter() - t0
+
+
+def _text(t: datetime) -> str:
+    return t.strftime("%Y-%m-%d %H:%M:%S.%f")  # as SQLAlchemy stores SQLite datetimes
+
+
+def true_values(theta: np.ndarray, weights: np.ndarray) -> list[float]:
+    """Each candidate's value under the known reward model, on fresh states (Monte Carlo, 200k)."""
+    states = np.random.default_rng(99).normal(size=(200_000, FEATURES))
+    means = states @ weights  # expected reward of each action
+    sample = distribution(theta, states)
+    greedy = np.full_like(sample, FLOOR)
+    greedy[np.arange(len(states)), (states @ theta).argmax(axis=1)] += 1 - ACTIONS * FLOOR
+    uniform = np.full_like(sample, 1 / ACTIONS)
+    return [float((p * means).sum(axis=1).mean()) for p in (sample, greedy, uniform)]
+
+
+def queue_evaluation(url: str, policy_id: str, n: int) -> str:
+    from service.auth.identity import ANONYMOUS
+    from service.db import make_engine, make_sessionmaker, transaction
+    from service.evaluation import service
+    from service.evaluation.schemas import EvaluationCreate
+
+    engine = make_engine(url)
+    body = EvaluationCreate.model_validate(
+        {"candidates": CANDIDATES, "until": created(n).isoformat(), "seed": 1}
+    )
+    with transaction(make_sessionmaker(engine)) as session:
+        evaluation, _ = service.create_evaluation(
+            session, policy_id, body, caller=ANONYMOUS, active_limit=100
+        )
+        evaluation_id = evaluation.id
+    engine.dispose()
+    return evaluation_id
+
+
+def subprocess_figures(*args: str) -> dict[str, Any]:
+    out = subprocess.run(
+        [sys.executable, __file__, *args], capture_output=True, text=True, check=True, cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+
+
+def child_work(url: str) -> None:
+    """In a fresh process: the real worker loop, until the queue is empty."""
+    from service.config import Settings
+    from service.queue.worker import Worker
+    from service.tasks import WORKER_TASK
+
+    t0 = time.perf_counter()
+    done = Worker(Settings(database_url=url), WORKER_TASK).run(burst=True)
+    seconds = time.perf_counter() - t0
+    print(json.dumps({"jobs": done, "seconds": seconds, "maxrss_mb": _maxrss_mb()}))
+
+
+def child_read(url: str, policy_id: str, n: int) -> None:
+    """In a fresh process: the window read twice by the reader alone (the estimators' two passes)."""
+    from service.db import make_engine
+    from service.evaluation.reader import LogReader, Window
+
+    engine = make_engine(url, pre_ping=False)
+    reader = LogReader(engine, Window(policy_id, None, created(n), datetime.now(UTC)))
+    t0 = time.perf_counter()
+    rows = sum(len(c.rewards) for _ in range(2) for c in reader.chunks())
+    print(json.dumps({"rows": rows, "seconds": time.perf_counter() - t0, "maxrss_mb": _maxrss_mb()}))
+
+
+def _maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+
+
+def result_of(url: str, evaluation_id: str) -> dict[str, Any]:
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        row = conn.execute(
+            text(
+                "SELECT e.result, j.status, j.error FROM evaluations e JOIN jobs j ON j.id = e.id "
+                "WHERE e.id = :id"
+            ),
+            {"id": evaluation_id},
+        ).one()
+    engine.dispose()
+    result = row[0] if isinstance(row[0], dict) else json.loads(row[0]) if row[0] else None
+    if row[1] != "succeeded" or result is None:
+        raise SystemExit(f"evaluation {evaluation_id} {row[1]}: {row[2]}")
+    return result  # type: ignore[no-any-return]
+
+
+def bench_backend(name: str, url: str, sizes: list[int]) -> None:
+    from service.migrate import upgrade
+
+    upgrade(url)
+    policy_id, theta = make_policy(url)
+    weights = np.random.default_rng(3).normal(0, 0.3, size=(FEATURES, ACTIONS))
+    seconds = fill(url, policy_id, theta, max(sizes), weights)
+    print(
+        f"\n## {name}: {max(sizes):,} decisions inserted in {seconds:.1f} s ({max(sizes) / seconds:,.0f}/s)"
+    )
+    truth = true_values(theta, weights)
+    idle = subprocess_figures("--work", url)
+    print(f"baseline: the worker process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
+    print(
+        "| decisions | evaluation (s) | per 100k (s) | database read twice (s) | ratio | peak MB | "
+        "above idle MB |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    figures = []
+    for n in sizes:
+        evaluation_id = queue_evaluation(url, policy_id, n)
+        work = subprocess_figures("--work", url)
+        assert work["jobs"] == 1, work
+        read = subprocess_figures("--read", url, policy_id, str(n))
+        result = result_of(url, evaluation_id)
+        assert result["decisions"] == n == read["rows"] // 2, (result["decisions"], n, read)
+        figures.append((n, work, read))
+        print(
+            f"| {n:,} | {work['seconds']:.1f} | {work['seconds'] / n * 1e5:.2f} | {read['seconds']:.1f} | "
+            f"{read['seconds'] / work['seconds']:.0%} | {work['maxrss_mb']:.0f} | "
+            f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
+        )
+        for c, value in zip(result["candidates"], truth, strict=True):
+            est = {k: v["estimate"] for k, v in c["estimates"].items()}
+            print(
+                f"    {c['kind']} ({c['mode']}): true {value:+.4f}, ips {est['ips']:+.4f}, snips "
+                f"{est['snips']:+.4f}, dr {est['dr']:+.4f} [{c['estimates']['dr']['low']:+.4f}, "
+                f"{c['estimates']['dr']['high']:+.4f}], ESS {c['effective_sample_size']:,.0f}"
+            )
+    (n0, w0, _), (n1, w1, _) = figures[0], figures[-1]
+    print(
+        f"{n1 // n0}x the decisions: {w1['seconds'] / w0['seconds']:.1f}x the time, "
+        f"{w1['maxrss_mb'] / w0['maxrss_mb']:.2f}x the peak memory "
+        f"({w1['maxrss_mb'] - idle['maxrss_mb']:.0f} MB above the idle worker, against "
+        f"{w0['maxrss_mb'] - idle['maxrss_mb']:.0f} MB)"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sizes", default="100000,1000000")
+    parser.add_argument("--backends", default="sqlite,postgresql")
+    parser.add_argument("--postgres", default="postgresql+psycopg://postgres@127.0.0.1:5432")
+    parser.add_argument("--work", metavar="URL", help=argparse.SUPPRESS)
+    parser.add_argument("--read", nargs=3, metavar=("URL", "POLICY", "N"), help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.work:
+        child_work(args.work)
+        return
+    if args.read:
+        child_read(args.read[0], args.read[1], int(args.read[2]))
+        return
+    sizes = sorted(int(s) for s in args.sizes.split(","))
+    print(
+        f"bench/evaluation.py: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}, "
+        f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
+    )
+    for backend in args.backends.split(","):
+        if backend == "sqlite":
+            with tempfile.TemporaryDirectory() as tmp:
+                bench_backend("SQLite", f"sqlite:///{tmp}/bench.db", sizes)
+        else:
+            name = f"pgs_bench_eval_{uuid.uuid4().hex[:8]}"
+            admin = create_engine(f"{args.postgres}/postgres", isolation_level="AUTOCOMMIT")
+            with admin.connect() as conn:
+                conn.execute(text(f'CREATE DATABASE "{name}"'))
+            try:
+                bench_backend("PostgreSQL", f"{args.postgres}/{name}", sizes)
+            finally:
+                with admin.connect() as conn:
+                    conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+                admin.dispose()
+
+
+if __name__ == "__main__":
+    main()
