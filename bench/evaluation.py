@@ -86,7 +86,8 @@ def distribution(theta: np.ndarray, states: np.ndarray) -> np.ndarray:
     z -= z.max(axis=1, keepdims=True)
     pr = np.exp(z)
     pr /= pr.sum(axis=1, keepdims=True)
-    return (1 - ACTIONS * FLOOR) * pr + FLOOR
+    floored: np.ndarray = (1 - ACTIONS * FLOOR) * pr + FLOOR
+    return floored
 
 
 def fill(url: str, policy_id: str, theta: np.ndarray, n: int, weights: np.ndarray) -> float:
@@ -222,7 +223,7 @@ def result_of(url: str, evaluation_id: str) -> dict[str, Any]:
     result = row[0] if isinstance(row[0], dict) else json.loads(row[0]) if row[0] else None
     if row[1] != "succeeded" or result is None:
         raise SystemExit(f"evaluation {evaluation_id} {row[1]}: {row[2]}")
-    return result  # type: ignore[no-any-return]
+    return result
 
 
 def bench_backend(name: str, url: str, sizes: list[int]) -> None:

@@ -111,7 +111,7 @@ class LogReader:
         where, params = self._where()
         text = "::text" if self.postgres else ""
         m = self.mark
-        after, after_params = "", []
+        after, after_params = "", list[Any]()
         while True:
             bound = self._fetch(
                 f"SELECT created_at, id FROM decisions WHERE {where}{after} "
