@@ -7,7 +7,7 @@ noise, so each candidate's true value is known). Then, for windows of the first 
 all 1,000,000 decisions, an evaluation of 3 candidates (current, current greedy, uniform) with
 every estimator is created as the API creates it (service.evaluation.service) and run by the real
 worker loop (`Worker(settings, WORKER_TASK).run(burst=True)`, the task `pgs worker` runs) in a
-fresh subprocess, which reports its wall time and its peak memory (ru_maxrss). The baselines
+fresh subprocess, which reports its wall time and its peak memory (VmHWM). The baselines
 measured in the same run: the same subprocess with nothing to do (memory), and the window read
 twice by the reader alone (service/evaluation/reader.py, the two passes the estimators make).
 
@@ -206,7 +206,13 @@ def child_read(url: str, policy_id: str, n: int) -> None:
 
 
 def _maxrss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    """This process's peak resident memory. VmHWM, not getrusage's ru_maxrss: Linux carries
+    ru_maxrss over fork and exec, so a child started by this (large) bench process would report
+    the parent's size instead of its own."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024  # kB
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def result_of(url: str, evaluation_id: str) -> dict[str, Any]:

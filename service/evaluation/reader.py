@@ -119,9 +119,11 @@ class LogReader:
                 [*params, *after_params],
             )
             upto = f" AND (created_at, id) <= ({m}, {m})" if bound else ""
+            # The LIMIT is what ends the index scan: SQLite uses one side of a row-value range as
+            # the range, so without it each chunk read on to the window's end (O(n^2) in all).
             rows = self._fetch(
                 f"SELECT state{text}, actions{text}, allowed{text}, probability, reward FROM decisions "
-                f"WHERE {where}{after}{upto} ORDER BY created_at, id",
+                f"WHERE {where}{after}{upto} ORDER BY created_at, id LIMIT {int(self.chunk_rows)}",
                 [*params, *after_params, *(bound[0] if bound else ())],
             )
             if rows:

@@ -194,3 +194,109 @@ export function drawMeanPlot(canvas, points, { unit, empty, digits = 1 }) {
   ctx.textBaseline = "top";
   ctx.fillText(label, lx, ly);
 }
+
+/**
+ * Estimates with their intervals, side by side: one band per candidate, one line per estimator
+ * in it (a dot at the estimate, a bar from low to high), on a shared value axis, with a dashed
+ * vertical line at `reference` (the observed mean reward). `rows` are
+ * {label, estimates: {name: {estimate, low, high} | null}}; `names` orders the estimators.
+ */
+export function drawIntervalPlot(canvas, rows, { names, reference = null, empty = "no estimates yet" }) {
+  const { ctx, w, h } = fit(canvas);
+  const c = colors();
+  const m = { left: 150, right: 16, top: 10, bottom: 24 };
+  const pw = Math.max(10, w - m.left - m.right);
+  const ph = Math.max(10, h - m.top - m.bottom);
+  const values = [];
+  for (const row of rows) {
+    for (const name of names) {
+      const e = row.estimates && row.estimates[name];
+      if (e) values.push(e.estimate, e.low ?? e.estimate, e.high ?? e.estimate);
+    }
+  }
+  if (reference !== null) values.push(reference);
+  canvas.dataset.rows = String(rows.length);
+  canvas.dataset.intervals = String(values.length ? (values.length - (reference !== null ? 1 : 0)) / 3 : 0);
+  canvas.dataset.reference = reference === null ? "" : String(reference);
+  ctx.font = `12px ${c.font}`;
+  if (!values.length) {
+    ctx.fillStyle = c.muted;
+    ctx.textAlign = "center";
+    ctx.textBaseline = "middle";
+    ctx.fillText(empty, w / 2, h / 2);
+    return;
+  }
+  let lo = Math.min(...values);
+  let hi = Math.max(...values);
+  const pad = (hi - lo) * 0.08 || Math.abs(hi) * 0.1 || 0.5;
+  lo -= pad;
+  hi += pad;
+  const X = (v) => m.left + (pw * (v - lo)) / (hi - lo);
+  const band = ph / rows.length;
+  const line = band / (names.length + 1);
+
+  // the value axis: its ends, and zero when it is in range
+  ctx.strokeStyle = c.faint;
+  ctx.lineWidth = 1;
+  ctx.beginPath();
+  ctx.moveTo(m.left, m.top + ph + 0.5);
+  ctx.lineTo(m.left + pw, m.top + ph + 0.5);
+  ctx.stroke();
+  ctx.fillStyle = c.muted;
+  ctx.textBaseline = "top";
+  ctx.textAlign = "left";
+  ctx.fillText(fmtNum(lo, 2), m.left, m.top + ph + 6);
+  ctx.textAlign = "right";
+  ctx.fillText(fmtNum(hi, 2), m.left + pw, m.top + ph + 6);
+  if (lo < 0 && hi > 0) {
+    ctx.textAlign = "center";
+    ctx.fillText("0", X(0), m.top + ph + 6);
+  }
+
+  rows.forEach((row, i) => {
+    const top = m.top + band * i;
+    if (i) {
+      ctx.strokeStyle = c.faint;
+      ctx.beginPath();
+      ctx.moveTo(0, top + 0.5);
+      ctx.lineTo(w, top + 0.5);
+      ctx.stroke();
+    }
+    ctx.fillStyle = c.fg;
+    ctx.textAlign = "left";
+    ctx.textBaseline = "middle";
+    ctx.font = `bold 12px ${c.font}`;
+    ctx.fillText(row.label, 4, top + line);
+    ctx.font = `11px ${c.font}`;
+    names.forEach((name, j) => {
+      const y = top + line * (j + 1);
+      ctx.fillStyle = c.muted;
+      ctx.textAlign = "right";
+      ctx.fillText(name.toUpperCase(), m.left - 8, y);
+      const e = row.estimates && row.estimates[name];
+      if (!e) return;
+      ctx.strokeStyle = c.accent;
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.moveTo(X(e.low ?? e.estimate), y);
+      ctx.lineTo(X(e.high ?? e.estimate), y);
+      ctx.stroke();
+      ctx.fillStyle = c.accent;
+      ctx.beginPath();
+      ctx.arc(X(e.estimate), y, 3.5, 0, 2 * Math.PI);
+      ctx.fill();
+    });
+  });
+
+  // the observed mean, the line every candidate is read against
+  if (reference !== null) {
+    ctx.strokeStyle = c.fg;
+    ctx.lineWidth = 1;
+    ctx.setLineDash([4, 4]);
+    ctx.beginPath();
+    ctx.moveTo(X(reference) + 0.5, m.top);
+    ctx.lineTo(X(reference) + 0.5, m.top + ph);
+    ctx.stroke();
+    ctx.setLineDash([]);
+  }
+}

@@ -1,11 +1,13 @@
 // A policy's page (#policy=ID, any policy): is it learning? The mean reward per block of
 // rewards (GET /v1/policies/{id}/rewards?window=N), the counts, the version and the options
 // that shape its updates (GET /v1/policies/{id}), and each head's probabilities for a state the
-// user types, from dry-run decisions (`record: false`: nothing stored, nothing learned).
+// user types, from dry-run decisions (`record: false`: nothing stored, nothing learned), and
+// offline evaluations of candidates on its logged decisions (evaluation.js).
 // Refreshed every few seconds while it is open and the tab is visible, as the lists are.
 
 import { get, post, withQuery } from "./api.js";
 import { drawDistribution, onResize } from "./draw.js";
+import { initEvaluationPanel } from "./evaluation.js";
 import { fmtInt, fmtNum, fmtPercent, fmtProb, shortId } from "./format.js";
 import { showJson } from "./jsonview.js";
 import { clearError, showError } from "./notify.js";
@@ -68,6 +70,7 @@ export function initPolicyView() {
   let askSeq = 0;             // only the latest dry run is shown
   let decision = null;
   let headViews = [];         // per head: {head, figure, canvas, items}
+  const evaluation = initEvaluationPanel();   // offline evaluation of candidates on this log
 
   const fact = (name) => el.facts.querySelector(`[data-fact="${name}"]`);
 
@@ -341,6 +344,7 @@ export function initPolicyView() {
       el.status.textContent = "Loading the policy\u2026";
     }
     el.section.hidden = false;
+    evaluation.show(id);
     schedule();
     return refresh();
   }
@@ -351,6 +355,7 @@ export function initPolicyView() {
     policyId = null;
     policy = null;
     clearTimeout(timer);
+    evaluation.hide();
     el.section.hidden = true;
     clearError("policy");
     clearError("policy-state");
