@@ -100,6 +100,10 @@ class EvaluationResult:
     """In the order given."""
     settings: EvaluationSettings = field(default_factory=EvaluationSettings)
     seed: int = 0
+    bootstrap_unit: int = 1
+    """Consecutive decisions sharing one bootstrap count (1 up to 32,768 decisions)."""
+    reward_model: str = "joint"
+    """DR's model: "joint" (one ridge per joint action) or "additive" (per head)."""
 
     def to_json(self) -> dict[str, Any]:
         """The stored/API form: plain JSON types, NaN and infinities as None."""
@@ -113,6 +117,8 @@ class EvaluationResult:
                 "replicates": s.replicates,
                 "confidence": s.confidence,
                 "seed": self.seed,
+                "bootstrap_unit": self.bootstrap_unit,
+                "reward_model": self.reward_model,
                 "folds": s.folds,
                 "ridge": s.ridge,
             },
@@ -155,10 +161,8 @@ def evaluate(
     ticker = Ticker(progress, should_stop, total)
 
     n = 0  # pass 1: the reward model's sums
-    reward_sum = 0.0
-    for rows in log.read(chunks(), ticker):
+    for rows in log.read(chunks(), ticker, masks=False):
         model.accumulate(n, rows.x, rows.actions, rows.rewards)
-        reward_sum += float(rows.rewards.sum())
         n += rows.n
     if n == 0:
         return _empty(candidates, s, seed)
@@ -168,6 +172,7 @@ def evaluate(
     sums = [PointSums() for _ in scored]  # pass 2: the estimators
     boot = BootstrapSums(s.replicates, 3 * len(scored), bootstrap_block(n))
     start = 0
+    reward_sum = 0.0  # in the pass of the estimators: the logging candidate's IPS is this sum, bit for bit
     for rows in log.read(chunks(), ticker):
         if start + rows.n > n:
             raise EvaluationLogChanged(f"the second pass read more than the first pass's {n} decisions")
@@ -182,11 +187,13 @@ def evaluate(
             sums[j].add(w, wr, cv, unsupported)
             values[:, 3 * j], values[:, 3 * j + 1], values[:, 3 * j + 2] = wr, w, cv
         boot.add(seed, start, values)
+        reward_sum += float(rows.rewards.sum())
         start += rows.n
     if start != n:
         raise EvaluationLogChanged(f"the second pass read {start} decisions, the first {n}")
     results = [_result(c, sums[j], boot, j, s) for j, (c, _) in enumerate(scored)]
-    return EvaluationResult(reward_sum / n, n, results, s, seed)
+    kind = "joint" if model.joint else "additive"
+    return EvaluationResult(reward_sum / n, n, results, s, seed, boot.block, kind)
 
 
 def _scored(policy: SoftmaxLinearPolicy, c: Candidate) -> tuple[Candidate, FloatArray | None]:
