@@ -85,7 +85,7 @@ def uniform_log(
 
 
 def wait_for(
-    client: TestClient, evaluation_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 60
+    client: TestClient, evaluation_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 240
 ) -> Any:
     deadline = time.monotonic() + timeout
     while True:

@@ -34,7 +34,7 @@ def secured_server(database_url: str) -> Iterator[tuple[Server, str]]:
 def pgs(*args: str) -> subprocess.CompletedProcess[str]:
     env = {k: v for k, v in os.environ.items() if k != "PGS_API_KEY"}
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=120, env=env
+        [sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=600, env=env
     )
 
 

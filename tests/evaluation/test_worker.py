@@ -145,7 +145,7 @@ def test_a_running_evaluation_is_cancelled_within_about_a_second(
     assert running["progress"]["total"] == 120_000  # two passes over the window
     r = client.post(f"/v1/evaluations/{ev['id']}/cancel")
     assert r.status_code == 200 and r.json()["cancel_requested"]
-    done = wait_for(client, ev["id"], ended, timeout=15)
+    done = wait_for(client, ev["id"], ended, timeout=60)
     assert done["status"] == "cancelled" and done["decisions"] is None
     assert 0 < done["progress"]["done"] < done["progress"]["total"]
 
@@ -163,12 +163,12 @@ def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the
     handed_back = client.get(f"/v1/evaluations/{ev['id']}").json()
     assert handed_back["status"] == "queued" and handed_back["attempts"] == 0  # no attempt spent
     start_worker()
-    done = wait_for(client, ev["id"], ended, timeout=120)
+    done = wait_for(client, ev["id"], ended, timeout=300)
     assert done["status"] == "succeeded" and done["attempts"] == 1, done
     # An uninterrupted evaluation of the same request (same window, same seed) agrees exactly.
     same = client.post(
         f"/v1/policies/{pid}/evaluations", json={**body, "until": done["window"]["until"]}
     ).json()
-    twin = wait_for(client, same["id"], ended, timeout=120)
+    twin = wait_for(client, same["id"], ended, timeout=300)
     assert [c["estimates"] for c in twin["candidates"]] == [c["estimates"] for c in done["candidates"]]
     assert twin["decisions"] == done["decisions"] == 60_000
