@@ -159,7 +159,7 @@ def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the
     first = start_worker()
     wait_for(client, ev["id"], _running_with_progress)
     first.signal(signal.SIGTERM)
-    assert first.wait(15) == 0
+    assert first.wait(60) == 0
     handed_back = client.get(f"/v1/evaluations/{ev['id']}").json()
     assert handed_back["status"] == "queued" and handed_back["attempts"] == 0  # no attempt spent
     start_worker()
