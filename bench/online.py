@@ -104,6 +104,9 @@ FLOOR = 0.005
 """min_probability: eps = ACTIONS * FLOOR = 0.05, VW's default epsilon."""
 PROBABILITY_RATES = (0.3, 1.0, 3.0, 10.0, 30.0)
 LOG_PROBABILITY_RATES = (0.03, 0.1, 0.3, 1.0, 3.0)
+NATURAL_RATES = (0.003, 0.01, 0.03, 0.1, 0.3)
+REWARD_MODEL_RATE = 0.3
+"""The reward model's NLMS rate (its default)."""
 VW_RATES = (0.3, 1.0, 3.0, 10.0, 30.0)
 VW_EXPLORERS = {"epsilon-greedy": "--epsilon 0.05", "softmax": "--softmax --lambda 30", "bagging": "--bag 5"}
 CHECKPOINTS = (1_000, 5_000, 10_000)
@@ -164,6 +167,7 @@ class Config:
     baseline: bool = False
     min_probability: float = 0.0
     explorer: str = ""  # VW's explorer arguments
+    reward_model: str = ""  # the reward model's step ("natural", "doubly_robust"); "": none
 
     def policy_body(self) -> dict[str, Any]:
         """The `POST /v1/policies` body of a service configuration."""
@@ -179,6 +183,11 @@ class Config:
             "derivative": "analytic",
             "baseline": {"kind": "running_mean" if self.baseline else "none", "rate": BASELINE_RATE},
             "min_probability": self.min_probability,
+            "reward_model": {
+                "kind": "linear" if self.reward_model else "none",
+                "rate": REWARD_MODEL_RATE,
+                "step": self.reward_model or "natural",
+            },
         }
 
 
@@ -196,6 +205,13 @@ def service_configs() -> list[tuple[Config, tuple[float, ...]]]:
                 min_probability=floor,
             )  # fmt: skip
             out.append((config, PROBABILITY_RATES if objective == "probability" else LOG_PROBABILITY_RATES))
+    models = [
+        ("reward model, natural step", "natural", NATURAL_RATES),
+        ("reward model, doubly robust (log_probability)", "doubly_robust", LOG_PROBABILITY_RATES),
+    ]
+    for name, step, rates in models:
+        config = Config(name, "service", objective="log_probability", reward_model=step)
+        out.append((config, rates))
     return out
 
 
@@ -237,7 +253,8 @@ class InProcess:
             n_features=FEATURES + 1, heads=body["heads"], learning_rate=config.learning_rate,
             objective=body["objective"], derivative="analytic", theta=np.zeros((FEATURES + 1, ACTIONS)),
             baseline_kind=body["baseline"]["kind"], baseline_rate=BASELINE_RATE,
-            min_probability=config.min_probability,
+            min_probability=config.min_probability, reward_model_kind=body["reward_model"]["kind"],
+            reward_model_rate=REWARD_MODEL_RATE, reward_model_step=body["reward_model"]["step"],
         )  # fmt: skip
         self.rng = np.random.default_rng(seed)
         self.pending: tuple[list[float], int] | None = None

@@ -38,7 +38,8 @@ from service.rl.policy import (
     plain_probabilities,
     plain_weighted_gradient_sum,
 )
-from service.rl.reinforce import DivergenceError, apply_update, plain_apply_update
+from service.rl.reinforce import DivergenceError, apply_update, checked_step, plain_apply_update
+from service.rl.reward_model import DEFAULT_RATE, expected_reward_gradient, fit, natural_step, predict
 
 FloatArray = NDArray[np.float64]
 Mask = list[list[int]] | None
@@ -85,6 +86,11 @@ class LivePolicy:
     baseline_rate: float = 0.1
     baseline_value: float = 0.0
     min_probability: float = 0.0
+    reward_model_kind: str = "none"
+    reward_model_rate: float = DEFAULT_RATE
+    reward_model_step: str = "natural"
+    reward_model_weights: FloatArray | None = None
+    """W (theta's shape) of the reward model; None until a reward fits it (then zeros to start)."""
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -100,6 +106,10 @@ class LivePolicy:
             locked=row["training_job_id"] is not None, owner_id=row.get("owner_id"),
             baseline_kind=row["baseline_kind"], baseline_rate=row["baseline_rate"],
             baseline_value=row["baseline_value"], min_probability=row["min_probability"],
+            reward_model_kind=row["reward_model_kind"], reward_model_rate=row["reward_model_rate"],
+            reward_model_step=row["reward_model_step"],
+            reward_model_weights=None if row["reward_model_weights"] is None
+            else theta_from_bytes(bytes(row["reward_model_weights"]), (row["n_features"], n_outputs)),
         )  # fmt: skip
 
     @cached_property
@@ -140,8 +150,11 @@ class LivePolicy:
 
     def plain_python(self, n_states: int, masks: list[Mask] | None = None) -> bool:
         """Whether ``n_states`` states are computed on plain Python floats rather than with numpy
-        (the plain twins know neither masks nor the exploration floor: those are numpy's)."""
-        if self.min_probability or (masks is not None and any(m is not None for m in masks)):
+        (the plain twins know neither masks, the exploration floor nor the reward model: those are
+        numpy's)."""
+        if self.min_probability or self.reward_model_kind != "none":
+            return False
+        if masks is not None and any(m is not None for m in masks):
             return False
         n_parameters = self.n_features * sum(self.head_sizes)
         return self.derivative == "analytic" and plain_pays(n_parameters, n_states)
@@ -256,7 +269,11 @@ class LivePolicy:
         masks: list[Mask] | None = None,
     ) -> None:
         """theta <- theta + alpha * mean_t((R_t - b) * grad pr_{a_t}) (b = 0 without a baseline), then
-        the baseline moves (service.rl.baseline); 422 (nothing changed) if theta would not be finite."""
+        the baseline moves (service.rl.baseline); with a reward model, its step and fit instead
+        (service.rl.reward_model). 422 (nothing changed) if theta would not be finite."""
+        if self.reward_model_kind == "linear":
+            self._reward_model_update(states, actions, rewards, masks)
+            return
         weights = rewards
         if self.baseline_kind == "running_mean":
             weights = advantages(rewards, self.baseline_value)
@@ -294,6 +311,46 @@ class LivePolicy:
             raise InvalidInput(self._diverged()) from exc
         self.theta = np.asarray(new, dtype=np.float64)
         self._rows = new
+
+    def _reward_model_update(
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        rewards: list[float],
+        masks: list[Mask] | None,
+    ) -> None:
+        """The reward model's step from the W before the batch, then W fitted reward by reward."""
+        phi = self.features(np.asarray(states, dtype=np.float64))
+        a = np.asarray(actions, dtype=np.int64)
+        allowed = self.allowed(masks, len(states))
+        weights = self.reward_model_weights
+        if weights is None:
+            weights = np.zeros_like(self.theta)
+        slices = self.math.head_slices
+        with np.errstate(over="ignore", invalid="ignore"):
+            q = phi @ weights
+            prs = self.math.probabilities(self.theta, phi, allowed)
+            if self.reward_model_step == "natural":
+                dz = natural_step(q, prs, slices, allowed)
+            else:
+                dz = expected_reward_gradient(q, prs, slices, allowed, self.min_probability)
+                residual = np.asarray(rewards, dtype=np.float64) - predict(weights, phi, a, slices)
+                dz += residual[:, None] * self.math.logit_gradient(
+                    self.theta, phi, a, self.objective, allowed, self.min_probability
+                )
+            step = phi.T @ dz / len(rewards)
+            new_weights = fit(weights, phi, a, rewards, slices, self.reward_model_rate)
+        try:
+            theta = checked_step(self.theta, step, self.learning_rate)
+        except DivergenceError as exc:
+            raise InvalidInput(self._diverged()) from exc
+        if not np.all(np.isfinite(new_weights)):
+            raise InvalidInput(
+                "this reward would make the reward model non-finite (are the state's values too large?); "
+                "it was refused and the policy is unchanged."
+            )
+        self.theta, self.reward_model_weights = theta, new_weights
+        self._rows = None
 
     def _diverged(self) -> str:
         return (

@@ -35,6 +35,12 @@ class Policy(Base):
     baseline_rate: Mapped[float] = mapped_column(Float, default=0.1, server_default="0.1")
     baseline_value: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
     min_probability: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    # The reward model (service/rl/reward_model.py): its options, and W (theta's shape and bytes,
+    # updated with theta by every reward; NULL until a reward fits it).
+    reward_model_kind: Mapped[str] = mapped_column(String(40), default="none", server_default="none")
+    reward_model_rate: Mapped[float] = mapped_column(Float, default=0.3, server_default="0.3")
+    reward_model_step: Mapped[str] = mapped_column(String(40), default="natural", server_default="natural")
+    reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
     # The reward window: a decision unrewarded this long after its activation gets the default
     # reward, applied by the workers (service/policies/defaults.py). None: wait forever / no default.
     reward_wait_seconds: Mapped[float | None] = mapped_column(Float)

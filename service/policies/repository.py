@@ -27,7 +27,7 @@ from service.policies.models import Decision, Policy, RewardLogEntry
 _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
     "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
-    "min_probability"
+    "min_probability, reward_model_kind, reward_model_rate, reward_model_step, reward_model_weights"
 )
 
 
@@ -85,13 +85,14 @@ class WriteSql:
             out[record["id"]] = record
         return out
 
-    def write_policies(self, rows: list[tuple[bytes, float, int, int, int, Any, str]]) -> None:
-        """(theta, baseline_value, version, client rewards added, default rewards added, updated_at,
-        id) per policy."""
+    def write_policies(self, rows: list[tuple[bytes, float, bytes | None, int, int, int, Any, str]]) -> None:
+        """(theta, baseline_value, reward_model_weights, version, client rewards added, default
+        rewards added, updated_at, id) per policy."""
         if rows:
             m = self.mark
             self.cursor.executemany(
-                f"UPDATE policies SET theta = {m}, baseline_value = {m}, version = {m}, "
+                f"UPDATE policies SET theta = {m}, baseline_value = {m}, reward_model_weights = {m}, "
+                f"version = {m}, "
                 f"client_rewards = client_rewards + {m}, default_rewards = default_rewards + {m}, "
                 f"updated_at = {m} WHERE id = {m}",
                 rows,

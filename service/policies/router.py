@@ -27,6 +27,7 @@ from service.policies.schemas import (
     PolicyPatch,
     RewardHistoryOut,
     RewardIn,
+    RewardModelSpec,
     RewardOut,
     RolloutOut,
     ThetaIn,
@@ -80,6 +81,7 @@ def _policy_out(policy: Policy) -> PolicyOut:
             kind=policy.baseline_kind, rate=policy.baseline_rate, value=policy.baseline_value
         ),
         min_probability=policy.min_probability,
+        reward_model=_reward_model_of(policy),
         reward_wait_seconds=policy.reward_wait_seconds,
         default_reward=policy.default_reward,
         version=policy.version,
@@ -88,17 +90,26 @@ def _policy_out(policy: Policy) -> PolicyOut:
     )
 
 
+def _reward_model_of(policy: Policy) -> RewardModelSpec:
+    return RewardModelSpec(
+        kind=policy.reward_model_kind, rate=policy.reward_model_rate, step=policy.reward_model_step
+    )
+
+
 def _theta_out(policy: Policy) -> ThetaOut:
     theta = service.theta_of(policy)
+    weights = service.reward_model_weights_of(policy)
     return ThetaOut(
         policy_id=policy.id,
         version=policy.version,
         shape=theta.shape,
         theta=theta.tolist(),
         baseline=policy.baseline_value,
+        reward_model_weights=None if weights is None else weights.tolist(),
         options=OnlineOptions(
             baseline=BaselineSpec(kind=policy.baseline_kind, rate=policy.baseline_rate),
             min_probability=policy.min_probability,
+            reward_model=_reward_model_of(policy),
             reward_wait_seconds=policy.reward_wait_seconds,
             default_reward=policy.default_reward,
         ),
@@ -306,8 +317,9 @@ def put_theta(
     if_match: Annotated[str | None, Header(description="The version read, e.g. 3")] = None,
 ) -> ThetaOut:
     policy = service.replace_theta(
-        session, policy_id, body.theta, body.baseline, if_match, caller=caller, options=body.options
-    )
+        session, policy_id, body.theta, body.baseline, if_match, caller=caller, options=body.options,
+        reward_model_weights=body.reward_model_weights,
+    )  # fmt: skip
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)
 

@@ -50,6 +50,24 @@ class BaselineSpec(Body):
     rate: float = Field(0.1, gt=0, le=1, allow_inf_nan=False, description="beta, the running mean's step.")
 
 
+class RewardModelSpec(Body):
+    """A model of every action's reward, fitted to each reward, that the policy's step uses
+    (service/rl/reward_model.py). Not with a baseline: the model takes its place."""
+
+    kind: Literal["none", "linear"] = Field(
+        "none", description="none: no model (the article's rule); linear: qhat(x, a) = phi . W[:, a]."
+    )
+    rate: float = Field(
+        0.3, gt=0, le=1, allow_inf_nan=False,
+        description="NLMS step: each reward moves its action's prediction this fraction of the way.",
+    )  # fmt: skip
+    step: Literal["natural", "doubly_robust"] = Field(
+        "natural",
+        description="natural: dz = q - pr . q (the natural gradient of the model's expected reward); "
+        "doubly_robust: that expectation's gradient plus (R - qhat(a)) times the objective's.",
+    )
+
+
 MinProbability = Annotated[
     float,
     Field(
@@ -101,6 +119,7 @@ class PolicyCreate(Body):
     derivative: Derivative | None = None
     baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
     min_probability: MinProbability | None = Field(None, description="Default 0: no floor.")
+    reward_model: RewardModelSpec | None = Field(None, description="Default: none (the article's rule).")
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
 
@@ -127,6 +146,9 @@ class PolicyPatch(Body):
     learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
     baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
     min_probability: MinProbability | None = None
+    reward_model: RewardModelSpec | None = Field(
+        None, description="Changing the rate or step keeps W; changing the kind starts W afresh."
+    )
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
 
@@ -155,6 +177,7 @@ class PolicyOut(BaseModel):
     derivative: Derivative
     baseline: BaselineOut
     min_probability: float
+    reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
     reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
     default_reward: float | None = Field(description="null: no default reward.")
     version: int = Field(description="How many times theta has changed.")
@@ -173,6 +196,7 @@ class OnlineOptions(Body):
 
     baseline: BaselineSpec = Field(default_factory=BaselineSpec)
     min_probability: MinProbability = 0.0
+    reward_model: RewardModelSpec = Field(default_factory=RewardModelSpec)
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
 
@@ -181,6 +205,9 @@ class ThetaIn(Body):
     theta: list[list[Finite]]
     baseline: Finite | None = Field(
         None, ge=-MAX_REWARD, le=MAX_REWARD, description="b to restore with theta; omitted: b starts at 0."
+    )
+    reward_model_weights: list[list[Finite]] | None = Field(
+        None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0."
     )
     options: OnlineOptions | None = Field(None, description="Omitted: the policy keeps its options.")
 
@@ -193,6 +220,9 @@ class ThetaOut(BaseModel):
     shape: tuple[int, int]
     theta: list[list[float]]
     baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
+    reward_model_weights: list[list[float]] | None = Field(
+        description="The reward model's W, exported with theta; null while it has learned nothing."
+    )
     options: OnlineOptions
 
 

@@ -36,10 +36,11 @@ class Limits:
     max_parameters: int
 
 
-# What the article's online loop does: no baseline, no exploration floor.
+# What the article's online loop does: no baseline, no exploration floor, no reward model.
 ONLINE_DEFAULTS: dict[str, Any] = {
     "baseline": {"kind": "none", "rate": 0.1},
     "min_probability": 0.0,
+    "reward_model": {"kind": "none", "rate": 0.3, "step": "natural"},
     "reward_wait_seconds": None,
     "default_reward": None,
 }
@@ -125,6 +126,7 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
             f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}",
         )
     _check_floor(spec["min_probability"], [len(h["actions"]) for h in spec["heads"]])
+    _check_one_control_variate(spec["baseline"]["kind"], spec["reward_model"]["kind"])
     theta = (
         _checked_theta(spec["theta"], (n_features, n_outputs))
         if "theta" in spec
@@ -147,6 +149,10 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         baseline_rate=spec["baseline"]["rate"],
         baseline_value=0.0,
         min_probability=spec["min_probability"],
+        reward_model_kind=spec["reward_model"]["kind"],
+        reward_model_rate=spec["reward_model"]["rate"],
+        reward_model_step=spec["reward_model"]["step"],
+        reward_model_weights=None,
         reward_wait_seconds=spec["reward_wait_seconds"],
         default_reward=spec["default_reward"],
         version=0,
@@ -169,6 +175,17 @@ def _check_floor(min_probability: float, head_sizes: list[int]) -> None:
         )
 
 
+def _check_one_control_variate(baseline_kind: str, reward_model_kind: str) -> None:
+    """A reward model is the baseline of its step (an action's predicted reward, in place of b):
+    with both, which one weighs the reward would be a guess, so a policy has one or the other."""
+    if baseline_kind != "none" and reward_model_kind != "none":
+        raise _field_error(
+            "reward_model",
+            f"a {reward_model_kind} reward model replaces the baseline; set the baseline's kind to "
+            f"none (it is {baseline_kind}) or the reward model's kind to none",
+        )
+
+
 def _initial_theta(init: dict[str, Any], shape: tuple[int, int]) -> np.ndarray:
     if init.get("distribution") == "zeros":
         return np.zeros(shape)
@@ -178,12 +195,12 @@ def _initial_theta(init: dict[str, Any], shape: tuple[int, int]) -> np.ndarray:
     return np.random.default_rng(init.get("seed")).uniform(low, high, size=shape)
 
 
-def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarray:
+def _checked_theta(theta: list[list[float]], shape: tuple[int, int], field: str = "theta") -> np.ndarray:
     rows = len(theta)
     if rows != shape[0] or any(len(r) != shape[1] for r in theta):
         got = f"{rows} rows" + (f" of {sorted({len(r) for r in theta})} numbers" if theta else "")
         raise _field_error(
-            "theta", f"must be {shape[0]} rows of {shape[1]} numbers (n_features x n_outputs); got {got}"
+            field, f"must be {shape[0]} rows of {shape[1]} numbers (n_features x n_outputs); got {got}"
         )
     return np.asarray(theta, dtype=np.float64)
 
@@ -206,8 +223,20 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller:
     if body.min_probability is not None:
         _check_floor(body.min_probability, [len(h["actions"]) for h in policy.heads])
         policy.min_probability = body.min_probability
+    baseline_kind = policy.baseline_kind if body.baseline is None else body.baseline.kind
+    model_kind = policy.reward_model_kind if body.reward_model is None else body.reward_model.kind
+    _check_one_control_variate(baseline_kind, model_kind)
     if body.baseline is not None:  # b keeps its value: the running mean goes on from where it is
         policy.baseline_kind, policy.baseline_rate = body.baseline.kind, body.baseline.rate
+    if body.reward_model is not None:  # W goes on learning, unless the model's kind changes
+        if body.reward_model.kind != policy.reward_model_kind:
+            policy.reward_model_weights = None
+        model = body.reward_model
+        policy.reward_model_kind, policy.reward_model_rate, policy.reward_model_step = (
+            model.kind,
+            model.rate,
+            model.step,
+        )
     options = {"name", "learning_rate", "reward_wait_seconds", "default_reward"}
     for field, value in body.model_dump(exclude_none=True, include=options).items():
         setattr(policy, field, value)
@@ -229,6 +258,15 @@ def theta_of(policy: Policy) -> np.ndarray:
     return theta_from_bytes(policy.theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
 
 
+def reward_model_weights_of(policy: Policy) -> np.ndarray | None:
+    """The reward model's W (theta's shape), None while it has learned nothing."""
+    if policy.reward_model_weights is None:
+        return None
+    return theta_from_bytes(
+        policy.reward_model_weights, (policy.n_features, sum(len(h["actions"]) for h in policy.heads))
+    )
+
+
 def parse_if_match(header: str | None) -> int:
     if header is None:
         raise PreconditionRequired("Send If-Match: <version> (the version you read) to replace theta.")
@@ -248,9 +286,11 @@ def replace_theta(
     *,
     caller: Caller,
     options: OnlineOptions | None = None,
+    reward_model_weights: list[list[float]] | None = None,
 ) -> Policy:
-    """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards),
-    and the online options when given (an export imported elsewhere)."""
+    """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards;
+    the reward model's W likewise: the one given, else it starts afresh), and the online options
+    when given (an export imported elsewhere)."""
     expected = parse_if_match(if_match)
     policy = get_policy(session, policy_id, caller=caller)
     session.refresh(policy, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
@@ -259,17 +299,29 @@ def replace_theta(
             f"Policy {policy_id} is at version {policy.version}, not {expected}; read theta again and retry.",
             headers={"ETag": f'"{policy.version}"'},
         )
-    new = _checked_theta(theta, (policy.n_features, sum(len(h["actions"]) for h in policy.heads)))
+    shape = (policy.n_features, sum(len(h["actions"]) for h in policy.heads))
+    new = _checked_theta(theta, shape)
+    weights = None if reward_model_weights is None else _checked_theta(
+        reward_model_weights, shape, "reward_model_weights"
+    )  # fmt: skip
     if options is not None:
         _check_floor(options.min_probability, [len(h["actions"]) for h in policy.heads])
+        _check_one_control_variate(options.baseline.kind, options.reward_model.kind)
         policy.baseline_kind, policy.baseline_rate = options.baseline.kind, options.baseline.rate
         policy.min_probability = options.min_probability
+        model = options.reward_model
+        policy.reward_model_kind, policy.reward_model_rate, policy.reward_model_step = (
+            model.kind,
+            model.rate,
+            model.step,
+        )
         policy.reward_wait_seconds, policy.default_reward = (
             options.reward_wait_seconds,
             options.default_reward,
         )
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline
+    policy.reward_model_weights = None if weights is None else theta_to_bytes(weights)
     policy.version += 1
     policy.updated_at = utcnow()
     return policy

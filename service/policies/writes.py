@@ -137,7 +137,9 @@ class UnitOfWork:
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
-            [(theta_to_bytes(p.theta), p.baseline_value, p.version, by_source[(p.id, "client")],
+            [(theta_to_bytes(p.theta), p.baseline_value,
+              None if p.reward_model_weights is None else theta_to_bytes(p.reward_model_weights),
+              p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
         self.sql.insert_decisions(

@@ -150,10 +150,14 @@ class SoftmaxLinearPolicy:
                 out.append(np.where(ok, (1.0 - k_b * min_probability) * pr + min_probability, 0.0))
         return out
 
-    def probabilities(self, theta: FloatArray, phi: FloatArray) -> list[FloatArray]:
-        """One probability vector per head: each ``(k_i,)`` for one state, ``(B, k_i)`` for a batch."""
+    def probabilities(
+        self, theta: FloatArray, phi: FloatArray, allowed: BoolArray | None = None
+    ) -> list[FloatArray]:
+        """One probability vector per head: each ``(k_i,)`` for one state, ``(B, k_i)`` for a batch
+        (with a mask ``allowed`` ``(B, n_outputs)``, of the softmax over the allowed actions)."""
         one = np.ndim(phi) == 1
-        prs_t = self._probabilities_t(theta, np.atleast_2d(phi))
+        mask = None if allowed is None else np.atleast_2d(allowed)
+        prs_t = self._probabilities_t(theta, np.atleast_2d(phi), mask)
         return [pr[:, 0].copy() if one else pr.T for pr in prs_t]
 
     def sample(

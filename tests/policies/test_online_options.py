@@ -209,6 +209,7 @@ def test_an_export_imported_into_another_policy_reproduces_its_options(client: T
     options = {
         "baseline": {"kind": "running_mean", "rate": 0.2},
         "min_probability": 0.05,
+        "reward_model": {"kind": "none", "rate": 0.5, "step": "doubly_robust"},
         "reward_wait_seconds": 30.0,
         "default_reward": 0.0,
     }
