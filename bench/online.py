@@ -25,7 +25,11 @@ The learners, one decision and then its reward each round (the online loop)
   - ``+ baseline``: ``probability`` with ``baseline: {"kind": "running_mean", "rate": 0.01}``;
   - ``log_probability + baseline``: the same baseline;
   - each of them also ``+ floor``: ``min_probability: 0.005`` (``eps = K m = 0.05``, the mixing of
-    VW's default epsilon-greedy).
+    VW's default epsilon-greedy);
+  - ``reward model, natural step``: ``reward_model: {"kind": "linear", "rate": 0.3, "step":
+    "natural"}`` (service/rl/reward_model.py), no baseline;
+  - ``reward model, doubly robust (log_probability)``: the same model with ``"step":
+    "doubly_robust"`` and ``objective: log_probability``.
 
 * Vowpal Wabbit (``--cb_explore_adf``, one shared namespace ``s`` with the 20 features, one action
   namespace ``a`` with an indicator per action, ``-q sa``: a linear model of the cost per action,
@@ -37,8 +41,11 @@ The learners, one decision and then its reward each round (the online loop)
 
 Tuning: each configuration (ours and VW's) runs a grid of 5 learning rates, a factor of 3 apart,
 and its best final figure is reported; the grid and every result of it are printed. The grids:
-``probability`` 0.3-30, ``log_probability`` 0.03-3 (its gradient lacks the ``pr_a`` factor), VW's
-``-l`` 0.3-30. Then the best configuration of ours and the best of VW's run again with
+``probability`` 0.3-30, ``log_probability`` (doubly robust included) 0.03-3 (its gradient lacks
+the ``pr_a`` factor), the natural step 0.003-0.3 (its step has no ``pr`` factor at all, and
+``phi^T dz`` moves a state's logits by about ``|phi|^2 = 21`` times ``dz``), VW's ``-l`` 0.3-30.
+The reward model's own rate is its default, 0.3, not swept here (see docs/benchmarks.md).
+Then the best configuration of ours and the best of VW's run again with
 ``--repeats`` sampling seeds on the same stream, for the noise of one run (sd) and of the mean.
 
 ``--http``: the best configuration of ours also runs over HTTP against a real service (``pgs
