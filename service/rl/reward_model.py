@@ -42,7 +42,8 @@ softmax (over its allowed actions: the others get ``dz = 0``):
 
 With a batch of rewards every step uses the ``W`` from before the batch; then ``W`` is fitted to
 the rewards one by one, in order (as the running-mean baseline moves). bench/online.py measures
-both steps on a contextual bandit; docs/engine.md has the figures.
+both steps on a contextual bandit (docs/benchmarks.md, "The reward model": the natural step
+matches Vowpal Wabbit's best explorer there, the doubly robust one does not).
 """
 
 from __future__ import annotations
