@@ -25,7 +25,11 @@ The learners, one decision and then its reward each round (the online loop)
   - ``+ baseline``: ``probability`` with ``baseline: {"kind": "running_mean", "rate": 0.01}``;
   - ``log_probability + baseline``: the same baseline;
   - each of them also ``+ floor``: ``min_probability: 0.005`` (``eps = K m = 0.05``, the mixing of
-    VW's default epsilon-greedy).
+    VW's default epsilon-greedy);
+  - ``reward model, natural step``: ``reward_model: {"kind": "linear", "rate": 0.3, "step":
+    "natural"}`` (service/rl/reward_model.py), no baseline;
+  - ``reward model, doubly robust (log_probability)``: the same model with ``"step":
+    "doubly_robust"`` and ``objective: log_probability``.
 
 * Vowpal Wabbit (``--cb_explore_adf``, one shared namespace ``s`` with the 20 features, one action
   namespace ``a`` with an indicator per action, ``-q sa``: a linear model of the cost per action,
@@ -37,8 +41,11 @@ The learners, one decision and then its reward each round (the online loop)
 
 Tuning: each configuration (ours and VW's) runs a grid of 5 learning rates, a factor of 3 apart,
 and its best final figure is reported; the grid and every result of it are printed. The grids:
-``probability`` 0.3-30, ``log_probability`` 0.03-3 (its gradient lacks the ``pr_a`` factor), VW's
-``-l`` 0.3-30. Then the best configuration of ours and the best of VW's run again with
+``probability`` 0.3-30, ``log_probability`` (doubly robust included) 0.03-3 (its gradient lacks
+the ``pr_a`` factor), the natural step 0.003-0.3 (its step has no ``pr`` factor at all, and
+``phi^T dz`` moves a state's logits by about ``|phi|^2 = 21`` times ``dz``), VW's ``-l`` 0.3-30.
+The reward model's own rate is its default, 0.3, not swept here (see docs/benchmarks.md).
+Then the best configuration of ours and the best of VW's run again with
 ``--repeats`` sampling seeds on the same stream, for the noise of one run (sd) and of the mean.
 
 ``--http``: the best configuration of ours also runs over HTTP against a real service (``pgs
@@ -104,6 +111,9 @@ FLOOR = 0.005
 """min_probability: eps = ACTIONS * FLOOR = 0.05, VW's default epsilon."""
 PROBABILITY_RATES = (0.3, 1.0, 3.0, 10.0, 30.0)
 LOG_PROBABILITY_RATES = (0.03, 0.1, 0.3, 1.0, 3.0)
+NATURAL_RATES = (0.003, 0.01, 0.03, 0.1, 0.3)
+REWARD_MODEL_RATE = 0.3
+"""The reward model's NLMS rate (its default)."""
 VW_RATES = (0.3, 1.0, 3.0, 10.0, 30.0)
 VW_EXPLORERS = {"epsilon-greedy": "--epsilon 0.05", "softmax": "--softmax --lambda 30", "bagging": "--bag 5"}
 CHECKPOINTS = (1_000, 5_000, 10_000)
@@ -164,6 +174,7 @@ class Config:
     baseline: bool = False
     min_probability: float = 0.0
     explorer: str = ""  # VW's explorer arguments
+    reward_model: str = ""  # the reward model's step ("natural", "doubly_robust"); "": none
 
     def policy_body(self) -> dict[str, Any]:
         """The `POST /v1/policies` body of a service configuration."""
@@ -179,6 +190,11 @@ class Config:
             "derivative": "analytic",
             "baseline": {"kind": "running_mean" if self.baseline else "none", "rate": BASELINE_RATE},
             "min_probability": self.min_probability,
+            "reward_model": {
+                "kind": "linear" if self.reward_model else "none",
+                "rate": REWARD_MODEL_RATE,
+                "step": self.reward_model or "natural",
+            },
         }
 
 
@@ -196,6 +212,13 @@ def service_configs() -> list[tuple[Config, tuple[float, ...]]]:
                 min_probability=floor,
             )  # fmt: skip
             out.append((config, PROBABILITY_RATES if objective == "probability" else LOG_PROBABILITY_RATES))
+    models = [
+        ("reward model, natural step", "natural", NATURAL_RATES),
+        ("reward model, doubly robust (log_probability)", "doubly_robust", LOG_PROBABILITY_RATES),
+    ]
+    for name, step, rates in models:
+        config = Config(name, "service", objective="log_probability", reward_model=step)
+        out.append((config, rates))
     return out
 
 
@@ -237,7 +260,8 @@ class InProcess:
             n_features=FEATURES + 1, heads=body["heads"], learning_rate=config.learning_rate,
             objective=body["objective"], derivative="analytic", theta=np.zeros((FEATURES + 1, ACTIONS)),
             baseline_kind=body["baseline"]["kind"], baseline_rate=BASELINE_RATE,
-            min_probability=config.min_probability,
+            min_probability=config.min_probability, reward_model_kind=body["reward_model"]["kind"],
+            reward_model_rate=REWARD_MODEL_RATE, reward_model_step=body["reward_model"]["step"],
         )  # fmt: skip
         self.rng = np.random.default_rng(seed)
         self.pending: tuple[list[float], int] | None = None
