@@ -1,0 +1,197 @@
+"""Each operation of the API as a `Call`: what to send and how to read the answer, no I/O.
+
+`Client` and `AsyncClient` both run these, so the two cannot differ in what they send or how they
+read it; they differ only in how they wait. A `Call` is built once per logical call, so its
+`Idempotency-Key` is one per call and the same for all of the call's tries.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+from urllib.parse import quote
+
+import httpx
+from pydantic import BaseModel
+
+from pgs_client import models as m
+
+T = TypeVar("T")
+M = TypeVar("M", bound=BaseModel)
+IDEMPOTENCY_KEY = "Idempotency-Key"
+
+
+@dataclass(frozen=True)
+class Call(Generic[T]):
+    method: str
+    path: str
+    read: Callable[[httpx.Response], T]
+    json: Any = None
+    params: Mapping[str, Any] = field(default_factory=dict)
+    headers: Mapping[str, str] = field(default_factory=dict)
+    retry: bool = True
+    """False for a question whose answer is wanted now (readiness), not eventually."""
+
+    def request(self, http: httpx.Client | httpx.AsyncClient, base_url: str) -> httpx.Request:
+        params = {k: v for k, v in self.params.items() if v is not None}
+        return http.build_request(
+            self.method, base_url + self.path, json=self.json, params=params, headers=dict(self.headers)
+        )
+
+
+def new_idempotency_key() -> str:
+    return str(uuid.uuid4())
+
+
+def segment(value: str) -> str:
+    """An id as one path segment: the service's ids need no escaping, anything else gets it."""
+    return quote(str(value), safe="")
+
+
+def body_of(model: type[M], body: M | Mapping[str, Any]) -> Any:
+    """The JSON of a request body given as its model or as a mapping (validated by the model, so a
+    mistyped field fails here). Only the fields set are sent: the service applies its own defaults."""
+    value = body if isinstance(body, model) else model.model_validate(body)
+    return value.model_dump(exclude_unset=True, by_alias=True)
+
+
+def reader(model: type[M]) -> Callable[[httpx.Response], M]:
+    def read(response: httpx.Response) -> M:
+        return model.model_validate_json(response.content)
+
+    return read
+
+
+def no_content(_response: httpx.Response) -> None:
+    return None
+
+
+def text(response: httpx.Response) -> str:
+    return response.text
+
+
+def post(path: str, read: Callable[[httpx.Response], T], json: Any, key: str | None) -> Call[T]:
+    return Call("POST", path, read, json=json, headers={IDEMPOTENCY_KEY: key or new_idempotency_key()})
+
+
+# Policies, decisions, rewards ----------------------------------------------------------------
+
+
+def create_policy(body: m.PolicyCreate | Mapping[str, Any], key: str | None) -> Call[m.PolicyOut]:
+    return post("/v1/policies", reader(m.PolicyOut), body_of(m.PolicyCreate, body), key)
+
+
+def list_policies(limit: int | None, offset: int | None) -> Call[m.Page[m.PolicyOut]]:
+    params = {"limit": limit, "offset": offset}
+    return Call("GET", "/v1/policies", reader(m.Page[m.PolicyOut]), params=params)
+
+
+def get_policy(policy_id: str) -> Call[m.PolicyOut]:
+    return Call("GET", f"/v1/policies/{segment(policy_id)}", reader(m.PolicyOut))
+
+
+def patch_policy(policy_id: str, body: m.PolicyPatch | Mapping[str, Any]) -> Call[m.PolicyOut]:
+    path = f"/v1/policies/{segment(policy_id)}"
+    return Call("PATCH", path, reader(m.PolicyOut), json=body_of(m.PolicyPatch, body))
+
+
+def delete_policy(policy_id: str) -> Call[None]:
+    return Call("DELETE", f"/v1/policies/{segment(policy_id)}", no_content)
+
+
+def get_theta(policy_id: str) -> Call[m.ThetaOut]:
+    return Call("GET", f"/v1/policies/{segment(policy_id)}/theta", reader(m.ThetaOut))
+
+
+def put_theta(policy_id: str, body: m.ThetaIn | Mapping[str, Any], if_match: int) -> Call[m.ThetaOut]:
+    path = f"/v1/policies/{segment(policy_id)}/theta"
+    headers = {"If-Match": f'"{int(if_match)}"'}
+    return Call("PUT", path, reader(m.ThetaOut), json=body_of(m.ThetaIn, body), headers=headers)
+
+
+def create_decision(
+    policy_id: str, body: m.DecisionCreate | Mapping[str, Any], key: str | None
+) -> Call[m.DecisionOut]:
+    path = f"/v1/policies/{segment(policy_id)}/decisions"
+    return post(path, reader(m.DecisionOut), body_of(m.DecisionCreate, body), key)
+
+
+def reward_decision(
+    decision_id: str, body: m.RewardIn | Mapping[str, Any], key: str | None
+) -> Call[m.RewardOut]:
+    path = f"/v1/decisions/{segment(decision_id)}/reward"
+    return post(path, reader(m.RewardOut), body_of(m.RewardIn, body), key)
+
+
+def activate_decision(decision_id: str, key: str | None) -> Call[m.ActivationOut]:
+    return post(f"/v1/decisions/{segment(decision_id)}/activate", reader(m.ActivationOut), None, key)
+
+
+def reward_batch(
+    policy_id: str, body: m.BatchRewardIn | Mapping[str, Any], key: str | None
+) -> Call[m.BatchRewardOut]:
+    path = f"/v1/policies/{segment(policy_id)}/rewards"
+    return post(path, reader(m.BatchRewardOut), body_of(m.BatchRewardIn, body), key)
+
+
+def reward_history(policy_id: str, window: int | None) -> Call[m.RewardHistoryOut]:
+    path = f"/v1/policies/{segment(policy_id)}/rewards"
+    return Call("GET", path, reader(m.RewardHistoryOut), params={"window": window})
+
+
+def policy_rollout(
+    policy_id: str, seed: int | None, greedy: bool | None, max_steps: int | None
+) -> Call[m.RolloutOut]:
+    params = {"seed": seed, "greedy": None if greedy is None else str(greedy).lower(), "max_steps": max_steps}
+    return Call("GET", f"/v1/policies/{segment(policy_id)}/rollout", reader(m.RolloutOut), params=params)
+
+
+# Training jobs ---------------------------------------------------------------------------------
+
+
+def create_job(body: m.JobCreate | Mapping[str, Any], key: str | None) -> Call[m.JobOut]:
+    return post("/v1/jobs", reader(m.JobOut), body_of(m.JobCreate, body), key)
+
+
+def list_jobs(status: m.JobStatus | str | None, limit: int | None, offset: int | None) -> Call[m.Page[m.JobOut]]:
+    params = {"status": None if status is None else str(status), "limit": limit, "offset": offset}
+    return Call("GET", "/v1/jobs", reader(m.Page[m.JobOut]), params=params)
+
+
+def get_job(job_id: str) -> Call[m.JobOut]:
+    return Call("GET", f"/v1/jobs/{segment(job_id)}", reader(m.JobOut))
+
+
+def cancel_job(job_id: str, key: str | None) -> Call[m.JobOut]:
+    return post(f"/v1/jobs/{segment(job_id)}/cancel", reader(m.JobOut), None, key)
+
+
+def job_history(job_id: str, since: int | None) -> Call[m.HistoryOut]:
+    return Call("GET", f"/v1/jobs/{segment(job_id)}/history", reader(m.HistoryOut), params={"since": since})
+
+
+def job_history_windows(job_id: str, window: int) -> Call[m.WindowedHistoryOut]:
+    path = f"/v1/jobs/{segment(job_id)}/history"
+    return Call("GET", path, reader(m.WindowedHistoryOut), params={"window": window})
+
+
+def job_events(job_id: str) -> Call[None]:
+    """The stream's request; its body is read by `events.EventStream`, not by `read`."""
+    return Call("GET", f"/v1/jobs/{segment(job_id)}/events", no_content, headers={"Accept": "text/event-stream"})
+
+
+# Health ----------------------------------------------------------------------------------------
+
+
+def healthz() -> Call[m.Health]:
+    return Call("GET", "/healthz", reader(m.Health))
+
+
+def readyz() -> Call[m.Ready]:
+    return Call("GET", "/readyz", reader(m.Ready), retry=False)
+
+
+def metrics() -> Call[str]:
+    return Call("GET", "/metrics", text)

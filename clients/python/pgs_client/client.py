@@ -1,0 +1,208 @@
+"""`Client`: the service's API, one method per operation, synchronously (`AsyncClient` awaits).
+
+Each method is named after its operation id (`policies-create_decision` -> `create_decision`), takes
+the request body as its model or as a plain mapping, and returns the response model. Errors are the
+typed exceptions of `pgs_client.errors`; calls that got no answer, or an answer that says to try
+again, are tried again (`pgs_client.retry`) with the same `Idempotency-Key`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Iterator, Mapping
+from types import TracebackType
+from typing import Any, TypeVar, overload
+
+import httpx
+
+from pgs_client import calls
+from pgs_client import models as m
+from pgs_client.calls import Call
+from pgs_client.events import EventParser, JobEvent
+from pgs_client.retry import Retry
+from pgs_client.session import DEFAULT_TIMEOUT, Outcome, base_url_of, final, headers_of, wait_before_next
+
+T = TypeVar("T")
+Body = Mapping[str, Any]
+
+
+class Client:
+    """A connection to the service.
+
+        with Client("http://127.0.0.1:8000", api_key="pgs_...") as pgs:
+            policy = pgs.create_policy({"template": "hello_world"})
+
+    `base_url` defaults to $PGS_URL, else http://127.0.0.1:8000; `api_key` to $PGS_API_KEY. Give
+    `http_client` (any `httpx.Client`, e.g. Starlette's TestClient) or `transport` to choose how
+    requests travel; the client closes only an httpx client it made itself.
+    """
+
+    def __init__(
+        self,
+        base_url: str | None = None,
+        *,
+        api_key: str | None = None,
+        retry: Retry | None = None,
+        timeout: float | httpx.Timeout = DEFAULT_TIMEOUT,
+        headers: Mapping[str, str] | None = None,
+        http_client: httpx.Client | None = None,
+        transport: httpx.BaseTransport | None = None,
+    ) -> None:
+        self.base_url = base_url_of(base_url)
+        self.retry = retry or Retry()
+        self.headers = headers_of(api_key, headers)
+        self._owns_http = http_client is None
+        self.http = http_client or httpx.Client(timeout=timeout, transport=transport)
+
+    def close(self) -> None:
+        if self._owns_http:
+            self.http.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: type[BaseException] | BaseException | TracebackType | None) -> None:
+        self.close()
+
+    def _send(self, call: Call[Any], *, stream: bool = False) -> httpx.Response:
+        """The final answer to `call` (tried again as `self.retry` says); an error answer raises."""
+        for attempt in itertools.count(1):
+            request = call.request(self.http, self.base_url)
+            request.headers.update(self.headers)
+            outcome: Outcome
+            try:
+                outcome = self.http.send(request, stream=stream)
+                if stream and outcome.status_code >= 400:
+                    outcome.read()
+            except httpx.TransportError as exc:
+                outcome = exc
+            wait = wait_before_next(self.retry, call, attempt, outcome)
+            if wait is None:
+                return final(request, outcome)
+            if isinstance(outcome, httpx.Response):
+                outcome.close()
+            time.sleep(wait)
+        raise AssertionError("unreachable")  # itertools.count never ends
+
+    def _run(self, call: Call[T]) -> T:
+        return call.read(self._send(call))
+
+    # Policies, decisions, rewards ------------------------------------------------------------
+
+    def create_policy(self, body: m.PolicyCreate | Body, *, idempotency_key: str | None = None) -> m.PolicyOut:
+        """POST /v1/policies: a policy from a template or fully specified."""
+        return self._run(calls.create_policy(body, idempotency_key))
+
+    def list_policies(self, *, limit: int | None = None, offset: int | None = None) -> m.Page[m.PolicyOut]:
+        """GET /v1/policies: one page, newest first."""
+        return self._run(calls.list_policies(limit, offset))
+
+    def get_policy(self, policy_id: str) -> m.PolicyOut:
+        """GET /v1/policies/{id}."""
+        return self._run(calls.get_policy(policy_id))
+
+    def patch_policy(self, policy_id: str, body: m.PolicyPatch | Body) -> m.PolicyOut:
+        """PATCH /v1/policies/{id}: the name, the learning rate, the online options."""
+        return self._run(calls.patch_policy(policy_id, body))
+
+    def delete_policy(self, policy_id: str) -> None:
+        """DELETE /v1/policies/{id}, with its decisions."""
+        return self._run(calls.delete_policy(policy_id))
+
+    def get_theta(self, policy_id: str) -> m.ThetaOut:
+        """GET /v1/policies/{id}/theta: the parameters; `version` is what `put_theta` needs."""
+        return self._run(calls.get_theta(policy_id))
+
+    def put_theta(self, policy_id: str, body: m.ThetaIn | Body, *, if_match: int) -> m.ThetaOut:
+        """PUT /v1/policies/{id}/theta, if theta is still at version `if_match` (else PreconditionFailed)."""
+        return self._run(calls.put_theta(policy_id, body, if_match))
+
+    def create_decision(
+        self, policy_id: str, body: m.DecisionCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.DecisionOut:
+        """POST /v1/policies/{id}/decisions: an action for `body.state`."""
+        return self._run(calls.create_decision(policy_id, body, idempotency_key))
+
+    def reward_decision(
+        self, decision_id: str, body: m.RewardIn | Body, *, idempotency_key: str | None = None
+    ) -> m.RewardOut:
+        """POST /v1/decisions/{id}/reward: one online update."""
+        return self._run(calls.reward_decision(decision_id, body, idempotency_key))
+
+    def activate_decision(self, decision_id: str, *, idempotency_key: str | None = None) -> m.ActivationOut:
+        """POST /v1/decisions/{id}/activate: start a deferred decision's reward window."""
+        return self._run(calls.activate_decision(decision_id, idempotency_key))
+
+    def reward_batch(
+        self, policy_id: str, body: m.BatchRewardIn | Body, *, idempotency_key: str | None = None
+    ) -> m.BatchRewardOut:
+        """POST /v1/policies/{id}/rewards: a trajectory's rewards, one averaged update."""
+        return self._run(calls.reward_batch(policy_id, body, idempotency_key))
+
+    def reward_history(self, policy_id: str, *, window: int | None = None) -> m.RewardHistoryOut:
+        """GET /v1/policies/{id}/rewards: counts, and the mean reward per `window` rewards."""
+        return self._run(calls.reward_history(policy_id, window))
+
+    def policy_rollout(
+        self, policy_id: str, *, seed: int | None = None, greedy: bool | None = None, max_steps: int | None = None
+    ) -> m.RolloutOut:
+        """GET /v1/policies/{id}/rollout: one Puck World episode with the current theta."""
+        return self._run(calls.policy_rollout(policy_id, seed, greedy, max_steps))
+
+    # Training jobs -----------------------------------------------------------------------------
+
+    def create_job(self, body: m.JobCreate | Body, *, idempotency_key: str | None = None) -> m.JobOut:
+        """POST /v1/jobs: queue a training job (it trains a policy of its own)."""
+        return self._run(calls.create_job(body, idempotency_key))
+
+    def list_jobs(
+        self, *, status: m.JobStatus | str | None = None, limit: int | None = None, offset: int | None = None
+    ) -> m.Page[m.JobOut]:
+        """GET /v1/jobs: one page, newest first, optionally of one status."""
+        return self._run(calls.list_jobs(status, limit, offset))
+
+    def get_job(self, job_id: str) -> m.JobOut:
+        """GET /v1/jobs/{id}: status, attempts, progress."""
+        return self._run(calls.get_job(job_id))
+
+    def cancel_job(self, job_id: str, *, idempotency_key: str | None = None) -> m.JobOut:
+        """POST /v1/jobs/{id}/cancel."""
+        return self._run(calls.cancel_job(job_id, idempotency_key))
+
+    @overload
+    def job_history(self, job_id: str, *, window: None = None, since: int | None = None) -> m.HistoryOut: ...
+    @overload
+    def job_history(self, job_id: str, *, window: int, since: None = None) -> m.WindowedHistoryOut: ...
+    def job_history(
+        self, job_id: str, *, window: int | None = None, since: int | None = None
+    ) -> m.HistoryOut | m.WindowedHistoryOut:
+        """GET /v1/jobs/{id}/history: every epoch (after `since`), or the mean per `window` epochs."""
+        if window is not None:
+            return self._run(calls.job_history_windows(job_id, window))
+        return self._run(calls.job_history(job_id, since))
+
+    def job_events(self, job_id: str) -> Iterator[JobEvent]:
+        """GET /v1/jobs/{id}/events: the job at each change, until (and with) its `end` event."""
+        with self._send(calls.job_events(job_id), stream=True) as response:
+            parser = EventParser(response)
+            for line in response.iter_lines():
+                event = parser.feed(line)
+                if event is not None:
+                    yield event
+                    if event.event == "end":
+                        return
+
+    # Health ------------------------------------------------------------------------------------
+
+    def healthz(self) -> m.Health:
+        """GET /healthz: the process answers."""
+        return self._run(calls.healthz())
+
+    def readyz(self) -> m.Ready:
+        """GET /readyz: database reachable, schema at head (Unavailable otherwise; not retried)."""
+        return self._run(calls.readyz())
+
+    def metrics(self) -> str:
+        """GET /metrics: the Prometheus text."""
+        return self._run(calls.metrics())
