@@ -140,9 +140,9 @@ class Renderer:
             if name in seen:
                 return
             seen.add(name)
-            for ref in sorted(set(re.findall(r'"\$ref": "#/components/schemas/(\w+)"', json.dumps(
-                self.components[name]
-            )))):
+            for ref in sorted(
+                set(re.findall(r'"\$ref": "#/components/schemas/(\w+)"', json.dumps(self.components[name])))
+            ):
                 visit(ref)
             done.append(name)
 

@@ -28,8 +28,8 @@ Body = Mapping[str, Any]
 class AsyncClient:
     """A connection to the service for asyncio code; see `Client` for the arguments.
 
-        async with AsyncClient() as pgs:
-            decision = await pgs.create_decision(policy_id, {"state": [1.0]})
+    async with AsyncClient() as pgs:
+        decision = await pgs.create_decision(policy_id, {"state": [1.0]})
     """
 
     def __init__(
@@ -84,11 +84,15 @@ class AsyncClient:
 
     # Policies, decisions, rewards ------------------------------------------------------------
 
-    async def create_policy(self, body: m.PolicyCreate | Body, *, idempotency_key: str | None = None) -> m.PolicyOut:
+    async def create_policy(
+        self, body: m.PolicyCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.PolicyOut:
         """POST /v1/policies: a policy from a template or fully specified."""
         return await self._run(calls.create_policy(body, idempotency_key))
 
-    async def list_policies(self, *, limit: int | None = None, offset: int | None = None) -> m.Page[m.PolicyOut]:
+    async def list_policies(
+        self, *, limit: int | None = None, offset: int | None = None
+    ) -> m.Page[m.PolicyOut]:
         """GET /v1/policies: one page, newest first."""
         return await self._run(calls.list_policies(limit, offset))
 
@@ -124,7 +128,9 @@ class AsyncClient:
         """POST /v1/decisions/{id}/reward: one online update."""
         return await self._run(calls.reward_decision(decision_id, body, idempotency_key))
 
-    async def activate_decision(self, decision_id: str, *, idempotency_key: str | None = None) -> m.ActivationOut:
+    async def activate_decision(
+        self, decision_id: str, *, idempotency_key: str | None = None
+    ) -> m.ActivationOut:
         """POST /v1/decisions/{id}/activate: start a deferred decision's reward window."""
         return await self._run(calls.activate_decision(decision_id, idempotency_key))
 
@@ -139,7 +145,12 @@ class AsyncClient:
         return await self._run(calls.reward_history(policy_id, window))
 
     async def policy_rollout(
-        self, policy_id: str, *, seed: int | None = None, greedy: bool | None = None, max_steps: int | None = None
+        self,
+        policy_id: str,
+        *,
+        seed: int | None = None,
+        greedy: bool | None = None,
+        max_steps: int | None = None,
     ) -> m.RolloutOut:
         """GET /v1/policies/{id}/rollout: one Puck World episode with the current theta."""
         return await self._run(calls.policy_rollout(policy_id, seed, greedy, max_steps))
@@ -165,7 +176,9 @@ class AsyncClient:
         return await self._run(calls.cancel_job(job_id, idempotency_key))
 
     @overload
-    async def job_history(self, job_id: str, *, window: None = None, since: int | None = None) -> m.HistoryOut: ...
+    async def job_history(
+        self, job_id: str, *, window: None = None, since: int | None = None
+    ) -> m.HistoryOut: ...
     @overload
     async def job_history(self, job_id: str, *, window: int, since: None = None) -> m.WindowedHistoryOut: ...
     async def job_history(

@@ -155,7 +155,9 @@ def create_job(body: m.JobCreate | Mapping[str, Any], key: str | None) -> Call[m
     return post("/v1/jobs", reader(m.JobOut), body_of(m.JobCreate, body), key)
 
 
-def list_jobs(status: m.JobStatus | str | None, limit: int | None, offset: int | None) -> Call[m.Page[m.JobOut]]:
+def list_jobs(
+    status: m.JobStatus | str | None, limit: int | None, offset: int | None
+) -> Call[m.Page[m.JobOut]]:
     params = {"status": None if status is None else str(status), "limit": limit, "offset": offset}
     return Call("GET", "/v1/jobs", reader(m.Page[m.JobOut]), params=params)
 
@@ -179,7 +181,9 @@ def job_history_windows(job_id: str, window: int) -> Call[m.WindowedHistoryOut]:
 
 def job_events(job_id: str) -> Call[None]:
     """The stream's request; its body is read by `events.EventStream`, not by `read`."""
-    return Call("GET", f"/v1/jobs/{segment(job_id)}/events", no_content, headers={"Accept": "text/event-stream"})
+    return Call(
+        "GET", f"/v1/jobs/{segment(job_id)}/events", no_content, headers={"Accept": "text/event-stream"}
+    )
 
 
 # Health ----------------------------------------------------------------------------------------

@@ -90,7 +90,9 @@ class Client:
 
     # Policies, decisions, rewards ------------------------------------------------------------
 
-    def create_policy(self, body: m.PolicyCreate | Body, *, idempotency_key: str | None = None) -> m.PolicyOut:
+    def create_policy(
+        self, body: m.PolicyCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.PolicyOut:
         """POST /v1/policies: a policy from a template or fully specified."""
         return self._run(calls.create_policy(body, idempotency_key))
 
@@ -145,7 +147,12 @@ class Client:
         return self._run(calls.reward_history(policy_id, window))
 
     def policy_rollout(
-        self, policy_id: str, *, seed: int | None = None, greedy: bool | None = None, max_steps: int | None = None
+        self,
+        policy_id: str,
+        *,
+        seed: int | None = None,
+        greedy: bool | None = None,
+        max_steps: int | None = None,
     ) -> m.RolloutOut:
         """GET /v1/policies/{id}/rollout: one Puck World episode with the current theta."""
         return self._run(calls.policy_rollout(policy_id, seed, greedy, max_steps))
@@ -184,7 +191,8 @@ class Client:
 
     def job_events(self, job_id: str) -> Iterator[JobEvent]:
         """GET /v1/jobs/{id}/events: the job at each change, until (and with) its `end` event."""
-        with self._send(calls.job_events(job_id), stream=True) as response:
+        response = self._send(calls.job_events(job_id), stream=True)
+        try:
             parser = EventParser(response)
             for line in response.iter_lines():
                 event = parser.feed(line)
@@ -192,6 +200,8 @@ class Client:
                     yield event
                     if event.event == "end":
                         return
+        finally:
+            response.close()
 
     # Health ------------------------------------------------------------------------------------
 

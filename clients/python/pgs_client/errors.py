@@ -16,6 +16,7 @@ still becomes the class of its status, with its text as `detail`.
 
 from __future__ import annotations
 
+import contextlib
 import email.utils
 import json
 import time
@@ -169,14 +170,10 @@ def _problem(response: httpx.Response) -> Problem:
         if problem.status == response.status_code:
             return problem
     text = response.text.strip()
-    try:
+    with contextlib.suppress(ValueError, AttributeError):  # JSON with a detail, but not a problem
         text = str(json.loads(text).get("detail", text))
-    except (ValueError, AttributeError):
-        pass
     phrase = response.reason_phrase or f"HTTP {response.status_code}"
-    return Problem(
-        type="about:blank", title=phrase, status=response.status_code, detail=text[:500] or phrase
-    )
+    return Problem(type="about:blank", title=phrase, status=response.status_code, detail=text[:500] or phrase)
 
 
 def retry_after(headers: Mapping[str, str]) -> float | None:

@@ -65,5 +65,5 @@ class Retry:
         return asked if asked <= self.max_backoff else None
 
     def _backoff(self, attempt: int) -> float:
-        full = min(self.max_backoff, self.backoff * 2 ** (attempt - 1))
+        full = min(self.max_backoff, self.backoff * 2.0 ** (attempt - 1))
         return full / 2 + random.uniform(0, full / 2)

@@ -7,10 +7,10 @@ from collections.abc import Mapping
 
 import httpx
 
-from pgs_client.version import VERSION
 from pgs_client.calls import Call
 from pgs_client.errors import ConnectionFailed, error_for
 from pgs_client.retry import Retry
+from pgs_client.version import VERSION
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 DEFAULT_TIMEOUT = httpx.Timeout(30.0, connect=5.0)
