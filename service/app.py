@@ -76,6 +76,7 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
         batch_max=settings.write_batch_max,
         max_pending=settings.max_pending_writes,
         retry_after=settings.retry_after_seconds,
+        max_batch=settings.max_batch,
     )
     install_error_handlers(app)
     app.include_router(policies_router)

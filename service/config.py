@@ -39,6 +39,19 @@ class Settings(BaseSettings):
     retry_after_seconds: int = Field(
         1, ge=1, le=3600, description="`Retry-After` of a 503 for an overloaded writer or a busy database."
     )
+    max_batch: int = Field(
+        1024, ge=1, le=100_000, description="Most states of one batch decision request (422 above)."
+    )
+    idempotency_ttl_hours: float = Field(
+        24.0, gt=0, le=24 * 365, description="How long an Idempotency-Key and its answer are kept."
+    )
+    idempotency_wait_seconds: float = Field(
+        10.0,
+        gt=0,
+        le=600,
+        description="How long a retry waits for its key's first request still in flight (then 409); also "
+        "how long an attempt holds its key before a retry may take over an attempt that wrote nothing.",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = Field(
         "text", description="`json`: one JSON object per log line, with request and job ids."

@@ -49,8 +49,8 @@ UPDATES = Counter("pgs_policy_updates_total", "Updates of theta made by rewards 
 _RECORDED, _DRY_RUN = DECISIONS.labels("true"), DECISIONS.labels("false")
 
 
-def count_decision(recorded: bool) -> None:
-    (_RECORDED if recorded else _DRY_RUN).inc()
+def count_decision(recorded: bool, count: int = 1) -> None:
+    (_RECORDED if recorded else _DRY_RUN).inc(count)
 
 
 REWARD_DELAY = Histogram(

@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from datetime import datetime, timedelta
+from functools import lru_cache
+from itertools import chain
 from typing import Any, TypeVar
 
 import orjson
@@ -29,6 +31,22 @@ _POLICY_COLUMNS = (
     "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
     "min_probability"
 )
+
+
+INSERT_ROWS = 1000
+"""Most rows of one INSERT: 9,000 parameters, within SQLite's 32,766 and PostgreSQL's 65,535."""
+
+
+@lru_cache(maxsize=64)
+def _insert_decisions_sql(postgres: bool, n: int) -> str:
+    """The text of an INSERT of `n` decisions (the sizes seen last are kept: a batch repeats its size)."""
+    m = "%s" if postgres else "?"
+    js = f"CAST({m} AS JSON)" if postgres else m
+    row = f"({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m})"
+    return (
+        "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
+        "activated_at, created_at) VALUES " + ", ".join([row] * n)
+    )
 
 
 class WriteSql:
@@ -99,15 +117,12 @@ class WriteSql:
 
     def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
         """(id, policy_id, policy_version, state json, actions json, allowed json or None, probability,
-        activated_at or None, created_at) per decision."""
-        if rows:
-            m = self.mark
-            js = f"CAST({m} AS JSON)" if self.postgres else m
-            self.cursor.executemany(
-                "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
-                f"activated_at, created_at) VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m})",
-                rows,
-            )
+        activated_at or None, created_at) per decision: one multi-row INSERT per `INSERT_ROWS` rows
+        (a batch decision's rows in one statement: executemany stepped the statement once a row)."""
+        for at in range(0, len(rows), INSERT_ROWS):
+            chunk = rows[at : at + INSERT_ROWS]
+            sql = _insert_decisions_sql(self.postgres, len(chunk))
+            self.cursor.execute(sql, list(chain.from_iterable(chunk)))
 
     def due_for_default(self, now: datetime, limit: int) -> list[tuple[str, str, float]]:
         """(decision id, policy id, default reward) of up to `limit` decisions whose reward window

@@ -7,7 +7,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 
 from service.auth.caller import Caller, CallerDep, caller_of
+from service.config import Settings
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
+from service.errors import InvalidInput
 from service.fast_routes import FastRoute
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
@@ -19,6 +21,8 @@ from service.policies.schemas import (
     BaselineSpec,
     BatchRewardIn,
     BatchRewardOut,
+    DecisionBatchIn,
+    DecisionBatchOut,
     DecisionCreate,
     DecisionOut,
     OnlineOptions,
@@ -33,7 +37,7 @@ from service.policies.schemas import (
     ThetaOut,
 )
 from service.policies.writer import Writer
-from service.policies.writes import Decide, DecisionMade, Reward
+from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, Reward
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
@@ -131,6 +135,39 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
     return decision_body(made)
 
 
+def decisions_body(made: DecisionsMade) -> dict[str, Any]:
+    """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s."""
+    ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * len(made.joint)
+    policy_id, version, recorded, heads = made.policy_id, made.policy_version, made.recorded, made.heads
+    return {"decisions": [
+        {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded,
+         "heads": [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
+                   for (name, labels), a, pr in zip(heads, chosen, prs, strict=True)],
+         "probability": pr_a}
+        for d, chosen, prs, pr_a in zip(ids, made.actions, made.probabilities, made.joint, strict=True)
+    ]}  # fmt: skip
+
+
+async def decide_batch(
+    writer: Writer, caller: Caller, settings: Settings, policy_id: str, body: DecisionBatchIn
+) -> dict[str, Any]:
+    if len(body.states) > settings.max_batch:
+        message = f"at most {settings.max_batch} states per request (PGS_MAX_BATCH), got {len(body.states)}"
+        raise InvalidInput(
+            f"states: {message}; nothing was recorded. Split the batch.",
+            errors=[
+                {"loc": ["body", "states"], "pointer": "/states", "message": message, "type": "too_long"}
+            ],
+        )
+    op = DecideMany(
+        policy_id, body.states, greedy=body.mode == "greedy", record=body.record, caller=caller,
+        allowed=body.allowed, activate=body.activate,
+    )  # fmt: skip
+    made = await writer.decide_many(op)  # returns once committed; a refusal raises
+    count_decision(body.record, len(body.states))
+    return decisions_body(made)
+
+
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
     applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
     count_update(1, applied.delays)
@@ -159,6 +196,23 @@ async def create_decision(
     """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
     committed before the response and can be rewarded once; `record: false` is a dry run."""
     return await decide(writer, caller, policy_id, body)
+
+
+@router.post(
+    "/policies/{policy_id}/decisions/batch",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DecisionBatchOut,
+    summary="Ask the policy for many actions at once",
+    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
+)
+async def create_decisions(
+    policy_id: PolicyId, body: DecisionBatchIn, writer: WriterDep, caller: CallerDep, settings: SettingsDep
+) -> dict[str, Any]:
+    """Up to PGS_MAX_BATCH states (1,024 by default): each answered exactly as a single decision of
+    the same state would be, in order, all committed in one transaction before the response. A
+    state at fault (wrong length, bad mask) refuses the whole batch (422 naming its index); nothing
+    is recorded then."""
+    return await decide_batch(writer, caller, settings, policy_id, body)
 
 
 @router.post(
@@ -194,6 +248,13 @@ async def _fast_decide(request: Request, params: dict[str, str], body: DecisionC
     return await decide(await get_writer(request), caller_of(request), params["policy_id"], body)
 
 
+async def _fast_decide_batch(
+    request: Request, params: dict[str, str], body: DecisionBatchIn
+) -> dict[str, Any]:
+    writer, settings = await get_writer(request), request.app.state.settings
+    return await decide_batch(writer, caller_of(request), settings, params["policy_id"], body)
+
+
 async def _fast_reward(request: Request, params: dict[str, str], body: RewardIn) -> dict[str, Any]:
     return await reward_one(await get_writer(request), caller_of(request), params["decision_id"], body)
 
@@ -204,6 +265,9 @@ async def _fast_rewards(request: Request, params: dict[str, str], body: BatchRew
 
 FAST_ROUTES = [
     FastRoute("/v1/policies/{policy_id}/decisions", DecisionCreate, _fast_decide, status_code=201),
+    FastRoute(
+        "/v1/policies/{policy_id}/decisions/batch", DecisionBatchIn, _fast_decide_batch, status_code=201
+    ),
     FastRoute("/v1/decisions/{decision_id}/reward", RewardIn, _fast_reward),
     FastRoute("/v1/policies/{policy_id}/rewards", BatchRewardIn, _fast_rewards),
 ]

@@ -5,12 +5,14 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.schemas import Body, Finite, Id, Label, Name
 
 MAX_REWARD = 1e6
 MAX_STATE = 1_000_000
+MAX_BATCH_STATES = 100_000
+"""The schema's bound on a batch's states; the service's own is PGS_MAX_BATCH (at most this)."""
 Template = Literal["hello_world", "puck_world"]
 FeatureMapName = Literal["identity", "puck_direction"]
 Objective = Literal["probability", "log_probability"]
@@ -196,23 +198,62 @@ class ThetaOut(BaseModel):
     options: OnlineOptions
 
 
-class DecisionCreate(Body):
-    state: list[Finite] = Field(min_length=1, max_length=MAX_STATE, examples=[[1.0]])
-    mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
-    record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
-    activate: bool = Field(
-        True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window."
-    )
-    allowed: dict[Label, list[Label | Annotated[int, Field(ge=0)]]] | None = Field(
-        None,
+State = Annotated[list[Finite], Field(min_length=1, max_length=MAX_STATE)]
+Allowed = Annotated[
+    dict[Label, list[Label | Annotated[int, Field(ge=0)]]],
+    Field(
         max_length=64,
         description="The actions each named head may take (labels or indices); heads not named allow all. "
         "The softmax runs over the allowed ones; the others get probability 0 and are never sampled.",
         examples=[{"horizontal": ["left", "none"]}],
-    )
+    ),
+]
+Mode = Literal["sample", "greedy"]
+MODE_HELP = "sample: draw each head; greedy: argmax."
+RECORD_HELP = "false: a dry run, not stored and not rewardable."
+ACTIVATE_HELP = "false: no default reward until POST /v1/decisions/{id}/activate starts its window."
+
+
+class DecisionCreate(Body):
+    state: State = Field(examples=[[1.0]])
+    mode: Mode = Field("sample", description=MODE_HELP)
+    record: bool = Field(True, description=RECORD_HELP)
+    activate: bool = Field(True, description=ACTIVATE_HELP)
+    allowed: Allowed | None = None
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250], "mode": "greedy"}]}
+    }
+
+
+class DecisionBatchIn(Body):
+    """Many states of one policy, decided as the same number of single decisions would be, and
+    committed together: all recorded, or (one state at fault) none."""
+
+    states: list[State] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_STATES,
+        description="The states, at most PGS_MAX_BATCH (1,024 by default); the answer keeps their order.",
+        examples=[[[1.0], [1.0]]],
+    )
+    mode: Mode = Field("sample", description=MODE_HELP)
+    record: bool = Field(True, description=RECORD_HELP)
+    activate: bool = Field(True, description=ACTIVATE_HELP)
+    allowed: list[Allowed | None] | None = Field(
+        None, description="One entry per state (a single decision's `allowed`, or null: every action)."
+    )
+
+    @model_validator(mode="after")
+    def _one_mask_per_state(self) -> DecisionBatchIn:
+        if self.allowed is not None and len(self.allowed) != len(self.states):
+            raise ValueError(
+                f"allowed has {len(self.allowed)} entries for {len(self.states)} states: give one per state "
+                "(null where every action is allowed), or omit it"
+            )
+        return self
+
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"states": [[1.0], [1.0], [1.0]]}]}
     }
 
 
@@ -230,6 +271,10 @@ class DecisionOut(BaseModel):
     recorded: bool
     heads: list[HeadDecision]
     probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+
+
+class DecisionBatchOut(BaseModel):
+    decisions: list[DecisionOut] = Field(description="One per state, in the order of `states`.")
 
 
 class RewardIn(Body):

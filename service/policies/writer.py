@@ -31,16 +31,19 @@ from service.errors import DomainError, Unavailable, database_refusal
 from service.policies.repository import Transactions, WriteSql
 from service.policies.writes import (
     Decide,
+    DecideMany,
     DecisionMade,
+    DecisionsMade,
     Operation,
     Outcome,
     Reward,
     RewardsApplied,
     apply_batch,
+    weight_of,
 )
 
 log = logging.getLogger("service.writer")
-Answer = TypeVar("Answer", DecisionMade, RewardsApplied)
+Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
@@ -48,10 +51,14 @@ class Writer:
     """Owns the write path; requests hand it operations with `decide`, `reward` or `submit`."""
 
     def __init__(
-        self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1
-    ) -> None:
+        self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1,
+        max_batch: int = 1024,
+    ) -> None:  # fmt: skip
         self.engine = engine
-        self.batch_max = batch_max
+        self.batch_max = batch_max  # PGS_WRITE_BATCH_MAX: most operations of one transaction
+        # ...and most decisions: a batch decision request (PGS_MAX_BATCH states) is one operation of
+        # many decisions; a transaction takes them until this many (at least one operation).
+        self.batch_weight_max = max(batch_max, max_batch)
         self.max_pending = max_pending  # PGS_MAX_PENDING_WRITES: beyond it a new write is refused at once
         self.retry_after = retry_after  # PGS_RETRY_AFTER_SECONDS, of every 503 the writer answers
         self._lock = threading.Lock()
@@ -105,6 +112,10 @@ class Writer:
         """The decision, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), DecisionMade)
 
+    async def decide_many(self, op: DecideMany) -> DecisionsMade:
+        """The batch's decisions, once committed; raises the DomainError that refused the batch."""
+        return _expect(await self.submit(op), DecisionsMade)
+
     async def reward(self, op: Reward) -> RewardsApplied:
         """The update, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), RewardsApplied)
@@ -127,6 +138,7 @@ class Batcher:
         self.transactions = Transactions.for_engine(writer.engine, loop)
         self.rng = np.random.default_rng()  # one per batcher: a Generator is not thread-safe
         self.pending: list[tuple[Operation, asyncio.Future[Outcome]]] = []
+        self.pending_weight = 0  # the decisions and rewards of `pending`
         self.running = 0  # operations of the batch being run
         self.wake = asyncio.Event()
         self.idle = asyncio.Event()  # nothing pending and no batch running
@@ -143,6 +155,7 @@ class Batcher:
     def submit(self, op: Operation) -> asyncio.Future[Outcome]:
         future: asyncio.Future[Outcome] = self.loop.create_future()
         self.pending.append((op, future))
+        self.pending_weight += weight_of(op)
         self.idle.clear()
         self.wake.set()
         return future
@@ -157,17 +170,34 @@ class Batcher:
                 # a full batch waits: under overload each turn runs thousands of requests, and the
                 # writer would fall behind them (bench/overload.py).
                 for _ in range(BATCH_GATHER_TURNS):
-                    if len(self.pending) >= self.writer.batch_max:
+                    if self._full():
                         break
                     await asyncio.sleep(0)
-                batch = self.pending[: self.writer.batch_max]
-                del self.pending[: len(batch)]
+                batch = self._take()
                 self.running = len(batch)
                 try:
                     await self._run_batch(batch)
                 finally:
                     self.running = 0
             self.idle.set()
+
+    def _full(self) -> bool:
+        writer = self.writer
+        return len(self.pending) >= writer.batch_max or self.pending_weight >= writer.batch_weight_max
+
+    def _take(self) -> list[tuple[Operation, asyncio.Future[Outcome]]]:
+        """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
+        decisions and rewards, and always at least one."""
+        count, weight = 0, 0
+        for op, _ in self.pending:
+            w = weight_of(op)
+            if count and (count >= self.writer.batch_max or weight + w > self.writer.batch_weight_max):
+                break
+            count, weight = count + 1, weight + w
+        batch = self.pending[:count]
+        del self.pending[:count]
+        self.pending_weight -= weight
+        return batch
 
     async def _run_batch(self, batch: list[tuple[Operation, asyncio.Future[Outcome]]]) -> None:
         ops = [op for op, _ in batch]

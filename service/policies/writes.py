@@ -40,6 +40,26 @@ class Decide:
 
 
 @dataclass(frozen=True, slots=True)
+class DecideMany:
+    """Many states of one policy (a batch decision request): all recorded together, or none.
+
+    The same answers as one `Decide` per state, in order: the same checks, masks and floor, the
+    same maths (one vectorised call), the same draws of the generator."""
+
+    policy_id: str
+    states: list[list[float]]
+    greedy: bool
+    record: bool
+    caller: Caller = ANONYMOUS
+    allowed: list[dict[str, list[str | int]] | None] | None = None  # one per state, or None: all allowed
+    activate: bool = True
+
+    @property
+    def weight(self) -> int:
+        return len(self.states)
+
+
+@dataclass(frozen=True, slots=True)
 class Reward:
     """Rewards for decisions of one policy, applied as ONE update averaged over them.
 
@@ -51,7 +71,12 @@ class Reward:
     source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
-Operation = Decide | Reward
+Operation = Decide | DecideMany | Reward
+
+
+def weight_of(op: Operation) -> int:
+    """How many decisions or rewards an operation writes: what the writer's batches are sized by."""
+    return op.weight if isinstance(op, DecideMany) else 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,6 +98,20 @@ class DecisionMade:
 
 
 @dataclass(frozen=True, slots=True)
+class DecisionsMade:
+    """A batch's decisions, column by column (one row per state, in order): no object per decision."""
+
+    ids: list[str] | None  # None for a dry run
+    policy_id: str
+    policy_version: int
+    recorded: bool
+    heads: list[tuple[str, list[str]]]  # each head's name and action labels
+    probabilities: list[list[list[float]]]  # per state, per head
+    actions: list[list[int]]  # per state, per head
+    joint: list[float]  # per state
+
+
+@dataclass(frozen=True, slots=True)
 class RewardsApplied:
     policy_id: str
     policy_version: int
@@ -82,7 +121,7 @@ class RewardsApplied:
     """Seconds from each decision's activation (or creation, if never activated) to this reward."""
 
 
-Outcome = DecisionMade | RewardsApplied | DomainError
+Outcome = DecisionMade | DecisionsMade | RewardsApplied | DomainError
 
 
 def time_ordered_id() -> str:
@@ -92,17 +131,22 @@ def time_ordered_id() -> str:
     row on a random page of that index, so a batch of 16 decisions dirtied some 16 pages and
     every commit wrote and fsynced all of them (measured on a 32k-row table: COMMIT 0.8 ms; with
     these ids, which land at the index's right edge, 0.26 ms), and the gap grows with the table."""
-    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits, of which 74 are used
-    value = (
-        (time.time_ns() // 1_000_000) << 80
-        | 0x7 << 76  # version 7
-        | (rand >> 68) << 64  # 12 random bits
-        | 0x2 << 62  # the RFC 4122 variant
-        | (rand & 0x3FFF_FFFF_FFFF_FFFF)  # 62 random bits
-    )
-    # The canonical text, formatted directly (uuid.UUID would cost twice as much per decision).
-    h = f"{value:032x}"
-    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+    return time_ordered_ids(1)[0]
+
+
+def time_ordered_ids(n: int) -> list[str]:
+    """`n` ids of `time_ordered_id`'s form, of the same millisecond, from one read of the clock and
+    of the random source (a batch decision makes up to PGS_MAX_BATCH of them)."""
+    ms = (time.time_ns() // 1_000_000).to_bytes(6, "big")
+    rand = os.urandom(10 * n)  # 80 bits each, of which 74 are used
+    out = []
+    for at in range(0, 10 * n, 10):
+        r = rand[at : at + 10]
+        # version 7 in the high nibble of byte 6, the RFC 4122 variant in the top bits of byte 8;
+        # the canonical text formatted directly (uuid.UUID costs twice as much per id).
+        h = (ms + bytes((0x70 | (r[0] & 0x0F), r[1], 0x80 | (r[2] & 0x3F))) + r[3:]).hex()
+        out.append(f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}")
+    return out
 
 
 class UnitOfWork:
@@ -114,8 +158,9 @@ class UnitOfWork:
         self.decisions: dict[str, dict[str, Any]] = {}
         self.new_decisions: list[tuple[Any, ...]] = []
         self.rewarded: dict[str, tuple[float, str, int]] = {}
+        self.now = sql.time_param(utcnow())  # the transaction's time: created_at of its decisions
 
-    def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
+    def prefetch(self, decides: list[Decide | DecideMany], rewards: list[Reward]) -> None:
         """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
         decision_ids = [d for op in rewards for d, _ in op.items]
         if decision_ids:
@@ -133,16 +178,14 @@ class UnitOfWork:
         return policy
 
     def flush(self) -> None:
-        now = self.sql.time_param(utcnow())
+        now = self.now
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
             [(theta_to_bytes(p.theta), p.baseline_value, p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        self.sql.insert_decisions(
-            [(*row, now if active else None, now) for *row, active in self.new_decisions]
-        )
+        self.sql.insert_decisions(self.new_decisions)
         self.sql.mark_rewarded(
             [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
         )
@@ -154,22 +197,31 @@ class UnitOfWork:
 
 def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
     """Run a batch inside an open transaction: decisions first (grouped by policy, computed as
-    batches), then rewards in arrival order. The operations of a batch were all in flight at
-    once, so any order is a valid one."""
+    batches), then batch decisions, then rewards in arrival order. The operations of a batch were
+    all in flight at once, so any order is a valid one."""
     outcomes: list[Outcome | None] = [None] * len(ops)
     decides: dict[str, list[tuple[int, Decide]]] = {}
+    many: list[tuple[int, DecideMany]] = []
     rewards: list[tuple[int, Reward]] = []
     for i, op in enumerate(ops):
         if isinstance(op, Decide):
             decides.setdefault(op.policy_id, []).append((i, op))
+        elif isinstance(op, DecideMany):
+            many.append((i, op))
         else:
             rewards.append((i, op))
     uow = UnitOfWork(sql)
-    uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+    singles = [op for group in decides.values() for _, op in group]
+    uow.prefetch([*singles, *(op for _, op in many)], [op for _, op in rewards])
     for group in decides.values():
         results = decide_together(uow, [op for _, op in group], rng)
         for (i, _), outcome in zip(group, results, strict=True):
             outcomes[i] = outcome
+    for i, batch in many:
+        try:
+            outcomes[i] = decide_many(uow, batch, rng)
+        except DomainError as exc:
+            outcomes[i] = exc
     for i, reward in rewards:
         try:
             outcomes[i] = apply_rewards(uow, reward)
@@ -177,6 +229,55 @@ def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -
             outcomes[i] = exc
     uow.flush()
     return _every(outcomes)
+
+
+def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> DecisionsMade:
+    """A batch decision: every state checked as a single decision's would be (the first at fault
+    refuses the whole batch, naming its index), then decided in one call and recorded together."""
+    policy = uow.policy(op.policy_id)
+    if not op.caller.owns(policy.owner_id):
+        raise NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
+    allowed = op.allowed or [None] * len(op.states)
+    masks: list[Mask] = []
+    for index, (state, given) in enumerate(zip(op.states, allowed, strict=True)):
+        try:
+            policy.check_state(state)
+            masks.append(policy.mask_of(given))
+        except InvalidInput as exc:
+            raise _at_index(exc, index) from None
+    ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, masks)
+    if not all(ok):
+        raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
+    ids = None
+    if op.record:
+        ids = time_ordered_ids(len(op.states))
+        json, policy_id, version, now = uow.sql.json_param, policy.id, policy.version, uow.now
+        activated_at = now if op.activate else None
+        uow.new_decisions += [
+            (d, policy_id, version, json(state), json(chosen), None if mask is None else json(mask), pr_a,
+             activated_at, now)
+            for d, state, chosen, mask, pr_a in zip(ids, op.states, actions, masks, joint, strict=True)
+        ]  # fmt: skip
+    heads = [(h["name"], h["actions"]) for h in policy.heads]
+    return DecisionsMade(ids, policy.id, policy.version, op.record, heads, prs, actions, joint)
+
+
+def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
+    """A single decision's refusal as the batch's: the detail and the field errors name the state."""
+    errors = [_error_at(error, index) for error in exc.errors or []] or [
+        {"loc": ["body", "states", str(index)], "pointer": f"/states/{index}", "message": exc.detail,
+         "type": "invalid_state"}
+    ]  # fmt: skip
+    return InvalidInput(f"state {index} of the batch: {exc.detail}; nothing was recorded.", errors=errors)
+
+
+def _error_at(error: dict[str, Any], index: int) -> dict[str, Any]:
+    """A single decision's field error (``state``, or ``allowed.<head>``) at the batch's `index`."""
+    if error["loc"][1:2] == ["state"]:
+        return {**error, "loc": ["body", "states", str(index)], "pointer": f"/states/{index}"}
+    heads = [str(h) for h in error["loc"][2:]]
+    pointer = "/".join(["/allowed", str(index), *heads])
+    return {**error, "loc": ["body", "allowed", str(index), *heads], "pointer": pointer}
 
 
 def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator) -> list[Outcome]:
@@ -234,7 +335,8 @@ def _record(
                 uow.sql.json_param(chosen),
                 None if mask is None else uow.sql.json_param(mask),
                 pr_a,
-                op.activate,
+                uow.now if op.activate else None,
+                uow.now,
             )
         )
     heads = [
