@@ -226,7 +226,9 @@ def _identifier(name: str) -> str:
 
 
 def _docstring(text: str) -> str:
-    return '"""' + text.replace("\\", "\\\\").replace('"""', '\\"\\"\\"') + '"""'
+    """A class docstring, its later lines indented as the class body."""
+    escaped = text.replace("\\", "\\\\").replace('"""', '\\"\\"\\"')
+    return '"""' + escaped.replace("\n", "\n    ") + '"""'
 
 
 def render(schema: Schema) -> str:

@@ -118,6 +118,13 @@ def create_decision(
     return post(path, reader(m.DecisionOut), body_of(m.DecisionCreate, body), key)
 
 
+def create_decisions(
+    policy_id: str, body: m.DecisionBatchIn | Mapping[str, Any], key: str | None
+) -> Call[m.DecisionBatchOut]:
+    path = f"/v1/policies/{segment(policy_id)}/decisions/batch"
+    return post(path, reader(m.DecisionBatchOut), body_of(m.DecisionBatchIn, body), key)
+
+
 def reward_decision(
     decision_id: str, body: m.RewardIn | Mapping[str, Any], key: str | None
 ) -> Call[m.RewardOut]:

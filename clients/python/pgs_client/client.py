@@ -126,6 +126,13 @@ class Client:
         """POST /v1/policies/{id}/decisions: an action for `body.state`."""
         return self._run(calls.create_decision(policy_id, body, idempotency_key))
 
+    def create_decisions(
+        self, policy_id: str, body: m.DecisionBatchIn | Body, *, idempotency_key: str | None = None
+    ) -> m.DecisionBatchOut:
+        """POST /v1/policies/{id}/decisions/batch: one action per state of `body.states`, all recorded
+        together (or, one state at fault, none), in order."""
+        return self._run(calls.create_decisions(policy_id, body, idempotency_key))
+
     def reward_decision(
         self, decision_id: str, body: m.RewardIn | Body, *, idempotency_key: str | None = None
     ) -> m.RewardOut:

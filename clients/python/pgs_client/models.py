@@ -53,14 +53,17 @@ class BatchRewardOut(BaseModel):
     mean_reward: float
 
 
-class DecisionCreate(BaseModel):
+class DecisionBatchIn(BaseModel):
+    """Many states of one policy, decided as the same number of single decisions would be, and
+    committed together: all recorded, or (one state at fault) none."""
+
     model_config = ConfigDict(extra="forbid")
 
-    state: list[float]
+    states: list[list[float]] = Field(description="The states, at most PGS_MAX_BATCH (1,024 by default); the answer keeps their order.")
     mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
     activate: bool = Field(True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window.")
-    allowed: dict[str, list[str | int]] | None = Field(None, description="The actions each named head may take (labels or indices); heads not named allow all. The softmax runs over the allowed ones; the others get probability 0 and are never sampled.")
+    allowed: list[dict[str, list[str | int]] | None] | None = Field(None, description="One entry per state (a single decision's `allowed`, or null: every action).")
 
 
 class HeadDecision(BaseModel):
@@ -77,6 +80,20 @@ class DecisionOut(BaseModel):
     recorded: bool
     heads: list[HeadDecision]
     probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+
+
+class DecisionBatchOut(BaseModel):
+    decisions: list[DecisionOut] = Field(description="One per state, in the order of `states`.")
+
+
+class DecisionCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    state: list[float]
+    mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
+    record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
+    activate: bool = Field(True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window.")
+    allowed: dict[str, list[str | int]] | None = Field(None, description="The actions each named head may take (labels or indices); heads not named allow all. The softmax runs over the allowed ones; the others get probability 0 and are never sampled.")
 
 
 class FieldError(BaseModel):
