@@ -19,6 +19,7 @@ from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.fast_routes import add_fast_routes
 from service.gc_tuning import tune_for_serving
+from service.idempotency.middleware import Idempotency
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
@@ -83,6 +84,10 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(jobs_router)
     app.include_router(health.router)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
+    app.add_middleware(  # outside the fast routes (they get it too), inside the caller's authentication
+        Idempotency, engine=engine, ttl_hours=settings.idempotency_ttl_hours,
+        wait_seconds=settings.idempotency_wait_seconds,
+    )  # fmt: skip
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.

@@ -9,6 +9,8 @@ from fastapi import Depends, Path, Query, Request
 from sqlalchemy.orm import Session
 
 from service.config import Settings
+from service.idempotency.fence import current_fence
+from service.idempotency.store import hold_in_session
 from service.schemas import ID_PATTERN
 
 
@@ -23,9 +25,15 @@ def get_session(request: Request) -> Iterator[Session]:
     Used with `scope="function"` (SessionDep): the commit runs before the response is sent, so a
     commit the database refuses (full, locked) is answered as such, never after a 2xx already went
     out for a change that was rolled back (FastAPI's default for a dependency with yield ends it
-    after the response)."""
+    after the response).
+
+    A request with an Idempotency-Key marks its key applied in this transaction, so that the key
+    and the write commit together (service.idempotency.fence); a route that raised commits neither."""
     with request.app.state.sessionmaker() as session, session.begin():
         yield session
+        fence = current_fence.get()
+        if fence is not None:
+            hold_in_session(session, fence)
 
 
 class PageParams:

@@ -2,6 +2,7 @@
 
 from service.auth.models import ApiKey
 from service.db import Base
+from service.idempotency.models import IdempotencyKey
 from service.jobs.models import JobEpoch
 from service.policies.models import Decision, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
@@ -10,6 +11,7 @@ __all__ = [
     "ApiKey",
     "Base",
     "Decision",
+    "IdempotencyKey",
     "Job",
     "JobEpoch",
     "JobExecution",

@@ -124,6 +124,25 @@ class WriteSql:
             sql = _insert_decisions_sql(self.postgres, len(chunk))
             self.cursor.execute(sql, list(chain.from_iterable(chunk)))
 
+    def hold_key(self, owner: str, key: str, token: str, now: datetime) -> bool:
+        """Mark an Idempotency-Key applied in this transaction, if the attempt `token` still holds it
+        (service.idempotency.fence); False if a retry took it over."""
+        m = self.mark
+        self.cursor.execute(
+            f"UPDATE idempotency_keys SET applied_at = {m} WHERE owner = {m} AND key = {m} AND token = {m}",
+            (self.time_param(now), owner, key, token),
+        )
+        return bool(self.cursor.rowcount)
+
+    def unhold_key(self, owner: str, key: str, token: str) -> None:
+        """The attempt's write was refused (a domain error): nothing of it commits, so neither does
+        the mark."""
+        m = self.mark
+        self.cursor.execute(
+            f"UPDATE idempotency_keys SET applied_at = NULL WHERE owner = {m} AND key = {m} AND token = {m}",
+            (owner, key, token),
+        )
+
     def due_for_default(self, now: datetime, limit: int) -> list[tuple[str, str, float]]:
         """(decision id, policy id, default reward) of up to `limit` decisions whose reward window
         closed: active, unrewarded, older than their policy's wait, of a policy with a default and

@@ -27,7 +27,9 @@ from typing import TypeVar
 import numpy as np
 from sqlalchemy import Engine
 
-from service.errors import DomainError, Unavailable, database_refusal
+from service.db import utcnow
+from service.errors import Conflict, DomainError, Unavailable, database_refusal
+from service.idempotency.fence import TAKEN_OVER, Fence, current_fence
 from service.policies.repository import Transactions, WriteSql
 from service.policies.writes import (
     Decide,
@@ -43,6 +45,8 @@ from service.policies.writes import (
 )
 
 log = logging.getLogger("service.writer")
+Item = tuple[Operation, "asyncio.Future[Outcome]", Fence | None]
+"""An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
 Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
@@ -101,7 +105,7 @@ class Writer:
         batcher = self._batchers.get(loop)
         if batcher is None:
             batcher = self._batchers[loop] = Batcher(self, loop)
-        return await batcher.submit(op)
+        return await batcher.submit(op, current_fence.get())  # the request's Idempotency-Key, if any
 
     def pending_writes(self) -> int:
         """Operations handed over and not yet answered, across this process's batchers."""
@@ -137,7 +141,7 @@ class Batcher:
         self.loop = loop
         self.transactions = Transactions.for_engine(writer.engine, loop)
         self.rng = np.random.default_rng()  # one per batcher: a Generator is not thread-safe
-        self.pending: list[tuple[Operation, asyncio.Future[Outcome]]] = []
+        self.pending: list[Item] = []
         self.pending_weight = 0  # the decisions and rewards of `pending`
         self.running = 0  # operations of the batch being run
         self.wake = asyncio.Event()
@@ -152,9 +156,9 @@ class Batcher:
         """Operations handed over and not answered yet: queued, or in the batch being run."""
         return len(self.pending) + self.running
 
-    def submit(self, op: Operation) -> asyncio.Future[Outcome]:
+    def submit(self, op: Operation, fence: Fence | None = None) -> asyncio.Future[Outcome]:
         future: asyncio.Future[Outcome] = self.loop.create_future()
-        self.pending.append((op, future))
+        self.pending.append((op, future, fence))
         self.pending_weight += weight_of(op)
         self.idle.clear()
         self.wake.set()
@@ -185,11 +189,11 @@ class Batcher:
         writer = self.writer
         return len(self.pending) >= writer.batch_max or self.pending_weight >= writer.batch_weight_max
 
-    def _take(self) -> list[tuple[Operation, asyncio.Future[Outcome]]]:
+    def _take(self) -> list[Item]:
         """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
         decisions and rewards, and always at least one."""
         count, weight = 0, 0
-        for op, _ in self.pending:
+        for op, _, _ in self.pending:
             w = weight_of(op)
             if count and (count >= self.writer.batch_max or weight + w > self.writer.batch_weight_max):
                 break
@@ -199,11 +203,27 @@ class Batcher:
         self.pending_weight -= weight
         return batch
 
-    async def _run_batch(self, batch: list[tuple[Operation, asyncio.Future[Outcome]]]) -> None:
-        ops = [op for op, _ in batch]
+    def _apply(self, batch: list[Item], sql: WriteSql) -> list[Outcome]:
+        """The batch's operations in the open transaction. An operation sent with an Idempotency-Key
+        marks its key applied in this same transaction, or (a retry took the key over) runs not at
+        all; one refused by a domain error leaves its key unmarked (service.idempotency.fence)."""
+        ops = [op for op, _, _ in batch]
+        fences = [fence for _, _, fence in batch]
+        if not any(fences):  # the common case
+            return self.writer.apply(ops, sql, self.rng)
+        now = utcnow()
+        held = [f is None or sql.hold_key(f.owner, f.key, f.token, now) for f in fences]
+        results = iter(self.writer.apply([op for op, ok in zip(ops, held, strict=True) if ok], sql, self.rng))
+        outcomes: list[Outcome] = [next(results) if ok else Conflict(TAKEN_OVER) for ok in held]
+        for fence, ok, outcome in zip(fences, held, outcomes, strict=True):
+            if fence is not None and ok and isinstance(outcome, DomainError):
+                sql.unhold_key(fence.owner, fence.key, fence.token)
+        return outcomes
+
+    async def _run_batch(self, batch: list[Item]) -> None:
         try:
             outcomes = await self.transactions.run(
-                lambda sql: self.writer.apply(ops, sql, self.rng), more_waiting=lambda: bool(self.pending)
+                lambda sql: self._apply(batch, sql), more_waiting=lambda: bool(self.pending)
             )
         except Exception as exc:
             refusal = database_refusal(exc, retry_after=self.writer.retry_after)
@@ -220,7 +240,7 @@ class Batcher:
             else:
                 log.exception("a write failed")
                 outcomes = [_refused(exc)]
-        for (_, future), outcome in zip(batch, outcomes, strict=True):
+        for (_, future, _), outcome in zip(batch, outcomes, strict=True):
             if not future.done():  # the client went away; its write is committed all the same
                 future.set_result(outcome)
 

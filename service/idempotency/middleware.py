@@ -1,0 +1,216 @@
+"""ASGI middleware: `Idempotency-Key` on any POST under /v1, with no code in the routes.
+
+A keyed request is fingerprinted (method, path, query, and the body: as a JSON value when it is
+JSON, so key order and spacing do not matter), then its key is claimed for the caller (the API
+key, or the one user without authentication) in a transaction of its own:
+
+* new (or expired) key: the request runs, its attempt's `Fence` in `current_fence` so that the
+  write paths mark the key applied in the transaction of the write (service.idempotency.fence);
+  the answer is stored before its last byte is sent, so a client that read an answer can always
+  read it again. A 5xx, 408 or 429 answer is not kept (nothing was applied: the key is released);
+* answered key, same fingerprint: the stored answer again, with `Idempotent-Replayed: true`;
+* another fingerprint: 422, nothing runs;
+* in flight elsewhere: the retry waits (polling, up to PGS_IDEMPOTENCY_WAIT_SECONDS) and then
+  replays; past that, 409. An attempt that held the key for that long without writing is taken
+  over by the retry (its own write, if it still comes, is fenced off); one whose write committed
+  but whose answer was lost (the process died in between) answers 409 saying so.
+
+It sits inside the authentication (it needs the caller) and the body limit, outside the fast
+routes (they get it too). Unkeyed requests cost it one look at the headers.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import re
+import time
+from datetime import timedelta
+
+import anyio.to_thread
+import orjson
+from sqlalchemy import Engine
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.asgi import route_path
+from service.auth.caller import STATE_KEY
+from service.errors import Conflict, DomainError, InvalidInput
+from service.idempotency import store
+from service.idempotency.fence import Fence, current_fence
+from service.problems import domain_problem
+
+log = logging.getLogger("service.idempotency")
+METHODS = frozenset({"POST"})
+PREFIX = "/v1/"
+HEADER = b"idempotency-key"
+KEY = re.compile(rb"[\x20-\x7e]{1,255}")  # printable ASCII
+NOT_KEPT = frozenset({408, 429})  # and every 5xx: the key is released, a retry runs again
+REPLAYED = (b"idempotent-replayed", b"true")
+POLL_SECONDS = (0.005, 0.01, 0.02, 0.05, 0.1)  # a retry's waits between looks at the key, then the last
+
+
+class Idempotency:
+    def __init__(self, app: ASGIApp, *, engine: Engine, ttl_hours: float, wait_seconds: float) -> None:
+        self.app = app
+        self.engine = engine
+        self.ttl = timedelta(hours=ttl_hours)
+        self.wait = wait_seconds  # PGS_IDEMPOTENCY_WAIT_SECONDS: a retry's wait, an attempt's lease
+        self.lease = timedelta(seconds=wait_seconds)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] not in METHODS:
+            await self.app(scope, receive, send)
+            return
+        given = [v for k, v in scope["headers"] if k == HEADER]
+        if not given or not route_path(scope).startswith(PREFIX):
+            await self.app(scope, receive, send)
+            return
+        key = given[0].strip()
+        if len(given) > 1 or not KEY.fullmatch(key):
+            await domain_problem(_bad_key(len(given)))(scope, receive, send)
+            return
+        body = await _read_body(receive)
+        if body is None:  # the client went away mid-body: nothing to claim; the app answers that
+            await self.app(scope, _replay(b"", receive, disconnected=True), send)
+            return
+        caller = scope.get("state", {}).get(STATE_KEY)
+        owner = (caller.key_id if caller is not None else None) or ""
+        request = f"{scope['method']} {route_path(scope)}"
+        claimed = await self._claim(owner, key.decode(), _fingerprint(scope, body), request)
+        if isinstance(claimed, DomainError):
+            await domain_problem(claimed)(scope, receive, send)
+        elif isinstance(claimed, store.Answered):
+            await send({"type": "http.response.start", "status": claimed.status,
+                        "headers": [*claimed.headers, REPLAYED]})  # fmt: skip
+            await send({"type": "http.response.body", "body": claimed.body})
+        else:
+            await self._run(claimed.fence, scope, _replay(body, receive), send)
+
+    async def _claim(
+        self, owner: str, key: str, fingerprint: str, request: str
+    ) -> store.Claimed | store.Answered | DomainError:
+        """The key's state for this request, after waiting (bounded) for an attempt in flight."""
+        deadline, attempt = time.monotonic() + self.wait, 0
+        while True:
+            claimed = await anyio.to_thread.run_sync(
+                lambda: store.claim(
+                    self.engine, owner=owner, key=key, fingerprint=fingerprint, request=request, ttl=self.ttl,
+                    lease=self.lease,
+                )
+            )  # fmt: skip
+            if isinstance(claimed, store.Mismatch):
+                return InvalidInput(
+                    f"This Idempotency-Key was used for another request ({claimed.request}, or another "
+                    "body); nothing was done. Use a new key for a new request.",
+                    errors=[{"loc": ["header", "Idempotency-Key"], "pointer": None,
+                             "message": "reused with another request", "type": "idempotency_key_reused"}],
+                )  # fmt: skip
+            if not isinstance(claimed, store.InFlight):
+                return claimed
+            if claimed.applied and claimed.lease_over:
+                return Conflict(
+                    "The first request with this Idempotency-Key was applied, but the server stopped "
+                    "before it could keep the answer; it cannot be sent again. Read the resource to see it."
+                )
+            if time.monotonic() >= deadline:
+                return Conflict(
+                    f"The first request with this Idempotency-Key is still in flight after {self.wait:g} s "
+                    "(PGS_IDEMPOTENCY_WAIT_SECONDS); try again later to read its answer.",
+                    headers={"Retry-After": str(max(1, round(self.wait)))},
+                )
+            await asyncio.sleep(POLL_SECONDS[min(attempt, len(POLL_SECONDS) - 1)])
+            attempt += 1
+
+    async def _run(self, fence: Fence, scope: Scope, receive: Receive, send: Send) -> None:
+        status, headers, chunks, settled = 0, [], [], False
+
+        async def keep(message: Message) -> None:
+            nonlocal status, headers, settled
+            if message["type"] == "http.response.start":
+                status, headers = message["status"], list(message.get("headers", ()))
+            elif message["type"] == "http.response.body" and not settled:
+                chunks.append(message.get("body", b""))
+                if not message.get("more_body", False):
+                    settled = True
+                    await self._settle(fence, status, headers, b"".join(chunks))
+            await send(message)  # after a disconnect the server drops it; the answer is kept anyway
+
+        token = current_fence.set(fence)
+        try:
+            await self.app(scope, receive, keep)
+        finally:
+            current_fence.reset(token)
+            if not settled:  # the app raised: no answer to keep
+                await self._release(fence)
+
+    async def _settle(self, fence: Fence, status: int, headers: store.Headers, body: bytes) -> None:
+        if status >= 500 or status in NOT_KEPT:
+            await self._release(fence)
+            return
+        try:
+            await anyio.to_thread.run_sync(store.store_answer, self.engine, fence, status, headers, body)
+        except Exception:
+            # The answer still goes out; the key stays in flight (applied: a retry gets 409 after the lease).
+            log.exception("the answer of Idempotency-Key %r could not be kept", fence.key)
+
+    async def _release(self, fence: Fence) -> None:
+        try:
+            await anyio.to_thread.run_sync(store.release, self.engine, fence)
+        except Exception:
+            log.exception("Idempotency-Key %r could not be released", fence.key)
+
+
+def _bad_key(count: int) -> DomainError:
+    message = (
+        "send one Idempotency-Key header, not several"
+        if count > 1
+        else "must be 1 to 255 printable ASCII characters (a UUID is a good key)"
+    )
+    return DomainError(
+        f"Idempotency-Key: {message}; nothing was done.",
+        errors=[{"loc": ["header", "Idempotency-Key"], "pointer": None, "message": message,
+                 "type": "idempotency_key"}],
+    )  # fmt: skip
+
+
+def _fingerprint(scope: Scope, body: bytes) -> str:
+    """What makes two requests "the same": method, path, query, and the body (as a JSON value)."""
+    try:
+        canonical = orjson.dumps(orjson.loads(body), option=orjson.OPT_SORT_KEYS) if body else body
+    except orjson.JSONDecodeError:
+        canonical = body
+    digest = hashlib.sha256()
+    method, path, query = scope["method"].encode(), route_path(scope).encode(), scope.get("query_string", b"")
+    for part in (method, path, query, canonical):
+        digest.update(len(part).to_bytes(8, "big"))
+        digest.update(part)
+    return digest.hexdigest()
+
+
+async def _read_body(receive: Receive) -> bytes | None:
+    """The whole body, or None if the client disconnected before sending it."""
+    chunks = []
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return b"".join(chunks)
+
+
+def _replay(body: bytes, receive: Receive, *, disconnected: bool = False) -> Receive:
+    """A receive that gives the body already read (or the disconnect), then what the client sends next."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            if disconnected:
+                return {"type": "http.disconnect"}
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
