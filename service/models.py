@@ -3,13 +3,14 @@
 from service.auth.models import ApiKey
 from service.db import Base
 from service.jobs.models import JobEpoch
-from service.policies.models import Decision, Policy, RewardLogEntry
+from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 
 __all__ = [
     "ApiKey",
     "Base",
     "Decision",
+    "Episode",
     "Job",
     "JobEpoch",
     "JobExecution",

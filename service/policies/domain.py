@@ -38,7 +38,7 @@ from service.rl.policy import (
     plain_probabilities,
     plain_weighted_gradient_sum,
 )
-from service.rl.reinforce import DivergenceError, apply_update, plain_apply_update
+from service.rl.reinforce import DivergenceError, apply_update, checked_step, plain_apply_update
 
 FloatArray = NDArray[np.float64]
 Mask = list[list[int]] | None
@@ -85,6 +85,10 @@ class LivePolicy:
     baseline_rate: float = 0.1
     baseline_value: float = 0.0
     min_probability: float = 0.0
+    reward_to_go: bool = True
+    gamma: float = 1.0
+    episode_baseline: str = "none"
+    trajectories_per_update: int = 1
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -100,6 +104,8 @@ class LivePolicy:
             locked=row["training_job_id"] is not None, owner_id=row.get("owner_id"),
             baseline_kind=row["baseline_kind"], baseline_rate=row["baseline_rate"],
             baseline_value=row["baseline_value"], min_probability=row["min_probability"],
+            reward_to_go=bool(row["reward_to_go"]), gamma=row["gamma"],
+            episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
         )  # fmt: skip
 
     @cached_property
@@ -294,6 +300,42 @@ class LivePolicy:
             raise InvalidInput(self._diverged()) from exc
         self.theta = np.asarray(new, dtype=np.float64)
         self._rows = new
+
+    def apply_weighted(
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        weights: list[float],
+        masks: list[Mask] | None = None,
+    ) -> None:
+        """theta <- theta + alpha * sum_t w_t grad pr_{a_t} (the trainer's step: the weights carry
+        the 1/T and 1/K, service.rl.reinforce.step_weights), with masks and the floor; 422 (theta
+        unchanged) if the features or the new theta are not finite."""
+        if self.plain_python(len(states), masks):
+            phis = [self.plain_phi(state) for state in states]
+            if not all(plain_finite(phi) for phi in phis):
+                raise InvalidInput(NOT_FINITE_FEATURES)
+            gradient_sum = plain_weighted_gradient_sum(
+                self.rows, phis, actions, weights, self.head_sizes, self.objective
+            )
+            try:
+                new = plain_apply_update(self.rows, gradient_sum, 1, self.learning_rate)
+            except DivergenceError as exc:
+                raise InvalidInput(self._diverged()) from exc
+            self.theta, self._rows = np.asarray(new, dtype=np.float64), new
+            return
+        phi = self.features(np.asarray(states, dtype=np.float64))
+        with np.errstate(all="ignore"):
+            g = self.math.weighted_gradient_sum(
+                self.theta, phi, np.asarray(actions, dtype=np.int64), np.asarray(weights, dtype=np.float64),
+                objective=self.objective, derivative=self.derivative,
+                allowed=self.allowed(masks, len(states)), min_probability=self.min_probability,
+            )  # fmt: skip
+        try:
+            self.theta = checked_step(self.theta, g, self.learning_rate)
+        except DivergenceError as exc:
+            raise InvalidInput(self._diverged()) from exc
+        self._rows = None
 
     def _diverged(self) -> str:
         return (

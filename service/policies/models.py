@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String, text
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String, text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
@@ -39,6 +39,15 @@ class Policy(Base):
     # reward, applied by the workers (service/policies/defaults.py). None: wait forever / no default.
     reward_wait_seconds: Mapped[float | None] = mapped_column(Float)
     default_reward: Mapped[float | None] = mapped_column(Float)
+    # How an episode's rewards become one update (service/policies/episodes.py, docs/engine.md): the
+    # returns (R_t, or the discounted reward to go), the baseline over the update's steps, and how
+    # many ended episodes one update averages. An episode's end may override the first three.
+    reward_to_go: Mapped[bool] = mapped_column(Boolean, default=True, server_default=text("true"))
+    gamma: Mapped[float] = mapped_column(Float, default=1.0, server_default="1")
+    episode_baseline: Mapped[str] = mapped_column(String(16), default="none", server_default="none")
+    trajectories_per_update: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+    # Episodes left idle past PGS_EPISODE_TIMEOUT_SECONDS (no update was made from them).
+    abandoned_episodes: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Decisions that retention deleted (their rewards stay in reward_log).
     pruned_decisions: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Rewards applied by source, for /metrics (a sum over policies, not a scan of the rewards).
@@ -76,8 +85,12 @@ class Decision(Base):
     reward: Mapped[float | None] = mapped_column(Float)
     reward_source: Mapped[str | None] = mapped_column(String(16))  # "client" or "default"
     rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    # Rewards given together in one batch share an update; this names it.
+    # Rewards given together in one batch share an update; this names it. (An episode's decisions
+    # keep None here: their update is the episode's `update_version`, and the reward log's.)
     update_version: Mapped[int | None] = mapped_column(Integer)
+    # The episode the decision is a step of, and which step (0, 1, ...): None for a lone decision.
+    episode_id: Mapped[str | None] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"))
+    step: Mapped[int | None] = mapped_column(Integer)
 
     __table_args__ = (
         Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
@@ -87,7 +100,42 @@ class Decision(Base):
             "ix_decisions_open", "policy_id", "activated_at",
             postgresql_where=text("reward IS NULL"), sqlite_where=text("reward IS NULL"),
         ),
+        # An episode's steps in order; one decision per step.
+        Index("ix_decisions_episode_id_step", "episode_id", "step", unique=True),
     )  # fmt: skip
+
+
+class Episode(Base):
+    """A client-side episode: decisions join it in order; its end turns their rewards into an update.
+
+    `status`: `open` (taking decisions), `ended` (its rewards are in, waiting for the policy's
+    `trajectories_per_update` episodes), `applied` (its update is made: `update_version`), or
+    `abandoned` (idle past PGS_EPISODE_TIMEOUT_SECONDS: no update, its decisions closed)."""
+
+    __tablename__ = "episodes"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    steps: Mapped[int] = mapped_column(Integer, default=0)
+    metadata_: Mapped[dict[str, Any] | None] = mapped_column("metadata", JSON)
+    # The options its end used (the policy's, or the end's overrides); None until it ends.
+    reward_to_go: Mapped[bool | None] = mapped_column(Boolean)
+    gamma: Mapped[float | None] = mapped_column(Float)
+    baseline: Mapped[str | None] = mapped_column(String(16))
+    total_reward: Mapped[float | None] = mapped_column(Float)  # sum_t r_t, once ended
+    update_version: Mapped[int | None] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # Its creation, its last decision or attached reward: what the idle timeout counts from.
+    last_activity_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime())  # ended or abandoned
+
+    __table_args__ = (
+        # The ended episodes of a policy waiting for their update, oldest first.
+        Index("ix_episodes_policy_id_status_ended_at", "policy_id", "status", "ended_at"),
+        # The abandoning sweep: open episodes by their last activity.
+        Index("ix_episodes_status_last_activity_at", "status", "last_activity_at"),
+    )
 
 
 class RewardLogEntry(Base):

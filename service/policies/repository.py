@@ -15,7 +15,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from typing import Any, TypeVar
 
 import orjson
@@ -27,8 +27,20 @@ from service.policies.models import Decision, Policy, RewardLogEntry
 _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
     "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
-    "min_probability"
+    "min_probability, reward_to_go, gamma, episode_baseline, trajectories_per_update"
 )
+DECISION_COLUMNS = (
+    "id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at, activated_at, created_at, "
+    "episode_id, step"
+)
+
+
+def stored_time(value: Any) -> datetime:
+    """A stored time as an aware datetime (SQLite gives the text SQLAlchemy wrote, in UTC)."""
+    if isinstance(value, str):
+        return datetime.fromisoformat(value).replace(tzinfo=UTC)
+    stamp: datetime = value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+    return stamp
 
 
 class WriteSql:
@@ -42,7 +54,7 @@ class WriteSql:
     def _marks(self, n: int) -> str:
         return ", ".join([self.mark] * n)
 
-    def _rows(self) -> list[dict[str, Any]]:
+    def rows(self) -> list[dict[str, Any]]:
         names = [d[0] for d in self.cursor.description]
         return [dict(zip(names, row, strict=True)) for row in self.cursor.fetchall()]
 
@@ -61,24 +73,27 @@ class WriteSql:
         self.cursor.execute(
             f"SELECT {_POLICY_COLUMNS} FROM policies WHERE id IN ({self._marks(len(ids))}){lock}", ids
         )
-        out = self._rows()
+        out = self.rows()
         for record in out:
             if isinstance(record["heads"], str):
                 record["heads"] = orjson.loads(record["heads"])
             record["theta"] = bytes(record["theta"])
         return out
 
-    def load_decisions(self, decision_ids: Sequence[str]) -> dict[str, dict[str, Any]]:
-        ids = sorted(set(decision_ids))
-        lock = " ORDER BY id FOR UPDATE" if self.postgres else ""
-        self.cursor.execute(
-            "SELECT id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at, "
-            "activated_at, created_at "
-            f"FROM decisions WHERE id IN ({self._marks(len(ids))}){lock}",
-            ids,
+    def load_decisions(
+        self, decision_ids: Sequence[str], episode_ids: Sequence[str] = (), *, lock: bool = True
+    ) -> dict[str, dict[str, Any]]:
+        """Decisions by id, and every decision of the episodes named, in one statement (locked on
+        PostgreSQL unless `lock` is false: one lock order, decisions before episodes and policies)."""
+        ids, episodes = sorted(set(decision_ids)), sorted(set(episode_ids))
+        where = " OR ".join(
+            [f"id IN ({self._marks(len(ids))})"] * bool(ids)
+            + [f"episode_id IN ({self._marks(len(episodes))})"] * bool(episodes)
         )
+        locked = " ORDER BY id FOR UPDATE" if self.postgres and lock else ""
+        self.cursor.execute(f"SELECT {DECISION_COLUMNS} FROM decisions WHERE {where}{locked}", ids + episodes)
         out = {}
-        for record in self._rows():
+        for record in self.rows():
             for key in ("state", "actions", "allowed"):
                 if isinstance(record[key], str):
                     record[key] = orjson.loads(record[key])
@@ -99,13 +114,14 @@ class WriteSql:
 
     def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
         """(id, policy_id, policy_version, state json, actions json, allowed json or None, probability,
-        activated_at or None, created_at) per decision."""
+        episode_id or None, step or None, activated_at or None, created_at) per decision."""
         if rows:
             m = self.mark
             js = f"CAST({m} AS JSON)" if self.postgres else m
             self.cursor.executemany(
                 "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
-                f"activated_at, created_at) VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m})",
+                f"episode_id, step, activated_at, created_at) "
+                f"VALUES ({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m}, {m}, {m})",
                 rows,
             )
 
@@ -126,7 +142,7 @@ class WriteSql:
             cutoff = self.time_param(now - timedelta(seconds=wait))
             self.cursor.execute(
                 f"SELECT id FROM decisions WHERE policy_id = {self.mark} AND reward IS NULL "
-                f"AND activated_at IS NOT NULL AND activated_at <= {self.mark} "
+                f"AND activated_at IS NOT NULL AND activated_at <= {self.mark} AND episode_id IS NULL "
                 f"ORDER BY activated_at LIMIT {int(limit - len(due))}{lock}",
                 (policy_id, cutoff),
             )
@@ -143,8 +159,9 @@ class WriteSql:
                 rows,
             )
 
-    def mark_rewarded(self, rows: list[tuple[float, str, Any, int, str]]) -> None:
-        """(reward, source, rewarded_at, update_version, id) per decision."""
+    def mark_rewarded(self, rows: list[tuple[float, str, Any, int | None, str]]) -> None:
+        """(reward, source, rewarded_at, update_version, id) per decision (version None: a reward
+        kept on an episode's step, whose update is the episode's)."""
         if rows:
             m = self.mark
             self.cursor.executemany(

@@ -82,6 +82,11 @@ def _policy_out(policy: Policy) -> PolicyOut:
         min_probability=policy.min_probability,
         reward_wait_seconds=policy.reward_wait_seconds,
         default_reward=policy.default_reward,
+        reward_to_go=policy.reward_to_go,
+        gamma=policy.gamma,
+        episode_baseline=policy.episode_baseline,
+        trajectories_per_update=policy.trajectories_per_update,
+        abandoned_episodes=policy.abandoned_episodes,
         version=policy.version,
         created_at=policy.created_at,
         updated_at=policy.updated_at,
@@ -101,6 +106,10 @@ def _theta_out(policy: Policy) -> ThetaOut:
             min_probability=policy.min_probability,
             reward_wait_seconds=policy.reward_wait_seconds,
             default_reward=policy.default_reward,
+            reward_to_go=policy.reward_to_go,
+            gamma=policy.gamma,
+            episode_baseline=policy.episode_baseline,
+            trajectories_per_update=policy.trajectories_per_update,
         ),
     )
 
@@ -116,7 +125,7 @@ def decision_body(made: DecisionMade) -> dict[str, Any]:
         "recorded": made.recorded,
         "heads": [{"name": h.name, "index": h.index, "label": h.label, "probabilities": h.probabilities}
                   for h in made.heads],
-        "probability": made.probability,
+        "probability": made.probability, "episode_id": made.episode_id, "step": made.step,
     }  # fmt: skip
 
 
@@ -124,7 +133,7 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
     greedy = body.mode == "greedy"
     op = Decide(
         policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed,
-        activate=body.activate,
+        activate=body.activate, episode_id=body.episode_id,
     )  # fmt: skip
     made = await writer.decide(op)  # returns once committed; a refusal raises
     count_decision(body.record)
@@ -133,7 +142,8 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
 
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
     applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
-    count_update(1, applied.delays)
+    if not applied.attached:  # attached to an episode's step: its end makes the update
+        count_update(1, applied.delays)
     return {"decision_id": decision_id, "policy_id": applied.policy_id, "reward": body.reward,
             "policy_version": applied.policy_version}  # fmt: skip
 
@@ -141,7 +151,8 @@ async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: Rew
 async def reward_many(writer: Writer, caller: Caller, policy_id: str, body: BatchRewardIn) -> dict[str, Any]:
     items = [(r.decision_id, r.reward) for r in body.rewards]
     applied = await writer.reward(Reward(items=items, policy_id=policy_id, caller=caller))
-    count_update(len(items), applied.delays)
+    if not applied.attached:
+        count_update(len(items), applied.delays)
     return {"policy_id": applied.policy_id, "policy_version": applied.policy_version,
             "count": applied.count, "mean_reward": applied.mean_reward}  # fmt: skip
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -15,6 +15,11 @@ Template = Literal["hello_world", "puck_world"]
 FeatureMapName = Literal["identity", "puck_direction"]
 Objective = Literal["probability", "log_probability"]
 Derivative = Literal["analytic", "finite_difference"]
+EpisodeBaseline = Literal["none", "mean", "normalize"]
+EpisodeStatus = Literal["open", "ended", "applied", "abandoned"]
+MAX_EPISODE_STEPS = 100_000
+"""Most decisions one episode takes (its end is one transaction over all of them)."""
+MAX_TRAJECTORIES_PER_UPDATE = 4096
 
 
 class HeadSpec(Body):
@@ -83,6 +88,30 @@ DefaultReward = Annotated[
 ]
 
 
+RewardToGo = Annotated[
+    bool,
+    Field(
+        description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k "
+        "(true), or by r_t alone (false, the article's rule)."
+    ),
+]
+Gamma = Annotated[
+    float, Field(ge=0, le=1, allow_inf_nan=False, description="The discount of the returns to go.")
+]
+EpisodeBaselineField = Annotated[
+    EpisodeBaseline,
+    Field(
+        description="What an episode update subtracts from its steps' returns: none; mean (their mean "
+        "over the update's steps); normalize (standardised: (G - mean) / (std + 1e-8))."
+    ),
+]
+TrajectoriesPerUpdate = Annotated[
+    int,
+    Field(ge=1, le=MAX_TRAJECTORIES_PER_UPDATE,
+          description="Ended episodes averaged into one update (the update waits for this many)."),
+]  # fmt: skip
+
+
 class PolicyCreate(Body):
     """A policy from a template (any field overridable) or fully specified."""
 
@@ -103,6 +132,10 @@ class PolicyCreate(Body):
     min_probability: MinProbability | None = Field(None, description="Default 0: no floor.")
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo | None = Field(None, description="Default true.")
+    gamma: Gamma | None = Field(None, description="Default 1.")
+    episode_baseline: EpisodeBaselineField | None = Field(None, description="Default none.")
+    trajectories_per_update: TrajectoriesPerUpdate | None = Field(None, description="Default 1.")
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
@@ -129,6 +162,12 @@ class PolicyPatch(Body):
     min_probability: MinProbability | None = None
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo | None = None
+    gamma: Gamma | None = None
+    episode_baseline: EpisodeBaselineField | None = None
+    trajectories_per_update: TrajectoriesPerUpdate | None = Field(
+        None, description="Takes effect at the next episode's end (which applies every episode waiting)."
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
@@ -157,6 +196,13 @@ class PolicyOut(BaseModel):
     min_probability: float
     reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
     default_reward: float | None = Field(description="null: no default reward.")
+    reward_to_go: bool
+    gamma: float
+    episode_baseline: EpisodeBaseline
+    trajectories_per_update: int
+    abandoned_episodes: int = Field(
+        description="Episodes left idle past the timeout: no update came of them."
+    )
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
     updated_at: datetime
@@ -175,6 +221,10 @@ class OnlineOptions(Body):
     min_probability: MinProbability = 0.0
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo = True
+    gamma: Gamma = 1.0
+    episode_baseline: EpisodeBaselineField = "none"
+    trajectories_per_update: TrajectoriesPerUpdate = 1
 
 
 class ThetaIn(Body):
@@ -210,6 +260,12 @@ class DecisionCreate(Body):
         "The softmax runs over the allowed ones; the others get probability 0 and are never sampled.",
         examples=[{"horizontal": ["left", "none"]}],
     )
+    episode_id: Id | None = Field(
+        None,
+        description="The open episode (POST /v1/policies/{id}/episodes) this decision is the next step of. "
+        "An episode's decisions have no reward window and no default reward; their rewards come with "
+        "the episode's end (or are attached with POST /v1/decisions/{id}/reward, which makes no update).",
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250], "mode": "greedy"}]}
@@ -230,6 +286,8 @@ class DecisionOut(BaseModel):
     recorded: bool
     heads: list[HeadDecision]
     probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+    episode_id: str | None = Field(None, description="The episode it is a step of (null: none).")
+    step: int | None = Field(None, description="Its step in that episode: 0, 1, ...")
 
 
 class RewardIn(Body):
@@ -292,8 +350,9 @@ class RewardHistoryOut(BaseModel):
     window: int
     count: int = Field(description="Rewarded decisions in all.")
     decisions: int = Field(description="Recorded decisions in all, rewarded or not (pruned ones included).")
-    by_source: dict[Literal["client", "default"], int] = Field(
-        description="Rewards sent by clients, and default rewards applied when a reward window closed."
+    by_source: dict[Literal["client", "default", "episode"], int] = Field(
+        description="Rewards sent by clients, default rewards applied when a reward window closed, and "
+        "the steps' rewards of episode updates."
     )
     mean_reward: float | None
     windows: list[RewardWindow] = Field(
@@ -317,3 +376,52 @@ class RolloutOut(BaseModel):
 class ActivationOut(BaseModel):
     decision_id: str
     activated_at: datetime = Field(description="When its reward window started (the first activation).")
+
+
+class EpisodeCreate(Body):
+    metadata: dict[str, Any] | None = Field(
+        None,
+        description="Any JSON object, kept with the episode and shown by GET (a seed, an environment name).",
+        examples=[{"env": "CartPole-v1", "seed": 7}],
+    )
+
+
+class EpisodeEnd(Body):
+    """The episode's rewards, one per decision in order, and overrides of the policy's options."""
+
+    rewards: list[Annotated[Finite, Field(ge=-MAX_REWARD, le=MAX_REWARD)]] | None = Field(
+        None,
+        max_length=MAX_EPISODE_STEPS,
+        description="r_0 ... r_{T-1}, one per decision of the episode; omitted when every decision's "
+        "reward was attached (POST /v1/decisions/{id}/reward).",
+    )
+    reward_to_go: RewardToGo | None = Field(None, description="Omitted: the policy's.")
+    gamma: Gamma | None = Field(None, description="Omitted: the policy's.")
+    episode_baseline: EpisodeBaselineField | None = Field(
+        None,
+        description="Omitted: the policy's. With several episodes per update, the one of the end "
+        "that completes the update applies to all of them.",
+    )
+
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"rewards": [0.0, 0.0, 1.0]}, {"rewards": [1, -1], "gamma": 0.9}]}
+    }
+
+
+class EpisodeOut(BaseModel):
+    id: str
+    policy_id: str
+    status: EpisodeStatus = Field(
+        description="open: taking decisions; ended: its rewards are in and it waits for the policy's "
+        "trajectories_per_update episodes; applied: its update was made; abandoned: idle past the timeout."
+    )
+    steps: int = Field(description="Decisions it has (T).")
+    return_: float | None = Field(serialization_alias="return", description="sum_t r_t; null until it ends.")
+    update_version: int | None = Field(description="The policy version its update made; null until then.")
+    reward_to_go: bool | None = Field(description="The options its end used (null until it ends).")
+    gamma: float | None
+    episode_baseline: EpisodeBaseline | None
+    metadata: dict[str, Any] | None
+    created_at: datetime
+    last_activity_at: datetime
+    ended_at: datetime | None = Field(description="When it ended or was abandoned.")

@@ -42,7 +42,13 @@ ONLINE_DEFAULTS: dict[str, Any] = {
     "min_probability": 0.0,
     "reward_wait_seconds": None,
     "default_reward": None,
+    # Episodes: returns to go, undiscounted, no baseline, one episode per update (docs/engine.md).
+    "reward_to_go": True,
+    "gamma": 1.0,
+    "episode_baseline": "none",
+    "trajectories_per_update": 1,
 }
+EPISODE_OPTIONS = ("reward_to_go", "gamma", "episode_baseline", "trajectories_per_update")
 
 # The article's two examples as policy templates; a request may override any field.
 TEMPLATES: dict[str, dict[str, Any]] = {
@@ -149,6 +155,7 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         min_probability=spec["min_probability"],
         reward_wait_seconds=spec["reward_wait_seconds"],
         default_reward=spec["default_reward"],
+        **{option: spec[option] for option in EPISODE_OPTIONS},
         version=0,
         owner_id=caller.key_id,
         created_at=now,
@@ -208,7 +215,7 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller:
         policy.min_probability = body.min_probability
     if body.baseline is not None:  # b keeps its value: the running mean goes on from where it is
         policy.baseline_kind, policy.baseline_rate = body.baseline.kind, body.baseline.rate
-    options = {"name", "learning_rate", "reward_wait_seconds", "default_reward"}
+    options = {"name", "learning_rate", "reward_wait_seconds", "default_reward", *EPISODE_OPTIONS}
     for field, value in body.model_dump(exclude_none=True, include=options).items():
         setattr(policy, field, value)
     policy.updated_at = utcnow()
@@ -268,6 +275,8 @@ def replace_theta(
             options.reward_wait_seconds,
             options.default_reward,
         )
+        for option in EPISODE_OPTIONS:
+            setattr(policy, option, getattr(options, option))
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline
     policy.version += 1
@@ -289,7 +298,7 @@ def reward_history(session: Session, policy_id: str, window: int, *, caller: Cal
         window=window,
         count=len(rewards),
         decisions=repo.count_decisions(session, policy_id),
-        by_source={source: sum(s == source for _, s in log) for source in ("client", "default")},
+        by_source={source: sum(s == source for _, s in log) for source in ("client", "default", "episode")},
         mean_reward=sum(rewards) / len(rewards) if rewards else None,
         windows=windows,
     )
@@ -342,6 +351,11 @@ def activate_decision(session: Session, decision_id: str, *, caller: Caller) -> 
     owner = repo.get_policy(session, decision.policy_id) if decision is not None else None
     if decision is None or owner is None or not caller.owns(owner.owner_id):
         raise NotFound(f"There is no decision {decision_id}.")
+    if decision.episode_id is not None:
+        raise Conflict(
+            f"Decision {decision_id} is step {decision.step} of episode {decision.episode_id}: an episode's "
+            "decisions have no reward window; their rewards come with the episode's end."
+        )
     if decision.activated_at is None:
         decision.activated_at = utcnow()
     return decision.activated_at

@@ -28,6 +28,7 @@ import numpy as np
 from sqlalchemy import Engine
 
 from service.errors import DomainError, Unavailable, database_refusal
+from service.policies.episodes import EndEpisode, EpisodeEnded
 from service.policies.repository import Transactions, WriteSql
 from service.policies.writes import (
     Decide,
@@ -40,7 +41,7 @@ from service.policies.writes import (
 )
 
 log = logging.getLogger("service.writer")
-Answer = TypeVar("Answer", DecisionMade, RewardsApplied)
+Answer = TypeVar("Answer", DecisionMade, RewardsApplied, EpisodeEnded)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
@@ -108,6 +109,11 @@ class Writer:
     async def reward(self, op: Reward) -> RewardsApplied:
         """The update, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), RewardsApplied)
+
+    async def end_episode(self, op: EndEpisode) -> EpisodeEnded:
+        """The episode's end (and its update, if it completes one), once committed; raises the
+        DomainError that refused it."""
+        return _expect(await self.submit(op), EpisodeEnded)
 
     async def drain(self) -> None:
         """Commit and answer what this event loop handed over, and release its connection."""

@@ -1,8 +1,9 @@
 """What the writer does inside one transaction: decisions and rewards, and what they answer.
 
-An operation (`Decide`, `Reward`) is a request's write; `apply_batch` runs a batch of them in
-one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, or the
-`DomainError` that refused it (unknown id, already rewarded, divergence), which changed nothing.
+An operation (`Decide`, `Reward`, `EndEpisode`) is a request's write; `apply_batch` runs a batch of
+them in one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, an
+`EpisodeEnded` (episodes.py), or the `DomainError` that refused it (unknown id, already rewarded,
+divergence), which changed nothing.
 Outcomes are plain data: the HTTP layer decides how they look on the wire (policies/router.py).
 """
 
@@ -11,8 +12,9 @@ from __future__ import annotations
 import os
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC
 from typing import Any
 
 import numpy as np
@@ -21,7 +23,9 @@ from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
 from service.policies.domain import LivePolicy, Mask, theta_to_bytes
-from service.policies.repository import WriteSql
+from service.policies.episode_sql import load_episodes, write_episodes
+from service.policies.episodes import EndEpisode, EpisodeEnded, attach, check_join, end_episode, join
+from service.policies.repository import WriteSql, stored_time
 
 OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
 
@@ -37,6 +41,7 @@ class Decide:
     caller: Caller = ANONYMOUS
     allowed: dict[str, list[str | int]] | None = None  # head name -> allowed labels or indices
     activate: bool = True  # False: its reward window starts at POST /v1/decisions/{id}/activate
+    episode_id: str | None = None  # the open episode it is the next step of (episodes.py)
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,7 +56,7 @@ class Reward:
     source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
-Operation = Decide | Reward
+Operation = Decide | Reward | EndEpisode
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +75,8 @@ class DecisionMade:
     recorded: bool
     heads: list[HeadChoice]
     probability: float
+    episode_id: str | None = None
+    step: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,9 +87,11 @@ class RewardsApplied:
     mean_reward: float
     delays: list[float]
     """Seconds from each decision's activation (or creation, if never activated) to this reward."""
+    attached: bool = False
+    """The rewards were attached to steps of open episodes: no update (their episodes' ends make it)."""
 
 
-Outcome = DecisionMade | RewardsApplied | DomainError
+Outcome = DecisionMade | RewardsApplied | EpisodeEnded | DomainError
 
 
 def time_ordered_id() -> str:
@@ -113,14 +122,25 @@ class UnitOfWork:
         self.policies: dict[str, LivePolicy] = {}
         self.decisions: dict[str, dict[str, Any]] = {}
         self.new_decisions: list[tuple[Any, ...]] = []
-        self.rewarded: dict[str, tuple[float, str, int]] = {}
+        self.rewarded: dict[str, tuple[float, str, int | None]] = {}  # version None: no update (yet)
+        self.episodes: dict[str, dict[str, Any]] = {}
+        self.changed_episodes: set[str] = set()
+        self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
+        self.now = utcnow()
 
-    def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
-        """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
+    def prefetch(self, decides: list[Decide], rewards: list[Reward], ends: Sequence[EndEpisode] = ()) -> None:
+        """Read (and on PostgreSQL lock) every row the batch needs, a statement per table, in the
+        order episode_sql.py gives: decisions, episodes, policies."""
         decision_ids = [d for op in rewards for d, _ in op.items]
-        if decision_ids:
-            self.decisions = self.sql.load_decisions(decision_ids)
+        ended = [op.episode_id for op in ends]
+        if decision_ids or ended:
+            self.decisions = self.sql.load_decisions(decision_ids, ended)
+        episode_ids = {op.episode_id for op in decides if op.episode_id is not None} | set(ended)
+        episode_ids |= {r["episode_id"] for r in self.decisions.values() if r["episode_id"] is not None}
+        if episode_ids:
+            self.episodes = load_episodes(self.sql, list(episode_ids))
         policy_ids = {op.policy_id for op in decides} | {r["policy_id"] for r in self.decisions.values()}
+        policy_ids |= {e["policy_id"] for e in self.episodes.values()}
         if policy_ids:
             self.policies = {
                 row["id"]: LivePolicy.from_row(row) for row in self.sql.load_policies(list(policy_ids))
@@ -133,7 +153,7 @@ class UnitOfWork:
         return policy
 
     def flush(self) -> None:
-        now = self.sql.time_param(utcnow())
+        now = self.sql.time_param(self.now)
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
@@ -148,8 +168,10 @@ class UnitOfWork:
         )
         self.sql.log_rewards(
             [(d, self.decisions[d]["policy_id"], version, reward, source, now)
-             for d, (reward, source, version) in self.rewarded.items()]
+             for d, (reward, source, version) in self.rewarded.items() if version is not None]
+            + [(*row[:5], now) for row in self.logged]
         )  # fmt: skip
+        write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
 
 
 def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
@@ -158,21 +180,25 @@ def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -
     once, so any order is a valid one."""
     outcomes: list[Outcome | None] = [None] * len(ops)
     decides: dict[str, list[tuple[int, Decide]]] = {}
-    rewards: list[tuple[int, Reward]] = []
+    others: list[tuple[int, Reward | EndEpisode]] = []
     for i, op in enumerate(ops):
         if isinstance(op, Decide):
             decides.setdefault(op.policy_id, []).append((i, op))
         else:
-            rewards.append((i, op))
+            others.append((i, op))
     uow = UnitOfWork(sql)
-    uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+    uow.prefetch(
+        [op for group in decides.values() for _, op in group],
+        [op for _, op in others if isinstance(op, Reward)],
+        [op for _, op in others if isinstance(op, EndEpisode)],
+    )
     for group in decides.values():
         results = decide_together(uow, [op for _, op in group], rng)
         for (i, _), outcome in zip(group, results, strict=True):
             outcomes[i] = outcome
-    for i, reward in rewards:
+    for i, op in others:
         try:
-            outcomes[i] = apply_rewards(uow, reward)
+            outcomes[i] = apply_rewards(uow, op) if isinstance(op, Reward) else end_episode(uow, op, uow.now)
         except DomainError as exc:
             outcomes[i] = exc
     uow.flush()
@@ -192,10 +218,12 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
             outcomes[i] = NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
             continue
         try:
+            if op.episode_id is not None:
+                check_join(uow, op.episode_id, policy, record=op.record)
             policy.check_state(op.state)
             masks.append(policy.mask_of(op.allowed))
             valid.append(i)
-        except InvalidInput as exc:
+        except DomainError as exc:
             outcomes[i] = exc
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
@@ -222,9 +250,16 @@ def _record(
     uow: UnitOfWork, policy: LivePolicy, op: Decide, mask: Mask, chosen: list[int], prs: list[list[float]],
     pr_a: float,
 ) -> DecisionMade:  # fmt: skip
-    decision_id = None
+    decision_id = step = None
     if op.record:
         decision_id = time_ordered_id()
+        if op.episode_id is not None:  # a step: no reward window, so never active (episodes.py)
+            step = join(uow, op.episode_id, uow.now)
+            uow.decisions[decision_id] = {
+                "id": decision_id, "policy_id": policy.id, "state": op.state, "actions": chosen,
+                "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
+                "step": step,
+            }  # fmt: skip
         uow.new_decisions.append(
             (
                 decision_id,
@@ -234,14 +269,16 @@ def _record(
                 uow.sql.json_param(chosen),
                 None if mask is None else uow.sql.json_param(mask),
                 pr_a,
-                op.activate,
+                op.episode_id,
+                step,
+                op.activate and op.episode_id is None,
             )
         )
     heads = [
         HeadChoice(h["name"], a, h["actions"][a], pr)
         for h, a, pr in zip(policy.heads, chosen, prs, strict=True)
     ]
-    return DecisionMade(decision_id, policy.id, policy.version, op.record, heads, pr_a)
+    return DecisionMade(decision_id, policy.id, policy.version, op.record, heads, pr_a, op.episode_id, step)
 
 
 def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
@@ -267,6 +304,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
                 "Nothing was applied."
             )
     policy = uow.policy(rows[ids[0]]["policy_id"])
+    if any(rows[d]["episode_id"] is not None for d in ids):
+        attach(uow, op.items, uow.now)
+        rewards = [r for _, r in op.items]
+        return RewardsApplied(
+            policy.id, policy.version, len(ids), sum(rewards) / len(rewards), [], attached=True
+        )
     if policy.locked:
         raise Conflict(
             f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
@@ -283,18 +326,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
     for decision_id, reward in op.items:
         uow.rewarded[decision_id] = (reward, op.source, policy.version)
     now = utcnow()
-    delays = [(now - _aware(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids]
+    delays = [
+        (now - stored_time(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids
+    ]
     return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards), delays)
 
 
 def _iso(value: Any) -> str:
     """A stored time as ISO 8601 in UTC, ending in Z."""
-    return _aware(value).astimezone(UTC).isoformat().replace("+00:00", "Z")
-
-
-def _aware(value: Any) -> datetime:
-    """A stored time as an aware datetime (SQLite gives the text SQLAlchemy wrote, in UTC)."""
-    if isinstance(value, str):
-        return datetime.fromisoformat(value).replace(tzinfo=UTC)
-    stamp: datetime = value if value.tzinfo is not None else value.replace(tzinfo=UTC)
-    return stamp
+    return stored_time(value).astimezone(UTC).isoformat().replace("+00:00", "Z")

@@ -33,6 +33,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from service.rl.baseline import UpdateBaseline, update_baseline
 from service.rl.features import FeatureMapName, make_feature_map, n_features_for
 from service.rl.hello_world import HELLO_WORLD_HEAD_SIZES, HELLO_WORLD_STATE, HelloWorld, HelloWorldParams
 from service.rl.policy import (
@@ -293,10 +294,10 @@ def learning_terms(batch: TrajectoryBatch, config: TrainingConfig) -> LearningTe
     t_max = batch.rewards.shape[0]
     valid = np.arange(t_max)[:, None] < lengths[None, :]  # (T_max, N)
     rewards = np.where(valid, batch.rewards, 0.0)
-    weights = _discounted_to_go(rewards, config.gamma) if config.reward_to_go else rewards
-    if config.baseline and valid.any():
-        weights = np.where(valid, weights - weights[valid].mean(), 0.0)
-    weights = weights / (np.maximum(lengths, 1) * batch.num_episodes)
+    weights = step_weights(
+        rewards, lengths, reward_to_go=config.reward_to_go, gamma=config.gamma,
+        baseline="mean" if config.baseline else "none",
+    )  # fmt: skip
     first = 1 if quirks else 0
     return LearningTerms(
         states=batch.states[first : first + t_max][valid],
@@ -308,7 +309,35 @@ def learning_terms(batch: TrajectoryBatch, config: TrainingConfig) -> LearningTe
     )
 
 
-def _discounted_to_go(rewards: FloatArray, gamma: float) -> FloatArray:
+def step_weights(
+    rewards: FloatArray,
+    lengths: NDArray[np.int64],
+    *,
+    reward_to_go: bool | NDArray[np.bool_],
+    gamma: float | FloatArray,
+    baseline: UpdateBaseline,
+) -> FloatArray:
+    """``w`` in ``G = sum w grad`` for N trajectories of one update, time-major ``(T_max, N)``.
+
+    Trajectory n's first ``lengths[n]`` rows are its rewards (the rest is padding). Each step's
+    return is ``R_t`` or, with ``reward_to_go``, ``sum_{k >= t} gamma^(k - t) R_k`` (either may be
+    given per trajectory, ``(N,)``); the update's baseline runs over all its steps; each weight is
+    divided by its trajectory's T and by N, so ``G = (1/N) sum_n (1/T_n) sum_t w_{n,t} grad_{n,t}``.
+    The trainer (``learning_terms``) and the service's episodes (service/policies/episodes.py) both
+    weigh their steps here."""
+    t_max, n = rewards.shape
+    valid = np.arange(t_max)[:, None] < lengths[None, :]
+    rewards = np.where(valid, rewards, 0.0)
+    to_go = np.broadcast_to(np.asarray(reward_to_go, dtype=np.bool_), (n,))
+    returns = rewards
+    if to_go.any():
+        returns = np.where(to_go[None, :], _discounted_to_go(rewards, np.asarray(gamma, np.float64)), rewards)
+    weights = update_baseline(returns, valid, baseline)
+    out: FloatArray = weights / (np.maximum(lengths, 1) * n)
+    return out
+
+
+def _discounted_to_go(rewards: FloatArray, gamma: float | FloatArray) -> FloatArray:
     """``sum_{k >= t} gamma^(k - t) R_k`` down the time axis (axis 0)."""
     out = np.zeros_like(rewards)
     running = np.zeros(rewards.shape[1:])
@@ -420,11 +449,15 @@ class Trainer:
         states = np.tile(np.array(HELLO_WORLD_STATE), (n, 1))
         actions = self.policy.sample(self.theta, self.feature_map(states), self.rng)
         rewards = self._hello_world.rewards(actions)
-        weights = rewards - rewards.mean() if self.config.baseline else rewards
+        # n one-step trajectories: (1, n) rewards, each of length 1
+        weights = step_weights(
+            rewards[None, :], np.ones(n, dtype=np.int64), reward_to_go=False, gamma=1.0,
+            baseline="mean" if self.config.baseline else "none",
+        )[0]  # fmt: skip
         return LearningTerms(
             states=states,
             actions=actions,
-            weights=weights / n,
+            weights=weights,
             returns=rewards,
             steps=np.ones(n, dtype=np.int64),
             reached=actions[:, 0] == self._hello_world.target,
