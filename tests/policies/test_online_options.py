@@ -211,6 +211,10 @@ def test_an_export_imported_into_another_policy_reproduces_its_options(client: T
         "min_probability": 0.05,
         "reward_wait_seconds": 30.0,
         "default_reward": 0.0,
+        "reward_to_go": False,
+        "gamma": 0.9,
+        "episode_baseline": "normalize",
+        "trajectories_per_update": 3,
     }
     source = make(client, **options)
     exported = client.get(f"/v1/policies/{source}/theta").json()
@@ -223,6 +227,8 @@ def test_an_export_imported_into_another_policy_reproduces_its_options(client: T
     seen = client.get(f"/v1/policies/{target}").json()
     assert seen["baseline"] == {**options["baseline"], "value": 0.0} and seen["min_probability"] == 0.05
     assert (seen["reward_wait_seconds"], seen["default_reward"]) == (30.0, 0.0)
+    episode_options = ("reward_to_go", "gamma", "episode_baseline", "trajectories_per_update")
+    assert {k: seen[k] for k in episode_options} == {k: options[k] for k in episode_options}
     bad = {**body, "options": {**options, "min_probability": 0.9}}
     etag = put.headers["ETag"]
     refused = client.put(f"/v1/policies/{target}/theta", json=bad, headers={"If-Match": etag})

@@ -59,7 +59,7 @@ def test_pruning_keeps_history_and_counts_and_spares_open_decisions(
     waiting = decide(client, policy)  # still in its window, however old
     age(database_url, "created_at", 400)
     before = client.get(f"/v1/policies/{policy}/rewards", params={"window": 3}).json()
-    assert before["count"] == 11 and before["by_source"] == {"client": 7, "default": 4}
+    assert before["count"] == 11 and before["by_source"] == {"client": 7, "default": 4, "episode": 0}
     assert before["decisions"] == 12
 
     assert prune_once(engine, retention_days=30, limit=5) == 5  # small batches
