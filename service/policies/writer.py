@@ -30,6 +30,7 @@ from sqlalchemy import Engine
 from service.db import utcnow
 from service.errors import Conflict, DomainError, Unavailable, database_refusal
 from service.idempotency.fence import TAKEN_OVER, Fence, current_fence
+from service.policies.episodes import EndEpisode, EpisodeEnded
 from service.policies.repository import Transactions, WriteSql
 from service.policies.writes import (
     Decide,
@@ -47,7 +48,7 @@ from service.policies.writes import (
 log = logging.getLogger("service.writer")
 Item = tuple[Operation, "asyncio.Future[Outcome]", Fence | None]
 """An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
-Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied)
+Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied, EpisodeEnded)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
@@ -123,6 +124,11 @@ class Writer:
     async def reward(self, op: Reward) -> RewardsApplied:
         """The update, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), RewardsApplied)
+
+    async def end_episode(self, op: EndEpisode) -> EpisodeEnded:
+        """The episode's end (and its update, if it completes one), once committed; raises the
+        DomainError that refused it."""
+        return _expect(await self.submit(op), EpisodeEnded)
 
     async def drain(self) -> None:
         """Commit and answer what this event loop handed over, and release its connection."""
