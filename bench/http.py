@@ -13,8 +13,14 @@ Throughput (req/s) and latency (p50, p99) of
                   decision takes one reward, so a pool of fresh decision ids is made beforehand
                   (through the decisions endpoint, untimed) and each request uses the next one.
 
+* ``batch-N``   - ``POST /v1/policies/{id}/decisions/batch`` with N states ``[1.0]`` (N in
+                  ``--batch-sizes``, by default 1, 16, 256 and 1,024): N recorded decisions a request,
+                  committed together. Reported as requests/s and decisions/s.
+
 and the service's figures as ratios to the bare endpoint (targets, reported and not enforced:
-decisions >= 95 % of the bare req/s, rewards >= 80 %).
+decisions >= 95 % of the bare req/s, rewards >= 80 %); the batch phases' decisions/s also as a
+ratio to the single decisions' req/s of the same round (target, reported and not enforced: 50,000
+decisions/s at batch 256, what Vowpal Wabbit's daemon serves in predictions, unlogged).
 
 Both servers are started by this script on free ports on 127.0.0.1, with the same uvicorn settings
 (one process, log level warning, so no access log): the service as ``python -m service.cli serve``
@@ -91,6 +97,7 @@ DECISION_BODY = b'{"state": [1.0]}'
 REWARD_BODY = b'{"reward": 1.0}'
 JSON_HEADERS = {"content-type": "application/json"}
 TARGETS = {"decisions": 0.95, "rewards": 0.80}
+BATCH_TARGET = (256, 50_000)  # decisions/s at this batch size
 UVICORN_SETTINGS: dict[str, Any] = {"log_level": "warning", "workers": 1, "timeout_graceful_shutdown": 10}
 """The settings `pgs serve` passes to uvicorn.run (PGS_LOG_LEVEL=warning), used for the bare app too."""
 
@@ -276,6 +283,7 @@ class Phase:
     pool_exhausted: bool
     profile: str | None = None
     notes: list[str] = field(default_factory=list)
+    decisions_per_request: int = 1
 
 
 WRK_LUA = r"""
@@ -555,6 +563,10 @@ def _summary_ms(latencies: list[float]) -> tuple[float, float, float, float]:
 LoadGen = WrkLoad | PythonLoad
 
 
+def batch_body(size: int) -> bytes:
+    return json.dumps({"states": [[1.0]] * size}).encode()
+
+
 # --------------------------------------------------------------------------------------------------
 # Set-up of the service: a policy, and a pool of fresh decisions for the reward phase
 
@@ -731,11 +743,11 @@ def summarize_profile(path: Path, top: int = 12) -> list[str]:
 
 
 def report(phases: dict[str, Phase], config: dict[str, Any]) -> dict[str, Any]:
-    bare = phases["bare"]
+    bare = phases.get("bare")
     ratios: dict[str, dict[str, float | bool]] = {}
     for name, target in TARGETS.items():
         phase = phases.get(name)
-        if phase is None or bare.rps <= 0:
+        if phase is None or bare is None or bare.rps <= 0:
             continue
         ratio = phase.rps / bare.rps
         ratios[name] = {
@@ -750,7 +762,25 @@ def report(phases: dict[str, Phase], config: dict[str, Any]) -> dict[str, Any]:
         "phases": {k: asdict(v) for k, v in phases.items()},
         "ratios": ratios,
         "errors": sum(p.non_2xx + p.transport_errors for p in phases.values()),
+        "batches": batch_figures(phases),
     }
+
+
+def batch_figures(phases: dict[str, Phase]) -> list[dict[str, Any]]:
+    """Each batch phase's requests/s and decisions/s, the latter also as a ratio to the single
+    decisions' req/s of the same round."""
+    single = phases.get("decisions")
+    out = []
+    for phase in phases.values():
+        if not phase.name.startswith("batch-"):
+            continue
+        per_second = phase.rps * phase.decisions_per_request
+        out.append({
+            "size": phase.decisions_per_request, "requests_per_s": phase.rps, "decisions_per_s": per_second,
+            "ratio_to_single": per_second / single.rps if single is not None and single.rps > 0 else None,
+            "p50_ms": phase.p50_ms, "p99_ms": phase.p99_ms,
+        })  # fmt: skip
+    return out
 
 
 def print_report(result: dict[str, Any]) -> None:
@@ -786,6 +816,14 @@ def print_report(result: dict[str, Any]) -> None:
             f"({verdict} the {100 * r['target']:.0f}% target); "
             f"p50 x{r['p50_ratio']:.2f}, p99 x{r['p99_ratio']:.2f} of bare"
         )
+    if result["batches"]:
+        print(f"\n{'batch':>6} {'req/s':>8} {'decisions/s':>12} {'x single':>9} {'p50 ms':>8} {'p99 ms':>8}")
+        for b in result["batches"]:
+            ratio = "n/a" if b["ratio_to_single"] is None else f"x{b['ratio_to_single']:.1f}"
+            print(
+                f"{b['size']:>6} {b['requests_per_s']:>8.0f} {b['decisions_per_s']:>12.0f} {ratio:>9} "
+                f"{b['p50_ms']:>8.2f} {b['p99_ms']:>8.2f}"
+            )
     for p in result["phases"].values():
         cores = p["client_cores"]
         if p["client_cpu_pct"] >= 85 * cores:
@@ -839,11 +877,23 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         metavar="DIR",
         help="py-spy record the service's measured phases into DIR (perturbs the figures)",
     )
+    parser.add_argument(
+        "--batch-sizes",
+        default="1,16,256,1024",
+        help="states per batch decision request, one phase each; empty: none (default 1,16,256,1024)",
+    )
+    parser.add_argument(
+        "--only-batches", action="store_true", help="skip the bare, decisions and rewards phases"
+    )
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     parser.add_argument("--keep", action="store_true", help="keep the temporary directory (database, logs)")
     parser.add_argument("--serve-bare", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, default=0, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    try:
+        args.batch_sizes = [int(x) for x in args.batch_sizes.split(",") if x.strip()]
+    except ValueError:
+        parser.error("--batch-sizes takes numbers separated by commas, e.g. 1,16,256,1024")
     if args.duration <= 0 or args.warmup < 0 or args.concurrency < 1:
         parser.error("--duration must be > 0, --warmup >= 0, --concurrency >= 1")
     return args
@@ -957,12 +1007,14 @@ def server_stack(pid: int) -> dict[str, str]:
 def measure_round(
     gen: LoadGen, service: Server, bare: Server, policy_id: str, args: argparse.Namespace
 ) -> dict[str, Phase]:
-    """The three phases once, back to back, so that they share the machine's load of the moment."""
-    phases = {
-        "bare": run_phase(
-            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
-        )
-    }
+    """The phases once, back to back, so that they share the machine's load of the moment."""
+    phases: dict[str, Phase] = {}
+    if args.only_batches:
+        measure_batches(phases, gen, service, policy_id, args)
+        return phases
+    phases["bare"] = run_phase(
+        "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
+    )
     decisions = Target(service.base, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
     phases["decisions"] = run_phase(
         "decisions", gen, decisions, service, args.warmup, args.duration, args.profile
@@ -975,7 +1027,18 @@ def measure_round(
     log(f"[rewards] pool made in {time.perf_counter() - started:.1f} s")
     rewards = Target(service.base, "/", REWARD_BODY, pool=pool)
     phases["rewards"] = run_phase("rewards", gen, rewards, service, args.warmup, args.duration, args.profile)
+    measure_batches(phases, gen, service, policy_id, args)
     return phases
+
+
+def measure_batches(
+    phases: dict[str, Phase], gen: LoadGen, service: Server, policy_id: str, args: argparse.Namespace
+) -> None:
+    for size in args.batch_sizes:
+        name = f"batch-{size}"
+        target = Target(service.base, f"/v1/policies/{policy_id}/decisions/batch", batch_body(size))
+        phases[name] = run_phase(name, gen, target, service, args.warmup, args.duration, args.profile)
+        phases[name].decisions_per_request = size
 
 
 def median_ratios(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:

@@ -113,7 +113,13 @@ def test_a_decision_is_answered_alike_by_both_doors(case: str, doors: Doors) -> 
 
 
 @pytest.mark.parametrize(
-    "path", ["/v1/policies/{p}/decisions", "/v1/decisions/{d}/reward", "/v1/policies/{p}/rewards"]
+    "path",
+    [
+        "/v1/policies/{p}/decisions",
+        "/v1/decisions/{d}/reward",
+        "/v1/policies/{p}/rewards",
+        "/v1/policies/{p}/decisions/batch",
+    ],
 )
 @pytest.mark.parametrize("case", ["unknown id", "id off the pattern", "wrong body", "not JSON"])
 def test_errors_of_every_hot_route_are_answered_alike(path: str, case: str, doors: Doors) -> None:
@@ -121,7 +127,8 @@ def test_errors_of_every_hot_route_are_answered_alike(path: str, case: str, door
     ident = {"unknown id": "nope", "id off the pattern": "a%20b"}.get(case, policy)
     url = path.format(p=ident, d=ident)
     bodies = {"/v1/policies/{p}/decisions": b'{"state": [1]}', "/v1/decisions/{d}/reward": b'{"reward": 1}',
-              "/v1/policies/{p}/rewards": b'{"rewards": [{"decision_id": "nope", "reward": 1}]}'}  # fmt: skip
+              "/v1/policies/{p}/rewards": b'{"rewards": [{"decision_id": "nope", "reward": 1}]}',
+              "/v1/policies/{p}/decisions/batch": b'{"states": [[1], [1, 2]]}'}  # fmt: skip
     content = {"wrong body": b'{"reward": "high", "state": 1}', "not JSON": b"{"}.get(case, bodies[path])
     fast, plain = (doors.post(url, content, JSON, fast=f) for f in (True, False))
     assert fast.status_code >= 400 and fast.headers["content-type"] == "application/problem+json"
@@ -147,6 +154,14 @@ def test_successful_answers_of_both_doors_have_the_documented_shapes(doors: Door
         assert BatchRewardOut.model_validate(many.json()).count == 2
     version = doors.client.get(f"/v1/policies/{policy}").json()["version"]
     assert version == 4  # two single rewards and two batches, each one update, whichever door
+
+
+def test_a_batch_decision_is_answered_alike_by_both_doors(doors: Doors) -> None:
+    url = f"/v1/policies/{_policy(doors)}/decisions/batch"
+    body = b'{"states": [[1], [1], [1]], "mode": "greedy", "record": false}'  # the same answer twice
+    fast, plain = (doors.post(url, body, JSON, fast=f) for f in (True, False))
+    assert fast.status_code == 201 and _answer(fast) == _answer(plain)
+    assert len(fast.json()["decisions"]) == 3
 
 
 def test_the_common_case_never_reaches_fastapis_router(doors: Doors) -> None:

@@ -219,7 +219,7 @@ class LivePolicy:
             None if allowed is None else allowed[ok], self.min_probability,
         )  # fmt: skip
         pr_lists = [pr.tolist() for pr in prs]
-        per_state = [[pr[row] for pr in pr_lists] for row in range(len(joint))]
+        per_state = [list(row) for row in zip(*pr_lists, strict=True)]
         return ok.tolist(), per_state, actions.tolist(), joint.tolist()
 
     def _decide_plain(

@@ -16,6 +16,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
+import orjson
 
 from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
@@ -131,22 +132,37 @@ def time_ordered_id() -> str:
     row on a random page of that index, so a batch of 16 decisions dirtied some 16 pages and
     every commit wrote and fsynced all of them (measured on a 32k-row table: COMMIT 0.8 ms; with
     these ids, which land at the index's right edge, 0.26 ms), and the gap grows with the table."""
-    return time_ordered_ids(1)[0]
+    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits, of which 74 are used
+    value = (
+        (time.time_ns() // 1_000_000) << 80
+        | 0x7 << 76  # version 7
+        | (rand >> 68) << 64  # 12 random bits
+        | 0x2 << 62  # the RFC 4122 variant
+        | (rand & 0x3FFF_FFFF_FFFF_FFFF)  # 62 random bits
+    )
+    # The canonical text, formatted directly (uuid.UUID would cost twice as much per decision).
+    h = f"{value:032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+
+
+_HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+_DASHES = [8, 13, 18, 23]
+_DIGITS = [i for i in range(36) if i not in _DASHES]
 
 
 def time_ordered_ids(n: int) -> list[str]:
-    """`n` ids of `time_ordered_id`'s form, of the same millisecond, from one read of the clock and
-    of the random source (a batch decision makes up to PGS_MAX_BATCH of them)."""
-    ms = (time.time_ns() // 1_000_000).to_bytes(6, "big")
-    rand = os.urandom(10 * n)  # 80 bits each, of which 74 are used
-    out = []
-    for at in range(0, 10 * n, 10):
-        r = rand[at : at + 10]
-        # version 7 in the high nibble of byte 6, the RFC 4122 variant in the top bits of byte 8;
-        # the canonical text formatted directly (uuid.UUID costs twice as much per id).
-        h = (ms + bytes((0x70 | (r[0] & 0x0F), r[1], 0x80 | (r[2] & 0x3F))) + r[3:]).hex()
-        out.append(f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}")
-    return out
+    """`n` ids of `time_ordered_id`'s form and millisecond, made with numpy (a batch decision makes
+    up to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer)."""
+    raw = np.frombuffer(os.urandom(16 * n), dtype=np.uint8).reshape(n, 16).copy()
+    raw[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
+    raw[:, 6] = 0x70 | (raw[:, 6] & 0x0F)  # version 7, then 12 random bits
+    raw[:, 8] = 0x80 | (raw[:, 8] & 0x3F)  # the RFC 4122 variant, then 62 random bits
+    nibbles = np.empty((n, 32), dtype=np.uint8)
+    nibbles[:, 0::2], nibbles[:, 1::2] = raw >> 4, raw & 0x0F
+    text = np.full((n, 36), ord("-"), dtype=np.uint8)
+    text[:, _DIGITS] = _HEX_DIGITS[nibbles]
+    joined = text.tobytes().decode("ascii")
+    return [joined[at : at + 36] for at in range(0, 36 * n, 36)]
 
 
 class UnitOfWork:
@@ -237,25 +253,30 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
     policy = uow.policy(op.policy_id)
     if not op.caller.owns(policy.owner_id):
         raise NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
-    allowed = op.allowed or [None] * len(op.states)
-    masks: list[Mask] = []
-    for index, (state, given) in enumerate(zip(op.states, allowed, strict=True)):
-        try:
-            policy.check_state(state)
-            masks.append(policy.mask_of(given))
-        except InvalidInput as exc:
-            raise _at_index(exc, index) from None
-    ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, masks)
+    size = policy.state_size
+    wrong = next((i for i, state in enumerate(op.states) if len(state) != size), None)
+    masks: list[Mask] = [None] * len(op.states)
+    try:
+        if wrong is not None:
+            policy.check_state(op.states[wrong])  # raises, with the single decision's words
+        for index, given in enumerate(op.allowed or ()):
+            wrong = index
+            masks[index] = policy.mask_of(given)
+    except InvalidInput as exc:
+        raise _at_index(exc, wrong or 0) from None
+    given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
+    ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, given_masks)
     if not all(ok):
         raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
     ids = None
     if op.record:
         ids = time_ordered_ids(len(op.states))
-        json, policy_id, version, now = uow.sql.json_param, policy.id, policy.version, uow.now
+        policy_id, version, now = policy.id, policy.version, uow.now
         activated_at = now if op.activate else None
+        json = orjson.dumps  # the text WriteSql.json_param makes, without a call of it per value
         uow.new_decisions += [
-            (d, policy_id, version, json(state), json(chosen), None if mask is None else json(mask), pr_a,
-             activated_at, now)
+            (d, policy_id, version, json(state).decode(), json(chosen).decode(),
+             None if mask is None else json(mask).decode(), pr_a, activated_at, now)
             for d, state, chosen, mask, pr_a in zip(ids, op.states, actions, masks, joint, strict=True)
         ]  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
@@ -268,7 +289,8 @@ def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
         {"loc": ["body", "states", str(index)], "pointer": f"/states/{index}", "message": exc.detail,
          "type": "invalid_state"}
     ]  # fmt: skip
-    return InvalidInput(f"state {index} of the batch: {exc.detail}; nothing was recorded.", errors=errors)
+    detail = f"state {index} of the batch: {exc.detail.rstrip('.')}; nothing was recorded."
+    return InvalidInput(detail, errors=errors)
 
 
 def _error_at(error: dict[str, Any], index: int) -> dict[str, Any]:

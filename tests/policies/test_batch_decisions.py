@@ -1,0 +1,176 @@
+"""Batch decisions: the same answers as one decision per state, committed together or not at all."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
+
+from service.app import create_app
+from service.config import Settings
+from service.db import make_engine
+from service.policies.repository import WriterConnection
+from service.policies.router import decision_body, decisions_body
+from service.policies.schemas import DecisionBatchOut
+from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, apply_batch
+from tests.policies.conftest import snapshot
+
+PUCK_STATES = [[40.0, 60.0, 250.0, 250.0], [400.0, 10.0, 250.0, 250.0], [250.0, 490.0, 250.0, 250.0]] * 6
+
+
+def _decisions(database_url: str, ids: list[str | None]) -> list[tuple[Any, ...]]:
+    """The stored (state, actions, allowed, probability, deferred) of the decisions `ids`, in order."""
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        rows = conn.execute(
+            text("SELECT id, state, actions, allowed, probability, activated_at IS NULL FROM decisions")
+        ).all()
+    engine.dispose()
+    by_id = {r[0]: (*(_json(v) for v in r[1:4]), r[4], bool(r[5])) for r in rows}
+    return [by_id[i] for i in ids if i is not None]
+
+
+def _json(value: Any) -> Any:
+    return json.loads(value) if isinstance(value, str) else value  # SQLite gives the text
+
+
+def _one_by_one(database_url: str, ops: list[Decide], seed: int) -> list[DecisionMade]:
+    """Each decision in a transaction of its own, drawing from one generator in turn."""
+    connection, rng, out = WriterConnection(make_engine(database_url)), np.random.default_rng(seed), []
+    for op in ops:
+        with connection.transaction() as sql:
+            (made,) = apply_batch([op], sql, rng)
+        assert isinstance(made, DecisionMade)
+        out.append(made)
+    connection.close()
+    return out
+
+
+def _as_batch(database_url: str, op: DecideMany, seed: int) -> DecisionsMade:
+    connection = WriterConnection(make_engine(database_url))
+    with connection.transaction() as sql:
+        (made,) = apply_batch([op], sql, np.random.default_rng(seed))
+    connection.close()
+    assert isinstance(made, DecisionsMade)
+    return made
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"template": "hello_world"},  # plain-Python floats one by one, numpy for the batch
+        {"template": "puck_world"},
+        {"template": "puck_world", "min_probability": 0.05},
+        {"template": "puck_world", "min_probability": 0.02, "masks": True},
+        {"template": "puck_world", "greedy": True, "activate": False},
+    ],
+    ids=["hello-world", "puck-world", "floor", "floor-and-masks", "greedy-deferred"],
+)
+def test_a_batch_answers_and_records_exactly_what_one_decision_per_state_would(
+    options: dict[str, Any], client: TestClient, database_url: str
+) -> None:
+    template = options["template"]
+    create = {"template": template, "init": {"seed": 3}, "min_probability": options.get("min_probability", 0)}
+    twins = [client.post("/v1/policies", json=create).json()["id"] for _ in range(2)]
+    states = [[1.0]] * 18 if template == "hello_world" else PUCK_STATES
+    allowed: list[Any] | None = None
+    if options.get("masks"):
+        allowed = [None, {"horizontal": ["left", "none"]}, {"vertical": [2], "horizontal": ["right", 0]}] * 6
+    greedy, activate = options.get("greedy", False), options.get("activate", True)
+    singles = [
+        Decide(twins[0], s, greedy=greedy, record=True, allowed=None if allowed is None else allowed[i],
+               activate=activate)
+        for i, s in enumerate(states)
+    ]  # fmt: skip
+    one_by_one = _one_by_one(database_url, singles, seed=11)
+    batch = _as_batch(
+        database_url, DecideMany(twins[1], states, greedy, True, allowed=allowed, activate=activate), seed=11
+    )
+    answers = decisions_body(batch)["decisions"]
+    assert len(answers) == len(one_by_one)
+    for single, answer in zip(one_by_one, answers, strict=True):
+        expected = decision_body(single)
+        assert [h["index"] for h in answer["heads"]] == [h["index"] for h in expected["heads"]]  # same draws
+        assert [h["label"] for h in answer["heads"]] == [h["label"] for h in expected["heads"]]
+        for got, want in zip(answer["heads"], expected["heads"], strict=True):
+            assert got["probabilities"] == pytest.approx(want["probabilities"], rel=1e-12, abs=1e-15)
+        assert answer["probability"] == pytest.approx(expected["probability"], rel=1e-12)
+        assert set(answer) == set(expected) and answer["recorded"] and answer["policy_version"] == 0
+    DecisionBatchOut.model_validate(decisions_body(batch))
+    rows = [_decisions(database_url, [m.id for m in one_by_one]), _decisions(database_url, batch.ids or [])]
+    assert len(rows[1]) == len(states)
+    assert [r[:3] for r in rows[0]] == [r[:3] for r in rows[1]]  # state, actions, mask
+    assert [r[3] for r in rows[1]] == pytest.approx([r[3] for r in rows[0]], rel=1e-12)
+    assert {r[4] for r in rows[1]} == {not activate}  # activated_at is NULL exactly when deferred
+
+
+def test_batch_decisions_are_recorded_rewardable_and_ordered(client: TestClient, database_url: str) -> None:
+    policy = client.post("/v1/policies", json={"template": "puck_world"}).json()["id"]
+    answer = client.post(f"/v1/policies/{policy}/decisions/batch", json={"states": PUCK_STATES})
+    assert answer.status_code == 201
+    decisions = answer.json()["decisions"]
+    assert len({d["id"] for d in decisions}) == len(PUCK_STATES)
+    stored = _decisions(database_url, [d["id"] for d in decisions])
+    assert [row[0] for row in stored] == PUCK_STATES  # the answer keeps the order of the states
+    reward = client.post(f"/v1/decisions/{decisions[5]['id']}/reward", json={"reward": 1.0})
+    assert reward.status_code == 200 and reward.json()["policy_version"] == 1
+
+
+def test_a_dry_run_batch_records_nothing(client: TestClient, database_url: str) -> None:
+    policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+    before = snapshot(database_url)
+    answer = client.post(
+        f"/v1/policies/{policy}/decisions/batch", json={"states": [[1]] * 5, "record": False}
+    )
+    assert answer.status_code == 201
+    assert all(d["id"] is None and not d["recorded"] for d in answer.json()["decisions"])
+    assert snapshot(database_url) == before
+
+
+BAD_BATCHES: dict[str, tuple[dict[str, Any], list[str]]] = {
+    "no states": ({"states": []}, ["body", "states"]),
+    "a state of the wrong length among many": ({"states": [[1, 2, 3, 4]] * 3 + [[1, 2, 3]] + [[1, 2, 3, 4]]},
+                                                ["body", "states", "3"]),
+    "an empty state": ({"states": [[1, 2, 3, 4], []]}, ["body", "states", "1"]),
+    "NaN in one state": ({"states": [[1, 2, 3, 4], [1, float("nan"), 3, 4]]}, ["body", "states", "1", "1"]),
+    "a state that overflows": ({"states": [[1, 2, 3, 4]] * 2 + [[1e308, -1e308, 1e308, 1e308]]},
+                               ["body", "states", "2"]),
+    "a bad mask among many": ({"states": [[1, 2, 3, 4]] * 3,
+                               "allowed": [None, None, {"vertical": ["sideways"]}]},
+                              ["body", "allowed", "2", "vertical"]),
+    "a mask of an unknown head": ({"states": [[1, 2, 3, 4]] * 2, "allowed": [{"diagonal": [0]}, None]},
+                                  ["body", "allowed", "0", "diagonal"]),
+    "fewer masks than states": ({"states": [[1, 2, 3, 4]] * 3, "allowed": [None]}, ["body"]),
+    "more states than PGS_MAX_BATCH": ({"states": [[1, 2, 3, 4]] * 9}, ["body", "states"]),
+    "a state that is not a list": ({"states": [[1, 2, 3, 4], 7]}, ["body", "states", "1"]),
+    "an unknown field": ({"states": [[1, 2, 3, 4]], "mood": "calm"}, ["body", "mood"]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("case", list(BAD_BATCHES))
+def test_a_bad_batch_is_refused_whole_naming_the_state_and_records_nothing(
+    case: str, database_url: str
+) -> None:
+    body, loc = BAD_BATCHES[case]
+    with TestClient(create_app(Settings(database_url=database_url, max_batch=8))) as client:
+        policy = client.post("/v1/policies", json={"template": "puck_world"}).json()["id"]
+        before = snapshot(database_url)
+        answer = client.post(f"/v1/policies/{policy}/decisions/batch", content=_dumps(body),
+                             headers={"content-type": "application/json"})  # fmt: skip
+    assert answer.status_code == 422, answer.text
+    assert answer.headers["content-type"] == "application/problem+json"
+    assert answer.json()["errors"][0]["loc"] == loc, answer.json()
+    assert snapshot(database_url) == before
+
+
+def _dumps(body: dict[str, Any]) -> bytes:
+    return json.dumps(body).encode()  # NaN as the token NaN, as a careless client would send it
+
+
+def test_another_policy_or_an_unknown_one_is_not_found(client: TestClient, database_url: str) -> None:
+    answer = client.post("/v1/policies/nope/decisions/batch", json={"states": [[1]]})
+    assert answer.status_code == 404 and answer.headers["content-type"] == "application/problem+json"
