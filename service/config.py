@@ -85,6 +85,16 @@ class Settings(BaseSettings):
     retention_batch: int = Field(
         500, ge=1, le=100_000, description="Most decisions one pruning transaction deletes."
     )
+    episode_timeout_seconds: float = Field(
+        3600.0,
+        gt=0,
+        le=30 * 86_400,
+        description="An open episode with no decision (or attached reward) for this long is abandoned by the "
+        "workers: no update is made from it.",
+    )
+    episode_abandon_batch: int = Field(
+        500, ge=1, le=100_000, description="Most episodes one abandoning transaction closes."
+    )
 
     @field_validator("database_url")
     @classmethod

@@ -1,7 +1,9 @@
 """Retention: the workers delete closed decisions older than `PGS_DECISION_RETENTION_DAYS`.
 
 Closed means nothing can happen to the decision any more: rewarded (by a client or by default),
-or past its reward window with no default reward to come. A decision still waiting for its
+or past its reward window with no default reward to come; a step of an episode, once its episode's
+update is made or the episode was abandoned (an ended episode waiting for the others of its update
+keeps its steps, whose states the update needs). A decision still waiting for its
 reward (no window, a window still open, or not activated yet) is never deleted, however old.
 Deleting takes the decision's state, mask and actions; its reward stays in `reward_log`, and
 `policies.pruned_decisions` counts the deleted, so a policy's reward history and counts read the
@@ -16,13 +18,14 @@ from collections import Counter
 from datetime import datetime, timedelta
 from typing import cast
 
-from sqlalchemy import Connection, Engine, Table, delete, select, update
+from sqlalchemy import Connection, Engine, Table, and_, delete, or_, select, update
 
 from service.config import Settings
 from service.db import utcnow
-from service.policies.models import Decision, Policy
+from service.policies.models import Decision, Episode, Policy
 
 decisions = cast(Table, Decision.__table__)
+episodes = cast(Table, Episode.__table__)
 policies = cast(Table, Policy.__table__)
 
 
@@ -31,9 +34,20 @@ def closed_decisions(
 ) -> list[tuple[str, str]]:
     """(id, policy id) of up to `limit` closed decisions created before `older_than`."""
     lock = conn.dialect.name == "postgresql"
+    episode_closed = (
+        select(episodes.c.id)
+        .where(episodes.c.id == decisions.c.episode_id, episodes.c.status.in_(("applied", "abandoned")))
+        .exists()
+    )
     rewarded = (
         select(decisions.c.id, decisions.c.policy_id)
-        .where(decisions.c.created_at < older_than, decisions.c.reward.is_not(None))
+        .where(
+            decisions.c.created_at < older_than,
+            or_(
+                and_(decisions.c.episode_id.is_(None), decisions.c.reward.is_not(None)),
+                and_(decisions.c.episode_id.is_not(None), episode_closed),
+            ),
+        )
         .order_by(decisions.c.created_at)  # ix_decisions_created_at: no scan when nothing is old
         .limit(limit)
     )
