@@ -146,14 +146,17 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
 
 def decisions_body(made: DecisionsMade) -> dict[str, Any]:
     """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s."""
-    ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * len(made.joint)
+    n = len(made.joint)
+    ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * n
+    episodes, steps = made.episode_ids or [None] * n, made.steps or [None] * n
     policy_id, version, recorded, heads = made.policy_id, made.policy_version, made.recorded, made.heads
     return {"decisions": [
         {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded,
          "heads": [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
                    for (name, labels), a, pr in zip(heads, chosen, prs, strict=True)],
-         "probability": pr_a}
-        for d, chosen, prs, pr_a in zip(ids, made.actions, made.probabilities, made.joint, strict=True)
+         "probability": pr_a, "episode_id": episode_id, "step": step}
+        for d, chosen, prs, pr_a, episode_id, step
+        in zip(ids, made.actions, made.probabilities, made.joint, episodes, steps, strict=True)
     ]}  # fmt: skip
 
 
@@ -170,7 +173,7 @@ async def decide_batch(
         )
     op = DecideMany(
         policy_id, body.states, greedy=body.mode == "greedy", record=body.record, caller=caller,
-        allowed=body.allowed, activate=body.activate,
+        allowed=body.allowed, activate=body.activate, episode_ids=body.episode_ids,
     )  # fmt: skip
     made = await writer.decide_many(op)  # returns once committed; a refusal raises
     count_decision(body.record, len(body.states))

@@ -298,6 +298,12 @@ class DecisionBatchIn(Body):
     allowed: list[Allowed | None] | None = Field(
         None, description="One entry per state (a single decision's `allowed`, or null: every action)."
     )
+    episode_ids: list[Id | None] | None = Field(
+        None,
+        description="One entry per state: the open episode that state's decision is the next step of "
+        "(a single decision's `episode_id`), or null. One batch may step several episodes (the sub-envs "
+        "of a vectorised environment); steps of one episode are taken in the order of `states`.",
+    )
 
     @model_validator(mode="after")
     def _one_mask_per_state(self) -> DecisionBatchIn:
@@ -305,6 +311,11 @@ class DecisionBatchIn(Body):
             raise ValueError(
                 f"allowed has {len(self.allowed)} entries for {len(self.states)} states: give one per state "
                 "(null where every action is allowed), or omit it"
+            )
+        if self.episode_ids is not None and len(self.episode_ids) != len(self.states):
+            raise ValueError(
+                f"episode_ids has {len(self.episode_ids)} entries for {len(self.states)} states: give one "
+                "per state (null for a decision of no episode), or omit it"
             )
         return self
 

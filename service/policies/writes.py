@@ -59,6 +59,7 @@ class DecideMany:
     caller: Caller = ANONYMOUS
     allowed: list[dict[str, list[str | int]] | None] | None = None  # one per state, or None: all allowed
     activate: bool = True
+    episode_ids: list[str | None] | None = None  # one per state: the open episode it steps, or None
 
     @property
     def weight(self) -> int:
@@ -117,6 +118,8 @@ class DecisionsMade:
     probabilities: list[list[list[float]]]  # per state, per head
     actions: list[list[int]]  # per state, per head
     joint: list[float]  # per state
+    episode_ids: list[str | None] | None = None  # per state, when the batch stepped episodes
+    steps: list[int | None] | None = None  # per state: its step in that episode
 
 
 @dataclass(frozen=True, slots=True)
@@ -198,6 +201,7 @@ class UnitOfWork:
         if decision_ids or ended:
             self.decisions = self.sql.load_decisions(decision_ids, ended)
         joined = {op.episode_id for op in decides if isinstance(op, Decide) and op.episode_id is not None}
+        joined |= {e for op in decides if isinstance(op, DecideMany) for e in op.episode_ids or () if e}
         episode_ids = joined | set(ended)
         episode_ids |= {r["episode_id"] for r in self.decisions.values() if r["episode_id"] is not None}
         if episode_ids:
@@ -223,7 +227,9 @@ class UnitOfWork:
             [(theta_to_bytes(p.theta), p.baseline_value, p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        self.sql.insert_decisions(self.new_decisions)
+        self.sql.insert_decisions(  # each row ends in whether it is active: then its activation is now
+            [(*row, now if active else None, now) for *row, active in self.new_decisions]
+        )
         self.sql.mark_rewarded(
             [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
         )
@@ -291,22 +297,44 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
             masks[index] = policy.mask_of(given)
     except InvalidInput as exc:
         raise _at_index(exc, wrong or 0) from None
+    episodes = op.episode_ids or [None] * len(op.states)
+    for index, episode_id in enumerate(episodes):
+        if episode_id is not None:
+            try:
+                check_join(uow, episode_id, policy, record=op.record)
+            except InvalidInput as exc:
+                raise _at_index(exc, index) from None
     given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
     ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, given_masks)
     if not all(ok):
         raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
     ids = None
+    steps: list[int | None] = [None] * len(op.states)
     if op.record:
         ids = time_ordered_ids(len(op.states))
+        for index, (d, episode_id) in enumerate(zip(ids, episodes, strict=True)):
+            if episode_id is not None:  # a step, in the order of `states`, as _record takes one
+                steps[index] = join(uow, episode_id, uow.now)
+                uow.decisions[d] = {
+                    "id": d, "policy_id": policy.id, "state": op.states[index], "actions": actions[index],
+                    "allowed": masks[index], "reward": None, "reward_source": None,
+                    "episode_id": episode_id, "step": steps[index],
+                }  # fmt: skip
         policy_id, version = policy.id, policy.version
         json = orjson.dumps  # the text WriteSql.json_param makes, without a call of it per value
-        uow.new_decisions += [  # no episode (None, None); UnitOfWork.flush turns `activate` into times
+        uow.new_decisions += [  # UnitOfWork.flush turns the last, "active", into times (a step never is)
             (d, policy_id, version, json(state).decode(), json(chosen).decode(),
-             None if mask is None else json(mask).decode(), pr_a, None, None, op.activate)
-            for d, state, chosen, mask, pr_a in zip(ids, op.states, actions, masks, joint, strict=True)
+             None if mask is None else json(mask).decode(), pr_a, episode_id, step,
+             op.activate and episode_id is None)
+            for d, state, chosen, mask, pr_a, episode_id, step
+            in zip(ids, op.states, actions, masks, joint, episodes, steps, strict=True)
         ]  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
-    return DecisionsMade(ids, policy.id, policy.version, op.record, heads, prs, actions, joint)
+    stepped = op.episode_ids is not None
+    return DecisionsMade(
+        ids, policy.id, policy.version, op.record, heads, prs, actions, joint,
+        episodes if stepped else None, steps if stepped else None,
+    )  # fmt: skip
 
 
 def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
@@ -320,9 +348,12 @@ def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
 
 
 def _error_at(error: dict[str, Any], index: int) -> dict[str, Any]:
-    """A single decision's field error (``state``, or ``allowed.<head>``) at the batch's `index`."""
+    """A single decision's field error (``state``, or ``allowed.<head>``) at the batch's `index`;
+    one of a field the batch shares (``record``, with an episode) stays as it is."""
     if error["loc"][1:2] == ["state"]:
         return {**error, "loc": ["body", "states", str(index)], "pointer": f"/states/{index}"}
+    if error["loc"][1:2] != ["allowed"]:
+        return error
     heads = [str(h) for h in error["loc"][2:]]
     pointer = "/".join(["/allowed", str(index), *heads])
     return {**error, "loc": ["body", "allowed", str(index), *heads], "pointer": pointer}

@@ -64,6 +64,7 @@ class DecisionBatchIn(BaseModel):
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
     activate: bool = Field(True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window.")
     allowed: list[dict[str, list[str | int]] | None] | None = Field(None, description="One entry per state (a single decision's `allowed`, or null: every action).")
+    episode_ids: list[str | None] | None = Field(None, description="One entry per state: the open episode that state's decision is the next step of (a single decision's `episode_id`), or null. One batch may step several episodes (the sub-envs of a vectorised environment); steps of one episode are taken in the order of `states`.")
 
 
 class HeadDecision(BaseModel):
@@ -80,6 +81,8 @@ class DecisionOut(BaseModel):
     recorded: bool
     heads: list[HeadDecision]
     probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+    episode_id: str | None = Field(None, description="The episode it is a step of (null: none).")
+    step: int | None = Field(None, description="Its step in that episode: 0, 1, ...")
 
 
 class DecisionBatchOut(BaseModel):
@@ -94,6 +97,42 @@ class DecisionCreate(BaseModel):
     record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
     activate: bool = Field(True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window.")
     allowed: dict[str, list[str | int]] | None = Field(None, description="The actions each named head may take (labels or indices); heads not named allow all. The softmax runs over the allowed ones; the others get probability 0 and are never sampled.")
+    episode_id: str | None = Field(None, description="The open episode (POST /v1/policies/{id}/episodes) this decision is the next step of. An episode's decisions have no reward window and no default reward; their rewards come with the episode's end (or are attached with POST /v1/decisions/{id}/reward, which makes no update).")
+
+
+class EpisodeCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    metadata: dict[str, Any] | None = Field(None, description="Any JSON object, kept with the episode and shown by GET (a seed, an environment name).")
+
+
+class EpisodeEnd(BaseModel):
+    """The episode's rewards, one per decision in order, and overrides of the policy's options."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rewards: list[float] | None = Field(None, description="r_0 ... r_{T-1}, one per decision of the episode; omitted when every decision's reward was attached (POST /v1/decisions/{id}/reward).")
+    reward_to_go: bool | None = Field(None, description="Omitted: the policy's.")
+    gamma: float | None = Field(None, description="Omitted: the policy's.")
+    episode_baseline: Literal["none", "mean", "normalize"] | None = Field(None, description="Omitted: the policy's. With several episodes per update, the one of the end that completes the update applies to all of them.")
+
+
+class EpisodeOut(BaseModel):
+    model_config = ConfigDict(validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
+
+    id: str
+    policy_id: str
+    status: Literal["open", "ended", "applied", "abandoned"] = Field(description="open: taking decisions; ended: its rewards are in and it waits for the policy's trajectories_per_update episodes; applied: its update was made; abandoned: idle past the timeout.")
+    steps: int = Field(description="Decisions it has (T).")
+    return_: float | None = Field(alias="return", description="sum_t r_t; null until it ends.")
+    update_version: int | None = Field(description="The policy version its update made; null until then.")
+    reward_to_go: bool | None = Field(description="The options its end used (null until it ends).")
+    gamma: float | None
+    episode_baseline: Literal["none", "mean", "normalize"] | None
+    metadata: dict[str, Any] | None
+    created_at: datetime
+    last_activity_at: datetime
+    ended_at: datetime | None = Field(description="When it ended or was abandoned.")
 
 
 class FieldError(BaseModel):
@@ -214,6 +253,10 @@ class OnlineOptions(BaseModel):
     min_probability: float = Field(0.0, description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; at most 1 / (the largest head's size).")
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
+    reward_to_go: bool = Field(True, description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k (true), or by r_t alone (false, the article's rule).")
+    gamma: float = Field(1.0, description="The discount of the returns to go.")
+    episode_baseline: Literal["none", "mean", "normalize"] = Field("none", description="What an episode update subtracts from its steps' returns: none; mean (their mean over the update's steps); normalize (standardised: (G - mean) / (std + 1e-8)).")
+    trajectories_per_update: int = Field(1, description="Ended episodes averaged into one update (the update waits for this many).")
 
 
 class Page(BaseModel, Generic[T]):
@@ -240,6 +283,11 @@ class PolicyOut(BaseModel):
     min_probability: float
     reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
     default_reward: float | None = Field(description="null: no default reward.")
+    reward_to_go: bool
+    gamma: float
+    episode_baseline: Literal["none", "mean", "normalize"]
+    trajectories_per_update: int
+    abandoned_episodes: int = Field(description="Episodes left idle past the timeout: no update came of them.")
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
     updated_at: datetime
@@ -265,6 +313,10 @@ class PolicyCreate(BaseModel):
     min_probability: float | None = Field(None, description="Default 0: no floor.")
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
+    reward_to_go: bool | None = Field(None, description="Default true.")
+    gamma: float | None = Field(None, description="Default 1.")
+    episode_baseline: Literal["none", "mean", "normalize"] | None = Field(None, description="Default none.")
+    trajectories_per_update: int | None = Field(None, description="Default 1.")
 
 
 class PolicyPatch(BaseModel):
@@ -276,6 +328,10 @@ class PolicyPatch(BaseModel):
     min_probability: float | None = Field(None, description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; at most 1 / (the largest head's size).")
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
+    reward_to_go: bool | None = Field(None, description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k (true), or by r_t alone (false, the article's rule).")
+    gamma: float | None = Field(None, description="The discount of the returns to go.")
+    episode_baseline: Literal["none", "mean", "normalize"] | None = Field(None, description="What an episode update subtracts from its steps' returns: none; mean (their mean over the update's steps); normalize (standardised: (G - mean) / (std + 1e-8)).")
+    trajectories_per_update: int | None = Field(None, description="Takes effect at the next episode's end (which applies every episode waiting).")
 
 
 class Problem(BaseModel):
@@ -305,7 +361,7 @@ class RewardHistoryOut(BaseModel):
     window: int
     count: int = Field(description="Rewarded decisions in all.")
     decisions: int = Field(description="Recorded decisions in all, rewarded or not (pruned ones included).")
-    by_source: dict[Literal["client", "default"], int] = Field(description="Rewards sent by clients, and default rewards applied when a reward window closed.")
+    by_source: dict[Literal["client", "default", "episode"], int] = Field(description="Rewards sent by clients, default rewards applied when a reward window closed, and the steps' rewards of episode updates.")
     mean_reward: float | None
     windows: list[RewardWindow] = Field(description="Mean reward per `window` rewarded decisions, oldest first.")
 
