@@ -162,6 +162,29 @@ class AsyncClient:
         """GET /v1/policies/{id}/rollout: one Puck World episode with the current theta."""
         return await self._run(calls.policy_rollout(policy_id, seed, greedy, max_steps))
 
+    # Episodes --------------------------------------------------------------------------------
+
+    async def create_episode(
+        self,
+        policy_id: str,
+        body: m.EpisodeCreate | Body | None = None,
+        *,
+        idempotency_key: str | None = None,
+    ) -> m.EpisodeOut:
+        """POST /v1/policies/{id}/episodes: an open episode; decisions join it with `episode_id`."""
+        return await self._run(calls.create_episode(policy_id, body, idempotency_key))
+
+    async def get_episode(self, episode_id: str) -> m.EpisodeOut:
+        """GET /v1/episodes/{id}."""
+        return await self._run(calls.get_episode(episode_id))
+
+    async def end_episode(
+        self, episode_id: str, body: m.EpisodeEnd | Body, *, idempotency_key: str | None = None
+    ) -> m.EpisodeOut:
+        """POST /v1/episodes/{id}/end: its rewards (one per step), one update once the policy's
+        `trajectories_per_update` episodes have ended."""
+        return await self._run(calls.end_episode(episode_id, body, idempotency_key))
+
     # Training jobs -----------------------------------------------------------------------------
 
     async def create_job(self, body: m.JobCreate | Body, *, idempotency_key: str | None = None) -> m.JobOut:

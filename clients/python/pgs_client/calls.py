@@ -155,6 +155,27 @@ def policy_rollout(
     return Call("GET", f"/v1/policies/{segment(policy_id)}/rollout", reader(m.RolloutOut), params=params)
 
 
+# Episodes ----------------------------------------------------------------------------------------
+
+
+def create_episode(
+    policy_id: str, body: m.EpisodeCreate | Mapping[str, Any] | None, key: str | None
+) -> Call[m.EpisodeOut]:
+    path = f"/v1/policies/{segment(policy_id)}/episodes"
+    return post(path, reader(m.EpisodeOut), body_of(m.EpisodeCreate, body or {}), key)
+
+
+def get_episode(episode_id: str) -> Call[m.EpisodeOut]:
+    return Call("GET", f"/v1/episodes/{segment(episode_id)}", reader(m.EpisodeOut))
+
+
+def end_episode(
+    episode_id: str, body: m.EpisodeEnd | Mapping[str, Any], key: str | None
+) -> Call[m.EpisodeOut]:
+    path = f"/v1/episodes/{segment(episode_id)}/end"
+    return post(path, reader(m.EpisodeOut), body_of(m.EpisodeEnd, body), key)
+
+
 # Training jobs ---------------------------------------------------------------------------------
 
 
