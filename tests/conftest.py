@@ -96,6 +96,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+START_SECONDS = 90
+"""How long a test server may take to answer /healthz: seconds alone, far more on a shared machine."""
+
+
 class Server:
     """A real `pgs serve` in a subprocess."""
 
@@ -125,7 +129,7 @@ class Server:
         )
         if out is not None:
             out.close()  # the child has its own copy
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + START_SECONDS
         while time.monotonic() < deadline:
             try:
                 if httpx.get(f"{self.url}/healthz", timeout=1).status_code == 200:
@@ -134,7 +138,7 @@ class Server:
                 time.sleep(0.1)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"pgs serve exited with {self.proc.returncode}")
-        raise RuntimeError("pgs serve did not become healthy in 30 s")
+        raise RuntimeError(f"pgs serve did not become healthy in {START_SECONDS} s")
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
