@@ -98,6 +98,12 @@ def test_503_waits_for_retry_after_then_succeeds() -> None:
     assert len(script.requests) == 2 and len(set(script.keys())) == 1
 
 
+def test_a_409_with_retry_after_is_a_first_try_still_in_flight_and_is_waited_for() -> None:
+    script = Script(lambda _r: problem(409, "conflict", {"Retry-After": "0"}), ok)
+    assert client(script).create_decision("p1", {"state": [1.0]}).id == "d1"
+    assert len(script.requests) == 2 and len(set(script.keys())) == 1
+
+
 def test_a_retry_after_longer_than_the_longest_wait_is_raised_with_it() -> None:
     script = Script(lambda _r: problem(429, "too-many-requests", {"Retry-After": "30"}))
     with pytest.raises(TooManyRequests) as caught:

@@ -57,9 +57,11 @@ class Retry:
 
     def wait_after_answer(self, attempt: int, response: httpx.Response) -> float | None:
         """Seconds to wait before try `attempt + 1` after this answer, or None: it is final."""
-        if attempt >= self.attempts or response.status_code not in self.statuses:
-            return None
         asked = retry_after(response.headers)
+        # A 409 with Retry-After: the first try with this Idempotency-Key is still in flight.
+        in_flight = response.status_code == 409 and asked is not None
+        if attempt >= self.attempts or not (response.status_code in self.statuses or in_flight):
+            return None
         if asked is None:
             return self._backoff(attempt)
         return asked if asked <= self.max_backoff else None
