@@ -14,9 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from pgs_client import Client, Retry
 from sqlalchemy import create_engine, text
 
+from pgs_client import Client, Retry
 from service.auth.keys import create_key
 from service.db import make_engine, make_sessionmaker, transaction
 from service.migrate import upgrade

@@ -11,9 +11,9 @@ import httpx
 import numpy as np
 import pytest
 from gymnasium import spaces
+
 from pgs_client import Client
 from pgs_client.gym import RemotePolicy, action_of, features_of, heads_for, train
-
 from tests.client.conftest import QUICK, Live
 from tests.client.cue_env import CueEnv
 

@@ -9,10 +9,10 @@ import threading
 from collections.abc import Iterator
 
 import httpx
-import pgs_client as pc
 import pytest
-from pgs_client import Client
 
+import pgs_client as pc
+from pgs_client import Client
 from tests.client.conftest import QUICK, Live
 
 pytestmark = pytest.mark.slow  # a real server

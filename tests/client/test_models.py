@@ -12,8 +12,8 @@ from types import ModuleType
 from typing import Any
 
 import pytest
-from pgs_client import AsyncClient, Client, models
 
+from pgs_client import AsyncClient, Client, models
 from service.app import create_app
 from service.config import Settings
 

@@ -10,6 +10,7 @@ from collections.abc import Callable
 
 import httpx
 import pytest
+
 from pgs_client import (
     AsyncClient,
     Client,

@@ -5,11 +5,11 @@ exception, with `detail`, the field errors and `retry_after` kept."""
 from __future__ import annotations
 
 import httpx
-import pgs_client as pc
 import pytest
+
+import pgs_client as pc
 from pgs_client import models as m
 from pgs_client.errors import error_for
-
 from tests.client.conftest import MAX_ACTIVE_JOBS, MAX_BODY_BYTES, Live
 
 pytestmark = pytest.mark.slow  # a real server
