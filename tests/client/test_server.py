@@ -4,6 +4,8 @@ exception, with `detail`, the field errors and `retry_after` kept."""
 
 from __future__ import annotations
 
+import asyncio
+
 import httpx
 import pytest
 
@@ -150,3 +152,27 @@ def test_every_problem_type_becomes_its_exception(live: Live) -> None:
         pc.PreconditionRequired,
     )
     assert isinstance(error_for(raw(live, "GET", "/v1/nowhere")), pc.NotFound)
+
+
+def test_the_async_client_runs_the_loop_concurrently(live: Live) -> None:
+    async def run() -> tuple[int, int, list[str]]:
+        async with pc.AsyncClient(live.url, api_key=live.api_key) as pgs:
+            policy = await pgs.create_policy({"template": "hello_world"})
+            decisions = await asyncio.gather(
+                *(pgs.create_decision(policy.id, {"state": [1.0]}) for _ in range(8))
+            )
+            ids = [str(d.id) for d in decisions]
+            await asyncio.gather(*(pgs.reward_decision(i, {"reward": 1.0}) for i in ids))
+            episode = await pgs.create_episode(policy.id)
+            steps = await pgs.create_decisions(
+                policy.id, {"states": [[1.0]] * 3, "episode_ids": [episode.id] * 3}
+            )
+            ended = await pgs.end_episode(episode.id, {"rewards": [1.0, 0.0, 1.0]})
+            assert (ended.status, ended.steps, ended.return_) == ("applied", 3, 2.0)
+            with pytest.raises(pc.Conflict):
+                await pgs.end_episode(episode.id, {"rewards": [1.0, 0.0, 1.0]})
+            assert (await pgs.get_episode(episode.id)).status == "applied"
+            version = (await pgs.get_policy(policy.id)).version
+            return len(set(ids)), version, [str(d.step) for d in steps.decisions]
+
+    assert asyncio.run(run()) == (8, 9, ["0", "1", "2"])  # 8 rewards and 1 episode: 9 updates
