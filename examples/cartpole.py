@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--envs", type=int, default=8, help="sub-environments of a gymnasium.vector env (1: none)"
     )
-    parser.add_argument("--learning-rate", type=float, default=0.05)
+    parser.add_argument("--learning-rate", type=float, default=0.3)
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args(argv)
 

@@ -40,7 +40,7 @@ from pgs_client.client import Client
 from pgs_client.progress import Progress
 
 DEFAULTS: Mapping[str, Any] = {
-    "learning_rate": 0.05,
+    "learning_rate": 0.3,
     "objective": "log_probability",
     "episode_baseline": "normalize",
     "gamma": 0.99,
