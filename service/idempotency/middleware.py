@@ -77,7 +77,8 @@ class Idempotency:
         caller = scope.get("state", {}).get(STATE_KEY)
         owner = (caller.key_id if caller is not None else None) or ""
         request = f"{scope['method']} {route_path(scope)}"
-        claimed = await self._claim(owner, key.decode(), _fingerprint(scope, body), request)
+        digest = fingerprint(scope["method"], route_path(scope), scope.get("query_string", b""), body)
+        claimed = await self._claim(owner, key.decode(), digest, request)
         if isinstance(claimed, DomainError):
             await domain_problem(claimed)(scope, receive, send)
         elif isinstance(claimed, store.Answered):
@@ -174,15 +175,14 @@ def _bad_key(count: int) -> DomainError:
     )  # fmt: skip
 
 
-def _fingerprint(scope: Scope, body: bytes) -> str:
+def fingerprint(method: str, path: str, query: bytes, body: bytes) -> str:
     """What makes two requests "the same": method, path, query, and the body (as a JSON value)."""
     try:
         canonical = orjson.dumps(orjson.loads(body), option=orjson.OPT_SORT_KEYS) if body else body
     except orjson.JSONDecodeError:
         canonical = body
     digest = hashlib.sha256()
-    method, path, query = scope["method"].encode(), route_path(scope).encode(), scope.get("query_string", b"")
-    for part in (method, path, query, canonical):
+    for part in (method.encode(), path.encode(), query, canonical):
         digest.update(len(part).to_bytes(8, "big"))
         digest.update(part)
     return digest.hexdigest()

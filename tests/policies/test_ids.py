@@ -5,7 +5,9 @@ from __future__ import annotations
 import time
 import uuid
 
-from service.policies.writes import time_ordered_id
+import pytest
+
+from service.policies.writes import time_ordered_id, time_ordered_ids
 
 
 def test_decision_ids_are_canonical_uuid7_in_time_order() -> None:
@@ -22,9 +24,24 @@ def test_decision_ids_are_canonical_uuid7_in_time_order() -> None:
     assert stamps == sorted(stamps)  # ids made later sort later, to the millisecond
 
 
-def test_the_random_bits_vary() -> None:
+def test_a_batchs_ids_have_the_same_form_as_one_at_a_time() -> None:
+    """time_ordered_ids (numpy, for batch decisions) is time_ordered_id's layout, n at once."""
+    before_ms = time.time_ns() // 1_000_000
+    ids = time_ordered_ids(1024)
+    after_ms = time.time_ns() // 1_000_000
+    assert len(ids) == 1024 and len(set(ids)) == 1024
+    for text in ids:
+        parsed = uuid.UUID(text)
+        assert str(parsed) == text
+        assert parsed.version == 7 and parsed.variant == uuid.RFC_4122
+        assert before_ms <= parsed.int >> 80 <= after_ms
+    assert [len(p) for p in ids[0].split("-")] == [len(p) for p in time_ordered_id().split("-")]
+
+
+@pytest.mark.parametrize("make", [lambda n: [time_ordered_id() for _ in range(n)], time_ordered_ids])
+def test_the_random_bits_vary(make: object) -> None:
     """74 random bits: in a thousand ids made in the same milliseconds, every bit position flips."""
-    values = [uuid.UUID(time_ordered_id()).int for _ in range(1000)]
+    values = [uuid.UUID(t).int for t in make(1000)]  # type: ignore[operator]
     random_mask = (0xFFF << 64) | ((1 << 62) - 1)
     seen_ones = seen_zeros = 0
     for v in values:
