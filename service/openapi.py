@@ -9,6 +9,8 @@
   `HTTPValidationError` (a shape this service never answers with) is replaced by it.
 * With the bearer scheme documented on every `/v1` operation, and its 401, the docs page has an
   Authorize button that sends the key.
+* Every `/v1` POST documents the `Idempotency-Key` header (service.idempotency.middleware), and the
+  400 of a malformed one.
 * Every `/v1` operation documents 503 (try again after `Retry-After`: the writer is over
   PGS_MAX_PENDING_WRITES, or the database is busy), and every one that writes documents 507 (the
   database is full), so that generated clients know both.
@@ -32,6 +34,16 @@ UNAVAILABLE = {
     "headers": {"Retry-After": RETRY_AFTER},
 }
 INSUFFICIENT_STORAGE = {"description": "The database is full; nothing was changed"}
+IDEMPOTENCY_KEY = {
+    "name": "Idempotency-Key",
+    "in": "header",
+    "required": False,
+    "schema": {"type": "string", "minLength": 1, "maxLength": 255, "pattern": "^[\\x20-\\x7e]+$"},
+    "description": "Makes the request safe to retry: the same key and body get the first answer again "
+    "(with `Idempotent-Replayed: true`), nothing applied twice; another body, 422. Kept "
+    "PGS_IDEMPOTENCY_TTL_HOURS (24 h), per API key.",
+}
+BAD_KEY = {"description": "A malformed Idempotency-Key header (empty, over 255 characters, or sent twice)"}
 UNAUTHORIZED_EXAMPLE = {
     "type": "/problems/unauthorized",
     "title": "Unauthorized",
@@ -85,6 +97,9 @@ def _finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
                 responses.setdefault("503", dict(UNAVAILABLE))
                 if method in WRITE_METHODS:
                     responses.setdefault("507", dict(INSUFFICIENT_STORAGE))
+                if method == "post":
+                    operation.setdefault("parameters", []).append(dict(IDEMPOTENCY_KEY))
+                    responses.setdefault("400", dict(BAD_KEY))
             for status, response in responses.items():
                 if status[:1] in ("4", "5"):
                     _as_problem(response)
