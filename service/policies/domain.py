@@ -45,6 +45,8 @@ Mask = list[list[int]] | None
 """The allowed action indices of each head of one decision; None: every action."""
 # (ok per state; per ok state: probabilities per head, action per head, joint probability)
 Decisions = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
+# The same by column: (ok per state; per head: probabilities per ok state, action per ok state; joint)
+DecisionColumns = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
 NOT_FINITE_FEATURES = "the state's features are not finite numbers (are the values too large?)"
 
 
@@ -209,6 +211,32 @@ class LivePolicy:
         ``rng.random((ok states, heads))``, so the same stream gives the same actions."""
         if self.plain_python(len(states), masks):
             return self._decide_plain(states, greedy, rng)
+        ok, prs, actions, joint = self._decide_numpy(states, greedy, rng, masks)
+        per_state = [list(row) for row in zip(*prs, strict=True)]
+        return ok, per_state, [list(row) for row in zip(*actions, strict=True)], joint
+
+    def decide_columns(
+        self,
+        states: list[list[float]],
+        greedy: list[bool],
+        rng: np.random.Generator,
+        masks: list[Mask] | None = None,
+    ) -> DecisionColumns:
+        """`decide`'s answer by head rather than by state (what a batch's answer is built from: the
+        engine computes columns, and turning them into one list per state cost as much again)."""
+        if not self.plain_python(len(states), masks):
+            return self._decide_numpy(states, greedy, rng, masks)
+        ok, prs, actions, joint = self._decide_plain(states, greedy, rng)
+        heads = range(len(self.heads))
+        return ok, [[p[i] for p in prs] for i in heads], [[a[i] for a in actions] for i in heads], joint
+
+    def _decide_numpy(
+        self,
+        states: list[list[float]],
+        greedy: list[bool],
+        rng: np.random.Generator,
+        masks: list[Mask] | None,
+    ) -> DecisionColumns:
         with np.errstate(all="ignore"):
             phi = self.phi(np.asarray(states, dtype=np.float64))
             z = phi @ self.theta
@@ -218,9 +246,7 @@ class LivePolicy:
             self.theta, phi[ok], rng, np.asarray(greedy)[ok],
             None if allowed is None else allowed[ok], self.min_probability,
         )  # fmt: skip
-        pr_lists = [pr.tolist() for pr in prs]
-        per_state = [list(row) for row in zip(*pr_lists, strict=True)]
-        return ok.tolist(), per_state, actions.tolist(), joint.tolist()
+        return ok.tolist(), [pr.tolist() for pr in prs], actions.T.tolist(), joint.tolist()
 
     def _decide_plain(
         self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator

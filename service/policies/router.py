@@ -136,15 +136,20 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
 
 
 def decisions_body(made: DecisionsMade) -> dict[str, Any]:
-    """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s."""
+    """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s. Built
+    head by head (each head's objects for every state, then zipped per state: a tuple is a JSON
+    array to orjson and a list to pydantic), with no nested loop per decision."""
     ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * len(made.joint)
-    policy_id, version, recorded, heads = made.policy_id, made.policy_version, made.recorded, made.heads
+    policy_id, version, recorded = made.policy_id, made.policy_version, made.recorded
+    by_head = [
+        [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
+         for a, pr in zip(chosen, prs, strict=True)]
+        for (name, labels), chosen, prs in zip(made.heads, made.actions, made.probabilities, strict=True)
+    ]  # fmt: skip
     return {"decisions": [
-        {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded,
-         "heads": [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
-                   for (name, labels), a, pr in zip(heads, chosen, prs, strict=True)],
+        {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded, "heads": heads,
          "probability": pr_a}
-        for d, chosen, prs, pr_a in zip(ids, made.actions, made.probabilities, made.joint, strict=True)
+        for d, heads, pr_a in zip(ids, zip(*by_head, strict=True), made.joint, strict=True)
     ]}  # fmt: skip
 
 

@@ -11,8 +11,10 @@ from __future__ import annotations
 import os
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from itertools import repeat
 from typing import Any
 
 import numpy as np
@@ -100,15 +102,15 @@ class DecisionMade:
 
 @dataclass(frozen=True, slots=True)
 class DecisionsMade:
-    """A batch's decisions, column by column (one row per state, in order): no object per decision."""
+    """A batch's decisions, column by column (by head, then state in order): no object per decision."""
 
     ids: list[str] | None  # None for a dry run
     policy_id: str
     policy_version: int
     recorded: bool
     heads: list[tuple[str, list[str]]]  # each head's name and action labels
-    probabilities: list[list[list[float]]]  # per state, per head
-    actions: list[list[int]]  # per state, per head
+    probabilities: list[list[list[float]]]  # per head, per state
+    actions: list[list[int]]  # per head, per state
     joint: list[float]  # per state
 
 
@@ -253,8 +255,9 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
     policy = uow.policy(op.policy_id)
     if not op.caller.owns(policy.owner_id):
         raise NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
-    size = policy.state_size
-    wrong = next((i for i, state in enumerate(op.states) if len(state) != size), None)
+    size, wrong = policy.state_size, None
+    if set(map(len, op.states)) != {size}:  # at C speed: a loop in Python was a tenth of a batch's time
+        wrong = next(i for i, state in enumerate(op.states) if len(state) != size)
     masks: list[Mask] = [None] * len(op.states)
     try:
         if wrong is not None:
@@ -265,7 +268,7 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
     except InvalidInput as exc:
         raise _at_index(exc, wrong or 0) from None
     given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
-    ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, given_masks)
+    ok, prs, actions, joint = policy.decide_columns(op.states, [op.greedy] * len(op.states), rng, given_masks)
     if not all(ok):
         raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
     ids = None
@@ -273,14 +276,21 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
         ids = time_ordered_ids(len(op.states))
         policy_id, version, now = policy.id, policy.version, uow.now
         activated_at = now if op.activate else None
-        json = orjson.dumps  # the text WriteSql.json_param makes, without a call of it per value
-        uow.new_decisions += [
-            (d, policy_id, version, json(state).decode(), json(chosen).decode(),
-             None if mask is None else json(mask).decode(), pr_a, activated_at, now)
-            for d, state, chosen, mask, pr_a in zip(ids, op.states, actions, masks, joint, strict=True)
-        ]  # fmt: skip
+        state_texts, action_texts = json_texts(op.states), json_texts(list(zip(*actions, strict=True)))
+        mask_texts = [None if m is None else uow.sql.json_param(m) for m in masks]
+        uow.new_decisions += list(zip(
+            ids, repeat(policy_id), repeat(version), state_texts, action_texts, mask_texts, joint,
+            repeat(activated_at), repeat(now), strict=False,
+        ))  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
     return DecisionsMade(ids, policy.id, policy.version, op.record, heads, prs, actions, joint)
+
+
+def json_texts(rows: Sequence[Sequence[float]]) -> list[str]:
+    """``orjson.dumps(row).decode()`` of each flat, non-empty row of numbers, from one call: the
+    text of the whole cut at its ``],[`` (a number holds no bracket). One call per row was a fifth
+    of a batch's time in the writer."""
+    return ["[" + part + "]" for part in orjson.dumps(rows).decode()[2:-2].split("],[")]
 
 
 def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
