@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
@@ -16,7 +18,16 @@ from service.db import make_engine
 from service.policies.repository import WriterConnection
 from service.policies.router import decision_body, decisions_body
 from service.policies.schemas import DecisionBatchOut
-from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, apply_batch
+from service.policies.writer import Batcher, Writer
+from service.policies.writes import (
+    Decide,
+    DecideMany,
+    DecisionMade,
+    DecisionsMade,
+    apply_batch,
+    json_texts,
+    weight_of,
+)
 from tests.policies.conftest import snapshot
 
 PUCK_STATES = [[40.0, 60.0, 250.0, 250.0], [400.0, 10.0, 250.0, 250.0], [250.0, 490.0, 250.0, 250.0]] * 6
@@ -174,3 +185,32 @@ def _dumps(body: dict[str, Any]) -> bytes:
 def test_another_policy_or_an_unknown_one_is_not_found(client: TestClient, database_url: str) -> None:
     answer = client.post("/v1/policies/nope/decisions/batch", json={"states": [[1]]})
     assert answer.status_code == 404 and answer.headers["content-type"] == "application/problem+json"
+
+
+def test_json_texts_are_each_rows_own_json() -> None:
+    rows: list[list[float]] = [[1.0], [-0.0, 2.5e-300, 1e300], [3.141592653589793, -7.0, 0.1], [12345678.9]]
+    assert json_texts(rows) == [orjson.dumps(r).decode() for r in rows]
+    pairs = [(0, 2), (1, 1), (2, 0)]  # actions per state, as the columns zip them
+    assert json_texts(pairs) == [orjson.dumps(list(p)).decode() for p in pairs]
+
+
+def test_a_transaction_takes_operations_until_the_decisions_of_pgs_max_batch(database_url: str) -> None:
+    """A batch decision is one operation; a transaction holds at most PGS_WRITE_BATCH_MAX operations
+    and max(PGS_WRITE_BATCH_MAX, PGS_MAX_BATCH) decisions, and always at least one operation."""
+
+    async def takes() -> list[list[int]]:
+        writer = Writer(make_engine(database_url), batch_max=4, max_batch=10)
+        batcher = Batcher(writer, asyncio.get_running_loop())
+        sizes = [6, 3, 2, 12, 1, 1, 1, 1, 1, 1]
+        for size in sizes:
+            op = DecideMany("p", [[1.0]] * size, False, True) if size > 1 else Decide("p", [1.0], False, True)
+            batcher.pending.append((op, asyncio.get_running_loop().create_future(), None))
+            batcher.pending_weight += size
+        out = []
+        while batcher.pending:
+            out.append([weight_of(op) for op, _, _ in batcher._take()])
+        assert batcher.pending_weight == 0
+        batcher.close()
+        return out
+
+    assert asyncio.run(takes()) == [[6, 3], [2], [12], [1, 1, 1, 1], [1, 1]]
