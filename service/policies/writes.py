@@ -15,6 +15,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC
+from itertools import repeat
 from typing import Any
 
 import numpy as np
@@ -108,15 +109,15 @@ class DecisionMade:
 
 @dataclass(frozen=True, slots=True)
 class DecisionsMade:
-    """A batch's decisions, column by column (one row per state, in order): no object per decision."""
+    """A batch's decisions, column by column (by head, then state in order): no object per decision."""
 
     ids: list[str] | None  # None for a dry run
     policy_id: str
     policy_version: int
     recorded: bool
     heads: list[tuple[str, list[str]]]  # each head's name and action labels
-    probabilities: list[list[list[float]]]  # per state, per head
-    actions: list[list[int]]  # per state, per head
+    probabilities: list[list[list[float]]]  # per head, per state
+    actions: list[list[int]]  # per head, per state
     joint: list[float]  # per state
     episode_ids: list[str | None] | None = None  # per state, when the batch stepped episodes
     steps: list[int | None] | None = None  # per state: its step in that episode
@@ -286,8 +287,9 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
     policy = uow.policy(op.policy_id)
     if not op.caller.owns(policy.owner_id):
         raise NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
-    size = policy.state_size
-    wrong = next((i for i, state in enumerate(op.states) if len(state) != size), None)
+    size, wrong = policy.state_size, None
+    if set(map(len, op.states)) != {size}:  # at C speed: a loop in Python was a tenth of a batch's time
+        wrong = next(i for i, state in enumerate(op.states) if len(state) != size)
     masks: list[Mask] = [None] * len(op.states)
     try:
         if wrong is not None:
@@ -305,36 +307,42 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
             except InvalidInput as exc:
                 raise _at_index(exc, index) from None
     given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
-    ok, prs, actions, joint = policy.decide(op.states, [op.greedy] * len(op.states), rng, given_masks)
+    ok, prs, actions, joint = policy.decide_columns(op.states, [op.greedy] * len(op.states), rng, given_masks)
     if not all(ok):
         raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
     ids = None
     steps: list[int | None] = [None] * len(op.states)
     if op.record:
         ids = time_ordered_ids(len(op.states))
+        per_state = list(zip(*actions, strict=True))  # each state's action of every head
         for index, (d, episode_id) in enumerate(zip(ids, episodes, strict=True)):
             if episode_id is not None:  # a step, in the order of `states`, as _record takes one
                 steps[index] = join(uow, episode_id, uow.now)
                 uow.decisions[d] = {
-                    "id": d, "policy_id": policy.id, "state": op.states[index], "actions": actions[index],
-                    "allowed": masks[index], "reward": None, "reward_source": None,
-                    "episode_id": episode_id, "step": steps[index],
+                    "id": d, "policy_id": policy.id, "state": op.states[index],
+                    "actions": list(per_state[index]), "allowed": masks[index], "reward": None,
+                    "reward_source": None, "episode_id": episode_id, "step": steps[index],
                 }  # fmt: skip
-        policy_id, version = policy.id, policy.version
-        json = orjson.dumps  # the text WriteSql.json_param makes, without a call of it per value
-        uow.new_decisions += [  # UnitOfWork.flush turns the last, "active", into times (a step never is)
-            (d, policy_id, version, json(state).decode(), json(chosen).decode(),
-             None if mask is None else json(mask).decode(), pr_a, episode_id, step,
-             op.activate and episode_id is None)
-            for d, state, chosen, mask, pr_a, episode_id, step
-            in zip(ids, op.states, actions, masks, joint, episodes, steps, strict=True)
-        ]  # fmt: skip
+        state_texts, action_texts = json_texts(op.states), json_texts(per_state)
+        mask_texts = [None if m is None else uow.sql.json_param(m) for m in masks]
+        active = [op.activate and e is None for e in episodes]  # UnitOfWork.flush makes it times
+        uow.new_decisions += list(zip(
+            ids, repeat(policy.id), repeat(policy.version), state_texts, action_texts, mask_texts, joint,
+            episodes, steps, active, strict=False,
+        ))  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
     stepped = op.episode_ids is not None
     return DecisionsMade(
         ids, policy.id, policy.version, op.record, heads, prs, actions, joint,
         episodes if stepped else None, steps if stepped else None,
     )  # fmt: skip
+
+
+def json_texts(rows: Sequence[Sequence[float]]) -> list[str]:
+    """``orjson.dumps(row).decode()`` of each flat, non-empty row of numbers, from one call: the
+    text of the whole cut at its ``],[`` (a number holds no bracket). One call per row was a fifth
+    of a batch's time in the writer."""
+    return ["[" + part + "]" for part in orjson.dumps(rows).decode()[2:-2].split("],[")]
 
 
 def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
