@@ -4,6 +4,8 @@ keeps what an update still needs."""
 
 from __future__ import annotations
 
+import threading
+from concurrent.futures import ThreadPoolExecutor
 from datetime import timedelta
 from typing import Any
 
@@ -11,6 +13,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
+from service.app import create_app
+from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
@@ -191,3 +195,26 @@ def test_an_ended_episode_waiting_for_k_keeps_its_steps_through_retention(
     engine.dispose()
     history = client.get(f"/v1/policies/{policy}/rewards").json()
     assert (history["count"], history["decisions"]) == (4, 4)  # the reward log keeps them
+
+
+def test_two_api_processes_ending_one_episode_at_once_one_wins(
+    settings: Settings, client: TestClient
+) -> None:
+    """Two apps on one database (two writers, two connections: the database's locks decide)."""
+    policy = make_policy(client)
+    episodes = [start(client, policy) for _ in range(6)]
+    for episode in episodes:
+        play(client, policy, episode, STATES[:2])
+    with TestClient(create_app(settings)) as other:
+        for episode in episodes:
+            barrier = threading.Barrier(2)
+
+            def end(c: TestClient, episode: str = episode, barrier: threading.Barrier = barrier) -> int:
+                barrier.wait()
+                return c.post(f"/v1/episodes/{episode}/end", json={"rewards": [1.0, -0.5]}).status_code
+
+            with ThreadPoolExecutor(2) as pool:
+                assert sorted(pool.map(end, [client, other])) == [200, 409]
+    p = client.get(f"/v1/policies/{policy}").json()
+    assert p["version"] == 6
+    assert client.get(f"/v1/policies/{policy}/rewards").json()["count"] == 12
