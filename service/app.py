@@ -20,10 +20,12 @@ from service.db import make_engine, make_sessionmaker
 from service.evaluation.router import router as evaluations_router
 from service.fast_routes import add_fast_routes
 from service.gc_tuning import tune_for_serving
+from service.idempotency.middleware import Idempotency
 from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
 from service.openapi import describe, operation_id
+from service.policies.episode_router import router as episodes_router
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
@@ -81,13 +83,19 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
         batch_max=settings.write_batch_max,
         max_pending=settings.max_pending_writes,
         retry_after=settings.retry_after_seconds,
+        max_batch=settings.max_batch,
     )
     install_error_handlers(app)
     app.include_router(policies_router)
+    app.include_router(episodes_router)
     app.include_router(jobs_router)
     app.include_router(evaluations_router)
     app.include_router(health.router)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
+    app.add_middleware(  # outside the fast routes (they get it too), inside the caller's authentication
+        Idempotency, engine=engine, ttl_hours=settings.idempotency_ttl_hours,
+        wait_seconds=settings.idempotency_wait_seconds,
+    )  # fmt: skip
     _mount_docs(app)
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.

@@ -46,6 +46,19 @@ class Settings(BaseSettings):
         description="Longest wait for a PostgreSQL connection (to connect, or for a free pooled one); "
         "beyond it the request gets 503 with Retry-After.",
     )
+    max_batch: int = Field(
+        1024, ge=1, le=100_000, description="Most states of one batch decision request (422 above)."
+    )
+    idempotency_ttl_hours: float = Field(
+        24.0, gt=0, le=24 * 365, description="How long an Idempotency-Key and its answer are kept."
+    )
+    idempotency_wait_seconds: float = Field(
+        10.0,
+        gt=0,
+        le=600,
+        description="How long a retry waits for its key's first request still in flight (then 409); also "
+        "how long an attempt holds its key before a retry may take over an attempt that wrote nothing.",
+    )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = Field(
         "text", description="`json`: one JSON object per log line, with request and job ids."
@@ -91,6 +104,16 @@ class Settings(BaseSettings):
     )
     retention_batch: int = Field(
         500, ge=1, le=100_000, description="Most decisions one pruning transaction deletes."
+    )
+    episode_timeout_seconds: float = Field(
+        3600.0,
+        gt=0,
+        le=30 * 86_400,
+        description="An open episode with no decision (or attached reward) for this long is abandoned by the "
+        "workers: no update is made from it.",
+    )
+    episode_abandon_batch: int = Field(
+        500, ge=1, le=100_000, description="Most episodes one abandoning transaction closes."
     )
 
     @field_validator("database_url")

@@ -3,15 +3,18 @@
 from service.auth.models import ApiKey
 from service.db import Base
 from service.evaluation.models import Evaluation
+from service.idempotency.models import IdempotencyKey
 from service.jobs.models import JobEpoch
-from service.policies.models import Decision, Policy, RewardLogEntry
+from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 
 __all__ = [
     "ApiKey",
     "Base",
     "Decision",
+    "Episode",
     "Evaluation",
+    "IdempotencyKey",
     "Job",
     "JobEpoch",
     "JobExecution",

@@ -107,6 +107,10 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+START_SECONDS = 90
+"""How long a test server may take to answer /healthz: seconds alone, far more on a shared machine."""
+
+
 class Server:
     """A real `pgs serve` in a subprocess."""
 
@@ -126,7 +130,7 @@ class Server:
         self.args = args or []
         self.proc: subprocess.Popen[bytes] | None = None
 
-    def start(self, timeout: float = 30) -> Server:
+    def start(self, timeout: float = START_SECONDS) -> Server:
         """Start it and wait until it answers `/healthz`; a server that does not is stopped."""
         try:
             return self._start(timeout)

@@ -47,6 +47,8 @@ Mask = list[list[int]] | None
 """The allowed action indices of each head of one decision; None: every action."""
 # (ok per state; per ok state: probabilities per head, action per head, joint probability)
 Decisions = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
+# The same by column: (ok per state; per head: probabilities per ok state, action per ok state; joint)
+DecisionColumns = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
 NOT_FINITE_FEATURES = "the state's features are not finite numbers (are the values too large?)"
 
 
@@ -92,6 +94,10 @@ class LivePolicy:
     reward_model_step: str = "natural"
     reward_model_weights: FloatArray | None = None
     """W (theta's shape) of the reward model; None until a reward fits it (then zeros to start)."""
+    reward_to_go: bool = True
+    gamma: float = 1.0
+    episode_baseline: str = "none"
+    trajectories_per_update: int = 1
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -111,6 +117,8 @@ class LivePolicy:
             reward_model_step=row["reward_model_step"],
             reward_model_weights=None if row["reward_model_weights"] is None
             else theta_from_bytes(bytes(row["reward_model_weights"]), (row["n_features"], n_outputs)),
+            reward_to_go=bool(row["reward_to_go"]), gamma=row["gamma"],
+            episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
         )  # fmt: skip
 
     @cached_property
@@ -216,6 +224,32 @@ class LivePolicy:
         ``rng.random((ok states, heads))``, so the same stream gives the same actions."""
         if self.plain_python(len(states), masks):
             return self._decide_plain(states, greedy, rng)
+        ok, prs, actions, joint = self._decide_numpy(states, greedy, rng, masks)
+        per_state = [list(row) for row in zip(*prs, strict=True)]
+        return ok, per_state, [list(row) for row in zip(*actions, strict=True)], joint
+
+    def decide_columns(
+        self,
+        states: list[list[float]],
+        greedy: list[bool],
+        rng: np.random.Generator,
+        masks: list[Mask] | None = None,
+    ) -> DecisionColumns:
+        """`decide`'s answer by head rather than by state (what a batch's answer is built from: the
+        engine computes columns, and turning them into one list per state cost as much again)."""
+        if not self.plain_python(len(states), masks):
+            return self._decide_numpy(states, greedy, rng, masks)
+        ok, prs, actions, joint = self._decide_plain(states, greedy, rng)
+        heads = range(len(self.heads))
+        return ok, [[p[i] for p in prs] for i in heads], [[a[i] for a in actions] for i in heads], joint
+
+    def _decide_numpy(
+        self,
+        states: list[list[float]],
+        greedy: list[bool],
+        rng: np.random.Generator,
+        masks: list[Mask] | None,
+    ) -> DecisionColumns:
         with np.errstate(all="ignore"):
             phi = self.phi(np.asarray(states, dtype=np.float64))
             z = phi @ self.theta
@@ -225,9 +259,7 @@ class LivePolicy:
             self.theta, phi[ok], rng, np.asarray(greedy)[ok],
             None if allowed is None else allowed[ok], self.min_probability,
         )  # fmt: skip
-        pr_lists = [pr.tolist() for pr in prs]
-        per_state = [[pr[row] for pr in pr_lists] for row in range(len(joint))]
-        return ok.tolist(), per_state, actions.tolist(), joint.tolist()
+        return ok.tolist(), [pr.tolist() for pr in prs], actions.T.tolist(), joint.tolist()
 
     def _decide_plain(
         self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator
@@ -344,6 +376,42 @@ class LivePolicy:
                 "it was refused and the policy is unchanged."
             )
         self.theta, self.reward_model_weights = theta, new_weights
+        self._rows = None
+
+    def apply_weighted(
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        weights: list[float],
+        masks: list[Mask] | None = None,
+    ) -> None:
+        """theta <- theta + alpha * sum_t w_t grad pr_{a_t} (the trainer's step: the weights carry
+        the 1/T and 1/K, service.rl.reinforce.step_weights), with masks and the floor; 422 (theta
+        unchanged) if the features or the new theta are not finite."""
+        if self.plain_python(len(states), masks):
+            phis = [self.plain_phi(state) for state in states]
+            if not all(plain_finite(phi) for phi in phis):
+                raise InvalidInput(NOT_FINITE_FEATURES)
+            gradient_sum = plain_weighted_gradient_sum(
+                self.rows, phis, actions, weights, self.head_sizes, self.objective
+            )
+            try:
+                new = plain_apply_update(self.rows, gradient_sum, 1, self.learning_rate)
+            except DivergenceError as exc:
+                raise InvalidInput(self._diverged()) from exc
+            self.theta, self._rows = np.asarray(new, dtype=np.float64), new
+            return
+        phi = self.features(np.asarray(states, dtype=np.float64))
+        with np.errstate(all="ignore"):
+            g = self.math.weighted_gradient_sum(
+                self.theta, phi, np.asarray(actions, dtype=np.int64), np.asarray(weights, dtype=np.float64),
+                objective=self.objective, derivative=self.derivative,
+                allowed=self.allowed(masks, len(states)), min_probability=self.min_probability,
+            )  # fmt: skip
+        try:
+            self.theta = checked_step(self.theta, g, self.learning_rate)
+        except DivergenceError as exc:
+            raise InvalidInput(self._diverged()) from exc
         self._rows = None
 
     def _diverged(self) -> str:

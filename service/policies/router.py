@@ -7,7 +7,9 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 
 from service.auth.caller import Caller, CallerDep, caller_of
+from service.config import Settings
 from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
+from service.errors import InvalidInput
 from service.fast_routes import FastRoute
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
@@ -19,6 +21,8 @@ from service.policies.schemas import (
     BaselineSpec,
     BatchRewardIn,
     BatchRewardOut,
+    DecisionBatchIn,
+    DecisionBatchOut,
     DecisionCreate,
     DecisionOut,
     OnlineOptions,
@@ -34,7 +38,7 @@ from service.policies.schemas import (
     ThetaOut,
 )
 from service.policies.writer import Writer
-from service.policies.writes import Decide, DecisionMade, Reward
+from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, Reward
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
@@ -84,6 +88,11 @@ def _policy_out(policy: Policy) -> PolicyOut:
         reward_model=_reward_model_of(policy),
         reward_wait_seconds=policy.reward_wait_seconds,
         default_reward=policy.default_reward,
+        reward_to_go=policy.reward_to_go,
+        gamma=policy.gamma,
+        episode_baseline=policy.episode_baseline,
+        trajectories_per_update=policy.trajectories_per_update,
+        abandoned_episodes=policy.abandoned_episodes,
         version=policy.version,
         created_at=policy.created_at,
         updated_at=policy.updated_at,
@@ -112,6 +121,10 @@ def _theta_out(policy: Policy) -> ThetaOut:
             reward_model=_reward_model_of(policy),
             reward_wait_seconds=policy.reward_wait_seconds,
             default_reward=policy.default_reward,
+            reward_to_go=policy.reward_to_go,
+            gamma=policy.gamma,
+            episode_baseline=policy.episode_baseline,
+            trajectories_per_update=policy.trajectories_per_update,
         ),
     )
 
@@ -127,7 +140,7 @@ def decision_body(made: DecisionMade) -> dict[str, Any]:
         "recorded": made.recorded,
         "heads": [{"name": h.name, "index": h.index, "label": h.label, "probabilities": h.probabilities}
                   for h in made.heads],
-        "probability": made.probability,
+        "probability": made.probability, "episode_id": made.episode_id, "step": made.step,
     }  # fmt: skip
 
 
@@ -135,16 +148,58 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
     greedy = body.mode == "greedy"
     op = Decide(
         policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed,
-        activate=body.activate,
+        activate=body.activate, episode_id=body.episode_id,
     )  # fmt: skip
     made = await writer.decide(op)  # returns once committed; a refusal raises
     count_decision(body.record)
     return decision_body(made)
 
 
+def decisions_body(made: DecisionsMade) -> dict[str, Any]:
+    """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s. Built
+    head by head (each head's objects for every state, then zipped per state: a tuple is a JSON
+    array to orjson and a list to pydantic), with no nested loop per decision."""
+    n = len(made.joint)
+    ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * n
+    episodes, steps = made.episode_ids or [None] * n, made.steps or [None] * n
+    policy_id, version, recorded = made.policy_id, made.policy_version, made.recorded
+    by_head = [
+        [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
+         for a, pr in zip(chosen, prs, strict=True)]
+        for (name, labels), chosen, prs in zip(made.heads, made.actions, made.probabilities, strict=True)
+    ]  # fmt: skip
+    return {"decisions": [
+        {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded, "heads": heads,
+         "probability": pr_a, "episode_id": episode_id, "step": step}
+        for d, heads, pr_a, episode_id, step
+        in zip(ids, zip(*by_head, strict=True), made.joint, episodes, steps, strict=True)
+    ]}  # fmt: skip
+
+
+async def decide_batch(
+    writer: Writer, caller: Caller, settings: Settings, policy_id: str, body: DecisionBatchIn
+) -> dict[str, Any]:
+    if len(body.states) > settings.max_batch:
+        message = f"at most {settings.max_batch} states per request (PGS_MAX_BATCH), got {len(body.states)}"
+        raise InvalidInput(
+            f"states: {message}; nothing was recorded. Split the batch.",
+            errors=[
+                {"loc": ["body", "states"], "pointer": "/states", "message": message, "type": "too_long"}
+            ],
+        )
+    op = DecideMany(
+        policy_id, body.states, greedy=body.mode == "greedy", record=body.record, caller=caller,
+        allowed=body.allowed, activate=body.activate, episode_ids=body.episode_ids,
+    )  # fmt: skip
+    made = await writer.decide_many(op)  # returns once committed; a refusal raises
+    count_decision(body.record, len(body.states))
+    return decisions_body(made)
+
+
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
     applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
-    count_update(1, applied.delays)
+    if not applied.attached:  # attached to an episode's step: its end makes the update
+        count_update(1, applied.delays)
     return {"decision_id": decision_id, "policy_id": applied.policy_id, "reward": body.reward,
             "policy_version": applied.policy_version}  # fmt: skip
 
@@ -152,7 +207,8 @@ async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: Rew
 async def reward_many(writer: Writer, caller: Caller, policy_id: str, body: BatchRewardIn) -> dict[str, Any]:
     items = [(r.decision_id, r.reward) for r in body.rewards]
     applied = await writer.reward(Reward(items=items, policy_id=policy_id, caller=caller))
-    count_update(len(items), applied.delays)
+    if not applied.attached:
+        count_update(len(items), applied.delays)
     return {"policy_id": applied.policy_id, "policy_version": applied.policy_version,
             "count": applied.count, "mean_reward": applied.mean_reward}  # fmt: skip
 
@@ -170,6 +226,23 @@ async def create_decision(
     """Samples every head (or takes its argmax with `mode: greedy`). A recorded decision is
     committed before the response and can be rewarded once; `record: false` is a dry run."""
     return await decide(writer, caller, policy_id, body)
+
+
+@router.post(
+    "/policies/{policy_id}/decisions/batch",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DecisionBatchOut,
+    summary="Ask the policy for many actions at once",
+    responses={404: PROBLEMS[404], 422: PROBLEMS[422]},
+)
+async def create_decisions(
+    policy_id: PolicyId, body: DecisionBatchIn, writer: WriterDep, caller: CallerDep, settings: SettingsDep
+) -> dict[str, Any]:
+    """Up to PGS_MAX_BATCH states (1,024 by default): each answered exactly as a single decision of
+    the same state would be, in order, all committed in one transaction before the response. A
+    state at fault (wrong length, bad mask) refuses the whole batch (422 naming its index); nothing
+    is recorded then."""
+    return await decide_batch(writer, caller, settings, policy_id, body)
 
 
 @router.post(
@@ -205,6 +278,13 @@ async def _fast_decide(request: Request, params: dict[str, str], body: DecisionC
     return await decide(await get_writer(request), caller_of(request), params["policy_id"], body)
 
 
+async def _fast_decide_batch(
+    request: Request, params: dict[str, str], body: DecisionBatchIn
+) -> dict[str, Any]:
+    writer, settings = await get_writer(request), request.app.state.settings
+    return await decide_batch(writer, caller_of(request), settings, params["policy_id"], body)
+
+
 async def _fast_reward(request: Request, params: dict[str, str], body: RewardIn) -> dict[str, Any]:
     return await reward_one(await get_writer(request), caller_of(request), params["decision_id"], body)
 
@@ -215,6 +295,9 @@ async def _fast_rewards(request: Request, params: dict[str, str], body: BatchRew
 
 FAST_ROUTES = [
     FastRoute("/v1/policies/{policy_id}/decisions", DecisionCreate, _fast_decide, status_code=201),
+    FastRoute(
+        "/v1/policies/{policy_id}/decisions/batch", DecisionBatchIn, _fast_decide_batch, status_code=201
+    ),
     FastRoute("/v1/decisions/{decision_id}/reward", RewardIn, _fast_reward),
     FastRoute("/v1/policies/{policy_id}/rewards", BatchRewardIn, _fast_rewards),
 ]

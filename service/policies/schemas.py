@@ -3,18 +3,25 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated, ClassVar, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from service.schemas import Body, Finite, Id, Label, Name
 
 MAX_REWARD = 1e6
 MAX_STATE = 1_000_000
+MAX_BATCH_STATES = 100_000
+"""The schema's bound on a batch's states; the service's own is PGS_MAX_BATCH (at most this)."""
 Template = Literal["hello_world", "puck_world"]
 FeatureMapName = Literal["identity", "puck_direction"]
 Objective = Literal["probability", "log_probability"]
 Derivative = Literal["analytic", "finite_difference"]
+EpisodeBaseline = Literal["none", "mean", "normalize"]
+EpisodeStatus = Literal["open", "ended", "applied", "abandoned"]
+MAX_EPISODE_STEPS = 100_000
+"""Most decisions one episode takes (its end is one transaction over all of them)."""
+MAX_TRAJECTORIES_PER_UPDATE = 4096
 
 
 class HeadSpec(Body):
@@ -101,6 +108,30 @@ DefaultReward = Annotated[
 ]
 
 
+RewardToGo = Annotated[
+    bool,
+    Field(
+        description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k "
+        "(true), or by r_t alone (false, the article's rule)."
+    ),
+]
+Gamma = Annotated[
+    float, Field(ge=0, le=1, allow_inf_nan=False, description="The discount of the returns to go.")
+]
+EpisodeBaselineField = Annotated[
+    EpisodeBaseline,
+    Field(
+        description="What an episode update subtracts from its steps' returns: none; mean (their mean "
+        "over the update's steps); normalize (standardised: (G - mean) / (std + 1e-8))."
+    ),
+]
+TrajectoriesPerUpdate = Annotated[
+    int,
+    Field(ge=1, le=MAX_TRAJECTORIES_PER_UPDATE,
+          description="Ended episodes averaged into one update (the update waits for this many)."),
+]  # fmt: skip
+
+
 class PolicyCreate(Body):
     """A policy from a template (any field overridable) or fully specified."""
 
@@ -122,6 +153,10 @@ class PolicyCreate(Body):
     reward_model: RewardModelSpec | None = Field(None, description="Default: none (the article's rule).")
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo | None = Field(None, description="Default true.")
+    gamma: Gamma | None = Field(None, description="Default 1.")
+    episode_baseline: EpisodeBaselineField | None = Field(None, description="Default none.")
+    trajectories_per_update: TrajectoriesPerUpdate | None = Field(None, description="Default 1.")
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
@@ -151,6 +186,12 @@ class PolicyPatch(Body):
     )
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo | None = None
+    gamma: Gamma | None = None
+    episode_baseline: EpisodeBaselineField | None = None
+    trajectories_per_update: TrajectoriesPerUpdate | None = Field(
+        None, description="Takes effect at the next episode's end (which applies every episode waiting)."
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
@@ -180,6 +221,13 @@ class PolicyOut(BaseModel):
     reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
     reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
     default_reward: float | None = Field(description="null: no default reward.")
+    reward_to_go: bool
+    gamma: float
+    episode_baseline: EpisodeBaseline
+    trajectories_per_update: int
+    abandoned_episodes: int = Field(
+        description="Episodes left idle past the timeout: no update came of them."
+    )
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
     updated_at: datetime
@@ -199,6 +247,10 @@ class OnlineOptions(Body):
     reward_model: RewardModelSpec = Field(default_factory=RewardModelSpec)
     reward_wait_seconds: WaitSeconds | None = None
     default_reward: DefaultReward | None = None
+    reward_to_go: RewardToGo = True
+    gamma: Gamma = 1.0
+    episode_baseline: EpisodeBaselineField = "none"
+    trajectories_per_update: TrajectoriesPerUpdate = 1
 
 
 class ThetaIn(Body):
@@ -226,23 +278,79 @@ class ThetaOut(BaseModel):
     options: OnlineOptions
 
 
-class DecisionCreate(Body):
-    state: list[Finite] = Field(min_length=1, max_length=MAX_STATE, examples=[[1.0]])
-    mode: Literal["sample", "greedy"] = Field("sample", description="sample: draw each head; greedy: argmax.")
-    record: bool = Field(True, description="false: a dry run, not stored and not rewardable.")
-    activate: bool = Field(
-        True, description="false: no default reward until POST /v1/decisions/{id}/activate starts its window."
-    )
-    allowed: dict[Label, list[Label | Annotated[int, Field(ge=0)]]] | None = Field(
-        None,
+State = Annotated[list[Finite], Field(min_length=1, max_length=MAX_STATE)]
+Allowed = Annotated[
+    dict[Label, list[Label | Annotated[int, Field(ge=0)]]],
+    Field(
         max_length=64,
         description="The actions each named head may take (labels or indices); heads not named allow all. "
         "The softmax runs over the allowed ones; the others get probability 0 and are never sampled.",
         examples=[{"horizontal": ["left", "none"]}],
+    ),
+]
+Mode = Literal["sample", "greedy"]
+MODE_HELP = "sample: draw each head; greedy: argmax."
+RECORD_HELP = "false: a dry run, not stored and not rewardable."
+ACTIVATE_HELP = "false: no default reward until POST /v1/decisions/{id}/activate starts its window."
+
+
+class DecisionCreate(Body):
+    state: State = Field(examples=[[1.0]])
+    mode: Mode = Field("sample", description=MODE_HELP)
+    record: bool = Field(True, description=RECORD_HELP)
+    activate: bool = Field(True, description=ACTIVATE_HELP)
+    allowed: Allowed | None = None
+    episode_id: Id | None = Field(
+        None,
+        description="The open episode (POST /v1/policies/{id}/episodes) this decision is the next step of. "
+        "An episode's decisions have no reward window and no default reward; their rewards come with "
+        "the episode's end (or are attached with POST /v1/decisions/{id}/reward, which makes no update).",
     )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"state": [1.0]}, {"state": [40, 60, 250, 250], "mode": "greedy"}]}
+    }
+
+
+class DecisionBatchIn(Body):
+    """Many states of one policy, decided as the same number of single decisions would be, and
+    committed together: all recorded, or (one state at fault) none."""
+
+    states: list[State] = Field(
+        min_length=1,
+        max_length=MAX_BATCH_STATES,
+        description="The states, at most PGS_MAX_BATCH (1,024 by default); the answer keeps their order.",
+        examples=[[[1.0], [1.0]]],
+    )
+    mode: Mode = Field("sample", description=MODE_HELP)
+    record: bool = Field(True, description=RECORD_HELP)
+    activate: bool = Field(True, description=ACTIVATE_HELP)
+    allowed: list[Allowed | None] | None = Field(
+        None, description="One entry per state (a single decision's `allowed`, or null: every action)."
+    )
+    episode_ids: list[Id | None] | None = Field(
+        None,
+        description="One entry per state: the open episode that state's decision is the next step of "
+        "(a single decision's `episode_id`), or null. One batch may step several episodes (the sub-envs "
+        "of a vectorised environment); steps of one episode are taken in the order of `states`.",
+    )
+
+    @model_validator(mode="after")
+    def _one_mask_per_state(self) -> DecisionBatchIn:
+        if self.allowed is not None and len(self.allowed) != len(self.states):
+            raise ValueError(
+                f"allowed has {len(self.allowed)} entries for {len(self.states)} states: give one per state "
+                "(null where every action is allowed), or omit it"
+            )
+        if self.episode_ids is not None and len(self.episode_ids) != len(self.states):
+            raise ValueError(
+                f"episode_ids has {len(self.episode_ids)} entries for {len(self.states)} states: give one "
+                "per state (null for a decision of no episode), or omit it"
+            )
+        return self
+
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"states": [[1.0], [1.0], [1.0]]}]}
     }
 
 
@@ -260,6 +368,12 @@ class DecisionOut(BaseModel):
     recorded: bool
     heads: list[HeadDecision]
     probability: float = Field(description="Joint probability of the chosen actions, prod_i pr_i[a_i].")
+    episode_id: str | None = Field(None, description="The episode it is a step of (null: none).")
+    step: int | None = Field(None, description="Its step in that episode: 0, 1, ...")
+
+
+class DecisionBatchOut(BaseModel):
+    decisions: list[DecisionOut] = Field(description="One per state, in the order of `states`.")
 
 
 class RewardIn(Body):
@@ -322,8 +436,9 @@ class RewardHistoryOut(BaseModel):
     window: int
     count: int = Field(description="Rewarded decisions in all.")
     decisions: int = Field(description="Recorded decisions in all, rewarded or not (pruned ones included).")
-    by_source: dict[Literal["client", "default"], int] = Field(
-        description="Rewards sent by clients, and default rewards applied when a reward window closed."
+    by_source: dict[Literal["client", "default", "episode"], int] = Field(
+        description="Rewards sent by clients, default rewards applied when a reward window closed, and "
+        "the steps' rewards of episode updates."
     )
     mean_reward: float | None
     windows: list[RewardWindow] = Field(
@@ -347,3 +462,52 @@ class RolloutOut(BaseModel):
 class ActivationOut(BaseModel):
     decision_id: str
     activated_at: datetime = Field(description="When its reward window started (the first activation).")
+
+
+class EpisodeCreate(Body):
+    metadata: dict[str, Any] | None = Field(
+        None,
+        description="Any JSON object, kept with the episode and shown by GET (a seed, an environment name).",
+        examples=[{"env": "CartPole-v1", "seed": 7}],
+    )
+
+
+class EpisodeEnd(Body):
+    """The episode's rewards, one per decision in order, and overrides of the policy's options."""
+
+    rewards: list[Annotated[Finite, Field(ge=-MAX_REWARD, le=MAX_REWARD)]] | None = Field(
+        None,
+        max_length=MAX_EPISODE_STEPS,
+        description="r_0 ... r_{T-1}, one per decision of the episode; omitted when every decision's "
+        "reward was attached (POST /v1/decisions/{id}/reward).",
+    )
+    reward_to_go: RewardToGo | None = Field(None, description="Omitted: the policy's.")
+    gamma: Gamma | None = Field(None, description="Omitted: the policy's.")
+    episode_baseline: EpisodeBaselineField | None = Field(
+        None,
+        description="Omitted: the policy's. With several episodes per update, the one of the end "
+        "that completes the update applies to all of them.",
+    )
+
+    model_config: ClassVar[ConfigDict] = {
+        "json_schema_extra": {"examples": [{"rewards": [0.0, 0.0, 1.0]}, {"rewards": [1, -1], "gamma": 0.9}]}
+    }
+
+
+class EpisodeOut(BaseModel):
+    id: str
+    policy_id: str
+    status: EpisodeStatus = Field(
+        description="open: taking decisions; ended: its rewards are in and it waits for the policy's "
+        "trajectories_per_update episodes; applied: its update was made; abandoned: idle past the timeout."
+    )
+    steps: int = Field(description="Decisions it has (T).")
+    return_: float | None = Field(serialization_alias="return", description="sum_t r_t; null until it ends.")
+    update_version: int | None = Field(description="The policy version its update made; null until then.")
+    reward_to_go: bool | None = Field(description="The options its end used (null until it ends).")
+    gamma: float | None
+    episode_baseline: EpisodeBaseline | None
+    metadata: dict[str, Any] | None
+    created_at: datetime
+    last_activity_at: datetime
+    ended_at: datetime | None = Field(description="When it ended or was abandoned.")

@@ -27,20 +27,35 @@ from typing import TypeVar
 import numpy as np
 from sqlalchemy import Engine
 
-from service.errors import DomainError, Unavailable, commit_unknown, connection_lost, database_refusal
+from service.db import utcnow
+from service.errors import (
+    Conflict,
+    DomainError,
+    Unavailable,
+    commit_unknown,
+    connection_lost,
+    database_refusal,
+)
+from service.idempotency.fence import TAKEN_OVER, Fence, current_fence
+from service.policies.episodes import EndEpisode, EpisodeEnded
 from service.policies.repository import CommitOutcomeUnknown, Transactions, WriteSql
 from service.policies.writes import (
     Decide,
+    DecideMany,
     DecisionMade,
+    DecisionsMade,
     Operation,
     Outcome,
     Reward,
     RewardsApplied,
     apply_batch,
+    weight_of,
 )
 
 log = logging.getLogger("service.writer")
-Answer = TypeVar("Answer", DecisionMade, RewardsApplied)
+Item = tuple[Operation, "asyncio.Future[Outcome]", Fence | None]
+"""An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
+Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied, EpisodeEnded)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
@@ -48,10 +63,14 @@ class Writer:
     """Owns the write path; requests hand it operations with `decide`, `reward` or `submit`."""
 
     def __init__(
-        self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1
-    ) -> None:
+        self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1,
+        max_batch: int = 1024,
+    ) -> None:  # fmt: skip
         self.engine = engine
-        self.batch_max = batch_max
+        self.batch_max = batch_max  # PGS_WRITE_BATCH_MAX: most operations of one transaction
+        # ...and most decisions: a batch decision request (PGS_MAX_BATCH states) is one operation of
+        # many decisions; a transaction takes them until this many (at least one operation).
+        self.batch_weight_max = max(batch_max, max_batch)
         self.max_pending = max_pending  # PGS_MAX_PENDING_WRITES: beyond it a new write is refused at once
         self.retry_after = retry_after  # PGS_RETRY_AFTER_SECONDS, of every 503 the writer answers
         self._lock = threading.Lock()
@@ -94,7 +113,7 @@ class Writer:
         batcher = self._batchers.get(loop)
         if batcher is None:
             batcher = self._batchers[loop] = Batcher(self, loop)
-        return await batcher.submit(op)
+        return await batcher.submit(op, current_fence.get())  # the request's Idempotency-Key, if any
 
     def pending_writes(self) -> int:
         """Operations handed over and not yet answered, across this process's batchers."""
@@ -105,9 +124,18 @@ class Writer:
         """The decision, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), DecisionMade)
 
+    async def decide_many(self, op: DecideMany) -> DecisionsMade:
+        """The batch's decisions, once committed; raises the DomainError that refused the batch."""
+        return _expect(await self.submit(op), DecisionsMade)
+
     async def reward(self, op: Reward) -> RewardsApplied:
         """The update, once committed; raises the DomainError that refused it."""
         return _expect(await self.submit(op), RewardsApplied)
+
+    async def end_episode(self, op: EndEpisode) -> EpisodeEnded:
+        """The episode's end (and its update, if it completes one), once committed; raises the
+        DomainError that refused it."""
+        return _expect(await self.submit(op), EpisodeEnded)
 
     async def drain(self) -> None:
         """Commit and answer what this event loop handed over, and release its connection."""
@@ -126,7 +154,8 @@ class Batcher:
         self.loop = loop
         self.transactions = Transactions.for_engine(writer.engine, loop)
         self.rng = np.random.default_rng()  # one per batcher: a Generator is not thread-safe
-        self.pending: list[tuple[Operation, asyncio.Future[Outcome]]] = []
+        self.pending: list[Item] = []
+        self.pending_weight = 0  # the decisions and rewards of `pending`
         self.running = 0  # operations of the batch being run
         self.wake = asyncio.Event()
         self.idle = asyncio.Event()  # nothing pending and no batch running
@@ -140,9 +169,10 @@ class Batcher:
         """Operations handed over and not answered yet: queued, or in the batch being run."""
         return len(self.pending) + self.running
 
-    def submit(self, op: Operation) -> asyncio.Future[Outcome]:
+    def submit(self, op: Operation, fence: Fence | None = None) -> asyncio.Future[Outcome]:
         future: asyncio.Future[Outcome] = self.loop.create_future()
-        self.pending.append((op, future))
+        self.pending.append((op, future, fence))
+        self.pending_weight += weight_of(op)
         self.idle.clear()
         self.wake.set()
         return future
@@ -157,11 +187,10 @@ class Batcher:
                 # a full batch waits: under overload each turn runs thousands of requests, and the
                 # writer would fall behind them (bench/overload.py).
                 for _ in range(BATCH_GATHER_TURNS):
-                    if len(self.pending) >= self.writer.batch_max:
+                    if self._full():
                         break
                     await asyncio.sleep(0)
-                batch = self.pending[: self.writer.batch_max]
-                del self.pending[: len(batch)]
+                batch = self._take()
                 self.running = len(batch)
                 try:
                     await self._run_batch(batch)
@@ -169,11 +198,45 @@ class Batcher:
                     self.running = 0
             self.idle.set()
 
-    async def _run_batch(self, batch: list[tuple[Operation, asyncio.Future[Outcome]]]) -> None:
-        ops = [op for op, _ in batch]
+    def _full(self) -> bool:
+        writer = self.writer
+        return len(self.pending) >= writer.batch_max or self.pending_weight >= writer.batch_weight_max
+
+    def _take(self) -> list[Item]:
+        """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
+        decisions and rewards, and always at least one."""
+        count, weight = 0, 0
+        for op, _, _ in self.pending:
+            w = weight_of(op)
+            if count and (count >= self.writer.batch_max or weight + w > self.writer.batch_weight_max):
+                break
+            count, weight = count + 1, weight + w
+        batch = self.pending[:count]
+        del self.pending[:count]
+        self.pending_weight -= weight
+        return batch
+
+    def _apply(self, batch: list[Item], sql: WriteSql) -> list[Outcome]:
+        """The batch's operations in the open transaction. An operation sent with an Idempotency-Key
+        marks its key applied in this same transaction, or (a retry took the key over) runs not at
+        all; one refused by a domain error leaves its key unmarked (service.idempotency.fence)."""
+        ops = [op for op, _, _ in batch]
+        fences = [fence for _, _, fence in batch]
+        if not any(fences):  # the common case
+            return self.writer.apply(ops, sql, self.rng)
+        now = utcnow()
+        held = [f is None or sql.hold_key(f.owner, f.key, f.token, now) for f in fences]
+        results = iter(self.writer.apply([op for op, ok in zip(ops, held, strict=True) if ok], sql, self.rng))
+        outcomes: list[Outcome] = [next(results) if ok else Conflict(TAKEN_OVER) for ok in held]
+        for fence, ok, outcome in zip(fences, held, outcomes, strict=True):
+            if fence is not None and ok and isinstance(outcome, DomainError):
+                sql.unhold_key(fence.owner, fence.key, fence.token)
+        return outcomes
+
+    async def _run_batch(self, batch: list[Item]) -> None:
         try:
             outcomes = await self.transactions.run(
-                lambda sql: self.writer.apply(ops, sql, self.rng), more_waiting=lambda: bool(self.pending)
+                lambda sql: self._apply(batch, sql), more_waiting=lambda: bool(self.pending)
             )
         except CommitOutcomeUnknown as exc:
             # Neither a success nor a refusal can be promised, and running it again might apply it
@@ -202,7 +265,7 @@ class Batcher:
             else:
                 log.exception("a write failed")
                 outcomes = [_refused(exc)]
-        for (_, future), outcome in zip(batch, outcomes, strict=True):
+        for (_, future, _), outcome in zip(batch, outcomes, strict=True):
             if not future.done():  # the client went away; its write is committed all the same
                 future.set_result(outcome)
 

@@ -1,8 +1,9 @@
 """What the writer does inside one transaction: decisions and rewards, and what they answer.
 
-An operation (`Decide`, `Reward`) is a request's write; `apply_batch` runs a batch of them in
-one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, or the
-`DomainError` that refused it (unknown id, already rewarded, divergence), which changed nothing.
+An operation (`Decide`, `Reward`, `EndEpisode`) is a request's write; `apply_batch` runs a batch of
+them in one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, an
+`EpisodeEnded` (episodes.py), or the `DomainError` that refused it (unknown id, already rewarded,
+divergence), which changed nothing.
 Outcomes are plain data: the HTTP layer decides how they look on the wire (policies/router.py).
 """
 
@@ -11,17 +12,22 @@ from __future__ import annotations
 import os
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC
+from itertools import repeat
 from typing import Any
 
 import numpy as np
+import orjson
 
 from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
 from service.policies.domain import LivePolicy, Mask, theta_to_bytes
-from service.policies.repository import WriteSql
+from service.policies.episode_sql import load_episodes, write_episodes
+from service.policies.episodes import EndEpisode, EpisodeEnded, attach, check_join, end_episode, join
+from service.policies.repository import WriteSql, stored_time
 
 OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
 
@@ -37,6 +43,28 @@ class Decide:
     caller: Caller = ANONYMOUS
     allowed: dict[str, list[str | int]] | None = None  # head name -> allowed labels or indices
     activate: bool = True  # False: its reward window starts at POST /v1/decisions/{id}/activate
+    episode_id: str | None = None  # the open episode it is the next step of (episodes.py)
+
+
+@dataclass(frozen=True, slots=True)
+class DecideMany:
+    """Many states of one policy (a batch decision request): all recorded together, or none.
+
+    The same answers as one `Decide` per state, in order: the same checks, masks and floor, the
+    same maths (one vectorised call), the same draws of the generator."""
+
+    policy_id: str
+    states: list[list[float]]
+    greedy: bool
+    record: bool
+    caller: Caller = ANONYMOUS
+    allowed: list[dict[str, list[str | int]] | None] | None = None  # one per state, or None: all allowed
+    activate: bool = True
+    episode_ids: list[str | None] | None = None  # one per state: the open episode it steps, or None
+
+    @property
+    def weight(self) -> int:
+        return len(self.states)
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,7 +79,12 @@ class Reward:
     source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
-Operation = Decide | Reward
+Operation = Decide | DecideMany | Reward | EndEpisode
+
+
+def weight_of(op: Operation) -> int:
+    """How many decisions or rewards an operation writes: what the writer's batches are sized by."""
+    return op.weight if isinstance(op, DecideMany) else 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +103,24 @@ class DecisionMade:
     recorded: bool
     heads: list[HeadChoice]
     probability: float
+    episode_id: str | None = None
+    step: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class DecisionsMade:
+    """A batch's decisions, column by column (by head, then state in order): no object per decision."""
+
+    ids: list[str] | None  # None for a dry run
+    policy_id: str
+    policy_version: int
+    recorded: bool
+    heads: list[tuple[str, list[str]]]  # each head's name and action labels
+    probabilities: list[list[list[float]]]  # per head, per state
+    actions: list[list[int]]  # per head, per state
+    joint: list[float]  # per state
+    episode_ids: list[str | None] | None = None  # per state, when the batch stepped episodes
+    steps: list[int | None] | None = None  # per state: its step in that episode
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,9 +131,11 @@ class RewardsApplied:
     mean_reward: float
     delays: list[float]
     """Seconds from each decision's activation (or creation, if never activated) to this reward."""
+    attached: bool = False
+    """The rewards were attached to steps of open episodes: no update (their episodes' ends make it)."""
 
 
-Outcome = DecisionMade | RewardsApplied | DomainError
+Outcome = DecisionMade | DecisionsMade | RewardsApplied | EpisodeEnded | DomainError
 
 
 def time_ordered_id() -> str:
@@ -105,6 +158,26 @@ def time_ordered_id() -> str:
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
+_HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+_DASHES = [8, 13, 18, 23]
+_DIGITS = [i for i in range(36) if i not in _DASHES]
+
+
+def time_ordered_ids(n: int) -> list[str]:
+    """`n` ids of `time_ordered_id`'s form and millisecond, made with numpy (a batch decision makes
+    up to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer)."""
+    raw = np.frombuffer(os.urandom(16 * n), dtype=np.uint8).reshape(n, 16).copy()
+    raw[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
+    raw[:, 6] = 0x70 | (raw[:, 6] & 0x0F)  # version 7, then 12 random bits
+    raw[:, 8] = 0x80 | (raw[:, 8] & 0x3F)  # the RFC 4122 variant, then 62 random bits
+    nibbles = np.empty((n, 32), dtype=np.uint8)
+    nibbles[:, 0::2], nibbles[:, 1::2] = raw >> 4, raw & 0x0F
+    text = np.full((n, 36), ord("-"), dtype=np.uint8)
+    text[:, _DIGITS] = _HEX_DIGITS[nibbles]
+    joined = text.tobytes().decode("ascii")
+    return [joined[at : at + 36] for at in range(0, 36 * n, 36)]
+
+
 class UnitOfWork:
     """What one transaction of the writer has read and will write."""
 
@@ -113,14 +186,29 @@ class UnitOfWork:
         self.policies: dict[str, LivePolicy] = {}
         self.decisions: dict[str, dict[str, Any]] = {}
         self.new_decisions: list[tuple[Any, ...]] = []
-        self.rewarded: dict[str, tuple[float, str, int]] = {}
+        self.rewarded: dict[str, tuple[float, str, int | None]] = {}  # version None: no update (yet)
+        self.episodes: dict[str, dict[str, Any]] = {}
+        self.changed_episodes: set[str] = set()
+        self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
+        self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
 
-    def prefetch(self, decides: list[Decide], rewards: list[Reward]) -> None:
-        """Read (and on PostgreSQL lock) every row the batch needs, in two statements."""
+    def prefetch(
+        self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
+    ) -> None:
+        """Read (and on PostgreSQL lock) every row the batch needs, a statement per table, in the
+        order episode_sql.py gives: decisions, episodes, policies."""
         decision_ids = [d for op in rewards for d, _ in op.items]
-        if decision_ids:
-            self.decisions = self.sql.load_decisions(decision_ids)
+        ended = [op.episode_id for op in ends]
+        if decision_ids or ended:
+            self.decisions = self.sql.load_decisions(decision_ids, ended)
+        joined = {op.episode_id for op in decides if isinstance(op, Decide) and op.episode_id is not None}
+        joined |= {e for op in decides if isinstance(op, DecideMany) for e in op.episode_ids or () if e}
+        episode_ids = joined | set(ended)
+        episode_ids |= {r["episode_id"] for r in self.decisions.values() if r["episode_id"] is not None}
+        if episode_ids:
+            self.episodes = load_episodes(self.sql, list(episode_ids))
         policy_ids = {op.policy_id for op in decides} | {r["policy_id"] for r in self.decisions.values()}
+        policy_ids |= {e["policy_id"] for e in self.episodes.values()}
         if policy_ids:
             self.policies = {
                 row["id"]: LivePolicy.from_row(row) for row in self.sql.load_policies(list(policy_ids))
@@ -133,7 +221,7 @@ class UnitOfWork:
         return policy
 
     def flush(self) -> None:
-        now = self.sql.time_param(utcnow())
+        now = self.sql.time_param(self.now)
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         self.sql.write_policies(
@@ -142,7 +230,7 @@ class UnitOfWork:
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        self.sql.insert_decisions(
+        self.sql.insert_decisions(  # each row ends in whether it is active: then its activation is now
             [(*row, now if active else None, now) for *row, active in self.new_decisions]
         )
         self.sql.mark_rewarded(
@@ -150,35 +238,135 @@ class UnitOfWork:
         )
         self.sql.log_rewards(
             [(d, self.decisions[d]["policy_id"], version, reward, source, now)
-             for d, (reward, source, version) in self.rewarded.items()]
+             for d, (reward, source, version) in self.rewarded.items() if version is not None]
+            + [(*row[:5], now) for row in self.logged]
         )  # fmt: skip
+        write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
 
 
 def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
     """Run a batch inside an open transaction: decisions first (grouped by policy, computed as
-    batches), then rewards in arrival order. The operations of a batch were all in flight at
-    once, so any order is a valid one."""
+    batches), then batch decisions, then rewards in arrival order. The operations of a batch were
+    all in flight at once, so any order is a valid one."""
     outcomes: list[Outcome | None] = [None] * len(ops)
     decides: dict[str, list[tuple[int, Decide]]] = {}
-    rewards: list[tuple[int, Reward]] = []
+    many: list[tuple[int, DecideMany]] = []
+    others: list[tuple[int, Reward | EndEpisode]] = []
     for i, op in enumerate(ops):
         if isinstance(op, Decide):
             decides.setdefault(op.policy_id, []).append((i, op))
+        elif isinstance(op, DecideMany):
+            many.append((i, op))
         else:
-            rewards.append((i, op))
+            others.append((i, op))
     uow = UnitOfWork(sql)
-    uow.prefetch([op for group in decides.values() for _, op in group], [op for _, op in rewards])
+    uow.prefetch(
+        [*(op for group in decides.values() for _, op in group), *(op for _, op in many)],
+        [op for _, op in others if isinstance(op, Reward)],
+        [op for _, op in others if isinstance(op, EndEpisode)],
+    )
     for group in decides.values():
         results = decide_together(uow, [op for _, op in group], rng)
         for (i, _), outcome in zip(group, results, strict=True):
             outcomes[i] = outcome
-    for i, reward in rewards:
+    for i, batch in many:
         try:
-            outcomes[i] = apply_rewards(uow, reward)
+            outcomes[i] = decide_many(uow, batch, rng)
+        except DomainError as exc:
+            outcomes[i] = exc
+    for i, op in others:
+        try:
+            outcomes[i] = apply_rewards(uow, op) if isinstance(op, Reward) else end_episode(uow, op, uow.now)
         except DomainError as exc:
             outcomes[i] = exc
     uow.flush()
     return _every(outcomes)
+
+
+def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> DecisionsMade:
+    """A batch decision: every state checked as a single decision's would be (the first at fault
+    refuses the whole batch, naming its index), then decided in one call and recorded together."""
+    policy = uow.policy(op.policy_id)
+    if not op.caller.owns(policy.owner_id):
+        raise NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
+    size, wrong = policy.state_size, None
+    if set(map(len, op.states)) != {size}:  # at C speed: a loop in Python was a tenth of a batch's time
+        wrong = next(i for i, state in enumerate(op.states) if len(state) != size)
+    masks: list[Mask] = [None] * len(op.states)
+    try:
+        if wrong is not None:
+            policy.check_state(op.states[wrong])  # raises, with the single decision's words
+        for index, given in enumerate(op.allowed or ()):
+            wrong = index
+            masks[index] = policy.mask_of(given)
+    except InvalidInput as exc:
+        raise _at_index(exc, wrong or 0) from None
+    episodes = op.episode_ids or [None] * len(op.states)
+    for index, episode_id in enumerate(episodes):
+        if episode_id is not None:
+            try:
+                check_join(uow, episode_id, policy, record=op.record)
+            except InvalidInput as exc:
+                raise _at_index(exc, index) from None
+    given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
+    ok, prs, actions, joint = policy.decide_columns(op.states, [op.greedy] * len(op.states), rng, given_masks)
+    if not all(ok):
+        raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
+    ids = None
+    steps: list[int | None] = [None] * len(op.states)
+    if op.record:
+        ids = time_ordered_ids(len(op.states))
+        per_state = list(zip(*actions, strict=True))  # each state's action of every head
+        for index, (d, episode_id) in enumerate(zip(ids, episodes, strict=True)):
+            if episode_id is not None:  # a step, in the order of `states`, as _record takes one
+                steps[index] = join(uow, episode_id, uow.now)
+                uow.decisions[d] = {
+                    "id": d, "policy_id": policy.id, "state": op.states[index],
+                    "actions": list(per_state[index]), "allowed": masks[index], "reward": None,
+                    "reward_source": None, "episode_id": episode_id, "step": steps[index],
+                }  # fmt: skip
+        state_texts, action_texts = json_texts(op.states), json_texts(per_state)
+        mask_texts = [None if m is None else uow.sql.json_param(m) for m in masks]
+        active = [op.activate and e is None for e in episodes]  # UnitOfWork.flush makes it times
+        uow.new_decisions += list(zip(
+            ids, repeat(policy.id), repeat(policy.version), state_texts, action_texts, mask_texts, joint,
+            episodes, steps, active, strict=False,
+        ))  # fmt: skip
+    heads = [(h["name"], h["actions"]) for h in policy.heads]
+    stepped = op.episode_ids is not None
+    return DecisionsMade(
+        ids, policy.id, policy.version, op.record, heads, prs, actions, joint,
+        episodes if stepped else None, steps if stepped else None,
+    )  # fmt: skip
+
+
+def json_texts(rows: Sequence[Sequence[float]]) -> list[str]:
+    """``orjson.dumps(row).decode()`` of each flat, non-empty row of numbers, from one call: the
+    text of the whole cut at its ``],[`` (a number holds no bracket). One call per row was a fifth
+    of a batch's time in the writer."""
+    return ["[" + part + "]" for part in orjson.dumps(rows).decode()[2:-2].split("],[")]
+
+
+def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
+    """A single decision's refusal as the batch's: the detail and the field errors name the state."""
+    errors = [_error_at(error, index) for error in exc.errors or []] or [
+        {"loc": ["body", "states", str(index)], "pointer": f"/states/{index}", "message": exc.detail,
+         "type": "invalid_state"}
+    ]  # fmt: skip
+    detail = f"state {index} of the batch: {exc.detail.rstrip('.')}; nothing was recorded."
+    return InvalidInput(detail, errors=errors)
+
+
+def _error_at(error: dict[str, Any], index: int) -> dict[str, Any]:
+    """A single decision's field error (``state``, or ``allowed.<head>``) at the batch's `index`;
+    one of a field the batch shares (``record``, with an episode) stays as it is."""
+    if error["loc"][1:2] == ["state"]:
+        return {**error, "loc": ["body", "states", str(index)], "pointer": f"/states/{index}"}
+    if error["loc"][1:2] != ["allowed"]:
+        return error
+    heads = [str(h) for h in error["loc"][2:]]
+    pointer = "/".join(["/allowed", str(index), *heads])
+    return {**error, "loc": ["body", "allowed", str(index), *heads], "pointer": pointer}
 
 
 def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator) -> list[Outcome]:
@@ -194,10 +382,12 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
             outcomes[i] = NotFound(f"There is no policy {policy.id}.")  # another key's: not found either
             continue
         try:
+            if op.episode_id is not None:
+                check_join(uow, op.episode_id, policy, record=op.record)
             policy.check_state(op.state)
             masks.append(policy.mask_of(op.allowed))
             valid.append(i)
-        except InvalidInput as exc:
+        except DomainError as exc:
             outcomes[i] = exc
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
@@ -224,9 +414,16 @@ def _record(
     uow: UnitOfWork, policy: LivePolicy, op: Decide, mask: Mask, chosen: list[int], prs: list[list[float]],
     pr_a: float,
 ) -> DecisionMade:  # fmt: skip
-    decision_id = None
+    decision_id = step = None
     if op.record:
         decision_id = time_ordered_id()
+        if op.episode_id is not None:  # a step: no reward window, so never active (episodes.py)
+            step = join(uow, op.episode_id, uow.now)
+            uow.decisions[decision_id] = {
+                "id": decision_id, "policy_id": policy.id, "state": op.state, "actions": chosen,
+                "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
+                "step": step,
+            }  # fmt: skip
         uow.new_decisions.append(
             (
                 decision_id,
@@ -236,14 +433,16 @@ def _record(
                 uow.sql.json_param(chosen),
                 None if mask is None else uow.sql.json_param(mask),
                 pr_a,
-                op.activate,
+                op.episode_id,
+                step,
+                op.activate and op.episode_id is None,
             )
         )
     heads = [
         HeadChoice(h["name"], a, h["actions"][a], pr)
         for h, a, pr in zip(policy.heads, chosen, prs, strict=True)
     ]
-    return DecisionMade(decision_id, policy.id, policy.version, op.record, heads, pr_a)
+    return DecisionMade(decision_id, policy.id, policy.version, op.record, heads, pr_a, op.episode_id, step)
 
 
 def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
@@ -269,6 +468,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
                 "Nothing was applied."
             )
     policy = uow.policy(rows[ids[0]]["policy_id"])
+    if any(rows[d]["episode_id"] is not None for d in ids):
+        attach(uow, op.items, uow.now)
+        rewards = [r for _, r in op.items]
+        return RewardsApplied(
+            policy.id, policy.version, len(ids), sum(rewards) / len(rewards), [], attached=True
+        )
     if policy.locked:
         raise Conflict(
             f"Policy {policy.id} is being trained by a job; it takes no rewards until the job ends."
@@ -285,18 +490,12 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
     for decision_id, reward in op.items:
         uow.rewarded[decision_id] = (reward, op.source, policy.version)
     now = utcnow()
-    delays = [(now - _aware(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids]
+    delays = [
+        (now - stored_time(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids
+    ]
     return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards), delays)
 
 
 def _iso(value: Any) -> str:
     """A stored time as ISO 8601 in UTC, ending in Z."""
-    return _aware(value).astimezone(UTC).isoformat().replace("+00:00", "Z")
-
-
-def _aware(value: Any) -> datetime:
-    """A stored time as an aware datetime (SQLite gives the text SQLAlchemy wrote, in UTC)."""
-    if isinstance(value, str):
-        return datetime.fromisoformat(value).replace(tzinfo=UTC)
-    stamp: datetime = value if value.tzinfo is not None else value.replace(tzinfo=UTC)
-    return stamp
+    return stored_time(value).astimezone(UTC).isoformat().replace("+00:00", "Z")
