@@ -134,6 +134,7 @@ class Server:
                 time.sleep(0.1)
             if self.proc.poll() is not None:
                 raise RuntimeError(f"pgs serve exited with {self.proc.returncode}")
+        self.stop()  # the fixture never reaches its teardown: do not leave the server and its worker running
         raise RuntimeError("pgs serve did not become healthy in 30 s")
 
     def stop(self) -> None:

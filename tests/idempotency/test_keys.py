@@ -10,12 +10,12 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, func, select, text
+from sqlalchemy import create_engine, func, select, text, update
 
 from service.app import create_app
 from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine, make_sessionmaker, transaction
+from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.errors import Conflict
 from service.idempotency import store
 from service.idempotency.fence import current_fence
@@ -23,7 +23,12 @@ from service.idempotency.middleware import fingerprint
 from service.idempotency.models import IdempotencyKey
 from service.policies.writer import Writer
 from service.policies.writes import Decide
-from tests.policies.conftest import snapshot
+from tests.policies.conftest import snapshot as every_row
+
+
+def snapshot(database_url: str) -> dict[str, Any]:
+    """Every row, but the workers' presence (a worker of an earlier test's server may still beat)."""
+    return {table: rows for table, rows in every_row(database_url).items() if table != "workers"}
 
 KEY = "Idempotency-Key"
 CRASHED = {KEY: "crash", "content-type": "application/json"}  # the key of the attempts made to stop
@@ -161,23 +166,30 @@ def test_the_keys_of_different_callers_are_independent(database_url: str) -> Non
             assert listed["total"] == 1
 
 
-def test_an_expired_key_is_new_again_and_the_workers_prune_it(database_url: str) -> None:
-    settings = Settings(database_url=database_url, idempotency_ttl_hours=0.5 / 3600)  # half a second
-    with TestClient(create_app(settings)) as client:
-        policy = _policy(client)
-        url = f"/v1/policies/{policy}/decisions"
-        assert client.post(url, json={"state": [1]}, headers={KEY: "old"}).status_code == 201
-        assert client.post(url, json={"state": [2]}, headers={KEY: "old"}).status_code == 422  # still kept
-        assert client.post(url, json={"state": [1]}, headers={KEY: "other"}).status_code == 201
-        time.sleep(0.6)
-        reused = client.post(url, json={"state": [2]}, headers={KEY: "old"})
-        assert reused.status_code == 201 and "idempotent-replayed" not in reused.headers
-        time.sleep(0.6)
+def test_an_expired_key_is_new_again_and_the_workers_prune_it(client: TestClient, database_url: str) -> None:
+    policy = _policy(client)
+    url = f"/v1/policies/{policy}/decisions"
+    assert client.post(url, json={"state": [1]}, headers={KEY: "old"}).status_code == 201
+    assert client.post(url, json={"state": [2]}, headers={KEY: "old"}).status_code == 422  # kept
+    assert client.post(url, json={"state": [1]}, headers={KEY: "other"}).status_code == 201
     engine = make_engine(database_url)
+    _expire(engine, "old")  # its PGS_IDEMPOTENCY_TTL_HOURS are over (moved, rather than waited for)
+    reused = client.post(url, json={"state": [2]}, headers={KEY: "old"})
+    assert reused.status_code == 201 and "idempotent-replayed" not in reused.headers
+    settings = Settings(database_url=database_url)
+    assert store.idempotency_chore(engine, settings) == 0  # nothing is past its time now
+    _expire(engine, "old", "other")
     assert _keys(engine) == 2
     assert store.idempotency_chore(engine, settings) == 2
     assert _keys(engine) == 0
     engine.dispose()
+
+
+def _expire(engine: Any, *names: str) -> None:
+    keys = IdempotencyKey.__table__
+    past = utcnow() - timedelta(seconds=1)
+    with engine.begin() as conn:
+        conn.execute(update(keys).where(keys.c.key.in_(names)).values(expires_at=past))  # type: ignore[attr-defined]
 
 
 def _keys(engine: Any) -> int:
@@ -296,3 +308,20 @@ def test_a_retry_waits_for_an_attempt_in_flight_then_409s_with_retry_after(datab
     assert answer.status_code == 409 and answer.headers["retry-after"] == "1"
     assert "still in flight" in answer.json()["detail"] and waited >= 0.3
     assert _count_decisions(database_url) == 0
+
+
+@pytest.mark.parametrize(
+    "write", ["create a policy", "a job", "a decision", "a reward", "a refused reward (409)"]
+)
+def test_a_write_marks_its_key_applied_and_a_refusal_does_not(
+    write: str, client: TestClient, database_url: str
+) -> None:
+    """The ORM routes (policies, jobs) and the writer's (decisions, rewards) alike."""
+    path, body = WRITES[write](client, _policy(client))
+    answer = client.post(path, json=body, headers={KEY: "marked"})
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        applied, status = conn.execute(text("SELECT applied_at, status FROM idempotency_keys")).one()
+    engine.dispose()
+    assert status == answer.status_code
+    assert (applied is not None) == (answer.status_code < 400)

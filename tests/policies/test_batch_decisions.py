@@ -28,7 +28,12 @@ from service.policies.writes import (
     json_texts,
     weight_of,
 )
-from tests.policies.conftest import snapshot
+from tests.policies.conftest import snapshot as every_row
+
+
+def snapshot(database_url: str) -> dict[str, Any]:
+    """Every row, but the workers' presence (a worker of an earlier test's server may still beat)."""
+    return {table: rows for table, rows in every_row(database_url).items() if table != "workers"}
 
 PUCK_STATES = [[40.0, 60.0, 250.0, 250.0], [400.0, 10.0, 250.0, 250.0], [250.0, 490.0, 250.0, 250.0]] * 6
 
