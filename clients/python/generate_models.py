@@ -97,8 +97,8 @@ class Renderer:
     def type_of(self, schema: Schema) -> str:
         if "$ref" in schema:
             return self.class_name(ref_name(schema["$ref"]))
-        if "anyOf" in schema:
-            options = [self.type_of(s) for s in schema["anyOf"]]
+        if "anyOf" in schema or "oneOf" in schema:  # oneOf: a tagged union, told apart by its Literal tag
+            options = [self.type_of(s) for s in schema.get("anyOf", schema.get("oneOf", []))]
             ordered = [o for o in options if o != "None"] + [o for o in options if o == "None"]
             return " | ".join(dict.fromkeys(ordered))
         if "enum" in schema:

@@ -205,6 +205,28 @@ class AsyncClient:
         """POST /v1/jobs/{id}/cancel."""
         return await self._run(calls.cancel_job(job_id, idempotency_key))
 
+    async def create_evaluation(
+        self, policy_id: str, body: m.EvaluationCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.EvaluationOut:
+        """POST /v1/policies/{id}/evaluations: queue an offline evaluation of candidates on its log."""
+        return await self._run(calls.create_evaluation(policy_id, body, idempotency_key))
+
+    async def list_evaluations(
+        self, policy_id: str, *, limit: int | None = None, offset: int | None = None
+    ) -> m.Page[m.EvaluationOut]:
+        """GET /v1/policies/{id}/evaluations: one page, newest first."""
+        return await self._run(calls.list_evaluations(policy_id, limit, offset))
+
+    async def get_evaluation(self, evaluation_id: str) -> m.EvaluationOut:
+        """GET /v1/evaluations/{id}: status, progress, and the estimates once it succeeded."""
+        return await self._run(calls.get_evaluation(evaluation_id))
+
+    async def cancel_evaluation(
+        self, evaluation_id: str, *, idempotency_key: str | None = None
+    ) -> m.EvaluationOut:
+        """POST /v1/evaluations/{id}/cancel."""
+        return await self._run(calls.cancel_evaluation(evaluation_id, idempotency_key))
+
     @overload
     async def job_history(
         self, job_id: str, *, window: None = None, since: int | None = None

@@ -198,6 +198,26 @@ def cancel_job(job_id: str, key: str | None) -> Call[m.JobOut]:
     return post(f"/v1/jobs/{segment(job_id)}/cancel", reader(m.JobOut), None, key)
 
 
+def create_evaluation(
+    policy_id: str, body: m.EvaluationCreate | Mapping[str, Any], key: str | None
+) -> Call[m.EvaluationOut]:
+    path = f"/v1/policies/{segment(policy_id)}/evaluations"
+    return post(path, reader(m.EvaluationOut), body_of(m.EvaluationCreate, body), key)
+
+
+def list_evaluations(policy_id: str, limit: int | None, offset: int | None) -> Call[m.Page[m.EvaluationOut]]:
+    path = f"/v1/policies/{segment(policy_id)}/evaluations"
+    return Call("GET", path, reader(m.Page[m.EvaluationOut]), params={"limit": limit, "offset": offset})
+
+
+def get_evaluation(evaluation_id: str) -> Call[m.EvaluationOut]:
+    return Call("GET", f"/v1/evaluations/{segment(evaluation_id)}", reader(m.EvaluationOut))
+
+
+def cancel_evaluation(evaluation_id: str, key: str | None) -> Call[m.EvaluationOut]:
+    return post(f"/v1/evaluations/{segment(evaluation_id)}/cancel", reader(m.EvaluationOut), None, key)
+
+
 def job_history(job_id: str, since: int | None) -> Call[m.HistoryOut]:
     return Call("GET", f"/v1/jobs/{segment(job_id)}/history", reader(m.HistoryOut), params={"since": since})
 

@@ -207,6 +207,26 @@ class Client:
         """POST /v1/jobs/{id}/cancel."""
         return self._run(calls.cancel_job(job_id, idempotency_key))
 
+    def create_evaluation(
+        self, policy_id: str, body: m.EvaluationCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.EvaluationOut:
+        """POST /v1/policies/{id}/evaluations: queue an offline evaluation of candidates on its log."""
+        return self._run(calls.create_evaluation(policy_id, body, idempotency_key))
+
+    def list_evaluations(
+        self, policy_id: str, *, limit: int | None = None, offset: int | None = None
+    ) -> m.Page[m.EvaluationOut]:
+        """GET /v1/policies/{id}/evaluations: one page, newest first."""
+        return self._run(calls.list_evaluations(policy_id, limit, offset))
+
+    def get_evaluation(self, evaluation_id: str) -> m.EvaluationOut:
+        """GET /v1/evaluations/{id}: status, progress, and the estimates once it succeeded."""
+        return self._run(calls.get_evaluation(evaluation_id))
+
+    def cancel_evaluation(self, evaluation_id: str, *, idempotency_key: str | None = None) -> m.EvaluationOut:
+        """POST /v1/evaluations/{id}/cancel."""
+        return self._run(calls.cancel_evaluation(evaluation_id, idempotency_key))
+
     @overload
     def job_history(self, job_id: str, *, window: None = None, since: int | None = None) -> m.HistoryOut: ...
     @overload

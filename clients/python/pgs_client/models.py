@@ -53,6 +53,41 @@ class BatchRewardOut(BaseModel):
     mean_reward: float
 
 
+class IntervalOut(BaseModel):
+    estimate: float
+    low: float | None
+    high: float | None
+
+
+class Estimates(BaseModel):
+    ips: IntervalOut | None
+    snips: IntervalOut | None
+    dr: IntervalOut | None
+
+
+class CandidateOut(BaseModel):
+    kind: str
+    mode: str
+    policy_id: str | None = Field(description="The candidate policy (kind policy), else null.")
+    policy_version: int | None = Field(description="The version whose theta was copied (current, policy).")
+    min_probability: float
+    estimates: Estimates | None = Field(description="IPS, SNIPS and DR with 95% intervals, once succeeded.")
+    effective_sample_size: float | None
+    max_weight: float | None
+    unsupported_share: float | None = Field(description="Share of decisions where the candidate puts mass on an action the log gave < 1e-6.")
+    warnings: list[str]
+
+
+class CurrentCandidate(BaseModel):
+    """This policy's theta as it is when the evaluation is created (copied into the request)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str
+    mode: Literal["sample", "greedy"] = Field("sample", description="`sample`: the candidate's softmax distribution; `greedy`: each head's most probable action (then mixed with the floor, if any: epsilon-greedy).")
+    min_probability: float | None = Field(None, description="The candidate's exploration floor per action; default: the floor of the policy it comes from (this policy's for current and theta).")
+
+
 class DecisionBatchIn(BaseModel):
     """Many states of one policy, decided as the same number of single decisions would be, and
     committed together: all recorded, or (one state at fault) none."""
@@ -135,6 +170,100 @@ class EpisodeOut(BaseModel):
     ended_at: datetime | None = Field(description="When it ended or was abandoned.")
 
 
+class LoggingCandidate(BaseModel):
+    """The policy that made each logged decision: every estimate is the observed mean (a check)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str
+    mode: str = Field("sample", description="Only `sample`: the log keeps the chosen action's probability, not the rest.")
+
+
+class PolicyCandidate(BaseModel):
+    """Another policy of yours with the same feature map and heads (its theta copied at creation)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str
+    policy_id: str
+    mode: Literal["sample", "greedy"] = Field("sample", description="`sample`: the candidate's softmax distribution; `greedy`: each head's most probable action (then mixed with the floor, if any: epsilon-greedy).")
+    min_probability: float | None = Field(None, description="The candidate's exploration floor per action; default: the floor of the policy it comes from (this policy's for current and theta).")
+
+
+class ThetaCandidate(BaseModel):
+    """A theta of this policy's shape (n_features x the heads' actions), e.g. one trained offline."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str
+    theta: list[list[float]]
+    mode: Literal["sample", "greedy"] = Field("sample", description="`sample`: the candidate's softmax distribution; `greedy`: each head's most probable action (then mixed with the floor, if any: epsilon-greedy).")
+    min_probability: float | None = Field(None, description="The candidate's exploration floor per action; default: the floor of the policy it comes from (this policy's for current and theta).")
+
+
+class UniformCandidate(BaseModel):
+    """Every allowed action of each head equally likely."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: str
+    mode: str = Field("sample", description="Only `sample`: a uniform head has no argmax.")
+
+
+class EvaluationCreate(BaseModel):
+    """Which logged decisions of the policy to read, and the candidates to score on them."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    since: datetime | None = Field(None, description="Decisions made at or after this time (UTC if naive).")
+    until: datetime | None = Field(None, description="Decisions made before this time; default: when the evaluation is created.")
+    min_version: int | None = Field(None, description="Decisions made by this policy version or later.")
+    max_version: int | None = Field(None, description="Decisions made by this policy version or earlier.")
+    candidates: list[CurrentCandidate | ThetaCandidate | PolicyCandidate | UniformCandidate | LoggingCandidate]
+    seed: int | None = Field(None, description="The bootstrap's seed; random if omitted.")
+
+
+class EvaluationProgress(BaseModel):
+    done: int = Field(description="Decisions read so far, over every pass of the estimators.")
+    total: int | None = Field(description="Decisions to read over every pass; null until counted.")
+
+
+class EvaluationWindow(BaseModel):
+    since: datetime | None
+    until: datetime
+    rewarded_before: datetime = Field(description="Only rewards applied by then count: the creation time.")
+    min_version: int | None
+    max_version: int | None
+
+
+class JobStatus(StrEnum):
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class EvaluationOut(BaseModel):
+    id: str
+    policy_id: str
+    status: JobStatus
+    progress: EvaluationProgress
+    window: EvaluationWindow
+    seed: int
+    attempts: int
+    max_attempts: int
+    error: str | None
+    cancel_requested: bool
+    observed_mean: float | None = Field(description="The mean logged reward of the window, once succeeded.")
+    decisions: int | None = Field(description="Rewarded decisions in the window, once succeeded.")
+    candidates: list[CandidateOut] = Field(description="In the order asked.")
+    method: dict[str, Any] | None = Field(description="The estimators' settings (bootstrap, folds, ...).")
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+
+
 class FieldError(BaseModel):
     """One field at fault in a request."""
 
@@ -167,14 +296,6 @@ class HistoryPoint(BaseModel):
     return_: float = Field(alias="return")
     steps: int
     reached: bool
-
-
-class JobStatus(StrEnum):
-    QUEUED = "queued"
-    RUNNING = "running"
-    SUCCEEDED = "succeeded"
-    FAILED = "failed"
-    CANCELLED = "cancelled"
 
 
 class HistoryOut(BaseModel):
@@ -244,6 +365,17 @@ class JobOut(BaseModel):
     finished_at: datetime | None
 
 
+class RewardModelSpec(BaseModel):
+    """A model of every action's reward, fitted to each reward, that the policy's step uses
+    (service/rl/reward_model.py). Not with a baseline: the model takes its place."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["none", "linear"] = Field("none", description="none: no model (the article's rule); linear: qhat(x, a) = phi . W[:, a].")
+    rate: float = Field(0.3, description="NLMS step: each reward moves its action's prediction this fraction of the way.")
+    step: Literal["natural", "doubly_robust"] = Field("natural", description="natural: dz = q - pr . q (the natural gradient of the model's expected reward); doubly_robust: that expectation's gradient plus (R - qhat(a)) times the objective's.")
+
+
 class OnlineOptions(BaseModel):
     """How a policy learns online, exported with theta so that an import reproduces it."""
 
@@ -251,6 +383,7 @@ class OnlineOptions(BaseModel):
 
     baseline: BaselineSpec | None = None
     min_probability: float = Field(0.0, description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; at most 1 / (the largest head's size).")
+    reward_model: RewardModelSpec | None = None
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
     reward_to_go: bool = Field(True, description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k (true), or by r_t alone (false, the article's rule).")
@@ -281,6 +414,7 @@ class PolicyOut(BaseModel):
     derivative: Literal["analytic", "finite_difference"]
     baseline: BaselineOut
     min_probability: float
+    reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
     reward_wait_seconds: float | None = Field(description="null: a decision waits for its reward forever.")
     default_reward: float | None = Field(description="null: no default reward.")
     reward_to_go: bool
@@ -311,6 +445,7 @@ class PolicyCreate(BaseModel):
     derivative: Literal["analytic", "finite_difference"] | None = None
     baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
     min_probability: float | None = Field(None, description="Default 0: no floor.")
+    reward_model: RewardModelSpec | None = Field(None, description="Default: none (the article's rule).")
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
     reward_to_go: bool | None = Field(None, description="Default true.")
@@ -326,6 +461,7 @@ class PolicyPatch(BaseModel):
     learning_rate: float | None = None
     baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
     min_probability: float | None = Field(None, description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; at most 1 / (the largest head's size).")
+    reward_model: RewardModelSpec | None = Field(None, description="Changing the rate or step keeps W; changing the kind starts W afresh.")
     reward_wait_seconds: float | None = Field(None, description="The reward window: seconds after a decision's activation; then the default reward applies (null: wait forever). PATCH with null is not possible: send a new value.")
     default_reward: float | None = Field(None, description="Applied by the workers, exactly once, to a decision whose window closed (null: none).")
     reward_to_go: bool | None = Field(None, description="An episode's step t is weighted by its return to go sum_{k>=t} gamma^(k-t) r_k (true), or by r_t alone (false, the article's rule).")
@@ -399,6 +535,7 @@ class ThetaIn(BaseModel):
 
     theta: list[list[float]]
     baseline: float | None = Field(None, description="b to restore with theta; omitted: b starts at 0.")
+    reward_model_weights: list[list[float]] | None = Field(None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0.")
     options: OnlineOptions | None = Field(None, description="Omitted: the policy keeps its options.")
 
 
@@ -408,6 +545,7 @@ class ThetaOut(BaseModel):
     shape: tuple[int, int]
     theta: list[list[float]]
     baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
+    reward_model_weights: list[list[float]] | None = Field(description="The reward model's W, exported with theta; null while it has learned nothing.")
     options: OnlineOptions
 
 
