@@ -1,0 +1,135 @@
+"""Hashed JSON features (service/rl/hashing.py): the reading rules, the hash, phi(context, a)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from service.rl.hashing import (
+    ACTION_NAMESPACE,
+    FeatureError,
+    Featurizer,
+    HashedFeatures,
+    feature_hash,
+    flatten,
+)
+
+
+def test_flatten_reads_namespaces_strings_numbers_bools_and_arrays() -> None:
+    features = flatten(
+        [
+            {"user": {"type": "new", "age": 31, "vip": True, "banned": False, "note": None}},
+            {"device": {"screen": {"w": 390}}, "hour": 7, "tags": ["a", "b"], "xy": [0.5, 2]},
+            {"history": [{"clicked": "shoes"}]},
+        ]
+    )
+    assert features == [
+        ("user", "type=new", 1.0),
+        ("user", "age", 31.0),
+        ("user", "vip", 1.0),
+        ("device.screen", "w", 390.0),
+        ("", "hour", 7.0),
+        ("", "tags=a", 1.0),
+        ("", "tags=b", 1.0),
+        ("", "xy[0]", 0.5),
+        ("", "xy[1]", 2.0),
+        ("history", "clicked=shoes", 1.0),
+    ]
+
+
+def test_zero_numbers_are_dropped_and_one_object_is_read_like_a_list_of_one() -> None:
+    assert flatten({"a": {"x": 0, "y": 0.0, "z": 2}}) == flatten([{"a": {"x": 0, "y": 0.0, "z": 2}}])
+    assert flatten({"a": {"x": 0}}) == []
+
+
+@pytest.mark.parametrize(
+    ("objects", "message"),
+    [
+        ([{"a": {"x": float("nan")}}], "finite"),
+        ([{"a": {"x": float("inf")}}], "finite"),
+        (["not an object"], r"features\[0\] must be a JSON object"),
+        ([{"a": {"x": {1, 2}}}], "unreadable"),
+    ],
+)
+def test_unreadable_features_are_refused(objects: list[object], message: str) -> None:
+    with pytest.raises(FeatureError, match=message):
+        flatten(objects)  # type: ignore[arg-type]
+
+
+def test_the_hash_is_blake2b_of_namespace_and_name_and_the_same_in_every_process() -> None:
+    expected = int.from_bytes(hashlib.blake2b(b"user\0type=new", digest_size=8).digest(), "little")
+    assert feature_hash("user", "type=new") == expected
+    code = "from service.rl.hashing import feature_hash; print(feature_hash('user', 'type=new'))"
+    for seed in ("0", "1", "random"):
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+        )
+        assert int(out.stdout) == expected
+
+
+def _expected_dense(
+    featurizer: Featurizer, context: list[tuple[str, str, float]], action: list[tuple[str, str, float]]
+) -> np.ndarray:
+    """phi(context, a) built term by term from the documented rules, independently of the module."""
+    mask = featurizer.dimension - 1
+    out = np.zeros(featurizer.dimension)
+    for ns, name, value in action:
+        out[feature_hash(ns, name) & mask] += value
+    for c_ns, c_name, c_value in context:
+        for a_ns, a_name, a_value in action:
+            if featurizer._crossed(c_ns, a_ns):
+                mixed = ((feature_hash(c_ns, c_name) * 16777619) % 2**64) ^ feature_hash(a_ns, a_name)
+                out[mixed & mask] += c_value * a_value
+    return out
+
+
+CONTEXT = [{"user": {"type": "new", "age": 31}}, {"device": {"mobile": True}}]
+ACTIONS = {
+    "shoes": {"item": {"kind": "shoes", "price": 40}},
+    "hats": {"item": {"kind": "hats"}, "promo": {"on": 1}},
+}
+
+
+@pytest.mark.parametrize(
+    "interactions", [(("*", "*"),), (("user", "item"),), (("device", "*"), ("*", "promo")), ()]
+)
+@pytest.mark.parametrize("action_ids", [True, False])
+def test_rows_are_the_action_features_and_the_chosen_interactions(
+    interactions: tuple[tuple[str, str], ...], action_ids: bool
+) -> None:
+    featurizer = Featurizer(bits=12, interactions=interactions, action_ids=action_ids)
+    context = flatten(CONTEXT)
+    rows = featurizer.rows(
+        HashedFeatures.of(context), [HashedFeatures.of(flatten(f)) for f in ACTIONS.values()], list(ACTIONS)
+    )
+    dense = rows.dense(featurizer.dimension)
+    for k, (action_id, features) in enumerate(ACTIONS.items()):
+        action = flatten(features)
+        if action_ids:
+            action.append((ACTION_NAMESPACE, f"id={action_id}", 1.0))
+        np.testing.assert_allclose(dense[k], _expected_dense(featurizer, context, action))
+    theta = np.random.default_rng(3).normal(size=featurizer.dimension)
+    np.testing.assert_allclose(rows.dot(theta), dense @ theta)
+
+
+def test_colliding_indices_add_up_and_an_empty_row_scores_zero() -> None:
+    featurizer = Featurizer(bits=1, interactions=(), action_ids=False)  # two slots: collisions certain
+    rows = featurizer.rows(
+        HashedFeatures.of([]),
+        [HashedFeatures.of(flatten({"a": {f"f{i}": 1 for i in range(5)}})), HashedFeatures.of([])],
+        ["x", "y"],
+    )
+    assert rows.dense(2)[0].sum() == pytest.approx(5.0)
+    assert rows.dot(np.array([1.0, 1.0])).tolist() == [5.0, 0.0]
+
+
+def test_bits_out_of_range_are_refused() -> None:
+    for bits in (0, 29):
+        with pytest.raises(ValueError, match="bits"):
+            Featurizer(bits=bits)
