@@ -23,6 +23,7 @@ from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
 from service.openapi import describe, operation_id
+from service.personalizer.router import create_personalizer_app
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
 from service.policies.writer import Writer
@@ -81,6 +82,7 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(policies_router)
     app.include_router(jobs_router)
     app.include_router(health.router)
+    app.mount("/personalizer", create_personalizer_app(settings, engine))  # its own error shape
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
     _mount_docs(app)
     mount_dashboard(app)

@@ -3,6 +3,7 @@
 from service.auth.models import ApiKey
 from service.db import Base
 from service.jobs.models import JobEpoch
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 
@@ -13,6 +14,8 @@ __all__ = [
     "Job",
     "JobEpoch",
     "JobExecution",
+    "PersonalizerEvent",
+    "PersonalizerLoop",
     "Policy",
     "RewardLogEntry",
     "WorkerRecord",

@@ -21,6 +21,7 @@ from sqlalchemy import Engine
 
 from service.config import Settings
 from service.db import utcnow
+from service.personalizer.defaults import personalizer_rewards_chore
 from service.policies.repository import WriterConnection
 from service.policies.retention import retention_chore
 from service.policies.writes import Operation, Reward, RewardsApplied, apply_batch
@@ -59,5 +60,5 @@ def default_rewards_chore(engine: Engine, settings: Settings) -> int:
     return total
 
 
-WORKER_CHORES = (default_rewards_chore, retention_chore)
+WORKER_CHORES = (default_rewards_chore, retention_chore, personalizer_rewards_chore)
 """What `pgs worker` and `pgs serve`'s workers run beside their jobs."""

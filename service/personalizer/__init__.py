@@ -1,0 +1,1 @@
+"""A drop-in for Azure Personalizer's Rank and Reward API (docs/personalizer.md)."""

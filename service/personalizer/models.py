@@ -1,0 +1,81 @@
+"""Tables of the Personalizer loops: one loop per API key, and the rank events it served."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.db import Base, UTCDateTime, new_id, utcnow
+
+ANONYMOUS_OWNER = ""
+"""The owner of the one loop served with authentication disabled."""
+
+
+class PersonalizerLoop(Base):
+    """A Personalizer resource: its settings, theta and baseline.
+
+    `theta` is sparse (service/personalizer/theta.py): int32 indices then float64 values of the
+    non-zero weights of the ``2**bits`` vector; `version` counts its changes (the per-process cache
+    of the dense vector is keyed by it).
+    """
+
+    __tablename__ = "personalizer_loops"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    # The API key's id (`pgs keys`), or "" with authentication disabled: one loop per key.
+    owner: Mapped[str] = mapped_column(String(32), unique=True)
+    bits: Mapped[int] = mapped_column(Integer)
+    interactions: Mapped[list[list[str]]] = mapped_column(JSON)
+    learning_rate: Mapped[float] = mapped_column(Float)
+    objective: Mapped[str] = mapped_column(String(40))
+    baseline_kind: Mapped[str] = mapped_column(String(40))
+    baseline_rate: Mapped[float] = mapped_column(Float)
+    baseline_value: Mapped[float] = mapped_column(Float, default=0.0)
+    exploration_percentage: Mapped[float] = mapped_column(Float)
+    reward_wait_seconds: Mapped[float] = mapped_column(Float)
+    default_reward: Mapped[float] = mapped_column(Float)
+    reward_aggregation: Mapped[str] = mapped_column(String(16))
+    learning_mode: Mapped[str] = mapped_column(String(16))
+    log_retention_days: Mapped[int] = mapped_column(Integer)
+    theta: Mapped[bytes] = mapped_column(LargeBinary)
+    version: Mapped[int] = mapped_column(Integer, default=0)
+    rewards_applied: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    configured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class PersonalizerEvent(Base):
+    """One rank call: what was asked (so a reward recomputes phi), what was served, and its reward."""
+
+    __tablename__ = "personalizer_events"
+
+    loop_id: Mapped[str] = mapped_column(
+        ForeignKey("personalizer_loops.id", ondelete="CASCADE"), primary_key=True
+    )
+    event_id: Mapped[str] = mapped_column(String(256), primary_key=True)
+    context: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    actions: Mapped[list[dict[str, Any]]] = mapped_column(JSON)  # [{id, features}], as sent
+    excluded: Mapped[list[str]] = mapped_column(JSON)
+    ranking: Mapped[list[dict[str, Any]]] = mapped_column(JSON)  # [{id, probability}], as answered
+    chosen: Mapped[int] = mapped_column(Integer)  # index into actions of rewardActionId
+    probability: Mapped[float] = mapped_column(Float)
+    min_probability: Mapped[float] = mapped_column(Float)  # the exploration floor it was served with
+    learning_mode: Mapped[str] = mapped_column(String(16))
+    # The policy's own first choice (apprentice mode: did it agree with the baseline served?).
+    policy_choice: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # None while deferred (deferActivation and not activated yet): no window, no default reward.
+    activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    due_at: Mapped[datetime | None] = mapped_column(UTCDateTime())  # activated_at + rewardWaitTime
+    reward: Mapped[float | None] = mapped_column(Float)  # the first reward (earliest) or their sum
+    reward_count: Mapped[int] = mapped_column(Integer, default=0)
+    rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    # When its update was applied to theta (None: not yet); with what value and from whom.
+    applied_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    applied_reward: Mapped[float | None] = mapped_column(Float)
+    reward_source: Mapped[str | None] = mapped_column(String(16))  # "client" or "default"
+
+    __table_args__ = (Index("ix_personalizer_events_open", "applied_at", "due_at"),)

@@ -1,0 +1,78 @@
+"""Personalizer's JSON bodies, with its field names (camelCase on the wire)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.personalizer.durations import parse_duration
+from service.rl.hashing import MAX_BITS, MIN_BITS
+
+JsonObjects = list[dict[str, Any]] | dict[str, Any]
+"""Features: a JSON object or a list of them (the SDKs send lists); anything else is a 400."""
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(populate_by_name=True, extra="ignore")
+
+
+class RankableAction(_Body):
+    id: str
+    features: JsonObjects = Field(default_factory=list)
+
+
+class RankRequestBody(_Body):
+    context_features: JsonObjects | None = Field(None, alias="contextFeatures")
+    actions: list[RankableAction]
+    excluded_actions: list[str] | None = Field(None, alias="excludedActions")
+    event_id: str | None = Field(None, alias="eventId")
+    defer_activation: bool | None = Field(None, alias="deferActivation")
+
+
+class RankedAction(_Body):
+    id: str
+    probability: float
+
+
+class RankResponseBody(_Body):
+    ranking: list[RankedAction]
+    event_id: str = Field(alias="eventId")
+    reward_action_id: str = Field(alias="rewardActionId")
+
+
+class RewardRequestBody(_Body):
+    value: float
+
+
+class ServiceConfiguration(_Body):
+    """Personalizer's service configuration, and this service's learner settings (optional)."""
+
+    reward_wait_time: str = Field(alias="rewardWaitTime", description="ISO 8601 duration, e.g. PT10M")
+    default_reward: float = Field(alias="defaultReward", allow_inf_nan=False)
+    reward_aggregation: Literal["earliest", "sum"] = Field(alias="rewardAggregation")
+    exploration_percentage: float = Field(alias="explorationPercentage", ge=0, le=100)
+    log_retention_days: int = Field(alias="logRetentionDays", ge=-1)
+    learning_mode: Literal["Online", "Apprentice", "LoggingOnly"] | None = Field(None, alias="learningMode")
+    model_export_frequency: str | None = Field(None, alias="modelExportFrequency")
+    last_configuration_edit_date: str | None = Field(None, alias="lastConfigurationEditDate")
+    # This service's own: the learner (absent: unchanged). A new bits or interactions resets theta.
+    learning_rate: float | None = Field(None, alias="learningRate", gt=0, allow_inf_nan=False)
+    bits: int | None = Field(None, ge=MIN_BITS, le=MAX_BITS)
+    interactions: list[tuple[str, str]] | None = None
+    objective: Literal["probability", "log_probability"] | None = None
+    baseline: Literal["none", "running_mean"] | None = None
+
+    @field_validator("reward_wait_time")
+    @classmethod
+    def _duration(cls, value: str) -> str:
+        if parse_duration(value) <= 0:
+            raise ValueError("rewardWaitTime must be longer than zero")
+        return value
+
+    @field_validator("log_retention_days")
+    @classmethod
+    def _retention(cls, value: int) -> int:
+        if value == 0:
+            raise ValueError("logRetentionDays is -1 (keep forever) or at least 1")
+        return value

@@ -1,0 +1,400 @@
+"""The loop's operations on the database: rank, reward, activate, configuration, default rewards.
+
+Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`).
+Concurrency: an update locks its event, then its loop (`FOR UPDATE` on PostgreSQL; SQLite's
+`BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
+every event is learned from at most once whoever (client, activation, worker) gets there first.
+The default-reward sweep takes due events with `SKIP LOCKED`, so workers share the work.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import uuid
+from collections import defaultdict
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, defer, sessionmaker
+
+from service.db import make_sessionmaker, transaction, utcnow
+from service.personalizer import learning
+from service.personalizer import theta as theta_store
+from service.personalizer.errors import bad_request, not_found
+from service.personalizer.learning import LoopMaths
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.rl.hashing import DEFAULT_BITS, FeatureError
+from service.rl.policy import BoolArray, FloatArray
+
+log = logging.getLogger("service.personalizer")
+
+MAX_ACTIONS = 50
+MAX_ID_LENGTH = 256
+EARLIEST, SUM = "earliest", "sum"
+
+
+@dataclass(frozen=True)
+class LoopDefaults:
+    """A new loop's settings: Personalizer's defaults, and the learner's."""
+
+    bits: int = DEFAULT_BITS
+    interactions: tuple[tuple[str, str], ...] = (("*", "*"),)
+    """Vowpal Wabbit's `-q`: every context namespace crossed with every action namespace."""
+    learning_rate: float = 0.5
+    objective: str = "probability"
+    """The article's `grad pr_a`; `log_probability` is REINFORCE's `grad log pr_a`."""
+    baseline_kind: str = "running_mean"
+    baseline_rate: float = 0.05
+    exploration_percentage: float = 20.0
+    reward_wait_seconds: float = 600.0  # Personalizer's PT10M
+    default_reward: float = 0.0
+    reward_aggregation: str = EARLIEST
+    learning_mode: str = learning.ONLINE
+    log_retention_days: int = 90
+
+
+DEFAULTS = LoopDefaults()
+
+
+def maths_of(loop: PersonalizerLoop) -> LoopMaths:
+    return LoopMaths(
+        bits=loop.bits,
+        interactions=tuple((str(c), str(a)) for c, a in loop.interactions),
+        learning_rate=loop.learning_rate,
+        objective="log_probability" if loop.objective == "log_probability" else "probability",
+        baseline_kind=loop.baseline_kind,
+        baseline_rate=loop.baseline_rate,
+        exploration_percentage=loop.exploration_percentage,
+    )
+
+
+@dataclass(frozen=True)
+class RankRequest:
+    context: list[dict[str, Any]]
+    actions: list[dict[str, Any]]  # [{"id": str, "features": [objects]}]
+    excluded: list[str]
+    event_id: str | None
+    defer_activation: bool
+
+
+@dataclass(frozen=True)
+class RankResult:
+    event_id: str
+    ranking: list[dict[str, Any]]
+    reward_action_id: str
+
+
+@dataclass
+class _Learned:
+    """theta values to put in the process cache once their transaction committed."""
+
+    items: dict[str, tuple[int, FloatArray]] = field(default_factory=dict)
+
+    def publish(self) -> None:
+        for loop_id, (version, theta) in self.items.items():
+            theta_store.CACHE.put(loop_id, version, theta)
+
+
+class Personalizer:
+    """The loops of one database."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.sessions: sessionmaker[Session] = make_sessionmaker(engine)
+
+    # --- loops and configuration -------------------------------------------------------------
+
+    def loop(self, owner: str) -> PersonalizerLoop:
+        """The owner's loop, created with the defaults on first use."""
+        with transaction(self.sessions) as session:
+            loop = _find_loop(session, owner)
+            if loop is not None:
+                return loop
+        try:
+            with transaction(self.sessions) as session:
+                loop = _new_loop(owner)
+                session.add(loop)
+                return loop
+        except IntegrityError:  # another request created it first
+            with transaction(self.sessions) as session:
+                found = _find_loop(session, owner)
+                assert found is not None
+                return found
+
+    def configure(self, owner: str, changes: dict[str, Any]) -> PersonalizerLoop:
+        """Applies validated settings (model attribute names); a new bits or interactions resets theta."""
+        loop_id = self.loop(owner).id
+        with transaction(self.sessions) as session:
+            loop = _lock_loop(session, loop_id)
+            reset = any(k in changes and changes[k] != getattr(loop, k) for k in ("bits", "interactions"))
+            for name, value in changes.items():
+                setattr(loop, name, value)
+            if reset:
+                loop.theta = theta_store.encode(np.zeros(1))
+                loop.version += 1
+                loop.baseline_value = 0.0
+            loop.configured_at = utcnow()
+        theta_store.CACHE.forget(loop_id)
+        return loop
+
+    # --- rank ----------------------------------------------------------------------------------
+
+    def rank(self, owner: str, request: RankRequest) -> RankResult:
+        _check_rank(request)
+        loop = self.loop(owner)
+        event_id = request.event_id if request.event_id is not None else uuid.uuid4().hex
+        ids = [str(a["id"]) for a in request.actions]
+        allowed = np.array([i not in set(request.excluded) for i in ids])
+        maths = maths_of(loop)
+        try:
+            rows = learning.rows_of(maths, request.context, request.actions)
+        except FeatureError as exc:
+            raise bad_request(f"Features could not be read: {exc}.") from None
+        with transaction(self.sessions) as session:
+            theta = _theta(session, loop)
+            served = learning.serve(maths, theta, rows, allowed, loop.learning_mode, event_id)
+            ranking = [{"id": ids[i], "probability": float(served.probabilities[i])} for i in served.order]
+            now = utcnow()
+            activated = None if request.defer_activation else now
+            session.add(
+                PersonalizerEvent(
+                    loop_id=loop.id,
+                    event_id=event_id,
+                    context=request.context,
+                    actions=request.actions,
+                    excluded=list(request.excluded),
+                    ranking=ranking,
+                    chosen=served.chosen,
+                    probability=served.probability,
+                    min_probability=served.min_probability,
+                    learning_mode=loop.learning_mode,
+                    policy_choice=served.policy_choice,
+                    created_at=now,
+                    activated_at=activated,
+                    due_at=None
+                    if activated is None
+                    else activated + timedelta(seconds=loop.reward_wait_seconds),
+                    reward_count=0,
+                )
+            )
+            try:
+                session.flush()
+            except IntegrityError:
+                raise bad_request(
+                    f"The eventId {event_id!r} was already used by another rank call of this resource.",
+                    "eventId",
+                ) from None
+        return RankResult(event_id=event_id, ranking=ranking, reward_action_id=ids[served.chosen])
+
+    # --- reward and activate -------------------------------------------------------------------
+
+    def reward(self, owner: str, event_id: str, value: float) -> None:
+        _check_event_id(event_id)
+        if not math.isfinite(value):
+            raise bad_request("The reward value must be a finite number.", "value")
+        learned = _Learned()
+        with transaction(self.sessions) as session:
+            event = _lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            if event.applied_at is not None:
+                return  # learned already (first reward, or the window closed): ignored, as Personalizer does
+            now = utcnow()
+            loop = _find_loop(session, owner)
+            assert loop is not None
+            if loop.reward_aggregation == SUM:
+                if event.due_at is not None and now >= event.due_at:
+                    return  # after its window: ignored
+                event.reward = (event.reward or 0.0) + value
+            elif event.reward_count > 0:
+                return  # earliest: the first reward wins
+            else:
+                event.reward = value
+            event.reward_count += 1
+            event.rewarded_at = now
+            if loop.reward_aggregation == EARLIEST and event.activated_at is not None:
+                _apply(session, [(event, value, "client")], loop.id, learned)
+        learned.publish()
+
+    def activate(self, owner: str, event_id: str) -> None:
+        _check_event_id(event_id)
+        learned = _Learned()
+        with transaction(self.sessions) as session:
+            event = _lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            if event.activated_at is not None:
+                return
+            loop = _find_loop(session, owner)
+            assert loop is not None
+            event.activated_at = utcnow()
+            event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
+            if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
+                _apply(session, [(event, event.reward, "client")], loop.id, learned)
+        learned.publish()
+
+    def _loop_id(self, session: Session, owner: str, event_id: str) -> str:
+        loop = _find_loop(session, owner)
+        if loop is None:  # no rank call yet: no event either
+            raise not_found(f"There is no rank event {event_id!r}.")
+        return loop.id
+
+    # --- the workers' chore ---------------------------------------------------------------------
+
+    def apply_due_rewards(self, *, limit: int, now: datetime | None = None) -> int:
+        """One sweep: learns from up to `limit` events whose reward window closed (the sum of their
+        rewards, or the default reward), in one transaction; the number applied."""
+        learned = _Learned()
+        with transaction(self.sessions) as session:
+            due = list(
+                session.scalars(
+                    select(PersonalizerEvent)
+                    .where(
+                        PersonalizerEvent.applied_at.is_(None), PersonalizerEvent.due_at <= (now or utcnow())
+                    )
+                    .order_by(PersonalizerEvent.due_at)
+                    .limit(limit)
+                    .with_for_update(skip_locked=True)
+                )
+            )
+            by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
+            for event in due:
+                by_loop[event.loop_id].append(event)
+            for loop_id in sorted(by_loop):
+                loop = _lock_loop(session, loop_id)
+                work = [
+                    (e, e.reward, "client")
+                    if e.reward_count > 0 and e.reward is not None
+                    else (e, loop.default_reward, "default")
+                    for e in by_loop[loop_id]
+                ]
+                _apply(session, work, loop_id, learned)
+        learned.publish()
+        return len(due)
+
+
+def _new_loop(owner: str) -> PersonalizerLoop:
+    d = DEFAULTS
+    return PersonalizerLoop(
+        owner=owner,
+        bits=d.bits,
+        interactions=[list(pair) for pair in d.interactions],
+        learning_rate=d.learning_rate,
+        objective=d.objective,
+        baseline_kind=d.baseline_kind,
+        baseline_rate=d.baseline_rate,
+        baseline_value=0.0,
+        exploration_percentage=d.exploration_percentage,
+        reward_wait_seconds=d.reward_wait_seconds,
+        default_reward=d.default_reward,
+        reward_aggregation=d.reward_aggregation,
+        learning_mode=d.learning_mode,
+        log_retention_days=d.log_retention_days,
+        theta=theta_store.encode(np.zeros(1)),
+        version=0,
+        rewards_applied=0,
+    )
+
+
+def _find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
+    query = (
+        select(PersonalizerLoop).where(PersonalizerLoop.owner == owner).options(defer(PersonalizerLoop.theta))
+    )
+    return session.scalars(query).one_or_none()
+
+
+def _lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
+    query = (
+        select(PersonalizerLoop)
+        .where(PersonalizerLoop.id == loop_id)
+        .options(defer(PersonalizerLoop.theta))
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    )
+    return session.scalars(query).one()
+
+
+def _lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
+    query = (
+        select(PersonalizerEvent)
+        .where(PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.event_id == event_id)
+        .with_for_update()
+    )
+    event = session.scalars(query).one_or_none()
+    if event is None:
+        raise not_found(f"There is no rank event {event_id!r}.")
+    return event
+
+
+def _theta(session: Session, loop: PersonalizerLoop) -> FloatArray:
+    """The loop's dense theta at its version: the process's cached copy, else read from the blob."""
+    dimension = 1 << loop.bits
+    cached = theta_store.CACHE.get(loop.id, loop.version, dimension)
+    if cached is not None:
+        return cached
+    blob = session.scalar(select(PersonalizerLoop.theta).where(PersonalizerLoop.id == loop.id))
+    theta = theta_store.decode(blob or b"", dimension)
+    theta_store.CACHE.put(loop.id, loop.version, theta)
+    return theta
+
+
+def _allowed(event: PersonalizerEvent) -> BoolArray:
+    excluded = set(event.excluded)
+    return np.array([str(a["id"]) not in excluded for a in event.actions])
+
+
+def _apply(
+    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: _Learned
+) -> None:
+    """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
+    loop = _lock_loop(session, loop_id)
+    maths = maths_of(loop)
+    theta = _theta(session, loop).copy()
+    baseline = loop.baseline_value
+    now = utcnow()
+    for event, value, source in work:
+        if event.learning_mode != learning.LOGGING_ONLY:
+            rows = learning.rows_of(maths, event.context, event.actions)
+            try:
+                baseline = learning.learn(
+                    maths, theta, baseline, rows, _allowed(event), event.chosen, event.min_probability, value
+                )
+            except FloatingPointError:  # closed without learning; theta stays finite
+                log.warning("event %s of loop %s diverged: not learned from", event.event_id, loop_id)
+        event.applied_at = now
+        event.applied_reward = value
+        event.reward_source = source
+        loop.rewards_applied += 1
+    loop.theta = theta_store.encode(theta)
+    loop.baseline_value = baseline
+    loop.version += 1
+    learned.items[loop.id] = (loop.version, theta)
+
+
+def _check_event_id(event_id: str) -> None:
+    if not event_id or len(event_id) > MAX_ID_LENGTH:
+        raise bad_request(f"An eventId must have 1 to {MAX_ID_LENGTH} characters.", "eventId")
+
+
+def _check_rank(request: RankRequest) -> None:
+    if request.event_id is not None:
+        _check_event_id(request.event_id)
+    if not request.actions:
+        raise bad_request("A rank request needs at least one action.", "actions")
+    if len(request.actions) > MAX_ACTIONS:
+        raise bad_request(
+            f"A rank request may offer at most {MAX_ACTIONS} actions, not {len(request.actions)}.", "actions"
+        )
+    ids = [str(a["id"]) for a in request.actions]
+    if any(not i or len(i) > MAX_ID_LENGTH for i in ids):
+        raise bad_request(f"Every action id must have 1 to {MAX_ID_LENGTH} characters.", "actions")
+    if len(set(ids)) != len(ids):
+        raise bad_request("Action ids must be unique within a rank request.", "actions")
+    unknown = sorted(set(request.excluded) - set(ids))
+    if unknown:
+        raise bad_request(
+            f"excludedActions names ids that are not among the actions: {unknown}.", "excludedActions"
+        )
+    if set(ids) <= set(request.excluded):
+        raise bad_request("Every action is excluded: there is nothing to rank.", "excludedActions")

@@ -1,0 +1,51 @@
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import Settings
+from service.db import make_engine
+from service.personalizer.service import Personalizer
+
+BASE = "/personalizer/v1.0"
+
+
+@pytest.fixture
+def client(database_url: str) -> Iterator[TestClient]:
+    with TestClient(create_app(Settings(database_url=database_url))) as c:
+        yield c
+
+
+@pytest.fixture
+def loops(database_url: str) -> Iterator[Personalizer]:
+    """The same loops as the client's, to close reward windows at a chosen time (the workers' chore)."""
+    engine = make_engine(database_url)
+    yield Personalizer(engine)
+    engine.dispose()
+
+
+def actions(*ids: str) -> list[dict[str, Any]]:
+    return [{"id": i, "features": [{"topic": i}, {"size": {"n": float(k + 1)}}]} for k, i in enumerate(ids)]
+
+
+def rank_body(**extra: Any) -> dict[str, Any]:
+    return {"contextFeatures": [{"user": {"type": "a"}}], "actions": actions("x", "y", "z"), **extra}
+
+
+def configure(client: TestClient, **changes: Any) -> dict[str, Any]:
+    body = {
+        "rewardWaitTime": "PT10M",
+        "defaultReward": 0.0,
+        "rewardAggregation": "earliest",
+        "explorationPercentage": 20,
+        "logRetentionDays": 90,
+        **changes,
+    }
+    response = client.put(f"{BASE}/configurations/service", json=body)
+    assert response.status_code == 200, response.text
+    out: dict[str, Any] = response.json()
+    return out

@@ -1,0 +1,151 @@
+"""Azure Personalizer's official v1.0 Python SDK (`azure-cognitiveservices-personalizer`), unchanged,
+against a real `pgs serve` with API keys required.
+
+The SDK (0.1.1, its last release) has rank, reward and activate; the configuration calls it lacks
+are made as its REST reference describes them, with the same key header.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator
+
+import httpx
+import pytest
+from azure.cognitiveservices.personalizer import PersonalizerClient
+from azure.cognitiveservices.personalizer.models import ErrorResponseException, RankableAction, RankRequest
+from msrest.authentication import CognitiveServicesCredentials
+from msrest.exceptions import HttpOperationError, ValidationError
+from sqlalchemy import select
+
+from service.auth.keys import create_key
+from service.db import make_engine, make_sessionmaker, transaction
+from service.personalizer.models import PersonalizerEvent
+from tests.conftest import Server
+
+pytestmark = pytest.mark.slow
+
+KEY_HEADER = "Ocp-Apim-Subscription-Key"
+
+
+@pytest.fixture
+def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
+    engine = make_engine(database_url)
+
+    def make(name: str) -> str:
+        with transaction(make_sessionmaker(engine)) as session:
+            return create_key(session, name).token
+
+    yield make
+    engine.dispose()
+
+
+@pytest.fixture
+def secured_server(database_url: str) -> Iterator[Server]:
+    env = {"PGS_AUTH": "required", "PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.2"}
+    srv = Server(database_url, env=env).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+def _client(server: Server, key: str) -> PersonalizerClient:
+    return PersonalizerClient(server.url, CognitiveServicesCredentials(key))
+
+
+def _actions() -> list[RankableAction]:
+    return [
+        RankableAction(id="pasta", features=[{"taste": "salty", "spiceLevel": "medium"}, {"nutritionLevel": 5}]),
+        RankableAction(id="ice cream", features=[{"taste": "sweet", "spiceLevel": "none"}, {"nutritionalLevel": 2}]),
+        RankableAction(id="juice", features=[{"taste": "sweet", "spiceLevel": "none"}, {"drink": True}]),
+        RankableAction(id="salad", features=[{"taste": "salty", "spiceLevel": "low"}, {"nutritionLevel": 8}]),
+    ]
+
+
+def test_the_quickstart_loop_rank_reward_activate_and_the_configuration(
+    secured_server: Server, make_key: Callable[[str], str], database_url: str
+) -> None:
+    key = make_key("shop")
+    client = _client(secured_server, key)
+    context = [{"timeofday": "Morning"}, {"taste": "sweet"}]
+    response = client.rank(RankRequest(actions=_actions(), context_features=context, excluded_actions=["juice"]))
+    assert response.reward_action_id == response.ranking[0].id != "juice"
+    assert {r.id: r.probability for r in response.ranking}["juice"] == 0.0
+    assert abs(sum(r.probability for r in response.ranking) - 1.0) < 1e-9
+    client.events.reward(response.event_id, value=1.0)
+
+    deferred = client.rank(RankRequest(actions=_actions(), context_features=context, defer_activation=True))
+    client.events.activate(deferred.event_id)
+    client.events.reward(deferred.event_id, value=0.5)
+
+    url = f"{secured_server.url}/personalizer/v1.0/configurations/service"
+    config = httpx.get(url, headers={KEY_HEADER: key}).json()
+    assert config["rewardWaitTime"] == "PT10M"
+    changed = {**config, "rewardWaitTime": "PT1S", "defaultReward": -1.0}
+    put = httpx.put(url, headers={KEY_HEADER: key}, json=changed)
+    assert put.status_code == 200 and put.json()["rewardWaitTime"] == "PT1S"
+
+    # The server's worker gives the default reward once the window closed, to the shown event only.
+    shown = client.rank(RankRequest(actions=_actions(), context_features=context, event_id="shown"))
+    client.rank(RankRequest(actions=_actions(), context_features=context, event_id="hidden", defer_activation=True))
+    engine = make_engine(database_url)
+    deadline = time.monotonic() + 15
+    try:
+        while time.monotonic() < deadline:
+            with make_sessionmaker(engine)() as session:
+                events = {e.event_id: e for e in session.scalars(select(PersonalizerEvent))}
+            if events["shown"].applied_at is not None:
+                break
+            time.sleep(0.2)
+    finally:
+        engine.dispose()
+    assert shown.event_id == "shown"
+    assert (events["shown"].applied_reward, events["shown"].reward_source) == (-1.0, "default")
+    assert events["hidden"].applied_at is None
+    assert events[response.event_id].applied_reward == 1.0
+    assert events[deferred.event_id].applied_reward == 0.5
+
+
+def test_each_key_has_its_own_loop(secured_server: Server, make_key: Callable[[str], str]) -> None:
+    first, second = _client(secured_server, make_key("a")), _client(secured_server, make_key("b"))
+    first.rank(RankRequest(actions=_actions(), event_id="same"))
+    second.rank(RankRequest(actions=_actions(), event_id="same"))  # another loop: not a repeat
+    with pytest.raises(HttpOperationError) as caught:
+        second.events.reward("only-in-first", value=1.0)
+    assert caught.value.response.status_code == 404
+
+
+def test_the_sdk_maps_every_error(secured_server: Server, make_key: Callable[[str], str]) -> None:
+    client = _client(secured_server, make_key("errors"))
+    too_many = [RankableAction(id=f"a{i}", features=[{"i": i}]) for i in range(51)]
+    with pytest.raises(ErrorResponseException) as caught:
+        client.rank(RankRequest(actions=too_many))
+    assert caught.value.response.status_code == 400
+    assert caught.value.error.error.code == "BadRequest"
+    assert "at most 50" in caught.value.error.error.message
+
+    with pytest.raises(ErrorResponseException) as caught:
+        client.rank(RankRequest(actions=[]))
+    assert caught.value.error.error.code == "BadRequest"
+
+    client.rank(RankRequest(actions=_actions(), event_id="once"))
+    with pytest.raises(ErrorResponseException) as caught:
+        client.rank(RankRequest(actions=_actions(), event_id="once"))
+    assert "already used" in caught.value.error.error.message
+
+    with pytest.raises(ValidationError):  # the SDK itself refuses a too-long eventId before sending
+        client.rank(RankRequest(actions=_actions(), event_id="e" * 257))
+
+    with pytest.raises(HttpOperationError) as reward_error:
+        client.events.reward("unknown", value=1.0)
+    assert reward_error.value.response.status_code == 404
+    assert reward_error.value.response.json()["error"]["code"] == "ResourceNotFound"
+
+    client.events.reward("once", value=1.0)
+    client.events.reward("once", value=0.0)  # a second reward: accepted and ignored, as Personalizer does
+
+    with pytest.raises(ErrorResponseException) as caught:
+        _client(secured_server, "pgs_0000000000000000_" + "x" * 43).rank(RankRequest(actions=_actions()))
+    assert caught.value.response.status_code == 401
+    assert caught.value.error.error.code == "401"
