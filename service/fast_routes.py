@@ -122,9 +122,7 @@ def add_fast_routes(app: FastAPI, router: APIRouter, routes: Sequence[FastRoute]
     which `app` includes with no prefix or dependencies of the inclusion's own.
 
     Call it before adding the application's own middleware, so that `FastRoutes` is inside them."""
-    api_routes = {
-        r.path: r for r in router.routes if isinstance(r, APIRoute) and "POST" in (r.methods or ())
-    }
+    api_routes = {r.path: r for r in router.routes if isinstance(r, APIRoute) and "POST" in (r.methods or ())}
     missing = [r.path for r in routes if r.path not in api_routes]
     if missing:
         raise ValueError(f"fast routes without a FastAPI route of the same path: {missing}")
@@ -172,4 +170,3 @@ def _replay(body: bytes, receive: Receive, *, disconnected: bool = False) -> Rec
         return await receive()
 
     return replay
-

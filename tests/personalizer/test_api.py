@@ -37,7 +37,9 @@ def test_rank_answers_201_with_the_sampled_action_first_and_probabilities_that_s
     assert all(abs(r["probability"] - 1 / 3) < 1e-12 for r in body["ranking"])
 
 
-def test_rank_generates_an_event_id_and_the_same_event_id_is_refused_the_second_time(client: TestClient) -> None:
+def test_rank_generates_an_event_id_and_the_same_event_id_is_refused_the_second_time(
+    client: TestClient,
+) -> None:
     generated = client.post(f"{BASE}/rank", json=rank_body()).json()["eventId"]
     assert generated
     again = client.post(f"{BASE}/rank", json=rank_body(eventId=generated))
@@ -75,7 +77,9 @@ def test_the_learned_reward_moves_probability_towards_the_rewarded_action(client
     assert {r["id"]: r["probability"] for r in after["ranking"]}[chosen] > 1 / 3
 
 
-def test_deferred_events_get_no_default_reward_until_activated(client: TestClient, loops: Personalizer) -> None:
+def test_deferred_events_get_no_default_reward_until_activated(
+    client: TestClient, loops: Personalizer
+) -> None:
     configure(client, rewardWaitTime="PT1S", defaultReward=-0.5)
     client.post(f"{BASE}/rank", json=rank_body(eventId="deferred", deferActivation=True))
     client.post(f"{BASE}/rank", json=rank_body(eventId="shown"))
@@ -145,7 +149,9 @@ def test_logging_only_serves_the_baseline_and_does_not_learn(client: TestClient,
     assert all(abs(r["probability"] - 1 / 3) < 1e-12 for r in online["ranking"])  # theta is still 0
 
 
-def test_configuration_round_trips_and_a_new_bits_resets_theta(client: TestClient, loops: Personalizer) -> None:
+def test_configuration_round_trips_and_a_new_bits_resets_theta(
+    client: TestClient, loops: Personalizer
+) -> None:
     default = client.get(f"{BASE}/configurations/service").json()
     assert default["rewardWaitTime"] == "PT10M" and default["explorationPercentage"] == 20
     assert default["rewardAggregation"] == "earliest" and default["learningMode"] == "Online"

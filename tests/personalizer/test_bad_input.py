@@ -36,11 +36,17 @@ BAD_RANKS: list[tuple[str, dict[str, Any], str]] = [
     ("twice the same action id", {"actions": actions("a", "a")}, "unique"),
     ("an empty action id", {"actions": [{"id": "", "features": []}]}, "action id"),
     ("an unknown excluded id", {"actions": actions("a"), "excludedActions": ["b"]}, "not among"),
-    ("every action excluded", {"actions": actions("a", "b"), "excludedActions": ["a", "b"]}, "nothing to rank"),
+    (
+        "every action excluded",
+        {"actions": actions("a", "b"), "excludedActions": ["a", "b"]},
+        "nothing to rank",
+    ),
 ]
 
 
-@pytest.mark.parametrize(("body", "words"), [(b, w) for _, b, w in BAD_RANKS], ids=[n for n, _, _ in BAD_RANKS])
+@pytest.mark.parametrize(
+    ("body", "words"), [(b, w) for _, b, w in BAD_RANKS], ids=[n for n, _, _ in BAD_RANKS]
+)
 def test_bad_rank_requests_are_400_bad_request_and_log_no_event(
     client: TestClient, loops: Personalizer, body: dict[str, Any], words: str
 ) -> None:
@@ -61,9 +67,13 @@ def test_a_feature_that_is_not_a_finite_number_is_400(client: TestClient, loops:
 
 
 def test_unknown_event_ids_are_404_resource_not_found(client: TestClient) -> None:
-    _assert_error(client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope")
+    _assert_error(
+        client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope"
+    )
     client.post(f"{BASE}/rank", json=rank_body(eventId="known"))
-    _assert_error(client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope")
+    _assert_error(
+        client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope"
+    )
     _assert_error(client.post(f"{BASE}/events/nope/activate"), 404, "ResourceNotFound", "nope")
 
 

@@ -56,8 +56,12 @@ def _client(server: Server, key: str) -> PersonalizerClient:
 
 def _actions() -> list[RankableAction]:
     return [
-        RankableAction(id="pasta", features=[{"taste": "salty", "spiceLevel": "medium"}, {"nutritionLevel": 5}]),
-        RankableAction(id="ice cream", features=[{"taste": "sweet", "spiceLevel": "none"}, {"nutritionalLevel": 2}]),
+        RankableAction(
+            id="pasta", features=[{"taste": "salty", "spiceLevel": "medium"}, {"nutritionLevel": 5}]
+        ),
+        RankableAction(
+            id="ice cream", features=[{"taste": "sweet", "spiceLevel": "none"}, {"nutritionalLevel": 2}]
+        ),
         RankableAction(id="juice", features=[{"taste": "sweet", "spiceLevel": "none"}, {"drink": True}]),
         RankableAction(id="salad", features=[{"taste": "salty", "spiceLevel": "low"}, {"nutritionLevel": 8}]),
     ]
@@ -69,7 +73,9 @@ def test_the_quickstart_loop_rank_reward_activate_and_the_configuration(
     key = make_key("shop")
     client = _client(secured_server, key)
     context = [{"timeofday": "Morning"}, {"taste": "sweet"}]
-    response = client.rank(RankRequest(actions=_actions(), context_features=context, excluded_actions=["juice"]))
+    response = client.rank(
+        RankRequest(actions=_actions(), context_features=context, excluded_actions=["juice"])
+    )
     assert response.reward_action_id == response.ranking[0].id != "juice"
     assert {r.id: r.probability for r in response.ranking}["juice"] == 0.0
     assert abs(sum(r.probability for r in response.ranking) - 1.0) < 1e-9
@@ -88,7 +94,9 @@ def test_the_quickstart_loop_rank_reward_activate_and_the_configuration(
 
     # The server's worker gives the default reward once the window closed, to the shown event only.
     shown = client.rank(RankRequest(actions=_actions(), context_features=context, event_id="shown"))
-    client.rank(RankRequest(actions=_actions(), context_features=context, event_id="hidden", defer_activation=True))
+    client.rank(
+        RankRequest(actions=_actions(), context_features=context, event_id="hidden", defer_activation=True)
+    )
     engine = make_engine(database_url)
     deadline = time.monotonic() + 15
     try:
