@@ -5,6 +5,7 @@ from service.db import Base
 from service.evaluation.models import Evaluation
 from service.idempotency.models import IdempotencyKey
 from service.jobs.models import JobEpoch
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 
@@ -18,6 +19,8 @@ __all__ = [
     "Job",
     "JobEpoch",
     "JobExecution",
+    "PersonalizerEvent",
+    "PersonalizerLoop",
     "Policy",
     "RewardLogEntry",
     "WorkerRecord",
