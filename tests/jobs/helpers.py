@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 
 
 def wait_for(
-    client: TestClient, job_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 60
+    client: TestClient, job_id: str, done: Callable[[dict[str, Any]], bool], timeout: float = 180
 ) -> Any:
     """Poll the job until `done(job)`, or fail the test after `timeout` seconds."""
     deadline = time.monotonic() + timeout

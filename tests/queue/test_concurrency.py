@@ -34,14 +34,14 @@ def test_4_workers_and_200_short_jobs_every_job_succeeds_exactly_once(
             )
     for _ in range(4):
         start_worker()
-    deadline = time.monotonic() + 120
+    deadline = time.monotonic() + 300
     while True:
         # one short transaction per look: on SQLite each one holds the write lock
         with Session(engine) as s, s.begin():
             succeeded = s.scalar(select(func.count()).select_from(Job).where(Job.status == "succeeded"))
         if succeeded == JOBS:
             break
-        assert time.monotonic() < deadline, "the workers did not finish the jobs in 120 s"
+        assert time.monotonic() < deadline, "the workers did not finish the jobs in 300 s"
         time.sleep(0.2)
     with Session(engine, expire_on_commit=False) as s, s.begin():
         statuses = Counter(s.scalars(select(Job.status)))

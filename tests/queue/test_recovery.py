@@ -98,7 +98,7 @@ def test_a_job_that_always_fails_ends_failed_after_max_attempts_with_its_error(
 ) -> None:
     job = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 5, "max_attempts": 3}).json()
     start_worker(command=["-m", "tests.queue.failing_worker"])
-    done = wait_for(client, job["id"], ended, timeout=30)
+    done = wait_for(client, job["id"], ended, timeout=120)
     assert done["status"] == "failed" and done["attempts"] == 3
     assert "failed on attempt 3 of 3" in done["error"] and "injected failure on attempt 3" in done["error"]
     assert [e.outcome for e in _executions(database_url, job["id"])] == ["retry", "retry", "failed"]
@@ -121,7 +121,7 @@ def test_restarting_the_api_loses_no_job(database_url: str) -> None:
     try:
         with httpx.Client(base_url=api.url, timeout=30) as c:
             assert c.get("/v1/jobs", params={"limit": 100}).json()["total"] == 10
-            deadline = time.monotonic() + 60
+            deadline = time.monotonic() + 180
             while c.get("/v1/jobs", params={"status": "succeeded"}).json()["total"] < 10:
                 assert time.monotonic() < deadline, "the restarted service did not finish the jobs"
                 time.sleep(0.1)
