@@ -106,10 +106,9 @@ def test_an_overloaded_server_sheds_writes_at_once_serves_reads_and_loses_nothin
         asyncio.run(load())
         assert set(statuses) <= {201, 503}
         assert statuses.count(503) > 0 and statuses.count(201) > 0
-        # Shed at once, not after waiting in the queue; and the reads were never refused. "At once" is
-        # the event loop's own delay under this load (a saturated loop on a share of 2 cores: the
-        # median reached 1.01 s with other suites running beside it); a write queued behind the
-        # pending ones instead would wait the whole run, so 3 s still tells the two apart.
+        # Shed at once, not after waiting in the queue; and the reads were never refused. The median
+        # is well under 1 s on a quiet machine; the bound leaves room for the event loop's own delay
+        # on a loaded shared one (1.01 s measured with three other suites running beside it).
         assert sorted(shed_seconds)[len(shed_seconds) // 2] < 3.0
         assert read_seconds and max(read_seconds) < 5
         # Once the load is gone every write is taken again: the count of waiting writes did not drift.
