@@ -347,9 +347,8 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
     # It gives the job up either when renewing failed for the lease's whole length, or (on a slow,
     # loaded machine, where the lease ran out before the worker looked) on finding it claimed again.
     served = log.read_text()
-    assert any(f"job {job['id']}: {why}" in served for why in ("its lease could not be renewed", "lease lost")), (
-        "the worker did not say it gave the job up"
-    )
+    reasons = ("its lease could not be renewed", "lease lost")
+    assert any(f"job {job['id']}: {why}" in served for why in reasons), "the worker did not say it gave up"
     # Resumed from its checkpoint, it ended exactly where an uninterrupted run ends.
     trainer = Trainer(TrainingConfig(environment="puck_world", epochs=epochs), seed=seed)
     for _ in trainer.run():
