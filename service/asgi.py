@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from starlette.types import Scope
+from starlette.types import Message, Receive, Scope
 
 
 def route_path(scope: Scope) -> str:
@@ -20,3 +20,31 @@ def route_path(scope: Scope) -> str:
     if path == root:
         return ""
     return path[len(root) :] if path[len(root)] == "/" else path  # "/apix" is not under "/api"
+
+
+async def read_body(receive: Receive) -> bytes | None:
+    """The whole body, or None if the client disconnected before sending it."""
+    chunks = []
+    while True:
+        message = await receive()
+        if message["type"] == "http.disconnect":
+            return None
+        chunks.append(message.get("body", b""))
+        if not message.get("more_body", False):
+            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+
+
+def replay_body(body: bytes, receive: Receive, *, disconnected: bool = False) -> Receive:
+    """A receive that gives the body already read (or the disconnect), then what the client sends next."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if not sent:
+            sent = True
+            if disconnected:
+                return {"type": "http.disconnect"}
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay

@@ -32,9 +32,9 @@ from fastapi import APIRouter, FastAPI
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.asgi import route_path
+from service.asgi import read_body, replay_body, route_path
 from service.errors import DomainError
 from service.problems import domain_problem, validation_problem
 
@@ -87,16 +87,16 @@ class FastRoutes:
         if content_type.lower().replace(b" ", b"") not in JSON_TYPES:
             await self.app(scope, receive, send)
             return
-        raw = await _read_body(receive)
+        raw = await read_body(receive)
         if raw is None:  # the client went away mid-body: FastAPI answers that as it would (400)
-            await self.app(scope, _replay(b"", receive, disconnected=True), send)
+            await self.app(scope, replay_body(b"", receive, disconnected=True), send)
             return
         try:
             data = orjson.loads(raw) if raw else None
         except orjson.JSONDecodeError:
             data = None
         if data is None:  # empty, `null` or not JSON: FastAPI's own answer, with its parser's words
-            await self.app(scope, _replay(raw, receive), send)
+            await self.app(scope, replay_body(raw, receive), send)
             return
         scope["route"], scope["path_params"] = api_route, params  # as the router sets them (metrics)
         request = Request(scope, receive, send)
@@ -142,31 +142,3 @@ def _has_other_dependencies(app: FastAPI) -> bool:
 def _in_body(exc: ValidationError) -> list[dict[str, Any]]:
     """The errors as FastAPI reports a body's: located under ``body``."""
     return [{**err, "loc": ("body", *err["loc"])} for err in exc.errors(include_url=False)]
-
-
-async def _read_body(receive: Receive) -> bytes | None:
-    """The whole body, or None if the client disconnected before sending it."""
-    chunks = []
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            return None
-        chunks.append(message.get("body", b""))
-        if not message.get("more_body", False):
-            return chunks[0] if len(chunks) == 1 else b"".join(chunks)
-
-
-def _replay(body: bytes, receive: Receive, *, disconnected: bool = False) -> Receive:
-    """A receive that gives the body already read (or the disconnect), then what the client sends next."""
-    sent = False
-
-    async def replay() -> Message:
-        nonlocal sent
-        if not sent:
-            sent = True
-            if disconnected:
-                return {"type": "http.disconnect"}
-            return {"type": "http.request", "body": body, "more_body": False}
-        return await receive()
-
-    return replay

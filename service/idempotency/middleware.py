@@ -33,7 +33,7 @@ import orjson
 from sqlalchemy import Engine
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.asgi import route_path
+from service.asgi import read_body, replay_body, route_path
 from service.auth.caller import STATE_KEY
 from service.errors import Conflict, DomainError, InvalidInput
 from service.idempotency import store
@@ -70,9 +70,9 @@ class Idempotency:
         if len(given) > 1 or not KEY.fullmatch(key):
             await domain_problem(_bad_key(len(given)))(scope, receive, send)
             return
-        body = await _read_body(receive)
+        body = await read_body(receive)
         if body is None:  # the client went away mid-body: nothing to claim; the app answers that
-            await self.app(scope, _replay(b"", receive, disconnected=True), send)
+            await self.app(scope, replay_body(b"", receive, disconnected=True), send)
             return
         caller = scope.get("state", {}).get(STATE_KEY)
         owner = (caller.key_id if caller is not None else None) or ""
@@ -86,7 +86,7 @@ class Idempotency:
                         "headers": [*claimed.headers, REPLAYED]})  # fmt: skip
             await send({"type": "http.response.body", "body": claimed.body})
         else:
-            await self._run(claimed.fence, scope, _replay(body, receive), send)
+            await self._run(claimed.fence, scope, replay_body(body, receive), send)
 
     async def _claim(
         self, owner: str, key: str, fingerprint: str, request: str
@@ -186,31 +186,3 @@ def fingerprint(method: str, path: str, query: bytes, body: bytes) -> str:
         digest.update(len(part).to_bytes(8, "big"))
         digest.update(part)
     return digest.hexdigest()
-
-
-async def _read_body(receive: Receive) -> bytes | None:
-    """The whole body, or None if the client disconnected before sending it."""
-    chunks = []
-    while True:
-        message = await receive()
-        if message["type"] == "http.disconnect":
-            return None
-        chunks.append(message.get("body", b""))
-        if not message.get("more_body", False):
-            return b"".join(chunks)
-
-
-def _replay(body: bytes, receive: Receive, *, disconnected: bool = False) -> Receive:
-    """A receive that gives the body already read (or the disconnect), then what the client sends next."""
-    sent = False
-
-    async def replay() -> Message:
-        nonlocal sent
-        if not sent:
-            sent = True
-            if disconnected:
-                return {"type": "http.disconnect"}
-            return {"type": "http.request", "body": body, "more_body": False}
-        return await receive()
-
-    return replay
