@@ -12,7 +12,7 @@ LIMIT n`, read through the index (policy_id, created_at, id). The statements run
 cursor, outside any transaction on SQLite (where every transaction of this service takes the write
 lock, `BEGIN IMMEDIATE`: a read of a million rows would hold up every writer), and one short
 transaction per chunk on PostgreSQL. The JSON columns are read as text and parsed by orjson, one
-call per chunk and column.
+call per chunk and column, while a thread fetches the next chunk (service/evaluation/prefetch.py).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ import orjson
 from sqlalchemy import Engine
 
 from service.evaluation.engine import LogChunk
+from service.evaluation.prefetch import prefetched
 
 CHUNK_ROWS = 10_000
 """Decisions per chunk: large enough that a statement's fixed cost is small, small enough that a
@@ -102,35 +103,35 @@ class LogReader:
         return int(rows[0][0])
 
     def chunks(self) -> Iterator[LogChunk]:
-        """One pass over the window, oldest first.
+        """One pass over the window, oldest first: each chunk's rows are fetched by a thread while
+        this one parses the chunk before (`prefetched`)."""
+        for rows in prefetched(self._row_chunks()):
+            yield _chunk(rows)
 
-        Each chunk is two statements on the index: the key (created_at, id) of its last row
-        (`LIMIT 1 OFFSET n - 1`; none: this is the last chunk), then its rows up to that key. The
-        rows then carry only what the engine needs: each value a row brings costs its conversion
-        to a Python object, the larger part of reading (the keys were two of seven)."""
+    def _row_chunks(self) -> Iterator[list[Any]]:
+        """The window's rows, a chunk's list at a time: the keyset walk.
+
+        Each chunk is one statement on the index, `... AND (created_at, id) > (the last row's)
+        ORDER BY created_at, id LIMIT n`; its rows end with that key, of which only the last row's
+        is used. (A statement of its own for the chunk's last key, `LIMIT 1 OFFSET n - 1`, cost
+        more than the two values a row carries: it read the chunk's rows a second time.)"""
         where, params = self._where()
         text = "::text" if self.postgres else ""
-        m = self.mark
+        m, n = self.mark, int(self.chunk_rows)
         after, after_params = "", list[Any]()
         while True:
-            bound = self._fetch(
-                f"SELECT created_at, id FROM decisions WHERE {where}{after} "
-                f"ORDER BY created_at, id LIMIT 1 OFFSET {int(self.chunk_rows) - 1}",
+            # The LIMIT is what ends the index scan: SQLite uses one side of a row-value range as
+            # the range, so a statement bounded by a key above it read on to the window's end.
+            rows = self._fetch(
+                f"SELECT state{text}, actions{text}, allowed{text}, probability, reward, created_at, id "
+                f"FROM decisions WHERE {where}{after} ORDER BY created_at, id LIMIT {n}",
                 [*params, *after_params],
             )
-            upto = f" AND (created_at, id) <= ({m}, {m})" if bound else ""
-            # The LIMIT is what ends the index scan: SQLite uses one side of a row-value range as
-            # the range, so without it each chunk read on to the window's end (O(n^2) in all).
-            rows = self._fetch(
-                f"SELECT state{text}, actions{text}, allowed{text}, probability, reward FROM decisions "
-                f"WHERE {where}{after}{upto} ORDER BY created_at, id LIMIT {int(self.chunk_rows)}",
-                [*params, *after_params, *(bound[0] if bound else ())],
-            )
             if rows:
-                yield _chunk(rows)
-            if not bound:
+                yield rows
+            if len(rows) < n:
                 return
-            after, after_params = f" AND (created_at, id) > ({m}, {m})", list(bound[0])
+            after, after_params = f" AND (created_at, id) > ({m}, {m})", [rows[-1][5], rows[-1][6]]
 
     def _fetch(self, sql: str, params: list[Any]) -> list[Any]:
         raw = self.engine.raw_connection()

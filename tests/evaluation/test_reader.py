@@ -1,0 +1,53 @@
+"""The evaluation reader's keyset walk: every decision of the window once, in (created_at, id)
+order, whatever the chunk size, ties of created_at included, on both databases."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
+
+from service.db import make_engine, utcnow
+from service.evaluation.reader import LogReader, Window
+from tests.evaluation.conftest import write_log
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 3, 7, 60, 1000])
+def test_every_decision_is_read_once_in_order_whatever_the_chunk_size(
+    client: TestClient, database_url: str, chunk_rows: int
+) -> None:
+    policy_id = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+    start = utcnow() - timedelta(hours=1)
+    # Two logs from the same start: every created_at twice, told apart by the id alone.
+    for offset in (0.0, 0.5):
+        rows = [
+            {"state": [1.0], "actions": [i % 3], "probability": 1 / 3, "reward": i + offset}
+            for i in range(30)
+        ]
+        write_log(database_url, policy_id, rows, start=start)
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        expected = [
+            float(r)
+            for (r,) in conn.execute(
+                text("SELECT reward FROM decisions WHERE policy_id = :p ORDER BY created_at, id"),
+                {"p": policy_id},
+            )
+        ]
+    engine.dispose()
+    assert len(expected) == 60
+
+    reader_engine = make_engine(database_url)
+    try:
+        later = utcnow() + timedelta(minutes=1)
+        reader = LogReader(reader_engine, Window(policy_id, None, later, later), chunk_rows=chunk_rows)
+        chunks = list(reader.chunks())
+        assert [float(r) for c in chunks for r in c.rewards] == expected
+        assert all(len(c.rewards) <= chunk_rows for c in chunks)
+        assert reader.count() == 60
+        # A second pass reads the same rows again (the estimators' two passes without a spool).
+        assert [float(r) for c in reader.chunks() for r in c.rewards] == expected
+    finally:
+        reader_engine.dispose()
