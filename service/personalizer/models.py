@@ -43,6 +43,10 @@ class PersonalizerLoop(Base):
     theta: Mapped[bytes] = mapped_column(LargeBinary)
     version: Mapped[int] = mapped_column(Integer, default=0)
     rewards_applied: Mapped[int] = mapped_column(Integer, default=0)
+    # The learning settings' name and the Vowpal Wabbit arguments kept but not used, as the last
+    # `PUT configurations/policy` gave them (None: the defaults); service/personalizer/policy.py.
+    policy_name: Mapped[str | None] = mapped_column(String(256))
+    policy_extra: Mapped[str | None] = mapped_column(String(1024))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     configured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 

@@ -1,17 +1,16 @@
 """The Personalizer API: a FastAPI sub-application mounted at /personalizer (its own error shape).
 
 Routes are sync functions (FastAPI runs them in its thread pool): each is one or two short
-transactions of service.py. Keys: `Ocp-Apim-Subscription-Key` must be one of our API keys when
-`PGS_AUTH=required` (each key has its own loop); with authentication disabled the header is not
-checked and there is one loop.
+transactions of service.py. Keys: service/personalizer/deps.py. The v1.0 shape is here; the
+2022-09-01-preview shape is service/personalizer/preview.py, on the same loops.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import Depends, FastAPI, Header, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy import Engine
@@ -21,48 +20,21 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth.keys import KeyLookup
 from service.config import Settings
 from service.errors import database_refusal
-from service.personalizer.durations import format_duration, parse_duration
+from service.personalizer.deps import Loops, Owner
+from service.personalizer.durations import parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
-from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
+from service.personalizer.preview import router as preview_router
 from service.personalizer.schemas import (
     RankedAction,
     RankRequestBody,
     RankResponseBody,
     RewardRequestBody,
     ServiceConfiguration,
+    configuration_body,
 )
 from service.personalizer.service import Personalizer, RankRequest
 
 log = logging.getLogger("service.personalizer")
-
-KEY_HEADER = "Ocp-Apim-Subscription-Key"
-ACCESS_DENIED = (
-    "Access denied due to invalid subscription key or wrong API endpoint. "
-    f"Send one of this service's API keys (`pgs keys create NAME`) in the {KEY_HEADER} header."
-)
-MODEL_EXPORT_FREQUENCY = "PT5M"  # reported for Personalizer's clients; this service exports on request
-
-
-def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
-    """The loop's owner: the API key's id, or the one anonymous loop without authentication."""
-    state = request.app.state
-    if state.settings.auth != "required":
-        return ANONYMOUS_OWNER
-    key_id = state.keys.key_id_for(key.strip()) if key else None
-    if key_id is None:
-        raise PersonalizerError(401, "401", ACCESS_DENIED)
-    return str(key_id)
-
-
-Owner = Annotated[str, Depends(_owner)]
-
-
-def _personalizer(request: Request) -> Personalizer:
-    personalizer: Personalizer = request.app.state.personalizer
-    return personalizer
-
-
-Loops = Annotated[Personalizer, Depends(_personalizer)]
 
 
 def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
@@ -99,6 +71,7 @@ def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
     def put_configuration(body: ServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
         return configuration_body(loops.configure(owner, _changes(body)))
 
+    app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     return app
 
 
@@ -113,24 +86,6 @@ def _rank_request(body: RankRequestBody) -> RankRequest:
         event_id=body.event_id,
         defer_activation=bool(body.defer_activation),
     )
-
-
-def configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
-    return {
-        "rewardWaitTime": format_duration(loop.reward_wait_seconds),
-        "defaultReward": loop.default_reward,
-        "rewardAggregation": loop.reward_aggregation,
-        "explorationPercentage": loop.exploration_percentage,
-        "modelExportFrequency": MODEL_EXPORT_FREQUENCY,
-        "logRetentionDays": loop.log_retention_days,
-        "lastConfigurationEditDate": loop.configured_at.isoformat().replace("+00:00", "Z"),
-        "learningMode": loop.learning_mode,
-        "learningRate": loop.learning_rate,
-        "bits": loop.bits,
-        "interactions": loop.interactions,
-        "objective": loop.objective,
-        "baseline": loop.baseline_kind,
-    }
 
 
 def _changes(body: ServiceConfiguration) -> dict[str, Any]:

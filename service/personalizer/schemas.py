@@ -6,8 +6,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from service.personalizer.durations import parse_duration
+from service.personalizer.durations import format_duration, parse_duration
+from service.personalizer.models import PersonalizerLoop
 from service.rl.hashing import MAX_BITS, MIN_BITS
+
+MODEL_EXPORT_FREQUENCY = "PT5M"  # reported for Personalizer's clients; this service exports on request
 
 JsonObjects = list[dict[str, Any]] | dict[str, Any]
 """Features: a JSON object or a list of them (the SDKs send lists); anything else is a 400."""
@@ -76,3 +79,22 @@ class ServiceConfiguration(_Body):
         if value == 0:
             raise ValueError("logRetentionDays is -1 (keep forever) or at least 1")
         return value
+
+
+def configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
+    """A loop's service configuration as /v1.0 answers it (preview.py adapts it to its shape)."""
+    return {
+        "rewardWaitTime": format_duration(loop.reward_wait_seconds),
+        "defaultReward": loop.default_reward,
+        "rewardAggregation": loop.reward_aggregation,
+        "explorationPercentage": loop.exploration_percentage,
+        "modelExportFrequency": MODEL_EXPORT_FREQUENCY,
+        "logRetentionDays": loop.log_retention_days,
+        "lastConfigurationEditDate": loop.configured_at.isoformat().replace("+00:00", "Z"),
+        "learningMode": loop.learning_mode,
+        "learningRate": loop.learning_rate,
+        "bits": loop.bits,
+        "interactions": loop.interactions,
+        "objective": loop.objective,
+        "baseline": loop.baseline_kind,
+    }

@@ -1,17 +1,20 @@
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
+from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine
+from service.db import make_engine, make_sessionmaker, transaction
 from service.personalizer.service import Personalizer
+from tests.conftest import Server
 
 BASE = "/personalizer/v1.0"
+KEY_HEADER = "Ocp-Apim-Subscription-Key"
 
 
 @pytest.fixture
@@ -26,6 +29,30 @@ def loops(database_url: str) -> Iterator[Personalizer]:
     engine = make_engine(database_url)
     yield Personalizer(engine)
     engine.dispose()
+
+
+@pytest.fixture
+def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
+    """Creates an API key (`pgs keys create NAME`) and gives its token."""
+    engine = make_engine(database_url)
+
+    def make(name: str) -> str:
+        with transaction(make_sessionmaker(engine)) as session:
+            return create_key(session, name).token
+
+    yield make
+    engine.dispose()
+
+
+@pytest.fixture
+def secured_server(database_url: str) -> Iterator[Server]:
+    """A real `pgs serve` with API keys required, whose worker closes reward windows every 0.2 s."""
+    env = {"PGS_AUTH": "required", "PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.2"}
+    srv = Server(database_url, env=env).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
 
 
 def actions(*ids: str) -> list[dict[str, Any]]:

@@ -8,7 +8,7 @@ are made as its REST reference describes them, with the same key header.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import httpx
 import pytest
@@ -18,36 +18,12 @@ from msrest.authentication import CognitiveServicesCredentials
 from msrest.exceptions import HttpOperationError, ValidationError
 from sqlalchemy import select
 
-from service.auth.keys import create_key
-from service.db import make_engine, make_sessionmaker, transaction
+from service.db import make_engine, make_sessionmaker
 from service.personalizer.models import PersonalizerEvent
 from tests.conftest import Server
+from tests.personalizer.conftest import KEY_HEADER
 
 pytestmark = pytest.mark.slow
-
-KEY_HEADER = "Ocp-Apim-Subscription-Key"
-
-
-@pytest.fixture
-def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
-    engine = make_engine(database_url)
-
-    def make(name: str) -> str:
-        with transaction(make_sessionmaker(engine)) as session:
-            return create_key(session, name).token
-
-    yield make
-    engine.dispose()
-
-
-@pytest.fixture
-def secured_server(database_url: str) -> Iterator[Server]:
-    env = {"PGS_AUTH": "required", "PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.2"}
-    srv = Server(database_url, env=env).start()
-    try:
-        yield srv
-    finally:
-        srv.stop()
 
 
 def _client(server: Server, key: str) -> PersonalizerClient:

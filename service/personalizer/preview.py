@@ -1,0 +1,243 @@
+"""Personalizer's newer API shape: `/personalizer/{operation}?api-version=2022-09-01-preview`.
+
+The operations of the `azure-ai-personalizer` SDK's quickstart, on the same loops as /v1.0 (a key's
+loop is shared by both shapes): rank, reward, activate, `configurations/service` and
+`configurations/policy` (service/personalizer/policy.py says which Vowpal Wabbit arguments are
+honoured). Field names, status codes and the error body are the REST reference's; where the two
+shapes differ, this one speaks the reference's 2022-09-01-preview: `explorationPercentage` is a
+fraction (0.2, where /v1.0 here reports 20), and `modelRetrainDays` is reported (0: this service
+learns online and never retrains from logs).
+
+A request without `api-version`, or with another, is answered as Azure's gateway answers a path it
+does not serve: 404 `{"error": {"code": "404", "message": "Resource not found..."}}`, before the key
+is checked. Multi-slot is not served: its routes answer Personalizer's error for a loop without the
+feature, 400 `InvalidMultiSlotApiAccess` (docs/personalizer.md says why).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query
+from fastapi.responses import Response
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from service.personalizer.deps import Loops, Owner
+from service.personalizer.durations import parse_duration
+from service.personalizer.errors import PersonalizerError
+from service.personalizer.models import PersonalizerLoop
+from service.personalizer.policy import (
+    DEFAULT_NAME,
+    PolicyError,
+    fraction_of,
+    parse_arguments,
+    percentage_of,
+    render_arguments,
+)
+from service.personalizer.schemas import (
+    RankedAction,
+    RankRequestBody,
+    RankResponseBody,
+    RewardRequestBody,
+    ServiceConfiguration,
+    configuration_body,
+)
+from service.personalizer.service import DEFAULTS, RankRequest
+
+API_VERSION = "2022-09-01-preview"
+GATEWAY_NOT_FOUND = "404"  # the code of Azure's gateway, as its 401 is "401"
+INVALID_POLICY = "InvalidPolicyConfiguration"
+INVALID_CONFIGURATION = "InvalidServiceConfiguration"
+INVALID_LEARNING_MODE_CONFIGURATION = "InvalidLearningModeServiceConfiguration"
+INVALID_MULTI_SLOT = "InvalidMultiSlotApiAccess"
+MULTI_SLOT_DISABLED = (
+    "Multi-slot feature is currently disabled. This service does not serve multislot/rank, "
+    "multislot/events/{eventId}/reward or multislot/events/{eventId}/activate yet: "
+    "rank each slot with rank, excluding the actions of the slots before it."
+)
+
+
+def _api_version(api_version: Annotated[str | None, Query(alias="api-version")] = None) -> None:
+    if api_version != API_VERSION:
+        given = "no api-version" if api_version is None else f"api-version={api_version}"
+        raise PersonalizerError(
+            404,
+            GATEWAY_NOT_FOUND,
+            f"Resource not found: this path is served with api-version={API_VERSION} ({given} was sent); "
+            "the v1.0 shape is under /personalizer/v1.0/.",
+        )
+
+
+class PreviewServiceConfiguration(ServiceConfiguration):
+    """The 2022-09-01-preview configuration: `explorationPercentage` is a fraction of 1."""
+
+    exploration_percentage: float = Field(alias="explorationPercentage", ge=0, le=1)
+    model_retrain_days: int | None = Field(None, alias="modelRetrainDays", ge=0)
+    is_auto_optimization_enabled: bool | None = Field(None, alias="isAutoOptimizationEnabled")
+    log_mirror_enabled: bool | None = Field(None, alias="logMirrorEnabled")
+
+
+class PolicyContract(BaseModel):
+    """Personalizer's learning settings: a name, and Vowpal Wabbit's command line."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    name: str = Field(min_length=1, max_length=256)
+    arguments: str = Field(max_length=1024)
+
+    @field_validator("name")
+    @classmethod
+    def _named(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("name must not be blank")
+        return value
+
+
+router = APIRouter(dependencies=[Depends(_api_version)])
+
+
+@router.post("/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
+def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> RankResponseBody:
+    result = loops.rank(owner, _rank_request(body))
+    return RankResponseBody(
+        ranking=[RankedAction(**r) for r in result.ranking],
+        event_id=result.event_id,
+        reward_action_id=result.reward_action_id,
+    )
+
+
+@router.post("/events/{eventId}/reward", status_code=204)
+def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
+    loops.reward(owner, eventId, body.value)
+    return Response(status_code=204)
+
+
+@router.post("/events/{eventId}/activate", status_code=204)
+def activate(eventId: str, owner: Owner, loops: Loops) -> Response:
+    loops.activate(owner, eventId)
+    return Response(status_code=204)
+
+
+@router.get("/configurations/service")
+def get_configuration(owner: Owner, loops: Loops) -> dict[str, Any]:
+    return preview_configuration_body(loops.loop(owner))
+
+
+@router.put("/configurations/service")
+def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
+    for enabled, feature in (
+        (body.is_auto_optimization_enabled, "isAutoOptimizationEnabled (automatic offline evaluations)"),
+        (body.log_mirror_enabled, "logMirrorEnabled (copying logs to Azure storage)"),
+    ):
+        if enabled:
+            raise PersonalizerError(400, INVALID_CONFIGURATION, f"{feature} is not served: send false.")
+    changes = _changes(body)
+    _check_mode_change(loops.loop(owner), changes)
+    return preview_configuration_body(loops.configure(owner, changes))
+
+
+@router.get("/configurations/policy")
+def get_policy(owner: Owner, loops: Loops) -> dict[str, str]:
+    return policy_body(loops.loop(owner))
+
+
+@router.put("/configurations/policy")
+def put_policy(body: PolicyContract, owner: Owner, loops: Loops) -> dict[str, str]:
+    try:
+        settings = parse_arguments(body.arguments)
+    except PolicyError as exc:
+        raise PersonalizerError(400, INVALID_POLICY, f"Invalid policy configuration: {exc}") from None
+    changes: dict[str, Any] = {
+        "bits": settings.bits,
+        "interactions": settings.interactions,
+        "policy_name": body.name,
+        "policy_extra": settings.extra or None,
+    }
+    if settings.exploration_percentage is not None:
+        changes["exploration_percentage"] = settings.exploration_percentage
+    return policy_body(loops.configure(owner, changes))
+
+
+@router.delete("/configurations/policy")
+def reset_policy(owner: Owner, loops: Loops) -> dict[str, str]:
+    """Back to the default learning settings (bits and interactions; exploration is the service's)."""
+    changes = {
+        "bits": DEFAULTS.bits,
+        "interactions": [list(pair) for pair in DEFAULTS.interactions],
+        "policy_name": None,
+        "policy_extra": None,
+    }
+    return policy_body(loops.configure(owner, changes))
+
+
+@router.post("/multislot/rank")
+@router.post("/multislot/events/{eventId}/reward")
+@router.post("/multislot/events/{eventId}/activate")
+def multi_slot(owner: Owner) -> Response:
+    raise PersonalizerError(400, INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED)
+
+
+def preview_configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
+    body = configuration_body(loop)
+    body["explorationPercentage"] = fraction_of(loop.exploration_percentage)
+    body["modelRetrainDays"] = 0
+    body["isAutoOptimizationEnabled"] = False
+    body["logMirrorEnabled"] = False
+    return body
+
+
+def policy_body(loop: PersonalizerLoop) -> dict[str, str]:
+    arguments = render_arguments(
+        bits=loop.bits,
+        interactions=[list(p) for p in loop.interactions],
+        exploration_percentage=loop.exploration_percentage,
+        extra=loop.policy_extra,
+    )
+    return {"name": loop.policy_name or DEFAULT_NAME, "arguments": arguments}
+
+
+def _rank_request(body: RankRequestBody) -> RankRequest:
+    def objects(features: Any) -> list[dict[str, Any]]:
+        return [features] if isinstance(features, dict) else list(features or [])
+
+    return RankRequest(
+        context=objects(body.context_features),
+        actions=[{"id": a.id, "features": objects(a.features)} for a in body.actions],
+        excluded=list(body.excluded_actions or []),
+        event_id=body.event_id,
+        defer_activation=bool(body.defer_activation),
+    )
+
+
+def _check_mode_change(loop: PersonalizerLoop, changes: dict[str, Any]) -> None:
+    """Personalizer refuses a learning mode change that also changes the reward settings."""
+    mode = changes.get("learning_mode", loop.learning_mode)
+    rewards = ("default_reward", "reward_wait_seconds", "reward_aggregation")
+    if mode != loop.learning_mode and any(changes[k] != getattr(loop, k) for k in rewards):
+        raise PersonalizerError(
+            400,
+            INVALID_LEARNING_MODE_CONFIGURATION,
+            "Updating defaultReward, rewardWaitTime and rewardAggregation when changing learning mode "
+            "is not allowed. Make the mode change and then change the additional settings with an "
+            "additional API call.",
+        )
+
+
+def _changes(body: PreviewServiceConfiguration) -> dict[str, Any]:
+    changes: dict[str, Any] = {
+        "reward_wait_seconds": parse_duration(body.reward_wait_time),
+        "default_reward": body.default_reward,
+        "reward_aggregation": body.reward_aggregation,
+        "exploration_percentage": percentage_of(body.exploration_percentage),
+        "log_retention_days": body.log_retention_days,
+    }
+    optional: dict[str, Any] = {
+        "learning_mode": body.learning_mode,
+        "learning_rate": body.learning_rate,
+        "bits": body.bits,
+        "interactions": None if body.interactions is None else [list(p) for p in body.interactions],
+        "objective": body.objective,
+        "baseline_kind": body.baseline,
+    }
+    changes.update({k: v for k, v in optional.items() if v is not None})
+    return changes
