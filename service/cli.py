@@ -42,9 +42,9 @@ def cmd_migrate(_args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
+    from service.chores import WORKER_CHORES
     from service.migrate import upgrade
     from service.observability.logs import logging_config
-    from service.policies.defaults import WORKER_CHORES
     from service.tasks import WORKER_TASK
 
     settings = load_settings()
@@ -111,8 +111,8 @@ def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> Non
 
 
 def cmd_worker(args: argparse.Namespace) -> None:
+    from service.chores import WORKER_CHORES
     from service.migrate import upgrade
-    from service.policies.defaults import WORKER_CHORES
     from service.queue.worker import Worker
     from service.tasks import WORKER_TASK
 
@@ -132,10 +132,11 @@ def cmd_worker(args: argparse.Namespace) -> None:
 def cmd_keys(args: argparse.Namespace) -> None:
     from service.auth.cli import run
     from service.migrate import upgrade
+    from service.personalizer.logs import loops_by_owner
 
     settings = load_settings()
     upgrade(settings.database_url)
-    sys.exit(run(args, settings.database_url))
+    sys.exit(run(args, settings.database_url, loops_of=loops_by_owner))
 
 
 def cmd_jobs_watch(args: argparse.Namespace) -> None:

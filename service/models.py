@@ -5,6 +5,7 @@ from service.db import Base
 from service.evaluation.models import Evaluation
 from service.idempotency.models import IdempotencyKey
 from service.jobs.models import JobEpoch
+from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
@@ -19,6 +20,7 @@ __all__ = [
     "Job",
     "JobEpoch",
     "JobExecution",
+    "PersonalizerEvaluation",
     "PersonalizerEvent",
     "PersonalizerLoop",
     "Policy",

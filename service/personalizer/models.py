@@ -45,6 +45,8 @@ class PersonalizerLoop(Base):
     rewards_applied: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     configured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    # When the current theta started (a reset or an import; None: at the loop's creation).
+    model_created_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
 
 class PersonalizerEvent(Base):
@@ -78,4 +80,8 @@ class PersonalizerEvent(Base):
     applied_reward: Mapped[float | None] = mapped_column(Float)
     reward_source: Mapped[str | None] = mapped_column(String(16))  # "client" or "default"
 
-    __table_args__ = (Index("ix_personalizer_events_open", "applied_at", "due_at"),)
+    __table_args__ = (
+        Index("ix_personalizer_events_open", "applied_at", "due_at"),
+        # A loop's log by time: retention, the logs' date range, an evaluation's window (0013).
+        Index("ix_personalizer_events_loop_id_created_at", "loop_id", "created_at", "event_id"),
+    )

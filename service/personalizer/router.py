@@ -9,9 +9,9 @@ checked and there is one loop.
 from __future__ import annotations
 
 import logging
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import Depends, FastAPI, Header, Request
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy import Engine
@@ -21,9 +21,11 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth.keys import KeyLookup
 from service.config import Settings
 from service.errors import database_refusal
+from service.personalizer import admin_routes, evaluation_routes
+from service.personalizer.deps import Loops, Owner
 from service.personalizer.durations import format_duration, parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
-from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
+from service.personalizer.models import PersonalizerLoop
 from service.personalizer.schemas import (
     RankedAction,
     RankRequestBody,
@@ -35,34 +37,7 @@ from service.personalizer.service import Personalizer, RankRequest
 
 log = logging.getLogger("service.personalizer")
 
-KEY_HEADER = "Ocp-Apim-Subscription-Key"
-ACCESS_DENIED = (
-    "Access denied due to invalid subscription key or wrong API endpoint. "
-    f"Send one of this service's API keys (`pgs keys create NAME`) in the {KEY_HEADER} header."
-)
 MODEL_EXPORT_FREQUENCY = "PT5M"  # reported for Personalizer's clients; this service exports on request
-
-
-def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
-    """The loop's owner: the API key's id, or the one anonymous loop without authentication."""
-    state = request.app.state
-    if state.settings.auth != "required":
-        return ANONYMOUS_OWNER
-    key_id = state.keys.key_id_for(key.strip()) if key else None
-    if key_id is None:
-        raise PersonalizerError(401, "401", ACCESS_DENIED)
-    return str(key_id)
-
-
-Owner = Annotated[str, Depends(_owner)]
-
-
-def _personalizer(request: Request) -> Personalizer:
-    personalizer: Personalizer = request.app.state.personalizer
-    return personalizer
-
-
-Loops = Annotated[Personalizer, Depends(_personalizer)]
 
 
 def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
@@ -99,6 +74,8 @@ def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
     def put_configuration(body: ServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
         return configuration_body(loops.configure(owner, _changes(body)))
 
+    app.include_router(admin_routes.router)
+    app.include_router(evaluation_routes.router)
     return app
 
 

@@ -1,0 +1,217 @@
+"""The loop's model: export (JSON), import, reset, properties (`GET/PUT/DELETE model`).
+
+Personalizer's `GET model` answered a binary Vowpal Wabbit model file, which only VW reads. This
+service's model is theta and the settings that give it a meaning (the hash's `bits`, the
+`interactions`, the learner's settings), so the export is that, as JSON: `format`,
+`formatVersion`, `settings`, `baselineValue`, `version`, `rewardsApplied` and `theta` (its non-zero
+weights: `dimension` = 2^bits, `indices`, `values`; a loop's theta is sparse, see theta.py).
+`PUT model` takes that document back, whole: it is checked completely before anything is written,
+so a bad file (400) changes nothing. Import and reset keep the events: an event still waiting for
+its reward is learned from, when its reward comes, with the new theta.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+import orjson
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, defer
+
+from service.db import transaction, utcnow
+from service.personalizer import theta as theta_store
+from service.personalizer.errors import bad_request
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.service import Personalizer
+from service.rl.hashing import MAX_BITS, MIN_BITS
+
+FORMAT = "pgs.personalizer.model"
+FORMAT_VERSION = 1
+OBJECTIVES = ("probability", "log_probability")
+BASELINES = ("none", "running_mean")
+
+
+def iso(value: datetime) -> str:
+    return value.isoformat().replace("+00:00", "Z")
+
+
+def _locked(session: Session, loop_id: str) -> PersonalizerLoop:
+    """The loop, locked for writing (`FOR UPDATE`; SQLite's writer lock is the transaction's)."""
+    query = (
+        select(PersonalizerLoop)
+        .where(PersonalizerLoop.id == loop_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    )
+    return session.scalars(query).one()
+
+
+def export_model(loops: Personalizer, owner: str) -> dict[str, Any]:
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        loop = session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
+        theta = theta_store.decode(loop.theta, 1 << loop.bits)
+        nonzero = np.flatnonzero(theta)
+        return {
+            "format": FORMAT,
+            "formatVersion": FORMAT_VERSION,
+            "exportedAt": iso(utcnow()),
+            "version": loop.version,
+            "rewardsApplied": loop.rewards_applied,
+            "settings": {
+                "bits": loop.bits,
+                "interactions": [list(p) for p in loop.interactions],
+                "learningRate": loop.learning_rate,
+                "objective": loop.objective,
+                "baseline": loop.baseline_kind,
+                "baselineRate": loop.baseline_rate,
+            },
+            "baselineValue": loop.baseline_value,
+            "theta": {
+                "dimension": 1 << loop.bits,
+                "indices": nonzero.tolist(),
+                "values": theta[nonzero].tolist(),
+            },
+        }
+
+
+def export_bytes(loops: Personalizer, owner: str) -> bytes:
+    return orjson.dumps(export_model(loops, owner))
+
+
+def import_model(loops: Personalizer, owner: str, raw: bytes) -> None:
+    """Replaces theta and the learner's settings by an export's; 400 (nothing changed) when `raw`
+    is not a whole, consistent export."""
+    checked = _checked(raw)
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        loop = _locked(session, loop_id)
+        loop.bits = checked.bits
+        loop.interactions = checked.interactions
+        loop.learning_rate = checked.learning_rate
+        loop.objective = checked.objective
+        loop.baseline_kind = checked.baseline
+        loop.baseline_rate = checked.baseline_rate
+        loop.baseline_value = checked.baseline_value
+        loop.theta = theta_store.encode(checked.theta)
+        loop.version += 1
+        loop.model_created_at = utcnow()
+    theta_store.CACHE.forget(loop_id)
+
+
+def reset_model(loops: Personalizer, owner: str) -> None:
+    """theta back to 0 and the reward baseline to 0: learning starts over; events are kept."""
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        loop = _locked(session, loop_id)
+        loop.theta = theta_store.encode(np.zeros(1))
+        loop.baseline_value = 0.0
+        loop.version += 1
+        loop.model_created_at = utcnow()
+    theta_store.CACHE.forget(loop_id)
+
+
+def model_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
+    """`creationTime`: when the current theta started (the loop's creation, or the last reset or
+    import); `lastModifiedTime`: the last update applied to it since (else its creation)."""
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        loop = session.scalars(
+            select(PersonalizerLoop)
+            .where(PersonalizerLoop.id == loop_id)
+            .options(defer(PersonalizerLoop.theta))
+        ).one()
+        created = loop.model_created_at or loop.created_at
+        last = session.scalar(
+            select(func.max(PersonalizerEvent.applied_at)).where(
+                PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.applied_at >= created
+            )
+        )
+        return {"creationTime": iso(created), "lastModifiedTime": iso(max(created, last or created))}
+
+
+@dataclass(frozen=True)
+class _Checked:
+    """An export that passed every check: what an import writes."""
+
+    bits: int
+    interactions: list[list[str]]
+    learning_rate: float
+    objective: str
+    baseline: str
+    baseline_rate: float
+    baseline_value: float
+    theta: theta_store.FloatArray
+
+
+def _number(value: Any, target: str, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise bad_request(f"{target} must be a finite number.", target)
+    if positive and value <= 0:
+        raise bad_request(f"{target} must be above 0.", target)
+    return float(value)
+
+
+def _checked(raw: bytes) -> _Checked:
+    try:
+        doc = orjson.loads(raw)
+    except orjson.JSONDecodeError:
+        raise bad_request(
+            "The model must be this service's JSON export (GET model); the body is not JSON. "
+            "Vowpal Wabbit model files from Azure Personalizer cannot be imported.",
+            "model",
+        ) from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT:
+        raise bad_request(f'The model must be a JSON object with "format": "{FORMAT}" (GET model).', "format")
+    if doc.get("formatVersion") != FORMAT_VERSION:
+        raise bad_request(f"Only formatVersion {FORMAT_VERSION} can be imported.", "formatVersion")
+    settings, theta = doc.get("settings"), doc.get("theta")
+    if not isinstance(settings, dict):
+        raise bad_request("settings must be an object.", "settings")
+    if not isinstance(theta, dict):
+        raise bad_request("theta must be an object with dimension, indices and values.", "theta")
+    bits = settings.get("bits")
+    if isinstance(bits, bool) or not isinstance(bits, int) or not MIN_BITS <= bits <= MAX_BITS:
+        raise bad_request(f"settings.bits must be an integer from {MIN_BITS} to {MAX_BITS}.", "settings.bits")
+    interactions = settings.get("interactions")
+    if not isinstance(interactions, list) or not all(
+        isinstance(p, list) and len(p) == 2 and all(isinstance(n, str) and n for n in p) for p in interactions
+    ):
+        raise bad_request(
+            "settings.interactions must be a list of [context namespace, action namespace] pairs.",
+            "settings.interactions",
+        )
+    objective, baseline = settings.get("objective"), settings.get("baseline")
+    if objective not in OBJECTIVES:
+        raise bad_request(f"settings.objective must be one of {list(OBJECTIVES)}.", "settings.objective")
+    if baseline not in BASELINES:
+        raise bad_request(f"settings.baseline must be one of {list(BASELINES)}.", "settings.baseline")
+    dimension = 1 << bits
+    if theta.get("dimension") != dimension:
+        raise bad_request(
+            f"theta.dimension must be 2^bits = {dimension}, not {theta.get('dimension')!r}.",
+            "theta.dimension",
+        )
+    indices, values = theta.get("indices"), theta.get("values")
+    if not isinstance(indices, list) or not isinstance(values, list) or len(indices) != len(values):
+        raise bad_request("theta.indices and theta.values must be lists of the same length.", "theta")
+    if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < dimension for i in indices):
+        raise bad_request(f"theta.indices must be integers from 0 to {dimension - 1}.", "theta.indices")
+    if len(set(indices)) != len(indices):
+        raise bad_request("theta.indices must not repeat.", "theta.indices")
+    dense = np.zeros(dimension)
+    dense[np.asarray(indices, dtype=np.int64)] = [_number(v, "theta.values") for v in values]
+    return _Checked(
+        bits=bits,
+        interactions=[[str(c), str(a)] for c, a in interactions],
+        learning_rate=_number(settings.get("learningRate"), "settings.learningRate", positive=True),
+        objective=objective,
+        baseline=baseline,
+        baseline_rate=_number(settings.get("baselineRate"), "settings.baselineRate", positive=True),
+        baseline_value=_number(doc.get("baselineValue"), "baselineValue"),
+        theta=dense,
+    )
