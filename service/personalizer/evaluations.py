@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, and_, or_, select, update
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
@@ -298,6 +299,8 @@ def run_one(engine: Engine, *, now: datetime | None = None) -> str | None:
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         values: dict[str, Any] = {"status": COMPLETED, "result": result}
+    except DBAPIError:  # the database away: the chore is tried again, and the lease lets it be taken again
+        raise
     except Exception as exc:  # a candidate that diverged, say: reported, not retried forever
         log.exception("personalizer evaluation %s failed", evaluation_id)
         values = {"status": FAILED, "error": f"The evaluation failed: {exc}"}
