@@ -6,15 +6,17 @@ Creation fixes what every attempt scores, so a retry gets the same result: the w
 every candidate (the loop's theta copied for the current model), and the bootstrap's seed.
 
 The chore takes the oldest `pending` evaluation (a conditional update of `claimed_at`, so two
-workers never take the same one; one whose worker died is taken again after `LEASE`), reads its
-events in chunks, runs service/personalizer/offline.py, and writes `completed` with the result (or
-`failed` with the reason) where the evaluation still exists: a deleted one is simply dropped.
+workers never take the same one; one whose worker died is taken again after `LEASE`), streams its
+events in chunks (renewing the claim with each) through service/personalizer/offline.py, and
+writes `completed` with the result (or `failed` with the reason) where the evaluation still
+exists: a deleted one is simply dropped.
 """
 
 from __future__ import annotations
 
 import logging
 import random
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -40,7 +42,8 @@ MAX_POLICIES = 10
 MAX_EVENTS = 100_000
 """Events read per evaluation: the first this many of the window (the result says when it was cut)."""
 CHUNK = 1_000
-LEASE = timedelta(minutes=30)
+LEASE = timedelta(minutes=10)
+"""A claim not renewed for this long (its worker died) is taken again; it is renewed every chunk."""
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
 
@@ -229,42 +232,58 @@ def _claim(sessions: sessionmaker[Session], now: datetime) -> str | None:
         return candidate if getattr(taken, "rowcount", 0) == 1 else None
 
 
-def _events(
-    sessions: sessionmaker[Session], evaluation: PersonalizerEvaluation, rewarded_before: datetime
-) -> tuple[list[LoggedEvent], bool]:
-    """The window's learned-from events, oldest first, read by keyset in chunks; and whether the
-    window held more than MAX_EVENTS."""
-    e = PersonalizerEvent
-    where = [
-        e.loop_id == evaluation.loop_id,
-        e.created_at >= evaluation.start_time,
-        e.created_at < evaluation.end_time,
-        e.applied_at.is_not(None),
-        e.applied_at <= rewarded_before,
-        e.applied_reward.is_not(None),
-    ]
-    out: list[LoggedEvent] = []
-    after: tuple[datetime, str] | None = None
-    while len(out) <= MAX_EVENTS:
-        query = select(e).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
-        if after is not None:  # the keyset, column by column: each bound takes its column's type
-            query = query.where(
-                or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
-            )
-        with transaction(sessions) as session:
-            rows = list(session.scalars(query))
-            out.extend(
-                LoggedEvent(
+class _WindowEvents:
+    """The window's learned-from events, oldest first, read by keyset in chunks of CHUNK (one short
+    transaction each) as the evaluation consumes them, so memory holds one chunk of events. Each
+    chunk also renews the claim (`claimed_at`), so a long evaluation is not taken over by another
+    worker while this one is alive. `truncated`: the window held more than MAX_EVENTS."""
+
+    def __init__(
+        self, sessions: sessionmaker[Session], evaluation: PersonalizerEvaluation, rewarded_before: datetime
+    ) -> None:
+        self.sessions = sessions
+        self.evaluation = evaluation
+        self.rewarded_before = rewarded_before
+        self.truncated = False
+
+    def __iter__(self) -> Iterator[LoggedEvent]:
+        e, ev = PersonalizerEvent, self.evaluation
+        where = [
+            e.loop_id == ev.loop_id,
+            e.created_at >= ev.start_time,
+            e.created_at < ev.end_time,
+            e.applied_at.is_not(None),
+            e.applied_at <= self.rewarded_before,
+            e.applied_reward.is_not(None),
+        ]
+        read = 0
+        after: tuple[datetime, str] | None = None
+        while True:
+            query = select(e).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
+            if after is not None:  # the keyset, column by column: each bound takes its column's type
+                query = query.where(
+                    or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
+                )
+            with transaction(self.sessions) as session:
+                rows = list(session.scalars(query))
+                session.execute(
+                    update(PersonalizerEvaluation)
+                    .where(PersonalizerEvaluation.id == ev.id, PersonalizerEvaluation.status == PENDING)
+                    .values(claimed_at=utcnow())
+                )
+            for r in rows:
+                if read == MAX_EVENTS:
+                    self.truncated = True
+                    return
+                read += 1
+                yield LoggedEvent(
                     created_at=r.created_at, context=r.context, actions=r.actions, excluded=r.excluded,
                     ranking=r.ranking, chosen=r.chosen, probability=r.probability,
                     reward=float(r.applied_reward or 0.0),
-                )
-                for r in rows
-            )  # fmt: skip
-        if len(rows) < CHUNK:
-            return out, False
-        after = (rows[-1].created_at, rows[-1].event_id)
-    return out[:MAX_EVENTS], True
+                )  # fmt: skip
+            if len(rows) < CHUNK:
+                return
+            after = (rows[-1].created_at, rows[-1].event_id)
 
 
 def _optimal(policy_results: list[dict[str, Any]]) -> str | None:
@@ -290,12 +309,12 @@ def run_one(engine: Engine, *, now: datetime | None = None) -> str | None:
         return evaluation_id
     request = evaluation.request
     try:
-        events, truncated = _events(sessions, evaluation, datetime.fromisoformat(request["rewarded_before"]))
+        events = _WindowEvents(sessions, evaluation, datetime.fromisoformat(request["rewarded_before"]))
         specs = [CandidateSpec.from_json(c) for c in request["candidates"]]
         result = evaluate_events(
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
-        result["truncated"] = truncated
+        result["truncated"] = events.truncated
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         values: dict[str, Any] = {"status": COMPLETED, "result": result}

@@ -10,10 +10,11 @@ import httpx
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import select, update
 
-from service.db import utcnow
+from service.db import transaction, utcnow
 from service.personalizer import evaluations
+from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
 from tests.conftest import Server
@@ -130,6 +131,37 @@ def test_evaluations_are_listed_newest_first_and_deleted(client: TestClient, loo
     empty = client.get(f"{BASE}/evaluations/{second['id']}").json()
     assert empty["status"] == "completed" and empty["events"] == 0
     assert all(p["estimates"]["ips"] is None for p in empty["policyResults"])
+
+
+@pytest.mark.parametrize(("chunk", "limit", "expected"), [(3, 100, 10), (3, 7, 7), (1000, 100, 10)])
+def test_the_window_is_read_in_chunks_once_each_and_cut_at_the_limit(
+    client: TestClient,
+    loops: Personalizer,
+    monkeypatch: pytest.MonkeyPatch,
+    chunk: int,
+    limit: int,
+    expected: int,
+) -> None:
+    monkeypatch.setattr(evaluations, "CHUNK", chunk)
+    monkeypatch.setattr(evaluations, "MAX_EVENTS", limit)
+    _simulate(client.post, 10)
+    created = _create(client).json()
+    assert evaluations.run_one(loops.engine) == created["id"]
+    done = client.get(f"{BASE}/evaluations/{created['id']}").json()
+    assert (done["events"], done["truncated"]) == (expected, expected < 10)
+    assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == expected
+
+
+def test_a_worker_that_died_leaves_its_evaluation_to_another_after_the_lease(
+    client: TestClient, loops: Personalizer
+) -> None:
+    created = _create(client).json()
+    with transaction(loops.sessions) as session:  # claimed a minute ago by a worker that then died
+        session.execute(update(PersonalizerEvaluation).values(claimed_at=utcnow() - timedelta(minutes=1)))
+    assert evaluations.run_one(loops.engine) is None  # its claim still holds
+    later = utcnow() + evaluations.LEASE
+    assert evaluations.run_one(loops.engine, now=later) == created["id"]
+    assert client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] == "completed"
 
 
 @pytest.mark.parametrize(
