@@ -92,13 +92,12 @@ def loops_by_owner(session: Session) -> dict[str, str]:
     return {owner: loop_id for owner, loop_id in rows if owner}
 
 
-def delete_expired_events(
-    engine: Engine, *, now: datetime | None = None, limit: int = RETENTION_BATCH
-) -> int:
+def delete_expired_events(engine: Engine, *, now: datetime | None = None, limit: int | None = None) -> int:
     """One pass over the loops: deletes up to `limit` closed events per loop that are older than the
     loop's `logRetentionDays`, in one transaction per loop; the number deleted."""
     sessions = make_sessionmaker(engine)
     now = now or utcnow()
+    limit = RETENTION_BATCH if limit is None else limit
     with transaction(sessions) as session:
         kept = list(
             session.execute(

@@ -160,3 +160,20 @@ def test_keys_list_names_each_keys_personalizer_loop(
     lines = {line.split()[0]: line for line in capsys.readouterr().out.splitlines()[1:]}
     assert loop_id in lines[f"pgs_{shop.key.id}"]
     assert lines[f"pgs_{idle.key.id}"].split()[-2:] == ["-", "-"]  # no loop, not revoked
+
+
+def test_the_workers_run_the_retention_chore_until_no_expired_event_is_left(
+    client: TestClient, loops: Personalizer, database_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service import chores
+    from service.personalizer import logs
+
+    assert logs.personalizer_retention_chore in chores.WORKER_CHORES
+    monkeypatch.setattr(logs, "RETENTION_BATCH", 2)
+    configure(client, logRetentionDays=1)
+    for i in range(5):
+        client.post(f"{BASE}/rank", json=rank_body(eventId=f"c{i}"))
+        client.post(f"{BASE}/events/c{i}/reward", json={"value": 1.0})
+        _age(loops, f"c{i}", 2)
+    assert logs.personalizer_retention_chore(loops.engine, Settings(database_url=database_url)) == 5
+    assert _event_ids(loops) == set()
