@@ -20,6 +20,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth.keys import KeyLookup
 from service.config import Settings
 from service.errors import database_refusal
+from service.personalizer import admin_routes, evaluation_routes
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.durations import parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
@@ -71,6 +72,8 @@ def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
     def put_configuration(body: ServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
         return configuration_body(loops.configure(owner, _changes(body)))
 
+    app.include_router(admin_routes.router)
+    app.include_router(evaluation_routes.router)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     return app
 
