@@ -92,7 +92,8 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(jobs_router)
     app.include_router(evaluations_router)
     app.include_router(health.router)
-    app.mount("/personalizer", create_personalizer_app(settings, engine))  # its own error shape
+    # Its own error shape; its ranks are logged by the same writer (one SQLite writer per process).
+    app.mount("/personalizer", create_personalizer_app(settings, engine, app.state.writer))
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
     app.add_middleware(  # outside the fast routes (they get it too), inside the caller's authentication
         Idempotency, engine=engine, ttl_hours=settings.idempotency_ttl_hours,

@@ -44,8 +44,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
 
     from service.migrate import upgrade
     from service.observability.logs import logging_config
-    from service.policies.defaults import WORKER_CHORES
-    from service.tasks import WORKER_TASK
+    from service.tasks import WORKER_CHORES, WORKER_TASK
 
     settings = load_settings()
     host = args.host or settings.host
@@ -112,9 +111,8 @@ def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> Non
 
 def cmd_worker(args: argparse.Namespace) -> None:
     from service.migrate import upgrade
-    from service.policies.defaults import WORKER_CHORES
     from service.queue.worker import Worker
-    from service.tasks import WORKER_TASK
+    from service.tasks import WORKER_CHORES, WORKER_TASK
 
     if args.concurrency < 1:
         sys.exit("pgs worker: --concurrency must be at least 1")

@@ -11,7 +11,12 @@ from __future__ import annotations
 from sqlalchemy import Connection
 
 from service.evaluation.task import EVALUATION
+from service.idempotency.store import idempotency_chore
 from service.jobs.task import TRAINING
+from service.personalizer.defaults import personalizer_rewards_chore
+from service.policies.abandonment import abandonment_chore
+from service.policies.defaults import default_rewards_chore
+from service.policies.retention import retention_chore
 from service.queue.models import JobKind
 from service.queue.worker import Execution, Task
 
@@ -34,3 +39,15 @@ def end_any(conn: Connection, job_id: str, policy_id: str) -> None:
 
 WORKER_TASK = Task(run=run_by_kind, on_end=end_any)
 """What `pgs worker` runs: training and evaluation jobs."""
+
+
+WORKER_CHORES = (
+    default_rewards_chore,
+    abandonment_chore,
+    retention_chore,
+    idempotency_chore,
+    personalizer_rewards_chore,
+)
+"""What `pgs worker` and `pgs serve`'s workers run beside their jobs (here, where the features meet:
+service.policies.defaults listed them before the Personalizer's rank path used the policies' writer,
+and service.policies importing service.personalizer made a cycle)."""

@@ -13,12 +13,16 @@ INTERNAL = "InternalServerError"
 class PersonalizerError(Exception):
     """An error a client caused (or the service's), rendered as Personalizer renders it."""
 
-    def __init__(self, status: int, code: str, message: str, target: str | None = None) -> None:
+    def __init__(
+        self, status: int, code: str, message: str, target: str | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:  # fmt: skip
         super().__init__(message)
         self.status = status
         self.code = code
         self.message = message
         self.target = target
+        self.headers = headers  # e.g. Retry-After of a 503
 
     def body(self) -> dict[str, Any]:
         error: dict[str, Any] = {"code": self.code, "message": self.message}

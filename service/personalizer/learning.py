@@ -74,27 +74,63 @@ def event_rng(event_id: str) -> np.random.Generator:
 def serve(
     maths: LoopMaths, theta: FloatArray, rows: SparseRows, allowed: BoolArray, mode: str, event_id: str
 ) -> Served:
-    z = ranking.scores(theta, rows)
-    k_allowed = int(allowed.sum())
-    min_probability = maths.exploration_percentage / 100.0 / k_allowed
-    policy = ranking.rank(z, event_rng(event_id), allowed=allowed, min_probability=min_probability)
-    policy_choice = int(np.argmax(np.where(allowed, policy.probabilities, -1.0)))
+    return serve_many(maths, theta, [rows], [allowed], mode, [event_id])[0]
+
+
+def serve_many(
+    maths: LoopMaths,
+    theta: FloatArray,
+    rows: Sequence[SparseRows],
+    allowed: Sequence[BoolArray],
+    mode: str,
+    event_ids: Sequence[str],
+) -> list[Served]:
+    """`serve` for several requests of one loop: those with as many actions and allowed actions
+    (the same floor) are sampled together, one numpy call for all (a batch of the writer's). Each
+    one is what it would be alone: the same scores, probabilities and draw from its own generator."""
+    served: list[Served | None] = [None] * len(rows)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, (r, ok) in enumerate(zip(rows, allowed, strict=True)):
+        groups.setdefault((r.n_rows, int(ok.sum())), []).append(i)
+    for (_, k_allowed), members in groups.items():
+        min_probability = maths.exploration_percentage / 100.0 / k_allowed
+        z = np.stack([ranking.scores(theta, rows[i]) for i in members])
+        mask = np.stack([allowed[i] for i in members])
+        draws = np.array([event_rng(event_ids[i]).random() for i in members])
+        probabilities, actions, joint = ranking.rank_many(
+            z, draws, allowed=mask, min_probability=min_probability
+        )
+        policy_choices = np.argmax(np.where(mask, probabilities, -1.0), axis=1)
+        for row, i in enumerate(members):
+            policy = (probabilities[row], int(actions[row]), float(joint[row]))
+            served[i] = _served(mode, policy, int(policy_choices[row]), mask[row], min_probability)
+    return [s for s in served if s is not None]
+
+
+def _served(
+    mode: str,
+    policy: tuple[FloatArray, int, float],
+    policy_choice: int,
+    allowed: BoolArray,
+    min_probability: float,
+) -> Served:
+    """What is served: the policy's sample (probabilities, action, its probability), or the baseline."""
     if mode == ONLINE:
-        probabilities, chosen, probability = policy.probabilities, policy.action, policy.probability
+        probabilities, chosen, probability = policy
     else:  # the baseline: the application's first action that is not excluded
         chosen = int(np.flatnonzero(allowed)[0])
-        probabilities = np.zeros_like(policy.probabilities)
+        probabilities = np.zeros_like(policy[0])
         probabilities[chosen] = 1.0
         probability = 1.0
     # Ties (the baseline's zeros) are broken by the policy's own preference, then by request order.
+    ok, served, own = allowed.tolist(), probabilities.tolist(), policy[0].tolist()  # floats sort faster
     others = sorted(
-        (i for i in range(len(allowed)) if i != chosen),
-        key=lambda i: (not allowed[i], -probabilities[i], -policy.probabilities[i], i),
+        (i for i in range(len(ok)) if i != chosen), key=lambda i: (not ok[i], -served[i], -own[i], i)
     )
     return Served(
         probabilities=probabilities,
         chosen=chosen,
-        probability=float(probability),
+        probability=probability,
         policy_choice=policy_choice,
         min_probability=min_probability,
         order=[chosen, *others],

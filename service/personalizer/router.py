@@ -1,16 +1,19 @@
 """The Personalizer API: a FastAPI sub-application mounted at /personalizer (its own error shape).
 
 Routes are sync functions (FastAPI runs them in its thread pool): each is one or two short
-transactions of service.py. Keys: `Ocp-Apim-Subscription-Key` must be one of our API keys when
-`PGS_AUTH=required` (each key has its own loop); with authentication disabled the header is not
-checked and there is one loop.
+transactions of service.py; but rank, the hot one, is async: its event is committed by the
+application's writer in a group commit with the ranks in flight (service/personalizer/ranks.py).
+Keys: `Ocp-Apim-Subscription-Key` must be one of our API keys when `PGS_AUTH=required` (each key
+has its own loop); with authentication disabled the header is not checked and there is one loop.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from typing import Annotated, Any
 
+import orjson
 from fastapi import Depends, FastAPI, Header, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -25,13 +28,13 @@ from service.personalizer.durations import format_duration, parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
 from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
 from service.personalizer.schemas import (
-    RankedAction,
     RankRequestBody,
     RankResponseBody,
     RewardRequestBody,
     ServiceConfiguration,
 )
 from service.personalizer.service import Personalizer, RankRequest
+from service.policies.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 
@@ -43,12 +46,20 @@ ACCESS_DENIED = (
 MODEL_EXPORT_FREQUENCY = "PT5M"  # reported for Personalizer's clients; this service exports on request
 
 
-def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
-    """The loop's owner: the API key's id, or the one anonymous loop without authentication."""
+async def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
+    """The loop's owner: the API key's id, or the one anonymous loop without authentication.
+
+    Async, so that a route pays no thread hop for it: SQLite answers the key's primary-key read in
+    microseconds (inline, as service/auth/middleware.py does); PostgreSQL's round trip is made in a
+    thread."""
     state = request.app.state
     if state.settings.auth != "required":
         return ANONYMOUS_OWNER
-    key_id = state.keys.key_id_for(key.strip()) if key else None
+    key_id = None
+    if key and state.keys.engine.dialect.name == "sqlite":
+        key_id = state.keys.key_id_for(key.strip())
+    elif key:
+        key_id = await asyncio.to_thread(state.keys.key_id_for, key.strip())
     if key_id is None:
         raise PersonalizerError(401, "401", ACCESS_DENIED)
     return str(key_id)
@@ -65,21 +76,26 @@ def _personalizer(request: Request) -> Personalizer:
 Loops = Annotated[Personalizer, Depends(_personalizer)]
 
 
-def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
+def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer | None = None) -> FastAPI:
+    """`writer`: the application's, whose group commit logs the rank events (without one, each rank
+    is a transaction of its own)."""
     app = FastAPI(title="Personalizer", openapi_url=None, docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.keys = KeyLookup(engine)
-    app.state.personalizer = Personalizer(engine)
+    app.state.personalizer = Personalizer(engine, writer)
     _install_errors(app, settings)
 
     @app.post("/v1.0/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
-    def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> RankResponseBody:
-        result = loops.rank(owner, _rank_request(body))
-        return RankResponseBody(
-            ranking=[RankedAction(**r) for r in result.ranking],
-            event_id=result.event_id,
-            reward_action_id=result.reward_action_id,
-        )
+    async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
+        result = await loops.rank_batched(owner, _rank_request(body))
+        # The answer's shape is RankResponseBody's, written directly: validating our own answer
+        # again through the model was a tenth of a rank's time.
+        answer = {
+            "ranking": result.ranking,
+            "eventId": result.event_id,
+            "rewardActionId": result.reward_action_id,
+        }
+        return Response(orjson.dumps(answer), status_code=201, media_type="application/json")
 
     @app.post("/v1.0/events/{eventId}/reward", status_code=204)
     def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
@@ -160,7 +176,7 @@ def _error(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSO
 def _install_errors(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(PersonalizerError)
     async def _personalizer(_request: Request, exc: PersonalizerError) -> Response:
-        return _error(exc)
+        return _error(exc, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> Response:

@@ -1,6 +1,7 @@
 """The loop's operations on the database: rank, reward, activate, configuration, default rewards.
 
-Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`).
+Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
+is ranks.py's, batched by the policies' writer when the HTTP route asks.
 Concurrency: an update locks its event, then its loop (`FOR UPDATE` on PostgreSQL; SQLite's
 `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
 every event is learned from at most once whoever (client, activation, worker) gets there first.
@@ -9,9 +10,9 @@ The default-reward sweep takes due events with `SKIP LOCKED`, so workers share t
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import math
-import uuid
 from collections import defaultdict
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
@@ -23,18 +24,21 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
 from service.db import make_sessionmaker, transaction, utcnow
-from service.personalizer import learning
+from service.errors import DomainError
+from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
-from service.personalizer.errors import bad_request, not_found
+from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.rl.hashing import DEFAULT_BITS, FeatureError
+from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
+from service.policies.repository import WriterConnection
+from service.policies.writer import Writer
+from service.rl.hashing import DEFAULT_BITS
 from service.rl.policy import BoolArray, FloatArray
 
 log = logging.getLogger("service.personalizer")
 
-MAX_ACTIONS = 50
-MAX_ID_LENGTH = 256
+__all__ = ["MAX_ACTIONS", "MAX_ID_LENGTH", "LoopDefaults", "Personalizer", "RankRequest", "RankResult"]
 EARLIEST, SUM = "earliest", "sum"
 
 
@@ -73,22 +77,6 @@ def maths_of(loop: PersonalizerLoop) -> LoopMaths:
     )
 
 
-@dataclass(frozen=True)
-class RankRequest:
-    context: list[dict[str, Any]]
-    actions: list[dict[str, Any]]  # [{"id": str, "features": [objects]}]
-    excluded: list[str]
-    event_id: str | None
-    defer_activation: bool
-
-
-@dataclass(frozen=True)
-class RankResult:
-    event_id: str
-    ranking: list[dict[str, Any]]
-    reward_action_id: str
-
-
 @dataclass
 class _Learned:
     """theta values to put in the process cache once their transaction committed."""
@@ -103,9 +91,11 @@ class _Learned:
 class Personalizer:
     """The loops of one database."""
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, writer: Writer | None = None) -> None:
         self.engine = engine
         self.sessions: sessionmaker[Session] = make_sessionmaker(engine)
+        self.writer = writer  # the application's (service/policies/writer.py): ranks' group commit
+        self._known_owners: set[str] = set()  # owners whose loop exists (loops are not deleted)
 
     # --- loops and configuration -------------------------------------------------------------
 
@@ -145,56 +135,50 @@ class Personalizer:
     # --- rank ----------------------------------------------------------------------------------
 
     def rank(self, owner: str, request: RankRequest) -> RankResult:
-        _check_rank(request)
-        loop = self.loop(owner)
-        event_id = request.event_id if request.event_id is not None else uuid.uuid4().hex
-        ids = [str(a["id"]) for a in request.actions]
-        allowed = np.array([i not in set(request.excluded) for i in ids])
-        maths = maths_of(loop)
+        """Serve and log one rank in a transaction of its own (ranks.py); the route uses `rank_batched`."""
+        prepared = ranks.prepare(owner, request)
+        self._ensure_loop(owner)
+        connection = WriterConnection(self.engine)
         try:
-            rows = learning.rows_of(maths, request.context, request.actions)
-        except FeatureError as exc:
-            raise bad_request(f"Features could not be read: {exc}.") from None
-        with transaction(self.sessions) as session:
-            theta = _theta(session, loop)
-            served = learning.serve(maths, theta, rows, allowed, loop.learning_mode, event_id)
-            ranking = [{"id": ids[i], "probability": float(served.probabilities[i])} for i in served.order]
-            now = utcnow()
-            activated = None if request.defer_activation else now
-            session.add(
-                PersonalizerEvent(
-                    loop_id=loop.id,
-                    event_id=event_id,
-                    context=request.context,
-                    actions=request.actions,
-                    excluded=list(request.excluded),
-                    ranking=ranking,
-                    chosen=served.chosen,
-                    probability=served.probability,
-                    min_probability=served.min_probability,
-                    learning_mode=loop.learning_mode,
-                    policy_choice=served.policy_choice,
-                    created_at=now,
-                    activated_at=activated,
-                    due_at=None
-                    if activated is None
-                    else activated + timedelta(seconds=loop.reward_wait_seconds),
-                    reward_count=0,
-                )
-            )
-            try:
-                session.flush()
-            except IntegrityError:
-                raise bad_request(
-                    f"The eventId {event_id!r} was already used by another rank call of this resource.",
-                    "eventId",
-                ) from None
-        return RankResult(event_id=event_id, ranking=ranking, reward_action_id=ids[served.chosen])
+            with connection.transaction() as sql:
+                [written] = ranks.write_ranks([prepared], sql)
+        finally:
+            connection.close()
+        return self._answer(owner, written)
+
+    async def rank_batched(self, owner: str, request: RankRequest) -> RankResult:
+        """The same answer as `rank`, its event committed in the writer's next group commit together
+        with the other ranks (and decisions) in flight: what the HTTP route calls."""
+        if self.writer is None:
+            return await asyncio.to_thread(self.rank, owner, request)
+        prepared = ranks.prepare(owner, request)
+        if owner not in self._known_owners:
+            await asyncio.to_thread(self._ensure_loop, owner)
+        try:
+            written = await self.writer.batched(ranks.RankWrite(prepared))
+        except DomainError as exc:  # overload, shutting down, the database refused: nothing written
+            raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
+        assert isinstance(written, ranks.RankWritten)
+        return self._answer(owner, written)
+
+    def _ensure_loop(self, owner: str) -> None:
+        """The owner's loop exists (created on first use); remembered, so a rank reads no more."""
+        if owner not in self._known_owners:
+            self.loop(owner)
+            self._known_owners.add(owner)
+
+    def _answer(self, owner: str, written: ranks.RankWritten) -> RankResult:
+        if written.error is not None:
+            if written.error.message == ranks.LOOP_GONE:
+                self._known_owners.discard(owner)
+            raise written.error
+        assert written.result is not None
+        return written.result
 
     # --- reward and activate -------------------------------------------------------------------
 
     def reward(self, owner: str, event_id: str, value: float) -> None:
-        _check_event_id(event_id)
+        ranks.check_event_id(event_id)
         if not math.isfinite(value):
             raise bad_request("The reward value must be a finite number.", "value")
         learned = _Learned()
@@ -220,7 +204,7 @@ class Personalizer:
         learned.publish()
 
     def activate(self, owner: str, event_id: str) -> None:
-        _check_event_id(event_id)
+        ranks.check_event_id(event_id)
         learned = _Learned()
         with transaction(self.sessions) as session:
             event = _lock_event(session, self._loop_id(session, owner, event_id), event_id)
@@ -309,7 +293,9 @@ def _lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
         select(PersonalizerLoop)
         .where(PersonalizerLoop.id == loop_id)
         .options(defer(PersonalizerLoop.theta))
-        .with_for_update()
+        # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
+        # reference the loop (the writer's batches of ranks, which read it without a lock).
+        .with_for_update(key_share=True)
         .execution_options(populate_existing=True)
     )
     return session.scalars(query).one()
@@ -370,31 +356,3 @@ def _apply(
     loop.baseline_value = baseline
     loop.version += 1
     learned.items[loop.id] = (loop.version, theta)
-
-
-def _check_event_id(event_id: str) -> None:
-    if not event_id or len(event_id) > MAX_ID_LENGTH:
-        raise bad_request(f"An eventId must have 1 to {MAX_ID_LENGTH} characters.", "eventId")
-
-
-def _check_rank(request: RankRequest) -> None:
-    if request.event_id is not None:
-        _check_event_id(request.event_id)
-    if not request.actions:
-        raise bad_request("A rank request needs at least one action.", "actions")
-    if len(request.actions) > MAX_ACTIONS:
-        raise bad_request(
-            f"A rank request may offer at most {MAX_ACTIONS} actions, not {len(request.actions)}.", "actions"
-        )
-    ids = [str(a["id"]) for a in request.actions]
-    if any(not i or len(i) > MAX_ID_LENGTH for i in ids):
-        raise bad_request(f"Every action id must have 1 to {MAX_ID_LENGTH} characters.", "actions")
-    if len(set(ids)) != len(ids):
-        raise bad_request("Action ids must be unique within a rank request.", "actions")
-    unknown = sorted(set(request.excluded) - set(ids))
-    if unknown:
-        raise bad_request(
-            f"excludedActions names ids that are not among the actions: {unknown}.", "excludedActions"
-        )
-    if set(ids) <= set(request.excluded):
-        raise bad_request("Every action is excluded: there is nothing to rank.", "excludedActions")

@@ -21,11 +21,7 @@ from sqlalchemy import Engine
 
 from service.config import Settings
 from service.db import utcnow
-from service.idempotency.store import idempotency_chore
-from service.personalizer.defaults import personalizer_rewards_chore
-from service.policies.abandonment import abandonment_chore
 from service.policies.repository import WriterConnection
-from service.policies.retention import retention_chore
 from service.policies.writes import Operation, Reward, RewardsApplied, apply_batch
 
 log = logging.getLogger("service.defaults")
@@ -60,13 +56,3 @@ def default_rewards_chore(engine: Engine, settings: Settings) -> int:
         if applied < settings.default_reward_batch:
             break
     return total
-
-
-WORKER_CHORES = (
-    default_rewards_chore,
-    abandonment_chore,
-    retention_chore,
-    idempotency_chore,
-    personalizer_rewards_chore,
-)
-"""What `pgs worker` and `pgs serve`'s workers run beside their jobs."""

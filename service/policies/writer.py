@@ -40,6 +40,8 @@ from service.idempotency.fence import TAKEN_OVER, Fence, current_fence
 from service.policies.episodes import EndEpisode, EpisodeEnded
 from service.policies.repository import CommitOutcomeUnknown, Transactions, WriteSql
 from service.policies.writes import (
+    BatchedAnswer,
+    BatchedWrite,
     Decide,
     DecideMany,
     DecisionMade,
@@ -55,7 +57,7 @@ from service.policies.writes import (
 log = logging.getLogger("service.writer")
 Item = tuple[Operation, "asyncio.Future[Outcome]", Fence | None]
 """An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
-Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied, EpisodeEnded)
+Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied, EpisodeEnded, BatchedAnswer)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
@@ -136,6 +138,11 @@ class Writer:
         """The episode's end (and its update, if it completes one), once committed; raises the
         DomainError that refused it."""
         return _expect(await self.submit(op), EpisodeEnded)
+
+    async def batched(self, op: BatchedWrite) -> BatchedAnswer:
+        """Another feature's write (writes.BatchedWrite), once committed; raises the DomainError
+        that refused it (overload, shutdown, the database's refusal)."""
+        return _expect(await self.submit(op), BatchedAnswer)
 
     async def drain(self) -> None:
         """Commit and answer what this event loop handed over, and release its connection."""

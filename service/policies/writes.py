@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import time
+from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -79,7 +80,28 @@ class Reward:
     source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
-Operation = Decide | DecideMany | Reward | EndEpisode
+class BatchedAnswer:
+    """What a `BatchedWrite` answers once committed (the feature's own type)."""
+
+
+class BatchedWrite(ABC):
+    """A write of another feature that the writer commits in its batches, e.g. the Personalizer's
+    rank events (service/personalizer/ranks.py): the same group commit, and still one SQLite writer
+    per process, without this module knowing the feature.
+
+    The writer hands every operation of one such class in a batch to that class's `apply_all`, on
+    the batch's open transaction, after the decisions and rewards have been computed and before
+    their rows are written. It must read only what it needs, take no lock beyond what its inserts
+    take, and answer each operation (a refusal as an answer or a DomainError: it writes nothing for
+    that operation); an exception fails the batch, whose operations are then run again one by one."""
+
+    @classmethod
+    @abstractmethod
+    def apply_all(cls, ops: Sequence[BatchedWrite], sql: WriteSql) -> list[Outcome]:
+        """The outcomes of `ops` (all of this class), in order, their rows written through `sql`."""
+
+
+Operation = Decide | DecideMany | Reward | EndEpisode | BatchedWrite
 
 
 def weight_of(op: Operation) -> int:
@@ -135,7 +157,7 @@ class RewardsApplied:
     """The rewards were attached to steps of open episodes: no update (their episodes' ends make it)."""
 
 
-Outcome = DecisionMade | DecisionsMade | RewardsApplied | EpisodeEnded | DomainError
+Outcome = DecisionMade | DecisionsMade | RewardsApplied | EpisodeEnded | BatchedAnswer | DomainError
 
 
 def time_ordered_id() -> str:
@@ -252,11 +274,14 @@ def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -
     decides: dict[str, list[tuple[int, Decide]]] = {}
     many: list[tuple[int, DecideMany]] = []
     others: list[tuple[int, Reward | EndEpisode]] = []
+    batched: dict[type[BatchedWrite], list[tuple[int, BatchedWrite]]] = {}
     for i, op in enumerate(ops):
         if isinstance(op, Decide):
             decides.setdefault(op.policy_id, []).append((i, op))
         elif isinstance(op, DecideMany):
             many.append((i, op))
+        elif isinstance(op, BatchedWrite):
+            batched.setdefault(type(op), []).append((i, op))
         else:
             others.append((i, op))
     uow = UnitOfWork(sql)
@@ -279,6 +304,10 @@ def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -
             outcomes[i] = apply_rewards(uow, op) if isinstance(op, Reward) else end_episode(uow, op, uow.now)
         except DomainError as exc:
             outcomes[i] = exc
+    for kind, items in batched.items():
+        results = kind.apply_all([op for _, op in items], sql)
+        for (i, _), outcome in zip(items, results, strict=True):
+            outcomes[i] = outcome
     uow.flush()
     return _every(outcomes)
 

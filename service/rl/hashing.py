@@ -45,6 +45,7 @@ import hashlib
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -118,8 +119,12 @@ def _json_type(value: Any) -> str:
     return type(value).__name__
 
 
+@lru_cache(maxsize=1 << 16)
 def feature_hash(namespace: str, name: str) -> int:
-    """The 64-bit hash of one feature (before cutting to ``bits``)."""
+    """The 64-bit hash of one feature (before cutting to ``bits``).
+
+    Kept for the last 65,536 names: a request's feature names repeat from one request to the next
+    (a numeric feature's value is not part of its name), and the cache makes a hash a dict lookup."""
     digest = hashlib.blake2b(f"{namespace}\0{name}".encode(), digest_size=8).digest()
     return int.from_bytes(digest, "little")
 
@@ -144,6 +149,11 @@ class HashedFeatures:
             hashes=tuple(np.array(h, dtype=np.uint64) for h, _ in groups.values()),
             values=tuple(np.array(v, dtype=np.float64) for _, v in groups.values()),
         )
+
+    @cached_property
+    def shape(self) -> tuple[tuple[str, int], ...]:
+        """(namespace, number of features) of each namespace: what `Featurizer.rows` lays out by."""
+        return tuple((ns, int(h.shape[0])) for ns, h in zip(self.namespaces, self.hashes, strict=True))
 
     def with_action_id(self, action_id: str) -> HashedFeatures:
         """These features plus the action's own indicator ``_action: id=<id>``."""
@@ -209,28 +219,35 @@ class Featurizer:
     def rows(
         self, context: HashedFeatures, actions: Sequence[HashedFeatures], action_ids: Sequence[str]
     ) -> SparseRows:
-        """``phi(context, a)`` for each action, in order."""
+        """``phi(context, a)`` for each action, in order.
+
+        Each row holds the action's features (its namespaces in order, then ``_action``), then for
+        each context namespace and each action namespace crossed with it, the products of their
+        features (context-major). It is computed for all the actions at once: the hashes of every
+        action's features side by side (the "pool"), one product of each context namespace with the
+        whole pool, then one gather by a `_Layout` that depends only on the request's shape (which
+        namespaces, how many features each), kept for the shapes seen last."""
+        shape = (context.shape, tuple(a.shape for a in actions))
+        layout = _layout(self.interactions, self.action_ids, shape)
+        side_h = [h for a in actions for h in a.hashes]
+        side_v = [v for a in actions for v in a.values]
+        if self.action_ids:  # each action's `_action: id=<id>` (with_action_id), after all the features
+            side_h.append(
+                np.array([feature_hash(ACTION_NAMESPACE, f"id={i}") for i in action_ids], np.uint64)
+            )
+            side_v.append(np.ones(len(action_ids)))
+        pool_h = np.concatenate(side_h) if side_h else np.zeros(0, np.uint64)
+        pool_v = np.concatenate(side_v) if side_v else np.zeros(0)
+        parts_h, parts_v = [pool_h], [pool_v]
+        for c in layout.crossed_context:
+            parts_h.append(_mix(context.hashes[c], pool_h).ravel())
+            parts_v.append(np.outer(context.values[c], pool_v).ravel())
+        h = np.concatenate(parts_h)[layout.take]
         mask = np.uint64(self.dimension - 1)
-        all_idx: list[NDArray[np.int64]] = []
-        all_val: list[NDArray[np.float64]] = []
-        starts = [0]
-        for action, action_id in zip(actions, action_ids, strict=True):
-            side = action.with_action_id(action_id) if self.action_ids else action
-            parts_h: list[NDArray[np.uint64]] = list(side.hashes)
-            parts_v: list[NDArray[np.float64]] = list(side.values)
-            for c_ns, c_h, c_v in zip(context.namespaces, context.hashes, context.values, strict=True):
-                for a_ns, a_h, a_v in zip(side.namespaces, side.hashes, side.values, strict=True):
-                    if self._crossed(c_ns, a_ns):
-                        parts_h.append(_mix(c_h, a_h).ravel())
-                        parts_v.append(np.outer(c_v, a_v).ravel())
-            h = np.concatenate(parts_h) if parts_h else np.zeros(0, np.uint64)
-            all_idx.append((h & mask).astype(np.int64))
-            all_val.append(np.concatenate(parts_v) if parts_v else np.zeros(0))
-            starts.append(starts[-1] + int(h.shape[0]))
         return SparseRows(
-            indices=np.concatenate(all_idx) if all_idx else np.zeros(0, np.int64),
-            values=np.concatenate(all_val) if all_val else np.zeros(0),
-            starts=np.array(starts, dtype=np.int64),
+            indices=(h & mask).astype(np.int64),
+            values=np.concatenate(parts_v)[layout.take],
+            starts=layout.starts,
         )
 
     def _crossed(self, context_namespace: str, action_namespace: str) -> bool:
@@ -238,6 +255,64 @@ class Featurizer:
             c in (WILDCARD, context_namespace) and a in (WILDCARD, action_namespace)
             for c, a in self.interactions
         )
+
+
+Shape = tuple[tuple[tuple[str, int], ...], tuple[tuple[tuple[str, int], ...], ...]]
+"""A request's shape: the context's (namespace, feature count)s, and each action's (without its id)."""
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each entry of the rows comes from, in the pool of `Featurizer.rows`: the action
+    features first, then the action ids (``N`` entries in all), then for each crossed context
+    namespace its ``n_c x N`` products, row-major."""
+
+    crossed_context: tuple[int, ...]  # the context namespaces crossed with some action namespace
+    take: NDArray[np.int64]
+    starts: NDArray[np.int64]
+
+
+@lru_cache(maxsize=64)
+def _layout(interactions: tuple[tuple[str, str], ...], action_ids: bool, shape: Shape) -> _Layout:
+    context, actions = shape
+
+    def crossed(c_ns: str, a_ns: str) -> bool:
+        return any(c in (WILDCARD, c_ns) and a in (WILDCARD, a_ns) for c, a in interactions)
+
+    n_features = sum(n for action in actions for _, n in action)
+    n_pool = n_features + (len(actions) if action_ids else 0)
+    at, blocks = 0, []  # each action namespace's (namespace, start in the pool, count), per action
+    for k, action in enumerate(actions):
+        side = []
+        for ns, n in action:
+            side.append((ns, at, n))
+            at += n
+        if action_ids:  # the ids are the pool's last K entries
+            side.append((ACTION_NAMESPACE, n_features + k, 1))
+        blocks.append(side)
+    used = tuple(
+        c for c, (c_ns, _) in enumerate(context) if any(crossed(c_ns, ns) for b in blocks for ns, _, _ in b)
+    )
+    offset, pool_at = n_pool, {}
+    for c in used:
+        pool_at[c] = offset
+        offset += context[c][1] * n_pool
+    take: list[NDArray[np.int64]] = []
+    starts = [0]
+    for side_blocks in blocks:
+        row = [np.arange(start, start + n, dtype=np.int64) for _, start, n in side_blocks]
+        for c, (c_ns, n_c) in enumerate(context):
+            for a_ns, start, n in side_blocks:
+                if crossed(c_ns, a_ns):
+                    rows_c = np.arange(n_c, dtype=np.int64)[:, None] * n_pool
+                    row.append((pool_at[c] + rows_c + np.arange(start, start + n, dtype=np.int64)).ravel())
+        take.extend(row)
+        starts.append(starts[-1] + sum(int(r.shape[0]) for r in row))
+    taken = np.concatenate(take) if take else np.zeros(0, np.int64)
+    taken.flags.writeable = False
+    ends = np.array(starts, dtype=np.int64)
+    ends.flags.writeable = False
+    return _Layout(crossed_context=used, take=taken, starts=ends)
 
 
 def _mix(context: NDArray[np.uint64], action: NDArray[np.uint64]) -> NDArray[np.uint64]:

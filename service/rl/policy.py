@@ -128,7 +128,10 @@ class SoftmaxLinearPolicy:
         """Per head, ``(k_i, B)`` probabilities of a batch ``phi`` ``(B, n_features)``; with a mask
         ``allowed`` ``(B, n_outputs)``, the softmax of each head over its allowed actions only."""
         self._check(theta, phi)
-        z_t = theta.T @ np.asarray(phi, dtype=np.float64).T
+        return self._softmax_t(theta.T @ np.asarray(phi, dtype=np.float64).T, allowed)
+
+    def _softmax_t(self, z_t: FloatArray, allowed: BoolArray | None) -> list[FloatArray]:
+        """Per head, the softmax ``(k_i, B)`` of transposed logits ``z_t`` ``(n_outputs, B)``."""
         if allowed is not None:
             z_t = np.where(self._check_allowed(allowed, z_t.shape[1]).T, z_t, -np.inf)
         return [_softmax_rows(z_t[s]) for s in self.head_slices]
@@ -193,8 +196,36 @@ class SoftmaxLinearPolicy:
         state is greedy changes no other state's action. With a mask and a floor (see the module),
         everything is of the masked, floored distribution, and a disallowed action is never taken.
         """
-        prs_t = self._explored_t(self._probabilities_t(theta, phi, allowed), allowed, min_probability)
-        actions = _inverse_cdf_rows(prs_t, rng.random((prs_t[0].shape[1], self.n_heads)))
+        prs_t = self._probabilities_t(theta, phi, allowed)
+        return self._decide_t(
+            prs_t, rng.random((prs_t[0].shape[1], self.n_heads)), greedy, allowed, min_probability
+        )
+
+    def decide_logits(
+        self,
+        z: FloatArray,
+        draws: FloatArray,
+        greedy: NDArray[np.bool_],
+        allowed: BoolArray | None = None,
+        min_probability: float = 0.0,
+    ) -> tuple[list[FloatArray], IntArray, FloatArray]:
+        """``decide`` from the logits ``z`` ``(B, n_outputs)`` themselves, with the uniform draws
+        ``(B, n_heads)`` given: for callers whose logits are not ``phi @ theta`` of one theta (a
+        batch of rank-and-reward requests, service/rl/ranking.py) and whose draws come from one
+        generator per state."""
+        prs_t = self._softmax_t(np.asarray(z, dtype=np.float64).T, allowed)
+        return self._decide_t(prs_t, draws, greedy, allowed, min_probability)
+
+    def _decide_t(
+        self,
+        prs_t: list[FloatArray],
+        draws: FloatArray,
+        greedy: NDArray[np.bool_],
+        allowed: BoolArray | None,
+        min_probability: float,
+    ) -> tuple[list[FloatArray], IntArray, FloatArray]:
+        prs_t = self._explored_t(prs_t, allowed, min_probability)
+        actions = _inverse_cdf_rows(prs_t, draws)
         if allowed is not None:
             actions = _last_possible(prs_t, actions)
         greedy = np.asarray(greedy, dtype=np.bool_)

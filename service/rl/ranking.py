@@ -57,6 +57,25 @@ def rank(
     return Ranked(probabilities=prs[0][0], action=int(actions[0, 0]), probability=float(joint[0]))
 
 
+def rank_many(
+    z: FloatArray, draws: FloatArray, *, allowed: BoolArray | None = None, min_probability: float = 0.0
+) -> tuple[FloatArray, IntArray, FloatArray]:
+    """``rank`` of ``B`` requests of ``K`` actions at once: the scores ``z`` ``(B, K)``, each request's
+    own uniform draw ``draws`` ``(B,)`` (its generator's first ``random()``, which is what `rank`
+    draws), the masks ``(B, K)`` and one floor. The probabilities ``(B, K)``, the actions ``(B,)`` and
+    their probabilities ``(B,)``, each row as `rank` gives it for that request alone (the softmax
+    runs row by row)."""
+    b, k = z.shape
+    prs, actions, joint = _over(k).decide_logits(
+        z,
+        np.asarray(draws, dtype=np.float64).reshape(b, 1),
+        np.zeros(b, dtype=np.bool_),
+        allowed,
+        min_probability,
+    )
+    return prs[0], actions[:, 0], joint
+
+
 def probability(
     z: FloatArray, action: int, *, allowed: BoolArray | None = None, min_probability: float = 0.0
 ) -> float:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import random
 import subprocess
 import sys
 
@@ -133,3 +134,88 @@ def test_bits_out_of_range_are_refused() -> None:
     for bits in (0, 29):
         with pytest.raises(ValueError, match="bits"):
             Featurizer(bits=bits)
+
+
+def test_the_indices_of_a_few_features_are_pinned_so_that_stored_theta_stays_valid() -> None:
+    """Computed once with the first implementation (one action at a time, before the layouts and
+    the caches): a loop's stored theta is indexed by these, so they must never change."""
+    featurizer = Featurizer(bits=18)
+    rows = featurizer.rows(
+        HashedFeatures.of(flatten([{"user": {"type": "new", "age": 31}}])),
+        [
+            HashedFeatures.of(flatten([{"item": {"kind": "shoes", "price": 40}}])),
+            HashedFeatures.of(flatten({"kind": "hat"})),
+        ],
+        ["shoes", "hat"],
+    )
+    assert rows.indices.tolist() == [
+        12096, 40504, 121145, 89834, 126866, 11521, 40057, 43155, 121720,
+        22235, 159836, 75633, 21658, 197110, 160285,
+    ]  # fmt: skip
+    assert rows.values.tolist() == [
+        1.0, 40.0, 1.0, 1.0, 40.0, 31.0, 1240.0, 1.0, 31.0, 1.0, 1.0, 1.0, 31.0, 1.0, 31.0
+    ]  # fmt: skip
+    assert rows.starts.tolist() == [0, 9, 15]
+
+
+def _rows_one_by_one(
+    featurizer: Featurizer, context: HashedFeatures, actions: list[HashedFeatures], ids: list[str]
+) -> tuple[list[int], list[float], list[int]]:
+    """The rows as the first implementation built them, action by action, term by term in order:
+    the action's features (then its id), then each crossed (context, action) namespace pair's
+    products, context-major."""
+    mask = featurizer.dimension - 1
+    indices: list[int] = []
+    values: list[float] = []
+    starts = [0]
+    for action, action_id in zip(actions, ids, strict=True):
+        side = action.with_action_id(action_id) if featurizer.action_ids else action
+        for h, v in zip(side.hashes, side.values, strict=True):
+            indices += [int(x) & mask for x in h]
+            values += v.tolist()
+        for c_ns, c_h, c_v in zip(context.namespaces, context.hashes, context.values, strict=True):
+            for a_ns, a_h, a_v in zip(side.namespaces, side.hashes, side.values, strict=True):
+                if featurizer._crossed(c_ns, a_ns):
+                    for ch, cv in zip(c_h.tolist(), c_v.tolist(), strict=True):
+                        for ah, av in zip(a_h.tolist(), a_v.tolist(), strict=True):
+                            indices.append((((ch * 16777619) % 2**64) ^ ah) & mask)
+                            values.append(cv * av)
+        starts.append(len(indices))
+    return indices, values, starts
+
+
+def _random_object(rng: random.Random, depth: int = 0) -> dict[str, object]:
+    out: dict[str, object] = {}
+    for i in range(rng.randint(0, 4)):
+        key, r = f"{rng.choice('abcde')}{i}", rng.random()
+        if r < 0.3:
+            out[key] = rng.choice(["x", "y", "z"])
+        elif r < 0.6:
+            out[key] = rng.choice([0, 1.5, -2, 3])
+        elif r < 0.7:
+            out[key] = [1.0, 2.0]
+        elif r < 0.8 and depth < 2:
+            out[key] = _random_object(rng, depth + 1)
+        else:
+            out[key] = True
+    return out
+
+
+def test_rows_are_the_same_entries_in_the_same_order_as_built_one_action_at_a_time() -> None:
+    rng = random.Random(1)
+    interactions = [(("*", "*"),), (), (("a0", "*"),), (("*", "b1"), ("c2", "*")), (("*", "_action"),)]
+    for _ in range(150):
+        featurizer = Featurizer(
+            bits=rng.choice([3, 12, 18]), interactions=rng.choice(interactions), action_ids=rng.random() < 0.7
+        )
+        context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
+        actions = [
+            HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
+            for _ in range(rng.randint(1, 6))
+        ]
+        ids = [f"a{k}" for k in range(len(actions))]
+        rows = featurizer.rows(context, actions, ids)
+        indices, values, starts = _rows_one_by_one(featurizer, context, actions, ids)
+        assert rows.indices.tolist() == indices
+        assert rows.values.tolist() == values
+        assert rows.starts.tolist() == starts

@@ -107,3 +107,20 @@ def test_a_reward_of_one_makes_the_rewarded_action_more_likely() -> None:
         dz = ranking.logit_gradient(ranking.scores(theta, rows), 1, "probability")
         ranking.apply_update(theta, rows, dz, 1.0)
     assert ranking.probability(ranking.scores(theta, rows), 1) > before + 0.2
+
+
+def test_rank_many_gives_each_row_what_rank_gives_it_alone() -> None:
+    rng = np.random.default_rng(5)
+    z = rng.normal(scale=3.0, size=(40, 6))
+    allowed = rng.random((40, 6)) < 0.7
+    allowed[:, 2] = True  # every row allows some action
+    seeds = np.arange(40)
+    draws = np.array([np.random.default_rng(s).random() for s in seeds])
+    floor = 0.2 / 6
+    probabilities, actions, joint = ranking.rank_many(z, draws, allowed=allowed, min_probability=floor)
+    for row in range(40):
+        alone = ranking.rank(
+            z[row], np.random.default_rng(seeds[row]), allowed=allowed[row], min_probability=floor
+        )
+        assert probabilities[row].tolist() == alone.probabilities.tolist()
+        assert (int(actions[row]), float(joint[row])) == (alone.action, alone.probability)

@@ -1,0 +1,315 @@
+"""The rank path: a request checked and hashed where it arrives, then served and logged in a batch.
+
+A rank call is durable before its answer (a 201 means its event is committed), and most of its
+cost used to be the database: two transactions of its own, the first of which took SQLite's write
+lock only to read the loop. Here the request's own work (the checks, reading and hashing the
+features) happens first, outside any transaction (`prepare`); then `write_ranks` runs, for a
+whole batch of ranks in ONE transaction: it reads each loop's row once (its settings and theta's
+version; theta itself from the process's cache, service/personalizer/theta.py), computes each
+ranking with the settings and theta of that committed row, and inserts every event with one
+statement. The HTTP route hands it to the policies' writer (`RankWrite`, a writes.BatchedWrite),
+so that ranks share the decisions' group commit and SQLite keeps one writer per process; the
+synchronous `Personalizer.rank` runs the same function in a transaction of its own.
+
+Nothing is half-written: an event is answered from what its transaction committed, after the
+commit; a batch that fails commits nothing and its ranks are run again one by one by the writer
+(or answered with the failure). A repeated eventId is refused without disturbing its batch: the
+insert skips rows whose key exists (`ON CONFLICT DO NOTHING ... RETURNING`), which also settles two
+API processes inserting the same id at once, and a batch's own duplicates keep the first.
+"""
+
+from __future__ import annotations
+
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import timedelta
+from functools import lru_cache
+from itertools import chain
+from typing import Any
+
+import numpy as np
+import orjson
+
+from service.db import utcnow
+from service.personalizer import learning
+from service.personalizer import theta as theta_store
+from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
+from service.personalizer.learning import LoopMaths
+from service.policies.repository import WriteSql
+from service.policies.writes import BatchedAnswer, BatchedWrite, Outcome
+from service.rl.hashing import FeatureError, HashedFeatures, flatten
+from service.rl.policy import BoolArray, FloatArray
+
+MAX_ACTIONS = 50
+MAX_ID_LENGTH = 256
+INSERT_ROWS = 500
+"""Most events of one INSERT: 7,500 parameters, within SQLite's 32,766 and PostgreSQL's 65,535."""
+
+
+@dataclass(frozen=True)
+class RankRequest:
+    context: list[dict[str, Any]]
+    actions: list[dict[str, Any]]  # [{"id": str, "features": [objects]}]
+    excluded: list[str]
+    event_id: str | None
+    defer_activation: bool
+
+
+@dataclass(frozen=True)
+class RankResult:
+    event_id: str
+    ranking: list[dict[str, Any]]
+    reward_action_id: str
+
+
+@dataclass(frozen=True)
+class PreparedRank:
+    """A checked rank request of one owner, its features hashed (which needs no loop setting)."""
+
+    owner: str
+    event_id: str
+    ids: list[str]
+    allowed: BoolArray
+    context: HashedFeatures
+    actions: list[HashedFeatures]
+    defer_activation: bool
+    json: tuple[str, str, str]
+    """The event's context, actions and excluded ids as JSON text, made outside the batch."""
+
+
+def prepare(owner: str, request: RankRequest) -> PreparedRank:
+    """The request checked (a 400 for what a client got wrong) and its features hashed."""
+    check_event_id(request.event_id)
+    ids = check_actions(request)
+    try:
+        context = hashed(request.context)
+        actions = [hashed(a["features"]) for a in request.actions]
+    except FeatureError as exc:
+        raise bad_request(f"Features could not be read: {exc}.") from None
+    excluded = set(request.excluded)
+    return PreparedRank(
+        owner=owner,
+        event_id=request.event_id if request.event_id is not None else uuid.uuid4().hex,
+        ids=ids,
+        allowed=np.array([i not in excluded for i in ids]),
+        context=context,
+        actions=actions,
+        defer_activation=request.defer_activation,
+        json=(_json(request.context), _json(request.actions), _json(list(request.excluded))),
+    )
+
+
+def hashed(features: Any) -> HashedFeatures:
+    """The hashed features of one side (a context, an action's features); the same as
+    ``HashedFeatures.of(flatten(features))``, kept by JSON content for the sides seen last.
+
+    An application offers the same actions (its catalogue) again and again: reading and hashing
+    their features was most of a rank's own work. The key is the JSON text (orjson keeps the
+    order of keys and tells 1 from 1.0 and true, so equal texts are equal features). Not kept:
+    what orjson cannot write (non-string keys, huge integers, other types) and any text with
+    ``null`` in it, since orjson writes NaN and infinities as ``null`` and they must be refused,
+    never served from the cache of a real null: those are read as they come."""
+    try:
+        key = orjson.dumps(features)
+    except TypeError:
+        key = None
+    if key is None or b"null" in key:
+        return HashedFeatures.of(flatten(features))
+    return _hashed_text(key)
+
+
+@lru_cache(maxsize=4096)
+def _hashed_text(text: bytes) -> HashedFeatures:
+    """Read back from the key itself, so that the entry is exactly what the key says."""
+    features = HashedFeatures.of(flatten(orjson.loads(text)))
+    for array in (*features.hashes, *features.values):
+        array.flags.writeable = False  # shared by every request that offers these features
+    return features
+
+
+def _json(value: Any) -> str:
+    return orjson.dumps(value).decode()
+
+
+def check_event_id(event_id: str | None) -> None:
+    if event_id is not None and (not event_id or len(event_id) > MAX_ID_LENGTH):
+        raise bad_request(f"An eventId must have 1 to {MAX_ID_LENGTH} characters.", "eventId")
+
+
+def check_actions(request: RankRequest) -> list[str]:
+    """The action ids, once the actions and the excluded ids are found valid."""
+    if not request.actions:
+        raise bad_request("A rank request needs at least one action.", "actions")
+    if len(request.actions) > MAX_ACTIONS:
+        raise bad_request(
+            f"A rank request may offer at most {MAX_ACTIONS} actions, not {len(request.actions)}.", "actions"
+        )
+    ids = [str(a["id"]) for a in request.actions]
+    if any(not i or len(i) > MAX_ID_LENGTH for i in ids):
+        raise bad_request(f"Every action id must have 1 to {MAX_ID_LENGTH} characters.", "actions")
+    if len(set(ids)) != len(ids):
+        raise bad_request("Action ids must be unique within a rank request.", "actions")
+    unknown = sorted(set(request.excluded) - set(ids))
+    if unknown:
+        raise bad_request(
+            f"excludedActions names ids that are not among the actions: {unknown}.", "excludedActions"
+        )
+    if set(ids) <= set(request.excluded):
+        raise bad_request("Every action is excluded: there is nothing to rank.", "excludedActions")
+    return ids
+
+
+@dataclass(frozen=True)
+class RankWritten(BatchedAnswer):
+    """A rank's outcome once its batch committed: the answer, or why it was refused."""
+
+    result: RankResult | None
+    error: PersonalizerError | None = None
+
+
+@dataclass(frozen=True)
+class RankWrite(BatchedWrite):
+    """A prepared rank handed to the policies' writer (service/policies/writer.py)."""
+
+    prepared: PreparedRank
+
+    @classmethod
+    def apply_all(cls, ops: Sequence[BatchedWrite], sql: WriteSql) -> list[Outcome]:
+        return list(write_ranks([op.prepared for op in ops if isinstance(op, RankWrite)], sql))
+
+
+LOOP_GONE = "This resource's loop was removed while the rank was under way; nothing was logged. Try again."
+_LOOP_COLUMNS = (
+    "id, owner, bits, interactions, learning_rate, objective, baseline_kind, baseline_rate, "
+    "exploration_percentage, reward_wait_seconds, learning_mode, version"
+)
+_EVENT_COLUMNS = (
+    "loop_id, event_id, context, actions, excluded, ranking, chosen, probability, min_probability, "
+    "learning_mode, policy_choice, created_at, activated_at, due_at, reward_count"
+)
+
+
+@dataclass(frozen=True)
+class _Loop:
+    id: str
+    maths: LoopMaths
+    learning_mode: str
+    reward_wait_seconds: float
+    theta: FloatArray
+
+
+def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritten]:
+    """Serve and log `ranks` inside the open transaction of `sql`; each one's outcome, in order."""
+    loops = _read_loops(sql, sorted({r.owner for r in ranks}))
+    outcomes: list[RankWritten | None] = [None] * len(ranks)
+    taken: set[tuple[str, str]] = set()
+    by_loop: dict[str, list[int]] = {}
+    for i, rank in enumerate(ranks):
+        loop = loops.get(rank.owner)
+        if loop is None:
+            outcomes[i] = RankWritten(None, PersonalizerError(503, INTERNAL, LOOP_GONE))
+        elif (loop.id, rank.event_id) in taken:  # the batch's own duplicate: the first one keeps it
+            outcomes[i] = RankWritten(None, _used(rank.event_id))
+        else:
+            taken.add((loop.id, rank.event_id))
+            by_loop.setdefault(rank.owner, []).append(i)
+    now = utcnow()
+    stamp = sql.time_param(now)
+    rows: list[tuple[Any, ...]] = []
+    answers: dict[tuple[str, str], tuple[int, RankResult]] = {}
+    for owner, members in by_loop.items():
+        loop = loops[owner]
+        featurizer = loop.maths.featurizer
+        phis = [featurizer.rows(ranks[i].context, ranks[i].actions, ranks[i].ids) for i in members]
+        served_all = learning.serve_many(
+            loop.maths, loop.theta, phis, [ranks[i].allowed for i in members], loop.learning_mode,
+            [ranks[i].event_id for i in members],
+        )  # fmt: skip
+        due = sql.time_param(now + timedelta(seconds=loop.reward_wait_seconds))
+        for i, served in zip(members, served_all, strict=True):
+            rank = ranks[i]
+            shown = served.probabilities.tolist()
+            ranking = [{"id": rank.ids[k], "probability": shown[k]} for k in served.order]
+            context, actions, excluded = rank.json
+            rows.append((
+                loop.id, rank.event_id, context, actions, excluded, _json(ranking), served.chosen,
+                served.probability, served.min_probability, loop.learning_mode, served.policy_choice, stamp,
+                None if rank.defer_activation else stamp, None if rank.defer_activation else due, 0,
+            ))  # fmt: skip
+            answers[(loop.id, rank.event_id)] = (
+                i,
+                RankResult(rank.event_id, ranking, rank.ids[served.chosen]),
+            )
+    inserted = _insert_events(sql, rows)
+    for key, (i, result) in answers.items():
+        outcomes[i] = RankWritten(result) if key in inserted else RankWritten(None, _used(key[1]))
+    return [outcome for outcome in outcomes if outcome is not None]
+
+
+def _used(event_id: str) -> PersonalizerError:
+    return bad_request(
+        f"The eventId {event_id!r} was already used by another rank call of this resource.", "eventId"
+    )
+
+
+def _read_loops(sql: WriteSql, owners: list[str]) -> dict[str, _Loop]:
+    """The owners' loops as this transaction sees them, theta from the cache when at its version."""
+    marks = ", ".join([sql.mark] * len(owners))
+    sql.cursor.execute(f"SELECT {_LOOP_COLUMNS} FROM personalizer_loops WHERE owner IN ({marks})", owners)
+    out = {}
+    for row in sql.rows():
+        interactions = (
+            orjson.loads(row["interactions"]) if isinstance(row["interactions"], str) else row["interactions"]
+        )
+        maths = LoopMaths(
+            bits=int(row["bits"]),
+            interactions=tuple((str(c), str(a)) for c, a in interactions),
+            learning_rate=float(row["learning_rate"]),
+            objective="log_probability" if row["objective"] == "log_probability" else "probability",
+            baseline_kind=str(row["baseline_kind"]),
+            baseline_rate=float(row["baseline_rate"]),
+            exploration_percentage=float(row["exploration_percentage"]),
+        )
+        out[str(row["owner"])] = _Loop(
+            id=str(row["id"]),
+            maths=maths,
+            learning_mode=str(row["learning_mode"]),
+            reward_wait_seconds=float(row["reward_wait_seconds"]),
+            theta=_theta(sql, str(row["id"]), int(row["version"]), 1 << maths.bits),
+        )
+    return out
+
+
+def _theta(sql: WriteSql, loop_id: str, version: int, dimension: int) -> FloatArray:
+    """The dense theta at `version`: the process's copy, else read (version and blob in ONE
+    statement, so that the copy cached is labelled with the version it really is)."""
+    cached = theta_store.CACHE.get(loop_id, version, dimension)
+    if cached is not None:
+        return cached
+    sql.cursor.execute(f"SELECT version, theta FROM personalizer_loops WHERE id = {sql.mark}", (loop_id,))
+    found_version, blob = sql.cursor.fetchone()
+    theta = theta_store.decode(bytes(blob or b""), dimension)
+    theta_store.CACHE.put(loop_id, int(found_version), theta)
+    return theta
+
+
+@lru_cache(maxsize=16)
+def _insert_sql(postgres: bool, n: int) -> str:
+    m = "%s" if postgres else "?"
+    js = f"CAST({m} AS JSON)" if postgres else m
+    row = "(" + ", ".join([m, m, js, js, js, js, *[m] * 9]) + ")"
+    return (
+        f"INSERT INTO personalizer_events ({_EVENT_COLUMNS}) VALUES " + ", ".join([row] * n)
+        + " ON CONFLICT (loop_id, event_id) DO NOTHING RETURNING loop_id, event_id"
+    )  # fmt: skip
+
+
+def _insert_events(sql: WriteSql, rows: list[tuple[Any, ...]]) -> set[tuple[str, str]]:
+    """Insert the events whose (loop, eventId) is free; the keys of those inserted."""
+    inserted: set[tuple[str, str]] = set()
+    for at in range(0, len(rows), INSERT_ROWS):
+        chunk = rows[at : at + INSERT_ROWS]
+        sql.cursor.execute(_insert_sql(sql.postgres, len(chunk)), list(chain.from_iterable(chunk)))
+        inserted.update((str(loop_id), str(event_id)) for loop_id, event_id in sql.cursor.fetchall())
+    return inserted

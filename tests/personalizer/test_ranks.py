@@ -1,0 +1,151 @@
+"""The rank path's pieces (service/personalizer/ranks.py, learning.serve_many): the same answers as
+one request at a time, the feature cache, and many concurrent ranks through the writer."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+from typing import Any
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import func, select
+
+from service.app import create_app
+from service.config import Settings
+from service.personalizer import learning, ranks
+from service.personalizer.models import PersonalizerEvent
+from service.personalizer.service import Personalizer
+from service.rl.hashing import FeatureError, HashedFeatures, flatten
+from tests.personalizer.conftest import BASE, rank_body
+
+MATHS = learning.LoopMaths(
+    bits=12, interactions=(("*", "*"),), learning_rate=0.5, objective="probability",
+    baseline_kind="running_mean", baseline_rate=0.05, exploration_percentage=20.0,
+)  # fmt: skip
+
+
+def _equal(a: HashedFeatures, b: HashedFeatures) -> bool:
+    return (
+        a.namespaces == b.namespaces
+        and all(np.array_equal(x, y) for x, y in zip(a.hashes, b.hashes, strict=True))
+        and all(np.array_equal(x, y) for x, y in zip(a.values, b.values, strict=True))
+    )
+
+
+@pytest.mark.parametrize(
+    "features",
+    [
+        [{"item": {"kind": "shoes", "price": 40}}],
+        [{"item": {"price": 40.0}}],  # 40.0 and 40 are the same feature, under different keys
+        {"a": [1, 2.5], "b": True, "c": False},
+        [{"user": {"type": "nullable"}}],  # "null" in the text: not kept, read as it comes
+        [{"n": None}, {"m": 1}],
+    ],
+)
+def test_cached_hashed_features_are_those_read_afresh(features: Any) -> None:
+    for _ in range(2):  # the second time from the cache
+        assert _equal(ranks.hashed(features), HashedFeatures.of(flatten(features)))
+
+
+def test_a_non_finite_number_is_refused_even_when_a_null_in_its_place_was_cached() -> None:
+    ranks.hashed([{"k": None, "j": 1}])
+    with pytest.raises(FeatureError, match="finite"):
+        ranks.hashed([{"k": float("inf"), "j": 1}])
+    with pytest.raises(FeatureError, match="finite"):
+        ranks.hashed([{"k": float("nan"), "j": 1}])
+
+
+def test_cached_arrays_cannot_be_changed_by_a_caller() -> None:
+    features = ranks.hashed([{"item": {"kind": "locked"}}])
+    with pytest.raises(ValueError, match="read-only"):
+        features.hashes[0][0] = 1
+
+
+def test_serving_many_requests_together_gives_each_what_it_gets_alone() -> None:
+    rng = random.Random(3)
+    theta = np.random.default_rng(4).normal(size=1 << MATHS.bits)
+    context = ranks.hashed([{"user": {"type": "a", "age": 3}}])
+    prepared = []
+    for n in range(30):
+        k = rng.choice([2, 3, 5])
+        actions = [ranks.hashed({"item": {"kind": f"k{j}", "price": j + 1}}) for j in range(k)]
+        allowed = np.array([rng.random() < 0.7 for _ in range(k)])
+        allowed[0] = True
+        rows = MATHS.featurizer.rows(context, actions, [f"a{j}" for j in range(k)])
+        prepared.append((rows, allowed, f"event-{n}"))
+    for mode in (learning.ONLINE, learning.APPRENTICE):
+        together = learning.serve_many(
+            MATHS, theta, [p[0] for p in prepared], [p[1] for p in prepared], mode, [p[2] for p in prepared]
+        )
+        for (rows, allowed, event_id), served in zip(prepared, together, strict=True):
+            alone = learning.serve(MATHS, theta, rows, allowed, mode, event_id)
+            assert served.probabilities.tolist() == alone.probabilities.tolist()
+            assert (served.chosen, served.probability, served.order) == (
+                alone.chosen,
+                alone.probability,
+                alone.order,
+            )
+            assert (served.policy_choice, served.min_probability) == (
+                alone.policy_choice,
+                alone.min_probability,
+            )
+            z = rows.dot(theta)
+            ref = learning.ranking.rank(
+                z, learning.event_rng(event_id), allowed=allowed, min_probability=alone.min_probability
+            )
+            assert alone.policy_choice == int(np.argmax(np.where(allowed, ref.probabilities, -1.0)))
+            if mode == learning.ONLINE:
+                assert (alone.chosen, alone.probabilities.tolist()) == (
+                    ref.action,
+                    ref.probabilities.tolist(),
+                )
+
+
+def _count(loops: Personalizer) -> int:
+    with loops.sessions() as session:
+        return int(session.scalar(select(func.count()).select_from(PersonalizerEvent)) or 0)
+
+
+def test_many_concurrent_ranks_each_answered_event_is_logged_exactly_once(
+    database_url: str, loops: Personalizer
+) -> None:
+    """200 ranks at once through the ASGI app (the writer batches them), a tenth of them repeating
+    an eventId: every 201 is one committed event with what was answered, every repeat a 400."""
+    app = create_app(Settings(database_url=database_url))
+    bodies = [rank_body(eventId=f"c{i % 180}") for i in range(200)]
+
+    async def run() -> list[httpx.Response]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+                return list(await asyncio.gather(*(client.post(f"{BASE}/rank", json=b) for b in bodies)))
+
+    responses = asyncio.run(run())
+    answered = [r.json() for r in responses if r.status_code == 201]
+    refused = [r for r in responses if r.status_code != 201]
+    assert len(answered) == 180 and len(refused) == 20
+    assert all(r.status_code == 400 and "already used" in r.json()["error"]["message"] for r in refused)
+    with loops.sessions() as session:
+        events = {e.event_id: e for e in session.scalars(select(PersonalizerEvent))}
+    assert len(events) == 180 == _count(loops)
+    for body in answered:
+        event = events[body["eventId"]]
+        assert event.ranking == body["ranking"]
+        assert event.actions[event.chosen]["id"] == body["rewardActionId"]
+
+
+def test_the_synchronous_rank_and_the_route_serve_the_same_event_alike(
+    client: TestClient, loops: Personalizer
+) -> None:
+    """Personalizer.rank (a transaction of its own) and the route (the writer's batch) run the same
+    code: the same event id on two fresh loops of the same theta gets the same answer."""
+    body = client.post(f"{BASE}/rank", json=rank_body(eventId="same")).json()
+    request = ranks.RankRequest(
+        context=rank_body()["contextFeatures"], actions=rank_body()["actions"], excluded=[], event_id="same",
+        defer_activation=False,
+    )  # fmt: skip
+    result = loops.rank("another-owner", request)
+    assert (result.ranking, result.reward_action_id) == (body["ranking"], body["rewardActionId"])
