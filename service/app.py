@@ -25,6 +25,7 @@ from service.jobs.router import router as jobs_router
 from service.limits import BodySizeLimit
 from service.observability.http import ObserveRequests
 from service.openapi import describe, operation_id
+from service.personalizer.fast_rank import FastRank
 from service.personalizer.router import create_personalizer_app
 from service.policies.episode_router import router as episodes_router
 from service.policies.router import FAST_ROUTES
@@ -93,8 +94,10 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(evaluations_router)
     app.include_router(health.router)
     # Its own error shape; its ranks are logged by the same writer (one SQLite writer per process).
-    app.mount("/personalizer", create_personalizer_app(settings, engine, app.state.writer))
+    personalizer = create_personalizer_app(settings, engine, app.state.writer)
+    app.mount("/personalizer", personalizer)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
+    app.add_middleware(FastRank, personalizer=personalizer, mount="/personalizer")  # as the fast routes
     app.add_middleware(  # outside the fast routes (they get it too), inside the caller's authentication
         Idempotency, engine=engine, ttl_hours=settings.idempotency_ttl_hours,
         wait_seconds=settings.idempotency_wait_seconds,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Sequence
 from typing import Annotated, Any
 
 import orjson
@@ -43,16 +44,16 @@ ACCESS_DENIED = (
     "Access denied due to invalid subscription key or wrong API endpoint. "
     f"Send one of this service's API keys (`pgs keys create NAME`) in the {KEY_HEADER} header."
 )
+RANK_PATH = "/v1.0/rank"
 MODEL_EXPORT_FREQUENCY = "PT5M"  # reported for Personalizer's clients; this service exports on request
 
 
-async def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
+async def owner_of(state: Any, key: str | None) -> str:
     """The loop's owner: the API key's id, or the one anonymous loop without authentication.
 
     Async, so that a route pays no thread hop for it: SQLite answers the key's primary-key read in
     microseconds (inline, as service/auth/middleware.py does); PostgreSQL's round trip is made in a
     thread."""
-    state = request.app.state
     if state.settings.auth != "required":
         return ANONYMOUS_OWNER
     key_id = None
@@ -65,10 +66,14 @@ async def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_H
     return str(key_id)
 
 
+async def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
+    return await owner_of(request.app.state, key)
+
+
 Owner = Annotated[str, Depends(_owner)]
 
 
-def _personalizer(request: Request) -> Personalizer:
+async def _personalizer(request: Request) -> Personalizer:  # async: no thread hop
     personalizer: Personalizer = request.app.state.personalizer
     return personalizer
 
@@ -85,17 +90,10 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     app.state.personalizer = Personalizer(engine, writer)
     _install_errors(app, settings)
 
-    @app.post("/v1.0/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
+    # Its common case is answered by service/personalizer/fast_rank.py, with the same function.
+    @app.post(RANK_PATH, status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
     async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
-        result = await loops.rank_batched(owner, _rank_request(body))
-        # The answer's shape is RankResponseBody's, written directly: validating our own answer
-        # again through the model was a tenth of a rank's time.
-        answer = {
-            "ranking": result.ranking,
-            "eventId": result.event_id,
-            "rewardActionId": result.reward_action_id,
-        }
-        return Response(orjson.dumps(answer), status_code=201, media_type="application/json")
+        return Response(await serve_rank(loops, owner, body), status_code=201, media_type="application/json")
 
     @app.post("/v1.0/events/{eventId}/reward", status_code=204)
     def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
@@ -116,6 +114,18 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
         return configuration_body(loops.configure(owner, _changes(body)))
 
     return app
+
+
+async def serve_rank(loops: Personalizer, owner: str, body: RankRequestBody) -> bytes:
+    """The rank's answer (JSON, RankResponseBody's shape), once its event is committed."""
+    result = await loops.rank_batched(owner, _rank_request(body))
+    # Written directly: validating our own answer again through the model cost a tenth of a rank.
+    answer = {
+        "ranking": result.ranking,
+        "eventId": result.event_id,
+        "rewardActionId": result.reward_action_id,
+    }
+    return orjson.dumps(answer)
 
 
 def _rank_request(body: RankRequestBody) -> RankRequest:
@@ -169,37 +179,51 @@ def _changes(body: ServiceConfiguration) -> dict[str, Any]:
     return changes
 
 
-def _error(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse(exc.body(), status_code=exc.status, headers=headers)
+def error_response(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(exc.body(), status_code=exc.status, headers=headers or exc.headers)
+
+
+def invalid_request(errors: Sequence[Any]) -> PersonalizerError:
+    """FastAPI's validation errors (located under ``body``) as Personalizer's 400."""
+    problems = "; ".join(
+        f"{'.'.join(str(p) for p in err.get('loc', ())[1:]) or 'body'}: {err.get('msg', '')}"
+        for err in errors
+    )
+    return PersonalizerError(400, BAD_REQUEST, f"The request is invalid: {problems}")
+
+
+def database_error(exc: DBAPIError, settings: Settings) -> PersonalizerError:
+    """A database error as Personalizer's: its refusal (503, 507) when it is one, else a 500."""
+    refusal = database_refusal(exc, retry_after=settings.retry_after_seconds)
+    if refusal is None:
+        log.exception("database error", exc_info=exc)
+        return PersonalizerError(500, INTERNAL, "The service failed; nothing was changed.")
+    return PersonalizerError(refusal.status, INTERNAL, refusal.detail, headers=refusal.headers)
+
+
+def unexpected_error(exc: Exception) -> PersonalizerError:
+    log.exception("unexpected error", exc_info=exc)
+    return PersonalizerError(500, INTERNAL, "The service failed unexpectedly.")
 
 
 def _install_errors(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(PersonalizerError)
     async def _personalizer(_request: Request, exc: PersonalizerError) -> Response:
-        return _error(exc, headers=exc.headers)
+        return error_response(exc)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> Response:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err.get('loc', ())[1:]) or 'body'}: {err.get('msg', '')}"
-            for err in exc.errors()
-        )
-        return _error(PersonalizerError(400, BAD_REQUEST, f"The request is invalid: {problems}"))
+        return error_response(invalid_request(exc.errors()))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_request: Request, exc: StarletteHTTPException) -> Response:
         code = NOT_FOUND if exc.status_code == 404 else BAD_REQUEST
-        return _error(PersonalizerError(exc.status_code, code, str(exc.detail)))
+        return error_response(PersonalizerError(exc.status_code, code, str(exc.detail)))
 
     @app.exception_handler(DBAPIError)
     async def _database(_request: Request, exc: DBAPIError) -> Response:
-        refusal = database_refusal(exc, retry_after=settings.retry_after_seconds)
-        if refusal is None:
-            log.exception("database error", exc_info=exc)
-            return _error(PersonalizerError(500, INTERNAL, "The service failed; nothing was changed."))
-        return _error(PersonalizerError(refusal.status, INTERNAL, refusal.detail), headers=refusal.headers)
+        return error_response(database_error(exc, settings))
 
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, exc: Exception) -> Response:
-        log.exception("unexpected error", exc_info=exc)
-        return _error(PersonalizerError(500, INTERNAL, "The service failed unexpectedly."))
+        return error_response(unexpected_error(exc))

@@ -1,0 +1,114 @@
+"""Rank's common case, answered before FastAPI's routing: service/fast_routes.py's idea, in
+Personalizer's error shape.
+
+Profiled at concurrency 16 (the ASGI app called in process), a rank's time outside its own work
+was mostly the framework's: the main application's router matching its routes before reaching
+the /personalizer mount, the sub-application's exception middleware, exit stack and dependency
+resolution, and the standard library's JSON parser on a 5 KB body. `FastRank` (an ASGI middleware
+of the main application, inside its own middleware, so request ids, metrics, body limits and
+authentication see every request as before) matches the path itself, parses the body with
+orjson, validates it with the route's model (`RankRequestBody.model_validate`, as FastAPI does),
+finds the owner and calls the route's own function (`router.serve_rank`), rendering every error
+with the route's functions.
+
+It declines, and FastAPI's route answers, whatever is not the common case: another method or
+content type, an empty body or one that orjson does not read (FastAPI's parser then gives its
+own words, or reads what orjson refuses, such as ``1e999``, which is then refused as a
+non-finite feature), and an application with dependency overrides (tests).
+tests/personalizer/test_fast_rank.py compares the two doors' answers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import orjson
+from fastapi import FastAPI
+from fastapi.routing import APIRoute
+from pydantic import ValidationError
+from sqlalchemy.exc import DBAPIError
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.asgi import read_body, replay_body, route_path
+from service.fast_routes import JSON_TYPES
+from service.personalizer.errors import PersonalizerError
+from service.personalizer.router import (
+    KEY_HEADER,
+    RANK_PATH,
+    database_error,
+    error_response,
+    invalid_request,
+    owner_of,
+    serve_rank,
+    unexpected_error,
+)
+from service.personalizer.schemas import RankRequestBody
+
+_KEY = KEY_HEADER.lower().encode()
+
+
+class FastRank:
+    """ASGI middleware: POST ``{mount}/v1.0/rank``'s common case (see the module), else `app`."""
+
+    def __init__(self, app: ASGIApp, personalizer: FastAPI, mount: str) -> None:
+        self.app = app
+        self.personalizer = personalizer
+        self.path = mount + RANK_PATH
+        self.route = next(r for r in personalizer.routes if isinstance(r, APIRoute) and r.path == RANK_PATH)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] != "http"
+            or scope["method"] != "POST"
+            or route_path(scope) != self.path
+            or self.personalizer.dependency_overrides
+        ):
+            await self.app(scope, receive, send)
+            return
+        content_type = self._header(scope, b"content-type") or b""
+        if content_type.lower().replace(b" ", b"") not in JSON_TYPES:
+            await self.app(scope, receive, send)
+            return
+        raw = await read_body(receive)
+        if raw is None:  # the client went away mid-body: FastAPI answers that as it would
+            await self.app(scope, replay_body(b"", receive, disconnected=True), send)
+            return
+        try:
+            data = orjson.loads(raw) if raw else None
+        except orjson.JSONDecodeError:
+            data = None
+        if data is None:
+            await self.app(scope, replay_body(raw, receive), send)
+            return
+        scope["route"] = self.route  # as the router sets it (the metrics' route label)
+        try:
+            answer = await self._answer(data, self._header(scope, _KEY))
+        except PersonalizerError as exc:
+            await error_response(exc)(scope, receive, send)
+            return
+        await send({"type": "http.response.start", "status": 201, "headers": [
+            (b"content-type", b"application/json"), (b"content-length", str(len(answer)).encode()),
+        ]})  # fmt: skip
+        await send({"type": "http.response.body", "body": answer})
+
+    @staticmethod
+    def _header(scope: Scope, name: bytes) -> bytes | None:
+        """The first value of a header, as Starlette's `Headers.get` reads it."""
+        return next((v for k, v in scope["headers"] if k == name), None)
+
+    async def _answer(self, data: Any, key: bytes | None) -> bytes:
+        """The answer's body; every error as the route's exception handlers render it."""
+        state = self.personalizer.state
+        try:
+            body = RankRequestBody.model_validate(data, from_attributes=True)  # FastAPI's own call
+        except ValidationError as exc:
+            raise invalid_request([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+        try:
+            owner = await owner_of(state, None if key is None else key.decode("latin-1"))
+            return await serve_rank(state.personalizer, owner, body)
+        except PersonalizerError:
+            raise
+        except DBAPIError as exc:
+            raise database_error(exc, state.settings) from None
+        except Exception as exc:
+            raise unexpected_error(exc) from None
