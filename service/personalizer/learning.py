@@ -65,10 +65,14 @@ def rows_of(
     return maths.featurizer.rows(hashed_context, hashed_actions, [str(a["id"]) for a in actions])
 
 
-def event_rng(event_id: str) -> np.random.Generator:
-    """The sampling generator, seeded by the event's id as Personalizer does: a rank is reproducible."""
-    seed = int.from_bytes(hashlib.blake2b(event_id.encode(), digest_size=8).digest(), "little")
-    return np.random.default_rng(seed)
+def event_draw(event_id: str) -> float:
+    """The rank's uniform draw in [0, 1), from its eventId (the high 53 bits of its BLAKE2b): the same
+    eventId and theta give the same ranking, as Personalizer's sampling seeded by the eventId does.
+
+    It was the first draw of a numpy generator seeded with that hash; making the generator (its
+    SeedSequence) cost 50 microseconds a rank, a twentieth of a rank's whole time."""
+    digest = int.from_bytes(hashlib.blake2b(event_id.encode(), digest_size=8).digest(), "little")
+    return (digest >> 11) * 2.0**-53
 
 
 def serve(
@@ -86,55 +90,40 @@ def serve_many(
     event_ids: Sequence[str],
 ) -> list[Served]:
     """`serve` for several requests of one loop: those with as many actions and allowed actions
-    (the same floor) are sampled together, one numpy call for all (a batch of the writer's). Each
-    one is what it would be alone: the same scores, probabilities and draw from its own generator."""
+    (the same floor) are sampled and ordered together, with one numpy call for all (a batch of the
+    writer's). Each one is what it would be alone: the same scores, probabilities and draw."""
     served: list[Served | None] = [None] * len(rows)
     groups: dict[tuple[int, int], list[int]] = {}
     for i, (r, ok) in enumerate(zip(rows, allowed, strict=True)):
         groups.setdefault((r.n_rows, int(ok.sum())), []).append(i)
-    for (_, k_allowed), members in groups.items():
+    for (k, k_allowed), members in groups.items():
         min_probability = maths.exploration_percentage / 100.0 / k_allowed
         z = np.stack([ranking.scores(theta, rows[i]) for i in members])
         mask = np.stack([allowed[i] for i in members])
-        draws = np.array([event_rng(event_ids[i]).random() for i in members])
-        probabilities, actions, joint = ranking.rank_many(
-            z, draws, allowed=mask, min_probability=min_probability
-        )
-        policy_choices = np.argmax(np.where(mask, probabilities, -1.0), axis=1)
+        draws = np.array([event_draw(event_ids[i]) for i in members])
+        policy, actions, joint = ranking.rank_many(z, draws, allowed=mask, min_probability=min_probability)
+        policy_choices = np.argmax(np.where(mask, policy, -1.0), axis=1)
+        if mode == ONLINE:
+            shown, chosen, probability = policy, actions, joint
+        else:  # the baseline: the application's first action that is not excluded
+            chosen = np.argmax(mask, axis=1)
+            shown = np.zeros_like(policy)
+            shown[np.arange(len(members)), chosen] = 1.0
+            probability = np.ones(len(members))
+        # The ranking: the served action, then the allowed ones before the excluded, by probability;
+        # ties (the baseline's zeros) broken by the policy's own preference, then by request order.
+        index = np.broadcast_to(np.arange(k), shown.shape)
+        order = np.lexsort((index, -policy, -shown, ~mask, index != chosen[:, None]), axis=-1)
         for row, i in enumerate(members):
-            policy = (probabilities[row], int(actions[row]), float(joint[row]))
-            served[i] = _served(mode, policy, int(policy_choices[row]), mask[row], min_probability)
+            served[i] = Served(
+                probabilities=shown[row],
+                chosen=int(chosen[row]),
+                probability=float(probability[row]),
+                policy_choice=int(policy_choices[row]),
+                min_probability=min_probability,
+                order=order[row].tolist(),
+            )
     return [s for s in served if s is not None]
-
-
-def _served(
-    mode: str,
-    policy: tuple[FloatArray, int, float],
-    policy_choice: int,
-    allowed: BoolArray,
-    min_probability: float,
-) -> Served:
-    """What is served: the policy's sample (probabilities, action, its probability), or the baseline."""
-    if mode == ONLINE:
-        probabilities, chosen, probability = policy
-    else:  # the baseline: the application's first action that is not excluded
-        chosen = int(np.flatnonzero(allowed)[0])
-        probabilities = np.zeros_like(policy[0])
-        probabilities[chosen] = 1.0
-        probability = 1.0
-    # Ties (the baseline's zeros) are broken by the policy's own preference, then by request order.
-    ok, served, own = allowed.tolist(), probabilities.tolist(), policy[0].tolist()  # floats sort faster
-    others = sorted(
-        (i for i in range(len(ok)) if i != chosen), key=lambda i: (not ok[i], -served[i], -own[i], i)
-    )
-    return Served(
-        probabilities=probabilities,
-        chosen=chosen,
-        probability=probability,
-        policy_choice=policy_choice,
-        min_probability=min_probability,
-        order=[chosen, *others],
-    )
 
 
 def learn(

@@ -20,6 +20,7 @@ API processes inserting the same id at once, and a batch's own duplicates keep t
 
 from __future__ import annotations
 
+import json
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -82,9 +83,11 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
     """The request checked (a 400 for what a client got wrong) and its features hashed."""
     check_event_id(request.event_id)
     ids = check_actions(request)
+    context_text = _text(request.context)
+    action_texts = [_text(a["features"]) for a in request.actions]
     try:
-        context = hashed(request.context)
-        actions = [hashed(a["features"]) for a in request.actions]
+        context = hashed(request.context, context_text)
+        actions = [hashed(a["features"], t) for a, t in zip(request.actions, action_texts, strict=True)]
     except FeatureError as exc:
         raise bad_request(f"Features could not be read: {exc}.") from None
     excluded = set(request.excluded)
@@ -96,24 +99,46 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
         context=context,
         actions=actions,
         defer_activation=request.defer_activation,
-        json=(_json(request.context), _json(request.actions), _json(list(request.excluded))),
+        json=(
+            context_text.decode() if context_text is not None else _json(request.context),
+            _actions_json(request.actions, action_texts),
+            _json(list(request.excluded)),
+        ),
     )
 
 
-def hashed(features: Any) -> HashedFeatures:
+def _text(features: Any) -> bytes | None:
+    """The JSON text of features (None for what orjson cannot write: huge integers, other types)."""
+    try:
+        return orjson.dumps(features, option=orjson.OPT_NON_STR_KEYS)
+    except TypeError:
+        return None
+
+
+def _actions_json(actions: list[dict[str, Any]], texts: list[bytes | None]) -> str:
+    """The actions as JSON, made of their features' texts (orjson's own output for the list)."""
+    if any(t is None for t in texts) or any(list(a) != ["id", "features"] for a in actions):
+        return _json(actions)
+    parts = [
+        b'{"id":' + orjson.dumps(a["id"]) + b',"features":' + t + b"}"
+        for a, t in zip(actions, texts, strict=True)
+        if t
+    ]
+    return (b"[" + b",".join(parts) + b"]").decode()
+
+
+def hashed(features: Any, text: bytes | None = None) -> HashedFeatures:
     """The hashed features of one side (a context, an action's features); the same as
-    ``HashedFeatures.of(flatten(features))``, kept by JSON content for the sides seen last.
+    ``HashedFeatures.of(flatten(features))``, kept by JSON content (`text`, made here when not given)
+    for the sides seen last.
 
     An application offers the same actions (its catalogue) again and again: reading and hashing
     their features was most of a rank's own work. The key is the JSON text (orjson keeps the
-    order of keys and tells 1 from 1.0 and true, so equal texts are equal features). Not kept:
-    what orjson cannot write (non-string keys, huge integers, other types) and any text with
-    ``null`` in it, since orjson writes NaN and infinities as ``null`` and they must be refused,
-    never served from the cache of a real null: those are read as they come."""
-    try:
-        key = orjson.dumps(features)
-    except TypeError:
-        key = None
+    order of keys and tells 1 from 1.0 and true, so equal texts are equal features; a key 1 and a
+    key "1" are the same feature, as `flatten` reads keys as text). Not kept: what orjson cannot
+    write and any text with ``null`` in it, since orjson writes NaN and infinities as ``null`` and
+    they must be refused, never served from the cache of a real null: those are read as they come."""
+    key = _text(features) if text is None else text
     if key is None or b"null" in key:
         return HashedFeatures.of(flatten(features))
     return _hashed_text(key)
@@ -129,7 +154,10 @@ def _hashed_text(text: bytes) -> HashedFeatures:
 
 
 def _json(value: Any) -> str:
-    return orjson.dumps(value).decode()
+    try:
+        return orjson.dumps(value, option=orjson.OPT_NON_STR_KEYS).decode()
+    except TypeError:  # integers beyond 64 bits (from a Python caller): the standard library's JSON
+        return json.dumps(value)
 
 
 def check_event_id(event_id: str | None) -> None:

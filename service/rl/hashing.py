@@ -182,10 +182,15 @@ class SparseRows:
         return self.indices[a:b], self.values[a:b]
 
     def dot(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``z_k = theta . phi_k`` for every row."""
+        """``z_k = theta . phi_k`` for every row (one segmented sum: a few times cheaper than
+        ``bincount`` by row ids; empty rows are left out of it, since it would give them the next
+        row's first entry)."""
         products = theta[self.indices] * self.values
-        sums = np.bincount(self.row_ids(), weights=products, minlength=self.n_rows)
-        return sums.astype(np.float64, copy=False)
+        out = np.zeros(self.n_rows)
+        filled = self.starts[1:] > self.starts[:-1]
+        if filled.any():
+            out[filled] = np.add.reduceat(products, self.starts[:-1][filled])
+        return out
 
     def row_ids(self) -> NDArray[np.int64]:
         """The row of each entry."""
@@ -223,12 +228,14 @@ class Featurizer:
 
         Each row holds the action's features (its namespaces in order, then ``_action``), then for
         each context namespace and each action namespace crossed with it, the products of their
-        features (context-major). It is computed for all the actions at once: the hashes of every
-        action's features side by side (the "pool"), one product of each context namespace with the
-        whole pool, then one gather by a `_Layout` that depends only on the request's shape (which
-        namespaces, how many features each), kept for the shapes seen last."""
-        shape = (context.shape, tuple(a.shape for a in actions))
-        layout = _layout(self.interactions, self.action_ids, shape)
+        features (context-major). It is computed for all the actions at once: every entry is one
+        action-side feature (of the "pool": every action's features side by side, then their ids)
+        mixed with one context feature, or with none for the linear terms (a neutral entry: hash 0,
+        which XOR leaves alone, and value 1); which ones is a `_Layout` that depends only on the
+        request's shape (which namespaces, how many features each), kept for the shapes seen last.
+        The entries and their order are those of building each row term by term
+        (tests/rl/test_hashing.py checks it)."""
+        layout = _layout(self.interactions, self.action_ids, (context.shape, tuple(a.shape for a in actions)))
         side_h = [h for a in actions for h in a.hashes]
         side_v = [v for a in actions for v in a.values]
         if self.action_ids:  # each action's `_action: id=<id>` (with_action_id), after all the features
@@ -238,15 +245,14 @@ class Featurizer:
             side_v.append(np.ones(len(action_ids)))
         pool_h = np.concatenate(side_h) if side_h else np.zeros(0, np.uint64)
         pool_v = np.concatenate(side_v) if side_v else np.zeros(0)
-        parts_h, parts_v = [pool_h], [pool_v]
-        for c in layout.crossed_context:
-            parts_h.append(_mix(context.hashes[c], pool_h).ravel())
-            parts_v.append(np.outer(context.values[c], pool_v).ravel())
-        h = np.concatenate(parts_h)[layout.take]
+        with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
+            context_h = np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME)
+        context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        h = pool_h[layout.action] ^ context_h[layout.context]  # Vowpal Wabbit's quadratic index
         mask = np.uint64(self.dimension - 1)
         return SparseRows(
             indices=(h & mask).astype(np.int64),
-            values=np.concatenate(parts_v)[layout.take],
+            values=pool_v[layout.action] * context_v[layout.context],
             starts=layout.starts,
         )
 
@@ -261,14 +267,19 @@ Shape = tuple[tuple[tuple[str, int], ...], tuple[tuple[tuple[str, int], ...], ..
 """A request's shape: the context's (namespace, feature count)s, and each action's (without its id)."""
 
 
+_NEUTRAL_HASH = np.zeros(1, np.uint64)
+_NEUTRAL_VALUE = np.ones(1)
+
+
 @dataclass(frozen=True)
 class _Layout:
-    """Where each entry of the rows comes from, in the pool of `Featurizer.rows`: the action
-    features first, then the action ids (``N`` entries in all), then for each crossed context
-    namespace its ``n_c x N`` products, row-major."""
+    """Each entry of the rows as (pool entry, context entry): `action` indexes the pool of
+    `Featurizer.rows` (every action's features in order, then the action ids), `context` the
+    context's features in order, the last index (one past them) being the neutral entry of the
+    linear terms."""
 
-    crossed_context: tuple[int, ...]  # the context namespaces crossed with some action namespace
-    take: NDArray[np.int64]
+    action: NDArray[np.int64]
+    context: NDArray[np.int64]
     starts: NDArray[np.int64]
 
 
@@ -280,7 +291,8 @@ def _layout(interactions: tuple[tuple[str, str], ...], action_ids: bool, shape: 
         return any(c in (WILDCARD, c_ns) and a in (WILDCARD, a_ns) for c, a in interactions)
 
     n_features = sum(n for action in actions for _, n in action)
-    n_pool = n_features + (len(actions) if action_ids else 0)
+    n_context = sum(n for _, n in context)
+    context_at = [sum(n for _, n in context[:c]) for c in range(len(context))]
     at, blocks = 0, []  # each action namespace's (namespace, start in the pool, count), per action
     for k, action in enumerate(actions):
         side = []
@@ -290,34 +302,25 @@ def _layout(interactions: tuple[tuple[str, str], ...], action_ids: bool, shape: 
         if action_ids:  # the ids are the pool's last K entries
             side.append((ACTION_NAMESPACE, n_features + k, 1))
         blocks.append(side)
-    used = tuple(
-        c for c, (c_ns, _) in enumerate(context) if any(crossed(c_ns, ns) for b in blocks for ns, _, _ in b)
-    )
-    offset, pool_at = n_pool, {}
-    for c in used:
-        pool_at[c] = offset
-        offset += context[c][1] * n_pool
-    take: list[NDArray[np.int64]] = []
+    pool: list[NDArray[np.int64]] = []
+    ctx: list[NDArray[np.int64]] = []
     starts = [0]
-    for side_blocks in blocks:
-        row = [np.arange(start, start + n, dtype=np.int64) for _, start, n in side_blocks]
+    for side in blocks:
+        count = 0
+        for _, start, n in side:  # the linear terms
+            pool.append(np.arange(start, start + n, dtype=np.int64))
+            ctx.append(np.full(n, n_context, dtype=np.int64))
+            count += n
         for c, (c_ns, n_c) in enumerate(context):
-            for a_ns, start, n in side_blocks:
-                if crossed(c_ns, a_ns):
-                    rows_c = np.arange(n_c, dtype=np.int64)[:, None] * n_pool
-                    row.append((pool_at[c] + rows_c + np.arange(start, start + n, dtype=np.int64)).ravel())
-        take.extend(row)
-        starts.append(starts[-1] + sum(int(r.shape[0]) for r in row))
-    taken = np.concatenate(take) if take else np.zeros(0, np.int64)
-    taken.flags.writeable = False
-    ends = np.array(starts, dtype=np.int64)
-    ends.flags.writeable = False
-    return _Layout(crossed_context=used, take=taken, starts=ends)
-
-
-def _mix(context: NDArray[np.uint64], action: NDArray[np.uint64]) -> NDArray[np.uint64]:
-    """Vowpal Wabbit's quadratic index: ``(h_context * FNV_prime) XOR h_action`` modulo 2**64."""
-    with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
-        scaled = context[:, None] * np.uint64(_FNV_PRIME)
-    out: NDArray[np.uint64] = scaled ^ action[None, :]
-    return out
+            for a_ns, start, n in side:
+                if crossed(c_ns, a_ns):  # context-major: each context feature with each of the block's
+                    pool.append(np.tile(np.arange(start, start + n, dtype=np.int64), n_c))
+                    ctx.append(np.repeat(np.arange(context_at[c], context_at[c] + n_c, dtype=np.int64), n))
+                    count += n * n_c
+        starts.append(starts[-1] + count)
+    out = [np.concatenate(p) if p else np.zeros(0, np.int64) for p in (pool, ctx)] + [
+        np.array(starts, np.int64)
+    ]
+    for array in out:
+        array.flags.writeable = False
+    return _Layout(action=out[0], context=out[1], starts=out[2])

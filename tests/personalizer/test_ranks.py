@@ -9,6 +9,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import orjson
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
@@ -64,6 +65,23 @@ def test_cached_arrays_cannot_be_changed_by_a_caller() -> None:
         features.hashes[0][0] = 1
 
 
+def test_the_event_keeps_the_request_as_json_text_made_from_the_cache_keys() -> None:
+    body = rank_body(excludedActions=["y"])
+    request = ranks.RankRequest(body["contextFeatures"], body["actions"], ["y"], None, False)
+    context, actions, excluded = ranks.prepare("", request).json
+    assert orjson.loads(context) == body["contextFeatures"]
+    assert actions == orjson.dumps(body["actions"]).decode()
+    assert orjson.loads(excluded) == ["y"]
+    odd = [
+        {"features": [{"a": 1}], "id": "b"},
+        {"id": "c", "features": [{"n": 2**70}]},
+    ]  # other order, huge int
+    request = ranks.RankRequest([], odd, [], None, False)
+    assert orjson.loads(ranks.prepare("", request).json[1].replace(str(2**70), "0")) == [
+        {"features": [{"a": 1}], "id": "b"}, {"id": "c", "features": [{"n": 0}]},
+    ]  # fmt: skip
+
+
 def test_serving_many_requests_together_gives_each_what_it_gets_alone() -> None:
     rng = random.Random(3)
     theta = np.random.default_rng(4).normal(size=1 << MATHS.bits)
@@ -92,16 +110,29 @@ def test_serving_many_requests_together_gives_each_what_it_gets_alone() -> None:
                 alone.policy_choice,
                 alone.min_probability,
             )
-            z = rows.dot(theta)
-            ref = learning.ranking.rank(
-                z, learning.event_rng(event_id), allowed=allowed, min_probability=alone.min_probability
+            expected = _reference(
+                rows.dot(theta), allowed, alone.min_probability, learning.event_draw(event_id), mode
             )
-            assert alone.policy_choice == int(np.argmax(np.where(allowed, ref.probabilities, -1.0)))
-            if mode == learning.ONLINE:
-                assert (alone.chosen, alone.probabilities.tolist()) == (
-                    ref.action,
-                    ref.probabilities.tolist(),
-                )
+            assert (served.chosen, np.round(served.probabilities, 12).tolist(), served.order) == expected
+
+
+def _reference(
+    z: np.ndarray, allowed: np.ndarray, floor: float, u: float, mode: str
+) -> tuple[int, list[float], list[int]]:
+    """The ranking computed directly: the masked softmax with its floor, inverse CDF at `u` (or the
+    first allowed action), then the others by (excluded, probability, the policy's, position)."""
+    e = np.where(allowed, np.exp(z - z[allowed].max()), 0.0)
+    policy = np.where(allowed, (1 - allowed.sum() * floor) * e / e.sum() + floor, 0.0)
+    if mode == learning.ONLINE:
+        chosen = int(np.flatnonzero(np.cumsum(policy) > u)[0])
+        shown = policy
+    else:
+        chosen = int(np.flatnonzero(allowed)[0])
+        shown = np.where(np.arange(len(z)) == chosen, 1.0, 0.0)
+    others = sorted(
+        (i for i in range(len(z)) if i != chosen), key=lambda i: (not allowed[i], -shown[i], -policy[i], i)
+    )
+    return chosen, np.round(shown, 12).tolist(), [chosen, *others]
 
 
 def _count(loops: Personalizer) -> int:
