@@ -19,6 +19,7 @@ from service.config import Settings
 from service.personalizer import learning, ranks
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
+from service.policies.repository import WriterConnection
 from service.rl.hashing import FeatureError, HashedFeatures, flatten
 from tests.personalizer.conftest import BASE, rank_body
 
@@ -180,3 +181,23 @@ def test_the_synchronous_rank_and_the_route_serve_the_same_event_alike(
     )  # fmt: skip
     result = loops.rank("another-owner", request)
     assert (result.ranking, result.reward_action_id) == (body["ranking"], body["rewardActionId"])
+
+
+def test_a_rank_whose_commit_fails_is_answered_as_failed_and_leaves_no_event(
+    client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The answer is made from the writer's outcome, which exists only once COMMIT returned: a 201
+    cannot precede its commit, and a failed commit is rolled back and answered as a failure."""
+    assert client.post(f"{BASE}/rank", json=rank_body(eventId="before")).status_code == 201
+
+    def fail(self: WriterConnection) -> None:
+        raise RuntimeError("the disk went away during COMMIT")
+
+    monkeypatch.setattr(WriterConnection, "commit", fail)
+    response = client.post(f"{BASE}/rank", json=rank_body(eventId="lost"))
+    assert response.status_code == 503
+    assert response.json()["error"]["code"] == "InternalServerError"
+    monkeypatch.undo()
+    assert _count(loops) == 1  # "lost" was rolled back
+    assert client.post(f"{BASE}/rank", json=rank_body(eventId="lost")).status_code == 201  # its id is free
+    assert _count(loops) == 2
