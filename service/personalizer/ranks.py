@@ -21,8 +21,10 @@ API processes inserting the same id at once, and a batch's own duplicates keep t
 from __future__ import annotations
 
 import json
+import threading
 import uuid
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from functools import lru_cache
@@ -39,7 +41,7 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.policies.repository import WriteSql
 from service.policies.writes import BatchedAnswer, BatchedWrite, Outcome
-from service.rl.hashing import FeatureError, HashedFeatures, flatten
+from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray
 
 MAX_ACTIONS = 50
@@ -75,6 +77,8 @@ class PreparedRank:
     context: HashedFeatures
     actions: list[HashedFeatures]
     defer_activation: bool
+    action_texts: tuple[bytes, ...] | None
+    """The actions' features as JSON (None when one has no text): the key of their side of phi."""
     json: tuple[str, str, str]
     """The event's context, actions and excluded ids as JSON text, made outside the batch."""
 
@@ -99,6 +103,7 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
         context=context,
         actions=actions,
         defer_activation=request.defer_activation,
+        action_texts=None if any(t is None for t in action_texts) else tuple(t for t in action_texts if t),
         json=(
             context_text.decode() if context_text is not None else _json(request.context),
             _actions_json(request.actions, action_texts),
@@ -249,7 +254,7 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
     for owner, members in by_loop.items():
         loop = loops[owner]
         featurizer = loop.maths.featurizer
-        phis = [featurizer.rows(ranks[i].context, ranks[i].actions, ranks[i].ids) for i in members]
+        phis = [_phi(featurizer, ranks[i]) for i in members]
         served_all = learning.serve_many(
             loop.maths, loop.theta, phis, [ranks[i].allowed for i in members], loop.learning_mode,
             [ranks[i].event_id for i in members],
@@ -273,6 +278,49 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
     for key, (i, result) in answers.items():
         outcomes[i] = RankWritten(result) if key in inserted else RankWritten(None, _used(key[1]))
     return [outcome for outcome in outcomes if outcome is not None]
+
+
+def _phi(featurizer: Featurizer, rank: PreparedRank) -> SparseRows:
+    """``phi(context, a)`` of the rank's actions, their side kept for the action sets seen last."""
+    if rank.action_texts is None:
+        side = featurizer.action_side(rank.context.shape, rank.actions, rank.ids)
+    else:
+        key = (featurizer, rank.context.shape, tuple(rank.ids), rank.action_texts)
+        side = _SIDES.get(key, lambda: featurizer.action_side(rank.context.shape, rank.actions, rank.ids))
+    return featurizer.rows_with(rank.context, side)
+
+
+class _SideCache:
+    """The actions' sides of phi (Featurizer.action_side) of the action sets seen last.
+
+    An application offers the same actions (a page's candidates) again and again: their half of
+    phi's work is done once. Keyed by the actions' ids and JSON texts (and the loop's featurizer
+    and the context's shape); bounded in entries and in size (a side is 24 bytes an entry of phi:
+    `MAX_ENTRIES` keeps an entry of the cache under 1 MB, `size` entries under 64 MB)."""
+
+    MAX_ENTRIES = 40_000
+
+    def __init__(self, size: int = 64) -> None:
+        self.size = size
+        self._items: OrderedDict[Hashable, ActionSide] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: Hashable, make: Callable[[], ActionSide]) -> ActionSide:
+        with self._lock:
+            side = self._items.get(key)
+            if side is not None:
+                self._items.move_to_end(key)
+                return side
+        side = make()
+        if side.hashes.shape[0] <= self.MAX_ENTRIES:
+            with self._lock:
+                self._items[key] = side
+                while len(self._items) > self.size:
+                    self._items.popitem(last=False)
+        return side
+
+
+_SIDES = _SideCache()
 
 
 def _used(event_id: str) -> PersonalizerError:

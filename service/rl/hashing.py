@@ -235,7 +235,17 @@ class Featurizer:
         request's shape (which namespaces, how many features each), kept for the shapes seen last.
         The entries and their order are those of building each row term by term
         (tests/rl/test_hashing.py checks it)."""
-        layout = _layout(self.interactions, self.action_ids, (context.shape, tuple(a.shape for a in actions)))
+        return self.rows_with(context, self.action_side(context.shape, actions, action_ids))
+
+    def action_side(
+        self,
+        context_shape: tuple[tuple[str, int], ...],
+        actions: Sequence[HashedFeatures],
+        action_ids: Sequence[str],
+    ) -> ActionSide:
+        """What `rows` takes from the actions alone (for a context of this shape): a caller that
+        offers the same actions again may keep it (service/personalizer/ranks.py does)."""
+        layout = _layout(self.interactions, self.action_ids, (context_shape, tuple(a.shape for a in actions)))
         side_h = [h for a in actions for h in a.hashes]
         side_v = [v for a in actions for v in a.values]
         if self.action_ids:  # each action's `_action: id=<id>` (with_action_id), after all the features
@@ -245,15 +255,26 @@ class Featurizer:
             side_v.append(np.ones(len(action_ids)))
         pool_h = np.concatenate(side_h) if side_h else np.zeros(0, np.uint64)
         pool_v = np.concatenate(side_v) if side_v else np.zeros(0)
+        side = ActionSide(
+            context_shape, pool_h[layout.action], pool_v[layout.action], layout.context, layout.starts
+        )
+        for array in (side.hashes, side.values):
+            array.flags.writeable = False
+        return side
+
+    def rows_with(self, context: HashedFeatures, side: ActionSide) -> SparseRows:
+        """`rows` from the actions' side and the context (of the shape the side was made for)."""
+        if context.shape != side.context_shape:
+            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
         with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
             context_h = np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME)
         context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
-        h = pool_h[layout.action] ^ context_h[layout.context]  # Vowpal Wabbit's quadratic index
+        h = side.hashes ^ context_h[side.context]  # Vowpal Wabbit's quadratic index
         mask = np.uint64(self.dimension - 1)
         return SparseRows(
             indices=(h & mask).astype(np.int64),
-            values=pool_v[layout.action] * context_v[layout.context],
-            starts=layout.starts,
+            values=side.values * context_v[side.context],
+            starts=side.starts,
         )
 
     def _crossed(self, context_namespace: str, action_namespace: str) -> bool:
@@ -265,6 +286,19 @@ class Featurizer:
 
 Shape = tuple[tuple[tuple[str, int], ...], tuple[tuple[tuple[str, int], ...], ...]]
 """A request's shape: the context's (namespace, feature count)s, and each action's (without its id)."""
+
+
+@dataclass(frozen=True)
+class ActionSide:
+    """The actions' part of every entry of `Featurizer.rows` (read-only arrays): the hash and value
+    of the action-side feature of each entry, the context feature it is mixed with (the index past
+    the context's features: none), and where each action's row starts."""
+
+    context_shape: tuple[tuple[str, int], ...]
+    hashes: NDArray[np.uint64]
+    values: NDArray[np.float64]
+    context: NDArray[np.int64]
+    starts: NDArray[np.int64]
 
 
 _NEUTRAL_HASH = np.zeros(1, np.uint64)

@@ -83,6 +83,24 @@ def test_the_event_keeps_the_request_as_json_text_made_from_the_cache_keys() -> 
     ]  # fmt: skip
 
 
+def test_phi_from_the_kept_side_of_the_actions_is_phi_made_afresh() -> None:
+    featurizer = MATHS.featurizer
+    for context in (
+        [{"user": {"type": "a", "age": 3}}],
+        [{"user": {"type": "b", "age": 5}}],
+        [{"u": {"n": None}}],
+    ):
+        body = rank_body()
+        request = ranks.RankRequest(context, body["actions"], [], None, False)
+        for _ in range(2):  # the second time, the actions' side comes from the cache
+            rank = ranks.prepare("", request)
+            assert rank.action_texts is not None
+            phi, fresh = ranks._phi(featurizer, rank), featurizer.rows(rank.context, rank.actions, rank.ids)
+            assert phi.indices.tolist() == fresh.indices.tolist()
+            assert phi.values.tolist() == fresh.values.tolist()
+            assert phi.starts.tolist() == fresh.starts.tolist()
+
+
 def test_serving_many_requests_together_gives_each_what_it_gets_alone() -> None:
     rng = random.Random(3)
     theta = np.random.default_rng(4).normal(size=1 << MATHS.bits)
