@@ -10,20 +10,29 @@ After the run, the events logged in the database are counted against the 201 ans
 answered rank must be durably there.
 
     PYTHONPATH=$PWD .venv/bin/python -m bench.personalizer --duration 10
+
+`--in-process` measures the service's own work instead: the ASGI application called directly by
+`--concurrency` tasks in this process (no HTTP, no client), printing ranks/s and the process's CPU
+time a rank; with `--profile FILE` under cProfile (stats written to FILE, the top printed).
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import cProfile
 import json
 import os
+import pstats
 import shutil
 import sqlite3
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
+from starlette.types import Message
 
 from bench.http import DECISION_BODY, PythonLoad, Server, Target, free_port, run_phase
 
@@ -52,7 +61,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--concurrency", type=int, default=16)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--warmup", type=float, default=2.0)
+    parser.add_argument("--in-process", action="store_true", help="call the ASGI app in this process")
+    parser.add_argument("--profile", type=Path, help="with --in-process: cProfile stats to this file")
     args = parser.parse_args(argv)
+    if args.in_process:
+        return in_process(args.concurrency, args.duration, args.profile)
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
     database = workdir / "pgs.db"
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
@@ -102,6 +115,71 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(f"events logged: {logged} (the measured phase answered {answered} with 201, plus the warm-up's)")
     return 0 if rank_phase.non_2xx == 0 and bare_phase.non_2xx == 0 and logged >= answered else 1
+
+
+def in_process(concurrency: int, duration: float, profile: Path | None) -> int:
+    """Ranks/s and CPU a rank with the app called as ASGI (see the module), on a fresh SQLite file."""
+    from service.app import create_app
+    from service.config import Settings
+    from service.migrate import upgrade
+
+    workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
+    url = f"sqlite:///{workdir / 'pgs.db'}"
+    upgrade(url)
+    app = create_app(Settings(database_url=url, log_level="warning"))
+    body = rank_body()
+    scope = {
+        "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+        "path": "/personalizer/v1.0/rank", "raw_path": b"/personalizer/v1.0/rank", "query_string": b"",
+        "root_path": "", "headers": [(b"host", b"bench"), (b"content-type", b"application/json")],
+        "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
+    }  # fmt: skip
+
+    async def rank() -> int:
+        status, received = 0, False
+
+        async def receive() -> Message:
+            nonlocal received
+            if received:  # the app asks again only when waiting for a disconnect
+                await asyncio.Event().wait()
+            received = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message: Message) -> None:
+            nonlocal status
+            status = message.get("status", status)
+
+        await app({**scope, "headers": list(scope["headers"]), "state": {}}, receive, send)
+        return status
+
+    async def run() -> tuple[int, float, float]:
+        done = 0
+        async with app.router.lifespan_context(app):
+            assert await rank() == 201
+            stop = time.monotonic() + duration
+
+            async def client() -> None:
+                nonlocal done
+                while time.monotonic() < stop:
+                    if await rank() != 201:
+                        raise RuntimeError("a rank was not answered 201")
+                    done += 1
+
+            cpu, wall = time.process_time(), time.monotonic()
+            await asyncio.gather(*(client() for _ in range(concurrency)))
+            return done, time.monotonic() - wall, time.process_time() - cpu
+
+    profiler = cProfile.Profile()
+    if profile is not None:
+        profiler.enable()
+    done, wall, cpu = asyncio.run(run())
+    if profile is not None:
+        profiler.disable()
+        profiler.dump_stats(profile)
+        pstats.Stats(str(profile)).sort_stats("tottime").print_stats(25)
+    shutil.rmtree(workdir, ignore_errors=True)
+    print(f"in process: {done / wall:.0f} rank/s, {1e3 * cpu / done:.2f} ms of CPU a rank ({done} ranks)")
+    return 0
 
 
 if __name__ == "__main__":
