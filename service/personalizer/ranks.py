@@ -106,7 +106,7 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
         action_texts=None if any(t is None for t in action_texts) else tuple(t for t in action_texts if t),
         json=(
             context_text.decode() if context_text is not None else _json(request.context),
-            _actions_json(request.actions, action_texts),
+            _json(request.actions),  # one call: as cheap as joining the features' texts (measured)
             _json(list(request.excluded)),
         ),
     )
@@ -118,18 +118,6 @@ def _text(features: Any) -> bytes | None:
         return orjson.dumps(features, option=orjson.OPT_NON_STR_KEYS)
     except TypeError:
         return None
-
-
-def _actions_json(actions: list[dict[str, Any]], texts: list[bytes | None]) -> str:
-    """The actions as JSON, made of their features' texts (orjson's own output for the list)."""
-    if any(t is None for t in texts) or any(list(a) != ["id", "features"] for a in actions):
-        return _json(actions)
-    parts = [
-        b'{"id":' + orjson.dumps(a["id"]) + b',"features":' + t + b"}"
-        for a, t in zip(actions, texts, strict=True)
-        if t
-    ]
-    return (b"[" + b",".join(parts) + b"]").decode()
 
 
 def hashed(features: Any, text: bytes | None = None) -> HashedFeatures:

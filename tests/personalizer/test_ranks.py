@@ -66,7 +66,7 @@ def test_cached_arrays_cannot_be_changed_by_a_caller() -> None:
         features.hashes[0][0] = 1
 
 
-def test_the_event_keeps_the_request_as_json_text_made_from_the_cache_keys() -> None:
+def test_the_event_keeps_the_request_as_json_text() -> None:
     body = rank_body(excludedActions=["y"])
     request = ranks.RankRequest(body["contextFeatures"], body["actions"], ["y"], None, False)
     context, actions, excluded = ranks.prepare("", request).json
