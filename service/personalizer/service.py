@@ -2,8 +2,9 @@
 
 Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
 is ranks.py's, batched by the policies' writer when the HTTP route asks.
-Concurrency: an update locks its event, then its loop (`FOR UPDATE` on PostgreSQL; SQLite's
-`BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
+Concurrency: an update locks its event, then its loop (`FOR UPDATE`, and `FOR NO KEY UPDATE` for
+the loop, on PostgreSQL: the inserts of rank events, which reference the loop, are not held up;
+SQLite's `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
 every event is learned from at most once whoever (client, activation, worker) gets there first.
 The default-reward sweep takes due events with `SKIP LOCKED`, so workers share the work.
 """
