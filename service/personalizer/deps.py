@@ -2,11 +2,13 @@
 
 Keys: `Ocp-Apim-Subscription-Key` must be one of our API keys when `PGS_AUTH=required` (each key
 has its own loop); with authentication disabled the header is not checked and there is one loop.
+Both dependencies are async, so that a route pays no thread hop for them.
 """
 
 from __future__ import annotations
 
-from typing import Annotated
+import asyncio
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 
@@ -21,21 +23,31 @@ ACCESS_DENIED = (
 )
 
 
-def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
-    """The loop's owner: the API key's id, or the one anonymous loop without authentication."""
-    state = request.app.state
+async def owner_of(state: Any, key: str | None) -> str:
+    """The loop's owner: the API key's id, or the one anonymous loop without authentication.
+
+    SQLite answers the key's primary-key read in microseconds, so it is made inline (as
+    service/auth/middleware.py does); PostgreSQL's round trip is made in a thread."""
     if state.settings.auth != "required":
         return ANONYMOUS_OWNER
-    key_id = state.keys.key_id_for(key.strip()) if key else None
+    key_id = None
+    if key and state.keys.engine.dialect.name == "sqlite":
+        key_id = state.keys.key_id_for(key.strip())
+    elif key:
+        key_id = await asyncio.to_thread(state.keys.key_id_for, key.strip())
     if key_id is None:
         raise PersonalizerError(401, "401", ACCESS_DENIED)
     return str(key_id)
 
 
+async def _owner(request: Request, key: Annotated[str | None, Header(alias=KEY_HEADER)] = None) -> str:
+    return await owner_of(request.app.state, key)
+
+
 Owner = Annotated[str, Depends(_owner)]
 
 
-def _personalizer(request: Request) -> Personalizer:
+async def _personalizer(request: Request) -> Personalizer:
     personalizer: Personalizer = request.app.state.personalizer
     return personalizer
 

@@ -34,15 +34,15 @@ from service.personalizer.policy import (
     percentage_of,
     render_arguments,
 )
+from service.personalizer.rank_answer import serve_rank
 from service.personalizer.schemas import (
-    RankedAction,
     RankRequestBody,
     RankResponseBody,
     RewardRequestBody,
     ServiceConfiguration,
     configuration_body,
 )
-from service.personalizer.service import DEFAULTS, RankRequest
+from service.personalizer.service import DEFAULTS
 
 API_VERSION = "2022-09-01-preview"
 GATEWAY_NOT_FOUND = "404"  # the code of Azure's gateway, as its 401 is "401"
@@ -97,13 +97,9 @@ router = APIRouter(dependencies=[Depends(_api_version)])
 
 
 @router.post("/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
-def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> RankResponseBody:
-    result = loops.rank(owner, _rank_request(body))
-    return RankResponseBody(
-        ranking=[RankedAction(**r) for r in result.ranking],
-        event_id=result.event_id,
-        reward_action_id=result.reward_action_id,
-    )
+async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
+    answer = await serve_rank(loops, owner, body)  # the /v1.0 route's, on the writer's group commit
+    return Response(answer, status_code=201, media_type="application/json")
 
 
 @router.post("/events/{eventId}/reward", status_code=204)
@@ -194,19 +190,6 @@ def policy_body(loop: PersonalizerLoop) -> dict[str, str]:
         extra=loop.policy_extra,
     )
     return {"name": loop.policy_name or DEFAULT_NAME, "arguments": arguments}
-
-
-def _rank_request(body: RankRequestBody) -> RankRequest:
-    def objects(features: Any) -> list[dict[str, Any]]:
-        return [features] if isinstance(features, dict) else list(features or [])
-
-    return RankRequest(
-        context=objects(body.context_features),
-        actions=[{"id": a.id, "features": objects(a.features)} for a in body.actions],
-        excluded=list(body.excluded_actions or []),
-        event_id=body.event_id,
-        defer_activation=bool(body.defer_activation),
-    )
 
 
 def _check_mode_change(loop: PersonalizerLoop, changes: dict[str, Any]) -> None:

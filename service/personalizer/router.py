@@ -1,13 +1,16 @@
 """The Personalizer API: a FastAPI sub-application mounted at /personalizer (its own error shape).
 
 Routes are sync functions (FastAPI runs them in its thread pool): each is one or two short
-transactions of service.py. Keys: service/personalizer/deps.py. The v1.0 shape is here; the
-2022-09-01-preview shape is service/personalizer/preview.py, on the same loops.
+transactions of service.py; but rank, the hot one, is async: its event is committed by the
+application's writer in a group commit with the ranks in flight (service/personalizer/ranks.py).
+Keys: service/personalizer/deps.py. The v1.0 shape is here; the 2022-09-01-preview shape is
+service/personalizer/preview.py, on the same loops.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -25,34 +28,35 @@ from service.personalizer.deps import Loops, Owner
 from service.personalizer.durations import parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
 from service.personalizer.preview import router as preview_router
+from service.personalizer.rank_answer import serve_rank
 from service.personalizer.schemas import (
-    RankedAction,
     RankRequestBody,
     RankResponseBody,
     RewardRequestBody,
     ServiceConfiguration,
     configuration_body,
 )
-from service.personalizer.service import Personalizer, RankRequest
+from service.personalizer.service import Personalizer
+from service.policies.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 
+RANK_PATH = "/v1.0/rank"
 
-def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
+
+def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer | None = None) -> FastAPI:
+    """`writer`: the application's, whose group commit logs the rank events (without one, each rank
+    is a transaction of its own)."""
     app = FastAPI(title="Personalizer", openapi_url=None, docs_url=None, redoc_url=None)
     app.state.settings = settings
     app.state.keys = KeyLookup(engine)
-    app.state.personalizer = Personalizer(engine)
+    app.state.personalizer = Personalizer(engine, writer)
     _install_errors(app, settings)
 
-    @app.post("/v1.0/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
-    def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> RankResponseBody:
-        result = loops.rank(owner, _rank_request(body))
-        return RankResponseBody(
-            ranking=[RankedAction(**r) for r in result.ranking],
-            event_id=result.event_id,
-            reward_action_id=result.reward_action_id,
-        )
+    # Its common case is answered by service/personalizer/fast_rank.py, with the same function.
+    @app.post(RANK_PATH, status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
+    async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
+        return Response(await serve_rank(loops, owner, body), status_code=201, media_type="application/json")
 
     @app.post("/v1.0/events/{eventId}/reward", status_code=204)
     def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
@@ -78,19 +82,6 @@ def create_personalizer_app(settings: Settings, engine: Engine) -> FastAPI:
     return app
 
 
-def _rank_request(body: RankRequestBody) -> RankRequest:
-    def objects(features: Any) -> list[dict[str, Any]]:
-        return [features] if isinstance(features, dict) else list(features or [])
-
-    return RankRequest(
-        context=objects(body.context_features),
-        actions=[{"id": a.id, "features": objects(a.features)} for a in body.actions],
-        excluded=list(body.excluded_actions or []),
-        event_id=body.event_id,
-        defer_activation=bool(body.defer_activation),
-    )
-
-
 def _changes(body: ServiceConfiguration) -> dict[str, Any]:
     changes: dict[str, Any] = {
         "reward_wait_seconds": parse_duration(body.reward_wait_time),
@@ -111,37 +102,51 @@ def _changes(body: ServiceConfiguration) -> dict[str, Any]:
     return changes
 
 
-def _error(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSONResponse:
-    return JSONResponse(exc.body(), status_code=exc.status, headers=headers)
+def error_response(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(exc.body(), status_code=exc.status, headers=headers or exc.headers)
+
+
+def invalid_request(errors: Sequence[Any]) -> PersonalizerError:
+    """FastAPI's validation errors (located under ``body``) as Personalizer's 400."""
+    problems = "; ".join(
+        f"{'.'.join(str(p) for p in err.get('loc', ())[1:]) or 'body'}: {err.get('msg', '')}"
+        for err in errors
+    )
+    return PersonalizerError(400, BAD_REQUEST, f"The request is invalid: {problems}")
+
+
+def database_error(exc: DBAPIError, settings: Settings) -> PersonalizerError:
+    """A database error as Personalizer's: its refusal (503, 507) when it is one, else a 500."""
+    refusal = database_refusal(exc, retry_after=settings.retry_after_seconds)
+    if refusal is None:
+        log.exception("database error", exc_info=exc)
+        return PersonalizerError(500, INTERNAL, "The service failed; nothing was changed.")
+    return PersonalizerError(refusal.status, INTERNAL, refusal.detail, headers=refusal.headers)
+
+
+def unexpected_error(exc: Exception) -> PersonalizerError:
+    log.exception("unexpected error", exc_info=exc)
+    return PersonalizerError(500, INTERNAL, "The service failed unexpectedly.")
 
 
 def _install_errors(app: FastAPI, settings: Settings) -> None:
     @app.exception_handler(PersonalizerError)
     async def _personalizer(_request: Request, exc: PersonalizerError) -> Response:
-        return _error(exc)
+        return error_response(exc)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> Response:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in err.get('loc', ())[1:]) or 'body'}: {err.get('msg', '')}"
-            for err in exc.errors()
-        )
-        return _error(PersonalizerError(400, BAD_REQUEST, f"The request is invalid: {problems}"))
+        return error_response(invalid_request(exc.errors()))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_request: Request, exc: StarletteHTTPException) -> Response:
         code = NOT_FOUND if exc.status_code == 404 else BAD_REQUEST
-        return _error(PersonalizerError(exc.status_code, code, str(exc.detail)))
+        return error_response(PersonalizerError(exc.status_code, code, str(exc.detail)))
 
     @app.exception_handler(DBAPIError)
     async def _database(_request: Request, exc: DBAPIError) -> Response:
-        refusal = database_refusal(exc, retry_after=settings.retry_after_seconds)
-        if refusal is None:
-            log.exception("database error", exc_info=exc)
-            return _error(PersonalizerError(500, INTERNAL, "The service failed; nothing was changed."))
-        return _error(PersonalizerError(refusal.status, INTERNAL, refusal.detail), headers=refusal.headers)
+        return error_response(database_error(exc, settings))
 
     @app.exception_handler(Exception)
     async def _unexpected(_request: Request, exc: Exception) -> Response:
-        log.exception("unexpected error", exc_info=exc)
-        return _error(PersonalizerError(500, INTERNAL, "The service failed unexpectedly."))
+        return error_response(unexpected_error(exc))

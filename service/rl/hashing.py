@@ -45,6 +45,7 @@ import hashlib
 import math
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
@@ -118,8 +119,12 @@ def _json_type(value: Any) -> str:
     return type(value).__name__
 
 
+@lru_cache(maxsize=1 << 16)
 def feature_hash(namespace: str, name: str) -> int:
-    """The 64-bit hash of one feature (before cutting to ``bits``)."""
+    """The 64-bit hash of one feature (before cutting to ``bits``).
+
+    Kept for the last 65,536 names: a request's feature names repeat from one request to the next
+    (a numeric feature's value is not part of its name), and the cache makes a hash a dict lookup."""
     digest = hashlib.blake2b(f"{namespace}\0{name}".encode(), digest_size=8).digest()
     return int.from_bytes(digest, "little")
 
@@ -144,6 +149,11 @@ class HashedFeatures:
             hashes=tuple(np.array(h, dtype=np.uint64) for h, _ in groups.values()),
             values=tuple(np.array(v, dtype=np.float64) for _, v in groups.values()),
         )
+
+    @cached_property
+    def shape(self) -> tuple[tuple[str, int], ...]:
+        """(namespace, number of features) of each namespace: what `Featurizer.rows` lays out by."""
+        return tuple((ns, int(h.shape[0])) for ns, h in zip(self.namespaces, self.hashes, strict=True))
 
     def with_action_id(self, action_id: str) -> HashedFeatures:
         """These features plus the action's own indicator ``_action: id=<id>``."""
@@ -172,10 +182,15 @@ class SparseRows:
         return self.indices[a:b], self.values[a:b]
 
     def dot(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``z_k = theta . phi_k`` for every row."""
+        """``z_k = theta . phi_k`` for every row (one segmented sum: a few times cheaper than
+        ``bincount`` by row ids; empty rows are left out of it, since it would give them the next
+        row's first entry)."""
         products = theta[self.indices] * self.values
-        sums = np.bincount(self.row_ids(), weights=products, minlength=self.n_rows)
-        return sums.astype(np.float64, copy=False)
+        out = np.zeros(self.n_rows)
+        filled = self.starts[1:] > self.starts[:-1]
+        if filled.any():
+            out[filled] = np.add.reduceat(products, self.starts[:-1][filled])
+        return out
 
     def row_ids(self) -> NDArray[np.int64]:
         """The row of each entry."""
@@ -209,28 +224,57 @@ class Featurizer:
     def rows(
         self, context: HashedFeatures, actions: Sequence[HashedFeatures], action_ids: Sequence[str]
     ) -> SparseRows:
-        """``phi(context, a)`` for each action, in order."""
+        """``phi(context, a)`` for each action, in order.
+
+        Each row holds the action's features (its namespaces in order, then ``_action``), then for
+        each context namespace and each action namespace crossed with it, the products of their
+        features (context-major). It is computed for all the actions at once: every entry is one
+        action-side feature (of the "pool": every action's features side by side, then their ids)
+        mixed with one context feature, or with none for the linear terms (a neutral entry: hash 0,
+        which XOR leaves alone, and value 1); which ones is a `_Layout` that depends only on the
+        request's shape (which namespaces, how many features each), kept for the shapes seen last.
+        The entries and their order are those of building each row term by term
+        (tests/rl/test_hashing.py checks it)."""
+        return self.rows_with(context, self.action_side(context.shape, actions, action_ids))
+
+    def action_side(
+        self,
+        context_shape: tuple[tuple[str, int], ...],
+        actions: Sequence[HashedFeatures],
+        action_ids: Sequence[str],
+    ) -> ActionSide:
+        """What `rows` takes from the actions alone (for a context of this shape): a caller that
+        offers the same actions again may keep it (service/personalizer/ranks.py does)."""
+        layout = _layout(self.interactions, self.action_ids, (context_shape, tuple(a.shape for a in actions)))
+        side_h = [h for a in actions for h in a.hashes]
+        side_v = [v for a in actions for v in a.values]
+        if self.action_ids:  # each action's `_action: id=<id>` (with_action_id), after all the features
+            side_h.append(
+                np.array([feature_hash(ACTION_NAMESPACE, f"id={i}") for i in action_ids], np.uint64)
+            )
+            side_v.append(np.ones(len(action_ids)))
+        pool_h = np.concatenate(side_h) if side_h else np.zeros(0, np.uint64)
+        pool_v = np.concatenate(side_v) if side_v else np.zeros(0)
+        side = ActionSide(
+            context_shape, pool_h[layout.action], pool_v[layout.action], layout.context, layout.starts
+        )
+        for array in (side.hashes, side.values):
+            array.flags.writeable = False
+        return side
+
+    def rows_with(self, context: HashedFeatures, side: ActionSide) -> SparseRows:
+        """`rows` from the actions' side and the context (of the shape the side was made for)."""
+        if context.shape != side.context_shape:
+            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
+        with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
+            context_h = np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME)
+        context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        h = side.hashes ^ context_h[side.context]  # Vowpal Wabbit's quadratic index
         mask = np.uint64(self.dimension - 1)
-        all_idx: list[NDArray[np.int64]] = []
-        all_val: list[NDArray[np.float64]] = []
-        starts = [0]
-        for action, action_id in zip(actions, action_ids, strict=True):
-            side = action.with_action_id(action_id) if self.action_ids else action
-            parts_h: list[NDArray[np.uint64]] = list(side.hashes)
-            parts_v: list[NDArray[np.float64]] = list(side.values)
-            for c_ns, c_h, c_v in zip(context.namespaces, context.hashes, context.values, strict=True):
-                for a_ns, a_h, a_v in zip(side.namespaces, side.hashes, side.values, strict=True):
-                    if self._crossed(c_ns, a_ns):
-                        parts_h.append(_mix(c_h, a_h).ravel())
-                        parts_v.append(np.outer(c_v, a_v).ravel())
-            h = np.concatenate(parts_h) if parts_h else np.zeros(0, np.uint64)
-            all_idx.append((h & mask).astype(np.int64))
-            all_val.append(np.concatenate(parts_v) if parts_v else np.zeros(0))
-            starts.append(starts[-1] + int(h.shape[0]))
         return SparseRows(
-            indices=np.concatenate(all_idx) if all_idx else np.zeros(0, np.int64),
-            values=np.concatenate(all_val) if all_val else np.zeros(0),
-            starts=np.array(starts, dtype=np.int64),
+            indices=(h & mask).astype(np.int64),
+            values=side.values * context_v[side.context],
+            starts=side.starts,
         )
 
     def _crossed(self, context_namespace: str, action_namespace: str) -> bool:
@@ -240,9 +284,77 @@ class Featurizer:
         )
 
 
-def _mix(context: NDArray[np.uint64], action: NDArray[np.uint64]) -> NDArray[np.uint64]:
-    """Vowpal Wabbit's quadratic index: ``(h_context * FNV_prime) XOR h_action`` modulo 2**64."""
-    with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
-        scaled = context[:, None] * np.uint64(_FNV_PRIME)
-    out: NDArray[np.uint64] = scaled ^ action[None, :]
-    return out
+Shape = tuple[tuple[tuple[str, int], ...], tuple[tuple[tuple[str, int], ...], ...]]
+"""A request's shape: the context's (namespace, feature count)s, and each action's (without its id)."""
+
+
+@dataclass(frozen=True)
+class ActionSide:
+    """The actions' part of every entry of `Featurizer.rows` (read-only arrays): the hash and value
+    of the action-side feature of each entry, the context feature it is mixed with (the index past
+    the context's features: none), and where each action's row starts."""
+
+    context_shape: tuple[tuple[str, int], ...]
+    hashes: NDArray[np.uint64]
+    values: NDArray[np.float64]
+    context: NDArray[np.int64]
+    starts: NDArray[np.int64]
+
+
+_NEUTRAL_HASH = np.zeros(1, np.uint64)
+_NEUTRAL_VALUE = np.ones(1)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Each entry of the rows as (pool entry, context entry): `action` indexes the pool of
+    `Featurizer.rows` (every action's features in order, then the action ids), `context` the
+    context's features in order, the last index (one past them) being the neutral entry of the
+    linear terms."""
+
+    action: NDArray[np.int64]
+    context: NDArray[np.int64]
+    starts: NDArray[np.int64]
+
+
+@lru_cache(maxsize=64)
+def _layout(interactions: tuple[tuple[str, str], ...], action_ids: bool, shape: Shape) -> _Layout:
+    context, actions = shape
+
+    def crossed(c_ns: str, a_ns: str) -> bool:
+        return any(c in (WILDCARD, c_ns) and a in (WILDCARD, a_ns) for c, a in interactions)
+
+    n_features = sum(n for action in actions for _, n in action)
+    n_context = sum(n for _, n in context)
+    context_at = [sum(n for _, n in context[:c]) for c in range(len(context))]
+    at, blocks = 0, []  # each action namespace's (namespace, start in the pool, count), per action
+    for k, action in enumerate(actions):
+        side = []
+        for ns, n in action:
+            side.append((ns, at, n))
+            at += n
+        if action_ids:  # the ids are the pool's last K entries
+            side.append((ACTION_NAMESPACE, n_features + k, 1))
+        blocks.append(side)
+    pool: list[NDArray[np.int64]] = []
+    ctx: list[NDArray[np.int64]] = []
+    starts = [0]
+    for side in blocks:
+        count = 0
+        for _, start, n in side:  # the linear terms
+            pool.append(np.arange(start, start + n, dtype=np.int64))
+            ctx.append(np.full(n, n_context, dtype=np.int64))
+            count += n
+        for c, (c_ns, n_c) in enumerate(context):
+            for a_ns, start, n in side:
+                if crossed(c_ns, a_ns):  # context-major: each context feature with each of the block's
+                    pool.append(np.tile(np.arange(start, start + n, dtype=np.int64), n_c))
+                    ctx.append(np.repeat(np.arange(context_at[c], context_at[c] + n_c, dtype=np.int64), n))
+                    count += n * n_c
+        starts.append(starts[-1] + count)
+    out = [np.concatenate(p) if p else np.zeros(0, np.int64) for p in (pool, ctx)] + [
+        np.array(starts, np.int64)
+    ]
+    for array in out:
+        array.flags.writeable = False
+    return _Layout(action=out[0], context=out[1], starts=out[2])
