@@ -39,7 +39,8 @@ from service.errors import DomainError
 from service.problems import domain_problem, validation_problem
 
 Handler = Callable[[Request, dict[str, str], Any], Awaitable[Any]]
-"""(request, path parameters, validated body) -> the JSON-serialisable answer."""
+"""(request, path parameters, validated body) -> the JSON-serialisable answer, or its JSON text
+(bytes) when the handler writes it itself (a batch decision's, service/policies/batch_json.py)."""
 ID_SEGMENT = "[A-Za-z0-9_-]{1,64}"  # service.schemas.ID_PATTERN: anything else, FastAPI answers (422)
 JSON_TYPES = frozenset({b"application/json", b"application/json;charset=utf-8"})
 JSON_HEADERS = [(b"content-type", b"application/json")]
@@ -110,7 +111,7 @@ class FastRoutes:
         except DomainError as exc:
             await domain_problem(exc)(scope, receive, send)
             return
-        content = orjson.dumps(answer)
+        content = answer if isinstance(answer, bytes) else orjson.dumps(answer)
         await send({"type": "http.response.start", "status": route.status_code, "headers": [
             *JSON_HEADERS, (b"content-length", str(len(content)).encode())
         ]})  # fmt: skip

@@ -47,8 +47,9 @@ Mask = list[list[int]] | None
 """The allowed action indices of each head of one decision; None: every action."""
 # (ok per state; per ok state: probabilities per head, action per head, joint probability)
 Decisions = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
-# The same by column: (ok per state; per head: probabilities per ok state, action per ok state; joint)
-DecisionColumns = tuple[list[bool], list[list[list[float]]], list[list[int]], list[float]]
+# The same as arrays: (ok per state; per head its (ok states, k_i) probabilities; the (ok states,
+# heads) actions; the (ok states,) joint probabilities), each C-contiguous
+DecisionColumns = tuple[list[bool], list[FloatArray], NDArray[np.int64], FloatArray]
 NOT_FINITE_FEATURES = "the state's features are not finite numbers (are the values too large?)"
 
 
@@ -225,8 +226,8 @@ class LivePolicy:
         if self.plain_python(len(states), masks):
             return self._decide_plain(states, greedy, rng)
         ok, prs, actions, joint = self._decide_numpy(states, greedy, rng, masks)
-        per_state = [list(row) for row in zip(*prs, strict=True)]
-        return ok, per_state, [list(row) for row in zip(*actions, strict=True)], joint
+        per_state = [list(row) for row in zip(*(pr.tolist() for pr in prs), strict=True)]
+        return ok, per_state, actions.tolist(), joint.tolist()
 
     def decide_columns(
         self,
@@ -235,13 +236,19 @@ class LivePolicy:
         rng: np.random.Generator,
         masks: list[Mask] | None = None,
     ) -> DecisionColumns:
-        """`decide`'s answer by head rather than by state (what a batch's answer is built from: the
-        engine computes columns, and turning them into one list per state cost as much again)."""
+        """`decide`'s answer as the engine's arrays rather than one list per state (what a batch's
+        answer and rows are built from, in bulk: turning the columns into lists per state cost as
+        much again as the maths)."""
         if not self.plain_python(len(states), masks):
             return self._decide_numpy(states, greedy, rng, masks)
         ok, prs, actions, joint = self._decide_plain(states, greedy, rng)
-        heads = range(len(self.heads))
-        return ok, [[p[i] for p in prs] for i in heads], [[a[i] for a in actions] for i in heads], joint
+        n = len(prs)
+        by_head = [
+            np.array([p[i] for p in prs], dtype=np.float64).reshape(n, k)
+            for i, k in enumerate(self.head_sizes)
+        ]
+        a = np.array(actions, dtype=np.int64).reshape(n, len(self.heads))
+        return ok, by_head, a, np.array(joint, dtype=np.float64)
 
     def _decide_numpy(
         self,
@@ -259,7 +266,7 @@ class LivePolicy:
             self.theta, phi[ok], rng, np.asarray(greedy)[ok],
             None if allowed is None else allowed[ok], self.min_probability,
         )  # fmt: skip
-        return ok.tolist(), [pr.tolist() for pr in prs], actions.T.tolist(), joint.tolist()
+        return ok.tolist(), [np.ascontiguousarray(pr) for pr in prs], np.ascontiguousarray(actions), joint
 
     def _decide_plain(
         self, states: list[list[float]], greedy: list[bool], rng: np.random.Generator

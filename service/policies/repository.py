@@ -15,9 +15,10 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
-from itertools import chain
+from itertools import chain, repeat
 from typing import Any, TypeVar
 
 import orjson
@@ -49,18 +50,94 @@ def stored_time(value: Any) -> datetime:
 
 INSERT_ROWS = 1000
 """Most rows of one INSERT: 11,000 parameters, within SQLite's 32,766 and PostgreSQL's 65,535."""
+_DECISION_INSERT = (
+    "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
+    "episode_id, step, activated_at, created_at) "
+)
+
+
+@dataclass(frozen=True, slots=True)
+class NewDecisions:
+    """Decisions to insert, column by column, all of one policy at one version: a batch decision's,
+    or the single decisions of one policy in a transaction. The texts are JSON."""
+
+    policy_id: str
+    policy_version: int
+    ids: list[str]
+    states: list[str]
+    actions: list[str]
+    probabilities: list[float]
+    allowed: list[str | None] | None = None  # None: every decision allowed every action
+    episode_ids: list[str | None] | None = None  # None: no decision is an episode's step
+    steps: list[int | None] | None = None  # given with episode_ids: None where that is None
+    active: bool | list[bool] = True
+    """Whether its reward window starts now (activated_at = created_at), for all or per decision."""
+
+    def rows(self, now: Any) -> list[tuple[Any, ...]]:
+        """The rows, in the INSERT's column order (PostgreSQL's statement takes them so)."""
+        n = len(self.ids)
+        active = [self.active] * n if isinstance(self.active, bool) else self.active
+        return list(zip(
+            self.ids, repeat(self.policy_id), repeat(self.policy_version), self.states, self.actions,
+            repeat(None) if self.allowed is None else self.allowed, self.probabilities,
+            repeat(None) if self.episode_ids is None else self.episode_ids,
+            repeat(None) if self.steps is None else self.steps, [now if a else None for a in active],
+            repeat(now), strict=False,
+        ))  # fmt: skip
 
 
 @lru_cache(maxsize=64)
-def _insert_decisions_sql(postgres: bool, n: int) -> str:
-    """The text of an INSERT of `n` decisions (the sizes seen last are kept: a batch repeats its size)."""
-    m = "%s" if postgres else "?"
-    js = f"CAST({m} AS JSON)" if postgres else m
-    row = f"({m}, {m}, {m}, {js}, {js}, {js}, {m}, {m}, {m}, {m}, {m})"
-    return (
-        "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
-        "episode_id, step, activated_at, created_at) VALUES " + ", ".join([row] * n)
-    )
+def _insert_decisions_sql(n: int) -> str:
+    """PostgreSQL: the text of an INSERT of `n` decisions (the sizes seen last are kept: a batch
+    repeats its size)."""
+    row = "(%s, %s, %s, CAST(%s AS JSON), CAST(%s AS JSON), CAST(%s AS JSON), %s, %s, %s, %s, %s)"
+    return _DECISION_INSERT + "VALUES " + ", ".join([row] * n)
+
+
+@lru_cache(maxsize=64)
+def _insert_sqlite_sql(n: int, allowed: bool, episodes: bool, active: bool | None) -> str:
+    """SQLite: the text of an INSERT of `n` decisions of one `NewDecisions`, whose policy, version
+    and time are bound once (?1, ?2, ?3) and the rest row by row from a VALUES list: id, state,
+    actions, probability, then (if given) allowed, episode id and step, and whether it is active.
+
+    Binding the shared values on every row, and binding NULLs at all, were two thirds of the
+    statement's own time (measured without indexes: 8.3 us a row, against 2.9 this way; Python's
+    sqlite3 adapts every parameter that is not exactly an int, a float or a str, None included).
+    A column given for some rows only binds a sentinel no value of it can be ('' for a text, -1
+    for a step) where it is NULL, and NULLIF turns it back."""
+    columns = ["column1", "?1", "?2", "column2", "column3", "NULL", "column4", "NULL", "NULL",
+               "?3" if active else "NULL", "?3"]  # fmt: skip
+    width = 4
+    if allowed:
+        columns[5], width = f"NULLIF(column{width + 1}, '')", width + 1
+    if episodes:
+        columns[7] = f"NULLIF(column{width + 1}, '')"
+        columns[8], width = f"NULLIF(column{width + 2}, -1)", width + 2
+    if active is None:  # given per row
+        columns[9], width = f"CASE column{width + 1} WHEN 1 THEN ?3 END", width + 1
+    row = "(" + ", ".join(["?"] * width) + ")"
+    return _DECISION_INSERT + f"SELECT {', '.join(columns)} FROM (VALUES {', '.join([row] * n)})"
+
+
+def _sqlite_params(block: NewDecisions, at: int, n: int, now: str) -> list[Any]:
+    """The parameters of `_insert_sqlite_sql` for rows at..at+n of `block`: the shared three, then
+    the rows' columns interleaved by slice assignment (no tuple per row)."""
+    end = at + n
+    columns: list[list[Any]] = [block.ids[at:end], block.states[at:end], block.actions[at:end],
+                                block.probabilities[at:end]]  # fmt: skip
+    if block.allowed is not None:
+        columns.append(["" if a is None else a for a in block.allowed[at:end]])
+    if block.episode_ids is not None and block.steps is not None:
+        columns.append(["" if e is None else e for e in block.episode_ids[at:end]])
+        columns.append([-1 if s is None else s for s in block.steps[at:end]])
+    if not isinstance(block.active, bool):
+        columns.append([int(a) for a in block.active[at:end]])
+    width = len(columns)
+    params: list[Any] = [None] * (3 + width * n)
+    params[:3] = [block.policy_id, block.policy_version, now]
+    for j, column in enumerate(columns):
+        params[3 + j :: width] = column
+    return params
 
 
 class WriteSql:
@@ -133,15 +210,22 @@ class WriteSql:
                 rows,
             )
 
-    def insert_decisions(self, rows: list[tuple[Any, ...]]) -> None:
-        """(id, policy_id, policy_version, state json, actions json, allowed json or None, probability,
-        episode_id or None, step or None, activated_at or None, created_at) per decision: one
-        multi-row INSERT per `INSERT_ROWS` rows (a batch decision's rows in one statement:
-        executemany stepped the statement once a row)."""
-        for at in range(0, len(rows), INSERT_ROWS):
-            chunk = rows[at : at + INSERT_ROWS]
-            sql = _insert_decisions_sql(self.postgres, len(chunk))
-            self.cursor.execute(sql, list(chain.from_iterable(chunk)))
+    def insert_decisions(self, blocks: Sequence[NewDecisions], now: datetime) -> None:
+        """The decisions of `blocks`, created at `now`: a multi-row INSERT per block and per
+        `INSERT_ROWS` rows (executemany stepped the statement once a row)."""
+        time = self.time_param(now)
+        for block in blocks:
+            if self.postgres:
+                rows = block.rows(time)
+                for at in range(0, len(rows), INSERT_ROWS):
+                    chunk = rows[at : at + INSERT_ROWS]
+                    self.cursor.execute(_insert_decisions_sql(len(chunk)), list(chain.from_iterable(chunk)))
+                continue
+            active = block.active if isinstance(block.active, bool) else None
+            for at in range(0, len(block.ids), INSERT_ROWS):
+                n = min(INSERT_ROWS, len(block.ids) - at)
+                sql = _insert_sqlite_sql(n, block.allowed is not None, block.episode_ids is not None, active)
+                self.cursor.execute(sql, _sqlite_params(block, at, n, time))
 
     def hold_key(self, owner: str, key: str, token: str, now: datetime) -> bool:
         """Mark an Idempotency-Key applied in this transaction, if the attempt `token` still holds it

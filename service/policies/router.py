@@ -13,6 +13,7 @@ from service.errors import InvalidInput
 from service.fast_routes import FastRoute
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
+from service.policies.batch_json import decisions_json
 from service.policies.deps import WriterDep, get_writer
 from service.policies.models import Policy
 from service.policies.schemas import (
@@ -38,7 +39,7 @@ from service.policies.schemas import (
     ThetaOut,
 )
 from service.policies.writer import Writer
-from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, Reward
+from service.policies.writes import Decide, DecideMany, DecisionMade, Reward
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["policies"])
@@ -155,30 +156,10 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
     return decision_body(made)
 
 
-def decisions_body(made: DecisionsMade) -> dict[str, Any]:
-    """A batch's decisions as DecisionBatchOut shapes them: each exactly as `decision_body`'s. Built
-    head by head (each head's objects for every state, then zipped per state: a tuple is a JSON
-    array to orjson and a list to pydantic), with no nested loop per decision."""
-    n = len(made.joint)
-    ids: list[str | None] = [*made.ids] if made.ids is not None else [None] * n
-    episodes, steps = made.episode_ids or [None] * n, made.steps or [None] * n
-    policy_id, version, recorded = made.policy_id, made.policy_version, made.recorded
-    by_head = [
-        [{"name": name, "index": a, "label": labels[a], "probabilities": pr}
-         for a, pr in zip(chosen, prs, strict=True)]
-        for (name, labels), chosen, prs in zip(made.heads, made.actions, made.probabilities, strict=True)
-    ]  # fmt: skip
-    return {"decisions": [
-        {"id": d, "policy_id": policy_id, "policy_version": version, "recorded": recorded, "heads": heads,
-         "probability": pr_a, "episode_id": episode_id, "step": step}
-        for d, heads, pr_a, episode_id, step
-        in zip(ids, zip(*by_head, strict=True), made.joint, episodes, steps, strict=True)
-    ]}  # fmt: skip
-
-
 async def decide_batch(
     writer: Writer, caller: Caller, settings: Settings, policy_id: str, body: DecisionBatchIn
-) -> dict[str, Any]:
+) -> bytes:
+    """The batch's answer, as JSON text already (service/policies/batch_json.py)."""
     if len(body.states) > settings.max_batch:
         message = f"at most {settings.max_batch} states per request (PGS_MAX_BATCH), got {len(body.states)}"
         raise InvalidInput(
@@ -193,7 +174,7 @@ async def decide_batch(
     )  # fmt: skip
     made = await writer.decide_many(op)  # returns once committed; a refusal raises
     count_decision(body.record, len(body.states))
-    return decisions_body(made)
+    return decisions_json(made)
 
 
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
@@ -237,12 +218,13 @@ async def create_decision(
 )
 async def create_decisions(
     policy_id: PolicyId, body: DecisionBatchIn, writer: WriterDep, caller: CallerDep, settings: SettingsDep
-) -> dict[str, Any]:
+) -> Response:
     """Up to PGS_MAX_BATCH states (1,024 by default): each answered exactly as a single decision of
     the same state would be, in order, all committed in one transaction before the response. A
     state at fault (wrong length, bad mask) refuses the whole batch (422 naming its index); nothing
     is recorded then."""
-    return await decide_batch(writer, caller, settings, policy_id, body)
+    content = await decide_batch(writer, caller, settings, policy_id, body)  # DecisionBatchOut's JSON
+    return Response(content, status_code=status.HTTP_201_CREATED, media_type="application/json")
 
 
 @router.post(
@@ -278,9 +260,7 @@ async def _fast_decide(request: Request, params: dict[str, str], body: DecisionC
     return await decide(await get_writer(request), caller_of(request), params["policy_id"], body)
 
 
-async def _fast_decide_batch(
-    request: Request, params: dict[str, str], body: DecisionBatchIn
-) -> dict[str, Any]:
+async def _fast_decide_batch(request: Request, params: dict[str, str], body: DecisionBatchIn) -> bytes:
     writer, settings = await get_writer(request), request.app.state.settings
     return await decide_batch(writer, caller_of(request), settings, params["policy_id"], body)
 

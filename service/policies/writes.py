@@ -13,21 +13,21 @@ import os
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC
-from itertools import repeat
 from typing import Any
 
 import numpy as np
 import orjson
+from numpy.typing import NDArray
 
 from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
-from service.policies.domain import LivePolicy, Mask, theta_to_bytes
+from service.policies.domain import FloatArray, LivePolicy, Mask, theta_to_bytes
 from service.policies.episode_sql import load_episodes, write_episodes
 from service.policies.episodes import EndEpisode, EpisodeEnded, attach, check_join, end_episode, join
-from service.policies.repository import WriteSql, stored_time
+from service.policies.repository import NewDecisions, WriteSql, stored_time
 
 OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
 
@@ -116,7 +116,7 @@ class DecisionsMade:
     policy_version: int
     recorded: bool
     heads: list[tuple[str, list[str]]]  # each head's name and action labels
-    probabilities: list[list[list[float]]]  # per head, per state
+    probabilities: list[FloatArray]  # per head, (states, actions of the head), C-contiguous
     actions: list[list[int]]  # per head, per state
     joint: list[float]  # per state
     episode_ids: list[str | None] | None = None  # per state, when the batch stepped episodes
@@ -185,7 +185,7 @@ class UnitOfWork:
         self.sql = sql
         self.policies: dict[str, LivePolicy] = {}
         self.decisions: dict[str, dict[str, Any]] = {}
-        self.new_decisions: list[tuple[Any, ...]] = []
+        self.new_decisions: list[NewDecisions] = []
         self.rewarded: dict[str, tuple[float, str, int | None]] = {}  # version None: no update (yet)
         self.episodes: dict[str, dict[str, Any]] = {}
         self.changed_episodes: set[str] = set()
@@ -230,9 +230,7 @@ class UnitOfWork:
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        self.sql.insert_decisions(  # each row ends in whether it is active: then its activation is now
-            [(*row, now if active else None, now) for *row, active in self.new_decisions]
-        )
+        self.sql.insert_decisions(self.new_decisions, self.now)
         self.sql.mark_rewarded(
             [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
         )
@@ -301,50 +299,55 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
             masks[index] = policy.mask_of(given)
     except InvalidInput as exc:
         raise _at_index(exc, wrong or 0) from None
-    episodes = op.episode_ids or [None] * len(op.states)
-    for index, episode_id in enumerate(episodes):
+    for index, episode_id in enumerate(op.episode_ids or ()):
         if episode_id is not None:
             try:
                 check_join(uow, episode_id, policy, record=op.record)
             except InvalidInput as exc:
                 raise _at_index(exc, index) from None
+    n = len(op.states)
     given_masks = None if op.allowed is None else masks  # None: the engine skips every mask at once
-    ok, prs, actions, joint = policy.decide_columns(op.states, [op.greedy] * len(op.states), rng, given_masks)
+    ok, prs, actions, joint = policy.decide_columns(op.states, [op.greedy] * n, rng, given_masks)
     if not all(ok):
         raise _at_index(InvalidInput(OVERFLOW), ok.index(False))
+    joint_list = joint.tolist()
     ids = None
-    steps: list[int | None] = [None] * len(op.states)
+    episodes = op.episode_ids
+    steps: list[int | None] | None = None if episodes is None else [None] * n
     if op.record:
-        ids = time_ordered_ids(len(op.states))
-        per_state = list(zip(*actions, strict=True))  # each state's action of every head
-        for index, (d, episode_id) in enumerate(zip(ids, episodes, strict=True)):
-            if episode_id is not None:  # a step, in the order of `states`, as _record takes one
-                steps[index] = join(uow, episode_id, uow.now)
-                uow.decisions[d] = {
-                    "id": d, "policy_id": policy.id, "state": op.states[index],
-                    "actions": list(per_state[index]), "allowed": masks[index], "reward": None,
-                    "reward_source": None, "episode_id": episode_id, "step": steps[index],
-                }  # fmt: skip
-        state_texts, action_texts = json_texts(op.states), json_texts(per_state)
-        mask_texts = [None if m is None else uow.sql.json_param(m) for m in masks]
-        active = [op.activate and e is None for e in episodes]  # UnitOfWork.flush makes it times
-        uow.new_decisions += list(zip(
-            ids, repeat(policy.id), repeat(policy.version), state_texts, action_texts, mask_texts, joint,
-            episodes, steps, active, strict=False,
+        ids = time_ordered_ids(n)
+        if episodes is not None and steps is not None:
+            per_state = actions.tolist()  # each state's action of every head
+            for index, (d, episode_id) in enumerate(zip(ids, episodes, strict=True)):
+                if episode_id is not None:  # a step, in the order of `states`, as _record takes one
+                    steps[index] = join(uow, episode_id, uow.now)
+                    uow.decisions[d] = {
+                        "id": d, "policy_id": policy.id, "state": op.states[index],
+                        "actions": per_state[index], "allowed": masks[index], "reward": None,
+                        "reward_source": None, "episode_id": episode_id, "step": steps[index],
+                    }  # fmt: skip
+        json_param = uow.sql.json_param
+        uow.new_decisions.append(NewDecisions(
+            policy.id, policy.version, ids, json_texts(op.states), json_texts(actions), joint_list,
+            allowed=None if op.allowed is None else [None if m is None else json_param(m) for m in masks],
+            episode_ids=episodes, steps=steps,
+            # a step has no reward window (episodes.py); the others' starts now unless deferred
+            active=op.activate if episodes is None else [op.activate and e is None for e in episodes],
         ))  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
-    stepped = op.episode_ids is not None
     return DecisionsMade(
-        ids, policy.id, policy.version, op.record, heads, prs, actions, joint,
-        episodes if stepped else None, steps if stepped else None,
+        ids, policy.id, policy.version, op.record, heads, prs, actions.T.tolist(), joint_list, episodes,
+        steps,
     )  # fmt: skip
 
 
-def json_texts(rows: Sequence[Sequence[float]]) -> list[str]:
-    """``orjson.dumps(row).decode()`` of each flat, non-empty row of numbers, from one call: the
-    text of the whole cut at its ``],[`` (a number holds no bracket). One call per row was a fifth
-    of a batch's time in the writer."""
-    return ["[" + part + "]" for part in orjson.dumps(rows).decode()[2:-2].split("],[")]
+def json_texts(rows: Sequence[Sequence[float]] | NDArray[Any]) -> list[str]:
+    """``orjson.dumps(row).decode()`` of each flat, non-empty row of numbers (lists, or the rows of
+    a 2-d array: orjson writes numpy's numbers as Python's), from one call: the text of the whole
+    cut between its rows (a number holds no bracket, and JSON no NUL). One call per row was a
+    fifth of a batch's time in the writer."""
+    text = orjson.dumps(rows, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    return text[1:-1].replace("],[", "]\0[").split("\0")
 
 
 def _at_index(exc: InvalidInput, index: int) -> InvalidInput:
@@ -392,13 +395,16 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
         ok, prs, actions, joint = policy.decide(states, greedy, rng, masks)
+        rows = _Rows()
         row = 0
         for i, mask, fine in zip(valid, masks, ok, strict=True):
             if not fine:
                 outcomes[i] = InvalidInput(OVERFLOW)
                 continue
-            outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row])
+            outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row], rows)
             row += 1
+        if rows.ids:
+            uow.new_decisions.append(rows.block(policy))
     return _every(outcomes)
 
 
@@ -410,9 +416,34 @@ def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
     return done
 
 
+@dataclass(slots=True)
+class _Rows:
+    """The recorded single decisions of one policy in a transaction, gathered into one insert."""
+
+    ids: list[str] = field(default_factory=list)
+    states: list[str] = field(default_factory=list)
+    actions: list[str] = field(default_factory=list)
+    probabilities: list[float] = field(default_factory=list)
+    allowed: list[str | None] = field(default_factory=list)
+    episode_ids: list[str | None] = field(default_factory=list)
+    steps: list[int | None] = field(default_factory=list)
+    active: list[bool] = field(default_factory=list)
+
+    def block(self, policy: LivePolicy) -> NewDecisions:
+        """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound."""
+        active = self.active[0] if len(set(self.active)) == 1 else self.active
+        stepped = any(e is not None for e in self.episode_ids)
+        return NewDecisions(
+            policy.id, policy.version, self.ids, self.states, self.actions, self.probabilities,
+            allowed=self.allowed if any(a is not None for a in self.allowed) else None,
+            episode_ids=self.episode_ids if stepped else None, steps=self.steps if stepped else None,
+            active=active,
+        )  # fmt: skip
+
+
 def _record(
     uow: UnitOfWork, policy: LivePolicy, op: Decide, mask: Mask, chosen: list[int], prs: list[list[float]],
-    pr_a: float,
+    pr_a: float, rows: _Rows,
 ) -> DecisionMade:  # fmt: skip
     decision_id = step = None
     if op.record:
@@ -424,20 +455,14 @@ def _record(
                 "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
                 "step": step,
             }  # fmt: skip
-        uow.new_decisions.append(
-            (
-                decision_id,
-                policy.id,
-                policy.version,
-                uow.sql.json_param(op.state),
-                uow.sql.json_param(chosen),
-                None if mask is None else uow.sql.json_param(mask),
-                pr_a,
-                op.episode_id,
-                step,
-                op.activate and op.episode_id is None,
-            )
-        )
+        rows.ids.append(decision_id)
+        rows.states.append(uow.sql.json_param(op.state))
+        rows.actions.append(uow.sql.json_param(chosen))
+        rows.probabilities.append(pr_a)
+        rows.allowed.append(None if mask is None else uow.sql.json_param(mask))
+        rows.episode_ids.append(op.episode_id)
+        rows.steps.append(step)
+        rows.active.append(op.activate and op.episode_id is None)
     heads = [
         HeadChoice(h["name"], a, h["actions"][a], pr)
         for h, a, pr in zip(policy.heads, chosen, prs, strict=True)

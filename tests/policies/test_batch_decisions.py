@@ -15,8 +15,9 @@ from sqlalchemy import create_engine, text
 from service.app import create_app
 from service.config import Settings
 from service.db import make_engine
+from service.policies.batch_json import decisions_json
 from service.policies.repository import WriterConnection
-from service.policies.router import decision_body, decisions_body
+from service.policies.router import decision_body
 from service.policies.schemas import DecisionBatchOut
 from service.policies.writer import Batcher, Writer
 from service.policies.writes import (
@@ -24,6 +25,7 @@ from service.policies.writes import (
     DecideMany,
     DecisionMade,
     DecisionsMade,
+    HeadChoice,
     apply_batch,
     json_texts,
     weight_of,
@@ -34,6 +36,7 @@ from tests.policies.conftest import snapshot as every_row
 def snapshot(database_url: str) -> dict[str, Any]:
     """Every row, but the workers' presence (a worker of an earlier test's server may still beat)."""
     return {table: rows for table, rows in every_row(database_url).items() if table != "workers"}
+
 
 PUCK_STATES = [[40.0, 60.0, 250.0, 250.0], [400.0, 10.0, 250.0, 250.0], [250.0, 490.0, 250.0, 250.0]] * 6
 
@@ -106,7 +109,7 @@ def test_a_batch_answers_and_records_exactly_what_one_decision_per_state_would(
     batch = _as_batch(
         database_url, DecideMany(twins[1], states, greedy, True, allowed=allowed, activate=activate), seed=11
     )
-    answers = decisions_body(batch)["decisions"]
+    answers = orjson.loads(decisions_json(batch))["decisions"]
     assert len(answers) == len(one_by_one)
     for single, answer in zip(one_by_one, answers, strict=True):
         expected = decision_body(single)
@@ -116,7 +119,7 @@ def test_a_batch_answers_and_records_exactly_what_one_decision_per_state_would(
             assert got["probabilities"] == pytest.approx(want["probabilities"], rel=1e-12, abs=1e-15)
         assert answer["probability"] == pytest.approx(expected["probability"], rel=1e-12)
         assert set(answer) == set(expected) and answer["recorded"] and answer["policy_version"] == 0
-    DecisionBatchOut.model_validate(decisions_body(batch))
+    DecisionBatchOut.model_validate_json(decisions_json(batch))
     rows = [_decisions(database_url, [m.id for m in one_by_one]), _decisions(database_url, batch.ids or [])]
     assert len(rows[1]) == len(states)
     assert [r[:3] for r in rows[0]] == [r[:3] for r in rows[1]]  # state, actions, mask
@@ -219,3 +222,55 @@ def test_a_transaction_takes_operations_until_the_decisions_of_pgs_max_batch(dat
         return out
 
     assert asyncio.run(takes()) == [[6, 3], [2], [12], [1, 1, 1, 1], [1, 1]]
+
+
+def _one_by_one_of(made: DecisionsMade) -> list[DecisionMade]:
+    """A batch's decisions as single ones, read off its columns."""
+
+    def at(values: list[Any] | None, i: int) -> Any:
+        return None if values is None else values[i]
+
+    return [
+        DecisionMade(
+            at(made.ids, i), made.policy_id, made.policy_version, made.recorded,
+            [HeadChoice(name, a[i], labels[a[i]], pr[i].tolist())
+             for (name, labels), a, pr in zip(made.heads, made.actions, made.probabilities, strict=True)],
+            made.joint[i], at(made.episode_ids, i), at(made.steps, i),
+        )
+        for i in range(len(made.joint))
+    ]  # fmt: skip
+
+
+def _made(
+    n: int, heads: list[tuple[str, list[str]]], *, ids: bool, episodes: bool, seed: int
+) -> DecisionsMade:
+    rng = np.random.default_rng(seed)
+    prs = [rng.dirichlet(np.ones(len(labels)), size=n) for _, labels in heads]
+    actions = [rng.integers(0, len(labels), size=n).tolist() for _, labels in heads]
+    joint = np.prod([pr[np.arange(n), a] for pr, a in zip(prs, actions, strict=True)], axis=0).tolist()
+    episode_ids = [None if i % 3 == 0 else f"ep-{i % 2}" for i in range(n)] if episodes else None
+    steps = [None if e is None else i for i, e in enumerate(episode_ids)] if episode_ids else None
+    return DecisionsMade(
+        [f"{i:08x}-0000-7000-8000-000000000000" for i in range(n)] if ids else None, "pol_1", 7, ids,
+        heads, prs, actions, joint, episode_ids, steps,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("n", "heads", "ids", "episodes"),
+    [
+        (1, [("action", ["left", "right"])], True, False),
+        (256, [("action", ["left", "right"])], True, False),
+        (40, [("vertical", ["up", "down", "none"]), ("h\u00e9 \"q\"", ["\u00e0", "b\\", "c"]),
+              ("one", ["x"])], True, True),
+        (5, [("action", ["a", "b", "c", "d"])], False, False),
+        (9, [("action", ["a", "b"]), ("other", ["c", "d"])], False, True),
+    ],
+    ids=["one", "hello-world-256", "three-heads-with-episodes", "dry-run", "dry-run-with-episodes"],
+)  # fmt: skip
+def test_a_batchs_json_is_byte_for_byte_orjsons_of_each_decisions_body(
+    n: int, heads: list[tuple[str, list[str]]], ids: bool, episodes: bool
+) -> None:
+    made = _made(n, heads, ids=ids, episodes=episodes, seed=n)
+    expected = orjson.dumps({"decisions": [decision_body(d) for d in _one_by_one_of(made)]})
+    assert decisions_json(made) == expected
