@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -257,8 +258,12 @@ class LivePolicy:
         rng: np.random.Generator,
         masks: list[Mask] | None,
     ) -> DecisionColumns:
+        # The states, checked to be `state_size` numbers each: from one flat iterator (numpy's
+        # conversion of a list of lists cost three times as much for a batch of short states).
+        n, size = len(states), self.state_size
+        array = np.fromiter(chain.from_iterable(states), dtype=np.float64, count=n * size).reshape(n, size)
         with np.errstate(all="ignore"):
-            phi = self.phi(np.asarray(states, dtype=np.float64))
+            phi = self.phi(array)
             z = phi @ self.theta
         ok = np.asarray(np.isfinite(z).all(axis=1) & np.isfinite(phi).all(axis=1), dtype=np.bool_)
         allowed = self.allowed(masks, len(states))

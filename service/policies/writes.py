@@ -158,24 +158,24 @@ def time_ordered_id() -> str:
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
-_HEX_DIGITS = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
-_DASHES = [8, 13, 18, 23]
-_DIGITS = [i for i in range(36) if i not in _DASHES]
-
-
 def time_ordered_ids(n: int) -> list[str]:
-    """`n` ids of `time_ordered_id`'s form and millisecond, made with numpy (a batch decision makes
-    up to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer)."""
-    raw = np.frombuffer(os.urandom(16 * n), dtype=np.uint8).reshape(n, 16).copy()
-    raw[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
-    raw[:, 6] = 0x70 | (raw[:, 6] & 0x0F)  # version 7, then 12 random bits
-    raw[:, 8] = 0x80 | (raw[:, 8] & 0x3F)  # the RFC 4122 variant, then 62 random bits
-    nibbles = np.empty((n, 32), dtype=np.uint8)
-    nibbles[:, 0::2], nibbles[:, 1::2] = raw >> 4, raw & 0x0F
-    text = np.full((n, 36), ord("-"), dtype=np.uint8)
-    text[:, _DIGITS] = _HEX_DIGITS[nibbles]
-    joined = text.tobytes().decode("ascii")
-    return [joined[at : at + 36] for at in range(0, 36 * n, 36)]
+    """`n` ids of `time_ordered_id`'s form and millisecond, made in bulk (a batch decision makes up
+    to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer): the
+    bytes set with numpy, their hex digits from one `bytes.hex`, placed around the dashes with
+    numpy, and the ids cut from one text at a separator."""
+    raw = bytearray(os.urandom(16 * n))
+    view = np.frombuffer(raw, dtype=np.uint8).reshape(n, 16)
+    view[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
+    view[:, 6] = 0x70 | (view[:, 6] & 0x0F)  # version 7, then 12 random bits
+    view[:, 8] = 0x80 | (view[:, 8] & 0x3F)  # the RFC 4122 variant, then 62 random bits
+    digits = np.frombuffer(raw.hex().encode(), dtype=np.uint8).reshape(n, 32)
+    text = np.empty((n, 37), dtype=np.uint8)
+    text[:, [8, 13, 18, 23]], text[:, 36] = ord("-"), ord(",")
+    for at, (start, end) in zip(
+        (0, 9, 14, 19, 24), ((0, 8), (8, 12), (12, 16), (16, 20), (20, 32)), strict=True
+    ):
+        text[:, at : at + end - start] = digits[:, start:end]
+    return text.tobytes()[:-1].decode("ascii").split(",")
 
 
 class UnitOfWork:

@@ -43,6 +43,7 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -102,9 +103,10 @@ class SoftmaxLinearPolicy:
     def theta_shape(self) -> tuple[int, int]:
         return (self.n_features, self.n_outputs)
 
-    @property
+    @cached_property
     def head_slices(self) -> tuple[slice, ...]:
-        """The columns of ``theta`` (and of ``z``) that belong to each head."""
+        """The columns of ``theta`` (and of ``z``) that belong to each head (worked out once: a
+        batch decision asks for them several times, and numpy's cumsum costs microseconds)."""
         bounds = np.cumsum((0, *self.head_sizes))
         return tuple(slice(int(a), int(b)) for a, b in itertools.pairwise(bounds))
 
