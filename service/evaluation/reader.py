@@ -12,7 +12,7 @@ LIMIT n`, read through the index (policy_id, created_at, id). The statements run
 cursor, outside any transaction on SQLite (where every transaction of this service takes the write
 lock, `BEGIN IMMEDIATE`: a read of a million rows would hold up every writer), and one short
 transaction per chunk on PostgreSQL. The JSON columns are read as text and parsed by orjson, one
-call per chunk and column, while a thread fetches the next chunk (service/evaluation/prefetch.py).
+call per chunk and column (the actions by numpy's text reader, faster for their short lists).
 """
 
 from __future__ import annotations
@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 import orjson
+from numpy.typing import NDArray
 from sqlalchemy import Engine
 
 from service.evaluation.engine import LogChunk
-from service.evaluation.prefetch import prefetched
+from service.evaluation.inputs import EvaluationInputError
 
 CHUNK_ROWS = 10_000
 """Decisions per chunk: large enough that a statement's fixed cost is small, small enough that a
@@ -103,9 +104,11 @@ class LogReader:
         return int(rows[0][0])
 
     def chunks(self) -> Iterator[LogChunk]:
-        """One pass over the window, oldest first: each chunk's rows are fetched by a thread while
-        this one parses the chunk before (`prefetched`)."""
-        for rows in prefetched(self._row_chunks()):
+        """One pass over the window, oldest first.
+
+        (Fetching the next chunk in a thread while this one parses was tried: 1-1.5 s slower a
+        pass of 1,000,000 on a quiet machine, the driver taking the GIL back for every row.)"""
+        for rows in self._row_chunks():
             yield _chunk(rows)
 
     def _row_chunks(self) -> Iterator[list[Any]]:
@@ -154,10 +157,25 @@ def _json_rows(texts: list[str]) -> Any:
     return orjson.loads("[" + ",".join(texts) + "]")
 
 
+def _index_rows(texts: list[str]) -> NDArray[np.int64]:
+    """JSON arrays of integers (the chosen action of each head), one per row, as an (n, H) array.
+
+    numpy's C reader of delimited text, on the texts without their brackets: a tenth of a second
+    per 100,000 rows faster than orjson's list of lists made into an array (which builds a Python
+    list per row). A row of another length, or not integers, is refused."""
+    try:
+        actions = np.loadtxt([t[1:-1] for t in texts], delimiter=",", dtype=np.int64, ndmin=2)
+    except ValueError as exc:
+        raise EvaluationInputError(f"logged actions must be lists of action indices: {exc}") from exc
+    if actions.shape[0] != len(texts):  # loadtxt skips empty lines: an empty list's row
+        raise EvaluationInputError("logged actions must name an action for every head")
+    return actions
+
+
 def _chunk(rows: list[Any]) -> LogChunk:
     n = len(rows)
     states = np.array(_json_rows([r[0] for r in rows]), dtype=np.float64)
-    actions = np.array(_json_rows([r[1] for r in rows]), dtype=np.int64)
+    actions = _index_rows([r[1] for r in rows])
     allowed: list[list[list[int]] | None] = [
         orjson.loads(r[2]) if r[2] is not None and r[2] != "null" else None for r in rows
     ]
@@ -165,7 +183,7 @@ def _chunk(rows: list[Any]) -> LogChunk:
     rewards = np.fromiter((r[4] for r in rows), dtype=np.float64, count=n)
     return LogChunk(
         states=states.reshape(n, -1),
-        actions=actions.reshape(n, -1),
+        actions=actions,
         probability=probability,
         rewards=rewards,
         allowed=allowed,

@@ -10,7 +10,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
 from service.db import make_engine, utcnow
-from service.evaluation.reader import LogReader, Window
+from service.evaluation.inputs import EvaluationInputError
+from service.evaluation.reader import LogReader, Window, _index_rows
 from tests.evaluation.conftest import write_log
 
 
@@ -51,3 +52,11 @@ def test_every_decision_is_read_once_in_order_whatever_the_chunk_size(
         assert [float(r) for c in reader.chunks() for r in c.rewards] == expected
     finally:
         reader_engine.dispose()
+
+
+def test_actions_of_every_shape_are_read_and_bad_ones_refused() -> None:
+    assert _index_rows(["[3]", "[0]"]).tolist() == [[3], [0]]
+    assert _index_rows(["[3,1]", "[2, 0]"]).tolist() == [[3, 1], [2, 0]]  # PostgreSQL's text has spaces
+    for bad in (["[1]", "[]"], ["[1]", "[1,2]"], ["[1.5]"], ['["a"]']):
+        with pytest.raises(EvaluationInputError):
+            _index_rows(bad)
