@@ -22,7 +22,9 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
+from service.auth.keys import create_key
 from service.config import Settings
+from service.db import make_engine, make_sessionmaker, transaction
 from service.migrate import upgrade
 from service.models import Base
 
@@ -79,6 +81,19 @@ def private_postgres() -> Iterator[PrivatePostgres]:
     from tests.private_postgres import running_private_postgres
 
     yield from running_private_postgres()
+
+
+@pytest.fixture
+def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
+    """Creates an API key in the test's database (`pgs keys create NAME`); gives its token."""
+    engine = make_engine(database_url)
+
+    def make(name: str) -> str:
+        with transaction(make_sessionmaker(engine)) as session:
+            return create_key(session, name).token
+
+    yield make
+    engine.dispose()
 
 
 @pytest.fixture

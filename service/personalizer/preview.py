@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.durations import parse_duration
 from service.personalizer.errors import PersonalizerError
+from service.personalizer.event_routes import add_event_routes
 from service.personalizer.models import PersonalizerLoop
 from service.personalizer.policy import (
     DEFAULT_NAME,
@@ -34,11 +35,7 @@ from service.personalizer.policy import (
     percentage_of,
     render_arguments,
 )
-from service.personalizer.rank_answer import serve_rank
 from service.personalizer.schemas import (
-    RankRequestBody,
-    RankResponseBody,
-    RewardRequestBody,
     ServiceConfiguration,
     configuration_body,
 )
@@ -96,22 +93,7 @@ class PolicyContract(BaseModel):
 router = APIRouter(dependencies=[Depends(_api_version)])
 
 
-@router.post("/rank", status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
-async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
-    answer = await serve_rank(loops, owner, body)  # the /v1.0 route's, on the writer's group commit
-    return Response(answer, status_code=201, media_type="application/json")
-
-
-@router.post("/events/{eventId}/reward", status_code=204)
-def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
-    loops.reward(owner, eventId, body.value)
-    return Response(status_code=204)
-
-
-@router.post("/events/{eventId}/activate", status_code=204)
-def activate(eventId: str, owner: Owner, loops: Loops) -> Response:
-    loops.activate(owner, eventId)
-    return Response(status_code=204)
+add_event_routes(router)  # the /v1.0 functions: rank, reward, activate
 
 
 @router.get("/configurations/service")

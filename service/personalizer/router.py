@@ -27,12 +27,9 @@ from service.personalizer import admin_routes, evaluation_routes
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.durations import parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
+from service.personalizer.event_routes import add_event_routes
 from service.personalizer.preview import router as preview_router
-from service.personalizer.rank_answer import serve_rank
 from service.personalizer.schemas import (
-    RankRequestBody,
-    RankResponseBody,
-    RewardRequestBody,
     ServiceConfiguration,
     configuration_body,
 )
@@ -41,7 +38,8 @@ from service.policies.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 
-RANK_PATH = "/v1.0/rank"
+V1 = "/v1.0"
+RANK_PATH = f"{V1}/rank"
 
 
 def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer | None = None) -> FastAPI:
@@ -53,20 +51,8 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     app.state.personalizer = Personalizer(engine, writer)
     _install_errors(app, settings)
 
-    # Its common case is answered by service/personalizer/fast_rank.py, with the same function.
-    @app.post(RANK_PATH, status_code=201, response_model=RankResponseBody, response_model_by_alias=True)
-    async def rank(body: RankRequestBody, owner: Owner, loops: Loops) -> Response:
-        return Response(await serve_rank(loops, owner, body), status_code=201, media_type="application/json")
-
-    @app.post("/v1.0/events/{eventId}/reward", status_code=204)
-    def reward(eventId: str, body: RewardRequestBody, owner: Owner, loops: Loops) -> Response:
-        loops.reward(owner, eventId, body.value)
-        return Response(status_code=204)
-
-    @app.post("/v1.0/events/{eventId}/activate", status_code=204)
-    def activate(eventId: str, owner: Owner, loops: Loops) -> Response:
-        loops.activate(owner, eventId)
-        return Response(status_code=204)
+    # Rank's common case is answered by service/personalizer/fast_rank.py, with the same function.
+    add_event_routes(app, V1)
 
     @app.get("/v1.0/configurations/service")
     def get_configuration(owner: Owner, loops: Loops) -> dict[str, Any]:

@@ -1,27 +1,12 @@
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine, make_sessionmaker, transaction
-
-
-@pytest.fixture
-def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
-    """Create an API key in the test's database; returns its token."""
-    engine = make_engine(database_url)
-
-    def make(name: str) -> str:
-        with transaction(make_sessionmaker(engine)) as session:
-            return create_key(session, name).token
-
-    yield make
-    engine.dispose()
 
 
 @pytest.fixture

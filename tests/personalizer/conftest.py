@@ -1,15 +1,14 @@
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
 
 from service.app import create_app
-from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine, make_sessionmaker, transaction
+from service.db import make_engine
 from service.personalizer.service import Personalizer
 from tests.conftest import Server
 
@@ -28,19 +27,6 @@ def loops(database_url: str) -> Iterator[Personalizer]:
     """The same loops as the client's, to close reward windows at a chosen time (the workers' chore)."""
     engine = make_engine(database_url)
     yield Personalizer(engine)
-    engine.dispose()
-
-
-@pytest.fixture
-def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
-    """Creates an API key (`pgs keys create NAME`) and gives its token."""
-    engine = make_engine(database_url)
-
-    def make(name: str) -> str:
-        with transaction(make_sessionmaker(engine)) as session:
-            return create_key(session, name).token
-
-    yield make
     engine.dispose()
 
 
