@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
 from service.db import make_sessionmaker, transaction, utcnow
+from service.errors import Unavailable, database_refusal
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request, not_found
 from service.personalizer.evaluation_models import COMPLETED, FAILED, PENDING, PersonalizerEvaluation
@@ -359,7 +360,14 @@ def _compute_pending(engine: Engine) -> None:
     try:
         while run_one(engine) is not None:
             pass
-    except Exception:  # logged here: nothing else waits for this thread
-        log.exception("personalizer evaluations: computing failed; tried again at the next sweep")
+    except Exception as exc:  # logged here: nothing else waits for this thread
+        # The database away is one line (as the worker's chores log it), not a traceback every
+        # sweep of an outage; anything else is logged with its traceback.
+        away = isinstance(database_refusal(exc, retry_after=1), Unavailable)
+        log.warning(
+            "personalizer evaluations: computing failed (%s); tried again at the next sweep",
+            exc,
+            exc_info=not away,
+        )
     finally:
         _COMPUTING.release()

@@ -166,6 +166,37 @@ def test_the_chore_computes_in_a_thread_of_its_own_and_returns_at_once(
         time.sleep(0.05)
 
 
+class _DatabaseBusy(Exception):
+    sqlite_errorcode = 5  # SQLITE_BUSY: what service.errors reads as the database being away or busy
+
+
+@pytest.mark.parametrize(
+    ("error", "traceback"), [(_DatabaseBusy("locked"), False), (RuntimeError("bug"), True)]
+)
+def test_the_evaluation_thread_logs_the_database_away_in_one_line_and_a_bug_with_its_traceback(
+    loops: Personalizer,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    error: Exception,
+    traceback: bool,
+) -> None:
+    def failing_run_one(engine: Any) -> str | None:
+        raise error
+
+    monkeypatch.setattr(evaluations, "run_one", failing_run_one)
+    with caplog.at_level("WARNING", logger="service.personalizer"):
+        assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
+        deadline = time.monotonic() + 10
+        while any(t.name == "personalizer-evaluations" for t in threading.enumerate()):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+    [record] = [r for r in caplog.records if "computing failed" in r.getMessage()]
+    assert str(error) in record.getMessage()
+    assert bool(record.exc_info) is traceback
+    # The thread released its lock: the next sweep starts one again.
+    assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
+
+
 @pytest.mark.parametrize(("chunk", "limit", "expected"), [(3, 100, 10), (3, 7, 7), (1000, 100, 10)])
 def test_the_window_is_read_in_chunks_once_each_and_cut_at_the_limit(
     client: TestClient,
