@@ -23,7 +23,6 @@ from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service.personalizer.deps import Loops, Owner
-from service.personalizer.durations import parse_duration
 from service.personalizer.errors import PersonalizerError
 from service.personalizer.event_routes import add_event_routes
 from service.personalizer.models import PersonalizerLoop
@@ -38,6 +37,7 @@ from service.personalizer.policy import (
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
+    configuration_changes,
 )
 from service.personalizer.service import DEFAULTS
 
@@ -109,7 +109,7 @@ def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Lo
     ):
         if enabled:
             raise PersonalizerError(400, INVALID_CONFIGURATION, f"{feature} is not served: send false.")
-    changes = _changes(body)
+    changes = configuration_changes(body, percentage_of(body.exploration_percentage))
     _check_mode_change(loops.loop(owner), changes)
     return preview_configuration_body(loops.configure(owner, changes))
 
@@ -186,23 +186,3 @@ def _check_mode_change(loop: PersonalizerLoop, changes: dict[str, Any]) -> None:
             "is not allowed. Make the mode change and then change the additional settings with an "
             "additional API call.",
         )
-
-
-def _changes(body: PreviewServiceConfiguration) -> dict[str, Any]:
-    changes: dict[str, Any] = {
-        "reward_wait_seconds": parse_duration(body.reward_wait_time),
-        "default_reward": body.default_reward,
-        "reward_aggregation": body.reward_aggregation,
-        "exploration_percentage": percentage_of(body.exploration_percentage),
-        "log_retention_days": body.log_retention_days,
-    }
-    optional: dict[str, Any] = {
-        "learning_mode": body.learning_mode,
-        "learning_rate": body.learning_rate,
-        "bits": body.bits,
-        "interactions": None if body.interactions is None else [list(p) for p in body.interactions],
-        "objective": body.objective,
-        "baseline_kind": body.baseline,
-    }
-    changes.update({k: v for k, v in optional.items() if v is not None})
-    return changes

@@ -25,13 +25,13 @@ from service.config import Settings
 from service.errors import database_refusal
 from service.personalizer import admin_routes, evaluation_routes
 from service.personalizer.deps import Loops, Owner
-from service.personalizer.durations import parse_duration
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
 from service.personalizer.event_routes import add_event_routes
 from service.personalizer.preview import router as preview_router
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
+    configuration_changes,
 )
 from service.personalizer.service import Personalizer
 from service.policies.writer import Writer
@@ -60,32 +60,14 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
 
     @app.put("/v1.0/configurations/service")
     def put_configuration(body: ServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
-        return configuration_body(loops.configure(owner, _changes(body)))
+        return configuration_body(
+            loops.configure(owner, configuration_changes(body, body.exploration_percentage))
+        )
 
     app.include_router(admin_routes.router)
     app.include_router(evaluation_routes.router)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     return app
-
-
-def _changes(body: ServiceConfiguration) -> dict[str, Any]:
-    changes: dict[str, Any] = {
-        "reward_wait_seconds": parse_duration(body.reward_wait_time),
-        "default_reward": body.default_reward,
-        "reward_aggregation": body.reward_aggregation,
-        "exploration_percentage": body.exploration_percentage,
-        "log_retention_days": body.log_retention_days,
-    }
-    optional = {
-        "learning_mode": body.learning_mode,
-        "learning_rate": body.learning_rate,
-        "bits": body.bits,
-        "interactions": None if body.interactions is None else [list(p) for p in body.interactions],
-        "objective": body.objective,
-        "baseline_kind": body.baseline,
-    }
-    changes.update({k: v for k, v in optional.items() if v is not None})
-    return changes
 
 
 def error_response(exc: PersonalizerError, headers: dict[str, str] | None = None) -> JSONResponse:

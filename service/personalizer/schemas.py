@@ -98,3 +98,25 @@ def configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
         "objective": loop.objective,
         "baseline": loop.baseline_kind,
     }
+
+
+def configuration_changes(body: ServiceConfiguration, exploration_percentage: float) -> dict[str, Any]:
+    """A PUT of the service configuration as the loop's changes, for both API shapes (they differ
+    only in how they write the exploration: a percentage under /v1.0, a fraction in the preview)."""
+    changes: dict[str, Any] = {
+        "reward_wait_seconds": parse_duration(body.reward_wait_time),
+        "default_reward": body.default_reward,
+        "reward_aggregation": body.reward_aggregation,
+        "exploration_percentage": exploration_percentage,
+        "log_retention_days": body.log_retention_days,
+    }
+    optional: dict[str, Any] = {
+        "learning_mode": body.learning_mode,
+        "learning_rate": body.learning_rate,
+        "bits": body.bits,
+        "interactions": None if body.interactions is None else [list(p) for p in body.interactions],
+        "objective": body.objective,
+        "baseline_kind": body.baseline,
+    }
+    changes.update({k: v for k, v in optional.items() if v is not None})
+    return changes
