@@ -1,11 +1,14 @@
 """Personalizer benchmark: rank calls per second against bench/http.py's bare endpoint, same run.
 
 Each rank offers 10 actions of 20 numeric features each and 20 context features (no eventId: the
-service generates one), at concurrency 16 (`--concurrency`), from bench/http.py's asyncio client
-(one process, keep-alive connections). The bare endpoint is bench/http.py's `POST /echo` on a tiny
-FastAPI app: what uvicorn + FastAPI cost with nothing behind them. Both servers run on this
-machine, on free ports of 127.0.0.1, and are stopped by PID at the end. The figure printed is rank
-req/s as a ratio of the bare req/s (Personalizer documented about 2,000 events/s per resource).
+service generates one), at concurrency 16 (`--concurrency`), from `wrk` where it is installed, as
+bench/http.py chooses (`--client auto`, the default: wrk costs far less CPU a request than a Python
+client, and on a machine of two cores the client's CPU is taken from the servers'), else from
+bench/http.py's asyncio client (one process, keep-alive connections). The bare endpoint is
+bench/http.py's `POST /echo` on a tiny FastAPI app: what uvicorn + FastAPI cost with nothing behind
+them. Both servers run on this machine, on free ports of 127.0.0.1, and are stopped by PID at the
+end. The figure printed is rank req/s as a ratio of the bare req/s (Personalizer documented about
+2,000 events/s per resource).
 After the run, the events logged in the database are counted against the 201 answers: every
 answered rank must be durably there.
 
@@ -34,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from starlette.types import Message
 
-from bench.http import DECISION_BODY, PythonLoad, Server, Target, free_port, run_phase
+from bench.http import DECISION_BODY, LoadGen, PythonLoad, Server, Target, WrkLoad, free_port, run_phase
 
 
 def rank_body(actions: int = 10, action_features: int = 20, context_features: int = 20) -> bytes:
@@ -61,6 +64,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--concurrency", type=int, default=16)
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--warmup", type=float, default=2.0)
+    parser.add_argument(
+        "--client",
+        choices=("auto", "wrk", "python"),
+        default="auto",
+        help="load generator: wrk if installed (auto), or bench/http.py's asyncio client",
+    )
     parser.add_argument("--in-process", action="store_true", help="call the ASGI app in this process")
     parser.add_argument("--profile", type=Path, help="with --in-process: cProfile stats to this file")
     args = parser.parse_args(argv)
@@ -71,7 +80,15 @@ def main(argv: list[str] | None = None) -> int:
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
     bench_http = str(Path(__file__).resolve().parent / "http.py")
     servers: list[Server] = []
-    gen = PythonLoad(args.concurrency)
+    wrk = shutil.which("wrk")
+    if args.client == "wrk" and wrk is None:
+        print("wrk is not installed (apt-get install wrk); use --client python or auto", file=sys.stderr)
+        return 2
+    gen: LoadGen = (
+        WrkLoad(wrk, args.concurrency, 1, workdir)
+        if wrk is not None and args.client != "python"
+        else PythonLoad(args.concurrency)
+    )
     try:
         port, bare_port = free_port(), free_port()
         service = Server(
@@ -106,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         logged = int(conn.execute("SELECT count(*) FROM personalizer_events").fetchone()[0])
     shutil.rmtree(workdir, ignore_errors=True)
     answered = sum(n for code, n in rank_phase.statuses.items() if code == "201")  # warm-up's not counted
+    print(f"client: {gen.name}, concurrency {args.concurrency}, {os.cpu_count()} CPUs")
     print(
         f"bare: {bare_phase.rps:.0f} req/s (p50 {bare_phase.p50_ms:.1f} ms, p99 {bare_phase.p99_ms:.1f} ms)"
     )
