@@ -102,15 +102,19 @@ class Decision(Base):
         # A policy's decisions in log order: offline evaluation reads them in chunks by keyset
         # (service/evaluation/reader.py). It replaced the index on policy_id alone, its prefix.
         Index("ix_decisions_policy_id_created_at", "policy_id", "created_at", "id"),
-        Index("ix_decisions_policy_id_update_version", "policy_id", "update_version"),
         Index("ix_decisions_created_at", "created_at"),  # retention: the oldest first
         # The open decisions of a policy by activation: what the default-reward sweep reads.
         Index(
             "ix_decisions_open", "policy_id", "activated_at",
             postgresql_where=text("reward IS NULL"), sqlite_where=text("reward IS NULL"),
         ),
-        # An episode's steps in order; one decision per step.
-        Index("ix_decisions_episode_id_step", "episode_id", "step", unique=True),
+        # An episode's steps in order; one decision per step. Partial: a lone decision (NULL
+        # episode) has no entry, so writing one costs no index work (migration 0015). (The index
+        # on (policy_id, update_version) was dropped then: nothing reads decisions by update.)
+        Index(
+            "ix_decisions_episode_id_step", "episode_id", "step", unique=True,
+            postgresql_where=text("episode_id IS NOT NULL"), sqlite_where=text("episode_id IS NOT NULL"),
+        ),
     )  # fmt: skip
 
 
