@@ -4,12 +4,8 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from importlib.resources import files
 
 from fastapi import FastAPI
-from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse
-from fastapi.staticfiles import StaticFiles
 
 from service import health
 from service.auth.keys import KeyLookup
@@ -17,6 +13,7 @@ from service.auth.middleware import ApiKeyAuth
 from service.backup import kept_open
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
+from service.docs_pages import add_docs_pages, mount_docs_assets
 from service.evaluation.router import router as evaluations_router
 from service.fast_routes import add_fast_routes
 from service.gc_tuning import tune_for_serving
@@ -34,14 +31,16 @@ from service.policies.writer import Writer
 from service.problems import install_error_handlers
 from service.web import mount_dashboard
 
-# Swagger UI's and ReDoc's files, as the fastapi-offline wheel ships them (package data, read
-# through importlib rather than a private constant of the package).
-DOCS_ASSETS = files("fastapi_offline") / "static"
+PERSONALIZER_MOUNT = "/personalizer"
 
-DESCRIPTION = """Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".
+DESCRIPTION = f"""Policy-gradient learning as a service, after Kirk Roerig's article "Policy Gradient".
 
 Create a softmax-linear policy, ask it for decisions, send rewards back; every error is
-`application/problem+json`."""
+`application/problem+json`.
+
+Azure Personalizer's API (rank, reward, activate, configurations; v1.0 and 2022-09-01-preview),
+served under `{PERSONALIZER_MOUNT}` with its own key header and error body, has its own page:
+[{PERSONALIZER_MOUNT}/docs]({PERSONALIZER_MOUNT}/docs)."""
 
 
 def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> FastAPI:
@@ -95,14 +94,16 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(health.router)
     # Its own error shape; its ranks are logged by the same writer (one SQLite writer per process).
     personalizer = create_personalizer_app(settings, engine, app.state.writer)
-    app.mount("/personalizer", personalizer)
+    app.mount(PERSONALIZER_MOUNT, personalizer)
     add_fast_routes(app, policies_router, FAST_ROUTES)  # inside the middleware below, which sees all
-    app.add_middleware(FastRank, personalizer=personalizer, mount="/personalizer")  # as the fast routes
+    app.add_middleware(FastRank, personalizer=personalizer, mount=PERSONALIZER_MOUNT)  # as the fast routes
     app.add_middleware(  # outside the fast routes (they get it too), inside the caller's authentication
         Idempotency, engine=engine, ttl_hours=settings.idempotency_ttl_hours,
         wait_seconds=settings.idempotency_wait_seconds,
     )  # fmt: skip
-    _mount_docs(app)
+    mount_docs_assets(app)
+    add_docs_pages(app, openapi_url="/openapi.json")
+    add_docs_pages(personalizer, openapi_url=f"{PERSONALIZER_MOUNT}/openapi.json")
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
@@ -111,28 +112,3 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.add_middleware(ObserveRequests, retry_after=settings.retry_after_seconds)
     describe(app, auth_required=settings.auth == "required")
     return app
-
-
-def _mount_docs(app: FastAPI) -> None:
-    """/docs and /redoc from assets served by the service itself: no CDN, works offline."""
-    app.mount("/static/docs", StaticFiles(directory=str(DOCS_ASSETS)), name="docs-assets")
-
-    @app.get("/docs", include_in_schema=False)
-    def docs() -> HTMLResponse:
-        return get_swagger_ui_html(
-            openapi_url="/openapi.json",
-            title=f"{app.title} - docs",
-            swagger_js_url="/static/docs/swagger-ui-bundle.js",
-            swagger_css_url="/static/docs/swagger-ui.css",
-            swagger_favicon_url="/static/docs/favicon.png",
-        )
-
-    @app.get("/redoc", include_in_schema=False)
-    def redoc() -> HTMLResponse:
-        return get_redoc_html(
-            openapi_url="/openapi.json",
-            title=f"{app.title} - ReDoc",
-            redoc_js_url="/static/docs/redoc.standalone.js",
-            redoc_favicon_url="/static/docs/favicon.png",
-            with_google_fonts=False,
-        )

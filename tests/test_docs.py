@@ -22,17 +22,28 @@ MARKDOWN = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 README_MAX_LINES = 250
 
 
-@pytest.mark.parametrize("page", ["/docs", "/redoc"])
-def test_docs_pages_load_only_local_assets(page: str, tmp_path: object) -> None:
+@pytest.mark.parametrize(
+    ("page", "document", "title"),
+    [
+        ("/docs", "/openapi.json", "Policy Gradient Service"),
+        ("/redoc", "/openapi.json", "Policy Gradient Service"),
+        ("/personalizer/docs", "/personalizer/openapi.json", "Personalizer"),
+        ("/personalizer/redoc", "/personalizer/openapi.json", "Personalizer"),
+    ],
+)
+def test_docs_pages_load_only_local_assets(page: str, document: str, title: str, tmp_path: object) -> None:
     app = create_app(Settings(database_url=f"sqlite:///{tmp_path}/docs.db"))
     client = TestClient(app)
     html = client.get(page).text
-    urls = re.findall(r"""(?:src|href)=["']([^"']+)["']""", html) + re.findall(r"url: ?'([^']+)'", html)
+    urls = re.findall(r"""(?:src|href|spec-url)=["']([^"']+)["']""", html) + re.findall(
+        r"url: ?'([^']+)'", html
+    )
     assert urls, html
     for url in urls:
         assert not re.match(r"^(https?:)?//", url), f"{page} loads {url} from the internet"
         assert client.get(url).status_code == 200, url
-    assert client.get("/openapi.json").json()["info"]["title"] == "Policy Gradient Service"
+    assert document in urls, urls  # the page shows its own API's document
+    assert client.get(document).json()["info"]["title"] == title
 
 
 def rendered_default(value: object) -> str:

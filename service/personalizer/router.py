@@ -4,7 +4,8 @@ Routes are sync functions (FastAPI runs them in its thread pool): each is one or
 transactions of service.py; but rank, the hot one, is async: its event is committed by the
 application's writer in a group commit with the ranks in flight (service/personalizer/ranks.py).
 Keys: service/personalizer/deps.py. The v1.0 shape is here; the 2022-09-01-preview shape is
-service/personalizer/preview.py, on the same loops.
+service/personalizer/preview.py, on the same loops. Its OpenAPI document is its own,
+`/personalizer/openapi.json` (service/personalizer/openapi.py); service/app.py adds its docs pages.
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ from service.personalizer import admin_routes, evaluation_routes
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
 from service.personalizer.event_routes import add_event_routes
+from service.personalizer.openapi import describe_personalizer, operation_id
+from service.personalizer.preview import API_VERSION as PREVIEW_VERSION
 from service.personalizer.preview import router as preview_router
 from service.personalizer.schemas import (
     ServiceConfiguration,
@@ -45,7 +48,14 @@ RANK_PATH = f"{V1}/rank"
 def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer | None = None) -> FastAPI:
     """`writer`: the application's, whose group commit logs the rank events (without one, each rank
     is a transaction of its own)."""
-    app = FastAPI(title="Personalizer", openapi_url=None, docs_url=None, redoc_url=None)
+    app = FastAPI(
+        title="Personalizer",
+        version=f"v1.0 and {PREVIEW_VERSION}",
+        openapi_url="/openapi.json",  # the docs pages are service/app.py's, on local assets
+        docs_url=None,
+        redoc_url=None,
+        generate_unique_id_function=operation_id,
+    )
     app.state.settings = settings
     app.state.keys = KeyLookup(engine)
     app.state.personalizer = Personalizer(engine, writer)
@@ -67,6 +77,7 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     app.include_router(admin_routes.router)
     app.include_router(evaluation_routes.router)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
+    describe_personalizer(app, auth_required=settings.auth == "required")
     return app
 
 
