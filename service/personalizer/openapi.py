@@ -110,6 +110,15 @@ REQUEST_EXAMPLES: dict[tuple[str, str], dict[str, Any]] = {
     ("put", "/configurations/service"): PREVIEW_CONFIGURATION_EXAMPLE,
     ("put", "/configurations/policy"): POLICY_EXAMPLE,
 }
+RANK_ANSWER_EXAMPLE = {
+    "ranking": [
+        {"id": "sports-article", "probability": 0.8},
+        {"id": "news-article", "probability": 0.1},
+        {"id": "weather-article", "probability": 0.1},
+    ],
+    "eventId": "4f95b797c11547068c7291642411e47a",
+    "rewardActionId": "sports-article",
+}
 MODEL_BODY = {
     "description": "A document of `GET model` (theta and the learner's settings), any content type",
     "required": True,
@@ -226,6 +235,10 @@ def _finish_operation(path: str, method: str, operation: dict[str, Any], sibling
         operation["requestBody"]["content"]["application/json"]["example"] = example
     if "/configurations/" in path:
         _document_answer_model(operation, siblings)
+    if path in ("/v1.0/rank", "/rank"):
+        operation["responses"]["201"]["content"]["application/json"]["example"] = RANK_ANSWER_EXAMPLE
+    if path.startswith("/multislot/"):  # one function for three routes: FastAPI names them all "Multi Slot"
+        operation["summary"] = f"Not served: multi-slot {path.removeprefix('/multislot/')} (400)"
     _errors(path, method, operation, secured=secured, preview=preview)
 
 

@@ -14,6 +14,7 @@ from service.app import create_app
 from service.config import Settings
 from service.personalizer.openapi import REQUEST_EXAMPLES, ErrorResponse
 from service.personalizer.preview import API_VERSION
+from service.personalizer.schemas import RankResponseBody
 
 DOCUMENT = "/personalizer/openapi.json"
 KEY_HEADER = "Ocp-Apim-Subscription-Key"
@@ -137,6 +138,7 @@ def test_bodies_and_answers_have_personalizers_camel_case_names(document: dict[s
     rank = document["paths"]["/v1.0/rank"]["post"]["responses"]["201"]
     assert rank["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/RankResponseBody"}
     assert rank["links"]["Reward"]["parameters"] == {"path.eventId": "$response.body#/eventId"}
+    RankResponseBody.model_validate(rank["content"]["application/json"]["example"])
 
 
 def test_the_examples_work_as_sent(database_url: str, make_key: Any) -> None:
