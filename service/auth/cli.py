@@ -26,7 +26,8 @@ def run(args: argparse.Namespace, database_url: str, *, loops_of: LoopsOf | None
                 print(new.token)
                 print(
                     f"pgs: key pgs_{new.key.id} ({new.key.name!r}) created. This is the only time it is "
-                    "shown; send it as `Authorization: Bearer <key>`.",
+                    "shown; send it as `Authorization: Bearer <key>` (the Personalizer API, "
+                    "/personalizer, takes it as `Ocp-Apim-Subscription-Key: <key>`).",
                     file=sys.stderr,
                 )
             elif args.keys_command == "list":

@@ -37,6 +37,7 @@ def test_create_prints_the_key_once_and_stores_only_its_hash(database_url: str) 
     token = made.stdout.strip()
     match = KEY_PATTERN.match(token)
     assert match is not None and "only time it is shown" in made.stderr
+    assert "Ocp-Apim-Subscription-Key: <key>" in made.stderr  # how the Personalizer API takes it
     key_id, secret = match.groups()
     engine = create_engine(database_url)
     with engine.connect() as conn:
