@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, and_, or_, select, update
-from sqlalchemy.exc import DBAPIError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
-from service.db import make_sessionmaker, transaction, utcnow
+from service.db import make_sessionmaker, new_id, transaction, utcnow
 from service.errors import Unavailable, database_refusal
 from service.personalizer import theta as theta_store
-from service.personalizer.errors import bad_request, not_found
+from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import COMPLETED, FAILED, PENDING, PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.offline import CandidateSpec, LoggedEvent, evaluate_events
@@ -46,6 +46,7 @@ MAX_EVENTS = 100_000
 CHUNK = 1_000
 LEASE = timedelta(minutes=10)
 """A claim not renewed for this long (its worker died) is taken again; it is renewed every chunk."""
+EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
 
@@ -128,42 +129,63 @@ def create_evaluation(
     end: datetime,
     policies: list[dict[str, str]],
     experiment: bool,
+    evaluation_id: str | None = None,
 ) -> PersonalizerEvaluation:
+    """`evaluation_id`: the client's (the preview's `PUT evaluations/{evaluationId}`; 409
+    `EvaluationAlreadyExists` when the loop has one of that id), else the service's (a UUID)."""
     start, end = _utc(start), _utc(end)
     if not 1 <= len(name) <= 256:
         raise bad_request("An evaluation's name must have 1 to 256 characters.", "name")
+    if evaluation_id is not None and not 1 <= len(evaluation_id) <= 256:
+        raise bad_request("An evaluation's id must have 1 to 256 characters.", "evaluationId")
     if start >= end:
         raise bad_request("startTime must be before endTime.", "startTime")
     loop_id = loops.loop(owner).id
+    row_id = new_id()
     now = utcnow()
-    with transaction(loops.sessions) as session:
-        loop = session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
-        specs = resolve_candidates(loop, policies, experiment)
-        evaluation = PersonalizerEvaluation(
-            loop_id=loop_id,
-            name=name,
-            start_time=start,
-            end_time=end,
-            status=PENDING,
-            request={
-                "candidates": [s.to_json() for s in specs],
-                "rewarded_before": now.isoformat(),
-                "seed": random.SystemRandom().randrange(2**63),
-                "enableOfflineExperimentation": experiment,
-            },
-            created_at=now,
+    try:
+        with transaction(loops.sessions) as session:
+            loop = session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
+            specs = resolve_candidates(loop, policies, experiment)
+            if evaluation_id is not None and _find(session, loop_id, evaluation_id) is not None:
+                raise already_exists(evaluation_id)
+            evaluation = PersonalizerEvaluation(
+                id=row_id,
+                evaluation_id=evaluation_id or row_id,
+                loop_id=loop_id,
+                name=name,
+                start_time=start,
+                end_time=end,
+                status=PENDING,
+                request={
+                    "candidates": [s.to_json() for s in specs],
+                    "rewarded_before": now.isoformat(),
+                    "seed": random.SystemRandom().randrange(2**63),
+                    "enableOfflineExperimentation": experiment,
+                },
+                created_at=now,
+            )
+            session.add(evaluation)
+            session.flush()
+            return evaluation
+    except IntegrityError:  # the same id created by a concurrent request, between the check and the insert
+        raise already_exists(evaluation_id or row_id) from None
+
+
+def already_exists(evaluation_id: str) -> PersonalizerError:
+    return PersonalizerError(409, EVALUATION_EXISTS, f"Evaluation with id {evaluation_id!r} already exists.")
+
+
+def _find(session: Session, loop_id: str, evaluation_id: str) -> PersonalizerEvaluation | None:
+    return session.scalars(
+        select(PersonalizerEvaluation).where(
+            PersonalizerEvaluation.loop_id == loop_id, PersonalizerEvaluation.evaluation_id == evaluation_id
         )
-        session.add(evaluation)
-        session.flush()
-        return evaluation
+    ).one_or_none()
 
 
 def _owned(session: Session, loop_id: str, evaluation_id: str) -> PersonalizerEvaluation:
-    found = session.scalars(
-        select(PersonalizerEvaluation).where(
-            PersonalizerEvaluation.id == evaluation_id, PersonalizerEvaluation.loop_id == loop_id
-        )
-    ).one_or_none()
+    found = _find(session, loop_id, evaluation_id)
     if found is None:
         raise not_found(f"There is no evaluation {evaluation_id!r}.")
     return found
@@ -197,11 +219,11 @@ def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
     """Personalizer's `Evaluation`, with this service's estimates inside each policy result."""
     result = evaluation.result or {}
     body: dict[str, Any] = {
-        "id": evaluation.id,
+        "id": evaluation.evaluation_id,
         "name": evaluation.name,
         "startTime": _iso(evaluation.start_time),
         "endTime": _iso(evaluation.end_time),
-        "jobId": evaluation.id,
+        "jobId": evaluation.evaluation_id,
         "status": evaluation.status,
         "creationTime": _iso(evaluation.created_at),
         "evaluationType": "Manual",
