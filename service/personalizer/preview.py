@@ -1,12 +1,15 @@
 """Personalizer's newer API shape: `/personalizer/{operation}?api-version=2022-09-01-preview`.
 
-The operations of the `azure-ai-personalizer` SDK's quickstart, on the same loops as /v1.0 (a key's
-loop is shared by both shapes): rank, reward, activate, `configurations/service` and
-`configurations/policy` (service/personalizer/policy.py says which Vowpal Wabbit arguments are
-honoured). Field names, status codes and the error body are the REST reference's; where the two
-shapes differ, this one speaks the reference's 2022-09-01-preview: `explorationPercentage` is a
-fraction (0.2, where /v1.0 here reports 20), and `modelRetrainDays` is reported (0: this service
-learns online and never retrains from logs).
+The operations of the `azure-ai-personalizer` SDK's `PersonalizerClient` and
+`PersonalizerAdministrationClient`, on the same loops as /v1.0 (a key's loop is shared by both
+shapes): rank, reward, activate, `configurations/service`, `configurations/policy`, `model`,
+`model/properties`, `logs/properties`, `DELETE logs` and `evaluations`. Where the two references
+agree, the route is the /v1.0 function registered here too (event_routes.py, policy_routes.py,
+admin_routes.py, evaluation_routes.py); where they differ, this one speaks the 2022-09-01-preview:
+`explorationPercentage` is a fraction (0.2, where /v1.0 here reports 20), `modelRetrainDays` is
+reported (0: this service learns online and never retrains from logs), and an evaluation is
+created by `PUT evaluations/{evaluationId}`, listed in pages and read as a time series
+(evaluation_routes.py). Not served: `featureImportances` (404) and multi-slot (below).
 
 A request without `api-version`, or with another, is answered as Azure's gateway answers a path it
 does not serve: 404 `{"error": {"code": "404", "message": "Resource not found..."}}`, before the key
@@ -20,30 +23,24 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field
 
+from service.personalizer.admin_routes import add_admin_routes
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import PersonalizerError
+from service.personalizer.evaluation_routes import add_preview_evaluation_routes
 from service.personalizer.event_routes import add_event_routes
 from service.personalizer.models import PersonalizerLoop
-from service.personalizer.policy import (
-    DEFAULT_NAME,
-    PolicyError,
-    fraction_of,
-    parse_arguments,
-    percentage_of,
-    render_arguments,
-)
+from service.personalizer.policy import fraction_of, percentage_of
+from service.personalizer.policy_routes import add_policy_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
     configuration_changes,
 )
-from service.personalizer.service import DEFAULTS
 
 API_VERSION = "2022-09-01-preview"
 GATEWAY_NOT_FOUND = "404"  # the code of Azure's gateway, as its 401 is "401"
-INVALID_POLICY = "InvalidPolicyConfiguration"
 INVALID_CONFIGURATION = "InvalidServiceConfiguration"
 INVALID_LEARNING_MODE_CONFIGURATION = "InvalidLearningModeServiceConfiguration"
 INVALID_MULTI_SLOT = "InvalidMultiSlotApiAccess"
@@ -74,26 +71,14 @@ class PreviewServiceConfiguration(ServiceConfiguration):
     log_mirror_enabled: bool | None = Field(None, alias="logMirrorEnabled")
 
 
-class PolicyContract(BaseModel):
-    """Personalizer's learning settings: a name, and Vowpal Wabbit's command line."""
-
-    model_config = ConfigDict(extra="ignore")
-
-    name: str = Field(min_length=1, max_length=256)
-    arguments: str = Field(max_length=1024)
-
-    @field_validator("name")
-    @classmethod
-    def _named(cls, value: str) -> str:
-        if not value.strip():
-            raise ValueError("name must not be blank")
-        return value
-
-
 router = APIRouter(dependencies=[Depends(_api_version)])
 
 
-add_event_routes(router)  # the /v1.0 functions: rank, reward, activate
+# The /v1.0 functions, registered under this shape's paths.
+add_event_routes(router)  # rank, reward, activate
+add_policy_routes(router)  # configurations/policy
+add_admin_routes(router)  # model, model/properties, logs/properties, DELETE logs
+add_preview_evaluation_routes(router)  # evaluations: this shape's create, list, get; v1.0's delete
 
 
 @router.get("/configurations/service")
@@ -114,40 +99,6 @@ def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Lo
     return preview_configuration_body(loops.configure(owner, changes))
 
 
-@router.get("/configurations/policy")
-def get_policy(owner: Owner, loops: Loops) -> dict[str, str]:
-    return policy_body(loops.loop(owner))
-
-
-@router.put("/configurations/policy")
-def put_policy(body: PolicyContract, owner: Owner, loops: Loops) -> dict[str, str]:
-    try:
-        settings = parse_arguments(body.arguments)
-    except PolicyError as exc:
-        raise PersonalizerError(400, INVALID_POLICY, f"Invalid policy configuration: {exc}") from None
-    changes: dict[str, Any] = {
-        "bits": settings.bits,
-        "interactions": settings.interactions,
-        "policy_name": body.name,
-        "policy_extra": settings.extra or None,
-    }
-    if settings.exploration_percentage is not None:
-        changes["exploration_percentage"] = settings.exploration_percentage
-    return policy_body(loops.configure(owner, changes))
-
-
-@router.delete("/configurations/policy")
-def reset_policy(owner: Owner, loops: Loops) -> dict[str, str]:
-    """Back to the default learning settings (bits and interactions; exploration is the service's)."""
-    changes = {
-        "bits": DEFAULTS.bits,
-        "interactions": [list(pair) for pair in DEFAULTS.interactions],
-        "policy_name": None,
-        "policy_extra": None,
-    }
-    return policy_body(loops.configure(owner, changes))
-
-
 @router.post("/multislot/rank")
 @router.post("/multislot/events/{eventId}/reward")
 @router.post("/multislot/events/{eventId}/activate")
@@ -162,16 +113,6 @@ def preview_configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
     body["isAutoOptimizationEnabled"] = False
     body["logMirrorEnabled"] = False
     return body
-
-
-def policy_body(loop: PersonalizerLoop) -> dict[str, str]:
-    arguments = render_arguments(
-        bits=loop.bits,
-        interactions=[list(p) for p in loop.interactions],
-        exploration_percentage=loop.exploration_percentage,
-        extra=loop.policy_extra,
-    )
-    return {"name": loop.policy_name or DEFAULT_NAME, "arguments": arguments}
 
 
 def _check_mode_change(loop: PersonalizerLoop, changes: dict[str, Any]) -> None:

@@ -3,8 +3,10 @@
 Routes are sync functions (FastAPI runs them in its thread pool): each is one or two short
 transactions of service.py; but rank, the hot one, is async: its event is committed by the
 application's writer in a group commit with the ranks in flight (service/personalizer/ranks.py).
-Keys: service/personalizer/deps.py. The v1.0 shape is here; the 2022-09-01-preview shape is
-service/personalizer/preview.py, on the same loops.
+Keys: service/personalizer/deps.py. The v1.0 shape is registered here: its configuration, and
+the routes both shapes serve with one copy of each function (event_routes.py, policy_routes.py,
+admin_routes.py; evaluation_routes.py, whose create, list and get differ by shape), under /v1.0;
+the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops.
 """
 
 from __future__ import annotations
@@ -23,10 +25,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth.keys import KeyLookup
 from service.config import Settings
 from service.errors import database_refusal
-from service.personalizer import admin_routes, evaluation_routes
+from service.personalizer.admin_routes import add_admin_routes, get_apprentice
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
+from service.personalizer.evaluation_routes import add_evaluation_routes
 from service.personalizer.event_routes import add_event_routes
+from service.personalizer.policy_routes import add_policy_routes
 from service.personalizer.preview import router as preview_router
 from service.personalizer.schemas import (
     ServiceConfiguration,
@@ -64,8 +68,10 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
             loops.configure(owner, configuration_changes(body, body.exploration_percentage))
         )
 
-    app.include_router(admin_routes.router)
-    app.include_router(evaluation_routes.router)
+    add_policy_routes(app, V1)
+    add_admin_routes(app, V1)
+    app.add_api_route(f"{V1}/apprentice", get_apprentice, methods=["GET"])
+    add_evaluation_routes(app, V1)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     return app
 
