@@ -26,6 +26,20 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None]] = [
     ("PUT", "/configurations/policy", {"name": "p", "arguments": "--cb_explore_adf"}),
     ("DELETE", "/configurations/policy", None),
     ("POST", "/multislot/rank", {}),
+    ("GET", "/model", None),
+    ("PUT", "/model", {}),
+    ("DELETE", "/model", None),
+    ("GET", "/model/properties", None),
+    ("GET", "/logs/properties", None),
+    ("DELETE", "/logs", None),
+    (
+        "PUT",
+        "/evaluations/e",
+        {"name": "e", "startTime": "2026-01-01T00:00:00Z", "endTime": "2026-01-02T00:00:00Z"},
+    ),
+    ("GET", "/evaluations", None),
+    ("GET", "/evaluations/e", None),
+    ("DELETE", "/evaluations/e", None),
 ]
 SERVICE_CONFIGURATION = {
     "rewardWaitTime": "PT10M",

@@ -2,21 +2,29 @@
 `?api-version=2022-09-01-preview`), unchanged, against a real `pgs serve` with API keys required.
 
 The quickstart loop (rank with excluded actions, reward, deferred rank and activate, the service
-configuration and the learning settings), a loop shared with /v1.0 per key, and every error the
-SDK maps: `HttpResponseError` (400), `ResourceNotFoundError` (404), `ClientAuthenticationError` (401).
+configuration and the learning settings), the administration client's model, logs and
+evaluations, a loop shared with /v1.0 per key, and every error the SDK maps: `HttpResponseError`
+(400), `ResourceNotFoundError` (404), `ResourceExistsError` (409), `ClientAuthenticationError` (401).
 """
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import httpx
 import pytest
 from azure.ai.personalizer import PersonalizerAdministrationClient, PersonalizerClient
 from azure.core.credentials import AzureKeyCredential
-from azure.core.exceptions import ClientAuthenticationError, HttpResponseError, ResourceNotFoundError
+from azure.core.exceptions import (
+    ClientAuthenticationError,
+    HttpResponseError,
+    ResourceExistsError,
+    ResourceNotFoundError,
+)
 from sqlalchemy import select
 
 from service.db import make_engine, make_sessionmaker
@@ -193,3 +201,105 @@ def test_the_sdk_maps_every_error(secured_server: Server, make_key: Callable[[st
     with pytest.raises(ResourceNotFoundError) as caught:
         old.rank({"actions": _actions()})
     assert caught.value.error.code == "404" and "2022-09-01-preview" in caught.value.error.message
+
+
+def _export(admin: PersonalizerAdministrationClient) -> dict[str, Any]:
+    exported: dict[str, Any] = json.loads(b"".join(admin.export_model()))
+    return exported
+
+
+def test_the_administration_client_exports_imports_and_resets_the_model_and_deletes_the_log(
+    secured_server: Server, make_key: Callable[[str], str]
+) -> None:
+    client, admin = _clients(secured_server, make_key("admin"))
+    assert admin.get_log_properties() == {"dateRange": {"from": None, "to": None}}
+    for i in range(20):
+        ranked = client.rank({"actions": _actions(), "contextFeatures": CONTEXT, "eventId": f"m{i}"})
+        client.reward(ranked["eventId"], {"value": 1.0 if ranked["rewardActionId"] == "ice cream" else 0.0})
+    dates = admin.get_log_properties()["dateRange"]
+    assert dates["from"] is not None and dates["from"] <= dates["to"]
+
+    model = _export(admin)
+    assert model["format"] == "pgs.personalizer.model" and model["theta"]["indices"]
+    properties = admin.get_model_properties()
+    assert set(properties) == {"creationTime", "lastModifiedTime"}
+    assert admin.reset_model() is None
+    assert _export(admin)["theta"]["indices"] == []
+    assert admin.get_model_properties()["creationTime"] > properties["creationTime"]
+    assert admin.import_model(json.dumps(model).encode()) is None  # sent as application/octet-stream
+    assert _export(admin)["theta"] == model["theta"]
+
+    with pytest.raises(HttpResponseError) as caught:  # Azure's VW file, say: nothing is changed
+        admin.import_model(b"\x00binary VW model")
+    assert (caught.value.status_code, caught.value.error.code) == (400, "BadRequest")
+    assert _export(admin)["theta"] == model["theta"]
+    with pytest.raises(HttpResponseError) as caught:
+        admin.export_model(signed=True)
+    assert caught.value.status_code == 400  # a streamed call: the SDK leaves the error body unread
+    assert "signed=false" in json.loads(caught.value.response.read())["error"]["message"]
+
+    assert admin.delete_logs() is None
+    assert admin.get_log_properties() == {"dateRange": {"from": None, "to": None}}
+    with pytest.raises(ResourceNotFoundError):  # its event is gone with the log
+        client.reward("m0", {"value": 1.0})
+
+
+def test_the_administration_client_creates_lists_reads_and_deletes_evaluations(
+    secured_server: Server, make_key: Callable[[str], str]
+) -> None:
+    client, admin = _clients(secured_server, make_key("evaluations"))
+    for i in range(30):
+        ranked = client.rank({"actions": _actions(), "contextFeatures": CONTEXT, "eventId": f"v{i}"})
+        client.reward(ranked["eventId"], {"value": 1.0 if ranked["rewardActionId"] == "juice" else 0.0})
+    start, end = datetime.now(UTC) - timedelta(hours=1), datetime.now(UTC) + timedelta(hours=1)
+    policy = {"name": "custom", "arguments": "--cb_explore_adf --epsilon 0.1 -l 1 -q ::"}
+    contract = {"name": "first week", "startTime": start.isoformat(), "endTime": end.isoformat()}
+    assert admin.create_evaluation("week-1", {**contract, "policies": [policy]}) is None
+    with pytest.raises(ResourceExistsError) as exists:
+        admin.create_evaluation("week-1", contract)
+    assert (exists.value.status_code, exists.value.error.code) == (409, "EvaluationAlreadyExists")
+    admin.create_evaluation("week-2", {**contract, "enablePolicyOptimization": True})
+    admin.create_evaluation("week-3", contract)
+
+    listed = list(admin.list_evaluations(params={"maxpagesize": 1}))  # three pages, by nextLink
+    assert [e["id"] for e in listed] == ["week-3", "week-2", "week-1"]
+    assert [e["id"] for e in admin.list_evaluations(top=1, skip=1)] == ["week-2"]
+
+    deadline = time.monotonic() + 60  # the server's worker computes them
+    done: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        done = admin.get_evaluation("week-1", start_time=start, end_time=end)
+        if done["status"] != "Running":
+            break
+        time.sleep(0.2)
+    assert done["status"] == "Succeeded", done
+    assert (done["name"], done["evaluationType"]) == ("first week", "Manual")
+    results = {p["name"]: p for p in done["content"]["value"]}
+    assert [results[n]["policySource"] for n in ("Online policy", "Baseline", "Random", "custom")] == [
+        "Online",
+        "Baseline",
+        "Random",
+        "Custom",
+    ]
+    online = results["Online policy"]
+    assert online["summary"]["expectedReward"] == online["timeseries"]["data"][-1]["expectedReward"]
+    assert done["content"]["intervalInMinutes"] == 1440
+    rolling = admin.get_evaluation(
+        "week-1", start_time=start, end_time=end, interval_in_minutes=1440, window="Rolling"
+    )
+    assert rolling["content"]["value"][0]["timeseries"] == online["timeseries"]  # one day: the same
+
+    with pytest.raises(HttpResponseError) as caught:
+        admin.get_evaluation("week-1", start_time=start, end_time=end, interval_in_minutes=5)
+    assert caught.value.status_code == 400 and "intervalInMinutes" in caught.value.error.message
+    with pytest.raises(HttpResponseError) as caught:
+        admin.create_evaluation("bad", {**contract, "policies": [{"name": "p", "arguments": "--cats 4"}]})
+    assert (caught.value.status_code, caught.value.error.code) == (400, "BadRequest")
+    with pytest.raises(ResourceNotFoundError):
+        admin.get_evaluation("bad", start_time=start, end_time=end)  # nothing was created
+
+    assert admin.delete_evaluation("week-1") is None
+    with pytest.raises(ResourceNotFoundError) as missing:
+        admin.delete_evaluation("week-1")
+    assert missing.value.error.code == "ResourceNotFound"
+    assert [e["id"] for e in admin.list_evaluations()] == ["week-3", "week-2"]
