@@ -1,8 +1,9 @@
 """Azure Personalizer's official v1.0 Python SDK (`azure-cognitiveservices-personalizer`), unchanged,
 against a real `pgs serve` with API keys required.
 
-The SDK (0.1.1, its last release) has rank, reward and activate; the configuration calls it lacks
-are made as its REST reference describes them, with the same key header.
+The SDK (0.1.1, its last release) has rank, reward and activate; the configuration and policy
+calls it lacks (`client.policy` came in no Python release) are made as its REST reference
+describes them, with the same key header.
 """
 
 from __future__ import annotations
@@ -133,3 +134,37 @@ def test_the_sdk_maps_every_error(secured_server: Server, make_key: Callable[[st
         _client(secured_server, "pgs_0000000000000000_" + "x" * 43).rank(RankRequest(actions=_actions()))
     assert caught.value.response.status_code == 401
     assert caught.value.error.error.code == "401"
+
+
+def test_the_v1_policy_is_read_changed_and_reset_for_the_sdks_loop(
+    secured_server: Server, make_key: Callable[[str], str]
+) -> None:
+    key = make_key("policy")
+    client = _client(secured_server, key)
+    client.rank(RankRequest(actions=_actions(), event_id="before"))
+    url = f"{secured_server.url}/personalizer/v1.0/configurations/policy"
+    headers = {KEY_HEADER: key}
+    assert httpx.get(url, headers=headers).json() == {
+        "name": "default",
+        "arguments": "--cb_explore_adf --epsilon 0.2 -b 18 -q ::",
+    }
+    arguments = "--cb_explore_adf --epsilon 0.2 --dsjson --cb_type ips -l 0.5 --l1 1E-07 --power_t 0.5"
+    put = httpx.put(url, headers=headers, json={"name": "myPersonalizer", "arguments": arguments})
+    assert put.status_code == 200
+    assert put.json() == {
+        "name": "myPersonalizer",
+        "arguments": "--cb_explore_adf --epsilon 0.2 -b 18 --dsjson --cb_type ips -l 0.5 --l1 1E-07"
+        " --power_t 0.5",
+    }
+    config = httpx.get(
+        f"{secured_server.url}/personalizer/v1.0/configurations/service", headers=headers
+    ).json()
+    assert (config["bits"], config["interactions"]) == (18, [])  # no -q: no interactions, as in VW
+    ranked = client.rank(RankRequest(actions=_actions(), event_id="after"))  # the SDK's loop ranks on
+    assert ranked.event_id == "after"
+    refused = httpx.put(url, headers=headers, json={"name": "p", "arguments": "--ccb_explore_adf"})
+    assert (refused.status_code, refused.json()["error"]["code"]) == (400, "InvalidPolicyConfiguration")
+    reset = httpx.delete(url, headers=headers)
+    assert reset.status_code == 200 and reset.json()["name"] == "default"
+    wrong = httpx.get(url, headers={KEY_HEADER: "pgs_0000000000000000_" + "x" * 43})
+    assert (wrong.status_code, wrong.json()["error"]["code"]) == (401, "401")
