@@ -10,6 +10,8 @@
   evaluations/{evaluationId}` takes the series' `startTime` and `endTime` (required),
   `intervalInMinutes` and `window`, and answers the reference's `Evaluation` with its `content`
   (service/personalizer/evaluation_series.py). `DELETE` is the same function in both shapes.
+* Both: `POST configurations/applyFromEvaluation` `{evaluationId, policyName}` (204), a candidate's
+  learning settings applied to the loop (service/personalizer/apply_evaluation.py).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.personalizer import evaluation_series, evaluations
+from service.personalizer.apply_evaluation import apply_from_evaluation
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import bad_request
 
@@ -63,6 +66,15 @@ class PreviewEvaluationContract(BaseModel):
     enable_policy_optimization: bool = Field(False, alias="enablePolicyOptimization")
 
 
+class PolicyReferenceContract(BaseModel):
+    """The body of `POST configurations/applyFromEvaluation`: a candidate of an evaluation."""
+
+    model_config = ConfigDict(populate_by_name=True, extra="ignore")
+
+    evaluation_id: str = Field(alias="evaluationId", min_length=1, max_length=256)
+    policy_name: str = Field(alias="policyName", min_length=1, max_length=256)
+
+
 def _policies(body: EvaluationContract | PreviewEvaluationContract) -> list[dict[str, str]]:
     return [{"name": p.name, "arguments": p.arguments} for p in body.policies]
 
@@ -100,8 +112,19 @@ def delete_evaluation(evaluationId: EvaluationId, owner: Owner, loops: Loops) ->
     return Response(status_code=204)
 
 
+def apply_evaluation(body: PolicyReferenceContract, owner: Owner, loops: Loops) -> Response:
+    apply_from_evaluation(loops, owner, body.evaluation_id, body.policy_name)
+    return Response(status_code=204)
+
+
+def _add_apply_route(target: FastAPI | APIRouter, prefix: str) -> None:
+    path = f"{prefix}/configurations/applyFromEvaluation"
+    target.add_api_route(path, apply_evaluation, methods=["POST"], status_code=204)
+
+
 def add_evaluation_routes(target: FastAPI | APIRouter, prefix: str) -> None:
-    """The v1.0 evaluation routes under `prefix` (`/v1.0`)."""
+    """The v1.0 evaluation routes under `prefix` (`/v1.0`), and applyFromEvaluation."""
+    _add_apply_route(target, prefix)
     target.add_api_route(f"{prefix}/evaluations", create_evaluation, methods=["POST"], status_code=201)
     target.add_api_route(f"{prefix}/evaluations", list_evaluations, methods=["GET"])
     target.add_api_route(f"{prefix}/evaluations/{{evaluationId}}", get_evaluation, methods=["GET"])
@@ -178,7 +201,8 @@ def get_preview_evaluation(
 
 
 def add_preview_evaluation_routes(target: FastAPI | APIRouter) -> None:
-    """The 2022-09-01-preview evaluation routes (`target` is the preview's router)."""
+    """The 2022-09-01-preview evaluation routes on its router, and applyFromEvaluation."""
+    _add_apply_route(target, "")
     target.add_api_route("/evaluations/{evaluationId}", put_evaluation, methods=["PUT"], status_code=200)
     target.add_api_route("/evaluations", list_preview_evaluations, methods=["GET"])
     target.add_api_route("/evaluations/{evaluationId}", get_preview_evaluation, methods=["GET"])

@@ -295,3 +295,61 @@ def test_a_clients_evaluation_id_is_its_loops(database_url: str, make_key: Any) 
         assert secured.delete(f"{ROOT}/evaluations/week-1{Q}", headers=first).status_code == 204
         assert secured.get(f"{BASE}/evaluations/week-1", headers=second).status_code == 200
         assert secured.get(f"{BASE}/evaluations/week-1", headers=first).status_code == 404
+
+
+def test_apply_from_evaluation_sets_a_candidates_settings_and_the_current_models_theta(
+    client: TestClient, loops: Personalizer
+) -> None:
+    _simulate(client, 40)
+    scored = client.get(f"{BASE}/model").json()
+    custom = {"name": "custom", "arguments": "--cb_explore_adf --epsilon 0.1 -l 1 -b 12 -q ::"}
+    client.put(f"{ROOT}/evaluations/ev{Q}", json=_evaluation(policies=[custom]))
+    pending = client.post(
+        f"{ROOT}/configurations/applyFromEvaluation{Q}", json={"evaluationId": "ev", "policyName": "custom"}
+    )
+    _error(pending, 400, "BadRequest", "completed")
+    assert evaluations.run_one(loops.engine) is not None
+
+    applied = client.post(
+        f"{ROOT}/configurations/applyFromEvaluation{Q}", json={"evaluationId": "ev", "policyName": "custom"}
+    )
+    assert (applied.status_code, applied.content) == (204, b"")
+    config = client.get(f"{BASE}/configurations/service").json()
+    assert (config["bits"], config["interactions"], config["explorationPercentage"]) == (
+        12,
+        [["*", "*"]],
+        10.0,
+    )
+    assert config["learningRate"] == 1.0
+    assert client.get(f"{BASE}/configurations/policy").json()["name"] == "custom"
+    assert client.get(f"{BASE}/model").json()["theta"]["indices"] == []  # new bits: theta starts over
+
+    # The current model: the settings and the theta the evaluation copied come back (through /v1.0).
+    url = f"{BASE}/configurations/applyFromEvaluation"
+    assert client.post(url, json={"evaluationId": "ev", "policyName": "Current model"}).status_code == 204
+    restored = client.get(f"{BASE}/model").json()
+    assert restored["theta"] == scored["theta"] and restored["settings"]["bits"] == 18
+    assert client.post(url, json={"evaluationId": "ev", "policyName": "Online policy"}).status_code == 204
+    assert client.get(f"{BASE}/model").json()["theta"] == scored["theta"]  # the online policy: unchanged
+
+
+APPLY_ERRORS: list[tuple[dict[str, Any], int, str, str]] = [
+    ({"evaluationId": "nope", "policyName": "custom"}, 404, "ResourceNotFound", "nope"),
+    ({"evaluationId": "ev", "policyName": "other"}, 404, "LearningSettingsNotFound", "other"),
+    ({"evaluationId": "ev", "policyName": "Baseline"}, 400, "BadRequest", "reference policy"),
+    ({"evaluationId": "ev", "policyName": "Random"}, 400, "BadRequest", "reference policy"),
+    ({"evaluationId": "ev"}, 400, "BadRequest", "policyName"),
+]
+
+
+@pytest.mark.parametrize(("body", "status", "code", "words"), APPLY_ERRORS)
+def test_apply_from_evaluation_refusals_change_nothing(
+    client: TestClient, loops: Personalizer, body: dict[str, Any], status: int, code: str, words: str
+) -> None:
+    client.put(
+        f"{ROOT}/evaluations/ev{Q}", json=_evaluation(policies=[{"name": "custom", "arguments": "-b 12"}])
+    )
+    evaluations.run_one(loops.engine)
+    before = client.get(f"{BASE}/configurations/service").json()
+    _error(client.post(f"{ROOT}/configurations/applyFromEvaluation{Q}", json=body), status, code, words)
+    assert client.get(f"{BASE}/configurations/service").json() == before

@@ -40,6 +40,7 @@ ROUTES: list[tuple[str, str, dict[str, Any] | None]] = [
     ("GET", "/evaluations", None),
     ("GET", "/evaluations/e", None),
     ("DELETE", "/evaluations/e", None),
+    ("POST", "/configurations/applyFromEvaluation", {"evaluationId": "e", "policyName": "p"}),
 ]
 SERVICE_CONFIGURATION = {
     "rewardWaitTime": "PT10M",

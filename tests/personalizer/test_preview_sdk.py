@@ -298,6 +298,12 @@ def test_the_administration_client_creates_lists_reads_and_deletes_evaluations(
     with pytest.raises(ResourceNotFoundError):
         admin.get_evaluation("bad", start_time=start, end_time=end)  # nothing was created
 
+    assert admin.apply_from_evaluation({"evaluationId": "week-1", "policyName": "custom"}) is None
+    assert admin.get_policy()["name"] == "custom"
+    with pytest.raises(ResourceNotFoundError) as missing:
+        admin.apply_from_evaluation({"evaluationId": "week-1", "policyName": "nobody"})
+    assert missing.value.error.code == "LearningSettingsNotFound"
+
     assert admin.delete_evaluation("week-1") is None
     with pytest.raises(ResourceNotFoundError) as missing:
         admin.delete_evaluation("week-1")
