@@ -123,6 +123,13 @@ def test_a_log_the_engine_refuses_fails_the_evaluation_at_once_with_the_reason(
     assert client.post(f"/v1/evaluations/{ev['id']}/cancel").status_code == 409
 
 
+BIG_LOG = 200_000
+"""Decisions of the log an evaluation is stopped in the middle of: about 1.5 s of work on a quick
+machine (60,000 were 0.5 s, which a cancel seen at the next checkpoint could miss)."""
+QUICK_CHECKPOINTS = {"PGS_CHECKPOINT_INTERVAL": "0.05"}
+"""The worker reads a cancel when it checkpoints: every 0.05 s, so the cancel lands mid-evaluation."""
+
+
 def _big_log(database_url: str, client: TestClient, n: int) -> str:
     pid = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
     write_log(database_url, pid, uniform_log(n, seed=5, reward_of=lambda a: 1.0 if a == 1 else 0.0))
@@ -136,13 +143,13 @@ def _running_with_progress(ev: dict[str, Any]) -> bool:
 def test_a_running_evaluation_is_cancelled_within_about_a_second(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
-    pid = _big_log(database_url, client, 60_000)
+    pid = _big_log(database_url, client, BIG_LOG)
     ev = client.post(
         f"/v1/policies/{pid}/evaluations", json={"candidates": [{"kind": "current"}, {"kind": "uniform"}]}
     ).json()
-    start_worker()
+    start_worker(env=QUICK_CHECKPOINTS)
     running = wait_for(client, ev["id"], _running_with_progress)
-    assert running["progress"]["total"] == 120_000  # two passes over the window
+    assert running["progress"]["total"] == 2 * BIG_LOG  # two passes over the window
     r = client.post(f"/v1/evaluations/{ev['id']}/cancel")
     assert r.status_code == 200 and r.json()["cancel_requested"]
     done = wait_for(client, ev["id"], ended, timeout=60)
@@ -153,10 +160,10 @@ def test_a_running_evaluation_is_cancelled_within_about_a_second(
 def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the_same_result(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
-    pid = _big_log(database_url, client, 60_000)
+    pid = _big_log(database_url, client, BIG_LOG)
     body = {"candidates": [{"kind": "current"}, {"kind": "uniform"}], "seed": 11}
     ev = client.post(f"/v1/policies/{pid}/evaluations", json=body).json()
-    first = start_worker()
+    first = start_worker(env=QUICK_CHECKPOINTS)
     wait_for(client, ev["id"], _running_with_progress)
     first.signal(signal.SIGTERM)
     assert first.wait(60) == 0
@@ -171,4 +178,4 @@ def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the
     ).json()
     twin = wait_for(client, same["id"], ended, timeout=300)
     assert [c["estimates"] for c in twin["candidates"]] == [c["estimates"] for c in done["candidates"]]
-    assert twin["decisions"] == done["decisions"] == 60_000
+    assert twin["decisions"] == done["decisions"] == BIG_LOG
