@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from datetime import timedelta
 from functools import lru_cache
 from itertools import chain
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import orjson
@@ -77,8 +77,9 @@ class PreparedRank:
     context: HashedFeatures
     actions: list[HashedFeatures]
     defer_activation: bool
-    action_texts: tuple[bytes, ...] | None
-    """The actions' features as JSON (None when one has no text): the key of their side of phi."""
+    actions_text: bytes | None
+    """The actions as JSON (None when orjson cannot write them): the event's own text, and the key
+    of their side of phi."""
     json: tuple[str, str, str]
     """The event's context, actions and excluded ids as JSON text, made outside the batch."""
 
@@ -88,10 +89,10 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
     check_event_id(request.event_id)
     ids = check_actions(request)
     context_text = _text(request.context)
-    action_texts = [_text(a["features"]) for a in request.actions]
+    actions_text = _text(request.actions)
     try:
         context = hashed(request.context, context_text)
-        actions = [hashed(a["features"], t) for a, t in zip(request.actions, action_texts, strict=True)]
+        actions = offered(request.actions, actions_text)
     except FeatureError as exc:
         raise bad_request(f"Features could not be read: {exc}.") from None
     excluded = set(request.excluded)
@@ -103,21 +104,43 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
         context=context,
         actions=actions,
         defer_activation=request.defer_activation,
-        action_texts=None if any(t is None for t in action_texts) else tuple(t for t in action_texts if t),
+        actions_text=actions_text,
         json=(
             context_text.decode() if context_text is not None else _json(request.context),
-            _json(request.actions),  # one call: as cheap as joining the features' texts (measured)
+            actions_text.decode() if actions_text is not None else _json(request.actions),
             _json(list(request.excluded)),
         ),
     )
 
 
-def _text(features: Any) -> bytes | None:
-    """The JSON text of features (None for what orjson cannot write: huge integers, other types)."""
+def _text(value: Any) -> bytes | None:
+    """The JSON text of a value (None for what orjson cannot write: huge integers, other types).
+
+    Without OPT_NON_STR_KEYS first: the option writes string keys alike but made the text of a
+    rank's actions a third slower (measured); it is needed only for another kind of key."""
     try:
-        return orjson.dumps(features, option=orjson.OPT_NON_STR_KEYS)
+        return orjson.dumps(value)
+    except TypeError:
+        pass
+    try:
+        return orjson.dumps(value, option=orjson.OPT_NON_STR_KEYS)
     except TypeError:
         return None
+
+
+def offered(actions: Sequence[dict[str, Any]], text: bytes | None) -> list[HashedFeatures]:
+    """The hashed features of each action (``hashed(a["features"])``), kept for the offered sets
+    seen last by their JSON text (`text`, the whole list's: the event's own text).
+
+    An application offers the same sets of actions (its catalogue, a page's candidates) again and
+    again; the whole set's text, which the event needs anyway, then stands for its actions' texts
+    and cache lookups. Not kept, as in `hashed`: what orjson cannot write, and a text with
+    ``null`` in it (NaN and infinities are written so, and must be refused: such a set is read
+    action by action). An entry is made by `hashed`, which reads each action's features back from
+    their own text, a part of the whole text: the same text is the same entry, whatever made it."""
+    if text is None or b"null" in text:
+        return [hashed(a["features"]) for a in actions]
+    return list(_OFFERED.get(text, lambda: tuple(hashed(a["features"]) for a in actions)))
 
 
 def hashed(features: Any, text: bytes | None = None) -> HashedFeatures:
@@ -147,10 +170,9 @@ def _hashed_text(text: bytes) -> HashedFeatures:
 
 
 def _json(value: Any) -> str:
-    try:
-        return orjson.dumps(value, option=orjson.OPT_NON_STR_KEYS).decode()
-    except TypeError:  # integers beyond 64 bits (from a Python caller): the standard library's JSON
-        return json.dumps(value)
+    text = _text(value)
+    # What orjson cannot write (integers beyond 64 bits, from a Python caller): the standard library's JSON.
+    return text.decode() if text is not None else json.dumps(value)
 
 
 def check_event_id(event_id: str | None) -> None:
@@ -270,45 +292,54 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
 
 def _phi(featurizer: Featurizer, rank: PreparedRank) -> SparseRows:
     """``phi(context, a)`` of the rank's actions, their side kept for the action sets seen last."""
-    if rank.action_texts is None:
+    if rank.actions_text is None:
         side = featurizer.action_side(rank.context.shape, rank.actions, rank.ids)
     else:
-        key = (featurizer, rank.context.shape, tuple(rank.ids), rank.action_texts)
+        key = (featurizer, rank.context.shape, tuple(rank.ids), rank.actions_text)
         side = _SIDES.get(key, lambda: featurizer.action_side(rank.context.shape, rank.actions, rank.ids))
     return featurizer.rows_with(rank.context, side)
 
 
-class _SideCache:
-    """The actions' sides of phi (Featurizer.action_side) of the action sets seen last.
+Kept = TypeVar("Kept")
 
-    An application offers the same actions (a page's candidates) again and again: their half of
-    phi's work is done once. Keyed by the actions' ids and JSON texts (and the loop's featurizer
-    and the context's shape); bounded in entries and in size (a side is 24 bytes an entry of phi:
-    `MAX_ENTRIES` keeps an entry of the cache under 1 MB, `size` entries under 64 MB)."""
 
-    MAX_ENTRIES = 40_000
+class _Recent(Generic[Kept]):
+    """The values of the keys used last (a least-recently-used cache, safe across threads), of at
+    most `size` keys; a value that `keep` refuses is made and not kept."""
 
-    def __init__(self, size: int = 64) -> None:
+    def __init__(self, size: int, keep: Callable[[Kept], bool] = lambda _: True) -> None:
         self.size = size
-        self._items: OrderedDict[Hashable, ActionSide] = OrderedDict()
+        self.keep = keep
+        self._items: OrderedDict[Hashable, Kept] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, key: Hashable, make: Callable[[], ActionSide]) -> ActionSide:
+    def get(self, key: Hashable, make: Callable[[], Kept]) -> Kept:
         with self._lock:
-            side = self._items.get(key)
-            if side is not None:
+            value = self._items.get(key)
+            if value is not None:
                 self._items.move_to_end(key)
-                return side
-        side = make()
-        if side.hashes.shape[0] <= self.MAX_ENTRIES:
+                return value
+        value = make()
+        if self.keep(value):
             with self._lock:
-                self._items[key] = side
+                self._items[key] = value
                 while len(self._items) > self.size:
                     self._items.popitem(last=False)
-        return side
+        return value
 
 
-_SIDES = _SideCache()
+SIDE_MAX_ENTRIES = 40_000
+_SIDES: _Recent[ActionSide] = _Recent(64, keep=lambda side: side.hashes.shape[0] <= SIDE_MAX_ENTRIES)
+"""The actions' sides of phi (Featurizer.action_side) of the action sets seen last.
+
+An application offers the same actions (a page's candidates) again and again: their half of phi's
+work is done once. Keyed by the actions' ids and JSON text (and the loop's featurizer and the
+context's shape); bounded in entries and in size (a side is 24 bytes an entry of phi:
+`SIDE_MAX_ENTRIES` keeps an entry of the cache under 1 MB, 64 entries under 64 MB)."""
+_OFFERED: _Recent[tuple[HashedFeatures, ...]] = _Recent(1024)
+"""The hashed actions of the offered sets seen last, by their text (`offered`): an entry is its
+actions' HashedFeatures, shared with `hashed`'s own cache (a few kilobytes for a set of the
+benchmark's 10 actions of 20 features)."""
 
 
 def _used(event_id: str) -> PersonalizerError:

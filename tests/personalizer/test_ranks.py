@@ -17,6 +17,7 @@ from sqlalchemy import func, select
 from service.app import create_app
 from service.config import Settings
 from service.personalizer import learning, ranks
+from service.personalizer.errors import PersonalizerError
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
 from service.policies.repository import WriterConnection
@@ -94,11 +95,71 @@ def test_phi_from_the_kept_side_of_the_actions_is_phi_made_afresh() -> None:
         request = ranks.RankRequest(context, body["actions"], [], None, False)
         for _ in range(2):  # the second time, the actions' side comes from the cache
             rank = ranks.prepare("", request)
-            assert rank.action_texts is not None
+            assert rank.actions_text is not None
             phi, fresh = ranks._phi(featurizer, rank), featurizer.rows(rank.context, rank.actions, rank.ids)
             assert phi.indices.tolist() == fresh.indices.tolist()
             assert phi.values.tolist() == fresh.values.tolist()
             assert phi.starts.tolist() == fresh.starts.tolist()
+
+
+def _prepared(actions: list[dict[str, Any]]) -> ranks.PreparedRank:
+    return ranks.prepare("", ranks.RankRequest([{"user": {"type": "a"}}], actions, [], None, False))
+
+
+def _fresh(rank: ranks.PreparedRank, actions: list[dict[str, Any]]) -> None:
+    """`rank`'s actions are those read afresh, and so is its phi."""
+    assert len(rank.actions) == len(actions)
+    for kept, action in zip(rank.actions, actions, strict=True):
+        assert _equal(kept, HashedFeatures.of(flatten(action["features"])))
+    featurizer = MATHS.featurizer
+    fresh = featurizer.rows(
+        HashedFeatures.of(flatten(rank_body()["contextFeatures"])),
+        [HashedFeatures.of(flatten(a["features"])) for a in actions],
+        [a["id"] for a in actions],
+    )
+    phi = ranks._phi(featurizer, rank)
+    assert (phi.indices.tolist(), phi.values.tolist()) == (fresh.indices.tolist(), fresh.values.tolist())
+
+
+def test_an_offered_set_is_kept_by_its_whole_text_and_a_changed_one_is_read_afresh() -> None:
+    def item(k: int, price: float) -> list[dict[str, Any]]:
+        return [{"item": {"price": price, "kind": f"k{k}"}}]
+
+    offer = [{"id": f"kept-{k}", "features": item(k, k + 1.5)} for k in range(4)]
+    first = _prepared(offer)
+    again = _prepared([{"id": f"kept-{k}", "features": item(k, k + 1.5)} for k in range(4)])  # equal objects
+    assert again.actions_text == first.actions_text
+    assert all(a is b for a, b in zip(again.actions, first.actions, strict=True))  # from the cache
+    _fresh(again, offer)
+    one_feature = [*offer[:2], {"id": "kept-2", "features": item(2, 9.0)}, offer[3]]
+    one_id = [*offer[:3], {"id": "other", "features": offer[3]["features"]}]
+    integer = [*offer[:3], {"id": "kept-3", "features": item(3, 4)}]  # 4, not 4.5
+    fewer = offer[:3]
+    for changed in (one_feature, one_id, integer, fewer):
+        rank = _prepared(changed)
+        assert rank.actions_text != first.actions_text
+        _fresh(rank, changed)
+        _fresh(_prepared(changed), changed)  # and from the cache, the second time
+
+
+def test_a_non_finite_feature_is_refused_even_when_the_set_with_a_null_in_its_place_was_served() -> None:
+    offer = [{"id": "a", "features": [{"p": None, "q": 1.0}]}, {"id": "b", "features": [{"q": 2.0}]}]
+    for _ in range(2):
+        _fresh(_prepared(offer), offer)
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        with pytest.raises(PersonalizerError, match="finite"):
+            _prepared([{"id": "a", "features": [{"p": bad, "q": 1.0}]}, offer[1]])
+    quoted = [{"id": "a", "features": [{"p": "null"}]}, offer[1]]  # "null" in a string: read as it comes
+    for _ in range(2):
+        _fresh(_prepared(quoted), quoted)
+
+
+def test_an_offered_set_orjson_cannot_write_is_read_action_by_action() -> None:
+    huge = [{"id": "a", "features": [{"n": 2**70}]}, {"id": "b", "features": [{"n": 1}]}]
+    rank = _prepared(huge)
+    assert rank.actions_text is None
+    _fresh(rank, huge)
+    assert orjson.loads(rank.json[1].replace(str(2**70), "0"))[0]["features"] == [{"n": 0}]
 
 
 def test_serving_many_requests_together_gives_each_what_it_gets_alone() -> None:
