@@ -256,26 +256,37 @@ class Featurizer:
         pool_h = np.concatenate(side_h) if side_h else np.zeros(0, np.uint64)
         pool_v = np.concatenate(side_v) if side_v else np.zeros(0)
         side = ActionSide(
-            context_shape, pool_h[layout.action], pool_v[layout.action], layout.context, layout.starts
+            context_shape,
+            self._cut(pool_h[layout.action]),
+            pool_v[layout.action],
+            layout.context,
+            layout.starts,
         )
         for array in (side.hashes, side.values):
             array.flags.writeable = False
         return side
 
     def rows_with(self, context: HashedFeatures, side: ActionSide) -> SparseRows:
-        """`rows` from the actions' side and the context (of the shape the side was made for)."""
+        """`rows` from the actions' side and the context (of the shape the side was made for).
+
+        Vowpal Wabbit's quadratic index ``(h_a XOR h_c * FNV) mod 2**bits`` is taken as
+        ``(h_a mod 2**bits) XOR (h_c * FNV mod 2**bits)`` (the same bits: XOR works bit by bit): the
+        side holds its half already cut, so that only the context's few hashes are cut per request,
+        and the entries (thousands) are one XOR."""
         if context.shape != side.context_shape:
             raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
-        with np.errstate(over="ignore"):  # uint64 multiplication wraps modulo 2**64, which is the intent
-            context_h = np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME)
+        # uint64 multiplication wraps modulo 2**64, which is the intent (numpy warns of it on scalars only).
+        context_i = self._cut(np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME))
         context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
-        h = side.hashes ^ context_h[side.context]  # Vowpal Wabbit's quadratic index
-        mask = np.uint64(self.dimension - 1)
         return SparseRows(
-            indices=(h & mask).astype(np.int64),
+            indices=side.hashes ^ context_i[side.context],
             values=side.values * context_v[side.context],
             starts=side.starts,
         )
+
+    def _cut(self, hashes: NDArray[np.uint64]) -> NDArray[np.int64]:
+        """Hashes cut to their low `bits` bits: indices of theta."""
+        return (hashes & np.uint64(self.dimension - 1)).astype(np.int64)
 
     def _crossed(self, context_namespace: str, action_namespace: str) -> bool:
         return any(
@@ -290,12 +301,13 @@ Shape = tuple[tuple[tuple[str, int], ...], tuple[tuple[tuple[str, int], ...], ..
 
 @dataclass(frozen=True)
 class ActionSide:
-    """The actions' part of every entry of `Featurizer.rows` (read-only arrays): the hash and value
-    of the action-side feature of each entry, the context feature it is mixed with (the index past
-    the context's features: none), and where each action's row starts."""
+    """The actions' part of every entry of `Featurizer.rows` (read-only arrays): the hash (cut to
+    the featurizer's bits) and value of the action-side feature of each entry, the context feature
+    it is mixed with (the index past the context's features: none), and where each action's row
+    starts."""
 
     context_shape: tuple[tuple[str, int], ...]
-    hashes: NDArray[np.uint64]
+    hashes: NDArray[np.int64]
     values: NDArray[np.float64]
     context: NDArray[np.int64]
     starts: NDArray[np.int64]
