@@ -92,13 +92,25 @@ def serve_many(
     """`serve` for several requests of one loop: those with as many actions and allowed actions
     (the same floor) are sampled and ordered together, with one numpy call for all (a batch of the
     writer's). Each one is what it would be alone: the same scores, probabilities and draw."""
-    served: list[Served | None] = [None] * len(rows)
+    return serve_scores(maths, [ranking.scores(theta, r) for r in rows], allowed, mode, event_ids)
+
+
+def serve_scores(
+    maths: LoopMaths,
+    scores: Sequence[FloatArray],
+    allowed: Sequence[BoolArray],
+    mode: str,
+    event_ids: Sequence[str],
+) -> list[Served]:
+    """`serve_many` from each request's scores ``z_a = theta . phi(context, a)``, for a caller that
+    scores each request as soon as its phi is made (service/personalizer/ranks.py)."""
+    served: list[Served | None] = [None] * len(scores)
     groups: dict[tuple[int, int], list[int]] = {}
-    for i, (r, ok) in enumerate(zip(rows, allowed, strict=True)):
-        groups.setdefault((r.n_rows, int(ok.sum())), []).append(i)
+    for i, (z_i, ok) in enumerate(zip(scores, allowed, strict=True)):
+        groups.setdefault((int(z_i.shape[0]), int(ok.sum())), []).append(i)
     for (k, k_allowed), members in groups.items():
         min_probability = maths.exploration_percentage / 100.0 / k_allowed
-        z = np.stack([ranking.scores(theta, rows[i]) for i in members])
+        z = np.stack([scores[i] for i in members])
         mask = np.stack([allowed[i] for i in members])
         draws = np.array([event_draw(event_ids[i]) for i in members])
         policy, actions, joint = ranking.rank_many(z, draws, allowed=mask, min_probability=min_probability)

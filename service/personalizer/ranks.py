@@ -41,6 +41,7 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.policies.repository import WriteSql
 from service.policies.writes import BatchedAnswer, BatchedWrite, Outcome
+from service.rl import ranking
 from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray
 
@@ -264,25 +265,27 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
     for owner, members in by_loop.items():
         loop = loops[owner]
         featurizer = loop.maths.featurizer
-        phis = [_phi(featurizer, ranks[i]) for i in members]
-        served_all = learning.serve_many(
-            loop.maths, loop.theta, phis, [ranks[i].allowed for i in members], loop.learning_mode,
+        # Each rank's phi scored as soon as it is made, while its arrays (100 KB for the benchmark's
+        # 10 actions) are still in the CPU's cache: phi of a whole batch then scores was slower.
+        scores = [ranking.scores(loop.theta, _phi(featurizer, ranks[i])) for i in members]
+        served_all = learning.serve_scores(
+            loop.maths, scores, [ranks[i].allowed for i in members], loop.learning_mode,
             [ranks[i].event_id for i in members],
         )  # fmt: skip
         due = sql.time_param(now + timedelta(seconds=loop.reward_wait_seconds))
         for i, served in zip(members, served_all, strict=True):
             rank = ranks[i]
             shown = served.probabilities.tolist()
-            ranking = [{"id": rank.ids[k], "probability": shown[k]} for k in served.order]
+            ranked = [{"id": rank.ids[k], "probability": shown[k]} for k in served.order]
             context, actions, excluded = rank.json
             rows.append((
-                loop.id, rank.event_id, context, actions, excluded, _json(ranking), served.chosen,
+                loop.id, rank.event_id, context, actions, excluded, _json(ranked), served.chosen,
                 served.probability, served.min_probability, loop.learning_mode, served.policy_choice, stamp,
                 None if rank.defer_activation else stamp, None if rank.defer_activation else due, 0,
             ))  # fmt: skip
             answers[(loop.id, rank.event_id)] = (
                 i,
-                RankResult(rank.event_id, ranking, rank.ids[served.chosen]),
+                RankResult(rank.event_id, ranked, rank.ids[served.chosen]),
             )
     inserted = _insert_events(sql, rows)
     for key, (i, result) in answers.items():
