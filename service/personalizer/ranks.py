@@ -137,9 +137,10 @@ def offered(actions: Sequence[dict[str, Any]], text: bytes | None) -> list[Hashe
     again; the whole set's text, which the event needs anyway, then stands for its actions' texts
     and cache lookups. Not kept, as in `hashed`: what orjson cannot write, and a text with
     ``null`` in it (NaN and infinities are written so, and must be refused: such a set is read
-    action by action). An entry is made by `hashed`, which reads each action's features back from
-    their own text, a part of the whole text: the same text is the same entry, whatever made it."""
-    if text is None or b"null" in text:
+    action by action), nor a text longer than `OFFERED_MAX_TEXT`. An entry is made by `hashed`,
+    which reads each action's features back from their own text, a part of the whole text: the same
+    text is the same entry, whatever made it."""
+    if text is None or b"null" in text or len(text) > OFFERED_MAX_TEXT:
         return [hashed(a["features"]) for a in actions]
     return list(_OFFERED.get(text, lambda: tuple(hashed(a["features"]) for a in actions)))
 
@@ -339,10 +340,12 @@ An application offers the same actions (a page's candidates) again and again: th
 work is done once. Keyed by the actions' ids and JSON text (and the loop's featurizer and the
 context's shape); bounded in entries and in size (a side is 24 bytes an entry of phi:
 `SIDE_MAX_ENTRIES` keeps an entry of the cache under 1 MB, 64 entries under 64 MB)."""
-_OFFERED: _Recent[tuple[HashedFeatures, ...]] = _Recent(1024)
+OFFERED_MAX_TEXT = 64 * 1024
+_OFFERED: _Recent[tuple[HashedFeatures, ...]] = _Recent(256)
 """The hashed actions of the offered sets seen last, by their text (`offered`): an entry is its
-actions' HashedFeatures, shared with `hashed`'s own cache (a few kilobytes for a set of the
-benchmark's 10 actions of 20 features)."""
+actions' HashedFeatures, shared with `hashed`'s own cache, and its key, at most `OFFERED_MAX_TEXT`
+bytes (a numeric feature's arrays take about as much as its text: 256 entries stay under about
+50 MB; the benchmark's set of 10 actions of 20 features is a 5 KB text)."""
 
 
 def _used(event_id: str) -> PersonalizerError:

@@ -154,6 +154,17 @@ def test_a_non_finite_feature_is_refused_even_when_the_set_with_a_null_in_its_pl
         _fresh(_prepared(quoted), quoted)
 
 
+def test_an_offered_set_with_a_text_too_long_to_keep_is_read_afresh_each_time() -> None:
+    long = [
+        {"id": "a", "features": [{"t": "x" * ranks.OFFERED_MAX_TEXT}]},
+        {"id": "b", "features": [{"n": 1}]},
+    ]
+    rank = _prepared(long)
+    assert rank.actions_text is not None and len(rank.actions_text) > ranks.OFFERED_MAX_TEXT
+    _fresh(rank, long)
+    assert rank.actions_text not in ranks._OFFERED._items
+
+
 def test_an_offered_set_orjson_cannot_write_is_read_action_by_action() -> None:
     huge = [{"id": "a", "features": [{"n": 2**70}]}, {"id": "b", "features": [{"n": 1}]}]
     rank = _prepared(huge)
