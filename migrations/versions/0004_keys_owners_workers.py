@@ -43,7 +43,6 @@ def upgrade() -> None:
         batch_op.create_index("ix_jobs_owner_id_status", ["owner_id", "status"], unique=False)
         batch_op.create_index("ix_jobs_owner_id_created_at", ["owner_id", "created_at", "id"], unique=False)
 
-
     op.create_table(
         "workers",
         sa.Column("name", sa.String(length=120), nullable=False),

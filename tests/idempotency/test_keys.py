@@ -30,6 +30,7 @@ def snapshot(database_url: str) -> dict[str, Any]:
     """Every row, but the workers' presence (a worker of an earlier test's server may still beat)."""
     return {table: rows for table, rows in every_row(database_url).items() if table != "workers"}
 
+
 KEY = "Idempotency-Key"
 CRASHED = {KEY: "crash", "content-type": "application/json"}  # the key of the attempts made to stop
 
@@ -253,9 +254,7 @@ def test_a_retry_after_a_crash_before_the_write_runs_it_once(client: TestClient,
     policy = _policy(client)
     path = f"/v1/policies/{policy}/decisions"
     _claim_as_crashed(database_url, path, b'{"state": [1]}', lease=0)  # claimed, then the process died
-    retried = client.post(
-        path, content=b'{"state": [1]}', headers=CRASHED
-    )
+    retried = client.post(path, content=b'{"state": [1]}', headers=CRASHED)
     assert retried.status_code == 201 and "idempotent-replayed" not in retried.headers
     assert _count_decisions(database_url) == 1
 
@@ -268,9 +267,7 @@ def test_a_retry_after_a_crash_between_the_write_and_its_answer_is_409_not_a_sec
     claimed = _claim_as_crashed(database_url, path, b'{"state": [1]}', lease=0)
     _decide_under(database_url, claimed, policy)  # written (and the key marked applied), never answered
     assert _count_decisions(database_url) == 1
-    retried = client.post(
-        path, content=b'{"state": [1]}', headers=CRASHED
-    )
+    retried = client.post(path, content=b'{"state": [1]}', headers=CRASHED)
     assert retried.status_code == 409 and "was applied" in retried.json()["detail"]
     assert _count_decisions(database_url) == 1
 
@@ -281,9 +278,7 @@ def test_an_attempt_taken_over_by_a_retry_writes_nothing(client: TestClient, dat
     policy = _policy(client)
     path = f"/v1/policies/{policy}/decisions"
     stalled = _claim_as_crashed(database_url, path, b'{"state": [1]}', lease=0)
-    retried = client.post(
-        path, content=b'{"state": [1]}', headers=CRASHED
-    )
+    retried = client.post(path, content=b'{"state": [1]}', headers=CRASHED)
     assert retried.status_code == 201
     late = _decide_under(database_url, stalled, policy)
     assert isinstance(late, Conflict) and "took this request over" in late.detail
@@ -301,9 +296,7 @@ def test_a_retry_waits_for_an_attempt_in_flight_then_409s_with_retry_after(datab
         path = f"/v1/policies/{policy}/decisions"
         _claim_as_crashed(database_url, path, b'{"state": [1]}', lease=60)  # alive, and slow
         started = time.monotonic()
-        answer = client.post(
-            path, content=b'{"state": [1]}', headers=CRASHED
-        )
+        answer = client.post(path, content=b'{"state": [1]}', headers=CRASHED)
         waited = time.monotonic() - started
     assert answer.status_code == 409 and answer.headers["retry-after"] == "1"
     assert "still in flight" in answer.json()["detail"] and waited >= 0.3
