@@ -5,10 +5,12 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import func, select
 
 from service.app import create_app
 from service.config import Settings
 from service.db import make_engine
+from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
 from tests.conftest import Server
 
@@ -39,6 +41,20 @@ def secured_server(database_url: str) -> Iterator[Server]:
         yield srv
     finally:
         srv.stop()
+
+
+def event_count(loops: Personalizer) -> int:
+    """How many rank events are logged, of every loop."""
+    with loops.sessions() as session:
+        return int(session.scalar(select(func.count()).select_from(PersonalizerEvent)) or 0)
+
+
+def assert_error(response: Any, status: int, code: str, words: str = "") -> None:
+    """`response` is Personalizer's error `code` with `status`, its message containing `words`."""
+    assert response.status_code == status, response.text
+    error = response.json()["error"]
+    assert error["code"] == code
+    assert words in error["message"], error["message"]
 
 
 def actions(*ids: str) -> list[dict[str, Any]]:

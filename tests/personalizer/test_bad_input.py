@@ -6,24 +6,11 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from tests.personalizer.conftest import BASE, actions, rank_body
-
-
-def _events(loops: Personalizer) -> int:
-    with loops.sessions() as session:
-        return int(session.scalar(select(func.count()).select_from(PersonalizerEvent)) or 0)
-
-
-def _assert_error(response: Any, status: int, code: str, words: str) -> None:
-    assert response.status_code == status, response.text
-    error = response.json()["error"]
-    assert error["code"] == code
-    assert words in error["message"]
-
+from tests.personalizer.conftest import BASE, actions, assert_error, event_count, rank_body
 
 BAD_RANKS: list[tuple[str, dict[str, Any], str]] = [
     ("more than 50 actions", {"actions": actions(*[f"a{i}" for i in range(51)])}, "at most 50"),
@@ -50,39 +37,39 @@ BAD_RANKS: list[tuple[str, dict[str, Any], str]] = [
 def test_bad_rank_requests_are_400_bad_request_and_log_no_event(
     client: TestClient, loops: Personalizer, body: dict[str, Any], words: str
 ) -> None:
-    _assert_error(client.post(f"{BASE}/rank", json=body), 400, "BadRequest", words)
-    assert _events(loops) == 0
+    assert_error(client.post(f"{BASE}/rank", json=body), 400, "BadRequest", words)
+    assert event_count(loops) == 0
 
 
 def test_a_body_that_is_not_json_is_400(client: TestClient) -> None:
     response = client.post(f"{BASE}/rank", content=b"{not json", headers={"Content-Type": "application/json"})
-    _assert_error(response, 400, "BadRequest", "JSON")
+    assert_error(response, 400, "BadRequest", "JSON")
 
 
 def test_a_feature_that_is_not_a_finite_number_is_400(client: TestClient, loops: Personalizer) -> None:
     body = b'{"actions": [{"id": "a", "features": [{"k": 1e999}]}]}'
     response = client.post(f"{BASE}/rank", content=body, headers={"Content-Type": "application/json"})
-    _assert_error(response, 400, "BadRequest", "finite")
-    assert _events(loops) == 0
+    assert_error(response, 400, "BadRequest", "finite")
+    assert event_count(loops) == 0
 
 
 def test_unknown_event_ids_are_404_resource_not_found(client: TestClient) -> None:
-    _assert_error(
+    assert_error(
         client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope"
     )
     client.post(f"{BASE}/rank", json=rank_body(eventId="known"))
-    _assert_error(
+    assert_error(
         client.post(f"{BASE}/events/nope/reward", json={"value": 1}), 404, "ResourceNotFound", "nope"
     )
-    _assert_error(client.post(f"{BASE}/events/nope/activate"), 404, "ResourceNotFound", "nope")
+    assert_error(client.post(f"{BASE}/events/nope/activate"), 404, "ResourceNotFound", "nope")
 
 
 def test_bad_rewards_are_400(client: TestClient, loops: Personalizer) -> None:
     client.post(f"{BASE}/rank", json=rank_body(eventId="e"))
-    _assert_error(client.post(f"{BASE}/events/e/reward", json={"value": "high"}), 400, "BadRequest", "value")
-    _assert_error(client.post(f"{BASE}/events/e/reward", json={}), 400, "BadRequest", "value")
+    assert_error(client.post(f"{BASE}/events/e/reward", json={"value": "high"}), 400, "BadRequest", "value")
+    assert_error(client.post(f"{BASE}/events/e/reward", json={}), 400, "BadRequest", "value")
     long_id = "e" * 257
-    _assert_error(client.post(f"{BASE}/events/{long_id}/reward", json={"value": 1}), 400, "BadRequest", "256")
+    assert_error(client.post(f"{BASE}/events/{long_id}/reward", json={"value": 1}), 400, "BadRequest", "256")
     with loops.sessions() as session:
         assert session.scalars(select(PersonalizerEvent.reward_count)).one() == 0
 
@@ -109,9 +96,9 @@ def test_bad_configurations_are_400_and_change_nothing(client: TestClient, chang
     response = client.put(
         f"{BASE}/configurations/service", content=body.encode(), headers={"Content-Type": "application/json"}
     )
-    _assert_error(response, 400, "BadRequest", words)
+    assert_error(response, 400, "BadRequest", words)
     assert client.get(f"{BASE}/configurations/service").json() == before
 
 
 def test_an_unknown_path_is_404_in_personalizers_shape(client: TestClient) -> None:
-    _assert_error(client.get(f"{BASE}/nothing"), 404, "ResourceNotFound", "Not Found")
+    assert_error(client.get(f"{BASE}/nothing"), 404, "ResourceNotFound", "Not Found")

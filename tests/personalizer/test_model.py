@@ -7,11 +7,9 @@ from typing import Any
 import orjson
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import func, select
 
-from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from tests.personalizer.conftest import BASE, rank_body
+from tests.personalizer.conftest import BASE, event_count, rank_body
 
 
 def _learn(client: TestClient, rounds: int = 6) -> None:
@@ -32,11 +30,6 @@ def _export(client: TestClient) -> dict[str, Any]:
 def _probabilities(client: TestClient, event_id: str) -> dict[str, float]:
     ranking = client.post(f"{BASE}/rank", json=rank_body(eventId=event_id)).json()["ranking"]
     return {r["id"]: r["probability"] for r in ranking}
-
-
-def _events(loops: Personalizer) -> int:
-    with loops.sessions() as session:
-        return int(session.scalar(select(func.count()).select_from(PersonalizerEvent)) or 0)
 
 
 def test_the_export_holds_the_learned_weights_and_settings_and_imports_back_exactly(
@@ -144,10 +137,10 @@ def test_reset_keeps_the_events_and_an_open_event_is_learned_from_with_the_new_t
 ) -> None:
     _learn(client, 4)
     client.post(f"{BASE}/rank", json=rank_body(eventId="open"))
-    events = _events(loops)
+    events = event_count(loops)
     version = _export(client)["version"]
     assert client.delete(f"{BASE}/model").status_code == 204
-    assert _events(loops) == events
+    assert event_count(loops) == events
     reset = _export(client)
     assert reset["theta"]["indices"] == [] and reset["baselineValue"] == 0.0
     assert reset["version"] == version + 1

@@ -17,7 +17,7 @@ from service.db import transaction, utcnow
 from service.personalizer import evaluations
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from tests.personalizer.conftest import BASE, rank_body
+from tests.personalizer.conftest import BASE, assert_error, rank_body
 
 ROOT = "/personalizer"
 Q = "?api-version=2022-09-01-preview"
@@ -26,13 +26,6 @@ VERSION = {"api-version": "2022-09-01-preview"}  # for calls with params=, which
 
 def _iso(seconds_from_now: float) -> str:
     return (utcnow() + timedelta(seconds=seconds_from_now)).isoformat().replace("+00:00", "Z")
-
-
-def _error(response: Any, status: int, code: str, words: str = "") -> None:
-    assert response.status_code == status, response.text
-    error = response.json()["error"]
-    assert error["code"] == code
-    assert words in error["message"], error["message"]
 
 
 def _without_time(export: dict[str, Any]) -> dict[str, Any]:
@@ -94,13 +87,13 @@ def test_a_bad_model_document_is_400_and_changes_nothing(client: TestClient, raw
         response = client.put(f"{ROOT}/model{Q}", json=broken)
     else:
         response = client.put(f"{ROOT}/model{Q}", content=raw)
-    _error(response, 400, "BadRequest", words)
+    assert_error(response, 400, "BadRequest", words)
     assert _without_time(client.get(f"{ROOT}/model{Q}").json()) == _without_time(before)
 
 
 def test_a_signed_model_is_400_naming_the_json_export(client: TestClient) -> None:
-    _error(client.get(f"{ROOT}/model{Q}&signed=true"), 400, "BadRequest", "signed=false")
-    _error(client.get(f"{BASE}/model?signed=true"), 400, "BadRequest", "Signed model")
+    assert_error(client.get(f"{ROOT}/model{Q}&signed=true"), 400, "BadRequest", "signed=false")
+    assert_error(client.get(f"{BASE}/model?signed=true"), 400, "BadRequest", "Signed model")
 
 
 def test_the_log_properties_and_deletion_through_the_preview(client: TestClient, loops: Personalizer) -> None:
@@ -119,7 +112,7 @@ def test_an_evaluation_is_put_by_its_id_once_and_read_by_either_shape(client: Te
     assert created.status_code == 200, created.text
     assert created.json()["id"] == "week-1" and created.json()["status"] == "Running"
     assert created.json()["evaluationType"] == "Manual"
-    _error(
+    assert_error(
         client.put(f"{ROOT}/evaluations/week-1{Q}", json=_evaluation(name="again")),
         409,
         "EvaluationAlreadyExists",
@@ -152,19 +145,21 @@ BAD_EVALUATIONS: list[tuple[str, dict[str, Any], str]] = [
 def test_bad_evaluation_contracts_are_400_and_create_nothing(
     client: TestClient, body: dict[str, Any], words: str
 ) -> None:
-    _error(client.put(f"{ROOT}/evaluations/e{Q}", json=body), 400, "BadRequest", words)
+    assert_error(client.put(f"{ROOT}/evaluations/e{Q}", json=body), 400, "BadRequest", words)
     assert client.get(f"{ROOT}/evaluations{Q}").json() == {"value": []}
 
 
 def test_too_long_an_evaluation_id_is_400(client: TestClient) -> None:
-    _error(client.put(f"{ROOT}/evaluations/{'i' * 257}{Q}", json=_evaluation()), 400, "BadRequest", "256")
+    assert_error(
+        client.put(f"{ROOT}/evaluations/{'i' * 257}{Q}", json=_evaluation()), 400, "BadRequest", "256"
+    )
 
 
 def test_an_unknown_evaluation_is_404_in_both_shapes(client: TestClient) -> None:
     series = f"&startTime={_iso(-60)}&endTime={_iso(60)}"
-    _error(client.get(f"{ROOT}/evaluations/nope{Q}{series}"), 404, "ResourceNotFound", "nope")
-    _error(client.delete(f"{ROOT}/evaluations/nope{Q}"), 404, "ResourceNotFound", "nope")
-    _error(client.get(f"{BASE}/evaluations/nope"), 404, "ResourceNotFound", "nope")
+    assert_error(client.get(f"{ROOT}/evaluations/nope{Q}{series}"), 404, "ResourceNotFound", "nope")
+    assert_error(client.delete(f"{ROOT}/evaluations/nope{Q}"), 404, "ResourceNotFound", "nope")
+    assert_error(client.get(f"{BASE}/evaluations/nope"), 404, "ResourceNotFound", "nope")
 
 
 BAD_SERIES: list[tuple[str, str, str]] = [
@@ -181,7 +176,7 @@ BAD_SERIES: list[tuple[str, str, str]] = [
 )
 def test_bad_series_queries_are_400(client: TestClient, query: str, words: str) -> None:
     client.put(f"{ROOT}/evaluations/e{Q}", json=_evaluation())
-    _error(client.get(f"{ROOT}/evaluations/e{Q}{query}"), 400, "BadRequest", words)
+    assert_error(client.get(f"{ROOT}/evaluations/e{Q}{query}"), 400, "BadRequest", words)
 
 
 def test_evaluations_are_listed_in_pages_newest_first_and_filtered(client: TestClient) -> None:
@@ -210,7 +205,7 @@ def test_evaluations_are_listed_in_pages_newest_first_and_filtered(client: TestC
     assert client.get(
         f"{ROOT}/evaluations", params={**VERSION, "filter": "evaluationType eq 'Auto'"}
     ).json() == {"value": []}
-    _error(
+    assert_error(
         client.get(f"{ROOT}/evaluations", params={**VERSION, "filter": "name eq 'a'"}),
         400,
         "BadRequest",
@@ -275,7 +270,7 @@ def test_v1_serves_the_policy_shared_with_the_preview(client: TestClient) -> Non
     assert client.get(f"{ROOT}/configurations/policy{Q}").json() == put.json()
     # The policy's epsilon is a fraction in both; the v1.0 configuration reports the percentage.
     assert client.get(f"{BASE}/configurations/service").json()["explorationPercentage"] == 10.0
-    _error(
+    assert_error(
         client.put(f"{BASE}/configurations/policy", json={"name": "p", "arguments": "--cats 4"}),
         400,
         "InvalidPolicyConfiguration",
@@ -307,7 +302,7 @@ def test_apply_from_evaluation_sets_a_candidates_settings_and_the_current_models
     pending = client.post(
         f"{ROOT}/configurations/applyFromEvaluation{Q}", json={"evaluationId": "ev", "policyName": "custom"}
     )
-    _error(pending, 400, "BadRequest", "completed")
+    assert_error(pending, 400, "BadRequest", "completed")
     assert evaluations.run_one(loops.engine) is not None
 
     applied = client.post(
@@ -351,5 +346,5 @@ def test_apply_from_evaluation_refusals_change_nothing(
     )
     evaluations.run_one(loops.engine)
     before = client.get(f"{BASE}/configurations/service").json()
-    _error(client.post(f"{ROOT}/configurations/applyFromEvaluation{Q}", json=body), status, code, words)
+    assert_error(client.post(f"{ROOT}/configurations/applyFromEvaluation{Q}", json=body), status, code, words)
     assert client.get(f"{BASE}/configurations/service").json() == before

@@ -6,13 +6,13 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from service.app import create_app
 from service.config import Settings
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from tests.personalizer.conftest import BASE, actions, rank_body
+from tests.personalizer.conftest import BASE, actions, assert_error, event_count, rank_body
 
 ROOT = "/personalizer"
 Q = "?api-version=2022-09-01-preview"
@@ -53,18 +53,6 @@ SERVICE_CONFIGURATION = {
 }
 
 
-def _events(loops: Personalizer) -> int:
-    with loops.sessions() as session:
-        return int(session.scalar(select(func.count()).select_from(PersonalizerEvent)) or 0)
-
-
-def _error(response: Any, status: int, code: str, words: str = "") -> None:
-    assert response.status_code == status, response.text
-    error = response.json()["error"]
-    assert error["code"] == code
-    assert words in error["message"]
-
-
 @pytest.mark.parametrize("version", [None, "", "v1.0", "2023-01-01"])
 @pytest.mark.parametrize(("method", "path", "body"), ROUTES, ids=[f"{m} {p}" for m, p, _ in ROUTES])
 def test_a_missing_or_unknown_api_version_is_the_gateways_404_and_changes_nothing(
@@ -78,18 +66,18 @@ def test_a_missing_or_unknown_api_version_is_the_gateways_404_and_changes_nothin
     before = client.get(f"{ROOT}/configurations/policy{Q}").json()
     query = "" if version is None else f"?api-version={version}"
     response = client.request(method, f"{ROOT}{path}{query}", json=body)
-    _error(response, 404, "404", "Resource not found")
+    assert_error(response, 404, "404", "Resource not found")
     assert "api-version=2022-09-01-preview" in response.json()["error"]["message"]
-    assert _events(loops) == 0
+    assert event_count(loops) == 0
     assert client.get(f"{ROOT}/configurations/policy{Q}").json() == before
 
 
 def test_the_api_version_is_checked_before_the_key(database_url: str) -> None:
     with TestClient(create_app(Settings(database_url=database_url, auth="required"))) as secured:
-        _error(secured.post(f"{ROOT}/rank", json=rank_body()), 404, "404")
-        _error(secured.post(f"{ROOT}/rank{Q}", json=rank_body()), 401, "401", "Access denied")
+        assert_error(secured.post(f"{ROOT}/rank", json=rank_body()), 404, "404")
+        assert_error(secured.post(f"{ROOT}/rank{Q}", json=rank_body()), 401, "401", "Access denied")
         wrong = {"Ocp-Apim-Subscription-Key": "nope"}
-        _error(secured.get(f"{ROOT}/configurations/policy{Q}", headers=wrong), 401, "401")
+        assert_error(secured.get(f"{ROOT}/configurations/policy{Q}", headers=wrong), 401, "401")
 
 
 def test_rank_reward_and_activate_have_the_references_shapes_and_codes(
@@ -113,7 +101,9 @@ def test_rank_reward_and_activate_have_the_references_shapes_and_codes(
 
 def test_the_v1_and_preview_shapes_serve_one_loop(client: TestClient) -> None:
     client.post(f"{BASE}/rank", json=rank_body(eventId="v1"))
-    _error(client.post(f"{ROOT}/rank{Q}", json=rank_body(eventId="v1")), 400, "BadRequest", "already used")
+    assert_error(
+        client.post(f"{ROOT}/rank{Q}", json=rank_body(eventId="v1")), 400, "BadRequest", "already used"
+    )
     assert client.post(f"{ROOT}/events/v1/reward{Q}", json={"value": 1.0}).status_code == 204
     client.post(f"{ROOT}/rank{Q}", json=rank_body(eventId="preview"))
     assert client.post(f"{BASE}/events/preview/activate").status_code == 204
@@ -133,15 +123,19 @@ BAD_RANKS: list[tuple[str, dict[str, Any], str]] = [
 def test_bad_ranks_are_400_bad_request_and_log_nothing(
     client: TestClient, loops: Personalizer, body: dict[str, Any], words: str
 ) -> None:
-    _error(client.post(f"{ROOT}/rank{Q}", json=body), 400, "BadRequest", words)
-    assert _events(loops) == 0
+    assert_error(client.post(f"{ROOT}/rank{Q}", json=body), 400, "BadRequest", words)
+    assert event_count(loops) == 0
 
 
 def test_unknown_events_are_404_and_bad_rewards_400(client: TestClient) -> None:
-    _error(client.post(f"{ROOT}/events/nope/reward{Q}", json={"value": 1}), 404, "ResourceNotFound", "nope")
-    _error(client.post(f"{ROOT}/events/nope/activate{Q}"), 404, "ResourceNotFound", "nope")
+    assert_error(
+        client.post(f"{ROOT}/events/nope/reward{Q}", json={"value": 1}), 404, "ResourceNotFound", "nope"
+    )
+    assert_error(client.post(f"{ROOT}/events/nope/activate{Q}"), 404, "ResourceNotFound", "nope")
     client.post(f"{ROOT}/rank{Q}", json=rank_body(eventId="e"))
-    _error(client.post(f"{ROOT}/events/e/reward{Q}", json={"value": "high"}), 400, "BadRequest", "value")
+    assert_error(
+        client.post(f"{ROOT}/events/e/reward{Q}", json={"value": "high"}), 400, "BadRequest", "value"
+    )
 
 
 def test_the_service_configuration_speaks_fractions_and_round_trips(client: TestClient) -> None:
@@ -174,7 +168,7 @@ def test_bad_service_configurations_are_400_and_change_nothing(
 ) -> None:
     before = client.get(f"{ROOT}/configurations/service{Q}").json()
     response = client.put(f"{ROOT}/configurations/service{Q}", json={**SERVICE_CONFIGURATION, **change})
-    _error(response, 400, code, words)
+    assert_error(response, 400, code, words)
     assert client.get(f"{ROOT}/configurations/service{Q}").json() == before
 
 
@@ -183,7 +177,7 @@ def test_a_learning_mode_change_with_new_reward_settings_is_refused_as_personali
 ) -> None:
     url = f"{ROOT}/configurations/service{Q}"
     both = {**SERVICE_CONFIGURATION, "learningMode": "Apprentice", "defaultReward": 0.5}
-    _error(client.put(url, json=both), 400, "InvalidLearningModeServiceConfiguration", "learning mode")
+    assert_error(client.put(url, json=both), 400, "InvalidLearningModeServiceConfiguration", "learning mode")
     assert client.get(url).json()["learningMode"] == "Online"
     mode = client.put(url, json={**SERVICE_CONFIGURATION, "learningMode": "Apprentice"})
     assert mode.status_code == 200 and mode.json()["learningMode"] == "Apprentice"
@@ -239,7 +233,7 @@ def test_bad_policies_are_400_and_change_nothing(
     client: TestClient, body: dict[str, Any], code: str, words: str
 ) -> None:
     before = client.get(f"{BASE}/configurations/service").json()
-    _error(client.put(f"{ROOT}/configurations/policy{Q}", json=body), 400, code, words)
+    assert_error(client.put(f"{ROOT}/configurations/policy{Q}", json=body), 400, code, words)
     assert client.get(f"{BASE}/configurations/service").json() == before
 
 
@@ -250,9 +244,9 @@ def test_multi_slot_is_personalizers_disabled_feature_error(
     client: TestClient, loops: Personalizer, path: str
 ) -> None:
     body = {"actions": actions("x", "y"), "slots": [{"id": "s", "baselineAction": "x"}]}
-    _error(client.post(f"{ROOT}{path}{Q}", json=body), 400, "InvalidMultiSlotApiAccess", "Multi-slot")
-    assert _events(loops) == 0
+    assert_error(client.post(f"{ROOT}{path}{Q}", json=body), 400, "InvalidMultiSlotApiAccess", "Multi-slot")
+    assert event_count(loops) == 0
 
 
 def test_an_unserved_operation_of_the_preview_is_404(client: TestClient) -> None:
-    _error(client.get(f"{ROOT}/featureImportances{Q}"), 404, "ResourceNotFound")
+    assert_error(client.get(f"{ROOT}/featureImportances{Q}"), 404, "ResourceNotFound")
