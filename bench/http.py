@@ -561,6 +561,16 @@ def _summary_ms(latencies: list[float]) -> tuple[float, float, float, float]:
 
 
 LoadGen = WrkLoad | PythonLoad
+WRK_MISSING = "wrk is not installed (apt-get install wrk); use --client python or auto"
+
+
+def load_generator(client: str, concurrency: int, wrk_threads: int, workdir: Path) -> LoadGen:
+    """`--client`'s load generator: wrk when installed (`auto`) or asked for (`wrk`: the caller
+    checks that it is installed first, WRK_MISSING), else the asyncio client of this file."""
+    wrk = shutil.which("wrk")
+    if wrk is not None and client != "python":
+        return WrkLoad(wrk, concurrency, wrk_threads, workdir)
+    return PythonLoad(concurrency)
 
 
 def batch_body(size: int) -> bytes:
@@ -911,16 +921,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _raise_interrupt)  # stop the servers on SIGTERM too
     signal.signal(signal.SIGINT, signal.default_int_handler)  # and on Ctrl-C, even if started ignoring it
 
-    wrk = shutil.which("wrk")
-    if args.client == "wrk" and wrk is None:
-        log("wrk is not installed (apt-get install wrk); use --client python or auto")
+    if args.client == "wrk" and shutil.which("wrk") is None:
+        log(WRK_MISSING)
         return 2
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-"))
-    gen: LoadGen = (
-        WrkLoad(wrk, args.concurrency, args.wrk_threads, workdir)
-        if wrk is not None and args.client != "python"
-        else PythonLoad(args.concurrency)
-    )
+    gen = load_generator(args.client, args.concurrency, args.wrk_threads, workdir)
     if args.profile is not None:
         args.profile.mkdir(parents=True, exist_ok=True)
     servers: list[Server] = []

@@ -37,7 +37,15 @@ from pathlib import Path
 import numpy as np
 from starlette.types import Message
 
-from bench.http import DECISION_BODY, LoadGen, PythonLoad, Server, Target, WrkLoad, free_port, run_phase
+from bench.http import (
+    DECISION_BODY,
+    WRK_MISSING,
+    Server,
+    Target,
+    free_port,
+    load_generator,
+    run_phase,
+)
 
 
 def rank_body(actions: int = 10, action_features: int = 20, context_features: int = 20) -> bytes:
@@ -80,15 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
     bench_http = str(Path(__file__).resolve().parent / "http.py")
     servers: list[Server] = []
-    wrk = shutil.which("wrk")
-    if args.client == "wrk" and wrk is None:
-        print("wrk is not installed (apt-get install wrk); use --client python or auto", file=sys.stderr)
+    if args.client == "wrk" and shutil.which("wrk") is None:
+        print(WRK_MISSING, file=sys.stderr)
         return 2
-    gen: LoadGen = (
-        WrkLoad(wrk, args.concurrency, 1, workdir)
-        if wrk is not None and args.client != "python"
-        else PythonLoad(args.concurrency)
-    )
+    gen = load_generator(args.client, args.concurrency, 1, workdir)
     try:
         port, bare_port = free_port(), free_port()
         service = Server(
