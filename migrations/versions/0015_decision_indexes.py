@@ -9,9 +9,9 @@ entry for every decision whose column was NULL, which is what nothing ever looks
   and the foreign key's cascade from an episode, both of which imply a non-NULL episode_id), and
   NULLs never collide in a unique index: it is now partial, `WHERE episode_id IS NOT NULL`.
 
-With both changes a batch decision's row writes 816 bytes of SQLite's WAL instead of 1,011 (19 %
-less for each commit to fsync; measured on 100 INSERTs of 256 decisions with the checkpoint off);
-its CPU is the same (bench/batch_cpu.py, alternated: 10.1-12.2 us a decision either way).
+With both changes a batch decision's row writes 817 bytes of SQLite's WAL instead of 1,010 (19 %
+less for each commit to fsync: bench/decision_wal.py, which migrates to 0014 and to head in one
+run); its CPU is the same (bench/batch_cpu.py, alternated: 10.1-12.2 us a decision either way).
 
 Revision ID: 0015
 Revises: 0014
