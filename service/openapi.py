@@ -24,7 +24,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from fastapi import FastAPI
@@ -145,11 +147,17 @@ def operation_id(route: APIRoute) -> str:
 
 def describe(app: FastAPI, *, auth_required: bool) -> None:
     """Make `app.openapi()` return the schema described in this module (built once, then kept)."""
+    finish_openapi(app, partial(_finish, auth_required=auth_required))
+
+
+def finish_openapi(app: FastAPI, finish: Callable[[dict[str, Any]], dict[str, Any]]) -> None:
+    """Make `app.openapi()` return FastAPI's schema as `finish` completes it, built once, then kept
+    (the service's document here, Personalizer's in service/personalizer/openapi.py)."""
     base_openapi = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
-            app.openapi_schema = _finish(base_openapi(), auth_required=auth_required)
+            app.openapi_schema = finish(base_openapi())
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

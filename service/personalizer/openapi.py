@@ -30,13 +30,14 @@ server (the ASGI root_path), so "Try it out" calls /personalizer/v1.0/rank.
 from __future__ import annotations
 
 import re
+from functools import partial
 from typing import Any
 
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.openapi import INSUFFICIENT_STORAGE, RETRY_AFTER, WRITE_METHODS, Link, add_links
+from service.openapi import INSUFFICIENT_STORAGE, RETRY_AFTER, WRITE_METHODS, Link, add_links, finish_openapi
 from service.personalizer.deps import ACCESS_DENIED, KEY_HEADER
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND
 from service.personalizer.preview import API_VERSION, INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED
@@ -181,14 +182,7 @@ def operation_id(route: APIRoute) -> str:
 
 def describe_personalizer(app: FastAPI, *, auth_required: bool) -> None:
     """Make `app.openapi()` return the document described in this module (built once, then kept)."""
-    base_openapi = app.openapi
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            app.openapi_schema = finish(base_openapi(), auth_required=auth_required)
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    finish_openapi(app, partial(finish, auth_required=auth_required))
 
 
 def finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
