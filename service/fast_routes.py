@@ -84,20 +84,8 @@ class FastRoutes:
         self, route: FastRoute, api_route: APIRoute, params: dict[str, str], scope: Scope, receive: Receive,
         send: Send,
     ) -> None:  # fmt: skip
-        content_type = next((v for k, v in scope["headers"] if k == b"content-type"), b"")
-        if content_type.lower().replace(b" ", b"") not in JSON_TYPES:
-            await self.app(scope, receive, send)
-            return
-        raw = await read_body(receive)
-        if raw is None:  # the client went away mid-body: FastAPI answers that as it would (400)
-            await self.app(scope, replay_body(b"", receive, disconnected=True), send)
-            return
-        try:
-            data = orjson.loads(raw) if raw else None
-        except orjson.JSONDecodeError:
-            data = None
-        if data is None:  # empty, `null` or not JSON: FastAPI's own answer, with its parser's words
-            await self.app(scope, replay_body(raw, receive), send)
+        data = await json_body(self.app, scope, receive, send)
+        if data is None:
             return
         scope["route"], scope["path_params"] = api_route, params  # as the router sets them (metrics)
         request = Request(scope, receive, send)
@@ -116,6 +104,28 @@ class FastRoutes:
             *JSON_HEADERS, (b"content-length", str(len(content)).encode())
         ]})  # fmt: skip
         await send({"type": "http.response.body", "body": content})
+
+
+async def json_body(app: ASGIApp, scope: Scope, receive: Receive, send: Send) -> Any:
+    """A JSON request's body, parsed; None once `app` has been given the request instead: another
+    content type, a client gone mid-body, an empty, `null` or not-JSON body (FastAPI answers those
+    as it would, 400 or 422 with its parser's words). The prelude of every fast door's answer
+    (`FastRoutes`, service/personalizer/fast_rank.py)."""
+    content_type = next((v for k, v in scope["headers"] if k == b"content-type"), b"")
+    if content_type.lower().replace(b" ", b"") not in JSON_TYPES:
+        await app(scope, receive, send)
+        return None
+    raw = await read_body(receive)
+    if raw is None:  # the client went away mid-body
+        await app(scope, replay_body(b"", receive, disconnected=True), send)
+        return None
+    try:
+        data = orjson.loads(raw) if raw else None
+    except orjson.JSONDecodeError:
+        data = None
+    if data is None:
+        await app(scope, replay_body(raw, receive), send)
+    return data
 
 
 def add_fast_routes(app: FastAPI, router: APIRouter, routes: Sequence[FastRoute]) -> None:

@@ -22,15 +22,14 @@ from __future__ import annotations
 
 from typing import Any
 
-import orjson
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from pydantic import ValidationError
 from sqlalchemy.exc import DBAPIError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.asgi import read_body, replay_body, route_path
-from service.fast_routes import JSON_TYPES
+from service.asgi import route_path
+from service.fast_routes import json_body
 from service.personalizer.deps import KEY_HEADER, owner_of
 from service.personalizer.errors import PersonalizerError
 from service.personalizer.rank_answer import serve_rank
@@ -64,20 +63,8 @@ class FastRank:
         ):
             await self.app(scope, receive, send)
             return
-        content_type = self._header(scope, b"content-type") or b""
-        if content_type.lower().replace(b" ", b"") not in JSON_TYPES:
-            await self.app(scope, receive, send)
-            return
-        raw = await read_body(receive)
-        if raw is None:  # the client went away mid-body: FastAPI answers that as it would
-            await self.app(scope, replay_body(b"", receive, disconnected=True), send)
-            return
-        try:
-            data = orjson.loads(raw) if raw else None
-        except orjson.JSONDecodeError:
-            data = None
-        if data is None:
-            await self.app(scope, replay_body(raw, receive), send)
+        data = await json_body(self.app, scope, receive, send)
+        if data is None:  # FastAPI's route answers it (service.fast_routes.json_body says when)
             return
         scope["route"] = self.route  # as the router sets it (the metrics' route label)
         try:
