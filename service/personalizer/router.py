@@ -69,11 +69,11 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     # Rank's common case is answered by service/personalizer/fast_rank.py, with the same function.
     add_event_routes(app, V1)
 
-    @app.get("/v1.0/configurations/service")
+    @app.get(f"{V1}/configurations/service")
     def get_configuration(owner: Owner, loops: Loops) -> dict[str, Any]:
         return configuration_body(loops.loop(owner))
 
-    @app.put("/v1.0/configurations/service")
+    @app.put(f"{V1}/configurations/service")
     def put_configuration(body: ServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
         return configuration_body(
             loops.configure(owner, configuration_changes(body, body.exploration_percentage))
