@@ -28,6 +28,8 @@ from service.personalizer import evaluation_series, evaluations
 from service.personalizer.apply_evaluation import apply_from_evaluation
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import bad_request
+from service.personalizer.evaluation_models import PersonalizerEvaluation
+from service.personalizer.service import Personalizer
 
 EvaluationId = Annotated[str, Path(min_length=1, max_length=256)]
 MAX_PAGE = 100
@@ -75,23 +77,32 @@ class PolicyReferenceContract(BaseModel):
     policy_name: str = Field(alias="policyName", min_length=1, max_length=256)
 
 
-def _policies(body: EvaluationContract | PreviewEvaluationContract) -> list[dict[str, str]]:
-    return [{"name": p.name, "arguments": p.arguments} for p in body.policies]
+def _create(
+    body: EvaluationContract | PreviewEvaluationContract,
+    owner: str,
+    loops: Personalizer,
+    *,
+    experiment: bool,
+    evaluation_id: str | None = None,
+) -> PersonalizerEvaluation:
+    """Both shapes' creation: they differ in the experiment flag's name and who names the evaluation."""
+    return evaluations.create_evaluation(
+        loops,
+        owner,
+        name=body.name,
+        start=body.start_time,
+        end=body.end_time,
+        policies=[{"name": p.name, "arguments": p.arguments} for p in body.policies],
+        experiment=experiment,
+        evaluation_id=evaluation_id,
+    )
 
 
 # --- v1.0 ------------------------------------------------------------------------------------
 
 
 def create_evaluation(body: EvaluationContract, owner: Owner, loops: Loops) -> JSONResponse:
-    evaluation = evaluations.create_evaluation(
-        loops,
-        owner,
-        name=body.name,
-        start=body.start_time,
-        end=body.end_time,
-        policies=_policies(body),
-        experiment=body.enable_offline_experimentation,
-    )
+    evaluation = _create(body, owner, loops, experiment=body.enable_offline_experimentation)
     return JSONResponse(
         evaluations.evaluation_body(evaluation),
         status_code=201,
@@ -139,15 +150,8 @@ def add_evaluation_routes(target: FastAPI | APIRouter, prefix: str) -> None:
 def put_evaluation(
     evaluationId: EvaluationId, body: PreviewEvaluationContract, request: Request, owner: Owner, loops: Loops
 ) -> JSONResponse:
-    evaluation = evaluations.create_evaluation(
-        loops,
-        owner,
-        name=body.name,
-        start=body.start_time,
-        end=body.end_time,
-        policies=_policies(body),
-        experiment=body.enable_policy_optimization,
-        evaluation_id=evaluationId,
+    evaluation = _create(
+        body, owner, loops, experiment=body.enable_policy_optimization, evaluation_id=evaluationId
     )
     return JSONResponse(
         evaluation_series.details_body(evaluation),
