@@ -67,14 +67,14 @@ def apply_from_evaluation(loops: Personalizer, owner: str, evaluation_id: str, p
         )
         loops.configure(owner, changes)
         return
-    _restore_model(loops, owner, changes, spec.theta or {"indices": [], "values": []})
+    _restore_model(loops, evaluation.loop_id, changes, spec.theta or {"indices": [], "values": []})
 
 
 def _restore_model(
-    loops: Personalizer, owner: str, changes: dict[str, Any], weights: dict[str, list[Any]]
+    loops: Personalizer, loop_id: str, changes: dict[str, Any], weights: dict[str, list[Any]]
 ) -> None:
-    """The settings and theta of the evaluation's copy in one transaction: no rank sees one alone."""
-    loop_id = loops.loop(owner).id
+    """The settings and theta of the evaluation's copy in one transaction: no rank sees one alone.
+    `loop_id` is the evaluation's (the owner's loop, found already): no second read of the loop."""
     theta = np.zeros(1 << changes["bits"])
     theta[np.asarray(weights["indices"], dtype=np.int64)] = np.asarray(weights["values"], dtype=np.float64)
     query = (
