@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import orjson
 from sqlalchemy import func, select
-from sqlalchemy.orm import Session, defer
+from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
 from service.personalizer import theta as theta_store
@@ -118,17 +118,12 @@ def reset_model(loops: Personalizer, owner: str) -> None:
 def model_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
     """`creationTime`: when the current theta started (the loop's creation, or the last reset or
     import); `lastModifiedTime`: the last update applied to it since (else its creation)."""
-    loop_id = loops.loop(owner).id
+    loop = loops.loop(owner)  # its times are loaded (only theta is deferred): no second read
+    created = loop.model_created_at or loop.created_at
     with transaction(loops.sessions) as session:
-        loop = session.scalars(
-            select(PersonalizerLoop)
-            .where(PersonalizerLoop.id == loop_id)
-            .options(defer(PersonalizerLoop.theta))
-        ).one()
-        created = loop.model_created_at or loop.created_at
         last = session.scalar(
             select(func.max(PersonalizerEvent.applied_at)).where(
-                PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.applied_at >= created
+                PersonalizerEvent.loop_id == loop.id, PersonalizerEvent.applied_at >= created
             )
         )
         return {"creationTime": iso(created), "lastModifiedTime": iso(max(created, last or created))}
