@@ -13,7 +13,6 @@ What creation fixes, so that every attempt scores the same thing on the same log
 from __future__ import annotations
 
 import random
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -21,7 +20,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.auth.caller import Caller
-from service.db import utcnow
+from service.db import as_utc, utcnow
 from service.errors import Conflict, InvalidInput, NotFound
 from service.evaluation.models import Evaluation
 from service.evaluation.reader import Window
@@ -47,13 +46,6 @@ def _invalid(pointer: str, message: str) -> InvalidInput:
         f"{'.'.join(loc[1:])}: {message}",
         errors=[{"loc": loc, "pointer": pointer, "message": message, "type": "value_error"}],
     )
-
-
-def _aware(value: datetime | None) -> datetime | None:
-    """A naive time is UTC, as the service's own times are."""
-    if value is None:
-        return None
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
 
 
 def head_sizes(policy: Policy) -> tuple[int, ...]:
@@ -149,7 +141,7 @@ def create_evaluation(
     Evaluations count towards the caller's limit of active jobs (`PGS_MAX_ACTIVE_JOBS_PER_KEY`)."""
     policy = policies.get_policy(session, policy_id, caller=caller)
     now = utcnow()
-    since, until = _aware(body.since), _aware(body.until) or now
+    since, until = as_utc(body.since), as_utc(body.until) or now
     if since is not None and since > until:
         raise _invalid("/since", f"since ({since.isoformat()}) is after until ({until.isoformat()})")
     if body.min_version is not None and body.max_version is not None and body.min_version > body.max_version:

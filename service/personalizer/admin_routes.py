@@ -11,13 +11,14 @@ of a VW model: there is none here (the model is this service's JSON export), so 
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, FastAPI, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from service.db import as_utc
 from service.personalizer import logs, model_file
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import bad_request
@@ -67,7 +68,7 @@ def get_apprentice(
     start_time: Annotated[datetime | None, Query(alias="startTime")] = None,
     end_time: Annotated[datetime | None, Query(alias="endTime")] = None,
 ) -> dict[str, Any]:
-    since, until = _utc(start_time), _utc(end_time)
+    since, until = as_utc(start_time), as_utc(end_time)
     if since is not None and until is not None and since > until:
         raise bad_request("startTime is after endTime.", "startTime")
     return logs.apprentice_agreement(loops, owner, since, until)
@@ -82,9 +83,3 @@ def add_admin_routes(target: FastAPI | APIRouter, prefix: str = "") -> None:
     target.add_api_route(f"{prefix}/model/properties", get_model_properties, methods=["GET"])
     target.add_api_route(f"{prefix}/logs/properties", get_log_properties, methods=["GET"])
     target.add_api_route(f"{prefix}/logs", delete_logs, methods=["DELETE"], status_code=204)
-
-
-def _utc(value: datetime | None) -> datetime | None:
-    if value is None:
-        return None
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)

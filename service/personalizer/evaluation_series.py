@@ -20,9 +20,10 @@ the evaluation's whole window (the v1.0 body's).
 from __future__ import annotations
 
 import math
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Any
 
+from service.db import as_utc, iso_z
 from service.personalizer.errors import bad_request
 from service.personalizer.evaluation_models import COMPLETED, FAILED, PersonalizerEvaluation
 from service.personalizer.offline import SUMMARY_WINDOW, Z_95
@@ -34,22 +35,14 @@ STATUS = {COMPLETED: "Succeeded", FAILED: "Failed"}
 """The preview's `EvaluationJobStatus`; a pending evaluation (queued or being computed) is `Running`."""
 
 
-def _iso(value: datetime) -> str:
-    return value.isoformat().replace("+00:00", "Z")
-
-
-def _utc(value: datetime) -> datetime:
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
 def details_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
     """The preview's `EvaluationDetails` (an item of `GET evaluations`)."""
     return {
         "id": evaluation.evaluation_id,
         "name": evaluation.name,
-        "startTime": _iso(evaluation.start_time),
-        "endTime": _iso(evaluation.end_time),
-        "creationTime": _iso(evaluation.created_at),
+        "startTime": iso_z(evaluation.start_time),
+        "endTime": iso_z(evaluation.end_time),
+        "creationTime": iso_z(evaluation.created_at),
         "status": STATUS.get(evaluation.status, "Running"),
         "evaluationType": "Manual",
     }
@@ -59,7 +52,7 @@ def check_series_query(
     start: datetime, end: datetime, interval: int | None, window: str | None
 ) -> tuple[datetime, datetime, str]:
     """The query of `GET evaluations/{id}`, checked: 400 naming the parameter this service cannot serve."""
-    start, end = _utc(start), _utc(end)
+    start, end = as_utc(start), as_utc(end)
     if start >= end:
         raise bad_request("startTime must be before endTime.", "startTime")
     if interval is not None and interval != INTERVAL_MINUTES:
@@ -85,8 +78,8 @@ def evaluation_content_body(
     if evaluation.error is not None:
         body["description"] = evaluation.error
     body["content"] = {
-        "startTime": _iso(start),
-        "endTime": _iso(end),
+        "startTime": iso_z(start),
+        "endTime": iso_z(end),
         "intervalInMinutes": INTERVAL_MINUTES,
         "value": [_policy_series(p, start, end, window) for p in result.get("policyResults", [])],
     }
@@ -95,7 +88,7 @@ def evaluation_content_body(
 
 def _policy_series(policy: dict[str, Any], start: datetime, end: datetime, window: str) -> dict[str, Any]:
     days = [
-        d for d in policy.get("summary", []) if start <= _utc(datetime.fromisoformat(d["timeStamp"])) < end
+        d for d in policy.get("summary", []) if start <= as_utc(datetime.fromisoformat(d["timeStamp"])) < end
     ]
     data = []
     for i, day in enumerate(days):

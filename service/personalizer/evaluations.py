@@ -18,7 +18,7 @@ import logging
 import random
 import threading
 from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -27,7 +27,7 @@ from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
-from service.db import make_sessionmaker, new_id, transaction, utcnow
+from service.db import as_utc, iso_z, make_sessionmaker, new_id, transaction, utcnow
 from service.errors import Unavailable, database_refusal
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
@@ -49,14 +49,6 @@ LEASE = timedelta(minutes=10)
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
-
-
-def _utc(value: datetime) -> datetime:
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
-
-
-def _iso(value: datetime | None) -> str | None:
-    return None if value is None else value.isoformat().replace("+00:00", "Z")
 
 
 def _learner(loop: PersonalizerLoop, settings: dict[str, Any]) -> dict[str, Any]:
@@ -133,7 +125,7 @@ def create_evaluation(
 ) -> PersonalizerEvaluation:
     """`evaluation_id`: the client's (the preview's `PUT evaluations/{evaluationId}`; 409
     `EvaluationAlreadyExists` when the loop has one of that id), else the service's (a UUID)."""
-    start, end = _utc(start), _utc(end)
+    start, end = as_utc(start), as_utc(end)
     if not 1 <= len(name) <= 256:
         raise bad_request("An evaluation's name must have 1 to 256 characters.", "name")
     if evaluation_id is not None and not 1 <= len(evaluation_id) <= 256:
@@ -221,11 +213,11 @@ def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
     body: dict[str, Any] = {
         "id": evaluation.evaluation_id,
         "name": evaluation.name,
-        "startTime": _iso(evaluation.start_time),
-        "endTime": _iso(evaluation.end_time),
+        "startTime": iso_z(evaluation.start_time),
+        "endTime": iso_z(evaluation.end_time),
         "jobId": evaluation.evaluation_id,
         "status": evaluation.status,
-        "creationTime": _iso(evaluation.created_at),
+        "creationTime": iso_z(evaluation.created_at),
         "evaluationType": "Manual",
         "policyResults": result.get("policyResults", []),
         "featureImportance": [],

@@ -24,17 +24,13 @@ from sqlalchemy import Engine, and_, case, delete, func, or_, select
 from sqlalchemy.orm import Session
 
 from service.config import Settings
-from service.db import make_sessionmaker, transaction, utcnow
+from service.db import iso_z, make_sessionmaker, transaction, utcnow
 from service.personalizer.learning import APPRENTICE
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.service import Personalizer
 
 RETENTION_BATCH = 5_000
 """Events deleted per statement by the retention chore (one short transaction each)."""
-
-
-def _iso(value: datetime | None) -> str | None:
-    return None if value is None else value.isoformat().replace("+00:00", "Z")
 
 
 def log_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
@@ -45,7 +41,7 @@ def log_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
                 PersonalizerEvent.loop_id == loop_id
             )
         ).one()
-    return {"dateRange": {"from": _iso(first), "to": _iso(last)}}
+    return {"dateRange": {"from": iso_z(first), "to": iso_z(last)}}
 
 
 def delete_logs(loops: Personalizer, owner: str) -> int:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from datetime import datetime
 from typing import Any
 
 import numpy as np
@@ -22,7 +21,7 @@ import orjson
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.db import transaction, utcnow
+from service.db import iso_z, transaction, utcnow
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
@@ -33,10 +32,6 @@ FORMAT = "pgs.personalizer.model"
 FORMAT_VERSION = 1
 OBJECTIVES = ("probability", "log_probability")
 BASELINES = ("none", "running_mean")
-
-
-def iso(value: datetime) -> str:
-    return value.isoformat().replace("+00:00", "Z")
 
 
 def _locked(session: Session, loop_id: str) -> PersonalizerLoop:
@@ -59,7 +54,7 @@ def export_model(loops: Personalizer, owner: str) -> dict[str, Any]:
         return {
             "format": FORMAT,
             "formatVersion": FORMAT_VERSION,
-            "exportedAt": iso(utcnow()),
+            "exportedAt": iso_z(utcnow()),
             "version": loop.version,
             "rewardsApplied": loop.rewards_applied,
             "settings": {
@@ -126,7 +121,7 @@ def model_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
                 PersonalizerEvent.loop_id == loop.id, PersonalizerEvent.applied_at >= created
             )
         )
-        return {"creationTime": iso(created), "lastModifiedTime": iso(max(created, last or created))}
+        return {"creationTime": iso_z(created), "lastModifiedTime": iso_z(max(created, last or created))}
 
 
 @dataclass(frozen=True)

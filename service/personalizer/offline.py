@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from service.db import iso_z
 from service.evaluation.estimators import (
     BootstrapSums,
     bootstrap_block,
@@ -308,7 +309,7 @@ def _policy_result(
         buckets[int((when - start) / SUMMARY_WINDOW)].append(t)
     summary = [
         {
-            "timeStamp": _iso(start + b * SUMMARY_WINDOW),
+            "timeStamp": iso_z(start + b * SUMMARY_WINDOW),
             "aggregateTimeWindow": SUMMARY_WINDOW_TEXT,
             **_summary(w[idx], r[idx], pi_logged[idx]),
         }
@@ -338,7 +339,7 @@ def _policy_result(
         "policySource": spec.source,
         "summary": summary,
         "totalSummary": {
-            "timeStamp": _iso(end),
+            "timeStamp": iso_z(end),
             "aggregateTimeWindow": format_duration(max(0.0, (end - start).total_seconds())),
             **_summary(w, r, pi_logged),
         },
@@ -350,7 +351,3 @@ def _policy_result(
 
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
-
-
-def _iso(value: datetime) -> str:
-    return value.isoformat().replace("+00:00", "Z")

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from service.auth.identity import ANONYMOUS, Caller
+from service.db import iso_z
 from service.errors import Conflict, InvalidInput, NotFound
 from service.policies.domain import LivePolicy
 from service.policies.episode_sql import ended_episodes
@@ -74,7 +75,7 @@ class UnitOfWork(Protocol):
 
 def closed(episode: dict[str, Any]) -> Conflict:
     """The 409 of an episode that takes nothing more."""
-    when = f" at {_iso(episode['ended_at'])}" if episode["ended_at"] is not None else ""
+    when = f" at {iso_z(episode['ended_at'])}" if episode["ended_at"] is not None else ""
     if episode["status"] == "abandoned":
         return Conflict(
             f"Episode {episode['id']} was abandoned{when}: it was idle longer than {TIMEOUT}, and no "
@@ -267,7 +268,3 @@ def _update(policy: LivePolicy, group: Group, baseline: str) -> None:
     policy.apply_weighted(
         [r["state"] for r in rows], [r["actions"] for r in rows], flat, [r["allowed"] for r in rows]
     )
-
-
-def _iso(value: datetime) -> str:
-    return value.isoformat().replace("+00:00", "Z")
