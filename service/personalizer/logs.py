@@ -69,7 +69,8 @@ def apprentice_agreement(
                 func.count(),
                 func.coalesce(func.sum(case((e.policy_choice == e.chosen, 1), else_=0)), 0),
                 func.count(e.applied_reward),
-                func.sum(e.applied_reward),
+                # SUM over no rewarded event is NULL: 0 instead, so the mean below is None only by `rewarded`
+                func.coalesce(func.sum(e.applied_reward), 0.0),
             ).where(*where)
         ).one()
     return {

@@ -108,6 +108,7 @@ def test_apprentice_agreement_counts_the_events_where_the_policy_chose_the_basel
 ) -> None:
     empty = client.get(f"{BASE}/apprentice").json()
     assert (empty["events"], empty["agreementRate"]) == (0, None)
+    assert (empty["rewardedEvents"], empty["baselineAverageReward"]) == (0, None)
     for i in range(10):  # online first: the policy learns to prefer y, which is not the baseline (x)
         body = client.post(f"{BASE}/rank", json=rank_body(eventId=f"o{i}")).json()
         client.post(
@@ -177,3 +178,11 @@ def test_the_workers_run_the_retention_chore_until_no_expired_event_is_left(
         _age(loops, f"c{i}", 2)
     assert logs.personalizer_retention_chore(loops.engine, Settings(database_url=database_url)) == 5
     assert _event_ids(loops) == set()
+
+
+def test_apprentice_events_with_no_reward_yet_have_no_average_reward(client: TestClient) -> None:
+    configure(client, learningMode="Apprentice")
+    for i in range(3):
+        assert client.post(f"{BASE}/rank", json=rank_body(eventId=f"a{i}")).status_code == 201
+    report = client.get(f"{BASE}/apprentice").json()
+    assert (report["events"], report["rewardedEvents"], report["baselineAverageReward"]) == (3, 0, None)
