@@ -57,7 +57,8 @@ class Settings(BaseSettings):
         gt=0,
         le=600,
         description="How long a retry waits for its key's first request still in flight (then 409); also "
-        "how long an attempt holds its key before a retry may take over an attempt that wrote nothing.",
+        "an attempt's hold on its key, renewed every third of it while the attempt runs: a retry takes "
+        "over only an attempt that stopped renewing (its process died) and wrote nothing.",
     )
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["text", "json"] = Field(

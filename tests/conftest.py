@@ -138,6 +138,7 @@ class Server:
         port: int | None = None,
         log: Path | None = None,
     ):
+        self.database_url = database_url
         self.port = port or free_port()
         self.log = log  # stdout and stderr go there (appended) when given
         self.url = f"http://127.0.0.1:{self.port}"

@@ -10,10 +10,13 @@ key, or the one user without authentication) in a transaction of its own:
   read it again. A 5xx, 408 or 429 answer is not kept (nothing was applied: the key is released);
 * answered key, same fingerprint: the stored answer again, with `Idempotent-Replayed: true`;
 * another fingerprint: 422, nothing runs;
-* in flight elsewhere: the retry waits (polling, up to PGS_IDEMPOTENCY_WAIT_SECONDS) and then
-  replays; past that, 409. An attempt that held the key for that long without writing is taken
-  over by the retry (its own write, if it still comes, is fenced off); one whose write committed
-  but whose answer was lost (the process died in between) answers 409 saying so.
+* in flight elsewhere: the retry waits for the first attempt (polling, up to
+  PGS_IDEMPOTENCY_WAIT_SECONDS) and then replays its answer; only past that wait, 409 with
+  Retry-After. A live attempt renews its hold on the key every third of that time, however long
+  it runs (a slow write on a loaded machine is not taken over). An attempt whose hold ran out (its
+  process died, or stalled for the whole hold) and that wrote nothing is taken over by the retry
+  (its own write, if it still comes, is fenced off); one whose write committed but whose answer was
+  lost (the process died in between) answers 409 saying so.
 
 It sits inside the authentication (it needs the caller) and the body limit, outside the fast
 routes (they get it too). Unkeyed requests cost it one look at the headers.
@@ -138,12 +141,24 @@ class Idempotency:
             await send(message)  # after a disconnect the server drops it; the answer is kept anyway
 
         token = current_fence.set(fence)
+        holding = asyncio.create_task(self._hold(fence))
         try:
             await self.app(scope, receive, keep)
         finally:
+            holding.cancel()
             current_fence.reset(token)
             if not settled:  # the app raised: no answer to keep
                 await self._release(fence)
+
+    async def _hold(self, fence: Fence) -> None:
+        """While the attempt runs: renew its hold on the key, so that only a dead one is taken over."""
+        while True:
+            await asyncio.sleep(self.wait / 3)
+            try:
+                if not await anyio.to_thread.run_sync(store.renew, self.engine, fence, self.lease):
+                    return  # answered, or taken over: nothing left to hold
+            except Exception as exc:  # the database is away: the next renewal may get through
+                log.warning("Idempotency-Key %r: its hold could not be renewed (%s)", fence.key, exc)
 
     async def _settle(self, fence: Fence, status: int, headers: store.Headers, body: bytes) -> None:
         if status >= 500 or status in NOT_KEPT:

@@ -117,6 +117,16 @@ def store_answer(engine: Engine, fence: Fence, status: int, headers: Headers, bo
     return bool(done.rowcount)
 
 
+def renew(engine: Engine, fence: Fence, lease: timedelta) -> bool:
+    """The attempt is alive: extend its hold on the key by `lease` from now; False if it no longer
+    holds it (taken over) or its answer is kept already."""
+    with engine.begin() as conn:
+        done = conn.execute(
+            update(keys).where(*_held(fence), keys.c.status.is_(None)).values(locked_until=utcnow() + lease)
+        )
+    return bool(done.rowcount)
+
+
 def release(engine: Engine, fence: Fence) -> None:
     """The attempt ends with no answer to keep (5xx, 408, 429, or an error): a key whose write did
     not commit is deleted (a retry runs afresh); one whose write did is left to say so (409)."""

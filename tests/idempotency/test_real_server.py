@@ -1,16 +1,18 @@
-"""Idempotent retries against a real `pgs serve`: a cut connection, and retries racing each other."""
+"""Idempotent retries against a real `pgs serve`: a request whose connection was cut, then retried.
+
+Retries racing a first attempt in flight: tests/idempotency/test_race.py (held on an event)."""
 
 from __future__ import annotations
 
 import json
 import socket
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
+from sqlalchemy import create_engine, text
 
-from tests.conftest import Server
+from tests.conftest import START_SECONDS, Server
 
 pytestmark = pytest.mark.slow
 
@@ -25,6 +27,21 @@ def _send_and_hang_up(server: Server, path: str, body: bytes, key: str) -> None:
         sock.sendall(request)
         sock.shutdown(socket.SHUT_WR)
     # closed here: the client never reads the answer
+
+
+def _wait_for_claim(database_url: str, key: str) -> None:
+    """Until the server has claimed `key` (its request was read and is running, or has run)."""
+    engine = create_engine(database_url)
+    deadline = time.monotonic() + START_SECONDS  # a fail-safe: the claim comes within milliseconds
+    try:
+        while time.monotonic() < deadline:
+            with engine.connect() as conn:
+                if conn.execute(text("SELECT 1 FROM idempotency_keys WHERE key = :k"), {"k": key}).first():
+                    return
+            time.sleep(0.01)
+        raise AssertionError(f"the server never claimed Idempotency-Key {key!r}")
+    finally:
+        engine.dispose()
 
 
 def _decision(server: Server, policy: str) -> str:
@@ -54,7 +71,7 @@ def test_a_batch_whose_connection_was_cut_is_recorded_once_when_retried(server: 
     path = f"/v1/policies/{policy}/decisions/batch"
     body = json.dumps({"states": [[1.0]] * 1024}).encode()
     _send_and_hang_up(server, path, body, "cut-batch")
-    time.sleep(0.05)  # let the cut request be read (and, most often, committed) before the retry
+    _wait_for_claim(server.database_url, "cut-batch")  # the cut request was read: the retry races it
     retried = httpx.post(
         server.url + path, content=body,
         headers={"content-type": "application/json", "Idempotency-Key": "cut-batch"}, timeout=30,
@@ -63,22 +80,3 @@ def test_a_batch_whose_connection_was_cut_is_recorded_once_when_retried(server: 
     assert len(retried.json()["decisions"]) == 1024
     history = httpx.get(f"{server.url}/v1/policies/{policy}/rewards").json()
     assert history["decisions"] == 1024  # the first attempt's and the retry's are one
-
-
-def test_eight_concurrent_retries_of_one_keyed_reward_apply_it_once_and_agree(server: Server) -> None:
-    policy = httpx.post(f"{server.url}/v1/policies", json={"template": "hello_world"}).json()["id"]
-    decision = _decision(server, policy)
-
-    def retry(_: int) -> httpx.Response:
-        return httpx.post(
-            f"{server.url}/v1/decisions/{decision}/reward", json={"reward": 0.5},
-            headers={"Idempotency-Key": "eight-threads"}, timeout=30,
-        )  # fmt: skip
-
-    with ThreadPoolExecutor(8) as pool:
-        answers = list(pool.map(retry, range(8)))
-    assert [a.status_code for a in answers] == [200] * 8
-    assert len({a.content for a in answers}) == 1  # every one the same answer
-    assert sum(a.headers.get("idempotent-replayed") == "true" for a in answers) == 7  # one ran
-    assert httpx.get(f"{server.url}/v1/policies/{policy}").json()["version"] == 1
-    assert httpx.get(f"{server.url}/v1/policies/{policy}/rewards").json()["count"] == 1
