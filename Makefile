@@ -1,15 +1,26 @@
-# The commands of the README: `make serve`, `make test` and `make test-fast`. Each sets up .venv first.
-PYTHON ?= python3
-VENV   := .venv
-BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed-stamp
+# The commands of the README: `make serve`, `make test` and `make test-fast`. Each sets up .venv
+# first, with exactly the packages of uv.lock (docs/deployment.md, "Reproducible installs").
+PYTHON     ?= python3
+VENV       := .venv
+BIN        := $(VENV)/bin
+STAMP      := $(VENV)/.installed-stamp
+# uv itself, pinned: the one version that writes and reads uv.lock ([tool.uv] required-version).
+UV_VERSION := 0.13.15
+UV_VENV    := .venv-uv
+UV         := $(UV_VENV)/bin/uv
+OLDEST     := .venv-oldest
+FAST       := -m "not slow and not browser"
 
-.PHONY: serve test test-fast lint setup clean
+.PHONY: serve test test-fast test-oldest lint lock setup clean
 
-$(STAMP): pyproject.toml clients/python/pyproject.toml
-	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[dev]'
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e 'clients/python[gym]'  # pgs_client
+$(UV):
+	@test -x $(UV_VENV)/bin/python || $(PYTHON) -m venv $(UV_VENV)
+	$(UV_VENV)/bin/python -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
+
+# --locked: refuse to install when uv.lock no longer matches pyproject.toml (run `make lock`);
+# sync is exact: a package that is not in the lock is removed from .venv.
+$(STAMP): uv.lock pyproject.toml clients/python/pyproject.toml | $(UV)
+	$(UV) sync --locked --quiet --python $(PYTHON)
 	@touch $(STAMP)
 
 setup: $(STAMP)
@@ -27,10 +38,25 @@ lint: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-## While developing: ruff, then the suite without the slow and the browser tests (under a minute, both backends).
+## While developing: ruff, then the suite without the slow and the browser tests (both backends).
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -m "not slow and not browser" $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(FAST) $(PYTEST_ARGS)
+
+## Refresh uv.lock to the newest releases pyproject.toml allows, after changing a dependency or
+## to take new releases; commit it with the change, after `make test` passes on it.
+lock: $(UV)
+	$(UV) lock --upgrade
+
+## The lower bounds are true: the fast suite on the oldest release of every direct dependency
+## that pyproject.toml allows (their own dependencies at the newest they allow), in .venv-oldest.
+test-oldest: $(UV)
+	@test -x $(OLDEST)/bin/python || $(UV) venv --quiet --python $(PYTHON) $(OLDEST)
+	$(UV) pip compile --quiet pyproject.toml clients/python/pyproject.toml --extra gym --group dev \
+	    --no-emit-package pgs-client --resolution lowest-direct --python $(PYTHON) -o $(OLDEST)/requirements.txt
+	$(UV) pip sync --quiet --python $(OLDEST)/bin/python $(OLDEST)/requirements.txt
+	$(UV) pip install --quiet --python $(OLDEST)/bin/python --no-deps -e . -e clients/python
+	$(OLDEST)/bin/python -m pytest $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(UV_VENV) $(OLDEST) .pytest_cache .mypy_cache .ruff_cache
