@@ -162,11 +162,15 @@ def _index_rows(texts: list[str]) -> NDArray[np.int64]:
 
     numpy's C reader of delimited text, on the texts without their brackets: a tenth of a second
     per 100,000 rows faster than orjson's list of lists made into an array (which builds a Python
-    list per row). A row of another length, or not integers, is refused."""
+    list per row). A row of another length, or not integers, is refused. Parsed as floats, then
+    checked whole: numpy before 2.3 reads "1.5" as the int64 1 (with a DeprecationWarning)."""
     try:
-        actions = np.loadtxt([t[1:-1] for t in texts], delimiter=",", dtype=np.int64, ndmin=2)
+        values = np.loadtxt([t[1:-1] for t in texts], delimiter=",", dtype=np.float64, ndmin=2)
     except ValueError as exc:
         raise EvaluationInputError(f"logged actions must be lists of action indices: {exc}") from exc
+    actions = values.astype(np.int64)
+    if not np.array_equal(actions, values):
+        raise EvaluationInputError("logged actions must be lists of action indices: not integers")
     if actions.shape[0] != len(texts):  # loadtxt skips empty lines: an empty list's row
         raise EvaluationInputError("logged actions must name an action for every head")
     return actions

@@ -16,7 +16,7 @@ POLICY = SoftmaxLinearPolicy(SIZES, 5)
 H = 1e-6
 
 
-def setup(seed: int, batch: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def draw(seed: int, batch: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     theta = rng.normal(size=POLICY.theta_shape)
     weights = rng.normal(size=POLICY.theta_shape)
@@ -43,13 +43,13 @@ def floored(theta: np.ndarray, phi: np.ndarray, ok: np.ndarray, floor: float) ->
 
 
 def test_predict_is_the_sum_over_heads_of_each_chosen_columns_linear_prediction() -> None:
-    _, weights, phi, actions = setup(0)
+    _, weights, phi, actions = draw(0)
     want = [p @ weights[:, a[0]] + p @ weights[:, 3 + a[1]] for p, a in zip(phi, actions, strict=True)]
     np.testing.assert_allclose(predict(weights, phi, actions, POLICY.head_slices), want, rtol=1e-12)
 
 
 def test_fit_is_nlms_reward_by_reward_in_order() -> None:
-    _, weights, phi, actions = setup(1)
+    _, weights, phi, actions = draw(1)
     phi[2] = 0.0  # teaches nothing: skipped
     rewards = [1.0, 0.0, 5.0, -2.0, 1.0, 0.5]
     want = weights.copy()
@@ -65,7 +65,7 @@ def test_fit_is_nlms_reward_by_reward_in_order() -> None:
 
 
 def test_fit_moves_the_prediction_the_rate_of_the_way_whatever_the_features_scale() -> None:
-    _, weights, phi, actions = setup(2, batch=1)
+    _, weights, phi, actions = draw(2, batch=1)
     for scale in (1e-3, 1.0, 1e4):
         before = predict(weights, scale * phi, actions, POLICY.head_slices)[0]
         after = predict(fit(weights, scale * phi, actions, [3.0], POLICY.head_slices, 0.25), scale * phi,
@@ -75,7 +75,7 @@ def test_fit_moves_the_prediction_the_rate_of_the_way_whatever_the_features_scal
 
 @pytest.mark.parametrize("masked", [False, True])
 def test_the_natural_step_is_the_advantage_and_solves_the_fisher_system(masked: bool) -> None:
-    theta, weights, phi, _ = setup(3)
+    theta, weights, phi, _ = draw(3)
     allowed = np.ones((phi.shape[0], POLICY.n_outputs), dtype=bool)
     if masked:
         allowed[:, [1, 3, 6]] = False
@@ -101,7 +101,7 @@ def test_the_natural_step_is_the_advantage_and_solves_the_fisher_system(masked: 
 
 @pytest.mark.parametrize(("masked", "floor"), [(False, 0.0), (False, 0.05), (True, 0.1)])
 def test_the_expected_reward_gradient_matches_central_differences(masked: bool, floor: float) -> None:
-    theta, weights, phi, _ = setup(4)
+    theta, weights, phi, _ = draw(4)
     allowed = np.ones((phi.shape[0], POLICY.n_outputs), dtype=bool)
     if masked:
         allowed[:, [0, 5]] = False
