@@ -10,6 +10,8 @@ UV_VENV    := .venv-uv
 UV         := $(UV_VENV)/bin/uv
 OLDEST     := .venv-oldest
 FAST       := -m "not slow and not browser"
+# Every core (pytest-xdist): each worker process has its own PostgreSQL database and temp files.
+XDIST      ?= -n auto
 
 .PHONY: serve test test-fast test-oldest lint lock setup clean
 
@@ -36,12 +38,12 @@ lint: $(STAMP)
 
 ## Lint, type-check, and run the whole suite on SQLite and on PostgreSQL (PGS_TEST_BACKENDS to narrow it).
 test: lint
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) $(PYTEST_ARGS)
 
 ## While developing: ruff, then the suite without the slow and the browser tests (both backends).
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest $(FAST) $(PYTEST_ARGS)
+	$(BIN)/python -m pytest $(XDIST) $(FAST) $(PYTEST_ARGS)
 
 ## Refresh uv.lock to the newest releases pyproject.toml allows, after changing a dependency or
 ## to take new releases; commit it with the change, after `make test` passes on it.
@@ -56,7 +58,7 @@ test-oldest: $(UV)
 	    --no-emit-package pgs-client --resolution lowest-direct --python $(PYTHON) -o $(OLDEST)/requirements.txt
 	$(UV) pip sync --quiet --python $(OLDEST)/bin/python $(OLDEST)/requirements.txt
 	$(UV) pip install --quiet --python $(OLDEST)/bin/python --no-deps -e . -e clients/python
-	$(OLDEST)/bin/python -m pytest $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
+	$(OLDEST)/bin/python -m pytest $(XDIST) $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) $(UV_VENV) $(OLDEST) .pytest_cache .mypy_cache .ruff_cache

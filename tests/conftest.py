@@ -20,8 +20,10 @@ from typing import TYPE_CHECKING, Any
 
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
+from service.app import create_app
 from service.auth.keys import create_key
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
@@ -44,8 +46,14 @@ def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+# Every table's rows, children before parents. DELETE, not TRUNCATE: on the few rows a test leaves,
+# one round trip of DELETEs takes about 1 ms where TRUNCATE's locks and new files take 60-130 ms.
+EMPTY_EVERY_TABLE = "; ".join(f'DELETE FROM "{t.name}"' for t in reversed(Base.metadata.sorted_tables))
+
+
 @pytest.fixture(scope="session")
 def postgres_database() -> Iterator[str]:
+    """One migrated database per test process (each xdist worker has its own), dropped at the end."""
     name = f"pgs_test_{uuid.uuid4().hex[:10]}"
     admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
@@ -60,6 +68,19 @@ def postgres_database() -> Iterator[str]:
         admin.dispose()
 
 
+@pytest.fixture(scope="session")
+def postgres_emptier(postgres_database: str) -> Iterator[Callable[[], None]]:
+    """Empties every table of the session's PostgreSQL database (before each test that takes it)."""
+    engine = create_engine(postgres_database, pool_size=1, pool_pre_ping=True)  # one connection, kept
+
+    def empty() -> None:
+        with engine.begin() as conn:
+            conn.exec_driver_sql(EMPTY_EVERY_TABLE)
+
+    yield empty
+    engine.dispose()
+
+
 @pytest.fixture(params=BACKENDS)
 def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
@@ -67,11 +88,7 @@ def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
         shutil.copy(request.getfixturevalue("sqlite_template"), path)
         return f"sqlite:///{path}"
     url: str = request.getfixturevalue("postgres_database")
-    engine = create_engine(url)
-    with engine.begin() as conn:
-        tables = ", ".join(f'"{t.name}"' for t in Base.metadata.sorted_tables)
-        conn.execute(text(f"TRUNCATE {tables} CASCADE"))
-    engine.dispose()
+    request.getfixturevalue("postgres_emptier")()
     return url
 
 
@@ -99,6 +116,13 @@ def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
 @pytest.fixture
 def settings(database_url: str) -> Settings:
     return Settings(database_url=database_url)
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    """The app on the test's database, in process, its lifespan run (the writer started, then drained)."""
+    with TestClient(create_app(settings)) as c:
+        yield c
 
 
 def sqlite_file(database_url: str, reason: str) -> Path:

@@ -2,25 +2,16 @@ from __future__ import annotations
 
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
 import orjson
-import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine
 
-from service.app import create_app
-from service.config import Settings
 from service.db import utcnow
-
-
-@pytest.fixture
-def client(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def write_log(

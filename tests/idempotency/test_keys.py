@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from datetime import timedelta
 from typing import Any
 
@@ -33,12 +33,6 @@ def snapshot(database_url: str) -> dict[str, Any]:
 
 KEY = "Idempotency-Key"
 CRASHED = {KEY: "crash", "content-type": "application/json"}  # the key of the attempts made to stop
-
-
-@pytest.fixture
-def client(settings: Settings) -> Iterator[TestClient]:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def _policy(client: TestClient) -> str:

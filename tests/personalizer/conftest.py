@@ -7,8 +7,6 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
-from service.app import create_app
-from service.config import Settings
 from service.db import make_engine
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
@@ -16,12 +14,6 @@ from tests.conftest import Server
 
 BASE = "/personalizer/v1.0"
 KEY_HEADER = "Ocp-Apim-Subscription-Key"
-
-
-@pytest.fixture
-def client(database_url: str) -> Iterator[TestClient]:
-    with TestClient(create_app(Settings(database_url=database_url))) as c:
-        yield c
 
 
 @pytest.fixture

@@ -19,8 +19,6 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
-from service.app import create_app
-from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
 from tests.conftest import Server, WorkerProcess
@@ -65,12 +63,6 @@ def rewards(database_url: str, policy: str) -> dict[str, tuple[float | None, str
         ).all()
     engine.dispose()
     return {r[0]: (r[1], r[2]) for r in rows}
-
-
-@pytest.fixture
-def client(settings: Settings) -> Any:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def test_a_closed_window_gets_the_default_once_and_a_late_client_reward_409(

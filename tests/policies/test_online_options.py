@@ -64,12 +64,6 @@ def theta_of(client: TestClient, policy: str) -> np.ndarray:
     return np.array(client.get(f"/v1/policies/{policy}/theta").json()["theta"])
 
 
-@pytest.fixture
-def client(settings: Settings) -> Any:
-    with TestClient(create_app(settings)) as c:
-        yield c
-
-
 def test_a_running_mean_baseline_weighs_each_update_by_r_minus_b(client: TestClient) -> None:
     policy = make(client, baseline={"kind": "running_mean", "rate": 0.5})
     assert client.get(f"/v1/policies/{policy}").json()["baseline"] == {

@@ -4,13 +4,10 @@ the counts read the same afterwards, and a decision still in its window is never
 from __future__ import annotations
 
 from datetime import timedelta
-from typing import Any
 
-import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
-from service.app import create_app
 from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
@@ -29,12 +26,6 @@ def count_rows(database_url: str) -> int:
         n = int(conn.execute(text("SELECT count(*) FROM decisions")).scalar_one())
     engine.dispose()
     return n
-
-
-@pytest.fixture
-def client(settings: Settings) -> Any:
-    with TestClient(create_app(settings)) as c:
-        yield c
 
 
 def decide(client: TestClient, policy: str) -> str:

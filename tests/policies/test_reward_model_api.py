@@ -18,12 +18,6 @@ THETA = [[0.2, -0.1, 0.4], [0.0, 0.3, -0.2]]  # 1 feature + bias, 3 actions
 MODEL = {"kind": "linear", "rate": 0.5, "step": "natural"}
 
 
-@pytest.fixture
-def client(settings: Settings) -> Any:
-    with TestClient(create_app(settings)) as c:
-        yield c
-
-
 def make(client: TestClient, **options: Any) -> str:
     body = {
         "features": 1, "bias": True, "heads": [{"name": "action", "actions": ["a", "b", "c"]}],
