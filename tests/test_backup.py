@@ -15,6 +15,7 @@ import httpx
 import pytest
 
 from tests.conftest import Server, integrity, sqlite_file
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # `pgs backup` / `pgs restore` as processes, real servers
 
@@ -62,14 +63,20 @@ def test_a_backup_under_write_load_restores_every_write_acknowledged_before_it(
         threads = [threading.Thread(target=client, args=(p,)) for p in policies]
         for t in threads:
             t.start()
-        time.sleep(1.0)
+        wait_until(lambda: len(rewarded) >= 20, "decisions and rewards acknowledged before the backup")
         began = time.monotonic()
         done = pgs("backup", backup_file, database_url)
         ended = time.monotonic()
-        time.sleep(0.5)  # the writes go on after the backup
+        # The writes go on after the backup: 5 acknowledged after it among 4 clients, one after
+        # another each, so one client's second: a decision sent after the backup had ended.
+        wait_until(
+            lambda: sum(when > ended for when, _ in decided) >= len(threads) + 1,
+            "decisions sent and acknowledged after the backup",
+        )
         stop.set()
         for t in threads:
-            t.join(30)
+            t.join(90)
+            assert not t.is_alive(), "a client thread is stuck"
         assert done.returncode == 0, done.stderr
         assert "integrity check ok" in done.stdout
     finally:

@@ -35,6 +35,7 @@ from tests.conftest import integrity, sqlite_file
 from tests.policies.conftest import snapshot
 
 UNLIMITED_PAGES = 1_073_741_823  # SQLite's largest max_page_count
+DEFAULT_BUSY_TIMEOUT_S = Settings.model_fields["sqlite_busy_timeout_ms"].default / 1000  # 30 s
 
 
 def sqlite_path(database_url: str) -> Path:
@@ -206,7 +207,9 @@ def test_a_lock_held_beyond_the_busy_timeout_answers_503_with_retry_after_on_eve
                 assert response.headers["retry-after"] == "3", name
                 assert response.headers["content-type"] == "application/problem+json"
                 assert "nothing was changed" in response.json()["detail"]
-                assert time.monotonic() - start < 5, name  # the busy timeout, not a hang
+                # The configured 0.2 s busy timeout (a route may wait it twice), not the lock's
+                # release nor the default 30 s: a bound 37x the first and half the second.
+                assert time.monotonic() - start < DEFAULT_BUSY_TIMEOUT_S / 2, name
         assert snapshot(database_url) == state
         for name, write in writes.items():  # the lock is gone: the same writes succeed
             assert write().status_code in (200, 201, 202), name

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from service.config import Settings
 from service.observability import context
 from service.observability.logs import ContextFilter
 from tests.conftest import Server, WorkerProcess
+from tests.waiting import wait_until
 
 JSON_INFO = {"PGS_LOG_FORMAT": "json", "PGS_LOG_LEVEL": "info"}
 
@@ -106,12 +106,11 @@ def test_json_logs_of_the_api_and_of_a_job(
             assert made.status_code == 201
             job = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 30}).json()
             worker = start_worker(env=JSON_INFO, log=worker_log)
-            for _ in range(400):
-                if client.get(f"/v1/jobs/{job['id']}").json()["status"] == "succeeded":
-                    break
-                time.sleep(0.05)
-            else:
-                raise AssertionError("the job did not succeed")
+            wait_until(
+                lambda: client.get(f"/v1/jobs/{job['id']}").json()["status"] == "succeeded",
+                "the job succeeding",
+                interval=0.05,
+            )
             worker.stop()
     finally:
         server.stop()

@@ -13,6 +13,7 @@ from service.app import create_app
 from service.config import Settings
 from tests.conftest import FAST_QUEUE_ENV, WorkerProcess
 from tests.jobs.helpers import wait_for
+from tests.waiting import wait_until
 
 Sample = tuple[str, tuple[tuple[str, str], ...]]
 
@@ -95,18 +96,21 @@ def test_jobs_queue_durations_and_worker_heartbeats_come_from_the_database(
     ]
     queued = scrape(client)
     assert value(queued, "pgs_jobs", status="queued") == 2 and value(queued, "pgs_queue_depth") == 2
-    deadline = time.monotonic() + 5  # the oldest job's age grows from 0 as the clock ticks
-    while value(queued, "pgs_queue_oldest_age_seconds") <= 0 and time.monotonic() < deadline:
-        time.sleep(0.01)
-        queued = scrape(client)
-    assert value(queued, "pgs_queue_oldest_age_seconds") > 0, "the queued jobs' age did not grow"
+    # The oldest job's age grows from 0 as the clock ticks.
+    wait_until(
+        lambda: value(scrape(client), "pgs_queue_oldest_age_seconds") > 0,
+        "the queued jobs' age growing",
+        interval=0.01,
+    )
 
     worker = start_worker()
     for job in jobs:
         wait_for(client, job["id"], lambda j: j["status"] == "succeeded")
-    deadline = time.monotonic() + 10
-    while value(done := scrape(client), "pgs_workers_alive") < 1 and time.monotonic() < deadline:
-        time.sleep(0.1)
+    done = wait_until(
+        lambda: value(m := scrape(client), "pgs_workers_alive") >= 1 and m,
+        "the worker counted alive",
+        interval=0.1,
+    )
     assert value(done, "pgs_workers_alive") == 1
     beats = [
         v for (name, _labels), v in done.items() if name == "pgs_worker_last_heartbeat_timestamp_seconds"

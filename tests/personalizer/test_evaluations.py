@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from datetime import timedelta
 from typing import Any
 
@@ -21,6 +20,7 @@ from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
 from tests.conftest import Server
 from tests.personalizer.conftest import BASE
+from tests.waiting import DEADLINE, wait_until
 
 PREFERRED = {"a": "x", "b": "z"}
 
@@ -142,28 +142,32 @@ def test_the_chore_computes_in_a_thread_of_its_own_and_returns_at_once(
     _simulate(client.post, 30)
     created = _create(client).json()
     real_run_one = evaluations.run_one
-    started, release = threading.Event(), threading.Event()
+    started, release, unblocked = threading.Event(), threading.Event(), threading.Event()
 
     def slow_run_one(engine: Any) -> str | None:
         started.set()
-        assert release.wait(10)
+        released = release.wait(DEADLINE)  # the test releases it once both sweeps have returned
+        unblocked.set()
+        assert released, "the evaluation was never released"
         return real_run_one(engine)
 
     monkeypatch.setattr(evaluations, "run_one", slow_run_one)
-    t0 = time.monotonic()
     assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
-    assert started.wait(10)
-    # Still computing: the next sweep starts no second thread, and neither call waited.
+    assert started.wait(DEADLINE), "the evaluation thread did not start"
+    # Still computing: the next sweep starts no second thread, and neither call waited for the
+    # evaluation, which cannot end before `release` (a call that waited would meet it unblocked).
     assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 0
-    assert time.monotonic() - t0 < 5
+    assert not unblocked.is_set(), "a sweep waited for the evaluation"
     release.set()
-    deadline = time.monotonic() + 30
-    while client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] != "completed":
-        assert time.monotonic() < deadline, "the evaluation thread did not finish"
-        time.sleep(0.05)
-    while any(t.name == "personalizer-evaluations" for t in threading.enumerate()):
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    wait_until(
+        lambda: client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] == "completed",
+        "the evaluation thread finishing the evaluation",
+        interval=0.05,
+    )
+    wait_until(
+        lambda: not any(t.name == "personalizer-evaluations" for t in threading.enumerate()),
+        "the evaluation thread ending",
+    )
 
 
 class _DatabaseBusy(Exception):
@@ -186,10 +190,11 @@ def test_the_evaluation_thread_logs_the_database_away_in_one_line_and_a_bug_with
     monkeypatch.setattr(evaluations, "run_one", failing_run_one)
     with caplog.at_level("WARNING", logger="service.personalizer"):
         assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
-        deadline = time.monotonic() + 10
-        while any(t.name == "personalizer-evaluations" for t in threading.enumerate()):
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
+        wait_until(
+            lambda: not any(t.name == "personalizer-evaluations" for t in threading.enumerate()),
+            "the evaluation thread ending",
+            interval=0.01,
+        )
     [record] = [r for r in caplog.records if "computing failed" in r.getMessage()]
     assert str(error) in record.getMessage()
     assert bool(record.exc_info) is traceback
@@ -273,9 +278,11 @@ def test_the_server_s_own_workers_compute_an_evaluation(database_url: str) -> No
             created = http.post(f"{BASE}/evaluations", json=body)
             assert created.status_code == 201
             url = f"{BASE}/evaluations/{created.json()['id']}"
-            deadline = time.monotonic() + 60
-            while (evaluation := http.get(url).json())["status"] == "pending" and time.monotonic() < deadline:
-                time.sleep(0.2)
+            evaluation = wait_until(
+                lambda: (e := http.get(url).json())["status"] != "pending" and e,
+                "the server's worker computing the evaluation",
+                interval=0.2,
+            )
             assert evaluation["status"] == "completed" and evaluation["events"] == 30
     finally:
         server.stop()

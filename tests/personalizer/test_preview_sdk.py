@@ -114,7 +114,7 @@ def test_the_quickstart_loop_rank_reward_activate_the_configuration_and_the_poli
     client.rank(
         {"actions": _actions(), "contextFeatures": CONTEXT, "eventId": "hidden", "deferActivation": True}
     )
-    deadline = time.monotonic() + 15
+    deadline = time.monotonic() + 90  # fail-safe: the loop ends when the event happens
     while time.monotonic() < deadline and _events(database_url)["shown"].applied_at is None:
         time.sleep(0.2)
     events = _events(database_url)
@@ -265,7 +265,7 @@ def test_the_administration_client_creates_lists_reads_and_deletes_evaluations(
     assert [e["id"] for e in listed] == ["week-3", "week-2", "week-1"]
     assert [e["id"] for e in admin.list_evaluations(top=1, skip=1)] == ["week-2"]
 
-    deadline = time.monotonic() + 60  # the server's worker computes them
+    deadline = time.monotonic() + 90  # the server's worker computes them (fail-safe)
     done: dict[str, Any] = {}
     while time.monotonic() < deadline:
         done = admin.get_evaluation("week-1", start_time=start, end_time=end)

@@ -75,7 +75,7 @@ def test_the_quickstart_loop_rank_reward_activate_and_the_configuration(
         RankRequest(actions=_actions(), context_features=context, event_id="hidden", defer_activation=True)
     )
     engine = make_engine(database_url)
-    deadline = time.monotonic() + 15
+    deadline = time.monotonic() + 90  # fail-safe: the loop ends when the event happens
     try:
         while time.monotonic() < deadline:
             with make_sessionmaker(engine)() as session:

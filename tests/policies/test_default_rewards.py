@@ -126,7 +126,7 @@ def test_bad_window_settings_get_422(client: TestClient, body: dict[str, Any]) -
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
 
 
-def wait_until(condition: Callable[[], bool], what: str, timeout: float = 30) -> None:
+def wait_until(condition: Callable[[], bool], what: str, timeout: float = 90) -> None:
     deadline = time.monotonic() + timeout
     while not condition():
         assert time.monotonic() < deadline, f"not seen within {timeout} s: {what}"

@@ -5,7 +5,6 @@ the workers abandon idle episodes on their own."""
 from __future__ import annotations
 
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -14,6 +13,7 @@ import httpx
 import pytest
 
 from tests.conftest import Server, WorkerProcess
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # real servers and workers
 
@@ -81,9 +81,10 @@ def test_a_worker_abandons_an_idle_episode_on_its_own(
         policy = c.post("/v1/policies", json=POLICY).json()["id"]
         idle = episode_with_steps(c, policy, 2)
         start_worker(env={"PGS_EPISODE_TIMEOUT_SECONDS": "0.5", "PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.1"})
-        deadline = time.monotonic() + 20
-        while c.get(f"/v1/episodes/{idle}").json()["status"] != "abandoned":
-            assert time.monotonic() < deadline, "the worker did not abandon the idle episode"
-            time.sleep(0.1)
+        wait_until(
+            lambda: c.get(f"/v1/episodes/{idle}").json()["status"] == "abandoned",
+            "the worker abandoning the idle episode",
+            interval=0.1,
+        )
         assert c.get(f"/v1/policies/{policy}").json()["abandoned_episodes"] == 1
         assert c.post(f"/v1/episodes/{idle}/end", json={"rewards": [1, 1]}).status_code == 409

@@ -15,8 +15,9 @@ from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
 from service.jobs.schemas import JobCreate
-from service.queue.models import Job, JobExecution
+from service.queue.models import Job, JobExecution, WorkerRecord
 from tests.conftest import WorkerProcess
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # 4 worker processes and 200 jobs
 
@@ -27,13 +28,21 @@ def test_4_workers_and_200_short_jobs_every_job_succeeds_exactly_once(
     settings: Settings, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:
     engine = make_engine(database_url)
+    for _ in range(4):
+        start_worker()
+
+    def registered() -> bool:
+        with Session(engine) as s, s.begin():
+            return s.scalar(select(func.count()).select_from(WorkerRecord)) == 4
+
+    # All four in their loops before the jobs exist: none has the queue to itself while the others
+    # are still starting (a process starts in seconds on a loaded machine; the jobs take less).
+    wait_until(registered, "the 4 workers registered", interval=0.1)
     with transaction(make_sessionmaker(engine)) as s:
         for i in range(JOBS):
             service.create_job(
                 s, JobCreate(environment="hello_world", epochs=2, seed=i), settings, caller=ANONYMOUS
             )
-    for _ in range(4):
-        start_worker()
     deadline = time.monotonic() + 300
     while True:
         # one short transaction per look: on SQLite each one holds the write lock

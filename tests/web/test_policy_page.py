@@ -5,7 +5,6 @@ probabilities for a typed state are a dry-run decision's, and it keeps up with n
 from __future__ import annotations
 
 import re
-import time
 from collections.abc import Callable
 from typing import Any
 
@@ -13,6 +12,7 @@ import httpx
 from playwright.sync_api import Page, expect
 
 from tests.conftest import Server
+from tests.waiting import wait_until
 from tests.web.conftest import DESKTOP, PHONE, Dashboard, SecuredServer
 
 
@@ -258,10 +258,7 @@ def test_the_page_shows_the_share_of_default_rewards_and_the_window(
     policy = make_policy(live.url, template="hello_world", reward_wait_seconds=2, default_reward=-1)
     reward_decisions(live.url, policy["id"], decisions=4, rewarded=1, state=[1])  # 3 left to the default
     url = f"{live.url}/v1/policies/{policy['id']}/rewards"
-    deadline = time.monotonic() + 30
-    while httpx.get(url).json()["by_source"]["default"] < 3:
-        assert time.monotonic() < deadline, "the worker applied no default rewards within 30 s"
-        time.sleep(0.1)
+    wait_until(lambda: httpx.get(url).json()["by_source"]["default"] >= 3, "3 default rewards", interval=0.1)
     page = dashboard.open(f"#policy={policy['id']}").page
     expect(fact(page, "default-share")).to_have_text("3 (75%)")
     expect(fact(page, "window")).to_have_text("2 s, then default -1")
