@@ -20,9 +20,11 @@ $(UV):
 	$(UV_VENV)/bin/python -m pip install --quiet --disable-pip-version-check uv==$(UV_VERSION)
 
 # --locked: refuse to install when uv.lock no longer matches pyproject.toml (run `make lock`);
-# sync is exact: a package that is not in the lock is removed from .venv.
+# sync is exact: a package that is not in the lock is removed from .venv. --compile-bytecode:
+# where PYTHONDONTWRITEBYTECODE is set (as on CI's machines) every `pgs` process the suite starts
+# would otherwise compile its imports anew: `pgs --help` 3.0 s -> 1.2 s here.
 $(STAMP): uv.lock pyproject.toml clients/python/pyproject.toml | $(UV)
-	$(UV) sync --locked --quiet --python $(PYTHON)
+	$(UV) sync --locked --quiet --compile-bytecode --python $(PYTHON)
 	@touch $(STAMP)
 
 setup: $(STAMP)
@@ -56,7 +58,7 @@ test-oldest: $(UV)
 	@test -x $(OLDEST)/bin/python || $(UV) venv --quiet --python $(PYTHON) $(OLDEST)
 	$(UV) pip compile --quiet pyproject.toml clients/python/pyproject.toml --extra gym --group dev \
 	    --no-emit-package pgs-client --resolution lowest-direct --python $(PYTHON) -o $(OLDEST)/requirements.txt
-	$(UV) pip sync --quiet --python $(OLDEST)/bin/python $(OLDEST)/requirements.txt
+	$(UV) pip sync --quiet --compile-bytecode --python $(OLDEST)/bin/python $(OLDEST)/requirements.txt
 	$(UV) pip install --quiet --python $(OLDEST)/bin/python --no-deps -e . -e clients/python
 	$(OLDEST)/bin/python -m pytest $(XDIST) $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
 

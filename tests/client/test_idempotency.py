@@ -4,6 +4,7 @@ Idempotency-Key) gets the first answer replayed instead of applying it twice."""
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 from collections.abc import Iterator
@@ -52,6 +53,10 @@ class DroppingProxy:
         except OSError:
             pass
         for s in (source, sink):
+            # shutdown first: a close() alone, while the other pump is blocked in recv() on the same
+            # socket, sends nothing, and the client would only notice at its own timeout (30 s).
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
             s.close()
 
     def close(self) -> None:
