@@ -2,7 +2,8 @@
 
 Every test that takes `database_url` runs once per backend in PGS_TEST_BACKENDS
 (default "sqlite,postgresql"). SQLite tests get a fresh file copied from a migrated
-template; PostgreSQL tests share one migrated database per run, emptied before each test.
+template; PostgreSQL tests share one migrated database per test process (each pytest-xdist worker
+has its own), emptied before each test.
 """
 
 from __future__ import annotations
