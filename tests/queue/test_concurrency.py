@@ -28,8 +28,11 @@ def test_4_workers_and_200_short_jobs_every_job_succeeds_exactly_once(
     settings: Settings, start_worker: Callable[..., WorkerProcess], database_url: str
 ) -> None:
     engine = make_engine(database_url)
+    # A lease far longer than the test: a second claim of a job can then only be a wrong claim, not
+    # the lease of a worker stalled on a loaded machine running out (a re-claim the queue allows,
+    # and which tests/queue/test_recovery.py tests with short leases).
     for _ in range(4):
-        start_worker()
+        start_worker(env={"PGS_LEASE_SECONDS": "120"})
 
     def registered() -> bool:
         with Session(engine) as s, s.begin():
