@@ -30,6 +30,7 @@ from service.migrate import head_revision
 from service.rl.reinforce import Trainer, TrainingConfig
 from tests.conftest import Server
 from tests.private_postgres import PrivatePostgres, ShutdownMode
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # a PostgreSQL of its own, a real server, restarts
 
@@ -50,13 +51,6 @@ SERVICE_ENV = {
 }
 START_TIMEOUT = 90  # `pgs serve` starting on a 2-core machine shared with other test runs
 UNKNOWN = "may or may not have been applied"  # service.errors.commit_unknown
-
-
-def wait_until(check: Callable[[], bool], *, seconds: float = WAIT, what: str) -> None:
-    deadline = time.monotonic() + seconds
-    while not check():
-        assert time.monotonic() < deadline, f"{what}: not within {seconds} s"
-        time.sleep(0.1)
 
 
 def assert_unavailable(response: httpx.Response, elapsed: float, what: str) -> None:
@@ -308,7 +302,7 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
         tally = traffic.stop()
         wait_until(
             lambda: job_row(client, job["id"]).get("status") in ("succeeded", "failed"),
-            seconds=300, what="the job's end",
+            timeout=300, what="the job's end",
         )  # fmt: skip
         assert ready(client)
         assert server.proc is not None and server.proc.poll() is None  # never restarted

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import json
 import socket
-import time
 
 import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from tests.conftest import START_SECONDS, Server
+from tests.conftest import Server
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -32,14 +32,16 @@ def _send_and_hang_up(server: Server, path: str, body: bytes, key: str) -> None:
 def _wait_for_claim(database_url: str, key: str) -> None:
     """Until the server has claimed `key` (its request was read and is running, or has run)."""
     engine = create_engine(database_url)
-    deadline = time.monotonic() + START_SECONDS  # a fail-safe: the claim comes within milliseconds
+
+    def claimed() -> bool:
+        with engine.connect() as conn:
+            return (
+                conn.execute(text("SELECT 1 FROM idempotency_keys WHERE key = :k"), {"k": key}).first()
+                is not None
+            )
+
     try:
-        while time.monotonic() < deadline:
-            with engine.connect() as conn:
-                if conn.execute(text("SELECT 1 FROM idempotency_keys WHERE key = :k"), {"k": key}).first():
-                    return
-            time.sleep(0.01)
-        raise AssertionError(f"the server never claimed Idempotency-Key {key!r}")
+        wait_until(claimed, f"the server claimed Idempotency-Key {key!r}", interval=0.01)
     finally:
         engine.dispose()
 

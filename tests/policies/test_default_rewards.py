@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import signal
 import threading
-import time
 from collections import Counter
 from collections.abc import Callable
 from datetime import timedelta
@@ -23,6 +22,7 @@ from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
 from tests.conftest import Server, WorkerProcess
 from tests.policies.conftest import set_decision_times
+from tests.waiting import wait_until
 
 WINDOW = {"reward_wait_seconds": 60, "default_reward": -1.0}
 
@@ -124,13 +124,6 @@ def test_policies_without_a_default_or_a_wait_keep_their_decisions_open(
 def test_bad_window_settings_get_422(client: TestClient, body: dict[str, Any]) -> None:
     r = client.post("/v1/policies", json={"template": "hello_world", **body})
     assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json"
-
-
-def wait_until(condition: Callable[[], bool], what: str, timeout: float = 90) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, f"not seen within {timeout} s: {what}"
-        time.sleep(0.05)
 
 
 FAST_SWEEP = {"PGS_DEFAULT_REWARD_INTERVAL_SECONDS": "0.05", "PGS_DEFAULT_REWARD_BATCH": "7"}
