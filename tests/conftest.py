@@ -4,6 +4,14 @@ Every test that takes `database_url` runs once per backend in PGS_TEST_BACKENDS
 (default "sqlite,postgresql"). SQLite tests get a fresh file copied from a migrated
 template; PostgreSQL tests share one migrated database per test process (each pytest-xdist worker
 has its own), emptied before each test.
+
+The `client` fixture's app is shared: building one (create_app, its lifespan, FastAPI's first
+resolution of every route) costs about 150 ms, more than most tests. So each test process keeps the
+apps it has built, one per distinct Settings (shared_apps), and a test that takes `client` gets its
+database emptied instead of a new one: on SQLite the process's one shared file (DELETE of every
+table's rows, as on PostgreSQL). Between tests the app's writer is drained and the client's
+headers and cookies are reset, so a test sees an app in the state a new one would be in, its
+process-wide caches aside (keyed by ids, which no two tests share).
 """
 
 from __future__ import annotations
@@ -15,6 +23,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -82,9 +91,32 @@ def postgres_emptier(postgres_database: str) -> Iterator[Callable[[], None]]:
     engine.dispose()
 
 
+@pytest.fixture(scope="session")
+def shared_sqlite(
+    tmp_path_factory: pytest.TempPathFactory, sqlite_template: Path
+) -> Iterator[tuple[str, Callable[[], None]]]:
+    """The SQLite file of this test process's shared apps, and what empties it."""
+    path = tmp_path_factory.mktemp("shared") / "pgs.db"
+    shutil.copy(sqlite_template, path)
+    url = f"sqlite:///{path}"
+    engine = create_engine(url, pool_size=1)  # one connection, kept
+
+    def empty() -> None:
+        with engine.begin() as conn:
+            for statement in EMPTY_EVERY_TABLE.split("; "):
+                conn.exec_driver_sql(statement)  # sqlite3 runs one statement per call
+
+    yield url, empty
+    engine.dispose()
+
+
 @pytest.fixture(params=BACKENDS)
 def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
+        if "client" in request.fixturenames:  # the shared app's file (module docstring)
+            url, empty = request.getfixturevalue("shared_sqlite")
+            empty()
+            return str(url)
         path = tmp_path / "pgs.db"
         shutil.copy(request.getfixturevalue("sqlite_template"), path)
         return f"sqlite:///{path}"
@@ -119,11 +151,49 @@ def settings(database_url: str) -> Settings:
     return Settings(database_url=database_url)
 
 
+class SharedApps:
+    """The apps this test process has built, by Settings, each in a TestClient whose lifespan runs
+    until the session ends (or until it is the least recently used of more than KEEP)."""
+
+    KEEP = 3  # the two backends' default apps and one more: each holds database connections
+
+    def __init__(self) -> None:
+        self.clients: OrderedDict[str, TestClient] = OrderedDict()
+
+    def client(self, settings: Settings) -> TestClient:
+        key = settings.model_dump_json()
+        if key in self.clients:
+            self.clients.move_to_end(key)
+            return self.clients[key]
+        client = TestClient(create_app(settings)).__enter__()
+        self.clients[key] = client
+        while len(self.clients) > self.KEEP:
+            self.clients.popitem(last=False)[1].__exit__(None, None, None)
+        return client
+
+    def close(self) -> None:
+        while self.clients:
+            self.clients.popitem()[1].__exit__(None, None, None)
+
+
+@pytest.fixture(scope="session")
+def shared_apps() -> Iterator[SharedApps]:
+    apps = SharedApps()
+    yield apps
+    apps.close()
+
+
 @pytest.fixture
-def client(settings: Settings) -> Iterator[TestClient]:
-    """The app on the test's database, in process, its lifespan run (the writer started, then drained)."""
-    with TestClient(create_app(settings)) as c:
+def client(settings: Settings, shared_apps: SharedApps) -> Iterator[TestClient]:
+    """The app on the test's (emptied) database, in process, its lifespan running (module docstring)."""
+    c = shared_apps.client(settings)
+    headers, cookies = c.headers.copy(), httpx.Cookies(c.cookies)
+    try:
         yield c
+    finally:
+        assert c.portal is not None
+        c.portal.call(c.app.state.writer.drain)  # type: ignore[attr-defined]  # nothing left for the next test
+        c.headers, c.cookies = headers, cookies
 
 
 def sqlite_file(database_url: str, reason: str) -> Path:

@@ -153,6 +153,17 @@ class Personalizer:
         if self.writer is None:
             return await asyncio.to_thread(self.rank, owner, request)
         prepared = ranks.prepare(owner, request)
+        written = await self._write_rank(owner, prepared)
+        if written.error is not None and written.error.message == ranks.LOOP_GONE:
+            # The loop this process knew of is gone (its rows deleted under it, as a restore of an
+            # older database does): nothing was logged, so the rank is written once more on the
+            # loop created anew, rather than asking the caller to retry what the service can.
+            self._known_owners.discard(owner)
+            written = await self._write_rank(owner, prepared)
+        return self._answer(owner, written)
+
+    async def _write_rank(self, owner: str, prepared: ranks.PreparedRank) -> ranks.RankWritten:
+        assert self.writer is not None
         if owner not in self._known_owners:
             await asyncio.to_thread(self._ensure_loop, owner)
         try:
@@ -160,7 +171,7 @@ class Personalizer:
         except DomainError as exc:  # overload, shutting down, the database refused: nothing written
             raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
         assert isinstance(written, ranks.RankWritten)
-        return self._answer(owner, written)
+        return written
 
     def _ensure_loop(self, owner: str) -> None:
         """The owner's loop exists (created on first use); remembered, so a rank reads no more."""
