@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.errors import InvalidInput
+from service.learners import ARTICLE, settings_from_json
 from service.rl.baseline import advantages, running_mean
 from service.rl.features import (
     FeatureMap,
@@ -25,6 +26,7 @@ from service.rl.features import (
     make_feature_map,
     make_plain_feature_map,
 )
+from service.rl.learner import DenseLearner, LearnerSettings, LearnerState
 from service.rl.policy import (
     Derivative,
     Objective,
@@ -100,6 +102,10 @@ class LivePolicy:
     gamma: float = 1.0
     episode_baseline: str = "none"
     trajectories_per_update: int = 1
+    learner: LearnerSettings = ARTICLE
+    """How rewards move theta (service/rl/learner.py); the article's rule by default."""
+    learner_state: LearnerState | None = None
+    """A normalised learner's per-weight scales and accumulators; None until a reward moves them."""
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -121,7 +127,16 @@ class LivePolicy:
             else theta_from_bytes(bytes(row["reward_model_weights"]), (row["n_features"], n_outputs)),
             reward_to_go=bool(row["reward_to_go"]), gamma=row["gamma"],
             episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
+            learner=settings_from_json(row.get("learner")),
+            learner_state=None if row.get("learner_state") is None
+            else LearnerState.from_bytes(bytes(row["learner_state"]), row["n_features"] * n_outputs),
         )  # fmt: skip
+
+    @cached_property
+    def floor(self) -> float:
+        """The exploration floor decisions use: the policy's ``min_probability``, or the learner's
+        ``epsilon / K_max`` if that is more (the article's rule has none: the policy's, exactly)."""
+        return max(self.min_probability, self.learner.min_probability(self.head_sizes))
 
     @cached_property
     def math(self) -> SoftmaxLinearPolicy:
@@ -163,7 +178,7 @@ class LivePolicy:
         """Whether ``n_states`` states are computed on plain Python floats rather than with numpy
         (the plain twins know neither masks, the exploration floor nor the reward model: those are
         numpy's)."""
-        if self.min_probability or self.reward_model_kind != "none":
+        if self.floor or self.reward_model_kind != "none" or self.learner.normalized:
             return False
         if masks is not None and any(m is not None for m in masks):
             return False
@@ -269,7 +284,7 @@ class LivePolicy:
         allowed = self.allowed(masks, len(states))
         prs, actions, joint = self.math.decide(
             self.theta, phi[ok], rng, np.asarray(greedy)[ok],
-            None if allowed is None else allowed[ok], self.min_probability,
+            None if allowed is None else allowed[ok], self.floor,
         )  # fmt: skip
         return ok.tolist(), [np.ascontiguousarray(pr) for pr in prs], np.ascontiguousarray(actions), joint
 
@@ -308,7 +323,11 @@ class LivePolicy:
     ) -> None:
         """theta <- theta + alpha * mean_t((R_t - b) * grad pr_{a_t}) (b = 0 without a baseline), then
         the baseline moves (service.rl.baseline); with a reward model, its step and fit instead
-        (service.rl.reward_model). 422 (nothing changed) if theta would not be finite."""
+        (service.rl.reward_model); with a normalised learner, its steps (service.rl.learner). 422
+        (nothing changed) if theta would not be finite."""
+        if self.learner.normalized:
+            self._learner_update(states, actions, rewards, masks)
+            return
         if self.reward_model_kind == "linear":
             self._reward_model_update(states, actions, rewards, masks)
             return
@@ -349,6 +368,35 @@ class LivePolicy:
             raise InvalidInput(self._diverged()) from exc
         self.theta = np.asarray(new, dtype=np.float64)
         self._rows = new
+
+    def _learner_update(
+        self,
+        states: list[list[float]],
+        actions: list[list[int]],
+        rewards: list[float],
+        masks: list[Mask] | None,
+    ) -> None:
+        """The normalised learner's steps, reward by reward; theta and its state change together or
+        not at all."""
+        phi = self.features(np.asarray(states, dtype=np.float64))
+        learner = DenseLearner(self.learner, self.math)
+        state = learner.new_state() if self.learner_state is None else self.learner_state.copy()
+        with np.errstate(over="ignore", invalid="ignore"):
+            theta = learner.update(
+                self.theta,
+                state,
+                phi,
+                np.asarray(actions, dtype=np.int64),
+                rewards,
+                self.allowed(masks, len(states)),
+            )
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(state.g2))):
+            raise InvalidInput(
+                "this reward would make theta or the learner's state non-finite (are the rewards too "
+                "large?); it was refused and the policy is unchanged."
+            )
+        self.theta, self.learner_state = theta, state
+        self._rows = None
 
     def _reward_model_update(
         self,

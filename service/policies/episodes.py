@@ -264,6 +264,13 @@ def _update(policy: LivePolicy, group: Group, baseline: str) -> None:
         baseline=baseline,  # type: ignore[arg-type]
     )  # fmt: skip
     rows = [row for _, _, steps, _ in group for row in steps]
+    if policy.learner.normalized:  # its steps are scale-free: each step's return is its reward
+        returns = weights * (np.maximum(lengths, 1) * len(group))[None, :]
+        flat = [float(w) for n, (_, _, steps, _) in enumerate(group) for w in returns[: len(steps), n]]
+        policy.apply_rewards(
+            [r["state"] for r in rows], [r["actions"] for r in rows], flat, [r["allowed"] for r in rows]
+        )
+        return
     flat = [float(w) for n, (_, _, steps, _) in enumerate(group) for w in weights[: len(steps), n]]
     policy.apply_weighted(
         [r["state"] for r in rows], [r["actions"] for r in rows], flat, [r["allowed"] for r in rows]

@@ -41,6 +41,11 @@ class Policy(Base):
     reward_model_rate: Mapped[float] = mapped_column(Float, default=0.3, server_default="0.3")
     reward_model_step: Mapped[str] = mapped_column(String(40), default="natural", server_default="natural")
     reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # The learner (service/learners.py's LearnerSpec as JSON; NULL: the article's rule, as every row
+    # stored before learners existed) and its state (service/rl/learner.py's LearnerState bytes,
+    # updated with theta by every reward; NULL until a reward moves it).
+    learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
     # The reward window: a decision unrewarded this long after its activation gets the default
     # reward, applied by the workers (service/policies/defaults.py). None: wait forever / no default.
     reward_wait_seconds: Mapped[float | None] = mapped_column(Float)

@@ -32,7 +32,7 @@ _POLICY_COLUMNS = (
     "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
     "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
     "min_probability, reward_model_kind, reward_model_rate, reward_model_step, reward_model_weights, "
-    "reward_to_go, gamma, episode_baseline, trajectories_per_update"
+    "reward_to_go, gamma, episode_baseline, trajectories_per_update, learner, learner_state"
 )
 DECISION_COLUMNS = (
     "id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at, activated_at, created_at, "
@@ -172,8 +172,9 @@ class WriteSql:
         )
         out = self.rows()
         for record in out:
-            if isinstance(record["heads"], str):
-                record["heads"] = orjson.loads(record["heads"])
+            for key in ("heads", "learner"):
+                if isinstance(record[key], str):
+                    record[key] = orjson.loads(record[key])
             record["theta"] = bytes(record["theta"])
         return out
 
@@ -197,14 +198,16 @@ class WriteSql:
             out[record["id"]] = record
         return out
 
-    def write_policies(self, rows: list[tuple[bytes, float, bytes | None, int, int, int, Any, str]]) -> None:
-        """(theta, baseline_value, reward_model_weights, version, client rewards added, default
-        rewards added, updated_at, id) per policy."""
+    def write_policies(
+        self, rows: list[tuple[bytes, float, bytes | None, bytes | None, int, int, int, Any, str]]
+    ) -> None:
+        """(theta, baseline_value, reward_model_weights, learner_state, version, client rewards
+        added, default rewards added, updated_at, id) per policy."""
         if rows:
             m = self.mark
             self.cursor.executemany(
                 f"UPDATE policies SET theta = {m}, baseline_value = {m}, reward_model_weights = {m}, "
-                f"version = {m}, "
+                f"learner_state = {m}, version = {m}, "
                 f"client_rewards = client_rewards + {m}, default_rewards = default_rewards + {m}, "
                 f"updated_at = {m} WHERE id = {m}",
                 rows,

@@ -93,6 +93,7 @@ def _policy_out(policy: Policy) -> PolicyOut:
         gamma=policy.gamma,
         episode_baseline=policy.episode_baseline,
         trajectories_per_update=policy.trajectories_per_update,
+        learner=service.learner_of(policy),
         abandoned_episodes=policy.abandoned_episodes,
         version=policy.version,
         created_at=policy.created_at,
@@ -127,6 +128,8 @@ def _theta_out(policy: Policy) -> ThetaOut:
             episode_baseline=policy.episode_baseline,
             trajectories_per_update=policy.trajectories_per_update,
         ),
+        learner=service.learner_of(policy),
+        learner_state=service.learner_state_of(policy),
     )
 
 
@@ -381,7 +384,8 @@ def put_theta(
 ) -> ThetaOut:
     policy = service.replace_theta(
         session, policy_id, body.theta, body.baseline, if_match, caller=caller, options=body.options,
-        reward_model_weights=body.reward_model_weights,
+        reward_model_weights=body.reward_model_weights, learner=body.learner,
+        learner_state=body.learner_state,
     )  # fmt: skip
     response.headers["ETag"] = f'"{policy.version}"'
     return _theta_out(policy)

@@ -7,6 +7,7 @@ from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from service.learners import LearnerSpec
 from service.schemas import Body, Finite, Id, Label, Name
 
 MAX_REWARD = 1e6
@@ -157,6 +158,12 @@ class PolicyCreate(Body):
     gamma: Gamma | None = Field(None, description="Default 1.")
     episode_baseline: EpisodeBaselineField | None = Field(None, description="Default none.")
     trajectories_per_update: TrajectoriesPerUpdate | None = Field(None, description="Default 1.")
+    learner: LearnerSpec | None = Field(
+        None,
+        description="How rewards move theta. Default: the recommended learner (softmax_regression), "
+        "except for the templates and for a policy that sets learning_rate, objective, derivative, "
+        'baseline or reward_model (the article\'s rule\'s own settings), which get {"kind": "article"}.',
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {
@@ -192,6 +199,9 @@ class PolicyPatch(Body):
     trajectories_per_update: TrajectoriesPerUpdate | None = Field(
         None, description="Takes effect at the next episode's end (which applies every episode waiting)."
     )
+    learner: LearnerSpec | None = Field(
+        None, description="Another kind starts the learner's state afresh; the same kind keeps it."
+    )
 
     model_config: ClassVar[ConfigDict] = {
         "json_schema_extra": {"examples": [{"name": "renamed", "learning_rate": 0.05}]}
@@ -225,6 +235,7 @@ class PolicyOut(BaseModel):
     gamma: float
     episode_baseline: EpisodeBaseline
     trajectories_per_update: int
+    learner: LearnerSpec = Field(description="Its state is exported with theta (GET .../theta).")
     abandoned_episodes: int = Field(
         description="Episodes left idle past the timeout: no update came of them."
     )
@@ -253,6 +264,18 @@ class OnlineOptions(Body):
     trajectories_per_update: TrajectoriesPerUpdate = 1
 
 
+class LearnerStateBody(Body):
+    """A normalised learner's state (service/rl/learner.py): one scale and one accumulator per
+    element of theta (row by row), the examples' normaliser N and count t, the baseline b."""
+
+    format: Literal["service.rl.learner/1"] = "service.rl.learner/1"
+    scale: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]
+    g2: list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]
+    norm_sum: float = Field(ge=0, allow_inf_nan=False)
+    count: float = Field(ge=0, allow_inf_nan=False)
+    baseline: Finite = 0.0
+
+
 class ThetaIn(Body):
     theta: list[list[Finite]]
     baseline: Finite | None = Field(
@@ -262,6 +285,10 @@ class ThetaIn(Body):
         None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0."
     )
     options: OnlineOptions | None = Field(None, description="Omitted: the policy keeps its options.")
+    learner: LearnerSpec | None = Field(None, description="Omitted: the policy keeps its learner.")
+    learner_state: LearnerStateBody | None = Field(
+        None, description="The learner's state to restore with theta; omitted: it starts afresh."
+    )
 
     model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}
 
@@ -276,6 +303,10 @@ class ThetaOut(BaseModel):
         description="The reward model's W, exported with theta; null while it has learned nothing."
     )
     options: OnlineOptions
+    learner: LearnerSpec
+    learner_state: LearnerStateBody | None = Field(
+        description="The learner's state, exported with theta; null while it has learned nothing."
+    )
 
 
 State = Annotated[list[Finite], Field(min_length=1, max_length=MAX_STATE)]

@@ -15,12 +15,21 @@ from service.auth.caller import Caller
 from service.config import Settings
 from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
+from service.learners import ARTICLE, ARTICLE_OPTIONS, RECOMMENDED, LearnerSpec, settings_to_json
 from service.policies import repository as repo
 from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
-from service.policies.schemas import OnlineOptions, PolicyCreate, PolicyPatch, RewardHistoryOut, RewardWindow
+from service.policies.schemas import (
+    LearnerStateBody,
+    OnlineOptions,
+    PolicyCreate,
+    PolicyPatch,
+    RewardHistoryOut,
+    RewardWindow,
+)
 from service.rl.features import n_features_for
 from service.rl.hello_world import HELLO_WORLD_ACTIONS
+from service.rl.learner import LearnerState
 from service.rl.policy import SoftmaxLinearPolicy
 from service.rl.puck_world import (
     PUCK_WORLD_BAD_THETA,
@@ -133,6 +142,8 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         )
     _check_floor(spec["min_probability"], [len(h["actions"]) for h in spec["heads"]])
     _check_one_control_variate(spec["baseline"]["kind"], spec["reward_model"]["kind"])
+    learner = _learner_of(body)
+    _check_learner(learner, spec["baseline"]["kind"], spec["reward_model"]["kind"])
     theta = (
         _checked_theta(spec["theta"], (n_features, n_outputs))
         if "theta" in spec
@@ -162,6 +173,8 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
         reward_wait_seconds=spec["reward_wait_seconds"],
         default_reward=spec["default_reward"],
         **{option: spec[option] for option in EPISODE_OPTIONS},
+        learner=settings_to_json(learner.settings()),
+        learner_state=None,
         version=0,
         owner_id=caller.key_id,
         created_at=now,
@@ -170,6 +183,28 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
     session.add(policy)
     session.flush()
     return policy
+
+
+def _learner_of(body: PolicyCreate) -> LearnerSpec:
+    """The learner asked for; else the article's for a template or a body that sets one of the
+    article rule's own settings; else the recommended one (service/learners.py)."""
+    if body.learner is not None:
+        return body.learner
+    asks_for_article = body.template is not None or any(getattr(body, o) is not None for o in ARTICLE_OPTIONS)
+    return LearnerSpec.of(ARTICLE if asks_for_article else RECOMMENDED)
+
+
+def _check_learner(learner: LearnerSpec, baseline_kind: str, reward_model_kind: str) -> None:
+    """A normalised learner has its own baseline or model: the article rule's would be ignored."""
+    if learner.kind == "article":
+        return
+    for field, kind in (("baseline", baseline_kind), ("reward_model", reward_model_kind)):
+        if kind != "none":
+            raise _field_error(
+                field,
+                f"the {learner.kind} learner has its own (service/rl/learner.py); this {field} is the "
+                f"article rule's: set its kind to none or the learner's kind to article",
+            )
 
 
 def _check_floor(min_probability: float, head_sizes: list[int]) -> None:
@@ -233,6 +268,12 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller:
     baseline_kind = policy.baseline_kind if body.baseline is None else body.baseline.kind
     model_kind = policy.reward_model_kind if body.reward_model is None else body.reward_model.kind
     _check_one_control_variate(baseline_kind, model_kind)
+    learner = LearnerSpec.model_validate(policy.learner) if body.learner is None else body.learner
+    _check_learner(learner, baseline_kind, model_kind)
+    if body.learner is not None:  # the state goes on learning, unless the learner's kind changes
+        if policy.learner is None or body.learner.kind != policy.learner.get("kind"):
+            policy.learner_state = None
+        policy.learner = settings_to_json(body.learner.settings())
     if body.baseline is not None:  # b keeps its value: the running mean goes on from where it is
         policy.baseline_kind, policy.baseline_rate = body.baseline.kind, body.baseline.rate
     if body.reward_model is not None:  # W goes on learning, unless the model's kind changes
@@ -274,6 +315,18 @@ def reward_model_weights_of(policy: Policy) -> np.ndarray | None:
     )
 
 
+def learner_of(policy: Policy) -> LearnerSpec:
+    """The policy's learner; a row without one (none is, after migration 0017) has the article's."""
+    return LearnerSpec.of(ARTICLE) if policy.learner is None else LearnerSpec.model_validate(policy.learner)
+
+
+def learner_state_of(policy: Policy) -> LearnerStateBody | None:
+    if policy.learner_state is None:
+        return None
+    n = policy.n_features * sum(len(h["actions"]) for h in policy.heads)
+    return LearnerStateBody.model_validate(LearnerState.from_bytes(policy.learner_state, n).to_dict())
+
+
 def parse_if_match(header: str | None) -> int:
     if header is None:
         raise PreconditionRequired("Send If-Match: <version> (the version you read) to replace theta.")
@@ -294,6 +347,8 @@ def replace_theta(
     caller: Caller,
     options: OnlineOptions | None = None,
     reward_model_weights: list[list[float]] | None = None,
+    learner: LearnerSpec | None = None,
+    learner_state: LearnerStateBody | None = None,
 ) -> Policy:
     """theta (and b: the one given, else 0, since the old b was a mean of the old theta's rewards;
     the reward model's W likewise: the one given, else it starts afresh), and the online options
@@ -311,6 +366,12 @@ def replace_theta(
     weights = None if reward_model_weights is None else _checked_theta(
         reward_model_weights, shape, "reward_model_weights"
     )  # fmt: skip
+    state = None
+    if learner_state is not None:
+        try:
+            state = LearnerState.from_dict(learner_state.model_dump(), shape[0] * shape[1])
+        except ValueError as exc:
+            raise _field_error("learner_state", str(exc)) from None
     if options is not None:
         _check_floor(options.min_probability, [len(h["actions"]) for h in policy.heads])
         _check_one_control_variate(options.baseline.kind, options.reward_model.kind)
@@ -328,9 +389,13 @@ def replace_theta(
         )
         for option in EPISODE_OPTIONS:
             setattr(policy, option, getattr(options, option))
+    chosen = learner_of(policy) if learner is None else learner
+    _check_learner(chosen, policy.baseline_kind, policy.reward_model_kind)
+    policy.learner = settings_to_json(chosen.settings())
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline
     policy.reward_model_weights = None if weights is None else theta_to_bytes(weights)
+    policy.learner_state = None if state is None else state.to_bytes()
     policy.version += 1
     policy.updated_at = utcnow()
     return policy

@@ -255,6 +255,7 @@ class UnitOfWork:
         self.sql.write_policies(
             [(theta_to_bytes(p.theta), p.baseline_value,
               None if p.reward_model_weights is None else theta_to_bytes(p.reward_model_weights),
+              None if p.learner_state is None else p.learner_state.to_bytes(),
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip

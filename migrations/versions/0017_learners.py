@@ -1,0 +1,44 @@
+"""The learner of a policy (service/learners.py) and its state (per-weight scales and accumulators)
+
+Stored policies keep what they have: each one's learner is written down as the article's rule
+(`{"kind": "article", ...}`), the rule they learned by; the state is NULL (the article's rule keeps
+none). New policies get the recommended learner unless they ask for the article's.
+
+Revision ID: 0017
+Revises: 0016
+Create Date: 2026-12-21 21:30:00
+"""
+
+from collections.abc import Sequence
+
+import sqlalchemy as sa
+from alembic import op
+
+revision: str = "0017"
+down_revision: str | None = "0016"
+branch_labels: str | Sequence[str] | None = None
+depends_on: str | Sequence[str] | None = None
+
+# The article's rule as LearnerSpec writes it (the other fields are unused by it), frozen here:
+# a migration must not change when the code's defaults do.
+ARTICLE = {
+    "kind": "article",
+    "learning_rate": 0.5,
+    "temperature": 10.0,
+    "epsilon": 0.05,
+    "baseline_rate": 0.1,
+}
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("policies", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("learner", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("learner_state", sa.LargeBinary(), nullable=True))
+    policies = sa.table("policies", sa.column("learner", sa.JSON()))
+    op.execute(policies.update().values(learner=ARTICLE))  # the JSON type serialises the dict
+
+
+def downgrade() -> None:
+    with op.batch_alter_table("policies", schema=None) as batch_op:
+        batch_op.drop_column("learner_state")
+        batch_op.drop_column("learner")
