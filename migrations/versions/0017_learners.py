@@ -1,8 +1,8 @@
-"""The learner of a policy (service/learners.py) and its state (per-weight scales and accumulators)
+"""The learner of a policy and of a Personalizer loop (service/learners.py) and its state
 
-Stored policies keep what they have: each one's learner is written down as the article's rule
+Stored policies and loops keep what they have: each one's learner is written down as the article's rule
 (`{"kind": "article", ...}`), the rule they learned by; the state is NULL (the article's rule keeps
-none). New policies get the recommended learner unless they ask for the article's.
+none). New policies get the recommended learner unless they ask for the article's; new loops get it.
 
 Revision ID: 0017
 Revises: 0016
@@ -34,11 +34,17 @@ def upgrade() -> None:
     with op.batch_alter_table("policies", schema=None) as batch_op:
         batch_op.add_column(sa.Column("learner", sa.JSON(), nullable=True))
         batch_op.add_column(sa.Column("learner_state", sa.LargeBinary(), nullable=True))
-    policies = sa.table("policies", sa.column("learner", sa.JSON()))
-    op.execute(policies.update().values(learner=ARTICLE))  # the JSON type serialises the dict
+    with op.batch_alter_table("personalizer_loops", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("learner", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("learner_state", sa.LargeBinary(), nullable=True))
+    for table in ("policies", "personalizer_loops"):  # the JSON type serialises the dict
+        op.execute(sa.table(table, sa.column("learner", sa.JSON())).update().values(learner=ARTICLE))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("personalizer_loops", schema=None) as batch_op:
+        batch_op.drop_column("learner_state")
+        batch_op.drop_column("learner")
     with op.batch_alter_table("policies", schema=None) as batch_op:
         batch_op.drop_column("learner_state")
         batch_op.drop_column("learner")

@@ -7,9 +7,14 @@ Pure numpy over service/rl (hashing.py, ranking.py); the database lives in servi
   (``min_probability = eps / K`` for the ``K`` allowed actions of this request).
 * Apprentice and LoggingOnly: serve the application's baseline, its first action not excluded,
   with probability 1; the policy's own first choice is recorded so that agreement can be counted.
-* The update (not in LoggingOnly): the article's rule on the scores,
+* The update (not in LoggingOnly), by the loop's learner (service/learners.py):
+  ``softmax_regression`` (a new loop's) fits ``theta / lambda`` to the reward of the served action's
+  features by the normalised adaptive step (service/rl/learner.py), so the scores are ``lambda``
+  times predicted rewards; ``policy_gradient`` steps ``(R - b) grad log pr'_a`` the same way; the
+  article's rule (loops stored before learners) is
   ``theta <- theta + alpha (R - b) grad_theta pr'_a`` (or ``grad log pr'_a``), with ``pr'`` the
-  policy's floored softmax at the reward time's theta, for the action that was served.
+  policy's floored softmax at the reward time's theta, for the action that was served. The loop's
+  exploration is its ``explorationPercentage`` whatever the learner (VW's ``--epsilon``).
 """
 
 from __future__ import annotations
@@ -24,9 +29,16 @@ import numpy as np
 from service.rl import ranking
 from service.rl.baseline import running_mean
 from service.rl.hashing import Featurizer, HashedFeatures, SparseRows, flatten
+from service.rl.learner import (
+    LearnerSettings,
+    LearnerState,
+    sparse_policy_gradient_update,
+    sparse_regression_update,
+)
 from service.rl.policy import BoolArray, FloatArray, Objective
 
 ONLINE, APPRENTICE, LOGGING_ONLY = "Online", "Apprentice", "LoggingOnly"
+ARTICLE_RULE = LearnerSettings(kind="article")
 
 
 @dataclass(frozen=True)
@@ -40,6 +52,7 @@ class LoopMaths:
     baseline_kind: str
     baseline_rate: float
     exploration_percentage: float
+    learner: LearnerSettings = ARTICLE_RULE
 
     @property
     def featurizer(self) -> Featurizer:
@@ -147,9 +160,33 @@ def learn(
     chosen: int,
     min_probability: float,
     reward: float,
+    state: LearnerState | None = None,
 ) -> float:
-    """Applies one reward to `theta` in place (the caller's own copy, never the cached array);
-    returns the baseline after it. FloatingPointError when the step would make theta non-finite."""
+    """Applies one reward to `theta` in place (the caller's own copy, never the cached array), and
+    to the learner's `state` (required by a normalised learner); returns the baseline after it.
+    FloatingPointError when the step would make theta non-finite (then neither changed)."""
+    if maths.learner.normalized:
+        if state is None:
+            raise ValueError("a normalised learner needs its state")
+        trial_theta, trial = theta.copy(), state.copy()
+        if maths.learner.kind == "softmax_regression":
+            indices, values = rows.row(chosen)
+            sparse_regression_update(maths.learner, trial_theta, trial, indices, values, reward)
+        else:
+            z = ranking.scores(theta, rows)
+            dz = ranking.logit_gradient(
+                z, chosen, "log_probability", allowed=allowed, min_probability=min_probability
+            )
+            sparse_policy_gradient_update(
+                maths.learner, trial_theta, trial, rows.indices, rows.values,
+                np.repeat(dz, np.diff(rows.starts)), reward,
+            )  # fmt: skip
+        if not (np.all(np.isfinite(trial_theta)) and np.all(np.isfinite(trial.g2))):
+            raise FloatingPointError("the update would make theta non-finite")
+        theta[:] = trial_theta
+        state.scale[:], state.g2[:] = trial.scale, trial.g2
+        state.norm_sum, state.count, state.baseline = trial.norm_sum, trial.count, trial.baseline
+        return baseline
     z = ranking.scores(theta, rows)
     dz = ranking.logit_gradient(z, chosen, maths.objective, allowed=allowed, min_probability=min_probability)
     running = maths.baseline_kind == "running_mean"

@@ -3,8 +3,11 @@
 Personalizer's `GET model` answered a binary Vowpal Wabbit model file, which only VW reads. This
 service's model is theta and the settings that give it a meaning (the hash's `bits`, the
 `interactions`, the learner's settings), so the export is that, as JSON: `format`,
-`formatVersion`, `settings`, `baselineValue`, `version`, `rewardsApplied` and `theta` (its non-zero
-weights: `dimension` = 2^bits, `indices`, `values`; a loop's theta is sparse, see theta.py).
+`formatVersion`, `settings` (with `learner`, service/learners.py), `baselineValue`, `version`,
+`rewardsApplied`, `theta` (its non-zero weights: `dimension` = 2^bits, `indices`, `values`; a loop's
+theta is sparse, see theta.py) and `learnerState` (null, or the normalised learner's state of the
+weights it touched: `indices`, `scale`, `g2`, and `normSum`, `count`, `baseline`). An export without
+`settings.learner` (made before learners) is the article's rule's.
 `PUT model` takes that document back, whole: it is checked completely before anything is written,
 so a bad file (400) changes nothing. Import and reset keep the events: an event still waiting for
 its reward is learned from, when its reward comes, with the new theta.
@@ -18,15 +21,19 @@ from typing import Any
 
 import numpy as np
 import orjson
+from pydantic import ValidationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
+from service.learners import ARTICLE, LearnerSpec, settings_to_json
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.schemas import learner_json
 from service.personalizer.service import Personalizer
 from service.rl.hashing import MAX_BITS, MIN_BITS
+from service.rl.learner import LearnerSettings, LearnerState
 
 FORMAT = "pgs.personalizer.model"
 FORMAT_VERSION = 1
@@ -64,6 +71,7 @@ def export_model(loops: Personalizer, owner: str) -> dict[str, Any]:
                 "objective": loop.objective,
                 "baseline": loop.baseline_kind,
                 "baselineRate": loop.baseline_rate,
+                "learner": learner_json(loop.learner),
             },
             "baselineValue": loop.baseline_value,
             "theta": {
@@ -71,7 +79,23 @@ def export_model(loops: Personalizer, owner: str) -> dict[str, Any]:
                 "indices": nonzero.tolist(),
                 "values": theta[nonzero].tolist(),
             },
+            "learnerState": _state_json(loop.learner_state, 1 << loop.bits),
         }
+
+
+def _state_json(blob: bytes | None, dimension: int) -> dict[str, Any] | None:
+    if blob is None:
+        return None
+    state = theta_store.decode_state(blob, dimension)
+    touched = np.flatnonzero(state.scale)
+    return {
+        "indices": touched.tolist(),
+        "scale": state.scale[touched].tolist(),
+        "g2": state.g2[touched].tolist(),
+        "normSum": state.norm_sum,
+        "count": state.count,
+        "baseline": state.baseline,
+    }
 
 
 def export_bytes(loops: Personalizer, owner: str) -> bytes:
@@ -93,6 +117,10 @@ def import_model(loops: Personalizer, owner: str, raw: bytes) -> None:
         loop.baseline_rate = checked.baseline_rate
         loop.baseline_value = checked.baseline_value
         loop.theta = theta_store.encode(checked.theta)
+        loop.learner = settings_to_json(checked.learner)
+        loop.learner_state = (
+            None if checked.learner_state is None else theta_store.encode_state(checked.learner_state)
+        )
         loop.version += 1
         loop.model_created_at = utcnow()
     theta_store.CACHE.forget(loop_id)
@@ -104,6 +132,7 @@ def reset_model(loops: Personalizer, owner: str) -> None:
     with transaction(loops.sessions) as session:
         loop = _locked(session, loop_id)
         loop.theta = theta_store.encode(np.zeros(1))
+        loop.learner_state = None
         loop.baseline_value = 0.0
         loop.version += 1
         loop.model_created_at = utcnow()
@@ -136,6 +165,8 @@ class _Checked:
     baseline_rate: float
     baseline_value: float
     theta: theta_store.FloatArray
+    learner: LearnerSettings
+    learner_state: LearnerState | None
 
 
 def _number(value: Any, target: str, *, positive: bool = False) -> float:
@@ -195,7 +226,10 @@ def _checked(raw: bytes) -> _Checked:
         raise bad_request("theta.indices must not repeat.", "theta.indices")
     dense = np.zeros(dimension)
     dense[np.asarray(indices, dtype=np.int64)] = [_number(v, "theta.values") for v in values]
+    learner = _learner(settings.get("learner"))
     return _Checked(
+        learner=learner,
+        learner_state=_learner_state(doc.get("learnerState"), dimension),
         bits=bits,
         interactions=[[str(c), str(a)] for c, a in interactions],
         learning_rate=_number(settings.get("learningRate"), "settings.learningRate", positive=True),
@@ -205,3 +239,48 @@ def _checked(raw: bytes) -> _Checked:
         baseline_value=_number(doc.get("baselineValue"), "baselineValue"),
         theta=dense,
     )
+
+
+def _learner(value: Any) -> LearnerSettings:
+    if value is None:
+        return ARTICLE  # an export from before learners: its theta was learned by the article's rule
+    try:
+        return LearnerSpec.model_validate(value).settings()
+    except ValidationError as exc:
+        raise bad_request(
+            f"settings.learner is not a learner: {exc.errors()[0]['msg']}.", "settings.learner"
+        ) from None
+
+
+def _learner_state(value: Any, dimension: int) -> LearnerState | None:
+    if value is None:
+        return None
+    if not isinstance(value, dict):
+        raise bad_request("learnerState must be an object or null.", "learnerState")
+    indices: Any = value.get("indices")
+    scale: Any = value.get("scale")
+    g2: Any = value.get("g2")
+    if not all(isinstance(v, list) for v in (indices, scale, g2)) or not len(indices) == len(scale) == len(
+        g2
+    ):
+        raise bad_request(
+            "learnerState.indices, scale and g2 must be lists of the same length.", "learnerState"
+        )
+    if not all(isinstance(i, int) and not isinstance(i, bool) and 0 <= i < dimension for i in indices):
+        raise bad_request(
+            f"learnerState.indices must be integers from 0 to {dimension - 1}.", "learnerState.indices"
+        )
+    if len(set(indices)) != len(indices):
+        raise bad_request("learnerState.indices must not repeat.", "learnerState.indices")
+    state = LearnerState.zeros(dimension)
+    where = np.asarray(indices, dtype=np.int64)
+    state.scale[where] = [_number(v, "learnerState.scale") for v in scale]
+    state.g2[where] = [_number(v, "learnerState.g2") for v in g2]
+    state.norm_sum = _number(value.get("normSum"), "learnerState.normSum")
+    state.count = _number(value.get("count"), "learnerState.count")
+    state.baseline = _number(value.get("baseline", 0.0), "learnerState.baseline")
+    try:
+        state.check(dimension)
+    except ValueError as exc:
+        raise bad_request(f"learnerState: {exc}.", "learnerState") from None
+    return state

@@ -47,6 +47,11 @@ class PersonalizerLoop(Base):
     # `PUT configurations/policy` gave them (None: the defaults); service/personalizer/policy.py.
     policy_name: Mapped[str | None] = mapped_column(String(256))
     policy_extra: Mapped[str | None] = mapped_column(String(1024))
+    # The learner (service/learners.py's LearnerSpec as JSON; NULL: the article's rule, as every
+    # loop stored before learners existed) and its state (theta.py's sparse form of
+    # service/rl/learner.py's LearnerState; NULL until a reward moves it).
+    learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     configured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     # When the current theta started (a reset or an import; None: at the loop's creation).

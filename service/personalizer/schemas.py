@@ -6,6 +6,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.learners import LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer.durations import format_duration, parse_duration
 from service.personalizer.models import PersonalizerLoop
 from service.rl.hashing import MAX_BITS, MIN_BITS
@@ -65,6 +66,12 @@ class ServiceConfiguration(_Body):
     interactions: list[tuple[str, str]] | None = None
     objective: Literal["probability", "log_probability"] | None = None
     baseline: Literal["none", "running_mean"] | None = None
+    learner: LearnerSpec | None = Field(
+        None,
+        description="How rewards move theta (service/learners.py; a new loop's: softmax_regression). "
+        "learningRate, objective and baseline are the article rule's (kind article). Another kind "
+        "starts the learner's state afresh. The exploration is explorationPercentage, whatever the learner.",
+    )
 
     @field_validator("reward_wait_time")
     @classmethod
@@ -97,6 +104,7 @@ def configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
         "interactions": loop.interactions,
         "objective": loop.objective,
         "baseline": loop.baseline_kind,
+        "learner": learner_json(loop.learner),
     }
 
 
@@ -117,6 +125,12 @@ def configuration_changes(body: ServiceConfiguration, exploration_percentage: fl
         "interactions": None if body.interactions is None else [list(p) for p in body.interactions],
         "objective": body.objective,
         "baseline_kind": body.baseline,
+        "learner": None if body.learner is None else settings_to_json(body.learner.settings()),
     }
     changes.update({k: v for k, v in optional.items() if v is not None})
     return changes
+
+
+def learner_json(stored: dict[str, Any] | None) -> dict[str, Any]:
+    """A loop's learner as the configuration answers it (a loop from before learners: the article's)."""
+    return settings_to_json(settings_from_json(stored))

@@ -26,6 +26,7 @@ from sqlalchemy.orm import Session, defer, sessionmaker
 
 from service.db import make_sessionmaker, transaction, utcnow
 from service.errors import DomainError
+from service.learners import RECOMMENDED, settings_from_json, settings_to_json
 from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
@@ -75,6 +76,7 @@ def maths_of(loop: PersonalizerLoop) -> LoopMaths:
         baseline_kind=loop.baseline_kind,
         baseline_rate=loop.baseline_rate,
         exploration_percentage=loop.exploration_percentage,
+        learner=settings_from_json(loop.learner),
     )
 
 
@@ -123,10 +125,16 @@ class Personalizer:
         with transaction(self.sessions) as session:
             loop = _lock_loop(session, loop_id)
             reset = any(k in changes and changes[k] != getattr(loop, k) for k in ("bits", "interactions"))
+            old_learner = loop.learner
             for name, value in changes.items():
                 setattr(loop, name, value)
+            if "learner" in changes and (changes["learner"] or {}).get("kind") != (old_learner or {}).get(
+                "kind"
+            ):
+                loop.learner_state = None  # another learner's state means nothing to this one
             if reset:
                 loop.theta = theta_store.encode(np.zeros(1))
+                loop.learner_state = None
                 loop.version += 1
                 loop.baseline_value = 0.0
             loop.configured_at = utcnow()
@@ -288,6 +296,8 @@ def _new_loop(owner: str) -> PersonalizerLoop:
         learning_mode=d.learning_mode,
         log_retention_days=d.log_retention_days,
         theta=theta_store.encode(np.zeros(1)),
+        learner=settings_to_json(RECOMMENDED),
+        learner_state=None,
         version=0,
         rewards_applied=0,
     )
@@ -295,7 +305,9 @@ def _new_loop(owner: str) -> PersonalizerLoop:
 
 def _find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
     query = (
-        select(PersonalizerLoop).where(PersonalizerLoop.owner == owner).options(defer(PersonalizerLoop.theta))
+        select(PersonalizerLoop)
+        .where(PersonalizerLoop.owner == owner)
+        .options(defer(PersonalizerLoop.theta), defer(PersonalizerLoop.learner_state))
     )
     return session.scalars(query).one_or_none()
 
@@ -304,7 +316,7 @@ def _lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
     query = (
         select(PersonalizerLoop)
         .where(PersonalizerLoop.id == loop_id)
-        .options(defer(PersonalizerLoop.theta))
+        .options(defer(PersonalizerLoop.theta), defer(PersonalizerLoop.learner_state))
         # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
         # reference the loop (the writer's batches of ranks, which read it without a lock).
         .with_for_update(key_share=True)
@@ -349,6 +361,10 @@ def _apply(
     loop = _lock_loop(session, loop_id)
     maths = maths_of(loop)
     theta = _theta(session, loop).copy()
+    state = None
+    if maths.learner.normalized:
+        blob = session.scalar(select(PersonalizerLoop.learner_state).where(PersonalizerLoop.id == loop.id))
+        state = theta_store.decode_state(blob, theta.shape[0])
     baseline = loop.baseline_value
     now = utcnow()
     for event, value, source in work:
@@ -356,7 +372,15 @@ def _apply(
             rows = learning.rows_of(maths, event.context, event.actions)
             try:
                 baseline = learning.learn(
-                    maths, theta, baseline, rows, _allowed(event), event.chosen, event.min_probability, value
+                    maths,
+                    theta,
+                    baseline,
+                    rows,
+                    _allowed(event),
+                    event.chosen,
+                    event.min_probability,
+                    value,
+                    state,
                 )
             except FloatingPointError:  # closed without learning; theta stays finite
                 log.warning("event %s of loop %s diverged: not learned from", event.event_id, loop_id)
@@ -365,6 +389,8 @@ def _apply(
         event.reward_source = source
         loop.rewards_applied += 1
     loop.theta = theta_store.encode(theta)
+    if state is not None:
+        loop.learner_state = theta_store.encode_state(state)
     loop.baseline_value = baseline
     loop.version += 1
     learned.items[loop.id] = (loop.version, theta)

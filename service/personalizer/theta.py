@@ -18,6 +18,8 @@ import threading
 import numpy as np
 from numpy.typing import NDArray
 
+from service.rl.learner import LearnerState
+
 FloatArray = NDArray[np.float64]
 
 
@@ -33,6 +35,28 @@ def decode(blob: bytes, dimension: int) -> FloatArray:
     theta = np.zeros(dimension)
     theta[indices] = values
     return theta
+
+
+def encode_state(state: LearnerState) -> bytes:
+    """A loop's learner state as theta's blob: ``[N, t, b]``, then the weights it has touched
+    (int32 indices) and their scales and accumulators (float64)."""
+    touched = np.flatnonzero(state.scale).astype(np.int32)
+    head = np.array([state.norm_sum, state.count, state.baseline], dtype=np.float64)
+    return head.tobytes() + touched.tobytes() + state.scale[touched].tobytes() + state.g2[touched].tobytes()
+
+
+def decode_state(blob: bytes | None, dimension: int) -> LearnerState:
+    """Invert ``encode_state`` for a vector of ``dimension`` weights (None: a fresh state)."""
+    state = LearnerState.zeros(dimension)
+    if not blob:
+        return state
+    head = np.frombuffer(blob, dtype=np.float64, count=3)
+    n = (len(blob) - 24) // 20
+    indices = np.frombuffer(blob, dtype=np.int32, count=n, offset=24)
+    state.scale[indices] = np.frombuffer(blob, dtype=np.float64, count=n, offset=24 + 4 * n)
+    state.g2[indices] = np.frombuffer(blob, dtype=np.float64, count=n, offset=24 + 12 * n)
+    state.norm_sum, state.count, state.baseline = (float(v) for v in head)
+    return state
 
 
 class ThetaCache:

@@ -347,3 +347,28 @@ def sparse_regression_update(
     keep = x != 0.0
     idx, x = unique[keep], x[keep]
     regression_step(state, theta, idx, x, reward, settings.learning_rate, settings.temperature)
+
+
+def sparse_policy_gradient_update(
+    settings: LearnerSettings,
+    theta: FloatArray,
+    state: LearnerState,
+    indices: IntArray,
+    values: FloatArray,
+    dz: FloatArray,
+    reward: float,
+) -> None:
+    """``policy_gradient`` on a hashed weight vector: ``indices``/``values`` every offered action's
+    sparse features, ``dz`` (per entry) the logit gradient ``d log pr'_a / d z_k`` of the entry's
+    action. A weight's input ``x_i`` is its largest ``|phi_k[i]|`` over the actions (the scale it
+    must be invariant to); its gradient ``(R - b) sum_k dz_k phi_k[i]``. ``theta`` changes in place."""
+    if settings.kind != "policy_gradient":
+        raise ValueError("the sparse policy-gradient update is policy_gradient's")
+    unique, inverse = np.unique(np.asarray(indices, dtype=np.int64), return_inverse=True)
+    v = np.asarray(values, dtype=np.float64)
+    x = np.zeros(unique.shape[0])
+    np.maximum.at(x, inverse, np.abs(v))
+    g = (reward - state.baseline) * np.bincount(inverse, weights=v * dz, minlength=unique.shape[0])
+    keep = x != 0.0
+    ascent_step(state, theta, unique[keep], x[keep], g[keep], settings.learning_rate)
+    state.baseline += settings.baseline_rate * (reward - state.baseline)

@@ -121,7 +121,12 @@ def test_sum_aggregation_adds_the_rewards_of_the_window_and_learns_when_it_close
 def test_apprentice_mode_serves_the_first_action_not_excluded_and_learns_from_it(
     client: TestClient, loops: Personalizer
 ) -> None:
-    assert configure(client, learningMode="Apprentice")["learningMode"] == "Apprentice"
+    # The article's rule (a loop from before learners): rewarded 1 whichever of x and y was served,
+    # a reward model would rate both alike; this rule's gradient follows the baseline it was shown.
+    assert (
+        configure(client, learningMode="Apprentice", learner={"kind": "article"})["learningMode"]
+        == "Apprentice"
+    )
     for i in range(6):
         excluded = ["x"] if i % 2 else []
         body = client.post(f"{BASE}/rank", json=rank_body(eventId=f"a{i}", excludedActions=excluded)).json()
