@@ -76,7 +76,13 @@ import numpy as np
 
 from service.rl import ranking
 from service.rl.hashing import Featurizer, HashedFeatures, flatten
-from service.rl.learner import DenseLearner, LearnerSettings, LearnerState, sparse_regression_update
+from service.rl.learner import (
+    DenseLearner,
+    LearnerSettings,
+    LearnerState,
+    sparse_policy_gradient_update,
+    sparse_regression_update,
+)
 from service.rl.policy import SoftmaxLinearPolicy
 from service.rl.reinforce import DivergenceError, apply_update
 
@@ -256,7 +262,7 @@ class RankPolicy:
         self.featurizer = Featurizer(bits=bits)
         self.theta = np.zeros(2**bits)
         self.state = LearnerState.zeros(2**bits)
-        self.settings = LearnerSettings(kind="softmax_regression")
+        self.settings = LearnerSettings(kind=kind if kind != "article" else "softmax_regression")  # type: ignore[arg-type]
         self.kind = kind
         self.rng = np.random.default_rng(seed)
         # the loop's old default: the article's rule at learningRate 0.5, 20% exploration
@@ -294,6 +300,14 @@ class RankPolicy:
             dz = ranking.logit_gradient(z, a, "probability", min_probability=self.floor)
             indices, values = ranking.theta_gradient(rows, dz)
             np.add.at(self.theta, indices, 0.5 * reward * values)
+            return
+        if self.kind == "policy_gradient":
+            z = ranking.scores(self.theta, rows)
+            dz = ranking.logit_gradient(z, a, "log_probability", min_probability=self.floor)
+            per_entry = np.repeat(dz, np.diff(rows.starts))
+            sparse_policy_gradient_update(
+                self.settings, self.theta, self.state, rows.indices, rows.values, per_entry, reward
+            )
             return
         indices, values = rows.row(a)
         sparse_regression_update(self.settings, self.theta, self.state, indices, values, reward)
@@ -442,11 +456,22 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--streams", default=",".join(STREAMS))
     parser.add_argument("--learners", default=",".join(LEARNERS))
     parser.add_argument("--json", type=Path)
+    parser.add_argument(
+        "--merge",
+        type=Path,
+        help="a previous run's --json: its figures, replaced by this run's where both have one",
+    )
     args = parser.parse_args(argv)
     streams = args.streams.split(",")
     learners = args.learners.split(",")
     tasks = [(s, n, seed) for s in streams for seed in range(args.seeds) for n in learners]
     results: dict[tuple[str, str], dict[int, float]] = {(s, n): {} for s in streams for n in learners}
+    if args.merge:
+        rows = json.loads(args.merge.read_text())
+        for row in rows:
+            results.setdefault((row["stream"], row["learner"]), {})[row["seed"]] = row["mean_reward"]
+        streams = list(dict.fromkeys([*(row["stream"] for row in rows), *streams]))
+        learners = list(dict.fromkeys([*(row["learner"] for row in rows), *learners]))
     seconds: dict[str, float] = {n: 0.0 for n in learners}
     with ProcessPoolExecutor(args.jobs) as pool:
         for s, n, seed, figure, took in pool.map(run, tasks, chunksize=1):
