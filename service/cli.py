@@ -42,7 +42,7 @@ def cmd_migrate(_args: argparse.Namespace) -> None:
 def cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
-    from service.chores import WORKER_CHORES
+    from service.chores.schedule import WORKER_CHORES
     from service.migrate import upgrade
     from service.observability.logs import logging_config
     from service.tasks import WORKER_TASK
@@ -111,7 +111,7 @@ def _exit_after_graceful_shutdown(_signum: int, _frame: FrameType | None) -> Non
 
 
 def cmd_worker(args: argparse.Namespace) -> None:
-    from service.chores import WORKER_CHORES
+    from service.chores.schedule import WORKER_CHORES
     from service.migrate import upgrade
     from service.queue.worker import Worker
     from service.tasks import WORKER_TASK

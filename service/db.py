@@ -12,12 +12,26 @@ from __future__ import annotations
 
 import math
 import uuid
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
-from typing import Any, overload
+from typing import Any, TypeVar, overload
 
-from sqlalchemy import DateTime, Dialect, Engine, MetaData, TypeDecorator, create_engine, event, func, select
+from sqlalchemy import (
+    Column,
+    DateTime,
+    Dialect,
+    Engine,
+    MetaData,
+    Select,
+    TypeDecorator,
+    create_engine,
+    event,
+    func,
+    select,
+    update,
+)
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 
 NAMING_CONVENTION = {
@@ -161,3 +175,21 @@ def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session whose work is committed on success and rolled back on any error."""
     with factory() as session, session.begin():
         yield session
+
+
+# The two lock rules of the workers' chores (service/chores/runner.py says why).
+S = TypeVar("S", bound=Select[Any])
+
+
+def take(session: Session, query: S) -> S:
+    """`query` locking what it reads, skipping what another transaction holds (PostgreSQL)."""
+    if session.get_bind().dialect.name == "postgresql":
+        return query.with_for_update(skip_locked=True)
+    return query
+
+
+def add_counts(session: Session, column: Column[Any], counts: Counter[str]) -> None:
+    """`column += n` for each (parent id, n) of `counts`, one parent at a time in id order."""
+    table = column.table
+    for parent_id, n in sorted(counts.items()):
+        session.execute(update(table).where(table.c.id == parent_id).values({column: column + n}))

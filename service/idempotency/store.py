@@ -1,9 +1,10 @@
 """The idempotency keys' SQL: claim a key, store its answer, release it, prune the expired.
 
 Every function runs its own short transaction (the claim and the answer are commits of their
-own, apart from the request's write); `hold_in_session` is the exception: it runs in the ORM
-session of a route's write, so that the key is marked applied in the same transaction as the
-write. It imports no web framework: the workers prune with it.
+own, apart from the request's write); `hold_in_session` and `prune_expired` are the exceptions:
+they run in the session they are given, a route's write (so that the key is marked applied in the
+same transaction as the write) or a batch of the workers' chore runner. It imports no web
+framework: the workers prune with it.
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
-from service.config import Settings
-from service.db import utcnow
+from service.db import take, utcnow
 from service.errors import Conflict
 from service.idempotency.fence import TAKEN_OVER, Fence
 from service.idempotency.models import IdempotencyKey
@@ -147,21 +147,15 @@ def _held(fence: Fence) -> tuple[Any, ...]:
     return (keys.c.owner == fence.owner, keys.c.key == fence.key, keys.c.token == fence.token)
 
 
-def prune_expired(engine: Engine, *, limit: int) -> int:
-    """One transaction: delete up to `limit` keys past their time."""
-    with engine.begin() as conn:
-        oldest = (
-            select(keys.c.owner, keys.c.key).where(keys.c.expires_at <= utcnow()).order_by(keys.c.expires_at)
-        ).limit(limit)
-        done = conn.execute(delete(keys).where(tuple_(keys.c.owner, keys.c.key).in_(oldest)))
-    return int(done.rowcount)
-
-
-def idempotency_chore(engine: Engine, settings: Settings) -> int:
-    """The workers' chore: prune expired keys in small transactions until none is left."""
-    total = 0
-    while (pruned := prune_expired(engine, limit=settings.retention_batch)) > 0:
-        total += pruned
-        if pruned < settings.retention_batch:
-            break
-    return total
+def prune_expired(session: Session, batch: int) -> int:
+    """Delete up to `batch` keys past their time (a sweep of the workers' idempotency chore). A key
+    a claim holds is skipped, and re-checked at the delete: a claim may just have renewed it."""
+    now = utcnow()
+    oldest = select(keys.c.owner, keys.c.key).where(keys.c.expires_at <= now).order_by(keys.c.expires_at)
+    found = [tuple(row) for row in session.execute(take(session, oldest.limit(batch))).all()]
+    if not found:
+        return 0
+    done = session.execute(
+        delete(keys).where(tuple_(keys.c.owner, keys.c.key).in_(found), keys.c.expires_at <= now)
+    )
+    return int(done.rowcount)  # type: ignore[attr-defined]

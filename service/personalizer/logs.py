@@ -9,10 +9,10 @@
 * Apprentice agreement (`GET apprentice`, this service's own: Personalizer showed it only in its
   portal): of the events served in Apprentice mode, how many had the policy's own first choice
   equal to the baseline that was served (`personalizer_events.policy_choice`).
-* Retention (a chore of the worker processes): an event ranked more than `logRetentionDays` ago is
-  deleted once it is closed (learned from, or never activated, so it has no reward window); an
-  event whose window is open, or whose window closed but whose default reward a worker has not
-  applied yet, is kept until it is closed. `-1` keeps every event.
+* Retention (a sweep of the workers' retention chore, beside the /v1 decisions'): an event ranked
+  more than `logRetentionDays` ago is deleted once it is closed (learned from, or never activated,
+  so it has no reward window); an event whose window is open, or whose window closed but whose
+  default reward a worker has not applied yet, is kept until it is closed. `-1` keeps every event.
 """
 
 from __future__ import annotations
@@ -20,17 +20,13 @@ from __future__ import annotations
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Engine, and_, case, delete, func, or_, select
+from sqlalchemy import and_, case, delete, func, or_, select
 from sqlalchemy.orm import Session
 
-from service.config import Settings
-from service.db import iso_z, make_sessionmaker, transaction, utcnow
+from service.db import iso_z, take, transaction, utcnow
 from service.personalizer.learning import APPRENTICE
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.service import Personalizer
-
-RETENTION_BATCH = 5_000
-"""Events deleted per statement by the retention chore (one short transaction each)."""
 
 
 def log_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
@@ -89,46 +85,34 @@ def loops_by_owner(session: Session) -> dict[str, str]:
     return {owner: loop_id for owner, loop_id in rows if owner}
 
 
-def delete_expired_events(engine: Engine, *, now: datetime | None = None, limit: int | None = None) -> int:
-    """One pass over the loops: deletes up to `limit` closed events per loop that are older than the
-    loop's `logRetentionDays`, in one transaction per loop; the number deleted."""
-    sessions = make_sessionmaker(engine)
+def delete_expired_events(session: Session, batch: int, *, now: datetime | None = None) -> int:
+    """Delete up to `batch` closed events older than their loop's `logRetentionDays`, oldest first
+    in each loop, in the session's transaction (a sweep of the workers' retention chore); the number
+    deleted."""
     now = now or utcnow()
-    limit = RETENTION_BATCH if limit is None else limit
-    with transaction(sessions) as session:
-        kept = list(
-            session.execute(
-                select(PersonalizerLoop.id, PersonalizerLoop.log_retention_days).where(
-                    PersonalizerLoop.log_retention_days > 0
-                )
-            ).all()
-        )
-    total = 0
+    kept = session.execute(
+        select(PersonalizerLoop.id, PersonalizerLoop.log_retention_days)
+        .where(PersonalizerLoop.log_retention_days > 0)
+        .order_by(PersonalizerLoop.id)
+    ).all()
     e = PersonalizerEvent
+    deleted = 0
     for loop_id, days in kept:
-        cutoff = now - timedelta(days=int(days))
+        if deleted >= batch:
+            break
         expired = (
             select(e.event_id)
             .where(
                 e.loop_id == loop_id,
-                e.created_at < cutoff,
+                e.created_at < now - timedelta(days=int(days)),
                 # closed: learned from, or never activated (no reward window, no reward to wait for)
                 or_(e.applied_at.is_not(None), and_(e.activated_at.is_(None), e.applied_at.is_(None))),
             )
             .order_by(e.created_at)
-            .limit(limit)
+            .limit(batch - deleted)
         )
-        with transaction(sessions) as session:
-            ids = list(session.scalars(expired))
-            if ids:
-                session.execute(delete(e).where(e.loop_id == loop_id, e.event_id.in_(ids)))
-        total += len(ids)
-    return total
-
-
-def personalizer_retention_chore(engine: Engine, settings: Settings) -> int:
-    """The worker's chore: passes until no loop has an expired closed event left."""
-    total = 0
-    while (deleted := delete_expired_events(engine)) > 0:
-        total += deleted
-    return total
+        ids = list(session.scalars(take(session, expired)))
+        if ids:
+            session.execute(delete(e).where(e.loop_id == loop_id, e.event_id.in_(ids)))
+        deleted += len(ids)
+    return deleted

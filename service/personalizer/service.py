@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, select
+from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from service.db import make_sessionmaker, transaction, utcnow
+from service.db import make_sessionmaker, take, transaction, utcnow
 from service.errors import DomainError
 from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
@@ -225,38 +226,39 @@ class Personalizer:
             raise not_found(f"There is no rank event {event_id!r}.")
         return loop.id
 
-    # --- the workers' chore ---------------------------------------------------------------------
 
-    def apply_due_rewards(self, *, limit: int, now: datetime | None = None) -> int:
-        """One sweep: learns from up to `limit` events whose reward window closed (the sum of their
-        rewards, or the default reward), in one transaction; the number applied."""
-        learned = _Learned()
-        with transaction(self.sessions) as session:
-            due = list(
-                session.scalars(
-                    select(PersonalizerEvent)
-                    .where(
-                        PersonalizerEvent.applied_at.is_(None), PersonalizerEvent.due_at <= (now or utcnow())
-                    )
-                    .order_by(PersonalizerEvent.due_at)
-                    .limit(limit)
-                    .with_for_update(skip_locked=True)
-                )
+def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
+    """Learn from up to `batch` events activated more than `rewardWaitTime` ago and not learned from
+    yet, in the session's transaction: with the sum of their rewards (`rewardAggregation: sum`), or
+    the loop's `defaultReward` when they got none (deferred events never activated have no window).
+    A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
+    Their thetas reach the process cache once the transaction commits."""
+    learned = _Learned()
+    due = list(
+        session.scalars(
+            take(
+                session,
+                select(PersonalizerEvent)
+                .where(PersonalizerEvent.applied_at.is_(None), PersonalizerEvent.due_at <= (now or utcnow()))
+                .order_by(PersonalizerEvent.due_at)
+                .limit(batch),
             )
-            by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
-            for event in due:
-                by_loop[event.loop_id].append(event)
-            for loop_id in sorted(by_loop):
-                loop = _lock_loop(session, loop_id)
-                work = [
-                    (e, e.reward, "client")
-                    if e.reward_count > 0 and e.reward is not None
-                    else (e, loop.default_reward, "default")
-                    for e in by_loop[loop_id]
-                ]
-                _apply(session, work, loop_id, learned)
-        learned.publish()
-        return len(due)
+        )
+    )
+    by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
+    for event in due:
+        by_loop[event.loop_id].append(event)
+    for loop_id in sorted(by_loop):
+        loop = _lock_loop(session, loop_id)
+        work = [
+            (e, e.reward, "client")
+            if e.reward_count > 0 and e.reward is not None
+            else (e, loop.default_reward, "default")
+            for e in by_loop[loop_id]
+        ]
+        _apply(session, work, loop_id, learned)
+    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
+    return len(due)
 
 
 def _new_loop(owner: str) -> PersonalizerLoop:

@@ -8,12 +8,12 @@ episode's decisions have no reward window), and retention deletes them like rewa
 they are older than `PGS_DECISION_RETENTION_DAYS` (service/policies/retention.py). Nothing else
 about them changes: their states, actions and probabilities stay as logged.
 
-Each sweep is one transaction of at most `PGS_EPISODE_ABANDON_BATCH` episodes, taken with `FOR
-UPDATE SKIP LOCKED` on PostgreSQL: an episode a request holds (a decision joining it, its end)
-is skipped, and looked at again by the next sweep; the writer, which locks the episode row before
-it reads its status, then sees `abandoned` and answers 409. On SQLite the single writer
-serialises the two. Lock order as the writer's (service/policies/episode_sql.py): the episode,
-then its policy.
+A sweep of the workers' abandonment chore (service/chores/schedule.py): one transaction of at
+most `PGS_EPISODE_ABANDON_BATCH` episodes, taken with `FOR UPDATE SKIP LOCKED` on PostgreSQL: an
+episode a request holds (a decision joining it, its end) is skipped, and looked at again by the
+next sweep; the writer, which locks the episode row before it reads its status, then sees
+`abandoned` and answers 409. On SQLite the single writer serialises the two. Lock order as the
+writer's (service/policies/episode_sql.py): the episode, then its policy.
 """
 
 from __future__ import annotations
@@ -22,57 +22,34 @@ from collections import Counter
 from datetime import timedelta
 from typing import cast
 
-from sqlalchemy import Engine, Table, select, update
+from sqlalchemy import Table, select, update
+from sqlalchemy.orm import Session
 
-from service.config import Settings
-from service.db import utcnow
+from service.db import add_counts, take, utcnow
 from service.policies.models import Episode, Policy
 
 episodes = cast(Table, Episode.__table__)
 policies = cast(Table, Policy.__table__)
 
 
-def abandon_idle_episodes(engine: Engine, *, timeout_seconds: float, limit: int) -> int:
-    """One transaction: abandon up to `limit` open episodes idle longer than `timeout_seconds`;
-    the number abandoned."""
+def abandon_idle_episodes(session: Session, batch: int, *, timeout_seconds: float) -> int:
+    """Abandon up to `batch` open episodes idle longer than `timeout_seconds`; the number abandoned."""
     now = utcnow()
-    with engine.begin() as conn:
-        idle = (
-            select(episodes.c.id, episodes.c.policy_id)
-            .where(
-                episodes.c.status == "open",
-                episodes.c.last_activity_at < now - timedelta(seconds=timeout_seconds),
-            )
-            .order_by(episodes.c.last_activity_at)  # ix_episodes_status_last_activity_at
-            .limit(limit)
+    idle = (
+        select(episodes.c.id, episodes.c.policy_id)
+        .where(
+            episodes.c.status == "open",
+            episodes.c.last_activity_at < now - timedelta(seconds=timeout_seconds),
         )
-        if conn.dialect.name == "postgresql":
-            idle = idle.with_for_update(skip_locked=True)
-        found = [(str(i), str(p)) for i, p in conn.execute(idle).all()]
-        if not found:
-            return 0
-        conn.execute(
+        .order_by(episodes.c.last_activity_at)  # ix_episodes_status_last_activity_at
+        .limit(batch)
+    )
+    found = [(str(i), str(p)) for i, p in session.execute(take(session, idle)).all()]
+    if found:
+        session.execute(
             update(episodes)
             .where(episodes.c.id.in_([i for i, _ in found]))
             .values(status="abandoned", ended_at=now)
         )
-        for policy_id, count in sorted(Counter(p for _, p in found).items()):
-            conn.execute(
-                update(policies)
-                .where(policies.c.id == policy_id)
-                .values(abandoned_episodes=policies.c.abandoned_episodes + count)
-            )
+        add_counts(session, policies.c.abandoned_episodes, Counter(p for _, p in found))
     return len(found)
-
-
-def abandonment_chore(engine: Engine, settings: Settings) -> int:
-    """The worker's chore: abandon idle episodes, a batch a transaction, until none is left."""
-    total = 0
-    limit = settings.episode_abandon_batch
-    while (
-        n := abandon_idle_episodes(engine, timeout_seconds=settings.episode_timeout_seconds, limit=limit)
-    ) > 0:
-        total += n
-        if n < limit:
-            break
-    return total

@@ -7,9 +7,9 @@ keeps its steps, whose states the update needs). A decision still waiting for it
 reward (no window, a window still open, or not activated yet) is never deleted, however old.
 Deleting takes the decision's state, mask and actions; its reward stays in `reward_log`, and
 `policies.pruned_decisions` counts the deleted, so a policy's reward history and counts read the
-same before and after. Each transaction deletes at most `PGS_RETENTION_BATCH` decisions, so the
-write lock (SQLite) and the row locks (PostgreSQL, taken with SKIP LOCKED: a reward in flight is
-left alone) are held only briefly.
+same before and after. It is a sweep of the workers' retention chore
+(service/chores/schedule.py): at most `PGS_RETENTION_BATCH` decisions a transaction, taken with
+SKIP LOCKED on PostgreSQL (a reward in flight is left alone), the counts in policy id order.
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from collections import Counter
 from datetime import datetime, timedelta
 from typing import cast
 
-from sqlalchemy import Connection, Engine, Table, and_, delete, or_, select, update
+from sqlalchemy import Table, and_, delete, or_, select
+from sqlalchemy.orm import Session
 
-from service.config import Settings
-from service.db import utcnow
+from service.db import add_counts, take, utcnow
 from service.policies.models import Decision, Episode, Policy
 
 decisions = cast(Table, Decision.__table__)
@@ -30,10 +30,9 @@ policies = cast(Table, Policy.__table__)
 
 
 def closed_decisions(
-    conn: Connection, *, older_than: datetime, now: datetime, limit: int
+    session: Session, *, older_than: datetime, now: datetime, limit: int
 ) -> list[tuple[str, str]]:
-    """(id, policy id) of up to `limit` closed decisions created before `older_than`."""
-    lock = conn.dialect.name == "postgresql"
+    """(id, policy id) of up to `limit` closed decisions created before `older_than`, taken."""
     episode_closed = (
         select(episodes.c.id)
         .where(episodes.c.id == decisions.c.episode_id, episodes.c.status.in_(("applied", "abandoned")))
@@ -51,10 +50,8 @@ def closed_decisions(
         .order_by(decisions.c.created_at)  # ix_decisions_created_at: no scan when nothing is old
         .limit(limit)
     )
-    if lock:
-        rewarded = rewarded.with_for_update(skip_locked=True)
-    found = [(str(i), str(p)) for i, p in conn.execute(rewarded).all()]
-    windows = conn.execute(
+    found = [(str(i), str(p)) for i, p in session.execute(take(session, rewarded)).all()]
+    windows = session.execute(
         select(policies.c.id, policies.c.reward_wait_seconds).where(
             policies.c.default_reward.is_(None), policies.c.reward_wait_seconds.is_not(None)
         )
@@ -73,35 +70,15 @@ def closed_decisions(
             )
             .limit(limit - len(found))
         )
-        if lock:
-            expired = expired.with_for_update(skip_locked=True)
-        found += [(str(i), str(policy_id)) for i in conn.execute(expired).scalars().all()]
+        found += [(str(i), str(policy_id)) for i in session.execute(take(session, expired)).scalars().all()]
     return found
 
 
-def prune_once(engine: Engine, *, retention_days: float, limit: int) -> int:
-    """One transaction: delete up to `limit` closed decisions past retention, and count them."""
+def prune_closed_decisions(session: Session, batch: int, *, retention_days: float) -> int:
+    """Delete up to `batch` closed decisions past retention, and count them on their policies."""
     now = utcnow()
-    with engine.begin() as conn:
-        found = closed_decisions(conn, older_than=now - timedelta(days=retention_days), now=now, limit=limit)
-        if not found:
-            return 0
-        conn.execute(delete(decisions).where(decisions.c.id.in_([i for i, _ in found])))
-        for policy_id, count in Counter(p for _, p in found).items():
-            conn.execute(
-                update(policies)
-                .where(policies.c.id == policy_id)
-                .values(pruned_decisions=policies.c.pruned_decisions + count)
-            )
+    found = closed_decisions(session, older_than=now - timedelta(days=retention_days), now=now, limit=batch)
+    if found:
+        session.execute(delete(decisions).where(decisions.c.id.in_([i for i, _ in found])))
+        add_counts(session, policies.c.pruned_decisions, Counter(p for _, p in found))
     return len(found)
-
-
-def retention_chore(engine: Engine, settings: Settings) -> int:
-    """The worker's chore: prune in small transactions until nothing is left to prune."""
-    total = 0
-    limit = settings.retention_batch
-    while (pruned := prune_once(engine, retention_days=settings.decision_retention_days, limit=limit)) > 0:
-        total += pruned
-        if pruned < limit:
-            break
-    return total

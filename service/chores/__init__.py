@@ -1,0 +1,1 @@
+"""The workers' periodic chores: the one runner (runner.py) and the chores it runs (schedule.py)."""

@@ -1,0 +1,52 @@
+"""What the worker processes run beside their jobs: every feature's chores, in one place.
+
+One round of chores (service/chores/runner.py) runs on each worker's chore thread, then again after
+`PGS_DEFAULT_REWARD_INTERVAL_SECONDS` (service/queue/worker.py), in this order: default rewards
+first (a reward window's close is the one thing a client waits for), then abandonment, which
+closes episodes, and retention, which deletes what the two closed. One chore serves both APIs
+where they keep the same kind of rows: a default reward is applied exactly once, never beside a
+client's (the /v1 decisions' `reward IS NULL`, the Personalizer events' `applied_at`), and
+retention deletes only closed rows, keeping their policy's or loop's aggregates. Like
+service/tasks.py, this is where the features meet, so that none of them imports another for it;
+module-level functions, so that a supervisor can pickle them for the processes it spawns.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+from sqlalchemy import Engine
+
+from service.chores.runner import Chore, run_all
+from service.config import Settings
+from service.idempotency.store import prune_expired
+from service.personalizer.evaluations import personalizer_evaluations_chore
+from service.personalizer.logs import delete_expired_events
+from service.personalizer.service import apply_due_rewards
+from service.policies.abandonment import abandon_idle_episodes
+from service.policies.defaults import apply_due_defaults
+from service.policies.retention import prune_closed_decisions
+
+
+def worker_chores(settings: Settings) -> tuple[Chore, ...]:
+    """Every chore, in the order a round runs them, with its batch size and options from `settings`."""
+    idle = partial(abandon_idle_episodes, timeout_seconds=settings.episode_timeout_seconds)
+    old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
+    return (
+        Chore("default_rewards", settings.default_reward_batch, (apply_due_defaults, apply_due_rewards)),
+        Chore("abandonment", settings.episode_abandon_batch, (idle,)),
+        Chore("retention", settings.retention_batch, (old, delete_expired_events)),
+        Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),
+    )
+
+
+def run_chores(engine: Engine, settings: Settings) -> int:
+    """One round of every chore; the number of rows they handled."""
+    return run_all(engine, worker_chores(settings))
+
+
+WORKER_CHORES = (
+    run_chores,
+    personalizer_evaluations_chore,  # last: it starts a thread of its own for a long evaluation
+)
+"""What `pgs worker` and `pgs serve`'s workers run beside their jobs."""
