@@ -14,6 +14,8 @@ from sqlalchemy import create_engine, func, select, text, update
 
 from service.app import create_app
 from service.auth.keys import create_key
+from service.chores.runner import run
+from service.chores.schedule import worker_chores
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.errors import Conflict
@@ -172,10 +174,11 @@ def test_an_expired_key_is_new_again_and_the_workers_prune_it(client: TestClient
     reused = client.post(url, json={"state": [2]}, headers={KEY: "old"})
     assert reused.status_code == 201 and "idempotent-replayed" not in reused.headers
     settings = Settings(database_url=database_url)
-    assert store.idempotency_chore(engine, settings) == 0  # nothing is past its time now
+    pruning = {chore.name: chore for chore in worker_chores(settings)}["idempotency_keys"]
+    assert run(engine, pruning) == 0  # nothing is past its time now
     _expire(engine, "old", "other")
     assert _keys(engine) == 2
-    assert store.idempotency_chore(engine, settings) == 2
+    assert run(engine, pruning) == 2
     assert _keys(engine) == 0
     engine.dispose()
 

@@ -7,9 +7,10 @@ from datetime import timedelta
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
+from service.chores.runner import once
 from service.db import utcnow
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.service import Personalizer
+from service.personalizer.service import Personalizer, apply_due_rewards
 from tests.personalizer.conftest import BASE, actions, configure, rank_body
 
 
@@ -66,7 +67,7 @@ def test_a_reward_is_learned_from_once_and_a_second_reward_is_ignored(
     event = _event(loops, "e1")
     assert (event.applied_reward, event.reward_source, event.reward_count) == (1.0, "client", 1)
     assert _version(loops) == version  # the second reward changed nothing
-    assert loops.apply_due_rewards(limit=10, now=utcnow() + timedelta(days=1)) == 0
+    assert once(loops.engine, apply_due_rewards, 10, now=utcnow() + timedelta(days=1)) == 0
 
 
 def test_the_learned_reward_moves_probability_towards_the_rewarded_action(client: TestClient) -> None:
@@ -84,15 +85,15 @@ def test_deferred_events_get_no_default_reward_until_activated(
     client.post(f"{BASE}/rank", json=rank_body(eventId="deferred", deferActivation=True))
     client.post(f"{BASE}/rank", json=rank_body(eventId="shown"))
     later = utcnow() + timedelta(hours=1)
-    assert loops.apply_due_rewards(limit=10, now=later) == 1
+    assert once(loops.engine, apply_due_rewards, 10, now=later) == 1
     assert _event(loops, "shown").reward_source == "default"
     assert _event(loops, "shown").applied_reward == -0.5
     assert _event(loops, "deferred").applied_at is None
     assert client.post(f"{BASE}/events/deferred/activate").status_code == 204
-    assert loops.apply_due_rewards(limit=10, now=utcnow()) == 0  # its window has just opened
-    assert loops.apply_due_rewards(limit=10, now=utcnow() + timedelta(seconds=2)) == 1
+    assert once(loops.engine, apply_due_rewards, 10, now=utcnow()) == 0  # its window has just opened
+    assert once(loops.engine, apply_due_rewards, 10, now=utcnow() + timedelta(seconds=2)) == 1
     assert _event(loops, "deferred").applied_reward == -0.5
-    assert loops.apply_due_rewards(limit=10, now=later) == 0  # exactly once
+    assert once(loops.engine, apply_due_rewards, 10, now=later) == 0  # exactly once
 
 
 def test_a_reward_before_activation_is_learned_from_when_the_event_is_activated(
@@ -113,7 +114,7 @@ def test_sum_aggregation_adds_the_rewards_of_the_window_and_learns_when_it_close
     for value in (0.25, 0.5, 1.0):
         assert client.post(f"{BASE}/events/s/reward", json={"value": value}).status_code == 204
     assert _event(loops, "s").applied_at is None
-    assert loops.apply_due_rewards(limit=10, now=utcnow() + timedelta(seconds=6)) == 1
+    assert once(loops.engine, apply_due_rewards, 10, now=utcnow() + timedelta(seconds=6)) == 1
     event = _event(loops, "s")
     assert (event.applied_reward, event.reward_source, event.reward_count) == (1.75, "client", 3)
 

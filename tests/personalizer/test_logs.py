@@ -11,11 +11,13 @@ from sqlalchemy import select, update
 
 from service.auth.cli import run as keys_cli
 from service.auth.keys import create_key
+from service.chores.runner import once, run
+from service.chores.schedule import WORKER_CHORES, run_chores, worker_chores
 from service.config import Settings
 from service.db import make_sessionmaker, transaction, utcnow
 from service.personalizer.logs import delete_expired_events, loops_by_owner
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.service import Personalizer
+from service.personalizer.service import Personalizer, apply_due_rewards
 from tests.personalizer.conftest import BASE, configure, rank_body
 
 
@@ -71,14 +73,14 @@ def test_retention_deletes_old_closed_events_and_keeps_open_ones_until_they_clos
     client.post(f"{BASE}/events/new-rewarded/reward", json={"value": 1.0})
     for event_id in ("old-rewarded", "old-open", "old-deferred"):
         _age(loops, event_id, 31)
-    assert delete_expired_events(loops.engine) == 2
+    assert once(loops.engine, delete_expired_events, 100) == 2
     # old-open is still in its reward window (it was activated an hour ago at most): kept
     assert _event_ids(loops) == {"old-open", "new-rewarded"}
     # Its window closed but no worker applied the default yet: still kept; once applied, deleted.
     later = utcnow() + timedelta(hours=2)
-    assert delete_expired_events(loops.engine, now=later) == 0
-    assert loops.apply_due_rewards(limit=10, now=later) == 1
-    assert delete_expired_events(loops.engine, now=later) == 1
+    assert once(loops.engine, delete_expired_events, 100, now=later) == 0
+    assert once(loops.engine, apply_due_rewards, 10, now=later) == 1
+    assert once(loops.engine, delete_expired_events, 100, now=later) == 1
     assert _event_ids(loops) == {"new-rewarded"}
 
 
@@ -87,7 +89,7 @@ def test_retention_of_minus_one_keeps_every_event(client: TestClient, loops: Per
     client.post(f"{BASE}/rank", json=rank_body(eventId="ancient"))
     client.post(f"{BASE}/events/ancient/reward", json={"value": 1.0})
     _age(loops, "ancient", 3650)
-    assert delete_expired_events(loops.engine) == 0
+    assert once(loops.engine, delete_expired_events, 100) == 0
     assert _event_ids(loops) == {"ancient"}
 
 
@@ -97,9 +99,9 @@ def test_retention_deletes_in_batches_until_none_is_left(client: TestClient, loo
         client.post(f"{BASE}/rank", json=rank_body(eventId=f"e{i}"))
         client.post(f"{BASE}/events/e{i}/reward", json={"value": 0.0})
         _age(loops, f"e{i}", 2)
-    assert delete_expired_events(loops.engine, limit=2) == 2
-    assert delete_expired_events(loops.engine, limit=2) == 2
-    assert delete_expired_events(loops.engine, limit=2) == 1
+    assert once(loops.engine, delete_expired_events, 2) == 2
+    assert once(loops.engine, delete_expired_events, 2) == 2
+    assert once(loops.engine, delete_expired_events, 2) == 1
     assert _event_ids(loops) == set()
 
 
@@ -164,19 +166,17 @@ def test_keys_list_names_each_keys_personalizer_loop(
 
 
 def test_the_workers_run_the_retention_chore_until_no_expired_event_is_left(
-    client: TestClient, loops: Personalizer, database_url: str, monkeypatch: pytest.MonkeyPatch
+    client: TestClient, loops: Personalizer, database_url: str
 ) -> None:
-    from service import chores
-    from service.personalizer import logs
-
-    assert logs.personalizer_retention_chore in chores.WORKER_CHORES
-    monkeypatch.setattr(logs, "RETENTION_BATCH", 2)
+    settings = Settings(database_url=database_url, retention_batch=2)
+    retention = {chore.name: chore for chore in worker_chores(settings)}["retention"]
+    assert run_chores in WORKER_CHORES and delete_expired_events in retention.sweeps
     configure(client, logRetentionDays=1)
     for i in range(5):
         client.post(f"{BASE}/rank", json=rank_body(eventId=f"c{i}"))
         client.post(f"{BASE}/events/c{i}/reward", json={"value": 1.0})
         _age(loops, f"c{i}", 2)
-    assert logs.personalizer_retention_chore(loops.engine, Settings(database_url=database_url)) == 5
+    assert run(loops.engine, retention) == 5
     assert _event_ids(loops) == set()
 
 

@@ -18,6 +18,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
+from service.chores.runner import once
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
 from tests.conftest import Server, WorkerProcess
@@ -72,10 +73,10 @@ def test_a_closed_window_gets_the_default_once_and_a_late_client_reward_409(
     assert client.get(f"/v1/policies/{policy}").json()["default_reward"] == -1.0
     active = [decide(client, policy) for _ in range(3)]
     engine = make_engine(database_url)
-    assert apply_due_defaults(engine, limit=100) == 0  # the windows are open
+    assert once(engine, apply_due_defaults, 100) == 0  # the windows are open
     close_windows(database_url)
-    assert apply_due_defaults(engine, limit=100) == 3
-    assert apply_due_defaults(engine, limit=100) == 0  # once
+    assert once(engine, apply_due_defaults, 100) == 3
+    assert once(engine, apply_due_defaults, 100) == 0  # once
     engine.dispose()
     assert rewards(database_url, policy) == {d: (-1.0, "default") for d in active}
     assert client.get(f"/v1/policies/{policy}").json()["version"] == 3  # each one its own update
@@ -90,14 +91,14 @@ def test_a_deferred_decision_gets_no_default_until_activated(client: TestClient,
     deferred = decide(client, policy, activate=False)
     engine = make_engine(database_url)
     close_windows(database_url)
-    assert apply_due_defaults(engine, limit=100) == 0
+    assert once(engine, apply_due_defaults, 100) == 0
     first = client.post(f"/v1/decisions/{deferred}/activate")
     assert first.status_code == 200 and first.json()["decision_id"] == deferred
     again = client.post(f"/v1/decisions/{deferred}/activate")
     assert again.json()["activated_at"] == first.json()["activated_at"]  # the window starts once
-    assert apply_due_defaults(engine, limit=100) == 0  # its window starts now: still open
+    assert once(engine, apply_due_defaults, 100) == 0  # its window starts now: still open
     close_windows(database_url)
-    assert apply_due_defaults(engine, limit=100) == 1
+    assert once(engine, apply_due_defaults, 100) == 1
     engine.dispose()
     assert rewards(database_url, policy)[deferred] == (-1.0, "default")
     assert client.post("/v1/decisions/nope/activate").status_code == 404
@@ -111,7 +112,7 @@ def test_policies_without_a_default_or_a_wait_keep_their_decisions_open(
     ids = [decide(client, p) for p in (no_default, forever)]
     close_windows(database_url)
     engine = make_engine(database_url)
-    assert apply_due_defaults(engine, limit=100) == 0
+    assert once(engine, apply_due_defaults, 100) == 0
     engine.dispose()
     assert all(
         rewards(database_url, p)[d] == (None, None) for p, d in zip((no_default, forever), ids, strict=True)
@@ -217,7 +218,7 @@ def test_metrics_count_rewards_by_source_and_the_delay_of_client_rewards(
         decide(client, policy)
     close_windows(database_url)
     engine = make_engine(database_url)
-    assert apply_due_defaults(engine, limit=100) == 3
+    assert once(engine, apply_due_defaults, 100) == 3
     engine.dispose()
     text_ = client.get("/metrics").text
     assert 'pgs_rewards_by_source_total{source="client"} 1.0' in text_

@@ -14,11 +14,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
 from service.app import create_app
+from service.chores.runner import once
 from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
-from service.policies.retention import prune_once
+from service.policies.retention import prune_closed_decisions
 from tests.policies.conftest import set_decision_times, snapshot
 from tests.policies.episode_helpers import make_policy, play, start
 
@@ -129,12 +130,12 @@ def test_an_episodes_steps_get_no_reward_window_and_cannot_be_activated(
     set_decision_times(database_url, "created_at", utcnow() - timedelta(hours=1))
     engine = make_engine(database_url)
     assert (
-        apply_due_defaults(engine, limit=100) == 0
+        once(engine, apply_due_defaults, 100) == 0
     )  # nothing active is due yet: close the lone one's window
     set_decision_times(
         database_url, "activated_at", utcnow() - timedelta(hours=1), where="activated_at IS NOT NULL"
     )
-    assert apply_due_defaults(engine, limit=100) == 1  # the lone decision only
+    assert once(engine, apply_due_defaults, 100) == 1  # the lone decision only
     engine.dispose()
     r = client.post(f"/v1/decisions/{ids[0]}/activate")
     assert r.status_code == 409 and "no reward window" in r.json()["detail"]
@@ -155,10 +156,10 @@ def test_an_idle_episode_is_abandoned_with_no_update_and_its_decisions_closed(
     client.post(f"/v1/decisions/{idle_ids[0]}/reward", json={"reward": 1.0}).raise_for_status()  # attached
     play(client, policy, busy, STATES[:1])
     engine = make_engine(database_url)
-    assert abandon_idle_episodes(engine, timeout_seconds=60, limit=10) == 0  # both were active just now
+    assert once(engine, abandon_idle_episodes, 10, timeout_seconds=60) == 0  # both were active just now
     idle_for(database_url, 120, idle)
-    assert abandon_idle_episodes(engine, timeout_seconds=60, limit=10) == 1
-    assert abandon_idle_episodes(engine, timeout_seconds=60, limit=10) == 0  # once
+    assert once(engine, abandon_idle_episodes, 10, timeout_seconds=60) == 1
+    assert once(engine, abandon_idle_episodes, 10, timeout_seconds=60) == 0  # once
     seen = client.get(f"/v1/episodes/{idle}").json()
     assert seen["status"] == "abandoned" and seen["ended_at"] is not None and seen["update_version"] is None
     assert client.get(f"/v1/episodes/{busy}").json()["status"] == "open"
@@ -173,7 +174,7 @@ def test_an_idle_episode_is_abandoned_with_no_update_and_its_decisions_closed(
         assert r.status_code == 409 and "abandoned" in r.json()["detail"], r.text
     # retention deletes its decisions like closed ones; the open episode's stay, however old
     set_decision_times(database_url, "created_at", utcnow() - timedelta(days=400))
-    assert prune_once(engine, retention_days=30, limit=100) == 3
+    assert once(engine, prune_closed_decisions, 100, retention_days=30) == 3
     engine.dispose()
     assert client.post(f"/v1/episodes/{busy}/end", json={"rewards": [0.5]}).json()["status"] == "applied"
 
@@ -187,11 +188,11 @@ def test_an_ended_episode_waiting_for_k_keeps_its_steps_through_retention(
     client.post(f"/v1/episodes/{first}/end", json={"rewards": [1, 0, 1]}).raise_for_status()
     set_decision_times(database_url, "created_at", utcnow() - timedelta(days=400))
     engine = make_engine(database_url)
-    assert prune_once(engine, retention_days=30, limit=100) == 0
+    assert once(engine, prune_closed_decisions, 100, retention_days=30) == 0
     play(client, policy, second, STATES[:1])
     assert client.post(f"/v1/episodes/{second}/end", json={"rewards": [1]}).json()["update_version"] == 1
     set_decision_times(database_url, "created_at", utcnow() - timedelta(days=400))
-    assert prune_once(engine, retention_days=30, limit=100) == 4  # applied: closed now
+    assert once(engine, prune_closed_decisions, 100, retention_days=30) == 4  # applied: closed now
     engine.dispose()
     history = client.get(f"/v1/policies/{policy}/rewards").json()
     assert (history["count"], history["decisions"]) == (4, 4)  # the reward log keeps them

@@ -8,10 +8,12 @@ from datetime import timedelta
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
+from service.chores.runner import Chore, once, run
+from service.chores.schedule import worker_chores
 from service.config import Settings
 from service.db import make_engine, utcnow
 from service.policies.defaults import apply_due_defaults
-from service.policies.retention import prune_once, retention_chore
+from service.policies.retention import prune_closed_decisions
 from tests.policies.conftest import set_decision_times
 
 
@@ -26,6 +28,10 @@ def count_rows(database_url: str) -> int:
         n = int(conn.execute(text("SELECT count(*) FROM decisions")).scalar_one())
     engine.dispose()
     return n
+
+
+def retention(settings: Settings) -> Chore:
+    return next(chore for chore in worker_chores(settings) if chore.name == "retention")
 
 
 def decide(client: TestClient, policy: str) -> str:
@@ -46,16 +52,16 @@ def test_pruning_keeps_history_and_counts_and_spares_open_decisions(
     defaulted = [decide(client, policy) for _ in range(4)]
     age(database_url, "activated_at", 1, where="reward IS NULL")
     engine = make_engine(database_url)
-    assert apply_due_defaults(engine, limit=100) == 4
+    assert once(engine, apply_due_defaults, 100) == 4
     waiting = decide(client, policy)  # still in its window, however old
     age(database_url, "created_at", 400)
     before = client.get(f"/v1/policies/{policy}/rewards", params={"window": 3}).json()
     assert before["count"] == 11 and before["by_source"] == {"client": 7, "default": 4, "episode": 0}
     assert before["decisions"] == 12
 
-    assert prune_once(engine, retention_days=30, limit=5) == 5  # small batches
-    assert retention_chore(engine, settings.model_copy(update={"retention_batch": 5})) == 6
-    assert retention_chore(engine, settings) == 0
+    assert once(engine, prune_closed_decisions, 5, retention_days=30) == 5  # small batches
+    assert run(engine, retention(settings.model_copy(update={"retention_batch": 5}))) == 6
+    assert run(engine, retention(settings)) == 0
     engine.dispose()
     assert count_rows(database_url) == 1  # only the decision still waiting for its reward
     after = client.get(f"/v1/policies/{policy}/rewards", params={"window": 3}).json()
@@ -79,7 +85,7 @@ def test_recent_and_never_rewarded_decisions_stay(client: TestClient, database_u
     age(database_url, "created_at", 400, where=f"id IN ('{old_open}', '{expired}')")
     age(database_url, "activated_at", 1, where=f"id = '{expired}'")
     engine = make_engine(database_url)
-    assert prune_once(engine, retention_days=30, limit=100) == 1  # the expired one only
+    assert once(engine, prune_closed_decisions, 100, retention_days=30) == 1  # the expired one only
     engine.dispose()
     assert count_rows(database_url) == 2
     history = client.get(f"/v1/policies/{silent}/rewards").json()
