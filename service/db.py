@@ -18,21 +18,10 @@ from contextlib import contextmanager
 from datetime import UTC, datetime
 from typing import Any, TypeVar, overload
 
-from sqlalchemy import (
-    Column,
-    DateTime,
-    Dialect,
-    Engine,
-    MetaData,
-    Select,
-    TypeDecorator,
-    create_engine,
-    event,
-    func,
-    select,
-    update,
-)
+from sqlalchemy import DateTime, Dialect, Engine, MetaData, TypeDecorator, create_engine, event, func, select
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
+from sqlalchemy.schema import Column
+from sqlalchemy.sql import Select
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -192,4 +181,4 @@ def add_counts(session: Session, column: Column[Any], counts: Counter[str]) -> N
     """`column += n` for each (parent id, n) of `counts`, one parent at a time in id order."""
     table = column.table
     for parent_id, n in sorted(counts.items()):
-        session.execute(update(table).where(table.c.id == parent_id).values({column: column + n}))
+        session.execute(table.update().where(table.c.id == parent_id).values({column: column + n}))

@@ -1,26 +1,19 @@
 """The one periodic-chore runner: the loop, the batch sizes, the lock order and the figures.
 
-A sweep is `sweep(session, batch) -> int`: in the session's transaction it handles at most `batch`
-rows (applies a default reward, deletes a closed decision, ...) and returns how many it handled.
-A chore is a name, a batch size (a field of Settings) and its sweeps: one per API that keeps such
-rows (the /v1 policies' decisions, the Personalizer loops' events), under one name and one setting.
-The runner runs each sweep in one short transaction after another until one handles fewer than
-`batch` (nothing more is due now), so that no transaction holds SQLite's write lock or
-PostgreSQL's row locks for long, and returns the total. Every worker process runs every chore, one
-round every `PGS_DEFAULT_REWARD_INTERVAL_SECONDS` (service/chores/schedule.py).
+A sweep is `sweep(session, batch) -> int`: it handles at most `batch` rows in the session's
+transaction and says how many. A chore is a name, a batch size from Settings and its sweeps, one per
+API with such rows (/v1 decisions, Personalizer events). The runner runs each sweep a transaction
+after another until one handles fewer than `batch`, so no transaction holds SQLite's write lock or
+PostgreSQL's row locks for long. service/chores/schedule.py says when.
 
-Locks: several workers sweep at once, and clients write the same rows. Every sweep keeps two rules,
-with two helpers of service/db.py (there so that the features' sweeps import nothing of this
-package, which imports them), which are the writer's order too (service/policies/writes.py prefetch:
-decisions, episodes, then policies, each table in id order), so no two transactions ever wait for
-each other in a cycle:
-
-* `take`: the rows a sweep handles are taken `FOR UPDATE SKIP LOCKED` on PostgreSQL. A row another
-  transaction holds (another worker's batch, a client's reward in flight) is skipped, never waited
-  for: each row is handled by one worker, once, and taking can never deadlock. SQLite has one
-  writer (every transaction begins IMMEDIATE), so sweeps and requests simply take turns.
-* `add_counts`: the rows a sweep must wait for, its parents' aggregates (a policy's
-  `pruned_decisions`, `abandoned_episodes`), are updated one parent at a time in sorted id order.
+Locks, in the writer's order (service/policies/writes.py: decisions, episodes, policies, each in id
+order), so that two workers' sweeps and the clients' writes never wait for each other in a cycle.
+The two helpers live in service/db.py, so that the features' sweeps import nothing of this package:
+* `take`: the rows a sweep handles are taken `FOR UPDATE SKIP LOCKED` on PostgreSQL: a row another
+  worker's batch or a client's write holds is skipped, not waited for, so each row is handled once.
+  SQLite has one writer (BEGIN IMMEDIATE): sweeps and requests take turns.
+* `add_counts`: the parents' aggregates (a policy's `pruned_decisions`, `abandoned_episodes`), which
+  a sweep must wait for, are updated one parent at a time in sorted id order.
 """
 
 from __future__ import annotations
@@ -46,12 +39,9 @@ transaction; the number handled."""
 
 @dataclass(frozen=True)
 class Chore:
-    name: str
-    """What the logs call it."""
-    batch: int
-    """Most rows one transaction of a sweep handles (a field of Settings)."""
-    sweeps: tuple[Sweep, ...]
-    """One per API with rows to sweep, run in this order, each until it runs short."""
+    name: str  # what the logs call it
+    batch: int  # most rows one transaction of a sweep handles
+    sweeps: tuple[Sweep, ...]  # run in this order, each until it runs short
 
 
 def once(engine: Engine | sessionmaker[Session], sweep: Sweep, batch: int, **options: Any) -> int:

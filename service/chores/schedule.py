@@ -1,13 +1,11 @@
 """What the worker processes run beside their jobs: every feature's chores, in one place.
 
-One round of chores (service/chores/runner.py) runs on each worker's chore thread, then again after
-`PGS_DEFAULT_REWARD_INTERVAL_SECONDS` (service/queue/worker.py), in this order: default rewards
-first (a reward window's close is the one thing a client waits for), then abandonment, which
-closes episodes, and retention, which deletes what the two closed. One chore serves both APIs
-where they keep the same kind of rows: a default reward is applied exactly once, never beside a
-client's (the /v1 decisions' `reward IS NULL`, the Personalizer events' `applied_at`), and
-retention deletes only closed rows, keeping their policy's or loop's aggregates. Like
-service/tasks.py, this is where the features meet, so that none of them imports another for it;
+Each worker's chore thread runs one round (service/chores/runner.py), then another every
+`PGS_DEFAULT_REWARD_INTERVAL_SECONDS` (service/queue/worker.py): default rewards first (a closing
+window is what a client waits for), then abandonment and retention, which deletes what they closed.
+One chore serves both APIs, whose rules are the same: a default reward is applied exactly once and
+never beside a client's (/v1 `reward IS NULL`, Personalizer `applied_at`); retention deletes only
+closed rows and keeps the aggregates. Like service/tasks.py, this is where the features meet;
 module-level functions, so that a supervisor can pickle them for the processes it spawns.
 """
 
