@@ -95,7 +95,7 @@ class Settings(BaseSettings):
 
     # Reward windows (the workers apply policies' default rewards).
     default_reward_interval_seconds: float = Field(
-        1.0, gt=0, le=3600, description="How often each worker looks for decisions past their reward window."
+        1.0, gt=0, le=3600, description="How often each worker runs its round of chores (service/chores)."
     )
     default_reward_batch: int = Field(
         500, ge=1, le=100_000, description="Most default rewards one transaction applies."
