@@ -104,11 +104,7 @@ class Settings(BaseSettings):
         30.0, gt=0, le=36_500, description="Closed decisions older than this are deleted by the workers."
     )
     retention_batch: int = Field(
-        500,
-        ge=1,
-        le=100_000,
-        description="Most rows one retention transaction deletes (closed decisions, Personalizer events, "
-        "expired idempotency keys).",
+        500, ge=1, le=100_000, description="Most rows (decisions, events, keys) one retention batch deletes."
     )
     episode_timeout_seconds: float = Field(
         3600.0,

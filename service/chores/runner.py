@@ -32,9 +32,7 @@ from service.errors import Unavailable, database_refusal
 
 log = logging.getLogger("service.chores")
 
-Sweep = Callable[..., int]
-"""`sweep(session, batch, **options) -> int`: at most `batch` rows handled in the session's
-transaction; the number handled."""
+Sweep = Callable[..., int]  # sweep(session, batch, **options) -> rows handled, at most batch
 
 
 @dataclass(frozen=True)
@@ -53,8 +51,7 @@ def once(engine: Engine | sessionmaker[Session], sweep: Sweep, batch: int, **opt
 
 
 def run(engine: Engine | sessionmaker[Session], chore: Chore) -> int:
-    """Every sweep of `chore`, a transaction after another until one handles fewer than the batch;
-    the number of rows handled in all."""
+    """Each sweep of `chore`, batch after batch until one runs short; the rows handled in all."""
     total = 0
     for sweep in chore.sweeps:
         while (done := once(engine, sweep, chore.batch)) >= chore.batch:
@@ -64,8 +61,8 @@ def run(engine: Engine | sessionmaker[Session], chore: Chore) -> int:
 
 
 def run_all(engine: Engine, chores: Iterable[Chore]) -> int:
-    """One round: each chore in turn, logged with what it did; a chore that fails (the database
-    away, say) is logged and the others still run. The number of rows handled in all."""
+    """One round of `chores`, each logged with what it did; one that fails (the database away, say)
+    is logged, and the others still run. The rows handled in all."""
     sessions = make_sessionmaker(engine)
     total = 0
     for chore in chores:
