@@ -1,8 +1,7 @@
 """What the worker processes run beside their jobs: every feature's chores, in one place.
 
-Each worker's chore thread runs one round (service/chores/runner.py), then another every
-`PGS_DEFAULT_REWARD_INTERVAL_SECONDS` (service/queue/worker.py): default rewards first (a closing
-window is what a client waits for), then abandonment and retention, which deletes what they closed.
+A round of them runs on each worker's chore thread every `PGS_DEFAULT_REWARD_INTERVAL_SECONDS`
+(service/queue/worker.py), default rewards first (a closing window is what a client waits for).
 One chore serves both APIs, whose rules are the same: a default reward is applied exactly once and
 never beside a client's (/v1 `reward IS NULL`, Personalizer `applied_at`); retention deletes only
 closed rows and keeps the aggregates. Like service/tasks.py, this is where the features meet;

@@ -244,18 +244,10 @@ def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = No
     the loop's `defaultReward` when they got none (deferred events never activated have no window).
     A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
     Their thetas reach the process cache once the transaction commits."""
+    e = PersonalizerEvent
+    due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
+    due = list(session.scalars(take(session, due_now.limit(batch))))
     learned = _Learned()
-    due = list(
-        session.scalars(
-            take(
-                session,
-                select(PersonalizerEvent)
-                .where(PersonalizerEvent.applied_at.is_(None), PersonalizerEvent.due_at <= (now or utcnow()))
-                .order_by(PersonalizerEvent.due_at)
-                .limit(batch),
-            )
-        )
-    )
     by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
     for event in due:
         by_loop[event.loop_id].append(event)
