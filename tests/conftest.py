@@ -25,11 +25,13 @@ import time
 import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import httpx
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
@@ -113,7 +115,7 @@ def shared_sqlite(
 @pytest.fixture(params=BACKENDS)
 def database_url(request: pytest.FixtureRequest, tmp_path: Path) -> str:
     if request.param == "sqlite":
-        if "client" in request.fixturenames:  # the shared app's file (module docstring)
+        if "shared_apps" in request.fixturenames:  # the shared apps' file (module docstring)
             url, empty = request.getfixturevalue("shared_sqlite")
             empty()
             return str(url)
@@ -155,21 +157,38 @@ class SharedApps:
     """The apps this test process has built, by Settings, each in a TestClient whose lifespan runs
     until the session ends (or until it is the least recently used of more than KEEP)."""
 
-    KEEP = 3  # the two backends' default apps and one more: each holds database connections
+    KEEP = 4  # the two backends' default apps and two more: each holds database connections
 
     def __init__(self) -> None:
-        self.clients: OrderedDict[str, TestClient] = OrderedDict()
+        self.clients: OrderedDict[tuple[str, str], TestClient] = OrderedDict()
 
-    def client(self, settings: Settings) -> TestClient:
-        key = settings.model_dump_json()
-        if key in self.clients:
-            self.clients.move_to_end(key)
-            return self.clients[key]
-        client = TestClient(create_app(settings)).__enter__()
-        self.clients[key] = client
-        while len(self.clients) > self.KEEP:
-            self.clients.popitem(last=False)[1].__exit__(None, None, None)
-        return client
+    @contextmanager
+    def use(self, settings: Settings, wrap: Callable[[FastAPI], Any] | None = None) -> Iterator[TestClient]:
+        """A client of the app for `settings` (wrapped in the ASGI app `wrap` gives, if any), for one
+        test: afterwards its writer is drained and the client's headers and cookies are restored."""
+        key = (settings.model_dump_json(), "" if wrap is None else wrap.__qualname__)
+        client = self.clients.get(key)
+        if client is None:
+            app = create_app(settings)
+            client = TestClient(app if wrap is None else wrap(app)).__enter__()
+            self.clients[key] = client
+            while len(self.clients) > self.KEEP:
+                self.clients.popitem(last=False)[1].__exit__(None, None, None)
+        self.clients.move_to_end(key)
+        headers, cookies = client.headers.copy(), httpx.Cookies(client.cookies)
+        try:
+            yield client
+        finally:
+            assert client.portal is not None
+            client.portal.call(self.app_of(client).state.writer.drain)  # nothing left for the next test
+            client.headers, client.cookies = headers, cookies
+
+    @staticmethod
+    def app_of(client: TestClient) -> FastAPI:
+        app = client.app
+        while not isinstance(app, FastAPI):  # a wrapper's wrapped app is its `app`
+            app = app.app  # type: ignore[attr-defined]
+        return app
 
     def close(self) -> None:
         while self.clients:
@@ -178,6 +197,7 @@ class SharedApps:
 
 @pytest.fixture(scope="session")
 def shared_apps() -> Iterator[SharedApps]:
+    """Taken by a test, directly or through a fixture: its database is the emptied shared one."""
     apps = SharedApps()
     yield apps
     apps.close()
@@ -186,14 +206,8 @@ def shared_apps() -> Iterator[SharedApps]:
 @pytest.fixture
 def client(settings: Settings, shared_apps: SharedApps) -> Iterator[TestClient]:
     """The app on the test's (emptied) database, in process, its lifespan running (module docstring)."""
-    c = shared_apps.client(settings)
-    headers, cookies = c.headers.copy(), httpx.Cookies(c.cookies)
-    try:
+    with shared_apps.use(settings) as c:
         yield c
-    finally:
-        assert c.portal is not None
-        c.portal.call(c.app.state.writer.drain)  # type: ignore[attr-defined]  # nothing left for the next test
-        c.headers, c.cookies = headers, cookies
 
 
 def sqlite_file(database_url: str, reason: str) -> Path:

@@ -22,6 +22,7 @@ from service.errors import NotFound
 from service.fast_routes import FastRoute, add_fast_routes
 from service.policies.router import FAST_ROUTES
 from service.policies.schemas import BatchRewardOut, DecisionCreate, DecisionOut, RewardOut
+from tests.conftest import SharedApps
 
 
 def _unused() -> None:
@@ -58,9 +59,11 @@ class Doors:
 
 
 @pytest.fixture
-def doors(settings: Settings) -> Iterator[Doors]:
-    spy = RoutedSpy(create_app(settings))
-    with TestClient(spy) as client:  # type: ignore[arg-type]
+def doors(settings: Settings, shared_apps: SharedApps) -> Iterator[Doors]:
+    with shared_apps.use(settings, RoutedSpy) as client:
+        spy = client.app
+        assert isinstance(spy, RoutedSpy)
+        spy.routed.clear()  # this test's requests only
         yield Doors(client, spy)
 
 

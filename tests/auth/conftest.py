@@ -5,15 +5,15 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
 from service.config import Settings
+from tests.conftest import SharedApps
 
 
 @pytest.fixture
-def secured(database_url: str) -> Iterator[TestClient]:
+def secured(database_url: str, shared_apps: SharedApps) -> Iterator[TestClient]:
     """A client of an app with PGS_AUTH=required (and a small per-key job limit)."""
     settings = Settings(database_url=database_url, auth="required", max_active_jobs_per_key=3)
-    with TestClient(create_app(settings)) as c:
+    with shared_apps.use(settings) as c:
         yield c
 
 
@@ -22,6 +22,6 @@ def bearer(token: str) -> dict[str, str]:
 
 
 @pytest.fixture
-def client_without_auth(database_url: str) -> Iterator[TestClient]:
-    with TestClient(create_app(Settings(database_url=database_url))) as c:
+def client_without_auth(database_url: str, shared_apps: SharedApps) -> Iterator[TestClient]:
+    with shared_apps.use(Settings(database_url=database_url)) as c:
         yield c

@@ -13,11 +13,11 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from starlette.routing import Mount
 
-from service.app import create_app
 from service.auth.keys import create_key
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.personalizer import fast_rank
+from tests.conftest import SharedApps
 from tests.personalizer.conftest import BASE, actions, rank_body
 
 KEY_HEADER = "Ocp-Apim-Subscription-Key"
@@ -33,8 +33,8 @@ def keys(database_url: str) -> tuple[str, str]:
 
 
 @pytest.fixture
-def secured(database_url: str) -> Iterator[TestClient]:
-    with TestClient(create_app(Settings(database_url=database_url, auth="required"))) as c:
+def secured(database_url: str, shared_apps: SharedApps) -> Iterator[TestClient]:
+    with shared_apps.use(Settings(database_url=database_url, auth="required")) as c:
         yield c
 
 
