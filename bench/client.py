@@ -32,7 +32,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from bench.http import Server, free_port
+from bench.harness import Server, free_port
 from pgs_client import Client
 from pgs_client.gym import RemotePolicy, train
 from service.rl.features import identity_with_bias

@@ -453,7 +453,7 @@ class RunningService:
 @contextlib.contextmanager
 def running_service() -> Iterator[RunningService]:
     """`pgs serve` on a free port with a temporary SQLite file, stopped by its PID afterwards."""
-    from bench.http import Server, free_port
+    from bench.harness import Server, free_port
 
     # The figure is a mean reward, not a speed: a database in memory (/dev/shm) only saves time.
     shm = Path("/dev/shm")

@@ -19,7 +19,7 @@ What it measures
 
 The service runs as ``python -m service.cli serve --workers 0`` on a fresh SQLite file in a
 temporary directory, on a free port of 127.0.0.1, stopped by its PID at the end. The client is an
-asyncio HTTP/1.1 client in this process (bench/http.py's ``Connection``), on uvloop when installed.
+asyncio HTTP/1.1 client in this process (bench/harness.py's ``Connection``), on uvloop when installed.
 On a 2-core machine the client and the server share the cores: the arrival rate the client achieved
 is printed beside the one asked for.
 
@@ -33,8 +33,8 @@ from __future__ import annotations
 import os
 import sys
 
-# As bench/http.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow the
-# standard library's `http`. Drop it, and import bench.http from the repository instead.
+# As bench/harness.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow
+# the standard library's `http`. Put the repository there instead, where bench.harness is found.
 if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os.path.realpath(__file__)):
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
 
@@ -49,7 +49,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from bench.http import DECISION_BODY, HOST, Connection, Server, free_port, make_policy
+from bench.harness import DECISION_BODY, HOST, Connection, Server, free_port, make_policy
 
 ANSWERED_WITHIN_S = 1.0
 RECOVERED_AT = 0.9  # a window at 90 % of the sustainable rate is full speed again

@@ -1,11 +1,11 @@
-"""Personalizer benchmark: rank calls per second against bench/http.py's bare endpoint, same run.
+"""Personalizer benchmark: rank calls per second against the bare endpoint (bench/harness.py), same run.
 
 Each rank offers 10 actions of 20 numeric features each and 20 context features (no eventId: the
 service generates one), at concurrency 16 (`--concurrency`), from `wrk` where it is installed, as
-bench/http.py chooses (`--client auto`, the default: wrk costs far less CPU a request than a Python
+bench/harness.py chooses (`--client auto`, the default: wrk costs far less CPU a request than a Python
 client, and on a machine of two cores the client's CPU is taken from the servers'), else from
-bench/http.py's asyncio client (one process, keep-alive connections). The bare endpoint is
-bench/http.py's `POST /echo` on a tiny FastAPI app: what uvicorn + FastAPI cost with nothing behind
+bench/harness.py's asyncio client (one process, keep-alive connections). The bare endpoint is
+bench/harness.py's `POST /echo` on a tiny FastAPI app: what uvicorn + FastAPI cost with nothing behind
 them. Both servers run on this machine, on free ports of 127.0.0.1, and are stopped by PID at the
 end. The figure printed is rank req/s as a ratio of the bare req/s (Personalizer documented about
 2,000 events/s per resource).
@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from starlette.types import Message
 
-from bench.http import (
+from bench.harness import (
     DECISION_BODY,
     WRK_MISSING,
     Server,
@@ -45,6 +45,7 @@ from bench.http import (
     free_port,
     load_generator,
     run_phase,
+    start_bare,
 )
 
 
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         "--client",
         choices=("auto", "wrk", "python"),
         default="auto",
-        help="load generator: wrk if installed (auto), or bench/http.py's asyncio client",
+        help="load generator: wrk if installed (auto), or bench/harness.py's asyncio client",
     )
     parser.add_argument("--in-process", action="store_true", help="call the ASGI app in this process")
     parser.add_argument("--profile", type=Path, help="with --in-process: cProfile stats to this file")
@@ -86,25 +87,18 @@ def main(argv: list[str] | None = None) -> int:
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
     database = workdir / "pgs.db"
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
-    bench_http = str(Path(__file__).resolve().parent / "http.py")
     servers: list[Server] = []
     if args.client == "wrk" and shutil.which("wrk") is None:
         print(WRK_MISSING, file=sys.stderr)
         return 2
     gen = load_generator(args.client, args.concurrency, 1, workdir)
     try:
-        port, bare_port = free_port(), free_port()
+        port = free_port()
         service = Server(
             "service", [sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env, port, workdir
         )
         servers.append(service)
-        bare = Server(
-            "bare",
-            [sys.executable, bench_http, "--serve-bare", "--port", str(bare_port)],
-            {**os.environ},
-            bare_port,
-            workdir,
-        )
+        bare = start_bare(workdir)
         servers.append(bare)
         service.wait_ready()
         bare.wait_ready()

@@ -10,7 +10,7 @@ warm-up``, with the warm-up the first ``--warmup`` (2) minutes, in which the cac
 allocator's arenas and SQLite's page cache fill. Target: under 5 % (a flat line). The largest
 sample after the warm-up is printed too, so that a peak in the middle is not hidden.
 
-The traffic, all at once from this process (an asyncio client; bench/http.py's ``Connection``
+The traffic, all at once from this process (an asyncio client; bench/harness.py's ``Connection``
 for the hot paths, httpx for the rest):
 
 * ``--concurrency`` (4) loops of decisions, spread over two Hello World policies and one Puck
@@ -62,8 +62,8 @@ from __future__ import annotations
 import os
 import sys
 
-# As bench/http.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow the
-# standard library's `http`. Drop it, and import bench.http from the repository instead.
+# As bench/harness.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow
+# the standard library's `http`. Put the repository there instead, where bench.harness is found.
 if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os.path.realpath(__file__)):
     sys.path[0] = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
 
@@ -84,7 +84,7 @@ from pathlib import Path
 
 import httpx
 
-from bench.http import HOST, Connection, Server, free_port
+from bench.harness import HOST, Connection, Server, free_port
 
 TARGET_GROWTH = 0.05
 BATCH_SIZE = 16
