@@ -19,10 +19,16 @@ second, and each bridge run's ratio to the in-process run with as many envs, mea
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
+
+# As bench/harness.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow
+# the standard library's `http`. Put the repository there instead, where bench.harness is found.
+if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os.path.realpath(__file__)):
+    sys.path[0] = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
+
+import argparse
+import json
 import tempfile
 import time
 from dataclasses import asdict, dataclass

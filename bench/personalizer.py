@@ -21,15 +21,21 @@ time a rank; with `--profile FILE` under cProfile (stats written to FILE, the to
 
 from __future__ import annotations
 
+import os
+import sys
+
+# As bench/harness.py: run as a script, this folder is sys.path[0] and bench/http.py would shadow
+# the standard library's `http`. Put the repository there instead, where bench.harness is found.
+if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os.path.realpath(__file__)):
+    sys.path[0] = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
+
 import argparse
 import asyncio
 import cProfile
 import json
-import os
 import pstats
 import shutil
 import sqlite3
-import sys
 import tempfile
 import time
 from pathlib import Path
