@@ -1,4 +1,5 @@
-"""The README stays true: its map is the package's tree, and its curl examples answer what it shows.
+"""The README stays true: its map is the package's tree, its curl examples answer what it shows, and
+its "Documentation" list links every page of docs/.
 
 The map ("## Map of the package", its code block) names, each on a line of its own indented under
 its parent folder:
@@ -360,3 +361,9 @@ def test_the_readme_curl_examples_answer_what_the_readme_shows(client: TestClien
         if step.assign is not None:
             name, key = step.assign
             variables[name] = str(response.json()[key])
+
+
+def test_the_readme_links_every_document_of_docs() -> None:
+    listed = set(re.findall(r"\]\(docs/([\w.-]+\.md)\)", section("Documentation")))
+    present = {path.name for path in (ROOT / "docs").glob("*.md")}
+    assert listed == present, f"README.md's Documentation misses {sorted(present - listed)}"
