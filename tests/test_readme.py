@@ -17,11 +17,12 @@ the app in process (TestClient, on each database), with the README's shell varia
 `J=$(curl ... | jq -r .id)`) bound to what the service really answered. An answer the README shows
 (the `json` block right after the command's `sh` block, or the `#` comment lines right after the
 command, optionally opened by `HTTP <status>, <content type>:`) must have the same keys at every
-level, the same JSON types, lists of the same length, ids of the same UUID version and timestamps
-in the same format; a string ending in `...` is an id or text the README shortened, and only its
-type is checked. A status the README states (`# 202 ...`, `HTTP 409`) must be the status; a command
-whose answer the README does not state must succeed (2xx). Values are not compared: ids, times and
-sampled actions differ from run to run. Commands other than `curl` (`make`, `pgs`) are not run.
+level, the same JSON types, lists of the same length, and the same values, except where a run
+gives others: ids (the same UUID version) and timestamps (the same format), text the README
+shortened with `...` (only its type), and what the sampled actions decide (`SAMPLED`: their
+shape). A status the README states (`# 202 ...`, `HTTP 409`) must be the status; a command whose
+answer the README does not state must succeed (2xx). Commands other than `curl` (`make`, `pgs`)
+are not run.
 """
 
 from __future__ import annotations
@@ -236,8 +237,12 @@ def json_type(value: Any) -> str:
     }.get(type(value), "null")
 
 
-def differences(shown: Any, got: Any, where: str, ids: dict[str, str]) -> list[str]:
-    """How the answer `got` differs in shape from the README's `shown`; records shown ids in `ids`."""
+SAMPLED = {"index", "label", "probabilities", "probability", "mean_reward"}
+"""Keys whose values the sampled actions decide: their shape is compared, not their values."""
+
+
+def differences(shown: Any, got: Any, where: str, ids: dict[str, str], exact: bool = True) -> list[str]:
+    """How the answer `got` differs from the README's `shown`; records the ids shown in `ids`."""
     if json_type(shown) != json_type(got):
         return [f"{where}: the README shows {json_type(shown)} {shown!r}, the service answers {got!r}"]
     if isinstance(shown, dict):
@@ -248,7 +253,7 @@ def differences(shown: Any, got: Any, where: str, ids: dict[str, str]) -> list[s
                 f"keys the service does not answer {sorted(set(shown) - set(got))}"
             )
         for key in shown.keys() & got.keys():
-            found += differences(shown[key], got[key], f"{where}.{key}", ids)
+            found += differences(shown[key], got[key], f"{where}.{key}", ids, exact and key not in SAMPLED)
         return found
     if isinstance(shown, list):
         if len(shown) != len(got):
@@ -256,12 +261,18 @@ def differences(shown: Any, got: Any, where: str, ids: dict[str, str]) -> list[s
         return [
             d
             for i, (s, g) in enumerate(zip(shown, got, strict=True))
-            for d in differences(s, g, f"{where}[{i}]", ids)
+            for d in differences(s, g, f"{where}[{i}]", ids, exact)
         ]
-    if isinstance(shown, str) and not shown.endswith("..."):
+    if isinstance(shown, str):
+        if "..." in shown:
+            return []  # shortened by the README
         ids[shown] = got
         if text_format(shown) != text_format(got):
             return [f"{where}: the README shows {text_format(shown)} ({shown}), the service answers {got}"]
+        if text_format(shown) != "text":
+            return []  # an id or a time: new in every run
+    if exact and shown != got:
+        return [f"{where}: the README shows {shown!r}, the service answers {got!r}"]
     return []
 
 
