@@ -12,7 +12,6 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
-from service.app import create_app
 from service.config import Settings
 from service.db import make_engine
 from service.policies.batch_json import decisions_json
@@ -30,6 +29,7 @@ from service.policies.writes import (
     json_texts,
     weight_of,
 )
+from tests.conftest import SharedApps
 from tests.policies.conftest import snapshot as every_row
 
 
@@ -172,10 +172,10 @@ BAD_BATCHES: dict[str, tuple[dict[str, Any], list[str]]] = {
 
 @pytest.mark.parametrize("case", list(BAD_BATCHES))
 def test_a_bad_batch_is_refused_whole_naming_the_state_and_records_nothing(
-    case: str, database_url: str
+    case: str, database_url: str, shared_apps: SharedApps
 ) -> None:
     body, loc = BAD_BATCHES[case]
-    with TestClient(create_app(Settings(database_url=database_url, max_batch=8))) as client:
+    with shared_apps.use(Settings(database_url=database_url, max_batch=8)) as client:
         policy = client.post("/v1/policies", json={"template": "puck_world"}).json()["id"]
         before = snapshot(database_url)
         answer = client.post(f"/v1/policies/{policy}/decisions/batch", content=_dumps(body),
