@@ -168,24 +168,32 @@ def learn(
     if maths.learner.normalized:
         if state is None:
             raise ValueError("a normalised learner needs its state")
-        trial_theta, trial = theta.copy(), state.copy()
+        # the update touches only the weights of these features: those are saved, not 2^bits of them
+        indices, values = (
+            rows.row(chosen) if maths.learner.kind == "softmax_regression" else (rows.indices, rows.values)
+        )
+        touched = np.unique(indices)
+        saved = (
+            theta[touched],
+            state.scale[touched],
+            state.g2[touched],
+            state.norm_sum,
+            state.count,
+            state.baseline,
+        )
         if maths.learner.kind == "softmax_regression":
-            indices, values = rows.row(chosen)
-            sparse_regression_update(maths.learner, trial_theta, trial, indices, values, reward)
+            sparse_regression_update(maths.learner, theta, state, indices, values, reward)
         else:
             z = ranking.scores(theta, rows)
             dz = ranking.logit_gradient(
                 z, chosen, "log_probability", allowed=allowed, min_probability=min_probability
             )
-            sparse_policy_gradient_update(
-                maths.learner, trial_theta, trial, rows.indices, rows.values,
-                np.repeat(dz, np.diff(rows.starts)), reward,
-            )  # fmt: skip
-        if not (np.all(np.isfinite(trial_theta)) and np.all(np.isfinite(trial.g2))):
+            per_entry = np.repeat(dz, np.diff(rows.starts))
+            sparse_policy_gradient_update(maths.learner, theta, state, indices, values, per_entry, reward)
+        if not (np.all(np.isfinite(theta[touched])) and np.all(np.isfinite(state.g2[touched]))):
+            theta[touched], state.scale[touched], state.g2[touched] = saved[:3]
+            state.norm_sum, state.count, state.baseline = saved[3:]
             raise FloatingPointError("the update would make theta non-finite")
-        theta[:] = trial_theta
-        state.scale[:], state.g2[:] = trial.scale, trial.g2
-        state.norm_sum, state.count, state.baseline = trial.norm_sum, trial.count, trial.baseline
         return baseline
     z = ranking.scores(theta, rows)
     dz = ranking.logit_gradient(z, chosen, maths.objective, allowed=allowed, min_probability=min_probability)
