@@ -4,7 +4,7 @@ Personalizer's v1.0 and 2022-09-01-preview references give the policy the same b
 arguments}` with Vowpal Wabbit's command line, where `--epsilon` is a fraction in both (the
 service configuration's `explorationPercentage` is what differs between the shapes, not this), so
 one copy of each function serves both (`add_policy_routes`). service/personalizer/policy.py says
-which arguments are honoured.
+which arguments are honoured (read by service/personalizer/vw_arguments.py).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from typing import Any
 from fastapi import APIRouter, FastAPI
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from service.learners import RECOMMENDED, LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import PersonalizerError
 from service.personalizer.models import PersonalizerLoop
@@ -56,12 +57,19 @@ def put_policy(body: PolicyContract, owner: Owner, loops: Loops) -> dict[str, st
     }
     if settings.exploration_percentage is not None:
         changes["exploration_percentage"] = settings.exploration_percentage
+    if settings.learner:  # --softmax, --lambda, -l: the loop's learner with those fields changed
+        current = settings_to_json(settings_from_json(loops.loop(owner).learner))
+        changes["learner"] = settings_to_json(
+            LearnerSpec.model_validate({**current, **settings.learner}).settings()
+        )
     return policy_body(loops.configure(owner, changes))
 
 
 def reset_policy(owner: Owner, loops: Loops) -> dict[str, str]:
-    """Back to the default learning settings (bits and interactions; exploration is the service's)."""
+    """Back to the default learning settings (bits, interactions, a new loop's learner; exploration
+    is the service configuration's)."""
     changes = {
+        "learner": settings_to_json(RECOMMENDED),
         "bits": DEFAULTS.bits,
         "interactions": [list(pair) for pair in DEFAULTS.interactions],
         "policy_name": None,
@@ -76,6 +84,7 @@ def policy_body(loop: PersonalizerLoop) -> dict[str, str]:
         interactions=[list(p) for p in loop.interactions],
         exploration_percentage=loop.exploration_percentage,
         extra=loop.policy_extra,
+        learner=settings_from_json(loop.learner),
     )
     return {"name": loop.policy_name or DEFAULT_NAME, "arguments": arguments}
 

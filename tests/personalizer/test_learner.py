@@ -116,3 +116,19 @@ def test_a_bad_learner_in_a_model_file_gets_400_and_changes_nothing(
     )
     assert_error(response, 400, "BadRequest")
     assert snapshot(database_url) == before
+
+
+def test_the_policy_s_vw_flags_set_the_loop_s_learner_and_are_reported(client: TestClient) -> None:
+    arguments = "--cb_explore_adf --epsilon 0.1 --softmax --lambda 4 -l 0.1 -q ::"
+    put = client.put(f"{BASE}/configurations/policy", json={"name": "soft", "arguments": arguments})
+    assert put.status_code == 200, put.text
+    assert put.json()["arguments"] == "--cb_explore_adf --epsilon 0.1 -b 18 -q :: --softmax --lambda 4 -l 0.1"
+    learner = client.get(f"{BASE}/configurations/service").json()["learner"]
+    assert (learner["kind"], learner["temperature"], learner["learning_rate"]) == (
+        "softmax_regression",
+        4.0,
+        0.1,
+    )
+    reset = client.delete(f"{BASE}/configurations/policy").json()
+    assert reset["arguments"] == "--cb_explore_adf --epsilon 0.1 -b 18 -q ::"
+    assert client.get(f"{BASE}/configurations/service").json()["learner"] == RECOMMENDED

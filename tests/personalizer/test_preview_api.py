@@ -188,23 +188,25 @@ def test_a_learning_mode_change_with_new_reward_settings_is_refused_as_personali
 def test_the_policy_sets_the_honoured_settings_keeps_the_others_and_resets(client: TestClient) -> None:
     default = client.get(f"{ROOT}/configurations/policy{Q}").json()
     assert default == {"name": "default", "arguments": "--cb_explore_adf --epsilon 0.2 -b 18 -q ::"}
-    arguments = "--cb_explore_adf --epsilon 0.1 --dsjson --cb_type ips -l 0.5 --l1 1E-07 -b 12"
+    arguments = "--cb_explore_adf --epsilon 0.1 --dsjson --cb_type ips -l 0.25 --l1 1E-07 -b 12"
     put = client.put(f"{ROOT}/configurations/policy{Q}", json={"name": "mine", "arguments": arguments})
     assert put.status_code == 200
     assert put.json() == {
         "name": "mine",
-        "arguments": "--cb_explore_adf --epsilon 0.1 -b 12 --dsjson --cb_type ips -l 0.5 --l1 1E-07",
+        "arguments": "--cb_explore_adf --epsilon 0.1 -b 12 -l 0.25 --dsjson --cb_type ips --l1 1E-07",
     }
     config = client.get(f"{BASE}/configurations/service").json()
     assert (config["bits"], config["interactions"], config["explorationPercentage"]) == (12, [], 10.0)
-    assert config["learningRate"] == 0.5  # VW's -l is kept, not used: it is VW's learner's rate
+    # VW's -l is the learner's rate (eta of its normalised adaptive step), as in VW; learningRate is
+    # the article rule's alpha, which the -l of a VW command line never meant
+    assert config["learner"]["learning_rate"] == 0.25 and config["learningRate"] == 0.5
     # A setting changed by the service configuration is what the policy then reports.
     client.put(
         f"{ROOT}/configurations/service{Q}", json={**SERVICE_CONFIGURATION, "explorationPercentage": 0.3}
     )
     again = client.get(f"{ROOT}/configurations/policy{Q}").json()
     assert (
-        again["arguments"] == "--cb_explore_adf --epsilon 0.3 -b 12 --dsjson --cb_type ips -l 0.5 --l1 1E-07"
+        again["arguments"] == "--cb_explore_adf --epsilon 0.3 -b 12 -l 0.25 --dsjson --cb_type ips --l1 1E-07"
     )
     named = "--cb_explore_adf --experimental_full_name_interactions user|topic -b16"
     client.put(f"{ROOT}/configurations/policy{Q}", json={"name": "n", "arguments": named})

@@ -46,3 +46,31 @@ def test_formatted_arguments_read_back_the_same() -> None:
 def test_arguments_this_service_cannot_learn_with_are_refused_naming_why(arguments: str, words: str) -> None:
     with pytest.raises(ArgumentsError, match=re.escape(words)):
         parse_arguments(arguments)
+
+
+def test_both_users_of_the_one_reader_agree_on_l_cb_adf_and_epsilon() -> None:
+    """configurations/policy and the evaluations' candidates read one parser (they used to differ)."""
+    from service.personalizer.policy import parse_arguments as policy_arguments
+
+    line = "--cb_explore_adf --cb_adf --epsilon 0.3 -l 0.02 -b 12 -q ::"
+    policy, candidate = policy_arguments(line), parse_arguments(line)
+    assert policy.learner == {"learning_rate": 0.02} and candidate["learning_rate"] == 0.02
+    assert policy.exploration_percentage == 30.0 and candidate["epsilon"] == 0.3
+    assert (
+        (policy.bits, policy.interactions)
+        == (candidate["bits"], candidate["interactions"])
+        == (12, [["*", "*"]])
+    )
+    assert policy_arguments("--cb_explore_adf").exploration_percentage is None  # absent: the loop's stays
+
+
+def test_softmax_and_lambda_name_the_regression_learner_and_other_explorers_are_refused() -> None:
+    from service.personalizer.policy import PolicyError
+    from service.personalizer.policy import parse_arguments as policy_arguments
+
+    assert policy_arguments("--cb_explore_adf --softmax --lambda 3").learner == {
+        "kind": "softmax_regression", "temperature": 3.0,
+    }  # fmt: skip
+    for explorer in ("--squarecb", "--regcb", "--bag 5", "--cover 3"):
+        with pytest.raises(PolicyError, match="not served"):
+            policy_arguments(f"--cb_explore_adf {explorer}")
