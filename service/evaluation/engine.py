@@ -232,17 +232,23 @@ def _weights_and_control(
 def _result(
     c: Candidate, p: PointSums, boot: BootstrapSums, j: int, s: EvaluationSettings
 ) -> CandidateResult:
+    ess = effective_sample_size(p)
+    share = p.unsupported / p.n
+    estimates = intervals(p, boot, j, s.confidence)
+    return CandidateResult(c, estimates, ess, p.max_w, share, candidate_warnings(p, ess, share, s))
+
+
+def intervals(p: PointSums, boot: BootstrapSums, j: int, confidence: float) -> dict[str, Interval]:
+    """Candidate ``j``'s IPS, SNIPS and DR with their bootstrap intervals, from its sums and the
+    bootstrap's columns ``3j, 3j + 1, 3j + 2`` (``w r``, ``w``, ``c``): for /v1 and Personalizer alike."""
     wr_b, w_b, cv_b = boot.sums[:, 3 * j], boot.sums[:, 3 * j + 1], boot.sums[:, 3 * j + 2]
     n = float(p.n)
     point = {"ips": ips(p.wr, n), "snips": snips(p.wr, p.w), "dr": dr(p.wr, p.cv, n)}
     reps = {"ips": ips(wr_b, boot.counts), "snips": snips(wr_b, w_b), "dr": dr(wr_b, cv_b, boot.counts)}
-    estimates = {
-        name: Interval(float(point[name]), *percentile_interval(np.asarray(reps[name]), s.confidence))
+    return {
+        name: Interval(float(point[name]), *percentile_interval(np.asarray(reps[name]), confidence))
         for name in ESTIMATORS
     }
-    ess = effective_sample_size(p)
-    share = p.unsupported / p.n
-    return CandidateResult(c, estimates, ess, p.max_w, share, candidate_warnings(p, ess, share, s))
 
 
 def candidate_warnings(p: PointSums, ess: float, share: float, s: EvaluationSettings) -> list[str]:
@@ -294,4 +300,5 @@ __all__ = [
     "LogChunk",
     "PolicyShape",
     "evaluate",
+    "intervals",
 ]

@@ -98,6 +98,9 @@ class EvaluationSettings:
     max_joint_actions: int = 64
     """Largest product of head sizes for which DR's reward model is one ridge per joint action;
     above it the model is additive over heads."""
+    context_bits: int = 4
+    """Personalizer logs (service/personalizer/offline.py): the reward model's features are each
+    event's context features hashed into ``2**context_bits`` columns, and a constant."""
     unsupported_probability: float = 1e-6
     """A logged probability under this is "unsupported" when the candidate puts mass on it."""
     unsupported_warning_share: float = 0.05
@@ -113,6 +116,7 @@ class EvaluationSettings:
             "folds": self.folds >= 2,
             "ridge": self.ridge > 0.0,
             "max_joint_actions": self.max_joint_actions >= 1,
+            "context_bits": 0 <= self.context_bits <= 8,
         }
         for name, ok in checks.items():
             if not ok:

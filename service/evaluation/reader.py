@@ -30,6 +30,7 @@ from sqlalchemy import Engine
 
 from service.evaluation.engine import LogChunk
 from service.evaluation.inputs import EvaluationInputError
+from service.evaluation.spool import ArraySpool
 
 CHUNK_ROWS = 10_000
 """Decisions per chunk: large enough that a statement's fixed cost is small, small enough that a
@@ -200,48 +201,26 @@ class Spool:
     The engine reads the window twice (the cross-fitted reward model, then the estimators), and
     reading rows out of the database and parsing their JSON was most of an evaluation's time
     (bench/evaluation.py). So the first pass writes each chunk's arrays to a file of `directory`
-    as it yields them (.npy: binary, no parsing), and later passes read those back: at disk
-    speed, and exactly the rows the first pass saw, even if retention deleted some meanwhile.
-    Memory stays one chunk; the disk holds the window's arrays (8 bytes a number: 1,000,000
-    decisions of 20 features take about 180 MB) until the caller removes `directory`. A first
-    pass that was not read to its end is not replayed: the next pass reads the database again.
+    as it yields them (service/evaluation/spool.py: .npy, no parsing), and later passes read those
+    back: at disk speed, and exactly the rows the first pass saw, even if retention deleted some
+    meanwhile. Memory stays one chunk; the disk holds the window's arrays (8 bytes a number:
+    1,000,000 decisions of 20 features take about 180 MB) until the caller removes `directory`. A
+    first pass that was not read to its end is not replayed: the next pass reads the database again.
     """
 
     def __init__(self, source: Callable[[], Iterator[LogChunk]], directory: str | Path) -> None:
         self.source = source
         self.directory = Path(directory)
-        self.chunks: int | None = None  # spilled by a complete first pass
+        self.spilled: ArraySpool | None = None  # by a complete first pass
 
     def __call__(self) -> Iterator[LogChunk]:
-        if self.chunks is not None:
-            yield from self._replay(self.chunks)
+        if self.spilled is not None:
+            for states, actions, probability, rewards, allowed in self.spilled.replay():
+                yield LogChunk(states, actions, probability, rewards, orjson.loads(allowed.tobytes()))
             return
-        written = 0
+        spool = ArraySpool(self.directory)
         for chunk in self.source():
-            self._write(written, chunk)
-            written += 1
+            allowed = np.frombuffer(orjson.dumps(list(chunk.allowed)), dtype=np.uint8)
+            spool.write([chunk.states, chunk.actions, chunk.probability, chunk.rewards, allowed])
             yield chunk
-        self.chunks = written
-
-    def _path(self, index: int) -> Path:
-        return self.directory / f"chunk-{index:06d}.npy"
-
-    def _write(self, index: int, chunk: LogChunk) -> None:
-        allowed = np.frombuffer(orjson.dumps(list(chunk.allowed)), dtype=np.uint8)
-        with self._path(index).open("wb") as f:
-            for array in (chunk.states, chunk.actions, chunk.probability, chunk.rewards, allowed):
-                np.save(f, array, allow_pickle=False)
-
-    def _replay(self, count: int) -> Iterator[LogChunk]:
-        for index in range(count):
-            with self._path(index).open("rb") as f:
-                states, actions, probability, rewards, allowed = (
-                    np.load(f, allow_pickle=False) for _ in range(5)
-                )
-            yield LogChunk(
-                states=states,
-                actions=actions,
-                probability=probability,
-                rewards=rewards,
-                allowed=orjson.loads(allowed.tobytes()),
-            )
+        self.spilled = spool

@@ -58,6 +58,17 @@ class CrossFittedRidge:
         self._beta: list[FloatArray] = []  # per set, (K, G, d) after fit()
         self._rbar = np.zeros(folds)
 
+    def reserve(self, groups: int) -> None:
+        """Room for ``groups`` groups in the joint set, for a log whose groups are learnt as it is read
+        (Personalizer's action ids: a decision's "joint action" is its action's index among the ids
+        seen so far). A new group has no rows: its model is the other folds' mean reward."""
+        (moments,) = self._moments
+        if groups > moments.shape[1]:
+            grown = np.zeros((self.folds, max(groups, 2 * moments.shape[1]), *moments.shape[2:]))
+            grown[:, : moments.shape[1]] = moments
+            self._moments = [grown]
+            self.head_sizes = self.set_sizes = (grown.shape[1],)
+
     def groups(self, actions: IntArray) -> list[IntArray]:
         """Each decision's group in each set: its joint action's index, or each head's action."""
         if self.joint:
@@ -115,6 +126,13 @@ class CrossFittedRidge:
                 q[rows] = x[rows] @ beta[f].T + self._rbar[f]
             out.append(q)
         return out, rbar
+
+    def predict_pairs(self, start: int, x: FloatArray, rows: IntArray, groups: IntArray) -> FloatArray:
+        """``predict``'s ``q[rows, groups]`` (joint set) for a log whose decisions offer their own sets of
+        groups: ``q(x_i, g)`` of each (decision ``rows[k]``, group ``groups[k]``) pair only."""
+        fold = (start + rows) % self.folds
+        q: FloatArray = self._rbar[fold] + np.einsum("md,md->m", x[rows], self._beta[0][fold, groups])
+        return q
 
     def set_distributions(self, prs: Sequence[FloatArray]) -> list[FloatArray]:
         """A candidate's per-head distributions ``(n, k_i)`` as distributions over each set's groups:

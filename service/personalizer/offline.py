@@ -1,9 +1,10 @@
-"""Offline evaluation of a loop's logged events: the candidates, their weights, the estimates.
+"""Offline evaluation of a loop's logged events: Personalizer's shapes over service/evaluation's engine.
 
-Pure numpy over service/rl and the loop's maths (learning.py); the estimators and the bootstrap are
-service/evaluation's (IPS, SNIPS, DR, the seeded Poisson bootstrap, its percentile intervals). The
-policy-gradient engine of service/evaluation reads fixed-size states and heads; a rank event has
-its own set of actions with hashed features, so the per-event distributions are made here.
+Pure numpy over service/rl, the loop's maths (learning.py) and the engine of service/evaluation (its
+cross-fitted reward model, estimators, bootstrap and intervals: docs/evaluation.md). The events
+come from a reader (service/personalizer/evaluations.py), read once. A rank event has its own set of
+actions with hashed features, so what is made here is each candidate's distribution over an event's
+offered actions; what follows is the engine's.
 
 For event t (actions offered, excluded ones, the served action a_t, its probability mu_t, the reward
 r_t that was learned from), a candidate gives pi_t over the offered actions and w_t = pi_t(a_t) / mu_t.
@@ -16,45 +17,61 @@ Candidates (`kind`):
 * `learner`: a policy learned from theta = 0 over the window, in time order, by the loop's rule
   with its own settings (a policy's VW arguments: service/personalizer/vw_arguments.py), scored
   progressively: each event by the theta learned from the events before it.
-DR's reward model is cross-fitted per action id: q(a) for an event of fold f (its index mod 5) is
-the mean reward logged for action a in the other folds (their overall mean where a never appears).
+
+Two passes, memory flat in the window's size. Pass 1 reads the events in order, scores every
+candidate on a chunk of them (a learner learns as it goes), adds them to the reward model's sums,
+and spills the chunk's arrays to disk (service/evaluation/spool.py): per event the model's
+features, reward, mu and day, per offered action its group and each candidate's pi. Pass 2 replays
+them: the reward model's q, the weights, DR's control variate, the sums, the bootstrap, the days.
+
+DR's reward model is the engine's cross-fitted ridge (service/evaluation/reward_model.py) with one
+group per action id, on the event's context features hashed into ``2**context_bits`` columns and a
+constant: q for an event of fold f (its index mod 5) is fitted on the other folds only. (Until
+2026-12 it was the mean reward of each action id in the other folds, which ignores the context:
+see docs/personalizer.md.)
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-from collections import defaultdict
+import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
+from itertools import islice
 from typing import Any
 
 import numpy as np
+import orjson
+from numpy.typing import NDArray
 
-from service.db import iso_z
-from service.evaluation.estimators import (
-    BootstrapSums,
-    bootstrap_block,
-    dr,
-    ips,
-    percentile_interval,
-    snips,
-)
+from service.evaluation.engine import ESTIMATORS, EvaluationSettings, intervals
+from service.evaluation.estimators import BootstrapSums, PointSums, bootstrap_block, effective_sample_size
+from service.evaluation.log import Ticker
+from service.evaluation.reward_model import CrossFittedRidge
+from service.evaluation.spool import ArraySpool
 from service.personalizer import learning
 from service.personalizer.durations import format_duration
 from service.personalizer.learning import LoopMaths
 from service.rl import ranking
-from service.rl.hashing import FeatureError, SparseRows
-from service.rl.policy import BoolArray, FloatArray
+from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, flatten
+from service.rl.policy import BoolArray, FloatArray, IntArray
 
-FOLDS = 5
-REPLICATES = 200
-CONFIDENCE = 0.95
+SETTINGS = EvaluationSettings()
+"""The engine's method (docs/evaluation.md): the folds, the ridge, the replicates, the confidence."""
 Z_95 = 1.959963984540054
+"""The normal 97.5% quantile: Personalizer's `confidenceInterval` is a 95% half-width."""
 SUMMARY_WINDOW = timedelta(days=1)
 SUMMARY_WINDOW_TEXT = "P1D"
 """The time buckets of `summary` (Personalizer's PolicyResultSummary list): one per UTC day."""
+CHUNK = 1_000
+"""Events scored together: a fixed-theta candidate's softmax is one numpy call per action count."""
+DAY_SUMS = ("ipsEstimatorNumerator", "ipsEstimatorDenominator", "snipsEstimatorDenominator",
+            "nonZeroProbability", "sumOfSquares")  # fmt: skip
+"""Per day and candidate: sum w r, n, sum w, events with pi(a) > 0, sum (w r)^2."""
+SIDES_KEPT = 4096
+"""Actions' hashed features (and their side of phi) kept for the action sets seen last."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +133,17 @@ class CandidateSpec:
         )
 
 
+@dataclass
+class _Event:
+    """One event of a chunk as pass 1 scores it."""
+
+    event: LoggedEvent
+    allowed: BoolArray
+    context: HashedFeatures
+    sides: dict[tuple[int, tuple[tuple[str, str], ...]], tuple[ActionSide, Featurizer]]
+    pi: list[FloatArray | None]  # per candidate, over the offered actions
+
+
 class _Scorer:
     """A candidate's pi over each event's offered actions, in time order (learners learn as they go)."""
 
@@ -132,42 +160,100 @@ class _Scorer:
     def key(self) -> tuple[int, tuple[tuple[str, str], ...]] | None:
         return None if self.maths is None else (self.maths.bits, self.maths.interactions)
 
-    def pi(self, event: LoggedEvent, allowed: BoolArray, rows: SparseRows | None) -> FloatArray:
-        k = int(allowed.sum())
-        if self.spec.kind == "logging":
-            return event.served()
-        if self.spec.kind == "baseline":
-            out = np.zeros(len(event.actions))
-            out[int(np.flatnonzero(allowed)[0])] = 1.0
-            return out
-        if self.spec.kind == "uniform":
-            return allowed / k
-        assert self.maths is not None and self.theta is not None and rows is not None
-        floor = self.maths.exploration_percentage / 100.0 / k
-        z = ranking.scores(self.theta, rows)
-        # The served distribution's formula (its probabilities do not depend on the generator).
-        return ranking.rank(z, _RNG, allowed=allowed, min_probability=floor).probabilities
-
-    def learn(self, event: LoggedEvent, allowed: BoolArray, rows: SparseRows | None) -> None:
-        if self.spec.kind != "learner":
+    def score(self, j: int, events: Sequence[_Event]) -> None:
+        """Fills ``pi[j]`` of every event of the chunk, in order."""
+        kind = self.spec.kind
+        if kind == "theta":  # a fixed theta: the chunk's softmaxes at once
+            for e, pi in zip(events, self._softmax(events), strict=True):
+                e.pi[j] = pi
             return
-        assert self.maths is not None and self.theta is not None and rows is not None
-        floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
+        for e in events:
+            if kind == "logging":
+                e.pi[j] = e.event.served()
+            elif kind == "baseline":
+                first = np.zeros(len(e.allowed))
+                first[int(np.flatnonzero(e.allowed)[0])] = 1.0
+                e.pi[j] = first
+            elif kind == "uniform":
+                e.pi[j] = e.allowed / int(e.allowed.sum())
+            else:
+                (e.pi[j],) = self._softmax([e])
+                self._learn(e)
+
+    def _rows(self, e: _Event) -> Any:
+        side, featurizer = e.sides[self.key()]  # type: ignore[index]
+        return featurizer.rows_with(e.context, side)
+
+    def _softmax(self, events: Sequence[_Event]) -> list[FloatArray]:
+        """The served distribution's formula (learning.serve_scores'), for events grouped by how many
+        actions they offer and allow (one floor each)."""
+        assert self.maths is not None and self.theta is not None
+        out: list[FloatArray | None] = [None] * len(events)
+        groups: dict[tuple[int, int], list[int]] = {}
+        z_of = [ranking.scores(self.theta, self._rows(e)) for e in events]
+        for i, e in enumerate(events):
+            groups.setdefault((len(e.allowed), int(e.allowed.sum())), []).append(i)
+        for (_, k_allowed), members in groups.items():
+            floor = self.maths.exploration_percentage / 100.0 / k_allowed
+            z = np.stack([z_of[i] for i in members])
+            mask = np.stack([events[i].allowed for i in members])
+            prs, _, _ = ranking.rank_many(z, np.zeros(len(members)), allowed=mask, min_probability=floor)
+            for row, i in enumerate(members):
+                out[i] = prs[row]
+        return [p for p in out if p is not None]
+
+    def _learn(self, e: _Event) -> None:
+        assert self.maths is not None and self.theta is not None
+        floor = self.maths.exploration_percentage / 100.0 / int(e.allowed.sum())
+        ev = e.event
         with contextlib.suppress(FloatingPointError):  # as the loop does: that event is not learned from
             self.baseline = learning.learn(
-                self.maths, self.theta, self.baseline, rows, allowed, event.chosen, floor, event.reward
+                self.maths, self.theta, self.baseline, self._rows(e), e.allowed, ev.chosen, floor, ev.reward
             )
 
 
-_RNG = np.random.default_rng(0)
+class _Sides:
+    """Each action set's hashed features and its side of phi per featurizer, kept for the sets seen
+    last (an application offers the same actions again and again; hashing them is most of a rank)."""
+
+    def __init__(self, keys: Iterable[tuple[int, tuple[tuple[str, str], ...]]]) -> None:
+        self.featurizers = {k: Featurizer(bits=k[0], interactions=k[1]) for k in keys}
+        self.kept: dict[bytes, list[HashedFeatures]] = {}
+        self.sides: dict[tuple[Any, ...], ActionSide] = {}
+
+    def of(self, e: LoggedEvent, context: HashedFeatures) -> dict[Any, tuple[ActionSide, Featurizer]]:
+        """FeatureError for features that cannot be read."""
+        text = orjson.dumps(e.actions)
+        actions = self.kept.get(text)
+        if actions is None:
+            actions = [HashedFeatures.of(flatten(a["features"])) for a in e.actions]
+            if len(self.kept) >= SIDES_KEPT:
+                self.kept.clear()
+                self.sides.clear()
+            self.kept[text] = actions
+        out = {}
+        ids = [str(a["id"]) for a in e.actions]
+        for key, featurizer in self.featurizers.items():
+            side = self.sides.get((key, text, context.shape))
+            if side is None:
+                side = self.sides[(key, text, context.shape)] = featurizer.action_side(context.shape, actions, ids)
+            out[key] = (side, featurizer)
+        return out
 
 
 @dataclass
-class _Columns:
-    """Per candidate, per event: pi(a_t), and pi over the offered actions (for DR)."""
+class _Days:
+    """Per UTC day from the window's start, each candidate's DAY_SUMS (only days with events)."""
 
-    pi_logged: list[float] = field(default_factory=list)
-    pi: list[FloatArray] = field(default_factory=list)
+    candidates: int
+    sums: dict[int, FloatArray] = field(default_factory=dict)
+
+    def add(self, day: IntArray, columns: FloatArray) -> None:
+        """``columns`` ``(candidates, n, len(DAY_SUMS))`` of events on ``day`` ``(n,)``."""
+        for d in np.unique(day):
+            rows = day == d
+            into = self.sums.setdefault(int(d), np.zeros((self.candidates, len(DAY_SUMS))))
+            into += columns[:, rows].sum(axis=1)
 
 
 def evaluate_events(
@@ -177,177 +263,202 @@ def evaluate_events(
     seed: int,
     start: datetime,
     end: datetime,
+    chunk: int = CHUNK,
+    settings: EvaluationSettings = SETTINGS,
+    progress: Callable[[int, int], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> dict[str, Any]:
-    """The `policyResults` of each candidate (Personalizer's fields and our estimates) and totals."""
-    scorers = [_Scorer(s) for s in specs]
-    columns = [_Columns() for _ in specs]
-    times: list[datetime] = []
-    mu: list[float] = []
-    rewards: list[float] = []
-    chosen_ids: list[str] = []
-    offered: list[list[str]] = []
-    skipped = 0
-    for event in events:
-        allowed = event.allowed()
-        rows_by_key: dict[Any, SparseRows] = {}
-        try:
-            for scorer in scorers:
-                key = scorer.key()
-                if key is not None and key not in rows_by_key:
-                    assert scorer.maths is not None
-                    rows_by_key[key] = learning.rows_of(scorer.maths, event.context, event.actions)
-        except FeatureError:
-            skipped += 1
-            continue
-        for scorer, col in zip(scorers, columns, strict=True):
-            rows = rows_by_key.get(scorer.key())
-            pi = scorer.pi(event, allowed, rows)
-            col.pi.append(pi)
-            col.pi_logged.append(float(pi[event.chosen]))
-            scorer.learn(event, allowed, rows)
-        times.append(event.created_at)
-        mu.append(event.probability)
-        rewards.append(event.reward)
-        ids = [str(a["id"]) for a in event.actions]
-        offered.append(ids)
-        chosen_ids.append(ids[event.chosen])
-    n = len(mu)
-    r = np.asarray(rewards, dtype=np.float64)
-    m = np.asarray(mu, dtype=np.float64)
-    q = _cross_fitted_q(chosen_ids, r)
-    q_offered = [np.array([q(t, a) for a in ids]) for t, ids in enumerate(offered)]  # q(x_t, a) per action
-    q_logged = np.array([q(t, a) for t, a in enumerate(chosen_ids)])
-    values = np.zeros((n, 3 * len(specs)))
-    results = []
-    for j, (spec, col) in enumerate(zip(specs, columns, strict=True)):
-        w = np.asarray(col.pi_logged, dtype=np.float64) / m if n else np.zeros(0)
-        direct = np.array([float(p @ q_offered[t]) for t, p in enumerate(col.pi)])
-        cv = direct - w * q_logged if n else np.zeros(0)
-        values[:, 3 * j], values[:, 3 * j + 1], values[:, 3 * j + 2] = w * r, w, cv
-        results.append((spec, w, cv, col))
-    boot = BootstrapSums(REPLICATES, 3 * len(specs), bootstrap_block(max(n, 1)))
-    boot.add(seed, 0, values)
+    """The `policyResults` of each candidate (Personalizer's fields and our estimates) and totals.
+
+    ``events`` is read once, in order; ``progress`` and ``should_stop`` are the engine's (the
+    decisions of both passes; EvaluationCancelled between two chunks). The same seed gives the same
+    result whatever ``chunk``."""
+    s = settings
+    scorers = [_Scorer(spec) for spec in specs]
+    sides = _Sides({k for sc in scorers if (k := sc.key()) is not None})
+    model = CrossFittedRidge((1,), (1 << s.context_bits) + 1, folds=s.folds, ridge=s.ridge, max_joint=1)
+    ids: dict[str, int] = {}
+    ticker = Ticker(progress, should_stop, None)
+    n = skipped = 0
+    reward_sum = 0.0
+    with tempfile.TemporaryDirectory(prefix="pgs-personalizer-evaluation-") as directory:
+        spool = ArraySpool(directory)
+        it = iter(events)
+        while True:  # pass 1
+            ticker.check()
+            batch = list(islice(it, chunk))
+            if not batch:
+                break
+            kept: list[_Event] = []
+            for ev in batch:
+                try:
+                    context = HashedFeatures.of(flatten(ev.context))
+                    kept.append(_Event(ev, ev.allowed(), context, sides.of(ev, context), [None] * len(specs)))
+                except FeatureError:
+                    skipped += 1
+            if kept:
+                arrays = _pass_one(kept, scorers, ids, model, n, start, s.context_bits)
+                spool.write(arrays)
+                reward_sum += float(arrays[1].sum())
+                n += len(kept)
+            ticker.tick(len(kept))
+        ticker.known(n)
+        boot = BootstrapSums(s.replicates, 3 * len(specs), bootstrap_block(max(n, 1)))
+        point = [PointSums() for _ in specs]
+        days = _Days(len(specs))
+        if n:
+            model.fit()
+        done = 0
+        for arrays in spool.replay():  # pass 2
+            ticker.check()
+            done += _pass_two(arrays, model, done, seed, boot, point, days)
+            ticker.tick(int(arrays[1].shape[0]))
     policy_results = [
-        _policy_result(spec, w, cv, col, r, times, boot, j, start, end)
-        for j, (spec, w, cv, col) in enumerate(results)
+        _policy_result(spec, point[j], boot, j, {d: v[j] for d, v in sorted(days.sums.items())}, start, end, s)
+        for j, spec in enumerate(specs)
     ]
     return {
         "events": n,
         "skippedEvents": skipped,
-        "observedMean": float(r.mean()) if n else None,
+        "observedMean": reward_sum / n if n else None,
         "policyResults": policy_results,
         "method": {
-            "estimators": ["ips", "snips", "dr"],
+            "estimators": list(ESTIMATORS),
             "bootstrap": "poisson",
-            "replicates": REPLICATES,
-            "confidence": CONFIDENCE,
+            "replicates": s.replicates,
+            "confidence": s.confidence,
             "seed": seed,
-            "rewardModel": f"per-action mean reward, cross-fitted over {FOLDS} folds",
+            "rewardModel": (
+                f"ridge (lambda {s.ridge:g}) per action id on the context's features hashed into "
+                f"{1 << s.context_bits} columns, cross-fitted over {s.folds} folds"
+            ),
             "summaryWindow": SUMMARY_WINDOW_TEXT,
         },
     }
 
 
-def _cross_fitted_q(chosen_ids: list[str], r: FloatArray) -> Callable[[int, str], float]:
-    """q(t, a): the mean reward of action a logged outside event t's fold."""
-    sums: dict[tuple[int, str], list[float]] = defaultdict(lambda: [0.0, 0.0])
-    fold_sums = np.zeros((FOLDS, 2))
-    for t, a in enumerate(chosen_ids):
-        s = sums[(t % FOLDS, a)]
-        s[0] += float(r[t])
-        s[1] += 1.0
-        fold_sums[t % FOLDS] += (float(r[t]), 1.0)
-    totals: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
-    for (_, a), (total, count) in sums.items():
-        totals[a][0] += total
-        totals[a][1] += count
-    all_sum, all_count = fold_sums.sum(axis=0)
+def _pass_one(
+    kept: list[_Event],
+    scorers: list[_Scorer],
+    ids: dict[str, int],
+    model: CrossFittedRidge,
+    start: int,
+    window_start: datetime,
+    context_bits: int,
+) -> list[NDArray[Any]]:
+    """Scores a chunk, adds it to the reward model, and returns what pass 2 reads of it."""
+    for j, scorer in enumerate(scorers):
+        scorer.score(j, kept)
+    evs = [e.event for e in kept]
+    sizes = np.array([len(ev.actions) for ev in evs], dtype=np.int64)
+    offsets = np.concatenate(([0], np.cumsum(sizes)))
+    groups = np.array([ids.setdefault(str(a["id"]), len(ids)) for ev in evs for a in ev.actions], np.int64)
+    chosen = offsets[:-1] + np.array([ev.chosen for ev in evs], dtype=np.int64)
+    rewards = np.array([ev.reward for ev in evs], dtype=np.float64)
+    mu = np.array([ev.probability for ev in evs], dtype=np.float64)
+    day = np.array([int((ev.created_at - window_start) / SUMMARY_WINDOW) for ev in evs], dtype=np.int64)
+    pi = np.stack([np.concatenate([e.pi[j] for e in kept]) for j in range(len(scorers))])  # type: ignore[misc]
+    x = _context_columns([e.context for e in kept], context_bits)
+    model.reserve(len(ids))
+    model.accumulate(start, x, groups[chosen][:, None], rewards)
+    return [x, rewards, mu, day, offsets, groups, chosen, pi]
 
-    def q(t: int, action_id: str) -> float:
-        f = t % FOLDS
-        own = sums.get((f, action_id), [0.0, 0.0])
-        total, count = totals.get(action_id, [0.0, 0.0])
-        if count - own[1] > 0:
-            return (total - own[0]) / (count - own[1])
-        rest = all_count - fold_sums[f][1]
-        return float((all_sum - fold_sums[f][0]) / rest) if rest > 0 else 0.0
 
-    return q
+def _context_columns(contexts: Sequence[HashedFeatures], bits: int) -> FloatArray:
+    """The reward model's features: each context's hashed features summed into ``2**bits`` columns
+    (their hashes' low bits), then a constant 1 (the ridge's intercept: the last column)."""
+    width = 1 << bits
+    rows = [np.full(sum(h.shape[0] for h in c.hashes), i) for i, c in enumerate(contexts)]
+    hashes = [h for c in contexts for h in c.hashes]
+    values = [v for c in contexts for v in c.values]
+    x = np.ones((len(contexts), width + 1))
+    if hashes:
+        column = (np.concatenate(hashes) & np.uint64(width - 1)).astype(np.int64)
+        cells = np.concatenate(rows).astype(np.int64) * width + column
+        x[:, :width] = np.bincount(cells, np.concatenate(values), len(contexts) * width).reshape(-1, width)
+    else:
+        x[:, :width] = 0.0
+    return x
 
 
-def _summary(w: FloatArray, r: FloatArray, pi_logged: FloatArray) -> dict[str, Any]:
-    n = int(w.shape[0])
-    wr = w * r
-    numerator, squares = float(wr.sum()), float(np.dot(wr, wr))
+def _pass_two(
+    arrays: list[NDArray[Any]],
+    model: CrossFittedRidge,
+    start: int,
+    seed: int,
+    boot: BootstrapSums,
+    point: list[PointSums],
+    days: _Days,
+) -> int:
+    """Adds a spilled chunk to the estimators' sums; its number of events."""
+    x, rewards, mu, day, offsets, groups, chosen, pi = arrays
+    n = int(rewards.shape[0])
+    q = model.predict_pairs(start, x, np.repeat(np.arange(n), np.diff(offsets)), groups)
+    q_logged = q[chosen]
+    values = np.empty((n, 3 * len(point)))
+    day_columns = np.empty((len(point), n, len(DAY_SUMS)))
+    for j, sums in enumerate(point):
+        pi_logged = pi[j][chosen]
+        w = pi_logged / mu
+        wr = w * rewards
+        cv = np.add.reduceat(pi[j] * q, offsets[:-1]) - w * q_logged  # sum_a pi(a) q(x, a) - w q(x, a_t)
+        sums.add(w, wr, cv, 0)
+        values[:, 3 * j], values[:, 3 * j + 1], values[:, 3 * j + 2] = wr, w, cv
+        day_columns[j] = np.column_stack([wr, np.ones(n), w, pi_logged > 0.0, wr * wr])
+    boot.add(seed, start, values)
+    days.add(day, day_columns)
+    return n
+
+
+def _summary(sums: Sequence[float]) -> dict[str, Any]:
+    """Personalizer's PolicyResultSummary fields from DAY_SUMS: IPS and its normal 95% half-width."""
+    numerator, n, snips_denominator, nonzero, squares = (float(v) for v in sums)
     spread = max(0.0, squares / n - (numerator / n) ** 2) if n else math.nan
     return {
         "ipsEstimatorNumerator": numerator,
-        "ipsEstimatorDenominator": float(n),
-        "snipsEstimatorDenominator": float(w.sum()),
-        "nonZeroProbability": float(np.count_nonzero(pi_logged > 0.0)),
+        "ipsEstimatorDenominator": n,
+        "snipsEstimatorDenominator": snips_denominator,
+        "nonZeroProbability": nonzero,
         "sumOfSquares": squares,
         "confidenceInterval": Z_95 * math.sqrt(spread / n) if n else None,
         "averageReward": numerator / n if n else None,
     }
 
 
+def _iso(value: datetime) -> str:
+    return value.astimezone(UTC).isoformat().replace("+00:00", "Z")
+
+
 def _policy_result(
     spec: CandidateSpec,
-    w: FloatArray,
-    cv: FloatArray,
-    col: _Columns,
-    r: FloatArray,
-    times: list[datetime],
+    p: PointSums,
     boot: BootstrapSums,
     j: int,
+    days: dict[int, FloatArray],
     start: datetime,
     end: datetime,
+    s: EvaluationSettings,
 ) -> dict[str, Any]:
-    pi_logged = np.asarray(col.pi_logged, dtype=np.float64)
-    buckets: dict[int, list[int]] = defaultdict(list)
-    for t, when in enumerate(times):
-        buckets[int((when - start) / SUMMARY_WINDOW)].append(t)
     summary = [
-        {
-            "timeStamp": iso_z(start + b * SUMMARY_WINDOW),
-            "aggregateTimeWindow": SUMMARY_WINDOW_TEXT,
-            **_summary(w[idx], r[idx], pi_logged[idx]),
-        }
-        for b, idx in sorted(buckets.items())
+        {"timeStamp": _iso(start + d * SUMMARY_WINDOW), "aggregateTimeWindow": SUMMARY_WINDOW_TEXT, **_summary(v)}
+        for d, v in days.items()
     ]
-    n = float(w.shape[0])
-    wr_b, w_b, cv_b = boot.sums[:, 3 * j], boot.sums[:, 3 * j + 1], boot.sums[:, 3 * j + 2]
-    point = {
-        "ips": ips(float((w * r).sum()), n),
-        "snips": snips(float((w * r).sum()), float(w.sum())),
-        "dr": dr(float((w * r).sum()), float(cv.sum()), n),
-    }
-    reps = {"ips": ips(wr_b, boot.counts), "snips": snips(wr_b, w_b), "dr": dr(wr_b, cv_b, boot.counts)}
-    estimates = {}
-    for name in ("ips", "snips", "dr"):
-        estimate = float(point[name])
-        low, high = percentile_interval(np.asarray(reps[name]), CONFIDENCE)
-        estimates[name] = (
-            {"estimate": estimate, "low": _finite(low), "high": _finite(high)}
-            if math.isfinite(estimate)
-            else None
-        )
-    ess = float(w.sum() ** 2 / np.dot(w, w)) if n and np.dot(w, w) > 0 else None
+    total = np.sum(list(days.values()), axis=0) if days else np.zeros(len(DAY_SUMS))
+    ess = effective_sample_size(p)
     return {
         "name": spec.name,
         "arguments": spec.arguments,
         "policySource": spec.source,
         "summary": summary,
         "totalSummary": {
-            "timeStamp": iso_z(end),
+            "timeStamp": _iso(end),
             "aggregateTimeWindow": format_duration(max(0.0, (end - start).total_seconds())),
-            **_summary(w, r, pi_logged),
+            **_summary(total),
         },
-        "estimates": estimates,
-        "effectiveSampleSize": ess,
-        "maxWeight": float(w.max()) if n else None,
+        "estimates": {name: i.to_json() for name, i in intervals(p, boot, j, s.confidence).items()},
+        "effectiveSampleSize": ess if math.isfinite(ess) else None,
+        "maxWeight": p.max_w if p.n else None,
     }
 
 
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
+__all__ = ["CHUNK", "SUMMARY_WINDOW", "Z_95", "CandidateSpec", "LoggedEvent", "evaluate_events"]

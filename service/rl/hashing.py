@@ -284,6 +284,28 @@ class Featurizer:
             starts=side.starts,
         )
 
+    def rows_many(self, contexts: Sequence[HashedFeatures], sides: Sequence[ActionSide]) -> SparseRows:
+        """`rows_with` of several requests at once, their rows stacked in order (one numpy call per
+        step for all of them, not per request: offline evaluation scores thousands of logged
+        events; tests/rl/test_hashing.py checks it against `rows_with`)."""
+        for context, side in zip(contexts, sides, strict=True):
+            if context.shape != side.context_shape:
+                raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
+        hashes = [h for c in contexts for h in (*c.hashes, _NEUTRAL_HASH)]
+        values = [v for c in contexts for v in (*c.values, _NEUTRAL_VALUE)]
+        context_i = self._cut(np.concatenate(hashes) * np.uint64(_FNV_PRIME))
+        context_v = np.concatenate(values)
+        widths = np.array([1 + sum(n for _, n in c.shape) for c in contexts], dtype=np.int64)
+        entries = np.array([s.hashes.shape[0] for s in sides], dtype=np.int64)
+        first = np.repeat(np.cumsum(widths) - widths, entries)  # each entry's request's context, in the pool
+        mixed = first + np.concatenate([s.context for s in sides])
+        starts = [s.starts[:-1] + lo for s, lo in zip(sides, np.cumsum(entries) - entries, strict=True)]
+        return SparseRows(
+            indices=np.concatenate([s.hashes for s in sides]) ^ context_i[mixed],
+            values=np.concatenate([s.values for s in sides]) * context_v[mixed],
+            starts=np.concatenate([*starts, [int(entries.sum())]]).astype(np.int64),
+        )
+
     def _cut(self, hashes: NDArray[np.uint64]) -> NDArray[np.int64]:
         """Hashes cut to their low `bits` bits: indices of theta."""
         return (hashes & np.uint64(self.dimension - 1)).astype(np.int64)

@@ -219,3 +219,29 @@ def test_rows_are_the_same_entries_in_the_same_order_as_built_one_action_at_a_ti
         assert rows.indices.tolist() == indices
         assert rows.values.tolist() == values
         assert rows.starts.tolist() == starts
+
+
+def test_rows_many_stacks_the_rows_of_each_request_as_rows_with_makes_them() -> None:
+    rng = random.Random(2)
+    featurizer = Featurizer(bits=12, interactions=(("*", "*"),))
+    contexts, sides, one_by_one = [], [], []
+    for _ in range(40):
+        context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
+        actions = [
+            HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
+            for _ in range(rng.randint(1, 6))
+        ]
+        side = featurizer.action_side(context.shape, actions, [f"a{k}" for k in range(len(actions))])
+        contexts.append(context)
+        sides.append(side)
+        one_by_one.append(featurizer.rows_with(context, side))
+    stacked = featurizer.rows_many(contexts, sides)
+    assert stacked.n_rows == sum(r.n_rows for r in one_by_one)
+    row = 0
+    for rows in one_by_one:
+        for k in range(rows.n_rows):
+            for got, want in zip(stacked.row(row), rows.row(k), strict=True):
+                assert got.tolist() == want.tolist()
+            row += 1
+    with pytest.raises(ValueError, match="context of shape"):
+        featurizer.rows_many([HashedFeatures.of(flatten([{"q": {"z": 1.0, "y": 2.0}}]))], sides[:1])
