@@ -55,7 +55,7 @@ from service.personalizer import learning
 from service.personalizer.durations import format_duration
 from service.personalizer.learning import LoopMaths
 from service.rl import ranking
-from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, flatten
+from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray, IntArray
 
 SETTINGS = EvaluationSettings()
@@ -70,8 +70,8 @@ CHUNK = 1_000
 DAY_SUMS = ("ipsEstimatorNumerator", "ipsEstimatorDenominator", "snipsEstimatorDenominator",
             "nonZeroProbability", "sumOfSquares")  # fmt: skip
 """Per day and candidate: sum w r, n, sum w, events with pi(a) > 0, sum (w r)^2."""
-SIDES_KEPT = 4096
-"""Actions' hashed features (and their side of phi) kept for the action sets seen last."""
+KEPT = 4096
+"""Hashed contexts, action sets and their sides of phi kept (each) for those seen last."""
 
 
 @dataclass(frozen=True)
@@ -133,15 +133,42 @@ class CandidateSpec:
         )
 
 
+Key = tuple[int, tuple[tuple[str, str], ...]]
+"""A featurizer's settings (bits, interactions): candidates that share them share phi."""
+
+
 @dataclass
 class _Event:
     """One event of a chunk as pass 1 scores it."""
 
     event: LoggedEvent
-    allowed: BoolArray
     context: HashedFeatures
-    sides: dict[tuple[int, tuple[tuple[str, str], ...]], tuple[ActionSide, Featurizer]]
-    pi: list[FloatArray | None]  # per candidate, over the offered actions
+    sides: dict[Key, ActionSide]
+
+
+@dataclass
+class _Chunk:
+    """Consecutive events, their offered actions laid flat: event i's are ``offsets[i]:offsets[i+1]``."""
+
+    events: list[_Event]
+    allowed: BoolArray  # (m,): not excluded
+    offsets: IntArray  # (n + 1,)
+
+    @property
+    def sizes(self) -> IntArray:
+        return np.diff(self.offsets)
+
+    def allowed_of(self, i: int) -> BoolArray:
+        return self.allowed[self.offsets[i] : self.offsets[i + 1]]
+
+    @classmethod
+    def of(cls, events: list[_Event]) -> _Chunk:
+        allowed = []
+        for e in events:
+            excluded = set(e.event.excluded)
+            allowed.extend(str(a["id"]) not in excluded for a in e.event.actions)
+        sizes = [len(e.event.actions) for e in events]
+        return cls(events, np.array(allowed, dtype=np.bool_), np.concatenate(([0], np.cumsum(sizes))))
 
 
 class _Scorer:
@@ -153,92 +180,115 @@ class _Scorer:
         self.theta: FloatArray | None = None
         self.baseline = 0.0
         if self.maths is not None:
+            self.featurizer = self.maths.featurizer
             self.theta = np.zeros(1 << self.maths.bits)
             if spec.kind == "theta" and spec.theta is not None:
                 self.theta[np.asarray(spec.theta["indices"], dtype=np.int64)] = spec.theta["values"]
 
-    def key(self) -> tuple[int, tuple[tuple[str, str], ...]] | None:
+    def key(self) -> Key | None:
         return None if self.maths is None else (self.maths.bits, self.maths.interactions)
 
-    def score(self, j: int, events: Sequence[_Event]) -> None:
-        """Fills ``pi[j]`` of every event of the chunk, in order."""
-        kind = self.spec.kind
-        if kind == "theta":  # a fixed theta: the chunk's softmaxes at once
-            for e, pi in zip(events, self._softmax(events), strict=True):
-                e.pi[j] = pi
-            return
-        for e in events:
-            if kind == "logging":
-                e.pi[j] = e.event.served()
-            elif kind == "baseline":
-                first = np.zeros(len(e.allowed))
-                first[int(np.flatnonzero(e.allowed)[0])] = 1.0
-                e.pi[j] = first
-            elif kind == "uniform":
-                e.pi[j] = e.allowed / int(e.allowed.sum())
-            else:
-                (e.pi[j],) = self._softmax([e])
-                self._learn(e)
+    def score(self, chunk: _Chunk) -> FloatArray:
+        """pi over every offered action of the chunk's events, laid flat as the chunk's."""
+        kind, sizes = self.spec.kind, chunk.sizes
+        if kind == "logging":
+            return np.concatenate([e.event.served() for e in chunk.events])
+        if kind == "uniform":
+            k_allowed = np.add.reduceat(chunk.allowed, chunk.offsets[:-1])
+            out: FloatArray = chunk.allowed / np.repeat(k_allowed, sizes)
+            return out
+        if kind == "baseline":  # all mass on each event's first action not excluded
+            allowed_at = np.flatnonzero(chunk.allowed)
+            first = np.zeros(len(chunk.allowed))
+            first[allowed_at[np.searchsorted(allowed_at, chunk.offsets[:-1])]] = 1.0
+            return first
+        if kind == "theta":  # a fixed theta: the chunk's scores and softmaxes at once
+            z = ranking.scores(self.theta, self._rows(chunk.events))  # type: ignore[arg-type]
+            return self._softmax(z, chunk)
+        pis = []  # a learner: each event by the theta of the events before it
+        for i, e in enumerate(chunk.events):
+            one = _Chunk([e], chunk.allowed_of(i), np.array([0, sizes[i]]))
+            pis.append(self._softmax(ranking.scores(self.theta, self._rows([e])), one))  # type: ignore[arg-type]
+            self._learn(e, one.allowed)
+        return np.concatenate(pis)
 
-    def _rows(self, e: _Event) -> Any:
-        side, featurizer = e.sides[self.key()]  # type: ignore[index]
-        return featurizer.rows_with(e.context, side)
+    def _rows(self, events: Sequence[_Event]) -> SparseRows:
+        key = self.key()
+        assert key is not None
+        if len(events) == 1:
+            return self.featurizer.rows_with(events[0].context, events[0].sides[key])
+        return self.featurizer.rows_many([e.context for e in events], [e.sides[key] for e in events])
 
-    def _softmax(self, events: Sequence[_Event]) -> list[FloatArray]:
-        """The served distribution's formula (learning.serve_scores'), for events grouped by how many
-        actions they offer and allow (one floor each)."""
-        assert self.maths is not None and self.theta is not None
-        out: list[FloatArray | None] = [None] * len(events)
+    def _softmax(self, z: FloatArray, chunk: _Chunk) -> FloatArray:
+        """The served distribution's formula (learning.serve_scores') of the scores ``z`` (flat), for
+        events grouped by how many actions they offer and allow (one floor each)."""
+        assert self.maths is not None
+        out = np.empty_like(z)
+        sizes, offsets = chunk.sizes, chunk.offsets
+        k_allowed = np.add.reduceat(chunk.allowed, offsets[:-1])
         groups: dict[tuple[int, int], list[int]] = {}
-        z_of = [ranking.scores(self.theta, self._rows(e)) for e in events]
-        for i, e in enumerate(events):
-            groups.setdefault((len(e.allowed), int(e.allowed.sum())), []).append(i)
-        for (_, k_allowed), members in groups.items():
-            floor = self.maths.exploration_percentage / 100.0 / k_allowed
-            z = np.stack([z_of[i] for i in members])
-            mask = np.stack([events[i].allowed for i in members])
-            prs, _, _ = ranking.rank_many(z, np.zeros(len(members)), allowed=mask, min_probability=floor)
-            for row, i in enumerate(members):
-                out[i] = prs[row]
-        return [p for p in out if p is not None]
+        for i, key in enumerate(zip(sizes.tolist(), k_allowed.tolist(), strict=True)):
+            groups.setdefault(key, []).append(i)
+        for (k, allowed_k), members in groups.items():
+            at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
+            floor = self.maths.exploration_percentage / 100.0 / allowed_k
+            prs, _, _ = ranking.rank_many(
+                z[at].reshape(-1, k), np.zeros(len(members)),
+                allowed=chunk.allowed[at].reshape(-1, k), min_probability=floor,
+            )  # fmt: skip
+            out[at] = prs.ravel()
+        return out
 
-    def _learn(self, e: _Event) -> None:
+    def _learn(self, e: _Event, allowed: BoolArray) -> None:
         assert self.maths is not None and self.theta is not None
-        floor = self.maths.exploration_percentage / 100.0 / int(e.allowed.sum())
+        floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
         ev = e.event
         with contextlib.suppress(FloatingPointError):  # as the loop does: that event is not learned from
             self.baseline = learning.learn(
-                self.maths, self.theta, self.baseline, self._rows(e), e.allowed, ev.chosen, floor, ev.reward
+                self.maths, self.theta, self.baseline, self._rows([e]), allowed, ev.chosen, floor, ev.reward
             )
 
 
-class _Sides:
-    """Each action set's hashed features and its side of phi per featurizer, kept for the sets seen
-    last (an application offers the same actions again and again; hashing them is most of a rank)."""
+class _Hashed:
+    """Hashed features of the contexts and action sets seen last, and the actions' side of phi per
+    featurizer: an application sends the same actions (and often the same contexts) again and
+    again, and hashing them was most of an event's time. FeatureError: features that cannot be read."""
 
-    def __init__(self, keys: Iterable[tuple[int, tuple[tuple[str, str], ...]]]) -> None:
+    def __init__(self, keys: Iterable[Key]) -> None:
         self.featurizers = {k: Featurizer(bits=k[0], interactions=k[1]) for k in keys}
-        self.kept: dict[bytes, list[HashedFeatures]] = {}
+        self.contexts: dict[bytes, HashedFeatures] = {}
+        self.actions: dict[bytes, list[HashedFeatures]] = {}
         self.sides: dict[tuple[Any, ...], ActionSide] = {}
 
-    def of(self, e: LoggedEvent, context: HashedFeatures) -> dict[Any, tuple[ActionSide, Featurizer]]:
-        """FeatureError for features that cannot be read."""
+    def context(self, e: LoggedEvent) -> HashedFeatures:
+        text = orjson.dumps(e.context)
+        hashed = self.contexts.get(text)
+        if hashed is None:
+            hashed = HashedFeatures.of(flatten(e.context))
+            self._keep(self.contexts)[text] = hashed
+        return hashed
+
+    def sides_of(self, e: LoggedEvent, context: HashedFeatures) -> dict[Key, ActionSide]:
         text = orjson.dumps(e.actions)
-        actions = self.kept.get(text)
+        actions = self.actions.get(text)
         if actions is None:
             actions = [HashedFeatures.of(flatten(a["features"])) for a in e.actions]
-            if len(self.kept) >= SIDES_KEPT:
-                self.kept.clear()
-                self.sides.clear()
-            self.kept[text] = actions
+            self._keep(self.actions)[text] = actions
         out = {}
-        ids = [str(a["id"]) for a in e.actions]
         for key, featurizer in self.featurizers.items():
             side = self.sides.get((key, text, context.shape))
             if side is None:
-                side = self.sides[(key, text, context.shape)] = featurizer.action_side(context.shape, actions, ids)
-            out[key] = (side, featurizer)
+                ids = [str(a["id"]) for a in e.actions]
+                side = featurizer.action_side(context.shape, actions, ids)
+                self._keep(self.sides)[(key, text, context.shape)] = side
+            out[key] = side
         return out
+
+    @staticmethod
+    def _keep(cache: dict[Any, Any]) -> dict[Any, Any]:
+        if len(cache) >= KEPT:
+            cache.clear()
+        return cache
 
 
 @dataclass
@@ -275,7 +325,7 @@ def evaluate_events(
     result whatever ``chunk``."""
     s = settings
     scorers = [_Scorer(spec) for spec in specs]
-    sides = _Sides({k for sc in scorers if (k := sc.key()) is not None})
+    hashed = _Hashed({k for sc in scorers if (k := sc.key()) is not None})
     model = CrossFittedRidge((1,), (1 << s.context_bits) + 1, folds=s.folds, ridge=s.ridge, max_joint=1)
     ids: dict[str, int] = {}
     ticker = Ticker(progress, should_stop, None)
@@ -292,8 +342,9 @@ def evaluate_events(
             kept: list[_Event] = []
             for ev in batch:
                 try:
-                    context = HashedFeatures.of(flatten(ev.context))
-                    kept.append(_Event(ev, ev.allowed(), context, sides.of(ev, context), [None] * len(specs)))
+                    context = hashed.context(ev)
+                    sides = hashed.sides_of(ev, context)
+                    kept.append(_Event(ev, context, sides))
                 except FeatureError:
                     skipped += 1
             if kept:
@@ -347,21 +398,18 @@ def _pass_one(
     context_bits: int,
 ) -> list[NDArray[Any]]:
     """Scores a chunk, adds it to the reward model, and returns what pass 2 reads of it."""
-    for j, scorer in enumerate(scorers):
-        scorer.score(j, kept)
+    chunk = _Chunk.of(kept)
+    pi = np.stack([scorer.score(chunk) for scorer in scorers])
     evs = [e.event for e in kept]
-    sizes = np.array([len(ev.actions) for ev in evs], dtype=np.int64)
-    offsets = np.concatenate(([0], np.cumsum(sizes)))
     groups = np.array([ids.setdefault(str(a["id"]), len(ids)) for ev in evs for a in ev.actions], np.int64)
-    chosen = offsets[:-1] + np.array([ev.chosen for ev in evs], dtype=np.int64)
+    chosen = chunk.offsets[:-1] + np.array([ev.chosen for ev in evs], dtype=np.int64)
     rewards = np.array([ev.reward for ev in evs], dtype=np.float64)
     mu = np.array([ev.probability for ev in evs], dtype=np.float64)
-    day = np.array([int((ev.created_at - window_start) / SUMMARY_WINDOW) for ev in evs], dtype=np.int64)
-    pi = np.stack([np.concatenate([e.pi[j] for e in kept]) for j in range(len(scorers))])  # type: ignore[misc]
+    day = np.array([(ev.created_at - window_start) // SUMMARY_WINDOW for ev in evs], dtype=np.int64)
     x = _context_columns([e.context for e in kept], context_bits)
     model.reserve(len(ids))
     model.accumulate(start, x, groups[chosen][:, None], rewards)
-    return [x, rewards, mu, day, offsets, groups, chosen, pi]
+    return [x, rewards, mu, day, chunk.offsets, groups, chosen, pi]
 
 
 def _context_columns(contexts: Sequence[HashedFeatures], bits: int) -> FloatArray:
