@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,14 +26,14 @@ class ArraySpool:
     def _path(self, index: int) -> Path:
         return self.directory / f"chunk-{index:06d}.npy"
 
-    def write(self, arrays: Sequence[NDArray[np.generic]]) -> None:
+    def write(self, arrays: Sequence[NDArray[Any]]) -> None:
         with self._path(self.chunks).open("wb") as f:
             np.save(f, np.array(len(arrays)), allow_pickle=False)
             for array in arrays:
                 np.save(f, array, allow_pickle=False)
         self.chunks += 1
 
-    def replay(self) -> Iterator[list[NDArray[np.generic]]]:
+    def replay(self) -> Iterator[list[NDArray[Any]]]:
         for index in range(self.chunks):
             with self._path(index).open("rb") as f:
                 count = int(np.load(f, allow_pickle=False))

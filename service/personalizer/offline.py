@@ -163,7 +163,7 @@ class _Chunk:
 
     @classmethod
     def of(cls, events: list[_Event]) -> _Chunk:
-        allowed = []
+        allowed: list[bool] = []
         for e in events:
             excluded = set(e.event.excluded)
             allowed.extend(str(a["id"]) not in excluded for a in e.event.actions)
@@ -365,7 +365,9 @@ def evaluate_events(
             done += _pass_two(arrays, model, done, seed, boot, point, days)
             ticker.tick(int(arrays[1].shape[0]))
     policy_results = [
-        _policy_result(spec, point[j], boot, j, {d: v[j] for d, v in sorted(days.sums.items())}, start, end, s)
+        _policy_result(
+            spec, point[j], boot, j, {d: v[j] for d, v in sorted(days.sums.items())}, start, end, s
+        )
         for j, spec in enumerate(specs)
     ]
     return {
@@ -458,7 +460,7 @@ def _pass_two(
     return n
 
 
-def _summary(sums: Sequence[float]) -> dict[str, Any]:
+def _summary(sums: FloatArray) -> dict[str, Any]:
     """Personalizer's PolicyResultSummary fields from DAY_SUMS: IPS and its normal 95% half-width."""
     numerator, n, snips_denominator, nonzero, squares = (float(v) for v in sums)
     spread = max(0.0, squares / n - (numerator / n) ** 2) if n else math.nan
@@ -488,7 +490,11 @@ def _policy_result(
     s: EvaluationSettings,
 ) -> dict[str, Any]:
     summary = [
-        {"timeStamp": _iso(start + d * SUMMARY_WINDOW), "aggregateTimeWindow": SUMMARY_WINDOW_TEXT, **_summary(v)}
+        {
+            "timeStamp": _iso(start + d * SUMMARY_WINDOW),
+            "aggregateTimeWindow": SUMMARY_WINDOW_TEXT,
+            **_summary(v),
+        }
         for d, v in days.items()
     ]
     total = np.sum(list(days.values()), axis=0) if days else np.zeros(len(DAY_SUMS))
