@@ -13,6 +13,16 @@ twice by the reader alone (service/evaluation/reader.py, the two passes the esti
 
 Usage: ``python bench/evaluation.py [--sizes 100000,1000000] [--backends sqlite,postgresql]
 [--postgres URL]``.
+
+``--personalizer [--old-tree PATH]``: a Personalizer evaluation (service/personalizer/offline.py,
+the engine of service/evaluation behind Personalizer's shapes) of 250,000, 500,000 and 1,000,000
+rank events with the four candidates every evaluation scores (the online policy, the baseline,
+random, the current model), each in a fresh subprocess that reports its wall time and peak memory
+(VmHWM). The events are made as they are read (five actions, a fresh numeric context each, so no
+cache helps), by a generator whose own time is measured alone as a baseline; the database read is
+not in it (its reader is service/personalizer/evaluations.py's). With ``--old-tree`` (a checkout of
+the commit before, e.g. ``git worktree add /tmp/old-eval main``), the old engine over the first
+100,000 events is the baseline measured in the same run: its time per event and its peak memory.
 """
 
 from __future__ import annotations
@@ -280,14 +290,122 @@ def bench_backend(name: str, url: str, sizes: list[int]) -> None:
     )
 
 
+PERSONALIZER_SIZES = (250_000, 500_000, 1_000_000)
+PERSONALIZER_OLD_SIZE = 100_000
+PERSONALIZER_ACTIONS = 5
+
+
+def personalizer_events(n: int) -> Any:
+    """n rank events, made as they are read: a fresh numeric context each, five actions with a topic
+    each, served uniformly, rewards with a hidden preference of each user kind (over ten days)."""
+    from service.personalizer.offline import LoggedEvent
+
+    rng = np.random.default_rng(11)
+    ids = [f"article-{k}" for k in range(PERSONALIZER_ACTIONS)]
+    actions = [{"id": i, "features": [{"topic": {"name": i, "length": 1.0 + k}}]} for k, i in enumerate(ids)]
+    ranking = [{"id": i, "probability": 1 / PERSONALIZER_ACTIONS} for i in ids]
+    block = 10_000
+    for lo in range(0, n, block):
+        m = min(block, n - lo)
+        ages, kinds = rng.random(m), rng.integers(0, 2, m)
+        chosen = rng.integers(0, PERSONALIZER_ACTIONS, m)
+        rewards = (chosen == 3 * kinds).astype(float) + 0.1 * rng.normal(size=m)
+        for j in range(m):
+            yield LoggedEvent(
+                created_at=START + timedelta(seconds=(lo + j) * 864_000 / n),
+                context=[{"user": {"age": float(ages[j]), "kind": "ab"[int(kinds[j])]}}],
+                actions=actions, excluded=[], ranking=ranking, chosen=int(chosen[j]),
+                probability=1 / PERSONALIZER_ACTIONS, reward=float(rewards[j]),
+            )  # fmt: skip
+
+
+def child_personalizer(n: int, generate_only: bool) -> None:
+    """In a fresh process (the tree on PYTHONPATH): one evaluation of n events, or only their making."""
+    from service.personalizer.offline import CandidateSpec, evaluate_events
+
+    settings = {"bits": 18, "interactions": [["*", "*"]], "epsilon": 0.2}
+    theta: dict[str, list[Any]] = {"indices": [5, 77, 1234, 99_999], "values": [0.3, -0.2, 0.5, 0.1]}
+    specs = [
+        CandidateSpec("Online policy", "", "Online", "logging"),
+        CandidateSpec("Baseline", "", "Baseline", "baseline"),
+        CandidateSpec("Random", "", "Random", "uniform"),
+        CandidateSpec("Current model", "", "CurrentModel", "theta", settings=settings, theta=theta),
+    ]
+    t0 = time.perf_counter()
+    if generate_only:
+        events = sum(1 for _ in personalizer_events(n))
+        result: dict[str, Any] = {}
+    else:
+        end = START + timedelta(days=10)
+        result = evaluate_events(personalizer_events(n), specs, seed=1, start=START, end=end) if n else {}
+        events = result.get("events", 0)
+    seconds = time.perf_counter() - t0
+    dr = {p["name"]: p["estimates"]["dr"] for p in result.get("policyResults", [])}
+    print(json.dumps({"events": events, "seconds": seconds, "maxrss_mb": _maxrss_mb(), "dr": dr}))
+
+
+def personalizer_figures(tree: Path, n: int, generate_only: bool = False) -> dict[str, Any]:
+    args = [str(n), *(["--generate-only"] if generate_only else [])]
+    out = subprocess.run(
+        [sys.executable, __file__, "--personalizer-child", *args], capture_output=True, text=True,
+        check=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(tree)},
+    )  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
+
+
+def bench_personalizer(old_tree: Path | None) -> None:
+    idle = personalizer_figures(ROOT, 0)
+    print(f"\n## Personalizer evaluations ({PERSONALIZER_ACTIONS} actions, 4 candidates, engine only)")
+    print(f"baseline: the process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
+    old = None
+    if old_tree is not None:
+        old = personalizer_figures(old_tree, PERSONALIZER_OLD_SIZE)
+        print(
+            f"baseline: the old engine ({old_tree}) over {PERSONALIZER_OLD_SIZE:,} events: "
+            f"{old['seconds']:.1f} s ({old['seconds'] / PERSONALIZER_OLD_SIZE * 1e6:.0f} us/event), "
+            f"peak {old['maxrss_mb']:.0f} MB ({old['maxrss_mb'] - idle['maxrss_mb']:.0f} MB above idle)"
+        )
+    print(
+        "| events | evaluation (s) | making the events alone (s) | us/event | vs old engine | peak MB | "
+        "above idle MB |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|")
+    rows = []
+    for n in PERSONALIZER_SIZES:
+        made = personalizer_figures(ROOT, n, generate_only=True)
+        work = personalizer_figures(ROOT, n)
+        assert work["events"] == n, work
+        per_event = work["seconds"] / n * 1e6
+        ratio = f"{old['seconds'] / PERSONALIZER_OLD_SIZE * 1e6 / per_event:.1f}x faster" if old else "-"
+        rows.append(work)
+        print(
+            f"| {n:,} | {work['seconds']:.1f} | {made['seconds']:.1f} | {per_event:.1f} | {ratio} | "
+            f"{work['maxrss_mb']:.0f} | {work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
+        )
+    first, last = rows[0], rows[-1]
+    print(
+        f"{PERSONALIZER_SIZES[-1] // PERSONALIZER_SIZES[0]}x the events: "
+        f"{last['seconds'] / first['seconds']:.1f}x the time, "
+        f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory; DR at 1,000,000: "
+        + ", ".join(f"{k} {v['estimate']:+.4f}" for k, v in last["dr"].items())
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--personalizer", action="store_true", help="the Personalizer evaluation instead")
+    parser.add_argument("--old-tree", type=Path, help="--personalizer: a checkout of the old engine")
+    parser.add_argument("--personalizer-child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--sizes", default="100000,1000000")
     parser.add_argument("--backends", default="sqlite,postgresql")
     parser.add_argument("--postgres", default="postgresql+psycopg://postgres@127.0.0.1:5432")
     parser.add_argument("--work", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--read", nargs=3, metavar=("URL", "POLICY", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.personalizer_child is not None:
+        child_personalizer(args.personalizer_child, args.generate_only)
+        return
     if args.work:
         child_work(args.work)
         return
@@ -299,6 +417,9 @@ def main() -> None:
         f"bench/evaluation.py: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}, "
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
     )
+    if args.personalizer:
+        bench_personalizer(args.old_tree)
+        return
     for backend in args.backends.split(","):
         if backend == "sqlite":
             with tempfile.TemporaryDirectory() as tmp:

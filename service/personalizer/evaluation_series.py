@@ -19,14 +19,15 @@ the evaluation's whole window (the v1.0 body's).
 
 from __future__ import annotations
 
-import math
 from datetime import datetime
 from typing import Any
+
+import numpy as np
 
 from service.db import as_utc, iso_z
 from service.personalizer.errors import bad_request
 from service.personalizer.evaluation_models import COMPLETED, FAILED, PersonalizerEvaluation
-from service.personalizer.offline import SUMMARY_WINDOW, Z_95
+from service.personalizer.offline import DAY_SUMS, SUMMARY_WINDOW, ips_summary
 
 INTERVAL_MINUTES = int(SUMMARY_WINDOW.total_seconds() // 60)
 REFERENCE_INTERVALS = (5, 60, 360, 720, 1440)
@@ -106,11 +107,9 @@ def _policy_series(policy: dict[str, Any], start: datetime, end: datetime, windo
 
 def _estimate(days: list[dict[str, Any]]) -> dict[str, Any]:
     """IPS over `days` and its normal 95% interval, from their sums."""
-    n = sum(float(d["ipsEstimatorDenominator"]) for d in days)
-    if n <= 0:
+    sums = np.array([[float(d[k]) for k in DAY_SUMS] for d in days]).reshape(-1, len(DAY_SUMS))
+    total = ips_summary(sums.sum(axis=0))
+    mean, half = total["averageReward"], total["confidenceInterval"]
+    if mean is None or half is None:
         return {"expectedReward": None, "confidenceInterval": None}
-    total = sum(float(d["ipsEstimatorNumerator"]) for d in days)
-    squares = sum(float(d["sumOfSquares"]) for d in days)
-    mean = total / n
-    half = Z_95 * math.sqrt(max(0.0, squares / n - mean * mean) / n)
     return {"expectedReward": mean, "confidenceInterval": [mean - half, mean + half]}

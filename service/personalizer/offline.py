@@ -460,8 +460,9 @@ def _pass_two(
     return n
 
 
-def _summary(sums: FloatArray) -> dict[str, Any]:
-    """Personalizer's PolicyResultSummary fields from DAY_SUMS: IPS and its normal 95% half-width."""
+def ips_summary(sums: FloatArray) -> dict[str, Any]:
+    """Personalizer's PolicyResultSummary fields from DAY_SUMS (of one day, or added over several):
+    IPS and its normal approximation's 95% half-width, ``1.96 sqrt((sum (w r)^2 / n - IPS^2) / n)``."""
     numerator, n, snips_denominator, nonzero, squares = (float(v) for v in sums)
     spread = max(0.0, squares / n - (numerator / n) ** 2) if n else math.nan
     return {
@@ -493,7 +494,7 @@ def _policy_result(
         {
             "timeStamp": _iso(start + d * SUMMARY_WINDOW),
             "aggregateTimeWindow": SUMMARY_WINDOW_TEXT,
-            **_summary(v),
+            **ips_summary(v),
         }
         for d, v in days.items()
     ]
@@ -507,7 +508,7 @@ def _policy_result(
         "totalSummary": {
             "timeStamp": _iso(end),
             "aggregateTimeWindow": format_duration(max(0.0, (end - start).total_seconds())),
-            **_summary(total),
+            **ips_summary(total),
         },
         "estimates": {name: i.to_json() for name, i in intervals(p, boot, j, s.confidence).items()},
         "effectiveSampleSize": ess if math.isfinite(ess) else None,
@@ -515,4 +516,6 @@ def _policy_result(
     }
 
 
-__all__ = ["CHUNK", "SUMMARY_WINDOW", "Z_95", "CandidateSpec", "LoggedEvent", "evaluate_events"]
+__all__ = [
+    "CHUNK", "DAY_SUMS", "SUMMARY_WINDOW", "CandidateSpec", "LoggedEvent", "evaluate_events", "ips_summary",
+]  # fmt: skip
