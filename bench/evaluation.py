@@ -339,9 +339,10 @@ def child_personalizer(n: int, generate_only: bool) -> None:
         end = START + timedelta(days=10)
         result = evaluate_events(personalizer_events(n), specs, seed=1, start=START, end=end) if n else {}
         events = result.get("events", 0)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time()
     dr = {p["name"]: p["estimates"]["dr"] for p in result.get("policyResults", [])}
-    print(json.dumps({"events": events, "seconds": seconds, "maxrss_mb": _maxrss_mb(), "dr": dr}))
+    figures = {"events": events, "seconds": seconds, "cpu": cpu, "maxrss_mb": _maxrss_mb(), "dr": dr}
+    print(json.dumps(figures))
 
 
 def personalizer_figures(tree: Path, n: int, generate_only: bool = False) -> dict[str, Any]:
@@ -354,35 +355,37 @@ def personalizer_figures(tree: Path, n: int, generate_only: bool = False) -> dic
 
 
 def bench_personalizer(old_tree: Path | None) -> None:
+    """Each size in its own process; with an old tree, both engines over the first 100,000 events
+    back to back (this machine is shared: a ratio of runs minutes apart measures the load)."""
     idle = personalizer_figures(ROOT, 0)
     print(f"\n## Personalizer evaluations ({PERSONALIZER_ACTIONS} actions, 4 candidates, engine only)")
     print(f"baseline: the process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
-    old = None
-    if old_tree is not None:
-        old = personalizer_figures(old_tree, PERSONALIZER_OLD_SIZE)
-        print(
-            f"baseline: the old engine ({old_tree}) over {PERSONALIZER_OLD_SIZE:,} events: "
-            f"{old['seconds']:.1f} s ({old['seconds'] / PERSONALIZER_OLD_SIZE * 1e6:.0f} us/event), "
-            f"peak {old['maxrss_mb']:.0f} MB ({old['maxrss_mb'] - idle['maxrss_mb']:.0f} MB above idle)"
-        )
     print(
-        "| events | evaluation (s) | making the events alone (s) | us/event | vs old engine | peak MB | "
-        "above idle MB |"
+        "| tree | events | wall (s) | CPU (s) | making the events alone, CPU (s) | CPU us/event | peak MB "
+        "| above idle MB |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    rows = []
-    for n in PERSONALIZER_SIZES:
-        made = personalizer_figures(ROOT, n, generate_only=True)
-        work = personalizer_figures(ROOT, n)
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
+    runs = [(old_tree, PERSONALIZER_OLD_SIZE)] if old_tree else []
+    runs += [(ROOT, PERSONALIZER_OLD_SIZE)] if old_tree else []
+    runs += [(ROOT, n) for n in PERSONALIZER_SIZES]
+    figures = {}
+    for tree, n in runs:
+        made = personalizer_figures(tree, n, generate_only=True)
+        work = personalizer_figures(tree, n)
         assert work["events"] == n, work
-        per_event = work["seconds"] / n * 1e6
-        ratio = f"{old['seconds'] / PERSONALIZER_OLD_SIZE * 1e6 / per_event:.1f}x faster" if old else "-"
-        rows.append(work)
+        figures[(tree, n)] = work
         print(
-            f"| {n:,} | {work['seconds']:.1f} | {made['seconds']:.1f} | {per_event:.1f} | {ratio} | "
-            f"{work['maxrss_mb']:.0f} | {work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
+            f"| {'old' if tree == old_tree else 'new'} | {n:,} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
+            f"{made['cpu']:.1f} | {work['cpu'] / n * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
+            f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
         )
-    first, last = rows[0], rows[-1]
+    if old_tree:
+        old, new = figures[(old_tree, PERSONALIZER_OLD_SIZE)], figures[(ROOT, PERSONALIZER_OLD_SIZE)]
+        print(
+            f"{PERSONALIZER_OLD_SIZE:,} events: the new engine takes {new['cpu'] / old['cpu']:.2f}x the old "
+            f"one's CPU time and {new['seconds'] / old['seconds']:.2f}x its wall time"
+        )
+    first, last = figures[(ROOT, PERSONALIZER_SIZES[0])], figures[(ROOT, PERSONALIZER_SIZES[-1])]
     print(
         f"{PERSONALIZER_SIZES[-1] // PERSONALIZER_SIZES[0]}x the events: "
         f"{last['seconds'] / first['seconds']:.1f}x the time, "

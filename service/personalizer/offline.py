@@ -39,6 +39,7 @@ import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
+from functools import partial
 from itertools import islice
 from typing import Any
 
@@ -84,10 +85,6 @@ class LoggedEvent:
     chosen: int
     probability: float
     reward: float
-
-    def allowed(self) -> BoolArray:
-        excluded = set(self.excluded)
-        return np.array([str(a["id"]) not in excluded for a in self.actions])
 
     def served(self) -> FloatArray:
         by_id = {str(r["id"]): float(r["probability"]) for r in self.ranking}
@@ -250,45 +247,38 @@ class _Scorer:
 
 
 class _Hashed:
-    """Hashed features of the contexts and action sets seen last, and the actions' side of phi per
-    featurizer: an application sends the same actions (and often the same contexts) again and
-    again, and hashing them was most of an event's time. FeatureError: features that cannot be read."""
+    """Hashed contexts, action sets and the actions' side of phi per featurizer, kept for the ones
+    seen last (KEPT): an application offers the same actions again and again, and often the same
+    contexts, and hashing them is most of an event's time. FeatureError: unreadable features."""
 
     def __init__(self, keys: Iterable[Key]) -> None:
         self.featurizers = {k: Featurizer(bits=k[0], interactions=k[1]) for k in keys}
-        self.contexts: dict[bytes, HashedFeatures] = {}
-        self.actions: dict[bytes, list[HashedFeatures]] = {}
-        self.sides: dict[tuple[Any, ...], ActionSide] = {}
+        self.kept: dict[tuple[Any, ...], Any] = {}
 
-    def context(self, e: LoggedEvent) -> HashedFeatures:
-        text = orjson.dumps(e.context)
-        hashed = self.contexts.get(text)
-        if hashed is None:
-            hashed = HashedFeatures.of(flatten(e.context))
-            self._keep(self.contexts)[text] = hashed
-        return hashed
+    def _get(self, key: tuple[Any, ...], make: Callable[[], Any]) -> Any:
+        found = self.kept.get(key)
+        if found is None:
+            if len(self.kept) >= KEPT:
+                self.kept.clear()
+            found = self.kept[key] = make()
+        return found
 
-    def sides_of(self, e: LoggedEvent, context: HashedFeatures) -> dict[Key, ActionSide]:
+    def event(self, e: LoggedEvent) -> _Event:
+        context: HashedFeatures = self._get(
+            ("c", orjson.dumps(e.context)), lambda: HashedFeatures.of(flatten(e.context))
+        )
         text = orjson.dumps(e.actions)
-        actions = self.actions.get(text)
-        if actions is None:
-            actions = [HashedFeatures.of(flatten(a["features"])) for a in e.actions]
-            self._keep(self.actions)[text] = actions
-        out = {}
-        for key, featurizer in self.featurizers.items():
-            side = self.sides.get((key, text, context.shape))
-            if side is None:
-                ids = [str(a["id"]) for a in e.actions]
-                side = featurizer.action_side(context.shape, actions, ids)
-                self._keep(self.sides)[(key, text, context.shape)] = side
-            out[key] = side
-        return out
-
-    @staticmethod
-    def _keep(cache: dict[Any, Any]) -> dict[Any, Any]:
-        if len(cache) >= KEPT:
-            cache.clear()
-        return cache
+        actions = self._get(
+            ("a", text), lambda: [HashedFeatures.of(flatten(a["features"])) for a in e.actions]
+        )
+        ids = [str(a["id"]) for a in e.actions]
+        sides = {
+            key: self._get(
+                ("s", key, text, context.shape), partial(f.action_side, context.shape, actions, ids)
+            )
+            for key, f in self.featurizers.items()
+        }
+        return _Event(e, context, sides)
 
 
 @dataclass
@@ -342,9 +332,7 @@ def evaluate_events(
             kept: list[_Event] = []
             for ev in batch:
                 try:
-                    context = hashed.context(ev)
-                    sides = hashed.sides_of(ev, context)
-                    kept.append(_Event(ev, context, sides))
+                    kept.append(hashed.event(ev))
                 except FeatureError:
                     skipped += 1
             if kept:
