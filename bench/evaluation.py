@@ -21,12 +21,14 @@ random, the current model), each in a fresh subprocess that reports its wall tim
 (VmHWM). The events are made as they are read (five actions, a fresh numeric context each, so no
 cache helps), by a generator whose own time is measured alone as a baseline; the database read is
 not in it (its reader is service/personalizer/evaluations.py's). With ``--old-tree`` (a checkout of
-the commit before, e.g. ``git worktree add /tmp/old-eval main``), the old engine over the first
-100,000 events is the baseline measured in the same run: its time per event and its peak memory.
+the commit before, e.g. ``git worktree add /tmp/old-eval main``; the children put it first on
+sys.path), the old engine and the new one over the first 50,000 events, back to back, are the
+baseline measured in the same run: their CPU time per event and their peak memory.
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -34,10 +36,11 @@ from pathlib import Path
 # the standard library's `http`: put the repository there instead (as bench/queue.py does).
 if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path[0] = str(Path(__file__).resolve().parents[1])
+if "PGS_BENCH_TREE" in os.environ:  # --personalizer's children: the tree to measure comes first
+    sys.path.insert(0, os.environ["PGS_BENCH_TREE"])
 
 import argparse
 import json
-import os
 import resource
 import subprocess
 import tempfile
@@ -291,7 +294,7 @@ def bench_backend(name: str, url: str, sizes: list[int]) -> None:
 
 
 PERSONALIZER_SIZES = (250_000, 500_000, 1_000_000)
-PERSONALIZER_OLD_SIZE = 100_000
+PERSONALIZER_OLD_SIZE = 50_000
 PERSONALIZER_ACTIONS = 5
 
 
@@ -324,7 +327,8 @@ def child_personalizer(n: int, generate_only: bool) -> None:
     from service.personalizer.offline import CandidateSpec, evaluate_events
 
     settings = {"bits": 18, "interactions": [["*", "*"]], "epsilon": 0.2}
-    theta: dict[str, list[Any]] = {"indices": [5, 77, 1234, 99_999], "values": [0.3, -0.2, 0.5, 0.1]}
+    weights = np.random.default_rng(12).normal(0, 0.5, 1 << 18)  # a model that prefers some articles
+    theta: dict[str, list[Any]] = {"indices": list(range(1 << 18)), "values": weights.tolist()}
     specs = [
         CandidateSpec("Online policy", "", "Online", "logging"),
         CandidateSpec("Baseline", "", "Baseline", "baseline"),
@@ -349,13 +353,13 @@ def personalizer_figures(tree: Path, n: int, generate_only: bool = False) -> dic
     args = [str(n), *(["--generate-only"] if generate_only else [])]
     out = subprocess.run(
         [sys.executable, __file__, "--personalizer-child", *args], capture_output=True, text=True,
-        check=True, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(tree)},
+        check=True, cwd=ROOT, env={**os.environ, "PGS_BENCH_TREE": str(tree)},
     )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
 def bench_personalizer(old_tree: Path | None) -> None:
-    """Each size in its own process; with an old tree, both engines over the first 100,000 events
+    """Each size in its own process; with an old tree, both engines over the first 50,000 events
     back to back (this machine is shared: a ratio of runs minutes apart measures the load)."""
     idle = personalizer_figures(ROOT, 0)
     print(f"\n## Personalizer evaluations ({PERSONALIZER_ACTIONS} actions, 4 candidates, engine only)")
