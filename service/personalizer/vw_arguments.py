@@ -14,7 +14,7 @@ and offline evaluation's candidates (`parse_arguments`) both use it.
 | `-b N`, `--bit_precision N` | bits of the hash |
 | `-q ::`, `--quadratic ::` | every context x action namespace pair; without `-q`, none (as VW) |
 | `--experimental_full_name_interactions c\\|a` | that pair of namespaces, named in full (`*` any) |
-| `--power_t 0` | accepted and kept (another power is refused: the adaptive step is per weight) |
+| `--power_t P` | kept verbatim, not used (an evaluation candidate's must be 0) |
 | `--cb_type T`, `--dsjson`, `--quiet`, `--save_resume`, ... | kept verbatim, no effect here |
 
 Refused, naming why: another algorithm (`--cats`, `--ccb_explore_adf`, `--slates`, `--cb`), an
@@ -152,11 +152,6 @@ def _apply(values: dict[str, Any], interactions: list[list[str]], name: str, val
             raise ArgumentsError(f"{_FULL_NAME} takes two namespace names: context|action, not {value}")
         interactions.append(pair)
     else:
-        if name == "--power_t" and _number(name, value) != 0.0:
-            raise ArgumentsError(
-                "--power_t must be 0: this service's learning rate is constant in t "
-                "(its step adapts per weight)"
-            )
         values["kept"].extend([name] if value is None else [name, value])
 
 
@@ -211,6 +206,12 @@ def parse_arguments(arguments: str) -> dict[str, Any]:
     absent: a candidate stands on its own) and learning_rate. Its learner is the loop's rule, so
     flags that would need another (`--softmax`, `--lambda`) or that are unknown are refused."""
     read_ = read(arguments)
+    for name, value in zip(read_.kept, [*read_.kept[1:], None], strict=False):  # each flag, its next word
+        if name == "--power_t" and _number(name, value) != 0.0:
+            raise ArgumentsError(
+                "--power_t must be 0: this service's learning rate is constant in t "
+                "(its step adapts per weight)"
+            )
     for name in (
         [w for w in read_.kept if w.startswith("-")]
         + (["--softmax"] if read_.softmax else [])

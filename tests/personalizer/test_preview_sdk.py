@@ -99,7 +99,7 @@ def test_the_quickstart_loop_rank_reward_activate_the_configuration_and_the_poli
     changed = admin.update_policy({"name": "myPersonalizer", "arguments": arguments})
     assert changed == {
         "name": "myPersonalizer",
-        "arguments": "--cb_explore_adf --epsilon 0.2 -b 16 -q :: --power_t 0 -l 0.001 --cb_type mtr",
+        "arguments": "--cb_explore_adf --epsilon 0.2 -b 16 -q :: -l 0.001 --power_t 0 --cb_type mtr",
     }
     assert admin.get_policy() == changed
     after = admin.get_service_configuration()

@@ -153,8 +153,8 @@ def test_the_v1_policy_is_read_changed_and_reset_for_the_sdks_loop(
     assert put.status_code == 200
     assert put.json() == {
         "name": "myPersonalizer",
-        "arguments": "--cb_explore_adf --epsilon 0.2 -b 18 --dsjson --cb_type ips -l 0.5 --l1 1E-07"
-        " --power_t 0.5",
+        # -l is the learner's rate (the one reader of VW arguments): 0.5, a new loop's, so not repeated
+        "arguments": "--cb_explore_adf --epsilon 0.2 -b 18 --dsjson --cb_type ips --l1 1E-07 --power_t 0.5",
     }
     config = httpx.get(
         f"{secured_server.url}/personalizer/v1.0/configurations/service", headers=headers
