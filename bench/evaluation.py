@@ -6,7 +6,7 @@ PostgreSQL; actions sampled from the policy's own distribution, rewards linear i
 noise, so each candidate's true value is known). Then, for windows of the first 100,000 and of
 all 1,000,000 decisions, an evaluation of 3 candidates (current, current greedy, uniform) with
 every estimator is created as the API creates it (service.evaluation.service) and run by the real
-worker loop (`Worker(settings, WORKER_TASK).run(burst=True)`, the task `pgs worker` runs) in a
+worker loop (`Worker(settings, WORKER_TASKS).run(burst=True)`, the task `pgs worker` runs) in a
 fresh subprocess, which reports its wall time and its peak memory (VmHWM). The baselines
 measured in the same run: the same subprocess with nothing to do (memory), and the window read
 twice by the reader alone (service/evaluation/reader.py, the two passes the estimators make).
@@ -185,10 +185,10 @@ def child_work(url: str) -> None:
     """In a fresh process: the real worker loop, until the queue is empty."""
     from service.config import Settings
     from service.queue.worker import Worker
-    from service.tasks import WORKER_TASK
+    from service.tasks import WORKER_TASKS
 
     t0 = time.perf_counter()
-    done = Worker(Settings(database_url=url), WORKER_TASK).run(burst=True)
+    done = Worker(Settings(database_url=url), WORKER_TASKS).run(burst=True)
     seconds = time.perf_counter() - t0
     print(json.dumps({"jobs": done, "seconds": seconds, "maxrss_mb": _maxrss_mb()}))
 

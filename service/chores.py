@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from service.idempotency.store import idempotency_chore
 from service.personalizer.defaults import personalizer_rewards_chore
-from service.personalizer.evaluations import personalizer_evaluations_chore
 from service.personalizer.logs import personalizer_retention_chore
 from service.policies.abandonment import abandonment_chore
 from service.policies.defaults import default_rewards_chore
@@ -23,6 +22,5 @@ WORKER_CHORES = (
     idempotency_chore,
     personalizer_rewards_chore,
     personalizer_retention_chore,
-    personalizer_evaluations_chore,  # last: an evaluation may take a while
 )
 """What `pgs worker` and `pgs serve`'s workers run beside their jobs."""

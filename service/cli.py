@@ -45,7 +45,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
     from service.chores import WORKER_CHORES
     from service.migrate import upgrade
     from service.observability.logs import logging_config
-    from service.tasks import WORKER_TASK
+    from service.tasks import WORKER_TASKS
 
     settings = load_settings()
     host = args.host or settings.host
@@ -73,7 +73,7 @@ def cmd_serve(args: argparse.Namespace) -> None:
         print(f"pgs: {banner}", flush=True)
     workers = None
     if args.workers > 0:
-        workers = Supervisor(args.workers, WORKER_TASK, chores=WORKER_CHORES).start()
+        workers = Supervisor(args.workers, WORKER_TASKS, chores=WORKER_CHORES).start()
     # uvicorn finishes the requests in flight at SIGTERM/SIGINT, then raises the signal again
     # with the handlers it found installed: these, so that the job workers are stopped (below)
     # and the exit status is 0 after a graceful shutdown.
@@ -114,7 +114,7 @@ def cmd_worker(args: argparse.Namespace) -> None:
     from service.chores import WORKER_CHORES
     from service.migrate import upgrade
     from service.queue.worker import Worker
-    from service.tasks import WORKER_TASK
+    from service.tasks import WORKER_TASKS
 
     if args.concurrency < 1:
         sys.exit("pgs worker: --concurrency must be at least 1")
@@ -123,9 +123,9 @@ def cmd_worker(args: argparse.Namespace) -> None:
     if not args.no_migrate:
         upgrade(settings.database_url)
     if args.concurrency == 1:
-        Worker(settings, WORKER_TASK, chores=WORKER_CHORES).run(burst=args.burst)
+        Worker(settings, WORKER_TASKS, chores=WORKER_CHORES).run(burst=args.burst)
         return
-    supervisor = Supervisor(args.concurrency, WORKER_TASK, chores=WORKER_CHORES, burst=args.burst).start()
+    supervisor = Supervisor(args.concurrency, WORKER_TASKS, chores=WORKER_CHORES, burst=args.burst).start()
     supervisor.wait()
 
 

@@ -18,11 +18,12 @@ from sqlalchemy import Engine, text
 
 from service.db import utcnow
 from service.errors import Unavailable
+from service.jobs.repository import Durations, durations
 from service.migrate import current_revision, head_revision
 from service.observability.metrics import JOB_DURATION_BUCKETS, process_registry
 from service.policies.repository import reward_counts
 from service.queue.models import JobStatus
-from service.queue.stats import Durations, read_stats
+from service.queue.stats import read_stats
 
 router = APIRouter(tags=["health"])
 
@@ -94,7 +95,8 @@ class DatabaseCollector(Collector):
     def collect(self) -> Iterable[Metric]:
         now = utcnow()
         with self.engine.connect() as conn:
-            stats = read_stats(conn, duration_bounds=JOB_DURATION_BUCKETS)
+            stats = read_stats(conn)
+            training = durations(conn, JOB_DURATION_BUCKETS)
             client, default = reward_counts(conn)
             conn.rollback()
         by_status = stats.jobs_by_status
@@ -109,7 +111,7 @@ class DatabaseCollector(Collector):
         yield GaugeMetricFamily(
             "pgs_queue_oldest_age_seconds", "Age of the oldest queued job (0 when none).", value=max(0.0, age)
         )
-        yield _duration_histogram(stats.durations)
+        yield _duration_histogram(training)
         beats = GaugeMetricFamily(
             "pgs_worker_last_heartbeat_timestamp_seconds", "Unix time of each worker's last heartbeat.",
             labels=["worker"],
@@ -135,11 +137,11 @@ class DatabaseCollector(Collector):
         )
 
 
-def _duration_histogram(durations: Durations) -> HistogramMetricFamily:
-    buckets = [(repr(b), c) for b, c in zip(JOB_DURATION_BUCKETS, durations.at_most, strict=True)]
+def _duration_histogram(training: Durations) -> HistogramMetricFamily:
+    buckets = [(repr(b), c) for b, c in zip(JOB_DURATION_BUCKETS, training.at_most, strict=True)]
     return HistogramMetricFamily(
         "pgs_job_duration_seconds",
-        "Training time of ended jobs.",
-        buckets=[*buckets, ("+Inf", durations.count)],
-        sum_value=durations.total_seconds,
+        "Training time of ended training jobs.",
+        buckets=[*buckets, ("+Inf", training.count)],
+        sum_value=training.total_seconds,
     )

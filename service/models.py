@@ -4,7 +4,7 @@ from service.auth.models import ApiKey
 from service.db import Base
 from service.evaluation.models import Evaluation
 from service.idempotency.models import IdempotencyKey
-from service.jobs.models import JobEpoch
+from service.jobs.models import JobEpoch, TrainingJob
 from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
@@ -25,5 +25,6 @@ __all__ = [
     "PersonalizerLoop",
     "Policy",
     "RewardLogEntry",
+    "TrainingJob",
     "WorkerRecord",
 ]

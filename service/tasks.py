@@ -1,36 +1,23 @@
-"""The task of `pgs worker` and `pgs serve`'s workers: each job runs the task of its kind.
+"""The tasks of `pgs worker` and `pgs serve`'s workers, by the task name of their jobs.
 
-The queue hands a worker one `Task` and knows no kinds; this module is where the packages that
-queue jobs meet: training (service/jobs/task.py) and offline evaluation
-(service/evaluation/task.py). Module-level functions, so a supervisor can pickle the task for the
-processes it spawns.
+The queue knows no tasks; this module is where the packages that queue jobs meet: training
+(service/jobs/task.py), offline evaluation (service/evaluation/task.py) and Personalizer's
+offline evaluation (service/personalizer/evaluations.py). Module-level functions, so a supervisor
+can pickle the tasks for the processes it spawns.
 """
 
 from __future__ import annotations
 
-from sqlalchemy import Connection
-
+from service.evaluation.service import EVALUATION_TASK
 from service.evaluation.task import EVALUATION
+from service.jobs.service import TRAINING_TASK
 from service.jobs.task import TRAINING
-from service.queue.models import JobKind
-from service.queue.worker import Execution, Task
+from service.personalizer.evaluations import PERSONALIZER_EVALUATION, PERSONALIZER_EVALUATION_TASK
+from service.queue.worker import Task
 
-BY_KIND: dict[str, Task] = {JobKind.TRAINING.value: TRAINING, JobKind.EVALUATION.value: EVALUATION}
-
-
-def run_by_kind(execution: Execution) -> None:
-    task = BY_KIND.get(execution.claimed.kind)
-    if task is None:  # a newer service queued it: fail the attempt (retried, then failed), say why
-        raise RuntimeError(f"this worker cannot run jobs of kind {execution.claimed.kind!r}")
-    task.run(execution)
-
-
-def end_any(conn: Connection, job_id: str, policy_id: str) -> None:
-    """Every kind's end: each is conditional on its own rows (a training job gives its policy back
-    only where `policies.training_job_id` is this job), so running all of them is exact."""
-    for task in BY_KIND.values():
-        task.on_end(conn, job_id, policy_id)
-
-
-WORKER_TASK = Task(run=run_by_kind, on_end=end_any)
-"""What `pgs worker` runs: training and evaluation jobs."""
+WORKER_TASKS: dict[str, Task] = {
+    TRAINING_TASK: TRAINING,
+    EVALUATION_TASK: EVALUATION,
+    PERSONALIZER_EVALUATION_TASK: PERSONALIZER_EVALUATION,
+}
+"""What `pgs worker` runs: training and both APIs' evaluation jobs."""

@@ -59,7 +59,7 @@ JOB_STATE_SIZE = {"hello_world": 1, "puck_world": 4}
 @pytest.fixture
 def worker(database_url: str) -> Iterator[Worker]:
     """A job worker on the test's database, in a thread, stopped (within a poll) at the end."""
-    worker = Worker(Settings(database_url=database_url, **LIMITS), TRAINING, name="fuzz-worker")
+    worker = Worker(Settings(database_url=database_url, **LIMITS), {"training": TRAINING}, name="fuzz-worker")
     thread = threading.Thread(target=worker.run, name="fuzz-worker", daemon=True)
     thread.start()
     yield worker

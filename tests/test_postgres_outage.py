@@ -342,7 +342,10 @@ def test_postgres_restarted_twice_under_load_answers_503_loses_no_acknowledged_w
             {"j": job["id"]},
         ).all()
         theta = conn.execute(
-            text("SELECT p.theta FROM jobs j JOIN policies p ON p.id = j.policy_id WHERE j.id = :j"),
+            text(
+                "SELECT p.theta FROM training_jobs j JOIN policies p ON p.id = j.policy_id "
+                "WHERE j.job_id = :j"
+            ),
             {"j": job["id"]},
         ).scalar_one()
     engine.dispose()

@@ -221,7 +221,7 @@ def test_two_apis_three_workers_a_killed_worker_and_a_restarted_api_lose_nothing
         thetas = {
             r[0]: r[1]
             for r in conn.execute(
-                text("SELECT j.id, p.theta FROM jobs j JOIN policies p ON p.id = j.policy_id")
+                text("SELECT j.job_id, p.theta FROM training_jobs j JOIN policies p ON p.id = j.policy_id")
             )
         }
     engine.dispose()

@@ -1,10 +1,10 @@
 """The evaluation's table: what was asked (the window and the candidates, snapshotted), how far
 the worker got, and the result.
 
-Its queue entry is a row of `jobs` (`kind = 'evaluation'`, the same id): status, lease, attempts,
-cancel and error live there, so evaluations are claimed, leased, retried and cancelled exactly as
-training jobs are. This row is written by the API when the evaluation is created and, under the
-job's lease, by the worker (progress, then the result in the transaction that ends the job).
+Its queue entry is a row of `jobs` (task `evaluation`, the same id): status, lease, attempts,
+cancel, error and the result live there, so evaluations are claimed, leased, retried and cancelled
+exactly as training jobs are. This row is written by the API when the evaluation is created and,
+under the job's lease, by the worker (progress; the result goes into the job as it ends).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ class Evaluation(Base):
     __tablename__ = "evaluations"
 
     id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
-    # The policy whose logged decisions are read (also the job's policy_id); deleted with it.
+    # The policy whose logged decisions are read; deleted with it.
     policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
     owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
     # The request as resolved at creation: the window with its defaults filled in, every
@@ -34,8 +34,6 @@ class Evaluation(Base):
     # until the worker has counted the window).
     progress_done: Mapped[int] = mapped_column(Integer, default=0)
     progress_total: Mapped[int | None] = mapped_column(Integer)
-    # service.evaluation.engine.EvaluationResult.to_json(), once it succeeded.
-    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     __table_args__ = (

@@ -26,7 +26,7 @@ PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
 
 
 def evaluation_out(evaluation: Evaluation, job: Job) -> EvaluationOut:
-    request, result = evaluation.request, evaluation.result or {}
+    request, result = evaluation.request, job.result or {}
     results = result.get("candidates") or [{} for _ in request["candidates"]]
     candidates = [
         CandidateOut(
@@ -49,7 +49,7 @@ def evaluation_out(evaluation: Evaluation, job: Job) -> EvaluationOut:
         status=JobStatus(job.status),
         progress=EvaluationProgress(done=evaluation.progress_done, total=evaluation.progress_total),
         window=EvaluationWindow.model_validate(request["window"]),
-        seed=job.seed,
+        seed=request["seed"],
         attempts=job.attempts,
         max_attempts=job.max_attempts,
         error=job.error,

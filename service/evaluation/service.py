@@ -30,14 +30,15 @@ from service.evaluation.schemas import (
     PolicyCandidate,
     ThetaCandidate,
 )
+from service.evaluation.task import nothing_else
 from service.jobs.service import check_active_limit
 from service.policies import service as policies
 from service.policies.models import Policy
-from service.queue.models import ACTIVE, Job, JobKind, JobStatus
-from service.queue.wake import notify
+from service.queue.defer import AlreadyEnded, cancel, defer
+from service.queue.models import Job
 
-ENVIRONMENT = "logged_decisions"
-"""What an evaluation job runs on, in `jobs.environment`."""
+EVALUATION_TASK = "evaluation"
+"""The queue's task name of /v1 offline evaluations (service/evaluation/task.py works them)."""
 
 
 def _invalid(pointer: str, message: str) -> InvalidInput:
@@ -155,26 +156,7 @@ def create_evaluation(
     candidates = [_candidate(session, policy, c, i, caller=caller) for i, c in enumerate(body.candidates)]
     seed = body.seed if body.seed is not None else random.SystemRandom().randrange(2**63)
     check_active_limit(session, caller, active_limit)
-    job = Job(
-        kind=JobKind.EVALUATION.value,
-        policy_id=policy.id,
-        owner_id=caller.key_id,
-        environment=ENVIRONMENT,
-        status=JobStatus.QUEUED.value,
-        priority=0,
-        config={},
-        seed=seed,
-        epochs=0,
-        attempts=0,
-        max_attempts=max_attempts,
-        run_after=now,
-        cancel_requested=False,
-        progress_epoch=0,
-        elapsed_seconds=0.0,
-        created_at=now,
-    )
-    session.add(job)
-    session.flush()
+    job = defer(session, task=EVALUATION_TASK, payload={}, owner_id=caller.key_id, max_attempts=max_attempts)
     evaluation = Evaluation(
         id=job.id,
         policy_id=policy.id,
@@ -190,7 +172,6 @@ def create_evaluation(
     )
     session.add(evaluation)
     session.flush()
-    notify(session.connection())  # PostgreSQL: an idle worker claims it when this commits
     return evaluation, job
 
 
@@ -226,19 +207,11 @@ def cancel_evaluation(session: Session, evaluation_id: str, *, caller: Caller) -
     """Queued (or abandoned by a dead worker): cancelled now. Running: its worker stops at its next
     chunk, within about a second (as training jobs are cancelled, service/jobs/service.py)."""
     evaluation, job = get_evaluation(session, evaluation_id, caller=caller)
-    session.refresh(job, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
-    if job.status == JobStatus.CANCELLED.value:
-        return evaluation, job
-    if job.status not in ACTIVE:
+    try:
+        cancel(session, job, on_end=nothing_else)
+    except AlreadyEnded as exc:
         raise Conflict(
-            f"Evaluation {evaluation_id} already {job.status}; only a queued or running one can be cancelled."
-        )
-    now = utcnow()
-    abandoned = job.status == JobStatus.RUNNING.value and (job.lease_expires_at or now) < now
-    if job.status == JobStatus.QUEUED.value or abandoned:
-        job.status = JobStatus.CANCELLED.value
-        job.lease_owner = None
-        job.lease_expires_at = None
-        job.finished_at = now
-    job.cancel_requested = True
+            f"Evaluation {evaluation_id} already {exc.status}; only a queued or running one can be cancelled."
+        ) from None
     return evaluation, job
+

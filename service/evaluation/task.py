@@ -167,21 +167,17 @@ def _stopped(execution: Execution, progress: _Progress) -> None:
 def _succeeded(execution: Execution, result: EvaluationResult, progress: _Progress) -> None:
     lease = execution.lease
     with execution.final_transaction() as conn:
-        execution.end(conn, JobStatus.SUCCEEDED)
-        conn.execute(
-            update(evaluations)
-            .where(evaluations.c.id == lease.job_id)
-            .values(result=result.to_json(), progress_done=progress.total, progress_total=progress.total)
-        )
+        execution.end(conn, JobStatus.SUCCEEDED, values={"result": result.to_json()})
+        _write_progress(conn, lease.job_id, progress.total, progress.total)
     log.info(
         "evaluation succeeded: %d decisions, observed mean %s", result.decisions, result.observed_mean,
         extra={"decisions": result.decisions},
     )  # fmt: skip
 
 
-def nothing_else(conn: Connection, job_id: str, policy_id: str) -> None:
+def nothing_else(conn: Connection, job_id: str) -> None:
     """An evaluation's end changes nothing beyond its own rows: it holds no policy."""
 
 
 EVALUATION = Task(run=run_evaluation, on_end=nothing_else)
-"""What a worker runs for a job of kind `evaluation`."""
+"""What a worker runs for a job of the `evaluation` task."""

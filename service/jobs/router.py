@@ -25,7 +25,8 @@ from service.jobs.schemas import (
     JobOut,
     WindowedHistoryOut,
 )
-from service.queue.models import ACTIVE, Job, JobStatus
+from service.jobs.service import TrainingJobView
+from service.queue.models import ACTIVE, JobStatus
 from service.schemas import ID_PATTERN, Page
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
@@ -41,24 +42,25 @@ REVOKED_PROBLEM = problem_body(
 )
 
 
-def job_out(job: Job) -> JobOut:
+def job_out(view: TrainingJobView) -> JobOut:
+    job, training = view
     return JobOut(
         id=job.id,
         status=JobStatus(job.status),
-        environment=job.environment,
-        policy_id=job.policy_id,
-        from_policy=job.from_policy_id,
-        seed=job.seed,
+        environment=training.environment,
+        policy_id=training.policy_id,
+        from_policy=training.from_policy_id,
+        seed=training.seed,
         priority=job.priority,
         attempts=job.attempts,
         max_attempts=job.max_attempts,
-        progress=service.progress(job),
-        elapsed_seconds=service.elapsed_seconds(job),
-        remaining_seconds=service.remaining_seconds(job),
-        mean_return_10=job.mean_return_10,
+        progress=service.progress(view),
+        elapsed_seconds=service.elapsed_seconds(view),
+        remaining_seconds=service.remaining_seconds(view),
+        mean_return_10=training.mean_return_10,
         error=job.error,
         cancel_requested=job.cancel_requested,
-        config=job.config,
+        config=job.payload,
         created_at=job.created_at,
         started_at=job.started_at,
         finished_at=job.finished_at,
@@ -82,9 +84,9 @@ def create_job(
     """Queues the job with a new policy of its own; while it runs, that policy serves decisions with
     the latest checkpointed theta and refuses rewards (409)."""
     service.check_active_limit(session, caller, settings.max_active_jobs_per_key)
-    job = service.create_job(session, body, settings, caller=caller)
-    response.headers["Location"] = f"/v1/jobs/{job.id}"
-    return job_out(job)
+    view = service.create_job(session, body, settings, caller=caller)
+    response.headers["Location"] = f"/v1/jobs/{view.job.id}"
+    return job_out(view)
 
 
 @router.get("/jobs", response_model=Page[JobOut], summary="List jobs, newest first")
@@ -135,7 +137,7 @@ def job_history(
     accept: Annotated[str | None, Header()] = None,
 ) -> Any:
     """One point per epoch (epoch, return, steps, reached); available while the job runs."""
-    job, points = service.history(session, job_id, caller=caller, since=0 if window else since)
+    (job, _), points = service.history(session, job_id, caller=caller, since=0 if window else since)
     as_csv = accept is not None and "text/csv" in accept
     if window:
         out_w = WindowedHistoryOut(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import random
 from dataclasses import replace
 from datetime import datetime
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from sqlalchemy import select, text
@@ -16,15 +16,35 @@ from service.config import Settings
 from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, TooManyRequests
 from service.jobs import repository as repo
-from service.jobs.models import JobEpoch
+from service.jobs.models import JobEpoch, TrainingJob
 from service.jobs.schemas import JobCreate, Progress, WindowPoint
 from service.policies import service as policies
-from service.policies.models import Policy
 from service.policies.schemas import PolicyCreate
-from service.queue.models import ACTIVE, Job, JobKind, JobStatus
-from service.queue.wake import notify
+from service.queue.defer import AlreadyEnded, cancel, defer
+from service.queue.models import ACTIVE, Job, JobStatus
 from service.rl.puck_world import PuckWorldParams
 from service.rl.reinforce import Trainer, TrainingConfig
+
+TRAINING_TASK = "training"
+"""The queue's task name of training jobs (service/jobs/task.py works them)."""
+LIMITED_TASKS = (TRAINING_TASK, "evaluation")
+"""The tasks behind the per-key limit of active jobs: /v1's training jobs and offline evaluations
+(service/evaluation/task.py). Personalizer's evaluations are not counted, as they never were."""
+
+
+class TrainingJobView(NamedTuple):
+    """A training job as the API shows it: the queue's row and the training's own."""
+
+    job: Job
+    training: TrainingJob
+
+    @property
+    def id(self) -> str:
+        return self.job.id
+
+    @property
+    def policy_id(self) -> str:
+        return self.training.policy_id
 
 
 def _invalid(field: str, message: str) -> InvalidInput:
@@ -94,12 +114,15 @@ def check_active_limit(session: Session, caller: Caller, limit: int) -> None:
         session.execute(lock, {"owner": caller.key_id or ""})
     owner = Job.owner_id.is_(None) if caller.key_id is None else Job.owner_id == caller.key_id
     active = session.execute(
-        select(Job.progress_epoch, Job.elapsed_seconds, Job.epochs).where(owner, Job.status.in_(ACTIVE))
+        select(TrainingJob.progress_epoch, TrainingJob.elapsed_seconds, TrainingJob.epochs)
+        .select_from(Job)
+        .outerjoin(TrainingJob, TrainingJob.job_id == Job.id)
+        .where(owner, Job.status.in_(ACTIVE), Job.task.in_(LIMITED_TASKS))
     ).all()
     if len(active) < limit:
         return
     # Retry-After: when the job nearest its end should be done, from its pace so far.
-    estimates = [elapsed / done * (epochs - done) for done, elapsed, epochs in active if done > 0]
+    estimates = [elapsed / done * (epochs - done) for done, elapsed, epochs in active if done]
     wait = min(estimates, default=None)
     retry_after = max(1, min(3600, round(wait))) if wait is not None else 10
     raise TooManyRequests(
@@ -109,7 +132,7 @@ def check_active_limit(session: Session, caller: Caller, limit: int) -> None:
     )
 
 
-def create_job(session: Session, body: JobCreate, settings: Settings, *, caller: Caller) -> Job:
+def create_job(session: Session, body: JobCreate, settings: Settings, *, caller: Caller) -> TrainingJobView:
     """The job, its policy (holding the run's initial theta) and the queue entry, in one transaction."""
     config = _config(body, settings)
     seed = body.seed if body.seed is not None else random.SystemRandom().randrange(2**63)
@@ -130,95 +153,91 @@ def create_job(session: Session, body: JobCreate, settings: Settings, *, caller:
         policies.Limits(max_parameters=settings.max_parameters),
         caller=caller,
     )
-    now = utcnow()
-    job = Job(
+    job = defer(
+        session,
+        task=TRAINING_TASK,
+        payload=config.to_dict(),
+        owner_id=caller.key_id,
+        priority=body.priority,
+        max_attempts=body.max_attempts,
+    )
+    training = TrainingJob(
+        job_id=job.id,
         policy_id=policy.id,
         from_policy_id=body.from_policy,
-        owner_id=caller.key_id,
         environment=body.environment,
-        status=JobStatus.QUEUED.value,
-        priority=body.priority,
-        config=config.to_dict(),
         seed=seed,
         epochs=config.epochs,
-        attempts=0,
-        max_attempts=body.max_attempts,
-        run_after=now,
-        cancel_requested=False,
         progress_epoch=0,
         elapsed_seconds=0.0,
-        created_at=now,
     )
-    session.add(job)
-    session.flush()
+    session.add(training)
     policy.training_job_id = job.id
-    notify(session.connection())  # PostgreSQL: an idle worker claims it when this commits
-    return job
+    session.flush()
+    return TrainingJobView(job, training)
 
 
-def get_job(session: Session, job_id: str, *, caller: Caller) -> Job:
+def get_job(session: Session, job_id: str, *, caller: Caller) -> TrainingJobView:
     """The training job, if it exists and is the caller's; another key's job is not found either,
     nor is an evaluation (/v1/evaluations serves those)."""
-    job = repo.get_job(session, job_id)
-    if job is None or not caller.owns(job.owner_id) or job.kind != JobKind.TRAINING.value:
+    row = session.execute(
+        select(Job, TrainingJob).join(TrainingJob, TrainingJob.job_id == Job.id).where(Job.id == job_id)
+    ).first()
+    if row is None or not caller.owns(row[0].owner_id):
         raise NotFound(f"There is no job {job_id}.")
-    return job
+    return TrainingJobView(row[0], row[1])
 
 
 def list_jobs(
     session: Session, *, caller: Caller, status: JobStatus | None, limit: int, offset: int
-) -> tuple[list[Job], int]:
-    where = [*caller.where(Job.owner_id), Job.kind == JobKind.TRAINING.value]
+) -> tuple[list[TrainingJobView], int]:
+    where = [*caller.where(Job.owner_id), Job.task == TRAINING_TASK]
     where += [Job.status == status.value] if status else []
-    return newest_first_page(session, Job, where, limit=limit, offset=offset)
+    page, total = newest_first_page(session, Job, where, limit=limit, offset=offset)
+    training = repo.training_of(session, [j.id for j in page])
+    return [TrainingJobView(j, training[j.id]) for j in page], total
 
 
-def cancel_job(session: Session, job_id: str, *, caller: Caller) -> Job:
+def cancel_job(session: Session, job_id: str, *, caller: Caller) -> TrainingJobView:
     """Queued (or abandoned by a dead worker): cancelled now. Running: its worker stops within ~1 s."""
-    job = get_job(session, job_id, caller=caller)
-    session.refresh(job, with_for_update=session.bind.dialect.name == "postgresql")  # type: ignore[union-attr]
-    if job.status == JobStatus.CANCELLED.value:
-        return job
-    if job.status not in ACTIVE:
-        raise Conflict(f"Job {job_id} already {job.status}; only a queued or running job can be cancelled.")
-    now = utcnow()
-    abandoned = job.status == JobStatus.RUNNING.value and (job.lease_expires_at or now) < now
-    if job.status == JobStatus.QUEUED.value or abandoned:
-        job.status = JobStatus.CANCELLED.value
-        job.lease_owner = None
-        job.lease_expires_at = None
-        job.finished_at = now
-        policy = session.get(Policy, job.policy_id)
-        if policy is not None and policy.training_job_id == job.id:
-            policy.training_job_id = None
-    job.cancel_requested = True
-    return job
+    view = get_job(session, job_id, caller=caller)
+    try:
+        cancel(session, view.job, on_end=repo.release_policy)
+    except AlreadyEnded as exc:
+        raise Conflict(
+            f"Job {job_id} already {exc.status}; only a queued or running job can be cancelled."
+        ) from None
+    return view
 
 
-def progress(job: Job) -> Progress:
-    return Progress(epoch=job.progress_epoch, epochs=job.epochs)
+def progress(view: TrainingJobView) -> Progress:
+    return Progress(epoch=view.training.progress_epoch, epochs=view.training.epochs)
 
 
-def elapsed_seconds(job: Job, now: datetime | None = None) -> float:
+def elapsed_seconds(view: TrainingJobView, now: datetime | None = None) -> float:
     """Stored training time, plus the time since the last checkpoint while the job runs."""
+    job, training = view
     if job.status != JobStatus.RUNNING.value:
-        return job.elapsed_seconds
-    since = job.checkpointed_at or job.started_at
+        return training.elapsed_seconds
+    since = training.checkpointed_at or job.started_at
     extra = ((now or utcnow()) - since).total_seconds() if since else 0.0
-    return job.elapsed_seconds + max(0.0, extra)
+    return training.elapsed_seconds + max(0.0, extra)
 
 
-def remaining_seconds(job: Job) -> float | None:
+def remaining_seconds(view: TrainingJobView) -> float | None:
+    job, training = view
     if job.status not in ACTIVE:
         return 0.0 if job.status == JobStatus.SUCCEEDED.value else None
-    if job.progress_epoch == 0:
+    if training.progress_epoch == 0:
         return None
-    return job.elapsed_seconds / job.progress_epoch * (job.epochs - job.progress_epoch)
+    return training.elapsed_seconds / training.progress_epoch * (training.epochs - training.progress_epoch)
 
 
-def history(session: Session, job_id: str, *, caller: Caller, since: int = 0) -> tuple[Job, list[JobEpoch]]:
-    job = get_job(session, job_id, caller=caller)
-    return job, repo.history_points(session, job_id, since=since)
+def history(
+    session: Session, job_id: str, *, caller: Caller, since: int = 0
+) -> tuple[TrainingJobView, list[JobEpoch]]:
+    view = get_job(session, job_id, caller=caller)
+    return view, repo.history_points(session, job_id, since=since)
 
 
 def windows(points: list[JobEpoch], window: int) -> list[WindowPoint]:

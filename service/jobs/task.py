@@ -40,27 +40,31 @@ log = logging.getLogger("service.task")  # its lines carry the job's id (service
 class _Progress:
     """Epochs trained since the last checkpoint, and the training time so far."""
 
-    def __init__(self, execution: Execution, trainer: Trainer) -> None:
+    def __init__(self, execution: Execution, trainer: Trainer, training: Any) -> None:
         self.execution = execution
         self.trainer = trainer
+        self.policy_id: str = training.policy_id
         self.pending: list[EpochRecord] = []
-        self.elapsed = execution.claimed.elapsed_seconds
+        self.elapsed = float(training.elapsed_seconds)
+        self.figures: dict[str, Any] = {}
         self._mark = time.monotonic()
         self.last_write = self._mark
         self.unconfirmed = False  # a write of the points raised: it may have committed all the same
 
     def values(self) -> dict[str, Any]:
+        """The queue's values of a checkpoint (the trainer's state); the training's own figures
+        (progress, mean return, time) are taken at the same moment and written by write_points."""
         now = time.monotonic()
         self.elapsed += now - self._mark
         self._mark = now
         t = self.trainer
-        return {
-            "checkpoint": t.state_dict(),
+        self.figures = {
             "progress_epoch": t.epoch,
             "mean_return_10": float(np.mean(t.recent_returns)) if t.recent_returns else None,
             "elapsed_seconds": self.elapsed,
             "checkpointed_at": utcnow(),
         }
+        return {"checkpoint": t.state_dict()}
 
     def write_points(self, conn: Connection) -> None:
         """History and theta; after the lease-conditional update of the same transaction, which
@@ -71,7 +75,8 @@ class _Progress:
             done = repo.last_history_epoch(conn, lease.job_id)
             self.pending = [r for r in self.pending if r.epoch > done]
         repo.insert_history(conn, lease.job_id, self.pending)
-        repo.write_theta(conn, self.execution.claimed.policy_id, self.trainer.theta)
+        repo.write_theta(conn, self.policy_id, self.trainer.theta)
+        repo.write_progress(conn, lease.job_id, self.figures)
 
     def written(self, started: float) -> None:
         """The transaction begun at `started` that wrote the points (and renewed the lease) committed."""
@@ -132,22 +137,23 @@ def _last_write(
         return
 
 
-def _trainer(execution: Execution, config: TrainingConfig) -> Trainer:
+def _trainer(execution: Execution, config: TrainingConfig) -> tuple[Trainer, Any]:
+    """The trainer (from the checkpoint, or new from the seed) and the job's training row."""
     claimed = execution.claimed
-    if claimed.checkpoint is not None:
-        return Trainer.from_state_dict(config, claimed.checkpoint)
-    theta = None
-    if claimed.from_policy_id is not None:
+    with execution.transaction() as conn:
+        training = repo.read_training(conn, claimed.lease.job_id)
         # The job's policy was created holding a copy of the source's theta; it is locked since.
-        with execution.transaction() as conn:
-            theta = repo.read_theta(conn, claimed.policy_id)
-    return Trainer(config, seed=claimed.seed, theta=theta)
+        fresh = claimed.checkpoint is None and training.from_policy_id is not None
+        theta = repo.read_theta(conn, training.policy_id) if fresh else None
+    if claimed.checkpoint is not None:
+        return Trainer.from_state_dict(config, claimed.checkpoint), training
+    return Trainer(config, seed=int(training.seed), theta=theta), training
 
 
 def run_training(execution: Execution) -> None:
-    config = TrainingConfig.from_dict(execution.claimed.config)
-    trainer = _trainer(execution, config)
-    progress = _Progress(execution, trainer)
+    config = TrainingConfig.from_dict(execution.claimed.payload)
+    trainer, training = _trainer(execution, config)
+    progress = _Progress(execution, trainer, training)
     lease = execution.lease
     interval = execution.settings.checkpoint_interval
     log.info(
@@ -192,20 +198,19 @@ def run_training(execution: Execution) -> None:
         _last_write(progress, execution.final_transaction, fail)
         log.warning("job failed: %s", exc)
         return
-    values: dict[str, Any] = {}
 
     def succeed(conn: Connection) -> None:
-        values.update(progress.values())
-        execution.end(conn, JobStatus.SUCCEEDED, values=values)
+        execution.end(conn, JobStatus.SUCCEEDED, values=progress.values())
         progress.write_points(conn)
 
     _last_write(progress, execution.final_transaction, succeed)
+    figures = progress.figures
     log.info(
         "job succeeded: %d epochs in %.2f s of training, mean return of the last 10 epochs %.1f",
-        trainer.epoch, values["elapsed_seconds"], values["mean_return_10"] or 0.0,
-        extra={"epochs": trainer.epoch, "elapsed_seconds": values["elapsed_seconds"]},
+        trainer.epoch, figures["elapsed_seconds"], figures["mean_return_10"] or 0.0,
+        extra={"epochs": trainer.epoch, "elapsed_seconds": figures["elapsed_seconds"]},
     )  # fmt: skip
 
 
 TRAINING = Task(run=run_training, on_end=repo.release_policy)
-"""What `pgs worker` runs: training, and the job's policy given back when the job ends."""
+"""What a worker runs for a job of the `training` task, and the job's policy given back when it ends."""

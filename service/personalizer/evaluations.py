@@ -1,41 +1,47 @@
-"""A loop's offline evaluations: create (the request resolved and snapshotted), read, list, delete,
-and the worker processes' chore that computes them.
+"""A loop's offline evaluations: create (the request resolved and snapshotted, queued in one
+transaction), read, list, delete, and the task that the workers run for them.
 
 Creation fixes what every attempt scores, so a retry gets the same result: the window
 `[startTime, endTime)` of rank times, the events whose reward was learned from by the creation time,
 every candidate (the loop's theta copied for the current model), and the bootstrap's seed.
 
-The chore takes the oldest `pending` evaluation (a conditional update of `claimed_at`, so two
-workers never take the same one; one whose worker died is taken again after `LEASE`), streams its
-events in chunks (renewing the claim with each) through service/personalizer/offline.py, and
-writes `completed` with the result (or `failed` with the reason) where the evaluation still
-exists: a deleted one is simply dropped.
+An evaluation is a job of the queue (task `personalizer_evaluation`, the evaluation's row id), so
+it is claimed, leased, heartbeaten, retried and resumed like every job: a worker that dies leaves it
+to another once its lease lapses, and that one starts it over (an evaluation keeps no checkpoint;
+same window, same seed, same result). The task streams the window's events in chunks through
+service/personalizer/offline.py, looking between chunks at whether to stop; the result (or `failed`
+with the reason) is written into the job as it ends. Deleting an evaluation cancels its job: a
+queued one at once, a running one at its next chunk.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import random
-import threading
+import time
 from collections.abc import Iterator
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Engine, and_, or_, select, update
+from sqlalchemy import Connection, and_, or_, select
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.config import Settings
 from service.db import as_utc, iso_z, make_sessionmaker, new_id, transaction, utcnow
-from service.errors import Unavailable, database_refusal
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
-from service.personalizer.evaluation_models import COMPLETED, FAILED, PENDING, PersonalizerEvaluation
+from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.offline import CandidateSpec, LoggedEvent, evaluate_events
 from service.personalizer.service import Personalizer
 from service.personalizer.vw_arguments import ArgumentsError, format_arguments, parse_arguments
+from service.queue import finish
+from service.queue.defer import AlreadyEnded, cancel, defer
+from service.queue.lease import LeaseLost
+from service.queue.models import JobStatus
+from service.queue.worker import Execution, Task
 
 log = logging.getLogger("service.personalizer")
 
@@ -44,8 +50,6 @@ MAX_POLICIES = 10
 MAX_EVENTS = 100_000
 """Events read per evaluation: the first this many of the window (the result says when it was cut)."""
 CHUNK = 1_000
-LEASE = timedelta(minutes=10)
-"""A claim not renewed for this long (its worker died) is taken again; it is renewed every chunk."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
@@ -141,14 +145,15 @@ def create_evaluation(
             specs = resolve_candidates(loop, policies, experiment)
             if evaluation_id is not None and _find(session, loop_id, evaluation_id) is not None:
                 raise already_exists(evaluation_id)
+            job = defer(session, task=PERSONALIZER_EVALUATION_TASK, payload={}, job_id=row_id)
             evaluation = PersonalizerEvaluation(
                 id=row_id,
+                job=job,
                 evaluation_id=evaluation_id or row_id,
                 loop_id=loop_id,
                 name=name,
                 start_time=start,
                 end_time=end,
-                status=PENDING,
                 request={
                     "candidates": [s.to_json() for s in specs],
                     "rewarded_before": now.isoformat(),
@@ -204,7 +209,10 @@ def list_evaluations(loops: Personalizer, owner: str) -> list[PersonalizerEvalua
 def delete_evaluation(loops: Personalizer, owner: str, evaluation_id: str) -> None:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        session.delete(_owned(session, loop_id, evaluation_id))
+        evaluation = _owned(session, loop_id, evaluation_id)
+        with contextlib.suppress(AlreadyEnded):  # an ended job stays in the queue's history
+            cancel(session, evaluation.job, on_end=_nothing_else)
+        session.delete(evaluation)
 
 
 def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
@@ -230,37 +238,44 @@ def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
     return body
 
 
-# --- the workers' chore ------------------------------------------------------------------------
+# --- the task the workers run -----------------------------------------------------------------
 
 
-def _claim(sessions: sessionmaker[Session], now: datetime) -> str | None:
-    e = PersonalizerEvaluation
-    free = or_(e.claimed_at.is_(None), e.claimed_at < now - LEASE)
-    with transaction(sessions) as session:
-        candidate = session.scalar(
-            select(e.id).where(e.status == PENDING, free).order_by(e.created_at).limit(1)
-        )
-        if candidate is None:
-            return None
-        taken = session.execute(
-            update(e).where(e.id == candidate, e.status == PENDING, free).values(claimed_at=now)
-        )
-        return candidate if getattr(taken, "rowcount", 0) == 1 else None
+class _Stopped(Exception):
+    """The worker is to stop the evaluation between two chunks: see Execution.stop_reason()."""
 
 
 class _WindowEvents:
     """The window's learned-from events, oldest first, read by keyset in chunks of CHUNK (one short
-    transaction each) as the evaluation consumes them, so memory holds one chunk of events. Each
-    chunk also renews the claim (`claimed_at`), so a long evaluation is not taken over by another
-    worker while this one is alive. `truncated`: the window held more than MAX_EVENTS."""
+    transaction each) as the evaluation consumes them, so memory holds one chunk of events. Between
+    chunks it renews the job's lease (at most every checkpoint interval; the worker's heartbeat
+    renews it too) and raises _Stopped when the worker is to stop (cancel, shutdown, lease lost).
+    `truncated`: the window held more than MAX_EVENTS."""
 
     def __init__(
-        self, sessions: sessionmaker[Session], evaluation: PersonalizerEvaluation, rewarded_before: datetime
+        self,
+        execution: Execution,
+        sessions: sessionmaker[Session],
+        evaluation: PersonalizerEvaluation,
+        rewarded_before: datetime,
     ) -> None:
+        self.execution = execution
         self.sessions = sessions
         self.evaluation = evaluation
         self.rewarded_before = rewarded_before
         self.truncated = False
+        self._renewed = time.monotonic()
+
+    def _between_chunks(self) -> None:
+        execution = self.execution
+        if time.monotonic() - self._renewed >= execution.settings.checkpoint_interval:
+            started = time.monotonic()
+            with execution.transaction() as conn:
+                execution.renew(conn)
+            execution.renewed(started)
+            self._renewed = started
+        if execution.stop_reason() is not None:
+            raise _Stopped
 
     def __iter__(self) -> Iterator[LoggedEvent]:
         e, ev = PersonalizerEvent, self.evaluation
@@ -280,13 +295,9 @@ class _WindowEvents:
                 query = query.where(
                     or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
                 )
+            self._between_chunks()
             with transaction(self.sessions) as session:
                 rows = list(session.scalars(query))
-                session.execute(
-                    update(PersonalizerEvaluation)
-                    .where(PersonalizerEvaluation.id == ev.id, PersonalizerEvaluation.status == PENDING)
-                    .values(claimed_at=utcnow())
-                )
             for r in rows:
                 if read == MAX_EVENTS:
                     self.truncated = True
@@ -313,19 +324,21 @@ def _optimal(policy_results: list[dict[str, Any]]) -> str | None:
     return max(eligible)[1] if eligible else None
 
 
-def run_one(engine: Engine, *, now: datetime | None = None) -> str | None:
-    """Computes the oldest pending evaluation; its id (None: nothing was pending)."""
-    sessions = make_sessionmaker(engine)
-    evaluation_id = _claim(sessions, now or utcnow())
-    if evaluation_id is None:
-        return None
+def run_evaluation(execution: Execution) -> None:
+    """Computes a claimed evaluation and ends its job (or hands it back, at shutdown)."""
+    sessions = make_sessionmaker(execution.worker.engine)
     with transaction(sessions) as session:
-        evaluation = session.get(PersonalizerEvaluation, evaluation_id)
-    if evaluation is None:
-        return evaluation_id
+        evaluation = session.get(PersonalizerEvaluation, execution.lease.job_id)
+    if evaluation is None:  # deleted (with its loop) before it was claimed
+        with execution.final_transaction() as conn:
+            execution.end(conn, JobStatus.CANCELLED)
+        return
     request = evaluation.request
+    values: dict[str, Any]
     try:
-        events = _WindowEvents(sessions, evaluation, datetime.fromisoformat(request["rewarded_before"]))
+        events = _WindowEvents(
+            execution, sessions, evaluation, datetime.fromisoformat(request["rewarded_before"])
+        )
         specs = [CandidateSpec.from_json(c) for c in request["candidates"]]
         result = evaluate_events(
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
@@ -333,55 +346,38 @@ def run_one(engine: Engine, *, now: datetime | None = None) -> str | None:
         result["truncated"] = events.truncated
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
-        values: dict[str, Any] = {"status": COMPLETED, "result": result}
-    except DBAPIError:  # the database away: the chore is tried again, and the lease lets it be taken again
+        status, values = JobStatus.SUCCEEDED, {"result": result}
+    except _Stopped:
+        _stop(execution)
+        return
+    except (DBAPIError, LeaseLost):  # the database away, or the job no longer ours: the worker's call
         raise
     except Exception as exc:  # a candidate that diverged, say: reported, not retried forever
-        log.exception("personalizer evaluation %s failed", evaluation_id)
-        values = {"status": FAILED, "error": f"The evaluation failed: {exc}"}
-    with transaction(sessions) as session:
-        session.execute(
-            update(PersonalizerEvaluation)
-            .where(PersonalizerEvaluation.id == evaluation_id, PersonalizerEvaluation.status == PENDING)
-            .values(finished_at=utcnow(), **values)
-        )
-    return evaluation_id
+        log.exception("personalizer evaluation %s failed", evaluation.id)
+        status, values = JobStatus.FAILED, {"error": f"The evaluation failed: {exc}"}
+    with execution.final_transaction() as conn:
+        execution.end(conn, status, values=values)
 
 
-_COMPUTING = threading.Lock()
-"""Held while this process's evaluation thread works: one such thread per worker process."""
+def _stop(execution: Execution) -> None:
+    reason = execution.stop_reason()
+    if reason == "lost":
+        raise LeaseLost(f"job {execution.lease.job_id}: the heartbeat found the lease gone")
+    if reason == "shutdown":
+        with execution.transaction() as conn:
+            finish.release(conn, execution.lease)
+        log.info("personalizer evaluation handed back (shutdown); it starts over when claimed again")
+        return
+    with execution.final_transaction() as conn:
+        execution.end(conn, JobStatus.CANCELLED)
+    log.info("personalizer evaluation cancelled (deleted)")
 
 
-def personalizer_evaluations_chore(engine: Engine, settings: Settings) -> int:
-    """The worker's chore: starts a thread that computes the pending evaluations, oldest first,
-    unless this process's thread is still at it; 1 if it started one, else 0.
-
-    A thread of its own because an evaluation can take minutes, and the worker's chores run one
-    after another in one thread: the default rewards, whose times (`rewardWaitTime`) are promised
-    to the application, must not wait behind it. The thread is a daemon: a worker that stops
-    mid-evaluation leaves the evaluation claimed, and another worker takes it once the claim has
-    lapsed (`LEASE`)."""
-    if not _COMPUTING.acquire(blocking=False):
-        return 0
-    thread = threading.Thread(
-        target=_compute_pending, args=(engine,), name="personalizer-evaluations", daemon=True
-    )
-    thread.start()
-    return 1
+def _nothing_else(conn: Connection, job_id: str) -> None:
+    """An evaluation's end changes nothing beyond the job: its result is the job's."""
 
 
-def _compute_pending(engine: Engine) -> None:
-    try:
-        while run_one(engine) is not None:
-            pass
-    except Exception as exc:  # logged here: nothing else waits for this thread
-        # The database away is one line (as the worker's chores log it), not a traceback every
-        # sweep of an outage; anything else is logged with its traceback.
-        away = isinstance(database_refusal(exc, retry_after=1), Unavailable)
-        log.warning(
-            "personalizer evaluations: computing failed (%s); tried again at the next sweep",
-            exc,
-            exc_info=not away,
-        )
-    finally:
-        _COMPUTING.release()
+PERSONALIZER_EVALUATION_TASK = "personalizer_evaluation"
+"""The queue's task name of Personalizer's offline evaluations."""
+PERSONALIZER_EVALUATION = Task(run=run_evaluation, on_end=_nothing_else)
+"""What a worker runs for a job of the `personalizer_evaluation` task."""

@@ -17,16 +17,17 @@ commits, and is skipped meanwhile); on SQLite the statement runs in a `BEGIN IMM
 transaction (service/db.py), which already makes it the only writer. On PostgreSQL the
 `job_executions` row is inserted by a CTE of the same statement (one round trip); on SQLite by a
 second statement of the transaction. Times are computed
-in Python and bound as parameters, so the same SQL runs on both.
+in Python and bound as parameters, so the same SQL runs on both; the statements are built once.
 """
 
 from __future__ import annotations
 
 import uuid
 from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
-from sqlalchemy import Connection, String, func, insert, literal, select, update
+from sqlalchemy import Connection, String, bindparam, func, insert, select, update
 
 from service.db import UTCDateTime, utcnow
 from service.queue.lease import Lease, expiry
@@ -39,24 +40,23 @@ class Claimed:
     """A job as its worker receives it."""
 
     lease: Lease
-    kind: str
-    policy_id: str
-    from_policy_id: str | None
-    config: dict[str, Any]
-    seed: int
+    task: str
+    payload: dict[str, Any]
     checkpoint: dict[str, Any] | None
     attempts: int
     max_attempts: int
     cancel_requested: bool
-    elapsed_seconds: float
     error: str | None
 
 
-def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | None:
-    """Lease the next job to `worker` and record the execution, or None when nothing is claimable."""
-    now = utcnow()
-    token = f"{worker}/{uuid.uuid4().hex[:12]}"
-    expires = expiry(lease_seconds, now)
+@cache
+def _statements(dialect: str) -> tuple[Any, Any | None]:
+    """The claim (and, on SQLite, the execution's insert), built once per dialect with bound
+    parameters: building these constructs cost more than running them (a profile of 500 empty
+    jobs on PostgreSQL: 2.0 s of 4.0 s in claim(), most of it in SQLAlchemy's column collections)."""
+    now = bindparam("now", type_=UTCDateTime())
+    expires = bindparam("expires", type_=UTCDateTime())
+    token = bindparam("token", type_=String())
     order = (jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
 
     def first(*where: Any) -> Any:
@@ -84,68 +84,65 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
             attempts=jobs.c.attempts + 1,
             started_at=func.coalesce(jobs.c.started_at, now),
         )
-        .returning(
-            jobs.c.id,
-            jobs.c.kind,
-            jobs.c.policy_id,
-            jobs.c.from_policy_id,
-            jobs.c.config,
-            jobs.c.seed,
-            jobs.c.checkpoint,
-            jobs.c.attempts,
-            jobs.c.max_attempts,
-            jobs.c.cancel_requested,
-            jobs.c.elapsed_seconds,
-            jobs.c.error,
-        )
+        .returning(*RETURNED)
     )
-    if conn.dialect.name == "postgresql":
-        # One round trip: the execution row is inserted by a data-modifying CTE of the claim.
-        claimed = claiming.cte("claimed")
-        execution = (
-            insert(executions)
-            .from_select(
-                ["id", "job_id", "worker", "attempt", "started_at", "lease_expires_at"],
-                select(
-                    literal(token, String()),
-                    claimed.c.id,
-                    literal(worker, String()),
-                    claimed.c.attempts,
-                    literal(now, UTCDateTime()),
-                    literal(expires, UTCDateTime()),
-                ),
-            )
-            .returning(executions.c.id)
-            .cte("execution")
+    if dialect != "postgresql":
+        execution = executions.insert().values(
+            id=token,
+            job_id=bindparam("job_id"),
+            worker=bindparam("worker"),
+            attempt=bindparam("attempt"),
+            started_at=now,
+            lease_expires_at=expires,
         )
-        row = conn.execute(select(claimed).add_cte(execution)).first()
-        if row is None:
-            return None
-    else:
-        row = conn.execute(claiming).first()
-        if row is None:
-            return None
-        conn.execute(
-            executions.insert().values(
-                id=token,
-                job_id=row.id,
-                worker=worker,
-                attempt=row.attempts,
-                started_at=now,
-                lease_expires_at=expires,
-            )
+        return claiming, execution
+    # One round trip: the execution row is inserted by a data-modifying CTE of the claim.
+    claimed = claiming.cte("claimed")
+    execution_cte = (
+        insert(executions)
+        .from_select(
+            ["id", "job_id", "worker", "attempt", "started_at", "lease_expires_at"],
+            select(
+                token, claimed.c.id, bindparam("worker", type_=String()), claimed.c.attempts, now, expires
+            ),
         )
+        .returning(executions.c.id)
+        .cte("execution")
+    )
+    return select(claimed).add_cte(execution_cte), None
+
+
+RETURNED = (
+    jobs.c.id,
+    jobs.c.task,
+    jobs.c.payload,
+    jobs.c.checkpoint,
+    jobs.c.attempts,
+    jobs.c.max_attempts,
+    jobs.c.cancel_requested,
+    jobs.c.error,
+)
+
+
+def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | None:
+    """Lease the next job to `worker` and record the execution, or None when nothing is claimable."""
+    now = utcnow()
+    token = f"{worker}/{uuid.uuid4().hex[:12]}"
+    expires = expiry(lease_seconds, now)
+    claiming, execution = _statements(conn.dialect.name)
+    params = {"now": now, "expires": expires, "token": token, "worker": worker}
+    row = conn.execute(claiming, params).first()
+    if row is None:
+        return None
+    if execution is not None:
+        conn.execute(execution, {**params, "job_id": row.id, "attempt": row.attempts})
     return Claimed(
         lease=Lease(job_id=row.id, token=token, worker=worker, attempt=row.attempts),
-        kind=row.kind,
-        policy_id=row.policy_id,
-        from_policy_id=row.from_policy_id,
-        config=row.config,
-        seed=int(row.seed),
+        task=row.task,
+        payload=row.payload,
         checkpoint=row.checkpoint,
         attempts=row.attempts,
         max_attempts=row.max_attempts,
         cancel_requested=bool(row.cancel_requested),
-        elapsed_seconds=float(row.elapsed_seconds),
         error=row.error,
     )

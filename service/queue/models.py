@@ -1,8 +1,10 @@
-"""The queue's tables: the job (a training run and its queue entry in one row), its executions
-(one per claim), and the live workers; and the job's status.
+"""The queue's tables: the job (a task name, its JSON payload, its status and result, and the
+queue's bookkeeping), its executions (one per claim), and the live workers; and the job's status.
 
-They live with the queue because its statements (claim, lease, finish, presence) are written
-against them; the jobs package reads and creates jobs through the same models.
+Nothing here names a domain (the procrastinate and River pattern): a feature that queues jobs keeps
+its own columns in its own table, keyed by the job's id (training's `training_jobs`, the
+evaluations' `evaluations` and `personalizer_evaluations`), and registers the task that works them
+(service/tasks.py).
 """
 
 from __future__ import annotations
@@ -11,54 +13,40 @@ from datetime import datetime
 from enum import StrEnum
 from typing import Any
 
-from sqlalchemy import JSON, BigInteger, Boolean, Float, ForeignKey, Index, Integer, String, Text
+from sqlalchemy import JSON, Boolean, ForeignKey, Index, Integer, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
 
 
-class JobKind(StrEnum):
-    """What a job does; the worker runs the task of its kind (service/tasks.py)."""
-
-    TRAINING = "training"  # trains its own policy on a built-in environment (service/jobs)
-    EVALUATION = "evaluation"  # scores candidates on a policy's logged decisions (service/evaluation)
-
-
 class JobStatus(StrEnum):
     QUEUED = "queued"  # waiting to be claimed (new, released at shutdown, or retrying after run_after)
     RUNNING = "running"  # claimed by a worker holding its lease (claimable again once that expires)
-    SUCCEEDED = "succeeded"  # every epoch trained; the final theta is in the job's policy
-    FAILED = "failed"  # diverged, or failed on every one of max_attempts; `error` says why
-    CANCELLED = "cancelled"  # cancelled by a client; the history so far is kept
+    SUCCEEDED = "succeeded"  # the task finished its work; `result` holds what it returns, if anything
+    FAILED = "failed"  # the task gave up, or failed on every one of max_attempts; `error` says why
+    CANCELLED = "cancelled"  # cancelled by a client; what the task wrote so far is kept
 
 
 ACTIVE = (JobStatus.QUEUED.value, JobStatus.RUNNING.value)
 
 
 class Job(Base):
-    """A job (a training run, or an offline evaluation: `kind`) and its queue entry in one row.
+    """A job: which task runs it, with what, where it stands, and its queue entry.
 
-    Where the checkpoint lives: theta goes into the job's policy (`policies.theta`, with a
-    version bump, so decisions see it), the rest of the trainer's state (generator, epoch,
-    running-mean window) into `checkpoint` here; both in the same transaction.
+    `checkpoint` is the task's own state, written under the lease with the renewal that carries it,
+    so a job claimed again (its worker died) resumes from there.
     """
 
     __tablename__ = "jobs"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
-    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), index=True)
-    from_policy_id: Mapped[str | None] = mapped_column(String(36))
-    # The API key that submitted it (None: authentication disabled); its policy has the same owner.
+    # The registered task that works it (service/tasks.py); a worker that does not know it fails it.
+    task: Mapped[str] = mapped_column(String(40))
+    payload: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # The API key that queued it (None: authentication disabled), for per-key lists and limits.
     owner_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id"))
-    kind: Mapped[str] = mapped_column(
-        String(16), default=JobKind.TRAINING.value, server_default=JobKind.TRAINING.value
-    )
-    environment: Mapped[str] = mapped_column(String(40))
     status: Mapped[str] = mapped_column(String(16), default=JobStatus.QUEUED.value)
     priority: Mapped[int] = mapped_column(Integer, default=0)
-    config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    seed: Mapped[int] = mapped_column(BigInteger)
-    epochs: Mapped[int] = mapped_column(Integer)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     max_attempts: Mapped[int] = mapped_column(Integer, default=3)
     # A unique token per claim (one execution); every write of a worker is conditional on it.
@@ -67,13 +55,10 @@ class Job(Base):
     run_after: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
     checkpoint: Mapped[dict[str, Any] | None] = mapped_column(JSON)
-    progress_epoch: Mapped[int] = mapped_column(Integer, default=0)
-    mean_return_10: Mapped[float | None] = mapped_column(Float)
-    elapsed_seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     error: Mapped[str | None] = mapped_column(Text)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
-    checkpointed_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
 
     __table_args__ = (

@@ -2,11 +2,8 @@
 
 from __future__ import annotations
 
-from datetime import timedelta
-
 from sqlalchemy import Connection
 
-from service.db import utcnow
 from service.queue import finish
 from service.queue.finish import OnEnd
 from service.queue.lease import Lease
@@ -37,7 +34,7 @@ def retry_or_fail(
     finish.requeue(
         conn,
         lease,
-        run_after=utcnow() + timedelta(seconds=delay),
+        delay_seconds=delay,
         error=f"attempt {lease.attempt} of {max_attempts} failed (retrying in {delay:g} s): {error}",
     )
     return JobStatus.QUEUED

@@ -1,7 +1,7 @@
 """Runs N worker processes and stops them: `pgs worker --concurrency N` and `pgs serve --workers N`.
 
 Children are started with `spawn`, so each builds its own engine (a forked engine would share
-its parent's sockets); the task's functions reach them by name (pickled), so each child imports
+its parent's sockets); the tasks' functions reach them by name (pickled), so each child imports
 the package that supplied them. A child exits by itself if its parent disappears. Stopping sends each
 child SIGTERM (it hands its job back and exits within its grace period), then SIGKILL.
 """
@@ -13,6 +13,7 @@ import multiprocessing
 import os
 import signal
 import time
+from collections.abc import Mapping
 from multiprocessing.process import BaseProcess
 from types import FrameType
 from typing import TYPE_CHECKING
@@ -23,22 +24,22 @@ if TYPE_CHECKING:
 log = logging.getLogger("service.supervisor")
 
 
-def worker_main(index: int, task: Task, chores: tuple[Chore, ...], burst: bool) -> None:
-    """A child: settings from the environment, the worker loop running `task` and `chores`."""
+def worker_main(index: int, tasks: Mapping[str, Task], chores: tuple[Chore, ...], burst: bool) -> None:
+    """A child: settings from the environment, the worker loop running `tasks` and `chores`."""
     from service.process import configure_logging, load_settings
     from service.queue.worker import Worker
 
     settings = load_settings()
     configure_logging(settings)
-    Worker(settings, task, chores=chores, exit_with_parent=True).run(burst=burst)
+    Worker(settings, tasks, chores=chores, exit_with_parent=True).run(burst=burst)
 
 
 class Supervisor:
     def __init__(
-        self, count: int, task: Task, *, chores: tuple[Chore, ...] = (), burst: bool = False
+        self, count: int, tasks: Mapping[str, Task], *, chores: tuple[Chore, ...] = (), burst: bool = False
     ) -> None:
         self.count = count
-        self.task = task
+        self.tasks = tasks
         self.chores = chores
         self.burst = burst
         self.processes: list[BaseProcess] = []
@@ -48,7 +49,7 @@ class Supervisor:
         for i in range(self.count):
             proc = ctx.Process(
                 target=worker_main,
-                args=(i, self.task, self.chores, self.burst),
+                args=(i, self.tasks, self.chores, self.burst),
                 name=f"pgs-worker-{i}",
                 daemon=False,
             )

@@ -27,7 +27,7 @@ import signal
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass
 from types import FrameType
@@ -89,7 +89,7 @@ class Execution:
 
     def end(self, conn: Connection, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
         """Give the job its final status (and run the task's `on_end`), in `conn`'s transaction."""
-        finish.end(conn, self.lease, status, on_end=self.worker.task.on_end, values=values)
+        finish.end(conn, self.lease, status, on_end=self.worker.on_end_of(self.claimed), values=values)
 
     def renew(self, conn: Connection, values: dict[str, object] | None = None) -> None:
         """Renew the lease, writing `values` to the job with it; notes a cancel request."""
@@ -128,9 +128,9 @@ class Execution:
 
 @dataclass(frozen=True)
 class Task:
-    """What a worker does with the jobs it claims, supplied by the package that queues them: the
-    queue knows nothing of training or policies. Both are module-level functions, so that a
-    supervisor can hand the task to the processes it spawns."""
+    """What a worker does with the jobs of one task name, supplied by the package that queues them:
+    the queue knows nothing of training or policies. Both are module-level functions, so that a
+    supervisor can hand the tasks to the processes it spawns."""
 
     run: Callable[[Execution], None]
     """Runs a claimed job to its end: it must end it (`Execution.end`: succeed, fail, cancel) or
@@ -139,6 +139,10 @@ class Task:
     on_end: OnEnd
     """Written in the transaction that ends a job, however it ends: by `run`, cancelled before it
     started, or failed on its last attempt."""
+
+
+def _nothing_else(conn: Connection, job_id: str) -> None:
+    """The end of a job whose task this worker does not know: only the queue's rows change."""
 
 
 Chore = Callable[[Engine, Settings], int]
@@ -152,14 +156,14 @@ class Worker:
     def __init__(
         self,
         settings: Settings,
-        task: Task,
+        tasks: Mapping[str, Task],
         *,
         chores: tuple[Chore, ...] = (),
         name: str | None = None,
         exit_with_parent: bool = False,
     ) -> None:
         self.settings = settings
-        self.task = task
+        self.tasks = dict(tasks)
         self.chores = chores
         self.name = name or f"{socket.gethostname()}:{os.getpid()}"
         self.engine: Engine = make_engine(
@@ -190,6 +194,11 @@ class Worker:
             if self._next is None and self._may_chain and not self.stopping and not self._orphaned():
                 claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
         self._next, self._next_at = claimed, started  # only once committed
+
+    def on_end_of(self, claimed: Claimed) -> OnEnd:
+        """The `on_end` of the claimed job's task (nothing, for a task this worker does not know)."""
+        task = self.tasks.get(claimed.task)
+        return task.on_end if task is not None else _nothing_else
 
     def _orphaned(self) -> bool:
         return self._parent is not None and os.getppid() != self._parent
@@ -281,7 +290,7 @@ class Worker:
         try:
             if claimed.cancel_requested:
                 with self.final_transaction() as conn:
-                    finish.end(conn, lease, JobStatus.CANCELLED, on_end=self.task.on_end)
+                    finish.end(conn, lease, JobStatus.CANCELLED, on_end=self.on_end_of(claimed))
                 return
             if claimed.attempts > claimed.max_attempts:
                 # The previous attempt's worker died holding the job: that lost lease was the last attempt.
@@ -291,14 +300,17 @@ class Worker:
                 )
                 with self.final_transaction() as conn:
                     finish.end(
-                        conn, lease, JobStatus.FAILED, on_end=self.task.on_end, values={"error": error}
+                        conn, lease, JobStatus.FAILED, on_end=self.on_end_of(claimed), values={"error": error}
                     )
                 return
             execution = Execution(self, claimed, claimed_at=claimed_at)
             with self._current_lock:
                 self._current = execution
             try:
-                self.task.run(execution)
+                task = self.tasks.get(claimed.task)
+                if task is None:  # a newer service queued it: fail the attempt (retried, then failed)
+                    raise RuntimeError(f"this worker cannot run jobs of task {claimed.task!r}")
+                task.run(execution)
             finally:
                 with self._current_lock:
                     self._current = None
@@ -324,7 +336,7 @@ class Worker:
                         error=f"{type(exc).__name__}: {exc}",
                         base=self.settings.retry_backoff_seconds,
                         cap=self.settings.retry_backoff_max_seconds,
-                        on_end=self.task.on_end,
+                        on_end=self.on_end_of(claimed),
                     )
             except LeaseLost:
                 log.warning("job %s: lease lost before its failure could be recorded", lease.job_id)

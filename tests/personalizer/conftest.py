@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+import threading
+import uuid
 from collections.abc import Iterator
 from typing import Any
 
@@ -7,9 +9,13 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
+from service.config import Settings
 from service.db import make_engine
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
+from service.queue.models import JobExecution
+from service.queue.worker import Worker
+from service.tasks import WORKER_TASKS
 from tests.conftest import Server
 
 BASE = "/personalizer/v1.0"
@@ -33,6 +39,20 @@ def secured_server(database_url: str) -> Iterator[Server]:
         yield srv
     finally:
         srv.stop()
+
+
+def run_one(loops: Personalizer, **settings: Any) -> str | None:
+    """One job worked by a real worker (the queue's loop, `pgs worker`'s tasks, burst mode, in a
+    thread of its own so that it installs no signal handler here): the id of the job it ran, or
+    None when nothing was claimable."""
+    url = loops.engine.url.render_as_string(hide_password=False)
+    name = f"test-worker-{uuid.uuid4().hex[:8]}"
+    worker = Worker(Settings(database_url=url, **settings), WORKER_TASKS, name=name)
+    thread = threading.Thread(target=worker.run, kwargs={"burst": True, "max_jobs": 1}, name=name)
+    thread.start()
+    thread.join()
+    with loops.sessions() as session:
+        return session.scalar(select(JobExecution.job_id).where(JobExecution.worker == name))
 
 
 def event_count(loops: Personalizer) -> int:

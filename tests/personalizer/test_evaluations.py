@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 from datetime import timedelta
 from typing import Any
 
@@ -12,15 +11,18 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
-from service.config import Settings
-from service.db import transaction, utcnow
+from service.db import utcnow
 from service.personalizer import evaluations
-from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
+from service.queue.claim import claim
+from service.queue.models import Job, JobExecution
+from service.queue.worker import Execution
 from tests.conftest import Server
-from tests.personalizer.conftest import BASE
-from tests.waiting import DEADLINE, wait_until
+from tests.personalizer.conftest import BASE, run_one
+from tests.waiting import wait_until
+
+_REAL_EVALUATE = evaluations.evaluate_events
 
 PREFERRED = {"a": "x", "b": "z"}
 
@@ -78,8 +80,8 @@ def test_an_evaluation_scores_the_online_policy_the_baseline_random_the_model_an
     client.post(f"{BASE}/rank", json=_body("a", "late"))
     client.post(f"{BASE}/events/late/reward", json={"value": 1.0})
 
-    assert evaluations.run_one(loops.engine) == pending["id"]
-    assert evaluations.run_one(loops.engine) is None  # nothing else pending
+    assert run_one(loops) == pending["id"]
+    assert run_one(loops) is None  # nothing else pending
     done = client.get(f"{BASE}/evaluations/{pending['id']}").json()
     assert done["status"] == "completed" and done["events"] == 240
     results = _by_name(done)
@@ -129,77 +131,109 @@ def test_evaluations_are_listed_newest_first_and_deleted(client: TestClient, loo
     assert client.delete(f"{BASE}/evaluations/{first['id']}").status_code == 404
     assert [e["id"] for e in client.get(f"{BASE}/evaluations").json()] == [second["id"]]
     # An empty window completes with no events and no estimates.
-    assert evaluations.run_one(loops.engine) == second["id"]
+    assert run_one(loops) == second["id"]
     empty = client.get(f"{BASE}/evaluations/{second['id']}").json()
     assert empty["status"] == "completed" and empty["events"] == 0
     assert all(p["estimates"]["ips"] is None for p in empty["policyResults"])
 
 
-def test_the_chore_computes_in_a_thread_of_its_own_and_returns_at_once(
+def _job(loops: Personalizer, job_id: str) -> tuple[Job, list[JobExecution]]:
+    with loops.sessions() as session:
+        job = session.get(Job, job_id)
+        assert job is not None
+        runs = session.scalars(
+            select(JobExecution).where(JobExecution.job_id == job_id).order_by(JobExecution.started_at)
+        )
+        return job, list(runs)
+
+
+def _pausing_after(events_seen: int, act: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The evaluation calls `act()` once it has consumed `events_seen` events, then goes on."""
+    real = evaluations.evaluate_events
+
+    def evaluate(events: Any, *args: Any, **kwargs: Any) -> Any:
+        def acting() -> Any:
+            for i, event in enumerate(events):
+                if i == events_seen:
+                    act()
+                yield event
+
+        return real(acting(), *args, **kwargs)
+
+    monkeypatch.setattr(evaluations, "evaluate_events", evaluate)
+
+
+def test_an_evaluation_is_a_queue_job_and_deleting_it_while_it_runs_cancels_it_at_the_next_chunk(
     client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """The worker's other chores (default rewards) must not wait behind a long evaluation."""
-    _simulate(client.post, 30)
+    monkeypatch.setattr(evaluations, "CHUNK", 3)
+    _simulate(client.post, 10)
     created = _create(client).json()
-    real_run_one = evaluations.run_one
-    started, release, unblocked = threading.Event(), threading.Event(), threading.Event()
-
-    def slow_run_one(engine: Any) -> str | None:
-        started.set()
-        released = release.wait(DEADLINE)  # the test releases it once both sweeps have returned
-        unblocked.set()
-        assert released, "the evaluation was never released"
-        return real_run_one(engine)
-
-    monkeypatch.setattr(evaluations, "run_one", slow_run_one)
-    assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
-    assert started.wait(DEADLINE), "the evaluation thread did not start"
-    # Still computing: the next sweep starts no second thread, and neither call waited for the
-    # evaluation, which cannot end before `release` (a call that waited would meet it unblocked).
-    assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 0
-    assert not unblocked.is_set(), "a sweep waited for the evaluation"
-    release.set()
-    wait_until(
-        lambda: client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] == "completed",
-        "the evaluation thread finishing the evaluation",
-        interval=0.05,
-    )
-    wait_until(
-        lambda: not any(t.name == "personalizer-evaluations" for t in threading.enumerate()),
-        "the evaluation thread ending",
-    )
+    url = f"{BASE}/evaluations/{created['id']}"
+    _pausing_after(1, lambda: client.delete(url), monkeypatch)
+    # checkpoint_interval 0.01: the lease is renewed (and a cancel request seen) at every chunk.
+    assert run_one(loops, checkpoint_interval=0.01) == created["id"]
+    assert client.get(url).status_code == 404
+    job, runs = _job(loops, created["id"])
+    assert job.task == "personalizer_evaluation" and job.status == "cancelled" and job.result is None
+    assert [r.outcome for r in runs] == ["cancelled"]
+    assert run_one(loops) is None  # nothing left to work
 
 
-class _DatabaseBusy(Exception):
-    sqlite_errorcode = 5  # SQLITE_BUSY: what service.errors reads as the database being away or busy
-
-
-@pytest.mark.parametrize(
-    ("error", "traceback"), [(_DatabaseBusy("locked"), False), (RuntimeError("bug"), True)]
-)
-def test_the_evaluation_thread_logs_the_database_away_in_one_line_and_a_bug_with_its_traceback(
-    loops: Personalizer,
-    monkeypatch: pytest.MonkeyPatch,
-    caplog: pytest.LogCaptureFixture,
-    error: Exception,
-    traceback: bool,
+def test_deleting_a_queued_evaluation_cancels_its_job_at_once(
+    client: TestClient, loops: Personalizer
 ) -> None:
-    def failing_run_one(engine: Any) -> str | None:
-        raise error
+    created = _create(client).json()
+    assert client.delete(f"{BASE}/evaluations/{created['id']}").status_code == 204
+    job, runs = _job(loops, created["id"])
+    assert job.status == "cancelled" and job.cancel_requested and runs == []
+    assert run_one(loops) is None
 
-    monkeypatch.setattr(evaluations, "run_one", failing_run_one)
-    with caplog.at_level("WARNING", logger="service.personalizer"):
-        assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
-        wait_until(
-            lambda: not any(t.name == "personalizer-evaluations" for t in threading.enumerate()),
-            "the evaluation thread ending",
-            interval=0.01,
-        )
-    [record] = [r for r in caplog.records if "computing failed" in r.getMessage()]
-    assert str(error) in record.getMessage()
-    assert bool(record.exc_info) is traceback
-    # The thread released its lock: the next sweep starts one again.
-    assert evaluations.personalizer_evaluations_chore(loops.engine, Settings()) == 1
+
+def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_computes_it_from_the_start(
+    client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(evaluations, "CHUNK", 3)
+    _simulate(client.post, 10)
+    created = _create(client).json()
+    stopping: list[Any] = []
+    real_init = Execution.__init__
+
+    def remember(self: Execution, *args: Any, **kwargs: Any) -> None:
+        real_init(self, *args, **kwargs)
+        stopping.append(self.worker)
+
+    monkeypatch.setattr(Execution, "__init__", remember)
+    _pausing_after(4, lambda: setattr(stopping[-1], "stopping", True), monkeypatch)  # as at SIGTERM
+    assert run_one(loops) == created["id"]
+    job, runs = _job(loops, created["id"])
+    assert job.status == "queued" and job.attempts == 0 and [r.outcome for r in runs] == ["released"]
+    assert client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] == "pending"
+
+    monkeypatch.setattr(evaluations, "evaluate_events", _REAL_EVALUATE)
+    assert run_one(loops) == created["id"]
+    done = client.get(f"{BASE}/evaluations/{created['id']}").json()
+    assert done["status"] == "completed" and done["events"] == 10
+    job, runs = _job(loops, created["id"])
+    assert job.attempts == 1 and [r.outcome for r in runs] == ["released", "succeeded"]
+
+
+def test_an_evaluation_that_raises_fails_at_once_with_the_reason(
+    client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _simulate(client.post, 5)
+    created = _create(client).json()
+
+    def bug(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("a candidate diverged")
+
+    monkeypatch.setattr(evaluations, "evaluate_events", bug)
+    assert run_one(loops) == created["id"]
+    failed = client.get(f"{BASE}/evaluations/{created['id']}").json()
+    assert failed["status"] == "failed" and failed["error"] == "The evaluation failed: a candidate diverged"
+    job, _ = _job(loops, created["id"])
+    assert job.attempts == 1 and job.status == "failed"
+    assert run_one(loops) is None  # not retried
 
 
 @pytest.mark.parametrize(("chunk", "limit", "expected"), [(3, 100, 10), (3, 7, 7), (1000, 100, 10)])
@@ -215,7 +249,7 @@ def test_the_window_is_read_in_chunks_once_each_and_cut_at_the_limit(
     monkeypatch.setattr(evaluations, "MAX_EVENTS", limit)
     _simulate(client.post, 10)
     created = _create(client).json()
-    assert evaluations.run_one(loops.engine) == created["id"]
+    assert run_one(loops) == created["id"]
     done = client.get(f"{BASE}/evaluations/{created['id']}").json()
     assert (done["events"], done["truncated"]) == (expected, expected < 10)
     assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == expected
@@ -224,13 +258,22 @@ def test_the_window_is_read_in_chunks_once_each_and_cut_at_the_limit(
 def test_a_worker_that_died_leaves_its_evaluation_to_another_after_the_lease(
     client: TestClient, loops: Personalizer
 ) -> None:
+    _simulate(client.post, 10)
     created = _create(client).json()
-    with transaction(loops.sessions) as session:  # claimed a minute ago by a worker that then died
-        session.execute(update(PersonalizerEvaluation).values(claimed_at=utcnow() - timedelta(minutes=1)))
-    assert evaluations.run_one(loops.engine) is None  # its claim still holds
-    later = utcnow() + evaluations.LEASE
-    assert evaluations.run_one(loops.engine, now=later) == created["id"]
-    assert client.get(f"{BASE}/evaluations/{created['id']}").json()["status"] == "completed"
+    with loops.engine.begin() as conn:  # claimed by a worker that then died
+        dead = claim(conn, worker="dead-worker", lease_seconds=60)
+    assert dead is not None and dead.lease.job_id == created["id"]
+    assert run_one(loops) is None  # its lease still holds
+    with loops.engine.begin() as conn:
+        conn.execute(
+            update(Job).where(Job.id == created["id"]).values(lease_expires_at=utcnow() - timedelta(1))
+        )
+    assert run_one(loops) == created["id"]
+    done = client.get(f"{BASE}/evaluations/{created['id']}").json()
+    assert done["status"] == "completed" and done["events"] == 10
+    job, runs = _job(loops, created["id"])
+    assert job.attempts == 2
+    assert [(r.worker, r.outcome) for r in runs] == [("dead-worker", None), (runs[1].worker, "succeeded")]
 
 
 @pytest.mark.parametrize(

@@ -14,10 +14,9 @@ from sqlalchemy import func, select
 from service.app import create_app
 from service.config import Settings
 from service.db import transaction, utcnow
-from service.personalizer import evaluations
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from tests.personalizer.conftest import BASE, assert_error, rank_body
+from tests.personalizer.conftest import BASE, assert_error, rank_body, run_one
 
 ROOT = "/personalizer"
 Q = "?api-version=2022-09-01-preview"
@@ -226,7 +225,7 @@ def test_an_evaluations_content_is_a_daily_series_expanding_or_rolling(
     start = utcnow() - timedelta(days=2)
     body = {"name": "two days", "startTime": start.isoformat(), "endTime": _iso(3600)}
     assert client.put(f"{ROOT}/evaluations/two{Q}", json=body).status_code == 200
-    assert evaluations.run_one(loops.engine) is not None
+    assert run_one(loops) is not None
     window = {"startTime": start.isoformat(), "endTime": _iso(7200)}
 
     expanding = client.get(f"{ROOT}/evaluations/two", params={**VERSION, **window}).json()
@@ -303,7 +302,7 @@ def test_apply_from_evaluation_sets_a_candidates_settings_and_the_current_models
         f"{ROOT}/configurations/applyFromEvaluation{Q}", json={"evaluationId": "ev", "policyName": "custom"}
     )
     assert_error(pending, 400, "BadRequest", "completed")
-    assert evaluations.run_one(loops.engine) is not None
+    assert run_one(loops) is not None
 
     applied = client.post(
         f"{ROOT}/configurations/applyFromEvaluation{Q}", json={"evaluationId": "ev", "policyName": "custom"}
@@ -344,7 +343,7 @@ def test_apply_from_evaluation_refusals_change_nothing(
     client.put(
         f"{ROOT}/evaluations/ev{Q}", json=_evaluation(policies=[{"name": "custom", "arguments": "-b 12"}])
     )
-    evaluations.run_one(loops.engine)
+    run_one(loops)
     before = client.get(f"{BASE}/configurations/service").json()
     assert_error(client.post(f"{ROOT}/configurations/applyFromEvaluation{Q}", json=body), status, code, words)
     assert client.get(f"{BASE}/configurations/service").json() == before

@@ -14,4 +14,4 @@ def always_fail(execution: Execution) -> None:
 if __name__ == "__main__":
     settings = load_settings()
     configure_logging(settings)
-    Worker(settings, Task(run=always_fail, on_end=release_policy)).run()
+    Worker(settings, {"training": Task(run=always_fail, on_end=release_policy)}).run()

@@ -55,9 +55,10 @@ def test_claim_order_across_queued_and_expired_jobs(settings: Settings, database
 def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_url: str) -> None:
     engine = make_engine(database_url)
     with transaction(make_sessionmaker(engine)) as s:
-        job_id = service.create_job(
+        created = service.create_job(
             s, JobCreate(environment="hello_world", epochs=1, seed=1), settings, caller=ANONYMOUS
-        ).id
+        )
+        job_id, policy_id = created.id, created.policy_id
     with engine.begin() as conn:
         first = claim(conn, worker="a", lease_seconds=60)
         assert first is not None
@@ -70,7 +71,7 @@ def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_
     with engine.connect() as conn:
         job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         outcomes = {r.id: r.outcome for r in conn.execute(select(executions.c.id, executions.c.outcome))}
-        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == job.policy_id))
+        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == policy_id))
     assert job.status == "running" and job.lease_owner == second.lease.token
     assert outcomes == {first.lease.token: None, second.lease.token: None} and locked == job_id
     with engine.begin() as conn:
@@ -78,7 +79,7 @@ def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_
     with engine.connect() as conn:
         job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
         outcome = conn.scalar(select(executions.c.outcome).where(executions.c.id == second.lease.token))
-        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == job.policy_id))
+        locked = conn.scalar(select(policies.c.training_job_id).where(policies.c.id == policy_id))
     engine.dispose()
     assert job.status == "succeeded" and job.lease_owner is None and job.finished_at is not None
     assert outcome == "succeeded" and locked is None

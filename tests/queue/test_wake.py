@@ -25,7 +25,7 @@ from service.queue import wake
 from service.queue import worker as worker_module
 from service.queue.models import Job
 from service.queue.worker import Worker
-from service.tasks import WORKER_TASK
+from service.tasks import WORKER_TASKS
 from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow  # a worker and training jobs
@@ -78,7 +78,7 @@ def idle_worker(settings: Settings, waits: Waits) -> Iterator[Worker]:
     """The real worker loop on a thread, polling hourly; no chores, and a heartbeat every 20 min
     (lease/3), so that on SQLite its own writes do not wake it either."""
     slow = settings.model_copy(update={"poll_interval": HOUR, "lease_seconds": HOUR})  # not validated
-    worker = Worker(slow, WORKER_TASK)
+    worker = Worker(slow, WORKER_TASKS)
     failure: list[BaseException] = []
 
     def run() -> None:
