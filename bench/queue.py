@@ -12,8 +12,14 @@ Measures:
    times, alternating, reported as medians: queued-to-finished time on the server, the client's
    wall time, and the job's own training time (checkpoints included).
 
+With ``--baseline DIR`` (another checkout, e.g. ``git worktree add /tmp/old-queue main``), every
+figure is measured for that tree and for this one in the same run, alternately (``--rounds``
+times each, medians), each by its own copy of this script in a process of its own, and printed
+side by side with the ratio this / baseline: the machine may be shared, so the ratio is the figure
+to compare across runs.
+
 Usage: ``python bench/queue.py [--jobs 2000] [--epochs 2000] [--runs 5] [--workers 1,4]
-[--postgres URL] [--backends B1,B2]``.
+[--postgres URL] [--backends B1,B2] [--baseline DIR [--rounds 3]]``.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
 import argparse
 import multiprocessing
 import os
+import re
 import subprocess
 import tempfile
 import time
@@ -70,7 +77,7 @@ EMPTY = Task(run=_empty_task, on_end=release_policy)  # the job's end as `pgs wo
 
 def _empty_worker(url: str, go: Event, done: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
     """The real worker loop (service/queue/worker.py) with an empty task, in burst mode."""
-    worker = Worker(Settings(database_url=url), EMPTY, name=f"bench:{os.getpid()}")
+    worker = Worker(Settings(database_url=url), {"training": EMPTY}, name=f"bench:{os.getpid()}")
     with worker.engine.connect():
         pass  # connected before the start signal
     go.wait()
@@ -185,6 +192,64 @@ def _drop(postgres: str, name: str | None) -> None:
         admin.dispose()
 
 
+def _measure(tree: Path, args: argparse.Namespace, backend: str, *, workers: str, runs: int) -> str:
+    """One figure, measured by `tree`'s own bench/queue.py in a process of its own: its output."""
+    command = [
+        sys.executable, str(tree / "bench" / "queue.py"), "--backends", backend, "--workers", workers,
+        "--runs", str(runs), "--jobs", str(args.jobs), "--epochs", str(args.epochs),
+        "--postgres", args.postgres,
+    ]  # fmt: skip
+    return subprocess.run(command, cwd=tree, check=True, capture_output=True, text=True).stdout
+
+
+def _figure(output: str, pattern: str) -> float:
+    found = re.search(pattern, output)
+    if found is None:
+        raise RuntimeError(f"no figure matching {pattern!r} in:\n{output}")
+    return float(found.group(1).replace(",", ""))
+
+
+def compare(args: argparse.Namespace) -> None:
+    """Every figure for the baseline tree and this one, alternately, medians of `rounds`."""
+    trees = {"baseline": Path(args.baseline).resolve(), "this": Path(__file__).resolve().parents[1]}
+    print(f"baseline: {trees['baseline']} ({_commit(trees['baseline'])}); this: {_commit(trees['this'])}")
+    for backend in args.backends.split(","):
+        cases = [
+            (f"empty jobs, {w} worker(s), jobs/s", w, 0, r"([\d,]+) jobs/s")
+            for w in args.workers.split(",")
+            if w
+        ]
+        if args.runs:
+            cases.append(
+                (
+                    f"{args.epochs}-epoch job, service / direct",
+                    "",
+                    args.runs,
+                    r"queued-to-finished \(([\d.]+) x",
+                )
+            )
+        for label, workers, runs, pattern in cases:
+            figures: dict[str, list[float]] = {name: [] for name in trees}
+            for _ in range(args.rounds):
+                for name, tree in trees.items():
+                    figures[name].append(
+                        _figure(_measure(tree, args, backend, workers=workers, runs=runs), pattern)
+                    )
+            old, new = median(figures["baseline"]), median(figures["this"])
+            print(
+                f"{backend:10s} {label:38s} baseline {old:8.3f}  this {new:8.3f}  "
+                f"this/baseline {new / old:6.3f}"
+                f"  (rounds: baseline {figures['baseline']}, this {figures['this']})",
+                flush=True,
+            )
+
+
+def _commit(tree: Path) -> str:
+    return subprocess.run(
+        ["git", "log", "-1", "--format=%h %s"], cwd=tree, capture_output=True, text=True
+    ).stdout.strip()[:72]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--jobs", type=int, default=2000)
@@ -193,7 +258,14 @@ def main() -> None:
     parser.add_argument("--backends", default="sqlite,postgresql")
     parser.add_argument("--workers", default="1,4", help="worker counts of the empty-jobs runs ('' for none)")
     parser.add_argument("--runs", type=int, default=5, help="2,000-epoch runs per backend (0 for none)")
+    parser.add_argument("--baseline", help="another checkout: measure it and this tree in the same run")
+    parser.add_argument(
+        "--rounds", type=int, default=3, help="with --baseline: measurements per tree and figure"
+    )
     args = parser.parse_args()
+    if args.baseline:
+        compare(args)
+        return
     with tempfile.TemporaryDirectory() as tmp:
         for backend in args.backends.split(","):
             for workers in [int(w) for w in args.workers.split(",") if w]:

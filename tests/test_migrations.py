@@ -2,12 +2,20 @@
 
 from __future__ import annotations
 
+import threading
+from typing import Any
+
+import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import create_engine, inspect
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, inspect, text
 
+from service.config import Settings
 from service.migrate import downgrade, head_revision, upgrade
 from service.models import Base
+from service.queue.worker import Worker
+from service.tasks import WORKER_TASKS
 
 
 def _diff(url: str) -> list[object]:
@@ -32,3 +40,78 @@ def test_upgrade_downgrade_to_base_and_upgrade_again(database_url: str) -> None:
         assert MigrationContext.configure(conn).get_current_revision() == head_revision(database_url)
     engine.dispose()
     assert _diff(database_url) == []
+
+
+def _work(database_url: str) -> int:
+    """Every claimable job, by a real worker (`pgs worker`'s tasks) in a thread of its own."""
+    worker = Worker(Settings(database_url=database_url), WORKER_TASKS, name="migration-worker")
+    done: list[int] = []
+    thread = threading.Thread(target=lambda: done.append(worker.run(burst=True)))
+    thread.start()
+    thread.join()
+    return done[0]
+
+
+def _answers(client: TestClient, job_id: str, evaluation_id: str) -> dict[str, Any]:
+    return {
+        "job": client.get(f"/v1/jobs/{job_id}").json(),
+        "history": client.get(f"/v1/jobs/{job_id}/history").json(),
+        "jobs": client.get("/v1/jobs").json(),
+        "evaluation": client.get(f"/v1/evaluations/{evaluation_id}").json(),
+        "personalizer": client.get("/personalizer/v1.0/evaluations").json(),
+    }
+
+
+def test_the_generic_queue_migration_keeps_every_job_its_history_and_evaluations_both_ways(
+    client: TestClient, database_url: str
+) -> None:
+    """Rows of every kind at the head; down to 0016 they are where that schema kept them (training
+    columns in `jobs`, a Personalizer evaluation's status in its own row), and up again every answer
+    is the same as before."""
+    job = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 12, "seed": 5}).json()
+    queued = client.post("/v1/jobs", json={"environment": "hello_world", "epochs": 3, "seed": 6}).json()
+    assert client.post(f"/v1/jobs/{queued['id']}/cancel").status_code == 200
+    policy = client.post("/v1/policies", json={"template": "hello_world", "min_probability": 0.05}).json()
+    for _ in range(8):
+        d = client.post(f"/v1/policies/{policy['id']}/decisions", json={"state": [1]}).json()
+        client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": float(d["heads"][0]["index"] == 1)})
+    body = {"candidates": [{"kind": "current"}, {"kind": "uniform"}], "seed": 3}
+    evaluation = client.post(f"/v1/policies/{policy['id']}/evaluations", json=body).json()
+    window = {"startTime": "2026-01-01T00:00:00Z", "endTime": "2036-01-01T00:00:00Z", "policies": []}
+    done = client.post("/personalizer/v1.0/evaluations", json={"name": "done", **window}).json()
+    assert _work(database_url) == 3
+    pending = client.post("/personalizer/v1.0/evaluations", json={"name": "pending", **window}).json()
+    before = _answers(client, job["id"], evaluation["id"])
+    assert before["job"]["status"] == "succeeded" and before["history"]["count"] == 12
+    assert (
+        before["evaluation"]["status"] == "succeeded" and before["evaluation"]["candidates"][0]["estimates"]
+    )
+    assert [e["status"] for e in before["personalizer"]] == ["pending", "completed"]
+
+    downgrade(database_url, "0016")
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        trained = conn.execute(text("SELECT * FROM jobs WHERE id = :j"), {"j": job["id"]}).one()
+        assert (trained.kind, trained.policy_id, trained.progress_epoch, trained.epochs, trained.seed) == (
+            "training",
+            job["policy_id"],
+            12,
+            12,
+            5,
+        )
+        assert trained.elapsed_seconds == pytest.approx(before["job"]["elapsed_seconds"])
+        assert conn.scalar(text("SELECT status FROM jobs WHERE id = :j"), {"j": queued["id"]}) == "cancelled"
+        evaluated = conn.execute(text("SELECT * FROM jobs WHERE id = :j"), {"j": evaluation["id"]}).one()
+        assert (evaluated.kind, evaluated.policy_id, evaluated.seed) == ("evaluation", policy["id"], 3)
+        assert conn.scalar(text("SELECT count(*) FROM evaluations WHERE result IS NOT NULL")) == 1
+        assert conn.scalar(text("SELECT count(*) FROM job_history WHERE job_id = :j"), {"j": job["id"]}) == 12
+        assert conn.scalar(text("SELECT count(*) FROM job_executions")) == 2  # the Personalizer one went
+        statuses = conn.execute(text("SELECT id, status FROM personalizer_evaluations")).all()
+        assert dict(statuses) == {done["id"]: "completed", pending["id"]: "pending"}
+    engine.dispose()
+
+    upgrade(database_url)
+    assert _answers(client, job["id"], evaluation["id"]) == before
+    assert _diff(database_url) == []
+    assert _work(database_url) == 1  # the pending Personalizer evaluation is a queue job again
+    assert client.get(f"/personalizer/v1.0/evaluations/{pending['id']}").json()["status"] == "completed"
