@@ -8,10 +8,8 @@ can pickle the tasks for the processes it spawns.
 
 from __future__ import annotations
 
-from service.evaluation.service import EVALUATION_TASK
-from service.evaluation.task import EVALUATION
-from service.jobs.service import TRAINING_TASK
-from service.jobs.task import TRAINING
+from service.evaluation.task import EVALUATION, EVALUATION_TASK
+from service.jobs.task import TRAINING, TRAINING_TASK
 from service.personalizer.evaluations import PERSONALIZER_EVALUATION, PERSONALIZER_EVALUATION_TASK
 from service.queue.worker import Task
 

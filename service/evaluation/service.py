@@ -30,15 +30,12 @@ from service.evaluation.schemas import (
     PolicyCandidate,
     ThetaCandidate,
 )
-from service.evaluation.task import nothing_else
+from service.evaluation.task import EVALUATION_TASK, nothing_else
 from service.jobs.service import check_active_limit
 from service.policies import service as policies
 from service.policies.models import Policy
 from service.queue.defer import AlreadyEnded, cancel, defer
 from service.queue.models import Job
-
-EVALUATION_TASK = "evaluation"
-"""The queue's task name of /v1 offline evaluations (service/evaluation/task.py works them)."""
 
 
 def _invalid(pointer: str, message: str) -> InvalidInput:

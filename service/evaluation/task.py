@@ -179,5 +179,7 @@ def nothing_else(conn: Connection, job_id: str) -> None:
     """An evaluation's end changes nothing beyond its own rows: it holds no policy."""
 
 
+EVALUATION_TASK = "evaluation"
+"""The queue's task name of /v1 offline evaluations."""
 EVALUATION = Task(run=run_evaluation, on_end=nothing_else)
 """What a worker runs for a job of the `evaluation` task."""

@@ -18,6 +18,7 @@ from service.errors import Conflict, InvalidInput, NotFound, TooManyRequests
 from service.jobs import repository as repo
 from service.jobs.models import JobEpoch, TrainingJob
 from service.jobs.schemas import JobCreate, Progress, WindowPoint
+from service.jobs.task import TRAINING_TASK
 from service.policies import service as policies
 from service.policies.schemas import PolicyCreate
 from service.queue.defer import AlreadyEnded, cancel, defer
@@ -25,8 +26,6 @@ from service.queue.models import ACTIVE, Job, JobStatus
 from service.rl.puck_world import PuckWorldParams
 from service.rl.reinforce import Trainer, TrainingConfig
 
-TRAINING_TASK = "training"
-"""The queue's task name of training jobs (service/jobs/task.py works them)."""
 LIMITED_TASKS = (TRAINING_TASK, "evaluation")
 """The tasks behind the per-key limit of active jobs: /v1's training jobs and offline evaluations
 (service/evaluation/task.py). Personalizer's evaluations are not counted, as they never were."""

@@ -212,5 +212,7 @@ def run_training(execution: Execution) -> None:
     )  # fmt: skip
 
 
+TRAINING_TASK = "training"
+"""The queue's task name of training jobs."""
 TRAINING = Task(run=run_training, on_end=repo.release_policy)
 """What a worker runs for a job of the `training` task, and the job's policy given back when it ends."""
