@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine, select
+from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from service.db import make_sessionmaker, transaction, utcnow
+from service.db import make_sessionmaker, take, transaction, utcnow
 from service.errors import DomainError
 from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
@@ -153,6 +154,17 @@ class Personalizer:
         if self.writer is None:
             return await asyncio.to_thread(self.rank, owner, request)
         prepared = ranks.prepare(owner, request)
+        written = await self._write_rank(owner, prepared)
+        if written.error is not None and written.error.message == ranks.LOOP_GONE:
+            # The loop this process knew of is gone (its rows deleted under it, as a restore of an
+            # older database does): nothing was logged, so the rank is written once more on the
+            # loop created anew, rather than asking the caller to retry what the service can.
+            self._known_owners.discard(owner)
+            written = await self._write_rank(owner, prepared)
+        return self._answer(owner, written)
+
+    async def _write_rank(self, owner: str, prepared: ranks.PreparedRank) -> ranks.RankWritten:
+        assert self.writer is not None
         if owner not in self._known_owners:
             await asyncio.to_thread(self._ensure_loop, owner)
         try:
@@ -160,7 +172,7 @@ class Personalizer:
         except DomainError as exc:  # overload, shutting down, the database refused: nothing written
             raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
         assert isinstance(written, ranks.RankWritten)
-        return self._answer(owner, written)
+        return written
 
     def _ensure_loop(self, owner: str) -> None:
         """The owner's loop exists (created on first use); remembered, so a rank reads no more."""
@@ -225,38 +237,31 @@ class Personalizer:
             raise not_found(f"There is no rank event {event_id!r}.")
         return loop.id
 
-    # --- the workers' chore ---------------------------------------------------------------------
 
-    def apply_due_rewards(self, *, limit: int, now: datetime | None = None) -> int:
-        """One sweep: learns from up to `limit` events whose reward window closed (the sum of their
-        rewards, or the default reward), in one transaction; the number applied."""
-        learned = _Learned()
-        with transaction(self.sessions) as session:
-            due = list(
-                session.scalars(
-                    select(PersonalizerEvent)
-                    .where(
-                        PersonalizerEvent.applied_at.is_(None), PersonalizerEvent.due_at <= (now or utcnow())
-                    )
-                    .order_by(PersonalizerEvent.due_at)
-                    .limit(limit)
-                    .with_for_update(skip_locked=True)
-                )
-            )
-            by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
-            for event in due:
-                by_loop[event.loop_id].append(event)
-            for loop_id in sorted(by_loop):
-                loop = _lock_loop(session, loop_id)
-                work = [
-                    (e, e.reward, "client")
-                    if e.reward_count > 0 and e.reward is not None
-                    else (e, loop.default_reward, "default")
-                    for e in by_loop[loop_id]
-                ]
-                _apply(session, work, loop_id, learned)
-        learned.publish()
-        return len(due)
+def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
+    """Learn from up to `batch` events activated more than `rewardWaitTime` ago and not learned from
+    yet, in the session's transaction: with the sum of their rewards (`rewardAggregation: sum`), or
+    the loop's `defaultReward` when they got none (deferred events never activated have no window).
+    A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
+    Their thetas reach the process cache once the transaction commits."""
+    e = PersonalizerEvent
+    due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
+    due = list(session.scalars(take(session, due_now.limit(batch))))
+    learned = _Learned()
+    by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
+    for event in due:
+        by_loop[event.loop_id].append(event)
+    for loop_id in sorted(by_loop):
+        loop = _lock_loop(session, loop_id)
+        work = [
+            (e, e.reward, "client")
+            if e.reward_count > 0 and e.reward is not None
+            else (e, loop.default_reward, "default")
+            for e in by_loop[loop_id]
+        ]
+        _apply(session, work, loop_id, learned)
+    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
+    return len(due)
 
 
 def _new_loop(owner: str) -> PersonalizerLoop:
