@@ -164,6 +164,7 @@ def _peak_bytes(n: int) -> int:
         tracemalloc.stop()
 
 
+@pytest.mark.slow  # 20,000 events under tracemalloc: about 10 s
 def test_memory_is_flat_in_the_number_of_events() -> None:
     small, large = _peak_bytes(5_000), _peak_bytes(20_000)
     assert large < 1.2 * small, (small, large)  # four times the events: the old engine peaked 2.5x higher
