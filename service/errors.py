@@ -1,7 +1,7 @@
 """Domain errors: what code below the HTTP layer raises when a client caused an error or can act on it.
 
 It imports no web framework, so the worker processes can raise and log these without loading
-FastAPI; `service.problems` turns them (and every other error) into RFC 9457 problem+json.
+FastAPI; `service.api.problems` turns them (and every other error) into RFC 9457 problem+json.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The hot routes' two doors (service/fast_routes.py and the FastAPI routes) answer alike.
+"""The hot routes' two doors (service/api/fast_routes.py and the FastAPI routes) answer alike.
 
 Every comparison runs on one app and one database: the FastAPI door is forced by a dependency
 override of a function no route uses (FastRoutes declines every request of an app with
@@ -16,10 +16,10 @@ from fastapi import APIRouter, Depends, FastAPI
 from fastapi.testclient import TestClient
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.fast_routes import FastRoute, add_fast_routes
 from service.app import create_app
 from service.config import Settings
 from service.errors import NotFound
-from service.fast_routes import FastRoute, add_fast_routes
 from service.policies.router import FAST_ROUTES
 from service.policies.schemas import BatchRewardOut, DecisionCreate, DecisionOut, RewardOut
 from tests.conftest import SharedApps

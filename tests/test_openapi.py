@@ -10,9 +10,9 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
+from service.api.openapi import LINKS, Link, add_links
 from service.app import create_app
 from service.config import Settings
-from service.openapi import LINKS, Link, add_links
 from service.schemas import Problem
 
 JSON = {"content-type": "application/json"}

@@ -1,4 +1,4 @@
-"""Stateful fuzzing: schemathesis follows the schema's OpenAPI links (service/openapi.py's `LINKS`)
+"""Stateful fuzzing: schemathesis follows the schema's OpenAPI links (service/api/openapi.py's `LINKS`)
 to chain calls on real ids (create a policy -> decide -> reward, alone or in a batch -> read the
 history; create a job -> follow its events -> read its history ...), on both databases. Every answer
 must be below 500 and match the schema it documents (status, content type, body).

@@ -10,11 +10,11 @@ from __future__ import annotations
 import anyio.to_thread
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.asgi import route_path
+from service.api.asgi import route_path
+from service.api.problems import domain_problem
 from service.auth.caller import NEEDS_KEY, STATE_KEY, Caller
 from service.auth.keys import KeyLookup
 from service.errors import Unauthorized
-from service.problems import domain_problem
 
 PROTECTED_PREFIX = "/v1/"
 

@@ -6,8 +6,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Response, status
 
+from service.api.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.auth.caller import CallerDep
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.evaluation import service
 from service.evaluation.models import Evaluation
 from service.evaluation.schemas import (

@@ -36,12 +36,12 @@ import orjson
 from sqlalchemy import Engine
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.asgi import read_body, replay_body, route_path
+from service.api.asgi import read_body, replay_body, route_path
+from service.api.problems import domain_problem
 from service.auth.caller import STATE_KEY
 from service.errors import Conflict, DomainError, InvalidInput
 from service.idempotency import store
 from service.idempotency.fence import Fence, current_fence
-from service.problems import domain_problem
 
 log = logging.getLogger("service.idempotency")
 METHODS = frozenset({"POST"})

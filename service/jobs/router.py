@@ -13,9 +13,9 @@ from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
+from service.api.deps import PageDep, SessionDep, SettingsDep
 from service.auth.caller import CallerDep, caller_of
 from service.auth.keys import is_live
-from service.deps import PageDep, SessionDep, SettingsDep
 from service.errors import problem_body
 from service.jobs import service
 from service.jobs.schemas import (

@@ -15,11 +15,11 @@ import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.api.problems import domain_problem, unexpected_error
+from service.api.problems import log as errors_log
 from service.errors import database_refusal
 from service.observability import context
 from service.observability.metrics import observe_request
-from service.problems import domain_problem, unexpected_error
-from service.problems import log as errors_log
 
 access_log = logging.getLogger("pgs.access")
 _CLIENT_ID = re.compile(rb"^[A-Za-z0-9._:-]{1,64}$")

@@ -1,4 +1,4 @@
-"""Rank's common case, answered before FastAPI's routing: service/fast_routes.py's idea, in
+"""Rank's common case, answered before FastAPI's routing: service/api/fast_routes.py's idea, in
 Personalizer's error shape.
 
 Profiled at concurrency 16 (the ASGI app called in process), a rank's time outside its own work
@@ -28,8 +28,8 @@ from pydantic import ValidationError
 from sqlalchemy.exc import DBAPIError
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.asgi import route_path
-from service.fast_routes import json_body
+from service.api.asgi import route_path
+from service.api.fast_routes import json_body
 from service.personalizer.deps import KEY_HEADER, owner_of
 from service.personalizer.errors import PersonalizerError
 from service.personalizer.rank_answer import serve_rank
@@ -64,7 +64,7 @@ class FastRank:
             await self.app(scope, receive, send)
             return
         data = await json_body(self.app, scope, receive, send)
-        if data is None:  # FastAPI's route answers it (service.fast_routes.json_body says when)
+        if data is None:  # FastAPI's route answers it (service.api.fast_routes.json_body says when)
             return
         scope["route"] = self.route  # as the router sets it (the metrics' route label)
         try:

@@ -2,7 +2,7 @@
 
 Its own document, not a part of the service's `/openapi.json`: it is another API, with another key
 header, another error body and another client (Azure's SDKs), and the service's schema is what its
-generated clients are built from (service/openapi.py). What FastAPI writes is finished here:
+generated clients are built from (service/api/openapi.py). What FastAPI writes is finished here:
 
 * Operation ids are `<shape>-<method>-<path words>` (`v1-post-rank`,
   `preview-put-configurations-policy`): unique by construction, since a method and a path are, and
@@ -21,7 +21,7 @@ generated clients are built from (service/openapi.py). What FastAPI writes is fi
 * Bodies have examples that succeed when sent as they are (a rank without `eventId`, so that it
   can be sent again), and the routes answering a configuration as a plain dict document the model
   of the PUT on the same path, in camelCase as it is on the wire.
-* Rank's answer links to reward and activate of its `eventId` (service.openapi.add_links).
+* Rank's answer links to reward and activate of its `eventId` (service.api.openapi.add_links).
 
 The `servers` entry is FastAPI's: served under the mount, the document names `/personalizer` as its
 server (the ASGI root_path), so "Try it out" calls /personalizer/v1.0/rank.
@@ -37,7 +37,14 @@ from fastapi import FastAPI
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.openapi import INSUFFICIENT_STORAGE, RETRY_AFTER, WRITE_METHODS, Link, add_links, finish_openapi
+from service.api.openapi import (
+    INSUFFICIENT_STORAGE,
+    RETRY_AFTER,
+    WRITE_METHODS,
+    Link,
+    add_links,
+    finish_openapi,
+)
 from service.personalizer.deps import ACCESS_DENIED, KEY_HEADER
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND
 from service.personalizer.preview import API_VERSION, INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED

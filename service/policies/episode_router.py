@@ -6,8 +6,8 @@ from typing import Any
 
 from fastapi import APIRouter, Response, status
 
+from service.api.deps import PolicyId, SessionDep
 from service.auth.caller import CallerDep
-from service.deps import PolicyId, SessionDep
 from service.observability.metrics import count_update
 from service.policies import episode_service
 from service.policies.deps import WriterDep

@@ -6,11 +6,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Path, Query, Request, Response, status
 
+from service.api.deps import PageDep, PolicyId, SessionDep, SettingsDep
+from service.api.fast_routes import FastRoute
 from service.auth.caller import Caller, CallerDep, caller_of
 from service.config import Settings
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.errors import InvalidInput
-from service.fast_routes import FastRoute
 from service.observability.metrics import count_decision, count_update
 from service.policies import service
 from service.policies.batch_json import decisions_json
@@ -131,7 +131,7 @@ def _theta_out(policy: Policy) -> ThetaOut:
 
 
 # The hot routes: decisions and rewards. Each has two doors, the FastAPI route below and the
-# fast path (FAST_ROUTES, served by service.fast_routes), which call the same handler.
+# fast path (FAST_ROUTES, served by service.api.fast_routes), which call the same handler.
 
 
 def decision_body(made: DecisionMade) -> dict[str, Any]:

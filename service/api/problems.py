@@ -1,5 +1,5 @@
 """Every error as RFC 9457 problem+json: the one place that renders them, for FastAPI's handlers
-and for the fast path of the hot routes alike (`service.fast_routes`).
+and for the fast path of the hot routes alike (`service.api.fast_routes`).
 
 Domain errors (`service.errors`) carry their status, detail and field errors; request validation
 errors are pydantic's error dicts, turned into the same field-error shape here whichever path

@@ -13,7 +13,7 @@ writes the JSON answer.
 One declaration, two doors: each fast route is also an ordinary FastAPI route (same path, same
 models; the OpenAPI schema and the docs page come from it), and both doors call the same handler
 function with the same dependencies (`get_writer`, `caller_of`), render validation errors and
-domain errors with the same functions (`service.problems`), and shape the answer with the same
+domain errors with the same functions (`service.api.problems`), and shape the answer with the same
 function. The fast door declines, and FastAPI answers, whatever is not the common case: another
 content type, an empty body, a body that is not JSON (FastAPI's parser names the position), a
 path parameter outside the id alphabet, and an application with dependency overrides (tests).
@@ -34,9 +34,9 @@ from pydantic import BaseModel, ValidationError
 from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.asgi import read_body, replay_body, route_path
+from service.api.asgi import read_body, replay_body, route_path
+from service.api.problems import domain_problem, validation_problem
 from service.errors import DomainError
-from service.problems import domain_problem, validation_problem
 
 Handler = Callable[[Request, dict[str, str], Any], Awaitable[Any]]
 """(request, path parameters, validated body) -> the JSON-serialisable answer, or its JSON text
