@@ -17,7 +17,6 @@ from sqlalchemy import Engine
 from service.chores.runner import Chore, run_all
 from service.config import Settings
 from service.idempotency.store import prune_expired
-from service.personalizer.evaluations import personalizer_evaluations_chore
 from service.personalizer.logs import delete_expired_events
 from service.personalizer.service import apply_due_rewards
 from service.policies.abandonment import abandon_idle_episodes
@@ -42,8 +41,5 @@ def run_chores(engine: Engine, settings: Settings) -> int:
     return run_all(engine, worker_chores(settings))
 
 
-WORKER_CHORES = (
-    run_chores,
-    personalizer_evaluations_chore,  # last: it starts a thread of its own for a long evaluation
-)
+WORKER_CHORES = (run_chores,)
 """What `pgs worker` and `pgs serve`'s workers run beside their jobs."""

@@ -6,8 +6,8 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Response, status
 
+from service.api.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.auth.caller import CallerDep
-from service.deps import PageDep, PolicyId, SessionDep, SettingsDep
 from service.evaluation import service
 from service.evaluation.models import Evaluation
 from service.evaluation.schemas import (
@@ -26,7 +26,7 @@ PROBLEM: dict[str, Any] = {"content": {"application/problem+json": {}}}
 
 
 def evaluation_out(evaluation: Evaluation, job: Job) -> EvaluationOut:
-    request, result = evaluation.request, evaluation.result or {}
+    request, result = evaluation.request, job.result or {}
     results = result.get("candidates") or [{} for _ in request["candidates"]]
     candidates = [
         CandidateOut(
@@ -49,7 +49,7 @@ def evaluation_out(evaluation: Evaluation, job: Job) -> EvaluationOut:
         status=JobStatus(job.status),
         progress=EvaluationProgress(done=evaluation.progress_done, total=evaluation.progress_total),
         window=EvaluationWindow.model_validate(request["window"]),
-        seed=job.seed,
+        seed=request["seed"],
         attempts=job.attempts,
         max_attempts=job.max_attempts,
         error=job.error,
