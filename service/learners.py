@@ -10,7 +10,7 @@ Which learner a policy gets (docs/engine.md, "Learners"):
 * `{"kind": "article"}`: the article's rule, bit for bit, with the policy's own `learning_rate`,
   `objective`, `derivative`, `baseline`, `min_probability` and `reward_model`. The templates
   (`hello_world`, `puck_world`) and policies trained by jobs have it; so has every policy stored
-  before learners existed (migration 0017 wrote it down), and a new policy that sets any of the
+  before learners existed (migration 0018 wrote it down), and a new policy that sets any of the
   article rule's own settings (those five fields) without a `learner`: it asked for that rule.
 * otherwise, the recommended learner, `RECOMMENDED` (chosen on bench/learning.py's suite).
 """

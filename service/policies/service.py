@@ -316,7 +316,7 @@ def reward_model_weights_of(policy: Policy) -> np.ndarray | None:
 
 
 def learner_of(policy: Policy) -> LearnerSpec:
-    """The policy's learner; a row without one (none is, after migration 0017) has the article's."""
+    """The policy's learner; a row without one (none is, after migration 0018) has the article's."""
     return LearnerSpec.of(ARTICLE) if policy.learner is None else LearnerSpec.model_validate(policy.learner)
 
 

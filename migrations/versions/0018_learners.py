@@ -4,8 +4,8 @@ Stored policies and loops keep what they have: each one's learner is written dow
 (`{"kind": "article", ...}`), the rule they learned by; the state is NULL (the article's rule keeps
 none). New policies get the recommended learner unless they ask for the article's; new loops get it.
 
-Revision ID: 0017
-Revises: 0016
+Revision ID: 0018
+Revises: 0017
 Create Date: 2026-12-21 21:30:00
 """
 
@@ -14,8 +14,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = "0017"
-down_revision: str | None = "0016"
+revision: str = "0018"
+down_revision: str | None = "0017"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
@@ -42,9 +42,8 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table("personalizer_loops", schema=None) as batch_op:
-        batch_op.drop_column("learner_state")
-        batch_op.drop_column("learner")
-    with op.batch_alter_table("policies", schema=None) as batch_op:
-        batch_op.drop_column("learner_state")
-        batch_op.drop_column("learner")
+    # ALTER TABLE ... DROP COLUMN, not a batch rebuild: on SQLite, rebuilding `policies` (or the
+    # loops) would delete the rows that reference it (ON DELETE CASCADE). SQLite has it since 3.35.
+    for table in ("personalizer_loops", "policies"):
+        op.drop_column(table, "learner_state")
+        op.drop_column(table, "learner")
