@@ -147,7 +147,7 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
     theta = (
         _checked_theta(spec["theta"], (n_features, n_outputs))
         if "theta" in spec
-        else _initial_theta(spec["init"], (n_features, n_outputs))
+        else _initial_theta(_init_for(learner, body, spec["init"]), (n_features, n_outputs))
     )
     now = utcnow()
     policy = Policy(
@@ -192,6 +192,15 @@ def _learner_of(body: PolicyCreate) -> LearnerSpec:
         return body.learner
     asks_for_article = body.template is not None or any(getattr(body, o) is not None for o in ARTICLE_OPTIONS)
     return LearnerSpec.of(ARTICLE if asks_for_article else RECOMMENDED)
+
+
+def _init_for(learner: LearnerSpec, body: PolicyCreate, init: dict[str, Any]) -> dict[str, Any]:
+    """The article's U[-0.5, 0.5) for its rule; zeros for a normalised learner not told otherwise:
+    its theta is scale-free only from a start that is (a random theta times a feature in the
+    hundreds would decide before any reward, and differently at another scale), as VW's 0 is."""
+    if learner.kind == "article" or body.init is not None:
+        return init
+    return {"distribution": "zeros"}
 
 
 def _check_learner(learner: LearnerSpec, baseline_kind: str, reward_model_kind: str) -> None:

@@ -42,6 +42,20 @@ def test_a_policy_asking_for_no_rule_gets_the_recommended_learner(client: TestCl
     assert make(client, learner={"kind": "policy_gradient"})["learner"]["kind"] == "policy_gradient"
 
 
+def test_a_normalised_learner_without_init_starts_at_zero_whatever_the_scale(client: TestClient) -> None:
+    """No `init`: the recommended learner's theta starts at 0, so its first decision is uniform for a
+    feature in the thousands as in thousandths (a random theta would decide before any reward, and
+    differently at each scale; after that, test_rewards_over_http... holds it to the maths); a
+    template (the article's rule) still draws U[-0.5, 0.5)."""
+    for scale in (1000.0, 0.001):
+        policy = client.post("/v1/policies", json={"features": 2, "bias": True, "heads": HEADS}).json()["id"]
+        assert client.get(f"/v1/policies/{policy}/theta").json()["theta"] == [[0.0] * 3] * 3
+        d = client.post(f"/v1/policies/{policy}/decisions", json={"state": [3.7 * scale, -1.2 * scale]})
+        assert d.json()["heads"][0]["probabilities"] == [1 / 3] * 3
+    template = client.post("/v1/policies", json={"template": "hello_world", "init": {"seed": 1}}).json()
+    assert client.get(f"/v1/policies/{template['id']}/theta").json()["theta"] != [[0.0] * 3]
+
+
 def test_rewards_over_http_move_theta_and_its_state_as_the_maths_does(client: TestClient) -> None:
     """Raw-scale features (250 and 0.003): the service's probabilities, theta and state after each
     reward are those of service.rl.learner in process, for the same actions and rewards."""
