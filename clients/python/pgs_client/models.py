@@ -365,6 +365,32 @@ class JobOut(BaseModel):
     finished_at: datetime | None
 
 
+class LearnerSpec(BaseModel):
+    """How rewards move theta (service/rl/learner.py). Omitted fields take their defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["article", "softmax_regression", "policy_gradient"] = Field("softmax_regression", description="softmax_regression (recommended): theta is a reward model at temperature, fitted by normalised adaptive steps; policy_gradient: REINFORCE with a running-mean baseline and normalised adaptive steps; article: the article's rule with the policy's learning_rate.")
+    learning_rate: float = Field(0.5, description="eta of the normalised adaptive step (VW's -l; unused by article).")
+    temperature: float = Field(10.0, description="softmax_regression: lambda, logits = lambda x predicted reward (VW's --lambda).")
+    epsilon: float = Field(0.05, description="Uniform mixing of the largest head: every action gets at least epsilon / K_max (VW's --epsilon; unused by article, whose floor is min_probability).")
+    baseline_rate: float = Field(0.1, description="policy_gradient: beta of the running-mean baseline.")
+
+
+class LearnerStateBody(BaseModel):
+    """A normalised learner's state (service/rl/learner.py): one scale and one accumulator per
+    element of theta (row by row), the examples' normaliser N and count t, the baseline b."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: str = "service.rl.learner/1"
+    scale: list[float]
+    g2: list[float]
+    norm_sum: float
+    count: float
+    baseline: float = 0.0
+
+
 class RewardModelSpec(BaseModel):
     """A model of every action's reward, fitted to each reward, that the policy's step uses
     (service/rl/reward_model.py). Not with a baseline: the model takes its place."""
@@ -421,6 +447,7 @@ class PolicyOut(BaseModel):
     gamma: float
     episode_baseline: Literal["none", "mean", "normalize"]
     trajectories_per_update: int
+    learner: LearnerSpec = Field(description="Its state is exported with theta (GET .../theta).")
     abandoned_episodes: int = Field(description="Episodes left idle past the timeout: no update came of them.")
     version: int = Field(description="How many times theta has changed.")
     created_at: datetime
@@ -452,6 +479,7 @@ class PolicyCreate(BaseModel):
     gamma: float | None = Field(None, description="Default 1.")
     episode_baseline: Literal["none", "mean", "normalize"] | None = Field(None, description="Default none.")
     trajectories_per_update: int | None = Field(None, description="Default 1.")
+    learner: LearnerSpec | None = Field(None, description="How rewards move theta. Default: the recommended learner (softmax_regression), except for the templates and for a policy that sets learning_rate, objective, derivative, baseline or reward_model (the article's rule's own settings), which get {\"kind\": \"article\"}.")
 
 
 class PolicyPatch(BaseModel):
@@ -468,6 +496,7 @@ class PolicyPatch(BaseModel):
     gamma: float | None = Field(None, description="The discount of the returns to go.")
     episode_baseline: Literal["none", "mean", "normalize"] | None = Field(None, description="What an episode update subtracts from its steps' returns: none; mean (their mean over the update's steps); normalize (standardised: (G - mean) / (std + 1e-8)).")
     trajectories_per_update: int | None = Field(None, description="Takes effect at the next episode's end (which applies every episode waiting).")
+    learner: LearnerSpec | None = Field(None, description="Another kind starts the learner's state afresh; the same kind keeps it.")
 
 
 class Problem(BaseModel):
@@ -537,6 +566,8 @@ class ThetaIn(BaseModel):
     baseline: float | None = Field(None, description="b to restore with theta; omitted: b starts at 0.")
     reward_model_weights: list[list[float]] | None = Field(None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0.")
     options: OnlineOptions | None = Field(None, description="Omitted: the policy keeps its options.")
+    learner: LearnerSpec | None = Field(None, description="Omitted: the policy keeps its learner.")
+    learner_state: LearnerStateBody | None = Field(None, description="The learner's state to restore with theta; omitted: it starts afresh.")
 
 
 class ThetaOut(BaseModel):
@@ -547,6 +578,8 @@ class ThetaOut(BaseModel):
     baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
     reward_model_weights: list[list[float]] | None = Field(description="The reward model's W, exported with theta; null while it has learned nothing.")
     options: OnlineOptions
+    learner: LearnerSpec
+    learner_state: LearnerStateBody | None = Field(description="The learner's state, exported with theta; null while it has learned nothing.")
 
 
 class WindowPoint(BaseModel):
