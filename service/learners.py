@@ -17,6 +17,7 @@ Which learner a policy gets (docs/engine.md, "Learners"):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Annotated, Any, Literal
 
 from pydantic import Field
@@ -62,13 +63,7 @@ class LearnerSpec(Body):
 
     @classmethod
     def of(cls, settings: LearnerSettings) -> LearnerSpec:
-        return cls(
-            kind=settings.kind,
-            learning_rate=settings.learning_rate,
-            temperature=settings.temperature,
-            epsilon=settings.epsilon,
-            baseline_rate=settings.baseline_rate,
-        )
+        return cls(**dataclasses.asdict(settings))  # the same fields, by name
 
 
 def settings_from_json(stored: dict[str, Any] | None) -> LearnerSettings:

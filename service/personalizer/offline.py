@@ -217,24 +217,9 @@ class _Scorer:
         return self.featurizer.rows_many([e.context for e in events], [e.sides[key] for e in events])
 
     def _softmax(self, z: FloatArray, chunk: _Chunk) -> FloatArray:
-        """The served distribution's formula (learning.serve_scores') of the scores ``z`` (flat), for
-        events grouped by how many actions they offer and allow (one floor each)."""
+        """The served distribution (ranking.served_flat) of the scores ``z`` of the chunk's events."""
         assert self.maths is not None
-        out = np.empty_like(z)
-        sizes, offsets = chunk.sizes, chunk.offsets
-        k_allowed = np.add.reduceat(chunk.allowed, offsets[:-1])
-        groups: dict[tuple[int, int], list[int]] = {}
-        for i, key in enumerate(zip(sizes.tolist(), k_allowed.tolist(), strict=True)):
-            groups.setdefault(key, []).append(i)
-        for (k, allowed_k), members in groups.items():
-            at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
-            floor = self.maths.exploration_percentage / 100.0 / allowed_k
-            prs, _, _ = ranking.rank_many(
-                z[at].reshape(-1, k), np.zeros(len(members)),
-                allowed=chunk.allowed[at].reshape(-1, k), min_probability=floor,
-            )  # fmt: skip
-            out[at] = prs.ravel()
-        return out
+        return ranking.served_flat(z, chunk.offsets, chunk.allowed, self.maths.exploration_percentage / 100.0)
 
     def _learn(self, e: _Event, allowed: BoolArray) -> None:
         assert self.maths is not None and self.theta is not None

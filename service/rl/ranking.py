@@ -112,3 +112,24 @@ def apply_update(theta: FloatArray, rows: SparseRows, dz: FloatArray, step: floa
     """``theta <- theta + step * grad_theta`` in place, ``step = learning_rate * (R - b)``."""
     indices, values = theta_gradient(rows, dz)
     np.add.at(theta, indices, step * values)
+
+
+def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploration: float) -> FloatArray:
+    """The served probabilities of requests laid end to end: request ``i``'s scores are
+    ``z[offsets[i]:offsets[i + 1]]``, its mask the same slice of ``allowed``, its floor ``exploration``
+    shared among its allowed actions (``exploration / K_allowed`` each), as a Personalizer loop serves
+    them. Requests of the same size and allowed count are ranked together (`rank_many`)."""
+    out = np.empty_like(z)
+    sizes = np.diff(offsets)
+    k_allowed = np.add.reduceat(allowed, offsets[:-1])
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, key in enumerate(zip(sizes.tolist(), k_allowed.tolist(), strict=True)):
+        groups.setdefault(key, []).append(i)
+    for (k, allowed_k), members in groups.items():
+        at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
+        prs, _, _ = rank_many(
+            z[at].reshape(-1, k), np.zeros(len(members)),
+            allowed=allowed[at].reshape(-1, k), min_probability=exploration / allowed_k,
+        )  # fmt: skip
+        out[at] = prs.ravel()
+    return out
