@@ -4,9 +4,9 @@ Each COMMIT fsyncs the WAL pages its transaction dirtied, so these bytes are wha
 take for every decision: the table's row and its entry in each index. For each revision (by
 default 0014, before migration 0015 took two indexes off the decisions, and head) a fresh SQLite
 file is migrated to it, then ``--blocks`` transactions of ``--batch`` decisions (states ``[1.0]``,
-as bench/http.py's batches) are written through the service's own `WriteSql.insert_decisions`
-with the automatic checkpoint off, and the WAL file's growth is divided by the decisions. The
-first revision is the baseline of the same run.
+as bench/http.py's batches) are written through the service's own `insert_decisions`
+(service/policies/repository.py) with the automatic checkpoint off, and the WAL file's growth is
+divided by the decisions. The first revision is the baseline of the same run.
 
     PYTHONPATH=. .venv/bin/python bench/decision_wal.py [--revisions 0014,head] [--batch 256] [--blocks 100]
 """
@@ -22,8 +22,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from service.migrate import upgrade
-from service.policies.repository import NewDecisions, WriteSql
+from service.policies.repository import NewDecisions, insert_decisions
 from service.policies.writes import time_ordered_ids
+from service.writes.sql import WriteSql
 
 
 def wal_bytes_per_decision(revision: str, batch: int, blocks: int) -> float:
@@ -48,7 +49,7 @@ def wal_bytes_per_decision(revision: str, batch: int, blocks: int) -> float:
                 probabilities=[0.5] * batch,
             )
             conn.execute("BEGIN IMMEDIATE")
-            sql.insert_decisions([block], datetime.now(UTC))
+            insert_decisions(sql, [block], datetime.now(UTC))
             conn.execute("COMMIT")
         written = wal.stat().st_size - start  # before closing: the last connection's close removes it
         conn.close()

@@ -28,8 +28,8 @@ from service.personalizer.router import create_personalizer_app
 from service.policies.episode_router import router as episodes_router
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
-from service.policies.writer import Writer
 from service.web import mount_dashboard
+from service.writes.writer import Writer
 
 PERSONALIZER_MOUNT = "/personalizer"
 

@@ -23,7 +23,7 @@ from service.app import create_app
 from service.config import Settings
 from service.errors import InsufficientStorage, Unavailable, connection_lost, database_refusal
 from service.migrate import upgrade
-from service.policies.repository import WriterConnection
+from service.writes.transactions import WriterConnection
 from tests.private_postgres import PrivatePostgres
 
 BOUND = Settings.model_fields["database_timeout_seconds"].default  # the longest wait for a connection

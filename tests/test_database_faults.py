@@ -30,7 +30,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError
 from service.app import create_app
 from service.config import Settings
 from service.errors import InsufficientStorage, Unavailable, database_refusal
-from service.policies.repository import WriterConnection
+from service.writes.transactions import WriterConnection
 from tests.conftest import integrity, sqlite_file
 from tests.policies.conftest import snapshot
 

@@ -7,9 +7,10 @@ features) happens first, outside any transaction (`prepare`); then `write_ranks`
 whole batch of ranks in ONE transaction: it reads each loop's row once (its settings and theta's
 version; theta itself from the process's cache, service/personalizer/theta.py), computes each
 ranking with the settings and theta of that committed row, and inserts every event with one
-statement. The HTTP route hands it to the policies' writer (`RankWrite`, a writes.BatchedWrite),
-so that ranks share the decisions' group commit and SQLite keeps one writer per process; the
-synchronous `Personalizer.rank` runs the same function in a transaction of its own.
+statement. The HTTP route hands it to the shared writer (`RankWrite`, a kind of
+service.writes.operation.Write), so that ranks share the decisions' group commit and SQLite keeps
+one writer per process; the synchronous `Personalizer.rank` runs the same function in a transaction
+of its own.
 
 Nothing is half-written: an event is answered from what its transaction committed, after the
 commit; a batch that fails commits nothing and its ranks are run again one by one by the writer
@@ -39,11 +40,11 @@ from service.personalizer import learning
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
-from service.policies.repository import WriteSql
-from service.policies.writes import BatchedAnswer, BatchedWrite, Outcome
 from service.rl import ranking
 from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray
+from service.writes.operation import Answer, Outcome, Write
+from service.writes.sql import WriteSql
 
 MAX_ACTIONS = 50
 MAX_ID_LENGTH = 256
@@ -206,7 +207,7 @@ def check_actions(request: RankRequest) -> list[str]:
 
 
 @dataclass(frozen=True)
-class RankWritten(BatchedAnswer):
+class RankWritten(Answer):
     """A rank's outcome once its batch committed: the answer, or why it was refused."""
 
     result: RankResult | None
@@ -214,14 +215,14 @@ class RankWritten(BatchedAnswer):
 
 
 @dataclass(frozen=True)
-class RankWrite(BatchedWrite):
-    """A prepared rank handed to the policies' writer (service/policies/writer.py)."""
+class RankWrite(Write):
+    """A prepared rank handed to the shared writer (service/writes/writer.py)."""
 
     prepared: PreparedRank
 
     @classmethod
-    def apply_all(cls, ops: Sequence[BatchedWrite], sql: WriteSql) -> list[Outcome]:
-        return list(write_ranks([op.prepared for op in ops if isinstance(op, RankWrite)], sql))
+    def apply_all(cls, ops: Sequence[RankWrite], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+        return list(write_ranks([op.prepared for op in ops], sql))
 
 
 LOOP_GONE = "This resource's loop was removed while the rank was under way; nothing was logged. Try again."

@@ -42,7 +42,7 @@ from service.personalizer.schemas import (
     configuration_changes,
 )
 from service.personalizer.service import Personalizer
-from service.policies.writer import Writer
+from service.writes.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 

@@ -1,7 +1,7 @@
 """The loop's operations on the database: rank, reward, activate, configuration, default rewards.
 
 Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
-is ranks.py's, batched by the policies' writer when the HTTP route asks.
+is ranks.py's, batched by the shared writer (service/writes) when the HTTP route asks.
 Concurrency: an update locks its event, then its loop (`FOR UPDATE`, and `FOR NO KEY UPDATE` for
 the loop, on PostgreSQL: the inserts of rank events, which reference the loop, are not held up;
 SQLite's `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
@@ -34,10 +34,10 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
-from service.policies.repository import WriterConnection
-from service.policies.writer import Writer
 from service.rl.hashing import DEFAULT_BITS
 from service.rl.policy import BoolArray, FloatArray
+from service.writes.transactions import WriterConnection
+from service.writes.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 
@@ -98,7 +98,7 @@ class Personalizer:
     def __init__(self, engine: Engine, writer: Writer | None = None) -> None:
         self.engine = engine
         self.sessions: sessionmaker[Session] = make_sessionmaker(engine)
-        self.writer = writer  # the application's (service/policies/writer.py): ranks' group commit
+        self.writer = writer  # the application's (service/writes/writer.py): ranks' group commit
         self._known_owners: set[str] = set()  # owners whose loop exists (loops are not deleted)
 
     # --- loops and configuration -------------------------------------------------------------
@@ -176,11 +176,9 @@ class Personalizer:
         if owner not in self._known_owners:
             await asyncio.to_thread(self._ensure_loop, owner)
         try:
-            written = await self.writer.batched(ranks.RankWrite(prepared))
+            return await self.writer.commit(ranks.RankWrite(prepared), ranks.RankWritten)
         except DomainError as exc:  # overload, shutting down, the database refused: nothing written
             raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
-        assert isinstance(written, ranks.RankWritten)
-        return written
 
     def _ensure_loop(self, owner: str) -> None:
         """The owner's loop exists (created on first use); remembered, so a rank reads no more."""

@@ -20,8 +20,9 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from service.db import utcnow
-from service.policies.repository import WriteSql
+from service.policies.repository import due_for_default
 from service.policies.writes import Operation, Reward, RewardsApplied, apply_batch
+from service.writes.sql import WriteSql
 
 log = logging.getLogger("service.defaults")
 
@@ -31,7 +32,7 @@ def apply_due_defaults(session: Session, batch: int, rng: np.random.Generator | 
     transaction (through the writer's statements, on its connection); the number applied."""
     conn = session.connection()
     sql = WriteSql(conn.connection.cursor(), postgres=conn.dialect.name == "postgresql")
-    due = sql.due_for_default(utcnow(), batch)
+    due = due_for_default(sql, utcnow(), batch)
     if not due:
         return 0
     ops: list[Operation] = [

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from service.policies.writer import Writer
+from service.writes.writer import Writer
 
 
 async def get_writer(request: Request) -> Writer:

@@ -11,10 +11,11 @@ from service.auth.caller import CallerDep
 from service.observability.metrics import count_update
 from service.policies import episode_service
 from service.policies.deps import WriterDep
-from service.policies.episodes import EndEpisode
+from service.policies.episodes import EpisodeEnded
 from service.policies.models import Episode
 from service.policies.router import PROBLEMS, DecisionId
 from service.policies.schemas import EpisodeCreate, EpisodeEnd, EpisodeOut
+from service.policies.writes import EndEpisode
 
 router = APIRouter(prefix="/v1", tags=["episodes"])
 EpisodeId = DecisionId  # the same alphabet; the description names a decision, the path an episode
@@ -85,11 +86,12 @@ async def end_episode(
     """theta <- theta + alpha * (1/K) sum_k (1/T_k) sum_t w_{k,t} grad pr_{a_t}, with w the returns
     (to go, discounted) less the baseline, once the policy's `trajectories_per_update` episodes have
     ended (`status: applied`; before, `ended`). All or nothing; a second end gets 409."""
-    ended = await writer.end_episode(
+    ended = await writer.commit(
         EndEpisode(
             episode_id, rewards=body.rewards, reward_to_go=body.reward_to_go, gamma=body.gamma,
             baseline=body.episode_baseline, caller=caller,
-        )
+        ),
+        EpisodeEnded,
     )  # fmt: skip
     if ended.episode["update_version"] is not None:
         count_update(ended.episode["steps"])

@@ -11,7 +11,8 @@ from typing import Any
 
 import orjson
 
-from service.policies.repository import WriteSql, stored_time
+from service.policies.repository import stored_time
+from service.writes.sql import WriteSql
 
 WRITTEN = (
     "status", "steps", "reward_to_go", "gamma", "baseline", "total_reward", "update_version",

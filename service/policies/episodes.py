@@ -29,32 +29,39 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.auth.identity import ANONYMOUS, Caller
+from service.auth.identity import Caller
 from service.db import iso_z
 from service.errors import Conflict, InvalidInput, NotFound
 from service.policies.domain import LivePolicy
 from service.policies.episode_sql import ended_episodes
-from service.policies.repository import WriteSql
+from service.policies.repository import load_decisions
 from service.policies.schemas import MAX_EPISODE_STEPS
 from service.rl.reinforce import step_weights
+from service.writes.operation import Answer
+from service.writes.sql import WriteSql
 
 TIMEOUT = "PGS_EPISODE_TIMEOUT_SECONDS"
 
 
+class Ending(Protocol):
+    """What this module reads of an episode's end (writes.EndEpisode, the writer's operation)."""
+
+    @property
+    def episode_id(self) -> str: ...
+    @property
+    def rewards(self) -> list[float] | None: ...
+    @property
+    def reward_to_go(self) -> bool | None: ...
+    @property
+    def gamma(self) -> float | None: ...
+    @property
+    def baseline(self) -> str | None: ...
+    @property
+    def caller(self) -> Caller: ...
+
+
 @dataclass(frozen=True, slots=True)
-class EndEpisode:
-    """The end of an episode: its rewards (None: attached to its decisions) and overrides."""
-
-    episode_id: str
-    rewards: list[float] | None = None
-    reward_to_go: bool | None = None
-    gamma: float | None = None
-    baseline: str | None = None
-    caller: Caller = ANONYMOUS
-
-
-@dataclass(frozen=True, slots=True)
-class EpisodeEnded:
+class EpisodeEnded(Answer):
     episode: dict[str, Any]
     """The episode's columns after its end (``status`` ``ended``, or ``applied`` with its
     ``update_version``), as episode_sql.py reads them."""
@@ -133,7 +140,7 @@ def attach(uow: UnitOfWork, items: list[tuple[str, float]], now: datetime) -> No
         uow.changed_episodes.add(row["episode_id"])
 
 
-def end_episode(uow: UnitOfWork, op: EndEpisode, now: datetime) -> EpisodeEnded:
+def end_episode(uow: UnitOfWork, op: Ending, now: datetime) -> EpisodeEnded:
     """End the episode; with the policy's K ended episodes, make their update. All or nothing:
     every check and the update itself come before anything of the unit of work changes."""
     episode = uow.episodes.get(op.episode_id)
@@ -241,7 +248,7 @@ def _waiting(uow: UnitOfWork, policy_id: str, ending: str) -> Group:
     )
     unread = [e["id"] for e in waiting if not any(r["episode_id"] == e["id"] for r in uow.decisions.values())]
     if unread:  # no lock: their decisions change only under their episode's lock, which this holds
-        for decision_id, row in uow.sql.load_decisions([], unread, lock=False).items():
+        for decision_id, row in load_decisions(uow.sql, [], unread, lock=False).items():
             uow.decisions.setdefault(decision_id, row)
     group: Group = []
     for e in waiting:

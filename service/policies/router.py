@@ -38,9 +38,9 @@ from service.policies.schemas import (
     ThetaIn,
     ThetaOut,
 )
-from service.policies.writer import Writer
-from service.policies.writes import Decide, DecideMany, DecisionMade, Reward
+from service.policies.writes import Decide, DecideMany, DecisionMade, DecisionsMade, Reward, RewardsApplied
 from service.schemas import ID_PATTERN, Page
+from service.writes.writer import Writer
 
 router = APIRouter(prefix="/v1", tags=["policies"])
 DecisionId = Annotated[str, Path(pattern=ID_PATTERN, description="A decision id.")]
@@ -154,7 +154,7 @@ async def decide(writer: Writer, caller: Caller, policy_id: str, body: DecisionC
         policy_id, body.state, greedy=greedy, record=body.record, caller=caller, allowed=body.allowed,
         activate=body.activate, episode_id=body.episode_id,
     )  # fmt: skip
-    made = await writer.decide(op)  # returns once committed; a refusal raises
+    made = await writer.commit(op, DecisionMade)  # returns once committed; a refusal raises
     count_decision(body.record)
     return decision_body(made)
 
@@ -175,13 +175,13 @@ async def decide_batch(
         policy_id, body.states, greedy=body.mode == "greedy", record=body.record, caller=caller,
         allowed=body.allowed, activate=body.activate, episode_ids=body.episode_ids,
     )  # fmt: skip
-    made = await writer.decide_many(op)  # returns once committed; a refusal raises
+    made = await writer.commit(op, DecisionsMade)  # returns once committed; a refusal raises
     count_decision(body.record, len(body.states))
     return decisions_json(made)
 
 
 async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: RewardIn) -> dict[str, Any]:
-    applied = await writer.reward(Reward(items=[(decision_id, body.reward)], caller=caller))
+    applied = await writer.commit(Reward(items=[(decision_id, body.reward)], caller=caller), RewardsApplied)
     if not applied.attached:  # attached to an episode's step: its end makes the update
         count_update(1, applied.delays)
     return {"decision_id": decision_id, "policy_id": applied.policy_id, "reward": body.reward,
@@ -190,7 +190,7 @@ async def reward_one(writer: Writer, caller: Caller, decision_id: str, body: Rew
 
 async def reward_many(writer: Writer, caller: Caller, policy_id: str, body: BatchRewardIn) -> dict[str, Any]:
     items = [(r.decision_id, r.reward) for r in body.rewards]
-    applied = await writer.reward(Reward(items=items, policy_id=policy_id, caller=caller))
+    applied = await writer.commit(Reward(items=items, policy_id=policy_id, caller=caller), RewardsApplied)
     if not applied.attached:
         count_update(len(items), applied.delays)
     return {"policy_id": applied.policy_id, "policy_version": applied.policy_version,

@@ -1,9 +1,10 @@
-"""What the writer does inside one transaction: decisions and rewards, and what they answer.
+"""The policies' writes in the shared writer (service/writes): decisions and rewards, and what they answer.
 
-An operation (`Decide`, `Reward`, `EndEpisode`) is a request's write; `apply_batch` runs a batch of
-them in one open transaction and gives each its outcome: a `DecisionMade`, a `RewardsApplied`, an
-`EpisodeEnded` (episodes.py), or the `DomainError` that refused it (unknown id, already rewarded,
-divergence), which changed nothing.
+An operation (`Decide`, `DecideMany`, `Reward`, `EndEpisode`) is a request's write, and the four are
+one kind of the writer (`PolicyWrite`): `apply_batch` runs a batch of them in one open transaction,
+reading and locking their rows together, and gives each its outcome: a `DecisionMade`, a
+`RewardsApplied`, an `EpisodeEnded` (episodes.py), or the `DomainError` that refused it (unknown id,
+already rewarded, divergence), which changed nothing.
 Outcomes are plain data: the HTTP layer decides how they look on the wire (policies/router.py).
 """
 
@@ -11,7 +12,6 @@ from __future__ import annotations
 
 import os
 import time
-from abc import ABC, abstractmethod
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -25,16 +25,29 @@ from numpy.typing import NDArray
 from service.auth.identity import ANONYMOUS, Caller
 from service.db import utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
+from service.policies import repository as repo
 from service.policies.domain import FloatArray, LivePolicy, Mask, theta_to_bytes
 from service.policies.episode_sql import load_episodes, write_episodes
-from service.policies.episodes import EndEpisode, EpisodeEnded, attach, check_join, end_episode, join
-from service.policies.repository import NewDecisions, WriteSql, stored_time
+from service.policies.episodes import attach, check_join, end_episode, join
+from service.policies.repository import NewDecisions, stored_time
+from service.writes.operation import Answer, Outcome, Write
+from service.writes.sql import WriteSql
 
 OVERFLOW = "phi(state) @ theta overflows for this state; send smaller numbers."
 
 
+class PolicyWrite(Write):
+    """The writer's kind of the policies' operations: all of a batch's go to `apply_batch` together."""
+
+    __slots__ = ()
+
+    @classmethod
+    def apply_all(cls, ops: Sequence[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+        return apply_batch(ops, sql, rng)
+
+
 @dataclass(frozen=True, slots=True)
-class Decide:
+class Decide(PolicyWrite):
     """One state to decide on: sampled (or greedy), recorded (or a dry run)."""
 
     policy_id: str
@@ -48,7 +61,7 @@ class Decide:
 
 
 @dataclass(frozen=True, slots=True)
-class DecideMany:
+class DecideMany(PolicyWrite):
     """Many states of one policy (a batch decision request): all recorded together, or none.
 
     The same answers as one `Decide` per state, in order: the same checks, masks and floor, the
@@ -69,7 +82,7 @@ class DecideMany:
 
 
 @dataclass(frozen=True, slots=True)
-class Reward:
+class Reward(PolicyWrite):
     """Rewards for decisions of one policy, applied as ONE update averaged over them.
 
     One decision is the article's online step; several are its trajectory step."""
@@ -80,33 +93,19 @@ class Reward:
     source: str = "client"  # or "default": applied by a worker when the reward window closed
 
 
-class BatchedAnswer:
-    """What a `BatchedWrite` answers once committed (the feature's own type)."""
+@dataclass(frozen=True, slots=True)
+class EndEpisode(PolicyWrite):
+    """The end of an episode: its rewards (None: attached to its decisions) and overrides."""
+
+    episode_id: str
+    rewards: list[float] | None = None
+    reward_to_go: bool | None = None
+    gamma: float | None = None
+    baseline: str | None = None
+    caller: Caller = ANONYMOUS
 
 
-class BatchedWrite(ABC):
-    """A write of another feature that the writer commits in its batches, e.g. the Personalizer's
-    rank events (service/personalizer/ranks.py): the same group commit, and still one SQLite writer
-    per process, without this module knowing the feature.
-
-    The writer hands every operation of one such class in a batch to that class's `apply_all`, on
-    the batch's open transaction, after the decisions and rewards have been computed and before
-    their rows are written. It must read only what it needs, take no lock beyond what its inserts
-    take, and answer each operation (a refusal as an answer or a DomainError: it writes nothing for
-    that operation); an exception fails the batch, whose operations are then run again one by one."""
-
-    @classmethod
-    @abstractmethod
-    def apply_all(cls, ops: Sequence[BatchedWrite], sql: WriteSql) -> list[Outcome]:
-        """The outcomes of `ops` (all of this class), in order, their rows written through `sql`."""
-
-
-Operation = Decide | DecideMany | Reward | EndEpisode | BatchedWrite
-
-
-def weight_of(op: Operation) -> int:
-    """How many decisions or rewards an operation writes: what the writer's batches are sized by."""
-    return op.weight if isinstance(op, DecideMany) else 1
+Operation = Decide | DecideMany | Reward | EndEpisode
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,7 +117,7 @@ class HeadChoice:
 
 
 @dataclass(frozen=True, slots=True)
-class DecisionMade:
+class DecisionMade(Answer):
     id: str | None  # None for a dry run
     policy_id: str
     policy_version: int
@@ -130,7 +129,7 @@ class DecisionMade:
 
 
 @dataclass(frozen=True, slots=True)
-class DecisionsMade:
+class DecisionsMade(Answer):
     """A batch's decisions, column by column (by head, then state in order): no object per decision."""
 
     ids: list[str] | None  # None for a dry run
@@ -146,7 +145,7 @@ class DecisionsMade:
 
 
 @dataclass(frozen=True, slots=True)
-class RewardsApplied:
+class RewardsApplied(Answer):
     policy_id: str
     policy_version: int
     count: int
@@ -155,9 +154,6 @@ class RewardsApplied:
     """Seconds from each decision's activation (or creation, if never activated) to this reward."""
     attached: bool = False
     """The rewards were attached to steps of open episodes: no update (their episodes' ends make it)."""
-
-
-Outcome = DecisionMade | DecisionsMade | RewardsApplied | EpisodeEnded | BatchedAnswer | DomainError
 
 
 def time_ordered_id() -> str:
@@ -228,7 +224,7 @@ class UnitOfWork:
         decision_ids = [d for op in rewards for d, _ in op.items]
         ended = [op.episode_id for op in ends]
         if decision_ids or ended:
-            self.decisions = self.sql.load_decisions(decision_ids, ended)
+            self.decisions = repo.load_decisions(self.sql, decision_ids, ended)
         joined = {op.episode_id for op in decides if isinstance(op, Decide) and op.episode_id is not None}
         joined |= {e for op in decides if isinstance(op, DecideMany) for e in op.episode_ids or () if e}
         episode_ids = joined | set(ended)
@@ -239,7 +235,7 @@ class UnitOfWork:
         policy_ids |= {e["policy_id"] for e in self.episodes.values()}
         if policy_ids:
             self.policies = {
-                row["id"]: LivePolicy.from_row(row) for row in self.sql.load_policies(list(policy_ids))
+                row["id"]: LivePolicy.from_row(row) for row in repo.load_policies(self.sql, list(policy_ids))
             }
 
     def policy(self, policy_id: str) -> LivePolicy:
@@ -252,18 +248,21 @@ class UnitOfWork:
         now = self.sql.time_param(self.now)
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
-        self.sql.write_policies(
+        repo.write_policies(
+            self.sql,
             [(theta_to_bytes(p.theta), p.baseline_value,
               None if p.reward_model_weights is None else theta_to_bytes(p.reward_model_weights),
               None if p.learner_state is None else p.learner_state.to_bytes(),
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        self.sql.insert_decisions(self.new_decisions, self.now)
-        self.sql.mark_rewarded(
-            [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()]
+        repo.insert_decisions(self.sql, self.new_decisions, self.now)
+        repo.mark_rewarded(
+            self.sql,
+            [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()],
         )
-        self.sql.log_rewards(
+        repo.log_rewards(
+            self.sql,
             [(d, self.decisions[d]["policy_id"], version, reward, source, now)
              for d, (reward, source, version) in self.rewarded.items() if version is not None]
             + [(*row[:5], now) for row in self.logged]
@@ -271,22 +270,19 @@ class UnitOfWork:
         write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
 
 
-def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+def apply_batch(ops: Sequence[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
     """Run a batch inside an open transaction: decisions first (grouped by policy, computed as
-    batches), then batch decisions, then rewards in arrival order. The operations of a batch were
-    all in flight at once, so any order is a valid one."""
+    batches), then batch decisions, then rewards and ends in arrival order. The operations of a
+    batch were all in flight at once, so any order is a valid one."""
     outcomes: list[Outcome | None] = [None] * len(ops)
     decides: dict[str, list[tuple[int, Decide]]] = {}
     many: list[tuple[int, DecideMany]] = []
     others: list[tuple[int, Reward | EndEpisode]] = []
-    batched: dict[type[BatchedWrite], list[tuple[int, BatchedWrite]]] = {}
     for i, op in enumerate(ops):
         if isinstance(op, Decide):
             decides.setdefault(op.policy_id, []).append((i, op))
         elif isinstance(op, DecideMany):
             many.append((i, op))
-        elif isinstance(op, BatchedWrite):
-            batched.setdefault(type(op), []).append((i, op))
         else:
             others.append((i, op))
     uow = UnitOfWork(sql)
@@ -309,10 +305,6 @@ def apply_batch(ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -
             outcomes[i] = apply_rewards(uow, op) if isinstance(op, Reward) else end_episode(uow, op, uow.now)
         except DomainError as exc:
             outcomes[i] = exc
-    for kind, items in batched.items():
-        results = kind.apply_all([op for _, op in items], sql)
-        for (i, _), outcome in zip(items, results, strict=True):
-            outcomes[i] = outcome
     uow.flush()
     return _every(outcomes)
 

@@ -23,8 +23,8 @@ from service.idempotency import store
 from service.idempotency.fence import current_fence
 from service.idempotency.middleware import fingerprint
 from service.idempotency.models import IdempotencyKey
-from service.policies.writer import Writer
 from service.policies.writes import Decide
+from service.writes.writer import Writer
 from tests.policies.conftest import snapshot as every_row
 
 

@@ -22,8 +22,8 @@ from service.app import create_app
 from service.config import Settings
 from service.idempotency import store
 from service.idempotency.fence import current_fence
-from service.policies.writer import Writer
 from service.policies.writes import Reward
+from service.writes.writer import Writer
 
 KEY = "Idempotency-Key"
 ATTEMPT = "x-test-attempt"  # the test's number for each request; the service ignores the header

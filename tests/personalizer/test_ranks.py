@@ -20,8 +20,8 @@ from service.personalizer import learning, ranks
 from service.personalizer.errors import PersonalizerError
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
-from service.policies.repository import WriterConnection
 from service.rl.hashing import FeatureError, HashedFeatures, flatten
+from service.writes.transactions import WriterConnection
 from tests.personalizer.conftest import BASE, rank_body
 
 MATHS = learning.LoopMaths(

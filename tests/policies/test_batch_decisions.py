@@ -15,10 +15,8 @@ from sqlalchemy import create_engine, text
 from service.config import Settings
 from service.db import make_engine
 from service.policies.batch_json import decisions_json
-from service.policies.repository import WriterConnection
 from service.policies.router import decision_body
 from service.policies.schemas import DecisionBatchOut
-from service.policies.writer import Batcher, Writer
 from service.policies.writes import (
     Decide,
     DecideMany,
@@ -27,8 +25,9 @@ from service.policies.writes import (
     HeadChoice,
     apply_batch,
     json_texts,
-    weight_of,
 )
+from service.writes.transactions import WriterConnection
+from service.writes.writer import Batcher, Writer
 from tests.conftest import SharedApps
 from tests.policies.conftest import snapshot as every_row
 
@@ -216,7 +215,7 @@ def test_a_transaction_takes_operations_until_the_decisions_of_pgs_max_batch(dat
             batcher.pending_weight += size
         out = []
         while batcher.pending:
-            out.append([weight_of(op) for op, _, _ in batcher._take()])
+            out.append([op.weight for op, _, _ in batcher._take()])
         assert batcher.pending_weight == 0
         batcher.close()
         return out

@@ -15,8 +15,9 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 
 from service.db import make_engine
-from service.policies.repository import INSERT_ROWS, NewDecisions, WriterConnection, stored_time
+from service.policies.repository import INSERT_ROWS, NewDecisions, insert_decisions, stored_time
 from service.policies.writes import time_ordered_ids
+from service.writes.transactions import WriterConnection
 from tests.policies.episode_helpers import start
 
 NOW = datetime(2026, 12, 16, 9, 30, 15, 123456, tzinfo=UTC)
@@ -80,7 +81,7 @@ def test_every_block_shape_is_stored_row_for_row(
     blocks = [_block(policy, n, shape, episodes), _block(policy, 3, "plain", episodes)]
     connection = WriterConnection(make_engine(database_url))
     with connection.transaction() as sql:
-        sql.insert_decisions(blocks, NOW)
+        insert_decisions(sql, blocks, NOW)
     connection.close()
     for block in blocks:
         assert _stored(database_url, block.ids) == _as_given(block)

@@ -22,8 +22,8 @@ from service.config import Settings
 from service.db import make_engine
 from service.errors import Unavailable
 from service.policies.models import Decision
-from service.policies.writer import Writer
 from service.policies.writes import Decide, DecisionMade
+from service.writes.writer import Writer
 from tests.conftest import Server
 from tests.test_database_faults import write_lock_held_by_another_process
 from tests.waiting import DEADLINE

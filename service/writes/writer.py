@@ -1,18 +1,20 @@
-"""The write path of decisions and rewards: concurrent writes committed together.
+"""The write path: concurrent writes of every feature committed together.
 
-A request that must be durable before its response (a recorded decision, a reward) hands an
-operation to the writer and awaits its outcome. The writer takes every operation waiting, runs
-them one after the other inside ONE transaction, commits once, and only then answers each
-request. Under load that turns N fsyncs into one (group commit) and keeps SQLite to a single
-writer per process; alone, a request is committed at once.
+A request that must be durable before its response (a recorded decision, a reward, a rank's event)
+hands an operation (operation.Write) to the writer and awaits its outcome. The writer takes every
+operation waiting, applies them inside ONE transaction (each kind's together, by the feature's
+`apply_all`), commits once, and only then answers each request. Under load that turns N fsyncs
+into one (group commit) and keeps SQLite to a single writer per process; alone, a request is
+committed at once.
 
 There is one batcher per event loop (a server process has one), the same for both databases;
-what differs between SQLite and PostgreSQL (which thread runs the statements) is the
-repository's `Transactions`. Each operation reads what it needs inside the transaction
-(policies and decisions are locked on PostgreSQL), so several API processes may share a
-database. An operation refused with a domain error changes nothing and does not disturb the
-others (writes.py); if the transaction itself fails, each operation is run again in a
-transaction of its own, so one bad write cannot sink its neighbours.
+what differs between SQLite and PostgreSQL (which thread runs the statements) is
+transactions.Transactions. Each operation reads what it needs inside the transaction (policies and
+decisions are locked on PostgreSQL), so several API processes may share a database. An operation
+refused with a domain error changes nothing and does not disturb the others; if the transaction
+itself fails, each operation is run again in a transaction of its own, so one bad write cannot sink
+its neighbours. The writer knows no feature: only the Idempotency-Key's fence
+(service.idempotency.fence), which it marks in the transaction of a keyed request's write.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import contextvars
 import copy
 import logging
 import threading
+from collections.abc import Sequence
 from typing import TypeVar
 
 import numpy as np
@@ -37,32 +40,19 @@ from service.errors import (
     database_refusal,
 )
 from service.idempotency.fence import TAKEN_OVER, Fence, current_fence
-from service.policies.episodes import EndEpisode, EpisodeEnded
-from service.policies.repository import CommitOutcomeUnknown, Transactions, WriteSql
-from service.policies.writes import (
-    BatchedAnswer,
-    BatchedWrite,
-    Decide,
-    DecideMany,
-    DecisionMade,
-    DecisionsMade,
-    Operation,
-    Outcome,
-    Reward,
-    RewardsApplied,
-    apply_batch,
-    weight_of,
-)
+from service.writes.operation import Answer, Outcome, Write
+from service.writes.sql import WriteSql
+from service.writes.transactions import CommitOutcomeUnknown, Transactions
 
 log = logging.getLogger("service.writer")
-Item = tuple[Operation, "asyncio.Future[Outcome]", Fence | None]
+Item = tuple[Write, "asyncio.Future[Outcome]", Fence | None]
 """An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
-Answer = TypeVar("Answer", DecisionMade, DecisionsMade, RewardsApplied, EpisodeEnded, BatchedAnswer)
+A = TypeVar("A", bound=Answer)
 BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
 class Writer:
-    """Owns the write path; requests hand it operations with `decide`, `reward` or `submit`."""
+    """Owns the write path; requests hand it operations with `commit` or `submit`."""
 
     def __init__(
         self, engine: Engine, *, batch_max: int = 256, max_pending: int = 1024, retry_after: int = 1,
@@ -95,11 +85,11 @@ class Writer:
         for batcher in batchers:
             batcher.close()
 
-    def apply(self, ops: list[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
-        """One batch inside an open transaction (writes.apply_batch); the seam tests observe."""
-        return apply_batch(ops, sql, rng)
+    def apply(self, ops: list[Write], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+        """One batch inside an open transaction (apply_writes); the seam tests observe."""
+        return apply_writes(ops, sql, rng)
 
-    async def submit(self, op: Operation) -> Outcome:
+    async def submit(self, op: Write) -> Outcome:
         """Hand `op` over; returns its outcome once committed (a refusal is returned, not raised)."""
         if not self._users:
             raise Unavailable("The service is shutting down; try again.")
@@ -122,27 +112,10 @@ class Writer:
         # Each batcher's count changes only on its own loop's thread; list() copies the values at once.
         return sum(batcher.waiting for batcher in list(self._batchers.values()))
 
-    async def decide(self, op: Decide) -> DecisionMade:
-        """The decision, once committed; raises the DomainError that refused it."""
-        return _expect(await self.submit(op), DecisionMade)
-
-    async def decide_many(self, op: DecideMany) -> DecisionsMade:
-        """The batch's decisions, once committed; raises the DomainError that refused the batch."""
-        return _expect(await self.submit(op), DecisionsMade)
-
-    async def reward(self, op: Reward) -> RewardsApplied:
-        """The update, once committed; raises the DomainError that refused it."""
-        return _expect(await self.submit(op), RewardsApplied)
-
-    async def end_episode(self, op: EndEpisode) -> EpisodeEnded:
-        """The episode's end (and its update, if it completes one), once committed; raises the
-        DomainError that refused it."""
-        return _expect(await self.submit(op), EpisodeEnded)
-
-    async def batched(self, op: BatchedWrite) -> BatchedAnswer:
-        """Another feature's write (writes.BatchedWrite), once committed; raises the DomainError
-        that refused it (overload, shutdown, the database's refusal)."""
-        return _expect(await self.submit(op), BatchedAnswer)
+    async def commit(self, op: Write, answer: type[A]) -> A:
+        """`op`'s answer (of type `answer`), once committed; raises the DomainError that refused it
+        (the feature's own, or overload, shutdown, the database's refusal)."""
+        return _expect(await self.submit(op), answer)
 
     async def drain(self) -> None:
         """Commit and answer what this event loop handed over, and release its connection."""
@@ -162,7 +135,7 @@ class Batcher:
         self.transactions = Transactions.for_engine(writer.engine, loop)
         self.rng = np.random.default_rng()  # one per batcher: a Generator is not thread-safe
         self.pending: list[Item] = []
-        self.pending_weight = 0  # the decisions and rewards of `pending`
+        self.pending_weight = 0  # the operations' weights of `pending` (Write.weight)
         self.running = 0  # operations of the batch being run
         self.wake = asyncio.Event()
         self.idle = asyncio.Event()  # nothing pending and no batch running
@@ -176,10 +149,10 @@ class Batcher:
         """Operations handed over and not answered yet: queued, or in the batch being run."""
         return len(self.pending) + self.running
 
-    def submit(self, op: Operation, fence: Fence | None = None) -> asyncio.Future[Outcome]:
+    def submit(self, op: Write, fence: Fence | None = None) -> asyncio.Future[Outcome]:
         future: asyncio.Future[Outcome] = self.loop.create_future()
         self.pending.append((op, future, fence))
-        self.pending_weight += weight_of(op)
+        self.pending_weight += op.weight
         self.idle.clear()
         self.wake.set()
         return future
@@ -211,10 +184,10 @@ class Batcher:
 
     def _take(self) -> list[Item]:
         """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
-        decisions and rewards, and always at least one."""
+        of their weight (decisions, rewards, events), and always at least one."""
         count, weight = 0, 0
         for op, _, _ in self.pending:
-            w = weight_of(op)
+            w = op.weight
             if count and (count >= self.writer.batch_max or weight + w > self.writer.batch_weight_max):
                 break
             count, weight = count + 1, weight + w
@@ -293,7 +266,23 @@ class Batcher:
         self.transactions.close()
 
 
-def _expect(outcome: Outcome, kind: type[Answer]) -> Answer:
+def apply_writes(ops: Sequence[Write], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:
+    """A batch inside an open transaction: each kind's operations to one call of its `apply_all`,
+    the kinds in the order their first operation came; the outcomes in the order of `ops`. The
+    operations of a batch were all in flight at once, so any order is a valid one."""
+    kinds: dict[type[Write], list[int]] = {}
+    for i, op in enumerate(ops):
+        kinds.setdefault(op.kind, []).append(i)
+    outcomes: dict[int, Outcome] = {}
+    for kind, at in kinds.items():
+        results = kind.apply_all([ops[i] for i in at], sql, rng)
+        if len(results) != len(at):  # a bug of the kind: fail the transaction, not the answers
+            raise RuntimeError(f"{kind.__name__}.apply_all answered {len(results)} of {len(at)} operations")
+        outcomes.update(zip(at, results, strict=True))
+    return [outcomes[i] for i in range(len(ops))]
+
+
+def _expect(outcome: Outcome, kind: type[A]) -> A:
     if isinstance(outcome, DomainError):
         raise outcome
     if not isinstance(outcome, kind):
