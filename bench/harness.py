@@ -132,7 +132,9 @@ def cpu_seconds(pid: int) -> float | None:
 class Server:
     """A server subprocess, stopped by its PID."""
 
-    def __init__(self, name: str, argv: list[str], env: dict[str, str], port: int, logdir: Path) -> None:
+    def __init__(
+        self, name: str, argv: list[str], env: dict[str, str], port: int, logdir: Path, cwd: Path = REPO
+    ) -> None:
         self.name = name
         self.port = port
         self.base = f"http://{HOST}:{port}"
@@ -140,7 +142,7 @@ class Server:
         self._log = self.log_path.open("wb")
         self.proc = subprocess.Popen(
             argv,
-            cwd=REPO,
+            cwd=cwd,
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=self._log,
@@ -323,7 +325,7 @@ class WrkLoad:
         self.threads = max(1, min(threads, concurrency))
         self.workdir = workdir
         self._scripts: dict[bytes, Path] = {}
-        self._pools: dict[int, Path] = {}
+        self._pools: dict[int, tuple[list[str], Path]] = {}  # the pool kept: its id is not reused
 
     def cores(self) -> int:
         return self.threads
@@ -339,8 +341,8 @@ class WrkLoad:
         if id(pool) not in self._pools:
             path = self.workdir / f"pool-{len(self._pools)}.txt"
             path.write_text("\n".join(pool) + "\n")
-            self._pools[id(pool)] = path
-        return self._pools[id(pool)]
+            self._pools[id(pool)] = (pool, path)
+        return self._pools[id(pool)][1]
 
     def run(self, target: Target, seconds: float) -> Raw:
         argv = [
@@ -553,6 +555,27 @@ def make_policy(base: str) -> str:
     return policy_id
 
 
+def make_sized_policy(base: str, features: int, actions: int) -> str:
+    """A policy of (features + bias) x actions parameters, its learner the service's default."""
+    import httpx
+
+    spec = {
+        "name": f"bench-{features}x{actions}", "features": features, "feature_map": "identity", "bias": True,
+        "heads": [{"name": "action", "actions": [f"a{i}" for i in range(actions)]}], "init": {"seed": 1},
+    }  # fmt: skip
+    response = httpx.post(base + "/v1/policies", json=spec, timeout=60.0)
+    if response.status_code != 201:
+        raise RuntimeError(f"POST /v1/policies: {response.status_code} {response.text}")
+    policy_id: str = response.json()["id"]
+    return policy_id
+
+
+def sized_state(features: int) -> bytes:
+    """A decision body of `features` numbers, the same each request (a dense state: every weight
+    of the chosen and the other actions moves with a reward)."""
+    return json.dumps({"state": [round(0.5 + 0.4 * math.sin(i), 3) for i in range(features)]}).encode()
+
+
 # --------------------------------------------------------------------------------------------------
 # Phases
 
@@ -643,6 +666,70 @@ def run_phase(
         profile=str(profile) if profile is not None else None,
         notes=notes,
     )
+
+
+@dataclass
+class Sequential:
+    """One client, one keep-alive connection, one request at a time: its latency alone."""
+
+    name: str
+    rounds: int
+    seconds: float
+    p50_ms: float
+    p90_ms: float
+    errors: int
+
+    @property
+    def rounds_per_s(self) -> float:
+        return self.rounds / self.seconds if self.seconds > 0 else 0.0
+
+
+def run_sequential(name: str, base: str, seconds: float, policy_id: str | None) -> Sequential:
+    """`seconds` of rounds of two requests on one connection: a decision then its reward on the
+    service (`policy_id`), or two POST /echo on the bare endpoint (`policy_id` None); the p50 is of
+    every request, both kinds together."""
+    host, port = host_port(base)
+
+    async def run() -> Sequential:
+        conn = Connection(host, port)
+        if policy_id is None:
+            first = Connection.request("POST", host, port, "/echo", DECISION_BODY)
+        else:
+            first = Connection.request(
+                "POST", host, port, f"/v1/policies/{policy_id}/decisions", DECISION_BODY
+            )
+        latencies: list[float] = []
+        rounds = errors = 0
+        t0 = time.perf_counter()
+        try:
+            while time.perf_counter() - t0 < seconds:
+                start = time.perf_counter()
+                status, body = await conn.send(first)
+                middle = time.perf_counter()
+                if status != 201:
+                    errors += 1
+                    continue
+                if policy_id is None:
+                    second = first
+                else:
+                    second = Connection.request(
+                        "POST", host, port, f"/v1/decisions/{json.loads(body)['id']}/reward", REWARD_BODY
+                    )
+                status, _ = await conn.send(second)
+                end = time.perf_counter()
+                errors += status >= 300
+                latencies += [middle - start, end - middle]
+                rounds += 1
+        finally:
+            await conn.close()
+        elapsed = time.perf_counter() - t0
+        ordered = sorted(latencies) or [math.nan]
+        return Sequential(
+            name, rounds, elapsed, 1e3 * ordered[len(ordered) // 2],
+            1e3 * ordered[int(0.9 * (len(ordered) - 1))], errors,
+        )  # fmt: skip
+
+    return asyncio.run(run())
 
 
 def start_bare(workdir: Path) -> Server:

@@ -43,9 +43,25 @@ it adds the samples that a client sending at a constant rate would have seen), s
 100 ms weighs like the requests it held up: wrk's p99 is higher than a raw p99 whenever the server
 stalls now and then. Compare percentiles measured with the same client only.
 
+* ``sequential`` - one client, one keep-alive connection: a decision, then its reward, for
+                  ``--sequential`` seconds on each server (on the bare endpoint two ``/echo``); the
+                  p50 of its requests beside the bare endpoint's (target: <= 2.0 ms).
+* ``decisions@N``, ``rewards@N`` - the sweep (``--sizes``): the same two phases on a policy of N
+                  parameters (12, 1,000, 10,000, 100,000: (features + bias) x actions, a dense state
+                  of the same numbers each request, the service's default learner). Reported as rates
+                  (target: 2,000 rewards/s at 100,000).
+
 How to run
 ----------
     .venv/bin/python bench/http.py [--rounds 3] [--duration 10] [--concurrency 16] [--json]
+        [--database sqlite|postgresql] [--sizes 12,1000,10000,100000] [--old-tree DIR]
+
+``--database postgresql``: each service on a fresh database of the server ``--postgres``
+(default 127.0.0.1:5432, as the tests), dropped at the end. ``--old-tree DIR``: a second service
+from another checkout (its own ``.venv``, ``make setup`` there), measured in the same rounds
+(phases ``old-...``), and a before/after table of medians at the end; issue 24's table is
+
+    .venv/bin/python bench/http.py --old-tree DIR --sizes 12,1000,10000,100000 [--database postgresql]
 
 Rounds: the three phases run in turn (bare, decisions, rewards), ``--rounds`` times, both servers
 staying up; each round is reported, then the median of the rounds' ratios with the lowest and
@@ -80,18 +96,20 @@ import statistics
 import tempfile
 import time
 from collections import Counter
-from dataclasses import asdict
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import FrameType
 from typing import Any
 
 from bench.harness import (
     DECISION_BODY,
+    REPO,
     REWARD_BODY,
     WRK_MISSING,
     Connection,
     LoadGen,
     Phase,
+    Sequential,
     Server,
     Target,
     WrkLoad,
@@ -100,12 +118,21 @@ from bench.harness import (
     load_generator,
     log,
     make_policy,
+    make_sized_policy,
     run_phase,
+    run_sequential,
+    sized_state,
     start_bare,
 )
 
 TARGETS = {"decisions": 0.95, "rewards": 0.80}
+PG_TARGETS = {"decisions": 0.80, "rewards": 0.60}  # issue 24: a round trip per batch is not free
 BATCH_TARGET = (256, 50_000)  # decisions/s at this batch size
+SEQUENTIAL_TARGET_MS = 2.0  # issue 24: one client's p50, decision and reward
+LARGE_REWARDS_TARGET = (100_000, 2_000)  # rewards/s at this many parameters
+SIZES = {12: (5, 2), 1_000: (99, 10), 10_000: (99, 100), 100_000: (999, 100)}
+"""Parameters of the sweep's policies -> (features, actions): (features + bias) x actions."""
+POSTGRES = "postgresql+psycopg://postgres@127.0.0.1:5432"
 
 
 def batch_body(size: int) -> bytes:
@@ -116,10 +143,12 @@ def batch_body(size: int) -> bytes:
 # Set-up of the service: a pool of fresh decisions for the reward phase
 
 
-def make_pool(base: str, policy_id: str, count: int, concurrency: int) -> list[str]:
+def make_pool(
+    base: str, policy_id: str, count: int, concurrency: int, body: bytes = DECISION_BODY
+) -> list[str]:
     """`count` fresh decision ids, made through the decisions endpoint."""
     host, port = host_port(base)
-    request = Connection.request("POST", host, port, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
+    request = Connection.request("POST", host, port, f"/v1/policies/{policy_id}/decisions", body)
 
     async def run() -> list[str]:
         ids: list[str] = []
@@ -179,9 +208,10 @@ def summarize_profile(path: Path, top: int = 12) -> list[str]:
 def report(phases: dict[str, Phase], config: dict[str, Any]) -> dict[str, Any]:
     bare = phases.get("bare")
     ratios: dict[str, dict[str, float | bool]] = {}
-    for name, target in TARGETS.items():
-        phase = phases.get(name)
-        if phase is None or bare is None or bare.rps <= 0:
+    targets = PG_TARGETS if config["database"] == "postgresql" else TARGETS
+    for name, phase in phases.items():
+        target = None if "@" in name else targets.get(_kind(name))  # the sweep: rates, not shares
+        if target is None or bare is None or bare.rps <= 0:
             continue
         ratio = phase.rps / bare.rps
         ratios[name] = {
@@ -198,6 +228,11 @@ def report(phases: dict[str, Phase], config: dict[str, Any]) -> dict[str, Any]:
         "errors": sum(p.non_2xx + p.transport_errors for p in phases.values()),
         "batches": batch_figures(phases),
     }
+
+
+def _kind(phase: str) -> str:
+    """decisions or rewards (or another phase's name) of "old-rewards@1000" and the like."""
+    return phase.removeprefix("old-").partition("@")[0]
 
 
 def batch_figures(phases: dict[str, Phase]) -> list[dict[str, Any]]:
@@ -319,20 +354,91 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--only-batches", action="store_true", help="skip the bare, decisions and rewards phases"
     )
+    parser.add_argument(
+        "--database", choices=["sqlite", "postgresql"], default="sqlite",
+        help="the service's database: a fresh SQLite file, or a fresh PostgreSQL database (--postgres)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--postgres", default=POSTGRES, help=f"PostgreSQL server URL, without a database (default {POSTGRES})"
+    )
+    parser.add_argument(
+        "--sizes", default="",
+        help="policy sizes in parameters for the sweep (decisions and rewards each), e.g. "
+        f"{','.join(map(str, SIZES))}; empty: none (default)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--sequential", type=float, default=5.0,
+        help="seconds of one sequential client (decision then reward) on each server; 0: none (default 5)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--old-tree", type=Path, metavar="DIR",
+        help="also serve the checkout in DIR (its own .venv) and measure it in the same rounds: before/after",
+    )  # fmt: skip
     parser.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     parser.add_argument("--keep", action="store_true", help="keep the temporary directory (database, logs)")
     args = parser.parse_args(argv)
     try:
         args.batch_sizes = [int(x) for x in args.batch_sizes.split(",") if x.strip()]
+        args.sizes = [int(x) for x in args.sizes.split(",") if x.strip()]
     except ValueError:
-        parser.error("--batch-sizes takes numbers separated by commas, e.g. 1,16,256,1024")
-    if args.duration <= 0 or args.warmup < 0 or args.concurrency < 1:
-        parser.error("--duration must be > 0, --warmup >= 0, --concurrency >= 1")
+        parser.error("--batch-sizes and --sizes take numbers separated by commas, e.g. 1,16,256,1024")
+    unknown = [n for n in args.sizes if n not in SIZES]
+    if unknown:
+        parser.error(f"--sizes: {unknown} not among {sorted(SIZES)}")
+    if args.duration <= 0 or args.warmup < 0 or args.concurrency < 1 or args.sequential < 0:
+        parser.error("--duration must be > 0, --warmup >= 0, --concurrency >= 1, --sequential >= 0")
+    if args.old_tree is not None and not (args.old_tree / ".venv" / "bin" / "python").exists():
+        parser.error(f"--old-tree: no {args.old_tree}/.venv/bin/python (run make setup there)")
     return args
 
 
 def _raise_interrupt(signum: int, _frame: FrameType | None) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
+
+
+@dataclass
+class Service:
+    """One service under test: this checkout's (label "new") or --old-tree's ("old")."""
+
+    label: str
+    server: Server
+    policy_id: str = ""
+    sized: dict[int, str] = field(default_factory=dict)  # parameters -> policy id
+
+    def phase(self, name: str) -> str:
+        """Its phases' names: this checkout's unprefixed (as before), the old tree's "old-..."."""
+        return name if self.label == "new" else f"{self.label}-{name}"
+
+
+def database_urls(
+    args: argparse.Namespace, workdir: Path, labels: list[str]
+) -> tuple[dict[str, str], list[str]]:
+    """Each service's fresh database (SQLite files in `workdir`, or PostgreSQL databases made here:
+    the second list, dropped at the end)."""
+    if args.database == "sqlite":
+        return {label: f"sqlite:///{workdir / f'pgs-{label}.db'}" for label in labels}, []
+    from sqlalchemy import create_engine, text
+
+    names = [f"pgs_bench_{os.getpid()}_{label}" for label in labels]
+    admin = create_engine(f"{args.postgres}/postgres", isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        for name in names:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return {label: f"{args.postgres}/{name}" for label, name in zip(labels, names, strict=True)}, names
+
+
+def drop_databases(args: argparse.Namespace, names: list[str]) -> None:
+    if not names:
+        return
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(f"{args.postgres}/postgres", isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        for name in names:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -349,37 +455,49 @@ def main(argv: list[str] | None = None) -> int:
         args.profile.mkdir(parents=True, exist_ok=True)
     servers: list[Server] = []
     rounds: list[dict[str, Phase]] = []
+    sequential: list[dict[str, Sequential]] = []
+    databases: list[str] = []
+    trees = {"new": (Path(sys.executable), REPO)}
+    if args.old_tree is not None:
+        old = args.old_tree.resolve()
+        trees["old"] = (old / ".venv" / "bin" / "python", old)
     try:
-        env = {
-            **os.environ,
-            "PGS_DATABASE_URL": f"sqlite:///{workdir / 'pgs.db'}",
-            "PGS_LOG_LEVEL": "warning",
-        }
-        port = free_port()
-        service = Server(
-            "service", [sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env, port, workdir
-        )
-        servers.append(service)
+        urls, databases = database_urls(args, workdir, list(trees))
+        services = []
+        for label, (python, tree) in trees.items():
+            env = {**os.environ, "PGS_DATABASE_URL": urls[label], "PGS_LOG_LEVEL": "warning"}
+            env.pop("PYTHONPATH", None)
+            port = free_port()
+            argv = [str(python), "-m", "service.cli", "serve", "--port", str(port)]
+            server = Server(f"service-{label}", argv, env, port, workdir, cwd=tree)
+            servers.append(server)
+            services.append(Service(label, server))
         bare = start_bare(workdir)
         servers.append(bare)
         log(
-            f"service pid {service.pid} on {service.base} (sqlite in {workdir}), bare pid {bare.pid} on "
-            f"{bare.base}; load generator {gen.name}"
+            ", ".join(f"{s.label} service pid {s.server.pid} on {s.server.base}" for s in services)
+            + f" ({args.database}); bare pid {bare.pid} on {bare.base}; load generator {gen.name}"
         )
-        service.wait_ready()
+        for s in services:
+            s.server.wait_ready()
         bare.wait_ready()
-        stacks = {server.name: server_stack(server.pid) for server in (service, bare)}
+        stacks = {server.name: server_stack(server.pid) for server in servers}
         log(f"event loop and HTTP parser of each server: {stacks}")
-        policy_id = make_policy(service.base)
+        for s in services:
+            s.policy_id = make_policy(s.server.base)
+            s.sized = {n: make_sized_policy(s.server.base, *SIZES[n]) for n in args.sizes}
         for number in range(1, args.rounds + 1):
             log(f"round {number} of {args.rounds}")
-            rounds.append(measure_round(gen, service, bare, policy_id, args))
+            rounds.append(measure_round(gen, services, bare, args))
+            if args.sequential > 0 and not args.only_batches:
+                sequential.append(measure_sequential(services, bare, args.sequential))
     except KeyboardInterrupt:
         log("interrupted: stopping the servers")
         return 130
     finally:
         for server in reversed(servers):
             server.stop()
+        drop_databases(args, databases)
         if args.keep:
             log(f"kept {workdir}")
         else:
@@ -393,18 +511,25 @@ def main(argv: list[str] | None = None) -> int:
         "wrk_threads": gen.threads if isinstance(gen, WrkLoad) else None,
         "servers": stacks,
         "cpus": os.cpu_count(),
-        "database": "sqlite",
+        "database": args.database,
         "python": sys.version.split()[0],
+        "old_tree": None if args.old_tree is None else str(args.old_tree),
     }
     results = [report(phases, config) for phases in rounds]
     summary = median_ratios(results)
+    table = before_after(results, sequential, args.sizes)
     if args.json:
-        print(json.dumps({"rounds": results, "median_ratios": summary}, indent=2))
+        print(json.dumps({
+            "rounds": results, "median_ratios": summary, "sequential": [
+                {k: {**asdict(v), "rounds_per_s": v.rounds_per_s} for k, v in r.items()} for r in sequential
+            ], "table": table,
+        }, indent=2))  # fmt: skip
     else:
         for number, result in enumerate(results, 1):
             print(f"\n=== round {number} of {len(results)}")
             print_report(result)
         print_summary(summary, len(results))
+        print_table(table, config)
     return 1 if any(r["errors"] for r in results) else 0
 
 
@@ -422,46 +547,72 @@ def server_stack(pid: int) -> dict[str, str]:
 
 
 def measure_round(
-    gen: LoadGen, service: Server, bare: Server, policy_id: str, args: argparse.Namespace
+    gen: LoadGen, services: list[Service], bare: Server, args: argparse.Namespace
 ) -> dict[str, Phase]:
-    """The phases once, back to back, so that they share the machine's load of the moment."""
+    """The phases once, back to back, so that they share the machine's load of the moment: bare,
+    then each service's decisions and rewards, its sized policies', and (this checkout's) batches."""
     phases: dict[str, Phase] = {}
-    if args.only_batches:
-        measure_batches(phases, gen, service, policy_id, args)
-        return phases
-    phases["bare"] = run_phase(
-        "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
-    )
-    decisions = Target(service.base, f"/v1/policies/{policy_id}/decisions", DECISION_BODY)
-    phases["decisions"] = run_phase(
-        "decisions", gen, decisions, service, args.warmup, args.duration, args.profile
-    )
-    seconds = args.warmup + args.duration
-    count = max(1000, math.ceil(args.pool_factor * phases["decisions"].rps * seconds))
-    log(f"[rewards] making a pool of {count} fresh decisions (untimed) ...")
-    started = time.perf_counter()
-    pool = make_pool(service.base, policy_id, count, max(args.concurrency, 32))
-    log(f"[rewards] pool made in {time.perf_counter() - started:.1f} s")
-    rewards = Target(service.base, "/", REWARD_BODY, pool=pool)
-    phases["rewards"] = run_phase("rewards", gen, rewards, service, args.warmup, args.duration, args.profile)
-    measure_batches(phases, gen, service, policy_id, args)
+    if not args.only_batches:
+        phases["bare"] = run_phase(
+            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
+        )
+        for s in services:
+            measure_policy(phases, gen, s, s.policy_id, DECISION_BODY, "", args)
+        for size in args.sizes:
+            for s in services:
+                measure_policy(phases, gen, s, s.sized[size], sized_state(SIZES[size][0]), f"@{size}", args)
+    measure_batches(phases, gen, services[0], args)
     return phases
 
 
+def measure_policy(
+    phases: dict[str, Phase], gen: LoadGen, service: Service, policy_id: str, body: bytes, suffix: str,
+    args: argparse.Namespace,
+) -> None:  # fmt: skip
+    """Decisions, then rewards (of a pool of fresh decisions made untimed in between), on one policy."""
+    server = service.server
+    decisions = Target(server.base, f"/v1/policies/{policy_id}/decisions", body)
+    name = service.phase(f"decisions{suffix}")
+    phases[name] = run_phase(name, gen, decisions, server, args.warmup, args.duration, args.profile)
+    seconds = args.warmup + args.duration
+    count = max(1000, math.ceil(args.pool_factor * phases[name].rps * seconds))
+    name = service.phase(f"rewards{suffix}")
+    log(f"[{name}] making a pool of {count} fresh decisions (untimed) ...")
+    started = time.perf_counter()
+    pool = make_pool(server.base, policy_id, count, max(args.concurrency, 32), body)
+    log(f"[{name}] pool made in {time.perf_counter() - started:.1f} s")
+    rewards = Target(server.base, "/", REWARD_BODY, pool=pool)
+    phases[name] = run_phase(name, gen, rewards, server, args.warmup, args.duration, args.profile)
+
+
 def measure_batches(
-    phases: dict[str, Phase], gen: LoadGen, service: Server, policy_id: str, args: argparse.Namespace
+    phases: dict[str, Phase], gen: LoadGen, service: Service, args: argparse.Namespace
 ) -> None:
     for size in args.batch_sizes:
         name = f"batch-{size}"
-        target = Target(service.base, f"/v1/policies/{policy_id}/decisions/batch", batch_body(size))
-        phases[name] = run_phase(name, gen, target, service, args.warmup, args.duration, args.profile)
+        target = Target(
+            service.server.base, f"/v1/policies/{service.policy_id}/decisions/batch", batch_body(size)
+        )
+        phases[name] = run_phase(name, gen, target, service.server, args.warmup, args.duration, args.profile)
         phases[name].decisions_per_request = size
+
+
+def measure_sequential(services: list[Service], bare: Server, seconds: float) -> dict[str, Sequential]:
+    """One client alone on each server, in turn: the latency of a request when nothing else waits."""
+    out = {"bare": run_sequential("bare", bare.base, seconds, None)}
+    for s in services:
+        name = s.phase("sequential")
+        out[name] = run_sequential(name, s.server.base, seconds, s.policy_id)
+    log("[sequential] " + ", ".join(f"{k}: p50 {v.p50_ms:.2f} ms" for k, v in out.items()))
+    return out
 
 
 def median_ratios(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """Per target: the median of the rounds' req/s ratios, and the lowest and highest."""
     out: dict[str, dict[str, Any]] = {}
-    for name, target in TARGETS.items():
+    names = list(dict.fromkeys(name for r in results for name in r["ratios"]))
+    for name in names:
+        target = next(r["ratios"][name]["target"] for r in results if name in r["ratios"])
         ratios = sorted(r["ratios"][name]["rps_ratio"] for r in results if name in r["ratios"])
         if ratios:
             median = statistics.median(ratios)
@@ -481,9 +632,77 @@ def print_summary(summary: dict[str, dict[str, Any]], rounds: int) -> None:
     for name, s in summary.items():
         verdict = "meets" if s["meets_target"] else "BELOW"
         print(
-            f"{name:<10} {100 * s['median']:5.1f}% ({100 * s['min']:.1f}-{100 * s['max']:.1f}%), "
+            f"{name:<18} {100 * s['median']:5.1f}% ({100 * s['min']:.1f}-{100 * s['max']:.1f}%), "
             f"{verdict} the {100 * s['target']:.0f}% target"
         )
+
+
+def _median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def before_after(
+    results: list[dict[str, Any]], sequential: list[dict[str, Sequential]], sizes: list[int]
+) -> list[dict[str, Any]]:
+    """The issue's figures, the median over the rounds, this checkout's ("new") and the old tree's
+    side by side (None where a figure was not measured): req/s ratios to the bare endpoint of the
+    same round, rates for the sweep and the batches, the sequential client's p50 in ms."""
+
+    def ratio(name: str) -> float | None:
+        return _median([r["ratios"][name]["rps_ratio"] for r in results if name in r["ratios"]])
+
+    def rate(name: str) -> float | None:
+        return _median([r["phases"][name]["rps"] for r in results if name in r["phases"]])
+
+    def seq(name: str) -> float | None:
+        return _median([r[name].p50_ms for r in sequential if name in r])
+
+    rows = [
+        {"figure": "decisions, share of bare", "unit": "%", "new": ratio("decisions"),
+         "old": ratio("old-decisions"), "bare": None},
+        {"figure": "rewards, share of bare", "unit": "%", "new": ratio("rewards"),
+         "old": ratio("old-rewards"), "bare": None},
+        {"figure": "decisions req/s", "unit": "/s", "new": rate("decisions"), "old": rate("old-decisions"),
+         "bare": rate("bare")},
+        {"figure": "rewards req/s", "unit": "/s", "new": rate("rewards"), "old": rate("old-rewards"),
+         "bare": rate("bare")},
+        {"figure": "sequential p50 (decision, reward)", "unit": "ms", "new": seq("sequential"),
+         "old": seq("old-sequential"), "bare": seq("bare")},
+        {"figure": "sequential rounds/s", "unit": "/s",
+         "new": _median([r["sequential"].rounds_per_s for r in sequential if "sequential" in r]),
+         "old": _median([r["old-sequential"].rounds_per_s for r in sequential if "old-sequential" in r]),
+         "bare": _median([r["bare"].rounds_per_s for r in sequential if "bare" in r])},
+    ]  # fmt: skip
+    for size in sizes:
+        for kind in ("decisions", "rewards"):
+            name = f"{kind}@{size}"
+            rows.append({"figure": f"{kind}/s, {size:,} parameters", "unit": "/s", "new": rate(name),
+                         "old": rate(f"old-{name}"), "bare": rate("bare")})  # fmt: skip
+    batches = [b for r in results for b in r["batches"]]
+    for size in sorted({b["size"] for b in batches}):
+        per_second = _median([b["decisions_per_s"] for b in batches if b["size"] == size])
+        rows.append({"figure": f"batch-{size} decisions/s", "unit": "/s", "new": per_second, "old": None,
+                     "bare": None})  # fmt: skip
+    return rows
+
+
+def print_table(rows: list[dict[str, Any]], config: dict[str, Any]) -> None:
+    old = config.get("old_tree")
+    print(f"\n=== before/after, medians over the rounds ({config['database']}; old tree: {old or 'not run'})")
+    print("| figure | new | old | bare |\n|---|---|---|---|")
+
+    def cell(value: float | None, unit: str) -> str:
+        if value is None:
+            return "-"
+        if unit == "%":
+            return f"{100 * value:.1f} %"
+        if unit == "ms":
+            return f"{value:.2f} ms"
+        return f"{value:,.0f}"
+
+    for row in rows:
+        print(f"| {row['figure']} | {cell(row['new'], row['unit'])} | {cell(row['old'], row['unit'])} | "
+              f"{cell(row['bare'], row['unit'])} |")  # fmt: skip
 
 
 if __name__ == "__main__":
