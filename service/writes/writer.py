@@ -48,7 +48,6 @@ log = logging.getLogger("service.writer")
 Item = tuple[Write, "asyncio.Future[Outcome]", Fence | None]
 """An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
 A = TypeVar("A", bound=Answer)
-BATCH_GATHER_TURNS = 8  # measured: 0 -> 1,690 decisions/s, 2 -> 1,900, 8 -> 1,980 (bench/http.py)
 
 
 class Writer:
@@ -162,14 +161,9 @@ class Batcher:
             await self.wake.wait()
             self.wake.clear()
             while self.pending:
-                # Let the loop run the requests that are ready before taking the batch: their
-                # work then shares this batch's transaction, statements and numpy calls. Not once
-                # a full batch waits: under overload each turn runs thousands of requests, and the
-                # writer would fall behind them (bench/overload.py).
-                for _ in range(BATCH_GATHER_TURNS):
-                    if self._full():
-                        break
-                    await asyncio.sleep(0)
+                # No batching window: the batch is what is waiting now, so a lone request is
+                # committed at once. The batch grows by itself while the previous one commits (the
+                # loop reads and hands over requests while COMMIT waits for the disk).
                 batch = self._take()
                 self.running = len(batch)
                 try:
@@ -177,10 +171,6 @@ class Batcher:
                 finally:
                     self.running = 0
             self.idle.set()
-
-    def _full(self) -> bool:
-        writer = self.writer
-        return len(self.pending) >= writer.batch_max or self.pending_weight >= writer.batch_weight_max
 
     def _take(self) -> list[Item]:
         """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
