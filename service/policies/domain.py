@@ -72,6 +72,11 @@ def theta_from_bytes(data: bytes, shape: tuple[int, int]) -> FloatArray:
     return np.frombuffer(data, dtype="<f8").reshape(shape).copy()
 
 
+def _array(value: Any, shape: tuple[int, int]) -> FloatArray:
+    """A stored matrix (bytes) as an array, or the array itself if it was read already."""
+    return value if isinstance(value, np.ndarray) else theta_from_bytes(bytes(value), shape)
+
+
 @dataclass
 class LivePolicy:
     """A policy row loaded for computing: decisions read it, rewards update it in place."""
@@ -111,25 +116,28 @@ class LivePolicy:
 
     @classmethod
     def from_row(cls, row: dict[str, Any]) -> LivePolicy:
+        """From a row of the policies table; its arrays (theta, reward_model_weights,
+        learner_state) as stored (bytes), or already read (arrays and a LearnerState)."""
         n_outputs = sum(len(h["actions"]) for h in row["heads"])
+        shape = (row["n_features"], n_outputs)
+        weights, state = row["reward_model_weights"], row.get("learner_state")
         return cls(
             id=row["id"], version=row["version"], state_size=row["state_size"],
             feature_map=row["feature_map"],
             bias=bool(row["bias"]), n_features=row["n_features"], heads=row["heads"],
             learning_rate=row["learning_rate"], objective=row["objective"], derivative=row["derivative"],
-            theta=theta_from_bytes(row["theta"], (row["n_features"], n_outputs)),
+            theta=_array(row["theta"], shape),
             locked=row["training_job_id"] is not None, owner_id=row.get("owner_id"),
             baseline_kind=row["baseline_kind"], baseline_rate=row["baseline_rate"],
             baseline_value=row["baseline_value"], min_probability=row["min_probability"],
             reward_model_kind=row["reward_model_kind"], reward_model_rate=row["reward_model_rate"],
             reward_model_step=row["reward_model_step"],
-            reward_model_weights=None if row["reward_model_weights"] is None
-            else theta_from_bytes(bytes(row["reward_model_weights"]), (row["n_features"], n_outputs)),
+            reward_model_weights=None if weights is None else _array(weights, shape),
             reward_to_go=bool(row["reward_to_go"]), gamma=row["gamma"],
             episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
             learner=settings_from_json(row.get("learner")),
-            learner_state=None if row.get("learner_state") is None
-            else LearnerState.from_bytes(bytes(row["learner_state"]), row["n_features"] * n_outputs),
+            learner_state=None if state is None else state if isinstance(state, LearnerState)
+            else LearnerState.from_bytes(bytes(state), shape[0] * shape[1]),
         )  # fmt: skip
 
     @cached_property

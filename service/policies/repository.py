@@ -22,11 +22,14 @@ from service.policies.models import Decision, Policy, RewardLogEntry
 from service.writes.sql import WriteSql
 
 _POLICY_COLUMNS = (
-    "id, version, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
-    "derivative, theta, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
-    "min_probability, reward_model_kind, reward_model_rate, reward_model_step, reward_model_weights, "
-    "reward_to_go, gamma, episode_baseline, trajectories_per_update, learner, learner_state"
+    "id, version, updated_at, state_size, feature_map, bias, n_features, heads, learning_rate, objective, "
+    "derivative, training_job_id, owner_id, baseline_kind, baseline_rate, baseline_value, "
+    "min_probability, reward_model_kind, reward_model_rate, reward_model_step, "
+    "reward_to_go, gamma, episode_baseline, trajectories_per_update, learner"
 )
+"""A policy's columns for the write path, but its arrays (`POLICY_ARRAYS`, read apart: they are
+most of a large policy's row, and the writer keeps them between its transactions)."""
+POLICY_ARRAYS = ("theta", "reward_model_weights", "learner_state")
 DECISION_COLUMNS = (
     "id, policy_id, state, actions, allowed, reward, reward_source, rewarded_at, activated_at, created_at, "
     "episode_id, step"
@@ -138,8 +141,9 @@ def _sqlite_params(block: NewDecisions, at: int, n: int, now: str) -> list[Any]:
 
 
 def load_policies(sql: WriteSql, policy_ids: Sequence[str]) -> list[dict[str, Any]]:
-    """Policy rows, locked (PostgreSQL) in id order so that two writers never deadlock.
-    NO KEY UPDATE keeps out other updaters but not inserts of decisions that reference them."""
+    """Policy rows without their arrays, locked (PostgreSQL) in id order so that two writers never
+    deadlock. NO KEY UPDATE keeps out other updaters but not inserts of decisions that reference
+    them."""
     ids = sorted(set(policy_ids))
     lock = " ORDER BY id FOR NO KEY UPDATE" if sql.postgres else ""
     sql.cursor.execute(
@@ -150,8 +154,19 @@ def load_policies(sql: WriteSql, policy_ids: Sequence[str]) -> list[dict[str, An
         for key in ("heads", "learner"):
             if isinstance(record[key], str):
                 record[key] = orjson.loads(record[key])
-        record["theta"] = bytes(record["theta"])
     return out
+
+
+def load_policy_arrays(sql: WriteSql, policy_ids: Sequence[str]) -> dict[str, tuple[bytes | None, ...]]:
+    """`POLICY_ARRAYS` of policies whose rows `load_policies` read (and locked) in this transaction."""
+    ids = sorted(set(policy_ids))
+    sql.cursor.execute(
+        f"SELECT id, {', '.join(POLICY_ARRAYS)} FROM policies WHERE id IN ({sql.marks(len(ids))})", ids
+    )
+    return {
+        row[0]: tuple(None if value is None else bytes(value) for value in row[1:])
+        for row in sql.cursor.fetchall()
+    }
 
 
 def load_decisions(

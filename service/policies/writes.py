@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC
@@ -215,6 +215,7 @@ class UnitOfWork:
         self.changed_episodes: set[str] = set()
         self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
         self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
+        self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
 
     def prefetch(
         self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
@@ -234,9 +235,21 @@ class UnitOfWork:
         policy_ids = {op.policy_id for op in decides} | {r["policy_id"] for r in self.decisions.values()}
         policy_ids |= {e["policy_id"] for e in self.episodes.values()}
         if policy_ids:
-            self.policies = {
-                row["id"]: LivePolicy.from_row(row) for row in repo.load_policies(self.sql, list(policy_ids))
-            }
+            self.load_policies(list(policy_ids))
+
+    def load_policies(self, policy_ids: list[str]) -> None:
+        """The policies, their arrays from what the writer's connection kept where the row is
+        unchanged since (`KeptArrays`), else read."""
+        rows = repo.load_policies(self.sql, policy_ids)
+        kept = KeptArrays.of(self.sql)
+        self.keys = {row["id"]: KeptArrays.key(row) for row in rows}
+        found = {row["id"]: kept.get(row["id"], self.keys[row["id"]]) for row in rows}
+        missing = [policy_id for policy_id, arrays in found.items() if arrays is None]
+        read = repo.load_policy_arrays(self.sql, missing) if missing else {}
+        for row in rows:
+            arrays = found[row["id"]] or read[row["id"]]
+            row.update(zip(repo.POLICY_ARRAYS, arrays, strict=True))
+            self.policies[row["id"]] = LivePolicy.from_row(row)
 
     def policy(self, policy_id: str) -> LivePolicy:
         policy = self.policies.get(policy_id)
@@ -268,6 +281,69 @@ class UnitOfWork:
             + [(*row[:5], now) for row in self.logged]
         )  # fmt: skip
         write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
+        kept = KeptArrays.of(self.sql)
+        for p in self.policies.values():  # as this transaction leaves them (kept only if it commits)
+            version, updated, *kinds = self.keys[p.id]
+            key = (p.version, now, *kinds) if p.dirty else (version, updated, *kinds)
+            kept.put(p.id, key, (p.theta, p.reward_model_weights, p.learner_state))
+
+
+class KeptArrays:
+    """The arrays of the policies the writer's connection read or wrote (theta, the reward model's
+    weights, the learner's state), kept between its transactions (`WriteSql.kept`, emptied when a
+    transaction fails), so that a batch reads a policy's row without them when it is unchanged.
+
+    They are most of a large policy's row (100,000 parameters: 2.4 MB with a normalised learner's
+    state), and reading and decoding them was a fixed cost of every batch. An entry is used only
+    for the row it was kept for: the same version (every change of theta counts one), the same
+    `updated_at` (every write of the row sets it: a PATCH resets the learner's state or the reward
+    model's weights without a new version) and the same learner and reward model kinds. At most
+    `MAX_NUMBERS` numbers are kept, the least recently used dropped first."""
+
+    SLOT = "policies.kept_arrays"
+    MAX_NUMBERS = 8_000_000  # 64 MB of float64
+
+    def __init__(self) -> None:
+        self.entries: OrderedDict[str, tuple[tuple[Any, ...], tuple[Any, Any, Any], int]] = OrderedDict()
+        self.numbers = 0
+
+    @classmethod
+    def of(cls, sql: WriteSql) -> KeptArrays:
+        kept = sql.kept.get(cls.SLOT)
+        if kept is None:
+            kept = sql.kept[cls.SLOT] = cls()
+        return kept
+
+    @staticmethod
+    def key(row: dict[str, Any]) -> tuple[Any, ...]:
+        """What must not have changed since the arrays were kept, of a row `load_policies` read."""
+        return (
+            row["version"],
+            row["updated_at"],
+            (row["learner"] or {}).get("kind"),
+            row["reward_model_kind"],
+        )
+
+    def get(self, policy_id: str, key: tuple[Any, ...]) -> tuple[Any, Any, Any] | None:
+        entry = self.entries.get(policy_id)
+        if entry is None or entry[0] != key:
+            return None
+        self.entries.move_to_end(policy_id)
+        return entry[1]
+
+    def put(self, policy_id: str, key: tuple[Any, ...], arrays: tuple[Any, Any, Any]) -> None:
+        old = self.entries.pop(policy_id, None)
+        if old is not None:
+            self.numbers -= old[2]
+        theta, weights, state = arrays
+        size = (
+            theta.size + (0 if weights is None else weights.size) + (0 if state is None else 2 * theta.size)
+        )
+        self.entries[policy_id] = (key, arrays, size)
+        self.numbers += size
+        while self.numbers > self.MAX_NUMBERS and len(self.entries) > 1:
+            _, (_, _, dropped) = self.entries.popitem(last=False)
+            self.numbers -= dropped
 
 
 def apply_batch(ops: Sequence[Operation], sql: WriteSql, rng: np.random.Generator) -> list[Outcome]:

@@ -16,12 +16,20 @@ import orjson
 
 
 class WriteSql:
-    """A DB-API cursor in the dialect of its connection, inside an open transaction."""
+    """A DB-API cursor in the dialect of its connection, inside an open transaction.
 
-    def __init__(self, cursor: Any, *, postgres: bool) -> None:
+    `kept` is what a feature keeps between the transactions of one connection (the policies keep
+    the large arrays of the rows they read and wrote, service/policies/writes.py): it lives as long
+    as the connection, and the writer empties it whenever a transaction fails, so that it only ever
+    holds what committed transactions read or wrote. A feature must check each entry against the
+    row it reads (another connection may have changed the row since). Without a connection of the
+    writer (a chore's transaction), it is a fresh dict."""
+
+    def __init__(self, cursor: Any, *, postgres: bool, kept: dict[str, Any] | None = None) -> None:
         self.cursor = cursor
         self.postgres = postgres
         self.mark = "%s" if postgres else "?"
+        self.kept: dict[str, Any] = {} if kept is None else kept
 
     def marks(self, n: int) -> str:
         """`n` parameter marks, separated by commas (an IN list)."""

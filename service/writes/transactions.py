@@ -43,6 +43,9 @@ class WriterConnection:
         self._cursor: Any = None
         self._busy_timeout_ms = 0  # SQLite: the pool's setting, restored whenever we wait for the lock
         self.reused = False  # the transaction under way runs on a connection an earlier one used
+        # What the features keep between this connection's transactions (WriteSql.kept); emptied
+        # with the connection after any error, so it holds only what committed transactions saw.
+        self.kept: dict[str, Any] = {}
 
     def _connect(self) -> Any:
         self.reused = self._raw is not None
@@ -65,7 +68,7 @@ class WriterConnection:
                 self._cursor.execute("BEGIN IMMEDIATE")  # the driver is in autocommit mode (see db.py)
             finally:
                 self._cursor.execute("PRAGMA busy_timeout = 0")
-        return WriteSql(self._cursor, postgres=self.postgres)
+        return WriteSql(self._cursor, postgres=self.postgres, kept=self.kept)
 
     def try_begin(self) -> WriteSql | None:
         """SQLite: open a transaction if no other connection holds the write lock, without
@@ -78,7 +81,7 @@ class WriterConnection:
                 raise
             self._cursor.close()
             return None
-        return WriteSql(self._cursor, postgres=False)
+        return WriteSql(self._cursor, postgres=False, kept=self.kept)
 
     def commit(self) -> None:
         if self.postgres:
@@ -105,6 +108,7 @@ class WriterConnection:
         """Give the connection back; `dead` (the server closed it) discards it without the
         rollback the pool would try on it, and log as a failed reset."""
         raw, self._raw = self._raw, None
+        self.kept.clear()  # a failed transaction may have changed what is kept, uncommitted
         if raw is not None and dead:
             raw.invalidate()
         elif raw is not None:

@@ -1,0 +1,82 @@
+"""The writer keeps a policy's arrays between its transactions (service/policies/writes.py,
+KeptArrays): a change made elsewhere (an import of theta, a PATCH that resets the learner's state)
+must be what the next reward starts from, and a failed transaction must leave nothing kept."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from fastapi.testclient import TestClient
+
+from service.policies.writes import KeptArrays
+from service.writes.sql import WriteSql
+from service.writes.transactions import WriterConnection
+
+HEADS = [{"name": "action", "actions": ["a", "b", "c"]}]
+STATE = [0.5, -1.0]
+
+
+def make(client: TestClient, **options: Any) -> str:
+    body = {"features": 2, "bias": True, "heads": HEADS, "init": {"distribution": "zeros"}, **options}
+    r = client.post("/v1/policies", json=body)
+    assert r.status_code == 201, r.text
+    policy_id: str = r.json()["id"]
+    return policy_id
+
+
+def greedy_reward(client: TestClient, policy: str, reward: float) -> None:
+    d = client.post(f"/v1/policies/{policy}/decisions", json={"state": STATE, "mode": "greedy"})
+    assert d.status_code == 201, d.text
+    r = client.post(f"/v1/decisions/{d.json()['id']}/reward", json={"reward": reward})
+    assert r.status_code == 200, r.text
+
+
+def exported(client: TestClient, policy: str) -> dict[str, Any]:
+    out: dict[str, Any] = client.get(f"/v1/policies/{policy}/theta").json()
+    return out
+
+
+def test_an_imported_theta_is_what_the_next_reward_moves(client: TestClient) -> None:
+    kept = make(client)
+    greedy_reward(client, kept, 1.0)  # the writer now keeps this policy's arrays
+    greedy_reward(client, kept, 0.5)
+    theta = [[0.3, -0.2, 0.1], [0.0, 0.4, -0.4], [0.2, 0.2, -0.1]]
+    version = str(exported(client, kept)["version"])
+    r = client.put(f"/v1/policies/{kept}/theta", json={"theta": theta}, headers={"If-Match": version})
+    assert r.status_code == 200, r.text
+    fresh = make(client, theta=theta)  # the same theta and no learner state, never kept before
+    for policy in (kept, fresh):
+        greedy_reward(client, policy, 1.0)
+    assert exported(client, kept)["theta"] == exported(client, fresh)["theta"]
+    assert exported(client, kept)["learner_state"] == exported(client, fresh)["learner_state"]
+
+
+def test_a_patch_that_resets_the_learner_state_is_seen_by_the_next_reward(client: TestClient) -> None:
+    """A PATCH changing the learner's kind resets its state without a new version; back to the
+    first kind, the row's version and kinds are those kept, its updated_at is not."""
+    kept = make(client)
+    greedy_reward(client, kept, 1.0)
+    theta = exported(client, kept)["theta"]
+    assert exported(client, kept)["learner_state"] is not None
+    learner = client.get(f"/v1/policies/{kept}").json()["learner"]
+    for body in ({"kind": "policy_gradient"}, learner):
+        r = client.patch(f"/v1/policies/{kept}", json={"learner": body})
+        assert r.status_code == 200, r.text
+    assert exported(client, kept)["learner_state"] is None
+    fresh = make(client, theta=theta)
+    for policy in (kept, fresh):
+        greedy_reward(client, policy, 1.0)
+    assert exported(client, kept)["theta"] == exported(client, fresh)["theta"]
+    assert exported(client, kept)["learner_state"] == exported(client, fresh)["learner_state"]
+
+
+def test_a_failed_transaction_leaves_nothing_kept(client: TestClient) -> None:
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    connection = WriterConnection(engine)
+    sql = connection.begin()
+    KeptArrays.of(sql).put("p", (1, "t", None, "none"), (np.zeros((2, 3)), None, None))
+    assert connection.kept
+    connection.close()  # as the writer does after any error
+    assert not connection.kept
+    assert KeptArrays.of(WriteSql(None, postgres=False)).entries == {}  # a chore's: nothing shared
