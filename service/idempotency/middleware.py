@@ -19,7 +19,8 @@ key, or the one user without authentication) in a transaction of its own:
   lost (the process died in between) answers 409 saying so.
 
 It sits inside the authentication (it needs the caller) and the body limit, outside the fast
-routes (they get it too). Unkeyed requests cost it one look at the headers.
+routes (they get it too). Unkeyed requests cost it one pass over the header names (about a
+microsecond, measured in process; a request's own work is some hundreds).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import hashlib
 import logging
 import re
 import time
+from collections.abc import Iterable
 from datetime import timedelta
 
 import anyio.to_thread
@@ -62,11 +64,13 @@ class Idempotency:
         self.lease = timedelta(seconds=wait_seconds)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["method"] not in METHODS:
+        # An unkeyed request (almost all of them) costs one pass over the header names, building
+        # nothing: a list of the keys given, built for every request, doubled this middleware's cost.
+        if scope["type"] != "http" or scope["method"] not in METHODS or not _keyed(scope["headers"]):
             await self.app(scope, receive, send)
             return
         given = [v for k, v in scope["headers"] if k == HEADER]
-        if not given or not route_path(scope).startswith(PREFIX):
+        if not route_path(scope).startswith(PREFIX):
             await self.app(scope, receive, send)
             return
         key = given[0].strip()
@@ -175,6 +179,13 @@ class Idempotency:
             await anyio.to_thread.run_sync(store.release, self.engine, fence)
         except Exception:
             log.exception("Idempotency-Key %r could not be released", fence.key)
+
+
+def _keyed(headers: Iterable[tuple[bytes, bytes]]) -> bool:
+    for name, _ in headers:  # noqa: SIM110 (a loop: any() over a generator costs twice as much here)
+        if name == HEADER:
+            return True
+    return False
 
 
 def _bad_key(count: int) -> DomainError:

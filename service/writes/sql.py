@@ -36,8 +36,9 @@ class WriteSql:
         return ", ".join([self.mark] * n)
 
     def rows(self) -> list[dict[str, Any]]:
+        rows = self.cursor.fetchall()  # first: in psycopg's pipeline mode, the fetch brings the description
         names = [d[0] for d in self.cursor.description]
-        return [dict(zip(names, row, strict=True)) for row in self.cursor.fetchall()]
+        return [dict(zip(names, row, strict=True)) for row in rows]
 
     def json_param(self, value: Any) -> str:
         return orjson.dumps(value).decode()
@@ -51,10 +52,11 @@ class WriteSql:
         (service.idempotency.fence); False if a retry took it over."""
         m = self.mark
         self.cursor.execute(
-            f"UPDATE idempotency_keys SET applied_at = {m} WHERE owner = {m} AND key = {m} AND token = {m}",
+            f"UPDATE idempotency_keys SET applied_at = {m} WHERE owner = {m} AND key = {m} AND token = {m} "
+            "RETURNING key",  # the row read back: a rowcount is not known yet in psycopg's pipeline mode
             (self.time_param(now), owner, key, token),
         )
-        return bool(self.cursor.rowcount)
+        return self.cursor.fetchone() is not None
 
     def unhold_key(self, owner: str, key: str, token: str) -> None:
         """The attempt's write was refused (a domain error): nothing of it commits, so neither does
