@@ -87,7 +87,12 @@ class Decision(Base):
     policy_version: Mapped[int] = mapped_column(Integer)
     state: Mapped[list[float]] = mapped_column(JSON)
     actions: Mapped[list[int]] = mapped_column(JSON)
+    # The propensity: the probability with which `actions` were taken, what every estimator of the
+    # log weighs by (the joint probability of a sampled decision; 1 for a greedy one).
     probability: Mapped[float] = mapped_column(Float)
+    # How they were taken: "sample" or "greedy"; None for a decision made before migration 0022
+    # (unknown: until then a greedy decision stored its action's probability under sampling).
+    mode: Mapped[str | None] = mapped_column(String(6))
     # The allowed action indices of each head (None: every action was allowed).
     allowed: Mapped[list[list[int]] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)

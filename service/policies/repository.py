@@ -45,14 +45,17 @@ INSERT_ROWS = 1000
 """Most rows of one INSERT: 11,000 parameters, within SQLite's 32,766 and PostgreSQL's 65,535."""
 _DECISION_INSERT = (
     "INSERT INTO decisions (id, policy_id, policy_version, state, actions, allowed, probability, "
-    "episode_id, step, activated_at, created_at) "
+    "episode_id, step, activated_at, created_at, mode) "
 )
 
 
 @dataclass(frozen=True, slots=True)
 class NewDecisions:
     """Decisions to insert, column by column, all of one policy at one version: a batch decision's,
-    or the single decisions of one policy in a transaction. The texts are JSON."""
+    or the single decisions of one policy in a transaction. The texts are JSON.
+
+    `probabilities` are the propensities, what an estimator weighs by: the probability with which
+    each decision's action was taken (its joint probability when sampled, 1 when greedy)."""
 
     policy_id: str
     policy_version: int
@@ -65,17 +68,20 @@ class NewDecisions:
     steps: list[int | None] | None = None  # given with episode_ids: None where that is None
     active: bool | list[bool] = True
     """Whether its reward window starts now (activated_at = created_at), for all or per decision."""
+    mode: str | list[str] = "sample"
+    """How its action was chosen ("sample" or "greedy"), for all or per decision."""
 
     def rows(self, now: Any) -> list[tuple[Any, ...]]:
         """The rows, in the INSERT's column order (PostgreSQL's statement takes them so)."""
         n = len(self.ids)
         active = [self.active] * n if isinstance(self.active, bool) else self.active
+        modes = repeat(self.mode) if isinstance(self.mode, str) else self.mode
         return list(zip(
             self.ids, repeat(self.policy_id), repeat(self.policy_version), self.states, self.actions,
             repeat(None) if self.allowed is None else self.allowed, self.probabilities,
             repeat(None) if self.episode_ids is None else self.episode_ids,
             repeat(None) if self.steps is None else self.steps, [now if a else None for a in active],
-            repeat(now), strict=False,
+            repeat(now), modes, strict=False,
         ))  # fmt: skip
 
 
@@ -83,15 +89,16 @@ class NewDecisions:
 def _insert_decisions_sql(n: int) -> str:
     """PostgreSQL: the text of an INSERT of `n` decisions (the sizes seen last are kept: a batch
     repeats its size)."""
-    row = "(%s, %s, %s, CAST(%s AS JSON), CAST(%s AS JSON), CAST(%s AS JSON), %s, %s, %s, %s, %s)"
+    row = "(%s, %s, %s, CAST(%s AS JSON), CAST(%s AS JSON), CAST(%s AS JSON), %s, %s, %s, %s, %s, %s)"
     return _DECISION_INSERT + "VALUES " + ", ".join([row] * n)
 
 
 @lru_cache(maxsize=64)
-def _insert_sqlite_sql(n: int, allowed: bool, episodes: bool, active: bool | None) -> str:
-    """SQLite: the text of an INSERT of `n` decisions of one `NewDecisions`, whose policy, version
-    and time are bound once (?1, ?2, ?3) and the rest row by row from a VALUES list: id, state,
-    actions, probability, then (if given) allowed, episode id and step, and whether it is active.
+def _insert_sqlite_sql(n: int, allowed: bool, episodes: bool, active: bool | None, mode: bool) -> str:
+    """SQLite: the text of an INSERT of `n` decisions of one `NewDecisions`, whose policy, version,
+    time and (when `mode`: one for all) mode are bound once (?1 to ?4) and the rest row by row from
+    a VALUES list: id, state, actions, probability, then (if given) allowed, episode id and step,
+    whether it is active, and its mode.
 
     Binding the shared values on every row, and binding NULLs at all, were two thirds of the
     statement's own time (measured without indexes: 8.3 us a row, against 2.9 this way; Python's
@@ -99,7 +106,7 @@ def _insert_sqlite_sql(n: int, allowed: bool, episodes: bool, active: bool | Non
     A column given for some rows only binds a sentinel no value of it can be ('' for a text, -1
     for a step) where it is NULL, and NULLIF turns it back."""
     columns = ["column1", "?1", "?2", "column2", "column3", "NULL", "column4", "NULL", "NULL",
-               "?3" if active else "NULL", "?3"]  # fmt: skip
+               "?3" if active else "NULL", "?3", "?4"]  # fmt: skip
     width = 4
     if allowed:
         columns[5], width = f"NULLIF(column{width + 1}, '')", width + 1
@@ -108,12 +115,14 @@ def _insert_sqlite_sql(n: int, allowed: bool, episodes: bool, active: bool | Non
         columns[8], width = f"NULLIF(column{width + 2}, -1)", width + 2
     if active is None:  # given per row
         columns[9], width = f"CASE column{width + 1} WHEN 1 THEN ?3 END", width + 1
+    if not mode:  # given per row
+        columns[11], width = f"column{width + 1}", width + 1
     row = "(" + ", ".join(["?"] * width) + ")"
     return _DECISION_INSERT + f"SELECT {', '.join(columns)} FROM (VALUES {', '.join([row] * n)})"
 
 
 def _sqlite_params(block: NewDecisions, at: int, n: int, now: str) -> list[Any]:
-    """The parameters of `_insert_sqlite_sql` for rows at..at+n of `block`: the shared three, then
+    """The parameters of `_insert_sqlite_sql` for rows at..at+n of `block`: the shared ones, then
     the rows' columns interleaved by slice assignment (no tuple per row)."""
     end = at + n
     columns: list[list[Any]] = [block.ids[at:end], block.states[at:end], block.actions[at:end],
@@ -125,11 +134,15 @@ def _sqlite_params(block: NewDecisions, at: int, n: int, now: str) -> list[Any]:
         columns.append([-1 if s is None else s for s in block.steps[at:end]])
     if not isinstance(block.active, bool):
         columns.append([int(a) for a in block.active[at:end]])
-    width = len(columns)
-    params: list[Any] = [None] * (3 + width * n)
-    params[:3] = [block.policy_id, block.policy_version, now]
+    one_mode = isinstance(block.mode, str)
+    if not one_mode:
+        columns.append(list(block.mode[at:end]))
+    shared: list[Any] = [block.policy_id, block.policy_version, now] + [block.mode] * one_mode
+    width, first = len(columns), len(shared)
+    params: list[Any] = [None] * (first + width * n)
+    params[:first] = shared
     for j, column in enumerate(columns):
-        params[3 + j :: width] = column
+        params[first + j :: width] = column
     return params
 
 
@@ -205,7 +218,13 @@ def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], now: datetim
         active = block.active if isinstance(block.active, bool) else None
         for at in range(0, len(block.ids), INSERT_ROWS):
             n = min(INSERT_ROWS, len(block.ids) - at)
-            text = _insert_sqlite_sql(n, block.allowed is not None, block.episode_ids is not None, active)
+            text = _insert_sqlite_sql(
+                n,
+                block.allowed is not None,
+                block.episode_ids is not None,
+                active,
+                isinstance(block.mode, str),
+            )
             sql.cursor.execute(text, _sqlite_params(block, at, n, time))
 
 

@@ -355,18 +355,25 @@ def decide_many(uow: UnitOfWork, op: DecideMany, rng: np.random.Generator) -> De
                         "reward_source": None, "episode_id": episode_id, "step": steps[index],
                     }  # fmt: skip
         json_param = uow.sql.json_param
+        propensities = [1.0] * n if op.greedy else joint_list  # a greedy action was certain
         uow.new_decisions.append(NewDecisions(
-            policy.id, policy.version, ids, json_texts(op.states), json_texts(actions), joint_list,
+            policy.id, policy.version, ids, json_texts(op.states), json_texts(actions), propensities,
             allowed=None if op.allowed is None else [None if m is None else json_param(m) for m in masks],
             episode_ids=episodes, steps=steps,
             # a step has no reward window (episodes.py); the others' starts now unless deferred
             active=op.activate if episodes is None else [op.activate and e is None for e in episodes],
+            mode=mode_of(op.greedy),
         ))  # fmt: skip
     heads = [(h["name"], h["actions"]) for h in policy.heads]
     return DecisionsMade(
         ids, policy.id, policy.version, op.record, heads, prs, actions.T.tolist(), joint_list, episodes,
         steps,
     )  # fmt: skip
+
+
+def mode_of(greedy: bool) -> str:
+    """A decision's stored mode: how its action was chosen."""
+    return "greedy" if greedy else "sample"
 
 
 def json_texts(rows: Sequence[Sequence[float]] | NDArray[Any]) -> list[str]:
@@ -456,16 +463,19 @@ class _Rows:
     episode_ids: list[str | None] = field(default_factory=list)
     steps: list[int | None] = field(default_factory=list)
     active: list[bool] = field(default_factory=list)
+    modes: list[str] = field(default_factory=list)
 
     def block(self, policy: LivePolicy) -> NewDecisions:
-        """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound."""
+        """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound,
+        nor one of a single value per row (bound once)."""
         active = self.active[0] if len(set(self.active)) == 1 else self.active
+        mode = self.modes[0] if len(set(self.modes)) == 1 else self.modes
         stepped = any(e is not None for e in self.episode_ids)
         return NewDecisions(
             policy.id, policy.version, self.ids, self.states, self.actions, self.probabilities,
             allowed=self.allowed if any(a is not None for a in self.allowed) else None,
             episode_ids=self.episode_ids if stepped else None, steps=self.steps if stepped else None,
-            active=active,
+            active=active, mode=mode,
         )  # fmt: skip
 
 
@@ -486,7 +496,8 @@ def _record(
         rows.ids.append(decision_id)
         rows.states.append(uow.sql.json_param(op.state))
         rows.actions.append(uow.sql.json_param(chosen))
-        rows.probabilities.append(pr_a)
+        rows.probabilities.append(1.0 if op.greedy else pr_a)  # the propensity: a greedy action was certain
+        rows.modes.append(mode_of(op.greedy))
         rows.allowed.append(None if mask is None else uow.sql.json_param(mask))
         rows.episode_ids.append(op.episode_id)
         rows.steps.append(step)

@@ -30,12 +30,13 @@ def _block(policy: str, n: int, shape: str, episodes: list[str]) -> NewDecisions
     if shape == "plain":
         return NewDecisions(policy, 3, ids, states, actions, pr)
     if shape == "deferred":
-        return NewDecisions(policy, 3, ids, states, actions, pr, active=False)
+        return NewDecisions(policy, 3, ids, states, actions, pr, active=False, mode="greedy")
     allowed: list[str | None] = [None if i % 2 else "[[0]]" for i in range(n)]
     episode_ids: list[str | None] = [episodes[i % 2] if i % 3 == 0 else None for i in range(n)]
     steps: list[int | None] = [None if e is None else i for i, e in enumerate(episode_ids)]
     active = [e is None and i % 4 != 1 for i, e in enumerate(episode_ids)]
-    return NewDecisions(policy, 3, ids, states, actions, pr, allowed, episode_ids, steps, active)
+    modes = ["greedy" if i % 5 == 2 else "sample" for i in range(n)]
+    return NewDecisions(policy, 3, ids, states, actions, pr, allowed, episode_ids, steps, active, modes)
 
 
 def _stored(database_url: str, ids: list[str]) -> list[tuple[Any, ...]]:
@@ -44,7 +45,7 @@ def _stored(database_url: str, ids: list[str]) -> list[tuple[Any, ...]]:
         rows = conn.execute(
             text(
                 "SELECT id, policy_id, policy_version, state, actions, allowed, probability, episode_id, "
-                "step, activated_at, created_at FROM decisions"
+                "step, activated_at, created_at, mode FROM decisions"
             )
         ).all()
     engine.dispose()
