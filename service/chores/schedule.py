@@ -18,6 +18,7 @@ from service.chores.runner import Chore, run_all
 from service.config import Settings
 from service.idempotency.store import prune_expired
 from service.personalizer.logs import delete_expired_events
+from service.personalizer.multislot.events import apply_due_slot_rewards
 from service.personalizer.service import apply_due_rewards
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
@@ -29,7 +30,11 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     idle = partial(abandon_idle_episodes, timeout_seconds=settings.episode_timeout_seconds)
     old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
     return (
-        Chore("default_rewards", settings.default_reward_batch, (apply_due_defaults, apply_due_rewards)),
+        Chore(
+            "default_rewards",
+            settings.default_reward_batch,
+            (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards),
+        ),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
         Chore("retention", settings.retention_batch, (old, delete_expired_events)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),

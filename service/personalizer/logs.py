@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+import itertools
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -25,27 +26,39 @@ from sqlalchemy.orm import Session
 
 from service.db import iso_z, take, transaction, utcnow
 from service.personalizer.learning import APPRENTICE
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.service import Personalizer
+
+EVENT_TABLES: tuple[type[PersonalizerEvent] | type[PersonalizerSlotEvent], ...] = (
+    PersonalizerEvent,
+    PersonalizerSlotEvent,
+)
+"""The loop's log: its rank events and its multi-slot rank events (service/personalizer/multislot/)."""
 
 
 def log_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        first, last = session.execute(
-            select(func.min(PersonalizerEvent.created_at), func.max(PersonalizerEvent.created_at)).where(
-                PersonalizerEvent.loop_id == loop_id
-            )
-        ).one()
-    return {"dateRange": {"from": iso_z(first), "to": iso_z(last)}}
+        ranges = [
+            session.execute(
+                select(func.min(e.created_at), func.max(e.created_at)).where(e.loop_id == loop_id)
+            ).one()
+            for e in EVENT_TABLES
+        ]
+    firsts = [first for first, _ in ranges if first is not None]
+    lasts = [last for _, last in ranges if last is not None]
+    return {"dateRange": {"from": iso_z(min(firsts, default=None)), "to": iso_z(max(lasts, default=None))}}
 
 
 def delete_logs(loops: Personalizer, owner: str) -> int:
-    """Deletes every event of the owner's loop; the number deleted."""
+    """Deletes every event of the owner's loop (single- and multi-slot); the number deleted."""
     loop_id = loops.loop(owner).id
+    deleted = 0
     with transaction(loops.sessions) as session:
-        result = session.execute(delete(PersonalizerEvent).where(PersonalizerEvent.loop_id == loop_id))
-    return int(getattr(result, "rowcount", 0) or 0)
+        for e in EVENT_TABLES:
+            result = session.execute(delete(e).where(e.loop_id == loop_id))
+            deleted += int(getattr(result, "rowcount", 0) or 0)
+    return deleted
 
 
 def apprentice_agreement(
@@ -95,9 +108,8 @@ def delete_expired_events(session: Session, batch: int, *, now: datetime | None 
         .where(PersonalizerLoop.log_retention_days > 0)
         .order_by(PersonalizerLoop.id)
     ).all()
-    e = PersonalizerEvent
     deleted = 0
-    for loop_id, days in kept:
+    for (loop_id, days), e in itertools.product(kept, EVENT_TABLES):
         if deleted >= batch:
             break
         expired = (

@@ -94,3 +94,38 @@ class PersonalizerEvent(Base):
         # A loop's log by time: retention, the logs' date range, an evaluation's window (0014).
         Index("ix_personalizer_events_loop_id_created_at", "loop_id", "created_at", "event_id"),
     )
+
+
+class PersonalizerSlotEvent(Base):
+    """One multi-slot rank call (service/personalizer/multislot/): one row for all its slots, so that
+    the event is inserted by one statement and a repeated eventId is refused whole.
+
+    `slots` is what was asked and served, per slot in the request's order: ``{"id", "features",
+    "excluded", "baseline", "chosen" (index into actions, None for a slot left empty), "probability",
+    "minProbability", "allowed" (indices it was sampled among), "policyChoice"}``; it never changes.
+    `rewards` is each slot's reward state, ``{"reward", "count", "applied", "source"}``, changed only
+    under the event's row lock; `applied_at` is set once every slot has been learned from.
+    """
+
+    __tablename__ = "personalizer_slot_events"
+
+    loop_id: Mapped[str] = mapped_column(
+        ForeignKey("personalizer_loops.id", ondelete="CASCADE"), primary_key=True
+    )
+    event_id: Mapped[str] = mapped_column(String(256), primary_key=True)
+    context: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    actions: Mapped[list[dict[str, Any]]] = mapped_column(JSON)  # [{id, features}], as sent
+    slots: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    rewards: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    learning_mode: Mapped[str] = mapped_column(String(16))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    activated_at: Mapped[datetime | None] = mapped_column(UTCDateTime())  # None while deferred
+    due_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    reward_count: Mapped[int] = mapped_column(Integer, default=0)  # slot rewards received, all slots
+    rewarded_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    applied_at: Mapped[datetime | None] = mapped_column(UTCDateTime())  # every slot learned from
+
+    __table_args__ = (
+        Index("ix_personalizer_slot_events_open", "applied_at", "due_at"),
+        Index("ix_personalizer_slot_events_loop_id_created_at", "loop_id", "created_at", "event_id"),
+    )

@@ -47,10 +47,13 @@ from service.api.openapi import (
 )
 from service.personalizer.deps import ACCESS_DENIED, KEY_HEADER
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND
-from service.personalizer.preview import API_VERSION, INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED
+from service.personalizer.multislot.requests import INVALID_RANK
+from service.personalizer.multislot.routes import V1_1_PREVIEW_1
+from service.personalizer.preview import API_VERSION
 
 V1_PREFIX = "/v1.0/"
-V1_TAG, PREVIEW_TAG = "v1.0", API_VERSION
+MULTI_SLOT_PREFIX = f"{V1_1_PREVIEW_1}/"
+V1_TAG, MULTI_SLOT_TAG, PREVIEW_TAG = "v1.0", V1_1_PREVIEW_1.strip("/"), API_VERSION
 SCHEME = "subscriptionKey"
 ERROR_REF = {"$ref": "#/components/schemas/ErrorResponse"}
 FASTAPI_VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
@@ -60,7 +63,8 @@ DESCRIPTION = """Azure AI Personalizer's REST API, served by this service under 
 an application written against Personalizer (or its SDKs) moves by changing its endpoint and key.
 Two shapes, on the same loops: **v1.0** (`/personalizer/v1.0/rank`, ...) and
 **2022-09-01-preview** (`/personalizer/rank?api-version=2022-09-01-preview`, ...; without that
-api-version the preview routes answer 404).
+api-version the preview routes answer 404); the multi-slot routes are also served under
+**v1.1-preview.1**, the version that introduced them (`/personalizer/v1.1-preview.1/multislot/rank`).
 
 **Key**: the `Ocp-Apim-Subscription-Key` header, one of this service's API keys
 (`pgs keys create NAME`); *Authorize* sends it with every call. {key_note} Each key has its own
@@ -75,6 +79,11 @@ jobs) is at [/docs](/docs)."""
 
 TAGS = [
     {"name": V1_TAG, "description": "Personalizer v1.0, under `/personalizer/v1.0/`."},
+    {
+        "name": MULTI_SLOT_TAG,
+        "description": "Multi-slot rank, reward and activate, under `/personalizer/v1.1-preview.1/` "
+        "(the same routes are in the 2022-09-01-preview shape).",
+    },
     {
         "name": PREVIEW_TAG,
         "description": f"The newer shape, under `/personalizer/`: every call takes "
@@ -93,6 +102,30 @@ RANK_EXAMPLE = {
     "deferActivation": False,
 }
 REWARD_EXAMPLE = {"value": 1.0}
+MULTI_SLOT_RANK_EXAMPLE = {
+    "contextFeatures": [{"reader": {"interest": "sports"}}],
+    "actions": RANK_EXAMPLE["actions"],
+    "slots": [
+        {
+            "id": "hero",
+            "features": [{"size": "large"}],
+            "excludedActions": [],
+            "baselineAction": "news-article",
+        },
+        {"id": "sidebar", "features": [{"size": "small"}], "baselineAction": "weather-article"},
+    ],
+    "deferActivation": False,
+}
+MULTI_SLOT_REWARD_EXAMPLE = {
+    "reward": [{"slotId": "hero", "value": 1.0}, {"slotId": "sidebar", "value": 0.0}]
+}
+MULTI_SLOT_ANSWER_EXAMPLE = {
+    "slots": [
+        {"id": "hero", "rewardActionId": "sports-article"},
+        {"id": "sidebar", "rewardActionId": "news-article"},
+    ],
+    "eventId": "4f95b797c11547068c7291642411e47a",
+}
 CONFIGURATION_EXAMPLE = {
     "rewardWaitTime": "PT10M",
     "defaultReward": 0.0,
@@ -117,6 +150,10 @@ REQUEST_EXAMPLES: dict[tuple[str, str], dict[str, Any]] = {
     ("put", "/v1.0/configurations/service"): CONFIGURATION_EXAMPLE,
     ("put", "/configurations/service"): PREVIEW_CONFIGURATION_EXAMPLE,
     ("put", "/configurations/policy"): POLICY_EXAMPLE,
+    ("post", "/multislot/rank"): MULTI_SLOT_RANK_EXAMPLE,
+    ("post", f"{V1_1_PREVIEW_1}/multislot/rank"): MULTI_SLOT_RANK_EXAMPLE,
+    ("post", "/multislot/events/{eventId}/reward"): MULTI_SLOT_REWARD_EXAMPLE,
+    ("post", f"{V1_1_PREVIEW_1}/multislot/events/{{eventId}}/reward"): MULTI_SLOT_REWARD_EXAMPLE,
 }
 RANK_ANSWER_EXAMPLE = {
     "ranking": [
@@ -158,6 +195,11 @@ def _error(code: str, message: str) -> dict[str, Any]:
 
 
 INVALID = _error(BAD_REQUEST, "The request is invalid: actions: Field required")
+MULTI_SLOT_INVALID = _error(
+    INVALID_RANK,
+    "Invalid request: slots 'hero' and 'sidebar' have the same baselineAction 'news-article': "
+    "each slot must have its own.",
+)
 UNKNOWN = {
     "eventId": _error(NOT_FOUND, "There is no rank event 'b5c4a6e2'."),
     "evaluationId": _error(NOT_FOUND, "There is no evaluation '0d6f8a52'."),
@@ -181,8 +223,10 @@ FULL = _error(
 
 def operation_id(route: APIRoute) -> str:
     """`<shape>-<method>-<path words>` (`v1-post-events-eventId-reward`), as the module says."""
-    shape = "v1" if route.path.startswith(V1_PREFIX) else "preview"
-    words = [w.strip("{}") for w in route.path.split("/") if w and w != V1_PREFIX.strip("/")]
+    prefixes = {V1_PREFIX: "v1", MULTI_SLOT_PREFIX: MULTI_SLOT_TAG}
+    prefix = next((p for p in prefixes if route.path.startswith(p)), "")
+    shape = prefixes.get(prefix, "preview")
+    words = [w.strip("{}") for w in route.path.removeprefix(prefix.rstrip("/")).split("/") if w]
     methods = "-".join(sorted(m.lower() for m in route.methods or ()))
     return "-".join([shape, methods, *words])
 
@@ -224,8 +268,10 @@ def finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
 
 
 def _finish_operation(path: str, method: str, operation: dict[str, Any], siblings: dict[str, Any]) -> None:
-    preview = not path.startswith(V1_PREFIX)
-    operation["tags"] = [PREVIEW_TAG if preview else V1_TAG]
+    preview = not path.startswith((V1_PREFIX, MULTI_SLOT_PREFIX))
+    operation["tags"] = [
+        PREVIEW_TAG if preview else MULTI_SLOT_TAG if path.startswith(MULTI_SLOT_PREFIX) else V1_TAG
+    ]
     secured = _parameters(path, operation)
     if secured:
         operation["security"] = [{SCHEME: []}]
@@ -238,8 +284,8 @@ def _finish_operation(path: str, method: str, operation: dict[str, Any], sibling
         _document_answer_model(operation, siblings)
     if path in ("/v1.0/rank", "/rank"):
         operation["responses"]["201"]["content"]["application/json"]["example"] = RANK_ANSWER_EXAMPLE
-    if path.startswith("/multislot/"):  # one function for three routes: FastAPI names them all "Multi Slot"
-        operation["summary"] = f"Not served: multi-slot {path.removeprefix('/multislot/')} (400)"
+    if path.endswith("/multislot/rank"):
+        operation["responses"]["201"]["content"]["application/json"]["example"] = MULTI_SLOT_ANSWER_EXAMPLE
     _errors(path, method, operation, secured=secured, preview=preview)
 
 
@@ -250,7 +296,7 @@ def _parameters(path: str, operation: dict[str, Any]) -> bool:
     secured = any(p["in"] == "header" and p["name"] == KEY_HEADER for p in parameters)
     parameters = [p for p in parameters if not (p["in"] == "header" and p["name"] == KEY_HEADER)]
     declared = {p["name"] for p in parameters if p["in"] == "path"}
-    for name in re.findall(r"{(\w+)}", path):  # a route that ignores its id (multi-slot) declares none
+    for name in re.findall(r"{(\w+)}", path):  # every name of the path, even one a route ignores
         if name not in declared:
             parameters.insert(0, {"name": name, "in": "path", "required": True, "schema": {"type": "string"}})
     for parameter in parameters:
@@ -268,15 +314,16 @@ def _parameters(path: str, operation: dict[str, Any]) -> bool:
 def _errors(path: str, method: str, operation: dict[str, Any], *, secured: bool, preview: bool) -> None:
     responses = operation["responses"]
     responses.pop("422", None)
-    multi_slot = path.startswith("/multislot/")
+    multi_slot = "/multislot/" in path
     validated = "requestBody" in operation or any(
         p["in"] == "query" and p["name"] != API_VERSION_PARAMETER for p in operation.get("parameters", [])
     )
     if multi_slot:
-        responses.clear()  # FastAPI's 200 is never answered: multi-slot is refused
         responses["400"] = _answer(
-            f"Multi-slot is not served (`{INVALID_MULTI_SLOT}`)",
-            _error(INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED),
+            "The request breaks a rule of multi-slot (`InvalidRankRequest`, `InvalidRewardRequest`, "
+            "`InvalidEventIdToActivate`, or `BadRequest` for a body that is not the reference's shape); "
+            "the message says which rule",
+            MULTI_SLOT_INVALID,
         )
     elif validated:
         responses["400"] = _answer(
@@ -286,7 +333,7 @@ def _errors(path: str, method: str, operation: dict[str, Any], *, secured: bool,
     if secured:
         responses["401"] = _answer("No key, or one that is unknown or revoked", _error("401", ACCESS_DENIED))
     missing = []
-    named = [] if multi_slot else re.findall(r"{(\w+)}", path)  # multi-slot looks nothing up
+    named = re.findall(r"{(\w+)}", path)
     if named:
         missing.append(f"No such {named[-1].removesuffix('Id')} in this loop (`ResourceNotFound`)")
     if preview:

@@ -9,12 +9,12 @@ admin_routes.py, evaluation_routes.py); where they differ, this one speaks the 2
 `explorationPercentage` is a fraction (0.2, where /v1.0 here reports 20), `modelRetrainDays` is
 reported (0: this service learns online and never retrains from logs), and an evaluation is
 created by `PUT evaluations/{evaluationId}`, listed in pages and read as a time series
-(evaluation_routes.py). Not served: `featureImportances` (404) and multi-slot (below).
+(evaluation_routes.py) and multi-slot (service/personalizer/multislot/). Not served:
+`featureImportances` (404).
 
 A request without `api-version`, or with another, is answered as Azure's gateway answers a path it
 does not serve: 404 `{"error": {"code": "404", "message": "Resource not found..."}}`, before the key
-is checked. Multi-slot is not served: its routes answer Personalizer's error for a loop without the
-feature, 400 `InvalidMultiSlotApiAccess` (docs/personalizer.md says why).
+is checked.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query
-from fastapi.responses import Response
 from pydantic import Field
 
 from service.personalizer.admin_routes import add_admin_routes
@@ -31,6 +30,7 @@ from service.personalizer.errors import PersonalizerError
 from service.personalizer.evaluation_routes import add_preview_evaluation_routes
 from service.personalizer.event_routes import add_event_routes
 from service.personalizer.models import PersonalizerLoop
+from service.personalizer.multislot.routes import add_multi_slot_routes
 from service.personalizer.policy import fraction_of, percentage_of
 from service.personalizer.policy_routes import add_policy_routes
 from service.personalizer.schemas import (
@@ -43,12 +43,6 @@ API_VERSION = "2022-09-01-preview"
 GATEWAY_NOT_FOUND = "404"  # the code of Azure's gateway, as its 401 is "401"
 INVALID_CONFIGURATION = "InvalidServiceConfiguration"
 INVALID_LEARNING_MODE_CONFIGURATION = "InvalidLearningModeServiceConfiguration"
-INVALID_MULTI_SLOT = "InvalidMultiSlotApiAccess"
-MULTI_SLOT_DISABLED = (
-    "Multi-slot feature is currently disabled. This service does not serve multislot/rank, "
-    "multislot/events/{eventId}/reward or multislot/events/{eventId}/activate yet: "
-    "rank each slot with rank, excluding the actions of the slots before it."
-)
 
 
 def _api_version(api_version: Annotated[str | None, Query(alias="api-version")] = None) -> None:
@@ -79,6 +73,7 @@ add_event_routes(router)  # rank, reward, activate
 add_policy_routes(router)  # configurations/policy
 add_admin_routes(router)  # model, model/properties, logs/properties, DELETE logs
 add_preview_evaluation_routes(router)  # evaluations: this shape's create, list, get; v1.0's delete
+add_multi_slot_routes(router)  # multislot/rank, multislot/events/{eventId}/reward and .../activate
 
 
 @router.get("/configurations/service")
@@ -97,13 +92,6 @@ def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Lo
     changes = configuration_changes(body, percentage_of(body.exploration_percentage))
     _check_mode_change(loops.loop(owner), changes)
     return preview_configuration_body(loops.configure(owner, changes))
-
-
-@router.post("/multislot/rank")
-@router.post("/multislot/events/{eventId}/reward")
-@router.post("/multislot/events/{eventId}/activate")
-def multi_slot(owner: Owner) -> Response:
-    raise PersonalizerError(400, INVALID_MULTI_SLOT, MULTI_SLOT_DISABLED)
 
 
 def preview_configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:

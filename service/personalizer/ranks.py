@@ -89,8 +89,8 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
     """The request checked (a 400 for what a client got wrong) and its features hashed."""
     check_event_id(request.event_id)
     ids = check_actions(request)
-    context_text = _text(request.context)
-    actions_text = _text(request.actions)
+    context_text = json_bytes(request.context)
+    actions_text = json_bytes(request.actions)
     try:
         context = hashed(request.context, context_text)
         actions = offered(request.actions, actions_text)
@@ -107,14 +107,14 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
         defer_activation=request.defer_activation,
         actions_text=actions_text,
         json=(
-            context_text.decode() if context_text is not None else _json(request.context),
-            actions_text.decode() if actions_text is not None else _json(request.actions),
-            _json(list(request.excluded)),
+            context_text.decode() if context_text is not None else json_text(request.context),
+            actions_text.decode() if actions_text is not None else json_text(request.actions),
+            json_text(list(request.excluded)),
         ),
     )
 
 
-def _text(value: Any) -> bytes | None:
+def json_bytes(value: Any) -> bytes | None:
     """The JSON text of a value (None for what orjson cannot write: huge integers, other types).
 
     Without OPT_NON_STR_KEYS first: the option writes string keys alike but made the text of a
@@ -156,7 +156,7 @@ def hashed(features: Any, text: bytes | None = None) -> HashedFeatures:
     key "1" are the same feature, as `flatten` reads keys as text). Not kept: what orjson cannot
     write and any text with ``null`` in it, since orjson writes NaN and infinities as ``null`` and
     they must be refused, never served from the cache of a real null: those are read as they come."""
-    key = _text(features) if text is None else text
+    key = json_bytes(features) if text is None else text
     if key is None or b"null" in key:
         return HashedFeatures.of(flatten(features))
     return _hashed_text(key)
@@ -171,8 +171,8 @@ def _hashed_text(text: bytes) -> HashedFeatures:
     return features
 
 
-def _json(value: Any) -> str:
-    text = _text(value)
+def json_text(value: Any) -> str:
+    text = json_bytes(value)
     # What orjson cannot write (integers beyond 64 bits, from a Python caller): the standard library's JSON.
     return text.decode() if text is not None else json.dumps(value)
 
@@ -236,7 +236,7 @@ _EVENT_COLUMNS = (
 
 
 @dataclass(frozen=True)
-class _Loop:
+class LoopRow:
     id: str
     maths: LoopMaths
     learning_mode: str
@@ -246,7 +246,7 @@ class _Loop:
 
 def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritten]:
     """Serve and log `ranks` inside the open transaction of `sql`; each one's outcome, in order."""
-    loops = _read_loops(sql, sorted({r.owner for r in ranks}))
+    loops = read_loops(sql, sorted({r.owner for r in ranks}))
     outcomes: list[RankWritten | None] = [None] * len(ranks)
     taken: set[tuple[str, str]] = set()
     by_loop: dict[str, list[int]] = {}
@@ -280,7 +280,7 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
             ranked = [{"id": rank.ids[k], "probability": shown[k]} for k in served.order]
             context, actions, excluded = rank.json
             rows.append((
-                loop.id, rank.event_id, context, actions, excluded, _json(ranked), served.chosen,
+                loop.id, rank.event_id, context, actions, excluded, json_text(ranked), served.chosen,
                 served.probability, served.min_probability, loop.learning_mode, served.policy_choice, stamp,
                 None if rank.defer_activation else stamp, None if rank.defer_activation else due, 0,
             ))  # fmt: skip
@@ -296,12 +296,24 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
 
 def _phi(featurizer: Featurizer, rank: PreparedRank) -> SparseRows:
     """``phi(context, a)`` of the rank's actions, their side kept for the action sets seen last."""
-    if rank.actions_text is None:
-        side = featurizer.action_side(rank.context.shape, rank.actions, rank.ids)
+    return phi_of(featurizer, rank.context, rank.actions, rank.ids, rank.actions_text)
+
+
+def phi_of(
+    featurizer: Featurizer,
+    context: HashedFeatures,
+    actions: Sequence[HashedFeatures],
+    ids: Sequence[str],
+    actions_text: bytes | None,
+) -> SparseRows:
+    """``phi(context, a)`` of `actions`, their side kept by their JSON text (`actions_text`; None:
+    not kept) for the action sets seen last."""
+    if actions_text is None:
+        side = featurizer.action_side(context.shape, actions, ids)
     else:
-        key = (featurizer, rank.context.shape, tuple(rank.ids), rank.actions_text)
-        side = _SIDES.get(key, lambda: featurizer.action_side(rank.context.shape, rank.actions, rank.ids))
-    return featurizer.rows_with(rank.context, side)
+        key = (featurizer, context.shape, tuple(ids), actions_text)
+        side = _SIDES.get(key, lambda: featurizer.action_side(context.shape, actions, ids))
+    return featurizer.rows_with(context, side)
 
 
 Kept = TypeVar("Kept")
@@ -354,7 +366,7 @@ def _used(event_id: str) -> PersonalizerError:
     )
 
 
-def _read_loops(sql: WriteSql, owners: list[str]) -> dict[str, _Loop]:
+def read_loops(sql: WriteSql, owners: list[str]) -> dict[str, LoopRow]:
     """The owners' loops as this transaction sees them, theta from the cache when at its version."""
     marks = ", ".join([sql.mark] * len(owners))
     sql.cursor.execute(f"SELECT {_LOOP_COLUMNS} FROM personalizer_loops WHERE owner IN ({marks})", owners)
@@ -372,7 +384,7 @@ def _read_loops(sql: WriteSql, owners: list[str]) -> dict[str, _Loop]:
             baseline_rate=float(row["baseline_rate"]),
             exploration_percentage=float(row["exploration_percentage"]),
         )
-        out[str(row["owner"])] = _Loop(
+        out[str(row["owner"])] = LoopRow(
             id=str(row["id"]),
             maths=maths,
             learning_mode=str(row["learning_mode"]),
@@ -397,20 +409,39 @@ def _theta(sql: WriteSql, loop_id: str, version: int, dimension: int) -> FloatAr
 
 @lru_cache(maxsize=16)
 def _insert_sql(postgres: bool, n: int) -> str:
+    return insert_sql("personalizer_events", _EVENT_COLUMNS, postgres, n)
+
+
+@lru_cache(maxsize=32)
+def insert_sql(
+    table: str, columns: str, postgres: bool, n: int, json_columns: tuple[int, ...] = (2, 3, 4, 5)
+) -> str:
+    """An INSERT of `n` rows into `table` (a rank events' table: its key is (loop_id, event_id))
+    that skips the rows whose key exists and returns the keys it inserted; the columns at
+    `json_columns` are JSON text (cast on PostgreSQL)."""
     m = "%s" if postgres else "?"
     js = f"CAST({m} AS JSON)" if postgres else m
-    row = "(" + ", ".join([m, m, js, js, js, js, *[m] * 9]) + ")"
+    width = len(columns.split(","))
+    row = "(" + ", ".join(js if k in json_columns else m for k in range(width)) + ")"
     return (
-        f"INSERT INTO personalizer_events ({_EVENT_COLUMNS}) VALUES " + ", ".join([row] * n)
+        f"INSERT INTO {table} ({columns}) VALUES " + ", ".join([row] * n)
         + " ON CONFLICT (loop_id, event_id) DO NOTHING RETURNING loop_id, event_id"
     )  # fmt: skip
 
 
 def _insert_events(sql: WriteSql, rows: list[tuple[Any, ...]]) -> set[tuple[str, str]]:
     """Insert the events whose (loop, eventId) is free; the keys of those inserted."""
+    return insert_events(sql, rows, lambda n: _insert_sql(sql.postgres, n))
+
+
+def insert_events(
+    sql: WriteSql, rows: list[tuple[Any, ...]], statement: Callable[[int], str]
+) -> set[tuple[str, str]]:
+    """Insert `rows` by `statement(n)` (`insert_sql`'s, for n rows), at most `INSERT_ROWS` a
+    statement; the keys of those inserted."""
     inserted: set[tuple[str, str]] = set()
     for at in range(0, len(rows), INSERT_ROWS):
         chunk = rows[at : at + INSERT_ROWS]
-        sql.cursor.execute(_insert_sql(sql.postgres, len(chunk)), list(chain.from_iterable(chunk)))
+        sql.cursor.execute(statement(len(chunk)), list(chain.from_iterable(chunk)))
         inserted.update((str(loop_id), str(event_id)) for loop_id, event_id in sql.cursor.fetchall())
     return inserted

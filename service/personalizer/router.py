@@ -32,6 +32,7 @@ from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
 from service.personalizer.evaluation_routes import add_evaluation_routes
 from service.personalizer.event_routes import add_event_routes
+from service.personalizer.multislot.routes import V1_1_PREVIEW_1, add_multi_slot_routes
 from service.personalizer.openapi import describe_personalizer, operation_id
 from service.personalizer.policy_routes import add_policy_routes
 from service.personalizer.preview import API_VERSION as PREVIEW_VERSION
@@ -83,6 +84,7 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     add_admin_routes(app, V1)
     app.add_api_route(f"{V1}/apprentice", get_apprentice, methods=["GET"])
     add_evaluation_routes(app, V1)
+    add_multi_slot_routes(app, V1_1_PREVIEW_1)  # multi-slot's own version (also in the preview shape)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     describe_personalizer(app, auth_required=settings.auth == "required")
     return app

@@ -17,7 +17,7 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 from sqlalchemy import Engine, select
@@ -36,6 +36,7 @@ from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
 from service.policies.repository import WriterConnection
 from service.policies.writer import Writer
+from service.policies.writes import BatchedAnswer, BatchedWrite
 from service.rl.hashing import DEFAULT_BITS
 from service.rl.policy import BoolArray, FloatArray
 
@@ -82,7 +83,7 @@ def maths_of(loop: PersonalizerLoop) -> LoopMaths:
 
 
 @dataclass
-class _Learned:
+class Learned:
     """theta values to put in the process cache once their transaction committed."""
 
     items: dict[str, tuple[int, FloatArray]] = field(default_factory=dict)
@@ -106,7 +107,7 @@ class Personalizer:
     def loop(self, owner: str) -> PersonalizerLoop:
         """The owner's loop, created with the defaults on first use."""
         with transaction(self.sessions) as session:
-            loop = _find_loop(session, owner)
+            loop = find_loop(session, owner)
             if loop is not None:
                 return loop
         try:
@@ -116,7 +117,7 @@ class Personalizer:
                 return loop
         except IntegrityError:  # another request created it first
             with transaction(self.sessions) as session:
-                found = _find_loop(session, owner)
+                found = find_loop(session, owner)
                 assert found is not None
                 return found
 
@@ -124,7 +125,7 @@ class Personalizer:
         """Applies validated settings (model attribute names); a new bits or interactions resets theta."""
         loop_id = self.loop(owner).id
         with transaction(self.sessions) as session:
-            loop = _lock_loop(session, loop_id)
+            loop = lock_loop(session, loop_id)
             reset = any(k in changes and changes[k] != getattr(loop, k) for k in ("bits", "interactions"))
             old_learner = loop.learner
             for name, value in changes.items():
@@ -147,7 +148,7 @@ class Personalizer:
     def rank(self, owner: str, request: RankRequest) -> RankResult:
         """Serve and log one rank in a transaction of its own (ranks.py); the route uses `rank_batched`."""
         prepared = ranks.prepare(owner, request)
-        self._ensure_loop(owner)
+        self.ensure_loop(owner)
         connection = WriterConnection(self.engine)
         try:
             with connection.transaction() as sql:
@@ -161,28 +162,35 @@ class Personalizer:
         with the other ranks (and decisions) in flight: what the HTTP route calls."""
         if self.writer is None:
             return await asyncio.to_thread(self.rank, owner, request)
-        prepared = ranks.prepare(owner, request)
-        written = await self._write_rank(owner, prepared)
-        if written.error is not None and written.error.message == ranks.LOOP_GONE:
+        written = await self.write_batched(owner, ranks.RankWrite(ranks.prepare(owner, request)))
+        assert isinstance(written, ranks.RankWritten)
+        return self._answer(owner, written)
+
+    async def write_batched(self, owner: str, op: BatchedWrite) -> BatchedAnswer:
+        """`op` (a rank's, or a multi-slot rank's: service/personalizer/multislot/ranks.py) committed
+        by the writer's next group commit on the owner's loop (created on first use); its answer
+        carries an `error` (a PersonalizerError or None)."""
+        assert self.writer is not None
+        written = await self._write(owner, op)
+        error = getattr(written, "error", None)
+        if error is not None and error.message == ranks.LOOP_GONE:
             # The loop this process knew of is gone (its rows deleted under it, as a restore of an
             # older database does): nothing was logged, so the rank is written once more on the
             # loop created anew, rather than asking the caller to retry what the service can.
             self._known_owners.discard(owner)
-            written = await self._write_rank(owner, prepared)
-        return self._answer(owner, written)
-
-    async def _write_rank(self, owner: str, prepared: ranks.PreparedRank) -> ranks.RankWritten:
-        assert self.writer is not None
-        if owner not in self._known_owners:
-            await asyncio.to_thread(self._ensure_loop, owner)
-        try:
-            written = await self.writer.batched(ranks.RankWrite(prepared))
-        except DomainError as exc:  # overload, shutting down, the database refused: nothing written
-            raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
-        assert isinstance(written, ranks.RankWritten)
+            written = await self._write(owner, op)
         return written
 
-    def _ensure_loop(self, owner: str) -> None:
+    async def _write(self, owner: str, op: BatchedWrite) -> BatchedAnswer:
+        assert self.writer is not None
+        if owner not in self._known_owners:
+            await asyncio.to_thread(self.ensure_loop, owner)
+        try:
+            return await self.writer.batched(op)
+        except DomainError as exc:  # overload, shutting down, the database refused: nothing written
+            raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
+
+    def ensure_loop(self, owner: str) -> None:
         """The owner's loop exists (created on first use); remembered, so a rank reads no more."""
         if owner not in self._known_owners:
             self.loop(owner)
@@ -190,11 +198,15 @@ class Personalizer:
 
     def _answer(self, owner: str, written: ranks.RankWritten) -> RankResult:
         if written.error is not None:
-            if written.error.message == ranks.LOOP_GONE:
-                self._known_owners.discard(owner)
-            raise written.error
+            self.refused(owner, written.error)
         assert written.result is not None
         return written.result
+
+    def refused(self, owner: str, error: PersonalizerError) -> NoReturn:
+        """Raise a write's refusal; a loop found gone is looked for again by the next write."""
+        if error.message == ranks.LOOP_GONE:
+            self._known_owners.discard(owner)
+        raise error
 
     # --- reward and activate -------------------------------------------------------------------
 
@@ -202,13 +214,13 @@ class Personalizer:
         ranks.check_event_id(event_id)
         if not math.isfinite(value):
             raise bad_request("The reward value must be a finite number.", "value")
-        learned = _Learned()
+        learned = Learned()
         with transaction(self.sessions) as session:
-            event = _lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            event = lock_event(session, self._loop_id(session, owner, event_id), event_id)
             if event.applied_at is not None:
                 return  # learned already (first reward, or the window closed): ignored, as Personalizer does
             now = utcnow()
-            loop = _find_loop(session, owner)
+            loop = find_loop(session, owner)
             assert loop is not None
             if loop.reward_aggregation == SUM:
                 if event.due_at is not None and now >= event.due_at:
@@ -226,12 +238,12 @@ class Personalizer:
 
     def activate(self, owner: str, event_id: str) -> None:
         ranks.check_event_id(event_id)
-        learned = _Learned()
+        learned = Learned()
         with transaction(self.sessions) as session:
-            event = _lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            event = lock_event(session, self._loop_id(session, owner, event_id), event_id)
             if event.activated_at is not None:
                 return
-            loop = _find_loop(session, owner)
+            loop = find_loop(session, owner)
             assert loop is not None
             event.activated_at = utcnow()
             event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
@@ -240,7 +252,7 @@ class Personalizer:
         learned.publish()
 
     def _loop_id(self, session: Session, owner: str, event_id: str) -> str:
-        loop = _find_loop(session, owner)
+        loop = find_loop(session, owner)
         if loop is None:  # no rank call yet: no event either
             raise not_found(f"There is no rank event {event_id!r}.")
         return loop.id
@@ -255,12 +267,12 @@ def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = No
     e = PersonalizerEvent
     due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
     due = list(session.scalars(take(session, due_now.limit(batch))))
-    learned = _Learned()
+    learned = Learned()
     by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
     for event in due:
         by_loop[event.loop_id].append(event)
     for loop_id in sorted(by_loop):
-        loop = _lock_loop(session, loop_id)
+        loop = lock_loop(session, loop_id)
         work = [
             (e, e.reward, "client")
             if e.reward_count > 0 and e.reward is not None
@@ -297,7 +309,7 @@ def _new_loop(owner: str) -> PersonalizerLoop:
     )
 
 
-def _find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
+def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
     query = (
         select(PersonalizerLoop)
         .where(PersonalizerLoop.owner == owner)
@@ -306,7 +318,7 @@ def _find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
     return session.scalars(query).one_or_none()
 
 
-def _lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
+def lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
     query = (
         select(PersonalizerLoop)
         .where(PersonalizerLoop.id == loop_id)
@@ -319,7 +331,7 @@ def _lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
     return session.scalars(query).one()
 
 
-def _lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
+def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
     query = (
         select(PersonalizerEvent)
         .where(PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.event_id == event_id)
@@ -331,7 +343,7 @@ def _lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEv
     return event
 
 
-def _theta(session: Session, loop: PersonalizerLoop) -> FloatArray:
+def theta_of(session: Session, loop: PersonalizerLoop) -> FloatArray:
     """The loop's dense theta at its version: the process's cached copy, else read from the blob."""
     dimension = 1 << loop.bits
     cached = theta_store.CACHE.get(loop.id, loop.version, dimension)
@@ -349,12 +361,12 @@ def _allowed(event: PersonalizerEvent) -> BoolArray:
 
 
 def _apply(
-    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: _Learned
+    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
 ) -> None:
     """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
-    loop = _lock_loop(session, loop_id)
+    loop = lock_loop(session, loop_id)
     maths = maths_of(loop)
-    theta = _theta(session, loop).copy()
+    theta = theta_of(session, loop).copy()
     state = None
     if maths.learner.normalized:
         blob = session.scalar(select(PersonalizerLoop.learner_state).where(PersonalizerLoop.id == loop.id))

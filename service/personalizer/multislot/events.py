@@ -1,0 +1,287 @@
+"""A multi-slot event's life after its rank: per-slot rewards, activation, the default reward.
+
+Each slot is learned from once, with its own reward, probability, allowed actions and features
+(sampling.slot_rows), by the loop's learner, whoever gets there first: a client's reward (earliest,
+on an active event), the activation (earliest, the rewards sent before it), or a worker closing the
+window (`apply_due_slot_rewards`: the sum of a slot's rewards with `rewardAggregation: sum`, else
+the loop's `defaultReward` for every slot still open). The rules of single-slot events
+(service/personalizer/service.py) hold slot by slot, and so does their concurrency: an update
+locks its event row, then its loop; the sweep takes due events with ``FOR UPDATE SKIP LOCKED``
+(SQLite has one writer); a slot's state (`rewards[j]["open"]`) is changed only under that lock, so
+a slot is learned from exactly once. The event is closed (`applied_at`) when no slot is open.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.event import listen
+from sqlalchemy.orm import Session
+
+from service.db import take, transaction, utcnow
+from service.personalizer import learning, ranks
+from service.personalizer import theta as theta_store
+from service.personalizer.errors import PersonalizerError, not_found
+from service.personalizer.models import PersonalizerSlotEvent
+from service.personalizer.multislot import requests, sampling
+from service.personalizer.multislot.ranks import (
+    SlotRankResult,
+    SlotRankWrite,
+    SlotRankWritten,
+    write_slot_ranks,
+)
+from service.personalizer.service import (
+    EARLIEST,
+    SUM,
+    Learned,
+    Personalizer,
+    find_loop,
+    lock_loop,
+    maths_of,
+    theta_of,
+)
+from service.policies.repository import WriterConnection
+from service.rl.hashing import HashedFeatures, flatten
+
+log = logging.getLogger("service.personalizer")
+
+Work = list[tuple[int, float, str]]
+"""(slot position, reward, source) of one event, to learn from."""
+
+
+def rank_alone(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
+    """Serve and log one multi-slot rank in a transaction of its own (no writer: scripts, tests)."""
+    prepared = requests.prepare(owner, request)
+    loops.ensure_loop(owner)
+    connection = WriterConnection(loops.engine)
+    try:
+        with connection.transaction() as sql:
+            [written] = write_slot_ranks([prepared], sql)
+    finally:
+        connection.close()
+    return _answer(loops, owner, written)
+
+
+async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
+    """The route's: the event committed by the writer's next group commit (with the ranks in flight)."""
+    if loops.writer is None:
+        return await asyncio.to_thread(rank_alone, loops, owner, request)
+    written = await loops.write_batched(owner, SlotRankWrite(requests.prepare(owner, request)))
+    assert isinstance(written, SlotRankWritten)
+    return _answer(loops, owner, written)
+
+
+def _answer(loops: Personalizer, owner: str, written: SlotRankWritten) -> SlotRankResult:
+    if written.error is not None:
+        loops.refused(owner, written.error)
+    assert written.result is not None
+    return written.result
+
+
+def check_rewards(event_id: str, rewards: Sequence[tuple[str, float]]) -> None:
+    if not 1 <= len(event_id) <= ranks.MAX_ID_LENGTH:
+        raise _invalid_reward(f"an eventId must have 1 to {ranks.MAX_ID_LENGTH} characters.", "eventId")
+    if not rewards:
+        raise _invalid_reward("the reward list is empty: send at least one {slotId, value}.", "reward")
+    for slot_id, value in rewards:
+        if not 1 <= len(slot_id) <= ranks.MAX_ID_LENGTH:
+            raise _invalid_reward(f"a slotId must have 1 to {ranks.MAX_ID_LENGTH} characters.", "reward")
+        if not math.isfinite(value):
+            raise _invalid_reward(f"the reward of slot {slot_id!r} must be a finite number.", "reward")
+
+
+def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tuple[str, float]]) -> None:
+    """Rewards for some of an event's slots (in order; a slot may be rewarded by several calls).
+
+    A slotId that is not one of the event's slots is a 400 and nothing of the call is kept."""
+    check_rewards(event_id, rewards)
+    learned = Learned()
+    with transaction(loops.sessions) as session:
+        event = _lock_event(session, loops, owner, event_id)
+        position = {str(s["id"]): j for j, s in enumerate(event.slots)}
+        unknown = sorted({slot_id for slot_id, _ in rewards} - set(position))
+        if unknown:
+            raise _invalid_reward(
+                f"the event {event_id!r} has no slot {', '.join(repr(u) for u in unknown)}; its slots are "
+                f"{sorted(position)}.",
+                "reward",
+            )
+        loop = find_loop(session, owner)
+        assert loop is not None
+        now = utcnow()
+        states = [dict(r) for r in event.rewards]
+        work: Work = []
+        for slot_id, value in rewards:
+            j = position[slot_id]
+            state = states[j]
+            if not state["open"]:
+                continue  # learned already, or an empty slot: ignored, as a late reward is
+            if loop.reward_aggregation == SUM:
+                if event.due_at is not None and now >= event.due_at:
+                    continue  # after its window: ignored
+                state["reward"] = (state["reward"] or 0.0) + value
+            elif state["count"] > 0:
+                continue  # earliest: the first reward wins
+            else:
+                state["reward"] = value
+                if event.activated_at is not None:
+                    work.append((j, value, "client"))
+            state["count"] += 1
+        event.rewards = states
+        event.reward_count += len(rewards)
+        event.rewarded_at = now
+        if work:
+            learn(session, [(event, work)], loop.id, learned)
+    learned.publish()
+
+
+def activate(loops: Personalizer, owner: str, event_id: str) -> None:
+    """The event's window opens; with `earliest`, the slots rewarded before are learned from now."""
+    if not 1 <= len(event_id) <= ranks.MAX_ID_LENGTH:
+        raise PersonalizerError(
+            400, requests.INVALID_ACTIVATE,
+            f"Invalid activate event request: an eventId must have 1 to {ranks.MAX_ID_LENGTH} characters.",
+            "eventId",
+        )  # fmt: skip
+    learned = Learned()
+    with transaction(loops.sessions) as session:
+        event = _lock_event(session, loops, owner, event_id)
+        if event.activated_at is not None:
+            return
+        loop = find_loop(session, owner)
+        assert loop is not None
+        event.activated_at = utcnow()
+        event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
+        if loop.reward_aggregation == EARLIEST:
+            work = [
+                (j, float(state["reward"]), "client")
+                for j, state in enumerate(event.rewards)
+                if state["open"] and state["count"] > 0 and state["reward"] is not None
+            ]
+            if work:
+                learn(session, [(event, work)], loop.id, learned)
+    learned.publish()
+
+
+def apply_due_slot_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
+    """Close up to `batch` multi-slot events activated more than `rewardWaitTime` ago: every slot
+    still open is learned from with the sum of its rewards (`sum`, when it got any) or the loop's
+    `defaultReward`, in the session's transaction. A sweep of the workers' default-reward chore
+    (service/chores/schedule.py); the number of events closed."""
+    e = PersonalizerSlotEvent
+    due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
+    due = list(session.scalars(take(session, due_now.limit(batch))))
+    learned = Learned()
+    by_loop: dict[str, list[PersonalizerSlotEvent]] = defaultdict(list)
+    for event in due:
+        by_loop[event.loop_id].append(event)
+    for loop_id in sorted(by_loop):
+        loop = lock_loop(session, loop_id)
+        items = []
+        for event in by_loop[loop_id]:
+            work: Work = [
+                (j, float(state["reward"]), "client")
+                if state["count"] > 0 and state["reward"] is not None
+                else (j, loop.default_reward, "default")
+                for j, state in enumerate(event.rewards)
+                if state["open"]
+            ]
+            items.append((event, work))
+        learn(session, items, loop_id, learned)
+    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
+    return len(due)
+
+
+def learn(
+    session: Session, items: list[tuple[PersonalizerSlotEvent, Work]], loop_id: str, learned: Learned
+) -> None:
+    """Learns from each event's slots in order, on the loop (locked here) in one write of theta;
+    each slot learned is closed, and an event with no slot open is closed."""
+    loop = lock_loop(session, loop_id)
+    maths = maths_of(loop)
+    featurizer = sampling.slot_featurizer(maths)
+    theta = theta_of(session, loop).copy()
+    state = None
+    if maths.learner.normalized:
+        blob = session.scalar(select(type(loop).learner_state).where(type(loop).id == loop.id))
+        state = theta_store.decode_state(blob, theta.shape[0])
+    baseline = loop.baseline_value
+    now = utcnow()
+    for event, work in items:
+        states = [dict(r) for r in event.rewards]
+        learning_on = event.learning_mode != learning.LOGGING_ONLY
+        context, actions, ids = _hashed(event) if learning_on and work else (None, [], [])
+        for j, value, source in work:
+            slot = event.slots[j]
+            if learning_on and context is not None and slot["chosen"] is not None:
+                rows = sampling.slot_rows(featurizer, context, actions, ids, slot)
+                try:
+                    baseline = learning.learn(
+                        maths, theta, baseline, rows, sampling.allowed_mask(slot, len(ids)),
+                        int(slot["chosen"]),
+                        float(slot["minProbability"]), value, state,
+                    )  # fmt: skip
+                except FloatingPointError:  # closed without learning; theta stays finite
+                    log.warning(
+                        "slot %d of event %s of loop %s diverged: not learned from",
+                        j,
+                        event.event_id,
+                        loop_id,
+                    )
+            states[j].update(open=False, applied=value, source=source)
+            loop.rewards_applied += 1
+        event.rewards = states
+        if not any(s["open"] for s in states):
+            event.applied_at = now
+    loop.theta = theta_store.encode(theta)
+    if state is not None:
+        loop.learner_state = theta_store.encode_state(state)
+    loop.baseline_value = baseline
+    loop.version += 1
+    learned.items[loop.id] = (loop.version, theta)
+
+
+def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
+    context = HashedFeatures.of(flatten(event.context))
+    actions = [HashedFeatures.of(flatten(a["features"])) for a in event.actions]
+    return context, actions, [str(a["id"]) for a in event.actions]
+
+
+def _lock_event(session: Session, loops: Personalizer, owner: str, event_id: str) -> PersonalizerSlotEvent:
+    loop = find_loop(session, owner)
+    event = None
+    if loop is not None:
+        query = (
+            select(PersonalizerSlotEvent)
+            .where(PersonalizerSlotEvent.loop_id == loop.id, PersonalizerSlotEvent.event_id == event_id)
+            .with_for_update()
+        )
+        event = session.scalars(query).one_or_none()
+    if event is None:
+        raise not_found(f"There is no multi-slot rank event {event_id!r}.")
+    return event
+
+
+def _invalid_reward(message: str, target: str) -> PersonalizerError:
+    return PersonalizerError(400, requests.INVALID_REWARD, f"Invalid reward request: {message}", target)
+
+
+def slot_event_answer(event: PersonalizerSlotEvent) -> dict[str, Any]:
+    """What a logged event served, per slot (tests and tools): the answer's shape."""
+    ids = [str(a["id"]) for a in event.actions]
+    return {
+        "eventId": event.event_id,
+        "slots": [
+            {"id": s["id"]}
+            if s["chosen"] is None
+            else {"id": s["id"], "rewardActionId": ids[int(s["chosen"])]}
+            for s in event.slots
+        ],
+    }
