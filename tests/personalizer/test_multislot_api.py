@@ -130,7 +130,7 @@ def test_reward_rules_are_refused_and_change_nothing(
 def test_partial_rewards_are_learned_at_once_and_the_rest_get_the_default_when_the_window_closes(
     client: TestClient, loops: Personalizer
 ) -> None:
-    root, q = SHAPES[0]
+    root, _q = SHAPES[0]
     configure(client, defaultReward=-0.5)
     assert client.post(f"{root}/multislot/rank", json=slot_body(eventId="p")).status_code == 201
     url = f"{root}/multislot/events/p/reward"

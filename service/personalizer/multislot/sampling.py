@@ -1,8 +1,10 @@
 """The conditional contextual bandit (Vowpal Wabbit's ``--ccb_explore_adf``) on a loop's policy.
 
 Slots are filled in the request's order. Slot ``j`` is ranked as a single-slot request whose
-context is the event's context, the slot's own features and the slot's id (the feature ``id=<slot
-id>`` of the namespace ``_slot``), over the actions that are neither excluded for it nor taken by
+context is the event's context, that context again crossed with the slot's id (`slot_context`:
+VW's CCB appends the slot to every interaction, so a preference may depend on the user and the
+slot together), the slot's own features and the slot's id (the feature ``id=<slot id>`` of the
+namespace ``_slot``), over the actions that are neither excluded for it nor taken by
 a slot before it: its scores ``z_a = theta . phi(context_j, a)``, the softmax over those actions,
 the loop's exploration floor shared among them, and a draw of its own from the eventId
 (`slot_key`), as single-slot rank draws from the eventId. The slot's namespace is always crossed
@@ -73,15 +75,23 @@ def _featurizer(bits: int, interactions: tuple[tuple[str, str], ...]) -> Featuri
 
 
 def slot_context(context: HashedFeatures, features: HashedFeatures, slot_id: str) -> HashedFeatures:
-    """The context slot `slot_id` is ranked in: the event's, the slot's features, the slot's id."""
+    """The context slot `slot_id` is ranked in: the event's context features, each of them again
+    crossed with the slot's id (in its own namespace, so that every interaction of the loop that
+    takes that namespace takes the crossed copy too: VW's CCB appends the slot to each interaction),
+    the slot's features, and the slot's id (``_slot: id=<slot id>``)."""
+    slot_hash = np.uint64(feature_hash(SLOT_NAMESPACE, f"id={slot_id}"))
+    crossed = tuple((h * _MIX) ^ slot_hash for h in context.hashes)
     return HashedFeatures(
-        namespaces=(*context.namespaces, *features.namespaces, SLOT_NAMESPACE),
-        hashes=(
-            *context.hashes, *features.hashes,
-            np.array([feature_hash(SLOT_NAMESPACE, f"id={slot_id}")], np.uint64),
-        ),
-        values=(*context.values, *features.values, np.ones(1)),
-    )  # fmt: skip
+        namespaces=(*context.namespaces, *context.namespaces, *features.namespaces, SLOT_NAMESPACE),
+        hashes=(*context.hashes, *crossed, *features.hashes, np.array([slot_hash], np.uint64)),
+        values=(*context.values, *context.values, *features.values, np.ones(1)),
+    )
+
+
+_MIX = np.uint64(0x9E3779B97F4A7C15)
+"""What a context feature's hash is multiplied by before its slot's is mixed in (uint64 products
+wrap, which is the intent): an odd constant other than the interactions' FNV prime, so that the
+crossed copy of a feature is not an index its interactions already use."""
 
 
 def slot_key(event_id: str, position: int) -> str:
