@@ -34,6 +34,8 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.multislot.log import window_slot_events
+from service.personalizer.multislot.offline import evaluate_slot_events
 from service.personalizer.offline import CandidateSpec, LoggedEvent, evaluate_events
 from service.personalizer.service import Personalizer
 from service.personalizer.vw_arguments import ArgumentsError, format_arguments, parse_arguments
@@ -230,7 +232,8 @@ def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
         "policyResults": result.get("policyResults", []),
         "featureImportance": [],
     }
-    for key in ("optimalPolicy", "events", "skippedEvents", "observedMean", "truncated", "method"):
+    kept = ("optimalPolicy", "events", "skippedEvents", "observedMean", "truncated", "method", "multiSlot")
+    for key in kept:
         if key in result:
             body[key] = result[key]
     if evaluation.error is not None:
@@ -266,7 +269,7 @@ class _WindowEvents:
         self.truncated = False
         self._renewed = time.monotonic()
 
-    def _between_chunks(self) -> None:
+    def between_chunks(self) -> None:
         execution = self.execution
         if time.monotonic() - self._renewed >= execution.settings.checkpoint_interval:
             started = time.monotonic()
@@ -295,7 +298,7 @@ class _WindowEvents:
                 query = query.where(
                     or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
                 )
-            self._between_chunks()
+            self.between_chunks()
             with transaction(self.sessions) as session:
                 rows = list(session.scalars(query))
             for r in rows:
@@ -344,6 +347,18 @@ def run_evaluation(execution: Execution) -> None:
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
         result["truncated"] = events.truncated
+        multi_slot = list(
+            window_slot_events(
+                sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
+                datetime.fromisoformat(request["rewarded_before"]), limit=MAX_EVENTS,
+                between_chunks=events.between_chunks,
+            )
+        )  # fmt: skip
+        if multi_slot:  # the multi-slot log's own report (service/personalizer/multislot/offline.py)
+            result["multiSlot"] = evaluate_slot_events(
+                multi_slot, specs, seed=int(request["seed"]), start=evaluation.start_time,
+                end=evaluation.end_time,
+            )  # fmt: skip
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         status, values = JobStatus.SUCCEEDED, {"result": result}

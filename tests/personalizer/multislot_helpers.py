@@ -41,3 +41,30 @@ def slot_events(loops: Personalizer) -> dict[str, PersonalizerSlotEvent]:
 def slot_event_count(loops: Personalizer) -> int:
     with loops.sessions() as session:
         return int(session.scalar(select(func.count()).select_from(PersonalizerSlotEvent)) or 0)
+
+
+READERS = ("sports", "news", "food")
+ARTICLES = ("basketball", "election", "recipe", "gadget", "travel", "movies")
+SLOTS = ("hero", "side", "foot")
+# Hidden from the loop: each reader's best article per slot. No slot and no reader has one best
+# article for all of them (hero's is sports' basketball but news' election...), so it takes the
+# reader and the slot together: the slot crossed into the interactions.
+BEST = {
+    "sports": ("basketball", "travel", "movies"),
+    "news": ("election", "basketball", "gadget"),
+    "food": ("recipe", "movies", "travel"),
+}
+ACTIONS = [{"id": a, "features": [{"topic": a}]} for a in ARTICLES]
+BASELINES = ("gadget", "travel", "movies")
+
+
+def reader_body(reader: str, event_id: str) -> dict[str, object]:
+    return {
+        "contextFeatures": [{"reader": {"kind": reader}}],
+        "actions": ACTIONS,
+        "slots": [
+            {"id": s, "features": [{"place": {"rank": float(k + 1)}}], "baselineAction": b}
+            for k, (s, b) in enumerate(zip(SLOTS, BASELINES, strict=True))
+        ],
+        "eventId": event_id,
+    }

@@ -7,34 +7,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from tests.personalizer.multislot_helpers import SHAPES
-
-READERS = ("sports", "news", "food")
-ARTICLES = ("basketball", "election", "recipe", "gadget", "travel", "movies")
-SLOTS = ("hero", "side", "foot")
-# Hidden from the loop: each reader's best article per slot. No slot and no reader has one best
-# article for all of them (hero's is sports' basketball but news' election...), so it takes the
-# reader and the slot together: the slot crossed into the interactions.
-BEST = {
-    "sports": ("basketball", "travel", "movies"),
-    "news": ("election", "basketball", "gadget"),
-    "food": ("recipe", "movies", "travel"),
-}
-ACTIONS = [{"id": a, "features": [{"topic": a}]} for a in ARTICLES]
-BASELINES = ("gadget", "travel", "movies")
-ROUNDS = 300
-
-
-def _body(reader: str, event_id: str) -> dict[str, object]:
-    return {
-        "contextFeatures": [{"reader": {"kind": reader}}],
-        "actions": ACTIONS,
-        "slots": [
-            {"id": s, "features": [{"place": {"rank": float(k + 1)}}], "baselineAction": b}
-            for k, (s, b) in enumerate(zip(SLOTS, BASELINES, strict=True))
-        ],
-        "eventId": event_id,
-    }
+from tests.personalizer.multislot_helpers import BEST, READERS, SHAPES, SLOTS, reader_body
 
 
 @pytest.mark.slow
@@ -42,9 +15,9 @@ def test_three_slots_learn_each_readers_best_article_per_slot_well_above_uniform
     root, q = SHAPES[1]
     rng = np.random.default_rng(11)
     rewards = []
-    for t in range(ROUNDS):
+    for t in range(300):
         reader = READERS[int(rng.integers(len(READERS)))]
-        answer = client.post(f"{root}/multislot/rank{q}", json=_body(reader, f"learn-{t}"))
+        answer = client.post(f"{root}/multislot/rank{q}", json=reader_body(reader, f"learn-{t}"))
         assert answer.status_code == 201, answer.text
         served = {s["id"]: s["rewardActionId"] for s in answer.json()["slots"]}
         got = [1.0 if served[s] == BEST[reader][k] else 0.0 for k, s in enumerate(SLOTS)]

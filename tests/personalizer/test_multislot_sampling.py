@@ -48,11 +48,8 @@ def _direct(theta: np.ndarray, loops: Personalizer) -> dict[tuple[str, ...], flo
     actions = slot_actions(*IDS)
     context = HashedFeatures.of(flatten(CONTEXT))
     hashed = [HashedFeatures.of(flatten(a["features"])) for a in actions]
-    scores = [
-        featurizer.rows(sampling.slot_context(context, HashedFeatures.of(flatten(s.features)), s.id), hashed, list(IDS))
-        .dense(theta.shape[0]) @ theta
-        for s in SLOTS
-    ]  # fmt: skip
+    contexts = [sampling.slot_context(context, HashedFeatures.of(flatten(s.features)), s.id) for s in SLOTS]
+    scores = [featurizer.rows(c, hashed, list(IDS)).dense(theta.shape[0]) @ theta for c in contexts]
     out = {}
     for order in itertools.permutations(range(len(IDS)), len(SLOTS)):
         p, taken = 1.0, set()

@@ -62,6 +62,14 @@ def test_it_serves_both_shapes_under_the_mount(document: dict[str, Any]) -> None
     assert document["servers"] == [{"url": "/personalizer"}]  # "Try it out" calls the mounted paths
     tags = {path: op["tags"] for path, _, op in _operations(document)}
     assert tags["/v1.0/rank"] == ["v1.0"] and tags["/rank"] == [API_VERSION]
+    assert tags["/v1.1-preview.1/multislot/rank"] == ["v1.1-preview.1"] and tags["/multislot/rank"] == [
+        API_VERSION
+    ]
+    multi_slot = document["paths"]["/multislot/rank"]["post"]["responses"]
+    assert (
+        multi_slot["400"]["content"]["application/json"]["example"]["error"]["code"] == "InvalidRankRequest"
+    )
+    assert set(multi_slot["201"]["content"]["application/json"]["example"]) == {"slots", "eventId"}
 
 
 def test_the_key_is_a_security_scheme_sent_by_authorize(document: dict[str, Any]) -> None:
@@ -101,7 +109,7 @@ def test_every_error_is_personalizers_error_body(document: dict[str, Any]) -> No
 def test_the_preview_documents_its_only_api_version(document: dict[str, Any]) -> None:
     for path, method, operation in _operations(document):
         versions = [p for p in operation.get("parameters", []) if p["name"] == "api-version"]
-        if path.startswith("/v1.0/"):
+        if path.startswith(("/v1.0/", "/v1.1-preview.1/")):
             assert versions == [], (method, path)
             continue
         assert len(versions) == 1, (method, path)
@@ -151,10 +159,11 @@ def test_the_examples_work_as_sent(database_url: str, make_key: Any) -> None:
         for (method, path), example in REQUEST_EXAMPLES.items():
             body = document["paths"][path][method]["requestBody"]["content"]["application/json"]
             assert body["example"] == example
-            params = {} if path.startswith("/v1.0/") else PREVIEW
+            params = {} if path.startswith(("/v1.0/", "/v1.1-preview.1/")) else PREVIEW
             if "{eventId}" in path:
-                prefix = "/v1.0" if path.startswith("/v1.0/") else ""
-                ranked = client.post(f"/personalizer{prefix}/rank", json=REQUEST_EXAMPLES[("post", "/rank")],
+                prefix = next((p for p in ("/v1.0", "/v1.1-preview.1") if path.startswith(f"{p}/")), "")
+                rank = "/multislot/rank" if "/multislot/" in path else "/rank"
+                ranked = client.post(f"/personalizer{prefix}{rank}", json=REQUEST_EXAMPLES[("post", rank)],
                                      params=params, headers=headers)  # fmt: skip
                 path = path.replace("{eventId}", ranked.json()["eventId"])
             for _ in range(2):

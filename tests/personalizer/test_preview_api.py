@@ -242,11 +242,17 @@ def test_bad_policies_are_400_and_change_nothing(
 @pytest.mark.parametrize(
     "path", ["/multislot/rank", "/multislot/events/e/reward", "/multislot/events/e/activate"]
 )
-def test_multi_slot_is_personalizers_disabled_feature_error(
+def test_multi_slot_is_served_in_this_shape_and_without_its_api_version_is_the_gateways_404(
     client: TestClient, loops: Personalizer, path: str
 ) -> None:
-    body = {"actions": actions("x", "y"), "slots": [{"id": "s", "baselineAction": "x"}]}
-    assert_error(client.post(f"{ROOT}{path}{Q}", json=body), 400, "InvalidMultiSlotApiAccess", "Multi-slot")
+    """The multi-slot routes themselves: tests/personalizer/test_multislot_api.py."""
+    body = {"actions": actions("x", "y"), "slots": [{"id": "s", "baselineAction": "nope"}]}
+    assert_error(client.post(f"{ROOT}{path}", json=body), 404, "404", "api-version")
+    code = "InvalidRankRequest" if path.endswith("rank") else "ResourceNotFound"
+    status = 400 if path.endswith("rank") else 404
+    assert_error(
+        client.post(f"{ROOT}{path}{Q}", json={**body, "reward": [{"slotId": "s", "value": 1}]}), status, code
+    )
     assert event_count(loops) == 0
 
 

@@ -188,8 +188,8 @@ def test_the_sdk_maps_every_error(secured_server: Server, make_key: Callable[[st
     assert (caught.value.status_code, caught.value.error.code) == (400, "InvalidPolicyConfiguration")
 
     with pytest.raises(HttpResponseError) as caught:
-        client.rank_multi_slot({"actions": _actions(), "slots": [{"id": "main", "baselineAction": "pasta"}]})
-    assert (caught.value.status_code, caught.value.error.code) == (400, "InvalidMultiSlotApiAccess")
+        client.rank_multi_slot({"actions": _actions(), "slots": [{"id": "main", "baselineAction": "nope"}]})
+    assert (caught.value.status_code, caught.value.error.code) == (400, "InvalidRankRequest")
 
     wrong, wrong_admin = _clients(secured_server, WRONG_KEY)
     for call in (lambda: wrong.rank({"actions": _actions()}), wrong_admin.get_service_configuration):

@@ -15,7 +15,8 @@ left empty (VW's CCB does the same). Apprentice and LoggingOnly serve each slot'
 `baselineAction` with probability 1 (the reference requires them unique, so none is taken twice).
 
 What a slot keeps for learning and evaluation: the action chosen, the probability it was served
-with, the floor, the actions it was sampled among, and the policy's own most probable one.
+with and the whole distribution it was sampled from, the floor, the actions it was sampled among,
+and the policy's own most probable one.
 """
 
 from __future__ import annotations
@@ -43,11 +44,13 @@ class SlotServed:
     min_probability: float
     allowed: list[int]  # the actions it was sampled among
     policy_choice: int | None  # the policy's most probable of those
+    probabilities: list[float]  # the distribution it was sampled from, over all the event's actions
 
     def stored(self) -> dict[str, Any]:
         return {
             "chosen": self.chosen,
             "probability": self.probability,
+            "probabilities": self.probabilities,
             "minProbability": self.min_probability,
             "allowed": self.allowed,
             "policyChoice": self.policy_choice,
@@ -126,7 +129,7 @@ def serve_slots(
             slot = slots[position]
             allowed = slot.allowed & ~taken[i]
             if not allowed.any():
-                served[i].append(SlotServed(None, 0.0, 0.0, [], None))
+                served[i].append(SlotServed(None, 0.0, 0.0, [], None, [0.0] * len(allowed)))
                 continue
             members.append(i)
             scores.append(
@@ -138,19 +141,15 @@ def serve_slots(
         for i, allowed, one in zip(members, masks, ranked, strict=True):
             slot = events[i][1][position]
             if mode == learning.ONLINE:
-                chosen, probability = one.chosen, one.probability
+                chosen, probability, shown = one.chosen, one.probability, one.probabilities.tolist()
             else:  # Apprentice and LoggingOnly: the application's own choice for the slot
                 chosen, probability = slot.baseline, 1.0
+                shown = [0.0] * len(allowed)
+                shown[chosen] = 1.0
             taken[i][chosen] = True
-            served[i].append(
-                SlotServed(
-                    chosen,
-                    probability,
-                    one.min_probability,
-                    np.flatnonzero(allowed).tolist(),
-                    one.policy_choice,
-                )
-            )
+            indices = np.flatnonzero(allowed).tolist()
+            floor, policy_choice = one.min_probability, one.policy_choice
+            served[i].append(SlotServed(chosen, probability, floor, indices, policy_choice, shown))
     return served
 
 
