@@ -85,8 +85,8 @@ def test_the_sdks_multi_slot_calls(
     )  # fmt: skip
     assert http.status_code == 400 and http.json()["error"]["code"] == "InvalidRankRequest"
 
+    excluded_baseline = {**SLOTS[1], "baselineAction": "SportsArticle", "excludedActions": ["SportsArticle"]}
     with pytest.raises(HttpResponseError) as caught:
-        excluded_baseline = {**SLOTS[1], "baselineAction": "SportsArticle", "excludedActions": ["SportsArticle"]}
         client.rank_multi_slot({"actions": ACTIONS, "slots": [excluded_baseline]})
     assert (caught.value.status_code, caught.value.error.code) == (400, "InvalidRankRequest")
     with pytest.raises(HttpResponseError) as caught:
