@@ -14,6 +14,10 @@ answered rank must be durably there.
 
     PYTHONPATH=$PWD .venv/bin/python -m bench.personalizer --duration 10
 
+`--slots 3` adds a phase of multi-slot ranks (`POST /personalizer/v1.1-preview.1/multislot/rank`,
+the same 10 actions and context, 3 slots each with a feature of its own and its own baseline),
+reported beside single-slot rank, its events counted as well (personalizer_slot_events).
+
 `--in-process` measures the service's own work instead: the ASGI application called directly by
 `--concurrency` tasks in this process (no HTTP, no client), printing ranks/s and the process's CPU
 time a rank; with `--profile FILE` under cProfile (stats written to FILE, the top printed).
@@ -55,9 +59,12 @@ from bench.harness import (
 )
 
 
-def rank_body(actions: int = 10, action_features: int = 20, context_features: int = 20) -> bytes:
+def rank_body(
+    actions: int = 10, action_features: int = 20, context_features: int = 20, slots: int = 0
+) -> bytes:
+    """A rank's body; with `slots`, a multi-slot rank's (slot k: a feature of its own, baseline a<k>)."""
     rng = np.random.default_rng(0)
-    body = {
+    body: dict[str, object] = {
         "contextFeatures": [
             {"user": {f"c{j}": round(float(rng.random()), 4) for j in range(context_features)}}
         ],
@@ -71,7 +78,15 @@ def rank_body(actions: int = 10, action_features: int = 20, context_features: in
             for i in range(actions)
         ],
     }
+    if slots:
+        body["slots"] = [
+            {"id": f"s{k}", "features": [{"slot": {"position": float(k + 1)}}], "baselineAction": f"a{k}"}
+            for k in range(slots)
+        ]
     return json.dumps(body).encode()
+
+
+MULTI_SLOT_PATH = "/personalizer/v1.1-preview.1/multislot/rank"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -85,11 +100,15 @@ def main(argv: list[str] | None = None) -> int:
         default="auto",
         help="load generator: wrk if installed (auto), or bench/harness.py's asyncio client",
     )
+    parser.add_argument(
+        "--slots", type=int, default=0,
+        help="also measure multi-slot ranks of this many slots (same actions and context), after single-slot",
+    )  # fmt: skip
     parser.add_argument("--in-process", action="store_true", help="call the ASGI app in this process")
     parser.add_argument("--profile", type=Path, help="with --in-process: cProfile stats to this file")
     args = parser.parse_args(argv)
     if args.in_process:
-        return in_process(args.concurrency, args.duration, args.profile)
+        return in_process(args.concurrency, args.duration, args.profile, args.slots)
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
     database = workdir / "pgs.db"
     env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
@@ -119,11 +138,22 @@ def main(argv: list[str] | None = None) -> int:
             args.warmup,
             args.duration,
         )
+        slot_phase = None
+        if args.slots:
+            slot_phase = run_phase(
+                f"multi-slot rank ({args.slots} slots)",
+                gen,
+                Target(service.base, MULTI_SLOT_PATH, rank_body(slots=args.slots)),
+                service,
+                args.warmup,
+                args.duration,
+            )
     finally:
         for server in reversed(servers):
             server.stop()
     with sqlite3.connect(database) as conn:
         logged = int(conn.execute("SELECT count(*) FROM personalizer_events").fetchone()[0])
+        slots_logged = int(conn.execute("SELECT count(*) FROM personalizer_slot_events").fetchone()[0])
     shutil.rmtree(workdir, ignore_errors=True)
     answered = sum(n for code, n in rank_phase.statuses.items() if code == "201")  # warm-up's not counted
     print(f"client: {gen.name}, concurrency {args.concurrency}, {os.cpu_count()} CPUs")
@@ -135,10 +165,22 @@ def main(argv: list[str] | None = None) -> int:
         f"{rank_phase.rps / bare_phase.rps:.1%} of bare; statuses {rank_phase.statuses}"
     )
     print(f"events logged: {logged} (the measured phase answered {answered} with 201, plus the warm-up's)")
-    return 0 if rank_phase.non_2xx == 0 and bare_phase.non_2xx == 0 and logged >= answered else 1
+    ok = rank_phase.non_2xx == 0 and bare_phase.non_2xx == 0 and logged >= answered
+    if slot_phase is not None:
+        slot_answered = sum(n for code, n in slot_phase.statuses.items() if code == "201")
+        print(
+            f"multi-slot rank, {args.slots} slots: {slot_phase.rps:.0f} req/s "
+            f"(p50 {slot_phase.p50_ms:.1f} ms, p99 {slot_phase.p99_ms:.1f} ms), {slot_phase.rps / bare_phase.rps:.1%} of bare, "
+            f"{slot_phase.rps / rank_phase.rps:.1%} of single-slot; statuses {slot_phase.statuses}"
+        )
+        print(
+            f"multi-slot events logged: {slots_logged} (the measured phase answered {slot_answered} with 201)"
+        )
+        ok = ok and slot_phase.non_2xx == 0 and slots_logged >= slot_answered
+    return 0 if ok else 1
 
 
-def in_process(concurrency: int, duration: float, profile: Path | None) -> int:
+def in_process(concurrency: int, duration: float, profile: Path | None, slots: int = 0) -> int:
     """Ranks/s and CPU a rank with the app called as ASGI (see the module), on a fresh SQLite file."""
     from service.app import create_app
     from service.config import Settings
@@ -148,10 +190,11 @@ def in_process(concurrency: int, duration: float, profile: Path | None) -> int:
     url = f"sqlite:///{workdir / 'pgs.db'}"
     upgrade(url)
     app = create_app(Settings(database_url=url, log_level="warning"))
-    body = rank_body()
+    body = rank_body(slots=slots)
+    path = MULTI_SLOT_PATH if slots else "/personalizer/v1.0/rank"
     scope = {
         "type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
-        "path": "/personalizer/v1.0/rank", "raw_path": b"/personalizer/v1.0/rank", "query_string": b"",
+        "path": path, "raw_path": path.encode(), "query_string": b"",
         "root_path": "", "headers": [(b"host", b"bench"), (b"content-type", b"application/json")],
         "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80),
     }  # fmt: skip
@@ -199,7 +242,10 @@ def in_process(concurrency: int, duration: float, profile: Path | None) -> int:
         profiler.dump_stats(profile)
         pstats.Stats(str(profile)).sort_stats("tottime").print_stats(25)
     shutil.rmtree(workdir, ignore_errors=True)
-    print(f"in process: {done / wall:.0f} rank/s, {1e3 * cpu / done:.2f} ms of CPU a rank ({done} ranks)")
+    kind = f"multi-slot ({slots} slots) " if slots else ""
+    print(
+        f"in process: {done / wall:.0f} {kind}rank/s, {1e3 * cpu / done:.2f} ms of CPU a rank ({done} ranks)"
+    )
     return 0
 
 

@@ -20,13 +20,20 @@ from service.personalizer.multislot.schemas import (
     multi_slot_request,
     slot_rewards,
 )
+from service.personalizer.service import Personalizer
 
 V1_1_PREVIEW_1 = "/v1.1-preview.1"
 
 
-async def multi_slot_rank(body: MultiSlotRankRequestBody, owner: Owner, loops: Loops) -> Response:
+async def serve_multi_slot_rank(loops: Personalizer, owner: str, body: MultiSlotRankRequestBody) -> bytes:
+    """The answer (JSON, MultiSlotRankResponseBody's shape) once the event is committed: the route's
+    and its fast door's (service/personalizer/fast_rank.py)."""
     result = await events.rank(loops, owner, multi_slot_request(body))
-    answer = orjson.dumps({"slots": result.slots, "eventId": result.event_id})
+    return orjson.dumps({"slots": result.slots, "eventId": result.event_id})
+
+
+async def multi_slot_rank(body: MultiSlotRankRequestBody, owner: Owner, loops: Loops) -> Response:
+    answer = await serve_multi_slot_rank(loops, owner, body)
     return Response(answer, status_code=201, media_type="application/json")
 
 
