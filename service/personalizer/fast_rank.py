@@ -78,10 +78,13 @@ class FastRank:
         }
         multi_slot = f"{V1_1_PREVIEW_1}{MULTI_SLOT_RANK}"
         self.doors = {
-            mount + RANK_PATH: _Door(routes[RANK_PATH], RankRequestBody, serve_rank),
-            mount + multi_slot: _Door(routes[multi_slot], MultiSlotRankRequestBody, serve_multi_slot_rank),
+            # the functions looked up when called (a test may replace them in this module)
+            mount + RANK_PATH: _Door(routes[RANK_PATH], RankRequestBody, lambda *a: serve_rank(*a)),
+            mount + multi_slot: _Door(
+                routes[multi_slot], MultiSlotRankRequestBody, lambda *a: serve_multi_slot_rank(*a)
+            ),
             mount + MULTI_SLOT_RANK: _Door(
-                routes[MULTI_SLOT_RANK], MultiSlotRankRequestBody, serve_multi_slot_rank,
+                routes[MULTI_SLOT_RANK], MultiSlotRankRequestBody, lambda *a: serve_multi_slot_rank(*a),
                 f"api-version={API_VERSION}".encode(),
             ),
         }  # fmt: skip

@@ -19,6 +19,7 @@ from service.db import make_engine, make_sessionmaker, transaction
 from service.personalizer import fast_rank
 from tests.conftest import SharedApps
 from tests.personalizer.conftest import BASE, actions, rank_body
+from tests.personalizer.multislot_helpers import slot_body
 
 KEY_HEADER = "Ocp-Apim-Subscription-Key"
 
@@ -121,3 +122,48 @@ def test_both_doors_refuse_a_missing_or_wrong_key_alike(secured: TestClient, key
     fast = _post(secured, "fast", key, json=rank_body())
     assert fast == _post(secured, "fastapi", key, json=rank_body())
     assert fast[0] == 401
+
+
+MULTI_SLOT_PATHS = ["/personalizer/v1.1-preview.1/multislot/rank", "/personalizer/multislot/rank"]
+
+
+def _post_slots(client: TestClient, door: str, key: str, path: str, **kwargs: Any) -> tuple[int, Any]:
+    """`_post` for multi-slot rank, in either shape."""
+    overrides = _personalizer(client).dependency_overrides
+    if door == "fastapi":
+        overrides[_post_slots] = lambda: None
+    params = {} if "v1.1" in path else {"api-version": "2022-09-01-preview"}
+    try:
+        response = client.post(path, headers={KEY_HEADER: key}, params=params, **kwargs)
+    finally:
+        overrides.clear()
+    return response.status_code, response.json()
+
+
+@pytest.mark.parametrize("path", MULTI_SLOT_PATHS)
+def test_both_doors_of_multi_slot_rank_answer_alike(
+    secured: TestClient, keys: tuple[str, str], monkeypatch: pytest.MonkeyPatch, path: str
+) -> None:
+    calls: list[str] = []
+    serve = fast_rank.serve_multi_slot_rank
+
+    async def counted(*args: Any) -> bytes:
+        calls.append("fast")
+        return await serve(*args)
+
+    monkeypatch.setattr(fast_rank, "serve_multi_slot_rank", counted)
+    for i in range(4):
+        fast = _post_slots(secured, "fast", keys[0], path, json=slot_body(eventId=f"m{i}"))
+        slow = _post_slots(secured, "fastapi", keys[1], path, json=slot_body(eventId=f"m{i}"))
+        assert fast == slow and fast[0] == 201
+    assert calls == ["fast"] * 4
+    bad = [
+        slot_body(slots=[]),
+        slot_body(eventId="m0"),
+        {"actions": "nope", "slots": []},
+        slot_body(actions=[]),
+    ]
+    for body in bad:
+        assert _post_slots(secured, "fast", keys[0], path, json=body) == _post_slots(
+            secured, "fastapi", keys[1], path, json=body
+        )
