@@ -1,5 +1,8 @@
 """The loop's log of rank events: its date range, its deletion, apprentice agreement, retention.
 
+The log is both tables, the rank events and the multi-slot rank events (EVENT_TABLES), except for
+apprentice agreement, which counts single-slot events.
+
 * `GET logs/properties`: `dateRange {from, to}`, the first and last kept event's rank time (both
   null when the log is empty).
 * `DELETE logs`: every event of the loop, including those still waiting for their reward. The

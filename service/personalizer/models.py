@@ -102,7 +102,8 @@ class PersonalizerSlotEvent(Base):
 
     `slots` is what was asked and served, per slot in the request's order: ``{"id", "features",
     "excluded", "baseline", "chosen" (index into actions, None for a slot left empty), "probability",
-    "minProbability", "allowed" (indices it was sampled among), "policyChoice"}``; it never changes.
+    "probabilities" (the distribution it was sampled from, over every action), "minProbability",
+    "allowed" (indices it was sampled among), "policyChoice"}``; it never changes.
     `rewards` is each slot's reward state, ``{"reward", "count", "applied", "source"}``, changed only
     under the event's row lock; `applied_at` is set once every slot has been learned from.
     """

@@ -19,7 +19,6 @@ import math
 from collections import defaultdict
 from collections.abc import Sequence
 from datetime import datetime, timedelta
-from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.event import listen
@@ -104,7 +103,7 @@ def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tup
     check_rewards(event_id, rewards)
     learned = Learned()
     with transaction(loops.sessions) as session:
-        event = _lock_event(session, loops, owner, event_id)
+        event = _lock_event(session, owner, event_id)
         position = {str(s["id"]): j for j, s in enumerate(event.slots)}
         unknown = sorted({slot_id for slot_id, _ in rewards} - set(position))
         if unknown:
@@ -152,7 +151,7 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
         )  # fmt: skip
     learned = Learned()
     with transaction(loops.sessions) as session:
-        event = _lock_event(session, loops, owner, event_id)
+        event = _lock_event(session, owner, event_id)
         if event.activated_at is not None:
             return
         loop = find_loop(session, owner)
@@ -254,7 +253,7 @@ def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFe
     return context, actions, [str(a["id"]) for a in event.actions]
 
 
-def _lock_event(session: Session, loops: Personalizer, owner: str, event_id: str) -> PersonalizerSlotEvent:
+def _lock_event(session: Session, owner: str, event_id: str) -> PersonalizerSlotEvent:
     loop = find_loop(session, owner)
     event = None
     if loop is not None:
@@ -271,17 +270,3 @@ def _lock_event(session: Session, loops: Personalizer, owner: str, event_id: str
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
     return PersonalizerError(400, requests.INVALID_REWARD, f"Invalid reward request: {message}", target)
-
-
-def slot_event_answer(event: PersonalizerSlotEvent) -> dict[str, Any]:
-    """What a logged event served, per slot (tests and tools): the answer's shape."""
-    ids = [str(a["id"]) for a in event.actions]
-    return {
-        "eventId": event.event_id,
-        "slots": [
-            {"id": s["id"]}
-            if s["chosen"] is None
-            else {"id": s["id"], "rewardActionId": ids[int(s["chosen"])]}
-            for s in event.slots
-        ],
-    }
