@@ -6,7 +6,8 @@ application's writer in a group commit with the ranks in flight (service/persona
 Keys: service/personalizer/deps.py. The v1.0 shape is registered here: its configuration, and
 the routes both shapes serve with one copy of each function (event_routes.py, policy_routes.py,
 admin_routes.py; evaluation_routes.py, whose create, list and get differ by shape), under /v1.0;
-the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops. Its OpenAPI
+the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops; multi-slot
+rank (service/personalizer/multislot/) is under /v1.1-preview.1 and in the preview shape. Its OpenAPI
 document is its own, `/personalizer/openapi.json` (service/personalizer/openapi.py); service/app.py
 adds its docs pages.
 """

@@ -91,7 +91,7 @@ def prepare(owner: str, request: MultiSlotRequest) -> PreparedSlots:
             PreparedSlot(
                 id=slot.id,
                 features=ranks.hashed(slot.features),
-                allowed=np.array([i not in set(slot.excluded) for i in ids]),
+                allowed=_allowed(ids, slot.excluded),
                 baseline=index[str(slot.baseline)],
                 stored={
                     "id": slot.id,
@@ -118,6 +118,11 @@ def prepare(owner: str, request: MultiSlotRequest) -> PreparedSlots:
             actions_text.decode() if actions_text is not None else ranks.json_text(request.actions),
         ),
     )
+
+
+def _allowed(ids: list[str], excluded: list[str]) -> BoolArray:
+    out = set(excluded)
+    return np.array([i not in out for i in ids], dtype=np.bool_)
 
 
 def _action_ids(actions: list[dict[str, Any]]) -> list[str]:
