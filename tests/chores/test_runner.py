@@ -19,6 +19,7 @@ from service.db import add_counts, make_engine, make_sessionmaker, transaction, 
 from service.idempotency.models import IdempotencyKey
 from service.idempotency.store import prune_expired
 from service.personalizer.logs import delete_expired_events
+from service.personalizer.multislot.events import apply_due_slot_rewards
 from service.personalizer.service import apply_due_rewards
 from service.policies.defaults import apply_due_defaults
 from service.policies.models import Policy
@@ -78,7 +79,7 @@ def test_every_batch_size_comes_from_settings(monkeypatch: pytest.MonkeyPatch) -
     }  # fmt: skip
     # One chore per kind, serving both APIs: the Personalizer events' retention takes
     # PGS_RETENTION_BATCH too (it had a constant of its own, 5,000).
-    assert chores["default_rewards"].sweeps == (apply_due_defaults, apply_due_rewards)
+    assert chores["default_rewards"].sweeps == (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards)
     retention = chores["retention"].sweeps
     assert [getattr(s, "func", s) for s in retention] == [prune_closed_decisions, delete_expired_events]
 
