@@ -1,7 +1,7 @@
 """The loop's operations on the database: rank, reward, activate, configuration, default rewards.
 
 Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
-is ranks.py's, batched by the policies' writer when the HTTP route asks.
+is ranks.py's, batched by the shared writer (service/writes) when the HTTP route asks.
 Concurrency: an update locks its event, then its loop (`FOR UPDATE`, and `FOR NO KEY UPDATE` for
 the loop, on PostgreSQL: the inserts of rank events, which reference the loop, are not held up;
 SQLite's `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
@@ -17,7 +17,7 @@ import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
-from typing import Any, NoReturn
+from typing import Any, NoReturn, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine, select
@@ -34,16 +34,17 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
-from service.policies.repository import WriterConnection
-from service.policies.writer import Writer
-from service.policies.writes import BatchedAnswer, BatchedWrite
 from service.rl.hashing import DEFAULT_BITS
 from service.rl.policy import BoolArray, FloatArray
+from service.writes.operation import Answer, Write
+from service.writes.transactions import WriterConnection
+from service.writes.writer import Writer
 
 log = logging.getLogger("service.personalizer")
 
 __all__ = ["MAX_ACTIONS", "MAX_ID_LENGTH", "LoopDefaults", "Personalizer", "RankRequest", "RankResult"]
 EARLIEST, SUM = "earliest", "sum"
+A = TypeVar("A", bound=Answer)
 
 
 @dataclass(frozen=True)
@@ -99,7 +100,7 @@ class Personalizer:
     def __init__(self, engine: Engine, writer: Writer | None = None) -> None:
         self.engine = engine
         self.sessions: sessionmaker[Session] = make_sessionmaker(engine)
-        self.writer = writer  # the application's (service/policies/writer.py): ranks' group commit
+        self.writer = writer  # the application's (service/writes/writer.py): ranks' group commit
         self._known_owners: set[str] = set()  # owners whose loop exists (loops are not deleted)
 
     # --- loops and configuration -------------------------------------------------------------
@@ -162,31 +163,32 @@ class Personalizer:
         with the other ranks (and decisions) in flight: what the HTTP route calls."""
         if self.writer is None:
             return await asyncio.to_thread(self.rank, owner, request)
-        written = await self.write_batched(owner, ranks.RankWrite(ranks.prepare(owner, request)))
-        assert isinstance(written, ranks.RankWritten)
+        written = await self.write_batched(
+            owner, ranks.RankWrite(ranks.prepare(owner, request)), ranks.RankWritten
+        )
         return self._answer(owner, written)
 
-    async def write_batched(self, owner: str, op: BatchedWrite) -> BatchedAnswer:
+    async def write_batched(self, owner: str, op: Write, answer: type[A]) -> A:
         """`op` (a rank's, or a multi-slot rank's: service/personalizer/multislot/ranks.py) committed
-        by the writer's next group commit on the owner's loop (created on first use); its answer
-        carries an `error` (a PersonalizerError or None)."""
+        by the writer's next group commit on the owner's loop (created on first use); its answer (of
+        type `answer`) carries an `error` (a PersonalizerError or None)."""
         assert self.writer is not None
-        written = await self._write(owner, op)
+        written = await self._write(owner, op, answer)
         error = getattr(written, "error", None)
         if error is not None and error.message == ranks.LOOP_GONE:
             # The loop this process knew of is gone (its rows deleted under it, as a restore of an
             # older database does): nothing was logged, so the rank is written once more on the
             # loop created anew, rather than asking the caller to retry what the service can.
             self._known_owners.discard(owner)
-            written = await self._write(owner, op)
+            written = await self._write(owner, op, answer)
         return written
 
-    async def _write(self, owner: str, op: BatchedWrite) -> BatchedAnswer:
+    async def _write(self, owner: str, op: Write, answer: type[A]) -> A:
         assert self.writer is not None
         if owner not in self._known_owners:
             await asyncio.to_thread(self.ensure_loop, owner)
         try:
-            return await self.writer.batched(op)
+            return await self.writer.commit(op, answer)
         except DomainError as exc:  # overload, shutting down, the database refused: nothing written
             raise PersonalizerError(exc.status, INTERNAL, exc.detail, headers=exc.headers) from None
 

@@ -17,8 +17,8 @@ from service.personalizer.models import PersonalizerLoop
 from service.personalizer.multislot import requests, sampling
 from service.personalizer.multislot.ranks import write_slot_ranks
 from service.personalizer.service import Personalizer, maths_of
-from service.policies.repository import WriterConnection
 from service.rl.hashing import HashedFeatures, flatten
+from service.writes.transactions import WriterConnection
 from tests.personalizer.multislot_helpers import slot_actions, slot_events
 
 EVENTS = 6000

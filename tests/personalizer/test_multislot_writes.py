@@ -21,7 +21,8 @@ from service.personalizer import ranks
 from service.personalizer.models import PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.multislot import events
 from service.personalizer.service import Personalizer
-from service.policies.repository import WriterConnection, WriteSql
+from service.writes.sql import WriteSql
+from service.writes.transactions import WriterConnection
 from tests.personalizer.conftest import configure
 from tests.personalizer.multislot_helpers import SHAPES, slot_body, slot_event_count, slot_events
 

@@ -46,8 +46,8 @@ from service.personalizer.service import (
     maths_of,
     theta_of,
 )
-from service.policies.repository import WriterConnection
 from service.rl.hashing import HashedFeatures, flatten
+from service.writes.transactions import WriterConnection
 
 log = logging.getLogger("service.personalizer")
 
@@ -72,8 +72,9 @@ async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotReque
     """The route's: the event committed by the writer's next group commit (with the ranks in flight)."""
     if loops.writer is None:
         return await asyncio.to_thread(rank_alone, loops, owner, request)
-    written = await loops.write_batched(owner, SlotRankWrite(requests.prepare(owner, request)))
-    assert isinstance(written, SlotRankWritten)
+    written = await loops.write_batched(
+        owner, SlotRankWrite(requests.prepare(owner, request)), SlotRankWritten
+    )
     return _answer(loops, owner, written)
 
 

@@ -2,7 +2,7 @@
 
 As single-slot rank (service/personalizer/ranks.py, whose loop reading, theta cache, phi cache and
 insert this reuses): the request is checked and hashed where it arrives (requests.prepare), then
-handed to the application's writer (`SlotRankWrite`, a writes.BatchedWrite) whose group commit
+handed to the application's writer (`SlotRankWrite`, a kind of service/writes') whose group commit
 runs every multi-slot rank in flight in ONE transaction: each loop's row is read once, every slot
 of every event is computed from that committed theta (sampling.serve_slots), and the events are
 inserted by one ``INSERT ... ON CONFLICT (loop_id, event_id) DO NOTHING RETURNING``, one row an
@@ -19,14 +19,16 @@ from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
 
+import numpy as np
+
 from service.db import utcnow
 from service.personalizer import ranks
 from service.personalizer.errors import INTERNAL, PersonalizerError
 from service.personalizer.multislot import sampling
 from service.personalizer.multislot.requests import PreparedSlot, PreparedSlots, invalid_rank
-from service.policies.repository import WriteSql
-from service.policies.writes import BatchedAnswer, BatchedWrite, Outcome
 from service.rl.hashing import Featurizer, HashedFeatures, SparseRows
+from service.writes.operation import Answer, Outcome, Write
+from service.writes.sql import WriteSql
 
 TABLE = "personalizer_slot_events"
 COLUMNS = (
@@ -43,20 +45,22 @@ class SlotRankResult:
 
 
 @dataclass(frozen=True)
-class SlotRankWritten(BatchedAnswer):
+class SlotRankWritten(Answer):
     result: SlotRankResult | None
     error: PersonalizerError | None = None
 
 
 @dataclass(frozen=True)
-class SlotRankWrite(BatchedWrite):
-    """A prepared multi-slot rank handed to the writer (the same door as single-slot rank)."""
+class SlotRankWrite(Write):
+    """A prepared multi-slot rank handed to the shared writer (service/writes/), a kind of its own."""
 
     prepared: PreparedSlots
 
     @classmethod
-    def apply_all(cls, ops: Sequence[BatchedWrite], sql: WriteSql) -> list[Outcome]:
-        return list(write_slot_ranks([op.prepared for op in ops if isinstance(op, SlotRankWrite)], sql))
+    def apply_all(
+        cls, ops: Sequence[SlotRankWrite], sql: WriteSql, rng: np.random.Generator
+    ) -> list[Outcome]:
+        return list(write_slot_ranks([op.prepared for op in ops], sql))
 
 
 def open_rewards(served: Sequence[sampling.SlotServed]) -> list[dict[str, Any]]:
