@@ -170,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         slot_answered = sum(n for code, n in slot_phase.statuses.items() if code == "201")
         print(
             f"multi-slot rank, {args.slots} slots: {slot_phase.rps:.0f} req/s "
-            f"(p50 {slot_phase.p50_ms:.1f} ms, p99 {slot_phase.p99_ms:.1f} ms), {slot_phase.rps / bare_phase.rps:.1%} of bare, "
+            f"(p50 {slot_phase.p50_ms:.1f} ms, p99 {slot_phase.p99_ms:.1f} ms), "
+            f"{slot_phase.rps / bare_phase.rps:.1%} of bare, "
             f"{slot_phase.rps / rank_phase.rps:.1%} of single-slot; statuses {slot_phase.statuses}"
         )
         print(
