@@ -214,3 +214,35 @@ def test_the_multi_slot_loop_is_the_single_slot_loop(client: TestClient, loops: 
     assert client.get(f"{BASE}/logs/properties").json()["dateRange"]["from"] is not None
     assert client.delete(f"{BASE}/logs").status_code == 204
     assert slot_event_count(loops) == 0
+
+
+def test_a_slot_whose_actions_are_all_taken_or_excluded_is_left_empty_and_never_learned_from(
+    client: TestClient, loops: Personalizer
+) -> None:
+    """Two actions; the side slot may take only b, which the hero slot takes half the time."""
+    root, _ = SHAPES[0]
+    body = {
+        "actions": slot_actions("a", "b"),
+        "slots": [
+            {"id": "hero", "baselineAction": "a"},
+            {"id": "side", "excludedActions": ["a"], "baselineAction": "b"},
+        ],
+    }
+    answers = [
+        client.post(f"{root}/multislot/rank", json={**body, "eventId": f"e{i}"}).json() for i in range(12)
+    ]
+    empty = [a for a in answers if a["slots"][0]["rewardActionId"] == "b"]
+    assert empty and len(empty) < len(answers)  # some events' hero slot took b, some a
+    for answer in answers:
+        hero, side = answer["slots"]
+        assert ("rewardActionId" in side) == (hero["rewardActionId"] == "a")
+    event_id = empty[0]["eventId"]
+    assert slot_events(loops)[event_id].slots[1]["chosen"] is None
+    reward = {"reward": [{"slotId": "side", "value": 1.0}]}
+    assert (
+        client.post(f"{root}/multislot/events/{event_id}/reward", json=reward).status_code == 204
+    )  # ignored
+    assert once(loops.engine, apply_due_slot_rewards, 100, now=utcnow() + timedelta(hours=1)) == len(answers)
+    hero_state, side_state = slot_events(loops)[event_id].rewards
+    assert (hero_state["applied"], hero_state["source"]) == (0.0, "default")
+    assert side_state["applied"] is None and not side_state["open"]
