@@ -7,7 +7,7 @@ their mode stays NULL ("made before the mode was recorded"), and offline evaluat
 their stored probability, as it always did (docs/evaluation.md, "Greedy decisions in the log").
 
 Revision ID: 0022
-Revises: 0018
+Revises: 0019
 Create Date: 2026-12-24 20:45:00
 """
 
@@ -17,7 +17,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0022"
-down_revision: str | None = "0018"
+down_revision: str | None = "0019"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
