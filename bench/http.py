@@ -654,6 +654,15 @@ def before_after(
     def rate(name: str) -> float | None:
         return _median([r["phases"][name]["rps"] for r in results if name in r["phases"]])
 
+    def cpu(name: str) -> float | None:
+        return _median([
+            1e6 * r["phases"][name]["server_cpu_pct"] / 100 * r["phases"][name]["seconds"]
+            / r["phases"][name]["requests"]
+            for r in results
+            if name in r["phases"] and r["phases"][name]["server_cpu_pct"] is not None
+            and r["phases"][name]["requests"]
+        ])  # fmt: skip
+
     def seq(name: str) -> float | None:
         return _median([r[name].p50_ms for r in sequential if name in r])
 
@@ -666,6 +675,10 @@ def before_after(
          "bare": rate("bare")},
         {"figure": "rewards req/s", "unit": "/s", "new": rate("rewards"), "old": rate("old-rewards"),
          "bare": rate("bare")},
+        {"figure": "server CPU per decision (all its threads)", "unit": "us", "new": cpu("decisions"),
+         "old": cpu("old-decisions"), "bare": cpu("bare")},
+        {"figure": "server CPU per reward", "unit": "us", "new": cpu("rewards"), "old": cpu("old-rewards"),
+         "bare": cpu("bare")},
         {"figure": "sequential p50 (decision, reward)", "unit": "ms", "new": seq("sequential"),
          "old": seq("old-sequential"), "bare": seq("bare")},
         {"figure": "sequential rounds/s", "unit": "/s",
@@ -698,6 +711,8 @@ def print_table(rows: list[dict[str, Any]], config: dict[str, Any]) -> None:
             return f"{100 * value:.1f} %"
         if unit == "ms":
             return f"{value:.2f} ms"
+        if unit == "us":
+            return f"{value:.0f} us"
         return f"{value:,.0f}"
 
     for row in rows:
