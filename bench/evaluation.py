@@ -14,16 +14,18 @@ twice by the reader alone (service/evaluation/reader.py, the two passes the esti
 Usage: ``python bench/evaluation.py [--sizes 100000,1000000] [--backends sqlite,postgresql]
 [--postgres URL]``.
 
-``--personalizer [--old-tree PATH]``: a Personalizer evaluation (service/personalizer/offline.py,
-the engine of service/evaluation behind Personalizer's shapes) of 250,000, 500,000 and 1,000,000
-rank events with the four candidates every evaluation scores (the online policy, the baseline,
-random, the current model), each in a fresh subprocess that reports its wall time and peak memory
-(VmHWM). The events are made as they are read (five actions, a fresh numeric context each, so no
-cache helps), by a generator whose own time is measured alone as a baseline; the database read is
-not in it (its reader is service/personalizer/evaluations.py's). With ``--old-tree`` (a checkout of
-the commit before, e.g. ``git worktree add /tmp/old-eval main``; the children put it first on
-sys.path), the old engine and the new one over the first 50,000 events, back to back, are the
-baseline measured in the same run: their CPU time per event and their peak memory.
+``--personalizer [--sizes 100000,300000,1000000] [--old-tree PATH]``: Personalizer evaluations on
+SQLite through the real code path. A loop is made through the service (its first ranks and rewards
+go through service/personalizer/service.py), then the window's rank events are inserted in bulk
+into its table, copies of a row the service wrote, each with a context of its own (a fresh
+number: no cache of contexts helps), a served ranking of its own, an action drawn from it and a
+reward. For each size, an evaluation of the first N events is created as the API creates it
+(service/personalizer/evaluations.py: the online policy, the baseline, random and the current
+model) and run by the real worker loop in a fresh subprocess, which reports its wall time, CPU
+time and peak memory (VmHWM); the same subprocess with nothing to do is the memory baseline. With
+``--old-tree`` (a checkout of the commit before: ``git worktree add --detach /tmp/old main``; its
+workers put it first on sys.path), the old tree's worker runs the same evaluation just before the
+new one, at each size, on the same database.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ if "PGS_BENCH_TREE" in os.environ:  # --personalizer's children: the tree to mea
 import argparse
 import json
 import resource
+import sqlite3
 import subprocess
 import tempfile
 import time
@@ -293,125 +296,186 @@ def bench_backend(name: str, url: str, sizes: list[int]) -> None:
     )
 
 
-PERSONALIZER_SIZES = (250_000, 500_000, 1_000_000)
-PERSONALIZER_OLD_SIZE = 50_000
+PERSONALIZER_SIZES = (100_000, 300_000, 1_000_000)
 PERSONALIZER_ACTIONS = 5
+PERSONALIZER_DAYS = 10
+SEED_RANKS = 200
 
 
-def personalizer_events(n: int) -> Any:
-    """n rank events, made as they are read: a fresh numeric context each, five actions with a topic
-    each, served uniformly, rewards with a hidden preference of each user kind (over ten days)."""
-    from service.personalizer.offline import LoggedEvent
+def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
+    """A loop with `n` learned-from rank events over PERSONALIZER_DAYS days: the window's start and
+    the seconds the fill took.
 
-    rng = np.random.default_rng(11)
+    SEED_RANKS ranks and rewards go through the service (service/personalizer/service.py), which
+    creates the loop, learns its theta and writes the rows as it writes them; the `n` events of the
+    window are copies of such a row inserted in bulk (executemany), each with its own context (a
+    fresh number, so no cache of contexts helps), its own served ranking (so none of rankings
+    either), an action drawn from it and a reward with a hidden preference of each user kind."""
+    from service.db import make_engine
+    from service.migrate import upgrade
+    from service.personalizer.ranks import RankRequest
+    from service.personalizer.service import Personalizer
+
+    upgrade(url)
+    engine = make_engine(url)
+    loops = Personalizer(engine)
     ids = [f"article-{k}" for k in range(PERSONALIZER_ACTIONS)]
     actions = [{"id": i, "features": [{"topic": {"name": i, "length": 1.0 + k}}]} for k, i in enumerate(ids)]
-    ranking = [{"id": i, "probability": 1 / PERSONALIZER_ACTIONS} for i in ids]
-    block = 10_000
-    for lo in range(0, n, block):
-        m = min(block, n - lo)
-        ages, kinds = rng.random(m), rng.integers(0, 2, m)
-        chosen = rng.integers(0, PERSONALIZER_ACTIONS, m)
-        rewards = (chosen == 3 * kinds).astype(float) + 0.1 * rng.normal(size=m)
-        for j in range(m):
-            yield LoggedEvent(
-                created_at=START + timedelta(seconds=(lo + j) * 864_000 / n),
-                context=[{"user": {"age": float(ages[j]), "kind": "ab"[int(kinds[j])]}}],
-                actions=actions, excluded=[], ranking=ranking, chosen=int(chosen[j]),
-                probability=1 / PERSONALIZER_ACTIONS, reward=float(rewards[j]),
-            )  # fmt: skip
-
-
-def child_personalizer(n: int, generate_only: bool) -> None:
-    """In a fresh process (the tree on PYTHONPATH): one evaluation of n events, or only their making."""
-    from service.personalizer.offline import CandidateSpec, evaluate_events
-
-    settings = {"bits": 18, "interactions": [["*", "*"]], "epsilon": 0.2}
-    weights = np.random.default_rng(12).normal(0, 0.5, 1 << 18)  # a model that prefers some articles
-    theta: dict[str, list[Any]] = {"indices": list(range(1 << 18)), "values": weights.tolist()}
-    specs = [
-        CandidateSpec("Online policy", "", "Online", "logging"),
-        CandidateSpec("Baseline", "", "Baseline", "baseline"),
-        CandidateSpec("Random", "", "Random", "uniform"),
-        CandidateSpec("Current model", "", "CurrentModel", "theta", settings=settings, theta=theta),
-    ]
+    rng = np.random.default_rng(11)
+    for t in range(SEED_RANKS):
+        kind = "ab"[t % 2]
+        ranked = loops.rank("", RankRequest([{"user": {"age": float(rng.random()), "kind": kind}}],
+                                            actions, [], f"seed-{t}", False))  # fmt: skip
+        loops.reward("", f"seed-{t}", float(ranked.reward_action_id == ids[3 * (kind == "b")]))
+    engine.dispose()
+    start = datetime.now(UTC).replace(microsecond=0) - timedelta(days=PERSONALIZER_DAYS + 1)
+    raw = sqlite3.connect(url.removeprefix("sqlite:///"))
+    raw.row_factory = sqlite3.Row
+    template = dict(raw.execute("SELECT * FROM personalizer_events LIMIT 1").fetchone())
+    columns = list(template)
+    insert = f"INSERT INTO personalizer_events ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
     t0 = time.perf_counter()
-    if generate_only:
-        events = sum(1 for _ in personalizer_events(n))
-        result: dict[str, Any] = {}
-    else:
-        end = START + timedelta(days=10)
-        result = evaluate_events(personalizer_events(n), specs, seed=1, start=START, end=end) if n else {}
-        events = result.get("events", 0)
-    seconds, cpu = time.perf_counter() - t0, time.process_time()
-    dr = {p["name"]: p["estimates"]["dr"] for p in result.get("policyResults", [])}
-    figures = {"events": events, "seconds": seconds, "cpu": cpu, "maxrss_mb": _maxrss_mb(), "dr": dr}
-    print(json.dumps(figures))
+    raw.execute("PRAGMA synchronous=OFF")  # the fill only: it is not what is measured
+    for lo in range(0, n, 50_000):
+        m = min(50_000, n - lo)
+        ages, kinds = rng.random(m), rng.integers(0, 2, m)
+        z = rng.normal(size=(m, PERSONALIZER_ACTIONS))
+        served = 0.8 * np.exp(z) / np.exp(z).sum(axis=1, keepdims=True) + 0.2 / PERSONALIZER_ACTIONS
+        chosen = (served.cumsum(axis=1) < rng.random((m, 1))).sum(axis=1).clip(0, PERSONALIZER_ACTIONS - 1)
+        rewards = (chosen == 3 * kinds).astype(float) + 0.1 * rng.normal(size=m)
+        rows = []
+        for j in range(m):
+            at = start + timedelta(seconds=(lo + j) * PERSONALIZER_DAYS * 86_400 / n)
+            row = {
+                **template,
+                "event_id": f"bench-{lo + j:08d}",
+                "context": orjson.dumps([{"user": {"age": float(ages[j]), "kind": "ab"[int(kinds[j])]}}]).decode(),
+                "ranking": orjson.dumps([{"id": i, "probability": float(p)} for i, p in zip(ids, served[j])]).decode(),
+                "chosen": int(chosen[j]),
+                "probability": float(served[j, chosen[j]]),
+                "reward": float(rewards[j]),
+                "applied_reward": float(rewards[j]),
+                "created_at": _text(at),
+                "activated_at": _text(at),
+                "due_at": _text(at + timedelta(minutes=10)),
+                "rewarded_at": _text(at + timedelta(seconds=1)),
+                "applied_at": _text(at + timedelta(seconds=1)),
+            }  # fmt: skip
+            rows.append([row[c] for c in columns])
+        raw.executemany(insert, rows)
+        raw.commit()
+    raw.execute("ANALYZE")
+    raw.close()
+    return start, time.perf_counter() - t0
 
 
-def personalizer_figures(tree: Path, n: int, generate_only: bool = False) -> dict[str, Any]:
-    args = [str(n), *(["--generate-only"] if generate_only else [])]
+def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> str:
+    """An evaluation of the window of the first `n` of the `largest` events, created as the API
+    creates it (the four candidates every evaluation scores: online, baseline, random, the current
+    model)."""
+    from service.db import make_engine
+    from service.personalizer.evaluations import create_evaluation
+    from service.personalizer.service import Personalizer
+
+    engine = make_engine(url)
+    end = start + timedelta(seconds=n * PERSONALIZER_DAYS * 86_400 / largest)
+    evaluation = create_evaluation(
+        Personalizer(engine), "", name=f"bench {n}", start=start, end=end, policies=[], experiment=False
+    )
+    engine.dispose()
+    return evaluation.id
+
+
+def child_personalizer_work(url: str) -> None:
+    """In a fresh process (the tree to measure first on sys.path): the real worker loop until the
+    queue is empty, with its wall time, CPU time and peak memory."""
+    from service.config import Settings
+    from service.queue.worker import Worker
+    from service.tasks import WORKER_TASKS
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    done = Worker(Settings(database_url=url), WORKER_TASKS).run(burst=True)
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(json.dumps({"jobs": done, "seconds": seconds, "cpu": cpu, "maxrss_mb": _maxrss_mb()}))
+
+
+def personalizer_work(tree: Path, url: str) -> dict[str, Any]:
     out = subprocess.run(
-        [sys.executable, __file__, "--personalizer-child", *args], capture_output=True, text=True,
-        check=True, cwd=ROOT, env={**os.environ, "PGS_BENCH_TREE": str(tree)},
+        [sys.executable, __file__, "--personalizer-work", url], capture_output=True, text=True,
+        check=True, cwd=ROOT, env={**os.environ, "PGS_BENCH_TREE": str(tree), "OPENBLAS_NUM_THREADS": "1"},
     )  # fmt: skip
     return json.loads(out.stdout.strip().splitlines()[-1])  # type: ignore[no-any-return]
 
 
-def bench_personalizer(old_tree: Path | None) -> None:
-    """Each size in its own process; with an old tree, both engines over the first 50,000 events
-    back to back (this machine is shared: a ratio of runs minutes apart measures the load)."""
-    idle = personalizer_figures(ROOT, 0)
-    print(f"\n## Personalizer evaluations ({PERSONALIZER_ACTIONS} actions, 4 candidates, engine only)")
-    print(f"baseline: the process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
-    print(
-        "| tree | events | wall (s) | CPU (s) | making the events alone, CPU (s) | CPU us/event | peak MB "
-        "| above idle MB |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|")
-    runs = [(old_tree, PERSONALIZER_OLD_SIZE)] if old_tree else []
-    runs += [(ROOT, PERSONALIZER_OLD_SIZE)] if old_tree else []
-    runs += [(ROOT, n) for n in PERSONALIZER_SIZES]
-    figures = {}
-    for tree, n in runs:
-        made = personalizer_figures(tree, n, generate_only=True)
-        work = personalizer_figures(tree, n)
-        assert work["events"] == n, work
-        figures[(tree, n)] = work
+def personalizer_result(url: str, evaluation_id: str) -> dict[str, Any]:
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        status, result, error = conn.execute(
+            text("SELECT status, result, error FROM jobs WHERE id = :id"), {"id": evaluation_id}
+        ).one()
+    engine.dispose()
+    if status != "succeeded":
+        raise SystemExit(f"evaluation {evaluation_id} {status}: {error}")
+    return result if isinstance(result, dict) else json.loads(result)  # type: ignore[no-any-return]
+
+
+def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
+    """Each evaluation run by a worker in a fresh process, the old tree's (if given) and this one's
+    in turn at each size (this machine is shared: ratios of runs minutes apart measure the load)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        url = f"sqlite:///{tmp}/bench.db"
+        start, seconds = personalizer_fill(url, max(sizes))
         print(
-            f"| {'old' if tree == old_tree else 'new'} | {n:,} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
-            f"{made['cpu']:.1f} | {work['cpu'] / n * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
-            f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
+            f"\n## Personalizer evaluations, SQLite: {max(sizes):,} events ({PERSONALIZER_ACTIONS} actions, "
+            f"{PERSONALIZER_DAYS} days) inserted in {seconds:.1f} s; 4 candidates; the real worker"
         )
-    if old_tree:
-        old, new = figures[(old_tree, PERSONALIZER_OLD_SIZE)], figures[(ROOT, PERSONALIZER_OLD_SIZE)]
+        idle = personalizer_work(ROOT, url)
+        print(f"baseline: the worker process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
+        print("| tree | events in the window | events evaluated | wall (s) | CPU (s) | CPU us/event | peak MB | above idle MB |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        trees = [("old", old_tree)] if old_tree else []
+        trees.append(("new", ROOT))
+        figures: dict[tuple[str, int], dict[str, Any]] = {}
+        estimates: dict[tuple[str, int], dict[str, Any]] = {}
+        for n in sizes:
+            for name, tree in trees:
+                evaluation_id = personalizer_evaluation(url, start, n, max(sizes))
+                work = personalizer_work(tree, url)
+                assert work["jobs"] == 1, work
+                result = personalizer_result(url, evaluation_id)
+                figures[(name, n)], estimates[(name, n)] = work, result
+                cut = " (cut)" if result.get("truncated") else ""
+                print(
+                    f"| {name} | {n:,} | {result['events']:,}{cut} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
+                    f"{work['cpu'] / result['events'] * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
+                    f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
+                )
+        first, last = figures[("new", sizes[0])], figures[("new", sizes[-1])]
         print(
-            f"{PERSONALIZER_OLD_SIZE:,} events: the new engine takes {new['cpu'] / old['cpu']:.2f}x the old "
-            f"one's CPU time and {new['seconds'] / old['seconds']:.2f}x its wall time"
+            f"new tree, {sizes[-1] // sizes[0]}x the events: {last['seconds'] / first['seconds']:.1f}x the time, "
+            f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory"
         )
-    first, last = figures[(ROOT, PERSONALIZER_SIZES[0])], figures[(ROOT, PERSONALIZER_SIZES[-1])]
-    print(
-        f"{PERSONALIZER_SIZES[-1] // PERSONALIZER_SIZES[0]}x the events: "
-        f"{last['seconds'] / first['seconds']:.1f}x the time, "
-        f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory; DR at 1,000,000: "
-        + ", ".join(f"{k} {v['estimate']:+.4f}" for k, v in last["dr"].items())
-    )
+        for n in sizes:
+            for name, _ in trees:
+                result = estimates[(name, n)]
+                print(f"    {name} {result['events']:,} events: " + ", ".join(
+                    f"{p['name']} dr {p['estimates']['dr']['estimate']:+.6f}" for p in result["policyResults"]
+                ))  # fmt: skip
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--personalizer", action="store_true", help="the Personalizer evaluation instead")
     parser.add_argument("--old-tree", type=Path, help="--personalizer: a checkout of the old engine")
-    parser.add_argument("--personalizer-child", type=int, help=argparse.SUPPRESS)
-    parser.add_argument("--generate-only", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--sizes", default="100000,1000000")
+    parser.add_argument("--personalizer-work", metavar="URL", help=argparse.SUPPRESS)
+    parser.add_argument("--sizes", help="100000,1000000 (--personalizer: 100000,300000,1000000)")
     parser.add_argument("--backends", default="sqlite,postgresql")
     parser.add_argument("--postgres", default="postgresql+psycopg://postgres@127.0.0.1:5432")
     parser.add_argument("--work", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--read", nargs=3, metavar=("URL", "POLICY", "N"), help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.personalizer_child is not None:
-        child_personalizer(args.personalizer_child, args.generate_only)
+    if args.personalizer_work:
+        child_personalizer_work(args.personalizer_work)
         return
     if args.work:
         child_work(args.work)
@@ -419,13 +483,14 @@ def main() -> None:
     if args.read:
         child_read(args.read[0], args.read[1], int(args.read[2]))
         return
-    sizes = sorted(int(s) for s in args.sizes.split(","))
+    default = PERSONALIZER_SIZES if args.personalizer else (100_000, 1_000_000)
+    sizes = sorted(int(s) for s in args.sizes.split(",")) if args.sizes else list(default)
     print(
         f"bench/evaluation.py: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}, "
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
     )
     if args.personalizer:
-        bench_personalizer(args.old_tree)
+        bench_personalizer(sizes, args.old_tree)
         return
     for backend in args.backends.split(","):
         if backend == "sqlite":
