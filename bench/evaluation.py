@@ -333,7 +333,8 @@ def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
     raw.row_factory = sqlite3.Row
     template = dict(raw.execute("SELECT * FROM personalizer_events LIMIT 1").fetchone())
     columns = list(template)
-    insert = f"INSERT INTO personalizer_events ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))})"
+    marks = ", ".join("?" * len(columns))
+    insert = f"INSERT INTO personalizer_events ({', '.join(columns)}) VALUES ({marks})"
     t0 = time.perf_counter()
     raw.execute("PRAGMA synchronous=OFF")  # the fill only: it is not what is measured
     for lo in range(0, n, 50_000):
@@ -346,11 +347,13 @@ def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
         rows = []
         for j in range(m):
             at = start + timedelta(seconds=(lo + j) * PERSONALIZER_DAYS * 86_400 / n)
+            context = [{"user": {"age": float(ages[j]), "kind": "ab"[int(kinds[j])]}}]
+            ranking = [{"id": i, "probability": float(p)} for i, p in zip(ids, served[j], strict=True)]
             row = {
                 **template,
                 "event_id": f"bench-{lo + j:08d}",
-                "context": orjson.dumps([{"user": {"age": float(ages[j]), "kind": "ab"[int(kinds[j])]}}]).decode(),
-                "ranking": orjson.dumps([{"id": i, "probability": float(p)} for i, p in zip(ids, served[j])]).decode(),
+                "context": orjson.dumps(context).decode(),
+                "ranking": orjson.dumps(ranking).decode(),
                 "chosen": int(chosen[j]),
                 "probability": float(served[j, chosen[j]]),
                 "reward": float(rewards[j]),
@@ -431,7 +434,10 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
         )
         idle = personalizer_work(ROOT, url)
         print(f"baseline: the worker process with nothing to do peaks at {idle['maxrss_mb']:.0f} MB")
-        print("| tree | events in the window | events evaluated | wall (s) | CPU (s) | CPU us/event | peak MB | above idle MB |")
+        print(
+            "| tree | events in the window | events evaluated | wall (s) | CPU (s) | CPU us/event | peak MB "
+            "| above idle MB |"
+        )
         print("|---|---:|---:|---:|---:|---:|---:|---:|")
         trees = [("old", old_tree)] if old_tree else []
         trees.append(("new", ROOT))
@@ -446,13 +452,15 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
                 figures[(name, n)], estimates[(name, n)] = work, result
                 cut = " (cut)" if result.get("truncated") else ""
                 print(
-                    f"| {name} | {n:,} | {result['events']:,}{cut} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
+                    f"| {name} | {n:,} | {result['events']:,}{cut} | {work['seconds']:.1f} | "
+                    f"{work['cpu']:.1f} | "
                     f"{work['cpu'] / result['events'] * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
                     f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
                 )
         first, last = figures[("new", sizes[0])], figures[("new", sizes[-1])]
         print(
-            f"new tree, {sizes[-1] // sizes[0]}x the events: {last['seconds'] / first['seconds']:.1f}x the time, "
+            f"new tree, {sizes[-1] // sizes[0]}x the events: "
+            f"{last['seconds'] / first['seconds']:.1f}x the time, "
             f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory"
         )
         for n in sizes:
