@@ -377,6 +377,7 @@ def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> 
     creates it (the four candidates every evaluation scores: online, baseline, random, the current
     model)."""
     from service.db import make_engine
+    from service.personalizer.evaluation_models import PersonalizerEvaluation
     from service.personalizer.evaluations import create_evaluation
     from service.personalizer.service import Personalizer
 
@@ -385,6 +386,13 @@ def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> 
     evaluation = create_evaluation(
         Personalizer(engine), "", name=f"bench {n}", start=start, end=end, policies=[], experiment=False
     )
+    with engine.begin() as conn:  # one seed for every run, so that the old and new trees' results compare
+        table = PersonalizerEvaluation.__table__
+        conn.execute(
+            table.update()
+            .where(table.c.id == evaluation.id)
+            .values(request={**evaluation.request, "seed": 1})
+        )
     engine.dispose()
     return evaluation.id
 
@@ -463,6 +471,12 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
             f"{last['seconds'] / first['seconds']:.1f}x the time, "
             f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory"
         )
+        for n in sizes:
+            if old_tree and estimates[("old", n)]["events"] == n:
+                same = estimates[("old", n)] == estimates[("new", n)]
+                print(
+                    f"{n:,} events: the old and the new tree's results are {'identical' if same else 'DIFFERENT'}"
+                )
         for n in sizes:
             for name, _ in trees:
                 result = estimates[(name, n)]

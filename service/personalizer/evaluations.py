@@ -25,7 +25,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, and_, or_, select
+from sqlalchemy import Connection, Text, and_, cast, or_, select
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -34,7 +34,7 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.offline import CandidateSpec, LoggedEvent, evaluate_events
+from service.personalizer.offline import CandidateSpec, LoggedRow, evaluate_events
 from service.personalizer.service import Personalizer
 from service.personalizer.vw_arguments import ArgumentsError, format_arguments, parse_arguments
 from service.queue import finish
@@ -47,9 +47,8 @@ log = logging.getLogger("service.personalizer")
 
 MAX_POLICIES = 10
 """Custom policies per evaluation (each is learned over the whole window)."""
-MAX_EVENTS = 100_000
-"""Events read per evaluation: the first this many of the window (the result says when it was cut)."""
-CHUNK = 1_000
+CHUNK = 5_000
+"""Events read per query of the window (a short transaction each; the engine scores 1,000 at a time)."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
@@ -247,10 +246,11 @@ class _Stopped(Exception):
 
 class _WindowEvents:
     """The window's learned-from events, oldest first, read by keyset in chunks of CHUNK (one short
-    transaction each) as the evaluation consumes them, so memory holds one chunk of events. Between
-    chunks it renews the job's lease (at most every checkpoint interval; the worker's heartbeat
-    renews it too) and raises _Stopped when the worker is to stop (cancel, shutdown, lease lost).
-    `truncated`: the window held more than MAX_EVENTS."""
+    transaction each) as the evaluation consumes them, so memory holds one chunk of events: only
+    the columns the evaluation reads, the JSON ones as their text (service/personalizer/
+    offline_events.py parses each distinct text once). Between chunks it renews the job's lease (at
+    most every checkpoint interval; the worker's heartbeat renews it too) and raises _Stopped when
+    the worker is to stop (cancel, shutdown, lease lost)."""
 
     def __init__(
         self,
@@ -263,7 +263,6 @@ class _WindowEvents:
         self.sessions = sessions
         self.evaluation = evaluation
         self.rewarded_before = rewarded_before
-        self.truncated = False
         self._renewed = time.monotonic()
 
     def _between_chunks(self) -> None:
@@ -277,7 +276,7 @@ class _WindowEvents:
         if execution.stop_reason() is not None:
             raise _Stopped
 
-    def __iter__(self) -> Iterator[LoggedEvent]:
+    def __iter__(self) -> Iterator[LoggedRow]:
         e, ev = PersonalizerEvent, self.evaluation
         where = [
             e.loop_id == ev.loop_id,
@@ -287,30 +286,24 @@ class _WindowEvents:
             e.applied_at <= self.rewarded_before,
             e.applied_reward.is_not(None),
         ]
-        read = 0
+        columns = (
+            e.created_at, *(cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking)),
+            e.chosen, e.probability, e.applied_reward, e.event_id,
+        )  # fmt: skip
         after: tuple[datetime, str] | None = None
         while True:
-            query = select(e).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
+            query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
             if after is not None:  # the keyset, column by column: each bound takes its column's type
                 query = query.where(
                     or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
                 )
             self._between_chunks()
-            with transaction(self.sessions) as session:
-                rows = list(session.scalars(query))
-            for r in rows:
-                if read == MAX_EVENTS:
-                    self.truncated = True
-                    return
-                read += 1
-                yield LoggedEvent(
-                    created_at=r.created_at, context=r.context, actions=r.actions, excluded=r.excluded,
-                    ranking=r.ranking, chosen=r.chosen, probability=r.probability,
-                    reward=float(r.applied_reward or 0.0),
-                )  # fmt: skip
+            with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
+                rows = session.connection().execute(query).all()
+            yield from rows
             if len(rows) < CHUNK:
                 return
-            after = (rows[-1].created_at, rows[-1].event_id)
+            after = (rows[-1][0], rows[-1][-1])
 
 
 def _optimal(policy_results: list[dict[str, Any]]) -> str | None:
@@ -343,7 +336,9 @@ def run_evaluation(execution: Execution) -> None:
         result = evaluate_events(
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
-        result["truncated"] = events.truncated
+        result["truncated"] = (
+            False  # the whole window (an evaluation stopped at 100,000 events until 2026-12-24)
+        )
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         status, values = JobStatus.SUCCEEDED, {"result": result}

@@ -39,12 +39,10 @@ import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
-from functools import partial
 from itertools import islice
 from typing import Any
 
 import numpy as np
-import orjson
 from numpy.typing import NDArray
 
 from service.evaluation.engine import ESTIMATORS, EvaluationSettings, intervals
@@ -55,8 +53,8 @@ from service.evaluation.spool import ArraySpool
 from service.personalizer import learning
 from service.personalizer.durations import format_duration
 from service.personalizer.learning import LoopMaths
+from service.personalizer.offline_events import Chunk, EventReader, EventRows, LoggedEvent, LoggedRow, Sides
 from service.rl import ranking
-from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray, IntArray
 
 SETTINGS = EvaluationSettings()
@@ -71,24 +69,6 @@ CHUNK = 1_000
 DAY_SUMS = ("ipsEstimatorNumerator", "ipsEstimatorDenominator", "snipsEstimatorDenominator",
             "nonZeroProbability", "sumOfSquares")  # fmt: skip
 """Per day and candidate: sum w r, n, sum w, events with pi(a) > 0, sum (w r)^2."""
-KEPT = 4096
-"""Hashed contexts, action sets and their sides of phi kept (each) for those seen last."""
-
-
-@dataclass(frozen=True)
-class LoggedEvent:
-    created_at: datetime
-    context: list[dict[str, Any]]
-    actions: list[dict[str, Any]]
-    excluded: list[str]
-    ranking: list[dict[str, Any]]
-    chosen: int
-    probability: float
-    reward: float
-
-    def served(self) -> FloatArray:
-        by_id = {str(r["id"]): float(r["probability"]) for r in self.ranking}
-        return np.array([by_id.get(str(a["id"]), 0.0) for a in self.actions])
 
 
 @dataclass(frozen=True)
@@ -134,40 +114,6 @@ Key = tuple[int, tuple[tuple[str, str], ...]]
 """A featurizer's settings (bits, interactions): candidates that share them share phi."""
 
 
-@dataclass
-class _Event:
-    """One event of a chunk as pass 1 scores it."""
-
-    event: LoggedEvent
-    context: HashedFeatures
-    sides: dict[Key, ActionSide]
-
-
-@dataclass
-class _Chunk:
-    """Consecutive events, their offered actions laid flat: event i's are ``offsets[i]:offsets[i+1]``."""
-
-    events: list[_Event]
-    allowed: BoolArray  # (m,): not excluded
-    offsets: IntArray  # (n + 1,)
-
-    @property
-    def sizes(self) -> IntArray:
-        return np.diff(self.offsets)
-
-    def allowed_of(self, i: int) -> BoolArray:
-        return self.allowed[self.offsets[i] : self.offsets[i + 1]]
-
-    @classmethod
-    def of(cls, events: list[_Event]) -> _Chunk:
-        allowed: list[bool] = []
-        for e in events:
-            excluded = set(e.event.excluded)
-            allowed.extend(str(a["id"]) not in excluded for a in e.event.actions)
-        sizes = [len(e.event.actions) for e in events]
-        return cls(events, np.array(allowed, dtype=np.bool_), np.concatenate(([0], np.cumsum(sizes))))
-
-
 class _Scorer:
     """A candidate's pi over each event's offered actions, in time order (learners learn as they go)."""
 
@@ -185,11 +131,13 @@ class _Scorer:
     def key(self) -> Key | None:
         return None if self.maths is None else (self.maths.bits, self.maths.interactions)
 
-    def score(self, chunk: _Chunk) -> FloatArray:
-        """pi over every offered action of the chunk's events, laid flat as the chunk's."""
+    def score(self, chunk: Chunk, sides: Sides | None) -> FloatArray:
+        """pi over every offered action of the chunk's events, laid flat as the chunk's; ``sides``:
+        the actions' sides of phi of this scorer's featurizer (theta and learner)."""
         kind, sizes = self.spec.kind, chunk.sizes
         if kind == "logging":
-            return np.concatenate([e.event.served() for e in chunk.events])
+            assert chunk.served is not None
+            return chunk.served
         if kind == "uniform":
             k_allowed = np.add.reduceat(chunk.allowed, chunk.offsets[:-1])
             out: FloatArray = chunk.allowed / np.repeat(k_allowed, sizes)
@@ -199,71 +147,39 @@ class _Scorer:
             first = np.zeros(len(chunk.allowed))
             first[allowed_at[np.searchsorted(allowed_at, chunk.offsets[:-1])]] = 1.0
             return first
-        if kind == "theta":  # a fixed theta: the chunk's scores and softmaxes at once
-            z = ranking.scores(self.theta, self._rows(chunk.events))  # type: ignore[arg-type]
-            return self._softmax(z, chunk)
+        assert sides is not None and self.theta is not None and self.maths is not None
+        if kind == "theta":  # a fixed theta: the scores of events alike at once, then the softmaxes
+            z = np.empty(int(chunk.offsets[-1]))
+            for members in chunk.by_shape_and_actions():
+                first = int(members[0])
+                side = sides.get(chunk.contexts[first].shape, chunk.contexts[first].shape_index,
+                                 chunk.action_sets[first])  # fmt: skip
+                width = int(chunk.context_offsets[first + 1] - chunk.context_offsets[first])
+                at = chunk.context_offsets[members][:, None] + np.arange(width)
+                rows = self.featurizer.rows_alike(chunk.context_hashes[at], chunk.context_values[at], side)
+                k = int(sizes[first])
+                z[(chunk.offsets[members][:, None] + np.arange(k)).ravel()] = ranking.scores(self.theta, rows)
+            return self._softmax(z, chunk.offsets, chunk.allowed)
         pis = []  # a learner: each event by the theta of the events before it
-        for i, e in enumerate(chunk.events):
-            one = _Chunk([e], chunk.allowed_of(i), np.array([0, sizes[i]]))
-            pis.append(self._softmax(ranking.scores(self.theta, self._rows([e])), one))  # type: ignore[arg-type]
-            self._learn(e, one.allowed)
+        for i in range(chunk.n):
+            lo, hi = int(chunk.offsets[i]), int(chunk.offsets[i + 1])
+            context = chunk.contexts[i]
+            side = sides.get(context.shape, context.shape_index, chunk.action_sets[i])
+            rows = self.featurizer.rows_with(chunk.context_of(i), side)
+            allowed = chunk.allowed[lo:hi]
+            pis.append(self._softmax(ranking.scores(self.theta, rows), np.array([0, hi - lo]), allowed))
+            floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
+            with contextlib.suppress(FloatingPointError):  # as the loop does: that event is not learned from
+                self.baseline = learning.learn(
+                    self.maths, self.theta, self.baseline, rows, allowed, int(chunk.chosen[i]) - lo, floor,
+                    float(chunk.rewards[i]),
+                )  # fmt: skip
         return np.concatenate(pis)
 
-    def _rows(self, events: Sequence[_Event]) -> SparseRows:
-        key = self.key()
-        assert key is not None
-        if len(events) == 1:
-            return self.featurizer.rows_with(events[0].context, events[0].sides[key])
-        return self.featurizer.rows_many([e.context for e in events], [e.sides[key] for e in events])
-
-    def _softmax(self, z: FloatArray, chunk: _Chunk) -> FloatArray:
-        """The served distribution (ranking.served_flat) of the scores ``z`` of the chunk's events."""
+    def _softmax(self, z: FloatArray, offsets: IntArray, allowed: BoolArray) -> FloatArray:
+        """The served distribution (ranking.served_flat) of the scores ``z`` of events laid flat."""
         assert self.maths is not None
-        return ranking.served_flat(z, chunk.offsets, chunk.allowed, self.maths.exploration_percentage / 100.0)
-
-    def _learn(self, e: _Event, allowed: BoolArray) -> None:
-        assert self.maths is not None and self.theta is not None
-        floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
-        ev = e.event
-        with contextlib.suppress(FloatingPointError):  # as the loop does: that event is not learned from
-            self.baseline = learning.learn(
-                self.maths, self.theta, self.baseline, self._rows([e]), allowed, ev.chosen, floor, ev.reward
-            )
-
-
-class _Hashed:
-    """Hashed contexts, action sets and the actions' side of phi per featurizer, kept for the ones
-    seen last (KEPT): an application offers the same actions again and again, and often the same
-    contexts, and hashing them is most of an event's time. FeatureError: unreadable features."""
-
-    def __init__(self, keys: Iterable[Key]) -> None:
-        self.featurizers = {k: Featurizer(bits=k[0], interactions=k[1]) for k in keys}
-        self.kept: dict[tuple[Any, ...], Any] = {}
-
-    def _get(self, key: tuple[Any, ...], make: Callable[[], Any]) -> Any:
-        found = self.kept.get(key)
-        if found is None:
-            if len(self.kept) >= KEPT:
-                self.kept.clear()
-            found = self.kept[key] = make()
-        return found
-
-    def event(self, e: LoggedEvent) -> _Event:
-        context: HashedFeatures = self._get(
-            ("c", orjson.dumps(e.context)), lambda: HashedFeatures.of(flatten(e.context))
-        )
-        text = orjson.dumps(e.actions)
-        actions = self._get(
-            ("a", text), lambda: [HashedFeatures.of(flatten(a["features"])) for a in e.actions]
-        )
-        ids = [str(a["id"]) for a in e.actions]
-        sides = {
-            key: self._get(
-                ("s", key, text, context.shape), partial(f.action_side, context.shape, actions, ids)
-            )
-            for key, f in self.featurizers.items()
-        }
-        return _Event(e, context, sides)
+        return ranking.served_flat(z, offsets, allowed, self.maths.exploration_percentage / 100.0)
 
 
 @dataclass
@@ -282,7 +198,7 @@ class _Days:
 
 
 def evaluate_events(
-    events: Iterable[LoggedEvent],
+    events: Iterable[LoggedEvent] | Iterable[LoggedRow],
     specs: Sequence[CandidateSpec],
     *,
     seed: int,
@@ -295,14 +211,15 @@ def evaluate_events(
 ) -> dict[str, Any]:
     """The `policyResults` of each candidate (Personalizer's fields and our estimates) and totals.
 
-    ``events`` is read once, in order; ``progress`` and ``should_stop`` are the engine's (the
-    decisions of both passes; EvaluationCancelled between two chunks). The same seed gives the same
-    result whatever ``chunk``."""
+    ``events`` (all `LoggedEvent`s, or all the log's rows: `LoggedRow`) is read once, in order,
+    ``chunk`` at a time; ``progress`` and ``should_stop`` are the engine's (the decisions of both
+    passes; EvaluationCancelled between two chunks). The same seed gives the same result whatever
+    ``chunk`` (to rounding)."""
     s = settings
     scorers = [_Scorer(spec) for spec in specs]
-    hashed = _Hashed({k for sc in scorers if (k := sc.key()) is not None})
+    sides = {k: Sides.of(sc.featurizer) for sc in scorers if (k := sc.key()) is not None}
+    reader = EventReader(start, SUMMARY_WINDOW, served=any(spec.kind == "logging" for spec in specs))
     model = CrossFittedRidge((1,), (1 << s.context_bits) + 1, folds=s.folds, ridge=s.ridge, max_joint=1)
-    ids: dict[str, int] = {}
     ticker = Ticker(progress, should_stop, None)
     n = skipped = 0
     reward_sum = 0.0
@@ -311,21 +228,18 @@ def evaluate_events(
         it = iter(events)
         while True:  # pass 1
             ticker.check()
-            batch = list(islice(it, chunk))
-            if not batch:
+            taken = list(islice(it, chunk))
+            if not taken:
                 break
-            kept: list[_Event] = []
-            for ev in batch:
-                try:
-                    kept.append(hashed.event(ev))
-                except FeatureError:
-                    skipped += 1
-            if kept:
-                arrays = _pass_one(kept, scorers, ids, model, n, start, s.context_bits)
+            batch = EventRows.of(taken) if isinstance(taken[0], LoggedEvent) else EventRows.of_rows(taken)
+            parsed, unread = reader.chunk(batch)
+            skipped += unread
+            if parsed is not None:
+                arrays = _pass_one(parsed, scorers, sides, reader, model, n, s.context_bits)
                 spool.write(arrays)
                 reward_sum += float(arrays[1].sum())
-                n += len(kept)
-            ticker.tick(len(kept))
+                n += parsed.n
+            ticker.tick(len(batch) - unread)
         ticker.known(n)
         boot = BootstrapSums(s.replicates, 3 * len(specs), bootstrap_block(max(n, 1)))
         point = [PointSums() for _ in specs]
@@ -364,44 +278,20 @@ def evaluate_events(
 
 
 def _pass_one(
-    kept: list[_Event],
+    chunk: Chunk,
     scorers: list[_Scorer],
-    ids: dict[str, int],
+    sides: dict[Key, Sides],
+    reader: EventReader,
     model: CrossFittedRidge,
     start: int,
-    window_start: datetime,
     context_bits: int,
 ) -> list[NDArray[Any]]:
     """Scores a chunk, adds it to the reward model, and returns what pass 2 reads of it."""
-    chunk = _Chunk.of(kept)
-    pi = np.stack([scorer.score(chunk) for scorer in scorers])
-    evs = [e.event for e in kept]
-    groups = np.array([ids.setdefault(str(a["id"]), len(ids)) for ev in evs for a in ev.actions], np.int64)
-    chosen = chunk.offsets[:-1] + np.array([ev.chosen for ev in evs], dtype=np.int64)
-    rewards = np.array([ev.reward for ev in evs], dtype=np.float64)
-    mu = np.array([ev.probability for ev in evs], dtype=np.float64)
-    day = np.array([(ev.created_at - window_start) // SUMMARY_WINDOW for ev in evs], dtype=np.int64)
-    x = _context_columns([e.context for e in kept], context_bits)
-    model.reserve(len(ids))
-    model.accumulate(start, x, groups[chosen][:, None], rewards)
-    return [x, rewards, mu, day, chunk.offsets, groups, chosen, pi]
-
-
-def _context_columns(contexts: Sequence[HashedFeatures], bits: int) -> FloatArray:
-    """The reward model's features: each context's hashed features summed into ``2**bits`` columns
-    (their hashes' low bits), then a constant 1 (the ridge's intercept: the last column)."""
-    width = 1 << bits
-    rows = [np.full(sum(h.shape[0] for h in c.hashes), i) for i, c in enumerate(contexts)]
-    hashes = [h for c in contexts for h in c.hashes]
-    values = [v for c in contexts for v in c.values]
-    x = np.ones((len(contexts), width + 1))
-    if hashes:
-        column = (np.concatenate(hashes) & np.uint64(width - 1)).astype(np.int64)
-        cells = np.concatenate(rows).astype(np.int64) * width + column
-        x[:, :width] = np.bincount(cells, np.concatenate(values), len(contexts) * width).reshape(-1, width)
-    else:
-        x[:, :width] = 0.0
-    return x
+    pi = np.stack([sc.score(chunk, sides[k] if (k := sc.key()) is not None else None) for sc in scorers])
+    x = chunk.context_columns(context_bits)
+    model.reserve(len(reader.ids))
+    model.accumulate(start, x, chunk.groups[chunk.chosen][:, None], chunk.rewards)
+    return [x, chunk.rewards, chunk.probability, chunk.day, chunk.offsets, chunk.groups, chunk.chosen, pi]
 
 
 def _pass_two(
@@ -490,5 +380,6 @@ def _policy_result(
 
 
 __all__ = [
-    "CHUNK", "DAY_SUMS", "SUMMARY_WINDOW", "CandidateSpec", "LoggedEvent", "evaluate_events", "ips_summary",
+    "CHUNK", "DAY_SUMS", "SUMMARY_WINDOW", "CandidateSpec", "LoggedEvent", "LoggedRow", "evaluate_events",
+    "ips_summary",
 ]  # fmt: skip

@@ -306,6 +306,30 @@ class Featurizer:
             starts=np.concatenate([*starts, [int(entries.sum())]]).astype(np.int64),
         )
 
+    def rows_alike(
+        self, context_hashes: NDArray[np.uint64], context_values: NDArray[np.float64], side: ActionSide
+    ) -> SparseRows:
+        """`rows_many` of requests that share one actions' side (the same actions, contexts of one
+        shape), their rows stacked in order: row ``i`` of ``context_hashes`` and ``context_values``
+        ``(requests, features)`` is one request's context, its namespaces' features end to end (as
+        ``HashedFeatures.hashes``). Broadcast over the requests, with no step per request (offline
+        evaluation scores a million logged events; tests/rl/test_hashing.py checks it against
+        `rows_many`)."""
+        g, width = context_hashes.shape
+        if width != sum(n for _, n in side.context_shape):
+            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
+        neutral = np.zeros((g, 1), np.uint64)
+        context_i = self._cut(np.concatenate([context_hashes, neutral], axis=1) * np.uint64(_FNV_PRIME))
+        context_v = np.concatenate([context_values, np.ones((g, 1))], axis=1)
+        entries = side.hashes.shape[0]
+        return SparseRows(
+            indices=(side.hashes ^ context_i[:, side.context]).ravel(),
+            values=(side.values * context_v[:, side.context]).ravel(),
+            starts=np.concatenate(
+                [(side.starts[:-1] + entries * np.arange(g)[:, None]).ravel(), [g * entries]]
+            ).astype(np.int64),
+        )
+
     def _cut(self, hashes: NDArray[np.uint64]) -> NDArray[np.int64]:
         """Hashes cut to their low `bits` bits: indices of theta."""
         return (hashes & np.uint64(self.dimension - 1)).astype(np.int64)

@@ -1,0 +1,405 @@
+"""The logged events as Personalizer's offline evaluation reads them (service/personalizer/offline.py):
+columns of the log's JSON texts turned into one chunk's arrays, each distinct text parsed and
+hashed once per evaluation.
+
+A rank event's context, actions, excluded ids and ranking are JSON texts in the log. An application
+offers the same actions again and again (their text, parsed and hashed, is kept with its action ids
+and the reward model's groups), excludes the same ones, and often sends the same context; what is
+new in an event (a number in its context, its own ranking) is parsed and hashed alone, with the
+names' hashes kept. A chunk's contexts are laid end to end in two flat arrays (their hashes and
+values, each context's features grouped by namespace as ``HashedFeatures.of`` groups them), so that
+the reward model's columns and a fixed theta's scores are numpy calls per chunk (per group of
+events sharing a context shape and an action set), not per event.
+
+The features are those of service/rl/hashing.py (``flatten``, ``HashedFeatures``, ``feature_hash``):
+`_features` reads the common shape of a context (objects whose values are numbers, strings, booleans,
+null, or objects of those) itself, in ``flatten``'s order and with its rules, and hands anything
+else to ``flatten`` (tests/personalizer/test_offline_events.py checks that both agree).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from itertools import repeat
+from operator import itemgetter
+from typing import Any, TypeVar
+
+import numpy as np
+import orjson
+from numpy.typing import NDArray
+
+from service.rl.hashing import FeatureError, Featurizer, HashedFeatures, feature_hash, flatten
+from service.rl.policy import BoolArray, FloatArray, IntArray
+
+KEPT = 4096
+"""Parsed texts kept (each kind) for those seen last: an application's action sets, exclusions,
+rankings and contexts repeat."""
+NAMES_KEPT = 1 << 16
+"""Feature names' hashes kept per namespace (a name is one per numeric feature, one per value of a
+categorical one)."""
+T = TypeVar("T")
+Shape = tuple[tuple[str, int], ...]
+"""A context's (namespace, number of features), as ``HashedFeatures.shape``."""
+
+
+@dataclass(frozen=True)
+class LoggedEvent:
+    """One rank event as objects (the tests' and the benches' form; the log's is `EventRows`)."""
+
+    created_at: datetime
+    context: list[dict[str, Any]]
+    actions: list[dict[str, Any]]
+    excluded: list[str]
+    ranking: list[dict[str, Any]]
+    chosen: int
+    probability: float
+    reward: float
+
+
+@dataclass(frozen=True)
+class EventRows:
+    """Consecutive logged events as the log stores them: JSON texts, then numbers, one entry per event."""
+
+    created_at: Sequence[datetime]
+    context: Sequence[str | bytes]
+    actions: Sequence[str | bytes]
+    """``[{"id", "features"}]`` as sent."""
+    excluded: Sequence[str | bytes]
+    """The excluded action ids."""
+    ranking: Sequence[str | bytes]
+    """``[{"id", "probability"}]`` as served."""
+    chosen: Sequence[int]
+    """The index of the served action among ``actions``."""
+    probability: Sequence[float]
+    reward: Sequence[float]
+    """The reward learned from."""
+
+    def __len__(self) -> int:
+        return len(self.reward)
+
+    @classmethod
+    def of_rows(cls, rows: Sequence[LoggedRow]) -> EventRows:
+        # Column by column with itemgetter: a few times cheaper than zip(*rows) over SQLAlchemy's rows.
+        return cls(*(list(map(itemgetter(k), rows)) for k in range(len(_FIELDS))))
+
+    @classmethod
+    def of(cls, events: Sequence[LoggedEvent]) -> EventRows:
+        """The events as texts (the standard library's JSON: orjson would write NaN as null)."""
+        return cls(
+            created_at=[e.created_at for e in events],
+            context=[json.dumps(e.context) for e in events],
+            actions=[json.dumps(e.actions) for e in events],
+            excluded=[json.dumps(e.excluded) for e in events],
+            ranking=[json.dumps(e.ranking) for e in events],
+            chosen=[e.chosen for e in events],
+            probability=[e.probability for e in events],
+            reward=[e.reward for e in events],
+        )
+
+
+_FIELDS = ("created_at", "context", "actions", "excluded", "ranking", "chosen", "probability", "reward")
+LoggedRow = Sequence[Any]
+"""One event as the log's columns, in `EventRows`' order (what follows them is not read): the
+JSON ones as their texts (str or bytes)."""
+
+
+def loads(text: str | bytes) -> Any:
+    """A JSON text of the log. The standard library's reader where orjson's refuses (NaN and
+    Infinity, which ``json.dumps`` writes): ``flatten`` then refuses those features, as before."""
+    try:
+        return orjson.loads(text)
+    except orjson.JSONDecodeError:
+        return json.loads(text)
+
+
+@dataclass
+class ActionSet:
+    """An offered action set (one text of the log's `actions`): ids, hashed features, groups."""
+
+    index: int
+    """Its own number in this evaluation (a key of the chunk's groups and of the sides)."""
+    ids: list[str]
+    features: list[HashedFeatures]
+    groups: list[int] | None = None
+    """The reward model's group of each action (its id's index in order of first use), set when an
+    event that offers it is first kept."""
+
+
+@dataclass(frozen=True)
+class Context:
+    """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``."""
+
+    shape: Shape
+    shape_index: int
+    hashes: list[int]
+    values: list[float]
+
+
+@dataclass
+class Chunk:
+    """The kept events of a chunk (n), their offered actions laid flat (m): event i's are
+    ``offsets[i]:offsets[i + 1]``; their contexts laid flat: event i's are
+    ``context_offsets[i]:context_offsets[i + 1]`` of ``context_hashes`` and ``context_values``."""
+
+    offsets: IntArray  # (n + 1,)
+    allowed: BoolArray  # (m,): not excluded
+    groups: IntArray  # (m,): the reward model's group of each action
+    served: FloatArray | None  # (m,): the ranking served (None: not asked for)
+    chosen: IntArray  # (n,): the served action, an index of the flat actions
+    rewards: FloatArray
+    probability: FloatArray
+    day: IntArray  # (n,): UTC days from the window's start
+    context_hashes: NDArray[np.uint64]
+    context_values: FloatArray
+    context_offsets: IntArray  # (n + 1,)
+    contexts: list[Context]
+    action_sets: list[ActionSet]
+
+    @property
+    def n(self) -> int:
+        return int(self.chosen.shape[0])
+
+    @property
+    def sizes(self) -> IntArray:
+        return np.diff(self.offsets)
+
+    def context_of(self, i: int) -> HashedFeatures:
+        """Event i's context as ``HashedFeatures.of`` makes it (for the scorers that go event by event)."""
+        c, at = self.contexts[i], int(self.context_offsets[i])
+        hashes, values = [], []
+        for _, count in c.shape:
+            hashes.append(self.context_hashes[at : at + count])
+            values.append(self.context_values[at : at + count])
+            at += count
+        return HashedFeatures(tuple(ns for ns, _ in c.shape), tuple(hashes), tuple(values))
+
+    def by_shape_and_actions(self) -> list[IntArray]:
+        """The events grouped by (context shape, action set), each group's event indices in order."""
+        keys = np.array([c.shape_index for c in self.contexts], np.int64) << 32
+        keys |= np.array([a.index for a in self.action_sets], np.int64)
+        _, inverse = np.unique(keys, return_inverse=True)
+        order = np.argsort(inverse, kind="stable")
+        bounds = np.flatnonzero(np.diff(inverse[order])) + 1
+        return np.split(order, bounds)
+
+    def context_columns(self, bits: int) -> FloatArray:
+        """The reward model's features: each context's hashed features summed into ``2**bits`` columns
+        (their hashes' low bits), then a constant 1 (the ridge's intercept: the last column)."""
+        width, n = 1 << bits, self.n
+        x = np.ones((n, width + 1))
+        if self.context_hashes.shape[0]:
+            column = (self.context_hashes & np.uint64(width - 1)).astype(np.int64)
+            rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(self.context_offsets))
+            x[:, :width] = np.bincount(rows * width + column, self.context_values, n * width).reshape(
+                -1, width
+            )
+        else:
+            x[:, :width] = 0.0
+        return x
+
+
+class _Kept(dict[Hashable, Any]):
+    """A dict of the entries made last: emptied when it reaches its size (cheaper than an LRU's
+    bookkeeping per lookup, and an application's texts repeat in bursts)."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def put(self, key: Hashable, value: T) -> T:
+        if len(self) >= self.size:
+            self.clear()
+        self[key] = value
+        return value
+
+
+class EventReader:
+    """Turns `EventRows` into `Chunk`s for one evaluation: its caches, and the action ids seen
+    (the reward model's groups, numbered in order of first use)."""
+
+    def __init__(self, window_start: datetime, day: timedelta, *, served: bool) -> None:
+        self.window_start, self.day, self.want_served = window_start, day, served
+        self.ids: dict[str, int] = {}
+        self._contexts = _Kept(KEPT)
+        self._action_sets = _Kept(KEPT)
+        self._allowed = _Kept(KEPT)
+        self._served = _Kept(KEPT)
+        self._shapes: dict[Shape, int] = {}
+        self._names: dict[str, dict[str, int]] = {}
+        self._action_set_count = 0
+
+    def chunk(self, rows: EventRows) -> tuple[Chunk | None, int]:
+        """The chunk of the rows' readable events, and how many were not (FeatureError: skipped)."""
+        kept: list[int] = []
+        contexts: list[Context] = []
+        action_sets: list[ActionSet] = []
+        sizes: list[int] = []
+        allowed: list[bool] = []
+        groups: list[int] = []
+        served: list[float] = []
+        hashes: list[int] = []
+        values: list[float] = []
+        widths: list[int] = []
+        # The loop of every event: lookups and appends only (a text seen before is not read again).
+        known_contexts, known_actions = self._contexts, self._action_sets
+        known_allowed, known_served, want_served = self._allowed, self._served, self.want_served
+        for i, (context_text, actions_text, excluded_text, ranking_text) in enumerate(
+            zip(rows.context, rows.actions, rows.excluded, rows.ranking, strict=True)
+        ):
+            try:  # the context first, then the actions, as the loop reads a rank request
+                context = known_contexts.get(context_text) or known_contexts.put(
+                    context_text, self._context(context_text)
+                )
+                action_set = known_actions.get(actions_text) or known_actions.put(
+                    actions_text, self._action_set(actions_text)
+                )
+            except FeatureError:
+                continue
+            kept.append(i)
+            contexts.append(context)
+            action_sets.append(action_set)
+            sizes.append(len(action_set.ids))
+            if action_set.groups is None:
+                action_set.groups = [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids]
+            groups.extend(action_set.groups)
+            key = (excluded_text, action_set.index)
+            allowed.extend(
+                known_allowed.get(key) or known_allowed.put(key, _allowed(excluded_text, action_set))
+            )
+            if want_served:
+                key = (ranking_text, action_set.index)
+                served.extend(
+                    known_served.get(key) or known_served.put(key, _served(ranking_text, action_set))
+                )
+            hashes.extend(context.hashes)
+            values.extend(context.values)
+            widths.append(len(context.hashes))
+        skipped = len(rows) - len(kept)
+        if not kept:
+            return None, skipped
+        pick: Callable[[Sequence[Any]], Sequence[Any]] = (
+            (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept])
+        )
+        offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+        start, day = self.window_start, self.day
+        return Chunk(
+            offsets=offsets,
+            allowed=np.array(allowed, dtype=np.bool_),
+            groups=np.array(groups, dtype=np.int64),
+            served=np.array(served, dtype=np.float64) if self.want_served else None,
+            chosen=offsets[:-1] + np.array(pick(rows.chosen), dtype=np.int64),
+            rewards=np.array(pick(rows.reward), dtype=np.float64),
+            probability=np.array(pick(rows.probability), dtype=np.float64),
+            day=np.array([(t - start) // day for t in pick(rows.created_at)], dtype=np.int64),
+            context_hashes=np.array(hashes, dtype=np.uint64),
+            context_values=np.array(values, dtype=np.float64),
+            context_offsets=np.concatenate(([0], np.cumsum(widths))).astype(np.int64),
+            contexts=contexts,
+            action_sets=action_sets,
+        ), skipped
+
+    def _context(self, text: str | bytes) -> Context:
+        obj = loads(text)
+        grouped = self._features(obj)
+        if grouped is None:  # a shape `_features` does not read: flatten's own reading
+            hf = HashedFeatures.of(flatten(obj))
+            grouped = {
+                ns: (h.tolist(), v.tolist())
+                for ns, h, v in zip(hf.namespaces, hf.hashes, hf.values, strict=True)
+            }
+        shape = tuple((ns, len(h)) for ns, (h, _) in grouped.items())
+        index = self._shapes.setdefault(shape, len(self._shapes))
+        return Context(
+            shape,
+            index,
+            [x for h, _ in grouped.values() for x in h],
+            [x for _, v in grouped.values() for x in v],
+        )
+
+    def _features(self, obj: Any) -> dict[str, tuple[list[int], list[float]]] | None:
+        """``flatten`` then ``HashedFeatures.of``, for a list of objects (or one) whose values are
+        numbers, strings, booleans, null, or objects of those; None for anything else (arrays,
+        deeper objects, non-finite numbers), which the caller hands to ``flatten``."""
+        items = [obj] if type(obj) is dict else obj
+        if type(items) is not list:
+            return None
+        groups: dict[str, tuple[list[int], list[float]]] = {}
+        for item in items:
+            if type(item) is not dict:
+                return None
+            for key, value in item.items():
+                if type(value) is dict:
+                    namespace, members = key, value.items()
+                else:
+                    namespace, members = "", ((key, value),)
+                group = groups.get(namespace)
+                names = self._names.get(namespace)
+                if names is None or len(names) >= NAMES_KEPT:
+                    names = self._names[namespace] = {}
+                for name, v in members:
+                    kind = type(v)
+                    if kind is float or kind is int:
+                        if v == 0:
+                            continue
+                        number = float(v)
+                        if number - number != 0.0:  # inf or NaN: flatten's FeatureError
+                            return None
+                    elif kind is str:
+                        name, number = f"{name}={v}", 1.0
+                    elif v is True:
+                        number = 1.0
+                    elif v is None or v is False:
+                        continue
+                    else:
+                        return None
+                    h = names.get(name)
+                    if h is None:
+                        h = names[name] = feature_hash(namespace, name)
+                    if group is None:
+                        group = groups[namespace] = ([], [])
+                    group[0].append(h)
+                    group[1].append(number)
+        return groups
+
+    def _action_set(self, text: str | bytes) -> ActionSet:
+        actions = loads(text)
+        features = [HashedFeatures.of(flatten(a["features"])) for a in actions]
+        self._action_set_count += 1
+        return ActionSet(self._action_set_count, [str(a["id"]) for a in actions], features)
+
+
+def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> list[bool]:
+    excluded = set(loads(excluded_text))
+    return [a not in excluded for a in action_set.ids]
+
+
+def _served(ranking_text: str | bytes, action_set: ActionSet) -> list[float]:
+    """The ranking's probability of each offered action (0 for one it does not list)."""
+    ranking = loads(ranking_text)  # map and itemgetter: C loops (a ranking is new in most events)
+    by_id = dict(zip(map(str, map(_ID, ranking)), map(float, map(_PROBABILITY, ranking)), strict=True))
+    return list(map(by_id.get, action_set.ids, repeat(0.0, len(action_set.ids))))
+
+
+_ID, _PROBABILITY = itemgetter("id"), itemgetter("probability")
+
+
+@dataclass(frozen=True)
+class Sides:
+    """The actions' side of phi (``Featurizer.action_side``) per featurizer, context shape and
+    action set, kept for those seen last."""
+
+    featurizer: Featurizer
+    kept: _Kept
+
+    @classmethod
+    def of(cls, featurizer: Featurizer) -> Sides:
+        return cls(featurizer, _Kept(KEPT))
+
+    def get(self, shape: Shape, shape_index: int, action_set: ActionSet) -> Any:
+        key = (shape_index, action_set.index)
+        return self.kept.get(key) or self.kept.put(
+            key, self.featurizer.action_side(shape, action_set.features, action_set.ids)
+        )
