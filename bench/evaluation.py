@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 import orjson
-from sqlalchemy import create_engine, text
+from sqlalchemy import create_engine, text, update
 
 ROOT = Path(__file__).resolve().parents[1]
 FEATURES, ACTIONS, FLOOR = 20, 10, 0.01
@@ -387,10 +387,9 @@ def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> 
         Personalizer(engine), "", name=f"bench {n}", start=start, end=end, policies=[], experiment=False
     )
     with engine.begin() as conn:  # one seed for every run, so that the old and new trees' results compare
-        table = PersonalizerEvaluation.__table__
         conn.execute(
-            table.update()
-            .where(table.c.id == evaluation.id)
+            update(PersonalizerEvaluation)
+            .where(PersonalizerEvaluation.id == evaluation.id)
             .values(request={**evaluation.request, "seed": 1})
         )
     engine.dispose()
@@ -427,7 +426,7 @@ def personalizer_result(url: str, evaluation_id: str) -> dict[str, Any]:
     engine.dispose()
     if status != "succeeded":
         raise SystemExit(f"evaluation {evaluation_id} {status}: {error}")
-    return result if isinstance(result, dict) else json.loads(result)  # type: ignore[no-any-return]
+    return result if isinstance(result, dict) else json.loads(result)
 
 
 def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
@@ -473,10 +472,8 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
         )
         for n in sizes:
             if old_tree and estimates[("old", n)]["events"] == n:
-                same = estimates[("old", n)] == estimates[("new", n)]
-                print(
-                    f"{n:,} events: the old and the new tree's results are {'identical' if same else 'DIFFERENT'}"
-                )
+                same = "identical" if estimates[("old", n)] == estimates[("new", n)] else "DIFFERENT"
+                print(f"{n:,} events: the old and the new tree's results are {same}")
         for n in sizes:
             for name, _ in trees:
                 result = estimates[(name, n)]

@@ -25,7 +25,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Text, and_, cast, or_, select
+from sqlalchemy import Connection, String, Text, and_, cast, or_, select, type_coerce
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -35,6 +35,7 @@ from service.personalizer.errors import PersonalizerError, bad_request, not_foun
 from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.offline import CandidateSpec, LoggedRow, evaluate_events
+from service.personalizer.offline_events import utc_datetime
 from service.personalizer.service import Personalizer
 from service.personalizer.vw_arguments import ArgumentsError, format_arguments, parse_arguments
 from service.queue import finish
@@ -286,10 +287,11 @@ class _WindowEvents:
             e.applied_at <= self.rewarded_before,
             e.applied_reward.is_not(None),
         ]
-        columns = (
-            e.created_at, *(cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking)),
-            e.chosen, e.probability, e.applied_reward, e.event_id,
-        )  # fmt: skip
+        # created_at untyped: SQLite's text of the UTC time (numpy parses a chunk of them at once, 40x
+        # cheaper than SQLAlchemy's parse of each row), PostgreSQL's driver's datetime.
+        texts = (cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking))
+        columns = (type_coerce(e.created_at, String).label("created_at"), *texts, e.chosen, e.probability,
+                   e.applied_reward, e.event_id)  # fmt: skip
         after: tuple[datetime, str] | None = None
         while True:
             query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
@@ -303,7 +305,7 @@ class _WindowEvents:
             yield from rows
             if len(rows) < CHUNK:
                 return
-            after = (rows[-1][0], rows[-1][-1])
+            after = (utc_datetime(rows[-1].created_at), rows[-1].event_id)
 
 
 def _optimal(policy_results: list[dict[str, Any]]) -> str | None:

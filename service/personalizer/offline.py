@@ -18,11 +18,14 @@ Candidates (`kind`):
   with its own settings (a policy's VW arguments: service/personalizer/vw_arguments.py), scored
   progressively: each event by the theta learned from the events before it.
 
-Two passes, memory flat in the window's size. Pass 1 reads the events in order, scores every
-candidate on a chunk of them (a learner learns as it goes), adds them to the reward model's sums,
-and spills the chunk's arrays to disk (service/evaluation/spool.py): per event the model's
-features, reward, mu and day, per offered action its group and each candidate's pi. Pass 2 replays
-them: the reward model's q, the weights, DR's control variate, the sums, the bootstrap, the days.
+Two passes, memory flat in the window's size. Pass 1 reads the events in order (the log's rows,
+their JSON as texts: service/personalizer/offline_events.py parses and hashes each distinct text
+once and lays a chunk's contexts flat), scores every candidate on a chunk of them (a fixed theta
+by numpy calls per group of events alike; a learner event by event, learning as it goes), adds
+them to the reward model's sums, and spills the chunk's arrays to disk
+(service/evaluation/spool.py): per event the model's features, reward, mu and day, per offered
+action its group and each candidate's pi. Pass 2 replays them: the reward model's q, the weights,
+DR's control variate, the sums, the bootstrap, the days.
 
 DR's reward model is the engine's cross-fitted ridge (service/evaluation/reward_model.py) with one
 group per action id, on the event's context features hashed into ``2**context_bits`` columns and a
@@ -151,13 +154,14 @@ class _Scorer:
         if kind == "theta":  # a fixed theta: the scores of events alike at once, then the softmaxes
             z = np.empty(int(chunk.offsets[-1]))
             for members in chunk.by_shape_and_actions():
-                first = int(members[0])
-                side = sides.get(chunk.contexts[first].shape, chunk.contexts[first].shape_index,
-                                 chunk.action_sets[first])  # fmt: skip
-                width = int(chunk.context_offsets[first + 1] - chunk.context_offsets[first])
+                one = int(members[0])  # the group's shape and action set are those of any member
+                side = sides.get(
+                    chunk.contexts[one].shape, chunk.contexts[one].shape_index, chunk.action_sets[one]
+                )
+                width = int(chunk.context_offsets[one + 1] - chunk.context_offsets[one])
                 at = chunk.context_offsets[members][:, None] + np.arange(width)
                 rows = self.featurizer.rows_alike(chunk.context_hashes[at], chunk.context_values[at], side)
-                k = int(sizes[first])
+                k = int(sizes[one])
                 z[(chunk.offsets[members][:, None] + np.arange(k)).ravel()] = ranking.scores(self.theta, rows)
             return self._softmax(z, chunk.offsets, chunk.allowed)
         pis = []  # a learner: each event by the theta of the events before it
@@ -228,7 +232,7 @@ def evaluate_events(
         it = iter(events)
         while True:  # pass 1
             ticker.check()
-            taken = list(islice(it, chunk))
+            taken: list[Any] = list(islice(it, chunk))
             if not taken:
                 break
             batch = EventRows.of(taken) if isinstance(taken[0], LoggedEvent) else EventRows.of_rows(taken)

@@ -20,9 +20,9 @@ else to ``flatten`` (tests/personalizer/test_offline_events.py checks that both 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from itertools import repeat
 from operator import itemgetter
 from typing import Any, TypeVar
@@ -63,7 +63,8 @@ class LoggedEvent:
 class EventRows:
     """Consecutive logged events as the log stores them: JSON texts, then numbers, one entry per event."""
 
-    created_at: Sequence[datetime]
+    created_at: Sequence[datetime] | Sequence[str]
+    """Aware datetimes, or ISO texts of UTC times without an offset (SQLite's storage of them)."""
     context: Sequence[str | bytes]
     actions: Sequence[str | bytes]
     """``[{"id", "features"}]`` as sent."""
@@ -284,7 +285,6 @@ class EventReader:
             (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept])
         )
         offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-        start, day = self.window_start, self.day
         return Chunk(
             offsets=offsets,
             allowed=np.array(allowed, dtype=np.bool_),
@@ -293,13 +293,23 @@ class EventReader:
             chosen=offsets[:-1] + np.array(pick(rows.chosen), dtype=np.int64),
             rewards=np.array(pick(rows.reward), dtype=np.float64),
             probability=np.array(pick(rows.probability), dtype=np.float64),
-            day=np.array([(t - start) // day for t in pick(rows.created_at)], dtype=np.int64),
+            day=self._days(pick(rows.created_at)),
             context_hashes=np.array(hashes, dtype=np.uint64),
             context_values=np.array(values, dtype=np.float64),
             context_offsets=np.concatenate(([0], np.cumsum(widths))).astype(np.int64),
             contexts=contexts,
             action_sets=action_sets,
         ), skipped
+
+    def _days(self, created: Sequence[datetime] | Sequence[str]) -> IntArray:
+        """Each time's whole days since the window's start (UTC days from its start)."""
+        if isinstance(created[0], str):  # SQLite's texts: numpy parses them all at once
+            naive = self.window_start.astimezone(UTC).replace(tzinfo=None)
+            since = np.array(created, dtype="datetime64[us]") - np.datetime64(naive, "us")
+            days: IntArray = (since // np.timedelta64(self.day)).astype(np.int64)
+            return days
+        start, day = self.window_start, self.day
+        return np.array([(t - start) // day for t in created], dtype=np.int64)  # type: ignore[operator]
 
     def _context(self, text: str | bytes) -> Context:
         obj = loads(text)
@@ -331,6 +341,7 @@ class EventReader:
             if type(item) is not dict:
                 return None
             for key, value in item.items():
+                members: Iterable[tuple[str, Any]]
                 if type(value) is dict:
                     namespace, members = key, value.items()
                 else:
@@ -369,6 +380,11 @@ class EventReader:
         features = [HashedFeatures.of(flatten(a["features"])) for a in actions]
         self._action_set_count += 1
         return ActionSet(self._action_set_count, [str(a["id"]) for a in actions], features)
+
+
+def utc_datetime(value: datetime | str) -> datetime:
+    """A time of `EventRows.created_at` as an aware datetime."""
+    return value if isinstance(value, datetime) else datetime.fromisoformat(value).replace(tzinfo=UTC)
 
 
 def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> list[bool]:

@@ -236,23 +236,19 @@ def test_an_evaluation_that_raises_fails_at_once_with_the_reason(
     assert run_one(loops) is None  # not retried
 
 
-@pytest.mark.parametrize(("chunk", "limit", "expected"), [(3, 100, 10), (3, 7, 7), (1000, 100, 10)])
-def test_the_window_is_read_in_chunks_once_each_and_cut_at_the_limit(
-    client: TestClient,
-    loops: Personalizer,
-    monkeypatch: pytest.MonkeyPatch,
-    chunk: int,
-    limit: int,
-    expected: int,
+@pytest.mark.parametrize("chunk", [3, 7, 1000])
+def test_the_window_is_read_in_chunks_once_each_and_whole(
+    client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch, chunk: int
 ) -> None:
+    """Until 2026-12-24 an evaluation stopped at 100,000 events (`truncated: true`); it streams the
+    whole window now, and `truncated` stays in the answer, always false."""
     monkeypatch.setattr(evaluations, "CHUNK", chunk)
-    monkeypatch.setattr(evaluations, "MAX_EVENTS", limit)
     _simulate(client.post, 10)
     created = _create(client).json()
     assert run_one(loops) == created["id"]
     done = client.get(f"{BASE}/evaluations/{created['id']}").json()
-    assert (done["events"], done["truncated"]) == (expected, expected < 10)
-    assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == expected
+    assert (done["events"], done["truncated"]) == (10, False)
+    assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == 10
 
 
 def test_a_worker_that_died_leaves_its_evaluation_to_another_after_the_lease(

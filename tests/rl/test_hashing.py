@@ -245,3 +245,32 @@ def test_rows_many_stacks_the_rows_of_each_request_as_rows_with_makes_them() -> 
             row += 1
     with pytest.raises(ValueError, match="context of shape"):
         featurizer.rows_many([HashedFeatures.of(flatten([{"q": {"z": 1.0, "y": 2.0}}]))], sides[:1])
+
+
+def test_rows_alike_are_rows_many_of_requests_sharing_one_side_bit_for_bit() -> None:
+    rng = random.Random(3)
+    for interactions in ((("*", "*"),), (), (("u", "*"),)):
+        featurizer = Featurizer(bits=10, interactions=interactions)
+        actions = [
+            HashedFeatures.of(flatten([{"t": {"k": float(k + 1)}, "s": "ab"[k % 2]}])) for k in range(4)
+        ]
+        contexts = [
+            HashedFeatures.of(
+                flatten([{"u": {"a": rng.random(), "b": rng.choice(["x", "y"])}, "c": 1.0 + i}])
+            )
+            for i in range(30)
+        ]
+        side = featurizer.action_side(contexts[0].shape, actions, ["w", "x", "y", "z"])
+        hashes = np.stack([np.concatenate(c.hashes) for c in contexts])
+        values = np.stack([np.concatenate(c.values) for c in contexts])
+        alike, many = featurizer.rows_alike(hashes, values, side), featurizer.rows_many(contexts, [side] * 30)
+        for got, want in (
+            (alike.indices, many.indices),
+            (alike.values, many.values),
+            (alike.starts, many.starts),
+        ):
+            assert got.tolist() == want.tolist()
+        theta = np.random.default_rng(0).normal(size=featurizer.dimension)
+        assert alike.dot(theta).tolist() == many.dot(theta).tolist()
+    with pytest.raises(ValueError, match="context of shape"):
+        featurizer.rows_alike(hashes[:, :1], values[:, :1], side)

@@ -1,0 +1,132 @@
+"""The offline evaluation's reader of logged events (service/personalizer/offline_events.py) makes
+what the loop's own readings make: ``flatten`` then ``HashedFeatures.of`` for a context, the served
+ranking and the mask of each offered action, whatever texts it has seen before."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import numpy as np
+import pytest
+
+from service.personalizer.offline_events import EventReader, EventRows, LoggedEvent
+from service.rl.hashing import FeatureError, HashedFeatures, flatten
+
+START = datetime(2026, 3, 1, tzinfo=UTC)
+
+
+def _value(rng: random.Random, depth: int) -> Any:
+    r = rng.random()
+    if r < 0.25:
+        return rng.choice(["x", "y", "z=1", ""])
+    if r < 0.5:
+        return rng.choice([0, 0.0, -0.0, 1, 2.5, -3, 10**20, 1e-300])
+    if r < 0.6:
+        return rng.choice([True, False, None])
+    if r < 0.7:
+        return rng.choice([[1.0, 0.0, 2.0], ["p", "q"], [{"a": 1.0}], []])
+    if r < 0.9 and depth < 2:
+        return {f"{rng.choice('abc')}{i}": _value(rng, depth + 1) for i in range(rng.randint(0, 3))}
+    return rng.random()
+
+
+def _context(rng: random.Random) -> Any:
+    items = [
+        {f"{rng.choice(['u', 'v', 'w', ''])}{i}": _value(rng, 0) for i in range(rng.randint(0, 3))}
+        for _ in range(rng.randint(0, 3))
+    ]
+    return items[0] if items and rng.random() < 0.2 else items
+
+
+def _grouped(features: HashedFeatures) -> tuple[Any, list[int], list[float]]:
+    return (
+        features.shape,
+        [int(h) for hashes in features.hashes for h in hashes],
+        [float(v) for values in features.values for v in values],
+    )
+
+
+def test_a_context_is_read_as_flatten_and_hashed_features_read_it() -> None:
+    rng = random.Random(4)
+    reader = EventReader(START, timedelta(days=1), served=False)
+    contexts = [_context(rng) for _ in range(3000)]
+    contexts += [[{"u": {"bad": math.nan}}], [{"u": {"bad": [math.inf]}}], [{"n": math.nan}], ["text"]]
+    read = 0
+    for context in contexts:
+        text = json.dumps(context)
+        try:
+            want = _grouped(HashedFeatures.of(flatten(context)))
+        except FeatureError:
+            with pytest.raises(FeatureError):
+                reader._context(text)
+            continue
+        got = reader._context(text)
+        assert (got.shape, got.hashes, got.values) == want, context
+        read += 1
+    assert read > 2500
+    fast = sum(reader._features(c) is not None for c in contexts)  # the common shape, read without flatten
+    assert 1000 < fast < read, fast
+
+
+def _event(rng: random.Random, t: int) -> LoggedEvent:
+    ids = rng.choice([["x", "y", "z"], ["x", "w"], ["a", "b", "c", "d"]])
+    excluded = rng.choice([[], [ids[0]], [ids[-1], "not offered"]])
+    served = {i: 0.0 if i in excluded else rng.random() for i in ids}
+    ranking = [{"id": i, "probability": p} for i, p in sorted(served.items(), key=lambda kv: -kv[1])]
+    return LoggedEvent(
+        created_at=START + timedelta(hours=7 * t),
+        context=[{"u": {"age": rng.random(), "kind": rng.choice("ab")}}]
+        if t % 9
+        else [{"u": {"x": math.nan}}],
+        actions=[{"id": i, "features": [{"topic": i}]} for i in ids],
+        excluded=excluded,
+        ranking=ranking[:-1] if t % 5 == 0 else ranking,  # a ranking that leaves an action out: 0
+        chosen=rng.randrange(len(ids)),
+        probability=0.5,
+        reward=rng.random(),
+    )
+
+
+def test_a_chunk_holds_each_kept_events_actions_mask_ranking_and_day_as_the_loop_reads_them() -> None:
+    rng = random.Random(5)
+    events = [_event(rng, t) for t in range(200)]
+    reader = EventReader(START, timedelta(days=1), served=True)
+    kept, ids = [], {}
+    for lo in range(0, len(events), 64):  # the same action sets and exclusions again and again
+        chunk, skipped = reader.chunk(EventRows.of(events[lo : lo + 64]))
+        assert chunk is not None
+        batch = [e for e in events[lo : lo + 64] if not math.isnan(e.context[0]["u"].get("x", 0.0))]
+        assert skipped == 64 - len(batch) if lo + 64 <= 200 else skipped == len(events[lo:]) - len(batch)
+        kept += batch
+        for i, e in enumerate(batch):
+            lo_i, hi_i = int(chunk.offsets[i]), int(chunk.offsets[i + 1])
+            by_id = {str(r["id"]): float(r["probability"]) for r in e.ranking}
+            action_ids = [str(a["id"]) for a in e.actions]
+            assert chunk.served is not None
+            assert chunk.served[lo_i:hi_i].tolist() == [by_id.get(a, 0.0) for a in action_ids]
+            assert chunk.allowed[lo_i:hi_i].tolist() == [a not in set(e.excluded) for a in action_ids]
+            assert chunk.groups[lo_i:hi_i].tolist() == [ids.setdefault(a, len(ids)) for a in action_ids]
+            assert int(chunk.chosen[i]) == lo_i + e.chosen
+            assert int(chunk.day[i]) == (e.created_at - START) // timedelta(days=1)
+            assert _grouped(chunk.context_of(i)) == _grouped(HashedFeatures.of(flatten(e.context)))
+    assert reader.ids == ids and len(kept) < len(events)
+
+
+def test_the_logs_rows_and_the_events_as_objects_make_the_same_chunk() -> None:
+    """The rows as SQLite hands them: times as the text of the UTC time, JSON as str or bytes."""
+    rng = random.Random(6)
+    events = [_event(rng, t) for t in range(1, 9)]
+    rows = [
+        (e.created_at.strftime("%Y-%m-%d %H:%M:%S.%f"), json.dumps(e.context).encode(), json.dumps(e.actions), json.dumps(e.excluded),
+         json.dumps(e.ranking).encode(), e.chosen, e.probability, e.reward, f"event-{k}")
+        for k, e in enumerate(events)
+    ]  # fmt: skip
+    a, _ = EventReader(START, timedelta(days=1), served=True).chunk(EventRows.of(events))
+    b, _ = EventReader(START, timedelta(days=1), served=True).chunk(EventRows.of_rows(rows))
+    assert a is not None and b is not None
+    for name in ("offsets", "allowed", "groups", "served", "chosen", "rewards", "day", "context_hashes"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
