@@ -25,7 +25,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, String, Text, and_, cast, or_, select, type_coerce
+from sqlalchemy import Connection, String, Text, cast, or_, select, type_coerce
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -281,7 +281,6 @@ class _WindowEvents:
         e, ev = PersonalizerEvent, self.evaluation
         where = [
             e.loop_id == ev.loop_id,
-            e.created_at >= ev.start_time,
             e.created_at < ev.end_time,
             e.applied_at.is_not(None),
             e.applied_at <= self.rewarded_before,
@@ -295,9 +294,14 @@ class _WindowEvents:
         after: tuple[datetime, str] | None = None
         while True:
             query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
-            if after is not None:  # the keyset, column by column: each bound takes its column's type
+            if after is None:
+                query = query.where(e.created_at >= ev.start_time)
+            else:  # the keyset, column by column (each bound takes its column's type); its time is the
+                # statement's only lower bound on created_at, so the index range starts there: with the
+                # window's start beside it, SQLite ranged from the start and every chunk scanned the
+                # index entries of the chunks before it (0.38 s a chunk 900,000 events in).
                 query = query.where(
-                    or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
+                    e.created_at >= after[0], or_(e.created_at > after[0], e.event_id > after[1])
                 )
             self._between_chunks()
             with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
