@@ -251,6 +251,21 @@ def test_the_window_is_read_in_chunks_once_each_and_whole(
     assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == 10
 
 
+def test_events_ranked_at_the_same_instant_are_read_once_each_across_chunks(
+    client: TestClient, loops: Personalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The keyset's ties: a chunk that ends inside a run of equal times goes on by event id."""
+    monkeypatch.setattr(evaluations, "CHUNK", 3)
+    _simulate(client.post, 10)
+    with loops.engine.begin() as conn:
+        conn.execute(update(PersonalizerEvent).values(created_at=utcnow() - timedelta(minutes=1)))
+    created = _create(client).json()
+    assert run_one(loops) == created["id"]
+    done = client.get(f"{BASE}/evaluations/{created['id']}").json()
+    assert done["events"] == 10
+    assert done["policyResults"][0]["totalSummary"]["ipsEstimatorDenominator"] == 10
+
+
 def test_a_worker_that_died_leaves_its_evaluation_to_another_after_the_lease(
     client: TestClient, loops: Personalizer
 ) -> None:

@@ -121,8 +121,9 @@ def test_the_logs_rows_and_the_events_as_objects_make_the_same_chunk() -> None:
     rng = random.Random(6)
     events = [_event(rng, t) for t in range(1, 9)]
     rows = [
-        (e.created_at.strftime("%Y-%m-%d %H:%M:%S.%f"), json.dumps(e.context).encode(), json.dumps(e.actions), json.dumps(e.excluded),
-         json.dumps(e.ranking).encode(), e.chosen, e.probability, e.reward, f"event-{k}")
+        (e.created_at.strftime("%Y-%m-%d %H:%M:%S.%f"), json.dumps(e.context).encode(), json.dumps(e.actions),
+         json.dumps(e.excluded), json.dumps(e.ranking).encode(), e.chosen, e.probability, e.reward,
+         f"event-{k}")
         for k, e in enumerate(events)
     ]  # fmt: skip
     a, _ = EventReader(START, timedelta(days=1), served=True).chunk(EventRows.of(events))
