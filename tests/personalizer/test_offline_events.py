@@ -4,6 +4,7 @@ ranking and the mask of each offered action, whatever texts it has seen before."
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import random
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from service.personalizer.offline import YOUNG_COLLECTIONS_EVERY, CandidateSpec, evaluate_events
 from service.personalizer.offline_events import EventReader, EventRows, LoggedEvent
 from service.rl.hashing import FeatureError, HashedFeatures, flatten
 
@@ -131,3 +133,18 @@ def test_the_logs_rows_and_the_events_as_objects_make_the_same_chunk() -> None:
     assert a is not None and b is not None
     for name in ("offsets", "allowed", "groups", "served", "chosen", "rewards", "day", "context_hashes"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_an_evaluation_collects_its_young_garbage_less_often_and_puts_the_threshold_back() -> None:
+    seen: list[int] = []
+
+    def watch() -> bool:
+        seen.append(gc.get_threshold()[0])
+        return False
+
+    before = gc.get_threshold()
+    events = [_event(random.Random(7), t) for t in range(1, 40)]
+    spec = CandidateSpec("Random", "", "Random", "uniform")
+    evaluate_events(events, [spec], seed=1, start=START, end=START + timedelta(days=30), should_stop=watch)
+    assert seen and set(seen) == {max(YOUNG_COLLECTIONS_EVERY, before[0])}
+    assert gc.get_threshold() == before
