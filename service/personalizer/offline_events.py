@@ -228,9 +228,9 @@ class EventReader:
         self._action_sets = _Kept(KEPT)
         self._allowed = _Kept(KEPT)
         self._served = _Kept(KEPT)
-        self._shapes: dict[Shape, int] = {}
+        self._shapes = _Kept(KEPT)
         self._names: dict[str, dict[str, int]] = {}
-        self._action_set_count = 0
+        self._action_set_count = self._shape_count = 0  # numbers that a cleared cache does not reuse
 
     def chunk(self, rows: EventRows) -> tuple[Chunk | None, int]:
         """The chunk of the rows' readable events, and how many were not (FeatureError: skipped)."""
@@ -321,7 +321,10 @@ class EventReader:
                 for ns, h, v in zip(hf.namespaces, hf.hashes, hf.values, strict=True)
             }
         shape = tuple((ns, len(h)) for ns, (h, _) in grouped.items())
-        index = self._shapes.setdefault(shape, len(self._shapes))
+        index = self._shapes.get(shape)
+        if index is None:
+            self._shape_count += 1
+            index = self._shapes.put(shape, self._shape_count)
         return Context(
             shape,
             index,
