@@ -34,6 +34,8 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.multislot.log import window_slot_events
+from service.personalizer.multislot.offline import evaluate_slot_events
 from service.personalizer.offline import CandidateSpec, LoggedRow, evaluate_events
 from service.personalizer.offline_events import utc_datetime
 from service.personalizer.service import Personalizer
@@ -48,6 +50,9 @@ log = logging.getLogger("service.personalizer")
 
 MAX_POLICIES = 10
 """Custom policies per evaluation (each is learned over the whole window)."""
+MAX_SLOT_EVENTS = 100_000
+"""Multi-slot events read per evaluation, the first of the window: their evaluation
+(service/personalizer/multislot/offline.py) holds them in memory, unlike the rank events' stream."""
 CHUNK = 5_000
 """Events read per query of the window (a short transaction each; the engine scores 1,000 at a time)."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
@@ -230,7 +235,8 @@ def evaluation_body(evaluation: PersonalizerEvaluation) -> dict[str, Any]:
         "policyResults": result.get("policyResults", []),
         "featureImportance": [],
     }
-    for key in ("optimalPolicy", "events", "skippedEvents", "observedMean", "truncated", "method"):
+    kept = ("optimalPolicy", "events", "skippedEvents", "observedMean", "truncated", "method", "multiSlot")
+    for key in kept:
         if key in result:
             body[key] = result[key]
     if evaluation.error is not None:
@@ -266,7 +272,7 @@ class _WindowEvents:
         self.rewarded_before = rewarded_before
         self._renewed = time.monotonic()
 
-    def _between_chunks(self) -> None:
+    def between_chunks(self) -> None:
         execution = self.execution
         if time.monotonic() - self._renewed >= execution.settings.checkpoint_interval:
             started = time.monotonic()
@@ -303,7 +309,7 @@ class _WindowEvents:
                 query = query.where(
                     e.created_at >= after[0], or_(e.created_at > after[0], e.event_id > after[1])
                 )
-            self._between_chunks()
+            self.between_chunks()
             with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
                 rows = session.connection().execute(query).all()
             yield from rows
@@ -342,9 +348,19 @@ def run_evaluation(execution: Execution) -> None:
         result = evaluate_events(
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
-        result["truncated"] = (
-            False  # the whole window (an evaluation stopped at 100,000 events until 2026-12-24)
-        )
+        result["truncated"] = False  # the whole window (until 2026-12-24 it stopped at 100,000 events)
+        multi_slot = list(
+            window_slot_events(
+                sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
+                datetime.fromisoformat(request["rewarded_before"]), limit=MAX_SLOT_EVENTS,
+                between_chunks=events.between_chunks,
+            )
+        )  # fmt: skip
+        if multi_slot:  # the multi-slot log's own report (service/personalizer/multislot/offline.py)
+            result["multiSlot"] = evaluate_slot_events(
+                multi_slot, specs, seed=int(request["seed"]), start=evaluation.start_time,
+                end=evaluation.end_time,
+            )  # fmt: skip
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         status, values = JobStatus.SUCCEEDED, {"result": result}
