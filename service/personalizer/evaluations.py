@@ -25,7 +25,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, and_, or_, select
+from sqlalchemy import Connection, String, Text, cast, or_, select, type_coerce
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -36,7 +36,8 @@ from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.multislot.log import window_slot_events
 from service.personalizer.multislot.offline import evaluate_slot_events
-from service.personalizer.offline import CandidateSpec, LoggedEvent, evaluate_events
+from service.personalizer.offline import CandidateSpec, LoggedRow, evaluate_events
+from service.personalizer.offline_events import utc_datetime
 from service.personalizer.service import Personalizer
 from service.personalizer.vw_arguments import ArgumentsError, format_arguments, parse_arguments
 from service.queue import finish
@@ -49,9 +50,11 @@ log = logging.getLogger("service.personalizer")
 
 MAX_POLICIES = 10
 """Custom policies per evaluation (each is learned over the whole window)."""
-MAX_EVENTS = 100_000
-"""Events read per evaluation: the first this many of the window (the result says when it was cut)."""
-CHUNK = 1_000
+MAX_SLOT_EVENTS = 100_000
+"""Multi-slot events read per evaluation, the first of the window: their evaluation
+(service/personalizer/multislot/offline.py) holds them in memory, unlike the rank events' stream."""
+CHUNK = 5_000
+"""Events read per query of the window (a short transaction each; the engine scores 1,000 at a time)."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
@@ -250,10 +253,11 @@ class _Stopped(Exception):
 
 class _WindowEvents:
     """The window's learned-from events, oldest first, read by keyset in chunks of CHUNK (one short
-    transaction each) as the evaluation consumes them, so memory holds one chunk of events. Between
-    chunks it renews the job's lease (at most every checkpoint interval; the worker's heartbeat
-    renews it too) and raises _Stopped when the worker is to stop (cancel, shutdown, lease lost).
-    `truncated`: the window held more than MAX_EVENTS."""
+    transaction each) as the evaluation consumes them, so memory holds one chunk of events: only
+    the columns the evaluation reads, the JSON ones as their text (service/personalizer/
+    offline_events.py parses each distinct text once). Between chunks it renews the job's lease (at
+    most every checkpoint interval; the worker's heartbeat renews it too) and raises _Stopped when
+    the worker is to stop (cancel, shutdown, lease lost)."""
 
     def __init__(
         self,
@@ -266,7 +270,6 @@ class _WindowEvents:
         self.sessions = sessions
         self.evaluation = evaluation
         self.rewarded_before = rewarded_before
-        self.truncated = False
         self._renewed = time.monotonic()
 
     def between_chunks(self) -> None:
@@ -280,40 +283,39 @@ class _WindowEvents:
         if execution.stop_reason() is not None:
             raise _Stopped
 
-    def __iter__(self) -> Iterator[LoggedEvent]:
+    def __iter__(self) -> Iterator[LoggedRow]:
         e, ev = PersonalizerEvent, self.evaluation
         where = [
             e.loop_id == ev.loop_id,
-            e.created_at >= ev.start_time,
             e.created_at < ev.end_time,
             e.applied_at.is_not(None),
             e.applied_at <= self.rewarded_before,
             e.applied_reward.is_not(None),
         ]
-        read = 0
+        # created_at untyped: SQLite's text of the UTC time (numpy parses a chunk of them at once, 40x
+        # cheaper than SQLAlchemy's parse of each row), PostgreSQL's driver's datetime.
+        texts = (cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking))
+        columns = (type_coerce(e.created_at, String).label("created_at"), *texts, e.chosen, e.probability,
+                   e.applied_reward, e.event_id)  # fmt: skip
         after: tuple[datetime, str] | None = None
         while True:
-            query = select(e).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
-            if after is not None:  # the keyset, column by column: each bound takes its column's type
+            query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
+            if after is None:
+                query = query.where(e.created_at >= ev.start_time)
+            else:  # the keyset, column by column (each bound takes its column's type); its time is the
+                # statement's only lower bound on created_at, so the index range starts there: with the
+                # window's start beside it, SQLite ranged from the start and every chunk scanned the
+                # index entries of the chunks before it (0.38 s a chunk 900,000 events in).
                 query = query.where(
-                    or_(e.created_at > after[0], and_(e.created_at == after[0], e.event_id > after[1]))
+                    e.created_at >= after[0], or_(e.created_at > after[0], e.event_id > after[1])
                 )
             self.between_chunks()
-            with transaction(self.sessions) as session:
-                rows = list(session.scalars(query))
-            for r in rows:
-                if read == MAX_EVENTS:
-                    self.truncated = True
-                    return
-                read += 1
-                yield LoggedEvent(
-                    created_at=r.created_at, context=r.context, actions=r.actions, excluded=r.excluded,
-                    ranking=r.ranking, chosen=r.chosen, probability=r.probability,
-                    reward=float(r.applied_reward or 0.0),
-                )  # fmt: skip
+            with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
+                rows = session.connection().execute(query).all()
+            yield from rows
             if len(rows) < CHUNK:
                 return
-            after = (rows[-1].created_at, rows[-1].event_id)
+            after = (utc_datetime(rows[-1].created_at), rows[-1].event_id)
 
 
 def _optimal(policy_results: list[dict[str, Any]]) -> str | None:
@@ -346,11 +348,11 @@ def run_evaluation(execution: Execution) -> None:
         result = evaluate_events(
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
-        result["truncated"] = events.truncated
+        result["truncated"] = False  # the whole window (until 2026-12-24 it stopped at 100,000 events)
         multi_slot = list(
             window_slot_events(
                 sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
-                datetime.fromisoformat(request["rewarded_before"]), limit=MAX_EVENTS,
+                datetime.fromisoformat(request["rewarded_before"]), limit=MAX_SLOT_EVENTS,
                 between_chunks=events.between_chunks,
             )
         )  # fmt: skip

@@ -134,7 +134,7 @@ def evaluate_slot_events(
 ) -> dict[str, Any]:
     """`multiSlot` of an evaluation: `firstSlot` (the single-slot engine's `policyResults` of the
     first slots) and `allSlots` (each candidate's per-slot cumulative estimate)."""
-    logged = list(events)  # at most the evaluation's MAX_EVENTS, each a few kB
+    logged = list(events)  # at most the evaluation's MAX_SLOT_EVENTS, each a few kB
     first = evaluate_events(
         [f for e in logged if (f := e.first_slot()) is not None], specs, seed=seed, start=start, end=end,
         settings=settings,
