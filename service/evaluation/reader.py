@@ -84,11 +84,11 @@ class LogReader:
         # SQLAlchemy stores SQLite datetimes as this text (UTC); PostgreSQL takes the aware datetime.
         return value if self.postgres else value.astimezone(UTC).strftime("%Y-%m-%d %H:%M:%S.%f")
 
-    def _where(self) -> tuple[str, list[Any]]:
+    def _where(self, *, since: bool = True) -> tuple[str, list[Any]]:
         m, w = self.mark, self.window
         sql = [f"policy_id = {m}", "reward IS NOT NULL", f"rewarded_at <= {m}", f"created_at < {m}"]
         params: list[Any] = [w.policy_id, self._time(w.rewarded_before), self._time(w.until)]
-        if w.since is not None:
+        if since and w.since is not None:
             sql.append(f"created_at >= {m}")
             params.append(self._time(w.since))
         if w.min_version is not None:
@@ -124,6 +124,10 @@ class LogReader:
         m, n = self.mark, int(self.chunk_rows)
         after, after_params = "", list[Any]()
         while True:
+            # After the first chunk the keyset is the only lower bound on created_at (the last row
+            # read was at or after `since`): beside `created_at >= since` SQLite ranged the index
+            # from `since` and skipped up to the key row by row, each chunk again (measured on
+            # 600,000 rows: 0.30 s a chunk near the end, against 0.002 s on the keyset alone).
             # The LIMIT is what ends the index scan: SQLite uses one side of a row-value range as
             # the range, so a statement bounded by a key above it read on to the window's end.
             rows = self._fetch(
@@ -135,6 +139,8 @@ class LogReader:
                 yield rows
             if len(rows) < n:
                 return
+            if not after:
+                where, params = self._where(since=False)
             after, after_params = f" AND (created_at, id) > ({m}, {m})", [rows[-1][5], rows[-1][6]]
 
     def _fetch(self, sql: str, params: list[Any]) -> list[Any]:

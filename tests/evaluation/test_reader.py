@@ -60,3 +60,24 @@ def test_actions_of_every_shape_are_read_and_bad_ones_refused() -> None:
     for bad in (["[1]", "[]"], ["[1]", "[1,2]"], ["[1.5]"], ['["a"]']):
         with pytest.raises(EvaluationInputError):
             _index_rows(bad)
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 4, 1000])
+def test_a_window_with_a_start_reads_each_decision_from_it_once_in_order(
+    client: TestClient, database_url: str, chunk_rows: int
+) -> None:
+    """After the first chunk the keyset alone bounds the start: no decision before `since` is read
+    and none after it is missed or read twice."""
+    policy_id = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+    start = utcnow() - timedelta(hours=1)
+    rows = [{"state": [1.0], "actions": [i % 3], "probability": 1 / 3, "reward": float(i)} for i in range(20)]
+    write_log(database_url, policy_id, rows, start=start)  # a millisecond apart
+    reader_engine = make_engine(database_url)
+    try:
+        later = utcnow() + timedelta(minutes=1)
+        since = start + timedelta(milliseconds=7)
+        reader = LogReader(reader_engine, Window(policy_id, since, later, later), chunk_rows=chunk_rows)
+        assert [float(r) for c in reader.chunks() for r in c.rewards] == [float(i) for i in range(7, 20)]
+        assert reader.count() == 13
+    finally:
+        reader_engine.dispose()
