@@ -16,8 +16,11 @@ different rows without waiting (the losing candidate stays locked only until thi
 commits, and is skipped meanwhile); on SQLite the statement runs in a `BEGIN IMMEDIATE`
 transaction (service/db.py), which already makes it the only writer. On PostgreSQL the
 `job_executions` row is inserted by a CTE of the same statement (one round trip); on SQLite by a
-second statement of the transaction. Times are computed
-in Python and bound as parameters, so the same SQL runs on both; the statements are built once.
+second statement of the transaction. Times are computed in Python and bound as parameters, so
+the same SQL runs on both; the statements are built once.
+
+A worker's next claim usually rides on the end of its last job: on PostgreSQL its CTEs join the
+statement that ends the job (service/queue/finish.py), so a short job costs one round trip less.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from sqlalchemy import Connection, String, bindparam, func, insert, select, update
+from sqlalchemy import CTE, Connection, String, Update, bindparam, func, insert, select, update
 
 from service.db import UTCDateTime, utcnow
 from service.queue.lease import Lease, expiry
@@ -49,68 +52,21 @@ class Claimed:
     error: str | None
 
 
-@cache
-def _statements(dialect: str) -> tuple[Any, Any | None]:
-    """The claim (and, on SQLite, the execution's insert), built once per dialect with bound
-    parameters: building these constructs cost more than running them (a profile of 500 empty
-    jobs on PostgreSQL: 2.0 s of 4.0 s in claim(), most of it in SQLAlchemy's column collections)."""
-    now = bindparam("now", type_=UTCDateTime())
-    expires = bindparam("expires", type_=UTCDateTime())
-    token = bindparam("token", type_=String())
-    order = (jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
+@dataclass(frozen=True)
+class NextClaim:
+    """A claim asked of a statement that also does something else (finish.end: end a job and claim the
+    worker's next one in one round trip)."""
 
-    def first(*where: Any) -> Any:
-        return (
-            select(jobs.c.id)
-            .where(*where)
-            .order_by(*order)
-            .limit(1)
-            .with_for_update(skip_locked=True)  # rendered on PostgreSQL only
-            .scalar_subquery()
-        )
+    worker: str
+    lease_seconds: float
 
-    queued = first(jobs.c.status == JobStatus.QUEUED.value, jobs.c.run_after <= now)
-    expired = first(jobs.c.status == JobStatus.RUNNING.value, jobs.c.lease_expires_at < now)
-    next_id = (
-        select(jobs.c.id).where(jobs.c.id.in_([queued, expired])).order_by(*order).limit(1).scalar_subquery()
-    )
-    claiming = (
-        update(jobs)
-        .where(jobs.c.id == next_id)
-        .values(
-            status=JobStatus.RUNNING.value,
-            lease_owner=token,
-            lease_expires_at=expires,
-            attempts=jobs.c.attempts + 1,
-            started_at=func.coalesce(jobs.c.started_at, now),
-        )
-        .returning(*RETURNED)
-    )
-    if dialect != "postgresql":
-        execution = executions.insert().values(
-            id=token,
-            job_id=bindparam("job_id"),
-            worker=bindparam("worker"),
-            attempt=bindparam("attempt"),
-            started_at=now,
-            lease_expires_at=expires,
-        )
-        return claiming, execution
-    # One round trip: the execution row is inserted by a data-modifying CTE of the claim.
-    claimed = claiming.cte("claimed")
-    execution_cte = (
-        insert(executions)
-        .from_select(
-            ["id", "job_id", "worker", "attempt", "started_at", "lease_expires_at"],
-            select(
-                token, claimed.c.id, bindparam("worker", type_=String()), claimed.c.attempts, now, expires
-            ),
-        )
-        .returning(executions.c.id)
-        .cte("execution")
-    )
-    return select(claimed).add_cte(execution_cte), None
 
+# The claim's parameters are named `claim_*`, so that its CTEs can share a statement with a job's end.
+_NOW = bindparam("claim_now", type_=UTCDateTime())
+_EXPIRES = bindparam("claim_expires", type_=UTCDateTime())
+_TOKEN = bindparam("claim_token", type_=String())
+_WORKER = bindparam("claim_worker", type_=String())
+_ORDER = (jobs.c.priority.desc(), jobs.c.created_at, jobs.c.id)
 
 RETURNED = (
     jobs.c.id,
@@ -124,20 +80,92 @@ RETURNED = (
 )
 
 
-def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | None:
-    """Lease the next job to `worker` and record the execution, or None when nothing is claimable."""
+def claiming(*exclude: Any) -> Update:
+    """The UPDATE that leases the best claimable job (not matching `exclude`), RETURNING the job."""
+
+    def first(*where: Any) -> Any:
+        return (
+            select(jobs.c.id)
+            .where(*where, *exclude)
+            .order_by(*_ORDER)
+            .limit(1)
+            .with_for_update(skip_locked=True)  # rendered on PostgreSQL only
+            .scalar_subquery()
+        )
+
+    queued = first(jobs.c.status == JobStatus.QUEUED.value, jobs.c.run_after <= _NOW)
+    expired = first(jobs.c.status == JobStatus.RUNNING.value, jobs.c.lease_expires_at < _NOW)
+    next_id = (
+        select(jobs.c.id).where(jobs.c.id.in_([queued, expired])).order_by(*_ORDER).limit(1).scalar_subquery()
+    )
+    return (
+        update(jobs)
+        .where(jobs.c.id == next_id)
+        .values(
+            status=JobStatus.RUNNING.value,
+            lease_owner=_TOKEN,
+            lease_expires_at=_EXPIRES,
+            attempts=jobs.c.attempts + 1,
+            started_at=func.coalesce(jobs.c.started_at, _NOW),
+        )
+        .returning(*RETURNED)
+    )
+
+
+def recording(claimed: CTE) -> CTE:
+    """PostgreSQL: the `job_executions` row of the `claimed` CTE's job, as a data-modifying CTE."""
+    return (
+        insert(executions)
+        .from_select(
+            ["id", "job_id", "worker", "attempt", "started_at", "lease_expires_at"],
+            select(_TOKEN, claimed.c.id, _WORKER, claimed.c.attempts, _NOW, _EXPIRES),
+        )
+        .returning(executions.c.id)
+        .cte("claimed_execution")
+    )
+
+
+_EXECUTION = executions.insert().values(
+    id=_TOKEN,
+    job_id=bindparam("claim_job_id"),
+    worker=_WORKER,
+    attempt=bindparam("claim_attempt"),
+    started_at=_NOW,
+    lease_expires_at=_EXPIRES,
+)
+"""SQLite: the execution's row, by a second statement of the claim's transaction."""
+
+
+@cache
+def _statement(dialect: str) -> Any:
+    """The claim, built once per dialect: building these constructs cost more than running them (a
+    profile of 500 empty jobs on PostgreSQL: 2.0 s of 4.0 s in claim(), most of it in SQLAlchemy's
+    column collections). On PostgreSQL it records the execution too (one round trip)."""
+    if dialect != "postgresql":
+        return claiming()
+    claimed = claiming().cte("claimed")
+    return select(claimed).add_cte(recording(claimed))
+
+
+def params(worker: str, lease_seconds: float) -> dict[str, Any]:
+    """The claim's parameters: the time, the lease's end and its new token."""
     now = utcnow()
-    token = f"{worker}/{uuid.uuid4().hex[:12]}"
-    expires = expiry(lease_seconds, now)
-    claiming, execution = _statements(conn.dialect.name)
-    params = {"now": now, "expires": expires, "token": token, "worker": worker}
-    row = conn.execute(claiming, params).first()
-    if row is None:
-        return None
-    if execution is not None:
-        conn.execute(execution, {**params, "job_id": row.id, "attempt": row.attempts})
+    return {
+        "claim_now": now,
+        "claim_expires": expiry(lease_seconds, now),
+        "claim_token": f"{worker}/{uuid.uuid4().hex[:12]}",
+        "claim_worker": worker,
+    }
+
+
+def received(conn: Connection, row: Any, params: dict[str, Any]) -> Claimed:
+    """The claimed `row` as its worker receives it; on SQLite, its execution recorded first."""
+    if conn.dialect.name != "postgresql":
+        conn.execute(_EXECUTION, {**params, "claim_job_id": row.id, "claim_attempt": row.attempts})
     return Claimed(
-        lease=Lease(job_id=row.id, token=token, worker=worker, attempt=row.attempts),
+        lease=Lease(
+            job_id=row.id, token=params["claim_token"], worker=params["claim_worker"], attempt=row.attempts
+        ),
         task=row.task,
         payload=row.payload,
         checkpoint=row.checkpoint,
@@ -146,3 +174,10 @@ def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | N
         cancel_requested=bool(row.cancel_requested),
         error=row.error,
     )
+
+
+def claim(conn: Connection, *, worker: str, lease_seconds: float) -> Claimed | None:
+    """Lease the next job to `worker` and record the execution, or None when nothing is claimable."""
+    values = params(worker, lease_seconds)
+    row = conn.execute(_statement(conn.dialect.name), values).first()
+    return None if row is None else received(conn, row, values)

@@ -41,7 +41,7 @@ from service.db import make_engine
 from service.errors import Unavailable, database_refusal
 from service.observability import context
 from service.queue import finish, presence
-from service.queue.claim import Claimed, claim
+from service.queue.claim import Claimed, NextClaim, claim
 from service.queue.finish import OnEnd
 from service.queue.lease import LeaseLost, renew
 from service.queue.models import JobStatus
@@ -89,7 +89,7 @@ class Execution:
 
     def end(self, conn: Connection, status: JobStatus, *, values: dict[str, Any] | None = None) -> None:
         """Give the job its final status (and run the task's `on_end`), in `conn`'s transaction."""
-        finish.end(conn, self.lease, status, on_end=self.worker.on_end_of(self.claimed), values=values)
+        self.worker.end(conn, self.claimed, status, values=values)
 
     def renew(self, conn: Connection, values: dict[str, object] | None = None) -> None:
         """Renew the lease, writing `values` to the job with it; notes a cancel request."""
@@ -152,6 +152,15 @@ training job does not delay it; returns how many things it did. Module-level fun
 Task's, so that a supervisor can hand them to the processes it spawns."""
 
 
+@dataclass
+class _Final:
+    """A final transaction under way: its connection, and the next job it claimed (if it did)."""
+
+    conn: Connection | None = None
+    claimed: Claimed | None = None
+    claimed_once: bool = False  # its claim was made (with the job's end): not again at its end
+
+
 class Worker:
     def __init__(
         self,
@@ -179,6 +188,7 @@ class Worker:
         self._current_lock = threading.Lock()
         self._parent = os.getppid() if exit_with_parent else None
         self._next: Claimed | None = None  # claimed by the last job's final transaction
+        self._final: _Final | None = None  # the final transaction under way
         self._next_at = 0.0  # when that transaction began
         self._may_chain = True  # False once the loop will not run another job
         self._done = 0
@@ -186,14 +196,36 @@ class Worker:
 
     @contextmanager
     def final_transaction(self) -> Iterator[Connection]:
-        """A transaction that ends a job and claims the next one (if the loop goes on) before it commits."""
-        claimed = None
+        """A transaction that ends a job and claims the next one (if the loop goes on) before it commits:
+        with the job's end when that is written by `end` (one statement on PostgreSQL), else last."""
+        final = _Final()
         started = time.monotonic()
         with self.engine.begin() as conn:
-            yield conn
-            if self._next is None and self._may_chain and not self.stopping and not self._orphaned():
-                claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
-        self._next, self._next_at = claimed, started  # only once committed
+            final.conn, self._final = conn, final
+            try:
+                yield conn
+                if not final.claimed_once and self._chains():
+                    final.claimed = claim(conn, worker=self.name, lease_seconds=self.settings.lease_seconds)
+            finally:
+                self._final = None
+        self._next, self._next_at = final.claimed, started  # only once committed
+
+    def end(
+        self, conn: Connection, claimed: Claimed, status: JobStatus, *, values: dict[str, Any] | None = None
+    ) -> None:
+        """End the claimed job in `conn`'s transaction; in a final transaction, claim the next with it."""
+        final = self._final
+        chain = final is not None and final.conn is conn and not final.claimed_once and self._chains()
+        then = NextClaim(self.name, self.settings.lease_seconds) if chain else None
+        next_job = finish.end(
+            conn, claimed.lease, status, on_end=self.on_end_of(claimed), values=values, then_claim=then
+        )
+        if chain and final is not None:
+            final.claimed, final.claimed_once = next_job, True
+
+    def _chains(self) -> bool:
+        """Whether a job's final transaction claims the next: the loop goes on, and none is claimed yet."""
+        return self._next is None and self._may_chain and not self.stopping and not self._orphaned()
 
     def on_end_of(self, claimed: Claimed) -> OnEnd:
         """The `on_end` of the claimed job's task (nothing, for a task this worker does not know)."""
@@ -290,7 +322,7 @@ class Worker:
         try:
             if claimed.cancel_requested:
                 with self.final_transaction() as conn:
-                    finish.end(conn, lease, JobStatus.CANCELLED, on_end=self.on_end_of(claimed))
+                    self.end(conn, claimed, JobStatus.CANCELLED)
                 return
             if claimed.attempts > claimed.max_attempts:
                 # The previous attempt's worker died holding the job: that lost lease was the last attempt.
@@ -299,9 +331,7 @@ class Worker:
                     "(killed or stalled)" + (f"; earlier: {claimed.error}" if claimed.error else "")
                 )
                 with self.final_transaction() as conn:
-                    finish.end(
-                        conn, lease, JobStatus.FAILED, on_end=self.on_end_of(claimed), values={"error": error}
-                    )
+                    self.end(conn, claimed, JobStatus.FAILED, values={"error": error})
                 return
             execution = Execution(self, claimed, claimed_at=claimed_at)
             with self._current_lock:
