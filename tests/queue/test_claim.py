@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import timedelta
 
 import pytest
-from sqlalchemy import select, update
+from sqlalchemy import Engine, select, update
 
 from service.auth.caller import ANONYMOUS
 from service.config import Settings
@@ -14,7 +14,7 @@ from service.jobs import service
 from service.jobs.repository import policies, release_policy
 from service.jobs.schemas import JobCreate
 from service.queue import finish
-from service.queue.claim import claim
+from service.queue.claim import NextClaim, claim
 from service.queue.lease import LeaseLost
 from service.queue.models import JobStatus
 from service.queue.tables import executions, jobs
@@ -83,3 +83,76 @@ def test_ending_under_a_lost_lease_changes_nothing(settings: Settings, database_
     engine.dispose()
     assert job.status == "succeeded" and job.lease_owner is None and job.finished_at is not None
     assert outcome == "succeeded" and locked is None
+
+
+def _training_jobs(engine: Engine, settings: Settings, count: int) -> list[str]:
+    with transaction(make_sessionmaker(engine)) as s:
+        return [
+            service.create_job(
+                s, JobCreate(environment="hello_world", epochs=1, seed=i), settings, caller=ANONYMOUS
+            ).id
+            for i in range(count)
+        ]
+
+
+def test_a_jobs_end_claims_the_next_in_its_transaction(settings: Settings, database_url: str) -> None:
+    """`then_claim`: the end and the next claim (with its execution) commit together; the job being
+    ended is never its own next, even with its lease expired (a late heartbeat)."""
+    engine = make_engine(database_url)
+    first_id, second_id = _training_jobs(engine, settings, 2)
+    with engine.begin() as conn:
+        first = claim(conn, worker="w", lease_seconds=60)
+        assert first is not None and first.lease.job_id == first_id
+        conn.execute(
+            update(jobs).where(jobs.c.id == first_id).values(lease_expires_at=utcnow() - timedelta(1))
+        )
+    with engine.begin() as conn:
+        second = finish.end(
+            conn, first.lease, JobStatus.SUCCEEDED, on_end=release_policy, then_claim=NextClaim("w", 60)
+        )
+    assert second is not None and second.lease.job_id == second_id and second.attempts == 1
+    assert second.task == "training" and second.checkpoint is None and not second.cancel_requested
+    with engine.begin() as conn:
+        last = finish.end(
+            conn, second.lease, JobStatus.SUCCEEDED, on_end=release_policy, then_claim=NextClaim("w", 60)
+        )
+    assert last is None  # nothing left to claim
+    with engine.connect() as conn:
+        rows = {r.id: r for r in conn.execute(select(jobs))}
+        outcomes = {
+            r.job_id: (r.id, r.worker, r.attempt, r.outcome)
+            for r in conn.execute(select(executions).order_by(executions.c.started_at))
+        }
+        locked = conn.scalars(select(policies.c.training_job_id)).all()
+    engine.dispose()
+    assert rows[first_id].status == rows[second_id].status == "succeeded"
+    assert rows[second_id].started_at is not None and rows[second_id].lease_owner is None
+    assert outcomes == {
+        first_id: (first.lease.token, "w", 1, "succeeded"),
+        second_id: (second.lease.token, "w", 1, "succeeded"),
+    }
+    assert locked == [None, None]
+
+
+def test_an_end_under_a_lost_lease_claims_nothing(settings: Settings, database_url: str) -> None:
+    engine = make_engine(database_url)
+    first_id, second_id = _training_jobs(engine, settings, 2)
+    with engine.begin() as conn:
+        first = claim(conn, worker="a", lease_seconds=60)
+        assert first is not None and first.lease.job_id == first_id
+        conn.execute(
+            update(jobs).where(jobs.c.id == first_id).values(lease_expires_at=utcnow() - timedelta(1))
+        )
+    with engine.begin() as conn:
+        again = claim(conn, worker="b", lease_seconds=60)
+        assert again is not None and again.lease.job_id == first_id
+    with pytest.raises(LeaseLost), engine.begin() as conn:
+        finish.end(
+            conn, first.lease, JobStatus.SUCCEEDED, on_end=release_policy, then_claim=NextClaim("a", 60)
+        )
+    with engine.connect() as conn:
+        rows = {r.id: r for r in conn.execute(select(jobs))}
+        claims = conn.scalars(select(executions.c.job_id)).all()
+    engine.dispose()
+    assert rows[second_id].status == "queued" and rows[second_id].attempts == 0
+    assert rows[first_id].lease_owner == again.lease.token and sorted(claims) == [first_id, first_id]
