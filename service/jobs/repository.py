@@ -14,6 +14,7 @@ from service.db import utcnow
 from service.jobs.models import JobEpoch, TrainingJob
 from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
+from service.queue.finish import ends_with
 from service.queue.models import JobExecution, JobStatus
 from service.queue.tables import jobs
 from service.rl.reinforce import EpochRecord
@@ -88,6 +89,7 @@ _RELEASE_POLICY = (
 )
 
 
+@ends_with(_RELEASE_POLICY)  # on PostgreSQL, inside the statement that ends the job
 def release_policy(conn: Connection, job_id: str) -> None:
     """A job ended: its policy takes rewards again (the queue runs this in the job's last transaction).
     Built once: it is on every job's end, and building costs more than running it (queue/claim.py)."""

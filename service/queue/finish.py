@@ -3,15 +3,20 @@
 A job that ends runs its task's `on_end` in the same transaction: training gives the job's policy
 back there (`policies.training_job_id` cleared), so the policy takes rewards again and its final
 theta serves decisions at once, or neither happens.
+
+On PostgreSQL a job's end is one statement: the job's and its execution's updates, the worker's next
+claim, and an `on_end` declared as one statement (`ends_with`), as data-modifying CTEs. With the
+transaction's BEGIN and COMMIT, an empty training job costs three round trips.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from datetime import datetime, timedelta
 from functools import cache
 from typing import Any, Protocol
 
-from sqlalchemy import CTE, Connection, Select, bindparam, select, true, update
+from sqlalchemy import Connection, Select, Update, bindparam, select, true, update
 
 from service.db import utcnow
 from service.queue import claim
@@ -27,6 +32,23 @@ class OnEnd(Protocol):
     row, so only under a lease still held)."""
 
     def __call__(self, conn: Connection, job_id: str) -> None: ...
+
+
+_STATEMENT_OF: dict[OnEnd, Update] = {}
+
+
+def ends_with(statement: Update) -> Callable[[OnEnd], OnEnd]:
+    """Declares that the decorated `on_end` runs only `statement` (an UPDATE of the feature's own
+    tables, never the queue's), with the ended job's id as its `:job` parameter. On PostgreSQL the
+    queue then runs it inside the statement that ends the job (a CTE that writes only if the job's
+    row was ended under its lease): one round trip fewer per job. The function itself, unchanged, is
+    what SQLite and every other caller run."""
+
+    def declare(on_end: OnEnd) -> OnEnd:
+        _STATEMENT_OF[on_end] = statement
+        return on_end
+
+    return declare
 
 
 _END_EXECUTION = (
@@ -62,36 +84,45 @@ def end(
     }
     claimed = None
     if conn.dialect.name == "postgresql":
-        # One round trip: the job's and the execution's updates (and the next claim) as data-modifying
-        # CTEs of one statement. If the lease is gone the job's update matches no row: no row comes
-        # back, LeaseLost, and the transaction, with whatever the other CTEs did, rolls back.
+        # One round trip: the job's and the execution's updates (the next claim, the on_end) as
+        # data-modifying CTEs of one statement. If the lease is gone the job's update matches no
+        # row: no row comes back, LeaseLost, and the transaction, with the claim, rolls back.
         params = {
             **owned_params(lease, job_values),
             "token": lease.token,
             "ended_at": now,
             "outcome": status.value,
         }
-        columns = tuple(sorted(job_values))
-        if then_claim is None:
-            row = conn.execute(_end_statement(columns), params).first()
-        else:
+        then = _STATEMENT_OF.get(on_end)
+        if then is not None:
+            params["job"] = lease.job_id
+        if then_claim is not None:
             params |= claim.params(then_claim.worker, then_claim.lease_seconds)
-            row = conn.execute(_end_and_claim_statement(columns), params).first()
-            if row is not None and row.id is not None:
-                claimed = claim.received(conn, row, params)
+        statement = _end_statement(tuple(sorted(job_values)), then, then_claim is not None)
+        row = conn.execute(statement, params).first()
         if row is None:
             raise LeaseLost(f"job {lease.job_id} is no longer held by {lease.token}")
-    else:
-        owned_update(conn, lease, job_values)
-        _end_execution(conn, lease, status.value, now)
+        if then_claim is not None and row.id is not None:
+            claimed = claim.received(conn, row, params)
+        if then is None:
+            on_end(conn, lease.job_id)
+        return claimed
+    owned_update(conn, lease, job_values)
+    _end_execution(conn, lease, status.value, now)
     on_end(conn, lease.job_id)
-    if then_claim is not None and conn.dialect.name != "postgresql":
+    if then_claim is not None:
         claimed = claim.claim(conn, worker=then_claim.worker, lease_seconds=then_claim.lease_seconds)
     return claimed
 
 
-def _ending(columns: tuple[str, ...]) -> tuple[CTE, CTE]:
-    """The CTEs that end a job under its lease (writing `columns`) and its execution."""
+@cache
+def _end_statement(columns: tuple[str, ...], then: Update | None, claims: bool) -> Select[Any]:
+    """The job's end (writing `columns`) and its execution's, then `then` (the on_end, if declared
+    as one statement) and, if `claims`, the worker's next claim. One row when the job ended under
+    its lease: with a claim, the claimed job's columns (NULL when nothing was claimable). The claim
+    leaves out the job being ended: a row may be updated once per statement, and that job may look
+    claimable to it (its lease expired, a late heartbeat) in the statement's snapshot, which does
+    not see the end."""
     ended = (
         update(jobs)
         .where(*OWNED)
@@ -99,28 +130,19 @@ def _ending(columns: tuple[str, ...]) -> tuple[CTE, CTE]:
         .returning(jobs.c.id)
         .cte("ended_job")
     )
-    return ended, _END_EXECUTION.returning(executions.c.id).cte("ended_execution")
-
-
-@cache
-def _end_statement(columns: tuple[str, ...]) -> Select[Any]:
-    ended, execution = _ending(columns)
-    return select(ended.c.id).add_cte(execution)
-
-
-@cache
-def _end_and_claim_statement(columns: tuple[str, ...]) -> Select[Any]:
-    """One row when the job ended under its lease: the claimed job's columns (NULL when nothing was
-    claimable). The claim leaves out the job being ended: a row may be updated once per statement,
-    and that job may look claimable to it (its lease expired, a late heartbeat) in the statement's
-    snapshot, which does not see the end."""
-    ended, execution = _ending(columns)
+    # The others write only if the job was ended under its lease (else the caller gets LeaseLost),
+    # so that even a caller that went on and committed has written nothing for the lost job.
+    ended_here = select(ended.c.id).exists()
+    ctes = [_END_EXECUTION.where(ended_here).returning(executions.c.id).cte("ended_execution")]
+    if then is not None:
+        ctes.append(then.where(ended_here).cte("on_end"))
+    if not claims:
+        return select(ended.c.id).add_cte(*ctes)
     claimed = claim.claiming(jobs.c.id != bindparam("lease_job_id")).cte("claimed")
     return (
         select(*claimed.c)
         .select_from(ended.outerjoin(claimed, true()))
-        .add_cte(execution)
-        .add_cte(claim.recording(claimed))
+        .add_cte(*ctes, claim.recording(claimed))
     )
 
 

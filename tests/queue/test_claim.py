@@ -156,3 +156,26 @@ def test_an_end_under_a_lost_lease_claims_nothing(settings: Settings, database_u
     engine.dispose()
     assert rows[second_id].status == "queued" and rows[second_id].attempts == 0
     assert rows[first_id].lease_owner == again.lease.token and sorted(claims) == [first_id, first_id]
+
+
+def test_a_caught_lease_lost_leaves_the_lost_job_as_it_was(settings: Settings, database_url: str) -> None:
+    """Even a caller that catches LeaseLost and commits has written nothing for the job it lost:
+    not its row, not its execution, not its task's on_end (the policy stays the job's)."""
+    engine = make_engine(database_url)
+    (job_id,) = _training_jobs(engine, settings, 1)
+    with engine.begin() as conn:
+        first = claim(conn, worker="a", lease_seconds=60)
+        assert first is not None
+        conn.execute(update(jobs).where(jobs.c.id == job_id).values(lease_expires_at=utcnow() - timedelta(1)))
+    with engine.begin() as conn:
+        again = claim(conn, worker="b", lease_seconds=60)
+        assert again is not None and again.lease.job_id == job_id
+    with engine.begin() as conn, pytest.raises(LeaseLost):
+        finish.end(conn, first.lease, JobStatus.SUCCEEDED, on_end=release_policy)
+    with engine.connect() as conn:
+        job = conn.execute(select(jobs).where(jobs.c.id == job_id)).one()
+        ended = conn.execute(select(executions.c.ended_at, executions.c.outcome)).all()
+        locked = conn.scalars(select(policies.c.training_job_id)).all()
+    engine.dispose()
+    assert job.status == "running" and job.lease_owner == again.lease.token
+    assert ended == [(None, None), (None, None)] and locked == [job_id]
