@@ -156,7 +156,7 @@ Task's, so that a supervisor can hand them to the processes it spawns."""
 class _Final:
     """A final transaction under way: its connection, and the next job it claimed (if it did)."""
 
-    conn: Connection | None = None
+    conn: Connection
     claimed: Claimed | None = None
     claimed_once: bool = False  # its claim was made (with the job's end): not again at its end
 
@@ -198,10 +198,9 @@ class Worker:
     def final_transaction(self) -> Iterator[Connection]:
         """A transaction that ends a job and claims the next one (if the loop goes on) before it commits:
         with the job's end when that is written by `end` (one statement on PostgreSQL), else last."""
-        final = _Final()
         started = time.monotonic()
         with self.engine.begin() as conn:
-            final.conn, self._final = conn, final
+            self._final = final = _Final(conn)
             try:
                 yield conn
                 if not final.claimed_once and self._chains():
