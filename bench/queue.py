@@ -129,7 +129,7 @@ def service_vs_direct(url: str, epochs: int, runs: int) -> list[tuple[float, flo
     poll granularity; the client wall time (POST to seeing the end, polling every 200 ms) is
     reported too.
     """
-    port = 18000 + os.getpid() % 1000
+    port = int(os.environ.get("PGS_BENCH_PORT", 18000 + os.getpid() % 1000))
     env = {**os.environ, "PGS_DATABASE_URL": url, "PGS_LOG_LEVEL": "warning", "PGS_PORT": str(port)}
     proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env)
     results = []
