@@ -7,7 +7,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.api import health
+from service import health
 from service.api.docs_pages import add_docs_pages, mount_docs_assets
 from service.api.fast_routes import add_fast_routes
 from service.api.limits import BodySizeLimit

@@ -146,6 +146,14 @@ class Settings(BaseSettings):
         return self.database_url.startswith("sqlite")
 
 
+def server_url(url: str | None) -> str:
+    """The service the command-line clients talk to: `--url` if given, else this host and port."""
+    if url:
+        return url.rstrip("/")
+    settings = Settings()
+    return f"http://{settings.host}:{settings.port}"
+
+
 @lru_cache
 def get_settings() -> Settings:
     return Settings()

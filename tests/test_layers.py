@@ -16,8 +16,8 @@ from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.jobs import service
-from service.jobs.repository import policies
 from service.jobs.schemas import JobCreate
+from service.policies.interface import policies
 from service.queue.tables import jobs
 from tests.conftest import FAST_QUEUE_ENV
 

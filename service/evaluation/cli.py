@@ -13,7 +13,7 @@ from typing import Any, TextIO
 
 import httpx
 
-from service.jobs.cli import base_url
+from service.config import server_url
 
 BAR_WIDTH = 30
 POLL_SECONDS = 0.5
@@ -128,7 +128,7 @@ def evaluate(args: argparse.Namespace, *, err: TextIO = sys.stderr, out: TextIO 
     for field in ("since", "until", "min_version", "max_version", "seed"):
         if getattr(args, field, None) is not None:
             body[field] = getattr(args, field)
-    base = base_url(args.url)
+    base = server_url(args.url)
     key = args.api_key or os.environ.get("PGS_API_KEY")
     headers = {"Authorization": f"Bearer {key}"} if key else {}
     with httpx.Client(base_url=base, headers=headers, timeout=30) as client:

@@ -33,7 +33,7 @@ from service.evaluation.schemas import (
 from service.evaluation.task import EVALUATION_TASK, nothing_else
 from service.jobs.service import check_active_limit
 from service.policies import service as policies
-from service.policies.models import Policy
+from service.policies.interface import Policy
 from service.queue.defer import AlreadyEnded, cancel, defer
 from service.queue.models import Job
 

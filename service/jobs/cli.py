@@ -10,17 +10,10 @@ from typing import Any, TextIO
 
 import httpx
 
-from service.config import Settings
+from service.config import server_url
 
 BAR_WIDTH = 30
 TERMINAL = ("succeeded", "failed", "cancelled")
-
-
-def base_url(url: str | None) -> str:
-    if url:
-        return url.rstrip("/")
-    settings = Settings()
-    return f"http://{settings.host}:{settings.port}"
 
 
 def _bar(job: dict[str, Any]) -> str:
@@ -51,7 +44,7 @@ def _summary(job: dict[str, Any], out: TextIO) -> None:
 
 def watch(url: str | None, job_id: str, *, out: TextIO = sys.stderr) -> int:
     """Follow the job's event stream with a progress bar; exit 0 if it succeeded, 1 otherwise."""
-    base = base_url(url)
+    base = server_url(url)
     job: dict[str, Any] | None = None
     while True:
         try:
@@ -85,7 +78,7 @@ def train(args: argparse.Namespace) -> int:
         value = getattr(args, field)
         if value is not None:
             body[field] = value
-    base = base_url(args.url)
+    base = server_url(args.url)
     try:
         response = httpx.post(f"{base}/v1/jobs", json=body, timeout=30)
     except httpx.HTTPError as exc:

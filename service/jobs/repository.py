@@ -6,20 +6,16 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
-import numpy as np
 from sqlalchemy import Connection, Table, bindparam, case, func, select, update
 from sqlalchemy.orm import Session
 
-from service.db import utcnow
 from service.jobs.models import JobEpoch, TrainingJob
-from service.policies.domain import theta_from_bytes, theta_to_bytes
-from service.policies.models import Policy
+from service.policies import interface as policies
 from service.queue.models import JobExecution, JobStatus
 from service.queue.tables import jobs
 from service.rl.reinforce import EpochRecord
 
 history = cast(Table, JobEpoch.__table__)
-policies = cast(Table, Policy.__table__)
 training_jobs = cast(Table, TrainingJob.__table__)
 ENDED = (JobStatus.SUCCEEDED.value, JobStatus.FAILED.value, JobStatus.CANCELLED.value)
 
@@ -47,24 +43,6 @@ def last_history_epoch(conn: Connection, job_id: str) -> int:
     return int(conn.scalar(select(func.max(history.c.epoch)).where(history.c.job_id == job_id)) or 0)
 
 
-def write_theta(conn: Connection, policy_id: str, theta: np.ndarray) -> None:
-    """The job's latest theta into its policy, one version more, so decisions use it at once.
-
-    Called only in a transaction that has just confirmed the job's lease (the policy is the job's)."""
-    conn.execute(
-        update(policies)
-        .where(policies.c.id == policy_id)
-        .values(theta=theta_to_bytes(theta), version=policies.c.version + 1, updated_at=utcnow())
-    )
-
-
-def read_theta(conn: Connection, policy_id: str) -> np.ndarray:
-    row = conn.execute(
-        select(policies.c.theta, policies.c.n_features, policies.c.heads).where(policies.c.id == policy_id)
-    ).one()
-    return theta_from_bytes(row.theta, (row.n_features, sum(len(h["actions"]) for h in row.heads)))
-
-
 def read_training(conn: Connection, job_id: str) -> Any:
     """The training row of a job (policy_id, from_policy_id, seed, elapsed_seconds)."""
     return conn.execute(select(training_jobs).where(training_jobs.c.job_id == job_id)).one()
@@ -75,16 +53,8 @@ def write_progress(conn: Connection, job_id: str, values: dict[str, Any]) -> Non
     conn.execute(update(training_jobs).where(training_jobs.c.job_id == job_id).values(**values))
 
 
-_RELEASE_POLICY = (
-    update(policies)
-    .where(
-        policies.c.id
-        == select(training_jobs.c.policy_id)
-        .where(training_jobs.c.job_id == bindparam("job"))
-        .scalar_subquery(),
-        policies.c.training_job_id == bindparam("job"),
-    )
-    .values(training_job_id=None)
+_RELEASE_POLICY = policies.release(
+    select(training_jobs.c.policy_id).where(training_jobs.c.job_id == bindparam("job")).scalar_subquery()
 )
 
 

@@ -28,6 +28,7 @@ from sqlalchemy import Connection
 
 from service.db import utcnow
 from service.jobs import repository as repo
+from service.policies import interface as policies
 from service.queue import finish
 from service.queue.lease import LeaseLost
 from service.queue.models import JobStatus
@@ -75,7 +76,7 @@ class _Progress:
             done = repo.last_history_epoch(conn, lease.job_id)
             self.pending = [r for r in self.pending if r.epoch > done]
         repo.insert_history(conn, lease.job_id, self.pending)
-        repo.write_theta(conn, self.policy_id, self.trainer.theta)
+        policies.write_theta(conn, self.policy_id, self.trainer.theta)
         repo.write_progress(conn, lease.job_id, self.figures)
 
     def written(self, started: float) -> None:
@@ -144,7 +145,7 @@ def _trainer(execution: Execution, config: TrainingConfig) -> tuple[Trainer, Any
         training = repo.read_training(conn, claimed.lease.job_id)
         # The job's policy was created holding a copy of the source's theta; it is locked since.
         fresh = claimed.checkpoint is None and training.from_policy_id is not None
-        theta = repo.read_theta(conn, training.policy_id) if fresh else None
+        theta = policies.read_theta(conn, training.policy_id) if fresh else None
     if claimed.checkpoint is not None:
         return Trainer.from_state_dict(config, claimed.checkpoint), training
     return Trainer(config, seed=int(training.seed), theta=theta), training

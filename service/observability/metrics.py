@@ -1,4 +1,4 @@
-"""Prometheus metrics, served at `/metrics` by service/api/health.py.
+"""Prometheus metrics, served at `/metrics` by service/health.py.
 
 Two kinds, because they live in different places:
 
@@ -10,7 +10,7 @@ Two kinds, because they live in different places:
 * Read from the database at each scrape: jobs by status, the queue's depth and the age of its
   oldest job, job durations (training time of ended jobs), and each worker's last heartbeat.
   Workers may run on other machines with no HTTP port; the database is what they share, so
-  these figures are the same from every API process. service/api/health.py reads them through
+  these figures are the same from every API process. service/health.py reads them through
   the queue's repository (service/queue/stats.py), so that this module, which every layer may
   use, depends on none.
 """

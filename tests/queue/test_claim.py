@@ -11,8 +11,9 @@ from service.auth.caller import ANONYMOUS
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.jobs import service
-from service.jobs.repository import policies, release_policy
+from service.jobs.repository import release_policy
 from service.jobs.schemas import JobCreate
+from service.policies.interface import policies
 from service.queue import finish
 from service.queue.claim import claim
 from service.queue.lease import LeaseLost

@@ -1,8 +1,9 @@
 """The operator's endpoints: liveness and readiness probes, and Prometheus metrics.
 
-`/metrics` joins the API processes' counters (service/observability/metrics.py) and the queue's
-figures, read from the database at each scrape through the queue's repository
-(service/queue/stats.py).
+`/metrics` joins the API processes' counters (service/observability/metrics.py) and the figures of
+the queue (service/queue/stats.py), the training jobs and the rewards, read from the database at
+each scrape. It reads every feature's figures, so it is composition code beside app.py, its only
+importer (not in service/api, which imports nothing above core).
 """
 
 from __future__ import annotations
