@@ -8,21 +8,21 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from service import health
+from service.api.auth import ApiKeyAuth
 from service.api.docs_pages import add_docs_pages, mount_docs_assets
 from service.api.fast_routes import add_fast_routes
+from service.api.idempotency import Idempotency
 from service.api.limits import BodySizeLimit
+from service.api.observe import ObserveRequests
 from service.api.openapi import describe, operation_id
 from service.api.problems import install_error_handlers
 from service.auth.keys import KeyLookup
-from service.auth.middleware import ApiKeyAuth
 from service.backup import kept_open
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker
 from service.evaluation.router import router as evaluations_router
 from service.gc_tuning import tune_for_serving
-from service.idempotency.middleware import Idempotency
 from service.jobs.router import router as jobs_router
-from service.observability.http import ObserveRequests
 from service.personalizer.fast_rank import FastRank
 from service.personalizer.router import create_personalizer_app
 from service.policies.episode_router import router as episodes_router

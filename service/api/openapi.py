@@ -9,7 +9,7 @@
   `HTTPValidationError` (a shape this service never answers with) is replaced by it.
 * With the bearer scheme documented on every `/v1` operation, and its 401, the docs page has an
   Authorize button that sends the key.
-* Every `/v1` POST documents the `Idempotency-Key` header (service.idempotency.middleware), and the
+* Every `/v1` POST documents the `Idempotency-Key` header (service.api.idempotency), and the
   400 of a malformed one.
 * Every `/v1` operation documents 503 (try again after `Retry-After`: the writer is over
   PGS_MAX_PENDING_WRITES, or the database is busy), and every one that writes documents 507 (the

@@ -1,6 +1,6 @@
 """The attempt of a keyed request, as the write paths see it: a fence on the key's row.
 
-The HTTP layer (service.idempotency.middleware) claims the key, then runs the request with its
+The HTTP layer (service.api.idempotency) claims the key, then runs the request with its
 `Fence` in `current_fence`. Each write path (the writer's batches, the ORM session of the other
 routes) marks the key applied in the transaction of its write, and only while the attempt still
 holds the key (`token`): an attempt taken over by a retry (its lease ran out) writes nothing. It

@@ -27,7 +27,7 @@ async def owner_of(state: Any, key: str | None) -> str:
     """The loop's owner: the API key's id, or the one anonymous loop without authentication.
 
     SQLite answers the key's primary-key read in microseconds, so it is made inline (as
-    service/auth/middleware.py does); PostgreSQL's round trip is made in a thread."""
+    service/api/auth.py does); PostgreSQL's round trip is made in a thread."""
     if state.settings.auth != "required":
         return ANONYMOUS_OWNER
     key_id = None

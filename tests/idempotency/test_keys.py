@@ -12,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select, text, update
 
+from service.api.idempotency import fingerprint
 from service.app import create_app
 from service.auth.keys import create_key
 from service.chores.runner import run
@@ -21,7 +22,6 @@ from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.errors import Conflict
 from service.idempotency import store
 from service.idempotency.fence import current_fence
-from service.idempotency.middleware import fingerprint
 from service.idempotency.models import IdempotencyKey
 from service.policies.writes import Decide
 from service.writes.writer import Writer
