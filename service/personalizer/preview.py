@@ -4,12 +4,12 @@ The operations of the `azure-ai-personalizer` SDK's `PersonalizerClient` and
 `PersonalizerAdministrationClient`, on the same loops as /v1.0 (a key's loop is shared by both
 shapes): rank, reward, activate, `configurations/service`, `configurations/policy`, `model`,
 `model/properties`, `logs/properties`, `DELETE logs` and `evaluations`. Where the two references
-agree, the route is the /v1.0 function registered here too (event_routes.py, policy_routes.py,
-admin_routes.py, evaluation_routes.py); where they differ, this one speaks the 2022-09-01-preview:
+agree, the route is the /v1.0 function registered here too (routes/: events.py, policy.py,
+admin.py, evaluations.py); where they differ, this one speaks the 2022-09-01-preview:
 `explorationPercentage` is a fraction (0.2, where /v1.0 here reports 20), `modelRetrainDays` is
 reported (0: this service learns online and never retrains from logs), and an evaluation is
 created by `PUT evaluations/{evaluationId}`, listed in pages and read as a time series
-(evaluation_routes.py). Not served: `featureImportances` (404) and multi-slot (below).
+(routes/evaluations.py). Not served: `featureImportances` (404) and multi-slot (below).
 
 A request without `api-version`, or with another, is answered as Azure's gateway answers a path it
 does not serve: 404 `{"error": {"code": "404", "message": "Resource not found..."}}`, before the key
@@ -25,14 +25,14 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import Response
 from pydantic import Field
 
-from service.personalizer.admin_routes import add_admin_routes
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import PersonalizerError
-from service.personalizer.evaluation_routes import add_preview_evaluation_routes
-from service.personalizer.event_routes import add_event_routes
 from service.personalizer.models import PersonalizerLoop
 from service.personalizer.policy import fraction_of, percentage_of
-from service.personalizer.policy_routes import add_policy_routes
+from service.personalizer.routes.admin import add_admin_routes
+from service.personalizer.routes.evaluations import add_preview_evaluation_routes
+from service.personalizer.routes.events import add_event_routes
+from service.personalizer.routes.policy import add_policy_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,

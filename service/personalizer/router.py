@@ -4,8 +4,8 @@ Routes are sync functions (FastAPI runs them in its thread pool): each is one or
 transactions of service.py; but rank, the hot one, is async: its event is committed by the
 application's writer in a group commit with the ranks in flight (service/personalizer/ranks.py).
 Keys: service/personalizer/deps.py. The v1.0 shape is registered here: its configuration, and
-the routes both shapes serve with one copy of each function (event_routes.py, policy_routes.py,
-admin_routes.py; evaluation_routes.py, whose create, list and get differ by shape), under /v1.0;
+the routes both shapes serve with one copy of each function (routes/: events.py, policy.py,
+admin.py; evaluations.py, whose create, list and get differ by shape), under /v1.0;
 the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops. Its OpenAPI
 document is its own, `/personalizer/openapi.json` (service/personalizer/openapi.py); service/app.py
 adds its docs pages.
@@ -27,15 +27,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from service.auth.keys import KeyLookup
 from service.config import Settings
 from service.errors import database_refusal
-from service.personalizer.admin_routes import add_admin_routes, get_apprentice
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
-from service.personalizer.evaluation_routes import add_evaluation_routes
-from service.personalizer.event_routes import add_event_routes
 from service.personalizer.openapi import describe_personalizer, operation_id
-from service.personalizer.policy_routes import add_policy_routes
 from service.personalizer.preview import API_VERSION as PREVIEW_VERSION
 from service.personalizer.preview import router as preview_router
+from service.personalizer.routes.admin import add_admin_routes, get_apprentice
+from service.personalizer.routes.evaluations import add_evaluation_routes
+from service.personalizer.routes.events import add_event_routes
+from service.personalizer.routes.policy import add_policy_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
