@@ -15,7 +15,6 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import UTC
 from typing import Any
 
 import numpy as np
@@ -23,7 +22,7 @@ import orjson
 from numpy.typing import NDArray
 
 from service.auth.identity import ANONYMOUS, Caller
-from service.db import utcnow
+from service.db import as_utc, iso_z, utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
 from service.policies import repository as repo
 from service.policies.domain import FloatArray, LivePolicy, Mask, theta_to_bytes
@@ -513,7 +512,8 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
         if row["reward_source"] == "default":
             raise Conflict(
                 f"The reward window of decision {decision_id} closed: the policy's default reward "
-                f"{row['reward']} was applied to it at {_iso(row['rewarded_at'])}. Nothing was applied."
+                f"{row['reward']} was applied to it at {iso_z(as_utc(stored_time(row['rewarded_at'])))}. "
+                "Nothing was applied."
             )
         if row["reward"] is not None or decision_id in uow.rewarded:
             raise Conflict(
@@ -547,8 +547,3 @@ def apply_rewards(uow: UnitOfWork, op: Reward) -> RewardsApplied:
         (now - stored_time(rows[d]["activated_at"] or rows[d]["created_at"])).total_seconds() for d in ids
     ]
     return RewardsApplied(policy.id, policy.version, len(op.items), sum(rewards) / len(rewards), delays)
-
-
-def _iso(value: Any) -> str:
-    """A stored time as ISO 8601 in UTC, ending in Z."""
-    return stored_time(value).astimezone(UTC).isoformat().replace("+00:00", "Z")
