@@ -6,7 +6,8 @@ application's writer in a group commit with the ranks in flight (service/persona
 Keys: service/personalizer/deps.py. The v1.0 shape is registered here: its configuration, and
 the routes both shapes serve with one copy of each function (routes/: events.py, policy.py,
 admin.py; evaluations.py, whose create, list and get differ by shape), under /v1.0;
-the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops. Its OpenAPI
+the 2022-09-01-preview shape is service/personalizer/preview.py, on the same loops; multi-slot
+rank (service/personalizer/multislot/) is under /v1.1-preview.1 and in the preview shape. Its OpenAPI
 document is its own, `/personalizer/openapi.json` (service/personalizer/openapi.py); service/app.py
 adds its docs pages.
 """
@@ -29,6 +30,7 @@ from service.config import Settings
 from service.errors import database_refusal
 from service.personalizer.deps import Loops, Owner
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND, PersonalizerError
+from service.personalizer.multislot.routes import V1_1_PREVIEW_1, add_multi_slot_routes
 from service.personalizer.openapi import describe_personalizer, operation_id
 from service.personalizer.preview import API_VERSION as PREVIEW_VERSION
 from service.personalizer.preview import router as preview_router
@@ -83,6 +85,7 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     add_admin_routes(app, V1)
     app.add_api_route(f"{V1}/apprentice", get_apprentice, methods=["GET"])
     add_evaluation_routes(app, V1)
+    add_multi_slot_routes(app, V1_1_PREVIEW_1)  # multi-slot's own version (also in the preview shape)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     describe_personalizer(app, auth_required=settings.auth == "required")
     return app
