@@ -12,6 +12,12 @@ OLDEST     := .venv-oldest
 FAST       := -m "not slow and not browser"
 # Every core (pytest-xdist): each worker process has its own PostgreSQL database and temp files.
 XDIST      ?= -n auto
+# The suite writes bytecode caches even where PYTHONDONTWRITEBYTECODE is set (as on CI's machines):
+# pytest's controller, its workers and every `pgs serve` a test starts would otherwise each compile
+# service/ and rewrite the asserts of tests/ and of pytest's plugins anew. Collecting the suite took
+# 9.5 s of CPU per process without the caches and 4.5 s with them, here. The caches are
+# __pycache__ folders, in .venv and beside the sources (.gitignore).
+PYTEST     := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest
 
 .PHONY: serve test test-fast test-oldest lint lock setup clean
 
@@ -40,12 +46,12 @@ lint: $(STAMP)
 
 ## Lint, type-check, and run the whole suite on SQLite and on PostgreSQL (PGS_TEST_BACKENDS to narrow it).
 test: lint
-	$(BIN)/python -m pytest $(XDIST) $(PYTEST_ARGS)
+	$(PYTEST) $(XDIST) $(PYTEST_ARGS)
 
 ## While developing: ruff, then the suite without the slow and the browser tests (both backends).
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest $(XDIST) $(FAST) $(PYTEST_ARGS)
+	$(PYTEST) $(XDIST) $(FAST) $(PYTEST_ARGS)
 
 ## Refresh uv.lock to the newest releases pyproject.toml allows, after changing a dependency or
 ## to take new releases; commit it with the change, after `make test` passes on it.
@@ -60,7 +66,7 @@ test-oldest: $(UV)
 	    --no-emit-package pgs-client --resolution lowest-direct --python $(PYTHON) -o $(OLDEST)/requirements.txt
 	$(UV) pip sync --quiet --compile-bytecode --python $(OLDEST)/bin/python $(OLDEST)/requirements.txt
 	$(UV) pip install --quiet --python $(OLDEST)/bin/python --no-deps -e . -e clients/python
-	$(OLDEST)/bin/python -m pytest $(XDIST) $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
+	env -u PYTHONDONTWRITEBYTECODE $(OLDEST)/bin/python -m pytest $(XDIST) $(FAST) -p no:cacheprovider $(PYTEST_ARGS)
 
 clean:
 	rm -rf $(VENV) $(UV_VENV) $(OLDEST) .pytest_cache .mypy_cache .ruff_cache

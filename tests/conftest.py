@@ -5,6 +5,14 @@ Every test that takes `database_url` runs once per backend in PGS_TEST_BACKENDS
 template; PostgreSQL tests share one migrated database per test process (each pytest-xdist worker
 has its own), emptied before each test.
 
+Every commit waits for no disk: a test's files (pytest's temporary folders, so its SQLite files) are
+in memory where the machine has a tmpfs at /dev/shm, and the PostgreSQL test databases are created
+with `synchronous_commit = off`. An fsync took 3.4 ms per SQLite commit (`synchronous=FULL`, WAL)
+and 3.2 ms per PostgreSQL commit on this machine's disk, against 0.01 and 0.2 ms without; the suite
+commits tens of thousands of times. Neither changes what a commit means to the readers of the
+database, only what a crash of the machine (or of the shared PostgreSQL server) would keep, which no
+test here looks at: the tests that stop or kill a server use a private one (tests/private_postgres.py).
+
 The `client` fixture's app is shared: building one (create_app, its lifespan, FastAPI's first
 resolution of every route) costs about 150 ms, more than most tests. So each test process keeps the
 apps it has built, one per distinct Settings (shared_apps), and a test that takes `client` gets its
@@ -21,6 +29,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from collections import OrderedDict
@@ -50,6 +59,42 @@ BACKENDS = [
 ]
 PG_SERVER = os.environ.get("PGS_TEST_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432")
 
+IN_MEMORY = Path("/dev/shm")
+if (
+    not any(map(os.environ.get, ("TMPDIR", "TEMP", "TMP")))
+    and IN_MEMORY.is_dir()
+    and os.access(IN_MEMORY, os.W_OK | os.X_OK)
+):
+    # Where pytest's tmp_path_factory and every tempfile of this process go (module docstring),
+    # unless the environment names a folder. Set on import: the root conftest is imported before any
+    # temporary folder is made, in xdist's controller too (the workers' folders are made in its).
+    tempfile.tempdir = str(IN_MEMORY)
+
+
+def create_postgres_database(prefix: str) -> tuple[str, str]:
+    """A new, migrated database on the shared PostgreSQL server, whose commits wait for no fsync
+    (module docstring): its URL and its name, for drop_postgres_database."""
+    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f'CREATE DATABASE "{name}"'))
+            conn.execute(text(f'ALTER DATABASE "{name}" SET synchronous_commit = off'))
+    finally:
+        admin.dispose()
+    url = f"{PG_SERVER}/{name}"
+    upgrade(url)
+    return url, name
+
+
+def drop_postgres_database(name: str) -> None:
+    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    try:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    finally:
+        admin.dispose()
+
 
 @pytest.fixture(scope="session")
 def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
@@ -66,18 +111,11 @@ EMPTY_EVERY_TABLE = "; ".join(f'DELETE FROM "{t.name}"' for t in reversed(Base.m
 @pytest.fixture(scope="session")
 def postgres_database() -> Iterator[str]:
     """One migrated database per test process (each xdist worker has its own), dropped at the end."""
-    name = f"pgs_test_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = f"{PG_SERVER}/{name}"
-    upgrade(url)
+    url, name = create_postgres_database("pgs_test")
     try:
         yield url
     finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+        drop_postgres_database(name)
 
 
 @pytest.fixture(scope="session")

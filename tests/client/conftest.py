@@ -8,19 +8,16 @@ jobs); bodies are capped at 64 KiB so that a 413 is too.
 from __future__ import annotations
 
 import shutil
-import uuid
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from sqlalchemy import create_engine, text
 
 from pgs_client import Client, Retry
 from service.auth.keys import create_key
 from service.db import make_engine, make_sessionmaker, transaction
-from service.migrate import upgrade
-from tests.conftest import BACKENDS, PG_SERVER, Server
+from tests.conftest import BACKENDS, Server, create_postgres_database, drop_postgres_database
 
 MAX_BODY_BYTES = 64 * 1024
 MAX_ACTIVE_JOBS = 2
@@ -50,20 +47,7 @@ def own_database(backend: str, folder: Path, sqlite_template: Path) -> tuple[str
         path = folder / "client.db"
         shutil.copy(sqlite_template, path)
         return f"sqlite:///{path}", None
-    name = f"pgs_client_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    admin.dispose()
-    upgrade(f"{PG_SERVER}/{name}")
-    return f"{PG_SERVER}/{name}", name
-
-
-def drop_database(name: str) -> None:
-    admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-    admin.dispose()
+    return create_postgres_database("pgs_client")
 
 
 def new_key(database_url: str, name: str) -> str:
@@ -92,4 +76,4 @@ def live(
     finally:
         server.stop()
         if pg_name is not None:
-            drop_database(pg_name)
+            drop_postgres_database(pg_name)
