@@ -15,6 +15,7 @@ from service.evaluation.engine import (
     EvaluationCancelled,
     EvaluationInputError,
     EvaluationLogChanged,
+    EvaluationResult,
     EvaluationSettings,
     LogChunk,
     PolicyShape,
@@ -47,9 +48,15 @@ def test_the_same_seed_gives_the_same_result_and_another_seed_other_intervals() 
         assert x["estimates"]["ips"]["low"] != y["estimates"]["ips"]["low"]
 
 
+@pytest.fixture(scope="module")
+def in_one_chunk() -> EvaluationResult:
+    """The estimates every chunk size below is compared with, computed once (read only)."""
+    return evaluate(WORLD.shape, CANDIDATES, chunks_of(LOG, 700), seed=3)
+
+
 @pytest.mark.parametrize("size", [1, 13, 256, 700])
-def test_the_chunk_size_does_not_change_the_estimates(size: int) -> None:
-    reference = evaluate(WORLD.shape, CANDIDATES, chunks_of(LOG, 700), seed=3)
+def test_the_chunk_size_does_not_change_the_estimates(size: int, in_one_chunk: EvaluationResult) -> None:
+    reference = in_one_chunk
     got = evaluate(WORLD.shape, CANDIDATES, chunks_of(LOG, size), seed=3)
     for r, g in zip(reference.candidates, got.candidates, strict=True):
         for name in ("ips", "snips", "dr"):

@@ -13,6 +13,7 @@ from __future__ import annotations
 import tracemalloc
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 import numpy as np
 import pytest
@@ -91,11 +92,19 @@ def test_the_same_log_gives_the_same_estimates_through_both_apis() -> None:
     assert online["estimates"]["dr"]["estimate"] != logging.estimates["dr"].estimate
 
 
+CHUNKED = [ONLINE, BASELINE, RANDOM, MODEL, LEARNER]
+
+
+@pytest.fixture(scope="module")
+def by_chunks_of_100() -> dict[str, Any]:
+    """The estimates every chunk size below is compared with, computed once (read only)."""
+    return evaluate_events(EVENTS, CHUNKED, seed=2, start=START, end=END, chunk=100)
+
+
 @pytest.mark.parametrize("chunk", [1, 7, 256, 5000])
-def test_the_chunk_size_does_not_change_the_estimates(chunk: int) -> None:
-    specs = [ONLINE, BASELINE, RANDOM, MODEL, LEARNER]
-    reference = evaluate_events(EVENTS, specs, seed=2, start=START, end=END, chunk=100)
-    got = evaluate_events(EVENTS, specs, seed=2, start=START, end=END, chunk=chunk)
+def test_the_chunk_size_does_not_change_the_estimates(chunk: int, by_chunks_of_100: dict[str, Any]) -> None:
+    reference = by_chunks_of_100
+    got = evaluate_events(EVENTS, CHUNKED, seed=2, start=START, end=END, chunk=chunk)
     for r, g in zip(reference["policyResults"], got["policyResults"], strict=True):
         for name in ("ips", "snips", "dr"):
             assert g["estimates"][name] == pytest.approx(r["estimates"][name], rel=1e-11)
