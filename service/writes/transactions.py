@@ -95,11 +95,6 @@ class WriterConnection:
             self._cursor.execute("COMMIT")
         self._cursor.close()
 
-    def pipeline(self) -> Any:
-        """PostgreSQL, inside `transaction`: psycopg's pipeline mode on its connection, as a context
-        manager; leaving it waits for the answers of everything sent."""
-        return self._raw.driver_connection.pipeline()
-
     @contextmanager
     def transaction(self) -> Iterator[WriteSql]:
         try:
@@ -164,24 +159,19 @@ class ThreadTransactions(Transactions):
     writer's thread (one hand-off per batch, not per request), and the event loop gathers the next
     batch meanwhile.
 
-    The batch's statements run in psycopg's pipeline mode: a statement whose rows are read (the
-    batch's SELECTs) waits for its answer, but the writes after them (an INSERT, UPDATEs, each
-    `executemany`) are sent without waiting for one another, and their answers come back together
-    when the pipeline ends, before COMMIT is sent: a statement's error is still the batch's, raised
-    before COMMIT, and a connection lost during COMMIT is still told apart (CommitOutcomeUnknown)."""
+    psycopg's pipeline mode (the writes after a batch's SELECTs sent without waiting for each
+    other) was measured and not kept: a batch of decisions has one write after its SELECT, so
+    nothing to save, and it cost them a quarter of their rate (667 against 845 decisions/s, 528
+    against 407 us of CPU each); for rewards it was within the noise (bench/http.py --database
+    postgresql, docs/benchmarks.md, issue 24)."""
 
     async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
         return await self.loop.run_in_executor(self.executor, self._run, work)
 
-    def _pipelined(self, work: Work[T]) -> T:
-        # The pipeline, entered once the transaction is (psycopg sends BEGIN with the first statement),
-        # is left first: that waits for every answer, so an error is raised there, before COMMIT.
-        with self.connection.transaction() as sql, self.connection.pipeline():
-            return work(sql)
-
     def _run(self, work: Work[T]) -> T:
         try:
-            return self._pipelined(work)
+            with self.connection.transaction() as sql:
+                return work(sql)
         except CommitOutcomeUnknown:
             raise
         except Exception as exc:
@@ -190,7 +180,8 @@ class ThreadTransactions(Transactions):
             # The connection kept since an earlier batch was dead (the server restarted meanwhile, or
             # closed it): the error came before COMMIT, so nothing of this batch was written. Once
             # more on a fresh connection, so that the first batch after an outage is not refused.
-        return self._pipelined(work)
+        with self.connection.transaction() as sql:
+            return work(sql)
 
 
 class SqliteTransactions(Transactions):
