@@ -117,6 +117,22 @@ class Settings(BaseSettings):
         500, ge=1, le=100_000, description="Most episodes one abandoning transaction closes."
     )
 
+    # Safe rollout (service/rollout, docs/rollout.md): challengers learn and are scored off the log.
+    rollout_batch: int = Field(
+        500, ge=1, le=100_000,
+        description="Most rewarded decisions one transaction of the challengers' chore reads per challenger.",
+    )
+    rollout_weight_clip: float = Field(
+        10.0, ge=1, le=1e6,
+        description="Importance weights pi/mu above this are cut to it, when challengers learn and are "
+        "scored (docs/rollout.md says why).",
+    )
+    rollout_settle_seconds: float = Field(
+        1.0, ge=0, le=3600,
+        description="The chore reads only rewards at least this old, so that a reward committed late "
+        "with an earlier time is not passed by a challenger's cursor.",
+    )
+
     @field_validator("database_url")
     @classmethod
     def _known_database(cls, value: str) -> str:

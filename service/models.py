@@ -9,10 +9,12 @@ from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
+from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
 
 __all__ = [
     "ApiKey",
     "Base",
+    "Challenger",
     "Decision",
     "Episode",
     "Evaluation",
@@ -24,7 +26,9 @@ __all__ = [
     "PersonalizerEvent",
     "PersonalizerLoop",
     "Policy",
+    "PolicyRollout",
     "RewardLogEntry",
+    "RolloutEvent",
     "TrainingJob",
     "WorkerRecord",
 ]

@@ -23,18 +23,23 @@ from service.personalizer.service import apply_due_rewards
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
 from service.policies.retention import prune_closed_decisions
+from service.rollout.chore import guard_champions, learn_and_score
 
 
 def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     """Every chore, in the order a round runs them, with its batch size and options from `settings`."""
     idle = partial(abandon_idle_episodes, timeout_seconds=settings.episode_timeout_seconds)
     old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
+    settle, clip = settings.rollout_settle_seconds, settings.rollout_weight_clip
+    learn = partial(learn_and_score, settle_seconds=settle, clip=clip)
+    guard = partial(guard_champions, settle_seconds=settle, clip=clip)
     return (
         Chore(
             "default_rewards",
             settings.default_reward_batch,
             (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards),
         ),
+        Chore("rollout", settings.rollout_batch, (learn, guard)),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
         Chore("retention", settings.retention_batch, (old, delete_expired_events)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),

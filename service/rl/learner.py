@@ -213,13 +213,16 @@ def _rescale(state: LearnerState, idx: IntArray, x: FloatArray) -> FloatArray:
     return factor
 
 
-def _rates(state: LearnerState, idx: IntArray, x: FloatArray, g: FloatArray) -> FloatArray:
+def _rates(
+    state: LearnerState, idx: IntArray, x: FloatArray, g: FloatArray, weight: float = 1.0
+) -> FloatArray:
     """Steps 2-3 (after ``_rescale``): returns ``sqrt(t / N) / (sqrt(G_i) s_i)`` per weight, 0 where
-    ``G_i = 0`` (the step 4 multiplies it by ``eta g_i``)."""
+    ``G_i = 0`` (the step 4 multiplies it by ``eta g_i``). An example of importance ``weight`` counts
+    ``weight`` times in ``N``, ``t`` and ``G`` (VW's ``ec.weight``; 1.0 leaves every float as it was)."""
     s = state.scale[idx]
-    state.norm_sum += float(np.sum(np.square(x / s)))
-    state.count += 1.0
-    g2 = state.g2[idx] + np.square(g)
+    state.norm_sum += weight * float(np.sum(np.square(x / s)))
+    state.count += weight
+    g2 = state.g2[idx] + weight * np.square(g)
     state.g2[idx] = g2
     root = np.sqrt(g2)
     safe = np.where(root > 0.0, root * s, 1.0)
@@ -235,33 +238,47 @@ def regression_step(
     target: float,
     learning_rate: float,
     temperature: float = 1.0,
+    weight: float = 1.0,
 ) -> None:
     """One squared-loss step of ``p = w[idx] . x / temperature`` towards ``target`` (``w`` holds
     ``temperature`` times the regression's weights: theta), normalised, adaptive and invariant (the
     module's steps 1-4, with ``1 - exp(-k)`` for ``k``); ``w`` and ``state`` change in place.
-    ``idx`` must be distinct and every ``x`` non-zero."""
+    ``idx`` must be distinct and every ``x`` non-zero. ``weight`` is the example's importance
+    (off-policy learning, service/rollout): the step is that of ``weight`` copies of the example in
+    the invariant form, ``k -> weight k`` (VW's importance-aware update); 0 changes nothing."""
+    if weight == 0.0:
+        return
     if idx.size == 0:
-        state.count += 1.0
+        state.count += weight
         return
     w[idx] *= _rescale(state, idx, x)
     d = float(w[idx] @ x) / temperature - target  # the loss's derivative p - y, at the rescaled weights
-    rate = _rates(state, idx, x, d * x) * learning_rate
-    k = float(np.sum(rate * x * x))
+    rate = _rates(state, idx, x, d * x, weight) * learning_rate
+    k = weight * float(np.sum(rate * x * x))
     if k > 0.0:
         factor = -math.expm1(-k) / k  # (1 - e^-k) / k: the prediction moves (1 - e^-k) of the way
-        w[idx] -= (temperature * factor * d) * rate * x
+        w[idx] -= (temperature * factor * d * weight) * rate * x
 
 
 def ascent_step(
-    state: LearnerState, w: FloatArray, idx: IntArray, x: FloatArray, g: FloatArray, learning_rate: float
+    state: LearnerState,
+    w: FloatArray,
+    idx: IntArray,
+    x: FloatArray,
+    g: FloatArray,
+    learning_rate: float,
+    weight: float = 1.0,
 ) -> None:
     """One normalised adaptive ascent step ``w_i += eta sqrt(t / N) g_i / (sqrt(G_i) s_i)`` on the
-    weights ``idx`` (distinct, every ``x`` non-zero), ``g`` the objective's gradient of each."""
+    weights ``idx`` (distinct, every ``x`` non-zero), ``g`` the objective's gradient of each.
+    ``weight``: the example's importance (the gradient is ``weight g``, counted ``weight`` times)."""
+    if weight == 0.0:
+        return
     if idx.size == 0:
-        state.count += 1.0
+        state.count += weight
         return
     w[idx] *= _rescale(state, idx, x)
-    w[idx] += _rates(state, idx, x, g) * learning_rate * g
+    w[idx] += _rates(state, idx, x, g, weight) * learning_rate * (weight * g)
 
 
 @dataclass(frozen=True)
@@ -290,9 +307,11 @@ class DenseLearner:
         actions: IntArray,
         rewards: Sequence[float],
         allowed: BoolArray | None = None,
+        importance: Sequence[float] | None = None,
     ) -> FloatArray:
         """The new theta after the rewards of a batch, example by example (``state`` changes in
-        place; theta does not). ``phi`` ``(B, F)``, actions ``(B, n_heads)``, ``allowed`` ``(B, O)``."""
+        place; theta does not). ``phi`` ``(B, F)``, actions ``(B, n_heads)``, ``allowed`` ``(B, O)``;
+        ``importance`` (off-policy learning): each example's importance weight, 1 when omitted."""
         s = self.settings
         n_outputs = self.policy.n_outputs
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
@@ -303,11 +322,12 @@ class DenseLearner:
             nz = np.flatnonzero(phi[b])
             x_f = phi[b, nz]
             reward = float(rewards[b])
+            weight = 1.0 if importance is None else float(importance[b])
             if s.kind == "softmax_regression":
                 columns = actions[b] + starts
                 idx = (nz[:, None] * n_outputs + columns[None, :]).reshape(-1)
                 x = np.repeat(x_f, columns.shape[0])
-                regression_step(state, flat, idx, x, reward, s.learning_rate, s.temperature)
+                regression_step(state, flat, idx, x, reward, s.learning_rate, s.temperature, weight)
             else:
                 mask = None if allowed is None else allowed[b : b + 1]
                 theta_now = flat.reshape(self.policy.theta_shape)
@@ -323,7 +343,7 @@ class DenseLearner:
                 idx = (nz[:, None] * n_outputs + np.arange(n_outputs)[None, :]).reshape(-1)
                 x = np.repeat(x_f, n_outputs)
                 g = advantage * (x_f[:, None] * dz[None, :]).reshape(-1)
-                ascent_step(state, flat, idx, x, g, s.learning_rate)
+                ascent_step(state, flat, idx, x, g, s.learning_rate, weight)
                 state.baseline += s.baseline_rate * (reward - state.baseline)
         out: FloatArray = flat.reshape(self.policy.theta_shape)
         return out

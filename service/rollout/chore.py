@@ -1,0 +1,156 @@
+"""The workers' rollout chore (service/chores/schedule.py): challengers learn and are scored off the
+log, promote themselves when allowed, and the rollback guard watches promoted champions.
+
+Challengers never touch the hot path: a decision and its reward are written as before, and this
+chore reads them afterwards, each challenger after its own cursor in (rewarded_at, id) order,
+`PGS_ROLLOUT_BATCH` decisions per challenger a transaction, only rewards older than
+`PGS_ROLLOUT_SETTLE_SECONDS` (a reward's time is taken before its commit: without the margin, one
+committed late could land behind a cursor that has moved on). For each decision, in order: the
+challenger's weight ``pi / mu`` (service/rollout/offpolicy.py), its scores and its champion's
+(service/rollout/scoring.py, sampled decisions only), then its importance-weighted update. Theta,
+state, cursor and scores are written in the chore's transaction, so a worker killed mid-batch
+leaves the batch unread, and the next sweep reads it again from the same cursor.
+"""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db import take, utcnow
+from service.learners import settings_from_json
+from service.policies.domain import theta_from_bytes, theta_to_bytes
+from service.policies.models import Policy
+from service.rl.learner import LearnerState
+from service.rollout.confidence import ConfidenceSequence
+from service.rollout.log import basis_of, live_policy, rewarded_after, scale_of
+from service.rollout.models import Challenger, PolicyRollout
+from service.rollout.offpolicy import ChallengerModel, weight_of
+from service.rollout.promotion import board_of, lock, promote, rollback, store_board
+
+WORKER = "worker"
+
+
+def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
+    champion = live_policy(policy)
+    n = champion.n_features * sum(champion.head_sizes)
+    state = None if challenger.learner_state is None else LearnerState.from_bytes(challenger.learner_state, n)
+    return ChallengerModel(
+        champion,
+        settings_from_json(challenger.learner),
+        challenger.min_probability,
+        theta_from_bytes(challenger.theta, champion.theta.shape),
+        state,
+    )
+
+
+def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip: float) -> int:
+    """One transaction: every active challenger reads at most `batch` decisions after its cursor,
+    is scored on them and learns from them; one whose rule allows it and has `auto_promote` is
+    promoted. The most decisions one challenger read (the runner sweeps again while it is `batch`)."""
+    horizon = utcnow() - timedelta(seconds=settle_seconds)
+    challengers = session.scalars(
+        take(session, select(Challenger).where(Challenger.status == "active").order_by(Challenger.id))
+    ).all()
+    most = 0
+    for challenger in challengers:
+        if challenger.status != "active":  # promoted by an earlier one of this sweep? (not its own)
+            continue
+        policy = session.get(Policy, challenger.policy_id)
+        rollout = session.get(PolicyRollout, challenger.policy_id)
+        if policy is None or rollout is None:
+            continue
+        rows = rewarded_after(
+            session, policy.id, (challenger.cursor_at, challenger.cursor_id), batch, horizon
+        )
+        most = max(most, len(rows))
+        basis = basis_of(session, rollout)
+        board = board_of(challenger, basis, rollout.confidence)
+        if rows:
+            scale = scale_of(rollout, clip)
+            model = model_of(challenger, policy)
+            learned = 0
+            for decision, _ in rows:
+                weight = weight_of(model, decision)
+                if decision.sampled:
+                    board.add(scale, weight, decision.reward)
+                learned += model.learn(decision, min(weight, clip))
+            challenger.theta = theta_to_bytes(np.asarray(model.theta))
+            state = model.learner_state
+            challenger.learner_state = None if state is None else state.to_bytes()
+            challenger.learned += learned
+            challenger.version += 1
+            challenger.cursor_at, challenger.cursor_id = rows[-1][1], rows[-1][0].id
+            challenger.updated_at = utcnow()
+            store_board(challenger, basis, board)
+        if challenger.auto_promote and board.eligible(scale_of(rollout, clip), rollout.rule):
+            lock(session, rollout)
+            lock(session, policy)
+            if policy.training_job_id is None:
+                promote(session, challenger, rollout, policy, board, clip=clip, trigger="auto", actor=WORKER)
+    return most
+
+
+def guard_champions(session: Session, batch: int, *, settle_seconds: float, clip: float) -> int:
+    """One transaction: each armed guard reads at most `batch` of its champion's rewarded decisions;
+    every `window` sampled ones are one look, and a look whose upper bound (at the guard's
+    confidence) is below the previous champion's lower bound rolls the champion back. The most
+    decisions one guard read."""
+    horizon = utcnow() - timedelta(seconds=settle_seconds)
+    rollouts = session.scalars(
+        take(
+            session,
+            select(PolicyRollout)
+            .where(PolicyRollout.guard_bound.is_not(None), PolicyRollout.guard_window.is_not(None))
+            .order_by(PolicyRollout.policy_id),
+        )
+    ).all()
+    most = 0
+    for rollout in rollouts:
+        policy = session.get(Policy, rollout.policy_id)
+        if policy is None or rollout.guard_bound is None or rollout.guard_window is None:
+            continue
+        rows = rewarded_after(
+            session, policy.id, (rollout.guard_cursor_at, rollout.guard_cursor_id), batch, horizon
+        )
+        most = max(most, len(rows))
+        if not rows:
+            continue
+        scale = scale_of(rollout, clip)
+        alpha = 1.0 - (rollout.guard_confidence or rollout.confidence)
+        window = (
+            ConfidenceSequence.from_json(rollout.guard_score)
+            if rollout.guard_score
+            else ConfidenceSequence(alpha)
+        )
+        for decision, rewarded_at in rows:
+            rollout.guard_cursor_at, rollout.guard_cursor_id = rewarded_at, decision.id
+            if not decision.sampled:
+                continue
+            window.add(scale.champion_term(decision.reward))
+            if window.t < rollout.guard_window:
+                continue
+            rollout.guard_windows += 1
+            lower, upper = (scale.champion_value(b) for b in window.bounds())
+            if upper < rollout.guard_bound:
+                lock(session, policy)
+                if policy.training_job_id is None:
+                    rollback(
+                        session, rollout, policy, trigger="guard", actor=WORKER,
+                        details={
+                            "window": rollout.guard_window,
+                            "windows_looked_at": rollout.guard_windows,
+                            "window_estimate": scale.champion_value(window.mean or 0.0),
+                            "window_lower": lower,
+                            "window_upper": upper,
+                            "previous_champion_lower": rollout.guard_bound,
+                        },
+                    )  # fmt: skip
+                break
+            window = ConfidenceSequence(alpha)
+        rollout.guard_score = window.to_json() if rollout.guard_bound is not None else None
+        rollout.updated_at = utcnow()
+    return most

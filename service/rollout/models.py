@@ -1,0 +1,88 @@
+"""Tables of safe rollout: a policy's challengers, its rollout settings and guard, and the audit log."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.db import Base, UTCDateTime, new_id, utcnow
+
+
+class Challenger(Base):
+    """A learner setting that is never served: it learns off-policy from its champion's log (its own
+    theta and learner state, `version` counting its updates) and is scored on it (`score`: its
+    confidence sequence and its champion's over the same decisions; service/rollout/scoring.py)."""
+
+    __tablename__ = "challengers"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    name: Mapped[str | None] = mapped_column(String(200))
+    learner: Mapped[dict[str, Any]] = mapped_column(JSON)  # a LearnerSpec (service/learners.py)
+    min_probability: Mapped[float] = mapped_column(Float, default=0.0)
+    theta: Mapped[bytes] = mapped_column(LargeBinary)
+    learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    version: Mapped[int] = mapped_column(Integer, default=0)
+    auto_promote: Mapped[bool] = mapped_column(Boolean, default=False)
+    status: Mapped[str] = mapped_column(String(16), default="active")  # "active" or "promoted"
+    # The last rewarded decision it read, in (rewarded_at, id) order; None: none yet.
+    cursor_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    cursor_id: Mapped[str | None] = mapped_column(String(36))
+    learned: Mapped[int] = mapped_column(Integer, default=0)  # decisions it learned from
+    score: Mapped[dict[str, Any]] = mapped_column(JSON)  # service/rollout/scoring.py's Scoreboard
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    __table_args__ = (Index("ix_challengers_policy_id_status", "policy_id", "status"),)
+
+
+class PolicyRollout(Base):
+    """A policy's rollout settings (the promotion rule, the confidence, the reward range the bounds
+    assume, the rollback guard) and the guard's state. One row per policy that has had a challenger."""
+
+    __tablename__ = "policy_rollouts"
+
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True)
+    rule: Mapped[str] = mapped_column(String(16), default="lower_vs_upper")
+    confidence: Mapped[float] = mapped_column(Float, default=0.95)
+    reward_low: Mapped[float] = mapped_column(Float)
+    reward_high: Mapped[float] = mapped_column(Float)
+    guard_window: Mapped[int | None] = mapped_column(Integer)
+    guard_confidence: Mapped[float | None] = mapped_column(Float)
+    # The guard, armed by a promotion: the previous champion's lower bound, the cursor over the new
+    # champion's rewards, and the current window's confidence sequence (None: disarmed).
+    guard_bound: Mapped[float | None] = mapped_column(Float)
+    guard_cursor_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    guard_cursor_id: Mapped[str | None] = mapped_column(String(36))
+    guard_score: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    guard_windows: Mapped[int] = mapped_column(Integer, default=0)  # windows looked at since armed
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class RolloutEvent(Base):
+    """The audit log: a promotion or a rollback, who or what made it, when, the estimates and the
+    bound that allowed it, and the champion it replaced (what a rollback restores)."""
+
+    __tablename__ = "rollout_events"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    kind: Mapped[str] = mapped_column(String(16))  # "promotion" or "rollback"
+    trigger: Mapped[str] = mapped_column(String(16))  # "manual", "auto" (the chore) or "guard"
+    actor: Mapped[str] = mapped_column(String(80))  # "key:<id>", "anonymous" or "worker"
+    challenger_id: Mapped[str | None] = mapped_column(String(36))
+    from_version: Mapped[int] = mapped_column(Integer)
+    to_version: Mapped[int] = mapped_column(Integer)
+    details: Mapped[dict[str, Any]] = mapped_column(JSON)  # the estimates, the rule and the bound
+    # The replaced champion: its learner, floor, theta and state, and its lower bound then.
+    previous_learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    previous_min_probability: Mapped[float] = mapped_column(Float)
+    previous_theta: Mapped[bytes] = mapped_column(LargeBinary)
+    previous_learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    previous_lower: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    __table_args__ = (Index("ix_rollout_events_policy_id_created_at", "policy_id", "created_at", "id"),)

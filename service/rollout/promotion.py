@@ -1,0 +1,173 @@
+"""Promotion and rollback: one transaction each, shared by the API (manual) and the chore (auto,
+guard). Lock order, everywhere: the challenger, then the policy's rollout row, then the policy (the
+writer locks only the policy), so the API, the chore and the writer never wait in a cycle.
+
+A promotion makes the challenger's learner, floor, theta and learner state the champion's, as a new
+version of the policy, and writes the audit event with the champion it replaced; a rollback puts
+back the champion the newest event replaced (writing, in turn, the one it replaces). Either
+commits whole or not at all: the policy row, the challenger's status, the rollout's guard and the
+event are written in the caller's one transaction.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from service.db import utcnow
+from service.errors import Conflict
+from service.policies.models import Policy
+from service.rollout.log import Cursor, latest_event, latest_reward, scale_of
+from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.scoring import Scoreboard
+
+
+def board_of(challenger: Challenger, basis: str, confidence: float) -> Scoreboard:
+    """The challenger's scoreboard, or a fresh one if it was started against another basis."""
+    stored = challenger.score or {}
+    if stored.get("basis") != basis:
+        return Scoreboard.new(confidence)
+    return Scoreboard.from_json(stored["board"])
+
+
+def store_board(challenger: Challenger, basis: str, board: Scoreboard) -> None:
+    challenger.score = {"basis": basis, "board": board.to_json()}
+
+
+def lock(session: Session, row: Any) -> None:
+    """Re-read `row` locked (PostgreSQL; SQLite's BEGIN IMMEDIATE already holds the database)."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.refresh(row, with_for_update=True)
+
+
+def _unlocked_champion(policy: Policy) -> None:
+    if policy.training_job_id is not None:
+        raise Conflict(
+            f"Policy {policy.id} is being trained by job {policy.training_job_id}; its champion cannot "
+            "change until the job ends."
+        )
+
+
+def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
+    return {
+        "previous_learner": policy.learner,
+        "previous_min_probability": policy.min_probability,
+        "previous_theta": policy.theta,
+        "previous_learner_state": policy.learner_state,
+        "previous_lower": lower,
+    }
+
+
+def _arm_guard(rollout: PolicyRollout, bound: float | None, start: Cursor) -> None:
+    """After a promotion: watch the new champion from now on against the old one's lower bound."""
+    rollout.guard_bound = bound if rollout.guard_window is not None else None
+    rollout.guard_cursor_at, rollout.guard_cursor_id = start
+    rollout.guard_score = None
+    rollout.guard_windows = 0
+    rollout.updated_at = utcnow()
+
+
+def promote(
+    session: Session,
+    challenger: Challenger,
+    rollout: PolicyRollout,
+    policy: Policy,
+    board: Scoreboard,
+    *,
+    clip: float,
+    trigger: str,
+    actor: str,
+    forced: bool = False,
+) -> RolloutEvent:
+    """Make `challenger` the champion of `policy` (all three rows locked by the caller, in the
+    module's order); the event written."""
+    _unlocked_champion(policy)
+    if challenger.status != "active":
+        raise Conflict(f"Challenger {challenger.id} was already promoted.")
+    scale = scale_of(rollout, clip)
+    challenger_estimate, champion_estimate = board.challenger_summary(scale), board.champion_summary(scale)
+    previous_lower = champion_estimate["lower"] if board.events else None
+    snapshot = _snapshot(policy, previous_lower)
+    from_version = policy.version
+    policy.learner = challenger.learner
+    policy.min_probability = challenger.min_probability
+    policy.theta = challenger.theta
+    policy.learner_state = challenger.learner_state
+    policy.version += 1
+    policy.updated_at = utcnow()
+    challenger.status = "promoted"
+    challenger.updated_at = policy.updated_at
+    _arm_guard(rollout, previous_lower, latest_reward(session, policy.id))
+    event = RolloutEvent(
+        policy_id=policy.id,
+        kind="promotion",
+        trigger=trigger,
+        actor=actor,
+        challenger_id=challenger.id,
+        from_version=from_version,
+        to_version=policy.version,
+        details={
+            "rule": rollout.rule,
+            "confidence": rollout.confidence,
+            "eligible": board.eligible(scale, rollout.rule),
+            "forced": forced,
+            "challenger": challenger_estimate,
+            "champion": champion_estimate,
+            "bound": {
+                "challenger_lower": challenger_estimate["lower"],
+                "champion_upper": champion_estimate["upper"],
+                "champion_lower": champion_estimate["lower"],
+            },
+            "learner": challenger.learner,
+            "min_probability": challenger.min_probability,
+        },
+        created_at=policy.updated_at,
+        **snapshot,
+    )
+    session.add(event)
+    session.flush()
+    return event
+
+
+def rollback(
+    session: Session,
+    rollout: PolicyRollout,
+    policy: Policy,
+    *,
+    trigger: str,
+    actor: str,
+    details: dict[str, Any] | None = None,
+) -> RolloutEvent:
+    """Put back the champion the newest promotion or rollback replaced, as a new version (rows
+    locked by the caller: the rollout, then the policy); 409 if there is none."""
+    _unlocked_champion(policy)
+    newest = latest_event(session, policy.id)
+    if newest is None:
+        raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
+    snapshot = _snapshot(policy, None)
+    from_version = policy.version
+    policy.learner = newest.previous_learner
+    policy.min_probability = newest.previous_min_probability
+    policy.theta = newest.previous_theta
+    policy.learner_state = newest.previous_learner_state
+    policy.version += 1
+    policy.updated_at = utcnow()
+    rollout.guard_bound = None  # the restored champion has no predecessor to be compared with
+    rollout.guard_score = None
+    rollout.updated_at = policy.updated_at
+    event = RolloutEvent(
+        policy_id=policy.id,
+        kind="rollback",
+        trigger=trigger,
+        actor=actor,
+        challenger_id=None,
+        from_version=from_version,
+        to_version=policy.version,
+        details={"restored": newest.id, "restored_version": newest.from_version, **(details or {})},
+        created_at=policy.updated_at,
+        **snapshot,
+    )
+    session.add(event)
+    session.flush()
+    return event

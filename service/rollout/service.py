@@ -1,0 +1,302 @@
+"""Safe rollout for the API: challengers (create, list, read, delete, promote), rollback, the
+rollout's settings and the audit history. Every check comes before the first write, so a refused
+request (422, 404, 409) changes nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service.auth.identity import Caller
+from service.db import utcnow
+from service.errors import Conflict, InvalidInput, NotFound
+from service.learners import LearnerSpec, settings_from_json, settings_to_json
+from service.policies.domain import theta_to_bytes
+from service.policies.models import Policy, RewardLogEntry
+from service.policies.schemas import LearnerStateBody
+from service.policies.service import get_policy, theta_of
+from service.rl.learner import LearnerState
+from service.rollout.log import basis_of, latest_reward, scale_of
+from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.promotion import board_of, lock, promote, rollback
+from service.rollout.schemas import (
+    ChallengerCreate,
+    ChallengerList,
+    ChallengerOut,
+    ChallengerTheta,
+    Estimate,
+    HistoryOut,
+    PromoteIn,
+    RolloutEventOut,
+    RolloutOut,
+    RolloutSettings,
+)
+
+MAX_CHALLENGERS = 10
+"""Active challengers per policy: each costs the chore a pass over the log."""
+
+
+def _field_error(field: str, message: str) -> InvalidInput:
+    return InvalidInput(
+        f"{field}: {message}",
+        errors=[{"loc": ["body", field], "pointer": f"/{field}", "message": message, "type": "value_error"}],
+    )
+
+
+def actor_of(caller: Caller) -> str:
+    return "anonymous" if caller.key_id is None else f"key:{caller.key_id}"
+
+
+def default_range(session: Session, policy_id: str) -> tuple[float, float]:
+    """The reward range assumed when none is declared: [0, 1] or [-1, 1] if every reward logged so
+    far lies in it, else the logged minimum and maximum (fixed from then on; declare it to be sure)."""
+    low, high = session.execute(
+        select(func.min(RewardLogEntry.reward), func.max(RewardLogEntry.reward)).where(
+            RewardLogEntry.policy_id == policy_id
+        )
+    ).one()
+    if low is None or (low >= 0.0 and high <= 1.0):
+        return 0.0, 1.0
+    if low >= -1.0 and high <= 1.0:
+        return -1.0, 1.0
+    return (float(low), float(high)) if high > low else (float(low) - 1.0, float(low) + 1.0)
+
+
+def rollout_of(session: Session, policy: Policy) -> PolicyRollout:
+    """The policy's rollout row, made with the defaults if it has none."""
+    rollout = session.get(PolicyRollout, policy.id)
+    if rollout is None:
+        low, high = default_range(session, policy.id)
+        rollout = PolicyRollout(
+            policy_id=policy.id, rule="lower_vs_upper", confidence=0.95, reward_low=low, reward_high=high,
+            guard_windows=0, updated_at=utcnow(),
+        )  # fmt: skip
+        session.add(rollout)
+        session.flush()
+    return rollout
+
+
+def _check_champion(policy: Policy) -> None:
+    if policy.baseline_kind != "none" or policy.reward_model_kind != "none":
+        raise Conflict(
+            f"Policy {policy.id} learns with the article rule's baseline ({policy.baseline_kind}) or reward "
+            f"model ({policy.reward_model_kind}); a challenger has neither, so it could not replace the "
+            "champion like for like. Set both kinds to none (PATCH /v1/policies/{id}) first."
+        )
+
+
+def create_challenger(
+    session: Session, policy_id: str, body: ChallengerCreate, *, caller: Caller
+) -> Challenger:
+    policy = get_policy(session, policy_id, caller=caller)
+    _check_champion(policy)
+    sizes = [len(h["actions"]) for h in policy.heads]
+    if body.min_probability * max(sizes) > 1.0:
+        raise _field_error(
+            "min_probability",
+            f"{body.min_probability} is more than 1 / {max(sizes)} (the largest head's size): "
+            "no distribution can give every action that much",
+        )
+    active = session.scalar(
+        select(func.count())
+        .select_from(Challenger)
+        .where(Challenger.policy_id == policy.id, Challenger.status == "active")
+    )
+    if (active or 0) >= MAX_CHALLENGERS:
+        raise InvalidInput(
+            f"Policy {policy.id} has {MAX_CHALLENGERS} challengers, the most it may have; delete one."
+        )
+    settings = body.learner.settings()
+    champion = settings_from_json(policy.learner)
+    if body.start == "champion":
+        theta, state = policy.theta, policy.learner_state if settings.kind == champion.kind else None
+    else:
+        theta, state = theta_to_bytes(np.zeros_like(theta_of(policy))), None
+    rollout_of(session, policy)
+    cursor_at, cursor_id = latest_reward(session, policy.id)
+    now = utcnow()
+    challenger = Challenger(
+        policy_id=policy.id, name=body.name, learner=settings_to_json(settings),
+        min_probability=body.min_probability, theta=theta, learner_state=state, version=0,
+        auto_promote=body.auto_promote, status="active", cursor_at=cursor_at, cursor_id=cursor_id,
+        learned=0, score={}, created_at=now, updated_at=now,
+    )  # fmt: skip
+    session.add(challenger)
+    session.flush()
+    return challenger
+
+
+def _challenger(
+    session: Session, policy: Policy, challenger_id: str, *, for_update: bool = False
+) -> Challenger:
+    challenger = session.get(Challenger, challenger_id)
+    if challenger is None or challenger.policy_id != policy.id:
+        raise NotFound(f"Policy {policy.id} has no challenger {challenger_id}.")
+    if for_update:
+        lock(session, challenger)
+    return challenger
+
+
+def challenger_out(
+    session: Session, challenger: Challenger, rollout: PolicyRollout, clip: float
+) -> ChallengerOut:
+    scale = scale_of(rollout, clip)
+    board = board_of(challenger, basis_of(session, rollout), rollout.confidence)
+    return ChallengerOut(
+        id=challenger.id, policy_id=challenger.policy_id, name=challenger.name,
+        learner=LearnerSpec.model_validate(challenger.learner), min_probability=challenger.min_probability,
+        auto_promote=challenger.auto_promote, status=challenger.status, version=challenger.version,
+        learned=challenger.learned, estimate=Estimate(**board.challenger_summary(scale)),
+        champion=Estimate(**board.champion_summary(scale)), eligible=board.eligible(scale, rollout.rule),
+        out_of_range=board.out_of_range, created_at=challenger.created_at, updated_at=challenger.updated_at,
+    )  # fmt: skip
+
+
+def list_challengers(session: Session, policy_id: str, *, caller: Caller, clip: float) -> ChallengerList:
+    policy = get_policy(session, policy_id, caller=caller)
+    rollout = session.get(PolicyRollout, policy.id)
+    items: list[ChallengerOut] = []
+    if rollout is not None:
+        rows = session.scalars(
+            select(Challenger)
+            .where(Challenger.policy_id == policy.id, Challenger.status == "active")
+            .order_by(Challenger.created_at, Challenger.id)
+        ).all()
+        items = [challenger_out(session, c, rollout, clip) for c in rows]
+    low, high = (rollout.reward_low, rollout.reward_high) if rollout else default_range(session, policy.id)
+    return ChallengerList(
+        policy_id=policy.id, champion_version=policy.version,
+        rule=rollout.rule if rollout else "lower_vs_upper",
+        confidence=rollout.confidence if rollout else 0.95, reward_range=(low, high), items=items,
+    )  # fmt: skip
+
+
+def get_challenger(
+    session: Session, policy_id: str, challenger_id: str, *, caller: Caller, clip: float
+) -> ChallengerOut:
+    policy = get_policy(session, policy_id, caller=caller)
+    challenger = _challenger(session, policy, challenger_id)
+    return challenger_out(session, challenger, rollout_of(session, policy), clip)
+
+
+def challenger_theta(
+    session: Session, policy_id: str, challenger_id: str, *, caller: Caller
+) -> ChallengerTheta:
+    policy = get_policy(session, policy_id, caller=caller)
+    challenger = _challenger(session, policy, challenger_id)
+    shape = theta_of(policy).shape
+    state = None
+    if challenger.learner_state is not None:
+        n = shape[0] * shape[1]
+        state = LearnerStateBody.model_validate(
+            LearnerState.from_bytes(challenger.learner_state, n).to_dict()
+        )
+    theta = np.frombuffer(challenger.theta, dtype="<f8").reshape(shape)
+    return ChallengerTheta(
+        id=challenger.id, version=challenger.version, theta=theta.tolist(),
+        learner=LearnerSpec.model_validate(challenger.learner), learner_state=state,
+    )  # fmt: skip
+
+
+def delete_challenger(session: Session, policy_id: str, challenger_id: str, *, caller: Caller) -> None:
+    policy = get_policy(session, policy_id, caller=caller)
+    session.delete(_challenger(session, policy, challenger_id, for_update=True))
+
+
+def promote_challenger(
+    session: Session, policy_id: str, challenger_id: str, body: PromoteIn, *, caller: Caller, clip: float
+) -> RolloutEvent:
+    """Lock order: the challenger, the rollout, the policy (service/rollout/promotion.py)."""
+    policy = get_policy(session, policy_id, caller=caller)
+    challenger = _challenger(session, policy, challenger_id, for_update=True)
+    rollout = rollout_of(session, policy)
+    lock(session, rollout)
+    lock(session, policy)
+    _check_champion(policy)
+    board = board_of(challenger, basis_of(session, rollout), rollout.confidence)
+    scale = scale_of(rollout, clip)
+    if challenger.status == "active" and not body.force and not board.eligible(scale, rollout.rule):
+        mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
+        bound = theirs["upper"] if rollout.rule == "lower_vs_upper" else theirs["lower"]
+        side = "upper" if rollout.rule == "lower_vs_upper" else "lower"
+        raise Conflict(
+            f"Challenger {challenger.id} is not eligible under {rollout.rule}: its lower bound "
+            f"{mine['lower']:.6g} (after {board.events} events) is not above the champion's {side} bound "
+            f'{bound:.6g}. Wait for more events, or send {{"force": true}} to promote it anyway.'
+        )
+    return promote(
+        session, challenger, rollout, policy, board, clip=clip, trigger="manual", actor=actor_of(caller),
+        forced=body.force and not board.eligible(scale, rollout.rule),
+    )  # fmt: skip
+
+
+def rollback_policy(session: Session, policy_id: str, *, caller: Caller) -> RolloutEvent:
+    policy = get_policy(session, policy_id, caller=caller)
+    rollout = session.get(PolicyRollout, policy.id)
+    if rollout is None:
+        raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
+    lock(session, rollout)
+    lock(session, policy)
+    return rollback(session, rollout, policy, trigger="manual", actor=actor_of(caller))
+
+
+def event_out(event: RolloutEvent) -> RolloutEventOut:
+    return RolloutEventOut(
+        id=event.id, kind=event.kind, trigger=event.trigger, actor=event.actor,
+        challenger_id=event.challenger_id, from_version=event.from_version, to_version=event.to_version,
+        details=event.details,
+        previous_learner=None if event.previous_learner is None
+        else LearnerSpec.model_validate(event.previous_learner),
+        previous_min_probability=event.previous_min_probability, previous_lower=event.previous_lower,
+        created_at=event.created_at,
+    )  # fmt: skip
+
+
+def history(session: Session, policy_id: str, *, caller: Caller) -> HistoryOut:
+    policy = get_policy(session, policy_id, caller=caller)
+    events = session.scalars(
+        select(RolloutEvent)
+        .where(RolloutEvent.policy_id == policy.id)
+        .order_by(RolloutEvent.created_at.desc(), RolloutEvent.id.desc())
+    ).all()
+    return HistoryOut(policy_id=policy.id, items=[event_out(e) for e in events])
+
+
+def rollout_out(rollout: PolicyRollout) -> RolloutOut:
+    guard = None
+    if rollout.guard_window is not None:
+        guard = {"window": rollout.guard_window, "confidence": rollout.guard_confidence}
+    return RolloutOut(
+        policy_id=rollout.policy_id, rule=rollout.rule,
+        confidence=rollout.confidence, reward_range=(rollout.reward_low, rollout.reward_high),
+        rollback_guard=guard, guard_armed=rollout.guard_bound is not None,
+    )  # fmt: skip
+
+
+def get_rollout(session: Session, policy_id: str, *, caller: Caller) -> RolloutOut:
+    policy = get_policy(session, policy_id, caller=caller)
+    return rollout_out(rollout_of(session, policy))
+
+
+def set_rollout(session: Session, policy_id: str, body: RolloutSettings, *, caller: Caller) -> RolloutOut:
+    """A change of range or confidence starts every challenger's scores afresh (their basis changes)."""
+    policy = get_policy(session, policy_id, caller=caller)
+    rollout = rollout_of(session, policy)
+    lock(session, rollout)
+    if body.rule is not None:
+        rollout.rule = body.rule
+    if body.confidence is not None:
+        rollout.confidence = body.confidence
+    if body.reward_range is not None:
+        rollout.reward_low, rollout.reward_high = body.reward_range
+    if body.rollback_guard is not None:
+        rollout.guard_window, rollout.guard_confidence = (
+            body.rollback_guard.window,
+            body.rollback_guard.confidence,
+        )
+    if body.remove_rollback_guard:
+        rollout.guard_window = rollout.guard_confidence = rollout.guard_bound = None
+        rollout.guard_score = None
+    rollout.updated_at = utcnow()
+    return rollout_out(rollout)
