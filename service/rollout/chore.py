@@ -28,7 +28,7 @@ from service.rl.learner import LearnerState
 from service.rollout.confidence import ConfidenceSequence
 from service.rollout.log import basis_of, live_policy, rewarded_after, scale_of
 from service.rollout.models import Challenger, PolicyRollout
-from service.rollout.offpolicy import ChallengerModel, weight_of
+from service.rollout.offpolicy import ChallengerModel, observe
 from service.rollout.promotion import board_of, lock, promote, rollback, store_board
 
 WORKER = "worker"
@@ -74,10 +74,7 @@ def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip
             model = model_of(challenger, policy)
             learned = 0
             for decision, _ in rows:
-                weight = weight_of(model, decision)
-                if decision.sampled:
-                    board.add(scale, weight, decision.reward)
-                learned += model.learn(decision, min(weight, clip))
+                learned += observe(model, board, scale, decision)[1]
             challenger.theta = theta_to_bytes(np.asarray(model.theta))
             state = model.learner_state
             challenger.learner_state = None if state is None else state.to_bytes()

@@ -33,6 +33,7 @@ import numpy as np
 from service.errors import InvalidInput
 from service.policies.domain import FloatArray, LivePolicy
 from service.rl.learner import DenseLearner, LearnerSettings, LearnerState
+from service.rollout.scoring import Scale, Scoreboard
 
 
 @dataclass(frozen=True)
@@ -129,3 +130,15 @@ class ChallengerModel:
 def weight_of(model: ChallengerModel, decision: LoggedDecision) -> float:
     """``w_t = pi_t / mu_t``, unclipped."""
     return model.probability(decision) / decision.probability
+
+
+def observe(
+    model: ChallengerModel, board: Scoreboard, scale: Scale, decision: LoggedDecision
+) -> tuple[float, bool]:
+    """One rewarded decision, in the chore's order: the challenger's weight ``pi / mu`` at its theta
+    before the decision, the scores (sampled decisions only), then its update with the clipped
+    weight. The weight (unclipped), and whether the update was made (False: not finite, skipped)."""
+    weight = weight_of(model, decision)
+    if decision.sampled:
+        board.add(scale, weight, decision.reward)
+    return weight, model.learn(decision, min(weight, scale.clip))
