@@ -12,7 +12,7 @@ import pytest
 from service.rl.learner import LearnerSettings
 from service.rollout.confidence import ConfidenceSequence
 from service.rollout.offpolicy import ChallengerModel, LoggedDecision, weight_of
-from service.rollout.scoring import Scale, Scoreboard
+from service.rollout.scoring import Scale
 from tests.rollout.simulation import champion, run
 
 
