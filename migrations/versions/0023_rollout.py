@@ -59,6 +59,7 @@ def upgrade() -> None:
         sa.Column("confidence", sa.Float(), nullable=False),
         sa.Column("reward_low", sa.Float(), nullable=False),
         sa.Column("reward_high", sa.Float(), nullable=False),
+        sa.Column("reward_range_declared", sa.Boolean(), nullable=False),
         sa.Column("guard_window", sa.Integer(), nullable=True),
         sa.Column("guard_confidence", sa.Float(), nullable=True),
         sa.Column("guard_bound", sa.Float(), nullable=True),

@@ -24,6 +24,7 @@ from service.observability.metrics import JOB_DURATION_BUCKETS, process_registry
 from service.policies.repository import reward_counts
 from service.queue.models import JobStatus
 from service.queue.stats import read_stats
+from service.rollout.log import event_counts
 
 router = APIRouter(tags=["health"])
 
@@ -98,6 +99,7 @@ class DatabaseCollector(Collector):
             stats = read_stats(conn)
             training = durations(conn, JOB_DURATION_BUCKETS)
             client, default = reward_counts(conn)
+            rollout = event_counts(conn)
             conn.rollback()
         by_status = stats.jobs_by_status
         jobs = GaugeMetricFamily("pgs_jobs", "Jobs by status.", labels=["status"])
@@ -131,6 +133,13 @@ class DatabaseCollector(Collector):
         by_source.add_metric(["client"], client)
         by_source.add_metric(["default"], default)
         yield by_source
+        events = CounterMetricFamily(
+            "pgs_rollout_events", "Promotions and rollbacks (docs/rollout.md), by kind and trigger.",
+            labels=["kind", "trigger"],
+        )  # fmt: skip
+        for (kind, trigger), n in sorted(rollout.items()):
+            events.add_metric([kind, trigger], n)
+        yield events
         share = default / (client + default) if client + default else 0.0
         yield GaugeMetricFamily(
             "pgs_default_reward_share", "Share of all rewards that were default rewards.", value=share

@@ -26,7 +26,7 @@ from service.policies.domain import theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
 from service.rl.learner import LearnerState
 from service.rollout.confidence import ConfidenceSequence
-from service.rollout.log import basis_of, live_policy, rewarded_after, scale_of
+from service.rollout.log import basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
 from service.rollout.models import Challenger, PolicyRollout
 from service.rollout.offpolicy import ChallengerModel, observe
 from service.rollout.promotion import board_of, lock, promote, rollback, store_board
@@ -67,6 +67,12 @@ def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip
             session, policy.id, (challenger.cursor_at, challenger.cursor_id), batch, horizon
         )
         most = max(most, len(rows))
+        rewards = [d.reward for d, _ in rows]
+        if rows and not rollout.reward_range_declared:
+            wider = range_holding(rollout.reward_low, rollout.reward_high, rewards)
+            if wider != (rollout.reward_low, rollout.reward_high):
+                lock(session, rollout)  # the challenger's lock is held: the module order
+                widen(rollout, rewards)
         basis = basis_of(session, rollout)
         board = board_of(challenger, basis, rollout.confidence)
         if rows:

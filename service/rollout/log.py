@@ -6,7 +6,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import and_, or_, select
+from sqlalchemy import Connection, and_, func, or_, select
 from sqlalchemy.orm import Session
 
 from service.policies.domain import LivePolicy
@@ -65,6 +65,28 @@ def live_policy(policy: Policy) -> LivePolicy:
     return LivePolicy.from_row(row)
 
 
+def range_holding(low: float, high: float, rewards: list[float]) -> tuple[float, float]:
+    """The smallest of [0, 1], [-1, 1] and [min, max] (of the rewards and the current range) that
+    holds the current range and every reward: the range assumed while none is declared."""
+    lo, hi = min([low, *rewards]), max([high, *rewards])
+    for a, b in ((0.0, 1.0), (-1.0, 1.0)):
+        if a <= lo and hi <= b:
+            return a, b
+    return lo, hi
+
+
+def widen(rollout: PolicyRollout, rewards: list[float]) -> bool:
+    """Widen an undeclared range to hold `rewards`; whether it changed (the scores then start
+    afresh: their basis names the range)."""
+    if rollout.reward_range_declared:
+        return False
+    new = range_holding(rollout.reward_low, rollout.reward_high, rewards)
+    if new == (rollout.reward_low, rollout.reward_high):
+        return False
+    rollout.reward_low, rollout.reward_high = new
+    return True
+
+
 def scale_of(rollout: PolicyRollout, clip: float) -> Scale:
     return Scale(rollout.reward_low, rollout.reward_high, clip)
 
@@ -86,3 +108,18 @@ def basis_of(session: Session, rollout: PolicyRollout) -> str:
     return (
         f"{event.id if event else '-'}|{rollout.reward_low!r}|{rollout.reward_high!r}|{rollout.confidence!r}"
     )
+
+
+EVENT_KINDS = (("promotion", "manual"), ("promotion", "auto"), ("rollback", "manual"), ("rollback", "guard"))
+
+
+def event_counts(conn: Connection) -> dict[tuple[str, str], int]:
+    """Promotions and rollbacks of every policy, by kind and trigger (what /metrics reports)."""
+    rows = conn.execute(
+        select(RolloutEvent.kind, RolloutEvent.trigger, func.count()).group_by(
+            RolloutEvent.kind, RolloutEvent.trigger
+        )
+    ).all()
+    counts = dict.fromkeys(EVENT_KINDS, 0)
+    counts.update({(kind, trigger): n for kind, trigger, n in rows})
+    return counts

@@ -50,6 +50,8 @@ class PolicyRollout(Base):
     confidence: Mapped[float] = mapped_column(Float, default=0.95)
     reward_low: Mapped[float] = mapped_column(Float)
     reward_high: Mapped[float] = mapped_column(Float)
+    # False: the range is the log's (widened by the chore when a reward falls outside it); True: declared.
+    reward_range_declared: Mapped[bool] = mapped_column(Boolean, default=False)
     guard_window: Mapped[int | None] = mapped_column(Integer)
     guard_confidence: Mapped[float | None] = mapped_column(Float)
     # The guard, armed by a promotion: the previous champion's lower bound, the cursor over the new

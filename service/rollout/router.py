@@ -145,7 +145,7 @@ def rollout_history(policy_id: PolicyId, session: SessionDep, caller: CallerDep)
 
 
 @router.get(
-    "/policies/{policy_id}/rollout",
+    "/policies/{policy_id}/safe-rollout",
     response_model=RolloutOut,
     summary="The promotion rule, confidence, reward range and rollback guard",
     responses={404: PROBLEMS[404]},
@@ -155,7 +155,7 @@ def get_rollout(policy_id: PolicyId, session: SessionDep, caller: CallerDep) -> 
 
 
 @router.patch(
-    "/policies/{policy_id}/rollout",
+    "/policies/{policy_id}/safe-rollout",
     response_model=RolloutOut,
     summary="Change the promotion rule, confidence, reward range or rollback guard",
     responses=ERRORS,

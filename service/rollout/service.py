@@ -70,7 +70,7 @@ def rollout_of(session: Session, policy: Policy) -> PolicyRollout:
         low, high = default_range(session, policy.id)
         rollout = PolicyRollout(
             policy_id=policy.id, rule="lower_vs_upper", confidence=0.95, reward_low=low, reward_high=high,
-            guard_windows=0, updated_at=utcnow(),
+            reward_range_declared=False, guard_windows=0, updated_at=utcnow(),
         )  # fmt: skip
         session.add(rollout)
         session.flush()
@@ -290,6 +290,7 @@ def set_rollout(session: Session, policy_id: str, body: RolloutSettings, *, call
         rollout.confidence = body.confidence
     if body.reward_range is not None:
         rollout.reward_low, rollout.reward_high = body.reward_range
+        rollout.reward_range_declared = True
     if body.rollback_guard is not None:
         rollout.guard_window, rollout.guard_confidence = (
             body.rollback_guard.window,
