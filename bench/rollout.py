@@ -11,8 +11,8 @@ margin). Each run is a fresh policy:
   (one batch decision request, one batch reward); printed: the sampled, rewarded decisions it took
   until the chore promoted it (the round's end), median and range over ``--runs`` runs.
 * **Guard.** After that promotion (the guard ``{window: --window, confidence: 0.95}`` set before
-  it, so the promotion arms it), ``--before`` more decisions at the same rewards (250: the drop falls mid-window), then the reward
-  drops for good: ``-1`` for every action. Printed: the decisions after the drop until the guard's
+  it, so the promotion arms it), ``--before`` more decisions at the same rewards (250 by default:
+  the drop falls mid-window), then the reward drops for good: ``-1`` for every action. Printed: the decisions after the drop until the guard's
   rollback (to the round), median and range. At the drop the new champion earns about
   ``1 - 2 * 0.05 * 2 / 3 = 0.93``, the previous one's lower bound was about ``-0.5``.
 
