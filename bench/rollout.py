@@ -13,8 +13,9 @@ margin). Each run is a fresh policy:
 * **Guard.** After that promotion (the guard ``{window: --window, confidence: 0.95}`` set before
   it, so the promotion arms it), ``--before`` more decisions at the same rewards (250 by default:
   the drop falls mid-window), then the reward drops for good: ``-1`` for every action. Printed:
-  the decisions after the drop until the guard's rollback (to the round), median and range. At the drop the new champion earns about
-  ``1 - 2 * 0.05 * 2 / 3 = 0.93``, the previous one's lower bound was about ``-0.5``.
+  the decisions after the drop until the guard's rollback (to the round), median and range. Before
+  the drop the new champion earns about 0.93 (``1 - 2 * 0.05 * 2 / 3``), the previous one's lower
+  bound was about -0.5.
 
 The service samples with its own generator, so runs differ by their draws, not by a seed.
 
