@@ -78,6 +78,89 @@ class CandidateOut(BaseModel):
     warnings: list[str]
 
 
+class LearnerSpec(BaseModel):
+    """How rewards move theta (service/rl/learner.py). Omitted fields take their defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["article", "softmax_regression", "policy_gradient"] = Field("softmax_regression", description="softmax_regression (recommended): theta is a reward model at temperature, fitted by normalised adaptive steps; policy_gradient: REINFORCE with a running-mean baseline and normalised adaptive steps; article: the article's rule with the policy's learning_rate.")
+    learning_rate: float = Field(0.5, description="eta of the normalised adaptive step (VW's -l; unused by article).")
+    temperature: float = Field(10.0, description="softmax_regression: lambda, logits = lambda x predicted reward (VW's --lambda).")
+    epsilon: float = Field(0.05, description="Uniform mixing of the largest head: every action gets at least epsilon / K_max (VW's --epsilon; unused by article, whose floor is min_probability).")
+    baseline_rate: float = Field(0.1, description="policy_gradient: beta of the running-mean baseline.")
+
+
+class ChallengerCreate(BaseModel):
+    """A learner setting to try beside the champion, never served."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = None
+    learner: LearnerSpec | None = Field(None, description="Default: the recommended learner.")
+    min_probability: float = Field(0.0, description="The challenger's own exploration floor (the larger of it and its learner's applies).")
+    start: Literal["champion", "zeros"] = Field("champion", description="champion: the champion's theta (and its learner state, for a learner of the same kind); zeros: theta = 0 and a fresh state.")
+    auto_promote: bool = Field(False, description="Promote it by itself as soon as the rule allows (the chore).")
+
+
+class Estimate(BaseModel):
+    """A value on the live log (mean reward per decision) with its anytime-valid interval."""
+
+    estimate: float | None = Field(description="The (clipped) IPS mean; null before any event.")
+    lower: float
+    upper: float
+    effective_sample_size: float = Field(description="(sum w)^2 / sum w^2 of the clipped weights.")
+    events: int = Field(description="Sampled, rewarded decisions scored.")
+
+
+class ChallengerOut(BaseModel):
+    id: str
+    policy_id: str
+    name: str | None
+    learner: LearnerSpec
+    min_probability: float
+    auto_promote: bool
+    status: str
+    version: int = Field(description="Counts its theta's updates.")
+    learned: int = Field(description="Decisions it has learned from (greedy ones included).")
+    estimate: Estimate
+    champion: Estimate = Field(description="The champion's own value over the same decisions.")
+    eligible: bool = Field(description="Whether the policy's rule would promote it now.")
+    out_of_range: int = Field(description="Rewards outside the reward range, cut into it.")
+    created_at: datetime
+    updated_at: datetime
+
+
+class ChallengerList(BaseModel):
+    policy_id: str
+    champion_version: int
+    rule: Literal["lower_vs_upper", "lower_vs_lower"]
+    confidence: float
+    reward_range: tuple[float, float]
+    items: list[ChallengerOut]
+
+
+class LearnerStateBody(BaseModel):
+    """A normalised learner's state (service/rl/learner.py): one scale and one accumulator per
+    element of theta (row by row), the examples' normaliser N and count t, the baseline b."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    format: str = "service.rl.learner/1"
+    scale: list[float]
+    g2: list[float]
+    norm_sum: float
+    count: float
+    baseline: float = 0.0
+
+
+class ChallengerTheta(BaseModel):
+    id: str
+    version: int
+    theta: list[list[float]]
+    learner: LearnerSpec
+    learner_state: LearnerStateBody | None
+
+
 class CurrentCandidate(BaseModel):
     """This policy's theta as it is when the evaluation is created (copied into the request)."""
 
@@ -298,13 +381,6 @@ class HistoryPoint(BaseModel):
     reached: bool
 
 
-class HistoryOut(BaseModel):
-    job_id: str
-    status: JobStatus
-    count: int
-    points: list[HistoryPoint]
-
-
 class InitSpec(BaseModel):
     """How to draw theta when none is given: U[low, high) from `seed` (random when omitted)."""
 
@@ -363,32 +439,6 @@ class JobOut(BaseModel):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-
-
-class LearnerSpec(BaseModel):
-    """How rewards move theta (service/rl/learner.py). Omitted fields take their defaults."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    kind: Literal["article", "softmax_regression", "policy_gradient"] = Field("softmax_regression", description="softmax_regression (recommended): theta is a reward model at temperature, fitted by normalised adaptive steps; policy_gradient: REINFORCE with a running-mean baseline and normalised adaptive steps; article: the article's rule with the policy's learning_rate.")
-    learning_rate: float = Field(0.5, description="eta of the normalised adaptive step (VW's -l; unused by article).")
-    temperature: float = Field(10.0, description="softmax_regression: lambda, logits = lambda x predicted reward (VW's --lambda).")
-    epsilon: float = Field(0.05, description="Uniform mixing of the largest head: every action gets at least epsilon / K_max (VW's --epsilon; unused by article, whose floor is min_probability).")
-    baseline_rate: float = Field(0.1, description="policy_gradient: beta of the running-mean baseline.")
-
-
-class LearnerStateBody(BaseModel):
-    """A normalised learner's state (service/rl/learner.py): one scale and one accumulator per
-    element of theta (row by row), the examples' normaliser N and count t, the baseline b."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    format: str = "service.rl.learner/1"
-    scale: list[float]
-    g2: list[float]
-    norm_sum: float
-    count: float
-    baseline: float = 0.0
 
 
 class RewardModelSpec(BaseModel):
@@ -509,6 +559,12 @@ class Problem(BaseModel):
     errors: list[FieldError] | None = Field(None, description="The fields at fault, for validation errors.")
 
 
+class PromoteIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    force: bool = Field(False, description="Promote although the rule does not allow it (recorded as forced).")
+
+
 class Ready(BaseModel):
     status: str
     database: str
@@ -544,19 +600,38 @@ class RewardOut(BaseModel):
     policy_version: int
 
 
-class RolloutOut(BaseModel):
-    model_config = ConfigDict(validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
+class RollbackGuard(BaseModel):
+    model_config = ConfigDict(extra="forbid")
 
-    policy_id: str
-    policy_version: int
-    seed: int
-    greedy: bool
-    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
-    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
-    rewards: list[float]
-    reached: bool
-    steps: int
-    return_: float = Field(alias="return")
+    window: int = Field(description="Sampled rewarded decisions per look.")
+    confidence: float = 0.95
+
+
+class RolloutEventOut(BaseModel):
+    id: str
+    kind: Literal["promotion", "rollback"]
+    trigger: Literal["manual", "auto", "guard"]
+    actor: str
+    challenger_id: str | None
+    from_version: int
+    to_version: int
+    details: dict[str, Any]
+    previous_learner: LearnerSpec | None
+    previous_min_probability: float
+    previous_lower: float | None
+    created_at: datetime
+
+
+class RolloutSettings(BaseModel):
+    """How challengers are compared and promoted, and the rollback guard. Omitted fields keep their value."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rule: Literal["lower_vs_upper", "lower_vs_lower"] | None = Field(None, description="lower_vs_upper (default): the challenger's lower bound above the champion's upper bound; lower_vs_lower: above its lower bound (Personalizer's; not error-controlled).")
+    confidence: float | None = Field(None, description="Of each confidence sequence; default 0.95.")
+    reward_range: tuple[float, float] | None = Field(None, description="[low, high]: the rewards' range the bounds assume (rewards outside are cut into it).")
+    rollback_guard: RollbackGuard | None = None
+    remove_rollback_guard: bool = False
 
 
 class ThetaIn(BaseModel):
@@ -593,3 +668,39 @@ class WindowedHistoryOut(BaseModel):
     status: JobStatus
     window: int
     points: list[WindowPoint]
+
+
+class service__jobs__schemas__HistoryOut(BaseModel):
+    job_id: str
+    status: JobStatus
+    count: int
+    points: list[HistoryPoint]
+
+
+class service__policies__schemas__RolloutOut(BaseModel):
+    model_config = ConfigDict(validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
+
+    policy_id: str
+    policy_version: int
+    seed: int
+    greedy: bool
+    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
+    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
+    rewards: list[float]
+    reached: bool
+    steps: int
+    return_: float = Field(alias="return")
+
+
+class service__rollout__schemas__HistoryOut(BaseModel):
+    policy_id: str
+    items: list[RolloutEventOut]
+
+
+class service__rollout__schemas__RolloutOut(BaseModel):
+    policy_id: str
+    rule: Literal["lower_vs_upper", "lower_vs_lower"]
+    confidence: float
+    reward_range: tuple[float, float]
+    rollback_guard: dict[str, Any] | None
+    guard_armed: bool = Field(description="A promotion armed it, and it has not rolled back since.")
