@@ -24,6 +24,7 @@ from service.personalizer.service import apply_due_rewards
 from service.policies.defaults import apply_due_defaults
 from service.policies.models import Policy
 from service.policies.retention import prune_closed_decisions
+from service.rollout.chore import guard_champions, learn_and_score
 
 keys = IdempotencyKey.__table__
 
@@ -73,10 +74,13 @@ def test_every_batch_size_comes_from_settings(monkeypatch: pytest.MonkeyPatch) -
     monkeypatch.setenv("PGS_DEFAULT_REWARD_BATCH", "7")
     monkeypatch.setenv("PGS_EPISODE_ABANDON_BATCH", "4")
     monkeypatch.setenv("PGS_RETENTION_BATCH", "3")
+    monkeypatch.setenv("PGS_ROLLOUT_BATCH", "6")
     chores = {chore.name: chore for chore in worker_chores(Settings())}
     assert {name: chore.batch for name, chore in chores.items()} == {
-        "default_rewards": 7, "abandonment": 4, "retention": 3, "idempotency_keys": 3,
+        "default_rewards": 7, "rollout": 6, "abandonment": 4, "retention": 3, "idempotency_keys": 3,
     }  # fmt: skip
+    rollout = chores["rollout"].sweeps
+    assert [getattr(s, "func", s) for s in rollout] == [learn_and_score, guard_champions]
     # One chore per kind, serving both APIs: the Personalizer events' retention takes
     # PGS_RETENTION_BATCH too (it had a constant of its own, 5,000).
     assert chores["default_rewards"].sweeps == (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards)
