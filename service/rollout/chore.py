@@ -22,8 +22,7 @@ from sqlalchemy.orm import Session
 
 from service.db import take, utcnow
 from service.learners import settings_from_json
-from service.policies.domain import theta_from_bytes, theta_to_bytes
-from service.policies.models import Policy
+from service.policies.interface import Policy, theta_from_bytes, theta_to_bytes
 from service.rl.learner import LearnerState
 from service.rollout.confidence import ConfidenceSequence
 from service.rollout.log import basis_of, live_policy, range_holding, rewarded_after, scale_of, widen

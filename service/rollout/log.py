@@ -9,8 +9,7 @@ from typing import Any
 from sqlalchemy import Connection, and_, func, or_, select
 from sqlalchemy.orm import Session
 
-from service.policies.domain import LivePolicy
-from service.policies.models import Decision, Policy
+from service.policies.interface import Decision, LivePolicy, Policy
 from service.rollout.models import PolicyRollout, RolloutEvent
 from service.rollout.offpolicy import LoggedDecision
 from service.rollout.scoring import Scale

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import InvalidInput
-from service.policies.domain import FloatArray, LivePolicy
+from service.policies.interface import FloatArray, LivePolicy
 from service.rl.learner import DenseLearner, LearnerSettings, LearnerState
 from service.rollout.scoring import Scale, Scoreboard
 

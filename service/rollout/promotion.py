@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from service.db import utcnow
 from service.errors import Conflict
-from service.policies.models import Policy
+from service.policies.interface import Policy
 from service.rollout.log import Cursor, latest_event, latest_reward, scale_of
 from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
 from service.rollout.scoring import Scoreboard

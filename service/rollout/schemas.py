@@ -108,7 +108,7 @@ class RolloutSettings(Body):
         return self
 
 
-class RolloutOut(BaseModel):
+class SafeRolloutOut(BaseModel):
     policy_id: str
     rule: Rule
     confidence: float
@@ -138,6 +138,6 @@ class RolloutEventOut(BaseModel):
     created_at: datetime
 
 
-class HistoryOut(BaseModel):
+class RolloutHistoryOut(BaseModel):
     policy_id: str
     items: list[RolloutEventOut]

@@ -12,8 +12,7 @@ from service.auth.identity import Caller
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
-from service.policies.domain import theta_to_bytes
-from service.policies.models import Policy, RewardLogEntry
+from service.policies.interface import Policy, RewardLogEntry, theta_to_bytes
 from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
 from service.rl.learner import LearnerState
@@ -26,11 +25,11 @@ from service.rollout.schemas import (
     ChallengerOut,
     ChallengerTheta,
     Estimate,
-    HistoryOut,
     PromoteIn,
     RolloutEventOut,
-    RolloutOut,
+    RolloutHistoryOut,
     RolloutSettings,
+    SafeRolloutOut,
 )
 
 MAX_CHALLENGERS = 10
@@ -253,33 +252,33 @@ def event_out(event: RolloutEvent) -> RolloutEventOut:
     )  # fmt: skip
 
 
-def history(session: Session, policy_id: str, *, caller: Caller) -> HistoryOut:
+def history(session: Session, policy_id: str, *, caller: Caller) -> RolloutHistoryOut:
     policy = get_policy(session, policy_id, caller=caller)
     events = session.scalars(
         select(RolloutEvent)
         .where(RolloutEvent.policy_id == policy.id)
         .order_by(RolloutEvent.created_at.desc(), RolloutEvent.id.desc())
     ).all()
-    return HistoryOut(policy_id=policy.id, items=[event_out(e) for e in events])
+    return RolloutHistoryOut(policy_id=policy.id, items=[event_out(e) for e in events])
 
 
-def rollout_out(rollout: PolicyRollout) -> RolloutOut:
+def rollout_out(rollout: PolicyRollout) -> SafeRolloutOut:
     guard = None
     if rollout.guard_window is not None:
         guard = {"window": rollout.guard_window, "confidence": rollout.guard_confidence}
-    return RolloutOut(
+    return SafeRolloutOut(
         policy_id=rollout.policy_id, rule=rollout.rule,
         confidence=rollout.confidence, reward_range=(rollout.reward_low, rollout.reward_high),
         rollback_guard=guard, guard_armed=rollout.guard_bound is not None,
     )  # fmt: skip
 
 
-def get_rollout(session: Session, policy_id: str, *, caller: Caller) -> RolloutOut:
+def get_rollout(session: Session, policy_id: str, *, caller: Caller) -> SafeRolloutOut:
     policy = get_policy(session, policy_id, caller=caller)
     return rollout_out(rollout_of(session, policy))
 
 
-def set_rollout(session: Session, policy_id: str, body: RolloutSettings, *, caller: Caller) -> RolloutOut:
+def set_rollout(session: Session, policy_id: str, body: RolloutSettings, *, caller: Caller) -> SafeRolloutOut:
     """A change of range or confidence starts every challenger's scores afresh (their basis changes)."""
     policy = get_policy(session, policy_id, caller=caller)
     rollout = rollout_of(session, policy)

@@ -381,6 +381,13 @@ class HistoryPoint(BaseModel):
     reached: bool
 
 
+class HistoryOut(BaseModel):
+    job_id: str
+    status: JobStatus
+    count: int
+    points: list[HistoryPoint]
+
+
 class InitSpec(BaseModel):
     """How to draw theta when none is given: U[low, high) from `seed` (random when omitted)."""
 
@@ -622,6 +629,26 @@ class RolloutEventOut(BaseModel):
     created_at: datetime
 
 
+class RolloutHistoryOut(BaseModel):
+    policy_id: str
+    items: list[RolloutEventOut]
+
+
+class RolloutOut(BaseModel):
+    model_config = ConfigDict(validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
+
+    policy_id: str
+    policy_version: int
+    seed: int
+    greedy: bool
+    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
+    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
+    rewards: list[float]
+    reached: bool
+    steps: int
+    return_: float = Field(alias="return")
+
+
 class RolloutSettings(BaseModel):
     """How challengers are compared and promoted, and the rollback guard. Omitted fields keep their value."""
 
@@ -632,6 +659,15 @@ class RolloutSettings(BaseModel):
     reward_range: tuple[float, float] | None = Field(None, description="[low, high]: the rewards' range the bounds assume (rewards outside are cut into it).")
     rollback_guard: RollbackGuard | None = None
     remove_rollback_guard: bool = False
+
+
+class SafeRolloutOut(BaseModel):
+    policy_id: str
+    rule: Literal["lower_vs_upper", "lower_vs_lower"]
+    confidence: float
+    reward_range: tuple[float, float]
+    rollback_guard: dict[str, Any] | None
+    guard_armed: bool = Field(description="A promotion armed it, and it has not rolled back since.")
 
 
 class ThetaIn(BaseModel):
@@ -668,39 +704,3 @@ class WindowedHistoryOut(BaseModel):
     status: JobStatus
     window: int
     points: list[WindowPoint]
-
-
-class service__jobs__schemas__HistoryOut(BaseModel):
-    job_id: str
-    status: JobStatus
-    count: int
-    points: list[HistoryPoint]
-
-
-class service__policies__schemas__RolloutOut(BaseModel):
-    model_config = ConfigDict(validate_by_name=True, validate_by_alias=True, serialize_by_alias=True)
-
-    policy_id: str
-    policy_version: int
-    seed: int
-    greedy: bool
-    states: list[list[float]] = Field(description="(steps + 1) states [x_puck, y_puck, x_target, y_target].")
-    actions: list[list[int]] = Field(description="One [horizontal, vertical] action index pair per step.")
-    rewards: list[float]
-    reached: bool
-    steps: int
-    return_: float = Field(alias="return")
-
-
-class service__rollout__schemas__HistoryOut(BaseModel):
-    policy_id: str
-    items: list[RolloutEventOut]
-
-
-class service__rollout__schemas__RolloutOut(BaseModel):
-    policy_id: str
-    rule: Literal["lower_vs_upper", "lower_vs_lower"]
-    confidence: float
-    reward_range: tuple[float, float]
-    rollback_guard: dict[str, Any] | None
-    guard_armed: bool = Field(description="A promotion armed it, and it has not rolled back since.")
