@@ -114,8 +114,8 @@ def main() -> None:
         upgrade(url)
         engine = make_engine(url)
         sweeps = (
-            partial(learn_and_score, settle_seconds=0.0, clip=10.0),
-            partial(guard_champions, settle_seconds=0.0, clip=10.0),
+            partial(learn_and_score, clip=10.0),
+            partial(guard_champions, clip=10.0),
         )
         chore = partial(run, engine, Chore("rollout", 500, sweeps))
         with TestClient(create_app(Settings(database_url=url, log_level="warning"))) as client:

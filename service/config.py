@@ -127,11 +127,6 @@ class Settings(BaseSettings):
         description="Importance weights pi/mu above this are cut to it, when challengers learn and are "
         "scored (docs/rollout.md says why).",
     )
-    rollout_settle_seconds: float = Field(
-        1.0, ge=0, le=3600,
-        description="The chore reads only rewards at least this old, so that a reward committed late "
-        "with an earlier time is not passed by a challenger's cursor.",
-    )
 
     @field_validator("database_url")
     @classmethod

@@ -1,9 +1,6 @@
-"""Safe rollout: challengers, the policies' rollout settings and guard, the audit log of promotions
-and rollbacks (service/rollout, docs/rollout.md), and the index the challengers' chore reads the
-rewarded decisions of a policy by, in (rewarded_at, id) order.
-
-The index is partial (rewarded decisions only), so a new decision costs it nothing; a reward adds
-one entry.
+"""Safe rollout: challengers, the policies' rollout settings and guard, and the audit log of
+promotions and rollbacks (service/rollout, docs/rollout.md). Nothing of the decisions changes: the
+challengers' chore reads the reward log by its index (policy_id, update_version).
 
 Revision ID: 0023
 Revises: 0022
@@ -19,9 +16,6 @@ revision: str = "0023"
 down_revision: str | None = "0022"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
-
-REWARDED = sa.text("rewarded_at IS NOT NULL")
-
 
 def _policy_fk(table: str) -> sa.ForeignKeyConstraint:
     return sa.ForeignKeyConstraint(
@@ -42,7 +36,7 @@ def upgrade() -> None:
         sa.Column("version", sa.Integer(), nullable=False),
         sa.Column("auto_promote", sa.Boolean(), nullable=False),
         sa.Column("status", sa.String(length=16), nullable=False),
-        sa.Column("cursor_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("cursor_version", sa.Integer(), nullable=True),
         sa.Column("cursor_id", sa.String(length=36), nullable=True),
         sa.Column("learned", sa.Integer(), nullable=False),
         sa.Column("score", sa.JSON(), nullable=False),
@@ -63,7 +57,7 @@ def upgrade() -> None:
         sa.Column("guard_window", sa.Integer(), nullable=True),
         sa.Column("guard_confidence", sa.Float(), nullable=True),
         sa.Column("guard_bound", sa.Float(), nullable=True),
-        sa.Column("guard_cursor_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("guard_cursor_version", sa.Integer(), nullable=True),
         sa.Column("guard_cursor_id", sa.String(length=36), nullable=True),
         sa.Column("guard_score", sa.JSON(), nullable=True),
         sa.Column("guard_windows", sa.Integer(), nullable=False),
@@ -94,17 +88,9 @@ def upgrade() -> None:
     op.create_index(
         "ix_rollout_events_policy_id_created_at", "rollout_events", ["policy_id", "created_at", "id"]
     )
-    op.create_index(
-        "ix_decisions_policy_id_rewarded_at",
-        "decisions",
-        ["policy_id", "rewarded_at", "id"],
-        postgresql_where=REWARDED,
-        sqlite_where=REWARDED,
-    )
 
 
 def downgrade() -> None:
-    op.drop_index("ix_decisions_policy_id_rewarded_at", table_name="decisions")
     op.drop_table("rollout_events")
     op.drop_table("policy_rollouts")
     op.drop_index("ix_challengers_policy_id_status", table_name="challengers")

@@ -30,9 +30,8 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     """Every chore, in the order a round runs them, with its batch size and options from `settings`."""
     idle = partial(abandon_idle_episodes, timeout_seconds=settings.episode_timeout_seconds)
     old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
-    settle, clip = settings.rollout_settle_seconds, settings.rollout_weight_clip
-    learn = partial(learn_and_score, settle_seconds=settle, clip=clip)
-    guard = partial(guard_champions, settle_seconds=settle, clip=clip)
+    learn = partial(learn_and_score, clip=settings.rollout_weight_clip)
+    guard = partial(guard_champions, clip=settings.rollout_weight_clip)
     return (
         Chore(
             "default_rewards",

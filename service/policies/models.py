@@ -113,12 +113,6 @@ class Decision(Base):
         # (service/evaluation/reader.py). It replaced the index on policy_id alone, its prefix.
         Index("ix_decisions_policy_id_created_at", "policy_id", "created_at", "id"),
         Index("ix_decisions_created_at", "created_at"),  # retention: the oldest first
-        # A policy's rewarded decisions in (rewarded_at, id) order: what the challengers' chore
-        # reads after its cursor (service/rollout/chore.py). Partial: a new decision costs it nothing.
-        Index(
-            "ix_decisions_policy_id_rewarded_at", "policy_id", "rewarded_at", "id",
-            postgresql_where=text("rewarded_at IS NOT NULL"), sqlite_where=text("rewarded_at IS NOT NULL"),
-        ),
         # The open decisions of a policy by activation: what the default-reward sweep reads.
         Index(
             "ix_decisions_open", "policy_id", "activated_at",

@@ -2,10 +2,9 @@
 log, promote themselves when allowed, and the rollback guard watches promoted champions.
 
 Challengers never touch the hot path: a decision and its reward are written as before, and this
-chore reads them afterwards, each challenger after its own cursor in (rewarded_at, id) order,
-`PGS_ROLLOUT_BATCH` decisions per challenger a transaction, only rewards older than
-`PGS_ROLLOUT_SETTLE_SECONDS` (a reward's time is taken before its commit: without the margin, one
-committed late could land behind a cursor that has moved on). For each decision, in order: the
+chore reads them afterwards, each challenger after its own cursor in the reward log's
+(update_version, id) order (service/rollout/log.py says why that order), `PGS_ROLLOUT_BATCH`
+decisions per challenger a transaction. For each decision, in order: the
 challenger's weight ``pi / mu`` (service/rollout/offpolicy.py), its scores and its champion's
 (service/rollout/scoring.py, sampled decisions only), then its importance-weighted update. Theta,
 state, cursor and scores are written in the chore's transaction, so a worker killed mid-batch
@@ -13,8 +12,6 @@ leaves the batch unread, and the next sweep reads it again from the same cursor.
 """
 
 from __future__ import annotations
-
-from datetime import timedelta
 
 import numpy as np
 from sqlalchemy import select
@@ -46,11 +43,10 @@ def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     )
 
 
-def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip: float) -> int:
+def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
     """One transaction: every active challenger reads at most `batch` decisions after its cursor,
     is scored on them and learns from them; one whose rule allows it and has `auto_promote` is
     promoted. The most decisions one challenger read (the runner sweeps again while it is `batch`)."""
-    horizon = utcnow() - timedelta(seconds=settle_seconds)
     challengers = session.scalars(
         take(session, select(Challenger).where(Challenger.status == "active").order_by(Challenger.id))
     ).all()
@@ -62,9 +58,7 @@ def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip
         rollout = session.get(PolicyRollout, challenger.policy_id)
         if policy is None or rollout is None:
             continue
-        rows = rewarded_after(
-            session, policy.id, (challenger.cursor_at, challenger.cursor_id), batch, horizon
-        )
+        rows = rewarded_after(session, policy.id, (challenger.cursor_version, challenger.cursor_id), batch)
         most = max(most, len(rows))
         rewards = [d.reward for d, _ in rows]
         if rows and not rollout.reward_range_declared:
@@ -85,7 +79,7 @@ def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip
             challenger.learner_state = None if state is None else state.to_bytes()
             challenger.learned += learned
             challenger.version += 1
-            challenger.cursor_at, challenger.cursor_id = rows[-1][1], rows[-1][0].id
+            challenger.cursor_version, challenger.cursor_id = rows[-1][1]
             challenger.updated_at = utcnow()
             store_board(challenger, basis, board)
         if challenger.auto_promote and board.eligible(scale_of(rollout, clip), rollout.rule):
@@ -96,12 +90,11 @@ def learn_and_score(session: Session, batch: int, *, settle_seconds: float, clip
     return most
 
 
-def guard_champions(session: Session, batch: int, *, settle_seconds: float, clip: float) -> int:
+def guard_champions(session: Session, batch: int, *, clip: float) -> int:
     """One transaction: each armed guard reads at most `batch` of its champion's rewarded decisions;
     every `window` sampled ones are one look, and a look whose upper bound (at the guard's
     confidence) is below the previous champion's lower bound rolls the champion back. The most
     decisions one guard read."""
-    horizon = utcnow() - timedelta(seconds=settle_seconds)
     rollouts = session.scalars(
         take(
             session,
@@ -116,7 +109,7 @@ def guard_champions(session: Session, batch: int, *, settle_seconds: float, clip
         if policy is None or rollout.guard_bound is None or rollout.guard_window is None:
             continue
         rows = rewarded_after(
-            session, policy.id, (rollout.guard_cursor_at, rollout.guard_cursor_id), batch, horizon
+            session, policy.id, (rollout.guard_cursor_version, rollout.guard_cursor_id), batch
         )
         most = max(most, len(rows))
         if not rows:
@@ -128,8 +121,8 @@ def guard_champions(session: Session, batch: int, *, settle_seconds: float, clip
             if rollout.guard_score
             else ConfidenceSequence(alpha)
         )
-        for decision, rewarded_at in rows:
-            rollout.guard_cursor_at, rollout.guard_cursor_id = rewarded_at, decision.id
+        for decision, cursor in rows:
+            rollout.guard_cursor_version, rollout.guard_cursor_id = cursor
             if not decision.sampled:
                 continue
             window.add(scale.champion_term(decision.reward))

@@ -1,61 +1,67 @@
-"""Reading a policy's rewarded decisions after a cursor, in (rewarded_at, id) order (the index
-ix_decisions_policy_id_rewarded_at), and the rollout rows the chore and the API share."""
+"""Reading a policy's rewards after a cursor, in the reward log's (update_version, id) order (its
+index ix_reward_log_policy_id_update_version), with their decisions; and the rollout rows the chore
+and the API share.
+
+Why the reward log's order: every update of a policy (a reward, a batch of them, a default reward)
+takes the next version of the policy under the policy's row lock, so versions are committed in
+their order, and a cursor on (update_version, id) is never passed by a reward committed late (a
+cursor on the reward's time could be: the time is taken before the commit). And it needs no new
+index on the decisions, whose writes are the service's hot path.
+"""
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from sqlalchemy import Connection, and_, func, or_, select
 from sqlalchemy.orm import Session
 
-from service.policies.interface import Decision, LivePolicy, Policy
+from service.policies.interface import Decision, LivePolicy, Policy, RewardLogEntry
 from service.rollout.models import PolicyRollout, RolloutEvent
 from service.rollout.offpolicy import LoggedDecision
 from service.rollout.scoring import Scale
 
-Cursor = tuple[datetime | None, str | None]
+Cursor = tuple[int | None, str | None]  # (update_version, decision id) of the last reward read
 
 
 def rewarded_after(
-    session: Session, policy_id: str, cursor: Cursor, limit: int, horizon: datetime | None
-) -> list[tuple[LoggedDecision, datetime]]:
-    """At most `limit` lone rewarded decisions after `cursor` (rewarded no later than `horizon`),
-    oldest reward first, each with its reward's time (the next cursor). Episode steps are left out:
-    their update is their episode's, made from returns, not from each step's reward."""
-    at, last_id = cursor
-    query = select(
-        Decision.id, Decision.state, Decision.actions, Decision.probability, Decision.mode,
-        Decision.allowed, Decision.reward, Decision.rewarded_at,
-    ).where(
-        Decision.policy_id == policy_id,
-        Decision.rewarded_at.is_not(None),
-        Decision.episode_id.is_(None),
-        Decision.reward.is_not(None),
-    )  # fmt: skip
-    if at is not None:
-        query = query.where(
-            or_(Decision.rewarded_at > at, and_(Decision.rewarded_at == at, Decision.id > (last_id or "")))
+    session: Session, policy_id: str, cursor: Cursor, limit: int
+) -> list[tuple[LoggedDecision, Cursor]]:
+    """At most `limit` rewards of lone decisions after `cursor`, in the log's order, each with its
+    cursor. Episode steps are left out (their update is their episode's, made from returns), and so
+    are decisions that retention has deleted (their state is gone; their reward stays in the log)."""
+    version, last_id = cursor
+    log = RewardLogEntry
+    query = (
+        select(
+            Decision.id, Decision.state, Decision.actions, Decision.probability, Decision.mode,
+            Decision.allowed, log.reward, log.update_version,
         )
-    if horizon is not None:
-        query = query.where(Decision.rewarded_at <= horizon)
-    rows = session.execute(query.order_by(Decision.rewarded_at, Decision.id).limit(limit)).all()
+        .join(Decision, Decision.id == log.id)
+        .where(log.policy_id == policy_id, log.source != "episode", Decision.episode_id.is_(None))
+    )  # fmt: skip
+    if version is not None:
+        query = query.where(
+            or_(log.update_version > version, and_(log.update_version == version, log.id > (last_id or "")))
+        )
+    rows = session.execute(query.order_by(log.update_version, log.id).limit(limit)).all()
     return [
         (LoggedDecision(r.id, list(r.state), list(r.actions), r.probability, r.mode, r.allowed, r.reward),
-         r.rewarded_at)
+         (r.update_version, r.id))
         for r in rows
     ]  # fmt: skip
 
 
 def latest_reward(session: Session, policy_id: str) -> Cursor:
-    """The cursor just past the policy's newest rewarded decision: where a new reader starts."""
+    """The cursor just past the policy's newest reward: where a new reader starts."""
+    log = RewardLogEntry
     row = session.execute(
-        select(Decision.rewarded_at, Decision.id)
-        .where(Decision.policy_id == policy_id, Decision.rewarded_at.is_not(None))
-        .order_by(Decision.rewarded_at.desc(), Decision.id.desc())
+        select(log.update_version, log.id)
+        .where(log.policy_id == policy_id)
+        .order_by(log.update_version.desc(), log.id.desc())
         .limit(1)
     ).first()
-    return (None, None) if row is None else (row.rewarded_at, row.id)
+    return (None, None) if row is None else (row.update_version, row.id)
 
 
 def live_policy(policy: Policy) -> LivePolicy:

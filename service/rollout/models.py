@@ -28,8 +28,8 @@ class Challenger(Base):
     version: Mapped[int] = mapped_column(Integer, default=0)
     auto_promote: Mapped[bool] = mapped_column(Boolean, default=False)
     status: Mapped[str] = mapped_column(String(16), default="active")  # "active" or "promoted"
-    # The last rewarded decision it read, in (rewarded_at, id) order; None: none yet.
-    cursor_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    # The last reward it read, in the reward log's (update_version, id) order; None: none yet.
+    cursor_version: Mapped[int | None] = mapped_column(Integer)
     cursor_id: Mapped[str | None] = mapped_column(String(36))
     learned: Mapped[int] = mapped_column(Integer, default=0)  # decisions it learned from
     score: Mapped[dict[str, Any]] = mapped_column(JSON)  # service/rollout/scoring.py's Scoreboard
@@ -57,7 +57,7 @@ class PolicyRollout(Base):
     # The guard, armed by a promotion: the previous champion's lower bound, the cursor over the new
     # champion's rewards, and the current window's confidence sequence (None: disarmed).
     guard_bound: Mapped[float | None] = mapped_column(Float)
-    guard_cursor_at: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    guard_cursor_version: Mapped[int | None] = mapped_column(Integer)
     guard_cursor_id: Mapped[str | None] = mapped_column(String(36))
     guard_score: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     guard_windows: Mapped[int] = mapped_column(Integer, default=0)  # windows looked at since armed

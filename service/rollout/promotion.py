@@ -62,7 +62,7 @@ def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
 def _arm_guard(rollout: PolicyRollout, bound: float | None, start: Cursor) -> None:
     """After a promotion: watch the new champion from now on against the old one's lower bound."""
     rollout.guard_bound = bound if rollout.guard_window is not None else None
-    rollout.guard_cursor_at, rollout.guard_cursor_id = start
+    rollout.guard_cursor_version, rollout.guard_cursor_id = start
     rollout.guard_score = None
     rollout.guard_windows = 0
     rollout.updated_at = utcnow()

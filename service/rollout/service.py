@@ -113,12 +113,12 @@ def create_challenger(
     else:
         theta, state = theta_to_bytes(np.zeros_like(theta_of(policy))), None
     rollout_of(session, policy)
-    cursor_at, cursor_id = latest_reward(session, policy.id)
+    cursor_version, cursor_id = latest_reward(session, policy.id)
     now = utcnow()
     challenger = Challenger(
         policy_id=policy.id, name=body.name, learner=settings_to_json(settings),
         min_probability=body.min_probability, theta=theta, learner_state=state, version=0,
-        auto_promote=body.auto_promote, status="active", cursor_at=cursor_at, cursor_id=cursor_id,
+        auto_promote=body.auto_promote, status="active", cursor_version=cursor_version, cursor_id=cursor_id,
         learned=0, score={}, created_at=now, updated_at=now,
     )  # fmt: skip
     session.add(challenger)

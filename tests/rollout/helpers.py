@@ -39,8 +39,8 @@ def sweep(database_url: str, batch: int = 500) -> int:
     """One round of the rollout chore, as a worker runs it (no settling: the test's rewards are in)."""
     engine = make_engine(database_url)
     try:
-        learn = partial(learn_and_score, settle_seconds=0.0, clip=10.0)
-        guard = partial(guard_champions, settle_seconds=0.0, clip=10.0)
+        learn = partial(learn_and_score, clip=10.0)
+        guard = partial(guard_champions, clip=10.0)
         return run(engine, Chore("rollout", batch, (learn, guard)))
     finally:
         engine.dispose()
