@@ -204,3 +204,21 @@ def test_auto_promotion_then_the_guard_rolls_back(client: TestClient, database_u
     assert client.get(f"/v1/policies/{policy}/safe-rollout").json()["guard_armed"] is False
     metrics = client.get("/metrics").text
     assert 'pgs_rollout_events_total{kind="rollback",trigger="guard"} 1' in metrics
+
+
+def test_deleting_a_policy_deletes_its_challengers_and_history(client: TestClient, database_url: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    policy = make_policy(client)
+    made = client.post(f"/v1/policies/{policy}/challengers", json={}).json()
+    play(client, policy, 10)
+    sweep(database_url)
+    assert client.post(
+        f"/v1/policies/{policy}/challengers/{made['id']}/promote", json={"force": True}
+    ).is_success
+    assert client.delete(f"/v1/policies/{policy}").status_code == 204
+    engine = create_engine(database_url)
+    with engine.connect() as conn:
+        for table in ("challengers", "policy_rollouts", "rollout_events"):
+            assert conn.execute(text(f"SELECT count(*) FROM {table}")).scalar() == 0, table
+    engine.dispose()
