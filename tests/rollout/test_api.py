@@ -222,3 +222,33 @@ def test_deleting_a_policy_deletes_its_challengers_and_history(client: TestClien
         for table in ("challengers", "policy_rollouts", "rollout_events"):
             assert conn.execute(text(f"SELECT count(*) FROM {table}")).scalar() == 0, table
     engine.dispose()
+
+
+def test_two_workers_sweeping_at_once_learn_each_reward_once(client: TestClient, database_url: str) -> None:
+    """Two chores at once (two workers' rounds): each challenger is taken by one of them (FOR UPDATE
+    SKIP LOCKED on PostgreSQL, one writer on SQLite), so every challenger learns from every reward
+    exactly once, whoever swept it."""
+    import threading
+
+    policy = make_policy(client)
+    ids = [client.post(f"/v1/policies/{policy}/challengers", json={}).json()["id"] for _ in range(4)]
+    play(client, policy, 300)
+    start = threading.Barrier(2)
+    errors: list[BaseException] = []
+
+    def worker() -> None:
+        start.wait()
+        try:
+            sweep(database_url, batch=50)
+        except BaseException as exc:  # reported below, in the test's thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=worker) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    sweep(database_url)  # whatever a worker skipped (held by the other) is read now
+    learned = {c["id"]: c["learned"] for c in challengers(client, policy)["items"]}
+    assert learned == dict.fromkeys(ids, 300)
