@@ -157,6 +157,12 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     sys.exit(evaluate(args))
 
 
+def cmd_challengers(args: argparse.Namespace) -> None:
+    from service.rollout.cli import challengers
+
+    sys.exit(challengers(args))
+
+
 def cmd_backup(args: argparse.Namespace) -> None:
     from service.backup import BackupError, backup
 
@@ -241,6 +247,10 @@ def build_parser() -> argparse.ArgumentParser:
     from service.evaluation.cli import add_parser as add_evaluate_parser
 
     add_evaluate_parser(sub, url_help).set_defaults(func=cmd_evaluate)
+
+    from service.rollout.cli import add_parser as add_challengers_parser
+
+    add_challengers_parser(sub, url_help).set_defaults(func=cmd_challengers)
 
     backup = sub.add_parser("backup", help="copy the SQLite database, consistently, while the service runs")
     backup.add_argument("file", help="where the copy goes (replaced atomically if it exists)")

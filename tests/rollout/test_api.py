@@ -252,3 +252,27 @@ def test_two_workers_sweeping_at_once_learn_each_reward_once(client: TestClient,
     sweep(database_url)  # whatever a worker skipped (held by the other) is read now
     learned = {c["id"]: c["learned"] for c in challengers(client, policy)["items"]}
     assert learned == dict.fromkeys(ids, 300)
+
+
+def test_pgs_challengers_prints_the_table(client: TestClient, database_url: str) -> None:
+    """`pgs challengers` (service/rollout/cli.py) on the same answer: a line per challenger with its
+    events, estimate, interval and the champion's; 2 and the problem's detail for an unknown policy."""
+    import argparse
+    import io
+
+    from service.rollout.cli import challengers as pgs_challengers
+
+    policy = make_policy(client)
+    client.post(f"/v1/policies/{policy}/challengers", json={"name": "fast", "auto_promote": True})
+    play(client, policy, 40)
+    sweep(database_url)
+    out, err = io.StringIO(), io.StringIO()
+    args = argparse.Namespace(policy_id=policy, url=None, api_key=None)
+    assert pgs_challengers(args, out=out, err=err, client=client) == 0
+    lines = out.getvalue().splitlines()
+    assert "rule lower_vs_upper, confidence 0.95, reward range [-1, 1]" in lines[0]
+    assert lines[1].split()[:3] == ["challenger", "learner", "events"]
+    assert lines[2].split()[:4] == ["fast", "softmax_regression", "auto", "40"]
+    args = argparse.Namespace(policy_id="nope", url=None, api_key=None)
+    assert pgs_challengers(args, out=out, err=err, client=client) == 2
+    assert "There is no policy nope" in err.getvalue()
