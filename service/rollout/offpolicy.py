@@ -25,6 +25,7 @@ can do, at a bias towards the champion's own choices that is small while the pol
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -128,8 +129,12 @@ class ChallengerModel:
 
 
 def weight_of(model: ChallengerModel, decision: LoggedDecision) -> float:
-    """``w_t = pi_t / mu_t``, unclipped."""
-    return model.probability(decision) / decision.probability
+    """``w_t = pi_t / mu_t``, unclipped; infinite for a propensity that underflowed to 0 where the
+    challenger has mass (the clip then bounds it), 0 where it has none."""
+    pi = model.probability(decision)
+    if decision.probability > 0.0:
+        return pi / decision.probability
+    return math.inf if pi > 0.0 else 0.0
 
 
 def observe(

@@ -12,7 +12,7 @@ import pytest
 from service.rl.learner import LearnerSettings
 from service.rollout.confidence import ConfidenceSequence
 from service.rollout.offpolicy import ChallengerModel, LoggedDecision, weight_of
-from service.rollout.scoring import Scale
+from service.rollout.scoring import Scale, Scoreboard
 from tests.rollout.simulation import champion, run
 
 
@@ -180,3 +180,16 @@ def test_a_better_challenger_is_promoted() -> None:
     assert result.promoted_at is not None
     scale = Scale(-1, 1, 10)
     assert board.challenger_summary(scale)["lower"] > board.champion_summary(scale)["upper"]
+
+
+def test_a_propensity_that_underflowed_is_clipped_not_divided_by() -> None:
+    """A logged probability of 0 (a product of heads that underflowed) gives the weight inf, which
+    the clip bounds: the term stays in [0, 1] and the challenger's update uses C."""
+    live = champion(LearnerSettings(), bias=False)
+    model = ChallengerModel(live, LearnerSettings(), 0.0, np.zeros((2, 3)), None)
+    decision = LoggedDecision("d", [1.0, 0.0], [1], 0.0, "sample", None, 1.0)
+    assert weight_of(model, decision) == math.inf
+    scale = Scale(0, 1, 10)
+    board = Scoreboard.new(0.95)
+    board.add(scale, weight_of(model, decision), 1.0)
+    assert board.challenger.sum_x == 1.0 and board.sum_w == 10.0
