@@ -117,6 +117,17 @@ class Settings(BaseSettings):
         500, ge=1, le=100_000, description="Most episodes one abandoning transaction closes."
     )
 
+    # Safe rollout (service/rollout, docs/rollout.md): challengers learn and are scored off the log.
+    rollout_batch: int = Field(
+        500, ge=1, le=100_000,
+        description="Most rewarded decisions one transaction of the challengers' chore reads per challenger.",
+    )
+    rollout_weight_clip: float = Field(
+        10.0, ge=1, le=1e6,
+        description="Importance weights pi/mu above this are cut to it, when challengers learn and are "
+        "scored (docs/rollout.md says why).",
+    )
+
     @field_validator("database_url")
     @classmethod
     def _known_database(cls, value: str) -> str:

@@ -4,6 +4,10 @@ A training job (service/jobs) holds its policy while it runs (`training_job_id`,
 created): the policy takes no rewards, the job writes its theta into it at each checkpoint, and the
 job's end gives it back. These are the statements of that hold, run on the job's connection.
 `Policy` is the row `service.get_policy` returns, re-exported for other features' type hints.
+
+Safe rollout (service/rollout) reads the log and the maths of a policy row, and writes a promoted
+champion's learner, floor, theta and state into it: `Decision` and `RewardLogEntry` (read only),
+`LivePolicy` (the served policy's maths on a row) and theta's byte form, re-exported here.
 """
 
 from __future__ import annotations
@@ -14,8 +18,13 @@ import numpy as np
 from sqlalchemy import ColumnElement, Connection, Table, Update, bindparam, select, update
 
 from service.db import utcnow
-from service.policies.domain import theta_from_bytes, theta_to_bytes
+from service.policies.domain import FloatArray as FloatArray
+from service.policies.domain import LivePolicy as LivePolicy
+from service.policies.domain import theta_from_bytes as theta_from_bytes
+from service.policies.domain import theta_to_bytes as theta_to_bytes
+from service.policies.models import Decision as Decision
 from service.policies.models import Policy as Policy
+from service.policies.models import RewardLogEntry as RewardLogEntry
 
 policies = cast(Table, Policy.__table__)
 
