@@ -81,6 +81,29 @@ def test_every_operation_through_the_client(live: Live) -> None:
         with pytest.raises(pc.NotFound):
             pgs.get_policy(puck.id)
 
+        # Safe rollout (--workers 0: no chore has scored anything, so no bound allows a promotion)
+        champion = pgs.create_policy({"features": 1, "heads": [{"name": "a", "actions": ["x", "y"]}]})
+        challenger = pgs.create_challenger(champion.id, {"learner": {"kind": "policy_gradient"}})
+        assert pgs.get_challenger(champion.id, challenger.id) == challenger
+        assert [c.id for c in pgs.list_challengers(champion.id).items] == [challenger.id]
+        assert pgs.get_challenger_theta(champion.id, challenger.id).theta == [[0.0, 0.0]]
+        with pytest.raises(pc.Conflict):
+            pgs.promote_challenger(champion.id, challenger.id)
+        promoted = pgs.promote_challenger(champion.id, challenger.id, {"force": True})
+        assert (promoted.kind, promoted.trigger) == ("promotion", "manual")
+        assert pgs.get_policy(champion.id).learner.kind == "policy_gradient"
+        rolled_back = pgs.rollback_policy(champion.id)
+        assert rolled_back.kind == "rollback"
+        assert pgs.get_policy(champion.id).learner.kind == "softmax_regression"
+        assert {e.id for e in pgs.rollout_history(champion.id).items} == {promoted.id, rolled_back.id}
+        guarded = pgs.set_rollout(champion.id, {"rollback_guard": {"window": 50}})
+        assert pgs.get_rollout(champion.id) == guarded
+        faster = {"learner": {"kind": "softmax_regression", "learning_rate": 2}}
+        other = pgs.create_challenger(champion.id, faster)
+        pgs.delete_challenger(champion.id, other.id)
+        with pytest.raises(pc.NotFound):
+            pgs.get_challenger(champion.id, other.id)
+
 
 def raw(
     live: Live, method: str, path: str, *, content: bytes | None = None, json: object = None

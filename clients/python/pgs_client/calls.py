@@ -218,6 +218,61 @@ def cancel_evaluation(evaluation_id: str, key: str | None) -> Call[m.EvaluationO
     return post(f"/v1/evaluations/{segment(evaluation_id)}/cancel", reader(m.EvaluationOut), None, key)
 
 
+# Safe rollout: challengers, promotion, rollback -------------------------------------------
+
+
+def _challengers(policy_id: str) -> str:
+    return f"/v1/policies/{segment(policy_id)}/challengers"
+
+
+def create_challenger(
+    policy_id: str, body: m.ChallengerCreate | Mapping[str, Any], key: str | None
+) -> Call[m.ChallengerOut]:
+    return post(_challengers(policy_id), reader(m.ChallengerOut), body_of(m.ChallengerCreate, body), key)
+
+
+def list_challengers(policy_id: str) -> Call[m.ChallengerList]:
+    return Call("GET", _challengers(policy_id), reader(m.ChallengerList))
+
+
+def get_challenger(policy_id: str, challenger_id: str) -> Call[m.ChallengerOut]:
+    return Call("GET", f"{_challengers(policy_id)}/{segment(challenger_id)}", reader(m.ChallengerOut))
+
+
+def get_challenger_theta(policy_id: str, challenger_id: str) -> Call[m.ChallengerTheta]:
+    path = f"{_challengers(policy_id)}/{segment(challenger_id)}/theta"
+    return Call("GET", path, reader(m.ChallengerTheta))
+
+
+def delete_challenger(policy_id: str, challenger_id: str) -> Call[None]:
+    return Call("DELETE", f"{_challengers(policy_id)}/{segment(challenger_id)}", no_content)
+
+
+def promote_challenger(
+    policy_id: str, challenger_id: str, body: m.PromoteIn | Mapping[str, Any] | None, key: str | None
+) -> Call[m.RolloutEventOut]:
+    path = f"{_challengers(policy_id)}/{segment(challenger_id)}/promote"
+    json = None if body is None else body_of(m.PromoteIn, body)
+    return post(path, reader(m.RolloutEventOut), json, key)
+
+
+def rollback_policy(policy_id: str, key: str | None) -> Call[m.RolloutEventOut]:
+    return post(f"/v1/policies/{segment(policy_id)}/rollback", reader(m.RolloutEventOut), None, key)
+
+
+def rollout_history(policy_id: str) -> Call[m.RolloutHistoryOut]:
+    return Call("GET", f"/v1/policies/{segment(policy_id)}/history", reader(m.RolloutHistoryOut))
+
+
+def get_rollout(policy_id: str) -> Call[m.SafeRolloutOut]:
+    return Call("GET", f"/v1/policies/{segment(policy_id)}/safe-rollout", reader(m.SafeRolloutOut))
+
+
+def set_rollout(policy_id: str, body: m.RolloutSettings | Mapping[str, Any]) -> Call[m.SafeRolloutOut]:
+    path = f"/v1/policies/{segment(policy_id)}/safe-rollout"
+    return Call("PATCH", path, reader(m.SafeRolloutOut), json=body_of(m.RolloutSettings, body))
+
+
 def job_history(job_id: str, since: int | None) -> Call[m.HistoryOut]:
     return Call("GET", f"/v1/jobs/{segment(job_id)}/history", reader(m.HistoryOut), params={"since": since})
 

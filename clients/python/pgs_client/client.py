@@ -227,6 +227,51 @@ class Client:
         """POST /v1/evaluations/{id}/cancel."""
         return self._run(calls.cancel_evaluation(evaluation_id, idempotency_key))
 
+    def create_challenger(
+        self, policy_id: str, body: m.ChallengerCreate | Body, *, idempotency_key: str | None = None
+    ) -> m.ChallengerOut:
+        """POST /v1/policies/{id}/challengers: a learner setting that learns off-policy, never served."""
+        return self._run(calls.create_challenger(policy_id, body, idempotency_key))
+
+    def list_challengers(self, policy_id: str) -> m.ChallengerList:
+        """GET /v1/policies/{id}/challengers: each one's estimate and interval beside the champion's."""
+        return self._run(calls.list_challengers(policy_id))
+
+    def get_challenger(self, policy_id: str, challenger_id: str) -> m.ChallengerOut:
+        """GET /v1/policies/{id}/challengers/{cid}."""
+        return self._run(calls.get_challenger(policy_id, challenger_id))
+
+    def get_challenger_theta(self, policy_id: str, challenger_id: str) -> m.ChallengerTheta:
+        """GET /v1/policies/{id}/challengers/{cid}/theta: its own theta and learner state."""
+        return self._run(calls.get_challenger_theta(policy_id, challenger_id))
+
+    def delete_challenger(self, policy_id: str, challenger_id: str) -> None:
+        """DELETE /v1/policies/{id}/challengers/{cid}."""
+        return self._run(calls.delete_challenger(policy_id, challenger_id))
+
+    def promote_challenger(
+        self, policy_id: str, challenger_id: str, body: m.PromoteIn | Body | None = None, *,
+        idempotency_key: str | None = None,
+    ) -> m.RolloutEventOut:  # fmt: skip
+        """POST /v1/policies/{id}/challengers/{cid}/promote: only when the rule's bound allows it."""
+        return self._run(calls.promote_challenger(policy_id, challenger_id, body, idempotency_key))
+
+    def rollback_policy(self, policy_id: str, *, idempotency_key: str | None = None) -> m.RolloutEventOut:
+        """POST /v1/policies/{id}/rollback: the previous champion again, as a new version."""
+        return self._run(calls.rollback_policy(policy_id, idempotency_key))
+
+    def rollout_history(self, policy_id: str) -> m.RolloutHistoryOut:
+        """GET /v1/policies/{id}/history: every promotion and rollback."""
+        return self._run(calls.rollout_history(policy_id))
+
+    def get_rollout(self, policy_id: str) -> m.SafeRolloutOut:
+        """GET /v1/policies/{id}/safe-rollout: the promotion rule and the rollback guard."""
+        return self._run(calls.get_rollout(policy_id))
+
+    def set_rollout(self, policy_id: str, body: m.RolloutSettings | Body) -> m.SafeRolloutOut:
+        """PATCH /v1/policies/{id}/safe-rollout."""
+        return self._run(calls.set_rollout(policy_id, body))
+
     @overload
     def job_history(self, job_id: str, *, window: None = None, since: int | None = None) -> m.HistoryOut: ...
     @overload
