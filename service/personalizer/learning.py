@@ -55,6 +55,11 @@ class LoopMaths:
     learner: LearnerSettings = ARTICLE_RULE
 
     @property
+    def exploration(self) -> float:
+        """The exploration share (exploration_percentage as a fraction), shared among the allowed actions."""
+        return self.exploration_percentage / 100.0
+
+    @property
     def featurizer(self) -> Featurizer:
         return Featurizer(bits=self.bits, interactions=self.interactions)
 
@@ -122,7 +127,7 @@ def serve_scores(
     for i, (z_i, ok) in enumerate(zip(scores, allowed, strict=True)):
         groups.setdefault((int(z_i.shape[0]), int(ok.sum())), []).append(i)
     for (k, k_allowed), members in groups.items():
-        min_probability = maths.exploration_percentage / 100.0 / k_allowed
+        min_probability = ranking.shared_floor(maths.exploration, k_allowed)
         z = np.stack([scores[i] for i in members])
         mask = np.stack([allowed[i] for i in members])
         draws = np.array([event_draw(event_ids[i]) for i in members])

@@ -60,7 +60,7 @@ from service.personalizer.durations import format_duration
 from service.personalizer.learning import LoopMaths
 from service.personalizer.offline_events import Chunk, EventReader, EventRows, LoggedEvent, LoggedRow, Sides
 from service.rl import ranking
-from service.rl.policy import BoolArray, FloatArray, IntArray
+from service.rl.policy import FloatArray, IntArray
 
 SETTINGS = EvaluationSettings()
 """The engine's method (docs/evaluation.md): the folds, the ridge, the replicates, the confidence."""
@@ -165,7 +165,7 @@ class _Scorer:
                 rows = self.featurizer.rows_alike(chunk.context_hashes[at], chunk.context_values[at], side)
                 k = int(sizes[one])
                 z[(chunk.offsets[members][:, None] + np.arange(k)).ravel()] = ranking.scores(self.theta, rows)
-            return self._softmax(z, chunk.offsets, chunk.allowed)
+            return ranking.served_flat(z, chunk.offsets, chunk.allowed, self.maths.exploration)
         pis = []  # a learner: each event by the theta of the events before it
         for i in range(chunk.n):
             lo, hi = int(chunk.offsets[i]), int(chunk.offsets[i + 1])
@@ -173,19 +173,15 @@ class _Scorer:
             side = sides.get(context.shape, context.shape_index, chunk.action_sets[i])
             rows = self.featurizer.rows_with(chunk.context_of(i), side)
             allowed = chunk.allowed[lo:hi]
-            pis.append(self._softmax(ranking.scores(self.theta, rows), np.array([0, hi - lo]), allowed))
-            floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
+            z = ranking.scores(self.theta, rows)
+            pis.append(ranking.served_flat(z, np.array([0, hi - lo]), allowed, self.maths.exploration))
+            floor = ranking.shared_floor(self.maths.exploration, int(allowed.sum()))
             with contextlib.suppress(FloatingPointError):  # as the loop does: that event is not learned from
                 self.baseline = learning.learn(
                     self.maths, self.theta, self.baseline, rows, allowed, int(chunk.chosen[i]) - lo, floor,
                     float(chunk.rewards[i]),
                 )  # fmt: skip
         return np.concatenate(pis)
-
-    def _softmax(self, z: FloatArray, offsets: IntArray, allowed: BoolArray) -> FloatArray:
-        """The served distribution (ranking.served_flat) of the scores ``z`` of events laid flat."""
-        assert self.maths is not None
-        return ranking.served_flat(z, offsets, allowed, self.maths.exploration_percentage / 100.0)
 
 
 @dataclass

@@ -32,9 +32,10 @@ from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
 from service.rl.hashing import DEFAULT_BITS
+from service.rl.learner import LearnerState
 from service.rl.policy import BoolArray, FloatArray
 from service.writes.operation import Answer, Write
 from service.writes.transactions import WriterConnection
@@ -260,19 +261,39 @@ class Personalizer:
         return loop.id
 
 
+DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
+
+
+def due_by_loop(
+    session: Session, model: type[DueEvent], batch: int, now: datetime | None
+) -> tuple[list[DueEvent], dict[str, list[DueEvent]]]:
+    """Up to `batch` events of `model` whose reward window closed by `now`, oldest first (locked and
+    skipped as `take` says), and the same grouped by loop: the default-reward sweeps of both ranks."""
+    due_now = select(model).where(model.applied_at.is_(None), model.due_at <= (now or utcnow()))
+    due = list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
+    by_loop: dict[str, list[DueEvent]] = defaultdict(list)
+    for event in due:
+        by_loop[event.loop_id].append(event)
+    return due, by_loop
+
+
+def learner_arrays(session: Session, loop: PersonalizerLoop) -> tuple[FloatArray, LearnerState | None]:
+    """A copy of the loop's theta to update, and its learner's state (None for the article's rule)."""
+    theta = theta_of(session, loop).copy()
+    if not maths_of(loop).learner.normalized:
+        return theta, None
+    blob = session.scalar(select(PersonalizerLoop.learner_state).where(PersonalizerLoop.id == loop.id))
+    return theta, theta_store.decode_state(blob, theta.shape[0])
+
+
 def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
     """Learn from up to `batch` events activated more than `rewardWaitTime` ago and not learned from
     yet, in the session's transaction: with the sum of their rewards (`rewardAggregation: sum`), or
     the loop's `defaultReward` when they got none (deferred events never activated have no window).
     A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
     Their thetas reach the process cache once the transaction commits."""
-    e = PersonalizerEvent
-    due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
-    due = list(session.scalars(take(session, due_now.limit(batch))))
+    due, by_loop = due_by_loop(session, PersonalizerEvent, batch, now)
     learned = Learned()
-    by_loop: dict[str, list[PersonalizerEvent]] = defaultdict(list)
-    for event in due:
-        by_loop[event.loop_id].append(event)
     for loop_id in sorted(by_loop):
         loop = lock_loop(session, loop_id)
         work = [
@@ -368,11 +389,7 @@ def _apply(
     """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
     loop = lock_loop(session, loop_id)
     maths = maths_of(loop)
-    theta = theta_of(session, loop).copy()
-    state = None
-    if maths.learner.normalized:
-        blob = session.scalar(select(PersonalizerLoop.learner_state).where(PersonalizerLoop.id == loop.id))
-        state = theta_store.decode_state(blob, theta.shape[0])
+    theta, state = learner_arrays(session, loop)
     baseline = loop.baseline_value
     now = utcnow()
     for event, value, source in work:

@@ -114,6 +114,12 @@ def apply_update(theta: FloatArray, rows: SparseRows, dz: FloatArray, step: floa
     np.add.at(theta, indices, step * values)
 
 
+def shared_floor(exploration: float, k_allowed: int) -> float:
+    """Each allowed action's floor when ``exploration`` is shared among ``k_allowed`` of them, as a
+    Personalizer loop explores."""
+    return exploration / k_allowed
+
+
 def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploration: float) -> FloatArray:
     """The served probabilities of requests laid end to end: request ``i``'s scores are
     ``z[offsets[i]:offsets[i + 1]]``, its mask the same slice of ``allowed``, its floor ``exploration``
@@ -129,7 +135,7 @@ def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploratio
         at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
         prs, _, _ = rank_many(
             z[at].reshape(-1, k), np.zeros(len(members)),
-            allowed=allowed[at].reshape(-1, k), min_probability=exploration / allowed_k,
+            allowed=allowed[at].reshape(-1, k), min_probability=shared_floor(exploration, allowed_k),
         )  # fmt: skip
         out[at] = prs.ravel()
     return out

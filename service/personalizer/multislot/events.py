@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections import defaultdict
 from collections.abc import Sequence
 from datetime import datetime, timedelta
 
@@ -24,7 +23,7 @@ from sqlalchemy import select
 from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
-from service.db import take, transaction, utcnow
+from service.db import transaction, utcnow
 from service.personalizer import learning, ranks
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, not_found
@@ -41,10 +40,11 @@ from service.personalizer.service import (
     SUM,
     Learned,
     Personalizer,
+    due_by_loop,
     find_loop,
+    learner_arrays,
     lock_loop,
     maths_of,
-    theta_of,
 )
 from service.rl.hashing import HashedFeatures, flatten
 from service.writes.transactions import WriterConnection
@@ -175,13 +175,8 @@ def apply_due_slot_rewards(session: Session, batch: int, *, now: datetime | None
     still open is learned from with the sum of its rewards (`sum`, when it got any) or the loop's
     `defaultReward`, in the session's transaction. A sweep of the workers' default-reward chore
     (service/chores/schedule.py); the number of events closed."""
-    e = PersonalizerSlotEvent
-    due_now = select(e).where(e.applied_at.is_(None), e.due_at <= (now or utcnow())).order_by(e.due_at)
-    due = list(session.scalars(take(session, due_now.limit(batch))))
+    due, by_loop = due_by_loop(session, PersonalizerSlotEvent, batch, now)
     learned = Learned()
-    by_loop: dict[str, list[PersonalizerSlotEvent]] = defaultdict(list)
-    for event in due:
-        by_loop[event.loop_id].append(event)
     for loop_id in sorted(by_loop):
         loop = lock_loop(session, loop_id)
         items = []
@@ -207,11 +202,7 @@ def learn(
     loop = lock_loop(session, loop_id)
     maths = maths_of(loop)
     featurizer = sampling.slot_featurizer(maths)
-    theta = theta_of(session, loop).copy()
-    state = None
-    if maths.learner.normalized:
-        blob = session.scalar(select(type(loop).learner_state).where(type(loop).id == loop.id))
-        state = theta_store.decode_state(blob, theta.shape[0])
+    theta, state = learner_arrays(session, loop)
     baseline = loop.baseline_value
     now = utcnow()
     for event, work in items:

@@ -109,12 +109,10 @@ class _SlotScorer:
                 assert self.maths is not None and self.theta is not None
                 rows = sampling.slot_rows(self.featurizer, hashed[0], hashed[1], ids, slot)
                 z = ranking.scores(self.theta, rows)
-                served = ranking.served_flat(
-                    z, np.array([0, len(ids)]), allowed, self.maths.exploration_percentage / 100.0
-                )
+                served = ranking.served_flat(z, np.array([0, len(ids)]), allowed, self.maths.exploration)
                 pi = float(served[chosen])
                 if kind == "learner":
-                    floor = self.maths.exploration_percentage / 100.0 / int(allowed.sum())
+                    floor = ranking.shared_floor(self.maths.exploration, int(allowed.sum()))
                     with contextlib.suppress(FloatingPointError):  # as the loop does: not learned from
                         self.baseline = learning.learn(
                             self.maths, self.theta, self.baseline, rows, allowed, chosen, floor, float(reward)
