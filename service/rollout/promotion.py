@@ -59,6 +59,24 @@ def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
     }
 
 
+def _install(
+    policy: Policy,
+    learner: Any,
+    min_probability: float,
+    theta: bytes,
+    learner_state: bytes | None,
+    lower: float | None,
+) -> tuple[dict[str, Any], int]:
+    """Make these the champion's settings and arrays, as a new version: the replaced champion's
+    snapshot (what a rollback restores) and the version it had."""
+    snapshot, from_version = _snapshot(policy, lower), policy.version
+    policy.learner, policy.min_probability = learner, min_probability
+    policy.theta, policy.learner_state = theta, learner_state
+    policy.version += 1
+    policy.updated_at = utcnow()
+    return snapshot, from_version
+
+
 def _arm_guard(rollout: PolicyRollout, bound: float | None, start: Cursor) -> None:
     """After a promotion: watch the new champion from now on against the old one's lower bound."""
     rollout.guard_bound = bound if rollout.guard_window is not None else None
@@ -88,14 +106,10 @@ def promote(
     scale = scale_of(rollout, clip)
     challenger_estimate, champion_estimate = board.challenger_summary(scale), board.champion_summary(scale)
     previous_lower = champion_estimate["lower"] if board.events else None
-    snapshot = _snapshot(policy, previous_lower)
-    from_version = policy.version
-    policy.learner = challenger.learner
-    policy.min_probability = challenger.min_probability
-    policy.theta = challenger.theta
-    policy.learner_state = challenger.learner_state
-    policy.version += 1
-    policy.updated_at = utcnow()
+    snapshot, from_version = _install(
+        policy, challenger.learner, challenger.min_probability, challenger.theta, challenger.learner_state,
+        previous_lower,
+    )  # fmt: skip
     challenger.status = "promoted"
     challenger.updated_at = policy.updated_at
     _arm_guard(rollout, previous_lower, latest_reward(session, policy.id))
@@ -145,14 +159,10 @@ def rollback(
     newest = latest_event(session, policy.id)
     if newest is None:
         raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
-    snapshot = _snapshot(policy, None)
-    from_version = policy.version
-    policy.learner = newest.previous_learner
-    policy.min_probability = newest.previous_min_probability
-    policy.theta = newest.previous_theta
-    policy.learner_state = newest.previous_learner_state
-    policy.version += 1
-    policy.updated_at = utcnow()
+    snapshot, from_version = _install(
+        policy, newest.previous_learner, newest.previous_min_probability, newest.previous_theta,
+        newest.previous_learner_state, None,
+    )  # fmt: skip
     rollout.guard_bound = None  # the restored champion has no predecessor to be compared with
     rollout.guard_score = None
     rollout.updated_at = policy.updated_at
