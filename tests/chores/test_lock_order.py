@@ -26,6 +26,7 @@ from service.policies.models import Decision, Policy
 POLICIES = 24
 
 
+@pytest.mark.slow  # two sweeps racing over many policies: about 3 s
 def test_two_runners_at_once_never_deadlock_and_prune_each_decision_once(
     client: TestClient, database_url: str
 ) -> None:

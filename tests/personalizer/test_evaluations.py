@@ -58,6 +58,7 @@ def _by_name(evaluation: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return {p["name"]: p for p in evaluation["policyResults"]}
 
 
+@pytest.mark.slow  # 240 ranks and rewards, then an evaluation: about 5 s
 def test_an_evaluation_scores_the_online_policy_the_baseline_random_the_model_and_custom_policies(
     client: TestClient, loops: Personalizer
 ) -> None:
@@ -171,8 +172,10 @@ def test_an_evaluation_is_a_queue_job_and_deleting_it_while_it_runs_cancels_it_a
     created = _create(client).json()
     url = f"{BASE}/evaluations/{created['id']}"
     _pausing_after(1, lambda: client.delete(url), monkeypatch)
-    # checkpoint_interval 0.01: the lease is renewed (and a cancel request seen) at every chunk.
-    assert run_one(loops, checkpoint_interval=0.01) == created["id"]
+    # The lease is renewed (and so a cancel request seen) between two chunks once the interval has
+    # passed: at 1 ns, between every two, however fast the machine (at 0.01 s a quick run could end
+    # its last chunks inside one interval and never see the cancel).
+    assert run_one(loops, checkpoint_interval=1e-9) == created["id"]
     assert client.get(url).status_code == 404
     job, runs = _job(loops, created["id"])
     assert job.task == "personalizer_evaluation" and job.status == "cancelled" and job.result is None

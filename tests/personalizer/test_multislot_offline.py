@@ -50,6 +50,7 @@ def _direct(loops: Personalizer, pi: Any) -> tuple[float, float]:
     return float(np.mean(first)), float(np.mean(total))
 
 
+@pytest.mark.slow  # a multi-slot log learned through the service: about 3 s
 def test_a_multi_slot_log_is_evaluated_on_its_first_slot_and_on_all_its_slots(
     client: TestClient, loops: Personalizer
 ) -> None:

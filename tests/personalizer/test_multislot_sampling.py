@@ -67,6 +67,7 @@ def _direct(theta: np.ndarray, loops: Personalizer) -> dict[tuple[str, ...], flo
     return out
 
 
+@pytest.mark.slow  # a chi-squared test over thousands of ranks: about 3 s
 def test_the_slots_are_sampled_in_order_without_repeating_an_action(loops: Personalizer) -> None:
     loops.ensure_loop("")
     rng = np.random.default_rng(7)

@@ -101,7 +101,7 @@ def by_chunks_of_100() -> dict[str, Any]:
     return evaluate_events(EVENTS, CHUNKED, seed=2, start=START, end=END, chunk=100)
 
 
-@pytest.mark.parametrize("chunk", [1, 7, 256, 5000])
+@pytest.mark.parametrize("chunk", [pytest.param(1, marks=pytest.mark.slow), 7, 256, 5000])  # 1: about 2 s
 def test_the_chunk_size_does_not_change_the_estimates(chunk: int, by_chunks_of_100: dict[str, Any]) -> None:
     reference = by_chunks_of_100
     got = evaluate_events(EVENTS, CHUNKED, seed=2, start=START, end=END, chunk=chunk)

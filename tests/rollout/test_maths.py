@@ -36,6 +36,7 @@ def test_the_sequence_covers_the_mean_at_every_time_at_once() -> None:
     assert 0.0 < float(np.mean(widths)) < 0.15  # and it is not vacuous: about +-0.06 after 1,000 terms
 
 
+@pytest.mark.slow  # many sequences over many draws: about 2 s
 def test_the_sequence_covers_a_moving_mean_as_its_weighted_average() -> None:
     """With conditional means that drift (a learning policy's value), the interval covers their
     lambda-weighted average at every time, in at least 1 - alpha of the runs."""
@@ -117,6 +118,7 @@ def test_a_challenger_with_the_champions_settings_ends_with_its_theta(kind: str)
     assert not board.eligible(Scale(0, 1, 10), "lower_vs_upper")
 
 
+@pytest.mark.slow  # a long off-policy stream: about 2 s
 def test_importance_weights_unbias_a_challenger_that_acts_otherwise() -> None:
     """A challenger's IPS estimate on a log whose champion acts otherwise: over 40 seeds its mean is
     the challenger's true value, within the spread of the means. The challenger is uniform and
@@ -138,6 +140,7 @@ def test_importance_weights_unbias_a_challenger_that_acts_otherwise() -> None:
     assert abs(float(np.mean(estimates)) - truth) < 4 * spread + 1e-3
 
 
+@pytest.mark.slow  # 30,000 decisions and updates in process: about 10 s
 def test_aa_automatic_promotions_stay_under_the_error_rate() -> None:
     """A/A over 100 seeds: every action earns Bernoulli(0.5), so every policy is worth 0.5 and any
     promotion is false. A challenger identical to the champion (same learner, same theta) and one
