@@ -28,6 +28,7 @@ from service.personalizer.router import create_personalizer_app
 from service.policies.episode_router import router as episodes_router
 from service.policies.router import FAST_ROUTES
 from service.policies.router import router as policies_router
+from service.rollout.history_router import router as rollout_history_router
 from service.rollout.router import router as rollout_router
 from service.web import mount_dashboard
 from service.writes.writer import Writer
@@ -91,6 +92,7 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     app.include_router(policies_router)
     app.include_router(episodes_router)
     app.include_router(rollout_router)
+    app.include_router(rollout_history_router)
     app.include_router(jobs_router)
     app.include_router(evaluations_router)
     app.include_router(health.router)

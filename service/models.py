@@ -10,11 +10,13 @@ from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
 from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.score_history import ChallengerScore
 
 __all__ = [
     "ApiKey",
     "Base",
     "Challenger",
+    "ChallengerScore",
     "Decision",
     "Episode",
     "Evaluation",

@@ -24,13 +24,18 @@ from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
 from service.policies.retention import prune_closed_decisions
 from service.rollout.chore import guard_champions, learn_and_score
+from service.rollout.score_history import ScoreSchedule, prune_score_history
 
 
 def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     """Every chore, in the order a round runs them, with its batch size and options from `settings`."""
     idle = partial(abandon_idle_episodes, timeout_seconds=settings.episode_timeout_seconds)
     old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
-    learn = partial(learn_and_score, clip=settings.rollout_weight_clip)
+    scores = ScoreSchedule(
+        settings.rollout_score_every, settings.rollout_score_seconds, settings.rollout_score_points
+    )
+    learn = partial(learn_and_score, clip=settings.rollout_weight_clip, history=scores)
+    scored = partial(prune_score_history, retention_days=settings.rollout_score_retention_days)
     guard = partial(guard_champions, clip=settings.rollout_weight_clip)
     return (
         Chore(
@@ -40,7 +45,7 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
         ),
         Chore("rollout", settings.rollout_batch, (learn, guard)),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
-        Chore("retention", settings.retention_batch, (old, delete_expired_events)),
+        Chore("retention", settings.retention_batch, (old, delete_expired_events, scored)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),
     )
 

@@ -26,6 +26,7 @@ from service.rollout.log import basis_of, live_policy, range_holding, rewarded_a
 from service.rollout.models import Challenger, PolicyRollout
 from service.rollout.offpolicy import ChallengerModel, observe
 from service.rollout.promotion import board_of, lock, promote, rollback, store_board
+from service.rollout.score_history import ScoreRecorder, ScoreSchedule
 
 WORKER = "worker"
 
@@ -43,9 +44,12 @@ def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     )
 
 
-def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
+def learn_and_score(
+    session: Session, batch: int, *, clip: float, history: ScoreSchedule | None = None
+) -> int:
     """One transaction: every active challenger reads at most `batch` decisions after its cursor,
-    is scored on them and learns from them; one whose rule allows it and has `auto_promote` is
+    is scored on them and learns from them (its scores recorded over time on `history`'s schedule:
+    service/rollout/score_history.py); one whose rule allows it and has `auto_promote` is
     promoted. The most decisions one challenger read (the runner sweeps again while it is `batch`)."""
     challengers = session.scalars(
         take(session, select(Challenger).where(Challenger.status == "active").order_by(Challenger.id))
@@ -72,8 +76,10 @@ def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
             scale = scale_of(rollout, clip)
             model = model_of(challenger, policy)
             learned = 0
-            for decision, _ in rows:
+            recorder = ScoreRecorder(session, challenger, basis, scale, history or ScoreSchedule())
+            for decision, cursor in rows:
                 learned += observe(model, board, scale, decision)[1]
+                recorder.observe(board, cursor[0])
             challenger.theta = theta_to_bytes(np.asarray(model.theta))
             state = model.learner_state
             challenger.learner_state = None if state is None else state.to_bytes()
@@ -82,6 +88,7 @@ def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
             challenger.cursor_version, challenger.cursor_id = rows[-1][1]
             challenger.updated_at = utcnow()
             store_board(challenger, basis, board)
+            recorder.close(board)
         if challenger.auto_promote and board.eligible(scale_of(rollout, clip), rollout.rule):
             lock(session, rollout)
             lock(session, policy)

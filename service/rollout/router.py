@@ -94,9 +94,16 @@ def get_challenger(
     responses={404: NOT_FOUND},
 )
 def get_challenger_theta(
-    policy_id: PolicyId, challenger_id: ChallengerId, session: SessionDep, caller: CallerDep
+    policy_id: PolicyId,
+    challenger_id: ChallengerId,
+    session: SessionDep,
+    caller: CallerDep,
+    response: Response,
 ) -> ChallengerTheta:
-    return service.challenger_theta(session, policy_id, challenger_id, caller=caller)
+    """Its version in `ETag`; send it back as `If-Match` to import a theta (PUT)."""
+    out = service.challenger_theta(session, policy_id, challenger_id, caller=caller)
+    response.headers["ETag"] = f'"{out.version}"'
+    return out
 
 
 @router.delete(

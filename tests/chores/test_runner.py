@@ -25,6 +25,7 @@ from service.policies.defaults import apply_due_defaults
 from service.policies.models import Policy
 from service.policies.retention import prune_closed_decisions
 from service.rollout.chore import guard_champions, learn_and_score
+from service.rollout.score_history import prune_score_history
 
 keys = IdempotencyKey.__table__
 
@@ -85,7 +86,9 @@ def test_every_batch_size_comes_from_settings(monkeypatch: pytest.MonkeyPatch) -
     # PGS_RETENTION_BATCH too (it had a constant of its own, 5,000).
     assert chores["default_rewards"].sweeps == (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards)
     retention = chores["retention"].sweeps
-    assert [getattr(s, "func", s) for s in retention] == [prune_closed_decisions, delete_expired_events]
+    assert [getattr(s, "func", s) for s in retention] == [
+        prune_closed_decisions, delete_expired_events, prune_score_history,
+    ]  # fmt: skip
 
 
 def test_a_failing_chore_is_logged_and_the_other_chores_still_run(

@@ -86,7 +86,16 @@ def test_every_operation_through_the_client(live: Live) -> None:
         challenger = pgs.create_challenger(champion.id, {"learner": {"kind": "policy_gradient"}})
         assert pgs.get_challenger(champion.id, challenger.id) == challenger
         assert [c.id for c in pgs.list_challengers(champion.id).items] == [challenger.id]
-        assert pgs.get_challenger_theta(champion.id, challenger.id).theta == [[0.0, 0.0]]
+        exported = pgs.get_challenger_theta(champion.id, challenger.id)
+        assert exported.theta == [[0.0, 0.0]]
+        imported = pgs.put_challenger_theta(
+            champion.id, challenger.id, {"theta": [[0.5, -0.5]]}, if_match=exported.version
+        )
+        assert imported.theta == [[0.5, -0.5]] and imported.version == exported.version + 1
+        with pytest.raises(pc.PreconditionFailed):
+            pgs.put_challenger_theta(champion.id, challenger.id, {"theta": [[0.0, 0.0]]}, if_match=0)
+        scored = pgs.score_history(champion.id, challenger_id=challenger.id)
+        assert [(c.challenger_id, c.points) for c in scored.items] == [(challenger.id, [])]
         with pytest.raises(pc.Conflict):
             pgs.promote_challenger(champion.id, challenger.id)
         promoted = pgs.promote_challenger(champion.id, challenger.id, {"force": True})

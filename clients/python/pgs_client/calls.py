@@ -244,6 +244,20 @@ def get_challenger_theta(policy_id: str, challenger_id: str) -> Call[m.Challenge
     return Call("GET", path, reader(m.ChallengerTheta))
 
 
+def put_challenger_theta(
+    policy_id: str, challenger_id: str, body: m.ChallengerThetaIn | Mapping[str, Any], if_match: int
+) -> Call[m.ChallengerTheta]:
+    path = f"{_challengers(policy_id)}/{segment(challenger_id)}/theta"
+    headers = {"If-Match": f'"{int(if_match)}"'}
+    json = body_of(m.ChallengerThetaIn, body)
+    return Call("PUT", path, reader(m.ChallengerTheta), json=json, headers=headers)
+
+
+def score_history(policy_id: str, challenger_id: str | None) -> Call[m.ScoreHistoryOut]:
+    path = f"/v1/policies/{segment(policy_id)}/score-history"
+    return Call("GET", path, reader(m.ScoreHistoryOut), params={"challenger_id": challenger_id})
+
+
 def delete_challenger(policy_id: str, challenger_id: str) -> Call[None]:
     return Call("DELETE", f"{_challengers(policy_id)}/{segment(challenger_id)}", no_content)
 

@@ -245,6 +245,17 @@ class Client:
         """GET /v1/policies/{id}/challengers/{cid}/theta: its own theta and learner state."""
         return self._run(calls.get_challenger_theta(policy_id, challenger_id))
 
+    def put_challenger_theta(
+        self, policy_id: str, challenger_id: str, body: m.ChallengerThetaIn | Body, *, if_match: int
+    ) -> m.ChallengerTheta:
+        """PUT /v1/policies/{id}/challengers/{cid}/theta, if it is still at version `if_match` (else
+        PreconditionFailed): its next version, its scores started afresh."""
+        return self._run(calls.put_challenger_theta(policy_id, challenger_id, body, if_match))
+
+    def score_history(self, policy_id: str, *, challenger_id: str | None = None) -> m.ScoreHistoryOut:
+        """GET /v1/policies/{id}/score-history: each challenger's and its champion's scores over the log."""
+        return self._run(calls.score_history(policy_id, challenger_id))
+
     def delete_challenger(self, policy_id: str, challenger_id: str) -> None:
         """DELETE /v1/policies/{id}/challengers/{cid}."""
         return self._run(calls.delete_challenger(policy_id, challenger_id))

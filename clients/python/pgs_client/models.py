@@ -139,6 +139,23 @@ class ChallengerList(BaseModel):
     items: list[ChallengerOut]
 
 
+class ScorePoint(BaseModel):
+    log_version: int = Field(description="The policy's version after the last reward this point scored: the reward log's position, the axis shared with the history's from_version.")
+    segment: int = Field(description="0, then + 1 each time the scores started afresh (a promotion or rollback, a new reward range or confidence, an imported theta).")
+    recorded_at: datetime
+    estimate: Estimate
+    champion: Estimate = Field(description="The champion's own value over the same decisions.")
+
+
+class ChallengerScores(BaseModel):
+    challenger_id: str
+    name: str | None
+    learner: LearnerSpec
+    status: str = Field(description="active, or promoted (its points end at its promotion).")
+    created_at: datetime
+    points: list[ScorePoint]
+
+
 class LearnerStateBody(BaseModel):
     """A normalised learner's state (service/rl/learner.py): one scale and one accumulator per
     element of theta (row by row), the examples' normaliser N and count t, the baseline b."""
@@ -159,6 +176,18 @@ class ChallengerTheta(BaseModel):
     theta: list[list[float]]
     learner: LearnerSpec
     learner_state: LearnerStateBody | None
+
+
+class ChallengerThetaIn(BaseModel):
+    """A challenger's theta to import, as a policy's (PUT /v1/policies/{id}/theta): send the version
+    read (GET .../theta's ETag) as If-Match. Its scores start afresh; its cursor stays where it is."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    theta: list[list[float]]
+    learner: LearnerSpec | None = Field(None, description="Omitted: the challenger keeps its learner.")
+    learner_state: LearnerStateBody | None = Field(None, description="The learner's state to restore with theta; omitted: it starts afresh.")
+    min_probability: float | None = Field(None, description="Omitted: the challenger keeps its floor.")
 
 
 class CurrentCandidate(BaseModel):
@@ -668,6 +697,13 @@ class SafeRolloutOut(BaseModel):
     reward_range: tuple[float, float]
     rollback_guard: dict[str, Any] | None
     guard_armed: bool = Field(description="A promotion armed it, and it has not rolled back since.")
+
+
+class ScoreHistoryOut(BaseModel):
+    policy_id: str
+    champion_version: int
+    reward_range: tuple[float, float]
+    items: list[ChallengerScores] = Field(description="Every challenger the policy has, oldest first.")
 
 
 class ThetaIn(BaseModel):
