@@ -28,6 +28,7 @@ export function colors() {
     palette = {
       fg: v("--fg"), muted: v("--muted"), faint: v("--faint"), accent: v("--accent"),
       good: v("--good"), bad: v("--bad"), surface: v("--surface"), font: v("--font-mono"),
+      series: [1, 2, 3, 4].map((i) => v(`--series-${i}`)),
     };
   }
   return palette;

@@ -1,8 +1,9 @@
 // A policy's page (#policy=ID, any policy): is it learning? The mean reward per block of
 // rewards (GET /v1/policies/{id}/rewards?window=N), the counts, the version and the options
 // that shape its updates (GET /v1/policies/{id}), and each head's probabilities for a state the
-// user types, from dry-run decisions (`record: false`: nothing stored, nothing learned), and
-// offline evaluations of candidates on its logged decisions (evaluation.js).
+// user types, from dry-run decisions (`record: false`: nothing stored, nothing learned),
+// its challengers over time (rollout.js) and offline evaluations of candidates on its logged
+// decisions (evaluation.js).
 // Refreshed every few seconds while it is open and the tab is visible, as the lists are.
 
 import { get, post, withQuery } from "./api.js";
@@ -13,6 +14,7 @@ import { showJson } from "./jsonview.js";
 import { clearError, showError } from "./notify.js";
 import { drawMeanPlot } from "./plot.js";
 import { isPuckWorld } from "./replay.js";
+import { initRolloutPanel } from "./rollout.js";
 
 const REFRESH_MS = 2500;
 const MAX_FIELDS = 32;          // beyond this many features, one text box takes the whole state
@@ -71,6 +73,7 @@ export function initPolicyView() {
   let decision = null;
   let headViews = [];         // per head: {head, figure, canvas, items}
   const evaluation = initEvaluationPanel();   // offline evaluation of candidates on this log
+  const rollout = initRolloutPanel();         // its challengers over time, promotions, rollbacks
 
   const fact = (name) => el.facts.querySelector(`[data-fact="${name}"]`);
 
@@ -270,6 +273,7 @@ export function initPolicyView() {
       renderFacts();
       el.plotTitle.textContent = `Mean reward per ${fmtInt(h.window)} rewards`;
       drawPlot();
+      rollout.refresh();   // not awaited: its three reads need not hold up the probabilities
       clearError("policy");
       // Keep the probabilities current: ask again for the same state when theta has moved.
       if (first) {
@@ -345,6 +349,7 @@ export function initPolicyView() {
     }
     el.section.hidden = false;
     evaluation.show(id);
+    rollout.show(id);
     schedule();
     return refresh();
   }
@@ -356,6 +361,7 @@ export function initPolicyView() {
     policy = null;
     clearTimeout(timer);
     evaluation.hide();
+    rollout.hide();
     el.section.hidden = true;
     clearError("policy");
     clearError("policy-state");
