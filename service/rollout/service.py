@@ -195,6 +195,7 @@ def challenger_theta(
     return ChallengerTheta(
         id=challenger.id, version=challenger.version, theta=theta.tolist(),
         learner=LearnerSpec.model_validate(challenger.learner), learner_state=state,
+        min_probability=challenger.min_probability,
     )  # fmt: skip
 
 

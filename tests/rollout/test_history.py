@@ -179,7 +179,7 @@ def test_import_a_challengers_theta_as_its_next_version(client: TestClient, data
     learned, _ = export(client, policy, a["id"])
     before, etag = export(client, policy, b["id"])
     assert etag == f'"{before["version"]}"'
-    body = {k: learned[k] for k in ("theta", "learner", "learner_state")}
+    body = {k: learned[k] for k in ("theta", "learner", "learner_state", "min_probability")}
     r = client.put(
         f"/v1/policies/{policy}/challengers/{b['id']}/theta", json={**body, "min_probability": 0.05},
         headers={"If-Match": etag},
@@ -189,7 +189,7 @@ def test_import_a_challengers_theta_as_its_next_version(client: TestClient, data
     after, _ = export(client, policy, b["id"])
     assert after["version"] == before["version"] + 1
     assert after["theta"] == learned["theta"] and after["learner"] == learned["learner"]
-    assert after["learner_state"] == learned["learner_state"]
+    assert after["learner_state"] == learned["learner_state"] and after["min_probability"] == 0.05
     out = client.get(f"/v1/policies/{policy}/challengers/{b['id']}").json()
     assert out["min_probability"] == 0.05 and out["estimate"]["events"] == 0 and out["learned"] == 100
     play(client, policy, 50)

@@ -90,7 +90,8 @@ def test_the_chart_shows_challengers_over_time_with_the_promotion_and_the_rollba
     play(url, policy, 60)
     wait_until(lambda: caught_up(url, policy, pg["id"]), "the chore reads the rewards")
     rollback, promotion = history(url, policy)
-    assert (promotion["kind"], promotion["trigger"], promotion["challenger_id"]) == ("promotion", "auto", vw["id"])
+    assert (promotion["kind"], promotion["trigger"]) == ("promotion", "auto")
+    assert promotion["challenger_id"] == vw["id"]
     assert (rollback["kind"], rollback["trigger"]) == ("rollback", "guard")
     scores = api(url, "GET", f"/v1/policies/{policy}/score-history")
     points = sum(len(item["points"]) for item in scores["items"])
@@ -105,7 +106,8 @@ def test_the_chart_shows_challengers_over_time_with_the_promotion_and_the_rollba
     expect(plot).to_have_attribute("data-promotions", "1")
     expect(plot).to_have_attribute("data-rollbacks", "1")
     expect(page.locator("#rollout-legend li")).to_have_count(3)  # two challengers and the champion
-    expect(page.locator("#rollout-legend li").first).to_contain_text("vw zeros (softmax_regression, promoted)")
+    legend = page.locator("#rollout-legend li")
+    expect(legend.first).to_contain_text("vw zeros (softmax_regression, promoted)")
     expect(page.locator("#rollout-status")).to_contain_text("1 active challenger, 1 promotion, 1 rollback")
     # The table is GET .../challengers: the one active challenger, its events and intervals.
     current = api(url, "GET", f"/v1/policies/{policy}/challengers")["items"]
@@ -120,7 +122,8 @@ def test_the_chart_shows_challengers_over_time_with_the_promotion_and_the_rollba
     expect(events.nth(0)).to_have_attribute("data-trigger", "guard")
     expect(events.nth(0)).to_contain_text("rollback (guard, worker)")
     expect(events.nth(1)).to_contain_text("promotion of vw zeros (auto, worker)")
-    expect(events.nth(1)).to_contain_text(f"v{promotion['from_version']:,} \u2192 v{promotion['to_version']:,}")
+    versions = f"v{promotion['from_version']:,} \u2192 v{promotion['to_version']:,}"
+    expect(events.nth(1)).to_contain_text(versions)
     board.wait_for_canvases_to_fit()
     assert board.canvas_pixels("#rollout-plot")["painted"] > 5000  # bands and lines were drawn
     board.screenshot("rollout", DESKTOP, element=".policy-rollout")
@@ -138,5 +141,6 @@ def test_a_policy_without_challengers_says_how_to_add_one(
 ) -> None:
     policy = api(scored.url, "POST", "/v1/policies", STUCK)["id"]
     page = open_dashboard(scored.url).open(f"#policy={policy}").page
-    expect(page.locator("#rollout-status")).to_contain_text("No challengers: POST /v1/policies/{id}/challengers")
+    status = page.locator("#rollout-status")
+    expect(status).to_contain_text("No challengers: POST /v1/policies/{id}/challengers")
     expect(page.locator("#rollout-body")).to_be_hidden()

@@ -176,6 +176,7 @@ class ChallengerTheta(BaseModel):
     theta: list[list[float]]
     learner: LearnerSpec
     learner_state: LearnerStateBody | None
+    min_probability: float = Field(description="Its exploration floor (imported with theta, too).")
 
 
 class ChallengerThetaIn(BaseModel):
