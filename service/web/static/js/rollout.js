@@ -11,6 +11,7 @@ import { clearError, showError } from "./notify.js";
 
 const BAND_ALPHA = 0.16;     // a challenger's interval, under its line
 const CHAMPION_ALPHA = 0.12;
+const ROW_LABELS = ["", "", "events", "estimate", "champion", "ESS", "eligible"];
 
 function nameOf(c) {
   return c.name || shortId(c.challenger_id || c.id);
@@ -252,6 +253,7 @@ export function initRolloutPanel() {
         const td = document.createElement("td");
         td.textContent = text;
         if (i >= 2 && i <= 5) td.className = "num";
+        if (ROW_LABELS[i]) td.dataset.label = ROW_LABELS[i];   // shown before the value on a phone
         tr.append(td);
       });
       return tr;
