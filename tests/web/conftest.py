@@ -18,6 +18,7 @@ from playwright.sync_api import (
     Page,
     Playwright,
     Request,
+    expect,
     sync_playwright,
 )
 
@@ -26,6 +27,9 @@ from service.db import make_engine, make_sessionmaker, transaction
 from tests.conftest import FAST_QUEUE_ENV, Server
 
 CHROMIUM = Path("/usr/bin/chromium")
+# An assertion waits for what it names (a selector, a text) as long as a page's own actions do:
+# Playwright's 5 s default for `expect` failed on a loaded CI machine while Swagger UI rendered.
+expect.set_options(timeout=20_000)
 SCREENSHOTS = Path(__file__).resolve().parents[2] / "artifacts" / "screenshots"
 # No GPU, no sandbox (root in CI), and none of Chromium's own background traffic: with the
 # network cut off the tests pass the same.
