@@ -385,25 +385,38 @@ class LivePolicy:
         masks: list[Mask] | None,
     ) -> None:
         """The normalised learner's steps, reward by reward; theta and its state change together or
-        not at all."""
+        not at all.
+
+        In place, with what the steps touch saved and put back if the result is not finite: copying
+        theta and the state whole for every update was most of a large policy's reward (100,000
+        parameters: 656 of 1,704 us a reward in the writer, docs/benchmarks.md), while its steps
+        touch a column of theta per head and state. Only touched weights can turn non-finite (theta
+        and the state are finite when stored: every way in checks it). The arrays may be the ones
+        the writer's connection keeps (writes.KeptArrays): a transaction that fails empties what it
+        keeps, so a change in place never outlives its transaction uncommitted."""
         phi = self.features(np.asarray(states, dtype=np.float64))
         learner = DenseLearner(self.learner, self.math)
-        state = learner.new_state() if self.learner_state is None else self.learner_state.copy()
+        a = np.asarray(actions, dtype=np.int64)
+        fresh = self.learner_state is None
+        if self.learner_state is None:
+            self.learner_state = learner.new_state()
+        theta = self.theta
+        if not (theta.dtype == np.float64 and theta.flags.c_contiguous and theta.flags.writeable):
+            theta = self.theta = np.array(theta, dtype=np.float64)
+        state, flat = self.learner_state, theta.reshape(-1)
+        idx = learner.touched(phi, a)
+        saved = (flat[idx], state.scale[idx], state.g2[idx], state.norm_sum, state.count, state.baseline)
         with np.errstate(over="ignore", invalid="ignore"):
-            theta = learner.update(
-                self.theta,
-                state,
-                phi,
-                np.asarray(actions, dtype=np.int64),
-                rewards,
-                self.allowed(masks, len(states)),
-            )
-        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(state.g2))):
+            learner.update(theta, state, phi, a, rewards, self.allowed(masks, len(states)), in_place=True)
+        if not (np.all(np.isfinite(flat[idx])) and np.all(np.isfinite(state.g2[idx]))):
+            flat[idx], state.scale[idx], state.g2[idx] = saved[:3]
+            state.norm_sum, state.count, state.baseline = saved[3:]
+            if fresh:
+                self.learner_state = None
             raise InvalidInput(
                 "this reward would make theta or the learner's state non-finite (are the rewards too "
                 "large?); it was refused and the policy is unchanged."
             )
-        self.theta, self.learner_state = theta, state
         self._rows = None
 
     def _reward_model_update(

@@ -308,15 +308,25 @@ class DenseLearner:
         rewards: Sequence[float],
         allowed: BoolArray | None = None,
         importance: Sequence[float] | None = None,
+        *,
+        in_place: bool = False,
     ) -> FloatArray:
         """The new theta after the rewards of a batch, example by example (``state`` changes in
-        place; theta does not). ``phi`` ``(B, F)``, actions ``(B, n_heads)``, ``allowed`` ``(B, O)``;
-        ``importance`` (off-policy learning): each example's importance weight, 1 when omitted."""
+        place; theta does not, unless ``in_place``: then ``theta``, a C-contiguous float64 array, is
+        updated and returned, and only the weights ``touched`` names change, so that an update
+        costs what its examples touch, not the size of theta). ``phi`` ``(B, F)``, actions
+        ``(B, n_heads)``, ``allowed`` ``(B, O)``; ``importance`` (off-policy learning): each
+        example's importance weight, 1 when omitted."""
         s = self.settings
         n_outputs = self.policy.n_outputs
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
         actions = np.asarray(actions, dtype=np.int64).reshape(phi.shape[0], self.policy.n_heads)
-        flat = np.array(theta, dtype=np.float64).reshape(-1)
+        if in_place:
+            if not (isinstance(theta, np.ndarray) and theta.dtype == np.float64 and theta.flags.c_contiguous):
+                raise ValueError("an update in place needs theta as a C-contiguous float64 array")
+            flat = theta.reshape(-1)  # a view: the steps below write theta itself
+        else:
+            flat = np.array(theta, dtype=np.float64).reshape(-1)
         starts = np.asarray([h.start for h in self.policy.head_slices], dtype=np.int64)
         for b in range(phi.shape[0]):
             nz = np.flatnonzero(phi[b])
@@ -347,6 +357,29 @@ class DenseLearner:
                 state.baseline += s.baseline_rate * (reward - state.baseline)
         out: FloatArray = flat.reshape(self.policy.theta_shape)
         return out
+
+    def touched(self, phi: FloatArray, actions: IntArray) -> IntArray:
+        """The weights (indices into theta flattened in C order, sorted, distinct) that ``update``
+        may change for these examples, and with them their scales and accumulators: the taken
+        actions' columns of the non-zero features for ``softmax_regression``, every column of them
+        for ``policy_gradient``."""
+        n_outputs = self.policy.n_outputs
+        phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
+        actions = np.asarray(actions, dtype=np.int64).reshape(phi.shape[0], self.policy.n_heads)
+        starts = np.asarray([h.start for h in self.policy.head_slices], dtype=np.int64)
+        everything = np.arange(n_outputs)
+        parts = []
+        for b in range(phi.shape[0]):
+            nz = np.flatnonzero(phi[b])
+            columns = actions[b] + starts if self.settings.kind == "softmax_regression" else everything
+            parts.append((nz[:, None] * n_outputs + columns[None, :]).reshape(-1))
+        if len(parts) == 1:  # already sorted and distinct (nz and each example's columns are)
+            one: IntArray = parts[0]
+            return one
+        # Sorted by hand: np.unique hashes, some 40 us for a column of 1,000 weights.
+        joined = np.sort(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
+        touched: IntArray = joined[np.concatenate(([True], joined[1:] != joined[:-1]))] if joined.size else joined
+        return touched
 
 
 def sparse_regression_update(

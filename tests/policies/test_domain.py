@@ -10,6 +10,7 @@ import pytest
 
 from service.errors import InvalidInput
 from service.policies.domain import LivePolicy
+from service.rl.learner import DenseLearner, LearnerSettings
 from service.rl.features import n_features_for
 
 CASES = [
@@ -90,3 +91,36 @@ def test_a_reward_for_a_state_with_non_finite_features_is_refused_on_both_paths(
     for path in (policy, numpy_only(policy)):
         with pytest.raises(InvalidInput, match="not finite"):
             path.apply_rewards([[-1e308, 0.0, 1e308, 0.0]], [[0, 0]], [1.0])
+
+
+@pytest.mark.parametrize("kind", ["softmax_regression", "policy_gradient"])
+def test_a_normalised_update_in_place_is_the_copying_update_and_a_refused_one_changes_nothing(kind: str) -> None:
+    """The writer's normalised update changes theta and the learner's state in place, touching only
+    what the examples touch (domain.LivePolicy._learner_update): bit for bit what the learner's
+    copying update gives, and a refused update puts back every number it had changed."""
+    policy = live_policy("identity", True, 3, (2, 4), "probability")
+    policy.learner = LearnerSettings(kind=kind)  # type: ignore[arg-type]
+    states = [[0.5, 0.0, -1.5], [2.0, 1.0, 0.0], [0.0, 0.0, 0.25]]  # zeros: weights left untouched
+    actions, rewards = [[1, 3], [0, 0], [1, 2]], [1.0, -0.5, 2.0]
+    learner = DenseLearner(policy.learner, policy.math)
+    expected_state = learner.new_state()
+    theta = policy.theta
+    for n in (1, 3):  # one example (the writer's usual reward), then a batch of them
+        phi = policy.features(np.asarray(states[:n]))
+        expected = learner.update(theta, expected_state, phi, np.asarray(actions[:n]), rewards[:n])
+        policy.apply_rewards(states[:n], actions[:n], rewards[:n])
+        assert policy.theta is theta  # in place
+        assert np.array_equal(policy.theta, expected) and policy.learner_state == expected_state
+    before_theta, before_state = policy.theta.copy(), copy.deepcopy(policy.learner_state)
+    with pytest.raises(InvalidInput, match="non-finite"):
+        policy.apply_rewards(states[:2], actions[:2], [1.0, 1e308])  # the second example overflows
+    assert np.array_equal(policy.theta, before_theta) and policy.learner_state == before_state
+
+
+def test_a_refused_first_normalised_update_leaves_no_learner_state() -> None:
+    policy = live_policy("identity", True, 3, (2, 4), "probability")
+    policy.learner = LearnerSettings()
+    before = policy.theta.copy()
+    with pytest.raises(InvalidInput, match="non-finite"):
+        policy.apply_rewards([[1.0, 2.0, 3.0]], [[0, 1]], [1e308])
+    assert policy.learner_state is None and np.array_equal(policy.theta, before)
