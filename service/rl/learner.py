@@ -378,7 +378,9 @@ class DenseLearner:
             return one
         # Sorted by hand: np.unique hashes, some 40 us for a column of 1,000 weights.
         joined = np.sort(np.concatenate(parts)) if parts else np.zeros(0, dtype=np.int64)
-        touched: IntArray = joined[np.concatenate(([True], joined[1:] != joined[:-1]))] if joined.size else joined
+        if joined.size == 0:
+            return joined
+        touched: IntArray = joined[np.concatenate(([True], joined[1:] != joined[:-1]))]
         return touched
 
 

@@ -10,8 +10,8 @@ import pytest
 
 from service.errors import InvalidInput
 from service.policies.domain import LivePolicy
-from service.rl.learner import DenseLearner, LearnerSettings
 from service.rl.features import n_features_for
+from service.rl.learner import DenseLearner, LearnerSettings
 
 CASES = [
     ("identity", False, 1, (3,)),  # Hello World
@@ -94,7 +94,7 @@ def test_a_reward_for_a_state_with_non_finite_features_is_refused_on_both_paths(
 
 
 @pytest.mark.parametrize("kind", ["softmax_regression", "policy_gradient"])
-def test_a_normalised_update_in_place_is_the_copying_update_and_a_refused_one_changes_nothing(kind: str) -> None:
+def test_a_normalised_update_in_place_is_the_copying_one_and_a_refused_one_changes_nothing(kind: str) -> None:
     """The writer's normalised update changes theta and the learner's state in place, touching only
     what the examples touch (domain.LivePolicy._learner_update): bit for bit what the learner's
     copying update gives, and a refused update puts back every number it had changed."""
