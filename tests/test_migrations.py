@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from typing import Any
 
+import numpy as np
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -15,6 +16,7 @@ from service.config import Settings
 from service.migrate import downgrade, head_revision, upgrade
 from service.models import Base
 from service.queue.worker import Worker
+from service.rl.learner import LearnerState
 from service.tasks import WORKER_TASKS
 
 
@@ -115,3 +117,73 @@ def test_the_generic_queue_migration_keeps_every_job_its_history_and_evaluations
     assert _diff(database_url) == []
     assert _work(database_url) == 1  # the pending Personalizer evaluation is a queue job again
     assert client.get(f"/personalizer/v1.0/evaluations/{pending['id']}").json()["status"] == "completed"
+
+
+def test_the_arrays_by_output_migration_reorders_large_policies_and_back(
+    client: TestClient, database_url: str
+) -> None:
+    """0024 stores the arrays of a policy above one page (512 numbers) by output, with its safe
+    rollout's copies; down to 0023 they are in C order again (what that code reads), a small
+    policy's bytes never move, and up again every answer is the same."""
+    heads = [{"name": "action", "actions": [f"a{i}" for i in range(10)]}]
+    large = client.post("/v1/policies", json={"features": 59, "bias": True, "heads": heads}).json()["id"]
+    small = client.post("/v1/policies", json={"template": "puck_world"}).json()["id"]
+    states = [[0.01 * (i + j) for i in range(59)] for j in range(6)]
+    for policy, state in [(large, s) for s in states] + [(small, [40.0, 60.0, 250.0, 250.0])] * 3:
+        d = client.post(f"/v1/policies/{policy}/decisions", json={"state": state}).json()
+        assert client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": 1.0}).status_code == 200
+    original = client.get(f"/v1/policies/{large}/theta").json()
+    promoted = client.post(f"/v1/policies/{large}/challengers", json={"start": "zeros"}).json()
+    r = client.post(f"/v1/policies/{large}/challengers/{promoted['id']}/promote", json={"force": True})
+    assert r.status_code == 200, r.text
+    d = client.post(f"/v1/policies/{large}/decisions", json={"state": states[0]}).json()
+    assert client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": -1.0}).status_code == 200
+    copy = {"start": "champion", "learner": {"kind": "softmax_regression"}}  # the champion's state too
+    challenger = client.post(f"/v1/policies/{large}/challengers", json=copy).json()["id"]
+
+    def answers() -> dict[str, Any]:
+        return {
+            "large": client.get(f"/v1/policies/{large}/theta").json(),
+            "small": client.get(f"/v1/policies/{small}/theta").json(),
+            "challenger": client.get(f"/v1/policies/{large}/challengers/{challenger}/theta").json(),
+        }
+
+    def stored() -> dict[str, Any]:
+        engine = create_engine(database_url)
+        with engine.connect() as conn:
+            rows = {
+                "policies": conn.execute(text("SELECT id, theta, learner_state FROM policies")).all(),
+                "challengers": conn.execute(text("SELECT id, theta, learner_state FROM challengers")).all(),
+                "events": conn.execute(
+                    text("SELECT previous_theta, previous_learner_state FROM rollout_events")
+                ).all(),
+            }
+        engine.dispose()
+        return {k: [tuple(None if v is None else bytes(v) if not isinstance(v, str) else v for v in row)
+                    for row in rows_] for k, rows_ in rows.items()}  # fmt: skip
+
+    def c_order(theta: list[list[float]], state: dict[str, Any] | None) -> tuple[bytes, bytes | None]:
+        array = np.asarray(theta, dtype="<f8")
+        learner = None if state is None else LearnerState.from_dict(state, array.size).to_bytes()
+        return array.tobytes(), learner
+
+    before, at_head = answers(), stored()
+    assert before["large"]["learner_state"] is not None and before["challenger"]["learner_state"] is not None
+    downgrade(database_url, "0023")
+    old = stored()
+    policies = {row[0]: row[1:] for row in old["policies"]}
+    assert policies[large] == c_order(before["large"]["theta"], before["large"]["learner_state"])
+    assert policies[large] != {row[0]: row[1:] for row in at_head["policies"]}[large]  # it was reordered
+    assert policies[small] == {row[0]: row[1:] for row in at_head["policies"]}[small]  # 12 numbers: as it was
+    kept = {row[0]: row[1:] for row in old["challengers"]}[challenger]
+    assert kept == c_order(before["challenger"]["theta"], before["challenger"]["learner_state"])
+    ((previous, previous_state),) = old["events"]
+    assert (previous, previous_state) == c_order(original["theta"], original["learner_state"])
+
+    upgrade(database_url)
+    assert stored() == at_head and answers() == before
+    assert _diff(database_url) == []
+    r = client.post(f"/v1/policies/{large}/rollback")  # restores the champion the promotion replaced
+    assert r.status_code == 200, r.text
+    restored = client.get(f"/v1/policies/{large}/theta").json()
+    assert (restored["theta"], restored["learner_state"]) == (original["theta"], original["learner_state"])

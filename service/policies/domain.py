@@ -64,12 +64,64 @@ def _mask_error(head: str, message: str) -> InvalidInput:
     )  # fmt: skip
 
 
+PAGE_NUMBERS = 512
+"""float64 numbers in a 4 KiB page (SQLite's default page size): up to this many, the stored order of
+a policy's arrays cannot change how many pages a write touches."""
+
+
+def by_output(shape: tuple[int, int]) -> bool:
+    """Whether a policy's arrays of `shape` (n_features, n_outputs) are stored by output (each
+    action's weights together) rather than in C order (each feature's together).
+
+    The recommended learner's reward moves one column per head of theta and of its state (the taken
+    actions' weights); in C order that column has a number in every page of the array, so every
+    page of the row was rewritten: 2.4 MB a batch at 100,000 parameters. Stored by output, a
+    column is n_features numbers in a row, and SQLite rewrites only the pages of a same-sized blob
+    whose bytes changed (its overwrite of an unchanged-size cell): a batch of 16 rewards wrote 567
+    KB instead of 2,362 (docs/benchmarks.md, issue 24). The article's rule and policy_gradient move
+    every column of the non-zero features (a dense state: all of them), which no order avoids.
+    Arrays of one page or less keep C order, the order of every row stored before (migration 0024
+    reordered only the larger ones)."""
+    return shape[0] * shape[1] > PAGE_NUMBERS
+
+
 def theta_to_bytes(theta: FloatArray) -> bytes:
-    return np.ascontiguousarray(theta, dtype="<f8").tobytes()
+    """theta (or the reward model's W, its shape) as stored: little-endian float64, by output when
+    `by_output` says so, else in C order."""
+    array = np.asarray(theta, dtype="<f8")
+    return (array.T if by_output(array.shape) else array).tobytes()  # tobytes: C order of what it is given
 
 
 def theta_from_bytes(data: bytes, shape: tuple[int, int]) -> FloatArray:
-    return np.frombuffer(data, dtype="<f8").reshape(shape).copy()
+    """Invert `theta_to_bytes`: a C-contiguous array of `shape`."""
+    flat = np.frombuffer(data, dtype="<f8")
+    if by_output(shape):
+        return flat.reshape(shape[1], shape[0]).T.copy()
+    return flat.reshape(shape).copy()
+
+
+def state_to_bytes(state: LearnerState, shape: tuple[int, int]) -> bytes:
+    """A normalised learner's state of a policy of `shape` as stored: `LearnerState.to_bytes`'s
+    numbers, its scales and accumulators in theta's stored order."""
+    if not by_output(shape):
+        return state.to_bytes()
+    head = np.array([state.norm_sum, state.count, state.baseline], dtype="<f8")
+    return (
+        head.tobytes() + theta_to_bytes(state.scale.reshape(shape)) + theta_to_bytes(state.g2.reshape(shape))
+    )
+
+
+def state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:
+    """Invert `state_to_bytes`; ValueError for a blob of another size."""
+    n = shape[0] * shape[1]
+    if not by_output(shape):
+        return LearnerState.from_bytes(data, n)
+    flat = np.frombuffer(data, dtype="<f8")
+    if flat.shape != (3 + 2 * n,):
+        raise ValueError(f"stored learner state has {flat.shape[0]} numbers, expected {3 + 2 * n}")
+    scale = flat[3 : 3 + n].reshape(shape[1], shape[0]).T.reshape(-1)  # reshape(-1) of a transpose copies
+    g2 = flat[3 + n :].reshape(shape[1], shape[0]).T.reshape(-1)
+    return LearnerState(scale, g2, float(flat[0]), float(flat[1]), float(flat[2]))
 
 
 def _array(value: Any, shape: tuple[int, int]) -> FloatArray:
@@ -137,7 +189,7 @@ class LivePolicy:
             episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
             learner=settings_from_json(row.get("learner")),
             learner_state=None if state is None else state if isinstance(state, LearnerState)
-            else LearnerState.from_bytes(bytes(state), shape[0] * shape[1]),
+            else state_from_bytes(bytes(state), shape),
         )  # fmt: skip
 
     @cached_property

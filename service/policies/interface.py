@@ -7,7 +7,8 @@ job's end gives it back. These are the statements of that hold, run on the job's
 
 Safe rollout (service/rollout) reads the log and the maths of a policy row, and writes a promoted
 champion's learner, floor, theta and state into it: `Decision` and `RewardLogEntry` (read only),
-`LivePolicy` (the served policy's maths on a row) and theta's byte form, re-exported here.
+`LivePolicy` (the served policy's maths on a row) and the stored forms of theta and of a learner's
+state (domain.by_output), re-exported here.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from sqlalchemy import ColumnElement, Connection, Table, Update, bindparam, sele
 from service.db import utcnow
 from service.policies.domain import FloatArray as FloatArray
 from service.policies.domain import LivePolicy as LivePolicy
+from service.policies.domain import state_from_bytes as state_from_bytes
+from service.policies.domain import state_to_bytes as state_to_bytes
 from service.policies.domain import theta_from_bytes as theta_from_bytes
 from service.policies.domain import theta_to_bytes as theta_to_bytes
 from service.policies.models import Decision as Decision

@@ -17,7 +17,7 @@ from service.db import newest_first_page, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.learners import ARTICLE, ARTICLE_OPTIONS, RECOMMENDED, LearnerSpec, settings_to_json
 from service.policies import repository as repo
-from service.policies.domain import theta_from_bytes, theta_to_bytes
+from service.policies.domain import state_from_bytes, state_to_bytes, theta_from_bytes, theta_to_bytes
 from service.policies.models import Policy
 from service.policies.schemas import (
     LearnerStateBody,
@@ -332,8 +332,8 @@ def learner_of(policy: Policy) -> LearnerSpec:
 def learner_state_of(policy: Policy) -> LearnerStateBody | None:
     if policy.learner_state is None:
         return None
-    n = policy.n_features * sum(len(h["actions"]) for h in policy.heads)
-    return LearnerStateBody.model_validate(LearnerState.from_bytes(policy.learner_state, n).to_dict())
+    shape = (policy.n_features, sum(len(h["actions"]) for h in policy.heads))
+    return LearnerStateBody.model_validate(state_from_bytes(policy.learner_state, shape).to_dict())
 
 
 def parse_if_match(header: str | None) -> int:
@@ -404,7 +404,7 @@ def replace_theta(
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline
     policy.reward_model_weights = None if weights is None else theta_to_bytes(weights)
-    policy.learner_state = None if state is None else state.to_bytes()
+    policy.learner_state = None if state is None else state_to_bytes(state, shape)
     policy.version += 1
     policy.updated_at = utcnow()
     return policy

@@ -19,8 +19,13 @@ from sqlalchemy.orm import Session
 
 from service.db import take, utcnow
 from service.learners import settings_from_json
-from service.policies.interface import Policy, theta_from_bytes, theta_to_bytes
-from service.rl.learner import LearnerState
+from service.policies.interface import (
+    Policy,
+    state_from_bytes,
+    state_to_bytes,
+    theta_from_bytes,
+    theta_to_bytes,
+)
 from service.rollout.confidence import ConfidenceSequence
 from service.rollout.log import basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
 from service.rollout.models import Challenger, PolicyRollout
@@ -32,13 +37,13 @@ WORKER = "worker"
 
 def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     champion = live_policy(policy)
-    n = champion.n_features * sum(champion.head_sizes)
-    state = None if challenger.learner_state is None else LearnerState.from_bytes(challenger.learner_state, n)
+    shape = champion.theta.shape
+    state = None if challenger.learner_state is None else state_from_bytes(challenger.learner_state, shape)
     return ChallengerModel(
         champion,
         settings_from_json(challenger.learner),
         challenger.min_probability,
-        theta_from_bytes(challenger.theta, champion.theta.shape),
+        theta_from_bytes(challenger.theta, shape),
         state,
     )
 
@@ -76,7 +81,7 @@ def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
                 learned += observe(model, board, scale, decision)[1]
             challenger.theta = theta_to_bytes(np.asarray(model.theta))
             state = model.learner_state
-            challenger.learner_state = None if state is None else state.to_bytes()
+            challenger.learner_state = None if state is None else state_to_bytes(state, model.theta.shape)
             challenger.learned += learned
             challenger.version += 1
             challenger.cursor_version, challenger.cursor_id = rows[-1][1]

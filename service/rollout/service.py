@@ -12,10 +12,15 @@ from service.auth.identity import Caller
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
-from service.policies.interface import Policy, RewardLogEntry, theta_to_bytes
+from service.policies.interface import (
+    Policy,
+    RewardLogEntry,
+    state_from_bytes,
+    theta_from_bytes,
+    theta_to_bytes,
+)
 from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
-from service.rl.learner import LearnerState
 from service.rollout.log import basis_of, latest_reward, scale_of
 from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
@@ -187,11 +192,8 @@ def challenger_theta(
     shape = theta_of(policy).shape
     state = None
     if challenger.learner_state is not None:
-        n = shape[0] * shape[1]
-        state = LearnerStateBody.model_validate(
-            LearnerState.from_bytes(challenger.learner_state, n).to_dict()
-        )
-    theta = np.frombuffer(challenger.theta, dtype="<f8").reshape(shape)
+        state = LearnerStateBody.model_validate(state_from_bytes(challenger.learner_state, shape).to_dict())
+    theta = theta_from_bytes(challenger.theta, shape)
     return ChallengerTheta(
         id=challenger.id, version=challenger.version, theta=theta.tolist(),
         learner=LearnerSpec.model_validate(challenger.learner), learner_state=state,
