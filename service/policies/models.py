@@ -12,8 +12,11 @@ from service.db import Base, UTCDateTime, new_id, utcnow
 
 
 class Policy(Base):
-    """A softmax-linear policy. `theta` is float64 C-order bytes of shape (n_features, n_outputs):
-    exact, compact, and read without parsing. `version` counts the changes to theta."""
+    """A softmax-linear policy. `theta` is little-endian float64 bytes of shape (n_features,
+    n_outputs): exact, compact, and read without parsing; in C order up to 512 numbers, by output
+    above (domain.by_output: a reward rewrites the pages of the columns it moves), and so are the
+    reward model's W and the learner state's scales and accumulators. `version` counts the changes
+    to theta."""
 
     __tablename__ = "policies"
 

@@ -23,6 +23,7 @@ class Challenger(Base):
     name: Mapped[str | None] = mapped_column(String(200))
     learner: Mapped[dict[str, Any]] = mapped_column(JSON)  # a LearnerSpec (service/learners.py)
     min_probability: Mapped[float] = mapped_column(Float, default=0.0)
+    # Stored as the policy's are (policies.interface: theta_to_bytes, state_to_bytes, its shape).
     theta: Mapped[bytes] = mapped_column(LargeBinary)
     learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
     version: Mapped[int] = mapped_column(Integer, default=0)
@@ -79,7 +80,8 @@ class RolloutEvent(Base):
     from_version: Mapped[int] = mapped_column(Integer)
     to_version: Mapped[int] = mapped_column(Integer)
     details: Mapped[dict[str, Any]] = mapped_column(JSON)  # the estimates, the rule and the bound
-    # The replaced champion: its learner, floor, theta and state, and its lower bound then.
+    # The replaced champion: its learner, floor, theta and state (stored as the policy's), and its
+    # lower bound then.
     previous_learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     previous_min_probability: Mapped[float] = mapped_column(Float)
     previous_theta: Mapped[bytes] = mapped_column(LargeBinary)
