@@ -29,6 +29,15 @@ class CommitOutcomeUnknown(Exception):
     neither answered as written nor run again (which could apply it twice)."""
 
 
+WRITER_CACHE_SIZE = -65536
+"""SQLite: the page cache of the writer's connection, in KiB when negative (64 MiB, as much as the
+arrays the policies keep between its transactions, writes.KeptArrays). SQLite's default, 2 MiB, held
+less than the row of one 100,000-parameter policy (2.4 MB with its learner's state), so every batch
+read the row's 600 pages again to update it: the UPDATE of that row took 11.3 ms with 2 MiB and
+2.0 ms with 64 MiB (docs/benchmarks.md, issue 24). In WAL mode the pages stay valid between the
+connection's transactions while no other connection writes; memory is taken only as pages are."""
+
+
 class WriterConnection:
     """One DB-API connection kept by the writer thread; a transaction per batch.
 
@@ -42,6 +51,7 @@ class WriterConnection:
         self._raw: Any = None
         self._cursor: Any = None
         self._busy_timeout_ms = 0  # SQLite: the pool's setting, restored whenever we wait for the lock
+        self._cache_size = 0  # SQLite: the pool's page cache, restored when the connection goes back
         self.reused = False  # the transaction under way runs on a connection an earlier one used
         # What the features keep between this connection's transactions (WriteSql.kept); emptied
         # with the connection after any error, so it holds only what committed transactions saw.
@@ -55,7 +65,9 @@ class WriterConnection:
                 # Ours waits for the write lock only in `begin`; `try_begin` must not wait at all.
                 cursor = self._raw.cursor()
                 self._busy_timeout_ms = int(cursor.execute("PRAGMA busy_timeout").fetchone()[0])
+                self._cache_size = int(cursor.execute("PRAGMA cache_size").fetchone()[0])
                 cursor.execute("PRAGMA busy_timeout = 0")
+                cursor.execute(f"PRAGMA cache_size = {WRITER_CACHE_SIZE}")
                 cursor.close()
         return self._raw
 
@@ -118,7 +130,10 @@ class WriterConnection:
                 raw.rollback()
             if not self.postgres:  # the connection goes back to the engine's pool as it came
                 with suppress(Exception):
-                    raw.cursor().execute(f"PRAGMA busy_timeout = {self._busy_timeout_ms}").close()
+                    cursor = raw.cursor()
+                    cursor.execute(f"PRAGMA busy_timeout = {self._busy_timeout_ms}")
+                    cursor.execute(f"PRAGMA cache_size = {self._cache_size}")
+                    cursor.close()
             raw.close()
 
 

@@ -7,11 +7,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from service.policies.writes import KeptArrays
 from service.writes.sql import WriteSql
-from service.writes.transactions import WriterConnection
+from service.writes.transactions import WRITER_CACHE_SIZE, WriterConnection
 
 HEADS = [{"name": "action", "actions": ["a", "b", "c"]}]
 STATE = [0.5, -1.0]
@@ -80,3 +81,20 @@ def test_a_failed_transaction_leaves_nothing_kept(client: TestClient) -> None:
     connection.close()  # as the writer does after any error
     assert not connection.kept
     assert KeptArrays.of(WriteSql(None, postgres=False)).entries == {}  # a chore's: nothing shared
+
+
+def test_the_writers_sqlite_connection_caches_what_it_keeps_and_goes_back_as_it_came(
+    client: TestClient,
+) -> None:
+    """The writer's page cache holds a large policy's row between its transactions
+    (transactions.WRITER_CACHE_SIZE); the connection it gives back has the pool's setting again."""
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    if engine.dialect.name != "sqlite":
+        pytest.skip("SQLite's page cache")
+    connection = WriterConnection(engine)
+    sql = connection.begin()
+    assert sql.cursor.execute("PRAGMA cache_size").fetchone()[0] == WRITER_CACHE_SIZE
+    raw = connection._raw.driver_connection  # the driver's connection, which goes back to the pool
+    connection.commit()
+    connection.close()
+    assert raw.execute("PRAGMA cache_size").fetchone()[0] == -2000  # the pool's (SQLite's default)
