@@ -440,8 +440,8 @@ class LivePolicy:
         not at all.
 
         In place, with what the steps touch saved and put back if the result is not finite: copying
-        theta and the state whole for every update was most of a large policy's reward (100,000
-        parameters: 656 of 1,704 us a reward in the writer, docs/benchmarks.md), while its steps
+        theta and the state whole for every update was the largest part of a large policy's reward
+        (100,000 parameters: 656 of 1,704 us a reward in the writer, docs/benchmarks.md), while its steps
         touch a column of theta per head and state. Only touched weights can turn non-finite (theta
         and the state are finite when stored: every way in checks it). The arrays may be the ones
         the writer's connection keeps (writes.KeptArrays): a transaction that fails empties what it
