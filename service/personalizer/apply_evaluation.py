@@ -1,18 +1,26 @@
 """`POST configurations/applyFromEvaluation` `{evaluationId, policyName}`: one of a completed
-evaluation's candidates becomes the loop's learning settings (both API shapes; 204).
+evaluation's candidates becomes the loop's champion (both API shapes; 204), through safe rollout's
+install (service/personalizer/rollout.py): one transaction writes the new settings and model as a
+new version of the loop and an audit event (`GET history`: who, when, the evaluation, the
+candidate's estimates and the online policy's, and the replaced settings and model), which `POST
+rollback` undoes.
 
 What each candidate (service/personalizer/offline.py) gives the loop:
 * `Current model`: its settings (bits, interactions, exploration) and its theta, the copy the
-  evaluation took at its creation: settings and model both go back to what was scored.
+  evaluation took at its creation: settings and model both go back to what was scored (the
+  learner's state too when bits or interactions differ: it would describe other weights).
 * a `Custom` or `OfflineExperimentation` policy: its settings (bits, interactions, exploration and
-  learning rate, VW's `-l` as the evaluation read it) and its name as the policy's. The model is
-  not replaced, since an evaluation keeps no weights of the policies it learned: theta starts
-  over when bits or interactions change (as a policy PUT does), else it is kept and learns on
-  under the new settings.
-* `Online policy`: nothing changes (it is the loop's own: Personalizer's `OnlinePolicyRetained`).
+  learning rate, VW's `-l` as the evaluation read it), its name as the policy's, and the model it
+  learned while it was scored (the evaluation keeps each learner's final theta and baseline:
+  `learned` in its result), with the rule it learned by (the article's, the loop's objective and
+  baseline), so the loop goes on from the weights that earned the estimate. An evaluation
+  completed before weights were kept has none: the model then starts over when bits or
+  interactions change, else it is kept, and learns on under the new settings (as until 2026-12-24).
+* `Online policy`: nothing changes, no event (it is the loop's own: Personalizer's
+  `OnlinePolicyRetained`).
 * `Baseline` and `Random` are references, not learning settings: 400.
 An evaluation that is not completed is a 400; an unknown evaluation 404 `ResourceNotFound`; a
-name that is none of its candidates 404 `LearningSettingsNotFound`.
+name that is none of its candidates 404 `LearningSettingsNotFound`. Each refusal changes nothing.
 """
 
 from __future__ import annotations
@@ -20,15 +28,16 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
 
-from service.db import transaction, utcnow
+from service.db import transaction
+from service.learners import ARTICLE, settings_to_json
 from service.personalizer import evaluations
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request
-from service.personalizer.evaluation_models import COMPLETED
+from service.personalizer.evaluation_models import COMPLETED, PersonalizerEvaluation
 from service.personalizer.models import PersonalizerLoop
 from service.personalizer.offline import CandidateSpec
+from service.personalizer.rollout import Champion, actor_of, install, locked_loop
 from service.personalizer.service import Personalizer
 
 SETTINGS_NOT_FOUND = "LearningSettingsNotFound"
@@ -55,41 +64,66 @@ def apply_from_evaluation(loops: Personalizer, owner: str, evaluation_id: str, p
         raise bad_request(f"{policy_name!r} is a reference policy, not learning settings.", "policyName")
     if spec.kind == "logging":
         return
+    with transaction(loops.sessions) as session:
+        loop = locked_loop(session, evaluation.loop_id)  # the owner's loop, found by get_evaluation
+        install(
+            session, loop, _champion(loop, spec, evaluation), kind="promotion", trigger="manual",
+            actor=actor_of(owner), details=_details(evaluation, spec),
+        )  # fmt: skip
+    theta_store.CACHE.forget(evaluation.loop_id)
+
+
+def _champion(loop: PersonalizerLoop, spec: CandidateSpec, evaluation: PersonalizerEvaluation) -> Champion:
+    """The candidate as the loop's settings and model (the module's docstring says what each gives)."""
     settings = spec.settings
     changes: dict[str, Any] = {
         "bits": int(settings["bits"]),
         "interactions": [[str(c), str(a)] for c, a in settings["interactions"]],
         "exploration_percentage": 100.0 * float(settings["epsilon"]),
     }
-    if spec.kind == "learner":
-        changes.update(
-            learning_rate=float(settings["learning_rate"]), policy_name=spec.name, policy_extra=None
-        )
-        loops.configure(owner, changes)
-        return
-    _restore_model(loops, evaluation.loop_id, changes, spec.theta or {"indices": [], "values": []})
-
-
-def _restore_model(
-    loops: Personalizer, loop_id: str, changes: dict[str, Any], weights: dict[str, list[Any]]
-) -> None:
-    """The settings and theta of the evaluation's copy in one transaction: no rank sees one alone.
-    `loop_id` is the evaluation's (the owner's loop, found already): no second read of the loop."""
-    theta = np.zeros(1 << changes["bits"])
-    theta[np.asarray(weights["indices"], dtype=np.int64)] = np.asarray(weights["values"], dtype=np.float64)
-    query = (
-        select(PersonalizerLoop)
-        .where(PersonalizerLoop.id == loop_id)
-        .with_for_update(key_share=True)  # as service.py's configure: the writer's event inserts go on
-        .execution_options(populate_existing=True)
+    same_features = changes["bits"] == loop.bits and changes["interactions"] == loop.interactions
+    if spec.kind == "theta":  # the current model's copy: its theta; the loop's learner goes on
+        state = loop.learner_state if same_features else None
+        return Champion(changes, _blob(spec.theta, changes["bits"]), state)
+    changes.update(learning_rate=float(settings["learning_rate"]), policy_name=spec.name, policy_extra=None)
+    learned = ((evaluation.result or {}).get("learned") or {}).get(spec.name)
+    if learned is None:  # an evaluation from before weights were kept: the settings alone
+        if same_features:
+            return Champion(changes, loop.theta, loop.learner_state)
+        return Champion({**changes, "baseline_value": 0.0}, theta_store.encode(np.zeros(1)), None)
+    changes.update(
+        learner=settings_to_json(ARTICLE),  # the rule it learned by (CandidateSpec.maths)
+        objective=settings.get("objective", loop.objective),
+        baseline_kind=settings.get("baseline_kind", loop.baseline_kind),
+        baseline_rate=float(settings.get("baseline_rate", loop.baseline_rate)),
+        baseline_value=float(learned["baseline"]),
     )
-    with transaction(loops.sessions) as session:
-        loop = session.scalars(query).one()
-        for name, value in changes.items():
-            setattr(loop, name, value)
-        loop.theta = theta_store.encode(theta)
-        loop.version += 1
-        now = utcnow()
-        loop.model_created_at = now
-        loop.configured_at = now
-    theta_store.CACHE.forget(loop_id)
+    return Champion(changes, _blob(learned, changes["bits"]), None)
+
+
+def _blob(weights: dict[str, list[Any]] | None, bits: int) -> bytes:
+    """Sparse weights `{indices, values}` as the loop's theta blob (service/personalizer/theta.py)."""
+    theta = np.zeros(1 << bits)
+    if weights is not None:
+        theta[np.asarray(weights["indices"], dtype=np.int64)] = np.asarray(
+            weights["values"], dtype=np.float64
+        )
+    return theta_store.encode(theta)
+
+
+def _details(evaluation: PersonalizerEvaluation, spec: CandidateSpec) -> dict[str, Any]:
+    """The audit event's: the evaluation, the candidate, and its estimates beside the online policy's."""
+    results = {r["name"]: r for r in (evaluation.result or {}).get("policyResults", [])}
+    mine, online = results.get(spec.name, {}), results.get("Online policy", {})
+    return {
+        "source": "applyFromEvaluation",
+        "evaluationId": evaluation.evaluation_id,
+        "policyName": spec.name,
+        "policySource": spec.source,
+        "arguments": spec.arguments,
+        "events": (evaluation.result or {}).get("events"),
+        "estimates": mine.get("estimates"),
+        "onlineEstimates": online.get("estimates"),
+        "effectiveSampleSize": mine.get("effectiveSampleSize"),
+        "learnedWeights": spec.kind == "theta" or "learned" in (evaluation.result or {}),
+    }

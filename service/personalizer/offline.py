@@ -16,7 +16,9 @@ Candidates (`kind`):
   evaluation's creation), floored by epsilon / K as it is served;
 * `learner`: a policy learned from theta = 0 over the window, in time order, by the loop's rule
   with its own settings (a policy's VW arguments: service/personalizer/vw_arguments.py), scored
-  progressively: each event by the theta learned from the events before it.
+  progressively: each event by the theta learned from the events before it. Its final theta and
+  baseline are kept in the result (`learned`, by candidate name; not shown by the API), so that
+  applyFromEvaluation installs what was learned (service/personalizer/apply_evaluation.py).
 
 Two passes, memory flat in the window's size. Pass 1 reads the events in order (the log's rows,
 their JSON as texts: service/personalizer/offline_events.py parses and hashes each distinct text
@@ -132,6 +134,17 @@ class _Scorer:
             self.theta = np.zeros(1 << self.maths.bits)
             if spec.kind == "theta" and spec.theta is not None:
                 self.theta[np.asarray(spec.theta["indices"], dtype=np.int64)] = spec.theta["values"]
+
+    def learned(self) -> dict[str, Any]:
+        """A learner's final model, as applyFromEvaluation installs it: theta's non-zero weights
+        (sparse, as the evaluation request keeps the current model's) and the running baseline."""
+        assert self.theta is not None
+        nonzero = np.flatnonzero(self.theta)
+        return {
+            "indices": nonzero.tolist(),
+            "values": self.theta[nonzero].tolist(),
+            "baseline": self.baseline,
+        }
 
     def key(self) -> Key | None:
         return None if self.maths is None else (self.maths.bits, self.maths.interactions)
@@ -279,6 +292,7 @@ def _evaluate(
         "skippedEvents": skipped,
         "observedMean": reward_sum / n if n else None,
         "policyResults": policy_results,
+        "learned": {sc.spec.name: sc.learned() for sc in scorers if sc.spec.kind == "learner"},
         "method": {
             "estimators": list(ESTIMATORS),
             "bootstrap": "poisson",

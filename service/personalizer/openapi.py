@@ -195,6 +195,7 @@ def _error(code: str, message: str) -> dict[str, Any]:
 
 
 INVALID = _error(BAD_REQUEST, "The request is invalid: actions: Field required")
+NOTHING_TO_ROLL_BACK = _error(BAD_REQUEST, "The loop has no promotion to roll back (GET history is empty).")
 MULTI_SLOT_INVALID = _error(
     INVALID_RANK,
     "Invalid request: slots 'hero' and 'sidebar' have the same baselineAction 'news-article': "
@@ -324,6 +325,10 @@ def _errors(path: str, method: str, operation: dict[str, Any], *, secured: bool,
             "`InvalidEventIdToActivate`, or `BadRequest` for a body that is not the reference's shape); "
             "the message says which rule",
             MULTI_SLOT_INVALID,
+        )
+    elif path.endswith("/rollback"):
+        responses["400"] = _answer(
+            "There is nothing to roll back: the loop has no promotion (`BadRequest`)", NOTHING_TO_ROLL_BACK
         )
     elif validated:
         responses["400"] = _answer(

@@ -33,6 +33,7 @@ from service.personalizer.routes.admin import add_admin_routes
 from service.personalizer.routes.evaluations import add_preview_evaluation_routes
 from service.personalizer.routes.events import add_event_routes
 from service.personalizer.routes.policy import add_policy_routes
+from service.personalizer.routes.rollout import add_rollout_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
@@ -74,6 +75,7 @@ add_policy_routes(router)  # configurations/policy
 add_admin_routes(router)  # model, model/properties, logs/properties, DELETE logs
 add_preview_evaluation_routes(router)  # evaluations: this shape's create, list, get; v1.0's delete
 add_multi_slot_routes(router)  # multislot/rank, multislot/events/{eventId}/reward and .../activate
+add_rollout_routes(router)  # this service's own: history and rollback of the loop's champions
 
 
 @router.get("/configurations/service")

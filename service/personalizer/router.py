@@ -38,6 +38,7 @@ from service.personalizer.routes.admin import add_admin_routes, get_apprentice
 from service.personalizer.routes.evaluations import add_evaluation_routes
 from service.personalizer.routes.events import add_event_routes
 from service.personalizer.routes.policy import add_policy_routes
+from service.personalizer.routes.rollout import add_rollout_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
@@ -85,6 +86,7 @@ def create_personalizer_app(settings: Settings, engine: Engine, writer: Writer |
     add_admin_routes(app, V1)
     app.add_api_route(f"{V1}/apprentice", get_apprentice, methods=["GET"])
     add_evaluation_routes(app, V1)
+    add_rollout_routes(app, V1)  # this service's own: history and rollback of the loop's champions
     add_multi_slot_routes(app, V1_1_PREVIEW_1)  # multi-slot's own version (also in the preview shape)
     app.include_router(preview_router)  # /personalizer/{operation}?api-version=2022-09-01-preview
     describe_personalizer(app, auth_required=settings.auth == "required")

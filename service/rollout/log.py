@@ -96,13 +96,21 @@ def scale_of(rollout: PolicyRollout, clip: float) -> Scale:
     return Scale(rollout.reward_low, rollout.reward_high, clip)
 
 
-def latest_event(session: Session, policy_id: str) -> RolloutEvent | None:
-    return session.scalars(
-        select(RolloutEvent)
-        .where(RolloutEvent.policy_id == policy_id)
-        .order_by(RolloutEvent.created_at.desc(), RolloutEvent.id.desc())
-        .limit(1)
-    ).first()
+def events_of(
+    session: Session, policy_id: str | None = None, *, loop_id: str | None = None, limit: int | None = None
+) -> list[RolloutEvent]:
+    """The audit log of a policy, or of a Personalizer loop (`loop_id`), newest first."""
+    owner = RolloutEvent.policy_id == policy_id if loop_id is None else RolloutEvent.loop_id == loop_id
+    query = select(RolloutEvent).where(owner).order_by(RolloutEvent.created_at.desc(), RolloutEvent.id.desc())
+    return list(session.scalars(query if limit is None else query.limit(limit)))
+
+
+def latest_event(
+    session: Session, policy_id: str | None = None, *, loop_id: str | None = None
+) -> RolloutEvent | None:
+    """The newest promotion or rollback of a policy or a loop: what a rollback undoes."""
+    newest = events_of(session, policy_id, loop_id=loop_id, limit=1)
+    return newest[0] if newest else None
 
 
 def basis_of(session: Session, rollout: PolicyRollout) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import JSON, Boolean, CheckConstraint, Float, ForeignKey, Index, Integer, LargeBinary, String
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
@@ -66,12 +66,18 @@ class PolicyRollout(Base):
 
 class RolloutEvent(Base):
     """The audit log: a promotion or a rollback, who or what made it, when, the estimates and the
-    bound that allowed it, and the champion it replaced (what a rollback restores)."""
+    bound that allowed it, and the champion it replaced (what a rollback restores).
+
+    The champion is a /v1 policy's or a Personalizer loop's (exactly one of `policy_id` and
+    `loop_id`; migration 0026): a loop's event is written by service/personalizer/rollout.py, and
+    keeps the replaced loop's settings in `previous_settings` (its theta and learner state are
+    the loop's sparse blobs), where a policy's keeps its learner and floor."""
 
     __tablename__ = "rollout_events"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
-    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    policy_id: Mapped[str | None] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    loop_id: Mapped[str | None] = mapped_column(ForeignKey("personalizer_loops.id", ondelete="CASCADE"))
     kind: Mapped[str] = mapped_column(String(16))  # "promotion" or "rollback"
     trigger: Mapped[str] = mapped_column(String(16))  # "manual", "auto" (the chore) or "guard"
     actor: Mapped[str] = mapped_column(String(80))  # "key:<id>", "anonymous" or "worker"
@@ -81,10 +87,15 @@ class RolloutEvent(Base):
     details: Mapped[dict[str, Any]] = mapped_column(JSON)  # the estimates, the rule and the bound
     # The replaced champion: its learner, floor, theta and state, and its lower bound then.
     previous_learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
-    previous_min_probability: Mapped[float] = mapped_column(Float)
+    previous_min_probability: Mapped[float | None] = mapped_column(Float)  # None: a loop's
+    previous_settings: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # a loop's; None: a policy's
     previous_theta: Mapped[bytes] = mapped_column(LargeBinary)
     previous_learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
     previous_lower: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
-    __table_args__ = (Index("ix_rollout_events_policy_id_created_at", "policy_id", "created_at", "id"),)
+    __table_args__ = (
+        Index("ix_rollout_events_policy_id_created_at", "policy_id", "created_at", "id"),
+        Index("ix_rollout_events_loop_id_created_at", "loop_id", "created_at", "id"),
+        CheckConstraint("(policy_id IS NULL) <> (loop_id IS NULL)", name="one_owner"),
+    )

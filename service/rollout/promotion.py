@@ -156,11 +156,11 @@ def rollback(
     """Put back the champion the newest promotion or rollback replaced, as a new version (rows
     locked by the caller: the rollout, then the policy); 409 if there is none."""
     _unlocked_champion(policy)
-    newest = latest_event(session, policy.id)
+    newest = latest_event(session, policy.id)  # a policy's: its floor is never None (a loop's is)
     if newest is None:
         raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
     snapshot, from_version = _install(
-        policy, newest.previous_learner, newest.previous_min_probability, newest.previous_theta,
+        policy, newest.previous_learner, newest.previous_min_probability or 0.0, newest.previous_theta,
         newest.previous_learner_state, None,
     )  # fmt: skip
     rollout.guard_bound = None  # the restored champion has no predecessor to be compared with

@@ -247,7 +247,8 @@ def event_out(event: RolloutEvent) -> RolloutEventOut:
         details=event.details,
         previous_learner=None if event.previous_learner is None
         else LearnerSpec.model_validate(event.previous_learner),
-        previous_min_probability=event.previous_min_probability, previous_lower=event.previous_lower,
+        previous_min_probability=event.previous_min_probability or 0.0,  # a policy's is never None
+        previous_lower=event.previous_lower,
         created_at=event.created_at,
     )  # fmt: skip
 

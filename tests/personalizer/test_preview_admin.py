@@ -316,7 +316,8 @@ def test_apply_from_evaluation_sets_a_candidates_settings_and_the_current_models
     )
     assert config["learningRate"] == 1.0
     assert client.get(f"{BASE}/configurations/policy").json()["name"] == "custom"
-    assert client.get(f"{BASE}/model").json()["theta"]["indices"] == []  # new bits: theta starts over
+    # The weights it learned while it was scored (tests/personalizer/test_rollout.py checks them).
+    assert client.get(f"{BASE}/model").json()["theta"]["indices"]
 
     # The current model: the settings and the theta the evaluation copied come back (through /v1.0).
     url = f"{BASE}/configurations/applyFromEvaluation"
