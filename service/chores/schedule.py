@@ -17,6 +17,7 @@ from sqlalchemy import Engine
 from service.chores.runner import Chore, run_all
 from service.config import Settings
 from service.idempotency.store import prune_expired
+from service.personalizer.challengers import learn_and_score as learn_loop_challengers
 from service.personalizer.logs import delete_expired_events
 from service.personalizer.multislot.events import apply_due_slot_rewards
 from service.personalizer.service import apply_due_rewards
@@ -32,13 +33,14 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     old = partial(prune_closed_decisions, retention_days=settings.decision_retention_days)
     learn = partial(learn_and_score, clip=settings.rollout_weight_clip)
     guard = partial(guard_champions, clip=settings.rollout_weight_clip)
+    loop_challengers = partial(learn_loop_challengers, clip=settings.rollout_weight_clip)
     return (
         Chore(
             "default_rewards",
             settings.default_reward_batch,
             (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards),
         ),
-        Chore("rollout", settings.rollout_batch, (learn, guard)),
+        Chore("rollout", settings.rollout_batch, (learn, guard, loop_challengers)),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
         Chore("retention", settings.retention_batch, (old, delete_expired_events)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),

@@ -166,10 +166,16 @@ def learn(
     min_probability: float,
     reward: float,
     state: LearnerState | None = None,
+    importance: float = 1.0,
 ) -> float:
     """Applies one reward to `theta` in place (the caller's own copy, never the cached array), and
     to the learner's `state` (required by a normalised learner); returns the baseline after it.
-    FloatingPointError when the step would make theta non-finite (then neither changed)."""
+    FloatingPointError when the step would make theta non-finite (then neither changed).
+
+    `importance`: the example's weight, for a challenger learning off-policy from the loop's log
+    (service/personalizer/challengers.py): a normalised learner's importance-aware step
+    (service/rl/learner.py), the article rule's step times it (the rule is linear in it). The
+    baselines track the rewards unweighted (a baseline only centres the step). 1 changes nothing."""
     if maths.learner.normalized:
         if state is None:
             raise ValueError("a normalised learner needs its state")
@@ -187,14 +193,16 @@ def learn(
             state.baseline,
         )
         if maths.learner.kind == "softmax_regression":
-            sparse_regression_update(maths.learner, theta, state, indices, values, reward)
+            sparse_regression_update(maths.learner, theta, state, indices, values, reward, importance)
         else:
             z = ranking.scores(theta, rows)
             dz = ranking.logit_gradient(
                 z, chosen, "log_probability", allowed=allowed, min_probability=min_probability
             )
             per_entry = np.repeat(dz, np.diff(rows.starts))
-            sparse_policy_gradient_update(maths.learner, theta, state, indices, values, per_entry, reward)
+            sparse_policy_gradient_update(
+                maths.learner, theta, state, indices, values, per_entry, reward, importance
+            )
         if not (np.all(np.isfinite(theta[touched])) and np.all(np.isfinite(state.g2[touched]))):
             theta[touched], state.scale[touched], state.g2[touched] = saved[:3]
             state.norm_sum, state.count, state.baseline = saved[3:]
@@ -203,7 +211,7 @@ def learn(
     z = ranking.scores(theta, rows)
     dz = ranking.logit_gradient(z, chosen, maths.objective, allowed=allowed, min_probability=min_probability)
     running = maths.baseline_kind == "running_mean"
-    step = maths.learning_rate * (reward - (baseline if running else 0.0))
+    step = importance * maths.learning_rate * (reward - (baseline if running else 0.0))
     indices, values = ranking.theta_gradient(rows, dz)
     if not np.all(np.isfinite(theta[indices] + step * values)):
         raise FloatingPointError("the update would make theta non-finite")

@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Float, ForeignKey, Index, Integer, LargeBinary, String
+from sqlalchemy import JSON, Boolean, Float, ForeignKey, Index, Integer, LargeBinary, String, false
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
@@ -52,6 +52,9 @@ class PersonalizerLoop(Base):
     # service/rl/learner.py's LearnerState; NULL until a reward moves it).
     learner: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # Personalizer's isAutoOptimizationEnabled: the loop's challengers promote themselves when the
+    # rule allows (service/personalizer/challengers.py; migration 0026).
+    auto_optimization: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     configured_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     # When the current theta started (a reset or an import; None: at the loop's creation).

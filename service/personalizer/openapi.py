@@ -195,6 +195,7 @@ def _error(code: str, message: str) -> dict[str, Any]:
 
 
 INVALID = _error(BAD_REQUEST, "The request is invalid: actions: Field required")
+NOT_ELIGIBLE = _error(BAD_REQUEST, "Challenger '5a1e7c3d' is not eligible under lower_vs_upper: ...")
 NOTHING_TO_ROLL_BACK = _error(BAD_REQUEST, "The loop has no promotion to roll back (GET history is empty).")
 MULTI_SLOT_INVALID = _error(
     INVALID_RANK,
@@ -204,6 +205,7 @@ MULTI_SLOT_INVALID = _error(
 UNKNOWN = {
     "eventId": _error(NOT_FOUND, "There is no rank event 'b5c4a6e2'."),
     "evaluationId": _error(NOT_FOUND, "There is no evaluation '0d6f8a52'."),
+    "challengerId": _error(NOT_FOUND, "There is no challenger '5a1e7c3d'."),
 }
 NO_API_VERSION = _error(
     "404",
@@ -325,6 +327,11 @@ def _errors(path: str, method: str, operation: dict[str, Any], *, secured: bool,
             "`InvalidEventIdToActivate`, or `BadRequest` for a body that is not the reference's shape); "
             "the message says which rule",
             MULTI_SLOT_INVALID,
+        )
+    elif path.endswith("/promote"):
+        responses["400"] = _answer(
+            "The rule does not allow the promotion (send `force`), or it was promoted already (`BadRequest`)",
+            NOT_ELIGIBLE,
         )
     elif path.endswith("/rollback"):
         responses["400"] = _answer(

@@ -7,7 +7,9 @@ shapes): rank, reward, activate, `configurations/service`, `configurations/polic
 agree, the route is the /v1.0 function registered here too (routes/: events.py, policy.py,
 admin.py, evaluations.py); where they differ, this one speaks the 2022-09-01-preview:
 `explorationPercentage` is a fraction (0.2, where /v1.0 here reports 20), `modelRetrainDays` is
-reported (0: this service learns online and never retrains from logs), and an evaluation is
+reported (0: this service learns online and never retrains from logs), `isAutoOptimizationEnabled`
+turns on the automatic promotion of the loop's challengers when their bound allows it
+(service/personalizer/challengers.py: the same rule and install as a promotion by hand), and an evaluation is
 created by `PUT evaluations/{evaluationId}`, listed in pages and read as a time series
 (routes/evaluations.py) and multi-slot (service/personalizer/multislot/). Not served:
 `featureImportances` (404).
@@ -85,13 +87,15 @@ def get_configuration(owner: Owner, loops: Loops) -> dict[str, Any]:
 
 @router.put("/configurations/service")
 def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
-    for enabled, feature in (
-        (body.is_auto_optimization_enabled, "isAutoOptimizationEnabled (automatic offline evaluations)"),
-        (body.log_mirror_enabled, "logMirrorEnabled (copying logs to Azure storage)"),
-    ):
-        if enabled:
-            raise PersonalizerError(400, INVALID_CONFIGURATION, f"{feature} is not served: send false.")
+    if body.log_mirror_enabled:
+        raise PersonalizerError(
+            400,
+            INVALID_CONFIGURATION,
+            "logMirrorEnabled (copying logs to Azure storage) is not served: send false.",
+        )
     changes = configuration_changes(body, percentage_of(body.exploration_percentage))
+    if body.is_auto_optimization_enabled is not None:  # absent: unchanged
+        changes["auto_optimization"] = body.is_auto_optimization_enabled
     _check_mode_change(loops.loop(owner), changes)
     return preview_configuration_body(loops.configure(owner, changes))
 
@@ -100,7 +104,7 @@ def preview_configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
     body = configuration_body(loop)
     body["explorationPercentage"] = fraction_of(loop.exploration_percentage)
     body["modelRetrainDays"] = 0
-    body["isAutoOptimizationEnabled"] = False
+    body["isAutoOptimizationEnabled"] = loop.auto_optimization
     body["logMirrorEnabled"] = False
     return body
 

@@ -10,7 +10,8 @@ settings and model, the loop's version + 1, and the event with a snapshot of the
 a rollback installs that snapshot the same way (and so writes its own event: a second rollback
 undoes the first). A crash before COMMIT leaves all of it undone
 (tests/personalizer/test_rollout.py). Who installs: applyFromEvaluation
-(service/personalizer/apply_evaluation.py) today; the event's `trigger` and `actor` say who and how.
+(service/personalizer/apply_evaluation.py) and a challenger's promotion, by hand or by the chore
+(service/personalizer/challengers.py); the event's `trigger` and `actor` say who and how.
 
 Lock order: the loop only (as `configure` and the reward path: service/personalizer/service.py),
 `FOR NO KEY UPDATE` on PostgreSQL, so the writer's inserts of rank events go on meanwhile.
@@ -76,6 +77,7 @@ def install(
     actor: str,
     details: dict[str, Any],
     challenger_id: str | None = None,
+    previous_lower: float | None = None,
 ) -> RolloutEvent:
     """Make `champion` the loop's (locked by the caller) as a new version, and write the event with
     the replaced champion; both in the caller's transaction. The caller forgets the loop's cached
@@ -94,7 +96,7 @@ def install(
         loop_id=loop.id, policy_id=None, kind=kind, trigger=trigger, actor=actor, challenger_id=challenger_id,
         from_version=from_version, to_version=loop.version, details=details, previous_learner=None,
         previous_min_probability=None, previous_settings=replaced, previous_theta=previous_theta,
-        previous_learner_state=previous_state, previous_lower=None, created_at=now,
+        previous_learner_state=previous_state, previous_lower=previous_lower, created_at=now,
     )  # fmt: skip
     session.add(event)
     session.flush()

@@ -356,17 +356,19 @@ def sparse_regression_update(
     indices: IntArray,
     values: FloatArray,
     reward: float,
+    weight: float = 1.0,
 ) -> None:
     """``softmax_regression`` on a hashed weight vector (rank-and-reward: one weight vector scores
     every action, ``z_a = theta . phi(context, a)``): one reward of the action whose sparse features
-    are ``(indices, values)``; repeated indices add up, as in the score. ``theta`` changes in place."""
+    are ``(indices, values)``; repeated indices add up, as in the score. ``theta`` changes in place.
+    ``weight``: the example's importance (a loop's challenger learning off-policy; 1 on-policy)."""
     if settings.kind != "softmax_regression":
         raise ValueError("the sparse update is softmax_regression's")
     unique, inverse = np.unique(np.asarray(indices, dtype=np.int64), return_inverse=True)
     x = np.bincount(inverse, weights=np.asarray(values, dtype=np.float64), minlength=unique.shape[0])
     keep = x != 0.0
     idx, x = unique[keep], x[keep]
-    regression_step(state, theta, idx, x, reward, settings.learning_rate, settings.temperature)
+    regression_step(state, theta, idx, x, reward, settings.learning_rate, settings.temperature, weight)
 
 
 def sparse_policy_gradient_update(
@@ -377,11 +379,13 @@ def sparse_policy_gradient_update(
     values: FloatArray,
     dz: FloatArray,
     reward: float,
+    weight: float = 1.0,
 ) -> None:
     """``policy_gradient`` on a hashed weight vector: ``indices``/``values`` every offered action's
     sparse features, ``dz`` (per entry) the logit gradient ``d log pr'_a / d z_k`` of the entry's
     action. A weight's input ``x_i`` is its largest ``|phi_k[i]|`` over the actions (the scale it
-    must be invariant to); its gradient ``(R - b) sum_k dz_k phi_k[i]``. ``theta`` changes in place."""
+    must be invariant to); its gradient ``(R - b) sum_k dz_k phi_k[i]``. ``theta`` changes in place.
+    ``weight``: the example's importance (1 on-policy); the baseline tracks the rewards unweighted."""
     if settings.kind != "policy_gradient":
         raise ValueError("the sparse policy-gradient update is policy_gradient's")
     unique, inverse = np.unique(np.asarray(indices, dtype=np.int64), return_inverse=True)
@@ -390,5 +394,5 @@ def sparse_policy_gradient_update(
     np.maximum.at(x, inverse, np.abs(v))
     g = (reward - state.baseline) * np.bincount(inverse, weights=v * dz, minlength=unique.shape[0])
     keep = x != 0.0
-    ascent_step(state, theta, unique[keep], x[keep], g[keep], settings.learning_rate)
+    ascent_step(state, theta, unique[keep], x[keep], g[keep], settings.learning_rate, weight)
     state.baseline += settings.baseline_rate * (reward - state.baseline)

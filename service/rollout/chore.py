@@ -47,8 +47,10 @@ def learn_and_score(session: Session, batch: int, *, clip: float) -> int:
     """One transaction: every active challenger reads at most `batch` decisions after its cursor,
     is scored on them and learns from them; one whose rule allows it and has `auto_promote` is
     promoted. The most decisions one challenger read (the runner sweeps again while it is `batch`)."""
+    # A loop's challengers are service/personalizer/challengers.py's chore's.
+    mine = (Challenger.status == "active", Challenger.policy_id.is_not(None))
     challengers = session.scalars(
-        take(session, select(Challenger).where(Challenger.status == "active").order_by(Challenger.id))
+        take(session, select(Challenger).where(*mine).order_by(Challenger.id))
     ).all()
     most = 0
     for challenger in challengers:

@@ -10,16 +10,30 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, UTCDateTime, new_id, utcnow
 
+MAX_CHALLENGERS = 10
+"""Active challengers per policy (or loop): each costs the chore a pass over the log."""
+
 
 class Challenger(Base):
     """A learner setting that is never served: it learns off-policy from its champion's log (its own
     theta and learner state, `version` counting its updates) and is scored on it (`score`: its
-    confidence sequence and its champion's over the same decisions; service/rollout/scoring.py)."""
+    confidence sequence and its champion's over the same decisions; service/rollout/scoring.py).
+
+    Its champion is a /v1 policy's or a Personalizer loop's (exactly one of `policy_id` and
+    `loop_id`; migration 0026). A loop's challenger (service/personalizer/challengers.py) is a
+    Personalizer `arguments` string and the loop settings it gives (`settings`, its running
+    baseline included); its theta and state are sparse as the loop's, and its cursor is in the
+    loop's log (`cursor_time`, `cursor_event`), not the reward log's."""
 
     __tablename__ = "challengers"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
-    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    policy_id: Mapped[str | None] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"))
+    loop_id: Mapped[str | None] = mapped_column(ForeignKey("personalizer_loops.id", ondelete="CASCADE"))
+    arguments: Mapped[str | None] = mapped_column(String(1024))  # a loop's: its VW command line
+    settings: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # a loop's: what it would install
+    cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())  # a loop's: the last event read
+    cursor_event: Mapped[str | None] = mapped_column(String(256))
     name: Mapped[str | None] = mapped_column(String(200))
     learner: Mapped[dict[str, Any]] = mapped_column(JSON)  # a LearnerSpec (service/learners.py)
     min_probability: Mapped[float] = mapped_column(Float, default=0.0)
@@ -36,7 +50,11 @@ class Challenger(Base):
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
-    __table_args__ = (Index("ix_challengers_policy_id_status", "policy_id", "status"),)
+    __table_args__ = (
+        Index("ix_challengers_policy_id_status", "policy_id", "status"),
+        Index("ix_challengers_loop_id_status", "loop_id", "status"),
+        CheckConstraint("(policy_id IS NULL) <> (loop_id IS NULL)", name="one_owner"),
+    )
 
 
 class PolicyRollout(Base):

@@ -27,7 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -53,6 +53,32 @@ class LoggedDecision:
     def sampled(self) -> bool:
         """Sampled (or made before modes were recorded, when greedy decisions were not told apart)."""
         return self.mode != "greedy"
+
+
+class Logged(Protocol):
+    """What the weight and the scores read of a rewarded decision, whoever logged it (a /v1
+    policy's `LoggedDecision`, or a Personalizer loop's rank event: service/personalizer/challengers.py)."""
+
+    @property
+    def probability(self) -> float: ...  # mu: the logged propensity (1 for a greedy decision)
+
+    @property
+    def sampled(self) -> bool: ...  # scored only if sampled
+
+    @property
+    def reward(self) -> float: ...
+
+
+D = TypeVar("D", bound=Logged)
+D_contra = TypeVar("D_contra", bound=Logged, contravariant=True)
+
+
+class OffPolicyModel(Protocol[D_contra]):
+    """A challenger's policy: its probability of a decision's logged action, and its update."""
+
+    def probability(self, decision: D_contra) -> float: ...
+
+    def learn(self, decision: D_contra, weight: float) -> bool: ...
 
 
 class ChallengerModel:
@@ -128,7 +154,7 @@ class ChallengerModel:
         return True
 
 
-def weight_of(model: ChallengerModel, decision: LoggedDecision) -> float:
+def weight_of(model: OffPolicyModel[D], decision: D) -> float:
     """``w_t = pi_t / mu_t``, unclipped; infinite for a propensity that underflowed to 0 where the
     challenger has mass (the clip then bounds it), 0 where it has none."""
     pi = model.probability(decision)
@@ -137,9 +163,7 @@ def weight_of(model: ChallengerModel, decision: LoggedDecision) -> float:
     return math.inf if pi > 0.0 else 0.0
 
 
-def observe(
-    model: ChallengerModel, board: Scoreboard, scale: Scale, decision: LoggedDecision
-) -> tuple[float, bool]:
+def observe(model: OffPolicyModel[D], board: Scoreboard, scale: Scale, decision: D) -> tuple[float, bool]:
     """One rewarded decision, in the chore's order: the challenger's weight ``pi / mu`` at its theta
     before the decision, the scores (sampled decisions only), then its update with the clipped
     weight. The weight (unclipped), and whether the update was made (False: not finite, skipped)."""

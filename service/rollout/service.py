@@ -17,7 +17,7 @@ from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
 from service.rl.learner import LearnerState
 from service.rollout.log import basis_of, latest_reward, scale_of
-from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.models import MAX_CHALLENGERS, Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
 from service.rollout.schemas import (
     ChallengerCreate,
@@ -31,9 +31,6 @@ from service.rollout.schemas import (
     RolloutSettings,
     SafeRolloutOut,
 )
-
-MAX_CHALLENGERS = 10
-"""Active challengers per policy: each costs the chore a pass over the log."""
 
 
 def _field_error(field: str, message: str) -> InvalidInput:

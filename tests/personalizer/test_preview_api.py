@@ -151,13 +151,21 @@ def test_the_service_configuration_speaks_fractions_and_round_trips(client: Test
     assert (put.json()["explorationPercentage"], put.json()["rewardAggregation"]) == (0.07, "sum")
     assert client.get(f"{ROOT}/configurations/service{Q}").json() == put.json()
     assert client.get(f"{BASE}/configurations/service").json()["explorationPercentage"] == 7.0
+    # isAutoOptimizationEnabled: the challengers promote themselves (tests/personalizer/test_challengers.py)
+    url = f"{ROOT}/configurations/service{Q}"
+    on = client.put(url, json={**SERVICE_CONFIGURATION, "isAutoOptimizationEnabled": True}).json()
+    assert on["isAutoOptimizationEnabled"] is True and client.get(url).json() == on
+    unchanged = client.put(url, json=SERVICE_CONFIGURATION).json()  # absent: as it was
+    assert unchanged["isAutoOptimizationEnabled"] is True
+    off = client.put(url, json={**SERVICE_CONFIGURATION, "isAutoOptimizationEnabled": False}).json()
+    assert off["isAutoOptimizationEnabled"] is False
 
 
 BAD_CONFIGURATIONS: list[tuple[dict[str, Any], str, str]] = [
     ({"explorationPercentage": 20}, "BadRequest", "explorationPercentage"),
     ({"rewardWaitTime": "10 minutes"}, "BadRequest", "ISO 8601"),
     ({"modelRetrainDays": -1}, "BadRequest", "modelRetrainDays"),
-    ({"isAutoOptimizationEnabled": True}, "InvalidServiceConfiguration", "isAutoOptimizationEnabled"),
+    ({"isAutoOptimizationEnabled": "sometimes"}, "BadRequest", "isAutoOptimizationEnabled"),
     ({"logMirrorEnabled": True}, "InvalidServiceConfiguration", "logMirrorEnabled"),
 ]
 

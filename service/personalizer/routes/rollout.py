@@ -1,18 +1,36 @@
 """Routes of a loop's safe rollout, this service's extension of the Personalizer API, in both
 shapes (`/v1.0/...` and `...?api-version=2022-09-01-preview`) with one copy of each function:
-`GET history` (the loop's promotions and rollbacks, newest first: `{value: [event]}`) and `POST
-rollback` (200, the rollback's event; 400 when there is nothing to roll back).
-service/personalizer/rollout.py does the work; docs/rollout.md and docs/personalizer.md say what
-installs a new champion (applyFromEvaluation)."""
+
+* `POST challengers` `{name?, arguments, start?}` (201, the challenger), `GET challengers`
+  (`{value: [challenger], rule, confidence, isAutoOptimizationEnabled, championVersion}`),
+  `GET challengers/{challengerId}`, `DELETE challengers/{challengerId}` (204) and `POST
+  challengers/{challengerId}/promote` `{force?}` (200, the promotion's event; 400 unless the
+  rule allows it): service/personalizer/challengers.py;
+* `GET history` (the loop's promotions and rollbacks, newest first: `{value: [event]}`) and `POST
+  rollback` (200, the rollback's event; 400 when there is nothing to roll back):
+  service/personalizer/rollout.py.
+
+docs/rollout.md and docs/personalizer.md say what each does."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, Depends, FastAPI, Path, Request, Response
 
-from service.personalizer import rollout
+from service.personalizer import challengers, rollout
+from service.personalizer.challengers import ChallengerContract, PromoteContract
 from service.personalizer.deps import Loops, Owner
+
+ChallengerId = Annotated[str, Path(min_length=1, max_length=36)]
+
+
+def _clip(request: Request) -> float:
+    """The importance weights' clip, as /v1's challengers use it (PGS_ROLLOUT_WEIGHT_CLIP)."""
+    return float(request.app.state.settings.rollout_weight_clip)
+
+
+Clip = Annotated[float, Depends(_clip)]
 
 
 def get_history(owner: Owner, loops: Loops) -> dict[str, Any]:
@@ -23,7 +41,36 @@ def post_rollback(owner: Owner, loops: Loops) -> dict[str, Any]:
     return rollout.rollback(loops, owner)
 
 
+def create_challenger(body: ChallengerContract, owner: Owner, loops: Loops, clip: Clip) -> dict[str, Any]:
+    return challengers.create(loops, owner, body, clip=clip)
+
+
+def list_challengers(owner: Owner, loops: Loops, clip: Clip) -> dict[str, Any]:
+    return challengers.list_all(loops, owner, clip=clip)
+
+
+def get_challenger(challengerId: ChallengerId, owner: Owner, loops: Loops, clip: Clip) -> dict[str, Any]:
+    return challengers.get(loops, owner, challengerId, clip=clip)
+
+
+def delete_challenger(challengerId: ChallengerId, owner: Owner, loops: Loops) -> Response:
+    challengers.delete(loops, owner, challengerId)
+    return Response(status_code=204)
+
+
+def promote_challenger(
+    challengerId: ChallengerId, owner: Owner, loops: Loops, clip: Clip, body: PromoteContract | None = None
+) -> dict[str, Any]:
+    return challengers.promote(loops, owner, challengerId, body or PromoteContract(), clip=clip)
+
+
 def add_rollout_routes(target: FastAPI | APIRouter, prefix: str = "") -> None:
-    """`GET {prefix}/history` and `POST {prefix}/rollback` on `target`."""
+    """The challengers, `GET {prefix}/history` and `POST {prefix}/rollback` on `target`."""
+    one = f"{prefix}/challengers/{{challengerId}}"
+    target.add_api_route(f"{prefix}/challengers", create_challenger, methods=["POST"], status_code=201)
+    target.add_api_route(f"{prefix}/challengers", list_challengers, methods=["GET"])
+    target.add_api_route(one, get_challenger, methods=["GET"])
+    target.add_api_route(one, delete_challenger, methods=["DELETE"], status_code=204)
+    target.add_api_route(f"{one}/promote", promote_challenger, methods=["POST"])
     target.add_api_route(f"{prefix}/history", get_history, methods=["GET"])
     target.add_api_route(f"{prefix}/rollback", post_rollback, methods=["POST"])

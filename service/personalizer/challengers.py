@@ -1,0 +1,443 @@
+"""A Personalizer loop's challengers: Personalizer `arguments` strings that are never served, each
+learning off-policy from the loop's rank and reward log and scored on it beside the loop, promoted
+by hand (`POST challengers/{id}/promote`) or by the workers' chore when the loop's
+`isAutoOptimizationEnabled` is on, through the loop's install (service/personalizer/rollout.py).
+
+The maths is safe rollout's (service/rollout, reached through service/rollout/interface.py): the
+weight ``w = pi / mu`` and the order "weight, scores, update" (offpolicy.py's `observe`), the clip
+``C`` (`PGS_ROLLOUT_WEIGHT_CLIP`), the two PrPl-EB confidence sequences (scoring.py,
+confidence.py) and the rule ``lower_vs_upper`` at 0.95. What is the loop's own is here: a
+challenger's settings are what `PUT configurations/policy` with its arguments would make of the
+loop (bits, interactions, exploration, the learner's `--softmax`, `--lambda`, `-l`: the one
+reader, service/personalizer/policy.py), and its policy is the loop's maths (learning.py) on them:
+``pi`` its served probability of the event's chosen action (softmax of ``theta . phi`` over the
+event's allowed actions, floored by its exploration), ``mu`` the event's logged probability (1 for
+an Apprentice or LoggingOnly event, which served the baseline: such events teach a challenger with
+``w = pi`` and are not scored, as /v1's greedy decisions), the update `learning.learn` with the
+importance ``min(w, C)``, and the reward the one the loop learned from (`applied_reward`, a default
+reward included). Multi-slot events are not read.
+
+**The cursor.** Each challenger reads the loop's events in `(applied_at, event_id)` order after its
+cursor, through the index on `applied_at` (no new index on the events, whose writes are the hot
+path), up to `SETTLE_SECONDS` before now: `applied_at` is taken inside the transaction that applies
+the reward, so a row may commit after a later one; a transaction slower than that between taking
+the time and committing is passed over by the challengers (not by the loop). Which events are
+passed over depends on commit latency, not on their rewards, so the scores stay what they say over
+the events read; on SQLite writers are serialised and nothing is passed over.
+
+**Not configurable yet** for a loop (a /v1 policy's `PATCH .../safe-rollout`): the rule, the
+confidence and a declared reward range (each challenger assumes the smallest of [0, 1], [-1, 1]
+and the observed range, and starts its scores afresh when it widens), and the rollback guard.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import func, or_, select
+from sqlalchemy.event import listen
+from sqlalchemy.orm import Session
+
+from service.db import iso_z, take, transaction, utcnow
+from service.learners import LearnerSpec, settings_from_json, settings_to_json
+from service.personalizer import learning
+from service.personalizer import theta as theta_store
+from service.personalizer.errors import PersonalizerError, bad_request, not_found
+from service.personalizer.learning import LoopMaths
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.policy import PolicyError, parse_arguments
+from service.personalizer.rollout import Champion, actor_of, event_body, install, locked_loop
+from service.personalizer.service import Personalizer
+from service.rl import ranking
+from service.rl.policy import BoolArray
+from service.rollout.interface import (
+    MAX_CHALLENGERS,
+    Challenger,
+    RolloutEvent,
+    Scale,
+    Scoreboard,
+    latest_event,
+    observe,
+    range_holding,
+)
+
+RULE = "lower_vs_upper"
+CONFIDENCE = 0.95
+SETTLE_SECONDS = 5.0
+"""Events applied this long ago are read (the module's docstring says why)."""
+INVALID_POLICY = "InvalidPolicyConfiguration"
+WORKER = "worker"
+
+
+class ChallengerContract(BaseModel):
+    """`POST challengers`: a name, Personalizer's arguments, and where its theta starts."""
+
+    model_config = ConfigDict(extra="ignore", populate_by_name=True)
+
+    name: str | None = Field(None, min_length=1, max_length=256)
+    arguments: str = Field(max_length=1024)
+    start: Literal["champion", "zeros"] = Field(
+        "champion",
+        description="champion: the loop's theta and state where the arguments keep its features and "
+        "learner; zeros: theta = 0",
+    )
+
+
+class PromoteContract(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+    force: bool = Field(False, description="Promote although the rule does not allow it (recorded).")
+
+
+@dataclass(frozen=True)
+class LoopDecision:
+    """A learned-from rank event as a challenger reads it (service/rollout/offpolicy.py's `Logged`)."""
+
+    event_id: str
+    applied_at: datetime
+    context: list[dict[str, Any]]
+    actions: list[dict[str, Any]]
+    excluded: list[str]
+    chosen: int
+    probability: float
+    learning_mode: str
+    reward: float
+
+    @property
+    def sampled(self) -> bool:
+        return self.learning_mode == learning.ONLINE
+
+    def allowed(self) -> BoolArray:
+        excluded = set(self.excluded)
+        return np.array([str(a["id"]) not in excluded for a in self.actions])
+
+
+def maths_of(settings: dict[str, Any]) -> LoopMaths:
+    """A challenger's settings (service/personalizer/rollout.py's SETTINGS) as the loop's maths."""
+    return LoopMaths(
+        bits=int(settings["bits"]),
+        interactions=tuple((str(c), str(a)) for c, a in settings["interactions"]),
+        learning_rate=float(settings["learning_rate"]),
+        objective="log_probability" if settings["objective"] == "log_probability" else "probability",
+        baseline_kind=str(settings["baseline_kind"]),
+        baseline_rate=float(settings["baseline_rate"]),
+        exploration_percentage=float(settings["exploration_percentage"]),
+        learner=settings_from_json(settings["learner"]),
+    )
+
+
+class LoopChallengerModel:
+    """A challenger's policy on the loop's events: its theta, learner state and baseline."""
+
+    def __init__(self, settings: dict[str, Any], theta: bytes, state: bytes | None) -> None:
+        self.maths = maths_of(settings)
+        dimension = 1 << self.maths.bits
+        self.theta = theta_store.decode(theta, dimension)
+        self.state = theta_store.decode_state(state, dimension) if self.maths.learner.normalized else None
+        self.baseline = float(settings["baseline_value"])
+        self._rows: tuple[str, Any] | None = None  # the last event's phi: probability, then learn
+
+    def rows(self, decision: LoopDecision) -> Any:
+        if self._rows is None or self._rows[0] != decision.event_id:
+            self._rows = (decision.event_id, learning.rows_of(self.maths, decision.context, decision.actions))
+        return self._rows[1]
+
+    def probability(self, decision: LoopDecision) -> float:
+        """``pi``: its served probability of the event's chosen action (learning.py's sampling)."""
+        allowed = decision.allowed()
+        z = ranking.scores(self.theta, self.rows(decision))
+        with np.errstate(all="ignore"):
+            pi = ranking.served_flat(z, np.array([0, z.shape[0]]), allowed, self.maths.exploration)
+        return float(pi[decision.chosen])
+
+    def learn(self, decision: LoopDecision, weight: float) -> bool:
+        allowed = decision.allowed()
+        floor = ranking.shared_floor(self.maths.exploration, int(allowed.sum()))
+        try:
+            self.baseline = learning.learn(
+                self.maths, self.theta, self.baseline, self.rows(decision), allowed, decision.chosen, floor,
+                decision.reward, self.state, importance=weight,
+            )  # fmt: skip
+        except FloatingPointError:  # as the loop does: not learned from, theta stays finite
+            return False
+        return True
+
+
+# --- the API ------------------------------------------------------------------------------------
+
+
+def _settings(loop: PersonalizerLoop, body: ChallengerContract) -> dict[str, Any]:
+    """What `PUT configurations/policy` with these arguments would make of the loop's settings."""
+    try:
+        parsed = parse_arguments(body.arguments)
+    except PolicyError as exc:
+        raise PersonalizerError(
+            400, INVALID_POLICY, f"Invalid policy configuration: {exc}", "arguments"
+        ) from None
+    learner = loop.learner
+    if parsed.learner:
+        current = settings_to_json(settings_from_json(loop.learner))
+        learner = settings_to_json(LearnerSpec.model_validate({**current, **parsed.learner}).settings())
+    exploration = loop.exploration_percentage
+    if parsed.exploration_percentage is not None:
+        exploration = parsed.exploration_percentage
+    return {
+        "bits": parsed.bits, "interactions": parsed.interactions, "learning_rate": loop.learning_rate,
+        "objective": loop.objective, "baseline_kind": loop.baseline_kind, "baseline_rate": loop.baseline_rate,
+        "baseline_value": loop.baseline_value, "exploration_percentage": exploration,
+        "policy_name": body.name, "policy_extra": parsed.extra or None, "learner": learner,
+    }  # fmt: skip
+
+
+def create(loops: Personalizer, owner: str, body: ChallengerContract, *, clip: float) -> dict[str, Any]:
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        loop = locked_loop(session, loop_id)
+        settings = _settings(loop, body)
+        active = session.scalar(
+            select(func.count())
+            .select_from(Challenger)
+            .where(Challenger.loop_id == loop.id, Challenger.status == "active")
+        )
+        if (active or 0) >= MAX_CHALLENGERS:
+            raise bad_request(
+                f"The loop has {MAX_CHALLENGERS} challengers, the most it may have; delete one."
+            )
+        same_features = settings["bits"] == loop.bits and settings["interactions"] == loop.interactions
+        same_learner = (settings["learner"] or {}).get("kind") == (loop.learner or {}).get("kind")
+        if body.start == "champion" and same_features:
+            theta, state = loop.theta, loop.learner_state if same_learner else None
+        else:
+            theta, state, settings["baseline_value"] = theta_store.encode(np.zeros(1)), None, 0.0
+        now = utcnow()
+        challenger = Challenger(
+            loop_id=loop.id, policy_id=None, name=body.name, arguments=body.arguments, settings=settings,
+            learner=settings["learner"] or settings_to_json(learning.ARTICLE_RULE), min_probability=0.0,
+            theta=theta, learner_state=state, version=0, auto_promote=False, status="active",
+            cursor_time=now, cursor_event="", learned=0, score={}, created_at=now, updated_at=now,
+        )  # fmt: skip
+        session.add(challenger)
+        session.flush()
+        return challenger_body(session, challenger, clip)
+
+
+def _owned(session: Session, loop_id: str, challenger_id: str, *, lock: bool = False) -> Challenger:
+    query = select(Challenger).where(Challenger.id == challenger_id, Challenger.loop_id == loop_id)
+    if lock:
+        query = query.with_for_update()
+    found = session.scalars(query).one_or_none()
+    if found is None:
+        raise not_found(f"There is no challenger {challenger_id!r}.")
+    return found
+
+
+def get(loops: Personalizer, owner: str, challenger_id: str, *, clip: float) -> dict[str, Any]:
+    loop = loops.loop(owner)
+    with transaction(loops.sessions) as session:
+        return challenger_body(session, _owned(session, loop.id, challenger_id), clip)
+
+
+def list_all(loops: Personalizer, owner: str, *, clip: float) -> dict[str, Any]:
+    loop = loops.loop(owner)
+    with transaction(loops.sessions) as session:
+        rows = session.scalars(
+            select(Challenger)
+            .where(Challenger.loop_id == loop.id, Challenger.status == "active")
+            .order_by(Challenger.created_at, Challenger.id)
+        ).all()
+        return {
+            "value": [challenger_body(session, c, clip) for c in rows],
+            "rule": RULE,
+            "confidence": CONFIDENCE,
+            "isAutoOptimizationEnabled": loop.auto_optimization,
+            "championVersion": loop.version,
+        }
+
+
+def delete(loops: Personalizer, owner: str, challenger_id: str) -> None:
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        session.delete(_owned(session, loop_id, challenger_id, lock=True))
+
+
+def promote(
+    loops: Personalizer, owner: str, challenger_id: str, body: PromoteContract, *, clip: float
+) -> dict[str, Any]:
+    """By hand: 400 unless the rule allows it (or `force`, recorded). Lock order: the challenger,
+    then the loop (as the chore's)."""
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        challenger = _owned(session, loop_id, challenger_id, lock=True)
+        loop = locked_loop(session, loop_id)
+        if challenger.status != "active":
+            raise bad_request(f"Challenger {challenger_id!r} was already promoted.")
+        board, scale = _board(session, challenger, clip)
+        eligible = board.eligible(scale, RULE)
+        if not eligible and not body.force:
+            mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
+            raise bad_request(
+                f"Challenger {challenger_id!r} is not eligible under {RULE}: its lower bound "
+                f"{mine['lower']:.6g} (after {board.events} events) is not above the loop's upper bound "
+                f'{theirs["upper"]:.6g}. Wait for more events or send {{"force": true}} to promote it anyway.'
+            )
+        event = _promote(session, challenger, loop, board, scale, trigger="manual", actor=actor_of(owner),
+                         forced=not eligible)  # fmt: skip
+        answer = event_body(event)
+    theta_store.CACHE.forget(loop_id)
+    return answer
+
+
+def _promote(
+    session: Session, challenger: Challenger, loop: PersonalizerLoop, board: Scoreboard, scale: Scale, *,
+    trigger: str, actor: str, forced: bool,
+) -> RolloutEvent:  # fmt: skip
+    """Install the challenger (both rows locked by the caller) and mark it promoted; the event."""
+    assert challenger.settings is not None
+    mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
+    previous_lower = theirs["lower"] if board.events else None
+    details = {
+        "source": "challenger", "arguments": challenger.arguments, "rule": RULE, "confidence": CONFIDENCE,
+        "eligible": board.eligible(scale, RULE), "forced": forced, "challenger": mine, "champion": theirs,
+        "bound": {"challengerLower": mine["lower"], "championUpper": theirs["upper"],
+                  "championLower": theirs["lower"]},
+    }  # fmt: skip
+    champion = Champion(dict(challenger.settings), challenger.theta, challenger.learner_state)
+    event = install(
+        session, loop, champion, kind="promotion", trigger=trigger, actor=actor, challenger_id=challenger.id,
+        previous_lower=previous_lower, details=details,
+    )  # fmt: skip
+    challenger.status = "promoted"
+    challenger.updated_at = event.created_at
+    return event
+
+
+# --- scores ---------------------------------------------------------------------------------------
+
+
+def _basis(session: Session, loop_id: str, low: float, high: float) -> str:
+    """What a board was started against: the loop's newest promotion or rollback and the range."""
+    event = latest_event(session, loop_id=loop_id)
+    return f"{event.id if event else '-'}|{low!r}|{high!r}|{CONFIDENCE!r}"
+
+
+def _board(session: Session, challenger: Challenger, clip: float) -> tuple[Scoreboard, Scale]:
+    """The challenger's board and scale, started afresh if the loop's champion changed since."""
+    assert challenger.loop_id is not None
+    stored = challenger.score or {}
+    low, high = stored.get("range") or (0.0, 1.0)
+    basis = _basis(session, challenger.loop_id, low, high)
+    if stored.get("basis") != basis:
+        return Scoreboard.new(CONFIDENCE), Scale(low, high, clip)
+    return Scoreboard.from_json(stored["board"]), Scale(low, high, clip)
+
+
+def challenger_body(session: Session, challenger: Challenger, clip: float) -> dict[str, Any]:
+    """A challenger in Personalizer's camelCase, with its scores and the loop's over the same events."""
+    board, scale = _board(session, challenger, clip)
+    mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
+    return {
+        "id": challenger.id,
+        "name": challenger.name,
+        "arguments": challenger.arguments,
+        "status": challenger.status,
+        "version": challenger.version,
+        "learned": challenger.learned,
+        "estimate": _estimate(mine),
+        "champion": _estimate(theirs),
+        "eligible": board.eligible(scale, RULE),
+        "outOfRange": board.out_of_range,
+        "rewardRange": [scale.low, scale.high],
+        "createdAt": iso_z(challenger.created_at),
+        "updatedAt": iso_z(challenger.updated_at),
+    }
+
+
+def _estimate(summary: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "estimate": summary["estimate"],
+        "lower": summary["lower"],
+        "upper": summary["upper"],
+        "effectiveSampleSize": summary["effective_sample_size"],
+        "events": summary["events"],
+    }
+
+
+# --- the workers' chore ---------------------------------------------------------------------------
+
+
+def events_after(
+    session: Session, loop_id: str, cursor: tuple[datetime | None, str | None], until: datetime, limit: int
+) -> list[LoopDecision]:
+    """At most `limit` learned-from events of the loop after `cursor` in (applied_at, event_id)
+    order, applied by `until`."""
+    e = PersonalizerEvent
+    after, last = cursor
+    columns = (e.event_id, e.applied_at, e.context, e.actions, e.excluded, e.chosen, e.probability,
+               e.learning_mode, e.applied_reward)  # fmt: skip
+    learned = (e.applied_at.is_not(None), e.applied_at <= until, e.applied_reward.is_not(None))
+    # `loop_id || ''`: not the loop's index (loop_id, created_at), through which SQLite read the
+    # loop's whole log each sweep, but the one on applied_at (ix_personalizer_events_open), which
+    # reads only what was applied since the cursor, every loop's.
+    query = select(*columns).where((e.loop_id + "") == loop_id, *learned)
+    if after is not None:  # the keyset, with its time as the index range's lower bound
+        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
+    rows = session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)).all()
+    return [
+        LoopDecision(r.event_id, r.applied_at, r.context, r.actions, r.excluded, r.chosen, r.probability,
+                     r.learning_mode, float(r.applied_reward))
+        for r in rows
+    ]  # fmt: skip
+
+
+def learn_and_score(session: Session, batch: int, *, clip: float, now: datetime | None = None) -> int:
+    """One transaction: every active challenger of every loop reads at most `batch` events after
+    its cursor, is scored on them and learns from them; one whose loop has
+    `isAutoOptimizationEnabled` and whose rule allows it is promoted (trigger `auto`). The most
+    events one challenger read (the chore's runner sweeps again while it is `batch`)."""
+    until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
+    challengers = session.scalars(
+        take(
+            session,
+            select(Challenger)
+            .where(Challenger.status == "active", Challenger.loop_id.is_not(None))
+            .order_by(Challenger.id),
+        )
+    ).all()
+    most = 0
+    promoted: set[str] = set()
+    for challenger in challengers:
+        loop_id = challenger.loop_id
+        if loop_id is None or loop_id in promoted or challenger.settings is None:
+            continue
+        rows = events_after(session, loop_id, (challenger.cursor_time, challenger.cursor_event), until, batch)
+        most = max(most, len(rows))
+        stored = challenger.score or {}
+        low, high = stored.get("range") or (0.0, 1.0)
+        if rows:
+            low, high = range_holding(low, high, [d.reward for d in rows])
+            challenger.score = {**stored, "range": [low, high]}  # a wider range: a new basis, fresh scores
+        board, scale = _board(session, challenger, clip)
+        if rows:
+            model = LoopChallengerModel(challenger.settings, challenger.theta, challenger.learner_state)
+            learned = sum(observe(model, board, scale, d)[1] for d in rows)
+            challenger.theta = theta_store.encode(model.theta)
+            challenger.learner_state = None if model.state is None else theta_store.encode_state(model.state)
+            challenger.settings = {**challenger.settings, "baseline_value": model.baseline}
+            challenger.learned += learned
+            challenger.version += 1
+            challenger.cursor_time, challenger.cursor_event = rows[-1].applied_at, rows[-1].event_id
+            challenger.updated_at = utcnow()
+            basis = _basis(session, loop_id, low, high)
+            challenger.score = {"range": [low, high], "basis": basis, "board": board.to_json()}
+        loops = PersonalizerLoop
+        auto = session.scalar(select(loops.auto_optimization).where(loops.id == loop_id))  # not the blobs
+        if auto and board.eligible(scale, RULE):
+            loop = locked_loop(session, loop_id)  # the challenger's lock is held: the module's order
+            _promote(session, challenger, loop, board, scale, trigger="auto", actor=WORKER, forced=False)
+            promoted.add(loop_id)  # the others' scores start afresh against the new champion
+            listen(session, "after_commit", lambda _s, i=loop_id: theta_store.CACHE.forget(i), once=True)
+    return most
