@@ -84,7 +84,10 @@ def main() -> None:
     parser.add_argument("--round", type=int, default=20)
     parser.add_argument("--limit", type=int, default=5000)
     args = parser.parse_args()
-    found = [one_run(r, args.round, args.limit) for r in range(args.runs)]
+    found = []
+    for r in range(args.runs):
+        found.append(one_run(r, args.round, args.limit))
+        print(f"run {r}: {found[-1] if found[-1] is not None else 'not promoted'}", flush=True)
     done = [n for n in found if n is not None]
     print(f"promoted in {len(done)} of {args.runs} runs (limit {args.limit} events)")
     if done:

@@ -18,6 +18,7 @@ from service.config import Settings
 from service.db import add_counts, make_engine, make_sessionmaker, transaction, utcnow
 from service.idempotency.models import IdempotencyKey
 from service.idempotency.store import prune_expired
+from service.personalizer.challengers import learn_and_score as learn_loop_challengers
 from service.personalizer.logs import delete_expired_events
 from service.personalizer.multislot.events import apply_due_slot_rewards
 from service.personalizer.service import apply_due_rewards
@@ -80,7 +81,8 @@ def test_every_batch_size_comes_from_settings(monkeypatch: pytest.MonkeyPatch) -
         "default_rewards": 7, "rollout": 6, "abandonment": 4, "retention": 3, "idempotency_keys": 3,
     }  # fmt: skip
     rollout = chores["rollout"].sweeps
-    assert [getattr(s, "func", s) for s in rollout] == [learn_and_score, guard_champions]
+    sweeps = [learn_and_score, guard_champions, learn_loop_challengers]  # a loop's challengers: the third
+    assert [getattr(s, "func", s) for s in rollout] == sweeps
     # One chore per kind, serving both APIs: the Personalizer events' retention takes
     # PGS_RETENTION_BATCH too (it had a constant of its own, 5,000).
     assert chores["default_rewards"].sweeps == (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards)
