@@ -7,7 +7,9 @@ shapes): rank, reward, activate, `configurations/service`, `configurations/polic
 agree, the route is the /v1.0 function registered here too (routes/: events.py, policy.py,
 admin.py, evaluations.py); where they differ, this one speaks the 2022-09-01-preview:
 `explorationPercentage` is a fraction (0.2, where /v1.0 here reports 20), `modelRetrainDays` is
-reported (0: this service learns online and never retrains from logs), and an evaluation is
+reported (0: this service learns online and never retrains from logs), `isAutoOptimizationEnabled`
+turns on the automatic promotion of the loop's challengers when their bound allows it
+(service/personalizer/challengers.py: the same rule and install as a promotion by hand), and an evaluation is
 created by `PUT evaluations/{evaluationId}`, listed in pages and read as a time series
 (routes/evaluations.py) and multi-slot (service/personalizer/multislot/). Not served:
 `featureImportances` (404).
@@ -33,6 +35,7 @@ from service.personalizer.routes.admin import add_admin_routes
 from service.personalizer.routes.evaluations import add_preview_evaluation_routes
 from service.personalizer.routes.events import add_event_routes
 from service.personalizer.routes.policy import add_policy_routes
+from service.personalizer.routes.rollout import add_rollout_routes
 from service.personalizer.schemas import (
     ServiceConfiguration,
     configuration_body,
@@ -74,6 +77,7 @@ add_policy_routes(router)  # configurations/policy
 add_admin_routes(router)  # model, model/properties, logs/properties, DELETE logs
 add_preview_evaluation_routes(router)  # evaluations: this shape's create, list, get; v1.0's delete
 add_multi_slot_routes(router)  # multislot/rank, multislot/events/{eventId}/reward and .../activate
+add_rollout_routes(router)  # this service's own: history and rollback of the loop's champions
 
 
 @router.get("/configurations/service")
@@ -83,13 +87,15 @@ def get_configuration(owner: Owner, loops: Loops) -> dict[str, Any]:
 
 @router.put("/configurations/service")
 def put_configuration(body: PreviewServiceConfiguration, owner: Owner, loops: Loops) -> dict[str, Any]:
-    for enabled, feature in (
-        (body.is_auto_optimization_enabled, "isAutoOptimizationEnabled (automatic offline evaluations)"),
-        (body.log_mirror_enabled, "logMirrorEnabled (copying logs to Azure storage)"),
-    ):
-        if enabled:
-            raise PersonalizerError(400, INVALID_CONFIGURATION, f"{feature} is not served: send false.")
+    if body.log_mirror_enabled:
+        raise PersonalizerError(
+            400,
+            INVALID_CONFIGURATION,
+            "logMirrorEnabled (copying logs to Azure storage) is not served: send false.",
+        )
     changes = configuration_changes(body, percentage_of(body.exploration_percentage))
+    if body.is_auto_optimization_enabled is not None:  # absent: unchanged
+        changes["auto_optimization"] = body.is_auto_optimization_enabled
     _check_mode_change(loops.loop(owner), changes)
     return preview_configuration_body(loops.configure(owner, changes))
 
@@ -98,7 +104,7 @@ def preview_configuration_body(loop: PersonalizerLoop) -> dict[str, Any]:
     body = configuration_body(loop)
     body["explorationPercentage"] = fraction_of(loop.exploration_percentage)
     body["modelRetrainDays"] = 0
-    body["isAutoOptimizationEnabled"] = False
+    body["isAutoOptimizationEnabled"] = loop.auto_optimization
     body["logMirrorEnabled"] = False
     return body
 

@@ -22,7 +22,7 @@ from service.policies.interface import (
 from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
 from service.rollout.log import basis_of, latest_reward, scale_of
-from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.models import MAX_CHALLENGERS, Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
 from service.rollout.schemas import (
     ChallengerCreate,
@@ -36,9 +36,6 @@ from service.rollout.schemas import (
     RolloutSettings,
     SafeRolloutOut,
 )
-
-MAX_CHALLENGERS = 10
-"""Active challengers per policy: each costs the chore a pass over the log."""
 
 
 def _field_error(field: str, message: str) -> InvalidInput:
@@ -250,7 +247,8 @@ def event_out(event: RolloutEvent) -> RolloutEventOut:
         details=event.details,
         previous_learner=None if event.previous_learner is None
         else LearnerSpec.model_validate(event.previous_learner),
-        previous_min_probability=event.previous_min_probability, previous_lower=event.previous_lower,
+        previous_min_probability=event.previous_min_probability or 0.0,  # a policy's is never None
+        previous_lower=event.previous_lower,
         created_at=event.created_at,
     )  # fmt: skip
 
