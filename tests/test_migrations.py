@@ -152,10 +152,16 @@ def test_the_arrays_by_output_migration_reorders_large_policies_and_back(
         engine = create_engine(database_url)
         with engine.connect() as conn:
             rows = {
-                "policies": conn.execute(text("SELECT id, theta, learner_state FROM policies")).all(),
-                "challengers": conn.execute(text("SELECT id, theta, learner_state FROM challengers")).all(),
+                # ORDER BY: PostgreSQL returns a table's rows in storage order, which the migrations'
+                # UPDATEs change (a row's new version goes elsewhere in the heap)
+                "policies": conn.execute(
+                    text("SELECT id, theta, learner_state FROM policies ORDER BY id")
+                ).all(),
+                "challengers": conn.execute(
+                    text("SELECT id, theta, learner_state FROM challengers ORDER BY id")
+                ).all(),
                 "events": conn.execute(
-                    text("SELECT previous_theta, previous_learner_state FROM rollout_events")
+                    text("SELECT previous_theta, previous_learner_state FROM rollout_events ORDER BY id")
                 ).all(),
             }
         engine.dispose()
