@@ -5,7 +5,7 @@ beside the single-slot `policyResults`, under `multiSlot`, two ways, for the sam
 
 * `firstSlot`: each event's first slot as a single-slot event (its context, its features and its
   id as context features, its excluded actions, the distribution it was served from, its reward),
-  scored by the single-slot engine (service/personalizer/offline.py: IPS, SNIPS and DR with its
+  scored by the single-slot adapter (service/personalizer/offline.py: IPS, SNIPS and DR with its
   reward model and bootstrap intervals, Personalizer's summaries). That is what Personalizer's
   preview evaluated. A candidate that scores with theta scores the slot's context through the
   single-slot feature map, which does not cross the slot's id into the interactions: the estimate
@@ -20,26 +20,38 @@ beside the single-slot `policyResults`, under `multiSlot`, two ways, for the sam
   bootstrap (service/evaluation/estimators.py) over events. Candidates score each slot with the
   multi-slot feature map (sampling.py). A learner learns as the loop would: each slot of each event
   in time order, after being scored.
+
+Both read the window once, in chunks, with memory flat in its size (as the single-slot adapter):
+a chunk of CHUNK events is scored for `allSlots` (a fixed theta's distributions of all the chunk's
+slots in one numpy call per shape, a learner slot by slot) and its weights ``W`` and rewards are
+spilled to disk (service/evaluation/spool.py); its first slots go on to the single-slot adapter,
+which reads them as they come. Once the window is read, its size fixes the bootstrap's unit
+(`bootstrap_block`), and the spilled chunks are replayed into the sums and the bootstrap. (Until
+2026-12-25 the whole window was held in memory, and an evaluation read only its first 100,000
+multi-slot events.)
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterable, Sequence
+import tempfile
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
+from itertools import islice
 from typing import Any
 
 import numpy as np
 
 from service.evaluation.engine import EvaluationSettings
 from service.evaluation.estimators import BootstrapSums, bootstrap_block, ips, percentile_interval, snips
+from service.evaluation.spool import ArraySpool
 from service.personalizer import learning
 from service.personalizer.multislot import sampling
-from service.personalizer.offline import SETTINGS, CandidateSpec, LoggedEvent, evaluate_events
+from service.personalizer.offline import CHUNK, SETTINGS, CandidateSpec, Key, LoggedEvent, evaluate_events
 from service.rl import ranking
-from service.rl.hashing import FeatureError, HashedFeatures, flatten
+from service.rl.hashing import FeatureError, HashedFeatures, SparseRows, flatten
 from service.rl.policy import FloatArray
 
 ESTIMATORS = ("ips", "snips")
@@ -72,8 +84,61 @@ class LoggedSlotEvent:
         )
 
 
+@dataclass
+class _Slots:
+    """The filled slots of a chunk's readable events, laid flat in time order (event, then slot):
+    slot ``s``'s actions are ``offsets[s]:offsets[s + 1]`` of ``allowed``."""
+
+    events: list[tuple[HashedFeatures, list[HashedFeatures], list[str]]]  # each readable event's
+    slots: list[tuple[int, dict[str, Any]]]  # (its event, the slot as logged)
+    position: list[int]
+    offsets: list[int]
+    allowed: list[bool]
+    chosen: list[int]  # among the event's actions
+    mu: list[float]
+    reward: list[float]
+    baseline: list[float]  # 1.0 where the logged action is the slot's baseline
+
+    def rows(self, featurizer: Any) -> list[SparseRows]:
+        """phi of each slot by ``featurizer`` (the multi-slot map of a candidate's settings)."""
+        return [sampling.slot_rows(featurizer, *self.events[e], slot) for e, slot in self.slots]
+
+
+def _slots_of(events: Sequence[LoggedSlotEvent]) -> tuple[_Slots, list[int]]:
+    """The filled slots of the events whose features can be read, and the indices of those events
+    (an event with a FeatureError is skipped)."""
+    out = _Slots([], [], [], [0], [], [], [], [], [])
+    kept = []
+    for i, event in enumerate(events):
+        try:
+            hashed = (
+                HashedFeatures.of(flatten(event.context)),
+                [HashedFeatures.of(flatten(a["features"])) for a in event.actions],
+                [str(a["id"]) for a in event.actions],
+            )
+        except FeatureError:
+            continue
+        e = len(out.events)
+        out.events.append(hashed)
+        kept.append(i)
+        ids = hashed[2]
+        for position, (slot, reward) in enumerate(zip(event.slots, event.rewards, strict=True)):
+            if slot["chosen"] is None or reward is None:
+                continue
+            chosen = int(slot["chosen"])
+            out.slots.append((e, slot))
+            out.position.append(position)
+            out.offsets.append(out.offsets[-1] + len(ids))
+            out.allowed.extend(sampling.allowed_mask(slot, len(ids)).tolist())
+            out.chosen.append(chosen)
+            out.mu.append(float(slot["probability"]))
+            out.reward.append(float(reward))
+            out.baseline.append(1.0 if ids[chosen] == slot["baseline"] else 0.0)
+    return out, kept
+
+
 class _SlotScorer:
-    """A candidate's probability of each logged slot's action, event by event in time order."""
+    """A candidate's probability of each logged slot's action, slot by slot in time order."""
 
     def __init__(self, spec: CandidateSpec) -> None:
         self.spec = spec
@@ -86,118 +151,124 @@ class _SlotScorer:
             if spec.kind == "theta" and spec.theta is not None:
                 self.theta[np.asarray(spec.theta["indices"], dtype=np.int64)] = spec.theta["values"]
 
-    def weights(
-        self, event: LoggedSlotEvent, hashed: tuple[HashedFeatures, list[HashedFeatures], list[str]]
-    ) -> list[float]:
-        """``w_{t,j}`` of each slot (0 for an empty one), learning afterwards when a learner."""
-        out = []
-        ids = hashed[2]
-        for slot, reward in zip(event.slots, event.rewards, strict=True):
-            if slot["chosen"] is None or reward is None:
-                out.append(0.0)
-                continue
-            chosen, mu = int(slot["chosen"]), float(slot["probability"])
-            allowed = sampling.allowed_mask(slot, len(ids))
-            kind = self.spec.kind
-            if kind == "logging":
-                pi = mu
-            elif kind == "baseline":
-                pi = 1.0 if ids[chosen] == slot["baseline"] else 0.0
-            elif kind == "uniform":
-                pi = 1.0 / int(allowed.sum())
-            else:
-                assert self.maths is not None and self.theta is not None
-                rows = sampling.slot_rows(self.featurizer, hashed[0], hashed[1], ids, slot)
-                z = ranking.scores(self.theta, rows)
-                served = ranking.served_flat(z, np.array([0, len(ids)]), allowed, self.maths.exploration)
-                pi = float(served[chosen])
-                if kind == "learner":
-                    floor = ranking.shared_floor(self.maths.exploration, int(allowed.sum()))
-                    with contextlib.suppress(FloatingPointError):  # as the loop does: not learned from
-                        self.baseline = learning.learn(
-                            self.maths, self.theta, self.baseline, rows, allowed, chosen, floor, float(reward)
-                        )
-            out.append(pi / mu)
+    def key(self) -> Key | None:
+        return None if self.maths is None else (self.maths.bits, self.maths.interactions)
+
+    def probabilities(self, slots: _Slots, rows: list[SparseRows] | None) -> FloatArray:
+        """``pi_j(a_{t,j})`` of each filled slot (``rows``: their phi, for theta and learner),
+        learning after each slot when a learner."""
+        kind = self.spec.kind
+        if not slots.mu:
+            return np.zeros(0)
+        if kind == "logging":
+            return np.array(slots.mu)
+        if kind == "baseline":
+            return np.array(slots.baseline)
+        offsets, allowed = np.array(slots.offsets, dtype=np.int64), np.array(slots.allowed, dtype=np.bool_)
+        if kind == "uniform":
+            return 1.0 / np.add.reduceat(allowed, offsets[:-1]).astype(np.float64)
+        assert rows is not None and self.maths is not None and self.theta is not None
+        chosen = offsets[:-1] + np.array(slots.chosen, dtype=np.int64)
+        if kind == "theta":  # a fixed theta: every slot's distribution at once
+            z = np.concatenate([ranking.scores(self.theta, r) for r in rows]) if rows else np.zeros(0)
+            return ranking.served_flat(z, offsets, allowed, self.maths.exploration)[chosen]
+        out = np.empty(len(rows))
+        for s, r in enumerate(rows):
+            lo, hi = int(offsets[s]), int(offsets[s + 1])
+            mask = allowed[lo:hi]
+            served = ranking.served_flat(ranking.scores(self.theta, r), np.array([0, hi - lo]), mask,
+                                         self.maths.exploration)  # fmt: skip
+            out[s] = served[slots.chosen[s]]
+            floor = ranking.shared_floor(self.maths.exploration, int(mask.sum()))
+            with contextlib.suppress(FloatingPointError):  # as the loop does: not learned from
+                self.baseline = learning.learn(
+                    self.maths, self.theta, self.baseline, r, mask, slots.chosen[s], floor, slots.reward[s]
+                )
         return out
 
 
-def evaluate_slot_events(
-    events: Iterable[LoggedSlotEvent],
-    specs: Sequence[CandidateSpec],
-    *,
-    seed: int,
-    start: datetime,
-    end: datetime,
-    settings: EvaluationSettings = SETTINGS,
-) -> dict[str, Any]:
-    """`multiSlot` of an evaluation: `firstSlot` (the single-slot engine's `policyResults` of the
-    first slots) and `allSlots` (each candidate's per-slot cumulative estimate)."""
-    logged = list(events)  # at most the evaluation's MAX_SLOT_EVENTS, each a few kB
-    first = evaluate_events(
-        [f for e in logged if (f := e.first_slot()) is not None], specs, seed=seed, start=start, end=end,
-        settings=settings,
-    )  # fmt: skip
-    scorers = [_SlotScorer(spec) for spec in specs]
-    positions = max((len(e.slots) for e in logged), default=0)
-    n = skipped = 0
-    columns = 2 * positions
-    boot = BootstrapSums(settings.replicates, columns * len(specs), bootstrap_block(max(len(logged), 1)))
-    sums = np.zeros((len(specs), columns))
-    rows = []
-    for event in logged:
-        try:
-            hashed = (
-                HashedFeatures.of(flatten(event.context)),
-                [HashedFeatures.of(flatten(a["features"])) for a in event.actions],
-                [str(a["id"]) for a in event.actions],
-            )
-        except FeatureError:
-            skipped += 1
-            continue
-        row = np.zeros((len(specs), columns))
-        rewards = np.array([0.0 if r is None else r for r in event.rewards])
-        for j, scorer in enumerate(scorers):
-            w = np.cumprod(scorer.weights(event, hashed))  # W_{t,j}: the slots before weigh in
-            row[j, 0 : 2 * len(w) : 2] = w * rewards
-            row[j, 1 : 2 * len(w) : 2] = w
-        rows.append(row.reshape(-1))
-        sums += row
-        n += 1
-    if rows:
-        boot.add(seed, 0, np.array(rows))
-    results = []
-    for j, spec in enumerate(specs):
-        wr, w = sums[j, 0::2], sums[j, 1::2]
-        rep = boot.sums[:, j * columns : (j + 1) * columns]
-        point = {"ips": _total(ips, wr, float(n)), "snips": _total(snips, wr, w)}
-        reps = {  # per replicate, summed over the slots its events reached (as the point estimate)
-            "ips": np.nansum(np.asarray(ips(rep[:, 0::2], boot.counts[:, None])), axis=1),
-            "snips": np.nansum(np.asarray(snips(rep[:, 0::2], rep[:, 1::2])), axis=1),
-        }
-        estimates = {}
-        for name in ESTIMATORS:
-            low, high = (
-                percentile_interval(np.asarray(reps[name]), settings.confidence)
-                if n
-                else (math.nan, math.nan)
-            )
-            estimates[name] = None if not math.isfinite(point[name]) else {
-                "estimate": point[name], "low": _finite(low), "high": _finite(high),
-            }  # fmt: skip
-        results.append({
-            "name": spec.name, "policySource": spec.source, "estimates": estimates,
-            "perSlot": [float(ips(wr[p], float(n))) if n else None for p in range(positions)],
-        })  # fmt: skip
-    return {
-        "events": len(logged),
-        "firstSlot": {k: first[k] for k in ("events", "skippedEvents", "observedMean", "policyResults")},
-        "allSlots": {
+class _AllSlots:
+    """`allSlots` over a stream of events: pass 1 (`first_slots`) scores and spills each chunk,
+    pass 2 (`report`) replays them into the sums and the bootstrap."""
+
+    def __init__(self, specs: Sequence[CandidateSpec], spool: ArraySpool) -> None:
+        self.specs, self.spool = specs, spool
+        self.scorers = [_SlotScorer(spec) for spec in specs]
+        self.events = self.kept = self.positions = 0
+        self.reward_total = 0.0
+
+    def first_slots(self, events: Iterable[LoggedSlotEvent], chunk: int) -> Iterator[LoggedEvent]:
+        """Pass 1, a chunk at a time; yields the first slots of the events read, in order."""
+        it = iter(events)
+        while taken := list(islice(it, chunk)):
+            self._score(taken)
+            yield from (f for e in taken if (f := e.first_slot()) is not None)
+
+    def _score(self, taken: list[LoggedSlotEvent]) -> None:
+        self.events += len(taken)
+        for event in taken:  # the events' rewards, readable or not (as before 2026-12-25)
+            self.reward_total += sum(r for r in event.rewards if r is not None)
+        slots, kept = _slots_of(taken)
+        width = max(len(e.slots) for e in taken)  # of every event read, readable or not (as before)
+        self.positions = max(self.positions, width)
+        shared: dict[Key, list[SparseRows]] = {}
+        w = np.zeros((len(kept), len(self.scorers), width))  # 0: an empty slot, and after the last
+        rewards = np.zeros((len(kept), width))
+        at = (np.array([e for e, _ in slots.slots], dtype=np.int64), np.array(slots.position, dtype=np.int64))
+        rewards[at] = slots.reward
+        mu = np.array(slots.mu)
+        for j, scorer in enumerate(self.scorers):
+            key = scorer.key()
+            if key is not None and key not in shared:
+                shared[key] = slots.rows(scorer.featurizer)
+            w[at[0], j, at[1]] = scorer.probabilities(slots, None if key is None else shared[key]) / mu
+        self.kept += len(kept)
+        self.spool.write([np.cumprod(w, axis=2), rewards])  # W_{t,j}: the slots before weigh in
+
+    def report(self, seed: int, settings: EvaluationSettings) -> dict[str, Any]:
+        """Pass 2 and the `allSlots` answer."""
+        specs, n, positions = self.specs, self.kept, self.positions
+        columns = 2 * positions
+        boot = BootstrapSums(settings.replicates, columns * len(specs), bootstrap_block(max(self.events, 1)))
+        sums = np.zeros((len(specs), columns))
+        start = 0
+        for w, rewards in self.spool.replay():
+            values = np.zeros((w.shape[0], len(specs), columns))
+            width = w.shape[2]
+            values[:, :, 0 : 2 * width : 2] = w * rewards[:, None, :]
+            values[:, :, 1 : 2 * width : 2] = w
+            for row in values:  # event by event, as the sums have always been added
+                sums += row
+            boot.add(seed, start, values.reshape(w.shape[0], len(specs) * columns))
+            start += w.shape[0]
+        results = []
+        for j, spec in enumerate(specs):
+            wr, w_sums = sums[j, 0::2], sums[j, 1::2]
+            rep = boot.sums[:, j * columns : (j + 1) * columns]
+            point = {"ips": _total(ips, wr, float(n)), "snips": _total(snips, wr, w_sums)}
+            reps = {  # per replicate, summed over the slots its events reached (as the point estimate)
+                "ips": np.nansum(np.asarray(ips(rep[:, 0::2], boot.counts[:, None])), axis=1),
+                "snips": np.nansum(np.asarray(snips(rep[:, 0::2], rep[:, 1::2])), axis=1),
+            }
+            estimates = {}
+            for name in ESTIMATORS:
+                low, high = (
+                    percentile_interval(np.asarray(reps[name]), settings.confidence)
+                    if n
+                    else (math.nan, math.nan)
+                )
+                estimates[name] = None if not math.isfinite(point[name]) else {
+                    "estimate": point[name], "low": _finite(low), "high": _finite(high),
+                }  # fmt: skip
+            results.append({
+                "name": spec.name, "policySource": spec.source, "estimates": estimates,
+                "perSlot": [float(ips(wr[p], float(n))) if n else None for p in range(positions)],
+            })  # fmt: skip
+        return {
             "events": n,
-            "skippedEvents": skipped,
+            "skippedEvents": self.events - n,
             "slots": positions,
-            "observedMean": float(sum(sum(r for r in e.rewards if r is not None) for e in logged) / n)
-            if n
-            else None,
+            "observedMean": float(self.reward_total / n) if n else None,
             "policyResults": results,
             "method": {
                 "estimators": list(ESTIMATORS),
@@ -208,7 +279,34 @@ def evaluate_slot_events(
                 "confidence": settings.confidence,
                 "seed": seed,
             },
-        },
+        }
+
+
+def evaluate_slot_events(
+    events: Iterable[LoggedSlotEvent],
+    specs: Sequence[CandidateSpec],
+    *,
+    seed: int,
+    start: datetime,
+    end: datetime,
+    chunk: int = CHUNK,
+    settings: EvaluationSettings = SETTINGS,
+) -> dict[str, Any]:
+    """`multiSlot` of an evaluation: `firstSlot` (the single-slot adapter's `policyResults` of the
+    first slots) and `allSlots` (each candidate's per-slot cumulative estimate). ``events`` is
+    read once, in order, ``chunk`` at a time; the same seed gives the same result whatever
+    ``chunk`` (to rounding)."""
+    with tempfile.TemporaryDirectory(prefix="pgs-slot-evaluation-") as directory:
+        all_slots = _AllSlots(specs, ArraySpool(directory))
+        first = evaluate_events(
+            all_slots.first_slots(events, chunk), specs, seed=seed, start=start, end=end, chunk=chunk,
+            settings=settings,
+        )  # fmt: skip
+        every = all_slots.report(seed, settings)
+    return {
+        "events": all_slots.events,
+        "firstSlot": {k: first[k] for k in ("events", "skippedEvents", "observedMean", "policyResults")},
+        "allSlots": every,
     }
 
 
