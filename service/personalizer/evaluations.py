@@ -9,9 +9,10 @@ An evaluation is a job of the queue (task `personalizer_evaluation`, the evaluat
 it is claimed, leased, heartbeaten, retried and resumed like every job: a worker that dies leaves it
 to another once its lease lapses, and that one starts it over (an evaluation keeps no checkpoint;
 same window, same seed, same result). The task streams the window's events in chunks through
-service/personalizer/offline.py, looking between chunks at whether to stop; the result (or `failed`
-with the reason) is written into the job as it ends. Deleting an evaluation cancels its job: a
-queued one at once, a running one at its next chunk.
+service/personalizer/offline.py (and the multi-slot events through multislot/offline.py), looking
+between chunks at whether to stop; the result (or `failed` with the reason) is written into the
+job as it ends. Deleting an evaluation cancels its job: a queued one at once, a running one at its
+next chunk.
 """
 
 from __future__ import annotations
@@ -50,9 +51,6 @@ log = logging.getLogger("service.personalizer")
 
 MAX_POLICIES = 10
 """Custom policies per evaluation (each is learned over the whole window)."""
-MAX_SLOT_EVENTS = 100_000
-"""Multi-slot events read per evaluation, the first of the window: their evaluation
-(service/personalizer/multislot/offline.py) holds them in memory, unlike the rank events' stream."""
 CHUNK = 5_000
 """Events read per query of the window (a short transaction each; the engine scores 1,000 at a time)."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
@@ -349,18 +347,15 @@ def run_evaluation(execution: Execution) -> None:
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
         result["truncated"] = False  # the whole window (until 2026-12-24 it stopped at 100,000 events)
-        multi_slot = list(
-            window_slot_events(
-                sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
-                datetime.fromisoformat(request["rewarded_before"]), limit=MAX_SLOT_EVENTS,
-                between_chunks=events.between_chunks,
-            )
+        slot_events = window_slot_events(
+            sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
+            datetime.fromisoformat(request["rewarded_before"]), between_chunks=events.between_chunks,
         )  # fmt: skip
-        if multi_slot:  # the multi-slot log's own report (service/personalizer/multislot/offline.py)
-            result["multiSlot"] = evaluate_slot_events(
-                multi_slot, specs, seed=int(request["seed"]), start=evaluation.start_time,
-                end=evaluation.end_time,
-            )  # fmt: skip
+        seed, start, end = int(request["seed"]), evaluation.start_time, evaluation.end_time
+        # the whole window too (until 2026-12-25 its first 100,000 multi-slot events)
+        multi_slot = evaluate_slot_events(slot_events, specs, seed=seed, start=start, end=end)
+        if multi_slot["events"]:  # the multi-slot log's report (service/personalizer/multislot/offline.py)
+            result["multiSlot"] = multi_slot
         if request.get("enableOfflineExperimentation"):
             result["optimalPolicy"] = _optimal(result["policyResults"])
         status, values = JobStatus.SUCCEEDED, {"result": result}
