@@ -26,6 +26,12 @@ time and peak memory (VmHWM); the same subprocess with nothing to do is the memo
 ``--old-tree`` (a checkout of the commit before: ``git worktree add --detach /tmp/old main``; its
 workers put it first on sys.path), the old tree's worker runs the same evaluation just before the
 new one, at each size, on the same database.
+
+``--personalizer --slots 3 [--sizes 100000,1000000]``: the same with multi-slot events of 3 slots
+(personalizer_slot_events: copies of a row the service wrote, each with its own context and, per
+slot, its own distribution, action and reward), reported under the evaluation's `multiSlot`; with
+``--old-tree``, the largest relative difference of the two trees' `multiSlot` at each size the old
+tree evaluated whole.
 """
 
 from __future__ import annotations
@@ -43,6 +49,7 @@ if "PGS_BENCH_TREE" in os.environ:  # --personalizer's children: the tree to mea
 
 import argparse
 import json
+import math
 import resource
 import sqlite3
 import subprocess
@@ -372,6 +379,98 @@ def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
     return start, time.perf_counter() - t0
 
 
+def personalizer_slot_fill(url: str, n: int, slots: int) -> tuple[datetime, float]:
+    """A loop with `n` learned-from multi-slot events of `slots` slots over PERSONALIZER_DAYS days:
+    the window's start and the seconds the fill took.
+
+    SEED_RANKS multi-slot ranks and rewards go through the service (multislot/events.py), which
+    creates the loop, learns its theta and writes the rows as it writes them; the `n` events of the
+    window are copies of such a row inserted in bulk, each with its own context (a fresh number),
+    and per slot its own served distribution over the actions it was sampled among (not excluded
+    for it, not taken by the slots before it), an action drawn from it and a reward with a hidden
+    preference of each user kind and slot."""
+    from service.db import make_engine
+    from service.migrate import upgrade
+    from service.personalizer.multislot import events
+    from service.personalizer.multislot.requests import MultiSlotRequest, SlotRequest
+    from service.personalizer.service import Personalizer
+
+    upgrade(url)
+    engine = make_engine(url)
+    loops = Personalizer(engine)
+    k = PERSONALIZER_ACTIONS
+    ids = [f"article-{j}" for j in range(k)]
+    actions = [{"id": i, "features": [{"topic": {"name": i, "length": 1.0 + j}}]} for j, i in enumerate(ids)]
+    slot_requests = [
+        SlotRequest(f"slot-{p}", [{"place": {"rank": float(p + 1)}}], [ids[(p + 1) % k]] if p else [],
+                    ids[p % k])
+        for p in range(slots)
+    ]  # fmt: skip
+    rng = np.random.default_rng(11)
+    for t in range(SEED_RANKS):
+        kind = "ab"[t % 2]
+        context = [{"user": {"age": float(rng.random()), "kind": kind}}]
+        answer = events.rank_alone(
+            loops, "", MultiSlotRequest(context, actions, slot_requests, f"seed-{t}", False)
+        )
+        served = [s["rewardActionId"] for s in answer.slots]
+        rewards = [(f"slot-{p}", float(served[p] == ids[(p + 3 * (kind == "b")) % k])) for p in range(slots)]
+        events.reward(loops, "", f"seed-{t}", rewards)
+    engine.dispose()
+    start = datetime.now(UTC).replace(microsecond=0) - timedelta(days=PERSONALIZER_DAYS + 1)
+    raw = sqlite3.connect(url.removeprefix("sqlite:///"))
+    raw.row_factory = sqlite3.Row
+    template = dict(raw.execute("SELECT * FROM personalizer_slot_events LIMIT 1").fetchone())
+    stored = orjson.loads(template["slots"])
+    columns = list(template)
+    marks = ", ".join("?" * len(columns))
+    insert = f"INSERT INTO personalizer_slot_events ({', '.join(columns)}) VALUES ({marks})"
+    t0 = time.perf_counter()
+    raw.execute("PRAGMA synchronous=OFF")  # the fill only: it is not what is measured
+    for lo in range(0, n, 20_000):
+        m = min(20_000, n - lo)
+        ages, kinds = rng.random(m), rng.integers(0, 2, m)
+        rows = []
+        for j in range(m):
+            at = start + timedelta(seconds=(lo + j) * PERSONALIZER_DAYS * 86_400 / n)
+            taken: set[int] = set()
+            logged, states = [], []
+            for p, slot in enumerate(stored):
+                allowed = [a for a in range(k) if ids[a] not in slot["excluded"] and a not in taken]
+                z = rng.normal(size=len(allowed))
+                served = 0.8 * np.exp(z) / np.exp(z).sum() + 0.2 / len(allowed)
+                chosen = allowed[min(int((served.cumsum() < rng.random()).sum()), len(allowed) - 1)]
+                taken.add(chosen)
+                probabilities = [0.0] * k
+                for a, q in zip(allowed, served.tolist(), strict=True):
+                    probabilities[a] = q
+                reward = float(chosen == (p + 3 * int(kinds[j])) % k) + 0.1 * float(rng.normal())
+                logged.append({
+                    **slot, "chosen": chosen, "probability": probabilities[chosen],
+                    "probabilities": probabilities, "allowed": allowed, "policyChoice": chosen,
+                })  # fmt: skip
+                states.append({"reward": reward, "count": 1, "applied": reward, "source": "client"})
+            row = {
+                **template,
+                "event_id": f"bench-{lo + j:08d}",
+                "context": orjson.dumps([{"user": {"age": float(ages[j]), "kind": "ab"[kinds[j]]}}]).decode(),
+                "slots": orjson.dumps(logged).decode(),
+                "rewards": orjson.dumps(states).decode(),
+                "reward_count": slots,
+                "created_at": _text(at),
+                "activated_at": _text(at),
+                "due_at": _text(at + timedelta(minutes=10)),
+                "rewarded_at": _text(at + timedelta(seconds=1)),
+                "applied_at": _text(at + timedelta(seconds=1)),
+            }  # fmt: skip
+            rows.append([row[c] for c in columns])
+        raw.executemany(insert, rows)
+        raw.commit()
+    raw.execute("ANALYZE")
+    raw.close()
+    return start, time.perf_counter() - t0
+
+
 def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> str:
     """An evaluation of the window of the first `n` of the `largest` events, created as the API
     creates it (the four candidates every evaluation scores: online, baseline, random, the current
@@ -429,14 +528,20 @@ def personalizer_result(url: str, evaluation_id: str) -> dict[str, Any]:
     return result if isinstance(result, dict) else json.loads(result)
 
 
-def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
+def bench_personalizer(sizes: list[int], old_tree: Path | None, slots: int = 0) -> None:
     """Each evaluation run by a worker in a fresh process, the old tree's (if given) and this one's
-    in turn at each size (this machine is shared: ratios of runs minutes apart measure the load)."""
+    in turn at each size (this machine is shared: ratios of runs minutes apart measure the load).
+    With `slots`, the window's events are multi-slot ones of that many slots (`multiSlot`)."""
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.db"
-        start, seconds = personalizer_fill(url, max(sizes))
+        if slots:
+            start, seconds = personalizer_slot_fill(url, max(sizes), slots)
+            what = f"multi-slot events of {slots} slots"
+        else:
+            start, seconds = personalizer_fill(url, max(sizes))
+            what = "events"
         print(
-            f"\n## Personalizer evaluations, SQLite: {max(sizes):,} events ({PERSONALIZER_ACTIONS} actions, "
+            f"\n## Personalizer evaluations, SQLite: {max(sizes):,} {what} ({PERSONALIZER_ACTIONS} actions, "
             f"{PERSONALIZER_DAYS} days) inserted in {seconds:.1f} s; 4 candidates; the real worker"
         )
         idle = personalizer_work(ROOT, url)
@@ -457,11 +562,11 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
                 assert work["jobs"] == 1, work
                 result = personalizer_result(url, evaluation_id)
                 figures[(name, n)], estimates[(name, n)] = work, result
-                cut = " (cut)" if result.get("truncated") else ""
+                evaluated = result["multiSlot"]["events"] if slots else result["events"]
+                cut = " (cut)" if result.get("truncated") or evaluated < n else ""
                 print(
-                    f"| {name} | {n:,} | {result['events']:,}{cut} | {work['seconds']:.1f} | "
-                    f"{work['cpu']:.1f} | "
-                    f"{work['cpu'] / result['events'] * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
+                    f"| {name} | {n:,} | {evaluated:,}{cut} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
+                    f"{work['cpu'] / evaluated * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
                     f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
                 )
         first, last = figures[("new", sizes[0])], figures[("new", sizes[-1])]
@@ -471,21 +576,51 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
             f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory"
         )
         for n in sizes:
-            if old_tree and estimates[("old", n)]["events"] == n:
-                same = "identical" if estimates[("old", n)] == estimates[("new", n)] else "DIFFERENT"
-                print(f"{n:,} events: the old and the new tree's results are {same}")
+            old, new = estimates.get(("old", n)), estimates[("new", n)]
+            if old is None:
+                continue
+            if slots and old["multiSlot"]["events"] == n:
+                difference = _largest_difference(old["multiSlot"], new["multiSlot"])
+                print(
+                    f"{n:,} events: the old and the new tree's multiSlot differ by {difference:.1e} at most"
+                )
+            elif not slots and old["events"] == n:
+                print(f"{n:,} events: the old and the new tree's results are "
+                      f"{'identical' if old == new else 'DIFFERENT'}")  # fmt: skip
         for n in sizes:
             for name, _ in trees:
                 result = estimates[(name, n)]
-                print(f"    {name} {result['events']:,} events: " + ", ".join(
-                    f"{p['name']} dr {p['estimates']['dr']['estimate']:+.6f}" for p in result["policyResults"]
-                ))  # fmt: skip
+                if slots:
+                    every = result["multiSlot"]["allSlots"]
+                    print(f"    {name} {every['events']:,} events, all slots: " + ", ".join(
+                        f"{p['name']} ips {p['estimates']['ips']['estimate']:+.6f}"
+                        for p in every["policyResults"]
+                    ))  # fmt: skip
+                else:
+                    print(f"    {name} {result['events']:,} events: " + ", ".join(
+                        f"{p['name']} dr {p['estimates']['dr']['estimate']:+.6f}"
+                        for p in result["policyResults"]
+                    ))  # fmt: skip
+
+
+def _largest_difference(old: Any, new: Any) -> float:
+    """The largest relative difference of two answers' numbers (inf where anything else differs)."""
+    if isinstance(old, dict) and isinstance(new, dict) and old.keys() == new.keys():
+        return max((_largest_difference(old[k], new[k]) for k in old), default=0.0)
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        return max((_largest_difference(a, b) for a, b in zip(old, new, strict=True)), default=0.0)
+    if isinstance(old, float) and isinstance(new, float):
+        return 0.0 if old == new else abs(old - new) / max(abs(old), abs(new))
+    return 0.0 if old == new else math.inf
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--personalizer", action="store_true", help="the Personalizer evaluation instead")
     parser.add_argument("--old-tree", type=Path, help="--personalizer: a checkout of the old engine")
+    parser.add_argument(
+        "--slots", type=int, default=0, help="--personalizer: multi-slot events of this many slots instead"
+    )
     parser.add_argument("--personalizer-work", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--sizes", help="100000,1000000 (--personalizer: 100000,300000,1000000)")
     parser.add_argument("--backends", default="sqlite,postgresql")
@@ -509,7 +644,7 @@ def main() -> None:
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
     )
     if args.personalizer:
-        bench_personalizer(sizes, args.old_tree)
+        bench_personalizer(sizes, args.old_tree, args.slots)
         return
     for backend in args.backends.split(","):
         if backend == "sqlite":
