@@ -21,12 +21,12 @@ import contextlib
 import logging
 import random
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, String, Text, cast, or_, select, type_coerce
+from sqlalchemy import Connection, Row, String, Text, cast, or_, select, type_coerce
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -34,9 +34,8 @@ from service.db import as_utc, iso_z, make_sessionmaker, new_id, transaction, ut
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import PersonalizerEvaluation
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.multislot.log import window_slot_events
-from service.personalizer.multislot.offline import evaluate_slot_events
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
+from service.personalizer.multislot.offline import LoggedSlotEvent, evaluate_slot_events
 from service.personalizer.offline import CandidateSpec, LoggedRow, evaluate_events
 from service.personalizer.offline_events import utc_datetime
 from service.personalizer.service import Personalizer
@@ -53,6 +52,8 @@ MAX_POLICIES = 10
 """Custom policies per evaluation (each is learned over the whole window)."""
 CHUNK = 5_000
 """Events read per query of the window (a short transaction each; the engine scores 1,000 at a time)."""
+SLOT_CHUNK = 1_000
+"""Multi-slot events read per query (each row's JSON parsed: several times a rank event's objects)."""
 EVALUATION_EXISTS = "EvaluationAlreadyExists"
 EXPERIMENT_RATES = (0.05, 0.1, 0.5, 1.0, 2.0)
 """enableOfflineExperimentation: the learning rates tried with the loop's other settings."""
@@ -250,10 +251,11 @@ class _Stopped(Exception):
 
 
 class _WindowEvents:
-    """The window's learned-from events, oldest first, read by keyset in chunks of CHUNK (one short
-    transaction each) as the evaluation consumes them, so memory holds one chunk of events: only
-    the columns the evaluation reads, the JSON ones as their text (service/personalizer/
-    offline_events.py parses each distinct text once). Between chunks it renews the job's lease (at
+    """The window's learned-from events, oldest first, read by keyset in chunks (one short
+    transaction each) as the evaluation consumes them, so memory holds one chunk of events: the
+    rank events (iterating it: only the columns the evaluation reads, the JSON ones as their text,
+    which service/personalizer/offline_events.py parses once each), then the multi-slot ones
+    (`slot_events`). Between chunks it renews the job's lease (at
     most every checkpoint interval; the worker's heartbeat renews it too) and raises _Stopped when
     the worker is to stop (cancel, shutdown, lease lost)."""
 
@@ -282,22 +284,50 @@ class _WindowEvents:
             raise _Stopped
 
     def __iter__(self) -> Iterator[LoggedRow]:
-        e, ev = PersonalizerEvent, self.evaluation
-        where = [
-            e.loop_id == ev.loop_id,
-            e.created_at < ev.end_time,
-            e.applied_at.is_not(None),
-            e.applied_at <= self.rewarded_before,
-            e.applied_reward.is_not(None),
-        ]
+        e = PersonalizerEvent
         # created_at untyped: SQLite's text of the UTC time (numpy parses a chunk of them at once, 40x
         # cheaper than SQLAlchemy's parse of each row), PostgreSQL's driver's datetime.
         texts = (cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking))
         columns = (type_coerce(e.created_at, String).label("created_at"), *texts, e.chosen, e.probability,
                    e.applied_reward, e.event_id)  # fmt: skip
+        where = (e.applied_reward.is_not(None),)
+        return self._rows(e, columns, where, lambda row: utc_datetime(row.created_at), CHUNK)
+
+    def slot_events(self) -> Iterator[LoggedSlotEvent]:
+        """The window's multi-slot events whose every slot was learned from, as Core rows in chunks
+        of SLOT_CHUNK (their JSON parsed by the columns' type)."""
+        e = PersonalizerSlotEvent
+        columns = (e.created_at, e.context, e.actions, e.slots, e.rewards, e.event_id)
+        for r in self._rows(e, columns, (), lambda row: row.created_at, SLOT_CHUNK):
+            yield LoggedSlotEvent(
+                created_at=r.created_at,
+                context=r.context,
+                actions=r.actions,
+                slots=r.slots,
+                rewards=[None if s.get("applied") is None else float(s["applied"]) for s in r.rewards],
+            )
+
+    def _rows(
+        self,
+        table: type[PersonalizerEvent] | type[PersonalizerSlotEvent],
+        columns: Sequence[Any],
+        where: Sequence[Any],
+        time_of: Callable[[Row[Any]], datetime],
+        chunk: int,
+    ) -> Iterator[Row[Any]]:
+        """The `columns` of the loop's rows of `table` ranked in the window and learned from by the
+        creation time, oldest first, by keyset (created_at, event_id), `chunk` a transaction."""
+        e, ev = table, self.evaluation
+        where = (
+            e.loop_id == ev.loop_id,
+            e.created_at < ev.end_time,
+            e.applied_at.is_not(None),
+            e.applied_at <= self.rewarded_before,
+            *where,
+        )
         after: tuple[datetime, str] | None = None
         while True:
-            query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(CHUNK)
+            query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(chunk)
             if after is None:
                 query = query.where(e.created_at >= ev.start_time)
             else:  # the keyset, column by column (each bound takes its column's type); its time is the
@@ -311,9 +341,9 @@ class _WindowEvents:
             with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
                 rows = session.connection().execute(query).all()
             yield from rows
-            if len(rows) < CHUNK:
+            if len(rows) < chunk:
                 return
-            after = (utc_datetime(rows[-1].created_at), rows[-1].event_id)
+            after = (time_of(rows[-1]), rows[-1].event_id)
 
 
 def _optimal(policy_results: list[dict[str, Any]]) -> str | None:
@@ -347,13 +377,9 @@ def run_evaluation(execution: Execution) -> None:
             events, specs, seed=int(request["seed"]), start=evaluation.start_time, end=evaluation.end_time
         )
         result["truncated"] = False  # the whole window (until 2026-12-24 it stopped at 100,000 events)
-        slot_events = window_slot_events(
-            sessions, evaluation.loop_id, evaluation.start_time, evaluation.end_time,
-            datetime.fromisoformat(request["rewarded_before"]), between_chunks=events.between_chunks,
-        )  # fmt: skip
         seed, start, end = int(request["seed"]), evaluation.start_time, evaluation.end_time
         # the whole window too (until 2026-12-25 its first 100,000 multi-slot events)
-        multi_slot = evaluate_slot_events(slot_events, specs, seed=seed, start=start, end=end)
+        multi_slot = evaluate_slot_events(events.slot_events(), specs, seed=seed, start=start, end=end)
         if multi_slot["events"]:  # the multi-slot log's report (service/personalizer/multislot/offline.py)
             result["multiSlot"] = multi_slot
         if request.get("enableOfflineExperimentation"):

@@ -119,7 +119,7 @@ Key = tuple[int, tuple[tuple[str, str], ...]]
 """A featurizer's settings (bits, interactions): candidates that share them share phi."""
 
 
-class _Scorer:
+class Scorer:
     """A candidate's pi over each event's offered actions, in time order (learners learn as they go)."""
 
     def __init__(self, spec: CandidateSpec) -> None:
@@ -199,6 +199,38 @@ class _Days:
             into += columns[:, rows].sum(axis=1)
 
 
+YOUNG_COLLECTIONS_EVERY = 100_000
+"""Allocations between the cyclic collector's runs on the youngest generation while an evaluation
+runs (CPython's default: 700). An event makes about thirty short-lived containers (its parsed
+JSON, its row), none in a cycle, so at the default the collector ran every twenty-odd events: an
+evaluation of 100,000 through the worker took 3.4-3.5 s of CPU at the default, 2.6-2.8 s at 7,000,
+2.0-2.4 s at 50,000 (runs alternated, 2026-12-24, load 17-21).
+Reference counting frees them either way; service/gc_tuning.py does the same for `pgs serve`."""
+_collections_lock = threading.Lock()
+_collections_users = 0
+_collections_before: tuple[int, ...] = ()
+
+
+@contextlib.contextmanager
+def _fewer_young_collections() -> Iterator[None]:
+    """The collector's first threshold at YOUNG_COLLECTIONS_EVERY while any evaluation of this
+    process runs (process-wide: the first one in raises it, the last one out puts it back)."""
+    global _collections_users, _collections_before
+    with _collections_lock:
+        if _collections_users == 0:
+            _collections_before = gc.get_threshold()
+            gc.set_threshold(max(YOUNG_COLLECTIONS_EVERY, _collections_before[0]), *_collections_before[1:])
+        _collections_users += 1
+    try:
+        yield
+    finally:
+        with _collections_lock:
+            _collections_users -= 1
+            if _collections_users == 0:
+                gc.set_threshold(*_collections_before)
+
+
+@_fewer_young_collections()
 def evaluate_events(
     events: Iterable[LoggedEvent] | Iterable[LoggedRow],
     specs: Sequence[CandidateSpec],
@@ -217,23 +249,8 @@ def evaluate_events(
     ``chunk`` at a time; ``progress`` and ``should_stop`` are the engine's (the decisions of both
     passes; EvaluationCancelled between two chunks). The same seed gives the same result whatever
     ``chunk`` (to rounding)."""
-    with _fewer_young_collections():
-        return _evaluate(events, specs, seed, start, end, chunk, settings, progress, should_stop)
-
-
-def _evaluate(
-    events: Iterable[LoggedEvent] | Iterable[LoggedRow],
-    specs: Sequence[CandidateSpec],
-    seed: int,
-    start: datetime,
-    end: datetime,
-    chunk: int,
-    settings: EvaluationSettings,
-    progress: Callable[[int, int], None] | None,
-    should_stop: Callable[[], bool] | None,
-) -> dict[str, Any]:
     s = settings
-    scorers = [_Scorer(spec) for spec in specs]
+    scorers = [Scorer(spec) for spec in specs]
     sides = {k: Sides.of(sc.featurizer) for sc in scorers if (k := sc.key()) is not None}
     reader = EventReader(start, SUMMARY_WINDOW, served=any(spec.kind == "logging" for spec in specs))
     model = CrossFittedRidge((1,), (1 << s.context_bits) + 1, folds=s.folds, ridge=s.ridge, max_joint=1)
@@ -294,40 +311,9 @@ def _evaluate(
     }
 
 
-YOUNG_COLLECTIONS_EVERY = 100_000
-"""Allocations between the cyclic collector's runs on the youngest generation while an evaluation
-runs (CPython's default: 700). An event makes about thirty short-lived containers (its parsed
-JSON, its row), none in a cycle, so at the default the collector ran every twenty-odd events: an
-evaluation of 100,000 through the worker took 3.4-3.5 s of CPU at the default, 2.6-2.8 s at 7,000,
-2.0-2.4 s at 50,000 (runs alternated, 2026-12-24, load 17-21).
-Reference counting frees them either way; service/gc_tuning.py does the same for `pgs serve`."""
-_collections_lock = threading.Lock()
-_collections_users = 0
-_collections_before: tuple[int, ...] = ()
-
-
-@contextlib.contextmanager
-def _fewer_young_collections() -> Iterator[None]:
-    """The collector's first threshold at YOUNG_COLLECTIONS_EVERY while any evaluation of this
-    process runs (process-wide: the first one in raises it, the last one out puts it back)."""
-    global _collections_users, _collections_before
-    with _collections_lock:
-        if _collections_users == 0:
-            _collections_before = gc.get_threshold()
-            gc.set_threshold(max(YOUNG_COLLECTIONS_EVERY, _collections_before[0]), *_collections_before[1:])
-        _collections_users += 1
-    try:
-        yield
-    finally:
-        with _collections_lock:
-            _collections_users -= 1
-            if _collections_users == 0:
-                gc.set_threshold(*_collections_before)
-
-
 def _pass_one(
     chunk: Chunk,
-    scorers: list[_Scorer],
+    scorers: list[Scorer],
     sides: dict[Key, Sides],
     reader: EventReader,
     model: CrossFittedRidge,

@@ -44,12 +44,20 @@ from typing import Any
 
 import numpy as np
 
-from service.evaluation.engine import EvaluationSettings
+from service.evaluation.engine import EvaluationSettings, Interval
 from service.evaluation.estimators import BootstrapSums, bootstrap_block, ips, percentile_interval, snips
 from service.evaluation.spool import ArraySpool
 from service.personalizer import learning
 from service.personalizer.multislot import sampling
-from service.personalizer.offline import CHUNK, SETTINGS, CandidateSpec, Key, LoggedEvent, evaluate_events
+from service.personalizer.offline import (
+    CHUNK,
+    SETTINGS,
+    CandidateSpec,
+    Key,
+    LoggedEvent,
+    Scorer,
+    evaluate_events,
+)
 from service.rl import ranking
 from service.rl.hashing import FeatureError, HashedFeatures, SparseRows, flatten
 from service.rl.policy import FloatArray
@@ -137,22 +145,14 @@ def _slots_of(events: Sequence[LoggedSlotEvent]) -> tuple[_Slots, list[int]]:
     return out, kept
 
 
-class _SlotScorer:
-    """A candidate's probability of each logged slot's action, slot by slot in time order."""
+class _SlotScorer(Scorer):
+    """A candidate's probability of each logged slot's action, slot by slot in time order: the
+    single-slot scorer's state (theta, a learner's baseline) with the multi-slot feature map."""
 
     def __init__(self, spec: CandidateSpec) -> None:
-        self.spec = spec
-        self.maths = spec.maths() if spec.kind in ("theta", "learner") else None
-        self.theta: FloatArray | None = None
-        self.baseline = 0.0
+        super().__init__(spec)
         if self.maths is not None:
             self.featurizer = sampling.slot_featurizer(self.maths)
-            self.theta = np.zeros(1 << self.maths.bits)
-            if spec.kind == "theta" and spec.theta is not None:
-                self.theta[np.asarray(spec.theta["indices"], dtype=np.int64)] = spec.theta["values"]
-
-    def key(self) -> Key | None:
-        return None if self.maths is None else (self.maths.bits, self.maths.interactions)
 
     def probabilities(self, slots: _Slots, rows: list[SparseRows] | None) -> FloatArray:
         """``pi_j(a_{t,j})`` of each filled slot (``rows``: their phi, for theta and learner),
@@ -246,20 +246,17 @@ class _AllSlots:
             wr, w_sums = sums[j, 0::2], sums[j, 1::2]
             rep = boot.sums[:, j * columns : (j + 1) * columns]
             point = {"ips": _total(ips, wr, float(n)), "snips": _total(snips, wr, w_sums)}
-            reps = {  # per replicate, summed over the slots its events reached (as the point estimate)
+            reps: dict[str, FloatArray] = {  # per replicate, summed over the slots its events reached
                 "ips": np.nansum(np.asarray(ips(rep[:, 0::2], boot.counts[:, None])), axis=1),
                 "snips": np.nansum(np.asarray(snips(rep[:, 0::2], rep[:, 1::2])), axis=1),
             }
-            estimates = {}
-            for name in ESTIMATORS:
-                low, high = (
-                    percentile_interval(np.asarray(reps[name]), settings.confidence)
-                    if n
-                    else (math.nan, math.nan)
-                )
-                estimates[name] = None if not math.isfinite(point[name]) else {
-                    "estimate": point[name], "low": _finite(low), "high": _finite(high),
-                }  # fmt: skip
+            nothing = (math.nan, math.nan)
+            estimates = {
+                name: Interval(
+                    point[name], *(percentile_interval(reps[name], settings.confidence) if n else nothing)
+                ).to_json()
+                for name in ESTIMATORS
+            }
             results.append({
                 "name": spec.name, "policySource": spec.source, "estimates": estimates,
                 "perSlot": [float(ips(wr[p], float(n))) if n else None for p in range(positions)],
@@ -317,7 +314,3 @@ def _total(estimator: Any, wr: FloatArray, denominators: Any) -> float:
     )
     finite = values[np.isfinite(values)]
     return float(finite.sum()) if finite.size or not wr.size else math.nan
-
-
-def _finite(x: float) -> float | None:
-    return x if math.isfinite(x) else None
