@@ -112,12 +112,11 @@ class _Slots:
         return [sampling.slot_rows(featurizer, *self.events[e], slot) for e, slot in self.slots]
 
 
-def _slots_of(events: Sequence[LoggedSlotEvent]) -> tuple[_Slots, list[int]]:
-    """The filled slots of the events whose features can be read, and the indices of those events
-    (an event with a FeatureError is skipped)."""
+def _slots_of(events: Sequence[LoggedSlotEvent]) -> _Slots:
+    """The filled slots of the events whose features can be read (an event with a FeatureError is
+    skipped)."""
     out = _Slots([], [], [], [0], [], [], [], [], [])
-    kept = []
-    for i, event in enumerate(events):
+    for event in events:
         try:
             hashed = (
                 HashedFeatures.of(flatten(event.context)),
@@ -128,7 +127,6 @@ def _slots_of(events: Sequence[LoggedSlotEvent]) -> tuple[_Slots, list[int]]:
             continue
         e = len(out.events)
         out.events.append(hashed)
-        kept.append(i)
         ids = hashed[2]
         for position, (slot, reward) in enumerate(zip(event.slots, event.rewards, strict=True)):
             if slot["chosen"] is None or reward is None:
@@ -142,7 +140,7 @@ def _slots_of(events: Sequence[LoggedSlotEvent]) -> tuple[_Slots, list[int]]:
             out.mu.append(float(slot["probability"]))
             out.reward.append(float(reward))
             out.baseline.append(1.0 if ids[chosen] == slot["baseline"] else 0.0)
-    return out, kept
+    return out
 
 
 class _SlotScorer(Scorer):
@@ -208,12 +206,13 @@ class _AllSlots:
         self.events += len(taken)
         for event in taken:  # the events' rewards, readable or not (as before 2026-12-25)
             self.reward_total += sum(r for r in event.rewards if r is not None)
-        slots, kept = _slots_of(taken)
+        slots = _slots_of(taken)
+        kept = len(slots.events)
         width = max(len(e.slots) for e in taken)  # of every event read, readable or not (as before)
         self.positions = max(self.positions, width)
         shared: dict[Key, list[SparseRows]] = {}
-        w = np.zeros((len(kept), len(self.scorers), width))  # 0: an empty slot, and after the last
-        rewards = np.zeros((len(kept), width))
+        w = np.zeros((kept, len(self.scorers), width))  # 0: an empty slot, and after the last
+        rewards = np.zeros((kept, width))
         at = (np.array([e for e, _ in slots.slots], dtype=np.int64), np.array(slots.position, dtype=np.int64))
         rewards[at] = slots.reward
         mu = np.array(slots.mu)
@@ -222,7 +221,7 @@ class _AllSlots:
             if key is not None and key not in shared:
                 shared[key] = slots.rows(scorer.featurizer)
             w[at[0], j, at[1]] = scorer.probabilities(slots, None if key is None else shared[key]) / mu
-        self.kept += len(kept)
+        self.kept += kept
         self.spool.write([np.cumprod(w, axis=2), rewards])  # W_{t,j}: the slots before weigh in
 
     def report(self, seed: int, settings: EvaluationSettings) -> dict[str, Any]:
