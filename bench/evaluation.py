@@ -31,7 +31,8 @@ new one, at each size, on the same database.
 (personalizer_slot_events: copies of a row the service wrote, each with its own context and, per
 slot, its own distribution, action and reward), reported under the evaluation's `multiSlot`; with
 ``--old-tree``, the largest relative difference of the two trees' `multiSlot` at each size the old
-tree evaluated whole.
+tree evaluated whole. ``--old-sizes 100000``: the old tree at those sizes only (an old tree that
+stops at 100,000 events measures the same 100,000 in a larger window).
 """
 
 from __future__ import annotations
@@ -430,26 +431,31 @@ def personalizer_slot_fill(url: str, n: int, slots: int) -> tuple[datetime, floa
     for lo in range(0, n, 20_000):
         m = min(20_000, n - lo)
         ages, kinds = rng.random(m), rng.integers(0, 2, m)
+        # per slot, every event at once: its distribution over the actions it may take, a draw, a reward
+        taken = np.zeros((m, k), dtype=np.bool_)
+        drawn = []
+        for p, slot in enumerate(stored):
+            allowed = ~taken & ~np.isin(np.array(ids), slot["excluded"])[None, :]
+            z = np.where(allowed, np.exp(rng.normal(size=(m, k))), 0.0)
+            count = allowed.sum(axis=1, keepdims=True)
+            shares = np.where(allowed, 0.8 * z / z.sum(axis=1, keepdims=True) + 0.2 / count, 0.0)
+            chosen = (shares.cumsum(axis=1) < rng.random((m, 1))).sum(axis=1).clip(0, k - 1)
+            chosen = np.where(allowed[np.arange(m), chosen], chosen, allowed.argmax(axis=1))  # rounding
+            taken[np.arange(m), chosen] = True
+            reward = (chosen == (p + 3 * kinds) % k) + 0.1 * rng.normal(size=m)
+            drawn.append((allowed, shares, chosen, reward))
         rows = []
         for j in range(m):
             at = start + timedelta(seconds=(lo + j) * PERSONALIZER_DAYS * 86_400 / n)
-            taken: set[int] = set()
             logged, states = [], []
-            for p, slot in enumerate(stored):
-                allowed = [a for a in range(k) if ids[a] not in slot["excluded"] and a not in taken]
-                z = rng.normal(size=len(allowed))
-                served = 0.8 * np.exp(z) / np.exp(z).sum() + 0.2 / len(allowed)
-                chosen = allowed[min(int((served.cumsum() < rng.random()).sum()), len(allowed) - 1)]
-                taken.add(chosen)
-                probabilities = [0.0] * k
-                for a, q in zip(allowed, served.tolist(), strict=True):
-                    probabilities[a] = q
-                reward = float(chosen == (p + 3 * int(kinds[j])) % k) + 0.1 * float(rng.normal())
+            for slot, (allowed, shares, chosen, reward) in zip(stored, drawn, strict=True):
+                a, r = int(chosen[j]), float(reward[j])
+                probabilities = shares[j].tolist()
                 logged.append({
-                    **slot, "chosen": chosen, "probability": probabilities[chosen],
-                    "probabilities": probabilities, "allowed": allowed, "policyChoice": chosen,
+                    **slot, "chosen": a, "probability": probabilities[a], "probabilities": probabilities,
+                    "allowed": np.flatnonzero(allowed[j]).tolist(), "policyChoice": a,
                 })  # fmt: skip
-                states.append({"reward": reward, "count": 1, "applied": reward, "source": "client"})
+                states.append({"reward": r, "count": 1, "applied": r, "source": "client"})
             row = {
                 **template,
                 "event_id": f"bench-{lo + j:08d}",
@@ -528,10 +534,13 @@ def personalizer_result(url: str, evaluation_id: str) -> dict[str, Any]:
     return result if isinstance(result, dict) else json.loads(result)
 
 
-def bench_personalizer(sizes: list[int], old_tree: Path | None, slots: int = 0) -> None:
+def bench_personalizer(
+    sizes: list[int], old_tree: Path | None, slots: int = 0, old_sizes: list[int] | None = None
+) -> None:
     """Each evaluation run by a worker in a fresh process, the old tree's (if given) and this one's
     in turn at each size (this machine is shared: ratios of runs minutes apart measure the load).
-    With `slots`, the window's events are multi-slot ones of that many slots (`multiSlot`)."""
+    With `slots`, the window's events are multi-slot ones of that many slots (`multiSlot`); the old
+    tree runs at `old_sizes` only (default: every size)."""
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.db"
         if slots:
@@ -557,6 +566,8 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None, slots: int = 0) 
         estimates: dict[tuple[str, int], dict[str, Any]] = {}
         for n in sizes:
             for name, tree in trees:
+                if name == "old" and old_sizes is not None and n not in old_sizes:
+                    continue
                 evaluation_id = personalizer_evaluation(url, start, n, max(sizes))
                 work = personalizer_work(tree, url)
                 assert work["jobs"] == 1, work
@@ -589,6 +600,8 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None, slots: int = 0) 
                       f"{'identical' if old == new else 'DIFFERENT'}")  # fmt: skip
         for n in sizes:
             for name, _ in trees:
+                if (name, n) not in estimates:
+                    continue
                 result = estimates[(name, n)]
                 if slots:
                     every = result["multiSlot"]["allSlots"]
@@ -621,6 +634,9 @@ def main() -> None:
     parser.add_argument(
         "--slots", type=int, default=0, help="--personalizer: multi-slot events of this many slots instead"
     )
+    parser.add_argument(
+        "--old-sizes", help="--personalizer: the sizes the old tree runs at (default: --sizes)"
+    )
     parser.add_argument("--personalizer-work", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--sizes", help="100000,1000000 (--personalizer: 100000,300000,1000000)")
     parser.add_argument("--backends", default="sqlite,postgresql")
@@ -644,7 +660,8 @@ def main() -> None:
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
     )
     if args.personalizer:
-        bench_personalizer(sizes, args.old_tree, args.slots)
+        old_sizes = [int(x) for x in args.old_sizes.split(",")] if args.old_sizes else None
+        bench_personalizer(sizes, args.old_tree, args.slots, old_sizes)
         return
     for backend in args.backends.split(","):
         if backend == "sqlite":
