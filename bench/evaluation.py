@@ -26,6 +26,13 @@ time and peak memory (VmHWM); the same subprocess with nothing to do is the memo
 ``--old-tree`` (a checkout of the commit before: ``git worktree add --detach /tmp/old main``; its
 workers put it first on sys.path), the old tree's worker runs the same evaluation just before the
 new one, at each size, on the same database.
+
+``--personalizer --slots 3 [--sizes 100000,1000000]``: the same with multi-slot events of 3 slots
+(personalizer_slot_events: copies of a row the service wrote, each with its own context and, per
+slot, its own distribution, action and reward), reported under the evaluation's `multiSlot`; with
+``--old-tree``, the largest relative difference of the two trees' `multiSlot` at each size the old
+tree evaluated whole. ``--old-sizes 100000``: the old tree at those sizes only (an old tree that
+stops at 100,000 events measures the same 100,000 in a larger window).
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ if "PGS_BENCH_TREE" in os.environ:  # --personalizer's children: the tree to mea
 
 import argparse
 import json
+import math
 import resource
 import sqlite3
 import subprocess
@@ -372,6 +380,103 @@ def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
     return start, time.perf_counter() - t0
 
 
+def personalizer_slot_fill(url: str, n: int, slots: int) -> tuple[datetime, float]:
+    """A loop with `n` learned-from multi-slot events of `slots` slots over PERSONALIZER_DAYS days:
+    the window's start and the seconds the fill took.
+
+    SEED_RANKS multi-slot ranks and rewards go through the service (multislot/events.py), which
+    creates the loop, learns its theta and writes the rows as it writes them; the `n` events of the
+    window are copies of such a row inserted in bulk, each with its own context (a fresh number),
+    and per slot its own served distribution over the actions it was sampled among (not excluded
+    for it, not taken by the slots before it), an action drawn from it and a reward with a hidden
+    preference of each user kind and slot."""
+    from service.db import make_engine
+    from service.migrate import upgrade
+    from service.personalizer.multislot import events
+    from service.personalizer.multislot.requests import MultiSlotRequest, SlotRequest
+    from service.personalizer.service import Personalizer
+
+    upgrade(url)
+    engine = make_engine(url)
+    loops = Personalizer(engine)
+    k = PERSONALIZER_ACTIONS
+    ids = [f"article-{j}" for j in range(k)]
+    actions = [{"id": i, "features": [{"topic": {"name": i, "length": 1.0 + j}}]} for j, i in enumerate(ids)]
+    slot_requests = [
+        SlotRequest(f"slot-{p}", [{"place": {"rank": float(p + 1)}}], [ids[(p + 1) % k]] if p else [],
+                    ids[p % k])
+        for p in range(slots)
+    ]  # fmt: skip
+    rng = np.random.default_rng(11)
+    for t in range(SEED_RANKS):
+        kind = "ab"[t % 2]
+        context = [{"user": {"age": float(rng.random()), "kind": kind}}]
+        answer = events.rank_alone(
+            loops, "", MultiSlotRequest(context, actions, slot_requests, f"seed-{t}", False)
+        )
+        served = [s["rewardActionId"] for s in answer.slots]
+        rewards = [(f"slot-{p}", float(served[p] == ids[(p + 3 * (kind == "b")) % k])) for p in range(slots)]
+        events.reward(loops, "", f"seed-{t}", rewards)
+    engine.dispose()
+    start = datetime.now(UTC).replace(microsecond=0) - timedelta(days=PERSONALIZER_DAYS + 1)
+    raw = sqlite3.connect(url.removeprefix("sqlite:///"))
+    raw.row_factory = sqlite3.Row
+    template = dict(raw.execute("SELECT * FROM personalizer_slot_events LIMIT 1").fetchone())
+    stored = orjson.loads(template["slots"])
+    columns = list(template)
+    marks = ", ".join("?" * len(columns))
+    insert = f"INSERT INTO personalizer_slot_events ({', '.join(columns)}) VALUES ({marks})"
+    t0 = time.perf_counter()
+    raw.execute("PRAGMA synchronous=OFF")  # the fill only: it is not what is measured
+    for lo in range(0, n, 20_000):
+        m = min(20_000, n - lo)
+        ages, kinds = rng.random(m), rng.integers(0, 2, m)
+        # per slot, every event at once: its distribution over the actions it may take, a draw, a reward
+        taken = np.zeros((m, k), dtype=np.bool_)
+        drawn = []
+        for p, slot in enumerate(stored):
+            allowed = ~taken & ~np.isin(np.array(ids), slot["excluded"])[None, :]
+            z = np.where(allowed, np.exp(rng.normal(size=(m, k))), 0.0)
+            count = allowed.sum(axis=1, keepdims=True)
+            shares = np.where(allowed, 0.8 * z / z.sum(axis=1, keepdims=True) + 0.2 / count, 0.0)
+            chosen = (shares.cumsum(axis=1) < rng.random((m, 1))).sum(axis=1).clip(0, k - 1)
+            chosen = np.where(allowed[np.arange(m), chosen], chosen, allowed.argmax(axis=1))  # rounding
+            taken[np.arange(m), chosen] = True
+            reward = (chosen == (p + 3 * kinds) % k) + 0.1 * rng.normal(size=m)
+            drawn.append((allowed, shares, chosen, reward))
+        rows = []
+        for j in range(m):
+            at = start + timedelta(seconds=(lo + j) * PERSONALIZER_DAYS * 86_400 / n)
+            logged, states = [], []
+            for slot, (allowed, shares, chosen, reward) in zip(stored, drawn, strict=True):
+                a, r = int(chosen[j]), float(reward[j])
+                probabilities = shares[j].tolist()
+                logged.append({
+                    **slot, "chosen": a, "probability": probabilities[a], "probabilities": probabilities,
+                    "allowed": np.flatnonzero(allowed[j]).tolist(), "policyChoice": a,
+                })  # fmt: skip
+                states.append({"reward": r, "count": 1, "applied": r, "source": "client"})
+            row = {
+                **template,
+                "event_id": f"bench-{lo + j:08d}",
+                "context": orjson.dumps([{"user": {"age": float(ages[j]), "kind": "ab"[kinds[j]]}}]).decode(),
+                "slots": orjson.dumps(logged).decode(),
+                "rewards": orjson.dumps(states).decode(),
+                "reward_count": slots,
+                "created_at": _text(at),
+                "activated_at": _text(at),
+                "due_at": _text(at + timedelta(minutes=10)),
+                "rewarded_at": _text(at + timedelta(seconds=1)),
+                "applied_at": _text(at + timedelta(seconds=1)),
+            }  # fmt: skip
+            rows.append([row[c] for c in columns])
+        raw.executemany(insert, rows)
+        raw.commit()
+    raw.execute("ANALYZE")
+    raw.close()
+    return start, time.perf_counter() - t0
+
+
 def personalizer_evaluation(url: str, start: datetime, n: int, largest: int) -> str:
     """An evaluation of the window of the first `n` of the `largest` events, created as the API
     creates it (the four candidates every evaluation scores: online, baseline, random, the current
@@ -429,14 +534,23 @@ def personalizer_result(url: str, evaluation_id: str) -> dict[str, Any]:
     return result if isinstance(result, dict) else json.loads(result)
 
 
-def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
+def bench_personalizer(
+    sizes: list[int], old_tree: Path | None, slots: int = 0, old_sizes: list[int] | None = None
+) -> None:
     """Each evaluation run by a worker in a fresh process, the old tree's (if given) and this one's
-    in turn at each size (this machine is shared: ratios of runs minutes apart measure the load)."""
+    in turn at each size (this machine is shared: ratios of runs minutes apart measure the load).
+    With `slots`, the window's events are multi-slot ones of that many slots (`multiSlot`); the old
+    tree runs at `old_sizes` only (default: every size)."""
     with tempfile.TemporaryDirectory() as tmp:
         url = f"sqlite:///{tmp}/bench.db"
-        start, seconds = personalizer_fill(url, max(sizes))
+        if slots:
+            start, seconds = personalizer_slot_fill(url, max(sizes), slots)
+            what = f"multi-slot events of {slots} slots"
+        else:
+            start, seconds = personalizer_fill(url, max(sizes))
+            what = "events"
         print(
-            f"\n## Personalizer evaluations, SQLite: {max(sizes):,} events ({PERSONALIZER_ACTIONS} actions, "
+            f"\n## Personalizer evaluations, SQLite: {max(sizes):,} {what} ({PERSONALIZER_ACTIONS} actions, "
             f"{PERSONALIZER_DAYS} days) inserted in {seconds:.1f} s; 4 candidates; the real worker"
         )
         idle = personalizer_work(ROOT, url)
@@ -452,16 +566,18 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
         estimates: dict[tuple[str, int], dict[str, Any]] = {}
         for n in sizes:
             for name, tree in trees:
+                if name == "old" and old_sizes is not None and n not in old_sizes:
+                    continue
                 evaluation_id = personalizer_evaluation(url, start, n, max(sizes))
                 work = personalizer_work(tree, url)
                 assert work["jobs"] == 1, work
                 result = personalizer_result(url, evaluation_id)
                 figures[(name, n)], estimates[(name, n)] = work, result
-                cut = " (cut)" if result.get("truncated") else ""
+                evaluated = result["multiSlot"]["events"] if slots else result["events"]
+                cut = " (cut)" if result.get("truncated") or evaluated < n else ""
                 print(
-                    f"| {name} | {n:,} | {result['events']:,}{cut} | {work['seconds']:.1f} | "
-                    f"{work['cpu']:.1f} | "
-                    f"{work['cpu'] / result['events'] * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
+                    f"| {name} | {n:,} | {evaluated:,}{cut} | {work['seconds']:.1f} | {work['cpu']:.1f} | "
+                    f"{work['cpu'] / evaluated * 1e6:.1f} | {work['maxrss_mb']:.0f} | "
                     f"{work['maxrss_mb'] - idle['maxrss_mb']:.0f} |"
                 )
         first, last = figures[("new", sizes[0])], figures[("new", sizes[-1])]
@@ -471,21 +587,56 @@ def bench_personalizer(sizes: list[int], old_tree: Path | None) -> None:
             f"{last['maxrss_mb'] / first['maxrss_mb']:.2f}x the peak memory"
         )
         for n in sizes:
-            if old_tree and estimates[("old", n)]["events"] == n:
-                same = "identical" if estimates[("old", n)] == estimates[("new", n)] else "DIFFERENT"
-                print(f"{n:,} events: the old and the new tree's results are {same}")
+            old, new = estimates.get(("old", n)), estimates[("new", n)]
+            if old is None:
+                continue
+            if slots and old["multiSlot"]["events"] == n:
+                difference = _largest_difference(old["multiSlot"], new["multiSlot"])
+                print(
+                    f"{n:,} events: the old and the new tree's multiSlot differ by {difference:.1e} at most"
+                )
+            elif not slots and old["events"] == n:
+                print(f"{n:,} events: the old and the new tree's results are "
+                      f"{'identical' if old == new else 'DIFFERENT'}")  # fmt: skip
         for n in sizes:
             for name, _ in trees:
+                if (name, n) not in estimates:
+                    continue
                 result = estimates[(name, n)]
-                print(f"    {name} {result['events']:,} events: " + ", ".join(
-                    f"{p['name']} dr {p['estimates']['dr']['estimate']:+.6f}" for p in result["policyResults"]
-                ))  # fmt: skip
+                if slots:
+                    every = result["multiSlot"]["allSlots"]
+                    print(f"    {name} {every['events']:,} events, all slots: " + ", ".join(
+                        f"{p['name']} ips {p['estimates']['ips']['estimate']:+.6f}"
+                        for p in every["policyResults"]
+                    ))  # fmt: skip
+                else:
+                    print(f"    {name} {result['events']:,} events: " + ", ".join(
+                        f"{p['name']} dr {p['estimates']['dr']['estimate']:+.6f}"
+                        for p in result["policyResults"]
+                    ))  # fmt: skip
+
+
+def _largest_difference(old: Any, new: Any) -> float:
+    """The largest relative difference of two answers' numbers (inf where anything else differs)."""
+    if isinstance(old, dict) and isinstance(new, dict) and old.keys() == new.keys():
+        return max((_largest_difference(old[k], new[k]) for k in old), default=0.0)
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        return max((_largest_difference(a, b) for a, b in zip(old, new, strict=True)), default=0.0)
+    if isinstance(old, float) and isinstance(new, float):
+        return 0.0 if old == new else abs(old - new) / max(abs(old), abs(new))
+    return 0.0 if old == new else math.inf
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--personalizer", action="store_true", help="the Personalizer evaluation instead")
     parser.add_argument("--old-tree", type=Path, help="--personalizer: a checkout of the old engine")
+    parser.add_argument(
+        "--slots", type=int, default=0, help="--personalizer: multi-slot events of this many slots instead"
+    )
+    parser.add_argument(
+        "--old-sizes", help="--personalizer: the sizes the old tree runs at (default: --sizes)"
+    )
     parser.add_argument("--personalizer-work", metavar="URL", help=argparse.SUPPRESS)
     parser.add_argument("--sizes", help="100000,1000000 (--personalizer: 100000,300000,1000000)")
     parser.add_argument("--backends", default="sqlite,postgresql")
@@ -509,7 +660,8 @@ def main() -> None:
         f"{datetime.now(UTC):%Y-%m-%d %H:%M} UTC"
     )
     if args.personalizer:
-        bench_personalizer(sizes, args.old_tree)
+        old_sizes = [int(x) for x in args.old_sizes.split(",")] if args.old_sizes else None
+        bench_personalizer(sizes, args.old_tree, args.slots, old_sizes)
         return
     for backend in args.backends.split(","):
         if backend == "sqlite":
