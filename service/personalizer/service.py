@@ -15,6 +15,7 @@ import asyncio
 import logging
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from typing import Any, NoReturn, TypeVar
@@ -23,7 +24,7 @@ import numpy as np
 from sqlalchemy import Engine, select
 from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, defer, sessionmaker
+from sqlalchemy.orm import Session, defer, sessionmaker, undefer
 
 from service.db import make_sessionmaker, take, transaction, utcnow
 from service.errors import DomainError
@@ -34,8 +35,8 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
-from service.rl.hashing import DEFAULT_BITS
-from service.rl.learner import LearnerState
+from service.rl.hashing import DEFAULT_BITS, SparseRows
+from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import BoolArray, FloatArray
 from service.writes.operation import Answer, Write
 from service.writes.transactions import WriterConnection
@@ -86,13 +87,38 @@ def maths_of(loop: PersonalizerLoop) -> LoopMaths:
 
 @dataclass
 class Learned:
-    """theta values to put in the process cache once their transaction committed."""
+    """theta's changes to make in the process cache once their transaction committed: per loop, the
+    version changed, the new version, and the weights written (indices and values)."""
 
-    items: dict[str, tuple[int, FloatArray]] = field(default_factory=dict)
+    items: dict[str, tuple[int, int, IntArray, FloatArray]] = field(default_factory=dict)
 
     def publish(self) -> None:
-        for loop_id, (version, theta) in self.items.items():
-            theta_store.CACHE.put(loop_id, version, theta)
+        for loop_id, (base, version, indices, values) in self.items.items():
+            theta_store.CACHE.patch(loop_id, base, version, indices, values)
+
+
+@dataclass
+class Weights:
+    """The weights a batch of rewards touches, and only those (theta.py, "Learned"): their indices
+    in theta (sorted, distinct), theta's values and the learner's state at them (None for the
+    article's rule), and each reward's phi renumbered onto them. The maths reads and writes these
+    as it would the dense vectors: every step gathers, adds or scatters the same numbers in the same
+    order (a sum over an event's entries sees them in the same order), so theta, state and baseline
+    come out bit for bit as the dense update's."""
+
+    indices: IntArray
+    theta: FloatArray
+    state: LearnerState | None
+    rows: list[SparseRows]
+
+    def store(self, loop: PersonalizerLoop, learned: Learned) -> None:
+        """Write them into the loop's blobs (read with it: `lock_loop(arrays=True)`), count a new
+        version, and note the change for the process's cache."""
+        loop.theta = theta_store.patch(loop.theta, self.indices, self.theta)
+        if self.state is not None:
+            loop.learner_state = theta_store.patch_state(loop.learner_state, self.indices, self.state)
+        learned.items[loop.id] = (loop.version, loop.version + 1, self.indices, self.theta)
+        loop.version += 1
 
 
 class Personalizer:
@@ -219,12 +245,11 @@ class Personalizer:
             raise bad_request("The reward value must be a finite number.", "value")
         learned = Learned()
         with transaction(self.sessions) as session:
-            event = lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            loop = self._loop_of(session, owner, event_id)
+            event = lock_event(session, loop.id, event_id)
             if event.applied_at is not None:
                 return  # learned already (first reward, or the window closed): ignored, as Personalizer does
             now = utcnow()
-            loop = find_loop(session, owner)
-            assert loop is not None
             if loop.reward_aggregation == SUM:
                 if event.due_at is not None and now >= event.due_at:
                     return  # after its window: ignored
@@ -243,22 +268,21 @@ class Personalizer:
         ranks.check_event_id(event_id)
         learned = Learned()
         with transaction(self.sessions) as session:
-            event = lock_event(session, self._loop_id(session, owner, event_id), event_id)
+            loop = self._loop_of(session, owner, event_id)
+            event = lock_event(session, loop.id, event_id)
             if event.activated_at is not None:
                 return
-            loop = find_loop(session, owner)
-            assert loop is not None
             event.activated_at = utcnow()
             event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
             if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
                 _apply(session, [(event, event.reward, "client")], loop.id, learned)
         learned.publish()
 
-    def _loop_id(self, session: Session, owner: str, event_id: str) -> str:
+    def _loop_of(self, session: Session, owner: str, event_id: str) -> PersonalizerLoop:
         loop = find_loop(session, owner)
         if loop is None:  # no rank call yet: no event either
             raise not_found(f"There is no rank event {event_id!r}.")
-        return loop.id
+        return loop
 
 
 DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
@@ -277,13 +301,13 @@ def due_by_loop(
     return due, by_loop
 
 
-def learner_arrays(session: Session, loop: PersonalizerLoop) -> tuple[FloatArray, LearnerState | None]:
-    """A copy of the loop's theta to update, and its learner's state (None for the article's rule)."""
-    theta = theta_of(session, loop).copy()
-    if not maths_of(loop).learner.normalized:
-        return theta, None
-    blob = session.scalar(select(PersonalizerLoop.learner_state).where(PersonalizerLoop.id == loop.id))
-    return theta, theta_store.decode_state(blob, theta.shape[0])
+def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[SparseRows]) -> Weights:
+    """The `Weights` of the rewards whose phi are `rows`, from the loop's blobs (read with the loop:
+    `lock_loop(arrays=True)`)."""
+    indices = np.unique(np.concatenate([r.indices for r in rows] or [np.zeros(0, dtype=np.int64)]))
+    local = [SparseRows(np.searchsorted(indices, r.indices), r.values, r.starts) for r in rows]
+    state = theta_store.gather_state(loop.learner_state, indices) if maths.learner.normalized else None
+    return Weights(indices, theta_store.gather(loop.theta, indices), state, local)
 
 
 def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
@@ -341,11 +365,14 @@ def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
     return session.scalars(query).one_or_none()
 
 
-def lock_loop(session: Session, loop_id: str) -> PersonalizerLoop:
+def lock_loop(session: Session, loop_id: str, *, arrays: bool = False) -> PersonalizerLoop:
+    """The loop, locked for an update, read afresh; with `arrays`, its theta and learner state too
+    (an update's, in the same statement)."""
+    blobs = (PersonalizerLoop.theta, PersonalizerLoop.learner_state)
     query = (
         select(PersonalizerLoop)
         .where(PersonalizerLoop.id == loop_id)
-        .options(defer(PersonalizerLoop.theta), defer(PersonalizerLoop.learner_state))
+        .options(*(undefer(b) if arrays else defer(b) for b in blobs))
         # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
         # reference the loop (the writer's batches of ranks, which read it without a lock).
         .with_for_update(key_share=True)
@@ -366,18 +393,6 @@ def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEve
     return event
 
 
-def theta_of(session: Session, loop: PersonalizerLoop) -> FloatArray:
-    """The loop's dense theta at its version: the process's cached copy, else read from the blob."""
-    dimension = 1 << loop.bits
-    cached = theta_store.CACHE.get(loop.id, loop.version, dimension)
-    if cached is not None:
-        return cached
-    blob = session.scalar(select(PersonalizerLoop.theta).where(PersonalizerLoop.id == loop.id))
-    theta = theta_store.decode(blob or b"", dimension)
-    theta_store.CACHE.put(loop.id, loop.version, theta)
-    return theta
-
-
 def _allowed(event: PersonalizerEvent) -> BoolArray:
     excluded = set(event.excluded)
     return np.array([str(a["id"]) not in excluded for a in event.actions])
@@ -387,25 +402,32 @@ def _apply(
     session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
 ) -> None:
     """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
-    loop = lock_loop(session, loop_id)
+    loop = lock_loop(session, loop_id, arrays=True)
     maths = maths_of(loop)
-    theta, state = learner_arrays(session, loop)
+    learning_on = [event.learning_mode != learning.LOGGING_ONLY for event, _, _ in work]
+    # phi of every event to learn from, first: the weights they touch are read and written alone.
+    rows = [
+        learning.rows_of(maths, e.context, e.actions)
+        for (e, _, _), on in zip(work, learning_on, strict=True)
+        if on
+    ]
+    weights = learner_arrays(loop, maths, rows)
+    events_rows = iter(weights.rows)
     baseline = loop.baseline_value
     now = utcnow()
-    for event, value, source in work:
-        if event.learning_mode != learning.LOGGING_ONLY:
-            rows = learning.rows_of(maths, event.context, event.actions)
+    for (event, value, source), on in zip(work, learning_on, strict=True):
+        if on:
             try:
                 baseline = learning.learn(
                     maths,
-                    theta,
+                    weights.theta,
                     baseline,
-                    rows,
+                    next(events_rows),
                     _allowed(event),
                     event.chosen,
                     event.min_probability,
                     value,
-                    state,
+                    weights.state,
                 )
             except FloatingPointError:  # closed without learning; theta stays finite
                 log.warning("event %s of loop %s diverged: not learned from", event.event_id, loop_id)
@@ -413,9 +435,5 @@ def _apply(
         event.applied_reward = value
         event.reward_source = source
         loop.rewards_applied += 1
-    loop.theta = theta_store.encode(theta)
-    if state is not None:
-        loop.learner_state = theta_store.encode_state(state)
+    weights.store(loop, learned)
     loop.baseline_value = baseline
-    loop.version += 1
-    learned.items[loop.id] = (loop.version, theta)

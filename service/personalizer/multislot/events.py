@@ -25,9 +25,8 @@ from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
 from service.personalizer import learning, ranks
-from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, not_found
-from service.personalizer.models import PersonalizerSlotEvent
+from service.personalizer.models import PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.multislot import requests, sampling
 from service.personalizer.multislot.ranks import (
     SlotRankResult,
@@ -104,7 +103,7 @@ def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tup
     check_rewards(event_id, rewards)
     learned = Learned()
     with transaction(loops.sessions) as session:
-        event = _lock_event(session, owner, event_id)
+        loop, event = _lock_event(session, owner, event_id)
         position = {str(s["id"]): j for j, s in enumerate(event.slots)}
         unknown = sorted({slot_id for slot_id, _ in rewards} - set(position))
         if unknown:
@@ -113,8 +112,6 @@ def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tup
                 f"{sorted(position)}.",
                 "reward",
             )
-        loop = find_loop(session, owner)
-        assert loop is not None
         now = utcnow()
         states = [dict(r) for r in event.rewards]
         work: Work = []
@@ -152,11 +149,9 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
         )  # fmt: skip
     learned = Learned()
     with transaction(loops.sessions) as session:
-        event = _lock_event(session, owner, event_id)
+        loop, event = _lock_event(session, owner, event_id)
         if event.activated_at is not None:
             return
-        loop = find_loop(session, owner)
-        assert loop is not None
         event.activated_at = utcnow()
         event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
         if loop.reward_aggregation == EARLIEST:
@@ -199,25 +194,35 @@ def learn(
 ) -> None:
     """Learns from each event's slots in order, on the loop (locked here) in one write of theta;
     each slot learned is closed, and an event with no slot open is closed."""
-    loop = lock_loop(session, loop_id)
+    loop = lock_loop(session, loop_id, arrays=True)
     maths = maths_of(loop)
     featurizer = sampling.slot_featurizer(maths)
-    theta, state = learner_arrays(session, loop)
+    # phi of every slot to learn from, first: the weights they touch are read and written alone
+    # (service.py's Weights), in the order the slots are learned.
+    rows = []
+    for event, work in items:
+        learning_on = event.learning_mode != learning.LOGGING_ONLY
+        context, actions, ids = _hashed(event) if learning_on and work else (None, [], [])
+        for j, _, _ in work:
+            slot = event.slots[j]
+            if learning_on and context is not None and slot["chosen"] is not None:
+                rows.append(sampling.slot_rows(featurizer, context, actions, ids, slot))
+    weights = learner_arrays(loop, maths, rows)
+    slots_rows = iter(weights.rows)
     baseline = loop.baseline_value
     now = utcnow()
     for event, work in items:
         states = [dict(r) for r in event.rewards]
         learning_on = event.learning_mode != learning.LOGGING_ONLY
-        context, actions, ids = _hashed(event) if learning_on and work else (None, [], [])
         for j, value, source in work:
             slot = event.slots[j]
-            if learning_on and context is not None and slot["chosen"] is not None:
-                rows = sampling.slot_rows(featurizer, context, actions, ids, slot)
+            if learning_on and slot["chosen"] is not None:
                 try:
                     baseline = learning.learn(
-                        maths, theta, baseline, rows, sampling.allowed_mask(slot, len(ids)),
+                        maths, weights.theta, baseline, next(slots_rows),
+                        sampling.allowed_mask(slot, len(event.actions)),
                         int(slot["chosen"]),
-                        float(slot["minProbability"]), value, state,
+                        float(slot["minProbability"]), value, weights.state,
                     )  # fmt: skip
                 except FloatingPointError:  # closed without learning; theta stays finite
                     log.warning(
@@ -231,12 +236,8 @@ def learn(
         event.rewards = states
         if not any(s["open"] for s in states):
             event.applied_at = now
-    loop.theta = theta_store.encode(theta)
-    if state is not None:
-        loop.learner_state = theta_store.encode_state(state)
+    weights.store(loop, learned)
     loop.baseline_value = baseline
-    loop.version += 1
-    learned.items[loop.id] = (loop.version, theta)
 
 
 def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
@@ -245,7 +246,10 @@ def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFe
     return context, actions, [str(a["id"]) for a in event.actions]
 
 
-def _lock_event(session: Session, owner: str, event_id: str) -> PersonalizerSlotEvent:
+def _lock_event(
+    session: Session, owner: str, event_id: str
+) -> tuple[PersonalizerLoop, PersonalizerSlotEvent]:
+    """The owner's loop and its event `event_id`, locked (404 if either is missing)."""
     loop = find_loop(session, owner)
     event = None
     if loop is not None:
@@ -255,9 +259,9 @@ def _lock_event(session: Session, owner: str, event_id: str) -> PersonalizerSlot
             .with_for_update()
         )
         event = session.scalars(query).one_or_none()
-    if event is None:
+    if loop is None or event is None:
         raise not_found(f"There is no multi-slot rank event {event_id!r}.")
-    return event
+    return loop, event
 
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
