@@ -21,7 +21,7 @@ from datetime import datetime, timedelta
 from typing import Any, NoReturn, TypeVar
 
 import numpy as np
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, bindparam, select
 from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker, undefer
@@ -356,38 +356,46 @@ def _new_loop(owner: str) -> PersonalizerLoop:
     )
 
 
-def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
-    query = (
-        select(PersonalizerLoop)
-        .where(PersonalizerLoop.owner == owner)
-        .options(defer(PersonalizerLoop.theta), defer(PersonalizerLoop.learner_state))
+# The statements of a reward, built once (with bound parameters): building a select with its
+# options and computing its cache key took 90-170 us of CPU a statement, each time (measured at
+# load 13), a tenth of a reward's work on the database.
+_BLOBS = (PersonalizerLoop.theta, PersonalizerLoop.learner_state)
+_FIND_LOOP = (
+    select(PersonalizerLoop)
+    .where(PersonalizerLoop.owner == bindparam("owner"))
+    .options(*(defer(b) for b in _BLOBS))
+)
+_LOCK_LOOP = {
+    arrays: select(PersonalizerLoop)
+    .where(PersonalizerLoop.id == bindparam("loop_id"))
+    .options(*(undefer(b) if arrays else defer(b) for b in _BLOBS))
+    # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
+    # reference the loop (the writer's batches of ranks, which read it without a lock).
+    .with_for_update(key_share=True)
+    .execution_options(populate_existing=True)
+    for arrays in (False, True)
+}
+_LOCK_EVENT = (
+    select(PersonalizerEvent)
+    .where(
+        PersonalizerEvent.loop_id == bindparam("loop_id"), PersonalizerEvent.event_id == bindparam("event_id")
     )
-    return session.scalars(query).one_or_none()
+    .with_for_update()
+)
+
+
+def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
+    return session.scalars(_FIND_LOOP, {"owner": owner}).one_or_none()
 
 
 def lock_loop(session: Session, loop_id: str, *, arrays: bool = False) -> PersonalizerLoop:
     """The loop, locked for an update, read afresh; with `arrays`, its theta and learner state too
     (an update's, in the same statement)."""
-    blobs = (PersonalizerLoop.theta, PersonalizerLoop.learner_state)
-    query = (
-        select(PersonalizerLoop)
-        .where(PersonalizerLoop.id == loop_id)
-        .options(*(undefer(b) if arrays else defer(b) for b in blobs))
-        # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
-        # reference the loop (the writer's batches of ranks, which read it without a lock).
-        .with_for_update(key_share=True)
-        .execution_options(populate_existing=True)
-    )
-    return session.scalars(query).one()
+    return session.scalars(_LOCK_LOOP[arrays], {"loop_id": loop_id}).one()
 
 
 def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
-    query = (
-        select(PersonalizerEvent)
-        .where(PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.event_id == event_id)
-        .with_for_update()
-    )
-    event = session.scalars(query).one_or_none()
+    event = session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
     if event is None:
         raise not_found(f"There is no rank event {event_id!r}.")
     return event
