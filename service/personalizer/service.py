@@ -307,7 +307,12 @@ def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[Spar
     indices = np.unique(np.concatenate([r.indices for r in rows] or [np.zeros(0, dtype=np.int64)]))
     local = [SparseRows(np.searchsorted(indices, r.indices), r.values, r.starts) for r in rows]
     state = theta_store.gather_state(loop.learner_state, indices) if maths.learner.normalized else None
-    return Weights(indices, theta_store.gather(loop.theta, indices), state, local)
+    # theta's values from the process's copy at this version where it has one (what ranks read, and
+    # what the dense update read: the blob's values, but a weight that came out as -0.0 stays -0.0
+    # there where the blob, like `encode`, drops it), else from the blob.
+    cached = theta_store.CACHE.get(loop.id, loop.version, 1 << loop.bits)
+    theta = cached[indices] if cached is not None else theta_store.gather(loop.theta, indices)
+    return Weights(indices, theta, state, local)
 
 
 def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:

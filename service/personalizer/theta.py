@@ -14,10 +14,11 @@ Learned: a reward reads and writes only the weights its event's features touch, 
 vector: `gather` takes their values from the blob, `patch` writes them back into it, and
 `gather_state` / `patch_state` do the same for the learner's state. Each gives exactly the bytes of
 its dense counterpart (`decode`, then `encode`: tests/personalizer/test_theta.py), at the cost of
-a search among the stored indices where the dense form paid three passes over ``2**bits`` numbers
-(a zeroed vector, a copy, ``flatnonzero``) for theta and as many for the state: 14 ms of CPU a reward
-against 4 ms a rank before (bench/personalizer_reward.py). The process's dense copy is patched
-likewise once the transaction committed (`ThetaCache.patch`).
+a search among the stored indices where the dense form paid passes over ``2**bits`` numbers (a
+copy of theta, two zeroed vectors for the state, ``flatnonzero`` of each): with them, a reward cost
+16.7 ms of CPU against a rank's 4.8, without them 9.7 (bench/personalizer_reward.py, the same run;
+docs/benchmarks.md). The process's dense copy is patched likewise once the transaction committed
+(`ThetaCache.patch`).
 """
 
 from __future__ import annotations
