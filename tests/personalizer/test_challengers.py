@@ -102,6 +102,7 @@ def test_the_weights_are_pi_over_mu_at_the_challengers_theta(client: TestClient,
         assert weight_of(model, d) == pytest.approx((1 / 3) / d.probability, rel=1e-12)
 
 
+@pytest.mark.slow  # hundreds of ranks and rewards until the bound allows: about 2.5-3 s
 def test_a_better_challenger_is_promoted_by_itself_and_rolled_back_by_hand(
     client: TestClient, loops: Personalizer
 ) -> None:

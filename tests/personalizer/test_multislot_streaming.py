@@ -52,6 +52,7 @@ def test_one_chunk_answers_what_the_in_memory_evaluation_answered_bit_for_bit() 
     assert max(d for _, d in _differences(old, new)) == 0.0
 
 
+@pytest.mark.slow  # the 600-event log evaluated three more times: about 2-4 s each
 @pytest.mark.parametrize("chunk", [1, 37, 250])
 def test_any_chunks_answer_it_to_rounding(chunk: int) -> None:
     old, new = _result(chunk)
