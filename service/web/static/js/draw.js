@@ -2,7 +2,7 @@
 // colours (CSS custom properties, so light and dark themes both work), and the article's
 // probability view.
 
-import { fmtPercent } from "./format.js";
+import { fmtNum, fmtPercent } from "./format.js";
 
 /** Size the canvas's backing store to its CSS box; returns a context in CSS pixels. */
 export function fit(canvas) {
@@ -99,4 +99,21 @@ export function drawDistribution(canvas, probabilities, names, { chosen = -1, ta
     ctx.textBaseline = "top";
     ctx.fillText(labels[i], cx, bottom + 3);
   }
+}
+
+/** A plot's left and bottom axes in the plot box (margins `m`, width `pw`, height `ph`), and the
+ * value of each of `ticks` written left of the axis at height `Y(value)`; leaves the font set. */
+export function drawAxes(ctx, c, m, pw, ph, ticks, Y) {
+  ctx.font = `12px ${c.font}`;
+  ctx.lineWidth = 1;
+  ctx.strokeStyle = c.faint;
+  ctx.beginPath();
+  ctx.moveTo(m.left + 0.5, m.top);
+  ctx.lineTo(m.left + 0.5, m.top + ph);
+  ctx.lineTo(m.left + pw, m.top + ph + 0.5);
+  ctx.stroke();
+  ctx.fillStyle = c.muted;
+  ctx.textAlign = "right";
+  ctx.textBaseline = "middle";
+  for (const v of ticks) ctx.fillText(fmtNum(v, Math.abs(v) < 10 && v !== 0 ? 1 : 0), m.left - 6, Y(v));
 }

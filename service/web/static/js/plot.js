@@ -3,7 +3,7 @@
 // drawing (drawMeanPlot) shows a policy's mean reward per block of rewards (policy.js).
 
 import { get, withQuery } from "./api.js";
-import { colors, fit } from "./draw.js";
+import { colors, drawAxes, fit } from "./draw.js";
 import { fmtInt, fmtNum } from "./format.js";
 
 export const WINDOW = 10;
@@ -103,20 +103,7 @@ export function drawMeanPlot(canvas, points, { unit, empty, digits = 1 }) {
   const X = (x) => m.left + (pw * x) / xMax;
   const Y = (v) => m.top + ph * (1 - (v - min) / (max - min));
 
-  ctx.font = `12px ${c.font}`;
-  ctx.lineWidth = 1;
-  // axes and labels
-  ctx.strokeStyle = c.faint;
-  ctx.beginPath();
-  ctx.moveTo(m.left + 0.5, m.top);
-  ctx.lineTo(m.left + 0.5, m.top + ph);
-  ctx.lineTo(m.left + pw, m.top + ph + 0.5);
-  ctx.stroke();
-  ctx.fillStyle = c.muted;
-  ctx.textAlign = "right";
-  ctx.textBaseline = "middle";
-  const ticks = [0, ...[max, min].filter((v) => Math.abs(Y(v) - Y(0)) > 14)];
-  for (const v of ticks) ctx.fillText(fmtNum(v, Math.abs(v) < 10 && v !== 0 ? 1 : 0), m.left - 6, Y(v));
+  drawAxes(ctx, c, m, pw, ph, [0, ...[max, min].filter((v) => Math.abs(Y(v) - Y(0)) > 14)], Y);
   ctx.textBaseline = "top";
   ctx.textAlign = "left";
   ctx.fillText("0", m.left, m.top + ph + 6);

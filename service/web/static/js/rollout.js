@@ -5,7 +5,7 @@
 // policy.js refreshes it with the rest of the page.
 
 import { get } from "./api.js";
-import { colors, fit, onResize } from "./draw.js";
+import { colors, drawAxes, fit, onResize } from "./draw.js";
 import { fmtInt, fmtNum, fmtTime, shortId } from "./format.js";
 import { clearError, showError } from "./notify.js";
 
@@ -81,19 +81,7 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
   const X = (v) => m.left + (pw * (v - xMin)) / (xMax - xMin);
   const Y = (v) => m.top + ph * (1 - (Math.min(Math.max(v, low), high) - low) / (high - low));
 
-  ctx.font = `12px ${c.font}`;
-  ctx.lineWidth = 1;
-  ctx.strokeStyle = c.faint;
-  ctx.beginPath();
-  ctx.moveTo(m.left + 0.5, m.top);
-  ctx.lineTo(m.left + 0.5, m.top + ph);
-  ctx.lineTo(m.left + pw, m.top + ph + 0.5);
-  ctx.stroke();
-  ctx.fillStyle = c.muted;
-  ctx.textAlign = "right";
-  ctx.textBaseline = "middle";
-  const ticks = [low, high, ...(low < 0 && high > 0 ? [0] : [])];
-  for (const v of ticks) ctx.fillText(fmtNum(v, Math.abs(v) < 10 && v !== 0 ? 1 : 0), m.left - 6, Y(v));
+  drawAxes(ctx, c, m, pw, ph, [low, high, ...(low < 0 && high > 0 ? [0] : [])], Y);
   if (low < 0 && high > 0) {
     ctx.strokeStyle = c.faint;
     ctx.setLineDash([5, 15]);
