@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
@@ -31,7 +30,7 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
 from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
 from service.personalizer.policy import DEFAULT_NAME, render_arguments
-from service.personalizer.service import Personalizer
+from service.personalizer.service import Personalizer, lock_loop
 from service.rollout.interface import RolloutEvent, events_of, latest_event
 
 SETTINGS = (
@@ -57,14 +56,8 @@ def actor_of(owner: str) -> str:
 
 
 def locked_loop(session: Session, loop_id: str) -> PersonalizerLoop:
-    """The loop's whole row (theta and state included), locked as service.py's `lock_loop` locks it."""
-    query = (
-        select(PersonalizerLoop)
-        .where(PersonalizerLoop.id == loop_id)
-        .with_for_update(key_share=True)
-        .execution_options(populate_existing=True)
-    )
-    return session.scalars(query).one()
+    """The loop's whole row (theta and state included), locked: service.py's `lock_loop`."""
+    return lock_loop(session, loop_id, arrays=True)
 
 
 def install(

@@ -16,9 +16,8 @@ from service.policies.service import get_policy, theta_of
 from service.rl.learner import LearnerState
 from service.rollout.history_schemas import ChallengerScores, ChallengerThetaIn, ScoreHistoryOut, ScorePoint
 from service.rollout.models import Challenger, PolicyRollout
-from service.rollout.promotion import lock
 from service.rollout.score_history import point_json, rows_of, segments
-from service.rollout.service import _field_error, default_range
+from service.rollout.service import _challenger, _field_error, default_range
 
 
 def score_history(
@@ -92,10 +91,8 @@ def import_theta(
     it would install) and its cursor stays: it learns from the rewards after it, as before."""
     expected = _if_match(if_match)
     policy: Policy = get_policy(session, policy_id, caller=caller)
-    challenger = session.get(Challenger, challenger_id)
-    if challenger is None or challenger.policy_id != policy.id:
-        raise NotFound(f"Policy {policy.id} has no challenger {challenger_id}.")
-    lock(session, challenger)  # the module order: the challenger first (service/rollout/promotion.py)
+    # locked first, the module order (service/rollout/promotion.py)
+    challenger = _challenger(session, policy, challenger_id, for_update=True)
     if challenger.status != "active":
         raise Conflict(f"Challenger {challenger.id} was promoted; its theta is the champion's history now.")
     if challenger.version != expected:

@@ -21,7 +21,7 @@ from service.policies.interface import (
 )
 from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
-from service.rollout.log import basis_of, latest_reward, scale_of
+from service.rollout.log import basis_of, events_of, latest_reward, scale_of
 from service.rollout.models import MAX_CHALLENGERS, Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
 from service.rollout.schemas import (
@@ -255,12 +255,7 @@ def event_out(event: RolloutEvent) -> RolloutEventOut:
 
 def history(session: Session, policy_id: str, *, caller: Caller) -> RolloutHistoryOut:
     policy = get_policy(session, policy_id, caller=caller)
-    events = session.scalars(
-        select(RolloutEvent)
-        .where(RolloutEvent.policy_id == policy.id)
-        .order_by(RolloutEvent.created_at.desc(), RolloutEvent.id.desc())
-    ).all()
-    return RolloutHistoryOut(policy_id=policy.id, items=[event_out(e) for e in events])
+    return RolloutHistoryOut(policy_id=policy.id, items=[event_out(e) for e in events_of(session, policy.id)])
 
 
 def rollout_out(rollout: PolicyRollout) -> SafeRolloutOut:
