@@ -40,9 +40,7 @@ def encode(theta: FloatArray) -> bytes:
 
 
 def decode(blob: bytes, dimension: int) -> FloatArray:
-    n = len(blob) // 12
-    indices = np.frombuffer(blob, dtype=np.int32, count=n)
-    values = np.frombuffer(blob, dtype=np.float64, count=n, offset=4 * n)
+    indices, [values] = _split(blob, 0, 1)
     theta = np.zeros(dimension)
     theta[indices] = values
     return theta
@@ -62,10 +60,8 @@ def decode_state(blob: bytes | None, dimension: int) -> LearnerState:
     if not blob:
         return state
     head = np.frombuffer(blob, dtype=np.float64, count=3)
-    n = (len(blob) - 24) // 20
-    indices = np.frombuffer(blob, dtype=np.int32, count=n, offset=24)
-    state.scale[indices] = np.frombuffer(blob, dtype=np.float64, count=n, offset=24 + 4 * n)
-    state.g2[indices] = np.frombuffer(blob, dtype=np.float64, count=n, offset=24 + 12 * n)
+    indices, [scale, g2] = _split(blob, 24, 2)
+    state.scale[indices], state.g2[indices] = scale, g2
     state.norm_sum, state.count, state.baseline = (float(v) for v in head)
     return state
 
@@ -75,11 +71,10 @@ def _split(blob: bytes | None, offset: int, columns: int) -> tuple[NDArray[np.in
     arrays (read-only views of the blob)."""
     if not blob:
         return np.zeros(0, dtype=np.int32), [np.zeros(0) for _ in range(columns)]
-    data = blob
-    n = (len(data) - offset) // (4 + 8 * columns)
-    indices = np.frombuffer(data, dtype=np.int32, count=n, offset=offset)
+    n = (len(blob) - offset) // (4 + 8 * columns)
+    indices = np.frombuffer(blob, dtype=np.int32, count=n, offset=offset)
     at = offset + 4 * n
-    values = [np.frombuffer(data, dtype=np.float64, count=n, offset=at + 8 * n * c) for c in range(columns)]
+    values = [np.frombuffer(blob, dtype=np.float64, count=n, offset=at + 8 * n * c) for c in range(columns)]
     return indices, values
 
 
@@ -101,10 +96,11 @@ def _gathered(blob: bytes | None, offset: int, columns: int, indices: IntArray) 
 
 
 def _patched(
-    blob: bytes | None, offset: int, indices: IntArray, new: list[FloatArray], kept: int
+    blob: bytes | None, offset: int, indices: IntArray, new: list[FloatArray]
 ) -> tuple[NDArray[np.int32], list[FloatArray]]:
     """The stored weights with those at `indices` (sorted, distinct) set to `new`, and only those
-    whose column `kept` is non-zero: what ``flatnonzero`` of the dense vector would keep."""
+    whose first column is non-zero: what ``flatnonzero`` of the dense vector (theta, or the
+    state's scales) would keep."""
     stored, values = _split(blob, offset, len(new))
     at, found = _find(stored, indices)
     columns = [v.copy() for v in values]
@@ -113,7 +109,7 @@ def _patched(
     fresh = ~found  # inserted before the stored index they precede: the order stays ascending
     merged = np.insert(stored, at[fresh], indices[fresh].astype(np.int32))
     columns = [np.insert(c, at[fresh], n[fresh]) for c, n in zip(columns, new, strict=True)]
-    keep = columns[kept] != 0.0
+    keep = columns[0] != 0.0
     return merged[keep], [c[keep] for c in columns]
 
 
@@ -126,7 +122,7 @@ def gather(blob: bytes | None, indices: IntArray) -> FloatArray:
 def patch(blob: bytes | None, indices: IntArray, values: FloatArray) -> bytes:
     """``encode`` of ``decode(blob)`` with ``theta[indices] = values`` (`indices` sorted, distinct),
     without the dense vector."""
-    merged, [kept] = _patched(blob, 0, indices, [np.asarray(values, dtype=np.float64)], 0)
+    merged, [kept] = _patched(blob, 0, indices, [np.asarray(values, dtype=np.float64)])
     return merged.tobytes() + kept.tobytes()
 
 
@@ -143,7 +139,7 @@ def gather_state(blob: bytes | None, indices: IntArray) -> LearnerState:
 def patch_state(blob: bytes | None, indices: IntArray, state: LearnerState) -> bytes:
     """``encode_state`` of ``decode_state(blob)`` with the weights `indices` set to `state`'s (as
     `gather_state` gave it, then updated) and its ``N``, ``t`` and ``b``."""
-    merged, [scale, g2] = _patched(blob, 24, indices, [state.scale, state.g2], 0)
+    merged, [scale, g2] = _patched(blob, 24, indices, [state.scale, state.g2])
     head = np.array([state.norm_sum, state.count, state.baseline], dtype=np.float64)
     return head.tobytes() + merged.tobytes() + scale.tobytes() + g2.tobytes()
 
