@@ -163,6 +163,14 @@ def fill(url: str, policy_id: str, theta: np.ndarray, n: int, weights: np.ndarra
     return time.perf_counter() - t0
 
 
+def _event_times(at: datetime) -> dict[str, str]:
+    """A bulk-inserted event's times, ranked at `at`: activated then, its reward window 10 minutes,
+    rewarded and applied a second later (both logs' columns)."""
+    rewarded = _text(at + timedelta(seconds=1))
+    return {"created_at": _text(at), "activated_at": _text(at), "due_at": _text(at + timedelta(minutes=10)),
+            "rewarded_at": rewarded, "applied_at": rewarded}  # fmt: skip
+
+
 def _text(t: datetime) -> str:
     return t.strftime("%Y-%m-%d %H:%M:%S.%f")  # as SQLAlchemy stores SQLite datetimes
 
@@ -366,11 +374,7 @@ def personalizer_fill(url: str, n: int) -> tuple[datetime, float]:
                 "probability": float(served[j, chosen[j]]),
                 "reward": float(rewards[j]),
                 "applied_reward": float(rewards[j]),
-                "created_at": _text(at),
-                "activated_at": _text(at),
-                "due_at": _text(at + timedelta(minutes=10)),
-                "rewarded_at": _text(at + timedelta(seconds=1)),
-                "applied_at": _text(at + timedelta(seconds=1)),
+                **_event_times(at),
             }  # fmt: skip
             rows.append([row[c] for c in columns])
         raw.executemany(insert, rows)
@@ -463,11 +467,7 @@ def personalizer_slot_fill(url: str, n: int, slots: int) -> tuple[datetime, floa
                 "slots": orjson.dumps(logged).decode(),
                 "rewards": orjson.dumps(states).decode(),
                 "reward_count": slots,
-                "created_at": _text(at),
-                "activated_at": _text(at),
-                "due_at": _text(at + timedelta(minutes=10)),
-                "rewarded_at": _text(at + timedelta(seconds=1)),
-                "applied_at": _text(at + timedelta(seconds=1)),
+                **_event_times(at),
             }  # fmt: skip
             rows.append([row[c] for c in columns])
         raw.executemany(insert, rows)
