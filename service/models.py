@@ -9,7 +9,7 @@ from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.policies.models import Decision, Episode, Policy, RewardLogEntry
 from service.queue.models import Job, JobExecution, WorkerRecord
-from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
+from service.rollout.models import Challenger, LoopRollout, PolicyRollout, RolloutEvent
 from service.rollout.score_history import ChallengerScore
 
 __all__ = [
@@ -24,6 +24,7 @@ __all__ = [
     "Job",
     "JobEpoch",
     "JobExecution",
+    "LoopRollout",
     "PersonalizerEvaluation",
     "PersonalizerEvent",
     "PersonalizerLoop",

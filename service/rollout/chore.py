@@ -26,8 +26,8 @@ from service.policies.interface import (
     theta_from_bytes,
     theta_to_bytes,
 )
-from service.rollout.confidence import ConfidenceSequence
-from service.rollout.log import basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
+from service.rollout.guard import watch
+from service.rollout.log import Cursor, basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
 from service.rollout.models import Challenger, PolicyRollout
 from service.rollout.offpolicy import ChallengerModel, observe
 from service.rollout.promotion import board_of, lock, promote, rollback, store_board
@@ -128,38 +128,13 @@ def guard_champions(session: Session, batch: int, *, clip: float) -> int:
         most = max(most, len(rows))
         if not rows:
             continue
-        scale = scale_of(rollout, clip)
-        alpha = 1.0 - (rollout.guard_confidence or rollout.confidence)
-        window = (
-            ConfidenceSequence.from_json(rollout.guard_score)
-            if rollout.guard_score
-            else ConfidenceSequence(alpha)
-        )
-        for decision, cursor in rows:
+
+        def advance(cursor: Cursor, rollout: PolicyRollout = rollout) -> None:
             rollout.guard_cursor_version, rollout.guard_cursor_id = cursor
-            if not decision.sampled:
-                continue
-            window.add(scale.champion_term(decision.reward))
-            if window.t < rollout.guard_window:
-                continue
-            rollout.guard_windows += 1
-            lower, upper = (scale.champion_value(b) for b in window.bounds())
-            if upper < rollout.guard_bound:
-                lock(session, policy)
-                if policy.training_job_id is None:
-                    rollback(
-                        session, rollout, policy, trigger="guard", actor=WORKER,
-                        details={
-                            "window": rollout.guard_window,
-                            "windows_looked_at": rollout.guard_windows,
-                            "window_estimate": scale.champion_value(window.mean or 0.0),
-                            "window_lower": lower,
-                            "window_upper": upper,
-                            "previous_champion_lower": rollout.guard_bound,
-                        },
-                    )  # fmt: skip
-                break
-            window = ConfidenceSequence(alpha)
-        rollout.guard_score = window.to_json() if rollout.guard_bound is not None else None
-        rollout.updated_at = utcnow()
+
+        fired = watch(rollout, scale_of(rollout, clip), rows, advance)
+        if fired is not None:
+            lock(session, policy)
+            if policy.training_job_id is None:
+                rollback(session, rollout, policy, trigger="guard", actor=WORKER, details=fired)
     return most

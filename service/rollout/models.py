@@ -1,4 +1,4 @@
-"""Tables of safe rollout: a policy's challengers, its rollout settings and guard, and the audit log."""
+"""Tables of safe rollout: a policy's or loop's challengers, rollout settings and guard; the audit log."""
 
 from __future__ import annotations
 
@@ -58,13 +58,11 @@ class Challenger(Base):
     )
 
 
-class PolicyRollout(Base):
-    """A policy's rollout settings (the promotion rule, the confidence, the reward range the bounds
-    assume, the rollback guard) and the guard's state. One row per policy that has had a challenger."""
+class RolloutColumns:
+    """The columns a policy's and a loop's rollout rows share: the promotion rule, the confidence, the
+    reward range the bounds assume, the rollback guard, and the guard's state (service/rollout/guard.py
+    reads and writes them for both)."""
 
-    __tablename__ = "policy_rollouts"
-
-    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True)
     rule: Mapped[str] = mapped_column(String(16), default="lower_vs_upper")
     confidence: Mapped[float] = mapped_column(Float, default=0.95)
     reward_low: Mapped[float] = mapped_column(Float)
@@ -73,14 +71,38 @@ class PolicyRollout(Base):
     reward_range_declared: Mapped[bool] = mapped_column(Boolean, default=False)
     guard_window: Mapped[int | None] = mapped_column(Integer)
     guard_confidence: Mapped[float | None] = mapped_column(Float)
-    # The guard, armed by a promotion: the previous champion's lower bound, the cursor over the new
-    # champion's rewards, and the current window's confidence sequence (None: disarmed).
+    # The guard, armed by a promotion: the previous champion's lower bound and the current window's
+    # confidence sequence (None: disarmed); its cursor over the new champion's rewards is the owner's.
     guard_bound: Mapped[float | None] = mapped_column(Float)
-    guard_cursor_version: Mapped[int | None] = mapped_column(Integer)
-    guard_cursor_id: Mapped[str | None] = mapped_column(String(36))
     guard_score: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     guard_windows: Mapped[int] = mapped_column(Integer, default=0)  # windows looked at since armed
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+
+class PolicyRollout(RolloutColumns, Base):
+    """A policy's rollout settings and the guard's state. One row per policy that has had a challenger;
+    the guard's cursor is in the reward log's (update_version, id) order."""
+
+    __tablename__ = "policy_rollouts"
+
+    policy_id: Mapped[str] = mapped_column(ForeignKey("policies.id", ondelete="CASCADE"), primary_key=True)
+    guard_cursor_version: Mapped[int | None] = mapped_column(Integer)
+    guard_cursor_id: Mapped[str | None] = mapped_column(String(36))
+
+
+class LoopRollout(RolloutColumns, Base):
+    """A Personalizer loop's rollout settings and the guard's state (migration 0027), as a policy's:
+    one row per loop that has had a challenger or a `PATCH safe-rollout`; the guard's cursor is in
+    the loop's log's (applied_at, event_id) order, as its challengers'
+    (service/personalizer/challengers.py)."""
+
+    __tablename__ = "loop_rollouts"
+
+    loop_id: Mapped[str] = mapped_column(
+        ForeignKey("personalizer_loops.id", ondelete="CASCADE"), primary_key=True
+    )
+    guard_cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    guard_cursor_event: Mapped[str | None] = mapped_column(String(256))
 
 
 class RolloutEvent(Base):

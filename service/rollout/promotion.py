@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from service.db import utcnow
 from service.errors import Conflict
 from service.policies.interface import Policy
+from service.rollout.guard import arm, disarm
 from service.rollout.log import Cursor, latest_event, latest_reward, scale_of
 from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
 from service.rollout.scoring import Scoreboard
@@ -79,11 +80,8 @@ def _install(
 
 def _arm_guard(rollout: PolicyRollout, bound: float | None, start: Cursor) -> None:
     """After a promotion: watch the new champion from now on against the old one's lower bound."""
-    rollout.guard_bound = bound if rollout.guard_window is not None else None
+    arm(rollout, bound)
     rollout.guard_cursor_version, rollout.guard_cursor_id = start
-    rollout.guard_score = None
-    rollout.guard_windows = 0
-    rollout.updated_at = utcnow()
 
 
 def promote(
@@ -163,9 +161,7 @@ def rollback(
         policy, newest.previous_learner, newest.previous_min_probability or 0.0, newest.previous_theta,
         newest.previous_learner_state, None,
     )  # fmt: skip
-    rollout.guard_bound = None  # the restored champion has no predecessor to be compared with
-    rollout.guard_score = None
-    rollout.updated_at = policy.updated_at
+    disarm(rollout)
     event = RolloutEvent(
         policy_id=policy.id,
         kind="rollback",

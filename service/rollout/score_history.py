@@ -47,6 +47,8 @@ class ChallengerScore(Base):
     # batch of rewards is one update of the policy, one version).
     seq: Mapped[int] = mapped_column(Integer)
     log_version: Mapped[int] = mapped_column(Integer)  # the reward log's update_version: see the module
+    # A loop's point: the applied_at of the last event it read (None: a policy's; migration 0027).
+    log_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
     segment: Mapped[str] = mapped_column(String(36))  # the board's key: a new one when it starts afresh
     events: Mapped[int] = mapped_column(Integer)
     estimate: Mapped[float | None] = mapped_column(Float)
