@@ -40,9 +40,11 @@ def upgrade() -> None:
         sa.Column("guard_windows", sa.Integer(), nullable=False),
         sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
         sa.ForeignKeyConstraint(
-            ["loop_id"], ["personalizer_loops.id"], name=op.f("fk_loop_rollouts_loop_id_personalizer_loops"),
+            ["loop_id"],
+            ["personalizer_loops.id"],
+            name=op.f("fk_loop_rollouts_loop_id_personalizer_loops"),
             ondelete="CASCADE",
-        ),  # fmt: skip
+        ),
         sa.PrimaryKeyConstraint("loop_id", name=op.f("pk_loop_rollouts")),
     )
     op.add_column("challenger_scores", sa.Column("log_time", sa.DateTime(timezone=True), nullable=True))
@@ -52,9 +54,7 @@ def upgrade() -> None:
 def _backfill() -> None:
     """A row per loop with challengers, at the settings they were scored under (the widest range)."""
     conn = op.get_bind()
-    challengers = sa.table(
-        "challengers", sa.column("loop_id", sa.String()), sa.column("score", sa.JSON())
-    )
+    challengers = sa.table("challengers", sa.column("loop_id", sa.String()), sa.column("score", sa.JSON()))
     rollouts = sa.table(
         "loop_rollouts", sa.column("loop_id", sa.String()), sa.column("rule", sa.String()),
         sa.column("confidence", sa.Float()), sa.column("reward_low", sa.Float()),
@@ -73,9 +73,15 @@ def _backfill() -> None:
         for loop_id, (low, high) in ranges.items():
             conn.execute(
                 rollouts.insert().values(
-                    loop_id=loop_id, rule="lower_vs_upper", confidence=0.95, reward_low=low, reward_high=high,
-                    reward_range_declared=False, guard_windows=0, updated_at=now,
-                )  # fmt: skip
+                    loop_id=loop_id,
+                    rule="lower_vs_upper",
+                    confidence=0.95,
+                    reward_low=low,
+                    reward_high=high,
+                    reward_range_declared=False,
+                    guard_windows=0,
+                    updated_at=now,
+                )
             )
 
 
