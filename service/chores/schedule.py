@@ -20,6 +20,7 @@ from service.idempotency.store import prune_expired
 from service.personalizer.challengers import learn_and_score as learn_loop_challengers
 from service.personalizer.logs import delete_expired_events
 from service.personalizer.multislot.events import apply_due_slot_rewards
+from service.personalizer.safe_rollout import guard_loops
 from service.personalizer.service import apply_due_rewards
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
@@ -38,14 +39,15 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     learn = partial(learn_and_score, clip=settings.rollout_weight_clip, history=scores)
     scored = partial(prune_score_history, retention_days=settings.rollout_score_retention_days)
     guard = partial(guard_champions, clip=settings.rollout_weight_clip)
-    loop_challengers = partial(learn_loop_challengers, clip=settings.rollout_weight_clip)
+    loop_challengers = partial(learn_loop_challengers, clip=settings.rollout_weight_clip, history=scores)
+    loop_guard = partial(guard_loops, clip=settings.rollout_weight_clip)
     return (
         Chore(
             "default_rewards",
             settings.default_reward_batch,
             (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards),
         ),
-        Chore("rollout", settings.rollout_batch, (learn, guard, loop_challengers)),
+        Chore("rollout", settings.rollout_batch, (learn, guard, loop_challengers, loop_guard)),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
         Chore("retention", settings.retention_batch, (old, delete_expired_events, scored)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),

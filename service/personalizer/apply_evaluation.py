@@ -37,7 +37,7 @@ from service.personalizer.errors import PersonalizerError, bad_request
 from service.personalizer.evaluation_models import COMPLETED, PersonalizerEvaluation
 from service.personalizer.models import PersonalizerLoop
 from service.personalizer.offline import CandidateSpec
-from service.personalizer.rollout import Champion, actor_of, install, locked_loop
+from service.personalizer.rollout import Champion, actor_of, install, locked_loop, locked_rollout
 from service.personalizer.service import Personalizer
 
 SETTINGS_NOT_FOUND = "LearningSettingsNotFound"
@@ -65,10 +65,11 @@ def apply_from_evaluation(loops: Personalizer, owner: str, evaluation_id: str, p
     if spec.kind == "logging":
         return
     with transaction(loops.sessions) as session:
+        rollout = locked_rollout(session, evaluation.loop_id)  # its guard: disarmed (no bound to keep)
         loop = locked_loop(session, evaluation.loop_id)  # the owner's loop, found by get_evaluation
         install(
             session, loop, _champion(loop, spec, evaluation), kind="promotion", trigger="manual",
-            actor=actor_of(owner), details=_details(evaluation, spec),
+            actor=actor_of(owner), details=_details(evaluation, spec), rollout=rollout,
         )  # fmt: skip
     theta_store.CACHE.forget(evaluation.loop_id)
 

@@ -5,17 +5,19 @@ by hand (`POST challengers/{id}/promote`) or by the workers' chore when the loop
 
 The maths is safe rollout's (service/rollout, reached through service/rollout/interface.py): the
 weight ``w = pi / mu`` and the order "weight, scores, update" (offpolicy.py's `observe`), the clip
-``C`` (`PGS_ROLLOUT_WEIGHT_CLIP`), the two PrPl-EB confidence sequences (scoring.py,
-confidence.py) and the rule ``lower_vs_upper`` at 0.95. What is the loop's own is here: a
-challenger's settings are what `PUT configurations/policy` with its arguments would make of the
-loop (bits, interactions, exploration, the learner's `--softmax`, `--lambda`, `-l`: the one
-reader, service/personalizer/policy.py), and its policy is the loop's maths (learning.py) on them:
-``pi`` its served probability of the event's chosen action (softmax of ``theta . phi`` over the
-event's allowed actions, floored by its exploration), ``mu`` the event's logged probability (1 for
-an Apprentice or LoggingOnly event, which served the baseline: such events teach a challenger with
-``w = pi`` and are not scored, as /v1's greedy decisions), the update `learning.learn` with the
-importance ``min(w, C)``, and the reward the one the loop learned from (`applied_reward`, a default
-reward included). Multi-slot events are not read.
+``C`` (`PGS_ROLLOUT_WEIGHT_CLIP`), the two PrPl-EB confidence sequences (scoring.py, confidence.py),
+the rule, confidence and reward range of the loop's rollout settings
+(service/personalizer/safe_rollout.py; by default ``lower_vs_upper`` at 0.95, the range [0, 1]
+widened by the rewards read until one is declared), and the scores over time (score_history.py).
+What is the loop's own is here: a challenger's settings are what `PUT configurations/policy` with
+its arguments would make of the loop (bits, interactions, exploration, the learner's `--softmax`,
+`--lambda`, `-l`: the one reader, service/personalizer/policy.py), and its policy is the loop's
+maths (learning.py) on them: ``pi`` its served probability of the event's chosen action (softmax of
+``theta . phi`` over the event's allowed actions, floored by its exploration), ``mu`` the event's
+logged probability (1 for an Apprentice or LoggingOnly event, which served the baseline: such events
+teach a challenger with ``w = pi`` and are not scored, as /v1's greedy decisions), the update
+`learning.learn` with the importance ``min(w, C)``, and the reward the one the loop learned from
+(`applied_reward`, a default reward included). Multi-slot events are not read.
 
 **The cursor.** Each challenger reads the loop's events in `(applied_at, event_id)` order after its
 cursor, through the index on `applied_at` (no new index on the events, whose writes are the hot
@@ -25,9 +27,8 @@ the time and committing is passed over by the challengers (not by the loop). Whi
 passed over depends on commit latency, not on their rewards, so the scores stay what they say over
 the events read; on SQLite writers are serialised and nothing is passed over.
 
-**Not configurable yet** for a loop (a /v1 policy's `PATCH .../safe-rollout`): the rule, the
-confidence and a declared reward range (each challenger assumes the smallest of [0, 1], [-1, 1]
-and the observed range, and starts its scores afresh when it widens), and the rollback guard.
+Lock order: the challenger, the loop's rollout row, the loop (the reward path locks the event, then
+the loop; it never locks a challenger or the rollout row).
 """
 
 from __future__ import annotations
@@ -50,23 +51,35 @@ from service.personalizer.errors import PersonalizerError, bad_request, not_foun
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.policy import PolicyError, parse_arguments
-from service.personalizer.rollout import Champion, actor_of, event_body, install, locked_loop
+from service.personalizer.rollout import (
+    Champion,
+    actor_of,
+    ensure,
+    event_body,
+    install,
+    locked_loop,
+    locked_rollout,
+    rollout_of,
+)
 from service.personalizer.service import Personalizer
 from service.rl import ranking
 from service.rl.policy import BoolArray
 from service.rollout.interface import (
     MAX_CHALLENGERS,
     Challenger,
+    LoopRollout,
     RolloutEvent,
     Scale,
     Scoreboard,
+    ScoreRecorder,
+    ScoreSchedule,
     latest_event,
     observe,
     range_holding,
+    scale_of,
+    widen,
 )
 
-RULE = "lower_vs_upper"
-CONFIDENCE = 0.95
 SETTLE_SECONDS = 5.0
 """Events applied this long ago are read (the module's docstring says why)."""
 INVALID_POLICY = "InvalidPolicyConfiguration"
@@ -196,6 +209,7 @@ def _settings(loop: PersonalizerLoop, body: ChallengerContract) -> dict[str, Any
 def create(loops: Personalizer, owner: str, body: ChallengerContract, *, clip: float) -> dict[str, Any]:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
+        ensure(session, loop_id)  # the rollout row its scores and promotion read
         loop = locked_loop(session, loop_id)
         settings = _settings(loop, body)
         active = session.scalar(
@@ -249,10 +263,12 @@ def list_all(loops: Personalizer, owner: str, *, clip: float) -> dict[str, Any]:
             .where(Challenger.loop_id == loop.id, Challenger.status == "active")
             .order_by(Challenger.created_at, Challenger.id)
         ).all()
+        rollout = rollout_of(session, loop.id)
         return {
             "value": [challenger_body(session, c, clip) for c in rows],
-            "rule": RULE,
-            "confidence": CONFIDENCE,
+            "rule": rollout.rule,
+            "confidence": rollout.confidence,
+            "rewardRange": [rollout.reward_low, rollout.reward_high],
             "isAutoOptimizationEnabled": loop.auto_optimization,
             "championVersion": loop.version,
         }
@@ -268,47 +284,53 @@ def promote(
     loops: Personalizer, owner: str, challenger_id: str, body: PromoteContract, *, clip: float
 ) -> dict[str, Any]:
     """By hand: 400 unless the rule allows it (or `force`, recorded). Lock order: the challenger,
-    then the loop (as the chore's)."""
+    the loop's rollout row, the loop (as the chore's)."""
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
         challenger = _owned(session, loop_id, challenger_id, lock=True)
+        ensure(session, loop_id)  # a challenger from before migration 0027 has one; this costs nothing
+        rollout = locked_rollout(session, loop_id)
+        assert rollout is not None
         loop = locked_loop(session, loop_id)
         if challenger.status != "active":
             raise bad_request(f"Challenger {challenger_id!r} was already promoted.")
-        board, scale = _board(session, challenger, clip)
-        eligible = board.eligible(scale, RULE)
+        board, scale = _board(session, challenger, rollout, clip)
+        eligible = board.eligible(scale, rollout.rule)
         if not eligible and not body.force:
             mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
+            side = "upper" if rollout.rule == "lower_vs_upper" else "lower"
             raise bad_request(
-                f"Challenger {challenger_id!r} is not eligible under {RULE}: its lower bound "
-                f"{mine['lower']:.6g} (after {board.events} events) is not above the loop's upper bound "
-                f'{theirs["upper"]:.6g}. Wait for more events or send {{"force": true}} to promote it anyway.'
+                f"Challenger {challenger_id!r} is not eligible under {rollout.rule}: its lower bound "
+                f"{mine['lower']:.6g} (after {board.events} events) is not above the loop's {side} bound "
+                f'{theirs[side]:.6g}. Wait for more events or send {{"force": true}} to promote it anyway.'
             )
-        event = _promote(session, challenger, loop, board, scale, trigger="manual", actor=actor_of(owner),
-                         forced=not eligible)  # fmt: skip
+        event = _promote(session, challenger, rollout, loop, board, scale, trigger="manual",
+                         actor=actor_of(owner), forced=not eligible)  # fmt: skip
         answer = event_body(event)
     theta_store.CACHE.forget(loop_id)
     return answer
 
 
 def _promote(
-    session: Session, challenger: Challenger, loop: PersonalizerLoop, board: Scoreboard, scale: Scale, *,
-    trigger: str, actor: str, forced: bool,
+    session: Session, challenger: Challenger, rollout: LoopRollout, loop: PersonalizerLoop, board: Scoreboard,
+    scale: Scale, *, trigger: str, actor: str, forced: bool,
 ) -> RolloutEvent:  # fmt: skip
-    """Install the challenger (both rows locked by the caller) and mark it promoted; the event."""
+    """Install the challenger (the three rows locked by the caller) and mark it promoted, the guard
+    armed with the loop's lower bound over the challenger's events; the event."""
     assert challenger.settings is not None
     mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
     previous_lower = theirs["lower"] if board.events else None
     details = {
-        "source": "challenger", "arguments": challenger.arguments, "rule": RULE, "confidence": CONFIDENCE,
-        "eligible": board.eligible(scale, RULE), "forced": forced, "challenger": mine, "champion": theirs,
+        "source": "challenger", "arguments": challenger.arguments, "rule": rollout.rule,
+        "confidence": rollout.confidence, "eligible": board.eligible(scale, rollout.rule), "forced": forced,
+        "challenger": mine, "champion": theirs,
         "bound": {"challengerLower": mine["lower"], "championUpper": theirs["upper"],
                   "championLower": theirs["lower"]},
     }  # fmt: skip
     champion = Champion(dict(challenger.settings), challenger.theta, challenger.learner_state)
     event = install(
         session, loop, champion, kind="promotion", trigger=trigger, actor=actor, challenger_id=challenger.id,
-        previous_lower=previous_lower, details=details,
+        previous_lower=previous_lower, details=details, rollout=rollout,
     )  # fmt: skip
     challenger.status = "promoted"
     challenger.updated_at = event.created_at
@@ -318,26 +340,29 @@ def _promote(
 # --- scores ---------------------------------------------------------------------------------------
 
 
-def _basis(session: Session, loop_id: str, low: float, high: float) -> str:
-    """What a board was started against: the loop's newest promotion or rollback and the range."""
-    event = latest_event(session, loop_id=loop_id)
-    return f"{event.id if event else '-'}|{low!r}|{high!r}|{CONFIDENCE!r}"
+def _basis(session: Session, rollout: LoopRollout) -> str:
+    """What a board was started against: the loop's newest promotion or rollback, the range and the
+    confidence (a new one of any starts every board afresh, as a policy's: service/rollout/log.py)."""
+    event = latest_event(session, loop_id=rollout.loop_id)
+    low, high = rollout.reward_low, rollout.reward_high
+    return f"{event.id if event else '-'}|{low!r}|{high!r}|{rollout.confidence!r}"
 
 
-def _board(session: Session, challenger: Challenger, clip: float) -> tuple[Scoreboard, Scale]:
-    """The challenger's board and scale, started afresh if the loop's champion changed since."""
-    assert challenger.loop_id is not None
+def _board(
+    session: Session, challenger: Challenger, rollout: LoopRollout, clip: float
+) -> tuple[Scoreboard, Scale]:
+    """The challenger's board and scale, started afresh if its basis changed since."""
     stored = challenger.score or {}
-    low, high = stored.get("range") or (0.0, 1.0)
-    basis = _basis(session, challenger.loop_id, low, high)
-    if stored.get("basis") != basis:
-        return Scoreboard.new(CONFIDENCE), Scale(low, high, clip)
-    return Scoreboard.from_json(stored["board"]), Scale(low, high, clip)
+    if stored.get("basis") != _basis(session, rollout):
+        return Scoreboard.new(rollout.confidence), scale_of(rollout, clip)
+    return Scoreboard.from_json(stored["board"]), scale_of(rollout, clip)
 
 
 def challenger_body(session: Session, challenger: Challenger, clip: float) -> dict[str, Any]:
     """A challenger in Personalizer's camelCase, with its scores and the loop's over the same events."""
-    board, scale = _board(session, challenger, clip)
+    assert challenger.loop_id is not None
+    rollout = rollout_of(session, challenger.loop_id)
+    board, scale = _board(session, challenger, rollout, clip)
     mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
     return {
         "id": challenger.id,
@@ -348,7 +373,7 @@ def challenger_body(session: Session, challenger: Challenger, clip: float) -> di
         "learned": challenger.learned,
         "estimate": _estimate(mine),
         "champion": _estimate(theirs),
-        "eligible": board.eligible(scale, RULE),
+        "eligible": board.eligible(scale, rollout.rule),
         "outOfRange": board.out_of_range,
         "rewardRange": [scale.low, scale.high],
         "createdAt": iso_z(challenger.created_at),
@@ -393,9 +418,17 @@ def events_after(
     ]  # fmt: skip
 
 
-def learn_and_score(session: Session, batch: int, *, clip: float, now: datetime | None = None) -> int:
+def learn_and_score(
+    session: Session,
+    batch: int,
+    *,
+    clip: float,
+    now: datetime | None = None,
+    history: ScoreSchedule | None = None,
+) -> int:
     """One transaction: every active challenger of every loop reads at most `batch` events after
-    its cursor, is scored on them and learns from them; one whose loop has
+    its cursor, is scored on them (its scores recorded over time on `history`'s schedule:
+    service/rollout/score_history.py) and learns from them; one whose loop has
     `isAutoOptimizationEnabled` and whose rule allows it is promoted (trigger `auto`). The most
     events one challenger read (the chore's runner sweeps again while it is `batch`)."""
     until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
@@ -415,15 +448,26 @@ def learn_and_score(session: Session, batch: int, *, clip: float, now: datetime 
             continue
         rows = events_after(session, loop_id, (challenger.cursor_time, challenger.cursor_event), until, batch)
         most = max(most, len(rows))
-        stored = challenger.score or {}
-        low, high = stored.get("range") or (0.0, 1.0)
+        rollout = session.get(LoopRollout, loop_id)
+        if rollout is None:  # made with every challenger since migration 0027 (which made the others')
+            ensure(session, loop_id)
+            rollout = session.get(LoopRollout, loop_id)
+            assert rollout is not None
+        rewards = [d.reward for d in rows]
+        wider = range_holding(rollout.reward_low, rollout.reward_high, rewards)
+        if rows and not rollout.reward_range_declared and wider != (rollout.reward_low, rollout.reward_high):
+            locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
+            widen(rollout, rewards)  # a wider range: a new basis, every board afresh
+        board, scale = _board(session, challenger, rollout, clip)
         if rows:
-            low, high = range_holding(low, high, [d.reward for d in rows])
-            challenger.score = {**stored, "range": [low, high]}  # a wider range: a new basis, fresh scores
-        board, scale = _board(session, challenger, clip)
-        if rows:
+            basis = _basis(session, rollout)
             model = LoopChallengerModel(challenger.settings, challenger.theta, challenger.learner_state)
-            learned = sum(observe(model, board, scale, d)[1] for d in rows)
+            recorder = ScoreRecorder(session, challenger, basis, scale, history or ScoreSchedule())
+            version = session.scalar(select(PersonalizerLoop.version).where(PersonalizerLoop.id == loop_id))
+            learned = 0
+            for d in rows:
+                learned += observe(model, board, scale, d)[1]
+                recorder.observe(board, version, d.applied_at)
             challenger.theta = theta_store.encode(model.theta)
             challenger.learner_state = None if model.state is None else theta_store.encode_state(model.state)
             challenger.settings = {**challenger.settings, "baseline_value": model.baseline}
@@ -431,13 +475,16 @@ def learn_and_score(session: Session, batch: int, *, clip: float, now: datetime 
             challenger.version += 1
             challenger.cursor_time, challenger.cursor_event = rows[-1].applied_at, rows[-1].event_id
             challenger.updated_at = utcnow()
-            basis = _basis(session, loop_id, low, high)
-            challenger.score = {"range": [low, high], "basis": basis, "board": board.to_json()}
+            challenger.score = {"basis": basis, "board": board.to_json()}
+            recorder.close(board)
         loops = PersonalizerLoop
         auto = session.scalar(select(loops.auto_optimization).where(loops.id == loop_id))  # not the blobs
-        if auto and board.eligible(scale, RULE):
-            loop = locked_loop(session, loop_id)  # the challenger's lock is held: the module's order
-            _promote(session, challenger, loop, board, scale, trigger="auto", actor=WORKER, forced=False)
+        if auto and board.eligible(scale, rollout.rule):
+            locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
+            loop = locked_loop(session, loop_id)
+            _promote(
+                session, challenger, rollout, loop, board, scale, trigger="auto", actor=WORKER, forced=False
+            )  # fmt: skip
             promoted.add(loop_id)  # the others' scores start afresh against the new champion
             listen(session, "after_commit", lambda _s, i=loop_id: theta_store.CACHE.forget(i), once=True)
     return most

@@ -13,8 +13,9 @@ undoes the first). A crash before COMMIT leaves all of it undone
 (service/personalizer/apply_evaluation.py) and a challenger's promotion, by hand or by the chore
 (service/personalizer/challengers.py); the event's `trigger` and `actor` say who and how.
 
-Lock order: the loop only (as `configure` and the reward path: service/personalizer/service.py),
-`FOR NO KEY UPDATE` on PostgreSQL, so the writer's inserts of rank events go on meanwhile.
+Lock order: the loop's rollout row (`loop_rollouts`, when the caller changes the guard), then the
+loop (as `configure` and the reward path: service/personalizer/service.py), `FOR NO KEY UPDATE` on
+PostgreSQL, so the writer's inserts of rank events go on meanwhile.
 """
 
 from __future__ import annotations
@@ -22,6 +23,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from sqlalchemy import select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
@@ -31,7 +35,7 @@ from service.personalizer.errors import bad_request
 from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
 from service.personalizer.policy import DEFAULT_NAME, render_arguments
 from service.personalizer.service import Personalizer, lock_loop
-from service.rollout.interface import RolloutEvent, events_of, latest_event
+from service.rollout.interface import LoopRollout, RolloutEvent, arm, disarm, events_of, latest_event
 
 SETTINGS = (
     "bits", "interactions", "learning_rate", "objective", "baseline_kind", "baseline_rate",
@@ -60,6 +64,34 @@ def locked_loop(session: Session, loop_id: str) -> PersonalizerLoop:
     return lock_loop(session, loop_id, arrays=True)
 
 
+ROLLOUT_DEFAULTS: dict[str, Any] = {
+    "rule": "lower_vs_upper", "confidence": 0.95, "reward_low": 0.0, "reward_high": 1.0,
+    "reward_range_declared": False, "guard_windows": 0,
+}  # fmt: skip
+"""A loop's rollout row (service/personalizer/safe_rollout.py) until it has one: the settings every
+loop had before they could be changed."""
+
+
+def rollout_of(session: Session, loop_id: str) -> LoopRollout:
+    """The loop's rollout row, or its defaults (not stored) when it has none."""
+    found = session.get(LoopRollout, loop_id)
+    return found or LoopRollout(loop_id=loop_id, updated_at=utcnow(), **ROLLOUT_DEFAULTS)
+
+
+def ensure(session: Session, loop_id: str) -> None:
+    """Make the loop's rollout row at the defaults unless it has one: an INSERT that does nothing on
+    a conflict, so two requests or workers making it at once never collide."""
+    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+    values = {"loop_id": loop_id, "updated_at": utcnow(), **ROLLOUT_DEFAULTS}
+    session.execute(insert(LoopRollout).values(**values).on_conflict_do_nothing(index_elements=["loop_id"]))
+
+
+def locked_rollout(session: Session, loop_id: str) -> LoopRollout | None:
+    """The loop's rollout row read afresh and locked (None: it has none), before the loop's lock."""
+    query = select(LoopRollout).where(LoopRollout.loop_id == loop_id).with_for_update()
+    return session.scalars(query.execution_options(populate_existing=True)).one_or_none()
+
+
 def install(
     session: Session,
     loop: PersonalizerLoop,
@@ -71,9 +103,12 @@ def install(
     details: dict[str, Any],
     challenger_id: str | None = None,
     previous_lower: float | None = None,
+    rollout: LoopRollout | None = None,
 ) -> RolloutEvent:
     """Make `champion` the loop's (locked by the caller) as a new version, and write the event with
-    the replaced champion; both in the caller's transaction. The caller forgets the loop's cached
+    the replaced champion; both in the caller's transaction. The guard (`rollout`, the loop's
+    rollout row, locked before the loop) is armed by a promotion with `previous_lower`, watching the
+    events applied from now on, and disarmed by a rollback. The caller forgets the loop's cached
     theta after the commit (service/personalizer/theta.py's CACHE: it is keyed by version anyway)."""
     replaced = {name: getattr(loop, name) for name in SETTINGS}
     previous_theta, previous_state, from_version = loop.theta, loop.learner_state, loop.version
@@ -91,9 +126,35 @@ def install(
         previous_min_probability=None, previous_settings=replaced, previous_theta=previous_theta,
         previous_learner_state=previous_state, previous_lower=previous_lower, created_at=now,
     )  # fmt: skip
+    if rollout is not None and kind == "promotion":
+        arm(rollout, previous_lower)
+        rollout.guard_cursor_time, rollout.guard_cursor_event = now, ""
+    elif rollout is not None:
+        disarm(rollout)
     session.add(event)
     session.flush()
     return event
+
+
+def restore(
+    session: Session,
+    loop: PersonalizerLoop,
+    rollout: LoopRollout | None,
+    *,
+    trigger: str,
+    actor: str,
+    details: dict[str, Any] | None = None,
+) -> RolloutEvent:
+    """Install what the newest promotion or rollback replaced (the loop and its rollout row locked by
+    the caller, the row first), as a new version with its own event; 400 when there is none."""
+    newest = latest_event(session, loop_id=loop.id)
+    if newest is None or newest.previous_settings is None:
+        raise bad_request("The loop has no promotion to roll back (GET history is empty).")
+    restored = Champion(newest.previous_settings, newest.previous_theta, newest.previous_learner_state)
+    return install(
+        session, loop, restored, kind="rollback", trigger=trigger, actor=actor, rollout=rollout,
+        details={"restored": newest.id, "restoredVersion": newest.from_version, **(details or {})},
+    )  # fmt: skip
 
 
 def rollback(loops: Personalizer, owner: str) -> dict[str, Any]:
@@ -101,15 +162,9 @@ def rollback(loops: Personalizer, owner: str) -> dict[str, Any]:
     version (its event in the answer); 400 when the loop has none (nothing changes)."""
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
+        rollout = locked_rollout(session, loop_id)
         loop = locked_loop(session, loop_id)
-        newest = latest_event(session, loop_id=loop_id)
-        if newest is None or newest.previous_settings is None:
-            raise bad_request("The loop has no promotion to roll back (GET history is empty).")
-        restored = Champion(newest.previous_settings, newest.previous_theta, newest.previous_learner_state)
-        event = install(
-            session, loop, restored, kind="rollback", trigger="manual", actor=actor_of(owner),
-            details={"restored": newest.id, "restoredVersion": newest.from_version},
-        )  # fmt: skip
+        event = restore(session, loop, rollout, trigger="manual", actor=actor_of(owner))
         body = event_body(event)
     theta_store.CACHE.forget(loop_id)
     return body

@@ -16,9 +16,11 @@ from typing import Any
 from sqlalchemy import Connection, and_, func, or_, select
 from sqlalchemy.orm import Session
 
+from service.db import utcnow
 from service.policies.interface import Decision, LivePolicy, Policy, RewardLogEntry
-from service.rollout.models import PolicyRollout, RolloutEvent
+from service.rollout.models import PolicyRollout, RolloutColumns, RolloutEvent
 from service.rollout.offpolicy import LoggedDecision
+from service.rollout.schemas import RolloutSettings
 from service.rollout.scoring import Scale
 
 Cursor = tuple[int | None, str | None]  # (update_version, decision id) of the last reward read
@@ -80,7 +82,7 @@ def range_holding(low: float, high: float, rewards: list[float]) -> tuple[float,
     return lo, hi
 
 
-def widen(rollout: PolicyRollout, rewards: list[float]) -> bool:
+def widen(rollout: RolloutColumns, rewards: list[float]) -> bool:
     """Widen an undeclared range to hold `rewards`; whether it changed (the scores then start
     afresh: their basis names the range)."""
     if rollout.reward_range_declared:
@@ -92,7 +94,7 @@ def widen(rollout: PolicyRollout, rewards: list[float]) -> bool:
     return True
 
 
-def scale_of(rollout: PolicyRollout, clip: float) -> Scale:
+def scale_of(rollout: RolloutColumns, clip: float) -> Scale:
     return Scale(rollout.reward_low, rollout.reward_high, clip)
 
 
@@ -121,6 +123,29 @@ def basis_of(session: Session, rollout: PolicyRollout) -> str:
     return (
         f"{event.id if event else '-'}|{rollout.reward_low!r}|{rollout.reward_high!r}|{rollout.confidence!r}"
     )
+
+
+def apply_settings(rollout: RolloutColumns, body: RolloutSettings) -> None:
+    """The settings `body` gives, on a policy's or a loop's rollout row (locked by the caller);
+    omitted fields keep their value. A new range or confidence starts the challengers' scores afresh
+    (their basis names them); a new guard applies from the next promotion, an armed one keeps
+    watching with the new window and confidence, and removing it disarms it."""
+    if body.rule is not None:
+        rollout.rule = body.rule
+    if body.confidence is not None:
+        rollout.confidence = body.confidence
+    if body.reward_range is not None:
+        rollout.reward_low, rollout.reward_high = body.reward_range
+        rollout.reward_range_declared = True
+    if body.rollback_guard is not None:
+        rollout.guard_window, rollout.guard_confidence = (
+            body.rollback_guard.window,
+            body.rollback_guard.confidence,
+        )
+    if body.remove_rollback_guard:
+        rollout.guard_window = rollout.guard_confidence = rollout.guard_bound = None
+        rollout.guard_score = None
+    rollout.updated_at = utcnow()
 
 
 EVENT_KINDS = (("promotion", "manual"), ("promotion", "auto"), ("rollback", "manual"), ("rollback", "guard"))

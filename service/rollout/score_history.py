@@ -91,6 +91,7 @@ class ScoreRecorder:
     segment: str = ""
     seq: int = 0
     _log_version: int | None = field(default=None, repr=False)
+    _log_time: datetime | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         stored = self.challenger.score or {}
@@ -113,8 +114,10 @@ class ScoreRecorder:
         if row is not None and row.segment == self.segment:
             self.last_events, self.last_at = row.events, row.recorded_at
 
-    def observe(self, board: Scoreboard, log_version: int | None) -> None:
-        self._log_version = log_version
+    def observe(self, board: Scoreboard, log_version: int | None, log_time: datetime | None = None) -> None:
+        """After a decision scored: `log_version` its place on a policy's log; a loop's is `log_time`
+        (the event's applied_at), its `log_version` the loop's version then."""
+        self._log_version, self._log_time = log_version, log_time
         if board.events - self.last_events >= self.schedule.every:
             self._record(board)
 
@@ -135,6 +138,7 @@ class ScoreRecorder:
                 challenger_id=self.challenger.id,
                 seq=self.seq + 1,
                 log_version=self._log_version or 0,
+                log_time=self._log_time,
                 segment=self.segment,
                 events=board.events,
                 estimate=mine["estimate"],

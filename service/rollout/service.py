@@ -21,7 +21,7 @@ from service.policies.interface import (
 )
 from service.policies.schemas import LearnerStateBody
 from service.policies.service import get_policy, theta_of
-from service.rollout.log import basis_of, events_of, latest_reward, scale_of
+from service.rollout.log import apply_settings, basis_of, events_of, latest_reward, scale_of
 from service.rollout.models import MAX_CHALLENGERS, Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
 from service.rollout.schemas import (
@@ -279,20 +279,5 @@ def set_rollout(session: Session, policy_id: str, body: RolloutSettings, *, call
     policy = get_policy(session, policy_id, caller=caller)
     rollout = rollout_of(session, policy)
     lock(session, rollout)
-    if body.rule is not None:
-        rollout.rule = body.rule
-    if body.confidence is not None:
-        rollout.confidence = body.confidence
-    if body.reward_range is not None:
-        rollout.reward_low, rollout.reward_high = body.reward_range
-        rollout.reward_range_declared = True
-    if body.rollback_guard is not None:
-        rollout.guard_window, rollout.guard_confidence = (
-            body.rollback_guard.window,
-            body.rollback_guard.confidence,
-        )
-    if body.remove_rollback_guard:
-        rollout.guard_window = rollout.guard_confidence = rollout.guard_bound = None
-        rollout.guard_score = None
-    rollout.updated_at = utcnow()
+    apply_settings(rollout, body)
     return rollout_out(rollout)

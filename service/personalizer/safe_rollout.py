@@ -1,0 +1,170 @@
+"""A Personalizer loop's safe-rollout settings, its rollback guard and its challengers' scores over
+time: what a /v1 policy has under `GET`/`PATCH /v1/policies/{id}/safe-rollout` and `GET
+.../score-history`, on the loop's challenger routes in Personalizer's camelCase and error JSON.
+
+The settings are /v1's, with its names, validation and meaning (service/rollout/schemas.py's
+`RolloutSettings`, applied by service/rollout/service.py's `apply_settings`): `rule`, `confidence`,
+`rewardRange`, `rollbackGuard: {window, confidence}`, `removeRollbackGuard`. They are kept in
+`loop_rollouts` (migration 0027), one row per loop that has had a challenger or a PATCH; a loop
+without one is at the defaults (`lower_vs_upper`, 0.95, the range [0, 1] until a reward leaves it).
+
+The guard is /v1's code (service/rollout/guard.py): armed by a challenger's promotion with the
+replaced champion's lower bound (service/personalizer/rollout.py's `install`), it reads the loop's
+events after the promotion in the challengers' order (`events_after`), and when a look fires the
+workers' chore rolls the loop back (trigger `guard`, actor `worker`) through the loop's install.
+Lock order: the loop's rollout row, then the loop (as a promotion's after its challenger).
+"""
+
+from __future__ import annotations
+
+from datetime import datetime, timedelta
+from typing import Any
+
+from pydantic import ConfigDict, model_validator
+from pydantic.alias_generators import to_camel
+from sqlalchemy import select
+from sqlalchemy.event import listen
+from sqlalchemy.orm import Session
+
+from service.db import iso_z, take, transaction, utcnow
+from service.personalizer import theta as theta_store
+from service.personalizer.challengers import SETTLE_SECONDS, WORKER, LoopDecision, events_after
+from service.personalizer.errors import not_found
+from service.personalizer.rollout import ensure, locked_loop, locked_rollout, restore, rollout_of
+from service.personalizer.service import Personalizer
+from service.rollout.interface import (
+    Challenger,
+    LoopRollout,
+    apply_settings,
+    rows_of,
+    scale_of,
+    segments,
+    watch,
+)
+from service.rollout.schemas import RolloutSettings
+
+
+class SafeRolloutContract(RolloutSettings):
+    """`PATCH safe-rollout`: /v1's settings in camelCase (`rewardRange`, `rollbackGuard`,
+    `removeRollbackGuard`); omitted fields keep their value. Unknown fields are a 400, not ignored
+    as Personalizer's own bodies' are: a snake_case name from /v1's docs would otherwise do nothing."""
+
+    model_config = ConfigDict(alias_generator=to_camel, extra="forbid", populate_by_name=False)
+
+    @model_validator(mode="after")
+    def _range(self) -> SafeRolloutContract:
+        if self.reward_range is not None and not self.reward_range[1] > self.reward_range[0]:
+            raise ValueError("rewardRange: high must be above low")
+        if self.remove_rollback_guard and self.rollback_guard is not None:
+            raise ValueError("give rollbackGuard or removeRollbackGuard, not both")
+        return self
+
+
+def settings_body(rollout: LoopRollout) -> dict[str, Any]:
+    guard = None
+    if rollout.guard_window is not None:
+        guard = {"window": rollout.guard_window, "confidence": rollout.guard_confidence}
+    return {
+        "rule": rollout.rule,
+        "confidence": rollout.confidence,
+        "rewardRange": [rollout.reward_low, rollout.reward_high],
+        "rollbackGuard": guard,
+        "guardArmed": rollout.guard_bound is not None,
+    }
+
+
+def get_settings(loops: Personalizer, owner: str) -> dict[str, Any]:
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        return settings_body(rollout_of(session, loop_id))
+
+
+def set_settings(loops: Personalizer, owner: str, body: SafeRolloutContract) -> dict[str, Any]:
+    """The body validated before anything is written (a 400 changes nothing)."""
+    loop_id = loops.loop(owner).id
+    with transaction(loops.sessions) as session:
+        ensure(session, loop_id)
+        rollout = locked_rollout(session, loop_id)
+        assert rollout is not None
+        apply_settings(rollout, body)
+        return settings_body(rollout)
+
+
+# --- the guard ------------------------------------------------------------------------------------
+
+
+def guard_loops(session: Session, batch: int, *, clip: float, now: datetime | None = None) -> int:
+    """One transaction: each armed guard of a loop reads at most `batch` of the loop's learned-from
+    events after its cursor (applied `SETTLE_SECONDS` ago, as the challengers read them); a look
+    that fires rolls the loop back. The most events one guard read."""
+    until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
+    armed = (LoopRollout.guard_bound.is_not(None), LoopRollout.guard_window.is_not(None))
+    rollouts = session.scalars(take(session, select(LoopRollout).where(*armed).order_by(LoopRollout.loop_id)))
+    most = 0
+    for rollout in rollouts.all():
+        cursor = (rollout.guard_cursor_time, rollout.guard_cursor_event)
+        rows = events_after(session, rollout.loop_id, cursor, until, batch)
+        most = max(most, len(rows))
+        if not rows:
+            continue
+
+        def advance(event: LoopDecision, rollout: LoopRollout = rollout) -> None:
+            rollout.guard_cursor_time, rollout.guard_cursor_event = event.applied_at, event.event_id
+
+        fired = watch(rollout, scale_of(rollout, clip), [(d, d) for d in rows], advance)
+        if fired is None:
+            continue
+        loop = locked_loop(session, rollout.loop_id)  # the rollout row is held: the module's order
+        details = {to_camel(k): v for k, v in fired.items()}
+        restore(session, loop, rollout, trigger="guard", actor=WORKER, details=details)
+        listen(session, "after_commit", lambda _s, i=loop.id: theta_store.CACHE.forget(i), once=True)
+    return most
+
+
+# --- scores over time -----------------------------------------------------------------------------
+
+
+def _estimate(estimate: float | None, lower: float, upper: float, ess: float, events: int) -> dict[str, Any]:
+    return {
+        "estimate": estimate, "lower": lower, "upper": upper, "effectiveSampleSize": ess, "events": events
+    }  # fmt: skip
+
+
+def score_history(loops: Personalizer, owner: str, challenger_id: str | None = None) -> dict[str, Any]:
+    """`GET score-history`: every challenger of the loop (active or promoted; or the one asked for)
+    with its points, oldest first: both sides' estimate and interval at a time on the loop's log."""
+    loop = loops.loop(owner)
+    with transaction(loops.sessions) as session:
+        query = select(Challenger).where(Challenger.loop_id == loop.id)
+        if challenger_id is not None:
+            query = query.where(Challenger.id == challenger_id)
+        found = session.scalars(query.order_by(Challenger.created_at, Challenger.id)).all()
+        if challenger_id is not None and not found:
+            raise not_found(f"There is no challenger {challenger_id!r}.")
+        rows = rows_of(session, [c.id for c in found])
+        rollout = rollout_of(session, loop.id)
+        value = []
+        for c in found:
+            mine = rows[c.id]
+            points = [
+                {
+                    "logTime": iso_z(r.log_time or r.recorded_at),
+                    "loopVersion": r.log_version,
+                    "segment": s,
+                    "recordedAt": iso_z(r.recorded_at),
+                    "estimate": _estimate(r.estimate, r.lower, r.upper, r.effective_sample_size, r.events),
+                    "champion": _estimate(
+                        r.champion_estimate, r.champion_lower, r.champion_upper, float(r.events), r.events
+                    ),
+                }
+                for r, s in zip(mine, segments(mine), strict=True)
+            ]
+            value.append(
+                {"challengerId": c.id, "name": c.name, "arguments": c.arguments, "status": c.status,
+                 "createdAt": iso_z(c.created_at), "points": points}
+            )  # fmt: skip
+        return {
+            "championVersion": loop.version,
+            "rewardRange": [rollout.reward_low, rollout.reward_high],
+            "value": value,
+        }
