@@ -21,6 +21,7 @@ from service.idempotency.store import prune_expired
 from service.personalizer.challengers import learn_and_score as learn_loop_challengers
 from service.personalizer.logs import delete_expired_events
 from service.personalizer.multislot.events import apply_due_slot_rewards
+from service.personalizer.safe_rollout import guard_loops
 from service.personalizer.service import apply_due_rewards
 from service.policies.defaults import apply_due_defaults
 from service.policies.models import Policy
@@ -82,7 +83,8 @@ def test_every_batch_size_comes_from_settings(monkeypatch: pytest.MonkeyPatch) -
         "default_rewards": 7, "rollout": 6, "abandonment": 4, "retention": 3, "idempotency_keys": 3,
     }  # fmt: skip
     rollout = chores["rollout"].sweeps
-    sweeps = [learn_and_score, guard_champions, learn_loop_challengers]  # a loop's challengers: the third
+    # a loop's challengers, then its guard: the third and fourth
+    sweeps = [learn_and_score, guard_champions, learn_loop_challengers, guard_loops]
     assert [getattr(s, "func", s) for s in rollout] == sweeps
     # One chore per kind, serving both APIs: the Personalizer events' retention takes
     # PGS_RETENTION_BATCH too (it had a constant of its own, 5,000).
