@@ -211,3 +211,28 @@ def test_a_loops_scores_over_time(client: TestClient, loops: Personalizer) -> No
     after = client.get(f"{BASE}/score-history").json()["value"][0]["points"]
     assert after[-1]["segment"] == 1  # the board started afresh against the new champion
     assert after[-1]["estimate"]["events"] == 20
+
+
+def test_pgs_challengers_lists_the_loops(client: TestClient, loops: Personalizer) -> None:
+    """`pgs challengers --loop` (service/rollout/cli.py): the key's loop's challengers as /v1's table,
+    the arguments in the learner's column; 2 with a message for no target, or both."""
+    import argparse
+    import io
+
+    from service.rollout.cli import challengers as pgs_challengers
+
+    client.patch(f"{BASE}/safe-rollout", json={"confidence": 0.9})
+    client.post(f"{BASE}/challengers", json={"name": "b12", "arguments": "--cb_explore_adf -b 12"})
+    play(client, 10)
+    sweep(loops)
+    out, err = io.StringIO(), io.StringIO()
+    args = argparse.Namespace(policy_id=None, loop=True, url=None, api_key=None)
+    assert pgs_challengers(args, out=out, err=err, client=client) == 0
+    lines = out.getvalue().splitlines()
+    assert "rule lower_vs_upper, confidence 0.9, reward range [0, 1], auto-optimization off" in lines[0]
+    assert lines[1].split()[:3] == ["challenger", "learner", "events"]
+    assert lines[2].split()[:4] == ["b12", "--cb_explore_adf", "-b", "12"] and lines[2].split()[4] == "10"
+    for policy_id, loop in ((None, False), ("p", True)):
+        args = argparse.Namespace(policy_id=policy_id, loop=loop, url=None, api_key=None)
+        assert pgs_challengers(args, out=out, err=err, client=client) == 2
+    assert "give a POLICY_ID, or --loop" in err.getvalue()
