@@ -79,8 +79,8 @@ function describe(status, problem) {
  * fetch() a /v1 path; resolves to the parsed JSON (null for 204), rejects with ApiError.
  * AbortError is passed through untouched so that cancelled requests stay quiet.
  */
-export async function api(method, path, body, { signal } = {}) {
-  const headers = { Accept: "application/json", ...authHeaders() };
+export async function api(method, path, body, { signal, headers: extra } = {}) {
+  const headers = { Accept: "application/json", ...(extra || authHeaders()) };
   const init = { method, headers, signal, cache: "no-store" };
   if (body !== undefined) {
     headers["Content-Type"] = "application/json";
@@ -104,13 +104,22 @@ export async function api(method, path, body, { signal } = {}) {
     data = null;
   }
   if (!response.ok) {
-    const problem = data && typeof data === "object" ? data : { detail: data ? String(data).slice(0, 300) : "" };
+    let problem = data && typeof data === "object" ? data : { detail: data ? String(data).slice(0, 300) : "" };
+    if (problem.error && typeof problem.error === "object") {   // Personalizer's {error: {code, message}}
+      problem = { title: problem.error.code, detail: problem.error.message };
+    }
     throw new ApiError(response.status, problem, method, path);
   }
   return data;
 }
 
 export const get = (path, opts) => api("GET", path, undefined, opts);
+
+/** GET a Personalizer path: the same key, sent as Personalizer's Ocp-Apim-Subscription-Key. */
+export function personalizerGet(path, opts) {
+  const key = apiKey();
+  return api("GET", path, undefined, { ...opts, headers: key ? { "Ocp-Apim-Subscription-Key": key } : {} });
+}
 export const post = (path, body, opts) => api("POST", path, body, opts);
 export const del = (path, opts) => api("DELETE", path, undefined, opts);
 

@@ -1,10 +1,11 @@
 // The dashboard's entry point: wires the examples together, the API key field, and the
-// links #job=ID (watch a job) and #policy=ID (a policy's page; a Puck World policy is also
-// replayed), which can be bookmarked.
+// links #job=ID (watch a job), #policy=ID (a policy's page; a Puck World policy is also
+// replayed) and #loop (the API key's Personalizer loop), which can be bookmarked.
 
 import { apiKey, setApiKey } from "./api.js";
 import { initHello } from "./hello.js";
 import { initLists } from "./lists.js";
+import { initLoopView } from "./loop.js";
 import { initPolicyView } from "./policy.js";
 import { initReplay, isPuckWorld } from "./replay.js";
 import { initTraining } from "./training.js";
@@ -20,6 +21,7 @@ function showKeyState() {
 
 let lists = null;
 const policyView = initPolicyView();
+const loopView = initLoopView();
 const replay = initReplay();
 const training = initTraining({
   onWatch: (job) => {
@@ -39,6 +41,12 @@ lists = initLists({
 });
 
 function route({ scroll }) {
+  const loop = window.location.hash === "#loop";
+  if (!loop) loopView.hide();
+  else {
+    loopView.show();
+    if (scroll) document.getElementById("loop").scrollIntoView({ behavior: "smooth", block: "start" });
+  }
   const m = window.location.hash.match(/^#(job|policy)=([A-Za-z0-9_-]{1,64})$/);
   if (!m || m[1] !== "policy") policyView.hide();   // the address bar says what is open
   if (!m) return;
@@ -58,6 +66,7 @@ function keyChanged() {
   keyInput.classList.remove("needs-key");
   lists.refresh();
   policyView.refresh();   // a 401 or another key's 404 may be over
+  loopView.refresh();     // another key is another loop
   const job = training.current();
   if (job) training.watch(job.id);   // follow it again: with a key, by fetch streaming
 }

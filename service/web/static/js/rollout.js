@@ -13,7 +13,7 @@ const BAND_ALPHA = 0.16;     // a challenger's interval, under its line
 const CHAMPION_ALPHA = 0.12;
 const ROW_LABELS = ["", "", "events", "estimate", "champion", "ESS", "eligible"];
 
-function nameOf(c) {
+export function nameOf(c) {
   return c.name || shortId(c.challenger_id || c.id);
 }
 
@@ -43,14 +43,29 @@ function describeEvent(e, names) {
 }
 
 /**
- * The chart: x is the policy's version (the reward log's position, which every challenger's
- * points and every event share), y the reward range the bounds assume. Each challenger is a line
+ * The x-axis of a policy's chart: its versions (the reward log's position, which every
+ * challenger's points and every event share), up to the current one; an event's line sits just
+ * after the version it replaced.
+ */
+export function versionAxis(lastVersion) {
+  return {
+    point: (p) => p.log_version,
+    event: (e) => e.from_version + 0.5,
+    end: lastVersion,
+    left: (x) => `v${fmtInt(x)}`,
+    right: (x) => `policy version ${fmtInt(x)}`,
+  };
+}
+
+/**
+ * The chart: x is given by `axis` (versionAxis for a policy; a loop's is time: loop.js), y the
+ * reward range the bounds assume. Each challenger is a line
  * at its estimate over a band from its lower to its upper bound, broken where its scores started
  * afresh; the champion, scored beside each challenger over the same decisions, is the grey
  * dashed line and band; a promotion is a vertical line in the challenger's colour at the version
  * it replaced, a rollback a red one.
  */
-export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
+export function drawRolloutPlot(canvas, series, events, range, axis) {
   const { ctx, w, h } = fit(canvas);
   const c = colors();
   const m = { left: 52, right: 14, top: 22, bottom: 24 };
@@ -62,16 +77,16 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
   let points = 0;
   for (const s of series) {
     for (const p of s.points) {
-      xMin = Math.min(xMin, p.log_version);
-      xMax = Math.max(xMax, p.log_version);
+      xMin = Math.min(xMin, axis.point(p));
+      xMax = Math.max(xMax, axis.point(p));
       points += 1;
     }
   }
   for (const e of events) {
-    xMin = Math.min(xMin, e.from_version);
-    xMax = Math.max(xMax, e.to_version);
+    xMin = Math.min(xMin, Math.floor(axis.event(e)));
+    xMax = Math.max(xMax, Math.ceil(axis.event(e)));
   }
-  xMax = Math.max(xMax, lastVersion);
+  xMax = Math.max(xMax, axis.end);
   if (!Number.isFinite(xMin)) xMin = 0;
   if (xMax <= xMin) xMax = xMin + 1;
   canvas.dataset.series = String(series.filter((s) => s.points.length).length);
@@ -93,9 +108,9 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
   }
   ctx.textBaseline = "top";
   ctx.textAlign = "left";
-  ctx.fillText(`v${fmtInt(xMin)}`, m.left, m.top + ph + 6);
+  ctx.fillText(axis.left(xMin), m.left, m.top + ph + 6);
   ctx.textAlign = "right";
-  ctx.fillText(`policy version ${fmtInt(xMax)}`, m.left + pw, m.top + ph + 6);
+  ctx.fillText(axis.right(xMax), m.left + pw, m.top + ph + 6);
 
   if (!points) {
     ctx.fillStyle = c.muted;
@@ -119,8 +134,8 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
     ctx.fillStyle = color;
     ctx.globalAlpha = alpha;
     ctx.beginPath();
-    shown.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, X(p.log_version), Y(p[side].upper)));
-    for (let i = shown.length - 1; i >= 0; i--) ctx.lineTo(X(shown[i].log_version), Y(shown[i][side].lower));
+    shown.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, X(axis.point(p)), Y(p[side].upper)));
+    for (let i = shown.length - 1; i >= 0; i--) ctx.lineTo(X(axis.point(shown[i])), Y(shown[i][side].lower));
     ctx.closePath();
     ctx.fill();
     ctx.globalAlpha = 1;
@@ -133,12 +148,12 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
     ctx.lineWidth = width;
     ctx.setLineDash(dash);
     ctx.beginPath();
-    shown.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, X(p.log_version), Y(p[side].estimate)));
+    shown.forEach((p, i) => (i ? ctx.lineTo : ctx.moveTo).call(ctx, X(axis.point(p)), Y(p[side].estimate)));
     ctx.stroke();
     ctx.setLineDash([]);
     if (shown.length === 1) {
       ctx.beginPath();
-      ctx.arc(X(shown[0].log_version), Y(shown[0][side].estimate), 3, 0, 2 * Math.PI);
+      ctx.arc(X(axis.point(shown[0])), Y(shown[0][side].estimate), 3, 0, 2 * Math.PI);
       ctx.fill();
     }
   };
@@ -150,8 +165,8 @@ export function drawRolloutPlot(canvas, series, events, range, lastVersion) {
   // The promotions and rollbacks, where the champion changed, labelled above the plot.
   const byId = new Map(series.map((s) => [s.challenger_id, s]));
   let labelRight = -Infinity;
-  for (const e of [...events].sort((a, b) => a.from_version - b.from_version)) {
-    const x = Math.round(X(e.from_version + 0.5)) + 0.5;
+  for (const e of [...events].sort((a, b) => axis.event(a) - axis.event(b))) {
+    const x = Math.round(X(axis.event(e))) + 0.5;
     const promoted = e.kind === "promotion" ? byId.get(e.challenger_id) : null;
     const color = e.kind === "rollback" ? c.bad : promoted ? promoted.color : c.fg;
     ctx.strokeStyle = color;
@@ -195,7 +210,7 @@ export function initRolloutPanel() {
   function draw() {
     if (!state || el.body.hidden) return;
     const { scores, events } = state;
-    drawRolloutPlot(el.plot, state.series, events, scores.reward_range, scores.champion_version);
+    drawRolloutPlot(el.plot, state.series, events, scores.reward_range, versionAxis(scores.champion_version));
   }
 
   function render() {
