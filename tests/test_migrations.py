@@ -193,3 +193,34 @@ def test_the_arrays_by_output_migration_reorders_large_policies_and_back(
     assert r.status_code == 200, r.text
     restored = client.get(f"/v1/policies/{large}/theta").json()
     assert (restored["theta"], restored["learner_state"]) == (original["theta"], original["learner_state"])
+
+
+def test_the_loop_rollout_migration_gives_a_loop_with_challengers_its_row(
+    client: TestClient, database_url: str
+) -> None:
+    """0027 makes `loop_rollouts` a row for each loop with challengers, at the settings they were
+    scored under until then: lower_vs_upper, 0.95, no guard, the widest range a challenger had
+    widened its own to (each had one of its own before)."""
+    import sqlalchemy as sa
+
+    base = "/personalizer/v1.0"
+    made = [
+        client.post(f"{base}/challengers", json={"arguments": args}).json()["id"]
+        for args in ("--cb_explore_adf", "--cb_explore_adf -b 12")
+    ]
+    downgrade(database_url, "0026")
+    engine = create_engine(database_url)
+    challengers = sa.table("challengers", sa.column("id", sa.String()), sa.column("score", sa.JSON()))
+    with engine.begin() as conn:
+        assert "loop_rollouts" not in inspect(conn).get_table_names()
+        conn.execute(challengers.update().where(challengers.c.id == made[0]).values(score={"range": [-1, 1]}))
+    upgrade(database_url)
+    with engine.connect() as conn:
+        rows = conn.execute(
+            text("SELECT rule, confidence, reward_low, reward_high, reward_range_declared, guard_window "
+                 "FROM loop_rollouts")
+        ).all()  # fmt: skip
+    engine.dispose()
+    assert [tuple(r) for r in rows] == [("lower_vs_upper", 0.95, -1.0, 1.0, False, None)]
+    assert client.get(f"{base}/safe-rollout").json()["rewardRange"] == [-1.0, 1.0]
+    assert _diff(database_url) == []
