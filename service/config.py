@@ -119,35 +119,25 @@ class Settings(BaseSettings):
 
     # Safe rollout (service/rollout, docs/rollout.md): challengers learn and are scored off the log.
     rollout_batch: int = Field(
-        500,
-        ge=1,
-        le=100_000,
+        500, ge=1, le=100_000,
         description="Most rewarded decisions one transaction of the challengers' chore reads per challenger.",
     )
     rollout_weight_clip: float = Field(
-        10.0,
-        ge=1,
-        le=1e6,
+        10.0, ge=1, le=1e6,
         description="Importance weights pi/mu above this are cut to it, when challengers learn and are "
         "scored (docs/rollout.md says why).",
     )
     rollout_score_every: int = Field(
-        50,
-        ge=1,
-        le=1_000_000,
+        50, ge=1, le=1_000_000,
         description="A challenger's scores are recorded over time (GET .../score-history) every this many "
         "scored events ...",
     )
     rollout_score_seconds: float = Field(
-        60.0,
-        ge=0,
-        le=30 * 86_400,
+        60.0, ge=0, le=30 * 86_400,
         description="... or at the end of a chore's batch with new events, once its last record is this old.",
     )
     rollout_score_points: int = Field(
-        500,
-        ge=10,
-        le=100_000,
+        500, ge=10, le=100_000,
         description="Past this many records, every second one of a challenger's is deleted (the span kept).",
     )
     rollout_score_retention_days: float = Field(

@@ -211,3 +211,4 @@ def cancel_evaluation(session: Session, evaluation_id: str, *, caller: Caller) -
             f"Evaluation {evaluation_id} already {exc.status}; only a queued or running one can be cancelled."
         ) from None
     return evaluation, job
+
