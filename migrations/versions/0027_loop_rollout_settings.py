@@ -12,6 +12,7 @@ Create Date: 2026-12-25 02:00:00
 """
 
 from collections.abc import Sequence
+from datetime import UTC, datetime
 
 import sqlalchemy as sa
 from alembic import op
@@ -69,7 +70,7 @@ def _backfill() -> None:
         was = ranges.get(loop_id, (low, high))
         ranges[loop_id] = (min(was[0], float(low)), max(was[1], float(high)))
     if ranges:
-        now = sa.func.now()
+        now = datetime.now(UTC)  # aware: PostgreSQL's timestamptz and SQLite's text both get UTC
         for loop_id, (low, high) in ranges.items():
             conn.execute(
                 rollouts.insert().values(

@@ -17,7 +17,8 @@ maths (learning.py) on them: ``pi`` its served probability of the event's chosen
 logged probability (1 for an Apprentice or LoggingOnly event, which served the baseline: such events
 teach a challenger with ``w = pi`` and are not scored, as /v1's greedy decisions), the update
 `learning.learn` with the importance ``min(w, C)``, and the reward the one the loop learned from
-(`applied_reward`, a default reward included). Multi-slot events are not read.
+(`applied_reward`, a default reward included); and each filled slot of a multi-slot event, as the
+loop learns from it (service/personalizer/challenger_slots.py).
 
 **The cursor.** Each challenger reads the loop's events in `(applied_at, event_id)` order after its
 cursor, through the index on `applied_at` (no new index on the events, whose writes are the hot
@@ -47,6 +48,7 @@ from service.db import iso_z, take, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer import learning
 from service.personalizer import theta as theta_store
+from service.personalizer.challenger_slots import SlotDecision, slot_events_after
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
@@ -63,6 +65,7 @@ from service.personalizer.rollout import (
 )
 from service.personalizer.service import Personalizer
 from service.rl import ranking
+from service.rl.hashing import SparseRows
 from service.rl.policy import BoolArray
 from service.rollout.interface import (
     MAX_CHALLENGERS,
@@ -128,6 +131,14 @@ class LoopDecision:
         excluded = set(self.excluded)
         return np.array([str(a["id"]) not in excluded for a in self.actions])
 
+    def phi(self, maths: LoopMaths) -> SparseRows:
+        return learning.rows_of(maths, self.context, self.actions)
+
+
+Decision = LoopDecision | SlotDecision
+"""What a challenger reads: a single-slot rank event, or one slot of a multi-slot one
+(service/personalizer/challenger_slots.py)."""
+
 
 def maths_of(settings: dict[str, Any]) -> LoopMaths:
     """A challenger's settings (service/personalizer/rollout.py's SETTINGS) as the loop's maths."""
@@ -154,12 +165,12 @@ class LoopChallengerModel:
         self.baseline = float(settings["baseline_value"])
         self._rows: tuple[str, Any] | None = None  # the last event's phi: probability, then learn
 
-    def rows(self, decision: LoopDecision) -> Any:
+    def rows(self, decision: Decision) -> Any:
         if self._rows is None or self._rows[0] != decision.event_id:
-            self._rows = (decision.event_id, learning.rows_of(self.maths, decision.context, decision.actions))
+            self._rows = (decision.event_id, decision.phi(self.maths))
         return self._rows[1]
 
-    def probability(self, decision: LoopDecision) -> float:
+    def probability(self, decision: Decision) -> float:
         """``pi``: its served probability of the event's chosen action (learning.py's sampling)."""
         allowed = decision.allowed()
         z = ranking.scores(self.theta, self.rows(decision))
@@ -167,7 +178,7 @@ class LoopChallengerModel:
             pi = ranking.served_flat(z, np.array([0, z.shape[0]]), allowed, self.maths.exploration)
         return float(pi[decision.chosen])
 
-    def learn(self, decision: LoopDecision, weight: float) -> bool:
+    def learn(self, decision: Decision, weight: float) -> bool:
         allowed = decision.allowed()
         floor = ranking.shared_floor(self.maths.exploration, int(allowed.sum()))
         try:
@@ -232,7 +243,8 @@ def create(loops: Personalizer, owner: str, body: ChallengerContract, *, clip: f
             loop_id=loop.id, policy_id=None, name=body.name, arguments=body.arguments, settings=settings,
             learner=settings["learner"] or settings_to_json(learning.ARTICLE_RULE), min_probability=0.0,
             theta=theta, learner_state=state, version=0, auto_promote=False, status="active",
-            cursor_time=now, cursor_event="", learned=0, score={}, created_at=now, updated_at=now,
+            cursor_time=now, cursor_event="", slot_cursor_time=now, slot_cursor_event="", learned=0, score={},
+            created_at=now, updated_at=now,
         )  # fmt: skip
         session.add(challenger)
         session.flush()
@@ -447,25 +459,36 @@ def learn_and_score(
         if loop_id is None or loop_id in promoted or challenger.settings is None:
             continue
         rows = events_after(session, loop_id, (challenger.cursor_time, challenger.cursor_event), until, batch)
-        most = max(most, len(rows))
+        slotted = slot_events_after(
+            session, loop_id, (challenger.slot_cursor_time, challenger.slot_cursor_event), until, batch
+        )
+        most = max(most, len(rows), len(slotted))
+        # Both logs in one order, the time each was learned from (each log's cursor kept apart).
+        decisions: list[Decision] = sorted(
+            [*rows, *(d for e in slotted for d in e.slots)], key=lambda d: (d.applied_at, d.event_id)
+        )
         rollout = session.get(LoopRollout, loop_id)
         if rollout is None:  # made with every challenger since migration 0027 (which made the others')
             ensure(session, loop_id)
             rollout = session.get(LoopRollout, loop_id)
             assert rollout is not None
-        rewards = [d.reward for d in rows]
+        rewards = [d.reward for d in decisions]
         wider = range_holding(rollout.reward_low, rollout.reward_high, rewards)
-        if rows and not rollout.reward_range_declared and wider != (rollout.reward_low, rollout.reward_high):
+        if (
+            decisions
+            and not rollout.reward_range_declared
+            and wider != (rollout.reward_low, rollout.reward_high)
+        ):
             locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
             widen(rollout, rewards)  # a wider range: a new basis, every board afresh
         board, scale = _board(session, challenger, rollout, clip)
-        if rows:
+        if rows or slotted:
             basis = _basis(session, rollout)
             model = LoopChallengerModel(challenger.settings, challenger.theta, challenger.learner_state)
             recorder = ScoreRecorder(session, challenger, basis, scale, history or ScoreSchedule())
             version = session.scalar(select(PersonalizerLoop.version).where(PersonalizerLoop.id == loop_id))
             learned = 0
-            for d in rows:
+            for d in decisions:
                 learned += observe(model, board, scale, d)[1]
                 recorder.observe(board, version, d.applied_at)
             challenger.theta = theta_store.encode(model.theta)
@@ -473,7 +496,11 @@ def learn_and_score(
             challenger.settings = {**challenger.settings, "baseline_value": model.baseline}
             challenger.learned += learned
             challenger.version += 1
-            challenger.cursor_time, challenger.cursor_event = rows[-1].applied_at, rows[-1].event_id
+            if rows:
+                challenger.cursor_time, challenger.cursor_event = rows[-1].applied_at, rows[-1].event_id
+            if slotted:
+                challenger.slot_cursor_time = slotted[-1].applied_at
+                challenger.slot_cursor_event = slotted[-1].event_id
             challenger.updated_at = utcnow()
             challenger.score = {"basis": basis, "board": board.to_json()}
             recorder.close(board)

@@ -34,6 +34,9 @@ class Challenger(Base):
     settings: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # a loop's: what it would install
     cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())  # a loop's: the last event read
     cursor_event: Mapped[str | None] = mapped_column(String(256))
+    # A loop's: the last multi-slot event read, in the loop's multi-slot log (migration 0028).
+    slot_cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    slot_cursor_event: Mapped[str | None] = mapped_column(String(256))
     name: Mapped[str | None] = mapped_column(String(200))
     learner: Mapped[dict[str, Any]] = mapped_column(JSON)  # a LearnerSpec (service/learners.py)
     min_probability: Mapped[float] = mapped_column(Float, default=0.0)

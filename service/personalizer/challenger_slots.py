@@ -1,0 +1,105 @@
+"""A loop's multi-slot events as its challengers read them (service/personalizer/challengers.py):
+each filled slot of an event is one decision, as the loop learns from it
+(service/personalizer/multislot/events.py's `learn`), with the slot's own context (the event's, the
+slot's features and id: multislot/sampling.py's `slot_rows`), the actions it was sampled among
+(not excluded for it, not taken by a slot before it, as logged), its logged probability and the
+reward the loop learned from (`rewards[j]["applied"]`). A challenger's `pi` is its served
+probability of the slot's action over those same actions: conditional on the slots before it as
+they were filled, Vowpal Wabbit's per-slot treatment of the conditional contextual bandit. Its
+weights and scores are per slot; a slot left empty, or one not learned from, is not read.
+
+**The cursor** is the challengers' single-slot one's, on the multi-slot log: `(applied_at,
+event_id)` after the challenger's `slot_cursor_*` (migration 0028), through that log's index on
+`applied_at` (`ix_personalizer_slot_events_open`), up to the same settle time before now. An
+event's `applied_at` is set when its last slot is learned from, so an event is read whole, once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import or_, select
+from sqlalchemy.orm import Session
+
+from service.personalizer import learning
+from service.personalizer.learning import LoopMaths
+from service.personalizer.models import PersonalizerSlotEvent
+from service.personalizer.multislot import sampling
+from service.rl.hashing import HashedFeatures, SparseRows, flatten
+from service.rl.policy import BoolArray
+
+
+@dataclass(frozen=True)
+class SlotDecision:
+    """One filled, learned-from slot of a multi-slot event (offpolicy.py's `Logged`)."""
+
+    event_id: str  # the slot's key (the eventId and its position): unique, as a rank event's id
+    applied_at: datetime
+    context: list[dict[str, Any]]
+    actions: list[dict[str, Any]]
+    slot: dict[str, Any]
+    chosen: int
+    probability: float
+    learning_mode: str
+    reward: float
+
+    @property
+    def sampled(self) -> bool:
+        return self.learning_mode == learning.ONLINE
+
+    def allowed(self) -> BoolArray:
+        return sampling.allowed_mask(self.slot, len(self.actions))
+
+    def phi(self, maths: LoopMaths) -> SparseRows:
+        context = HashedFeatures.of(flatten(self.context))
+        actions = [HashedFeatures.of(flatten(a["features"])) for a in self.actions]
+        ids = [str(a["id"]) for a in self.actions]
+        return sampling.slot_rows(sampling.slot_featurizer(maths), context, actions, ids, self.slot)
+
+
+@dataclass(frozen=True)
+class SlotEvent:
+    """A learned-from multi-slot event: its place in the log (the cursor) and its slots to read."""
+
+    event_id: str
+    applied_at: datetime
+    slots: list[SlotDecision]
+
+
+def slot_events_after(
+    session: Session, loop_id: str, cursor: tuple[datetime | None, str | None], until: datetime, limit: int
+) -> list[SlotEvent]:
+    """At most `limit` learned-from multi-slot events of the loop after `cursor` in (applied_at,
+    event_id) order, applied by `until`, each with its filled slots that were learned from."""
+    e = PersonalizerSlotEvent
+    after, last = cursor
+    columns = (e.event_id, e.applied_at, e.context, e.actions, e.slots, e.rewards, e.learning_mode)
+    # `loop_id || ''`: the index on applied_at, as challengers.py's events_after says why.
+    query = select(*columns).where(
+        (e.loop_id + "") == loop_id, e.applied_at.is_not(None), e.applied_at <= until
+    )
+    if after is not None:
+        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
+    out = []
+    for r in session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)):
+        slots = []
+        for j, (slot, state) in enumerate(zip(r.slots, r.rewards, strict=True)):
+            if slot.get("chosen") is None or state.get("applied") is None:
+                continue
+            slots.append(
+                SlotDecision(
+                    sampling.slot_key(r.event_id, j),
+                    r.applied_at,
+                    r.context,
+                    r.actions,
+                    slot,
+                    int(slot["chosen"]),
+                    float(slot["probability"]),
+                    r.learning_mode,
+                    float(state["applied"]),
+                )
+            )
+        out.append(SlotEvent(r.event_id, r.applied_at, slots))
+    return out
