@@ -1,8 +1,10 @@
-"""A loop's challengers learn from its multi-slot events too: each challenger's cursor in the
-loop's multi-slot log (`slot_cursor_time`, `slot_cursor_event`: the `applied_at` and eventId of the
-last multi-slot event it read), beside its cursor in the single-slot log. NULL: none read yet; a
+"""A loop's challengers and its rollback guard read its multi-slot events too: each challenger's
+cursor in the loop's multi-slot log (`slot_cursor_time`, `slot_cursor_event`: the `applied_at` and
+eventId of the last multi-slot event it read), beside its cursor in the single-slot log, and the
+guard's (`loop_rollouts.guard_slot_cursor_time`, `guard_slot_cursor_event`). NULL: none read yet; a
 challenger made before this revision starts at the revision's time, as a new one starts at its
-creation (the events before it were never its to read). Nothing else changes.
+creation (the events before it were never its to read); an armed guard's starts where its single-slot one
+is. Nothing else changes.
 
 Revision ID: 0028
 Revises: 0027
@@ -25,6 +27,14 @@ def upgrade() -> None:
     with op.batch_alter_table("challengers", schema=None) as batch_op:
         batch_op.add_column(sa.Column("slot_cursor_time", sa.DateTime(timezone=True), nullable=True))
         batch_op.add_column(sa.Column("slot_cursor_event", sa.String(length=256), nullable=True))
+    op.add_column(
+        "loop_rollouts", sa.Column("guard_slot_cursor_time", sa.DateTime(timezone=True), nullable=True)
+    )
+    op.add_column("loop_rollouts", sa.Column("guard_slot_cursor_event", sa.String(length=256), nullable=True))
+    op.execute(
+        "UPDATE loop_rollouts SET guard_slot_cursor_time = guard_cursor_time, "
+        "guard_slot_cursor_event = guard_cursor_event"
+    )
     challengers = sa.table(
         "challengers",
         sa.column("loop_id", sa.String()),
@@ -40,6 +50,9 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("loop_rollouts", schema=None) as batch_op:
+        batch_op.drop_column("guard_slot_cursor_event")
+        batch_op.drop_column("guard_slot_cursor_time")
     with op.batch_alter_table("challengers", schema=None) as batch_op:
         batch_op.drop_column("slot_cursor_event")
         batch_op.drop_column("slot_cursor_time")

@@ -36,6 +36,7 @@ class SlotDecision:
     """One filled, learned-from slot of a multi-slot event (offpolicy.py's `Logged`)."""
 
     event_id: str  # the slot's key (the eventId and its position): unique, as a rank event's id
+    log_event: str  # its event's eventId: the multi-slot log's cursor
     applied_at: datetime
     context: list[dict[str, Any]]
     actions: list[dict[str, Any]]
@@ -91,6 +92,7 @@ def slot_events_after(
             slots.append(
                 SlotDecision(
                     sampling.slot_key(r.event_id, j),
+                    r.event_id,
                     r.applied_at,
                     r.context,
                     r.actions,

@@ -129,6 +129,7 @@ def install(
     if rollout is not None and kind == "promotion":
         arm(rollout, previous_lower)
         rollout.guard_cursor_time, rollout.guard_cursor_event = now, ""
+        rollout.guard_slot_cursor_time, rollout.guard_slot_cursor_event = now, ""
     elif rollout is not None:
         disarm(rollout)
     session.add(event)

@@ -28,7 +28,8 @@ from sqlalchemy.orm import Session
 
 from service.db import iso_z, take, transaction, utcnow
 from service.personalizer import theta as theta_store
-from service.personalizer.challengers import SETTLE_SECONDS, WORKER, LoopDecision, events_after
+from service.personalizer.challenger_slots import SlotDecision, slot_events_after
+from service.personalizer.challengers import SETTLE_SECONDS, WORKER, Decision, events_after
 from service.personalizer.errors import not_found
 from service.personalizer.rollout import ensure, locked_loop, locked_rollout, restore, rollout_of
 from service.personalizer.service import Personalizer
@@ -104,14 +105,26 @@ def guard_loops(session: Session, batch: int, *, clip: float, now: datetime | No
     for rollout in rollouts.all():
         cursor = (rollout.guard_cursor_time, rollout.guard_cursor_event)
         rows = events_after(session, rollout.loop_id, cursor, until, batch)
-        most = max(most, len(rows))
-        if not rows:
+        slot_cursor = (rollout.guard_slot_cursor_time, rollout.guard_slot_cursor_event)
+        slotted = slot_events_after(session, rollout.loop_id, slot_cursor, until, batch)
+        most = max(most, len(rows), len(slotted))
+        if not rows and not slotted:
             continue
+        if slotted:  # an event without a filled slot moves the cursor too
+            rollout.guard_slot_cursor_time = slotted[-1].applied_at
+            rollout.guard_slot_cursor_event = slotted[-1].event_id
+        decisions: list[Decision] = sorted(
+            [*rows, *(d for e in slotted for d in e.slots)], key=lambda d: (d.applied_at, d.event_id)
+        )
 
-        def advance(event: LoopDecision, rollout: LoopRollout = rollout) -> None:
-            rollout.guard_cursor_time, rollout.guard_cursor_event = event.applied_at, event.event_id
+        def advance(event: Decision, rollout: LoopRollout = rollout) -> None:
+            if isinstance(event, SlotDecision):
+                rollout.guard_slot_cursor_time = event.applied_at
+                rollout.guard_slot_cursor_event = event.log_event
+            else:
+                rollout.guard_cursor_time, rollout.guard_cursor_event = event.applied_at, event.event_id
 
-        fired = watch(rollout, scale_of(rollout, clip), [(d, d) for d in rows], advance)
+        fired = watch(rollout, scale_of(rollout, clip), [(d, d) for d in decisions], advance)
         if fired is None:
             continue
         loop = locked_loop(session, rollout.loop_id)  # the rollout row is held: the module's order

@@ -106,6 +106,9 @@ class LoopRollout(RolloutColumns, Base):
     )
     guard_cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
     guard_cursor_event: Mapped[str | None] = mapped_column(String(256))
+    # ... and in its multi-slot log (migration 0028).
+    guard_slot_cursor_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
+    guard_slot_cursor_event: Mapped[str | None] = mapped_column(String(256))
 
 
 class RolloutEvent(Base):

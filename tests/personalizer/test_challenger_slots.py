@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.db import transaction, utcnow
-from service.personalizer import challengers
+from service.personalizer import challengers, safe_rollout
 from service.personalizer import theta as theta_store
 from service.personalizer.challenger_slots import slot_events_after
 from service.personalizer.challengers import LoopChallengerModel
@@ -30,8 +30,9 @@ def sweep(loops: Personalizer) -> int:
         return challengers.learn_and_score(session, 10_000, clip=10.0, now=utcnow() + SOON)
 
 
-def play_slots(client: TestClient, n: int, *, start: int = 0) -> None:
-    """n multi-slot ranks over three slots, each slot rewarded 1 for its reader's best article."""
+def play_slots(client: TestClient, n: int, *, start: int = 0, reward: float | None = None) -> None:
+    """n multi-slot ranks over three slots, each slot rewarded `reward`, or 1 for its reader's best
+    article and 0 otherwise."""
     rng = np.random.default_rng(start)
     for t in range(start, start + n):
         reader = READERS[int(rng.integers(len(READERS)))]
@@ -39,6 +40,8 @@ def play_slots(client: TestClient, n: int, *, start: int = 0) -> None:
         assert answer.status_code == 201, answer.text
         served = {s["id"]: s["rewardActionId"] for s in answer.json()["slots"]}
         got = [1.0 if served[s] == BEST[reader][k] else 0.0 for k, s in enumerate(SLOTS)]
+        if reward is not None:
+            got = [reward] * len(SLOTS)
         body = {"reward": [{"slotId": s, "value": v} for s, v in zip(SLOTS, got, strict=True)]}
         assert client.post(f"{V11}/multislot/events/m{t}/reward", json=body).status_code == 204
 
@@ -102,3 +105,24 @@ def test_single_and_multi_slot_events_are_read_in_one_order_with_a_cursor_each(
         row = session.get(Challenger, made["id"])
         assert row is not None and (row.cursor_event, row.slot_cursor_event) == ("s3", "m4")
     assert sweep(loops) == 0
+
+
+def test_the_guard_watches_multi_slot_events_too(client: TestClient, loops: Personalizer) -> None:
+    """Every slot rewarded 1 before a forced promotion, 0 after: the first full window of 21 slots
+    (seven events) rolls the loop back."""
+    client.patch(f"{BASE}/safe-rollout", json={"rollbackGuard": {"window": 21}})
+    made = client.post(f"{BASE}/challengers", json={"arguments": "--cb_explore_adf -b 12"}).json()
+    play_slots(client, 10, reward=1.0)
+    sweep(loops)
+    client.post(f"{BASE}/challengers/{made['id']}/promote", json={"force": True})
+    play_slots(client, 6, start=10, reward=0.0)
+    sweep(loops)
+    with transaction(loops.sessions) as session:
+        safe_rollout.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
+    assert [e["kind"] for e in client.get(f"{BASE}/history").json()["value"]] == ["promotion"]
+    play_slots(client, 1, start=16, reward=0.0)
+    with transaction(loops.sessions) as session:
+        safe_rollout.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
+    rollback = client.get(f"{BASE}/history").json()["value"][0]
+    assert (rollback["kind"], rollback["trigger"]) == ("rollback", "guard")
+    assert rollback["details"]["windowUpper"] < rollback["details"]["previousChampionLower"]
