@@ -47,6 +47,8 @@ class ChallengerScore(Base):
     # batch of rewards is one update of the policy, one version).
     seq: Mapped[int] = mapped_column(Integer)
     log_version: Mapped[int] = mapped_column(Integer)  # the reward log's update_version: see the module
+    # A loop's point: the applied_at of the last event it read (None: a policy's; migration 0027).
+    log_time: Mapped[datetime | None] = mapped_column(UTCDateTime())
     segment: Mapped[str] = mapped_column(String(36))  # the board's key: a new one when it starts afresh
     events: Mapped[int] = mapped_column(Integer)
     estimate: Mapped[float | None] = mapped_column(Float)
@@ -89,6 +91,7 @@ class ScoreRecorder:
     segment: str = ""
     seq: int = 0
     _log_version: int | None = field(default=None, repr=False)
+    _log_time: datetime | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         stored = self.challenger.score or {}
@@ -111,8 +114,10 @@ class ScoreRecorder:
         if row is not None and row.segment == self.segment:
             self.last_events, self.last_at = row.events, row.recorded_at
 
-    def observe(self, board: Scoreboard, log_version: int | None) -> None:
-        self._log_version = log_version
+    def observe(self, board: Scoreboard, log_version: int | None, log_time: datetime | None = None) -> None:
+        """After a decision scored: `log_version` its place on a policy's log; a loop's is `log_time`
+        (the event's applied_at), its `log_version` the loop's version then."""
+        self._log_version, self._log_time = log_version, log_time
         if board.events - self.last_events >= self.schedule.every:
             self._record(board)
 
@@ -133,6 +138,7 @@ class ScoreRecorder:
                 challenger_id=self.challenger.id,
                 seq=self.seq + 1,
                 log_version=self._log_version or 0,
+                log_time=self._log_time,
                 segment=self.segment,
                 events=board.events,
                 estimate=mine["estimate"],
