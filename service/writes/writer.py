@@ -48,6 +48,8 @@ log = logging.getLogger("service.writer")
 Item = tuple[Write, "asyncio.Future[Outcome]", Fence | None]
 """An operation handed over, the future its request awaits, and its Idempotency-Key's fence."""
 A = TypeVar("A", bound=Answer)
+GATHER_TURNS = 8
+"""Loop turns a batch taken right after a commit waits for requests on their way (Batcher._run)."""
 
 
 class Writer:
@@ -160,10 +162,16 @@ class Batcher:
         while True:
             await self.wake.wait()
             self.wake.clear()
+            after_commit = False
             while self.pending:
-                # No batching window: the batch is what is waiting now, so a lone request is
-                # committed at once. The batch grows by itself while the previous one commits (the
-                # loop reads and hands over requests while COMMIT waits for the disk).
+                # A batch woken from idle is what is waiting now: a lone request is committed at
+                # once. Right after a commit, the requests it answered are still being written out
+                # and their clients' next ones read: a few loop turns let those join this batch
+                # (else the batches alternate between nearly all the clients and the few that
+                # came during the COMMIT, and each batch's fixed cost is paid twice as often).
+                if after_commit:
+                    await self._gather()
+                after_commit = True
                 batch = self._take()
                 self.running = len(batch)
                 try:
@@ -171,6 +179,14 @@ class Batcher:
                 finally:
                     self.running = 0
             self.idle.set()
+
+    async def _gather(self) -> None:
+        """Up to GATHER_TURNS turns of the loop, until a full batch waits (under overload a turn
+        runs many requests, and the writer must not fall behind them)."""
+        for _ in range(GATHER_TURNS):
+            if len(self.pending) >= self.writer.batch_max or self.pending_weight >= self.writer.batch_weight_max:
+                return
+            await asyncio.sleep(0)
 
     def _take(self) -> list[Item]:
         """The next transaction's operations: at most `batch_max` of them and `batch_weight_max`
