@@ -113,10 +113,27 @@ def serve_bare(port: int) -> None:
 
 
 def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((HOST, 0))
-        port: int = sock.getsockname()[1]
-        return port
+    """A free port of 127.0.0.1: the first free one of PGS_BENCH_PORTS (``8340-8359``) when it is
+    set, so that benches sharing a machine keep to their own ports, else one the system picks."""
+    span = os.environ.get("PGS_BENCH_PORTS", "")
+    candidates = [0]
+    if span:
+        low, _, high = span.partition("-")
+        candidates = list(range(int(low), int(high or low) + 1))
+    for candidate in candidates:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind((HOST, candidate))
+            except OSError:
+                continue
+            port: int = sock.getsockname()[1]
+        if candidate == 0 or port not in _GIVEN:
+            _GIVEN.add(port)
+            return port
+    raise RuntimeError(f"no free port in PGS_BENCH_PORTS={span}")
+
+
+_GIVEN: set[int] = set()  # ports handed out already: a server may not have bound its port yet
 
 
 def cpu_seconds(pid: int) -> float | None:

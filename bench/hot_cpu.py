@@ -30,6 +30,7 @@ import argparse
 import asyncio
 import cProfile
 import json
+import math
 import statistics
 import subprocess
 import tempfile
@@ -46,12 +47,18 @@ HERE = Path(__file__).resolve().parent.parent
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--concurrency", type=int, default=16, help="requests in flight (default 16)")
-    parser.add_argument("--requests", type=int, default=200, help="measured requests per client (default 200)")
+    parser.add_argument(
+        "--requests", type=int, default=200, help="measured requests per client (default 200)"
+    )
     parser.add_argument("--sizes", default="", help="parameter counts of sized policies, e.g. 100000")
     parser.add_argument("--rounds", type=int, default=3, help="rounds, the trees in turn (default 3)")
     parser.add_argument("--old-tree", type=Path, help="also run the checkout in DIR (its own .venv)")
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)  # a child: one run, JSON
-    parser.add_argument("--profile", type=Path, help="one run of this tree, its measured requests in a cProfile (CPU time) here")
+    parser.add_argument(
+        "--profile",
+        type=Path,
+        help="one run of this tree, its measured requests in a cProfile (CPU time) here",
+    )
     args = parser.parse_args(argv)
     if args.one or args.profile:
         workdir = Path(tempfile.mkdtemp(prefix="pgs-hot-cpu-"))
@@ -63,14 +70,18 @@ def main(argv: list[str] | None = None) -> None:
     results: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
     for round_ in range(args.rounds):
         # Each round the other tree first: a tree run first must not carry the cost of going first.
-        for name, tree in (list(trees.items()) if round_ % 2 == 0 else list(trees.items())[::-1]):
-            child = [str(tree / ".venv/bin/python"), str(Path(__file__).resolve()), "--one",
-                     "--concurrency", str(args.concurrency), "--requests", str(args.requests), "--sizes", args.sizes]  # fmt: skip
+        for name, tree in list(trees.items()) if round_ % 2 == 0 else list(trees.items())[::-1]:
+            child = [str(tree / ".venv/bin/python"), str(Path(__file__).resolve()), "--one", "--concurrency",
+                     str(args.concurrency), "--requests", str(args.requests), "--sizes", args.sizes]  # fmt: skip
             env = {**os.environ, "PYTHONPATH": str(tree)}
             out = subprocess.run(child, cwd=tree, env=env, check=True, capture_output=True, text=True).stdout
             results[name].append(json.loads(out.strip().splitlines()[-1]))
-            print(f"round {round_ + 1} {name}: " + ", ".join(f"{k} {v:.0f}" for k, v in results[name][-1].items()),
-                  f"(load {os.getloadavg()[0]:.1f})", file=sys.stderr, flush=True)  # fmt: skip
+            figures = ", ".join(f"{k} {v:.0f}" for k, v in results[name][-1].items())
+            print(
+                f"round {round_ + 1} {name}: {figures} (load {os.getloadavg()[0]:.1f})",
+                file=sys.stderr,
+                flush=True,
+            )
     print(f"us of CPU per request, medians of {args.rounds} rounds")
     for key in results["new"][0]:
         new = statistics.median(r[key] for r in results["new"])
@@ -99,10 +110,11 @@ async def _run(args: argparse.Namespace) -> dict[str, float]:
     await _measure(app, args, orjson.loads(created)["id"], {"state": [1.0]}, "hello", figures)
     for size in filter(None, args.sizes.split(",")):
         features = int(size) // 100 - 1
+        actions = [f"a{i}" for i in range(100)]
         spec = {"name": f"bench-{features}", "features": features, "feature_map": "identity", "bias": True,
-                "heads": [{"name": "action", "actions": [f"a{i}" for i in range(100)]}], "init": {"seed": 1}}  # fmt: skip
+                "heads": [{"name": "action", "actions": actions}], "init": {"seed": 1}}  # fmt: skip
         _, created = await _post(app, "/v1/policies", spec)
-        state = {"state": [round(0.5 + 0.4 * __import__("math").sin(i), 3) for i in range(features)]}
+        state = {"state": [round(0.5 + 0.4 * math.sin(i), 3) for i in range(features)]}
         await _measure(app, args, orjson.loads(created)["id"], state, size, figures)
     await lifespan.put({"type": "lifespan.shutdown"})
     await answers.get()

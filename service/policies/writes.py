@@ -215,6 +215,7 @@ class UnitOfWork:
         self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
         self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
+        self.rows: dict[str, dict[str, Any]] = {}  # each policy's columns but its arrays, as read
 
     def prefetch(
         self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
@@ -238,7 +239,8 @@ class UnitOfWork:
 
     def load_policies(self, policy_ids: list[str]) -> None:
         """The policies, their arrays from what the writer's connection kept where the row is
-        unchanged since (`KeptArrays`), else read."""
+        unchanged since (`KeptArrays`), else read; the policy itself kept where every column read
+        is as it was (`KeptArrays.live`)."""
         rows = repo.load_policies(self.sql, policy_ids)
         kept = KeptArrays.of(self.sql)
         self.keys = {row["id"]: KeptArrays.key(row) for row in rows}
@@ -246,6 +248,11 @@ class UnitOfWork:
         missing = [policy_id for policy_id, arrays in found.items() if arrays is None]
         read = repo.load_policy_arrays(self.sql, missing) if missing else {}
         for row in rows:
+            live = kept.live_policy(row) if found[row["id"]] is not None else None
+            self.rows[row["id"]] = dict(row)  # the columns as read, before the arrays join them
+            if live is not None:
+                self.policies[row["id"]] = live
+                continue
             arrays = found[row["id"]] or read[row["id"]]
             row.update(zip(repo.POLICY_ARRAYS, arrays, strict=True))
             self.policies[row["id"]] = LivePolicy.from_row(row)
@@ -285,6 +292,8 @@ class UnitOfWork:
             version, updated, *kinds = self.keys[p.id]
             key = (p.version, now, *kinds) if p.dirty else (version, updated, *kinds)
             kept.put(p.id, key, (p.theta, p.reward_model_weights, p.learner_state))
+            if not p.dirty:  # as read: the next batch that reads the same row may use it as it is
+                kept.live[p.id] = (self.rows[p.id], p)
 
 
 class KeptArrays:
@@ -305,6 +314,17 @@ class KeptArrays:
     def __init__(self) -> None:
         self.entries: OrderedDict[str, tuple[tuple[Any, ...], tuple[Any, Any, Any], int]] = OrderedDict()
         self.numbers = 0
+        # The `LivePolicy` a committed transaction left unchanged (no reward moved it), with the
+        # columns it was built from: a batch that reads the same columns again uses it as it is,
+        # its derived parts (maths, feature maps, floor, theta as plain floats) already made.
+        # Building it again from the row was a fifth of a small batch's time in the writer
+        # (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped with it.
+        self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
+
+    def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
+        """The kept policy of `row` if every column of `row` (all but the arrays) is as it was."""
+        entry = self.live.get(row["id"])
+        return entry[1] if entry is not None and entry[0] == row else None
 
     @classmethod
     def of(cls, sql: WriteSql) -> KeptArrays:
@@ -331,6 +351,7 @@ class KeptArrays:
         return entry[1]
 
     def put(self, policy_id: str, key: tuple[Any, ...], arrays: tuple[Any, Any, Any]) -> None:
+        self.live.pop(policy_id, None)  # the caller keeps the policy again if it is unchanged
         old = self.entries.pop(policy_id, None)
         if old is not None:
             self.numbers -= old[2]
@@ -341,7 +362,8 @@ class KeptArrays:
         self.entries[policy_id] = (key, arrays, size)
         self.numbers += size
         while self.numbers > self.MAX_NUMBERS and len(self.entries) > 1:
-            _, (_, _, dropped) = self.entries.popitem(last=False)
+            dropped_id, (_, _, dropped) = self.entries.popitem(last=False)
+            self.live.pop(dropped_id, None)
             self.numbers -= dropped
 
 

@@ -184,7 +184,10 @@ class Batcher:
         """Up to GATHER_TURNS turns of the loop, until a full batch waits (under overload a turn
         runs many requests, and the writer must not fall behind them)."""
         for _ in range(GATHER_TURNS):
-            if len(self.pending) >= self.writer.batch_max or self.pending_weight >= self.writer.batch_weight_max:
+            if (
+                len(self.pending) >= self.writer.batch_max
+                or self.pending_weight >= self.writer.batch_weight_max
+            ):
                 return
             await asyncio.sleep(0)
 

@@ -98,3 +98,28 @@ def test_the_writers_sqlite_connection_caches_what_it_keeps_and_goes_back_as_it_
     connection.commit()
     connection.close()
     assert raw.execute("PRAGMA cache_size").fetchone()[0] == -2000  # the pool's (SQLite's default)
+
+
+def test_a_column_changed_elsewhere_is_what_the_next_decision_uses(client: TestClient) -> None:
+    """The writer keeps the policy itself after batches that left it unchanged (KeptArrays.live);
+    a PATCH of a column without a new version (the exploration floor) is seen by the next decision."""
+    policy = make(client, init={"seed": 3})
+    body = {"state": STATE, "mode": "greedy"}
+    before = client.post(f"/v1/policies/{policy}/decisions", json=body).json()["heads"][0]["probabilities"]
+    client.post(f"/v1/policies/{policy}/decisions", json=body)  # a batch that finds the policy kept
+    assert min(before) < 0.3
+    r = client.patch(f"/v1/policies/{policy}", json={"min_probability": 0.3})
+    assert r.status_code == 200, r.text
+    after = client.post(f"/v1/policies/{policy}/decisions", json=body).json()["heads"][0]["probabilities"]
+    assert min(after) >= 0.3 - 1e-12
+
+
+def test_the_kept_policy_is_used_only_for_the_same_columns_and_dropped_with_its_arrays() -> None:
+    kept, policy = KeptArrays(), object()
+    row = {"id": "p", "version": 1, "updated_at": "t", "min_probability": 0.0}
+    kept.put("p", (1, "t", None, "none"), (np.zeros((2, 3)), None, None))
+    kept.live["p"] = (dict(row), policy)  # type: ignore[assignment]
+    assert kept.live_policy(dict(row)) is policy
+    assert kept.live_policy({**row, "min_probability": 0.1}) is None
+    kept.put("p", (2, "u", None, "none"), (np.zeros((2, 3)), None, None))  # the row written again
+    assert kept.live_policy(dict(row)) is None
