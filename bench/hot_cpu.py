@@ -71,8 +71,17 @@ def main(argv: list[str] | None = None) -> None:
     for round_ in range(args.rounds):
         # Each round the other tree first: a tree run first must not carry the cost of going first.
         for name, tree in list(trees.items()) if round_ % 2 == 0 else list(trees.items())[::-1]:
-            child = [str(tree / ".venv/bin/python"), str(Path(__file__).resolve()), "--one", "--concurrency",
-                     str(args.concurrency), "--requests", str(args.requests), "--sizes", args.sizes]  # fmt: skip
+            child = [
+                str(tree / ".venv/bin/python"),
+                str(Path(__file__).resolve()),
+                "--one",
+                "--concurrency",
+                str(args.concurrency),
+                "--requests",
+                str(args.requests),
+                "--sizes",
+                args.sizes,
+            ]
             env = {**os.environ, "PYTHONPATH": str(tree)}
             out = subprocess.run(child, cwd=tree, env=env, check=True, capture_output=True, text=True).stdout
             results[name].append(json.loads(out.strip().splitlines()[-1]))
