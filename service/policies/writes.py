@@ -251,6 +251,7 @@ class UnitOfWork:
             live = kept.live_policy(row) if found[row["id"]] is not None else None
             self.rows[row["id"]] = dict(row)  # the columns as read, before the arrays join them
             if live is not None:
+                live.dirty = False  # written by the transaction that kept it
                 self.policies[row["id"]] = live
                 continue
             arrays = found[row["id"]] or read[row["id"]]
@@ -292,8 +293,13 @@ class UnitOfWork:
             version, updated, *kinds = self.keys[p.id]
             key = (p.version, now, *kinds) if p.dirty else (version, updated, *kinds)
             kept.put(p.id, key, (p.theta, p.reward_model_weights, p.learner_state))
-            if not p.dirty:  # as read: the next batch that reads the same row may use it as it is
-                kept.live[p.id] = (self.rows[p.id], p)
+            # The columns as the next batch will read them if nothing else writes the row: as read,
+            # or with what this batch's UPDATE sets (write_policies); another value is a miss.
+            columns = self.rows[p.id]
+            if p.dirty:
+                written = {"version": p.version, "updated_at": now, "baseline_value": p.baseline_value}
+                columns = {**columns, **written}
+            kept.live[p.id] = (columns, p)
 
 
 class KeptArrays:
@@ -314,9 +320,9 @@ class KeptArrays:
     def __init__(self) -> None:
         self.entries: OrderedDict[str, tuple[tuple[Any, ...], tuple[Any, Any, Any], int]] = OrderedDict()
         self.numbers = 0
-        # The `LivePolicy` a committed transaction left unchanged (no reward moved it), with the
-        # columns it was built from: a batch that reads the same columns again uses it as it is,
-        # its derived parts (maths, feature maps, floor, theta as plain floats) already made.
+        # The `LivePolicy` as a committed transaction left it, with the columns it stands for (as
+        # read, and as that transaction wrote them): a batch that reads the same columns again uses
+        # it as it is, its derived parts (maths, feature maps, floor, theta as plain floats) made.
         # Building it again from the row was a fifth of a small batch's time in the writer
         # (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped with it.
         self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
