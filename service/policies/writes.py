@@ -323,8 +323,9 @@ class KeptArrays:
         # The `LivePolicy` as a committed transaction left it, with the columns it stands for (as
         # read, and as that transaction wrote them): a batch that reads the same columns again uses
         # it as it is, its derived parts (maths, feature maps, floor, theta as plain floats) made.
-        # Building it again from the row was a fifth of a small batch's time in the writer
-        # (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped with it.
+        # Building it again from the row took 28 us of the 200-300 us of CPU a batch of one
+        # decision costs (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped
+        # with it.
         self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
 
     def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
