@@ -215,6 +215,7 @@ class UnitOfWork:
         self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
         self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
+        self.rows: dict[str, dict[str, Any]] = {}  # each policy's columns but its arrays, as read
 
     def prefetch(
         self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
@@ -238,7 +239,8 @@ class UnitOfWork:
 
     def load_policies(self, policy_ids: list[str]) -> None:
         """The policies, their arrays from what the writer's connection kept where the row is
-        unchanged since (`KeptArrays`), else read."""
+        unchanged since (`KeptArrays`), else read; the policy itself kept where every column read
+        is as it was (`KeptArrays.live`)."""
         rows = repo.load_policies(self.sql, policy_ids)
         kept = KeptArrays.of(self.sql)
         self.keys = {row["id"]: KeptArrays.key(row) for row in rows}
@@ -246,6 +248,12 @@ class UnitOfWork:
         missing = [policy_id for policy_id, arrays in found.items() if arrays is None]
         read = repo.load_policy_arrays(self.sql, missing) if missing else {}
         for row in rows:
+            live = kept.live_policy(row) if found[row["id"]] is not None else None
+            self.rows[row["id"]] = dict(row)  # the columns as read, before the arrays join them
+            if live is not None:
+                live.dirty = False  # written by the transaction that kept it
+                self.policies[row["id"]] = live
+                continue
             arrays = found[row["id"]] or read[row["id"]]
             row.update(zip(repo.POLICY_ARRAYS, arrays, strict=True))
             self.policies[row["id"]] = LivePolicy.from_row(row)
@@ -285,6 +293,13 @@ class UnitOfWork:
             version, updated, *kinds = self.keys[p.id]
             key = (p.version, now, *kinds) if p.dirty else (version, updated, *kinds)
             kept.put(p.id, key, (p.theta, p.reward_model_weights, p.learner_state))
+            # The columns as the next batch will read them if nothing else writes the row: as read,
+            # or with what this batch's UPDATE sets (write_policies); another value is a miss.
+            columns = self.rows[p.id]
+            if p.dirty:
+                written = {"version": p.version, "updated_at": now, "baseline_value": p.baseline_value}
+                columns = {**columns, **written}
+            kept.live[p.id] = (columns, p)
 
 
 class KeptArrays:
@@ -305,6 +320,18 @@ class KeptArrays:
     def __init__(self) -> None:
         self.entries: OrderedDict[str, tuple[tuple[Any, ...], tuple[Any, Any, Any], int]] = OrderedDict()
         self.numbers = 0
+        # The `LivePolicy` as a committed transaction left it, with the columns it stands for (as
+        # read, and as that transaction wrote them): a batch that reads the same columns again uses
+        # it as it is, its derived parts (maths, feature maps, floor, theta as plain floats) made.
+        # Building it again from the row took 28 us of the 200-300 us of CPU a batch of one
+        # decision costs (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped
+        # with it.
+        self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
+
+    def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
+        """The kept policy of `row` if every column of `row` (all but the arrays) is as it was."""
+        entry = self.live.get(row["id"])
+        return entry[1] if entry is not None and entry[0] == row else None
 
     @classmethod
     def of(cls, sql: WriteSql) -> KeptArrays:
@@ -331,6 +358,7 @@ class KeptArrays:
         return entry[1]
 
     def put(self, policy_id: str, key: tuple[Any, ...], arrays: tuple[Any, Any, Any]) -> None:
+        self.live.pop(policy_id, None)  # the caller keeps the policy again if it is unchanged
         old = self.entries.pop(policy_id, None)
         if old is not None:
             self.numbers -= old[2]
@@ -341,7 +369,8 @@ class KeptArrays:
         self.entries[policy_id] = (key, arrays, size)
         self.numbers += size
         while self.numbers > self.MAX_NUMBERS and len(self.entries) > 1:
-            _, (_, _, dropped) = self.entries.popitem(last=False)
+            dropped_id, (_, _, dropped) = self.entries.popitem(last=False)
+            self.live.pop(dropped_id, None)
             self.numbers -= dropped
 
 
