@@ -12,9 +12,11 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.db import utcnow
+from service.personalizer.multislot.offline import evaluate_slot_events
 from service.personalizer.service import Personalizer
 from tests.personalizer.conftest import BASE, run_one
 from tests.personalizer.multislot_helpers import BEST, READERS, SLOTS, V11, reader_body, slot_events
+from tests.personalizer.multislot_log import END, SPECS, START, varied_slot_log
 
 ROUNDS = 160
 
@@ -107,3 +109,15 @@ def test_an_evaluation_of_a_single_slot_log_has_no_multi_slot_report(
     ).json()
     assert run_one(loops) == created["id"]
     assert "multiSlot" not in client.get(f"{BASE}/evaluations/{created['id']}").json()
+
+
+def test_all_slots_observed_mean_is_the_mean_reward_of_the_readable_events_only() -> None:
+    """A skipped event (its context unreadable) adds neither to the count nor to the rewards'
+    sum (until 2026-12-25 its rewards were summed and divided by the readable events' count)."""
+    events = varied_slot_log(300)
+    readable = [e for e in events if not math.isnan(e.context[0]["user"]["age"])]
+    assert 0 < len(readable) < len(events)  # the log has unreadable events (a NaN in the context)
+    every = evaluate_slot_events(iter(events), SPECS[:3], seed=1, start=START, end=END)["allSlots"]
+    assert every["events"] == len(readable) and every["skippedEvents"] == len(events) - len(readable)
+    rewards = [sum(r for r in e.rewards if r is not None) for e in readable]
+    assert every["observedMean"] == pytest.approx(sum(rewards) / len(readable), rel=1e-12)

@@ -5,11 +5,14 @@ window's size.
 `data/multislot_offline_a72f81a.json` is what main's `evaluate_slot_events` (commit a72f81a, the
 last to hold the window in a list) answered for the log of tests/personalizer/multislot_log.py
 (600 events: one to four slots, exclusions, empty slots, unreadable contexts, a theta, two learners).
+One answer of it was wrong and is corrected here, not in the file: its `allSlots.observedMean`
+summed the skipped events' rewards too (fixed 2026-12-25; tests/personalizer/test_multislot_offline.py).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import tracemalloc
 from collections.abc import Iterator
 from pathlib import Path
@@ -43,7 +46,12 @@ def _result(chunk: int) -> tuple[dict[str, Any], dict[str, Any]]:
     fixture = json.loads(FIXTURE.read_text())
     events = varied_slot_log(fixture["events"])
     new = evaluate_slot_events(iter(events), SPECS, seed=fixture["seed"], start=START, end=END, chunk=chunk)
-    return fixture["result"], json.loads(json.dumps(new))
+    readable = [e for e in events if not math.isnan(e.context[0]["user"]["age"])]
+    old = fixture["result"]  # its observedMean corrected: the readable events' rewards, added in order
+    old["allSlots"]["observedMean"] = sum(sum(r for r in e.rewards if r is not None) for e in readable) / len(
+        readable
+    )
+    return old, json.loads(json.dumps(new))
 
 
 def test_one_chunk_answers_what_the_in_memory_evaluation_answered_bit_for_bit() -> None:

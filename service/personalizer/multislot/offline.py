@@ -98,6 +98,7 @@ class _Slots:
     slot ``s``'s actions are ``offsets[s]:offsets[s + 1]`` of ``allowed``."""
 
     events: list[tuple[HashedFeatures, list[HashedFeatures], list[str]]]  # each readable event's
+    read: list[int]  # the readable events' indices among the chunk's
     slots: list[tuple[int, dict[str, Any]]]  # (its event, the slot as logged)
     position: list[int]
     offsets: list[int]
@@ -115,8 +116,8 @@ class _Slots:
 def _slots_of(events: Sequence[LoggedSlotEvent]) -> _Slots:
     """The filled slots of the events whose features can be read (an event with a FeatureError is
     skipped)."""
-    out = _Slots([], [], [], [0], [], [], [], [], [])
-    for event in events:
+    out = _Slots([], [], [], [], [0], [], [], [], [], [])
+    for i, event in enumerate(events):
         try:
             hashed = (
                 HashedFeatures.of(flatten(event.context)),
@@ -127,6 +128,7 @@ def _slots_of(events: Sequence[LoggedSlotEvent]) -> _Slots:
             continue
         e = len(out.events)
         out.events.append(hashed)
+        out.read.append(i)
         ids = hashed[2]
         for position, (slot, reward) in enumerate(zip(event.slots, event.rewards, strict=True)):
             if slot["chosen"] is None or reward is None:
@@ -204,9 +206,11 @@ class _AllSlots:
 
     def _score(self, taken: list[LoggedSlotEvent]) -> None:
         self.events += len(taken)
-        for event in taken:  # the events' rewards, readable or not (as before 2026-12-25)
-            self.reward_total += sum(r for r in event.rewards if r is not None)
         slots = _slots_of(taken)
+        # The readable events' rewards only: observedMean divides by their number (until 2026-12-25
+        # the skipped events' rewards were in the sum too).
+        for i in slots.read:
+            self.reward_total += sum(r for r in taken[i].rewards if r is not None)
         kept = len(slots.events)
         width = max(len(e.slots) for e in taken)  # of every event read, readable or not (as before)
         self.positions = max(self.positions, width)
