@@ -21,9 +21,8 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Hashable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
-from itertools import repeat
 from operator import itemgetter
 from typing import Any, TypeVar
 
@@ -31,6 +30,7 @@ import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from service.personalizer.offline_texts import loads, loads_all, mark_count, sentinel_text, served_of, split
 from service.rl.hashing import FeatureError, Featurizer, HashedFeatures, feature_hash, flatten
 from service.rl.policy import BoolArray, FloatArray, IntArray
 
@@ -107,15 +107,6 @@ LoggedRow = Sequence[Any]
 JSON ones as their texts (str or bytes)."""
 
 
-def loads(text: str | bytes) -> Any:
-    """A JSON text of the log. The standard library's reader where orjson's refuses (NaN and
-    Infinity, which ``json.dumps`` writes): ``flatten`` then refuses those features, as before."""
-    try:
-        return orjson.loads(text)
-    except orjson.JSONDecodeError:
-        return json.loads(text)
-
-
 @dataclass
 class ActionSet:
     """An offered action set (one text of the log's `actions`): ids, hashed features, groups."""
@@ -131,12 +122,19 @@ class ActionSet:
 
 @dataclass(frozen=True)
 class Context:
-    """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``."""
+    """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``;
+    a form's (offline_texts.py) have ``slots``: where its text's numbers go in ``values``, in order."""
 
     shape: Shape
     shape_index: int
-    hashes: list[int]
-    values: list[float]
+    hashes: NDArray[np.uint64]
+    values: FloatArray
+    slots: IntArray = field(default_factory=lambda: _NO_SLOTS)
+
+
+_NO_SLOTS: IntArray = np.zeros(0, dtype=np.int64)
+_NO_FORM = object()
+"""A form kept as unusable (not the common shape): its texts are read whole."""
 
 
 @dataclass
@@ -224,36 +222,35 @@ class EventReader:
     def __init__(self, window_start: datetime, day: timedelta, *, served: bool) -> None:
         self.window_start, self.day, self.want_served = window_start, day, served
         self.ids: dict[str, int] = {}
-        self._contexts = _Kept(KEPT)
+        self._contexts = _Kept(KEPT)  # by text: the contexts read whole
+        self._forms = _Kept(KEPT)  # by form (offline_texts.py): a Context with slots, or _NO_FORM
         self._action_sets = _Kept(KEPT)
         self._allowed = _Kept(KEPT)
-        self._served = _Kept(KEPT)
         self._shapes = _Kept(KEPT)
         self._names: dict[str, dict[str, int]] = {}
         self._action_set_count = self._shape_count = 0  # numbers that a cleared cache does not reuse
 
     def chunk(self, rows: EventRows) -> tuple[Chunk | None, int]:
         """The chunk of the rows' readable events, and how many were not (FeatureError: skipped)."""
+        texts = rows.context
+        cut = split(texts)
+        forms, readable = (cut.forms, cut.readable.tolist()) if cut is not None else ((), ())
         kept: list[int] = []
         contexts: list[Context] = []
         action_sets: list[ActionSet] = []
-        sizes: list[int] = []
-        allowed: list[bool] = []
-        groups: list[int] = []
-        served: list[float] = []
-        hashes: list[int] = []
-        values: list[float] = []
-        widths: list[int] = []
-        # The loop of every event: lookups and appends only (a text seen before is not read again).
-        known_contexts, known_actions = self._contexts, self._action_sets
-        known_allowed, known_served, want_served = self._allowed, self._served, self.want_served
-        for i, (context_text, actions_text, excluded_text, ranking_text) in enumerate(
-            zip(rows.context, rows.actions, rows.excluded, rows.ranking, strict=True)
-        ):
+        allowed: list[BoolArray] = []
+        # The loop of every event: lookups and appends only (a form or a text seen before is not read again).
+        known_forms, known_contexts = self._forms, self._contexts
+        known_actions, known_allowed = self._action_sets, self._allowed
+        for i, (actions_text, excluded_text) in enumerate(zip(rows.actions, rows.excluded, strict=True)):
             try:  # the context first, then the actions, as the loop reads a rank request
-                context = known_contexts.get(context_text) or known_contexts.put(
-                    context_text, self._context(context_text)
-                )
+                context: Any = None
+                if cut is not None and readable[i]:
+                    form = forms[i]
+                    context = known_forms.get(form) or known_forms.put(form, self._form(form))
+                if context is None or context is _NO_FORM:
+                    text = texts[i]
+                    context = known_contexts.get(text) or known_contexts.put(text, self._context(text))
                 action_set = known_actions.get(actions_text) or known_actions.put(
                     actions_text, self._action_set(actions_text)
                 )
@@ -262,41 +259,43 @@ class EventReader:
             kept.append(i)
             contexts.append(context)
             action_sets.append(action_set)
-            sizes.append(len(action_set.ids))
             if action_set.groups is None:
-                action_set.groups = [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids]
-            groups.extend(action_set.groups)
-            key = (excluded_text, action_set.index)
-            allowed.extend(
-                known_allowed.get(key) or known_allowed.put(key, _allowed(excluded_text, action_set))
-            )
-            if want_served:
-                key = (ranking_text, action_set.index)
-                served.extend(
-                    known_served.get(key) or known_served.put(key, _served(ranking_text, action_set))
+                action_set.groups = np.array(
+                    [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids], dtype=np.int64
                 )
-            hashes.extend(context.hashes)
-            values.extend(context.values)
-            widths.append(len(context.hashes))
+            key = (excluded_text, action_set.index)
+            mask = known_allowed.get(key)
+            allowed.append(
+                mask if mask is not None else known_allowed.put(key, _allowed(excluded_text, action_set))
+            )
         skipped = len(rows) - len(kept)
         if not kept:
             return None, skipped
         pick: Callable[[Sequence[Any]], Sequence[Any]] = (
             (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept])
         )
+        sizes = np.array([len(a.ids) for a in action_sets], dtype=np.int64)
         offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+        groups = np.concatenate([a.groups for a in action_sets])
+        context_offsets = np.concatenate(([0], np.cumsum([len(c.hashes) for c in contexts]))).astype(np.int64)
+        context_values = np.concatenate([c.values for c in contexts])
+        if cut is not None:
+            _fill_slots(context_values, context_offsets, contexts, cut.starts[np.array(kept, dtype=np.int64)],
+                        cut.numbers)  # fmt: skip
         return Chunk(
             offsets=offsets,
-            allowed=np.array(allowed, dtype=np.bool_),
-            groups=np.array(groups, dtype=np.int64),
-            served=np.array(served, dtype=np.float64) if self.want_served else None,
+            allowed=np.concatenate(allowed),
+            groups=groups,
+            served=served_of(loads_all(pick(rows.ranking)), self.ids, groups, sizes)
+            if self.want_served
+            else None,
             chosen=offsets[:-1] + np.array(pick(rows.chosen), dtype=np.int64),
             rewards=np.array(pick(rows.reward), dtype=np.float64),
             probability=np.array(pick(rows.probability), dtype=np.float64),
             day=self._days(pick(rows.created_at)),
-            context_hashes=np.array(hashes, dtype=np.uint64),
-            context_values=np.array(values, dtype=np.float64),
-            context_offsets=np.concatenate(([0], np.cumsum(widths))).astype(np.int64),
+            context_hashes=np.concatenate([c.hashes for c in contexts]),
+            context_values=context_values,
+            context_offsets=context_offsets,
             contexts=contexts,
             action_sets=action_sets,
         ), skipped
@@ -312,6 +311,7 @@ class EventReader:
         return np.array([(t - start) // day for t in created], dtype=np.int64)  # type: ignore[operator]
 
     def _context(self, text: str | bytes) -> Context:
+        """A context read whole (its text parsed)."""
         obj = loads(text)
         grouped = self._features(obj)
         if grouped is None:  # a shape `_features` does not read: flatten's own reading
@@ -321,16 +321,59 @@ class EventReader:
                 for ns, h, v in zip(hf.namespaces, hf.hashes, hf.values, strict=True)
             }
         shape = tuple((ns, len(h)) for ns, (h, _) in grouped.items())
+        return Context(
+            shape,
+            self._shape_index(shape),
+            np.array([x for h, _ in grouped.values() for x in h], dtype=np.uint64),
+            np.array([x for _, v in grouped.values() for x in v], dtype=np.float64),
+        )
+
+    def _form(self, form: str | bytes) -> Context | object:
+        """A form's context (offline_texts.py), its slots found by reading it with two sets of numbers,
+        1, 2, 3... and -1, -2, -3...: the features whose values change are the slots, in the order the
+        numbers say. _NO_FORM when its texts are to be read whole: not the common shape
+        (`_features`), or a number that is no feature's value (a key given twice, a mark in a string)."""
+        count = mark_count(form)
+        read = []
+        for sign in (1, -1):
+            try:
+                obj = orjson.loads(sentinel_text(form, [sign * (j + 1) for j in range(count)]))
+            except orjson.JSONDecodeError:
+                return _NO_FORM
+            grouped = self._features(obj)
+            if grouped is None:
+                return _NO_FORM
+            read.append((
+                tuple((ns, len(h)) for ns, (h, _) in grouped.items()),
+                [x for h, _ in grouped.values() for x in h],
+                [x for _, v in grouped.values() for x in v],
+            ))  # fmt: skip
+        (shape, hashes, values), (other_shape, _, other_values) = read
+        if shape != other_shape:
+            return _NO_FORM
+        slots = [-1] * count
+        for at, (x, y) in enumerate(zip(values, other_values, strict=True)):
+            if x != y:
+                j = int(x) - 1
+                if not (x == j + 1 and y == -x and 0 <= j < count and slots[j] < 0):
+                    return _NO_FORM
+                slots[j] = at
+        if -1 in slots:
+            return _NO_FORM
+        return Context(
+            shape,
+            self._shape_index(shape),
+            np.array(hashes, dtype=np.uint64),
+            np.array(values, dtype=np.float64),
+            np.array(slots, dtype=np.int64),
+        )
+
+    def _shape_index(self, shape: Shape) -> int:
         index = self._shapes.get(shape)
         if index is None:
             self._shape_count += 1
             index = self._shapes.put(shape, self._shape_count)
-        return Context(
-            shape,
-            index,
-            [x for h, _ in grouped.values() for x in h],
-            [x for _, v in grouped.values() for x in v],
-        )
+        return index
 
     def _features(self, obj: Any) -> dict[str, tuple[list[int], list[float]]] | None:
         """``flatten`` then ``HashedFeatures.of``, for a list of objects (or one) whose values are
@@ -390,19 +433,24 @@ def utc_datetime(value: datetime | str) -> datetime:
     return value if isinstance(value, datetime) else datetime.fromisoformat(value).replace(tzinfo=UTC)
 
 
-def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> list[bool]:
+def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> BoolArray:
     excluded = set(loads(excluded_text))
-    return [a not in excluded for a in action_set.ids]
+    return np.array([a not in excluded for a in action_set.ids], dtype=np.bool_)
 
 
-def _served(ranking_text: str | bytes, action_set: ActionSet) -> list[float]:
-    """The ranking's probability of each offered action (0 for one it does not list)."""
-    ranking = loads(ranking_text)  # map and itemgetter: C loops (a ranking is new in most events)
-    by_id = dict(zip(map(str, map(_ID, ranking)), map(float, map(_PROBABILITY, ranking)), strict=True))
-    return list(map(by_id.get, action_set.ids, repeat(0.0, len(action_set.ids))))
-
-
-_ID, _PROBABILITY = itemgetter("id"), itemgetter("probability")
+def _fill_slots(
+    values: FloatArray, offsets: IntArray, contexts: list[Context], starts: IntArray, numbers: FloatArray
+) -> None:
+    """Puts each event's own numbers (``numbers[starts[i]:]``, as many as its context has slots) into
+    its context's slots of the chunk's flat ``values`` (event i's: from ``offsets[i]``)."""
+    counts = np.array([c.slots.shape[0] for c in contexts], dtype=np.int64)
+    total = int(counts.sum())
+    if not total:
+        return
+    first = np.repeat(np.cumsum(counts) - counts, counts)  # each slot's first index among its event's
+    within = np.arange(total, dtype=np.int64) - first
+    slots = np.concatenate([c.slots for c in contexts])
+    values[np.repeat(offsets[:-1], counts) + slots] = numbers[np.repeat(starts, counts) + within]
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,11 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
 
 from service.personalizer.offline import YOUNG_COLLECTIONS_EVERY, CandidateSpec, evaluate_events
-from service.personalizer.offline_events import EventReader, EventRows, LoggedEvent
+from service.personalizer.offline_events import _NO_FORM, EventReader, EventRows, LoggedEvent
 from service.rl.hashing import FeatureError, HashedFeatures, flatten
 
 START = datetime(2026, 3, 1, tzinfo=UTC)
@@ -67,7 +68,7 @@ def test_a_context_is_read_as_flatten_and_hashed_features_read_it() -> None:
                 reader._context(text)
             continue
         got = reader._context(text)
-        assert (got.shape, got.hashes, got.values) == want, context
+        assert (got.shape, got.hashes.tolist(), got.values.tolist()) == want, context
         read += 1
     assert read > 2500
     fast = sum(reader._features(c) is not None for c in contexts)  # the common shape, read without flatten
@@ -148,3 +149,86 @@ def test_an_evaluation_collects_its_young_garbage_less_often_and_puts_the_thresh
     evaluate_events(events, [spec], seed=1, start=START, end=START + timedelta(days=30), should_stop=watch)
     assert seen and set(seen) == {max(YOUNG_COLLECTIONS_EVERY, before[0])}
     assert gc.get_threshold() == before
+
+
+def _rows(contexts: list[Any], rankings: list[Any] | None = None) -> EventRows:
+    """Rows of these context texts (str or bytes, as given), each offering the actions x, y, z."""
+    n = len(contexts)
+    actions = orjson.dumps([{"id": i, "features": [{"topic": i}]} for i in ("x", "y", "z")]).decode()
+    return EventRows(
+        created_at=[START] * n, context=contexts, actions=[actions] * n, excluded=["[]"] * n,
+        ranking=rankings or ["[]"] * n, chosen=[0] * n, probability=[0.5] * n, reward=[1.0] * n,
+    )  # fmt: skip
+
+
+# Texts orjson does not write but a log might hold: what a context's form cannot stand for.
+_ODD_TEXTS = [
+    '{"a":1,"b":2,"a":3}',  # a key twice: its first number lands nowhere
+    '{"k\\\\":5,"s":"x\\":7,"}',  # escapes: a string with ": in it
+    '{"s":"x\\":7,"}',
+    '{"u":{"a":1e-400,"b":2}}',  # reads as zero
+    '{"u":{"a":1e400}}',  # not finite
+    '{"a":-0.0,"b":0e5,"c":0.5}',
+    '{"a" : 1.5, "b":2}',  # spaces: the first number stays in the form
+    '{"u":{"a":18446744073709551617,"b":1}}',  # beyond orjson's integers
+    '[{"u":{"v":{"w":1}}}]',  # deeper than the common shape
+    '{"t":[1,2.5,0],"n":3}',
+]
+
+
+def test_contexts_as_orjson_writes_them_are_read_from_their_forms_as_flatten_reads_them() -> None:
+    """Texts of the rank path (orjson) whose numbers differ share a form, read once; whatever the
+    text (zeros, escapes, a key twice, str and bytes), the chunk holds flatten's features."""
+    rng = random.Random(8)
+    contexts = [_context(rng) for _ in range(2000)]
+    texts: list[Any] = []
+    for k, context in enumerate(contexts):
+        try:
+            text = orjson.dumps(context)
+        except TypeError:  # an integer beyond 64 bits: the rank path writes it with json.dumps
+            text = json.dumps(context, separators=(",", ":")).encode()
+        texts.append(text if k % 3 else text.decode())
+    texts += _ODD_TEXTS * 3
+    texts += [orjson.dumps([{"u": {"age": rng.random(), "kind": "ab"[k % 2]}}]) for k in range(300)]
+    reader = EventReader(START, timedelta(days=1), served=False)
+    for lo in range(0, len(texts), 250):
+        for batch in (
+            texts[lo : lo + 250],
+            [t if isinstance(t, bytes) else t.encode() for t in texts[lo : lo + 250]],
+        ):
+            chunk, skipped = reader.chunk(_rows(batch))
+            assert chunk is not None
+            read = 0
+            for text in batch:
+                try:
+                    want = _grouped(HashedFeatures.of(flatten(json.loads(text))))
+                except FeatureError:
+                    continue
+                assert _grouped(chunk.context_of(read)) == want, text
+                read += 1
+            assert read == chunk.n and skipped == len(batch) - read
+    forms = [c for c in reader._forms.values() if hasattr(c, "slots") and c.slots.size]
+    assert len(forms) > 100  # the fast reading was used: forms with numbers of their own
+    age_kind = [c for c in forms if [ns for ns, _ in c.shape] == ["u"] and c.shape[0][1] == 2]
+    assert age_kind  # the 300 contexts of one shape: a form each for "a" and "b", and their str twins
+    assert reader._form('{"s":"x\\\x01,"}') is _NO_FORM  # from {"s":"x\\":7,"}: a mark in a string
+
+
+def test_a_ranking_gives_each_offered_action_its_probability_as_a_lookup_of_its_ids_would() -> None:
+    """Any order, an action left out (0), an id given twice (its last), an id not offered, a number
+    as an id (read as its text), str and bytes."""
+    rng = random.Random(9)
+    rankings: list[Any] = []
+    for k in range(500):
+        ids: list[Any] = rng.sample(["x", "y", "z", "w"], rng.randint(0, 4))
+        ids += rng.sample(ids, rng.randint(0, len(ids)))  # some twice
+        ids = [1 if i == "w" and k % 7 == 0 else i for i in ids]
+        ranking = [{"id": i, "probability": rng.choice([0.0, 1.0, 1, rng.random()])} for i in ids]
+        rankings.append(orjson.dumps(ranking) if k % 2 else orjson.dumps(ranking).decode())
+    reader = EventReader(START, timedelta(days=1), served=True)
+    contexts = [orjson.dumps({"a": rng.random()}).decode() for _ in rankings]
+    chunk, _ = reader.chunk(_rows(contexts, rankings))
+    assert chunk is not None and chunk.served is not None
+    for i, text in enumerate(rankings):
+        by_id = {str(r["id"]): float(r["probability"]) for r in json.loads(text)}
+        assert chunk.served[3 * i : 3 * i + 3].tolist() == [by_id.get(a, 0.0) for a in ("x", "y", "z")]
