@@ -23,14 +23,23 @@ import json
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
-from operator import itemgetter
+from itertools import chain, repeat
+from operator import attrgetter, itemgetter
 from typing import Any, TypeVar
 
 import numpy as np
 import orjson
 from numpy.typing import NDArray
 
-from service.personalizer.offline_texts import loads, loads_all, mark_count, sentinel_text, served_of, split
+from service.personalizer.offline_texts import (
+    Split,
+    loads,
+    loads_all,
+    mark_count,
+    sentinel_text,
+    served_of,
+    split,
+)
 from service.rl.hashing import FeatureError, Featurizer, HashedFeatures, feature_hash, flatten
 from service.rl.policy import BoolArray, FloatArray, IntArray
 
@@ -107,7 +116,7 @@ LoggedRow = Sequence[Any]
 JSON ones as their texts (str or bytes)."""
 
 
-@dataclass
+@dataclass(eq=False)
 class ActionSet:
     """An offered action set (one text of the log's `actions`): ids, hashed features, groups."""
 
@@ -115,26 +124,27 @@ class ActionSet:
     """Its own number in this evaluation (a key of the chunk's groups and of the sides)."""
     ids: list[str]
     features: list[HashedFeatures]
-    groups: list[int] | None = None
+    groups: IntArray | None = None
     """The reward model's group of each action (its id's index in order of first use), set when an
     event that offers it is first kept."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Context:
     """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``;
     a form's (offline_texts.py) have ``slots``: where its text's numbers go in ``values``, in order."""
 
     shape: Shape
     shape_index: int
-    hashes: NDArray[np.uint64]
-    values: FloatArray
-    slots: IntArray = field(default_factory=lambda: _NO_SLOTS)
+    hashes: list[int]
+    values: list[float]
+    slots: list[int] = field(default_factory=list)
 
 
-_NO_SLOTS: IntArray = np.zeros(0, dtype=np.int64)
 _NO_FORM = object()
 """A form kept as unusable (not the common shape): its texts are read whole."""
+_SEEN_ONCE = object()
+"""A form seen once: its text was read whole (a form is read when it comes again)."""
 
 
 @dataclass
@@ -223,7 +233,7 @@ class EventReader:
         self.window_start, self.day, self.want_served = window_start, day, served
         self.ids: dict[str, int] = {}
         self._contexts = _Kept(KEPT)  # by text: the contexts read whole
-        self._forms = _Kept(KEPT)  # by form (offline_texts.py): a Context with slots, or _NO_FORM
+        self._forms = _Kept(KEPT)  # by form (offline_texts.py): a Context with slots, _NO_FORM or _SEEN_ONCE
         self._action_sets = _Kept(KEPT)
         self._allowed = _Kept(KEPT)
         self._shapes = _Kept(KEPT)
@@ -232,56 +242,50 @@ class EventReader:
 
     def chunk(self, rows: EventRows) -> tuple[Chunk | None, int]:
         """The chunk of the rows' readable events, and how many were not (FeatureError: skipped)."""
-        texts = rows.context
-        cut = split(texts)
-        forms, readable = (cut.forms, cut.readable.tolist()) if cut is not None else ((), ())
-        kept: list[int] = []
-        contexts: list[Context] = []
-        action_sets: list[ActionSet] = []
-        allowed: list[BoolArray] = []
-        # The loop of every event: lookups and appends only (a form or a text seen before is not read again).
-        known_forms, known_contexts = self._forms, self._contexts
-        known_actions, known_allowed = self._action_sets, self._allowed
-        for i, (actions_text, excluded_text) in enumerate(zip(rows.actions, rows.excluded, strict=True)):
-            try:  # the context first, then the actions, as the loop reads a rank request
-                context: Any = None
-                if cut is not None and readable[i]:
-                    form = forms[i]
-                    context = known_forms.get(form) or known_forms.put(form, self._form(form))
-                if context is None or context is _NO_FORM:
-                    text = texts[i]
-                    context = known_contexts.get(text) or known_contexts.put(text, self._context(text))
-                action_set = known_actions.get(actions_text) or known_actions.put(
-                    actions_text, self._action_set(actions_text)
-                )
+        n = len(rows)
+        cut = split(rows.context)
+        # Every event's lookups at once, C loops over the columns: its context's form, its action set
+        # and its mask of excluded actions, each seen before. The events that miss one (or whose
+        # numbers their form cannot take) are read below, in order, as the loop reads a rank request.
+        contexts: list[Any] = list(map(self._forms.get, cut.forms)) if cut is not None else [None] * n
+        action_sets: list[Any] = list(map(self._action_sets.get, rows.actions))
+        allowed: list[Any] = list(map(self._allowed.get, zip(rows.excluded, rows.actions, strict=True)))
+        found = _are(contexts, Context) & _are(action_sets, ActionSet) & _are(allowed, np.ndarray)
+        if cut is not None:
+            found &= cut.readable
+        keep = np.ones(n, dtype=np.bool_)
+        for i in np.flatnonzero(~found).tolist():
+            try:
+                contexts[i], action_sets[i] = self._read(rows, cut, i)
             except FeatureError:
+                keep[i] = False
                 continue
-            kept.append(i)
-            contexts.append(context)
-            action_sets.append(action_set)
+            action_set = action_sets[i]
             if action_set.groups is None:
                 action_set.groups = np.array(
                     [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids], dtype=np.int64
                 )
-            key = (excluded_text, action_set.index)
-            mask = known_allowed.get(key)
-            allowed.append(
-                mask if mask is not None else known_allowed.put(key, _allowed(excluded_text, action_set))
-            )
-        skipped = len(rows) - len(kept)
-        if not kept:
+            key = (rows.excluded[i], rows.actions[i])
+            mask = self._allowed.get(key)
+            allowed[i] = mask if mask is not None else self._allowed.put(key, _allowed(key[0], action_set))
+        kept = np.flatnonzero(keep)
+        skipped = n - len(kept)
+        if not len(kept):
             return None, skipped
         pick: Callable[[Sequence[Any]], Sequence[Any]] = (
-            (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept])
+            (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept.tolist()])
         )
-        sizes = np.array([len(a.ids) for a in action_sets], dtype=np.int64)
-        offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
-        groups = np.concatenate([a.groups for a in action_sets])
-        context_offsets = np.concatenate(([0], np.cumsum([len(c.hashes) for c in contexts]))).astype(np.int64)
-        context_values = np.concatenate([c.values for c in contexts])
+        contexts, action_sets, allowed = pick(contexts), pick(action_sets), pick(allowed)  # type: ignore[assignment]
+        sizes = np.fromiter(map(len, map(_IDS, action_sets)), np.int64, len(kept))
+        offsets = np.zeros(len(kept) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        groups = np.concatenate(list(map(_GROUPS, action_sets)))
+        context_offsets = np.zeros(len(kept) + 1, dtype=np.int64)
+        np.cumsum(np.fromiter(map(len, map(_HASHES, contexts)), np.int64, len(kept)), out=context_offsets[1:])
+        width = int(context_offsets[-1])
+        context_values = np.fromiter(chain.from_iterable(map(_VALUES, contexts)), np.float64, width)
         if cut is not None:
-            _fill_slots(context_values, context_offsets, contexts, cut.starts[np.array(kept, dtype=np.int64)],
-                        cut.numbers)  # fmt: skip
+            _fill_slots(context_values, context_offsets, contexts, cut.starts[kept], cut.numbers)
         return Chunk(
             offsets=offsets,
             allowed=np.concatenate(allowed),
@@ -293,12 +297,30 @@ class EventReader:
             rewards=np.array(pick(rows.reward), dtype=np.float64),
             probability=np.array(pick(rows.probability), dtype=np.float64),
             day=self._days(pick(rows.created_at)),
-            context_hashes=np.concatenate([c.hashes for c in contexts]),
+            context_hashes=np.fromiter(chain.from_iterable(map(_HASHES, contexts)), np.uint64, width),
             context_values=context_values,
             context_offsets=context_offsets,
             contexts=contexts,
             action_sets=action_sets,
         ), skipped
+
+    def _read(self, rows: EventRows, cut: Split | None, i: int) -> tuple[Context, ActionSet]:
+        """Event i's context (from its form, else read whole) and action set, each kept for the next
+        texts; FeatureError for one that cannot be read."""
+        context: Any = None
+        if cut is not None and cut.readable[i]:
+            form = cut.forms[i]
+            context = self._forms.get(form)
+            if context is None:  # a form seen once is not read: many are never seen again (an id in them)
+                self._forms.put(form, _SEEN_ONCE)
+            elif context is _SEEN_ONCE:
+                context = self._forms.put(form, self._form(form))
+        if not isinstance(context, Context):
+            text = rows.context[i]
+            context = self._contexts.get(text) or self._contexts.put(text, self._context(text))
+        text = rows.actions[i]
+        action_set = self._action_sets.get(text) or self._action_sets.put(text, self._action_set(text))
+        return context, action_set
 
     def _days(self, created: Sequence[datetime] | Sequence[str]) -> IntArray:
         """Each time's whole days since the window's start (UTC days from its start)."""
@@ -324,8 +346,8 @@ class EventReader:
         return Context(
             shape,
             self._shape_index(shape),
-            np.array([x for h, _ in grouped.values() for x in h], dtype=np.uint64),
-            np.array([x for _, v in grouped.values() for x in v], dtype=np.float64),
+            [x for h, _ in grouped.values() for x in h],
+            [x for _, v in grouped.values() for x in v],
         )
 
     def _form(self, form: str | bytes) -> Context | object:
@@ -360,13 +382,7 @@ class EventReader:
                 slots[j] = at
         if -1 in slots:
             return _NO_FORM
-        return Context(
-            shape,
-            self._shape_index(shape),
-            np.array(hashes, dtype=np.uint64),
-            np.array(values, dtype=np.float64),
-            np.array(slots, dtype=np.int64),
-        )
+        return Context(shape, self._shape_index(shape), hashes, values, slots)
 
     def _shape_index(self, shape: Shape) -> int:
         index = self._shapes.get(shape)
@@ -433,6 +449,14 @@ def utc_datetime(value: datetime | str) -> datetime:
     return value if isinstance(value, datetime) else datetime.fromisoformat(value).replace(tzinfo=UTC)
 
 
+def _are(objects: list[Any], kind: type) -> BoolArray:
+    return np.fromiter(map(isinstance, objects, repeat(kind)), np.bool_, len(objects))
+
+
+_IDS, _GROUPS = attrgetter("ids"), attrgetter("groups")
+_HASHES, _VALUES, _SLOTS = attrgetter("hashes"), attrgetter("values"), attrgetter("slots")
+
+
 def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> BoolArray:
     excluded = set(loads(excluded_text))
     return np.array([a not in excluded for a in action_set.ids], dtype=np.bool_)
@@ -443,13 +467,13 @@ def _fill_slots(
 ) -> None:
     """Puts each event's own numbers (``numbers[starts[i]:]``, as many as its context has slots) into
     its context's slots of the chunk's flat ``values`` (event i's: from ``offsets[i]``)."""
-    counts = np.array([c.slots.shape[0] for c in contexts], dtype=np.int64)
+    counts = np.fromiter(map(len, map(_SLOTS, contexts)), np.int64, len(contexts))
     total = int(counts.sum())
     if not total:
         return
     first = np.repeat(np.cumsum(counts) - counts, counts)  # each slot's first index among its event's
     within = np.arange(total, dtype=np.int64) - first
-    slots = np.concatenate([c.slots for c in contexts])
+    slots = np.fromiter(chain.from_iterable(map(_SLOTS, contexts)), np.int64, total)
     values[np.repeat(offsets[:-1], counts) + slots] = numbers[np.repeat(starts, counts) + within]
 
 

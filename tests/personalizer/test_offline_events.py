@@ -68,7 +68,7 @@ def test_a_context_is_read_as_flatten_and_hashed_features_read_it() -> None:
                 reader._context(text)
             continue
         got = reader._context(text)
-        assert (got.shape, got.hashes.tolist(), got.values.tolist()) == want, context
+        assert (got.shape, got.hashes, got.values) == want, context
         read += 1
     assert read > 2500
     fast = sum(reader._features(c) is not None for c in contexts)  # the common shape, read without flatten
@@ -177,8 +177,9 @@ _ODD_TEXTS = [
 
 
 def test_contexts_as_orjson_writes_them_are_read_from_their_forms_as_flatten_reads_them() -> None:
-    """Texts of the rank path (orjson) whose numbers differ share a form, read once; whatever the
-    text (zeros, escapes, a key twice, str and bytes), the chunk holds flatten's features."""
+    """Texts of the rank path (orjson) whose numbers differ share a form, read once it comes again;
+    whatever the text (zeros, escapes, a key twice, str and bytes), the chunk holds flatten's
+    features."""
     rng = random.Random(8)
     contexts = [_context(rng) for _ in range(2000)]
     texts: list[Any] = []
@@ -192,10 +193,8 @@ def test_contexts_as_orjson_writes_them_are_read_from_their_forms_as_flatten_rea
     texts += [orjson.dumps([{"u": {"age": rng.random(), "kind": "ab"[k % 2]}}]) for k in range(300)]
     reader = EventReader(START, timedelta(days=1), served=False)
     for lo in range(0, len(texts), 250):
-        for batch in (
-            texts[lo : lo + 250],
-            [t if isinstance(t, bytes) else t.encode() for t in texts[lo : lo + 250]],
-        ):
+        as_bytes = [t if isinstance(t, bytes) else t.encode() for t in texts[lo : lo + 250]]
+        for batch in (texts[lo : lo + 250], as_bytes, texts[lo : lo + 250], as_bytes):  # each form twice
             chunk, skipped = reader.chunk(_rows(batch))
             assert chunk is not None
             read = 0
@@ -207,7 +206,7 @@ def test_contexts_as_orjson_writes_them_are_read_from_their_forms_as_flatten_rea
                 assert _grouped(chunk.context_of(read)) == want, text
                 read += 1
             assert read == chunk.n and skipped == len(batch) - read
-    forms = [c for c in reader._forms.values() if hasattr(c, "slots") and c.slots.size]
+    forms = [c for c in reader._forms.values() if getattr(c, "slots", None)]
     assert len(forms) > 100  # the fast reading was used: forms with numbers of their own
     age_kind = [c for c in forms if [ns for ns, _ in c.shape] == ["u"] and c.shape[0][1] == 2]
     assert age_kind  # the 300 contexts of one shape: a form each for "a" and "b", and their str twins
