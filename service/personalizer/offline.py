@@ -21,8 +21,8 @@ Candidates (`kind`):
   applyFromEvaluation installs what was learned (service/personalizer/apply_evaluation.py).
 
 Two passes, memory flat in the window's size. Pass 1 reads the events in order (the log's rows,
-their JSON as texts: service/personalizer/offline_events.py parses and hashes each distinct text
-once and lays a chunk's contexts flat), scores every candidate on a chunk of them (a fixed theta
+their JSON as texts: service/personalizer/offline_events.py parses and hashes each distinct text,
+or context's form, once and lays a chunk's contexts flat), scores every candidate on a chunk of them (a fixed theta
 by numpy calls per group of events alike; a learner event by event, learning as it goes), adds
 them to the reward model's sums, and spills the chunk's arrays to disk
 (service/evaluation/spool.py): per event the model's features, reward, mu and day, per offered

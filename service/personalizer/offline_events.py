@@ -1,12 +1,14 @@
 """The logged events as Personalizer's offline evaluation reads them (service/personalizer/offline.py):
-columns of the log's JSON texts turned into one chunk's arrays, each distinct text parsed and
-hashed once per evaluation.
+columns of the log's JSON texts turned into one chunk's arrays, each distinct text (or context's
+form) parsed and hashed once per evaluation.
 
 A rank event's context, actions, excluded ids and ranking are JSON texts in the log. An application
 offers the same actions again and again (their text, parsed and hashed, is kept with its action ids
-and the reward model's groups), excludes the same ones, and often sends the same context; what is
-new in an event (a number in its context, its own ranking) is parsed and hashed alone, with the
-names' hashes kept. A chunk's contexts are laid end to end in two flat arrays (their hashes and
+and the reward model's groups), excludes the same ones, and sends contexts that differ in their
+numbers: a context whose form (the text without its numbers: offline_texts.py) was read takes its
+features from it, and what is new in an event (another form, its own ranking) is parsed and hashed
+alone, with the names' hashes kept. A chunk's lookups are C loops over its columns; the events that
+miss one are read one by one. A chunk's contexts are laid end to end in two flat arrays (their hashes and
 values, each context's features grouped by namespace as ``HashedFeatures.of`` groups them), so that
 the reward model's columns and a fixed theta's scores are numpy calls per chunk (per group of
 events sharing a context shape and an action set), not per event.

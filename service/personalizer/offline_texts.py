@@ -4,8 +4,9 @@ numbers of its contexts by one regex, and the probabilities of its rankings by n
 Contexts. Every event of a log may have a context of its own, yet an application's contexts mostly
 differ in their numbers: the same keys and strings, another age. `split` cuts the texts of a chunk
 (one regex over them laid end to end) into each text's *form*, the text with each number that is
-an object member's value replaced by a mark, and those numbers. A form is read once
-(`EventReader._form`): where each of its marks lands among the context's hashed features. A text
+an object member's value replaced by a mark, and those numbers. A form that comes a second time
+is read once (`EventReader._form`): where each of its marks lands among the context's hashed
+features (a form seen once, as one holding a user's id, is not: its text is read whole). A text
 whose form is known then has its features without being parsed: the form's, with its own numbers
 in their places. The regex marks a number only after ``":`` (a key's end, in a text without
 escapes) and before ``,`` or ``}``: a whole JSON number, an object member's value, as orjson writes
@@ -16,10 +17,13 @@ that reads as zero or not finite (``1e-400``, ``1e400``), a text with a backslas
 could put ``":`` inside a string), a form that is not the common shape.
 
 Rankings. A ranking lists ``{"id", "probability"}`` in served order (chosen first, then by
-probability: no two events need share an order), so each one is parsed (orjson), and the matching
-of its ids to the event's offered actions is numpy over the chunk: `served_of` gives what a
+probability: no two events need share an order), so each one is parsed (orjson, in one C loop
+over the chunk's), and the matching of its ids to the event's offered actions is numpy over the
+chunk (one sort and one search, not a dict per event): `served_of` gives what a
 per-event ``dict(zip(ids, probabilities))`` looked up for each offered id gave (0 where the ranking
-does not list it, an id listed twice its last probability).
+does not list it, an id listed twice its last probability). (Cutting the rankings at their
+numbers by a regex too, the pieces between them naming the ids, was measured slower than orjson:
+2.4 against 1.6 us an event, 2026-12-25.)
 """
 
 from __future__ import annotations
