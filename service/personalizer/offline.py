@@ -22,9 +22,9 @@ Candidates (`kind`):
 
 Two passes, memory flat in the window's size. Pass 1 reads the events in order (the log's rows,
 their JSON as texts: service/personalizer/offline_events.py parses and hashes each distinct text,
-or context's form, once and lays a chunk's contexts flat), scores every candidate on a chunk of them (a fixed theta
-by numpy calls per group of events alike; a learner event by event, learning as it goes), adds
-them to the reward model's sums, and spills the chunk's arrays to disk
+or context's form, once and lays a chunk's contexts flat), scores every candidate on a chunk of
+them (a fixed theta by numpy calls per group of events alike; a learner event by event, learning
+as it goes), adds them to the reward model's sums, and spills the chunk's arrays to disk
 (service/evaluation/spool.py): per event the model's features, reward, mu and day, per offered
 action its group and each candidate's pi. Pass 2 replays them: the reward model's q, the weights,
 DR's control variate, the sums, the bootstrap, the days.
