@@ -1,12 +1,14 @@
 """The logged events as Personalizer's offline evaluation reads them (service/personalizer/offline.py):
-columns of the log's JSON texts turned into one chunk's arrays, each distinct text parsed and
-hashed once per evaluation.
+columns of the log's JSON texts turned into one chunk's arrays, each distinct text (or context's
+form) parsed and hashed once per evaluation.
 
 A rank event's context, actions, excluded ids and ranking are JSON texts in the log. An application
 offers the same actions again and again (their text, parsed and hashed, is kept with its action ids
-and the reward model's groups), excludes the same ones, and often sends the same context; what is
-new in an event (a number in its context, its own ranking) is parsed and hashed alone, with the
-names' hashes kept. A chunk's contexts are laid end to end in two flat arrays (their hashes and
+and the reward model's groups), excludes the same ones, and sends contexts that differ in their
+numbers: a context whose form (the text without its numbers: offline_texts.py) was read takes its
+features from it, and what is new in an event (another form, its own ranking) is parsed and hashed
+alone, with the names' hashes kept. A chunk's lookups are C loops over its columns; the events that
+miss one are read one by one. A chunk's contexts are laid end to end in two flat arrays (their hashes and
 values, each context's features grouped by namespace as ``HashedFeatures.of`` groups them), so that
 the reward model's columns and a fixed theta's scores are numpy calls per chunk (per group of
 events sharing a context shape and an action set), not per event.
@@ -21,16 +23,25 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Hashable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
-from itertools import repeat
-from operator import itemgetter
+from itertools import chain, repeat
+from operator import attrgetter, itemgetter
 from typing import Any, TypeVar
 
 import numpy as np
 import orjson
 from numpy.typing import NDArray
 
+from service.personalizer.offline_texts import (
+    Split,
+    loads,
+    loads_all,
+    mark_count,
+    sentinel_text,
+    served_of,
+    split,
+)
 from service.rl.hashing import FeatureError, Featurizer, HashedFeatures, feature_hash, flatten
 from service.rl.policy import BoolArray, FloatArray, IntArray
 
@@ -107,16 +118,7 @@ LoggedRow = Sequence[Any]
 JSON ones as their texts (str or bytes)."""
 
 
-def loads(text: str | bytes) -> Any:
-    """A JSON text of the log. The standard library's reader where orjson's refuses (NaN and
-    Infinity, which ``json.dumps`` writes): ``flatten`` then refuses those features, as before."""
-    try:
-        return orjson.loads(text)
-    except orjson.JSONDecodeError:
-        return json.loads(text)
-
-
-@dataclass
+@dataclass(eq=False)
 class ActionSet:
     """An offered action set (one text of the log's `actions`): ids, hashed features, groups."""
 
@@ -124,19 +126,27 @@ class ActionSet:
     """Its own number in this evaluation (a key of the chunk's groups and of the sides)."""
     ids: list[str]
     features: list[HashedFeatures]
-    groups: list[int] | None = None
+    groups: IntArray | None = None
     """The reward model's group of each action (its id's index in order of first use), set when an
     event that offers it is first kept."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Context:
-    """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``."""
+    """A context's features, grouped by namespace: ``shape``'s counts split ``hashes`` and ``values``;
+    a form's (offline_texts.py) have ``slots``: where its text's numbers go in ``values``, in order."""
 
     shape: Shape
     shape_index: int
     hashes: list[int]
     values: list[float]
+    slots: list[int] = field(default_factory=list)
+
+
+_NO_FORM = object()
+"""A form kept as unusable (not the common shape): its texts are read whole."""
+_SEEN_ONCE = object()
+"""A form seen once: its text was read whole (a form is read when it comes again)."""
 
 
 @dataclass
@@ -224,82 +234,95 @@ class EventReader:
     def __init__(self, window_start: datetime, day: timedelta, *, served: bool) -> None:
         self.window_start, self.day, self.want_served = window_start, day, served
         self.ids: dict[str, int] = {}
-        self._contexts = _Kept(KEPT)
+        self._contexts = _Kept(KEPT)  # by text: the contexts read whole
+        self._forms = _Kept(KEPT)  # by form (offline_texts.py): a Context with slots, _NO_FORM or _SEEN_ONCE
         self._action_sets = _Kept(KEPT)
         self._allowed = _Kept(KEPT)
-        self._served = _Kept(KEPT)
         self._shapes = _Kept(KEPT)
         self._names: dict[str, dict[str, int]] = {}
         self._action_set_count = self._shape_count = 0  # numbers that a cleared cache does not reuse
 
     def chunk(self, rows: EventRows) -> tuple[Chunk | None, int]:
         """The chunk of the rows' readable events, and how many were not (FeatureError: skipped)."""
-        kept: list[int] = []
-        contexts: list[Context] = []
-        action_sets: list[ActionSet] = []
-        sizes: list[int] = []
-        allowed: list[bool] = []
-        groups: list[int] = []
-        served: list[float] = []
-        hashes: list[int] = []
-        values: list[float] = []
-        widths: list[int] = []
-        # The loop of every event: lookups and appends only (a text seen before is not read again).
-        known_contexts, known_actions = self._contexts, self._action_sets
-        known_allowed, known_served, want_served = self._allowed, self._served, self.want_served
-        for i, (context_text, actions_text, excluded_text, ranking_text) in enumerate(
-            zip(rows.context, rows.actions, rows.excluded, rows.ranking, strict=True)
-        ):
-            try:  # the context first, then the actions, as the loop reads a rank request
-                context = known_contexts.get(context_text) or known_contexts.put(
-                    context_text, self._context(context_text)
-                )
-                action_set = known_actions.get(actions_text) or known_actions.put(
-                    actions_text, self._action_set(actions_text)
-                )
+        n = len(rows)
+        cut = split(rows.context)
+        # Every event's lookups at once, C loops over the columns: its context's form, its action set
+        # and its mask of excluded actions, each seen before. The events that miss one (or whose
+        # numbers their form cannot take) are read below, in order, as the loop reads a rank request.
+        contexts: list[Any] = list(map(self._forms.get, cut.forms)) if cut is not None else [None] * n
+        action_sets: list[Any] = list(map(self._action_sets.get, rows.actions))
+        allowed: list[Any] = list(map(self._allowed.get, zip(rows.excluded, rows.actions, strict=True)))
+        found = _are(contexts, Context) & _are(action_sets, ActionSet) & _are(allowed, np.ndarray)
+        if cut is not None:
+            found &= cut.readable
+        keep = np.ones(n, dtype=np.bool_)
+        for i in np.flatnonzero(~found).tolist():
+            try:
+                contexts[i], action_sets[i] = self._read(rows, cut, i)
             except FeatureError:
+                keep[i] = False
                 continue
-            kept.append(i)
-            contexts.append(context)
-            action_sets.append(action_set)
-            sizes.append(len(action_set.ids))
+            action_set = action_sets[i]
             if action_set.groups is None:
-                action_set.groups = [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids]
-            groups.extend(action_set.groups)
-            key = (excluded_text, action_set.index)
-            allowed.extend(
-                known_allowed.get(key) or known_allowed.put(key, _allowed(excluded_text, action_set))
-            )
-            if want_served:
-                key = (ranking_text, action_set.index)
-                served.extend(
-                    known_served.get(key) or known_served.put(key, _served(ranking_text, action_set))
+                action_set.groups = np.array(
+                    [self.ids.setdefault(a, len(self.ids)) for a in action_set.ids], dtype=np.int64
                 )
-            hashes.extend(context.hashes)
-            values.extend(context.values)
-            widths.append(len(context.hashes))
-        skipped = len(rows) - len(kept)
-        if not kept:
+            key = (rows.excluded[i], rows.actions[i])
+            mask = self._allowed.get(key)
+            allowed[i] = mask if mask is not None else self._allowed.put(key, _allowed(key[0], action_set))
+        kept = np.flatnonzero(keep)
+        skipped = n - len(kept)
+        if not len(kept):
             return None, skipped
         pick: Callable[[Sequence[Any]], Sequence[Any]] = (
-            (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept])
+            (lambda column: column) if not skipped else (lambda column: [column[i] for i in kept.tolist()])
         )
-        offsets = np.concatenate(([0], np.cumsum(sizes))).astype(np.int64)
+        contexts, action_sets, allowed = pick(contexts), pick(action_sets), pick(allowed)  # type: ignore[assignment]
+        sizes = np.fromiter(map(len, map(_IDS, action_sets)), np.int64, len(kept))
+        offsets = np.zeros(len(kept) + 1, dtype=np.int64)
+        np.cumsum(sizes, out=offsets[1:])
+        groups = np.concatenate(list(map(_GROUPS, action_sets)))
+        context_offsets = np.zeros(len(kept) + 1, dtype=np.int64)
+        np.cumsum(np.fromiter(map(len, map(_HASHES, contexts)), np.int64, len(kept)), out=context_offsets[1:])
+        width = int(context_offsets[-1])
+        context_values = np.fromiter(chain.from_iterable(map(_VALUES, contexts)), np.float64, width)
+        if cut is not None:
+            _fill_slots(context_values, context_offsets, contexts, cut.starts[kept], cut.numbers)
         return Chunk(
             offsets=offsets,
-            allowed=np.array(allowed, dtype=np.bool_),
-            groups=np.array(groups, dtype=np.int64),
-            served=np.array(served, dtype=np.float64) if self.want_served else None,
+            allowed=np.concatenate(allowed),
+            groups=groups,
+            served=served_of(loads_all(pick(rows.ranking)), self.ids, groups, sizes)
+            if self.want_served
+            else None,
             chosen=offsets[:-1] + np.array(pick(rows.chosen), dtype=np.int64),
             rewards=np.array(pick(rows.reward), dtype=np.float64),
             probability=np.array(pick(rows.probability), dtype=np.float64),
             day=self._days(pick(rows.created_at)),
-            context_hashes=np.array(hashes, dtype=np.uint64),
-            context_values=np.array(values, dtype=np.float64),
-            context_offsets=np.concatenate(([0], np.cumsum(widths))).astype(np.int64),
+            context_hashes=np.fromiter(chain.from_iterable(map(_HASHES, contexts)), np.uint64, width),
+            context_values=context_values,
+            context_offsets=context_offsets,
             contexts=contexts,
             action_sets=action_sets,
         ), skipped
+
+    def _read(self, rows: EventRows, cut: Split | None, i: int) -> tuple[Context, ActionSet]:
+        """Event i's context (from its form, else read whole) and action set, each kept for the next
+        texts; FeatureError for one that cannot be read."""
+        context: Any = None
+        if cut is not None and cut.readable[i]:
+            form = cut.forms[i]
+            context = self._forms.get(form)
+            if context is None:  # a form seen once is not read: many are never seen again (an id in them)
+                self._forms.put(form, _SEEN_ONCE)
+            elif context is _SEEN_ONCE:
+                context = self._forms.put(form, self._form(form))
+        if not isinstance(context, Context):
+            text = rows.context[i]
+            context = self._contexts.get(text) or self._contexts.put(text, self._context(text))
+        text = rows.actions[i]
+        action_set = self._action_sets.get(text) or self._action_sets.put(text, self._action_set(text))
+        return context, action_set
 
     def _days(self, created: Sequence[datetime] | Sequence[str]) -> IntArray:
         """Each time's whole days since the window's start (UTC days from its start)."""
@@ -312,6 +335,7 @@ class EventReader:
         return np.array([(t - start) // day for t in created], dtype=np.int64)  # type: ignore[operator]
 
     def _context(self, text: str | bytes) -> Context:
+        """A context read whole (its text parsed)."""
         obj = loads(text)
         grouped = self._features(obj)
         if grouped is None:  # a shape `_features` does not read: flatten's own reading
@@ -321,16 +345,53 @@ class EventReader:
                 for ns, h, v in zip(hf.namespaces, hf.hashes, hf.values, strict=True)
             }
         shape = tuple((ns, len(h)) for ns, (h, _) in grouped.items())
+        return Context(
+            shape,
+            self._shape_index(shape),
+            [x for h, _ in grouped.values() for x in h],
+            [x for _, v in grouped.values() for x in v],
+        )
+
+    def _form(self, form: str | bytes) -> Context | object:
+        """A form's context (offline_texts.py), its slots found by reading it with two sets of numbers,
+        1, 2, 3... and -1, -2, -3...: the features whose values change are the slots, in the order the
+        numbers say. _NO_FORM when its texts are to be read whole: not the common shape
+        (`_features`), or a number that is no feature's value (a key given twice, a mark in a string)."""
+        count = mark_count(form)
+        read = []
+        for sign in (1, -1):
+            try:
+                obj = orjson.loads(sentinel_text(form, [sign * (j + 1) for j in range(count)]))
+            except orjson.JSONDecodeError:
+                return _NO_FORM
+            grouped = self._features(obj)
+            if grouped is None:
+                return _NO_FORM
+            read.append((
+                tuple((ns, len(h)) for ns, (h, _) in grouped.items()),
+                [x for h, _ in grouped.values() for x in h],
+                [x for _, v in grouped.values() for x in v],
+            ))  # fmt: skip
+        (shape, hashes, values), (other_shape, _, other_values) = read
+        if shape != other_shape:
+            return _NO_FORM
+        slots = [-1] * count
+        for at, (x, y) in enumerate(zip(values, other_values, strict=True)):
+            if x != y:
+                j = int(x) - 1
+                if not (x == j + 1 and y == -x and 0 <= j < count and slots[j] < 0):
+                    return _NO_FORM
+                slots[j] = at
+        if -1 in slots:
+            return _NO_FORM
+        return Context(shape, self._shape_index(shape), hashes, values, slots)
+
+    def _shape_index(self, shape: Shape) -> int:
         index = self._shapes.get(shape)
         if index is None:
             self._shape_count += 1
             index = self._shapes.put(shape, self._shape_count)
-        return Context(
-            shape,
-            index,
-            [x for h, _ in grouped.values() for x in h],
-            [x for _, v in grouped.values() for x in v],
-        )
+        return index
 
     def _features(self, obj: Any) -> dict[str, tuple[list[int], list[float]]] | None:
         """``flatten`` then ``HashedFeatures.of``, for a list of objects (or one) whose values are
@@ -390,19 +451,32 @@ def utc_datetime(value: datetime | str) -> datetime:
     return value if isinstance(value, datetime) else datetime.fromisoformat(value).replace(tzinfo=UTC)
 
 
-def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> list[bool]:
+def _are(objects: list[Any], kind: type) -> BoolArray:
+    return np.fromiter(map(isinstance, objects, repeat(kind)), np.bool_, len(objects))
+
+
+_IDS, _GROUPS = attrgetter("ids"), attrgetter("groups")
+_HASHES, _VALUES, _SLOTS = attrgetter("hashes"), attrgetter("values"), attrgetter("slots")
+
+
+def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> BoolArray:
     excluded = set(loads(excluded_text))
-    return [a not in excluded for a in action_set.ids]
+    return np.array([a not in excluded for a in action_set.ids], dtype=np.bool_)
 
 
-def _served(ranking_text: str | bytes, action_set: ActionSet) -> list[float]:
-    """The ranking's probability of each offered action (0 for one it does not list)."""
-    ranking = loads(ranking_text)  # map and itemgetter: C loops (a ranking is new in most events)
-    by_id = dict(zip(map(str, map(_ID, ranking)), map(float, map(_PROBABILITY, ranking)), strict=True))
-    return list(map(by_id.get, action_set.ids, repeat(0.0, len(action_set.ids))))
-
-
-_ID, _PROBABILITY = itemgetter("id"), itemgetter("probability")
+def _fill_slots(
+    values: FloatArray, offsets: IntArray, contexts: list[Context], starts: IntArray, numbers: FloatArray
+) -> None:
+    """Puts each event's own numbers (``numbers[starts[i]:]``, as many as its context has slots) into
+    its context's slots of the chunk's flat ``values`` (event i's: from ``offsets[i]``)."""
+    counts = np.fromiter(map(len, map(_SLOTS, contexts)), np.int64, len(contexts))
+    total = int(counts.sum())
+    if not total:
+        return
+    first = np.repeat(np.cumsum(counts) - counts, counts)  # each slot's first index among its event's
+    within = np.arange(total, dtype=np.int64) - first
+    slots = np.fromiter(chain.from_iterable(map(_SLOTS, contexts)), np.int64, total)
+    values[np.repeat(offsets[:-1], counts) + slots] = numbers[np.repeat(starts, counts) + within]
 
 
 @dataclass(frozen=True)
