@@ -34,7 +34,8 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
 from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
 from service.personalizer.policy import DEFAULT_NAME, render_arguments
-from service.personalizer.service import Personalizer, lock_loop
+from service.personalizer.repository import lock_loop
+from service.personalizer.service import Personalizer
 from service.rollout.interface import LoopRollout, RolloutEvent, arm, disarm, events_of, latest_event
 
 SETTINGS = (

@@ -21,20 +21,21 @@ from datetime import datetime, timedelta
 from typing import Any, NoReturn, TypeVar
 
 import numpy as np
-from sqlalchemy import Engine, bindparam, select
+from sqlalchemy import Engine
 from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, defer, sessionmaker, undefer
+from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import make_sessionmaker, take, transaction, utcnow
+from service.db import make_sessionmaker, transaction, utcnow
 from service.errors import DomainError
 from service.learners import RECOMMENDED, settings_from_json, settings_to_json
-from service.personalizer import learning, ranks
+from service.personalizer import learning, ranks, repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
+from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import BoolArray, FloatArray
@@ -285,16 +286,12 @@ class Personalizer:
         return loop
 
 
-DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
-
-
 def due_by_loop(
     session: Session, model: type[DueEvent], batch: int, now: datetime | None
 ) -> tuple[list[DueEvent], dict[str, list[DueEvent]]]:
     """Up to `batch` events of `model` whose reward window closed by `now`, oldest first (locked and
     skipped as `take` says), and the same grouped by loop: the default-reward sweeps of both ranks."""
-    due_now = select(model).where(model.applied_at.is_(None), model.due_at <= (now or utcnow()))
-    due = list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
+    due = repository.due_events(session, model, batch, now)
     by_loop: dict[str, list[DueEvent]] = defaultdict(list)
     for event in due:
         by_loop[event.loop_id].append(event)
@@ -361,46 +358,9 @@ def _new_loop(owner: str) -> PersonalizerLoop:
     )
 
 
-# The statements of a reward, built once (with bound parameters): building a select with its
-# options and computing its cache key took 90-170 us of CPU a statement, each time (measured at
-# load 13), a tenth of a reward's work on the database.
-_BLOBS = (PersonalizerLoop.theta, PersonalizerLoop.learner_state)
-_FIND_LOOP = (
-    select(PersonalizerLoop)
-    .where(PersonalizerLoop.owner == bindparam("owner"))
-    .options(*(defer(b) for b in _BLOBS))
-)
-_LOCK_LOOP = {
-    arrays: select(PersonalizerLoop)
-    .where(PersonalizerLoop.id == bindparam("loop_id"))
-    .options(*(undefer(b) if arrays else defer(b) for b in _BLOBS))
-    # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
-    # reference the loop (the writer's batches of ranks, which read it without a lock).
-    .with_for_update(key_share=True)
-    .execution_options(populate_existing=True)
-    for arrays in (False, True)
-}
-_LOCK_EVENT = (
-    select(PersonalizerEvent)
-    .where(
-        PersonalizerEvent.loop_id == bindparam("loop_id"), PersonalizerEvent.event_id == bindparam("event_id")
-    )
-    .with_for_update()
-)
-
-
-def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
-    return session.scalars(_FIND_LOOP, {"owner": owner}).one_or_none()
-
-
-def lock_loop(session: Session, loop_id: str, *, arrays: bool = False) -> PersonalizerLoop:
-    """The loop, locked for an update, read afresh; with `arrays`, its theta and learner state too
-    (an update's, in the same statement)."""
-    return session.scalars(_LOCK_LOOP[arrays], {"loop_id": loop_id}).one()
-
-
 def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
-    event = session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
+    """The loop's rank event, locked (404 when it has none)."""
+    event = repository.lock_event(session, loop_id, event_id)
     if event is None:
         raise not_found(f"There is no rank event {event_id!r}.")
     return event

@@ -34,15 +34,14 @@ from service.personalizer.multislot.ranks import (
     SlotRankWritten,
     write_slot_ranks,
 )
+from service.personalizer.repository import find_loop, lock_loop
 from service.personalizer.service import (
     EARLIEST,
     SUM,
     Learned,
     Personalizer,
     due_by_loop,
-    find_loop,
     learner_arrays,
-    lock_loop,
     maths_of,
 )
 from service.rl.hashing import HashedFeatures, flatten

@@ -1,0 +1,77 @@
+"""SQL of the Personalizer loops: the statements of the loop's operations, each a function that
+takes the caller's session and returns rows or values. The callers (service.py and the modules of
+each endpoint's logic) hold the transaction and the lock order: a function that locks says so.
+
+The rank paths (ranks.py, fast_rank.py, multislot/ranks.py) write on the shared writer's cursor
+(service/writes), and the offline evaluation reads the log in chunks of its own (offline*.py):
+their statements stay beside them.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import TypeVar
+
+from sqlalchemy import bindparam, select
+from sqlalchemy.orm import Session, defer, undefer
+
+from service.db import take, utcnow
+from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
+
+DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
+
+# --- loops ---------------------------------------------------------------------------------------
+
+# The statements of a reward, built once (with bound parameters): building a select with its
+# options and computing its cache key took 90-170 us of CPU a statement, each time (measured at
+# load 13), a tenth of a reward's work on the database.
+_BLOBS = (PersonalizerLoop.theta, PersonalizerLoop.learner_state)
+_FIND_LOOP = (
+    select(PersonalizerLoop)
+    .where(PersonalizerLoop.owner == bindparam("owner"))
+    .options(*(defer(b) for b in _BLOBS))
+)
+_LOCK_LOOP = {
+    arrays: select(PersonalizerLoop)
+    .where(PersonalizerLoop.id == bindparam("loop_id"))
+    .options(*(undefer(b) if arrays else defer(b) for b in _BLOBS))
+    # NO KEY UPDATE on PostgreSQL: excludes the other updaters, not the inserts of events that
+    # reference the loop (the writer's batches of ranks, which read it without a lock).
+    .with_for_update(key_share=True)
+    .execution_options(populate_existing=True)
+    for arrays in (False, True)
+}
+
+
+def find_loop(session: Session, owner: str) -> PersonalizerLoop | None:
+    """The owner's loop without its blobs (theta and the learner's state), not locked."""
+    return session.scalars(_FIND_LOOP, {"owner": owner}).one_or_none()
+
+
+def lock_loop(session: Session, loop_id: str, *, arrays: bool = False) -> PersonalizerLoop:
+    """The loop, locked for an update, read afresh; with `arrays`, its theta and learner state too
+    (an update's, in the same statement)."""
+    return session.scalars(_LOCK_LOOP[arrays], {"loop_id": loop_id}).one()
+
+
+# --- rank events ---------------------------------------------------------------------------------
+
+_LOCK_EVENT = (
+    select(PersonalizerEvent)
+    .where(
+        PersonalizerEvent.loop_id == bindparam("loop_id"), PersonalizerEvent.event_id == bindparam("event_id")
+    )
+    .with_for_update()
+)
+
+
+def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent | None:
+    """The loop's rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
+    return session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
+
+
+def due_events(session: Session, model: type[DueEvent], batch: int, now: datetime | None) -> list[DueEvent]:
+    """Up to `batch` events of `model` whose reward window closed by `now`, oldest first, locked and
+    skipped as `take` says (PostgreSQL's `FOR UPDATE SKIP LOCKED`)."""
+    due_now = select(model).where(model.applied_at.is_(None), model.due_at <= (now or utcnow()))
+    return list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
