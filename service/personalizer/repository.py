@@ -10,13 +10,16 @@ their statements stay beside them.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from sqlalchemy import bindparam, select
+from sqlalchemy.dialects.postgresql import insert as pg_insert
+from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
 
 from service.db import take, utcnow
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
+from service.rollout.interface import LoopRollout
 
 DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
 
@@ -75,3 +78,24 @@ def due_events(session: Session, model: type[DueEvent], batch: int, now: datetim
     skipped as `take` says (PostgreSQL's `FOR UPDATE SKIP LOCKED`)."""
     due_now = select(model).where(model.applied_at.is_(None), model.due_at <= (now or utcnow()))
     return list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
+
+
+# --- the loop's rollout row (service/rollout's `loop_rollouts`) ----------------------------------
+
+
+def rollout_row(session: Session, loop_id: str) -> LoopRollout | None:
+    """The loop's rollout row, not locked (None: it has none)."""
+    return session.get(LoopRollout, loop_id)
+
+
+def insert_rollout_row(session: Session, values: dict[str, Any]) -> None:
+    """INSERT the row `values` unless the loop has one already: on a conflict it does nothing, so
+    two requests or workers making it at once never collide."""
+    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
+    session.execute(insert(LoopRollout).values(**values).on_conflict_do_nothing(index_elements=["loop_id"]))
+
+
+def lock_rollout_row(session: Session, loop_id: str) -> LoopRollout | None:
+    """The loop's rollout row read afresh and locked (`FOR UPDATE`; None: it has none)."""
+    query = select(LoopRollout).where(LoopRollout.loop_id == loop_id).with_for_update()
+    return session.scalars(query.execution_options(populate_existing=True)).one_or_none()

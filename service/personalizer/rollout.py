@@ -23,18 +23,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
-from sqlalchemy.dialects.postgresql import insert as pg_insert
-from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
 from service.learners import settings_from_json
+from service.personalizer import repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
 from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerLoop
 from service.personalizer.policy import DEFAULT_NAME, render_arguments
-from service.personalizer.repository import lock_loop
 from service.personalizer.service import Personalizer
 from service.rollout.interface import LoopRollout, RolloutEvent, arm, disarm, events_of, latest_event
 
@@ -62,7 +59,7 @@ def actor_of(owner: str) -> str:
 
 def locked_loop(session: Session, loop_id: str) -> PersonalizerLoop:
     """The loop's whole row (theta and state included), locked: service.py's `lock_loop`."""
-    return lock_loop(session, loop_id, arrays=True)
+    return repository.lock_loop(session, loop_id, arrays=True)
 
 
 ROLLOUT_DEFAULTS: dict[str, Any] = {
@@ -75,22 +72,19 @@ loop had before they could be changed."""
 
 def rollout_of(session: Session, loop_id: str) -> LoopRollout:
     """The loop's rollout row, or its defaults (not stored) when it has none."""
-    found = session.get(LoopRollout, loop_id)
+    found = repository.rollout_row(session, loop_id)
     return found or LoopRollout(loop_id=loop_id, updated_at=utcnow(), **ROLLOUT_DEFAULTS)
 
 
 def ensure(session: Session, loop_id: str) -> None:
     """Make the loop's rollout row at the defaults unless it has one: an INSERT that does nothing on
     a conflict, so two requests or workers making it at once never collide."""
-    insert = pg_insert if session.get_bind().dialect.name == "postgresql" else sqlite_insert
-    values = {"loop_id": loop_id, "updated_at": utcnow(), **ROLLOUT_DEFAULTS}
-    session.execute(insert(LoopRollout).values(**values).on_conflict_do_nothing(index_elements=["loop_id"]))
+    repository.insert_rollout_row(session, {"loop_id": loop_id, "updated_at": utcnow(), **ROLLOUT_DEFAULTS})
 
 
 def locked_rollout(session: Session, loop_id: str) -> LoopRollout | None:
     """The loop's rollout row read afresh and locked (None: it has none), before the loop's lock."""
-    query = select(LoopRollout).where(LoopRollout.loop_id == loop_id).with_for_update()
-    return session.scalars(query.execution_options(populate_existing=True)).one_or_none()
+    return repository.lock_rollout_row(session, loop_id)
 
 
 def install(
