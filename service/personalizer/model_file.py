@@ -22,14 +22,12 @@ from typing import Any
 import numpy as np
 import orjson
 from pydantic import ValidationError
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
 from service.learners import ARTICLE, LearnerSpec, settings_to_json
+from service.personalizer import repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import bad_request
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.schemas import learner_json
 from service.personalizer.service import Personalizer
 from service.rl.hashing import MAX_BITS, MIN_BITS
@@ -41,21 +39,10 @@ OBJECTIVES = ("probability", "log_probability")
 BASELINES = ("none", "running_mean")
 
 
-def _locked(session: Session, loop_id: str) -> PersonalizerLoop:
-    """The loop, locked for writing (`FOR UPDATE`; SQLite's writer lock is the transaction's)."""
-    query = (
-        select(PersonalizerLoop)
-        .where(PersonalizerLoop.id == loop_id)
-        .with_for_update()
-        .execution_options(populate_existing=True)
-    )
-    return session.scalars(query).one()
-
-
 def export_model(loops: Personalizer, owner: str) -> dict[str, Any]:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        loop = session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
+        loop = repository.read_loop(session, loop_id)
         theta = theta_store.decode(loop.theta, 1 << loop.bits)
         nonzero = np.flatnonzero(theta)
         return {
@@ -108,7 +95,7 @@ def import_model(loops: Personalizer, owner: str, raw: bytes) -> None:
     checked = _checked(raw)
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        loop = _locked(session, loop_id)
+        loop = repository.lock_loop_fully(session, loop_id)
         loop.bits = checked.bits
         loop.interactions = checked.interactions
         loop.learning_rate = checked.learning_rate
@@ -130,7 +117,7 @@ def reset_model(loops: Personalizer, owner: str) -> None:
     """theta back to 0 and the reward baseline to 0: learning starts over; events are kept."""
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        loop = _locked(session, loop_id)
+        loop = repository.lock_loop_fully(session, loop_id)
         loop.theta = theta_store.encode(np.zeros(1))
         loop.learner_state = None
         loop.baseline_value = 0.0
@@ -145,11 +132,7 @@ def model_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
     loop = loops.loop(owner)  # its times are loaded (only theta is deferred): no second read
     created = loop.model_created_at or loop.created_at
     with transaction(loops.sessions) as session:
-        last = session.scalar(
-            select(func.max(PersonalizerEvent.applied_at)).where(
-                PersonalizerEvent.loop_id == loop.id, PersonalizerEvent.applied_at >= created
-            )
-        )
+        last = repository.last_applied_at(session, loop.id, since=created)
         return {"creationTime": iso_z(created), "lastModifiedTime": iso_z(max(created, last or created))}
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import bindparam, select
+from sqlalchemy import bindparam, func, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
@@ -57,6 +57,23 @@ def lock_loop(session: Session, loop_id: str, *, arrays: bool = False) -> Person
     return session.scalars(_LOCK_LOOP[arrays], {"loop_id": loop_id}).one()
 
 
+def read_loop(session: Session, loop_id: str) -> PersonalizerLoop:
+    """The loop, not locked (its deferred columns load when read)."""
+    return session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
+
+
+def lock_loop_fully(session: Session, loop_id: str) -> PersonalizerLoop:
+    """The loop, locked for writing and read afresh: `FOR UPDATE` on PostgreSQL, the full row lock
+    that a model's import and reset take (SQLite's writer lock is the transaction's)."""
+    query = (
+        select(PersonalizerLoop)
+        .where(PersonalizerLoop.id == loop_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    )
+    return session.scalars(query).one()
+
+
 # --- rank events ---------------------------------------------------------------------------------
 
 _LOCK_EVENT = (
@@ -71,6 +88,15 @@ _LOCK_EVENT = (
 def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent | None:
     """The loop's rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
     return session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
+
+
+def last_applied_at(session: Session, loop_id: str, *, since: datetime) -> datetime | None:
+    """When the loop's last rank event applied since `since` was applied (None: none was)."""
+    return session.scalar(
+        select(func.max(PersonalizerEvent.applied_at)).where(
+            PersonalizerEvent.loop_id == loop_id, PersonalizerEvent.applied_at >= since
+        )
+    )
 
 
 def due_events(session: Session, model: type[DueEvent], batch: int, now: datetime | None) -> list[DueEvent]:
