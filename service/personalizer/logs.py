@@ -24,12 +24,12 @@ import itertools
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import and_, case, delete, func, or_, select
 from sqlalchemy.orm import Session
 
-from service.db import iso_z, take, transaction, utcnow
+from service.db import iso_z, transaction, utcnow
+from service.personalizer import repository
 from service.personalizer.learning import APPRENTICE
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
+from service.personalizer.models import PersonalizerEvent, PersonalizerSlotEvent
 from service.personalizer.service import Personalizer
 
 EVENT_TABLES: tuple[type[PersonalizerEvent] | type[PersonalizerSlotEvent], ...] = (
@@ -42,12 +42,7 @@ EVENT_TABLES: tuple[type[PersonalizerEvent] | type[PersonalizerSlotEvent], ...] 
 def log_properties(loops: Personalizer, owner: str) -> dict[str, Any]:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        ranges = [
-            session.execute(
-                select(func.min(e.created_at), func.max(e.created_at)).where(e.loop_id == loop_id)
-            ).one()
-            for e in EVENT_TABLES
-        ]
+        ranges = [repository.created_range(session, e, loop_id) for e in EVENT_TABLES]
     firsts = [first for first, _ in ranges if first is not None]
     lasts = [last for _, last in ranges if last is not None]
     return {"dateRange": {"from": iso_z(min(firsts, default=None)), "to": iso_z(max(lasts, default=None))}}
@@ -59,8 +54,7 @@ def delete_logs(loops: Personalizer, owner: str) -> int:
     deleted = 0
     with transaction(loops.sessions) as session:
         for e in EVENT_TABLES:
-            result = session.execute(delete(e).where(e.loop_id == loop_id))
-            deleted += int(getattr(result, "rowcount", 0) or 0)
+            deleted += repository.delete_loop_events(session, e, loop_id)
     return deleted
 
 
@@ -69,22 +63,10 @@ def apprentice_agreement(
 ) -> dict[str, Any]:
     """Agreement of the policy with the baseline over the kept Apprentice events in [since, until)."""
     loop = loops.loop(owner)
-    e = PersonalizerEvent
-    where = [e.loop_id == loop.id, e.learning_mode == APPRENTICE]
-    if since is not None:
-        where.append(e.created_at >= since)
-    if until is not None:
-        where.append(e.created_at < until)
     with transaction(loops.sessions) as session:
-        events, agreed, rewarded, reward_sum = session.execute(
-            select(
-                func.count(),
-                func.coalesce(func.sum(case((e.policy_choice == e.chosen, 1), else_=0)), 0),
-                func.count(e.applied_reward),
-                # SUM over no rewarded event is NULL: 0 instead, so the mean below is None only by `rewarded`
-                func.coalesce(func.sum(e.applied_reward), 0.0),
-            ).where(*where)
-        ).one()
+        events, agreed, rewarded, reward_sum = repository.agreement_counts(
+            session, loop.id, APPRENTICE, since=since, until=until
+        )
     return {
         "learningMode": loop.learning_mode,
         "events": int(events),
@@ -97,8 +79,7 @@ def apprentice_agreement(
 
 def loops_by_owner(session: Session) -> dict[str, str]:
     """Each API key's loop id (`pgs keys list`); the anonymous loop has no key."""
-    rows = session.execute(select(PersonalizerLoop.owner, PersonalizerLoop.id)).all()
-    return {owner: loop_id for owner, loop_id in rows if owner}
+    return {owner: loop_id for owner, loop_id in repository.owners_and_loops(session) if owner}
 
 
 def delete_expired_events(session: Session, batch: int, *, now: datetime | None = None) -> int:
@@ -106,28 +87,15 @@ def delete_expired_events(session: Session, batch: int, *, now: datetime | None 
     in each loop, in the session's transaction (a sweep of the workers' retention chore); the number
     deleted."""
     now = now or utcnow()
-    kept = session.execute(
-        select(PersonalizerLoop.id, PersonalizerLoop.log_retention_days)
-        .where(PersonalizerLoop.log_retention_days > 0)
-        .order_by(PersonalizerLoop.id)
-    ).all()
+    kept = repository.loops_with_retention(session)
     deleted = 0
     for (loop_id, days), e in itertools.product(kept, EVENT_TABLES):
         if deleted >= batch:
             break
-        expired = (
-            select(e.event_id)
-            .where(
-                e.loop_id == loop_id,
-                e.created_at < now - timedelta(days=int(days)),
-                # closed: learned from, or never activated (no reward window, no reward to wait for)
-                or_(e.applied_at.is_not(None), and_(e.activated_at.is_(None), e.applied_at.is_(None))),
-            )
-            .order_by(e.created_at)
-            .limit(batch - deleted)
+        ids = repository.take_closed_events(
+            session, e, loop_id, before=now - timedelta(days=int(days)), limit=batch - deleted
         )
-        ids = list(session.scalars(take(session, expired)))
         if ids:
-            session.execute(delete(e).where(e.loop_id == loop_id, e.event_id.in_(ids)))
+            repository.delete_events(session, e, loop_id, ids)
         deleted += len(ids)
     return deleted

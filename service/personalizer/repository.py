@@ -9,10 +9,11 @@ their statements stay beside them.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import bindparam, func, select
+from sqlalchemy import Row, and_, bindparam, case, delete, func, or_, select
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
@@ -22,6 +23,7 @@ from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, Per
 from service.rollout.interface import LoopRollout
 
 DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
+LogEvent = type[PersonalizerEvent] | type[PersonalizerSlotEvent]
 
 # --- loops ---------------------------------------------------------------------------------------
 
@@ -104,6 +106,87 @@ def due_events(session: Session, model: type[DueEvent], batch: int, now: datetim
     skipped as `take` says (PostgreSQL's `FOR UPDATE SKIP LOCKED`)."""
     due_now = select(model).where(model.applied_at.is_(None), model.due_at <= (now or utcnow()))
     return list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
+
+
+# --- the log (both tables of rank events) --------------------------------------------------------
+
+
+def created_range(session: Session, model: LogEvent, loop_id: str) -> tuple[datetime | None, datetime | None]:
+    """The rank times of the loop's first and last event in `model` (both None: it has none)."""
+    first, last = session.execute(
+        select(func.min(model.created_at), func.max(model.created_at)).where(model.loop_id == loop_id)
+    ).one()
+    return first, last
+
+
+def delete_loop_events(session: Session, model: LogEvent, loop_id: str) -> int:
+    """DELETE every event of the loop in `model`; the number deleted."""
+    result = session.execute(delete(model).where(model.loop_id == loop_id))
+    return int(getattr(result, "rowcount", 0) or 0)
+
+
+def agreement_counts(
+    session: Session, loop_id: str, mode: str, *, since: datetime | None, until: datetime | None
+) -> tuple[int, int, int, float]:
+    """Of the loop's rank events served in learning mode `mode` in [since, until): how many, how
+    many had the policy's own choice equal to the one served, how many were rewarded, and the sum
+    of their rewards."""
+    e = PersonalizerEvent
+    where = [e.loop_id == loop_id, e.learning_mode == mode]
+    if since is not None:
+        where.append(e.created_at >= since)
+    if until is not None:
+        where.append(e.created_at < until)
+    events, agreed, rewarded, reward_sum = session.execute(
+        select(
+            func.count(),
+            func.coalesce(func.sum(case((e.policy_choice == e.chosen, 1), else_=0)), 0),
+            func.count(e.applied_reward),
+            # SUM over no rewarded event is NULL: 0 instead, so the mean is None only by `rewarded`
+            func.coalesce(func.sum(e.applied_reward), 0.0),
+        ).where(*where)
+    ).one()
+    return int(events), int(agreed), int(rewarded), float(reward_sum)
+
+
+def owners_and_loops(session: Session) -> Sequence[Row[str, str]]:
+    """(owner, loop id) of every loop."""
+    return session.execute(select(PersonalizerLoop.owner, PersonalizerLoop.id)).all()
+
+
+def loops_with_retention(session: Session) -> Sequence[Row[str, int]]:
+    """(loop id, logRetentionDays) of the loops that delete old events (days > 0), by id."""
+    return session.execute(
+        select(PersonalizerLoop.id, PersonalizerLoop.log_retention_days)
+        .where(PersonalizerLoop.log_retention_days > 0)
+        .order_by(PersonalizerLoop.id)
+    ).all()
+
+
+def take_closed_events(
+    session: Session, model: LogEvent, loop_id: str, *, before: datetime, limit: int
+) -> list[str]:
+    """The ids of up to `limit` of the loop's closed events in `model` ranked before `before`,
+    oldest first, locked and skipped as `take` says."""
+    expired = (
+        select(model.event_id)
+        .where(
+            model.loop_id == loop_id,
+            model.created_at < before,
+            # closed: learned from, or never activated (no reward window, no reward to wait for)
+            or_(
+                model.applied_at.is_not(None), and_(model.activated_at.is_(None), model.applied_at.is_(None))
+            ),
+        )
+        .order_by(model.created_at)
+        .limit(limit)
+    )
+    return list(session.scalars(take(session, expired)))
+
+
+def delete_events(session: Session, model: LogEvent, loop_id: str, ids: list[str]) -> None:
+    """DELETE the loop's events `ids` in `model`."""
+    session.execute(delete(model).where(model.loop_id == loop_id, model.event_id.in_(ids)))
 
 
 # --- the loop's rollout row (service/rollout's `loop_rollouts`) ----------------------------------
