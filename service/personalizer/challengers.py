@@ -40,18 +40,17 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy import func, or_, select
 from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
-from service.db import iso_z, take, transaction, utcnow
+from service.db import iso_z, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
-from service.personalizer import learning
+from service.personalizer import learning, repository
 from service.personalizer import theta as theta_store
 from service.personalizer.challenger_slots import SlotDecision, slot_events_after
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
-from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
+from service.personalizer.models import PersonalizerLoop
 from service.personalizer.policy import PolicyError, parse_arguments
 from service.personalizer.rollout import (
     Champion,
@@ -223,11 +222,7 @@ def create(loops: Personalizer, owner: str, body: ChallengerContract, *, clip: f
         ensure(session, loop_id)  # the rollout row its scores and promotion read
         loop = locked_loop(session, loop_id)
         settings = _settings(loop, body)
-        active = session.scalar(
-            select(func.count())
-            .select_from(Challenger)
-            .where(Challenger.loop_id == loop.id, Challenger.status == "active")
-        )
+        active = repository.count_active_challengers(session, loop.id)
         if (active or 0) >= MAX_CHALLENGERS:
             raise bad_request(
                 f"The loop has {MAX_CHALLENGERS} challengers, the most it may have; delete one."
@@ -252,10 +247,7 @@ def create(loops: Personalizer, owner: str, body: ChallengerContract, *, clip: f
 
 
 def _owned(session: Session, loop_id: str, challenger_id: str, *, lock: bool = False) -> Challenger:
-    query = select(Challenger).where(Challenger.id == challenger_id, Challenger.loop_id == loop_id)
-    if lock:
-        query = query.with_for_update()
-    found = session.scalars(query).one_or_none()
+    found = repository.challenger(session, loop_id, challenger_id, lock=lock)
     if found is None:
         raise not_found(f"There is no challenger {challenger_id!r}.")
     return found
@@ -270,11 +262,7 @@ def get(loops: Personalizer, owner: str, challenger_id: str, *, clip: float) -> 
 def list_all(loops: Personalizer, owner: str, *, clip: float) -> dict[str, Any]:
     loop = loops.loop(owner)
     with transaction(loops.sessions) as session:
-        rows = session.scalars(
-            select(Challenger)
-            .where(Challenger.loop_id == loop.id, Challenger.status == "active")
-            .order_by(Challenger.created_at, Challenger.id)
-        ).all()
+        rows = repository.active_challengers(session, loop.id)
         rollout = rollout_of(session, loop.id)
         return {
             "value": [challenger_body(session, c, clip) for c in rows],
@@ -411,18 +399,7 @@ def events_after(
 ) -> list[LoopDecision]:
     """At most `limit` learned-from events of the loop after `cursor` in (applied_at, event_id)
     order, applied by `until`."""
-    e = PersonalizerEvent
-    after, last = cursor
-    columns = (e.event_id, e.applied_at, e.context, e.actions, e.excluded, e.chosen, e.probability,
-               e.learning_mode, e.applied_reward)  # fmt: skip
-    learned = (e.applied_at.is_not(None), e.applied_at <= until, e.applied_reward.is_not(None))
-    # `loop_id || ''`: not the loop's index (loop_id, created_at), through which SQLite read the
-    # loop's whole log each sweep, but the one on applied_at (ix_personalizer_events_open), which
-    # reads only what was applied since the cursor, every loop's.
-    query = select(*columns).where((e.loop_id + "") == loop_id, *learned)
-    if after is not None:  # the keyset, with its time as the index range's lower bound
-        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
-    rows = session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)).all()
+    rows = repository.learned_events_after(session, loop_id, cursor, until, limit)
     return [
         LoopDecision(r.event_id, r.applied_at, r.context, r.actions, r.excluded, r.chosen, r.probability,
                      r.learning_mode, float(r.applied_reward))
@@ -444,14 +421,7 @@ def learn_and_score(
     `isAutoOptimizationEnabled` and whose rule allows it is promoted (trigger `auto`). The most
     events one challenger read (the chore's runner sweeps again while it is `batch`)."""
     until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
-    challengers = session.scalars(
-        take(
-            session,
-            select(Challenger)
-            .where(Challenger.status == "active", Challenger.loop_id.is_not(None))
-            .order_by(Challenger.id),
-        )
-    ).all()
+    challengers = repository.take_active_challengers(session)
     most = 0
     promoted: set[str] = set()
     for challenger in challengers:
@@ -467,10 +437,10 @@ def learn_and_score(
         decisions: list[Decision] = sorted(
             [*rows, *(d for e in slotted for d in e.slots)], key=lambda d: (d.applied_at, d.event_id)
         )
-        rollout = session.get(LoopRollout, loop_id)
+        rollout = repository.rollout_row(session, loop_id)
         if rollout is None:  # made with every challenger since migration 0027 (which made the others')
             ensure(session, loop_id)
-            rollout = session.get(LoopRollout, loop_id)
+            rollout = repository.rollout_row(session, loop_id)
             assert rollout is not None
         rewards = [d.reward for d in decisions]
         wider = range_holding(rollout.reward_low, rollout.reward_high, rewards)
@@ -486,7 +456,7 @@ def learn_and_score(
             basis = _basis(session, rollout)
             model = LoopChallengerModel(challenger.settings, challenger.theta, challenger.learner_state)
             recorder = ScoreRecorder(session, challenger, basis, scale, history or ScoreSchedule())
-            version = session.scalar(select(PersonalizerLoop.version).where(PersonalizerLoop.id == loop_id))
+            version = repository.loop_version(session, loop_id)
             learned = 0
             for d in decisions:
                 learned += observe(model, board, scale, d)[1]
@@ -504,8 +474,7 @@ def learn_and_score(
             challenger.updated_at = utcnow()
             challenger.score = {"basis": basis, "board": board.to_json()}
             recorder.close(board)
-        loops = PersonalizerLoop
-        auto = session.scalar(select(loops.auto_optimization).where(loops.id == loop_id))  # not the blobs
+        auto = repository.auto_optimization(session, loop_id)
         if auto and board.eligible(scale, rollout.rule):
             locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
             loop = locked_loop(session, loop_id)

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, defer, undefer
 
 from service.db import take, utcnow
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
-from service.rollout.interface import LoopRollout
+from service.rollout.interface import Challenger, LoopRollout
 
 DueEvent = TypeVar("DueEvent", PersonalizerEvent, PersonalizerSlotEvent)
 LogEvent = type[PersonalizerEvent] | type[PersonalizerSlotEvent]
@@ -108,6 +108,35 @@ def due_events(session: Session, model: type[DueEvent], batch: int, now: datetim
     return list(session.scalars(take(session, due_now.order_by(model.due_at).limit(batch))))
 
 
+def loop_version(session: Session, loop_id: str) -> int | None:
+    """The loop's version (its champion's), read alone."""
+    return session.scalar(select(PersonalizerLoop.version).where(PersonalizerLoop.id == loop_id))
+
+
+def auto_optimization(session: Session, loop_id: str) -> bool | None:
+    """The loop's `isAutoOptimizationEnabled`, read alone (not the blobs)."""
+    return session.scalar(select(PersonalizerLoop.auto_optimization).where(PersonalizerLoop.id == loop_id))
+
+
+def learned_events_after(
+    session: Session, loop_id: str, cursor: tuple[datetime | None, str | None], until: datetime, limit: int
+) -> Sequence[Any]:
+    """At most `limit` learned-from rank events of the loop after `cursor` in (applied_at, event_id)
+    order, applied by `until`: the columns a challenger's scoring reads."""
+    e = PersonalizerEvent
+    after, last = cursor
+    columns = (e.event_id, e.applied_at, e.context, e.actions, e.excluded, e.chosen, e.probability,
+               e.learning_mode, e.applied_reward)  # fmt: skip
+    learned = (e.applied_at.is_not(None), e.applied_at <= until, e.applied_reward.is_not(None))
+    # `loop_id || ''`: not the loop's index (loop_id, created_at), through which SQLite read the
+    # loop's whole log each sweep, but the one on applied_at (ix_personalizer_events_open), which
+    # reads only what was applied since the cursor, every loop's.
+    query = select(*columns).where((e.loop_id + "") == loop_id, *learned)
+    if after is not None:  # the keyset, with its time as the index range's lower bound
+        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
+    return session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)).all()
+
+
 # --- the log (both tables of rank events) --------------------------------------------------------
 
 
@@ -187,6 +216,48 @@ def take_closed_events(
 def delete_events(session: Session, model: LogEvent, loop_id: str, ids: list[str]) -> None:
     """DELETE the loop's events `ids` in `model`."""
     session.execute(delete(model).where(model.loop_id == loop_id, model.event_id.in_(ids)))
+
+
+# --- challengers (service/rollout's `challengers`, a loop's) --------------------------------------
+
+
+def count_active_challengers(session: Session, loop_id: str) -> int | None:
+    return session.scalar(
+        select(func.count())
+        .select_from(Challenger)
+        .where(Challenger.loop_id == loop_id, Challenger.status == "active")
+    )
+
+
+def challenger(
+    session: Session, loop_id: str, challenger_id: str, *, lock: bool = False
+) -> Challenger | None:
+    """The loop's challenger `challenger_id`; with `lock`, locked (`FOR UPDATE`). None: it has none."""
+    query = select(Challenger).where(Challenger.id == challenger_id, Challenger.loop_id == loop_id)
+    if lock:
+        query = query.with_for_update()
+    return session.scalars(query).one_or_none()
+
+
+def active_challengers(session: Session, loop_id: str) -> Sequence[Challenger]:
+    """The loop's active challengers, oldest first."""
+    return session.scalars(
+        select(Challenger)
+        .where(Challenger.loop_id == loop_id, Challenger.status == "active")
+        .order_by(Challenger.created_at, Challenger.id)
+    ).all()
+
+
+def take_active_challengers(session: Session) -> Sequence[Challenger]:
+    """Every loop's active challengers by id, locked and skipped as `take` says (the chore's)."""
+    return session.scalars(
+        take(
+            session,
+            select(Challenger)
+            .where(Challenger.status == "active", Challenger.loop_id.is_not(None))
+            .order_by(Challenger.id),
+        )
+    ).all()
 
 
 # --- the loop's rollout row (service/rollout's `loop_rollouts`) ----------------------------------
