@@ -20,12 +20,10 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import or_, select
 from sqlalchemy.orm import Session
 
-from service.personalizer import learning
+from service.personalizer import learning, repository
 from service.personalizer.learning import LoopMaths
-from service.personalizer.models import PersonalizerSlotEvent
 from service.personalizer.multislot import sampling
 from service.rl.hashing import HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray
@@ -74,17 +72,8 @@ def slot_events_after(
 ) -> list[SlotEvent]:
     """At most `limit` learned-from multi-slot events of the loop after `cursor` in (applied_at,
     event_id) order, applied by `until`, each with its filled slots that were learned from."""
-    e = PersonalizerSlotEvent
-    after, last = cursor
-    columns = (e.event_id, e.applied_at, e.context, e.actions, e.slots, e.rewards, e.learning_mode)
-    # `loop_id || ''`: the index on applied_at, as challengers.py's events_after says why.
-    query = select(*columns).where(
-        (e.loop_id + "") == loop_id, e.applied_at.is_not(None), e.applied_at <= until
-    )
-    if after is not None:
-        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
     out = []
-    for r in session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)):
+    for r in repository.learned_slot_events_after(session, loop_id, cursor, until, limit):
         slots = []
         for j, (slot, state) in enumerate(zip(r.slots, r.rewards, strict=True)):
             if slot.get("chosen") is None or state.get("applied") is None:

@@ -137,6 +137,23 @@ def learned_events_after(
     return session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)).all()
 
 
+def learned_slot_events_after(
+    session: Session, loop_id: str, cursor: tuple[datetime | None, str | None], until: datetime, limit: int
+) -> Sequence[Any]:
+    """At most `limit` learned-from multi-slot events of the loop after `cursor` in (applied_at,
+    event_id) order, applied by `until`: the columns a challenger's scoring reads."""
+    e = PersonalizerSlotEvent
+    after, last = cursor
+    columns = (e.event_id, e.applied_at, e.context, e.actions, e.slots, e.rewards, e.learning_mode)
+    # `loop_id || ''`: the index on applied_at, as `learned_events_after` says why.
+    query = select(*columns).where(
+        (e.loop_id + "") == loop_id, e.applied_at.is_not(None), e.applied_at <= until
+    )
+    if after is not None:
+        query = query.where(e.applied_at >= after, or_(e.applied_at > after, e.event_id > (last or "")))
+    return session.execute(query.order_by(e.applied_at, e.event_id).limit(limit)).all()
+
+
 # --- the log (both tables of rank events) --------------------------------------------------------
 
 
