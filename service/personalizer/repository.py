@@ -277,6 +277,14 @@ def take_active_challengers(session: Session) -> Sequence[Challenger]:
     ).all()
 
 
+def challengers_of(session: Session, loop_id: str, challenger_id: str | None = None) -> Sequence[Challenger]:
+    """The loop's challengers, active or promoted (or only `challenger_id`), oldest first."""
+    query = select(Challenger).where(Challenger.loop_id == loop_id)
+    if challenger_id is not None:
+        query = query.where(Challenger.id == challenger_id)
+    return session.scalars(query.order_by(Challenger.created_at, Challenger.id)).all()
+
+
 # --- the loop's rollout row (service/rollout's `loop_rollouts`) ----------------------------------
 
 
@@ -296,3 +304,11 @@ def lock_rollout_row(session: Session, loop_id: str) -> LoopRollout | None:
     """The loop's rollout row read afresh and locked (`FOR UPDATE`; None: it has none)."""
     query = select(LoopRollout).where(LoopRollout.loop_id == loop_id).with_for_update()
     return session.scalars(query.execution_options(populate_existing=True)).one_or_none()
+
+
+def take_armed_rollout_rows(session: Session) -> Sequence[LoopRollout]:
+    """The rollout rows whose guard is armed, by loop id, locked and skipped as `take` says."""
+    armed = (LoopRollout.guard_bound.is_not(None), LoopRollout.guard_window.is_not(None))
+    return session.scalars(
+        take(session, select(LoopRollout).where(*armed).order_by(LoopRollout.loop_id))
+    ).all()

@@ -22,11 +22,11 @@ from typing import Any
 
 from pydantic import ConfigDict, model_validator
 from pydantic.alias_generators import to_camel
-from sqlalchemy import select
 from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
-from service.db import iso_z, take, transaction, utcnow
+from service.db import iso_z, transaction, utcnow
+from service.personalizer import repository
 from service.personalizer import theta as theta_store
 from service.personalizer.challenger_slots import SlotDecision, slot_events_after
 from service.personalizer.challengers import SETTLE_SECONDS, WORKER, Decision, events_after
@@ -34,7 +34,6 @@ from service.personalizer.errors import not_found
 from service.personalizer.rollout import ensure, locked_loop, locked_rollout, restore, rollout_of
 from service.personalizer.service import Personalizer
 from service.rollout.interface import (
-    Challenger,
     LoopRollout,
     apply_settings,
     rows_of,
@@ -99,10 +98,8 @@ def guard_loops(session: Session, batch: int, *, clip: float, now: datetime | No
     events after its cursor (applied `SETTLE_SECONDS` ago, as the challengers read them); a look
     that fires rolls the loop back. The most events one guard read."""
     until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
-    armed = (LoopRollout.guard_bound.is_not(None), LoopRollout.guard_window.is_not(None))
-    rollouts = session.scalars(take(session, select(LoopRollout).where(*armed).order_by(LoopRollout.loop_id)))
     most = 0
-    for rollout in rollouts.all():
+    for rollout in repository.take_armed_rollout_rows(session):
         cursor = (rollout.guard_cursor_time, rollout.guard_cursor_event)
         rows = events_after(session, rollout.loop_id, cursor, until, batch)
         slot_cursor = (rollout.guard_slot_cursor_time, rollout.guard_slot_cursor_event)
@@ -148,10 +145,7 @@ def score_history(loops: Personalizer, owner: str, challenger_id: str | None = N
     with its points, oldest first: both sides' estimate and interval at a time on the loop's log."""
     loop = loops.loop(owner)
     with transaction(loops.sessions) as session:
-        query = select(Challenger).where(Challenger.loop_id == loop.id)
-        if challenger_id is not None:
-            query = query.where(Challenger.id == challenger_id)
-        found = session.scalars(query.order_by(Challenger.created_at, Challenger.id)).all()
+        found = repository.challengers_of(session, loop.id, challenger_id)
         if challenger_id is not None and not found:
             raise not_found(f"There is no challenger {challenger_id!r}.")
         rows = rows_of(session, [c.id for c in found])
