@@ -26,11 +26,12 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Row, String, Text, cast, or_, select, type_coerce
+from sqlalchemy import Connection, Row
 from sqlalchemy.exc import DBAPIError, IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import as_utc, iso_z, make_sessionmaker, new_id, transaction, utcnow
+from service.personalizer import repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.evaluation_models import PersonalizerEvaluation
@@ -145,7 +146,7 @@ def create_evaluation(
     now = utcnow()
     try:
         with transaction(loops.sessions) as session:
-            loop = session.scalars(select(PersonalizerLoop).where(PersonalizerLoop.id == loop_id)).one()
+            loop = repository.read_loop(session, loop_id)
             specs = resolve_candidates(loop, policies, experiment)
             if evaluation_id is not None and _find(session, loop_id, evaluation_id) is not None:
                 raise already_exists(evaluation_id)
@@ -178,11 +179,7 @@ def already_exists(evaluation_id: str) -> PersonalizerError:
 
 
 def _find(session: Session, loop_id: str, evaluation_id: str) -> PersonalizerEvaluation | None:
-    return session.scalars(
-        select(PersonalizerEvaluation).where(
-            PersonalizerEvaluation.loop_id == loop_id, PersonalizerEvaluation.evaluation_id == evaluation_id
-        )
-    ).one_or_none()
+    return repository.find_evaluation(session, loop_id, evaluation_id)
 
 
 def _owned(session: Session, loop_id: str, evaluation_id: str) -> PersonalizerEvaluation:
@@ -201,13 +198,7 @@ def get_evaluation(loops: Personalizer, owner: str, evaluation_id: str) -> Perso
 def list_evaluations(loops: Personalizer, owner: str) -> list[PersonalizerEvaluation]:
     loop_id = loops.loop(owner).id
     with transaction(loops.sessions) as session:
-        return list(
-            session.scalars(
-                select(PersonalizerEvaluation)
-                .where(PersonalizerEvaluation.loop_id == loop_id)
-                .order_by(PersonalizerEvaluation.created_at.desc(), PersonalizerEvaluation.id)
-            )
-        )
+        return repository.evaluations_of(session, loop_id)
 
 
 def delete_evaluation(loops: Personalizer, owner: str, evaluation_id: str) -> None:
@@ -285,20 +276,14 @@ class _WindowEvents:
 
     def __iter__(self) -> Iterator[LoggedRow]:
         e = PersonalizerEvent
-        # created_at untyped: SQLite's text of the UTC time (numpy parses a chunk of them at once, 40x
-        # cheaper than SQLAlchemy's parse of each row), PostgreSQL's driver's datetime.
-        texts = (cast(c, Text) for c in (e.context, e.actions, e.excluded, e.ranking))
-        columns = (type_coerce(e.created_at, String).label("created_at"), *texts, e.chosen, e.probability,
-                   e.applied_reward, e.event_id)  # fmt: skip
-        where = (e.applied_reward.is_not(None),)
+        columns, where = repository.EVENT_LOG_COLUMNS, (e.applied_reward.is_not(None),)
         return self._rows(e, columns, where, lambda row: utc_datetime(row.created_at), CHUNK)
 
     def slot_events(self) -> Iterator[LoggedSlotEvent]:
         """The window's multi-slot events whose every slot was learned from, as Core rows in chunks
         of SLOT_CHUNK (their JSON parsed by the columns' type)."""
-        e = PersonalizerSlotEvent
-        columns = (e.created_at, e.context, e.actions, e.slots, e.rewards, e.event_id)
-        for r in self._rows(e, columns, (), lambda row: row.created_at, SLOT_CHUNK):
+        columns = repository.SLOT_LOG_COLUMNS
+        for r in self._rows(PersonalizerSlotEvent, columns, (), lambda row: row.created_at, SLOT_CHUNK):
             yield LoggedSlotEvent(
                 created_at=r.created_at,
                 context=r.context,
@@ -317,29 +302,13 @@ class _WindowEvents:
     ) -> Iterator[Row[Any]]:
         """The `columns` of the loop's rows of `table` ranked in the window and learned from by the
         creation time, oldest first, by keyset (created_at, event_id), `chunk` a transaction."""
-        e, ev = table, self.evaluation
-        where = (
-            e.loop_id == ev.loop_id,
-            e.created_at < ev.end_time,
-            e.applied_at.is_not(None),
-            e.applied_at <= self.rewarded_before,
-            *where,
-        )
+        ev = self.evaluation
+        window = (ev.loop_id, ev.start_time, ev.end_time, self.rewarded_before)
         after: tuple[datetime, str] | None = None
         while True:
-            query = select(*columns).where(*where).order_by(e.created_at, e.event_id).limit(chunk)
-            if after is None:
-                query = query.where(e.created_at >= ev.start_time)
-            else:  # the keyset, column by column (each bound takes its column's type); its time is the
-                # statement's only lower bound on created_at, so the index range starts there: with the
-                # window's start beside it, SQLite ranged from the start and every chunk scanned the
-                # index entries of the chunks before it (0.38 s a chunk 900,000 events in).
-                query = query.where(
-                    e.created_at >= after[0], or_(e.created_at > after[0], e.event_id > after[1])
-                )
             self.between_chunks()
-            with transaction(self.sessions) as session:  # Core rows: no ORM bookkeeping per row
-                rows = session.connection().execute(query).all()
+            with transaction(self.sessions) as session:
+                rows = repository.log_chunk(session, table, columns, where, window, after, chunk)
             yield from rows
             if len(rows) < chunk:
                 return

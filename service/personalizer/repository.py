@@ -13,12 +13,13 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any, TypeVar
 
-from sqlalchemy import Row, and_, bindparam, case, delete, func, or_, select
+from sqlalchemy import Row, String, Text, and_, bindparam, case, cast, delete, func, or_, select, type_coerce
 from sqlalchemy.dialects.postgresql import insert as pg_insert
 from sqlalchemy.dialects.sqlite import insert as sqlite_insert
 from sqlalchemy.orm import Session, defer, undefer
 
 from service.db import take, utcnow
+from service.personalizer.evaluation_models import PersonalizerEvaluation
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop, PersonalizerSlotEvent
 from service.rollout.interface import Challenger, LoopRollout
 
@@ -90,6 +91,21 @@ _LOCK_EVENT = (
 def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent | None:
     """The loop's rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
     return session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
+
+
+_LOCK_SLOT_EVENT = (
+    select(PersonalizerSlotEvent)
+    .where(
+        PersonalizerSlotEvent.loop_id == bindparam("loop_id"),
+        PersonalizerSlotEvent.event_id == bindparam("event_id"),
+    )
+    .with_for_update()
+)  # built once, as _LOCK_EVENT
+
+
+def lock_slot_event(session: Session, loop_id: str, event_id: str) -> PersonalizerSlotEvent | None:
+    """The loop's multi-slot rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
+    return session.scalars(_LOCK_SLOT_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
 
 
 def last_applied_at(session: Session, loop_id: str, *, since: datetime) -> datetime | None:
@@ -233,6 +249,79 @@ def take_closed_events(
 def delete_events(session: Session, model: LogEvent, loop_id: str, ids: list[str]) -> None:
     """DELETE the loop's events `ids` in `model`."""
     session.execute(delete(model).where(model.loop_id == loop_id, model.event_id.in_(ids)))
+
+
+# --- evaluations (evaluation_models.py) and the log they read ------------------------------------
+
+
+def find_evaluation(session: Session, loop_id: str, evaluation_id: str) -> PersonalizerEvaluation | None:
+    return session.scalars(
+        select(PersonalizerEvaluation).where(
+            PersonalizerEvaluation.loop_id == loop_id, PersonalizerEvaluation.evaluation_id == evaluation_id
+        )
+    ).one_or_none()
+
+
+def evaluations_of(session: Session, loop_id: str) -> list[PersonalizerEvaluation]:
+    """The loop's evaluations, newest first."""
+    return list(
+        session.scalars(
+            select(PersonalizerEvaluation)
+            .where(PersonalizerEvaluation.loop_id == loop_id)
+            .order_by(PersonalizerEvaluation.created_at.desc(), PersonalizerEvaluation.id)
+        )
+    )
+
+
+_e = PersonalizerEvent
+# created_at untyped: SQLite's text of the UTC time (numpy parses a chunk of them at once, 40x
+# cheaper than SQLAlchemy's parse of each row), PostgreSQL's driver's datetime.
+EVENT_LOG_COLUMNS = (
+    type_coerce(_e.created_at, String).label("created_at"),
+    *(cast(c, Text) for c in (_e.context, _e.actions, _e.excluded, _e.ranking)),
+    _e.chosen, _e.probability, _e.applied_reward, _e.event_id,
+)  # fmt: skip
+"""What an offline evaluation reads of a rank event (offline.py's LoggedRow)."""
+_s = PersonalizerSlotEvent
+SLOT_LOG_COLUMNS = (_s.created_at, _s.context, _s.actions, _s.slots, _s.rewards, _s.event_id)
+"""What an offline evaluation reads of a multi-slot rank event (their JSON parsed by the columns' type)."""
+
+
+def log_chunk(
+    session: Session,
+    table: LogEvent,
+    columns: Sequence[Any],
+    where: Sequence[Any],
+    window: tuple[str, datetime, datetime, datetime],
+    after: tuple[datetime, str] | None,
+    limit: int,
+) -> Sequence[Row[Any]]:
+    """The `columns` of at most `limit` of the loop's rows of `table` (also matching `where`) ranked
+    in the window and learned from by the time given, oldest first, after the keyset `after`
+    (created_at, event_id): `window` is (loop id, start, end, learned by). Core rows: no ORM
+    bookkeeping per row."""
+    e = table
+    loop_id, start, end, rewarded_before = window
+    query = (
+        select(*columns)
+        .where(
+            e.loop_id == loop_id,
+            e.created_at < end,
+            e.applied_at.is_not(None),
+            e.applied_at <= rewarded_before,
+            *where,
+        )
+        .order_by(e.created_at, e.event_id)
+        .limit(limit)
+    )
+    if after is None:
+        query = query.where(e.created_at >= start)
+    else:  # the keyset, column by column (each bound takes its column's type); its time is the
+        # statement's only lower bound on created_at, so the index range starts there: with the
+        # window's start beside it, SQLite ranged from the start and every chunk scanned the
+        # index entries of the chunks before it (0.38 s a chunk 900,000 events in).
+        query = query.where(e.created_at >= after[0], or_(e.created_at > after[0], e.event_id > after[1]))
+    return session.connection().execute(query).all()
 
 
 # --- challengers (service/rollout's `challengers`, a loop's) --------------------------------------

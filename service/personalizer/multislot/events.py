@@ -19,12 +19,11 @@ import math
 from collections.abc import Sequence
 from datetime import datetime, timedelta
 
-from sqlalchemy import bindparam, select
 from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
-from service.personalizer import learning, ranks
+from service.personalizer import learning, ranks, repository
 from service.personalizer.errors import PersonalizerError, not_found
 from service.personalizer.models import PersonalizerLoop, PersonalizerSlotEvent
 from service.personalizer.multislot import requests, sampling
@@ -245,16 +244,6 @@ def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFe
     return context, actions, [str(a["id"]) for a in event.actions]
 
 
-_LOCK_EVENT = (
-    select(PersonalizerSlotEvent)
-    .where(
-        PersonalizerSlotEvent.loop_id == bindparam("loop_id"),
-        PersonalizerSlotEvent.event_id == bindparam("event_id"),
-    )
-    .with_for_update()
-)  # built once, as service.py's statements
-
-
 def _lock_event(
     session: Session, owner: str, event_id: str
 ) -> tuple[PersonalizerLoop, PersonalizerSlotEvent]:
@@ -262,7 +251,7 @@ def _lock_event(
     loop = find_loop(session, owner)
     event = None
     if loop is not None:
-        event = session.scalars(_LOCK_EVENT, {"loop_id": loop.id, "event_id": event_id}).one_or_none()
+        event = repository.lock_slot_event(session, loop.id, event_id)
     if loop is None or event is None:
         raise not_found(f"There is no multi-slot rank event {event_id!r}.")
     return loop, event
