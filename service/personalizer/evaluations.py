@@ -330,7 +330,7 @@ def run_evaluation(execution: Execution) -> None:
     """Computes a claimed evaluation and ends its job (or hands it back, at shutdown)."""
     sessions = make_sessionmaker(execution.worker.engine)
     with transaction(sessions) as session:
-        evaluation = session.get(PersonalizerEvaluation, execution.lease.job_id)
+        evaluation = repository.evaluation_of_job(session, execution.lease.job_id)
     if evaluation is None:  # deleted (with its loop) before it was claimed
         with execution.final_transaction() as conn:
             execution.end(conn, JobStatus.CANCELLED)

@@ -262,6 +262,11 @@ def find_evaluation(session: Session, loop_id: str, evaluation_id: str) -> Perso
     ).one_or_none()
 
 
+def evaluation_of_job(session: Session, job_id: str) -> PersonalizerEvaluation | None:
+    """The evaluation that job `job_id` computes (its row id is the job's); None: deleted."""
+    return session.get(PersonalizerEvaluation, job_id)
+
+
 def evaluations_of(session: Session, loop_id: str) -> list[PersonalizerEvaluation]:
     """The loop's evaluations, newest first."""
     return list(
