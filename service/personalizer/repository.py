@@ -2,9 +2,8 @@
 takes the caller's session and returns rows or values. The callers (service.py and the modules of
 each endpoint's logic) hold the transaction and the lock order: a function that locks says so.
 
-The rank paths (ranks.py, fast_rank.py, multislot/ranks.py) write on the shared writer's cursor
-(service/writes), and the offline evaluation reads the log in chunks of its own (offline*.py):
-their statements stay beside them.
+The rank path is the exception: ranks.py writes on the shared writer's cursor (service/writes) with
+hand-written statements, which multislot/ranks.py uses for its own table too; they stay there.
 """
 
 from __future__ import annotations
