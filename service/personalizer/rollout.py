@@ -58,7 +58,7 @@ def actor_of(owner: str) -> str:
 
 
 def locked_loop(session: Session, loop_id: str) -> PersonalizerLoop:
-    """The loop's whole row (theta and state included), locked: service.py's `lock_loop`."""
+    """The loop's whole row (theta and state included), locked: repository.py's `lock_loop`."""
     return repository.lock_loop(session, loop_id, arrays=True)
 
 
