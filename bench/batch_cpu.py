@@ -19,9 +19,10 @@ import os
 import sys
 
 # Run as `python bench/batch_cpu.py`, this folder is sys.path[0], and its http.py would shadow the
-# standard library's `http` package (which starlette imports): drop it, as bench/http.py does.
+# standard library's `http` package (which starlette imports): put the repository there instead, as
+# bench/http.py does (bench.harness is imported from it).
 if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os.path.realpath(__file__)):
-    sys.path.pop(0)
+    sys.path[0] = os.path.dirname(os.path.dirname(os.path.realpath(__file__)))
 
 import argparse
 import asyncio
@@ -29,10 +30,11 @@ import cProfile
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 import orjson
 from starlette.types import Message
+
+from bench.harness import asgi_post
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -66,13 +68,13 @@ async def _run(args: argparse.Namespace) -> None:
                                    lifespan.get, answers.put))  # fmt: skip
     await lifespan.put({"type": "lifespan.startup"})
     assert (await answers.get())["type"] == "lifespan.startup.complete"
-    _, created = await _post(app, "/v1/policies", {"template": "hello_world"})
+    _, created = await asgi_post(app, "/v1/policies", {"template": "hello_world"})
     path = f"/v1/policies/{orjson.loads(created)['id']}/decisions/batch"
     body = {"states": [[1.0]] * args.batch}
 
     async def client(requests: int) -> None:
         for _ in range(requests):
-            status, answer = await _post(app, path, body)
+            status, answer = await asgi_post(app, path, body)
             if status != 201:
                 sys.exit(f"batch decision answered {status}: {answer[:300]!r}")
 
@@ -92,32 +94,6 @@ async def _run(args: argparse.Namespace) -> None:
     await lifespan.put({"type": "lifespan.shutdown"})
     await answers.get()
     await task
-
-
-async def _post(app: Any, path: str, body: Any) -> tuple[int, bytes]:
-    """One POST through the ASGI application, as a server would call it."""
-    raw, sent, status, chunks = orjson.dumps(body), False, 0, []
-
-    async def receive() -> Message:
-        nonlocal sent
-        if sent:
-            await asyncio.Event().wait()  # the client never goes away
-        sent = True
-        return {"type": "http.request", "body": raw, "more_body": False}
-
-    async def send(message: Message) -> None:
-        nonlocal status
-        if message["type"] == "http.response.start":
-            status = message["status"]
-        elif message["type"] == "http.response.body":
-            chunks.append(message.get("body", b""))
-
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
-             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-             "headers": [(b"content-type", b"application/json"), (b"host", b"bench")],
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "app": app}  # fmt: skip
-    await app(scope, receive, send)
-    return status, b"".join(chunks)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,8 @@ bench/online.py import it; it measures nothing itself.
   ``PythonLoad``, a minimal asyncio HTTP/1.1 client (``Connection``) in this process.
 * ``run_phase``: one warm-up and one measured run of a load against a ``Target``, with the
   client's and the server's CPU use, every status counted, optionally a py-spy profile.
+* ``asgi_post``: one POST straight through an ASGI application, no server (bench/batch_cpu.py,
+  bench/hot_cpu.py).
 """
 
 from __future__ import annotations
@@ -42,9 +44,13 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import orjson
 from pydantic import BaseModel
+
+if TYPE_CHECKING:
+    from starlette.types import Message
 
 REPO = Path(__file__).resolve().parent.parent
 HOST = "127.0.0.1"
@@ -754,6 +760,37 @@ def start_bare(workdir: Path) -> Server:
     port = free_port()
     argv = [sys.executable, "-m", "bench.harness", "serve-bare", "--port", str(port)]
     return Server("bare", argv, {**os.environ}, port, workdir)
+
+
+# --------------------------------------------------------------------------------------------------
+# In process
+
+
+async def asgi_post(app: Any, path: str, body: Any) -> tuple[int, bytes]:
+    """One POST through the ASGI application, as a server would call it."""
+    raw, sent, status, chunks = orjson.dumps(body), False, 0, []
+
+    async def receive() -> Message:
+        nonlocal sent
+        if sent:
+            await asyncio.Event().wait()  # the client never goes away
+        sent = True
+        return {"type": "http.request", "body": raw, "more_body": False}
+
+    async def send(message: Message) -> None:
+        nonlocal status
+        if message["type"] == "http.response.start":
+            status = message["status"]
+        elif message["type"] == "http.response.body":
+            chunks.append(message.get("body", b""))
+
+    # Starlette sets "app" to itself on entry anyway: given or not, the application sees the same.
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"host", b"bench")],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "app": app}  # fmt: skip
+    await app(scope, receive, send)
+    return status, b"".join(chunks)
 
 
 def main(argv: list[str] | None = None) -> int:

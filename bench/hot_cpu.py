@@ -29,6 +29,7 @@ if sys.path and os.path.realpath(sys.path[0] or os.curdir) == os.path.dirname(os
 import argparse
 import asyncio
 import cProfile
+import importlib.util
 import json
 import math
 import statistics
@@ -42,6 +43,20 @@ import orjson
 from starlette.types import Message
 
 HERE = Path(__file__).resolve().parent.parent
+
+
+def _harness() -> Any:
+    """This checkout's bench/harness.py, read from beside this file: a child for --old-tree has DIR
+    first on sys.path, and DIR's bench/ may predate what is used here (`asgi_post`)."""
+    spec = importlib.util.spec_from_file_location("_hot_cpu_harness", Path(__file__).with_name("harness.py"))
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+asgi_post = _harness().asgi_post
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -115,14 +130,14 @@ async def _run(args: argparse.Namespace) -> dict[str, float]:
     await lifespan.put({"type": "lifespan.startup"})
     assert (await answers.get())["type"] == "lifespan.startup.complete"
     figures: dict[str, float] = {}
-    _, created = await _post(app, "/v1/policies", {"template": "hello_world"})
+    _, created = await asgi_post(app, "/v1/policies", {"template": "hello_world"})
     await _measure(app, args, orjson.loads(created)["id"], {"state": [1.0]}, "hello", figures)
     for size in filter(None, args.sizes.split(",")):
         features = int(size) // 100 - 1
         actions = [f"a{i}" for i in range(100)]
         spec = {"name": f"bench-{features}", "features": features, "feature_map": "identity", "bias": True,
                 "heads": [{"name": "action", "actions": actions}], "init": {"seed": 1}}  # fmt: skip
-        _, created = await _post(app, "/v1/policies", spec)
+        _, created = await asgi_post(app, "/v1/policies", spec)
         state = {"state": [round(0.5 + 0.4 * math.sin(i), 3) for i in range(features)]}
         await _measure(app, args, orjson.loads(created)["id"], state, size, figures)
     await lifespan.put({"type": "lifespan.shutdown"})
@@ -138,14 +153,14 @@ async def _measure(app: Any, args: argparse.Namespace, policy: str, state: Any, 
 
     async def decide(requests: int) -> None:
         for _ in range(requests):
-            status, answer = await _post(app, path, state)
+            status, answer = await asgi_post(app, path, state)
             if status != 201:
                 sys.exit(f"decision answered {status}: {answer[:300]!r}")
             decided.append(orjson.loads(answer)["id"])
 
     async def reward(ids: list[str]) -> None:
         for decision in ids:
-            status, answer = await _post(app, f"/v1/decisions/{decision}/reward", {"reward": 1.0})
+            status, answer = await asgi_post(app, f"/v1/decisions/{decision}/reward", {"reward": 1.0})
             if status != 200:
                 sys.exit(f"reward answered {status}: {answer[:300]!r}")
 
@@ -167,32 +182,6 @@ async def _measure(app: Any, args: argparse.Namespace, policy: str, state: Any, 
     if profile is not None:
         profile.disable()
         profile.dump_stats(f"{args.profile}.{label}")
-
-
-async def _post(app: Any, path: str, body: Any) -> tuple[int, bytes]:
-    """One POST through the ASGI application, as a server would call it."""
-    raw, sent, status, chunks = orjson.dumps(body), False, 0, []
-
-    async def receive() -> Message:
-        nonlocal sent
-        if sent:
-            await asyncio.Event().wait()  # the client never goes away
-        sent = True
-        return {"type": "http.request", "body": raw, "more_body": False}
-
-    async def send(message: Message) -> None:
-        nonlocal status
-        if message["type"] == "http.response.start":
-            status = message["status"]
-        elif message["type"] == "http.response.body":
-            chunks.append(message.get("body", b""))
-
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
-             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
-             "headers": [(b"content-type", b"application/json"), (b"host", b"bench")],
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}  # fmt: skip
-    await app(scope, receive, send)
-    return status, b"".join(chunks)
 
 
 if __name__ == "__main__":
