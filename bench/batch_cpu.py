@@ -32,9 +32,8 @@ import time
 from pathlib import Path
 
 import orjson
-from starlette.types import Message
 
-from bench.harness import asgi_post
+from bench.harness import asgi_post, service_in_process
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -56,44 +55,30 @@ def main(argv: list[str] | None = None) -> None:
 
 
 async def _run(args: argparse.Namespace) -> None:
-    from service.app import create_app
-    from service.config import Settings
-    from service.migrate import upgrade
+    async with service_in_process() as app:
+        _, created = await asgi_post(app, "/v1/policies", {"template": "hello_world"})
+        path = f"/v1/policies/{orjson.loads(created)['id']}/decisions/batch"
+        body = {"states": [[1.0]] * args.batch}
 
-    upgrade(Settings().database_url)
-    app = create_app(tune_gc=True)
-    lifespan: asyncio.Queue[Message] = asyncio.Queue()
-    answers: asyncio.Queue[Message] = asyncio.Queue()
-    task = asyncio.create_task(app({"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}},
-                                   lifespan.get, answers.put))  # fmt: skip
-    await lifespan.put({"type": "lifespan.startup"})
-    assert (await answers.get())["type"] == "lifespan.startup.complete"
-    _, created = await asgi_post(app, "/v1/policies", {"template": "hello_world"})
-    path = f"/v1/policies/{orjson.loads(created)['id']}/decisions/batch"
-    body = {"states": [[1.0]] * args.batch}
+        async def client(requests: int) -> None:
+            for _ in range(requests):
+                status, answer = await asgi_post(app, path, body)
+                if status != 201:
+                    sys.exit(f"batch decision answered {status}: {answer[:300]!r}")
 
-    async def client(requests: int) -> None:
-        for _ in range(requests):
-            status, answer = await asgi_post(app, path, body)
-            if status != 201:
-                sys.exit(f"batch decision answered {status}: {answer[:300]!r}")
-
-    await asyncio.gather(*(client(3) for _ in range(args.concurrency)))  # warm-up
-    profile = cProfile.Profile(time.process_time) if args.profile else None
-    cpu, wall = time.process_time(), time.perf_counter()
-    if profile is not None:
-        profile.enable()
-    await asyncio.gather(*(client(args.requests) for _ in range(args.concurrency)))
-    if profile is not None:
-        profile.disable()
-        profile.dump_stats(args.profile)
-    cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
-    n = args.requests * args.concurrency * args.batch
-    print(f"batch {args.batch}, {args.concurrency} in flight: {n} decisions in {cpu:.2f} s of CPU "
-          f"({wall:.2f} s): {cpu / n * 1e6:.1f} us of CPU per decision")  # fmt: skip
-    await lifespan.put({"type": "lifespan.shutdown"})
-    await answers.get()
-    await task
+        await asyncio.gather(*(client(3) for _ in range(args.concurrency)))  # warm-up
+        profile = cProfile.Profile(time.process_time) if args.profile else None
+        cpu, wall = time.process_time(), time.perf_counter()
+        if profile is not None:
+            profile.enable()
+        await asyncio.gather(*(client(args.requests) for _ in range(args.concurrency)))
+        if profile is not None:
+            profile.disable()
+            profile.dump_stats(args.profile)
+        cpu, wall = time.process_time() - cpu, time.perf_counter() - wall
+        n = args.requests * args.concurrency * args.batch
+        print(f"batch {args.batch}, {args.concurrency} in flight: {n} decisions in {cpu:.2f} s of CPU "
+              f"({wall:.2f} s): {cpu / n * 1e6:.1f} us of CPU per decision")  # fmt: skip
 
 
 if __name__ == "__main__":

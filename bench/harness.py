@@ -13,8 +13,8 @@ bench/online.py import it; it measures nothing itself.
   ``PythonLoad``, a minimal asyncio HTTP/1.1 client (``Connection``) in this process.
 * ``run_phase``: one warm-up and one measured run of a load against a ``Target``, with the
   client's and the server's CPU use, every status counted, optionally a py-spy profile.
-* ``asgi_post``: one POST straight through an ASGI application, no server (bench/batch_cpu.py,
-  bench/hot_cpu.py).
+* In process, no server (bench/batch_cpu.py, bench/hot_cpu.py): ``service_in_process``, the
+  service's ASGI application started, and ``asgi_post``, one POST straight through it.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ import subprocess
 import time
 import uuid
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -764,6 +764,29 @@ def start_bare(workdir: Path) -> Server:
 
 # --------------------------------------------------------------------------------------------------
 # In process
+
+
+@contextlib.asynccontextmanager
+async def service_in_process() -> AsyncIterator[Any]:
+    """The service's ASGI application as `pgs serve` builds it (`create_app(tune_gc=True)`) on
+    PGS_DATABASE_URL, migrated first, its lifespan started; shut down on leaving (not after an error:
+    the process is ending)."""
+    from service.app import create_app
+    from service.config import Settings
+    from service.migrate import upgrade
+
+    upgrade(Settings().database_url)
+    app = create_app(tune_gc=True)
+    lifespan: asyncio.Queue[Message] = asyncio.Queue()
+    answers: asyncio.Queue[Message] = asyncio.Queue()
+    task = asyncio.create_task(app({"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}},
+                                   lifespan.get, answers.put))  # fmt: skip
+    await lifespan.put({"type": "lifespan.startup"})
+    assert (await answers.get())["type"] == "lifespan.startup.complete"
+    yield app
+    await lifespan.put({"type": "lifespan.shutdown"})
+    await answers.get()
+    await task
 
 
 async def asgi_post(app: Any, path: str, body: Any) -> tuple[int, bytes]:

@@ -40,14 +40,14 @@ from pathlib import Path
 from typing import Any
 
 import orjson
-from starlette.types import Message
 
 HERE = Path(__file__).resolve().parent.parent
 
 
-def _harness() -> Any:
+def _load_harness() -> Any:
     """This checkout's bench/harness.py, read from beside this file: a child for --old-tree has DIR
-    first on sys.path, and DIR's bench/ may predate what is used here (`asgi_post`)."""
+    first on sys.path, and DIR's bench/ may predate what is used here (`service_in_process`,
+    `asgi_post`)."""
     spec = importlib.util.spec_from_file_location("_hot_cpu_harness", Path(__file__).with_name("harness.py"))
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
@@ -56,7 +56,7 @@ def _harness() -> Any:
     return module
 
 
-asgi_post = _harness().asgi_post
+harness = _load_harness()
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -117,32 +117,19 @@ def main(argv: list[str] | None = None) -> None:
 
 
 async def _run(args: argparse.Namespace) -> dict[str, float]:
-    from service.app import create_app
-    from service.config import Settings
-    from service.migrate import upgrade
-
-    upgrade(Settings().database_url)
-    app = create_app(tune_gc=True)
-    lifespan: asyncio.Queue[Message] = asyncio.Queue()
-    answers: asyncio.Queue[Message] = asyncio.Queue()
-    task = asyncio.create_task(app({"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}},
-                                   lifespan.get, answers.put))  # fmt: skip
-    await lifespan.put({"type": "lifespan.startup"})
-    assert (await answers.get())["type"] == "lifespan.startup.complete"
-    figures: dict[str, float] = {}
-    _, created = await asgi_post(app, "/v1/policies", {"template": "hello_world"})
-    await _measure(app, args, orjson.loads(created)["id"], {"state": [1.0]}, "hello", figures)
-    for size in filter(None, args.sizes.split(",")):
-        features = int(size) // 100 - 1
-        actions = [f"a{i}" for i in range(100)]
-        spec = {"name": f"bench-{features}", "features": features, "feature_map": "identity", "bias": True,
-                "heads": [{"name": "action", "actions": actions}], "init": {"seed": 1}}  # fmt: skip
-        _, created = await asgi_post(app, "/v1/policies", spec)
-        state = {"state": [round(0.5 + 0.4 * math.sin(i), 3) for i in range(features)]}
-        await _measure(app, args, orjson.loads(created)["id"], state, size, figures)
-    await lifespan.put({"type": "lifespan.shutdown"})
-    await answers.get()
-    await task
+    async with harness.service_in_process() as app:
+        figures: dict[str, float] = {}
+        _, created = await harness.asgi_post(app, "/v1/policies", {"template": "hello_world"})
+        await _measure(app, args, orjson.loads(created)["id"], {"state": [1.0]}, "hello", figures)
+        for size in filter(None, args.sizes.split(",")):
+            features = int(size) // 100 - 1
+            actions = [f"a{i}" for i in range(100)]
+            spec = {"name": f"bench-{features}", "features": features, "feature_map": "identity",
+                    "bias": True, "heads": [{"name": "action", "actions": actions}],
+                    "init": {"seed": 1}}  # fmt: skip
+            _, created = await harness.asgi_post(app, "/v1/policies", spec)
+            state = {"state": [round(0.5 + 0.4 * math.sin(i), 3) for i in range(features)]}
+            await _measure(app, args, orjson.loads(created)["id"], state, size, figures)
     return figures
 
 
@@ -153,14 +140,14 @@ async def _measure(app: Any, args: argparse.Namespace, policy: str, state: Any, 
 
     async def decide(requests: int) -> None:
         for _ in range(requests):
-            status, answer = await asgi_post(app, path, state)
+            status, answer = await harness.asgi_post(app, path, state)
             if status != 201:
                 sys.exit(f"decision answered {status}: {answer[:300]!r}")
             decided.append(orjson.loads(answer)["id"])
 
     async def reward(ids: list[str]) -> None:
         for decision in ids:
-            status, answer = await asgi_post(app, f"/v1/decisions/{decision}/reward", {"reward": 1.0})
+            status, answer = await harness.asgi_post(app, f"/v1/decisions/{decision}/reward", {"reward": 1.0})
             if status != 200:
                 sys.exit(f"reward answered {status}: {answer[:300]!r}")
 
