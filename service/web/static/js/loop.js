@@ -11,19 +11,11 @@ import { personalizerGet } from "./api.js";
 import { colors, onResize } from "./draw.js";
 import { fmtInt, fmtNum, fmtTime, shortId } from "./format.js";
 import { clearError, showError } from "./notify.js";
-import { drawRolloutPlot, nameOf } from "./rollout.js";
+import { drawRolloutPlot, nameOf, plural, renderRolloutLists } from "./rollout.js";
 
 const REFRESH_MS = 2500;
 const BASE = "/personalizer/v1.0";
-const ROW_LABELS = ["", "", "events", "estimate", "champion", "ESS", "eligible"];
-
-const plural = (n, what) => `${fmtInt(n)} ${what}${n === 1 ? "" : "s"}`;
 const clock = (ms) => new Date(ms).toLocaleTimeString(undefined, { hour: "2-digit", minute: "2-digit", second: "2-digit" });
-
-function interval(e) {
-  if (!e || e.estimate === null) return "\u2013";
-  return `${fmtNum(e.estimate, 3)} [${fmtNum(e.lower, 3)}, ${fmtNum(e.upper, 3)}]`;
-}
 
 /** The time axis: points at the time of the last event they read, events at their own. */
 function timeAxis(now) {
@@ -103,57 +95,14 @@ export function initLoopView() {
       el.status.textContent += " No challengers: POST /personalizer/v1.0/challengers adds one (docs/rollout.md).";
       return;
     }
-    el.legend.replaceChildren(
-      ...state.series.map((s) => {
-        const li = document.createElement("li");
-        li.dataset.challenger = s.challengerId;
-        const swatch = document.createElement("span");
-        swatch.className = "swatch";
-        swatch.style.background = s.color;
-        li.append(swatch, `${nameOf(s)} (${s.arguments}${s.status === "promoted" ? ", promoted" : ""})`);
-        return li;
-      }),
-      (() => {
-        const li = document.createElement("li");
-        const swatch = document.createElement("span");
-        swatch.className = "swatch";
-        swatch.style.background = c.muted;
-        li.append(swatch, "the loop's champion, over each challenger's events (dashed)");
-        return li;
-      })(),
-    );
-    el.rows.replaceChildren(...(board.value.length ? board.value.map((item) => {
-      const tr = document.createElement("tr");
-      tr.dataset.challenger = item.id;
-      tr.dataset.eligible = String(item.eligible);
-      const cells = [nameOf(item), item.arguments, fmtInt(item.estimate.events), interval(item.estimate),
-        interval(item.champion), fmtNum(item.estimate.effectiveSampleSize, 0), item.eligible ? "yes" : "no"];
-      cells.forEach((text, i) => {
-        const td = document.createElement("td");
-        td.textContent = text;
-        if (i >= 2 && i <= 5) td.className = "num";
-        if (i === 1) td.className = "mono";
-        if (ROW_LABELS[i]) td.dataset.label = ROW_LABELS[i];
-        tr.append(td);
-      });
-      return tr;
-    }) : [(() => {
-      const tr = document.createElement("tr");
-      const td = document.createElement("td");
-      td.colSpan = 7;
-      td.className = "empty";
-      td.textContent = "no active challengers";
-      tr.append(td);
-      return tr;
-    })()]));
     const names = new Map(scores.value.map((s) => [s.challengerId, nameOf(s)]));
-    el.events.replaceChildren(...state.events.map((e) => {
-      const li = document.createElement("li");
-      li.dataset.kind = e.kind;
-      li.dataset.trigger = e.trigger;
-      li.textContent = describeEvent(e, names);
-      return li;
-    }));
+    renderRolloutLists(el, state.series, board.value, state.events, {
+      kind: (item) => item.arguments,
+      ess: (estimate) => estimate.effectiveSampleSize,
+      kindClass: "mono",
+      championLabel: "the loop's champion, over each challenger's events (dashed)",
+      describe: (e) => describeEvent(e, names),
+    });
     draw();
   }
 

@@ -17,7 +17,7 @@ export function nameOf(c) {
   return c.name || shortId(c.challenger_id || c.id);
 }
 
-const plural = (n, what) => `${fmtInt(n)} ${what}${n === 1 ? "" : "s"}`;
+export const plural = (n, what) => `${fmtInt(n)} ${what}${n === 1 ? "" : "s"}`;
 
 function interval(e) {
   if (!e || e.estimate === null) return "\u2013";
@@ -194,6 +194,69 @@ export function drawRolloutPlot(canvas, series, events, range, axis) {
   }
 }
 
+/**
+ * The legend, the challengers' table and the audit log of a safe-rollout panel: the policy page's
+ * (here) and the loop page's (loop.js), whose APIs name the same fields differently (snake_case
+ * under /v1, camelCase under /personalizer). `series` is the chart's (`challenger_id` and `color`
+ * set), `rows` the challengers' current scores, `events` the audit log; `how` says what differs:
+ * `kind(item)` the learner shown, `ess(estimate)` its effective sample size, `kindClass` the
+ * learner cell's class if any, `championLabel` the champion's legend entry and `describe(event)`
+ * an event's line.
+ */
+export function renderRolloutLists(el, series, rows, events, { kind, ess, kindClass, championLabel, describe }) {
+  const c = colors();
+  el.legend.replaceChildren(
+    ...series.map((s) => {
+      const li = document.createElement("li");
+      li.dataset.challenger = s.challenger_id;
+      const swatch = document.createElement("span");
+      swatch.className = "swatch";
+      swatch.style.background = s.color;
+      li.append(swatch, `${nameOf(s)} (${kind(s)}${s.status === "promoted" ? ", promoted" : ""})`);
+      return li;
+    }),
+    (() => {
+      const li = document.createElement("li");
+      const swatch = document.createElement("span");
+      swatch.className = "swatch";
+      swatch.style.background = c.muted;
+      li.append(swatch, championLabel);
+      return li;
+    })(),
+  );
+  el.rows.replaceChildren(...(rows.length ? rows.map((item) => {
+    const tr = document.createElement("tr");
+    tr.dataset.challenger = item.id;
+    tr.dataset.eligible = String(item.eligible);
+    const cells = [nameOf(item), kind(item), fmtInt(item.estimate.events), interval(item.estimate),
+      interval(item.champion), fmtNum(ess(item.estimate), 0), item.eligible ? "yes" : "no"];
+    cells.forEach((text, i) => {
+      const td = document.createElement("td");
+      td.textContent = text;
+      if (i >= 2 && i <= 5) td.className = "num";
+      if (i === 1 && kindClass) td.className = kindClass;
+      if (ROW_LABELS[i]) td.dataset.label = ROW_LABELS[i];   // shown before the value on a phone
+      tr.append(td);
+    });
+    return tr;
+  }) : [(() => {
+    const tr = document.createElement("tr");
+    const td = document.createElement("td");
+    td.colSpan = 7;
+    td.className = "empty";
+    td.textContent = "no active challengers";
+    tr.append(td);
+    return tr;
+  })()]));
+  el.events.replaceChildren(...events.map((e) => {
+    const li = document.createElement("li");
+    li.dataset.kind = e.kind;
+    li.dataset.trigger = e.trigger;
+    li.textContent = describe(e);
+    return li;
+  }));
+}
+
 export function initRolloutPanel() {
   const el = {
     status: document.getElementById("rollout-status"),
@@ -226,57 +289,13 @@ export function initRolloutPanel() {
         `${plural(events.filter((e) => e.kind === "rollback").length, "rollback")}.`
       : "No challengers: POST /v1/policies/{id}/challengers adds one (docs/rollout.md).";
     if (!anything) return;
-    el.legend.replaceChildren(
-      ...state.series.map((s) => {
-        const li = document.createElement("li");
-        li.dataset.challenger = s.challenger_id;
-        const swatch = document.createElement("span");
-        swatch.className = "swatch";
-        swatch.style.background = s.color;
-        li.append(swatch, `${nameOf(s)} (${s.learner.kind}${s.status === "promoted" ? ", promoted" : ""})`);
-        return li;
-      }),
-      (() => {
-        const li = document.createElement("li");
-        const swatch = document.createElement("span");
-        swatch.className = "swatch";
-        swatch.style.background = c.muted;
-        li.append(swatch, "champion, over each challenger's decisions (dashed)");
-        return li;
-      })(),
-    );
-    el.rows.replaceChildren(...(board.items.length ? board.items.map((item) => {
-      const tr = document.createElement("tr");
-      tr.dataset.challenger = item.id;
-      tr.dataset.eligible = String(item.eligible);
-      const cells = [nameOf(item), item.learner.kind, fmtInt(item.estimate.events), interval(item.estimate),
-        interval(item.champion), fmtNum(item.estimate.effective_sample_size, 0),
-        item.eligible ? "yes" : "no"];
-      cells.forEach((text, i) => {
-        const td = document.createElement("td");
-        td.textContent = text;
-        if (i >= 2 && i <= 5) td.className = "num";
-        if (ROW_LABELS[i]) td.dataset.label = ROW_LABELS[i];   // shown before the value on a phone
-        tr.append(td);
-      });
-      return tr;
-    }) : [(() => {
-      const tr = document.createElement("tr");
-      const td = document.createElement("td");
-      td.colSpan = 7;
-      td.className = "empty";
-      td.textContent = "no active challengers";
-      tr.append(td);
-      return tr;
-    })()]));
     const names = new Map(scores.items.map((s) => [s.challenger_id, nameOf(s)]));
-    el.events.replaceChildren(...events.map((e) => {
-      const li = document.createElement("li");
-      li.dataset.kind = e.kind;
-      li.dataset.trigger = e.trigger;
-      li.textContent = describeEvent(e, names);
-      return li;
-    }));
+    renderRolloutLists(el, state.series, board.items, events, {
+      kind: (item) => item.learner.kind,
+      ess: (estimate) => estimate.effective_sample_size,
+      championLabel: "champion, over each challenger's decisions (dashed)",
+      describe: (e) => describeEvent(e, names),
+    });
     draw();
   }
 
