@@ -13,6 +13,8 @@ bench/online.py import it; it measures nothing itself.
   ``PythonLoad``, a minimal asyncio HTTP/1.1 client (``Connection``) in this process.
 * ``run_phase``: one warm-up and one measured run of a load against a ``Target``, with the
   client's and the server's CPU use, every status counted, optionally a py-spy profile.
+* In process, no server (bench/batch_cpu.py, bench/hot_cpu.py): ``service_in_process``, the
+  service's ASGI application started, and ``asgi_post``, one POST straight through it.
 """
 
 from __future__ import annotations
@@ -39,12 +41,16 @@ import subprocess
 import time
 import uuid
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import AsyncIterator, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import orjson
 from pydantic import BaseModel
+
+if TYPE_CHECKING:
+    from starlette.types import Message
 
 REPO = Path(__file__).resolve().parent.parent
 HOST = "127.0.0.1"
@@ -754,6 +760,60 @@ def start_bare(workdir: Path) -> Server:
     port = free_port()
     argv = [sys.executable, "-m", "bench.harness", "serve-bare", "--port", str(port)]
     return Server("bare", argv, {**os.environ}, port, workdir)
+
+
+# --------------------------------------------------------------------------------------------------
+# In process
+
+
+@contextlib.asynccontextmanager
+async def service_in_process() -> AsyncIterator[Any]:
+    """The service's ASGI application as `pgs serve` builds it (`create_app(tune_gc=True)`) on
+    PGS_DATABASE_URL, migrated first, its lifespan started; shut down on leaving (not after an error:
+    the process is ending)."""
+    from service.app import create_app
+    from service.config import Settings
+    from service.migrate import upgrade
+
+    upgrade(Settings().database_url)
+    app = create_app(tune_gc=True)
+    lifespan: asyncio.Queue[Message] = asyncio.Queue()
+    answers: asyncio.Queue[Message] = asyncio.Queue()
+    task = asyncio.create_task(app({"type": "lifespan", "asgi": {"version": "3.0"}, "state": {}},
+                                   lifespan.get, answers.put))  # fmt: skip
+    await lifespan.put({"type": "lifespan.startup"})
+    assert (await answers.get())["type"] == "lifespan.startup.complete"
+    yield app
+    await lifespan.put({"type": "lifespan.shutdown"})
+    await answers.get()
+    await task
+
+
+async def asgi_post(app: Any, path: str, body: Any) -> tuple[int, bytes]:
+    """One POST through the ASGI application, as a server would call it."""
+    raw, sent, status, chunks = orjson.dumps(body), False, 0, []
+
+    async def receive() -> Message:
+        nonlocal sent
+        if sent:
+            await asyncio.Event().wait()  # the client never goes away
+        sent = True
+        return {"type": "http.request", "body": raw, "more_body": False}
+
+    async def send(message: Message) -> None:
+        nonlocal status
+        if message["type"] == "http.response.start":
+            status = message["status"]
+        elif message["type"] == "http.response.body":
+            chunks.append(message.get("body", b""))
+
+    # Starlette sets "app" to itself on entry anyway: given or not, the application sees the same.
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
+             "scheme": "http", "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"host", b"bench")],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80), "app": app}  # fmt: skip
+    await app(scope, receive, send)
+    return status, b"".join(chunks)
 
 
 def main(argv: list[str] | None = None) -> int:
