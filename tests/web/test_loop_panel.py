@@ -62,7 +62,7 @@ def test_the_loop_page_shows_challengers_over_time_with_the_promotion_and_the_ro
 ) -> None:
     url = scored.url
     api(url, "PATCH", f"{BASE}/safe-rollout", {"rollbackGuard": {"window": 20}})
-    fast = api(url, "POST", f"{BASE}/challengers", {"name": "b12", "arguments": "--cb_explore_adf -b 12"})
+    fast = api(url, "POST", f"{BASE}/challengers", {"arguments": "--cb_explore_adf -b 12"})  # unnamed
     other = api(url, "POST", f"{BASE}/challengers",
                 {"name": "wide", "arguments": "--cb_explore_adf --epsilon 0.5"})  # fmt: skip
     play(url, 0, 40, reward=1.0)
@@ -78,7 +78,8 @@ def test_the_loop_page_shows_challengers_over_time_with_the_promotion_and_the_ro
     assert (rollback["kind"], rollback["trigger"], promotion["trigger"]) == ("rollback", "guard", "manual")
     scores = api(url, "GET", f"{BASE}/score-history")
     points = sum(len(item["points"]) for item in scores["value"])
-    assert [item["name"] for item in scores["value"]] == ["b12", "wide"]
+    assert [item["name"] for item in scores["value"]] == [None, "wide"]
+    short = fast["id"].split("-")[0]  # how the page names an unnamed challenger
     assert {p["segment"] for p in scores["value"][1]["points"]} == {0, 1, 2}  # afresh at each change
 
     board = open_dashboard(url).open("#loop")
@@ -90,7 +91,7 @@ def test_the_loop_page_shows_challengers_over_time_with_the_promotion_and_the_ro
     expect(plot).to_have_attribute("data-rollbacks", "1")
     legend = page.locator("#loop-legend li")
     expect(legend).to_have_count(3)  # two challengers and the champion
-    expect(legend.first).to_contain_text("b12 (--cb_explore_adf -b 12, promoted)")
+    expect(legend.first).to_contain_text(f"{short} (--cb_explore_adf -b 12, promoted)")
     status = page.locator("#loop-status")
     expect(status).to_contain_text("rollback guard: window 20 at 0.95")
     expect(status).to_contain_text("1 active challenger, 1 promotion, 1 rollback")
@@ -102,7 +103,7 @@ def test_the_loop_page_shows_challengers_over_time_with_the_promotion_and_the_ro
     expect(events).to_have_count(2)
     expect(events.nth(0)).to_contain_text("rollback (guard, worker)")
     expect(events.nth(0)).to_contain_text("window upper")
-    expect(events.nth(1)).to_contain_text("promotion of b12 (manual, anonymous)")
+    expect(events.nth(1)).to_contain_text(f"promotion of {short} (manual, anonymous)")
     expect(events.nth(1)).to_contain_text("forced")
     board.wait_for_canvases_to_fit()
     assert board.canvas_pixels("#loop-plot")["painted"] > 5000  # bands and lines were drawn

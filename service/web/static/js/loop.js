@@ -95,7 +95,7 @@ export function initLoopView() {
       el.status.textContent += " No challengers: POST /personalizer/v1.0/challengers adds one (docs/rollout.md).";
       return;
     }
-    const names = new Map(scores.value.map((s) => [s.challengerId, nameOf(s)]));
+    const names = new Map(state.series.map((s) => [s.challengerId, nameOf(s)]));
     renderRolloutLists(el, state.series, board.value, state.events, {
       kind: (item) => item.arguments,
       ess: (estimate) => estimate.effectiveSampleSize,
