@@ -50,6 +50,7 @@ from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
 from service.migrate import upgrade
 from service.models import Base
+from tests.inprocess import InProcessClient
 
 if TYPE_CHECKING:
     from tests.private_postgres import PrivatePostgres
@@ -193,44 +194,51 @@ def settings(database_url: str) -> Settings:
 
 class SharedApps:
     """The apps this test process has built, by Settings, each in a TestClient whose lifespan runs
-    until the session ends (or until it is the least recently used of more than KEEP)."""
+    until the session ends (or until it is the least recently used of more than KEEP); tests call
+    it through an InProcessClient (tests/inprocess.py), one hop into the app's loop per request."""
 
     KEEP = 4  # the two backends' default apps and two more: each holds database connections
 
     def __init__(self) -> None:
-        self.clients: OrderedDict[tuple[str, str], TestClient] = OrderedDict()
+        self.clients: OrderedDict[tuple[str, str], tuple[TestClient, InProcessClient]] = OrderedDict()
 
     @contextmanager
-    def use(self, settings: Settings, wrap: Callable[[FastAPI], Any] | None = None) -> Iterator[TestClient]:
+    def use(
+        self, settings: Settings, wrap: Callable[[FastAPI], Any] | None = None
+    ) -> Iterator[InProcessClient]:
         """A client of the app for `settings` (wrapped in the ASGI app `wrap` gives, if any), for one
         test: afterwards its writer is drained and the client's headers and cookies are restored."""
         key = (settings.model_dump_json(), "" if wrap is None else wrap.__qualname__)
-        client = self.clients.get(key)
-        if client is None:
+        if key not in self.clients:
             app = create_app(settings)
-            client = TestClient(app if wrap is None else wrap(app)).__enter__()
-            self.clients[key] = client
+            lifespan = TestClient(app if wrap is None else wrap(app)).__enter__()
+            self.clients[key] = (lifespan, InProcessClient(lifespan))
             while len(self.clients) > self.KEEP:
-                self.clients.popitem(last=False)[1].__exit__(None, None, None)
+                self._close(*self.clients.popitem(last=False)[1])
         self.clients.move_to_end(key)
+        client = self.clients[key][1]
         headers, cookies = client.headers.copy(), httpx.Cookies(client.cookies)
         try:
             yield client
         finally:
-            assert client.portal is not None
             client.portal.call(self.app_of(client).state.writer.drain)  # nothing left for the next test
             client.headers, client.cookies = headers, cookies
 
     @staticmethod
-    def app_of(client: TestClient) -> FastAPI:
+    def app_of(client: InProcessClient) -> FastAPI:
         app = client.app
         while not isinstance(app, FastAPI):  # a wrapper's wrapped app is its `app`
             app = app.app  # type: ignore[attr-defined]
         return app
 
+    @staticmethod
+    def _close(lifespan: TestClient, client: InProcessClient) -> None:
+        client.close()
+        lifespan.__exit__(None, None, None)
+
     def close(self) -> None:
         while self.clients:
-            self.clients.popitem()[1].__exit__(None, None, None)
+            self._close(*self.clients.popitem()[1])
 
 
 @pytest.fixture(scope="session")
@@ -242,7 +250,7 @@ def shared_apps() -> Iterator[SharedApps]:
 
 
 @pytest.fixture
-def client(settings: Settings, shared_apps: SharedApps) -> Iterator[TestClient]:
+def client(settings: Settings, shared_apps: SharedApps) -> Iterator[InProcessClient]:
     """The app on the test's (emptied) database, in process, its lifespan running (module docstring)."""
     with shared_apps.use(settings) as c:
         yield c
