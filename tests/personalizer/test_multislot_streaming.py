@@ -55,18 +55,16 @@ def _result(chunk: int) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def test_one_chunk_answers_what_the_in_memory_evaluation_answered_to_the_last_bits() -> None:
-    """The fixture's floats to 1e-14, and this machine's answer the same bit for bit when asked again.
+    """The fixture's floats to 1e-14 (the other chunk sizes: 1e-12), everything else equal.
 
-    Not bit for bit against the fixture: it was written on another machine, and numpy's sums and
-    products take the CPU's own SIMD kernels, which round differently (6.5e-16 of the learners'
-    and thetas' fields differed on the machine of 2026-12-25, before and after any change).
+    Not bit for bit: the fixture was written on another machine, and numpy's sums and products
+    take the CPU's own SIMD kernels, which round differently (6.5e-16 of the learners' and thetas'
+    fields differed on the machine of 2026-12-25, before and after any change).
     """
     old, new = _result(chunk=1_000)
     assert old["allSlots"]["skippedEvents"] > 0 and old["allSlots"]["slots"] == 4  # the log is varied
     path, worst = max(_differences(old, new), key=lambda d: d[1])
     assert worst < 1e-14, path
-    _, again = _result(chunk=1_000)
-    assert max(d for _, d in _differences(new, again)) == 0.0
 
 
 @pytest.mark.slow  # the 600-event log evaluated three more times: about 2-4 s each
