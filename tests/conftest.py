@@ -48,9 +48,22 @@ from service.app import create_app
 from service.auth.keys import create_key
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction
+from service.gc_tuning import tune_for_serving
 from service.migrate import upgrade
 from service.models import Base
 from tests.inprocess import InProcessClient
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Each test process collects its garbage as `pgs serve` does (service/gc_tuning.py): what
+    importing and collecting the suite built is frozen out of the collector's sight, and the
+    youngest generation is collected every 7,000 allocations. Without it the collector took
+    10-13 % of a worker's CPU: every app a test process builds stays alive (FastAPI keeps its
+    callables in module-level caches, about 6,800 objects an app), and each full collection
+    walked them all again. Only how often the cycle search runs changes; tests of the tuning
+    itself run in fresh interpreters (tests/test_gc_tuning.py)."""
+    tune_for_serving()
+
 
 if TYPE_CHECKING:
     from tests.private_postgres import PrivatePostgres
