@@ -24,6 +24,10 @@ from service.personalizer.multislot.offline import LoggedSlotEvent, evaluate_slo
 from tests.personalizer.multislot_log import END, SPECS, START, varied_slot_log
 
 FIXTURE = Path(__file__).parent / "data" / "multislot_offline_a72f81a.json"
+ROUNDING = 1e-10
+"""The largest relative difference of a float that rounding explains: another machine's SIMD kernels
+gave 6.5e-16, numpy 1.26 (`make test-oldest`) 1.6e-12 on a slot of few events; a wrong sum or
+weight moves an estimate by far more."""
 
 
 def _differences(old: Any, new: Any, path: str = "") -> Iterator[tuple[str, float]]:
@@ -55,7 +59,7 @@ def _result(chunk: int) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def test_one_chunk_answers_what_the_in_memory_evaluation_answered_to_the_last_bits() -> None:
-    """The fixture's floats to 1e-14 (the other chunk sizes: 1e-12), everything else equal.
+    """The fixture's floats to ROUNDING, everything else equal.
 
     Not bit for bit: the fixture was written on another machine, and numpy's sums and products
     take the CPU's own SIMD kernels, which round differently (6.5e-16 of the learners' and thetas'
@@ -64,7 +68,7 @@ def test_one_chunk_answers_what_the_in_memory_evaluation_answered_to_the_last_bi
     old, new = _result(chunk=1_000)
     assert old["allSlots"]["skippedEvents"] > 0 and old["allSlots"]["slots"] == 4  # the log is varied
     path, worst = max(_differences(old, new), key=lambda d: d[1])
-    assert worst < 1e-14, path
+    assert worst < ROUNDING, path
 
 
 @pytest.mark.slow  # the 600-event log evaluated three more times: about 2-4 s each
@@ -72,7 +76,7 @@ def test_one_chunk_answers_what_the_in_memory_evaluation_answered_to_the_last_bi
 def test_any_chunks_answer_it_to_rounding(chunk: int) -> None:
     old, new = _result(chunk)
     path, worst = max(_differences(old, new), key=lambda d: d[1])
-    assert worst < 1e-12, path
+    assert worst < ROUNDING, path
 
 
 def _stream(n: int) -> Iterator[LoggedSlotEvent]:
