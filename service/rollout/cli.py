@@ -55,17 +55,7 @@ def table(listing: dict[str, Any]) -> str:
     return _aligned(
         head,
         [
-            (
-                c["name"] or c["id"],
-                c["learner"]["kind"] + (" auto" if c["auto_promote"] else ""),
-                str(c["estimate"]["events"]),
-                _value(c["estimate"]["estimate"]),
-                _interval(c["estimate"]),
-                f"{c['estimate']['effective_sample_size']:.0f}",
-                _value(c["champion"]["estimate"]),
-                _interval(c["champion"]),
-                "yes" if c["eligible"] else "no",
-            )
+            _row(c, c["learner"]["kind"] + (" auto" if c["auto_promote"] else ""), "effective_sample_size")
             for c in listing["items"]
         ],
     )
@@ -79,22 +69,22 @@ def loop_table(listing: dict[str, Any]) -> str:
         f"Personalizer loop (champion version {listing['championVersion']}): rule {listing['rule']}, "
         f"confidence {listing['confidence']}, reward range [{low:g}, {high:g}], auto-optimization {auto}"
     )
-    return _aligned(
-        head,
-        [
-            (
-                c["name"] or c["id"],
-                c["arguments"],
-                str(c["estimate"]["events"]),
-                _value(c["estimate"]["estimate"]),
-                _interval(c["estimate"]),
-                f"{c['estimate']['effectiveSampleSize']:.0f}",
-                _value(c["champion"]["estimate"]),
-                _interval(c["champion"]),
-                "yes" if c["eligible"] else "no",
-            )
-            for c in listing["value"]
-        ],
+    return _aligned(head, [_row(c, c["arguments"], "effectiveSampleSize") for c in listing["value"]])
+
+
+def _row(c: dict[str, Any], learner: str, ess_key: str) -> tuple[str, ...]:
+    """One challenger's cells; a policy's and a loop's answers differ in the learner and the case
+    of the effective sample size's key."""
+    return (
+        c["name"] or c["id"],
+        learner,
+        str(c["estimate"]["events"]),
+        _value(c["estimate"]["estimate"]),
+        _interval(c["estimate"]),
+        f"{c['estimate'][ess_key]:.0f}",
+        _value(c["champion"]["estimate"]),
+        _interval(c["champion"]),
+        "yes" if c["eligible"] else "no",
     )
 
 
