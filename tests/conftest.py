@@ -47,10 +47,11 @@ from sqlalchemy import create_engine, text
 from service.app import create_app
 from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine, make_sessionmaker, transaction
+from service.db import make_sessionmaker, transaction
 from service.gc_tuning import tune_for_serving
 from service.migrate import upgrade
 from service.models import Base
+from tests.engines import engine_for
 from tests.inprocess import InProcessClient
 
 
@@ -190,14 +191,13 @@ def private_postgres() -> Iterator[PrivatePostgres]:
 @pytest.fixture
 def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
     """Creates an API key in the test's database (`pgs keys create NAME`); gives its token."""
-    engine = make_engine(database_url)
+    sessions = make_sessionmaker(engine_for(database_url))
 
     def make(name: str) -> str:
-        with transaction(make_sessionmaker(engine)) as session:
+        with transaction(sessions) as session:
             return create_key(session, name).token
 
     yield make
-    engine.dispose()
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, func, select
+from sqlalchemy import func, select
 from starlette.requests import Request
 
 from service.app import create_app
@@ -16,16 +16,15 @@ from service.config import Settings
 from service.errors import Unauthorized
 from service.policies.models import Decision, Policy
 from tests.auth.conftest import bearer
+from tests.engines import engine_for
 
 
 def _counts(database_url: str) -> tuple[int, int, int, int]:
-    engine = create_engine(database_url)
-    with engine.connect() as conn:
+    with engine_for(database_url, plain=True).connect() as conn:
         policies = conn.scalar(select(func.count()).select_from(Policy))
         versions = conn.scalar(select(func.sum(Policy.version)))
         decisions = conn.scalar(select(func.count()).select_from(Decision))
         rewarded = conn.scalar(select(func.count()).select_from(Decision).where(Decision.reward.is_not(None)))
-    engine.dispose()
     return (policies or 0, versions or 0, decisions or 0, rewarded or 0)
 
 

@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 import orjson
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine
 
 from service.db import utcnow
+from tests.engines import engine_for
 
 
 def write_log(
@@ -26,7 +26,7 @@ def write_log(
     Each row: state, actions, probability, reward, and optionally allowed, version; created a
     millisecond apart from `start` (default: an hour ago), rewarded a second later."""
     start = start or utcnow() - timedelta(hours=1)
-    engine = create_engine(database_url)
+    engine = engine_for(database_url, plain=True)
     sqlite = engine.dialect.name == "sqlite"
 
     def at(t: datetime) -> Any:
@@ -60,7 +60,6 @@ def write_log(
         raw.commit()
     finally:
         raw.close()
-        engine.dispose()
 
 
 def uniform_log(

@@ -10,24 +10,22 @@ from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
 from service.config import Settings
-from service.db import make_engine
 from service.personalizer.models import PersonalizerEvent
 from service.personalizer.service import Personalizer
 from service.queue.models import JobExecution
 from service.queue.worker import Worker
 from service.tasks import WORKER_TASKS
 from tests.conftest import Server
+from tests.engines import engine_for
 
 BASE = "/personalizer/v1.0"
 KEY_HEADER = "Ocp-Apim-Subscription-Key"
 
 
 @pytest.fixture
-def loops(database_url: str) -> Iterator[Personalizer]:
+def loops(database_url: str) -> Personalizer:
     """The same loops as the client's, to close reward windows at a chosen time (the workers' chore)."""
-    engine = make_engine(database_url)
-    yield Personalizer(engine)
-    engine.dispose()
+    return Personalizer(engine_for(database_url))
 
 
 @pytest.fixture

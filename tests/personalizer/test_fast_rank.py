@@ -15,9 +15,10 @@ from starlette.routing import Mount
 
 from service.auth.keys import create_key
 from service.config import Settings
-from service.db import make_engine, make_sessionmaker, transaction
+from service.db import make_sessionmaker, transaction
 from service.personalizer import fast_rank
 from tests.conftest import SharedApps
+from tests.engines import engine_for
 from tests.personalizer.conftest import BASE, actions, rank_body
 from tests.personalizer.multislot_helpers import slot_body
 
@@ -26,11 +27,8 @@ KEY_HEADER = "Ocp-Apim-Subscription-Key"
 
 @pytest.fixture
 def keys(database_url: str) -> tuple[str, str]:
-    engine = make_engine(database_url)
-    with transaction(make_sessionmaker(engine)) as session:
-        tokens = create_key(session, "fast").token, create_key(session, "slow").token
-    engine.dispose()
-    return tokens
+    with transaction(make_sessionmaker(engine_for(database_url))) as session:
+        return create_key(session, "fast").token, create_key(session, "slow").token
 
 
 @pytest.fixture

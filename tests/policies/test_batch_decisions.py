@@ -10,7 +10,7 @@ import numpy as np
 import orjson
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from service.config import Settings
 from service.db import make_engine
@@ -29,6 +29,7 @@ from service.policies.writes import (
 from service.writes.transactions import WriterConnection
 from service.writes.writer import Batcher, Writer
 from tests.conftest import SharedApps
+from tests.engines import engine_for
 from tests.policies.conftest import snapshot as every_row
 
 
@@ -42,12 +43,10 @@ PUCK_STATES = [[40.0, 60.0, 250.0, 250.0], [400.0, 10.0, 250.0, 250.0], [250.0, 
 
 def _decisions(database_url: str, ids: list[str | None]) -> list[tuple[Any, ...]]:
     """The stored (state, actions, allowed, probability, deferred) of the decisions `ids`, in order."""
-    engine = create_engine(database_url)
-    with engine.connect() as conn:
+    with engine_for(database_url, plain=True).connect() as conn:
         rows = conn.execute(
             text("SELECT id, state, actions, allowed, probability, activated_at IS NULL FROM decisions")
         ).all()
-    engine.dispose()
     by_id = {r[0]: (*(_json(v) for v in r[1:4]), r[4], bool(r[5])) for r in rows}
     return [by_id[i] for i in ids if i is not None]
 

@@ -8,8 +8,8 @@ from functools import partial
 from typing import Any
 
 from service.chores.runner import Chore, run
-from service.db import make_engine
 from service.rollout.chore import guard_champions, learn_and_score
+from tests.engines import engine_for
 
 # Hello World (one constant feature, three actions, +1 for the middle one) with a theta that gives
 # the middle action 0.3, and a learning rate so small that the champion stays there.
@@ -37,10 +37,6 @@ def play(client: Any, policy: str, n: int, reward: Callable[[int], float] | None
 
 def sweep(database_url: str, batch: int = 500) -> int:
     """One round of the rollout chore, as a worker runs it (no settling: the test's rewards are in)."""
-    engine = make_engine(database_url)
-    try:
-        learn = partial(learn_and_score, clip=10.0)
-        guard = partial(guard_champions, clip=10.0)
-        return run(engine, Chore("rollout", batch, (learn, guard)))
-    finally:
-        engine.dispose()
+    learn = partial(learn_and_score, clip=10.0)
+    guard = partial(guard_champions, clip=10.0)
+    return run(engine_for(database_url), Chore("rollout", batch, (learn, guard)))

@@ -11,23 +11,21 @@ from typing import Any
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
+from sqlalchemy import text
 
 from service.chores.runner import Chore, run
 from service.db import make_engine, utcnow
 from service.rollout.chore import guard_champions, learn_and_score
 from service.rollout.score_history import ScoreSchedule, prune_score_history
+from tests.engines import engine_for
 from tests.policies.conftest import snapshot
 from tests.rollout.helpers import make_policy, play
 
 
 def sweep(database_url: str, schedule: ScoreSchedule, batch: int = 500) -> int:
-    engine = make_engine(database_url)
-    try:
-        learn = partial(learn_and_score, clip=10.0, history=schedule)
-        return run(engine, Chore("rollout", batch, (learn, partial(guard_champions, clip=10.0))))
-    finally:
-        engine.dispose()
+    learn = partial(learn_and_score, clip=10.0, history=schedule)
+    guard = partial(guard_champions, clip=10.0)
+    return run(engine_for(database_url), Chore("rollout", batch, (learn, guard)))
 
 
 EVERY_50 = ScoreSchedule(every=50, seconds=3600.0, points=500)
@@ -41,11 +39,8 @@ def scores(client: TestClient, policy: str, **params: str) -> dict[str, Any]:
 
 
 def count_rows(database_url: str) -> int:
-    engine = create_engine(database_url)
-    with engine.connect() as conn:
-        n = int(conn.execute(text("SELECT count(*) FROM challenger_scores")).scalar_one())
-    engine.dispose()
-    return n
+    with engine_for(database_url, plain=True).connect() as conn:
+        return int(conn.execute(text("SELECT count(*) FROM challenger_scores")).scalar_one())
 
 
 def test_a_row_every_so_many_events_on_the_log(client: TestClient, database_url: str) -> None:
