@@ -380,20 +380,31 @@ class LivePolicy:
         actions: list[list[int]],
         rewards: list[float],
         masks: list[Mask] | None = None,
+        importance: list[float] | None = None,
     ) -> None:
         """theta <- theta + alpha * mean_t((R_t - b) * grad pr_{a_t}) (b = 0 without a baseline), then
         the baseline moves (service.rl.baseline); with a reward model, its step and fit instead
         (service.rl.reward_model); with a normalised learner, its steps (service.rl.learner). 422
-        (nothing changed) if theta would not be finite."""
+        (nothing changed) if theta would not be finite.
+
+        `importance` (a challenger learning off the champion's log, service/rollout/offpolicy.py):
+        each reward's importance weight, 1 when omitted. It scales what depends on the action
+        taken: the article's step ``w (R - b) grad pr_a``, the doubly robust step's correction
+        ``w (R - qhat(a)) grad f(a)``, a normalised learner's importance-aware step. It does not
+        weigh the baseline's running mean or the reward model's fit (both estimate from the rewards,
+        whichever policy chose the actions), nor the natural step (the model's alone, at the
+        state)."""
         if self.learner.normalized:
-            self._learner_update(states, actions, rewards, masks)
+            self._learner_update(states, actions, rewards, masks, importance)
             return
         if self.reward_model_kind == "linear":
-            self._reward_model_update(states, actions, rewards, masks)
+            self._reward_model_update(states, actions, rewards, masks, importance)
             return
         weights = rewards
         if self.baseline_kind == "running_mean":
             weights = advantages(rewards, self.baseline_value)
+        if importance is not None:
+            weights = [w * i for w, i in zip(weights, importance, strict=True)]
         self._update(states, actions, weights, masks)
         if self.baseline_kind == "running_mean":
             self.baseline_value = running_mean(self.baseline_value, rewards, self.baseline_rate)
@@ -435,6 +446,7 @@ class LivePolicy:
         actions: list[list[int]],
         rewards: list[float],
         masks: list[Mask] | None,
+        importance: list[float] | None = None,
     ) -> None:
         """The normalised learner's steps, reward by reward; theta and its state change together or
         not at all.
@@ -459,7 +471,9 @@ class LivePolicy:
         idx = learner.touched(phi, a)
         saved = (flat[idx], state.scale[idx], state.g2[idx], state.norm_sum, state.count, state.baseline)
         with np.errstate(over="ignore", invalid="ignore"):
-            learner.update(theta, state, phi, a, rewards, self.allowed(masks, len(states)), in_place=True)
+            learner.update(
+                theta, state, phi, a, rewards, self.allowed(masks, len(states)), importance, in_place=True
+            )
         if not (np.all(np.isfinite(flat[idx])) and np.all(np.isfinite(state.g2[idx]))):
             flat[idx], state.scale[idx], state.g2[idx] = saved[:3]
             state.norm_sum, state.count, state.baseline = saved[3:]
@@ -477,8 +491,10 @@ class LivePolicy:
         actions: list[list[int]],
         rewards: list[float],
         masks: list[Mask] | None,
+        importance: list[float] | None = None,
     ) -> None:
-        """The reward model's step from the W before the batch, then W fitted reward by reward."""
+        """The reward model's step from the W before the batch, then W fitted reward by reward
+        (`importance` weighs the doubly robust step's correction only: `apply_rewards`)."""
         phi = self.features(np.asarray(states, dtype=np.float64))
         a = np.asarray(actions, dtype=np.int64)
         allowed = self.allowed(masks, len(states))
@@ -494,6 +510,8 @@ class LivePolicy:
             else:
                 dz = expected_reward_gradient(q, prs, slices, allowed, self.min_probability)
                 residual = np.asarray(rewards, dtype=np.float64) - predict(weights, phi, a, slices)
+                if importance is not None:
+                    residual = residual * np.asarray(importance, dtype=np.float64)
                 dz += residual[:, None] * self.math.logit_gradient(
                     self.theta, phi, a, self.objective, allowed, self.min_probability
                 )

@@ -141,9 +141,9 @@ def create_policy(session: Session, body: PolicyCreate, limits: Limits, *, calle
             f"({n_features} x {n_outputs}); the limit is {limits.max_parameters:,}",
         )
     _check_floor(spec["min_probability"], [len(h["actions"]) for h in spec["heads"]])
-    _check_one_control_variate(spec["baseline"]["kind"], spec["reward_model"]["kind"])
+    check_one_control_variate(spec["baseline"]["kind"], spec["reward_model"]["kind"])
     learner = _learner_of(body)
-    _check_learner(learner, spec["baseline"]["kind"], spec["reward_model"]["kind"])
+    check_learner(learner, spec["baseline"]["kind"], spec["reward_model"]["kind"])
     theta = (
         _checked_theta(spec["theta"], (n_features, n_outputs))
         if "theta" in spec
@@ -203,7 +203,7 @@ def _init_for(learner: LearnerSpec, body: PolicyCreate, init: dict[str, Any]) ->
     return {"distribution": "zeros"}
 
 
-def _check_learner(learner: LearnerSpec, baseline_kind: str, reward_model_kind: str) -> None:
+def check_learner(learner: LearnerSpec, baseline_kind: str, reward_model_kind: str) -> None:
     """A normalised learner has its own baseline or model: the article rule's would be ignored."""
     if learner.kind == "article":
         return
@@ -226,7 +226,7 @@ def _check_floor(min_probability: float, head_sizes: list[int]) -> None:
         )
 
 
-def _check_one_control_variate(baseline_kind: str, reward_model_kind: str) -> None:
+def check_one_control_variate(baseline_kind: str, reward_model_kind: str) -> None:
     """A reward model is the baseline of its step (an action's predicted reward, in place of b):
     with both, which one weighs the reward would be a guess, so a policy has one or the other."""
     if baseline_kind != "none" and reward_model_kind != "none":
@@ -276,9 +276,9 @@ def patch_policy(session: Session, policy_id: str, body: PolicyPatch, *, caller:
         policy.min_probability = body.min_probability
     baseline_kind = policy.baseline_kind if body.baseline is None else body.baseline.kind
     model_kind = policy.reward_model_kind if body.reward_model is None else body.reward_model.kind
-    _check_one_control_variate(baseline_kind, model_kind)
+    check_one_control_variate(baseline_kind, model_kind)
     learner = LearnerSpec.model_validate(policy.learner) if body.learner is None else body.learner
-    _check_learner(learner, baseline_kind, model_kind)
+    check_learner(learner, baseline_kind, model_kind)
     if body.learner is not None:  # the state goes on learning, unless the learner's kind changes
         if policy.learner is None or body.learner.kind != policy.learner.get("kind"):
             policy.learner_state = None
@@ -383,7 +383,7 @@ def replace_theta(
             raise _field_error("learner_state", str(exc)) from None
     if options is not None:
         _check_floor(options.min_probability, [len(h["actions"]) for h in policy.heads])
-        _check_one_control_variate(options.baseline.kind, options.reward_model.kind)
+        check_one_control_variate(options.baseline.kind, options.reward_model.kind)
         policy.baseline_kind, policy.baseline_rate = options.baseline.kind, options.baseline.rate
         policy.min_probability = options.min_probability
         model = options.reward_model
@@ -399,7 +399,7 @@ def replace_theta(
         for option in EPISODE_OPTIONS:
             setattr(policy, option, getattr(options, option))
     chosen = learner_of(policy) if learner is None else learner
-    _check_learner(chosen, policy.baseline_kind, policy.reward_model_kind)
+    check_learner(chosen, policy.baseline_kind, policy.reward_model_kind)
     policy.learner = settings_to_json(chosen.settings())
     policy.theta = theta_to_bytes(new)
     policy.baseline_value = 0.0 if baseline is None else baseline

@@ -7,8 +7,9 @@ chore reads them afterwards, each challenger after its own cursor in the reward 
 decisions per challenger a transaction. For each decision, in order: the
 challenger's weight ``pi / mu`` (service/rollout/offpolicy.py), its scores and its champion's
 (service/rollout/scoring.py, sampled decisions only), then its importance-weighted update. Theta,
-state, cursor and scores are written in the chore's transaction, so a worker killed mid-batch
-leaves the batch unread, and the next sweep reads it again from the same cursor.
+state, baseline value, reward model weights, cursor and scores are written in the chore's
+transaction, so a worker killed mid-batch leaves the batch unread, and the next sweep reads it
+again from the same cursor.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ from service.policies.interface import (
 from service.rollout.guard import watch
 from service.rollout.log import Cursor, basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
 from service.rollout.models import Challenger, PolicyRollout
-from service.rollout.offpolicy import ChallengerModel, observe
+from service.rollout.offpolicy import ChallengerModel, ControlVariates, observe
 from service.rollout.promotion import board_of, lock, promote, rollback, store_board
 from service.rollout.score_history import ScoreRecorder, ScoreSchedule
 
@@ -40,12 +41,19 @@ def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     champion = live_policy(policy)
     shape = champion.theta.shape
     state = None if challenger.learner_state is None else state_from_bytes(challenger.learner_state, shape)
+    weights = challenger.reward_model_weights
+    control = ControlVariates(
+        challenger.baseline_kind, challenger.baseline_rate, challenger.baseline_value,
+        challenger.reward_model_kind, challenger.reward_model_rate, challenger.reward_model_step,
+        None if weights is None else theta_from_bytes(weights, shape),
+    )  # fmt: skip
     return ChallengerModel(
         champion,
         settings_from_json(challenger.learner),
         challenger.min_probability,
         theta_from_bytes(challenger.theta, shape),
         state,
+        control,
     )
 
 
@@ -90,6 +98,9 @@ def learn_and_score(
             challenger.theta = theta_to_bytes(np.asarray(model.theta))
             state = model.learner_state
             challenger.learner_state = None if state is None else state_to_bytes(state, model.theta.shape)
+            challenger.baseline_value = model.baseline_value
+            weights = model.reward_model_weights
+            challenger.reward_model_weights = None if weights is None else theta_to_bytes(weights)
             challenger.learned += learned
             challenger.version += 1
             challenger.cursor_version, challenger.cursor_id = rows[-1][1]

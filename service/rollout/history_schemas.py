@@ -8,7 +8,7 @@ from typing import ClassVar
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.learners import LearnerSpec
-from service.policies.schemas import LearnerStateBody
+from service.policies.schemas import MAX_REWARD, LearnerStateBody
 from service.rollout.schemas import Estimate
 from service.schemas import Body, Finite
 
@@ -54,6 +54,12 @@ class ChallengerThetaIn(Body):
     )
     min_probability: float | None = Field(
         None, ge=0, le=1, allow_inf_nan=False, description="Omitted: the challenger keeps its floor."
+    )
+    baseline: Finite | None = Field(
+        None, ge=-MAX_REWARD, le=MAX_REWARD, description="b to restore with theta; omitted: b starts at 0."
+    )
+    reward_model_weights: list[list[Finite]] | None = Field(
+        None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0."
     )
 
     model_config: ClassVar[ConfigDict] = {"json_schema_extra": {"examples": [{"theta": [[0.1, 0.2, -0.3]]}]}}

@@ -11,8 +11,8 @@ from service.auth.identity import Caller
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound, PreconditionFailed, PreconditionRequired
 from service.learners import LearnerSpec, settings_to_json
-from service.policies.interface import Policy, theta_to_bytes
-from service.policies.service import get_policy, theta_of
+from service.policies.interface import Policy, state_to_bytes, theta_to_bytes
+from service.policies.service import check_learner, get_policy, theta_of
 from service.rl.learner import LearnerState
 from service.rollout.history_schemas import ChallengerScores, ChallengerThetaIn, ScoreHistoryOut, ScorePoint
 from service.rollout.models import Challenger, PolicyRollout
@@ -68,11 +68,11 @@ def _if_match(header: str | None) -> int:
         raise InvalidInput(f"If-Match must be a challenger version (an integer); got {header!r}") from None
 
 
-def _checked_theta(theta: list[list[float]], shape: tuple[int, int]) -> np.ndarray:
+def _checked_theta(theta: list[list[float]], shape: tuple[int, int], field: str = "theta") -> np.ndarray:
     if len(theta) != shape[0] or any(len(row) != shape[1] for row in theta):
         got = f"{len(theta)} rows" + (f" of {sorted({len(r) for r in theta})} numbers" if theta else "")
         raise _field_error(
-            "theta", f"must be {shape[0]} rows of {shape[1]} numbers (n_features x n_outputs); got {got}"
+            field, f"must be {shape[0]} rows of {shape[1]} numbers (n_features x n_outputs); got {got}"
         )
     return np.asarray(theta, dtype=np.float64)
 
@@ -86,9 +86,10 @@ def import_theta(
     *,
     caller: Caller,
 ) -> Challenger:
-    """Replace an active challenger's theta (and its learner, state, floor when given) as its next
-    version. Its scores start afresh (they were the old theta's: a promotion must compare the theta
-    it would install) and its cursor stays: it learns from the rewards after it, as before."""
+    """Replace an active challenger's theta (and its learner, state, floor when given; its b and W:
+    the ones given, else b = 0 and W afresh, as a policy's import) as its next version. Its scores
+    start afresh (they were the old theta's: a promotion must compare the theta it would install)
+    and its cursor stays: it learns from the rewards after it, as before."""
     expected = _if_match(if_match)
     policy: Policy = get_policy(session, policy_id, caller=caller)
     # locked first, the module order (service/rollout/promotion.py)
@@ -103,6 +104,11 @@ def import_theta(
         )
     shape = theta_of(policy).shape
     theta = _checked_theta(body.theta, (shape[0], shape[1]))
+    weights = None
+    if body.reward_model_weights is not None:
+        weights = _checked_theta(body.reward_model_weights, (shape[0], shape[1]), "reward_model_weights")
+    if body.learner is not None:  # a normalised learner has its own baseline and model
+        check_learner(body.learner, challenger.baseline_kind, challenger.reward_model_kind)
     state = None
     if body.learner_state is not None:
         try:
@@ -121,7 +127,9 @@ def import_theta(
     if body.learner is not None:
         challenger.learner = settings_to_json(body.learner.settings())
     challenger.theta = theta_to_bytes(theta)
-    challenger.learner_state = None if state is None else state.to_bytes()
+    challenger.learner_state = None if state is None else state_to_bytes(state, (shape[0], shape[1]))
+    challenger.baseline_value = 0.0 if body.baseline is None else body.baseline
+    challenger.reward_model_weights = None if weights is None else theta_to_bytes(weights)
     challenger.score = {}  # afresh: service/rollout/promotion.py's board_of reads {} as a new board
     challenger.version += 1
     challenger.updated_at = utcnow()

@@ -43,6 +43,15 @@ class Challenger(Base):
     # Stored as the policy's are (policies.interface: theta_to_bytes, state_to_bytes, its shape).
     theta: Mapped[bytes] = mapped_column(LargeBinary)
     learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # A policy's challenger's article-rule baseline and reward model, as the policy's own columns
+    # (service/policies/models.py: b and W learned off the log with theta; migration 0029).
+    baseline_kind: Mapped[str] = mapped_column(String(40), default="none", server_default="none")
+    baseline_rate: Mapped[float] = mapped_column(Float, default=0.1, server_default="0.1")
+    baseline_value: Mapped[float] = mapped_column(Float, default=0.0, server_default="0")
+    reward_model_kind: Mapped[str] = mapped_column(String(40), default="none", server_default="none")
+    reward_model_rate: Mapped[float] = mapped_column(Float, default=0.3, server_default="0.3")
+    reward_model_step: Mapped[str] = mapped_column(String(40), default="natural", server_default="natural")
+    reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
     version: Mapped[int] = mapped_column(Integer, default=0)
     auto_promote: Mapped[bool] = mapped_column(Boolean, default=False)
     status: Mapped[str] = mapped_column(String(16), default="active")  # "active" or "promoted"
@@ -139,6 +148,12 @@ class RolloutEvent(Base):
     previous_settings: Mapped[dict[str, Any] | None] = mapped_column(JSON)  # a loop's; None: a policy's
     previous_theta: Mapped[bytes] = mapped_column(LargeBinary)
     previous_learner_state: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # ... a policy's baseline {kind, rate, value} and reward model {kind, rate, step} and its W
+    # (migration 0029; None: a loop's, or a policy's event from before it, whose rollback keeps the
+    # policy's own).
+    previous_baseline: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    previous_reward_model: Mapped[dict[str, Any] | None] = mapped_column(JSON)
+    previous_reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
     previous_lower: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 

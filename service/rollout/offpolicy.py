@@ -10,9 +10,15 @@ greedy decision). Learning uses ``min(w_t, C)``:
 
 * ``softmax_regression`` and ``policy_gradient``: the example with importance ``min(w_t, C)`` in
   the normalised adaptive step (service/rl/learner.py: VW's importance-aware update, ``k -> w k``);
-* ``article``: ``theta += alpha min(w_t, C) r_t grad pr_{a_t}``, i.e. the reward scaled by the
-  weight (the rule is linear in it), with the policy's learning rate, objective and derivative and
-  neither a baseline nor a reward model (a challenger has its own theta, not the champion's b or W).
+* ``article``: ``theta += alpha min(w_t, C) r_t grad pr_{a_t}``, the step scaled by the weight
+  (the rule is linear in it), with the policy's learning rate, objective and derivative; with the
+  challenger's own running-mean baseline ``b``, ``min(w_t, C) (r_t - b)``, then ``b`` moves on the
+  reward unweighted; with its own reward model ``W``, the model's step (the natural one, from the
+  state alone, unweighted; the doubly robust one's correction ``(r_t - qhat(a_t))`` weighted), then
+  ``W`` fitted to the reward unweighted. The policy's own update does it all
+  (service/policies/domain.py's ``apply_rewards`` with ``importance``): the baseline and the model
+  estimate from the rewards whichever policy chose the actions, so only the action's step needs
+  the weight.
 
 Why a weight at all: an unweighted update learns from the champion's choices as if they were the
 challenger's, which is right in expectation only for a challenger that samples as the champion
@@ -33,7 +39,8 @@ import numpy as np
 
 from service.errors import InvalidInput
 from service.policies.interface import FloatArray, LivePolicy
-from service.rl.learner import DenseLearner, LearnerSettings, LearnerState
+from service.rl.learner import LearnerSettings, LearnerState
+from service.rl.reward_model import DEFAULT_RATE
 from service.rollout.scoring import Scale, Scoreboard
 
 
@@ -81,9 +88,23 @@ class OffPolicyModel(Protocol[D_contra]):
     def learn(self, decision: D_contra, weight: float) -> bool: ...
 
 
+@dataclass(frozen=True)
+class ControlVariates:
+    """The article rule's baseline and reward model of a challenger, as a policy has them (the
+    fields of service/policies/domain.py's LivePolicy): none of either by default."""
+
+    baseline_kind: str = "none"
+    baseline_rate: float = 0.1
+    baseline_value: float = 0.0
+    reward_model_kind: str = "none"
+    reward_model_rate: float = DEFAULT_RATE
+    reward_model_step: str = "natural"
+    reward_model_weights: FloatArray | None = None  # W, theta's shape; None until it learns
+
+
 class ChallengerModel:
     """The challenger's policy on its champion's layout: ``live`` is a LivePolicy holding the
-    challenger's theta, learner, learner state and floor."""
+    challenger's theta, learner, learner state, floor, baseline and reward model."""
 
     def __init__(
         self,
@@ -92,17 +113,23 @@ class ChallengerModel:
         min_probability: float,
         theta: FloatArray,
         learner_state: LearnerState | None,
+        control: ControlVariates | None = None,
     ) -> None:
+        control = control or ControlVariates()
+        weights = control.reward_model_weights
         self.live = dataclasses.replace(
             champion,
             theta=np.array(theta, dtype=np.float64),
             learner=learner,
             learner_state=None if learner_state is None else learner_state.copy(),
             min_probability=min_probability,
-            baseline_kind="none",
-            baseline_value=0.0,
-            reward_model_kind="none",
-            reward_model_weights=None,
+            baseline_kind=control.baseline_kind,
+            baseline_rate=control.baseline_rate,
+            baseline_value=control.baseline_value,
+            reward_model_kind=control.reward_model_kind,
+            reward_model_rate=control.reward_model_rate,
+            reward_model_step=control.reward_model_step,
+            reward_model_weights=None if weights is None else np.array(weights, dtype=np.float64),
         )
 
     @property
@@ -112,6 +139,14 @@ class ChallengerModel:
     @property
     def learner_state(self) -> LearnerState | None:
         return self.live.learner_state
+
+    @property
+    def baseline_value(self) -> float:
+        return self.live.baseline_value
+
+    @property
+    def reward_model_weights(self) -> FloatArray | None:
+        return self.live.reward_model_weights
 
     def probability(self, decision: LoggedDecision) -> float:
         """``pi(a_t | x_t)``: the challenger's probability of the logged joint action."""
@@ -126,31 +161,13 @@ class ChallengerModel:
         return pi
 
     def learn(self, decision: LoggedDecision, weight: float) -> bool:
-        """One importance-weighted update; False (and nothing changed) if it would not be finite."""
-        live = self.live
+        """One importance-weighted update, the policy's own (``apply_rewards`` with the weight as
+        its importance); False (and nothing changed) if it would not be finite."""
         masks: list[Any] | None = None if decision.allowed is None else [decision.allowed]
-        if not live.learner.normalized:
-            try:
-                live.apply_rewards([decision.state], [decision.actions], [weight * decision.reward], masks)
-            except InvalidInput:
-                return False
-            return True
-        phi = live.features(np.asarray([decision.state], dtype=np.float64))
-        learner = DenseLearner(live.learner, live.math)
-        state = learner.new_state() if live.learner_state is None else live.learner_state.copy()
-        with np.errstate(over="ignore", invalid="ignore"):
-            theta = learner.update(
-                live.theta,
-                state,
-                phi,
-                np.asarray([decision.actions], dtype=np.int64),
-                [decision.reward],
-                live.allowed(masks, 1),
-                importance=[weight],
-            )
-        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(state.g2))):
+        try:
+            self.live.apply_rewards([decision.state], [decision.actions], [decision.reward], masks, [weight])
+        except InvalidInput:
             return False
-        live.theta, live.learner_state = theta, state
         return True
 
 

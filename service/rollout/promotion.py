@@ -2,8 +2,9 @@
 guard). Lock order, everywhere: the challenger, then the policy's rollout row, then the policy (the
 writer locks only the policy), so the API, the chore and the writer never wait in a cycle.
 
-A promotion makes the challenger's learner, floor, theta and learner state the champion's, as a new
-version of the policy, and writes the audit event with the champion it replaced; a rollback puts
+A promotion makes the challenger's learner, floor, theta and learner state, and its baseline and
+reward model with their state (b, W), the champion's, as a new version of the policy, and writes
+the audit event with the champion it replaced (all of these); a rollback puts
 back the champion the newest event replaced (writing, in turn, the one it replaces). Either
 commits whole or not at all: the policy row, the challenger's status, the rollout's guard and the
 event are written in the caller's one transaction.
@@ -50,14 +51,49 @@ def _unlocked_champion(policy: Policy) -> None:
         )
 
 
+CONTROL_VARIATES = (
+    "baseline_kind", "baseline_rate", "baseline_value",
+    "reward_model_kind", "reward_model_rate", "reward_model_step", "reward_model_weights",
+)  # fmt: skip
+"""The article rule's baseline and reward model and their state: a challenger's columns as the
+policy's (service/rollout/models.py)."""
+
+
+def control_of(row: Challenger | Policy) -> dict[str, Any]:
+    """A challenger's or policy's baseline and reward model, as the columns both have."""
+    return {name: getattr(row, name) for name in CONTROL_VARIATES}
+
+
+def _restored_control(event: RolloutEvent) -> dict[str, Any] | None:
+    """The baseline and reward model an event replaced; None for an event from before migration
+    0029, which did not keep them (its rollback leaves the policy's as they are, as it did)."""
+    baseline, model = event.previous_baseline, event.previous_reward_model
+    if baseline is None or model is None:
+        return None
+    return {
+        "baseline_kind": baseline["kind"], "baseline_rate": baseline["rate"],
+        "baseline_value": baseline["value"], "reward_model_kind": model["kind"],
+        "reward_model_rate": model["rate"], "reward_model_step": model["step"],
+        "reward_model_weights": event.previous_reward_model_weights,
+    }  # fmt: skip
+
+
 def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
     return {
         "previous_learner": policy.learner,
         "previous_min_probability": policy.min_probability,
         "previous_theta": policy.theta,
         "previous_learner_state": policy.learner_state,
+        "previous_baseline": {
+            "kind": policy.baseline_kind, "rate": policy.baseline_rate, "value": policy.baseline_value,
+        },
+        "previous_reward_model": {
+            "kind": policy.reward_model_kind, "rate": policy.reward_model_rate,
+            "step": policy.reward_model_step,
+        },
+        "previous_reward_model_weights": policy.reward_model_weights,
         "previous_lower": lower,
-    }
+    }  # fmt: skip
 
 
 def _install(
@@ -66,13 +102,17 @@ def _install(
     min_probability: float,
     theta: bytes,
     learner_state: bytes | None,
+    control: dict[str, Any] | None,
     lower: float | None,
 ) -> tuple[dict[str, Any], int]:
-    """Make these the champion's settings and arrays, as a new version: the replaced champion's
-    snapshot (what a rollback restores) and the version it had."""
+    """Make these the champion's settings and arrays (`control`: its baseline and reward model and
+    their state; None: the policy's are kept), as a new version: the replaced champion's snapshot
+    (what a rollback restores) and the version it had."""
     snapshot, from_version = _snapshot(policy, lower), policy.version
     policy.learner, policy.min_probability = learner, min_probability
     policy.theta, policy.learner_state = theta, learner_state
+    for name, value in (control or {}).items():
+        setattr(policy, name, value)
     policy.version += 1
     policy.updated_at = utcnow()
     return snapshot, from_version
@@ -106,7 +146,7 @@ def promote(
     previous_lower = champion_estimate["lower"] if board.events else None
     snapshot, from_version = _install(
         policy, challenger.learner, challenger.min_probability, challenger.theta, challenger.learner_state,
-        previous_lower,
+        control_of(challenger), previous_lower,
     )  # fmt: skip
     challenger.status = "promoted"
     challenger.updated_at = policy.updated_at
@@ -159,7 +199,7 @@ def rollback(
         raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
     snapshot, from_version = _install(
         policy, newest.previous_learner, newest.previous_min_probability or 0.0, newest.previous_theta,
-        newest.previous_learner_state, None,
+        newest.previous_learner_state, _restored_control(newest), None,
     )  # fmt: skip
     disarm(rollout)
     event = RolloutEvent(

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, model_validator
 
 from service.learners import LearnerSpec
-from service.policies.schemas import LearnerStateBody
+from service.policies.schemas import BaselineOut, BaselineSpec, LearnerStateBody, RewardModelSpec
 from service.schemas import Body, Finite, Name
 
 Rule = Literal["lower_vs_upper", "lower_vs_lower"]
@@ -32,6 +32,17 @@ class ChallengerCreate(Body):
     auto_promote: bool = Field(
         False, description="Promote it by itself as soon as the rule allows (the chore)."
     )
+    baseline: BaselineSpec | None = Field(
+        None,
+        description="The article rule's running-mean baseline, as a policy's (its learner must be "
+        "article's). With neither this nor reward_model, an article-rule challenger takes the "
+        "champion's baseline and reward model (b and W too, with start champion); otherwise none.",
+    )
+    reward_model: RewardModelSpec | None = Field(
+        None,
+        description="The article rule's reward model, as a policy's (not with a baseline). Omitted: "
+        "as baseline says.",
+    )
 
 
 class Estimate(BaseModel):
@@ -50,6 +61,8 @@ class ChallengerOut(BaseModel):
     name: str | None
     learner: LearnerSpec
     min_probability: float
+    baseline: BaselineOut = Field(description="Its baseline; b learned off the log with theta.")
+    reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
     auto_promote: bool
     status: str
     version: int = Field(description="Counts its theta's updates.")
@@ -69,6 +82,10 @@ class ChallengerTheta(BaseModel):
     learner: LearnerSpec
     learner_state: LearnerStateBody | None
     min_probability: float = Field(description="Its exploration floor (imported with theta, too).")
+    baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
+    reward_model_weights: list[list[float]] | None = Field(
+        description="The reward model's W, exported with theta; null while it has learned nothing."
+    )
 
 
 class ChallengerList(BaseModel):

@@ -4,6 +4,8 @@ request (422, 404, 409) changes nothing."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -19,8 +21,8 @@ from service.policies.interface import (
     theta_from_bytes,
     theta_to_bytes,
 )
-from service.policies.schemas import LearnerStateBody
-from service.policies.service import get_policy, theta_of
+from service.policies.schemas import BaselineOut, LearnerStateBody, RewardModelSpec
+from service.policies.service import check_learner, check_one_control_variate, get_policy, theta_of
 from service.rollout.log import apply_settings, basis_of, events_of, latest_reward, scale_of
 from service.rollout.models import MAX_CHALLENGERS, Challenger, PolicyRollout, RolloutEvent
 from service.rollout.promotion import board_of, lock, promote, rollback
@@ -78,20 +80,36 @@ def rollout_of(session: Session, policy: Policy) -> PolicyRollout:
     return rollout
 
 
-def _check_champion(policy: Policy) -> None:
-    if policy.baseline_kind != "none" or policy.reward_model_kind != "none":
-        raise Conflict(
-            f"Policy {policy.id} learns with the article rule's baseline ({policy.baseline_kind}) or reward "
-            f"model ({policy.reward_model_kind}); a challenger has neither, so it could not replace the "
-            "champion like for like. Set both kinds to none (PATCH /v1/policies/{id}) first."
-        )
+def _control_variates(body: ChallengerCreate, policy: Policy) -> dict[str, Any]:
+    """The challenger's baseline and reward model, checked as a policy's create checks them, and
+    the state they start from. Neither given: an article-rule challenger takes the champion's (a
+    normalised learner has its own, so it takes none); either given: the other is none unless given
+    too (a policy has one or the other). With `start: champion`, b and W are the champion's when
+    the challenger has the champion's kind of each; otherwise b = 0 and W starts afresh."""
+    given = body.reward_model or RewardModelSpec()
+    baseline: tuple[str, float] = (body.baseline.kind, body.baseline.rate) if body.baseline else ("none", 0.1)
+    model_spec: tuple[str, float, str] = (given.kind, given.rate, given.step)
+    if body.baseline is None and body.reward_model is None and body.learner.kind == "article":
+        baseline = (policy.baseline_kind, policy.baseline_rate)
+        model_spec = (policy.reward_model_kind, policy.reward_model_rate, policy.reward_model_step)
+    check_one_control_variate(baseline[0], model_spec[0])
+    check_learner(body.learner, baseline[0], model_spec[0])
+    champion = body.start == "champion"
+    same_baseline = champion and baseline[0] == policy.baseline_kind != "none"
+    same_model = champion and model_spec[0] == policy.reward_model_kind != "none"
+    return {
+        "baseline_kind": baseline[0], "baseline_rate": baseline[1],
+        "baseline_value": policy.baseline_value if same_baseline else 0.0,
+        "reward_model_kind": model_spec[0], "reward_model_rate": model_spec[1],
+        "reward_model_step": model_spec[2],
+        "reward_model_weights": policy.reward_model_weights if same_model else None,
+    }  # fmt: skip
 
 
 def create_challenger(
     session: Session, policy_id: str, body: ChallengerCreate, *, caller: Caller
 ) -> Challenger:
     policy = get_policy(session, policy_id, caller=caller)
-    _check_champion(policy)
     sizes = [len(h["actions"]) for h in policy.heads]
     if body.min_probability * max(sizes) > 1.0:
         raise _field_error(
@@ -108,6 +126,7 @@ def create_challenger(
         raise InvalidInput(
             f"Policy {policy.id} has {MAX_CHALLENGERS} challengers, the most it may have; delete one."
         )
+    control = _control_variates(body, policy)
     settings = body.learner.settings()
     champion = settings_from_json(policy.learner)
     if body.start == "champion":
@@ -121,7 +140,7 @@ def create_challenger(
         policy_id=policy.id, name=body.name, learner=settings_to_json(settings),
         min_probability=body.min_probability, theta=theta, learner_state=state, version=0,
         auto_promote=body.auto_promote, status="active", cursor_version=cursor_version, cursor_id=cursor_id,
-        learned=0, score={}, created_at=now, updated_at=now,
+        learned=0, score={}, created_at=now, updated_at=now, **control,
     )  # fmt: skip
     session.add(challenger)
     session.flush()
@@ -147,6 +166,13 @@ def challenger_out(
     return ChallengerOut(
         id=challenger.id, policy_id=challenger.policy_id, name=challenger.name,
         learner=LearnerSpec.model_validate(challenger.learner), min_probability=challenger.min_probability,
+        baseline=BaselineOut(
+            kind=challenger.baseline_kind, rate=challenger.baseline_rate, value=challenger.baseline_value
+        ),
+        reward_model=RewardModelSpec(
+            kind=challenger.reward_model_kind, rate=challenger.reward_model_rate,
+            step=challenger.reward_model_step,
+        ),
         auto_promote=challenger.auto_promote, status=challenger.status, version=challenger.version,
         learned=challenger.learned, estimate=Estimate(**board.challenger_summary(scale)),
         champion=Estimate(**board.champion_summary(scale)), eligible=board.eligible(scale, rollout.rule),
@@ -191,10 +217,12 @@ def challenger_theta(
     if challenger.learner_state is not None:
         state = LearnerStateBody.model_validate(state_from_bytes(challenger.learner_state, shape).to_dict())
     theta = theta_from_bytes(challenger.theta, shape)
+    weights = challenger.reward_model_weights
     return ChallengerTheta(
         id=challenger.id, version=challenger.version, theta=theta.tolist(),
         learner=LearnerSpec.model_validate(challenger.learner), learner_state=state,
-        min_probability=challenger.min_probability,
+        min_probability=challenger.min_probability, baseline=challenger.baseline_value,
+        reward_model_weights=None if weights is None else theta_from_bytes(weights, shape).tolist(),
     )  # fmt: skip
 
 
@@ -212,7 +240,6 @@ def promote_challenger(
     rollout = rollout_of(session, policy)
     lock(session, rollout)
     lock(session, policy)
-    _check_champion(policy)
     board = board_of(challenger, basis_of(session, rollout), rollout.confidence)
     scale = scale_of(rollout, clip)
     if challenger.status == "active" and not body.force and not board.eligible(scale, rollout.rule):

@@ -4,14 +4,16 @@ automatic promotion over 100 seeds."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from service.policies.domain import LivePolicy
 from service.rl.learner import LearnerSettings
 from service.rollout.confidence import ConfidenceSequence
-from service.rollout.offpolicy import ChallengerModel, LoggedDecision, weight_of
+from service.rollout.offpolicy import ChallengerModel, ControlVariates, LoggedDecision, weight_of
 from service.rollout.scoring import Scale, Scoreboard
 from tests.rollout.simulation import champion, run
 
@@ -196,3 +198,74 @@ def test_a_propensity_that_underflowed_is_clipped_not_divided_by() -> None:
     board = Scoreboard.new(0.95)
     board.add(scale, weight_of(model, decision), 1.0)
     assert board.challenger.sum_x == 1.0 and board.sum_w == 10.0
+
+
+CONTROL_VARIATES = {
+    "baseline": ControlVariates(baseline_kind="running_mean", baseline_rate=0.2, baseline_value=0.4),
+    "natural reward model": ControlVariates(reward_model_kind="linear", reward_model_rate=0.3),
+    "doubly robust reward model": ControlVariates(
+        reward_model_kind="linear", reward_model_rate=0.5, reward_model_step="doubly_robust"
+    ),
+}
+
+
+def with_control(live: LivePolicy, control: ControlVariates) -> LivePolicy:
+    """The champion with the article rule's baseline or reward model."""
+    return dataclasses.replace(live, **{f.name: getattr(control, f.name) for f in dataclasses.fields(control)})
+
+
+@pytest.mark.parametrize("case", list(CONTROL_VARIATES))
+def test_a_challenger_with_the_champions_control_variate_ends_with_its_b_and_w(case: str) -> None:
+    """The article rule with a baseline or a reward model: a challenger with the champion's settings,
+    theta, b and W gives every decision the weight 1 and ends with the champion's theta, b and W."""
+    control = CONTROL_VARIATES[case]
+    live = with_control(
+        champion(LearnerSettings(kind="article"), theta=np.random.default_rng(3).normal(size=(3, 3)) * 0.1),
+        control,
+    )
+    model = ChallengerModel(live, live.learner, live.min_probability, live.theta, None, control)
+
+    def reward(rng: np.random.Generator, state: list[float], a: list[int], step: int) -> float:
+        return float(rng.random() < (0.8 if a[0] == (state[0] > 0) else 0.3))
+
+    result, _ = run(live, model, reward, steps=300, seed=5, scale=Scale(0, 1, 10), stop_at_promotion=False)
+    assert result.weights == pytest.approx([1.0] * 300, abs=1e-9)
+    np.testing.assert_allclose(model.theta, live.theta, rtol=1e-9, atol=1e-12)
+    assert model.baseline_value == pytest.approx(live.baseline_value, rel=1e-9, abs=1e-12)
+    if control.reward_model_kind == "none":
+        assert model.reward_model_weights is None and live.baseline_value != 0.4  # b moved
+    else:
+        assert model.reward_model_weights is not None and live.reward_model_weights is not None
+        np.testing.assert_allclose(model.reward_model_weights, live.reward_model_weights, rtol=1e-9, atol=1e-12)
+
+
+def test_the_weight_scales_the_actions_step_not_the_baseline_nor_the_model() -> None:
+    """Off-policy, ``min(w, C)`` weighs what depends on the action taken: the article's
+    ``w (r - b) grad pr_a`` (against a direct computation: the rule without a baseline, given the
+    reward ``w (r - b)``) and the doubly robust step's correction (theta is affine in w); b's running
+    mean, W's fit and the natural step take the reward unweighted."""
+    theta = np.random.default_rng(1).normal(size=(3, 3)) * 0.3
+    decision = LoggedDecision("d", [0.5, -1.0], [2], 0.3, "sample", None, 1.0)
+    live = champion(LearnerSettings(kind="article"), theta=theta)
+
+    def learned(control: ControlVariates, weight: float) -> ChallengerModel:
+        model = ChallengerModel(live, live.learner, 0.0, theta, None, control)
+        assert model.learn(decision, weight)
+        return model
+
+    b = CONTROL_VARIATES["baseline"]
+    plain = dataclasses.replace(live, theta=theta.copy())
+    plain.apply_rewards([decision.state], [decision.actions], [2.5 * (1.0 - 0.4)])
+    model = learned(b, 2.5)
+    np.testing.assert_allclose(model.theta, plain.theta, rtol=1e-12)
+    assert model.baseline_value == pytest.approx(0.4 + 0.2 * (1.0 - 0.4), rel=1e-12)  # unweighted
+    natural = [learned(CONTROL_VARIATES["natural reward model"], w) for w in (0.0, 0.5, 3.0)]
+    for other in natural[1:]:
+        np.testing.assert_array_equal(other.theta, natural[0].theta)
+        np.testing.assert_array_equal(other.reward_model_weights, natural[0].reward_model_weights)
+    robust = [learned(CONTROL_VARIATES["doubly robust reward model"], w) for w in (0.0, 1.0, 3.0)]
+    np.testing.assert_allclose(
+        robust[2].theta - robust[0].theta, 3.0 * (robust[1].theta - robust[0].theta), rtol=1e-9, atol=1e-15
+    )
+    assert not np.allclose(robust[1].theta, robust[0].theta)  # the correction moved it
+    np.testing.assert_array_equal(robust[2].reward_model_weights, robust[0].reward_model_weights)
