@@ -224,3 +224,43 @@ def test_the_loop_rollout_migration_gives_a_loop_with_challengers_its_row(
     assert [tuple(r) for r in rows] == [("lower_vs_upper", 0.95, -1.0, 1.0, False, None)]
     assert client.get(f"{base}/safe-rollout").json()["rewardRange"] == [-1.0, 1.0]
     assert _diff(database_url) == []
+
+
+def test_the_challenger_control_variates_migration_gives_the_defaults_both_ways(
+    client: TestClient, database_url: str
+) -> None:
+    """0029 gives a challenger the policy's defaults (no baseline, no reward model) and an event no
+    snapshot of them: down to 0028 a challenger's reward model and an event's kept baseline are
+    dropped (that code has neither), up again the challenger has none and the event's rollback
+    restores theta and the learner but keeps the policy's baseline and reward model, as it did."""
+    policy = client.post(
+        "/v1/policies", json={"template": "hello_world", "baseline": {"kind": "running_mean"}}
+    ).json()["id"]
+    for reward in (1.0, 0.0, 1.0):
+        d = client.post(f"/v1/policies/{policy}/decisions", json={"state": [1.0]}).json()
+        assert client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": reward}).status_code == 200
+    original = client.get(f"/v1/policies/{policy}/theta").json()
+    body = {"learner": {"kind": "article"}, "reward_model": {"kind": "linear"}, "start": "zeros"}
+    made = client.post(f"/v1/policies/{policy}/challengers", json=body).json()
+    assert made["reward_model"]["kind"] == "linear"
+    r = client.post(f"/v1/policies/{policy}/challengers/{made['id']}/promote", json={"force": True})
+    assert r.status_code == 200, r.text
+    promoted = client.get(f"/v1/policies/{policy}").json()
+    assert promoted["reward_model"]["kind"] == "linear" and promoted["baseline"]["kind"] == "none"
+    downgrade(database_url, "0028")
+    engine = create_engine(database_url)
+    columns = {
+        t: {c["name"] for c in inspect(engine).get_columns(t)} for t in ("challengers", "rollout_events")
+    }
+    engine.dispose()
+    assert "reward_model_kind" not in columns["challengers"]
+    assert "previous_baseline" not in columns["rollout_events"]
+    upgrade(database_url)
+    assert _diff(database_url) == []
+    again = client.get(f"/v1/policies/{policy}/challengers/{made['id']}").json()
+    assert again["reward_model"]["kind"] == "none" and again["baseline"]["kind"] == "none"
+    r = client.post(f"/v1/policies/{policy}/rollback")
+    assert r.status_code == 200, r.text
+    restored = client.get(f"/v1/policies/{policy}/theta").json()
+    assert restored["theta"] == original["theta"] and restored["learner"] == original["learner"]
+    assert restored["options"]["reward_model"]["kind"] == "linear"  # the policy's own, kept

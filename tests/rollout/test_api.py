@@ -124,14 +124,6 @@ def test_refused_promotions_and_rollbacks_change_nothing(client: TestClient, dat
     assert snapshot(database_url) == before
 
 
-def test_a_champion_with_a_baseline_has_no_challengers(client: TestClient, database_url: str) -> None:
-    policy = make_policy(client, baseline={"kind": "running_mean", "rate": 0.1})
-    before = snapshot(database_url)
-    r = client.post(f"/v1/policies/{policy}/challengers", json={})
-    assert r.status_code == 409 and "baseline" in r.json()["detail"]
-    assert snapshot(database_url) == before
-
-
 def test_manual_promotion_then_rollback(client: TestClient, database_url: str) -> None:
     policy = make_policy(client)
     made = client.post(

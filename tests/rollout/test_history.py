@@ -215,7 +215,7 @@ BAD_IMPORTS: list[tuple[str, Any, int]] = [
     ("NaN", '{"theta": [[0.0, NaN, 0.0]]}', 422),
     ("Infinity", '{"theta": [[0.0, Infinity, 0.0]]}', 422),
     ("a string", {"theta": [[0.0, "x", 0.0]]}, 422),
-    ("unknown field", {"theta": [[0.0, 1.0, 0.0]], "baseline": 0.5}, 422),
+    ("unknown field", {"theta": [[0.0, 1.0, 0.0]], "options": {}}, 422),
     ("floor too high", {"theta": [[0.0, 1.0, 0.0]], "min_probability": 0.5}, 422),
     ("bad learner", {"theta": [[0.0, 1.0, 0.0]], "learner": {"kind": "nope"}}, 422),
     (

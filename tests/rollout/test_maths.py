@@ -211,7 +211,9 @@ CONTROL_VARIATES = {
 
 def with_control(live: LivePolicy, control: ControlVariates) -> LivePolicy:
     """The champion with the article rule's baseline or reward model."""
-    return dataclasses.replace(live, **{f.name: getattr(control, f.name) for f in dataclasses.fields(control)})
+    return dataclasses.replace(
+        live, **{f.name: getattr(control, f.name) for f in dataclasses.fields(control)}
+    )
 
 
 @pytest.mark.parametrize("case", list(CONTROL_VARIATES))
@@ -236,7 +238,9 @@ def test_a_challenger_with_the_champions_control_variate_ends_with_its_b_and_w(c
         assert model.reward_model_weights is None and live.baseline_value != 0.4  # b moved
     else:
         assert model.reward_model_weights is not None and live.reward_model_weights is not None
-        np.testing.assert_allclose(model.reward_model_weights, live.reward_model_weights, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            model.reward_model_weights, live.reward_model_weights, rtol=1e-9, atol=1e-12
+        )
 
 
 def test_the_weight_scales_the_actions_step_not_the_baseline_nor_the_model() -> None:
