@@ -34,9 +34,10 @@ class ChallengerCreate(Body):
     )
     baseline: BaselineSpec | None = Field(
         None,
-        description="The article rule's running-mean baseline, as a policy's (its learner must be "
-        "article's). With neither this nor reward_model, an article-rule challenger takes the "
-        "champion's baseline and reward model (b and W too, with start champion); otherwise none.",
+        description="The article rule's running-mean baseline, as a policy's (for the article's "
+        "learner only). With neither this nor reward_model, an article-rule challenger takes the "
+        "champion's baseline and reward model (their b and W too, with start champion); a challenger "
+        "of another learner, or one given the other of the two, has none.",
     )
     reward_model: RewardModelSpec | None = Field(
         None,

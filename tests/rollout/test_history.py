@@ -288,3 +288,28 @@ def test_imports_need_the_current_version_and_an_active_challenger(
     assert r.status_code == 409 and "promoted" in r.json()["detail"], r.text
     assert snapshot(database_url) == before
     assert np.asarray(client.get(f"/v1/policies/{policy}/theta").json()["theta"]).shape == (1, 3)
+
+
+def test_a_large_challengers_state_imports_as_it_was_exported(client: TestClient, database_url: str) -> None:
+    """Above one page (600 numbers) a challenger's arrays are stored by output, as its policy's
+    (service/policies/domain.py's by_output): an imported learner state is stored so too, and
+    exports as it was imported."""
+    heads = [{"name": "action", "actions": [f"a{i}" for i in range(10)]}]
+    policy = client.post("/v1/policies", json={"features": 59, "bias": True, "heads": heads}).json()["id"]
+    a = client.post(f"/v1/policies/{policy}/challengers", json={"start": "zeros"}).json()
+    b = client.post(f"/v1/policies/{policy}/challengers", json={"start": "zeros"}).json()
+    states = [[0.01 * (i + j) for i in range(59)] for j in range(6)]
+    r = client.post(f"/v1/policies/{policy}/decisions/batch", json={"states": states})
+    rewards = [{"decision_id": d["id"], "reward": 1.0} for d in r.json()["decisions"]]
+    assert client.post(f"/v1/policies/{policy}/rewards", json={"rewards": rewards}).status_code == 200
+    sweep(database_url, EVERY_50)
+    learned, _ = export(client, policy, a["id"])
+    assert learned["learner_state"] is not None
+    _, etag = export(client, policy, b["id"])
+    body = {k: learned[k] for k in ("theta", "learner", "learner_state")}
+    r = client.put(
+        f"/v1/policies/{policy}/challengers/{b['id']}/theta", json=body, headers={"If-Match": etag}
+    )
+    assert r.status_code == 200, r.text
+    after, _ = export(client, policy, b["id"])
+    assert after["learner_state"] == learned["learner_state"] and after["theta"] == learned["theta"]

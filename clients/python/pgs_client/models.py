@@ -90,6 +90,17 @@ class LearnerSpec(BaseModel):
     baseline_rate: float = Field(0.1, description="policy_gradient: beta of the running-mean baseline.")
 
 
+class RewardModelSpec(BaseModel):
+    """A model of every action's reward, fitted to each reward, that the policy's step uses
+    (service/rl/reward_model.py). Not with a baseline: the model takes its place."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["none", "linear"] = Field("none", description="none: no model (the article's rule); linear: qhat(x, a) = phi . W[:, a].")
+    rate: float = Field(0.3, description="NLMS step: each reward moves its action's prediction this fraction of the way.")
+    step: Literal["natural", "doubly_robust"] = Field("natural", description="natural: dz = q - pr . q (the natural gradient of the model's expected reward); doubly_robust: that expectation's gradient plus (R - qhat(a)) times the objective's.")
+
+
 class ChallengerCreate(BaseModel):
     """A learner setting to try beside the champion, never served."""
 
@@ -100,6 +111,8 @@ class ChallengerCreate(BaseModel):
     min_probability: float = Field(0.0, description="The challenger's own exploration floor (the larger of it and its learner's applies).")
     start: Literal["champion", "zeros"] = Field("champion", description="champion: the champion's theta (and its learner state, for a learner of the same kind); zeros: theta = 0 and a fresh state.")
     auto_promote: bool = Field(False, description="Promote it by itself as soon as the rule allows (the chore).")
+    baseline: BaselineSpec | None = Field(None, description="The article rule's running-mean baseline, as a policy's (for the article's learner only). With neither this nor reward_model, an article-rule challenger takes the champion's baseline and reward model (their b and W too, with start champion); a challenger of another learner, or one given the other of the two, has none.")
+    reward_model: RewardModelSpec | None = Field(None, description="The article rule's reward model, as a policy's (not with a baseline). Omitted: as baseline says.")
 
 
 class Estimate(BaseModel):
@@ -118,6 +131,8 @@ class ChallengerOut(BaseModel):
     name: str | None
     learner: LearnerSpec
     min_probability: float
+    baseline: BaselineOut = Field(description="Its baseline; b learned off the log with theta.")
+    reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
     auto_promote: bool
     status: str
     version: int = Field(description="Counts its theta's updates.")
@@ -177,6 +192,8 @@ class ChallengerTheta(BaseModel):
     learner: LearnerSpec
     learner_state: LearnerStateBody | None
     min_probability: float = Field(description="Its exploration floor (imported with theta, too).")
+    baseline: float = Field(description="b, exported with theta (send it back with an import to keep it).")
+    reward_model_weights: list[list[float]] | None = Field(description="The reward model's W, exported with theta; null while it has learned nothing.")
 
 
 class ChallengerThetaIn(BaseModel):
@@ -189,6 +206,8 @@ class ChallengerThetaIn(BaseModel):
     learner: LearnerSpec | None = Field(None, description="Omitted: the challenger keeps its learner.")
     learner_state: LearnerStateBody | None = Field(None, description="The learner's state to restore with theta; omitted: it starts afresh.")
     min_probability: float | None = Field(None, description="Omitted: the challenger keeps its floor.")
+    baseline: float | None = Field(None, description="b to restore with theta; omitted: b starts at 0.")
+    reward_model_weights: list[list[float]] | None = Field(None, description="The reward model's W to restore with theta (its shape); omitted: W starts at 0.")
 
 
 class CurrentCandidate(BaseModel):
@@ -476,17 +495,6 @@ class JobOut(BaseModel):
     created_at: datetime
     started_at: datetime | None
     finished_at: datetime | None
-
-
-class RewardModelSpec(BaseModel):
-    """A model of every action's reward, fitted to each reward, that the policy's step uses
-    (service/rl/reward_model.py). Not with a baseline: the model takes its place."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    kind: Literal["none", "linear"] = Field("none", description="none: no model (the article's rule); linear: qhat(x, a) = phi . W[:, a].")
-    rate: float = Field(0.3, description="NLMS step: each reward moves its action's prediction this fraction of the way.")
-    step: Literal["natural", "doubly_robust"] = Field("natural", description="natural: dz = q - pr . q (the natural gradient of the model's expected reward); doubly_robust: that expectation's gradient plus (R - qhat(a)) times the objective's.")
 
 
 class OnlineOptions(BaseModel):
