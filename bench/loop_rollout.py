@@ -34,7 +34,7 @@ from service.app import create_app
 from service.config import Settings
 from service.db import make_engine, make_sessionmaker, transaction, utcnow
 from service.migrate import upgrade
-from service.personalizer.challengers import learn_and_score
+from service.personalizer.chores import learn_and_score
 
 BASE = "/personalizer/v1.0"
 PREVIEW = "/personalizer/configurations/service?api-version=2022-09-01-preview"

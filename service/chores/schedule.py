@@ -17,11 +17,13 @@ from sqlalchemy import Engine
 from service.chores.runner import Chore, run_all
 from service.config import Settings
 from service.idempotency.store import prune_expired
-from service.personalizer.challengers import learn_and_score as learn_loop_challengers
-from service.personalizer.logs import delete_expired_events
-from service.personalizer.multislot.events import apply_due_slot_rewards
-from service.personalizer.safe_rollout import guard_loops
-from service.personalizer.service import apply_due_rewards
+from service.personalizer.chores import (
+    apply_due_rewards,
+    apply_due_slot_rewards,
+    delete_expired_events,
+    guard_loops,
+)
+from service.personalizer.chores import learn_and_score as learn_loop_challengers
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
 from service.policies.retention import prune_closed_decisions

@@ -1,7 +1,8 @@
 """A Personalizer loop's challengers: Personalizer `arguments` strings that are never served, each
 learning off-policy from the loop's rank and reward log and scored on it beside the loop, promoted
-by hand (`POST challengers/{id}/promote`) or by the workers' chore when the loop's
-`isAutoOptimizationEnabled` is on, through the loop's install (service/personalizer/rollout.py).
+by hand (`POST challengers/{id}/promote`) or by the workers' chore (service/personalizer/chores.py)
+when the loop's `isAutoOptimizationEnabled` is on, through the loop's install
+(service/personalizer/rollout.py).
 
 The maths is safe rollout's (service/rollout, reached through service/rollout/interface.py): the
 weight ``w = pi / mu`` and the order "weight, scores, update" (offpolicy.py's `observe`), the clip
@@ -35,19 +36,18 @@ the loop; it never locks a challenger or the rollout row).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer import learning, repository
 from service.personalizer import theta as theta_store
-from service.personalizer.challenger_slots import SlotDecision, slot_events_after
+from service.personalizer.challenger_slots import SlotDecision
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerLoop
@@ -73,13 +73,8 @@ from service.rollout.interface import (
     RolloutEvent,
     Scale,
     Scoreboard,
-    ScoreRecorder,
-    ScoreSchedule,
     latest_event,
-    observe,
-    range_holding,
     scale_of,
-    widen,
 )
 
 SETTLE_SECONDS = 5.0
@@ -294,7 +289,7 @@ def promote(
         loop = locked_loop(session, loop_id)
         if challenger.status != "active":
             raise bad_request(f"Challenger {challenger_id!r} was already promoted.")
-        board, scale = _board(session, challenger, rollout, clip)
+        board, scale = scoreboard(session, challenger, rollout, clip)
         eligible = board.eligible(scale, rollout.rule)
         if not eligible and not body.force:
             mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
@@ -304,14 +299,14 @@ def promote(
                 f"{mine['lower']:.6g} (after {board.events} events) is not above the loop's {side} bound "
                 f'{theirs[side]:.6g}. Wait for more events or send {{"force": true}} to promote it anyway.'
             )
-        event = _promote(session, challenger, rollout, loop, board, scale, trigger="manual",
+        event = promote_locked(session, challenger, rollout, loop, board, scale, trigger="manual",
                          actor=actor_of(owner), forced=not eligible)  # fmt: skip
         answer = event_body(event)
     theta_store.CACHE.forget(loop_id)
     return answer
 
 
-def _promote(
+def promote_locked(
     session: Session, challenger: Challenger, rollout: LoopRollout, loop: PersonalizerLoop, board: Scoreboard,
     scale: Scale, *, trigger: str, actor: str, forced: bool,
 ) -> RolloutEvent:  # fmt: skip
@@ -340,7 +335,7 @@ def _promote(
 # --- scores ---------------------------------------------------------------------------------------
 
 
-def _basis(session: Session, rollout: LoopRollout) -> str:
+def basis_of(session: Session, rollout: LoopRollout) -> str:
     """What a board was started against: the loop's newest promotion or rollback, the range and the
     confidence (a new one of any starts every board afresh, as a policy's: service/rollout/log.py)."""
     event = latest_event(session, loop_id=rollout.loop_id)
@@ -348,12 +343,12 @@ def _basis(session: Session, rollout: LoopRollout) -> str:
     return f"{event.id if event else '-'}|{low!r}|{high!r}|{rollout.confidence!r}"
 
 
-def _board(
+def scoreboard(
     session: Session, challenger: Challenger, rollout: LoopRollout, clip: float
 ) -> tuple[Scoreboard, Scale]:
     """The challenger's board and scale, started afresh if its basis changed since."""
     stored = challenger.score or {}
-    if stored.get("basis") != _basis(session, rollout):
+    if stored.get("basis") != basis_of(session, rollout):
         return Scoreboard.new(rollout.confidence), scale_of(rollout, clip)
     return Scoreboard.from_json(stored["board"]), scale_of(rollout, clip)
 
@@ -362,7 +357,7 @@ def challenger_body(session: Session, challenger: Challenger, clip: float) -> di
     """A challenger in Personalizer's camelCase, with its scores and the loop's over the same events."""
     assert challenger.loop_id is not None
     rollout = rollout_of(session, challenger.loop_id)
-    board, scale = _board(session, challenger, rollout, clip)
+    board, scale = scoreboard(session, challenger, rollout, clip)
     mine, theirs = board.challenger_summary(scale), board.champion_summary(scale)
     return {
         "id": challenger.id,
@@ -391,7 +386,7 @@ def _estimate(summary: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-# --- the workers' chore ---------------------------------------------------------------------------
+# --- the log, as the workers' chores read it (service/personalizer/chores.py) -------------
 
 
 def events_after(
@@ -405,82 +400,3 @@ def events_after(
                      r.learning_mode, float(r.applied_reward))
         for r in rows
     ]  # fmt: skip
-
-
-def learn_and_score(
-    session: Session,
-    batch: int,
-    *,
-    clip: float,
-    now: datetime | None = None,
-    history: ScoreSchedule | None = None,
-) -> int:
-    """One transaction: every active challenger of every loop reads at most `batch` events after
-    its cursor, is scored on them (its scores recorded over time on `history`'s schedule:
-    service/rollout/score_history.py) and learns from them; one whose loop has
-    `isAutoOptimizationEnabled` and whose rule allows it is promoted (trigger `auto`). The most
-    events one challenger read (the chore's runner sweeps again while it is `batch`)."""
-    until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
-    challengers = repository.take_active_challengers(session)
-    most = 0
-    promoted: set[str] = set()
-    for challenger in challengers:
-        loop_id = challenger.loop_id
-        if loop_id is None or loop_id in promoted or challenger.settings is None:
-            continue
-        rows = events_after(session, loop_id, (challenger.cursor_time, challenger.cursor_event), until, batch)
-        slotted = slot_events_after(
-            session, loop_id, (challenger.slot_cursor_time, challenger.slot_cursor_event), until, batch
-        )
-        most = max(most, len(rows), len(slotted))
-        # Both logs in one order, the time each was learned from (each log's cursor kept apart).
-        decisions: list[Decision] = sorted(
-            [*rows, *(d for e in slotted for d in e.slots)], key=lambda d: (d.applied_at, d.event_id)
-        )
-        rollout = repository.rollout_row(session, loop_id)
-        if rollout is None:  # made with every challenger since migration 0027 (which made the others')
-            ensure(session, loop_id)
-            rollout = repository.rollout_row(session, loop_id)
-            assert rollout is not None
-        rewards = [d.reward for d in decisions]
-        wider = range_holding(rollout.reward_low, rollout.reward_high, rewards)
-        if (
-            decisions
-            and not rollout.reward_range_declared
-            and wider != (rollout.reward_low, rollout.reward_high)
-        ):
-            locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
-            widen(rollout, rewards)  # a wider range: a new basis, every board afresh
-        board, scale = _board(session, challenger, rollout, clip)
-        if rows or slotted:
-            basis = _basis(session, rollout)
-            model = LoopChallengerModel(challenger.settings, challenger.theta, challenger.learner_state)
-            recorder = ScoreRecorder(session, challenger, basis, scale, history or ScoreSchedule())
-            version = repository.loop_version(session, loop_id)
-            learned = 0
-            for d in decisions:
-                learned += observe(model, board, scale, d)[1]
-                recorder.observe(board, version, d.applied_at)
-            challenger.theta = theta_store.encode(model.theta)
-            challenger.learner_state = None if model.state is None else theta_store.encode_state(model.state)
-            challenger.settings = {**challenger.settings, "baseline_value": model.baseline}
-            challenger.learned += learned
-            challenger.version += 1
-            if rows:
-                challenger.cursor_time, challenger.cursor_event = rows[-1].applied_at, rows[-1].event_id
-            if slotted:
-                challenger.slot_cursor_time = slotted[-1].applied_at
-                challenger.slot_cursor_event = slotted[-1].event_id
-            challenger.updated_at = utcnow()
-            challenger.score = {"basis": basis, "board": board.to_json()}
-            recorder.close(board)
-        auto = repository.auto_optimization(session, loop_id)
-        if auto and board.eligible(scale, rollout.rule):
-            locked_rollout(session, loop_id)  # the challenger's lock is held: the module's order
-            loop = locked_loop(session, loop_id)
-            _promote(
-                session, challenger, rollout, loop, board, scale, trigger="auto", actor=WORKER, forced=False
-            )  # fmt: skip
-            promoted.add(loop_id)  # the others' scores start afresh against the new champion
-            listen(session, "after_commit", lambda _s, i=loop_id: theta_store.CACHE.forget(i), once=True)
-    return most

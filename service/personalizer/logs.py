@@ -12,21 +12,17 @@ apprentice agreement, which counts single-slot events.
 * Apprentice agreement (`GET apprentice`, this service's own: Personalizer showed it only in its
   portal): of the events served in Apprentice mode, how many had the policy's own first choice
   equal to the baseline that was served (`personalizer_events.policy_choice`).
-* Retention (a sweep of the workers' retention chore, beside the /v1 decisions'): an event ranked
-  more than `logRetentionDays` ago is deleted once it is closed (learned from, or never activated,
-  so it has no reward window); an event whose window is open, or whose window closed but whose
-  default reward a worker has not applied yet, is kept until it is closed. `-1` keeps every event.
+* Retention: the workers' sweep of both tables, `delete_expired_events`, is chores.py's.
 """
 
 from __future__ import annotations
 
-import itertools
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy.orm import Session
 
-from service.db import iso_z, transaction, utcnow
+from service.db import iso_z, transaction
 from service.personalizer import repository
 from service.personalizer.learning import APPRENTICE
 from service.personalizer.models import PersonalizerEvent, PersonalizerSlotEvent
@@ -80,22 +76,3 @@ def apprentice_agreement(
 def loops_by_owner(session: Session) -> dict[str, str]:
     """Each API key's loop id (`pgs keys list`); the anonymous loop has no key."""
     return {owner: loop_id for owner, loop_id in repository.owners_and_loops(session) if owner}
-
-
-def delete_expired_events(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Delete up to `batch` closed events older than their loop's `logRetentionDays`, oldest first
-    in each loop, in the session's transaction (a sweep of the workers' retention chore); the number
-    deleted."""
-    now = now or utcnow()
-    kept = repository.loops_with_retention(session)
-    deleted = 0
-    for (loop_id, days), e in itertools.product(kept, EVENT_TABLES):
-        if deleted >= batch:
-            break
-        ids = repository.take_closed_events(
-            session, e, loop_id, before=now - timedelta(days=int(days)), limit=batch - deleted
-        )
-        if ids:
-            repository.delete_events(session, e, loop_id, ids)
-        deleted += len(ids)
-    return deleted

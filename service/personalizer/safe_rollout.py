@@ -11,35 +11,28 @@ without one is at the defaults (`lower_vs_upper`, 0.95, the range [0, 1] until a
 The guard is /v1's code (service/rollout/guard.py): armed by a challenger's promotion with the
 replaced champion's lower bound (service/personalizer/rollout.py's `install`), it reads the loop's
 events after the promotion in the challengers' order (`events_after`), and when a look fires the
-workers' chore rolls the loop back (trigger `guard`, actor `worker`) through the loop's install.
+workers' chore (service/personalizer/chores.py's `guard_loops`) rolls the loop back (trigger
+`guard`, actor `worker`) through the loop's install.
 Lock order: the loop's rollout row, then the loop (as a promotion's after its challenger).
 """
 
 from __future__ import annotations
 
-from datetime import datetime, timedelta
 from typing import Any
 
 from pydantic import ConfigDict, model_validator
 from pydantic.alias_generators import to_camel
-from sqlalchemy.event import listen
-from sqlalchemy.orm import Session
 
-from service.db import iso_z, transaction, utcnow
+from service.db import iso_z, transaction
 from service.personalizer import repository
-from service.personalizer import theta as theta_store
-from service.personalizer.challenger_slots import SlotDecision, slot_events_after
-from service.personalizer.challengers import SETTLE_SECONDS, WORKER, Decision, events_after
 from service.personalizer.errors import not_found
-from service.personalizer.rollout import ensure, locked_loop, locked_rollout, restore, rollout_of
+from service.personalizer.rollout import ensure, locked_rollout, rollout_of
 from service.personalizer.service import Personalizer
 from service.rollout.interface import (
     LoopRollout,
     apply_settings,
     rows_of,
-    scale_of,
     segments,
-    watch,
 )
 from service.rollout.schemas import RolloutSettings
 
@@ -88,47 +81,6 @@ def set_settings(loops: Personalizer, owner: str, body: SafeRolloutContract) -> 
         assert rollout is not None
         apply_settings(rollout, body)
         return settings_body(rollout)
-
-
-# --- the guard ------------------------------------------------------------------------------------
-
-
-def guard_loops(session: Session, batch: int, *, clip: float, now: datetime | None = None) -> int:
-    """One transaction: each armed guard of a loop reads at most `batch` of the loop's learned-from
-    events after its cursor (applied `SETTLE_SECONDS` ago, as the challengers read them); a look
-    that fires rolls the loop back. The most events one guard read."""
-    until = (now or utcnow()) - timedelta(seconds=SETTLE_SECONDS)
-    most = 0
-    for rollout in repository.take_armed_rollout_rows(session):
-        cursor = (rollout.guard_cursor_time, rollout.guard_cursor_event)
-        rows = events_after(session, rollout.loop_id, cursor, until, batch)
-        slot_cursor = (rollout.guard_slot_cursor_time, rollout.guard_slot_cursor_event)
-        slotted = slot_events_after(session, rollout.loop_id, slot_cursor, until, batch)
-        most = max(most, len(rows), len(slotted))
-        if not rows and not slotted:
-            continue
-        if slotted:  # an event without a filled slot moves the cursor too
-            rollout.guard_slot_cursor_time = slotted[-1].applied_at
-            rollout.guard_slot_cursor_event = slotted[-1].event_id
-        decisions: list[Decision] = sorted(
-            [*rows, *(d for e in slotted for d in e.slots)], key=lambda d: (d.applied_at, d.event_id)
-        )
-
-        def advance(event: Decision, rollout: LoopRollout = rollout) -> None:
-            if isinstance(event, SlotDecision):
-                rollout.guard_slot_cursor_time = event.applied_at
-                rollout.guard_slot_cursor_event = event.log_event
-            else:
-                rollout.guard_cursor_time, rollout.guard_cursor_event = event.applied_at, event.event_id
-
-        fired = watch(rollout, scale_of(rollout, clip), [(d, d) for d in decisions], advance)
-        if fired is None:
-            continue
-        loop = locked_loop(session, rollout.loop_id)  # the rollout row is held: the module's order
-        details = {to_camel(k): v for k, v in fired.items()}
-        restore(session, loop, rollout, trigger="guard", actor=WORKER, details=details)
-        listen(session, "after_commit", lambda _s, i=loop.id: theta_store.CACHE.forget(i), once=True)
-    return most
 
 
 # --- scores over time -----------------------------------------------------------------------------

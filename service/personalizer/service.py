@@ -1,12 +1,12 @@
-"""The loop's operations on the database: rank, reward, activate, configuration, default rewards.
+"""The loop's operations on the database: rank, reward, activate, configuration, learning a reward.
 
-Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
+Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_rewards`, from the
+default-reward sweep of service/personalizer/chores.py); a rank
 is ranks.py's, batched by the shared writer (service/writes) when the HTTP route asks.
 Concurrency: an update locks its event, then its loop (`FOR UPDATE`, and `FOR NO KEY UPDATE` for
 the loop, on PostgreSQL: the inserts of rank events, which reference the loop, are not held up;
 SQLite's `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
 every event is learned from at most once whoever (client, activation, worker) gets there first.
-The default-reward sweep takes due events with `SKIP LOCKED`, so workers share the work.
 """
 
 from __future__ import annotations
@@ -14,15 +14,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
+from datetime import timedelta
 from typing import Any, NoReturn, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine
-from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -35,7 +33,7 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
-from service.personalizer.repository import DueEvent, find_loop, lock_loop
+from service.personalizer.repository import find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import BoolArray, FloatArray
@@ -262,7 +260,7 @@ class Personalizer:
             event.reward_count += 1
             event.rewarded_at = now
             if loop.reward_aggregation == EARLIEST and event.activated_at is not None:
-                _apply(session, [(event, value, "client")], loop.id, learned)
+                apply_rewards(session, [(event, value, "client")], loop.id, learned)
         learned.publish()
 
     def activate(self, owner: str, event_id: str) -> None:
@@ -276,7 +274,7 @@ class Personalizer:
             event.activated_at = utcnow()
             event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
             if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
-                _apply(session, [(event, event.reward, "client")], loop.id, learned)
+                apply_rewards(session, [(event, event.reward, "client")], loop.id, learned)
         learned.publish()
 
     def _loop_of(self, session: Session, owner: str, event_id: str) -> PersonalizerLoop:
@@ -284,18 +282,6 @@ class Personalizer:
         if loop is None:  # no rank call yet: no event either
             raise not_found(f"There is no rank event {event_id!r}.")
         return loop
-
-
-def due_by_loop(
-    session: Session, model: type[DueEvent], batch: int, now: datetime | None
-) -> tuple[list[DueEvent], dict[str, list[DueEvent]]]:
-    """Up to `batch` events of `model` whose reward window closed by `now`, oldest first (locked and
-    skipped as `take` says), and the same grouped by loop: the default-reward sweeps of both ranks."""
-    due = repository.due_events(session, model, batch, now)
-    by_loop: dict[str, list[DueEvent]] = defaultdict(list)
-    for event in due:
-        by_loop[event.loop_id].append(event)
-    return due, by_loop
 
 
 def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[SparseRows]) -> Weights:
@@ -310,27 +296,6 @@ def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[Spar
     cached = theta_store.CACHE.get(loop.id, loop.version, 1 << loop.bits)
     theta = cached[indices] if cached is not None else theta_store.gather(loop.theta, indices)
     return Weights(indices, theta, state, local)
-
-
-def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Learn from up to `batch` events activated more than `rewardWaitTime` ago and not learned from
-    yet, in the session's transaction: with the sum of their rewards (`rewardAggregation: sum`), or
-    the loop's `defaultReward` when they got none (deferred events never activated have no window).
-    A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
-    Their thetas reach the process cache once the transaction commits."""
-    due, by_loop = due_by_loop(session, PersonalizerEvent, batch, now)
-    learned = Learned()
-    for loop_id in sorted(by_loop):
-        loop = lock_loop(session, loop_id)
-        work = [
-            (e, e.reward, "client")
-            if e.reward_count > 0 and e.reward is not None
-            else (e, loop.default_reward, "default")
-            for e in by_loop[loop_id]
-        ]
-        _apply(session, work, loop_id, learned)
-    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
-    return len(due)
 
 
 def _new_loop(owner: str) -> PersonalizerLoop:
@@ -371,10 +336,11 @@ def _allowed(event: PersonalizerEvent) -> BoolArray:
     return np.array([str(a["id"]) not in excluded for a in event.actions])
 
 
-def _apply(
+def apply_rewards(
     session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
 ) -> None:
-    """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
+    """Learns from each (event, reward, source) in order, on the loop (locked here) in one write;
+    theta's change is noted in `learned`, for the process cache once the transaction commits."""
     loop = lock_loop(session, loop_id, arrays=True)
     maths = maths_of(loop)
     learning_on = [event.learning_mode != learning.LOGGING_ONLY for event, _, _ in work]

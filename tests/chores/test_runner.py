@@ -18,11 +18,13 @@ from service.config import Settings
 from service.db import add_counts, make_engine, make_sessionmaker, transaction, utcnow
 from service.idempotency.models import IdempotencyKey
 from service.idempotency.store import prune_expired
-from service.personalizer.challengers import learn_and_score as learn_loop_challengers
-from service.personalizer.logs import delete_expired_events
-from service.personalizer.multislot.events import apply_due_slot_rewards
-from service.personalizer.safe_rollout import guard_loops
-from service.personalizer.service import apply_due_rewards
+from service.personalizer.chores import (
+    apply_due_rewards,
+    apply_due_slot_rewards,
+    delete_expired_events,
+    guard_loops,
+)
+from service.personalizer.chores import learn_and_score as learn_loop_challengers
 from service.policies.defaults import apply_due_defaults
 from service.policies.models import Policy
 from service.policies.retention import prune_closed_decisions

@@ -9,8 +9,9 @@ from sqlalchemy import select
 
 from service.chores.runner import once
 from service.db import utcnow
+from service.personalizer.chores import apply_due_rewards
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.service import Personalizer, apply_due_rewards
+from service.personalizer.service import Personalizer
 from tests.personalizer.conftest import BASE, actions, configure, rank_body
 
 

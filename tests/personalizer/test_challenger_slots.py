@@ -11,7 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.db import transaction, utcnow
-from service.personalizer import challengers, safe_rollout
+from service.personalizer import chores
 from service.personalizer import theta as theta_store
 from service.personalizer.challenger_slots import slot_events_after
 from service.personalizer.challengers import LoopChallengerModel
@@ -27,7 +27,7 @@ SOON = timedelta(seconds=60)  # past the chore's settle time
 
 def sweep(loops: Personalizer) -> int:
     with transaction(loops.sessions) as session:
-        return challengers.learn_and_score(session, 10_000, clip=10.0, now=utcnow() + SOON)
+        return chores.learn_and_score(session, 10_000, clip=10.0, now=utcnow() + SOON)
 
 
 def play_slots(client: TestClient, n: int, *, start: int = 0, reward: float | None = None) -> None:
@@ -118,11 +118,11 @@ def test_the_guard_watches_multi_slot_events_too(client: TestClient, loops: Pers
     play_slots(client, 6, start=10, reward=0.0)
     sweep(loops)
     with transaction(loops.sessions) as session:
-        safe_rollout.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
+        chores.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
     assert [e["kind"] for e in client.get(f"{BASE}/history").json()["value"]] == ["promotion"]
     play_slots(client, 1, start=16, reward=0.0)
     with transaction(loops.sessions) as session:
-        safe_rollout.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
+        chores.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
     rollback = client.get(f"{BASE}/history").json()["value"][0]
     assert (rollback["kind"], rollback["trigger"]) == ("rollback", "guard")
     assert rollback["details"]["windowUpper"] < rollback["details"]["previousChampionLower"]

@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 from service.chores.schedule import worker_chores
 from service.config import Settings
 from service.db import transaction, utcnow
-from service.personalizer import challengers
+from service.personalizer import challengers, chores
 from service.personalizer import theta as theta_store
 from service.personalizer.challengers import LoopChallengerModel, LoopDecision, PromoteContract, events_after
 from service.personalizer.models import ANONYMOUS_OWNER
@@ -35,7 +35,7 @@ BEST = {"a": "x", "b": "z"}
 def sweep(loops: Personalizer) -> int:
     """One sweep of the loop challengers' chore, as the workers run it, with the settle time passed."""
     with transaction(loops.sessions) as session:
-        return challengers.learn_and_score(session, 10_000, clip=10.0, now=utcnow() + timedelta(seconds=60))
+        return chores.learn_and_score(session, 10_000, clip=10.0, now=utcnow() + timedelta(seconds=60))
 
 
 def play(client: TestClient, rounds: int, *, seed: int = 0, start: int = 0) -> None:
@@ -221,4 +221,4 @@ def test_a_fault_in_a_promotion_leaves_the_loop_and_its_challenger(
 
 def test_the_workers_run_the_loops_challengers() -> None:
     (rollout,) = [c for c in worker_chores(Settings()) if c.name == "rollout"]
-    assert any(getattr(s, "func", None) is challengers.learn_and_score for s in rollout.sweeps)
+    assert any(getattr(s, "func", None) is chores.learn_and_score for s in rollout.sweeps)

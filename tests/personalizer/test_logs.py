@@ -15,9 +15,10 @@ from service.chores.runner import once, run
 from service.chores.schedule import WORKER_CHORES, run_chores, worker_chores
 from service.config import Settings
 from service.db import make_sessionmaker, transaction, utcnow
-from service.personalizer.logs import delete_expired_events, loops_by_owner
+from service.personalizer.chores import apply_due_rewards, delete_expired_events
+from service.personalizer.logs import loops_by_owner
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.service import Personalizer, apply_due_rewards
+from service.personalizer.service import Personalizer
 from tests.personalizer.conftest import BASE, configure, rank_body
 
 

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from service.chores.runner import once
 from service.db import utcnow
-from service.personalizer.multislot.events import apply_due_slot_rewards
+from service.personalizer.chores import apply_due_slot_rewards
 from service.personalizer.service import Personalizer
 from tests.personalizer.conftest import BASE, assert_error, configure
 from tests.personalizer.multislot_helpers import (

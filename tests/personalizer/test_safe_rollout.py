@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.db import transaction, utcnow
-from service.personalizer import challengers, safe_rollout
+from service.personalizer import chores
 from service.personalizer.service import Personalizer
 from service.rollout.score_history import ScoreSchedule
 from tests.personalizer.conftest import BASE, assert_error, rank_body
@@ -26,11 +26,11 @@ SOON = timedelta(seconds=60)  # past the chore's settle time
 def sweep(loops: Personalizer, every: int = 50) -> None:
     """One round of the loop's rollout sweeps as the workers run them: challengers, then the guard."""
     with transaction(loops.sessions) as session:
-        challengers.learn_and_score(
+        chores.learn_and_score(
             session, 10_000, clip=10.0, now=utcnow() + SOON, history=ScoreSchedule(every=every)
         )
     with transaction(loops.sessions) as session:
-        safe_rollout.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
+        chores.guard_loops(session, 10_000, clip=10.0, now=utcnow() + SOON)
 
 
 def play(client: TestClient, rounds: int, *, start: int = 0, reward: float | None = None) -> None:

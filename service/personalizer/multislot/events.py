@@ -3,12 +3,13 @@
 Each slot is learned from once, with its own reward, probability, allowed actions and features
 (sampling.slot_rows), by the loop's learner, whoever gets there first: a client's reward (earliest,
 on an active event), the activation (earliest, the rewards sent before it), or a worker closing the
-window (`apply_due_slot_rewards`: the sum of a slot's rewards with `rewardAggregation: sum`, else
-the loop's `defaultReward` for every slot still open). The rules of single-slot events
-(service/personalizer/service.py) hold slot by slot, and so does their concurrency: an update
-locks its event row, then its loop; the sweep takes due events with ``FOR UPDATE SKIP LOCKED``
-(SQLite has one writer); a slot's state (`rewards[j]["open"]`) is changed only under that lock, so
-a slot is learned from exactly once. The event is closed (`applied_at`) when no slot is open.
+window (service/personalizer/chores.py's `apply_due_slot_rewards`: the sum of a slot's rewards
+with `rewardAggregation: sum`, else the loop's `defaultReward` for every slot still open). The
+rules of single-slot events (service/personalizer/service.py) hold slot by slot, and so does their
+concurrency: an update locks its event row, then its loop; the sweep takes due events with
+``FOR UPDATE SKIP LOCKED`` (SQLite has one writer); a slot's state (`rewards[j]["open"]`) is
+changed only under that lock, so a slot is learned from exactly once. The event is closed
+(`applied_at`) when no slot is open.
 """
 
 from __future__ import annotations
@@ -17,9 +18,8 @@ import asyncio
 import logging
 import math
 from collections.abc import Sequence
-from datetime import datetime, timedelta
+from datetime import timedelta
 
-from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
@@ -39,7 +39,6 @@ from service.personalizer.service import (
     SUM,
     Learned,
     Personalizer,
-    due_by_loop,
     learner_arrays,
     maths_of,
 )
@@ -161,30 +160,6 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
             if work:
                 learn(session, [(event, work)], loop.id, learned)
     learned.publish()
-
-
-def apply_due_slot_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Close up to `batch` multi-slot events activated more than `rewardWaitTime` ago: every slot
-    still open is learned from with the sum of its rewards (`sum`, when it got any) or the loop's
-    `defaultReward`, in the session's transaction. A sweep of the workers' default-reward chore
-    (service/chores/schedule.py); the number of events closed."""
-    due, by_loop = due_by_loop(session, PersonalizerSlotEvent, batch, now)
-    learned = Learned()
-    for loop_id in sorted(by_loop):
-        loop = lock_loop(session, loop_id)
-        items = []
-        for event in by_loop[loop_id]:
-            work: Work = [
-                (j, float(state["reward"]), "client")
-                if state["count"] > 0 and state["reward"] is not None
-                else (j, loop.default_reward, "default")
-                for j, state in enumerate(event.rewards)
-                if state["open"]
-            ]
-            items.append((event, work))
-        learn(session, items, loop_id, learned)
-    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
-    return len(due)
 
 
 def learn(
