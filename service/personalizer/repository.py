@@ -78,33 +78,18 @@ def lock_loop_fully(session: Session, loop_id: str) -> PersonalizerLoop:
 
 # --- rank events ---------------------------------------------------------------------------------
 
-_LOCK_EVENT = (
-    select(PersonalizerEvent)
-    .where(
-        PersonalizerEvent.loop_id == bindparam("loop_id"), PersonalizerEvent.event_id == bindparam("event_id")
-    )
+_LOCK_EVENT: dict[LogEvent, Any] = {
+    model: select(model)
+    .where(model.loop_id == bindparam("loop_id"), model.event_id == bindparam("event_id"))
     .with_for_update()
-)
+    for model in (PersonalizerEvent, PersonalizerSlotEvent)
+}  # built once: every reward and activation runs one
 
 
-def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent | None:
-    """The loop's rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
-    return session.scalars(_LOCK_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
-
-
-_LOCK_SLOT_EVENT = (
-    select(PersonalizerSlotEvent)
-    .where(
-        PersonalizerSlotEvent.loop_id == bindparam("loop_id"),
-        PersonalizerSlotEvent.event_id == bindparam("event_id"),
-    )
-    .with_for_update()
-)  # built once, as _LOCK_EVENT
-
-
-def lock_slot_event(session: Session, loop_id: str, event_id: str) -> PersonalizerSlotEvent | None:
-    """The loop's multi-slot rank event, locked (`FOR UPDATE`: before its loop's lock); None when none."""
-    return session.scalars(_LOCK_SLOT_EVENT, {"loop_id": loop_id, "event_id": event_id}).one_or_none()
+def lock_event(session: Session, model: type[DueEvent], loop_id: str, event_id: str) -> DueEvent | None:
+    """The loop's event of `model` (a rank event, or a multi-slot one), locked (`FOR UPDATE`: before
+    its loop's lock); None when none."""
+    return session.scalars(_LOCK_EVENT[model], {"loop_id": loop_id, "event_id": event_id}).one_or_none()
 
 
 def last_applied_at(session: Session, loop_id: str, *, since: datetime) -> datetime | None:

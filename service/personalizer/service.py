@@ -33,7 +33,7 @@ from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
 from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
-from service.personalizer.repository import find_loop, lock_loop
+from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import BoolArray, FloatArray
@@ -244,8 +244,7 @@ class Personalizer:
             raise bad_request("The reward value must be a finite number.", "value")
         learned = Learned()
         with transaction(self.sessions) as session:
-            loop = self._loop_of(session, owner, event_id)
-            event = lock_event(session, loop.id, event_id)
+            loop, event = locked_event(session, owner, PersonalizerEvent, event_id, "rank event")
             if event.applied_at is not None:
                 return  # learned already (first reward, or the window closed): ignored, as Personalizer does
             now = utcnow()
@@ -267,8 +266,7 @@ class Personalizer:
         ranks.check_event_id(event_id)
         learned = Learned()
         with transaction(self.sessions) as session:
-            loop = self._loop_of(session, owner, event_id)
-            event = lock_event(session, loop.id, event_id)
+            loop, event = locked_event(session, owner, PersonalizerEvent, event_id, "rank event")
             if event.activated_at is not None:
                 return
             event.activated_at = utcnow()
@@ -276,12 +274,6 @@ class Personalizer:
             if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
                 apply_rewards(session, [(event, event.reward, "client")], loop.id, learned)
         learned.publish()
-
-    def _loop_of(self, session: Session, owner: str, event_id: str) -> PersonalizerLoop:
-        loop = find_loop(session, owner)
-        if loop is None:  # no rank call yet: no event either
-            raise not_found(f"There is no rank event {event_id!r}.")
-        return loop
 
 
 def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[SparseRows]) -> Weights:
@@ -323,12 +315,16 @@ def _new_loop(owner: str) -> PersonalizerLoop:
     )
 
 
-def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
-    """The loop's rank event, locked (404 when it has none)."""
-    event = repository.lock_event(session, loop_id, event_id)
-    if event is None:
-        raise not_found(f"There is no rank event {event_id!r}.")
-    return event
+def locked_event(
+    session: Session, owner: str, model: type[DueEvent], event_id: str, what: str
+) -> tuple[PersonalizerLoop, DueEvent]:
+    """The owner's loop and its event `event_id` of `model` (`what` it is called in the 404), the
+    event locked: a reward's and an activation's, of both ranks (404 if the loop or event is missing)."""
+    loop = find_loop(session, owner)  # none before the first rank call: no event either
+    event = None if loop is None else repository.lock_event(session, model, loop.id, event_id)
+    if loop is None or event is None:
+        raise not_found(f"There is no {what} {event_id!r}.")
+    return loop, event
 
 
 def _allowed(event: PersonalizerEvent) -> BoolArray:

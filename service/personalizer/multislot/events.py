@@ -23,9 +23,9 @@ from datetime import timedelta
 from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
-from service.personalizer import learning, ranks, repository
-from service.personalizer.errors import PersonalizerError, not_found
-from service.personalizer.models import PersonalizerLoop, PersonalizerSlotEvent
+from service.personalizer import learning, ranks
+from service.personalizer.errors import PersonalizerError
+from service.personalizer.models import PersonalizerSlotEvent
 from service.personalizer.multislot import requests, sampling
 from service.personalizer.multislot.ranks import (
     SlotRankResult,
@@ -33,13 +33,14 @@ from service.personalizer.multislot.ranks import (
     SlotRankWritten,
     write_slot_ranks,
 )
-from service.personalizer.repository import find_loop, lock_loop
+from service.personalizer.repository import lock_loop
 from service.personalizer.service import (
     EARLIEST,
     SUM,
     Learned,
     Personalizer,
     learner_arrays,
+    locked_event,
     maths_of,
 )
 from service.rl.hashing import HashedFeatures, flatten
@@ -100,7 +101,7 @@ def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tup
     check_rewards(event_id, rewards)
     learned = Learned()
     with transaction(loops.sessions) as session:
-        loop, event = _lock_event(session, owner, event_id)
+        loop, event = locked_event(session, owner, PersonalizerSlotEvent, event_id, "multi-slot rank event")
         position = {str(s["id"]): j for j, s in enumerate(event.slots)}
         unknown = sorted({slot_id for slot_id, _ in rewards} - set(position))
         if unknown:
@@ -146,7 +147,7 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
         )  # fmt: skip
     learned = Learned()
     with transaction(loops.sessions) as session:
-        loop, event = _lock_event(session, owner, event_id)
+        loop, event = locked_event(session, owner, PersonalizerSlotEvent, event_id, "multi-slot rank event")
         if event.activated_at is not None:
             return
         event.activated_at = utcnow()
@@ -217,19 +218,6 @@ def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFe
     context = HashedFeatures.of(flatten(event.context))
     actions = [HashedFeatures.of(flatten(a["features"])) for a in event.actions]
     return context, actions, [str(a["id"]) for a in event.actions]
-
-
-def _lock_event(
-    session: Session, owner: str, event_id: str
-) -> tuple[PersonalizerLoop, PersonalizerSlotEvent]:
-    """The owner's loop and its event `event_id`, locked (404 if either is missing)."""
-    loop = find_loop(session, owner)
-    event = None
-    if loop is not None:
-        event = repository.lock_slot_event(session, loop.id, event_id)
-    if loop is None or event is None:
-        raise not_found(f"There is no multi-slot rank event {event_id!r}.")
-    return loop, event
 
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
