@@ -25,20 +25,19 @@ from sqlalchemy.orm import Session
 from service.personalizer import learning, repository
 from service.personalizer.learning import LoopMaths
 from service.personalizer.multislot import sampling
-from service.rl.hashing import HashedFeatures, SparseRows, flatten
+from service.rl.hashing import SparseRows
 from service.rl.policy import BoolArray
 
 
 @dataclass(frozen=True)
-class SlotDecision:
-    """One filled, learned-from slot of a multi-slot event (offpolicy.py's `Logged`)."""
+class LoggedDecision:
+    """What every decision a challenger reads has (service/rollout/offpolicy.py's `Logged`): a
+    learned-from rank event (challengers.py's `LoopDecision`) or one slot of a multi-slot event."""
 
-    event_id: str  # the slot's key (the eventId and its position): unique, as a rank event's id
-    log_event: str  # its event's eventId: the multi-slot log's cursor
+    event_id: str  # a rank event's eventId; a slot's key (the eventId and its position), as unique
     applied_at: datetime
     context: list[dict[str, Any]]
     actions: list[dict[str, Any]]
-    slot: dict[str, Any]
     chosen: int
     probability: float
     learning_mode: str
@@ -48,13 +47,19 @@ class SlotDecision:
     def sampled(self) -> bool:
         return self.learning_mode == learning.ONLINE
 
+
+@dataclass(frozen=True)
+class SlotDecision(LoggedDecision):
+    """One filled, learned-from slot of a multi-slot event."""
+
+    log_event: str  # its event's eventId: the multi-slot log's cursor
+    slot: dict[str, Any]
+
     def allowed(self) -> BoolArray:
         return sampling.allowed_mask(self.slot, len(self.actions))
 
     def phi(self, maths: LoopMaths) -> SparseRows:
-        context = HashedFeatures.of(flatten(self.context))
-        actions = [HashedFeatures.of(flatten(a["features"])) for a in self.actions]
-        ids = [str(a["id"]) for a in self.actions]
+        context, actions, ids = learning.hashed_of(self.context, self.actions)
         return sampling.slot_rows(sampling.slot_featurizer(maths), context, actions, ids, self.slot)
 
 
@@ -81,15 +86,15 @@ def slot_events_after(
             slots.append(
                 SlotDecision(
                     sampling.slot_key(r.event_id, j),
-                    r.event_id,
                     r.applied_at,
                     r.context,
                     r.actions,
-                    slot,
                     int(slot["chosen"]),
                     float(slot["probability"]),
                     r.learning_mode,
                     float(state["applied"]),
+                    log_event=r.event_id,
+                    slot=slot,
                 )
             )
         out.append(SlotEvent(r.event_id, r.applied_at, slots))

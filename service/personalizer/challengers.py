@@ -47,7 +47,7 @@ from service.db import iso_z, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer import learning, repository
 from service.personalizer import theta as theta_store
-from service.personalizer.challenger_slots import SlotDecision
+from service.personalizer.challenger_slots import LoggedDecision, SlotDecision
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerLoop
@@ -104,26 +104,13 @@ class PromoteContract(BaseModel):
 
 
 @dataclass(frozen=True)
-class LoopDecision:
-    """A learned-from rank event as a challenger reads it (service/rollout/offpolicy.py's `Logged`)."""
+class LoopDecision(LoggedDecision):
+    """A learned-from rank event as a challenger reads it."""
 
-    event_id: str
-    applied_at: datetime
-    context: list[dict[str, Any]]
-    actions: list[dict[str, Any]]
     excluded: list[str]
-    chosen: int
-    probability: float
-    learning_mode: str
-    reward: float
-
-    @property
-    def sampled(self) -> bool:
-        return self.learning_mode == learning.ONLINE
 
     def allowed(self) -> BoolArray:
-        excluded = set(self.excluded)
-        return np.array([str(a["id"]) not in excluded for a in self.actions])
+        return learning.allowed_of(self.actions, self.excluded)
 
     def phi(self, maths: LoopMaths) -> SparseRows:
         return learning.rows_of(maths, self.context, self.actions)
@@ -396,7 +383,7 @@ def events_after(
     order, applied by `until`."""
     rows = repository.learned_events_after(session, loop_id, cursor, until, limit)
     return [
-        LoopDecision(r.event_id, r.applied_at, r.context, r.actions, r.excluded, r.chosen, r.probability,
-                     r.learning_mode, float(r.applied_reward))
+        LoopDecision(r.event_id, r.applied_at, r.context, r.actions, r.chosen, r.probability, r.learning_mode,
+                     float(r.applied_reward), excluded=r.excluded)
         for r in rows
     ]  # fmt: skip

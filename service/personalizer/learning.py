@@ -74,13 +74,26 @@ class Served:
     order: list[int]  # the ranking: chosen first, then by probability, excluded last
 
 
+def hashed_of(
+    context: Sequence[dict[str, Any]], actions: Sequence[dict[str, Any]]
+) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
+    """A logged event's context and actions hashed (FeatureError for features that cannot be read),
+    and its action ids."""
+    hashed_actions = [HashedFeatures.of(flatten(a["features"])) for a in actions]
+    return HashedFeatures.of(flatten(context)), hashed_actions, [str(a["id"]) for a in actions]
+
+
 def rows_of(
     maths: LoopMaths, context: Sequence[dict[str, Any]], actions: Sequence[dict[str, Any]]
 ) -> SparseRows:
     """``phi(context, a)`` of each action (FeatureError for features that cannot be read)."""
-    hashed_context = HashedFeatures.of(flatten(context))
-    hashed_actions = [HashedFeatures.of(flatten(a["features"])) for a in actions]
-    return maths.featurizer.rows(hashed_context, hashed_actions, [str(a["id"]) for a in actions])
+    return maths.featurizer.rows(*hashed_of(context, actions))
+
+
+def allowed_of(actions: Sequence[dict[str, Any]], excluded: Sequence[str]) -> BoolArray:
+    """A logged event's actions that were not excluded, as a mask."""
+    out = set(excluded)
+    return np.array([str(a["id"]) not in out for a in actions])
 
 
 def event_draw(event_id: str) -> float:

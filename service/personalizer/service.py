@@ -36,7 +36,7 @@ from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, 
 from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
-from service.rl.policy import BoolArray, FloatArray
+from service.rl.policy import FloatArray
 from service.writes.operation import Answer, Write
 from service.writes.transactions import WriterConnection
 from service.writes.writer import Writer
@@ -327,11 +327,6 @@ def locked_event(
     return loop, event
 
 
-def _allowed(event: PersonalizerEvent) -> BoolArray:
-    excluded = set(event.excluded)
-    return np.array([str(a["id"]) not in excluded for a in event.actions])
-
-
 def apply_rewards(
     session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
 ) -> None:
@@ -358,7 +353,7 @@ def apply_rewards(
                     weights.theta,
                     baseline,
                     next(events_rows),
-                    _allowed(event),
+                    learning.allowed_of(event.actions, event.excluded),
                     event.chosen,
                     event.min_probability,
                     value,

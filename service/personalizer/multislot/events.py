@@ -43,7 +43,6 @@ from service.personalizer.service import (
     locked_event,
     maths_of,
 )
-from service.rl.hashing import HashedFeatures, flatten
 from service.writes.transactions import WriterConnection
 
 log = logging.getLogger("service.personalizer")
@@ -176,7 +175,9 @@ def learn(
     rows = []
     for event, work in items:
         learning_on = event.learning_mode != learning.LOGGING_ONLY
-        context, actions, ids = _hashed(event) if learning_on and work else (None, [], [])
+        context, actions, ids = (
+            learning.hashed_of(event.context, event.actions) if learning_on and work else (None, [], [])
+        )
         for j, _, _ in work:
             slot = event.slots[j]
             if learning_on and context is not None and slot["chosen"] is not None:
@@ -212,12 +213,6 @@ def learn(
             event.applied_at = now
     weights.store(loop, learned)
     loop.baseline_value = baseline
-
-
-def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
-    context = HashedFeatures.of(flatten(event.context))
-    actions = [HashedFeatures.of(flatten(a["features"])) for a in event.actions]
-    return context, actions, [str(a["id"]) for a in event.actions]
 
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
