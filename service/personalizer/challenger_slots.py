@@ -30,7 +30,7 @@ from service.rl.policy import BoolArray
 
 
 @dataclass(frozen=True)
-class LoggedDecision:
+class ChallengerDecision:
     """What every decision a challenger reads has (service/rollout/offpolicy.py's `Logged`): a
     learned-from rank event (challengers.py's `LoopDecision`) or one slot of a multi-slot event."""
 
@@ -49,7 +49,7 @@ class LoggedDecision:
 
 
 @dataclass(frozen=True)
-class SlotDecision(LoggedDecision):
+class SlotDecision(ChallengerDecision):
     """One filled, learned-from slot of a multi-slot event."""
 
     log_event: str  # its event's eventId: the multi-slot log's cursor

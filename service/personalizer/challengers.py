@@ -47,7 +47,7 @@ from service.db import iso_z, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
 from service.personalizer import learning, repository
 from service.personalizer import theta as theta_store
-from service.personalizer.challenger_slots import LoggedDecision, SlotDecision
+from service.personalizer.challenger_slots import ChallengerDecision, SlotDecision
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerLoop
@@ -104,7 +104,7 @@ class PromoteContract(BaseModel):
 
 
 @dataclass(frozen=True)
-class LoopDecision(LoggedDecision):
+class LoopDecision(ChallengerDecision):
     """A learned-from rank event as a challenger reads it."""
 
     excluded: list[str]
