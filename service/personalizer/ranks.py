@@ -50,6 +50,7 @@ MAX_ACTIONS = 50
 MAX_ID_LENGTH = 256
 INSERT_ROWS = 500
 """Most events of one INSERT: 7,500 parameters, within SQLite's 32,766 and PostgreSQL's 65,535."""
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -207,11 +208,16 @@ def check_actions(request: RankRequest) -> list[str]:
 
 
 @dataclass(frozen=True)
-class RankWritten(Answer):
-    """A rank's outcome once its batch committed: the answer, or why it was refused."""
+class Written(Answer, Generic[R]):
+    """A rank's (or a multi-slot rank's) outcome once its batch committed: the answer, or why it
+    was refused."""
 
-    result: RankResult | None
+    result: R | None
     error: PersonalizerError | None = None
+
+
+class RankWritten(Written[RankResult]):
+    pass
 
 
 @dataclass(frozen=True)

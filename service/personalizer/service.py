@@ -14,10 +14,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import timedelta
-from typing import Any, NoReturn, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine
@@ -32,12 +32,13 @@ from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
+from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult, Written
 from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import FloatArray
-from service.writes.operation import Answer, Write
+from service.writes.operation import Write
+from service.writes.sql import WriteSql
 from service.writes.transactions import WriterConnection
 from service.writes.writer import Writer
 
@@ -45,7 +46,9 @@ log = logging.getLogger("service.personalizer")
 
 __all__ = ["MAX_ACTIONS", "MAX_ID_LENGTH", "LoopDefaults", "Personalizer", "RankRequest", "RankResult"]
 EARLIEST, SUM = "earliest", "sum"
-A = TypeVar("A", bound=Answer)
+A = TypeVar("A", bound=Written[Any])
+P = TypeVar("P")
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -174,15 +177,7 @@ class Personalizer:
 
     def rank(self, owner: str, request: RankRequest) -> RankResult:
         """Serve and log one rank in a transaction of its own (ranks.py); the route uses `rank_batched`."""
-        prepared = ranks.prepare(owner, request)
-        self.ensure_loop(owner)
-        connection = WriterConnection(self.engine)
-        try:
-            with connection.transaction() as sql:
-                [written] = ranks.write_ranks([prepared], sql)
-        finally:
-            connection.close()
-        return self._answer(owner, written)
+        return self.write_alone(owner, ranks.prepare(owner, request), ranks.write_ranks)
 
     async def rank_batched(self, owner: str, request: RankRequest) -> RankResult:
         """The same answer as `rank`, its event committed in the writer's next group commit together
@@ -192,16 +187,29 @@ class Personalizer:
         written = await self.write_batched(
             owner, ranks.RankWrite(ranks.prepare(owner, request)), ranks.RankWritten
         )
-        return self._answer(owner, written)
+        return self.answered(owner, written)
+
+    def write_alone(
+        self, owner: str, prepared: P, write: Callable[[Sequence[P], WriteSql], Sequence[Written[R]]]
+    ) -> R:
+        """`prepared` (a rank's, or a multi-slot rank's) written by `write` in a transaction of its
+        own on the owner's loop (created on first use), with no writer (scripts, tests); its answer."""
+        self.ensure_loop(owner)
+        connection = WriterConnection(self.engine)
+        try:
+            with connection.transaction() as sql:
+                [written] = write([prepared], sql)
+        finally:
+            connection.close()
+        return self.answered(owner, written)
 
     async def write_batched(self, owner: str, op: Write, answer: type[A]) -> A:
         """`op` (a rank's, or a multi-slot rank's: service/personalizer/multislot/ranks.py) committed
-        by the writer's next group commit on the owner's loop (created on first use); its answer (of
-        type `answer`) carries an `error` (a PersonalizerError or None)."""
+        by the writer's next group commit on the owner's loop (created on first use); its answer,
+        of type `answer`."""
         assert self.writer is not None
         written = await self._write(owner, op, answer)
-        error = getattr(written, "error", None)
-        if error is not None and error.message == ranks.LOOP_GONE:
+        if written.error is not None and written.error.message == ranks.LOOP_GONE:
             # The loop this process knew of is gone (its rows deleted under it, as a restore of an
             # older database does): nothing was logged, so the rank is written once more on the
             # loop created anew, rather than asking the caller to retry what the service can.
@@ -224,17 +232,15 @@ class Personalizer:
             self.loop(owner)
             self._known_owners.add(owner)
 
-    def _answer(self, owner: str, written: ranks.RankWritten) -> RankResult:
+    def answered(self, owner: str, written: Written[R]) -> R:
+        """A rank write's answer, or its refusal raised (a loop found gone is looked for again by
+        the next write)."""
         if written.error is not None:
-            self.refused(owner, written.error)
+            if written.error.message == ranks.LOOP_GONE:
+                self._known_owners.discard(owner)
+            raise written.error
         assert written.result is not None
         return written.result
-
-    def refused(self, owner: str, error: PersonalizerError) -> NoReturn:
-        """Raise a write's refusal; a loop found gone is looked for again by the next write."""
-        if error.message == ranks.LOOP_GONE:
-            self._known_owners.discard(owner)
-        raise error
 
     # --- reward and activate -------------------------------------------------------------------
 

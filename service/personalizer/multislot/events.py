@@ -43,7 +43,6 @@ from service.personalizer.service import (
     locked_event,
     maths_of,
 )
-from service.writes.transactions import WriterConnection
 
 log = logging.getLogger("service.personalizer")
 
@@ -53,15 +52,7 @@ Work = list[tuple[int, float, str]]
 
 def rank_alone(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
     """Serve and log one multi-slot rank in a transaction of its own (no writer: scripts, tests)."""
-    prepared = requests.prepare(owner, request)
-    loops.ensure_loop(owner)
-    connection = WriterConnection(loops.engine)
-    try:
-        with connection.transaction() as sql:
-            [written] = write_slot_ranks([prepared], sql)
-    finally:
-        connection.close()
-    return _answer(loops, owner, written)
+    return loops.write_alone(owner, requests.prepare(owner, request), write_slot_ranks)
 
 
 async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
@@ -71,14 +62,7 @@ async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotReque
     written = await loops.write_batched(
         owner, SlotRankWrite(requests.prepare(owner, request)), SlotRankWritten
     )
-    return _answer(loops, owner, written)
-
-
-def _answer(loops: Personalizer, owner: str, written: SlotRankWritten) -> SlotRankResult:
-    if written.error is not None:
-        loops.refused(owner, written.error)
-    assert written.result is not None
-    return written.result
+    return loops.answered(owner, written)
 
 
 def check_rewards(event_id: str, rewards: Sequence[tuple[str, float]]) -> None:

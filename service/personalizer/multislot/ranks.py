@@ -27,7 +27,7 @@ from service.personalizer.errors import INTERNAL, PersonalizerError
 from service.personalizer.multislot import sampling
 from service.personalizer.multislot.requests import PreparedSlot, PreparedSlots, invalid_rank
 from service.rl.hashing import Featurizer, HashedFeatures, SparseRows
-from service.writes.operation import Answer, Outcome, Write
+from service.writes.operation import Outcome, Write
 from service.writes.sql import WriteSql
 
 TABLE = "personalizer_slot_events"
@@ -44,10 +44,8 @@ class SlotRankResult:
     slots: list[dict[str, Any]]  # [{"id", "rewardActionId"}], the answer's
 
 
-@dataclass(frozen=True)
-class SlotRankWritten(Answer):
-    result: SlotRankResult | None
-    error: PersonalizerError | None = None
+class SlotRankWritten(ranks.Written[SlotRankResult]):
+    pass
 
 
 @dataclass(frozen=True)
