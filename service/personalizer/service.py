@@ -36,7 +36,7 @@ from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, 
 from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
-from service.rl.policy import FloatArray
+from service.rl.policy import BoolArray, FloatArray
 from service.writes.operation import Write
 from service.writes.sql import WriteSql
 from service.writes.transactions import WriterConnection
@@ -333,43 +333,63 @@ def locked_event(
     return loop, event
 
 
-def apply_rewards(
-    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
+@dataclass(frozen=True)
+class Step:
+    """One reward to learn from (a rank event's, or a multi-slot event's slot's): its phi, allowed
+    actions, chosen action and logged floor, and `what` it is, for the log when it diverges."""
+
+    rows: SparseRows
+    allowed: BoolArray
+    chosen: int
+    min_probability: float
+    reward: float
+    what: str
+
+
+def learn_steps(
+    session: Session, loop_id: str, learned: Learned, plan: Callable[[LoopMaths], list[Step | None]]
 ) -> None:
-    """Learns from each (event, reward, source) in order, on the loop (locked here) in one write;
-    theta's change is noted in `learned`, for the process cache once the transaction commits."""
+    """Learns from each step that `plan` makes with the loop's maths, in order, on the loop (locked
+    here) in one write of theta, each a reward applied (None: closed without learning); theta's
+    change is noted in `learned`, for the process cache once the transaction commits. Every phi
+    first: the weights they touch are read and written alone (`Weights`)."""
     loop = lock_loop(session, loop_id, arrays=True)
     maths = maths_of(loop)
-    learning_on = [event.learning_mode != learning.LOGGING_ONLY for event, _, _ in work]
-    # phi of every event to learn from, first: the weights they touch are read and written alone.
-    rows = [
-        learning.rows_of(maths, e.context, e.actions)
-        for (e, _, _), on in zip(work, learning_on, strict=True)
-        if on
-    ]
-    weights = learner_arrays(loop, maths, rows)
-    events_rows = iter(weights.rows)
+    steps = plan(maths)
+    weights = learner_arrays(loop, maths, [step.rows for step in steps if step is not None])
+    rows = iter(weights.rows)
     baseline = loop.baseline_value
-    now = utcnow()
-    for (event, value, source), on in zip(work, learning_on, strict=True):
-        if on:
+    for step in steps:
+        if step is not None:
             try:
                 baseline = learning.learn(
-                    maths,
-                    weights.theta,
-                    baseline,
-                    next(events_rows),
-                    learning.allowed_of(event.actions, event.excluded),
-                    event.chosen,
-                    event.min_probability,
-                    value,
-                    weights.state,
-                )
+                    maths, weights.theta, baseline, next(rows), step.allowed, step.chosen,
+                    step.min_probability, step.reward, weights.state,
+                )  # fmt: skip
             except FloatingPointError:  # closed without learning; theta stays finite
-                log.warning("event %s of loop %s diverged: not learned from", event.event_id, loop_id)
-        event.applied_at = now
-        event.applied_reward = value
-        event.reward_source = source
+                log.warning("%s of loop %s diverged: not learned from", step.what, loop_id)
         loop.rewards_applied += 1
     weights.store(loop, learned)
     loop.baseline_value = baseline
+
+
+def apply_rewards(
+    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
+) -> None:
+    """Learns from each (event, reward, source) in order (`learn_steps`), and closes the events."""
+
+    def plan(maths: LoopMaths) -> list[Step | None]:
+        return [
+            Step(learning.rows_of(maths, e.context, e.actions), learning.allowed_of(e.actions, e.excluded),
+                 e.chosen, e.min_probability, value, f"event {e.event_id}")
+            if e.learning_mode != learning.LOGGING_ONLY
+            else None
+            for e, value, _ in work
+        ]  # fmt: skip
+
+    learn_steps(session, loop_id, learned, plan)
+    now = utcnow()
+    for event, value, source in work:
+        event.applied_at = now
+        event.applied_reward = value
+        event.reward_source = source

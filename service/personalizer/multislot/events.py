@@ -15,7 +15,6 @@ changed only under that lock, so a slot is learned from exactly once. The event 
 from __future__ import annotations
 
 import asyncio
-import logging
 import math
 from collections.abc import Sequence
 from datetime import timedelta
@@ -25,6 +24,7 @@ from sqlalchemy.orm import Session
 from service.db import transaction, utcnow
 from service.personalizer import learning, ranks
 from service.personalizer.errors import PersonalizerError
+from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerSlotEvent
 from service.personalizer.multislot import requests, sampling
 from service.personalizer.multislot.ranks import (
@@ -33,18 +33,15 @@ from service.personalizer.multislot.ranks import (
     SlotRankWritten,
     write_slot_ranks,
 )
-from service.personalizer.repository import lock_loop
 from service.personalizer.service import (
     EARLIEST,
     SUM,
     Learned,
     Personalizer,
-    learner_arrays,
+    Step,
+    learn_steps,
     locked_event,
-    maths_of,
 )
-
-log = logging.getLogger("service.personalizer")
 
 Work = list[tuple[int, float, str]]
 """(slot position, reward, source) of one event, to learn from."""
@@ -149,54 +146,36 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
 def learn(
     session: Session, items: list[tuple[PersonalizerSlotEvent, Work]], loop_id: str, learned: Learned
 ) -> None:
-    """Learns from each event's slots in order, on the loop (locked here) in one write of theta;
-    each slot learned is closed, and an event with no slot open is closed."""
-    loop = lock_loop(session, loop_id, arrays=True)
-    maths = maths_of(loop)
-    featurizer = sampling.slot_featurizer(maths)
-    # phi of every slot to learn from, first: the weights they touch are read and written alone
-    # (service.py's Weights), in the order the slots are learned.
-    rows = []
-    for event, work in items:
-        learning_on = event.learning_mode != learning.LOGGING_ONLY
-        context, actions, ids = (
-            learning.hashed_of(event.context, event.actions) if learning_on and work else (None, [], [])
-        )
-        for j, _, _ in work:
-            slot = event.slots[j]
-            if learning_on and context is not None and slot["chosen"] is not None:
-                rows.append(sampling.slot_rows(featurizer, context, actions, ids, slot))
-    weights = learner_arrays(loop, maths, rows)
-    slots_rows = iter(weights.rows)
-    baseline = loop.baseline_value
+    """Learns from each event's slots in order (service.py's `learn_steps`); each slot learned is
+    closed, and an event with no slot open is closed."""
+
+    def plan(maths: LoopMaths) -> list[Step | None]:
+        featurizer = sampling.slot_featurizer(maths)
+        steps: list[Step | None] = []
+        for event, work in items:
+            on = event.learning_mode != learning.LOGGING_ONLY and bool(work)
+            context, actions, ids = learning.hashed_of(event.context, event.actions) if on else (None, [], [])
+            for j, value, _ in work:
+                slot = event.slots[j]
+                if on and context is not None and slot["chosen"] is not None:
+                    steps.append(Step(
+                        sampling.slot_rows(featurizer, context, actions, ids, slot),
+                        sampling.allowed_mask(slot, len(event.actions)), int(slot["chosen"]),
+                        float(slot["minProbability"]), value, f"slot {j} of event {event.event_id}",
+                    ))  # fmt: skip
+                else:
+                    steps.append(None)
+        return steps
+
+    learn_steps(session, loop_id, learned, plan)
     now = utcnow()
     for event, work in items:
         states = [dict(r) for r in event.rewards]
-        learning_on = event.learning_mode != learning.LOGGING_ONLY
         for j, value, source in work:
-            slot = event.slots[j]
-            if learning_on and slot["chosen"] is not None:
-                try:
-                    baseline = learning.learn(
-                        maths, weights.theta, baseline, next(slots_rows),
-                        sampling.allowed_mask(slot, len(event.actions)),
-                        int(slot["chosen"]),
-                        float(slot["minProbability"]), value, weights.state,
-                    )  # fmt: skip
-                except FloatingPointError:  # closed without learning; theta stays finite
-                    log.warning(
-                        "slot %d of event %s of loop %s diverged: not learned from",
-                        j,
-                        event.event_id,
-                        loop_id,
-                    )
             states[j].update(open=False, applied=value, source=source)
-            loop.rewards_applied += 1
         event.rewards = states
         if not any(s["open"] for s in states):
             event.applied_at = now
-    weights.store(loop, learned)
-    loop.baseline_value = baseline
 
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
