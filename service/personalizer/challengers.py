@@ -121,25 +121,11 @@ Decision = LoopDecision | SlotDecision
 (service/personalizer/challenger_slots.py)."""
 
 
-def maths_of(settings: dict[str, Any]) -> LoopMaths:
-    """A challenger's settings (service/personalizer/rollout.py's SETTINGS) as the loop's maths."""
-    return LoopMaths(
-        bits=int(settings["bits"]),
-        interactions=tuple((str(c), str(a)) for c, a in settings["interactions"]),
-        learning_rate=float(settings["learning_rate"]),
-        objective="log_probability" if settings["objective"] == "log_probability" else "probability",
-        baseline_kind=str(settings["baseline_kind"]),
-        baseline_rate=float(settings["baseline_rate"]),
-        exploration_percentage=float(settings["exploration_percentage"]),
-        learner=settings_from_json(settings["learner"]),
-    )
-
-
 class LoopChallengerModel:
     """A challenger's policy on the loop's events: its theta, learner state and baseline."""
 
     def __init__(self, settings: dict[str, Any], theta: bytes, state: bytes | None) -> None:
-        self.maths = maths_of(settings)
+        self.maths = learning.maths_from(settings)
         dimension = 1 << self.maths.bits
         self.theta = theta_store.decode(theta, dimension)
         self.state = theta_store.decode_state(state, dimension) if self.maths.learner.normalized else None

@@ -20,12 +20,13 @@ Pure numpy over service/rl (hashing.py, ranking.py); the database lives in servi
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from service.learners import settings_from_json
 from service.rl import ranking
 from service.rl.baseline import running_mean
 from service.rl.hashing import Featurizer, HashedFeatures, SparseRows, flatten
@@ -62,6 +63,29 @@ class LoopMaths:
     @property
     def featurizer(self) -> Featurizer:
         return Featurizer(bits=self.bits, interactions=self.interactions)
+
+
+MATHS_COLUMNS = (
+    "bits", "interactions", "learning_rate", "objective", "baseline_kind", "baseline_rate",
+    "exploration_percentage", "learner",
+)  # fmt: skip
+"""The loop's columns that its maths reads (a challenger's settings have the same names)."""
+
+
+def maths_from(columns: Mapping[str, Any]) -> LoopMaths:
+    """The maths of a loop's settings by their column names (MATHS_COLUMNS): a loop's, a
+    challenger's (service/personalizer/rollout.py's SETTINGS), or the rank's read of its loop,
+    which has no `learner` (it learns nothing: the article's rule stands in)."""
+    return LoopMaths(
+        bits=int(columns["bits"]),
+        interactions=tuple((str(c), str(a)) for c, a in columns["interactions"]),
+        learning_rate=float(columns["learning_rate"]),
+        objective="log_probability" if columns["objective"] == "log_probability" else "probability",
+        baseline_kind=str(columns["baseline_kind"]),
+        baseline_rate=float(columns["baseline_rate"]),
+        exploration_percentage=float(columns["exploration_percentage"]),
+        learner=settings_from_json(columns.get("learner")),
+    )
 
 
 @dataclass(frozen=True)

@@ -382,15 +382,7 @@ def read_loops(sql: WriteSql, owners: list[str]) -> dict[str, LoopRow]:
         interactions = (
             orjson.loads(row["interactions"]) if isinstance(row["interactions"], str) else row["interactions"]
         )
-        maths = LoopMaths(
-            bits=int(row["bits"]),
-            interactions=tuple((str(c), str(a)) for c, a in interactions),
-            learning_rate=float(row["learning_rate"]),
-            objective="log_probability" if row["objective"] == "log_probability" else "probability",
-            baseline_kind=str(row["baseline_kind"]),
-            baseline_rate=float(row["baseline_rate"]),
-            exploration_percentage=float(row["exploration_percentage"]),
-        )
+        maths = learning.maths_from({**row, "interactions": interactions})
         out[str(row["owner"])] = LoopRow(
             id=str(row["id"]),
             maths=maths,

@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import make_sessionmaker, transaction, utcnow
 from service.errors import DomainError
-from service.learners import RECOMMENDED, settings_from_json, settings_to_json
+from service.learners import RECOMMENDED, settings_to_json
 from service.personalizer import learning, ranks, repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
@@ -75,16 +75,7 @@ DEFAULTS = LoopDefaults()
 
 
 def maths_of(loop: PersonalizerLoop) -> LoopMaths:
-    return LoopMaths(
-        bits=loop.bits,
-        interactions=tuple((str(c), str(a)) for c, a in loop.interactions),
-        learning_rate=loop.learning_rate,
-        objective="log_probability" if loop.objective == "log_probability" else "probability",
-        baseline_kind=loop.baseline_kind,
-        baseline_rate=loop.baseline_rate,
-        exploration_percentage=loop.exploration_percentage,
-        learner=settings_from_json(loop.learner),
-    )
+    return learning.maths_from({name: getattr(loop, name) for name in learning.MATHS_COLUMNS})
 
 
 @dataclass
