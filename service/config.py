@@ -168,10 +168,6 @@ class Settings(BaseSettings):
             )
         return self
 
-    @property
-    def is_sqlite(self) -> bool:
-        return self.database_url.startswith("sqlite")
-
 
 def server_url(url: str | None) -> str:
     """The service the command-line clients talk to: `--url` if given, else this host and port."""

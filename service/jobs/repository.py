@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 from service.jobs.models import JobEpoch, TrainingJob
 from service.policies import interface as policies
 from service.queue.finish import ends_with
-from service.queue.models import JobExecution, JobStatus
+from service.queue.models import JobStatus
 from service.queue.tables import jobs
 from service.rl.reinforce import EpochRecord
 
@@ -107,13 +107,5 @@ def history_points(session: Session, job_id: str, *, since: int = 0) -> list[Job
     return list(
         session.scalars(
             select(JobEpoch).where(JobEpoch.job_id == job_id, JobEpoch.epoch > since).order_by(JobEpoch.epoch)
-        )
-    )
-
-
-def executions_of(session: Session, job_id: str) -> list[JobExecution]:
-    return list(
-        session.scalars(
-            select(JobExecution).where(JobExecution.job_id == job_id).order_by(JobExecution.started_at)
         )
     )

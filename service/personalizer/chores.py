@@ -1,25 +1,15 @@
-"""Personalizer's sweeps, which the workers' chores run (service/chores/schedule.py registers them):
-each takes the chore's session and batch, works in that one transaction and returns how many rows
-it handled (the runner sweeps again while that is the batch).
+"""Personalizer's sweeps, which the workers' chores run (service/chores/schedule.py registers
+them): each works in the chore's transaction and returns how many rows it handled.
 
-* Default rewards (the default-reward chore, beside /v1's): `apply_due_rewards` learns from each
-  rank event whose `rewardWaitTime` has passed since its activation and that is not learned from
-  yet, with the sum of its rewards (`rewardAggregation: sum`) or the loop's `defaultReward` when it
-  got none (deferred events never activated have no window); `apply_due_slot_rewards` does the same
-  slot by slot for the multi-slot events (service/personalizer/multislot/events.py). Due events are
-  taken with `SKIP LOCKED`, so workers share the work; the learning is service.py's and
-  multislot/events.py's, and its thetas reach the process cache once the transaction commits.
-* Retention (the retention chore, beside the /v1 decisions'): `delete_expired_events` deletes an
-  event ranked more than `logRetentionDays` ago once it is closed (learned from, or never activated,
-  so it has no reward window), from both logs (logs.py's EVENT_TABLES); an event whose window is
-  open, or whose window closed but whose default reward a worker has not applied yet, is kept until
-  it is closed. `-1` keeps every event.
-* Challengers and the guard (the rollout chore, after /v1's): `learn_and_score` has every active
-  challenger read the loop's log after its cursors, be scored and learn (challengers.py), and
-  promotes one the rule allows when the loop's `isAutoOptimizationEnabled` is on; `guard_loops` has
-  each armed rollback guard read the log the same way and rolls the loop back when a look fires
-  (safe_rollout.py). Both read the two logs merged in the order they were learned from, up to
-  `SETTLE_SECONDS` before now (challengers.py says why), and keep the challengers' lock order.
+* Default rewards: an event activated `rewardWaitTime` ago and not learned from yet is learned from
+  with the sum of its rewards (`rewardAggregation: sum`) or the loop's `defaultReward` when it got
+  none, slot by slot for a multi-slot event; deferred events never activated have no window. Due
+  events are taken with `SKIP LOCKED`, so workers share the work.
+* Retention: an event ranked more than `logRetentionDays` ago (-1: never) is deleted from both logs
+  once it is closed (learned from, or never activated); one whose window is open, or whose default
+  reward a worker has not applied yet, is kept until then.
+* Challengers (challengers.py) and the rollback guard (safe_rollout.py) read both logs merged in the
+  order they were learned from, up to `SETTLE_SECONDS` before now, in the challengers' lock order.
 """
 
 from __future__ import annotations
@@ -90,8 +80,7 @@ def _apply_due(
 
 
 def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Learn from up to `batch` rank events whose window closed (the module's docstring); the number
-    applied."""
+    """Learn from up to `batch` rank events whose window closed; the number applied."""
 
     def learn_loop(loop: PersonalizerLoop, events: list[PersonalizerEvent], learned: Learned) -> None:
         work = [
@@ -106,9 +95,8 @@ def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = No
 
 
 def apply_due_slot_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Close up to `batch` multi-slot events whose window closed: every slot still open is learned
-    from with the sum of its rewards (`sum`, when it got any) or the loop's `defaultReward`; the
-    number of events closed."""
+    """Close up to `batch` multi-slot events whose window closed, learning every slot still open;
+    the number closed."""
 
     def learn_loop(loop: PersonalizerLoop, events: list[PersonalizerSlotEvent], learned: Learned) -> None:
         items = []

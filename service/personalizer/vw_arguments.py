@@ -81,10 +81,6 @@ class VwArguments:
     kept: list[str] = field(default_factory=list)
     """Flags kept verbatim and not used, with their values, in order."""
 
-    @property
-    def epsilon_value(self) -> float | None:
-        return None if self.epsilon is None else float(self.epsilon)
-
     def learner_changes(self) -> dict[str, Any]:
         """The `LearnerSpec` fields these arguments set."""
         changes: dict[str, Any] = {}
