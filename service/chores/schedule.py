@@ -17,13 +17,7 @@ from sqlalchemy import Engine
 from service.chores.runner import Chore, run_all
 from service.config import Settings
 from service.idempotency.store import prune_expired
-from service.personalizer.chores import (
-    apply_due_rewards,
-    apply_due_slot_rewards,
-    delete_expired_events,
-    guard_loops,
-)
-from service.personalizer.chores import learn_and_score as learn_loop_challengers
+from service.personalizer import chores as loops
 from service.policies.abandonment import abandon_idle_episodes
 from service.policies.defaults import apply_due_defaults
 from service.policies.retention import prune_closed_decisions
@@ -41,17 +35,17 @@ def worker_chores(settings: Settings) -> tuple[Chore, ...]:
     learn = partial(learn_and_score, clip=settings.rollout_weight_clip, history=scores)
     scored = partial(prune_score_history, retention_days=settings.rollout_score_retention_days)
     guard = partial(guard_champions, clip=settings.rollout_weight_clip)
-    loop_challengers = partial(learn_loop_challengers, clip=settings.rollout_weight_clip, history=scores)
-    loop_guard = partial(guard_loops, clip=settings.rollout_weight_clip)
+    loop_challengers = partial(loops.learn_and_score, clip=settings.rollout_weight_clip, history=scores)
+    loop_guard = partial(loops.guard_loops, clip=settings.rollout_weight_clip)
     return (
         Chore(
             "default_rewards",
             settings.default_reward_batch,
-            (apply_due_defaults, apply_due_rewards, apply_due_slot_rewards),
+            (apply_due_defaults, loops.apply_due_rewards, loops.apply_due_slot_rewards),
         ),
         Chore("rollout", settings.rollout_batch, (learn, guard, loop_challengers, loop_guard)),
         Chore("abandonment", settings.episode_abandon_batch, (idle,)),
-        Chore("retention", settings.retention_batch, (old, delete_expired_events, scored)),
+        Chore("retention", settings.retention_batch, (old, loops.delete_expired_events, scored)),
         Chore("idempotency_keys", settings.retention_batch, (prune_expired,)),
     )
 
