@@ -31,6 +31,7 @@ from typing import Any
 
 from fastapi import FastAPI
 from fastapi.routing import APIRoute
+from pydantic import BaseModel
 
 from service.schemas import Problem
 
@@ -163,14 +164,20 @@ def finish_openapi(app: FastAPI, finish: Callable[[dict[str, Any]], dict[str, An
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def _finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
-    components = schema.setdefault("components", {})
+def use_error_schema(components: dict[str, Any], model: type[BaseModel]) -> None:
+    """The schema's one error body, `model`, among its `components` in place of FastAPI's
+    validation error models (every error is answered in `model`'s shape)."""
     schemas = components.setdefault("schemas", {})
     for name in FASTAPI_VALIDATION_SCHEMAS:
         schemas.pop(name, None)
-    problem = Problem.model_json_schema(ref_template="#/components/schemas/{model}")
-    schemas.update(problem.pop("$defs", {}))
-    schemas["Problem"] = problem
+    error = model.model_json_schema(ref_template="#/components/schemas/{model}")
+    schemas.update(error.pop("$defs", {}))
+    schemas[model.__name__] = error
+
+
+def _finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
+    components = schema.setdefault("components", {})
+    use_error_schema(components, Problem)
     note = "required on this server" if auth_required else "not required on this server (PGS_AUTH=disabled)"
     components["securitySchemes"] = {
         "apiKey": {

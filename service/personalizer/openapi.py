@@ -44,6 +44,7 @@ from service.api.openapi import (
     Link,
     add_links,
     finish_openapi,
+    use_error_schema,
 )
 from service.personalizer.deps import ACCESS_DENIED, KEY_HEADER
 from service.personalizer.errors import BAD_REQUEST, INTERNAL, NOT_FOUND
@@ -56,7 +57,6 @@ MULTI_SLOT_PREFIX = f"{V1_1_PREVIEW_1}/"
 V1_TAG, MULTI_SLOT_TAG, PREVIEW_TAG = "v1.0", V1_1_PREVIEW_1.strip("/"), API_VERSION
 SCHEME = "subscriptionKey"
 ERROR_REF = {"$ref": "#/components/schemas/ErrorResponse"}
-FASTAPI_VALIDATION_SCHEMAS = ("HTTPValidationError", "ValidationError")
 API_VERSION_PARAMETER = "api-version"
 
 DESCRIPTION = """Azure AI Personalizer's REST API, served by this service under `/personalizer`:
@@ -249,12 +249,7 @@ def finish(schema: dict[str, Any], *, auth_required: bool) -> dict[str, Any]:
     schema["tags"] = TAGS
     components = schema.setdefault("components", {})
     _rename_qualified_components(schema)
-    schemas = components.setdefault("schemas", {})
-    for name in FASTAPI_VALIDATION_SCHEMAS:
-        schemas.pop(name, None)
-    error = ErrorResponse.model_json_schema(ref_template="#/components/schemas/{model}")
-    schemas.update(error.pop("$defs", {}))
-    schemas["ErrorResponse"] = error
+    use_error_schema(components, ErrorResponse)
     components["securitySchemes"] = {
         SCHEME: {
             "type": "apiKey",
