@@ -67,7 +67,7 @@ def _apply_due(
 ) -> int:
     """Up to `batch` events of `model` whose reward window closed by `now`, oldest first (locked and
     skipped as `take` says), learned from a loop at a time (`learn_loop`, on the loop locked) in
-    loop id order; the number taken."""
+    loop id order, theta's changes published once the transaction commits; the number taken."""
     due = repository.due_events(session, model, batch, now)
     by_loop: dict[str, list[DueEvent]] = defaultdict(list)
     for event in due:
