@@ -20,12 +20,13 @@ Pure numpy over service/rl (hashing.py, ranking.py); the database lives in servi
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from service.learners import settings_from_json
 from service.rl import ranking
 from service.rl.baseline import running_mean
 from service.rl.hashing import Featurizer, HashedFeatures, SparseRows, flatten
@@ -64,6 +65,29 @@ class LoopMaths:
         return Featurizer(bits=self.bits, interactions=self.interactions)
 
 
+MATHS_COLUMNS = (
+    "bits", "interactions", "learning_rate", "objective", "baseline_kind", "baseline_rate",
+    "exploration_percentage", "learner",
+)  # fmt: skip
+"""The loop's columns that its maths reads (a challenger's settings have the same names)."""
+
+
+def maths_from(columns: Mapping[str, Any]) -> LoopMaths:
+    """The maths of a loop's settings by their column names (MATHS_COLUMNS): a loop's, a
+    challenger's (service/personalizer/rollout.py's SETTINGS), or the rank's read of its loop,
+    which has no `learner` (it learns nothing: the article's rule stands in)."""
+    return LoopMaths(
+        bits=int(columns["bits"]),
+        interactions=tuple((str(c), str(a)) for c, a in columns["interactions"]),
+        learning_rate=float(columns["learning_rate"]),
+        objective="log_probability" if columns["objective"] == "log_probability" else "probability",
+        baseline_kind=str(columns["baseline_kind"]),
+        baseline_rate=float(columns["baseline_rate"]),
+        exploration_percentage=float(columns["exploration_percentage"]),
+        learner=settings_from_json(columns.get("learner")),
+    )
+
+
 @dataclass(frozen=True)
 class Served:
     probabilities: FloatArray  # per offered action, in the request's order
@@ -74,13 +98,26 @@ class Served:
     order: list[int]  # the ranking: chosen first, then by probability, excluded last
 
 
+def hashed_of(
+    context: Sequence[dict[str, Any]], actions: Sequence[dict[str, Any]]
+) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
+    """A logged event's context and actions hashed (FeatureError for features that cannot be read),
+    and its action ids."""
+    hashed_actions = [HashedFeatures.of(flatten(a["features"])) for a in actions]
+    return HashedFeatures.of(flatten(context)), hashed_actions, [str(a["id"]) for a in actions]
+
+
 def rows_of(
     maths: LoopMaths, context: Sequence[dict[str, Any]], actions: Sequence[dict[str, Any]]
 ) -> SparseRows:
     """``phi(context, a)`` of each action (FeatureError for features that cannot be read)."""
-    hashed_context = HashedFeatures.of(flatten(context))
-    hashed_actions = [HashedFeatures.of(flatten(a["features"])) for a in actions]
-    return maths.featurizer.rows(hashed_context, hashed_actions, [str(a["id"]) for a in actions])
+    return maths.featurizer.rows(*hashed_of(context, actions))
+
+
+def allowed_of(actions: Sequence[dict[str, Any]], excluded: Sequence[str]) -> BoolArray:
+    """A logged event's actions that were not excluded, as a mask."""
+    out = set(excluded)
+    return np.array([str(a["id"]) not in out for a in actions])
 
 
 def event_draw(event_id: str) -> float:

@@ -1,12 +1,12 @@
-"""The loop's operations on the database: rank, reward, activate, configuration, default rewards.
+"""The loop's operations on the database: rank, reward, activate, configuration, learning a reward.
 
-Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_due_rewards`); a rank
+Plain SQLAlchemy sessions, no web framework (the worker processes run `apply_rewards`, from the
+default-reward sweep of service/personalizer/chores.py); a rank
 is ranks.py's, batched by the shared writer (service/writes) when the HTTP route asks.
 Concurrency: an update locks its event, then its loop (`FOR UPDATE`, and `FOR NO KEY UPDATE` for
 the loop, on PostgreSQL: the inserts of rank events, which reference the loop, are not held up;
 SQLite's `BEGIN IMMEDIATE` serialises writers), and is written only where the event has no update yet, so
 every event is learned from at most once whoever (client, activation, worker) gets there first.
-The default-reward sweep takes due events with `SKIP LOCKED`, so workers share the work.
 """
 
 from __future__ import annotations
@@ -14,32 +14,31 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timedelta
-from typing import Any, NoReturn, TypeVar
+from datetime import timedelta
+from typing import Any, TypeVar
 
 import numpy as np
 from sqlalchemy import Engine
-from sqlalchemy.event import listen
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import make_sessionmaker, transaction, utcnow
 from service.errors import DomainError
-from service.learners import RECOMMENDED, settings_from_json, settings_to_json
+from service.learners import RECOMMENDED, settings_to_json
 from service.personalizer import learning, ranks, repository
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request, not_found
 from service.personalizer.learning import LoopMaths
 from service.personalizer.models import PersonalizerEvent, PersonalizerLoop
-from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult
+from service.personalizer.ranks import MAX_ACTIONS, MAX_ID_LENGTH, RankRequest, RankResult, Written
 from service.personalizer.repository import DueEvent, find_loop, lock_loop
 from service.rl.hashing import DEFAULT_BITS, SparseRows
 from service.rl.learner import IntArray, LearnerState
 from service.rl.policy import BoolArray, FloatArray
-from service.writes.operation import Answer, Write
+from service.writes.operation import Write
+from service.writes.sql import WriteSql
 from service.writes.transactions import WriterConnection
 from service.writes.writer import Writer
 
@@ -47,7 +46,9 @@ log = logging.getLogger("service.personalizer")
 
 __all__ = ["MAX_ACTIONS", "MAX_ID_LENGTH", "LoopDefaults", "Personalizer", "RankRequest", "RankResult"]
 EARLIEST, SUM = "earliest", "sum"
-A = TypeVar("A", bound=Answer)
+A = TypeVar("A", bound=Written[Any])
+P = TypeVar("P")
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -74,16 +75,7 @@ DEFAULTS = LoopDefaults()
 
 
 def maths_of(loop: PersonalizerLoop) -> LoopMaths:
-    return LoopMaths(
-        bits=loop.bits,
-        interactions=tuple((str(c), str(a)) for c, a in loop.interactions),
-        learning_rate=loop.learning_rate,
-        objective="log_probability" if loop.objective == "log_probability" else "probability",
-        baseline_kind=loop.baseline_kind,
-        baseline_rate=loop.baseline_rate,
-        exploration_percentage=loop.exploration_percentage,
-        learner=settings_from_json(loop.learner),
-    )
+    return learning.maths_from({name: getattr(loop, name) for name in learning.MATHS_COLUMNS})
 
 
 @dataclass
@@ -176,15 +168,7 @@ class Personalizer:
 
     def rank(self, owner: str, request: RankRequest) -> RankResult:
         """Serve and log one rank in a transaction of its own (ranks.py); the route uses `rank_batched`."""
-        prepared = ranks.prepare(owner, request)
-        self.ensure_loop(owner)
-        connection = WriterConnection(self.engine)
-        try:
-            with connection.transaction() as sql:
-                [written] = ranks.write_ranks([prepared], sql)
-        finally:
-            connection.close()
-        return self._answer(owner, written)
+        return self.write_alone(owner, ranks.prepare(owner, request), ranks.write_ranks)
 
     async def rank_batched(self, owner: str, request: RankRequest) -> RankResult:
         """The same answer as `rank`, its event committed in the writer's next group commit together
@@ -194,16 +178,29 @@ class Personalizer:
         written = await self.write_batched(
             owner, ranks.RankWrite(ranks.prepare(owner, request)), ranks.RankWritten
         )
-        return self._answer(owner, written)
+        return self.answered(owner, written)
+
+    def write_alone(
+        self, owner: str, prepared: P, write: Callable[[Sequence[P], WriteSql], Sequence[Written[R]]]
+    ) -> R:
+        """`prepared` (a rank's, or a multi-slot rank's) written by `write` in a transaction of its
+        own on the owner's loop (created on first use), with no writer (scripts, tests); its answer."""
+        self.ensure_loop(owner)
+        connection = WriterConnection(self.engine)
+        try:
+            with connection.transaction() as sql:
+                [written] = write([prepared], sql)
+        finally:
+            connection.close()
+        return self.answered(owner, written)
 
     async def write_batched(self, owner: str, op: Write, answer: type[A]) -> A:
         """`op` (a rank's, or a multi-slot rank's: service/personalizer/multislot/ranks.py) committed
-        by the writer's next group commit on the owner's loop (created on first use); its answer (of
-        type `answer`) carries an `error` (a PersonalizerError or None)."""
+        by the writer's next group commit on the owner's loop (created on first use); its answer,
+        of type `answer`."""
         assert self.writer is not None
         written = await self._write(owner, op, answer)
-        error = getattr(written, "error", None)
-        if error is not None and error.message == ranks.LOOP_GONE:
+        if written.error is not None and written.error.message == ranks.LOOP_GONE:
             # The loop this process knew of is gone (its rows deleted under it, as a restore of an
             # older database does): nothing was logged, so the rank is written once more on the
             # loop created anew, rather than asking the caller to retry what the service can.
@@ -226,17 +223,15 @@ class Personalizer:
             self.loop(owner)
             self._known_owners.add(owner)
 
-    def _answer(self, owner: str, written: ranks.RankWritten) -> RankResult:
+    def answered(self, owner: str, written: Written[R]) -> R:
+        """A rank write's answer, or its refusal raised (a loop found gone is looked for again by
+        the next write)."""
         if written.error is not None:
-            self.refused(owner, written.error)
+            if written.error.message == ranks.LOOP_GONE:
+                self._known_owners.discard(owner)
+            raise written.error
         assert written.result is not None
         return written.result
-
-    def refused(self, owner: str, error: PersonalizerError) -> NoReturn:
-        """Raise a write's refusal; a loop found gone is looked for again by the next write."""
-        if error.message == ranks.LOOP_GONE:
-            self._known_owners.discard(owner)
-        raise error
 
     # --- reward and activate -------------------------------------------------------------------
 
@@ -246,8 +241,7 @@ class Personalizer:
             raise bad_request("The reward value must be a finite number.", "value")
         learned = Learned()
         with transaction(self.sessions) as session:
-            loop = self._loop_of(session, owner, event_id)
-            event = lock_event(session, loop.id, event_id)
+            loop, event = locked_event(session, owner, PersonalizerEvent, event_id, "rank event")
             if event.applied_at is not None:
                 return  # learned already (first reward, or the window closed): ignored, as Personalizer does
             now = utcnow()
@@ -262,40 +256,21 @@ class Personalizer:
             event.reward_count += 1
             event.rewarded_at = now
             if loop.reward_aggregation == EARLIEST and event.activated_at is not None:
-                _apply(session, [(event, value, "client")], loop.id, learned)
+                apply_rewards(session, [(event, value, "client")], loop.id, learned)
         learned.publish()
 
     def activate(self, owner: str, event_id: str) -> None:
         ranks.check_event_id(event_id)
         learned = Learned()
         with transaction(self.sessions) as session:
-            loop = self._loop_of(session, owner, event_id)
-            event = lock_event(session, loop.id, event_id)
+            loop, event = locked_event(session, owner, PersonalizerEvent, event_id, "rank event")
             if event.activated_at is not None:
                 return
             event.activated_at = utcnow()
             event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
             if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
-                _apply(session, [(event, event.reward, "client")], loop.id, learned)
+                apply_rewards(session, [(event, event.reward, "client")], loop.id, learned)
         learned.publish()
-
-    def _loop_of(self, session: Session, owner: str, event_id: str) -> PersonalizerLoop:
-        loop = find_loop(session, owner)
-        if loop is None:  # no rank call yet: no event either
-            raise not_found(f"There is no rank event {event_id!r}.")
-        return loop
-
-
-def due_by_loop(
-    session: Session, model: type[DueEvent], batch: int, now: datetime | None
-) -> tuple[list[DueEvent], dict[str, list[DueEvent]]]:
-    """Up to `batch` events of `model` whose reward window closed by `now`, oldest first (locked and
-    skipped as `take` says), and the same grouped by loop: the default-reward sweeps of both ranks."""
-    due = repository.due_events(session, model, batch, now)
-    by_loop: dict[str, list[DueEvent]] = defaultdict(list)
-    for event in due:
-        by_loop[event.loop_id].append(event)
-    return due, by_loop
 
 
 def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[SparseRows]) -> Weights:
@@ -310,27 +285,6 @@ def learner_arrays(loop: PersonalizerLoop, maths: LoopMaths, rows: Sequence[Spar
     cached = theta_store.CACHE.get(loop.id, loop.version, 1 << loop.bits)
     theta = cached[indices] if cached is not None else theta_store.gather(loop.theta, indices)
     return Weights(indices, theta, state, local)
-
-
-def apply_due_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Learn from up to `batch` events activated more than `rewardWaitTime` ago and not learned from
-    yet, in the session's transaction: with the sum of their rewards (`rewardAggregation: sum`), or
-    the loop's `defaultReward` when they got none (deferred events never activated have no window).
-    A sweep of the workers' default-reward chore (service/chores/schedule.py); the number applied.
-    Their thetas reach the process cache once the transaction commits."""
-    due, by_loop = due_by_loop(session, PersonalizerEvent, batch, now)
-    learned = Learned()
-    for loop_id in sorted(by_loop):
-        loop = lock_loop(session, loop_id)
-        work = [
-            (e, e.reward, "client")
-            if e.reward_count > 0 and e.reward is not None
-            else (e, loop.default_reward, "default")
-            for e in by_loop[loop_id]
-        ]
-        _apply(session, work, loop_id, learned)
-    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
-    return len(due)
 
 
 def _new_loop(owner: str) -> PersonalizerLoop:
@@ -358,55 +312,75 @@ def _new_loop(owner: str) -> PersonalizerLoop:
     )
 
 
-def lock_event(session: Session, loop_id: str, event_id: str) -> PersonalizerEvent:
-    """The loop's rank event, locked (404 when it has none)."""
-    event = repository.lock_event(session, loop_id, event_id)
-    if event is None:
-        raise not_found(f"There is no rank event {event_id!r}.")
-    return event
+def locked_event(
+    session: Session, owner: str, model: type[DueEvent], event_id: str, what: str
+) -> tuple[PersonalizerLoop, DueEvent]:
+    """The owner's loop and its event `event_id` of `model` (`what` it is called in the 404), the
+    event locked: a reward's and an activation's, of both ranks (404 if the loop or event is missing)."""
+    loop = find_loop(session, owner)  # none before the first rank call: no event either
+    event = None if loop is None else repository.lock_event(session, model, loop.id, event_id)
+    if loop is None or event is None:
+        raise not_found(f"There is no {what} {event_id!r}.")
+    return loop, event
 
 
-def _allowed(event: PersonalizerEvent) -> BoolArray:
-    excluded = set(event.excluded)
-    return np.array([str(a["id"]) not in excluded for a in event.actions])
+@dataclass(frozen=True)
+class Step:
+    """One reward to learn from (a rank event's, or a multi-slot event's slot's): its phi, allowed
+    actions, chosen action and logged floor, and `what` it is, for the log when it diverges."""
+
+    rows: SparseRows
+    allowed: BoolArray
+    chosen: int
+    min_probability: float
+    reward: float
+    what: str
 
 
-def _apply(
-    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
+def learn_steps(
+    session: Session, loop_id: str, learned: Learned, plan: Callable[[LoopMaths], list[Step | None]]
 ) -> None:
-    """Learns from each (event, reward, source) in order, on the loop (locked here) in one write."""
+    """Learns from each step that `plan` makes with the loop's maths, in order, on the loop (locked
+    here) in one write of theta, each a reward applied (None: closed without learning); theta's
+    change is noted in `learned`, for the process cache once the transaction commits. Every phi
+    first: the weights they touch are read and written alone (`Weights`)."""
     loop = lock_loop(session, loop_id, arrays=True)
     maths = maths_of(loop)
-    learning_on = [event.learning_mode != learning.LOGGING_ONLY for event, _, _ in work]
-    # phi of every event to learn from, first: the weights they touch are read and written alone.
-    rows = [
-        learning.rows_of(maths, e.context, e.actions)
-        for (e, _, _), on in zip(work, learning_on, strict=True)
-        if on
-    ]
-    weights = learner_arrays(loop, maths, rows)
-    events_rows = iter(weights.rows)
+    steps = plan(maths)
+    weights = learner_arrays(loop, maths, [step.rows for step in steps if step is not None])
+    rows = iter(weights.rows)
     baseline = loop.baseline_value
-    now = utcnow()
-    for (event, value, source), on in zip(work, learning_on, strict=True):
-        if on:
+    for step in steps:
+        if step is not None:
             try:
                 baseline = learning.learn(
-                    maths,
-                    weights.theta,
-                    baseline,
-                    next(events_rows),
-                    _allowed(event),
-                    event.chosen,
-                    event.min_probability,
-                    value,
-                    weights.state,
-                )
+                    maths, weights.theta, baseline, next(rows), step.allowed, step.chosen,
+                    step.min_probability, step.reward, weights.state,
+                )  # fmt: skip
             except FloatingPointError:  # closed without learning; theta stays finite
-                log.warning("event %s of loop %s diverged: not learned from", event.event_id, loop_id)
-        event.applied_at = now
-        event.applied_reward = value
-        event.reward_source = source
+                log.warning("%s of loop %s diverged: not learned from", step.what, loop_id)
         loop.rewards_applied += 1
     weights.store(loop, learned)
     loop.baseline_value = baseline
+
+
+def apply_rewards(
+    session: Session, work: list[tuple[PersonalizerEvent, float, str]], loop_id: str, learned: Learned
+) -> None:
+    """Learns from each (event, reward, source) in order (`learn_steps`), and closes the events."""
+
+    def plan(maths: LoopMaths) -> list[Step | None]:
+        return [
+            Step(learning.rows_of(maths, e.context, e.actions), learning.allowed_of(e.actions, e.excluded),
+                 e.chosen, e.min_probability, value, f"event {e.event_id}")
+            if e.learning_mode != learning.LOGGING_ONLY
+            else None
+            for e, value, _ in work
+        ]  # fmt: skip
+
+    learn_steps(session, loop_id, learned, plan)
+    now = utcnow()
+    for event, value, source in work:
+        event.applied_at = now
+        event.applied_reward = value
+        event.reward_source = source

@@ -3,29 +3,29 @@
 Each slot is learned from once, with its own reward, probability, allowed actions and features
 (sampling.slot_rows), by the loop's learner, whoever gets there first: a client's reward (earliest,
 on an active event), the activation (earliest, the rewards sent before it), or a worker closing the
-window (`apply_due_slot_rewards`: the sum of a slot's rewards with `rewardAggregation: sum`, else
-the loop's `defaultReward` for every slot still open). The rules of single-slot events
-(service/personalizer/service.py) hold slot by slot, and so does their concurrency: an update
-locks its event row, then its loop; the sweep takes due events with ``FOR UPDATE SKIP LOCKED``
-(SQLite has one writer); a slot's state (`rewards[j]["open"]`) is changed only under that lock, so
-a slot is learned from exactly once. The event is closed (`applied_at`) when no slot is open.
+window (service/personalizer/chores.py's `apply_due_slot_rewards`: the sum of a slot's rewards
+with `rewardAggregation: sum`, else the loop's `defaultReward` for every slot still open). The
+rules of single-slot events (service/personalizer/service.py) hold slot by slot, and so does their
+concurrency: an update locks its event row, then its loop; the sweep takes due events with
+``FOR UPDATE SKIP LOCKED`` (SQLite has one writer); a slot's state (`rewards[j]["open"]`) is
+changed only under that lock, so a slot is learned from exactly once. The event is closed
+(`applied_at`) when no slot is open.
 """
 
 from __future__ import annotations
 
 import asyncio
-import logging
 import math
 from collections.abc import Sequence
-from datetime import datetime, timedelta
+from datetime import timedelta
 
-from sqlalchemy.event import listen
 from sqlalchemy.orm import Session
 
 from service.db import transaction, utcnow
-from service.personalizer import learning, ranks, repository
-from service.personalizer.errors import PersonalizerError, not_found
-from service.personalizer.models import PersonalizerLoop, PersonalizerSlotEvent
+from service.personalizer import learning, ranks
+from service.personalizer.errors import PersonalizerError
+from service.personalizer.learning import LoopMaths
+from service.personalizer.models import PersonalizerSlotEvent
 from service.personalizer.multislot import requests, sampling
 from service.personalizer.multislot.ranks import (
     SlotRankResult,
@@ -33,20 +33,15 @@ from service.personalizer.multislot.ranks import (
     SlotRankWritten,
     write_slot_ranks,
 )
-from service.personalizer.repository import find_loop, lock_loop
 from service.personalizer.service import (
     EARLIEST,
     SUM,
     Learned,
     Personalizer,
-    due_by_loop,
-    learner_arrays,
-    maths_of,
+    Step,
+    learn_steps,
+    locked_event,
 )
-from service.rl.hashing import HashedFeatures, flatten
-from service.writes.transactions import WriterConnection
-
-log = logging.getLogger("service.personalizer")
 
 Work = list[tuple[int, float, str]]
 """(slot position, reward, source) of one event, to learn from."""
@@ -54,15 +49,7 @@ Work = list[tuple[int, float, str]]
 
 def rank_alone(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
     """Serve and log one multi-slot rank in a transaction of its own (no writer: scripts, tests)."""
-    prepared = requests.prepare(owner, request)
-    loops.ensure_loop(owner)
-    connection = WriterConnection(loops.engine)
-    try:
-        with connection.transaction() as sql:
-            [written] = write_slot_ranks([prepared], sql)
-    finally:
-        connection.close()
-    return _answer(loops, owner, written)
+    return loops.write_alone(owner, requests.prepare(owner, request), write_slot_ranks)
 
 
 async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotRequest) -> SlotRankResult:
@@ -72,14 +59,7 @@ async def rank(loops: Personalizer, owner: str, request: requests.MultiSlotReque
     written = await loops.write_batched(
         owner, SlotRankWrite(requests.prepare(owner, request)), SlotRankWritten
     )
-    return _answer(loops, owner, written)
-
-
-def _answer(loops: Personalizer, owner: str, written: SlotRankWritten) -> SlotRankResult:
-    if written.error is not None:
-        loops.refused(owner, written.error)
-    assert written.result is not None
-    return written.result
+    return loops.answered(owner, written)
 
 
 def check_rewards(event_id: str, rewards: Sequence[tuple[str, float]]) -> None:
@@ -101,7 +81,7 @@ def reward(loops: Personalizer, owner: str, event_id: str, rewards: Sequence[tup
     check_rewards(event_id, rewards)
     learned = Learned()
     with transaction(loops.sessions) as session:
-        loop, event = _lock_event(session, owner, event_id)
+        loop, event = locked_event(session, owner, PersonalizerSlotEvent, event_id, "multi-slot rank event")
         position = {str(s["id"]): j for j, s in enumerate(event.slots)}
         unknown = sorted({slot_id for slot_id, _ in rewards} - set(position))
         if unknown:
@@ -147,7 +127,7 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
         )  # fmt: skip
     learned = Learned()
     with transaction(loops.sessions) as session:
-        loop, event = _lock_event(session, owner, event_id)
+        loop, event = locked_event(session, owner, PersonalizerSlotEvent, event_id, "multi-slot rank event")
         if event.activated_at is not None:
             return
         event.activated_at = utcnow()
@@ -163,98 +143,39 @@ def activate(loops: Personalizer, owner: str, event_id: str) -> None:
     learned.publish()
 
 
-def apply_due_slot_rewards(session: Session, batch: int, *, now: datetime | None = None) -> int:
-    """Close up to `batch` multi-slot events activated more than `rewardWaitTime` ago: every slot
-    still open is learned from with the sum of its rewards (`sum`, when it got any) or the loop's
-    `defaultReward`, in the session's transaction. A sweep of the workers' default-reward chore
-    (service/chores/schedule.py); the number of events closed."""
-    due, by_loop = due_by_loop(session, PersonalizerSlotEvent, batch, now)
-    learned = Learned()
-    for loop_id in sorted(by_loop):
-        loop = lock_loop(session, loop_id)
-        items = []
-        for event in by_loop[loop_id]:
-            work: Work = [
-                (j, float(state["reward"]), "client")
-                if state["count"] > 0 and state["reward"] is not None
-                else (j, loop.default_reward, "default")
-                for j, state in enumerate(event.rewards)
-                if state["open"]
-            ]
-            items.append((event, work))
-        learn(session, items, loop_id, learned)
-    listen(session, "after_commit", lambda _session: learned.publish(), once=True)
-    return len(due)
-
-
 def learn(
     session: Session, items: list[tuple[PersonalizerSlotEvent, Work]], loop_id: str, learned: Learned
 ) -> None:
-    """Learns from each event's slots in order, on the loop (locked here) in one write of theta;
-    each slot learned is closed, and an event with no slot open is closed."""
-    loop = lock_loop(session, loop_id, arrays=True)
-    maths = maths_of(loop)
-    featurizer = sampling.slot_featurizer(maths)
-    # phi of every slot to learn from, first: the weights they touch are read and written alone
-    # (service.py's Weights), in the order the slots are learned.
-    rows = []
-    for event, work in items:
-        learning_on = event.learning_mode != learning.LOGGING_ONLY
-        context, actions, ids = _hashed(event) if learning_on and work else (None, [], [])
-        for j, _, _ in work:
-            slot = event.slots[j]
-            if learning_on and context is not None and slot["chosen"] is not None:
-                rows.append(sampling.slot_rows(featurizer, context, actions, ids, slot))
-    weights = learner_arrays(loop, maths, rows)
-    slots_rows = iter(weights.rows)
-    baseline = loop.baseline_value
+    """Learns from each event's slots in order (service.py's `learn_steps`); each slot learned is
+    closed, and an event with no slot open is closed."""
+
+    def plan(maths: LoopMaths) -> list[Step | None]:
+        featurizer = sampling.slot_featurizer(maths)
+        steps: list[Step | None] = []
+        for event, work in items:
+            on = event.learning_mode != learning.LOGGING_ONLY and bool(work)
+            context, actions, ids = learning.hashed_of(event.context, event.actions) if on else (None, [], [])
+            for j, value, _ in work:
+                slot = event.slots[j]
+                if on and context is not None and slot["chosen"] is not None:
+                    steps.append(Step(
+                        sampling.slot_rows(featurizer, context, actions, ids, slot),
+                        sampling.allowed_mask(slot, len(event.actions)), int(slot["chosen"]),
+                        float(slot["minProbability"]), value, f"slot {j} of event {event.event_id}",
+                    ))  # fmt: skip
+                else:
+                    steps.append(None)
+        return steps
+
+    learn_steps(session, loop_id, learned, plan)
     now = utcnow()
     for event, work in items:
         states = [dict(r) for r in event.rewards]
-        learning_on = event.learning_mode != learning.LOGGING_ONLY
         for j, value, source in work:
-            slot = event.slots[j]
-            if learning_on and slot["chosen"] is not None:
-                try:
-                    baseline = learning.learn(
-                        maths, weights.theta, baseline, next(slots_rows),
-                        sampling.allowed_mask(slot, len(event.actions)),
-                        int(slot["chosen"]),
-                        float(slot["minProbability"]), value, weights.state,
-                    )  # fmt: skip
-                except FloatingPointError:  # closed without learning; theta stays finite
-                    log.warning(
-                        "slot %d of event %s of loop %s diverged: not learned from",
-                        j,
-                        event.event_id,
-                        loop_id,
-                    )
             states[j].update(open=False, applied=value, source=source)
-            loop.rewards_applied += 1
         event.rewards = states
         if not any(s["open"] for s in states):
             event.applied_at = now
-    weights.store(loop, learned)
-    loop.baseline_value = baseline
-
-
-def _hashed(event: PersonalizerSlotEvent) -> tuple[HashedFeatures, list[HashedFeatures], list[str]]:
-    context = HashedFeatures.of(flatten(event.context))
-    actions = [HashedFeatures.of(flatten(a["features"])) for a in event.actions]
-    return context, actions, [str(a["id"]) for a in event.actions]
-
-
-def _lock_event(
-    session: Session, owner: str, event_id: str
-) -> tuple[PersonalizerLoop, PersonalizerSlotEvent]:
-    """The owner's loop and its event `event_id`, locked (404 if either is missing)."""
-    loop = find_loop(session, owner)
-    event = None
-    if loop is not None:
-        event = repository.lock_slot_event(session, loop.id, event_id)
-    if loop is None or event is None:
-        raise not_found(f"There is no multi-slot rank event {event_id!r}.")
-    return loop, event
 
 
 def _invalid_reward(message: str, target: str) -> PersonalizerError:
