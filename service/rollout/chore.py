@@ -64,7 +64,7 @@ def learn_and_score(
     is scored on them and learns from them (its scores recorded over time on `history`'s schedule:
     service/rollout/score_history.py); one whose rule allows it and has `auto_promote` is
     promoted. The most decisions one challenger read (the runner sweeps again while it is `batch`)."""
-    # A loop's challengers are service/personalizer/challengers.py's chore's.
+    # A loop's challengers are service/personalizer/chores.py's (learn_and_score).
     mine = (Challenger.status == "active", Challenger.policy_id.is_not(None))
     challengers = session.scalars(
         take(session, select(Challenger).where(*mine).order_by(Challenger.id))
