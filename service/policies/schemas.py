@@ -76,6 +76,19 @@ class RewardModelSpec(Body):
     )
 
 
+LearningRate = Annotated[
+    float,
+    Field(
+        gt=0,
+        le=1e6,
+        allow_inf_nan=False,
+        description="alpha, the article rule's step size: theta += alpha mean_t((R_t - b) grad pr_{a_t}).",
+    ),
+]
+"""The article rule's learning rate: a policy's (create, patch) and a challenger's
+(service/rollout/schemas.py)."""
+
+
 MinProbability = Annotated[
     float,
     Field(
@@ -146,7 +159,7 @@ class PolicyCreate(Body):
     bias: bool | None = Field(None, description="identity only: append a constant 1 feature.")
     theta: list[list[Finite]] | None = Field(None, description="Initial theta, n_features rows of n_outputs.")
     init: InitSpec | None = None
-    learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
+    learning_rate: LearningRate | None = None
     objective: Objective | None = None
     derivative: Derivative | None = None
     baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
@@ -185,7 +198,7 @@ class PolicyCreate(Body):
 
 class PolicyPatch(Body):
     name: Name | None = None
-    learning_rate: float | None = Field(None, gt=0, le=1e6, allow_inf_nan=False)
+    learning_rate: LearningRate | None = None
     baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
     min_probability: MinProbability | None = None
     reward_model: RewardModelSpec | None = Field(

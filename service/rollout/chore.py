@@ -54,6 +54,7 @@ def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
         theta_from_bytes(challenger.theta, shape),
         state,
         control,
+        challenger.learning_rate,
     )
 
 

@@ -55,10 +55,16 @@ def table(listing: dict[str, Any]) -> str:
     return _aligned(
         head,
         [
-            _row(c, c["learner"]["kind"] + (" auto" if c["auto_promote"] else ""), "effective_sample_size")
+            _row(c, _learner(c) + (" auto" if c["auto_promote"] else ""), "effective_sample_size")
             for c in listing["items"]
         ],
     )
+
+
+def _learner(c: dict[str, Any]) -> str:
+    """A policy's challenger's learner: its kind, and the article rule's alpha when it has its own."""
+    rate = c.get("learning_rate")
+    return c["learner"]["kind"] + ("" if rate is None else f" alpha={rate:g}")
 
 
 def loop_table(listing: dict[str, Any]) -> str:

@@ -87,7 +87,8 @@ def import_theta(
     caller: Caller,
 ) -> Challenger:
     """Replace an active challenger's theta (and its learner, state, floor when given; its b and W:
-    the ones given, else b = 0 and W afresh, as a policy's import) as its next version. Its scores
+    the ones given, else b = 0 and W afresh, as a policy's import; a learner of another kind takes
+    the champion's alpha if it is the article's, none if not) as its next version. Its scores
     start afresh (they were the old theta's: a promotion must compare the theta it would install)
     and its cursor stays: it learns from the rewards after it, as before."""
     expected = _if_match(if_match)
@@ -125,6 +126,8 @@ def import_theta(
             )
         challenger.min_probability = body.min_probability
     if body.learner is not None:
+        if body.learner.kind != challenger.learner.get("kind"):  # alpha is the article's alone
+            challenger.learning_rate = policy.learning_rate if body.learner.kind == "article" else None
         challenger.learner = settings_to_json(body.learner.settings())
     challenger.theta = theta_to_bytes(theta)
     challenger.learner_state = None if state is None else state_to_bytes(state, (shape[0], shape[1]))

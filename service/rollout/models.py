@@ -52,6 +52,10 @@ class Challenger(Base):
     reward_model_rate: Mapped[float] = mapped_column(Float, default=0.3, server_default="0.3")
     reward_model_step: Mapped[str] = mapped_column(String(40), default="natural", server_default="natural")
     reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # A policy's challenger's article-rule alpha (migration 0030), installed as the policy's
+    # learning_rate by its promotion; None: a normalised learner's (its rate is in `learner`), a
+    # loop's, or an article challenger's from before 0030, which learns with the champion's.
+    learning_rate: Mapped[float | None] = mapped_column(Float)
     version: Mapped[int] = mapped_column(Integer, default=0)
     auto_promote: Mapped[bool] = mapped_column(Boolean, default=False)
     status: Mapped[str] = mapped_column(String(16), default="active")  # "active" or "promoted"
@@ -154,6 +158,9 @@ class RolloutEvent(Base):
     previous_baseline: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     previous_reward_model: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     previous_reward_model_weights: Mapped[bytes | None] = mapped_column(LargeBinary)
+    # ... and its learning_rate (migration 0030; None: a loop's, or a policy's event from before it,
+    # whose rollback keeps the policy's own).
+    previous_learning_rate: Mapped[float | None] = mapped_column(Float)
     previous_lower: Mapped[float | None] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime(), default=utcnow)
 

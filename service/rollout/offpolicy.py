@@ -11,7 +11,8 @@ greedy decision). Learning uses ``min(w_t, C)``:
 * ``softmax_regression`` and ``policy_gradient``: the example with importance ``min(w_t, C)`` in
   the normalised adaptive step (service/rl/learner.py: VW's importance-aware update, ``k -> w k``);
 * ``article``: ``theta += alpha min(w_t, C) r_t grad pr_{a_t}``, the step scaled by the weight
-  (the rule is linear in it), with the policy's learning rate, objective and derivative; with the
+  (the rule is linear in it), with the challenger's own learning rate ``alpha`` (the champion's
+  for one made before it had its own) and the policy's objective and derivative; with the
   challenger's own running-mean baseline ``b``, ``min(w_t, C) (r_t - b)``, then ``b`` moves on the
   reward unweighted; with its own reward model ``W``, the model's step (the natural one, from the
   state alone, unweighted; the doubly robust one's correction ``(r_t - qhat(a_t))`` weighted), then
@@ -104,7 +105,8 @@ class ControlVariates:
 
 class ChallengerModel:
     """The challenger's policy on its champion's layout: ``live`` is a LivePolicy holding the
-    challenger's theta, learner, learner state, floor, baseline and reward model."""
+    challenger's theta, learner, learner state, floor, baseline and reward model, and its article-rule
+    learning rate (None: the champion's)."""
 
     def __init__(
         self,
@@ -114,6 +116,7 @@ class ChallengerModel:
         theta: FloatArray,
         learner_state: LearnerState | None,
         control: ControlVariates | None = None,
+        learning_rate: float | None = None,
     ) -> None:
         control = control or ControlVariates()
         weights = control.reward_model_weights
@@ -123,6 +126,7 @@ class ChallengerModel:
             learner=learner,
             learner_state=None if learner_state is None else learner_state.copy(),
             min_probability=min_probability,
+            learning_rate=champion.learning_rate if learning_rate is None else learning_rate,
             baseline_kind=control.baseline_kind,
             baseline_rate=control.baseline_rate,
             baseline_value=control.baseline_value,

@@ -2,8 +2,8 @@
 guard). Lock order, everywhere: the challenger, then the policy's rollout row, then the policy (the
 writer locks only the policy), so the API, the chore and the writer never wait in a cycle.
 
-A promotion makes the challenger's learner, floor, theta and learner state, and its baseline and
-reward model with their state (b, W), the champion's, as a new version of the policy, and writes
+A promotion makes the challenger's learner, floor, theta and learner state, its baseline and
+reward model with their state (b, W), and its article-rule learning rate, the champion's, as a new version of the policy, and writes
 the audit event with the champion it replaced (all of these); a rollback puts
 back the champion the newest event replaced (writing, in turn, the one it replaces). Either
 commits whole or not at all: the policy row, the challenger's status, the rollout's guard and the
@@ -92,6 +92,7 @@ def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
             "step": policy.reward_model_step,
         },
         "previous_reward_model_weights": policy.reward_model_weights,
+        "previous_learning_rate": policy.learning_rate,
         "previous_lower": lower,
     }  # fmt: skip
 
@@ -103,16 +104,19 @@ def _install(
     theta: bytes,
     learner_state: bytes | None,
     control: dict[str, Any] | None,
+    learning_rate: float | None,
     lower: float | None,
 ) -> tuple[dict[str, Any], int]:
     """Make these the champion's settings and arrays (`control`: its baseline and reward model and
-    their state; None: the policy's are kept), as a new version: the replaced champion's snapshot
-    (what a rollback restores) and the version it had."""
+    their state; `learning_rate`: the article rule's alpha; None: the policy's are kept), as a new
+    version: the replaced champion's snapshot (what a rollback restores) and the version it had."""
     snapshot, from_version = _snapshot(policy, lower), policy.version
     policy.learner, policy.min_probability = learner, min_probability
     policy.theta, policy.learner_state = theta, learner_state
     for name, value in (control or {}).items():
         setattr(policy, name, value)
+    if learning_rate is not None:
+        policy.learning_rate = learning_rate
     policy.version += 1
     policy.updated_at = utcnow()
     return snapshot, from_version
@@ -146,7 +150,7 @@ def promote(
     previous_lower = champion_estimate["lower"] if board.events else None
     snapshot, from_version = _install(
         policy, challenger.learner, challenger.min_probability, challenger.theta, challenger.learner_state,
-        control_of(challenger), previous_lower,
+        control_of(challenger), challenger.learning_rate, previous_lower,
     )  # fmt: skip
     challenger.status = "promoted"
     challenger.updated_at = policy.updated_at
@@ -173,6 +177,7 @@ def promote(
             },
             "learner": challenger.learner,
             "min_probability": challenger.min_probability,
+            "learning_rate": challenger.learning_rate,
         },
         created_at=policy.updated_at,
         **snapshot,
@@ -199,7 +204,7 @@ def rollback(
         raise Conflict(f"Policy {policy.id} has no promotion to roll back (GET .../history is empty).")
     snapshot, from_version = _install(
         policy, newest.previous_learner, newest.previous_min_probability or 0.0, newest.previous_theta,
-        newest.previous_learner_state, _restored_control(newest), None,
+        newest.previous_learner_state, _restored_control(newest), newest.previous_learning_rate, None,
     )  # fmt: skip
     disarm(rollout)
     event = RolloutEvent(

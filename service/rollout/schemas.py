@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, model_validator
 
 from service.learners import LearnerSpec
-from service.policies.schemas import BaselineOut, BaselineSpec, LearnerStateBody, RewardModelSpec
+from service.policies.schemas import BaselineOut, BaselineSpec, LearnerStateBody, LearningRate, RewardModelSpec
 from service.schemas import Body, Finite, Name
 
 Rule = Literal["lower_vs_upper", "lower_vs_lower"]
@@ -44,6 +44,12 @@ class ChallengerCreate(Body):
         description="The article rule's reward model, as a policy's (not with a baseline). Omitted: "
         "as baseline says.",
     )
+    learning_rate: LearningRate | None = Field(
+        None,
+        description="The article rule's alpha, as a policy's learning_rate (for the article's learner "
+        "only: a normalised learner's rate is learner.learning_rate). Omitted: the champion's alpha "
+        "now; kept with the challenger, installed by its promotion.",
+    )
 
 
 class Estimate(BaseModel):
@@ -64,6 +70,11 @@ class ChallengerOut(BaseModel):
     min_probability: float
     baseline: BaselineOut = Field(description="Its baseline; b learned off the log with theta.")
     reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
+    learning_rate: float | None = Field(
+        description="The article rule's alpha it learns with; null: a normalised learner (its rate is "
+        "learner.learning_rate), or an article challenger made before it was kept, which learns with "
+        "the champion's."
+    )
     auto_promote: bool
     status: str
     version: int = Field(description="Counts its theta's updates.")

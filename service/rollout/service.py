@@ -106,6 +106,20 @@ def _control_variates(body: ChallengerCreate, policy: Policy) -> dict[str, Any]:
     }  # fmt: skip
 
 
+def _learning_rate(body: ChallengerCreate, policy: Policy) -> float | None:
+    """The article rule's alpha of an article-rule challenger: the one given, else the champion's
+    now. None for a normalised learner, whose rate is its learner's (given one: 422)."""
+    if body.learner.kind != "article":
+        if body.learning_rate is not None:
+            raise _field_error(
+                "learning_rate",
+                f"is the article rule's alpha, and this challenger's learner is {body.learner.kind}: "
+                "its rate is learner.learning_rate",
+            )
+        return None
+    return policy.learning_rate if body.learning_rate is None else body.learning_rate
+
+
 def create_challenger(
     session: Session, policy_id: str, body: ChallengerCreate, *, caller: Caller
 ) -> Challenger:
@@ -127,6 +141,7 @@ def create_challenger(
             f"Policy {policy.id} has {MAX_CHALLENGERS} challengers, the most it may have; delete one."
         )
     control = _control_variates(body, policy)
+    learning_rate = _learning_rate(body, policy)
     settings = body.learner.settings()
     champion = settings_from_json(policy.learner)
     if body.start == "champion":
@@ -140,7 +155,7 @@ def create_challenger(
         policy_id=policy.id, name=body.name, learner=settings_to_json(settings),
         min_probability=body.min_probability, theta=theta, learner_state=state, version=0,
         auto_promote=body.auto_promote, status="active", cursor_version=cursor_version, cursor_id=cursor_id,
-        learned=0, score={}, created_at=now, updated_at=now, **control,
+        learned=0, score={}, created_at=now, updated_at=now, learning_rate=learning_rate, **control,
     )  # fmt: skip
     session.add(challenger)
     session.flush()
@@ -173,6 +188,7 @@ def challenger_out(
             kind=challenger.reward_model_kind, rate=challenger.reward_model_rate,
             step=challenger.reward_model_step,
         ),
+        learning_rate=challenger.learning_rate,
         auto_promote=challenger.auto_promote, status=challenger.status, version=challenger.version,
         learned=challenger.learned, estimate=Estimate(**board.challenger_summary(scale)),
         champion=Estimate(**board.champion_summary(scale)), eligible=board.eligible(scale, rollout.rule),

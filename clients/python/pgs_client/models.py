@@ -113,6 +113,7 @@ class ChallengerCreate(BaseModel):
     auto_promote: bool = Field(False, description="Promote it by itself as soon as the rule allows (the chore).")
     baseline: BaselineSpec | None = Field(None, description="The article rule's running-mean baseline, as a policy's (for the article's learner only). With neither this nor reward_model, an article-rule challenger takes the champion's baseline and reward model (their b and W too, with start champion); a challenger of another learner, or one given the other of the two, has none.")
     reward_model: RewardModelSpec | None = Field(None, description="The article rule's reward model, as a policy's (not with a baseline). Omitted: as baseline says.")
+    learning_rate: float | None = Field(None, description="The article rule's alpha, as a policy's learning_rate (for the article's learner only: a normalised learner's rate is learner.learning_rate). Omitted: the champion's alpha now; kept with the challenger, installed by its promotion.")
 
 
 class Estimate(BaseModel):
@@ -133,6 +134,7 @@ class ChallengerOut(BaseModel):
     min_probability: float
     baseline: BaselineOut = Field(description="Its baseline; b learned off the log with theta.")
     reward_model: RewardModelSpec = Field(description="W is exported with theta (GET .../theta).")
+    learning_rate: float | None = Field(description="The article rule's alpha it learns with; null: a normalised learner (its rate is learner.learning_rate), or an article challenger made before it was kept, which learns with the champion's.")
     auto_promote: bool
     status: str
     version: int = Field(description="Counts its theta's updates.")
@@ -562,7 +564,7 @@ class PolicyCreate(BaseModel):
     bias: bool | None = Field(None, description="identity only: append a constant 1 feature.")
     theta: list[list[float]] | None = Field(None, description="Initial theta, n_features rows of n_outputs.")
     init: InitSpec | None = None
-    learning_rate: float | None = None
+    learning_rate: float | None = Field(None, description="alpha, the article rule's step size: theta += alpha mean_t((R_t - b) grad pr_{a_t}).")
     objective: Literal["probability", "log_probability"] | None = None
     derivative: Literal["analytic", "finite_difference"] | None = None
     baseline: BaselineSpec | None = Field(None, description="Default: none (the article's rule).")
@@ -581,7 +583,7 @@ class PolicyPatch(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = None
-    learning_rate: float | None = None
+    learning_rate: float | None = Field(None, description="alpha, the article rule's step size: theta += alpha mean_t((R_t - b) grad pr_{a_t}).")
     baseline: BaselineSpec | None = Field(None, description="Changing the kind or rate keeps b's value.")
     min_probability: float | None = Field(None, description="Exploration floor: each head mixes pr' = (1 - K m) pr + m over its K allowed actions; at most 1 / (the largest head's size).")
     reward_model: RewardModelSpec | None = Field(None, description="Changing the rate or step keeps W; changing the kind starts W afresh.")
