@@ -264,3 +264,40 @@ def test_the_challenger_control_variates_migration_gives_the_defaults_both_ways(
     restored = client.get(f"/v1/policies/{policy}/theta").json()
     assert restored["theta"] == original["theta"] and restored["learner"] == original["learner"]
     assert restored["options"]["reward_model"]["kind"] == "linear"  # the policy's own, kept
+
+
+def test_the_challenger_learning_rate_migration_gives_null_both_ways(
+    client: TestClient, database_url: str
+) -> None:
+    """0030 gives a challenger and an event no learning rate: down to 0029 both columns are
+    dropped (that code has neither), up again an article challenger shows null (it learns with the
+    champion's alpha, as it did) and its promotion keeps the policy's; the older event's rollback
+    restores theta and the learner and keeps the policy's alpha, as it did."""
+    policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+    original = client.get(f"/v1/policies/{policy}/theta").json()
+    body = {"learner": {"kind": "article"}, "learning_rate": 0.7, "start": "zeros"}
+    made = client.post(f"/v1/policies/{policy}/challengers", json=body).json()
+    waiting = client.post(f"/v1/policies/{policy}/challengers", json={**body, "learning_rate": 0.3}).json()
+    assert (made["learning_rate"], waiting["learning_rate"]) == (0.7, 0.3)
+    r = client.post(f"/v1/policies/{policy}/challengers/{made['id']}/promote", json={"force": True})
+    assert r.status_code == 200, r.text
+    assert client.get(f"/v1/policies/{policy}").json()["learning_rate"] == 0.7
+    downgrade(database_url, "0029")
+    engine = create_engine(database_url)
+    columns = {
+        t: {c["name"] for c in inspect(engine).get_columns(t)} for t in ("challengers", "rollout_events")
+    }
+    engine.dispose()
+    assert "learning_rate" not in columns["challengers"]
+    assert "previous_learning_rate" not in columns["rollout_events"]
+    upgrade(database_url)
+    assert _diff(database_url) == []
+    assert client.get(f"/v1/policies/{policy}/challengers/{waiting['id']}").json()["learning_rate"] is None
+    r = client.post(f"/v1/policies/{policy}/rollback")
+    assert r.status_code == 200, r.text
+    restored = client.get(f"/v1/policies/{policy}/theta").json()
+    assert restored["theta"] == original["theta"] and restored["learner"] == original["learner"]
+    assert client.get(f"/v1/policies/{policy}").json()["learning_rate"] == 0.7  # the policy's own, kept
+    r = client.post(f"/v1/policies/{policy}/challengers/{waiting['id']}/promote", json={"force": True})
+    assert r.status_code == 200, r.text
+    assert client.get(f"/v1/policies/{policy}").json()["learning_rate"] == 0.7
