@@ -63,8 +63,8 @@ def table(listing: dict[str, Any]) -> str:
 
 def _learner(c: dict[str, Any]) -> str:
     """A policy's challenger's learner: its kind, and the article rule's alpha when it has its own."""
-    rate = c.get("learning_rate")
-    return c["learner"]["kind"] + ("" if rate is None else f" alpha={rate:g}")
+    kind, rate = str(c["learner"]["kind"]), c.get("learning_rate")
+    return kind if rate is None else f"{kind} alpha={rate:g}"
 
 
 def loop_table(listing: dict[str, Any]) -> str:

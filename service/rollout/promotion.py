@@ -3,11 +3,11 @@ guard). Lock order, everywhere: the challenger, then the policy's rollout row, t
 writer locks only the policy), so the API, the chore and the writer never wait in a cycle.
 
 A promotion makes the challenger's learner, floor, theta and learner state, its baseline and
-reward model with their state (b, W), and its article-rule learning rate, the champion's, as a new version of the policy, and writes
-the audit event with the champion it replaced (all of these); a rollback puts
-back the champion the newest event replaced (writing, in turn, the one it replaces). Either
-commits whole or not at all: the policy row, the challenger's status, the rollout's guard and the
-event are written in the caller's one transaction.
+reward model with their state (b, W), and its article-rule learning rate, the champion's, as a new
+version of the policy, and writes the audit event with the champion it replaced (all of these); a
+rollback puts back the champion the newest event replaced (writing, in turn, the one it replaces).
+Either commits whole or not at all: the policy row, the challenger's status, the rollout's guard
+and the event are written in the caller's one transaction.
 """
 
 from __future__ import annotations

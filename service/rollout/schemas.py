@@ -8,7 +8,13 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, model_validator
 
 from service.learners import LearnerSpec
-from service.policies.schemas import BaselineOut, BaselineSpec, LearnerStateBody, LearningRate, RewardModelSpec
+from service.policies.schemas import (
+    BaselineOut,
+    BaselineSpec,
+    LearnerStateBody,
+    LearningRate,
+    RewardModelSpec,
+)
 from service.schemas import Body, Finite, Name
 
 Rule = Literal["lower_vs_upper", "lower_vs_lower"]
