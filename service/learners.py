@@ -43,7 +43,8 @@ class LearnerSpec(Body):
     )
     learning_rate: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = Field(
         RECOMMENDED.learning_rate,
-        description="eta of the normalised adaptive step (VW's -l; unused by article).",
+        description="eta of the normalised adaptive step (VW's -l; unused by article, whose alpha is "
+        "the policy's or challenger's learning_rate).",
     )
     temperature: Annotated[float, Field(gt=0, le=1e6, allow_inf_nan=False)] = Field(
         RECOMMENDED.temperature,

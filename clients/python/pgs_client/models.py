@@ -84,7 +84,7 @@ class LearnerSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["article", "softmax_regression", "policy_gradient"] = Field("softmax_regression", description="softmax_regression (recommended): theta is a reward model at temperature, fitted by normalised adaptive steps; policy_gradient: REINFORCE with a running-mean baseline and normalised adaptive steps; article: the article's rule with the policy's learning_rate.")
-    learning_rate: float = Field(0.5, description="eta of the normalised adaptive step (VW's -l; unused by article).")
+    learning_rate: float = Field(0.5, description="eta of the normalised adaptive step (VW's -l; unused by article, whose alpha is the policy's or challenger's learning_rate).")
     temperature: float = Field(10.0, description="softmax_regression: lambda, logits = lambda x predicted reward (VW's --lambda).")
     epsilon: float = Field(0.05, description="Uniform mixing of the largest head: every action gets at least epsilon / K_max (VW's --epsilon; unused by article, whose floor is min_probability).")
     baseline_rate: float = Field(0.1, description="policy_gradient: beta of the running-mean baseline.")
