@@ -9,7 +9,10 @@ margin). Each run is a fresh policy:
   learner that stays poor for thousands of rewards. The challenger is the recommended learner
   (``softmax_regression`` from theta = 0) with ``auto_promote``. Rounds of ``--round`` decisions
   (one batch decision request, one batch reward); printed: the sampled, rewarded decisions it took
-  until the chore promoted it (the round's end), median and range over ``--runs`` runs.
+  until the chore promoted it (the round's end), median and range over ``--runs`` runs. With
+  ``--article-alpha A`` the challenger is the champion's own rule and theta at another learning
+  rate (``{"learner": {"kind": "article"}, "learning_rate": A}``, start champion): only alpha
+  differs.
 * **Guard.** After that promotion (the guard ``{window: --window, confidence: 0.95}`` set before
   it, so the promotion arms it), ``--before`` more decisions at the same rewards (250 by default:
   the drop falls mid-window), then the reward drops for good: ``-1`` for every action. Printed:
@@ -22,6 +25,7 @@ The service samples with its own generator, so runs differ by their draws, not b
 Run::
 
     PYTHONPATH=$PWD .venv/bin/python bench/rollout.py [--runs 10] [--round 20] [--window 100]
+    PYTHONPATH=$PWD .venv/bin/python bench/rollout.py --article-alpha 0.5
 """
 
 from __future__ import annotations
@@ -69,7 +73,10 @@ def one_run(client: TestClient, chore: Callable[[], int], args: argparse.Namespa
     policy = client.post("/v1/policies", json=CHAMPION).json()["id"]
     guard = {"reward_range": [-1, 1], "rollback_guard": {"window": args.window, "confidence": 0.95}}
     assert client.patch(f"/v1/policies/{policy}/safe-rollout", json=guard).status_code == 200
-    made = client.post(f"/v1/policies/{policy}/challengers", json={"start": "zeros", "auto_promote": True})
+    body: dict[str, Any] = {"start": "zeros", "auto_promote": True}
+    if args.article_alpha is not None:
+        body = {"learner": {"kind": "article"}, "learning_rate": args.article_alpha, "auto_promote": True}
+    made = client.post(f"/v1/policies/{policy}/challengers", json=body)
     assert made.status_code == 201, made.text
     middle = lambda a: 1.0 if a == 1 else -1.0  # noqa: E731
     events = 0
@@ -108,6 +115,9 @@ def main() -> None:
         "--before", type=int, default=250, help="decisions between promotion and the drop (mid-window)"
     )
     parser.add_argument("--max-events", type=int, default=5000)
+    parser.add_argument(
+        "--article-alpha", type=float, help="the challenger: the champion's rule at this learning rate"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         url = f"sqlite:///{folder}/rollout.db"
@@ -123,7 +133,10 @@ def main() -> None:
         engine.dispose()
     promoted = [p for p, _ in results]
     delays = [d for _, d in results if d is not None]
-    print(f"events to promotion (rounds of {args.round}): {summary(promoted)}")
+    who = "the recommended learner"
+    if args.article_alpha is not None:
+        who = f"the article rule at alpha {args.article_alpha:g}"
+    print(f"challenger: {who}; events to promotion (rounds of {args.round}): {summary(promoted)}")
     missed = len(results) - len(delays)
     delay = summary(delays) if delays else "none"
     print(
