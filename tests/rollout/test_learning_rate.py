@@ -181,3 +181,18 @@ def test_bad_learning_rates_are_refused_naming_the_field_and_change_nothing(
     assert "learning_rate" in problem["detail"]
     assert any(e["pointer"] == "/learning_rate" for e in problem["errors"]), problem
     assert snapshot(database_url) == before
+
+
+def test_an_import_of_another_kind_of_learner_takes_or_drops_the_alpha(client: TestClient) -> None:
+    """A theta import that changes the learner to a normalised one drops the challenger's alpha (its
+    rate is the learner's); back to the article's, it takes the champion's alpha then."""
+    policy = make_policy(client, learning_rate=0.5)
+    made = client.post(f"/v1/policies/{policy}/challengers", json={**ARTICLE, "learning_rate": 0.05}).json()
+    path = f"/v1/policies/{policy}/challengers/{made['id']}"
+    theta = exported(client, path)["theta"]
+    for learner, expected in (("article", 0.05), ("softmax_regression", None), ("article", 0.5)):
+        etag = client.get(f"{path}/theta").headers["etag"]
+        body = {"theta": theta, "learner": {"kind": learner}}
+        r = client.put(f"{path}/theta", json=body, headers={"If-Match": etag})
+        assert r.status_code == 200, r.text
+        assert client.get(path).json()["learning_rate"] == expected
