@@ -131,7 +131,10 @@ class CrossFittedRidge:
         """``predict``'s ``q[rows, groups]`` (joint set) for a log whose decisions offer their own sets of
         groups: ``q(x_i, g)`` of each (decision ``rows[k]``, group ``groups[k]``) pair only."""
         fold = (start + rows) % self.folds
-        q: FloatArray = self._rbar[fold] + np.einsum("md,md->m", x[rows], self._beta[0][fold, groups])
+        beta = self._beta[0]
+        # np.take of rows: the same arrays as x[rows] and beta[fold, groups], gathered several times faster
+        pairs = np.take(beta.reshape(-1, beta.shape[-1]), fold * beta.shape[1] + groups, axis=0)
+        q: FloatArray = self._rbar[fold] + np.einsum("md,md->m", np.take(x, rows, axis=0), pairs)
         return q
 
     def set_distributions(self, prs: Sequence[FloatArray]) -> list[FloatArray]:

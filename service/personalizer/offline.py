@@ -175,7 +175,7 @@ class Scorer:
                 )
                 width = int(chunk.context_offsets[one + 1] - chunk.context_offsets[one])
                 at = chunk.context_offsets[members][:, None] + np.arange(width)
-                rows = self.featurizer.rows_alike(chunk.context_hashes[at], chunk.context_values[at], side)
+                rows = self.featurizer.rows_alike(np.take(chunk.context_hashes, at), np.take(chunk.context_values, at), side)
                 k = int(sizes[one])
                 z[(chunk.offsets[members][:, None] + np.arange(k)).ravel()] = ranking.scores(self.theta, rows)
             return ranking.served_flat(z, chunk.offsets, chunk.allowed, self.maths.exploration)

@@ -189,8 +189,10 @@ class Chunk:
 
     def by_shape_and_actions(self) -> list[IntArray]:
         """The events grouped by (context shape, action set), each group's event indices in order."""
-        keys = np.array([c.shape_index for c in self.contexts], np.int64) << 32
-        keys |= np.array([a.index for a in self.action_sets], np.int64)
+        keys = np.fromiter(map(_SHAPE_INDEX, self.contexts), np.int64, len(self.contexts)) << 32
+        keys |= np.fromiter(map(_INDEX, self.action_sets), np.int64, len(self.action_sets))
+        if keys.shape[0] and keys.min() == keys.max():  # the usual chunk: one group
+            return [np.arange(keys.shape[0])]
         _, inverse = np.unique(keys, return_inverse=True)
         order = np.argsort(inverse, kind="stable")
         bounds = np.flatnonzero(np.diff(inverse[order])) + 1
@@ -457,6 +459,7 @@ def _are(objects: list[Any], kind: type) -> BoolArray:
 
 _IDS, _GROUPS = attrgetter("ids"), attrgetter("groups")
 _HASHES, _VALUES, _SLOTS = attrgetter("hashes"), attrgetter("values"), attrgetter("slots")
+_SHAPE_INDEX, _INDEX = attrgetter("shape_index"), attrgetter("index")
 
 
 def _allowed(excluded_text: str | bytes, action_set: ActionSet) -> BoolArray:

@@ -185,7 +185,7 @@ class SparseRows:
         """``z_k = theta . phi_k`` for every row (one segmented sum: a few times cheaper than
         ``bincount`` by row ids; empty rows are left out of it, since it would give them the next
         row's first entry)."""
-        products = theta[self.indices] * self.values
+        products = np.take(theta, self.indices) * self.values  # np.take: theta[indices], gathered faster
         out = np.zeros(self.n_rows)
         filled = self.starts[1:] > self.starts[:-1]
         if filled.any():
@@ -322,9 +322,10 @@ class Featurizer:
         context_i = self._cut(np.concatenate([context_hashes, neutral], axis=1) * np.uint64(_FNV_PRIME))
         context_v = np.concatenate([context_values, np.ones((g, 1))], axis=1)
         entries = side.hashes.shape[0]
+        # np.take along the features: context_i[:, side.context] (and of the values), gathered faster
         return SparseRows(
-            indices=(side.hashes ^ context_i[:, side.context]).ravel(),
-            values=(side.values * context_v[:, side.context]).ravel(),
+            indices=(side.hashes ^ np.take(context_i, side.context, axis=1)).ravel(),
+            values=(side.values * np.take(context_v, side.context, axis=1)).ravel(),
             starts=np.concatenate(
                 [(side.starts[:-1] + entries * np.arange(g)[:, None]).ravel(), [g * entries]]
             ).astype(np.int64),

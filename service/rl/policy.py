@@ -218,6 +218,14 @@ class SoftmaxLinearPolicy:
         prs_t = self._softmax_t(np.asarray(z, dtype=np.float64).T, allowed)
         return self._decide_t(prs_t, draws, greedy, allowed, min_probability)
 
+    def distributions_logits(
+        self, z: FloatArray, allowed: BoolArray | None = None, min_probability: float = 0.0
+    ) -> list[FloatArray]:
+        """``decide_logits``' probabilities alone, per head ``(B, k_i)``: no draws, no actions (for
+        callers that only score, as offline evaluation does a million logged events)."""
+        prs_t = self._softmax_t(np.asarray(z, dtype=np.float64).T, allowed)
+        return [pr.T for pr in self._explored_t(prs_t, allowed, min_probability)]
+
     def _decide_t(
         self,
         prs_t: list[FloatArray],

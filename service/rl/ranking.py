@@ -124,18 +124,26 @@ def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploratio
     """The served probabilities of requests laid end to end: request ``i``'s scores are
     ``z[offsets[i]:offsets[i + 1]]``, its mask the same slice of ``allowed``, its floor ``exploration``
     shared among its allowed actions (``exploration / K_allowed`` each), as a Personalizer loop serves
-    them. Requests of the same size and allowed count are ranked together (`rank_many`)."""
+    them. Requests of the same size and allowed count are ranked together (`rank_many`'s
+    probabilities)."""
     out = np.empty_like(z)
     sizes = np.diff(offsets)
+    if not sizes.shape[0]:
+        return out
     k_allowed = np.add.reduceat(allowed, offsets[:-1])
-    groups: dict[tuple[int, int], list[int]] = {}
-    for i, key in enumerate(zip(sizes.tolist(), k_allowed.tolist(), strict=True)):
-        groups.setdefault(key, []).append(i)
-    for (k, allowed_k), members in groups.items():
+    # The requests grouped by (size, allowed count) with numpy, each group's in order (a dict of
+    # lists built request by request was a microsecond an event of the offline evaluation).
+    keys = sizes * (int(sizes.max()) + 1) + k_allowed
+    if keys.min() == keys.max():  # the usual chunk: one group
+        groups = [np.arange(sizes.shape[0])]
+    else:
+        groups = [np.flatnonzero(keys == key) for key in np.unique(keys)]
+    for members in groups:
+        k, allowed_k = int(sizes[members[0]]), int(k_allowed[members[0]])
         at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
-        prs, _, _ = rank_many(
-            z[at].reshape(-1, k), np.zeros(len(members)),
-            allowed=allowed[at].reshape(-1, k), min_probability=shared_floor(exploration, allowed_k),
-        )  # fmt: skip
+        # rank_many's probabilities without its draws (np.take: z[at], gathered faster)
+        (prs,) = _over(k).distributions_logits(
+            np.take(z, at).reshape(-1, k), np.take(allowed, at).reshape(-1, k), shared_floor(exploration, allowed_k)
+        )
         out[at] = prs.ravel()
     return out
