@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator, Sequence
-from pathlib import Path
 from io import BufferedReader, BufferedWriter
+from pathlib import Path
 from typing import Any
 
 import numpy as np

@@ -142,7 +142,7 @@ def served_of(rankings: list[Any], ids: dict[str, int], groups: IntArray, sizes:
     listed = np.fromiter(map(len, rankings), np.int64, len(rankings))
     names = list(map(_ID, entries))
     number = np.fromiter(map(ids.get, names, repeat(-1)), np.int64, len(entries))
-    for k in np.flatnonzero(number < 0).tolist():  # an id not a string (a number: str() names it) or not offered
+    for k in np.flatnonzero(number < 0).tolist():  # not a string (a number: str() names it), or not offered
         number[k] = ids.get(str(names[k]), -1)
     probability = np.fromiter(map(float, map(_PROBABILITY, entries)), np.float64, len(entries))
     width = np.int64(len(ids) + 1)

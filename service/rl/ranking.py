@@ -142,8 +142,9 @@ def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploratio
         k, allowed_k = int(sizes[members[0]]), int(k_allowed[members[0]])
         at = (offsets[members][:, None] + np.arange(k)).ravel()  # the members' actions, flat
         # rank_many's probabilities without its draws (np.take: z[at], gathered faster)
+        floor = shared_floor(exploration, allowed_k)
         (prs,) = _over(k).distributions_logits(
-            np.take(z, at).reshape(-1, k), np.take(allowed, at).reshape(-1, k), shared_floor(exploration, allowed_k)
+            np.take(z, at).reshape(-1, k), np.take(allowed, at).reshape(-1, k), floor
         )
         out[at] = prs.ravel()
     return out

@@ -124,3 +124,28 @@ def test_rank_many_gives_each_row_what_rank_gives_it_alone() -> None:
         )
         assert probabilities[row].tolist() == alone.probabilities.tolist()
         assert (int(actions[row]), float(joint[row])) == (alone.action, alone.probability)
+
+
+def test_served_flat_gives_each_request_what_rank_many_gives_it_alone() -> None:
+    """Requests of several sizes and allowed counts laid end to end, grouped by numpy: each one's
+    probabilities bit for bit those of its own `rank_many` (and a chunk of one group alike)."""
+    rng = np.random.default_rng(11)
+    sizes = rng.integers(1, 6, size=60)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    z = rng.normal(scale=2.0, size=int(offsets[-1]))
+    allowed = rng.random(int(offsets[-1])) < 0.7
+    allowed[offsets[:-1]] = True  # every request allows some action
+    for offsets_now, z_now, allowed_now in (
+        (offsets, z, allowed),
+        (np.arange(0, 31, 5), z[:30], np.ones(30, dtype=np.bool_)),  # one group
+    ):
+        served = ranking.served_flat(z_now, offsets_now, allowed_now, 0.2)
+        for lo, hi in zip(offsets_now[:-1].tolist(), offsets_now[1:].tolist(), strict=True):
+            mask = allowed_now[lo:hi]
+            alone, _, _ = ranking.rank_many(
+                z_now[None, lo:hi], np.zeros(1), allowed=mask[None, :],
+                min_probability=ranking.shared_floor(0.2, int(mask.sum())),
+            )  # fmt: skip
+            assert served[lo:hi].tolist() == alone[0].tolist()
+    none = ranking.served_flat(np.zeros(0), np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.bool_), 0.2)
+    assert none.shape == (0,)
