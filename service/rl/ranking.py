@@ -131,8 +131,8 @@ def served_flat(z: FloatArray, offsets: IntArray, allowed: BoolArray, exploratio
     if not sizes.shape[0]:
         return out
     k_allowed = np.add.reduceat(allowed, offsets[:-1])
-    # The requests grouped by (size, allowed count) with numpy, each group's in order (a dict of
-    # lists built request by request was a microsecond an event of the offline evaluation).
+    # The requests grouped by (size, allowed count) with numpy, each group's in order: with a dict
+    # of lists built request by request and z[at] a chunk of 1,000 offline events took 0.51 ms, 0.31 so.
     keys = sizes * (int(sizes.max()) + 1) + k_allowed
     if keys.min() == keys.max():  # the usual chunk: one group
         groups = [np.arange(sizes.shape[0])]
