@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -12,12 +13,16 @@ from alembic.migration import MigrationContext
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, inspect, text
 
+from service.chores.runner import Chore, run
 from service.config import Settings
 from service.migrate import downgrade, head_revision, upgrade
 from service.models import Base
 from service.queue.worker import Worker
 from service.rl.learner import LearnerState
+from service.rollout.chore import learn_and_score
+from service.rollout.score_history import ScoreSchedule
 from service.tasks import WORKER_TASKS
+from tests.engines import engine_for
 
 
 def _diff(url: str) -> list[object]:
@@ -301,3 +306,39 @@ def test_the_challenger_learning_rate_migration_gives_null_both_ways(
     r = client.post(f"/v1/policies/{policy}/challengers/{waiting['id']}/promote", json={"force": True})
     assert r.status_code == 200, r.text
     assert client.get(f"/v1/policies/{policy}").json()["learning_rate"] == 0.7
+
+
+def test_the_challenger_migrations_keep_every_challengers_score_history_both_ways(
+    client: TestClient, database_url: str
+) -> None:
+    """On SQLite a batch rebuild of `challengers` drops the old table, and with foreign keys on
+    (service.db) that deletes every row referencing it: each challenger's score history
+    (challenger_scores, ON DELETE CASCADE). Down from the head to 0025, where the history begins,
+    and up again, a policy's challenger keeps every score row of its history."""
+    policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
+    client.post(f"/v1/policies/{policy}/challengers", json={"learner": {"kind": "article"}})
+    for _ in range(120):
+        d = client.post(f"/v1/policies/{policy}/decisions", json={"state": [1.0]}).json()
+        reward = 1.0 if d["heads"][0]["label"] == "middle" else 0.0
+        assert client.post(f"/v1/decisions/{d['id']}/reward", json={"reward": reward}).status_code == 200
+    every_50 = ScoreSchedule(every=50, seconds=3600.0, points=500)
+    run(
+        engine_for(database_url),
+        Chore("rollout", 500, (partial(learn_and_score, clip=10.0, history=every_50),)),
+    )
+
+    def history() -> list[tuple[Any, ...]]:
+        with engine_for(database_url, plain=True).connect() as conn:
+            rows = conn.execute(
+                text("SELECT id, challenger_id, seq, events FROM challenger_scores ORDER BY id")
+            )
+            return [tuple(r) for r in rows]
+
+    kept = history()
+    assert len(kept) == 2  # a point at 50 and at 100 events
+    for revision in ("0029", "0028", "0027", "0026", "0025"):
+        downgrade(database_url, revision)
+        assert history() == kept, revision
+    upgrade(database_url)
+    assert history() == kept
+    assert _diff(database_url) == []

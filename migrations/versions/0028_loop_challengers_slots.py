@@ -53,6 +53,8 @@ def downgrade() -> None:
     with op.batch_alter_table("loop_rollouts", schema=None) as batch_op:
         batch_op.drop_column("guard_slot_cursor_event")
         batch_op.drop_column("guard_slot_cursor_time")
-    with op.batch_alter_table("challengers", schema=None) as batch_op:
-        batch_op.drop_column("slot_cursor_event")
-        batch_op.drop_column("slot_cursor_time")
+    # ALTER TABLE ... DROP COLUMN, not a batch rebuild: on SQLite (foreign keys on, service.db),
+    # rebuilding `challengers` drops the old table, which deletes the rows that reference it
+    # (challenger_scores, ON DELETE CASCADE: every challenger's score history), as 0018 says.
+    op.drop_column("challengers", "slot_cursor_event")
+    op.drop_column("challengers", "slot_cursor_time")

@@ -45,15 +45,13 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table("rollout_events", schema=None) as batch_op:
-        batch_op.drop_column("previous_reward_model_weights")
-        batch_op.drop_column("previous_reward_model")
-        batch_op.drop_column("previous_baseline")
-    with op.batch_alter_table("challengers", schema=None) as batch_op:
-        batch_op.drop_column("reward_model_weights")
-        batch_op.drop_column("reward_model_step")
-        batch_op.drop_column("reward_model_rate")
-        batch_op.drop_column("reward_model_kind")
-        batch_op.drop_column("baseline_value")
-        batch_op.drop_column("baseline_rate")
-        batch_op.drop_column("baseline_kind")
+    # ALTER TABLE ... DROP COLUMN, not a batch rebuild: on SQLite (foreign keys on, service.db),
+    # rebuilding `challengers` drops the old table, which deletes the rows that reference it
+    # (challenger_scores, ON DELETE CASCADE: every challenger's score history), as 0018 says.
+    for column in ("previous_reward_model_weights", "previous_reward_model", "previous_baseline"):
+        op.drop_column("rollout_events", column)
+    for column in (
+        "reward_model_weights", "reward_model_step", "reward_model_rate", "reward_model_kind",
+        "baseline_value", "baseline_rate", "baseline_kind",
+    ):  # fmt: skip
+        op.drop_column("challengers", column)

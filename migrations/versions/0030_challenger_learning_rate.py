@@ -29,7 +29,8 @@ def upgrade() -> None:
 
 
 def downgrade() -> None:
-    with op.batch_alter_table("rollout_events", schema=None) as batch_op:
-        batch_op.drop_column("previous_learning_rate")
-    with op.batch_alter_table("challengers", schema=None) as batch_op:
-        batch_op.drop_column("learning_rate")
+    # ALTER TABLE ... DROP COLUMN, not a batch rebuild: on SQLite (foreign keys on, service.db),
+    # rebuilding `challengers` drops the old table, which deletes the rows that reference it
+    # (challenger_scores, ON DELETE CASCADE: every challenger's score history), as 0018 says.
+    op.drop_column("rollout_events", "previous_learning_rate")
+    op.drop_column("challengers", "learning_rate")
