@@ -24,7 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 _COUNT = struct.Struct("<I")
-_HEADER = struct.Struct("<8sB")
+_DTYPE_BYTES = 8  # the longest dtype text a header holds (e.g. "<U1000000" is refused)
+_HEADER = struct.Struct(f"<{_DTYPE_BYTES}sB")
 """An array's dtype (``dtype.str``: ``<f8``, ``|b1``...) and its number of dimensions; its shape follows."""
 
 
@@ -54,7 +55,7 @@ class ArraySpool:
 
 def _write(f: BufferedWriter, array: NDArray[Any]) -> None:
     dtype = array.dtype
-    if dtype.hasobject or dtype.names is not None or len(dtype.str) > _HEADER.size:
+    if dtype.hasobject or dtype.names is not None or len(dtype.str) > _DTYPE_BYTES:
         raise ValueError(f"cannot spool an array of dtype {dtype}")  # as np.save without pickling
     f.write(_HEADER.pack(dtype.str.encode(), array.ndim))
     f.write(struct.pack(f"<{array.ndim}q", *array.shape))

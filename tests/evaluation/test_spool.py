@@ -44,3 +44,11 @@ def test_chunks_come_back_byte_for_byte_in_order(tmp_path: Path) -> None:
 def test_an_object_array_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="cannot spool"):
         ArraySpool(tmp_path).write([np.array([{"a": 1}], dtype=object)])
+
+
+def test_a_dtype_whose_text_the_header_cannot_hold_is_refused_not_cut(tmp_path: Path) -> None:
+    spool = ArraySpool(tmp_path)
+    spool.write([np.zeros(1, dtype="<U100000")])  # 8 characters: the header holds it
+    assert next(spool.replay())[0].dtype == np.dtype("<U100000")
+    with pytest.raises(ValueError, match="cannot spool"):  # 9: it was cut to <U100000 and misread
+        spool.write([np.zeros(1, dtype="<U1000000")])
