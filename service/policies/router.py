@@ -82,11 +82,9 @@ def _policy_out(policy: Policy) -> PolicyOut:
         learning_rate=policy.learning_rate,
         objective=policy.objective,
         derivative=policy.derivative,
-        baseline=BaselineOut(
-            kind=policy.baseline_kind, rate=policy.baseline_rate, value=policy.baseline_value
-        ),
+        baseline=BaselineOut.of(policy),
         min_probability=policy.min_probability,
-        reward_model=_reward_model_of(policy),
+        reward_model=RewardModelSpec.of(policy),
         reward_wait_seconds=policy.reward_wait_seconds,
         default_reward=policy.default_reward,
         reward_to_go=policy.reward_to_go,
@@ -98,12 +96,6 @@ def _policy_out(policy: Policy) -> PolicyOut:
         version=policy.version,
         created_at=policy.created_at,
         updated_at=policy.updated_at,
-    )
-
-
-def _reward_model_of(policy: Policy) -> RewardModelSpec:
-    return RewardModelSpec(
-        kind=policy.reward_model_kind, rate=policy.reward_model_rate, step=policy.reward_model_step
     )
 
 
@@ -120,7 +112,7 @@ def _theta_out(policy: Policy) -> ThetaOut:
         options=OnlineOptions(
             baseline=BaselineSpec(kind=policy.baseline_kind, rate=policy.baseline_rate),
             min_probability=policy.min_probability,
-            reward_model=_reward_model_of(policy),
+            reward_model=RewardModelSpec.of(policy),
             reward_wait_seconds=policy.reward_wait_seconds,
             default_reward=policy.default_reward,
             reward_to_go=policy.reward_to_go,

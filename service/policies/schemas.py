@@ -75,6 +75,11 @@ class RewardModelSpec(Body):
         "doubly_robust: that expectation's gradient plus (R - qhat(a)) times the objective's.",
     )
 
+    @classmethod
+    def of(cls, row: Any) -> RewardModelSpec:
+        """The model of a row with a policy's reward-model columns: a policy's, or its challenger's."""
+        return cls(kind=row.reward_model_kind, rate=row.reward_model_rate, step=row.reward_model_step)
+
 
 LearningRate = Annotated[
     float,
@@ -261,6 +266,11 @@ class BaselineOut(BaseModel):
     kind: Literal["none", "running_mean"]
     rate: float
     value: float = Field(description="b: part of the policy's state, changed by every reward.")
+
+    @classmethod
+    def of(cls, row: Any) -> BaselineOut:
+        """The baseline of a row with a policy's baseline columns: a policy's, or its challenger's."""
+        return cls(kind=row.baseline_kind, rate=row.baseline_rate, value=row.baseline_value)
 
 
 class OnlineOptions(Body):

@@ -14,6 +14,8 @@ again from the same cursor.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -31,7 +33,7 @@ from service.rollout.guard import watch
 from service.rollout.log import Cursor, basis_of, live_policy, range_holding, rewarded_after, scale_of, widen
 from service.rollout.models import Challenger, PolicyRollout
 from service.rollout.offpolicy import ChallengerModel, ControlVariates, observe
-from service.rollout.promotion import board_of, lock, promote, rollback, store_board
+from service.rollout.promotion import board_of, control_of, lock, promote, rollback, store_board
 from service.rollout.score_history import ScoreRecorder, ScoreSchedule
 
 WORKER = "worker"
@@ -41,12 +43,10 @@ def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     champion = live_policy(policy)
     shape = champion.theta.shape
     state = None if challenger.learner_state is None else state_from_bytes(challenger.learner_state, shape)
-    weights = challenger.reward_model_weights
-    control = ControlVariates(
-        challenger.baseline_kind, challenger.baseline_rate, challenger.baseline_value,
-        challenger.reward_model_kind, challenger.reward_model_rate, challenger.reward_model_step,
-        None if weights is None else theta_from_bytes(weights, shape),
-    )  # fmt: skip
+    columns: dict[str, Any] = control_of(challenger)  # W's bytes, decoded to theta's shape
+    weights = columns["reward_model_weights"]
+    columns["reward_model_weights"] = None if weights is None else theta_from_bytes(weights, shape)
+    control = ControlVariates(**columns)
     return ChallengerModel(
         champion,
         settings_from_json(challenger.learner),

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 from service.db import utcnow
 from service.errors import Conflict
 from service.policies.interface import Policy
+from service.policies.schemas import BaselineOut, RewardModelSpec
 from service.rollout.guard import arm, disarm
 from service.rollout.log import Cursor, latest_event, latest_reward, scale_of
 from service.rollout.models import Challenger, PolicyRollout, RolloutEvent
@@ -84,13 +85,8 @@ def _snapshot(policy: Policy, lower: float | None) -> dict[str, Any]:
         "previous_min_probability": policy.min_probability,
         "previous_theta": policy.theta,
         "previous_learner_state": policy.learner_state,
-        "previous_baseline": {
-            "kind": policy.baseline_kind, "rate": policy.baseline_rate, "value": policy.baseline_value,
-        },
-        "previous_reward_model": {
-            "kind": policy.reward_model_kind, "rate": policy.reward_model_rate,
-            "step": policy.reward_model_step,
-        },
+        "previous_baseline": BaselineOut.of(policy).model_dump(),  # {kind, rate, value}
+        "previous_reward_model": RewardModelSpec.of(policy).model_dump(),  # {kind, rate, step}
         "previous_reward_model_weights": policy.reward_model_weights,
         "previous_learning_rate": policy.learning_rate,
         "previous_lower": lower,

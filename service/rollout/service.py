@@ -181,13 +181,7 @@ def challenger_out(
     return ChallengerOut(
         id=challenger.id, policy_id=challenger.policy_id, name=challenger.name,
         learner=LearnerSpec.model_validate(challenger.learner), min_probability=challenger.min_probability,
-        baseline=BaselineOut(
-            kind=challenger.baseline_kind, rate=challenger.baseline_rate, value=challenger.baseline_value
-        ),
-        reward_model=RewardModelSpec(
-            kind=challenger.reward_model_kind, rate=challenger.reward_model_rate,
-            step=challenger.reward_model_step,
-        ),
+        baseline=BaselineOut.of(challenger), reward_model=RewardModelSpec.of(challenger),
         learning_rate=challenger.learning_rate,
         auto_promote=challenger.auto_promote, status=challenger.status, version=challenger.version,
         learned=challenger.learned, estimate=Estimate(**board.challenger_summary(scale)),
