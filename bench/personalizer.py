@@ -49,11 +49,14 @@ from starlette.types import Message
 
 from bench.harness import (
     DECISION_BODY,
+    REPO,
     WRK_MISSING,
+    Phase,
     Server,
     Target,
     free_port,
     load_generator,
+    log,
     run_phase,
     start_bare,
 )
@@ -104,81 +107,123 @@ def main(argv: list[str] | None = None) -> int:
         "--slots", type=int, default=0,
         help="also measure multi-slot ranks of this many slots (same actions and context), after single-slot",
     )  # fmt: skip
+    parser.add_argument(
+        "--old-tree", type=Path, metavar="DIR",
+        help="also measure the service of another checkout (its .venv), in turn with this one's, every round",
+    )  # fmt: skip
+    parser.add_argument("--rounds", type=int, default=1, help="rounds (bare, then each tree's rank)")
+    parser.add_argument("--spy", type=Path, metavar="DIR", help="py-spy each measured rank phase into DIR")
     parser.add_argument("--in-process", action="store_true", help="call the ASGI app in this process")
     parser.add_argument("--profile", type=Path, help="with --in-process: cProfile stats to this file")
     args = parser.parse_args(argv)
     if args.in_process:
         return in_process(args.concurrency, args.duration, args.profile, args.slots)
-    workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
-    database = workdir / "pgs.db"
-    env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{database}", "PGS_LOG_LEVEL": "warning"}
-    servers: list[Server] = []
+    if args.old_tree is not None and not (args.old_tree / ".venv" / "bin" / "python").exists():
+        parser.error(f"--old-tree: no {args.old_tree}/.venv/bin/python (run make setup there)")
     if args.client == "wrk" and shutil.which("wrk") is None:
         print(WRK_MISSING, file=sys.stderr)
         return 2
+    if args.spy is not None:
+        args.spy.mkdir(parents=True, exist_ok=True)
+    workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
+    trees = {"new": (Path(sys.executable), REPO)}
+    if args.old_tree is not None:
+        old = args.old_tree.resolve()
+        trees["old"] = (old / ".venv" / "bin" / "python", old)
     gen = load_generator(args.client, args.concurrency, 1, workdir)
+    servers: list[Server] = []
+    services: dict[str, Server] = {}
+    rounds: list[dict[str, Phase]] = []
+    loads: list[float] = []  # the load average at each round's end
     try:
-        port = free_port()
-        service = Server(
-            "service", [sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env, port, workdir
-        )
-        servers.append(service)
+        for label, (python, tree) in trees.items():
+            env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{workdir / f'pgs-{label}.db'}",
+                   "PGS_LOG_LEVEL": "warning"}  # fmt: skip
+            env.pop("PYTHONPATH", None)
+            port = free_port()
+            argv = [str(python), "-m", "service.cli", "serve", "--port", str(port)]
+            services[label] = Server(f"service-{label}", argv, env, port, workdir, cwd=tree)
+            servers.append(services[label])
         bare = start_bare(workdir)
         servers.append(bare)
-        service.wait_ready()
-        bare.wait_ready()
-        bare_phase = run_phase(
-            "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
-        )
-        rank_phase = run_phase(
-            "rank",
-            gen,
-            Target(service.base, "/personalizer/v1.0/rank", rank_body()),
-            service,
-            args.warmup,
-            args.duration,
-        )
-        slot_phase = None
-        if args.slots:
-            slot_phase = run_phase(
-                f"multi-slot rank ({args.slots} slots)",
-                gen,
-                Target(service.base, MULTI_SLOT_PATH, rank_body(slots=args.slots)),
-                service,
-                args.warmup,
-                args.duration,
-            )
+        for server in servers:
+            server.wait_ready()
+        for number in range(args.rounds):
+            if args.rounds > 1:
+                log(f"round {number + 1} of {args.rounds} (load average {os.getloadavg()[0]:.1f})")
+            phases = {"bare": run_phase(
+                "bare", gen, Target(bare.base, "/echo", DECISION_BODY), bare, args.warmup, args.duration
+            )}  # fmt: skip
+            # The trees in turn, the first one alternating between rounds: neither always runs first.
+            order = list(services) if number % 2 == 0 else list(reversed(services))
+            for label in order:
+                server = services[label]
+                kinds = [("rank", "/personalizer/v1.0/rank", rank_body())]
+                if args.slots:
+                    kinds.append(("multi-slot", MULTI_SLOT_PATH, rank_body(slots=args.slots)))
+                for kind, path, body in kinds:
+                    name = kind if label == "new" else f"old-{kind}"
+                    phases[name] = run_phase(
+                        name, gen, Target(server.base, path, body), server, args.warmup, args.duration,
+                        args.spy if kind == "rank" else None,
+                    )  # fmt: skip
+            rounds.append(phases)
+            loads.append(os.getloadavg()[0])
     finally:
         for server in reversed(servers):
             server.stop()
-    with sqlite3.connect(database) as conn:
-        logged = int(conn.execute("SELECT count(*) FROM personalizer_events").fetchone()[0])
-        slots_logged = int(conn.execute("SELECT count(*) FROM personalizer_slot_events").fetchone()[0])
+    logged = {label: count_events(workdir / f"pgs-{label}.db") for label in services}
     shutil.rmtree(workdir, ignore_errors=True)
-    answered = sum(n for code, n in rank_phase.statuses.items() if code == "201")  # warm-up's not counted
     print(f"client: {gen.name}, concurrency {args.concurrency}, {os.cpu_count()} CPUs")
-    print(
-        f"bare: {bare_phase.rps:.0f} req/s (p50 {bare_phase.p50_ms:.1f} ms, p99 {bare_phase.p99_ms:.1f} ms)"
-    )
-    print(
-        f"rank: {rank_phase.rps:.0f} req/s (p50 {rank_phase.p50_ms:.1f} ms, p99 {rank_phase.p99_ms:.1f} ms), "
-        f"{rank_phase.rps / bare_phase.rps:.1%} of bare; statuses {rank_phase.statuses}"
-    )
-    print(f"events logged: {logged} (the measured phase answered {answered} with 201, plus the warm-up's)")
-    ok = rank_phase.non_2xx == 0 and bare_phase.non_2xx == 0 and logged >= answered
-    if slot_phase is not None:
-        slot_answered = sum(n for code, n in slot_phase.statuses.items() if code == "201")
-        print(
-            f"multi-slot rank, {args.slots} slots: {slot_phase.rps:.0f} req/s "
-            f"(p50 {slot_phase.p50_ms:.1f} ms, p99 {slot_phase.p99_ms:.1f} ms), "
-            f"{slot_phase.rps / bare_phase.rps:.1%} of bare, "
-            f"{slot_phase.rps / rank_phase.rps:.1%} of single-slot; statuses {slot_phase.statuses}"
-        )
-        print(
-            f"multi-slot events logged: {slots_logged} (the measured phase answered {slot_answered} with 201)"
-        )
-        ok = ok and slot_phase.non_2xx == 0 and slots_logged >= slot_answered
+    ok = True
+    for number, phases in enumerate(rounds):
+        bare_phase = phases["bare"]
+        print(f"round {number + 1}, load average {loads[number]:.1f} at its end")
+        print(f"  bare: {bare_phase.rps:.0f} req/s (p50 {bare_phase.p50_ms:.1f} ms, "
+              f"p99 {bare_phase.p99_ms:.1f} ms){cpu_note(bare_phase)}")  # fmt: skip
+        ok = ok and bare_phase.non_2xx == 0
+        for name, phase in phases.items():
+            if name == "bare":
+                continue
+            label = "old" if name.startswith("old-") else "new"
+            which = f" ({label} tree)" if len(services) > 1 else ""
+            kind = name.removeprefix("old-")
+            kind = kind if kind == "rank" else f"multi-slot rank, {args.slots} slots"
+            print(
+                f"  {kind}{which}: {phase.rps:.0f} req/s (p50 {phase.p50_ms:.1f} ms, "
+                f"p99 {phase.p99_ms:.1f} ms), {phase.rps / bare_phase.rps:.1%} of bare{cpu_note(phase)}; "
+                f"statuses {phase.statuses}"
+            )
+            ok = ok and phase.non_2xx == 0
+    for label in services:
+        for kind, table in (("rank", "events"), ("multi-slot", "slot_events")):
+            name = kind if label == "new" else f"old-{kind}"
+            answered = sum(n for p in rounds if name in p for c, n in p[name].statuses.items() if c == "201")
+            if kind == "multi-slot" and not args.slots:
+                continue
+            which = f" ({label} tree)" if len(services) > 1 else ""
+            print(f"{kind} events logged{which}: {logged[label][table]} (the measured phases answered "
+                  f"{answered} with 201, plus the warm-ups')")  # fmt: skip
+            ok = ok and logged[label][table] >= answered
+    if args.spy is not None:
+        print(f"py-spy profiles (raw collapsed stacks) in {args.spy}")
     return 0 if ok else 1
+
+
+def cpu_note(phase: Phase) -> str:
+    """The server's CPU in the phase, as a share of a core and per request."""
+    if phase.server_cpu_pct is None or phase.rps <= 0:
+        return ""
+    per_request_us = 1e4 * phase.server_cpu_pct / phase.rps  # % of a core: 1e-2 s a second
+    return f", server CPU {phase.server_cpu_pct:.0f} % of a core, {per_request_us:.0f} us a request"
+
+
+def count_events(database: Path) -> dict[str, int]:
+    with sqlite3.connect(database) as conn:
+        return {
+            table: int(conn.execute(f"SELECT count(*) FROM personalizer_{table}").fetchone()[0])
+            for table in ("events", "slot_events")
+        }
 
 
 def in_process(concurrency: int, duration: float, profile: Path | None, slots: int = 0) -> int:
