@@ -22,8 +22,9 @@ API processes inserting the same id at once, and a batch's own duplicates keep t
 from __future__ import annotations
 
 import json
+import os
 import threading
-import uuid
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
@@ -101,7 +102,7 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
     excluded = set(request.excluded)
     return PreparedRank(
         owner=owner,
-        event_id=request.event_id if request.event_id is not None else uuid.uuid4().hex,
+        event_id=request.event_id if request.event_id is not None else new_event_id(),
         ids=ids,
         allowed=np.array([i not in excluded for i in ids]),
         context=context,
@@ -114,6 +115,20 @@ def prepare(owner: str, request: RankRequest) -> PreparedRank:
             json_text(list(request.excluded)),
         ),
     )
+
+
+def new_event_id() -> str:
+    """A generated eventId: 32 hex characters, a UUID of version 7 (RFC 9562): the time in
+    milliseconds, its fraction to 1/4096 (the standard's method 3), then 62 random bits.
+
+    In time order because a rank's event is keyed by (loop_id, event_id): random ids (version 4, as
+    before) put each new event at a random place of the key's index, which dirtied a page of it an
+    event; the INSERT of the benchmark's batch of 16 events cost 27-36 us an event against 10 in
+    time order (same rows, fresh SQLite files). The draw (`learning.event_draw`) hashes the id, so
+    its order does not show in the rankings; an eventId given by the client is kept as it is."""
+    ms, ns = divmod(time.time_ns(), 1_000_000)
+    value = (ms << 80) | (0x7 << 76) | ((ns * 4096 // 1_000_000) << 64) | (0b10 << 62)
+    return f"{value | int.from_bytes(os.urandom(8)) >> 2:032x}"
 
 
 def json_bytes(value: Any) -> bytes | None:

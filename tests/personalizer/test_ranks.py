@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import random
+import re
+import time
+import uuid
 from typing import Any
 
 import httpx
@@ -257,6 +260,29 @@ def test_many_concurrent_ranks_each_answered_event_is_logged_exactly_once(
         event = events[body["eventId"]]
         assert event.ranking == body["ranking"]
         assert event.actions[event.chosen]["id"] == body["rewardActionId"]
+
+
+def test_generated_event_ids_are_uuids_of_version_7_in_the_order_they_were_made(
+    client: TestClient, loops: Personalizer
+) -> None:
+    """A rank without an eventId gets 32 hex characters, a time-ordered UUID (the events' key index
+    is then written at its end, not at random places), each later one greater, whether made in one
+    millisecond or across several; an eventId given is kept as it is."""
+    made = [ranks.new_event_id() for _ in range(2_000)]
+    assert made == sorted(made) and len(set(made)) == len(made)
+    answered = []
+    for _ in range(3):
+        answered.append(client.post(f"{BASE}/rank", json=rank_body()).json()["eventId"])
+        time.sleep(0.002)
+    assert answered == sorted(answered)
+    for event_id in (*made[:3], *answered):
+        assert re.fullmatch("[0-9a-f]{32}", event_id)
+        assert (uuid.UUID(event_id).version, uuid.UUID(event_id).variant) == (7, uuid.RFC_4122)
+        assert abs((uuid.UUID(event_id).int >> 80) - time.time() * 1000) < 60_000  # its time, in ms
+    assert client.post(f"{BASE}/rank", json=rank_body(eventId="mine")).json()["eventId"] == "mine"
+    with loops.sessions() as session:
+        logged = sorted(session.scalars(select(PersonalizerEvent.event_id)))
+    assert logged == sorted([*answered, "mine"])
 
 
 def test_the_synchronous_rank_and_the_route_serve_the_same_event_alike(

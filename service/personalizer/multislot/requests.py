@@ -13,7 +13,6 @@ The rules (the reference's, `MultiSlotRankRequest` and `SlotRequest`; 400 `Inval
 
 from __future__ import annotations
 
-import uuid
 from dataclasses import dataclass
 from typing import Any
 
@@ -106,7 +105,7 @@ def prepare(owner: str, request: MultiSlotRequest) -> PreparedSlots:
         raise invalid_rank(f"features could not be read: {exc}.") from None
     return PreparedSlots(
         owner=owner,
-        event_id=request.event_id if request.event_id is not None else uuid.uuid4().hex,
+        event_id=request.event_id if request.event_id is not None else ranks.new_event_id(),
         ids=ids,
         context=context,
         actions=actions,
