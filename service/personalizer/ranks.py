@@ -41,7 +41,6 @@ from service.personalizer import learning
 from service.personalizer import theta as theta_store
 from service.personalizer.errors import INTERNAL, PersonalizerError, bad_request
 from service.personalizer.learning import LoopMaths
-from service.rl import ranking
 from service.rl.hashing import ActionSide, FeatureError, Featurizer, HashedFeatures, SparseRows, flatten
 from service.rl.policy import BoolArray, FloatArray
 from service.writes.operation import Answer, Outcome, Write
@@ -288,9 +287,12 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
     for owner, members in by_loop.items():
         loop = loops[owner]
         featurizer = loop.maths.featurizer
-        # Each rank's phi scored as soon as it is made, while its arrays (100 KB for the benchmark's
-        # 10 actions) are still in the CPU's cache: phi of a whole batch then scores was slower.
-        scores = [ranking.scores(loop.theta, _phi(featurizer, ranks[i])) for i in members]
+        # Each rank scored on its own, phi's products summed as they are made (scores_with), while
+        # its arrays (100 KB for the benchmark's 10 actions) are in the CPU's cache: phi of a whole
+        # batch then scores was slower, and so was making each rank's phi then its dot.
+        scores = [
+            featurizer.scores_with(loop.theta, ranks[i].context, _side(featurizer, ranks[i])) for i in members
+        ]
         served_all = learning.serve_scores(
             loop.maths, scores, [ranks[i].allowed for i in members], loop.learning_mode,
             [ranks[i].event_id for i in members],
@@ -318,7 +320,11 @@ def write_ranks(ranks: Sequence[PreparedRank], sql: WriteSql) -> list[RankWritte
 
 def _phi(featurizer: Featurizer, rank: PreparedRank) -> SparseRows:
     """``phi(context, a)`` of the rank's actions, their side kept for the action sets seen last."""
-    return phi_of(featurizer, rank.context, rank.actions, rank.ids, rank.actions_text)
+    return featurizer.rows_with(rank.context, _side(featurizer, rank))
+
+
+def _side(featurizer: Featurizer, rank: PreparedRank) -> ActionSide:
+    return side_of(featurizer, rank.context.shape, rank.actions, rank.ids, rank.actions_text)
 
 
 def phi_of(
@@ -330,12 +336,22 @@ def phi_of(
 ) -> SparseRows:
     """``phi(context, a)`` of `actions`, their side kept by their JSON text (`actions_text`; None:
     not kept) for the action sets seen last."""
+    return featurizer.rows_with(context, side_of(featurizer, context.shape, actions, ids, actions_text))
+
+
+def side_of(
+    featurizer: Featurizer,
+    context_shape: tuple[tuple[str, int], ...],
+    actions: Sequence[HashedFeatures],
+    ids: Sequence[str],
+    actions_text: bytes | None,
+) -> ActionSide:
+    """The actions' side of phi (Featurizer.action_side), kept by their JSON text (`actions_text`;
+    None: not kept) for the action sets seen last."""
     if actions_text is None:
-        side = featurizer.action_side(context.shape, actions, ids)
-    else:
-        key = (featurizer, context.shape, tuple(ids), actions_text)
-        side = _SIDES.get(key, lambda: featurizer.action_side(context.shape, actions, ids))
-    return featurizer.rows_with(context, side)
+        return featurizer.action_side(context_shape, actions, ids)
+    key = (featurizer, context_shape, tuple(ids), actions_text)
+    return _SIDES.get(key, lambda: featurizer.action_side(context_shape, actions, ids))
 
 
 Kept = TypeVar("Kept")

@@ -284,6 +284,31 @@ class Featurizer:
             starts=side.starts,
         )
 
+    def scores_with(
+        self, theta: NDArray[np.float64], context: HashedFeatures, side: ActionSide
+    ) -> NDArray[np.float64]:
+        """``rows_with(context, side).dot(theta)``, the same numbers to the bit (the same products
+        in the same order), without making the rows: for a caller that needs only the scores (a
+        rank's serving, service/personalizer/ranks.py). Gathers by `np.take` and one product in
+        place: 16 us against 22 for the rows then their dot at the Personalizer benchmark's 4,410
+        entries (best of 40 runs each, alternated)."""
+        if context.shape != side.context_shape:
+            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
+        context_i = self._cut(np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME))
+        context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        values = side.values * context_v.take(side.context)
+        products = theta.take(side.hashes ^ context_i.take(side.context))
+        products *= values
+        starts = side.starts[:-1]
+        filled = side.starts[1:] > starts
+        if filled.all():
+            out: NDArray[np.float64] = np.add.reduceat(products, starts)
+            return out
+        out = np.zeros(starts.shape[0])  # as SparseRows.dot: an empty row scores 0
+        if filled.any():
+            out[filled] = np.add.reduceat(products, starts[filled])
+        return out
+
     def rows_many(self, contexts: Sequence[HashedFeatures], sides: Sequence[ActionSide]) -> SparseRows:
         """`rows_with` of several requests at once, their rows stacked in order (one numpy call per
         step for all of them, not per request: offline evaluation scores thousands of logged

@@ -247,6 +247,30 @@ def test_rows_many_stacks_the_rows_of_each_request_as_rows_with_makes_them() -> 
         featurizer.rows_many([HashedFeatures.of(flatten([{"q": {"z": 1.0, "y": 2.0}}]))], sides[:1])
 
 
+def test_scores_with_are_the_dot_of_rows_with_bit_for_bit_empty_rows_included() -> None:
+    rng = random.Random(4)
+    for featurizer in (Featurizer(bits=12), Featurizer(bits=1, interactions=(), action_ids=False)):
+        theta = np.random.default_rng(1).normal(size=featurizer.dimension)
+        for _ in range(40):
+            context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
+            actions = [
+                HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
+                for _ in range(rng.randint(1, 6))
+            ]
+            side = featurizer.action_side(context.shape, actions, [f"a{k}" for k in range(len(actions))])
+            want = featurizer.rows_with(context, side).dot(theta)
+            assert featurizer.scores_with(theta, context, side).tolist() == want.tolist()
+    empty = Featurizer(bits=4, interactions=(), action_ids=False)
+    offered = [HashedFeatures.of(flatten({"a": {"f": 2.0}})), HashedFeatures.of([])]
+    side = empty.action_side((), offered, ["x", "y"])
+    theta = np.arange(16.0)
+    assert empty.scores_with(theta, HashedFeatures.of([]), side).tolist() == [
+        empty.rows_with(HashedFeatures.of([]), side).dot(theta)[0], 0.0
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match="context of shape"):
+        empty.scores_with(theta, HashedFeatures.of(flatten({"q": {"z": 1.0}})), side)
+
+
 def test_rows_alike_are_rows_many_of_requests_sharing_one_side_bit_for_bit() -> None:
     rng = random.Random(3)
     for interactions in ((("*", "*"),), (), (("u", "*"),)):
