@@ -162,7 +162,7 @@ def serve_scores(
     served: list[Served | None] = [None] * len(scores)
     groups: dict[tuple[int, int], list[int]] = {}
     for i, (z_i, ok) in enumerate(zip(scores, allowed, strict=True)):
-        groups.setdefault((int(z_i.shape[0]), int(ok.sum())), []).append(i)
+        groups.setdefault((int(z_i.shape[0]), int(np.count_nonzero(ok))), []).append(i)  # sum(): 1 us more
     for (k, k_allowed), members in groups.items():
         min_probability = ranking.shared_floor(maths.exploration, k_allowed)
         z = np.stack([scores[i] for i in members])
@@ -181,14 +181,16 @@ def serve_scores(
         # ties (the baseline's zeros) broken by the policy's own preference, then by request order.
         index = np.broadcast_to(np.arange(k), shown.shape)
         order = np.lexsort((index, -policy, -shown, ~mask, index != chosen[:, None]), axis=-1)
-        for row, i in enumerate(members):
+        # Python numbers of the whole group at once (a tolist an array, not one conversion a value)
+        chosen_l, probability_l, choices_l = chosen.tolist(), probability.tolist(), policy_choices.tolist()
+        for row, (i, order_row) in enumerate(zip(members, order.tolist(), strict=True)):
             served[i] = Served(
                 probabilities=shown[row],
-                chosen=int(chosen[row]),
-                probability=float(probability[row]),
-                policy_choice=int(policy_choices[row]),
+                chosen=chosen_l[row],
+                probability=probability_l[row],
+                policy_choice=choices_l[row],
                 min_probability=min_probability,
-                order=order[row].tolist(),
+                order=order_row,
             )
     return [s for s in served if s is not None]
 
