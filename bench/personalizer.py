@@ -18,6 +18,12 @@ answered rank must be durably there.
 the same 10 actions and context, 3 slots each with a feature of its own and its own baseline),
 reported beside single-slot rank, its events counted as well (personalizer_slot_events).
 
+`--old-tree DIR` measures another checkout's service too (its own .venv, a fresh SQLite file of its
+own), its rank phase right after this checkout's in each of `--rounds` rounds, the first of the
+two alternating by round, after the round's bare phase; every phase prints the server's CPU, as a
+share of a core and per request (robust to the machine's load where rates are not). `--spy DIR`
+records each measured rank phase with py-spy (raw collapsed stacks, every thread).
+
 `--in-process` measures the service's own work instead: the ASGI application called directly by
 `--concurrency` tasks in this process (no HTTP, no client), printing ranks/s and the process's CPU
 time a rank; with `--profile FILE` under cProfile (stats written to FILE, the top printed).
