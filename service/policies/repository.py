@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
-from itertools import chain, repeat
+from itertools import repeat
 from typing import Any
 
 import orjson
@@ -75,7 +75,7 @@ class NewDecisions:
     """How its action was chosen ("sample" or "greedy"), for all or per decision."""
 
     def rows(self, now: Any) -> list[tuple[Any, ...]]:
-        """The rows, in the INSERT's column order (PostgreSQL's statement takes them so)."""
+        """The rows, in the INSERT's column order."""
         n = len(self.ids)
         active = [self.active] * n if isinstance(self.active, bool) else self.active
         modes = repeat(self.mode) if isinstance(self.mode, str) else self.mode
@@ -88,12 +88,60 @@ class NewDecisions:
         ))  # fmt: skip
 
 
-@lru_cache(maxsize=64)
-def _insert_decisions_sql(n: int) -> str:
-    """PostgreSQL: the text of an INSERT of `n` decisions (the sizes seen last are kept: a batch
-    repeats its size)."""
-    row = "(%s, %s, %s, CAST(%s AS JSON), CAST(%s AS JSON), CAST(%s AS JSON), %s, %s, %s, %s, %s, %s)"
-    return _DECISION_INSERT + "VALUES " + ", ".join([row] * n)
+@lru_cache(maxsize=16)
+def _insert_postgres_sql(allowed: bool, episodes: bool, active: bool | None, mode: bool) -> str:
+    """PostgreSQL: the text of an INSERT of a `NewDecisions` of any number of rows, its columns
+    bound as arrays (one parameter each, `_postgres_params`) and zipped back into rows by unnest:
+    %(policy)s, %(version)s, %(now)s and (when `mode`: one for all) %(mode)s once, a column all
+    NULL (allowed, episodes) or all active not bound at all.
+
+    A VALUES list bound 12 parameters a row, and psycopg's work adapting them was most of the
+    writer's CPU for a batch of decisions: 640 against 180 us for 16 rows (in process, the
+    statement alone), and one text for every batch size lets psycopg prepare it once."""
+    columns = ["d.id", "%(policy)s", "%(version)s", "CAST(d.state AS JSON)", "CAST(d.actions AS JSON)",
+               "NULL", "d.probability", "NULL", "NULL", "%(now)s" if active else "NULL", "%(now)s",
+               "%(mode)s"]  # fmt: skip
+    arrays = ["%(ids)s::text[]", "%(states)s::text[]", "%(actions)s::text[]", "%(probabilities)s::float8[]"]
+    names = ["id", "state", "actions", "probability"]
+    if allowed:
+        columns[5] = "CAST(d.allowed AS JSON)"
+        arrays.append("%(allowed)s::text[]")
+        names.append("allowed")
+    if episodes:
+        columns[7], columns[8] = "d.episode_id", "d.step"
+        arrays += ["%(episode_ids)s::text[]", "%(steps)s::int[]"]
+        names += ["episode_id", "step"]
+    if active is None:  # given per row
+        columns[9] = "CASE WHEN d.active THEN %(now)s END"
+        arrays.append("%(active)s::bool[]")
+        names.append("active")
+    if not mode:  # given per row
+        columns[11] = "d.mode"
+        arrays.append("%(modes)s::text[]")
+        names.append("mode")
+    return (
+        _DECISION_INSERT + f"SELECT {', '.join(columns)} "
+        f"FROM unnest({', '.join(arrays)}) AS d({', '.join(names)})"
+    )
+
+
+def _postgres_params(block: NewDecisions, now: Any) -> dict[str, Any]:
+    """The parameters of `_insert_postgres_sql` for `block`."""
+    params: dict[str, Any] = {
+        "policy": block.policy_id, "version": block.policy_version, "now": now, "ids": block.ids,
+        "states": block.states, "actions": block.actions, "probabilities": block.probabilities,
+    }  # fmt: skip
+    if block.allowed is not None:
+        params["allowed"] = block.allowed
+    if block.episode_ids is not None and block.steps is not None:
+        params["episode_ids"], params["steps"] = block.episode_ids, block.steps
+    if not isinstance(block.active, bool):
+        params["active"] = block.active
+    if isinstance(block.mode, str):
+        params["mode"] = block.mode
+    else:
+        params["modes"] = block.mode
+    return params
 
 
 @lru_cache(maxsize=64)
@@ -220,17 +268,18 @@ def write_policies(
 
 
 def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], now: datetime) -> None:
-    """The decisions of `blocks`, created at `now`: a multi-row INSERT per block and per
-    `INSERT_ROWS` rows (executemany stepped the statement once a row)."""
+    """The decisions of `blocks`, created at `now`: one INSERT per block on PostgreSQL (its
+    columns as arrays), a multi-row INSERT per block and per `INSERT_ROWS` rows on SQLite
+    (executemany stepped the statement once a row)."""
     time = sql.time_param(now)
     for block in blocks:
-        if sql.postgres:
-            rows = block.rows(time)
-            for at in range(0, len(rows), INSERT_ROWS):
-                chunk = rows[at : at + INSERT_ROWS]
-                sql.cursor.execute(_insert_decisions_sql(len(chunk)), list(chain.from_iterable(chunk)))
-            continue
         active = block.active if isinstance(block.active, bool) else None
+        if sql.postgres:
+            text = _insert_postgres_sql(
+                block.allowed is not None, block.episode_ids is not None, active, isinstance(block.mode, str)
+            )
+            sql.cursor.execute(text, _postgres_params(block, time))
+            continue
         for at in range(0, len(block.ids), INSERT_ROWS):
             n = min(INSERT_ROWS, len(block.ids) - at)
             text = _insert_sqlite_sql(
@@ -270,7 +319,14 @@ def due_for_default(sql: WriteSql, now: datetime, limit: int) -> list[tuple[str,
 
 def log_rewards(sql: WriteSql, rows: list[tuple[str, str, int, float, str, Any]]) -> None:
     """(decision id, policy id, update_version, reward, source, rewarded_at) per reward."""
-    if rows:
+    if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
+        sql.cursor.execute(
+            "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
+            "SELECT * FROM unnest(%s::text[], %s::text[], %s::int[], %s::float8[], %s::text[], "
+            "%s::timestamptz[])",
+            [list(column) for column in zip(*rows, strict=True)],
+        )
+    elif rows:
         m = sql.mark
         sql.cursor.executemany(
             "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
@@ -282,7 +338,16 @@ def log_rewards(sql: WriteSql, rows: list[tuple[str, str, int, float, str, Any]]
 def mark_rewarded(sql: WriteSql, rows: list[tuple[float, str, Any, int | None, str]]) -> None:
     """(reward, source, rewarded_at, update_version, id) per decision (version None: a reward
     kept on an episode's step, whose update is the episode's)."""
-    if rows:
+    if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
+        sql.cursor.execute(
+            "UPDATE decisions AS d SET reward = u.reward, reward_source = u.source, "
+            "rewarded_at = u.rewarded_at, update_version = u.version "
+            "FROM unnest(%s::float8[], %s::text[], %s::timestamptz[], %s::int[], %s::text[]) "
+            "AS u(reward, source, rewarded_at, version, id) "
+            "WHERE d.id = u.id AND d.reward IS NULL",
+            [list(column) for column in zip(*rows, strict=True)],
+        )
+    elif rows:
         m = sql.mark
         sql.cursor.executemany(
             f"UPDATE decisions SET reward = {m}, reward_source = {m}, rewarded_at = {m}, "
