@@ -97,27 +97,29 @@ def _insert_postgres_sql(allowed: bool, episodes: bool, active: bool | None, mod
 
     A VALUES list bound 12 parameters a row, and psycopg's work adapting them was most of the
     writer's CPU for a batch of decisions: 640 against 180 us for 16 rows (in process, the
-    statement alone), and one text for every batch size lets psycopg prepare it once."""
+    statement alone), and one text for every batch size lets psycopg prepare it once. The arrays
+    go in binary (``%b``): psycopg's text form quotes each element through a regular expression (103-138
+    against 76-82 us for the statement of 16 rows)."""
     columns = ["d.id", "%(policy)s", "%(version)s", "CAST(d.state AS JSON)", "CAST(d.actions AS JSON)",
                "NULL", "d.probability", "NULL", "NULL", "%(now)s" if active else "NULL", "%(now)s",
                "%(mode)s"]  # fmt: skip
-    arrays = ["%(ids)s::text[]", "%(states)s::text[]", "%(actions)s::text[]", "%(probabilities)s::float8[]"]
+    arrays = ["%(ids)b::text[]", "%(states)b::text[]", "%(actions)b::text[]", "%(probabilities)b::float8[]"]
     names = ["id", "state", "actions", "probability"]
     if allowed:
         columns[5] = "CAST(d.allowed AS JSON)"
-        arrays.append("%(allowed)s::text[]")
+        arrays.append("%(allowed)b::text[]")
         names.append("allowed")
     if episodes:
         columns[7], columns[8] = "d.episode_id", "d.step"
-        arrays += ["%(episode_ids)s::text[]", "%(steps)s::int[]"]
+        arrays += ["%(episode_ids)b::text[]", "%(steps)b::int[]"]
         names += ["episode_id", "step"]
     if active is None:  # given per row
         columns[9] = "CASE WHEN d.active THEN %(now)s END"
-        arrays.append("%(active)s::bool[]")
+        arrays.append("%(active)b::bool[]")
         names.append("active")
     if not mode:  # given per row
         columns[11] = "d.mode"
-        arrays.append("%(modes)s::text[]")
+        arrays.append("%(modes)b::text[]")
         names.append("mode")
     return (
         _DECISION_INSERT + f"SELECT {', '.join(columns)} "
@@ -317,35 +319,33 @@ def due_for_default(sql: WriteSql, now: datetime, limit: int) -> list[tuple[str,
     return due
 
 
-def log_rewards(sql: WriteSql, rows: list[tuple[str, str, int, float, str, Any]]) -> None:
-    """(decision id, policy id, update_version, reward, source, rewarded_at) per reward."""
+def log_rewards(sql: WriteSql, rows: list[tuple[str, str, int, float, str]], rewarded_at: Any) -> None:
+    """(decision id, policy id, update_version, reward, source) per reward, all at `rewarded_at`."""
     if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
         sql.cursor.execute(
             "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
-            "SELECT * FROM unnest(%s::text[], %s::text[], %s::int[], %s::float8[], %s::text[], "
-            "%s::timestamptz[])",
-            [list(column) for column in zip(*rows, strict=True)],
+            "SELECT u.*, %s FROM unnest(%b::text[], %b::text[], %b::int[], %b::float8[], %b::text[]) AS u",
+            [rewarded_at, *(list(column) for column in zip(*rows, strict=True))],
         )
     elif rows:
         m = sql.mark
         sql.cursor.executemany(
             "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
             f"VALUES ({m}, {m}, {m}, {m}, {m}, {m})",
-            rows,
+            [(*row, rewarded_at) for row in rows],
         )
 
 
-def mark_rewarded(sql: WriteSql, rows: list[tuple[float, str, Any, int | None, str]]) -> None:
-    """(reward, source, rewarded_at, update_version, id) per decision (version None: a reward
-    kept on an episode's step, whose update is the episode's)."""
+def mark_rewarded(sql: WriteSql, rows: list[tuple[float, str, int | None, str]], rewarded_at: Any) -> None:
+    """(reward, source, update_version, id) per decision, all rewarded at `rewarded_at` (version
+    None: a reward kept on an episode's step, whose update is the episode's)."""
     if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
         sql.cursor.execute(
             "UPDATE decisions AS d SET reward = u.reward, reward_source = u.source, "
-            "rewarded_at = u.rewarded_at, update_version = u.version "
-            "FROM unnest(%s::float8[], %s::text[], %s::timestamptz[], %s::int[], %s::text[]) "
-            "AS u(reward, source, rewarded_at, version, id) "
+            "rewarded_at = %s, update_version = u.version "
+            "FROM unnest(%b::float8[], %b::text[], %b::int[], %b::text[]) AS u(reward, source, version, id) "
             "WHERE d.id = u.id AND d.reward IS NULL",
-            [list(column) for column in zip(*rows, strict=True)],
+            [rewarded_at, *(list(column) for column in zip(*rows, strict=True))],
         )
     elif rows:
         m = sql.mark
@@ -353,7 +353,7 @@ def mark_rewarded(sql: WriteSql, rows: list[tuple[float, str, Any, int | None, s
             f"UPDATE decisions SET reward = {m}, reward_source = {m}, rewarded_at = {m}, "
             f"update_version = {m} "
             f"WHERE id = {m} AND reward IS NULL",
-            rows,
+            [(reward, source, rewarded_at, version, d) for reward, source, version, d in rows],
         )
 
 

@@ -279,13 +279,15 @@ class UnitOfWork:
         repo.insert_decisions(self.sql, self.new_decisions, self.now)
         repo.mark_rewarded(
             self.sql,
-            [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()],
+            [(reward, source, version, d) for d, (reward, source, version) in self.rewarded.items()],
+            now,
         )
         repo.log_rewards(
             self.sql,
-            [(d, self.decisions[d]["policy_id"], version, reward, source, now)
+            [(d, self.decisions[d]["policy_id"], version, reward, source)
              for d, (reward, source, version) in self.rewarded.items() if version is not None]
-            + [(*row[:5], now) for row in self.logged]
+            + [(d, p, version, r, source) for d, p, version, r, source, _ in self.logged],
+            now,
         )  # fmt: skip
         write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
         kept = KeptArrays.of(self.sql)
