@@ -258,15 +258,19 @@ def write_policies(
 ) -> None:
     """(theta, baseline_value, reward_model_weights, learner_state, version, client rewards
     added, default rewards added, updated_at, id) per policy."""
-    if rows:
-        m = sql.mark
-        sql.cursor.executemany(
-            f"UPDATE policies SET theta = {m}, baseline_value = {m}, reward_model_weights = {m}, "
-            f"learner_state = {m}, version = {m}, "
-            f"client_rewards = client_rewards + {m}, default_rewards = default_rewards + {m}, "
-            f"updated_at = {m} WHERE id = {m}",
-            rows,
-        )
+    m = sql.mark
+    text = (
+        f"UPDATE policies SET theta = {m}, baseline_value = {m}, reward_model_weights = {m}, "
+        f"learner_state = {m}, version = {m}, "
+        f"client_rewards = client_rewards + {m}, default_rewards = default_rewards + {m}, "
+        f"updated_at = {m} WHERE id = {m}"
+    )
+    if len(rows) == 1:
+        # The usual batch's one policy: on PostgreSQL, psycopg's executemany enters a pipeline of
+        # its own for it, with a round trip and more of the driver's work than one statement.
+        sql.cursor.execute(text, rows[0])
+    elif rows:
+        sql.cursor.executemany(text, rows)
 
 
 def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], now: datetime) -> None:

@@ -14,7 +14,7 @@ import sqlite3
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import ExitStack, contextmanager, suppress
+from contextlib import contextmanager, suppress
 from typing import Any, TypeVar
 
 from sqlalchemy import Engine
@@ -43,25 +43,13 @@ class WriterConnection:
 
     The writer is the hot path: holding its connection and driving the driver directly skips
     the pool checkout and SQLAlchemy's per-statement work. After any error the connection is
-    dropped and a fresh one is taken for the next batch.
-
-    PostgreSQL: the connection stays in psycopg's pipeline mode for as long as it is kept, so that
-    the client waits only where it needs an answer: for BEGIN (psycopg waits for it, to know the
-    transaction's state), for each statement whose rows are read, and once for the writes after the
-    last read, which are sent with COMMIT and answered with it. Outside the pipeline every write
-    and COMMIT waited for its own answer: a batch of decisions is three round trips instead of
-    four, one of rewards four instead of seven (docs/benchmarks.md, issue 24;
-    tests/policies/test_round_trips.py). An error of one of those writes is raised by `commit`
-    and nothing of the batch is committed (the server skips the rest of the pipeline, COMMIT
-    included, and the transaction is rolled back); a connection lost while they were under way
-    leaves the outcome unknown (CommitOutcomeUnknown), as a lost COMMIT always did."""
+    dropped and a fresh one is taken for the next batch."""
 
     def __init__(self, engine: Engine) -> None:
         self.engine = engine
         self.postgres = engine.dialect.name == "postgresql"
         self._raw: Any = None
         self._cursor: Any = None
-        self._pipeline = ExitStack()  # PostgreSQL: the pipeline mode of the kept connection
         self._busy_timeout_ms = 0  # SQLite: the pool's setting, restored whenever we wait for the lock
         self._cache_size = 0  # SQLite: the pool's page cache, restored when the connection goes back
         self.reused = False  # the transaction under way runs on a connection an earlier one used
@@ -73,9 +61,7 @@ class WriterConnection:
         self.reused = self._raw is not None
         if self._raw is None:
             self._raw = self.engine.raw_connection()
-            if self.postgres:
-                self._pipeline.enter_context(self._raw.driver_connection.pipeline())
-            else:
+            if not self.postgres:
                 # Ours waits for the write lock only in `begin`; `try_begin` must not wait at all.
                 cursor = self._raw.cursor()
                 self._busy_timeout_ms = int(cursor.execute("PRAGMA busy_timeout").fetchone()[0])
@@ -134,20 +120,14 @@ class WriterConnection:
         """Give the connection back; `dead` (the server closed it) discards it without the
         rollback the pool would try on it, and log as a failed reset."""
         raw, self._raw = self._raw, None
-        pipeline, self._pipeline = self._pipeline, ExitStack()
         self.kept.clear()  # a failed transaction may have changed what is kept, uncommitted
         if raw is not None and dead:
-            raw.invalidate()  # its pipeline is dropped with it: leaving it would wait on the dead socket
+            raw.invalidate()
         elif raw is not None:
             # End a transaction left open by an error; the connection is discarded either way, and
             # the error that got us here has been reported already.
             with suppress(Exception):
                 raw.rollback()
-            try:
-                pipeline.close()  # the pool must get it back out of pipeline mode
-            except Exception:
-                raw.invalidate()
-                return
             if not self.postgres:  # the connection goes back to the engine's pool as it came
                 with suppress(Exception):
                     cursor = raw.cursor()
@@ -190,10 +170,21 @@ class Transactions(ABC):
 
 
 class ThreadTransactions(Transactions):
-    """PostgreSQL: a statement waits for a network round trip, so the whole transaction runs in the
+    """PostgreSQL: each statement is a network round trip, so the whole transaction runs in the
     writer's thread (one hand-off per batch, not per request), and the event loop gathers the next
-    batch meanwhile; its connection's pipeline mode (WriterConnection) makes the round trips those
-    of the batch's reads, and one for its writes and COMMIT together."""
+    batch meanwhile.
+
+    psycopg's pipeline mode (the writes after a batch's SELECTs sent without waiting for each
+    other) was measured and not kept: a batch of decisions has one write after its SELECT, so
+    nothing to save, and it cost them a quarter of their rate (667 against 845 decisions/s, 528
+    against 407 us of CPU each); for rewards it was within the noise (bench/http.py --database
+    postgresql, docs/benchmarks.md, issue 24). Tried again with the connection kept in it and COMMIT
+    sent with the writes (decisions 3 round trips instead of 4, rewards 4 instead of 7; psycopg
+    waits for BEGIN alone even there): a transaction of 4 statements cost the driver 178-198
+    against 123-126 us of CPU and 669-840 against 485-504 us of wall time, in process, one thread:
+    its per-statement work (a poll and a generator step per statement, a flush per read) costs more
+    than the round trips it saves on the loopback. The batch's writes are one statement per table
+    instead (service/policies/repository.py)."""
 
     async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
         return await self.loop.run_in_executor(self.executor, self._run, work)

@@ -1,8 +1,8 @@
-"""PostgreSQL: the round trips of the writer's transactions. COMMIT travels with the batch's writes
-(the writer's connection stays in psycopg's pipeline mode, service/writes/transactions.py): a
-batch of decisions is three round trips (BEGIN, its SELECT, its INSERT with COMMIT) and a batch of
-rewards four (BEGIN, the decisions, the policies, the writes with COMMIT), whatever its size;
-outside the pipeline each write and COMMIT was one more.
+"""PostgreSQL: the round trips of the writer's transactions. A batch's writes of one table are one
+statement, whatever the batch's size (repository.py: its columns as arrays), so that a batch of
+decisions is four round trips (BEGIN, its SELECT, its INSERT, COMMIT) and a batch of rewards
+seven (BEGIN, the decisions, the policies, the policy's UPDATE, the decisions' UPDATE, the reward
+log, COMMIT); psycopg's executemany of the policy and the rewards' rows made it ten.
 
 A round trip is counted where libpq's trace of the writer's connection shows the client asking
 for answers: a Sync or a Flush (extended protocol), or a simple Query (BEGIN, COMMIT sent alone)."""
@@ -41,7 +41,7 @@ def _round_trips(trace: str) -> list[int]:
     return per_transaction
 
 
-def test_a_batch_of_decisions_is_three_round_trips_and_a_batch_of_rewards_four(
+def test_a_batch_of_decisions_is_four_round_trips_and_a_batch_of_rewards_seven(
     database_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     if not database_url.startswith("postgresql"):
@@ -91,5 +91,5 @@ def test_a_batch_of_decisions_is_three_round_trips_and_a_batch_of_rewards_four(
     assert sizes == [1, 1, 5, 5]
     # Decisions, rewards, decisions, rewards: each batch's round trips, whatever its size (the first
     # batch reads the policy's arrays too: the writer keeps them for the next ones).
-    assert _round_trips(trace_path.read_text()) == [4, 4, 3, 4]
+    assert _round_trips(trace_path.read_text()) == [5, 7, 4, 7]
     assert decisions_of(database_url, policy_id) == 6
