@@ -323,41 +323,56 @@ def due_for_default(sql: WriteSql, now: datetime, limit: int) -> list[tuple[str,
     return due
 
 
-def log_rewards(sql: WriteSql, rows: list[tuple[str, str, int, float, str]], rewarded_at: Any) -> None:
-    """(decision id, policy id, update_version, reward, source) per reward, all at `rewarded_at`."""
-    if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
-        sql.cursor.execute(
-            "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
-            "SELECT u.*, %s FROM unnest(%b::text[], %b::text[], %b::int[], %b::float8[], %b::text[]) AS u",
-            [rewarded_at, *(list(column) for column in zip(*rows, strict=True))],
+_MARK_POSTGRES = (
+    "UPDATE decisions AS d SET reward = u.reward, reward_source = u.source, rewarded_at = %(at)s, "
+    "update_version = u.version FROM unnest(%(rewards)b::float8[], %(sources)b::text[], "
+    "%(versions)b::int[], %(ids)b::text[]) AS u(reward, source, version, id) "
+    "WHERE d.id = u.id AND d.reward IS NULL"
+)
+_LOG_POSTGRES = (
+    "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
+    "SELECT u.*, %(at)s FROM unnest(%(log_ids)b::text[], %(log_policies)b::text[], "
+    "%(log_versions)b::int[], %(log_rewards)b::float8[], %(log_sources)b::text[]) AS u"
+)
+
+
+def record_rewards(
+    sql: WriteSql,
+    marked: list[tuple[float, str, int | None, str]],
+    logged: list[tuple[str, str, int, float, str]],
+    rewarded_at: Any,
+) -> None:
+    """A batch's rewards at `rewarded_at`: `marked` on their decisions, (reward, source,
+    update_version, id) each (version None: a reward kept on an episode's step, whose update is
+    the episode's), and `logged` in the reward log, (decision id, policy id, update_version,
+    reward, source) each.
+
+    PostgreSQL: one statement (the UPDATE a data-modifying WITH of the INSERT, which PostgreSQL
+    runs once whether or not it is read), the columns as arrays (insert_decisions says why): a
+    round trip, where two `executemany` were two and more of the driver's work."""
+    if not marked and not logged:
+        return
+    if sql.postgres:
+        rewards, sources, versions, ids = ([list(c) for c in zip(*marked, strict=True)] if marked
+                                           else [[], [], [], []])  # fmt: skip
+        log = [list(c) for c in zip(*logged, strict=True)] if logged else [[], [], [], [], []]
+        params = {"at": rewarded_at, "rewards": rewards, "sources": sources, "versions": versions, "ids": ids}
+        log_names = ("log_ids", "log_policies", "log_versions", "log_rewards", "log_sources")
+        params.update(zip(log_names, log, strict=True))
+        sql.cursor.execute(f"WITH marked AS ({_MARK_POSTGRES}) {_LOG_POSTGRES}", params)
+        return
+    m = sql.mark
+    if marked:
+        sql.cursor.executemany(
+            f"UPDATE decisions SET reward = {m}, reward_source = {m}, rewarded_at = {m}, "
+            f"update_version = {m} WHERE id = {m} AND reward IS NULL",
+            [(reward, source, rewarded_at, version, d) for reward, source, version, d in marked],
         )
-    elif rows:
-        m = sql.mark
+    if logged:
         sql.cursor.executemany(
             "INSERT INTO reward_log (id, policy_id, update_version, reward, source, rewarded_at) "
             f"VALUES ({m}, {m}, {m}, {m}, {m}, {m})",
-            [(*row, rewarded_at) for row in rows],
-        )
-
-
-def mark_rewarded(sql: WriteSql, rows: list[tuple[float, str, int | None, str]], rewarded_at: Any) -> None:
-    """(reward, source, update_version, id) per decision, all rewarded at `rewarded_at` (version
-    None: a reward kept on an episode's step, whose update is the episode's)."""
-    if rows and sql.postgres:  # one statement, its columns as arrays (insert_decisions says why)
-        sql.cursor.execute(
-            "UPDATE decisions AS d SET reward = u.reward, reward_source = u.source, "
-            "rewarded_at = %s, update_version = u.version "
-            "FROM unnest(%b::float8[], %b::text[], %b::int[], %b::text[]) AS u(reward, source, version, id) "
-            "WHERE d.id = u.id AND d.reward IS NULL",
-            [rewarded_at, *(list(column) for column in zip(*rows, strict=True))],
-        )
-    elif rows:
-        m = sql.mark
-        sql.cursor.executemany(
-            f"UPDATE decisions SET reward = {m}, reward_source = {m}, rewarded_at = {m}, "
-            f"update_version = {m} "
-            f"WHERE id = {m} AND reward IS NULL",
-            [(reward, source, rewarded_at, version, d) for reward, source, version, d in rows],
+            [(*row, rewarded_at) for row in logged],
         )
 
 

@@ -277,13 +277,9 @@ class UnitOfWork:
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
         repo.insert_decisions(self.sql, self.new_decisions, self.now)
-        repo.mark_rewarded(
+        repo.record_rewards(
             self.sql,
             [(reward, source, version, d) for d, (reward, source, version) in self.rewarded.items()],
-            now,
-        )
-        repo.log_rewards(
-            self.sql,
             [(d, self.decisions[d]["policy_id"], version, reward, source)
              for d, (reward, source, version) in self.rewarded.items() if version is not None]
             + [(d, p, version, r, source) for d, p, version, r, source, _ in self.logged],

@@ -1,8 +1,9 @@
-"""PostgreSQL: the round trips of the writer's transactions. A batch's writes of one table are one
-statement, whatever the batch's size (repository.py: its columns as arrays), so that a batch of
-decisions is four round trips (BEGIN, its SELECT, its INSERT, COMMIT) and a batch of rewards
-seven (BEGIN, the decisions, the policies, the policy's UPDATE, the decisions' UPDATE, the reward
-log, COMMIT); psycopg's executemany of the policy and the rewards' rows made it ten.
+"""PostgreSQL: the round trips of the writer's transactions. A batch's writes are one statement per
+table whatever the batch's size (repository.py: their columns as arrays; a reward's decisions and
+reward log together), so that a batch of decisions is four round trips (BEGIN, its SELECT, its
+INSERT, COMMIT) and a batch of rewards six (BEGIN, the decisions, the policies, the policy's
+UPDATE, the rewards' one statement, COMMIT); psycopg's executemany of the policy and of the
+rewards' rows made it ten.
 
 A round trip is counted where libpq's trace of the writer's connection shows the client asking
 for answers: a Sync or a Flush (extended protocol), or a simple Query (BEGIN, COMMIT sent alone)."""
@@ -41,7 +42,7 @@ def _round_trips(trace: str) -> list[int]:
     return per_transaction
 
 
-def test_a_batch_of_decisions_is_four_round_trips_and_a_batch_of_rewards_seven(
+def test_a_batch_of_decisions_is_four_round_trips_and_a_batch_of_rewards_six(
     database_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     if not database_url.startswith("postgresql"):
@@ -91,5 +92,5 @@ def test_a_batch_of_decisions_is_four_round_trips_and_a_batch_of_rewards_seven(
     assert sizes == [1, 1, 5, 5]
     # Decisions, rewards, decisions, rewards: each batch's round trips, whatever its size (the first
     # batch reads the policy's arrays too: the writer keeps them for the next ones).
-    assert _round_trips(trace_path.read_text()) == [5, 7, 4, 7]
+    assert _round_trips(trace_path.read_text()) == [5, 6, 4, 6]
     assert decisions_of(database_url, policy_id) == 6
