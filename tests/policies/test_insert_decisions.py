@@ -2,7 +2,8 @@
 
 On SQLite the statement binds the shared policy, version and time once and the NULLs of a
 column given for some rows only as sentinels (repository._insert_sqlite_sql); on PostgreSQL it
-binds `NewDecisions.rows` as they are. Both must store exactly those rows."""
+binds each column as one array (repository._insert_postgres_sql). Both must store exactly the
+rows `NewDecisions.rows` gives."""
 
 from __future__ import annotations
 
