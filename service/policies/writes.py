@@ -277,15 +277,13 @@ class UnitOfWork:
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
         repo.insert_decisions(self.sql, self.new_decisions, self.now)
-        repo.mark_rewarded(
+        repo.record_rewards(
             self.sql,
-            [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()],
-        )
-        repo.log_rewards(
-            self.sql,
-            [(d, self.decisions[d]["policy_id"], version, reward, source, now)
+            [(reward, source, version, d) for d, (reward, source, version) in self.rewarded.items()],
+            [(d, self.decisions[d]["policy_id"], version, reward, source)
              for d, (reward, source, version) in self.rewarded.items() if version is not None]
-            + [(*row[:5], now) for row in self.logged]
+            + [(d, p, version, r, source) for d, p, version, r, source, _ in self.logged],
+            now,
         )  # fmt: skip
         write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])
         kept = KeptArrays.of(self.sql)

@@ -178,7 +178,13 @@ class ThreadTransactions(Transactions):
     other) was measured and not kept: a batch of decisions has one write after its SELECT, so
     nothing to save, and it cost them a quarter of their rate (667 against 845 decisions/s, 528
     against 407 us of CPU each); for rewards it was within the noise (bench/http.py --database
-    postgresql, docs/benchmarks.md, issue 24)."""
+    postgresql, docs/benchmarks.md, issue 24). Tried again with the connection kept in it and COMMIT
+    sent with the writes (decisions 3 round trips instead of 4, rewards 4 instead of 7; psycopg
+    waits for BEGIN alone even there): a transaction of 4 statements cost the driver 178-198
+    against 123-126 us of CPU and 669-840 against 485-504 us of wall time, in process, one thread:
+    its per-statement work (a poll and a generator step per statement, a flush per read) costs more
+    than the round trips it saves on the loopback. The batch's writes are one statement per table
+    instead (service/policies/repository.py)."""
 
     async def run(self, work: Work[T], *, more_waiting: Callable[[], bool]) -> T:
         return await self.loop.run_in_executor(self.executor, self._run, work)
