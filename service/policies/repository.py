@@ -170,6 +170,20 @@ def load_policies(sql: WriteSql, policy_ids: Sequence[str]) -> list[dict[str, An
     return out
 
 
+_CHANGE_MARK = "SELECT (SELECT data_version FROM pragma_data_version), total_changes()"
+
+
+def change_mark(sql: WriteSql) -> tuple[int, int]:
+    """SQLite: two counters of the connection, the same at two moments only if no row of the
+    database changed in between: `data_version` moves when another connection commits, and
+    `total_changes()` counts every row this connection inserted, updated or deleted (rolled back
+    or not). One statement, against the SELECT of the policies' rows and their decoding it spares a
+    batch (`UnitOfWork.load_policies`)."""
+    sql.cursor.execute(_CHANGE_MARK)
+    version, changes = sql.cursor.fetchone()
+    return int(version), int(changes)
+
+
 def load_policy_arrays(sql: WriteSql, policy_ids: Sequence[str]) -> dict[str, tuple[bytes | None, ...]]:
     """`POLICY_ARRAYS` of policies whose rows `load_policies` read (and locked) in this transaction."""
     ids = sorted(set(policy_ids))
@@ -219,10 +233,10 @@ def write_policies(
         )
 
 
-def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], now: datetime) -> None:
-    """The decisions of `blocks`, created at `now`: a multi-row INSERT per block and per
-    `INSERT_ROWS` rows (executemany stepped the statement once a row)."""
-    time = sql.time_param(now)
+def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], time: Any) -> None:
+    """The decisions of `blocks`, created at `time` (`sql.time_param` of it: the transaction's
+    time, converted once a batch): a multi-row INSERT per block and per `INSERT_ROWS` rows
+    (executemany stepped the statement once a row)."""
     for block in blocks:
         if sql.postgres:
             rows = block.rows(time)

@@ -175,17 +175,26 @@ def time_ordered_id() -> str:
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
-BULK_IDS = 8
+BULK_IDS = 12
+_V7 = 0x7 << 76 | 0x2 << 62  # the version and variant bits of time_ordered_id
 
 
 def time_ordered_ids(n: int) -> list[str]:
     """`n` ids of `time_ordered_id`'s form and millisecond, made in bulk (a batch decision makes up
     to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer): the
     bytes set with numpy, their hex digits from one `bytes.hex`, placed around the dashes with
-    numpy, and the ids cut from one text at a separator. Below `BULK_IDS` ids one at a time are
-    cheaper (numpy's work costs some 35 us whatever n: measured, the two break even at 8)."""
+    numpy, and the ids cut from one text at a separator. Below `BULK_IDS` (the single decisions
+    of a batch, often 8 to 16) numpy's work, some 30 us whatever n, costs more than formatting
+    each id, its random bits cut from one `os.urandom` (a system call per id was 2 us of its
+    3: measured, 10 ids in 22 us against 32 in bulk and 39 one `time_ordered_id` at a time)."""
     if n < BULK_IDS:
-        return [time_ordered_id() for _ in range(n)]
+        head = (time.time_ns() // 1_000_000) << 80 | _V7
+        bits, out = os.urandom(10 * n), []
+        for at in range(0, 10 * n, 10):
+            rand = int.from_bytes(bits[at : at + 10], "big")
+            h = f"{head | (rand >> 68) << 64 | (rand & 0x3FFF_FFFF_FFFF_FFFF):032x}"
+            out.append(f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}")
+        return out
     raw = bytearray(os.urandom(16 * n))
     view = np.frombuffer(raw, dtype=np.uint8).reshape(n, 16)
     view[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
@@ -213,7 +222,8 @@ class UnitOfWork:
         self.episodes: dict[str, dict[str, Any]] = {}
         self.changed_episodes: set[str] = set()
         self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
-        self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
+        self.now = utcnow()  # the transaction's time
+        self.stamp = sql.time_param(self.now)  # ...as a statement's parameter (its text, on SQLite)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
         self.rows: dict[str, dict[str, Any]] = {}  # each policy's columns but its arrays, as read
 
@@ -241,8 +251,10 @@ class UnitOfWork:
         """The policies, their arrays from what the writer's connection kept where the row is
         unchanged since (`KeptArrays`), else read; the policy itself kept where every column read
         is as it was (`KeptArrays.live`)."""
-        rows = repo.load_policies(self.sql, policy_ids)
         kept = KeptArrays.of(self.sql)
+        if self._kept_as_they_are(kept, policy_ids):
+            return
+        rows = repo.load_policies(self.sql, policy_ids)
         self.keys = {row["id"]: KeptArrays.key(row) for row in rows}
         found = {row["id"]: kept.get(row["id"], self.keys[row["id"]]) for row in rows}
         missing = [policy_id for policy_id, arrays in found.items() if arrays is None]
@@ -258,6 +270,28 @@ class UnitOfWork:
             row.update(zip(repo.POLICY_ARRAYS, arrays, strict=True))
             self.policies[row["id"]] = LivePolicy.from_row(row)
 
+    def _kept_as_they_are(self, kept: KeptArrays, policy_ids: list[str]) -> bool:
+        """SQLite: take the kept policies without reading their rows when no row of the database
+        changed since the last transaction of this connection that kept them (`KeptArrays.mark`):
+        nothing but this connection writes between its transactions, and what it writes is counted.
+        (PostgreSQL's SELECT also locks the rows: it is always made.)"""
+        if self.sql.postgres:
+            return False
+        mark = repo.change_mark(self.sql)
+        if mark != kept.mark or any(p not in kept.live for p in policy_ids):
+            return False
+        for policy_id in policy_ids:
+            columns, live = kept.live[policy_id]
+            key = KeptArrays.key(columns)
+            if kept.get(policy_id, key) is None:  # the arrays were dropped (the kept numbers' bound)
+                return False
+            self.keys[policy_id], self.rows[policy_id] = key, columns
+        for policy_id in policy_ids:
+            live = kept.live[policy_id][1]
+            live.dirty = False  # written by the transaction that kept it
+            self.policies[policy_id] = live
+        return True
+
     def policy(self, policy_id: str) -> LivePolicy:
         policy = self.policies.get(policy_id)
         if policy is None:
@@ -265,7 +299,7 @@ class UnitOfWork:
         return policy
 
     def flush(self) -> None:
-        now = self.sql.time_param(self.now)
+        now = self.stamp
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         repo.write_policies(
@@ -276,7 +310,7 @@ class UnitOfWork:
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        repo.insert_decisions(self.sql, self.new_decisions, self.now)
+        repo.insert_decisions(self.sql, self.new_decisions, now)
         repo.mark_rewarded(
             self.sql,
             [(reward, source, now, version, d) for d, (reward, source, version) in self.rewarded.items()],
@@ -300,6 +334,8 @@ class UnitOfWork:
                 written = {"version": p.version, "updated_at": now, "baseline_value": p.baseline_value}
                 columns = {**columns, **written}
             kept.live[p.id] = (columns, p)
+        if not self.sql.postgres:  # the last write of this transaction's policies is above
+            kept.mark = repo.change_mark(self.sql)
 
 
 class KeptArrays:
@@ -327,6 +363,9 @@ class KeptArrays:
         # decision costs (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped
         # with it.
         self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
+        # SQLite: `repository.change_mark` at the end of the last transaction that kept policies,
+        # whose rows a batch that finds the same mark needs not read again (UnitOfWork.load_policies).
+        self.mark: tuple[int, int] | None = None
 
     def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
         """The kept policy of `row` if every column of `row` (all but the arrays) is as it was."""
@@ -534,7 +573,9 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
         ok, prs, actions, joint = policy.decide(states, greedy, rng, masks)
-        rows = _Rows()
+        # The recorded decisions' ids made together (time_ordered_ids: in bulk from BULK_IDS on).
+        recorded = sum(1 for i, fine in zip(valid, ok, strict=True) if fine and ops[i].record)
+        rows = _Rows(ids=time_ordered_ids(recorded)) if recorded else _Rows()
         row = 0
         for i, mask, fine in zip(valid, masks, ok, strict=True):
             if not fine:
@@ -542,8 +583,8 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
                 continue
             outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row], rows)
             row += 1
-        if rows.ids:
-            uow.new_decisions.append(rows.block(policy))
+        if rows.taken:
+            uow.new_decisions.append(rows.block(policy, uow.sql))
     return _every(outcomes)
 
 
@@ -557,27 +598,39 @@ def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
 
 @dataclass(slots=True)
 class _Rows:
-    """The recorded single decisions of one policy in a transaction, gathered into one insert."""
+    """The recorded single decisions of one policy in a transaction, gathered into one insert.
+
+    `ids` are made for all of them beforehand, and taken in turn (`taken`); the states, actions
+    and masks are kept as given and written as JSON together (`block`: one encoding of each column,
+    not two per decision)."""
 
     ids: list[str] = field(default_factory=list)
-    states: list[str] = field(default_factory=list)
-    actions: list[str] = field(default_factory=list)
+    taken: int = 0
+    states: list[list[float]] = field(default_factory=list)
+    actions: list[list[int]] = field(default_factory=list)
     probabilities: list[float] = field(default_factory=list)
-    allowed: list[str | None] = field(default_factory=list)
+    allowed: list[Mask] = field(default_factory=list)
     episode_ids: list[str | None] = field(default_factory=list)
     steps: list[int | None] = field(default_factory=list)
     active: list[bool] = field(default_factory=list)
     modes: list[str] = field(default_factory=list)
 
-    def block(self, policy: LivePolicy) -> NewDecisions:
+    def take_id(self) -> str:
+        decision_id = self.ids[self.taken]
+        self.taken += 1
+        return decision_id
+
+    def block(self, policy: LivePolicy, sql: WriteSql) -> NewDecisions:
         """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound,
         nor one of a single value per row (bound once)."""
         active = self.active[0] if len(set(self.active)) == 1 else self.active
         mode = self.modes[0] if len(set(self.modes)) == 1 else self.modes
         stepped = any(e is not None for e in self.episode_ids)
+        masked = any(a is not None for a in self.allowed)
+        allowed = [None if m is None else sql.json_param(m) for m in self.allowed] if masked else None
         return NewDecisions(
-            policy.id, policy.version, self.ids, self.states, self.actions, self.probabilities,
-            allowed=self.allowed if any(a is not None for a in self.allowed) else None,
+            policy.id, policy.version, self.ids[: self.taken], json_texts(self.states),
+            json_texts(self.actions), self.probabilities, allowed=allowed,
             episode_ids=self.episode_ids if stepped else None, steps=self.steps if stepped else None,
             active=active, mode=mode,
         )  # fmt: skip
@@ -589,7 +642,7 @@ def _record(
 ) -> DecisionMade:  # fmt: skip
     decision_id = step = None
     if op.record:
-        decision_id = time_ordered_id()
+        decision_id = rows.take_id()
         if op.episode_id is not None:  # a step: no reward window, so never active (episodes.py)
             step = join(uow, op.episode_id, uow.now)
             uow.decisions[decision_id] = {
@@ -597,12 +650,11 @@ def _record(
                 "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
                 "step": step,
             }  # fmt: skip
-        rows.ids.append(decision_id)
-        rows.states.append(uow.sql.json_param(op.state))
-        rows.actions.append(uow.sql.json_param(chosen))
+        rows.states.append(op.state)
+        rows.actions.append(chosen)
         rows.probabilities.append(1.0 if op.greedy else pr_a)  # the propensity: a greedy action was certain
         rows.modes.append(mode_of(op.greedy))
-        rows.allowed.append(None if mask is None else uow.sql.json_param(mask))
+        rows.allowed.append(mask)
         rows.episode_ids.append(op.episode_id)
         rows.steps.append(step)
         rows.active.append(op.activate and op.episode_id is None)

@@ -7,7 +7,7 @@ import uuid
 
 import pytest
 
-from service.policies.writes import time_ordered_id, time_ordered_ids
+from service.policies.writes import BULK_IDS, time_ordered_id, time_ordered_ids
 
 
 def test_decision_ids_are_canonical_uuid7_in_time_order() -> None:
@@ -24,12 +24,14 @@ def test_decision_ids_are_canonical_uuid7_in_time_order() -> None:
     assert stamps == sorted(stamps)  # ids made later sort later, to the millisecond
 
 
-def test_a_batchs_ids_have_the_same_form_as_one_at_a_time() -> None:
-    """time_ordered_ids (numpy, for batch decisions) is time_ordered_id's layout, n at once."""
+@pytest.mark.parametrize("n", [1, BULK_IDS - 1, BULK_IDS, 1024])
+def test_a_batchs_ids_have_the_same_form_as_one_at_a_time(n: int) -> None:
+    """time_ordered_ids (numpy for a batch decision's many, formatted one by one below BULK_IDS:
+    a batch's single decisions) is time_ordered_id's layout, n at once."""
     before_ms = time.time_ns() // 1_000_000
-    ids = time_ordered_ids(1024)
+    ids = time_ordered_ids(n)
     after_ms = time.time_ns() // 1_000_000
-    assert len(ids) == 1024 and len(set(ids)) == 1024
+    assert len(ids) == n and len(set(ids)) == n
     for text in ids:
         parsed = uuid.UUID(text)
         assert str(parsed) == text
@@ -38,7 +40,14 @@ def test_a_batchs_ids_have_the_same_form_as_one_at_a_time() -> None:
     assert [len(p) for p in ids[0].split("-")] == [len(p) for p in time_ordered_id().split("-")]
 
 
-@pytest.mark.parametrize("make", [lambda n: [time_ordered_id() for _ in range(n)], time_ordered_ids])
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda n: [time_ordered_id() for _ in range(n)],
+        time_ordered_ids,
+        lambda n: [i for _ in range(n // 4) for i in time_ordered_ids(4)],  # the small batches' loop
+    ],
+)
 def test_the_random_bits_vary(make: object) -> None:
     """74 random bits: in a thousand ids made in the same milliseconds, every bit position flips."""
     values = [uuid.UUID(t).int for t in make(1000)]  # type: ignore[operator]

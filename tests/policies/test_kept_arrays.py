@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.policies.writes import KeptArrays
+from service.policies.writes import Decide, DecisionMade, KeptArrays, apply_batch
 from service.writes.sql import WriteSql
 from service.writes.transactions import WRITER_CACHE_SIZE, WriterConnection
 
@@ -123,3 +123,43 @@ def test_the_kept_policy_is_used_only_for_the_same_columns_and_dropped_with_its_
     assert kept.live_policy({**row, "min_probability": 0.1}) is None
     kept.put("p", (2, "u", None, "none"), (np.zeros((2, 3)), None, None))  # the row written again
     assert kept.live_policy(dict(row)) is None
+
+
+def test_a_batch_reads_no_policy_row_when_no_row_changed_since_the_last(client: TestClient) -> None:
+    """SQLite: a batch of the connection that kept a policy reads its row again only when a row of
+    the database changed since (KeptArrays.mark): another connection's commit, or another write of
+    this one; what it then reads is what it decides with."""
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    if engine.dialect.name != "sqlite":
+        pytest.skip("SQLite's change counters; PostgreSQL's SELECT also locks the row")
+    policy = make(client, init={"seed": 3})
+    connection = WriterConnection(engine)
+    rng = np.random.default_rng(0)
+
+    def batch() -> tuple[list[str], list[float]]:
+        sql = connection.begin()
+        statements: list[str] = []
+        sql.cursor.connection.set_trace_callback(statements.append)
+        try:
+            [made] = apply_batch([Decide(policy, STATE, greedy=True, record=True)], sql, rng)
+        finally:
+            sql.cursor.connection.set_trace_callback(None)
+        connection.commit()
+        assert isinstance(made, DecisionMade)
+        return [s for s in statements if "FROM policies" in s], made.heads[0].probabilities
+
+    try:
+        assert batch()[0]  # the first: read
+        reads, before = batch()
+        assert not reads and min(before) < 0.25  # nothing changed: the kept policy as it is
+        assert client.patch(f"/v1/policies/{policy}", json={"min_probability": 0.33}).status_code == 200
+        reads, after = batch()
+        assert reads and min(after) >= 0.33 - 1e-12  # another connection's write
+        assert not batch()[0]
+        sql = connection.begin()  # this connection's own write, outside the policies' batches
+        sql.cursor.execute("UPDATE policies SET min_probability = 0.3 WHERE id = ?", (policy,))
+        connection.commit()
+        reads, after = batch()
+        assert reads and 0.3 - 1e-12 <= min(after) < 0.33 - 1e-12
+    finally:
+        connection.close()
