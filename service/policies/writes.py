@@ -583,7 +583,7 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
                 continue
             outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row], rows)
             row += 1
-        if rows.taken:
+        if rows.made:
             uow.new_decisions.append(rows.block(policy, uow.sql))
     return _every(outcomes)
 
@@ -600,39 +600,34 @@ def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
 class _Rows:
     """The recorded single decisions of one policy in a transaction, gathered into one insert.
 
-    `ids` are made for all of them beforehand, and taken in turn (`taken`); the states, actions
-    and masks are kept as given and written as JSON together (`block`: one encoding of each column,
-    not two per decision)."""
+    `ids` are made for all of them beforehand; each decision recorded is one tuple of `made` (its
+    `Decide`, actions, joint probability, mask and step), which `block` turns into columns, the
+    states and actions written as JSON in one encoding each (two encodings and nine appends per
+    decision were a third of the single decisions' time in the writer, maths aside)."""
 
     ids: list[str] = field(default_factory=list)
-    taken: int = 0
-    states: list[list[float]] = field(default_factory=list)
-    actions: list[list[int]] = field(default_factory=list)
-    probabilities: list[float] = field(default_factory=list)
-    allowed: list[Mask] = field(default_factory=list)
-    episode_ids: list[str | None] = field(default_factory=list)
-    steps: list[int | None] = field(default_factory=list)
-    active: list[bool] = field(default_factory=list)
-    modes: list[str] = field(default_factory=list)
-
-    def take_id(self) -> str:
-        decision_id = self.ids[self.taken]
-        self.taken += 1
-        return decision_id
+    made: list[tuple[Decide, list[int], float, Mask, int | None]] = field(default_factory=list)
 
     def block(self, policy: LivePolicy, sql: WriteSql) -> NewDecisions:
         """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound,
         nor one of a single value per row (bound once)."""
-        active = self.active[0] if len(set(self.active)) == 1 else self.active
-        mode = self.modes[0] if len(set(self.modes)) == 1 else self.modes
-        stepped = any(e is not None for e in self.episode_ids)
-        masked = any(a is not None for a in self.allowed)
-        allowed = [None if m is None else sql.json_param(m) for m in self.allowed] if masked else None
+        made = self.made
+        ops = [m[0] for m in made]
+        # the propensity: the joint probability when sampled, 1 when greedy (a certain action)
+        probabilities = [1.0 if op.greedy else m[2] for op, m in zip(ops, made, strict=True)]
+        # a step has no reward window (episodes.py); the others' starts now unless deferred
+        active_rows = [op.activate and op.episode_id is None for op in ops]
+        modes = [mode_of(op.greedy) for op in ops]
+        active = active_rows[0] if len(set(active_rows)) == 1 else active_rows
+        mode = modes[0] if len(set(modes)) == 1 else modes
+        stepped = any(op.episode_id is not None for op in ops)
+        masked = any(m[3] is not None for m in made)
+        allowed = [None if m[3] is None else sql.json_param(m[3]) for m in made] if masked else None
         return NewDecisions(
-            policy.id, policy.version, self.ids[: self.taken], json_texts(self.states),
-            json_texts(self.actions), self.probabilities, allowed=allowed,
-            episode_ids=self.episode_ids if stepped else None, steps=self.steps if stepped else None,
-            active=active, mode=mode,
+            policy.id, policy.version, self.ids[: len(made)], json_texts([op.state for op in ops]),
+            json_texts([m[1] for m in made]), probabilities, allowed=allowed,
+            episode_ids=[op.episode_id for op in ops] if stepped else None,
+            steps=[m[4] for m in made] if stepped else None, active=active, mode=mode,
         )  # fmt: skip
 
 
@@ -642,7 +637,7 @@ def _record(
 ) -> DecisionMade:  # fmt: skip
     decision_id = step = None
     if op.record:
-        decision_id = rows.take_id()
+        decision_id = rows.ids[len(rows.made)]
         if op.episode_id is not None:  # a step: no reward window, so never active (episodes.py)
             step = join(uow, op.episode_id, uow.now)
             uow.decisions[decision_id] = {
@@ -650,14 +645,7 @@ def _record(
                 "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
                 "step": step,
             }  # fmt: skip
-        rows.states.append(op.state)
-        rows.actions.append(chosen)
-        rows.probabilities.append(1.0 if op.greedy else pr_a)  # the propensity: a greedy action was certain
-        rows.modes.append(mode_of(op.greedy))
-        rows.allowed.append(mask)
-        rows.episode_ids.append(op.episode_id)
-        rows.steps.append(step)
-        rows.active.append(op.activate and op.episode_id is None)
+        rows.made.append((op, chosen, pr_a, mask, step))
     heads = [
         HeadChoice(h["name"], a, h["actions"][a], pr)
         for h, a, pr in zip(policy.heads, chosen, prs, strict=True)
