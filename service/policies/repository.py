@@ -170,18 +170,18 @@ def load_policies(sql: WriteSql, policy_ids: Sequence[str]) -> list[dict[str, An
     return out
 
 
-_CHANGE_MARK = "SELECT (SELECT data_version FROM pragma_data_version), total_changes()"
+def data_version(sql: WriteSql) -> int:
+    """SQLite: the connection's `data_version`, which moves when another connection commits (never
+    during a transaction of this one: it holds the write lock from its BEGIN IMMEDIATE)."""
+    sql.cursor.execute("PRAGMA data_version")
+    return int(sql.cursor.fetchone()[0])
 
 
-def change_mark(sql: WriteSql) -> tuple[int, int]:
-    """SQLite: two counters of the connection, the same at two moments only if no row of the
-    database changed in between: `data_version` moves when another connection commits, and
-    `total_changes()` counts every row this connection inserted, updated or deleted (rolled back
-    or not). One statement, against the SELECT of the policies' rows and their decoding it spares a
-    batch (`UnitOfWork.load_policies`)."""
-    sql.cursor.execute(_CHANGE_MARK)
-    version, changes = sql.cursor.fetchone()
-    return int(version), int(changes)
+def total_changes(sql: WriteSql) -> int:
+    """SQLite: the rows this connection inserted, updated or deleted since it opened, rolled back or
+    not (the driver's counter: no statement). With `data_version`, the same pair at two moments means
+    that no row of the database changed in between (`UnitOfWork.load_policies`)."""
+    return int(sql.cursor.connection.total_changes)
 
 
 def load_policy_arrays(sql: WriteSql, policy_ids: Sequence[str]) -> dict[str, tuple[bytes | None, ...]]:

@@ -226,6 +226,7 @@ class UnitOfWork:
         self.stamp = sql.time_param(self.now)  # ...as a statement's parameter (its text, on SQLite)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
         self.rows: dict[str, dict[str, Any]] = {}  # each policy's columns but its arrays, as read
+        self.data_version: int | None = None  # SQLite: repository.data_version, once policies are read
 
     def prefetch(
         self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
@@ -273,11 +274,12 @@ class UnitOfWork:
     def _kept_as_they_are(self, kept: KeptArrays, policy_ids: list[str]) -> bool:
         """SQLite: take the kept policies without reading their rows when no row of the database
         changed since the last transaction of this connection that kept them (`KeptArrays.mark`):
-        nothing but this connection writes between its transactions, and what it writes is counted.
+        another connection's commit moves `data_version`, any write of this one `total_changes`.
         (PostgreSQL's SELECT also locks the rows: it is always made.)"""
         if self.sql.postgres:
             return False
-        mark = repo.change_mark(self.sql)
+        self.data_version = repo.data_version(self.sql)
+        mark = (self.data_version, repo.total_changes(self.sql))
         if mark != kept.mark or any(p not in kept.live for p in policy_ids):
             return False
         for policy_id in policy_ids:
@@ -335,7 +337,8 @@ class UnitOfWork:
                 columns = {**columns, **written}
             kept.live[p.id] = (columns, p)
         if not self.sql.postgres:  # the last write of this transaction's policies is above
-            kept.mark = repo.change_mark(self.sql)
+            version = self.data_version  # as read at the start: nobody else commits meanwhile
+            kept.mark = None if version is None else (version, repo.total_changes(self.sql))
 
 
 class KeptArrays:
@@ -363,8 +366,9 @@ class KeptArrays:
         # decision costs (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped
         # with it.
         self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
-        # SQLite: `repository.change_mark` at the end of the last transaction that kept policies,
-        # whose rows a batch that finds the same mark needs not read again (UnitOfWork.load_policies).
+        # SQLite: (`repository.data_version`, `repository.total_changes`) at the end of the last
+        # transaction that kept policies, whose rows a batch that finds the same pair needs not read
+        # again (UnitOfWork.load_policies).
         self.mark: tuple[int, int] | None = None
 
     def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
