@@ -49,7 +49,7 @@ def wal_bytes_per_decision(revision: str, batch: int, blocks: int) -> float:
                 probabilities=[0.5] * batch,
             )
             conn.execute("BEGIN IMMEDIATE")
-            insert_decisions(sql, [block], datetime.now(UTC))
+            insert_decisions(sql, [block], sql.time_param(datetime.now(UTC)))
             conn.execute("COMMIT")
         written = wal.stat().st_size - start  # before closing: the last connection's close removes it
         conn.close()

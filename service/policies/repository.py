@@ -220,6 +220,20 @@ def load_policies(sql: WriteSql, policy_ids: Sequence[str]) -> list[dict[str, An
     return out
 
 
+def data_version(sql: WriteSql) -> int:
+    """SQLite: the connection's `data_version`, which moves when another connection commits (never
+    during a transaction of this one: it holds the write lock from its BEGIN IMMEDIATE)."""
+    sql.cursor.execute("PRAGMA data_version")
+    return int(sql.cursor.fetchone()[0])
+
+
+def total_changes(sql: WriteSql) -> int:
+    """SQLite: the rows this connection inserted, updated or deleted since it opened, rolled back or
+    not (the driver's counter: no statement). With `data_version`, the same pair at two moments means
+    that no row of the database changed in between (`UnitOfWork.load_policies`)."""
+    return int(sql.cursor.connection.total_changes)
+
+
 def load_policy_arrays(sql: WriteSql, policy_ids: Sequence[str]) -> dict[str, tuple[bytes | None, ...]]:
     """`POLICY_ARRAYS` of policies whose rows `load_policies` read (and locked) in this transaction."""
     ids = sorted(set(policy_ids))
@@ -273,11 +287,11 @@ def write_policies(
         sql.cursor.executemany(text, rows)
 
 
-def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], now: datetime) -> None:
-    """The decisions of `blocks`, created at `now`: one INSERT per block on PostgreSQL (its
-    columns as arrays), a multi-row INSERT per block and per `INSERT_ROWS` rows on SQLite
-    (executemany stepped the statement once a row)."""
-    time = sql.time_param(now)
+def insert_decisions(sql: WriteSql, blocks: Sequence[NewDecisions], time: Any) -> None:
+    """The decisions of `blocks`, created at `time` (`sql.time_param` of the transaction's time,
+    converted once a batch): one INSERT per block on PostgreSQL (its columns as arrays), a
+    multi-row INSERT per block and per `INSERT_ROWS` rows on SQLite (executemany stepped the
+    statement once a row)."""
     for block in blocks:
         active = block.active if isinstance(block.active, bool) else None
         if sql.postgres:

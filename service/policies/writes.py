@@ -175,17 +175,26 @@ def time_ordered_id() -> str:
     return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
-BULK_IDS = 8
+BULK_IDS = 12
+_V7 = 0x7 << 76 | 0x2 << 62  # the version and variant bits of time_ordered_id
 
 
 def time_ordered_ids(n: int) -> list[str]:
     """`n` ids of `time_ordered_id`'s form and millisecond, made in bulk (a batch decision makes up
     to PGS_MAX_BATCH of them: one at a time, they were a fifth of its time in the writer): the
     bytes set with numpy, their hex digits from one `bytes.hex`, placed around the dashes with
-    numpy, and the ids cut from one text at a separator. Below `BULK_IDS` ids one at a time are
-    cheaper (numpy's work costs some 35 us whatever n: measured, the two break even at 8)."""
+    numpy, and the ids cut from one text at a separator. Below `BULK_IDS` (the single decisions
+    of a batch, often 8 to 16) numpy's work, some 30 us whatever n, costs more than formatting
+    each id, its random bits cut from one `os.urandom` (a system call per id was 2 us of its
+    3: measured, 10 ids in 22 us against 32 in bulk and 39 one `time_ordered_id` at a time)."""
     if n < BULK_IDS:
-        return [time_ordered_id() for _ in range(n)]
+        head = (time.time_ns() // 1_000_000) << 80 | _V7
+        bits, out = os.urandom(10 * n), []
+        for at in range(0, 10 * n, 10):
+            rand = int.from_bytes(bits[at : at + 10], "big")
+            h = f"{head | (rand >> 68) << 64 | (rand & 0x3FFF_FFFF_FFFF_FFFF):032x}"
+            out.append(f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}")
+        return out
     raw = bytearray(os.urandom(16 * n))
     view = np.frombuffer(raw, dtype=np.uint8).reshape(n, 16)
     view[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
@@ -213,9 +222,11 @@ class UnitOfWork:
         self.episodes: dict[str, dict[str, Any]] = {}
         self.changed_episodes: set[str] = set()
         self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
-        self.now = utcnow()  # the transaction's time (sql.time_param(now) as a statement's parameter)
+        self.now = utcnow()  # the transaction's time
+        self.stamp = sql.time_param(self.now)  # ...as a statement's parameter (its text, on SQLite)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
         self.rows: dict[str, dict[str, Any]] = {}  # each policy's columns but its arrays, as read
+        self.data_version: int | None = None  # SQLite: repository.data_version, once policies are read
 
     def prefetch(
         self, decides: list[Decide | DecideMany], rewards: list[Reward], ends: Sequence[EndEpisode] = ()
@@ -241,8 +252,10 @@ class UnitOfWork:
         """The policies, their arrays from what the writer's connection kept where the row is
         unchanged since (`KeptArrays`), else read; the policy itself kept where every column read
         is as it was (`KeptArrays.live`)."""
-        rows = repo.load_policies(self.sql, policy_ids)
         kept = KeptArrays.of(self.sql)
+        if self._kept_as_they_are(kept, policy_ids):
+            return
+        rows = repo.load_policies(self.sql, policy_ids)
         self.keys = {row["id"]: KeptArrays.key(row) for row in rows}
         found = {row["id"]: kept.get(row["id"], self.keys[row["id"]]) for row in rows}
         missing = [policy_id for policy_id, arrays in found.items() if arrays is None]
@@ -258,6 +271,29 @@ class UnitOfWork:
             row.update(zip(repo.POLICY_ARRAYS, arrays, strict=True))
             self.policies[row["id"]] = LivePolicy.from_row(row)
 
+    def _kept_as_they_are(self, kept: KeptArrays, policy_ids: list[str]) -> bool:
+        """SQLite: take the kept policies without reading their rows when no row of the database
+        changed since the last transaction of this connection that kept them (`KeptArrays.mark`):
+        another connection's commit moves `data_version`, any write of this one `total_changes`.
+        (PostgreSQL's SELECT also locks the rows: it is always made.)"""
+        if self.sql.postgres:
+            return False
+        self.data_version = repo.data_version(self.sql)
+        mark = (self.data_version, repo.total_changes(self.sql))
+        if mark != kept.mark or any(p not in kept.live for p in policy_ids):
+            return False
+        for policy_id in policy_ids:
+            columns, live = kept.live[policy_id]
+            key = KeptArrays.key(columns)
+            if kept.get(policy_id, key) is None:  # the arrays were dropped (the kept numbers' bound)
+                return False
+            self.keys[policy_id], self.rows[policy_id] = key, columns
+        for policy_id in policy_ids:
+            live = kept.live[policy_id][1]
+            live.dirty = False  # written by the transaction that kept it
+            self.policies[policy_id] = live
+        return True
+
     def policy(self, policy_id: str) -> LivePolicy:
         policy = self.policies.get(policy_id)
         if policy is None:
@@ -265,7 +301,7 @@ class UnitOfWork:
         return policy
 
     def flush(self) -> None:
-        now = self.sql.time_param(self.now)
+        now = self.stamp
         by_source = Counter((self.decisions[d]["policy_id"], s) for d, (_, s, _) in self.rewarded.items())
         dirty = [p for p in self.policies.values() if p.dirty]
         repo.write_policies(
@@ -276,7 +312,7 @@ class UnitOfWork:
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip
-        repo.insert_decisions(self.sql, self.new_decisions, self.now)
+        repo.insert_decisions(self.sql, self.new_decisions, now)
         repo.record_rewards(
             self.sql,
             [(reward, source, version, d) for d, (reward, source, version) in self.rewarded.items()],
@@ -298,6 +334,9 @@ class UnitOfWork:
                 written = {"version": p.version, "updated_at": now, "baseline_value": p.baseline_value}
                 columns = {**columns, **written}
             kept.live[p.id] = (columns, p)
+        if not self.sql.postgres:  # the last write of this transaction's policies is above
+            version = self.data_version  # as read at the start: nobody else commits meanwhile
+            kept.mark = None if version is None else (version, repo.total_changes(self.sql))
 
 
 class KeptArrays:
@@ -325,6 +364,10 @@ class KeptArrays:
         # decision costs (docs/benchmarks.md, issue 24). Only beside its arrays' entry, so dropped
         # with it.
         self.live: dict[str, tuple[dict[str, Any], LivePolicy]] = {}
+        # SQLite: (`repository.data_version`, `repository.total_changes`) at the end of the last
+        # transaction that kept policies, whose rows a batch that finds the same pair needs not read
+        # again (UnitOfWork.load_policies).
+        self.mark: tuple[int, int] | None = None
 
     def live_policy(self, row: dict[str, Any]) -> LivePolicy | None:
         """The kept policy of `row` if every column of `row` (all but the arrays) is as it was."""
@@ -532,7 +575,9 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
     if valid:
         states, greedy = [ops[i].state for i in valid], [ops[i].greedy for i in valid]
         ok, prs, actions, joint = policy.decide(states, greedy, rng, masks)
-        rows = _Rows()
+        # The recorded decisions' ids made together (time_ordered_ids: in bulk from BULK_IDS on).
+        recorded = sum(1 for i, fine in zip(valid, ok, strict=True) if fine and ops[i].record)
+        rows = _Rows(ids=time_ordered_ids(recorded)) if recorded else _Rows()
         row = 0
         for i, mask, fine in zip(valid, masks, ok, strict=True):
             if not fine:
@@ -540,8 +585,8 @@ def decide_together(uow: UnitOfWork, ops: list[Decide], rng: np.random.Generator
                 continue
             outcomes[i] = _record(uow, policy, ops[i], mask, actions[row], prs[row], joint[row], rows)
             row += 1
-        if rows.ids:
-            uow.new_decisions.append(rows.block(policy))
+        if rows.made:
+            uow.new_decisions.append(rows.block(policy, uow.sql))
     return _every(outcomes)
 
 
@@ -555,29 +600,36 @@ def _every(outcomes: list[Outcome | None]) -> list[Outcome]:
 
 @dataclass(slots=True)
 class _Rows:
-    """The recorded single decisions of one policy in a transaction, gathered into one insert."""
+    """The recorded single decisions of one policy in a transaction, gathered into one insert.
+
+    `ids` are made for all of them beforehand; each decision recorded is one tuple of `made` (its
+    `Decide`, actions, joint probability, mask and step), which `block` turns into columns, the
+    states and actions written as JSON in one encoding each (two encodings and nine appends per
+    decision were a third of the single decisions' time in the writer, maths aside)."""
 
     ids: list[str] = field(default_factory=list)
-    states: list[str] = field(default_factory=list)
-    actions: list[str] = field(default_factory=list)
-    probabilities: list[float] = field(default_factory=list)
-    allowed: list[str | None] = field(default_factory=list)
-    episode_ids: list[str | None] = field(default_factory=list)
-    steps: list[int | None] = field(default_factory=list)
-    active: list[bool] = field(default_factory=list)
-    modes: list[str] = field(default_factory=list)
+    made: list[tuple[Decide, list[int], float, Mask, int | None]] = field(default_factory=list)
 
-    def block(self, policy: LivePolicy) -> NewDecisions:
+    def block(self, policy: LivePolicy, sql: WriteSql) -> NewDecisions:
         """The rows as one `NewDecisions`; a column of NULLs only (the usual case) is not bound,
         nor one of a single value per row (bound once)."""
-        active = self.active[0] if len(set(self.active)) == 1 else self.active
-        mode = self.modes[0] if len(set(self.modes)) == 1 else self.modes
-        stepped = any(e is not None for e in self.episode_ids)
+        made = self.made
+        ops = [m[0] for m in made]
+        # the propensity: the joint probability when sampled, 1 when greedy (a certain action)
+        probabilities = [1.0 if op.greedy else m[2] for op, m in zip(ops, made, strict=True)]
+        # a step has no reward window (episodes.py); the others' starts now unless deferred
+        active_rows = [op.activate and op.episode_id is None for op in ops]
+        modes = [mode_of(op.greedy) for op in ops]
+        active = active_rows[0] if len(set(active_rows)) == 1 else active_rows
+        mode = modes[0] if len(set(modes)) == 1 else modes
+        stepped = any(op.episode_id is not None for op in ops)
+        masked = any(m[3] is not None for m in made)
+        allowed = [None if m[3] is None else sql.json_param(m[3]) for m in made] if masked else None
         return NewDecisions(
-            policy.id, policy.version, self.ids, self.states, self.actions, self.probabilities,
-            allowed=self.allowed if any(a is not None for a in self.allowed) else None,
-            episode_ids=self.episode_ids if stepped else None, steps=self.steps if stepped else None,
-            active=active, mode=mode,
+            policy.id, policy.version, self.ids[: len(made)], json_texts([op.state for op in ops]),
+            json_texts([m[1] for m in made]), probabilities, allowed=allowed,
+            episode_ids=[op.episode_id for op in ops] if stepped else None,
+            steps=[m[4] for m in made] if stepped else None, active=active, mode=mode,
         )  # fmt: skip
 
 
@@ -587,7 +639,7 @@ def _record(
 ) -> DecisionMade:  # fmt: skip
     decision_id = step = None
     if op.record:
-        decision_id = time_ordered_id()
+        decision_id = rows.ids[len(rows.made)]
         if op.episode_id is not None:  # a step: no reward window, so never active (episodes.py)
             step = join(uow, op.episode_id, uow.now)
             uow.decisions[decision_id] = {
@@ -595,15 +647,7 @@ def _record(
                 "allowed": mask, "reward": None, "reward_source": None, "episode_id": op.episode_id,
                 "step": step,
             }  # fmt: skip
-        rows.ids.append(decision_id)
-        rows.states.append(uow.sql.json_param(op.state))
-        rows.actions.append(uow.sql.json_param(chosen))
-        rows.probabilities.append(1.0 if op.greedy else pr_a)  # the propensity: a greedy action was certain
-        rows.modes.append(mode_of(op.greedy))
-        rows.allowed.append(None if mask is None else uow.sql.json_param(mask))
-        rows.episode_ids.append(op.episode_id)
-        rows.steps.append(step)
-        rows.active.append(op.activate and op.episode_id is None)
+        rows.made.append((op, chosen, pr_a, mask, step))
     heads = [
         HeadChoice(h["name"], a, h["actions"][a], pr)
         for h, a, pr in zip(policy.heads, chosen, prs, strict=True)

@@ -83,7 +83,7 @@ def test_every_block_shape_is_stored_row_for_row(
     blocks = [_block(policy, n, shape, episodes), _block(policy, 3, "plain", episodes)]
     connection = WriterConnection(make_engine(database_url))
     with connection.transaction() as sql:
-        insert_decisions(sql, blocks, NOW)
+        insert_decisions(sql, blocks, sql.time_param(NOW))
     connection.close()
     for block in blocks:
         assert _stored(database_url, block.ids) == _as_given(block)
