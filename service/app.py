@@ -111,9 +111,6 @@ def create_app(settings: Settings | None = None, *, tune_gc: bool = False) -> Fa
     mount_dashboard(app)
     # Outermost last: ids, logs and metrics see every answer, 401s and 413s included.
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
-    # The fast routes' express door, outside the body limit: what the three layers inside it would
-    # pass on untouched (an unkeyed request within the limit) skips them (service/api/fast_routes.py).
-    add_fast_routes(app, policies_router, FAST_ROUTES, express_max_bytes=settings.max_body_bytes)
     if settings.auth == "required":
         app.add_middleware(ApiKeyAuth, lookup=KeyLookup(engine))
     app.add_middleware(ObserveRequests, retry_after=settings.retry_after_seconds)

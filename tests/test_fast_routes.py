@@ -17,8 +17,6 @@ from fastapi.testclient import TestClient
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.fast_routes import FastRoute, add_fast_routes
-from service.api.idempotency import Idempotency
-from service.api.limits import BodySizeLimit
 from service.app import create_app
 from service.config import Settings
 from service.errors import NotFound
@@ -245,43 +243,3 @@ def test_a_fast_route_whose_route_has_its_own_dependency_is_refused_at_start_up(
         add_fast_routes(FastAPI(), router, [FastRoute("/v1/things/{thing_id}", DecisionCreate, handler)])
     with pytest.raises(ValueError, match="without a FastAPI route"):
         add_fast_routes(FastAPI(), router, [FastRoute("/v1/other/{x}", DecisionCreate, handler)])
-
-
-def test_an_unkeyed_request_within_the_limit_takes_the_express_door_past_the_inner_layers(
-    settings: Settings, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """The express door (fast_routes.py) answers what the body limit, the Idempotency-Key layer
-    and the rank door would pass on untouched, without passing them; a keyed request, a chunked
-    one and one over the limit still go through them, and are answered as before."""
-    passed: list[str] = []
-    for layer in (BodySizeLimit, Idempotency):
-        inner = layer.__call__
-
-        async def counted(self: Any, scope: Scope, receive: Receive, send: Send, _inner: Any = inner) -> None:
-            if scope["type"] == "http":
-                passed.append(type(self).__name__)
-            await _inner(self, scope, receive, send)
-
-        monkeypatch.setattr(layer, "__call__", counted)
-    settings = settings.model_copy(update={"max_body_bytes": 1000})
-    with TestClient(create_app(settings)) as client:
-        policy = client.post("/v1/policies", json={"template": "hello_world"}).json()["id"]
-        url = f"/v1/policies/{policy}/decisions"
-        passed.clear()
-        r = client.post(url, content=b'{"state": [1]}', headers=JSON)
-        assert r.status_code == 201 and r.headers["x-request-id"], r.text
-        assert passed == []  # the express door
-        keyed = {**JSON, "Idempotency-Key": "k-1"}
-        first = client.post(url, content=b'{"state": [1]}', headers=keyed)
-        again = client.post(url, content=b'{"state": [1]}', headers=keyed)
-        assert first.status_code == again.status_code == 201
-        assert again.headers.get("idempotent-replayed") == "true" and again.json() == first.json()
-        assert passed == ["BodySizeLimit", "Idempotency"] * 2
-        passed.clear()
-        chunked = client.post(url, content=iter([b'{"state": ', b"[1]}"]), headers=JSON)
-        assert chunked.status_code == 201, chunked.text
-        assert passed == ["BodySizeLimit", "Idempotency"]
-        passed.clear()
-        large = client.post(url, content=b'{"state": [1]' + b" " * 1000 + b"}", headers=JSON)
-        assert large.status_code == 413 and large.headers["content-type"] == "application/problem+json"
-        assert passed == ["BodySizeLimit"]  # refused there, unread

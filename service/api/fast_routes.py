@@ -18,14 +18,6 @@ function. The fast door declines, and FastAPI answers, whatever is not the commo
 content type, an empty body, a body that is not JSON (FastAPI's parser names the position), a
 path parameter outside the id alphabet, and an application with dependency overrides (tests).
 tests/test_fast_routes.py compares the two doors' answers case by case.
-
-The same routes have an express door too (`add_fast_routes(..., express_max_bytes=...)`), right
-inside the authentication: it takes the requests that the middleware between would let through
-untouched (a declared Content-Length within the body limit, no Idempotency-Key: the body limit,
-the Idempotency-Key layer and the Personalizer's rank door pass those on as they are), so that an
-unkeyed decision or reward is one dispatch instead of four; any other request goes on through them
-to the inner door as before. (Each layer passed is a coroutine call and a look at the headers:
-some 0.5-1 us each, measured in process, against one pass over the headers here.)
 """
 
 from __future__ import annotations
@@ -43,7 +35,6 @@ from starlette.requests import Request
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.api.asgi import read_body, replay_body, route_path
-from service.api.idempotency import HEADER as IDEMPOTENCY_KEY
 from service.api.problems import domain_problem, validation_problem
 from service.errors import DomainError
 
@@ -73,12 +64,9 @@ class FastRoute:
 class FastRoutes:
     """ASGI middleware: the `FastRoute`s' common case (see the module), everything else to `app`."""
 
-    def __init__(
-        self, app: ASGIApp, routes: Sequence[tuple[FastRoute, APIRoute]], express_max_bytes: int | None = None
-    ) -> None:
+    def __init__(self, app: ASGIApp, routes: Sequence[tuple[FastRoute, APIRoute]]) -> None:
         self.app = app
         self.routes = [(route.pattern, route, api_route) for route, api_route in routes]
-        self.express_max_bytes = express_max_bytes  # the express door's (see the module); None: the inner
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] != "POST" or _has_other_dependencies(scope["app"]):
@@ -88,24 +76,9 @@ class FastRoutes:
         for pattern, route, api_route in self.routes:
             match = pattern.match(path)
             if match is not None:
-                if self.express_max_bytes is None or self._passes_through(scope["headers"]):
-                    await self._answer(route, api_route, match.groupdict(), scope, receive, send)
-                    return
-                break
+                await self._answer(route, api_route, match.groupdict(), scope, receive, send)
+                return
         await self.app(scope, receive, send)
-
-    def _passes_through(self, headers: Sequence[tuple[bytes, bytes]]) -> bool:
-        """Whether the middleware between the express door and the inner one would pass the
-        request on untouched: `BodySizeLimit` (the first Content-Length, digits within the limit)
-        and `Idempotency` (no Idempotency-Key). One pass over the headers, building nothing."""
-        declared = None
-        for name, value in headers:
-            if name == b"content-length":
-                if declared is None:
-                    declared = value
-            elif name == IDEMPOTENCY_KEY:
-                return False
-        return declared is not None and declared.isdigit() and int(declared) <= (self.express_max_bytes or 0)
 
     async def _answer(
         self, route: FastRoute, api_route: APIRoute, params: dict[str, str], scope: Scope, receive: Receive,
@@ -155,15 +128,11 @@ async def json_body(app: ASGIApp, scope: Scope, receive: Receive, send: Send) ->
     return data
 
 
-def add_fast_routes(
-    app: FastAPI, router: APIRouter, routes: Sequence[FastRoute], *, express_max_bytes: int | None = None
-) -> None:
+def add_fast_routes(app: FastAPI, router: APIRouter, routes: Sequence[FastRoute]) -> None:
     """Answer `routes` with `FastRoutes`; each must be a POST route of `router` (its other door),
     which `app` includes with no prefix or dependencies of the inclusion's own.
 
-    Call it before adding the application's own middleware, so that `FastRoutes` is inside them;
-    with `express_max_bytes` (the body limit), the express door: call it again right after adding
-    `BodySizeLimit`, which it and the layers it skips must be inside of (see the module)."""
+    Call it before adding the application's own middleware, so that `FastRoutes` is inside them."""
     api_routes = {r.path: r for r in router.routes if isinstance(r, APIRoute) and "POST" in (r.methods or ())}
     missing = [r.path for r in routes if r.path not in api_routes]
     if missing:
@@ -173,9 +142,7 @@ def add_fast_routes(
     guarded = [r.path for r in routes if router.dependencies or api_routes[r.path].dependencies]
     if guarded:
         raise ValueError(f"fast routes whose route or router has dependencies of its own: {guarded}")
-    app.add_middleware(
-        FastRoutes, routes=[(r, api_routes[r.path]) for r in routes], express_max_bytes=express_max_bytes
-    )
+    app.add_middleware(FastRoutes, routes=[(r, api_routes[r.path]) for r in routes])
 
 
 def _has_other_dependencies(app: FastAPI) -> bool:
