@@ -200,9 +200,18 @@ def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
     yield make
 
 
+_SETTINGS: dict[tuple[str, tuple[tuple[str, str], ...]], Settings] = {}  # the fixture's (below)
+
+
 @pytest.fixture
 def settings(database_url: str) -> Settings:
-    return Settings(database_url=database_url)
+    """The service's settings for the test's database, every other field from the environment
+    (PGS_*) or its default. Validated once per database URL and PGS_ environment (building them
+    took 1.7 ms a test, 2 % of the fast suite's CPU); each test gets a copy of its own."""
+    key = (database_url, tuple(sorted((k, v) for k, v in os.environ.items() if k.upper().startswith("PGS_"))))
+    if key not in _SETTINGS:
+        _SETTINGS[key] = Settings(database_url=database_url)
+    return _SETTINGS[key].model_copy()
 
 
 class SharedApps:
