@@ -248,15 +248,17 @@ class Personalizer:
             if loop.reward_aggregation == SUM:
                 if event.due_at is not None and now >= event.due_at:
                     return  # after its window: ignored
-                event.reward = (event.reward or 0.0) + value
+                total = (event.reward or 0.0) + value
             elif event.reward_count > 0:
                 return  # earliest: the first reward wins
             else:
-                event.reward = value
-            event.reward_count += 1
-            event.rewarded_at = now
+                total = value
+            # Learned before the event's columns change: the learning's locked read of the loop
+            # autoflushes the session, so an event changed before it was written twice (that flush's
+            # UPDATE, then the commit's). The learning reads none of these columns.
             if loop.reward_aggregation == EARLIEST and event.activated_at is not None:
                 apply_rewards(session, [(event, value, "client")], loop.id, learned)
+            event.reward, event.reward_count, event.rewarded_at = total, event.reward_count + 1, now
         learned.publish()
 
     def activate(self, owner: str, event_id: str) -> None:
@@ -266,10 +268,11 @@ class Personalizer:
             loop, event = locked_event(session, owner, PersonalizerEvent, event_id, "rank event")
             if event.activated_at is not None:
                 return
-            event.activated_at = utcnow()
-            event.due_at = event.activated_at + timedelta(seconds=loop.reward_wait_seconds)
+            now = utcnow()
+            # Learned before the event's columns change, as in `reward`.
             if loop.reward_aggregation == EARLIEST and event.reward_count > 0 and event.reward is not None:
                 apply_rewards(session, [(event, event.reward, "client")], loop.id, learned)
+            event.activated_at, event.due_at = now, now + timedelta(seconds=loop.reward_wait_seconds)
         learned.publish()
 
 
