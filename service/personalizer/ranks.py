@@ -354,6 +354,22 @@ def side_of(
     return _SIDES.get(key, lambda: featurizer.action_side(context_shape, actions, ids))
 
 
+def logged_rows(maths: LoopMaths, context: Any, actions: Sequence[dict[str, Any]]) -> SparseRows:
+    """``learning.rows_of(maths, context, actions)`` of a logged event (a reward's, an activation's,
+    a default reward's), its actions' half through the caches their rank filled (`offered` and
+    `side_of`, by the actions' JSON text): the rows are the same numbers (``rows`` is ``rows_with``
+    of ``action_side``), and a reward of an event whose actions were offered lately does not hash
+    them and lay out their side of phi again (that was a quarter of a reward's own CPU at the
+    benchmark's 10 actions of 20 features). The context is hashed as it comes: each event has its
+    own, and it would only push the actions' entries out of the caches."""
+    text = json_bytes(actions)
+    hashed_actions = offered(actions, text)
+    hashed_context = HashedFeatures.of(flatten(context))
+    ids = [str(a["id"]) for a in actions]
+    side = side_of(maths.featurizer, hashed_context.shape, hashed_actions, ids, text)
+    return maths.featurizer.rows_with(hashed_context, side)
+
+
 Kept = TypeVar("Kept")
 
 

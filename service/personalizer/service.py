@@ -374,7 +374,7 @@ def apply_rewards(
 
     def plan(maths: LoopMaths) -> list[Step | None]:
         return [
-            Step(learning.rows_of(maths, e.context, e.actions), learning.allowed_of(e.actions, e.excluded),
+            Step(ranks.logged_rows(maths, e.context, e.actions), learning.allowed_of(e.actions, e.excluded),
                  e.chosen, e.min_probability, value, f"event {e.event_id}")
             if e.learning_mode != learning.LOGGING_ONLY
             else None

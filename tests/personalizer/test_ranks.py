@@ -21,7 +21,7 @@ from service.app import create_app
 from service.config import Settings
 from service.personalizer import learning, ranks
 from service.personalizer.errors import PersonalizerError
-from service.personalizer.models import PersonalizerEvent
+from service.personalizer.models import ANONYMOUS_OWNER, PersonalizerEvent
 from service.personalizer.service import Personalizer
 from service.rl.hashing import FeatureError, HashedFeatures, flatten
 from service.writes.transactions import WriterConnection
@@ -103,6 +103,49 @@ def test_phi_from_the_kept_side_of_the_actions_is_phi_made_afresh() -> None:
             assert phi.indices.tolist() == fresh.indices.tolist()
             assert phi.values.tolist() == fresh.values.tolist()
             assert phi.starts.tolist() == fresh.starts.tolist()
+
+
+@pytest.mark.parametrize(
+    "actions",
+    [
+        rank_body()["actions"],
+        [{"id": "x", "features": [{"item": {"kind": "shoes", "price": 40}}, {"m": [1, 2.5]}]},
+         {"id": "7", "features": [{"item": {"price": 40.0}}, {"b": True, "c": False}]}],
+        [{"id": "n", "features": [{"u": {"n": None}}]}, {"id": "o", "features": [{"u": {"n": 1}}]}],
+        [{"id": "big", "features": [{"n": 2**70}]}],  # orjson cannot write it: not kept
+    ],
+)  # fmt: skip
+def test_a_logged_events_phi_through_the_rank_caches_is_phi_made_afresh(
+    actions: list[dict[str, Any]],
+) -> None:
+    for context in ([{"user": {"type": "a", "age": 3}}], [{"u": {"n": None}}, {"v": {"w": "x"}}]):
+        for _ in range(2):  # the second time, the actions' half comes from the caches
+            rows = ranks.logged_rows(MATHS, context, actions)
+            fresh = learning.rows_of(MATHS, context, actions)
+            assert rows.indices.tolist() == fresh.indices.tolist()
+            assert rows.values.tolist() == fresh.values.tolist()
+            assert rows.starts.tolist() == fresh.starts.tolist()
+
+
+def test_a_reward_of_an_event_whose_actions_were_offered_lately_does_not_hash_them_again(
+    loops: Personalizer, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    actions = [{"id": f"cached-{i}", "features": [{"item": {"rank": i, "kind": "logged"}}]} for i in range(4)]
+    context = [{"user": {"type": "a"}}]
+    request = ranks.RankRequest(context, actions, [], f"lately-{uuid.uuid4().hex}", False)
+    event_id = loops.rank(ANONYMOUS_OWNER, request).event_id  # its actions hashed and kept
+    version = loops.loop(ANONYMOUS_OWNER).version
+    read: list[Any] = []
+    original = HashedFeatures.of
+
+    def counted(features: Any) -> HashedFeatures:
+        read.append(features)
+        return original(features)
+
+    monkeypatch.setattr(HashedFeatures, "of", counted)  # the class's, wherever it is called from
+    loops.reward(ANONYMOUS_OWNER, event_id, 1.0)
+    assert loops.loop(ANONYMOUS_OWNER).version == version + 1  # learned from
+    assert len(read) == 1  # the context alone: the event's actions came from the rank's caches
 
 
 def _prepared(actions: list[dict[str, Any]]) -> ranks.PreparedRank:
