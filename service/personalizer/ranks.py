@@ -359,9 +359,9 @@ def logged_rows(maths: LoopMaths, context: Any, actions: Sequence[dict[str, Any]
     a default reward's), its actions' half through the caches their rank filled (`offered` and
     `side_of`, by the actions' JSON text): the rows are the same numbers (``rows`` is ``rows_with``
     of ``action_side``), and a reward of an event whose actions were offered lately does not hash
-    them and lay out their side of phi again (that was a quarter of a reward's own CPU at the
-    benchmark's 10 actions of 20 features). The context is hashed as it comes: each event has its
-    own, and it would only push the actions' entries out of the caches."""
+    them and lay out their side of phi again (432 against 75 us at the benchmark's 10 actions of 20
+    features, about a tenth of a reward's CPU). The context is hashed as it comes: each event has
+    its own, and it would only push the actions' entries out of the caches."""
     text = json_bytes(actions)
     hashed_actions = offered(actions, text)
     hashed_context = HashedFeatures.of(flatten(context))
