@@ -77,7 +77,7 @@ class UnitOfWork(Protocol):
     episodes: dict[str, dict[str, Any]]
     changed_episodes: set[str]
     rewarded: dict[str, tuple[float, str, int | None]]
-    logged: list[tuple[str, str, int, float, str, Any]]
+    logged: list[tuple[str, str, int, float, str]]  # (decision id, policy id, version, reward, source)
 
 
 def closed(episode: dict[str, Any]) -> Conflict:
@@ -179,7 +179,7 @@ def end_episode(uow: UnitOfWork, op: Ending, now: datetime) -> EpisodeEnded:
         for ended, _, ended_steps, ended_rewards in group:
             ended.update(status="applied", update_version=policy.version)
             uow.changed_episodes.add(ended["id"])
-            uow.logged += [(row["id"], policy.id, policy.version, r, "episode", now)
+            uow.logged += [(row["id"], policy.id, policy.version, r, "episode")
                            for row, r in zip(ended_steps, ended_rewards, strict=True)]  # fmt: skip
     return EpisodeEnded(dict(episode), policy.version)
 

@@ -11,7 +11,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from functools import lru_cache
-from itertools import repeat
 from typing import Any
 
 import orjson
@@ -73,19 +72,6 @@ class NewDecisions:
     """Whether its reward window starts now (activated_at = created_at), for all or per decision."""
     mode: str | list[str] = "sample"
     """How its action was chosen ("sample" or "greedy"), for all or per decision."""
-
-    def rows(self, now: Any) -> list[tuple[Any, ...]]:
-        """The rows, in the INSERT's column order."""
-        n = len(self.ids)
-        active = [self.active] * n if isinstance(self.active, bool) else self.active
-        modes = repeat(self.mode) if isinstance(self.mode, str) else self.mode
-        return list(zip(
-            self.ids, repeat(self.policy_id), repeat(self.policy_version), self.states, self.actions,
-            repeat(None) if self.allowed is None else self.allowed, self.probabilities,
-            repeat(None) if self.episode_ids is None else self.episode_ids,
-            repeat(None) if self.steps is None else self.steps, [now if a else None for a in active],
-            repeat(now), modes, strict=False,
-        ))  # fmt: skip
 
 
 @lru_cache(maxsize=16)

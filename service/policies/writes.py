@@ -162,21 +162,20 @@ def time_ordered_id() -> str:
     row on a random page of that index, so a batch of 16 decisions dirtied some 16 pages and
     every commit wrote and fsynced all of them (measured on a 32k-row table: COMMIT 0.8 ms; with
     these ids, which land at the index's right edge, 0.26 ms), and the gap grows with the table."""
-    rand = int.from_bytes(os.urandom(10), "big")  # 80 bits, of which 74 are used
-    value = (
-        (time.time_ns() // 1_000_000) << 80
-        | 0x7 << 76  # version 7
-        | (rand >> 68) << 64  # 12 random bits
-        | 0x2 << 62  # the RFC 4122 variant
-        | (rand & 0x3FFF_FFFF_FFFF_FFFF)  # 62 random bits
-    )
-    # The canonical text, formatted directly (uuid.UUID would cost twice as much per decision).
-    h = f"{value:032x}"
-    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+    return _v7_text((time.time_ns() // 1_000_000) << 80 | _V7, os.urandom(10))
 
 
 BULK_IDS = 12
-_V7 = 0x7 << 76 | 0x2 << 62  # the version and variant bits of time_ordered_id
+_V7 = 0x7 << 76 | 0x2 << 62  # the version 7 and the RFC 4122 variant
+
+
+def _v7_text(head: int, random: bytes) -> str:
+    """The id of `head` (the milliseconds, shifted, with `_V7`) and 10 `random` bytes (80 bits, of
+    which 74 are used: 12 after the version, 62 after the variant), as canonical text, formatted
+    directly (uuid.UUID would cost twice as much per decision)."""
+    rand = int.from_bytes(random, "big")
+    h = f"{head | (rand >> 68) << 64 | (rand & 0x3FFF_FFFF_FFFF_FFFF):032x}"
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
 
 
 def time_ordered_ids(n: int) -> list[str]:
@@ -188,13 +187,8 @@ def time_ordered_ids(n: int) -> list[str]:
     each id, its random bits cut from one `os.urandom` (a system call per id was 2 us of its
     3: measured, 10 ids in 22 us against 32 in bulk and 39 one `time_ordered_id` at a time)."""
     if n < BULK_IDS:
-        head = (time.time_ns() // 1_000_000) << 80 | _V7
-        bits, out = os.urandom(10 * n), []
-        for at in range(0, 10 * n, 10):
-            rand = int.from_bytes(bits[at : at + 10], "big")
-            h = f"{head | (rand >> 68) << 64 | (rand & 0x3FFF_FFFF_FFFF_FFFF):032x}"
-            out.append(f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}")
-        return out
+        head, bits = (time.time_ns() // 1_000_000) << 80 | _V7, os.urandom(10 * n)
+        return [_v7_text(head, bits[at : at + 10]) for at in range(0, 10 * n, 10)]
     raw = bytearray(os.urandom(16 * n))
     view = np.frombuffer(raw, dtype=np.uint8).reshape(n, 16)
     view[:, :6] = np.frombuffer((time.time_ns() // 1_000_000).to_bytes(6, "big"), dtype=np.uint8)
@@ -221,7 +215,7 @@ class UnitOfWork:
         self.rewarded: dict[str, tuple[float, str, int | None]] = {}  # version None: no update (yet)
         self.episodes: dict[str, dict[str, Any]] = {}
         self.changed_episodes: set[str] = set()
-        self.logged: list[tuple[str, str, int, float, str, Any]] = []  # episode updates' reward log
+        self.logged: list[tuple[str, str, int, float, str]] = []  # episode updates' reward log
         self.now = utcnow()  # the transaction's time
         self.stamp = sql.time_param(self.now)  # ...as a statement's parameter (its text, on SQLite)
         self.keys: dict[str, tuple[Any, ...]] = {}  # each policy's KeptArrays.key, as read
@@ -318,7 +312,7 @@ class UnitOfWork:
             [(reward, source, version, d) for d, (reward, source, version) in self.rewarded.items()],
             [(d, self.decisions[d]["policy_id"], version, reward, source)
              for d, (reward, source, version) in self.rewarded.items() if version is not None]
-            + [(d, p, version, r, source) for d, p, version, r, source, _ in self.logged],
+            + self.logged,
             now,
         )  # fmt: skip
         write_episodes(self.sql, [self.episodes[e] for e in sorted(self.changed_episodes)])

@@ -164,6 +164,21 @@ class HashedFeatures:
         )
 
 
+def _row_sums(products: NDArray[np.float64], starts: NDArray[np.int64]) -> NDArray[np.float64]:
+    """The sum of each row's `products` (rows at `starts`, the end last: SparseRows' layout), one
+    segmented sum; an empty row sums to 0 (reduceat would give it the next row's first entry, so
+    empty rows are left out of it when there are any)."""
+    first = starts[:-1]
+    filled = starts[1:] > first
+    if filled.all():
+        out: NDArray[np.float64] = np.add.reduceat(products, first)
+        return out
+    out = np.zeros(first.shape[0])
+    if filled.any():
+        out[filled] = np.add.reduceat(products, first[filled])
+    return out
+
+
 @dataclass(frozen=True)
 class SparseRows:
     """``phi(context, a)`` of several actions: row ``k`` is ``indices[starts[k]:starts[k+1]]`` with
@@ -186,11 +201,7 @@ class SparseRows:
         ``bincount`` by row ids; empty rows are left out of it, since it would give them the next
         row's first entry)."""
         products = np.take(theta, self.indices) * self.values  # np.take: theta[indices], gathered faster
-        out = np.zeros(self.n_rows)
-        filled = self.starts[1:] > self.starts[:-1]
-        if filled.any():
-            out[filled] = np.add.reduceat(products, self.starts[:-1][filled])
-        return out
+        return _row_sums(products, self.starts)
 
     def row_ids(self) -> NDArray[np.int64]:
         """The row of each entry."""
@@ -273,11 +284,7 @@ class Featurizer:
         ``(h_a mod 2**bits) XOR (h_c * FNV mod 2**bits)`` (the same bits: XOR works bit by bit): the
         side holds its half already cut, so that only the context's few hashes are cut per request,
         and the entries (thousands) are one XOR."""
-        if context.shape != side.context_shape:
-            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
-        # uint64 multiplication wraps modulo 2**64, which is the intent (numpy warns of it on scalars only).
-        context_i = self._cut(np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME))
-        context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        context_i, context_v = self._context_half(context, side)
         return SparseRows(
             indices=side.hashes ^ context_i[side.context],
             values=side.values * context_v[side.context],
@@ -292,22 +299,23 @@ class Featurizer:
         rank's serving, service/personalizer/ranks.py). Gathers by `np.take` and one product in
         place: 16 us against 22 for the rows then their dot at the Personalizer benchmark's 4,410
         entries (best of 40 runs each, alternated)."""
-        if context.shape != side.context_shape:
-            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
-        context_i = self._cut(np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME))
-        context_v = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        context_i, context_v = self._context_half(context, side)
         values = side.values * context_v.take(side.context)
         products = theta.take(side.hashes ^ context_i.take(side.context))
         products *= values
-        starts = side.starts[:-1]
-        filled = side.starts[1:] > starts
-        if filled.all():
-            out: NDArray[np.float64] = np.add.reduceat(products, starts)
-            return out
-        out = np.zeros(starts.shape[0])  # as SparseRows.dot: an empty row scores 0
-        if filled.any():
-            out[filled] = np.add.reduceat(products, starts[filled])
-        return out
+        return _row_sums(products, side.starts)
+
+    def _context_half(
+        self, context: HashedFeatures, side: ActionSide
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The context's hashes (times FNV, cut to the bits) and values, the neutral entry last: what
+        `rows_with` and `scores_with` cross with the actions' side, made for this context's shape."""
+        if context.shape != side.context_shape:
+            raise ValueError(f"the actions' side was made for a context of shape {side.context_shape}")
+        # uint64 multiplication wraps modulo 2**64, which is the intent (numpy warns of it on scalars only).
+        context_i = self._cut(np.concatenate([*context.hashes, _NEUTRAL_HASH]) * np.uint64(_FNV_PRIME))
+        context_v: NDArray[np.float64] = np.concatenate([*context.values, _NEUTRAL_VALUE])
+        return context_i, context_v
 
     def rows_many(self, contexts: Sequence[HashedFeatures], sides: Sequence[ActionSide]) -> SparseRows:
         """`rows_with` of several requests at once, their rows stacked in order (one numpy call per

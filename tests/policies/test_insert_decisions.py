@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from datetime import UTC, datetime
+from itertools import repeat
 from typing import Any
 
 import pytest
@@ -62,11 +63,25 @@ def _stored(database_url: str, ids: list[str]) -> list[tuple[Any, ...]]:
     return [by_id[i] for i in ids]
 
 
+def _rows(block: NewDecisions, now: Any) -> list[tuple[Any, ...]]:
+    """The rows the block stands for, in the INSERT's column order."""
+    n = len(block.ids)
+    active = [block.active] * n if isinstance(block.active, bool) else block.active
+    modes = repeat(block.mode) if isinstance(block.mode, str) else block.mode
+    return list(zip(
+        block.ids, repeat(block.policy_id), repeat(block.policy_version), block.states, block.actions,
+        repeat(None) if block.allowed is None else block.allowed, block.probabilities,
+        repeat(None) if block.episode_ids is None else block.episode_ids,
+        repeat(None) if block.steps is None else block.steps, [now if a else None for a in active],
+        repeat(now), modes, strict=False,
+    ))  # fmt: skip
+
+
 def _as_given(block: NewDecisions) -> list[tuple[Any, ...]]:
     """The rows the block stands for, texts normalised as the database hands JSON back."""
     return [
         tuple(json.dumps(json.loads(v)) if 3 <= k <= 5 and v is not None else v for k, v in enumerate(row))
-        for row in block.rows(NOW)
+        for row in _rows(block, NOW)
     ]
 
 
