@@ -755,6 +755,26 @@ def run_sequential(name: str, base: str, seconds: float, policy_id: str | None) 
     return asyncio.run(run())
 
 
+def service_trees(old_tree: Path | None) -> dict[str, tuple[Path, Path]]:
+    """The services a bench compares, by label: this checkout's ("new": this Python, this folder)
+    and, with `old_tree`, that checkout's ("old": its .venv's Python, its folder)."""
+    trees = {"new": (Path(sys.executable), REPO)}
+    if old_tree is not None:
+        old = old_tree.resolve()
+        trees["old"] = (old / ".venv" / "bin" / "python", old)
+    return trees
+
+
+def tree_service(label: str, python: Path, tree: Path, database_url: str, workdir: Path) -> Server:
+    """`pgs serve` of the checkout `tree` (run from it, without this process's PYTHONPATH, so that it
+    imports its own service) on a free port and `database_url`, started (call `wait_ready`)."""
+    env = {**os.environ, "PGS_DATABASE_URL": database_url, "PGS_LOG_LEVEL": "warning"}
+    env.pop("PYTHONPATH", None)
+    port = free_port()
+    argv = [str(python), "-m", "service.cli", "serve", "--port", str(port)]
+    return Server(f"service-{label}", argv, env, port, workdir, cwd=tree)
+
+
 def start_bare(workdir: Path) -> Server:
     """The bare endpoint's server on a free port (wait for it with `wait_ready`)."""
     port = free_port()

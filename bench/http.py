@@ -103,7 +103,6 @@ from typing import Any
 
 from bench.harness import (
     DECISION_BODY,
-    REPO,
     REWARD_BODY,
     WRK_MISSING,
     Connection,
@@ -113,7 +112,6 @@ from bench.harness import (
     Server,
     Target,
     WrkLoad,
-    free_port,
     host_port,
     load_generator,
     log,
@@ -121,8 +119,10 @@ from bench.harness import (
     make_sized_policy,
     run_phase,
     run_sequential,
+    service_trees,
     sized_state,
     start_bare,
+    tree_service,
 )
 
 TARGETS = {"decisions": 0.95, "rewards": 0.80}
@@ -457,19 +457,12 @@ def main(argv: list[str] | None = None) -> int:
     rounds: list[dict[str, Phase]] = []
     sequential: list[dict[str, Sequential]] = []
     databases: list[str] = []
-    trees = {"new": (Path(sys.executable), REPO)}
-    if args.old_tree is not None:
-        old = args.old_tree.resolve()
-        trees["old"] = (old / ".venv" / "bin" / "python", old)
+    trees = service_trees(args.old_tree)
     try:
         urls, databases = database_urls(args, workdir, list(trees))
         services = []
         for label, (python, tree) in trees.items():
-            env = {**os.environ, "PGS_DATABASE_URL": urls[label], "PGS_LOG_LEVEL": "warning"}
-            env.pop("PYTHONPATH", None)
-            port = free_port()
-            argv = [str(python), "-m", "service.cli", "serve", "--port", str(port)]
-            server = Server(f"service-{label}", argv, env, port, workdir, cwd=tree)
+            server = tree_service(label, python, tree, urls[label], workdir)
             servers.append(server)
             services.append(Service(label, server))
         bare = start_bare(workdir)

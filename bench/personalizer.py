@@ -55,16 +55,16 @@ from starlette.types import Message
 
 from bench.harness import (
     DECISION_BODY,
-    REPO,
     WRK_MISSING,
     Phase,
     Server,
     Target,
-    free_port,
     load_generator,
     log,
     run_phase,
+    service_trees,
     start_bare,
+    tree_service,
 )
 
 
@@ -132,10 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.spy is not None:
         args.spy.mkdir(parents=True, exist_ok=True)
     workdir = Path(tempfile.mkdtemp(prefix="pgs-bench-personalizer-"))
-    trees = {"new": (Path(sys.executable), REPO)}
-    if args.old_tree is not None:
-        old = args.old_tree.resolve()
-        trees["old"] = (old / ".venv" / "bin" / "python", old)
+    trees = service_trees(args.old_tree)
     gen = load_generator(args.client, args.concurrency, 1, workdir)
     servers: list[Server] = []
     services: dict[str, Server] = {}
@@ -143,12 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     loads: list[float] = []  # the load average at each round's end
     try:
         for label, (python, tree) in trees.items():
-            env = {**os.environ, "PGS_DATABASE_URL": f"sqlite:///{workdir / f'pgs-{label}.db'}",
-                   "PGS_LOG_LEVEL": "warning"}  # fmt: skip
-            env.pop("PYTHONPATH", None)
-            port = free_port()
-            argv = [str(python), "-m", "service.cli", "serve", "--port", str(port)]
-            services[label] = Server(f"service-{label}", argv, env, port, workdir, cwd=tree)
+            url = f"sqlite:///{workdir / f'pgs-{label}.db'}"
+            services[label] = tree_service(label, python, tree, url, workdir)
             servers.append(services[label])
         bare = start_bare(workdir)
         servers.append(bare)
