@@ -316,7 +316,6 @@ def test_generated_event_ids_are_uuids_of_version_7_in_the_order_they_were_made(
     answered = []
     for _ in range(3):
         answered.append(client.post(f"{BASE}/rank", json=rank_body()).json()["eventId"])
-        time.sleep(0.002)
     assert answered == sorted(answered)
     for event_id in (*made[:3], *answered):
         assert re.fullmatch("[0-9a-f]{32}", event_id)

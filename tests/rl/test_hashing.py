@@ -201,6 +201,16 @@ def _random_object(rng: random.Random, depth: int = 0) -> dict[str, object]:
     return out
 
 
+def _random_request(rng: random.Random) -> tuple[HashedFeatures, list[HashedFeatures]]:
+    """A random context (0-3 objects) and 1-6 random actions (0-2 objects each), hashed."""
+    context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
+    actions = [
+        HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
+        for _ in range(rng.randint(1, 6))
+    ]
+    return context, actions
+
+
 def test_rows_are_the_same_entries_in_the_same_order_as_built_one_action_at_a_time() -> None:
     rng = random.Random(1)
     interactions = [(("*", "*"),), (), (("a0", "*"),), (("*", "b1"), ("c2", "*")), (("*", "_action"),)]
@@ -208,11 +218,7 @@ def test_rows_are_the_same_entries_in_the_same_order_as_built_one_action_at_a_ti
         featurizer = Featurizer(
             bits=rng.choice([3, 12, 18]), interactions=rng.choice(interactions), action_ids=rng.random() < 0.7
         )
-        context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
-        actions = [
-            HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
-            for _ in range(rng.randint(1, 6))
-        ]
+        context, actions = _random_request(rng)
         ids = [f"a{k}" for k in range(len(actions))]
         rows = featurizer.rows(context, actions, ids)
         indices, values, starts = _rows_one_by_one(featurizer, context, actions, ids)
@@ -226,11 +232,7 @@ def test_rows_many_stacks_the_rows_of_each_request_as_rows_with_makes_them() -> 
     featurizer = Featurizer(bits=12, interactions=(("*", "*"),))
     contexts, sides, one_by_one = [], [], []
     for _ in range(40):
-        context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
-        actions = [
-            HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
-            for _ in range(rng.randint(1, 6))
-        ]
+        context, actions = _random_request(rng)
         side = featurizer.action_side(context.shape, actions, [f"a{k}" for k in range(len(actions))])
         contexts.append(context)
         sides.append(side)
@@ -252,11 +254,7 @@ def test_scores_with_are_the_dot_of_rows_with_bit_for_bit_empty_rows_included() 
     for featurizer in (Featurizer(bits=12), Featurizer(bits=1, interactions=(), action_ids=False)):
         theta = np.random.default_rng(1).normal(size=featurizer.dimension)
         for _ in range(40):
-            context = HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 3))]))
-            actions = [
-                HashedFeatures.of(flatten([_random_object(rng) for _ in range(rng.randint(0, 2))]))
-                for _ in range(rng.randint(1, 6))
-            ]
+            context, actions = _random_request(rng)
             side = featurizer.action_side(context.shape, actions, [f"a{k}" for k in range(len(actions))])
             want = featurizer.rows_with(context, side).dot(theta)
             assert featurizer.scores_with(theta, context, side).tolist() == want.tolist()
