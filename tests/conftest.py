@@ -24,6 +24,7 @@ process-wide caches aside (keyed by ids, which no two tests share).
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import socket
@@ -38,21 +39,18 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import httpx
 import pytest
-from fastapi import FastAPI
-from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
 
-from service.app import create_app
-from service.auth.keys import create_key
-from service.config import Settings
-from service.db import make_sessionmaker, transaction
-from service.gc_tuning import tune_for_serving
-from service.migrate import upgrade
-from service.models import Base
-from tests.engines import engine_for
-from tests.inprocess import InProcessClient
+# The service, FastAPI, SQLAlchemy and httpx are imported where they are used, not here: xdist's
+# controller imports this module too, before it starts the workers, and never runs a test; with
+# them here it took about 2 s more of one core before the workers began to collect.
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service.config import Settings
+    from tests.inprocess import InProcessClient
+    from tests.private_postgres import PrivatePostgres
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -63,11 +61,10 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     callables in module-level caches, about 6,800 objects an app), and each full collection
     walked them all again. Only how often the cycle search runs changes; tests of the tuning
     itself run in fresh interpreters (tests/test_gc_tuning.py)."""
+    from service.gc_tuning import tune_for_serving
+
     tune_for_serving()
 
-
-if TYPE_CHECKING:
-    from tests.private_postgres import PrivatePostgres
 
 BACKENDS = [
     b.strip() for b in os.environ.get("PGS_TEST_BACKENDS", "sqlite,postgresql").split(",") if b.strip()
@@ -89,6 +86,10 @@ if (
 def create_postgres_database(prefix: str) -> tuple[str, str]:
     """A new, migrated database on the shared PostgreSQL server, whose commits wait for no fsync
     (module docstring): its URL and its name, for drop_postgres_database."""
+    from sqlalchemy import create_engine, text
+
+    from service.migrate import upgrade
+
     name = f"{prefix}_{uuid.uuid4().hex[:10]}"
     admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
     try:
@@ -103,6 +104,8 @@ def create_postgres_database(prefix: str) -> tuple[str, str]:
 
 
 def drop_postgres_database(name: str) -> None:
+    from sqlalchemy import create_engine, text
+
     admin = create_engine(f"{PG_SERVER}/postgres", isolation_level="AUTOCOMMIT")
     try:
         with admin.connect() as conn:
@@ -113,14 +116,21 @@ def drop_postgres_database(name: str) -> None:
 
 @pytest.fixture(scope="session")
 def sqlite_template(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from service.migrate import upgrade
+
     path = tmp_path_factory.mktemp("template") / "pgs.db"
     upgrade(f"sqlite:///{path}")
     return path
 
 
-# Every table's rows, children before parents. DELETE, not TRUNCATE: on the few rows a test leaves,
-# one round trip of DELETEs takes about 1 ms where TRUNCATE's locks and new files take 60-130 ms.
-EMPTY_EVERY_TABLE = "; ".join(f'DELETE FROM "{t.name}"' for t in reversed(Base.metadata.sorted_tables))
+@functools.cache
+def empty_every_table() -> list[str]:
+    """Every table's rows, children before parents. DELETE, not TRUNCATE: on the few rows a test
+    leaves, one round trip of DELETEs takes about 1 ms where TRUNCATE's locks and new files take
+    60-130 ms."""
+    from service.models import Base
+
+    return [f'DELETE FROM "{t.name}"' for t in reversed(Base.metadata.sorted_tables)]
 
 
 @pytest.fixture(scope="session")
@@ -136,11 +146,14 @@ def postgres_database() -> Iterator[str]:
 @pytest.fixture(scope="session")
 def postgres_emptier(postgres_database: str) -> Iterator[Callable[[], None]]:
     """Empties every table of the session's PostgreSQL database (before each test that takes it)."""
+    from sqlalchemy import create_engine
+
     engine = create_engine(postgres_database, pool_size=1, pool_pre_ping=True)  # one connection, kept
+    statements = "; ".join(empty_every_table())  # one round trip
 
     def empty() -> None:
         with engine.begin() as conn:
-            conn.exec_driver_sql(EMPTY_EVERY_TABLE)
+            conn.exec_driver_sql(statements)
 
     yield empty
     engine.dispose()
@@ -151,6 +164,8 @@ def shared_sqlite(
     tmp_path_factory: pytest.TempPathFactory, sqlite_template: Path
 ) -> Iterator[tuple[str, Callable[[], None]]]:
     """The SQLite file of this test process's shared apps, and what empties it."""
+    from sqlalchemy import create_engine
+
     path = tmp_path_factory.mktemp("shared") / "pgs.db"
     shutil.copy(sqlite_template, path)
     url = f"sqlite:///{path}"
@@ -158,7 +173,7 @@ def shared_sqlite(
 
     def empty() -> None:
         with engine.begin() as conn:
-            for statement in EMPTY_EVERY_TABLE.split("; "):
+            for statement in empty_every_table():
                 conn.exec_driver_sql(statement)  # sqlite3 runs one statement per call
 
     yield url, empty
@@ -191,6 +206,10 @@ def private_postgres() -> Iterator[PrivatePostgres]:
 @pytest.fixture
 def make_key(database_url: str) -> Iterator[Callable[[str], str]]:
     """Creates an API key in the test's database (`pgs keys create NAME`); gives its token."""
+    from service.auth.keys import create_key
+    from service.db import make_sessionmaker, transaction
+    from tests.engines import engine_for
+
     sessions = make_sessionmaker(engine_for(database_url))
 
     def make(name: str) -> str:
@@ -210,6 +229,8 @@ def settings(database_url: str) -> Settings:
     took 1.7 ms a test, 2 % of the fast suite's CPU); each test gets a copy of its own."""
     key = (database_url, tuple(sorted((k, v) for k, v in os.environ.items() if k.upper().startswith("PGS_"))))
     if key not in _SETTINGS:
+        from service.config import Settings
+
         _SETTINGS[key] = Settings(database_url=database_url)
     return _SETTINGS[key].model_copy()
 
@@ -232,6 +253,11 @@ class SharedApps:
         test: afterwards its writer is drained and the client's headers and cookies are restored."""
         key = (settings.model_dump_json(), "" if wrap is None else wrap.__qualname__)
         if key not in self.clients:
+            from fastapi.testclient import TestClient
+
+            from service.app import create_app
+            from tests.inprocess import InProcessClient
+
             app = create_app(settings)
             lifespan = TestClient(app if wrap is None else wrap(app)).__enter__()
             self.clients[key] = (lifespan, InProcessClient(lifespan))
@@ -239,7 +265,7 @@ class SharedApps:
                 self._close(*self.clients.popitem(last=False)[1])
         self.clients.move_to_end(key)
         client = self.clients[key][1]
-        headers, cookies = client.headers.copy(), httpx.Cookies(client.cookies)
+        headers, cookies = client.headers.copy(), type(client.cookies)(client.cookies)
         try:
             yield client
         finally:
@@ -248,6 +274,8 @@ class SharedApps:
 
     @staticmethod
     def app_of(client: InProcessClient) -> FastAPI:
+        from fastapi import FastAPI
+
         app = client.app
         while not isinstance(app, FastAPI):  # a wrapper's wrapped app is its `app`
             app = app.app  # type: ignore[attr-defined]
@@ -341,6 +369,8 @@ class Server:
         )
         if out is not None:
             out.close()  # the child has its own copy
+        import httpx
+
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             try:
