@@ -45,7 +45,7 @@ from sqlalchemy.orm import Session
 
 from service.db import iso_z, transaction, utcnow
 from service.learners import LearnerSpec, settings_from_json, settings_to_json
-from service.personalizer import learning, repository
+from service.personalizer import learning, ranks, repository
 from service.personalizer import theta as theta_store
 from service.personalizer.challenger_slots import ChallengerDecision, SlotDecision
 from service.personalizer.errors import PersonalizerError, bad_request, not_found
@@ -113,7 +113,8 @@ class LoopDecision(ChallengerDecision):
         return learning.allowed_of(self.actions, self.excluded)
 
     def phi(self, maths: LoopMaths) -> SparseRows:
-        return learning.rows_of(maths, self.context, self.actions)
+        # Through the caches the event's rank filled, as the loop's own learning reads it.
+        return ranks.logged_rows(maths, self.context, self.actions)
 
 
 Decision = LoopDecision | SlotDecision
