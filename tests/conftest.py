@@ -251,6 +251,8 @@ class SharedApps:
     ) -> Iterator[InProcessClient]:
         """A client of the app for `settings` (wrapped in the ASGI app `wrap` gives, if any), for one
         test: afterwards its writer is drained and the client's headers and cookies are restored."""
+        import httpx
+
         key = (settings.model_dump_json(), "" if wrap is None else wrap.__qualname__)
         if key not in self.clients:
             from fastapi.testclient import TestClient
@@ -265,7 +267,7 @@ class SharedApps:
                 self._close(*self.clients.popitem(last=False)[1])
         self.clients.move_to_end(key)
         client = self.clients[key][1]
-        headers, cookies = client.headers.copy(), type(client.cookies)(client.cookies)
+        headers, cookies = client.headers.copy(), httpx.Cookies(client.cookies)
         try:
             yield client
         finally:
