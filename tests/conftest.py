@@ -385,6 +385,8 @@ class Server:
         raise RuntimeError(f"pgs serve did not become healthy in {timeout} s")
 
     def stop(self) -> None:
+        if self.proc is not None and self.proc.stdin is not None:
+            self.proc.stdin.close()  # a worker waiting for a line reads the end of it and goes on
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -422,8 +424,10 @@ class WorkerProcess:
         env: dict[str, str] | None = None,
         command: list[str] | None = None,
         log: Path | None = None,
+        talks: bool = False,
     ):
         self.log = log
+        self.talks = talks  # stdin and stdout are pipes to the test (`read_line`, `send_line`)
         self.env = {
             **os.environ,
             "PGS_DATABASE_URL": database_url,
@@ -436,10 +440,24 @@ class WorkerProcess:
 
     def start(self) -> WorkerProcess:
         out = open(self.log, "ab") if self.log is not None else None  # noqa: SIM115 - the child keeps it
-        self.proc = subprocess.Popen([sys.executable, *self.command], env=self.env, stdout=out, stderr=out)
+        self.proc = subprocess.Popen(
+            [sys.executable, *self.command], env=self.env, stderr=out,
+            stdin=subprocess.PIPE if self.talks else None, stdout=subprocess.PIPE if self.talks else out,
+        )  # fmt: skip
         if out is not None:
             out.close()
         return self
+
+    def read_line(self) -> str:
+        """The next line the worker prints (`talks`); "" if it exited first."""
+        assert self.proc is not None and self.proc.stdout is not None
+        return self.proc.stdout.readline().decode().strip()
+
+    def send_line(self, line: str = "") -> None:
+        """A line to the worker's stdin (`talks`)."""
+        assert self.proc is not None and self.proc.stdin is not None
+        self.proc.stdin.write(line.encode() + b"\n")
+        self.proc.stdin.flush()
 
     @property
     def pid(self) -> int:
@@ -455,6 +473,8 @@ class WorkerProcess:
         return self.proc.wait(timeout)
 
     def stop(self) -> None:
+        if self.proc is not None and self.proc.stdin is not None:
+            self.proc.stdin.close()  # a worker waiting for a line reads the end of it and goes on
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -462,6 +482,8 @@ class WorkerProcess:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        if self.proc is not None and self.proc.stdout is not None:
+            self.proc.stdout.close()
 
 
 @pytest.fixture

@@ -123,11 +123,31 @@ def test_a_log_the_engine_refuses_fails_the_evaluation_at_once_with_the_reason(
     assert client.post(f"/v1/evaluations/{ev['id']}/cancel").status_code == 409
 
 
-BIG_LOG = 200_000
-"""Decisions of the log an evaluation is stopped in the middle of: about 1.5 s of work on a quick
-machine (60,000 were 0.5 s, which a cancel seen at the next checkpoint could miss)."""
-QUICK_CHECKPOINTS = {"PGS_CHECKPOINT_INTERVAL": "0.05"}
-"""The worker reads a cancel when it checkpoints: every 0.05 s, so the cancel lands mid-evaluation."""
+LOG = 25_000
+"""Decisions of the log an evaluation is stopped in the middle of: three chunks of the reader (10,000
+rows each) a pass, so a stop seen at the first chunk's checkpoint leaves most of the work undone."""
+HELD_WORKER = """
+import sys
+from service.cli import main
+from service.evaluation import task
+
+real = task._Progress.__call__
+held = []
+
+def held_after_the_first_chunk(self, done, total):
+    real(self, done, total)
+    if not held and 0 < done < (total or self.total):
+        held.append(done)
+        self.write()  # the progress the test reads while the worker waits
+        print("held", flush=True)
+        sys.stdin.readline()  # until the test has asked for the stop
+        self.write()  # the checkpoint: renewing the lease notes a cancel asked meanwhile
+
+task._Progress.__call__ = held_after_the_first_chunk
+main(["worker", "--no-migrate"])
+"""
+"""A real `pgs worker` whose evaluation waits at its first checkpoint after a chunk for a line on
+stdin, so that a cancel or a SIGTERM lands mid-evaluation on any machine, not on a margin of work."""
 
 
 def _big_log(database_url: str, client: TestClient, n: int) -> str:
@@ -136,36 +156,36 @@ def _big_log(database_url: str, client: TestClient, n: int) -> str:
     return str(pid)
 
 
-def _running_with_progress(ev: dict[str, Any]) -> bool:
-    return ev["status"] == "running" and ev["progress"]["done"] > 0
-
-
-def test_a_running_evaluation_is_cancelled_within_about_a_second(
+def test_a_running_evaluation_is_cancelled_at_its_next_checkpoint(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
-    pid = _big_log(database_url, client, BIG_LOG)
+    pid = _big_log(database_url, client, LOG)
     ev = client.post(
         f"/v1/policies/{pid}/evaluations", json={"candidates": [{"kind": "current"}, {"kind": "uniform"}]}
     ).json()
-    start_worker(env=QUICK_CHECKPOINTS)
-    running = wait_for(client, ev["id"], _running_with_progress)
-    assert running["progress"]["total"] == 2 * BIG_LOG  # two passes over the window
+    worker = start_worker(command=["-c", HELD_WORKER], talks=True)
+    assert worker.read_line() == "held"
+    running = client.get(f"/v1/evaluations/{ev['id']}").json()
+    assert running["status"] == "running" and running["progress"]["done"] > 0
+    assert running["progress"]["total"] == 2 * LOG  # two passes over the window
     r = client.post(f"/v1/evaluations/{ev['id']}/cancel")
     assert r.status_code == 200 and r.json()["cancel_requested"]
+    worker.send_line()  # its checkpoint goes on and reads the cancel
     done = wait_for(client, ev["id"], ended, timeout=60)
     assert done["status"] == "cancelled" and done["decisions"] is None
-    assert 0 < done["progress"]["done"] < done["progress"]["total"]
+    assert done["progress"]["done"] == running["progress"]["done"] < done["progress"]["total"]
 
 
 def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the_same_result(
     client: TestClient, database_url: str, start_worker: Callable[..., WorkerProcess]
 ) -> None:
-    pid = _big_log(database_url, client, BIG_LOG)
+    pid = _big_log(database_url, client, LOG)
     body = {"candidates": [{"kind": "current"}, {"kind": "uniform"}], "seed": 11}
     ev = client.post(f"/v1/policies/{pid}/evaluations", json=body).json()
-    first = start_worker(env=QUICK_CHECKPOINTS)
-    wait_for(client, ev["id"], _running_with_progress)
-    first.signal(signal.SIGTERM)
+    first = start_worker(command=["-c", HELD_WORKER], talks=True)
+    assert first.read_line() == "held"
+    first.signal(signal.SIGTERM)  # its handler runs before the held checkpoint goes on
+    first.send_line()
     assert first.wait(60) == 0
     handed_back = client.get(f"/v1/evaluations/{ev['id']}").json()
     assert handed_back["status"] == "queued" and handed_back["attempts"] == 0  # no attempt spent
@@ -178,4 +198,4 @@ def test_a_worker_stopped_mid_evaluation_hands_it_back_and_the_next_one_gets_the
     ).json()
     twin = wait_for(client, same["id"], ended, timeout=300)
     assert [c["estimates"] for c in twin["candidates"]] == [c["estimates"] for c in done["candidates"]]
-    assert twin["decisions"] == done["decisions"] == BIG_LOG
+    assert twin["decisions"] == done["decisions"] == LOG
