@@ -8,7 +8,6 @@ import signal
 import statistics
 from collections.abc import Callable
 from datetime import datetime, timedelta
-from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
