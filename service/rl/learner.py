@@ -200,34 +200,52 @@ class LearnerState:
         )
 
 
-def _rescale(state: LearnerState, idx: IntArray, x: FloatArray) -> FloatArray:
-    """Step 1 on the weights ``idx`` (distinct): ``s_i <- max(s_i, |x_i|)``; returns the factor
-    ``s / |x_i|`` each weight is multiplied by (1 where its scale did not grow or was 0)."""
-    ax = np.abs(x)
-    old = state.scale[idx]
-    grown = ax > old
-    factor = np.ones_like(x)
-    if grown.any():
-        factor = np.where(grown & (old > 0.0), old / np.where(grown, ax, 1.0), 1.0)
-        state.scale[idx] = np.where(grown, ax, old)
-    return factor
+class _Gathered:
+    """The weights ``idx`` of one step and their scales and accumulators, read once, the steps made
+    on these copies, and written back once (``put``): theta and the state are read and written
+    through ``idx`` a few times a step otherwise, and with a large policy's strided columns those
+    reads and writes were most of a step. Every number is computed as it was through the arrays."""
 
+    def __init__(self, state: LearnerState, w: FloatArray, idx: IntArray) -> None:
+        self.state, self.w, self.idx = state, w, idx
+        self.weights = w[idx]
+        self.scale = state.scale[idx]
+        self.g2 = state.g2[idx]
+        self.scale_grew = False
 
-def _rates(
-    state: LearnerState, idx: IntArray, x: FloatArray, g: FloatArray, weight: float = 1.0
-) -> FloatArray:
-    """Steps 2-3 (after ``_rescale``): returns ``sqrt(t / N) / (sqrt(G_i) s_i)`` per weight, 0 where
-    ``G_i = 0`` (the step 4 multiplies it by ``eta g_i``). An example of importance ``weight`` counts
-    ``weight`` times in ``N``, ``t`` and ``G`` (VW's ``ec.weight``; 1.0 leaves every float as it was)."""
-    s = state.scale[idx]
-    state.norm_sum += weight * float(np.sum(np.square(x / s)))
-    state.count += weight
-    g2 = state.g2[idx] + weight * np.square(g)
-    state.g2[idx] = g2
-    root = np.sqrt(g2)
-    safe = np.where(root > 0.0, root * s, 1.0)
-    rate: FloatArray = np.where(root > 0.0, math.sqrt(state.count / state.norm_sum) / safe, 0.0)
-    return rate
+    def rescale(self, x: FloatArray) -> None:
+        """Step 1 (the weights ``idx`` distinct): ``s_i <- max(s_i, |x_i|)``, and each weight
+        multiplied by ``s / |x_i|`` where its scale grew from a non-zero one (by 1 elsewhere: left
+        as it is, the same number)."""
+        ax = np.abs(x)
+        old = self.scale
+        grown = ax > old
+        if grown.any():
+            factor = np.where(grown & (old > 0.0), old / np.where(grown, ax, 1.0), 1.0)
+            self.weights = self.weights * factor
+            self.scale = np.where(grown, ax, old)
+            self.scale_grew = True
+
+    def rates(self, x: FloatArray, g: FloatArray, weight: float = 1.0) -> FloatArray:
+        """Steps 2-3 (after ``rescale``): returns ``sqrt(t / N) / (sqrt(G_i) s_i)`` per weight, 0
+        where ``G_i = 0`` (the step 4 multiplies it by ``eta g_i``). An example of importance
+        ``weight`` counts ``weight`` times in ``N``, ``t`` and ``G`` (VW's ``ec.weight``; 1.0 leaves
+        every float as it was)."""
+        state, s = self.state, self.scale
+        state.norm_sum += weight * float(np.sum(np.square(x / s)))
+        state.count += weight
+        self.g2 = self.g2 + weight * np.square(g)
+        root = np.sqrt(self.g2)
+        safe = np.where(root > 0.0, root * s, 1.0)
+        rate: FloatArray = np.where(root > 0.0, math.sqrt(state.count / state.norm_sum) / safe, 0.0)
+        return rate
+
+    def put(self) -> None:
+        """Write the step's weights, scales and accumulators back."""
+        self.w[self.idx] = self.weights
+        if self.scale_grew:
+            self.state.scale[self.idx] = self.scale
+        self.state.g2[self.idx] = self.g2
 
 
 def regression_step(
@@ -251,13 +269,15 @@ def regression_step(
     if idx.size == 0:
         state.count += weight
         return
-    w[idx] *= _rescale(state, idx, x)
-    d = float(w[idx] @ x) / temperature - target  # the loss's derivative p - y, at the rescaled weights
-    rate = _rates(state, idx, x, d * x, weight) * learning_rate
+    step = _Gathered(state, w, idx)
+    step.rescale(x)
+    d = float(step.weights @ x) / temperature - target  # the loss's derivative p - y, at the rescaled weights
+    rate = step.rates(x, d * x, weight) * learning_rate
     k = weight * float(np.sum(rate * x * x))
     if k > 0.0:
         factor = -math.expm1(-k) / k  # (1 - e^-k) / k: the prediction moves (1 - e^-k) of the way
-        w[idx] -= (temperature * factor * d * weight) * rate * x
+        step.weights = step.weights - (temperature * factor * d * weight) * rate * x
+    step.put()
 
 
 def ascent_step(
@@ -277,8 +297,10 @@ def ascent_step(
     if idx.size == 0:
         state.count += weight
         return
-    w[idx] *= _rescale(state, idx, x)
-    w[idx] += _rates(state, idx, x, g, weight) * learning_rate * (weight * g)
+    step = _Gathered(state, w, idx)
+    step.rescale(x)
+    step.weights = step.weights + step.rates(x, g, weight) * learning_rate * (weight * g)
+    step.put()
 
 
 @dataclass(frozen=True)
