@@ -222,6 +222,7 @@ apply_from_evaluation(loops, ANONYMOUS_OWNER, "ev", "custom")
 """
 
 
+@pytest.mark.slow  # a child process killed mid-promotion: about 2 s
 def test_a_sigkill_before_the_installs_commit_leaves_one_champion(
     client: TestClient, loops: Personalizer, database_url: str
 ) -> None:

@@ -93,6 +93,7 @@ with transaction(make_sessionmaker(make_engine(url))) as session:
 """
 
 
+@pytest.mark.slow  # a child process killed mid-promotion: about 2 s
 def test_a_sigkill_before_commit_leaves_one_champion(client: TestClient, database_url: str) -> None:
     policy, challenger = _with_challenger(client, database_url)
     before = snapshot(database_url)
