@@ -385,8 +385,6 @@ class Server:
         raise RuntimeError(f"pgs serve did not become healthy in {timeout} s")
 
     def stop(self) -> None:
-        if self.proc is not None and self.proc.stdin is not None:
-            self.proc.stdin.close()  # a worker waiting for a line reads the end of it and goes on
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             try:
