@@ -101,8 +101,10 @@ def theta_from_bytes(data: bytes, shape: tuple[int, int]) -> FloatArray:
 
 
 def state_to_bytes(state: LearnerState, shape: tuple[int, int]) -> bytes:
-    """A normalised learner's state of a policy of `shape` as stored: `LearnerState.to_bytes`'s
-    numbers, its scales and accumulators in theta's stored order."""
+    """A normalised learner's state of a policy of `shape`, in theta's C order (as the API exports
+    and imports it: `LearnerState.to_dict`), as stored: `LearnerState.to_bytes`'s numbers, its
+    scales and accumulators in theta's stored order. A `LivePolicy`'s state is in the stored order
+    already (`live_state_to_bytes`)."""
     if not by_output(shape):
         return state.to_bytes()
     head = np.array([state.norm_sum, state.count, state.baseline], dtype="<f8")
@@ -112,7 +114,7 @@ def state_to_bytes(state: LearnerState, shape: tuple[int, int]) -> bytes:
 
 
 def state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:
-    """Invert `state_to_bytes`; ValueError for a blob of another size."""
+    """Invert `state_to_bytes` (theta's C order); ValueError for a blob of another size."""
     n = shape[0] * shape[1]
     if not by_output(shape):
         return LearnerState.from_bytes(data, n)
@@ -122,6 +124,21 @@ def state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:
     scale = flat[3 : 3 + n].reshape(shape[1], shape[0]).T.reshape(-1)  # reshape(-1) of a transpose copies
     g2 = flat[3 + n :].reshape(shape[1], shape[0]).T.reshape(-1)
     return LearnerState(scale, g2, float(flat[0]), float(flat[1]), float(flat[2]))
+
+
+def live_state_to_bytes(state: LearnerState) -> bytes:
+    """A state as `LivePolicy` holds it (`live_state_from_bytes`) as stored: the same numbers in the
+    same order, one copy of each array."""
+    head = np.array([state.norm_sum, state.count, state.baseline], dtype="<f8")
+    return b"".join((head.tobytes(), state.scale.astype("<f8", copy=False).tobytes(),
+                     state.g2.astype("<f8", copy=False).tobytes()))  # fmt: skip
+
+
+def live_state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:
+    """A stored state as `LivePolicy` holds it and its learner updates it: in the stored order, so
+    by output above a page (`by_output`, the learner's `DenseLearner.by_output`), where
+    `state_from_bytes` gives theta's C order (the API's: `LearnerState.to_dict`, its import)."""
+    return LearnerState.from_bytes(data, shape[0] * shape[1])
 
 
 def _array(value: Any, shape: tuple[int, int]) -> FloatArray:
@@ -162,7 +179,8 @@ class LivePolicy:
     learner: LearnerSettings = ARTICLE
     """How rewards move theta (service/rl/learner.py); the article's rule by default."""
     learner_state: LearnerState | None = None
-    """A normalised learner's per-weight scales and accumulators; None until a reward moves them."""
+    """A normalised learner's per-weight scales and accumulators; None until a reward moves them. In
+    the stored order (`live_state_from_bytes`: by output above a page), not theta's C order."""
     dirty: bool = field(default=False, compare=False)
     _rows: PlainTheta | None = field(default=None, init=False, repr=False, compare=False)
 
@@ -189,7 +207,7 @@ class LivePolicy:
             episode_baseline=row["episode_baseline"], trajectories_per_update=row["trajectories_per_update"],
             learner=settings_from_json(row.get("learner")),
             learner_state=None if state is None else state if isinstance(state, LearnerState)
-            else state_from_bytes(bytes(state), shape),
+            else live_state_from_bytes(bytes(state), shape),
         )  # fmt: skip
 
     @cached_property
@@ -459,7 +477,7 @@ class LivePolicy:
         the writer's connection keeps (writes.KeptArrays): a transaction that fails empties what it
         keeps, so a change in place never outlives its transaction uncommitted."""
         phi = self.features(np.asarray(states, dtype=np.float64))
-        learner = DenseLearner(self.learner, self.math)
+        learner = DenseLearner(self.learner, self.math, by_output=by_output(self.theta.shape))
         a = np.asarray(actions, dtype=np.int64)
         fresh = self.learner_state is None
         if self.learner_state is None:
@@ -469,13 +487,14 @@ class LivePolicy:
             theta = self.theta = np.array(theta, dtype=np.float64)
         state, flat = self.learner_state, theta.reshape(-1)
         idx = learner.touched(phi, a)
-        saved = (flat[idx], state.scale[idx], state.g2[idx], state.norm_sum, state.count, state.baseline)
+        at = learner.state_index(idx)
+        saved = (flat[idx], state.scale[at], state.g2[at], state.norm_sum, state.count, state.baseline)
         with np.errstate(over="ignore", invalid="ignore"):
             learner.update(
                 theta, state, phi, a, rewards, self.allowed(masks, len(states)), importance, in_place=True
             )
-        if not (np.all(np.isfinite(flat[idx])) and np.all(np.isfinite(state.g2[idx]))):
-            flat[idx], state.scale[idx], state.g2[idx] = saved[:3]
+        if not (np.all(np.isfinite(flat[idx])) and np.all(np.isfinite(state.g2[at]))):
+            flat[idx], state.scale[at], state.g2[at] = saved[:3]
             state.norm_sum, state.count, state.baseline = saved[3:]
             if fresh:
                 self.learner_state = None

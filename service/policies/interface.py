@@ -21,6 +21,8 @@ from sqlalchemy import ColumnElement, Connection, Table, Update, bindparam, sele
 from service.db import utcnow
 from service.policies.domain import FloatArray as FloatArray
 from service.policies.domain import LivePolicy as LivePolicy
+from service.policies.domain import live_state_from_bytes as live_state_from_bytes
+from service.policies.domain import live_state_to_bytes as live_state_to_bytes
 from service.policies.domain import state_from_bytes as state_from_bytes
 from service.policies.domain import state_to_bytes as state_to_bytes
 from service.policies.domain import theta_from_bytes as theta_from_bytes

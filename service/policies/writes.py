@@ -25,7 +25,7 @@ from service.auth.identity import ANONYMOUS, Caller
 from service.db import as_utc, iso_z, utcnow
 from service.errors import Conflict, DomainError, InvalidInput, NotFound
 from service.policies import repository as repo
-from service.policies.domain import FloatArray, LivePolicy, Mask, state_to_bytes, theta_to_bytes
+from service.policies.domain import FloatArray, LivePolicy, Mask, live_state_to_bytes, theta_to_bytes
 from service.policies.episode_sql import load_episodes, write_episodes
 from service.policies.episodes import attach, check_join, end_episode, join
 from service.policies.repository import NewDecisions, stored_time
@@ -302,7 +302,7 @@ class UnitOfWork:
             self.sql,
             [(theta_to_bytes(p.theta), p.baseline_value,
               None if p.reward_model_weights is None else theta_to_bytes(p.reward_model_weights),
-              None if p.learner_state is None else state_to_bytes(p.learner_state, p.theta.shape),
+              None if p.learner_state is None else live_state_to_bytes(p.learner_state),
               p.version, by_source[(p.id, "client")],
               by_source[(p.id, "default")], now, p.id) for p in dirty]
         )  # fmt: skip

@@ -206,11 +206,13 @@ class _Gathered:
     through ``idx`` a few times a step otherwise, and with a large policy's strided columns those
     reads and writes were most of a step. Every number is computed as it was through the arrays."""
 
-    def __init__(self, state: LearnerState, w: FloatArray, idx: IntArray) -> None:
+    def __init__(self, state: LearnerState, w: FloatArray, idx: IntArray, at: IntArray | None = None) -> None:
+        # `at`: where the same weights are in the state, when its order is not theta's (by output).
         self.state, self.w, self.idx = state, w, idx
+        self.at = idx if at is None else at
         self.weights = w[idx]
-        self.scale = state.scale[idx]
-        self.g2 = state.g2[idx]
+        self.scale = state.scale[self.at]
+        self.g2 = state.g2[self.at]
         self.scale_grew = False
 
     def rescale(self, x: FloatArray) -> None:
@@ -244,8 +246,8 @@ class _Gathered:
         """Write the step's weights, scales and accumulators back."""
         self.w[self.idx] = self.weights
         if self.scale_grew:
-            self.state.scale[self.idx] = self.scale
-        self.state.g2[self.idx] = self.g2
+            self.state.scale[self.at] = self.scale
+        self.state.g2[self.at] = self.g2
 
 
 def regression_step(
@@ -257,19 +259,21 @@ def regression_step(
     learning_rate: float,
     temperature: float = 1.0,
     weight: float = 1.0,
+    at: IntArray | None = None,
 ) -> None:
     """One squared-loss step of ``p = w[idx] . x / temperature`` towards ``target`` (``w`` holds
     ``temperature`` times the regression's weights: theta), normalised, adaptive and invariant (the
     module's steps 1-4, with ``1 - exp(-k)`` for ``k``); ``w`` and ``state`` change in place.
     ``idx`` must be distinct and every ``x`` non-zero. ``weight`` is the example's importance
     (off-policy learning, service/rollout): the step is that of ``weight`` copies of the example in
-    the invariant form, ``k -> weight k`` (VW's importance-aware update); 0 changes nothing."""
+    the invariant form, ``k -> weight k`` (VW's importance-aware update); 0 changes nothing. ``at``:
+    where the weights ``idx`` of ``w`` are in ``state`` (``idx`` itself when omitted)."""
     if weight == 0.0:
         return
     if idx.size == 0:
         state.count += weight
         return
-    step = _Gathered(state, w, idx)
+    step = _Gathered(state, w, idx, at)
     step.rescale(x)
     d = float(step.weights @ x) / temperature - target  # the loss's derivative p - y, at the rescaled weights
     rate = step.rates(x, d * x, weight) * learning_rate
@@ -288,16 +292,18 @@ def ascent_step(
     g: FloatArray,
     learning_rate: float,
     weight: float = 1.0,
+    at: IntArray | None = None,
 ) -> None:
     """One normalised adaptive ascent step ``w_i += eta sqrt(t / N) g_i / (sqrt(G_i) s_i)`` on the
     weights ``idx`` (distinct, every ``x`` non-zero), ``g`` the objective's gradient of each.
-    ``weight``: the example's importance (the gradient is ``weight g``, counted ``weight`` times)."""
+    ``weight``: the example's importance (the gradient is ``weight g``, counted ``weight`` times).
+    ``at``: where the weights ``idx`` of ``w`` are in ``state`` (``idx`` itself when omitted)."""
     if weight == 0.0:
         return
     if idx.size == 0:
         state.count += weight
         return
-    step = _Gathered(state, w, idx)
+    step = _Gathered(state, w, idx, at)
     step.rescale(x)
     step.weights = step.weights + step.rates(x, g, weight) * learning_rate * (weight * g)
     step.put()
@@ -305,10 +311,17 @@ def ascent_step(
 
 @dataclass(frozen=True)
 class DenseLearner:
-    """A normalised learner over a ``SoftmaxLinearPolicy``'s theta ``(n_features, n_outputs)``."""
+    """A normalised learner over a ``SoftmaxLinearPolicy``'s theta ``(n_features, n_outputs)``.
+
+    ``by_output``: the state's scales and accumulators are in output order (weight ``(f, o)`` at
+    ``o * n_features + f``: an output's weights together, as a large policy's rows are stored),
+    theta staying in C order (at ``f * n_outputs + o``); else in theta's C order. A step touches an
+    action's column: 1,000 numbers of a 1,000-feature policy, each on a cache line of its own in C
+    order, and reading them from memory was most of a large policy's step (docs/benchmarks.md)."""
 
     settings: LearnerSettings
     policy: SoftmaxLinearPolicy
+    by_output: bool = False
 
     def __post_init__(self) -> None:
         if not self.settings.normalized:
@@ -320,6 +333,14 @@ class DenseLearner:
 
     def new_state(self) -> LearnerState:
         return LearnerState.zeros(self.policy.n_features * self.policy.n_outputs)
+
+    def state_index(self, idx: IntArray) -> IntArray:
+        """Where the weights ``idx`` of theta (C order) are in the state (``by_output``)."""
+        if not self.by_output:
+            return idx
+        n_features, n_outputs = self.policy.theta_shape
+        at: IntArray = (idx % n_outputs) * n_features + idx // n_outputs
+        return at
 
     def update(
         self,
@@ -340,7 +361,7 @@ class DenseLearner:
         ``(B, n_heads)``, ``allowed`` ``(B, O)``; ``importance`` (off-policy learning): each
         example's importance weight, 1 when omitted."""
         s = self.settings
-        n_outputs = self.policy.n_outputs
+        n_features, n_outputs = self.policy.theta_shape
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
         actions = np.asarray(actions, dtype=np.int64).reshape(phi.shape[0], self.policy.n_heads)
         if in_place:
@@ -358,8 +379,9 @@ class DenseLearner:
             if s.kind == "softmax_regression":
                 columns = actions[b] + starts
                 idx = (nz[:, None] * n_outputs + columns[None, :]).reshape(-1)
+                at = (columns[None, :] * n_features + nz[:, None]).reshape(-1) if self.by_output else None
                 x = np.repeat(x_f, columns.shape[0])
-                regression_step(state, flat, idx, x, reward, s.learning_rate, s.temperature, weight)
+                regression_step(state, flat, idx, x, reward, s.learning_rate, s.temperature, weight, at)
             else:
                 mask = None if allowed is None else allowed[b : b + 1]
                 theta_now = flat.reshape(self.policy.theta_shape)
@@ -372,19 +394,21 @@ class DenseLearner:
                     self.min_probability,
                 )[0]  # at the theta before the step, as VW predicts before it updates
                 advantage = reward - state.baseline
-                idx = (nz[:, None] * n_outputs + np.arange(n_outputs)[None, :]).reshape(-1)
+                outputs = np.arange(n_outputs)
+                idx = (nz[:, None] * n_outputs + outputs[None, :]).reshape(-1)
+                at = (outputs[None, :] * n_features + nz[:, None]).reshape(-1) if self.by_output else None
                 x = np.repeat(x_f, n_outputs)
                 g = advantage * (x_f[:, None] * dz[None, :]).reshape(-1)
-                ascent_step(state, flat, idx, x, g, s.learning_rate, weight)
+                ascent_step(state, flat, idx, x, g, s.learning_rate, weight, at)
                 state.baseline += s.baseline_rate * (reward - state.baseline)
         out: FloatArray = flat.reshape(self.policy.theta_shape)
         return out
 
     def touched(self, phi: FloatArray, actions: IntArray) -> IntArray:
         """The weights (indices into theta flattened in C order, sorted, distinct) that ``update``
-        may change for these examples, and with them their scales and accumulators: the taken
-        actions' columns of the non-zero features for ``softmax_regression``, every column of them
-        for ``policy_gradient``."""
+        may change for these examples, and with them their scales and accumulators (at
+        ``state_index`` of these): the taken actions' columns of the non-zero features for
+        ``softmax_regression``, every column of them for ``policy_gradient``."""
         n_outputs = self.policy.n_outputs
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
         actions = np.asarray(actions, dtype=np.int64).reshape(phi.shape[0], self.policy.n_heads)

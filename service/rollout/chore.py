@@ -24,8 +24,8 @@ from service.db import take, utcnow
 from service.learners import settings_from_json
 from service.policies.interface import (
     Policy,
-    state_from_bytes,
-    state_to_bytes,
+    live_state_from_bytes,
+    live_state_to_bytes,
     theta_from_bytes,
     theta_to_bytes,
 )
@@ -42,7 +42,8 @@ WORKER = "worker"
 def model_of(challenger: Challenger, policy: Policy) -> ChallengerModel:
     champion = live_policy(policy)
     shape = champion.theta.shape
-    state = None if challenger.learner_state is None else state_from_bytes(challenger.learner_state, shape)
+    stored = challenger.learner_state
+    state = None if stored is None else live_state_from_bytes(stored, shape)
     columns: dict[str, Any] = control_of(challenger)  # W's bytes, decoded to theta's shape
     weights = columns["reward_model_weights"]
     columns["reward_model_weights"] = None if weights is None else theta_from_bytes(weights, shape)
@@ -98,7 +99,7 @@ def learn_and_score(
                 recorder.observe(board, cursor[0])
             challenger.theta = theta_to_bytes(np.asarray(model.theta))
             state = model.learner_state
-            challenger.learner_state = None if state is None else state_to_bytes(state, model.theta.shape)
+            challenger.learner_state = None if state is None else live_state_to_bytes(state)
             challenger.baseline_value = model.baseline_value
             weights = model.reward_model_weights
             challenger.reward_model_weights = None if weights is None else theta_to_bytes(weights)

@@ -275,3 +275,39 @@ def test_a_bad_state_is_refused(change):
 def test_bad_settings_are_refused(bad):
     with pytest.raises(ValueError):
         LearnerSettings(**bad)
+
+
+@pytest.mark.parametrize("kind", ["softmax_regression", "policy_gradient"])
+def test_a_state_by_output_learns_the_same_numbers_as_one_in_c_order(kind: str) -> None:
+    """`DenseLearner(by_output=True)` keeps the scales and accumulators an output's weights
+    together (a large policy's live state, as stored): theta and every number of the state come out
+    as the C-order learner's, bit for bit, only placed by output."""
+    n_features, sizes = 7, (4, 3)
+    policy = SoftmaxLinearPolicy(sizes, n_features)
+    settings = LearnerSettings(kind=kind)
+    in_c, by_output = DenseLearner(settings, policy), DenseLearner(settings, policy, by_output=True)
+    rng = np.random.default_rng(11)
+    theta_c = rng.normal(size=policy.theta_shape)
+    theta_o = theta_c.copy()
+    state_c, state_o = in_c.new_state(), by_output.new_state()
+
+    def as_by_output(values: np.ndarray) -> np.ndarray:
+        return values.reshape(policy.theta_shape).T.reshape(-1)
+
+    for _ in range(12):
+        batch = int(rng.integers(1, 4))
+        phi = rng.normal(size=(batch, n_features)) * (rng.random((batch, n_features)) > 0.3)
+        actions = np.stack([rng.integers(0, k, size=batch) for k in sizes], axis=1)
+        rewards = rng.normal(size=batch).tolist()
+        theta_c = in_c.update(theta_c, state_c, phi, actions, rewards, in_place=True)
+        theta_o = by_output.update(theta_o, state_o, phi, actions, rewards, in_place=True)
+        assert theta_o.tobytes() == theta_c.tobytes()
+        assert as_by_output(state_c.scale).tobytes() == state_o.scale.tobytes()
+        assert as_by_output(state_c.g2).tobytes() == state_o.g2.tobytes()
+        assert (state_o.norm_sum, state_o.count, state_o.baseline) == (
+            state_c.norm_sum, state_c.count, state_c.baseline
+        )
+    # Where each weight of theta (C order) sits in the state by output.
+    place = np.argsort(as_by_output(np.arange(theta_c.size)))
+    touched = in_c.touched(phi, actions)
+    assert np.array_equal(by_output.state_index(touched), place[touched])
