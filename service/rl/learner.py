@@ -184,6 +184,11 @@ class LearnerState:
             raise ValueError("learner state must be finite")
         if np.any(self.scale < 0) or np.any(self.g2 < 0) or self.norm_sum < 0 or self.count < 0:
             raise ValueError("learner state's scales, accumulators and counts cannot be negative")
+        # A scale is set by an example touching its weight, which adds at least its importance to
+        # N: every state a learner made keeps this. Without it, a feature far below its scale adds
+        # nothing to N, and a step's sqrt(t / N) divides by zero.
+        if self.norm_sum == 0 and np.any(self.scale > 0):
+            raise ValueError("learner state has scales but norm_sum 0, which no learner leaves")
 
     def to_bytes(self) -> bytes:
         """``[N, t, b, s_0.., G_0..]`` as little-endian float64 (the stored form)."""

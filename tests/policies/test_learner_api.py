@@ -171,3 +171,23 @@ def test_a_bad_learner_state_import_gets_422_and_changes_nothing(
     )
     assert r.status_code == 422, r.text
     assert snapshot(database_url) == before
+
+
+def test_an_imported_state_with_scales_but_no_example_counted_gets_422_and_changes_nothing(
+    client: TestClient, database_url: str
+) -> None:
+    """Scales set but `norm_sum` 0 is no state a learner leaves (setting a scale counts its
+    example), and with it a feature far below its scale would add nothing to `norm_sum` and the
+    step's `sqrt(t / N)` divide by zero: a 503 for every reward of the policy, before this check."""
+    policy = make(client)["id"]
+    exported = client.get(f"/v1/policies/{policy}/theta").json()
+    etag = client.get(f"/v1/policies/{policy}/theta").headers["ETag"]
+    n = len(exported["theta"]) * len(exported["theta"][0])
+    before = snapshot(database_url)
+    state = {"scale": [1e300] * n, "g2": [0.0] * n, "norm_sum": 0.0, "count": 0.0}
+    body = {"theta": exported["theta"], "learner_state": state}
+    r = client.put(f"/v1/policies/{policy}/theta", json=body, headers={"If-Match": etag})
+    assert r.status_code == 422 and r.headers["content-type"] == "application/problem+json", r.text
+    assert "norm_sum 0" in r.json()["detail"]
+    assert snapshot(database_url) == before
+    assert reward_one(client, policy, [1e-200, 0.0], 1.0)  # the policy learns on, on its own state
