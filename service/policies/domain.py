@@ -128,10 +128,8 @@ def state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:
 
 def live_state_to_bytes(state: LearnerState) -> bytes:
     """A state as `LivePolicy` holds it (`live_state_from_bytes`) as stored: the same numbers in the
-    same order, one copy of each array."""
-    head = np.array([state.norm_sum, state.count, state.baseline], dtype="<f8")
-    return b"".join((head.tobytes(), state.scale.astype("<f8", copy=False).tobytes(),
-                     state.g2.astype("<f8", copy=False).tobytes()))  # fmt: skip
+    same order (`LearnerState.to_bytes`)."""
+    return state.to_bytes()
 
 
 def live_state_from_bytes(data: bytes, shape: tuple[int, int]) -> LearnerState:

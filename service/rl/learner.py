@@ -192,8 +192,9 @@ class LearnerState:
 
     def to_bytes(self) -> bytes:
         """``[N, t, b, s_0.., G_0..]`` as little-endian float64 (the stored form)."""
-        head = np.array([self.norm_sum, self.count, self.baseline])
-        return np.concatenate([head, self.scale, self.g2]).astype("<f8").tobytes()
+        head = np.array([self.norm_sum, self.count, self.baseline], dtype="<f8")
+        # Each array copied once: concatenating them first copied a large policy's state twice more.
+        return b"".join(a.astype("<f8", copy=False).tobytes() for a in (head, self.scale, self.g2))
 
     @classmethod
     def from_bytes(cls, data: bytes, n: int) -> LearnerState:
@@ -366,7 +367,7 @@ class DenseLearner:
         ``(B, n_heads)``, ``allowed`` ``(B, O)``; ``importance`` (off-policy learning): each
         example's importance weight, 1 when omitted."""
         s = self.settings
-        n_features, n_outputs = self.policy.theta_shape
+        n_outputs = self.policy.n_outputs
         phi = np.atleast_2d(np.asarray(phi, dtype=np.float64))
         actions = np.asarray(actions, dtype=np.int64).reshape(phi.shape[0], self.policy.n_heads)
         if in_place:
@@ -384,9 +385,10 @@ class DenseLearner:
             if s.kind == "softmax_regression":
                 columns = actions[b] + starts
                 idx = (nz[:, None] * n_outputs + columns[None, :]).reshape(-1)
-                at = (columns[None, :] * n_features + nz[:, None]).reshape(-1) if self.by_output else None
                 x = np.repeat(x_f, columns.shape[0])
-                regression_step(state, flat, idx, x, reward, s.learning_rate, s.temperature, weight, at)
+                regression_step(
+                    state, flat, idx, x, reward, s.learning_rate, s.temperature, weight, self.state_index(idx)
+                )
             else:
                 mask = None if allowed is None else allowed[b : b + 1]
                 theta_now = flat.reshape(self.policy.theta_shape)
@@ -399,12 +401,10 @@ class DenseLearner:
                     self.min_probability,
                 )[0]  # at the theta before the step, as VW predicts before it updates
                 advantage = reward - state.baseline
-                outputs = np.arange(n_outputs)
-                idx = (nz[:, None] * n_outputs + outputs[None, :]).reshape(-1)
-                at = (outputs[None, :] * n_features + nz[:, None]).reshape(-1) if self.by_output else None
+                idx = (nz[:, None] * n_outputs + np.arange(n_outputs)[None, :]).reshape(-1)
                 x = np.repeat(x_f, n_outputs)
                 g = advantage * (x_f[:, None] * dz[None, :]).reshape(-1)
-                ascent_step(state, flat, idx, x, g, s.learning_rate, weight, at)
+                ascent_step(state, flat, idx, x, g, s.learning_rate, weight, self.state_index(idx))
                 state.baseline += s.baseline_rate * (reward - state.baseline)
         out: FloatArray = flat.reshape(self.policy.theta_shape)
         return out
